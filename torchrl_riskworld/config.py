@@ -1,0 +1,189 @@
+"""RiskWorld's configuration: one frozen dataclass with the paper's defaults and named presets.
+
+Modules never read a config: :func:`torchrl_riskworld.make_riskworld` and
+:func:`torchrl_riskworld.make_riskworld_loss` read it and pass explicit keyword arguments.
+
+Examples:
+    >>> from torchrl_riskworld import RiskWorldConfig
+    >>> cfg = RiskWorldConfig.paper()
+    >>> cfg.history_len, cfg.horizon, cfg.max_objects, cfg.belief_dim, cfg.state_dim
+    (16, 60, 64, 256, 64)
+    >>> RiskWorldConfig.tiny().ablate("no_relation_attention").use_relation_attention
+    False
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Literal
+
+#: The paper's Table 3 ablations, by name, as overrides of a config.
+ABLATIONS: dict[str, dict[str, object]] = {
+    "full": {},
+    "no_world_features": {"use_world_features": False},
+    "no_object_visual_token": {"use_object_visual_token": False},
+    "no_relation_attention": {"use_relation_attention": False},
+    "deterministic_gru": {"rollout": "gru"},
+    "no_future_rollout": {"rollout": "none"},
+    "no_future_supervision": {"use_future_supervision": False},
+}
+
+RolloutKind = Literal["rssm", "gru", "none"]
+
+
+@dataclass(frozen=True)
+class RiskWorldConfig:
+    """Every size, weight and switch of RiskWorld. Defaults are the paper's.
+
+    Sizes:
+        history_len: K, observed frames including the current one.
+        horizon: H, rollout steps (60 = 3 s at 20 FPS).
+        max_objects: N, the most candidates a frame may carry.
+        object_feature_dim: F_obj, length of ``keys.OBJECT_STATE_FIELDS``.
+        ego_feature_dim: F_ego, length of ``keys.EGO_STATE_FIELDS``.
+        visual_dim: D_v, width of the cached backbone features (1024 for V-JEPA2 ViT-L).
+        hidden_dim: D, width of the object/ego encodings, tokens and MLPs.
+        belief_dim: deterministic RSSM state h.
+        state_dim: stochastic RSSM state z.
+        num_heads: heads of the relation attention.
+        min_std: floor of the prior/posterior standard deviations.
+
+    Physical constants:
+        frame_dt: Δt, duration of one frame and of one rollout step [s].
+        ttr_threshold: γ_ttr, the risk-curve probability that defines time-to-risk.
+        curve_decay: T, decay of the temporal risk target before the event [frames].
+        position_scale: typical ego-relative distance [m]; inputs and decoded positions use it.
+        speed_scale: typical relative speed [m/s].
+        size_scale: typical object size [m].
+        acceleration_scale: typical ego acceleration [m/s²].
+        yaw_rate_scale: typical ego yaw rate [rad/s].
+
+    Loss weights (paper values):
+        lambda_obj, lambda_curve, lambda_xy, lambda_dist, lambda_min, beta_kl.
+
+    Training recipe:
+        lr, weight_decay, batch_size, epochs, aux_warmup_epochs: AdamW, batch 64, 10 epochs,
+            auxiliary future losses warmed up linearly over the first 2 epochs.
+        threshold: η, the default decision threshold on σ(r); a trained model stores the one
+            chosen on validation.
+
+    Ablation switches (the paper's Table 3; see :data:`ABLATIONS`):
+        use_world_features: read the scene and object visual features.
+        use_object_visual_token: read the per-object visual feature (needs world features).
+        use_relation_attention: relation attention over [ego, objects]; off = identity.
+        rollout: ``"rssm"`` (the model), ``"gru"`` (deterministic GRU: no z, no KL) or
+            ``"none"`` (a multi-horizon decoder from x̃, no recurrence).
+        use_future_supervision: off trains with L_obj only (the rollout still runs).
+
+    Checks:
+        check_finite: raise on NaN/inf in the model's inputs (costs one pass over them).
+    """
+
+    history_len: int = 16
+    horizon: int = 60
+    max_objects: int = 64
+    object_feature_dim: int = 12
+    ego_feature_dim: int = 3
+    visual_dim: int = 1024
+    hidden_dim: int = 256
+    belief_dim: int = 256
+    state_dim: int = 64
+    num_heads: int = 4
+    min_std: float = 0.1
+
+    frame_dt: float = 0.05
+    ttr_threshold: float = 0.5
+    curve_decay: float = 20.0
+    position_scale: float = 50.0
+    speed_scale: float = 20.0
+    size_scale: float = 5.0
+    acceleration_scale: float = 5.0
+    yaw_rate_scale: float = 0.5
+
+    lambda_obj: float = 1.0
+    lambda_curve: float = 0.2
+    lambda_xy: float = 0.05
+    lambda_dist: float = 0.05
+    lambda_min: float = 0.02
+    beta_kl: float = 1e-3
+
+    lr: float = 1e-4
+    weight_decay: float = 1e-2
+    batch_size: int = 64
+    epochs: int = 10
+    aux_warmup_epochs: float = 2.0
+    threshold: float = 0.7
+
+    use_world_features: bool = True
+    use_object_visual_token: bool = True
+    use_relation_attention: bool = True
+    rollout: RolloutKind = "rssm"
+    use_future_supervision: bool = True
+
+    check_finite: bool = True
+
+    def __post_init__(self) -> None:
+        positive = (
+            "history_len", "horizon", "max_objects", "object_feature_dim", "ego_feature_dim",
+            "visual_dim", "hidden_dim", "belief_dim", "state_dim", "num_heads", "batch_size", "epochs",
+        )  # fmt: skip
+        for name in positive:
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"RiskWorldConfig.{name} must be a positive int, got {value!r}")
+        if self.hidden_dim % self.num_heads:
+            raise ValueError(
+                f"hidden_dim ({self.hidden_dim}) must be divisible by num_heads ({self.num_heads})"
+            )
+        if self.rollout not in ("rssm", "gru", "none"):
+            raise ValueError(f"rollout must be 'rssm', 'gru' or 'none', got {self.rollout!r}")
+        if not 0.0 < self.ttr_threshold < 1.0:
+            raise ValueError(f"ttr_threshold must lie in (0, 1), got {self.ttr_threshold}")
+        if not 0.0 < self.threshold < 1.0:
+            raise ValueError(f"threshold must lie in (0, 1), got {self.threshold}")
+        for name in ("frame_dt", "curve_decay", "position_scale", "speed_scale", "size_scale",
+                     "acceleration_scale", "yaw_rate_scale", "lr"):  # fmt: skip
+            if not getattr(self, name) > 0:
+                raise ValueError(f"RiskWorldConfig.{name} must be > 0, got {getattr(self, name)}")
+        for name in ("lambda_obj", "lambda_curve", "lambda_xy", "lambda_dist", "lambda_min", "beta_kl",
+                     "min_std", "weight_decay", "aux_warmup_epochs"):  # fmt: skip
+            if getattr(self, name) < 0:
+                raise ValueError(f"RiskWorldConfig.{name} must be >= 0, got {getattr(self, name)}")
+
+    @classmethod
+    def paper(cls, **overrides: object) -> RiskWorldConfig:
+        """The paper's settings (K=16, H=60, N=64, h 256, z 64, 4 heads, ViT-L features)."""
+        return cls(**overrides)
+
+    @classmethod
+    def tiny(cls, **overrides: object) -> RiskWorldConfig:
+        """Every width small, so that tests, doctests and examples run in seconds on a CPU."""
+        values: dict[str, object] = dict(
+            history_len=4, horizon=8, max_objects=8, visual_dim=16, hidden_dim=32,
+            belief_dim=32, state_dim=8, num_heads=2, batch_size=8, epochs=2, aux_warmup_epochs=1.0,
+        )  # fmt: skip
+        values.update(overrides)
+        return cls(**values)
+
+    def replace(self, **overrides: object) -> RiskWorldConfig:
+        """A copy with some fields changed (the config is frozen)."""
+        return dataclasses.replace(self, **overrides)
+
+    def ablate(self, name: str) -> RiskWorldConfig:
+        """The config of one of the paper's ablations (a key of :data:`ABLATIONS`)."""
+        if name not in ABLATIONS:
+            raise ValueError(f"unknown ablation {name!r}; choose from {sorted(ABLATIONS)}")
+        return self.replace(**ABLATIONS[name])
+
+    def to_dict(self) -> dict[str, object]:
+        """Plain values, for checkpoints and loggers."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict[str, object]) -> RiskWorldConfig:
+        """Inverse of :meth:`to_dict`; unknown fields are an error (a config from another version)."""
+        unknown = set(values) - {f.name for f in dataclasses.fields(cls)}
+        if unknown:
+            raise ValueError(f"unknown RiskWorldConfig fields: {sorted(unknown)}")
+        return cls(**values)

@@ -1,0 +1,1 @@
+"""Evaluation: RiskBench metrics, baselines, planning-aware evaluation and reports."""

@@ -1,0 +1,115 @@
+"""Planar geometry in pure torch: ego-frame transforms, distances, oriented-box overlap, TTC.
+
+Conventions: world frame x, y [m]; headings [rad] counter-clockwise from +x; the ego frame at t
+has x forward and y to the left of the ego. Every function broadcasts over leading dimensions.
+
+Examples:
+    >>> import torch
+    >>> from torchrl_riskworld.geometry import time_to_collision
+    >>> # a car 50 m ahead, closing at 10 m/s: 5 s
+    >>> time_to_collision(torch.tensor([50.0, 0.0]), torch.tensor([-10.0, 0.0]))
+    tensor(5.)
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+
+def wrap_angle(angle: Tensor) -> Tensor:
+    """Angle wrapped to [-π, π)."""
+    return torch.remainder(angle + math.pi, 2 * math.pi) - math.pi
+
+
+def rotate(xy: Tensor, angle: Tensor) -> Tensor:
+    """Rotate vectors counter-clockwise by ``angle``.
+
+    Shapes:
+        xy: [*, 2]; angle: [*] (broadcast against ``xy[..., 0]``). Returns [*, 2].
+    """
+    cos, sin = torch.cos(angle), torch.sin(angle)
+    x, y = xy[..., 0], xy[..., 1]
+    return torch.stack((cos * x - sin * y, sin * x + cos * y), dim=-1)
+
+
+def to_ego_frame(xy: Tensor, ego_xy: Tensor, ego_heading: Tensor) -> Tensor:
+    """World positions expressed in the ego frame (x forward, y left).
+
+    Shapes:
+        xy: [*, 2] [m]; ego_xy: [*, 2] [m]; ego_heading: [*] [rad]. Returns [*, 2] [m].
+    """
+    return rotate(xy - ego_xy, -ego_heading)
+
+
+def vector_to_ego_frame(vec: Tensor, ego_heading: Tensor) -> Tensor:
+    """A free vector (velocity, acceleration) expressed in the ego frame.
+
+    Shapes:
+        vec: [*, 2]; ego_heading: [*] [rad]. Returns [*, 2].
+    """
+    return rotate(vec, -ego_heading)
+
+
+def distance(xy: Tensor, other: Tensor | None = None) -> Tensor:
+    """Euclidean distance between centres (to the origin when ``other`` is None).
+
+    Shapes:
+        xy: [*, 2]; other: [*, 2] or None. Returns [*] [m].
+    """
+    delta = xy if other is None else xy - other
+    return torch.linalg.vector_norm(delta, dim=-1)
+
+
+def box_corners(center: Tensor, heading: Tensor, length: Tensor, width: Tensor) -> Tensor:
+    """Corners of oriented rectangles, counter-clockwise from the front-left.
+
+    Shapes:
+        center: [*, 2] [m]; heading, length, width: [*]. Returns [*, 4, 2] [m].
+    """
+    half = torch.stack((length / 2, width / 2), dim=-1)  # [*, 2]
+    signs = center.new_tensor([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]])  # [4, 2]
+    local = half.unsqueeze(-2) * signs  # [*, 4, 2]
+    return rotate(local, heading.unsqueeze(-1)) + center.unsqueeze(-2)
+
+
+def _projection_gap(corners_a: Tensor, corners_b: Tensor, axes: Tensor) -> Tensor:
+    # Separation of the two polygons' projections on each axis; > 0 means a separating axis.
+    proj_a = torch.einsum("...cd,...ad->...ac", corners_a, axes)  # [*, A, 4]
+    proj_b = torch.einsum("...cd,...ad->...ac", corners_b, axes)  # [*, A, 4]
+    gap_ab = proj_b.amin(-1) - proj_a.amax(-1)
+    gap_ba = proj_a.amin(-1) - proj_b.amax(-1)
+    return torch.maximum(gap_ab, gap_ba)  # [*, A]
+
+
+def boxes_overlap(corners_a: Tensor, corners_b: Tensor) -> Tensor:
+    """Whether two oriented rectangles overlap (separating-axis test; touching counts).
+
+    Shapes:
+        corners_a, corners_b: [*, 4, 2] from :func:`box_corners`. Returns [*] bool.
+    """
+    edges = torch.cat(
+        (corners_a[..., 1:3, :] - corners_a[..., 0:2, :], corners_b[..., 1:3, :] - corners_b[..., 0:2, :]),
+        dim=-2,
+    )  # [*, 4, 2]: two edge directions per rectangle
+    axes = torch.stack((-edges[..., 1], edges[..., 0]), dim=-1)  # [*, 4, 2] edge normals
+    axes = axes / torch.linalg.vector_norm(axes, dim=-1, keepdim=True).clamp_min(1e-9)
+    return (_projection_gap(corners_a, corners_b, axes) <= 0).all(dim=-1)
+
+
+def time_to_collision(rel_xy: Tensor, rel_velocity: Tensor, radius: float | Tensor = 0.0) -> Tensor:
+    """Time until the centre distance shrinks to ``radius`` along the line of sight.
+
+    TTC = (d - radius) / closing speed, with closing speed = -d/dt |p| = -(p · v) / |p|.
+    Returns +inf when the object is not closing in, and 0 when already within ``radius``.
+
+    Shapes:
+        rel_xy: [*, 2] [m]; rel_velocity: [*, 2] [m/s]. Returns [*] [s].
+    """
+    dist = distance(rel_xy)
+    closing = -(rel_xy * rel_velocity).sum(-1) / dist.clamp_min(1e-9)
+    gap = (dist - radius).clamp_min(0.0)
+    ttc = torch.where(closing > 0, gap / closing.clamp_min(1e-9), torch.full_like(dist, math.inf))
+    return torch.where(gap <= 0, torch.zeros_like(ttc), ttc)

@@ -1,0 +1,98 @@
+"""Every TensorDict key of the library, and the glossary of dimension letters.
+
+Key names live here and nowhere else: modules are wired to them in
+:func:`torchrl_riskworld.make_riskworld`, and the loss takes them through its
+``_AcceptedKeys`` so that users can rename them with ``set_keys``.
+
+Dimension letters (used in every ``Shapes:`` docstring section and reshape comment):
+
+====  =====================================================================
+``B`` batch (any number of leading dimensions, written ``*B``)
+``K`` history frames (the current frame is the last one)
+``N`` candidate objects
+``H`` rollout steps (k = 1..H, one frame each)
+``D`` hidden width (token, belief)
+``Z`` stochastic state size
+``F`` per-object (``F_obj``) or ego (``F_ego``) input features
+``C`` image channels
+====  =====================================================================
+
+Units: positions and sizes in metres [m], speeds in [m/s], accelerations in
+[m/s²], angles in radians, time in seconds [s] unless a name says frames.
+"""
+
+# --- inputs: candidates at the current frame t ---------------------------------------------
+OBJECTS = "objects"
+OBJECT_STATE = (OBJECTS, "state")  # [*B, N, F_obj] ego-relative state at t
+OBJECT_HISTORY = (OBJECTS, "history")  # [*B, N, K, F_obj] same features over the K frames
+OBJECT_HISTORY_MASK = (OBJECTS, "history_mask")  # [*B, N, K] bool, frame observed
+OBJECT_MASK = (OBJECTS, "mask")  # [*B, N] bool, candidate valid at t (ν)
+OBJECT_BOX = (OBJECTS, "box")  # [*B, N, 4] current 2D box [px], x1 y1 x2 y2
+OBJECT_ID = (OBJECTS, "id")  # [*B, N] int64, stable actor id within the clip
+
+# --- inputs: ego motion ---------------------------------------------------------------------
+EGO = "ego"
+EGO_STATE = (EGO, "state")  # [*B, F_ego]
+EGO_HISTORY = (EGO, "history")  # [*B, K, F_ego]
+EGO_HISTORY_MASK = (EGO, "history_mask")  # [*B, K] bool, frame observed (False before the clip start)
+
+# --- inputs: pixels and cached backbone features ---------------------------------------------
+VIDEO = "video"  # [*B, K, C, Hpx, Wpx] uint8, optional raw frames
+FEATURES = "features"
+SCENE_FEATURE = (FEATURES, "scene")  # [*B, D_v] s_t
+OBJECT_FEATURE = (FEATURES, "objects")  # [*B, N, D_v] v_t^i
+
+SCENARIO_TYPE = "scenario_type"  # [*B] int64, index into SCENARIO_TYPES
+
+# --- model outputs ---------------------------------------------------------------------------
+OBJECT_TOKEN = (OBJECTS, "token")  # [*B, N, D] relation-aware token x̃
+
+RSSM = "rssm"
+BELIEF = (RSSM, "belief")  # [*B, N, H, D] deterministic h_1..h_H
+STATE = (RSSM, "state")  # [*B, N, H, Z] stochastic z_1..z_H
+PRIOR_MEAN = (RSSM, "prior_mean")  # [*B, N, Z] p(z_0 | h_init)
+PRIOR_STD = (RSSM, "prior_std")  # [*B, N, Z]
+POSTERIOR_MEAN = (RSSM, "posterior_mean")  # [*B, N, Z] q(z_0 | h_init, x̃)
+POSTERIOR_STD = (RSSM, "posterior_std")  # [*B, N, Z]
+
+PRED = "pred"
+RISK_LOGIT = (PRED, "risk_logit")  # [*B, N] logit of r_t^i
+PRED_XY = (PRED, "xy")  # [*B, N, H, 2] ego-relative future position [m]
+PRED_DIST = (PRED, "dist")  # [*B, N, H] future distance [m]
+CURVE_LOGIT = (PRED, "curve_logit")  # [*B, N, H] logit of the temporal risk R_{t+k}
+MIN_DIST = (PRED, "min_dist")  # [*B, N] min_k of PRED_DIST [m]
+TTR = (PRED, "ttr")  # [*B, N] time-to-risk [s]; NaN where the curve never crosses
+
+# --- training targets (never read by the model) ----------------------------------------------
+TARGET = "target"
+TARGET_RISK = (TARGET, "risk")  # [*B, N] y_t^i in {0, 1}
+TARGET_XY = (TARGET, "xy")  # [*B, N, H, 2] [m]
+TARGET_DIST = (TARGET, "dist")  # [*B, N, H] [m]
+TARGET_CURVE = (TARGET, "curve")  # [*B, N, H] R*_{t+k} in [0, 1]
+FUTURE_MASK = (TARGET, "future_mask")  # [*B, N, H] bool, future step logged
+
+# --- the feature layouts (the last dimension F) ----------------------------------------------
+#: Categories of the one-hot part of an object state, in order.
+OBJECT_CATEGORIES = ("car", "truck", "pedestrian", "obstacle")
+#: Fields of ``OBJECT_STATE`` / ``OBJECT_HISTORY``, in the ego frame at t (x forward, y left).
+OBJECT_STATE_FIELDS = (
+    "x",  # [m]
+    "y",  # [m]
+    "vx",  # [m/s]
+    "vy",  # [m/s]
+    "cos_heading",
+    "sin_heading",
+    "length",  # [m]
+    "width",  # [m]
+) + tuple(f"is_{name}" for name in OBJECT_CATEGORIES)
+#: Fields of ``EGO_STATE`` / ``EGO_HISTORY``.
+EGO_STATE_FIELDS = (
+    "speed",  # [m/s]
+    "acceleration",  # [m/s²], longitudinal
+    "yaw_rate",  # [rad/s]
+)
+#: Values of ``SCENARIO_TYPE``, in order (RiskBench's four types).
+SCENARIO_TYPES = ("interactive", "collision", "obstacle", "non-interactive")
+
+#: Keys a model must never read: they carry the logged future.
+TARGET_KEYS = (TARGET_RISK, TARGET_XY, TARGET_DIST, TARGET_CURVE, FUTURE_MASK)

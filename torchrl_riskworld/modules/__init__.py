@@ -1,0 +1,31 @@
+"""RiskWorld's networks: plain tensor-in/tensor-out ``nn.Module``s, wired to keys in :func:`make_riskworld`."""
+
+from torchrl_riskworld.modules.checks import InputCheck
+from torchrl_riskworld.modules.encoder import ObjectTokenEncoder
+from torchrl_riskworld.modules.heads import PoolHead, RiskHeads, StepHead, time_to_risk
+from torchrl_riskworld.modules.horizon_decoder import MultiHorizonDecoder
+from torchrl_riskworld.modules.mlp import MLP
+from torchrl_riskworld.modules.relation import RelationAttention
+from torchrl_riskworld.modules.rssm import ObjectRSSMPosterior, ObjectRSSMPrior, ObjectRSSMRollout
+from torchrl_riskworld.modules.tokenizer import Fusion, MaskedGRU, StateEncoder
+from torchrl_riskworld.modules.world_model import RiskWorldModel, make_riskworld
+
+__all__ = [
+    "MLP",
+    "Fusion",
+    "InputCheck",
+    "MaskedGRU",
+    "MultiHorizonDecoder",
+    "ObjectRSSMPosterior",
+    "ObjectRSSMPrior",
+    "ObjectRSSMRollout",
+    "ObjectTokenEncoder",
+    "PoolHead",
+    "RelationAttention",
+    "RiskHeads",
+    "RiskWorldModel",
+    "StateEncoder",
+    "StepHead",
+    "make_riskworld",
+    "time_to_risk",
+]

@@ -1,0 +1,114 @@
+"""Input validation for a RiskWorld model: shapes bound across keys, dtypes, N ≤ max, finiteness."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+
+#: A symbolic shape: ``"*B"`` (any leading dims, first entry only), a letter bound across keys, or an int.
+ShapeSpec = Sequence[str | int]
+
+
+class InputCheck(TensorDictModuleBase):
+    """Raise a clear error when the inputs do not fit the schema; writes nothing.
+
+    Letters are bound on first sight and must agree on every other key: a tensordict whose
+    ``("objects", "history")`` has 9 candidates while ``("objects", "state")`` has 8 is refused
+    with both keys named.
+
+    Args:
+        shapes: key -> symbolic shape, e.g. ``{("objects", "state"): ("*B", "N", 12)}``.
+        bool_keys: keys that must hold booleans (masks).
+        limits: letter -> largest value allowed, e.g. ``{"N": 64}``.
+        finite_where: key -> mask key; the key's entries must be finite where the mask (broadcast
+            over the trailing dims) is True. Keys mapped to None must be finite everywhere.
+        check_finite: run the finiteness checks (one pass over the inputs).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> check = InputCheck(shapes={"a": ("*B", "N", 2), "b": ("*B", "N")})
+        >>> check(TensorDict(a=torch.zeros(3, 4, 2), b=torch.zeros(3, 5), batch_size=[3]))
+        Traceback (most recent call last):
+        ...
+        ValueError: 'b' has shape (3, 5) but N=4 from 'a' (expected ('*B', 'N'))
+    """
+
+    def __init__(
+        self,
+        *,
+        shapes: Mapping[NestedKey, ShapeSpec],
+        bool_keys: Sequence[NestedKey] = (),
+        limits: Mapping[str, int] | None = None,
+        finite_where: Mapping[NestedKey, NestedKey | None] | None = None,
+        check_finite: bool = True,
+    ):
+        super().__init__()
+        self.shapes = dict(shapes)
+        self.bool_keys = tuple(bool_keys)
+        self.limits = dict(limits or {})
+        self.finite_where = dict(finite_where or {})
+        self.check_finite = check_finite
+        self.in_keys = list(self.shapes)
+        self.out_keys = []
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        missing = [key for key in self.in_keys if key not in tensordict.keys(include_nested=True)]
+        if missing:
+            raise KeyError(f"RiskWorld input is missing keys {missing}")
+        bound: dict[str, tuple[int | tuple[int, ...], NestedKey]] = {}
+        for key, spec in self.shapes.items():
+            self._check_shape(key, tuple(tensordict.get(key).shape), tuple(spec), bound)
+        for letter, limit in self.limits.items():
+            if letter in bound and bound[letter][0] > limit:
+                value, key = bound[letter]
+                raise ValueError(f"{letter}={value} (from {key!r}) exceeds the configured maximum {limit}")
+        for key in self.bool_keys:
+            if tensordict.get(key).dtype != torch.bool:
+                raise TypeError(f"{key!r} must be a bool mask, got {tensordict.get(key).dtype}")
+        if self.check_finite:
+            for key, mask_key in self.finite_where.items():
+                self._check_finite(tensordict, key, mask_key)
+        return tensordict
+
+    @staticmethod
+    def _check_shape(key: NestedKey, shape: tuple[int, ...], spec: tuple, bound: dict) -> None:
+        lead = spec[0] == "*B"
+        tail = spec[1:] if lead else spec
+        if len(shape) < len(tail) or (not lead and len(shape) != len(tail)):
+            raise ValueError(f"{key!r} has shape {shape}, expected {spec}")
+        values: list[tuple[str | int, int | tuple[int, ...]]] = []
+        if lead:
+            values.append(("*B", shape[: len(shape) - len(tail)]))
+        values += list(zip(tail, shape[len(shape) - len(tail) :], strict=True))
+        for symbol, size in values:
+            if isinstance(symbol, int):
+                if size != symbol:
+                    raise ValueError(f"{key!r} has shape {shape}, expected {spec}")
+            elif symbol in bound and bound[symbol][0] != size:
+                first_value, first_key = bound[symbol]
+                raise ValueError(
+                    f"{key!r} has shape {shape} but {symbol}={first_value} from {first_key!r} (expected {spec})"
+                )
+            else:
+                bound.setdefault(symbol, (size, key))
+
+    @staticmethod
+    def _check_finite(tensordict: TensorDictBase, key: NestedKey, mask_key: NestedKey | None) -> None:
+        value = tensordict.get(key)
+        if not value.is_floating_point():
+            return
+        bad = ~torch.isfinite(value)
+        if mask_key is not None:
+            mask = tensordict.get(mask_key)
+            bad = bad & mask.reshape(*mask.shape, *([1] * (value.ndim - mask.ndim)))
+        if bad.any():
+            where = mask_key and f" at entries where {mask_key!r} is True"
+            raise ValueError(
+                f"{key!r} holds {int(bad.sum())} NaN/inf values{where or ''} "
+                "(set RiskWorldConfig(check_finite=False) to skip this check)"
+            )

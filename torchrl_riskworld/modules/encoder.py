@@ -1,0 +1,67 @@
+"""From explicit states and visual features to relation-aware object tokens x̃."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from torchrl_riskworld.modules.relation import RelationAttention
+from torchrl_riskworld.modules.tokenizer import Fusion, StateEncoder
+
+
+class ObjectTokenEncoder(nn.Module):
+    """Encode candidates and ego, fuse with scene/object features, relate them: x̃ = RelAttn([x^ego, x^i], [1, ν^i]).
+
+    Padded candidates are zeroed on the way in (so that no value of theirs, NaN included, can
+    reach a valid output) and their tokens are zero on the way out.
+
+    Args:
+        object_encoder: :class:`StateEncoder` over ``OBJECT_STATE_FIELDS``.
+        ego_encoder: :class:`StateEncoder` over ``EGO_STATE_FIELDS`` (same output width).
+        fusion: :class:`Fusion`.
+        relation: :class:`RelationAttention`, or None for the "w/o relation attention" ablation.
+
+    Shapes:
+        object_state: [*B, N, F_obj]; object_history: [*B, N, K, F_obj]; object_history_mask: [*B, N, K];
+        object_mask: [*B, N]; ego_state: [*B, F_ego]; ego_history: [*B, K, F_ego]; ego_history_mask: [*B, K];
+        scene: [*B, D_v] or None; object_visual: [*B, N, D_v] or None. Returns [*B, N, D].
+    """
+
+    def __init__(
+        self, *, object_encoder: StateEncoder, ego_encoder: StateEncoder, fusion: Fusion,
+        relation: RelationAttention | None,
+    ):  # fmt: skip
+        super().__init__()
+        if object_encoder.hidden_dim != ego_encoder.hidden_dim or object_encoder.hidden_dim != fusion.hidden_dim:
+            raise ValueError("object encoder, ego encoder and fusion must share hidden_dim")
+        self.object_encoder, self.ego_encoder = object_encoder, ego_encoder
+        self.fusion, self.relation = fusion, relation
+        self.hidden_dim = fusion.hidden_dim
+
+    def forward(
+        self,
+        object_state: Tensor,
+        object_history: Tensor,
+        object_history_mask: Tensor,
+        object_mask: Tensor,
+        ego_state: Tensor,
+        ego_history: Tensor,
+        ego_history_mask: Tensor,
+        scene: Tensor | None = None,
+        object_visual: Tensor | None = None,
+    ) -> Tensor:
+        *B, N, _ = object_state.shape
+        assert object_mask.shape == (*B, N), (object_mask.shape, (*B, N))
+        valid = object_mask.unsqueeze(-1)  # [*B, N, 1]
+        object_state = object_state.masked_fill(~valid, 0.0)
+        object_history_mask = object_history_mask & valid
+        if object_visual is not None:
+            object_visual = object_visual.masked_fill(~valid, 0.0)
+        e_obj = self.object_encoder(object_state, object_history, object_history_mask)  # [*B, N, D]
+        e_ego = self.ego_encoder(ego_state, ego_history, ego_history_mask)  # [*B, D]
+        x_obj, x_ego = self.fusion(e_obj, e_ego, scene, object_visual)
+        if self.relation is not None:
+            tokens = torch.cat((x_ego.unsqueeze(-2), x_obj), dim=-2)  # [*B, 1 + N, D]
+            mask = torch.cat((torch.ones_like(object_mask[..., :1]), object_mask), dim=-1)  # [*B, 1 + N]
+            x_obj = self.relation(tokens, mask)[..., 1:, :]
+        return x_obj.masked_fill(~valid, 0.0)

@@ -1,0 +1,181 @@
+"""``make_riskworld(cfg)``: the one place where RiskWorld's modules are wired to TensorDict keys.
+
+The model is a :class:`~tensordict.nn.TensorDictSequential` of four stages::
+
+    InputCheck            reads the inputs, writes nothing (clear errors)
+    ObjectTokenEncoder    -> ("objects", "token")
+    rollout               -> ("rssm", ...)           ObjectRSSMRollout | its GRU variant | MultiHorizonDecoder
+    RiskHeads             -> ("pred", ...)
+
+It reads only observations up to t; no ``("target", ...)`` key is among its inputs.
+"""
+
+from __future__ import annotations
+
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torch import nn
+
+from torchrl_riskworld import keys
+from torchrl_riskworld.modules.checks import InputCheck
+from torchrl_riskworld.modules.encoder import ObjectTokenEncoder
+from torchrl_riskworld.modules.heads import PoolHead, RiskHeads, StepHead
+from torchrl_riskworld.modules.horizon_decoder import MultiHorizonDecoder
+from torchrl_riskworld.modules.relation import RelationAttention
+from torchrl_riskworld.modules.rssm import ObjectRSSMPosterior, ObjectRSSMPrior, ObjectRSSMRollout
+from torchrl_riskworld.modules.tokenizer import Fusion, StateEncoder
+
+
+class RiskWorldModel(TensorDictSequential):
+    """The RiskWorld network as a TensorDict module; its stages are reachable by name.
+
+    Built by :func:`make_riskworld`. Calling it on a tensordict in the schema of
+    ``docs/schema.md`` writes ``("objects", "token")``, the ``("rssm", ...)`` keys and the
+    ``("pred", ...)`` keys in place and returns it.
+    """
+
+    def __init__(self, check: InputCheck, encoder: TensorDictModule, rollout: TensorDictModule, heads: TensorDictModule):
+        super().__init__(check, encoder, rollout, heads)
+
+    @property
+    def check(self) -> InputCheck:
+        return self.module[0]
+
+    @property
+    def encoder(self) -> TensorDictModule:
+        return self.module[1]
+
+    @property
+    def rollout(self) -> TensorDictModule:
+        return self.module[2]
+
+    @property
+    def heads(self) -> TensorDictModule:
+        return self.module[3]
+
+
+def _feature_scale(fields: tuple[str, ...], scales: dict[str, float]) -> list[float]:
+    return [scales.get(name, 1.0) for name in fields]
+
+
+def _input_check(cfg, use_scene: bool, use_object_visual: bool) -> InputCheck:
+    F_obj, F_ego, K = cfg.object_feature_dim, cfg.ego_feature_dim, cfg.history_len
+    shapes = {
+        keys.OBJECT_STATE: ("*B", "N", F_obj),
+        keys.OBJECT_HISTORY: ("*B", "N", K, F_obj),
+        keys.OBJECT_HISTORY_MASK: ("*B", "N", K),
+        keys.OBJECT_MASK: ("*B", "N"),
+        keys.EGO_STATE: ("*B", F_ego),
+        keys.EGO_HISTORY: ("*B", K, F_ego),
+        keys.EGO_HISTORY_MASK: ("*B", K),
+    }
+    finite_where = {
+        keys.OBJECT_STATE: keys.OBJECT_MASK,
+        keys.OBJECT_HISTORY: keys.OBJECT_HISTORY_MASK,
+        keys.EGO_STATE: None,
+        keys.EGO_HISTORY: keys.EGO_HISTORY_MASK,
+    }
+    if use_scene:
+        shapes[keys.SCENE_FEATURE] = ("*B", cfg.visual_dim)
+        finite_where[keys.SCENE_FEATURE] = None
+    if use_object_visual:
+        shapes[keys.OBJECT_FEATURE] = ("*B", "N", cfg.visual_dim)
+        finite_where[keys.OBJECT_FEATURE] = keys.OBJECT_MASK
+    return InputCheck(
+        shapes=shapes,
+        bool_keys=(keys.OBJECT_HISTORY_MASK, keys.OBJECT_MASK, keys.EGO_HISTORY_MASK),
+        limits={"N": cfg.max_objects},
+        finite_where=finite_where,
+        check_finite=cfg.check_finite,
+    )
+
+
+def _rollout(cfg) -> tuple[nn.Module, list]:
+    D, D_h = cfg.hidden_dim, cfg.belief_dim
+    if cfg.rollout == "none":
+        decoder = MultiHorizonDecoder(token_dim=D, belief_dim=D_h, hidden_dim=D, horizon=cfg.horizon)
+        return decoder, [keys.BELIEF]
+    stochastic = cfg.rollout == "rssm"
+    dims = dict(belief_dim=D_h, state_dim=cfg.state_dim, hidden_dim=D, min_std=cfg.min_std, stochastic=stochastic)
+    rollout = ObjectRSSMRollout(
+        prior=ObjectRSSMPrior(**dims),
+        posterior=ObjectRSSMPosterior(token_dim=D, **dims),
+        token_dim=D,
+        hidden_dim=D,
+        horizon=cfg.horizon,
+    )
+    out_keys = [keys.BELIEF, keys.STATE]
+    if stochastic:
+        out_keys += [keys.PRIOR_MEAN, keys.PRIOR_STD, keys.POSTERIOR_MEAN, keys.POSTERIOR_STD]
+    return rollout, out_keys
+
+
+def make_riskworld(cfg) -> RiskWorldModel:
+    """Build the RiskWorld model of a :class:`~torchrl_riskworld.RiskWorldConfig`.
+
+    Ablation switches of the config select the variant (see ``RiskWorldConfig.ablate``); with
+    ``use_world_features=False`` no ``("features", ...)`` key is read.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_riskworld import RiskWorldConfig, make_dummy_batch, make_riskworld
+        >>> cfg = RiskWorldConfig.tiny()
+        >>> model = make_riskworld(cfg).eval()
+        >>> td = model(make_dummy_batch(cfg, batch_size=[3], generator=torch.Generator().manual_seed(0)))
+        >>> td["pred", "risk_logit"].shape, td["rssm", "belief"].shape
+        (torch.Size([3, 8]), torch.Size([3, 8, 8, 32]))
+    """
+    if cfg.object_feature_dim != len(keys.OBJECT_STATE_FIELDS):
+        raise ValueError(
+            f"object_feature_dim={cfg.object_feature_dim} but the schema has {len(keys.OBJECT_STATE_FIELDS)} "
+            f"object fields {keys.OBJECT_STATE_FIELDS}"
+        )
+    if cfg.ego_feature_dim != len(keys.EGO_STATE_FIELDS):
+        raise ValueError(
+            f"ego_feature_dim={cfg.ego_feature_dim} but the schema has {len(keys.EGO_STATE_FIELDS)} "
+            f"ego fields {keys.EGO_STATE_FIELDS}"
+        )
+    D = cfg.hidden_dim
+    use_scene = cfg.use_world_features
+    use_object_visual = cfg.use_world_features and cfg.use_object_visual_token
+    object_scale = _feature_scale(
+        keys.OBJECT_STATE_FIELDS,
+        dict(x=cfg.position_scale, y=cfg.position_scale, vx=cfg.speed_scale, vy=cfg.speed_scale,
+             length=cfg.size_scale, width=cfg.size_scale),
+    )  # fmt: skip
+    ego_scale = _feature_scale(
+        keys.EGO_STATE_FIELDS,
+        dict(speed=cfg.speed_scale, acceleration=cfg.acceleration_scale, yaw_rate=cfg.yaw_rate_scale),
+    )
+    encoder = ObjectTokenEncoder(
+        object_encoder=StateEncoder(feature_dim=cfg.object_feature_dim, hidden_dim=D, feature_scale=object_scale),
+        ego_encoder=StateEncoder(feature_dim=cfg.ego_feature_dim, hidden_dim=D, feature_scale=ego_scale),
+        fusion=Fusion(
+            hidden_dim=D, visual_dim=cfg.visual_dim, use_scene=use_scene, use_object_visual=use_object_visual
+        ),
+        relation=RelationAttention(dim=D, num_heads=cfg.num_heads) if cfg.use_relation_attention else None,
+    )
+    encoder_in = [
+        keys.OBJECT_STATE, keys.OBJECT_HISTORY, keys.OBJECT_HISTORY_MASK, keys.OBJECT_MASK,
+        keys.EGO_STATE, keys.EGO_HISTORY, keys.EGO_HISTORY_MASK,
+    ]  # fmt: skip
+    if use_scene:
+        encoder_in.append(keys.SCENE_FEATURE)
+    if use_object_visual:
+        encoder_in.append(keys.OBJECT_FEATURE)
+    rollout, rollout_out = _rollout(cfg)
+    heads = RiskHeads(
+        step=StepHead(belief_dim=cfg.belief_dim, hidden_dim=D, position_scale=cfg.position_scale),
+        pool=PoolHead(belief_dim=cfg.belief_dim, hidden_dim=D),
+        ttr_threshold=cfg.ttr_threshold,
+        dt=cfg.frame_dt,
+    )
+    return RiskWorldModel(
+        _input_check(cfg, use_scene, use_object_visual),
+        TensorDictModule(encoder, in_keys=encoder_in, out_keys=[keys.OBJECT_TOKEN]),
+        TensorDictModule(rollout, in_keys=[keys.OBJECT_TOKEN, keys.OBJECT_MASK], out_keys=rollout_out),
+        TensorDictModule(
+            heads,
+            in_keys=[keys.BELIEF, keys.OBJECT_MASK],
+            out_keys=[keys.RISK_LOGIT, keys.PRED_XY, keys.PRED_DIST, keys.CURVE_LOGIT, keys.MIN_DIST, keys.TTR],
+        ),
+    )

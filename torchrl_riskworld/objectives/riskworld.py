@@ -1,0 +1,273 @@
+"""RiskWorldLoss: L = λ_obj L_obj + λ_xy L_xy + λ_dist L_dist + λ_min L_min + λ_curve L_curve + β L_kl.
+
+Written like TorchRL's Dreamer losses: tensordict keys are declared in ``_AcceptedKeys`` and
+renamed with ``set_keys``; the output holds ``loss_*`` entries, each already weighted, plus
+unprefixed, detached diagnostics.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torch import Tensor
+from torchrl.objectives.common import LossModule
+
+from torchrl_riskworld import keys
+
+_EPS = 1e-6
+
+
+def balanced_bce_with_logits(logits: Tensor, targets: Tensor, mask: Tensor) -> Tensor:
+    """Class-balanced binary cross-entropy over the entries where ``mask`` is True.
+
+    With soft targets y ∈ [0, 1], positive mass P = Σ y and negative mass Q = Σ (1 - y) over the
+    masked entries::
+
+        L = ½ · Σ y · (-log σ(l)) / P  +  ½ · Σ (1 - y) · (-log(1 - σ(l))) / Q
+
+    so that positives and negatives weigh the same however rare the positives are. When one
+    class is absent (P = 0 or Q = 0) the other class's mean takes the whole weight; when no
+    entry is masked in, the loss is 0 (and still part of the graph).
+
+    Shapes:
+        logits, targets, mask: the same shape. Returns a scalar.
+
+    Examples:
+        >>> import torch
+        >>> logits = torch.tensor([0.0, 0.0, 0.0, 0.0])
+        >>> targets = torch.tensor([1.0, 0.0, 0.0, 0.0])
+        >>> round(balanced_bce_with_logits(logits, targets, torch.ones(4, dtype=torch.bool)).item(), 4)
+        0.6931
+    """
+    assert logits.shape == targets.shape == mask.shape, (logits.shape, targets.shape, mask.shape)
+    weight = mask.to(logits.dtype)
+    targets = targets.to(logits.dtype) * weight
+    positive = targets
+    negative = (1.0 - targets) * weight
+    pos_mass, neg_mass = positive.sum(), negative.sum()
+    pos_term = (positive * F.softplus(-logits)).sum() / pos_mass.clamp_min(_EPS)
+    neg_term = (negative * F.softplus(logits)).sum() / neg_mass.clamp_min(_EPS)
+    has_pos, has_neg = pos_mass > _EPS, neg_mass > _EPS
+    both = has_pos & has_neg
+    pos_weight = torch.where(both, 0.5, has_pos.to(logits.dtype))
+    neg_weight = torch.where(both, 0.5, has_neg.to(logits.dtype))
+    return pos_weight * pos_term + neg_weight * neg_term
+
+
+def _masked_mean(values: Tensor, mask: Tensor) -> Tensor:
+    # Mean over masked-in entries; 0 (still in the graph) when there are none. `where`, not a product:
+    # masked-out entries may hold inf/NaN (e.g. the KL of padded candidates, whose std is 0).
+    kept = torch.where(mask, values, torch.zeros_like(values))
+    return kept.sum() / mask.sum().clamp_min(1).to(values.dtype)
+
+
+def gaussian_kl(mean_q: Tensor, std_q: Tensor, mean_p: Tensor, std_p: Tensor) -> Tensor:
+    """KL[N(mean_q, std_q²) ‖ N(mean_p, std_p²)] summed over the last (diagonal) dimension.
+
+    Shapes:
+        every argument: [*, Z]. Returns [*].
+    """
+    var_ratio = (std_q / std_p).pow(2)
+    mahalanobis = ((mean_q - mean_p) / std_p).pow(2)
+    return 0.5 * (var_ratio + mahalanobis - 1.0 - torch.log(var_ratio)).sum(-1)
+
+
+class RiskWorldLoss(LossModule):
+    """The RiskWorld objective (paper Eq. "Joint objective").
+
+    The loss runs ``model`` on a shallow copy of the input and reads its outputs:
+
+    - ``loss_obj``: class-balanced BCE (:func:`balanced_bce_with_logits`) of the risk logit r_t
+      against y_t over valid candidates;
+    - ``loss_curve``: class-balanced BCE of the step-wise risk logits against R*_{t+k} over valid
+      candidates and valid future steps;
+    - ``loss_xy``, ``loss_dist``: smooth-L1 of the decoded future position / distance [m] over the
+      same entries; ``loss_min``: smooth-L1 of min_k d̂ against min_k d*, both over valid steps only,
+      for candidates with at least one valid step;
+    - ``loss_kl``: KL[q(z_0) ‖ p(z_0)], summed over z, mean over valid candidates.
+
+    Each ``loss_*`` is already multiplied by its weight. The four auxiliary future terms
+    (curve, xy, dist, min) are also multiplied by an auxiliary scale in [0, 1] that the trainer
+    advances: ``loss.set_aux_scale(RiskWorldLoss.warmup_scale(step, warmup_steps))`` gives the
+    paper's linear warm-up. A term whose weight is 0 is exactly 0 and its keys are not read, so
+    ablations that write no ``rssm`` distribution train with ``beta_kl=0``.
+
+    Diagnostics (detached, no ``loss_`` prefix): ``kl`` (unweighted), ``aux_scale``,
+    ``xy_error`` (mean Euclidean error [m]), ``positive_fraction`` (share of valid candidates
+    with y = 1), ``num_objects`` (valid candidates in the batch).
+
+    Args:
+        model: a TensorDict module writing the prediction keys (e.g. :func:`make_riskworld`).
+        lambda_obj, lambda_curve, lambda_xy, lambda_dist, lambda_min, beta_kl: term weights
+            (defaults: the paper's).
+        smooth_l1_beta: the transition point of the smooth-L1 loss [m].
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_riskworld import RiskWorldConfig, RiskWorldLoss, make_dummy_batch, make_riskworld
+        >>> cfg = RiskWorldConfig.tiny()
+        >>> loss = RiskWorldLoss.from_config(make_riskworld(cfg), cfg)
+        >>> out = loss(make_dummy_batch(cfg, 4, generator=torch.Generator().manual_seed(0)))
+        >>> sorted(k for k in out.keys() if k.startswith("loss_"))
+        ['loss_curve', 'loss_dist', 'loss_kl', 'loss_min', 'loss_obj', 'loss_xy']
+        >>> total = sum(v for k, v in out.items() if k.startswith("loss_"))
+        >>> total.backward()
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Tensordict keys the loss reads; rename them with ``set_keys(name=key)``.
+
+        Attributes:
+            object_mask: ν, valid candidates [*B, N] bool.
+            risk_logit: r_t logit [*B, N].
+            pred_xy, pred_dist, curve_logit: step-wise decodes [*B, N, H, 2], [*B, N, H], [*B, N, H].
+            prior_mean, prior_std, posterior_mean, posterior_std: k = 0 distributions [*B, N, Z].
+            target_risk, target_xy, target_dist, target_curve, future_mask: targets.
+        """
+
+        object_mask: NestedKey = keys.OBJECT_MASK
+        risk_logit: NestedKey = keys.RISK_LOGIT
+        pred_xy: NestedKey = keys.PRED_XY
+        pred_dist: NestedKey = keys.PRED_DIST
+        curve_logit: NestedKey = keys.CURVE_LOGIT
+        prior_mean: NestedKey = keys.PRIOR_MEAN
+        prior_std: NestedKey = keys.PRIOR_STD
+        posterior_mean: NestedKey = keys.POSTERIOR_MEAN
+        posterior_std: NestedKey = keys.POSTERIOR_STD
+        target_risk: NestedKey = keys.TARGET_RISK
+        target_xy: NestedKey = keys.TARGET_XY
+        target_dist: NestedKey = keys.TARGET_DIST
+        target_curve: NestedKey = keys.TARGET_CURVE
+        future_mask: NestedKey = keys.FUTURE_MASK
+
+    tensor_keys: _AcceptedKeys
+    default_keys = _AcceptedKeys
+
+    def __init__(
+        self,
+        model: TensorDictModuleBase,
+        *,
+        lambda_obj: float = 1.0,
+        lambda_curve: float = 0.2,
+        lambda_xy: float = 0.05,
+        lambda_dist: float = 0.05,
+        lambda_min: float = 0.02,
+        beta_kl: float = 1e-3,
+        smooth_l1_beta: float = 1.0,
+    ):
+        super().__init__()
+        self.model = model
+        weights = dict(
+            lambda_obj=lambda_obj, lambda_curve=lambda_curve, lambda_xy=lambda_xy,
+            lambda_dist=lambda_dist, lambda_min=lambda_min, beta_kl=beta_kl,
+        )  # fmt: skip
+        for name, value in weights.items():
+            if value < 0:
+                raise ValueError(f"{name} must be >= 0, got {value}")
+            self.register_coeff_buffer(name, float(value))
+        self.register_coeff_buffer("aux_scale", 1.0)
+        self.smooth_l1_beta = smooth_l1_beta
+
+    @classmethod
+    def from_config(cls, model: TensorDictModuleBase, cfg) -> RiskWorldLoss:
+        """The loss of a :class:`~torchrl_riskworld.RiskWorldConfig`, its ablation switches included.
+
+        ``use_future_supervision=False`` zeroes the curve/xy/dist/min weights; a rollout other
+        than ``"rssm"`` has no distribution, so ``beta_kl`` is 0.
+        """
+        future = 1.0 if cfg.use_future_supervision else 0.0
+        return cls(
+            model,
+            lambda_obj=cfg.lambda_obj,
+            lambda_curve=cfg.lambda_curve * future,
+            lambda_xy=cfg.lambda_xy * future,
+            lambda_dist=cfg.lambda_dist * future,
+            lambda_min=cfg.lambda_min * future,
+            beta_kl=cfg.beta_kl if cfg.rollout == "rssm" else 0.0,
+        )
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass  # no value estimator
+
+    def set_aux_scale(self, scale: float) -> None:
+        """Set the factor in [0, 1] applied to the auxiliary future terms (the warm-up)."""
+        if not 0.0 <= scale <= 1.0:
+            raise ValueError(f"aux scale must lie in [0, 1], got {scale}")
+        self.aux_scale.fill_(scale)
+
+    @staticmethod
+    def warmup_scale(step: int, warmup_steps: int) -> float:
+        """Linear warm-up: step / warmup_steps, capped at 1 (1 at once when warmup_steps is 0)."""
+        return 1.0 if warmup_steps <= 0 else min(1.0, max(0.0, step / warmup_steps))
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        td = self.model(tensordict.copy())
+        k = self.tensor_keys
+        mask = td.get(k.object_mask)
+        risk_logit = td.get(k.risk_logit)
+        out: dict[str, Tensor] = {}
+        zero = risk_logit.sum() * 0.0  # a zero in the graph, for weights that are 0
+
+        out["loss_obj"] = self.lambda_obj * (
+            balanced_bce_with_logits(risk_logit, td.get(k.target_risk), mask) if self.lambda_obj > 0 else zero
+        )
+
+        needs_future = any(w > 0 for w in (self.lambda_curve, self.lambda_xy, self.lambda_dist, self.lambda_min))
+        if needs_future:
+            step_mask = td.get(k.future_mask) & mask.unsqueeze(-1)  # [*B, N, H]
+        aux = self.aux_scale
+        if self.lambda_curve > 0:
+            curve = balanced_bce_with_logits(td.get(k.curve_logit), td.get(k.target_curve), step_mask)
+            out["loss_curve"] = self.lambda_curve * aux * curve
+        else:
+            out["loss_curve"] = zero
+        pred_xy = td.get(k.pred_xy) if self.lambda_xy > 0 else None
+        if pred_xy is not None:
+            target_xy = td.get(k.target_xy)
+            xy = F.smooth_l1_loss(pred_xy, target_xy, reduction="none", beta=self.smooth_l1_beta).mean(-1)
+            out["loss_xy"] = self.lambda_xy * aux * _masked_mean(xy, step_mask)
+        else:
+            out["loss_xy"] = zero
+        if self.lambda_dist > 0 or self.lambda_min > 0:
+            pred_dist, target_dist = td.get(k.pred_dist), td.get(k.target_dist)
+        if self.lambda_dist > 0:
+            dist = F.smooth_l1_loss(pred_dist, target_dist, reduction="none", beta=self.smooth_l1_beta)
+            out["loss_dist"] = self.lambda_dist * aux * _masked_mean(dist, step_mask)
+        else:
+            out["loss_dist"] = zero
+        if self.lambda_min > 0:
+            has_future = step_mask.any(-1)  # [*B, N]
+            pred_min = pred_dist.masked_fill(~step_mask, torch.inf).amin(-1)
+            target_min = target_dist.masked_fill(~step_mask, torch.inf).amin(-1)
+            # Candidates without a valid step hold inf - inf: replace before the loss, then mask out.
+            pred_min = torch.where(has_future, pred_min, torch.zeros_like(pred_min))
+            target_min = torch.where(has_future, target_min, torch.zeros_like(target_min))
+            min_term = F.smooth_l1_loss(pred_min, target_min, reduction="none", beta=self.smooth_l1_beta)
+            out["loss_min"] = self.lambda_min * aux * _masked_mean(min_term, has_future)
+        else:
+            out["loss_min"] = zero
+
+        if self.beta_kl > 0:
+            kl = gaussian_kl(
+                td.get(k.posterior_mean), td.get(k.posterior_std), td.get(k.prior_mean), td.get(k.prior_std)
+            )  # [*B, N]
+            kl = _masked_mean(kl, mask)
+            out["loss_kl"] = self.beta_kl * kl
+            out["kl"] = kl.detach()
+        else:
+            out["loss_kl"] = zero
+
+        with torch.no_grad():
+            out["aux_scale"] = aux.clone()
+            out["num_objects"] = mask.sum().to(risk_logit.dtype)
+            out["positive_fraction"] = _masked_mean(td.get(k.target_risk).to(risk_logit.dtype), mask)
+            if pred_xy is not None:
+                error = torch.linalg.vector_norm(pred_xy - target_xy, dim=-1)
+                out["xy_error"] = _masked_mean(error, step_mask)
+        return TensorDict(out, batch_size=[])

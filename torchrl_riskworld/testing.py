@@ -1,0 +1,162 @@
+"""Synthetic, well-formed batches in the RiskWorld schema, for tests, doctests and benchmarks.
+
+The batch is random but physically consistent: candidates move at constant ego-relative
+velocity, so their history, their logged future (targets) and their distances agree; some
+candidates are padding; the risk actor, its event interval and both targets follow the label
+rules of :mod:`torchrl_riskworld.data.labels`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDict
+from torch import Tensor
+
+from torchrl_riskworld import keys
+from torchrl_riskworld.data.labels import object_risk_target, temporal_risk_curve
+from torchrl_riskworld.geometry import distance
+
+# Typical sizes [m] per category, in the order of keys.OBJECT_CATEGORIES.
+_LENGTH = (4.5, 10.0, 0.6, 1.5)
+_WIDTH = (1.9, 2.5, 0.6, 1.5)
+_PIXELS_PER_METRE = 2.5
+_IMAGE_SIZE = 256
+
+
+def make_dummy_batch(
+    cfg,
+    batch_size: int | Sequence[int],
+    num_objects: int | None = None,
+    generator: torch.Generator | None = None,
+) -> TensorDict:
+    """A random, valid RiskWorld batch: every input key, targets, ids, boxes and scenario types.
+
+    Args:
+        cfg: a :class:`~torchrl_riskworld.RiskWorldConfig` (sizes K, H, D_v, Δt, T come from it).
+        batch_size: leading batch shape ``*B`` (an int or a sequence, e.g. ``[2, 3]``).
+        num_objects: N, candidates per frame (default ``cfg.max_objects``). When N > 1 every row
+            has at least one padded candidate; the first candidates are the valid ones.
+        generator: a ``torch.Generator`` for reproducible batches.
+
+    Returns:
+        A :class:`~tensordict.TensorDict` with batch size ``*B``; padded candidates hold zeros.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_riskworld import RiskWorldConfig
+        >>> cfg = RiskWorldConfig.tiny()
+        >>> td = make_dummy_batch(cfg, [2, 3], num_objects=5, generator=torch.Generator().manual_seed(0))
+        >>> td["objects", "state"].shape, td["target", "curve"].shape
+        (torch.Size([2, 3, 5, 12]), torch.Size([2, 3, 5, 8]))
+    """
+    B = (batch_size,) if isinstance(batch_size, int) else tuple(batch_size)
+    N = cfg.max_objects if num_objects is None else num_objects
+    K, H, dt = cfg.history_len, cfg.horizon, cfg.frame_dt
+    if N < 1:
+        raise ValueError(f"num_objects must be >= 1, got {N}")
+    R = 1
+    for size in B:
+        R *= size
+    g = generator
+
+    def uniform(low: float, high: float, *shape: int) -> Tensor:
+        return low + (high - low) * torch.rand(*shape, generator=g)
+
+    # Validity: rows keep between ceil(N/2) and N-1 candidates (all of them when N = 1).
+    low = max(1, (N + 1) // 2)
+    high = max(low, N - 1)
+    num_valid = torch.randint(low, high + 1, (R,), generator=g)
+    mask = torch.arange(N) < num_valid.unsqueeze(-1)  # [R, N]
+
+    # Current ego-relative state.
+    xy = torch.stack((uniform(-30.0, 50.0, R, N), uniform(-10.0, 10.0, R, N)), dim=-1)  # [R, N, 2]
+    rel_velocity = torch.stack(
+        (torch.randn(R, N, generator=g) * 5.0, torch.randn(R, N, generator=g) * 0.8), dim=-1
+    )  # [R, N, 2]
+    heading = torch.randn(R, N, generator=g) * 0.1
+    category = torch.multinomial(torch.tensor([0.7, 0.15, 0.05, 0.1]), R * N, replacement=True, generator=g)
+    category = category.reshape(R, N)
+    length = torch.tensor(_LENGTH)[category] * uniform(0.9, 1.1, R, N)
+    width = torch.tensor(_WIDTH)[category] * uniform(0.9, 1.1, R, N)
+    one_hot = torch.nn.functional.one_hot(category, len(keys.OBJECT_CATEGORIES)).float()
+
+    def object_features(offset_steps: Tensor) -> Tensor:
+        # Features at t + offset (offset in frames, negative = past), at constant relative velocity.
+        position = xy.unsqueeze(-2) + rel_velocity.unsqueeze(-2) * (offset_steps * dt).unsqueeze(-1)  # [R, N, T, 2]
+        T = offset_steps.shape[-1]
+        shape_and_heading = torch.stack((torch.cos(heading), torch.sin(heading), length, width), dim=-1)
+        static = torch.cat((shape_and_heading, one_hot), dim=-1)  # [R, N, 4 + C]
+        return torch.cat(
+            (position, rel_velocity.unsqueeze(-2).expand(R, N, T, 2), static.unsqueeze(-2).expand(R, N, T, -1)),
+            dim=-1,
+        )  # [R, N, T, F]
+
+    past = torch.arange(-(K - 1), 1).float()  # [K], the current frame last
+    history = object_features(past)  # [R, N, K, F]
+    state = history[..., -1, :]
+    # Some tracks start late: frames before a random first observation are unobserved.
+    first_seen = torch.randint(0, K, (R, N), generator=g)
+    history_mask = (torch.arange(K) >= first_seen.unsqueeze(-1)) & mask.unsqueeze(-1)  # [R, N, K]
+
+    # Ego motion: speed, acceleration, yaw rate, consistent over the history.
+    ego_speed = uniform(5.0, 30.0, R)
+    ego_acc = torch.randn(R, generator=g)
+    ego_yaw_rate = torch.randn(R, generator=g) * 0.05
+    ego_history = torch.stack(
+        (ego_speed.unsqueeze(-1) + ego_acc.unsqueeze(-1) * past * dt, ego_acc.unsqueeze(-1).expand(R, K),
+         ego_yaw_rate.unsqueeze(-1).expand(R, K)), dim=-1,
+    )  # fmt: skip  # [R, K, F_ego]
+    frame = torch.randint(K - 1, K - 1 + 4 * H, (R,), generator=g)  # current frame index in its clip
+    ego_history_mask = torch.arange(K) >= (K - 1 - frame).clamp_min(0).unsqueeze(-1)  # [R, K]
+
+    # Future targets over k = 1..H; the clip may end inside the horizon.
+    future = object_features(torch.arange(1, H + 1).float())[..., :2]  # [R, N, H, 2]
+    remaining = torch.randint(H // 2, 2 * H, (R,), generator=g)  # frames logged after t
+    future_mask = (torch.arange(1, H + 1) <= remaining.unsqueeze(-1)).unsqueeze(-2) & mask.unsqueeze(-1)
+
+    # Scenario, risk actor and event interval.
+    scenario_type = torch.randint(0, len(keys.SCENARIO_TYPES), (R,), generator=g)
+    risk_index = (torch.rand(R, generator=g) * num_valid).long()  # a valid candidate
+    has_risk = scenario_type != keys.SCENARIO_TYPES.index("non-interactive")
+    is_risk_actor = (torch.arange(N) == risk_index.unsqueeze(-1)) & has_risk.unsqueeze(-1) & mask
+    start = frame + torch.randint(-H // 2, H + 1, (R,), generator=g)
+    point_event = scenario_type == keys.SCENARIO_TYPES.index("collision")
+    end = torch.where(point_event, start, start + torch.randint(0, H, (R,), generator=g))
+    curve = temporal_risk_curve(frame, start, end, horizon=H, decay=cfg.curve_decay)  # [R, H]
+    curve = curve.unsqueeze(-2) * is_risk_actor.unsqueeze(-1)  # [R, N, H]
+    risk = object_risk_target(frame, is_risk_actor, scenario_type, start, end)
+
+    # Pixel boxes in a top-down, ego-centred view (x forward = up, y left = left).
+    centre_u = _IMAGE_SIZE / 2 - xy[..., 1] * _PIXELS_PER_METRE
+    centre_v = _IMAGE_SIZE / 2 - xy[..., 0] * _PIXELS_PER_METRE
+    half_u, half_v = width * _PIXELS_PER_METRE / 2, length * _PIXELS_PER_METRE / 2
+    box = torch.stack((centre_u - half_u, centre_v - half_v, centre_u + half_u, centre_v + half_v), dim=-1)
+    box = box.clamp(0, _IMAGE_SIZE)
+    ids = torch.argsort(torch.rand(R, N, generator=g), dim=-1) + 1
+
+    valid = mask.unsqueeze(-1)
+    td = TensorDict(
+        {
+            keys.OBJECT_STATE: state * valid,
+            keys.OBJECT_HISTORY: history * history_mask.unsqueeze(-1),
+            keys.OBJECT_HISTORY_MASK: history_mask,
+            keys.OBJECT_MASK: mask,
+            keys.OBJECT_BOX: box * valid,
+            keys.OBJECT_ID: torch.where(mask, ids, torch.full_like(ids, -1)),
+            keys.EGO_STATE: ego_history[:, -1],
+            keys.EGO_HISTORY: ego_history * ego_history_mask.unsqueeze(-1),
+            keys.EGO_HISTORY_MASK: ego_history_mask,
+            keys.SCENE_FEATURE: torch.randn(R, cfg.visual_dim, generator=g),
+            keys.OBJECT_FEATURE: torch.randn(R, N, cfg.visual_dim, generator=g) * valid,
+            keys.SCENARIO_TYPE: scenario_type,
+            keys.TARGET_RISK: risk.float(),
+            keys.TARGET_XY: future * future_mask.unsqueeze(-1),
+            keys.TARGET_DIST: distance(future) * future_mask,
+            keys.TARGET_CURVE: curve * future_mask,
+            keys.FUTURE_MASK: future_mask,
+        },
+        batch_size=[R],
+    )
+    return td.reshape(*B)
