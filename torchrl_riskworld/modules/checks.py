@@ -24,8 +24,8 @@ class InputCheck(TensorDictModuleBase):
         shapes: key -> symbolic shape, e.g. ``{("objects", "state"): ("*B", "N", 12)}``.
         bool_keys: keys that must hold booleans (masks).
         limits: letter -> largest value allowed, e.g. ``{"N": 64}``.
-        finite_where: key -> mask key; the key's entries must be finite where the mask (broadcast
-            over the trailing dims) is True. Keys mapped to None must be finite everywhere.
+        finite_where: key -> list of mask keys; the key's entries must be finite where all the
+            masks (each broadcast over the trailing dims) are True. An empty list: everywhere.
         check_finite: run the finiteness checks (one pass over the inputs).
 
     Examples:
@@ -44,14 +44,14 @@ class InputCheck(TensorDictModuleBase):
         shapes: Mapping[NestedKey, ShapeSpec],
         bool_keys: Sequence[NestedKey] = (),
         limits: Mapping[str, int] | None = None,
-        finite_where: Mapping[NestedKey, NestedKey | None] | None = None,
+        finite_where: Mapping[NestedKey, Sequence[NestedKey]] | None = None,
         check_finite: bool = True,
     ):
         super().__init__()
         self.shapes = dict(shapes)
         self.bool_keys = tuple(bool_keys)
         self.limits = dict(limits or {})
-        self.finite_where = dict(finite_where or {})
+        self.finite_where = {key: list(masks) for key, masks in (finite_where or {}).items()}
         self.check_finite = check_finite
         self.in_keys = list(self.shapes)
         self.out_keys = []
@@ -71,8 +71,8 @@ class InputCheck(TensorDictModuleBase):
             if tensordict.get(key).dtype != torch.bool:
                 raise TypeError(f"{key!r} must be a bool mask, got {tensordict.get(key).dtype}")
         if self.check_finite:
-            for key, mask_key in self.finite_where.items():
-                self._check_finite(tensordict, key, mask_key)
+            for key, mask_keys in self.finite_where.items():
+                self._check_finite(tensordict, key, mask_keys)
         return tensordict
 
     @staticmethod
@@ -98,17 +98,17 @@ class InputCheck(TensorDictModuleBase):
                 bound.setdefault(symbol, (size, key))
 
     @staticmethod
-    def _check_finite(tensordict: TensorDictBase, key: NestedKey, mask_key: NestedKey | None) -> None:
+    def _check_finite(tensordict: TensorDictBase, key: NestedKey, mask_keys: list[NestedKey]) -> None:
         value = tensordict.get(key)
         if not value.is_floating_point():
             return
         bad = ~torch.isfinite(value)
-        if mask_key is not None:
+        for mask_key in mask_keys:
             mask = tensordict.get(mask_key)
             bad = bad & mask.reshape(*mask.shape, *([1] * (value.ndim - mask.ndim)))
         if bad.any():
-            where = mask_key and f" at entries where {mask_key!r} is True"
+            where = f" at entries where {' and '.join(map(repr, mask_keys))} hold" if mask_keys else ""
             raise ValueError(
-                f"{key!r} holds {int(bad.sum())} NaN/inf values{where or ''} "
+                f"{key!r} holds {int(bad.sum())} NaN/inf values{where} "
                 "(set RiskWorldConfig(check_finite=False) to skip this check)"
             )

@@ -68,18 +68,18 @@ def _input_check(cfg, use_scene: bool, use_object_visual: bool) -> InputCheck:
         keys.EGO_HISTORY: ("*B", K, F_ego),
         keys.EGO_HISTORY_MASK: ("*B", K),
     }
-    finite_where = {
-        keys.OBJECT_STATE: keys.OBJECT_MASK,
-        keys.OBJECT_HISTORY: keys.OBJECT_HISTORY_MASK,
-        keys.EGO_STATE: None,
-        keys.EGO_HISTORY: keys.EGO_HISTORY_MASK,
+    finite_where = {  # padding may hold anything, NaN included
+        keys.OBJECT_STATE: [keys.OBJECT_MASK],
+        keys.OBJECT_HISTORY: [keys.OBJECT_HISTORY_MASK, keys.OBJECT_MASK],
+        keys.EGO_STATE: [],
+        keys.EGO_HISTORY: [keys.EGO_HISTORY_MASK],
     }
     if use_scene:
         shapes[keys.SCENE_FEATURE] = ("*B", cfg.visual_dim)
-        finite_where[keys.SCENE_FEATURE] = None
+        finite_where[keys.SCENE_FEATURE] = []
     if use_object_visual:
         shapes[keys.OBJECT_FEATURE] = ("*B", "N", cfg.visual_dim)
-        finite_where[keys.OBJECT_FEATURE] = keys.OBJECT_MASK
+        finite_where[keys.OBJECT_FEATURE] = [keys.OBJECT_MASK]
     return InputCheck(
         shapes=shapes,
         bool_keys=(keys.OBJECT_HISTORY_MASK, keys.OBJECT_MASK, keys.EGO_HISTORY_MASK),

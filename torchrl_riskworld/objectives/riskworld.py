@@ -66,6 +66,13 @@ def _masked_mean(values: Tensor, mask: Tensor) -> Tensor:
     return kept.sum() / mask.sum().clamp_min(1).to(values.dtype)
 
 
+def _keep(values: Tensor, mask: Tensor) -> Tensor:
+    # Zero the masked-out entries of a target (broadcasting the mask over trailing dims): a NaN there
+    # would otherwise turn into NaN gradients through the loss's backward, even when masked later.
+    mask = mask.reshape(*mask.shape, *([1] * (values.ndim - mask.ndim)))
+    return torch.where(mask, values, torch.zeros_like(values))
+
+
 def gaussian_kl(mean_q: Tensor, std_q: Tensor, mean_p: Tensor, std_p: Tensor) -> Tensor:
     """KL[N(mean_q, std_q²) ‖ N(mean_p, std_p²)] summed over the last (diagonal) dimension.
 
@@ -97,9 +104,10 @@ class RiskWorldLoss(LossModule):
     paper's linear warm-up. A term whose weight is 0 is exactly 0 and its keys are not read, so
     ablations that write no ``rssm`` distribution train with ``beta_kl=0``.
 
-    Diagnostics (detached, no ``loss_`` prefix): ``kl`` (unweighted), ``aux_scale``,
-    ``xy_error`` (mean Euclidean error [m]), ``positive_fraction`` (share of valid candidates
-    with y = 1), ``num_objects`` (valid candidates in the batch).
+    Diagnostics (detached, no ``loss_`` prefix): ``aux_scale``, ``num_objects`` (valid
+    candidates in the batch) and, when their term is on, ``kl`` (unweighted), ``xy_error``
+    (mean Euclidean error [m]) and ``positive_fraction`` (share of valid candidates with y = 1).
+    A missing key raises ``KeyError`` naming it.
 
     Args:
         model: a TensorDict module writing the prediction keys (e.g. :func:`make_riskworld`).
@@ -209,33 +217,33 @@ class RiskWorldLoss(LossModule):
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         td = self.model(tensordict.copy())
         k = self.tensor_keys
-        mask = td.get(k.object_mask)
-        risk_logit = td.get(k.risk_logit)
+        mask = td[k.object_mask]
+        risk_logit = td[k.risk_logit]
         out: dict[str, Tensor] = {}
         zero = risk_logit.sum() * 0.0  # a zero in the graph, for weights that are 0
 
         out["loss_obj"] = self.lambda_obj * (
-            balanced_bce_with_logits(risk_logit, td.get(k.target_risk), mask) if self.lambda_obj > 0 else zero
+            balanced_bce_with_logits(risk_logit, td[k.target_risk], mask) if self.lambda_obj > 0 else zero
         )
 
         needs_future = any(w > 0 for w in (self.lambda_curve, self.lambda_xy, self.lambda_dist, self.lambda_min))
         if needs_future:
-            step_mask = td.get(k.future_mask) & mask.unsqueeze(-1)  # [*B, N, H]
+            step_mask = td[k.future_mask] & mask.unsqueeze(-1)  # [*B, N, H]
         aux = self.aux_scale
         if self.lambda_curve > 0:
-            curve = balanced_bce_with_logits(td.get(k.curve_logit), td.get(k.target_curve), step_mask)
+            curve = balanced_bce_with_logits(td[k.curve_logit], _keep(td[k.target_curve], step_mask), step_mask)
             out["loss_curve"] = self.lambda_curve * aux * curve
         else:
             out["loss_curve"] = zero
-        pred_xy = td.get(k.pred_xy) if self.lambda_xy > 0 else None
+        pred_xy = td[k.pred_xy] if self.lambda_xy > 0 else None
         if pred_xy is not None:
-            target_xy = td.get(k.target_xy)
+            target_xy = _keep(td[k.target_xy], step_mask)
             xy = F.smooth_l1_loss(pred_xy, target_xy, reduction="none", beta=self.smooth_l1_beta).mean(-1)
             out["loss_xy"] = self.lambda_xy * aux * _masked_mean(xy, step_mask)
         else:
             out["loss_xy"] = zero
         if self.lambda_dist > 0 or self.lambda_min > 0:
-            pred_dist, target_dist = td.get(k.pred_dist), td.get(k.target_dist)
+            pred_dist, target_dist = td[k.pred_dist], _keep(td[k.target_dist], step_mask)
         if self.lambda_dist > 0:
             dist = F.smooth_l1_loss(pred_dist, target_dist, reduction="none", beta=self.smooth_l1_beta)
             out["loss_dist"] = self.lambda_dist * aux * _masked_mean(dist, step_mask)
@@ -255,7 +263,7 @@ class RiskWorldLoss(LossModule):
 
         if self.beta_kl > 0:
             kl = gaussian_kl(
-                td.get(k.posterior_mean), td.get(k.posterior_std), td.get(k.prior_mean), td.get(k.prior_std)
+                td[k.posterior_mean], td[k.posterior_std], td[k.prior_mean], td[k.prior_std]
             )  # [*B, N]
             kl = _masked_mean(kl, mask)
             out["loss_kl"] = self.beta_kl * kl
@@ -266,7 +274,8 @@ class RiskWorldLoss(LossModule):
         with torch.no_grad():
             out["aux_scale"] = aux.clone()
             out["num_objects"] = mask.sum().to(risk_logit.dtype)
-            out["positive_fraction"] = _masked_mean(td.get(k.target_risk).to(risk_logit.dtype), mask)
+            if self.lambda_obj > 0:
+                out["positive_fraction"] = _masked_mean(td[k.target_risk].to(risk_logit.dtype), mask)
             if pred_xy is not None:
                 error = torch.linalg.vector_norm(pred_xy - target_xy, dim=-1)
                 out["xy_error"] = _masked_mean(error, step_mask)

@@ -1,0 +1,71 @@
+import pytest
+import torch
+
+from torchrl_riskworld.modules.tokenizer import Fusion, MaskedGRU, StateEncoder
+
+
+def test_masked_gru_skips_unobserved_frames():
+    torch.manual_seed(0)
+    gru = MaskedGRU(input_dim=3, hidden_dim=5)
+    observed = torch.randn(1, 3, 3)
+    # The same three observations, with unobserved frames (holding garbage and NaN) in between.
+    x = torch.full((1, 6, 3), float("nan"))
+    x[0, [1, 3, 4]] = observed[0]
+    x[0, 0] = 1e6
+    mask = torch.tensor([[False, True, False, True, True, False]])
+    compact = gru(observed, torch.ones(1, 3, dtype=torch.bool))
+    torch.testing.assert_close(gru(x, mask), compact)
+
+
+def test_masked_gru_nan_in_padding_gives_finite_gradients():
+    gru = MaskedGRU(input_dim=2, hidden_dim=3)
+    x = torch.randn(2, 4, 2)
+    x[:, 0] = float("nan")
+    mask = torch.tensor([[False, True, True, True], [False, False, True, True]])
+    gru(x, mask).sum().backward()
+    assert all(torch.isfinite(p.grad).all() for p in gru.parameters())
+
+
+def test_masked_gru_no_observation_is_zero():
+    gru = MaskedGRU(input_dim=2, hidden_dim=3)
+    assert gru(torch.randn(2, 4, 2), torch.zeros(2, 4, dtype=torch.bool)).abs().sum() == 0
+
+
+@pytest.mark.parametrize("batch", [[3], [2, 3]])
+def test_state_encoder_shapes(batch):
+    enc = StateEncoder(feature_dim=4, hidden_dim=8, feature_scale=[1.0, 2.0, 3.0, 4.0])
+    out = enc(torch.randn(*batch, 4), torch.randn(*batch, 5, 4), torch.ones(*batch, 5, dtype=torch.bool))
+    assert out.shape == (*batch, 8)
+
+
+def test_state_encoder_scale_is_applied():
+    enc = StateEncoder(feature_dim=2, hidden_dim=4, feature_scale=[10.0, 1.0])
+    same = StateEncoder(feature_dim=2, hidden_dim=4, feature_scale=[1.0, 1.0])
+    same.load_state_dict({k: v for k, v in enc.state_dict().items() if k != "inv_scale"}, strict=False)
+    state, history = torch.tensor([[10.0, 1.0]]), torch.tensor([[[10.0, 1.0]]])
+    mask = torch.ones(1, 1, dtype=torch.bool)
+    torch.testing.assert_close(enc(state, history, mask), same(state / torch.tensor([10.0, 1.0]),
+                                                              history / torch.tensor([10.0, 1.0]), mask))
+
+
+def test_state_encoder_rejects_bad_scale_and_shapes():
+    with pytest.raises(ValueError, match="feature_scale"):
+        StateEncoder(feature_dim=2, hidden_dim=4, feature_scale=[1.0])
+    enc = StateEncoder(feature_dim=2, hidden_dim=4, feature_scale=[1.0, 1.0])
+    with pytest.raises(AssertionError):
+        enc(torch.randn(3, 2), torch.randn(3, 5, 3), torch.ones(3, 5, dtype=torch.bool))
+
+
+def test_fusion_switches():
+    e_obj, e_ego = torch.randn(2, 4, 8), torch.randn(2, 8)
+    scene, visual = torch.randn(2, 6), torch.randn(2, 4, 6)
+    full = Fusion(hidden_dim=8, visual_dim=6, use_scene=True, use_object_visual=True)
+    x_obj, x_ego = full(e_obj, e_ego, scene, visual)
+    assert x_obj.shape == (2, 4, 8) and x_ego.shape == (2, 8)
+    blind = Fusion(hidden_dim=8, visual_dim=6, use_scene=False, use_object_visual=False)
+    assert not any("scene" in name or "object_proj" in name for name, _ in blind.named_parameters())
+    blind(e_obj, e_ego)  # no features needed
+    with pytest.raises(ValueError, match="use_scene"):
+        Fusion(hidden_dim=8, visual_dim=6, use_scene=False, use_object_visual=True)
+    with pytest.raises(AssertionError):
+        full(e_obj, e_ego, None, visual)

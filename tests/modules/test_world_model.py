@@ -1,0 +1,231 @@
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from torchrl_riskworld import ABLATIONS, RiskWorldConfig, keys, make_dummy_batch, make_riskworld
+
+PRED_SHAPES = {  # key -> trailing shape after [*B, N], with H/Z/D from the config
+    keys.RISK_LOGIT: lambda c: (),
+    keys.PRED_XY: lambda c: (c.horizon, 2),
+    keys.PRED_DIST: lambda c: (c.horizon,),
+    keys.CURVE_LOGIT: lambda c: (c.horizon,),
+    keys.MIN_DIST: lambda c: (),
+    keys.TTR: lambda c: (),
+    keys.OBJECT_TOKEN: lambda c: (c.hidden_dim,),
+    keys.BELIEF: lambda c: (c.horizon, c.belief_dim),
+    keys.STATE: lambda c: (c.horizon, c.state_dim),
+    keys.PRIOR_MEAN: lambda c: (c.state_dim,),
+    keys.PRIOR_STD: lambda c: (c.state_dim,),
+    keys.POSTERIOR_MEAN: lambda c: (c.state_dim,),
+    keys.POSTERIOR_STD: lambda c: (c.state_dim,),
+}
+OUTPUT_KEYS = list(PRED_SHAPES)
+
+
+def outputs(td):
+    return {key: td.get(key) for key in OUTPUT_KEYS if key in td.keys(include_nested=True)}
+
+
+@pytest.mark.parametrize("batch_size", [[3], [2, 3]])
+def test_writes_every_key_with_documented_shape(cfg, batch_size, generator):
+    td = make_dummy_batch(cfg, batch_size, num_objects=5, generator=generator)
+    out = make_riskworld(cfg).eval()(td)
+    for key, trailing in PRED_SHAPES.items():
+        assert out.get(key).shape == (*batch_size, 5, *trailing(cfg)), key
+    assert out.get(keys.OBJECT_MASK).shape == (*batch_size, 5)
+
+
+def test_model_reads_no_target(cfg):
+    for name in ABLATIONS:
+        model = make_riskworld(cfg.ablate(name))
+        assert not set(map(tuple, map(_as_tuple, model.in_keys))) & set(keys.TARGET_KEYS)
+        assert all(_as_tuple(k)[0] != keys.TARGET for k in model.in_keys)
+
+
+def _as_tuple(key):
+    return key if isinstance(key, tuple) else (key,)
+
+
+def test_causality_targets_change_nothing(cfg, batch):
+    model = make_riskworld(cfg).eval()
+    reference = outputs(model(batch.clone()))
+    corrupted = batch.clone()
+    for key in keys.TARGET_KEYS:
+        value = corrupted.get(key)
+        corrupted.set(key, torch.rand_like(value.float()).to(value.dtype) if value.dtype != torch.bool
+                      else ~value)
+    changed = outputs(model(corrupted))
+    stripped = outputs(model(batch.clone().exclude(keys.TARGET)))
+    for key, value in reference.items():
+        torch.testing.assert_close(changed[key], value, equal_nan=True)
+        torch.testing.assert_close(stripped[key], value, equal_nan=True)
+
+
+def _valid_outputs(td):
+    mask = td.get(keys.OBJECT_MASK)
+    return {key: value[mask] for key, value in outputs(td).items()}
+
+
+def test_padded_values_change_no_valid_output(cfg, batch):
+    model = make_riskworld(cfg).eval()
+    reference = _valid_outputs(model(batch.clone()))
+    garbage = batch.clone()
+    pad = ~garbage.get(keys.OBJECT_MASK)
+    for key in (keys.OBJECT_STATE, keys.OBJECT_HISTORY, keys.OBJECT_FEATURE, keys.OBJECT_BOX):
+        value = garbage.get(key)
+        value[pad] = float("nan")
+        garbage.set(key, value)
+    history_mask = garbage.get(keys.OBJECT_HISTORY_MASK)
+    history_mask[pad] = True  # padded candidates claim observed frames: still ignored
+    garbage.set(keys.OBJECT_HISTORY_MASK, history_mask)
+    for key, value in _valid_outputs(model(garbage)).items():
+        torch.testing.assert_close(value, reference[key], equal_nan=True)
+
+
+def test_adding_padded_candidates_changes_nothing(cfg, generator):
+    td = make_dummy_batch(cfg, [3], num_objects=5, generator=generator)
+    model = make_riskworld(cfg).eval()
+    reference = _valid_outputs(model(td.clone()))
+    wide = TensorDict({}, batch_size=[3])
+    for key in td.keys(include_nested=True, leaves_only=True):
+        value = td.get(key)
+        if value.ndim >= 2 and value.shape[1] == 5 and key[0] in (keys.OBJECTS, keys.FEATURES, keys.TARGET):
+            padding = torch.randn(3, 3, *value.shape[2:]).to(value.dtype)
+            if key == keys.OBJECT_MASK:
+                padding = torch.zeros_like(padding)
+            value = torch.cat((value, padding), dim=1)
+        wide.set(key, value)
+    for key, value in _valid_outputs(model(wide)).items():
+        torch.testing.assert_close(value, reference[key], equal_nan=True)
+
+
+def test_permuting_candidates_permutes_outputs(cfg, batch):
+    model = make_riskworld(cfg).eval()
+    reference = outputs(model(batch.clone()))
+    perm = torch.randperm(batch.get(keys.OBJECT_MASK).shape[-1])
+    permuted = batch.clone()
+    for key in permuted.keys(include_nested=True, leaves_only=True):
+        value = permuted.get(key)
+        if key[0] in (keys.OBJECTS, keys.TARGET) or key == keys.OBJECT_FEATURE:
+            permuted.set(key, value[:, perm])
+    for key, value in outputs(model(permuted)).items():
+        torch.testing.assert_close(value, reference[key][:, perm], equal_nan=True, atol=1e-5, rtol=1e-5)
+
+
+def test_eval_is_deterministic_train_samples(cfg, batch):
+    model = make_riskworld(cfg)
+    model.eval()
+    a, b = outputs(model(batch.clone())), outputs(model(batch.clone()))
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], equal_nan=True)
+    model.train()
+    a, b = outputs(model(batch.clone())), outputs(model(batch.clone()))
+    assert not torch.allclose(a[keys.BELIEF], b[keys.BELIEF])
+    torch.testing.assert_close(a[keys.POSTERIOR_MEAN], b[keys.POSTERIOR_MEAN])  # k = 0 distribution: no sample
+
+
+@pytest.mark.parametrize("name", sorted(ABLATIONS))
+def test_every_ablation_runs(cfg, batch, name):
+    ablated = cfg.ablate(name)
+    model = make_riskworld(ablated).eval()
+    td = batch.clone()
+    if not ablated.use_world_features:
+        td = td.exclude(keys.FEATURES)  # not read, so not needed
+    elif not ablated.use_object_visual_token:
+        td = td.exclude(keys.OBJECT_FEATURE)
+    out = model(td)
+    assert out.get(keys.RISK_LOGIT).shape == batch.get(keys.OBJECT_MASK).shape
+    wrote_distributions = keys.PRIOR_MEAN in out.keys(include_nested=True)
+    assert wrote_distributions == (ablated.rollout == "rssm")
+
+
+def test_visual_features_are_read_only_when_enabled(cfg, batch):
+    model = make_riskworld(cfg).eval()
+    changed = batch.clone()
+    changed.set(keys.OBJECT_FEATURE, torch.randn_like(changed.get(keys.OBJECT_FEATURE)))
+    assert not torch.allclose(model(batch.clone()).get(keys.RISK_LOGIT), model(changed).get(keys.RISK_LOGIT))
+    blind = make_riskworld(cfg.ablate("no_object_visual_token")).eval()
+    torch.testing.assert_close(blind(batch.clone()).get(keys.RISK_LOGIT), blind(changed).get(keys.RISK_LOGIT))
+    assert keys.SCENE_FEATURE in blind.in_keys and keys.OBJECT_FEATURE not in blind.in_keys
+    no_world = make_riskworld(cfg.ablate("no_world_features"))
+    assert not any(_as_tuple(k)[0] == keys.FEATURES for k in no_world.in_keys)
+
+
+def test_all_masked_batch_is_finite(cfg, batch):
+    td = batch.clone()
+    td.set(keys.OBJECT_MASK, torch.zeros_like(td.get(keys.OBJECT_MASK)))
+    out = make_riskworld(cfg).eval()(td)
+    for key, value in outputs(out).items():
+        if key != keys.TTR:
+            assert torch.isfinite(value).all(), key
+    assert torch.isnan(out.get(keys.TTR)).all()
+
+
+def test_backward_on_tiny_is_fast_enough_to_use(cfg, generator):
+    # Not a timing test: the tiny preset must at least run a batch-4 forward/backward.
+    model = make_riskworld(cfg)
+    out = model(make_dummy_batch(cfg, 4, generator=generator))
+    out.get(keys.RISK_LOGIT).sum().backward()
+
+
+# --- clear errors ----------------------------------------------------------------------------
+
+
+def test_wrong_feature_width(cfg, batch):
+    td = batch.clone()
+    td.set(keys.OBJECT_STATE, torch.zeros(3, cfg.max_objects, 5))
+    with pytest.raises(ValueError, match=r"'objects', 'state'.*expected"):
+        make_riskworld(cfg)(td)
+
+
+def test_mismatched_candidates_between_keys(cfg, batch):
+    td = batch.clone()
+    td.set(keys.OBJECT_HISTORY, td.get(keys.OBJECT_HISTORY)[:, :-1])
+    with pytest.raises(ValueError, match="N=8 from"):
+        make_riskworld(cfg)(td)
+
+
+def test_wrong_history_length(cfg, batch):
+    td = batch.clone()
+    td.set(keys.EGO_HISTORY, td.get(keys.EGO_HISTORY)[:, 1:])
+    with pytest.raises(ValueError, match=r"'ego', 'history'"):
+        make_riskworld(cfg)(td)
+
+
+def test_too_many_candidates(cfg, generator):
+    td = make_dummy_batch(cfg, [2], num_objects=cfg.max_objects + 1, generator=generator)
+    with pytest.raises(ValueError, match="exceeds the configured maximum"):
+        make_riskworld(cfg)(td)
+
+
+def test_nan_in_valid_input_raises_and_check_can_be_disabled(cfg, batch):
+    td = batch.clone()
+    state = td.get(keys.OBJECT_STATE)
+    state[0, 0, 0] = math.nan  # candidate 0 is always valid
+    with pytest.raises(ValueError, match="NaN"):
+        make_riskworld(cfg)(td.clone())
+    out = make_riskworld(cfg.replace(check_finite=False))(td.clone())
+    assert torch.isnan(out.get(keys.RISK_LOGIT)[0]).any()
+
+
+def test_nan_in_scene_feature_raises(cfg, batch):
+    td = batch.clone()
+    td.get(keys.SCENE_FEATURE)[1, 0] = math.inf
+    with pytest.raises(ValueError, match="'features', 'scene'"):
+        make_riskworld(cfg)(td)
+
+
+def test_missing_key_and_wrong_mask_dtype(cfg, batch):
+    with pytest.raises(KeyError, match="missing"):
+        make_riskworld(cfg)(batch.clone().exclude(keys.EGO_HISTORY_MASK))
+    td = batch.clone()
+    td.set(keys.OBJECT_MASK, td.get(keys.OBJECT_MASK).float())
+    with pytest.raises(TypeError, match="bool"):
+        make_riskworld(cfg)(td)
+
+
+def test_config_feature_dims_must_match_schema():
+    with pytest.raises(ValueError, match="object_feature_dim"):
+        make_riskworld(RiskWorldConfig.tiny(object_feature_dim=10))

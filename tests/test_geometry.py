@@ -1,0 +1,82 @@
+import math
+
+import pytest
+import torch
+
+from torchrl_riskworld.geometry import (
+    box_corners,
+    boxes_overlap,
+    distance,
+    rotate,
+    time_to_collision,
+    to_ego_frame,
+    vector_to_ego_frame,
+    wrap_angle,
+)
+
+
+def test_ttc_closing_car():
+    # 50 m ahead, closing at 10 m/s: 5 s.
+    assert time_to_collision(torch.tensor([50.0, 0.0]), torch.tensor([-10.0, 0.0])).item() == pytest.approx(5.0)
+
+
+def test_ttc_with_radius_and_opening():
+    ttc = time_to_collision(
+        torch.tensor([[50.0, 0.0], [50.0, 0.0], [3.0, 4.0]]),
+        torch.tensor([[-10.0, 0.0], [10.0, 0.0], [-3.0, -4.0]]),
+        radius=5.0,
+    )
+    assert ttc[0].item() == pytest.approx(4.5)  # 45 m gap at 10 m/s
+    assert math.isinf(ttc[1].item())  # moving away
+    assert ttc[2].item() == 0.0  # already within the radius (5 m)
+
+
+def test_to_ego_frame():
+    # Ego at (10, 5) heading north: a point 10 m further north is 10 m straight ahead.
+    local = to_ego_frame(torch.tensor([10.0, 15.0]), torch.tensor([10.0, 5.0]), torch.tensor(math.pi / 2))
+    torch.testing.assert_close(local, torch.tensor([10.0, 0.0]), atol=1e-5, rtol=0)
+    # A point to the west is on the ego's left (+y).
+    left = to_ego_frame(torch.tensor([7.0, 5.0]), torch.tensor([10.0, 5.0]), torch.tensor(math.pi / 2))
+    torch.testing.assert_close(left, torch.tensor([0.0, 3.0]), atol=1e-5, rtol=0)
+    v = vector_to_ego_frame(torch.tensor([0.0, 20.0]), torch.tensor(math.pi / 2))
+    torch.testing.assert_close(v, torch.tensor([20.0, 0.0]), atol=1e-5, rtol=0)
+
+
+def test_rotate_and_distance():
+    torch.testing.assert_close(rotate(torch.tensor([1.0, 0.0]), torch.tensor(math.pi)), torch.tensor([-1.0, 0.0]))
+    assert distance(torch.tensor([3.0, 4.0])).item() == 5.0
+    assert distance(torch.tensor([4.0, 6.0]), torch.tensor([1.0, 2.0])).item() == 5.0
+
+
+def test_wrap_angle():
+    wrapped = wrap_angle(torch.tensor([3 * math.pi / 2, -3 * math.pi / 2, 0.5]))
+    torch.testing.assert_close(wrapped, torch.tensor([-math.pi / 2, math.pi / 2, 0.5]))
+
+
+def test_box_corners():
+    corners = box_corners(torch.tensor([1.0, 2.0]), torch.tensor(0.0), torch.tensor(4.0), torch.tensor(2.0))
+    expected = torch.tensor([[3.0, 3.0], [-1.0, 3.0], [-1.0, 1.0], [3.0, 1.0]])
+    torch.testing.assert_close(corners, expected)
+
+
+def _box(x, y, heading, length=4.0, width=2.0):
+    return box_corners(torch.tensor([x, y]), torch.tensor(heading), torch.tensor(length), torch.tensor(width))
+
+
+def test_boxes_overlap():
+    a = _box(0.0, 0.0, 0.0)
+    assert boxes_overlap(a, _box(3.0, 0.0, 0.0))  # 1 m overlap along x
+    assert boxes_overlap(a, _box(4.0, 0.0, 0.0))  # touching
+    assert not boxes_overlap(a, _box(4.5, 0.0, 0.0))
+    assert not boxes_overlap(a, _box(0.0, 2.5, 0.0))
+    # Two 2 m squares rotated 45° and offset along the diagonal: axis-aligned extents overlap, the boxes do not.
+    square = _box(0.0, 0.0, math.pi / 4, 2.0, 2.0)
+    other = _box(1.6, 1.6, math.pi / 4, 2.0, 2.0)
+    assert not boxes_overlap(square, other)
+    assert boxes_overlap(square, _box(1.0, 1.0, math.pi / 4, 2.0, 2.0))
+
+
+def test_boxes_overlap_batched():
+    a = torch.stack([_box(0.0, 0.0, 0.0), _box(0.0, 0.0, 0.0)])
+    b = torch.stack([_box(1.0, 0.0, 0.3), _box(10.0, 0.0, 0.3)])
+    assert boxes_overlap(a, b).tolist() == [True, False]
