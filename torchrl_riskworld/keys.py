@@ -96,3 +96,28 @@ SCENARIO_TYPES = ("interactive", "collision", "obstacle", "non-interactive")
 
 #: Keys a model must never read: they carry the logged future.
 TARGET_KEYS = (TARGET_RISK, TARGET_XY, TARGET_DIST, TARGET_CURVE, FUTURE_MASK)
+
+# --- clips on disk (data.clip): one clip = a TensorDict of batch size [T] frames ---------------
+# Actors occupy stable slots [M] for the whole clip (slot m is the same actor in every frame);
+# world frame, x/y [m], headings [rad] counter-clockwise from +x.
+CLIP_FRAME = "frame"  # [T] int64, frame number as in the source (consecutive, 20 FPS)
+EGO_TRACK = "ego_track"
+CLIP_EGO_XY = (EGO_TRACK, "xy")  # [T, 2] [m]
+CLIP_EGO_HEADING = (EGO_TRACK, "heading")  # [T] [rad]
+CLIP_EGO_SPEED = (EGO_TRACK, "speed")  # [T] [m/s]
+CLIP_EGO_ACCELERATION = (EGO_TRACK, "acceleration")  # [T] [m/s²], longitudinal
+CLIP_EGO_YAW_RATE = (EGO_TRACK, "yaw_rate")  # [T] [rad/s]
+CLIP_EGO_LENGTH = (EGO_TRACK, "length")  # [T] [m]
+CLIP_EGO_WIDTH = (EGO_TRACK, "width")  # [T] [m]
+ACTORS = "actors"
+CLIP_ACTOR_ID = (ACTORS, "id")  # [T, M] int64, the slot's actor id (constant over T)
+CLIP_ACTOR_PRESENT = (ACTORS, "present")  # [T, M] bool, actor observed in this frame
+CLIP_ACTOR_XY = (ACTORS, "xy")  # [T, M, 2] [m]
+CLIP_ACTOR_HEADING = (ACTORS, "heading")  # [T, M] [rad]
+CLIP_ACTOR_VELOCITY = (ACTORS, "velocity")  # [T, M, 2] [m/s], world frame
+CLIP_ACTOR_LENGTH = (ACTORS, "length")  # [T, M] [m]
+CLIP_ACTOR_WIDTH = (ACTORS, "width")  # [T, M] [m]
+CLIP_ACTOR_CATEGORY = (ACTORS, "category")  # [T, M] int64, index into OBJECT_CATEGORIES
+CLIP_ACTOR_BOX = (ACTORS, "box")  # [T, M, 4] [px], x1 y1 x2 y2 in the frame's image
+CLIP_ACTOR_BOX_VISIBLE = (ACTORS, "box_visible")  # [T, M] bool, box inside the image
+CLIP_RGB = "rgb"  # [T, Hpx, Wpx, 3] uint8, optional rendered frames

@@ -1,0 +1,245 @@
+"""One clip on disk: a memory-mapped TensorDict of its frames plus a JSON annotation.
+
+A clip directory holds the TensorDict written by ``TensorDict.memmap`` (keys ``keys.CLIP_*``,
+batch size [T]) and ``annotation.json`` (:class:`ClipAnnotation`). :func:`save_clip` writes both
+into a temporary sibling directory and renames it into place, so a reader never sees a partial
+clip; :func:`load_clip` validates what it reads and names the offending file on any error.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+
+from torchrl_riskworld import keys
+
+ANNOTATION_FILE = "annotation.json"
+
+#: Clip keys every clip must hold, with their trailing shape after [T] (M = actor slots).
+REQUIRED_CLIP_KEYS: dict[tuple[str, ...] | str, tuple[str | int, ...]] = {
+    keys.CLIP_FRAME: (),
+    keys.CLIP_EGO_XY: (2,),
+    keys.CLIP_EGO_HEADING: (),
+    keys.CLIP_EGO_SPEED: (),
+    keys.CLIP_EGO_ACCELERATION: (),
+    keys.CLIP_EGO_YAW_RATE: (),
+    keys.CLIP_EGO_LENGTH: (),
+    keys.CLIP_EGO_WIDTH: (),
+    keys.CLIP_ACTOR_ID: ("M",),
+    keys.CLIP_ACTOR_PRESENT: ("M",),
+    keys.CLIP_ACTOR_XY: ("M", 2),
+    keys.CLIP_ACTOR_HEADING: ("M",),
+    keys.CLIP_ACTOR_VELOCITY: ("M", 2),
+    keys.CLIP_ACTOR_LENGTH: ("M",),
+    keys.CLIP_ACTOR_WIDTH: ("M",),
+    keys.CLIP_ACTOR_CATEGORY: ("M",),
+    keys.CLIP_ACTOR_BOX: ("M", 4),
+    keys.CLIP_ACTOR_BOX_VISIBLE: ("M",),
+}
+_BOOL_KEYS = (keys.CLIP_ACTOR_PRESENT, keys.CLIP_ACTOR_BOX_VISIBLE)
+_INT_KEYS = (keys.CLIP_FRAME, keys.CLIP_ACTOR_ID, keys.CLIP_ACTOR_CATEGORY)
+
+
+class CorruptClipError(ValueError):
+    """A clip on disk is unreadable or inconsistent; the message names the file."""
+
+
+@dataclass
+class ClipAnnotation:
+    """What a clip is about, in RiskBench's terms.
+
+    Attributes:
+        name: scenario key, unique in a dataset (RiskBench style ``<basic>_<variant>``).
+        scenario_type: one of ``keys.SCENARIO_TYPES``.
+        risk_actor_ids: annotated risk actors, the first one is the one the metrics use
+            (empty for non-interactive; obstacle clips may list several).
+        event_interval: [a, b] frames of the event (a = b for a collision's impact), or None.
+        behavior_window: [start, end] inclusive frames in which the risk actor counts as positive
+            for interactive and obstacle clips (RiskBench's ``behavior``); None otherwise.
+        critical_frame: the frame RiskBench's PIC is anchored at, or None (non-interactive).
+        road_family: e.g. ``"highway"``, ``"merge"``, ``"intersection"``, ``"roundabout"``.
+        layout_id: road family + geometry parameters; the unit of the train/val/test split.
+        split: ``"train"``, ``"val"`` or ``"test"`` (None until assigned).
+        seed: generator seed of the clip, if generated.
+        fps: frames per second.
+        source: ``"highway-env"`` or ``"riskbench"``.
+        extra: anything else worth keeping (free-form, JSON-serialisable).
+    """
+
+    name: str
+    scenario_type: str
+    risk_actor_ids: list[int] = field(default_factory=list)
+    event_interval: list[int] | None = None
+    behavior_window: list[int] | None = None
+    critical_frame: int | None = None
+    road_family: str = ""
+    layout_id: str = ""
+    split: str | None = None
+    seed: int | None = None
+    fps: int = 20
+    source: str = "highway-env"
+    extra: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.scenario_type not in keys.SCENARIO_TYPES:
+            raise ValueError(f"scenario_type must be one of {keys.SCENARIO_TYPES}, got {self.scenario_type!r}")
+        has_risk = self.scenario_type != "non-interactive"
+        if has_risk and not self.risk_actor_ids:
+            raise ValueError(f"{self.name}: a {self.scenario_type} clip needs at least one risk actor")
+        if not has_risk and self.risk_actor_ids:
+            raise ValueError(f"{self.name}: a non-interactive clip has no risk actor")
+        for name in ("event_interval", "behavior_window"):
+            interval = getattr(self, name)
+            if interval is not None and (len(interval) != 2 or interval[0] > interval[1]):
+                raise ValueError(f"{self.name}: {name} must be [start, end] with start <= end, got {interval}")
+        if self.split not in (None, "train", "val", "test"):
+            raise ValueError(f"{self.name}: split must be train/val/test, got {self.split!r}")
+
+    @property
+    def type_index(self) -> int:
+        """Index of the scenario type in ``keys.SCENARIO_TYPES`` (the ``scenario_type`` key's value)."""
+        return keys.SCENARIO_TYPES.index(self.scenario_type)
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), indent=1, sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, values: dict) -> ClipAnnotation:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(values) - known
+        if unknown:
+            raise ValueError(f"unknown annotation fields {sorted(unknown)}")
+        return cls(**values)
+
+
+def validate_clip(td: TensorDictBase, annotation: ClipAnnotation, where: str = "clip") -> None:
+    """Raise :class:`CorruptClipError` unless ``td`` and ``annotation`` form a consistent clip."""
+    if td.batch_dims != 1 or td.batch_size[0] < 1:
+        raise CorruptClipError(f"{where}: batch size must be [T] with T >= 1, got {list(td.batch_size)}")
+    T = td.batch_size[0]
+    present = set(td.keys(include_nested=True, leaves_only=True))
+    missing = [key for key in REQUIRED_CLIP_KEYS if key not in present]
+    if missing:
+        raise CorruptClipError(f"{where}: missing keys {missing}")
+    M = td.get(keys.CLIP_ACTOR_ID).shape[1] if td.get(keys.CLIP_ACTOR_ID).ndim == 2 else -1
+    for key, trailing in REQUIRED_CLIP_KEYS.items():
+        expected = (T, *(M if s == "M" else s for s in trailing))
+        shape = tuple(td.get(key).shape)
+        if shape != expected:
+            raise CorruptClipError(f"{where}: {key!r} has shape {shape}, expected {expected}")
+    for key in _BOOL_KEYS:
+        if td.get(key).dtype != torch.bool:
+            raise CorruptClipError(f"{where}: {key!r} must be bool, got {td.get(key).dtype}")
+    for key in _INT_KEYS:
+        if td.get(key).dtype != torch.int64:
+            raise CorruptClipError(f"{where}: {key!r} must be int64, got {td.get(key).dtype}")
+    frames = td.get(keys.CLIP_FRAME)
+    if T > 1 and not bool((frames[1:] - frames[:-1] == 1).all()):
+        raise CorruptClipError(f"{where}: frames are not consecutive")
+    ids = td.get(keys.CLIP_ACTOR_ID)
+    if not bool((ids == ids[:1]).all()):
+        raise CorruptClipError(f"{where}: an actor slot changes id over the clip")
+    if M and len(set(ids[0].tolist())) != M:
+        raise CorruptClipError(f"{where}: actor ids are not unique")
+    first, last = int(frames[0]), int(frames[-1])
+    if annotation.critical_frame is not None and not first <= annotation.critical_frame <= last:
+        raise CorruptClipError(f"{where}: critical frame {annotation.critical_frame} outside [{first}, {last}]")
+    if annotation.risk_actor_ids:
+        slot_of = {int(i): m for m, i in enumerate(ids[0].tolist())}
+        risk = annotation.risk_actor_ids[0]
+        if risk not in slot_of:
+            raise CorruptClipError(f"{where}: risk actor {risk} is not among the clip's actors")
+        if annotation.critical_frame is not None:
+            at = annotation.critical_frame - first
+            if not bool(td.get(keys.CLIP_ACTOR_PRESENT)[at, slot_of[risk]]):
+                raise CorruptClipError(f"{where}: risk actor {risk} is not present at the critical frame")
+
+
+def save_clip(directory: str | os.PathLike, td: TensorDictBase, annotation: ClipAnnotation) -> Path:
+    """Write a clip atomically to ``directory`` (which must not exist yet) and return its path.
+
+    Everything goes to a temporary sibling first and is renamed into place: an interrupted
+    write leaves no directory under the final name.
+    """
+    directory = Path(directory)
+    validate_clip(td, annotation, where=str(directory))
+    if directory.exists():
+        raise FileExistsError(f"{directory} already exists")
+    directory.parent.mkdir(parents=True, exist_ok=True)
+    tmp = directory.with_name(f".{directory.name}.tmp-{os.getpid()}")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    try:
+        td.memmap(prefix=tmp, copy_existing=True)
+        with open(tmp / ANNOTATION_FILE, "w") as f:
+            f.write(annotation.to_json())
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, directory)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    return directory
+
+
+def load_annotation(directory: str | os.PathLike) -> ClipAnnotation:
+    """The annotation of a clip directory, with errors naming the file."""
+    path = Path(directory) / ANNOTATION_FILE
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no clip annotation (is {directory} a clip directory?)")
+    try:
+        return ClipAnnotation.from_dict(json.loads(path.read_text()))
+    except (json.JSONDecodeError, TypeError, ValueError) as err:
+        raise CorruptClipError(f"{path}: unreadable annotation ({err})") from err
+
+
+def load_clip(directory: str | os.PathLike) -> tuple[TensorDict, ClipAnnotation]:
+    """Read and validate a clip written by :func:`save_clip`.
+
+    Returns the frames as a memory-mapped TensorDict (nothing is copied into memory) and the
+    annotation. A missing, truncated or inconsistent file raises with its path.
+    """
+    directory = Path(directory)
+    if not directory.is_dir():
+        raise FileNotFoundError(f"{directory}: no such clip directory")
+    annotation = load_annotation(directory)
+    # Before mapping: tensordict silently zero-extends a truncated tensor file when it maps it.
+    _check_memmap_files(directory)
+    try:
+        td = TensorDict.load_memmap(directory)
+    except Exception as err:  # tensordict raises several types for damaged files
+        raise CorruptClipError(f"{directory}: unreadable clip data ({type(err).__name__}: {err})") from err
+    validate_clip(td, annotation, where=str(directory))
+    return td, annotation
+
+
+def _check_memmap_files(directory: Path) -> None:
+    # Compare every tensor file with the size its metadata promises.
+    if not (directory / "meta.json").is_file():
+        raise CorruptClipError(f"{directory / 'meta.json'}: missing (not a clip written by save_clip?)")
+    for meta_path in directory.rglob("meta.json"):
+        try:
+            meta = json.loads(meta_path.read_text())
+        except json.JSONDecodeError as err:
+            raise CorruptClipError(f"{meta_path}: unreadable ({err})") from err
+        for name, info in meta.items():
+            if not isinstance(info, dict) or "shape" not in info or "dtype" not in info:
+                continue
+            tensor_file = meta_path.parent / f"{name}.memmap"
+            if not tensor_file.exists():
+                raise CorruptClipError(f"{tensor_file}: missing")
+            numel = 1
+            for size in info["shape"]:
+                numel *= size
+            itemsize = torch.empty((), dtype=getattr(torch, info["dtype"].replace("torch.", ""))).element_size()
+            if tensor_file.stat().st_size < numel * itemsize:
+                raise CorruptClipError(
+                    f"{tensor_file}: truncated ({tensor_file.stat().st_size} bytes, expected {numel * itemsize})"
+                )
