@@ -15,6 +15,7 @@ from tensordict import TensorDict
 from torch import Tensor
 
 from torchrl_riskworld import keys
+from torchrl_riskworld.data.clip import ClipAnnotation
 from torchrl_riskworld.data.labels import object_risk_target, temporal_risk_curve
 from torchrl_riskworld.geometry import distance
 
@@ -160,3 +161,75 @@ def make_dummy_batch(
         batch_size=[R],
     )
     return td.reshape(*B)
+
+
+def make_dummy_clip(
+    num_frames: int = 60,
+    num_actors: int = 6,
+    scenario_type: str = "interactive",
+    generator: torch.Generator | None = None,
+    name: str = "dummy",
+):
+    """A small, valid clip in the on-disk clip format (:mod:`torchrl_riskworld.data.clip`).
+
+    The ego drives along +x at 15 m/s; actors move at constant velocity around it and some
+    enter late or leave early. Actor slot 0 is the risk actor (unless non-interactive), present
+    throughout; its event is a window in the middle of the clip (a point event for collisions).
+
+    Returns:
+        ``(td, annotation)``: a TensorDict of batch size [T] and a ``ClipAnnotation``.
+
+    Examples:
+        >>> td, annotation = make_dummy_clip(num_frames=10, num_actors=3)
+        >>> td["actors", "xy"].shape, annotation.scenario_type
+        (torch.Size([10, 3, 2]), 'interactive')
+    """
+    T, M, g = num_frames, num_actors, generator
+    dt = 0.05
+    time = torch.arange(T, dtype=torch.float32) * dt  # [T] [s]
+    ego_x = 15.0 * time
+    start = torch.stack((torch.rand(M, generator=g) * 80 - 30, (torch.randint(-1, 2, (M,), generator=g) * 4.0)), -1)
+    velocity = torch.stack((10.0 + 10 * torch.rand(M, generator=g), torch.zeros(M)), -1)  # [M, 2] [m/s]
+    xy = start + velocity * time[:, None, None]  # [T, M, 2]
+    enter = torch.randint(0, max(1, T // 3), (M,), generator=g)
+    leave = T - torch.randint(0, max(1, T // 3), (M,), generator=g)
+    present = (torch.arange(T)[:, None] >= enter) & (torch.arange(T)[:, None] < leave)  # [T, M]
+    present[:, 0] = True
+    category = torch.randint(0, len(keys.OBJECT_CATEGORIES), (M,), generator=g)
+    box_xy = 128 + (xy - torch.stack((ego_x, torch.zeros(T)), -1)[:, None]) * _PIXELS_PER_METRE
+    box = torch.cat((box_xy - 5, box_xy + 5), -1)
+    td = TensorDict(
+        {
+            keys.CLIP_FRAME: torch.arange(T) + 1,
+            keys.CLIP_EGO_XY: torch.stack((ego_x, torch.zeros(T)), -1),
+            keys.CLIP_EGO_HEADING: torch.zeros(T),
+            keys.CLIP_EGO_SPEED: torch.full((T,), 15.0),
+            keys.CLIP_EGO_ACCELERATION: torch.zeros(T),
+            keys.CLIP_EGO_YAW_RATE: torch.zeros(T),
+            keys.CLIP_EGO_LENGTH: torch.full((T,), 4.5),
+            keys.CLIP_EGO_WIDTH: torch.full((T,), 1.9),
+            keys.CLIP_ACTOR_ID: (torch.arange(M) + 100).expand(T, M).clone(),
+            keys.CLIP_ACTOR_PRESENT: present,
+            keys.CLIP_ACTOR_XY: xy,
+            keys.CLIP_ACTOR_HEADING: torch.zeros(T, M),
+            keys.CLIP_ACTOR_VELOCITY: velocity.expand(T, M, 2).clone(),
+            keys.CLIP_ACTOR_LENGTH: torch.tensor(_LENGTH)[category].expand(T, M).clone(),
+            keys.CLIP_ACTOR_WIDTH: torch.tensor(_WIDTH)[category].expand(T, M).clone(),
+            keys.CLIP_ACTOR_CATEGORY: category.expand(T, M).clone(),
+            keys.CLIP_ACTOR_BOX: box,
+            keys.CLIP_ACTOR_BOX_VISIBLE: present.clone(),
+        },
+        batch_size=[T],
+    )
+    first, middle = 1, 1 + T // 2
+    if scenario_type == "non-interactive":
+        annotation = ClipAnnotation(name=name, scenario_type=scenario_type, road_family="highway", layout_id="dummy")
+    else:
+        window = [middle, middle] if scenario_type == "collision" else [max(first, middle - 5), middle + 5]
+        window[1] = min(window[1], T)
+        annotation = ClipAnnotation(
+            name=name, scenario_type=scenario_type, risk_actor_ids=[100], event_interval=list(window),
+            behavior_window=None if scenario_type == "collision" else list(window), critical_frame=window[0],
+            road_family="highway", layout_id="dummy",
+        )  # fmt: skip
+    return td, annotation
