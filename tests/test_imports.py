@@ -26,7 +26,7 @@ ALLOWED = {
     "evaluation": {"keys", "config", "geometry", "modules", "objectives", "data", "evaluation"},
     "rl": {"keys", "config", "geometry", "modules", "objectives", "data", "evaluation", "rl"},
 }
-LAZY_ONLY = {"highway_env", "transformers", "matplotlib", "hydra", "tensorboard"}
+LAZY_ONLY = {"highway_env", "transformers", "matplotlib", "hydra", "tensorboard", "tqdm", "pygame"}
 
 
 def _part(path: Path) -> str:
