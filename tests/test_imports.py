@@ -62,7 +62,8 @@ def test_import_rules(path):
 
 
 def test_importing_the_package_pulls_no_optional_dependency():
-    code = f"import sys, torchrl_riskworld; print(sorted(m for m in {sorted(LAZY_ONLY)} if m in sys.modules))"
+    optional = sorted(LAZY_ONLY - {"tqdm"})  # torchrl itself imports tqdm
+    code = f"import sys, torchrl_riskworld; print(sorted(m for m in {optional} if m in sys.modules))"
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert result.stdout.strip() == "[]"
 
