@@ -113,3 +113,42 @@ def time_to_collision(rel_xy: Tensor, rel_velocity: Tensor, radius: float | Tens
     gap = (dist - radius).clamp_min(0.0)
     ttc = torch.where(closing > 0, gap / closing.clamp_min(1e-9), torch.full_like(dist, math.inf))
     return torch.where(gap <= 0, torch.zeros_like(ttc), ttc)
+
+
+def constant_velocity_ttc(
+    xy_a: Tensor, heading_a: Tensor, velocity_a: Tensor, length_a: Tensor, width_a: Tensor,
+    xy_b: Tensor, heading_b: Tensor, velocity_b: Tensor, length_b: Tensor, width_b: Tensor,
+    *, horizon: float = 5.0, step: float = 0.1,
+) -> Tensor:  # fmt: skip
+    """Earliest time at which two oriented boxes moving at constant velocity overlap.
+
+    Both boxes keep their heading and velocity; times 0, step, 2·step, ... up to ``horizon`` are
+    tested with :func:`boxes_overlap`. Returns 0 when they overlap now and +inf when they do
+    not within the horizon. This is the path-aware TTC used by the label rules and the Kalman
+    baseline (centre-distance TTC would flag vehicles passing in adjacent lanes).
+
+    Shapes:
+        xy_*, velocity_*: [*, 2] [m], [m/s]; heading_*, length_*, width_*: [*]. Returns [*] [s].
+
+    Examples:
+        >>> import torch
+        >>> z, one = torch.zeros(()), torch.ones(())
+        >>> # a 4 m car 20 m ahead of another, closing at 5 m/s: the gap of 16 m closes in 3.2 s
+        >>> constant_velocity_ttc(torch.tensor([0.0, 0.0]), z, torch.tensor([5.0, 0.0]), 4 * one, 2 * one,
+        ...                       torch.tensor([20.0, 0.0]), z, torch.zeros(2), 4 * one, 2 * one)
+        tensor(3.2000)
+    """
+    times = torch.arange(0.0, horizon + step / 2, step, dtype=xy_a.dtype, device=xy_a.device)  # [S]
+    shift = (-1,) + (1,) * (xy_a.ndim - 1)
+
+    def corners_at(xy, heading, velocity, length, width):
+        moved = xy.unsqueeze(0) + velocity.unsqueeze(0) * times.reshape(*shift, 1)  # [S, *, 2]
+        return box_corners(moved, heading.expand(moved.shape[:-1]), length.expand(moved.shape[:-1]),
+                           width.expand(moved.shape[:-1]))  # fmt: skip
+
+    overlap = boxes_overlap(
+        corners_at(xy_a, heading_a, velocity_a, length_a, width_a),
+        corners_at(xy_b, heading_b, velocity_b, length_b, width_b),
+    )  # [S, *]
+    first = overlap.to(torch.uint8).argmax(dim=0)
+    return torch.where(overlap.any(dim=0), times[first], torch.full(first.shape, math.inf, dtype=xy_a.dtype))

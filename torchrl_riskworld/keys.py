@@ -120,4 +120,4 @@ CLIP_ACTOR_WIDTH = (ACTORS, "width")  # [T, M] [m]
 CLIP_ACTOR_CATEGORY = (ACTORS, "category")  # [T, M] int64, index into OBJECT_CATEGORIES
 CLIP_ACTOR_BOX = (ACTORS, "box")  # [T, M, 4] [px], x1 y1 x2 y2 in the frame's image
 CLIP_ACTOR_BOX_VISIBLE = (ACTORS, "box_visible")  # [T, M] bool, box inside the image
-CLIP_RGB = "rgb"  # [T, Hpx, Wpx, 3] uint8, optional rendered frames
+CLIP_RGB = "rgb"  # [T, Hpx, Wpx, 3] uint8, optional rendered frames (stored in frames.npz)

@@ -116,3 +116,24 @@ def test_annotation_rules():
     with pytest.raises(ValueError, match="unknown annotation fields"):
         ClipAnnotation.from_dict({"name": "x", "scenario_type": "collision", "risk_actor_ids": [1], "foo": 1})
     assert ClipAnnotation(name="x", scenario_type="obstacle", risk_actor_ids=[1, 2]).type_index == 2
+
+
+def test_frames_are_stored_compressed_beside_the_clip(tmp_path, clip):
+    from torchrl_riskworld.data.clip import has_frames, load_frames
+
+    td, annotation = clip
+    frames = torch.zeros(12, 32, 32, 3, dtype=torch.uint8)
+    frames[:, 8:16, 8:16] = 200
+    td = td.clone()
+    td.set(keys.CLIP_RGB, frames)
+    path = save_clip(tmp_path / "a", td, annotation)
+    loaded, _ = load_clip(path)
+    assert keys.CLIP_RGB not in loaded.keys() and has_frames(path)
+    assert torch.equal(load_frames(path), frames)
+    (path / "frames.npz").write_bytes(b"garbage")
+    with pytest.raises(CorruptClipError, match="frames.npz"):
+        load_frames(path)
+    bare = save_clip(tmp_path / "b", *clip)
+    assert not has_frames(bare)
+    with pytest.raises(FileNotFoundError, match="no frames"):
+        load_frames(bare)

@@ -1,9 +1,12 @@
 """One clip on disk: a memory-mapped TensorDict of its frames plus a JSON annotation.
 
 A clip directory holds the TensorDict written by ``TensorDict.memmap`` (keys ``keys.CLIP_*``,
-batch size [T]) and ``annotation.json`` (:class:`ClipAnnotation`). :func:`save_clip` writes both
-into a temporary sibling directory and renames it into place, so a reader never sees a partial
-clip; :func:`load_clip` validates what it reads and names the offending file on any error.
+batch size [T]), ``annotation.json`` (:class:`ClipAnnotation`) and, for rendered clips, the RGB
+frames in ``frames.npz`` (``keys.CLIP_RGB`` [T, Hpx, Wpx, 3] uint8, compressed: top-down
+renderings shrink ~400×, where a memory map would hold 17 MB per clip). :func:`save_clip`
+writes everything into a temporary sibling directory and renames it into place, so a reader
+never sees a partial clip; :func:`load_clip` and :func:`load_frames` validate what they read
+and name the offending file on any error.
 """
 
 from __future__ import annotations
@@ -15,12 +18,14 @@ import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 
 from torchrl_riskworld import keys
 
 ANNOTATION_FILE = "annotation.json"
+FRAMES_FILE = "frames.npz"
 
 #: Clip keys every clip must hold, with their trailing shape after [T] (M = actor slots).
 REQUIRED_CLIP_KEYS: dict[tuple[str, ...] | str, tuple[str | int, ...]] = {
@@ -177,7 +182,13 @@ def save_clip(directory: str | os.PathLike, td: TensorDictBase, annotation: Clip
     if tmp.exists():
         shutil.rmtree(tmp)
     try:
-        td.memmap(prefix=tmp, copy_existing=True)
+        frames = td.get(keys.CLIP_RGB, None)
+        td.exclude(keys.CLIP_RGB).memmap(prefix=tmp, copy_existing=True)
+        if frames is not None:
+            if frames.dtype != torch.uint8 or frames.ndim != 4 or frames.shape[-1] != 3:
+                raise ValueError(f"{keys.CLIP_RGB!r} must be uint8 [T, H, W, 3], got {frames.dtype} {list(frames.shape)}")
+            with open(tmp / FRAMES_FILE, "wb") as f:
+                np.savez_compressed(f, rgb=frames.numpy())
         with open(tmp / ANNOTATION_FILE, "w") as f:
             f.write(annotation.to_json())
             f.flush()
@@ -218,6 +229,28 @@ def load_clip(directory: str | os.PathLike) -> tuple[TensorDict, ClipAnnotation]
         raise CorruptClipError(f"{directory}: unreadable clip data ({type(err).__name__}: {err})") from err
     validate_clip(td, annotation, where=str(directory))
     return td, annotation
+
+
+def has_frames(directory: str | os.PathLike) -> bool:
+    """Whether a clip directory stores RGB frames."""
+    return (Path(directory) / FRAMES_FILE).is_file()
+
+
+def load_frames(directory: str | os.PathLike) -> torch.Tensor:
+    """The RGB frames of a rendered clip, [T, Hpx, Wpx, 3] uint8, decompressed into memory."""
+    path = Path(directory) / FRAMES_FILE
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: the clip has no frames (generated with --no-render?)")
+    try:
+        with np.load(path) as archive:
+            frames = torch.from_numpy(archive["rgb"])
+    except Exception as err:  # zipfile, pickle and value errors from a damaged archive
+        raise CorruptClipError(f"{path}: unreadable frames ({type(err).__name__}: {err})") from err
+    meta = json.loads((Path(directory) / "meta.json").read_text())
+    if frames.ndim != 4 or frames.shape[0] != meta["shape"][0] or frames.dtype != torch.uint8:
+        raise CorruptClipError(f"{path}: frames {list(frames.shape)} {frames.dtype} do not match the clip's "
+                               f"{meta['shape'][0]} frames")  # fmt: skip
+    return frames
 
 
 def _check_memmap_files(directory: Path) -> None:

@@ -1,0 +1,347 @@
+"""Generate a RiskBench-like dataset on highway-env: parallel, resumable, deterministic per seed.
+
+Usage::
+
+    python -m torchrl_riskworld.data.generate --out data/small --clips-per-type 40 --seed 0 --workers 2
+    python -m torchrl_riskworld.data.generate --check data/small     # validate every file
+    python -m torchrl_riskworld.data.generate --stats data/small     # the dataset card
+
+Layout of ``--out``::
+
+    clips/{type}/{name}/            one clip (memory-mapped TensorDict + annotation.json)
+    GT_risk/{type}.json             {name: [risk actor ids]} (RiskBench format; [null] if none)
+    GT_critical_point/{type}.json   {name: frame}
+    behavior/{type}.json            {basic: {variant: [start, end]}} (interactive, obstacle)
+    split.json                      {"layouts": {layout_id: split}, "clips": {name: split}}
+    manifest.json                   the generation arguments
+
+Clip i of a type goes to split test when i % 10 < 2, val when i % 10 == 2, train otherwise,
+on a layout of that split (layouts never cross splits), alternating road families; its seed
+is derived from (seed, type, i) alone, so the same seed gives the same clips whatever the
+number of workers and however often the run was interrupted. Each clip is written atomically
+and skipped when already present.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing
+import os
+import queue
+import shutil
+import sys
+import zlib
+from collections import Counter, defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from torchrl_riskworld import keys
+from torchrl_riskworld.data.clip import (
+    ANNOTATION_FILE,
+    ClipAnnotation,
+    CorruptClipError,
+    load_annotation,
+    load_clip,
+)
+
+CLIPS_DIR = "clips"
+METADATA_DIRS = ("GT_risk", "GT_critical_point", "behavior")
+WINDOWED = ("interactive", "obstacle")
+
+
+@dataclass(frozen=True)
+class Job:
+    """One clip to generate."""
+
+    scenario_type: str
+    index: int
+    family: str
+    layout_index: int
+    seed: int
+    split: str
+
+
+def split_of_index(index: int) -> str:
+    """The split of a type's i-th clip: 20 % test, 10 % val, 70 % train, interleaved."""
+    rest = index % 10
+    return "test" if rest < 2 else "val" if rest == 2 else "train"
+
+
+def plan(clips_per_type: int, seed: int) -> list[Job]:
+    """Every clip of a dataset, in a fixed order."""
+    from torchrl_riskworld.data.scenarios.roads import FAMILIES, layouts_in
+
+    jobs = []
+    for scenario_type in keys.SCENARIO_TYPES:
+        per_split: Counter = Counter()
+        for index in range(clips_per_type):
+            split = split_of_index(index)
+            family = FAMILIES[per_split[split] % len(FAMILIES)]
+            per_split[split] += 1
+            clip_seed = zlib.crc32(f"{seed}:{scenario_type}:{index}".encode())
+            layouts = layouts_in(family, split)
+            jobs.append(Job(scenario_type, index, family, clip_seed % len(layouts), clip_seed, split))
+    return jobs
+
+
+def _clip_dir(out: Path, job: Job, name: str) -> Path:
+    return out / CLIPS_DIR / job.scenario_type / name
+
+
+def _job_name(job: Job) -> str:
+    from torchrl_riskworld.data.scenarios.episode import clip_name
+    from torchrl_riskworld.data.scenarios.roads import layouts_in
+
+    return clip_name(layouts_in(job.family, job.split)[job.layout_index], job.index, job.seed)
+
+
+def _run_jobs(jobs: list[Job], out: str, render: bool, results) -> None:
+    # Worker process: one road family per process (highway-env keeps process-wide state).
+    from torchrl_riskworld.data.clip import save_clip
+    from torchrl_riskworld.data.scenarios.episode import GenerationFailed, generate_clip
+    from torchrl_riskworld.data.scenarios.roads import layouts_in
+
+    torch.set_num_threads(1)
+    for job in jobs:
+        layout = layouts_in(job.family, job.split)[job.layout_index]
+        try:
+            clip, annotation = generate_clip(job.scenario_type, layout, job.seed, index=job.index, render=render)
+            annotation.split = job.split
+            save_clip(_clip_dir(Path(out), job, annotation.name), clip, annotation)
+            results.put(("ok", job.scenario_type, annotation.name))
+        except GenerationFailed as err:
+            results.put(("failed", job.scenario_type, str(err)))
+        except Exception as err:  # report and stop this worker; the run can be resumed
+            results.put(("error", job.scenario_type, f"{type(err).__name__}: {err}"))
+            return
+
+
+def _progress(total: int, initial: int):
+    try:
+        from tqdm import tqdm
+    except ImportError:  # pragma: no cover
+        return None
+    return tqdm(total=total, initial=initial, unit="clip", desc="generating")
+
+
+def generate(out: str | os.PathLike, clips_per_type: int, seed: int, *, workers: int = 1, render: bool = True,
+             progress: bool = True) -> dict[str, int]:  # fmt: skip
+    """Generate (or complete) a dataset in ``out``; returns counts of written, skipped and failed clips."""
+    out = Path(out)
+    (out / CLIPS_DIR).mkdir(parents=True, exist_ok=True)
+    _write_json(out / "manifest.json", {"clips_per_type": clips_per_type, "seed": seed, "render": render,
+                                        "generator": "torchrl_riskworld.data.generate"})  # fmt: skip
+    for stale in (out / CLIPS_DIR).glob("*/.*.tmp-*"):  # left by an interrupted run
+        shutil.rmtree(stale, ignore_errors=True)
+    jobs = plan(clips_per_type, seed)
+    todo = [job for job in jobs if not (_clip_dir(out, job, _job_name(job)) / ANNOTATION_FILE).is_file()]
+    counts = Counter(skipped=len(jobs) - len(todo))
+    if todo:
+        by_family: dict[str, list[Job]] = defaultdict(list)
+        for job in todo:
+            by_family[job.family].append(job)
+        chunks = _chunks(by_family, max(1, workers))
+        context = multiprocessing.get_context("spawn")
+        results = context.Queue()
+        bar = _progress(len(jobs), counts["skipped"]) if progress else None
+        pending, running, errors, done = list(chunks), [], [], 0
+        while done < len(todo):
+            while pending and len(running) < workers:
+                process = context.Process(target=_run_jobs, args=(pending.pop(0), str(out), render, results))
+                process.start()
+                running.append(process)
+            try:
+                status, scenario_type, message = results.get(timeout=1.0)
+            except queue.Empty:
+                running = [p for p in running if p.is_alive()]
+                if not running and not pending and results.empty():
+                    errors.append(f"{len(todo) - done} clip(s) not reported: a worker died")
+                    counts["error"] += 1
+                    break
+                continue
+            done += 1
+            counts["written" if status == "ok" else status] += 1
+            if status != "ok":
+                errors.append(f"{scenario_type}: {message}")
+                print(f"warning: {scenario_type}: {message}", file=sys.stderr)
+            if bar is not None:
+                bar.update(1)
+        for process in running:
+            process.join()
+        if bar is not None:
+            bar.close()
+        if counts["error"]:
+            raise RuntimeError(
+                f"{counts['error']} worker error(s); fix and rerun the same command to resume:\n" + "\n".join(errors)
+            )
+    write_metadata(out)
+    return dict(counts)
+
+
+def _chunks(by_family: dict[str, list[Job]], workers: int) -> list[list[Job]]:
+    # Split each family's jobs into pieces so that `workers` processes stay busy; a piece never
+    # mixes families.
+    total = sum(len(jobs) for jobs in by_family.values())
+    pieces = []
+    for jobs in by_family.values():
+        count = max(1, round(workers * len(jobs) / total))
+        size = -(-len(jobs) // count)
+        pieces += [jobs[i : i + size] for i in range(0, len(jobs), size)]
+    return sorted(pieces, key=len, reverse=True)
+
+
+def _write_json(path: Path, value) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(value, indent=1, sort_keys=True))
+    os.replace(tmp, path)
+
+
+def annotations(out: str | os.PathLike) -> list[ClipAnnotation]:
+    """Every clip annotation of a dataset, sorted by type and name."""
+    found = []
+    for directory in sorted((Path(out) / CLIPS_DIR).glob("*/*")):
+        if directory.is_dir() and not directory.name.startswith("."):
+            found.append(load_annotation(directory))
+    return found
+
+
+def write_metadata(out: str | os.PathLike) -> None:
+    """Write the RiskBench-format metadata and split.json from the clips on disk."""
+    out = Path(out)
+    risk: dict[str, dict] = {t: {} for t in keys.SCENARIO_TYPES}
+    critical: dict[str, dict] = {t: {} for t in keys.SCENARIO_TYPES}
+    behavior: dict[str, dict] = {t: {} for t in WINDOWED}
+    split = {"layouts": {}, "clips": {}}
+    for annotation in annotations(out):
+        t, name = annotation.scenario_type, annotation.name
+        risk[t][name] = [str(i) for i in annotation.risk_actor_ids] or [None]
+        critical[t][name] = annotation.critical_frame
+        if t in WINDOWED:
+            parts = name.split("_")
+            basic, variant = "_".join(parts[:-3]), "_".join(parts[-3:])
+            behavior[t].setdefault(basic, {})[variant] = annotation.behavior_window
+        split["clips"][name] = annotation.split
+        split["layouts"][annotation.layout_id] = annotation.split
+    for t in keys.SCENARIO_TYPES:
+        _write_json(out / "GT_risk" / f"{t}.json", risk[t])
+        _write_json(out / "GT_critical_point" / f"{t}.json", critical[t])
+    for t in WINDOWED:
+        _write_json(out / "behavior" / f"{t}.json", behavior[t])
+    _write_json(out / "split.json", split)
+
+
+def check(out: str | os.PathLike) -> list[str]:
+    """Validate every clip and the metadata of a dataset; returns one message per problem."""
+    out = Path(out)
+    problems = []
+    if not (out / CLIPS_DIR).is_dir():
+        return [f"{out / CLIPS_DIR}: missing (not a generated dataset?)"]
+    names = {}
+    for directory in sorted((out / CLIPS_DIR).glob("*/*")):
+        if directory.name.startswith("."):
+            problems.append(f"{directory}: leftover temporary directory (an interrupted write)")
+            continue
+        try:
+            _, annotation = load_clip(directory)
+        except (CorruptClipError, FileNotFoundError) as err:
+            problems.append(str(err))
+            continue
+        if annotation.scenario_type != directory.parent.name:
+            problems.append(f"{directory}: a {annotation.scenario_type} clip in the {directory.parent.name} folder")
+        names[annotation.name] = annotation
+    layout_splits: dict[str, set] = defaultdict(set)
+    for annotation in names.values():
+        layout_splits[annotation.layout_id].add(annotation.split)
+    for layout_id, splits in layout_splits.items():
+        if len(splits) > 1:
+            problems.append(f"layout {layout_id} is in several splits: {sorted(map(str, splits))}")
+    for t in keys.SCENARIO_TYPES:
+        path = out / "GT_risk" / f"{t}.json"
+        try:
+            listed = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as err:
+            problems.append(f"{path}: {err}")
+            continue
+        on_disk = {n for n, a in names.items() if a.scenario_type == t}
+        if set(listed) != on_disk:
+            problems.append(f"{path}: lists {len(listed)} clips, {len(on_disk)} on disk (rerun generate to rewrite)")
+    return problems
+
+
+def stats(out: str | os.PathLike) -> str:
+    """The dataset card: counts per type and split, clip lengths, objects per frame, risk distances."""
+    from torchrl_riskworld.geometry import distance
+
+    out = Path(out)
+    rows = defaultdict(Counter)
+    lengths, objects, risk_distance = defaultdict(list), defaultdict(list), defaultdict(list)
+    for directory in sorted((out / CLIPS_DIR).glob("*/[!.]*")):
+        clip, annotation = load_clip(directory)
+        t = annotation.scenario_type
+        rows[t][annotation.split] += 1
+        lengths[t].append(clip.batch_size[0])
+        objects[t].append(clip.get(keys.CLIP_ACTOR_PRESENT).sum(-1).float().mean().item())
+        if annotation.risk_actor_ids and annotation.critical_frame is not None:
+            slot = clip.get(keys.CLIP_ACTOR_ID)[0].tolist().index(annotation.risk_actor_ids[0])
+            at = annotation.critical_frame - 1
+            gap = distance(clip.get(keys.CLIP_ACTOR_XY)[at, slot], clip.get(keys.CLIP_EGO_XY)[at])
+            risk_distance[t].append(gap.item())
+
+    def summary(values: list[float]) -> str:
+        if not values:
+            return "-"
+        v = torch.tensor(values, dtype=torch.float32)
+        return f"{v.mean():.1f} (min {v.min():.1f}, max {v.max():.1f})"
+
+    lines = [f"# Dataset card: {out}", "", "| type | train | val | test | frames per clip | objects per frame | "
+             "risk object distance at the critical frame [m] |", "|---|---|---|---|---|---|---|"]  # fmt: skip
+    for t in keys.SCENARIO_TYPES:
+        counts = rows[t]
+        lines.append(f"| {t} | {counts['train']} | {counts['val']} | {counts['test']} | {summary(lengths[t])} | "
+                     f"{summary(objects[t])} | {summary(risk_distance[t])} |")  # fmt: skip
+    lines += ["", "Range(5 m) / Range(10 m) F1 and FA: `python -m torchrl_riskworld.evaluation` once baselines land."]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m torchrl_riskworld.data.generate",
+        description="Generate a RiskBench-like dataset on highway-env (resumable: rerun the same command "
+        "to complete an interrupted run), validate one (--check) or describe one (--stats).",
+    )
+    action = parser.add_mutually_exclusive_group(required=True)
+    action.add_argument("--out", type=Path, help="dataset directory to create or complete")
+    action.add_argument("--check", type=Path, metavar="DIR", help="validate every clip and metadata file of DIR")
+    action.add_argument("--stats", type=Path, metavar="DIR", help="print the dataset card of DIR")
+    parser.add_argument("--clips-per-type", type=int, default=40, help="clips of each scenario type (default 40)")
+    parser.add_argument("--seed", type=int, default=0, help="dataset seed (default 0)")
+    parser.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 1)),
+                        help="worker processes (default: one per core)")  # fmt: skip
+    parser.add_argument("--render", action=argparse.BooleanOptionalAction, default=True,
+                        help="store top-down RGB frames (default: on)")  # fmt: skip
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    args = parser.parse_args(argv)
+    if args.check is not None:
+        problems = check(args.check)
+        for problem in problems:
+            print(problem)
+        print(f"{len(problems)} problem(s) in {args.check}")
+        return 1 if problems else 0
+    if args.stats is not None:
+        print(stats(args.stats))
+        return 0
+    if args.clips_per_type < 1:
+        parser.error("--clips-per-type must be >= 1")
+    counts = generate(args.out, args.clips_per_type, args.seed, workers=args.workers, render=args.render,
+                      progress=not args.no_progress)  # fmt: skip
+    print(f"{args.out}: {counts.get('written', 0)} written, {counts.get('skipped', 0)} already there, "
+          f"{counts.get('failed', 0)} failed")  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,127 @@
+"""Simulate one scripted scene, annotate it with the label rules, cut it into a clip.
+
+A recipe draws a scene; the simulation runs it; the scenario type's ``annotate`` checks that
+the scene shows what the recipe intended (and nothing else) and finds its event. A scene that
+does not is *rejected* and another is drawn from the next sub-seed, so the result is still a
+deterministic function of (scenario type, layout, seed).
+"""
+
+from __future__ import annotations
+
+import zlib
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from torchrl_riskworld import keys
+from torchrl_riskworld.data.clip import ClipAnnotation
+from torchrl_riskworld.data.labels import DEFAULT_THRESHOLDS, DetectorThresholds, ego_actor_ttc
+from torchrl_riskworld.data.scenarios import collision, interactive, non_interactive, obstacle
+from torchrl_riskworld.data.scenarios.roads import Layout, env_class, env_config
+from torchrl_riskworld.data.scenarios.script import Rejected, Script
+from torchrl_riskworld.data.scenarios.simulation import Simulation
+
+#: scenario type -> its module (recipes per family, ``NUM_FRAMES``, ``annotate``).
+SCENARIO_MODULES = {
+    "interactive": interactive,
+    "collision": collision,
+    "obstacle": obstacle,
+    "non-interactive": non_interactive,
+}
+_ACTOR_KEYS = (
+    keys.CLIP_ACTOR_ID, keys.CLIP_ACTOR_PRESENT, keys.CLIP_ACTOR_XY, keys.CLIP_ACTOR_HEADING,
+    keys.CLIP_ACTOR_VELOCITY, keys.CLIP_ACTOR_LENGTH, keys.CLIP_ACTOR_WIDTH, keys.CLIP_ACTOR_CATEGORY,
+    keys.CLIP_ACTOR_BOX, keys.CLIP_ACTOR_BOX_VISIBLE,
+)  # fmt: skip
+
+
+class GenerationFailed(RuntimeError):
+    """No scene drawn for a (type, layout, seed) passed its checks within the allowed attempts."""
+
+
+def clip_name(layout: Layout, index: int, seed: int) -> str:
+    """A RiskBench-style scenario key ``<basic>_<variant>`` (variant = the last three ``_`` fields)."""
+    return f"{layout.layout_id}_{index:05d}_s{seed}_clear_"
+
+
+def _sub_seed(seed: int, attempt: int) -> int:
+    return zlib.crc32(f"{seed}:{attempt}".encode())
+
+
+def _cut(full: TensorDict, first: int, last: int) -> TensorDict:
+    clip = full[first : last + 1].clone()
+    keep = clip.get(keys.CLIP_ACTOR_PRESENT).any(0)  # actor slots seen inside the window
+    for key in _ACTOR_KEYS:
+        clip.set(key, clip.get(key)[:, keep])
+    clip.set(keys.CLIP_FRAME, torch.arange(1, clip.batch_size[0] + 1))
+    return clip
+
+
+def generate_clip(
+    scenario_type: str,
+    layout: Layout,
+    seed: int,
+    *,
+    index: int = 0,
+    render: bool = True,
+    thresholds: DetectorThresholds = DEFAULT_THRESHOLDS,
+    max_attempts: int = 30,
+) -> tuple[TensorDict, ClipAnnotation]:
+    """One annotated clip of ``scenario_type`` on ``layout``, a deterministic function of ``seed``.
+
+    Returns:
+        ``(clip, annotation)``: frames renumbered from 1, actor slots limited to the actors seen
+        in the clip; the annotation's frames refer to that numbering.
+
+    Raises:
+        GenerationFailed: when ``max_attempts`` scenes in a row are rejected (the reasons are listed).
+    """
+    module = SCENARIO_MODULES[scenario_type]
+    if layout.family not in module.RECIPES:
+        raise ValueError(f"no {scenario_type} recipe for road family {layout.family!r}")
+    reasons: list[str] = []
+    for attempt in range(max_attempts):
+        sub_seed = _sub_seed(seed, attempt)
+        script = Script(layout, np.random.default_rng(sub_seed), module.NUM_FRAMES, module.RECIPES[layout.family])
+        sim = None
+        try:
+            sim = Simulation(env_class(layout.family), env_config(layout), script.build, seed=sub_seed, render=render)
+            sim.callbacks.append(script.on_frame)
+            sim.run(script.num_frames, until=getattr(module, "stop_when", None))
+            full = sim.to_clip()
+            slot_of = {int(actor): m for m, actor in enumerate(full.get(keys.CLIP_ACTOR_ID)[0].tolist())}
+            risk_ids = [sim.actor_id(obj) for obj in script.risk]
+            if any(actor not in slot_of for actor in risk_ids):
+                raise Rejected("a scripted risk actor never came within the radius")
+            ttc = ego_actor_ttc(full, horizon=thresholds.horizon, step=thresholds.step)
+            event = module.annotate(full, script, [slot_of[a] for a in risk_ids], ttc, thresholds)
+        except Rejected as reason:
+            reasons.append(f"attempt {attempt}: {reason}")
+            continue
+        finally:
+            if sim is not None:
+                sim.close()
+        first, last = event.window
+        clip = _cut(full, first, last)
+        ids = [sim.actor_id(obj) for obj in event.risk_objects]
+        interval = None  # in the clip's frame numbers (from 1), clipped to the window
+        if event.interval is not None:  # (an obstacle the ego stops at lasts to the clip's end)
+            interval = [max(first, event.interval[0]) - first + 1, min(last, event.interval[1]) - first + 1]
+        annotation = ClipAnnotation(
+            name=clip_name(layout, index, seed),
+            scenario_type=scenario_type,
+            risk_actor_ids=ids,
+            event_interval=interval,
+            behavior_window=interval if scenario_type in ("interactive", "obstacle") else None,
+            critical_frame=None if event.critical is None else event.critical - first + 1,
+            road_family=layout.family,
+            layout_id=layout.layout_id,
+            seed=seed,
+            extra={"attempts": attempt + 1},
+        )
+        return clip, annotation
+    raise GenerationFailed(
+        f"no {scenario_type} clip on {layout.layout_id} for seed {seed} after {max_attempts} attempts:\n  "
+        + "\n  ".join(reasons)
+    )

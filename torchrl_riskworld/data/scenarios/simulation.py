@@ -1,0 +1,261 @@
+"""A scripted highway-env simulation that records a clip in the library's format.
+
+highway-env is used for its roads, its IDM/MOBIL driver models, its physics and its top-down
+renderer; every vehicle is placed by the scenario recipes (the envs' own random traffic is not
+created). One env step is one 50 ms frame (simulation and policy frequency 20 Hz).
+
+Facts this module relies on (checked on highway-env 1.12):
+
+- ``SDL_VIDEODRIVER=dummy`` renders black frames: the module sets ``offscreen`` unless the
+  variable is already set to something else, and refuses ``dummy``.
+- The renderer colours crashed vehicles and obstacles red and the ego differently: colours are
+  fixed per category here (:func:`_neutral_colours`), so frames carry no label.
+- highway-env has no stable object ids and ``id()`` is recycled: actors get a per-clip counter
+  the first time they come within the radius.
+- highway-env's world frame has +y to the right of +x (its screen is y-down). Clips are stored
+  right-handed (+y to the left): y, headings, lateral velocities and yaw rates are negated.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from functools import cache
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from torchrl_riskworld import keys
+
+_CATEGORY = {name: index for index, name in enumerate(keys.OBJECT_CATEGORIES)}
+TRUCK_LENGTH = 6.5  # [m], longer vehicles are "truck"
+VEHICLE_COLOUR = (100, 200, 255)
+OBSTACLE_COLOUR = (200, 200, 60)
+
+
+def import_highway_env():
+    """Import highway-env with a renderer that works headless; a clear error when it is missing."""
+    driver = os.environ.get("SDL_VIDEODRIVER")
+    if driver == "dummy":
+        raise RuntimeError("SDL_VIDEODRIVER=dummy renders black frames: unset it or use 'offscreen'")
+    os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
+    os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
+    try:
+        import gymnasium
+        import highway_env
+    except ImportError as err:  # pragma: no cover - depends on the installation
+        raise ImportError("clip generation needs highway-env: pip install 'highway-env>=1.12'") from err
+    gymnasium.logger.min_level = 40
+    _neutral_colours()
+    return highway_env
+
+
+@cache
+def _neutral_colours() -> None:
+    # Process-wide, on purpose: the generator owns its worker processes.
+    from highway_env.road.graphics import RoadObjectGraphics
+    from highway_env.vehicle.graphics import VehicleGraphics
+
+    VehicleGraphics.get_color = classmethod(lambda cls, vehicle, transparent=False: VEHICLE_COLOUR)
+    RoadObjectGraphics.get_color = classmethod(lambda cls, obj, transparent=False: OBSTACLE_COLOUR)
+
+
+@cache
+def _road_only(env_cls: type) -> type:
+    # None of the env's own traffic: the scene builder makes the road and places every vehicle.
+    # The builder travels in the config: the env's constructor already calls reset().
+    class RoadOnly(env_cls):
+        def _reset(self) -> None:
+            self.controlled_vehicles = []
+            self.config["scene_builder"](self)
+            if not self.controlled_vehicles:
+                raise RuntimeError("the scene builder placed no ego (env.controlled_vehicles is empty)")
+
+        def _reward(self, action) -> float:
+            return 0.0
+
+    RoadOnly.__name__ = f"RoadOnly{env_cls.__name__}"
+    return RoadOnly
+
+
+@dataclass
+class _Frame:
+    ego: tuple
+    actors: dict[int, tuple]  # actor id -> (x, y, heading, vx, vy, length, width, category)
+    boxes: dict[int, tuple]  # actor id -> (x1, y1, x2, y2, visible)
+    rgb: np.ndarray | None
+
+
+@dataclass
+class Simulation:
+    """Run a scene frame by frame and record the ego and every actor within ``radius``.
+
+    Args:
+        env_class: a highway-env env class providing the road (e.g. ``HighwayEnv``).
+        env_config: its config (frequencies are forced to 20 Hz).
+        build_scene: called with the env at reset; builds ``env.road`` and places the ego
+            (``env.controlled_vehicles = [ego]``) and every other vehicle and object.
+        seed: the env's seed.
+        render: record RGB frames and pixel boxes.
+        radius: actors farther than this from the ego are not recorded [m].
+        image_size: frame size [px].
+        scaling: renderer scale [px/m].
+    """
+
+    env_class: type
+    env_config: dict
+    build_scene: Callable
+    seed: int
+    render: bool = True
+    radius: float = 50.0
+    image_size: int = 256
+    scaling: float = 2.5
+    frames: list[_Frame] = field(default_factory=list, init=False)
+    callbacks: list[Callable[[int], None]] = field(default_factory=list, init=False)
+
+    def __post_init__(self) -> None:
+        import_highway_env()
+        self._next_id = 1
+        config = dict(self.env_config)
+        config.update(
+            simulation_frequency=20, policy_frequency=20, screen_width=self.image_size,
+            screen_height=self.image_size, scaling=self.scaling, centering_position=[0.5, 0.5],
+            offscreen_rendering=True, show_trajectories=False, duration=10_000,
+        )  # fmt: skip
+        config["scene_builder"] = self.build_scene
+        env_cls = _road_only(self.env_class)
+        self.env = env_cls(config=config, render_mode="rgb_array" if self.render else None)
+        self.env.reset(seed=self.seed)
+        self.env.observation_type.observe = lambda: None  # the recorder reads the road directly
+        self.dt = 1.0 / 20
+        self._previous = None
+        self._record()
+
+    @property
+    def ego(self):
+        return self.env.vehicle
+
+    @property
+    def road(self):
+        return self.env.road
+
+    @property
+    def frame(self) -> int:
+        """Index of the last recorded frame."""
+        return len(self.frames) - 1
+
+    def actor_id(self, obj) -> int:
+        """The stable per-clip id of a road object (assigned on first request)."""
+        if getattr(obj, "_riskworld_id", None) is None:
+            obj._riskworld_id = self._next_id
+            self._next_id += 1
+        return obj._riskworld_id
+
+    def run(self, num_frames: int, until: Callable[[Simulation], bool] | None = None) -> None:
+        """Step ``num_frames`` frames (or until ``until(self)`` is true), calling the callbacks first."""
+        for _ in range(num_frames):
+            for callback in self.callbacks:
+                callback(self.frame + 1)
+            self.env.step(1)  # IDM-driven ego: the action is ignored
+            self._record()
+            if until is not None and until(self):
+                break
+
+    def _record(self) -> None:
+        ego = self.ego
+        speed = float(ego.speed)
+        heading = float(ego.heading)
+        if self._previous is None:
+            acceleration = float(ego.action.get("acceleration", 0.0)) if getattr(ego, "action", None) else 0.0
+            yaw_rate = 0.0
+        else:
+            acceleration = (speed - self._previous[0]) / self.dt
+            yaw_rate = math.remainder(heading - self._previous[1], 2 * math.pi) / self.dt
+        self._previous = (speed, heading)
+        ego_state = (float(ego.position[0]), -float(ego.position[1]), -heading, speed, acceleration, -yaw_rate,
+                     float(ego.LENGTH), float(ego.WIDTH))  # fmt: skip
+        rgb = self.env.render() if self.render else None
+        surface = self.env.viewer.sim_surface if self.render else None
+        actors, boxes = {}, {}
+        for obj in [*self.road.vehicles, *self.road.objects]:
+            if obj is ego or not getattr(obj, "solid", True):
+                continue
+            if np.linalg.norm(obj.position - ego.position) > self.radius:
+                continue
+            actor = self.actor_id(obj)
+            velocity = np.asarray(obj.velocity)
+            length = float(obj.LENGTH)
+            if obj.__class__.__name__ == "Obstacle":
+                category = _CATEGORY["obstacle"]
+            else:
+                category = _CATEGORY["truck" if length > TRUCK_LENGTH else "car"]
+            actors[actor] = (float(obj.position[0]), -float(obj.position[1]), -float(obj.heading),
+                             float(velocity[0]), -float(velocity[1]), length, float(obj.WIDTH), category)  # fmt: skip
+            if surface is not None:
+                boxes[actor] = self._pixel_box(surface, obj)
+        self.frames.append(_Frame(ego_state, actors, boxes, rgb))
+
+    def _pixel_box(self, surface, obj) -> tuple:
+        corners = np.array([surface.pos2pix(x, y) for x, y in obj.polygon()[:4]], dtype=np.float32)
+        x1, y1 = corners.min(0)
+        x2, y2 = corners.max(0)
+        size = self.image_size
+        cx1, cy1, cx2, cy2 = (min(max(v, 0.0), size) for v in (x1, y1, x2, y2))
+        return cx1, cy1, cx2, cy2, bool(cx2 > cx1 and cy2 > cy1)
+
+    def to_clip(self, first: int = 0, last: int | None = None) -> TensorDict:
+        """The recorded frames ``first..last`` (inclusive) as a clip TensorDict (see ``keys.CLIP_*``).
+
+        Actor slots are the actors seen in those frames, ordered by id; frame numbers start at 1
+        for the first recorded frame of the simulation.
+        """
+        last = self.frame if last is None else last
+        frames = self.frames[first : last + 1]
+        ids = sorted({actor for frame in frames for actor in frame.actors})
+        slot = {actor: m for m, actor in enumerate(ids)}
+        T, M = len(frames), len(ids)
+        actor_values = torch.zeros(T, M, 8)
+        present = torch.zeros(T, M, dtype=torch.bool)
+        box = torch.zeros(T, M, 4)
+        visible = torch.zeros(T, M, dtype=torch.bool)
+        for t, frame in enumerate(frames):
+            for actor, values in frame.actors.items():
+                present[t, slot[actor]] = True
+                actor_values[t, slot[actor]] = torch.tensor(values)
+                if actor in frame.boxes:
+                    *xyxy, shown = frame.boxes[actor]
+                    box[t, slot[actor]] = torch.tensor(xyxy)
+                    visible[t, slot[actor]] = shown
+        ego = torch.tensor([frame.ego for frame in frames], dtype=torch.float32)  # [T, 8]
+        td = TensorDict(
+            {
+                keys.CLIP_FRAME: torch.arange(first, last + 1) + 1,
+                keys.CLIP_EGO_XY: ego[:, 0:2],
+                keys.CLIP_EGO_HEADING: ego[:, 2],
+                keys.CLIP_EGO_SPEED: ego[:, 3],
+                keys.CLIP_EGO_ACCELERATION: ego[:, 4],
+                keys.CLIP_EGO_YAW_RATE: ego[:, 5],
+                keys.CLIP_EGO_LENGTH: ego[:, 6],
+                keys.CLIP_EGO_WIDTH: ego[:, 7],
+                keys.CLIP_ACTOR_ID: torch.tensor(ids, dtype=torch.int64).expand(T, M).clone(),
+                keys.CLIP_ACTOR_PRESENT: present,
+                keys.CLIP_ACTOR_XY: actor_values[..., 0:2],
+                keys.CLIP_ACTOR_HEADING: actor_values[..., 2],
+                keys.CLIP_ACTOR_VELOCITY: actor_values[..., 3:5],
+                keys.CLIP_ACTOR_LENGTH: actor_values[..., 5],
+                keys.CLIP_ACTOR_WIDTH: actor_values[..., 6],
+                keys.CLIP_ACTOR_CATEGORY: actor_values[..., 7].long(),
+                keys.CLIP_ACTOR_BOX: box,
+                keys.CLIP_ACTOR_BOX_VISIBLE: visible,
+            },
+            batch_size=[T],
+        )
+        if self.render:
+            td.set(keys.CLIP_RGB, torch.from_numpy(np.stack([frame.rgb for frame in frames])))
+        return td
+
+    def close(self) -> None:
+        self.env.close()
