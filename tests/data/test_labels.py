@@ -45,3 +45,128 @@ def test_object_risk_target_windows():
     y = object_risk_target(frames, actor, types, start, end)
     assert y[:, 1].sum() == 0  # never the other object
     assert y[:, 0].tolist() == [False, True, False, True, True, False]
+
+
+# --- event detectors on hand-built clips -------------------------------------------------------
+
+import pytest  # noqa: E402
+from tensordict import TensorDict  # noqa: E402
+
+from torchrl_riskworld import keys  # noqa: E402
+from torchrl_riskworld.data.labels import (  # noqa: E402
+    DetectorThresholds,
+    ego_actor_ttc,
+    first_contact,
+    interaction_frames,
+    interaction_interval,
+    leader_slot,
+    obstacle_interval,
+)
+
+DT = 0.05
+
+
+def hand_clip(ego_x, actors, ego_speed=10.0, ego_y=None, acceleration=None):
+    """A clip of T frames: the ego along +x at ``ego_x`` (list), actors as (xy [T, 2], velocity [T, 2], present)."""
+    T, M = len(ego_x), len(actors)
+    ego_xy = torch.stack((torch.tensor(ego_x, dtype=torch.float32),
+                          torch.zeros(T) if ego_y is None else torch.tensor(ego_y, dtype=torch.float32)), -1)
+    xy = torch.stack([torch.as_tensor(a[0], dtype=torch.float32) for a in actors], 1) if M else torch.zeros(T, 0, 2)
+    velocity = torch.stack([torch.as_tensor(a[1], dtype=torch.float32) for a in actors], 1) if M else torch.zeros(T, 0, 2)
+    present = torch.stack([torch.as_tensor(a[2]) for a in actors], 1) if M else torch.zeros(T, 0, dtype=torch.bool)
+    return TensorDict({
+        keys.CLIP_FRAME: torch.arange(T) + 1,
+        keys.CLIP_EGO_XY: ego_xy,
+        keys.CLIP_EGO_HEADING: torch.zeros(T),
+        keys.CLIP_EGO_SPEED: torch.full((T,), ego_speed),
+        keys.CLIP_EGO_ACCELERATION: torch.zeros(T) if acceleration is None else torch.tensor(acceleration),
+        keys.CLIP_EGO_YAW_RATE: torch.zeros(T),
+        keys.CLIP_EGO_LENGTH: torch.full((T,), 4.0),
+        keys.CLIP_EGO_WIDTH: torch.full((T,), 2.0),
+        keys.CLIP_ACTOR_ID: torch.arange(M).expand(T, M).clone(),
+        keys.CLIP_ACTOR_PRESENT: present,
+        keys.CLIP_ACTOR_XY: xy,
+        keys.CLIP_ACTOR_HEADING: torch.zeros(T, M),
+        keys.CLIP_ACTOR_VELOCITY: velocity,
+        keys.CLIP_ACTOR_LENGTH: torch.full((T, M), 4.0),
+        keys.CLIP_ACTOR_WIDTH: torch.full((T, M), 2.0),
+        keys.CLIP_ACTOR_CATEGORY: torch.zeros(T, M, dtype=torch.long),
+        keys.CLIP_ACTOR_BOX: torch.zeros(T, M, 4),
+        keys.CLIP_ACTOR_BOX_VISIBLE: present.clone(),
+    }, batch_size=[T])
+
+
+def static(x, y, T):
+    return (torch.tensor([[x, y]] * T), torch.zeros(T, 2), torch.ones(T, dtype=torch.bool))
+
+
+def test_ttc_of_a_stopped_car_ahead_and_one_alongside():
+    # The ego at 10 m/s; a stopped car 30 m ahead: 26 m between bumpers -> 2.6 s. One in the next lane: never.
+    clip = hand_clip([0.0], [static(30.0, 0.0, 1), static(30.0, 4.0, 1)])
+    ttc = ego_actor_ttc(clip)
+    assert ttc[0, 0].item() == pytest.approx(2.6, abs=1e-4)
+    assert torch.isinf(ttc[0, 1])
+
+
+def test_ttc_ignores_vehicles_behind_unless_asked():
+    fast_follower = (torch.tensor([[-10.0, 0.0]]), torch.tensor([[20.0, 0.0]]), torch.ones(1, dtype=torch.bool))
+    clip = hand_clip([0.0], [fast_follower])
+    assert torch.isinf(ego_actor_ttc(clip)[0, 0])
+    # 6 m between bumpers closing at 10 m/s: 0.6 s.
+    assert ego_actor_ttc(clip, ahead_only=False)[0, 0].item() == pytest.approx(0.6, abs=1e-4)
+
+
+def test_absent_actor_has_no_ttc():
+    actor = (torch.tensor([[30.0, 0.0]]), torch.zeros(1, 2), torch.zeros(1, dtype=torch.bool))
+    assert torch.isinf(ego_actor_ttc(hand_clip([0.0], [actor]))[0, 0])
+
+
+def test_first_contact_is_the_frame_before_overlap_is_registered():
+    # The ego drives at 10 m/s (0.5 m per frame) into a stopped car 10 m ahead: bumpers 6 m apart.
+    T = 20
+    ego_x = [0.5 * t for t in range(T)]
+    clip = hand_clip(ego_x, [static(10.0, 0.0, T), static(10.0, 6.0, T)])
+    contact = first_contact(clip, dt=DT)
+    # Overlap (touching counts) once ego_x >= 6, i.e. t = 12; predicted within the step one frame earlier.
+    assert contact.tolist() == [11, -1]
+
+
+def test_leader_is_the_nearest_actor_in_the_corridor():
+    T = 1
+    clip = hand_clip([0.0], [static(30.0, 0.0, T), static(15.0, 3.5, T), static(20.0, 1.0, T), static(-5.0, 0.0, T)])
+    assert leader_slot(clip).tolist() == [2]  # 20 m ahead, 1 m off-centre; 15 m one lane over is not
+    assert leader_slot(hand_clip([0.0], [static(60.0, 0.0, T)])).tolist() == [-1]  # beyond 40 m
+
+
+def test_interaction_frames_by_ttc_and_by_braking():
+    T = 6
+    braking = [0.0, -3.0, -3.0, 0.0, 0.0, 0.0]
+    # A car 35 m ahead at the ego's speed: no TTC, but the ego brakes for it in frames 1-2.
+    leader = (torch.tensor([[35.0, 0.0]] * T), torch.tensor([[10.0, 0.0]] * T), torch.ones(T, dtype=torch.bool))
+    clip = hand_clip([0.0] * T, [leader, static(20.0, 4.0, T)], acceleration=braking)
+    active = interaction_frames(clip, ego_actor_ttc(clip))
+    assert active[:, 0].tolist() == [False, True, True, False, False, False]
+    assert not active[:, 1].any()
+    assert interaction_interval(active[:, 0]) == (1, 2)
+
+
+def test_obstacle_interval_until_passing():
+    # The ego approaches a cone at x = 40 at 10 m/s, swerves to y = 4 and passes it.
+    T = 120
+    ego_x = [0.5 * t for t in range(T)]
+    ego_y = [0.0 if x < 25 else 4.0 for x in ego_x]
+    clip = hand_clip(ego_x, [static(40.0, 0.0, T)], ego_y=ego_y)
+    ttc = ego_actor_ttc(clip)
+    a, b = obstacle_interval(clip, 0, ttc[:, 0], DetectorThresholds(obstacle_ttc=4.0))
+    # TTC < 4 s from 36 m between bumpers... i.e. the first frame with gap 36 - 0.5 t < 40 -> t = 0.
+    assert a == 0
+    # Passed when the cone is behind the ego's rear: ego_x > 44, first at t = 89 -> b = 88.
+    assert b == 88
+
+
+def test_obstacle_interval_when_the_ego_stops():
+    T = 40
+    ego_x = [min(0.5 * t, 10.0) for t in range(T)]
+    clip = hand_clip(ego_x, [static(20.0, 0.0, T)])
+    a, b = obstacle_interval(clip, 0, ego_actor_ttc(clip)[:, 0])
+    assert (a, b) == (0, T - 1)
