@@ -57,7 +57,7 @@ def populate(
                     lane, s, speed, target_speed=speed, lane_change=bool(rng.random() < lane_change_probability),
                     length=rng.uniform(10.0, 12.0) if truck else None, width=2.5 if truck else None,
                 )  # fmt: skip
-            s += rng.uniform(18.0, 40.0)
+            s += rng.uniform(25.0, 60.0)
 
 
 def shoulder_objects(script: Script, ego_s: float, count: tuple[int, int] = (0, 3)) -> None:

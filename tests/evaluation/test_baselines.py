@@ -1,0 +1,114 @@
+import json
+
+import pytest
+import torch
+
+from tests.data.test_labels import hand_clip, static
+from torchrl_riskworld import keys
+from torchrl_riskworld.data.clip import save_clip
+from torchrl_riskworld.data.generate import write_metadata
+from torchrl_riskworld.evaluation.baselines import (
+    KalmanBaseline,
+    RandomBaseline,
+    RangeBaseline,
+    flags_to_predictions,
+    kalman_filter_window,
+    main,
+    predict,
+    score,
+)
+from torchrl_riskworld.testing import make_dummy_clip
+
+
+def moving(x0, y0, vx, vy, T, dt=0.05, present=None):
+    t = torch.arange(T, dtype=torch.float32) * dt
+    xy = torch.stack((x0 + vx * t, y0 + vy * t), -1)
+    return (xy, torch.tensor([[vx, vy]] * T), torch.ones(T, dtype=torch.bool) if present is None else present)
+
+
+def test_range_flags_the_nearest_within_radius():
+    clip = hand_clip([0.0, 0.0], [static(8.0, 0.0, 2), static(6.0, 4.0, 2), static(30.0, 0.0, 2)])
+    # Nearest: the car at (6, 4), 7.2 m away.
+    assert RangeBaseline(10.0).flags(clip).tolist() == [[False, True, False]] * 2
+    assert not RangeBaseline(5.0).flags(clip).any()
+
+
+def test_predictions_list_only_present_actors():
+    absent = (torch.tensor([[5.0, 0.0], [5.0, 0.0]]), torch.zeros(2, 2), torch.tensor([False, True]))
+    clip = hand_clip([0.0, 0.0], [absent, static(20.0, 0.0, 2)])
+    predictions = flags_to_predictions(clip, RangeBaseline(10.0).flags(clip))
+    assert predictions == {1: {"1": False}, 2: {"0": True, "1": False}}
+
+
+def test_random_flags_one_actor_within_35m_reproducibly():
+    T = 50
+    clip = hand_clip([0.0] * T, [static(10.0, 0.0, T), static(20.0, 4.0, T), static(60.0, 0.0, T)])
+    flags = RandomBaseline().flags(clip)
+    assert (flags.sum(1) == 1).all() and not flags[:, 2].any()
+    assert flags[:, 0].any() and flags[:, 1].any()
+    assert torch.equal(flags, RandomBaseline().flags(clip))
+    far = hand_clip([0.0], [static(40.0, 0.0, 1)])
+    assert not RandomBaseline().flags(far).any()
+
+
+def test_kalman_filter_recovers_constant_velocity():
+    T = 20
+    xy, _, present = moving(3.0, -2.0, 12.0, 1.5, T)
+    pos, vel = kalman_filter_window(xy.unsqueeze(1), present.unsqueeze(1), 0.05)
+    torch.testing.assert_close(vel[0], torch.tensor([12.0, 1.5]), atol=0.3, rtol=0)
+    torch.testing.assert_close(pos[0], xy[-1], atol=0.1, rtol=0)
+    never, _ = kalman_filter_window(xy.unsqueeze(1), torch.zeros(T, 1, dtype=torch.bool), 0.05)
+    assert torch.isnan(never).all()
+
+
+def test_kalman_flags_a_collision_course_not_a_passing_car():
+    T = 40
+    ego_x = [10.0 * 0.05 * t for t in range(T)]  # the ego at 10 m/s
+    stopped_ahead = static(25.0, 0.0, T)  # reached in ~2 s: flagged once within 1.5 s
+    passing = moving(-20.0, 4.0, 25.0, 0.0, T)  # overtakes in the next lane
+    clip = hand_clip(ego_x, [stopped_ahead, passing])
+    flags = KalmanBaseline().flags(clip)
+    assert not flags[:, 1].any()
+    assert not flags[:10, 0].any() and flags[-10:, 0].all()
+
+
+def test_baselines_are_causal():
+    clip, annotation = make_dummy_clip(num_frames=60, num_actors=6, generator=torch.Generator().manual_seed(1))
+    t = 30
+    changed = clip.clone()
+    for key in (keys.CLIP_ACTOR_XY, keys.CLIP_EGO_XY, keys.CLIP_ACTOR_VELOCITY):
+        value = changed.get(key)
+        value[t + 1 :] = torch.randn_like(value[t + 1 :]) * 30
+    for baseline in (RangeBaseline(10.0), RandomBaseline(), KalmanBaseline()):
+        assert torch.equal(baseline.flags(clip, annotation)[: t + 1], baseline.flags(changed, annotation)[: t + 1])
+
+
+@pytest.fixture
+def tiny_dataset(tmp_path):
+    for index, scenario_type in enumerate(keys.SCENARIO_TYPES * 2):
+        clip, annotation = make_dummy_clip(num_frames=40, num_actors=5, scenario_type=scenario_type,
+                                           generator=torch.Generator().manual_seed(index),
+                                           name=f"dummy-{index}_00000_s{index}_clear_")
+        annotation.split = "test" if index < 4 else "train"
+        save_clip(tmp_path / "clips" / scenario_type / annotation.name, clip, annotation)
+    write_metadata(tmp_path)
+    return tmp_path
+
+
+def test_predict_and_score(tiny_dataset):
+    predictions = predict(RangeBaseline(10.0), tiny_dataset, split="test")
+    assert all(len(scenarios) == 1 for scenarios in predictions.values())
+    results = score(predictions, tiny_dataset)
+    assert set(results) == {*keys.SCENARIO_TYPES, "all"}
+    assert results["all"]["TP"] == sum(results[t]["TP"] for t in keys.SCENARIO_TYPES)
+    assert 0.0 <= results["non-interactive"]["FA"] <= 1.0
+
+
+def test_cli(tiny_dataset, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["--data", str(tiny_dataset), "--split", "test", "--methods", "range10", "kalman", "--out", str(out)]) == 0
+    table = capsys.readouterr().out
+    assert "| Range (10m) |" in table and "| Kalman |" in table
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert set(metrics) == {"Range (10m)", "Kalman"}
+    assert json.loads((out / "kalman" / "collision.json").read_text())
