@@ -24,13 +24,7 @@ lint: venv
 	$(VENV)/bin/ruff check .
 
 demo: venv
-	@echo "make demo: not yet available. It will generate a small RiskBench-like set on highway-env,"
-	@echo "train the tiny preset, evaluate it against the baselines and print the table once the data"
-	@echo "and training parts land. Until then, a forward and a loss on a synthetic batch:"
-	$(PY) -c "import torch; from torchrl_riskworld import *; cfg = RiskWorldConfig.tiny(); \
-	loss = RiskWorldLoss.from_config(make_riskworld(cfg), cfg); \
-	out = loss(make_dummy_batch(cfg, 4, generator=torch.Generator().manual_seed(0))); \
-	print({k: round(float(v), 4) for k, v in out.items()})"
+	$(PY) -m torchrl_riskworld.demo --out runs/demo
 
 bench: venv
 	$(PY) benchmarks/bench_model.py

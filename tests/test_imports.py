@@ -25,6 +25,7 @@ ALLOWED = {
     "testing": {"keys", "geometry", "data"},
     "evaluation": {"keys", "config", "geometry", "modules", "objectives", "data", "evaluation"},
     "rl": {"keys", "config", "geometry", "modules", "objectives", "data", "evaluation", "rl"},
+    "demo": {"keys", "config", "geometry", "modules", "objectives", "data", "evaluation", "rl"},
 }
 LAZY_ONLY = {"highway_env", "transformers", "matplotlib", "hydra", "tensorboard", "tqdm", "pygame"}
 
