@@ -12,6 +12,7 @@ The public API::
 
 from torchrl_riskworld import keys
 from torchrl_riskworld.config import ABLATIONS, RiskWorldConfig
+from torchrl_riskworld.data.clips import ClipDataset, iterate_windows
 from torchrl_riskworld.data.labels import object_risk_target, temporal_risk_curve
 from torchrl_riskworld.modules import (
     ObjectRSSMPosterior,
@@ -28,12 +29,14 @@ __version__ = "0.1.0.dev0"
 
 __all__ = [
     "ABLATIONS",
+    "ClipDataset",
     "ObjectRSSMPosterior",
     "ObjectRSSMPrior",
     "ObjectRSSMRollout",
     "RiskWorldConfig",
     "RiskWorldLoss",
     "RiskWorldModel",
+    "iterate_windows",
     "keys",
     "make_dummy_batch",
     "make_riskworld",

@@ -63,6 +63,15 @@ CURVE_LOGIT = (PRED, "curve_logit")  # [*B, N, H] logit of the temporal risk R_{
 MIN_DIST = (PRED, "min_dist")  # [*B, N] min_k of PRED_DIST [m]
 TTR = (PRED, "ttr")  # [*B, N] time-to-risk [s]; NaN where the curve never crosses
 
+# --- window bookkeeping (written by the data pipeline, read by evaluation) --------------------
+WINDOW = "window"
+WINDOW_CLIP = (WINDOW, "clip")  # [B] int64, index of the window's clip in the dataset
+WINDOW_FRAME = (WINDOW, "frame")  # [B] int64, the clip frame number t (keys.CLIP_FRAME at t)
+WINDOW_FRAME_INDEX = (WINDOW, "frame_index")  # [B] int64, 0-based index of t in its clip
+WINDOW_CRITICAL_FRAME = (WINDOW, "critical_frame")  # [B] int64, the clip's critical frame, -1 if none
+WINDOW_ANCHOR = (WINDOW, "anchor")  # [B] int64, flat storage index of frame t (sampler info)
+WINDOW_VALID = (WINDOW, "valid")  # [B, K+H] bool, frame t-K+1+j lies inside the clip (sampler info)
+
 # --- training targets (never read by the model) ----------------------------------------------
 TARGET = "target"
 TARGET_RISK = (TARGET, "risk")  # [*B, N] y_t^i in {0, 1}

@@ -24,6 +24,8 @@ from tensordict import TensorDict, TensorDictBase
 
 from torchrl_riskworld import keys
 
+CLIPS_DIR = "clips"  # a dataset holds its clips in DIR/clips/{type}/{name}/
+SPLIT_FILE = "split.json"  # and its split in DIR/split.json
 ANNOTATION_FILE = "annotation.json"
 FRAMES_FILE = "frames.npz"
 

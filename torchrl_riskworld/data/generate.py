@@ -41,13 +41,14 @@ import torch
 from torchrl_riskworld import keys
 from torchrl_riskworld.data.clip import (
     ANNOTATION_FILE,
+    CLIPS_DIR,
+    SPLIT_FILE,
     ClipAnnotation,
     CorruptClipError,
     load_annotation,
     load_clip,
 )
 
-CLIPS_DIR = "clips"
 METADATA_DIRS = ("GT_risk", "GT_critical_point", "behavior")
 WINDOWED = ("interactive", "obstacle")
 
@@ -231,7 +232,7 @@ def write_metadata(out: str | os.PathLike) -> None:
         _write_json(out / "GT_critical_point" / f"{t}.json", critical[t])
     for t in WINDOWED:
         _write_json(out / "behavior" / f"{t}.json", behavior[t])
-    _write_json(out / "split.json", split)
+    _write_json(out / SPLIT_FILE, split)
 
 
 def check(out: str | os.PathLike) -> list[str]:

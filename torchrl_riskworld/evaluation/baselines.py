@@ -34,8 +34,7 @@ import torch
 from torch import Tensor
 
 from torchrl_riskworld import keys
-from torchrl_riskworld.data.clip import ClipAnnotation, load_clip
-from torchrl_riskworld.data.generate import CLIPS_DIR
+from torchrl_riskworld.data.clip import CLIPS_DIR, ClipAnnotation, load_clip
 from torchrl_riskworld.evaluation.metrics import evaluate_type
 from torchrl_riskworld.geometry import box_corners, boxes_overlap, distance
 
