@@ -2,7 +2,8 @@
 
 Recipes make a driver miss an actor, as a distracted human would (the IDM's view skips it):
 on highways a *reckless cut-in* at a small gap or a *braking leader* the ego does not see; on
-merges a ramp vehicle that merges into the ego while neither sees the other. Annotation:
+merges a ramp vehicle that merges into the ego while neither sees the other; at intersections a
+crossing vehicle that neither sees nor yields to the ego (nor the ego to it). Annotation:
 a = b = the impact frame, the first frame at which the two boxes overlap or will within the
 step (one frame before highway-env's ``crashed`` flag). The clip starts 3–4 s before the impact
 and ends 0.5–1 s after it, since RiskBench counts the collision actor as positive throughout.
@@ -15,7 +16,17 @@ import torch
 from torchrl_riskworld.data.labels import DetectorThresholds, first_contact, interaction_frames
 from torchrl_riskworld.data.scenarios.interactive import ramp_placement
 from torchrl_riskworld.data.scenarios.script import Event, Rejected, Script
-from torchrl_riskworld.data.scenarios.traffic import main_lanes, populate, shoulder_objects
+from torchrl_riskworld.data.scenarios.traffic import (
+    circulating_vehicle,
+    crossing_vehicle,
+    ego_at_intersection,
+    ego_at_roundabout,
+    main_lanes,
+    populate,
+    populate_intersection,
+    populate_roundabout,
+    shoulder_objects,
+)
 
 NUM_FRAMES = 200
 PRE_IMPACT = (60, 81)  # frames kept before the impact: 3-4 s
@@ -84,7 +95,32 @@ def merge(script: Script) -> None:
     shoulder_objects(script, ego_s)
 
 
-RECIPES = {"highway": highway, "merge": merge}
+def intersection(script: Script) -> None:
+    # Neither driver sees the other and neither yields: they meet where their paths cross.
+    arm = 1 if script.rng.random() < 0.5 else 3
+    time_to_crossing = script.uniform(3.0, 5.0)
+    script.ego, _ = ego_at_intersection(script, time_to_crossing, arm)
+    actor = crossing_vehicle(script, arm, time_to_crossing, offset=script.uniform(-1.5, 1.5))
+    _blind(script.ego, actor)
+    _blind(actor, script.ego)
+    script.road.reckless_pairs.add(frozenset((id(script.ego), id(actor))))
+    script.risk.append(actor)
+    populate_intersection(script)
+
+
+def roundabout(script: Script) -> None:
+    # The ego enters without seeing a circulating vehicle, which does not see it either.
+    time_to_merge = script.uniform(3.0, 5.0)
+    script.ego = ego_at_roundabout(script, time_to_merge)
+    actor = circulating_vehicle(script, time_to_merge, offset=script.uniform(-1.0, 2.0))
+    _blind(script.ego, actor)
+    _blind(actor, script.ego)
+    script.road.reckless_pairs.add(frozenset((id(script.ego), id(actor))))
+    script.risk.append(actor)
+    populate_roundabout(script)
+
+
+RECIPES = {"highway": highway, "merge": merge, "intersection": intersection, "roundabout": roundabout}
 
 
 def annotate(full, script: Script, actor_slots: list[int], ttc: torch.Tensor,

@@ -1,7 +1,8 @@
 """Interactive scenarios: an actor the ego must yield or brake for, without a collision.
 
 Recipes: on highways a *cut-in* at a small gap from an adjacent lane or a *braking leader*; on
-merges a vehicle *merging* from the ramp just ahead of the ego. Annotation: [a, b] is the
+merges a vehicle *merging* from the ramp just ahead of the ego; at intersections a vehicle with
+the right of way *crossing* the ego's path as it arrives. Annotation: [a, b] is the
 interaction, the longest stretch in which the actor interacts with the ego
 (:func:`~torchrl_riskworld.data.labels.interaction_frames`: a box TTC below ``interaction_ttc``,
 or the ego braking for it as its leader); the critical frame is where that TTC is smallest, or
@@ -20,7 +21,17 @@ from torchrl_riskworld.data.labels import (
     interaction_interval,
 )
 from torchrl_riskworld.data.scenarios.script import Event, Rejected, Script
-from torchrl_riskworld.data.scenarios.traffic import main_lanes, populate, shoulder_objects
+from torchrl_riskworld.data.scenarios.traffic import (
+    circulating_vehicle,
+    crossing_vehicle,
+    ego_at_intersection,
+    ego_at_roundabout,
+    main_lanes,
+    populate,
+    populate_intersection,
+    populate_roundabout,
+    shoulder_objects,
+)
 
 NUM_FRAMES = 220  # 11 s simulated; the clip keeps up to 8 s of it
 PRE_EVENT = (60, 100)  # frames kept before a [frames]
@@ -102,7 +113,24 @@ def ramp_placement(script: Script, ego_speed: float, ramp_speed: float, lead: fl
     return ego_s, ("k", "b", 0), ramp_x - before
 
 
-RECIPES = {"highway": highway, "merge": merge}
+def intersection(script: Script) -> None:
+    # A vehicle with the right of way crosses the ego's path as it arrives: the ego yields.
+    arm = 1 if script.rng.random() < 0.5 else 3
+    time_to_crossing = script.uniform(3.0, 5.0)
+    script.ego, _ = ego_at_intersection(script, time_to_crossing, arm)
+    script.risk.append(crossing_vehicle(script, arm, time_to_crossing, offset=script.uniform(-4.0, 4.0)))
+    populate_intersection(script)
+
+
+def roundabout(script: Script) -> None:
+    # A vehicle circulating on the ring reaches the ego's entry as the ego arrives: the ego yields.
+    time_to_merge = script.uniform(3.0, 5.0)
+    script.ego = ego_at_roundabout(script, time_to_merge)
+    script.risk.append(circulating_vehicle(script, time_to_merge, offset=script.uniform(-3.0, 5.0)))
+    populate_roundabout(script)
+
+
+RECIPES = {"highway": highway, "merge": merge, "intersection": intersection, "roundabout": roundabout}
 
 
 def annotate(full, script: Script, actor_slots: list[int], ttc: torch.Tensor,

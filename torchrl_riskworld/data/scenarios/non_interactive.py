@@ -1,7 +1,7 @@
 """Non-interactive scenarios: normal driving with the same distractors and no event.
 
-The same traffic, trucks and shoulder objects as the other types, and on merges a ramp vehicle
-that merges well away from the ego. Annotation: no risk actor; the clip is accepted only when
+The same traffic, trucks and shoulder objects as the other types, on merges a ramp vehicle
+that merges well away from the ego, at intersections cross traffic that comes well after it. Annotation: no risk actor; the clip is accepted only when
 the detectors of the other types find nothing (no contact, no interaction frame with any actor:
 no box TTC below ``interaction_ttc``, no hard braking for a leader).
 """
@@ -12,7 +12,17 @@ import torch
 
 from torchrl_riskworld.data.labels import DetectorThresholds, first_contact, interaction_frames
 from torchrl_riskworld.data.scenarios.script import Event, Rejected, Script
-from torchrl_riskworld.data.scenarios.traffic import main_lanes, populate, shoulder_objects
+from torchrl_riskworld.data.scenarios.traffic import (
+    circulating_vehicle,
+    crossing_vehicle,
+    ego_at_intersection,
+    ego_at_roundabout,
+    main_lanes,
+    populate,
+    populate_intersection,
+    populate_roundabout,
+    shoulder_objects,
+)
 
 NUM_FRAMES = 180
 START = 20  # the first second lets the traffic settle [frames]
@@ -49,7 +59,29 @@ def merge(script: Script) -> None:
     shoulder_objects(script, ego_s)
 
 
-RECIPES = {"highway": highway, "merge": merge}
+def intersection(script: Script) -> None:
+    # The ego crosses; cross traffic, if any, comes well after it.
+    time_to_crossing = script.uniform(3.0, 5.0)
+    script.ego, _ = ego_at_intersection(script, time_to_crossing, crossing_arm=1)
+    if script.rng.random() < 0.6:
+        arm = 1 if script.rng.random() < 0.5 else 3
+        try:
+            crossing_vehicle(script, arm, time_to_crossing + script.uniform(3.5, 6.0))
+        except Rejected:  # it would start beyond the arm: no cross traffic then
+            pass
+    populate_intersection(script)
+
+
+def roundabout(script: Script) -> None:
+    # The ego enters an empty stretch of ring; circulating traffic, if any, is well past its entry.
+    time_to_merge = script.uniform(3.0, 5.0)
+    script.ego = ego_at_roundabout(script, time_to_merge)
+    if script.rng.random() < 0.6:
+        circulating_vehicle(script, time_to_merge, offset=script.uniform(35.0, 60.0))
+    populate_roundabout(script)
+
+
+RECIPES = {"highway": highway, "merge": merge, "intersection": intersection, "roundabout": roundabout}
 
 
 def annotate(full, script: Script, actor_slots: list[int], ttc: torch.Tensor,

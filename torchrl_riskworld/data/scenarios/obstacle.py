@@ -1,7 +1,7 @@
 """Obstacle scenarios: static objects in the ego's path force a stop or a lane change.
 
 Recipes put a cluster of one to three objects (cones, a barrier, debris) in the ego's lane ahead,
-on highways and on the main road of merges; the ego's IDM treats them as a stopped leader and
+on highways, on the main road of merges and on the approach to an intersection; the ego's IDM treats them as a stopped leader and
 MOBIL changes lane when a gap allows, otherwise it stops. Every object of the cluster that lies
 in the ego's lane is annotated, the one the ego reaches first listed first (RiskBench lists 1-6
 ids). Annotation: [a, b] from the first frame the box TTC to it falls below ``obstacle_ttc`` to
@@ -20,7 +20,15 @@ from torchrl_riskworld.data.labels import (
 )
 from torchrl_riskworld.data.scenarios.interactive import clip_window
 from torchrl_riskworld.data.scenarios.script import Event, Rejected, Script
-from torchrl_riskworld.data.scenarios.traffic import main_lanes, populate, shoulder_objects
+from torchrl_riskworld.data.scenarios.traffic import (
+    ego_at_intersection,
+    ego_at_roundabout,
+    main_lanes,
+    populate,
+    populate_intersection,
+    populate_roundabout,
+    shoulder_objects,
+)
 
 NUM_FRAMES = 240
 
@@ -70,7 +78,27 @@ def merge(script: Script) -> None:
     shoulder_objects(script, ego_s)
 
 
-RECIPES = {"highway": highway, "merge": merge}
+def intersection(script: Script) -> None:
+    # Debris on the ego's approach: one lane each way, so the ego stops behind it.
+    from torchrl_riskworld.data.scenarios.traffic import incoming
+
+    script.ego, speed = ego_at_intersection(script, script.uniform(6.0, 8.0), crossing_arm=1)
+    s = script.ego.lane.local_coordinates(script.ego.position)[0]
+    _cluster(script, incoming(0), min(s + script.uniform(60.0, 90.0), 98.0))
+    populate_intersection(script)
+
+
+def roundabout(script: Script) -> None:
+    # Debris on the entry: the ego stops behind it.
+    from torchrl_riskworld.data.scenarios.traffic import ENTRY
+
+    script.ego = ego_at_roundabout(script, script.uniform(7.0, 9.0))
+    s = script.ego.lane.local_coordinates(script.ego.position)[0]
+    _cluster(script, ENTRY, min(s + script.uniform(50.0, 70.0), script.road.network.get_lane(ENTRY).length - 2.0))
+    populate_roundabout(script)
+
+
+RECIPES = {"highway": highway, "merge": merge, "intersection": intersection, "roundabout": roundabout}
 
 
 def annotate(full, script: Script, actor_slots: list[int], ttc: torch.Tensor,

@@ -53,6 +53,14 @@ LAYOUTS: dict[str, tuple[Layout, ...]] = {
         for lanes in (2, 3)
         for before, converge, parallel in ((100, 80, 80), (150, 60, 100), (120, 100, 60))
     ),
+    # One ring lane: with two, highway-env 1.12's route prediction (used by the right-of-way
+    # rules) looks up the outer ring lane's index on the single-lane exits and fails.
+    "roundabout": tuple(_layout("roundabout", radius=radius, lanes=1) for radius in (14, 16, 18, 20, 22, 24)),
+    "intersection": tuple(
+        _layout("intersection", width=width, radius=radius, speed=speed)
+        for width in (3.5, 4.0)
+        for radius, speed in ((7, 10), (9, 12), (11, 14))
+    ),
 }
 FAMILIES = tuple(LAYOUTS)
 
@@ -90,14 +98,22 @@ def env_class(family: str) -> type:
     import_highway_env()
     from highway_env.envs.highway_env import HighwayEnv
     from highway_env.envs.merge_env import MergeGenericEnv
+    from highway_env.envs.roundabout_env import RoundaboutGenericEnv
 
-    return {"highway": HighwayEnv, "merge": MergeGenericEnv}[family]
+    # The intersection's road is built here (build_road); HighwayEnv only hosts it.
+    classes = {"highway": HighwayEnv, "merge": MergeGenericEnv, "intersection": HighwayEnv,
+               "roundabout": RoundaboutGenericEnv}  # fmt: skip
+    return classes[family]
 
 
 def env_config(layout: Layout) -> dict:
     """The env config that builds a layout's road."""
     if layout.family == "highway":
         return {"lanes_count": layout.param("lanes")}
+    if layout.family == "intersection":
+        return {"lanes_count": 1}
+    if layout.family == "roundabout":
+        return {"roundabout_radius": layout.param("radius"), "roundabout_lanes": layout.param("lanes")}
     if layout.family == "merge":
         return {
             "lanes_count": layout.param("lanes"),
@@ -119,9 +135,101 @@ def build_road(env, layout: Layout) -> None:
             layout.param("lanes"), length=3000.0, angle=math.radians(layout.param("angle")), speed_limit=30.0
         )
         env.road = Road(network=network, np_random=env.np_random, record_history=False)
+    elif layout.family == "intersection":
+        network = intersection_network(
+            lane_width=layout.param("width"), turn_radius=layout.param("radius"), speed_limit=layout.param("speed")
+        )
+        env.road = _scripted_regulated_road_class()(network=network, np_random=env.np_random, record_history=False)
+    elif layout.family == "roundabout":
+        # highway-env's roundabout road, under right-of-way rules: a vehicle about to enter yields
+        # to one already circulating that would reach the merge point first.
+        env._make_road()
+        ring = ("se", "ex", "ee", "nx", "ne", "wx", "we", "sx")
+        for start, ends in env.road.network.graph.items():
+            for end, lanes in ends.items():
+                for lane in lanes:  # circulating traffic has the right of way
+                    lane.priority = 3 if start in ring and end in ring else 1
+        env.road = _scripted_regulated_road_class()(network=env.road.network, np_random=env.np_random,
+                                                    record_history=False)  # fmt: skip
     else:
         env._make_road()
     env.road.vehicles = []
+
+
+ACCESS_LENGTH = 100.0  # [m], length of each intersection arm
+
+
+def intersection_network(*, lane_width: float, turn_radius: float, speed_limit: float, access: float = ACCESS_LENGTH):
+    """A four-way intersection, one lane each way, built from the geometry's parameters.
+
+    Arm d (0..3) is the arm at angle 90°·d; node names follow highway-env's intersection:
+    ``o{d}`` outer end, ``ir{d}`` where the incoming lane enters the box, ``il{d}`` where the
+    outgoing lane leaves it. Traffic keeps to the +lateral side of its arm. From the end of an
+    incoming lane at local (w/2, c), with c = turn radius + w/2 the half size of the box:
+
+    - straight: a segment to (w/2, -c), the start of the opposite arm's exit;
+    - the short turn to arm d-1: a quarter circle of the turn radius about (c, c);
+    - the long turn to arm d+1: a quarter circle of radius c + w/2 about (-c, c).
+
+    Arms 1 and 3 have priority over arms 0 and 2 (priority 3 vs 1, one less for long turns), which
+    highway-env's RegulatedRoad enforces.
+    """
+    import_highway_env()
+    from highway_env.road.lane import CircularLane, LineType, StraightLane
+    from highway_env.road.road import RoadNetwork
+
+    w, c = lane_width, turn_radius + lane_width / 2
+    none, solid, striped = LineType.NONE, LineType.CONTINUOUS, LineType.STRIPED
+    network = RoadNetwork()
+    for arm in range(4):
+        angle = math.radians(90 * arm)
+        rotation = np.array([[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]])
+
+        def at(x: float, y: float, rotation=rotation) -> np.ndarray:
+            return rotation @ np.array([x, y])
+
+        priority = 3 if arm % 2 else 1
+        lane = dict(width=w, speed_limit=speed_limit)
+        network.add_lane(f"o{arm}", f"ir{arm}", StraightLane(at(w / 2, access + c), at(w / 2, c),
+                                                               line_types=[striped, solid], priority=priority, **lane))
+        network.add_lane(f"ir{arm}", f"il{(arm + 2) % 4}", StraightLane(at(w / 2, c), at(w / 2, -c),
+                                                                        line_types=[none, none], priority=priority, **lane))
+        network.add_lane(f"ir{arm}", f"il{(arm - 1) % 4}", CircularLane(
+            at(c, c), turn_radius, angle + math.pi, angle + 1.5 * math.pi, clockwise=True,
+            line_types=[none, solid], priority=priority, **lane))
+        network.add_lane(f"ir{arm}", f"il{(arm + 1) % 4}", CircularLane(
+            at(-c, c), c + w / 2, angle, angle - math.pi / 2, clockwise=False,
+            line_types=[none, none], priority=priority - 1, **lane))
+        network.add_lane(f"il{arm}", f"o{arm}", StraightLane(at(-w / 2, c), at(-w / 2, access + c),
+                                                             line_types=[none, solid], priority=priority, **lane))
+    return network  # fmt: skip
+
+
+_REGULATED: list[type] = []
+
+
+def _scripted_regulated_road_class() -> type:
+    """highway-env's RegulatedRoad, with pairs of vehicles the recipes exempt from right-of-way rules.
+
+    A collision recipe exempts the ego and the actor that hits it (``road.reckless_pairs``): the
+    regulation would otherwise stop one of them, whatever the drivers see.
+    """
+    if _REGULATED:
+        return _REGULATED[0]
+    from highway_env.road.regulation import RegulatedRoad
+
+    class ScriptedRegulatedRoad(RegulatedRoad):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            self.reckless_pairs: set[frozenset] = set()
+
+        def is_conflict_possible(self, v1, v2, *args, **kwargs) -> bool:
+            if frozenset((id(v1), id(v2))) in self.reckless_pairs:
+                return False
+            return RegulatedRoad.is_conflict_possible(v1, v2, *args, **kwargs)
+
+    _REGULATED.append(ScriptedRegulatedRoad)
+    return ScriptedRegulatedRoad
 
 
 @dataclass

@@ -9,6 +9,8 @@ actor interferes).
 
 from __future__ import annotations
 
+import numpy as np
+
 from torchrl_riskworld.data.scenarios.script import Script
 
 LANE_WIDTH = 4.0  # [m], highway-env's default
@@ -69,3 +71,164 @@ def shoulder_objects(script: Script, ego_s: float, count: tuple[int, int] = (0, 
         lane = lanes[0] if left else lanes[-1]
         lateral = (LANE_WIDTH / 2 + rng.uniform(1.5, 3.0)) * (-1.0 if left else 1.0)
         script.obstacle(lane, ego_s + rng.uniform(-20.0, 140.0), lateral, size=rng.uniform(1.0, 2.5))
+
+
+# --- intersections -------------------------------------------------------------------------
+
+EGO_ARM = 0  # the ego always approaches on arm 0; arms 1 and 3 cross its path and have priority
+
+
+def intersection_geometry(script: Script) -> tuple[float, float]:
+    """(lane width w, half size of the box c) of the script's intersection layout [m]."""
+    width = script.layout.param("width")
+    return width, script.layout.param("radius") + width / 2
+
+
+def incoming(arm: int) -> tuple:
+    return (f"o{arm}", f"ir{arm}", 0)
+
+
+def distance_to_crossing(script: Script, arm: int) -> float:
+    """From the start of arm ``arm``'s incoming lane to where a straight path from it crosses the
+    ego's straight path (arm 0 to arm 2) [m]."""
+    from torchrl_riskworld.data.scenarios.roads import ACCESS_LENGTH
+
+    width, half = intersection_geometry(script)
+    # Arm 1 crosses at the ego's far side of the box centre line, arm 3 at its near side.
+    return {0: ACCESS_LENGTH + half - width / 2, 1: ACCESS_LENGTH + half + width / 2,
+            3: ACCESS_LENGTH + half - width / 2}[arm]  # fmt: skip
+
+
+def ego_at_intersection(script: Script, time_to_crossing: float, crossing_arm: int, exit_arm: int = 2):
+    """Place the ego on arm 0 so that it reaches the crossing with ``crossing_arm``'s path in the given time."""
+    from torchrl_riskworld.data.scenarios.script import Rejected
+
+    limit = script.layout.param("speed")
+    speed = script.uniform(0.8, 1.0) * limit
+    width, _ = intersection_geometry(script)
+    to_crossing = distance_to_crossing(script, 0) + (width if crossing_arm == 3 else 0.0)
+    s = to_crossing - speed * time_to_crossing
+    if s < 0.0:
+        raise Rejected("the arm is too short for this timing")
+    ego = script.vehicle(incoming(EGO_ARM), s, speed, target_speed=limit, lane_change=False)
+    ego.plan_route_to(f"o{exit_arm}")
+    return ego, speed
+
+
+def crossing_vehicle(script: Script, arm: int, time_to_crossing: float, offset: float = 0.0):
+    """A vehicle on arm 1 or 3 going straight across, at the ego's path after ``time_to_crossing`` [s]
+    (``offset`` metres further along)."""
+    from torchrl_riskworld.data.scenarios.script import Rejected
+
+    limit = script.layout.param("speed")
+    speed = script.uniform(0.8, 1.0) * limit
+    s = distance_to_crossing(script, arm) - speed * time_to_crossing + offset
+    if s < 0.0:
+        raise Rejected("the arm is too short for this timing")
+    vehicle = script.vehicle(incoming(arm), s, speed, target_speed=limit, lane_change=False)
+    vehicle.plan_route_to(f"o{(arm + 2) % 4}")
+    return vehicle
+
+
+def populate_intersection(script: Script) -> None:
+    """Traffic that shares the intersection without crossing the ego's path, and parked objects.
+
+    Vehicles leave along the exits of arms 1, 2 and 3, one from arm 2 may turn right (away from
+    the ego's path), and objects stand on the corners just off the road, metres from passing cars.
+    """
+    obstacle_class = _obstacle_class()
+    rng = script.rng
+    limit = script.layout.param("speed")
+    width, half = intersection_geometry(script)
+    for arm in (1, 2, 3):
+        for _ in range(int(rng.integers(0, 3))):
+            speed = rng.uniform(0.7, 1.0) * limit
+            script.vehicle((f"il{arm}", f"o{arm}", 0), rng.uniform(5.0, 80.0), speed, target_speed=limit,
+                           lane_change=False).plan_route_to(f"o{arm}")  # fmt: skip
+    if rng.random() < 0.5:
+        speed = rng.uniform(0.6, 0.9) * limit
+        script.vehicle(incoming(2), rng.uniform(40.0, 90.0), speed, target_speed=limit,
+                       lane_change=False).plan_route_to("o1")  # fmt: skip
+    for _ in range(int(rng.integers(1, 4))):
+        corner = int(rng.integers(0, 4))
+        angle = np.radians(90 * corner)
+        local = np.array([half + rng.uniform(-0.5, 1.5), half + rng.uniform(-0.5, 1.5)])
+        position = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]]) @ local
+        obstacle = obstacle_class(script.road, position, heading=float(rng.uniform(0, np.pi)))
+        obstacle.LENGTH = obstacle.WIDTH = float(rng.uniform(0.8, 1.6))
+        obstacle.diagonal = float(np.hypot(obstacle.LENGTH, obstacle.WIDTH))
+        script.road.objects.append(obstacle)
+
+
+def _obstacle_class():
+    from highway_env.vehicle.objects import Obstacle
+
+    return Obstacle
+
+
+# --- roundabouts ---------------------------------------------------------------------------
+
+RING = ("se", "ex", "ee", "nx", "ne", "wx", "we", "sx")  # highway-env's ring nodes, in driving order
+ENTRY = ("ser", "ses", 0)  # the ego enters from the south
+EXITS = {"east": "exr", "north": "nxr", "west": "wxr"}
+
+
+def ego_at_roundabout(script: Script, time_to_merge: float, exit_node: str | None = None):
+    """Place the ego on the south entry so that it reaches the ring after ``time_to_merge`` [s]."""
+    from torchrl_riskworld.data.scenarios.script import Rejected
+
+    network = script.road.network
+    speed = script.uniform(8.0, 11.0)
+    approach = network.get_lane(ENTRY).length
+    to_ring = approach + network.get_lane(("ses", "se", 0)).length
+    s = to_ring - speed * time_to_merge
+    if s < 0.0:
+        raise Rejected("the entry is too short for this timing")
+    lane, s = (ENTRY, s) if s < approach else (("ses", "se", 0), s - approach)  # straight or curving part
+    ego = script.vehicle(lane, s, speed, target_speed=speed, lane_change=False)
+    ego.plan_route_to(exit_node or EXITS[("east", "north", "west")[int(script.rng.integers(0, 3))]])
+    return ego
+
+
+def circulating_vehicle(script: Script, time_to_merge: float, offset: float = 0.0):
+    """A vehicle on the ring's outer lane that reaches the south entry's merge point after ``time_to_merge``
+    [s] (``offset`` metres further along), then leaves by a random exit."""
+    network = script.road.network
+    lanes = script.layout.param("lanes")
+    speed = script.uniform(8.0, 11.0)
+    behind = speed * time_to_merge - offset  # distance back from the merge point along the ring [m]
+    node = len(RING)  # walk the ring backwards from "se"
+    while True:
+        start, end = RING[(node - 1) % len(RING)], RING[node % len(RING)]
+        lane_index = (start, end, lanes - 1)
+        length = network.get_lane(lane_index).length
+        if behind <= length:
+            break
+        behind -= length
+        node -= 1
+    vehicle = script.vehicle(lane_index, length - behind, speed, target_speed=speed, lane_change=False)
+    vehicle.plan_route_to(EXITS[("east", "north", "west")[int(script.rng.integers(0, 3))]])
+    return vehicle
+
+
+def populate_roundabout(script: Script) -> None:
+    """Traffic leaving by the exits and waiting at the other entries, objects on the central island."""
+    rng = script.rng
+    for exit_lane in (("exs", "exr", 0), ("nxs", "nxr", 0), ("wxs", "wxr", 0)):
+        for _ in range(int(rng.integers(0, 2))):
+            speed = rng.uniform(11.0, 14.0)  # faster than the ego: it never brakes for them
+            script.vehicle(exit_lane, rng.uniform(20.0, 60.0), speed, target_speed=speed, lane_change=False)
+    for entry in (("eer", "ees", 0), ("ner", "nes", 0), ("wer", "wes", 0)):
+        if rng.random() < 0.4:  # far back: it does not reach the ring within the clip's interaction
+            script.vehicle(entry, rng.uniform(0.0, 20.0), rng.uniform(3.0, 6.0), lane_change=False)
+    radius = script.layout.param("radius")
+    obstacle_class = _obstacle_class()
+    for _ in range(int(rng.integers(1, 3))):
+        angle = rng.uniform(0.0, 2 * np.pi)
+        # On the island, far enough inside that no straight-line extrapolation of a car entering or
+        # circulating crosses it (the detectors' TTC assumes constant velocity).
+        distance = radius - rng.uniform(6.0, 9.0)
+        obstacle = obstacle_class(script.road, np.array([np.cos(angle), np.sin(angle)]) * distance)
+        obstacle.LENGTH = obstacle.WIDTH = float(rng.uniform(0.8, 1.6))
+        obstacle.diagonal = float(np.hypot(obstacle.LENGTH, obstacle.WIDTH))
+        script.road.objects.append(obstacle)
