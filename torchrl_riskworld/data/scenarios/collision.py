@@ -17,8 +17,10 @@ from torchrl_riskworld.data.labels import DetectorThresholds, first_contact, int
 from torchrl_riskworld.data.scenarios.interactive import ramp_placement
 from torchrl_riskworld.data.scenarios.script import Event, Rejected, Script
 from torchrl_riskworld.data.scenarios.traffic import (
+    braking_leader,
     circulating_vehicle,
     crossing_vehicle,
+    cut_in,
     ego_at_intersection,
     ego_at_roundabout,
     main_lanes,
@@ -52,26 +54,15 @@ def highway(script: Script) -> None:
     script.ego = script.vehicle(ego_lane, ego_s, ego_speed, target_speed=ego_speed + script.uniform(0.0, 2.0))
     trigger = int(rng.integers(30, 70))
     neighbours = [lane for lane in lanes if abs(lane[2] - ego_index) == 1]
-    if rng.random() < 0.5 and neighbours:
-        lane = neighbours[int(rng.integers(0, len(neighbours)))]
+    if rng.random() < 0.5 and neighbours:  # a reckless cut-in
         relative = script.uniform(-10.0, -6.0)
         gap = script.uniform(4.0, 9.0) - relative * trigger / 20
-        actor = script.vehicle(lane, ego_s + gap, ego_speed + relative, lane_change=False)
-
-        def cut_in():
-            actor.target_lane_index = script.ego.lane_index
-
-        script.at(trigger, cut_in)
-        keep_clear = [(lane, ego_s, ego_s + gap + 10.0)]
-    else:
-        actor = script.vehicle(ego_lane, ego_s + script.uniform(18.0, 30.0), ego_speed, lane_change=False)
-        target = script.uniform(0.0, 8.0)
-
-        def brake():
-            actor.target_speed = target
-            actor.COMFORT_ACC_MIN = -script.uniform(5.0, 7.0)
-
-        script.at(trigger, brake)
+        lane = neighbours[int(rng.integers(0, len(neighbours)))]
+        actor, keep_clear = cut_in(script, lane, ego_s, ego_speed, relative=relative, gap=gap, trigger=trigger)
+    else:  # a braking leader
+        actor = braking_leader(script, ego_lane, ego_s + script.uniform(18.0, 30.0), ego_speed,
+                               target_speed=script.uniform(0.0, 8.0), deceleration=script.uniform(5.0, 7.0),
+                               trigger=trigger)  # fmt: skip
         keep_clear = []
     _blind(script.ego, actor)
     script.ego.enable_lane_change = False  # a distracted driver does not swerve either

@@ -22,8 +22,10 @@ from torchrl_riskworld.data.labels import (
 )
 from torchrl_riskworld.data.scenarios.script import Event, Rejected, Script
 from torchrl_riskworld.data.scenarios.traffic import (
+    braking_leader,
     circulating_vehicle,
     crossing_vehicle,
+    cut_in,
     ego_at_intersection,
     ego_at_roundabout,
     main_lanes,
@@ -50,28 +52,17 @@ def highway(script: Script) -> None:
     neighbours = [lane for lane in lanes if abs(lane[2] - ego_index) == 1]
     if rng.random() < 0.6 and neighbours:
         # Cut-in: a slower vehicle alongside-ahead moves into the ego's lane at a small gap.
-        lane = neighbours[int(rng.integers(0, len(neighbours)))]
         relative = script.uniform(-3.5, -1.0)
         # Centre gap at the trigger: bumpers 3-5 s apart at the closing speed (the lane change itself takes
         # about 2 s); the ego closes in until the trigger.
         gap = 5.0 - relative * script.uniform(3.0, 5.0) - relative * trigger / 20
-        actor = script.vehicle(lane, ego_s + gap, ego_speed + relative, lane_change=False)
-
-        def cut_in():
-            actor.target_lane_index = script.ego.lane_index
-
-        script.at(trigger, cut_in)
-        keep_clear = [(lane, ego_s, ego_s + gap + 10.0)]
+        lane = neighbours[int(rng.integers(0, len(neighbours)))]
+        actor, keep_clear = cut_in(script, lane, ego_s, ego_speed, relative=relative, gap=gap, trigger=trigger)
     else:
         # Braking leader: the vehicle ahead brakes hard to a low speed.
-        actor = script.vehicle(ego_lane, ego_s + script.uniform(18.0, 28.0), ego_speed, lane_change=False)
-        target = script.uniform(3.0, 10.0)
-
-        def brake():
-            actor.target_speed = target
-            actor.COMFORT_ACC_MIN = -script.uniform(4.0, 6.0)
-
-        script.at(trigger, brake)
+        actor = braking_leader(script, ego_lane, ego_s + script.uniform(18.0, 28.0), ego_speed,
+                               target_speed=script.uniform(3.0, 10.0), deceleration=script.uniform(4.0, 6.0),
+                               trigger=trigger)  # fmt: skip
         keep_clear = []
     script.risk.append(actor)
     populate(script, ego_lane, ego_s, ego_speed, keep_clear=keep_clear, clear_ahead=45.0)

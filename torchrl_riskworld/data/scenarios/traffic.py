@@ -62,6 +62,36 @@ def populate(
             s += rng.uniform(25.0, 60.0)
 
 
+def cut_in(script: Script, lane: tuple, ego_s: float, ego_speed: float, *, relative: float, gap: float,
+           trigger: int):  # fmt: skip
+    """A vehicle ``gap`` metres ahead of the ego's start in ``lane``, at ``relative`` m/s to the ego,
+    that moves into the ego's lane at frame ``trigger``.
+
+    Returns:
+        (actor, keep_clear): the vehicle and the stretch of its lane to keep free of traffic.
+    """
+    actor = script.vehicle(lane, ego_s + gap, ego_speed + relative, lane_change=False)
+
+    def change_lane():
+        actor.target_lane_index = script.ego.lane_index
+
+    script.at(trigger, change_lane)
+    return actor, [(lane, ego_s, ego_s + gap + 10.0)]
+
+
+def braking_leader(script: Script, lane: tuple, s: float, speed: float, *, target_speed: float,
+                   deceleration: float, trigger: int):  # fmt: skip
+    """A vehicle at ``s`` in ``lane`` that brakes at ``deceleration`` [m/s²] to ``target_speed`` at frame ``trigger``."""
+    actor = script.vehicle(lane, s, speed, lane_change=False)
+
+    def brake():
+        actor.target_speed = target_speed
+        actor.COMFORT_ACC_MIN = -deceleration
+
+    script.at(trigger, brake)
+    return actor
+
+
 def shoulder_objects(script: Script, ego_s: float, count: tuple[int, int] = (0, 3)) -> None:
     """Parked objects on the shoulders, beside the road: near the ego's path but never on it."""
     rng = script.rng
