@@ -8,10 +8,24 @@ from torchrl_riskworld.modules.mlp import MLP
 from torchrl_riskworld.modules.relation import RelationAttention
 from torchrl_riskworld.modules.rssm import ObjectRSSMPosterior, ObjectRSSMPrior, ObjectRSSMRollout
 from torchrl_riskworld.modules.tokenizer import Fusion, MaskedGRU, StateEncoder
+from torchrl_riskworld.modules.visual import (
+    ConvBackbone,
+    VJEPA2Backbone,
+    extract_features,
+    make_backbone,
+    pool_boxes,
+    scene_and_object_features,
+)
 from torchrl_riskworld.modules.world_model import RiskWorldModel, make_riskworld
 
 __all__ = [
     "MLP",
+    "ConvBackbone",
+    "VJEPA2Backbone",
+    "extract_features",
+    "make_backbone",
+    "pool_boxes",
+    "scene_and_object_features",
     "Fusion",
     "InputCheck",
     "MaskedGRU",
