@@ -3,7 +3,7 @@ import json
 import pytest
 import torch
 
-from tests.data.test_labels import hand_clip, static
+from tests.data.hand_clips import hand_clip, static
 from torchrl_riskworld import keys
 from torchrl_riskworld.data.clip import save_clip
 from torchrl_riskworld.data.generate import write_metadata
