@@ -1,8 +1,20 @@
 import math
 
+import pytest
 import torch
 
-from torchrl_riskworld.data.labels import object_risk_target, temporal_risk_curve
+from tests.data.hand_clips import hand_clip, static
+from torchrl_riskworld.data.labels import (
+    DetectorThresholds,
+    ego_actor_ttc,
+    first_contact,
+    interaction_frames,
+    interaction_interval,
+    leader_slot,
+    object_risk_target,
+    obstacle_interval,
+    temporal_risk_curve,
+)
 
 
 def curve(t, a, b, horizon=6, decay=2.0):
@@ -48,19 +60,6 @@ def test_object_risk_target_windows():
 
 
 # --- event detectors on hand-built clips -------------------------------------------------------
-
-import pytest  # noqa: E402
-
-from tests.data.hand_clips import hand_clip, static  # noqa: E402
-from torchrl_riskworld.data.labels import (  # noqa: E402
-    DetectorThresholds,
-    ego_actor_ttc,
-    first_contact,
-    interaction_frames,
-    interaction_interval,
-    leader_slot,
-    obstacle_interval,
-)
 
 DT = 0.05
 
