@@ -18,6 +18,7 @@ Facts this module relies on (checked on highway-env 1.12):
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 from collections.abc import Callable
@@ -49,6 +50,9 @@ def import_highway_env():
     except ImportError as err:  # pragma: no cover - depends on the installation
         raise ImportError("clip generation needs highway-env: pip install 'highway-env>=1.12'") from err
     gymnasium.logger.min_level = 40
+    # A vehicle placed exactly at a lane's end may first be snapped to the next segment; highway-env
+    # then warns once per step that its route "does not start after current road" and follows it anyway.
+    logging.getLogger("highway_env.road.road").setLevel(logging.ERROR)
     _neutral_colours()
     return highway_env
 
