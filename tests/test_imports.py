@@ -22,6 +22,7 @@ ALLOWED = {
     "modules": {"keys", "geometry", "modules"},
     "objectives": {"keys", "objectives"},
     "data": {"keys", "geometry", "data"},
+    "cache_backbones": {"keys", "geometry", "modules", "data"},  # loaded by name by data.features.main
     "testing": {"keys", "geometry", "data"},
     "evaluation": {"keys", "config", "geometry", "modules", "objectives", "data", "evaluation"},
     "rl": {"keys", "config", "geometry", "modules", "objectives", "data", "evaluation", "rl"},

@@ -254,6 +254,7 @@ def build_windows(
     max_objects: int,
     radius: float = 50.0,
     curve_decay: float,
+    feature_storage: Storage | TensorDictBase | None = None,
 ) -> TensorDict:
     """The RiskWorld windows of fetched frames (the anchor t at position K-1 of each row).
 
@@ -274,12 +275,19 @@ def build_windows(
         max_objects: N.
         radius: candidate radius around the ego [m].
         curve_decay: T of the temporal risk target [frames].
+        feature_storage: optional cached backbone features per frame (see "Cached features" below).
 
     Shapes:
         frames: [B, K+H] with M actor slots. Returns a TensorDict of batch size [B] with the keys
         of ``docs/schema.md`` (object state [B, N, F_obj], history [B, N, K, F_obj], targets
         [B, N, H, ...], ego [B, F_ego] / [B, K, F_ego], masks, box, id, scenario type) plus the
         ``WINDOW_*`` bookkeeping.
+
+    Cached features: ``feature_storage`` is indexed by flat storage index (``ClipDataset.feature_storage``,
+    written from :mod:`torchrl_riskworld.data.features`) and holds ``keys.SCENE_FEATURE`` [D_v] and
+    ``keys.OBJECT_FEATURE`` [M, D_v] per frame. Only the anchors' rows are fetched: the windows
+    get ``keys.SCENE_FEATURE`` [B, D_v] at t and ``keys.OBJECT_FEATURE`` [B, N, D_v] at the
+    candidates' slots, zero for padding. Without ``feature_storage`` neither key is written.
     """
     _check_sizes(history_len, horizon, max_objects, radius, curve_decay)
     K, H, N = history_len, horizon, max_objects
@@ -372,8 +380,18 @@ def build_windows(
     box = info.get(keys.CLIP_ACTOR_BOX).float()[rows[:, 0], slot].masked_fill_(~mask.unsqueeze(-1), 0.0)  # [B, N, 4]
     ids = info.get(keys.CLIP_ACTOR_ID)[rows[:, 0], slot]  # [B, N]
     dtype = torch.get_default_dtype()
+    visual = {}
+    if feature_storage is not None:  # --- cached backbone features (data.features): frame t only ---
+        anchor = info.get(INFO_CLIP_START) + frame_index[:, t]  # [B] flat index of frame t
+        at_t = feature_storage.get(anchor) if isinstance(feature_storage, Storage) else feature_storage[anchor]
+        object_feature = at_t.get(keys.OBJECT_FEATURE)[rows[:, 0], slot]  # [B, N, D_v]
+        visual = {
+            keys.SCENE_FEATURE: at_t.get(keys.SCENE_FEATURE).to(dtype),  # [B, D_v]
+            keys.OBJECT_FEATURE: object_feature.to(dtype).masked_fill_(~mask.unsqueeze(-1), 0.0),
+        }
     return TensorDict(
         {
+            **visual,
             keys.OBJECT_STATE: history[:, :, -1].to(dtype),
             keys.OBJECT_HISTORY: history.to(dtype),
             keys.OBJECT_HISTORY_MASK: history_mask,
@@ -405,12 +423,14 @@ class WindowTransform(Transform):
     """A replay-buffer transform: the [B, K+H] frames a :class:`WindowSampler` fetched → windows [B].
 
     ``forward`` calls :func:`build_windows`; the inverse (run by ``extend``) leaves frames as
-    they are. Keyword arguments are those of :func:`build_windows`.
+    they are. Keyword arguments are those of :func:`build_windows` (``feature_storage``: the
+    per-frame cached features, None without).
     """
 
     def __init__(self, *, history_len: int, horizon: int, max_objects: int, radius: float = 50.0,
-                 curve_decay: float):  # fmt: skip
+                 curve_decay: float, feature_storage: Storage | TensorDictBase | None = None):  # fmt: skip
         super().__init__(in_keys=[], out_keys=[])
+        self.feature_storage = feature_storage
         _check_sizes(history_len, horizon, max_objects, radius, curve_decay)
         self.history_len = history_len
         self.horizon = horizon
@@ -422,7 +442,7 @@ class WindowTransform(Transform):
         """Shapes: tensordict [B, K+H] frames. Returns a window TensorDict of batch size [B]."""
         return build_windows(
             tensordict, history_len=self.history_len, horizon=self.horizon, max_objects=self.max_objects,
-            radius=self.radius, curve_decay=self.curve_decay,
+            radius=self.radius, curve_decay=self.curve_decay, feature_storage=self.feature_storage,
         )  # fmt: skip
 
     def extra_repr(self) -> str:
@@ -510,6 +530,42 @@ def _frame_items(td: TensorDictBase, annotation: ClipAnnotation, *, clip: int, s
     return items
 
 
+# --- optional: cached backbone features (data.features), read with from_directory(features=tag) ---
+
+
+def _check_feature_caches(clip_dirs: list[Path], tag: str | None, history_len: int) -> tuple[int | None, torch.dtype]:
+    # Pass 1 for the features: every clip has a cache of the same K, D_v and dtype (metadata only).
+    if tag is None:
+        return None, torch.float32
+    # Imported here, not at the top: `python -m torchrl_riskworld.data.features` must not find the
+    # module already imported by the package (runpy would run a second copy).
+    from torchrl_riskworld.data.features import load_feature_meta
+
+    metas = [load_feature_meta(path, tag) for path in clip_dirs]
+    for path, meta in zip(clip_dirs, metas, strict=True):
+        if meta["history_len"] != history_len:
+            raise ValueError(f"{path}: feature cache {tag!r} was computed over K={meta['history_len']} frames, the "
+                             f"windows use history_len={history_len}; re-cache with --history-len {history_len}")  # fmt: skip
+        for name in ("feature_dim", "dtype"):
+            if meta[name] != metas[0][name]:
+                raise ValueError(f"{path}: feature cache {tag!r} has {name} {meta[name]}, "
+                                 f"{clip_dirs[0]} has {metas[0][name]}")  # fmt: skip
+    return metas[0]["feature_dim"], getattr(torch, metas[0]["dtype"])
+
+
+def _write_features(storage: LazyMemmapStorage, path: Path, tag: str, td: TensorDictBase, *, start: int, slots: int,
+                    dtype: torch.dtype) -> None:  # fmt: skip
+    # One clip's cache -> its T items of the feature storage (actor slots padded with zeros to `slots`).
+    from torchrl_riskworld.data.features import load_features  # lazily: see _check_feature_caches
+
+    T, M = td.get(keys.CLIP_ACTOR_ID).shape
+    scene, objects, _, _ = load_features(path, tag, num_frames=T, num_slots=M)  # [T, D_v], [T, M, D_v]
+    if M < slots:
+        objects = torch.cat((objects, objects.new_zeros(T, slots - M, objects.shape[-1])), dim=1)
+    items = TensorDict({keys.SCENE_FEATURE: scene.to(dtype), keys.OBJECT_FEATURE: objects.to(dtype)}, batch_size=[T])
+    storage.set(torch.arange(start, start + T), items)
+
+
 def _progress(total: int, enabled: bool):
     if not enabled:
         return None
@@ -539,7 +595,12 @@ class ClipDataset:
         num_slots: actor slots per frame (the largest M of the clips).
         scratch_dir: where the memory maps live.
         history_len, horizon, max_objects, radius, curve_decay: the window sizes.
+        features: the feature-cache tag read (``from_directory(features=...)``), else None;
+        feature_dim: its D_v; feature_storage: its per-frame storage (see :func:`build_windows`).
     """
+
+    features: str | None = None
+    feature_dim: int | None = None
 
     def __init__(
         self,
@@ -580,6 +641,7 @@ class ClipDataset:
         seed: int | None = None,
         chunk_frames: int = 8192,
         progress: bool = True,
+        features: str | None = None,
     ) -> ClipDataset:
         """Load the clips of ``split`` (every clip if None) of a dataset directory into a frame storage.
 
@@ -599,10 +661,15 @@ class ClipDataset:
             seed: seed of the window sampler's generator (reproducible sampling); None: torch's global one.
             chunk_frames: frames per ``extend`` call.
             progress: show a tqdm progress bar when tqdm is installed.
+            features: tag of a feature cache (:mod:`torchrl_riskworld.data.features`) to read into
+                the windows' ``("features", "scene")`` / ``("features", "objects")``; None: no
+                visual features (the default, nothing else changes).
 
         Raises:
-            ValueError: no clips (for the split) under ``dataset_dir``; K, H or N below 1.
-            CorruptClipError: a clip is unreadable (the message names its file).
+            ValueError: no clips (for the split) under ``dataset_dir``; K, H or N below 1; a
+                feature cache of another K than ``history_len``, or of mixed D_v or dtype.
+            FileNotFoundError: ``features`` given and a clip has no such cache (names it).
+            CorruptClipError: a clip (or its feature cache) is unreadable (the message names its file).
         """
         _check_sizes(history_len, horizon, max_objects, radius, curve_decay)
         found = find_clips(dataset_dir, split)
@@ -615,6 +682,7 @@ class ClipDataset:
             slots = max(slots, td.get(keys.CLIP_ACTOR_ID).shape[1])
             annotations.append(annotation)
             del td
+        feature_dim, feature_dtype = _check_feature_caches(clip_dirs, features, history_len)
         clip_lengths = torch.tensor(lengths, dtype=torch.int64)
         total = int(clip_lengths.sum())
         if scratch_dir is None:
@@ -627,6 +695,11 @@ class ClipDataset:
         transform = WindowTransform(history_len=history_len, horizon=horizon, max_objects=max_objects,
                                     radius=radius, curve_decay=curve_decay)  # fmt: skip
         sampler = WindowSampler(history_len, horizon, seed=seed)
+        feature_storage = None
+        if features is not None:  # a second storage, fetched at the anchors only (see build_windows)
+            feature_storage = LazyMemmapStorage(total, scratch_dir=scratch / "features", existsok=True,
+                                                auto_cleanup=scratch_dir is None)  # fmt: skip
+            transform.feature_storage = feature_storage
         buffer = TensorDictReplayBuffer(storage=storage, sampler=sampler, transform=transform, batch_size=batch_size)
         # Pass 2: write the frames, a chunk at a time.
         bar = _progress(len(clip_dirs), progress)
@@ -636,6 +709,8 @@ class ClipDataset:
             for clip, path in enumerate(clip_dirs):
                 td, annotation = load_clip(path)
                 pending.append(_frame_items(td, annotation, clip=clip, start=start, slots=slots))
+                if feature_storage is not None:
+                    _write_features(feature_storage, path, features, td, start=start, slots=slots, dtype=feature_dtype)
                 del td
                 start += lengths[clip]
                 pending_frames += lengths[clip]
@@ -647,8 +722,15 @@ class ClipDataset:
         finally:
             if bar is not None:
                 bar.close()
-        return cls(buffer, annotations, clip_dirs, clip_lengths, num_slots=slots, scratch_dir=scratch,
-                   window_transform=transform)
+        dataset = cls(buffer, annotations, clip_dirs, clip_lengths, num_slots=slots, scratch_dir=scratch,
+                      window_transform=transform)  # fmt: skip
+        dataset.features, dataset.feature_dim = features, feature_dim
+        return dataset
+
+    @property
+    def feature_storage(self) -> LazyMemmapStorage | None:
+        """Per-frame cached features (``from_directory(features=...)``), indexed like :attr:`storage`; else None."""
+        return self.transform.feature_storage
 
     @classmethod
     def from_config(cls, dataset_dir: str | os.PathLike, cfg, split: str | None = None, **kwargs) -> ClipDataset:

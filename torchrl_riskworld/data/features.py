@@ -1,0 +1,484 @@
+"""Offline feature cache: a frozen backbone's scene and object features of every frame of every clip.
+
+The paper's visual inputs (DESIGN §2.1) come from a frozen video encoder run on the K history
+frames I_{t-K+1:t}; running V-JEPA2 ViT-L at training time costs ~35 s per window on a CPU, so
+the features are computed once per clip and stored beside it::
+
+    DIR/clips/{type}/{name}/features/{tag}/
+        scene.npy      [T, D]     s_t: mean of the tokens of frames t-K+1 … t
+        objects.npy    [T, M, D]  v_t^m: the tokens of the final temporal slot pooled in slot m's box at t
+        visible.npy    [T, M]     bool: slot m present at t, its box visible and on the backbone's image
+        meta.json      tag, D, K, dtype, T, M, frame size, version
+
+- **History before the clip start**: frames t-K+1 … t with an index below 0 repeat the clip's
+  first frame (the backbone always sees K frames).
+- **Actor slots**: one feature per slot of the clip (``keys.CLIP_ACTOR_*`` order), zero and
+  ``visible=False`` where the actor is absent at t, its box is not visible
+  (``keys.CLIP_ACTOR_BOX_VISIBLE``) or lies off the backbone's input image.
+- **dtype**: float32, or float16 with ``fp16=True`` (half the disk; see :func:`cache_size_per_clip`).
+- **Atomic, resumable**: a clip's cache is written into ``features/.{tag}.tmp-{pid}`` and renamed
+  into place, so ``meta.json`` under the final name means a complete cache; clips already cached
+  are skipped (a cache of another K or dtype under the same tag is an error, not overwritten).
+
+The cache does not import :mod:`torchrl_riskworld.modules` (DESIGN §3: ``data`` imports only
+``keys``, ``geometry`` and ``data``). It works with any *extractor*, a callable
+``extract(video [B, K, C, Hpx, Wpx] uint8, boxes [B, M, 4] frame px) -> (scene [B, D],
+objects [B, M, D], visible [B, M] bool)``; :func:`make_extractor` builds one from any backbone
+following ``modules.visual.VisualBackbone`` (``patch_size``, ``map_boxes``, call -> token grid)
+and a pooling function such as ``modules.visual.scene_and_object_features``, both passed in.
+
+The command line ``python -m torchrl_riskworld.data.features --data DIR --backbone conv|vjepa2``
+needs ``modules.visual.make_backbone``. Its backbones are built by
+``torchrl_riskworld.cache_backbones`` (top level, allowed to import ``modules``), which
+:func:`main` loads with ``importlib.import_module`` at run time: **the single sanctioned
+indirection** around the import rules; nothing else in ``data`` may use it.
+
+:meth:`torchrl_riskworld.data.clips.ClipDataset.from_directory` reads the cache with
+``features=tag`` into ``("features", "scene")`` and ``("features", "objects")`` of its windows.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import os
+import re
+import shutil
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from torchrl_riskworld import keys
+from torchrl_riskworld.data.clip import CorruptClipError, has_frames, load_clip, load_frames
+from torchrl_riskworld.data.clips import find_clips
+
+__all__ = [
+    "CACHE_VERSION",
+    "FEATURES_DIR",
+    "CacheReport",
+    "CorruptFeatureCacheError",
+    "cache_clip_features",
+    "cache_features",
+    "cache_size_per_clip",
+    "compute_clip_features",
+    "feature_dir",
+    "has_features",
+    "history_index",
+    "load_feature_meta",
+    "load_features",
+    "main",
+    "make_extractor",
+]
+
+FEATURES_DIR = "features"  # a clip's caches live in {clip}/features/{tag}/
+CACHE_VERSION = 1
+SCENE_FILE, OBJECTS_FILE, VISIBLE_FILE, META_FILE = "scene.npy", "objects.npy", "visible.npy", "meta.json"
+_DTYPES = {"float32": torch.float32, "float16": torch.float16}
+_TAG = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
+#: ``cache_backbones`` module the CLI loads by name (see the module docstring).
+BACKBONES_MODULE = "torchrl_riskworld.cache_backbones"
+
+Extractor = Callable[[Tensor, Tensor], tuple[Tensor, Tensor, Tensor]]
+
+
+class CorruptFeatureCacheError(CorruptClipError):
+    """A feature cache on disk is unreadable, partial or does not match its clip; the message names the file."""
+
+
+def _check_tag(tag: str) -> str:
+    if not isinstance(tag, str) or not _TAG.fullmatch(tag):
+        raise ValueError(f"a feature tag must be a plain directory name ([A-Za-z0-9._-], not starting with "
+                         f"'.' or '-'), got {tag!r}")  # fmt: skip
+    return tag
+
+
+def feature_dir(clip_dir: str | os.PathLike, tag: str) -> Path:
+    """``{clip_dir}/features/{tag}``: where the cache of backbone ``tag`` of a clip lives."""
+    return Path(clip_dir) / FEATURES_DIR / _check_tag(tag)
+
+
+def has_features(clip_dir: str | os.PathLike, tag: str) -> bool:
+    """Whether a clip has a (complete: ``meta.json`` is written last, by the rename) cache under ``tag``."""
+    return (feature_dir(clip_dir, tag) / META_FILE).is_file()
+
+
+def cache_size_per_clip(num_frames: int, num_slots: int, feature_dim: int, fp16: bool = False) -> int:
+    """Bytes of the arrays of one clip's cache (``meta.json`` and the 128-byte ``.npy`` headers aside).
+
+    Examples:
+        >>> cache_size_per_clip(160, 20, 1024, fp16=True)  # V-JEPA2 ViT-L, 8 s at 20 FPS, 20 actor slots
+        6884480
+    """
+    itemsize = 2 if fp16 else 4
+    T, M, D = num_frames, num_slots, feature_dim
+    return T * D * itemsize + T * M * D * itemsize + T * M
+
+
+def make_extractor(
+    backbone, pool: Callable, *, device: str | torch.device | None = None, autocast_dtype: torch.dtype | None = None
+) -> Extractor:
+    """An extractor from a backbone object and a pooling function (neither imported here).
+
+    Args:
+        backbone: anything following ``modules.visual.VisualBackbone``: ``backbone(video)`` ->
+            tokens [B, T', H', W', D], ``backbone.map_boxes(boxes, (Hpx, Wpx))``, ``patch_size``.
+        pool: ``pool(tokens, boxes_in_input_px, patch_size) -> (scene [B, D], objects [B, M, D],
+            visible [B, M])``, e.g. ``modules.visual.scene_and_object_features``.
+        device: where the backbone runs (inputs are moved there; outputs come back to the CPU as float32).
+        autocast_dtype: run under ``torch.autocast`` with this dtype (e.g. float16 on CUDA); None: off.
+
+    Shapes:
+        The extractor maps video [B, K, C, Hpx, Wpx] uint8 and boxes [B, M, 4] (frame pixels) to
+        (scene [B, D] float32, objects [B, M, D] float32, visible [B, M] bool), on the CPU.
+    """
+
+    @torch.no_grad()
+    def extract(video: Tensor, boxes: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        if device is not None:
+            video, boxes = video.to(device), boxes.to(device)
+        H, W = video.shape[-2:]
+        device_type = video.device.type
+        with torch.autocast(device_type, dtype=autocast_dtype, enabled=autocast_dtype is not None):
+            tokens = backbone(video)
+            scene, objects, visible = pool(tokens, backbone.map_boxes(boxes, (H, W)), backbone.patch_size)
+        return scene.float().cpu(), objects.float().cpu(), visible.bool().cpu()
+
+    return extract
+
+
+def history_index(num_frames: int, history_len: int) -> Tensor:
+    """Frame indices t-K+1 … t of every frame t, those before the clip start repeating frame 0.
+
+    Shapes:
+        Returns [T, K] int64.
+
+    Examples:
+        >>> history_index(3, 2).tolist()
+        [[0, 0], [0, 1], [1, 2]]
+    """
+    t = torch.arange(num_frames).unsqueeze(-1)  # [T, 1]
+    return (t + torch.arange(-(history_len - 1), 1)).clamp_min(0)  # [T, K]
+
+
+def compute_clip_features(
+    frames: Tensor,
+    boxes: Tensor,
+    usable: Tensor,
+    extract: Extractor,
+    *,
+    history_len: int,
+    batch_size: int = 8,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """The cache arrays of one clip: every frame's window of K frames through ``extract``.
+
+    Args:
+        frames: the clip's RGB frames.
+        boxes: every actor slot's box at every frame, frame pixels x1 y1 x2 y2.
+        usable: the slot's actor is present and its box visible at that frame.
+        extract: see the module docstring.
+        history_len: K.
+        batch_size: windows per ``extract`` call.
+
+    Shapes:
+        frames: [T, Hpx, Wpx, 3] uint8; boxes: [T, M, 4]; usable: [T, M] bool.
+        Returns (scene [T, D], objects [T, M, D], visible [T, M] bool), float32; objects are zero
+        where not visible.
+    """
+    if history_len < 1 or batch_size < 1:
+        raise ValueError(f"history_len and batch_size must be >= 1, got {history_len}, {batch_size}")
+    T, M = usable.shape
+    index = history_index(T, history_len)  # [T, K]
+    video_all = frames.permute(0, 3, 1, 2)  # [T, 3, Hpx, Wpx], a view
+    boxes = boxes.to(torch.float32)
+    scenes, objects, visibles = [], [], []
+    for first in range(0, T, batch_size):
+        rows = slice(first, min(first + batch_size, T))
+        video = video_all[index[rows]].contiguous()  # [B, K, 3, Hpx, Wpx]
+        scene, obj, visible = extract(video, boxes[rows])
+        B = video.shape[0]
+        if scene.ndim != 2 or scene.shape[0] != B or obj.shape[:2] != (B, M) or visible.shape != (B, M):
+            raise ValueError(f"the extractor returned scene {list(scene.shape)}, objects {list(obj.shape)}, "
+                             f"visible {list(visible.shape)} for {B} windows of {M} slots")  # fmt: skip
+        visible = visible.bool() & usable[rows].bool()
+        scenes.append(scene.float())
+        objects.append(obj.float().masked_fill(~visible.unsqueeze(-1), 0.0))
+        visibles.append(visible)
+    return torch.cat(scenes), torch.cat(objects), torch.cat(visibles)
+
+
+def _write_npy(path: Path, array: np.ndarray) -> None:
+    with open(path, "wb") as f:
+        np.save(f, array)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def load_feature_meta(clip_dir: str | os.PathLike, tag: str) -> dict:
+    """The validated ``meta.json`` of a clip's cache (the arrays are not read).
+
+    Raises:
+        FileNotFoundError: no cache under ``tag``. CorruptFeatureCacheError: unreadable metadata (names the file).
+    """
+    directory = feature_dir(clip_dir, tag)
+    if not directory.is_dir():
+        raise FileNotFoundError(f"{directory}: no feature cache {tag!r} for this clip; build it with "
+                                f"python -m torchrl_riskworld.data.features --data DATASET_DIR --backbone ...")  # fmt: skip
+    return _read_meta(directory)
+
+
+def _read_meta(directory: Path) -> dict:
+    path = directory / META_FILE
+    if not path.is_file():
+        raise CorruptFeatureCacheError(f"{path}: missing (a partial feature cache? delete {directory} and re-run)")
+    try:
+        meta = json.loads(path.read_text())
+        for name in ("version", "tag", "feature_dim", "history_len", "dtype", "num_frames", "num_slots"):
+            meta[name]  # noqa: B018
+    except (json.JSONDecodeError, KeyError, TypeError) as err:
+        raise CorruptFeatureCacheError(f"{path}: unreadable feature cache metadata ({type(err).__name__}: {err})") from err
+    if meta["version"] != CACHE_VERSION or meta["dtype"] not in _DTYPES:
+        raise CorruptFeatureCacheError(f"{path}: version {meta['version']} / dtype {meta['dtype']!r} not supported "
+                                       f"(expected version {CACHE_VERSION}, dtype in {sorted(_DTYPES)})")  # fmt: skip
+    return meta
+
+
+def cache_clip_features(
+    clip_dir: str | os.PathLike,
+    extract: Extractor,
+    *,
+    tag: str,
+    history_len: int = 16,
+    fp16: bool = False,
+    batch_size: int = 8,
+    overwrite: bool = False,
+) -> bool:
+    """Cache one clip's features under ``tag``; returns False when a matching cache exists (skipped).
+
+    Raises:
+        FileNotFoundError: the clip has no RGB frames (``frames.npz``): regenerate with ``--render``.
+        ValueError: a cache of another K or dtype exists under ``tag`` (use another tag or ``overwrite``).
+        CorruptFeatureCacheError: the existing cache's metadata is unreadable (names the file).
+    """
+    clip_dir = Path(clip_dir)
+    final = feature_dir(clip_dir, tag)
+    dtype = "float16" if fp16 else "float32"
+    if final.exists() and not overwrite:
+        meta = _read_meta(final)
+        if meta["history_len"] != history_len or meta["dtype"] != dtype:
+            raise ValueError(f"{final / META_FILE}: cached with K={meta['history_len']} {meta['dtype']}, asked for "
+                             f"K={history_len} {dtype}; use another tag or overwrite=True")  # fmt: skip
+        return False
+    if not has_frames(clip_dir):
+        raise FileNotFoundError(_no_frames_message(clip_dir))
+    td, _ = load_clip(clip_dir)
+    frames = load_frames(clip_dir)  # [T, Hpx, Wpx, 3]
+    usable = td.get(keys.CLIP_ACTOR_PRESENT).clone() & td.get(keys.CLIP_ACTOR_BOX_VISIBLE).clone()  # [T, M]
+    boxes = td.get(keys.CLIP_ACTOR_BOX).clone()  # [T, M, 4]
+    scene, objects, visible = compute_clip_features(
+        frames, boxes, usable, extract, history_len=history_len, batch_size=batch_size
+    )
+    T, M = usable.shape
+    meta = {
+        "version": CACHE_VERSION,
+        "tag": tag,
+        "feature_dim": int(scene.shape[1]),
+        "history_len": history_len,
+        "dtype": dtype,
+        "num_frames": T,
+        "num_slots": M,
+        "frame_size": [int(frames.shape[1]), int(frames.shape[2])],
+        "before_clip_start": "repeat the first frame",
+    }
+    np_dtype = np.float16 if fp16 else np.float32
+    tmp = final.with_name(f".{tag}.tmp-{os.getpid()}")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    try:
+        _write_npy(tmp / SCENE_FILE, scene.numpy().astype(np_dtype))
+        _write_npy(tmp / OBJECTS_FILE, objects.numpy().astype(np_dtype))
+        _write_npy(tmp / VISIBLE_FILE, visible.numpy())
+        with open(tmp / META_FILE, "w") as f:
+            f.write(json.dumps(meta, indent=1, sort_keys=True))
+            f.flush()
+            os.fsync(f.fileno())
+        if final.exists():  # overwrite=True
+            shutil.rmtree(final)
+        os.replace(tmp, final)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    return True
+
+
+def load_features(
+    clip_dir: str | os.PathLike, tag: str, *, num_frames: int | None = None, num_slots: int | None = None
+) -> tuple[Tensor, Tensor, Tensor, dict]:
+    """Read and validate a clip's cache (into memory: one clip at a time).
+
+    Args:
+        clip_dir: the clip directory.
+        tag: the cache's backbone tag.
+        num_frames, num_slots: T and M the cache must have (the clip's), if given.
+
+    Shapes:
+        Returns (scene [T, D], objects [T, M, D], visible [T, M] bool, meta), scene and objects
+        in the cache's dtype.
+
+    Raises:
+        FileNotFoundError: no cache under ``tag`` (names the directory and the command to build it).
+        CorruptFeatureCacheError: a missing, truncated or inconsistent file (names it).
+    """
+    directory = feature_dir(clip_dir, tag)
+    meta = load_feature_meta(clip_dir, tag)
+    T, M, D = meta["num_frames"], meta["num_slots"], meta["feature_dim"]
+    for name, value, expected in (("num_frames", T, num_frames), ("num_slots", M, num_slots)):
+        if expected is not None and value != expected:
+            raise CorruptFeatureCacheError(f"{directory / META_FILE}: {name} {value} does not match the clip's {expected}")
+    dtype = np.dtype(meta["dtype"])
+    arrays = []
+    for name, shape, array_dtype in (
+        (SCENE_FILE, (T, D), dtype), (OBJECTS_FILE, (T, M, D), dtype), (VISIBLE_FILE, (T, M), np.dtype(bool))
+    ):  # fmt: skip
+        path = directory / name
+        if not path.is_file():
+            raise CorruptFeatureCacheError(f"{path}: missing (a partial feature cache? delete {directory} and re-run)")
+        try:
+            array = np.load(path, allow_pickle=False)
+        except Exception as err:  # truncated or damaged .npy
+            raise CorruptFeatureCacheError(f"{path}: unreadable ({type(err).__name__}: {err})") from err
+        if array.shape != shape or array.dtype != array_dtype:
+            raise CorruptFeatureCacheError(f"{path}: {array.dtype} {list(array.shape)}, expected {array_dtype} {list(shape)}")
+        arrays.append(torch.from_numpy(array))
+    scene, objects, visible = arrays
+    return scene, objects, visible, meta
+
+
+# --- a dataset -----------------------------------------------------------------------------------
+
+
+@dataclass
+class CacheReport:
+    """What :func:`cache_features` did.
+
+    Attributes:
+        tag: the backbone tag.
+        cached: names of the clips computed by this run; skipped: those already cached.
+        clip_bytes: bytes on disk of each clip's cache (cached and skipped), by clip name.
+    """
+
+    tag: str
+    cached: list[str] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)
+    clip_bytes: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def cache_size_per_clip(self) -> float:
+        """Mean bytes on disk of one clip's cache."""
+        return sum(self.clip_bytes.values()) / max(1, len(self.clip_bytes))
+
+
+def _no_frames_message(clip_dir: Path) -> str:
+    return (f"{clip_dir}: the clip has no RGB frames (frames.npz), so its features cannot be cached; "
+            f"regenerate the dataset with --render (python -m torchrl_riskworld.data.generate ... --render)")  # fmt: skip
+
+
+def _clip_dirs(dataset_dir: str | os.PathLike, split: str | None) -> list[Path]:
+    return [path for path, _ in find_clips(dataset_dir, split)]
+
+
+def _bytes(directory: Path) -> int:
+    return sum(path.stat().st_size for path in directory.iterdir() if path.is_file())
+
+
+def cache_features(
+    dataset_dir: str | os.PathLike,
+    extract: Extractor,
+    *,
+    tag: str,
+    history_len: int = 16,
+    split: str | None = None,
+    fp16: bool = False,
+    batch_size: int = 8,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> CacheReport:
+    """Cache the features of every clip of a dataset (of ``split``, every clip if None); resumable.
+
+    Every clip is checked for RGB frames before any is computed. Clips that already hold a
+    matching cache under ``tag`` are skipped. Shows a tqdm bar when ``progress`` and tqdm is installed.
+
+    Raises:
+        FileNotFoundError: a clip without frames (named; regenerate with ``--render``).
+        ValueError: no clips; a cache of another K or dtype under ``tag``.
+    """
+    _check_tag(tag)
+    clip_dirs = _clip_dirs(dataset_dir, split)
+    missing = [path for path in clip_dirs if not has_features(path, tag) and not has_frames(path)]
+    if missing:
+        more = f" (and {len(missing) - 1} more clips)" if len(missing) > 1 else ""
+        raise FileNotFoundError(_no_frames_message(missing[0]) + more)
+    bar = None
+    if progress:
+        try:
+            from tqdm import tqdm
+
+            bar = tqdm(total=len(clip_dirs), unit="clip", desc=f"caching {tag} features")
+        except ImportError:  # pragma: no cover
+            bar = None
+    report = CacheReport(tag=tag)
+    try:
+        for path in clip_dirs:
+            done = cache_clip_features(path, extract, tag=tag, history_len=history_len, fp16=fp16,
+                                       batch_size=batch_size, overwrite=overwrite)  # fmt: skip
+            (report.cached if done else report.skipped).append(path.name)
+            report.clip_bytes[path.name] = _bytes(feature_dir(path, tag))
+            if bar is not None:
+                bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+    return report
+
+
+# --- command line --------------------------------------------------------------------------------
+
+
+def main(argv: Sequence[str] | None = None) -> CacheReport:
+    """``python -m torchrl_riskworld.data.features --data DIR --backbone conv|vjepa2 [...]``."""
+    parser = argparse.ArgumentParser(prog="python -m torchrl_riskworld.data.features", description=__doc__.split("\n")[0])
+    parser.add_argument("--data", required=True, help="dataset directory (DIR/clips/{type}/{name}/)")
+    parser.add_argument("--backbone", required=True, choices=("conv", "vjepa2"))
+    parser.add_argument("--model", default=None, help="vjepa2: hub id, directory or native .pt (default: the paper's "
+                        "ViT-L); conv: a state dict .pt of the default ConvBackbone (default: seeded random init)")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--fp16", action="store_true", help="store float16 (and run under float16 autocast on CUDA)")
+    parser.add_argument("--history-len", type=int, default=16, help="K frames per window (default 16)")
+    parser.add_argument("--batch-size", type=int, default=8, help="windows per backbone call")
+    parser.add_argument("--split", default=None, choices=("train", "val", "test"), help="default: every clip")
+    parser.add_argument("--tag", default=None, help="cache directory name (default: derived from backbone and model)")
+    parser.add_argument("--overwrite", action="store_true", help="recompute clips already cached")
+    parser.add_argument("--no-progress", action="store_true")
+    args = parser.parse_args(argv)
+    backbones = importlib.import_module(BACKBONES_MODULE)  # the sanctioned indirection (module docstring)
+    default_tag, extract = backbones._backbone_extractor(args.backbone, args.model, args.device, fp16=args.fp16)
+    try:
+        report = cache_features(
+            args.data, extract, tag=args.tag or default_tag, history_len=args.history_len, split=args.split,
+            fp16=args.fp16, batch_size=args.batch_size, overwrite=args.overwrite, progress=not args.no_progress,
+        )  # fmt: skip
+    except (FileNotFoundError, ValueError) as err:  # no frames, corrupt cache (CorruptClipError), K mismatch
+        parser.exit(1, f"error: {err}\n")
+    print(f"features {report.tag!r}: {len(report.cached)} clips cached, {len(report.skipped)} already cached; "
+          f"cache_size_per_clip {report.cache_size_per_clip / 2**20:.2f} MiB "
+          f"({report.cache_size_per_clip:.0f} bytes)")  # fmt: skip
+    return report
+
+
+if __name__ == "__main__":
+    main()
