@@ -8,9 +8,15 @@ from torchrl_riskworld.demo import main
 
 @pytest.mark.slow
 def test_demo_end_to_end(tmp_path, capsys):
-    assert main(["--out", str(tmp_path), "--clips-per-type", "1", "--workers", "1"]) == 0
+    argv = ["--out", str(tmp_path), "--clips-per-type", "4", "--workers", "2", "--epochs", "1",
+            "--steps-per-epoch", "3", "--no-progress"]  # fmt: skip
+    assert main(argv) == 0
     metrics = json.loads((tmp_path / "metrics.json").read_text())
-    assert {"Random", "Range (5m)", "Range (10m)", "Kalman"} <= set(metrics)
+    assert {"RiskWorld", "Random", "Range (5m)", "Range (10m)", "Kalman"} <= set(metrics)
     for method in metrics.values():
         assert set(keys.SCENARIO_TYPES) <= set(method) and "f1" in method["all"]
-    assert "| Range (10m) |" in capsys.readouterr().out
+    assert 0.0 < metrics["RiskWorld"]["threshold"] < 1.0
+    assert (tmp_path / "train" / "best.pt").is_file()
+    assert (tmp_path / "eval" / "RiskWorld" / "collision.json").is_file()
+    out = capsys.readouterr().out
+    assert "| Range (10m) |" in out and "| RiskWorld |" in out

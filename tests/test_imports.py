@@ -24,9 +24,11 @@ ALLOWED = {
     "data": {"keys", "geometry", "data"},
     "cache_backbones": {"keys", "geometry", "modules", "data"},  # loaded by name by data.features.main
     "testing": {"keys", "geometry", "data"},
-    "evaluation": {"keys", "config", "geometry", "modules", "objectives", "data", "evaluation"},
-    "rl": {"keys", "config", "geometry", "modules", "objectives", "data", "evaluation", "rl"},
-    "demo": {"keys", "config", "geometry", "modules", "objectives", "data", "evaluation", "rl"},
+    "checkpoint": {"keys", "config", "geometry", "modules", "objectives", "data"},
+    "evaluation": {"keys", "config", "geometry", "modules", "objectives", "data", "checkpoint", "evaluation"},
+    "rl": {"keys", "config", "geometry", "modules", "objectives", "data", "checkpoint", "evaluation", "rl"},
+    "training": {"keys", "config", "geometry", "modules", "objectives", "data", "checkpoint", "evaluation", "rl"},
+    "demo": {"keys", "config", "geometry", "modules", "objectives", "data", "checkpoint", "evaluation", "rl", "training"},
 }
 LAZY_ONLY = {"highway_env", "transformers", "matplotlib", "hydra", "tensorboard", "tqdm", "pygame"}
 

@@ -1,11 +1,13 @@
-"""The main job end to end on a small default: generate a RiskBench-like set, evaluate, print the table.
+"""The main job end to end on a small default: generate a RiskBench-like set, train, evaluate, print the table.
 
-    python -m torchrl_riskworld.demo --out runs/demo [--seed 0] [--clips-per-type 12]
+    python -m torchrl_riskworld.demo --out runs/demo [--seed 0] [--clips-per-type 12] [--epochs 5]
 
-Generates the set (resumable: rerun to complete an interrupted run), runs the rule-based
-baselines on the map-held-out test split and writes ``OUT/metrics.json`` as
-``{method: {type: {...}, "all": {"f1": ...}}}``. Training and evaluating RiskWorld itself joins
-this job with the training recipe; until then the demo says so.
+Generates the set (resumable: rerun to complete an interrupted run), trains RiskWorld's tiny
+preset without world features with :func:`torchrl_riskworld.training.main` (the recipe of
+``examples/train_riskworld.py``) into ``OUT/train``, then evaluates RiskWorld (the
+checkpoint best on validation, at its validation threshold η) and the rule-based baselines on
+the map-held-out test split. Writes the predictions under ``OUT/eval`` and ``OUT/metrics.json``
+as ``{method: {type: {...}, "all": {"f1": ...}}}`` ("RiskWorld" is one of the methods).
 """
 
 from __future__ import annotations
@@ -16,9 +18,19 @@ import os
 import sys
 from pathlib import Path
 
+from torchrl_riskworld import training
 from torchrl_riskworld.data.generate import generate, stats
-from torchrl_riskworld.evaluation.baselines import BASELINES, predict, score
+from torchrl_riskworld.evaluation.__main__ import evaluate
 from torchrl_riskworld.evaluation.report import riskbench_table
+
+
+def train(data: Path, out: Path, *, epochs: int, steps_per_epoch: int | None, seed: int, progress: bool) -> Path:
+    """Train the tiny preset; returns the best checkpoint's path."""
+    argv = ["--data", str(data), "--out", str(out), "--preset", "tiny", "--epochs", str(epochs), "--seed", str(seed),
+            "--progress" if progress else "--no-progress"]  # fmt: skip
+    if steps_per_epoch is not None:
+        argv += ["--steps-per-epoch", str(steps_per_epoch)]
+    return training.main(argv)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -30,16 +42,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=max(1, os.cpu_count() or 1), help="generation workers")
     parser.add_argument("--render", action=argparse.BooleanOptionalAction, default=False,
                         help="also store RGB frames (default: off; the baselines do not read them)")  # fmt: skip
+    parser.add_argument("--epochs", type=int, default=5, help="training epochs of the tiny preset (default 5)")
+    parser.add_argument("--steps-per-epoch", type=int, default=None,
+                        help="optimiser steps per epoch (default: train frames / batch size)")  # fmt: skip
+    parser.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True, help="progress bars")
     args = parser.parse_args(argv)
     data = args.out / "data"
     print(f"1/3 generating {args.clips_per_type} clips per type in {data} ...")
     generate(data, args.clips_per_type, args.seed, workers=args.workers, render=args.render)
     print(stats(data))
-    print("\n2/3 training RiskWorld: not yet available in this version (the training recipe is the next step).")
-    print("\n3/3 evaluating on the map-held-out test split ...")
-    results = {}
-    for baseline in BASELINES.values():
-        results[baseline.name] = score(predict(baseline, data, split="test"), data)
+    print(f"\n2/3 training RiskWorld (tiny preset, {args.epochs} epochs) in {args.out / 'train'} ...")
+    checkpoint = train(data, args.out / "train", epochs=args.epochs, steps_per_epoch=args.steps_per_epoch,
+                       seed=args.seed, progress=args.progress)  # fmt: skip
+    print("\n3/3 evaluating RiskWorld and the baselines on the map-held-out test split ...")
+    results = evaluate(checkpoint, data, split="test", out=args.out / "eval")
     args.out.mkdir(parents=True, exist_ok=True)
     tmp = args.out / ".metrics.json.tmp"
     tmp.write_text(json.dumps(results, indent=1, sort_keys=True))

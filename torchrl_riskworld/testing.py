@@ -15,7 +15,7 @@ from tensordict import TensorDict
 from torch import Tensor
 
 from torchrl_riskworld import keys
-from torchrl_riskworld.data.clip import ClipAnnotation
+from torchrl_riskworld.data.clip import ClipAnnotation, save_clip
 from torchrl_riskworld.data.labels import object_risk_target, temporal_risk_curve
 from torchrl_riskworld.geometry import distance
 
@@ -233,3 +233,38 @@ def make_dummy_clip(
             road_family="highway", layout_id="dummy",
         )  # fmt: skip
     return td, annotation
+
+
+def make_dummy_dataset(root, *, per_split: int = 1, num_frames: int = 30, num_actors: int = 5, corrupt=None):
+    """A dataset directory of :func:`make_dummy_clip` clips: every type in every split, with metadata.
+
+    Args:
+        root: the directory to write (``root/clips/{type}/{name}``, RiskBench-format metadata, split.json).
+        per_split: clips of each type in each split.
+        num_frames, num_actors: size of every clip.
+        corrupt: optional ``corrupt(name, clip)`` called on each clip before it is saved (tests of
+            causality edit the future of a clip with it).
+
+    Returns:
+        ``root`` (a ``pathlib.Path``).
+    """
+    from pathlib import Path
+
+    from torchrl_riskworld.data.generate import write_metadata
+
+    root = Path(root)
+    index = 0
+    for split in ("train", "val", "test"):
+        for _ in range(per_split):
+            for scenario_type in keys.SCENARIO_TYPES:
+                name = f"dummy-{index}_00000_s{index}_clear_"
+                clip, annotation = make_dummy_clip(num_frames=num_frames, num_actors=num_actors,
+                                                   scenario_type=scenario_type, name=name,
+                                                   generator=torch.Generator().manual_seed(index))  # fmt: skip
+                annotation.split = split
+                if corrupt is not None:
+                    corrupt(name, clip)
+                save_clip(root / "clips" / scenario_type / name, clip, annotation)
+                index += 1
+    write_metadata(root)
+    return root

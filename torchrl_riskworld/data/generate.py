@@ -304,7 +304,9 @@ def stats(out: str | os.PathLike) -> str:
         counts = rows[t]
         lines.append(f"| {t} | {counts['train']} | {counts['val']} | {counts['test']} | {summary(lengths[t])} | "
                      f"{summary(objects[t])} | {summary(risk_distance[t])} |")  # fmt: skip
-    lines += ["", "Range(5 m) / Range(10 m) F1 and FA: `python -m torchrl_riskworld.evaluation` once baselines land."]
+    # The Range rules' F1/FA need evaluation, which data may not import (DESIGN §3).
+    lines += ["", f"Range(5 m) / Range(10 m) F1 and FA: python -m torchrl_riskworld.evaluation.baselines --data {out} "
+              "--methods range5 range10 --split test"]
     return "\n".join(lines)
 
 

@@ -1,0 +1,18 @@
+"""Train RiskWorld with the paper's recipe on a RiskBench-like dataset.
+
+    python examples/train_riskworld.py --data runs/demo/data --out runs/train             # paper recipe
+    python examples/train_riskworld.py --data runs/demo/data --out runs/tiny --preset tiny  # ~1 min on CPU
+    python examples/train_riskworld.py ... --resume                                      # continue last.pt
+
+The recipe itself (AdamW, auxiliary warm-up, per-epoch validation choosing η, best/last
+checkpoints, TorchRL logger) is :func:`torchrl_riskworld.training.main`; every field of
+:class:`torchrl_riskworld.training.TrainArgs` is a flag (``--help``). Then evaluate with
+``python -m torchrl_riskworld.evaluation --checkpoint OUT/best.pt --data DIR --split test --out DIR``.
+"""
+
+import sys
+
+from torchrl_riskworld.training import TrainArgs, main, make_config, parse_args  # noqa: F401 (re-exported)
+
+if __name__ == "__main__":
+    print(main(sys.argv[1:]))

@@ -1,0 +1,56 @@
+import json
+
+import pytest
+import torch
+
+from torchrl_riskworld import RiskWorldConfig, keys, make_riskworld
+from torchrl_riskworld.checkpoint import CheckpointError, dataset_hash, load_checkpoint, save_checkpoint
+from torchrl_riskworld.evaluation.__main__ import main
+from torchrl_riskworld.testing import make_dummy_dataset
+
+
+@pytest.fixture
+def checkpoint(tmp_path):
+    data = make_dummy_dataset(tmp_path / "data", num_frames=24)
+    cfg = RiskWorldConfig.tiny(use_world_features=False)
+    torch.manual_seed(0)
+    path = save_checkpoint(tmp_path / "ckpt.pt", model=make_riskworld(cfg), optimizer=None, config=cfg, epoch=0,
+                           step=0, best_metric=None, threshold=0.5, data_hash=dataset_hash(data),
+                           extra={"args": {"features": "none"}})  # fmt: skip
+    return path, data
+
+
+def test_cli_writes_predictions_metrics_and_table(checkpoint, tmp_path, capsys):
+    path, data = checkpoint
+    out = tmp_path / "out"
+    assert main(["--checkpoint", str(path), "--data", str(data), "--split", "test", "--out", str(out),
+                 "--baselines", "range10"]) == 0  # fmt: skip
+    table = capsys.readouterr().out
+    assert "| RiskWorld |" in table and "| Range (10m) |" in table
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert set(metrics) == {"RiskWorld", "Range (10m)"}
+    assert set(keys.SCENARIO_TYPES) <= set(metrics["RiskWorld"]) and "f1" in metrics["RiskWorld"]["all"]
+    for scenario_type in keys.SCENARIO_TYPES:
+        predictions = json.loads((out / "RiskWorld" / f"{scenario_type}.json").read_text())
+        assert len(predictions) == 1
+        frames = next(iter(predictions.values()))
+        assert len(frames) == 24
+        assert all(isinstance(v, bool) for actors in frames.values() for v in actors.values())
+        assert (out / "range10" / f"{scenario_type}.json").is_file()
+
+
+def test_checkpoint_errors_name_the_file(tmp_path):
+    with pytest.raises(FileNotFoundError, match="missing.pt"):
+        load_checkpoint(tmp_path / "missing.pt")
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="bad.pt"):
+        load_checkpoint(bad)
+
+
+def test_dataset_hash_tracks_annotations(tmp_path):
+    data = make_dummy_dataset(tmp_path, num_frames=10)
+    before = dataset_hash(data)
+    assert dataset_hash(data) == before
+    (data / "split.json").write_text("{}")
+    assert dataset_hash(data) != before

@@ -1,0 +1,137 @@
+"""Training checkpoints: save atomically, load with clear errors, rebuild the model.
+
+A checkpoint is one ``torch.save`` file (a dict; loaded with ``weights_only=True``):
+
+- ``format``: :data:`FORMAT_VERSION`;
+- ``model``: the model's ``state_dict``; ``optimizer``: the optimiser's (or None);
+- ``config``: ``RiskWorldConfig.to_dict()`` (the model is rebuilt from it);
+- ``epoch``: epochs completed; ``step``: optimiser steps taken;
+- ``best_metric``: the best validation metric so far (pooled micro-F1 for the example trainer);
+- ``threshold``: η chosen on validation (the decision threshold the evaluation uses);
+- ``data_hash``: :func:`dataset_hash` of the training set;
+- ``extra``: anything else (RNG states, training arguments, validation metrics ...).
+
+Examples:
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> from torchrl_riskworld import RiskWorldConfig, make_riskworld
+    >>> cfg = RiskWorldConfig.tiny()
+    >>> path = Path(tempfile.mkdtemp()) / "ckpt.pt"
+    >>> _ = save_checkpoint(path, model=make_riskworld(cfg), optimizer=None, config=cfg, epoch=1, step=10,
+    ...                 best_metric=0.5, threshold=0.4, data_hash="abc", extra={})
+    >>> model, loaded_cfg, eta = model_from_checkpoint(path)
+    >>> loaded_cfg == cfg, eta
+    (True, 0.4)
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from torchrl_riskworld.config import RiskWorldConfig
+from torchrl_riskworld.modules.world_model import make_riskworld
+
+FORMAT_VERSION = 1
+_REQUIRED = ("format", "model", "config", "epoch", "step", "threshold")
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint file is unreadable or not a RiskWorld checkpoint (the message names the file)."""
+
+
+def save_checkpoint(
+    path: str | os.PathLike,
+    *,
+    model: torch.nn.Module,
+    optimizer: torch.optim.Optimizer | None,
+    config: RiskWorldConfig,
+    epoch: int,
+    step: int,
+    best_metric: float | None,
+    threshold: float,
+    data_hash: str | None,
+    extra: dict[str, Any] | None = None,
+) -> Path:
+    """Write a checkpoint atomically (a temporary file in the same directory, then ``os.replace``)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = {
+        "format": FORMAT_VERSION,
+        "model": model.state_dict(),
+        "optimizer": None if optimizer is None else optimizer.state_dict(),
+        "config": config.to_dict(),
+        "epoch": int(epoch),
+        "step": int(step),
+        "best_metric": None if best_metric is None else float(best_metric),
+        "threshold": float(threshold),
+        "data_hash": data_hash,
+        "extra": dict(extra or {}),
+    }
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        torch.save(payload, tmp)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path
+
+
+def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
+    """Read a checkpoint written by :func:`save_checkpoint`.
+
+    Raises:
+        FileNotFoundError: no such file (names it).
+        CheckpointError: the file is unreadable, truncated, or lacks a checkpoint's fields (names it).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such checkpoint")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:  # noqa: BLE001 -- any unpickling failure means a corrupt file
+        raise CheckpointError(f"{path}: unreadable checkpoint ({type(error).__name__}: {error})") from error
+    if not isinstance(payload, dict) or any(k not in payload for k in _REQUIRED):
+        raise CheckpointError(f"{path}: not a RiskWorld checkpoint (missing fields)")
+    if payload["format"] != FORMAT_VERSION:
+        raise CheckpointError(f"{path}: checkpoint format {payload['format']}, this version reads {FORMAT_VERSION}")
+    return payload
+
+
+def model_from_checkpoint(path: str | os.PathLike) -> tuple[torch.nn.Module, RiskWorldConfig, float]:
+    """Rebuild the model of a checkpoint: ``(model in eval mode, config, threshold η)``."""
+    payload = load_checkpoint(path)
+    cfg = RiskWorldConfig.from_dict(payload["config"])
+    model = make_riskworld(cfg)
+    try:
+        model.load_state_dict(payload["model"])
+    except RuntimeError as error:
+        raise CheckpointError(f"{path}: weights do not match the stored config ({error})") from error
+    return model.eval(), cfg, float(payload["threshold"])
+
+
+def dataset_hash(dataset_dir: str | os.PathLike) -> str:
+    """SHA-256 (hex) over every clip's ``annotation.json`` and the dataset's ``split.json``.
+
+    Paths (relative to ``dataset_dir``) and contents both enter the hash, so renaming, moving,
+    relabelling or re-splitting a clip changes it.
+    """
+    root = Path(dataset_dir)
+    files = sorted(root.glob("clips/*/*/annotation.json"))
+    split = root / "split.json"
+    if split.is_file():
+        files.append(split)
+    if not files:
+        raise FileNotFoundError(f"{root}: no annotation files or split.json (is it a dataset directory?)")
+    digest = hashlib.sha256()
+    for file in files:
+        digest.update(file.relative_to(root).as_posix().encode())
+        digest.update(b"\0")
+        digest.update(file.read_bytes())
+        digest.update(b"\0")
+    return digest.hexdigest()

@@ -1,0 +1,135 @@
+"""Causal per-frame inference of a RiskWorld model over a dataset, and the decision threshold η.
+
+:func:`predict_clips` runs a model (eval mode, no gradients) over every frame of every clip of a
+:class:`~torchrl_riskworld.data.clips.ClipDataset`, in the windows of
+:meth:`~torchrl_riskworld.data.clips.ClipDataset.iterate_windows`. The window of frame t holds
+frames t-K+1 … t as model inputs; its future targets are dropped (every ``("target", ...)`` key
+and the ``"window"`` bookkeeping) before the forward, so a prediction at t never depends on a
+frame after t nor on an annotation.
+
+Scores are σ(risk_logit) per candidate, mapped back to actor ids through ``("objects", "id")``.
+Every actor present in frame t is listed: candidates with their score, the other present
+actors (beyond the candidate radius or the N nearest) with score 0, as the baselines list
+every present actor. :func:`threshold_predictions` turns scores into RiskBench's boolean format
+and :func:`choose_threshold` picks η on a split (validation) to maximise the micro-F1 pooled over
+the four scenario types, with the same counting rules as
+:func:`~torchrl_riskworld.evaluation.metrics.evaluate_type`.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping, Sequence
+
+import torch
+
+from torchrl_riskworld import keys
+from torchrl_riskworld.data.clips import ClipDataset, iterate_windows
+from torchrl_riskworld.evaluation.metrics import load_metadata, precision_recall_f1
+
+Scores = dict[str, dict[str, dict[int, dict[str, float]]]]  # {type: {scenario: {frame: {actor_id: score}}}}
+
+#: Default grid of thresholds tried by :func:`choose_threshold`: 0.01, 0.02, …, 0.99.
+DEFAULT_GRID = tuple(round(0.01 * i, 2) for i in range(1, 100))
+
+
+@torch.no_grad()
+def predict_clips(model: torch.nn.Module, dataset: ClipDataset, batch_size: int = 256) -> Scores:
+    """Risk scores σ(r_t^i) of every present actor at every frame of every clip of ``dataset``.
+
+    The model is put in eval mode for the pass (its previous mode is restored afterwards).
+
+    Args:
+        model: a RiskWorld model (``make_riskworld(cfg)``) whose K, N match the dataset's windows.
+        dataset: the clips to score.
+        batch_size: windows per forward.
+
+    Returns:
+        ``{type: {scenario: {frame: {actor_id: score}}}}`` with every scenario type present as a
+        key, frames as clip frame numbers (int), actor ids as strings, scores in [0, 1].
+    """
+    was_training = model.training
+    model.eval()
+    out: Scores = {t: {} for t in keys.SCENARIO_TYPES}
+    storage = dataset.storage
+    try:
+        for window in iterate_windows(dataset, batch_size):
+            clip = window.get(keys.WINDOW_CLIP)  # [B]
+            frame = window.get(keys.WINDOW_FRAME)  # [B]
+            anchor = window.get(keys.WINDOW_ANCHOR)  # [B]
+            inputs = window.exclude(keys.TARGET, keys.WINDOW)  # the model sees frames <= t only
+            result = model(inputs)
+            score = torch.sigmoid(result.get(keys.RISK_LOGIT).float())  # [B, N]
+            mask = result.get(keys.OBJECT_MASK)  # [B, N]
+            ids = result.get(keys.OBJECT_ID)  # [B, N]
+            at_t = storage.get(anchor)  # the frame t items: who is present at t
+            present = at_t.get(keys.CLIP_ACTOR_PRESENT)  # [B, M]
+            slot_ids = at_t.get(keys.CLIP_ACTOR_ID)  # [B, M]
+            for b in range(clip.shape[0]):
+                annotation = dataset.annotations[int(clip[b])]
+                actors = {str(i): 0.0 for i in slot_ids[b][present[b]].tolist()}
+                for i, s in zip(ids[b][mask[b]].tolist(), score[b][mask[b]].tolist(), strict=True):
+                    actors[str(i)] = float(s)
+                scenario = out[annotation.scenario_type].setdefault(annotation.name, {})
+                scenario[int(frame[b])] = actors
+    finally:
+        model.train(was_training)
+    return out
+
+
+def threshold_predictions(scores: Mapping, eta: float) -> dict:
+    """RiskBench's boolean predictions from scores: an actor is flagged when its score is >= ``eta``.
+
+    Works on any nesting of dicts whose leaves are scores (one type's ``{scenario: {frame: {id: s}}}``
+    or the whole ``{type: ...}``); the structure is kept.
+    """
+    return {k: threshold_predictions(v, eta) if isinstance(v, Mapping) else bool(v >= eta) for k, v in scores.items()}
+
+
+def _labelled_pairs(scores_by_type: Mapping, metadata_dir: str | os.PathLike) -> tuple[torch.Tensor, torch.Tensor]:
+    # Every listed (scenario, frame, actor) pair of every type: its score and whether it is positive.
+    values, labels = [], []
+    for scenario_type, scenarios in scores_by_type.items():
+        if not scenarios:
+            continue
+        truth = load_metadata(metadata_dir, scenario_type)
+        missing = [s for s in scenarios if s not in truth]
+        if missing:
+            raise ValueError(f"{scenario_type}: scenarios missing from the metadata in {metadata_dir}: {missing[:5]}")
+        for scenario, frames in scenarios.items():
+            for frame, actors in frames.items():
+                for actor, value in actors.items():
+                    values.append(float(value))
+                    labels.append(truth[scenario].positive(int(frame), actor))
+    return torch.tensor(values, dtype=torch.float64), torch.tensor(labels, dtype=torch.bool)
+
+
+def choose_threshold(
+    scores_by_type: Mapping, metadata_dir: str | os.PathLike, grid: Sequence[float] = DEFAULT_GRID
+) -> tuple[float, float]:
+    """The threshold η of ``grid`` with the best micro-F1 pooled over the scenario types.
+
+    TP / FP / FN are counted as :func:`~torchrl_riskworld.evaluation.metrics.evaluate_type`
+    counts them (over the listed pairs) and summed over the types; ties go to the smallest η.
+
+    Args:
+        scores_by_type: ``{type: {scenario: {frame: {actor_id: score}}}}`` (:func:`predict_clips`).
+        metadata_dir: the RiskBench metadata of those scenarios (a dataset directory).
+        grid: candidate thresholds.
+
+    Returns:
+        ``(eta, f1)``.
+    """
+    if len(grid) == 0:
+        raise ValueError("grid must hold at least one threshold")
+    values, labels = _labelled_pairs(scores_by_type, metadata_dir)
+    best_eta, best_f1 = float(grid[0]), -1.0
+    for eta in grid:
+        flagged = values >= eta
+        tp = int((flagged & labels).sum())
+        fp = int((flagged & ~labels).sum())
+        fn = int((~flagged & labels).sum())
+        _, _, f1 = precision_recall_f1(tp, fp, fn)
+        if f1 > best_f1:
+            best_eta, best_f1 = float(eta), float(f1)
+    return best_eta, best_f1
