@@ -15,23 +15,12 @@ no download is needed.
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 
 import torch
+from timing import median_seconds  # benchmarks/timing.py (the script's folder is on sys.path)
 
 from torchrl_riskworld.data.features import cache_size_per_clip
 from torchrl_riskworld.modules.visual import ConvBackbone, VJEPA2Backbone, extract_features
-
-
-def _median(fn, repeats: int) -> float:
-    fn()  # warm-up
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
 
 
 def _vjepa2(device: str, **config):
@@ -61,7 +50,7 @@ def main() -> None:
         print("transformers is not installed: V-JEPA2 skipped (pip install 'torchrl_riskworld[vision]')")
     for name, backbone in backbones.items():
         with torch.no_grad():
-            seconds = _median(lambda b=backbone: extract_features(b, video, boxes), 1 if "ViT-L" in name else args.repeats)
+            seconds = median_seconds(lambda b=backbone: extract_features(b, video, boxes), 1 if "ViT-L" in name else args.repeats)
         dim = backbone.feature_dim
         size = cache_size_per_clip(160, 20, dim, fp16=True)
         print(f"{name}: {seconds:.3f} s per clip window; cache per 8 s clip (T 160, 20 actors, fp16): "

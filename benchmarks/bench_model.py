@@ -12,23 +12,11 @@ from __future__ import annotations
 
 import argparse
 import platform
-import statistics
-import time
 
 import torch
+from timing import median_seconds  # benchmarks/timing.py (the script's folder is on sys.path)
 
 from torchrl_riskworld import RiskWorldConfig, RiskWorldLoss, make_dummy_batch, make_riskworld
-
-
-def _median_seconds(fn, repeats: int, warmup: int) -> float:
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
 
 
 def eval_latency(cfg: RiskWorldConfig, batch_size: int, repeats: int, warmup: int) -> float:
@@ -40,7 +28,7 @@ def eval_latency(cfg: RiskWorldConfig, batch_size: int, repeats: int, warmup: in
         with torch.no_grad():
             model(td.clone(False))
 
-    return _median_seconds(run, repeats, warmup)
+    return median_seconds(run, repeats, warmup)
 
 
 def train_step_time(cfg: RiskWorldConfig, batch_size: int, repeats: int, warmup: int) -> float:
@@ -56,7 +44,7 @@ def train_step_time(cfg: RiskWorldConfig, batch_size: int, repeats: int, warmup:
         total.backward()
         optim.step()
 
-    return _median_seconds(run, repeats, warmup)
+    return median_seconds(run, repeats, warmup)
 
 
 def main() -> None:

@@ -13,12 +13,12 @@ as ``{method: {type: {...}, "all": {"f1": ...}}}`` ("RiskWorld" is one of the me
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 from pathlib import Path
 
 from torchrl_riskworld import training
+from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.generate import generate, stats
 from torchrl_riskworld.evaluation.__main__ import evaluate
 from torchrl_riskworld.evaluation.report import riskbench_table
@@ -56,10 +56,7 @@ def main(argv: list[str] | None = None) -> int:
                        seed=args.seed, progress=args.progress)  # fmt: skip
     print("\n3/3 evaluating RiskWorld and the baselines on the map-held-out test split ...")
     results = evaluate(checkpoint, data, split="test", out=args.out / "eval")
-    args.out.mkdir(parents=True, exist_ok=True)
-    tmp = args.out / ".metrics.json.tmp"
-    tmp.write_text(json.dumps(results, indent=1, sort_keys=True))
-    os.replace(tmp, args.out / "metrics.json")
+    write_json_atomic(args.out / "metrics.json", results)
     print(riskbench_table(results))
     print(f"\nmetrics: {args.out / 'metrics.json'}")
     return 0

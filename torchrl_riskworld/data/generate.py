@@ -39,6 +39,7 @@ from pathlib import Path
 import torch
 
 from torchrl_riskworld import keys
+from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.clip import (
     ANNOTATION_FILE,
     CLIPS_DIR,
@@ -133,7 +134,7 @@ def generate(out: str | os.PathLike, clips_per_type: int, seed: int, *, workers:
     """Generate (or complete) a dataset in ``out``; returns counts of written, skipped and failed clips."""
     out = Path(out)
     (out / CLIPS_DIR).mkdir(parents=True, exist_ok=True)
-    _write_json(out / "manifest.json", {"clips_per_type": clips_per_type, "seed": seed, "render": render,
+    write_json_atomic(out / "manifest.json", {"clips_per_type": clips_per_type, "seed": seed, "render": render,
                                         "generator": "torchrl_riskworld.data.generate"})  # fmt: skip
     for stale in (out / CLIPS_DIR).glob("*/.*.tmp-*"):  # left by an interrupted run
         shutil.rmtree(stale, ignore_errors=True)
@@ -194,11 +195,6 @@ def _chunks(by_family: dict[str, list[Job]], workers: int) -> list[list[Job]]:
     return sorted(pieces, key=len, reverse=True)
 
 
-def _write_json(path: Path, value) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(value, indent=1, sort_keys=True))
-    os.replace(tmp, path)
 
 
 def annotations(out: str | os.PathLike) -> list[ClipAnnotation]:
@@ -228,11 +224,11 @@ def write_metadata(out: str | os.PathLike) -> None:
         split["clips"][name] = annotation.split
         split["layouts"][annotation.layout_id] = annotation.split
     for t in keys.SCENARIO_TYPES:
-        _write_json(out / "GT_risk" / f"{t}.json", risk[t])
-        _write_json(out / "GT_critical_point" / f"{t}.json", critical[t])
+        write_json_atomic(out / "GT_risk" / f"{t}.json", risk[t])
+        write_json_atomic(out / "GT_critical_point" / f"{t}.json", critical[t])
     for t in WINDOWED:
-        _write_json(out / "behavior" / f"{t}.json", behavior[t])
-    _write_json(out / SPLIT_FILE, split)
+        write_json_atomic(out / "behavior" / f"{t}.json", behavior[t])
+    write_json_atomic(out / SPLIT_FILE, split)
 
 
 def check(out: str | os.PathLike) -> list[str]:

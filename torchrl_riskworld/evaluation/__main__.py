@@ -12,13 +12,13 @@ as ``{method: {type: {...}, "all": {"f1": ...}}}``, and prints a table like the 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 from pathlib import Path
 
 from torchrl_riskworld import keys
 from torchrl_riskworld.checkpoint import load_checkpoint, model_from_checkpoint
+from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.clips import ClipDataset
 from torchrl_riskworld.evaluation.baselines import BASELINES, predict, score
 from torchrl_riskworld.evaluation.predict import predict_clips, threshold_predictions
@@ -27,11 +27,6 @@ from torchrl_riskworld.evaluation.report import riskbench_table
 METHOD = "RiskWorld"
 
 
-def _write_json(path: Path, value) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(value, indent=1, sort_keys=True))
-    os.replace(tmp, path)
 
 
 def evaluate(
@@ -75,17 +70,17 @@ def evaluate(
         results[METHOD]["threshold"] = eta
         if out is not None:
             for scenario_type in keys.SCENARIO_TYPES:
-                _write_json(out / METHOD / f"{scenario_type}.json", predictions[scenario_type])
-                _write_json(out / METHOD / "scores" / f"{scenario_type}.json", scores[scenario_type])
+                write_json_atomic(out / METHOD / f"{scenario_type}.json", predictions[scenario_type])
+                write_json_atomic(out / METHOD / "scores" / f"{scenario_type}.json", scores[scenario_type])
     for name in baselines:
         baseline = BASELINES[name]
         predictions = predict(baseline, data, split)
         results[baseline.name] = score(predictions, data)
         if out is not None:
             for scenario_type, scenarios in predictions.items():
-                _write_json(out / name / f"{scenario_type}.json", scenarios)
+                write_json_atomic(out / name / f"{scenario_type}.json", scenarios)
     if out is not None:
-        _write_json(out / "metrics.json", results)
+        write_json_atomic(out / "metrics.json", results)
     return results
 
 

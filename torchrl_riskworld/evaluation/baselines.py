@@ -21,7 +21,6 @@ CLI::
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import sys
@@ -34,6 +33,7 @@ import torch
 from torch import Tensor
 
 from torchrl_riskworld import keys
+from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.clip import CLIPS_DIR, ClipAnnotation, load_clip
 from torchrl_riskworld.evaluation.metrics import evaluate_type
 from torchrl_riskworld.geometry import box_corners, boxes_overlap, distance
@@ -284,18 +284,13 @@ def main(argv: list[str] | None = None) -> int:
         results[baseline.name] = score(predictions, args.data)
         if args.out is not None:
             for scenario_type, scenarios in predictions.items():
-                _write_json(args.out / method / f"{scenario_type}.json", scenarios)
+                write_json_atomic(args.out / method / f"{scenario_type}.json", scenarios)
     if args.out is not None:
-        _write_json(args.out / "metrics.json", results)
+        write_json_atomic(args.out / "metrics.json", results)
     print(riskbench_table(results))
     return 0
 
 
-def _write_json(path: Path, value) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(value, indent=1, sort_keys=True))
-    os.replace(tmp, path)
 
 
 if __name__ == "__main__":

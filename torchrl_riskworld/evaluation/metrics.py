@@ -42,7 +42,6 @@ import json
 import math
 import os
 import sys
-import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -51,6 +50,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from torchrl_riskworld.data.atomic import write_text_atomic
 from torchrl_riskworld.keys import SCENARIO_TYPES
 
 __all__ = [
@@ -537,20 +537,6 @@ def persistence_forecast(current_prob: Tensor, horizon: int) -> Tensor:
 # --- command line ---------------------------------------------------------------------------------
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m torchrl_riskworld.evaluation.metrics",
@@ -590,7 +576,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(str(exc))
     text = json.dumps(results, indent=2) + "\n"
     if args.out is not None:
-        _write_atomic(args.out, text)
+        write_text_atomic(args.out, text)
     sys.stdout.write(text)
     return 0
 
