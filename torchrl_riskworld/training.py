@@ -26,7 +26,7 @@ from pathlib import Path
 
 import torch
 
-from torchrl_riskworld import RiskWorldConfig, RiskWorldLoss, make_riskworld
+from torchrl_riskworld import ABLATIONS, RiskWorldConfig, RiskWorldLoss, make_riskworld
 from torchrl_riskworld.checkpoint import dataset_hash, load_checkpoint, save_checkpoint
 from torchrl_riskworld.data.clips import ClipDataset
 from torchrl_riskworld.evaluation.predict import choose_threshold, predict_clips
@@ -44,6 +44,8 @@ class TrainArgs:
     out: str = _arg("runs/train", "output directory: last.pt, best.pt, logs/")
     preset: str = _arg("paper", "config preset: 'paper' (the paper's sizes) or 'tiny' (seconds on a CPU)",
                        choices=("paper", "tiny"))  # fmt: skip
+    ablation: str = _arg("full", "the paper's Table 3 variant to train (a key of torchrl_riskworld.ABLATIONS)",
+                         choices=tuple(ABLATIONS))  # fmt: skip
     features: str = _arg("none", "feature-cache tag to read, or 'none' (no world features: use_world_features=False)")
     epochs: int | None = _arg(None, "epochs (default: the preset's, 10 for paper)")
     batch_size: int | None = _arg(None, "windows per step (default: the preset's, 64 for paper)")
@@ -77,6 +79,7 @@ def parse_args(argv: list[str] | None = None) -> TrainArgs:
 
 def make_config(args: TrainArgs) -> RiskWorldConfig:
     cfg = RiskWorldConfig.tiny() if args.preset == "tiny" else RiskWorldConfig.paper()
+    cfg = cfg.ablate(args.ablation)
     overrides = {name: getattr(args, name) for name in ("epochs", "batch_size", "lr", "weight_decay")
                  if getattr(args, name) is not None}  # fmt: skip
     if args.features == "none":

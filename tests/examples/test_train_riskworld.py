@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from torchrl_riskworld import training
+from torchrl_riskworld import RiskWorldConfig, training
 from torchrl_riskworld.checkpoint import dataset_hash, load_checkpoint, model_from_checkpoint
 from torchrl_riskworld.testing import make_dummy_dataset
 
@@ -30,6 +30,18 @@ def test_args_have_help_and_defaults():
     assert (paper.lr, paper.batch_size, paper.epochs, paper.aux_warmup_epochs) == (1e-4, 64, 10, 2.0)
     assert not paper.use_world_features  # --features none
     assert all(f.metadata.get("help") for f in dataclasses.fields(training.TrainArgs))
+
+
+@pytest.mark.parametrize("name", ["deterministic_gru", "no_future_rollout", "no_relation_attention"])
+def test_ablation_flag_selects_the_variant(name):
+    cfg = training.make_config(training.parse_args(["--preset", "tiny", "--ablation", name]))
+    assert cfg == RiskWorldConfig.tiny().ablate(name).replace(use_world_features=False)
+
+
+def test_unknown_ablation_is_refused(capsys):
+    with pytest.raises(SystemExit):
+        training.parse_args(["--ablation", "no_such_variant"])
+    assert "invalid choice" in capsys.readouterr().err
 
 
 def test_script_help_runs():
