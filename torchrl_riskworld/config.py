@@ -48,6 +48,9 @@ class RiskWorldConfig:
         state_dim: stochastic RSSM state z.
         num_heads: heads of the relation attention.
         min_std: floor of the prior/posterior standard deviations.
+        action_dim: A, width of the ego action the object prior reads (0, the paper's model: no
+            action; > 0: an action-conditioned rollout for model-based agents, reading
+            ``keys.EGO_FUTURE_ACTION``).
 
     Physical constants:
         frame_dt: Δt, duration of one frame and of one rollout step [s].
@@ -91,6 +94,7 @@ class RiskWorldConfig:
     state_dim: int = 64
     num_heads: int = 4
     min_std: float = 0.1
+    action_dim: int = 0
 
     frame_dt: float = 0.05
     ttr_threshold: float = 0.5
@@ -136,6 +140,10 @@ class RiskWorldConfig:
             raise ValueError(
                 f"hidden_dim ({self.hidden_dim}) must be divisible by num_heads ({self.num_heads})"
             )
+        if not isinstance(self.action_dim, int) or isinstance(self.action_dim, bool) or self.action_dim < 0:
+            raise ValueError(f"RiskWorldConfig.action_dim must be an int >= 0, got {self.action_dim!r}")
+        if self.action_dim and self.rollout == "none":
+            raise ValueError("action_dim > 0 needs a recurrent rollout ('rssm' or 'gru'), not rollout='none'")
         if self.rollout not in ("rssm", "gru", "none"):
             raise ValueError(f"rollout must be 'rssm', 'gru' or 'none', got {self.rollout!r}")
         if not 0.0 < self.ttr_threshold < 1.0:

@@ -35,6 +35,9 @@ EGO = "ego"
 EGO_STATE = (EGO, "state")  # [*B, F_ego]
 EGO_HISTORY = (EGO, "history")  # [*B, K, F_ego]
 EGO_HISTORY_MASK = (EGO, "history_mask")  # [*B, K] bool, frame observed (False before the clip start)
+# Ego actions over the H future steps, read only by an action-conditioned rollout (action_dim > 0):
+# a decision of the agent, not an observation of the future. Layout: EGO_ACTION_FIELDS.
+EGO_FUTURE_ACTION = (EGO, "future_action")  # [*B, H, A]
 
 # --- inputs: pixels and cached backbone features ---------------------------------------------
 VIDEO = "video"  # [*B, K, C, Hpx, Wpx] uint8, optional raw frames
@@ -97,6 +100,11 @@ OBJECT_STATE_FIELDS = (
 #: Fields of ``EGO_STATE`` / ``EGO_HISTORY``.
 EGO_STATE_FIELDS = (
     "speed",  # [m/s]
+    "acceleration",  # [m/s²], longitudinal
+    "yaw_rate",  # [rad/s]
+)
+#: Fields of ``EGO_FUTURE_ACTION`` (what an ego does over one step, as logged clips record it).
+EGO_ACTION_FIELDS = (
     "acceleration",  # [m/s²], longitudinal
     "yaw_rate",  # [rad/s]
 )

@@ -96,3 +96,62 @@ def test_mismatched_parts_rejected():
             prior=ObjectRSSMPrior(**DIMS), posterior=ObjectRSSMPosterior(token_dim=5, **DIMS),
             token_dim=7, hidden_dim=8, horizon=2,
         )
+
+
+def make_action_rollout(horizon=4, action_dim=2):
+    return ObjectRSSMRollout(
+        prior=ObjectRSSMPrior(action_dim=action_dim, **DIMS),
+        posterior=ObjectRSSMPosterior(token_dim=5, **DIMS),
+        token_dim=5,
+        hidden_dim=8,
+        horizon=horizon,
+    )
+
+
+def test_action_conditioned_rollout_reads_the_actions():
+    torch.manual_seed(0)
+    rollout = make_action_rollout().eval()
+    token, mask = torch.randn(2, 3, 5), torch.tensor([[True, False, True], [True, True, False]])
+    action = torch.randn(2, 4, 2)
+    belief, *_ = rollout(token, mask, action)
+    assert belief.shape == (2, 3, 4, 6)
+    other = action.clone()
+    other[:, 2:] += 1.0  # change the actions from step 3 on
+    moved, *_ = rollout(token, mask, other)
+    torch.testing.assert_close(moved[:, :, :2], belief[:, :, :2])  # the past of step 3 is unchanged
+    assert not torch.allclose(moved[:, :, 2:][mask], belief[:, :, 2:][mask])
+    assert (moved[~mask] == 0).all()
+
+
+def test_action_is_required_exactly_when_conditioned():
+    token, mask = torch.randn(1, 2, 5), torch.ones(1, 2, dtype=torch.bool)
+    with pytest.raises(ValueError, match="action-conditioned"):
+        make_action_rollout()(token, mask)
+    with pytest.raises(ValueError, match="takes no action"):
+        make_rollout()(token, mask, torch.zeros(1, 4, 2))
+    with pytest.raises(AssertionError):
+        make_action_rollout()(token, mask, torch.zeros(1, 3, 2))  # H = 4 steps
+
+
+def test_initial_and_step_compose_to_the_rollout():
+    torch.manual_seed(0)
+    rollout = make_action_rollout(horizon=3).eval()
+    token, action = torch.randn(4, 5), torch.randn(4, 3, 2)
+    belief, state, *dists = rollout.roll(token, action)
+    h, _, *initial_dists = rollout.initial(token)
+    for first, second in zip(dists, initial_dists):
+        torch.testing.assert_close(first, second)
+    for k in range(3):
+        h, z = rollout.step(h, action[:, k])
+        torch.testing.assert_close(belief[:, k], h)
+        torch.testing.assert_close(state[:, k], z)
+
+
+def test_sample_attribute_overrides_the_mode():
+    rollout = make_rollout().eval()
+    token, mask = torch.randn(2, 4, 5), torch.ones(2, 4, dtype=torch.bool)
+    rollout.sample = True
+    assert not torch.allclose(rollout(token, mask)[0], rollout(token, mask)[0])
+    rollout.train()
+    rollout.sample = False
+    torch.testing.assert_close(rollout(token, mask)[0], rollout(token, mask)[0])

@@ -230,3 +230,18 @@ def test_missing_key_and_wrong_mask_dtype(cfg, batch):
 def test_config_feature_dims_must_match_schema():
     with pytest.raises(ValueError, match="object_feature_dim"):
         make_riskworld(RiskWorldConfig.tiny(object_feature_dim=10))
+
+
+def test_action_conditioned_model_reads_the_future_action():
+    cfg = RiskWorldConfig.tiny(action_dim=2, use_world_features=False)
+    model = make_riskworld(cfg).eval()
+    assert keys.EGO_FUTURE_ACTION in model.in_keys
+    td = make_dummy_batch(cfg, batch_size=[3], generator=torch.Generator().manual_seed(0))
+    td.set(keys.EGO_FUTURE_ACTION, torch.zeros(3, cfg.horizon, 2))
+    first = model(td.clone()).get(keys.PRED_DIST)
+    td.set(keys.EGO_FUTURE_ACTION, torch.ones(3, cfg.horizon, 2))
+    second = model(td.clone()).get(keys.PRED_DIST)
+    mask = td.get(keys.OBJECT_MASK)
+    assert not torch.allclose(first[mask], second[mask])
+    with pytest.raises(ValueError, match="recurrent rollout"):
+        RiskWorldConfig.tiny(action_dim=2, rollout="none")

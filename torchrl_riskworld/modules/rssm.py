@@ -20,10 +20,14 @@ def _gaussian(raw: Tensor, min_std: float) -> tuple[Tensor, Tensor]:
 
 
 class ObjectRSSMPrior(nn.Module):
-    """Diagonal-Gaussian prior p(z | h) from the deterministic state alone.
+    """Diagonal-Gaussian prior p(z | h) from the deterministic state (and optionally the ego action).
 
     std = softplus(·) + ``min_std`` (a smooth floor). With ``stochastic=False`` the network
     predicts the mean only and the std is zero: the deterministic-GRU ablation.
+
+    The paper's prior reads h alone (``action_dim=0``, the default). With ``action_dim=A > 0``
+    it reads [h, a], a being the ego action applied during the step, so that model-based agents
+    can imagine every object's future under their own actions (p(z_k | h_{k-1}, a_{k-1})).
 
     Args:
         belief_dim: width of h.
@@ -31,9 +35,10 @@ class ObjectRSSMPrior(nn.Module):
         hidden_dim: width of the MLP.
         min_std: std floor.
         stochastic: predict a std (True) or a deterministic z (False).
+        action_dim: A, width of the ego action (0: no action input).
 
     Shapes:
-        belief: [*, D_h]. Returns (mean [*, Z], std [*, Z]).
+        belief: [*, D_h]; action: [*, A] (only when ``action_dim > 0``). Returns (mean [*, Z], std [*, Z]).
 
     Examples:
         >>> import torch
@@ -43,15 +48,27 @@ class ObjectRSSMPrior(nn.Module):
         (torch.Size([4, 2]), True)
     """
 
-    def __init__(self, *, belief_dim: int, state_dim: int, hidden_dim: int, min_std: float, stochastic: bool = True):
+    def __init__(
+        self, *, belief_dim: int, state_dim: int, hidden_dim: int, min_std: float, stochastic: bool = True,
+        action_dim: int = 0,
+    ):  # fmt: skip
         super().__init__()
-        self.belief_dim, self.state_dim = belief_dim, state_dim
+        if action_dim < 0:
+            raise ValueError(f"action_dim must be >= 0, got {action_dim}")
+        self.belief_dim, self.state_dim, self.action_dim = belief_dim, state_dim, action_dim
         self.min_std, self.stochastic = min_std, stochastic
         out = 2 * state_dim if stochastic else state_dim
-        self.net = MLP(in_dim=belief_dim, hidden_dim=hidden_dim, out_dim=out)
+        self.net = MLP(in_dim=belief_dim + action_dim, hidden_dim=hidden_dim, out_dim=out)
 
-    def forward(self, belief: Tensor) -> tuple[Tensor, Tensor]:
+    def forward(self, belief: Tensor, action: Tensor | None = None) -> tuple[Tensor, Tensor]:
         assert belief.shape[-1] == self.belief_dim, (belief.shape, self.belief_dim)
+        if self.action_dim:
+            if action is None:
+                raise ValueError(f"this prior is action-conditioned (action_dim={self.action_dim}): pass the action")
+            assert action.shape == (*belief.shape[:-1], self.action_dim), (action.shape, belief.shape, self.action_dim)
+            belief = torch.cat((belief, action), dim=-1)
+        elif action is not None:
+            raise ValueError("this prior takes no action (action_dim=0)")
         raw = self.net(belief)
         if not self.stochastic:
             return raw, torch.zeros_like(raw)
@@ -99,7 +116,16 @@ class ObjectRSSMRollout(nn.Module):
     h_init = tanh(f_init(x̃)); z_0 ~ q(z_0 | h_init, x̃); h_0 = GRU(z_0, h_init); then for
     k = 1..H: z_k ~ p(z_k | h_{k-1}), h_k = GRU(z_k, h_{k-1}). No observation enters after k = 0.
     In training mode z is sampled (reparameterised); in eval mode the posterior mean is used at
-    k = 0 and prior means afterwards, so eval outputs are deterministic.
+    k = 0 and prior means afterwards, so eval outputs are deterministic. Setting the attribute
+    :attr:`sample` to True samples in eval mode too (sampled futures for rollout uncertainty),
+    False never samples; None (the default) follows the training mode.
+
+    With an action-conditioned prior (``prior.action_dim = A > 0``) the forward takes the ego
+    actions of the H future steps, ``action[..., k-1, :]`` driving the transition into step k,
+    shared by every object of a batch element.
+
+    For step-by-step use (imagination): :meth:`initial` gives (h_0, z_0) of packed tokens and
+    :meth:`step` advances (h, a) by one step; :meth:`roll` is their composition.
 
     Padded candidates are not rolled out: their outputs are zero.
 
@@ -114,7 +140,7 @@ class ObjectRSSMRollout(nn.Module):
         horizon: H.
 
     Shapes:
-        token: [*B, N, D]; mask: [*B, N] bool. Returns
+        token: [*B, N, D]; mask: [*B, N] bool; action: [*B, H, A] (action-conditioned prior only). Returns
         belief [*B, N, H, D_h], state [*B, N, H, Z] and, when stochastic, the k = 0 prior mean/std
         and posterior mean/std, each [*B, N, Z].
 
@@ -144,36 +170,64 @@ class ObjectRSSMRollout(nn.Module):
         self.token_dim, self.horizon = token_dim, horizon
         self.belief_dim, self.state_dim = prior.belief_dim, prior.state_dim
         self.stochastic = prior.stochastic
+        self.action_dim = prior.action_dim
         self.init = MLP(in_dim=token_dim, hidden_dim=hidden_dim, out_dim=self.belief_dim)
         self.cell = nn.GRUCell(self.state_dim, self.belief_dim)
+        self.sample: bool | None = None
 
     def _draw(self, mean: Tensor, std: Tensor) -> Tensor:
-        if self.stochastic and self.training:
+        sample = self.training if self.sample is None else self.sample
+        if self.stochastic and sample:
             return mean + std * torch.randn_like(std)
         return mean
 
-    def roll(self, token: Tensor) -> tuple[Tensor, ...]:
-        """The rollout on packed rows: token [R, D] -> belief [R, H, D_h], state [R, H, Z], 4 × [R, Z]."""
+    def initial(self, token: Tensor) -> tuple[Tensor, ...]:
+        """h_0 and z_0 of packed tokens [R, D], with the k = 0 prior and posterior: 6 × [R, ·].
+
+        Returns (h_0 [R, D_h], z_0 [R, Z], prior_mean, prior_std, posterior_mean, posterior_std).
+        The k = 0 prior is p(z_0 | h_init) (with a zero action when action-conditioned: no action
+        precedes the observation).
+        """
         h_init = torch.tanh(self.init(token))  # [R, D_h]
-        prior_mean, prior_std = self.prior(h_init)
+        no_action = h_init.new_zeros(*h_init.shape[:-1], self.action_dim) if self.action_dim else None
+        prior_mean, prior_std = self.prior(h_init, no_action)
         posterior_mean, posterior_std = self.posterior(h_init, token)
-        h = self.cell(self._draw(posterior_mean, posterior_std), h_init)  # h_0
+        z = self._draw(posterior_mean, posterior_std)
+        return self.cell(z, h_init), z, prior_mean, prior_std, posterior_mean, posterior_std
+
+    def step(self, belief: Tensor, action: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """One imagined step: z_k ~ p(z_k | h_{k-1}[, a_{k-1}]), h_k = GRU(z_k, h_{k-1}); returns (h_k, z_k)."""
+        mean, std = self.prior(belief, action)
+        z = self._draw(mean, std)
+        return self.cell(z, belief), z
+
+    def roll(self, token: Tensor, action: Tensor | None = None) -> tuple[Tensor, ...]:
+        """The rollout on packed rows: token [R, D] (action [R, H, A]) -> belief [R, H, D_h], state [R, H, Z], 4 × [R, Z]."""
+        h, _, *dists = self.initial(token)  # h_0
+        actions = (None,) * self.horizon if action is None else action.unbind(1)
         beliefs, states = [], []
-        for _ in range(self.horizon):
-            mean, std = self.prior(h)
-            z = self._draw(mean, std)
-            h = self.cell(z, h)
+        for a in actions:
+            h, z = self.step(h, a)
             beliefs.append(h)
             states.append(z)
         belief = torch.stack(beliefs, dim=1)  # [R, H, D_h]
         state = torch.stack(states, dim=1)  # [R, H, Z]
-        return belief, state, prior_mean, prior_std, posterior_mean, posterior_std
+        return belief, state, *dists
 
-    def forward(self, token: Tensor, mask: Tensor) -> tuple[Tensor, ...]:
+    def forward(self, token: Tensor, mask: Tensor, action: Tensor | None = None) -> tuple[Tensor, ...]:
         *B, N, D = token.shape
         assert D == self.token_dim, (token.shape, self.token_dim)
         assert mask.shape == (*B, N), (mask.shape, (*B, N))
-        rows = self.roll(token[mask])  # each [R, ...], R = number of valid candidates
+        packed_action = None
+        if self.action_dim:
+            if action is None:
+                raise ValueError(f"the prior is action-conditioned (action_dim={self.action_dim}): pass the ego actions")
+            H, A = self.horizon, self.action_dim
+            assert action.shape == (*B, H, A), (action.shape, (*B, H, A))
+            packed_action = action.unsqueeze(-3).expand(*B, N, H, A)[mask]  # [R, H, A]
+        elif action is not None:
+            raise ValueError("the prior takes no action (action_dim=0)")
+        rows = self.roll(token[mask], packed_action)  # each [R, ...], R = number of valid candidates
         outputs = []
         for packed in rows:
             full = packed.new_zeros(*B, N, *packed.shape[1:])  # [*B, N, ...]

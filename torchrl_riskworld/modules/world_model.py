@@ -74,6 +74,9 @@ def _input_check(cfg, use_scene: bool, use_object_visual: bool) -> InputCheck:
         keys.EGO_STATE: [],
         keys.EGO_HISTORY: [keys.EGO_HISTORY_MASK],
     }
+    if cfg.action_dim:
+        shapes[keys.EGO_FUTURE_ACTION] = ("*B", cfg.horizon, cfg.action_dim)
+        finite_where[keys.EGO_FUTURE_ACTION] = []
     if use_scene:
         shapes[keys.SCENE_FEATURE] = ("*B", cfg.visual_dim)
         finite_where[keys.SCENE_FEATURE] = []
@@ -97,7 +100,7 @@ def _rollout(cfg) -> tuple[nn.Module, list]:
     stochastic = cfg.rollout == "rssm"
     dims = dict(belief_dim=D_h, state_dim=cfg.state_dim, hidden_dim=D, min_std=cfg.min_std, stochastic=stochastic)
     rollout = ObjectRSSMRollout(
-        prior=ObjectRSSMPrior(**dims),
+        prior=ObjectRSSMPrior(action_dim=cfg.action_dim, **dims),
         posterior=ObjectRSSMPosterior(token_dim=D, **dims),
         token_dim=D,
         hidden_dim=D,
@@ -163,6 +166,7 @@ def make_riskworld(cfg) -> RiskWorldModel:
     if use_object_visual:
         encoder_in.append(keys.OBJECT_FEATURE)
     rollout, rollout_out = _rollout(cfg)
+    rollout_in = [keys.OBJECT_TOKEN, keys.OBJECT_MASK] + ([keys.EGO_FUTURE_ACTION] if cfg.action_dim else [])
     heads = RiskHeads(
         step=StepHead(belief_dim=cfg.belief_dim, hidden_dim=D, position_scale=cfg.position_scale),
         pool=PoolHead(belief_dim=cfg.belief_dim, hidden_dim=D),
@@ -172,7 +176,7 @@ def make_riskworld(cfg) -> RiskWorldModel:
     return RiskWorldModel(
         _input_check(cfg, use_scene, use_object_visual),
         TensorDictModule(encoder, in_keys=encoder_in, out_keys=[keys.OBJECT_TOKEN]),
-        TensorDictModule(rollout, in_keys=[keys.OBJECT_TOKEN, keys.OBJECT_MASK], out_keys=rollout_out),
+        TensorDictModule(rollout, in_keys=rollout_in, out_keys=rollout_out),
         TensorDictModule(
             heads,
             in_keys=[keys.BELIEF, keys.OBJECT_MASK],
