@@ -19,6 +19,7 @@ from torchrl_riskworld.data.clips import (
     WindowSampler,
     build_windows,
     iterate_windows,
+    observation_windows,
     window_index,
 )
 from torchrl_riskworld.testing import make_dummy_clip
@@ -401,6 +402,32 @@ def test_flat_index_and_windows_at_given_frames(dataset):
         dataset.flat_index(1, int(dataset.clip_lengths[1]))
     with pytest.raises(IndexError):
         dataset.windows(torch.tensor([dataset.num_frames]))
+
+
+def test_observation_windows_are_the_dataset_windows_without_targets(dataset, clips):
+    inputs = [keys.OBJECT_STATE, keys.OBJECT_HISTORY, keys.OBJECT_HISTORY_MASK, keys.OBJECT_MASK, keys.OBJECT_ID,
+              keys.OBJECT_BOX, keys.EGO_STATE, keys.EGO_HISTORY, keys.EGO_HISTORY_MASK]  # fmt: skip
+    for c in (0, 1, 3):
+        td, _ = clips[c]
+        T = td.batch_size[0]
+        live = observation_windows(td, torch.arange(T), history_len=K, max_objects=N, radius=RADIUS)
+        stored = dataset.windows(dataset.flat_index(c, torch.arange(T)))
+        assert set(live.keys(True, True)) == set(inputs)
+        for key in inputs:
+            torch.testing.assert_close(live[key], stored[key], msg=lambda m, key=key: f"{key}: {m}")
+        # Causal: the window at t of the clip cut after t is the same.
+        t = T // 2
+        cut = observation_windows(td[: t + 1], history_len=K, max_objects=N, radius=RADIUS)
+        for key in inputs:
+            torch.testing.assert_close(cut[key][0], live[key][t])
+
+
+def test_observation_windows_refuse_bad_frames(clips):
+    td, _ = clips[0]
+    with pytest.raises(IndexError):
+        observation_windows(td, torch.tensor([td.batch_size[0]]), history_len=K, max_objects=N)
+    with pytest.raises(ValueError, match="history_len"):
+        observation_windows(td, history_len=0, max_objects=N)
 
 
 def test_build_windows_checks_the_frame_shape(dataset):

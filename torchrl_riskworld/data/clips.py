@@ -815,6 +815,43 @@ class ClipDataset:
             yield self.windows(torch.arange(first, min(first + batch_size, self.num_frames)))
 
 
+def observation_windows(
+    clip: TensorDictBase, frame_index: Tensor | None = None, *, history_len: int, max_objects: int, radius: float = 50.0,
+) -> TensorDict:
+    """Model inputs at frames of one clip held in memory, from frames up to t only (live use).
+
+    The windows of :func:`build_windows` without their targets and bookkeeping: what a
+    RiskWorld model or an online monitor reads at frame t of a clip that is still being
+    recorded (a simulation, a robot's log). Nothing after t is read, and no annotation.
+
+    Args:
+        clip: a clip in the on-disk clip format (:mod:`torchrl_riskworld.data.clip`) of T frames,
+            e.g. ``Simulation.to_clip()``.
+        frame_index: 0-based frames t to build windows at (default: the last frame).
+        history_len: K.
+        max_objects: N.
+        radius: candidate radius around the ego [m].
+
+    Shapes:
+        clip: [T] with M actor slots; frame_index: [B]. Returns a TensorDict of batch size [B] with
+        the model's input keys of ``docs/schema.md`` plus ``("objects", "id")`` and ``("objects", "box")``.
+    """
+    _check_sizes(history_len, 1, max_objects, radius)
+    if clip.batch_dims != 1 or clip.batch_size[0] < 1:
+        raise ValueError(f"clip must have batch size [T] with T >= 1, got {list(clip.batch_size)}")
+    T, M = clip.batch_size[0], clip.get(keys.CLIP_ACTOR_ID).shape[1]
+    frame_index = torch.tensor([T - 1]) if frame_index is None else torch.as_tensor(frame_index).reshape(-1)
+    if frame_index.numel() and not (0 <= int(frame_index.min()) and int(frame_index.max()) < T):
+        raise IndexError(f"frame indices must lie in [0, {T}), got {frame_index.tolist()}")
+    unlabelled = ClipAnnotation(name="observed", scenario_type=keys.SCENARIO_TYPES[-1])  # labels are dropped anyway
+    items = _frame_items(clip, unlabelled, clip=0, start=0, slots=M)
+    index, _ = window_index(frame_index, frame_index, torch.tensor(T), torch.tensor(0), history_len=history_len,
+                            horizon=1)  # fmt: skip
+    windows = build_windows(items[index], history_len=history_len, horizon=1, max_objects=max_objects,
+                            radius=radius, curve_decay=1.0)  # fmt: skip
+    return windows.exclude(keys.TARGET, keys.WINDOW, keys.SCENARIO_TYPE)
+
+
 def iterate_windows(dataset: ClipDataset, batch_size: int) -> Iterator[TensorDict]:
     """Every (clip, frame) of a :class:`ClipDataset` once, in order, as window batches (see its method)."""
     return dataset.iterate_windows(batch_size)
