@@ -31,6 +31,13 @@ ALLOWED = {
     "demo": {"keys", "config", "geometry", "modules", "objectives", "data", "checkpoint", "evaluation", "rl", "training"},
 }
 LAZY_ONLY = {"highway_env", "transformers", "matplotlib", "hydra", "tensorboard", "tqdm", "pygame"}
+# Imports that break ALLOWED on purpose, as (file relative to the package, imported module); each must
+# sit inside a function, so importing the file never pulls the other part in.
+EXCEPTIONS = {
+    # `--stats DIR` prints the Range rules' F1/FA next to the data card (the issue asks for it);
+    # docs/data.md, "Dataset card".
+    ("data/generate.py", "torchrl_riskworld.evaluation.card"),
+}
 
 
 def _part(path: Path) -> str:
@@ -41,12 +48,36 @@ def _module_files():
     return sorted(p for p in PACKAGE.rglob("*.py") if p.name != "__init__.py" or p.parent != PACKAGE)
 
 
+def _imported_modules(node) -> list[str]:
+    if isinstance(node, ast.Import):
+        return [alias.name for alias in node.names]
+    if isinstance(node, ast.ImportFrom) and node.module:
+        return [node.module]
+    return []
+
+
+def _inside_functions(tree) -> set[int]:
+    # ids of the nodes in the body of some function (imports there run only when it is called)
+    functions = (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda)
+    return {id(n) for f in ast.walk(tree) if isinstance(f, functions) for n in ast.walk(f) if n is not f}
+
+
+def _excepted(path: Path, node, inside: set[int]) -> bool:
+    relative = path.relative_to(PACKAGE).as_posix()
+    modules = _imported_modules(node)
+    if not modules or not all((relative, module) in EXCEPTIONS for module in modules):
+        return False
+    assert id(node) in inside, f"{relative}: the excepted import of {modules} must be inside a function"
+    return True
+
+
 @pytest.mark.parametrize("path", _module_files(), ids=lambda p: str(p.relative_to(PACKAGE)))
 def test_import_rules(path):
     part = _part(path)
     assert part in ALLOWED, f"{part} is not a known part of the package; add it to the rules"
     tree = ast.parse(path.read_text())
     top_level = {id(node) for node in tree.body}
+    inside = _inside_functions(tree)
     for node in ast.walk(tree):
         names = []
         if isinstance(node, ast.Import):
@@ -54,6 +85,8 @@ def test_import_rules(path):
         elif isinstance(node, ast.ImportFrom) and node.module:
             assert node.level == 0, f"{path}: relative import"
             names = [node.module] + [f"{node.module}.{alias.name}" for alias in node.names]
+        if names and _excepted(path, node, inside):
+            continue
         for name in names:
             root = name.split(".")[0]
             if root == NAME and name != NAME:
@@ -63,6 +96,29 @@ def test_import_rules(path):
             if root in LAZY_ONLY:
                 assert id(node) not in top_level, f"{path.name}: import {root} lazily, inside the function"
             assert root != "examples", f"{path.name} imports examples"
+
+
+def test_every_exception_is_used_and_lazy():
+    for relative, module in EXCEPTIONS:
+        tree = ast.parse((PACKAGE / relative).read_text())
+        inside = _inside_functions(tree)
+        found = [node for node in ast.walk(tree) if module in _imported_modules(node)]
+        assert found, f"{relative} no longer imports {module}: drop the exception"
+        assert all(id(node) in inside for node in found), f"{relative}: import {module} inside a function"
+
+
+def test_an_exception_covers_only_its_own_import():
+    relative, module = next(iter(EXCEPTIONS))
+    path = PACKAGE / relative
+    inside_a_function = ast.parse(f"def f():\n    from {module} import x\n    from {NAME}.evaluation import metrics\n")
+    function = inside_a_function.body[0]
+    excepted, other = function.body
+    assert _excepted(path, excepted, _inside_functions(inside_a_function))
+    assert not _excepted(path, other, _inside_functions(inside_a_function))
+    at_top_level = ast.parse(f"from {module} import x\n")
+    with pytest.raises(AssertionError, match="inside a function"):
+        _excepted(path, at_top_level.body[0], _inside_functions(at_top_level))
+    assert not _excepted(PACKAGE / "data" / "clips.py", excepted, _inside_functions(inside_a_function))
 
 
 def test_importing_the_package_pulls_no_optional_dependency():

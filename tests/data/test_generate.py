@@ -123,6 +123,8 @@ def test_stats(dataset, capsys):
     card = capsys.readouterr().out
     for scenario_type in keys.SCENARIO_TYPES:
         assert f"| {scenario_type} |" in card
+    assert "| split | clips | Range (5m) F1 | Range (5m) FA | Range (10m) F1 | Range (10m) FA |" in card
+    assert f"\n| test | {sum(a.split == 'test' for a in annotations(dataset))} |" in card
 
 
 def test_plan_is_deterministic_and_split_by_index():

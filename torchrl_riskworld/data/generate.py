@@ -4,7 +4,8 @@ Usage::
 
     python -m torchrl_riskworld.data.generate --out data/small --clips-per-type 40 --seed 0 --workers 2
     python -m torchrl_riskworld.data.generate --check data/small     # validate every file
-    python -m torchrl_riskworld.data.generate --stats data/small     # the dataset card
+    python -m torchrl_riskworld.data.generate --stats data/small     # the dataset card (--json FILE too)
+    python -m torchrl_riskworld.data.generate --out DIR --clips-per-type 200 --seed 0 --shard 2/4  # one machine's part
 
 Layout of ``--out``::
 
@@ -20,6 +21,11 @@ on a layout of that split (layouts never cross splits), alternating road familie
 is derived from (seed, type, i) alone, so the same seed gives the same clips whatever the
 number of workers and however often the run was interrupted. Each clip is written atomically
 and skipped when already present.
+
+``--shard i/n`` (1 <= i <= n) generates every n-th clip of the plan, from the i-th, and no
+metadata. Copy the n shards' folders into one and rerun the command there without ``--shard``:
+it finds every clip, generates none, and writes the metadata and split.json from the union,
+byte-identical to one unsharded run with the same seed.
 """
 
 from __future__ import annotations
@@ -89,6 +95,39 @@ def plan(clips_per_type: int, seed: int) -> list[Job]:
     return jobs
 
 
+def parse_shard(text: str) -> tuple[int, int]:
+    """``"i/n"`` -> ``(i, n)``, shard i of n counted from 1 (``1/3``, ``2/3``, ``3/3``).
+
+    Raises:
+        ValueError: not two integers ``i/n`` with ``1 <= i <= n``.
+
+    Examples:
+        >>> parse_shard("2/3")
+        (2, 3)
+    """
+    parts = text.split("/")
+    try:
+        index, count = (int(part) for part in parts) if len(parts) == 2 else (None, None)
+    except ValueError:
+        index = count = None
+    if index is None or count is None:
+        raise ValueError(f"shard must be i/n with integers i and n (e.g. 1/4), got {text!r}")
+    if count < 1 or not 1 <= index <= count:
+        raise ValueError(f"shard i/n needs 1 <= i <= n (shards are counted from 1), got {text!r}")
+    return index, count
+
+
+def shard_jobs(jobs: list[Job], shard: tuple[int, int] | None) -> list[Job]:
+    """The jobs of shard (i, n): every n-th job of the plan from the (i-1)-th, so shards are
+    disjoint, their union is the plan, and each one mixes every type and family; None: all."""
+    if shard is None:
+        return list(jobs)
+    index, count = shard
+    if count < 1 or not 1 <= index <= count:
+        raise ValueError(f"shard (i, n) needs 1 <= i <= n, got {shard}")
+    return jobs[index - 1 :: count]
+
+
 def _clip_dir(out: Path, job: Job, name: str) -> Path:
     return out / CLIPS_DIR / job.scenario_type / name
 
@@ -130,16 +169,27 @@ def _progress(total: int, initial: int):
 
 
 def generate(out: str | os.PathLike, clips_per_type: int, seed: int, *, workers: int = 1, render: bool = True,
-             progress: bool = True) -> dict[str, int]:  # fmt: skip
-    """Generate (or complete) a dataset in ``out``; returns counts of written, skipped and failed clips."""
+             progress: bool = True, shard: tuple[int, int] | None = None) -> dict[str, int]:  # fmt: skip
+    """Generate (or complete) a dataset in ``out``; returns counts of written, skipped and failed clips.
+
+    ``shard=(i, n)`` generates only shard i of n (:func:`shard_jobs`) and writes no metadata:
+    several machines run shards 1..n with the same arguments, their ``out`` folders are copied
+    into one, and an unsharded run there (every clip found, none generated) writes the metadata
+    and split.json, byte-identical to a single unsharded run (docs/data.md).
+    """
     out = Path(out)
+    jobs = shard_jobs(plan(clips_per_type, seed), shard)
+    names = {job: _job_name(job) for job in jobs}
     (out / CLIPS_DIR).mkdir(parents=True, exist_ok=True)
+    # The same manifest for every shard, so that copying shards into one folder agrees.
     write_json_atomic(out / "manifest.json", {"clips_per_type": clips_per_type, "seed": seed, "render": render,
                                         "generator": "torchrl_riskworld.data.generate"})  # fmt: skip
     for stale in (out / CLIPS_DIR).glob("*/.*.tmp-*"):  # left by an interrupted run
-        shutil.rmtree(stale, ignore_errors=True)
-    jobs = plan(clips_per_type, seed)
-    todo = [job for job in jobs if not (_clip_dir(out, job, _job_name(job)) / ANNOTATION_FILE).is_file()]
+        # A shard may share `out` with shards running elsewhere: it removes only its own clips' leftovers.
+        if shard is None or any(stale.name.startswith(f".{names[job]}.tmp-") for job in jobs
+                                if job.scenario_type == stale.parent.name):  # fmt: skip
+            shutil.rmtree(stale, ignore_errors=True)
+    todo = [job for job in jobs if not (_clip_dir(out, job, names[job]) / ANNOTATION_FILE).is_file()]
     counts = Counter(skipped=len(jobs) - len(todo))
     if todo:
         by_family: dict[str, list[Job]] = defaultdict(list)
@@ -179,7 +229,8 @@ def generate(out: str | os.PathLike, clips_per_type: int, seed: int, *, workers:
             raise RuntimeError(
                 f"{counts['error']} worker error(s); fix and rerun the same command to resume:\n" + "\n".join(errors)
             )
-    write_metadata(out)
+    if shard is None:
+        write_metadata(out)
     return dict(counts)
 
 
@@ -269,8 +320,15 @@ def check(out: str | os.PathLike) -> list[str]:
     return problems
 
 
-def stats(out: str | os.PathLike) -> str:
-    """The dataset card: counts per type and split, clip lengths, objects per frame, risk distances."""
+def summary(out: str | os.PathLike) -> dict:
+    """The numbers of the dataset card, per scenario type.
+
+    Returns:
+        ``{type: {"splits": {split: clips}, "frames_per_clip", "objects_per_frame",
+        "risk_distance_m"}}``, each of the last three ``{"mean", "min", "max"}`` or None when
+        there is no value (risk distance: the main risk actor's centre distance to the ego's at
+        the critical frame [m]).
+    """
     from torchrl_riskworld.geometry import distance
 
     out = Path(out)
@@ -288,22 +346,71 @@ def stats(out: str | os.PathLike) -> str:
             gap = distance(clip.get(keys.CLIP_ACTOR_XY)[at, slot], clip.get(keys.CLIP_EGO_XY)[at])
             risk_distance[t].append(gap.item())
 
-    def summary(values: list[float]) -> str:
+    def spread(values: list[float]) -> dict | None:
         if not values:
-            return "-"
+            return None
         v = torch.tensor(values, dtype=torch.float32)
-        return f"{v.mean():.1f} (min {v.min():.1f}, max {v.max():.1f})"
+        return {"mean": v.mean().item(), "min": v.min().item(), "max": v.max().item()}
+
+    return {
+        t: {
+            "splits": {split: rows[t][split] for split in ("train", "val", "test")},
+            "frames_per_clip": spread(lengths[t]),
+            "objects_per_frame": spread(objects[t]),
+            "risk_distance_m": spread(risk_distance[t]),
+        }
+        for t in keys.SCENARIO_TYPES
+    }
+
+
+def stats(out: str | os.PathLike, numbers: dict | None = None) -> str:
+    """The dataset card: counts per type and split, clip lengths, objects per frame, risk distances.
+
+    ``numbers``: :func:`summary` of ``out`` if already computed. The Range rules' F1/FA per split
+    (``evaluation.card``) are added by the CLI, ``--stats``.
+    """
+
+    def cell(values: dict | None) -> str:
+        return "-" if values is None else f"{values['mean']:.1f} (min {values['min']:.1f}, max {values['max']:.1f})"
 
     lines = [f"# Dataset card: {out}", "", "| type | train | val | test | frames per clip | objects per frame | "
              "risk object distance at the critical frame [m] |", "|---|---|---|---|---|---|---|"]  # fmt: skip
-    for t in keys.SCENARIO_TYPES:
-        counts = rows[t]
-        lines.append(f"| {t} | {counts['train']} | {counts['val']} | {counts['test']} | {summary(lengths[t])} | "
-                     f"{summary(objects[t])} | {summary(risk_distance[t])} |")  # fmt: skip
-    # The Range rules' F1/FA need evaluation, which data may not import (DESIGN §3).
-    lines += ["", f"Range(5 m) / Range(10 m) F1 and FA: python -m torchrl_riskworld.evaluation.baselines --data {out} "
-              "--methods range5 range10 --split test"]
+    for t, row in (summary(out) if numbers is None else numbers).items():
+        counts = row["splits"]
+        lines.append(f"| {t} | {counts['train']} | {counts['val']} | {counts['test']} | "
+                     f"{cell(row['frames_per_clip'])} | {cell(row['objects_per_frame'])} | "
+                     f"{cell(row['risk_distance_m'])} |")  # fmt: skip
     return "\n".join(lines)
+
+
+def _print_card(out: Path, json_path: Path | None) -> int:
+    # The issue asks the data card to show the evaluation's Range rule: the one import of
+    # `evaluation` from `data` (DESIGN §3), lazy, and allowed by name in tests/test_imports.py.
+    from torchrl_riskworld.evaluation.card import format_range_card, range_card
+
+    if not (out / CLIPS_DIR).is_dir():
+        print(f"error: {out / CLIPS_DIR}: missing (not a generated dataset?)", file=sys.stderr)
+        return 1
+    numbers = summary(out)
+    print(stats(out, numbers))
+    try:
+        card = range_card(out)
+    except (FileNotFoundError, ValueError) as err:
+        print(f"error: Range rules not scored: {err} (rerun generate without --shard to write the metadata)",
+              file=sys.stderr)  # fmt: skip
+        return 1
+    print("\nRange rules per split (All-F1 over the four types, FA on non-interactive) [%]:\n")
+    print(format_range_card(card))
+    if json_path is not None:
+        write_json_atomic(json_path, {"dataset": str(out), "types": numbers, "range": card})
+    return 0
+
+
+def _shard_arg(text: str) -> tuple[int, int]:
+    try:
+        return parse_shard(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from err
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -315,15 +422,26 @@ def main(argv: list[str] | None = None) -> int:
     action = parser.add_mutually_exclusive_group(required=True)
     action.add_argument("--out", type=Path, help="dataset directory to create or complete")
     action.add_argument("--check", type=Path, metavar="DIR", help="validate every clip and metadata file of DIR")
-    action.add_argument("--stats", type=Path, metavar="DIR", help="print the dataset card of DIR")
+    action.add_argument("--stats", type=Path, metavar="DIR",
+                        help="print the dataset card of DIR, with the Range (5m)/(10m) F1 and FA per split")  # fmt: skip
     parser.add_argument("--clips-per-type", type=int, default=40, help="clips of each scenario type (default 40)")
     parser.add_argument("--seed", type=int, default=0, help="dataset seed (default 0)")
     parser.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 1)),
                         help="worker processes (default: one per core)")  # fmt: skip
     parser.add_argument("--render", action=argparse.BooleanOptionalAction, default=True,
                         help="store top-down RGB frames (default: on)")  # fmt: skip
+    parser.add_argument("--shard", type=_shard_arg, metavar="I/N", default=None,
+                        help="generate only shard I of N (1 <= I <= N) and no metadata; after copying the N "
+                        "shards' folders into one, rerun the same command there without --shard to write "
+                        "the metadata (nothing is regenerated)")  # fmt: skip
+    parser.add_argument("--json", type=Path, metavar="FILE", default=None,
+                        help="with --stats: also write the card as JSON to FILE")  # fmt: skip
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
+    if args.shard is not None and args.out is None:
+        parser.error("--shard goes with --out")
+    if args.json is not None and args.stats is None:
+        parser.error("--json goes with --stats")
     if args.check is not None:
         problems = check(args.check)
         for problem in problems:
@@ -331,14 +449,18 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{len(problems)} problem(s) in {args.check}")
         return 1 if problems else 0
     if args.stats is not None:
-        print(stats(args.stats))
-        return 0
+        return _print_card(args.stats, args.json)
     if args.clips_per_type < 1:
         parser.error("--clips-per-type must be >= 1")
     counts = generate(args.out, args.clips_per_type, args.seed, workers=args.workers, render=args.render,
-                      progress=not args.no_progress)  # fmt: skip
+                      progress=not args.no_progress, shard=args.shard)  # fmt: skip
     print(f"{args.out}: {counts.get('written', 0)} written, {counts.get('skipped', 0)} already there, "
           f"{counts.get('failed', 0)} failed")  # fmt: skip
+    if args.shard is not None:
+        index, count = args.shard
+        print(f"shard {index}/{count} done; no metadata written. Once all {count} shards are copied into one "
+              f"folder, run there: python -m torchrl_riskworld.data.generate --out DIR "
+              f"--clips-per-type {args.clips_per_type} --seed {args.seed}{'' if args.render else ' --no-render'}")  # fmt: skip
     return 0
 
 
