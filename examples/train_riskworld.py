@@ -3,9 +3,12 @@
     python examples/train_riskworld.py --data runs/demo/data --out runs/train             # paper recipe
     python examples/train_riskworld.py --data runs/demo/data --out runs/tiny --preset tiny  # ~1 min on CPU
     python examples/train_riskworld.py ... --resume                                      # continue last.pt
+    python examples/train_riskworld.py ... --device cuda --amp bf16                      # GPU, bf16 autocast
+    torchrun --nproc_per_node=2 examples/train_riskworld.py ...                          # DDP (docs/training.md)
 
 The recipe itself (AdamW, auxiliary warm-up, per-epoch validation choosing η, best/last
-checkpoints, TorchRL logger) is :func:`torchrl_riskworld.training.main`; every field of
+checkpoints, TorchRL logger, distributed training under torchrun) is
+:func:`torchrl_riskworld.training.main`; every field of
 :class:`torchrl_riskworld.training.TrainArgs` is a flag (``--help``). Then evaluate with
 ``python -m torchrl_riskworld.evaluation --checkpoint OUT/best.pt --data DIR --split test --out DIR``.
 """

@@ -1,6 +1,7 @@
 """The RiskWorld training recipe (the paper's), as a library function; ``examples/train_riskworld.py`` runs it.
 
     python examples/train_riskworld.py --data runs/demo/data --out runs/tiny --preset tiny  # ~1 min on CPU
+    torchrun --nproc_per_node=2 examples/train_riskworld.py --data runs/demo/data --out runs/ddp --preset tiny
 
 Every field of :class:`TrainArgs` is a flag (``--batch-size 32``, ``--no-progress``, ...; see
 ``--help``). Recipe (DESIGN §2): AdamW (lr 1e-4, batch 64, 10 epochs for the paper preset),
@@ -12,15 +13,25 @@ is logged. ``OUT/last.pt`` is written every epoch, ``OUT/best.pt`` whenever the 
 both store the config, η, the dataset hash and the RNG states (``docs/training.md``). Logs go to
 a TorchRL logger (CSV by default) under ``OUT/logs``. Evaluate a checkpoint with
 ``python -m torchrl_riskworld.evaluation --checkpoint OUT/best.pt --data DIR --split test --out DIR``.
+
+``--device cuda`` trains on a GPU, ``--amp bf16`` runs the forward and the loss under bfloat16
+autocast. Launched by ``torchrun`` with more than one process, training is data-parallel
+(PyTorch DDP: gloo on CPU, NCCL on CUDA): every rank samples its own windows (seed + rank),
+gradients are averaged, logged losses are the mean over ranks, and rank 0 validates, logs and
+writes the checkpoints (``docs/training.md``, "Distributed training").
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
+import datetime
 import math
+import os
 import random
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -30,6 +41,11 @@ from torchrl_riskworld import ABLATIONS, RiskWorldConfig, RiskWorldLoss, make_ri
 from torchrl_riskworld.checkpoint import dataset_hash, load_checkpoint, save_checkpoint
 from torchrl_riskworld.data.clips import ClipDataset
 from torchrl_riskworld.evaluation.predict import choose_threshold, predict_clips
+
+# Per-step scalars logged next to the total loss (those the loss writes).
+_LOGGED = ("loss_obj", "loss_curve", "loss_xy", "loss_dist", "loss_min", "loss_kl", "aux_scale")
+# What torchrun (torch.distributed.run) sets in every worker's environment.
+_TORCHRUN_ENV = ("WORLD_SIZE", "RANK", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT")
 
 
 def _arg(default, help: str, **kwargs):
@@ -47,15 +63,24 @@ class TrainArgs:
     ablation: str = _arg("full", "the paper's Table 3 variant to train (a key of torchrl_riskworld.ABLATIONS)",
                          choices=tuple(ABLATIONS))  # fmt: skip
     features: str = _arg("none", "feature-cache tag to read, or 'none' (no world features: use_world_features=False)")
+    action_dim: int = _arg(0, "A: width of the ego action ('ego', 'future_action') an action-conditioned "
+                              "rollout reads (RiskWorldConfig.action_dim; 0: the paper's model)")  # fmt: skip
     epochs: int | None = _arg(None, "epochs (default: the preset's, 10 for paper)")
-    batch_size: int | None = _arg(None, "windows per step (default: the preset's, 64 for paper)")
+    batch_size: int | None = _arg(None, "windows per step and per process (default: the preset's, 64 for paper)")
     lr: float | None = _arg(None, "AdamW learning rate (default: the preset's, 1e-4)")
     weight_decay: float | None = _arg(None, "AdamW weight decay (default: the preset's)")
-    steps_per_epoch: int | None = _arg(None, "optimiser steps per epoch (default: train frames / batch size)")
+    steps_per_epoch: int | None = _arg(None, "optimiser steps per epoch of one process (default: train frames / "
+                                             "batch size); P torchrun processes take ceil(S / P) each")  # fmt: skip
     eval_batch_size: int = _arg(256, "windows per forward during validation")
     grad_clip: float = _arg(10.0, "max gradient norm (0: no clipping)")
-    seed: int = _arg(0, "seed of torch, Python and the window sampler")
+    seed: int = _arg(0, "seed of torch, Python and the window sampler (rank r of a torchrun job: seed + r)")
     resume: bool = _arg(False, "continue from OUT/last.pt (same epoch, step, optimiser and RNG state)")
+    device: str = _arg("cpu", "torch device: cpu, cuda or cuda:I (under torchrun, cuda is cuda:LOCAL_RANK)")
+    amp: str = _arg("none", "mixed precision of the training forward and loss: none or bf16 (bfloat16 autocast)",
+                    choices=("none", "bf16"))  # fmt: skip
+    dist_timeout: int = _arg(60, "torchrun jobs: minutes a collective waits, e.g. for rank 0's validation")
+    dump_rank_params: bool = _arg(False, "write OUT/rank{r}.pt: every process's weights at the start and the end "
+                                         "(to check that the ranks of a torchrun job agree)")  # fmt: skip
     logger: str = _arg("csv", "TorchRL logger type: csv, tensorboard, wandb, mlflow or '' (none)")
     exp_name: str = _arg("riskworld", "experiment name of the logger")
     progress: bool = _arg(True, "show tqdm progress bars")
@@ -82,9 +107,78 @@ def make_config(args: TrainArgs) -> RiskWorldConfig:
     cfg = cfg.ablate(args.ablation)
     overrides = {name: getattr(args, name) for name in ("epochs", "batch_size", "lr", "weight_decay")
                  if getattr(args, name) is not None}  # fmt: skip
+    if args.action_dim:
+        overrides["action_dim"] = args.action_dim
     if args.features == "none":
         overrides["use_world_features"] = False
     return cfg.replace(**overrides)
+
+
+@dataclass(frozen=True)
+class DistributedEnv:
+    """Where this process sits in a torchrun job: ``rank`` of ``world_size``, ``local_rank`` on its node."""
+
+    rank: int
+    local_rank: int
+    world_size: int
+
+
+def distributed_env(environ: Mapping[str, str] | None = None) -> DistributedEnv | None:
+    """The torchrun job this process belongs to, read from its environment; None outside one.
+
+    torchrun sets ``WORLD_SIZE``, ``RANK``, ``LOCAL_RANK``, ``MASTER_ADDR`` and ``MASTER_PORT``.
+    None when none of them is set, or when ``WORLD_SIZE`` is 1 (one process trains exactly as
+    without torchrun).
+
+    Raises:
+        ValueError: only some of them are set, or they are not integers / out of range.
+
+    Examples:
+        >>> distributed_env({}) is None
+        True
+        >>> distributed_env({"WORLD_SIZE": "2", "RANK": "1", "LOCAL_RANK": "1", "MASTER_ADDR": "localhost",
+        ...                  "MASTER_PORT": "29500"})
+        DistributedEnv(rank=1, local_rank=1, world_size=2)
+    """
+    environ = os.environ if environ is None else environ
+    present = [name for name in _TORCHRUN_ENV if name in environ]
+    if not present:
+        return None
+    missing = [name for name in _TORCHRUN_ENV if name not in environ]
+    if missing:
+        raise ValueError(f"{', '.join(present)} set but not {', '.join(missing)}: launch distributed training with "
+                         "`torchrun --nproc_per_node=P examples/train_riskworld.py ...`")  # fmt: skip
+    try:
+        world, rank, local = (int(environ[name]) for name in ("WORLD_SIZE", "RANK", "LOCAL_RANK"))
+    except ValueError as error:
+        raise ValueError(f"WORLD_SIZE, RANK and LOCAL_RANK must be integers ({error})") from None
+    if world < 1 or not 0 <= rank < world or not 0 <= local < world:
+        raise ValueError(f"inconsistent torchrun environment: RANK={rank}, LOCAL_RANK={local}, WORLD_SIZE={world}")
+    return None if world == 1 else DistributedEnv(rank=rank, local_rank=local, world_size=world)
+
+
+def resolve_device(name: str, world: DistributedEnv | None = None) -> torch.device:
+    """The torch device of ``--device``; under torchrun ``cuda`` means ``cuda:LOCAL_RANK`` (one GPU per process).
+
+    Raises:
+        ValueError: an unknown device, CUDA asked for but unavailable, an explicit GPU index in a
+            multi-process job, or fewer GPUs than local ranks.
+    """
+    try:
+        device = torch.device(name)
+    except RuntimeError as error:
+        raise ValueError(f"--device {name!r}: {error}") from None
+    if device.type != "cuda":
+        return device
+    if not torch.cuda.is_available():
+        raise ValueError(f"--device {name}: CUDA is not available (torch {torch.__version__})")
+    if world is None:
+        return device
+    if device.index is not None:
+        raise ValueError(f"--device {name}: under torchrun pass --device cuda (rank r uses cuda:LOCAL_RANK)")
+    if world.local_rank >= torch.cuda.device_count():
+        raise ValueError(f"LOCAL_RANK {world.local_rank} but only {torch.cuda.device_count()} GPU(s) on this node")
+    return torch.device("cuda", world.local_rank)
 
 
 def _seed(seed: int) -> None:
@@ -92,43 +186,141 @@ def _seed(seed: int) -> None:
     torch.manual_seed(seed)
 
 
+class _OnDevice(torch.nn.Module):
+    # predict_clips feeds CPU windows and reads the outputs on the CPU: move them around a model on a GPU.
+    def __init__(self, module: torch.nn.Module, device: torch.device):
+        super().__init__()
+        self.module, self.device = module, device
+
+    def forward(self, tensordict):
+        return self.module(tensordict.to(self.device)).to("cpu")
+
+
+class _LossTerms(torch.nn.Module):
+    # The loss's outputs as a plain dict: DDP looks for the output tensors its reducer hooks on in
+    # lists, tuples and dicts only; with find_unused_parameters=True it would find none in a
+    # TensorDict, take every parameter for unused and silently skip the gradient all-reduce.
+    def __init__(self, loss_module: RiskWorldLoss):
+        super().__init__()
+        self.loss_module = loss_module
+
+    def forward(self, batch) -> dict[str, torch.Tensor]:
+        return dict(self.loss_module(batch).items())
+
+
 @torch.no_grad()
-def validate(model, loss_module, dataset: ClipDataset, data_dir: Path, batch_size: int) -> dict[str, float]:
-    """Val loss (mean over windows) and the pooled micro-F1 at the η chosen on the same split."""
+def validate(model, loss_module, dataset: ClipDataset, data_dir: Path, batch_size: int,
+             device: torch.device | str = "cpu") -> dict[str, float]:  # fmt: skip
+    """Val loss (mean over windows) and the pooled micro-F1 at the η chosen on the same split.
+
+    Runs in float32 (no autocast): η is chosen for the scores the evaluation CLI computes.
+    """
+    device = torch.device(device)
+    on_cpu = device.type == "cpu"
     was_training = model.training
     model.eval()
     total, count = 0.0, 0
     for window in dataset.iterate_windows(batch_size):
-        losses = loss_module(window)
+        losses = loss_module(window if on_cpu else window.to(device))
         value = sum(v for k, v in losses.items() if k.startswith("loss_"))
         total += float(value) * window.batch_size[0]
         count += window.batch_size[0]
-    scores = predict_clips(model, dataset, batch_size)
+    scores = predict_clips(model if on_cpu else _OnDevice(model, device), dataset, batch_size)
     eta, f1 = choose_threshold(scores, data_dir)
     model.train(was_training)
     return {"val_loss": total / max(count, 1), "val_f1": f1, "val_threshold": eta}
 
 
+def _rng_state(train: ClipDataset, device: torch.device) -> dict:
+    state = {"torch_rng": torch.get_rng_state(), "python_rng": list(_flat_py_state(random.getstate())),
+             "sampler_rng": train.sampler.generator.get_state()}  # fmt: skip
+    if device.type == "cuda":
+        state["cuda_rng"] = torch.cuda.get_rng_state(device)
+    return state
+
+
+def _set_rng_state(state: dict, train: ClipDataset, device: torch.device) -> None:
+    torch.set_rng_state(state["torch_rng"])
+    random.setstate(_py_state(state["python_rng"]))
+    train.sampler.generator.set_state(state["sampler_rng"])
+    if device.type == "cuda" and "cuda_rng" in state:  # a CPU run's checkpoint has none
+        torch.cuda.set_rng_state(state["cuda_rng"], device)
+
+
+def _step_scalars(loss: torch.Tensor, losses, world: DistributedEnv | None) -> dict[str, float]:
+    # One tensor, so that a torchrun job pays one all-reduce (and a GPU one sync) per step.
+    names = [name for name in _LOGGED if name in losses]
+    values = torch.stack([loss.detach().float(), *(losses[name].detach().float() for name in names)])
+    if world is not None:
+        torch.distributed.all_reduce(values)
+        values /= world.world_size
+    return dict(zip(["loss", *names], values.tolist(), strict=True))
+
+
+def _save_atomic(path: Path, payload) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+
+
+def _cpu_state(model: torch.nn.Module) -> dict[str, torch.Tensor]:
+    return {name: value.detach().cpu().clone() for name, value in model.state_dict().items()}
+
+
 def main(argv: list[str] | None = None) -> Path:
-    """Train; returns the path of the best checkpoint (``OUT/best.pt``)."""
+    """Train; returns the path of the best checkpoint (``OUT/best.pt``).
+
+    Under torchrun (``WORLD_SIZE`` > 1) every process runs this function; see the module docstring.
+    """
+    args = parse_args(argv)
+    world = distributed_env()
+    device = resolve_device(args.device, world)
+    if world is None:
+        return _train(args, device, None)
+    import torch.distributed as dist
+
+    if args.dist_timeout < 1:
+        raise ValueError(f"--dist-timeout must be >= 1 minute, got {args.dist_timeout}")
+    if device.type == "cuda":
+        torch.cuda.set_device(device)
+    dist.init_process_group("nccl" if device.type == "cuda" else "gloo", rank=world.rank,
+                            world_size=world.world_size, timeout=datetime.timedelta(minutes=args.dist_timeout),
+                            device_id=device if device.type == "cuda" else None)  # fmt: skip
+    try:
+        return _train(args, device, world)
+    finally:
+        dist.destroy_process_group()
+
+
+def _train(args: TrainArgs, device: torch.device, world: DistributedEnv | None) -> Path:
     from torchrl.record.loggers import get_logger
     from tqdm import tqdm
 
-    args = parse_args(argv)
+    rank, world_size = (0, 1) if world is None else (world.rank, world.world_size)
+    is_main = rank == 0
     data_dir, out = Path(args.data), Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     cfg = make_config(args)
-    _seed(args.seed)
+    # Rank r draws from seed + r (its own windows and noise); DDP gives every rank rank 0's initial
+    # weights, so rank 0 starts exactly where a single-process run with --seed starts.
+    _seed(args.seed + rank)
     features = None if args.features == "none" else args.features
-    train = ClipDataset.from_config(data_dir, cfg, split="train", seed=args.seed, features=features,
-                                    progress=args.progress)  # fmt: skip
-    val = ClipDataset.from_config(data_dir, cfg, split="val", features=features, progress=args.progress)
+    progress = args.progress and is_main
+    train = ClipDataset.from_config(data_dir, cfg, split="train", seed=args.seed + rank, features=features,
+                                    progress=progress)  # fmt: skip
+    val = None  # only rank 0 validates
+    if is_main:
+        val = ClipDataset.from_config(data_dir, cfg, split="val", features=features, progress=progress)
     data_hash = dataset_hash(data_dir)
 
     model = make_riskworld(cfg)
     loss_module = RiskWorldLoss.from_config(model, cfg)
+    if device.type != "cpu":
+        loss_module.to(device)  # the model is its submodule
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    # P processes share an epoch: the same windows per epoch as one process, P × batch per step.
     steps_per_epoch = args.steps_per_epoch or max(1, math.ceil(train.num_frames / cfg.batch_size))
+    steps_per_epoch = math.ceil(steps_per_epoch / world_size)
     warmup_steps = round(cfg.aux_warmup_epochs * steps_per_epoch)
 
     epoch, step, best_f1, best_threshold = 0, 0, None, cfg.threshold
@@ -139,65 +331,102 @@ def main(argv: list[str] | None = None) -> Path:
             raise ValueError(f"{last_path} was trained on another dataset (hash {state['data_hash']} != {data_hash})")
         if RiskWorldConfig.from_dict(state["config"]) != cfg.replace(epochs=state["config"]["epochs"]):
             raise ValueError(f"{last_path} has another config than the one asked for")
+        extra = state["extra"]
+        if extra.get("world_size", 1) != world_size:
+            raise ValueError(f"{last_path} was written by {extra.get('world_size', 1)} process(es), this run has "
+                             f"{world_size}: resume with the same number (steps per epoch depend on it)")  # fmt: skip
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
         epoch, step = state["epoch"], state["step"]
-        best_f1, extra = state["best_metric"], state["extra"]
+        best_f1 = state["best_metric"]
         best_threshold = extra.get("best_threshold", state["threshold"])
-        torch.set_rng_state(extra["torch_rng"])
-        random.setstate(_py_state(extra["python_rng"]))
-        train.sampler.generator.set_state(extra["sampler_rng"])
-        print(f"resuming from {last_path}: epoch {epoch}, step {step}")
+        _set_rng_state(extra if world is None else extra["rank_rng"][rank], train, device)
+        if is_main:
+            print(f"resuming from {last_path}: epoch {epoch}, step {step}")
 
-    logger = get_logger(args.logger or None, logger_name=str(out / "logs"), experiment_name=args.exp_name)
+    train_step = loss_module
+    if world is not None:
+        from torch.nn.parallel import DistributedDataParallel
+
+        # static_graph: the parameters the loss reaches depend on the config only; some ablations leave
+        # some out (no relation attention: the ego encoder; no future supervision: the step head),
+        # which DDP then finds once, in the first step, instead of searching the graph every step.
+        device_ids = [device.index] if device.type == "cuda" else None
+        train_step = DistributedDataParallel(_LossTerms(loss_module), device_ids=device_ids, static_graph=True)
+    initial = _cpu_state(model) if args.dump_rank_params else None
+    autocast = (torch.autocast(device.type, dtype=torch.bfloat16) if args.amp == "bf16"
+                else contextlib.nullcontext())  # fmt: skip
+
+    logger = None
+    if is_main:
+        logger = get_logger(args.logger or None, logger_name=str(out / "logs"), experiment_name=args.exp_name)
     if logger is not None:
-        logger.log_hparams({**cfg.to_dict(), **{f"train_{k}": v for k, v in dataclasses.asdict(args).items()}})
+        hparams = {**cfg.to_dict(), **{f"train_{k}": v for k, v in dataclasses.asdict(args).items()}}
+        if world is not None:
+            hparams["train_world_size"] = world_size
+        logger.log_hparams(hparams)
 
     model.train()
     while epoch < cfg.epochs:
         started = time.perf_counter()
-        bar = tqdm(range(steps_per_epoch), desc=f"epoch {epoch + 1}/{cfg.epochs}", disable=not args.progress)
+        bar = tqdm(range(steps_per_epoch), desc=f"epoch {epoch + 1}/{cfg.epochs}", disable=not progress)
         running = 0.0
         for _ in bar:
             loss_module.set_aux_scale(RiskWorldLoss.warmup_scale(step, warmup_steps))
-            losses = loss_module(train.sample(cfg.batch_size))
-            loss = sum(v for k, v in losses.items() if k.startswith("loss_"))
+            batch = train.sample(cfg.batch_size)
+            if device.type != "cpu":
+                batch = batch.to(device, non_blocking=True)
+            with autocast:
+                losses = train_step(batch)
+                loss = sum(v for k, v in losses.items() if k.startswith("loss_"))
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             if args.grad_clip > 0:
                 torch.nn.utils.clip_grad_norm_(model.parameters(), args.grad_clip)
             optimizer.step()
             step += 1
-            running += float(loss.detach())
-            bar.set_postfix(loss=f"{float(loss.detach()):.4f}")
+            scalars = _step_scalars(loss, losses, world)
+            running += scalars["loss"]
+            bar.set_postfix(loss=f"{scalars['loss']:.4f}")
             if logger is not None:
-                logger.log_scalar("train/loss", float(loss.detach()), step=step)
-                for name in ("loss_obj", "loss_curve", "loss_xy", "loss_dist", "loss_min", "loss_kl", "aux_scale"):
-                    if name in losses:
-                        logger.log_scalar(f"train/{name}", float(losses[name].detach()), step=step)
+                logger.log_scalar("train/loss", scalars["loss"], step=step)
+                for name in _LOGGED:
+                    if name in scalars:
+                        logger.log_scalar(f"train/{name}", scalars[name], step=step)
         epoch += 1
-        metrics = validate(model, loss_module, val, data_dir, args.eval_batch_size)
-        seconds = time.perf_counter() - started
-        if logger is not None:
-            for name, value in metrics.items():
-                logger.log_scalar(f"val/{name[4:]}", value, step=step)
-            logger.log_scalar("epoch_seconds", seconds, step=step)
-        improved = best_f1 is None or metrics["val_f1"] > best_f1
-        if improved:
-            best_f1, best_threshold = metrics["val_f1"], metrics["val_threshold"]
-        extra = {
-            "torch_rng": torch.get_rng_state(), "python_rng": list(_flat_py_state(random.getstate())),
-            "sampler_rng": train.sampler.generator.get_state(), "best_threshold": best_threshold,
-            "val": metrics, "args": dataclasses.asdict(args),
-        }  # fmt: skip
-        common = dict(model=model, optimizer=optimizer, config=cfg, epoch=epoch, step=step, best_metric=best_f1,
-                      data_hash=data_hash, extra=extra)  # fmt: skip
-        if improved:
-            save_checkpoint(best_path, threshold=metrics["val_threshold"], **common)
-        save_checkpoint(last_path, threshold=metrics["val_threshold"], **common)
-        print(f"epoch {epoch}/{cfg.epochs}: train loss {running / steps_per_epoch:.4f}, val loss "
-              f"{metrics['val_loss']:.4f}, val F1 {metrics['val_f1']:.3f} at η={metrics['val_threshold']:.2f}"
-              f"{' (best)' if improved else ''}, {seconds:.1f} s")  # fmt: skip
+        # Only rank 0 validates (one val pass, not P) and writes; the others wait at the collective below.
+        metrics = validate(model, loss_module, val, data_dir, args.eval_batch_size, device) if is_main else None
+        rng = _rng_state(train, device)  # after validation, as a run that goes on continues from there
+        ranks_rng = None
+        if world is not None:
+            ranks_rng = [None] * world_size
+            torch.distributed.all_gather_object(ranks_rng, rng)
+        if is_main:
+            seconds = time.perf_counter() - started
+            if logger is not None:
+                for name, value in metrics.items():
+                    logger.log_scalar(f"val/{name[4:]}", value, step=step)
+                logger.log_scalar("epoch_seconds", seconds, step=step)
+            improved = best_f1 is None or metrics["val_f1"] > best_f1
+            if improved:
+                best_f1, best_threshold = metrics["val_f1"], metrics["val_threshold"]
+            extra = {**rng, "best_threshold": best_threshold, "val": metrics, "args": dataclasses.asdict(args),
+                     "world_size": world_size}  # fmt: skip
+            if ranks_rng is not None:
+                extra["rank_rng"] = ranks_rng
+            common = dict(model=model, optimizer=optimizer, config=cfg, epoch=epoch, step=step, best_metric=best_f1,
+                          data_hash=data_hash, extra=extra)  # fmt: skip
+            if improved:
+                save_checkpoint(best_path, threshold=metrics["val_threshold"], **common)
+            save_checkpoint(last_path, threshold=metrics["val_threshold"], **common)
+            print(f"epoch {epoch}/{cfg.epochs}: train loss {running / steps_per_epoch:.4f}, val loss "
+                  f"{metrics['val_loss']:.4f}, val F1 {metrics['val_f1']:.3f} at η={metrics['val_threshold']:.2f}"
+                  f"{' (best)' if improved else ''}, {seconds:.1f} s")  # fmt: skip
+        if world is not None:
+            torch.distributed.barrier()  # every rank returns / resumes only once rank 0's checkpoints exist
+    if args.dump_rank_params:
+        _save_atomic(out / f"rank{rank}.pt", {"rank": rank, "world_size": world_size, "step": step,
+                                              "initial": initial, "final": _cpu_state(model)})  # fmt: skip
     return best_path
 
 

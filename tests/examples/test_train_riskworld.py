@@ -5,6 +5,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 from torchrl_riskworld import RiskWorldConfig, training
 from torchrl_riskworld.checkpoint import dataset_hash, load_checkpoint, model_from_checkpoint
@@ -76,3 +77,41 @@ def test_train_resume_and_checkpoints(tmp_path):
     assert reference["step"] == 9
     for name, value in reference["model"].items():
         assert (resumed["model"][name] == value).all(), name
+
+
+def test_device_amp_and_action_dim_flags(capsys):
+    args = training.parse_args([])
+    assert (args.device, args.amp, args.action_dim) == ("cpu", "none", 0)
+    assert training.parse_args(["--amp", "bf16", "--device", "cuda"]).amp == "bf16"
+    with pytest.raises(SystemExit):
+        training.parse_args(["--amp", "fp16"])
+    assert "invalid choice" in capsys.readouterr().err
+    cfg = training.make_config(training.parse_args(["--preset", "tiny", "--action-dim", "3"]))
+    assert cfg == RiskWorldConfig.tiny(action_dim=3, use_world_features=False)
+    assert training.make_config(training.parse_args(["--preset", "tiny"])).action_dim == 0
+    with pytest.raises(ValueError, match="recurrent rollout"):  # an action needs a rollout to condition
+        training.make_config(training.parse_args(["--preset", "tiny", "--action-dim", "2",
+                                                  "--ablation", "no_future_rollout"]))  # fmt: skip
+
+
+def test_resolve_device():
+    assert training.resolve_device("cpu") == torch.device("cpu")
+    with pytest.raises(ValueError, match="--device"):
+        training.resolve_device("no-such-device")
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="CUDA is not available"):
+            training.resolve_device("cuda")
+
+
+@pytest.mark.slow
+def test_bf16_autocast_trains_on_cpu(tmp_path):
+    data = make_dummy_dataset(tmp_path / "data", num_frames=24)
+    common = ["--data", str(data), "--preset", "tiny", "--steps-per-epoch", "2", "--batch-size", "4", "--no-progress",
+              "--epochs", "1", "--logger", ""]  # fmt: skip
+    runs = {amp: load_checkpoint(training.main([*common, "--out", str(tmp_path / amp), "--amp", amp]))
+            for amp in ("none", "bf16")}  # fmt: skip
+    fp32, bf16 = runs["none"]["model"], runs["bf16"]["model"]
+    assert all(value.dtype == fp32[name].dtype and value.isfinite().all() for name, value in bf16.items())
+    # Same seed, same windows: only the forward's precision differs, and it shows in the weights.
+    assert any(not (value == fp32[name]).all() for name, value in bf16.items())
+    assert runs["bf16"]["extra"]["args"]["amp"] == "bf16"
