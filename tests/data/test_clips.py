@@ -521,3 +521,41 @@ def test_unobserved_values_never_reach_the_window(dataset):
     clean = build_windows(dataset.storage.get(index), **SIZES)
     dirty = build_windows(frames, **SIZES)
     assert (clean == dirty).all()
+
+
+# --- the ego's logged future actions (read by action-conditioned models only) ------------------
+
+
+def test_ego_future_action_is_the_logged_action_after_t(dataset, clips):
+    checked = 0
+    for batch in dataset.iterate_windows(batch_size=32):
+        assert batch[keys.EGO_FUTURE_ACTION].shape == (batch.batch_size[0], H, len(keys.EGO_ACTION_FIELDS))
+        for b in range(batch.batch_size[0]):
+            td, _ = clips[int(batch[keys.WINDOW_CLIP][b])]
+            i, T = int(batch[keys.WINDOW_FRAME_INDEX][b]), td.batch_size[0]
+            acceleration, yaw_rate = td[keys.CLIP_EGO_ACCELERATION].tolist(), td[keys.CLIP_EGO_YAW_RATE].tolist()
+            expected = torch.zeros(H, 2)
+            for k in range(1, H + 1):  # the action of step k is what the ego did from t+k-1 to t+k
+                if i + k < T:
+                    expected[k - 1] = torch.tensor([acceleration[i + k], yaw_rate[i + k]])
+            torch.testing.assert_close(batch[keys.EGO_FUTURE_ACTION][b], expected)
+            # zero exactly where the window runs past the clip's end
+            beyond = ~batch[keys.WINDOW_VALID][b, K:]
+            assert (batch[keys.EGO_FUTURE_ACTION][b][beyond] == 0).all()
+            checked += int(beyond.any())
+    assert checked == sum(min(c[1], H) for c in CLIPS if c[3] == "train")
+
+
+def test_only_an_action_conditioned_model_reads_the_future_action(dataset):
+    window = dataset.sample(4)
+    inputs = window.exclude(keys.TARGET, keys.WINDOW)  # what evaluation.predict feeds a model
+    assert keys.EGO_FUTURE_ACTION in inputs.keys(True)
+    cfg = RiskWorldConfig.tiny(use_world_features=False, history_len=K, horizon=H, max_objects=N)
+    paper = make_riskworld(cfg).eval()  # action_dim=0: the key is not among its inputs
+    assert keys.EGO_FUTURE_ACTION not in paper.in_keys
+    changed = inputs.clone().set(keys.EGO_FUTURE_ACTION, torch.randn(4, H, 2))
+    torch.testing.assert_close(paper(inputs.clone())[keys.RISK_LOGIT], paper(changed)[keys.RISK_LOGIT])
+    torch.testing.assert_close(paper(inputs.exclude(keys.EGO_FUTURE_ACTION))[keys.RISK_LOGIT],
+                               paper(inputs.clone())[keys.RISK_LOGIT])  # fmt: skip
+    conditioned = make_riskworld(cfg.replace(action_dim=2)).eval()
+    assert not torch.allclose(conditioned(inputs.clone())[keys.PRED_XY], conditioned(changed)[keys.PRED_XY])

@@ -281,7 +281,9 @@ def build_windows(
         frames: [B, K+H] with M actor slots. Returns a TensorDict of batch size [B] with the keys
         of ``docs/schema.md`` (object state [B, N, F_obj], history [B, N, K, F_obj], targets
         [B, N, H, ...], ego [B, F_ego] / [B, K, F_ego], masks, box, id, scenario type) plus the
-        ``WINDOW_*`` bookkeeping.
+        ``WINDOW_*`` bookkeeping, and the ego's logged actions ``keys.EGO_FUTURE_ACTION`` [B, H, 2]
+        (acceleration [m/s²], yaw rate [rad/s] at t+1 … t+H, zero where ``keys.WINDOW_VALID[:, K:]``
+        is False), which only an action-conditioned model (``action_dim=2``) reads.
 
     Cached features: ``feature_storage`` is indexed by flat storage index (``ClipDataset.feature_storage``,
     written from :mod:`torchrl_riskworld.data.features`) and holds ``keys.SCENE_FEATURE`` [D_v] and
@@ -360,6 +362,16 @@ def build_windows(
          frames.get(keys.CLIP_EGO_YAW_RATE)[:, :K].float()), dim=-1,
     ).masked_fill_(~ego_mask.unsqueeze(-1), 0.0)  # fmt: skip  # [B, K, F_ego]
 
+    # Ego actions over t+1 … t+H (keys.EGO_ACTION_FIELDS): the logged acceleration and yaw rate at
+    # t+k are finite differences (v_{t+k} - v_{t+k-1}) / Δt, i.e. what the ego did during the step
+    # into t+k, which is the action an action-conditioned rollout reads for its step k. Zero past the
+    # clip's end; the mask is the window validity (keys.WINDOW_VALID[:, K:]), the ego has no other.
+    future_valid = valid[:, K:]  # [B, H]
+    ego_future_action = torch.stack(
+        (frames.get(keys.CLIP_EGO_ACCELERATION)[:, K:].float(), frames.get(keys.CLIP_EGO_YAW_RATE)[:, K:].float()),
+        dim=-1,
+    ).masked_fill_(~future_valid.unsqueeze(-1), 0.0)  # [B, H, 2]
+
     # Future targets over t+1 … t+H, masked past the clip's end and where the actor is absent.
     future_mask = seen[:, :, K:]  # [B, N, H]
     target_xy = take(rel_xy[:, K:]).masked_fill_(~future_mask.unsqueeze(-1), 0.0)  # [B, N, H, 2]
@@ -401,6 +413,7 @@ def build_windows(
             keys.EGO_STATE: ego_history[:, -1].to(dtype),
             keys.EGO_HISTORY: ego_history.to(dtype),
             keys.EGO_HISTORY_MASK: ego_mask,
+            keys.EGO_FUTURE_ACTION: ego_future_action.to(dtype),
             keys.SCENARIO_TYPE: scenario_type,
             keys.TARGET_RISK: risk.to(dtype),
             keys.TARGET_XY: target_xy.to(dtype),
@@ -820,9 +833,10 @@ def observation_windows(
 ) -> TensorDict:
     """Model inputs at frames of one clip held in memory, from frames up to t only (live use).
 
-    The windows of :func:`build_windows` without their targets and bookkeeping: what a
-    RiskWorld model or an online monitor reads at frame t of a clip that is still being
-    recorded (a simulation, a robot's log). Nothing after t is read, and no annotation.
+    The windows of :func:`build_windows` without their targets, bookkeeping and logged future
+    ego actions (``keys.EGO_FUTURE_ACTION``): what a RiskWorld model or an online monitor reads
+    at frame t of a clip that is still being recorded (a simulation, a robot's log). Nothing
+    after t is read, and no annotation.
 
     Args:
         clip: a clip in the on-disk clip format (:mod:`torchrl_riskworld.data.clip`) of T frames,
@@ -849,7 +863,8 @@ def observation_windows(
                             horizon=1)  # fmt: skip
     windows = build_windows(items[index], history_len=history_len, horizon=1, max_objects=max_objects,
                             radius=radius, curve_decay=1.0)  # fmt: skip
-    return windows.exclude(keys.TARGET, keys.WINDOW, keys.SCENARIO_TYPE)
+    # The logged future actions are the future of this clip, not a decision of whoever reads it live.
+    return windows.exclude(keys.TARGET, keys.WINDOW, keys.SCENARIO_TYPE, keys.EGO_FUTURE_ACTION)
 
 
 def iterate_windows(dataset: ClipDataset, batch_size: int) -> Iterator[TensorDict]:
