@@ -49,6 +49,40 @@ def _sub_seed(seed: int, attempt: int) -> int:
     return zlib.crc32(f"{seed}:{attempt}".encode())
 
 
+def scene_seed(seed: int, attempt: int) -> int:
+    """The seed of the scene drawn at 0-based ``attempt`` for clip seed ``seed``.
+
+    A generated clip's scene is ``scene_seed(annotation.seed, annotation.extra["attempts"] - 1)``:
+    :func:`open_scene` with it rebuilds that scene (the planning-aware evaluation replays it).
+    """
+    return _sub_seed(seed, attempt)
+
+
+def open_scene(scenario_type: str, layout: Layout, seed: int, *, render: bool, place=None,
+               num_frames: int | None = None) -> tuple[Script, Simulation]:  # fmt: skip
+    """Build a recipe's scene, ready to step: ``(script, sim)`` with the script's triggers attached.
+
+    Args:
+        scenario_type: a key of :data:`SCENARIO_MODULES`.
+        layout: the road layout.
+        seed: the scene's seed (:func:`scene_seed`): the recipe's generator and the env's seed.
+        render: record RGB frames and pixel boxes.
+        place: a recipe to use instead of the type's recipe for the layout's family.
+        num_frames: frames the script runs for (default: the type's ``NUM_FRAMES``).
+
+    Raises:
+        Rejected: the recipe refused the scene while placing it.
+    """
+    module = SCENARIO_MODULES[scenario_type]
+    if place is None and layout.family not in module.RECIPES:
+        raise ValueError(f"no {scenario_type} recipe for road family {layout.family!r}")
+    script = Script(layout, np.random.default_rng(seed), module.NUM_FRAMES if num_frames is None else num_frames,
+                    module.RECIPES[layout.family] if place is None else place)  # fmt: skip
+    sim = Simulation(env_class(layout.family), env_config(layout), script.build, seed=seed, render=render)
+    sim.callbacks.append(script.on_frame)
+    return script, sim
+
+
 def _cut(full: TensorDict, first: int, last: int) -> TensorDict:
     clip = full[first : last + 1].clone()
     keep = clip.get(keys.CLIP_ACTOR_PRESENT).any(0)  # actor slots seen inside the window
@@ -82,12 +116,9 @@ def generate_clip(
         raise ValueError(f"no {scenario_type} recipe for road family {layout.family!r}")
     reasons: list[str] = []
     for attempt in range(max_attempts):
-        sub_seed = _sub_seed(seed, attempt)
-        script = Script(layout, np.random.default_rng(sub_seed), module.NUM_FRAMES, module.RECIPES[layout.family])
         sim = None
         try:
-            sim = Simulation(env_class(layout.family), env_config(layout), script.build, seed=sub_seed, render=render)
-            sim.callbacks.append(script.on_frame)
+            script, sim = open_scene(scenario_type, layout, _sub_seed(seed, attempt), render=render)
             sim.run(script.num_frames, until=getattr(module, "stop_when", None))
             full = sim.to_clip()
             slot_of = {int(actor): m for m, actor in enumerate(full.get(keys.CLIP_ACTOR_ID)[0].tolist())}

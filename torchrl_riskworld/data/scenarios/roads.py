@@ -228,6 +228,15 @@ def _scripted_regulated_road_class() -> type:
                 return False
             return RegulatedRoad.is_conflict_possible(v1, v2, *args, **kwargs)
 
+        def respect_priorities(self, v1, v2):
+            # A driver yields only to a vehicle it perceives (``sees`` of driver_class); the
+            # recipes' blind pairs are reckless pairs as well, so this matters only for a driver
+            # whose perception is restricted from outside (the planning-aware evaluation).
+            yielding = RegulatedRoad.respect_priorities(v1, v2)
+            other = v2 if yielding is v1 else v1
+            sees = getattr(yielding, "sees", None)
+            return None if sees is not None and not sees(other) else yielding
+
     _REGULATED.append(ScriptedRegulatedRoad)
     return ScriptedRegulatedRoad
 
@@ -244,8 +253,10 @@ def driver_class():
     """An ``IDMVehicle`` that can be made blind to chosen road objects (they vanish from its view).
 
     Blindness is how the recipes make a driver miss an actor, as a distracted human would: the
-    IDM's leader search and MOBIL's gap checks skip the hidden objects, while physics still
-    collides with them.
+    IDM's leader search and MOBIL's gap checks skip the hidden objects (``blind_to``), while
+    physics still collides with them. ``perceives``, when set, is the opposite list: the only
+    objects the driver sees (the planning-aware evaluation's filtered observation). At regulated
+    intersections and roundabouts a driver yields only to vehicles it sees.
     """
     import_highway_env()
     from highway_env.vehicle.behavior import IDMVehicle
@@ -262,14 +273,21 @@ def _blind_idm_class(base: type) -> type:
 
     class BlindIDMVehicle(base):
         blind_to: frozenset = frozenset()
+        #: None: the driver perceives every road object but ``blind_to``; a set: only those objects
+        #: (the planning-aware evaluation sets it every frame to the objects a method selects).
+        perceives: frozenset | None = None
+
+        def sees(self, obj) -> bool:
+            """Whether this driver perceives ``obj`` (it always perceives itself)."""
+            return obj is self or (obj not in self.blind_to and (self.perceives is None or obj in self.perceives))
 
         def act(self, action=None):
-            if not self.blind_to:
+            if not self.blind_to and self.perceives is None:
                 return super().act(action)
             road = self.road
             vehicles, objects = road.vehicles, road.objects
-            road.vehicles = [v for v in vehicles if v not in self.blind_to]
-            road.objects = [o for o in objects if o not in self.blind_to]
+            road.vehicles = [v for v in vehicles if self.sees(v)]
+            road.objects = [o for o in objects if self.sees(o)]
             try:
                 return super().act(action)
             finally:
