@@ -65,6 +65,15 @@ PRED_DIST = (PRED, "dist")  # [*B, N, H] future distance [m]
 CURVE_LOGIT = (PRED, "curve_logit")  # [*B, N, H] logit of the temporal risk R_{t+k}
 MIN_DIST = (PRED, "min_dist")  # [*B, N] min_k of PRED_DIST [m]
 TTR = (PRED, "ttr")  # [*B, N] time-to-risk [s]; NaN where the curve never crosses
+# Rollout uncertainty (modules.uncertainty.SampledRollouts): statistics over S rollouts sampled from
+# the posterior at k = 0 and the prior afterwards; std is the population std (0 for S = 1).
+RISK_MEAN = (PRED, "risk_mean")  # [*B, N] mean over samples of σ(r_t^i)
+RISK_STD = (PRED, "risk_std")  # [*B, N] std over samples of σ(r_t^i)
+MIN_DIST_MEAN = (PRED, "min_dist_mean")  # [*B, N] [m]
+MIN_DIST_STD = (PRED, "min_dist_std")  # [*B, N] [m]
+TTR_MEAN = (PRED, "ttr_mean")  # [*B, N] [s], over the samples whose curve crosses γ_ttr; NaN if none does
+TTR_STD = (PRED, "ttr_std")  # [*B, N] [s], same samples; NaN if none crosses
+TTR_CROSSED = (PRED, "ttr_crossed")  # [*B, N] fraction of samples whose curve crosses γ_ttr, in [0, 1]
 
 # --- window bookkeeping (written by the data pipeline, read by evaluation) --------------------
 WINDOW = "window"
@@ -74,6 +83,20 @@ WINDOW_FRAME_INDEX = (WINDOW, "frame_index")  # [B] int64, 0-based index of t in
 WINDOW_CRITICAL_FRAME = (WINDOW, "critical_frame")  # [B] int64, the clip's critical frame, -1 if none
 WINDOW_ANCHOR = (WINDOW, "anchor")  # [B] int64, flat storage index of frame t (sampler info)
 WINDOW_VALID = (WINDOW, "valid")  # [B, K+H] bool, frame t-K+1+j lies inside the clip (sampler info)
+
+# --- online use (rl.env, rl.transforms): a live env's observation and the risk monitor ----------
+# The env observes the candidates at t in OBJECT_STATE / OBJECT_MASK / OBJECT_ID and EGO_STATE, and the
+# same frame in the world frame (right-handed, as clips are stored), which RiskMonitor keeps as history.
+WORLD = "world"
+WORLD_EGO = (WORLD, "ego")  # [*B, 8] the ego at t, fields WORLD_EGO_FIELDS
+WORLD_OBJECTS = (WORLD, "objects")  # [*B, N, 8] candidates at t (OBJECT_ID's slots), WORLD_OBJECT_FIELDS
+CRASHED = "crashed"  # [*B] bool, the ego has collided (highway-env's flag, one step after the first contact)
+MONITOR = "monitor"
+MONITOR_RISK = (MONITOR, "risk")  # [*B, N] σ(r_t^i) in [0, 1]; 0 for padding
+MONITOR_TTR = (MONITOR, "ttr")  # [*B, N] time-to-risk [s]; the fill (+inf) if never crossed or padding
+MONITOR_MIN_DIST = (MONITOR, "min_dist")  # [*B, N] predicted minimum distance [m]; the fill for padding
+MONITOR_FLAG = (MONITOR, "flag")  # [*B, N] bool, σ(r_t^i) >= η on a valid candidate
+MONITOR_TOP_ACTOR = (MONITOR, "top_actor")  # [*B] int64, id of the riskiest flagged candidate, -1 if none
 
 # --- training targets (never read by the model) ----------------------------------------------
 TARGET = "target"
@@ -107,6 +130,28 @@ EGO_STATE_FIELDS = (
 EGO_ACTION_FIELDS = (
     "acceleration",  # [m/s²], longitudinal
     "yaw_rate",  # [rad/s]
+)
+#: Fields of ``WORLD_EGO`` (world frame at t, as ``CLIP_EGO_*`` store them).
+WORLD_EGO_FIELDS = (
+    "x",  # [m]
+    "y",  # [m]
+    "heading",  # [rad]
+    "speed",  # [m/s]
+    "acceleration",  # [m/s²], longitudinal
+    "yaw_rate",  # [rad/s]
+    "length",  # [m]
+    "width",  # [m]
+)
+#: Fields of ``WORLD_OBJECTS`` (world frame at t, as ``CLIP_ACTOR_*`` store them).
+WORLD_OBJECT_FIELDS = (
+    "x",  # [m]
+    "y",  # [m]
+    "heading",  # [rad]
+    "vx",  # [m/s]
+    "vy",  # [m/s]
+    "length",  # [m]
+    "width",  # [m]
+    "category",  # index into OBJECT_CATEGORIES, stored as a float
 )
 #: Values of ``SCENARIO_TYPE``, in order (RiskBench's four types).
 SCENARIO_TYPES = ("interactive", "collision", "obstacle", "non-interactive")

@@ -1,1 +1,23 @@
-"""RiskWorld inside TorchRL pipelines: the online risk monitor and model-based use of the object RSSM."""
+"""RiskWorld inside TorchRL pipelines: the online risk monitor and model-based use of the object RSSM.
+
+- :func:`make_highway_env` (:mod:`.env`): the library's highway-env scenarios as a TorchRL env whose
+  observations follow the RiskWorld schema (gymnasium and highway-env are imported on first use);
+- :class:`RiskMonitor` (:mod:`.transforms`): a transform writing per-object risk at every step;
+- :mod:`.world`: the world-frame rows of an observation, to and from the clip format.
+"""
+
+from torchrl_riskworld.rl.env import ACTIONS, BRAKE, FOLLOW, KEEP_LANE, HighwayScenarioEnv, make_highway_env
+from torchrl_riskworld.rl.transforms import RiskMonitor
+from torchrl_riskworld.rl.world import clip_from_world, world_rows
+
+__all__ = [
+    "ACTIONS",
+    "BRAKE",
+    "FOLLOW",
+    "KEEP_LANE",
+    "HighwayScenarioEnv",
+    "RiskMonitor",
+    "clip_from_world",
+    "make_highway_env",
+    "world_rows",
+]

@@ -1,0 +1,230 @@
+"""An MPC agent that plans in RiskWorld's imagination and drives highway-env's scenarios; vs plain IDM.
+
+    python examples/imagination_agent.py --data runs/demo/data --out runs/imagination             # train, then drive
+    python examples/imagination_agent.py --checkpoint runs/act/best.pt --out runs/imagination --episodes 20
+    python examples/imagination_agent.py --data DIR --out runs/smoke --train-steps 3 --episodes 1 --max-steps 20
+
+1. Model: an *action-conditioned* RiskWorld (``--action-dim 2``: the object prior reads the ego's
+   acceleration and yaw rate) trained by :func:`torchrl_riskworld.training.main` on ``--data`` into
+   ``OUT/model`` (the library's recipe; windows carry the logged ego actions), or ``--checkpoint``.
+2. Real env: :func:`torchrl_riskworld.rl.make_highway_env`, the library's scenario recipes on the
+   ``--split`` maps with the recipe's IDM ego taking a discrete command per 50 ms frame
+   (``follow``: the IDM itself, ``brake``, ``keep_lane``; :data:`torchrl_riskworld.rl.ACTIONS`).
+3. Agent: at every frame the last K observed frames become the model's window, and each command
+   is scored in the imagination env (:class:`~torchrl_riskworld.rl.model_based.ObjectImaginationEnv`)
+   as a constant ego action held over the planning horizon (:func:`imagined_actions`: ``follow``
+   holds the ego's current acceleration and yaw rate, ``brake`` is the env's braking deceleration
+   going straight, ``keep_lane`` the current acceleration going straight). The best imagined
+   return (progress − λ·risk − contact penalty) is applied; ties go to ``follow``.
+4. Baseline: plain IDM, i.e. ``follow`` at every frame, on exactly the same scenes (same seeds).
+
+Writes ``OUT/results.json``: per policy the collision rate, mean distance driven [m] and the share
+of frames where the agent overrode the IDM, plus every episode. With the tiny preset and a few
+training steps the model knows little and its horizon is 8 frames (0.4 s): the numbers show the
+pipeline works, not that the agent drives well.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import sys
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torch import Tensor
+
+from torchrl_riskworld import keys, training
+from torchrl_riskworld.checkpoint import model_from_checkpoint
+from torchrl_riskworld.data.atomic import write_json_atomic
+from torchrl_riskworld.data.clips import observation_windows
+from torchrl_riskworld.rl import ACTIONS, BRAKE, FOLLOW, KEEP_LANE, clip_from_world, make_highway_env
+from torchrl_riskworld.rl.env import BRAKE_DECELERATION
+from torchrl_riskworld.rl.model_based import ObjectImaginationEnv, score_action_sequences
+
+POLICIES = ("idm", "mpc")
+
+
+@dataclass
+class Args:
+    data: str = field(default="runs/demo/data", metadata={"help": "dataset directory to train the model on"})
+    out: str = field(default="runs/imagination", metadata={"help": "output: OUT/model (training), OUT/results.json"})
+    checkpoint: str = field(default="", metadata={"help": "an action-conditioned checkpoint to use instead of training"})
+    preset: str = field(default="tiny", metadata={"help": "config preset of the trained model", "choices": ("paper", "tiny")})
+    epochs: int = field(default=2, metadata={"help": "training epochs"})
+    train_steps: int = field(default=50, metadata={"help": "training steps per epoch"})
+    batch_size: int | None = field(default=None, metadata={"help": "training windows per step (default: the preset's)"})
+    scenarios: list[str] = field(default_factory=lambda: ["collision", "interactive"],
+                                 metadata={"help": "scenario types to drive", "nargs": "+",
+                                           "choices": ("interactive", "collision", "obstacle", "non-interactive")})  # fmt: skip
+    family: str = field(default="highway", metadata={"help": "road family of the scenes"})
+    split: str = field(default="test", metadata={"help": "maps the scenes are drawn on", "choices": ("train", "val", "test")})
+    episodes: int = field(default=5, metadata={"help": "scenes per scenario type (each driven by every policy)"})
+    max_steps: int | None = field(default=None, metadata={"help": "frames per episode (default: the scenario's length)"})
+    plan_steps: int | None = field(default=None, metadata={"help": "imagined frames per plan (default: the model's H)"})
+    risk_weight: float = field(default=1.0, metadata={"help": "λ: imagined reward lost per unit of step risk"})
+    collision_penalty: float = field(default=100.0, metadata={"help": "imagined reward lost on an imagined contact"})
+    seed: int = field(default=0, metadata={"help": "seed of training and of the scene draws (episode e: seed + e)"})
+    progress: bool = field(default=True, metadata={"help": "tqdm progress bars"})
+
+
+def parse_args(argv: list[str] | None = None) -> Args:
+    parser = argparse.ArgumentParser(prog="imagination_agent.py", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    for f in dataclasses.fields(Args):
+        flag, meta = "--" + f.name.replace("_", "-"), dict(f.metadata)
+        default = f.default_factory() if f.default is dataclasses.MISSING else f.default
+        meta["help"] = f"{meta['help']} (default: {default!r})"
+        if f.type == "bool":
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=default, **meta)
+        else:
+            kind = {"str": str, "int": int, "float": float, "int | None": int, "list[str]": str}[f.type]
+            parser.add_argument(flag, type=kind, default=default, **meta)
+    args = Args(**vars(parser.parse_args(argv)))
+    for name in ("epochs", "train_steps", "episodes"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} must be >= 1")
+    return args
+
+
+def load_or_train(args: Args):
+    """The action-conditioned model: ``--checkpoint``, else trained by the library's recipe into OUT/model."""
+    path = Path(args.checkpoint) if args.checkpoint else None
+    if path is None:
+        if not Path(args.data).is_dir():
+            raise SystemExit(f"--data {args.data}: no such dataset directory (or pass --checkpoint)")
+        argv = ["--data", args.data, "--out", str(Path(args.out) / "model"), "--preset", args.preset,
+                "--action-dim", str(len(keys.EGO_ACTION_FIELDS)), "--epochs", str(args.epochs),
+                "--steps-per-epoch", str(args.train_steps), "--seed", str(args.seed),
+                "--progress" if args.progress else "--no-progress"]  # fmt: skip
+        if args.batch_size is not None:
+            argv += ["--batch-size", str(args.batch_size)]
+        path = training.main(argv)
+    model, cfg, _ = model_from_checkpoint(path)
+    if cfg.action_dim != len(keys.EGO_ACTION_FIELDS):
+        raise SystemExit(f"{path}: the model reads no ego action (action_dim={cfg.action_dim}); train one with "
+                         f"--action-dim {len(keys.EGO_ACTION_FIELDS)}")  # fmt: skip
+    if cfg.use_world_features:
+        raise SystemExit(f"{path}: the model reads video features, which the live env does not render")
+    return model, cfg
+
+
+def imagined_actions(ego_state: Tensor, brake_deceleration: float) -> Tensor:
+    """The constant ego action (acceleration [m/s²], yaw rate [rad/s]) imagined for each command of ACTIONS.
+
+    Shapes:
+        ego_state: [F_ego] (``keys.EGO_STATE_FIELDS``). Returns [len(ACTIONS), 2], rows in ACTIONS order.
+    """
+    acceleration = float(ego_state[keys.EGO_STATE_FIELDS.index("acceleration")])
+    yaw_rate = float(ego_state[keys.EGO_STATE_FIELDS.index("yaw_rate")])
+    actions = torch.zeros(len(ACTIONS), 2)
+    actions[FOLLOW] = torch.tensor([acceleration, yaw_rate])  # the IDM's latest decision, held
+    actions[BRAKE] = torch.tensor([-brake_deceleration, 0.0])
+    actions[KEEP_LANE] = torch.tensor([acceleration, 0.0])
+    return actions
+
+
+class ObservationHistory:
+    """The last K env frames (world-frame rows), as the model's window at the newest one."""
+
+    def __init__(self, history_len: int, max_objects: int):
+        self.frames: deque = deque(maxlen=history_len)
+        self.history_len, self.max_objects = history_len, max_objects
+
+    def append(self, observation: TensorDictBase) -> None:
+        self.frames.append(tuple(observation.get(key) for key in (keys.WORLD_EGO, keys.WORLD_OBJECTS, keys.OBJECT_ID)))
+
+    def window(self) -> TensorDict:
+        """Model inputs at the newest frame, batch size [1] (the env chose the candidates: no radius here)."""
+        clip = clip_from_world(*(torch.stack(parts) for parts in zip(*self.frames, strict=True)))
+        return observation_windows(clip, history_len=self.history_len, max_objects=self.max_objects, radius=math.inf)
+
+
+@torch.no_grad()
+def drive(env, policy: str, seed: int, history: ObservationHistory, imagination: ObjectImaginationEnv | None) -> dict:
+    """One episode of ``policy`` on the scene of ``seed``: crashed, distance driven [m], frames, overrides."""
+    env.set_seed(seed)
+    td = env.reset()
+    history.frames.clear()
+    travelled, frames, overrides = 0.0, 0, 0
+    while True:
+        history.append(td)
+        command = FOLLOW
+        if policy == "mpc":
+            candidates = imagined_actions(td.get(keys.EGO_STATE), BRAKE_DECELERATION)
+            command = int(score_action_sequences(imagination, history.window(), candidates).argmax())  # first max
+        overrides += int(command != FOLLOW)
+        before = td.get(keys.WORLD_EGO)[:2]
+        td = env.step(td.set("action", torch.tensor(command)))
+        nxt = td.get("next")
+        travelled += float(torch.linalg.vector_norm(nxt.get(keys.WORLD_EGO)[:2] - before))
+        frames += 1
+        if bool(nxt.get("done")):
+            return {"seed": seed, "crashed": bool(nxt.get(keys.CRASHED)), "distance": travelled, "frames": frames,
+                    "overrides": overrides}  # fmt: skip
+        td = nxt
+
+
+def summarise(episodes: list[dict]) -> dict:
+    frames = sum(e["frames"] for e in episodes)
+    return {
+        "episodes": len(episodes),
+        "collisions": sum(e["crashed"] for e in episodes),
+        "collision_rate": sum(e["crashed"] for e in episodes) / len(episodes),
+        "mean_distance_m": sum(e["distance"] for e in episodes) / len(episodes),
+        "override_rate": sum(e["overrides"] for e in episodes) / max(frames, 1),
+    }
+
+
+def main(argv: list[str] | None = None) -> dict:
+    """Train (or load) the model, drive every scene with every policy; returns what OUT/results.json holds."""
+    from tqdm import tqdm
+
+    args = parse_args(argv)
+    out = Path(args.out)
+    model, cfg = load_or_train(args)
+    N = cfg.max_objects
+    imagination = ObjectImaginationEnv(model.eval(), num_objects=N, batch_size=[len(ACTIONS)], max_steps=args.plan_steps,
+                                       risk_weight=args.risk_weight, collision_penalty=args.collision_penalty)  # fmt: skip
+    history = ObservationHistory(cfg.history_len, N)
+    results: dict = {"settings": dataclasses.asdict(args), "policies": {}}
+    episodes: dict[str, dict[str, list]] = {policy: {} for policy in POLICIES}
+    bar = tqdm(total=len(args.scenarios) * args.episodes * len(POLICIES), desc="episodes", disable=not args.progress)
+    for scenario in args.scenarios:
+        env = make_highway_env(scenario=scenario, family=args.family, split=args.split, max_objects=N,
+                               max_steps=args.max_steps)  # fmt: skip
+        try:
+            for e in range(args.episodes):
+                for policy in POLICIES:
+                    run = drive(env, policy, args.seed + e, history, imagination)
+                    episodes[policy].setdefault(scenario, []).append(run)
+                    bar.update(1)
+        finally:
+            env.close()
+    bar.close()
+    for policy in POLICIES:
+        every = [run for runs in episodes[policy].values() for run in runs]
+        results["policies"][policy] = {
+            "all": summarise(every),
+            "by_scenario": {scenario: summarise(runs) for scenario, runs in episodes[policy].items()},
+            "episodes": episodes[policy],
+        }
+    results["planning"] = {"plan_steps": imagination.max_steps, "frame_dt": cfg.frame_dt,
+                           "commands": list(ACTIONS), "model": cfg.to_dict()}  # fmt: skip
+    write_json_atomic(out / "results.json", results)
+    print("| policy | scenario | episodes | collision rate | mean distance [m] | override rate |")
+    print("|---|---|---|---|---|---|")
+    for policy in POLICIES:
+        rows = {**results["policies"][policy]["by_scenario"], "all": results["policies"][policy]["all"]}
+        for scenario, row in rows.items():
+            print(f"| {policy} | {scenario} | {row['episodes']} | {row['collision_rate']:.2f} | "
+                  f"{row['mean_distance_m']:.1f} | {row['override_rate']:.2f} |")  # fmt: skip
+    return results
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

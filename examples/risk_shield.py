@@ -1,0 +1,235 @@
+"""Shield a driving policy with RiskWorld: brake (or keep the lane) when an object's time-to-risk is short.
+
+    python examples/risk_shield.py --checkpoint runs/train/best.pt --scenarios 20      # held-out test maps
+    python examples/risk_shield.py --tiny --scenarios 1 --max-steps 20 --family intersection   # smoke test
+
+1. Env: :func:`torchrl_riskworld.rl.make_highway_env`, the library's scripted scenes of each
+   ``--types`` scenario type on the ``--split`` maps (held-out by default), with
+   :class:`~torchrl_riskworld.rl.RiskMonitor` running the model causally at every 50 ms frame.
+2. Base policy: highway-env's IDM/MOBIL ego as the recipe placed it (action ``follow``), or any
+   TensorDict policy passed to :func:`evaluate` (it writes ``"action"``, one of
+   :data:`torchrl_riskworld.rl.ACTIONS`). In collision scenes the IDM ego is scripted to miss the actor.
+3. Shield (:class:`RiskShield`): when the monitor flags an object (σ(r) ≥ η) whose time-to-risk is
+   below ``--ttr-threshold``, it overrides the base action: ``brake`` for such an object ahead of
+   the ego, ``keep_lane`` for one beside or behind it (braking would not help there).
+4. Every scene runs twice, without and with the shield (same seed: the same scene), and the script
+   prints per scenario type the collision rate, the mean ego speed over all frames driven and the
+   share of frames the shield overrode; ``--out`` also writes them, with every episode, as JSON.
+
+``--tiny`` loads nothing: the model is an untrained tiny RiskWorld, for smoke tests only; its
+flags mean nothing, and the output says so.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.envs import TransformedEnv
+from torchrl.envs.utils import step_mdp
+from tqdm import tqdm
+
+from torchrl_riskworld import RiskWorldConfig, keys, make_riskworld
+from torchrl_riskworld.checkpoint import model_from_checkpoint
+from torchrl_riskworld.data.atomic import write_json_atomic
+from torchrl_riskworld.data.scenarios.episode import SCENARIO_MODULES
+from torchrl_riskworld.data.scenarios.roads import FAMILIES
+from torchrl_riskworld.rl import BRAKE, FOLLOW, KEEP_LANE, RiskMonitor, make_highway_env
+
+
+@dataclass
+class Args:
+    checkpoint: str | None = field(
+        default=None, metadata={"help": "RiskWorld checkpoint (use_world_features=False)"}
+    )
+    tiny: bool = field(
+        default=False, metadata={"help": "no checkpoint: an untrained tiny model (smoke test only)"}
+    )
+    types: list[str] = field(default_factory=lambda: ["collision", "interactive"],
+                             metadata={"help": "scenario types", "nargs": "+", "choices": tuple(SCENARIO_MODULES)})  # fmt: skip
+    scenarios: int = field(default=10, metadata={"help": "scenes per scenario type"})
+    family: list[str] | None = field(
+        default=None, metadata={"help": "road families (default: all)", "nargs": "+", "choices": FAMILIES}
+    )
+    split: str = field(
+        default="test", metadata={"help": "maps the scenes are drawn on", "choices": ("train", "val", "test")}
+    )
+    ttr_threshold: float = field(
+        default=1.5, metadata={"help": "shield when a flagged object's time-to-risk is below this [s]"}
+    )
+    max_objects: int | None = field(
+        default=None, metadata={"help": "candidate slots (default and most: the model's N)"}
+    )
+    max_steps: int | None = field(
+        default=None, metadata={"help": "frames per scene (default: the scenario type's length)"}
+    )
+    seed: int = field(default=0, metadata={"help": "scene i of a type uses seed + i"})
+    device: str = field(default="cpu", metadata={"help": "device of the model"})
+    out: str | None = field(default=None, metadata={"help": "write the results as JSON to this file"})
+    progress: bool = field(default=True, metadata={"help": "tqdm progress bar"})
+
+
+def parse_args(argv: list[str] | None = None) -> Args:
+    parser = argparse.ArgumentParser(prog="risk_shield.py", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    for f in dataclasses.fields(Args):
+        flag, meta = "--" + f.name.replace("_", "-"), dict(f.metadata)
+        default = f.default_factory() if f.default is dataclasses.MISSING else f.default
+        meta["help"] = f"{meta['help']} (default: {default!r})"
+        if f.type == "bool":
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=default, **meta)
+        else:
+            kind = {"str": str, "str | None": str, "int": int, "int | None": int, "float": float,
+                    "list[str]": str, "list[str] | None": str}[f.type]  # fmt: skip
+            parser.add_argument(flag, type=kind, default=default, **meta)
+    args = Args(**vars(parser.parse_args(argv)))
+    if (args.checkpoint is None) == (not args.tiny):
+        parser.error("pass either --checkpoint PATH or --tiny")
+    if args.scenarios < 1 or args.ttr_threshold <= 0:
+        parser.error("--scenarios must be >= 1 and --ttr-threshold > 0")
+    if args.checkpoint is not None and not Path(args.checkpoint).is_file():
+        parser.error(f"--checkpoint {args.checkpoint}: no such file")
+    return args
+
+
+class RiskShield(TensorDictModuleBase):
+    """Override the base ``"action"`` when the monitor flags an object with a short time-to-risk.
+
+    Urgent objects: flagged (``("monitor", "flag")``) with ``("monitor", "ttr")`` below
+    ``ttr_threshold`` [s]. Any urgent object ahead of the ego (ego-frame x > 0) → ``brake``;
+    otherwise any urgent object (beside or behind) → ``keep_lane``; otherwise the base action.
+
+    Shapes:
+        action [*B]; flag, ttr [*B, N]; ("objects", "state") [*B, N, F_obj]. Writes action [*B].
+    """
+
+    def __init__(self, ttr_threshold: float):
+        super().__init__()
+        self.ttr_threshold = float(ttr_threshold)
+        self.in_keys = ["action", keys.MONITOR_FLAG, keys.MONITOR_TTR, keys.OBJECT_STATE]
+        self.out_keys = ["action"]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        urgent = tensordict.get(keys.MONITOR_FLAG) & (
+            tensordict.get(keys.MONITOR_TTR) < self.ttr_threshold
+        )  # [*B, N]
+        ahead = tensordict.get(keys.OBJECT_STATE)[..., keys.OBJECT_STATE_FIELDS.index("x")] > 0.0  # [*B, N]
+        brake, keep = (urgent & ahead).any(-1), urgent.any(-1)
+        action = tensordict.get("action")
+        action = torch.where(brake, BRAKE, torch.where(keep, KEEP_LANE, action))
+        return tensordict.set("action", action)
+
+
+def follow_idm(tensordict: TensorDictBase) -> TensorDictBase:
+    """The base policy: highway-env's IDM/MOBIL ego, untouched (action ``follow``)."""
+    return tensordict.set("action", torch.full(tensordict.batch_size, FOLLOW, dtype=torch.int64))
+
+
+def load_monitor(args: Args) -> tuple[RiskMonitor, int, str]:
+    """The monitor, the candidate slots N of the env, and a line describing the model."""
+    if args.tiny:
+        cfg = RiskWorldConfig.tiny(use_world_features=False)
+        torch.manual_seed(args.seed)
+        model, eta = make_riskworld(cfg).to(args.device), cfg.threshold
+        what = "UNTRAINED tiny RiskWorld (--tiny): a smoke test, its flags mean nothing"
+    else:
+        model, cfg, eta = model_from_checkpoint(args.checkpoint)
+        model = model.to(args.device)
+        what = f"checkpoint {args.checkpoint}"
+    max_objects = cfg.max_objects if args.max_objects is None else args.max_objects
+    if not 1 <= max_objects <= cfg.max_objects:
+        raise SystemExit(
+            f"--max-objects {max_objects} must lie in [1, the model's max_objects {cfg.max_objects}]"
+        )
+    monitor = RiskMonitor(model, history_len=cfg.history_len, threshold=eta)
+    return monitor, max_objects, f"{what} (K={cfg.history_len}, N={max_objects}, η={eta:.2f})"
+
+
+def run_episode(env, seed: int, base_policy: Callable, shield: RiskShield | None) -> dict:
+    """One scene: the base policy (shielded or not) until a crash or the end; returns its numbers."""
+    env.set_seed(seed)
+    td = env.reset()
+    speeds, overrides = [], 0
+    while True:
+        td = base_policy(td)
+        if shield is not None:
+            base = td.get("action").clone()
+            td = shield(td)
+            overrides += int((td.get("action") != base).sum())
+        td = env.step(td)
+        after = td.get("next")
+        speeds.append(float(after.get(keys.EGO_STATE)[..., keys.EGO_STATE_FIELDS.index("speed")]))
+        if bool(after.get("done").any()):
+            break
+        td = step_mdp(td)
+    return {"seed": seed, "crashed": bool(after.get(keys.CRASHED)), "frames": len(speeds),
+            "mean_speed": sum(speeds) / len(speeds), "overrides": overrides}  # fmt: skip
+
+
+def summarise(episodes: list[dict]) -> dict:
+    frames = sum(e["frames"] for e in episodes)
+    return {
+        "episodes": len(episodes),
+        "collision_rate": sum(e["crashed"] for e in episodes) / len(episodes),
+        "mean_speed": sum(e["mean_speed"] * e["frames"] for e in episodes) / frames,  # over all frames driven
+        "override_rate": sum(e["overrides"] for e in episodes) / frames,
+    }
+
+
+def evaluate(args: Args, base_policy: Callable | None = None) -> dict:
+    """Run every scene without and with the shield; returns ``{"model", "args", "results"}``."""
+    base_policy = follow_idm if base_policy is None else base_policy
+    monitor, max_objects, model_line = load_monitor(args)
+    shield = RiskShield(args.ttr_threshold)
+    results = {}
+    bar = tqdm(total=2 * len(args.types) * args.scenarios, desc="scenes", disable=not args.progress)
+    for scenario in args.types:
+        env = TransformedEnv(make_highway_env(scenario=scenario, family=args.family, split=args.split,
+                                              max_objects=max_objects, max_steps=args.max_steps), monitor)  # fmt: skip
+        results[scenario] = {}
+        for name, guard in (("base", None), ("shielded", shield)):
+            episodes = []
+            for i in range(args.scenarios):
+                episodes.append(run_episode(env, args.seed + i, base_policy, guard))
+                bar.update()
+            results[scenario][name] = {**summarise(episodes), "per_episode": episodes}
+        env.close()
+        monitor = monitor.clone()  # a transform belongs to one env
+    bar.close()
+    return {"model": model_line, "args": dataclasses.asdict(args), "results": results}
+
+
+def table(results: dict) -> str:
+    lines = ["| scenario | policy | episodes | collision rate | mean speed [m/s] | shield overrides |",
+             "|---|---|---:|---:|---:|---:|"]  # fmt: skip
+    for scenario, by_policy in results.items():
+        for name, row in by_policy.items():
+            overrides = "-" if name == "base" else f"{row['override_rate']:.1%} of frames"
+            lines.append(f"| {scenario} | {name} | {row['episodes']} | {row['collision_rate']:.2f} | "
+                         f"{row['mean_speed']:.2f} | {overrides} |")  # fmt: skip
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None, base_policy: Callable | None = None) -> dict:
+    args = parse_args(argv)
+    report = evaluate(args, base_policy)
+    print(f"model: {report['model']}")
+    print(
+        f"scenes: {args.scenarios} per type on the {args.split} maps, shield at ttr < {args.ttr_threshold} s"
+    )
+    print(table(report["results"]))
+    if args.out is not None:
+        write_json_atomic(Path(args.out), report)
+        print(f"wrote {args.out}")
+    return report
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

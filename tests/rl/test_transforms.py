@@ -1,0 +1,154 @@
+import math
+from functools import partial
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.collectors import Collector
+from torchrl.envs import SerialEnv, TransformedEnv, check_env_specs
+
+from tests.rl.scripted_frames import ScriptedFrames, closed_form_model
+from torchrl_riskworld import RiskWorldConfig, keys, make_riskworld
+from torchrl_riskworld.checkpoint import save_checkpoint
+from torchrl_riskworld.rl import RiskMonitor, make_highway_env
+
+INF = math.inf
+
+
+def monitored(gaps, *, model=None, history_len=3, **kwargs):
+    monitor = RiskMonitor(closed_form_model() if model is None else model, history_len=history_len, **kwargs)
+    return TransformedEnv(ScriptedFrames(gaps), monitor), monitor
+
+
+def sigmoid(x: float) -> float:
+    return 1.0 / (1.0 + math.exp(-x))
+
+
+def test_outputs_are_closed_form_and_follow_the_observation_slots():
+    # Slots are [padding, farthest ... nearest]; the model sees them nearest first: alignment is by id.
+    env, _ = monitored([[8.0, 16.0, 24.0], [9.0, 30.0]])
+    td = env.reset()
+    risk = td.get(keys.MONITOR_RISK)
+    expected = torch.tensor([[0.0, sigmoid(12 - 24), sigmoid(12 - 16), sigmoid(12 - 8)],
+                             [0.0, 0.0, sigmoid(12 - 30), sigmoid(12 - 9)]])  # fmt: skip
+    torch.testing.assert_close(risk, expected)
+    # ttr = distance / 10 within 20 m; beyond (the model's NaN) and in padding: +inf
+    torch.testing.assert_close(
+        td.get(keys.MONITOR_TTR), torch.tensor([[INF, INF, 1.6, 0.8], [INF, INF, INF, 0.9]])
+    )
+    assert td.get(keys.MONITOR_FLAG).tolist() == [[False, False, False, True], [False, False, False, True]]
+    assert td.get(keys.MONITOR_TOP_ACTOR).tolist() == [1, 1]
+
+
+def test_history_grows_to_k_and_a_partial_reset_clears_only_that_env():
+    env, monitor = monitored([[8.0, 16.0], [10.0]], history_len=3)
+    td = env.reset()
+    # "min_dist" of the closed-form model = history frames the monitor fed for the candidate
+    assert td.get(keys.MONITOR_MIN_DIST)[:, -1].tolist() == [1.0, 1.0]
+    assert td.get(keys.MONITOR_MIN_DIST)[:, 0].tolist() == [INF, INF]  # padding
+    for _ in range(4):
+        td = env.rand_step(td)
+        td = td.get("next")
+    assert monitor.num_frames == [3, 3]
+    assert td.get(keys.MONITOR_MIN_DIST)[:, -1].tolist() == [3.0, 3.0]
+    before = td.select(*keys_of(monitor)).clone()
+    # as a collector does: the current data plus the mask of the envs to reset
+    after_reset = env.reset(td.clone().set("_reset", torch.tensor([[True], [False]])))
+    assert monitor.num_frames == [1, 3]
+    assert after_reset.get(keys.MONITOR_MIN_DIST)[:, -1].tolist() == [1.0, 3.0]
+    # the env that was not reset keeps its last outputs
+    assert (after_reset[1].select(*keys_of(monitor)) == before[1]).all()
+    td = env.rand_step(after_reset).get("next")
+    assert monitor.num_frames == [2, 3]
+    assert td.get(keys.MONITOR_MIN_DIST)[:, -1].tolist() == [2.0, 3.0]
+
+
+def keys_of(monitor):
+    return monitor.out_keys
+
+
+@pytest.mark.parametrize("fill", [INF, 3.0])
+def test_frames_without_candidates_give_no_nan(fill):
+    env, _ = monitored([[], [12.0]], fill=fill)
+    td = env.rollout(3)
+    for key in (keys.MONITOR_RISK, keys.MONITOR_TTR, keys.MONITOR_MIN_DIST):
+        assert not td.get(("next", *key)).isnan().any(), key
+    empty = td.get("next")[0]
+    assert (empty.get(keys.MONITOR_RISK) == 0).all() and not empty.get(keys.MONITOR_FLAG).any()
+    assert (empty.get(keys.MONITOR_TTR) == fill).all() and (empty.get(keys.MONITOR_MIN_DIST) == fill).all()
+    assert (empty.get(keys.MONITOR_TOP_ACTOR) == -1).all()
+
+
+def test_specs_and_custom_keys():
+    out_keys = [("shield_in", name) for name in ("risk", "ttr", "min_dist", "flag", "top")]
+    env, _ = monitored([[8.0], [9.0]], out_keys=out_keys)
+    check_env_specs(env)
+    td = env.reset()
+    assert td.get(("shield_in", "risk")).shape == (2, 4) and td.get(("shield_in", "top")).shape == (2,)
+    assert keys.MONITOR not in td.keys()
+
+
+def test_envs_of_a_batch_do_not_see_each_other():
+    torch.manual_seed(0)
+    model = make_riskworld(RiskWorldConfig.tiny(use_world_features=False))
+    pair, _ = monitored([[8.0, 16.0, 24.0], [9.0, 30.0]], model=model, history_len=4)
+    alone, _ = monitored([[9.0, 30.0]], model=model, history_len=4)
+    a, b = pair.rollout(6), alone.rollout(6)
+    for key in (keys.MONITOR_RISK, keys.MONITOR_TTR, keys.MONITOR_MIN_DIST):
+        torch.testing.assert_close(a.get(("next", *key))[1], b.get(("next", *key))[0])
+
+
+def test_refuses_models_with_video_features_and_bad_arguments():
+    with pytest.raises(ValueError, match="video features"):
+        RiskMonitor(make_riskworld(RiskWorldConfig.tiny()), history_len=4)
+    with pytest.raises(ValueError, match="threshold"):
+        RiskMonitor(closed_form_model(), history_len=4, threshold=1.5)
+    with pytest.raises(ValueError, match="history_len"):
+        RiskMonitor(closed_form_model(), history_len=0)
+    with pytest.raises(ValueError, match="in_keys"):
+        RiskMonitor(closed_form_model(), history_len=4, in_keys=[keys.WORLD_EGO])
+    with pytest.raises(RuntimeError, match="TransformedEnv"):
+        RiskMonitor(closed_form_model(), history_len=4)(TensorDict({}, batch_size=[]))
+
+
+def test_from_checkpoint_takes_k_and_eta(tmp_path):
+    cfg = RiskWorldConfig.tiny(use_world_features=False)
+    path = save_checkpoint(tmp_path / "ckpt.pt", model=make_riskworld(cfg), optimizer=None, config=cfg, epoch=1,
+                           step=1, best_metric=None, threshold=0.35, data_hash=None)  # fmt: skip
+    monitor = RiskMonitor.from_checkpoint(path)
+    assert (monitor.history_len, monitor.threshold) == (cfg.history_len, 0.35)
+    assert not monitor.model.training
+
+
+@pytest.mark.slow
+def test_collector_over_two_highway_envs_with_partial_resets():
+    """The issue's check: 200 frames from a SyncDataCollector (TorchRL 0.15: ``Collector``) over a
+    2-env SerialEnv, with episodes of different lengths so that the collector resets one env at a time."""
+    cfg = RiskWorldConfig.tiny(use_world_features=False)
+    torch.manual_seed(0)
+    make = partial(make_highway_env, scenario="collision", family="intersection", max_objects=cfg.max_objects)
+    base = SerialEnv(2, [partial(make, max_steps=30), partial(make, max_steps=45)])
+    monitor = RiskMonitor(make_riskworld(cfg), history_len=cfg.history_len, threshold=cfg.threshold)
+    env = TransformedEnv(base, monitor)
+    env.set_seed(0)
+    collector = Collector(env, policy=None, frames_per_batch=200, total_frames=200)
+    try:
+        data = next(iter(collector))
+    finally:
+        collector.shutdown()
+    N = cfg.max_objects
+    assert data.batch_size == (2, 100)
+    assert data.get(("next", "truncated")).sum() >= 3  # both envs ended episodes, at different frames
+    shapes = {keys.MONITOR_RISK: (2, 100, N), keys.MONITOR_TTR: (2, 100, N), keys.MONITOR_MIN_DIST: (2, 100, N),
+              keys.MONITOR_FLAG: (2, 100, N), keys.MONITOR_TOP_ACTOR: (2, 100)}  # fmt: skip
+    for key, shape in shapes.items():
+        for value in (data.get(key), data.get(("next", *key))):
+            assert value.shape == shape, key
+            assert not value.float().isnan().any(), key
+    risk = data.get(("next", *keys.MONITOR_RISK))
+    mask = data.get(("next", *keys.OBJECT_MASK))
+    assert ((risk >= 0) & (risk <= 1)).all() and (risk[~mask] == 0).all()
+    top = data.get(("next", *keys.MONITOR_TOP_ACTOR))
+    ids = data.get(("next", *keys.OBJECT_ID))
+    assert ((top == -1) | (top.unsqueeze(-1) == ids).any(-1)).all()  # the top actor is a candidate
+    assert len(monitor.num_frames) == 2 and all(1 <= n <= cfg.history_len for n in monitor.num_frames)

@@ -1,0 +1,78 @@
+import pytest
+import torch
+
+from torchrl_riskworld import keys
+from torchrl_riskworld.data.clip import ClipAnnotation, validate_clip
+from torchrl_riskworld.data.clips import observation_windows
+from torchrl_riskworld.rl.world import clip_from_world, pad_actor_slots, world_rows
+
+
+def frames(T=5, N=3, generator=None):
+    g = torch.Generator().manual_seed(0) if generator is None else generator
+    ego = torch.randn(T, 8, generator=g)
+    objects = torch.randn(T, N, 8, generator=g)
+    objects[..., 7] = torch.randint(0, len(keys.OBJECT_CATEGORIES), (T, N), generator=g).float()
+    # actors enter and leave; slots are per frame (actor 4 moves from slot 2 to slot 0)
+    ids = torch.tensor([[4, -1, 2], [2, -1, 4], [-1, -1, -1], [9, 2, -1], [4, 9, 2]])[:T, :N]
+    objects[ids < 0] = 0.0
+    return ego, objects, ids
+
+
+def test_clip_slots_are_the_sorted_ids_and_rows_round_trip():
+    ego, objects, ids = frames()
+    clip = clip_from_world(ego, objects, ids)
+    assert clip.get(keys.CLIP_ACTOR_ID)[0].tolist() == [2, 4, 9]
+    assert clip.get(keys.CLIP_ACTOR_PRESENT).tolist() == [[True, True, False], [True, True, False],
+                                                          [False, False, False], [True, False, True],
+                                                          [True, True, True]]  # fmt: skip
+    assert clip.get(keys.CLIP_FRAME).tolist() == [1, 2, 3, 4, 5]
+    for t in range(5):
+        ego_t, objects_t = world_rows(clip, t, ids[t])
+        torch.testing.assert_close(ego_t, ego[t])
+        torch.testing.assert_close(objects_t, objects[t])
+
+
+def test_the_clip_is_valid_and_observation_windows_read_it():
+    ego, objects, ids = frames()
+    clip = clip_from_world(ego, objects, ids)
+    validate_clip(clip, ClipAnnotation(name="live", scenario_type="non-interactive"), where="world clip")
+    window = observation_windows(clip, history_len=3, max_objects=4, radius=1e9)
+    # frame 4 (0-based) sees actors 2, 4, 9; actor 9 was absent at frame 2 and seen at frame 3
+    assert sorted(window.get(keys.OBJECT_ID)[0, :3].tolist()) == [2, 4, 9]
+    slot_9 = window.get(keys.OBJECT_ID)[0].tolist().index(9)
+    assert window.get(keys.OBJECT_HISTORY_MASK)[0, slot_9].tolist() == [False, True, True]
+
+
+def test_an_empty_history_still_makes_a_clip():
+    T, N = 2, 3
+    clip = clip_from_world(torch.zeros(T, 8), torch.zeros(T, N, 8), torch.full((T, N), -1))
+    assert (
+        clip.get(keys.CLIP_ACTOR_ID).tolist() == [[-1], [-1]] and not clip.get(keys.CLIP_ACTOR_PRESENT).any()
+    )
+    window = observation_windows(clip, history_len=2, max_objects=N)
+    assert not window.get(keys.OBJECT_MASK).any() and (window.get(keys.OBJECT_ID) == -1).all()
+
+
+def test_pad_actor_slots_leaves_the_input_alone():
+    ego, objects, ids = frames(T=1, N=3)
+    clip = clip_from_world(ego, objects, torch.full((1, 3), -1)).exclude(keys.ACTORS)
+    for key in (keys.CLIP_ACTOR_ID, keys.CLIP_ACTOR_PRESENT, keys.CLIP_ACTOR_XY):  # a clip with M = 0
+        clip.set(key, torch.zeros(1, 0, *([2] if key == keys.CLIP_ACTOR_XY else []),
+                                  dtype=torch.bool if key == keys.CLIP_ACTOR_PRESENT else None))  # fmt: skip
+    padded = pad_actor_slots(clip, 2)
+    assert padded.get(keys.CLIP_ACTOR_ID).tolist() == [[-1, -1]] and padded.get(keys.CLIP_ACTOR_XY).shape == (
+        1,
+        2,
+        2,
+    )
+    assert clip.get(keys.CLIP_ACTOR_ID).shape == (1, 0)
+    assert pad_actor_slots(padded, 1) is padded
+
+
+def test_errors_name_the_problem():
+    ego, objects, ids = frames()
+    clip = clip_from_world(ego, objects, ids)
+    with pytest.raises(ValueError, match=r"actors \[9\] are not present at frame 0"):
+        world_rows(clip, 0, torch.tensor([9, -1, -1]))
+    with pytest.raises(ValueError, match="do not fit ids"):
+        clip_from_world(ego[:, :7], objects, ids)

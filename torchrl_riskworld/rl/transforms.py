@@ -1,0 +1,293 @@
+"""``RiskMonitor``: a TorchRL transform that runs RiskWorld causally on a live env's observations.
+
+At every reset and step the monitor appends the env's frame (``keys.WORLD_EGO``,
+``keys.WORLD_OBJECTS``, ``keys.OBJECT_ID``: the world-frame rows of
+:func:`~torchrl_riskworld.rl.env.make_highway_env`) to a rolling history of the last K frames,
+kept per environment of a batched env, turns it into a clip (:func:`~torchrl_riskworld.rl.world.clip_from_world`)
+and builds the model's inputs at the newest frame with
+:func:`~torchrl_riskworld.data.clips.observation_windows` — the same features the model was
+trained on, from frames up to t only. One batched model call per step then gives every
+candidate's risk, and the monitor writes, in the observation's object slots:
+
+- ``("monitor", "risk")`` [*B, N]: σ(r_t^i), 0 for padding;
+- ``("monitor", "ttr")`` [*B, N]: time-to-risk [s]; ``fill`` (default +inf) where the temporal
+  risk curve never crosses γ_ttr within the horizon and in padding (the model writes NaN there:
+  the monitor never outputs NaN);
+- ``("monitor", "min_dist")`` [*B, N]: predicted minimum distance [m]; ``fill`` in padding;
+- ``("monitor", "flag")`` [*B, N] bool: σ(r_t^i) ≥ η on a valid candidate;
+- ``("monitor", "top_actor")`` [*B] int64: id of the riskiest flagged candidate, -1 if none.
+
+History is reset-aware: a reset clears the history of exactly the environments TorchRL resets
+(the ``"_reset"`` mask it builds from ``done`` for a partial reset, e.g. inside a collector; all
+of them otherwise), and the new episode's first frame starts a new history. The others keep
+their history and their last outputs.
+
+The monitor reads object states only: a model built with ``use_world_features=True`` (video
+features) is refused, since a live env without a renderer and backbone has none.
+
+Examples:
+    >>> import torch
+    >>> from torchrl.envs import SerialEnv, TransformedEnv, check_env_specs
+    >>> from torchrl_riskworld import RiskWorldConfig, make_riskworld
+    >>> from torchrl_riskworld.rl import RiskMonitor, make_highway_env
+    >>> cfg = RiskWorldConfig.tiny(use_world_features=False)
+    >>> torch.manual_seed(0)  # doctest: +ELLIPSIS
+    <torch._C.Generator object at ...>
+    >>> env = TransformedEnv(
+    ...     SerialEnv(2, lambda: make_highway_env(scenario="interactive", family="intersection", max_objects=4)),
+    ...     RiskMonitor(make_riskworld(cfg), history_len=cfg.history_len, threshold=cfg.threshold),
+    ... )
+    >>> check_env_specs(env, seed=0)
+    >>> rollout = env.rollout(3)
+    >>> rollout["next", "monitor", "risk"].shape, rollout["next", "monitor", "top_actor"].shape
+    (torch.Size([2, 3, 4]), torch.Size([2, 3]))
+    >>> bool(rollout["next", "monitor", "ttr"].isnan().any())
+    False
+    >>> env.close()
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections import deque
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+from torch import Tensor
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs.transforms import Transform
+
+from torchrl_riskworld import keys
+from torchrl_riskworld.data.clips import observation_windows
+from torchrl_riskworld.rl.world import clip_from_world
+
+IN_KEYS = (keys.WORLD_EGO, keys.WORLD_OBJECTS, keys.OBJECT_ID)
+OUT_KEYS = (
+    keys.MONITOR_RISK,
+    keys.MONITOR_TTR,
+    keys.MONITOR_MIN_DIST,
+    keys.MONITOR_FLAG,
+    keys.MONITOR_TOP_ACTOR,
+)
+
+
+class RiskMonitor(Transform):
+    """Per-object risk from a RiskWorld model at every step of a (batched) TorchRL env.
+
+    Args:
+        model: a RiskWorld model (``make_riskworld``; ``use_world_features=False``), run in eval
+            mode without gradients; it writes ``keys.RISK_LOGIT``, ``keys.TTR``, ``keys.MIN_DIST``.
+        history_len: K, frames of history the model reads (its ``cfg.history_len``).
+        threshold: η, the decision threshold on σ(r) behind ``("monitor", "flag")``.
+        fill: ttr where the risk curve never crosses, and ttr / min_dist in padded slots
+            (+inf: "no risk within the horizon"; pass a finite value such as the horizon in
+            seconds to feed the keys to a network).
+        in_keys: world ego rows [*B, 8], world object rows [*B, N, 8], object ids [*B, N]
+            (default ``keys.WORLD_EGO``, ``keys.WORLD_OBJECTS``, ``keys.OBJECT_ID``).
+        out_keys: risk, ttr, min_dist, flag, top actor (default the ``keys.MONITOR_*`` keys).
+        reset_key: the parent's reset key (default its only one).
+        num_threads: torch intra-op threads while the monitor runs (restored afterwards); 1 by
+            default, since a step's inputs are tiny and threads only wait on each other (20 ms
+            instead of 0.01 ms per layer norm on a loaded 2-core machine); None leaves torch's setting.
+
+    Shapes:
+        Reads the in_keys with the env's batch dims *B; writes the out_keys [*B, N] (top actor [*B]),
+        aligned with the observation's object slots.
+    """
+
+    def __init__(
+        self,
+        model: torch.nn.Module,
+        *,
+        history_len: int,
+        threshold: float = 0.5,
+        fill: float = math.inf,
+        in_keys: Sequence[NestedKey] | None = None,
+        out_keys: Sequence[NestedKey] | None = None,
+        reset_key: NestedKey | None = None,
+        num_threads: int | None = 1,
+    ):
+        in_keys = list(IN_KEYS if in_keys is None else in_keys)
+        out_keys = list(OUT_KEYS if out_keys is None else out_keys)
+        if len(in_keys) != len(IN_KEYS) or len(out_keys) != len(OUT_KEYS):
+            raise ValueError(f"RiskMonitor takes {len(IN_KEYS)} in_keys {IN_KEYS} and {len(OUT_KEYS)} out_keys "
+                             f"{OUT_KEYS}, got {in_keys} and {out_keys}")  # fmt: skip
+        super().__init__(in_keys=in_keys, out_keys=out_keys)
+        reads = set(getattr(model, "in_keys", ()))
+        if {keys.SCENE_FEATURE, keys.OBJECT_FEATURE} & reads:
+            raise ValueError("RiskMonitor feeds object states only, but the model reads video features "
+                             "(use_world_features=True): use a model trained with use_world_features=False")  # fmt: skip
+        if not isinstance(history_len, int) or history_len < 1:
+            raise ValueError(f"history_len must be an int >= 1, got {history_len!r}")
+        if not 0.0 < threshold < 1.0:
+            raise ValueError(f"threshold must lie in (0, 1), got {threshold}")
+        if math.isnan(fill):
+            raise ValueError("fill must not be NaN")
+        self.model = model.eval()
+        self.history_len, self.threshold, self.fill = history_len, float(threshold), float(fill)
+        self._reset_key = reset_key
+        self.num_threads = num_threads
+        self._histories: list[deque] | None = None  # one deque of K frames per env (flattened batch)
+        self._last: TensorDictBase | None = None  # the last outputs [*B], for envs a partial reset keeps
+
+    @classmethod
+    def from_checkpoint(cls, path: str | os.PathLike, **kwargs) -> RiskMonitor:
+        """A monitor running a trained checkpoint, with its K and its validation threshold η."""
+        from torchrl_riskworld.checkpoint import model_from_checkpoint
+
+        model, cfg, eta = model_from_checkpoint(path)
+        kwargs.setdefault("threshold", eta)
+        return cls(model, history_len=cfg.history_len, **kwargs)
+
+    def train(self, mode: bool = True) -> RiskMonitor:
+        """The transform's mode; the model stays in eval mode (posterior and prior means, no sampling)."""
+        super().train(mode)
+        self.model.eval()
+        return self
+
+    # --- state ----------------------------------------------------------------------------------
+    @property
+    def num_frames(self) -> list[int]:
+        """Frames held in each env's history (flattened batch order); empty before the first reset."""
+        return [] if self._histories is None else [len(history) for history in self._histories]
+
+    @property
+    def reset_key(self) -> NestedKey:
+        if self._reset_key is not None:
+            return self._reset_key
+        reset_keys = self.parent.reset_keys if self.parent is not None else ["_reset"]
+        if len(reset_keys) != 1:
+            raise RuntimeError(f"the parent env has reset keys {reset_keys}: pass RiskMonitor(reset_key=...)")
+        return reset_keys[0]
+
+    # --- transform API --------------------------------------------------------------------------
+    def _reset(self, tensordict: TensorDictBase | None, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        batch = tensordict_reset.batch_size
+        count = batch.numel()
+        reset = None if tensordict is None else tensordict.get(self.reset_key, None)
+        if reset is None or self._histories is None or len(self._histories) != count:
+            reset = torch.ones(count, dtype=torch.bool)
+        else:  # [*B] or [*B, 1] -> [B]
+            reset = reset.reshape(count, -1).any(-1).cpu()
+        if self._histories is None or len(self._histories) != count:
+            self._histories = [deque(maxlen=self.history_len) for _ in range(count)]
+        for index in reset.nonzero().flatten().tolist():
+            self._histories[index].clear()
+        return self._update(tensordict_reset, reset)
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        if self._histories is None:
+            raise RuntimeError("RiskMonitor saw a step before any reset: reset the env first")
+        count = next_tensordict.batch_size.numel()
+        if len(self._histories) != count:
+            raise RuntimeError(
+                f"RiskMonitor holds {len(self._histories)} histories but the step has {count} envs"
+            )
+        return self._update(next_tensordict, torch.ones(count, dtype=torch.bool))
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        raise RuntimeError("RiskMonitor keeps per-env history across steps: use it inside a TransformedEnv, "
+                           "not on a stand-alone tensordict")  # fmt: skip
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        id_spec = observation_spec[self.in_keys[2]]
+        shape, device = id_spec.shape, id_spec.device  # [*B, N]
+        real = dict(shape=shape, dtype=torch.float32, device=device)
+        risk, ttr, min_dist, flag, top = self.out_keys
+        observation_spec[risk] = Bounded(low=0.0, high=1.0, **real)
+        observation_spec[ttr] = Unbounded(**real)
+        observation_spec[min_dist] = Unbounded(**real)
+        observation_spec[flag] = Categorical(2, shape=shape, dtype=torch.bool, device=device)
+        observation_spec[top] = Unbounded(shape=shape[:-1], dtype=torch.int64, device=device)
+        return observation_spec
+
+    # --- the monitor ----------------------------------------------------------------------------
+    def _update(self, tensordict: TensorDictBase, active: Tensor) -> TensorDictBase:
+        """Append the frame of the ``active`` envs [B] to their histories and write every env's outputs."""
+        with _intra_op_threads(self.num_threads):
+            return self._update_unthreaded(tensordict, active)
+
+    def _update_unthreaded(self, tensordict: TensorDictBase, active: Tensor) -> TensorDictBase:
+        world_ego, world_objects, ids = (tensordict.get(key) for key in self.in_keys)
+        batch = tensordict.batch_size
+        N = ids.shape[-1]
+        if ids.shape != (*batch, N) or world_ego.shape[:-1] != batch or world_objects.shape[:-1] != ids.shape:
+            raise ValueError(f"RiskMonitor: {self.in_keys} have shapes {tuple(world_ego.shape)}, "
+                             f"{tuple(world_objects.shape)}, {tuple(ids.shape)}; expected [*B, 8], [*B, N, 8], "
+                             f"[*B, N] with *B = {tuple(batch)}")  # fmt: skip
+        flat_ego, flat_objects, flat_ids = (x.reshape(-1, *x.shape[len(batch):]).cpu()
+                                            for x in (world_ego, world_objects, ids))  # fmt: skip
+        rows = active.nonzero().flatten().tolist()
+        windows = []
+        for index in rows:
+            history = self._histories[index]
+            history.append((flat_ego[index], flat_objects[index], flat_ids[index]))
+            clip = clip_from_world(*(torch.stack(parts) for parts in zip(*history, strict=True)))
+            # the env already chose the candidates: no radius here
+            windows.append(
+                observation_windows(clip, history_len=self.history_len, max_objects=N, radius=math.inf)
+            )
+        outputs = self._predict(torch.cat(windows), flat_ids[rows]) if rows else None
+        if self._last is None or self._last.batch_size != (len(flat_ids),) or len(rows) == len(flat_ids):
+            last = outputs
+        else:
+            last = self._last.clone()
+            last[torch.tensor(rows, dtype=torch.long)] = outputs
+        self._last = last
+        device = tensordict.device if tensordict.device is not None else ids.device
+        for key, out_key in zip(OUT_KEYS, self.out_keys, strict=True):
+            value = last.get(key)
+            tensordict.set(out_key, value.reshape(batch + value.shape[1:]).to(device))
+        return tensordict
+
+    @torch.no_grad()
+    def _predict(self, windows: TensorDictBase, ids: Tensor) -> TensorDictBase:
+        """Model outputs for B windows, moved into the observation's slots (``ids`` [B, N])."""
+        parameter = next(self.model.parameters(), None)  # (a parameter-free model runs on the CPU)
+        device = parameter.device if parameter is not None else torch.device("cpu")
+        out = self.model(windows.to(device)).to("cpu")
+        mask = out.get(keys.OBJECT_MASK)  # [B, N] window slots
+        risk = torch.sigmoid(out.get(keys.RISK_LOGIT)).masked_fill(~mask, 0.0)
+        ttr = out.get(keys.TTR).nan_to_num(nan=self.fill).masked_fill(~mask, self.fill)
+        min_dist = out.get(keys.MIN_DIST).masked_fill(~mask, self.fill)
+        flag = mask & (risk >= self.threshold)
+        window_ids = out.get(keys.OBJECT_ID)  # [B, N], -1 padding
+        top_slot = risk.masked_fill(~flag, -1.0).argmax(-1, keepdim=True)  # [B, 1]
+        top = torch.where(flag.any(-1), window_ids.gather(-1, top_slot).squeeze(-1), -1)  # [B]
+        # window slot -> observation slot, by actor id (both nearest first, but ids are what is stable)
+        match = (
+            (ids.unsqueeze(-1) == window_ids.unsqueeze(-2)) & (ids >= 0).unsqueeze(-1) & mask.unsqueeze(-2)
+        )
+        found = match.any(-1)  # [B, N] observation slots with a prediction
+        source = match.float().argmax(-1)  # [B, N]
+
+        def align(value: Tensor, empty) -> Tensor:
+            return torch.where(found, value.gather(-1, source), torch.as_tensor(empty, dtype=value.dtype))
+
+        return out.empty().update({
+            keys.MONITOR_RISK: align(risk, 0.0).float(),
+            keys.MONITOR_TTR: align(ttr, self.fill).float(),
+            keys.MONITOR_MIN_DIST: align(min_dist, self.fill).float(),
+            keys.MONITOR_FLAG: align(flag, False),
+            keys.MONITOR_TOP_ACTOR: top,
+        })  # fmt: skip
+
+    def extra_repr(self) -> str:
+        return f"history_len={self.history_len}, threshold={self.threshold}, fill={self.fill}"
+
+
+@contextmanager
+def _intra_op_threads(num_threads: int | None) -> Iterator[None]:
+    if num_threads is None:
+        yield
+        return
+    previous = torch.get_num_threads()
+    torch.set_num_threads(num_threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)

@@ -1,0 +1,140 @@
+"""The world-frame rows a live env observation carries, to and from the clip format.
+
+An env observation (:mod:`torchrl_riskworld.rl.env`) holds the candidates at t in per-frame slots
+(``keys.OBJECT_ID``, nearest first) and, besides their ego-relative state, the same frame in the
+world frame: ``keys.WORLD_EGO`` [8] and ``keys.WORLD_OBJECTS`` [N, 8] (fields
+``keys.WORLD_EGO_FIELDS`` / ``keys.WORLD_OBJECT_FIELDS``, right-handed as clips are stored).
+:func:`world_rows` reads them out of a clip; :func:`clip_from_world` turns a history of such frames
+back into a clip with stable actor slots, which :func:`~torchrl_riskworld.data.clips.observation_windows`
+reads. The two are inverse to each other on the candidates.
+
+Examples:
+    >>> import torch
+    >>> ego = torch.tensor([[0.0, 0, 0, 20, 0, 0, 4.5, 2], [1.0, 0, 0, 20, 0, 0, 4.5, 2]])  # [T=2, 8]
+    >>> objects = torch.zeros(2, 3, 8)
+    >>> objects[:, 0, 0] = torch.tensor([30.0, 31.0])  # actor 7, 30 m ahead, moving 1 m per frame
+    >>> ids = torch.tensor([[7, -1, -1], [7, -1, -1]])
+    >>> clip = clip_from_world(ego, objects, ids)
+    >>> clip["actors", "id"][0].tolist(), clip["actors", "xy"][:, 0, 0].tolist()
+    ([7], [30.0, 31.0])
+    >>> ego_t, objects_t = world_rows(clip, 1, ids[1])
+    >>> torch.equal(objects_t, objects[1]), torch.equal(ego_t, ego[1])
+    (True, True)
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torch import Tensor
+
+from torchrl_riskworld import keys
+
+EGO_DIM = len(keys.WORLD_EGO_FIELDS)
+OBJECT_DIM = len(keys.WORLD_OBJECT_FIELDS)
+_EGO_KEYS = (keys.CLIP_EGO_XY, keys.CLIP_EGO_HEADING, keys.CLIP_EGO_SPEED, keys.CLIP_EGO_ACCELERATION,
+             keys.CLIP_EGO_YAW_RATE, keys.CLIP_EGO_LENGTH, keys.CLIP_EGO_WIDTH)  # fmt: skip
+_ACTOR_KEYS = (keys.CLIP_ACTOR_XY, keys.CLIP_ACTOR_HEADING, keys.CLIP_ACTOR_VELOCITY, keys.CLIP_ACTOR_LENGTH,
+               keys.CLIP_ACTOR_WIDTH, keys.CLIP_ACTOR_CATEGORY)  # fmt: skip
+
+
+def world_rows(clip: TensorDictBase, frame_index: int, ids: Tensor) -> tuple[Tensor, Tensor]:
+    """The ego and the actors ``ids`` at one frame of a clip, as ``keys.WORLD_*`` rows.
+
+    Args:
+        clip: a clip in the on-disk format (:mod:`torchrl_riskworld.data.clip`).
+        frame_index: 0-based frame.
+        ids: actor ids, -1 for an empty slot; every other id must be present at that frame.
+
+    Shapes:
+        ids: [N]. Returns ``(ego, objects)``: [8] and [N, 8], zeros in empty slots.
+    """
+    (N,) = ids.shape
+    ego = torch.cat([clip.get(key)[frame_index].float().reshape(-1) for key in _EGO_KEYS])  # [8]
+    slots = clip.get(keys.CLIP_ACTOR_ID)[frame_index]  # [M]
+    present = clip.get(keys.CLIP_ACTOR_PRESENT)[frame_index]  # [M]
+    match = (
+        (ids.unsqueeze(-1) == slots.unsqueeze(0)) & present.unsqueeze(0) & (ids >= 0).unsqueeze(-1)
+    )  # [N, M]
+    missing = (ids >= 0) & ~match.any(-1)
+    if missing.any():
+        raise ValueError(f"actors {ids[missing].tolist()} are not present at frame {frame_index} of the clip")
+    slot = match.float().argmax(-1)  # [N], meaningless where ids < 0
+    rows = torch.cat([clip.get(key)[frame_index][slot].float().reshape(N, -1) for key in _ACTOR_KEYS], dim=-1)
+    return ego, rows.masked_fill(~(ids >= 0).unsqueeze(-1), 0.0)  # [N, 8]
+
+
+def clip_from_world(ego: Tensor, objects: Tensor, ids: Tensor) -> TensorDict:
+    """A clip (stable actor slots) from T frames of ``keys.WORLD_*`` rows in per-frame slots.
+
+    Actor slots are the ids seen in any frame, sorted; at least one slot (id -1, never present)
+    so that a history without any actor is still a valid clip. Boxes are zero and invisible (a
+    live env without a renderer has none); frames are numbered from 1.
+
+    Args:
+        ego: ``keys.WORLD_EGO`` rows.
+        objects: ``keys.WORLD_OBJECTS`` rows.
+        ids: their actor ids, -1 for empty slots.
+
+    Shapes:
+        ego: [T, 8]; objects: [T, N, 8]; ids: [T, N]. Returns a TensorDict of batch size [T] with M
+        actor slots, M = max(1, number of distinct ids).
+    """
+    T, N = ids.shape
+    if ego.shape != (T, EGO_DIM) or objects.shape != (T, N, OBJECT_DIM):
+        raise ValueError(f"ego {tuple(ego.shape)} / objects {tuple(objects.shape)} do not fit ids {tuple(ids.shape)}: "
+                         f"expected ({T}, {EGO_DIM}) / ({T}, {N}, {OBJECT_DIM})")  # fmt: skip
+    valid = ids >= 0  # [T, N]
+    seen = torch.unique(ids[valid])  # [M'] sorted
+    M = max(1, seen.numel())
+    actor_id = torch.full((M,), -1, dtype=torch.int64, device=ids.device)
+    actor_id[: seen.numel()] = seen
+    t, n = valid.nonzero(as_tuple=True)
+    slot = torch.searchsorted(seen, ids[t, n])
+    present = torch.zeros(T, M, dtype=torch.bool, device=ids.device)
+    present[t, slot] = True
+    values = objects.new_zeros(T, M, OBJECT_DIM)
+    values[t, slot] = objects[t, n].to(values.dtype)
+    ego = ego.float()
+    return TensorDict(
+        {
+            keys.CLIP_FRAME: torch.arange(1, T + 1, device=ids.device),
+            keys.CLIP_EGO_XY: ego[:, 0:2],
+            keys.CLIP_EGO_HEADING: ego[:, 2],
+            keys.CLIP_EGO_SPEED: ego[:, 3],
+            keys.CLIP_EGO_ACCELERATION: ego[:, 4],
+            keys.CLIP_EGO_YAW_RATE: ego[:, 5],
+            keys.CLIP_EGO_LENGTH: ego[:, 6],
+            keys.CLIP_EGO_WIDTH: ego[:, 7],
+            keys.CLIP_ACTOR_ID: actor_id.expand(T, M).clone(),
+            keys.CLIP_ACTOR_PRESENT: present,
+            keys.CLIP_ACTOR_XY: values[..., 0:2],
+            keys.CLIP_ACTOR_HEADING: values[..., 2],
+            keys.CLIP_ACTOR_VELOCITY: values[..., 3:5],
+            keys.CLIP_ACTOR_LENGTH: values[..., 5],
+            keys.CLIP_ACTOR_WIDTH: values[..., 6],
+            keys.CLIP_ACTOR_CATEGORY: values[..., 7].round().long(),
+            keys.CLIP_ACTOR_BOX: values.new_zeros(T, M, 4),
+            keys.CLIP_ACTOR_BOX_VISIBLE: torch.zeros(T, M, dtype=torch.bool, device=ids.device),
+        },
+        batch_size=[T],
+        device=ids.device,
+    )
+
+
+def pad_actor_slots(clip: TensorDictBase, min_slots: int = 1) -> TensorDictBase:
+    """The clip with empty actor slots (id -1, never present, zeros) appended up to ``min_slots``.
+
+    :func:`~torchrl_riskworld.data.clips.observation_windows` needs at least one actor slot; a frame
+    with nobody within the radius has none.
+    """
+    ids = clip.get(keys.CLIP_ACTOR_ID)
+    T, M = ids.shape
+    if M >= min_slots:
+        return clip
+    padded = clip.exclude(keys.ACTORS)  # a new tensordict: the caller's clip is left as it is
+    for key, value in clip.get(keys.ACTORS).items():
+        fill = -1 if (keys.ACTORS, key) == keys.CLIP_ACTOR_ID else 0
+        pad = torch.full((T, min_slots - M, *value.shape[2:]), fill, dtype=value.dtype, device=value.device)
+        padded.set((keys.ACTORS, key), torch.cat((value, pad), dim=1))
+    return padded
