@@ -19,18 +19,20 @@ ALLOWED = {
     "keys": set(),
     "config": set(),
     "geometry": set(),
+    "runtime": set(),
     "modules": {"keys", "geometry", "modules"},
     "objectives": {"keys", "objectives"},
     "data": {"keys", "geometry", "data"},
     "cache_backbones": {"keys", "geometry", "modules", "data"},  # loaded by name by data.features.main
     "testing": {"keys", "geometry", "data"},
     "checkpoint": {"keys", "config", "geometry", "modules", "objectives", "data"},
-    "evaluation": {"keys", "config", "geometry", "modules", "objectives", "data", "checkpoint", "evaluation"},
-    "rl": {"keys", "config", "geometry", "modules", "objectives", "data", "checkpoint", "evaluation", "rl"},
+    "evaluation": {"keys", "config", "geometry", "runtime", "modules", "objectives", "data", "checkpoint", "evaluation"},
+    "rl": {"keys", "config", "geometry", "runtime", "modules", "objectives", "data", "checkpoint", "evaluation", "rl"},
     "training": {"keys", "config", "geometry", "modules", "objectives", "data", "checkpoint", "evaluation", "rl"},
     "demo": {"keys", "config", "geometry", "modules", "objectives", "data", "checkpoint", "evaluation", "rl", "training"},
 }
-LAZY_ONLY = {"highway_env", "transformers", "matplotlib", "hydra", "tensorboard", "tqdm", "pygame"}
+LAZY_ONLY = {"highway_env", "transformers", "matplotlib", "hydra", "tensorboard", "tqdm", "pygame", "sklearn",
+             "threadpoolctl"}
 # Imports that break ALLOWED on purpose, as (file relative to the package, imported module); each must
 # sit inside a function, so importing the file never pulls the other part in.
 EXCEPTIONS = {

@@ -73,6 +73,7 @@ from torchrl_riskworld.data.clip import ClipAnnotation
 from torchrl_riskworld.data.scenarios.roads import Layout
 from torchrl_riskworld.evaluation.baselines import KalmanBaseline, RandomBaseline, RangeBaseline
 from torchrl_riskworld.geometry import boxes_overlap, distance
+from torchrl_riskworld.runtime import intra_op_threads
 
 #: Scenario types of the paper's Table 4.
 PLANNING_TYPES = ("interactive", "obstacle")
@@ -337,35 +338,33 @@ def run_episode(scenario: PlanningScenario, selector, *, ego_lane_changes: bool 
                              place=scenario.place, num_frames=scenario.num_frames)  # fmt: skip
     # The selectors run tiny tensor ops every frame: with intra-op threads they wait on each
     # other (40x slower for the Kalman filter on a loaded 2-core machine); one thread is fastest.
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        ego = script.ego
-        if not hasattr(ego, "perceives"):
-            raise TypeError(f"{scenario.name}: the ego ({type(ego).__name__}) cannot have its perception restricted")
-        if not ego_lane_changes:
-            ego.enable_lane_change = False
-        if not script.risk:
-            raise ValueError(f"{scenario.name}: the recipe scripted no risk actor")
-        episode = Episode(scenario, script, sim)
-        ego_corners, risk_corners = [], []
+    with intra_op_threads(1):
+        try:
+            ego = script.ego
+            if not hasattr(ego, "perceives"):
+                raise TypeError(f"{scenario.name}: the ego ({type(ego).__name__}) cannot have its perception restricted")
+            if not ego_lane_changes:
+                ego.enable_lane_change = False
+            if not script.risk:
+                raise ValueError(f"{scenario.name}: the recipe scripted no risk actor")
+            episode = Episode(scenario, script, sim)
+            ego_corners, risk_corners = [], []
 
-        def measure() -> None:
-            ego_corners.append(_corners(ego))
-            risk_corners.append(np.stack([_corners(obj) for obj in script.risk]))
+            def measure() -> None:
+                ego_corners.append(_corners(ego))
+                risk_corners.append(np.stack([_corners(obj) for obj in script.risk]))
 
-        def perceive(frame: int) -> None:
-            measure()  # the state of frame - 1, before it is stepped
-            ego.perceives = selector.perceived(episode)
+            def perceive(frame: int) -> None:
+                measure()  # the state of frame - 1, before it is stepped
+                ego.perceives = selector.perceived(episode)
 
-        sim.callbacks.append(perceive)
-        sim.run(script.num_frames, until=lambda s: bool(s.ego.crashed))
-        measure()
-        collided = bool(ego.crashed)
-        frames = sim.frame
-    finally:
-        sim.close()
-        torch.set_num_threads(threads)
+            sim.callbacks.append(perceive)
+            sim.run(script.num_frames, until=lambda s: bool(s.ego.crashed))
+            measure()
+            collided = bool(ego.crashed)
+            frames = sim.frame
+        finally:
+            sim.close()
     gap = box_gap(torch.from_numpy(np.stack(ego_corners)).unsqueeze(1), torch.from_numpy(np.stack(risk_corners)))
     min_gap = float(gap.min())  # [F, R] -> the closest risk actor at the closest frame
     return Run(scenario.name, collided, min_gap, 0.0 if collided else min_gap, frames)

@@ -51,8 +51,7 @@ from __future__ import annotations
 import math
 import os
 from collections import deque
-from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Sequence
 
 import torch
 from tensordict import TensorDictBase
@@ -64,6 +63,7 @@ from torchrl.envs.transforms import Transform
 from torchrl_riskworld import keys
 from torchrl_riskworld.data.clips import observation_windows
 from torchrl_riskworld.rl.world import clip_from_world
+from torchrl_riskworld.runtime import intra_op_threads
 
 IN_KEYS = (keys.WORLD_EGO, keys.WORLD_OBJECTS, keys.OBJECT_ID)
 OUT_KEYS = (
@@ -208,7 +208,7 @@ class RiskMonitor(Transform):
     # --- the monitor ----------------------------------------------------------------------------
     def _update(self, tensordict: TensorDictBase, active: Tensor) -> TensorDictBase:
         """Append the frame of the ``active`` envs [B] to their histories and write every env's outputs."""
-        with _intra_op_threads(self.num_threads):
+        with intra_op_threads(self.num_threads):
             return self._update_unthreaded(tensordict, active)
 
     def _update_unthreaded(self, tensordict: TensorDictBase, active: Tensor) -> TensorDictBase:
@@ -278,16 +278,3 @@ class RiskMonitor(Transform):
 
     def extra_repr(self) -> str:
         return f"history_len={self.history_len}, threshold={self.threshold}, fill={self.fill}"
-
-
-@contextmanager
-def _intra_op_threads(num_threads: int | None) -> Iterator[None]:
-    if num_threads is None:
-        yield
-        return
-    previous = torch.get_num_threads()
-    torch.set_num_threads(num_threads)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(previous)
