@@ -422,6 +422,16 @@ def test_observation_windows_are_the_dataset_windows_without_targets(dataset, cl
             torch.testing.assert_close(cut[key][0], live[key][t])
 
 
+def test_observation_windows_of_a_clip_without_actors(clips):
+    td, _ = clips[0]
+    empty = td.exclude(keys.ACTORS)
+    for key, value in td.get(keys.ACTORS).items():
+        empty.set((keys.ACTORS, key), value[:, :0])
+    live = observation_windows(empty, history_len=K, max_objects=N)
+    assert live.batch_size == (1,) and not live[keys.OBJECT_MASK].any()
+    assert (live[keys.OBJECT_ID] == -1).all() and (live[keys.OBJECT_STATE] == 0).all()
+
+
 def test_observation_windows_refuse_bad_frames(clips):
     td, _ = clips[0]
     with pytest.raises(IndexError):

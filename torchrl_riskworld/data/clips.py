@@ -858,7 +858,7 @@ def observation_windows(
     if frame_index.numel() and not (0 <= int(frame_index.min()) and int(frame_index.max()) < T):
         raise IndexError(f"frame indices must lie in [0, {T}), got {frame_index.tolist()}")
     unlabelled = ClipAnnotation(name="observed", scenario_type=keys.SCENARIO_TYPES[-1])  # labels are dropped anyway
-    items = _frame_items(clip, unlabelled, clip=0, start=0, slots=M)
+    items = _frame_items(clip, unlabelled, clip=0, start=0, slots=max(M, 1))  # a frame may hold no actor
     index, _ = window_index(frame_index, frame_index, torch.tensor(T), torch.tensor(0), history_len=history_len,
                             horizon=1)  # fmt: skip
     windows = build_windows(items[index], history_len=history_len, horizon=1, max_objects=max_objects,
