@@ -75,6 +75,21 @@ TTR_MEAN = (PRED, "ttr_mean")  # [*B, N] [s], over the samples whose curve cross
 TTR_STD = (PRED, "ttr_std")  # [*B, N] [s], same samples; NaN if none crosses
 TTR_CROSSED = (PRED, "ttr_crossed")  # [*B, N] fraction of samples whose curve crosses γ_ttr, in [0, 1]
 
+# --- the imagination env of rl.model_based: every candidate rolled forward under the agent's actions ---
+IMAGINATION = "imagination"
+IMAGINED_BELIEF = (IMAGINATION, "belief")  # [*B, N, D_h] h_k of every candidate (0 for padding)
+IMAGINED_BELIEF_SUM = (IMAGINATION, "belief_sum")  # [*B, N, D_h] Σ_{j=1..k} h_j, for the pooled risk
+IMAGINED_STEP = (IMAGINATION, "step")  # [*B, 1] int64, k (0 at reset)
+IMAGINED_EGO_SPEED = (IMAGINATION, "ego_speed")  # [*B, 1] [m/s], ego speed at t+k
+IMAGINED_EGO_HEADING = (IMAGINATION, "ego_heading")  # [*B, 1] [rad], ego heading at t+k relative to t
+IMAGINED_PROGRESS = (IMAGINATION, "progress")  # [*B, 1] [m], distance the ego drove during step k
+IMAGINED_XY = (IMAGINATION, "xy")  # [*B, N, 2] [m], actor minus ego at t+k in the ego frame at t
+IMAGINED_DIST = (IMAGINATION, "dist")  # [*B, N] [m]
+IMAGINED_CURVE = (IMAGINATION, "curve")  # [*B, N] σ(R̂_{t+k}) in [0, 1]
+IMAGINED_RISK = (IMAGINATION, "risk")  # [*B, N] σ(f_pool(mean_{j≤k} h_j)) in [0, 1]
+IMAGINED_CONTACT = (IMAGINATION, "contact")  # [*B, N] bool, decoded box overlaps the ego's
+IMAGINED_FOOTPRINT = (IMAGINATION, "footprint")  # [*B, N, 3] length, width [m], heading at t [rad]
+
 # --- window bookkeeping (written by the data pipeline, read by evaluation) --------------------
 WINDOW = "window"
 WINDOW_CLIP = (WINDOW, "clip")  # [B] int64, index of the window's clip in the dataset

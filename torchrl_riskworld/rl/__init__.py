@@ -3,10 +3,13 @@
 - :func:`make_highway_env` (:mod:`.env`): the library's highway-env scenarios as a TorchRL env whose
   observations follow the RiskWorld schema (gymnasium and highway-env are imported on first use);
 - :class:`RiskMonitor` (:mod:`.transforms`): a transform writing per-object risk at every step;
+- :class:`ObjectImaginationEnv` (:mod:`.model_based`): the object RSSM as a TorchRL model-based env,
+  every candidate imagined forward under the agent's actions, and :func:`score_action_sequences` for MPC;
 - :mod:`.world`: the world-frame rows of an observation, to and from the clip format.
 """
 
 from torchrl_riskworld.rl.env import ACTIONS, BRAKE, FOLLOW, KEEP_LANE, HighwayScenarioEnv, make_highway_env
+from torchrl_riskworld.rl.model_based import ObjectImaginationEnv, score_action_sequences
 from torchrl_riskworld.rl.transforms import RiskMonitor
 from torchrl_riskworld.rl.world import clip_from_world, world_rows
 
@@ -16,8 +19,10 @@ __all__ = [
     "FOLLOW",
     "KEEP_LANE",
     "HighwayScenarioEnv",
+    "ObjectImaginationEnv",
     "RiskMonitor",
     "clip_from_world",
     "make_highway_env",
+    "score_action_sequences",
     "world_rows",
 ]

@@ -69,24 +69,23 @@ from torchrl.modules import WorldModelWrapper
 
 from torchrl_riskworld import keys
 from torchrl_riskworld.geometry import box_corners, boxes_overlap, distance
+from torchrl_riskworld.keys import (  # the imagination env's observation keys
+    IMAGINED_BELIEF,
+    IMAGINED_BELIEF_SUM,
+    IMAGINED_CONTACT,
+    IMAGINED_CURVE,
+    IMAGINED_DIST,
+    IMAGINED_EGO_HEADING,
+    IMAGINED_EGO_SPEED,
+    IMAGINED_FOOTPRINT,
+    IMAGINED_PROGRESS,
+    IMAGINED_RISK,
+    IMAGINED_STEP,
+    IMAGINED_XY,
+)
 from torchrl_riskworld.modules.checks import InputCheck
 from torchrl_riskworld.modules.heads import PoolHead, StepHead
 from torchrl_riskworld.modules.rssm import ObjectRSSMRollout
-
-# --- keys of the imagination env's observations (see the module docstring) ---------------------
-IMAGINATION = "imagination"
-IMAGINED_BELIEF = (IMAGINATION, "belief")  # [*B, N, D_h] h_k of every candidate (0 for padding)
-IMAGINED_BELIEF_SUM = (IMAGINATION, "belief_sum")  # [*B, N, D_h] Σ_{j=1..k} h_j, for the pooled risk
-IMAGINED_STEP = (IMAGINATION, "step")  # [*B, 1] int64, k (0 at reset)
-IMAGINED_EGO_SPEED = (IMAGINATION, "ego_speed")  # [*B, 1] [m/s], ego speed at t+k
-IMAGINED_EGO_HEADING = (IMAGINATION, "ego_heading")  # [*B, 1] [rad], ego heading at t+k relative to t
-IMAGINED_PROGRESS = (IMAGINATION, "progress")  # [*B, 1] [m], distance the ego drove during step k
-IMAGINED_XY = (IMAGINATION, "xy")  # [*B, N, 2] [m], actor minus ego at t+k in the ego frame at t
-IMAGINED_DIST = (IMAGINATION, "dist")  # [*B, N] [m]
-IMAGINED_CURVE = (IMAGINATION, "curve")  # [*B, N] σ(R̂_{t+k}) in [0, 1]
-IMAGINED_RISK = (IMAGINATION, "risk")  # [*B, N] σ(f_pool(mean_{j≤k} h_j)) in [0, 1]
-IMAGINED_CONTACT = (IMAGINATION, "contact")  # [*B, N] bool, decoded box overlaps the ego's
-IMAGINED_FOOTPRINT = (IMAGINATION, "footprint")  # [*B, N, 3] length, width [m], heading at t [rad]
 
 #: Default bounds of the ego action, per ``keys.EGO_ACTION_FIELDS``: acceleration [m/s²], yaw rate [rad/s].
 ACTION_LOW = (-6.0, -0.5)
