@@ -72,6 +72,11 @@ def save_checkpoint(
         "data_hash": data_hash,
         "extra": dict(extra or {}),
     }
+    return _write_payload(path, payload)
+
+
+def _write_payload(path: Path, payload: dict[str, Any]) -> Path:
+    # A temporary file in the same directory, then os.replace: a reader never sees half a checkpoint.
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     try:
         torch.save(payload, tmp)
@@ -80,6 +85,30 @@ def save_checkpoint(
         if tmp.exists():
             tmp.unlink()
     return path
+
+
+def update_extra(path: str | os.PathLike, values: dict[str, Any]) -> Path:
+    """Merge ``values`` into a checkpoint's ``extra`` and rewrite the file atomically (all else unchanged).
+
+    Used to store what is fitted after training, e.g. the temperature of
+    :mod:`torchrl_riskworld.evaluation.calibration` (``extra["temperature"]``).
+    """
+    path = Path(path)
+    payload = load_checkpoint(path)
+    payload["extra"] = {**payload.get("extra", {}), **values}
+    return _write_payload(path, payload)
+
+
+def resolve_features(path: str | os.PathLike, cfg: RiskWorldConfig, features: str | None = "auto") -> str | None:
+    """The feature-cache tag to read for a checkpoint's model.
+
+    ``features`` as given, except ``"auto"``: the tag the checkpoint was trained with
+    (``extra["args"]["features"]``), None when it was trained without or its model reads no world features.
+    """
+    if features != "auto":
+        return features
+    trained = load_checkpoint(path)["extra"].get("args", {}).get("features", "none")
+    return None if trained in (None, "none") or not cfg.use_world_features else trained
 
 
 def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
