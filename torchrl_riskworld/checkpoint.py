@@ -72,11 +72,12 @@ def save_checkpoint(
         "data_hash": data_hash,
         "extra": dict(extra or {}),
     }
-    return _write_payload(path, payload)
+    return save_atomic(path, payload)
 
 
-def _write_payload(path: Path, payload: dict[str, Any]) -> Path:
-    # A temporary file in the same directory, then os.replace: a reader never sees half a checkpoint.
+def save_atomic(path: str | os.PathLike, payload: Any) -> Path:
+    """``torch.save`` to a temporary file in the same directory, then ``os.replace``: a reader never sees half a file."""
+    path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     try:
         torch.save(payload, tmp)
@@ -96,7 +97,7 @@ def update_extra(path: str | os.PathLike, values: dict[str, Any]) -> Path:
     path = Path(path)
     payload = load_checkpoint(path)
     payload["extra"] = {**payload.get("extra", {}), **values}
-    return _write_payload(path, payload)
+    return save_atomic(path, payload)
 
 
 def resolve_features(path: str | os.PathLike, cfg: RiskWorldConfig, features: str | None = "auto") -> str | None:

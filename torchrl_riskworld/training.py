@@ -38,7 +38,7 @@ from pathlib import Path
 import torch
 
 from torchrl_riskworld import ABLATIONS, RiskWorldConfig, RiskWorldLoss, make_riskworld
-from torchrl_riskworld.checkpoint import dataset_hash, load_checkpoint, save_checkpoint
+from torchrl_riskworld.checkpoint import dataset_hash, load_checkpoint, save_atomic, save_checkpoint
 from torchrl_riskworld.data.clips import ClipDataset
 from torchrl_riskworld.evaluation.predict import choose_threshold, predict_clips
 
@@ -257,12 +257,6 @@ def _step_scalars(loss: torch.Tensor, losses, world: DistributedEnv | None) -> d
     return dict(zip(["loss", *names], values.tolist(), strict=True))
 
 
-def _save_atomic(path: Path, payload) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
-
-
 def _cpu_state(model: torch.nn.Module) -> dict[str, torch.Tensor]:
     return {name: value.detach().cpu().clone() for name, value in model.state_dict().items()}
 
@@ -425,7 +419,7 @@ def _train(args: TrainArgs, device: torch.device, world: DistributedEnv | None) 
         if world is not None:
             torch.distributed.barrier()  # every rank returns / resumes only once rank 0's checkpoints exist
     if args.dump_rank_params:
-        _save_atomic(out / f"rank{rank}.pt", {"rank": rank, "world_size": world_size, "step": step,
+        save_atomic(out / f"rank{rank}.pt", {"rank": rank, "world_size": world_size, "step": step,
                                               "initial": initial, "final": _cpu_state(model)})  # fmt: skip
     return best_path
 

@@ -17,7 +17,7 @@ import sys
 from pathlib import Path
 
 from torchrl_riskworld import keys
-from torchrl_riskworld.checkpoint import load_checkpoint, model_from_checkpoint
+from torchrl_riskworld.checkpoint import model_from_checkpoint, resolve_features
 from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.clips import ClipDataset
 from torchrl_riskworld.evaluation.baselines import BASELINES, predict, score
@@ -60,9 +60,7 @@ def evaluate(
     out = None if out is None else Path(out)
     if checkpoint is not None:
         model, cfg, eta = model_from_checkpoint(checkpoint)
-        if features == "auto":
-            trained = load_checkpoint(checkpoint)["extra"].get("args", {}).get("features", "none")
-            features = None if trained in (None, "none") or not cfg.use_world_features else trained
+        features = resolve_features(checkpoint, cfg, features)
         dataset = ClipDataset.from_config(data, cfg, split=split, features=features, progress=progress)
         scores = predict_clips(model, dataset, batch_size)
         predictions = threshold_predictions(scores, eta)

@@ -68,7 +68,7 @@ import torch
 from torch import Tensor
 
 from torchrl_riskworld import keys
-from torchrl_riskworld.checkpoint import load_checkpoint, model_from_checkpoint
+from torchrl_riskworld.checkpoint import model_from_checkpoint, resolve_features
 from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.clip import load_clip
 from torchrl_riskworld.data.clips import ClipDataset
@@ -575,9 +575,7 @@ def analyse(
         ``threshold_sweep`` (``{val_split: ..., split: ..., "chosen": η}``) and ``figures`` (file names under ``out``).
     """
     model, cfg, eta = model_from_checkpoint(checkpoint)
-    if features == "auto":
-        trained = load_checkpoint(checkpoint)["extra"].get("args", {}).get("features", "none")
-        features = None if trained in (None, "none") or not cfg.use_world_features else trained
+    features = resolve_features(checkpoint, cfg, features)
     if split == val_split:
         raise ValueError(f"the reported split ({split}) must differ from the one thresholds are chosen on")
     dataset = ClipDataset.from_config(data, cfg, split=split, features=features, progress=progress)
