@@ -3,10 +3,16 @@
     python -m torchrl_riskworld.evaluation --checkpoint runs/tiny/best.pt --data DIR --out runs/eval
     python -m torchrl_riskworld.evaluation.analysis --checkpoint runs/tiny/best.pt --data DIR --out runs/analysis
     python examples/ablations.py --data DIR --out runs/ablations
-    python examples/report.py --eval runs/eval --analysis runs/analysis --ablations runs/ablations --out results/README.md
+    python -m torchrl_riskworld.evaluation.calibration --checkpoint runs/tiny/best.pt --data DIR --num-samples 8 --out runs/calibration
+    python -m torchrl_riskworld.evaluation.decision_space --checkpoint runs/tiny/best.pt --data DIR --out runs/decision
+    python -m torchrl_riskworld.evaluation.planning --checkpoint runs/tiny/best.pt --out runs/planning
+    python examples/report.py --eval runs/eval --analysis runs/analysis --ablations runs/ablations \
+        --calibration runs/calibration --decision-space runs/decision --planning runs/planning --out results/README.md
 
-Reads ``EVAL/metrics.json`` (required), ``ANALYSIS/analysis.json`` with its ``figures/*.png`` and
-``ABLATIONS/ablations.json`` (each optional: a missing one is named in the page). The figures are
+Reads ``EVAL/metrics.json`` (required), ``ANALYSIS/analysis.json`` with its ``figures/*.png``,
+``ABLATIONS/ablations.json``, ``CALIBRATION/calibration.json`` (with ``reliability.png``),
+``DECISION/decision_space.json`` (with its figure) and ``PLANNING/planning.json`` (each optional:
+a missing one is named in the page). The figures are
 copied next to the page (``OUT_DIR/figures/``) so that its links work wherever it lies. Every
 number and table is rendered by :mod:`torchrl_riskworld.evaluation.report` from those files; none is
 typed here.
@@ -22,16 +28,19 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from torchrl_riskworld.data.atomic import write_text_atomic
+from torchrl_riskworld.evaluation.planning import planning_table
 from torchrl_riskworld.evaluation.report import (
     ablation_table,
     brier_phase_table,
     brier_table,
+    calibration_table,
     distance_table,
     reliability_table,
     riskbench_table,
     separation_table,
     targets_table,
     threshold_table,
+    uncertainty_table,
 )
 
 
@@ -43,6 +52,12 @@ class Args:
     """directory of the analysis CLI's output (analysis.json, figures/), or None"""
     ablations: Path | None
     """directory of examples/ablations.py's output (ablations.json), or None"""
+    calibration: Path | None
+    """directory of the calibration CLI's output (calibration.json, reliability.png), or None"""
+    decision_space: Path | None
+    """directory of the decision-space CLI's output (decision_space.json and its figure), or None"""
+    planning: Path | None
+    """directory of the planning CLI's output (planning.json), or None"""
     out: Path
     """the markdown page to write"""
 
@@ -53,6 +68,11 @@ def parse_args(argv: list[str] | None = None) -> Args:
     parser.add_argument("--eval", type=Path, required=True, help="evaluation output directory (metrics.json)")
     parser.add_argument("--analysis", type=Path, default=None, help="analysis output directory (analysis.json, figures/)")
     parser.add_argument("--ablations", type=Path, default=None, help="ablations output directory (ablations.json)")
+    parser.add_argument("--calibration", type=Path, default=None,
+                        help="calibration output directory (calibration.json, reliability.png)")  # fmt: skip
+    parser.add_argument("--decision-space", type=Path, default=None,
+                        help="decision-space output directory (decision_space.json)")  # fmt: skip
+    parser.add_argument("--planning", type=Path, default=None, help="planning output directory (planning.json)")
     parser.add_argument("--out", type=Path, default=Path("results/README.md"), help="page to write (default: results/README.md)")
     return Args(**vars(parser.parse_args(argv)))
 
@@ -77,12 +97,15 @@ def _optional(directory: Path | None, name: str) -> tuple[dict | None, str]:
 
 def _figure(analysis_dir: Path, analysis: dict, name: str, page_dir: Path, caption: str) -> str:
     # Copy the analysis figure next to the page and link it relatively.
-    relative = analysis.get("figures", {}).get(name)
-    if relative is None or not (analysis_dir / relative).is_file():
-        return f"*(figure `{name}` not drawn: run the analysis without `--no-figures`)*"
+    return _copied_figure(analysis_dir, analysis.get("figures", {}).get(name), page_dir, caption, name)
+
+
+def _copied_figure(source_dir: Path, relative: str | None, page_dir: Path, caption: str, name: str) -> str:
+    if relative is None or not (source_dir / relative).is_file():
+        return f"*(figure `{name}` not drawn: run its command without `--no-figures`)*"
     target = page_dir / "figures" / Path(relative).name
     target.parent.mkdir(parents=True, exist_ok=True)
-    shutil.copy2(analysis_dir / relative, target)
+    shutil.copy2(source_dir / relative, target)
     return f"![{caption}](figures/{target.name})"
 
 
@@ -92,10 +115,14 @@ def render(args: Args) -> str:
     metrics = _read(metrics_path)
     analysis, analysis_source = _optional(args.analysis, "analysis.json")
     ablations, ablations_source = _optional(args.ablations, "ablations.json")
+    calibration, calibration_source = _optional(args.calibration, "calibration.json")
+    decision, decision_source = _optional(args.decision_space, "decision_space.json")
+    planning, planning_source = _optional(args.planning, "planning.json")
     page_dir = args.out.parent
     lines = ["# Results", "",
              "Generated by `examples/report.py`; do not edit by hand. Sources: "
-             f"`{metrics_path}`, analysis {analysis_source}, ablations {ablations_source}.", ""]  # fmt: skip
+             f"`{metrics_path}`, analysis {analysis_source}, ablations {ablations_source}, calibration "
+             f"{calibration_source}, decision space {decision_source}, planning {planning_source}.", ""]  # fmt: skip
     if analysis is not None:
         lines += [f"Checkpoint `{analysis['checkpoint']}`, data `{analysis['data']}`, reported split "
                   f"`{analysis['split']}`, η = {analysis['threshold']:.2f} (chosen on `{analysis['val_split']}`), "
@@ -147,6 +174,35 @@ def render(args: Args) -> str:
         lines += ["## Table 3: ablations", "",
                   f"Every variant trained and evaluated with the same settings ({shared}); F1 and FA in %.", "",
                   ablation_table(ablations["variants"], ablations.get("skipped")), ""]  # fmt: skip
+    if planning is not None:
+        settings = planning.get("settings", {})
+        lines += ["## Table 4: planning-aware closed loop", "",
+                  "The ego's planner perceives only the objects a method selects (`docs/planning.md`); IR = "
+                  "−(D̄ − D_full)/D_full of the mean minimum ego–risk-actor gap (collided runs count 0), CR = "
+                  f"collision rate. Settings: {', '.join(f'{k}={v}' for k, v in sorted(settings.items()))}.", "",
+                  planning_table(planning["summary"]), ""]  # fmt: skip
+    if calibration is not None:
+        fit = calibration.get("temperature_fit") or {}
+        lines += ["## Calibration of the object risk score", "",
+                  f"Expected calibration error ({calibration['calibration']['num_bins']} bins) and Brier score on "
+                  f"`{calibration['split']}`, before and after a temperature fitted on `{fit.get('split', '-')}`.", "",
+                  calibration_table(calibration["calibration"]), "",
+                  _copied_figure(args.calibration, calibration.get("figures", {}).get("reliability"), page_dir,
+                                 "Reliability diagram", "reliability"), ""]  # fmt: skip
+        if calibration.get("uncertainty") is not None:
+            uncertainty = calibration["uncertainty"]
+            lines += ["## Rollout uncertainty", "",
+                      f"Spread (std over {uncertainty['num_samples']} sampled rollouts) of the risk score as a "
+                      f"detector of wrong decisions at η = {uncertainty['threshold']:.2f} (AUROC 0.5 = chance).", "",
+                      uncertainty_table(uncertainty), ""]  # fmt: skip
+    if decision is not None:
+        lines += ["## Decision space", "",
+                  f"t-SNE of {decision['points']} pooled future states ({decision['sources']} risk sources, "
+                  f"{decision['non_risk']} hard non-risk objects) on `{decision['split']}`: silhouette "
+                  f"{decision['silhouette_tsne']:.3f} on the embedding, {decision['silhouette_state']:.3f} on the "
+                  "states themselves.", "",
+                  _copied_figure(args.decision_space, decision.get("figure"), page_dir, "Decision space",
+                                 "decision_space"), ""]  # fmt: skip
     return "\n".join(lines)
 
 

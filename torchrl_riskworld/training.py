@@ -66,6 +66,7 @@ class TrainArgs:
     action_dim: int = _arg(0, "A: width of the ego action ('ego', 'future_action') an action-conditioned "
                               "rollout reads (RiskWorldConfig.action_dim; 0: the paper's model)")  # fmt: skip
     epochs: int | None = _arg(None, "epochs (default: the preset's, 10 for paper)")
+    horizon: int | None = _arg(None, "rollout steps H (default: the preset's, 60 = 3 s for paper, 8 for tiny)")
     batch_size: int | None = _arg(None, "windows per step and per process (default: the preset's, 64 for paper)")
     lr: float | None = _arg(None, "AdamW learning rate (default: the preset's, 1e-4)")
     weight_decay: float | None = _arg(None, "AdamW weight decay (default: the preset's)")
@@ -105,7 +106,7 @@ def parse_args(argv: list[str] | None = None) -> TrainArgs:
 def make_config(args: TrainArgs) -> RiskWorldConfig:
     cfg = RiskWorldConfig.tiny() if args.preset == "tiny" else RiskWorldConfig.paper()
     cfg = cfg.ablate(args.ablation)
-    overrides = {name: getattr(args, name) for name in ("epochs", "batch_size", "lr", "weight_decay")
+    overrides = {name: getattr(args, name) for name in ("epochs", "horizon", "batch_size", "lr", "weight_decay")
                  if getattr(args, name) is not None}  # fmt: skip
     if args.action_dim:
         overrides["action_dim"] = args.action_dim

@@ -50,6 +50,39 @@ def test_tables_from_json_and_missing_inputs_named(tmp_path):
         script.main(["--eval", str(tmp_path / "missing"), "--out", str(out)])
 
 
+def test_calibration_decision_space_and_planning_sections(tmp_path):
+    script = load_script()
+    (tmp_path / "eval").mkdir()
+    (tmp_path / "eval" / "metrics.json").write_text(json.dumps({"RiskWorld": metrics(0.9, 0.01)}))
+    group = {"candidates": 100, "positives": 7, "before": {"ece": 0.25, "brier": 0.125},
+             "after": {"ece": 0.0625, "brier": 0.1}}  # fmt: skip
+    spread = {"candidates": 100, "wrong": 9, "auroc_spread": 0.75, "auroc_margin": 0.875, "spread_wrong": 0.05,
+              "spread_right": 0.0125}  # fmt: skip
+    calibration = {"split": "test", "temperature_fit": {"split": "val"}, "figures": {"reliability": "reliability.png"},
+                   "calibration": {"num_bins": 15, "temperature": 1.25, "groups": {"all": group}},
+                   "uncertainty": {"num_samples": 8, "threshold": 0.9, "groups": {"all": spread}}}  # fmt: skip
+    (tmp_path / "calib").mkdir()
+    (tmp_path / "calib" / "calibration.json").write_text(json.dumps(calibration))
+    (tmp_path / "calib" / "reliability.png").write_bytes(b"png")
+    decision = {"points": 1500, "sources": 750, "non_risk": 750, "split": "test", "silhouette_tsne": 0.5,
+                "silhouette_state": 0.375, "figure": "decision_space.png"}  # fmt: skip
+    (tmp_path / "dec").mkdir()
+    (tmp_path / "dec" / "decision_space.json").write_text(json.dumps(decision))
+    row = {"label": "Full observation", "interactive": {"IR": 0.0, "CR": 0.0}, "obstacle": {"IR": 0.0, "CR": 0.0}}
+    (tmp_path / "plan").mkdir()
+    (tmp_path / "plan" / "planning.json").write_text(json.dumps({"settings": {"scenarios": 20}, "summary": {"full": row}}))
+    out = tmp_path / "results" / "README.md"
+    script.main(["--eval", str(tmp_path / "eval"), "--calibration", str(tmp_path / "calib"), "--decision-space",
+                 str(tmp_path / "dec"), "--planning", str(tmp_path / "plan"), "--out", str(out)])  # fmt: skip
+    page = out.read_text()
+    assert "| all | 100 | 7 | 0.250 | 0.062 | 0.125 | 0.100 |" in page and "ECE (T = 1.25)" in page
+    assert "| all | 100 | 9 | 0.750 | 0.875 | 0.050 | 0.013 |" in page
+    assert "](figures/reliability.png)" in page and (out.parent / "figures" / "reliability.png").is_file()
+    assert "silhouette 0.500 on the embedding, 0.375 on the states" in page
+    assert "*(figure `decision_space` not drawn" in page  # its PNG is missing
+    assert "| Full observation | 0.00 | 0.0 | 0.00 | 0.0 |" in page and "scenarios=20" in page
+
+
 @pytest.mark.slow
 def test_page_with_the_analysis_and_its_figures(tmp_path):
     script = load_script()

@@ -39,6 +39,11 @@ def test_ablation_flag_selects_the_variant(name):
     assert cfg == RiskWorldConfig.tiny().ablate(name).replace(use_world_features=False)
 
 
+def test_horizon_flag_overrides_the_preset():
+    cfg = training.make_config(training.parse_args(["--preset", "tiny", "--horizon", "60"]))
+    assert cfg == RiskWorldConfig.tiny(horizon=60, use_world_features=False)
+
+
 def test_unknown_ablation_is_refused(capsys):
     with pytest.raises(SystemExit):
         training.parse_args(["--ablation", "no_such_variant"])

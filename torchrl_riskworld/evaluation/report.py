@@ -6,6 +6,9 @@
   the numbers of ``analysis.json`` (:mod:`torchrl_riskworld.evaluation.analysis`);
   :func:`analysis_summary` joins them.
 - :func:`targets_table`: the project's targets, met or not, from ``metrics.json`` and ``analysis.json``.
+- :func:`calibration_table`, :func:`uncertainty_table`: ECE/Brier before and after temperature
+  scaling, and the spread of sampled rollouts as an error detector, from ``calibration.json``
+  (:mod:`torchrl_riskworld.evaluation.calibration`).
 
 Every number printed comes from the dictionaries given; nothing is typed in. The figures are
 drawn by :mod:`torchrl_riskworld.evaluation.figures`.
@@ -351,4 +354,45 @@ def targets_table(metrics: Mapping, analysis: Mapping | None = None, *, method: 
             lines.append(_row([f"(same, curve recalibrated on {analysis['calibration']['fitted_on']})",
                                f"{_fixed(at['rollout'])} vs {_fixed(at['persistence'])} at {at['seconds']:g} s",
                                status]))  # fmt: skip
+    return "\n".join(lines)
+
+
+def calibration_table(calibration: Mapping) -> str:
+    """ECE and Brier score of the object risk score per scenario type, before and after the
+    temperature (``calibration.json``'s ``"calibration"`` entry).
+
+    Examples:
+        >>> group = {"candidates": 10, "positives": 2, "before": {"ece": 0.3, "brier": 0.2},
+        ...          "after": {"ece": 0.1, "brier": 0.15}}
+        >>> print(calibration_table({"temperature": 1.5, "groups": {"all": group}}).splitlines()[2])
+        | all | 10 | 2 | 0.300 | 0.100 | 0.200 | 0.150 |
+    """
+    temperature = calibration.get("temperature")
+    scaled = "no T fitted" if temperature is None else f"T = {temperature:.2f}"
+    lines = [_row(["Types", "Candidates", "Positives", "ECE (T = 1)", f"ECE ({scaled})", "Brier (T = 1)",
+                   f"Brier ({scaled})"]), _rule(7)]  # fmt: skip
+    for name, group in calibration["groups"].items():
+        before, after = group["before"], group.get("after", {})
+        lines.append(_row([name, str(group["candidates"]), str(group["positives"]), _fixed(before.get("ece")),
+                           _fixed(after.get("ece")), _fixed(before.get("brier")), _fixed(after.get("brier"))]))  # fmt: skip
+    return "\n".join(lines)
+
+
+def uncertainty_table(uncertainty: Mapping) -> str:
+    """Sampled-rollout spread as a detector of wrong decisions, per scenario type
+    (``calibration.json``'s ``"uncertainty"`` entry): AUROC of the spread, AUROC of the margin
+    |σ(r) − η| for reference, and the mean spread on wrong and right decisions.
+
+    Examples:
+        >>> group = {"candidates": 8, "wrong": 2, "auroc_spread": 0.7, "auroc_margin": 0.9,
+        ...          "spread_wrong": 0.05, "spread_right": 0.02}
+        >>> print(uncertainty_table({"num_samples": 8, "groups": {"all": group}}).splitlines()[2])
+        | all | 8 | 2 | 0.700 | 0.900 | 0.050 | 0.020 |
+    """
+    lines = [_row(["Types", "Candidates", "Wrong", "AUROC (spread)", "AUROC (margin)", "Spread, wrong",
+                   "Spread, right"]), _rule(7)]  # fmt: skip
+    for name, group in uncertainty["groups"].items():
+        lines.append(_row([name, str(group["candidates"]), str(group["wrong"]), _fixed(group.get("auroc_spread")),
+                           _fixed(group.get("auroc_margin")), _fixed(group.get("spread_wrong")),
+                           _fixed(group.get("spread_right"))]))  # fmt: skip
     return "\n".join(lines)
