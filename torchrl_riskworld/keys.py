@@ -112,6 +112,7 @@ MONITOR_TTR = (MONITOR, "ttr")  # [*B, N] time-to-risk [s]; the fill (+inf) if n
 MONITOR_MIN_DIST = (MONITOR, "min_dist")  # [*B, N] predicted minimum distance [m]; the fill for padding
 MONITOR_FLAG = (MONITOR, "flag")  # [*B, N] bool, σ(r_t^i) >= η on a valid candidate
 MONITOR_TOP_ACTOR = (MONITOR, "top_actor")  # [*B] int64, id of the riskiest flagged candidate, -1 if none
+MONITOR_RISK_STD = (MONITOR, "risk_std")  # [*B, N] spread of σ(r_t^i) over sampled rollouts (SampledRollouts models only); 0 for padding
 
 # --- training targets (never read by the model) ----------------------------------------------
 TARGET = "target"

@@ -88,6 +88,24 @@ def test_specs_and_custom_keys():
     assert keys.MONITOR not in td.keys()
 
 
+def test_a_sampled_rollouts_model_adds_the_risk_spread():
+    from torchrl_riskworld.modules.uncertainty import SampledRollouts
+
+    torch.manual_seed(0)
+    model = make_riskworld(RiskWorldConfig.tiny(use_world_features=False))
+    env, monitor = monitored([[8.0, 16.0, 24.0], [9.0, 30.0]], model=SampledRollouts(model, num_samples=4),
+                            history_len=4)
+    assert monitor.with_spread
+    check_env_specs(env)
+    td = env.rollout(3)
+    spread = td.get(("next", *keys.MONITOR_RISK_STD))
+    assert spread.shape == (2, 3, 4) and (spread >= 0).all()  # [env, step, slot]
+    assert (spread[1, :, :2] == 0).all() and (spread[0, :, 0] == 0).all()  # padding slots
+    assert (spread[0, :, 1:] > 0).all()  # sampled futures disagree on real candidates
+    plain, _ = monitored([[8.0], [9.0]], model=model, history_len=4)
+    assert keys.MONITOR_RISK_STD not in plain.reset().keys(True)
+
+
 def test_envs_of_a_batch_do_not_see_each_other():
     torch.manual_seed(0)
     model = make_riskworld(RiskWorldConfig.tiny(use_world_features=False))

@@ -88,7 +88,9 @@ class RiskMonitor(Transform):
             seconds to feed the keys to a network).
         in_keys: world ego rows [*B, 8], world object rows [*B, N, 8], object ids [*B, N]
             (default ``keys.WORLD_EGO``, ``keys.WORLD_OBJECTS``, ``keys.OBJECT_ID``).
-        out_keys: risk, ttr, min_dist, flag, top actor (default the ``keys.MONITOR_*`` keys).
+        out_keys: risk, ttr, min_dist, flag, top actor (default the ``keys.MONITOR_*`` keys). A model
+            that writes ``keys.RISK_STD`` (:class:`~torchrl_riskworld.modules.uncertainty.SampledRollouts`)
+            also gives ``keys.MONITOR_RISK_STD`` [*B, N], the spread of the risk over sampled rollouts.
         reset_key: the parent's reset key (default its only one).
         num_threads: torch intra-op threads while the monitor runs (restored afterwards); 1 by
             default, since a step's inputs are tiny and threads only wait on each other (20 ms
@@ -128,6 +130,8 @@ class RiskMonitor(Transform):
         if math.isnan(fill):
             raise ValueError("fill must not be NaN")
         self.model = model.eval()
+        # A model with sampled rollouts (modules.uncertainty.SampledRollouts) also gives the risk's spread.
+        self.with_spread = keys.RISK_STD in set(getattr(model, "out_keys", ()))
         self.history_len, self.threshold, self.fill = history_len, float(threshold), float(fill)
         self._reset_key = reset_key
         self.num_threads = num_threads
@@ -203,6 +207,8 @@ class RiskMonitor(Transform):
         observation_spec[min_dist] = Unbounded(**real)
         observation_spec[flag] = Categorical(2, shape=shape, dtype=torch.bool, device=device)
         observation_spec[top] = Unbounded(shape=shape[:-1], dtype=torch.int64, device=device)
+        if self.with_spread:
+            observation_spec[keys.MONITOR_RISK_STD] = Bounded(low=0.0, high=1.0, **real)
         return observation_spec
 
     # --- the monitor ----------------------------------------------------------------------------
@@ -239,7 +245,10 @@ class RiskMonitor(Transform):
             last[torch.tensor(rows, dtype=torch.long)] = outputs
         self._last = last
         device = tensordict.device if tensordict.device is not None else ids.device
-        for key, out_key in zip(OUT_KEYS, self.out_keys, strict=True):
+        written = list(zip(OUT_KEYS, self.out_keys, strict=True))
+        if self.with_spread:
+            written.append((keys.MONITOR_RISK_STD, keys.MONITOR_RISK_STD))
+        for key, out_key in written:
             value = last.get(key)
             tensordict.set(out_key, value.reshape(batch + value.shape[1:]).to(device))
         return tensordict
@@ -268,7 +277,11 @@ class RiskMonitor(Transform):
         def align(value: Tensor, empty) -> Tensor:
             return torch.where(found, value.gather(-1, source), torch.as_tensor(empty, dtype=value.dtype))
 
+        spread = {}
+        if self.with_spread:
+            spread[keys.MONITOR_RISK_STD] = align(out.get(keys.RISK_STD).masked_fill(~mask, 0.0), 0.0).float()
         return out.empty().update({
+            **spread,
             keys.MONITOR_RISK: align(risk, 0.0).float(),
             keys.MONITOR_TTR: align(ttr, self.fill).float(),
             keys.MONITOR_MIN_DIST: align(min_dist, self.fill).float(),
