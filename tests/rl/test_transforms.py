@@ -88,6 +88,17 @@ def test_specs_and_custom_keys():
     assert keys.MONITOR not in td.keys()
 
 
+def test_max_objects_scores_the_nearest_and_leaves_the_others_at_zero():
+    env, _ = monitored([[8.0, 16.0, 24.0], [9.0, 30.0]], max_objects=2)
+    td = env.reset()
+    expected = torch.tensor([[0.0, 0.0, sigmoid(12 - 16), sigmoid(12 - 8)],
+                             [0.0, 0.0, sigmoid(12 - 30), sigmoid(12 - 9)]])  # fmt: skip
+    torch.testing.assert_close(td.get(keys.MONITOR_RISK), expected)
+    assert td.get(keys.MONITOR_TTR)[0, 1] == INF  # the farthest is not scored: the fill
+    with pytest.raises(ValueError, match="max_objects"):
+        RiskMonitor(closed_form_model(), history_len=3, max_objects=0)
+
+
 def test_a_sampled_rollouts_model_adds_the_risk_spread():
     from torchrl_riskworld.modules.uncertainty import SampledRollouts
 
@@ -134,7 +145,7 @@ def test_from_checkpoint_takes_k_and_eta(tmp_path):
     path = save_checkpoint(tmp_path / "ckpt.pt", model=make_riskworld(cfg), optimizer=None, config=cfg, epoch=1,
                            step=1, best_metric=None, threshold=0.35, data_hash=None)  # fmt: skip
     monitor = RiskMonitor.from_checkpoint(path)
-    assert (monitor.history_len, monitor.threshold) == (cfg.history_len, 0.35)
+    assert (monitor.history_len, monitor.threshold, monitor.max_objects) == (cfg.history_len, 0.35, cfg.max_objects)
     assert not monitor.model.training
 
 

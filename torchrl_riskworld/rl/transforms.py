@@ -92,6 +92,9 @@ class RiskMonitor(Transform):
             that writes ``keys.RISK_STD`` (:class:`~torchrl_riskworld.modules.uncertainty.SampledRollouts`)
             also gives ``keys.MONITOR_RISK_STD`` [*B, N], the spread of the risk over sampled rollouts.
         reset_key: the parent's reset key (default its only one).
+        max_objects: the most candidates the model takes (its ``cfg.max_objects``; ``from_checkpoint``
+            sets it): of more observed objects the nearest are scored and the others get risk 0 and
+            the fill; None: every observed slot.
         num_threads: torch intra-op threads while the monitor runs (restored afterwards); 1 by
             default, since a step's inputs are tiny and threads only wait on each other (20 ms
             instead of 0.01 ms per layer norm on a loaded 2-core machine); None leaves torch's setting.
@@ -112,7 +115,10 @@ class RiskMonitor(Transform):
         out_keys: Sequence[NestedKey] | None = None,
         reset_key: NestedKey | None = None,
         num_threads: int | None = 1,
+        max_objects: int | None = None,
     ):
+        if max_objects is not None and max_objects < 1:
+            raise ValueError(f"max_objects must be >= 1 or None, got {max_objects}")
         in_keys = list(IN_KEYS if in_keys is None else in_keys)
         out_keys = list(OUT_KEYS if out_keys is None else out_keys)
         if len(in_keys) != len(IN_KEYS) or len(out_keys) != len(OUT_KEYS):
@@ -135,6 +141,7 @@ class RiskMonitor(Transform):
         self.history_len, self.threshold, self.fill = history_len, float(threshold), float(fill)
         self._reset_key = reset_key
         self.num_threads = num_threads
+        self.max_objects = max_objects
         self._histories: list[deque] | None = None  # one deque of K frames per env (flattened batch)
         self._last: TensorDictBase | None = None  # the last outputs [*B], for envs a partial reset keeps
 
@@ -145,6 +152,7 @@ class RiskMonitor(Transform):
 
         model, cfg, eta = model_from_checkpoint(path)
         kwargs.setdefault("threshold", eta)
+        kwargs.setdefault("max_objects", cfg.max_objects)
         return cls(model, history_len=cfg.history_len, **kwargs)
 
     def train(self, mode: bool = True) -> RiskMonitor:
@@ -228,15 +236,15 @@ class RiskMonitor(Transform):
         flat_ego, flat_objects, flat_ids = (x.reshape(-1, *x.shape[len(batch):]).cpu()
                                             for x in (world_ego, world_objects, ids))  # fmt: skip
         rows = active.nonzero().flatten().tolist()
+        scored = N if self.max_objects is None else min(N, self.max_objects)  # the nearest the model can take
         windows = []
         for index in rows:
             history = self._histories[index]
             history.append((flat_ego[index], flat_objects[index], flat_ids[index]))
             clip = clip_from_world(*(torch.stack(parts) for parts in zip(*history, strict=True)))
             # the env already chose the candidates: no radius here
-            windows.append(
-                observation_windows(clip, history_len=self.history_len, max_objects=N, radius=math.inf)
-            )
+            windows.append(observation_windows(clip, history_len=self.history_len, max_objects=scored,
+                                               radius=math.inf))  # fmt: skip
         outputs = self._predict(torch.cat(windows), flat_ids[rows]) if rows else None
         if self._last is None or self._last.batch_size != (len(flat_ids),) or len(rows) == len(flat_ids):
             last = outputs
