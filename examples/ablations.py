@@ -21,7 +21,6 @@ they build the same model and are not trained again, but listed as such (:func:`
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import sys
@@ -30,6 +29,7 @@ from pathlib import Path
 
 from torchrl_riskworld import ABLATIONS, training
 from torchrl_riskworld.checkpoint import load_checkpoint
+from torchrl_riskworld.cli import dataclass_parser
 from torchrl_riskworld.data.atomic import write_json_atomic, write_text_atomic
 from torchrl_riskworld.evaluation.__main__ import METHOD, evaluate
 from torchrl_riskworld.evaluation.report import ABLATION_LABELS, ablation_table
@@ -54,17 +54,7 @@ class Args:
 
 
 def parse_args(argv: list[str] | None = None) -> Args:
-    parser = argparse.ArgumentParser(prog="ablations.py", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
-    for f in dataclasses.fields(Args):
-        flag, meta = "--" + f.name.replace("_", "-"), dict(f.metadata)
-        default = f.default_factory() if f.default is dataclasses.MISSING else f.default
-        meta["help"] = f"{meta['help']} (default: {default!r})"
-        if f.type == "bool":
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=default, **meta)
-        else:
-            kind = {"str": str, "int": int, "int | None": int, "list[str]": str}[f.type]
-            parser.add_argument(flag, type=kind, default=default, **meta)
+    parser = dataclass_parser(Args, prog="ablations.py", description=__doc__)
     return Args(**vars(parser.parse_args(argv)))
 
 

@@ -26,7 +26,6 @@ pipeline works, not that the agent drives well.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import math
 import sys
@@ -40,6 +39,7 @@ from torch import Tensor
 
 from torchrl_riskworld import keys, training
 from torchrl_riskworld.checkpoint import model_from_checkpoint
+from torchrl_riskworld.cli import dataclass_parser
 from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.clips import observation_windows
 from torchrl_riskworld.rl import ACTIONS, BRAKE, FOLLOW, KEEP_LANE, clip_from_world, make_highway_env
@@ -73,17 +73,7 @@ class Args:
 
 
 def parse_args(argv: list[str] | None = None) -> Args:
-    parser = argparse.ArgumentParser(prog="imagination_agent.py", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
-    for f in dataclasses.fields(Args):
-        flag, meta = "--" + f.name.replace("_", "-"), dict(f.metadata)
-        default = f.default_factory() if f.default is dataclasses.MISSING else f.default
-        meta["help"] = f"{meta['help']} (default: {default!r})"
-        if f.type == "bool":
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=default, **meta)
-        else:
-            kind = {"str": str, "int": int, "float": float, "int | None": int, "list[str]": str}[f.type]
-            parser.add_argument(flag, type=kind, default=default, **meta)
+    parser = dataclass_parser(Args, prog="imagination_agent.py", description=__doc__)
     args = Args(**vars(parser.parse_args(argv)))
     for name in ("epochs", "train_steps", "episodes"):
         if getattr(args, name) < 1:

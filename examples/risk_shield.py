@@ -22,7 +22,6 @@ flags mean nothing, and the output says so.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import sys
 from collections.abc import Callable
@@ -38,6 +37,7 @@ from tqdm import tqdm
 
 from torchrl_riskworld import RiskWorldConfig, keys, make_riskworld
 from torchrl_riskworld.checkpoint import model_from_checkpoint
+from torchrl_riskworld.cli import dataclass_parser
 from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.scenarios.episode import SCENARIO_MODULES
 from torchrl_riskworld.data.scenarios.roads import FAMILIES
@@ -77,18 +77,7 @@ class Args:
 
 
 def parse_args(argv: list[str] | None = None) -> Args:
-    parser = argparse.ArgumentParser(prog="risk_shield.py", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
-    for f in dataclasses.fields(Args):
-        flag, meta = "--" + f.name.replace("_", "-"), dict(f.metadata)
-        default = f.default_factory() if f.default is dataclasses.MISSING else f.default
-        meta["help"] = f"{meta['help']} (default: {default!r})"
-        if f.type == "bool":
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=default, **meta)
-        else:
-            kind = {"str": str, "str | None": str, "int": int, "int | None": int, "float": float,
-                    "list[str]": str, "list[str] | None": str}[f.type]  # fmt: skip
-            parser.add_argument(flag, type=kind, default=default, **meta)
+    parser = dataclass_parser(Args, prog="risk_shield.py", description=__doc__)
     args = Args(**vars(parser.parse_args(argv)))
     if (args.checkpoint is None) == (not args.tiny):
         parser.error("pass either --checkpoint PATH or --tiny")

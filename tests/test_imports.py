@@ -20,6 +20,7 @@ ALLOWED = {
     "config": set(),
     "geometry": set(),
     "runtime": set(),
+    "cli": set(),
     "modules": {"keys", "geometry", "modules"},
     "objectives": {"keys", "objectives"},
     "data": {"keys", "geometry", "data"},
@@ -28,7 +29,7 @@ ALLOWED = {
     "checkpoint": {"keys", "config", "geometry", "modules", "objectives", "data"},
     "evaluation": {"keys", "config", "geometry", "runtime", "modules", "objectives", "data", "checkpoint", "evaluation"},
     "rl": {"keys", "config", "geometry", "runtime", "modules", "objectives", "data", "checkpoint", "evaluation", "rl"},
-    "training": {"keys", "config", "geometry", "modules", "objectives", "data", "checkpoint", "evaluation", "rl"},
+    "training": {"cli", "keys", "config", "geometry", "modules", "objectives", "data", "checkpoint", "evaluation", "rl"},
     "demo": {"keys", "config", "geometry", "modules", "objectives", "data", "checkpoint", "evaluation", "rl", "training"},
 }
 LAZY_ONLY = {"highway_env", "transformers", "matplotlib", "hydra", "tensorboard", "tqdm", "pygame", "sklearn",

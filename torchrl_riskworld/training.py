@@ -23,7 +23,6 @@ writes the checkpoints (``docs/training.md``, "Distributed training").
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import dataclasses
 import datetime
@@ -39,6 +38,7 @@ import torch
 
 from torchrl_riskworld import ABLATIONS, RiskWorldConfig, RiskWorldLoss, make_riskworld
 from torchrl_riskworld.checkpoint import dataset_hash, load_checkpoint, save_atomic, save_checkpoint
+from torchrl_riskworld.cli import dataclass_parser
 from torchrl_riskworld.data.clips import ClipDataset
 from torchrl_riskworld.evaluation.predict import choose_threshold, predict_clips
 
@@ -89,17 +89,7 @@ class TrainArgs:
 
 def parse_args(argv: list[str] | None = None) -> TrainArgs:
     """A :class:`TrainArgs` from command-line flags built from its fields."""
-    parser = argparse.ArgumentParser(prog="train_riskworld.py", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
-    for f in dataclasses.fields(TrainArgs):
-        flag = "--" + f.name.replace("_", "-")
-        meta = dict(f.metadata)
-        help_text = f"{meta.pop('help')} (default: {f.default!r})"
-        if f.type in ("bool",):
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default, help=help_text)
-            continue
-        kind = {"str": str, "int": int, "float": float, "int | None": int, "float | None": float}[f.type]
-        parser.add_argument(flag, type=kind, default=f.default, help=help_text, **meta)
+    parser = dataclass_parser(TrainArgs, prog="train_riskworld.py", description=__doc__)
     return TrainArgs(**vars(parser.parse_args(argv)))
 
 
