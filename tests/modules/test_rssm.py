@@ -139,7 +139,7 @@ def test_initial_and_step_compose_to_the_rollout():
     token, action = torch.randn(4, 5), torch.randn(4, 3, 2)
     belief, state, *dists = rollout.roll(token, action)
     h, _, *initial_dists = rollout.initial(token)
-    for first, second in zip(dists, initial_dists):
+    for first, second in zip(dists, initial_dists, strict=True):
         torch.testing.assert_close(first, second)
     for k in range(3):
         h, z = rollout.step(h, action[:, k])
@@ -155,3 +155,150 @@ def test_sample_attribute_overrides_the_mode():
     rollout.train()
     rollout.sample = False
     torch.testing.assert_close(rollout(token, mask)[0], rollout(token, mask)[0])
+
+
+# The fast path (roll) against the reference path (initial + step, module calls one step at a time).
+
+
+def reference_roll(rollout, token, action=None):
+    """initial() then H calls of step(): the straightforward composition roll() must reproduce."""
+    h, _, *dists = rollout.initial(token)
+    beliefs, states = [], []
+    for k in range(rollout.horizon):
+        h, z = rollout.step(h, None if action is None else action[:, k])
+        beliefs.append(h)
+        states.append(z)
+    return torch.stack(beliefs, dim=1), torch.stack(states, dim=1), *dists
+
+
+def make_variant(action_dim, stochastic, horizon=5):
+    return ObjectRSSMRollout(
+        prior=ObjectRSSMPrior(action_dim=action_dim, stochastic=stochastic, **DIMS),
+        posterior=ObjectRSSMPosterior(token_dim=5, stochastic=stochastic, **DIMS),
+        token_dim=5,
+        hidden_dim=8,
+        horizon=horizon,
+    )
+
+
+@pytest.mark.parametrize("action_dim", [0, 2])
+@pytest.mark.parametrize("stochastic", [True, False])
+@pytest.mark.parametrize("mode", ["eval", "train", "eval_sampled"])
+def test_roll_equals_initial_and_steps_with_gradients(action_dim, stochastic, mode):
+    torch.manual_seed(0)
+    rollout = make_variant(action_dim, stochastic)
+    rollout.train(mode == "train")
+    rollout.sample = True if mode == "eval_sampled" else None
+    token = torch.randn(7, 5, requires_grad=True)
+    action = torch.randn(7, 5, action_dim, requires_grad=True) if action_dim else None
+    weights = [torch.randn(7, 5, 6), torch.randn(7, 5, 3)] + [torch.randn(7, 3)] * 4
+
+    def run(fn):
+        torch.manual_seed(123)  # the same noise for both paths: they must draw it in the same order
+        outs = fn(rollout, token, action)
+        rollout.zero_grad()
+        inputs = [token] + ([action] if action_dim else [])
+        for x in inputs:
+            x.grad = None
+        sum((w * o).sum() for w, o in zip(weights, outs, strict=True)).backward()
+        grads = [x.grad.clone() for x in inputs] + [p.grad.clone() for p in rollout.parameters()]
+        return [o.detach() for o in outs], grads
+
+    fast_outs, fast_grads = run(ObjectRSSMRollout.roll)
+    ref_outs, ref_grads = run(reference_roll)
+    if mode != "eval" and stochastic:  # the noise really entered: another seed gives another rollout
+        torch.manual_seed(7)
+        assert not torch.allclose(rollout.roll(token, action)[0], fast_outs[0])
+    with torch.no_grad():  # without autograd roll writes every step straight into its outputs
+        torch.manual_seed(123)
+        direct_outs = rollout.roll(token, action)
+    for fast, direct, ref in zip(fast_outs, direct_outs, ref_outs, strict=True):
+        torch.testing.assert_close(fast, ref)
+        torch.testing.assert_close(direct, ref)
+    for fast, ref in zip(fast_grads, ref_grads, strict=True):
+        torch.testing.assert_close(fast, ref)
+
+
+def test_roll_matches_reference_at_paper_widths():
+    # Wide layers take other matmul kernels than the tiny ones above; H = 10 lets rounding accumulate.
+    torch.manual_seed(0)
+    kw = dict(belief_dim=256, state_dim=64, hidden_dim=256, min_std=0.1)
+    rollout = ObjectRSSMRollout(
+        prior=ObjectRSSMPrior(**kw), posterior=ObjectRSSMPosterior(token_dim=256, **kw),
+        token_dim=256, hidden_dim=256, horizon=10,
+    ).eval()  # fmt: skip
+    token = torch.randn(16, 256)
+    with torch.no_grad():
+        for fast, ref in zip(rollout.roll(token), reference_roll(rollout, token), strict=True):
+            torch.testing.assert_close(fast, ref)
+
+
+def test_gru_update_is_the_gru_cell():
+    from torchrl_riskworld.modules.rssm import _gru_update
+
+    torch.manual_seed(0)
+    cell = torch.nn.GRUCell(3, 4)
+    x, h = torch.randn(5, 3), torch.randn(5, 4)
+    with torch.no_grad():
+        gates_x, gates_h = x @ cell.weight_ih.T + cell.bias_ih, h @ cell.weight_hh.T + cell.bias_hh
+        # The GRU equations as torch documents them, written out.
+        (x_r, x_u, x_n), (h_r, h_u, h_n) = gates_x.chunk(3, -1), gates_h.chunk(3, -1)
+        r, u = torch.sigmoid(x_r + h_r), torch.sigmoid(x_u + h_u)
+        n = torch.tanh(x_n + r * h_n)
+        written_out = (1 - u) * n + u * h
+        fast = _gru_update(gates_x.clone(), gates_h.clone(), h)
+        torch.testing.assert_close(fast, cell(x, h))
+        torch.testing.assert_close(fast, written_out)
+
+
+@pytest.mark.parametrize("action_dim", [0, 2])
+def test_prior_preactivation_tail_is_the_rest_of_the_forward(action_dim):
+    torch.manual_seed(0)
+    prior = ObjectRSSMPrior(action_dim=action_dim, **DIMS)
+    belief, action = torch.randn(4, 6), torch.randn(4, action_dim)
+    weight, bias = prior.input_layer()
+    pre = torch.cat((belief, action), dim=-1) @ weight.T + bias
+    mean, std = prior(belief, action if action_dim else None)
+    fast_mean, fast_std = prior.preactivation_tail()(pre)
+    torch.testing.assert_close(fast_mean, mean)
+    torch.testing.assert_close(fast_std, std)
+    only_mean, none = prior.preactivation_tail(with_std=False)(pre)
+    torch.testing.assert_close(only_mean, mean)
+    assert none is None
+
+
+def test_state_dict_keys_are_those_of_the_separate_layers():
+    # Checkpoints of earlier versions must load: the fast path adds no parameter or buffer.
+    keys = set(make_action_rollout().state_dict())
+    assert keys == {
+        f"{part}.{layer}.{kind}"
+        for part, layers in (("prior.net.net", (0, 1, 3)), ("posterior.net.net", (0, 1, 3)), ("init.net", (0, 1, 3)))
+        for layer in layers
+        for kind in ("weight", "bias")
+    } | {f"cell.{kind}_{side}" for kind in ("weight", "bias") for side in ("ih", "hh")}
+
+
+def test_bf16_autocast_runs_and_stays_close():
+    torch.manual_seed(0)
+    rollout = make_rollout(horizon=6).eval()
+    token, mask = torch.randn(2, 4, 5), torch.ones(2, 4, dtype=torch.bool)
+    with torch.no_grad():
+        full = rollout(token, mask)[0]
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            half = rollout(token, mask)[0]
+    assert half.dtype == torch.bfloat16
+    torch.testing.assert_close(half.float(), full, atol=0.05, rtol=0.05)  # bf16 keeps ~3 significant digits
+
+
+def test_compiled_loop_matches_eager():
+    torch.manual_seed(0)
+    rollout = make_rollout(horizon=3).eval()
+    token = torch.randn(4, 5)
+    with torch.no_grad():
+        eager = rollout.roll(token)
+        rollout.compile_loop(backend="eager")  # dynamo tracing without a C++ toolchain: fast, same graph
+        compiled = rollout.roll(token)
+        rollout.compile_loop(disable=True)
+        assert rollout._compiled_loop is None
+    for a, b in zip(eager, compiled, strict=True):
+        torch.testing.assert_close(a, b)

@@ -38,6 +38,13 @@ def time_to_risk(curve_logit: Tensor, *, threshold: float, dt: float) -> Tensor:
     return torch.where(crossed.any(dim=-1), ttr, torch.full_like(ttr, math.nan))
 
 
+#: Rows per pass of the step head's MLP on a CPU: a chunk's hidden activations (4096 × 256 floats,
+#: 4 MiB) stay in cache from one layer to the next, where one pass over all B·N·H rows streams
+#: every layer through memory (0.87× the time of one pass at paper widths, bench_rollout.py).
+#: A GPU takes all rows in one pass.
+CPU_CHUNK_ROWS = 4096
+
+
 class StepHead(nn.Module):
     """f_step(h_k) -> (p̂_{t+k} [m], d̂_{t+k} [m], R̂_{t+k} logit), shared over k and objects.
 
@@ -60,7 +67,12 @@ class StepHead(nn.Module):
 
     def forward(self, belief: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         assert belief.shape[-1] == self.belief_dim, (belief.shape, self.belief_dim)
-        out = self.net(belief)  # [*, H, 4]
+        rows = belief.reshape(-1, self.belief_dim)  # [*·H, D_h]: the head is row-wise
+        if belief.device.type == "cpu" and rows.shape[0] > CPU_CHUNK_ROWS:
+            out = torch.cat([self.net(chunk) for chunk in rows.split(CPU_CHUNK_ROWS)])
+        else:
+            out = self.net(rows)
+        out = out.reshape(*belief.shape[:-1], 4)  # [*, H, 4]
         xy = out[..., :2] * self.position_scale
         dist = F.softplus(out[..., 2]) * self.position_scale
         return xy, dist, out[..., 3]
@@ -90,8 +102,8 @@ class PoolHead(nn.Module):
 class RiskHeads(nn.Module):
     """All decodes of a rollout: step-wise relations and risk, the risk score, min distance, TTR.
 
-    Padded candidates get a zero logit, zero trajectories and a NaN time-to-risk; read them
-    with ``("objects", "mask")``.
+    Padded candidates are not decoded (only valid candidates' rows go through the heads): they
+    get a zero logit, zero trajectories and a NaN time-to-risk; read them with ``("objects", "mask")``.
 
     Args:
         step: a :class:`StepHead`.
@@ -112,13 +124,21 @@ class RiskHeads(nn.Module):
     def forward(self, belief: Tensor, mask: Tensor) -> tuple[Tensor, ...]:
         *B, N, H, D = belief.shape
         assert mask.shape == (*B, N), (mask.shape, (*B, N))
-        xy, dist, curve_logit = self.step(belief)
-        risk_logit = self.pool(belief)  # [*B, N]
-        keep = mask.unsqueeze(-1)  # [*B, N, 1]
-        xy = xy.masked_fill(~keep.unsqueeze(-1), 0.0)
-        dist = dist.masked_fill(~keep, 0.0)
-        curve_logit = curve_logit.masked_fill(~keep, 0.0)
-        risk_logit = risk_logit.masked_fill(~mask, 0.0)
+        valid = mask.reshape(-1)  # [B·N]
+        rows = belief.reshape(-1, H, D)  # [B·N, H, D_h]
+        packed = not bool(valid.all())
+        if packed:  # decode valid candidates only, as the rollout rolls out only them
+            rows = rows[valid]  # [R, H, D_h]
+
+        def unpack(x: Tensor) -> Tensor:  # [R, ...] -> [*B, N, ...], zeros for padding
+            if packed:
+                full = x.new_zeros(valid.shape[0], *x.shape[1:])
+                full[valid] = x
+                x = full
+            return x.reshape(*B, N, *x.shape[1:])
+
+        xy, dist, curve_logit = (unpack(x) for x in self.step(rows))
+        risk_logit = unpack(self.pool(rows))  # [*B, N]
         min_dist = dist.amin(dim=-1)
         ttr = time_to_risk(curve_logit, threshold=self.ttr_threshold, dt=self.dt)
         ttr = ttr.masked_fill(~mask, math.nan)

@@ -3,6 +3,14 @@
 Objects are folded into the batch and only valid candidates are rolled out (packed, rolled,
 scattered back), so parameters are shared across objects and padding costs nothing.
 Naming follows TorchRL's RSSM: ``belief`` is the deterministic h, ``state`` the stochastic z.
+
+Two paths compute the same rollout. ``initial`` + ``step`` is the straightforward reference
+(module calls, one step at a time, for imagination). ``roll`` is the fast path the model uses:
+the prior's std is not computed when nothing is sampled, the GRU update runs in place on its
+gate tensors (nn.GRUCell's arithmetic), without autograd every h_k is written straight into
+the output, and there is no per-step TensorDict or module dispatch. Tests hold the two paths
+equal (outputs and gradients) to float tolerance; ``benchmarks/bench_rollout.py`` measures
+them (figures in benchmarks/RESULTS.md).
 """
 
 from __future__ import annotations
@@ -17,6 +25,23 @@ from torchrl_riskworld.modules.mlp import MLP
 def _gaussian(raw: Tensor, min_std: float) -> tuple[Tensor, Tensor]:
     mean, std_raw = raw.chunk(2, dim=-1)
     return mean, F.softplus(std_raw) + min_std
+
+
+def _gru_update(gates_x: Tensor, gates_h: Tensor, h: Tensor, out: Tensor | None = None) -> Tensor:
+    """nn.GRUCell's update from its two affine maps: returns h' [R, D_h]; overwrites ``gates_h``.
+
+    gates_x = W_ih x + b_ih, gates_h = W_hh h + b_hh, each [R, 3 D_h] (r, u, n order, as torch's),
+    fresh tensors of the caller. The ops are ATen's ``gru_cell`` one for one (hence the same
+    numbers as ``nn.GRUCell``, and as light a backward: in place where it is, ``unsafe_chunk`` so
+    that autograd tracks no views; merging the r and u sigmoids measured a slower backward).
+    ``out`` (no autograd) receives h'.
+    """
+    x_r, x_u, x_n = gates_x.unsafe_chunk(3, dim=-1)
+    h_r, h_u, h_n = gates_h.unsafe_chunk(3, dim=-1)
+    reset = h_r.add_(x_r).sigmoid_()
+    update = h_u.add_(x_u).sigmoid_()
+    new = x_n.add(h_n.mul_(reset)).tanh_()
+    return torch.add(new, (h - new).mul_(update), out=out)
 
 
 class ObjectRSSMPrior(nn.Module):
@@ -74,6 +99,37 @@ class ObjectRSSMPrior(nn.Module):
             return raw, torch.zeros_like(raw)
         return _gaussian(raw, self.min_std)
 
+    def input_layer(self) -> tuple[Tensor, Tensor]:
+        """The first linear layer's (weight [hidden, D_h + A], bias [hidden]): its input is [h, a] (or h).
+
+        For :meth:`ObjectRSSMRollout.roll`, which applies it without a module call and then
+        :meth:`preactivation_tail`.
+        """
+        first = self.net.net[0]  # MLP: Linear, LayerNorm, SiLU, Linear
+        return first.weight, first.bias
+
+    def preactivation_tail(self, with_std: bool = True):
+        """The prior after its first layer, as a function ``pre [*, hidden] -> (mean [*, Z], std or None)``.
+
+        ``forward(x)`` equals ``tail(first_linear(x))``. The parameters are looked up once, here,
+        and the function calls no module, so that a loop calling it H times pays no module
+        dispatch. With ``with_std=False`` (or a deterministic prior) only the mean half of the
+        last layer is computed and std is None.
+        """
+        _, norm, activation, last = self.net.net  # MLP: Linear, LayerNorm, SiLU, Linear
+        assert isinstance(norm, nn.LayerNorm) and isinstance(activation, nn.SiLU), self.net
+        shape, norm_weight, norm_bias, eps = norm.normalized_shape, norm.weight, norm.bias, norm.eps
+        Z, min_std = self.state_dim, self.min_std
+        mean_only = not (self.stochastic and with_std)
+        # The mean's rows come first in the output layer.
+        weight, bias = (last.weight[:Z], last.bias[:Z]) if mean_only else (last.weight, last.bias)
+
+        def tail(pre: Tensor) -> tuple[Tensor, Tensor | None]:
+            raw = F.linear(F.silu(F.layer_norm(pre, shape, norm_weight, norm_bias, eps)), weight, bias)
+            return (raw, None) if mean_only else _gaussian(raw, min_std)
+
+        return tail
+
 
 class ObjectRSSMPosterior(nn.Module):
     """Diagonal-Gaussian posterior q(z_0 | h_init, x̃) grounding z_0 in the object token.
@@ -125,7 +181,13 @@ class ObjectRSSMRollout(nn.Module):
     shared by every object of a batch element.
 
     For step-by-step use (imagination): :meth:`initial` gives (h_0, z_0) of packed tokens and
-    :meth:`step` advances (h, a) by one step; :meth:`roll` is their composition.
+    :meth:`step` advances (h, a) by one step; :meth:`roll` is their composition, computed by one
+    loop without module calls (same numbers to float tolerance, same random draws in the same order).
+
+    Device and precision follow the inputs and parameters: build under ``with torch.device(...)``
+    or call ``.to(device)``; run under ``torch.autocast(device_type, dtype=torch.bfloat16)`` for
+    bf16 matmuls. :meth:`compile_loop` compiles the rollout loop with ``torch.compile`` (e.g.
+    ``mode="reduce-overhead"`` for CUDA-graph capture on a GPU); it is off by default.
 
     Padded candidates are not rolled out: their outputs are zero.
 
@@ -174,12 +236,26 @@ class ObjectRSSMRollout(nn.Module):
         self.init = MLP(in_dim=token_dim, hidden_dim=hidden_dim, out_dim=self.belief_dim)
         self.cell = nn.GRUCell(self.state_dim, self.belief_dim)
         self.sample: bool | None = None
+        self._compiled_loop = None  # set by compile_loop
+
+    def _sampling(self) -> bool:
+        return self.stochastic and (self.training if self.sample is None else self.sample)
 
     def _draw(self, mean: Tensor, std: Tensor) -> Tensor:
-        sample = self.training if self.sample is None else self.sample
-        if self.stochastic and sample:
+        if self._sampling():
             return mean + std * torch.randn_like(std)
         return mean
+
+    def compile_loop(self, **compile_kwargs: object) -> ObjectRSSMRollout:
+        """Compile :meth:`roll`'s H-step loop with ``torch.compile(**compile_kwargs)``; returns self.
+
+        Optional: on a CPU it was measured no faster (benchmarks/RESULTS.md); on a GPU,
+        ``mode="reduce-overhead"`` captures the loop in CUDA graphs. ``compile_loop(disable=True)``
+        goes back to eager.
+        """
+        disable = compile_kwargs.get("disable", False)
+        self._compiled_loop = None if disable else torch.compile(self._imagine, **compile_kwargs)
+        return self
 
     def initial(self, token: Tensor) -> tuple[Tensor, ...]:
         """h_0 and z_0 of packed tokens [R, D], with the k = 0 prior and posterior: 6 × [R, ·].
@@ -202,17 +278,50 @@ class ObjectRSSMRollout(nn.Module):
         return self.cell(z, belief), z
 
     def roll(self, token: Tensor, action: Tensor | None = None) -> tuple[Tensor, ...]:
-        """The rollout on packed rows: token [R, D] (action [R, H, A]) -> belief [R, H, D_h], state [R, H, Z], 4 × [R, Z]."""
+        """The rollout of packed rows: token [R, D] (action [R, H, A]) -> belief [R, H, D_h], state [R, H, Z], 4 × [R, Z]
+
+        Equal, to float tolerance, to :meth:`initial` followed by H calls of :meth:`step` (the
+        reference), with the same random draws in the same order; computed by one loop without
+        module calls.
+        """
+        R = token.shape[0]
+        if action is not None:
+            expected = (R, self.horizon, self.action_dim)
+            assert action.shape == expected, (action.shape, expected)
         h, _, *dists = self.initial(token)  # h_0
-        actions = (None,) * self.horizon if action is None else action.unbind(1)
-        beliefs, states = [], []
-        for a in actions:
-            h, z = self.step(h, a)
-            beliefs.append(h)
-            states.append(z)
-        belief = torch.stack(beliefs, dim=1)  # [R, H, D_h]
-        state = torch.stack(states, dim=1)  # [R, H, Z]
+        loop = self._imagine if self._compiled_loop is None else self._compiled_loop
+        belief, state = loop(h, action, self._sampling())
         return belief, state, *dists
+
+    def _imagine(self, h: Tensor, action: Tensor | None, sample: bool) -> tuple[Tensor, Tensor]:
+        """H steps of z_k ~ p(z_k | h_{k-1}[, a_{k-1}]), h_k = GRU(z_k, h_{k-1}) from h_0 [R, D_h]."""
+        R, H, D_h, Z = h.shape[0], self.horizon, self.belief_dim, self.state_dim
+        cell = self.cell
+        w_hh, b_hh, w_ih, b_ih = cell.weight_hh, cell.bias_hh, cell.weight_ih, cell.bias_ih
+        w_prior, b_prior = self.prior.input_layer()
+        prior_tail = self.prior.preactivation_tail(with_std=sample)
+        # As step() does: [h, a] through the first layer. Precomputing the action's share for all H
+        # steps at once measured no faster and holds an [R, H, hidden] tensor.
+        actions = (None,) * H if action is None else action.unbind(1)  # unbind: indexing slows backward
+        direct = not torch.is_grad_enabled()  # then every h_k goes straight into the output: no stack
+        belief, state = (h.new_empty(R, H, D_h), h.new_empty(R, H, Z)) if direct else (None, None)
+        beliefs, states = [], []
+        for k, a in enumerate(actions):
+            # Two matmuls read h_{k-1}: one over their concatenated weights measured no faster on a
+            # CPU (bench_rollout.py), and LayerNorm would then read a strided slice (one more copy).
+            gates_h = F.linear(h, w_hh, b_hh)  # [R, 3 D_h]
+            pre = F.linear(h if a is None else torch.cat((h, a), dim=-1), w_prior, b_prior)  # [R, hidden]
+            mean, std = prior_tail(pre)
+            z = mean + std * torch.randn_like(std) if sample else mean  # the draws of step(), in its order
+            h = _gru_update(F.linear(z, w_ih, b_ih), gates_h, h, out=belief[:, k] if direct else None)
+            if direct:
+                state[:, k] = z
+            else:
+                beliefs.append(h)
+                states.append(z)
+        if direct:
+            return belief, state  # [R, H, D_h], [R, H, Z]
+        return torch.stack(beliefs, dim=1), torch.stack(states, dim=1)
 
     def forward(self, token: Tensor, mask: Tensor, action: Tensor | None = None) -> tuple[Tensor, ...]:
         *B, N, D = token.shape
@@ -228,9 +337,14 @@ class ObjectRSSMRollout(nn.Module):
         elif action is not None:
             raise ValueError("the prior takes no action (action_dim=0)")
         rows = self.roll(token[mask], packed_action)  # each [R, ...], R = number of valid candidates
+        if not self.stochastic:  # no distribution to regularise
+            rows = rows[:2]
+        if rows[0].shape[0] == mask.numel():  # every candidate valid: the packed rows are the output
+            return tuple(packed.reshape(*B, N, *packed.shape[1:]) for packed in rows)
         outputs = []
         for packed in rows:
-            full = packed.new_zeros(*B, N, *packed.shape[1:])  # [*B, N, ...]
+            full = packed.new_empty(*B, N, *packed.shape[1:])  # [*B, N, ...]: every entry written once
             full[mask] = packed
+            full[~mask] = 0.0
             outputs.append(full)
-        return tuple(outputs) if self.stochastic else tuple(outputs[:2])
+        return tuple(outputs)
