@@ -1,6 +1,7 @@
 import pytest
 import torch
 
+from torchrl_riskworld.modules.encoder import ObjectTokenEncoder
 from torchrl_riskworld.modules.tokenizer import Fusion, MaskedGRU, StateEncoder
 
 
@@ -69,3 +70,25 @@ def test_fusion_switches():
         Fusion(hidden_dim=8, visual_dim=6, use_scene=False, use_object_visual=True)
     with pytest.raises(AssertionError):
         full(e_obj, e_ego, None, visual)
+
+
+def test_token_encoder_encodes_valid_candidates_only():
+    torch.manual_seed(0)
+    D, F, K = 8, 5, 3
+    encoder = ObjectTokenEncoder(
+        object_encoder=StateEncoder(feature_dim=F, hidden_dim=D, feature_scale=[1.0] * F),
+        ego_encoder=StateEncoder(feature_dim=2, hidden_dim=D, feature_scale=[1.0, 1.0]),
+        fusion=Fusion(hidden_dim=D, visual_dim=4, use_scene=False, use_object_visual=False),
+        relation=None,
+    )
+    state, history = torch.randn(2, 4, F), torch.randn(2, 4, K, F)
+    history_mask = torch.rand(2, 4, K) > 0.3
+    mask = torch.tensor([[True, False, True, False], [False, True, True, True]])
+    packed = encoder._encode_valid(state, history, history_mask, mask)
+    dense = encoder.object_encoder(state, history, history_mask)  # the reference: every row
+    torch.testing.assert_close(packed[mask], dense[mask])
+    assert (packed[~mask] == 0).all()
+    calls = []
+    encoder.object_encoder.register_forward_hook(lambda module, args, out: calls.append(args[0].shape[0]))
+    encoder._encode_valid(state, history, history_mask, mask)
+    assert calls == [int(mask.sum())]  # one pass over the 5 valid rows, none over padding

@@ -12,8 +12,9 @@ from torchrl_riskworld.modules.tokenizer import Fusion, StateEncoder
 class ObjectTokenEncoder(nn.Module):
     """Encode candidates and ego, fuse with scene/object features, relate them: x̃ = RelAttn([x^ego, x^i], [1, ν^i]).
 
-    Padded candidates are zeroed on the way in (so that no value of theirs, NaN included, can
-    reach a valid output) and their tokens are zero on the way out.
+    Only valid candidates are encoded (packed, encoded, scattered back: padding costs no history
+    GRU step), so no value of a padded candidate, NaN included, can reach a valid output; the
+    padded encodings are zero and the padded tokens are zero on the way out.
 
     Args:
         object_encoder: :class:`StateEncoder` over ``OBJECT_STATE_FIELDS``.
@@ -53,11 +54,9 @@ class ObjectTokenEncoder(nn.Module):
         *B, N, _ = object_state.shape
         assert object_mask.shape == (*B, N), (object_mask.shape, (*B, N))
         valid = object_mask.unsqueeze(-1)  # [*B, N, 1]
-        object_state = object_state.masked_fill(~valid, 0.0)
-        object_history_mask = object_history_mask & valid
         if object_visual is not None:
             object_visual = object_visual.masked_fill(~valid, 0.0)
-        e_obj = self.object_encoder(object_state, object_history, object_history_mask)  # [*B, N, D]
+        e_obj = self._encode_valid(object_state, object_history, object_history_mask, object_mask)  # [*B, N, D]
         e_ego = self.ego_encoder(ego_state, ego_history, ego_history_mask)  # [*B, D]
         x_obj, x_ego = self.fusion(e_obj, e_ego, scene, object_visual)
         if self.relation is not None:
@@ -65,3 +64,12 @@ class ObjectTokenEncoder(nn.Module):
             mask = torch.cat((torch.ones_like(object_mask[..., :1]), object_mask), dim=-1)  # [*B, 1 + N]
             x_obj = self.relation(tokens, mask)[..., 1:, :]
         return x_obj.masked_fill(~valid, 0.0)
+
+    def _encode_valid(self, state: Tensor, history: Tensor, history_mask: Tensor, mask: Tensor) -> Tensor:
+        """The object encoder on the valid candidates only: [*B, N, ...] -> [*B, N, D], zero for padding."""
+        if bool(mask.all()):
+            return self.object_encoder(state, history, history_mask)
+        packed = self.object_encoder(state[mask], history[mask], history_mask[mask])  # [R, D]
+        encoding = packed.new_zeros(*mask.shape, packed.shape[-1])
+        encoding[mask] = packed
+        return encoding
