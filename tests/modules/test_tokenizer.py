@@ -2,6 +2,7 @@ import pytest
 import torch
 
 from torchrl_riskworld.modules.encoder import ObjectTokenEncoder
+from torchrl_riskworld.modules.relation import RelationAttention
 from torchrl_riskworld.modules.tokenizer import Fusion, MaskedGRU, StateEncoder
 
 
@@ -92,3 +93,24 @@ def test_token_encoder_encodes_valid_candidates_only():
     encoder.object_encoder.register_forward_hook(lambda module, args, out: calls.append(args[0].shape[0]))
     encoder._encode_valid(state, history, history_mask, mask)
     assert calls == [int(mask.sum())]  # one pass over the 5 valid rows, none over padding
+
+
+@pytest.mark.parametrize("with_relation", [True, False])
+def test_token_encoder_compacts_candidates_without_changing_tokens(with_relation):
+    torch.manual_seed(0)
+    D, F, K = 8, 5, 3
+    encoder = ObjectTokenEncoder(
+        object_encoder=StateEncoder(feature_dim=F, hidden_dim=D, feature_scale=[1.0] * F),
+        ego_encoder=StateEncoder(feature_dim=2, hidden_dim=D, feature_scale=[1.0, 1.0]),
+        fusion=Fusion(hidden_dim=D, visual_dim=4, use_scene=True, use_object_visual=True),
+        relation=RelationAttention(dim=D, num_heads=2) if with_relation else None,
+    )
+    B, N = 3, 6
+    mask = torch.tensor([[False, True, False, True, False, False], [True, False, False, False, False, True],
+                         [False, False, False, False, False, False]])  # fmt: skip
+    inputs = (torch.randn(B, N, F), torch.randn(B, N, K, F), torch.rand(B, N, K) > 0.3, mask, torch.randn(B, 2),
+              torch.randn(B, K, 2), torch.ones(B, K, dtype=torch.bool), torch.randn(B, 4), torch.randn(B, N, 4))  # fmt: skip
+    compact = encoder(*inputs)  # 2 of 6 candidates per row at most: the axis is cut to 2
+    dense = encoder._tokens(*inputs)  # the reference: every candidate slot
+    torch.testing.assert_close(compact, dense)
+    assert (compact[~mask] == 0).all()

@@ -12,9 +12,11 @@ from torchrl_riskworld.modules.tokenizer import Fusion, StateEncoder
 class ObjectTokenEncoder(nn.Module):
     """Encode candidates and ego, fuse with scene/object features, relate them: x̃ = RelAttn([x^ego, x^i], [1, ν^i]).
 
-    Only valid candidates are encoded (packed, encoded, scattered back: padding costs no history
-    GRU step), so no value of a padded candidate, NaN included, can reach a valid output; the
-    padded encodings are zero and the padded tokens are zero on the way out.
+    Only valid candidates are encoded: each row's valid candidates are moved to the front and the
+    candidate axis is cut to the largest valid count of the batch before fusion and relation
+    attention (all permutation-equivariant over candidates), and the object state encoder runs on
+    the valid rows alone. No value of a padded candidate, NaN included, can reach a valid output,
+    and the padded tokens are zero.
 
     Args:
         object_encoder: :class:`StateEncoder` over ``OBJECT_STATE_FIELDS``.
@@ -53,6 +55,26 @@ class ObjectTokenEncoder(nn.Module):
     ) -> Tensor:
         *B, N, _ = object_state.shape
         assert object_mask.shape == (*B, N), (object_mask.shape, (*B, N))
+        count = int(object_mask.sum(-1).max()) if object_mask.numel() else 0
+        if 0 < count < N:
+            # Valid candidates to the front of each row and the rest cut off: every stage below is
+            # permutation-equivariant over candidates, so only the cost changes, not the tokens.
+            order = torch.sort((~object_mask).to(torch.uint8), dim=-1, stable=True).indices[..., :count]  # [*B, N']
+
+            def take(x: Tensor) -> Tensor:  # [*B, N, ...] -> [*B, N', ...] at the valid candidates
+                index = order.view(*order.shape, *(1,) * (x.dim() - len(B) - 1))
+                return x.gather(len(B), index.expand(*order.shape, *x.shape[len(B) + 1 :]))
+
+            compact = self._tokens(take(object_state), take(object_history), take(object_history_mask),
+                                   take(object_mask), ego_state, ego_history, ego_history_mask, scene,
+                                   None if object_visual is None else take(object_visual))  # fmt: skip
+            tokens = compact.new_zeros(*B, N, compact.shape[-1])
+            return tokens.scatter_(len(B), order.unsqueeze(-1).expand_as(compact), compact)
+        return self._tokens(object_state, object_history, object_history_mask, object_mask, ego_state, ego_history,
+                            ego_history_mask, scene, object_visual)  # fmt: skip
+
+    def _tokens(self, object_state, object_history, object_history_mask, object_mask, ego_state, ego_history,
+                ego_history_mask, scene, object_visual) -> Tensor:  # fmt: skip
         valid = object_mask.unsqueeze(-1)  # [*B, N, 1]
         if object_visual is not None:
             object_visual = object_visual.masked_fill(~valid, 0.0)
