@@ -558,7 +558,7 @@ def test_ego_future_action_is_the_logged_action_after_t(dataset, clips):
 
 def test_only_an_action_conditioned_model_reads_the_future_action(dataset):
     window = dataset.sample(4)
-    inputs = window.exclude(keys.TARGET, keys.WINDOW)  # what evaluation.predict feeds a model
+    inputs = window.exclude(keys.TARGET, keys.WINDOW)  # with the logged actions (evaluation.predict drops them)
     assert keys.EGO_FUTURE_ACTION in inputs.keys(True)
     cfg = RiskWorldConfig.tiny(use_world_features=False, history_len=K, horizon=H, max_objects=N)
     paper = make_riskworld(cfg).eval()  # action_dim=0: the key is not among its inputs

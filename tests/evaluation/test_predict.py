@@ -4,7 +4,14 @@ import torch
 from torchrl_riskworld import RiskWorldConfig, keys, make_riskworld
 from torchrl_riskworld.data.clips import ClipDataset
 from torchrl_riskworld.evaluation.metrics import evaluate_type, precision_recall_f1
-from torchrl_riskworld.evaluation.predict import choose_threshold, predict_clips, threshold_predictions
+from torchrl_riskworld.evaluation.predict import (
+    NOT_INPUTS,
+    choose_threshold,
+    model_inputs,
+    model_outputs,
+    predict_clips,
+    threshold_predictions,
+)
 from torchrl_riskworld.testing import make_dummy_dataset
 
 
@@ -58,6 +65,18 @@ def test_causality_future_corruption_changes_nothing_up_to_t(tmp_path, model):
     # The corruption is real: some later frame of the clip changes.
     later = [f for f in clean["interactive"][target] if f > t + 1]
     assert any(clean["interactive"][target][f] != changed["interactive"][target][f] for f in later)
+
+
+def test_the_model_is_fed_no_label_and_no_logged_future(tmp_path):
+    dataset = _load(make_dummy_dataset(tmp_path))
+    window = next(dataset.iterate_windows(4))
+    assert keys.EGO_FUTURE_ACTION in window.keys(True) and keys.SCENARIO_TYPE in window.keys(True)
+    inputs = model_inputs(window)
+    assert not set(inputs.keys(True)) & set(NOT_INPUTS)
+    assert keys.OBJECT_HISTORY in inputs.keys(True) and keys.OBJECT_ID in inputs.keys(True)
+    conditioned = make_riskworld(tiny_cfg().replace(action_dim=2))
+    with pytest.raises(ValueError, match="action-conditioned"):
+        next(model_outputs(conditioned, dataset))
 
 
 def test_threshold_predictions():

@@ -84,7 +84,7 @@ from torchrl_riskworld.evaluation.metrics import (
     precision_recall_f1,
     same_actor,
 )
-from torchrl_riskworld.evaluation.predict import DEFAULT_GRID, predict_clips
+from torchrl_riskworld.evaluation.predict import DEFAULT_GRID, model_outputs, predict_clips
 from torchrl_riskworld.geometry import distance
 
 #: Scenario types with a risk actor (the ones the Brier score and the separation concern).
@@ -133,8 +133,6 @@ def collect_risk_curves(model: torch.nn.Module, dataset: ClipDataset, batch_size
         (clip frame number t), ``event_start`` / ``event_end`` [R] (a, b of the clip's event), R the
         number of such windows.
     """
-    was_training = model.training
-    model.eval()
     annotations = dataset.annotations
     risk_id = torch.tensor([a.risk_actor_ids[0] if a.risk_actor_ids else -1 for a in annotations], dtype=torch.int64)
     event = torch.tensor([a.event_interval or [0, 0] for a in annotations], dtype=torch.int64)  # [C, 2] a, b
@@ -143,31 +141,27 @@ def collect_risk_curves(model: torch.nn.Module, dataset: ClipDataset, batch_size
     names = ("prob", "target", "mask", "score", "current_target", "type_index", "clip", "frame", "event_start",
              "event_end")  # fmt: skip
     rows: dict[str, list[Tensor]] = {name: [] for name in names}
-    try:
-        for window in dataset.iterate_windows(batch_size):
-            clip = window.get(keys.WINDOW_CLIP)  # [B]
-            frame = window.get(keys.WINDOW_FRAME)  # [B]
-            result = model(window.exclude(keys.TARGET, keys.WINDOW))  # the model sees frames <= t only
-            ids, mask = window.get(keys.OBJECT_ID), window.get(keys.OBJECT_MASK)  # [B, N]
-            source = mask & (ids == risk_id[clip].unsqueeze(-1)) & (risk_id[clip] >= 0).unsqueeze(-1)  # [B, N]
-            b, n = source.nonzero(as_tuple=True)  # at most one source per window
-            start, end = event[clip[b], 0], event[clip[b], 1]
-            # R*_t: the curve of frame t itself, i.e. step k = 1 of a window anchored at t - 1 (same H:
-            # H also bounds how early the curve starts, a - H).
-            now = temporal_risk_curve(frame[b] - 1, start, end, horizon=dataset.horizon,
-                                      decay=dataset.curve_decay)[:, 0]  # fmt: skip
-            rows["prob"].append(torch.sigmoid(result.get(keys.CURVE_LOGIT)[b, n].float()))
-            rows["target"].append(window.get(keys.TARGET_CURVE)[b, n].float())
-            rows["mask"].append(window.get(keys.FUTURE_MASK)[b, n])
-            rows["score"].append(torch.sigmoid(result.get(keys.RISK_LOGIT)[b, n].float()))
-            rows["current_target"].append(torch.where(has_event[clip[b]], now.float(), torch.zeros_like(now.float())))
-            rows["type_index"].append(type_index[clip[b]])
-            rows["clip"].append(clip[b])
-            rows["frame"].append(frame[b])
-            rows["event_start"].append(start)
-            rows["event_end"].append(end)
-    finally:
-        model.train(was_training)
+    for window, result in model_outputs(model, dataset, batch_size):  # the model sees frames <= t only
+        clip = window.get(keys.WINDOW_CLIP)  # [B]
+        frame = window.get(keys.WINDOW_FRAME)  # [B]
+        ids, mask = window.get(keys.OBJECT_ID), window.get(keys.OBJECT_MASK)  # [B, N]
+        source = mask & (ids == risk_id[clip].unsqueeze(-1)) & (risk_id[clip] >= 0).unsqueeze(-1)  # [B, N]
+        b, n = source.nonzero(as_tuple=True)  # at most one source per window
+        start, end = event[clip[b], 0], event[clip[b], 1]
+        # R*_t: the curve of frame t itself, i.e. step k = 1 of a window anchored at t - 1 (same H:
+        # H also bounds how early the curve starts, a - H).
+        now = temporal_risk_curve(frame[b] - 1, start, end, horizon=dataset.horizon,
+                                  decay=dataset.curve_decay)[:, 0]  # fmt: skip
+        rows["prob"].append(torch.sigmoid(result.get(keys.CURVE_LOGIT)[b, n].float()))
+        rows["target"].append(window.get(keys.TARGET_CURVE)[b, n].float())
+        rows["mask"].append(window.get(keys.FUTURE_MASK)[b, n])
+        rows["score"].append(torch.sigmoid(result.get(keys.RISK_LOGIT)[b, n].float()))
+        rows["current_target"].append(torch.where(has_event[clip[b]], now.float(), torch.zeros_like(now.float())))
+        rows["type_index"].append(type_index[clip[b]])
+        rows["clip"].append(clip[b])
+        rows["frame"].append(frame[b])
+        rows["event_start"].append(start)
+        rows["event_end"].append(end)
     H = dataset.horizon
     out = {name: torch.cat(parts) if parts else torch.zeros((0, H) if name in ("prob", "target", "mask") else (0,))
            for name, parts in rows.items()}  # fmt: skip

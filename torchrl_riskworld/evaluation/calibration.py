@@ -30,7 +30,7 @@ import argparse
 import math
 import os
 import sys
-from collections.abc import Iterator, Mapping
+from collections.abc import Mapping
 from pathlib import Path
 
 import torch
@@ -46,6 +46,7 @@ from torchrl_riskworld.checkpoint import (
 from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.clips import ClipDataset
 from torchrl_riskworld.evaluation.metrics import brier_score
+from torchrl_riskworld.evaluation.predict import model_outputs
 
 #: Bins of the reliability diagram (equal width on [0, 1]).
 NUM_BINS = 15
@@ -181,23 +182,6 @@ def calibration_analysis(
 
 
 # --- candidates of a split -----------------------------------------------------------------------
-
-
-@torch.no_grad()
-def model_outputs(model: torch.nn.Module, dataset: ClipDataset, batch_size: int = 256) -> Iterator[tuple]:
-    """``(window, result)`` for every window batch of ``dataset``, the model in eval mode (restored after).
-
-    The forward sees the window without its ``("target", ...)`` keys and bookkeeping (frames ≤ t
-    only); ``window`` keeps them for scoring. ``model`` may be any TensorDict module over the
-    model's inputs (e.g. :class:`~torchrl_riskworld.modules.uncertainty.SampledRollouts`).
-    """
-    was_training = model.training
-    model.eval()
-    try:
-        for window in dataset.iterate_windows(batch_size):
-            yield window, model(window.exclude(keys.TARGET, keys.WINDOW))
-    finally:
-        model.train(was_training)
 
 
 def candidate_scores(model: torch.nn.Module, dataset: ClipDataset, batch_size: int = 256,

@@ -33,7 +33,7 @@ from torchrl_riskworld import keys
 from torchrl_riskworld.checkpoint import model_from_checkpoint, resolve_features
 from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.clips import ClipDataset
-from torchrl_riskworld.evaluation.calibration import model_outputs
+from torchrl_riskworld.evaluation.predict import model_outputs
 
 #: Balanced points of the paper's Figure 4b.
 NUM_POINTS = 1500

@@ -19,21 +19,54 @@ the four scenario types, with the same counting rules as
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 
 import torch
 
 from torchrl_riskworld import keys
-from torchrl_riskworld.data.clips import ClipDataset, iterate_windows
+from torchrl_riskworld.data.clips import ClipDataset
 from torchrl_riskworld.evaluation.metrics import load_metadata, precision_recall_f1
 
 Scores = dict[str, dict[str, dict[int, dict[str, float]]]]  # {type: {scenario: {frame: {actor_id: score}}}}
+
+#: What a window holds beyond the model's inputs at t: the targets and bookkeeping, the scenario
+#: type (a label) and the ego's logged future actions (what the ego did after t).
+NOT_INPUTS = (keys.TARGET, keys.WINDOW, keys.SCENARIO_TYPE, keys.EGO_FUTURE_ACTION)
 
 #: Default grid of thresholds tried by :func:`choose_threshold`: 0.01, 0.02, …, 0.99.
 DEFAULT_GRID = tuple(round(0.01 * i, 2) for i in range(1, 100))
 
 
+def model_inputs(window):
+    """The window without :data:`NOT_INPUTS`: frames up to t and nothing else."""
+    return window.exclude(*NOT_INPUTS)
+
+
 @torch.no_grad()
+def model_outputs(model: torch.nn.Module, dataset: ClipDataset, batch_size: int = 256) -> Iterator[tuple]:
+    """``(window, result)`` for every window batch of ``dataset``, the model in eval mode (restored after).
+
+    The forward sees :func:`model_inputs` of each window (frames ≤ t only); ``window`` keeps its
+    targets for scoring. ``model`` may be any TensorDict module over the model's inputs (e.g.
+    :class:`~torchrl_riskworld.modules.uncertainty.SampledRollouts`).
+
+    Raises:
+        ValueError: an action-conditioned model (``action_dim > 0``): offline it would read the
+            logged future actions, which give the future away; run it with an agent's actions
+            (:mod:`torchrl_riskworld.rl.model_based`).
+    """
+    if keys.EGO_FUTURE_ACTION in set(getattr(model, "in_keys", ())):
+        raise ValueError("the model is action-conditioned (it reads ('ego', 'future_action')): offline evaluation "
+                         "has only the logged future actions, which leak the future; evaluate it with an agent")
+    was_training = model.training
+    model.eval()
+    try:
+        for window in dataset.iterate_windows(batch_size):
+            yield window, model(model_inputs(window))
+    finally:
+        model.train(was_training)
+
+
 def predict_clips(model: torch.nn.Module, dataset: ClipDataset, batch_size: int = 256) -> Scores:
     """Risk scores σ(r_t^i) of every present actor at every frame of every clip of ``dataset``.
 
@@ -48,32 +81,25 @@ def predict_clips(model: torch.nn.Module, dataset: ClipDataset, batch_size: int 
         ``{type: {scenario: {frame: {actor_id: score}}}}`` with every scenario type present as a
         key, frames as clip frame numbers (int), actor ids as strings, scores in [0, 1].
     """
-    was_training = model.training
-    model.eval()
     out: Scores = {t: {} for t in keys.SCENARIO_TYPES}
     storage = dataset.storage
-    try:
-        for window in iterate_windows(dataset, batch_size):
-            clip = window.get(keys.WINDOW_CLIP)  # [B]
-            frame = window.get(keys.WINDOW_FRAME)  # [B]
-            anchor = window.get(keys.WINDOW_ANCHOR)  # [B]
-            inputs = window.exclude(keys.TARGET, keys.WINDOW)  # the model sees frames <= t only
-            result = model(inputs)
-            score = torch.sigmoid(result.get(keys.RISK_LOGIT).float())  # [B, N]
-            mask = result.get(keys.OBJECT_MASK)  # [B, N]
-            ids = result.get(keys.OBJECT_ID)  # [B, N]
-            at_t = storage.get(anchor)  # the frame t items: who is present at t
-            present = at_t.get(keys.CLIP_ACTOR_PRESENT)  # [B, M]
-            slot_ids = at_t.get(keys.CLIP_ACTOR_ID)  # [B, M]
-            for b in range(clip.shape[0]):
-                annotation = dataset.annotations[int(clip[b])]
-                actors = {str(i): 0.0 for i in slot_ids[b][present[b]].tolist()}
-                for i, s in zip(ids[b][mask[b]].tolist(), score[b][mask[b]].tolist(), strict=True):
-                    actors[str(i)] = float(s)
-                scenario = out[annotation.scenario_type].setdefault(annotation.name, {})
-                scenario[int(frame[b])] = actors
-    finally:
-        model.train(was_training)
+    for window, result in model_outputs(model, dataset, batch_size):
+        clip = window.get(keys.WINDOW_CLIP)  # [B]
+        frame = window.get(keys.WINDOW_FRAME)  # [B]
+        anchor = window.get(keys.WINDOW_ANCHOR)  # [B]
+        score = torch.sigmoid(result.get(keys.RISK_LOGIT).float())  # [B, N]
+        mask = result.get(keys.OBJECT_MASK)  # [B, N]
+        ids = result.get(keys.OBJECT_ID)  # [B, N]
+        at_t = storage.get(anchor)  # the frame t items: who is present at t
+        present = at_t.get(keys.CLIP_ACTOR_PRESENT)  # [B, M]
+        slot_ids = at_t.get(keys.CLIP_ACTOR_ID)  # [B, M]
+        for b in range(clip.shape[0]):
+            annotation = dataset.annotations[int(clip[b])]
+            actors = {str(i): 0.0 for i in slot_ids[b][present[b]].tolist()}
+            for i, s in zip(ids[b][mask[b]].tolist(), score[b][mask[b]].tolist(), strict=True):
+                actors[str(i)] = float(s)
+            scenario = out[annotation.scenario_type].setdefault(annotation.name, {})
+            scenario[int(frame[b])] = actors
     return out
 
 
