@@ -113,7 +113,8 @@ def main(argv: list[str] | None = None) -> Path:
         summary["variants"] = previous["variants"]
     # Variants whose model equals an earlier one's (visual switches without world features) run once.
     configs: dict[str, object] = {}
-    for name in args.variants:
+    # The full model first, so that a variant equal to it is the one skipped, whatever the order given.
+    for name in sorted(args.variants, key=lambda variant: variant != "full"):
         cfg = effective_config(training.make_config(training.parse_args(train_argv(args, name))))
         same = next((other for other, c in configs.items() if c == cfg), None)
         if same is not None:

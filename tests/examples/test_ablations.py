@@ -43,7 +43,7 @@ def test_trains_evaluates_skips_duplicates_and_resumes(tmp_path, monkeypatch):
     data = make_dummy_dataset(tmp_path / "data", num_frames=24)
     out = tmp_path / "abl"
     argv = ["--data", str(data), "--out", str(out), "--epochs", "1", "--steps-per-epoch", "2", "--batch-size", "4",
-            "--variants", "full", "no_world_features", "deterministic_gru", "--no-progress"]  # fmt: skip
+            "--variants", "no_world_features", "full", "deterministic_gru", "--no-progress"]  # fmt: skip  # full not first
     summary_path = script.main(argv)
     summary = json.loads(summary_path.read_text())
     assert set(summary["variants"]) == {"full", "deterministic_gru"}
