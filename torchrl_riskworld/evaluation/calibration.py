@@ -271,6 +271,7 @@ def calibrate(
     val_split: str | None = "val",
     write_temperature: bool = False,
     num_samples: int = 0,
+    seed: int = 0,
     out: str | os.PathLike | None = None,
     batch_size: int = 256,
     features: str | None = "auto",
@@ -287,6 +288,7 @@ def calibrate(
         val_split: the split the temperature is fitted on (None: no temperature).
         write_temperature: store the fitted temperature in ``checkpoint`` (:func:`store_temperature`).
         num_samples: S sampled rollouts for the uncertainty analysis (0: none).
+        seed: seed of torch's generator before the sampled rollouts (the spread is reproducible).
         out: where ``calibration.json`` and ``reliability.png`` go (None: nothing is written).
         batch_size: windows per forward.
         features: feature-cache tag; ``"auto"``: the checkpoint's.
@@ -329,6 +331,7 @@ def calibrate(
     if num_samples:
         from torchrl_riskworld.evaluation.uncertainty import sampled_candidate_scores, uncertainty_analysis
 
+        torch.manual_seed(seed)
         sampled = sampled_candidate_scores(model, dataset, num_samples=num_samples, batch_size=batch_size)
         results["uncertainty"] = uncertainty_analysis(sampled, eta, num_samples=num_samples)
     del dataset
@@ -380,6 +383,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="store the fitted temperature in the checkpoint (extra['temperature'])")  # fmt: skip
     parser.add_argument("--num-samples", type=int, default=0,
                         help="sampled rollouts per window for the uncertainty analysis (default 0: none)")  # fmt: skip
+    parser.add_argument("--seed", type=int, default=0, help="seed of the sampled rollouts (default 0)")
     parser.add_argument("--bins", type=int, default=NUM_BINS, help=f"reliability bins (default {NUM_BINS})")
     parser.add_argument("--out", type=Path, default=None, help="writes OUT/calibration.json and OUT/reliability.png")
     parser.add_argument("--batch-size", type=int, default=256, help="windows per forward (default 256)")
@@ -396,7 +400,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.write_temperature and val_split is None:
         parser.error("--write-temperature needs a --val-split to fit it on")
     results = calibrate(args.checkpoint, args.data, split=args.split, val_split=val_split,
-                        write_temperature=args.write_temperature, num_samples=args.num_samples, out=args.out,
+                        write_temperature=args.write_temperature, num_samples=args.num_samples, seed=args.seed,
+                        out=args.out,
                         batch_size=args.batch_size, features=None if args.features == "none" else args.features,
                         num_bins=args.bins, figures=not args.no_figures, progress=args.progress)  # fmt: skip
     print(summary(results))
