@@ -36,7 +36,7 @@ from pathlib import Path
 
 import torch
 
-from torchrl_riskworld import ABLATIONS, RiskWorldConfig, RiskWorldLoss, make_riskworld
+from torchrl_riskworld import ABLATIONS, RiskWorldConfig, RiskWorldLoss, keys, make_riskworld
 from torchrl_riskworld.checkpoint import dataset_hash, load_checkpoint, save_atomic, save_checkpoint
 from torchrl_riskworld.cli import dataclass_parser
 from torchrl_riskworld.data.clips import ClipDataset
@@ -216,7 +216,10 @@ def validate(model, loss_module, dataset: ClipDataset, data_dir: Path, batch_siz
         value = sum(v for k, v in losses.items() if k.startswith("loss_"))
         total += float(value) * window.batch_size[0]
         count += window.batch_size[0]
-    scores = predict_clips(model if on_cpu else _OnDevice(model, device), dataset, batch_size)
+    # An action-conditioned model is scored given the logged actions (as its loss is): that picks its
+    # checkpoint and η for that conditional use, not as a causal detector.
+    scores = predict_clips(model if on_cpu else _OnDevice(model, device), dataset, batch_size,
+                           logged_actions=keys.EGO_FUTURE_ACTION in set(model.in_keys))  # fmt: skip
     eta, f1 = choose_threshold(scores, data_dir)
     model.train(was_training)
     return {"val_loss": total / max(count, 1), "val_f1": f1, "val_threshold": eta}

@@ -77,6 +77,9 @@ def test_the_model_is_fed_no_label_and_no_logged_future(tmp_path):
     conditioned = make_riskworld(tiny_cfg().replace(action_dim=2))
     with pytest.raises(ValueError, match="action-conditioned"):
         next(model_outputs(conditioned, dataset))
+    # Knowingly given the logged actions (training's validation): it runs.
+    assert keys.EGO_FUTURE_ACTION in model_inputs(window, logged_actions=True).keys(True)
+    assert predict_clips(conditioned, dataset, logged_actions=True).keys() == set(keys.SCENARIO_TYPES)
 
 
 def test_threshold_predictions():

@@ -37,13 +37,19 @@ NOT_INPUTS = (keys.TARGET, keys.WINDOW, keys.SCENARIO_TYPE, keys.EGO_FUTURE_ACTI
 DEFAULT_GRID = tuple(round(0.01 * i, 2) for i in range(1, 100))
 
 
-def model_inputs(window):
-    """The window without :data:`NOT_INPUTS`: frames up to t and nothing else."""
-    return window.exclude(*NOT_INPUTS)
+def model_inputs(window, *, logged_actions: bool = False):
+    """The window without :data:`NOT_INPUTS`: frames up to t and nothing else.
+
+    ``logged_actions=True`` keeps ``("ego", "future_action")``: the scores of an action-conditioned
+    model given what the ego did (its conditional use, as in training; not a causal prediction).
+    """
+    drop = [key for key in NOT_INPUTS if not (logged_actions and key == keys.EGO_FUTURE_ACTION)]
+    return window.exclude(*drop)
 
 
 @torch.no_grad()
-def model_outputs(model: torch.nn.Module, dataset: ClipDataset, batch_size: int = 256) -> Iterator[tuple]:
+def model_outputs(model: torch.nn.Module, dataset: ClipDataset, batch_size: int = 256, *,
+                  logged_actions: bool = False) -> Iterator[tuple]:  # fmt: skip
     """``(window, result)`` for every window batch of ``dataset``, the model in eval mode (restored after).
 
     The forward sees :func:`model_inputs` of each window (frames ≤ t only); ``window`` keeps its
@@ -51,23 +57,25 @@ def model_outputs(model: torch.nn.Module, dataset: ClipDataset, batch_size: int 
     :class:`~torchrl_riskworld.modules.uncertainty.SampledRollouts`).
 
     Raises:
-        ValueError: an action-conditioned model (``action_dim > 0``): offline it would read the
-            logged future actions, which give the future away; run it with an agent's actions
-            (:mod:`torchrl_riskworld.rl.model_based`).
+        ValueError: an action-conditioned model (``action_dim > 0``) without ``logged_actions=True``:
+            offline it would read the logged future actions, which give the future away; run it
+            with an agent's actions (:mod:`torchrl_riskworld.rl.model_based`), or score it given the
+            logged actions knowingly (training's validation does, to pick its checkpoint).
     """
-    if keys.EGO_FUTURE_ACTION in set(getattr(model, "in_keys", ())):
+    if not logged_actions and keys.EGO_FUTURE_ACTION in set(getattr(model, "in_keys", ())):
         raise ValueError("the model is action-conditioned (it reads ('ego', 'future_action')): offline evaluation "
                          "has only the logged future actions, which leak the future; evaluate it with an agent")
     was_training = model.training
     model.eval()
     try:
         for window in dataset.iterate_windows(batch_size):
-            yield window, model(model_inputs(window))
+            yield window, model(model_inputs(window, logged_actions=logged_actions))
     finally:
         model.train(was_training)
 
 
-def predict_clips(model: torch.nn.Module, dataset: ClipDataset, batch_size: int = 256) -> Scores:
+def predict_clips(model: torch.nn.Module, dataset: ClipDataset, batch_size: int = 256, *,
+                  logged_actions: bool = False) -> Scores:  # fmt: skip
     """Risk scores σ(r_t^i) of every present actor at every frame of every clip of ``dataset``.
 
     The model is put in eval mode for the pass (its previous mode is restored afterwards).
@@ -76,6 +84,7 @@ def predict_clips(model: torch.nn.Module, dataset: ClipDataset, batch_size: int 
         model: a RiskWorld model (``make_riskworld(cfg)``) whose K, N match the dataset's windows.
         dataset: the clips to score.
         batch_size: windows per forward.
+        logged_actions: see :func:`model_inputs` (an action-conditioned model only).
 
     Returns:
         ``{type: {scenario: {frame: {actor_id: score}}}}`` with every scenario type present as a
@@ -83,7 +92,7 @@ def predict_clips(model: torch.nn.Module, dataset: ClipDataset, batch_size: int 
     """
     out: Scores = {t: {} for t in keys.SCENARIO_TYPES}
     storage = dataset.storage
-    for window, result in model_outputs(model, dataset, batch_size):
+    for window, result in model_outputs(model, dataset, batch_size, logged_actions=logged_actions):
         clip = window.get(keys.WINDOW_CLIP)  # [B]
         frame = window.get(keys.WINDOW_FRAME)  # [B]
         anchor = window.get(keys.WINDOW_ANCHOR)  # [B]
