@@ -13,7 +13,9 @@ alike. Figures:
 
 - **bound**: the bare recurrent bound, H steps of ``nn.GRUCell(Z -> D_h)`` over B·N rows.
 - **eval all / eval quarter**: the full model's eval forward (``make_riskworld(RiskWorldConfig.paper())``)
-  on a batch of B frames × N candidates, all valid / a quarter valid; its stages (encoder, rollout,
+  on a batch of B frames × N candidates, all valid / a quarter valid (leading, the data's
+  nearest-first layout; and "scattered": per-frame counts from N/8 to 3N/8 at random slots, where
+  the encoder's compaction cuts only to the largest count); its stages (encoder, rollout,
   heads) against the bound; the paper's rollout alone, fast path and reference path.
 - **design checks**: the step head in CPU-cache-sized chunks against one pass; the two matmuls
   that read h_{k-1} (GRU hidden side, prior's first layer) separate against one concatenated.
@@ -56,13 +58,19 @@ def per_step_macs(*modules: nn.Module) -> int:
     return sum(p.numel() for m in modules for p in m.parameters() if p.dim() == 2)
 
 
-def full_model(cfg: RiskWorldConfig, batch: int, objects: int, valid: int, device):
+def full_model(cfg: RiskWorldConfig, batch: int, objects: int, valid: int, device, scattered: bool = False):
+    """The model and a batch with ``valid`` candidates per frame leading (the data's layout: nearest first),
+    or, ``scattered``, per-frame counts drawn around ``valid`` (from valid/2 to 3·valid/2) at random slots."""
     model = make_riskworld(cfg).eval().to(device)
-    td = make_dummy_batch(cfg, batch, num_objects=objects, generator=torch.Generator().manual_seed(0)).to(
-        device
-    )
-    mask = torch.zeros(batch, objects, dtype=torch.bool, device=device)
-    mask[:, :valid] = True  # candidates come nearest first: the valid ones lead
+    generator = torch.Generator().manual_seed(0)
+    td = make_dummy_batch(cfg, batch, num_objects=objects, generator=generator).to(device)
+    if scattered:
+        counts = torch.randint(valid // 2, valid + valid // 2 + 1, (batch, 1), generator=generator)
+        rank = torch.rand(batch, objects, generator=generator).argsort(-1).argsort(-1)  # a random order per frame
+        mask = (rank < counts).to(device)
+    else:
+        mask = torch.zeros(batch, objects, dtype=torch.bool, device=device)
+        mask[:, :valid] = True  # candidates come nearest first: the valid ones lead
     td.set(keys.OBJECT_MASK, mask)
     return model, td
 
@@ -210,6 +218,7 @@ def main() -> None:
     # The full model, all valid and a quarter valid.
     model, td_all = full_model(cfg, B, N, N, device)
     _, td_quarter = full_model(cfg, B, N, N // 4, device)
+    _, td_scattered = full_model(cfg, B, N, N // 4, device, scattered=True)
 
     def forward(td):
         def run():
@@ -314,6 +323,7 @@ def main() -> None:
         return torch.stack(beliefs, dim=1), torch.stack(states, dim=1)
 
     figures = {"bound": bound, "eval all": forward(td_all), "eval quarter": forward(td_quarter),
+               "eval quarter, scattered": forward(td_scattered),
                "paper rollout fast": no_grad(lambda: rollout_module.roll(paper_token)),
                "paper rollout reference": no_grad(paper_reference),
                "stage encoder": stage(model.encoder, td_all), "stage rollout": stage(model.rollout, td_out),
@@ -364,6 +374,11 @@ def main() -> None:
     ratio = median_ratio(times, "eval quarter", "eval all")
     print(
         f"eval forward, {N // 4} of {N} valid: {ms('eval quarter')} = {ratio:.2f} x all valid (target <= 0.35)"
+    )
+    ratio = median_ratio(times, "eval quarter, scattered", "eval all")
+    print(
+        f"eval forward, {N // 8}-{N // 4 + N // 8} of {N} valid per frame at random slots: "
+        f"{ms('eval quarter, scattered')} = {ratio:.2f} x all valid"
     )
     stages = ", ".join(
         f"{name} {median_ratio(times, f'stage {name}', 'bound'):.2f}"

@@ -137,8 +137,7 @@ class ObservationHistory:
 @torch.no_grad()
 def drive(env, policy: str, seed: int, history: ObservationHistory, imagination: ObjectImaginationEnv | None) -> dict:
     """One episode of ``policy`` on the scene of ``seed``: crashed, distance driven [m], frames, overrides."""
-    env.set_seed(seed)
-    td = env.reset()
+    td = env.reset(seed=seed)  # one scene build (set_seed would build one, reset another)
     history.frames.clear()
     travelled, frames, overrides = 0.0, 0, 0
     while True:

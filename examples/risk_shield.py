@@ -143,8 +143,7 @@ def load_monitor(args: Args) -> tuple[RiskMonitor, int, str]:
 
 def run_episode(env, seed: int, base_policy: Callable, shield: RiskShield | None) -> dict:
     """One scene: the base policy (shielded or not) until a crash or the end; returns its numbers."""
-    env.set_seed(seed)
-    td = env.reset()
+    td = env.reset(seed=seed)  # one scene build (set_seed would build one, reset another)
     speeds, overrides = [], 0
     while True:
         td = base_policy(td)
