@@ -4,7 +4,7 @@ import torch
 from torchrl_riskworld import keys
 from torchrl_riskworld.data.clip import ClipAnnotation, validate_clip
 from torchrl_riskworld.data.clips import observation_windows
-from torchrl_riskworld.rl.world import clip_from_world, pad_actor_slots, world_rows
+from torchrl_riskworld.rl.world import clip_from_world, world_rows
 
 
 def frames(T=5, N=3, generator=None):
@@ -53,21 +53,17 @@ def test_an_empty_history_still_makes_a_clip():
     assert not window.get(keys.OBJECT_MASK).any() and (window.get(keys.OBJECT_ID) == -1).all()
 
 
-def test_pad_actor_slots_leaves_the_input_alone():
+def test_a_frame_without_any_actor_slot():
     ego, objects, ids = frames(T=1, N=3)
-    clip = clip_from_world(ego, objects, torch.full((1, 3), -1)).exclude(keys.ACTORS)
-    for key in (keys.CLIP_ACTOR_ID, keys.CLIP_ACTOR_PRESENT, keys.CLIP_ACTOR_XY):  # a clip with M = 0
-        clip.set(key, torch.zeros(1, 0, *([2] if key == keys.CLIP_ACTOR_XY else []),
-                                  dtype=torch.bool if key == keys.CLIP_ACTOR_PRESENT else None))  # fmt: skip
-    padded = pad_actor_slots(clip, 2)
-    assert padded.get(keys.CLIP_ACTOR_ID).tolist() == [[-1, -1]] and padded.get(keys.CLIP_ACTOR_XY).shape == (
-        1,
-        2,
-        2,
-    )
-    assert clip.get(keys.CLIP_ACTOR_ID).shape == (1, 0)
-    assert pad_actor_slots(padded, 1) is padded
-
+    full = clip_from_world(ego, objects, torch.full((1, 3), -1))
+    clip = full.exclude(keys.ACTORS)
+    for key, value in full.get(keys.ACTORS).items():  # a clip with M = 0
+        clip.set((keys.ACTORS, key), value[:, :0])
+    world_ego, world_objects = world_rows(clip, 0, torch.full((3,), -1))
+    torch.testing.assert_close(world_ego, ego[0].float())
+    assert world_objects.shape == (3, len(keys.WORLD_OBJECT_FIELDS)) and (world_objects == 0).all()
+    window = observation_windows(clip, history_len=2, max_objects=3)
+    assert not window.get(keys.OBJECT_MASK).any()
 
 def test_errors_name_the_problem():
     ego, objects, ids = frames()

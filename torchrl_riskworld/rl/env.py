@@ -52,7 +52,7 @@ from torchrl_riskworld.data.scenarios.episode import SCENARIO_MODULES, open_scen
 from torchrl_riskworld.data.scenarios.roads import SPLITS, layouts_in
 from torchrl_riskworld.data.scenarios.script import Rejected
 from torchrl_riskworld.data.scenarios.simulation import Simulation, import_highway_env
-from torchrl_riskworld.rl.world import EGO_DIM, OBJECT_DIM, pad_actor_slots, world_rows
+from torchrl_riskworld.rl.world import EGO_DIM, OBJECT_DIM, world_rows
 
 #: Action names, by index.
 ACTIONS = ("follow", "brake", "keep_lane")
@@ -207,7 +207,7 @@ class HighwayScenarioEnv:
 
     def _observation(self) -> dict:
         sim = self.sim
-        clip = pad_actor_slots(sim.to_clip(sim.frame, sim.frame))
+        clip = sim.to_clip(sim.frame, sim.frame)
         window = observation_windows(clip, history_len=1, max_objects=self.max_objects, radius=self.radius)[0]
         ids = window.get(keys.OBJECT_ID)  # [N], -1 padding
         world_ego, world_objects = world_rows(clip, 0, ids)

@@ -301,7 +301,7 @@ class ObjectImaginationEnv(ModelBasedEnvBase):
         action_low, action_high: bounds of the ego action, one per ``keys.EGO_ACTION_FIELDS``.
         progress_weight, risk_weight, collision_penalty: the reward (:class:`ImaginationReward`).
         ego_length, ego_width: the ego's footprint [m] for the contact check.
-        device: torch device of the env.
+        device: torch device of the env (default: the model's).
 
     Shapes:
         action: [*B, A]; observations as listed in the module docstring; reward [*B, 1].
@@ -322,8 +322,11 @@ class ObjectImaginationEnv(ModelBasedEnvBase):
         collision_penalty: float = 100.0,
         ego_length: float = EGO_LENGTH,
         ego_width: float = EGO_WIDTH,
-        device: torch.device | str = "cpu",
+        device: torch.device | str | None = None,
     ):
+        if device is None:
+            parameter = next(model.parameters(), None)
+            device = parameter.device if parameter is not None else torch.device("cpu")
         rollout = getattr(getattr(model, "rollout", None), "module", None)
         if not isinstance(rollout, ObjectRSSMRollout):
             raise ValueError("ObjectImaginationEnv needs a RiskWorld model with a recurrent rollout ('rssm' or 'gru')")
@@ -416,7 +419,7 @@ class ObjectImaginationEnv(ModelBasedEnvBase):
         if scene.get(keys.OBJECT_MASK).shape[-1] != self.num_objects:
             raise ValueError(f"the scene has {scene.get(keys.OBJECT_MASK).shape[-1]} candidates, the env "
                              f"{self.num_objects}")  # fmt: skip
-        self._scene = scene.select(*self.encoder.in_keys).detach().clone()
+        self._scene = scene.select(*self.encoder.in_keys).detach().to(self.device).clone()
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         if tensordict is not None and keys.OBJECT_STATE in tensordict.keys(include_nested=True):

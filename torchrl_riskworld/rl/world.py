@@ -59,6 +59,8 @@ def world_rows(clip: TensorDictBase, frame_index: int, ids: Tensor) -> tuple[Ten
     missing = (ids >= 0) & ~match.any(-1)
     if missing.any():
         raise ValueError(f"actors {ids[missing].tolist()} are not present at frame {frame_index} of the clip")
+    if slots.numel() == 0:  # nobody recorded at all: every slot is empty
+        return ego, torch.zeros(N, OBJECT_DIM)
     slot = match.float().argmax(-1)  # [N], meaningless where ids < 0
     rows = torch.cat([clip.get(key)[frame_index][slot].float().reshape(N, -1) for key in _ACTOR_KEYS], dim=-1)
     return ego, rows.masked_fill(~(ids >= 0).unsqueeze(-1), 0.0)  # [N, 8]
@@ -120,21 +122,3 @@ def clip_from_world(ego: Tensor, objects: Tensor, ids: Tensor) -> TensorDict:
         batch_size=[T],
         device=ids.device,
     )
-
-
-def pad_actor_slots(clip: TensorDictBase, min_slots: int = 1) -> TensorDictBase:
-    """The clip with empty actor slots (id -1, never present, zeros) appended up to ``min_slots``.
-
-    :func:`~torchrl_riskworld.data.clips.observation_windows` needs at least one actor slot; a frame
-    with nobody within the radius has none.
-    """
-    ids = clip.get(keys.CLIP_ACTOR_ID)
-    T, M = ids.shape
-    if M >= min_slots:
-        return clip
-    padded = clip.exclude(keys.ACTORS)  # a new tensordict: the caller's clip is left as it is
-    for key, value in clip.get(keys.ACTORS).items():
-        fill = -1 if (keys.ACTORS, key) == keys.CLIP_ACTOR_ID else 0
-        pad = torch.full((T, min_slots - M, *value.shape[2:]), fill, dtype=value.dtype, device=value.device)
-        padded.set((keys.ACTORS, key), torch.cat((value, pad), dim=1))
-    return padded
