@@ -45,17 +45,13 @@ def clip_name(layout: Layout, index: int, seed: int) -> str:
     return f"{layout.layout_id}_{index:05d}_s{seed}_clear_"
 
 
-def _sub_seed(seed: int, attempt: int) -> int:
-    return zlib.crc32(f"{seed}:{attempt}".encode())
-
-
 def scene_seed(seed: int, attempt: int) -> int:
     """The seed of the scene drawn at 0-based ``attempt`` for clip seed ``seed``.
 
     A generated clip's scene is ``scene_seed(annotation.seed, annotation.extra["attempts"] - 1)``:
     :func:`open_scene` with it rebuilds that scene (the planning-aware evaluation replays it).
     """
-    return _sub_seed(seed, attempt)
+    return zlib.crc32(f"{seed}:{attempt}".encode())
 
 
 def open_scene(scenario_type: str, layout: Layout, seed: int, *, render: bool, place=None,
@@ -118,7 +114,7 @@ def generate_clip(
     for attempt in range(max_attempts):
         sim = None
         try:
-            script, sim = open_scene(scenario_type, layout, _sub_seed(seed, attempt), render=render)
+            script, sim = open_scene(scenario_type, layout, scene_seed(seed, attempt), render=render)
             sim.run(script.num_frames, until=getattr(module, "stop_when", None))
             full = sim.to_clip()
             slot_of = {int(actor): m for m, actor in enumerate(full.get(keys.CLIP_ACTOR_ID)[0].tolist())}
