@@ -99,7 +99,7 @@ def test_cli_on_a_trained_checkpoint(rendered_dataset, trained_checkpoint, tmp_p
     assert calibration.main(["--checkpoint", str(checkpoint), "--data", str(rendered_dataset), "--out", str(out),
                              "--write-temperature", "--num-samples", "2", "--bins", "5", "--no-progress"]) == 0  # fmt: skip
     printed = capsys.readouterr().out
-    assert "ECE (T=1)" in printed and "AUROC spread" in printed and "stored in the checkpoint" in printed
+    assert "ECE (T = 1)" in printed and "AUROC (spread)" in printed and "stored in the checkpoint" in printed
     results = json.loads((out / "calibration.json").read_text())
     assert (out / "reliability.png").is_file() and results["figures"]["reliability"] == "reliability.png"
     fit = results["temperature_fit"]

@@ -345,29 +345,15 @@ def calibrate(
 
 
 def summary(results: Mapping) -> str:
-    """A markdown table of :func:`calibrate`'s numbers: ECE and Brier per group, before / after T."""
-    calibration = results["calibration"]
-    temperature = calibration["temperature"]
-    header = "| group | candidates | positives | ECE (T=1) | Brier (T=1) |"
-    rule = "|---|---|---|---|---|"
-    if temperature is not None:
-        header += f" ECE (T={temperature:.2f}) | Brier (T={temperature:.2f}) |"
-        rule += "---|---|"
-    lines = [header, rule]
+    """Markdown tables of :func:`calibrate`'s numbers (those of the results page): ECE and Brier per
+    group before / after T, and the rollout uncertainty when it was measured."""
+    from torchrl_riskworld.evaluation.report import calibration_table, uncertainty_table
 
-    def fixed(value):
-        return "-" if value is None else f"{value:.4f}"
-
-    for name, entry in calibration["groups"].items():
-        cells = [name, str(entry["candidates"]), str(entry["positives"]), fixed(entry["before"]["ece"]),
-                 fixed(entry["before"]["brier"])]  # fmt: skip
-        if "after" in entry:
-            cells += [fixed(entry["after"]["ece"]), fixed(entry["after"]["brier"])]
-        lines.append("| " + " | ".join(cells) + " |")
+    lines = [calibration_table(results["calibration"])]
     if "uncertainty" in results:
-        from torchrl_riskworld.evaluation.uncertainty import uncertainty_table
-
-        lines += ["", uncertainty_table(results["uncertainty"])]
+        uncertainty = results["uncertainty"]
+        lines += ["", f"Rollout uncertainty ({uncertainty['num_samples']} samples, decisions at "
+                  f"η = {uncertainty['threshold']:.2f})", "", uncertainty_table(uncertainty)]  # fmt: skip
     return "\n".join(lines)
 
 

@@ -109,18 +109,3 @@ def uncertainty_analysis(scores: Mapping[str, Tensor], eta: float, *, num_sample
         "num_samples": num_samples, "threshold": eta,
         "groups": {name: error_detection(prob[rows], spread[rows], label[rows], eta) for name, rows in groups.items()},
     }  # fmt: skip
-
-
-def uncertainty_table(analysis: Mapping) -> str:
-    """A markdown table of :func:`uncertainty_analysis`: errors, mean spread on wrong / right, AUROCs."""
-
-    def fixed(value, digits=4):
-        return "-" if value is None else f"{value:.{digits}f}"
-
-    lines = [f"Rollout uncertainty ({analysis['num_samples']} samples, decisions at η = {analysis['threshold']:.2f})",
-             "", "| group | candidates | wrong | spread (wrong) | spread (right) | AUROC spread | AUROC margin |",
-             "|---|---|---|---|---|---|---|"]  # fmt: skip
-    for name, g in analysis["groups"].items():
-        lines.append(f"| {name} | {g['candidates']} | {g['wrong']} | {fixed(g['spread_wrong'])} | "
-                     f"{fixed(g['spread_right'])} | {fixed(g['auroc_spread'], 3)} | {fixed(g['auroc_margin'], 3)} |")  # fmt: skip
-    return "\n".join(lines)
