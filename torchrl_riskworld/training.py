@@ -64,7 +64,8 @@ class TrainArgs:
                          choices=tuple(ABLATIONS))  # fmt: skip
     features: str = _arg("none", "feature-cache tag to read, or 'none' (no world features: use_world_features=False)")
     action_dim: int = _arg(0, "A: width of the ego action ('ego', 'future_action') an action-conditioned "
-                              "rollout reads (RiskWorldConfig.action_dim; 0: the paper's model)")  # fmt: skip
+                              "rollout reads (RiskWorldConfig.action_dim; 0: the paper's model; the windows "
+                              "carry keys.EGO_ACTION_FIELDS)", choices=(0, len(keys.EGO_ACTION_FIELDS)))  # fmt: skip
     epochs: int | None = _arg(None, "epochs (default: the preset's, 10 for paper)")
     horizon: int | None = _arg(None, "rollout steps H (default: the preset's, 60 = 3 s for paper, 8 for tiny)")
     batch_size: int | None = _arg(None, "windows per step and per process (default: the preset's, 64 for paper)")
@@ -184,7 +185,8 @@ class _OnDevice(torch.nn.Module):
         self.module, self.device = module, device
 
     def forward(self, tensordict):
-        return self.module(tensordict.to(self.device)).to("cpu")
+        # only what predict_clips reads comes back (not the [B, N, H, D_h] beliefs)
+        return self.module(tensordict.to(self.device)).select(keys.RISK_LOGIT, keys.OBJECT_MASK, keys.OBJECT_ID).to("cpu")
 
 
 class _LossTerms(torch.nn.Module):

@@ -91,8 +91,10 @@ def test_device_amp_and_action_dim_flags(capsys):
     with pytest.raises(SystemExit):
         training.parse_args(["--amp", "fp16"])
     assert "invalid choice" in capsys.readouterr().err
-    cfg = training.make_config(training.parse_args(["--preset", "tiny", "--action-dim", "3"]))
-    assert cfg == RiskWorldConfig.tiny(action_dim=3, use_world_features=False)
+    cfg = training.make_config(training.parse_args(["--preset", "tiny", "--action-dim", "2"]))
+    assert cfg == RiskWorldConfig.tiny(action_dim=2, use_world_features=False)
+    with pytest.raises(SystemExit):  # the windows carry 2 action fields (keys.EGO_ACTION_FIELDS)
+        training.parse_args(["--action-dim", "3"])
     assert training.make_config(training.parse_args(["--preset", "tiny"])).action_dim == 0
     with pytest.raises(ValueError, match="recurrent rollout"):  # an action needs a rollout to condition
         training.make_config(training.parse_args(["--preset", "tiny", "--action-dim", "2",

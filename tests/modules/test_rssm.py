@@ -302,3 +302,11 @@ def test_compiled_loop_matches_eager():
         assert rollout._compiled_loop is None
     for a, b in zip(eager, compiled, strict=True):
         torch.testing.assert_close(a, b)
+
+
+def test_roll_names_a_missing_or_unexpected_action():
+    token = torch.randn(3, 5)
+    with pytest.raises(ValueError, match="action_dim=2 but action is None"):
+        make_action_rollout().roll(token)
+    with pytest.raises(ValueError, match="action_dim=0 but action is given"):
+        make_rollout().roll(token, torch.zeros(3, 4, 2))

@@ -285,6 +285,8 @@ class ObjectRSSMRollout(nn.Module):
         module calls.
         """
         R = token.shape[0]
+        if (action is None) != (self.action_dim == 0):
+            raise ValueError(f"roll: action_dim={self.action_dim} but action is {'None' if action is None else 'given'}")
         if action is not None:
             expected = (R, self.horizon, self.action_dim)
             assert action.shape == expected, (action.shape, expected)
