@@ -5,6 +5,7 @@ import torch
 
 from torchrl_riskworld.geometry import (
     box_corners,
+    box_gap,
     boxes_overlap,
     distance,
     rotate,
@@ -80,3 +81,17 @@ def test_boxes_overlap_batched():
     a = torch.stack([_box(0.0, 0.0, 0.0), _box(0.0, 0.0, 0.0)])
     b = torch.stack([_box(1.0, 0.0, 0.3), _box(10.0, 0.0, 0.3)])
     assert boxes_overlap(a, b).tolist() == [True, False]
+
+
+def test_box_gap_closed_form():
+    z = torch.zeros(())
+    car = box_corners(torch.zeros(2), z, 4 + z, 2 + z)
+    # A 2 m square turned 45° whose nearest corner sits 3 m past the car's front bumper (x = 2).
+    square = box_corners(torch.tensor([5.0 + math.sqrt(2.0), 0.0]), z + math.pi / 4, 2 + z, 2 + z)
+    assert box_gap(car, square).item() == pytest.approx(3.0, abs=1e-6)
+    assert box_gap(square, car).item() == pytest.approx(3.0, abs=1e-6)
+    overlapping = box_corners(torch.tensor([3.0, 1.0]), z, 4 + z, 2 + z)
+    assert box_gap(car, overlapping).item() == 0.0
+    # broadcasting: one ego box against three
+    many = torch.stack((square, overlapping, car))
+    assert box_gap(car, many).shape == (3,)

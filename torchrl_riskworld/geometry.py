@@ -1,4 +1,4 @@
-"""Planar geometry in pure torch: ego-frame transforms, distances, oriented-box overlap, TTC.
+"""Planar geometry in pure torch: ego-frame transforms, distances, oriented-box overlap and gap, TTC.
 
 Conventions: world frame x, y [m]; headings [rad] counter-clockwise from +x; the ego frame at t
 has x forward and y to the left of the ego. Every function broadcasts over leading dimensions.
@@ -152,3 +152,41 @@ def constant_velocity_ttc(
     )  # [S, *]
     first = overlap.to(torch.uint8).argmax(dim=0)
     return torch.where(overlap.any(dim=0), times[first], torch.full(first.shape, math.inf, dtype=xy_a.dtype))
+
+
+def _point_segment_distance(points: Tensor, start: Tensor, end: Tensor) -> Tensor:
+    # [*, P, 2] points to [*, S, 2] segments -> [*, P, S] [m]
+    edge = (end - start).unsqueeze(-3)  # [*, 1, S, 2]
+    offset = points.unsqueeze(-2) - start.unsqueeze(-3)  # [*, P, S, 2]
+    along = ((offset * edge).sum(-1) / (edge * edge).sum(-1).clamp_min(1e-12)).clamp(0.0, 1.0)  # [*, P, S]
+    return distance(offset, along.unsqueeze(-1) * edge)
+
+
+def box_gap(corners_a: Tensor, corners_b: Tensor) -> Tensor:
+    """The distance between two oriented rectangles (0 when they overlap or touch).
+
+    For disjoint convex polygons the closest pair always involves a corner of one of them, so
+    the gap is the smallest corner-to-edge distance, both ways.
+
+    Shapes:
+        corners_a, corners_b: [*, 4, 2] [m], broadcastable (e.g. from
+        :func:`~torchrl_riskworld.geometry.box_corners`, in order around the box). Returns [*] [m].
+
+    Examples:
+        >>> import torch
+        >>> z = torch.zeros(())
+        >>> car = box_corners(torch.zeros(2), z, 4 + z, 2 + z)
+        >>> ahead = box_corners(torch.tensor([10.0, 0.0]), z, 4 + z, 2 + z)  # bumpers 6 m apart
+        >>> diagonal = box_corners(torch.tensor([7.0, 6.0]), z, 4 + z, 2 + z)  # corners (2, 1), (5, 5)
+        >>> box_gap(car, ahead).item(), box_gap(car, diagonal).item(), box_gap(car, car).item()
+        (6.0, 5.0, 0.0)
+    """
+    if corners_a.shape[-2:] != (4, 2) or corners_b.shape[-2:] != (4, 2):
+        raise ValueError(f"corners must be [*, 4, 2], got {list(corners_a.shape)} and {list(corners_b.shape)}")
+    corners_a, corners_b = torch.broadcast_tensors(corners_a, corners_b)
+    next_a, next_b = corners_a.roll(-1, dims=-2), corners_b.roll(-1, dims=-2)
+    gap = torch.minimum(
+        _point_segment_distance(corners_a, corners_b, next_b).flatten(-2).amin(-1),
+        _point_segment_distance(corners_b, corners_a, next_a).flatten(-2).amin(-1),
+    )
+    return torch.where(boxes_overlap(corners_a, corners_b), torch.zeros_like(gap), gap)

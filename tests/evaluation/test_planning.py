@@ -4,7 +4,6 @@ import json
 import math
 
 import pytest
-import torch
 
 from torchrl_riskworld import RiskWorldConfig, keys, make_riskworld
 from torchrl_riskworld.checkpoint import save_checkpoint
@@ -14,14 +13,12 @@ from torchrl_riskworld.evaluation.planning import (
     RiskWorldSelector,
     Run,
     baseline_selector,
-    box_gap,
     main,
     make_selectors,
     planning_table,
     run_episode,
     summarize,
 )
-from torchrl_riskworld.geometry import box_corners
 
 pytest.importorskip("highway_env")
 
@@ -52,20 +49,6 @@ BRAKING = PlanningScenario("braking", "interactive", TWO_LANES, scene_seed=0, pl
 def braking_runs():
     selectors = make_selectors(["full", "ground_truth", "blind", "range10"])
     return {method: {"interactive": [run_episode(BRAKING, selector)]} for method, selector in selectors.items()}
-
-
-def test_box_gap_closed_form():
-    z = torch.zeros(())
-    car = box_corners(torch.zeros(2), z, 4 + z, 2 + z)
-    # A 2 m square turned 45° whose nearest corner sits 3 m past the car's front bumper (x = 2).
-    square = box_corners(torch.tensor([5.0 + math.sqrt(2.0), 0.0]), z + math.pi / 4, 2 + z, 2 + z)
-    assert box_gap(car, square).item() == pytest.approx(3.0, abs=1e-6)
-    assert box_gap(square, car).item() == pytest.approx(3.0, abs=1e-6)
-    overlapping = box_corners(torch.tensor([3.0, 1.0]), z, 4 + z, 2 + z)
-    assert box_gap(car, overlapping).item() == 0.0
-    # broadcasting: one ego box against three
-    many = torch.stack((square, overlapping, car))
-    assert box_gap(car, many).shape == (3,)
 
 
 def test_full_row_has_ir_zero_exactly(braking_runs):

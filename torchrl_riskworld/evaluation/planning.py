@@ -64,7 +64,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch import Tensor
 
 from torchrl_riskworld import keys
 from torchrl_riskworld.checkpoint import CheckpointError, model_from_checkpoint
@@ -72,7 +71,7 @@ from torchrl_riskworld.data.atomic import write_json_atomic, write_text_atomic
 from torchrl_riskworld.data.clip import ClipAnnotation
 from torchrl_riskworld.data.scenarios.roads import Layout
 from torchrl_riskworld.evaluation.baselines import KalmanBaseline, RandomBaseline, RangeBaseline
-from torchrl_riskworld.geometry import boxes_overlap, distance
+from torchrl_riskworld.geometry import box_gap
 from torchrl_riskworld.runtime import intra_op_threads
 
 #: Scenario types of the paper's Table 4.
@@ -89,50 +88,6 @@ METHOD_LABELS = {
 }
 DEFAULT_METHODS = ("full", "ground_truth", "random", "range10", "kalman", "riskworld")
 REFERENCE = "full"
-
-
-# --------------------------------------------------------------------------------------------
-# Geometry: the gap between two boxes
-# --------------------------------------------------------------------------------------------
-
-
-def _point_segment_distance(points: Tensor, start: Tensor, end: Tensor) -> Tensor:
-    # [*, P, 2] points to [*, S, 2] segments -> [*, P, S] [m]
-    edge = (end - start).unsqueeze(-3)  # [*, 1, S, 2]
-    offset = points.unsqueeze(-2) - start.unsqueeze(-3)  # [*, P, S, 2]
-    along = ((offset * edge).sum(-1) / (edge * edge).sum(-1).clamp_min(1e-12)).clamp(0.0, 1.0)  # [*, P, S]
-    return distance(offset, along.unsqueeze(-1) * edge)
-
-
-def box_gap(corners_a: Tensor, corners_b: Tensor) -> Tensor:
-    """The distance between two oriented rectangles (0 when they overlap or touch).
-
-    For disjoint convex polygons the closest pair always involves a corner of one of them, so
-    the gap is the smallest corner-to-edge distance, both ways.
-
-    Shapes:
-        corners_a, corners_b: [*, 4, 2] [m], broadcastable (e.g. from
-        :func:`~torchrl_riskworld.geometry.box_corners`, in order around the box). Returns [*] [m].
-
-    Examples:
-        >>> import torch
-        >>> from torchrl_riskworld.geometry import box_corners
-        >>> z = torch.zeros(())
-        >>> car = box_corners(torch.zeros(2), z, 4 + z, 2 + z)
-        >>> ahead = box_corners(torch.tensor([10.0, 0.0]), z, 4 + z, 2 + z)  # bumpers 6 m apart
-        >>> diagonal = box_corners(torch.tensor([7.0, 6.0]), z, 4 + z, 2 + z)  # corners (2, 1), (5, 5)
-        >>> box_gap(car, ahead).item(), box_gap(car, diagonal).item(), box_gap(car, car).item()
-        (6.0, 5.0, 0.0)
-    """
-    if corners_a.shape[-2:] != (4, 2) or corners_b.shape[-2:] != (4, 2):
-        raise ValueError(f"corners must be [*, 4, 2], got {list(corners_a.shape)} and {list(corners_b.shape)}")
-    corners_a, corners_b = torch.broadcast_tensors(corners_a, corners_b)
-    next_a, next_b = corners_a.roll(-1, dims=-2), corners_b.roll(-1, dims=-2)
-    gap = torch.minimum(
-        _point_segment_distance(corners_a, corners_b, next_b).flatten(-2).amin(-1),
-        _point_segment_distance(corners_b, corners_a, next_a).flatten(-2).amin(-1),
-    )
-    return torch.where(boxes_overlap(corners_a, corners_b), torch.zeros_like(gap), gap)
 
 
 # --------------------------------------------------------------------------------------------
