@@ -27,24 +27,21 @@ pipeline works, not that the agent drives well.
 from __future__ import annotations
 
 import dataclasses
-import math
 import sys
-from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
-from tensordict import TensorDict, TensorDictBase
 from torch import Tensor
 
 from torchrl_riskworld import keys, training
 from torchrl_riskworld.checkpoint import model_from_checkpoint
 from torchrl_riskworld.cli import dataclass_parser
 from torchrl_riskworld.data.atomic import write_json_atomic
-from torchrl_riskworld.data.clips import observation_windows
-from torchrl_riskworld.rl import ACTIONS, BRAKE, FOLLOW, KEEP_LANE, clip_from_world, make_highway_env
+from torchrl_riskworld.rl import ACTIONS, BRAKE, FOLLOW, KEEP_LANE, make_highway_env
 from torchrl_riskworld.rl.env import BRAKE_DECELERATION
 from torchrl_riskworld.rl.model_based import ObjectImaginationEnv, score_action_sequences
+from torchrl_riskworld.rl.world import FrameHistory
 
 POLICIES = ("idm", "mpc")
 
@@ -118,34 +115,19 @@ def imagined_actions(ego_state: Tensor, brake_deceleration: float) -> Tensor:
     return actions
 
 
-class ObservationHistory:
-    """The last K env frames (world-frame rows), as the model's window at the newest one."""
-
-    def __init__(self, history_len: int, max_objects: int):
-        self.frames: deque = deque(maxlen=history_len)
-        self.history_len, self.max_objects = history_len, max_objects
-
-    def append(self, observation: TensorDictBase) -> None:
-        self.frames.append(tuple(observation.get(key) for key in (keys.WORLD_EGO, keys.WORLD_OBJECTS, keys.OBJECT_ID)))
-
-    def window(self) -> TensorDict:
-        """Model inputs at the newest frame, batch size [1] (the env chose the candidates: no radius here)."""
-        clip = clip_from_world(*(torch.stack(parts) for parts in zip(*self.frames, strict=True)))
-        return observation_windows(clip, history_len=self.history_len, max_objects=self.max_objects, radius=math.inf)
-
 
 @torch.no_grad()
-def drive(env, policy: str, seed: int, history: ObservationHistory, imagination: ObjectImaginationEnv | None) -> dict:
+def drive(env, policy: str, seed: int, history: FrameHistory, imagination: ObjectImaginationEnv | None) -> dict:
     """One episode of ``policy`` on the scene of ``seed``: crashed, distance driven [m], frames, overrides."""
     td = env.reset(seed=seed)  # one scene build (set_seed would build one, reset another)
-    history.frames.clear()
+    history.clear()
     travelled, frames, overrides = 0.0, 0, 0
     while True:
-        history.append(td)
+        history.append(*(td.get(key) for key in (keys.WORLD_EGO, keys.WORLD_OBJECTS, keys.OBJECT_ID)))
         command = FOLLOW
         if policy == "mpc":
             candidates = imagined_actions(td.get(keys.EGO_STATE), BRAKE_DECELERATION)
-            command = int(score_action_sequences(imagination, history.window(), candidates).argmax())  # first max
+            command = int(score_action_sequences(imagination, history.window(max_objects=imagination.num_objects), candidates).argmax())  # first max
         overrides += int(command != FOLLOW)
         before = td.get(keys.WORLD_EGO)[:2]
         td = env.step(td.set("action", torch.tensor(command)))
@@ -179,7 +161,7 @@ def main(argv: list[str] | None = None) -> dict:
     N = cfg.max_objects
     imagination = ObjectImaginationEnv(model.eval(), num_objects=N, batch_size=[len(ACTIONS)], max_steps=args.plan_steps,
                                        risk_weight=args.risk_weight, collision_penalty=args.collision_penalty)  # fmt: skip
-    history = ObservationHistory(cfg.history_len, N)
+    history = FrameHistory(cfg.history_len)
     results: dict = {"settings": dataclasses.asdict(args), "policies": {}}
     episodes: dict[str, dict[str, list]] = {policy: {} for policy in POLICIES}
     bar = tqdm(total=len(args.scenarios) * args.episodes * len(POLICIES), desc="episodes", disable=not args.progress)

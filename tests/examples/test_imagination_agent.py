@@ -6,9 +6,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from tensordict import TensorDict
 
-from torchrl_riskworld import keys
 from torchrl_riskworld.rl import ACTIONS, BRAKE, FOLLOW, KEEP_LANE
 from torchrl_riskworld.testing import make_dummy_dataset
 
@@ -31,24 +29,6 @@ def test_imagined_actions_per_command():
     assert actions[FOLLOW].tolist() == pytest.approx([-1.5, 0.05])  # the IDM's latest decision, held
     assert actions[BRAKE].tolist() == [-6.0, 0.0]
     assert actions[KEEP_LANE].tolist() == pytest.approx([-1.5, 0.0])
-
-
-def test_observation_history_is_the_window_of_the_last_k_frames():
-    script = load_script()
-    history = script.ObservationHistory(history_len=3, max_objects=2)
-    for t in range(5):  # the ego drives +x at 20 m/s, actor 7 is 10 m ahead at 15 m/s
-        ego = torch.tensor([1.0 * t, 0.0, 0.0, 20.0, 0.0, 0.0, 4.5, 2.0])
-        objects = torch.zeros(2, 8)
-        objects[0] = torch.tensor([10.0 + 0.75 * t, 0.0, 0.0, 15.0, 0.0, 4.5, 2.0, 0.0])
-        history.append(TensorDict({keys.WORLD_EGO: ego, keys.WORLD_OBJECTS: objects,
-                                   keys.OBJECT_ID: torch.tensor([7, -1])}, []))  # fmt: skip
-        window = history.window()
-        assert window.batch_size == (1,)
-        assert window[keys.OBJECT_HISTORY_MASK][0, 0].tolist() == [False] * (2 - min(t, 2)) + [True] * (min(t, 2) + 1)
-    assert window[keys.OBJECT_ID].tolist() == [[7, -1]]
-    torch.testing.assert_close(window[keys.OBJECT_STATE][0, 0, :4], torch.tensor([9.0, 0.0, -5.0, 0.0]))
-    # the three frames are t = 2, 3, 4: the gap closes by 0.25 m per frame
-    torch.testing.assert_close(window[keys.OBJECT_HISTORY][0, 0, :, 0], torch.tensor([9.5, 9.25, 9.0]))
 
 
 def test_help_lists_every_option(capsys):

@@ -4,7 +4,7 @@ import torch
 from torchrl_riskworld import keys
 from torchrl_riskworld.data.clip import ClipAnnotation, validate_clip
 from torchrl_riskworld.data.clips import observation_windows
-from torchrl_riskworld.rl.world import clip_from_world, world_rows
+from torchrl_riskworld.rl.world import FrameHistory, clip_from_world, world_rows
 
 
 def frames(T=5, N=3, generator=None):
@@ -72,3 +72,23 @@ def test_errors_name_the_problem():
         world_rows(clip, 0, torch.tensor([9, -1, -1]))
     with pytest.raises(ValueError, match="do not fit ids"):
         clip_from_world(ego[:, :7], objects, ids)
+
+
+def test_frame_history_is_the_window_of_the_last_k_frames():
+    history = FrameHistory(history_len=3)
+    for t in range(5):  # the ego drives +x at 20 m/s, actor 7 is 10 m ahead at 15 m/s
+        ego = torch.tensor([1.0 * t, 0.0, 0.0, 20.0, 0.0, 0.0, 4.5, 2.0])
+        objects = torch.zeros(2, 8)
+        objects[0] = torch.tensor([10.0 + 0.75 * t, 0.0, 0.0, 15.0, 0.0, 4.5, 2.0, 0.0])
+        history.append(ego, objects, torch.tensor([7, -1]))
+        window = history.window(max_objects=2)
+        assert window.batch_size == (1,)
+        assert window[keys.OBJECT_HISTORY_MASK][0, 0].tolist() == [False] * (2 - min(t, 2)) + [True] * (min(t, 2) + 1)
+    assert window[keys.OBJECT_ID].tolist() == [[7, -1]]
+    torch.testing.assert_close(window[keys.OBJECT_STATE][0, 0, :4], torch.tensor([9.0, 0.0, -5.0, 0.0]))
+    # the three frames are t = 2, 3, 4: the gap closes by 0.25 m per frame
+    torch.testing.assert_close(window[keys.OBJECT_HISTORY][0, 0, :, 0], torch.tensor([9.5, 9.25, 9.0]))
+    assert len(history) == 3
+    history.clear()
+    with pytest.raises(ValueError, match="empty"):
+        history.window(max_objects=2)

@@ -50,7 +50,6 @@ from __future__ import annotations
 
 import math
 import os
-from collections import deque
 from collections.abc import Sequence
 
 import torch
@@ -61,8 +60,7 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
 from torchrl_riskworld import keys
-from torchrl_riskworld.data.clips import observation_windows
-from torchrl_riskworld.rl.world import clip_from_world
+from torchrl_riskworld.rl.world import FrameHistory
 from torchrl_riskworld.runtime import intra_op_threads
 
 IN_KEYS = (keys.WORLD_EGO, keys.WORLD_OBJECTS, keys.OBJECT_ID)
@@ -142,7 +140,7 @@ class RiskMonitor(Transform):
         self._reset_key = reset_key
         self.num_threads = num_threads
         self.max_objects = max_objects
-        self._histories: list[deque] | None = None  # one deque of K frames per env (flattened batch)
+        self._histories: list[FrameHistory] | None = None  # K frames per env (flattened batch)
         self._last: TensorDictBase | None = None  # the last outputs [*B], for envs a partial reset keeps
 
     @classmethod
@@ -186,7 +184,7 @@ class RiskMonitor(Transform):
         else:  # [*B] or [*B, 1] -> [B]
             reset = reset.reshape(count, -1).any(-1).cpu()
         if self._histories is None or len(self._histories) != count:
-            self._histories = [deque(maxlen=self.history_len) for _ in range(count)]
+            self._histories = [FrameHistory(self.history_len) for _ in range(count)]
         for index in reset.nonzero().flatten().tolist():
             self._histories[index].clear()
         return self._update(tensordict_reset, reset)
@@ -240,11 +238,8 @@ class RiskMonitor(Transform):
         windows = []
         for index in rows:
             history = self._histories[index]
-            history.append((flat_ego[index], flat_objects[index], flat_ids[index]))
-            clip = clip_from_world(*(torch.stack(parts) for parts in zip(*history, strict=True)))
-            # the env already chose the candidates: no radius here
-            windows.append(observation_windows(clip, history_len=self.history_len, max_objects=scored,
-                                               radius=math.inf))  # fmt: skip
+            history.append(flat_ego[index], flat_objects[index], flat_ids[index])
+            windows.append(history.window(max_objects=scored))
         outputs = self._predict(torch.cat(windows), flat_ids[rows]) if rows else None
         if self._last is None or self._last.batch_size != (len(flat_ids),) or len(rows) == len(flat_ids):
             last = outputs

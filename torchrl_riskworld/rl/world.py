@@ -24,11 +24,15 @@ Examples:
 
 from __future__ import annotations
 
+import math
+from collections import deque
+
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import Tensor
 
 from torchrl_riskworld import keys
+from torchrl_riskworld.data.clips import observation_windows
 
 EGO_DIM = len(keys.WORLD_EGO_FIELDS)
 OBJECT_DIM = len(keys.WORLD_OBJECT_FIELDS)
@@ -122,3 +126,47 @@ def clip_from_world(ego: Tensor, objects: Tensor, ids: Tensor) -> TensorDict:
         batch_size=[T],
         device=ids.device,
     )
+
+
+class FrameHistory:
+    """The last K frames of one env, as world-frame rows, and the model's inputs at the newest.
+
+    Args:
+        history_len: K.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_riskworld import keys
+        >>> history = FrameHistory(history_len=2)
+        >>> ego = torch.tensor([0.0, 0.0, 0.0, 10.0, 0.0, 0.0, 5.0, 2.0])  # x, y, heading, speed, ...
+        >>> car = torch.tensor([[12.0, 0.0, 0.0, 8.0, 0.0, 5.0, 2.0, 0.0]])  # keys.WORLD_OBJECT_FIELDS
+        >>> for _ in range(3):
+        ...     history.append(ego, car, torch.tensor([7]))
+        >>> window = history.window(max_objects=4)
+        >>> len(history), window[keys.OBJECT_MASK].tolist(), window[keys.OBJECT_HISTORY_MASK][0, 0].tolist()
+        (2, [[True, False, False, False]], [True, True])
+    """
+
+    def __init__(self, history_len: int):
+        if history_len < 1:
+            raise ValueError(f"history_len must be >= 1, got {history_len}")
+        self.history_len = history_len
+        self._frames: deque = deque(maxlen=history_len)
+
+    def __len__(self) -> int:
+        return len(self._frames)
+
+    def clear(self) -> None:
+        self._frames.clear()
+
+    def append(self, ego: Tensor, objects: Tensor, ids: Tensor) -> None:
+        """One frame: ``keys.WORLD_EGO`` [8], ``keys.WORLD_OBJECTS`` [N, 8], ``keys.OBJECT_ID`` [N]."""
+        self._frames.append((ego, objects, ids))
+
+    def window(self, max_objects: int) -> TensorDict:
+        """Model inputs at the newest frame, batch size [1]: the env chose the candidates (no radius
+        here), of which the nearest ``max_objects`` are kept."""
+        if not self._frames:
+            raise ValueError("FrameHistory is empty: append a frame first")
+        clip = clip_from_world(*(torch.stack(parts) for parts in zip(*self._frames, strict=True)))
+        return observation_windows(clip, history_len=self.history_len, max_objects=max_objects, radius=math.inf)
