@@ -36,7 +36,6 @@ from torchrl.envs.utils import step_mdp
 from tqdm import tqdm
 
 from torchrl_riskworld import RiskWorldConfig, keys, make_riskworld
-from torchrl_riskworld.checkpoint import model_from_checkpoint
 from torchrl_riskworld.cli import dataclass_parser
 from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.scenarios.episode import SCENARIO_MODULES
@@ -65,7 +64,8 @@ class Args:
         default=1.5, metadata={"help": "shield when a flagged object's time-to-risk is below this [s]"}
     )
     max_objects: int | None = field(
-        default=None, metadata={"help": "candidate slots (default and most: the model's N)"}
+        default=None, metadata={"help": "candidate slots of the env (default: the model's N; more are "
+                                          "observed, and the monitor scores the model's N nearest)"}
     )
     max_steps: int | None = field(
         default=None, metadata={"help": "frames per scene (default: the scenario type's length)"}
@@ -126,19 +126,18 @@ def load_monitor(args: Args) -> tuple[RiskMonitor, int, str]:
     if args.tiny:
         cfg = RiskWorldConfig.tiny(use_world_features=False)
         torch.manual_seed(args.seed)
-        model, eta = make_riskworld(cfg).to(args.device), cfg.threshold
+        monitor = RiskMonitor(make_riskworld(cfg).to(args.device), history_len=cfg.history_len,
+                              threshold=cfg.threshold, max_objects=cfg.max_objects)  # fmt: skip
         what = "UNTRAINED tiny RiskWorld (--tiny): a smoke test, its flags mean nothing"
     else:
-        model, cfg, eta = model_from_checkpoint(args.checkpoint)
-        model = model.to(args.device)
+        monitor = RiskMonitor.from_checkpoint(args.checkpoint, device=args.device)
         what = f"checkpoint {args.checkpoint}"
-    max_objects = cfg.max_objects if args.max_objects is None else args.max_objects
-    if not 1 <= max_objects <= cfg.max_objects:
-        raise SystemExit(
-            f"--max-objects {max_objects} must lie in [1, the model's max_objects {cfg.max_objects}]"
-        )
-    monitor = RiskMonitor(model, history_len=cfg.history_len, threshold=eta)
-    return monitor, max_objects, f"{what} (K={cfg.history_len}, N={max_objects}, η={eta:.2f})"
+    max_objects = monitor.max_objects if args.max_objects is None else args.max_objects
+    if max_objects < 1:
+        raise SystemExit(f"--max-objects must be >= 1, got {max_objects}")
+    eta = monitor.threshold
+    return monitor, max_objects, (f"{what} (K={monitor.history_len}, N={max_objects}, model N={monitor.max_objects}, "
+                                  f"η={eta:.2f})")  # fmt: skip
 
 
 def run_episode(env, seed: int, base_policy: Callable, shield: RiskShield | None) -> dict:

@@ -144,11 +144,12 @@ class RiskMonitor(Transform):
         self._last: TensorDictBase | None = None  # the last outputs [*B], for envs a partial reset keeps
 
     @classmethod
-    def from_checkpoint(cls, path: str | os.PathLike, **kwargs) -> RiskMonitor:
-        """A monitor running a trained checkpoint, with its K and its validation threshold η."""
+    def from_checkpoint(cls, path: str | os.PathLike, *, device: torch.device | str = "cpu", **kwargs) -> RiskMonitor:
+        """A monitor running a trained checkpoint (on ``device``), with its K, N and validation threshold η."""
         from torchrl_riskworld.checkpoint import model_from_checkpoint
 
         model, cfg, eta = model_from_checkpoint(path)
+        model = model.to(device)
         kwargs.setdefault("threshold", eta)
         kwargs.setdefault("max_objects", cfg.max_objects)
         return cls(model, history_len=cfg.history_len, **kwargs)
