@@ -88,8 +88,10 @@ from torchrl_riskworld.modules.heads import PoolHead, StepHead
 from torchrl_riskworld.modules.rssm import ObjectRSSMRollout
 
 #: Default bounds of the ego action, per ``keys.EGO_ACTION_FIELDS``: acceleration [m/s²], yaw rate [rad/s].
-ACTION_LOW = (-6.0, -0.5)
-ACTION_HIGH = (3.0, 0.5)
+#: ±6 m/s² spans highway-env's IDM (ACC_MAX 6) and the env's brake; ±1 rad/s an intersection turn
+#: (about 8 m/s on a 10 m radius).
+ACTION_LOW = (-6.0, -1.0)
+ACTION_HIGH = (6.0, 1.0)
 #: Default ego footprint [m]: highway-env's vehicle (the windows carry no ego size).
 EGO_LENGTH, EGO_WIDTH = 5.0, 2.0
 
