@@ -40,9 +40,12 @@ def _figure(ncols: int, width: float = 4.2, height: float = 3.4):
 def _save(figure, path: str | os.PathLike) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
-    figure.savefig(tmp, dpi=120)
-    os.replace(tmp, path)  # a reader never sees half a PNG
+    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
+    try:
+        figure.savefig(tmp, dpi=120)
+        os.replace(tmp, path)  # a reader never sees half a PNG
+    finally:
+        tmp.unlink(missing_ok=True)
     return path
 
 
@@ -113,7 +116,12 @@ def distance_figure(distance: Mapping, path: str | os.PathLike) -> Path:
     for ax, metric, title in ((axes[0], "recall", "(a) recall"), (axes[1], "fpr", "(b) false-positive rate")):
         for i, method in enumerate(methods):
             xs = [j + (i - (len(methods) - 1) / 2) * width for j in range(len(labels))]
-            ax.bar(xs, [100 * v if v is not None else 0.0 for v in distance[method][metric]], width, label=method)
+            values = distance[method][metric]
+            measured = [(x, 100 * v) for x, v in zip(xs, values, strict=True) if v is not None]
+            ax.bar([x for x, _ in measured], [v for _, v in measured], width, label=method)
+            for x, v in zip(xs, values, strict=True):
+                if v is None:  # no pair of that kind in the bin: no bar, not a measured zero
+                    ax.text(x, 0.0, "n/a", ha="center", va="bottom", fontsize=6, rotation=90)
         ax.set_xticks(range(len(labels)), labels)
         ax.set_xlabel("ego–object distance")
         ax.set_ylabel("%")
