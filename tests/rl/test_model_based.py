@@ -160,6 +160,17 @@ def test_sampled_imagination_differs_between_rows():
     assert not torch.allclose(td["next", IMAGINED_BELIEF][0][:, mask], td["next", IMAGINED_BELIEF][1][:, mask])
 
 
+def test_one_window_is_encoded_once_for_any_batch():
+    model = make_model()
+    env = ObjectImaginationEnv(model, scene=make_scene(), batch_size=[5])
+    rows = []
+    model.encoder.module.register_forward_hook(lambda module, args, out: rows.append(out.shape[0] if out.dim() > 2 else 1))
+    with torch.no_grad():
+        td = env.reset()
+    assert rows == [1] and td.batch_size == (5,)
+    torch.testing.assert_close(td[IMAGINED_BELIEF], td[IMAGINED_BELIEF][:1].expand_as(td[IMAGINED_BELIEF]))
+
+
 # --- ego kinematics, contact, reward, termination: closed form --------------------------------
 
 

@@ -430,8 +430,8 @@ class ObjectImaginationEnv(ModelBasedEnvBase):
             raise ValueError("ObjectImaginationEnv has no scene: pass scene=... or reset(window) with model inputs")
         batch = tensordict.batch_size if tensordict is not None else self.batch_size
         scene = self._scene
-        if scene.batch_size.numel() == 1:  # one window: any batch of copies of it
-            scene = scene.reshape(-1)[0]
+        if scene.batch_size.numel() == 1:  # one window: encoded once, its k = 0 state copied to the batch
+            return self.initial_state(scene.reshape(-1)[0]).expand(batch).clone()
         try:
             scene = scene.expand(batch)
         except RuntimeError as error:
