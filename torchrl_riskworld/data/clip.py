@@ -126,6 +126,66 @@ class ClipAnnotation:
         return cls(**values)
 
 
+def clip_from_rows(
+    frame: torch.Tensor,
+    ego: torch.Tensor,
+    actor_id: torch.Tensor,
+    present: torch.Tensor,
+    actors: torch.Tensor,
+    box: torch.Tensor | None = None,
+    box_visible: torch.Tensor | None = None,
+) -> TensorDict:
+    """A clip TensorDict from per-frame rows in the recorders' field order.
+
+    The one place the clip keys are filled from rows: the simulator's recorder
+    (:meth:`~torchrl_riskworld.data.scenarios.simulation.Simulation.to_clip`) and the live
+    histories of :mod:`torchrl_riskworld.rl.world` both use it.
+
+    Args:
+        frame: frame numbers.
+        ego: ``x, y`` [m], ``heading`` [rad], ``speed`` [m/s], ``acceleration`` [m/s²],
+            ``yaw_rate`` [rad/s], ``length``, ``width`` [m] per frame (``keys.WORLD_EGO_FIELDS``).
+        actor_id: the id of each actor slot.
+        present: actor in the frame.
+        actors: ``x, y``, ``heading``, ``vx, vy``, ``length``, ``width``, ``category`` per slot and
+            frame (``keys.WORLD_OBJECT_FIELDS``), zero where absent.
+        box, box_visible: pixel boxes x1 y1 x2 y2 and their visibility (default: zero, invisible).
+
+    Shapes:
+        frame: [T]; ego: [T, 8]; actor_id: [M]; present: [T, M]; actors: [T, M, 8];
+        box: [T, M, 4]; box_visible: [T, M]. Returns a TensorDict of batch size [T].
+    """
+    T, M = present.shape
+    ego, actors = ego.float(), actors.float()
+    if box is None:
+        box = actors.new_zeros(T, M, 4)
+    if box_visible is None:
+        box_visible = torch.zeros(T, M, dtype=torch.bool, device=present.device)
+    return TensorDict(
+        {
+            keys.CLIP_FRAME: frame,
+            keys.CLIP_EGO_XY: ego[:, 0:2],
+            keys.CLIP_EGO_HEADING: ego[:, 2],
+            keys.CLIP_EGO_SPEED: ego[:, 3],
+            keys.CLIP_EGO_ACCELERATION: ego[:, 4],
+            keys.CLIP_EGO_YAW_RATE: ego[:, 5],
+            keys.CLIP_EGO_LENGTH: ego[:, 6],
+            keys.CLIP_EGO_WIDTH: ego[:, 7],
+            keys.CLIP_ACTOR_ID: actor_id.to(torch.int64).expand(T, M).clone(),
+            keys.CLIP_ACTOR_PRESENT: present,
+            keys.CLIP_ACTOR_XY: actors[..., 0:2],
+            keys.CLIP_ACTOR_HEADING: actors[..., 2],
+            keys.CLIP_ACTOR_VELOCITY: actors[..., 3:5],
+            keys.CLIP_ACTOR_LENGTH: actors[..., 5],
+            keys.CLIP_ACTOR_WIDTH: actors[..., 6],
+            keys.CLIP_ACTOR_CATEGORY: actors[..., 7].round().long(),
+            keys.CLIP_ACTOR_BOX: box,
+            keys.CLIP_ACTOR_BOX_VISIBLE: box_visible,
+        },
+        batch_size=[T],
+    )
+
+
 def validate_clip(td: TensorDictBase, annotation: ClipAnnotation, where: str = "clip") -> None:
     """Raise :class:`CorruptClipError` unless ``td`` and ``annotation`` form a consistent clip."""
     if td.batch_dims != 1 or td.batch_size[0] < 1:

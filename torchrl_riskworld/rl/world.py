@@ -32,6 +32,7 @@ from tensordict import TensorDict, TensorDictBase
 from torch import Tensor
 
 from torchrl_riskworld import keys
+from torchrl_riskworld.data.clip import clip_from_rows
 from torchrl_riskworld.data.clips import observation_windows
 
 EGO_DIM = len(keys.WORLD_EGO_FIELDS)
@@ -101,31 +102,7 @@ def clip_from_world(ego: Tensor, objects: Tensor, ids: Tensor) -> TensorDict:
     present[t, slot] = True
     values = objects.new_zeros(T, M, OBJECT_DIM)
     values[t, slot] = objects[t, n].to(values.dtype)
-    ego = ego.float()
-    return TensorDict(
-        {
-            keys.CLIP_FRAME: torch.arange(1, T + 1, device=ids.device),
-            keys.CLIP_EGO_XY: ego[:, 0:2],
-            keys.CLIP_EGO_HEADING: ego[:, 2],
-            keys.CLIP_EGO_SPEED: ego[:, 3],
-            keys.CLIP_EGO_ACCELERATION: ego[:, 4],
-            keys.CLIP_EGO_YAW_RATE: ego[:, 5],
-            keys.CLIP_EGO_LENGTH: ego[:, 6],
-            keys.CLIP_EGO_WIDTH: ego[:, 7],
-            keys.CLIP_ACTOR_ID: actor_id.expand(T, M).clone(),
-            keys.CLIP_ACTOR_PRESENT: present,
-            keys.CLIP_ACTOR_XY: values[..., 0:2],
-            keys.CLIP_ACTOR_HEADING: values[..., 2],
-            keys.CLIP_ACTOR_VELOCITY: values[..., 3:5],
-            keys.CLIP_ACTOR_LENGTH: values[..., 5],
-            keys.CLIP_ACTOR_WIDTH: values[..., 6],
-            keys.CLIP_ACTOR_CATEGORY: values[..., 7].round().long(),
-            keys.CLIP_ACTOR_BOX: values.new_zeros(T, M, 4),
-            keys.CLIP_ACTOR_BOX_VISIBLE: torch.zeros(T, M, dtype=torch.bool, device=ids.device),
-        },
-        batch_size=[T],
-        device=ids.device,
-    )
+    return clip_from_rows(torch.arange(1, T + 1, device=ids.device), ego, actor_id, present, values)
 
 
 class FrameHistory:

@@ -30,6 +30,7 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_riskworld import keys
+from torchrl_riskworld.data.clip import clip_from_rows
 
 _CATEGORY = {name: index for index, name in enumerate(keys.OBJECT_CATEGORIES)}
 TRUCK_LENGTH = 6.5  # [m], longer vehicles are "truck"
@@ -234,29 +235,8 @@ class Simulation:
                     box[t, slot[actor]] = torch.tensor(xyxy)
                     visible[t, slot[actor]] = shown
         ego = torch.tensor([frame.ego for frame in frames], dtype=torch.float32)  # [T, 8]
-        td = TensorDict(
-            {
-                keys.CLIP_FRAME: torch.arange(first, last + 1) + 1,
-                keys.CLIP_EGO_XY: ego[:, 0:2],
-                keys.CLIP_EGO_HEADING: ego[:, 2],
-                keys.CLIP_EGO_SPEED: ego[:, 3],
-                keys.CLIP_EGO_ACCELERATION: ego[:, 4],
-                keys.CLIP_EGO_YAW_RATE: ego[:, 5],
-                keys.CLIP_EGO_LENGTH: ego[:, 6],
-                keys.CLIP_EGO_WIDTH: ego[:, 7],
-                keys.CLIP_ACTOR_ID: torch.tensor(ids, dtype=torch.int64).expand(T, M).clone(),
-                keys.CLIP_ACTOR_PRESENT: present,
-                keys.CLIP_ACTOR_XY: actor_values[..., 0:2],
-                keys.CLIP_ACTOR_HEADING: actor_values[..., 2],
-                keys.CLIP_ACTOR_VELOCITY: actor_values[..., 3:5],
-                keys.CLIP_ACTOR_LENGTH: actor_values[..., 5],
-                keys.CLIP_ACTOR_WIDTH: actor_values[..., 6],
-                keys.CLIP_ACTOR_CATEGORY: actor_values[..., 7].long(),
-                keys.CLIP_ACTOR_BOX: box,
-                keys.CLIP_ACTOR_BOX_VISIBLE: visible,
-            },
-            batch_size=[T],
-        )
+        td = clip_from_rows(torch.arange(first, last + 1) + 1, ego, torch.tensor(ids, dtype=torch.int64), present,
+                            actor_values, box, visible)  # fmt: skip
         if self.render:
             td.set(keys.CLIP_RGB, torch.from_numpy(np.stack([frame.rgb for frame in frames])))
         return td
