@@ -218,16 +218,22 @@ def test_cli_refuses_bad_input(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_cli_on_a_generated_test_scenario(tmp_path, capsys):
+def test_cli_on_generated_test_scenarios(tmp_path, capsys):
     out = tmp_path / "planning"
-    assert main(["--scenarios", "1", "--seed", "0", "--types", "obstacle", "--methods", "blind", "--out", str(out),
+    assert main(["--scenarios", "2", "--seed", "0", "--methods", "ground_truth", "blind", "--out", str(out),
                  "--no-progress"]) == 0  # fmt: skip
     result = json.loads((out / "planning.json").read_text())
-    assert set(result["runs"]) == {"full", "blind"}  # Full is always run
-    (full,) = result["runs"]["full"]["obstacle"]
-    assert not full["collided"]  # Full replays the scene the generator accepted: no collision
-    assert result["summary"]["full"]["obstacle"]["IR"] == 0.0
-    assert result["summary"]["blind"]["obstacle"]["CR"] >= result["summary"]["full"]["obstacle"]["CR"]
-    assert result["scenarios"]["obstacle"][0]["name"].endswith("_clear_")
-    assert "| Full observation | 0.00 | 0.0 |" in (out / "planning.md").read_text()  # the types asked for
+    assert set(result["runs"]) == {"full", "ground_truth", "blind"}  # Full is always run
+    summary = result["summary"]
+    for scenario_type in ("interactive", "obstacle"):
+        assert [s["name"][-7:] for s in result["scenarios"][scenario_type]] == ["_clear_"] * 2
+        # Full replays the scenes the generator accepted: no collision, IR 0 by construction.
+        assert not any(run["collided"] for run in result["runs"]["full"][scenario_type])
+        assert summary["full"][scenario_type]["IR"] == 0.0
+        # The generator accepts only scenes with complete labels: the ground-truth risk actors are
+        # all this ego has to react to, so its CR is no worse than Full's.
+        assert summary["ground_truth"][scenario_type]["CR"] <= summary["full"][scenario_type]["CR"]
+        assert summary["blind"][scenario_type]["CR"] >= summary["full"][scenario_type]["CR"]
+    table = (out / "planning.md").read_text()
+    assert "| Full observation | 0.00 | 0.0 | 0.00 | 0.0 |" in table
     assert "Full observation" in capsys.readouterr().out

@@ -14,7 +14,9 @@ Methods (``--methods``):
   own run: no bottleneck). The reference of IR; always run.
 - ``ground_truth`` — *Ground-truth risk*: the recipe's scripted risk actors (for obstacles, the
   whole cluster in the ego's lane), perceived **from the first frame on**, whatever their distance
-  (a privileged selection; every other actor is hidden).
+  (a privileged selection; every other actor is hidden). The generator accepts only scenes whose
+  labels are complete (:func:`~torchrl_riskworld.data.scenarios.episode.labelled_only_collision`:
+  this very run is collision-free), so on the generator's scenes this row never collides.
 - ``random``, ``range10``, ``kalman`` — RiskBench's baselines of
   :mod:`~torchrl_riskworld.evaluation.baselines` (Random among actors within 35 m, Range 10 m,
   constant-velocity Kalman), called on the clip recorded so far (the frames they read: 1, 1
@@ -41,8 +43,8 @@ Scenarios are the dataset's **test** clips of the generator's plan
 for each (the same sub-seed, so Full observation replays it and never collides), run for the
 recipe's full length (``NUM_FRAMES``, 11–12 s). No frame is rendered. The planner is the
 recipe's IDM/MOBIL ego; ``--ego-lane-changes off`` keeps it in its lane (IDM only), which
-separates the effect of hidden actors on braking from MOBIL changing lanes into actors it was
-not shown.
+separates the effect of hidden actors on braking from MOBIL changing lanes (only the obstacle
+recipes that leave a lane free to pass let the ego change lanes).
 
 CLI::
 

@@ -1,9 +1,11 @@
 """Simulate one scripted scene, annotate it with the label rules, cut it into a clip.
 
 A recipe draws a scene; the simulation runs it; the scenario type's ``annotate`` checks that
-the scene shows what the recipe intended (and nothing else) and finds its event. A scene that
-does not is *rejected* and another is drawn from the next sub-seed, so the result is still a
-deterministic function of (scenario type, layout, seed).
+the scene shows what the recipe intended (and nothing else) and finds its event. Interactive and
+obstacle scenes must also have *complete* labels (:func:`labelled_only_collision`): an ego that
+perceives only the labelled risk actors drives the scene without a collision, so no other actor
+is one the ego has to react to. A scene that fails a check is *rejected* and another is drawn from
+the next sub-seed, so the result is still a deterministic function of (scenario type, layout, seed).
 """
 
 from __future__ import annotations
@@ -34,6 +36,10 @@ _ACTOR_KEYS = (
     keys.CLIP_ACTOR_VELOCITY, keys.CLIP_ACTOR_LENGTH, keys.CLIP_ACTOR_WIDTH, keys.CLIP_ACTOR_CATEGORY,
     keys.CLIP_ACTOR_BOX, keys.CLIP_ACTOR_BOX_VISIBLE,
 )  # fmt: skip
+
+
+#: Scenario types whose labels must name every actor the ego has to react to (:func:`labelled_only_collision`).
+COMPLETE_LABEL_TYPES = ("interactive", "obstacle")
 
 
 class GenerationFailed(RuntimeError):
@@ -79,6 +85,37 @@ def open_scene(scenario_type: str, layout: Layout, seed: int, *, render: bool, p
     return script, sim
 
 
+def labelled_only_collision(scenario_type: str, layout: Layout, seed: int, *, place=None,
+                            num_frames: int | None = None) -> str | None:  # fmt: skip
+    """Replay a scene with the ego perceiving **only** the scripted risk actors; what it hits, or None.
+
+    The counterfactual of the labels: every other actor stays in the physics but is hidden from
+    the ego's IDM/MOBIL (``perceives``), for the recipe's whole length. If the ego collides, the
+    actor it hits is one it had to react to, so a label that omits it is incomplete. This is the
+    planning-aware evaluation's *Ground-truth risk* run
+    (:mod:`torchrl_riskworld.evaluation.planning`): on accepted scenes it is collision-free by
+    construction.
+
+    Args: as :func:`open_scene` (the scene is not rendered).
+
+    Returns:
+        None when the run is collision-free, else a description of what the ego hit.
+    """
+    script, sim = open_scene(scenario_type, layout, seed, render=False, place=place, num_frames=num_frames)
+    try:
+        ego = script.ego
+        ego.perceives = frozenset(script.risk)
+        sim.run(script.num_frames, until=lambda s: bool(s.ego.crashed))
+        if not ego.crashed:
+            return None
+        road = sim.road
+        hit = [o for o in [*road.vehicles, *road.objects] if o is not ego and (o.crashed or o.hit)]
+        what = ", ".join(f"{type(o).__name__} in lane {o.lane_index}" for o in hit) or "an unknown object"
+        return f"an ego perceiving only the labelled risk actors hits {what} at frame {sim.frame}"
+    finally:
+        sim.close()
+
+
 def _cut(full: TensorDict, first: int, last: int) -> TensorDict:
     clip = full[first : last + 1].clone()
     keep = clip.get(keys.CLIP_ACTOR_PRESENT).any(0)  # actor slots seen inside the window
@@ -97,8 +134,13 @@ def generate_clip(
     render: bool = True,
     thresholds: DetectorThresholds = DEFAULT_THRESHOLDS,
     max_attempts: int = 30,
+    check_labels: bool = True,
 ) -> tuple[TensorDict, ClipAnnotation]:
     """One annotated clip of ``scenario_type`` on ``layout``, a deterministic function of ``seed``.
+
+    ``check_labels``: reject interactive and obstacle scenes whose labels are incomplete
+    (:func:`labelled_only_collision`; one more unrendered run of the scene). Off only to study
+    the rejected scenes.
 
     Returns:
         ``(clip, annotation)``: frames renumbered from 1, actor slots limited to the actors seen
@@ -123,6 +165,10 @@ def generate_clip(
                 raise Rejected("a scripted risk actor never came within the radius")
             ttc = ego_actor_ttc(full, horizon=thresholds.horizon, step=thresholds.step)
             event = module.annotate(full, script, [slot_of[a] for a in risk_ids], ttc, thresholds)
+            if check_labels and scenario_type in COMPLETE_LABEL_TYPES:
+                hazard = labelled_only_collision(scenario_type, layout, scene_seed(seed, attempt))
+                if hazard is not None:
+                    raise Rejected(f"incomplete labels: {hazard}")
         except Rejected as reason:
             reasons.append(f"attempt {attempt}: {reason}")
             continue

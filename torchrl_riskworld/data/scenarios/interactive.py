@@ -58,14 +58,17 @@ def highway(script: Script) -> None:
         gap = 5.0 - relative * script.uniform(3.0, 5.0) - relative * trigger / 20
         lane = neighbours[int(rng.integers(0, len(neighbours)))]
         actor, keep_clear = cut_in(script, lane, ego_s, ego_speed, relative=relative, gap=gap, trigger=trigger)
+        # Nothing else ahead in the ego's lane: the cut-in vehicle is the only one it reacts to.
+        clear_ahead = None
     else:
         # Braking leader: the vehicle ahead brakes hard to a low speed.
         actor = braking_leader(script, ego_lane, ego_s + script.uniform(18.0, 28.0), ego_speed,
                                target_speed=script.uniform(3.0, 10.0), deceleration=script.uniform(4.0, 6.0),
                                trigger=trigger)  # fmt: skip
-        keep_clear = []
+        # Traffic beyond the leader is hidden from the ego's IDM by the leader itself.
+        keep_clear, clear_ahead = [], 45.0
     script.risk.append(actor)
-    populate(script, ego_lane, ego_s, ego_speed, keep_clear=keep_clear, clear_ahead=45.0)
+    populate(script, ego_lane, ego_s, ego_speed, keep_clear=keep_clear, clear_ahead=clear_ahead)
     shoulder_objects(script, ego_s)
 
 
@@ -76,7 +79,9 @@ def merge(script: Script) -> None:
     ramp_speed = ego_speed - script.uniform(0.0, 2.0)
     # The merging vehicle reaches the merge zone slightly ahead of the ego.
     ego_s, ramp_lane, ramp_s = ramp_placement(script, ego_speed, ramp_speed, lead=script.uniform(8.0, 18.0))
-    script.ego = script.vehicle(ego_lane, ego_s, ego_speed, target_speed=ego_speed + script.uniform(0.0, 2.0))
+    # The ego yields by braking in its lane: a lane change would make the traffic beside it part of the conflict.
+    script.ego = script.vehicle(ego_lane, ego_s, ego_speed, target_speed=ego_speed + script.uniform(0.0, 2.0),
+                                lane_change=False)  # fmt: skip
     actor = script.vehicle(ramp_lane, ramp_s, ramp_speed, target_speed=ramp_speed + 2.0)
     script.risk.append(actor)
     merge_start = script.layout.param("before") + script.layout.param("converge")

@@ -1,8 +1,10 @@
 """Obstacle scenarios: static objects in the ego's path force a stop or a lane change.
 
 Recipes put a cluster of one to three objects (cones, a barrier, debris) in the ego's lane ahead,
-on highways, on the main road of merges and on the approach to an intersection; the ego's IDM treats them as a stopped leader and
-MOBIL changes lane when a gap allows, otherwise it stops. Every object of the cluster that lies
+on highways, on the main road of merges, on the approach to an intersection and on a roundabout
+entry; the ego's IDM treats them as a stopped leader. On highways and merges half of the scenes
+leave the lanes beside the obstacle free and MOBIL changes lane to pass it; in the others the ego
+keeps its lane and stops. Every object of the cluster that lies
 in the ego's lane is annotated, the one the ego reaches first listed first (RiskBench lists 1-6
 ids). Annotation: [a, b] from the first frame the box TTC to it falls below ``obstacle_ttc`` to
 the last frame before the ego has passed it (the clip's end if it never does).
@@ -42,14 +44,21 @@ def _cluster(script: Script, lane, s: float) -> None:
                                            size=rng.uniform(1.0, 2.2)))  # fmt: skip
 
 
-def _escape_lane(script: Script, lanes, ego_lane, ego_s: float, distance: float) -> list:
-    # Half of the clips leave a neighbouring lane free around the obstacle, so that the ego can
-    # change lanes and pass it; in the others it stops behind it.
+def _escape_lanes(script: Script, lanes, ego_lane, ego_s: float, distance: float) -> list:
+    """The stretches :func:`populate` keeps clear so that the ego can pass the obstacle; [] when it must stop.
+
+    Half of the clips free the lanes beside the ego's around the obstacle, so that MOBIL changes lane
+    and passes it, with one of them (the escape lane) empty ahead, so that the ego meets no one there
+    either; in the others the ego keeps its lane (``enable_lane_change`` is turned off) and stops
+    behind it. Either way the obstacle is the only thing the ego reacts to: a lane change that waits
+    for a gap would make the traffic beside it part of the conflict.
+    """
     neighbours = [lane for lane in lanes if abs(lane[2] - ego_lane[2]) == 1]
     if not neighbours or script.rng.random() < 0.5:
+        script.ego.enable_lane_change = False
         return []
-    lane = neighbours[int(script.rng.integers(0, len(neighbours)))]
-    return [(lane, ego_s - 40.0, ego_s + distance + 40.0)]
+    escape = neighbours[int(script.rng.integers(0, len(neighbours)))]
+    return [(lane, ego_s - 40.0, None if lane == escape else ego_s + distance + 40.0) for lane in neighbours]
 
 
 def highway(script: Script) -> None:
@@ -61,7 +70,7 @@ def highway(script: Script) -> None:
     distance = script.uniform(130.0, 180.0)  # enters the 50 m radius after 3-5 s
     _cluster(script, ego_lane, ego_s + distance)
     populate(script, ego_lane, ego_s, ego_speed, clear_ahead=distance + 60.0,
-             keep_clear=_escape_lane(script, lanes, ego_lane, ego_s, distance))  # fmt: skip
+             keep_clear=_escape_lanes(script, lanes, ego_lane, ego_s, distance))  # fmt: skip
     shoulder_objects(script, ego_s)
 
 
@@ -74,7 +83,7 @@ def merge(script: Script) -> None:
     distance = script.uniform(110.0, 160.0)
     _cluster(script, ego_lane, ego_s + distance)
     populate(script, ego_lane, ego_s, ego_speed, clear_ahead=distance + 60.0,
-             keep_clear=_escape_lane(script, lanes, ego_lane, ego_s, distance))  # fmt: skip
+             keep_clear=_escape_lanes(script, lanes, ego_lane, ego_s, distance))  # fmt: skip
     shoulder_objects(script, ego_s)
 
 

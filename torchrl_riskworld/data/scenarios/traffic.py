@@ -24,6 +24,10 @@ def main_lanes(script: Script) -> list[tuple]:
     return [(*road, index) for index in range(lanes)]
 
 
+#: How far ahead of the ego :func:`populate` places traffic [m].
+POPULATED_AHEAD = 160.0
+
+
 def populate(
     script: Script,
     ego_lane: tuple,
@@ -31,7 +35,7 @@ def populate(
     ego_speed: float,
     *,
     keep_clear: list[tuple[tuple, float, float]] = (),
-    clear_ahead: float = 60.0,
+    clear_ahead: float | None = 60.0,
     lane_change_probability: float = 0.0,
 ) -> None:
     """Fill the main lanes around the ego with IDM traffic.
@@ -39,16 +43,21 @@ def populate(
     Args:
         script: the script being built.
         ego_lane, ego_s, ego_speed: where the ego starts [m], and its speed [m/s].
-        keep_clear: (lane, s_min, s_max) stretches kept empty for the recipe's own actors.
-        clear_ahead: the ego's lane is kept empty this far ahead of it [m].
+        keep_clear: (lane, s_min, s_max) stretches kept empty for the recipe's own actors
+            (``s_max`` None: to the end of the populated stretch).
+        clear_ahead: the ego's lane is kept empty this far ahead of it [m]; None: all of it
+            ahead. (IDM's gap term slows the ego for a leader up to ~150 m ahead, so a recipe
+            whose only actor must be the risk actor clears the whole lane.)
         lane_change_probability: share of distractors allowed to change lanes (MOBIL).
     """
     rng = script.rng
-    clear = [(ego_lane, ego_s - 35.0, ego_s + clear_ahead), *keep_clear]
+    clear = [(ego_lane, ego_s - 35.0, None if clear_ahead is None else ego_s + clear_ahead), *keep_clear]
     for lane in main_lanes(script):
         s = ego_s - 80.0 + rng.uniform(0.0, 15.0)
-        while s < ego_s + 160.0:
-            blocked = any(lane == c_lane and lo - 12.0 <= s <= hi + 12.0 for c_lane, lo, hi in clear)
+        while s < ego_s + POPULATED_AHEAD:
+            blocked = any(
+                lane == c_lane and lo - 12.0 <= s and (hi is None or s <= hi + 12.0) for c_lane, lo, hi in clear
+            )
             if not blocked:
                 truck = rng.random() < 0.15
                 same_lane = lane == ego_lane
