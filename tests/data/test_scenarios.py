@@ -1,5 +1,6 @@
 """Scene recipes and the label-completeness check: the ego reacts to the labelled actors only."""
 
+import numpy as np
 import pytest
 
 pytest.importorskip("highway_env")
@@ -65,18 +66,44 @@ def test_merge_ego_yields_in_its_lane():
         assert not _open("interactive", LAYOUTS["merge"][0], seed).ego.enable_lane_change
 
 
-def test_highway_obstacle_ego_stops_or_has_a_free_lane_to_pass():
-    """Either the ego keeps its lane (it stops), or a lane beside it is empty from behind it to the end."""
+def test_highway_obstacle_ego_stops_or_passes_through_an_empty_lane():
+    """The ego keeps its lane until it is close; then either it stops, or a wholly empty lane beside it lets it pass."""
     variants = set()
     for seed in range(12):
-        script = _open("obstacle", FOUR_LANES, seed)
-        ego = script.ego
-        if not ego.enable_lane_change:
-            variants.add("stop")
-            continue
-        variants.add("pass")
-        ego_s = ego.lane.local_coordinates(ego.position)[0]
-        _, _, index = ego.lane_index
-        neighbours = [("0", "1", i) for i in (index - 1, index + 1) if 0 <= i < 4]
-        assert any(_vehicles_ahead_in_lane(script, lane, ego_s - 28.0) == [] for lane in neighbours)
+        script, sim = open_scene("obstacle", FOUR_LANES, seed, render=False)
+        try:
+            ego = script.ego
+            assert not ego.enable_lane_change
+            if not script.conditions:
+                variants.add("stop")
+                continue
+            variants.add("pass")
+            _, _, index = ego.lane_index
+            neighbours = [("0", "1", i) for i in (index - 1, index + 1) if 0 <= i < 4]
+            assert any(_vehicles_ahead_in_lane(script, lane, -1e9) == [] for lane in neighbours)
+            lane, obstacle = ego.lane_index, script.risk[0]
+            gaps = []  # ego-obstacle distance on every frame the ego is bound for another lane [m]
+
+            def watch(frame, ego=ego, lane=lane, obstacle=obstacle, gaps=gaps):
+                if ego.target_lane_index != lane:
+                    gaps.append(float(np.linalg.norm(obstacle.position - ego.position)))
+
+            sim.callbacks.append(watch)
+            sim.run(script.num_frames)
+            # It heads for the empty lane only once it is within 50 m of the obstacle, and passes it.
+            assert ego.lane_index != lane and gaps and gaps[0] <= 52.0
+        finally:
+            sim.close()
     assert variants == {"stop", "pass"}
+
+
+def test_script_when_fires_once_at_the_first_frame_its_condition_holds():
+    from torchrl_riskworld.data.scenarios.script import Script
+
+    script = Script(TWO_LANES, np.random.default_rng(0), 10, place=lambda s: None)
+    state, fired = {"ready": False}, []
+    script.when(lambda: state["ready"], lambda: fired.append(frame))
+    for frame in range(6):
+        state["ready"] = frame >= 3
+        script.on_frame(frame)
+    assert fired == [3] and script.conditions == []

@@ -3,14 +3,16 @@
 Recipes put a cluster of one to three objects (cones, a barrier, debris) in the ego's lane ahead,
 on highways, on the main road of merges, on the approach to an intersection and on a roundabout
 entry; the ego's IDM treats them as a stopped leader. On highways and merges half of the scenes
-leave the lanes beside the obstacle free and MOBIL changes lane to pass it; in the others the ego
-keeps its lane and stops. Every object of the cluster that lies
+leave the lanes beside the obstacle free and MOBIL changes lane to pass it once the ego is close;
+in the others the ego keeps its lane and stops. Every object of the cluster that lies
 in the ego's lane is annotated, the one the ego reaches first listed first (RiskBench lists 1-6
 ids). Annotation: [a, b] from the first frame the box TTC to it falls below ``obstacle_ttc`` to
 the last frame before the ego has passed it (the clip's end if it never does).
 """
 
 from __future__ import annotations
+
+import math
 
 import torch
 
@@ -47,18 +49,32 @@ def _cluster(script: Script, lane, s: float) -> None:
 def _escape_lanes(script: Script, lanes, ego_lane, ego_s: float, distance: float) -> list:
     """The stretches :func:`populate` keeps clear so that the ego can pass the obstacle; [] when it must stop.
 
-    Half of the clips free the lanes beside the ego's around the obstacle, so that MOBIL changes lane
-    and passes it, with one of them (the escape lane) empty ahead, so that the ego meets no one there
-    either; in the others the ego keeps its lane (``enable_lane_change`` is turned off) and stops
-    behind it. Either way the obstacle is the only thing the ego reacts to: a lane change that waits
-    for a gap would make the traffic beside it part of the conflict.
+    Half of the clips free the lanes beside the ego's around the obstacle, one of them (the escape
+    lane) wholly, so that the ego neither waits for a follower there nor meets a leader; the ego
+    keeps its lane until it is 25-50 m from the obstacle, then MOBIL changes lane and passes it (a
+    driver does not swerve 150 m before a cone, and IDM's gap term would make MOBIL do so). In the
+    others the ego keeps its lane and stops behind it. Either way the obstacle is the only thing the
+    ego reacts to: a lane change that waits for a gap would make the traffic beside it part of the
+    conflict.
     """
+    ego = script.ego
+    ego.enable_lane_change = False
     neighbours = [lane for lane in lanes if abs(lane[2] - ego_lane[2]) == 1]
     if not neighbours or script.rng.random() < 0.5:
-        script.ego.enable_lane_change = False
         return []
     escape = neighbours[int(script.rng.integers(0, len(neighbours)))]
-    return [(lane, ego_s - 40.0, None if lane == escape else ego_s + distance + 40.0) for lane in neighbours]
+    own_lane, obstacle_s, decide_at = ego.lane, ego_s + distance, script.uniform(25.0, 50.0)
+
+    def close() -> bool:
+        return obstacle_s - own_lane.local_coordinates(ego.position)[0] < decide_at
+
+    def pass_it() -> None:
+        ego.enable_lane_change = True
+
+    script.when(close, pass_it)
+    # The escape lane is empty behind the ego too: a faster follower there would make MOBIL wait for it.
+    return [(lane, -math.inf, None) if lane == escape else (lane, ego_s - 40.0, ego_s + distance + 40.0)
+            for lane in neighbours]  # fmt: skip
 
 
 def highway(script: Script) -> None:

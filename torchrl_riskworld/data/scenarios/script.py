@@ -37,7 +37,8 @@ class Script:
     """A scene, built at env reset, and the frame callbacks that script it.
 
     Recipes fill it while building: ``ego`` (the IDM-driven ego), ``risk`` (the actors the
-    recipe intends as risk sources, main first) and ``triggers`` (frame -> callbacks).
+    recipe intends as risk sources, main first), ``triggers`` (frame -> callbacks) and
+    ``conditions`` (callbacks waiting for a condition on the scene, :meth:`when`).
 
     Args:
         layout: the road layout.
@@ -53,13 +54,14 @@ class Script:
     ego: object = None
     risk: list = field(default_factory=list)
     triggers: dict[int, list[Callable[[], None]]] = field(default_factory=dict)
+    conditions: list[tuple[Callable[[], bool], Callable[[], None]]] = field(default_factory=list)
     road: object = None
 
     def build(self, env) -> None:
         """The Simulation's scene builder: road, then vehicles, then the ego as controlled vehicle."""
         build_road(env, self.layout)
         self.road = env.road
-        self.risk, self.triggers = [], {}
+        self.risk, self.triggers, self.conditions = [], {}, []
         self.place(self)
         if self.ego is None:
             raise RuntimeError("the recipe placed no ego")
@@ -69,9 +71,20 @@ class Script:
         """Run ``callback`` just before simulating ``frame``."""
         self.triggers.setdefault(frame, []).append(callback)
 
+    def when(self, condition: Callable[[], bool], callback: Callable[[], None]) -> None:
+        """Run ``callback`` once, just before simulating the first frame at which ``condition()`` holds."""
+        self.conditions.append((condition, callback))
+
     def on_frame(self, frame: int) -> None:
         for callback in self.triggers.get(frame, []):
             callback()
+        waiting = []
+        for condition, callback in self.conditions:
+            if condition():
+                callback()
+            else:
+                waiting.append((condition, callback))
+        self.conditions = waiting
 
     # Shorthands for the recipes.
     def vehicle(self, lane_index, s, speed, **kwargs):
