@@ -8,7 +8,8 @@
    acceleration and yaw rate) trained by :func:`torchrl_riskworld.training.main` on ``--data`` into
    ``OUT/model`` (the library's recipe; windows carry the logged ego actions), or ``--checkpoint``.
 2. Real env: :func:`torchrl_riskworld.rl.make_highway_env`, the library's scenario recipes on the
-   ``--split`` maps with the recipe's IDM ego taking a discrete command per 50 ms frame
+   ``--split`` maps (the scenes the dataset generator accepts; ``--no-accepted-only``: raw draws)
+   with the recipe's IDM ego taking a discrete command per 50 ms frame
    (``follow``: the IDM itself, ``brake``, ``keep_lane``; :data:`torchrl_riskworld.rl.ACTIONS`).
 3. Agent: at every frame the last K observed frames become the model's window, and each command
    is scored in the imagination env (:class:`~torchrl_riskworld.rl.model_based.ObjectImaginationEnv`)
@@ -60,6 +61,10 @@ class Args:
                                            "choices": ("interactive", "collision", "obstacle", "non-interactive")})  # fmt: skip
     family: str = field(default="highway", metadata={"help": "road family of the scenes"})
     split: str = field(default="test", metadata={"help": "maps the scenes are drawn on", "choices": ("train", "val", "test")})
+    accepted_only: bool = field(
+        default=True, metadata={"help": "only scenes the dataset generator accepts (each reset runs it once); "
+                                        "--no-accepted-only: the recipe's raw draws"}
+    )
     episodes: int = field(default=5, metadata={"help": "scenes per scenario type (each driven by every policy)"})
     max_steps: int | None = field(default=None, metadata={"help": "frames per episode (default: the scenario's length)"})
     plan_steps: int | None = field(default=None, metadata={"help": "imagined frames per plan (default: the model's H)"})
@@ -167,7 +172,7 @@ def main(argv: list[str] | None = None) -> dict:
     bar = tqdm(total=len(args.scenarios) * args.episodes * len(POLICIES), desc="episodes", disable=not args.progress)
     for scenario in args.scenarios:
         env = make_highway_env(scenario=scenario, family=args.family, split=args.split, max_objects=N,
-                               max_steps=args.max_steps)  # fmt: skip
+                               max_steps=args.max_steps, accepted_only=args.accepted_only)  # fmt: skip
         try:
             for e in range(args.episodes):
                 for policy in POLICIES:

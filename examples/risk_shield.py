@@ -4,7 +4,8 @@
     python examples/risk_shield.py --tiny --scenarios 1 --max-steps 20 --family intersection   # smoke test
 
 1. Env: :func:`torchrl_riskworld.rl.make_highway_env`, the library's scripted scenes of each
-   ``--types`` scenario type on the ``--split`` maps (held-out by default), with
+   ``--types`` scenario type on the ``--split`` maps (held-out by default), by default only those
+   the dataset generator accepts (``--no-accepted-only``: the recipes' raw draws), with
    :class:`~torchrl_riskworld.rl.RiskMonitor` running the model causally at every 50 ms frame.
 2. Base policy: highway-env's IDM/MOBIL ego as the recipe placed it (action ``follow``), or any
    TensorDict policy passed to :func:`evaluate` (it writes ``"action"``, one of
@@ -59,6 +60,10 @@ class Args:
     )
     split: str = field(
         default="test", metadata={"help": "maps the scenes are drawn on", "choices": ("train", "val", "test")}
+    )
+    accepted_only: bool = field(
+        default=True, metadata={"help": "only scenes the dataset generator accepts (each reset runs it once); "
+                                        "--no-accepted-only: the recipe's raw draws"}
     )
     ttr_threshold: float = field(
         default=1.5, metadata={"help": "shield when a flagged object's time-to-risk is below this [s]"}
@@ -179,7 +184,8 @@ def evaluate(args: Args, base_policy: Callable | None = None) -> dict:
     bar = tqdm(total=2 * len(args.types) * args.scenarios, desc="scenes", disable=not args.progress)
     for scenario in args.types:
         env = TransformedEnv(make_highway_env(scenario=scenario, family=args.family, split=args.split,
-                                              max_objects=max_objects, max_steps=args.max_steps), monitor)  # fmt: skip
+                                              max_objects=max_objects, max_steps=args.max_steps,
+                                              accepted_only=args.accepted_only), monitor)  # fmt: skip
         results[scenario] = {}
         for name, guard in (("base", None), ("shielded", shield)):
             episodes = []

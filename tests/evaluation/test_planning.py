@@ -98,9 +98,13 @@ def test_windowed_baselines_match_the_whole_recording():
 
 
 def obstacle_scene(script):
-    """An obstacle 60 m ahead in the ego's lane, the other lane empty."""
-    script.ego = script.vehicle(("0", "1", 0), 100.0, 20.0, target_speed=20.0)
+    """An obstacle 60 m ahead in the ego's lane, the other lane empty; a trigger lets the ego change lanes.
+
+    (As the obstacle recipes do: ``--ego-lane-changes off`` must hold against the script's triggers.)
+    """
+    ego = script.ego = script.vehicle(("0", "1", 0), 100.0, 20.0, target_speed=20.0, lane_change=False)
     script.risk.append(script.obstacle(("0", "1", 0), 160.0))
+    script.when(lambda: True, lambda: setattr(ego, "enable_lane_change", True))
 
 
 class LaneRecorder:

@@ -114,6 +114,30 @@ def test_the_blind_ego_crashes_in_a_collision_scene_and_the_episode_ends():
     env.close()
 
 
+def test_accepted_only_builds_the_generators_scene():
+    from torchrl_riskworld.data.scenarios.episode import generate_clip, scene_seed
+    from torchrl_riskworld.data.scenarios.roads import layouts_in
+
+    env = highway_gym_env("interactive", seed=1, accepted_only=True, **FAST)
+    raw = highway_gym_env("interactive", seed=1, **FAST)
+    drawn = []
+    for _ in range(2):
+        info = env.reset()[1]
+        raw.reset()  # the same draws (layout, seed) without the generator
+        layout = next(lay for lay in layouts_in(FAST["family"], "test") if lay.layout_id == info["layout"])
+        seed = raw._info()["scene_seed"]
+        _, annotation = generate_clip("interactive", layout, seed, render=False)
+        assert info["scene_seed"] == scene_seed(seed, annotation.extra["attempts"] - 1)
+        drawn.append(info["scene_seed"])
+        # The plain IDM ego yields without a collision on an accepted interactive scene.
+        terminated = truncated = False
+        while not (terminated or truncated):
+            _, _, terminated, truncated, info = env.step(FOLLOW)
+        assert truncated and not info["crashed"]
+    assert drawn[0] != drawn[1]
+    env.close(), raw.close()
+
+
 def test_max_steps_truncates_and_seeds_reproduce_scenes():
     one, two = (highway_gym_env("interactive", seed=3, max_steps=4, **FAST) for _ in range(2))
     (a, info_a), (b, info_b) = one.reset(), two.reset()

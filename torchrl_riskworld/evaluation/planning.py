@@ -300,8 +300,6 @@ def run_episode(scenario: PlanningScenario, selector, *, ego_lane_changes: bool 
             ego = script.ego
             if not hasattr(ego, "perceives"):
                 raise TypeError(f"{scenario.name}: the ego ({type(ego).__name__}) cannot have its perception restricted")
-            if not ego_lane_changes:
-                ego.enable_lane_change = False
             if not script.risk:
                 raise ValueError(f"{scenario.name}: the recipe scripted no risk actor")
             episode = Episode(scenario, script, sim)
@@ -314,6 +312,8 @@ def run_episode(scenario: PlanningScenario, selector, *, ego_lane_changes: bool 
             def perceive(frame: int) -> None:
                 measure()  # the state of frame - 1, before it is stepped
                 ego.perceives = selector.perceived(episode)
+                if not ego_lane_changes:  # after the script's triggers, which may enable lane changes
+                    ego.enable_lane_change = False
 
             sim.callbacks.append(perceive)
             sim.run(script.num_frames, until=lambda s: bool(s.ego.crashed))

@@ -25,8 +25,10 @@ Observation (a TensorDict in the schema of ``docs/schema.md``, no batch dims for
 
 Reward: ``speed / reward_speed`` per step, minus ``collision_penalty`` on the step the ego crashes.
 ``terminated`` when the ego crashes, ``truncated`` after ``max_steps`` steps (the scenario type's
-simulated length by default). The scene is not checked against its label rules (that needs the
-future): a collision scene is one where the base driver is scripted to collide.
+simulated length by default). By default a scene is the recipe's draw, not checked against the
+label rules: a collision scene is one where the base driver is scripted to collide, and an
+interactive one may end in a crash the generator would have rejected. ``accepted_only=True``
+builds only scenes the dataset generator accepts (one unrendered generation per reset).
 
 Examples:
     >>> from torchrl.envs import check_env_specs
@@ -48,7 +50,13 @@ import torch
 
 from torchrl_riskworld import keys
 from torchrl_riskworld.data.clips import observation_windows
-from torchrl_riskworld.data.scenarios.episode import SCENARIO_MODULES, open_scene
+from torchrl_riskworld.data.scenarios.episode import (
+    SCENARIO_MODULES,
+    GenerationFailed,
+    generate_clip,
+    open_scene,
+    scene_seed,
+)
 from torchrl_riskworld.data.scenarios.roads import SPLITS, layouts_in
 from torchrl_riskworld.data.scenarios.script import Rejected
 from torchrl_riskworld.data.scenarios.simulation import Simulation, import_highway_env
@@ -81,6 +89,12 @@ class HighwayScenarioEnv:
         seed: seeds the episode draws (``reset(seed=...)`` reseeds).
         max_attempts: scenes drawn per reset before giving up (a recipe may refuse a draw that does
             not fit the layout).
+        accepted_only: draw only scenes the dataset generator accepts: each reset runs
+            :func:`~torchrl_riskworld.data.scenarios.episode.generate_clip` (unrendered, 1-3 s) for
+            the drawn seed and builds the scene it kept, so an interactive episode is one whose
+            plain IDM ego yields without a collision and a collision episode one whose plain ego
+            crashes into the scripted actor (the label checks of ``docs/data.md``). False: the
+            recipe's raw draw, which the generator might have rejected (faster).
     """
 
     metadata = {"render_modes": []}
@@ -99,6 +113,7 @@ class HighwayScenarioEnv:
         collision_penalty: float = COLLISION_PENALTY,
         seed: int | None = None,
         max_attempts: int = 30,
+        accepted_only: bool = False,
     ):
         from gymnasium import spaces
 
@@ -131,6 +146,7 @@ class HighwayScenarioEnv:
             raise ValueError(f"max_steps must be >= 1, got {max_steps!r}")
         self.brake_deceleration, self.reward_speed = float(brake_deceleration), float(reward_speed)
         self.collision_penalty, self.max_attempts = float(collision_penalty), int(max_attempts)
+        self.accepted_only = bool(accepted_only)
         N, F_obj, F_ego = max_objects, len(keys.OBJECT_STATE_FIELDS), len(keys.EGO_STATE_FIELDS)
         real = partial(spaces.Box, low=-np.inf, high=np.inf, dtype=np.float32)
         self.observation_space = spaces.Dict({
@@ -160,14 +176,15 @@ class HighwayScenarioEnv:
             family = self.families[int(self.np_random.integers(len(self.families)))]
             layouts = layouts_in(family, self.split)
             layout = layouts[int(self.np_random.integers(len(layouts)))]
-            scene_seed = int(self.np_random.integers(2**31))
+            seed = int(self.np_random.integers(2**31))
             try:
-                _, sim = open_scene(self.scenario, layout, scene_seed, render=False)
-            except Rejected as reason:
-                reasons.append(f"{layout.layout_id} seed {scene_seed}: {reason}")
+                seed_of_scene = self._accepted_scene(layout, seed) if self.accepted_only else seed
+                _, sim = open_scene(self.scenario, layout, seed_of_scene, render=False)
+            except (Rejected, GenerationFailed) as reason:
+                reasons.append(f"{layout.layout_id} seed {seed}: {str(reason).splitlines()[0]}")
                 continue
             _take_commands(sim.ego)
-            self.sim, self.layout, self.scene_seed, self.steps = sim, layout, scene_seed, 0
+            self.sim, self.layout, self.scene_seed, self.steps = sim, layout, seed_of_scene, 0
             return self._observation(), self._info()
         raise RuntimeError(
             f"no {self.scenario} scene could be built in {self.max_attempts} draws:\n  "
@@ -194,6 +211,11 @@ class HighwayScenarioEnv:
         self._close_sim()
 
     # --- internals ------------------------------------------------------------------------------
+    def _accepted_scene(self, layout, seed: int) -> int:
+        # The generator's clip for this seed: the sub-seed of the scene it accepted.
+        _, annotation = generate_clip(self.scenario, layout, seed, render=False)
+        return scene_seed(seed, annotation.extra["attempts"] - 1)
+
     def _close_sim(self) -> None:
         if self.sim is not None:
             self.sim.close()
