@@ -25,7 +25,7 @@ import torch
 
 from torchrl_riskworld import keys
 from torchrl_riskworld.data.clips import ClipDataset
-from torchrl_riskworld.evaluation.metrics import load_metadata, precision_recall_f1
+from torchrl_riskworld.evaluation.pairs import DEFAULT_GRID, pairs, threshold_sweep
 
 Scores = dict[str, dict[str, dict[int, dict[str, float]]]]  # {type: {scenario: {frame: {actor_id: score}}}}
 
@@ -33,8 +33,6 @@ Scores = dict[str, dict[str, dict[int, dict[str, float]]]]  # {type: {scenario: 
 #: type (a label) and the ego's logged future actions (what the ego did after t).
 NOT_INPUTS = (keys.TARGET, keys.WINDOW, keys.SCENARIO_TYPE, keys.EGO_FUTURE_ACTION)
 
-#: Default grid of thresholds tried by :func:`choose_threshold`: 0.01, 0.02, …, 0.99.
-DEFAULT_GRID = tuple(round(0.01 * i, 2) for i in range(1, 100))
 
 
 def model_inputs(window, *, logged_actions: bool = False):
@@ -121,24 +119,6 @@ def threshold_predictions(scores: Mapping, eta: float) -> dict:
     return {k: threshold_predictions(v, eta) if isinstance(v, Mapping) else bool(v >= eta) for k, v in scores.items()}
 
 
-def _labelled_pairs(scores_by_type: Mapping, metadata_dir: str | os.PathLike) -> tuple[torch.Tensor, torch.Tensor]:
-    # Every listed (scenario, frame, actor) pair of every type: its score and whether it is positive.
-    values, labels = [], []
-    for scenario_type, scenarios in scores_by_type.items():
-        if not scenarios:
-            continue
-        truth = load_metadata(metadata_dir, scenario_type)
-        missing = [s for s in scenarios if s not in truth]
-        if missing:
-            raise ValueError(f"{scenario_type}: scenarios missing from the metadata in {metadata_dir}: {missing[:5]}")
-        for scenario, frames in scenarios.items():
-            for frame, actors in frames.items():
-                for actor, value in actors.items():
-                    values.append(float(value))
-                    labels.append(truth[scenario].positive(int(frame), actor))
-    return torch.tensor(values, dtype=torch.float64), torch.tensor(labels, dtype=torch.bool)
-
-
 def choose_threshold(
     scores_by_type: Mapping, metadata_dir: str | os.PathLike, grid: Sequence[float] = DEFAULT_GRID
 ) -> tuple[float, float]:
@@ -155,16 +135,5 @@ def choose_threshold(
     Returns:
         ``(eta, f1)``.
     """
-    if len(grid) == 0:
-        raise ValueError("grid must hold at least one threshold")
-    values, labels = _labelled_pairs(scores_by_type, metadata_dir)
-    best_eta, best_f1 = float(grid[0]), -1.0
-    for eta in grid:
-        flagged = values >= eta
-        tp = int((flagged & labels).sum())
-        fp = int((flagged & ~labels).sum())
-        fn = int((~flagged & labels).sum())
-        _, _, f1 = precision_recall_f1(tp, fp, fn)
-        if f1 > best_f1:
-            best_eta, best_f1 = float(eta), float(f1)
-    return best_eta, best_f1
+    best = threshold_sweep(pairs(scores_by_type, metadata_dir), grid)["best"]
+    return best["threshold"], best["all_f1"]
