@@ -100,6 +100,15 @@ def update_extra(path: str | os.PathLike, values: dict[str, Any]) -> Path:
     return save_atomic(path, payload)
 
 
+def checkpoint_temperature(path: str | os.PathLike) -> float:
+    """The object-score temperature T stored in a checkpoint's ``extra["temperature"]``, 1.0 when none is.
+
+    ``python -m torchrl_riskworld.evaluation.calibration --write-temperature`` fits T on validation
+    and stores it (``evaluation.calibration.store_temperature``); the risk monitor reports σ(r / T).
+    """
+    return float(load_checkpoint(path)["extra"].get("temperature", 1.0))
+
+
 def resolve_features(path: str | os.PathLike, cfg: RiskWorldConfig, features: str | None = "auto") -> str | None:
     """The feature-cache tag to read for a checkpoint's model.
 

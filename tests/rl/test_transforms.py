@@ -9,7 +9,7 @@ from torchrl.envs import SerialEnv, TransformedEnv, check_env_specs
 
 from tests.rl.scripted_frames import ScriptedFrames, closed_form_model
 from torchrl_riskworld import RiskWorldConfig, keys, make_riskworld
-from torchrl_riskworld.checkpoint import save_checkpoint
+from torchrl_riskworld.checkpoint import save_checkpoint, update_extra
 from torchrl_riskworld.rl import RiskMonitor, make_highway_env
 
 INF = math.inf
@@ -140,13 +140,30 @@ def test_refuses_models_with_video_features_and_bad_arguments():
         RiskMonitor(closed_form_model(), history_len=4)(TensorDict({}, batch_size=[]))
 
 
-def test_from_checkpoint_takes_k_and_eta(tmp_path):
+def test_from_checkpoint_takes_k_eta_and_the_stored_temperature(tmp_path):
     cfg = RiskWorldConfig.tiny(use_world_features=False)
     path = save_checkpoint(tmp_path / "ckpt.pt", model=make_riskworld(cfg), optimizer=None, config=cfg, epoch=1,
                            step=1, best_metric=None, threshold=0.35, data_hash=None)  # fmt: skip
     monitor = RiskMonitor.from_checkpoint(path)
     assert (monitor.history_len, monitor.threshold, monitor.max_objects) == (cfg.history_len, 0.35, cfg.max_objects)
-    assert not monitor.model.training
+    assert monitor.temperature == 1.0 and not monitor.model.training
+    update_extra(path, {"temperature": 1.7})  # what calibration --write-temperature stores
+    assert RiskMonitor.from_checkpoint(path).temperature == 1.7
+    assert RiskMonitor.from_checkpoint(path, temperature=1.0).temperature == 1.0
+
+
+def test_temperature_rescales_the_risk_but_keeps_the_flags():
+    # logit = 12 - gap; at gap 8, σ(4) = 0.982 >= η = 0.9, but σ(4 / 2) = 0.881 < η: still flagged.
+    plain, _ = monitored([[8.0, 16.0]], threshold=0.9)
+    tempered, _ = monitored([[8.0, 16.0]], threshold=0.9, temperature=2.0)
+    a, b = plain.reset(), tempered.reset()
+    # slots: [padding, padding, farthest, nearest]
+    torch.testing.assert_close(b.get(keys.MONITOR_RISK), torch.tensor([[0.0, 0.0, sigmoid(-2.0), sigmoid(2.0)]]))
+    assert a.get(keys.MONITOR_FLAG).tolist() == b.get(keys.MONITOR_FLAG).tolist() == [[False, False, False, True]]
+    assert a.get(keys.MONITOR_TOP_ACTOR).tolist() == b.get(keys.MONITOR_TOP_ACTOR).tolist()
+    for bad in (0.0, -1.0, math.inf, math.nan):
+        with pytest.raises(ValueError, match="temperature"):
+            RiskMonitor(closed_form_model(), history_len=3, temperature=bad)
 
 
 @pytest.mark.slow

@@ -38,7 +38,9 @@ from torch import Tensor
 
 from torchrl_riskworld import keys
 from torchrl_riskworld.checkpoint import (
-    load_checkpoint,
+    checkpoint_temperature as checkpoint_temperature,  # re-exported: reads back what store_temperature writes
+)
+from torchrl_riskworld.checkpoint import (
     model_from_checkpoint,
     resolve_features,
     update_extra,
@@ -219,11 +221,6 @@ def store_temperature(checkpoint: str | os.PathLike, temperature: float, fit: Ma
     if not (temperature > 0 and math.isfinite(temperature)):
         raise ValueError(f"temperature must be finite and > 0, got {temperature}")
     return update_extra(checkpoint, {"temperature": float(temperature), "temperature_fit": dict(fit or {})})
-
-
-def checkpoint_temperature(checkpoint: str | os.PathLike) -> float:
-    """The temperature stored by :func:`store_temperature`, 1.0 when none is."""
-    return float(load_checkpoint(checkpoint)["extra"].get("temperature", 1.0))
 
 
 # --- the figure ----------------------------------------------------------------------------------

@@ -81,6 +81,11 @@ class RiskMonitor(Transform):
             mode without gradients; it writes ``keys.RISK_LOGIT``, ``keys.TTR``, ``keys.MIN_DIST``.
         history_len: K, frames of history the model reads (its ``cfg.history_len``).
         threshold: η, the decision threshold on σ(r) behind ``("monitor", "flag")``.
+        temperature: T > 0: ``("monitor", "risk")`` is σ(r / T), the score recalibrated by a
+            temperature fitted on validation (``evaluation.calibration --write-temperature``;
+            ``from_checkpoint`` reads the checkpoint's, 1.0 when none is stored). The flag keeps
+            the operating point η was chosen at: it is σ(r) ≥ η whatever T, so T changes the
+            reported probability, not which objects are flagged.
         fill: ttr where the risk curve never crosses, and ttr / min_dist in padded slots
             (+inf: "no risk within the horizon"; pass a finite value such as the horizon in
             seconds to feed the keys to a network).
@@ -108,6 +113,7 @@ class RiskMonitor(Transform):
         *,
         history_len: int,
         threshold: float = 0.5,
+        temperature: float = 1.0,
         fill: float = math.inf,
         in_keys: Sequence[NestedKey] | None = None,
         out_keys: Sequence[NestedKey] | None = None,
@@ -131,12 +137,15 @@ class RiskMonitor(Transform):
             raise ValueError(f"history_len must be an int >= 1, got {history_len!r}")
         if not 0.0 < threshold < 1.0:
             raise ValueError(f"threshold must lie in (0, 1), got {threshold}")
+        if not (temperature > 0 and math.isfinite(temperature)):
+            raise ValueError(f"temperature must be finite and > 0, got {temperature}")
         if math.isnan(fill):
             raise ValueError("fill must not be NaN")
         self.model = model.eval()
         # A model with sampled rollouts (modules.uncertainty.SampledRollouts) also gives the risk's spread.
         self.with_spread = keys.RISK_STD in set(getattr(model, "out_keys", ()))
         self.history_len, self.threshold, self.fill = history_len, float(threshold), float(fill)
+        self.temperature = float(temperature)
         self._reset_key = reset_key
         self.num_threads = num_threads
         self.max_objects = max_objects
@@ -145,12 +154,14 @@ class RiskMonitor(Transform):
 
     @classmethod
     def from_checkpoint(cls, path: str | os.PathLike, *, device: torch.device | str = "cpu", **kwargs) -> RiskMonitor:
-        """A monitor running a trained checkpoint (on ``device``), with its K, N and validation threshold η."""
-        from torchrl_riskworld.checkpoint import model_from_checkpoint
+        """A monitor running a trained checkpoint (on ``device``), with its K, N, validation threshold η
+        and stored temperature T (1.0 when none is)."""
+        from torchrl_riskworld.checkpoint import checkpoint_temperature, model_from_checkpoint
 
         model, cfg, eta = model_from_checkpoint(path)
         model = model.to(device)
         kwargs.setdefault("threshold", eta)
+        kwargs.setdefault("temperature", checkpoint_temperature(path))
         kwargs.setdefault("max_objects", cfg.max_objects)
         return cls(model, history_len=cfg.history_len, **kwargs)
 
@@ -264,10 +275,11 @@ class RiskMonitor(Transform):
         device = parameter.device if parameter is not None else torch.device("cpu")
         out = self.model(windows.to(device)).to("cpu")
         mask = out.get(keys.OBJECT_MASK)  # [B, N] window slots
-        risk = torch.sigmoid(out.get(keys.RISK_LOGIT)).masked_fill(~mask, 0.0)
+        logit = out.get(keys.RISK_LOGIT)
+        risk = torch.sigmoid(logit / self.temperature).masked_fill(~mask, 0.0)  # same order as σ(r)
         ttr = out.get(keys.TTR).nan_to_num(nan=self.fill).masked_fill(~mask, self.fill)
         min_dist = out.get(keys.MIN_DIST).masked_fill(~mask, self.fill)
-        flag = mask & (risk >= self.threshold)
+        flag = mask & (torch.sigmoid(logit) >= self.threshold)
         window_ids = out.get(keys.OBJECT_ID)  # [B, N], -1 padding
         top_slot = risk.masked_fill(~flag, -1.0).argmax(-1, keepdim=True)  # [B, 1]
         top = torch.where(flag.any(-1), window_ids.gather(-1, top_slot).squeeze(-1), -1)  # [B]
@@ -294,4 +306,5 @@ class RiskMonitor(Transform):
         })  # fmt: skip
 
     def extra_repr(self) -> str:
-        return f"history_len={self.history_len}, threshold={self.threshold}, fill={self.fill}"
+        return (f"history_len={self.history_len}, threshold={self.threshold}, temperature={self.temperature}, "
+                f"fill={self.fill}")  # fmt: skip
