@@ -34,7 +34,7 @@ def populate(
     ego_s: float,
     ego_speed: float,
     *,
-    keep_clear: list[tuple[tuple, float, float]] = (),
+    keep_clear: list[tuple[tuple, float, float | None]] = (),
     clear_ahead: float | None = 60.0,
     lane_change_probability: float = 0.0,
 ) -> None:
