@@ -362,7 +362,7 @@ def planning_scenarios(scenario_type: str, count: int, seed: int, *, max_skipped
     named like the clip. A clip the generator fails on is skipped (``on_skip`` gets the reason)
     and the next one taken, at most ``max_skipped`` times.
     """
-    from torchrl_riskworld.data.scenarios.episode import GenerationFailed, generate_clip, scene_seed
+    from torchrl_riskworld.data.scenarios.episode import GenerationFailed, accepted_scene_seed, generate_clip
     from torchrl_riskworld.data.scenarios.roads import layouts_in
 
     if count < 1:
@@ -381,8 +381,7 @@ def planning_scenarios(scenario_type: str, count: int, seed: int, *, max_skipped
             if skipped > max_skipped:
                 raise
             continue
-        seed_of_scene = scene_seed(job.seed, annotation.extra["attempts"] - 1)
-        scenarios.append(PlanningScenario(annotation.name, scenario_type, layout, seed_of_scene))
+        scenarios.append(PlanningScenario(annotation.name, scenario_type, layout, accepted_scene_seed(annotation)))
         if bar is not None:
             bar.update()
         if len(scenarios) == count:

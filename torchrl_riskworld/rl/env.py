@@ -53,9 +53,9 @@ from torchrl_riskworld.data.clips import observation_windows
 from torchrl_riskworld.data.scenarios.episode import (
     SCENARIO_MODULES,
     GenerationFailed,
+    accepted_scene_seed,
     generate_clip,
     open_scene,
-    scene_seed,
 )
 from torchrl_riskworld.data.scenarios.roads import SPLITS, layouts_in
 from torchrl_riskworld.data.scenarios.script import Rejected
@@ -213,8 +213,7 @@ class HighwayScenarioEnv:
     # --- internals ------------------------------------------------------------------------------
     def _accepted_scene(self, layout, seed: int) -> int:
         # The generator's clip for this seed: the sub-seed of the scene it accepted.
-        _, annotation = generate_clip(self.scenario, layout, seed, render=False)
-        return scene_seed(seed, annotation.extra["attempts"] - 1)
+        return accepted_scene_seed(generate_clip(self.scenario, layout, seed, render=False)[1])
 
     def _close_sim(self) -> None:
         if self.sim is not None:

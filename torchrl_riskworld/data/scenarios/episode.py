@@ -54,10 +54,15 @@ def clip_name(layout: Layout, index: int, seed: int) -> str:
 def scene_seed(seed: int, attempt: int) -> int:
     """The seed of the scene drawn at 0-based ``attempt`` for clip seed ``seed``.
 
-    A generated clip's scene is ``scene_seed(annotation.seed, annotation.extra["attempts"] - 1)``:
-    :func:`open_scene` with it rebuilds that scene (the planning-aware evaluation replays it).
+    A generated clip's scene is ``scene_seed(annotation.seed, annotation.extra["attempts"] - 1)``
+    (:func:`accepted_scene_seed`): :func:`open_scene` with it rebuilds that scene (the planning-aware evaluation replays it).
     """
     return zlib.crc32(f"{seed}:{attempt}".encode())
+
+
+def accepted_scene_seed(annotation: ClipAnnotation) -> int:
+    """The seed of the scene :func:`generate_clip` accepted for ``annotation``'s clip (for :func:`open_scene`)."""
+    return scene_seed(annotation.seed, annotation.extra["attempts"] - 1)
 
 
 def open_scene(scenario_type: str, layout: Layout, seed: int, *, render: bool, place=None,
