@@ -86,7 +86,7 @@ class RiskWorldConfig:
     history_len: int = 16
     horizon: int = 60
     max_objects: int = 64
-    object_feature_dim: int = 12
+    object_feature_dim: int = 14
     ego_feature_dim: int = 3
     visual_dim: int = 1024
     hidden_dim: int = 256

@@ -190,3 +190,41 @@ def box_gap(corners_a: Tensor, corners_b: Tensor) -> Tensor:
         _point_segment_distance(corners_b, corners_a, next_a).flatten(-2).amin(-1),
     )
     return torch.where(boxes_overlap(corners_a, corners_b), torch.zeros_like(gap), gap)
+
+
+def segment_hits_box(start: Tensor, end: Tensor, corners: Tensor) -> Tensor:
+    """Whether line segments cross (or touch) oriented rectangles: a sight-line test.
+
+    The segment is clipped against the rectangle's two slabs in the rectangle's own frame
+    (Liang–Barsky); a segment with an end inside the rectangle counts as crossing it.
+
+    Shapes:
+        start, end: [*, 2] [m]; corners: [*, 4, 2] [m] from :func:`box_corners`. Returns [*] bool.
+
+    Examples:
+        >>> import torch
+        >>> z = torch.zeros(())
+        >>> car = box_corners(torch.tensor([10.0, 0.0]), z, 4 + z, 2 + z)  # x in [8, 12], y in [-1, 1]
+        >>> o = torch.zeros(2)
+        >>> segment_hits_box(o, torch.tensor([20.0, 0.0]), car).item(), segment_hits_box(o, torch.tensor([20.0, 5.0]), car).item()
+        (True, False)
+        >>> segment_hits_box(o, torch.tensor([7.0, 0.0]), car).item()  # stops short of it
+        False
+    """
+    center = corners.mean(-2)  # [*, 2]
+    along = corners[..., 0, :] - corners[..., 1, :]  # front-left minus rear-left: the length axis
+    across = corners[..., 0, :] - corners[..., 3, :]  # front-left minus front-right: the width axis
+    half_length = torch.linalg.vector_norm(along, dim=-1) / 2
+    half_width = torch.linalg.vector_norm(across, dim=-1) / 2
+    axes = torch.stack((along / (2 * half_length.clamp_min(1e-9)).unsqueeze(-1),
+                        across / (2 * half_width.clamp_min(1e-9)).unsqueeze(-1)), dim=-2)  # [*, 2, 2]
+    p0 = torch.einsum("...ad,...d->...a", axes, start - center)  # [*, 2] in the box frame
+    delta = torch.einsum("...ad,...d->...a", axes, end - start)  # [*, 2]
+    half = torch.stack((half_length, half_width), dim=-1)  # [*, 2]
+    flat = delta.abs() < 1e-9
+    safe = torch.where(flat, torch.ones_like(delta), delta)
+    t_a, t_b = (-half - p0) / safe, (half - p0) / safe
+    enter = torch.where(flat, torch.full_like(delta, -math.inf), torch.minimum(t_a, t_b)).amax(-1).clamp_min(0.0)
+    leave = torch.where(flat, torch.full_like(delta, math.inf), torch.maximum(t_a, t_b)).amin(-1).clamp_max(1.0)
+    inside_flat = (~flat | (p0.abs() <= half)).all(-1)  # a segment parallel to a slab must lie within it
+    return inside_flat & (enter <= leave)

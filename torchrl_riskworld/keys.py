@@ -124,7 +124,8 @@ FUTURE_MASK = (TARGET, "future_mask")  # [*B, N, H] bool, future step logged
 
 # --- the feature layouts (the last dimension F) ----------------------------------------------
 #: Categories of the one-hot part of an object state, in order.
-OBJECT_CATEGORIES = ("car", "truck", "pedestrian", "obstacle")
+#: New categories are appended, so that stored category indices keep their meaning.
+OBJECT_CATEGORIES = ("car", "truck", "pedestrian", "obstacle", "motorcycle", "bicycle")
 #: Fields of ``OBJECT_STATE`` / ``OBJECT_HISTORY``, in the ego frame at t (x forward, y left).
 OBJECT_STATE_FIELDS = (
     "x",  # [m]
@@ -189,7 +190,7 @@ CLIP_EGO_LENGTH = (EGO_TRACK, "length")  # [T] [m]
 CLIP_EGO_WIDTH = (EGO_TRACK, "width")  # [T] [m]
 ACTORS = "actors"
 CLIP_ACTOR_ID = (ACTORS, "id")  # [T, M] int64, the slot's actor id (constant over T)
-CLIP_ACTOR_PRESENT = (ACTORS, "present")  # [T, M] bool, actor observed in this frame
+CLIP_ACTOR_PRESENT = (ACTORS, "present")  # [T, M] bool, actor recorded in this frame (ground truth, every actor)
 CLIP_ACTOR_XY = (ACTORS, "xy")  # [T, M, 2] [m]
 CLIP_ACTOR_HEADING = (ACTORS, "heading")  # [T, M] [rad]
 CLIP_ACTOR_VELOCITY = (ACTORS, "velocity")  # [T, M, 2] [m/s], world frame
@@ -198,4 +199,8 @@ CLIP_ACTOR_WIDTH = (ACTORS, "width")  # [T, M] [m]
 CLIP_ACTOR_CATEGORY = (ACTORS, "category")  # [T, M] int64, index into OBJECT_CATEGORIES
 CLIP_ACTOR_BOX = (ACTORS, "box")  # [T, M, 4] [px], x1 y1 x2 y2 in the frame's image
 CLIP_ACTOR_BOX_VISIBLE = (ACTORS, "box_visible")  # [T, M] bool, box inside the image
+# Perception (optional; data.perception): what a front camera detects. Absent = oracle perception.
+CLIP_ACTOR_DETECTED = (ACTORS, "detected")  # [T, M] bool, actor detected in this frame (a perception candidate)
+CLIP_ACTOR_OBSERVED_XY = (ACTORS, "observed_xy")  # [T, M, 2] [m], detected position (with noise), 0 where undetected
+CLIP_ACTOR_OBSERVED_VELOCITY = (ACTORS, "observed_velocity")  # [T, M, 2] [m/s], detected velocity (with noise)
 CLIP_RGB = "rgb"  # [T, Hpx, Wpx, 3] uint8, optional rendered frames (stored in frames.npz)

@@ -20,8 +20,8 @@ from torchrl_riskworld.data.labels import object_risk_target, temporal_risk_curv
 from torchrl_riskworld.geometry import distance
 
 # Typical sizes [m] per category, in the order of keys.OBJECT_CATEGORIES.
-_LENGTH = (4.5, 10.0, 0.6, 1.5)
-_WIDTH = (1.9, 2.5, 0.6, 1.5)
+_LENGTH = (4.5, 10.0, 0.6, 1.5, 2.2, 1.8)
+_WIDTH = (1.9, 2.5, 0.6, 1.5, 0.9, 0.7)
 _PIXELS_PER_METRE = 2.5
 _IMAGE_SIZE = 256
 

@@ -50,6 +50,12 @@ REQUIRED_CLIP_KEYS: dict[tuple[str, ...] | str, tuple[str | int, ...]] = {
     keys.CLIP_ACTOR_BOX: ("M", 4),
     keys.CLIP_ACTOR_BOX_VISIBLE: ("M",),
 }
+#: Perception keys (:mod:`~torchrl_riskworld.data.perception`): a clip holds all of them or none.
+OPTIONAL_CLIP_KEYS: dict[tuple[str, ...] | str, tuple[str | int, ...]] = {
+    keys.CLIP_ACTOR_DETECTED: ("M",),
+    keys.CLIP_ACTOR_OBSERVED_XY: ("M", 2),
+    keys.CLIP_ACTOR_OBSERVED_VELOCITY: ("M", 2),
+}
 _BOOL_KEYS = (keys.CLIP_ACTOR_PRESENT, keys.CLIP_ACTOR_BOX_VISIBLE)
 _INT_KEYS = (keys.CLIP_FRAME, keys.CLIP_ACTOR_ID, keys.CLIP_ACTOR_CATEGORY)
 
@@ -196,7 +202,13 @@ def validate_clip(td: TensorDictBase, annotation: ClipAnnotation, where: str = "
     if missing:
         raise CorruptClipError(f"{where}: missing keys {missing}")
     M = td.get(keys.CLIP_ACTOR_ID).shape[1] if td.get(keys.CLIP_ACTOR_ID).ndim == 2 else -1
-    for key, trailing in REQUIRED_CLIP_KEYS.items():
+    optional = [key for key in OPTIONAL_CLIP_KEYS if key in present]
+    if optional and len(optional) != len(OPTIONAL_CLIP_KEYS):
+        missing = [key for key in OPTIONAL_CLIP_KEYS if key not in present]
+        raise CorruptClipError(f"{where}: perception keys {optional} without {missing}")
+    if optional and td.get(keys.CLIP_ACTOR_DETECTED).dtype != torch.bool:
+        raise CorruptClipError(f"{where}: {keys.CLIP_ACTOR_DETECTED!r} must be bool")
+    for key, trailing in {**REQUIRED_CLIP_KEYS, **{key: OPTIONAL_CLIP_KEYS[key] for key in optional}}.items():
         expected = (T, *(M if s == "M" else s for s in trailing))
         shape = tuple(td.get(key).shape)
         if shape != expected:
