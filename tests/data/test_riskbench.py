@@ -291,6 +291,24 @@ def test_annotations(riskbench):
     torch.testing.assert_close(td.get(keys.CLIP_ACTOR_HEADING)[:, slot(td, 43)], torch.full((2,), math.pi / 2))
 
 
+def test_obstacle_present_where_actors_data_lists_it(riskbench):
+    # An obstacle that actors_data lists from frame 2 on is absent (zeros) at frame 1; a prop no
+    # actors_data lists (the interactive scenario's) stays present throughout.
+    root, _ = riskbench
+    first = scenario_dir(root, OBSTACLE_S) / "actors_data" / "00000001.json"
+    records = json.loads(first.read_text())
+    del records[str(CONE_B)]
+    records["obstacle_ids"].remove(CONE_B)
+    write(first, records)
+    td, _ = load(riskbench, OBSTACLE_S)
+    cone_a, cone_b = slot(td, CONE_A), slot(td, CONE_B)
+    present = td.get(keys.CLIP_ACTOR_PRESENT)
+    assert present[:, cone_b].tolist() == [False, True, True] and present[:, cone_a].all()
+    assert (td.get(keys.CLIP_ACTOR_XY)[0, cone_b] == 0).all() and float(td.get(keys.CLIP_ACTOR_LENGTH)[0, cone_b]) == 0
+    torch.testing.assert_close(td.get(keys.CLIP_ACTOR_XY)[1, cone_b], torch.tensor([16.0, -2.5]))
+    assert (td.get(keys.CLIP_ACTOR_CATEGORY)[:, cone_b] == OBSTACLE).all()
+
+
 def test_split_and_names():
     assert [riskbench_split(m) for m in ("10", "A6", "B3", "5", "1", "2", "3", "6", "7", "A1", "B7", "B8")] == [
         "test", "test", "test", "val", "train", "train", "train", "train", "train", "train", "train", "train"

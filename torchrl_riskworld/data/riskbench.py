@@ -429,7 +429,7 @@ def load_riskbench_scenario(
       × 2 when the corners are implausible.
     * Obstacles: static, from ``obstacle_info.json`` (location, rotation), else
       ``actor_attribute.json["obstacle"]``; size from its extent × 2; zero velocity; present in
-      every frame.
+      the frames whose ``actors_data`` lists it, or in every frame when no ``actors_data`` does.
     * Ego: position, heading, ``speed`` (|velocity| when absent), longitudinal acceleration
       (``acceleration`` projected on the heading) and yaw rate per frame.
     * Boxes: ``bbox.json`` [px], matched to actors by id, else by id modulo 65536 (the boxes come
@@ -523,7 +523,7 @@ def load_riskbench_scenario(
 
     # --- dynamic actors, one pass over actors_data ---
     tracks: dict[int, _Track] = {}
-    obstacle_ids_seen: set[int] = set()
+    obstacle_frames: dict[int, list[int]] = {}  # obstacle id -> frame indices whose actors_data lists it
     for t, frame in enumerate(frames):
         path = actor_files[frame]
         records = _expect_dict(_read_json(path), str(path), "the file")
@@ -537,7 +537,7 @@ def load_riskbench_scenario(
             if kind not in _KNOWN_TYPES:
                 raise CorruptClipError(f"{where}: unknown actor type {kind!r} (expected one of {_KNOWN_TYPES})")
             if kind == "obstacle":
-                obstacle_ids_seen.add(actor_id)
+                obstacle_frames.setdefault(actor_id, []).append(t)
                 continue
             if kind == "traffic_light" or actor_id == ego_id:
                 continue
@@ -571,7 +571,7 @@ def load_riskbench_scenario(
     obstacles: dict[int, tuple[tuple[float, float], float, tuple[float, float]]] = {}
     obstacle_keys = {_integer(k, str(info_path), "obstacle id") for k in obstacle_info}
     obstacle_keys |= {_integer(k, str(attr_path), "obstacle id") for k in groups["obstacle"]}
-    for actor_id in sorted(obstacle_keys | obstacle_ids_seen):
+    for actor_id in sorted(obstacle_keys | obstacle_frames.keys()):
         if actor_id in tracks:
             raise CorruptClipError(f"{where_scenario}: actor {actor_id} is both an obstacle and a {tracks[actor_id].kind}")
         info, attr = obstacle_info.get(str(actor_id)), groups["obstacle"].get(str(actor_id))
@@ -605,10 +605,11 @@ def load_riskbench_scenario(
     for m, actor_id in enumerate(slot_ids):
         if actor_id in obstacles:
             (ox, oy), oh, (ol, ow) = obstacles[actor_id]
-            present[:, m] = True
-            xy[:, m] = (ox, oy)
-            heading[:, m] = oh
-            length[:, m], width[:, m] = ol, ow
+            rows = obstacle_frames.get(actor_id, slice(None))
+            present[rows, m] = True
+            xy[rows, m] = (ox, oy)
+            heading[rows, m] = oh
+            length[rows, m], width[rows, m] = ol, ow
             category[:, m] = _CATEGORY["obstacle"]
             continue
         track = tracks[actor_id]
