@@ -1,0 +1,538 @@
+"""Export a generated dataset in RiskBench's own on-disk layout, so that RiskBench's tools run on it.
+
+``python -m torchrl_riskworld.data.export_riskbench --data DIR --out OUT [--split S ...] [--force]``
+writes one ``OUT/{type}/{basic}/variant_scenario/{variant}/`` folder per clip, in CARLA's left-handed
+frame (the inverse of :mod:`~torchrl_riskworld.data.riskbench`'s conversion), and the generator's metadata
+``OUT/{GT_risk,GT_critical_point,behavior}/{type}.json`` limited to the exported clips:
+``riskbench.iter_riskbench(OUT, OUT)`` reads the clips back. Not recovered: the perception keys
+(``bbox.json`` lists the detected actors, which load as ``box_visible``), RGB frames, slot order and
+the annotation's generator fields; :func:`export_clip` lists exactly what round-trips.
+
+Examples:
+    >>> world_to_carla_xy(3.0, -4.0), heading_to_carla_yaw(-math.pi / 2), yaw_rate_to_carla(math.pi)
+    ((3.0, 4.0), 90.0, -180.0)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import shutil
+import sys
+import warnings
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from tensordict import TensorDictBase
+
+from torchrl_riskworld import keys
+from torchrl_riskworld.data.atomic import write_json_atomic
+from torchrl_riskworld.data.clip import CLIPS_DIR, ClipAnnotation, CorruptClipError, load_clip
+from torchrl_riskworld.data.clips import SPLITS, find_clips
+from torchrl_riskworld.data.riskbench import ID_MODULO, WINDOWED_TYPES, split_scenario_key
+
+#: The metadata folders at a generated dataset's root (``data.generate``), copied for the exported clips.
+METADATA_DIRS = ("GT_risk", "GT_critical_point", "behavior")
+#: The export's own record in ``--out`` (not a RiskBench file): the source dataset and each scenario's split.
+MANIFEST_FILE = "riskworld_export.json"
+#: Box height [m] of every exported actor (clips are 2-D; RiskBench records carry a z extent).
+HEIGHT = 1.5
+_CATEGORY_NAMES = keys.OBJECT_CATEGORIES
+_SEMANTIC_TAG = {"car": 14, "truck": 15, "pedestrian": 12, "motorcycle": 18, "bicycle": 19}  # CARLA 0.9.14 tags
+_LIST_KEY = {"vehicle": "vehicles_ids", "pedestrian": "pedestrian_ids", "obstacle": "obstacle_ids"}
+_CONTROL = {"throttle": 0.0, "steer": 0.0, "brake": 0.0, "hand_brake": False, "reverse": False,
+            "manual_gear_shift": False, "gear": 0}  # fmt: skip
+_STATIC_TOLERANCE = 1e-4  # [m], [rad]: an obstacle whose pose or size varies more is not static
+
+
+class ExportError(ValueError):
+    """The input cannot be exported (no dataset, no metadata entry, a non-empty ``--out``); one readable line."""
+
+
+# --- the inverse of riskbench.py's conversion ------------------------------------------------------
+
+
+def world_to_carla_xy(x: float, y: float) -> tuple[float, float]:
+    """A position [m] or velocity [m/s] of the library's right-handed frame in CARLA's left-handed one (y negated)."""
+    return float(x), -float(y)
+
+
+def heading_to_carla_yaw(heading: float) -> float:
+    """A heading [rad, counter-clockwise] as a CARLA yaw [deg, clockwise seen from above], in [-180, 180)."""
+    return (-math.degrees(float(heading)) + 180.0) % 360.0 - 180.0
+
+
+def yaw_rate_to_carla(yaw_rate: float) -> float:
+    """A yaw rate [rad/s, counter-clockwise] as CARLA's ``angular_velocity.z`` [deg/s, clockwise]."""
+    return -math.degrees(float(yaw_rate))
+
+
+def carla_box_corners(x: float, y: float, heading: float, length: float, width: float) -> dict[str, list[float]]:
+    """CARLA's ``cord_bounding_box`` of a box given in the library's frame: cord_0 → cord_4 along its
+    length, cord_0 → cord_2 along its width, odd corners at :data:`HEIGHT` (the loader's vertex order)."""
+    cx, cy = world_to_carla_xy(x, y)
+    c, s = math.cos(-heading), math.sin(-heading)  # CARLA's yaw sense
+    corners = {}
+    for i in range(8):
+        lx = (length if i & 4 else -length) / 2
+        ly = (width if i & 2 else -width) / 2
+        corners[f"cord_{i}"] = [cx + c * lx - s * ly, cy + s * lx + c * ly, HEIGHT if i & 1 else 0.0]
+    return corners
+
+
+def _vec(x: float = 0.0, y: float = 0.0, z: float = 0.0) -> dict[str, float]:
+    return {"x": x, "y": y, "z": z}
+
+
+def _rotation(heading: float) -> dict[str, float]:
+    return {"pitch": 0.0, "yaw": heading_to_carla_yaw(heading), "roll": 0.0}
+
+
+# --- records ---------------------------------------------------------------------------------------
+
+
+def _vehicle_record(xy, heading, velocity, size, ego_xy, *, acceleration=(0.0, 0.0), yaw_rate=0.0) -> dict:
+    vx, vy = world_to_carla_xy(*velocity)
+    return {
+        "location": _vec(*world_to_carla_xy(*xy)), "rotation": _rotation(heading),
+        "distance": math.dist(xy, ego_xy), "acceleration": _vec(*world_to_carla_xy(*acceleration)),
+        "velocity": _vec(vx, vy), "speed": math.hypot(vx, vy), "angular_velocity": _vec(z=yaw_rate_to_carla(yaw_rate)),
+        "control": dict(_CONTROL), "cord_bounding_box": carla_box_corners(*xy, heading, *size), "type": "vehicle",
+    }  # fmt: skip
+
+
+def _walker_record(xy, heading, velocity, size, ego_xy) -> dict:
+    # Walkers have no rotation in RiskBench: the loader reads their heading from control.direction.
+    vx, vy = world_to_carla_xy(*velocity)
+    direction = _vec(*world_to_carla_xy(math.cos(heading), math.sin(heading)))
+    return {
+        "location": _vec(*world_to_carla_xy(*xy)), "distance": math.dist(xy, ego_xy), "acceleration": _vec(),
+        "velocity": _vec(vx, vy), "angular_velocity": _vec(),
+        "control": {"direction": direction, "speed": math.hypot(vx, vy), "jump": False},
+        "cord_bounding_box": carla_box_corners(*xy, heading, *size), "type": "pedestrian",
+    }  # fmt: skip
+
+
+def _ego_record(v: dict, t: int) -> dict:
+    xy, heading, speed = v["ego_xy"][t], v["ego_heading"][t], v["ego_speed"][t]
+    forward = (math.cos(heading), math.sin(heading))
+    acc = v["ego_acc"][t]
+    record = _vehicle_record(xy, heading, (speed * forward[0], speed * forward[1]),
+                             (v["ego_length"][t], v["ego_width"][t]), xy,
+                             acceleration=(acc * forward[0], acc * forward[1]), yaw_rate=v["ego_yaw_rate"][t])  # fmt: skip
+    record["speed"] = speed  # the clip's, exactly (the velocity is rebuilt from it along the heading)
+    return record
+
+
+def _actor_record(v: dict, t: int, m: int, kind: str) -> dict:
+    ego_xy = v["ego_xy"][t]
+    if kind == "obstacle":
+        return {"distance": math.dist(v["xy"][t][m], ego_xy), "type": "obstacle"}
+    args = (v["xy"][t][m], v["heading"][t][m], v["velocity"][t][m], (v["length"][t][m], v["width"][t][m]), ego_xy)
+    return _walker_record(*args) if kind == "pedestrian" else _vehicle_record(*args)
+
+
+def _frame_files(v: dict, t: int, slots: list[tuple[int, int, str]], ego_id: int) -> tuple[dict, dict]:
+    """``(ego_data, actors_data)`` of frame index t; the ego is also a vehicle of actors_data, as in RiskBench."""
+    ego = _ego_record(v, t)
+    actors = {str(ego_id): dict(ego)}
+    lists = {"vehicles_ids": [ego_id], "pedestrian_ids": [], "traffic_light_ids": [], "obstacle_ids": []}
+    for m, actor_id, kind in slots:
+        if v["present"][t][m]:
+            actors[str(actor_id)] = _actor_record(v, t, m, kind)
+            lists[_LIST_KEY[kind]].append(actor_id)
+    ego["compass"] = (ego["rotation"]["yaw"] + 90.0) % 360.0  # degrees, as RiskBench's ego_data
+    return ego, {**actors, **lists}
+
+
+# --- scenario-level files --------------------------------------------------------------------------
+
+
+def _type_id(category: str) -> str:
+    if category == "pedestrian":
+        return "walker.pedestrian.riskworld"
+    return "static.prop.riskworld" if category == "obstacle" else f"vehicle.riskworld.{category}"
+
+
+def _attribute(category: str, length: float, width: float, pose: tuple | None = None) -> dict:
+    """One ``actor_attribute.json`` entry; ``pose`` = ``(xy, heading)`` of an obstacle, which RiskBench stores there."""
+    entry = {"type_id": _type_id(category), "semantic_tags": [_SEMANTIC_TAG[category]] if category in _SEMANTIC_TAG else [],
+             "bounding_box": {"extent": _vec(length / 2, width / 2, HEIGHT / 2), "location": _vec(z=HEIGHT / 2)}}  # fmt: skip
+    if category == "pedestrian":
+        entry["attributes"] = {"role_name": "pedestrian"}
+    elif category == "obstacle":
+        xy, heading = pose
+        entry["attributes"] = {"role_name": "prop"}
+        entry["location"], entry["rotation"] = _vec(*world_to_carla_xy(*xy)), _rotation(heading)
+        entry["bounding_box"]["rotation"] = _rotation(heading)
+        entry["cord_bounding_box"] = carla_box_corners(*xy, heading, length, width)
+    else:
+        wheels = "2" if category in ("motorcycle", "bicycle") else "4"
+        entry["attributes"] = {"base_type": category, "number_of_wheels": wheels, "role_name": "autopilot"}
+    return entry
+
+
+def _actor_attribute(v: dict, slots, first: dict[int, int], ego_id: int, annotation: ClipAnnotation) -> dict:
+    """``actor_attribute.json``: every actor's entry (its size at its first frame), ``ego_id``, ``interactor_id``."""
+    groups: dict = {"vehicle": {}, "pedestrian": {}, "traffic_light": {}, "obstacle": {}}
+    ego = groups["vehicle"][str(ego_id)] = _attribute("car", v["ego_length"][0], v["ego_width"][0])
+    ego["attributes"]["role_name"] = "hero"
+    for m, actor_id, kind in slots:
+        t = first[m]
+        pose = (v["xy"][t][m], v["heading"][t][m])
+        category = _CATEGORY_NAMES[v["category"][t][m]]
+        groups[kind][str(actor_id)] = _attribute(category, v["length"][t][m], v["width"][t][m], pose)
+    interactor = annotation.risk_actor_ids[0] if annotation.scenario_type in ("interactive", "collision") else -1
+    return {**groups, "ego_id": ego_id, "interactor_id": interactor}
+
+
+def _listed(td: TensorDictBase) -> list[list[bool]]:
+    """[T][M]: the actors ``bbox.json`` lists per frame (see :func:`export_clip`)."""
+    present = td.get(keys.CLIP_ACTOR_PRESENT)
+    if keys.CLIP_ACTOR_DETECTED in td.keys(include_nested=True):
+        seen = td.get(keys.CLIP_ACTOR_DETECTED)
+    else:
+        visible = td.get(keys.CLIP_ACTOR_BOX_VISIBLE)
+        seen = visible if bool(visible.any()) else present
+    return (seen & present).tolist()
+
+
+def _pixel(value: float) -> int | float:
+    return int(value) if float(value).is_integer() else float(value)
+
+
+def _bbox(td: TensorDictBase, v: dict, slots) -> dict:
+    listed, visible, box = _listed(td), v["box_visible"], td.get(keys.CLIP_ACTOR_BOX).tolist()
+    out = {}
+    for t, frame in enumerate(v["frame"]):
+        out[f"{frame:08d}"] = {
+            str(actor_id): [_pixel(x) for x in box[t][m]] if visible[t][m] else [0, 0, 0, 0]
+            for m, actor_id, _ in slots if listed[t][m]
+        }  # fmt: skip
+    return out
+
+
+def _obstacle_info(v: dict, slots, first: dict[int, int]) -> dict:
+    return {
+        str(actor_id): {"obstacle_type": _type_id("obstacle"), "basic_id": -1,
+                        "location": _vec(*world_to_carla_xy(*v["xy"][first[m]][m])),
+                        "rotation": _rotation(v["heading"][first[m]][m])}
+        for m, actor_id, kind in slots if kind == "obstacle"
+    }  # fmt: skip
+
+
+def _collision_frame(v: dict, slots, first: dict[int, int], annotation: ClipAnnotation) -> dict:
+    risk = annotation.risk_actor_ids[0]
+    frame = annotation.event_interval[0] if annotation.event_interval else annotation.critical_frame
+    m = next(m for m, actor_id, _ in slots if actor_id == risk)
+    return {"frame": frame, "id": risk, "type": _type_id(_CATEGORY_NAMES[v["category"][first[m]][m]])}
+
+
+# --- one clip --------------------------------------------------------------------------------------
+
+
+def _values(td: TensorDictBase) -> dict:
+    """The clip's tensors as nested Python lists (one conversion per key)."""
+    names = {"frame": keys.CLIP_FRAME, "ego_xy": keys.CLIP_EGO_XY, "ego_heading": keys.CLIP_EGO_HEADING,
+             "ego_speed": keys.CLIP_EGO_SPEED, "ego_acc": keys.CLIP_EGO_ACCELERATION,
+             "ego_yaw_rate": keys.CLIP_EGO_YAW_RATE, "ego_length": keys.CLIP_EGO_LENGTH,
+             "ego_width": keys.CLIP_EGO_WIDTH, "present": keys.CLIP_ACTOR_PRESENT, "xy": keys.CLIP_ACTOR_XY,
+             "heading": keys.CLIP_ACTOR_HEADING, "velocity": keys.CLIP_ACTOR_VELOCITY,
+             "length": keys.CLIP_ACTOR_LENGTH, "width": keys.CLIP_ACTOR_WIDTH,
+             "category": keys.CLIP_ACTOR_CATEGORY, "box_visible": keys.CLIP_ACTOR_BOX_VISIBLE}  # fmt: skip
+    return {name: td.get(key).tolist() for name, key in names.items()}
+
+
+def ego_id_for(actor_ids: list[int]) -> int:
+    """The ego's id in the export: the smallest id ≥ 0 that no actor has, modulo 65536 (RiskBench compares so).
+
+    Examples:
+        >>> ego_id_for([1, 2, 65536])
+        3
+    """
+    taken = {int(i) % ID_MODULO for i in actor_ids}
+    return next(i for i in range(len(taken) + 1) if i not in taken)
+
+
+def _slots(v: dict, ids: list[int], name: str) -> tuple[list[tuple[int, int, str]], dict[int, int]]:
+    """``[(m, id, kind)]`` of the actors present at least once, and each one's first present frame index."""
+    slots, first = [], {}
+    for m, actor_id in enumerate(ids):
+        rows = [t for t, row in enumerate(v["present"]) if row[m]]
+        if not rows:
+            warnings.warn(f"{name}: actor {actor_id} is never present: RiskBench has no record of it, not exported",
+                          stacklevel=2)  # fmt: skip
+            continue
+        category = _CATEGORY_NAMES[v["category"][rows[0]][m]]
+        kind = category if category in ("pedestrian", "obstacle") else "vehicle"
+        if kind == "obstacle":
+            _check_static(v, m, rows, f"{name}: obstacle {actor_id}")
+        slots.append((m, actor_id, kind))
+        first[m] = rows[0]
+    return slots, first
+
+
+def _check_static(v: dict, m: int, rows: list[int], where: str) -> None:
+    def spread(values) -> float:
+        return max(values) - min(values)
+
+    varies = max(spread([v[name][t][m] for t in rows]) for name in ("heading", "length", "width"))
+    varies = max(varies, *(spread([v["xy"][t][m][i] for t in rows]) for i in (0, 1)))
+    moving = max(abs(c) for t in rows for c in v["velocity"][t][m])
+    if varies > _STATIC_TOLERANCE or moving > _STATIC_TOLERANCE:
+        warnings.warn(f"{where} moves, but RiskBench obstacles are static: exported at its first pose, "
+                      "with zero velocity", stacklevel=2)  # fmt: skip
+
+
+def export_clip(td: TensorDictBase, annotation: ClipAnnotation, out: str | os.PathLike) -> Path:
+    """Write one clip as ``out/{type}/{basic}/variant_scenario/{variant}/`` (atomically) and return that folder.
+
+    Files: ``ego_data/%08d.json`` and ``actors_data/%08d.json`` per clip frame (the clip's frame numbers),
+    ``actor_attribute.json`` (the clip's ids; the ego gets :func:`ego_id_for`), ``bbox.json``,
+    ``collision_frame.json`` (collision: the event's frame, the risk actor) and ``obstacle_info.json``
+    (obstacle). What a clip does not record is neutral: actors' acceleration and angular velocity 0,
+    ``control`` idle, type ids ``vehicle.riskworld.{category}``, ``walker.pedestrian.riskworld``,
+    ``static.prop.riskworld``. ``bbox.json`` lists per frame the actors a camera lists: the detected
+    ones when the clip has the perception keys, else those with a visible box, else (no box in the whole
+    clip: ``--no-render``) every present actor; each box is the clip's where ``box_visible``, else
+    ``[0, 0, 0, 0]``.
+
+    What :func:`~torchrl_riskworld.data.riskbench.load_riskbench_scenario` gives back, slots matched by id
+    (it orders them vehicles, pedestrians, obstacles, each by id):
+
+    * equal (float32, up to rounding): frame, every ego key, actor id, present, xy, velocity, length,
+      width; heading modulo 2π; category where present for car, truck (the loader's length rule,
+      truck over 6.5 m, is the generator's), pedestrian and obstacle;
+    * mapped: ``box_visible`` = the actors ``bbox.json`` lists, ``box`` = the clip's where both flags
+      are set, else 0; motorcycle and bicycle come back as car or truck (``base_type`` is written, the
+      loader does not read it); where absent, category is the actor's (a clip holds 0);
+    * lost: the perception keys (``detected`` comes back as ``box_visible``, observed xy and velocity
+      are gone), RGB frames, actors never present, an obstacle's motion, and the annotation's
+      ``road_family``, ``split`` (RiskBench's by-map rule applies), ``seed``, ``source``, ``extra``.
+      Name, type, risk ids, event interval, behaviour window, critical frame, fps and ``layout_id`` (a
+      generated layout id holds no ``_``) round-trip.
+
+    Args:
+        td: the clip (``keys.CLIP_*``), valid (``validate_clip``).
+        annotation: its annotation; ``name`` is the scenario key ``<basic>_<variant>``.
+        out: the export's root.
+
+    Raises:
+        FileExistsError: the scenario folder exists.
+        ValueError: the name is not a scenario key, or a frame number is negative.
+
+    Shapes:
+        td: batch size [T], actor keys [T, M, ...].
+    """
+    basic, variant = split_scenario_key(annotation.name)
+    target = Path(out) / annotation.scenario_type / basic / "variant_scenario" / variant
+    if target.exists():
+        raise FileExistsError(f"{target} already exists")
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = target.with_name(f".{variant}.tmp-{os.getpid()}")  # hidden: the loader skips it
+    shutil.rmtree(tmp, ignore_errors=True)
+    try:
+        _write_scenario(tmp, td, annotation)
+        os.replace(tmp, target)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return target
+
+
+def _write_scenario(directory: Path, td: TensorDictBase, annotation: ClipAnnotation) -> None:
+    v = _values(td)
+    if v["frame"][0] < 0:
+        raise ValueError(f"{annotation.name}: negative frame numbers cannot name RiskBench's %08d.json files")
+    ids = td.get(keys.CLIP_ACTOR_ID)[0].tolist()
+    slots, first = _slots(v, ids, annotation.name)
+    ego_id = ego_id_for(ids)
+    for t, frame in enumerate(v["frame"]):
+        ego, actors = _frame_files(v, t, slots, ego_id)
+        write_json_atomic(directory / "ego_data" / f"{frame:08d}.json", ego)
+        write_json_atomic(directory / "actors_data" / f"{frame:08d}.json", actors)
+    write_json_atomic(directory / "actor_attribute.json", _actor_attribute(v, slots, first, ego_id, annotation))
+    write_json_atomic(directory / "bbox.json", _bbox(td, v, slots))
+    if annotation.scenario_type == "collision":
+        write_json_atomic(directory / "collision_frame.json", _collision_frame(v, slots, first, annotation))
+    if annotation.scenario_type == "obstacle":
+        write_json_atomic(directory / "obstacle_info.json", _obstacle_info(v, slots, first))
+
+
+# --- a whole dataset -------------------------------------------------------------------------------
+
+
+@dataclass
+class RiskBenchExport:
+    """What :func:`export_riskbench` wrote: the scenario folders, and their count per scenario type."""
+
+    written: list[Path] = field(default_factory=list)
+    per_type: Counter = field(default_factory=Counter)
+
+
+def _read_metadata(data: Path) -> dict[tuple[str, str], dict]:
+    tables = {}
+    for kind in METADATA_DIRS:
+        for scenario_type in WINDOWED_TYPES if kind == "behavior" else keys.SCENARIO_TYPES:
+            path = data / kind / f"{scenario_type}.json"
+            if not path.is_file():
+                raise ExportError(f"{path}: missing (write the metadata: rerun data.generate --out {data})")
+            try:
+                tables[kind, scenario_type] = json.loads(path.read_text(encoding="utf-8"))
+            except (json.JSONDecodeError, UnicodeDecodeError) as err:
+                raise ExportError(f"{path}: unreadable JSON ({err})") from err
+    return tables
+
+
+def _metadata_subset(data: Path, tables: dict, annotations: list[ClipAnnotation]) -> dict[tuple[str, str], dict]:
+    """The generator's metadata entries of the exported clips, per (folder, type); every file is written."""
+    subset: dict[tuple[str, str], dict] = {name: {} for name in tables}
+    for annotation in annotations:
+        t, name = annotation.scenario_type, annotation.name
+        for kind in ("GT_risk", "GT_critical_point"):
+            if name not in tables[kind, t]:
+                raise ExportError(f"{data / kind / f'{t}.json'}: no entry for clip {name!r} "
+                                  f"(rerun data.generate --out {data} to rewrite the metadata)")  # fmt: skip
+            subset[kind, t][name] = tables[kind, t][name]
+        if t in WINDOWED_TYPES:
+            basic, variant = split_scenario_key(name)
+            window = tables["behavior", t].get(basic, {}).get(variant)
+            if window is None:
+                raise ExportError(f"{data / 'behavior' / f'{t}.json'}: no entry for clip {name!r}")
+            subset["behavior", t].setdefault(basic, {})[variant] = window
+    return subset
+
+
+def _find(data: Path, splits: list[str] | None) -> list[tuple[Path, ClipAnnotation]]:
+    if not data.is_dir():
+        raise ExportError(f"{data}: no such directory")
+    if not (data / CLIPS_DIR).is_dir():
+        raise ExportError(f"{data}: not a generated dataset (no {CLIPS_DIR}/ folder)")
+    try:
+        found = [item for split in (splits or [None]) for item in find_clips(data, split)]
+    except (ValueError, FileNotFoundError) as err:
+        raise ExportError(str(err)) from err
+    unique = {path: annotation for path, annotation in found}  # a clip once, even if listed by two splits
+    for annotation in unique.values():
+        try:
+            split_scenario_key(annotation.name)
+        except ValueError as err:
+            raise ExportError(f"clip {annotation.name!r}: {err}") from err
+    return sorted(unique.items())
+
+
+def _overlaps(out: Path, data: Path) -> bool:
+    """Whether writing (or ``--force`` clearing) ``out`` could touch the dataset ``data``."""
+    out, data = out.resolve(), data.resolve()
+    clips = data / CLIPS_DIR
+    if out in (data, clips) or clips in out.parents:
+        return True
+    replaced = [out / name for name in (*keys.SCENARIO_TYPES, *METADATA_DIRS)]
+    return any(folder == data or folder in data.parents for folder in replaced)
+
+
+def _prepare_out(out: Path, data: Path, force: bool) -> None:
+    if _overlaps(out, data):
+        raise ExportError(f"--out {out} overlaps the dataset {data}: choose a directory outside it")
+    if out.exists() and not out.is_dir():
+        raise ExportError(f"--out {out} exists and is not a directory")
+    if out.is_dir() and any(out.iterdir()):
+        if not force:
+            raise ExportError(f"--out {out} is not empty (pass --force to replace a previous export there)")
+        for name in (*keys.SCENARIO_TYPES, *METADATA_DIRS):
+            shutil.rmtree(out / name, ignore_errors=True)
+        (out / MANIFEST_FILE).unlink(missing_ok=True)
+    out.mkdir(parents=True, exist_ok=True)
+
+
+def _progress(items: list, enabled: bool):
+    if enabled:
+        try:
+            from tqdm.auto import tqdm
+        except ImportError:  # no bar without tqdm
+            return items
+        return tqdm(items, desc="export", unit="clip")
+    return items
+
+
+def export_riskbench(data: str | os.PathLike, out: str | os.PathLike, *, splits: list[str] | None = None,
+                     force: bool = False, progress: bool = True) -> RiskBenchExport:  # fmt: skip
+    """Export the clips of ``data`` (all, or those of ``splits``) to ``out`` in RiskBench's layout.
+
+    Every input is checked before anything is written; the metadata comes last, so an interrupted
+    export has none. ``out/riskworld_export.json`` records the source and each scenario's split
+    (RiskBench splits by map name, which a generated layout id is not).
+
+    Raises:
+        ExportError: ``data`` is no dataset, has no clip of a split, lacks a metadata file or
+            entry; ``out`` is not empty without ``force``, or is ``data``.
+        CorruptClipError: a clip is unreadable (the message names its file).
+    """
+    data, out = Path(data), Path(out)
+    found = _find(data, splits)
+    subset = _metadata_subset(data, _read_metadata(data), [annotation for _, annotation in found])
+    _prepare_out(out, data, force)
+    summary = RiskBenchExport()
+    for directory, _ in _progress(found, progress):
+        td, annotation = load_clip(directory)
+        summary.written.append(export_clip(td, annotation, out))
+        summary.per_type[annotation.scenario_type] += 1
+    for (kind, scenario_type), table in subset.items():
+        write_json_atomic(out / kind / f"{scenario_type}.json", table)
+    write_json_atomic(out / MANIFEST_FILE, {
+        "source": str(data.resolve()), "splits": splits, "scenarios": len(found),
+        "split_of": {annotation.name: annotation.split for _, annotation in found},
+    })  # fmt: skip
+    return summary
+
+
+_DESCRIPTION = """\
+Write a generated dataset (DIR/clips/{type}/{name}/ plus its GT_risk/, GT_critical_point/ and behavior/
+metadata) in RiskBench's own layout, in CARLA's left-handed frame (y negated, yaw = -degrees(heading)):
+
+  OUT/{type}/{basic}/variant_scenario/{variant}/   one clip (scenario key = basic_variant = the clip name)
+      actors_data/%08d.json  ego_data/%08d.json    per clip frame (the clip's frame numbers)
+      actor_attribute.json  bbox.json              ego_id, interactor_id; the actors a camera lists
+      collision_frame.json | obstacle_info.json    collision | obstacle clips
+  OUT/GT_risk/ OUT/GT_critical_point/ OUT/behavior/   the generator's entries of the exported clips
+  OUT/riskworld_export.json                        the source and each scenario's split
+
+bbox.json lists the detected actors (clips with perception keys), else those with a visible box; a clip
+without any box (--no-render) lists every present actor with a [0, 0, 0, 0] box. No rgb/ folder is written.
+Read it back: torchrl_riskworld.data.riskbench.iter_riskbench(OUT, OUT)."""
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m torchrl_riskworld.data.export_riskbench", description=_DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="example:\n  python -m torchrl_riskworld.data.export_riskbench --data data/small "
+        "--out data/small-riskbench --split test",
+    )  # fmt: skip
+    parser.add_argument("--data", type=Path, required=True, metavar="DIR", help="the dataset (data.generate --out DIR)")
+    parser.add_argument("--out", type=Path, required=True, metavar="OUT", help="where to write (new or empty)")
+    parser.add_argument("--split", nargs="+", choices=SPLITS, metavar="S",
+                        help=f"export only the clips of these splits ({', '.join(SPLITS)}; default: every clip)")  # fmt: skip
+    parser.add_argument("--force", action="store_true",
+                        help="replace a previous export in a non-empty OUT (its type and metadata folders and "
+                        f"{MANIFEST_FILE}; nothing else there is touched)")  # fmt: skip
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    args = parser.parse_args(argv)
+    try:
+        summary = export_riskbench(args.data, args.out, splits=args.split, force=args.force,
+                                   progress=not args.no_progress)  # fmt: skip
+    except ExportError as err:
+        print(f"{parser.prog}: error: {err}", file=sys.stderr)
+        return 2
+    except (CorruptClipError, OSError) as err:
+        print(f"{parser.prog}: export failed: {err}", file=sys.stderr)
+        return 1
+    counts = ", ".join(f"{summary.per_type[t]} {t}" for t in keys.SCENARIO_TYPES if summary.per_type[t])
+    print(f"{args.out}: {len(summary.written)} scenario(s) written ({counts})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
