@@ -228,3 +228,20 @@ def segment_hits_box(start: Tensor, end: Tensor, corners: Tensor) -> Tensor:
     leave = torch.where(flat, torch.full_like(delta, math.inf), torch.maximum(t_a, t_b)).amin(-1).clamp_max(1.0)
     inside_flat = (~flat | (p0.abs() <= half)).all(-1)  # a segment parallel to a slab must lie within it
     return inside_flat & (enter <= leave)
+
+
+def distance_to_path(points: Tensor, path: Tensor) -> Tensor:
+    """Each point's distance to a polyline (the closest of its segments) [m].
+
+    Shapes:
+        points: [P, 2] [m]; path: [S, 2] [m] with S >= 1 (one point: the distance to it). Returns [P] [m].
+
+    Examples:
+        >>> import torch
+        >>> path = torch.tensor([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]])
+        >>> distance_to_path(torch.tensor([[5.0, 3.0], [12.0, 5.0], [-4.0, 3.0]]), path)
+        tensor([3., 2., 5.])
+    """
+    if path.shape[0] == 1:
+        return distance(points, path)
+    return _point_segment_distance(points, path[:-1], path[1:]).amin(-1)

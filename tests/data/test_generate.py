@@ -8,12 +8,12 @@ import pytest
 import torch
 
 from torchrl_riskworld import keys
-from torchrl_riskworld.data.clip import load_clip, load_frames
+from torchrl_riskworld.data.clip import SPLITS, load_clip, load_frames
 from torchrl_riskworld.data.generate import annotations, check, generate, main, plan, split_of_index
-from torchrl_riskworld.data.scenarios.roads import LAYOUT_SPLIT, LAYOUTS, layouts_in
+from torchrl_riskworld.data.scenarios.roads import LAYOUT_SPLIT, LAYOUTS, layouts_in, map_split
 
 pytestmark = pytest.mark.slow
-PER_TYPE = 4  # clip indices 0, 1 -> test, 2 -> val, 3 -> train
+PER_TYPE = 5  # clip indices 0, 1 -> test, 2 -> val, 3 -> test_novel, 4 -> train
 
 
 @pytest.fixture(scope="module")
@@ -32,14 +32,15 @@ def _metadata(out):
 def test_every_type_in_every_split(dataset):
     found = {(a.scenario_type, a.split) for a in annotations(dataset)}
     for scenario_type in keys.SCENARIO_TYPES:
-        for split in ("train", "val", "test"):
+        for split in SPLITS:
             assert (scenario_type, split) in found
 
 
 def test_no_layout_crosses_splits(dataset):
     split = json.loads((dataset / "split.json").read_text())
     for annotation in annotations(dataset):
-        assert LAYOUT_SPLIT[annotation.layout_id] == annotation.split == split["clips"][annotation.name]
+        assert LAYOUT_SPLIT[annotation.layout_id] == map_split(annotation.split)
+        assert annotation.split == split["clips"][annotation.name]
     for family, layouts in LAYOUTS.items():
         splits = {LAYOUT_SPLIT[layout.layout_id] for layout in layouts}
         assert splits == {"train", "val", "test"}, family
@@ -130,9 +131,9 @@ def test_stats(dataset, capsys):
 def test_plan_is_deterministic_and_split_by_index():
     jobs = plan(10, seed=3)
     assert jobs == plan(10, seed=3) and jobs != plan(10, seed=4)
-    assert [split_of_index(i) for i in range(10)] == ["test", "test", "val"] + ["train"] * 7
+    assert [split_of_index(i) for i in range(10)] == ["test", "test", "val", "test_novel"] + ["train"] * 6
     for job in jobs:
-        assert LAYOUT_SPLIT[layouts_in(job.family, job.split)[job.layout_index].layout_id] == job.split
+        assert LAYOUT_SPLIT[layouts_in(job.family, job.split)[job.layout_index].layout_id] == map_split(job.split)
 
 
 def test_rendered_frames_carry_no_label(tmp_path):
@@ -157,3 +158,31 @@ def test_rendered_frames_carry_no_label(tmp_path):
 
     path = save_clip(tmp_path / "c", clip, annotation)
     assert torch.equal(load_frames(path), frames)
+
+
+def test_ids_do_not_say_which_actor_is_the_risk_actor(dataset):
+    # Ids are random 16-bit numbers drawn at first sight, and slots are sorted by id: neither the
+    # smallest id nor the first slot is the risk actor by construction.
+    first_slot, smallest = [], []
+    for annotation in annotations(dataset):
+        if not annotation.risk_actor_ids:
+            continue
+        clip, _ = load_clip(dataset / "clips" / annotation.scenario_type / annotation.name)
+        ids = clip.get(keys.CLIP_ACTOR_ID)[0].tolist()
+        assert all(1 <= i < 1 << 16 for i in ids) and len(set(ids)) == len(ids)
+        first_slot.append(ids.index(annotation.risk_actor_ids[0]) == 0)
+        smallest.append(annotation.risk_actor_ids[0] == min(ids))
+    assert len(first_slot) >= 10 and not all(first_slot) and not all(smallest)
+
+
+def test_clips_carry_the_camera_and_their_family(dataset):
+    for annotation in annotations(dataset):
+        clip, _ = load_clip(dataset / "clips" / annotation.scenario_type / annotation.name)
+        detected = clip.get(keys.CLIP_ACTOR_DETECTED)
+        assert not (detected & ~clip.get(keys.CLIP_ACTOR_PRESENT)).any()  # only recorded actors are detected
+        assert annotation.extra["family"]
+        if annotation.split != "test_novel":
+            module = {"interactive": "interactive", "collision": "collision", "obstacle": "obstacle",
+                      "non-interactive": "non_interactive"}[annotation.scenario_type]
+            held_out = __import__(f"torchrl_riskworld.data.scenarios.{module}", fromlist=["HELD_OUT"]).HELD_OUT
+            assert annotation.extra["family"] not in held_out

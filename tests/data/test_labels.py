@@ -5,14 +5,15 @@ import torch
 
 from tests.data.hand_clips import hand_clip, static
 from torchrl_riskworld.data.labels import (
-    DetectorThresholds,
-    ego_actor_ttc,
+    CausalThresholds,
+    EgoTrack,
+    active_runs,
+    divergence,
     first_contact,
-    interaction_frames,
-    interaction_interval,
-    leader_slot,
+    materially_different,
     object_risk_target,
-    obstacle_interval,
+    reaction_window,
+    strongest_reaction,
     temporal_risk_curve,
 )
 
@@ -59,30 +60,29 @@ def test_object_risk_target_windows():
     assert y[:, 0].tolist() == [False, True, False, True, True, False]
 
 
-# --- event detectors on hand-built clips -------------------------------------------------------
+# --- causal labels: a factual ego against its counterfactual, built by hand ----------------------
 
 DT = 0.05
 
 
-def test_ttc_of_a_stopped_car_ahead_and_one_alongside():
-    # The ego at 10 m/s; a stopped car 30 m ahead: 26 m between bumpers -> 2.6 s. One in the next lane: never.
-    clip = hand_clip([0.0], [static(30.0, 0.0, 1), static(30.0, 4.0, 1)])
-    ttc = ego_actor_ttc(clip)
-    assert ttc[0, 0].item() == pytest.approx(2.6, abs=1e-4)
-    assert torch.isinf(ttc[0, 1])
+def track(speed, y=None):
+    """An ego along +x with the given speeds [m/s] per frame (and lateral positions y [m])."""
+    speed = torch.tensor(speed, dtype=torch.float32)
+    x = torch.cumsum(speed * DT, 0) - speed[0] * DT
+    y = torch.zeros_like(x) if y is None else torch.tensor(y, dtype=torch.float32)
+    return EgoTrack(torch.stack((x, y), -1), speed)
 
 
-def test_ttc_ignores_vehicles_behind_unless_asked():
-    fast_follower = (torch.tensor([[-10.0, 0.0]]), torch.tensor([[20.0, 0.0]]), torch.ones(1, dtype=torch.bool))
-    clip = hand_clip([0.0], [fast_follower])
-    assert torch.isinf(ego_actor_ttc(clip)[0, 0])
-    # 6 m between bumpers closing at 10 m/s: 0.6 s.
-    assert ego_actor_ttc(clip, ahead_only=False)[0, 0].item() == pytest.approx(0.6, abs=1e-4)
-
-
-def test_absent_actor_has_no_ttc():
-    actor = (torch.tensor([[30.0, 0.0]]), torch.zeros(1, 2), torch.zeros(1, dtype=torch.bool))
-    assert torch.isinf(ego_actor_ttc(hand_clip([0.0], [actor]))[0, 0])
+def braking(T=100, start=20, end=40, deceleration=3.0, recover=False):
+    """10 m/s, braking at ``deceleration`` over frames start+1..end, then holding speed (or regaining it)."""
+    speed, v = [], 10.0
+    for t in range(T):
+        if start < t <= end:
+            v -= deceleration * DT
+        elif recover and t > end and v < 10.0:
+            v = min(10.0, v + deceleration * DT)
+        speed.append(v)
+    return track(speed)
 
 
 def test_first_contact_is_the_frame_before_overlap_is_registered():
@@ -95,42 +95,66 @@ def test_first_contact_is_the_frame_before_overlap_is_registered():
     assert contact.tolist() == [11, -1]
 
 
-def test_leader_is_the_nearest_actor_in_the_corridor():
-    T = 1
-    clip = hand_clip([0.0], [static(30.0, 0.0, T), static(15.0, 3.5, T), static(20.0, 1.0, T), static(-5.0, 0.0, T)])
-    assert leader_slot(clip).tolist() == [2]  # 20 m ahead, 1 m off-centre; 15 m one lane over is not
-    assert leader_slot(hand_clip([0.0], [static(60.0, 0.0, T)])).tolist() == [-1]  # beyond 40 m
+
+def test_active_runs_merge_short_gaps():
+    active = torch.tensor([0, 1, 1, 0, 0, 1, 0, 0, 0, 1], dtype=torch.bool)
+    assert active_runs(active, max_gap=2) == [(1, 5), (9, 9)]
+    assert active_runs(active, max_gap=3) == [(1, 9)]
+    assert active_runs(torch.zeros(4, dtype=torch.bool), max_gap=2) == []
 
 
-def test_interaction_frames_by_ttc_and_by_braking():
-    T = 6
-    braking = [0.0, -3.0, -3.0, 0.0, 0.0, 0.0]
-    # A car 35 m ahead at the ego's speed: no TTC, but the ego brakes for it in frames 1-2.
-    leader = (torch.tensor([[35.0, 0.0]] * T), torch.tensor([[10.0, 0.0]] * T), torch.ones(T, dtype=torch.bool))
-    clip = hand_clip([0.0] * T, [leader, static(20.0, 4.0, T)], acceleration=braking)
-    active = interaction_frames(clip, ego_actor_ttc(clip))
-    assert active[:, 0].tolist() == [False, True, True, False, False, False]
-    assert not active[:, 1].any()
-    assert interaction_interval(active[:, 0]) == (1, 2)
+def test_divergence_of_a_braking_ego():
+    # 3 m/s² for 20 frames (1 s): 3 m/s slower than the counterfactual, on the same path.
+    deficit, deviation = divergence(braking(), track([10.0] * 100))
+    assert deficit[40].item() == pytest.approx(3.0, abs=1e-4)
+    assert deficit[:21].abs().max().item() < 1e-5
+    assert deviation.abs().max().item() < 1e-4
 
 
-def test_obstacle_interval_until_passing():
-    # The ego approaches a cone at x = 40 at 10 m/s, swerves to y = 4 and passes it.
-    T = 120
-    ego_x = [0.5 * t for t in range(T)]
-    ego_y = [0.0 if x < 25 else 4.0 for x in ego_x]
-    clip = hand_clip(ego_x, [static(40.0, 0.0, T)], ego_y=ego_y)
-    ttc = ego_actor_ttc(clip)
-    a, b = obstacle_interval(clip, 0, ttc[:, 0], DetectorThresholds(obstacle_ttc=4.0))
-    # TTC < 4 s from 36 m between bumpers... i.e. the first frame with gap 36 - 0.5 t < 40 -> t = 0.
-    assert a == 0
-    # Passed when the cone is behind the ego's rear: ego_x > 44, first at t = 89 -> b = 88.
-    assert b == 88
+def test_divergence_measures_the_path_not_the_timing():
+    # The factual ego is 1.5 m to the left of the counterfactual path, whatever their speeds.
+    factual = track([8.0] * 50, y=[1.5] * 50)
+    deficit, deviation = divergence(factual, track([10.0] * 50))
+    torch.testing.assert_close(deviation, torch.full((50,), 1.5))
+    torch.testing.assert_close(deficit, torch.full((50,), 2.0))
 
 
-def test_obstacle_interval_when_the_ego_stops():
-    T = 40
-    ego_x = [min(0.5 * t, 10.0) for t in range(T)]
-    clip = hand_clip(ego_x, [static(20.0, 0.0, T)])
-    a, b = obstacle_interval(clip, 0, ego_actor_ttc(clip)[:, 0])
-    assert (a, b) == (0, T - 1)
+def test_material_change_thresholds():
+    cruising = track([10.0] * 100)
+    assert materially_different(braking(deceleration=3.0), cruising)  # 3 m/s > 1.5 m/s
+    assert not materially_different(braking(deceleration=1.0), cruising)  # 1 m/s
+    assert not materially_different(braking(start=60, deceleration=3.0), cruising, until=59)  # not yet
+    lane_change = track([10.0] * 40, y=[0.0] * 20 + [2.0] * 20)
+    assert materially_different(lane_change, track([10.0] * 40))
+    assert not materially_different(lane_change, track([10.0] * 40), CausalThresholds(material_path=3.0))
+
+
+def test_reaction_window_is_the_braking():
+    # Acceleration gap 3 m/s² > 0.5 on frames 21..40; the held-back speed afterwards is no new reaction.
+    assert reaction_window(braking(), track([10.0] * 100)) == (21, 40)
+
+
+def test_recovering_is_not_reacting():
+    # Braking over 21..40, regaining speed over 41..60: the window ends where the ego recovers.
+    assert reaction_window(braking(recover=True), track([10.0] * 100)) == (21, 40)
+
+
+def test_reaction_starts_at_the_onset_and_ignores_blips():
+    cruising = track([10.0] * 100)
+    # A 0.3 m/s dip (5 frames at 1.2 m/s²) is below half the material speed: no reaction.
+    assert reaction_window(braking(start=10, end=15, deceleration=1.2), cruising) is None
+    # Frames before the scripted manoeuvre's onset do not count.
+    assert reaction_window(braking(start=20, end=40), cruising, onset=30) == (30, 40)
+
+
+def test_swerving_is_a_reaction():
+    # The ego moves 1 m/s to the left over frames 11..30 (1 m), at the counterfactual's speed.
+    y = [0.0] * 11 + [0.05 * k for k in range(1, 21)] + [1.0] * 19
+    assert reaction_window(track([10.0] * 50, y=y), track([10.0] * 50)) == (11, 30)
+
+
+def test_strongest_reaction():
+    speed = [10.0] * 20 + [10.0 - 0.05 * k for k in range(1, 11)] + [9.5 - 0.3 * k for k in range(1, 6)] + [8.0] * 15
+    window = reaction_window(track(speed), track([10.0] * 50))
+    assert window == (20, 34)
+    assert strongest_reaction(track(speed), track([10.0] * 50), window) == 30

@@ -5,7 +5,16 @@ import pytest
 
 pytest.importorskip("highway_env")
 
-from torchrl_riskworld.data.scenarios.episode import labelled_only_collision, open_scene  # noqa: E402
+from torchrl_riskworld.data.labels import DEFAULT_CAUSAL, reaction_window  # noqa: E402
+from torchrl_riskworld.data.scenarios.causal import confirm_cause, confirm_no_other_cause  # noqa: E402
+from torchrl_riskworld.data.scenarios.episode import (  # noqa: E402
+    SCENARIO_MODULES,
+    ego_track,
+    labelled_only_collision,
+    open_scene,
+    replay,
+)
+from torchrl_riskworld.data.scenarios.script import Rejected  # noqa: E402
 from torchrl_riskworld.data.scenarios.roads import LAYOUTS, Layout  # noqa: E402
 
 TWO_LANES = Layout("highway", (("angle", 0), ("lanes", 2)))
@@ -77,7 +86,6 @@ def test_highway_obstacle_ego_stops_or_passes_through_an_empty_lane():
             if not script.conditions:
                 variants.add("stop")
                 continue
-            variants.add("pass")
             _, _, index = ego.lane_index
             neighbours = [("0", "1", i) for i in (index - 1, index + 1) if 0 <= i < 4]
             assert any(_vehicles_ahead_in_lane(script, lane, -1e9) == [] for lane in neighbours)
@@ -90,8 +98,12 @@ def test_highway_obstacle_ego_stops_or_passes_through_an_empty_lane():
 
             sim.callbacks.append(watch)
             sim.run(script.num_frames)
-            # It heads for the empty lane only once it is within 50 m of the obstacle, and passes it.
-            assert ego.lane_index != lane and gaps and gaps[0] <= 52.0
+            # It heads for another lane only once it is within 50 m of the obstacle (its driver may
+            # still prefer to stop, e.g. when partly blocking cones reach into the free lane).
+            assert not gaps or gaps[0] <= 52.0
+            passed = float(np.dot(ego.position - obstacle.position, ego.direction)) > 0
+            assert passed == bool(gaps)
+            variants.add("pass" if passed else "stop")
         finally:
             sim.close()
     assert variants == {"stop", "pass"}
@@ -107,3 +119,54 @@ def test_script_when_fires_once_at_the_first_frame_its_condition_holds():
         state["ready"] = frame >= 3
         script.on_frame(frame)
     assert fired == [3] and script.conditions == []
+
+
+@pytest.mark.parametrize("scenario_type", ["interactive", "collision", "obstacle", "non-interactive"])
+def test_held_out_families_are_drawn_only_for_test_novel(scenario_type):
+    module = SCENARIO_MODULES[scenario_type]
+    tables = {name: value for name, value in vars(module).items() if name.endswith("_FAMILIES")}
+    novel = {name: value for name, value in vars(module).items() if name.endswith("_NOVEL")}
+    for table in tables.values():
+        assert not module.HELD_OUT & set(table)
+    assert module.HELD_OUT <= {family for table in novel.values() for family in table}
+
+
+def test_a_novel_scene_draws_its_held_out_ranges():
+    # The interactive highway ego drives 22-28 m/s in training scenes and 28-32 m/s in test_novel ones.
+    speeds = {}
+    for novel in (False, True):
+        script, sim = open_scene("interactive", LAYOUTS["highway"][0], 7, render=False, novel=novel)
+        speeds[novel] = float(script.ego.speed)
+        sim.close()
+    assert 22.0 <= speeds[False] <= 28.0 and 28.0 <= speeds[True] <= 32.0
+
+
+def _factual(place, num_frames=160):
+    script, sim = open_scene("interactive", TWO_LANES, 0, render=False, place=place, num_frames=num_frames)
+    sim.run(num_frames)
+    sim.close()
+    return ego_track(sim)
+
+
+def _replay(place, num_frames=160):
+    return lambda **kwargs: replay("interactive", TWO_LANES, 0, place=place, num_frames=num_frames, **kwargs)
+
+
+def test_counterfactual_confirms_the_leader_as_the_cause():
+    place = slow_leader_scene(True)
+    factual = _factual(place)
+    counterfactual = confirm_cause(factual, _replay(place), DEFAULT_CAUSAL)
+    # Hidden, the leader is a ghost: the ego keeps 25 m/s; seen, it brakes towards 5 m/s.
+    assert counterfactual.speed.min() > 24.0 and factual.speed[-1] < 10.0
+    a, b = reaction_window(factual, counterfactual)
+    assert 0 <= a < b < 160
+    confirm_no_other_cause(factual, _replay(place), DEFAULT_CAUSAL, perceive="risk", until=159)
+
+
+def test_counterfactual_rejects_a_label_that_names_a_bystander():
+    place = slow_leader_scene(False)  # the labels name the vehicle beside, not the leader
+    factual = _factual(place)
+    with pytest.raises(Rejected, match="does not change the ego's behaviour"):
+        confirm_cause(factual, _replay(place), DEFAULT_CAUSAL)
+    with pytest.raises(Rejected, match="incomplete labels"):
+        confirm_no_other_cause(factual, _replay(place), DEFAULT_CAUSAL, perceive="risk", until=159)

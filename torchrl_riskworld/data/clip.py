@@ -27,6 +27,11 @@ from torchrl_riskworld import keys
 CLIPS_DIR = "clips"  # a dataset holds its clips in DIR/clips/{type}/{name}/
 SPLIT_FILE = "split.json"  # and its split in DIR/split.json
 ANNOTATION_FILE = "annotation.json"
+#: A dataset's splits: by map (train / val / test, as RiskBench splits by town) and ``test_novel``, on the
+#: test maps with manoeuvre families and parameter ranges that no other split has.
+SPLITS = ("train", "val", "test", "test_novel")
+#: The splits every results table reports.
+TEST_SPLITS = ("test", "test_novel")
 FRAMES_FILE = "frames.npz"
 
 #: Clip keys every clip must hold, with their trailing shape after [T] (M = actor slots).
@@ -79,7 +84,7 @@ class ClipAnnotation:
         critical_frame: the frame RiskBench's PIC is anchored at, or None (non-interactive).
         road_family: e.g. ``"highway"``, ``"merge"``, ``"intersection"``, ``"roundabout"``.
         layout_id: road family + geometry parameters; the unit of the train/val/test split.
-        split: ``"train"``, ``"val"`` or ``"test"`` (None until assigned).
+        split: one of :data:`SPLITS` (None until assigned).
         seed: generator seed of the clip, if generated.
         fps: frames per second.
         source: ``"highway-env"`` or ``"riskbench"``.
@@ -112,8 +117,8 @@ class ClipAnnotation:
             interval = getattr(self, name)
             if interval is not None and (len(interval) != 2 or interval[0] > interval[1]):
                 raise ValueError(f"{self.name}: {name} must be [start, end] with start <= end, got {interval}")
-        if self.split not in (None, "train", "val", "test"):
-            raise ValueError(f"{self.name}: split must be train/val/test, got {self.split!r}")
+        if self.split is not None and self.split not in SPLITS:
+            raise ValueError(f"{self.name}: split must be one of {SPLITS}, got {self.split!r}")
 
     @property
     def type_index(self) -> int:

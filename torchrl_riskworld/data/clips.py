@@ -64,13 +64,16 @@ from torchrl.envs.transforms import Transform
 from torchrl_riskworld import keys
 from torchrl_riskworld.data.clip import (
     CLIPS_DIR,
+    OPTIONAL_CLIP_KEYS,
     REQUIRED_CLIP_KEYS,
     SPLIT_FILE,
+    SPLITS,
     ClipAnnotation,
     load_annotation,
     load_clip,
 )
 from torchrl_riskworld.data.labels import object_risk_target, temporal_risk_curve
+from torchrl_riskworld.data.perception import PERCEPTIONS, perceived
 from torchrl_riskworld.geometry import distance, to_ego_frame, vector_to_ego_frame
 
 # --- per-frame bookkeeping stored next to the clip keys (one storage item = one frame) -------
@@ -101,6 +104,11 @@ def _check_sizes(history_len: int, horizon: int, max_objects: int, radius: float
     for name, value in (("radius", radius), ("curve_decay", curve_decay)):
         if not value > 0:
             raise ValueError(f"{name} must be > 0, got {value!r}")
+
+
+def _check_perception(perception: str) -> None:
+    if perception not in PERCEPTIONS:
+        raise ValueError(f"perception must be one of {PERCEPTIONS}, got {perception!r}")
 
 
 # ============================================================================================
@@ -255,14 +263,19 @@ def build_windows(
     radius: float = 50.0,
     curve_decay: float,
     feature_storage: Storage | TensorDictBase | None = None,
+    perception: str = "camera",
 ) -> TensorDict:
     """The RiskWorld windows of fetched frames (the anchor t at position K-1 of each row).
 
-    Candidates at t are the actors present at t within ``radius`` of the ego (centre distance),
+    Candidates at t are the actors perceived at t within ``radius`` of the ego (centre distance),
     nearest first (ties by actor slot), at most N; padding has ``("objects", "mask")`` False,
-    id -1 and zeros everywhere. History frames j (t-K+1 … t) hold the actor relative to the ego
-    at j, rotated into the ego frame at t (headings relative to the ego heading at t); targets
-    hold actor minus ego at t+k rotated into the ego frame at t. Everything outside the anchor's
+    id -1 and zeros everywhere. With ``perception="camera"`` (the default) "perceived" means
+    detected by the clip's front camera (:mod:`~torchrl_riskworld.data.perception`): candidates,
+    their history mask and their observed positions and velocities come from the detections;
+    ``"oracle"`` reads the ground truth instead. History frames j (t-K+1 … t) hold the actor
+    relative to the ego at j, rotated into the ego frame at t (headings relative to the ego
+    heading at t); targets hold the ground-truth actor minus ego at t+k rotated into the ego
+    frame at t, wherever the actor is recorded (perceived or not). Everything outside the anchor's
     clip, or where the actor is absent, is masked and zero. ``("target", "risk")`` and
     ``("target", "curve")`` concern the clip's main risk actor only (the first annotated id:
     RiskBench's metrics count only that one); every other candidate's are zero.
@@ -276,6 +289,7 @@ def build_windows(
         radius: candidate radius around the ego [m].
         curve_decay: T of the temporal risk target [frames].
         feature_storage: optional cached backbone features per frame (see "Cached features" below).
+        perception: ``"camera"`` or ``"oracle"`` (see above).
 
     Shapes:
         frames: [B, K+H] with M actor slots. Returns a TensorDict of batch size [B] with the keys
@@ -297,7 +311,8 @@ def build_windows(
         raise ValueError(f"frames must have batch size [B, K+H] = [B, {K + H}], got {list(frames.batch_size)}")
     B, L = frames.batch_size
     t = K - 1  # position of the anchor in a row
-    present = frames.get(keys.CLIP_ACTOR_PRESENT)  # [B, L, M]
+    present = frames.get(keys.CLIP_ACTOR_PRESENT)  # [B, L, M] ground truth: the targets
+    detected, observed_xy, observed_velocity = perceived(frames, perception)  # [B, L, M], [B, L, M, 2] x2: the inputs
 
     # Validity of each fetched frame: same clip and the frame index the window asks for.
     clip = frames.get(INFO_CLIP)  # [B, L]
@@ -311,10 +326,11 @@ def build_windows(
     ego_velocity = ego_speed.unsqueeze(-1) * torch.stack((torch.cos(ego_heading), torch.sin(ego_heading)), -1)
     heading_t = ego_heading[:, t]  # [B]
 
-    # Candidates at t: present, within the radius, nearest first, at most N.
-    actor_xy = frames.get(keys.CLIP_ACTOR_XY).float()  # [B, L, M, 2]
-    dist_t = distance(actor_xy[:, t], ego_xy[:, t].unsqueeze(1))  # [B, M]
-    eligible = present[:, t] & (dist_t <= radius)  # [B, M]
+    # Candidates at t: perceived, within the radius, nearest first, at most N.
+    actor_xy = frames.get(keys.CLIP_ACTOR_XY).float()  # [B, L, M, 2] ground truth
+    seen_xy = torch.where(detected[:, :K].unsqueeze(-1), observed_xy[:, :K].float(), actor_xy[:, :K])  # [B, K, M, 2]
+    dist_t = distance(seen_xy[:, t], ego_xy[:, t].unsqueeze(1))  # [B, M]
+    eligible = detected[:, t] & (dist_t <= radius)  # [B, M]
     order = torch.sort(dist_t.masked_fill(~eligible, math.inf), dim=-1, stable=True).indices[:, :N]  # [B, min(N, M)]
     mask = eligible.gather(1, order)  # [B, min(N, M)]
     if order.shape[1] < N:
@@ -325,14 +341,15 @@ def build_windows(
 
     # Features are computed per actor slot (cheap: no candidate dimension yet), then gathered.
     heading = heading_t.view(B, 1, 1)
-    rel_xy = to_ego_frame(actor_xy, ego_xy.unsqueeze(2), heading)  # [B, L, M, 2]
-    velocity = frames.get(keys.CLIP_ACTOR_VELOCITY)[:, :K].float()  # [B, K, M, 2]
+    rel_xy = to_ego_frame(actor_xy, ego_xy.unsqueeze(2), heading)  # [B, L, M, 2] ground truth (targets)
+    seen_rel_xy = to_ego_frame(seen_xy, ego_xy[:, :K].unsqueeze(2), heading)  # [B, K, M, 2] as perceived (inputs)
+    velocity = observed_velocity[:, :K].float()  # [B, K, M, 2]
     rel_velocity = vector_to_ego_frame(velocity - ego_velocity[:, :K].unsqueeze(2), heading)  # [B, K, M, 2]
     rel_heading = frames.get(keys.CLIP_ACTOR_HEADING)[:, :K].float() - heading  # [B, K, M]
     category = frames.get(keys.CLIP_ACTOR_CATEGORY)[:, :K].clamp(0, len(keys.OBJECT_CATEGORIES) - 1)
     features = torch.cat(
         (
-            rel_xy[:, :K],
+            seen_rel_xy,
             rel_velocity,
             torch.cos(rel_heading).unsqueeze(-1),
             torch.sin(rel_heading).unsqueeze(-1),
@@ -350,8 +367,8 @@ def build_windows(
         # [B, L', M, *] -> [B, N, L', *] at the candidates' slots
         return x[rows, torch.arange(x.shape[1], device=x.device).view(1, 1, -1), slots]
 
-    seen = take(present) & valid.unsqueeze(1) & mask.unsqueeze(-1)  # [B, N, L]
-    history_mask = seen[:, :, :K]  # [B, N, K]
+    seen = take(present) & valid.unsqueeze(1) & mask.unsqueeze(-1)  # [B, N, L] recorded (ground truth)
+    history_mask = take(detected[:, :K]) & valid[:, :K].unsqueeze(1) & mask.unsqueeze(-1)  # [B, N, K] perceived
     # masked_fill, not a product: a NaN under a mask must become 0 too
     history = take(features).masked_fill_(~history_mask.unsqueeze(-1), 0.0)  # [B, N, K, F_obj]
 
@@ -441,10 +458,13 @@ class WindowTransform(Transform):
     """
 
     def __init__(self, *, history_len: int, horizon: int, max_objects: int, radius: float = 50.0,
-                 curve_decay: float, feature_storage: Storage | TensorDictBase | None = None):  # fmt: skip
+                 curve_decay: float, feature_storage: Storage | TensorDictBase | None = None,
+                 perception: str = "camera"):  # fmt: skip
         super().__init__(in_keys=[], out_keys=[])
         self.feature_storage = feature_storage
         _check_sizes(history_len, horizon, max_objects, radius, curve_decay)
+        _check_perception(perception)
+        self.perception = perception
         self.history_len = history_len
         self.horizon = horizon
         self.max_objects = max_objects
@@ -456,18 +476,18 @@ class WindowTransform(Transform):
         return build_windows(
             tensordict, history_len=self.history_len, horizon=self.horizon, max_objects=self.max_objects,
             radius=self.radius, curve_decay=self.curve_decay, feature_storage=self.feature_storage,
+            perception=self.perception,
         )  # fmt: skip
 
     def extra_repr(self) -> str:
         return (f"history_len={self.history_len}, horizon={self.horizon}, max_objects={self.max_objects}, "
-                f"radius={self.radius}, curve_decay={self.curve_decay}")  # fmt: skip
+                f"radius={self.radius}, curve_decay={self.curve_decay}, perception={self.perception!r}")  # fmt: skip
 
 
 # ============================================================================================
 # The dataset: clips of a split -> frame storage -> replay buffer
 # ============================================================================================
 
-SPLITS = ("train", "val", "test")
 
 
 def find_clips(dataset_dir: str | os.PathLike, split: str | None = None) -> list[tuple[Path, ClipAnnotation]]:
@@ -507,6 +527,20 @@ def find_clips(dataset_dir: str | os.PathLike, split: str | None = None) -> list
     return found
 
 
+def _perception_items(td: TensorDictBase) -> dict:
+    # The clip's camera detections, or its ground truth as detections when it has none (oracle).
+    if keys.CLIP_ACTOR_DETECTED in td.keys(include_nested=True):
+        sources = dict(zip(OPTIONAL_CLIP_KEYS, OPTIONAL_CLIP_KEYS, strict=True))
+    else:
+        sources = {keys.CLIP_ACTOR_DETECTED: keys.CLIP_ACTOR_PRESENT, keys.CLIP_ACTOR_OBSERVED_XY: keys.CLIP_ACTOR_XY,
+                   keys.CLIP_ACTOR_OBSERVED_VELOCITY: keys.CLIP_ACTOR_VELOCITY}
+    items = {}
+    for key, source in sources.items():
+        value = torch.as_tensor(td.get(source)).clone()
+        items[key] = value.to(torch.float32) if value.is_floating_point() else value
+    return items
+
+
 def _frame_items(td: TensorDictBase, annotation: ClipAnnotation, *, clip: int, start: int, slots: int) -> TensorDict:
     # One clip -> its T storage items: clip keys (actor slots padded to `slots`) + bookkeeping.
     T = td.batch_size[0]
@@ -520,6 +554,10 @@ def _frame_items(td: TensorDictBase, annotation: ClipAnnotation, *, clip: int, s
         if key[0] == keys.ACTORS and M < slots:
             pad = torch.full((T, slots - M, *value.shape[2:]), _FILL.get(key, 0), dtype=value.dtype)
             value = torch.cat((value, pad), dim=1)
+        items.set(key, value)
+    for key, value in _perception_items(td).items():  # every stored frame has them (ground truth if the clip has none)
+        if M < slots:
+            value = torch.cat((value, value.new_zeros(T, slots - M, *value.shape[2:])), dim=1)
         items.set(key, value)
     risk_slot = ids[0].tolist().index(annotation.risk_actor_ids[0]) if annotation.risk_actor_ids else -1
     event = annotation.event_interval
@@ -637,6 +675,7 @@ class ClipDataset:
         transform = self.transform
         self.history_len, self.horizon, self.max_objects = transform.history_len, transform.horizon, transform.max_objects
         self.radius, self.curve_decay = transform.radius, transform.curve_decay
+        self.perception = transform.perception
 
     @classmethod
     def from_directory(
@@ -655,6 +694,7 @@ class ClipDataset:
         chunk_frames: int = 8192,
         progress: bool = True,
         features: str | None = None,
+        perception: str = "camera",
     ) -> ClipDataset:
         """Load the clips of ``split`` (every clip if None) of a dataset directory into a frame storage.
 
@@ -664,7 +704,7 @@ class ClipDataset:
 
         Args:
             dataset_dir: a dataset in the ``generate`` layout (``clips/{type}/{name}/``, ``split.json``).
-            split: ``"train"``, ``"val"``, ``"test"`` or None.
+            split: one of :data:`~torchrl_riskworld.data.clip.SPLITS`, or None.
             history_len, horizon, max_objects: K, H, N of the windows (each >= 1).
             radius: candidate radius [m].
             curve_decay: T of the temporal risk target [frames].
@@ -677,6 +717,8 @@ class ClipDataset:
             features: tag of a feature cache (:mod:`torchrl_riskworld.data.features`) to read into
                 the windows' ``("features", "scene")`` / ``("features", "objects")``; None: no
                 visual features (the default, nothing else changes).
+            perception: ``"camera"`` (the clips' front-camera detections, ground truth for clips
+                without them) or ``"oracle"`` (ground truth) for the windows' inputs (:func:`build_windows`).
 
         Raises:
             ValueError: no clips (for the split) under ``dataset_dir``; K, H or N below 1; a
@@ -685,6 +727,7 @@ class ClipDataset:
             CorruptClipError: a clip (or its feature cache) is unreadable (the message names its file).
         """
         _check_sizes(history_len, horizon, max_objects, radius, curve_decay)
+        _check_perception(perception)
         found = find_clips(dataset_dir, split)
         clip_dirs = [path for path, _ in found]
         # Pass 1: validate every clip and size the storage (memory maps only, dropped at once).
@@ -706,7 +749,7 @@ class ClipDataset:
             scratch.mkdir(parents=True, exist_ok=True)
             storage = LazyMemmapStorage(total, scratch_dir=scratch, existsok=True, auto_cleanup=False)
         transform = WindowTransform(history_len=history_len, horizon=horizon, max_objects=max_objects,
-                                    radius=radius, curve_decay=curve_decay)  # fmt: skip
+                                    radius=radius, curve_decay=curve_decay, perception=perception)  # fmt: skip
         sampler = WindowSampler(history_len, horizon, seed=seed)
         feature_storage = None
         if features is not None:  # a second storage, fetched at the anchors only (see build_windows)
@@ -830,6 +873,7 @@ class ClipDataset:
 
 def observation_windows(
     clip: TensorDictBase, frame_index: Tensor | None = None, *, history_len: int, max_objects: int, radius: float = 50.0,
+    perception: str = "camera",
 ) -> TensorDict:
     """Model inputs at frames of one clip held in memory, from frames up to t only (live use).
 
@@ -845,6 +889,7 @@ def observation_windows(
         history_len: K.
         max_objects: N.
         radius: candidate radius around the ego [m].
+        perception: ``"camera"`` or ``"oracle"`` (:func:`build_windows`).
 
     Shapes:
         clip: [T] with M actor slots; frame_index: [B]. Returns a TensorDict of batch size [B] with
@@ -862,7 +907,7 @@ def observation_windows(
     index, _ = window_index(frame_index, frame_index, torch.tensor(T), torch.tensor(0), history_len=history_len,
                             horizon=1)  # fmt: skip
     windows = build_windows(items[index], history_len=history_len, horizon=1, max_objects=max_objects,
-                            radius=radius, curve_decay=1.0)  # fmt: skip
+                            radius=radius, curve_decay=1.0, perception=perception)  # fmt: skip
     # The logged future actions are the future of this clip, not a decision of whoever reads it live.
     return windows.exclude(keys.TARGET, keys.WINDOW, keys.SCENARIO_TYPE, keys.EGO_FUTURE_ACTION)
 

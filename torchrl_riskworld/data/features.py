@@ -54,7 +54,7 @@ import torch
 from torch import Tensor
 
 from torchrl_riskworld import keys
-from torchrl_riskworld.data.clip import CorruptClipError, has_frames, load_clip, load_frames
+from torchrl_riskworld.data.clip import SPLITS, CorruptClipError, has_frames, load_clip, load_frames
 from torchrl_riskworld.data.clips import find_clips
 
 __all__ = [
@@ -460,7 +460,7 @@ def main(argv: Sequence[str] | None = None) -> CacheReport:
     parser.add_argument("--fp16", action="store_true", help="store float16 (and run under float16 autocast on CUDA)")
     parser.add_argument("--history-len", type=int, default=16, help="K frames per window (default 16)")
     parser.add_argument("--batch-size", type=int, default=8, help="windows per backbone call")
-    parser.add_argument("--split", default=None, choices=("train", "val", "test"), help="default: every clip")
+    parser.add_argument("--split", default=None, choices=SPLITS, help="default: every clip")
     parser.add_argument("--tag", default=None, help="cache directory name (default: derived from backbone and model)")
     parser.add_argument("--overwrite", action="store_true", help="recompute clips already cached")
     parser.add_argument("--no-progress", action="store_true")

@@ -16,8 +16,9 @@ Layout of ``--out``::
     split.json                      {"layouts": {layout_id: split}, "clips": {name: split}}
     manifest.json                   the generation arguments
 
-Clip i of a type goes to split test when i % 10 < 2, val when i % 10 == 2, train otherwise,
-on a layout of that split (layouts never cross splits), alternating road families; its seed
+Clip i of a type goes to split test when i % 10 < 2, val when i % 10 == 2, test_novel when
+i % 10 == 3 (on the test maps, with the held-out manoeuvre families and parameter ranges), train
+otherwise, on a layout of that split (layouts never cross train / val / test), alternating road families; its seed
 is derived from (seed, type, i) alone, so the same seed gives the same clips whatever the
 number of workers and however often the run was interrupted. Each clip is written atomically
 and skipped when already present.
@@ -50,6 +51,7 @@ from torchrl_riskworld.data.clip import (
     ANNOTATION_FILE,
     CLIPS_DIR,
     SPLIT_FILE,
+    SPLITS,
     ClipAnnotation,
     CorruptClipError,
     load_annotation,
@@ -73,9 +75,9 @@ class Job:
 
 
 def split_of_index(index: int) -> str:
-    """The split of a type's i-th clip: 20 % test, 10 % val, 70 % train, interleaved."""
+    """The split of a type's i-th clip: 20 % test, 10 % val, 10 % test_novel, 60 % train, interleaved."""
     rest = index % 10
-    return "test" if rest < 2 else "val" if rest == 2 else "train"
+    return "test" if rest < 2 else "val" if rest == 2 else "test_novel" if rest == 3 else "train"
 
 
 def plan(clips_per_type: int, seed: int) -> list[Job]:
@@ -149,7 +151,8 @@ def _run_jobs(jobs: list[Job], out: str, render: bool, results) -> None:
     for job in jobs:
         layout = layouts_in(job.family, job.split)[job.layout_index]
         try:
-            clip, annotation = generate_clip(job.scenario_type, layout, job.seed, index=job.index, render=render)
+            clip, annotation = generate_clip(job.scenario_type, layout, job.seed, index=job.index, render=render,
+                                             novel=job.split == "test_novel")  # fmt: skip
             annotation.split = job.split
             save_clip(_clip_dir(Path(out), job, annotation.name), clip, annotation)
             results.put(("ok", job.scenario_type, annotation.name))
@@ -259,6 +262,8 @@ def annotations(out: str | os.PathLike) -> list[ClipAnnotation]:
 
 def write_metadata(out: str | os.PathLike) -> None:
     """Write the RiskBench-format metadata and split.json from the clips on disk."""
+    from torchrl_riskworld.data.scenarios.roads import map_split
+
     out = Path(out)
     risk: dict[str, dict] = {t: {} for t in keys.SCENARIO_TYPES}
     critical: dict[str, dict] = {t: {} for t in keys.SCENARIO_TYPES}
@@ -273,7 +278,7 @@ def write_metadata(out: str | os.PathLike) -> None:
             basic, variant = "_".join(parts[:-3]), "_".join(parts[-3:])
             behavior[t].setdefault(basic, {})[variant] = annotation.behavior_window
         split["clips"][name] = annotation.split
-        split["layouts"][annotation.layout_id] = annotation.split
+        split["layouts"][annotation.layout_id] = map_split(annotation.split)  # test_novel draws on the test maps
     for t in keys.SCENARIO_TYPES:
         write_json_atomic(out / "GT_risk" / f"{t}.json", risk[t])
         write_json_atomic(out / "GT_critical_point" / f"{t}.json", critical[t])
@@ -284,6 +289,8 @@ def write_metadata(out: str | os.PathLike) -> None:
 
 def check(out: str | os.PathLike) -> list[str]:
     """Validate every clip and the metadata of a dataset; returns one message per problem."""
+    from torchrl_riskworld.data.scenarios.roads import map_split
+
     out = Path(out)
     problems = []
     if not (out / CLIPS_DIR).is_dir():
@@ -303,7 +310,7 @@ def check(out: str | os.PathLike) -> list[str]:
         names[annotation.name] = annotation
     layout_splits: dict[str, set] = defaultdict(set)
     for annotation in names.values():
-        layout_splits[annotation.layout_id].add(annotation.split)
+        layout_splits[annotation.layout_id].add(map_split(annotation.split or ""))
     for layout_id, splits in layout_splits.items():
         if len(splits) > 1:
             problems.append(f"layout {layout_id} is in several splits: {sorted(map(str, splits))}")
@@ -325,40 +332,42 @@ def summary(out: str | os.PathLike) -> dict:
 
     Returns:
         ``{type: {"splits": {split: clips}, "frames_per_clip", "objects_per_frame",
-        "risk_distance_m"}}``, each of the last three ``{"mean", "min", "max"}`` or None when
-        there is no value (risk distance: the main risk actor's centre distance to the ego's at
-        the critical frame [m]).
+        "perceived_per_frame", "window_frames", "risk_distance_m"}}``, each but the first
+        ``{"mean", "min", "max"}`` or None when there is no value (objects: recorded within the
+        radius; perceived: detected by the front camera, :mod:`~torchrl_riskworld.data.perception`;
+        window: the behaviour window's length; risk distance: the main risk actor's centre distance
+        to the ego's at the critical frame [m]).
     """
+    from torchrl_riskworld.data.perception import perceived
     from torchrl_riskworld.geometry import distance
 
     out = Path(out)
     rows = defaultdict(Counter)
-    lengths, objects, risk_distance = defaultdict(list), defaultdict(list), defaultdict(list)
+    values: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
     for directory in sorted((out / CLIPS_DIR).glob("*/[!.]*")):
         clip, annotation = load_clip(directory)
         t = annotation.scenario_type
         rows[t][annotation.split] += 1
-        lengths[t].append(clip.batch_size[0])
-        objects[t].append(clip.get(keys.CLIP_ACTOR_PRESENT).sum(-1).float().mean().item())
+        values[t]["frames_per_clip"].append(clip.batch_size[0])
+        values[t]["objects_per_frame"].append(clip.get(keys.CLIP_ACTOR_PRESENT).sum(-1).float().mean().item())
+        values[t]["perceived_per_frame"].append(perceived(clip)[0].sum(-1).float().mean().item())
+        if annotation.behavior_window is not None:
+            values[t]["window_frames"].append(annotation.behavior_window[1] - annotation.behavior_window[0] + 1)
         if annotation.risk_actor_ids and annotation.critical_frame is not None:
             slot = clip.get(keys.CLIP_ACTOR_ID)[0].tolist().index(annotation.risk_actor_ids[0])
             at = annotation.critical_frame - 1
             gap = distance(clip.get(keys.CLIP_ACTOR_XY)[at, slot], clip.get(keys.CLIP_EGO_XY)[at])
-            risk_distance[t].append(gap.item())
+            values[t]["risk_distance_m"].append(gap.item())
 
-    def spread(values: list[float]) -> dict | None:
-        if not values:
+    def spread(found: list[float]) -> dict | None:
+        if not found:
             return None
-        v = torch.tensor(values, dtype=torch.float32)
+        v = torch.tensor(found, dtype=torch.float32)
         return {"mean": v.mean().item(), "min": v.min().item(), "max": v.max().item()}
 
+    columns = ("frames_per_clip", "objects_per_frame", "perceived_per_frame", "window_frames", "risk_distance_m")
     return {
-        t: {
-            "splits": {split: rows[t][split] for split in ("train", "val", "test")},
-            "frames_per_clip": spread(lengths[t]),
-            "objects_per_frame": spread(objects[t]),
-            "risk_distance_m": spread(risk_distance[t]),
-        }
+        t: {"splits": {split: rows[t][split] for split in SPLITS}, **{c: spread(values[t][c]) for c in columns}}
         for t in keys.SCENARIO_TYPES
     }
 
@@ -373,13 +382,13 @@ def stats(out: str | os.PathLike, numbers: dict | None = None) -> str:
     def cell(values: dict | None) -> str:
         return "-" if values is None else f"{values['mean']:.1f} (min {values['min']:.1f}, max {values['max']:.1f})"
 
-    lines = [f"# Dataset card: {out}", "", "| type | train | val | test | frames per clip | objects per frame | "
-             "risk object distance at the critical frame [m] |", "|---|---|---|---|---|---|---|"]  # fmt: skip
+    columns = ("frames_per_clip", "objects_per_frame", "perceived_per_frame", "window_frames", "risk_distance_m")
+    header = ["type", *SPLITS, "frames per clip", "objects per frame (recorded)", "perceived per frame (camera)",
+              "behaviour window [frames]", "risk object distance at the critical frame [m]"]  # fmt: skip
+    lines = [f"# Dataset card: {out}", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for t, row in (summary(out) if numbers is None else numbers).items():
-        counts = row["splits"]
-        lines.append(f"| {t} | {counts['train']} | {counts['val']} | {counts['test']} | "
-                     f"{cell(row['frames_per_clip'])} | {cell(row['objects_per_frame'])} | "
-                     f"{cell(row['risk_distance_m'])} |")  # fmt: skip
+        counts = [str(row["splits"][split]) for split in SPLITS]
+        lines.append("| " + " | ".join([t, *counts, *(cell(row[column]) for column in columns)]) + " |")
     return "\n".join(lines)
 
 

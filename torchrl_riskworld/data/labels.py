@@ -1,10 +1,9 @@
-"""Label rules: event detectors on clips, the object risk target y_t^i and the temporal risk target R*_{t+k}.
+"""Label rules: causal behaviour windows from counterfactual replays, the object risk target y_t^i
+and the temporal risk target R*_{t+k}.
 
-Frames are integers (20 FPS); an event interval is [a, b] with a = b for a point event. The
-detectors read a clip's world-frame tracks (``keys.CLIP_*``) and decide, with the same
-thresholds for every scenario type, when an actor interacts with the ego, when it hits it and
-when the ego reacts to and passes an obstacle; a non-interactive clip is one in which none of
-them fires.
+Frames are integers (20 FPS); an event interval is [a, b] with a = b for a point event. A window is
+read off the difference between the ego of a scene (factual) and the ego of its replay with the
+risk actor hidden (counterfactual, :func:`reaction_window`), never off the present frame's state.
 
 Examples:
     >>> import torch
@@ -21,8 +20,8 @@ import torch
 from tensordict import TensorDictBase
 from torch import Tensor
 
-from torchrl_riskworld import keys
-from torchrl_riskworld.geometry import constant_velocity_ttc, to_ego_frame
+from torchrl_riskworld.data.detectors import ego_actor_ttc
+from torchrl_riskworld.geometry import distance_to_path
 
 #: ``SCENARIO_TYPE`` indices whose risk actor is positive over its behaviour window only.
 WINDOWED_TYPES = (0, 2)  # interactive, obstacle
@@ -82,78 +81,6 @@ def object_risk_target(
     return is_risk_actor & active.unsqueeze(-1)
 
 
-@dataclass(frozen=True)
-class DetectorThresholds:
-    """The thresholds of the event detectors (one set for the whole dataset).
-
-    Attributes:
-        interaction_ttc: an actor interacts with the ego while their constant-velocity box TTC is
-            below this [s] ...
-        braking: ... or while the ego decelerates harder than this [m/s²] with the actor as its
-            leader (the nearest actor ahead inside the ego's corridor, within ``leader_range``).
-        corridor_margin: the corridor is the ego's half width plus the actor's plus this [m].
-        leader_range: farthest leader considered [m].
-        obstacle_ttc: the ego reacts to a static obstacle once their TTC is below this [s].
-        max_gap: interaction frames separated by at most this many frames are one interval.
-        horizon: how far ahead the constant-velocity TTC looks [s].
-        step: time resolution of the TTC [s].
-    """
-
-    interaction_ttc: float = 2.5
-    braking: float = 1.5
-    corridor_margin: float = 0.5
-    leader_range: float = 40.0
-    obstacle_ttc: float = 4.0
-    max_gap: int = 5
-    horizon: float = 5.0
-    step: float = 0.1
-
-
-DEFAULT_THRESHOLDS = DetectorThresholds()
-
-
-def ego_velocity(td: TensorDictBase) -> Tensor:
-    """The ego's world-frame velocity from its speed and heading. Shapes: returns [T, 2] [m/s]."""
-    heading = td.get(keys.CLIP_EGO_HEADING)
-    return td.get(keys.CLIP_EGO_SPEED).unsqueeze(-1) * torch.stack((torch.cos(heading), torch.sin(heading)), -1)
-
-
-def ego_actor_ttc(
-    td: TensorDictBase, *, horizon: float = 5.0, step: float = 0.1, ahead_only: bool = True
-) -> Tensor:
-    """Constant-velocity box TTC between the ego and every actor slot, per frame; +inf where absent.
-
-    With ``ahead_only`` (the default) actors whose centre is behind the ego's centre get +inf:
-    a vehicle closing in from behind is not something the ego reacts to, and RiskBench does not
-    annotate it.
-
-    Shapes:
-        td: a clip of batch size [T] with M actor slots. Returns [T, M] [s].
-    """
-    T, M = td.get(keys.CLIP_ACTOR_PRESENT).shape
-    ttc = constant_velocity_ttc(
-        td.get(keys.CLIP_EGO_XY).unsqueeze(1).expand(T, M, 2),
-        td.get(keys.CLIP_EGO_HEADING).unsqueeze(1).expand(T, M),
-        ego_velocity(td).unsqueeze(1).expand(T, M, 2),
-        td.get(keys.CLIP_EGO_LENGTH).unsqueeze(1).expand(T, M),
-        td.get(keys.CLIP_EGO_WIDTH).unsqueeze(1).expand(T, M),
-        td.get(keys.CLIP_ACTOR_XY),
-        td.get(keys.CLIP_ACTOR_HEADING),
-        td.get(keys.CLIP_ACTOR_VELOCITY),
-        td.get(keys.CLIP_ACTOR_LENGTH),
-        td.get(keys.CLIP_ACTOR_WIDTH),
-        horizon=horizon,
-        step=step,
-    )
-    ignore = ~td.get(keys.CLIP_ACTOR_PRESENT)
-    if ahead_only:
-        local = to_ego_frame(
-            td.get(keys.CLIP_ACTOR_XY), td.get(keys.CLIP_EGO_XY).unsqueeze(1), td.get(keys.CLIP_EGO_HEADING).unsqueeze(1)
-        )  # [T, M, 2]
-        ignore = ignore | (local[..., 0] < 0)
-    return ttc.masked_fill(ignore, torch.inf)
-
-
 def first_contact(td: TensorDictBase, dt: float = 0.05) -> Tensor:
     """Per actor slot, the first frame index at which its box overlaps the ego's or will within the step.
 
@@ -169,94 +96,145 @@ def first_contact(td: TensorDictBase, dt: float = 0.05) -> Tensor:
     return torch.where(contact.any(dim=0), first, torch.full_like(first, -1))
 
 
-def active_interval(active: Tensor, max_gap: int) -> tuple[int, int] | None:
-    """The longest run of True frames, runs separated by at most ``max_gap`` False frames merged.
+def active_runs(active: Tensor, max_gap: int) -> list[tuple[int, int]]:
+    """The runs of True frames, in order, runs separated by at most ``max_gap`` False frames merged.
 
     Shapes:
-        active: [T] bool. Returns (first, last) frame indices, inclusive, or None.
+        active: [T] bool. Returns [(first, last), ...] frame indices, inclusive.
 
     Examples:
         >>> import torch
-        >>> active_interval(torch.tensor([0, 1, 1, 0, 0, 1, 0, 0, 0, 1], dtype=torch.bool), max_gap=2)
-        (1, 5)
+        >>> active_runs(torch.tensor([0, 1, 1, 0, 0, 1, 0, 0, 0, 1], dtype=torch.bool), max_gap=2)
+        [(1, 5), (9, 9)]
     """
-    frames = torch.nonzero(active).flatten().tolist()
-    if not frames:
-        return None
-    runs: list[list[int]] = [[frames[0], frames[0]]]
-    for frame in frames[1:]:
-        if frame - runs[-1][1] - 1 <= max_gap:
+    runs: list[list[int]] = []
+    for frame in torch.nonzero(active).flatten().tolist():
+        if runs and frame - runs[-1][1] - 1 <= max_gap:
             runs[-1][1] = frame
         else:
             runs.append([frame, frame])
-    first, last = max(runs, key=lambda run: (run[1] - run[0], -run[0]))
-    return first, last
+    return [(first, last) for first, last in runs]
 
 
-def leader_slot(td: TensorDictBase, thresholds: DetectorThresholds = DEFAULT_THRESHOLDS) -> Tensor:
-    """Per frame, the ego's leader: the nearest present actor ahead inside its corridor.
+# --- causal labels: the factual ego against its counterfactual -------------------------------
+
+
+@dataclass(frozen=True)
+class CausalThresholds:
+    """When an actor changes what the ego does (one set for the whole dataset; docs/data.md).
+
+    Attributes:
+        material_speed: hiding an actor changes the ego's behaviour *materially* when the two
+            egos' speeds differ by more than this at some frame [m/s] ...
+        material_path: ... or the factual ego leaves the counterfactual ego's path by more than this [m].
+        reaction_acceleration: the ego *reacts* at a frame where its acceleration differs from the
+            counterfactual ego's by more than this [m/s²] ...
+        reaction_lateral: ... or where it moves away from (or back towards) the counterfactual
+            ego's path faster than this [m/s].
+        max_gap: reaction frames separated by at most this many frames are one reaction [frames]
+            (highway-env's right-of-way rules make a yielding ego brake in pulses about 1.5 s apart).
+        dt: frame period [s].
+    """
+
+    material_speed: float = 1.5
+    material_path: float = 1.0
+    reaction_acceleration: float = 0.5
+    reaction_lateral: float = 0.3
+    max_gap: int = 30
+    dt: float = 0.05
+
+
+DEFAULT_CAUSAL = CausalThresholds()
+
+
+@dataclass
+class EgoTrack:
+    """The ego over one run of a scene: positions ``xy`` [T, 2] [m] and ``speed`` [T] [m/s], per frame."""
+
+    xy: Tensor
+    speed: Tensor
+
+    def __len__(self) -> int:
+        return self.speed.shape[0]
+
+
+def divergence(factual: EgoTrack, counterfactual: EgoTrack) -> tuple[Tensor, Tensor]:
+    """How the factual ego differs from the counterfactual one, frame by frame.
+
+    Returns:
+        ``(deficit, deviation)`` over the frames both runs have: the counterfactual ego's speed
+        minus the factual ego's [m/s], and the factual ego's distance to the counterfactual
+        ego's whole path [m] (timing-free: an ego that only brakes stays on the path).
 
     Shapes:
-        td: a clip of batch size [T]. Returns [T] int64 actor slots, -1 where there is none.
+        Returns [T], [T] with T the shorter run's length.
     """
-    local = to_ego_frame(
-        td.get(keys.CLIP_ACTOR_XY), td.get(keys.CLIP_EGO_XY).unsqueeze(1), td.get(keys.CLIP_EGO_HEADING).unsqueeze(1)
-    )  # [T, M, 2]
-    half_width = (td.get(keys.CLIP_EGO_WIDTH).unsqueeze(1) + td.get(keys.CLIP_ACTOR_WIDTH)) / 2
-    ahead = (local[..., 0] > 0) & (local[..., 0] < thresholds.leader_range)
-    inside = local[..., 1].abs() < half_width + thresholds.corridor_margin
-    candidate = ahead & inside & td.get(keys.CLIP_ACTOR_PRESENT)
-    longitudinal = local[..., 0].masked_fill(~candidate, torch.inf)
-    nearest = longitudinal.argmin(dim=1) if candidate.shape[1] else torch.zeros(candidate.shape[0], dtype=torch.long)
-    return torch.where(candidate.any(dim=1), nearest, torch.full_like(nearest, -1))
+    T = min(len(factual), len(counterfactual))
+    deficit = counterfactual.speed[:T] - factual.speed[:T]
+    deviation = distance_to_path(factual.xy[:T], counterfactual.xy)
+    return deficit, deviation
 
 
-def interaction_frames(
-    td: TensorDictBase, ttc: Tensor, thresholds: DetectorThresholds = DEFAULT_THRESHOLDS
-) -> Tensor:
-    """Per frame and actor, whether the actor interacts with the ego: a box TTC below
-    ``interaction_ttc``, or the ego braking harder than ``braking`` with the actor as its leader.
+def materially_different(factual: EgoTrack, counterfactual: EgoTrack, thresholds: CausalThresholds = DEFAULT_CAUSAL,
+                         *, until: int | None = None) -> bool:  # fmt: skip
+    """Whether the two egos differ materially (speed or path) at some frame (up to frame ``until``)."""
+    deficit, deviation = divergence(factual, counterfactual)
+    if until is not None:
+        deficit, deviation = deficit[: until + 1], deviation[: until + 1]
+    if deficit.numel() == 0:
+        return False
+    return bool(deficit.abs().max() > thresholds.material_speed or deviation.max() > thresholds.material_path)
+
+
+def reaction_frames(factual: EgoTrack, counterfactual: EgoTrack,
+                    thresholds: CausalThresholds = DEFAULT_CAUSAL) -> tuple[Tensor, Tensor]:  # fmt: skip
+    """Frames at which the factual ego holds back or evades compared with the counterfactual one.
+
+    Holding back: it accelerates less than the counterfactual ego by more than
+    ``reaction_acceleration`` (it brakes, or stays stopped while the other drives off); evading: it
+    moves away from the counterfactual ego's path faster than ``reaction_lateral``. Recovering
+    (catching up, steering back) is not reacting.
+
+    Returns:
+        ``(reacting [T] bool, acceleration gap [T] [m/s²])``: the gap is the counterfactual ego's
+        acceleration minus the factual one's (positive: the ego holds back).
+    """
+    deficit, deviation = divergence(factual, counterfactual)
+    gap = torch.diff(deficit, prepend=deficit[:1]) / thresholds.dt
+    lateral = torch.diff(deviation, prepend=deviation[:1]) / thresholds.dt
+    reacting = (gap > thresholds.reaction_acceleration) | (lateral > thresholds.reaction_lateral)
+    return reacting, gap
+
+
+def reaction_window(factual: EgoTrack, counterfactual: EgoTrack, thresholds: CausalThresholds = DEFAULT_CAUSAL,
+                    *, onset: int = 0) -> tuple[int, int] | None:  # fmt: skip
+    """The ego's reaction [a, b] to what the counterfactual hides: RiskBench's behaviour window.
+
+    The first run of reaction frames (:func:`reaction_frames`, gaps up to ``max_gap`` merged) at
+    or after ``onset`` (the scripted manoeuvre's first frame: a leader that the ego follows is
+    "reacted to" all along, its braking is the event) over which the speed deficit grows by more
+    than half of ``material_speed`` or the path deviation by more than half of ``material_path``;
+    shorter blips are not a reaction. It runs from the first frame the ego holds back or evades
+    to the last, before it recovers. None when there is none.
 
     Shapes:
-        td: a clip of batch size [T]; ttc: [T, M] from :func:`ego_actor_ttc`. Returns [T, M] bool.
+        Returns (a, b) frame indices, inclusive.
     """
-    T, M = ttc.shape
-    leader = leader_slot(td, thresholds)  # [T]
-    braking = td.get(keys.CLIP_EGO_ACCELERATION) < -thresholds.braking  # [T]
-    slots = torch.arange(M)
-    braking_for = braking.unsqueeze(1) & (leader.unsqueeze(1) == slots)  # [T, M]
-    return (ttc < thresholds.interaction_ttc) | braking_for
+    reacting, _ = reaction_frames(factual, counterfactual, thresholds)
+    reacting[:onset] = False
+    deficit, deviation = divergence(factual, counterfactual)
+    for first, last in active_runs(reacting, thresholds.max_gap):
+        lo = max(first - 1, 0)
+        speed_change = deficit[last] - deficit[lo]
+        path_change = deviation[lo : last + 1].max() - deviation[lo]
+        if speed_change > thresholds.material_speed / 2 or path_change > thresholds.material_path / 2:
+            return first, last
+    return None
 
 
-def interaction_interval(active: Tensor, thresholds: DetectorThresholds = DEFAULT_THRESHOLDS) -> tuple[int, int] | None:
-    """[a, b] (frame indices) of an actor's interaction: its longest run of interaction frames.
-
-    Shapes:
-        active: [T] bool for one actor (a column of :func:`interaction_frames`). Returns (a, b) or None.
-    """
-    return active_interval(active, thresholds.max_gap)
-
-
-def obstacle_interval(
-    td: TensorDictBase, slot: int, ttc: Tensor, thresholds: DetectorThresholds = DEFAULT_THRESHOLDS
-) -> tuple[int, int] | None:
-    """[a, b] (frame indices) of the ego's reaction to passing a static obstacle.
-
-    a: the first frame with TTC to the obstacle below ``obstacle_ttc``; b: the last frame before
-    the ego has passed it (the obstacle entirely behind the ego's rear), or the clip's last frame
-    when the ego stops before it.
-
-    Shapes:
-        td: a clip of batch size [T]; slot: the obstacle's actor slot; ttc: [T] [s]. Returns (a, b) or None.
-    """
-    reacting = torch.nonzero(ttc < thresholds.obstacle_ttc).flatten()
-    if reacting.numel() == 0:
-        return None
-    a = int(reacting[0])
-    local = to_ego_frame(td.get(keys.CLIP_ACTOR_XY)[:, slot], td.get(keys.CLIP_EGO_XY), td.get(keys.CLIP_EGO_HEADING))
-    reach = (td.get(keys.CLIP_EGO_LENGTH) + td.get(keys.CLIP_ACTOR_LENGTH)[:, slot]) / 2
-    passed = (local[:, 0] < -reach) & td.get(keys.CLIP_ACTOR_PRESENT)[:, slot]
-    passed[:a] = False
-    after = torch.nonzero(passed).flatten()
-    b = int(after[0]) - 1 if after.numel() else td.batch_size[0] - 1
-    return a, max(a, b)
+def strongest_reaction(factual: EgoTrack, counterfactual: EgoTrack, window: tuple[int, int],
+                       thresholds: CausalThresholds = DEFAULT_CAUSAL) -> int:  # fmt: skip
+    """The frame of ``window`` at which the factual ego's acceleration departs most from the counterfactual's."""
+    _, gap = reaction_frames(factual, counterfactual, thresholds)
+    a, b = window
+    return a + int(gap[a : b + 1].abs().argmax())

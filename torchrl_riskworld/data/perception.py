@@ -26,7 +26,7 @@ from torch import Tensor
 from torchrl_riskworld import keys
 from torchrl_riskworld.geometry import box_corners, distance, segment_hits_box, to_ego_frame
 
-__all__ = ["CameraConfig", "camera_perception", "in_field_of_view", "occluded", "perceived", "PERCEPTIONS"]
+__all__ = ["DEFAULT_CAMERA", "CameraConfig", "camera_perception", "in_field_of_view", "occluded", "perceived", "PERCEPTIONS"]
 
 #: Values of a ``perception`` option: ``"camera"`` reads a clip's detections (ground truth when it has none).
 PERCEPTIONS = ("camera", "oracle")
@@ -52,6 +52,9 @@ class CameraConfig:
     position_noise: tuple[float, float] = (0.05, 0.01)
     velocity_noise: float = 0.3
     drop_probability: float = 0.05
+
+
+DEFAULT_CAMERA = CameraConfig()
 
 
 def in_field_of_view(local_xy: Tensor, field_of_view: float) -> Tensor:
@@ -86,7 +89,7 @@ def occluded(camera: Tensor, points: Tensor, corners: Tensor, present: Tensor) -
     return hits.any(-1).all(-1)
 
 
-def camera_perception(clip: TensorDictBase, config: CameraConfig = CameraConfig(), *,
+def camera_perception(clip: TensorDictBase, config: CameraConfig = DEFAULT_CAMERA, *,
                       generator: torch.Generator | None = None) -> dict:
     """The front camera's detections of a clip's recorded actors.
 

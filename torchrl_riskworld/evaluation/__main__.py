@@ -19,6 +19,7 @@ from pathlib import Path
 from torchrl_riskworld import keys
 from torchrl_riskworld.checkpoint import model_from_checkpoint, resolve_features
 from torchrl_riskworld.data.atomic import write_json_atomic
+from torchrl_riskworld.data.clip import SPLITS
 from torchrl_riskworld.data.clips import ClipDataset
 from torchrl_riskworld.evaluation.baselines import BASELINES, predict, score
 from torchrl_riskworld.evaluation.predict import predict_clips, threshold_predictions
@@ -87,7 +88,7 @@ def main(argv: list[str] | None = None) -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
     parser.add_argument("--checkpoint", type=Path, required=True, help="checkpoint (best.pt) of the training script")
     parser.add_argument("--data", type=Path, required=True, help="dataset directory (clips/ and metadata)")
-    parser.add_argument("--split", default="test", choices=["train", "val", "test", "all"], help="default: test")
+    parser.add_argument("--split", default="test", choices=[*SPLITS, "all"], help="default: test")
     parser.add_argument("--out", type=Path, default=None, help="write predictions and metrics.json here")
     parser.add_argument("--baselines", nargs="*", default=list(BASELINES), choices=list(BASELINES),
                         help="baselines evaluated next to RiskWorld (default: all; none: --baselines)")  # fmt: skip

@@ -69,7 +69,7 @@ from torch import Tensor
 from torchrl_riskworld import keys
 from torchrl_riskworld.checkpoint import model_from_checkpoint, resolve_features
 from torchrl_riskworld.data.atomic import write_json_atomic
-from torchrl_riskworld.data.clip import load_clip
+from torchrl_riskworld.data.clip import TEST_SPLITS, load_clip
 from torchrl_riskworld.data.clips import ClipDataset
 from torchrl_riskworld.data.labels import temporal_risk_curve
 from torchrl_riskworld.evaluation.baselines import BASELINES, clip_directories, predict
@@ -499,7 +499,7 @@ def main(argv: list[str] | None = None) -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
     parser.add_argument("--checkpoint", type=Path, required=True, help="checkpoint (best.pt) of the training script")
     parser.add_argument("--data", type=Path, required=True, help="dataset directory (clips/ and metadata)")
-    parser.add_argument("--split", default="test", choices=["train", "test"], help="split reported (default: test)")
+    parser.add_argument("--split", default="test", choices=["train", *TEST_SPLITS], help="split reported (default: test)")
     parser.add_argument("--val-split", default="val", choices=["train", "val"],
                         help="split of the threshold sweep, where η is chosen (default: val)")  # fmt: skip
     parser.add_argument("--out", type=Path, required=True, help="writes OUT/analysis.json and OUT/figures/*.png")

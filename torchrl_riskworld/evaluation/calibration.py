@@ -46,6 +46,7 @@ from torchrl_riskworld.checkpoint import (
     update_extra,
 )
 from torchrl_riskworld.data.atomic import write_json_atomic
+from torchrl_riskworld.data.clip import SPLITS
 from torchrl_riskworld.data.clips import ClipDataset
 from torchrl_riskworld.evaluation.metrics import brier_score
 from torchrl_riskworld.evaluation.predict import model_outputs
@@ -359,7 +360,7 @@ def main(argv: list[str] | None = None) -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
     parser.add_argument("--checkpoint", type=Path, required=True, help="checkpoint (best.pt) of the training script")
     parser.add_argument("--data", type=Path, required=True, help="dataset directory (clips/ and metadata)")
-    parser.add_argument("--split", default="test", choices=["train", "val", "test"], help="split reported (default test)")
+    parser.add_argument("--split", default="test", choices=SPLITS, help="split reported (default test)")
     parser.add_argument("--val-split", default="val", choices=["train", "val", "none"],
                         help="split the temperature is fitted on ('none': no temperature; default val)")  # fmt: skip
     parser.add_argument("--write-temperature", action="store_true",

@@ -32,6 +32,7 @@ from torch import Tensor
 from torchrl_riskworld import keys
 from torchrl_riskworld.checkpoint import model_from_checkpoint, resolve_features
 from torchrl_riskworld.data.atomic import write_json_atomic
+from torchrl_riskworld.data.clip import SPLITS
 from torchrl_riskworld.data.clips import ClipDataset
 from torchrl_riskworld.evaluation.predict import model_outputs
 
@@ -225,7 +226,7 @@ def main(argv: list[str] | None = None) -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
     parser.add_argument("--checkpoint", type=Path, required=True, help="checkpoint (best.pt) of the training script")
     parser.add_argument("--data", type=Path, required=True, help="dataset directory (clips/ and metadata)")
-    parser.add_argument("--split", default="test", choices=["train", "val", "test"], help="default: test")
+    parser.add_argument("--split", default="test", choices=SPLITS, help="default: test")
     parser.add_argument("--points", type=int, default=NUM_POINTS, help=f"balanced points (default {NUM_POINTS})")
     parser.add_argument("--seed", type=int, default=0, help="seed of the sampling and of t-SNE (default 0)")
     parser.add_argument("--perplexity", type=float, default=30.0, help="t-SNE perplexity (default 30)")

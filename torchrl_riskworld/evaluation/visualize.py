@@ -42,7 +42,7 @@ from torch import Tensor
 
 from torchrl_riskworld import keys
 from torchrl_riskworld.checkpoint import model_from_checkpoint, resolve_features
-from torchrl_riskworld.data.clip import ClipAnnotation, has_frames, load_clip, load_frames
+from torchrl_riskworld.data.clip import SPLITS, ClipAnnotation, has_frames, load_clip, load_frames
 from torchrl_riskworld.data.clips import find_clips, observation_windows
 from torchrl_riskworld.data.features import load_features
 from torchrl_riskworld.geometry import rotate
@@ -524,7 +524,7 @@ def main(argv: list[str] | None = None) -> int:
     mode = parser.add_mutually_exclusive_group()
     mode.add_argument("--panel", action="store_true", help="a PNG panel of several clips (the paper's Figure 5)")
     mode.add_argument("--future", action="store_true", help="a PNG of the decoded trajectories of the top candidates")
-    parser.add_argument("--split", default="test", choices=["train", "val", "test"],
+    parser.add_argument("--split", default="test", choices=SPLITS,
                         help="split the --panel clips are picked from when no --clip is given (default test)")  # fmt: skip
     parser.add_argument("--frame", type=int, default=None, help="displayed clip frame number (--panel, --future)")
     parser.add_argument("--offset", type=float, default=-1.0,

@@ -1,11 +1,9 @@
-"""Simulate one scripted scene, annotate it with the label rules, cut it into a clip.
+"""Simulate one scripted scene, label it from its counterfactual replays, cut it into a clip.
 
-A recipe draws a scene; the simulation runs it; the scenario type's ``annotate`` checks that
-the scene shows what the recipe intended (and nothing else) and finds its event. Interactive and
-obstacle scenes must also have *complete* labels (:func:`labelled_only_collision`): an ego that
-perceives only the labelled risk actors drives the scene without a collision, so no other actor
-is one the ego has to react to. A scene that fails a check is *rejected* and another is drawn from
-the next sub-seed, so the result is still a deterministic function of (scenario type, layout, seed).
+A recipe draws a scene; the simulation runs it; the type's ``annotate`` replays it unrendered
+(:func:`replay`) to confirm the scripted actor as the cause and to find the ego's reaction
+(docs/data.md, "Labels"). A scene that fails a check is *rejected* and another is drawn from the
+next sub-seed, so the result is still a deterministic function of (scenario type, layout, seed).
 """
 
 from __future__ import annotations
@@ -18,10 +16,12 @@ from tensordict import TensorDict
 
 from torchrl_riskworld import keys
 from torchrl_riskworld.data.clip import ClipAnnotation
-from torchrl_riskworld.data.labels import DEFAULT_THRESHOLDS, DetectorThresholds, ego_actor_ttc
+from torchrl_riskworld.data.labels import DEFAULT_CAUSAL, CausalThresholds, EgoTrack
+from torchrl_riskworld.data.perception import DEFAULT_CAMERA, CameraConfig, camera_perception
 from torchrl_riskworld.data.scenarios import collision, interactive, non_interactive, obstacle
+from torchrl_riskworld.data.scenarios.causal import ReplayResult
 from torchrl_riskworld.data.scenarios.roads import Layout, env_class, env_config
-from torchrl_riskworld.data.scenarios.script import Rejected, Script
+from torchrl_riskworld.data.scenarios.script import Event, Rejected, Script
 from torchrl_riskworld.data.scenarios.simulation import Simulation
 
 #: scenario type -> its module (recipes per family, ``NUM_FRAMES``, ``annotate``).
@@ -36,10 +36,6 @@ _ACTOR_KEYS = (
     keys.CLIP_ACTOR_VELOCITY, keys.CLIP_ACTOR_LENGTH, keys.CLIP_ACTOR_WIDTH, keys.CLIP_ACTOR_CATEGORY,
     keys.CLIP_ACTOR_BOX, keys.CLIP_ACTOR_BOX_VISIBLE,
 )  # fmt: skip
-
-
-#: Scenario types whose labels must name every actor the ego has to react to (:func:`labelled_only_collision`).
-COMPLETE_LABEL_TYPES = ("interactive", "obstacle")
 
 
 class GenerationFailed(RuntimeError):
@@ -66,7 +62,7 @@ def accepted_scene_seed(annotation: ClipAnnotation) -> int:
 
 
 def open_scene(scenario_type: str, layout: Layout, seed: int, *, render: bool, place=None,
-               num_frames: int | None = None) -> tuple[Script, Simulation]:  # fmt: skip
+               num_frames: int | None = None, novel: bool = False) -> tuple[Script, Simulation]:  # fmt: skip
     """Build a recipe's scene, ready to step: ``(script, sim)`` with the script's triggers attached.
 
     Args:
@@ -76,6 +72,7 @@ def open_scene(scenario_type: str, layout: Layout, seed: int, *, render: bool, p
         render: record RGB frames and pixel boxes.
         place: a recipe to use instead of the type's recipe for the layout's family.
         num_frames: frames the script runs for (default: the type's ``NUM_FRAMES``).
+        novel: the recipe draws its held-out manoeuvre families and parameter ranges (``test_novel``).
 
     Raises:
         Rejected: the recipe refused the scene while placing it.
@@ -84,41 +81,76 @@ def open_scene(scenario_type: str, layout: Layout, seed: int, *, render: bool, p
     if place is None and layout.family not in module.RECIPES:
         raise ValueError(f"no {scenario_type} recipe for road family {layout.family!r}")
     script = Script(layout, np.random.default_rng(seed), module.NUM_FRAMES if num_frames is None else num_frames,
-                    module.RECIPES[layout.family] if place is None else place)  # fmt: skip
+                    module.RECIPES[layout.family] if place is None else place, novel=novel)  # fmt: skip
     sim = Simulation(env_class(layout.family), env_config(layout), script.build, seed=seed, render=render)
     sim.callbacks.append(script.on_frame)
     return script, sim
+
+
+def ego_track(sim: Simulation) -> EgoTrack:
+    """The ego's recorded positions and speeds (every frame of the simulation so far)."""
+    ego = torch.tensor([frame.ego[:4] for frame in sim.frames], dtype=torch.float32)  # x, y, heading, speed
+    return EgoTrack(ego[:, 0:2], ego[:, 3])
+
+
+def replay(scenario_type: str, layout: Layout, seed: int, *, hide_risk: bool = False, perceive: str | None = None,
+           place=None, num_frames: int | None = None, novel: bool = False) -> ReplayResult:  # fmt: skip
+    """Rerun a scene unrendered with the ego's perception changed (the counterfactuals of the labels).
+
+    Args:
+        scenario_type, layout, seed, place, num_frames, novel: as :func:`open_scene`.
+        hide_risk: the scripted risk actors become ghosts for the ego: it neither perceives them
+            nor collides with them (nor does anyone else), as if they were not there for it.
+        perceive: ``"risk"``: the ego perceives only the scripted risk actors (every other actor
+            stays in the physics); ``"nothing"``: it perceives no one; None: as scripted.
+
+    Returns:
+        The ego's track until the end of the scene or its first collision, and what it hit.
+    """
+    if perceive not in (None, "risk", "nothing"):
+        raise ValueError(f"perceive must be None, 'risk' or 'nothing', got {perceive!r}")
+    script, sim = open_scene(scenario_type, layout, seed, render=False, place=place, num_frames=num_frames,
+                             novel=novel)  # fmt: skip
+    try:
+        ego = script.ego
+        if hide_risk:
+            ego.blind_to = frozenset(ego.blind_to | set(script.risk))
+            for actor in script.risk:
+                actor.collidable = False
+        if perceive is not None:
+            ego.perceives = frozenset(script.risk if perceive == "risk" else ())
+        sim.run(script.num_frames, until=lambda s: bool(s.ego.crashed))
+        if not ego.crashed:
+            return ReplayResult(ego_track(sim), [], [])
+        road = sim.road
+        hit = [o for o in [*road.vehicles, *road.objects] if o is not ego and (o.crashed or o.hit)]
+        describe = [(any(o is r for r in script.risk), f"{type(o).__name__} in lane {o.lane_index}") for o in hit]
+        return ReplayResult(ego_track(sim), [d for risk, d in describe if risk],
+                            [d for risk, d in describe if not risk] or ([] if hit else ["an unknown object"]),
+                            hit_frame=sim.frame)  # fmt: skip
+    finally:
+        sim.close()
 
 
 def labelled_only_collision(scenario_type: str, layout: Layout, seed: int, *, place=None,
                             num_frames: int | None = None) -> str | None:  # fmt: skip
     """Replay a scene with the ego perceiving **only** the scripted risk actors; what it hits, or None.
 
-    The counterfactual of the labels: every other actor stays in the physics but is hidden from
-    the ego's IDM/MOBIL (``perceives``), for the recipe's whole length. If the ego collides, the
-    actor it hits is one it had to react to, so a label that omits it is incomplete. This is the
-    planning-aware evaluation's *Ground-truth risk* run
-    (:mod:`torchrl_riskworld.evaluation.planning`): on accepted scenes it is collision-free by
-    construction.
+    Every other actor stays in the physics but is hidden from the ego's IDM/MOBIL, for the recipe's
+    whole length. If the ego collides, the actor it hits is one it had to react to, so a label
+    that omits it is incomplete. This is the planning-aware evaluation's *Ground-truth risk* run
+    (:mod:`torchrl_riskworld.evaluation.planning`): on accepted scenes it is collision-free by construction.
 
     Args: as :func:`open_scene` (the scene is not rendered).
 
     Returns:
         None when the run is collision-free, else a description of what the ego hit.
     """
-    script, sim = open_scene(scenario_type, layout, seed, render=False, place=place, num_frames=num_frames)
-    try:
-        ego = script.ego
-        ego.perceives = frozenset(script.risk)
-        sim.run(script.num_frames, until=lambda s: bool(s.ego.crashed))
-        if not ego.crashed:
-            return None
-        road = sim.road
-        hit = [o for o in [*road.vehicles, *road.objects] if o is not ego and (o.crashed or o.hit)]
-        what = ", ".join(f"{type(o).__name__} in lane {o.lane_index}" for o in hit) or "an unknown object"
-        return f"an ego perceiving only the labelled risk actors hits {what} at frame {sim.frame}"
-    finally:
-        sim.close()
+    result = replay(scenario_type, layout, seed, perceive="risk", place=place, num_frames=num_frames)
+    if result.hit_frame is None:
+        return None
+    what = ", ".join(result.hit_risk + result.hit_other)
+    return f"an ego perceiving only the labelled risk actors hits {what} at frame {result.hit_frame}"
 
 
 def _cut(full: TensorDict, first: int, last: int) -> TensorDict:
@@ -137,15 +169,21 @@ def generate_clip(
     *,
     index: int = 0,
     render: bool = True,
-    thresholds: DetectorThresholds = DEFAULT_THRESHOLDS,
+    thresholds: CausalThresholds = DEFAULT_CAUSAL,
     max_attempts: int = 30,
     check_labels: bool = True,
+    camera: CameraConfig | None = DEFAULT_CAMERA,
+    novel: bool = False,
 ) -> tuple[TensorDict, ClipAnnotation]:
     """One annotated clip of ``scenario_type`` on ``layout``, a deterministic function of ``seed``.
 
-    ``check_labels``: reject interactive and obstacle scenes whose labels are incomplete
-    (:func:`labelled_only_collision`; one more unrendered run of the scene). Off only to study
-    the rejected scenes.
+    The scene runs once as recorded (rendered when ``render``) and again unrendered for its
+    counterfactuals (the type's ``annotate``: :mod:`~torchrl_riskworld.data.scenarios.causal`).
+    ``check_labels``: also reject scenes in which an actor the labels do not name changed the
+    ego's behaviour (one more unrendered run); off only to study the rejected scenes.
+    ``camera``: the front camera whose detections the clip stores (:mod:`~torchrl_riskworld.data.perception`);
+    None stores none (oracle perception). ``novel``: draw the type's held-out manoeuvre families
+    and parameter ranges (the ``test_novel`` split) instead of the training ones.
 
     Returns:
         ``(clip, annotation)``: frames renumbered from 1, actor slots limited to the actors seen
@@ -159,47 +197,76 @@ def generate_clip(
         raise ValueError(f"no {scenario_type} recipe for road family {layout.family!r}")
     reasons: list[str] = []
     for attempt in range(max_attempts):
-        sim = None
+        sub_seed = scene_seed(seed, attempt)
         try:
-            script, sim = open_scene(scenario_type, layout, scene_seed(seed, attempt), render=render)
-            sim.run(script.num_frames, until=getattr(module, "stop_when", None))
-            full = sim.to_clip()
-            slot_of = {int(actor): m for m, actor in enumerate(full.get(keys.CLIP_ACTOR_ID)[0].tolist())}
-            risk_ids = [sim.actor_id(obj) for obj in script.risk]
-            if any(actor not in slot_of for actor in risk_ids):
-                raise Rejected("a scripted risk actor never came within the radius")
-            ttc = ego_actor_ttc(full, horizon=thresholds.horizon, step=thresholds.step)
-            event = module.annotate(full, script, [slot_of[a] for a in risk_ids], ttc, thresholds)
-            if check_labels and scenario_type in COMPLETE_LABEL_TYPES:
-                hazard = labelled_only_collision(scenario_type, layout, scene_seed(seed, attempt))
-                if hazard is not None:
-                    raise Rejected(f"incomplete labels: {hazard}")
+            event, full, sim = _run_and_annotate(scenario_type, layout, sub_seed, render=render, novel=novel,
+                                                 thresholds=thresholds, check_labels=check_labels)  # fmt: skip
         except Rejected as reason:
             reasons.append(f"attempt {attempt}: {reason}")
             continue
-        finally:
-            if sim is not None:
-                sim.close()
         first, last = event.window
         clip = _cut(full, first, last)
-        ids = [sim.actor_id(obj) for obj in event.risk_objects]
-        interval = None  # in the clip's frame numbers (from 1), clipped to the window
-        if event.interval is not None:  # (an obstacle the ego stops at lasts to the clip's end)
-            interval = [max(first, event.interval[0]) - first + 1, min(last, event.interval[1]) - first + 1]
-        annotation = ClipAnnotation(
-            name=clip_name(layout, index, seed),
-            scenario_type=scenario_type,
-            risk_actor_ids=ids,
-            event_interval=interval,
-            behavior_window=interval if scenario_type in ("interactive", "obstacle") else None,
-            critical_frame=None if event.critical is None else event.critical - first + 1,
-            road_family=layout.family,
-            layout_id=layout.layout_id,
-            seed=seed,
-            extra={"attempts": attempt + 1},
-        )
-        return clip, annotation
+        if camera is not None:
+            generator = torch.Generator().manual_seed(zlib.crc32(f"camera:{sub_seed}".encode()))
+            clip.update(camera_perception(clip, camera, generator=generator))
+        return clip, _annotation(event, sim, scenario_type, layout, index, seed, attempt)
     raise GenerationFailed(
         f"no {scenario_type} clip on {layout.layout_id} for seed {seed} after {max_attempts} attempts:\n  "
         + "\n  ".join(reasons)
+    )
+
+
+def _run_and_annotate(scenario_type: str, layout: Layout, seed: int, *, render: bool, novel: bool,
+                      thresholds: CausalThresholds, check_labels: bool) -> tuple[Event, TensorDict, Simulation]:  # fmt: skip
+    # The recorded run, then the type's counterfactual annotation (raises Rejected).
+    module = SCENARIO_MODULES[scenario_type]
+    until = getattr(module, "stop_when", None)
+    script, sim = open_scene(scenario_type, layout, seed, render=render, novel=novel)
+    try:
+        sim.run(script.num_frames, until=until)
+    finally:
+        sim.close()
+    full = sim.to_clip()
+    slot_of = {int(actor): m for m, actor in enumerate(full.get(keys.CLIP_ACTOR_ID)[0].tolist())}
+    risk_ids = [sim.actor_id(obj) for obj in script.risk]
+    if any(actor not in slot_of for actor in risk_ids):
+        raise Rejected("a scripted risk actor never came within the radius")
+
+    def counterfactual(**kwargs) -> ReplayResult:
+        return replay(scenario_type, layout, seed, novel=novel, **kwargs)
+
+    checks = counterfactual if check_labels else _no_check(counterfactual)
+    event = module.annotate(full, script, [slot_of[a] for a in risk_ids], ego_track(sim), checks, thresholds)
+    event.family, event.density = script.family, getattr(script, "density", "")
+    return event, full, sim
+
+
+def _no_check(counterfactual):
+    # check_labels=False: the cause is still confirmed (it gives the window); the completeness replay is skipped.
+    def replay_or_skip(*, hide_risk: bool = False, perceive: str | None = None) -> ReplayResult:
+        if perceive is not None:
+            return ReplayResult(EgoTrack(torch.zeros(0, 2), torch.zeros(0)), [], [])
+        return counterfactual(hide_risk=hide_risk)
+
+    return replay_or_skip
+
+
+def _annotation(event: Event, sim: Simulation, scenario_type: str, layout: Layout, index: int, seed: int,
+                attempt: int) -> ClipAnnotation:  # fmt: skip
+    first, last = event.window
+    ids = [sim.actor_id(obj) for obj in event.risk_objects]
+    interval = None  # in the clip's frame numbers (from 1), clipped to the window
+    if event.interval is not None:
+        interval = [max(first, event.interval[0]) - first + 1, min(last, event.interval[1]) - first + 1]
+    return ClipAnnotation(
+        name=clip_name(layout, index, seed),
+        scenario_type=scenario_type,
+        risk_actor_ids=ids,
+        event_interval=interval,
+        behavior_window=interval if scenario_type in ("interactive", "obstacle") else None,
+        critical_frame=None if event.critical is None else min(max(event.critical, first), last) - first + 1,
+        road_family=layout.family,
+        layout_id=layout.layout_id,
+        seed=seed,
+        extra={"attempts": attempt + 1, "family": event.family, "density": event.density},
     )

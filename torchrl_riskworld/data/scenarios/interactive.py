@@ -1,33 +1,34 @@
 """Interactive scenarios: an actor the ego must yield or brake for, without a collision.
 
-Recipes: on highways a *cut-in* at a small gap from an adjacent lane or a *braking leader*; on
-merges a vehicle *merging* from the ramp just ahead of the ego; at intersections a vehicle with
-the right of way *crossing* the ego's path as it arrives. Annotation: [a, b] is the
-interaction, the longest stretch in which the actor interacts with the ego
-(:func:`~torchrl_riskworld.data.labels.interaction_frames`: a box TTC below ``interaction_ttc``,
-or the ego braking for it as its leader); the critical frame is where that TTC is smallest, or
-the ego's hardest braking when the TTC never falls below the threshold.
+Manoeuvre families (:meth:`Script.choose`): on highways a *cut-in* (car, truck or motorcycle) and
+a *braking leader*; on merges a vehicle *merging* from the ramp; at intersections a vehicle with the
+right of way *crossing*, a *pedestrian* or *cyclist crossing* on the crosswalk, and (held out for
+``test_novel``) an *unprotected left turn* across the ego; at roundabouts a circulating vehicle at
+the ego's *entry*. Labels come from the cause (:func:`annotate`).
 """
 
 from __future__ import annotations
 
-import torch
-
-from torchrl_riskworld import keys
 from torchrl_riskworld.data.labels import (
-    DetectorThresholds,
+    CausalThresholds,
+    EgoTrack,
     first_contact,
-    interaction_frames,
-    interaction_interval,
+    reaction_window,
+    strongest_reaction,
 )
+from torchrl_riskworld.data.scenarios.causal import Replay, confirm_cause, confirm_no_other_cause
 from torchrl_riskworld.data.scenarios.script import Event, Rejected, Script
 from torchrl_riskworld.data.scenarios.traffic import (
+    aborted_cut_in,
     braking_leader,
     circulating_vehicle,
     crossing_vehicle,
+    crossing_walker,
     cut_in,
     ego_at_intersection,
     ego_at_roundabout,
+    kerb_walkers,
+    left_turner,
     main_lanes,
     populate,
     populate_intersection,
@@ -39,50 +40,70 @@ NUM_FRAMES = 220  # 11 s simulated; the clip keeps up to 8 s of it
 PRE_EVENT = (60, 100)  # frames kept before a [frames]
 POST_EVENT = (20, 40)  # frames kept after b [frames]
 MAX_LENGTH = 160  # [frames]
+#: Manoeuvre families held out of train / val / test: only ``test_novel`` scenes draw them.
+HELD_OUT = frozenset({"left_turn_across"})
+#: Intersection families (name -> weight): for train / val / test scenes, and for ``test_novel`` ones.
+INTERSECTION_FAMILIES = {"crossing": 0.4, "pedestrian_crossing": 0.4, "cyclist_crossing": 0.2}
+INTERSECTION_NOVEL = {"left_turn_across": 0.6, "crossing": 0.2, "pedestrian_crossing": 0.2}
+#: The risk actor's vehicle class on highways (name -> weight).
+RISK_KINDS = {"car": 0.6, "truck": 0.2, "motorcycle": 0.2}
+
+
+def risk_kind(script: Script) -> str:
+    """The vehicle class of a scene's risk actor, drawn from :data:`RISK_KINDS`."""
+    names = list(RISK_KINDS)
+    weights = [RISK_KINDS[name] for name in names]
+    return names[int(script.rng.choice(len(names), p=[w / sum(weights) for w in weights]))]
 
 
 def highway(script: Script) -> None:
     rng = script.rng
     lanes = main_lanes(script)
     ego_index = int(rng.integers(0, len(lanes)))
-    ego_lane, ego_s, ego_speed = lanes[ego_index], 300.0, script.uniform(22.0, 28.0)
+    ego_lane, ego_s = lanes[ego_index], 300.0
+    ego_speed = script.draw((22.0, 28.0), (28.0, 32.0))
     # Cruising: the ego keeps its speed and lane until the actor makes it react.
     script.ego = script.vehicle(ego_lane, ego_s, ego_speed, target_speed=ego_speed, lane_change=False)
     trigger = int(rng.integers(40, 90))
+    script.onset = trigger
     neighbours = [lane for lane in lanes if abs(lane[2] - ego_index) == 1]
-    if rng.random() < 0.6 and neighbours:
-        # Cut-in: a slower vehicle alongside-ahead moves into the ego's lane at a small gap.
-        relative = script.uniform(-3.5, -1.0)
-        # Centre gap at the trigger: bumpers 3-5 s apart at the closing speed (the lane change itself takes
-        # about 2 s); the ego closes in until the trigger.
-        gap = 5.0 - relative * script.uniform(3.0, 5.0) - relative * trigger / 20
+    family = script.choose({"cut_in": 0.55, "braking_leader": 0.45} if neighbours else {"braking_leader": 1.0})
+    kind = risk_kind(script)
+    if family == "cut_in":
+        # A slower vehicle alongside-ahead moves into the ego's lane at a small gap: bumpers 3-5 s apart at
+        # the closing speed when it starts (the lane change itself takes about 2 s).
+        relative = script.draw((-3.5, -1.0), (-5.5, -3.5))
+        gap = 5.0 - relative * script.draw((3.0, 5.0), (2.2, 3.0)) - relative * trigger / 20
         lane = neighbours[int(rng.integers(0, len(neighbours)))]
-        actor, keep_clear = cut_in(script, lane, ego_s, ego_speed, relative=relative, gap=gap, trigger=trigger)
-        # Nothing else ahead in the ego's lane: the cut-in vehicle is the only one it reacts to.
-        clear_ahead = None
+        actor, keep_clear = cut_in(script, lane, ego_s, ego_speed, relative=relative, gap=gap, trigger=trigger,
+                                   kind=kind)  # fmt: skip
+        clear_ahead = None  # nothing else ahead in the ego's lane
+        others = [n for n in neighbours if n != lane]
     else:
-        # Braking leader: the vehicle ahead brakes hard to a low speed.
-        actor = braking_leader(script, ego_lane, ego_s + script.uniform(18.0, 28.0), ego_speed,
-                               target_speed=script.uniform(3.0, 10.0), deceleration=script.uniform(4.0, 6.0),
-                               trigger=trigger)  # fmt: skip
-        # Traffic beyond the leader is hidden from the ego's IDM by the leader itself.
-        keep_clear, clear_ahead = [], 45.0
+        actor = braking_leader(script, ego_lane, ego_s + script.draw((18.0, 28.0), (12.0, 18.0)), ego_speed,
+                               target_speed=script.draw((3.0, 10.0), (0.0, 3.0)),
+                               deceleration=script.draw((4.0, 6.0), (6.0, 8.0)), trigger=trigger, kind=kind)  # fmt: skip
+        keep_clear, clear_ahead, others = [], 45.0, neighbours
     script.risk.append(actor)
+    if others and rng.random() < 0.3:  # a hard negative beside the event: a cut-in that is aborted
+        keep_clear = [*keep_clear, (others[0], ego_s, ego_s + 35.0)]
+        aborted_cut_in(script, others[0], ego_s, ego_speed, trigger=int(rng.integers(20, 120)),
+                       abort_after=int(rng.integers(8, 16)))  # fmt: skip
     populate(script, ego_lane, ego_s, ego_speed, keep_clear=keep_clear, clear_ahead=clear_ahead)
     shoulder_objects(script, ego_s)
 
 
 def merge(script: Script) -> None:
+    script.choose({"merge": 1.0})
     lanes = main_lanes(script)
     ego_lane = lanes[-1]  # the lane the ramp merges into
-    ego_speed = script.uniform(20.0, 26.0)
+    ego_speed = script.draw((20.0, 26.0), (26.0, 30.0))
     ramp_speed = ego_speed - script.uniform(0.0, 2.0)
-    # The merging vehicle reaches the merge zone slightly ahead of the ego.
-    ego_s, ramp_lane, ramp_s = ramp_placement(script, ego_speed, ramp_speed, lead=script.uniform(8.0, 18.0))
+    ego_s, ramp_lane, ramp_s = ramp_placement(script, ego_speed, ramp_speed, lead=script.draw((8.0, 18.0), (3.0, 8.0)))
     # The ego yields by braking in its lane: a lane change would make the traffic beside it part of the conflict.
     script.ego = script.vehicle(ego_lane, ego_s, ego_speed, target_speed=ego_speed + script.uniform(0.0, 2.0),
                                 lane_change=False)  # fmt: skip
-    actor = script.vehicle(ramp_lane, ramp_s, ramp_speed, target_speed=ramp_speed + 2.0)
+    actor = script.vehicle(ramp_lane, ramp_s, ramp_speed, target_speed=ramp_speed + 2.0, kind=risk_kind(script))
     script.risk.append(actor)
     merge_start = script.layout.param("before") + script.layout.param("converge")
     populate(script, ego_lane, ego_s, ego_speed, clear_ahead=merge_start - ego_s + 40.0)
@@ -110,17 +131,29 @@ def ramp_placement(script: Script, ego_speed: float, ramp_speed: float, lead: fl
 
 
 def intersection(script: Script) -> None:
-    # A vehicle with the right of way crosses the ego's path as it arrives: the ego yields.
+    family = script.choose(INTERSECTION_FAMILIES, INTERSECTION_NOVEL)
+    time_to_crossing = script.draw((3.0, 5.0), (2.2, 3.0))
     arm = 1 if script.rng.random() < 0.5 else 3
-    time_to_crossing = script.uniform(3.0, 5.0)
-    script.ego, _ = ego_at_intersection(script, time_to_crossing, arm)
-    script.risk.append(crossing_vehicle(script, arm, time_to_crossing, offset=script.uniform(-4.0, 4.0)))
+    # The ego turns or goes straight where its path meets no other vehicle's: before a crosswalk.
+    walker = family in ("pedestrian_crossing", "cyclist_crossing")
+    exit_arm = int(script.rng.choice([1, 2, 3])) if walker else 2
+    script.ego, ego_speed = ego_at_intersection(script, time_to_crossing, arm, exit_arm=exit_arm)
+    if family == "crossing":  # a vehicle with the right of way crosses the ego's path as it arrives
+        script.risk.append(crossing_vehicle(script, arm, time_to_crossing, offset=script.uniform(-4.0, 4.0)))
+    elif family == "left_turn_across":  # the oncoming vehicle turns left across the ego without yielding
+        script.risk.append(left_turner(script, time_to_crossing - script.uniform(0.3, 1.0), yields=False))
+    else:  # someone on the crosswalk just before the box: the ego stops for them
+        category = "pedestrian" if family == "pedestrian_crossing" else "bicycle"
+        script.risk.append(crossing_walker(script, script.draw((0.5, 2.0), (0.0, 0.5)), ego_speed=ego_speed,
+                                           category=category))  # fmt: skip
     populate_intersection(script)
+    kerb_walkers(script)
 
 
 def roundabout(script: Script) -> None:
     # A vehicle circulating on the ring reaches the ego's entry as the ego arrives: the ego yields.
-    time_to_merge = script.uniform(3.0, 5.0)
+    script.choose({"roundabout_entry": 1.0})
+    time_to_merge = script.draw((3.0, 5.0), (2.2, 3.0))
     script.ego = ego_at_roundabout(script, time_to_merge)
     script.risk.append(circulating_vehicle(script, time_to_merge, offset=script.uniform(-3.0, 5.0)))
     populate_roundabout(script)
@@ -129,25 +162,25 @@ def roundabout(script: Script) -> None:
 RECIPES = {"highway": highway, "merge": merge, "intersection": intersection, "roundabout": roundabout}
 
 
-def annotate(full, script: Script, actor_slots: list[int], ttc: torch.Tensor,
-             thresholds: DetectorThresholds) -> Event:  # fmt: skip
-    """Check that the scripted actor, and only it, interacted with the ego, and choose the clip window."""
-    main = actor_slots[0]
+def annotate(full, script: Script, actor_slots: list[int], factual: EgoTrack, replay: Replay,
+             thresholds: CausalThresholds) -> Event:  # fmt: skip
+    """Confirm the scripted actor as the cause; [a, b] is the ego's reaction to it (its counterfactual).
+
+    The critical frame is the frame of the strongest reaction (largest acceleration gap to the
+    counterfactual ego). Rejects the scene on a collision, when hiding the actor changes nothing
+    material, when the ego never reacts after the manoeuvre's onset, or when another actor changed
+    the ego's behaviour within the clip.
+    """
     if (first_contact(full) >= 0).any():
         raise Rejected("a collision happened")
-    active = interaction_frames(full, ttc, thresholds)
-    interval = interaction_interval(active[:, main], thresholds)
-    if interval is None:
-        raise Rejected("the scripted actor never interacted with the ego")
-    others = [m for m in range(ttc.shape[1]) if m != main]
-    if others and active[:, others].any():
-        raise Rejected("another actor interacted with the ego")
-    a, b = interval
-    if bool((ttc[a : b + 1, main] < thresholds.interaction_ttc).any()):
-        critical = a + int(torch.argmin(ttc[a : b + 1, main]))
-    else:
-        critical = a + int(torch.argmin(full.get(keys.CLIP_EGO_ACCELERATION)[a : b + 1]))
-    return Event(script.risk, interval, critical, clip_window(full.batch_size[0], a, b, script.rng))
+    counterfactual = confirm_cause(factual, replay, thresholds)
+    window = reaction_window(factual, counterfactual, thresholds, onset=script.onset)
+    if window is None:
+        raise Rejected("the ego never reacted to the scripted actor")
+    critical = strongest_reaction(factual, counterfactual, window, thresholds)
+    clip = clip_window(full.batch_size[0], *window, script.rng)
+    confirm_no_other_cause(factual, replay, thresholds, perceive="risk", until=clip[1])
+    return Event(script.risk, window, critical, clip)
 
 
 def clip_window(num_frames: int, a: int, b: int, rng) -> tuple[int, int]:

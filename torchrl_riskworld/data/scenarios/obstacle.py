@@ -1,13 +1,12 @@
-"""Obstacle scenarios: static objects in the ego's path force a stop or a lane change.
+"""Obstacle scenarios: something static in the ego's path forces a stop or a lane change.
 
-Recipes put a cluster of one to three objects (cones, a barrier, debris) in the ego's lane ahead,
-on highways, on the main road of merges, on the approach to an intersection and on a roundabout
-entry; the ego's IDM treats them as a stopped leader. On highways and merges half of the scenes
-leave the lanes beside the obstacle free and MOBIL changes lane to pass it once the ego is close;
-in the others the ego keeps its lane and stops. Every object of the cluster that lies
-in the ego's lane is annotated, the one the ego reaches first listed first (RiskBench lists 1-6
-ids). Annotation: [a, b] from the first frame the box TTC to it falls below ``obstacle_ttc`` to
-the last frame before the ego has passed it (the clip's end if it never does).
+Families: a *cone* cluster of one to three objects in the ego's lane, the same *partly blocking* the
+lane from one side, on highways, merges, intersection approaches and roundabout entries (*debris
+on the curve* there), and (held out for ``test_novel``) a *stopped vehicle* in the lane. On highways
+and merges half of the scenes leave the lanes beside the obstacle free and MOBIL changes lane to
+pass it once the ego is close; in the others the ego keeps its lane and stops. Every object of the
+cluster is annotated, the one the ego reaches first listed first (RiskBench lists 1-6 ids). Labels
+come from the cause; the critical point is the window's end, as in RiskBench (:func:`annotate`).
 """
 
 from __future__ import annotations
@@ -16,17 +15,17 @@ import math
 
 import torch
 
-from torchrl_riskworld.data.labels import (
-    DetectorThresholds,
-    first_contact,
-    interaction_frames,
-    obstacle_interval,
-)
+from torchrl_riskworld import keys
+from torchrl_riskworld.data.labels import CausalThresholds, EgoTrack, first_contact, reaction_window
+from torchrl_riskworld.data.scenarios.causal import Replay, confirm_cause, confirm_no_other_cause
 from torchrl_riskworld.data.scenarios.interactive import clip_window
 from torchrl_riskworld.data.scenarios.script import Event, Rejected, Script
 from torchrl_riskworld.data.scenarios.traffic import (
+    ENTRY,
     ego_at_intersection,
     ego_at_roundabout,
+    incoming,
+    kerb_walkers,
     main_lanes,
     populate,
     populate_intersection,
@@ -35,15 +34,33 @@ from torchrl_riskworld.data.scenarios.traffic import (
 )
 
 NUM_FRAMES = 240
+#: Manoeuvre families held out of train / val / test: only ``test_novel`` scenes draw them.
+HELD_OUT = frozenset({"stopped_vehicle"})
+#: Highway and merge families (name -> weight): for train / val / test scenes, and for ``test_novel`` ones.
+IN_LANE_FAMILIES = {"cones": 0.6, "partly_blocking": 0.4}
+IN_LANE_NOVEL = {"stopped_vehicle": 0.6, "cones": 0.4}
 
 
-def _cluster(script: Script, lane, s: float) -> None:
+def _cluster(script: Script, lane, s: float, *, side: float = 0.0) -> None:
+    """One to three objects around ``s`` on ``lane``; ``side`` (±1) pushes them to that edge of the lane."""
     rng = script.rng
     count = int(rng.integers(1, 4))
     for index in range(count):
         lateral = rng.uniform(-1.0, 1.0) if count > 1 else rng.uniform(-0.5, 0.5)
+        if side:
+            lateral = side * rng.uniform(0.8, 1.5)
         script.risk.append(script.obstacle(lane, s + index * rng.uniform(1.5, 4.0), lateral,
                                            size=rng.uniform(1.0, 2.2)))  # fmt: skip
+
+
+def _in_lane(script: Script, lane, s: float) -> None:
+    """The scene's family of obstacle at ``s`` on ``lane``: cones, partly blocking cones or a stopped vehicle."""
+    family = script.choose(IN_LANE_FAMILIES, IN_LANE_NOVEL)
+    if family == "stopped_vehicle":
+        kind = "truck" if script.rng.random() < 0.3 else "car"
+        script.risk.append(script.vehicle(lane, s, 0.0, target_speed=0.0, lane_change=False, kind=kind))
+    else:
+        _cluster(script, lane, s, side=0.0 if family == "cones" else float(script.rng.choice([-1.0, 1.0])))
 
 
 def _escape_lanes(script: Script, lanes, ego_lane, ego_s: float, distance: float) -> list:
@@ -81,10 +98,10 @@ def highway(script: Script) -> None:
     rng = script.rng
     lanes = main_lanes(script)
     ego_lane = lanes[int(rng.integers(0, len(lanes)))]
-    ego_s, ego_speed = 300.0, script.uniform(20.0, 27.0)
+    ego_s, ego_speed = 300.0, script.draw((20.0, 27.0), (27.0, 32.0))
     script.ego = script.vehicle(ego_lane, ego_s, ego_speed, target_speed=ego_speed + script.uniform(0.0, 2.0))
-    distance = script.uniform(130.0, 180.0)  # enters the 50 m radius after 3-5 s
-    _cluster(script, ego_lane, ego_s + distance)
+    distance = script.draw((130.0, 180.0), (100.0, 130.0))  # enters the 50 m radius after 3-5 s
+    _in_lane(script, ego_lane, ego_s + distance)
     populate(script, ego_lane, ego_s, ego_speed, clear_ahead=distance + 60.0,
              keep_clear=_escape_lanes(script, lanes, ego_lane, ego_s, distance))  # fmt: skip
     shoulder_objects(script, ego_s)
@@ -94,10 +111,10 @@ def merge(script: Script) -> None:
     rng = script.rng
     lanes = main_lanes(script)
     ego_lane = lanes[int(rng.integers(0, len(lanes)))]
-    ego_s, ego_speed = script.uniform(10.0, 40.0), script.uniform(18.0, 25.0)
+    ego_s, ego_speed = script.uniform(10.0, 40.0), script.draw((18.0, 25.0), (25.0, 29.0))
     script.ego = script.vehicle(ego_lane, ego_s, ego_speed, target_speed=ego_speed)
-    distance = script.uniform(110.0, 160.0)
-    _cluster(script, ego_lane, ego_s + distance)
+    distance = script.draw((110.0, 160.0), (90.0, 110.0))
+    _in_lane(script, ego_lane, ego_s + distance)
     populate(script, ego_lane, ego_s, ego_speed, clear_ahead=distance + 60.0,
              keep_clear=_escape_lanes(script, lanes, ego_lane, ego_s, distance))  # fmt: skip
     shoulder_objects(script, ego_s)
@@ -105,44 +122,55 @@ def merge(script: Script) -> None:
 
 def intersection(script: Script) -> None:
     # Debris on the ego's approach: one lane each way, so the ego stops behind it.
-    from torchrl_riskworld.data.scenarios.traffic import incoming
-
+    script.choose({"debris_approach": 1.0})
     script.ego, speed = ego_at_intersection(script, script.uniform(6.0, 8.0), crossing_arm=1)
     s = script.ego.lane.local_coordinates(script.ego.position)[0]
     _cluster(script, incoming(0), min(s + script.uniform(60.0, 90.0), 98.0))
     populate_intersection(script)
+    kerb_walkers(script)
 
 
 def roundabout(script: Script) -> None:
-    # Debris on the entry: the ego stops behind it.
-    from torchrl_riskworld.data.scenarios.traffic import ENTRY
-
+    # Debris on the entry, on its straight or its curving part: the ego stops behind it.
+    script.choose({"debris_curve": 0.5, "debris_approach": 0.5})
     script.ego = ego_at_roundabout(script, script.uniform(7.0, 9.0))
     s = script.ego.lane.local_coordinates(script.ego.position)[0]
-    _cluster(script, ENTRY, min(s + script.uniform(50.0, 70.0), script.road.network.get_lane(ENTRY).length - 2.0))
+    network = script.road.network
+    if script.family == "debris_curve" and script.ego.lane_index == ENTRY:
+        curve = network.get_lane(("ses", "se", 0))
+        _cluster(script, ("ses", "se", 0), script.uniform(0.3, 0.6) * curve.length)
+    else:
+        script.family = "debris_approach"
+        _cluster(script, script.ego.lane_index, min(s + script.uniform(50.0, 70.0),
+                                                    network.get_lane(script.ego.lane_index).length - 2.0))  # fmt: skip
     populate_roundabout(script)
 
 
 RECIPES = {"highway": highway, "merge": merge, "intersection": intersection, "roundabout": roundabout}
 
 
-def annotate(full, script: Script, actor_slots: list[int], ttc: torch.Tensor,
-             thresholds: DetectorThresholds) -> Event:  # fmt: skip
-    """Check that the ego reacted to the obstacle without touching anything; order the obstacle ids."""
+def annotate(full, script: Script, actor_slots: list[int], factual: EgoTrack, replay: Replay,
+             thresholds: CausalThresholds) -> Event:  # fmt: skip
+    """Confirm the obstacle as the cause; [a, b] is the ego's reaction to it, the critical point b.
+
+    Rejects the scene on a collision, when hiding the obstacle changes nothing material, when the
+    ego never reacts, or when another actor changed the ego's behaviour within the clip.
+    """
     if (first_contact(full) >= 0).any():
         raise Rejected("a collision happened")
-    # The obstacle the ego reaches first is the main risk actor.
-    reach = [float(ttc[:, slot].min()) for slot in actor_slots]
-    order = sorted(range(len(actor_slots)), key=lambda i: reach[i])
-    slots = [actor_slots[i] for i in order]
+    order = sorted(range(len(actor_slots)), key=lambda i: _reached_at(full, actor_slots[i]))
     risk_objects = [script.risk[i] for i in order]
-    main = slots[0]
-    interval = obstacle_interval(full, main, ttc[:, main], thresholds)
-    if interval is None:
-        raise Rejected("the ego never approached the obstacle")
-    others = [m for m in range(ttc.shape[1]) if m not in slots]
-    if others and interaction_frames(full, ttc, thresholds)[:, others].any():
-        raise Rejected("another actor interacted with the ego")
-    a, b = interval
-    critical = a + int(torch.argmin(ttc[a : b + 1, main]))
-    return Event(risk_objects, interval, critical, clip_window(full.batch_size[0], a, b, script.rng))
+    counterfactual = confirm_cause(factual, replay, thresholds)
+    window = reaction_window(factual, counterfactual, thresholds)
+    if window is None:
+        raise Rejected("the ego never reacted to the obstacle")
+    clip = clip_window(full.batch_size[0], *window, script.rng)
+    confirm_no_other_cause(factual, replay, thresholds, perceive="risk", until=clip[1])
+    return Event(risk_objects, window, window[1], clip)
+
+
+def _reached_at(full, slot: int) -> float:
+    # How far the object is from where the ego starts, where the object is first recorded [m]: the
+    # ego reaches the nearest one first.
+    first = int(torch.nonzero(full.get(keys.CLIP_ACTOR_PRESENT)[:, slot])[0])
+    return float((full.get(keys.CLIP_ACTOR_XY)[first, slot] - full.get(keys.CLIP_EGO_XY)[0]).norm())

@@ -16,7 +16,13 @@ import numpy as np
 
 from torchrl_riskworld.data.scenarios.simulation import import_highway_env
 
+#: The splits of maps (``test_novel`` clips are drawn on the test maps, :func:`map_split`).
 SPLITS = ("train", "val", "test")
+
+
+def map_split(split: str) -> str:
+    """The split whose maps a dataset split draws on: ``test_novel`` uses the test maps, every other its own."""
+    return "test" if split == "test_novel" else split
 
 
 @dataclass(frozen=True)
@@ -89,8 +95,8 @@ LAYOUT_SPLIT: dict[str, str] = {
 
 
 def layouts_in(family: str, split: str) -> list[Layout]:
-    """The layouts of a family that belong to a split."""
-    return [layout for layout in LAYOUTS[family] if LAYOUT_SPLIT[layout.layout_id] == split]
+    """The layouts of a family that a dataset split draws on (``test_novel``: the test maps)."""
+    return [layout for layout in LAYOUTS[family] if LAYOUT_SPLIT[layout.layout_id] == map_split(split)]
 
 
 def env_class(family: str) -> type:
@@ -276,13 +282,19 @@ def _blind_idm_class(base: type) -> type:
         #: None: the driver perceives every road object but ``blind_to``; a set: only those objects
         #: (the planning-aware evaluation sets it every frame to the objects a method selects).
         perceives: frozenset | None = None
+        #: How far the driver looks [m]; None: as far as IDM does (its gap term reacts ~150 m ahead).
+        perception_range: float | None = None
 
         def sees(self, obj) -> bool:
             """Whether this driver perceives ``obj`` (it always perceives itself)."""
-            return obj is self or (obj not in self.blind_to and (self.perceives is None or obj in self.perceives))
+            if obj is self:
+                return True
+            if self.perception_range is not None and np.linalg.norm(obj.position - self.position) > self.perception_range:
+                return False
+            return obj not in self.blind_to and (self.perceives is None or obj in self.perceives)
 
         def act(self, action=None):
-            if not self.blind_to and self.perceives is None:
+            if not self.blind_to and self.perceives is None and self.perception_range is None:
                 return super().act(action)
             road = self.road
             vehicles, objects = road.vehicles, road.objects
@@ -323,6 +335,72 @@ def place_vehicle(
         vehicle.diagonal = float(np.hypot(vehicle.LENGTH, vehicle.WIDTH))
     road.vehicles.append(vehicle)
     return Placed(vehicle, lane_index)
+
+
+#: Per-driver IDM/MOBIL parameters, drawn uniformly for every placed vehicle (highway-env's defaults
+#: in brackets): comfortable acceleration a (3), comfortable braking b (-5) [m/s²], minimum
+#: gap s0 (10, i.e. 5 + car length) [m], time headway T (1.5) [s], MOBIL politeness (0).
+DRIVER_RANGES = {
+    "COMFORT_ACC_MAX": (2.0, 4.0),
+    "COMFORT_ACC_MIN": (-6.0, -3.5),
+    "DISTANCE_WANTED": (7.0, 12.0),
+    "TIME_WANTED": (1.0, 2.0),
+    "POLITENESS": (0.0, 0.5),
+}
+
+
+def randomise_driver(vehicle, rng: np.random.Generator) -> None:
+    """Give one vehicle its own driver: every :data:`DRIVER_RANGES` parameter drawn from ``rng``."""
+    for name, (low, high) in DRIVER_RANGES.items():
+        setattr(vehicle, name, float(rng.uniform(low, high)))
+
+
+#: Sizes of the vehicle classes a recipe can place [m] (length, width); ``None``: highway-env's car.
+VEHICLE_CLASSES = {"car": None, "truck": ((10.0, 12.0), 2.5), "motorcycle": ((2.0, 2.4), 0.9)}
+
+
+def walker_class() -> type:
+    """A pedestrian or cyclist: a solid road object that moves in a straight line at its own speed.
+
+    highway-env has neither; drivers treat it as any object on their lane (IDM brakes for it),
+    and physics collides with it. It is stepped by the script (:meth:`Walker.walk`), not by the road.
+    """
+    if _WALKER:
+        return _WALKER[0]
+    import_highway_env()
+    from highway_env.vehicle.objects import Obstacle
+
+    class Walker(Obstacle):
+        riskworld_category = "pedestrian"
+
+        def walk(self, dt: float) -> None:
+            """Advance one step along the heading at ``speed``, up to ``stop_at`` [m] walked (then stand)."""
+            if self.speed <= 0.0:
+                return
+            step = min(self.speed * dt, max(self.stop_at - self.walked, 0.0))
+            self.position = self.position + step * np.array([np.cos(self.heading), np.sin(self.heading)])
+            self.walked += step
+            if self.walked >= self.stop_at:
+                self.speed = 0.0
+
+    _WALKER.append(Walker)
+    return Walker
+
+
+_WALKER: list[type] = []
+
+
+def place_walker(road, position, heading: float, *, speed: float, distance: float, category: str = "pedestrian",
+                 size: tuple[float, float] = (0.6, 0.6)):  # fmt: skip
+    """A :func:`walker_class` object at ``position`` (highway-env frame) facing ``heading``; it
+    walks ``distance`` [m] at ``speed`` [m/s] once the script starts it (``walker.speed`` = 0 until then)."""
+    walker = walker_class()(road, np.asarray(position, dtype=float), heading=heading)
+    walker.LENGTH, walker.WIDTH = size
+    walker.diagonal = float(np.hypot(*size))
+    walker.riskworld_category = category
+    walker.cruise_speed, walker.speed, walker.walked, walker.stop_at = speed, 0.0, 0.0, distance
+    road.objects.append(walker)
+    return walker
 
 
 def place_obstacle(road, lane_index: tuple, s: float, lateral: float = 0.0, *, size: float = 1.5):

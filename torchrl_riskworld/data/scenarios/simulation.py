@@ -10,8 +10,9 @@ Facts this module relies on (checked on highway-env 1.12):
   variable is already set to something else, and refuses ``dummy``.
 - The renderer colours crashed vehicles and obstacles red and the ego differently: colours are
   fixed per category here (:func:`_neutral_colours`), so frames carry no label.
-- highway-env has no stable object ids and ``id()`` is recycled: actors get a per-clip counter
-  the first time they come within the radius.
+- highway-env has no stable object ids and ``id()`` is recycled: actors get a random 16-bit id
+  (unique in the simulation, drawn from the simulation's seed) the first time they come within
+  the radius, so that neither ids nor the id-sorted actor slots say which actor is the risk actor.
 - highway-env's world frame has +y to the right of +x (its screen is y-down). Clips are stored
   right-handed (+y to the left): y, headings, lateral velocities and yaw rates are negated.
 """
@@ -21,6 +22,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import zlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cache
@@ -123,7 +125,8 @@ class Simulation:
 
     def __post_init__(self) -> None:
         import_highway_env()
-        self._next_id = 1
+        self._id_rng = np.random.default_rng(zlib.crc32(f"actor-ids:{self.seed}".encode()))
+        self._used_ids: set[int] = set()
         config = dict(self.env_config)
         config.update(
             simulation_frequency=20, policy_frequency=20, screen_width=self.image_size,
@@ -153,10 +156,13 @@ class Simulation:
         return len(self.frames) - 1
 
     def actor_id(self, obj) -> int:
-        """The stable per-clip id of a road object (assigned on first request)."""
+        """The stable per-clip id of a road object: a random 16-bit id, drawn on first request."""
         if getattr(obj, "_riskworld_id", None) is None:
-            obj._riskworld_id = self._next_id
-            self._next_id += 1
+            actor = int(self._id_rng.integers(1, 1 << 16))
+            while actor in self._used_ids:
+                actor = int(self._id_rng.integers(1, 1 << 16))
+            self._used_ids.add(actor)
+            obj._riskworld_id = actor
         return obj._riskworld_id
 
     def run(self, num_frames: int, until: Callable[[Simulation], bool] | None = None) -> None:
@@ -193,15 +199,19 @@ class Simulation:
             actor = self.actor_id(obj)
             velocity = np.asarray(obj.velocity)
             length = float(obj.LENGTH)
-            if obj.__class__.__name__ == "Obstacle":
-                category = _CATEGORY["obstacle"]
-            else:
-                category = _CATEGORY["truck" if length > TRUCK_LENGTH else "car"]
+            category = _CATEGORY[getattr(obj, "riskworld_category", None) or self._default_category(obj, length)]
             actors[actor] = (float(obj.position[0]), -float(obj.position[1]), -float(obj.heading),
                              float(velocity[0]), -float(velocity[1]), length, float(obj.WIDTH), category)  # fmt: skip
             if surface is not None:
                 boxes[actor] = self._pixel_box(surface, obj)
         self.frames.append(_Frame(ego_state, actors, boxes, rgb))
+
+    @staticmethod
+    def _default_category(obj, length: float) -> str:
+        # Recipes tag walkers, motorcycles and parked cars (``riskworld_category``); the rest by type and size.
+        if obj.__class__.__name__ == "Obstacle":
+            return "obstacle"
+        return "truck" if length > TRUCK_LENGTH else "car"
 
     def _pixel_box(self, surface, obj) -> tuple:
         corners = np.array([surface.pos2pix(x, y) for x, y in obj.polygon()[:4]], dtype=np.float32)

@@ -1,10 +1,9 @@
-"""Distractors: the surrounding traffic and the parked objects that make a distance rule insufficient.
+"""Distractors: the surrounding traffic, parked objects and walkers that make a distance rule insufficient.
 
-Every clip, whatever its type, gets vehicles in the adjacent lanes (some alongside the ego, a
-few metres away), traffic ahead and behind, trucks among them, and static objects on the
-shoulder, off the ego's path. They drive IDM without lane changes unless asked, so that the only
-interaction of a clip is the one its recipe scripts (the generator rejects clips where another
-actor interferes).
+Every clip, whatever its type, gets traffic in the adjacent lanes at one of three densities
+(some of it changing lanes), trucks and motorcycles among it, static objects and parked cars on the
+shoulder, and at intersections pedestrians on the kerb. Whether any of them changed the ego's
+behaviour is decided by the counterfactual checks, not assumed: a scene where one did is rejected.
 """
 
 from __future__ import annotations
@@ -26,6 +25,22 @@ def main_lanes(script: Script) -> list[tuple]:
 
 #: How far ahead of the ego :func:`populate` places traffic [m].
 POPULATED_AHEAD = 160.0
+#: Traffic densities: spacing between consecutive vehicles of a lane [m], drawn per vehicle.
+DENSITIES = {"low": (45.0, 80.0), "mid": (25.0, 60.0), "high": (16.0, 35.0)}
+#: Share of distractors that change lanes (MOBIL) unless a recipe asks otherwise.
+LANE_CHANGE_PROBABILITY = 0.25
+
+
+def draw_density(script: Script) -> str:
+    """This scene's traffic density (a key of :data:`DENSITIES`), drawn once and kept on the script."""
+    if not getattr(script, "density", None):
+        script.density = ("low", "mid", "high")[int(script.rng.integers(0, 3))]
+    return script.density
+
+
+def _distractor_kind(rng) -> str:
+    draw = rng.random()
+    return "truck" if draw < 0.15 else "motorcycle" if draw < 0.22 else "car"
 
 
 def populate(
@@ -36,9 +51,9 @@ def populate(
     *,
     keep_clear: list[tuple[tuple, float, float | None]] = (),
     clear_ahead: float | None = 60.0,
-    lane_change_probability: float = 0.0,
+    lane_change_probability: float = LANE_CHANGE_PROBABILITY,
 ) -> None:
-    """Fill the main lanes around the ego with IDM traffic.
+    """Fill the main lanes around the ego with IDM traffic at the scene's density (:func:`draw_density`).
 
     Args:
         script: the script being built.
@@ -51,6 +66,7 @@ def populate(
         lane_change_probability: share of distractors allowed to change lanes (MOBIL).
     """
     rng = script.rng
+    spacing = DENSITIES[draw_density(script)]
     clear = [(ego_lane, ego_s - 35.0, None if clear_ahead is None else ego_s + clear_ahead), *keep_clear]
     for lane in main_lanes(script):
         s = ego_s - 80.0 + rng.uniform(0.0, 15.0)
@@ -59,27 +75,28 @@ def populate(
                 lane == c_lane and lo - 12.0 <= s and (hi is None or s <= hi + 12.0) for c_lane, lo, hi in clear
             )
             if not blocked:
-                truck = rng.random() < 0.15
+                kind = _distractor_kind(rng)
                 same_lane = lane == ego_lane
                 # Vehicles behind the ego in its own lane stay slower, so that no one drives into it.
                 base = ego_speed - rng.uniform(2.0, 5.0) if same_lane and s < ego_s else ego_speed + rng.uniform(-6.0, 2.0)
-                speed = max(12.0, base - (3.0 if truck else 0.0))
-                script.vehicle(
-                    lane, s, speed, target_speed=speed, lane_change=bool(rng.random() < lane_change_probability),
-                    length=rng.uniform(10.0, 12.0) if truck else None, width=2.5 if truck else None,
-                )  # fmt: skip
-            s += rng.uniform(25.0, 60.0)
+                speed = max(12.0, base - (3.0 if kind == "truck" else 0.0))
+                # Lane changers drive two lanes away or beyond the ego's sight: one that cuts in ahead of
+                # the ego (or overtakes it and does) is a second cause, and the scene would be rejected.
+                may_change = abs(lane[2] - ego_lane[2]) > 1 or s > ego_s + 100.0
+                script.vehicle(lane, s, speed, kind=kind, target_speed=speed,
+                               lane_change=may_change and bool(rng.random() < lane_change_probability))  # fmt: skip
+            s += rng.uniform(*spacing)
 
 
 def cut_in(script: Script, lane: tuple, ego_s: float, ego_speed: float, *, relative: float, gap: float,
-           trigger: int):  # fmt: skip
-    """A vehicle ``gap`` metres ahead of the ego's start in ``lane``, at ``relative`` m/s to the ego,
-    that moves into the ego's lane at frame ``trigger``.
+           trigger: int, kind: str = "car"):  # fmt: skip
+    """A vehicle of class ``kind`` ``gap`` metres ahead of the ego's start in ``lane``, at ``relative``
+    m/s to the ego, that moves into the ego's lane at frame ``trigger``.
 
     Returns:
         (actor, keep_clear): the vehicle and the stretch of its lane to keep free of traffic.
     """
-    actor = script.vehicle(lane, ego_s + gap, ego_speed + relative, lane_change=False)
+    actor = script.vehicle(lane, ego_s + gap, ego_speed + relative, lane_change=False, kind=kind)
 
     def change_lane():
         actor.target_lane_index = script.ego.lane_index
@@ -89,27 +106,54 @@ def cut_in(script: Script, lane: tuple, ego_s: float, ego_speed: float, *, relat
 
 
 def braking_leader(script: Script, lane: tuple, s: float, speed: float, *, target_speed: float,
-                   deceleration: float, trigger: int):  # fmt: skip
-    """A vehicle at ``s`` in ``lane`` that brakes at ``deceleration`` [m/s²] to ``target_speed`` at frame ``trigger``."""
-    actor = script.vehicle(lane, s, speed, lane_change=False)
+                   deceleration: float, trigger: int, kind: str = "car"):  # fmt: skip
+    """A vehicle of class ``kind`` at ``s`` in ``lane`` that brakes at ``deceleration`` [m/s²] to
+    ``target_speed`` at frame ``trigger``."""
+    actor = script.vehicle(lane, s, speed, lane_change=False, kind=kind)
 
     def brake():
         actor.target_speed = target_speed
         actor.COMFORT_ACC_MIN = -deceleration
+        actor.ACC_MAX = max(actor.ACC_MAX, deceleration)  # IDM's command is clipped to ±ACC_MAX
 
     script.at(trigger, brake)
     return actor
 
 
 def shoulder_objects(script: Script, ego_s: float, count: tuple[int, int] = (0, 3)) -> None:
-    """Parked objects on the shoulders, beside the road: near the ego's path but never on it."""
+    """Parked objects and cars on the shoulders, beside the road: near the ego's path but never on it."""
     rng = script.rng
     lanes = main_lanes(script)
     for _ in range(int(rng.integers(count[0], count[1] + 1))):
         left = rng.random() < 0.5
         lane = lanes[0] if left else lanes[-1]
-        lateral = (LANE_WIDTH / 2 + rng.uniform(1.5, 3.0)) * (-1.0 if left else 1.0)
-        script.obstacle(lane, ego_s + rng.uniform(-20.0, 140.0), lateral, size=rng.uniform(1.0, 2.5))
+        parked_car = rng.random() < 0.4
+        margin = rng.uniform(2.2, 3.5) if parked_car else rng.uniform(1.5, 3.0)
+        lateral = (LANE_WIDTH / 2 + margin) * (-1.0 if left else 1.0)
+        s = ego_s + rng.uniform(-20.0, 140.0)
+        if parked_car:
+            parked = script.obstacle(lane, s, lateral, size=4.5)
+            parked.WIDTH, parked.riskworld_category = 1.9, "car"
+            parked.diagonal = float(np.hypot(parked.LENGTH, parked.WIDTH))
+        else:
+            script.obstacle(lane, s, lateral, size=rng.uniform(1.0, 2.5))
+
+
+def aborted_cut_in(script: Script, lane: tuple, ego_s: float, ego_speed: float, *, trigger: int, abort_after: int):
+    """A vehicle alongside-ahead in ``lane`` that starts moving into the ego's lane at ``trigger`` and,
+    ``abort_after`` frames later, goes back: a near miss that diverges (a hard negative)."""
+    actor = script.vehicle(lane, ego_s + script.uniform(8.0, 25.0), ego_speed + script.uniform(-1.0, 1.0),
+                           lane_change=False)  # fmt: skip
+
+    def start() -> None:
+        actor.target_lane_index = script.ego.lane_index
+
+    def abort() -> None:
+        actor.target_lane_index = lane
+
+    script.at(trigger, start)
+    script.at(trigger + abort_after, abort)
+    return actor
 
 
 # --- intersections -------------------------------------------------------------------------
@@ -167,6 +211,77 @@ def crossing_vehicle(script: Script, arm: int, time_to_crossing: float, offset: 
     vehicle = script.vehicle(incoming(arm), s, speed, target_speed=limit, lane_change=False)
     vehicle.plan_route_to(f"o{(arm + 2) % 4}")
     return vehicle
+
+
+def crossing_walker(script: Script, lead: float, *, ego_speed: float, category: str = "pedestrian"):
+    """A pedestrian (or cyclist) that crosses the ego's arm on a crosswalk 3 m before the box.
+
+    It waits on the kerb and starts so as to reach the middle of the ego's lane ``lead`` [s]
+    before the ego, driving on at ``ego_speed`` [m/s], would reach the crosswalk; it walks across
+    both lanes of the arm. Sets the script's manoeuvre onset to its start.
+    """
+    width, _ = intersection_geometry(script)
+    lane = script.road.network.get_lane(incoming(EGO_ARM))
+    at = lane.length - 3.0
+    speed = script.uniform(1.2, 1.8) if category == "pedestrian" else script.uniform(4.0, 6.0)
+    start_lateral, end_lateral = width / 2 + 2.0, -(1.5 * width + 2.0)
+    start = lane.position(at, start_lateral)
+    heading = float(np.arctan2(*(lane.position(at, end_lateral) - start)[::-1]))
+    ego_arrives = (at - lane.local_coordinates(script.ego.position)[0]) / ego_speed  # [s]
+    frame = max(1, int(round((ego_arrives - lead - start_lateral / speed) * 20)))
+    size = (0.6, 0.6) if category == "pedestrian" else (1.8, 0.7)
+    walker = script.walker(start, heading, speed=speed, distance=start_lateral - end_lateral, start=frame,
+                           category=category, size=size)  # fmt: skip
+    script.onset = frame
+    return walker
+
+
+def kerb_walkers(script: Script, count: tuple[int, int] = (0, 3)) -> None:
+    """Pedestrians walking along the kerb of the arms, beside the lanes but never on them (hard negatives)."""
+    rng = script.rng
+    width, _ = intersection_geometry(script)
+    for _ in range(int(rng.integers(count[0], count[1] + 1))):
+        arm = int(rng.integers(0, 4))
+        lane = script.road.network.get_lane(incoming(arm))
+        s = rng.uniform(20.0, lane.length - 8.0)
+        forward = rng.random() < 0.5
+        lateral = width / 2 + rng.uniform(1.8, 3.0)
+        position = lane.position(s, lateral)
+        heading = lane.heading_at(s) + (0.0 if forward else np.pi)
+        script.walker(position, float(heading), speed=rng.uniform(1.0, 1.6), distance=rng.uniform(5.0, 15.0),
+                      start=int(rng.integers(1, 40)))  # fmt: skip
+
+
+def left_turner(script: Script, time_to_turn: float, *, yields: bool):
+    """An oncoming vehicle on arm 2 that turns left across the ego's straight path (to arm 3).
+
+    It reaches the box ``time_to_turn`` [s] after the scene starts. ``yields``: it gives way to
+    the ego as the rules require (a hard negative); otherwise it neither sees nor yields to the
+    ego (an unprotected left turn across the ego: the ego must react).
+    """
+    limit = script.layout.param("speed")
+    speed = script.uniform(0.7, 0.9) * limit
+    lane = script.road.network.get_lane(incoming(2))
+    s = lane.length - speed * time_to_turn
+    if s < 0.0:
+        from torchrl_riskworld.data.scenarios.script import Rejected
+
+        raise Rejected("the arm is too short for this timing")
+    vehicle = script.vehicle(incoming(2), s, speed, target_speed=limit, lane_change=False)
+    vehicle.plan_route_to("o3")
+    if not yields:
+        vehicle.blind_to = frozenset(vehicle.blind_to | {script.ego})
+        script.road.reckless_pairs.add(frozenset((id(script.ego), id(vehicle))))
+    return vehicle
+
+
+def stopped_at_line(script: Script) -> None:
+    """A vehicle waiting at the line of arm 1 or 3 (it has the right of way but stays stopped)."""
+    arm = 1 if script.rng.random() < 0.5 else 3
+    lane = script.road.network.get_lane(incoming(arm))
+    vehicle = script.vehicle(incoming(arm), lane.length - script.uniform(1.0, 3.0), 0.0, target_speed=0.0,
+                             lane_change=False)  # fmt: skip
+    vehicle.plan_route_to(f"o{(arm + 2) % 4}")
 
 
 def populate_intersection(script: Script) -> None:
