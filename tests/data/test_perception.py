@@ -8,7 +8,13 @@ import torch
 from tests.data.hand_clips import hand_clip, static
 from torchrl_riskworld import keys
 from torchrl_riskworld.data.clips import build_windows
-from torchrl_riskworld.data.perception import CameraConfig, camera_perception, in_field_of_view, occluded, perceived
+from torchrl_riskworld.data.perception import (
+    CameraConfig,
+    camera_perception,
+    in_field_of_view,
+    occluded,
+    perceived,
+)
 from torchrl_riskworld.geometry import box_corners, segment_hits_box
 
 EXACT = CameraConfig(position_noise=(0.0, 0.0), velocity_noise=0.0, drop_probability=0.0)

@@ -14,8 +14,8 @@ from torchrl_riskworld.data.scenarios.episode import (  # noqa: E402
     open_scene,
     replay,
 )
-from torchrl_riskworld.data.scenarios.script import Rejected  # noqa: E402
 from torchrl_riskworld.data.scenarios.roads import LAYOUTS, Layout  # noqa: E402
+from torchrl_riskworld.data.scenarios.script import Rejected  # noqa: E402
 
 TWO_LANES = Layout("highway", (("angle", 0), ("lanes", 2)))
 FOUR_LANES = Layout("highway", (("angle", 0), ("lanes", 4)))
