@@ -75,7 +75,9 @@ class RiskWorldConfig:
         use_world_features: read the scene and object visual features.
         use_object_visual_token: read the per-object visual feature (needs world features).
         use_relation_attention: relation attention over [ego, objects]; off = identity.
-        rollout: ``"rssm"`` (the model), ``"gru"`` (deterministic GRU: no z, no KL) or
+        rollout: ``"rssm"`` (the model), ``"gru"`` (deterministic GRU: no z noise, no KL;
+            parameter-matched, its prior/posterior hidden layers widened by
+            ``modules.rssm.matched_hidden_dims``) or
             ``"none"`` (a multi-horizon decoder from x̃, no recurrence).
         use_future_supervision: off trains with L_obj only (the rollout still runs).
 

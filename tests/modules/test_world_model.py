@@ -245,3 +245,44 @@ def test_action_conditioned_model_reads_the_future_action():
     assert not torch.allclose(first[mask], second[mask])
     with pytest.raises(ValueError, match="recurrent rollout"):
         RiskWorldConfig.tiny(action_dim=2, rollout="none")
+
+
+def _parameter_count(module):
+    return sum(p.numel() for p in module.parameters())
+
+
+@pytest.mark.parametrize("preset", ["tiny", "paper"])
+@pytest.mark.parametrize("action_dim", [0, 2])
+def test_deterministic_gru_is_parameter_matched(preset, action_dim):
+    # Matched to 0.1 % (in fact within one unit of the prior/posterior hidden width: < 0.01 % here).
+    cfg = getattr(RiskWorldConfig, preset)(action_dim=action_dim)
+    full = _parameter_count(make_riskworld(cfg))
+    gru = _parameter_count(make_riskworld(cfg.ablate("deterministic_gru")))
+    assert abs(full - gru) <= 1e-3 * full, (full, gru)
+    assert abs(full - gru) < 2 * cfg.belief_dim + cfg.hidden_dim + cfg.state_dim + cfg.action_dim, (full, gru)
+
+
+def test_matched_hidden_dims_closed_form():
+    from torchrl_riskworld.modules import MLP, matched_hidden_dims
+
+    # tiny widths: stochastic prior 33 * 32 + 2 * 32 + 33 * 16 = 1648, posterior 2672 (4320 in all);
+    # deterministic 43 w + 8 and 75 w + 8: (39, 35) gives 1685 + 2633 = 4318, the nearest total.
+    assert matched_hidden_dims(in_dims=(32, 64), hidden_dim=32, state_dim=8) == (39, 35)
+    stochastic = MLP(in_dim=32, hidden_dim=32, out_dim=16), MLP(in_dim=64, hidden_dim=32, out_dim=16)
+    deterministic = MLP(in_dim=32, hidden_dim=39, out_dim=8), MLP(in_dim=64, hidden_dim=35, out_dim=8)
+    assert sum(map(_parameter_count, stochastic)) - sum(map(_parameter_count, deterministic)) == 2
+
+
+def test_deterministic_gru_trains_without_kl(cfg, batch):
+    from torchrl_riskworld import RiskWorldLoss
+
+    ablated = cfg.ablate("deterministic_gru")
+    model = make_riskworld(ablated).train()
+    loss_module = RiskWorldLoss.from_config(model, ablated)
+    losses = loss_module(batch.clone())
+    assert loss_module.beta_kl == 0 and float(losses["loss_kl"].detach()) == 0.0 and "kl" not in losses.keys()
+    sum(value for name, value in losses.items() if name.startswith("loss_")).backward()
+    grads = [p.grad for p in model.parameters() if p.grad is not None]
+    assert grads and all(torch.isfinite(g).all() for g in grads)
+    prior = model.rollout.module.prior
+    assert not prior.stochastic and prior.net.out_dim == ablated.state_dim

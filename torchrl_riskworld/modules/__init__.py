@@ -6,7 +6,12 @@ from torchrl_riskworld.modules.heads import PoolHead, RiskHeads, StepHead, time_
 from torchrl_riskworld.modules.horizon_decoder import MultiHorizonDecoder
 from torchrl_riskworld.modules.mlp import MLP
 from torchrl_riskworld.modules.relation import RelationAttention
-from torchrl_riskworld.modules.rssm import ObjectRSSMPosterior, ObjectRSSMPrior, ObjectRSSMRollout
+from torchrl_riskworld.modules.rssm import (
+    ObjectRSSMPosterior,
+    ObjectRSSMPrior,
+    ObjectRSSMRollout,
+    matched_hidden_dims,
+)
 from torchrl_riskworld.modules.tokenizer import Fusion, MaskedGRU, StateEncoder
 from torchrl_riskworld.modules.visual import (
     ConvBackbone,
@@ -41,5 +46,6 @@ __all__ = [
     "StateEncoder",
     "StepHead",
     "make_riskworld",
+    "matched_hidden_dims",
     "time_to_risk",
 ]

@@ -15,6 +15,9 @@ them (figures in benchmarks/RESULTS.md).
 
 from __future__ import annotations
 
+import itertools
+import math
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -25,6 +28,39 @@ from torchrl_riskworld.modules.mlp import MLP
 def _gaussian(raw: Tensor, min_std: float) -> tuple[Tensor, Tensor]:
     mean, std_raw = raw.chunk(2, dim=-1)
     return mean, F.softplus(std_raw) + min_std
+
+
+def matched_hidden_dims(*, in_dims: tuple[int, ...], hidden_dim: int, state_dim: int) -> tuple[int, ...]:
+    """Hidden widths of deterministic prior/posterior MLPs, together parameter-matched to the stochastic ones.
+
+    A stochastic network ``in_dim -> hidden_dim -> 2 Z`` (mean and std) has
+    ``hidden_dim (in_dim + 3 + 2 Z) + 2 Z`` parameters (two linear layers and a LayerNorm); the
+    deterministic one outputs Z only, so with hidden width w it has ``w (in_dim + 3 + Z) + Z``.
+    Each network's w is its real-valued match rounded down or up, the choice (over all networks)
+    whose total is nearest to the stochastic networks' total, ties going to the smaller per-network
+    deviations. The freed capacity thus stays in the same networks, in the layer both variants
+    have: the "deterministic GRU" ablation differs from the model by the missing z noise and KL
+    term, not by its size (off by less than one unit of width in all).
+
+    Args:
+        in_dims: the input width of each network (prior: D_h + A; posterior: D_h + D).
+        hidden_dim: the stochastic networks' hidden width.
+        state_dim: Z.
+
+    Examples:
+        >>> matched_hidden_dims(in_dims=(256, 512), hidden_dim=256, state_dim=64)
+        (306, 285)
+    """
+    Z = state_dim
+    target = [hidden_dim * (n + 3 + 2 * Z) + 2 * Z for n in in_dims]
+    exact = [(t - Z) / (n + 3 + Z) for t, n in zip(target, in_dims, strict=True)]
+    choices = itertools.product(*[sorted({max(1, math.floor(w)), max(1, math.ceil(w))}) for w in exact])
+
+    def deviation(widths: tuple[int, ...]) -> tuple[int, int]:
+        errors = [w * (n + 3 + Z) + Z - t for w, n, t in zip(widths, in_dims, target, strict=True)]
+        return abs(sum(errors)), sum(map(abs, errors))
+
+    return min(choices, key=deviation)
 
 
 def _gru_update(gates_x: Tensor, gates_h: Tensor, h: Tensor, out: Tensor | None = None) -> Tensor:
@@ -48,7 +84,8 @@ class ObjectRSSMPrior(nn.Module):
     """Diagonal-Gaussian prior p(z | h) from the deterministic state (and optionally the ego action).
 
     std = softplus(·) + ``min_std`` (a smooth floor). With ``stochastic=False`` the network
-    predicts the mean only and the std is zero: the deterministic-GRU ablation.
+    predicts the mean only and the std is zero: the deterministic-GRU ablation (whose factory
+    widens ``hidden_dim`` by :func:`matched_hidden_dims`, to keep the model's parameter count).
 
     The paper's prior reads h alone (``action_dim=0``, the default). With ``action_dim=A > 0``
     it reads [h, a], a being the ego action applied during the step, so that model-based agents
@@ -192,7 +229,8 @@ class ObjectRSSMRollout(nn.Module):
     Padded candidates are not rolled out: their outputs are zero.
 
     With a deterministic prior/posterior (``stochastic=False``, the "deterministic GRU" ablation)
-    the forward returns ``(belief, state)`` only: there is no distribution to regularise.
+    the forward returns ``(belief, state)`` only: there is no distribution to regularise. Built by
+    ``make_riskworld``, that variant is parameter-matched to the model (:func:`matched_hidden_dims`).
 
     Args:
         prior: an :class:`ObjectRSSMPrior`.

@@ -21,7 +21,12 @@ from torchrl_riskworld.modules.encoder import ObjectTokenEncoder
 from torchrl_riskworld.modules.heads import PoolHead, RiskHeads, StepHead
 from torchrl_riskworld.modules.horizon_decoder import MultiHorizonDecoder
 from torchrl_riskworld.modules.relation import RelationAttention
-from torchrl_riskworld.modules.rssm import ObjectRSSMPosterior, ObjectRSSMPrior, ObjectRSSMRollout
+from torchrl_riskworld.modules.rssm import (
+    ObjectRSSMPosterior,
+    ObjectRSSMPrior,
+    ObjectRSSMRollout,
+    matched_hidden_dims,
+)
 from torchrl_riskworld.modules.tokenizer import Fusion, StateEncoder
 
 
@@ -98,10 +103,13 @@ def _rollout(cfg) -> tuple[nn.Module, list]:
         decoder = MultiHorizonDecoder(token_dim=D, belief_dim=D_h, hidden_dim=D, horizon=cfg.horizon)
         return decoder, [keys.BELIEF]
     stochastic = cfg.rollout == "rssm"
-    dims = dict(belief_dim=D_h, state_dim=cfg.state_dim, hidden_dim=D, min_std=cfg.min_std, stochastic=stochastic)
+    # The deterministic GRU is parameter-matched: its Z-output prior/posterior get wider hidden layers.
+    prior_width, posterior_width = (D, D) if stochastic else matched_hidden_dims(
+        in_dims=(D_h + cfg.action_dim, D_h + D), hidden_dim=D, state_dim=cfg.state_dim)  # fmt: skip
+    dims = dict(belief_dim=D_h, state_dim=cfg.state_dim, min_std=cfg.min_std, stochastic=stochastic)
     rollout = ObjectRSSMRollout(
-        prior=ObjectRSSMPrior(action_dim=cfg.action_dim, **dims),
-        posterior=ObjectRSSMPosterior(token_dim=D, **dims),
+        prior=ObjectRSSMPrior(action_dim=cfg.action_dim, hidden_dim=prior_width, **dims),
+        posterior=ObjectRSSMPosterior(token_dim=D, hidden_dim=posterior_width, **dims),
         token_dim=D,
         hidden_dim=D,
         horizon=cfg.horizon,
