@@ -34,6 +34,7 @@ from typing import Any
 import torch
 
 from torchrl_riskworld.config import RiskWorldConfig
+from torchrl_riskworld.data.safe_io import load_tensors
 from torchrl_riskworld.modules.world_model import make_riskworld
 
 FORMAT_VERSION = 1
@@ -131,10 +132,7 @@ def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such checkpoint")
-    try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as error:  # noqa: BLE001 -- any unpickling failure means a corrupt file
-        raise CheckpointError(f"{path}: unreadable checkpoint ({type(error).__name__}: {error})") from error
+    payload = load_tensors(path, CheckpointError, what="checkpoint")  # weights_only: a pickle is refused
     if not isinstance(payload, dict) or any(k not in payload for k in _REQUIRED):
         raise CheckpointError(f"{path}: not a RiskWorld checkpoint (missing fields)")
     if payload["format"] != FORMAT_VERSION:

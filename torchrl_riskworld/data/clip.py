@@ -23,6 +23,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from torchrl_riskworld import keys
+from torchrl_riskworld.data.safe_io import as_key, load_array, load_memmap
 
 CLIPS_DIR = "clips"  # a dataset holds its clips in DIR/clips/{type}/{name}/
 SPLIT_FILE = "split.json"  # and its split in DIR/split.json
@@ -56,6 +57,8 @@ OPTIONAL_CLIP_KEYS: dict[tuple[str, ...] | str, tuple[str | int, ...]] = {
     keys.CLIP_ACTOR_OBSERVED_XY: ("M", 2),
     keys.CLIP_ACTOR_OBSERVED_VELOCITY: ("M", 2),
 }
+#: Every key a clip's memory map may hold; anything else on disk is refused (``load_clip``).
+CLIP_SCHEMA = (*REQUIRED_CLIP_KEYS, *OPTIONAL_CLIP_KEYS)
 _BOOL_KEYS = (keys.CLIP_ACTOR_PRESENT, keys.CLIP_ACTOR_BOX_VISIBLE)
 _INT_KEYS = (keys.CLIP_FRAME, keys.CLIP_ACTOR_ID, keys.CLIP_ACTOR_CATEGORY)
 
@@ -201,6 +204,10 @@ def validate_clip(td: TensorDictBase, annotation: ClipAnnotation, where: str = "
     missing = [key for key in REQUIRED_CLIP_KEYS if key not in present]
     if missing:
         raise CorruptClipError(f"{where}: missing keys {missing}")
+    known = {as_key(key) for key in (*CLIP_SCHEMA, keys.CLIP_RGB)}
+    unknown = sorted(key for key in map(as_key, present) if key not in known)
+    if unknown:
+        raise CorruptClipError(f"{where}: keys {unknown} are not clip keys (REQUIRED_CLIP_KEYS, OPTIONAL_CLIP_KEYS)")
     M = td.get(keys.CLIP_ACTOR_ID).shape[1] if td.get(keys.CLIP_ACTOR_ID).ndim == 2 else -1
     optional = [key for key in OPTIONAL_CLIP_KEYS if key in present]
     if optional and len(optional) != len(OPTIONAL_CLIP_KEYS):
@@ -289,18 +296,16 @@ def load_clip(directory: str | os.PathLike) -> tuple[TensorDict, ClipAnnotation]
     """Read and validate a clip written by :func:`save_clip`.
 
     Returns the frames as a memory-mapped TensorDict (nothing is copied into memory) and the
-    annotation. A missing, truncated or inconsistent file raises with its path.
+    annotation. A missing, truncated or inconsistent file raises with its path. Nothing is
+    unpickled: the stored metadata must describe plain tensors of :data:`CLIP_SCHEMA` only
+    (``data.safe_io.check_memmap_tree``); a non-tensor leaf or a key outside the schema raises
+    :class:`CorruptClipError` naming the file and the key, before tensordict reads anything.
     """
     directory = Path(directory)
     if not directory.is_dir():
         raise FileNotFoundError(f"{directory}: no such clip directory")
     annotation = load_annotation(directory)
-    # Before mapping: tensordict silently zero-extends a truncated tensor file when it maps it.
-    _check_memmap_files(directory)
-    try:
-        td = TensorDict.load_memmap(directory)
-    except Exception as err:  # tensordict raises several types for damaged files
-        raise CorruptClipError(f"{directory}: unreadable clip data ({type(err).__name__}: {err})") from err
+    td = load_memmap(directory, CLIP_SCHEMA, CorruptClipError)
     validate_clip(td, annotation, where=str(directory))
     return td, annotation
 
@@ -315,38 +320,9 @@ def load_frames(directory: str | os.PathLike) -> torch.Tensor:
     path = Path(directory) / FRAMES_FILE
     if not path.is_file():
         raise FileNotFoundError(f"{path}: the clip has no frames (generated with --no-render?)")
-    try:
-        with np.load(path) as archive:
-            frames = torch.from_numpy(archive["rgb"])
-    except Exception as err:  # zipfile, pickle and value errors from a damaged archive
-        raise CorruptClipError(f"{path}: unreadable frames ({type(err).__name__}: {err})") from err
+    frames = torch.from_numpy(load_array(path, CorruptClipError, member="rgb"))  # never unpickles
     meta = json.loads((Path(directory) / "meta.json").read_text())
     if frames.ndim != 4 or frames.shape[0] != meta["shape"][0] or frames.dtype != torch.uint8:
         raise CorruptClipError(f"{path}: frames {list(frames.shape)} {frames.dtype} do not match the clip's "
                                f"{meta['shape'][0]} frames")  # fmt: skip
     return frames
-
-
-def _check_memmap_files(directory: Path) -> None:
-    # Compare every tensor file with the size its metadata promises.
-    if not (directory / "meta.json").is_file():
-        raise CorruptClipError(f"{directory / 'meta.json'}: missing (not a clip written by save_clip?)")
-    for meta_path in directory.rglob("meta.json"):
-        try:
-            meta = json.loads(meta_path.read_text())
-        except json.JSONDecodeError as err:
-            raise CorruptClipError(f"{meta_path}: unreadable ({err})") from err
-        for name, info in meta.items():
-            if not isinstance(info, dict) or "shape" not in info or "dtype" not in info:
-                continue
-            tensor_file = meta_path.parent / f"{name}.memmap"
-            if not tensor_file.exists():
-                raise CorruptClipError(f"{tensor_file}: missing")
-            numel = 1
-            for size in info["shape"]:
-                numel *= size
-            itemsize = torch.empty((), dtype=getattr(torch, info["dtype"].replace("torch.", ""))).element_size()
-            if tensor_file.stat().st_size < numel * itemsize:
-                raise CorruptClipError(
-                    f"{tensor_file}: truncated ({tensor_file.stat().st_size} bytes, expected {numel * itemsize})"
-                )

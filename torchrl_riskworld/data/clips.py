@@ -71,6 +71,7 @@ from torchrl_riskworld.data.clip import (
     load_clip,
 )
 from torchrl_riskworld.data.labels import object_risk_target, temporal_risk_curve
+from torchrl_riskworld.data.safe_io import load_tensors
 from torchrl_riskworld.geometry import distance, to_ego_frame, vector_to_ego_frame
 
 # --- per-frame bookkeeping stored next to the clip keys (one storage item = one frame) -------
@@ -139,6 +140,10 @@ def window_index(
     valid = (wanted >= 0) & (wanted < length)
     index = clip_start.unsqueeze(-1) + torch.minimum(wanted.clamp_min(0), length - 1)
     return index.reshape(*anchor.shape, -1), valid.reshape(*anchor.shape, -1)
+
+
+SAMPLER_STATE_FILE = "window_sampler.pt"  # WindowSampler.dumps/loads
+_SAMPLER_STATE_KEYS = ("history_len", "horizon", "generator_state")
 
 
 class WindowSampler(Sampler):
@@ -222,6 +227,9 @@ class WindowSampler(Sampler):
         return state
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        unknown = sorted(set(state_dict) - set(_SAMPLER_STATE_KEYS))
+        if unknown:
+            raise ValueError(f"WindowSampler state: unknown keys {unknown} (expected {_SAMPLER_STATE_KEYS})")
         self.history_len = int(state_dict["history_len"])
         self.horizon = int(state_dict["horizon"])
         if "generator_state" in state_dict:
@@ -232,10 +240,18 @@ class WindowSampler(Sampler):
     def dumps(self, path: str | os.PathLike) -> None:
         path = Path(path)
         path.mkdir(parents=True, exist_ok=True)
-        torch.save(self.state_dict(), path / "window_sampler.pt")
+        torch.save(self.state_dict(), path / SAMPLER_STATE_FILE)
 
     def loads(self, path: str | os.PathLike) -> None:
-        self.load_state_dict(torch.load(Path(path) / "window_sampler.pt"))
+        """Read :meth:`dumps`'s file (``weights_only``: tensors and plain values only, never a pickle)."""
+        file = Path(path) / SAMPLER_STATE_FILE
+        state = load_tensors(file, ValueError, what="sampler state")
+        if not isinstance(state, dict):
+            raise ValueError(f"{file}: sampler state must be a dict, got {type(state).__name__}")
+        try:
+            self.load_state_dict(state)
+        except (KeyError, TypeError, ValueError, RuntimeError) as err:
+            raise ValueError(f"{file}: invalid sampler state ({err})") from err
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(history_len={self.history_len}, horizon={self.horizon})"

@@ -56,6 +56,7 @@ from torch import Tensor
 from torchrl_riskworld import keys
 from torchrl_riskworld.data.clip import CorruptClipError, has_frames, load_clip, load_frames
 from torchrl_riskworld.data.clips import find_clips
+from torchrl_riskworld.data.safe_io import load_array
 
 __all__ = [
     "CACHE_VERSION",
@@ -348,10 +349,7 @@ def load_features(
         path = directory / name
         if not path.is_file():
             raise CorruptFeatureCacheError(f"{path}: missing (a partial feature cache? delete {directory} and re-run)")
-        try:
-            array = np.load(path, allow_pickle=False)
-        except Exception as err:  # truncated or damaged .npy
-            raise CorruptFeatureCacheError(f"{path}: unreadable ({type(err).__name__}: {err})") from err
+        array = load_array(path, CorruptFeatureCacheError)  # a pickled (object) array is refused
         if array.shape != shape or array.dtype != array_dtype:
             raise CorruptFeatureCacheError(f"{path}: {array.dtype} {list(array.shape)}, expected {array_dtype} {list(shape)}")
         arrays.append(torch.from_numpy(array))
