@@ -37,7 +37,7 @@ Examples:
     (60, ['clip1', 'clip0'])
     >>> windows = data.sample(5)
     >>> windows["objects", "history"].shape, windows["target", "future_mask"].shape
-    (torch.Size([5, 6, 4, 12]), torch.Size([5, 6, 8]))
+    (torch.Size([5, 6, 4, 14]), torch.Size([5, 6, 8]))
     >>> sum(batch.batch_size[0] for batch in data.iterate_windows(batch_size=16))
     60
     >>> tmp.cleanup()
