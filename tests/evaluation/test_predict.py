@@ -1,3 +1,5 @@
+import math
+
 import pytest
 import torch
 
@@ -110,3 +112,19 @@ def test_choose_threshold_matches_brute_force(tmp_path, model):
     assert f1 == pytest.approx(max(brute))
     assert eta == grid[brute.index(max(brute))]
     assert len(set(brute)) > 1
+
+
+def test_non_finite_model_output_raises(tmp_path):
+    from torchrl_riskworld.evaluation.predict import NonFiniteScoreError
+
+    torch.manual_seed(0)
+    broken = make_riskworld(tiny_cfg())
+    with torch.no_grad():
+        broken.heads.module.pool.net.net[-1].bias.fill_(math.nan)  # every risk logit NaN
+    dataset = _load(make_dummy_dataset(tmp_path))
+    with pytest.raises(NonFiniteScoreError, match=r"non-finite risk logits at \['dummy-\d+_\w+ frame \d+'"):
+        predict_clips(broken, dataset, batch_size=16)
+    with pytest.raises(NonFiniteScoreError, match=r"score nan at \['interactive', 'clip', 3, '7'\] is not finite"):
+        threshold_predictions({"interactive": {"clip": {3: {"7": math.nan}}}}, 0.5)
+    assert threshold_predictions({"interactive": {"clip": {3: {"7": 0.6}}}}, 0.5) == {
+        "interactive": {"clip": {3: {"7": True}}}}

@@ -198,3 +198,23 @@ def test_collector_over_two_highway_envs_with_partial_resets():
     ids = data.get(("next", *keys.OBJECT_ID))
     assert ((top == -1) | (top.unsqueeze(-1) == ids).any(-1)).all()  # the top actor is a candidate
     assert len(monitor.num_frames) == 2 and all(1 <= n <= cfg.history_len for n in monitor.num_frames)
+
+
+class _NaNRisk(torch.nn.Module):
+    def forward(self, state, history_mask, mask):
+        logit = torch.full(mask.shape, math.nan)
+        return logit, torch.zeros(mask.shape), torch.zeros(mask.shape)
+
+
+def test_non_finite_scores_raise_instead_of_reporting_no_risk():
+    from tensordict.nn import TensorDictModule
+
+    from torchrl_riskworld.evaluation.predict import NonFiniteScoreError
+
+    nan_model = TensorDictModule(_NaNRisk(), in_keys=[keys.OBJECT_STATE, keys.OBJECT_HISTORY_MASK, keys.OBJECT_MASK],
+                                 out_keys=[keys.RISK_LOGIT, keys.TTR, keys.MIN_DIST])  # fmt: skip
+    env, _ = monitored([[8.0, 16.0], [10.0]], model=nan_model)
+    with pytest.raises(NonFiniteScoreError, match=r"RiskMonitor: .*non-finite risk logits for actor ids \["):
+        env.reset()
+    empty, _ = monitored([[], []], model=nan_model)  # padding may hold anything: nothing to report
+    assert not empty.reset().get(keys.MONITOR_FLAG).any()

@@ -14,10 +14,15 @@ every present actor. :func:`threshold_predictions` turns scores into RiskBench's
 and :func:`choose_threshold` picks η on a split (validation) to maximise the micro-F1 pooled over
 the four scenario types, with the same counting rules as
 :func:`~torchrl_riskworld.evaluation.metrics.evaluate_type`.
+
+A non-finite risk logit of a valid candidate, or a non-finite score given to
+:func:`threshold_predictions`, raises :class:`NonFiniteScoreError`: NaN would otherwise compare
+below every η and count as "not risky".
 """
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Iterator, Mapping, Sequence
 
@@ -32,6 +37,10 @@ Scores = dict[str, dict[str, dict[int, dict[str, float]]]]  # {type: {scenario: 
 #: What a window holds beyond the model's inputs at t: the targets and bookkeeping, the scenario
 #: type (a label) and the ego's logged future actions (what the ego did after t).
 NOT_INPUTS = (keys.TARGET, keys.WINDOW, keys.SCENARIO_TYPE, keys.EGO_FUTURE_ACTION)
+
+
+class NonFiniteScoreError(ValueError):
+    """A model gave a NaN/inf risk logit (or a score is not finite); the message says where."""
 
 
 
@@ -94,8 +103,9 @@ def predict_clips(model: torch.nn.Module, dataset: ClipDataset, batch_size: int 
         clip = window.get(keys.WINDOW_CLIP)  # [B]
         frame = window.get(keys.WINDOW_FRAME)  # [B]
         anchor = window.get(keys.WINDOW_ANCHOR)  # [B]
-        score = torch.sigmoid(result.get(keys.RISK_LOGIT).float())  # [B, N]
         mask = result.get(keys.OBJECT_MASK)  # [B, N]
+        _check_logits(result.get(keys.RISK_LOGIT), mask, clip, frame, dataset)
+        score = torch.sigmoid(result.get(keys.RISK_LOGIT).float())  # [B, N]
         ids = result.get(keys.OBJECT_ID)  # [B, N]
         at_t = storage.get(anchor)  # the frame t items: who is present at t
         present = at_t.get(keys.CLIP_ACTOR_PRESENT)  # [B, M]
@@ -110,13 +120,38 @@ def predict_clips(model: torch.nn.Module, dataset: ClipDataset, batch_size: int 
     return out
 
 
+def _check_logits(logit: torch.Tensor, mask: torch.Tensor, clip: torch.Tensor, frame: torch.Tensor,
+                  dataset: ClipDataset) -> None:  # fmt: skip
+    """Raise :class:`NonFiniteScoreError` naming the clips and frames where a valid candidate's logit is NaN/inf."""
+    bad = (~torch.isfinite(logit) & mask).any(-1)  # [B]
+    if bool(bad.any()):
+        where = [f"{dataset.annotations[int(c)].name} frame {int(f)}" for c, f in zip(clip[bad], frame[bad], strict=True)]
+        raise NonFiniteScoreError(f"the model gave non-finite risk logits at {where[:5]}"
+                                  f"{f' and {len(where) - 5} more windows' if len(where) > 5 else ''}")  # fmt: skip
+
+
 def threshold_predictions(scores: Mapping, eta: float) -> dict:
     """RiskBench's boolean predictions from scores: an actor is flagged when its score is >= ``eta``.
 
     Works on any nesting of dicts whose leaves are scores (one type's ``{scenario: {frame: {id: s}}}``
     or the whole ``{type: ...}``); the structure is kept.
+
+    Raises:
+        NonFiniteScoreError: a score is NaN or infinite (named by its keys).
     """
-    return {k: threshold_predictions(v, eta) if isinstance(v, Mapping) else bool(v >= eta) for k, v in scores.items()}
+    return _threshold(scores, eta, ())
+
+
+def _threshold(scores: Mapping, eta: float, path: tuple) -> dict:
+    out = {}
+    for key, value in scores.items():
+        if isinstance(value, Mapping):
+            out[key] = _threshold(value, eta, (*path, key))
+        elif not math.isfinite(value):
+            raise NonFiniteScoreError(f"score {value} at {[*path, key]} is not finite: it cannot be thresholded")
+        else:
+            out[key] = bool(value >= eta)
+    return out
 
 
 def choose_threshold(

@@ -22,6 +22,11 @@ History is reset-aware: a reset clears the history of exactly the environments T
 of them otherwise), and the new episode's first frame starts a new history. The others keep
 their history and their last outputs.
 
+A non-finite risk logit of a valid candidate raises
+:class:`~torchrl_riskworld.evaluation.predict.NonFiniteScoreError` (naming the actor ids) rather
+than reporting "no risk": a monitor that cannot score must not look like one that found nothing.
+The step fails loudly; a caller that must keep driving catches it and falls back (e.g. brakes).
+
 The monitor reads object states only: a model built with ``use_world_features=True`` (video
 features) is refused, since a live env without a renderer and backbone has none.
 
@@ -60,6 +65,7 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
 from torchrl_riskworld import keys
+from torchrl_riskworld.evaluation.predict import NonFiniteScoreError
 from torchrl_riskworld.rl.world import FrameHistory
 from torchrl_riskworld.runtime import intra_op_threads
 
@@ -276,6 +282,10 @@ class RiskMonitor(Transform):
         out = self.model(windows.to(device)).to("cpu")
         mask = out.get(keys.OBJECT_MASK)  # [B, N] window slots
         logit = out.get(keys.RISK_LOGIT)
+        bad = ~torch.isfinite(logit) & mask
+        if bool(bad.any()):
+            raise NonFiniteScoreError(f"RiskMonitor: the model gave non-finite risk logits for actor ids "
+                                      f"{out.get(keys.OBJECT_ID)[bad].tolist()}: refusing to report them as no risk")  # fmt: skip
         risk = torch.sigmoid(logit / self.temperature).masked_fill(~mask, 0.0)  # same order as σ(r)
         ttr = out.get(keys.TTR).nan_to_num(nan=self.fill).masked_fill(~mask, self.fill)
         min_dist = out.get(keys.MIN_DIST).masked_fill(~mask, self.fill)
