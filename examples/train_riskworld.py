@@ -15,7 +15,16 @@ checkpoints, TorchRL logger, distributed training under torchrun) is
 
 import sys
 
-from torchrl_riskworld.training import TrainArgs, main, make_config, parse_args  # noqa: F401 (re-exported)
+from torchrl_riskworld.training import (  # noqa: F401 (re-exported)
+    NonFiniteTrainingError,
+    TrainArgs,
+    main,
+    make_config,
+    parse_args,
+)
 
 if __name__ == "__main__":
-    print(main(sys.argv[1:]))
+    try:
+        print(main(sys.argv[1:]))
+    except NonFiniteTrainingError as error:  # NaN/inf: stop with the step and clips named, exit status 1
+        sys.exit(f"error: {error}")

@@ -7,9 +7,13 @@ A checkpoint is one ``torch.save`` file (a dict; loaded with ``weights_only=True
 - ``config``: ``RiskWorldConfig.to_dict()`` (the model is rebuilt from it);
 - ``epoch``: epochs completed; ``step``: optimiser steps taken;
 - ``best_metric``: the best validation metric so far (pooled micro-F1 for the example trainer);
-- ``threshold``: η chosen on validation (the decision threshold the evaluation uses);
+- ``threshold``: η chosen on validation (the decision threshold the evaluation uses), finite, in [0, 1];
 - ``data_hash``: :func:`dataset_hash` of the training set;
 - ``extra``: anything else (RNG states, training arguments, validation metrics ...).
+
+Writing refuses non-finite weights (model or optimiser state) or η; loading refuses a file with
+pickled objects, an η outside [0, 1] and a config that does not build the stored tensors' shapes
+(sizes included: the model stores the config sizes it was built for), each naming the file.
 
 Examples:
     >>> import tempfile
@@ -27,6 +31,7 @@ Examples:
 from __future__ import annotations
 
 import hashlib
+import numbers
 import os
 from pathlib import Path
 from typing import Any
@@ -58,8 +63,17 @@ def save_checkpoint(
     data_hash: str | None,
     extra: dict[str, Any] | None = None,
 ) -> Path:
-    """Write a checkpoint atomically (a temporary file in the same directory, then ``os.replace``)."""
+    """Write a checkpoint atomically (a temporary file in the same directory, then ``os.replace``).
+
+    Raises:
+        CheckpointError: a non-finite weight or optimiser state, or η non-finite or outside [0, 1]
+            (nothing is written).
+    """
     path = Path(path)
+    _check_threshold(threshold, path)
+    bad = _non_finite(model.state_dict()) + _non_finite(None if optimizer is None else optimizer.state_dict())
+    if bad:
+        raise CheckpointError(f"{path}: not written, non-finite values in {bad[:5]}{' ...' if len(bad) > 5 else ''}")
     path.parent.mkdir(parents=True, exist_ok=True)
     payload = {
         "format": FORMAT_VERSION,
@@ -74,6 +88,23 @@ def save_checkpoint(
         "extra": dict(extra or {}),
     }
     return save_atomic(path, payload)
+
+
+def _non_finite(state: Any, name: str = "") -> list[str]:
+    """Names of the floating tensors of a (nested) state that hold NaN or inf."""
+    if isinstance(state, torch.Tensor):
+        return [name] if state.is_floating_point() and not bool(torch.isfinite(state).all()) else []
+    if isinstance(state, dict):
+        return [bad for key, value in state.items() for bad in _non_finite(value, f"{name}.{key}".lstrip("."))]
+    if isinstance(state, list | tuple):
+        return [bad for i, value in enumerate(state) for bad in _non_finite(value, f"{name}[{i}]")]
+    return []
+
+
+def _check_threshold(threshold: object, path: Path) -> None:
+    real = isinstance(threshold, numbers.Real) and not isinstance(threshold, bool)
+    if not (real and 0.0 <= float(threshold) <= 1.0):  # NaN fails the range test
+        raise CheckpointError(f"{path}: threshold η={threshold!r} is not a finite number in [0, 1]")
 
 
 def save_atomic(path: str | os.PathLike, payload: Any) -> Path:
@@ -137,14 +168,23 @@ def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
         raise CheckpointError(f"{path}: not a RiskWorld checkpoint (missing fields)")
     if payload["format"] != FORMAT_VERSION:
         raise CheckpointError(f"{path}: checkpoint format {payload['format']}, this version reads {FORMAT_VERSION}")
+    _check_threshold(payload["threshold"], path)
     return payload
 
 
 def model_from_checkpoint(path: str | os.PathLike) -> tuple[torch.nn.Module, RiskWorldConfig, float]:
     """Rebuild the model of a checkpoint: ``(model in eval mode, config, threshold η)``."""
     payload = load_checkpoint(path)
-    cfg = RiskWorldConfig.from_dict(payload["config"])
+    try:
+        cfg = RiskWorldConfig.from_dict(payload["config"])
+    except (TypeError, ValueError) as error:
+        raise CheckpointError(f"{path}: invalid stored config ({error})") from error
     model = make_riskworld(cfg)
+    mismatches = model.shape_mismatches(payload["model"])
+    if mismatches:
+        more = f" (and {len(mismatches) - 3} more)" if len(mismatches) > 3 else ""
+        raise CheckpointError(f"{path}: the stored config does not fit the stored weights: "
+                              f"{'; '.join(mismatches[:3])}{more}")  # fmt: skip
     try:
         model.load_state_dict(payload["model"])
     except RuntimeError as error:

@@ -19,6 +19,10 @@ autocast. Launched by ``torchrun`` with more than one process, training is data-
 (PyTorch DDP: gloo on CPU, NCCL on CUDA): every rank samples its own windows (seed + rank),
 gradients are averaged, logged losses are the mean over ranks, and rank 0 validates, logs and
 writes the checkpoints (``docs/training.md``, "Distributed training").
+
+A non-finite input, loss or gradient stops training with :class:`NonFiniteTrainingError`, naming
+the step and the batch's clips, before the optimiser step; nothing is saved for that epoch, and the
+checkpoint writer refuses non-finite weights in any case. A non-finite validation score stops it too.
 """
 
 from __future__ import annotations
@@ -40,12 +44,17 @@ from torchrl_riskworld import ABLATIONS, RiskWorldConfig, RiskWorldLoss, keys, m
 from torchrl_riskworld.checkpoint import dataset_hash, load_checkpoint, save_atomic, save_checkpoint
 from torchrl_riskworld.cli import dataclass_parser
 from torchrl_riskworld.data.clips import ClipDataset
-from torchrl_riskworld.evaluation.predict import choose_threshold, predict_clips
+from torchrl_riskworld.evaluation.predict import NonFiniteScoreError, choose_threshold, predict_clips
+from torchrl_riskworld.modules.checks import NonFiniteInputError
 
 # Per-step scalars logged next to the total loss (those the loss writes).
 _LOGGED = ("loss_obj", "loss_curve", "loss_xy", "loss_dist", "loss_min", "loss_kl", "aux_scale")
 # What torchrun (torch.distributed.run) sets in every worker's environment.
 _TORCHRUN_ENV = ("WORLD_SIZE", "RANK", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT")
+
+
+class NonFiniteTrainingError(RuntimeError):
+    """Training met NaN/inf (input, loss, gradient or validation score) and stopped; the message says where."""
 
 
 def _arg(default, help: str, **kwargs):
@@ -218,10 +227,15 @@ def validate(model, loss_module, dataset: ClipDataset, data_dir: Path, batch_siz
         value = sum(v for k, v in losses.items() if k.startswith("loss_"))
         total += float(value) * window.batch_size[0]
         count += window.batch_size[0]
+    if not math.isfinite(total):
+        raise NonFiniteTrainingError(f"validation: the loss is not finite ({total}); training stopped")
     # An action-conditioned model is scored given the logged actions (as its loss is): that picks its
     # checkpoint and η for that conditional use, not as a causal detector.
-    scores = predict_clips(model if on_cpu else _OnDevice(model, device), dataset, batch_size,
-                           logged_actions=keys.EGO_FUTURE_ACTION in set(model.in_keys))  # fmt: skip
+    try:
+        scores = predict_clips(model if on_cpu else _OnDevice(model, device), dataset, batch_size,
+                               logged_actions=keys.EGO_FUTURE_ACTION in set(model.in_keys))  # fmt: skip
+    except NonFiniteScoreError as error:
+        raise NonFiniteTrainingError(f"validation: {error}; training stopped") from error
     eta, f1 = choose_threshold(scores, data_dir)
     model.train(was_training)
     return {"val_loss": total / max(count, 1), "val_f1": f1, "val_threshold": eta}
@@ -243,14 +257,50 @@ def _set_rng_state(state: dict, train: ClipDataset, device: torch.device) -> Non
         torch.cuda.set_rng_state(state["cuda_rng"], device)
 
 
-def _step_scalars(loss: torch.Tensor, losses, world: DistributedEnv | None) -> dict[str, float]:
-    # One tensor, so that a torchrun job pays one all-reduce (and a GPU one sync) per step.
+def _step_scalars(loss: torch.Tensor, losses, world: DistributedEnv | None, grad_norm: torch.Tensor) -> dict[str, float]:
+    # One tensor, so that a torchrun job pays one all-reduce (and a GPU one sync) per step. The mean
+    # over ranks is NaN when any rank's is, so every rank sees the same non-finite values and stops.
     names = [name for name in _LOGGED if name in losses]
-    values = torch.stack([loss.detach().float(), *(losses[name].detach().float() for name in names)])
+    values = torch.stack([loss.detach().float(), *(losses[name].detach().float() for name in names),
+                          grad_norm.detach().float().to(loss.device)])  # fmt: skip
     if world is not None:
         torch.distributed.all_reduce(values)
         values /= world.world_size
-    return dict(zip(["loss", *names], values.tolist(), strict=True))
+    return dict(zip(["loss", *names, "grad_norm"], values.tolist(), strict=True))
+
+
+def _batch_clips(batch, dataset: ClipDataset) -> list[str]:
+    """The names of the clips a batch of windows was drawn from (``keys.WINDOW_CLIP``)."""
+    return sorted({dataset.clip_names[int(i)] for i in batch.get(keys.WINDOW_CLIP).tolist()})
+
+
+def _take_step(train_step, model, optimizer, batch, *, step: int, dataset: ClipDataset, autocast,
+               grad_clip: float, world: DistributedEnv | None) -> dict[str, float]:  # fmt: skip
+    """Forward, backward, gradient clipping and, when the loss and gradients are finite, the optimiser step.
+
+    Returns the step's scalars (mean over ranks). Raises :class:`NonFiniteTrainingError` naming
+    ``step`` and the batch's clips on a non-finite input, loss or gradient norm (no weight changes).
+    """
+    try:
+        with autocast:
+            losses = train_step(batch)
+            loss = sum(v for k, v in losses.items() if k.startswith("loss_"))
+    except NonFiniteInputError as error:
+        raise NonFiniteTrainingError(f"step {step}: non-finite input ({error}) in a batch of clips "
+                                     f"{_batch_clips(batch, dataset)}; training stopped") from error  # fmt: skip
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    # max_norm=inf: no clipping, but the total norm (for the finiteness check) all the same
+    grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip if grad_clip > 0 else math.inf)
+    scalars = _step_scalars(loss, losses, world, grad_norm)
+    for what in ("loss", "grad_norm"):
+        if not math.isfinite(scalars[what]):
+            raise NonFiniteTrainingError(
+                f"step {step}: non-finite {what.replace('_', ' ')} ({scalars[what]}) on a batch of clips "
+                f"{_batch_clips(batch, dataset)}; training stopped before the optimiser step, no checkpoint written"
+            )
+    optimizer.step()
+    return scalars
 
 
 def _cpu_state(model: torch.nn.Module) -> dict[str, torch.Tensor]:
@@ -366,16 +416,9 @@ def _train(args: TrainArgs, device: torch.device, world: DistributedEnv | None) 
             batch = train.sample(cfg.batch_size)
             if device.type != "cpu":
                 batch = batch.to(device, non_blocking=True)
-            with autocast:
-                losses = train_step(batch)
-                loss = sum(v for k, v in losses.items() if k.startswith("loss_"))
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            if args.grad_clip > 0:
-                torch.nn.utils.clip_grad_norm_(model.parameters(), args.grad_clip)
-            optimizer.step()
+            scalars = _take_step(train_step, model, optimizer, batch, step=step + 1, dataset=train,
+                                 autocast=autocast, grad_clip=args.grad_clip, world=world)  # fmt: skip
             step += 1
-            scalars = _step_scalars(loss, losses, world)
             running += scalars["loss"]
             bar.set_postfix(loss=f"{scalars['loss']:.4f}")
             if logger is not None:

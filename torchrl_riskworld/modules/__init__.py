@@ -1,6 +1,6 @@
 """RiskWorld's networks: plain tensor-in/tensor-out ``nn.Module``s, wired to keys in :func:`make_riskworld`."""
 
-from torchrl_riskworld.modules.checks import InputCheck
+from torchrl_riskworld.modules.checks import InputCheck, NonFiniteInputError
 from torchrl_riskworld.modules.encoder import ObjectTokenEncoder
 from torchrl_riskworld.modules.heads import PoolHead, RiskHeads, StepHead, time_to_risk
 from torchrl_riskworld.modules.horizon_decoder import MultiHorizonDecoder
@@ -35,6 +35,7 @@ __all__ = [
     "InputCheck",
     "MaskedGRU",
     "MultiHorizonDecoder",
+    "NonFiniteInputError",
     "ObjectRSSMPosterior",
     "ObjectRSSMPrior",
     "ObjectRSSMRollout",

@@ -13,6 +13,10 @@ from tensordict.utils import NestedKey
 ShapeSpec = Sequence[str | int]
 
 
+class NonFiniteInputError(ValueError):
+    """A model input holds NaN/inf where it counts (the message names the key)."""
+
+
 class InputCheck(TensorDictModuleBase):
     """Raise a clear error when the inputs do not fit the schema; writes nothing.
 
@@ -108,7 +112,7 @@ class InputCheck(TensorDictModuleBase):
             bad = bad & mask.reshape(*mask.shape, *([1] * (value.ndim - mask.ndim)))
         if bad.any():
             where = f" at entries where {' and '.join(map(repr, mask_keys))} hold" if mask_keys else ""
-            raise ValueError(
+            raise NonFiniteInputError(
                 f"{key!r} holds {int(bad.sum())} NaN/inf values{where} "
                 "(set RiskWorldConfig(check_finite=False) to skip this check)"
             )

@@ -8,10 +8,17 @@ The model is a :class:`~tensordict.nn.TensorDictSequential` of four stages::
     RiskHeads             -> ("pred", ...)
 
 It reads only observations up to t; no ``("target", ...)`` key is among its inputs.
+
+The model stores the config sizes it was built for (:data:`SIZE_FIELDS`) in its state dict
+(buffer ``sizes``): K, H and N shape no weight, so without them weights trained for one horizon
+would load silently into a model of another. Loading a state dict of other sizes raises.
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+
+import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 
@@ -29,6 +36,12 @@ from torchrl_riskworld.modules.rssm import (
 )
 from torchrl_riskworld.modules.tokenizer import Fusion, StateEncoder
 
+#: The config sizes a model is built for, stored in its state dict (buffer ``"sizes"``, in this order).
+SIZE_FIELDS = (
+    "history_len", "horizon", "max_objects", "object_feature_dim", "ego_feature_dim", "visual_dim",
+    "hidden_dim", "belief_dim", "state_dim", "num_heads", "action_dim",
+)  # fmt: skip
+
 
 class RiskWorldModel(TensorDictSequential):
     """The RiskWorld network as a TensorDict module; its stages are reachable by name.
@@ -36,10 +49,39 @@ class RiskWorldModel(TensorDictSequential):
     Built by :func:`make_riskworld`. Calling it on a tensordict in the schema of
     ``docs/schema.md`` writes ``("objects", "token")``, the ``("rssm", ...)`` keys and the
     ``("pred", ...)`` keys in place and returns it.
+
+    ``sizes`` (name -> int, :data:`SIZE_FIELDS` for ``make_riskworld``) is kept as the int64
+    buffer ``sizes``; ``load_state_dict`` refuses a state dict whose stored sizes differ (one
+    without them, written before they were stored, loads unchecked).
     """
 
-    def __init__(self, check: InputCheck, encoder: TensorDictModule, rollout: TensorDictModule, heads: TensorDictModule):
+    def __init__(
+        self, check: InputCheck, encoder: TensorDictModule, rollout: TensorDictModule, heads: TensorDictModule,
+        *, sizes: Mapping[str, int] | None = None,
+    ):  # fmt: skip
         super().__init__(check, encoder, rollout, heads)
+        self.size_names = tuple(sizes or {})
+        self.register_buffer("sizes", torch.tensor([int(v) for v in (sizes or {}).values()], dtype=torch.int64))
+        self.register_load_state_dict_pre_hook(_check_stored_sizes)
+
+    def size_mismatches(self, state_dict: Mapping[str, torch.Tensor], prefix: str = "") -> list[str]:
+        """How the sizes stored in ``state_dict`` differ from this model's, one readable line each."""
+        stored = state_dict.get(prefix + "sizes")
+        if stored is None:
+            return []
+        if tuple(stored.shape) != tuple(self.sizes.shape):
+            return [f"sizes: {list(stored.shape)} values stored, this model has {len(self.size_names)}"]
+        pairs = zip(self.size_names, stored.tolist(), self.sizes.tolist(), strict=True)
+        return [f"{name}={theirs} in the weights, {ours} in this model" for name, theirs, ours in pairs if theirs != ours]
+
+    def shape_mismatches(self, state_dict: Mapping[str, torch.Tensor]) -> list[str]:
+        """Size mismatches, then tensors of ``state_dict`` whose shapes differ from this model's, one line each."""
+        own = self.state_dict()
+        lines = self.size_mismatches(state_dict)
+        for name, value in state_dict.items():
+            if name in own and name != "sizes" and tuple(value.shape) != tuple(own[name].shape):
+                lines.append(f"{name}: {list(value.shape)} in the weights, {list(own[name].shape)} in this model")
+        return lines
 
     @property
     def check(self) -> InputCheck:
@@ -56,6 +98,17 @@ class RiskWorldModel(TensorDictSequential):
     @property
     def heads(self) -> TensorDictModule:
         return self.module[3]
+
+
+def _check_stored_sizes(module: RiskWorldModel, state_dict, prefix, local_metadata, strict, missing, unexpected,
+                        error_msgs) -> None:  # fmt: skip
+    # load_state_dict's pre-hook: other sizes are an error; a state dict from before the sizes loads unchecked.
+    if prefix + "sizes" not in state_dict:
+        state_dict[prefix + "sizes"] = module.sizes.clone()
+        return
+    mismatches = module.size_mismatches(state_dict, prefix)
+    if mismatches:
+        error_msgs.append("the weights were built for other sizes: " + "; ".join(mismatches))
 
 
 def _feature_scale(fields: tuple[str, ...], scales: dict[str, float]) -> list[float]:
@@ -190,4 +243,5 @@ def make_riskworld(cfg) -> RiskWorldModel:
             in_keys=[keys.BELIEF, keys.OBJECT_MASK],
             out_keys=[keys.RISK_LOGIT, keys.PRED_XY, keys.PRED_DIST, keys.CURVE_LOGIT, keys.MIN_DIST, keys.TTR],
         ),
+        sizes={name: getattr(cfg, name) for name in SIZE_FIELDS},
     )

@@ -1,0 +1,70 @@
+"""NaN stops training: the step and the batch's clips are named, no weight moves, no checkpoint is written."""
+
+import contextlib
+import math
+import runpy
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from torchrl_riskworld import keys, training
+from torchrl_riskworld.testing import make_dummy_dataset
+
+SCRIPT = Path(__file__).resolve().parents[1] / "examples" / "train_riskworld.py"
+DATASET = SimpleNamespace(clip_names=["clip-a", "clip-b", "clip-c"])
+
+
+def _batch(clips):
+    return TensorDict({keys.WINDOW_CLIP: torch.tensor(clips)}, batch_size=[len(clips)])
+
+
+def _step(loss_of, step=7):
+    weight = torch.nn.Parameter(torch.ones(3))
+    model = torch.nn.ParameterList([weight])
+    optimizer = torch.optim.SGD(model.parameters(), lr=1.0)
+    with pytest.raises(training.NonFiniteTrainingError) as error:
+        training._take_step(lambda batch: {"loss_obj": loss_of(weight)}, model, optimizer, _batch([2, 0, 2]),
+                            step=step, dataset=DATASET, autocast=contextlib.nullcontext(), grad_clip=0.0,
+                            world=None)  # fmt: skip
+    assert torch.equal(weight.detach(), torch.ones(3))  # no optimiser step
+    return str(error.value)
+
+
+def test_non_finite_loss_stops_before_the_optimiser_step():
+    message = _step(lambda w: (w * math.nan).sum())
+    assert message.startswith("step 7: non-finite loss (nan)") and "['clip-a', 'clip-c']" in message
+
+
+def test_non_finite_gradient_of_a_finite_loss_stops_too():
+    # forward 0, backward NaN: the sqrt branch is not taken, but its gradient is NaN * 0
+    message = _step(lambda w: torch.where(w > 100, torch.sqrt(w - 200), torch.zeros_like(w)).sum(), step=3)
+    assert message.startswith("step 3: non-finite grad norm (nan)") and "['clip-a', 'clip-c']" in message
+
+
+def _nan_speed(name, clip):
+    clip.get(keys.CLIP_EGO_SPEED).fill_(math.nan)
+
+
+@pytest.mark.slow
+def test_nan_in_the_data_stops_training_with_the_step_and_no_new_checkpoint(tmp_path, monkeypatch):
+    # Same annotations (same dataset hash), so the poisoned copy resumes the clean run's last.pt.
+    clean = make_dummy_dataset(tmp_path / "clean", num_frames=24)
+    poisoned = make_dummy_dataset(tmp_path / "poisoned", num_frames=24, corrupt=_nan_speed)
+    out = tmp_path / "run"
+    common = ["--out", str(out), "--preset", "tiny", "--steps-per-epoch", "3", "--batch-size", "4", "--no-progress",
+              "--logger", ""]  # fmt: skip
+    training.main(["--data", str(clean), *common, "--epochs", "1"])
+    before = {name: (out / name).read_bytes() for name in ("best.pt", "last.pt")}
+    argv = ["--data", str(poisoned), *common, "--epochs", "2", "--resume"]
+    with pytest.raises(training.NonFiniteTrainingError, match=r"^step 4: non-finite input .*NaN.* in a batch of "
+                                                              r"clips \['dummy-"):  # fmt: skip
+        training.main(argv)
+    assert {name: (out / name).read_bytes() for name in before} == before  # no new best.pt (nor last.pt)
+    monkeypatch.setattr(sys, "argv", [str(SCRIPT), *argv])
+    with pytest.raises(SystemExit) as exited:  # the script exits non-zero, with the message
+        runpy.run_path(str(SCRIPT), run_name="__main__")
+    assert str(exited.value.code).startswith("error: step 4: non-finite input")
