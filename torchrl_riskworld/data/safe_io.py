@@ -125,7 +125,13 @@ def load_memmap(directory: str | Path, schema: Collection[str | NestedKey], erro
 
 
 def load_tensors(path: str | Path, error: type[Exception], what: str = "file") -> Any:
-    """``torch.load(path, weights_only=True)`` on the CPU; anything else than tensors and plain containers is refused."""
+    """``torch.load(path, weights_only=True)`` on the CPU; anything else than tensors and plain containers is refused.
+
+    Raises:
+        FileNotFoundError: no such file. ``error``: a refused or unreadable file (both named).
+    """
+    if not Path(path).is_file():
+        raise FileNotFoundError(f"{path}: no such {what}")
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # noqa: BLE001 -- an unpickling refusal, a truncated or a damaged file
