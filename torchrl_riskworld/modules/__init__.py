@@ -1,12 +1,17 @@
 """RiskWorld's networks: plain tensor-in/tensor-out ``nn.Module``s, wired to keys in :func:`make_riskworld`."""
 
-from torchrl_riskworld.modules.checks import InputCheck
+from torchrl_riskworld.modules.checks import InputCheck, NonFiniteInputError
 from torchrl_riskworld.modules.encoder import ObjectTokenEncoder
 from torchrl_riskworld.modules.heads import PoolHead, RiskHeads, StepHead, time_to_risk
 from torchrl_riskworld.modules.horizon_decoder import MultiHorizonDecoder
 from torchrl_riskworld.modules.mlp import MLP
 from torchrl_riskworld.modules.relation import RelationAttention
-from torchrl_riskworld.modules.rssm import ObjectRSSMPosterior, ObjectRSSMPrior, ObjectRSSMRollout
+from torchrl_riskworld.modules.rssm import (
+    ObjectRSSMPosterior,
+    ObjectRSSMPrior,
+    ObjectRSSMRollout,
+    matched_hidden_dims,
+)
 from torchrl_riskworld.modules.tokenizer import Fusion, MaskedGRU, StateEncoder
 from torchrl_riskworld.modules.visual import (
     ConvBackbone,
@@ -30,6 +35,7 @@ __all__ = [
     "InputCheck",
     "MaskedGRU",
     "MultiHorizonDecoder",
+    "NonFiniteInputError",
     "ObjectRSSMPosterior",
     "ObjectRSSMPrior",
     "ObjectRSSMRollout",
@@ -41,5 +47,6 @@ __all__ = [
     "StateEncoder",
     "StepHead",
     "make_riskworld",
+    "matched_hidden_dims",
     "time_to_risk",
 ]
