@@ -1,0 +1,230 @@
+"""A present-frame learned probe: gradient boosting on each perceived candidate's features at frame t only.
+
+:func:`present_features` describes a candidate by what frame t shows (ego-frame position, velocity,
+relative heading, size, category, distance, box TTC, the ego's speed and acceleration; no history,
+no future). :class:`PresentFrameProbe` fits scikit-learn's ``HistGradientBoostingClassifier`` on the
+train split's (frame, candidate) pairs against y_t^i and chooses its threshold on val. scikit-learn
+comes with the ``analysis`` extra (``pip install 'torchrl_riskworld[analysis]'``).
+
+Examples:
+    >>> len(PROBE_FEATURES), PROBE_FEATURES[:4]
+    (18, ('x', 'y', 'vx', 'vy'))
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from torch import Tensor
+
+from torchrl_riskworld import keys
+from torchrl_riskworld.data import labels
+from torchrl_riskworld.data.perception import perceived
+from torchrl_riskworld.evaluation.clip_scoring import (
+    LoadedClip,
+    SplitLoader,
+    best_threshold,
+    fitting_clips,
+    method_label,
+    pair_targets,
+    scores_of,
+)
+from torchrl_riskworld.evaluation.pairs import DEFAULT_GRID
+from torchrl_riskworld.evaluation.rules import perceived_ttc
+from torchrl_riskworld.geometry import distance, to_ego_frame, vector_to_ego_frame
+
+#: The probe's input features, in order (ego frame at t, x forward, y left).
+PROBE_FEATURES = (
+    "x",
+    "y",  # [m]
+    "vx",
+    "vy",  # [m/s], relative to the ego
+    "cos_heading",
+    "sin_heading",  # heading relative to the ego's
+    "length",
+    "width",  # [m]
+    *(f"is_{name}" for name in keys.OBJECT_CATEGORIES),
+    "distance",  # [m], centre to centre
+    "ttc",  # [s], box TTC (perceived_ttc), TTC_CAP when none within the horizon
+    "ego_speed",  # [m/s]
+    "ego_acceleration",  # [m/s²]
+)
+#: The TTC feature's value when the boxes do not meet within the TTC horizon [s].
+TTC_CAP = 10.0
+
+
+def present_features(clip: TensorDictBase, perception: str = "camera") -> Tensor:
+    """Every actor slot's :data:`PROBE_FEATURES` at each frame, from that frame alone.
+
+    Shapes:
+        clip: batch size [T] with M actor slots. Returns [T, M, F] float32 (meaningless where the
+        actor is not perceived).
+    """
+    mask, xy, velocity = perceived(clip, perception)
+    T, M = mask.shape
+    ego_xy, heading = clip.get(keys.CLIP_EGO_XY).float(), clip.get(keys.CLIP_EGO_HEADING).float()
+    speed = clip.get(keys.CLIP_EGO_SPEED).float()
+    ego_velocity = labels.ego_velocity(clip).float()  # [T, 2]
+    local = to_ego_frame(xy.float(), ego_xy.unsqueeze(1), heading.unsqueeze(1))  # [T, M, 2]
+    rel_velocity = vector_to_ego_frame(velocity.float() - ego_velocity.unsqueeze(1), heading.unsqueeze(1))
+    rel_heading = clip.get(keys.CLIP_ACTOR_HEADING).float() - heading.unsqueeze(1)  # [T, M]
+    category = clip.get(keys.CLIP_ACTOR_CATEGORY).clamp(0, len(keys.OBJECT_CATEGORIES) - 1)
+    ttc = perceived_ttc(clip, perception).clamp_max(TTC_CAP)  # [T, M]
+    columns = (
+        local,
+        rel_velocity,
+        torch.stack((rel_heading.cos(), rel_heading.sin()), -1),
+        torch.stack((clip.get(keys.CLIP_ACTOR_LENGTH).float(), clip.get(keys.CLIP_ACTOR_WIDTH).float()), -1),
+        torch.nn.functional.one_hot(category, len(keys.OBJECT_CATEGORIES)).float(),
+        distance(local).unsqueeze(-1),
+        ttc.unsqueeze(-1),
+        torch.stack((speed, clip.get(keys.CLIP_EGO_ACCELERATION).float()), -1).unsqueeze(1).expand(T, M, 2),
+    )
+    return torch.cat(columns, dim=-1)  # [T, M, F]
+
+
+def _classifier(random_state: int, max_iter: int):
+    try:
+        from sklearn.ensemble import HistGradientBoostingClassifier
+    except ImportError as error:
+        raise ImportError(
+            "the present-frame probe needs scikit-learn: pip install 'torchrl_riskworld[analysis]'"
+        ) from error
+    return HistGradientBoostingClassifier(max_iter=max_iter, random_state=random_state)
+
+
+def training_pairs(clips: Sequence[LoadedClip], perception: str = "camera") -> tuple[np.ndarray, np.ndarray]:
+    """Features and labels y_t^i of every perceived (frame, candidate) pair of ``clips``.
+
+    Shapes:
+        Returns ``X`` [P, F] float32 and ``y`` [P] bool.
+    """
+    features, labels = [], []
+    for clip, annotation in clips:
+        mask = perceived(clip, perception)[0]
+        features.append(present_features(clip, perception)[mask])
+        labels.append(pair_targets(clip, annotation)[mask])
+    if not features:
+        return np.zeros((0, len(PROBE_FEATURES)), np.float32), np.zeros(0, bool)
+    return torch.cat(features).numpy(), torch.cat(labels).numpy()
+
+
+def subsample(
+    y: np.ndarray, *, max_pairs: int, negatives_per_positive: float, random_state: int
+) -> np.ndarray:
+    """Indices of the pairs kept for training: every positive (at most ``max_pairs / (1 + ratio)``) and
+    at most ``negatives_per_positive`` negatives per kept positive, drawn uniformly; ``max_pairs`` in all.
+
+    Examples:
+        >>> y = np.array([True] * 2 + [False] * 100)
+        >>> keep = subsample(y, max_pairs=1000, negatives_per_positive=10, random_state=0)
+        >>> int(y[keep].sum()), int((~y[keep]).sum())
+        (2, 20)
+    """
+    rng = np.random.default_rng(random_state)
+    positive, negative = np.flatnonzero(y), np.flatnonzero(~y)
+    room = int(max_pairs / (1 + negatives_per_positive))
+    if positive.size > room:
+        positive = rng.choice(positive, room, replace=False)
+    count = min(negative.size, int(negatives_per_positive * max(positive.size, 1)), max_pairs - positive.size)
+    negative = rng.choice(negative, count, replace=False)
+    return np.sort(np.concatenate((positive, negative)))
+
+
+@dataclass(frozen=True, eq=False)
+class PresentFrameProbe:
+    """Gradient boosting on :func:`present_features`; flags the pairs whose probability is ≥ ``threshold``.
+
+    Args:
+        estimator: a fitted scikit-learn classifier (:meth:`fit`).
+        threshold: η on the predicted probability (chosen on val by :meth:`fit`).
+        perception: ``"camera"`` or ``"oracle"``.
+        parameters: what :meth:`fit` chose and trained on, stored beside the scores.
+    """
+
+    estimator: object
+    threshold: float = 0.5
+    perception: str = "camera"
+    parameters: dict = field(default_factory=dict)
+
+    @property
+    def name(self) -> str:
+        return method_label("Present-frame probe", self.perception)
+
+    def scores(self, clip: TensorDictBase, annotation=None) -> Tensor:
+        """P(y_t^i = 1) of every perceived candidate from its frame-t features; 0 for the others.
+
+        Shapes:
+            Returns [T, M].
+        """
+        mask = perceived(clip, self.perception)[0]
+        out = torch.zeros(mask.shape, dtype=torch.float64)
+        if mask.any():
+            x = present_features(clip, self.perception)[mask].numpy()
+            out[mask] = torch.from_numpy(self.estimator.predict_proba(x)[:, 1].astype(np.float64))
+        return out
+
+    def flags(self, clip: TensorDictBase, annotation=None) -> Tensor:
+        return (self.scores(clip, annotation) >= self.threshold) & perceived(clip, self.perception)[0]
+
+    @classmethod
+    def fit(
+        cls,
+        clips: SplitLoader,
+        metadata,
+        *,
+        perception: str = "camera",
+        train_split: str = "train",
+        val_split: str = "val",
+        max_pairs: int = 200_000,
+        negatives_per_positive: float = 10.0,
+        random_state: int = 0,
+        max_iter: int = 200,
+        grid: Sequence[float] = DEFAULT_GRID,
+    ) -> PresentFrameProbe:
+        """Train on ``clips(train_split)``, choose η on ``clips(val_split)`` (All-F1; ties: the smallest η).
+
+        Every positive pair is kept and negatives are subsampled to ``negatives_per_positive`` per
+        positive, ``max_pairs`` in all (:func:`subsample`); the seed ``random_state`` fixes both the
+        subsample and the classifier.
+
+        Raises:
+            ImportError: scikit-learn is not installed.
+            ValueError: no clip in a split, or no positive pair in train.
+        """
+        estimator = _classifier(random_state, max_iter)
+        x, y = training_pairs(fitting_clips(clips(train_split), train_split), perception)
+        if not y.any():
+            raise ValueError(f"no positive (frame, actor) pair in {train_split!r} to train the probe on")
+        keep = subsample(
+            y, max_pairs=max_pairs, negatives_per_positive=negatives_per_positive, random_state=random_state
+        )
+        estimator.fit(x[keep], y[keep])
+        probe = cls(estimator, perception=perception)
+        scores = scores_of(probe, fitting_clips(clips(val_split), val_split))
+        index, f1 = best_threshold(scores, metadata, grid)
+        chosen = {
+            "threshold": grid[index],
+            "chosen_on": val_split,
+            "val_all_f1": f1,
+            "trained_on": train_split,
+            "train_pairs": int(keep.size),
+            "train_positives": int(y[keep].sum()),
+            "negatives_per_positive": negatives_per_positive,
+            "random_state": random_state,
+        }
+        return cls(estimator, threshold=grid[index], perception=perception, parameters=chosen)
+
+
+__all__ = [
+    "PROBE_FEATURES",
+    "PresentFrameProbe",
+    "TTC_CAP",
+    "present_features",
+    "subsample",
+    "training_pairs",
+]
