@@ -9,7 +9,8 @@
     python examples/report.py --eval runs/eval --analysis runs/analysis --ablations runs/ablations \
         --calibration runs/calibration --decision-space runs/decision --planning runs/planning --out results/README.md
 
-Reads ``EVAL/metrics.json`` (required), ``ANALYSIS/analysis.json`` with its ``figures/*.png``,
+Reads ``EVAL/metrics.json`` (required; ``{"splits": {split: {method: metrics}}}`` or one split's
+``{method: metrics}``), ``ANALYSIS/analysis.json`` with its ``figures/*.png``,
 ``ABLATIONS/ablations.json``, ``CALIBRATION/calibration.json`` (with ``reliability.png``),
 ``DECISION/decision_space.json`` (with its figure) and ``PLANNING/planning.json`` (each optional:
 a missing one is named in the page). The figures are
@@ -35,8 +36,9 @@ from torchrl_riskworld.evaluation.report import (
     brier_table,
     calibration_table,
     distance_table,
+    metrics_by_split,
     reliability_table,
-    riskbench_table,
+    riskbench_tables,
     separation_table,
     targets_table,
     threshold_table,
@@ -127,10 +129,14 @@ def render(args: Args) -> str:
         lines += [f"Checkpoint `{analysis['checkpoint']}`, data `{analysis['data']}`, reported split "
                   f"`{analysis['split']}`, η = {analysis['threshold']:.2f} (chosen on `{analysis['val_split']}`), "
                   f"horizon H = {analysis['horizon']} steps of {analysis['frame_dt']:g} s.", ""]  # fmt: skip
-    lines += ["## Targets", "", targets_table(metrics, analysis), ""]
+    by_split = metrics_by_split(metrics)
+    headline = by_split.get("test", next(iter(by_split.values())))
+    lines += ["## Targets", "", targets_table(headline, analysis), ""]
     lines += ["## Table 2: RiskBench localisation", "",
-              "P, R in %, PIC as computed, FA on non-interactive in %, All = micro-F1 pooled over the four types.", "",
-              riskbench_table(metrics), ""]  # fmt: skip
+              "P, R in %, PIC as computed, FA on non-interactive in %, All = micro-F1 pooled over the four types; "
+              "one table per test split. The future-aware reference reads the logged future: it is no baseline, "
+              "it shows how far the labels are learnable.", "",
+              riskbench_tables(by_split), ""]  # fmt: skip
     if analysis is not None:
         brier, at = analysis["brier"], analysis["brier"]["at"]
         lines += ["## Future risk: horizon-wise Brier score", "",

@@ -1,9 +1,11 @@
 import json
+from dataclasses import replace
 
 import pytest
 import torch
 
 from tests.data.hand_clips import hand_clip, static
+from tests.evaluation.rule_clips import closing, rule_dataset, with_camera
 from torchrl_riskworld import keys
 from torchrl_riskworld.data.clip import save_clip
 from torchrl_riskworld.data.generate import write_metadata
@@ -17,6 +19,7 @@ from torchrl_riskworld.evaluation.baselines import (
     predict,
     score,
 )
+from torchrl_riskworld.evaluation.rules import FutureReference, TTCRule
 from torchrl_riskworld.testing import make_dummy_clip
 
 
@@ -38,6 +41,30 @@ def test_predictions_list_only_present_actors():
     clip = hand_clip([0.0, 0.0], [absent, static(20.0, 0.0, 2)])
     predictions = flags_to_predictions(clip, RangeBaseline(10.0).flags(clip))
     assert predictions == {1: {"1": False}, 2: {"0": True, "1": False}}
+
+
+def test_baselines_list_only_perceived_actors_and_all_present_ones_with_oracle():
+    T = 4
+    # Actor 0 is detected in the first two frames only, actor 1 in every frame; both are present throughout.
+    clip = hand_clip([0.0] * T, [closing(12.0, -5.0, T), closing(30.0, -5.0, T, y=3.0)])
+    detected = torch.tensor([[True, True]] * 2 + [[False, True]] * 2)
+    with_camera(clip, detected)
+    methods = [RandomBaseline(), RangeBaseline(10.0), KalmanBaseline(), TTCRule(), FutureReference()]
+    for method in methods:
+        listed = flags_to_predictions(clip, method.flags(clip, None), method.perception)
+        assert [sorted(actors) for actors in listed.values()] == [["0", "1"]] * 2 + [["1"]] * 2, method.name
+    for method in methods:
+        oracle = replace(method, perception="oracle")
+        listed = flags_to_predictions(clip, oracle.flags(clip, None), oracle.perception)
+        assert all(sorted(actors) == ["0", "1"] for actors in listed.values()) and oracle.name.endswith("[oracle]")
+
+
+def test_range_reads_the_detected_positions():
+    # The camera sees actor 0 at 3 m (noise) where it truly is 30 m away: Range (5m) flags it under "camera" only.
+    clip = hand_clip([0.0], [static(30.0, 0.0, 1)])
+    with_camera(clip, torch.tensor([[True]]), observed_xy=torch.tensor([[[3.0, 0.0]]]))
+    assert RangeBaseline(5.0).flags(clip).tolist() == [[True]]
+    assert RangeBaseline(5.0, perception="oracle").flags(clip).tolist() == [[False]]
 
 
 def test_random_flags_one_actor_within_35m_reproducibly():
@@ -79,7 +106,7 @@ def test_baselines_are_causal():
     for key in (keys.CLIP_ACTOR_XY, keys.CLIP_EGO_XY, keys.CLIP_ACTOR_VELOCITY):
         value = changed.get(key)
         value[t + 1 :] = torch.randn_like(value[t + 1 :]) * 30
-    for baseline in (RangeBaseline(10.0), RandomBaseline(), KalmanBaseline()):
+    for baseline in (RangeBaseline(10.0), RandomBaseline(), KalmanBaseline(), TTCRule()):
         assert torch.equal(baseline.flags(clip, annotation)[: t + 1], baseline.flags(changed, annotation)[: t + 1])
 
 
@@ -106,9 +133,29 @@ def test_predict_and_score(tiny_dataset):
 
 def test_cli(tiny_dataset, tmp_path, capsys):
     out = tmp_path / "out"
-    assert main(["--data", str(tiny_dataset), "--split", "test", "--methods", "range10", "kalman", "--out", str(out)]) == 0
+    assert main(["--data", str(tiny_dataset), "--methods", "range10", "kalman", "--out", str(out)]) == 0
     table = capsys.readouterr().out
-    assert "| Range (10m) |" in table and "| Kalman |" in table
-    metrics = json.loads((out / "metrics.json").read_text())
-    assert set(metrics) == {"Range (10m)", "Kalman"}
-    assert json.loads((out / "kalman" / "collision.json").read_text())
+    assert "### test" in table and "test_novel" not in table and "| Range (10m) |" in table and "| Kalman |" in table
+    metrics = json.loads((out / "metrics.json").read_text())["splits"]
+    assert set(metrics) == {"test"} and set(metrics["test"]) == {"Range (10m)", "Kalman"}
+    assert json.loads((out / "test" / "kalman" / "collision.json").read_text())
+
+
+def test_cli_fitted_rows_print_and_store_their_parameters(tmp_path, capsys):
+    data = rule_dataset(tmp_path / "data")
+    assert main(["--data", str(data), "--methods", "ttc", "future", "--out", str(tmp_path / "out")]) == 0
+    table = capsys.readouterr().out
+    assert "| TTC rule |" in table and "| Future-aware reference (reads the logged future) |" in table
+    assert "- TTC rule: tau = 3.25 (chosen on val, where All F1 = 100.0 %)" in table
+    metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())["splits"]["test"]
+    assert metrics["TTC rule"]["parameters"]["tau"] == 3.25 and metrics["TTC rule"]["perception"] == "camera"
+    assert metrics["TTC rule"]["all"]["f1"] == pytest.approx(0.5, abs=1e-4)  # rule_clips: TP 1, FP 2, FN 0
+
+
+def test_cli_errors_are_one_line_and_exit_2(tiny_dataset, tmp_path, capsys):
+    # No dataset; no clip in the split; no val split to fit the TTC rule on.
+    for argv in (["--data", str(tmp_path / "nowhere")], ["--data", str(tiny_dataset), "--split", "val"],
+                 ["--data", str(tiny_dataset), "--methods", "ttc"]):  # fmt: skip
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("error: ") and err.count("\n") == 1, err

@@ -23,20 +23,42 @@ def checkpoint(tmp_path):
 def test_cli_writes_predictions_metrics_and_table(checkpoint, tmp_path, capsys):
     path, data = checkpoint
     out = tmp_path / "out"
-    assert main(["--checkpoint", str(path), "--data", str(data), "--split", "test", "--out", str(out),
-                 "--baselines", "range10"]) == 0  # fmt: skip
+    # test_novel has no clip in this dataset: it is skipped.
+    assert main(["--checkpoint", str(path), "--data", str(data), "--out", str(out), "--baselines", "range10"]) == 0
     table = capsys.readouterr().out
+    assert "### test\n" in table and "test_novel" not in table
     assert "| RiskWorld |" in table and "| Range (10m) |" in table
-    metrics = json.loads((out / "metrics.json").read_text())
-    assert set(metrics) == {"RiskWorld", "Range (10m)"}
-    assert set(keys.SCENARIO_TYPES) <= set(metrics["RiskWorld"]) and "f1" in metrics["RiskWorld"]["all"]
+    metrics = json.loads((out / "metrics.json").read_text())["splits"]
+    assert list(metrics) == ["test"] and set(metrics["test"]) == {"RiskWorld", "Range (10m)"}
+    assert json.loads((out / "test" / "metrics.json").read_text()) == metrics["test"]
+    assert set(keys.SCENARIO_TYPES) <= set(metrics["test"]["RiskWorld"]) and "f1" in metrics["test"]["RiskWorld"]["all"]
     for scenario_type in keys.SCENARIO_TYPES:
-        predictions = json.loads((out / "RiskWorld" / f"{scenario_type}.json").read_text())
+        predictions = json.loads((out / "test" / "RiskWorld" / f"{scenario_type}.json").read_text())
         assert len(predictions) == 1
         frames = next(iter(predictions.values()))
         assert len(frames) == 24
         assert all(isinstance(v, bool) for actors in frames.values() for v in actors.values())
-        assert (out / "range10" / f"{scenario_type}.json").is_file()
+        assert (out / "test" / "range10" / f"{scenario_type}.json").is_file()
+
+
+def test_cli_reports_each_split_and_fitted_baselines_with_their_parameters(checkpoint, tmp_path, capsys):
+    path, data = checkpoint
+    out = tmp_path / "out"
+    assert main(["--checkpoint", str(path), "--data", str(data), "--split", "val", "test", "--out", str(out),
+                 "--baselines", "ttc"]) == 0  # fmt: skip
+    table = capsys.readouterr().out
+    assert "### val\n" in table and "### test\n" in table and "- TTC rule: tau = " in table
+    metrics = json.loads((out / "metrics.json").read_text())["splits"]
+    assert set(metrics) == {"val", "test"}
+    assert metrics["test"]["TTC rule"]["parameters"] == metrics["val"]["TTC rule"]["parameters"]
+    assert metrics["test"]["TTC rule"]["parameters"]["chosen_on"] == "val"
+
+
+def test_cli_errors_are_one_line(checkpoint, capsys):
+    path, data = checkpoint
+    assert main(["--checkpoint", str(path), "--data", str(data), "--split", "test_novel"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "no clip in the splits ['test_novel']" in err and err.count("\n") == 1
 
 
 def test_checkpoint_errors_name_the_file(tmp_path):

@@ -4,7 +4,9 @@ from torchrl_riskworld import ABLATIONS
 from torchrl_riskworld.evaluation.report import (
     ABLATION_LABELS,
     ablation_table,
+    metrics_by_split,
     riskbench_table,
+    riskbench_tables,
     targets_table,
     threshold_table,
 )
@@ -34,6 +36,21 @@ def test_ablation_table_lists_skipped_variants_and_refuses_unknown_names():
 def test_riskbench_table_keeps_its_layout():
     table = riskbench_table({"RiskWorld": metrics(0.5) | {"threshold": 0.4}})
     assert table.splitlines()[2] == "| RiskWorld | 50.0 | 50.0 | 1.0 | 50.0 | 50.0 | 1.0 | 50.0 | 50.0 | 1.0 | 1.0 | 50.0 |"
+
+
+def test_riskbench_tables_one_per_split_and_the_parameters_once():
+    ttc = metrics(0.3) | {"parameters": {"tau": 2.5, "chosen_on": "val", "val_all_f1": 0.4, "grid": [1.0, 2.5]}}
+    by_split = {"test": {"Kalman": metrics(0.2), "TTC rule": ttc}, "test_novel": {"TTC rule": ttc}}
+    text = riskbench_tables(by_split)
+    assert text.startswith("### test\n\n| Method |") and "\n### test_novel\n" in text
+    assert text.count("- TTC rule: tau = 2.5 (chosen on val, where All F1 = 40.0 %)") == 1
+    assert "| Kalman | 20.0 |" in text and "grid" not in text
+
+
+def test_metrics_by_split_reads_both_layouts():
+    one = {"Kalman": metrics(0.2)}
+    assert metrics_by_split(one) == {"test": one}
+    assert metrics_by_split({"splits": {"test_novel": one}}) == {"test_novel": one}
 
 
 def test_threshold_table_plateau_is_the_contiguous_run_around_the_best():

@@ -50,6 +50,21 @@ def test_tables_from_json_and_missing_inputs_named(tmp_path):
         script.main(["--eval", str(tmp_path / "missing"), "--out", str(out)])
 
 
+def test_table_2_per_test_split_with_the_chosen_parameters(tmp_path):
+    script = load_script()
+    (tmp_path / "eval").mkdir()
+    ttc = metrics(0.4, 0.1) | {"parameters": {"tau": 2.75, "chosen_on": "val", "val_all_f1": 0.5}}
+    splits = {"test": {"RiskWorld": metrics(0.8, 0.01), "TTC rule": ttc},
+              "test_novel": {"RiskWorld": metrics(0.6, 0.02), "TTC rule": ttc}}  # fmt: skip
+    (tmp_path / "eval" / "metrics.json").write_text(json.dumps({"splits": splits}))
+    out = tmp_path / "README.md"
+    script.main(["--eval", str(tmp_path / "eval"), "--out", str(out)])
+    page = out.read_text()
+    assert "### test\n" in page and "### test_novel\n" in page and "| RiskWorld | 60.0 |" in page
+    assert "- TTC rule: tau = 2.75 (chosen on val, where All F1 = 50.0 %)" in page
+    assert "80.0 vs TTC rule 40.0 (+40.0) | met |" in page  # the targets read the test split
+
+
 def test_calibration_decision_space_and_planning_sections(tmp_path):
     script = load_script()
     (tmp_path / "eval").mkdir()

@@ -1,12 +1,12 @@
-"""Evaluate a trained RiskWorld checkpoint next to RiskBench's baselines.
+"""Evaluate a trained RiskWorld checkpoint next to Table 2's baselines, on each test split.
 
-    python -m torchrl_riskworld.evaluation --checkpoint runs/train/best.pt --data DIR --split test --out DIR
+    python -m torchrl_riskworld.evaluation --checkpoint runs/train/best.pt --data DIR --out DIR
 
-Causal per-frame inference (:func:`~torchrl_riskworld.evaluation.predict.predict_clips`) over
-every frame of every clip of the split, thresholded at the checkpoint's η (chosen on
-validation). Writes ``OUT/RiskWorld/{type}.json`` and ``OUT/{baseline}/{type}.json`` in
-RiskBench's format, ``OUT/RiskWorld/scores/{type}.json`` (the raw scores), ``OUT/metrics.json``
-as ``{method: {type: {...}, "all": {"f1": ...}}}``, and prints a table like the paper's Table 2.
+Causal per-frame inference (:func:`~torchrl_riskworld.evaluation.predict.predict_clips`) thresholded at
+the checkpoint's η (chosen on val); the fitted baselines choose their parameters on train / val. Per
+reported split (default ``test test_novel``, a split without clips skipped) it writes
+``OUT/{split}/{method}/{type}.json`` in RiskBench's format, ``OUT/{split}/RiskWorld/scores/{type}.json``
+and ``OUT/{split}/metrics.json``; ``OUT/metrics.json`` is ``{"splits": {split: {method: metrics}}}``.
 """
 
 from __future__ import annotations
@@ -14,72 +14,101 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 
 from torchrl_riskworld import keys
 from torchrl_riskworld.checkpoint import model_from_checkpoint, resolve_features
 from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.clips import ClipDataset
-from torchrl_riskworld.evaluation.baselines import BASELINES, predict, score
+from torchrl_riskworld.data.perception import PERCEPTIONS
+from torchrl_riskworld.evaluation.baselines import (
+    BASELINES,
+    METHODS,
+    SPLIT_CHOICES,
+    default_methods,
+    evaluate_methods,
+)
+from torchrl_riskworld.evaluation.clip_scoring import TEST_SPLITS, score
 from torchrl_riskworld.evaluation.predict import predict_clips, threshold_predictions
-from torchrl_riskworld.evaluation.report import riskbench_table
+from torchrl_riskworld.evaluation.report import riskbench_tables
 
 METHOD = "RiskWorld"
 
 
+def _riskworld(model, cfg, eta: float, features, data, split: str, *, out: Path | None, batch_size: int,
+               progress: bool) -> dict:
+    # RiskWorld's metrics on one split ("all": every clip), its predictions and scores written under `out`.
+    dataset = ClipDataset.from_config(data, cfg, split=None if split == "all" else split, features=features,
+                                      progress=progress)  # fmt: skip
+    scores = predict_clips(model, dataset, batch_size)
+    predictions = threshold_predictions(scores, eta)
+    metrics = score(predictions, data)
+    metrics["threshold"] = eta
+    if out is not None:
+        for scenario_type in keys.SCENARIO_TYPES:
+            write_json_atomic(out / METHOD / f"{scenario_type}.json", predictions[scenario_type])
+            write_json_atomic(out / METHOD / "scores" / f"{scenario_type}.json", scores[scenario_type])
+    return metrics
 
 
-def evaluate(
+def evaluate_splits(
     checkpoint: str | os.PathLike | None,
     data: str | os.PathLike,
     *,
-    split: str | None = "test",
+    splits: Sequence[str] = TEST_SPLITS,
     out: str | os.PathLike | None = None,
-    baselines: list[str] | tuple[str, ...] = tuple(BASELINES),
+    baselines: Sequence[str] = tuple(BASELINES),
+    perception: str = "camera",
     batch_size: int = 256,
     features: str | None = "auto",
     progress: bool = False,
+    split_dirs: bool = True,
 ) -> dict:
-    """RiskWorld (when ``checkpoint`` is given) and the named baselines on one split, scored like RiskBench.
+    """RiskWorld (when ``checkpoint`` is given) and the named baselines on each split of ``splits`` with clips.
 
     Args:
         checkpoint: a checkpoint of ``examples/train_riskworld.py`` (or None: baselines only).
         data: the dataset directory (clips and RiskBench metadata).
-        split: ``"train"``, ``"val"``, ``"test"`` or None (every clip).
+        splits: splits to report (``"all"``: every clip); those without clips are skipped.
         out: where the predictions and ``metrics.json`` go (None: nothing is written).
-        baselines: keys of :data:`~torchrl_riskworld.evaluation.baselines.BASELINES`.
+        baselines: keys of :data:`~torchrl_riskworld.evaluation.baselines.METHODS` (the fitted ones are
+            fitted once, on train / val).
+        perception: how the baselines perceive the actors (``"camera"`` or ``"oracle"``).
         batch_size: windows per forward.
-        features: feature-cache tag for a model that reads world features; ``"auto"``: the
-            one the checkpoint was trained with.
+        features: feature-cache tag for a model that reads world features; ``"auto"``: the checkpoint's.
         progress: tqdm bar while loading clips.
+        split_dirs: write under ``out/{split}/`` and ``out/metrics.json`` as ``{"splits": ...}``; False
+            (one split only): directly under ``out``, ``metrics.json`` as ``{method: metrics}``.
+
+    Returns:
+        ``{split: {method: {type: metrics, "all": {"f1": ...}}}}``.
+
+    Raises:
+        ValueError: none of ``splits`` has clips (:func:`~torchrl_riskworld.evaluation.baselines.evaluate_methods`).
+    """
+    out = None if out is None else Path(out)
+    first = None
+    if checkpoint is not None:
+        model, cfg, eta = model_from_checkpoint(checkpoint)
+        features = resolve_features(checkpoint, cfg, features)
+
+        def first(split: str, where: Path | None) -> dict:
+            return {METHOD: _riskworld(model, cfg, eta, features, data, split, out=where, batch_size=batch_size,
+                                       progress=progress)}  # fmt: skip
+
+    return evaluate_methods(baselines, data, splits, perception=perception, out=out, split_dirs=split_dirs,
+                            first=first)  # fmt: skip
+
+
+def evaluate(checkpoint, data, *, split: str | None = "test", out=None, **kwargs) -> dict:
+    """:func:`evaluate_splits` on one split (None: every clip), written directly under ``out``.
 
     Returns:
         ``{method: {type: metrics, "all": {"f1": ...}}}``.
     """
-    results: dict = {}
-    out = None if out is None else Path(out)
-    if checkpoint is not None:
-        model, cfg, eta = model_from_checkpoint(checkpoint)
-        features = resolve_features(checkpoint, cfg, features)
-        dataset = ClipDataset.from_config(data, cfg, split=split, features=features, progress=progress)
-        scores = predict_clips(model, dataset, batch_size)
-        predictions = threshold_predictions(scores, eta)
-        results[METHOD] = score(predictions, data)
-        results[METHOD]["threshold"] = eta
-        if out is not None:
-            for scenario_type in keys.SCENARIO_TYPES:
-                write_json_atomic(out / METHOD / f"{scenario_type}.json", predictions[scenario_type])
-                write_json_atomic(out / METHOD / "scores" / f"{scenario_type}.json", scores[scenario_type])
-    for name in baselines:
-        baseline = BASELINES[name]
-        predictions = predict(baseline, data, split)
-        results[baseline.name] = score(predictions, data)
-        if out is not None:
-            for scenario_type, scenarios in predictions.items():
-                write_json_atomic(out / name / f"{scenario_type}.json", scenarios)
-    if out is not None:
-        write_json_atomic(out / "metrics.json", results)
-    return results
+    split = "all" if split is None else split
+    return evaluate_splits(checkpoint, data, splits=[split], out=out, split_dirs=False, **kwargs)[split]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -87,18 +116,27 @@ def main(argv: list[str] | None = None) -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
     parser.add_argument("--checkpoint", type=Path, required=True, help="checkpoint (best.pt) of the training script")
     parser.add_argument("--data", type=Path, required=True, help="dataset directory (clips/ and metadata)")
-    parser.add_argument("--split", default="test", choices=["train", "val", "test", "all"], help="default: test")
+    parser.add_argument("--split", nargs="+", default=list(TEST_SPLITS), choices=SPLIT_CHOICES,
+                        help="splits to report (default: test test_novel; a split without clips is skipped)")
     parser.add_argument("--out", type=Path, default=None, help="write predictions and metrics.json here")
-    parser.add_argument("--baselines", nargs="*", default=list(BASELINES), choices=list(BASELINES),
-                        help="baselines evaluated next to RiskWorld (default: all; none: --baselines)")  # fmt: skip
+    parser.add_argument("--baselines", nargs="*", default=None, choices=METHODS,
+                        help="baselines evaluated next to RiskWorld (default: all, the probe only with "
+                        "scikit-learn; none: --baselines)")  # fmt: skip
+    parser.add_argument("--perception", default="camera", choices=PERCEPTIONS,
+                        help="how the baselines perceive actors: camera (default) or oracle")
     parser.add_argument("--batch-size", type=int, default=256, help="windows per forward (default 256)")
     parser.add_argument("--features", default="auto",
                         help="feature-cache tag ('auto': the checkpoint's; 'none': no features)")  # fmt: skip
     args = parser.parse_args(argv)
-    features = None if args.features == "none" else args.features
-    results = evaluate(args.checkpoint, args.data, split=None if args.split == "all" else args.split, out=args.out,
-                       baselines=args.baselines, batch_size=args.batch_size, features=features)  # fmt: skip
-    print(riskbench_table(results))
+    baselines = default_methods() if args.baselines is None else args.baselines
+    try:
+        results = evaluate_splits(args.checkpoint, args.data, splits=args.split, out=args.out, baselines=baselines,
+                                  perception=args.perception, batch_size=args.batch_size,
+                                  features=None if args.features == "none" else args.features)  # fmt: skip
+    except (FileNotFoundError, ValueError, ImportError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    print(riskbench_tables(results))
     if args.out is not None:
         print(f"\nmetrics: {args.out / 'metrics.json'}")
     return 0

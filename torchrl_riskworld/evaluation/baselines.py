@@ -1,32 +1,23 @@
-"""RiskBench's rule-based baselines on the library's clips: Random, Range(r), Kalman filter.
+"""Table 2's baselines on the library's clips: Random, Range(r), Kalman, the TTC rule, the probe and a reference.
 
-Every baseline is causal (frame t uses frames ≤ t only) and writes predictions in RiskBench's
-format, ``{frame: {actor_id: bool}}`` per scenario, over the actors present in each frame
-(within the clip's perception radius), so :mod:`torchrl_riskworld.evaluation.metrics` scores
-them exactly like RiskBench's own files.
+Random, Range and Kalman are RiskBench's rules; :mod:`~torchrl_riskworld.evaluation.rules` and
+:mod:`~torchrl_riskworld.evaluation.probe` add the rows fitted on train / val (:data:`FITTED`). Every
+method reads the actors through ``data.perception.perceived`` and lists exactly the perceived ones
+(docs/baselines.md). CLI::
 
-- ``Random``: one actor drawn uniformly among those within 35 m is flagged (none when there is
-  none), as in RiskBench; seeded per scenario, so runs are reproducible.
-- ``Range (r m)``: the nearest actor by centre distance is flagged when it is within r metres.
-- ``Kalman``: a constant-velocity Kalman filter per track (ego included) over the last 1 s,
-  its estimate extrapolated 1.5 s ahead, and an actor flagged when its oriented box overlaps the
-  ego's at any predicted step. Each scenario and each track has its own filter (the published
-  code shares state across scenarios and has a typo in its box test; neither is repeated here).
-
-CLI::
-
-    python -m torchrl_riskworld.evaluation.baselines --data DIR --split test --out DIR
+    python -m torchrl_riskworld.evaluation.baselines --data DIR [--split test test_novel] [--out DIR]
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import math
 import os
 import sys
 import zlib
-from collections.abc import Iterable
-from dataclasses import dataclass
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import torch
@@ -34,49 +25,46 @@ from torch import Tensor
 
 from torchrl_riskworld import keys
 from torchrl_riskworld.data.atomic import write_json_atomic
-from torchrl_riskworld.data.clip import CLIPS_DIR, ClipAnnotation, load_clip
-from torchrl_riskworld.evaluation.metrics import evaluate_type
+from torchrl_riskworld.data.clip import ClipAnnotation
+from torchrl_riskworld.data.perception import PERCEPTIONS, perceived
+from torchrl_riskworld.evaluation.clip_scoring import (
+    TEST_SPLITS,
+    LoadedClip,
+    Predictions,
+    SplitLoader,
+    clip_directories,
+    flags_to_predictions,
+    method_label,
+    predict,
+    predictions_of,
+    score,
+    split_loader,
+)
+from torchrl_riskworld.evaluation.probe import PresentFrameProbe
+from torchrl_riskworld.evaluation.report import riskbench_tables
+from torchrl_riskworld.evaluation.rules import FutureReference, TTCRule
 from torchrl_riskworld.geometry import box_corners, boxes_overlap, distance
 
-Predictions = dict[int, dict[str, bool]]
 
-
-def _actor_ids(clip) -> list[str]:
-    return [str(i) for i in clip.get(keys.CLIP_ACTOR_ID)[0].tolist()]
-
-
-def flags_to_predictions(clip, flagged: Tensor) -> Predictions:
-    """RiskBench-format predictions from per-frame flags over the clip's actor slots.
-
-    Shapes:
-        flagged: [T, M] bool. Actors absent in a frame are not listed in it.
-    """
-    ids = _actor_ids(clip)
-    present = clip.get(keys.CLIP_ACTOR_PRESENT)
-    frames = clip.get(keys.CLIP_FRAME).tolist()
-    return {
-        frame: {ids[m]: bool(flagged[t, m]) for m in torch.nonzero(present[t]).flatten().tolist()}
-        for t, frame in enumerate(frames)
-    }
-
-
-def _centre_distance(clip) -> Tensor:
-    gap = distance(clip.get(keys.CLIP_ACTOR_XY), clip.get(keys.CLIP_EGO_XY).unsqueeze(1))  # [T, M]
-    return gap.masked_fill(~clip.get(keys.CLIP_ACTOR_PRESENT), math.inf)
+def _centre_distance(clip, perception: str) -> Tensor:
+    mask, xy, _ = perceived(clip, perception)
+    gap = distance(xy.float(), clip.get(keys.CLIP_EGO_XY).float().unsqueeze(1))  # [T, M]
+    return gap.masked_fill(~mask, math.inf)
 
 
 @dataclass(frozen=True)
 class RangeBaseline:
-    """Flag the nearest actor when its centre is within ``radius`` [m] of the ego's."""
+    """Flag the nearest perceived actor when its centre is within ``radius`` [m] of the ego's."""
 
     radius: float
+    perception: str = "camera"
 
     @property
     def name(self) -> str:
-        return f"Range ({self.radius:g}m)"
+        return method_label(f"Range ({self.radius:g}m)", self.perception)
 
     def flags(self, clip, annotation: ClipAnnotation | None = None) -> Tensor:
-        gap = _centre_distance(clip)  # [T, M]
+        gap = _centre_distance(clip, self.perception)  # [T, M]
         flagged = torch.zeros_like(gap, dtype=torch.bool)
         if gap.shape[1] == 0:
             return flagged
@@ -88,18 +76,21 @@ class RangeBaseline:
 
 @dataclass(frozen=True)
 class RandomBaseline:
-    """Flag one actor drawn uniformly among those within ``radius`` [m] (RiskBench: 35 m)."""
+    """Flag one perceived actor drawn uniformly among those within ``radius`` [m] (RiskBench: 35 m).
+
+    Seeded per scenario, so runs are reproducible.
+    """
 
     radius: float = 35.0
     seed: int = 0
+    perception: str = "camera"
 
     @property
     def name(self) -> str:
-        return "Random"
+        return method_label("Random", self.perception)
 
     def flags(self, clip, annotation: ClipAnnotation | None = None) -> Tensor:
-        gap = _centre_distance(clip)
-        near = gap <= self.radius  # [T, M]
+        near = _centre_distance(clip, self.perception) <= self.radius  # [T, M]
         name = annotation.name if annotation is not None else ""
         generator = torch.Generator().manual_seed(zlib.crc32(f"{self.seed}:{name}".encode()))
         scores = torch.rand(near.shape, generator=generator).masked_fill(~near, -1.0)
@@ -166,131 +157,233 @@ def kalman_filter_window(
 class KalmanBaseline:
     """Constant-velocity Kalman filters on 1 s of history, extrapolated 1.5 s, oriented-box overlap.
 
+    One filter per scenario and track (ego included) over the perceived positions of the last
+    ``history`` seconds; an actor perceived at t is flagged when its extrapolated box overlaps the
+    ego's at any checked step. The published code shares state across scenarios and has a typo in
+    its box test; neither is repeated here.
+
     Args:
         history: seconds of track history each filter sees [s].
         horizon: how far the estimates are extrapolated [s].
         step: time between the overlap checks [s].
         dt: frame period [s].
+        perception: ``"camera"`` or ``"oracle"``.
     """
 
     history: float = 1.0
     horizon: float = 1.5
     step: float = 0.1
     dt: float = 0.05
+    perception: str = "camera"
 
     @property
     def name(self) -> str:
-        return "Kalman"
+        return method_label("Kalman", self.perception)
 
-    def flags(self, clip, annotation: ClipAnnotation | None = None) -> Tensor:
-        T, M = clip.get(keys.CLIP_ACTOR_PRESENT).shape
+    def _filtered(self, clip) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        # Filtered positions and velocities at every anchor t: actors [T, M, 2], ego [T, 2].
+        mask, xy, _ = perceived(clip, self.perception)
+        T = mask.shape[0]
         W = max(1, round(self.history / self.dt))
         # Window w of anchor t holds frame t - W + 1 + w (clamped; frames before the clip are unobserved).
         index = torch.arange(T).unsqueeze(0) + torch.arange(-W + 1, 1).unsqueeze(1)  # [W, T]
         inside = index >= 0
         index = index.clamp_min(0)
-        actor_xy = clip.get(keys.CLIP_ACTOR_XY)[index]  # [W, T, M, 2]
-        actor_seen = clip.get(keys.CLIP_ACTOR_PRESENT)[index] & inside.unsqueeze(-1)  # [W, T, M]
-        ego_xy = clip.get(keys.CLIP_EGO_XY)[index]  # [W, T, 2]
-        actor_pos, actor_vel = kalman_filter_window(actor_xy, actor_seen, self.dt)  # [T, M, 2]
-        ego_pos, ego_vel = kalman_filter_window(ego_xy, inside, self.dt)  # [T, 2]
+        actor_seen = mask[index] & inside.unsqueeze(-1)  # [W, T, M]
+        actor_pos, actor_vel = kalman_filter_window(xy.float()[index], actor_seen, self.dt)  # [T, M, 2]
+        ego_pos, ego_vel = kalman_filter_window(clip.get(keys.CLIP_EGO_XY).float()[index], inside, self.dt)  # [T, 2]
+        return actor_pos, actor_vel, ego_pos, ego_vel
+
+    def flags(self, clip, annotation: ClipAnnotation | None = None) -> Tensor:
+        mask = perceived(clip, self.perception)[0]
+        T, M = mask.shape
+        actor_pos, actor_vel, ego_pos, ego_vel = self._filtered(clip)
         times = torch.arange(self.step, self.horizon + self.step / 2, self.step)  # [S]
-
-        def heading(velocity: Tensor, observed: Tensor) -> Tensor:
-            moving = torch.linalg.vector_norm(velocity, dim=-1) > 1.0
-            return torch.where(moving, torch.atan2(velocity[..., 1], velocity[..., 0]), observed)
-
-        actor_heading = heading(actor_vel, clip.get(keys.CLIP_ACTOR_HEADING))  # [T, M]
-        ego_heading = heading(ego_vel, clip.get(keys.CLIP_EGO_HEADING))  # [T]
+        S = times.shape[0]
         future_actor = actor_pos.unsqueeze(0) + actor_vel.unsqueeze(0) * times[:, None, None, None]  # [S, T, M, 2]
         future_ego = ego_pos.unsqueeze(0) + ego_vel.unsqueeze(0) * times[:, None, None]  # [S, T, 2]
-        S = times.shape[0]
+        actor_heading = _heading(actor_vel, clip.get(keys.CLIP_ACTOR_HEADING).float()).expand(S, T, M)
+        ego_heading = _heading(ego_vel, clip.get(keys.CLIP_EGO_HEADING).float()).expand(S, T)
         actor_box = box_corners(
-            future_actor, actor_heading.expand(S, T, M),
-            clip.get(keys.CLIP_ACTOR_LENGTH).expand(S, T, M), clip.get(keys.CLIP_ACTOR_WIDTH).expand(S, T, M),
-        )  # fmt: skip  # [S, T, M, 4, 2]
+            future_actor,
+            actor_heading,
+            clip.get(keys.CLIP_ACTOR_LENGTH).float().expand(S, T, M),
+            clip.get(keys.CLIP_ACTOR_WIDTH).float().expand(S, T, M),
+        )  # [S, T, M, 4, 2]
         ego_box = box_corners(
-            future_ego, ego_heading.expand(S, T),
-            clip.get(keys.CLIP_EGO_LENGTH).expand(S, T), clip.get(keys.CLIP_EGO_WIDTH).expand(S, T),
-        )  # fmt: skip  # [S, T, 4, 2]
+            future_ego,
+            ego_heading,
+            clip.get(keys.CLIP_EGO_LENGTH).float().expand(S, T),
+            clip.get(keys.CLIP_EGO_WIDTH).float().expand(S, T),
+        )  # [S, T, 4, 2]
         overlap = boxes_overlap(ego_box.unsqueeze(2).expand_as(actor_box), actor_box)  # [S, T, M]
-        valid = torch.isfinite(actor_pos).all(-1) & clip.get(keys.CLIP_ACTOR_PRESENT)  # [T, M]
-        return overlap.any(dim=0) & valid
+        return overlap.any(dim=0) & torch.isfinite(actor_pos).all(-1) & mask
 
 
+def _heading(velocity: Tensor, recorded: Tensor) -> Tensor:
+    # The direction of motion when moving faster than 1 m/s, the recorded heading otherwise [rad].
+    moving = torch.linalg.vector_norm(velocity, dim=-1) > 1.0
+    return torch.where(moving, torch.atan2(velocity[..., 1], velocity[..., 0]), recorded)
+
+
+#: RiskBench's rules, used as they are (keys of ``--methods``).
 BASELINES = {
     "random": RandomBaseline(),
     "range5": RangeBaseline(5.0),
     "range10": RangeBaseline(10.0),
     "kalman": KalmanBaseline(),
 }
+#: Rows whose parameters are fitted on train / val first: ``cls.fit(clips, metadata, perception=...)``.
+FITTED = {"ttc": TTCRule, "probe": PresentFrameProbe, "future": FutureReference}
+#: Every method of Table 2, in its row order.
+METHODS = (*BASELINES, *FITTED)
 
 
-def clip_directories(data: str | os.PathLike, split: str | None = None) -> Iterable[Path]:
-    """The clip directories of a generated or converted dataset, optionally of one split."""
-    from torchrl_riskworld.data.clip import load_annotation
-
-    root = Path(data) / CLIPS_DIR
-    if not root.is_dir():
-        raise FileNotFoundError(f"{root}: no clips (is {data} a dataset directory?)")
-    for directory in sorted(root.glob("*/[!.]*")):
-        if split is None or load_annotation(directory).split == split:
-            yield directory
+def default_methods() -> list[str]:
+    """:data:`METHODS`, without the probe when scikit-learn is not installed (a note says so on stderr)."""
+    if importlib.util.find_spec("sklearn") is not None:
+        return list(METHODS)
+    print("note: scikit-learn is not installed, the present-frame probe is left out "
+          "(pip install 'torchrl_riskworld[analysis]')", file=sys.stderr)  # fmt: skip
+    return [name for name in METHODS if name != "probe"]
 
 
-def predict(baseline, data: str | os.PathLike, split: str | None = None) -> dict[str, dict[str, Predictions]]:
-    """Predictions of one baseline on every clip of a split: ``{type: {scenario: {frame: {id: bool}}}}``."""
-    out: dict[str, dict[str, Predictions]] = {t: {} for t in keys.SCENARIO_TYPES}
-    for directory in clip_directories(data, split):
-        clip, annotation = load_clip(directory)
-        out[annotation.scenario_type][annotation.name] = flags_to_predictions(clip, baseline.flags(clip, annotation))
-    return out
+def build_methods(names: Sequence[str], data: str | os.PathLike, *, perception: str = "camera",
+                  clips: SplitLoader | None = None) -> dict:
+    """``{name: method}`` for keys of :data:`METHODS`; the :data:`FITTED` ones are fitted on train / val.
+
+    Raises:
+        KeyError: an unknown name. ValueError: a fit split without clips. ImportError: the probe
+        without scikit-learn.
+    """
+    clips = split_loader(data) if clips is None else clips
+    methods = {}
+    for name in names:
+        if name in BASELINES:
+            methods[name] = replace(BASELINES[name], perception=perception)
+        elif name in FITTED:
+            methods[name] = FITTED[name].fit(clips, data, perception=perception)
+        else:
+            raise KeyError(f"unknown method {name!r}; expected one of {METHODS}")
+    return methods
 
 
-def score(predictions: dict[str, dict[str, Predictions]], metadata: str | os.PathLike) -> dict:
-    """RiskBench metrics per type and pooled "all" F1, from predictions and a metadata directory."""
-    from torchrl_riskworld.evaluation.metrics import precision_recall_f1
+def run_methods(methods: dict, clips: Sequence[LoadedClip], metadata: str | os.PathLike,
+                out: Path | None = None) -> dict:
+    """``{label: metrics}`` of every method on ``clips``, with its ``parameters`` and ``perception``.
 
-    results: dict = {}
-    totals = dict(TP=0, FP=0, FN=0, TN=0)
-    for scenario_type, scenarios in predictions.items():
-        if not scenarios:
-            continue
-        results[scenario_type] = evaluate_type(scenarios, scenario_type, metadata)
-        for name in totals:
-            totals[name] += results[scenario_type][name]
-    _, _, f1 = precision_recall_f1(totals["TP"], totals["FP"], totals["FN"])
-    results["all"] = {"f1": f1, **totals}
+    Writes ``out/{name}/{type}.json`` (RiskBench's format) when ``out`` is given.
+    """
+    results = {}
+    for name, method in methods.items():
+        predictions = predictions_of(method, clips)
+        metrics = score(predictions, metadata)
+        metrics["perception"] = method.perception
+        if getattr(method, "parameters", None):
+            metrics["parameters"] = method.parameters
+        results[method.name] = metrics
+        if out is not None:
+            for scenario_type, scenarios in predictions.items():
+                write_json_atomic(out / name / f"{scenario_type}.json", scenarios)
     return results
+
+
+def reported_splits(clips: SplitLoader, splits: Sequence[str]) -> list[str]:
+    """The splits of ``splits`` that hold clips, in order."""
+    return [split for split in dict.fromkeys(splits) if clips(split)]
+
+
+def evaluate_methods(names: Sequence[str], data: str | os.PathLike, splits: Sequence[str] = TEST_SPLITS, *,
+                     perception: str = "camera", out: Path | None = None, split_dirs: bool = True,
+                     first: Callable[[str, Path | None], dict] | None = None) -> dict:
+    """Table 2's methods fitted on train / val and scored on each split of ``splits`` that has clips.
+
+    Args:
+        names: keys of :data:`METHODS`.
+        data: the dataset directory (clips and RiskBench metadata).
+        splits: the splits to report (``"all"``: every clip); those without clips are skipped.
+        perception: ``"camera"`` or ``"oracle"``.
+        out: where predictions and metrics go (None: nothing is written).
+        split_dirs: write under ``out/{split}/`` and ``out/metrics.json`` as ``{"splits": ...}``; False
+            (one split only): directly under ``out``, ``metrics.json`` as ``{label: metrics}``.
+        first: ``first(split, where) -> {label: metrics}``, rows placed before the baselines (RiskWorld).
+
+    Returns:
+        ``{split: {label: metrics}}``.
+
+    Raises:
+        ValueError: none of ``splits`` has clips, or several with ``split_dirs=False`` (and the errors
+        of :func:`build_methods`).
+    """
+    clips = split_loader(data)
+    reported = reported_splits(clips, splits)
+    if not reported:
+        raise ValueError(f"{data}: no clip in the splits {list(splits)}")
+    if not split_dirs and len(reported) > 1:
+        raise ValueError(f"split_dirs=False takes one split, got {reported}")
+    methods = build_methods(names, data, perception=perception, clips=clips)
+    results = {}
+    for split in reported:
+        where = None if out is None else (out / split if split_dirs else out)
+        results[split] = {} if first is None else first(split, where)
+        results[split] |= run_methods(methods, clips(split), data, where)
+        if where is not None:
+            write_json_atomic(where / "metrics.json", results[split])
+    if out is not None and split_dirs:
+        write_json_atomic(out / "metrics.json", {"splits": results})
+    return results
+
+
+#: Values of ``--split``.
+SPLIT_CHOICES = ("train", "val", *TEST_SPLITS, "all")
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m torchrl_riskworld.evaluation.baselines",
-        description="Run RiskBench's rule-based baselines on a dataset and score them like RiskBench.",
+        description="Fit Table 2's baselines on train / val, score them like RiskBench on the test splits.",
     )
     parser.add_argument("--data", type=Path, required=True, help="dataset directory (clips/ and metadata)")
-    parser.add_argument("--split", default="test", choices=["train", "val", "test", "all"], help="default: test")
-    parser.add_argument("--methods", nargs="+", default=list(BASELINES), choices=list(BASELINES))
-    parser.add_argument("--out", type=Path, default=None, help="write {method}/{type}.json and metrics.json here")
+    parser.add_argument("--split", nargs="+", default=list(TEST_SPLITS), choices=SPLIT_CHOICES,
+                        help="splits to report (default: test test_novel; a split without clips is skipped)")
+    parser.add_argument("--methods", nargs="+", default=None, choices=METHODS,
+                        help="default: all (the probe only with scikit-learn installed)")
+    parser.add_argument("--perception", default="camera", choices=PERCEPTIONS,
+                        help="camera: the clips' detections (ground truth where absent); oracle: ground truth")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="write {split}/{method}/{type}.json and metrics.json here")
     args = parser.parse_args(argv)
-    split = None if args.split == "all" else args.split
-    from torchrl_riskworld.evaluation.report import riskbench_table
-
-    results = {}
-    for method in args.methods:
-        baseline = BASELINES[method]
-        predictions = predict(baseline, args.data, split)
-        results[baseline.name] = score(predictions, args.data)
-        if args.out is not None:
-            for scenario_type, scenarios in predictions.items():
-                write_json_atomic(args.out / method / f"{scenario_type}.json", scenarios)
-    if args.out is not None:
-        write_json_atomic(args.out / "metrics.json", results)
-    print(riskbench_table(results))
+    try:
+        results = evaluate_methods(args.methods or default_methods(), args.data, args.split,
+                                   perception=args.perception, out=args.out)  # fmt: skip
+    except (FileNotFoundError, ValueError, ImportError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    print(riskbench_tables(results))
     return 0
 
 
+__all__ = [
+    "BASELINES",
+    "FITTED",
+    "METHODS",
+    "KalmanBaseline",
+    "Predictions",
+    "RandomBaseline",
+    "RangeBaseline",
+    "build_methods",
+    "default_methods",
+    "clip_directories",
+    "evaluate_methods",
+    "flags_to_predictions",
+    "kalman_filter_window",
+    "main",
+    "predict",
+    "reported_splits",
+    "run_methods",
+    "score",
+    "split_loader",
+]
 
 
 if __name__ == "__main__":

@@ -1,6 +1,7 @@
 """Markdown tables from the JSON outputs: the paper's Table 2 and Table 3, and the analysis numbers.
 
-- :func:`riskbench_table`: Table 2 (RiskBench localisation) from ``metrics.json``.
+- :func:`riskbench_table`: Table 2 (RiskBench localisation) from ``metrics.json``; :func:`riskbench_tables`
+  one per reported split, with the parameters chosen on val (:func:`parameters_lines`).
 - :func:`ablation_table`: Table 3 (I, C, O F1, N FA, All F1) from ``ablations.json``.
 - :func:`brier_table`, :func:`separation_table`, :func:`distance_table`, :func:`threshold_table`:
   the numbers of ``analysis.json`` (:mod:`torchrl_riskworld.evaluation.analysis`);
@@ -37,8 +38,9 @@ ABLATION_LABELS = {
     "no_future_supervision": "w/o future supervision",
     "full": "RiskWorld",
 }
-#: The rule-based methods the RiskWorld target is measured against (Table 2 names).
-RULE_BASELINES = ("Range (5m)", "Range (10m)", "Kalman")
+#: The present-frame methods the RiskWorld target is measured against (Table 2 names; not the
+#: future-aware reference, which reads the logged future).
+RULE_BASELINES = ("Range (5m)", "Range (10m)", "Kalman", "TTC rule", "Present-frame probe")
 
 
 def _percent(value) -> str:
@@ -71,6 +73,49 @@ def riskbench_table(results: Mapping[str, Mapping]) -> str:
         cells.append(_percent(metrics.get("all", {}).get("f1")))
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def metrics_by_split(metrics: Mapping) -> dict:
+    """``{split: {method: metrics}}`` of a ``metrics.json``: its ``"splits"``, or ``{"test": metrics}`` for
+    a file of one split (``{method: metrics}``, as ``evaluation.evaluate`` and older runs write it)."""
+    return dict(metrics["splits"]) if "splits" in metrics else {"test": dict(metrics)}
+
+
+def parameters_lines(results: Mapping[str, Mapping]) -> str:
+    """One markdown bullet per method with ``parameters``: the values chosen and the split they were chosen on.
+
+    Examples:
+        >>> row = {"parameters": {"tau": 2.5, "chosen_on": "val", "val_all_f1": 0.4, "grid": [1.0, 2.5]}}
+        >>> print(parameters_lines({"TTC rule": row}))
+        - TTC rule: tau = 2.5 (chosen on val, where All F1 = 40.0 %)
+    """
+    lines = []
+    for method, metrics in results.items():
+        chosen = metrics.get("parameters")
+        if not chosen:
+            continue
+        values = ", ".join(f"{name} = {value:g}" if isinstance(value, float) else f"{name} = {value}"
+                           for name, value in chosen.items()
+                           if name not in ("val_all_f1", "chosen_on") and isinstance(value, (int, float, str))
+                           and not isinstance(value, bool))
+        where = chosen.get("chosen_on", "?")
+        lines.append(f"- {method}: {values} (chosen on {where}, where All F1 = {_percent(chosen.get('val_all_f1'))} %)")
+    return "\n".join(lines)
+
+
+def riskbench_tables(by_split: Mapping[str, Mapping[str, Mapping]]) -> str:
+    """:func:`riskbench_table` for each split (a ``### split`` heading each), then the parameters chosen on val.
+
+    Args:
+        by_split: ``{split: {method: metrics}}`` (:func:`metrics_by_split`).
+    """
+    parts = []
+    for split, results in by_split.items():
+        parts += [f"### {split}", "", riskbench_table(results), ""]
+    chosen = {method: m for results in by_split.values() for method, m in results.items() if m.get("parameters")}
+    if chosen:
+        parts += ["Parameters, chosen on the validation split (never on a test split):", "", parameters_lines(chosen)]
+    return "\n".join(parts).rstrip("\n")
 
 
 def _row(cells) -> str:
