@@ -3,7 +3,8 @@
 import pytest
 
 from tests.data.card_clips import EXPECTED, range_card_dataset
-from torchrl_riskworld.evaluation.card import format_range_card, range_card
+from tests.evaluation.rule_clips import rule_dataset
+from torchrl_riskworld.evaluation.card import audit_card, format_audit_card, format_range_card, range_card
 
 
 @pytest.fixture(scope="module")
@@ -41,3 +42,35 @@ def test_format_range_card(dataset):
 def test_missing_dataset_is_a_clear_error(tmp_path):
     with pytest.raises(FileNotFoundError, match="no clips"):
         range_card(tmp_path)
+
+
+@pytest.fixture(scope="module")
+def audit(tmp_path_factory):
+    return audit_card(rule_dataset(tmp_path_factory.mktemp("audit")))
+
+
+def test_audit_matches_the_hand_count(audit):
+    # tests/evaluation/rule_clips.py: τ = 3.25 s on val; on test one perceived positive pair, flagged.
+    assert audit["parameters"]["ttc"]["tau"] == 3.25 and audit["probe_missing"] is None
+    test = audit["splits"]["test"]
+    assert test["ttc"] == {"collision": {"positive_pairs": 1, "reproduced": 1.0, "precision": 1.0}}
+    assert test["all_f1"]["ttc"] == pytest.approx(0.5, abs=1e-4)
+    assert 0.0 <= test["all_f1"]["future"] <= 1.0 and 0.0 <= test["all_f1"]["probe"] <= 1.0
+    collision = test["types"]["collision"]
+    # The risk actor is slot 1 (id 1, not the smallest), never the nearest perceived actor (the parked car at
+    # 9.4 m is), and the camera sees it in 1 of the 2 frames of its window.
+    assert (collision["smallest_id"], collision["slot0"], collision["nearest"], collision["perceived"]) == (
+        0.0, 0.0, 0.0, 0.5)  # fmt: skip
+    assert collision["risk_id"] == {"min": 1, "median": 1, "max": 1} and collision["families"] == {"braking_leader": 1}
+    val = audit["splits"]["val"]["types"]["collision"]
+    assert (val["smallest_id"], val["slot0"], val["nearest"], val["perceived"]) == (1.0, 1.0, 1.0, 1.0)
+    assert val["families"] == {"cut_in": 1} and audit["splits"]["val"]["types"]["non-interactive"]["families"] == {
+        "unknown": 1}  # fmt: skip
+
+
+def test_format_audit_card(audit):
+    text = format_audit_card(audit)
+    assert "TTC rule at τ = 3.25 s (chosen on val)" in text
+    assert "| collision | test | 1 | 100.0 | 100.0 |" in text
+    assert "| collision | test | 1 | 0.0 | 0.0 | 1 / 1 / 1 | 0.0 | 50.0 |" in text
+    assert "| collision | test | braking_leader 1 |" in text and "| non-interactive | test | unknown 1 |" in text

@@ -384,9 +384,9 @@ def stats(out: str | os.PathLike, numbers: dict | None = None) -> str:
 
 
 def _print_card(out: Path, json_path: Path | None) -> int:
-    # The issue asks the data card to show the evaluation's Range rule: the one import of
+    # The issue asks the data card to show the evaluation's rules and audit: the one import of
     # `evaluation` from `data` (DESIGN §3), lazy, and allowed by name in tests/test_imports.py.
-    from torchrl_riskworld.evaluation.card import format_range_card, range_card
+    from torchrl_riskworld.evaluation.card import audit_card, format_audit_card, format_range_card, range_card
 
     if not (out / CLIPS_DIR).is_dir():
         print(f"error: {out / CLIPS_DIR}: missing (not a generated dataset?)", file=sys.stderr)
@@ -401,8 +401,16 @@ def _print_card(out: Path, json_path: Path | None) -> int:
         return 1
     print("\nRange rules per split (All-F1 over the four types, FA on non-interactive) [%]:\n")
     print(format_range_card(card))
+    try:
+        audit = audit_card(out)
+    except ValueError as err:  # e.g. no val split to choose the rules' parameters on
+        audit = None
+        print(f"\nData audit not computed: {err}")
+    else:
+        print("\n## Data audit\n")
+        print(format_audit_card(audit))
     if json_path is not None:
-        write_json_atomic(json_path, {"dataset": str(out), "types": numbers, "range": card})
+        write_json_atomic(json_path, {"dataset": str(out), "types": numbers, "range": card, "audit": audit})
     return 0
 
 

@@ -1,15 +1,10 @@
-"""The Range rows of a dataset card: how far a distance rule gets on each split.
+"""The evaluation rows of a dataset card: how far distance and present-frame rules get, and a data audit.
 
-RiskBench's difficulty target is that the nearest-actor rule stays well below perfect
-(Range (10 m): All-F1 53.6 %, FA 15.2 % on RiskBench); every clip has distractors so that it
-does. :func:`range_card` measures it on a dataset with the baselines' own code
-(:func:`~torchrl_riskworld.evaluation.baselines.predict` on one split, then
-:func:`~torchrl_riskworld.evaluation.baselines.score` against the dataset's metadata, as the
-evaluation CLIs do: the metadata covers every clip, and only the split's scenarios are scored).
-
-``python -m torchrl_riskworld.data.generate --stats DIR`` prints it under the data card; it is
-the one place where ``data`` reaches into ``evaluation`` (a lazy import inside the CLI, see
-docs/data.md).
+:func:`range_card` scores the Range rules per split; :func:`audit_card` checks that no present-frame
+rule reproduces the labels (the TTC rule at its val τ, the probe, against the future-aware
+reference), how risk actors sit in ids, slots and the camera's view, and the behaviour families.
+``python -m torchrl_riskworld.data.generate --stats DIR`` prints both (the one import of
+``evaluation`` from ``data``, lazy; docs/data.md).
 
 Examples:
     >>> card = {"test": {"clips": 3, "range5": {"name": "Range (5m)", "f1": 0.4, "fa": 0.0,
@@ -21,13 +16,31 @@ Examples:
 from __future__ import annotations
 
 import os
+import statistics
+from collections import Counter, defaultdict
 from collections.abc import Mapping, Sequence
 
-from torchrl_riskworld.evaluation.baselines import BASELINES, predict, score
+import torch
+
+from torchrl_riskworld import keys
+from torchrl_riskworld.data.perception import perceived
+from torchrl_riskworld.evaluation.baselines import (
+    BASELINES,
+    predict,
+    reported_splits,
+    run_methods,
+    score,
+    split_loader,
+)
+from torchrl_riskworld.evaluation.clip_scoring import TEST_SPLITS, LoadedClip, pair_targets
+from torchrl_riskworld.evaluation.metrics import ID_MODULUS
+from torchrl_riskworld.evaluation.probe import PresentFrameProbe
+from torchrl_riskworld.evaluation.rules import FutureReference, TTCRule
+from torchrl_riskworld.geometry import distance
 
 #: The distance rules of the card (keys of ``BASELINES``).
 RANGE_METHODS = ("range5", "range10")
-SPLITS = ("train", "val", "test")
+SPLITS = ("train", "val", *TEST_SPLITS)
 
 
 def range_card(
@@ -92,3 +105,175 @@ def format_range_card(card: Mapping[str, Mapping]) -> str:
             cells += [_percent(metrics.get("f1")), _percent(metrics.get("fa"))]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+# --- the data audit --------------------------------------------------------------------------------
+
+
+def _clip_facts(clip, annotation, perception: str) -> dict:
+    # One clip's risk-actor facts: id and slot, and per frame of its window whether it is present,
+    # perceived, and the nearest perceived actor.
+    facts = {"family": annotation.extra.get("family", "unknown")}
+    ids = clip.get(keys.CLIP_ACTOR_ID)[0]
+    if not annotation.risk_actor_ids:
+        return facts
+    risk = annotation.risk_actor_ids[0]
+    slots = torch.nonzero((ids % ID_MODULUS) == risk % ID_MODULUS).flatten().tolist()
+    facts |= {"risk_id": risk, "smallest_id": bool(ids.numel()) and risk == int(ids.min()),
+              "slot0": slots[:1] == [0]}  # fmt: skip
+    if not slots:
+        return facts
+    slot = slots[0]
+    mask, xy, _ = perceived(clip, perception)
+    window = pair_targets(clip, annotation)[:, slot]  # [T]: frames in the risk actor's window
+    present = window & clip.get(keys.CLIP_ACTOR_PRESENT)[:, slot]
+    listed = window & mask[:, slot]  # the positive pairs RiskBench scores
+    gap = distance(xy.float(), clip.get(keys.CLIP_EGO_XY).float().unsqueeze(1)).masked_fill(~mask, float("inf"))
+    nearest = listed & (gap.argmin(dim=1) == slot)
+    return facts | {"window_present": int(present.sum()), "window_perceived": int((present & mask[:, slot]).sum()),
+                    "positive_pairs": int(listed.sum()), "nearest": int(nearest.sum())}  # fmt: skip
+
+
+def _share(part: int, whole: int) -> float | None:
+    return part / whole if whole else None
+
+
+def risk_actor_statistics(clips: list[LoadedClip], perception: str = "camera") -> dict:
+    """Risk-actor facts of a group of clips (one type and split).
+
+    Returns:
+        ``{"clips", "families": {family: clips}, "risk_clips", "smallest_id", "slot0", "risk_id":
+        {"min", "median", "max"} | None, "positive_pairs", "nearest", "window_present", "perceived"}``:
+        ``smallest_id`` / ``slot0``: shares of the clips with a risk actor whose risk actor has the
+        clip's smallest actor id / sits in slot 0; ``nearest``: share of the positive (frame, risk
+        actor) pairs in which it is the nearest perceived actor; ``perceived``: share of the frames
+        of its window in which it is present (ground truth) that the camera perceives it in.
+    """
+    facts = [_clip_facts(clip, annotation, perception) for clip, annotation in clips]
+    risky = [f for f in facts if "risk_id" in f]
+    total = defaultdict(int)
+    for f in risky:
+        for name in ("window_present", "window_perceived", "positive_pairs", "nearest"):
+            total[name] += f.get(name, 0)
+    ids = [f["risk_id"] for f in risky]
+    return {
+        "clips": len(facts),
+        "families": dict(sorted(Counter(f["family"] for f in facts).items())),
+        "risk_clips": len(risky),
+        "smallest_id": _share(sum(f["smallest_id"] for f in risky), len(risky)),
+        "slot0": _share(sum(f["slot0"] for f in risky), len(risky)),
+        "risk_id": {"min": min(ids), "median": statistics.median(ids), "max": max(ids)} if ids else None,
+        "positive_pairs": total["positive_pairs"],
+        "nearest": _share(total["nearest"], total["positive_pairs"]),
+        "window_present": total["window_present"],
+        "perceived": _share(total["window_perceived"], total["window_present"]),
+    }
+
+
+def _fit_audit_methods(clips, dataset_dir, perception: str) -> tuple[dict, str | None]:
+    # The TTC rule, the future-aware reference and (with scikit-learn) the probe, fitted on train / val.
+    methods = {"ttc": TTCRule.fit(clips, dataset_dir, perception=perception),
+               "future": FutureReference.fit(clips, dataset_dir, perception=perception)}  # fmt: skip
+    try:
+        methods["probe"] = PresentFrameProbe.fit(clips, dataset_dir, perception=perception)
+    except ImportError as error:
+        return methods, str(error)
+    return methods, None
+
+
+def _ttc_rows(metrics: dict) -> dict:
+    # Per type: the positive pairs and the share of them the TTC rule flags, and its precision.
+    rows = {}
+    for scenario_type in keys.SCENARIO_TYPES[:3]:
+        m = metrics.get(scenario_type)
+        if m is not None:
+            positives = m["TP"] + m["FN"]
+            rows[scenario_type] = {"positive_pairs": positives, "reproduced": _share(m["TP"], positives),
+                                   "precision": _share(m["TP"], m["TP"] + m["FP"])}  # fmt: skip
+    return rows
+
+
+def audit_card(dataset_dir: str | os.PathLike, *, perception: str = "camera", splits: Sequence[str] = SPLITS) -> dict:
+    """The data audit of a dataset: do present-frame rules reproduce its labels, and how do risk actors sit?
+
+    The TTC rule (τ chosen on val), the present-frame probe (trained on train, η on val; left out
+    without scikit-learn) and the future-aware reference (chosen on val) are scored on every split
+    of ``splits`` that has clips.
+
+    Returns:
+        ``{"perception", "parameters": {method: chosen}, "probe_missing": reason | None, "splits":
+        {split: {"all_f1": {"ttc", "future", "probe"}, "ttc": {type: {"positive_pairs", "reproduced",
+        "precision"}}, "types": {type: risk_actor_statistics}}}}``; rates are fractions.
+
+    Raises:
+        FileNotFoundError: no clips or no metadata. ValueError: no clip in train or val.
+    """
+    clips = split_loader(dataset_dir)
+    methods, probe_missing = _fit_audit_methods(clips, dataset_dir, perception)
+    card = {"perception": perception, "parameters": {k: m.parameters for k, m in methods.items()},
+            "probe_missing": probe_missing, "splits": {}}  # fmt: skip
+    for split in reported_splits(clips, splits):
+        results = run_methods(methods, clips(split), dataset_dir)
+        by_key = {key: results[method.name] for key, method in methods.items()}
+        by_type = defaultdict(list)
+        for clip, annotation in clips(split):
+            by_type[annotation.scenario_type].append((clip, annotation))
+        card["splits"][split] = {
+            "all_f1": {key: by_key[key]["all"]["f1"] if key in by_key else None for key in ("ttc", "future", "probe")},
+            "ttc": _ttc_rows(by_key["ttc"]),
+            "types": {t: risk_actor_statistics(by_type[t], perception) for t in keys.SCENARIO_TYPES if by_type[t]},
+        }
+    return card
+
+
+def _table(header: list[str], rows: list[list[str]]) -> str:
+    return "\n".join(["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+                     + ["| " + " | ".join(row) + " |" for row in rows])  # fmt: skip
+
+
+def format_audit_card(card: Mapping) -> str:
+    """Markdown tables of :func:`audit_card`: the TTC rule against the labels, the headroom, risk actors, families.
+
+    Examples:
+        >>> types = {"collision": {"clips": 1, "families": {"unknown": 1}, "risk_clips": 1, "smallest_id": 1.0,
+        ...          "slot0": 0.0, "risk_id": {"min": 7, "median": 7, "max": 7}, "positive_pairs": 4,
+        ...          "nearest": 0.5, "window_present": 4, "perceived": 1.0}}
+        >>> split = {"all_f1": {"ttc": 0.2, "future": 0.9, "probe": None}, "types": types,
+        ...          "ttc": {"collision": {"positive_pairs": 4, "reproduced": 0.25, "precision": 1.0}}}
+        >>> card = {"parameters": {"ttc": {"tau": 2.0}}, "probe_missing": None, "splits": {"test": split}}
+        >>> print(format_audit_card(card).splitlines()[4])
+        | collision | test | 4 | 25.0 | 100.0 |
+    """
+    tau = card["parameters"]["ttc"].get("tau")
+    splits = card["splits"]
+    ttc = [[t, split, str(row["positive_pairs"]), _percent(row["reproduced"]), _percent(row["precision"])]
+           for split, entry in splits.items() for t, row in entry["ttc"].items()]  # fmt: skip
+    headroom = [[split, _percent(e["all_f1"]["future"]), _percent(e["all_f1"]["ttc"]), _percent(e["all_f1"]["probe"])]
+                for split, e in splits.items()]  # fmt: skip
+    actors, families = [], []
+    for split, entry in splits.items():
+        for t, row in entry["types"].items():
+            families.append([t, split, ", ".join(f"{name} {n}" for name, n in row["families"].items())])
+            if not row["risk_clips"]:
+                continue
+            ids = row["risk_id"]
+            span = "-" if ids is None else f"{ids['min']} / {ids['median']:g} / {ids['max']}"
+            actors.append([t, split, str(row["risk_clips"]), _percent(row["smallest_id"]), _percent(row["slot0"]), span,
+                           _percent(row["nearest"]), _percent(row["perceived"])])  # fmt: skip
+    parts = [
+        f"TTC rule at τ = {tau:g} s (chosen on val) against the labels: the share of positive (frame, risk actor) "
+        "pairs it flags [%]:", "",
+        _table(["type", "split", "positive pairs", "reproduced by the TTC rule", "TTC rule precision"], ttc), "",
+        "Headroom, All-F1 [%] (the reference reads the logged future, the others frame t only; parameters chosen on "
+        "val, the probe trained on train):", "",
+        _table(["split", "Future-aware reference", "TTC rule", "Present-frame probe"], headroom), "",
+        "Risk actors: ids and slots (shares of clips), nearest perceived actor (share of positive pairs), "
+        "perceived by the camera (share of window frames with the actor present) [%]:", "",
+        _table(["type", "split", "clips", "smallest id", "slot 0", "risk id min / median / max", "nearest perceived",
+                "perceived in window"], actors), "",
+        "Behaviour families (clips):", "",
+        _table(["type", "split", "families"], families),
+    ]  # fmt: skip
+    if card.get("probe_missing"):
+        parts += ["", f"Probe left out: {card['probe_missing']}"]
+    return "\n".join(parts)
