@@ -97,6 +97,14 @@ def _classifier(random_state: int, max_iter: int):
     return HistGradientBoostingClassifier(max_iter=max_iter, random_state=random_state)
 
 
+def _one_thread():
+    # torch and scikit-learn each load an OpenMP runtime; their threads spinning against each other
+    # cost over 10x the time on 2 busy cores (evaluation.decision_space.embed does the same).
+    from threadpoolctl import threadpool_limits  # a scikit-learn dependency
+
+    return threadpool_limits(limits=1)
+
+
 def training_pairs(clips: Sequence[LoadedClip], perception: str = "camera") -> tuple[np.ndarray, np.ndarray]:
     """Features and labels y_t^i of every perceived (frame, candidate) pair of ``clips``.
 
@@ -165,7 +173,9 @@ class PresentFrameProbe:
         out = torch.zeros(mask.shape, dtype=torch.float64)
         if mask.any():
             x = present_features(clip, self.perception)[mask].numpy()
-            out[mask] = torch.from_numpy(self.estimator.predict_proba(x)[:, 1].astype(np.float64))
+            with _one_thread():
+                probability = self.estimator.predict_proba(x)[:, 1]
+            out[mask] = torch.from_numpy(probability.astype(np.float64))
         return out
 
     def flags(self, clip: TensorDictBase, annotation=None) -> Tensor:
@@ -203,7 +213,8 @@ class PresentFrameProbe:
         keep = subsample(
             y, max_pairs=max_pairs, negatives_per_positive=negatives_per_positive, random_state=random_state
         )
-        estimator.fit(x[keep], y[keep])
+        with _one_thread():
+            estimator.fit(x[keep], y[keep])
         probe = cls(estimator, perception=perception)
         scores = scores_of(probe, fitting_clips(clips(val_split), val_split))
         index, f1 = best_threshold(scores, metadata, grid)
