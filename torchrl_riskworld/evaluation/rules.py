@@ -53,6 +53,13 @@ def _half_diagonal(length: Tensor, width: Tensor) -> Tensor:
     return torch.sqrt(length**2 + width**2) / 2
 
 
+def _closest_approach(offset: Tensor, velocity: Tensor, horizon: float) -> Tensor:
+    # min over s in [0, horizon] of |offset + velocity * s| [m]; offset, velocity: [*, 2].
+    speed2 = (velocity * velocity).sum(-1).clamp_min(1e-12)
+    s = (-(offset * velocity).sum(-1) / speed2).clamp(0.0, horizon)
+    return distance(offset + velocity * s.unsqueeze(-1))
+
+
 def perceived_ttc(
     clip: TensorDictBase, perception: str = "camera", *, horizon: float = 5.0, step: float = 0.1
 ) -> Tensor:
@@ -87,10 +94,12 @@ def perceived_ttc(
         clip.get(keys.CLIP_ACTOR_WIDTH).float(),
     ]
     ahead = to_ego_frame(actor[0], ego[0], ego[1])[..., 0] >= 0
-    # Exact pre-filter: boxes whose enclosing circles are farther apart than the relative speed
-    # covers within the horizon cannot meet; only the others are stepped through.
-    apart = distance(actor[0], ego[0]) - _half_diagonal(*ego[3:]) - _half_diagonal(*actor[3:])
-    candidate = mask & ahead & (apart <= horizon * distance(actor[2], ego[2]) + 1e-3)
+    # Exact pre-filter: the boxes keep their headings, so they can meet within the horizon only if
+    # their enclosing circles do; only those pairs are stepped through.
+    reach = _half_diagonal(*ego[3:]) + _half_diagonal(*actor[3:])
+    candidate = (
+        mask & ahead & (_closest_approach(actor[0] - ego[0], actor[2] - ego[2], horizon) <= reach + 1e-3)
+    )
     ttc = torch.full((T, M), math.inf)
     if candidate.any():
         ttc[candidate] = constant_velocity_ttc(
