@@ -36,11 +36,13 @@ from torchrl_riskworld.evaluation.report import riskbench_tables
 METHOD = "RiskWorld"
 
 
-def _riskworld(model, cfg, eta: float, features, data, split: str, *, out: Path | None, batch_size: int,
-               progress: bool) -> dict:
+def _riskworld(
+    model, cfg, eta: float, features, data, split: str, *, out: Path | None, batch_size: int, progress: bool
+) -> dict:
     # RiskWorld's metrics on one split ("all": every clip), its predictions and scores written under `out`.
-    dataset = ClipDataset.from_config(data, cfg, split=None if split == "all" else split, features=features,
-                                      progress=progress)  # fmt: skip
+    dataset = ClipDataset.from_config(
+        data, cfg, split=None if split == "all" else split, features=features, progress=progress
+    )
     scores = predict_clips(model, dataset, batch_size)
     predictions = threshold_predictions(scores, eta)
     metrics = score(predictions, data)
@@ -94,11 +96,23 @@ def evaluate_splits(
         features = resolve_features(checkpoint, cfg, features)
 
         def first(split: str, where: Path | None) -> dict:
-            return {METHOD: _riskworld(model, cfg, eta, features, data, split, out=where, batch_size=batch_size,
-                                       progress=progress)}  # fmt: skip
+            return {
+                METHOD: _riskworld(
+                    model,
+                    cfg,
+                    eta,
+                    features,
+                    data,
+                    split,
+                    out=where,
+                    batch_size=batch_size,
+                    progress=progress,
+                )
+            }
 
-    return evaluate_methods(baselines, data, splits, perception=perception, out=out, split_dirs=split_dirs,
-                            first=first)  # fmt: skip
+    return evaluate_methods(
+        baselines, data, splits, perception=perception, out=out, split_dirs=split_dirs, first=first
+    )
 
 
 def evaluate(checkpoint, data, *, split: str | None = "test", out=None, **kwargs) -> dict:
@@ -111,28 +125,59 @@ def evaluate(checkpoint, data, *, split: str | None = "test", out=None, **kwargs
     return evaluate_splits(checkpoint, data, splits=[split], out=out, split_dirs=False, **kwargs)[split]
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m torchrl_riskworld.evaluation", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
-    parser.add_argument("--checkpoint", type=Path, required=True, help="checkpoint (best.pt) of the training script")
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m torchrl_riskworld.evaluation",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument(
+        "--checkpoint", type=Path, required=True, help="checkpoint (best.pt) of the training script"
+    )
     parser.add_argument("--data", type=Path, required=True, help="dataset directory (clips/ and metadata)")
-    parser.add_argument("--split", nargs="+", default=list(TEST_SPLITS), choices=SPLIT_CHOICES,
-                        help="splits to report (default: test test_novel; a split without clips is skipped)")
+    parser.add_argument(
+        "--split",
+        nargs="+",
+        default=list(TEST_SPLITS),
+        choices=SPLIT_CHOICES,
+        help="splits to report (default: test test_novel; a split without clips is skipped)",
+    )
     parser.add_argument("--out", type=Path, default=None, help="write predictions and metrics.json here")
-    parser.add_argument("--baselines", nargs="*", default=None, choices=METHODS,
-                        help="baselines evaluated next to RiskWorld (default: all, the probe only with "
-                        "scikit-learn; none: --baselines)")  # fmt: skip
-    parser.add_argument("--perception", default="camera", choices=PERCEPTIONS,
-                        help="how the baselines perceive actors: camera (default) or oracle")
+    parser.add_argument(
+        "--baselines",
+        nargs="*",
+        default=None,
+        choices=METHODS,
+        help="baselines evaluated next to RiskWorld (default: all, the probe only with "
+        "scikit-learn; none: --baselines)",
+    )
+    parser.add_argument(
+        "--perception",
+        default="camera",
+        choices=PERCEPTIONS,
+        help="how the baselines perceive actors: camera (default) or oracle",
+    )
     parser.add_argument("--batch-size", type=int, default=256, help="windows per forward (default 256)")
-    parser.add_argument("--features", default="auto",
-                        help="feature-cache tag ('auto': the checkpoint's; 'none': no features)")  # fmt: skip
-    args = parser.parse_args(argv)
+    parser.add_argument(
+        "--features", default="auto", help="feature-cache tag ('auto': the checkpoint's; 'none': no features)"
+    )
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
     baselines = default_methods() if args.baselines is None else args.baselines
     try:
-        results = evaluate_splits(args.checkpoint, args.data, splits=args.split, out=args.out, baselines=baselines,
-                                  perception=args.perception, batch_size=args.batch_size,
-                                  features=None if args.features == "none" else args.features)  # fmt: skip
+        results = evaluate_splits(
+            args.checkpoint,
+            args.data,
+            splits=args.split,
+            out=args.out,
+            baselines=baselines,
+            perception=args.perception,
+            batch_size=args.batch_size,
+            features=None if args.features == "none" else args.features,
+        )
     except (FileNotFoundError, ValueError, ImportError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2

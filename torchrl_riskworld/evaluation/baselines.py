@@ -141,12 +141,24 @@ def kalman_filter_window(
         fresh = seen & ~started
         running_seen = seen & started
         start_state = torch.cat((z, torch.zeros_like(z)), dim=-1)
-        state = torch.where(fresh.unsqueeze(-1), start_state,
-                            torch.where(running_seen.unsqueeze(-1), updated_state,
-                                        torch.where(started.unsqueeze(-1), predicted_state, state)))  # fmt: skip
-        cov = torch.where(fresh[..., None, None], start_cov,
-                          torch.where(running_seen[..., None, None], updated_cov,
-                                      torch.where(started[..., None, None], predicted_cov, cov)))  # fmt: skip
+        state = torch.where(
+            fresh.unsqueeze(-1),
+            start_state,
+            torch.where(
+                running_seen.unsqueeze(-1),
+                updated_state,
+                torch.where(started.unsqueeze(-1), predicted_state, state),
+            ),
+        )
+        cov = torch.where(
+            fresh[..., None, None],
+            start_cov,
+            torch.where(
+                running_seen[..., None, None],
+                updated_cov,
+                torch.where(started[..., None, None], predicted_cov, cov),
+            ),
+        )
         started = started | seen
     nan = torch.full_like(state, math.nan)
     state = torch.where(started.unsqueeze(-1), state, nan)
@@ -191,7 +203,9 @@ class KalmanBaseline:
         index = index.clamp_min(0)
         actor_seen = mask[index] & inside.unsqueeze(-1)  # [W, T, M]
         actor_pos, actor_vel = kalman_filter_window(xy.float()[index], actor_seen, self.dt)  # [T, M, 2]
-        ego_pos, ego_vel = kalman_filter_window(clip.get(keys.CLIP_EGO_XY).float()[index], inside, self.dt)  # [T, 2]
+        ego_pos, ego_vel = kalman_filter_window(
+            clip.get(keys.CLIP_EGO_XY).float()[index], inside, self.dt
+        )  # [T, 2]
         return actor_pos, actor_vel, ego_pos, ego_vel
 
     def flags(self, clip, annotation: ClipAnnotation | None = None) -> Tensor:
@@ -200,7 +214,9 @@ class KalmanBaseline:
         actor_pos, actor_vel, ego_pos, ego_vel = self._filtered(clip)
         times = torch.arange(self.step, self.horizon + self.step / 2, self.step)  # [S]
         S = times.shape[0]
-        future_actor = actor_pos.unsqueeze(0) + actor_vel.unsqueeze(0) * times[:, None, None, None]  # [S, T, M, 2]
+        future_actor = (
+            actor_pos.unsqueeze(0) + actor_vel.unsqueeze(0) * times[:, None, None, None]
+        )  # [S, T, M, 2]
         future_ego = ego_pos.unsqueeze(0) + ego_vel.unsqueeze(0) * times[:, None, None]  # [S, T, 2]
         actor_heading = _heading(actor_vel, clip.get(keys.CLIP_ACTOR_HEADING).float()).expand(S, T, M)
         ego_heading = _heading(ego_vel, clip.get(keys.CLIP_EGO_HEADING).float()).expand(S, T)
@@ -243,13 +259,21 @@ def default_methods() -> list[str]:
     """:data:`METHODS`, without the probe when scikit-learn is not installed (a note says so on stderr)."""
     if importlib.util.find_spec("sklearn") is not None:
         return list(METHODS)
-    print("note: scikit-learn is not installed, the present-frame probe is left out "
-          "(pip install 'torchrl_riskworld[analysis]')", file=sys.stderr)  # fmt: skip
+    print(
+        "note: scikit-learn is not installed, the present-frame probe is left out "
+        "(pip install 'torchrl_riskworld[analysis]')",
+        file=sys.stderr,
+    )
     return [name for name in METHODS if name != "probe"]
 
 
-def build_methods(names: Sequence[str], data: str | os.PathLike, *, perception: str = "camera",
-                  clips: SplitLoader | None = None) -> dict:
+def build_methods(
+    names: Sequence[str],
+    data: str | os.PathLike,
+    *,
+    perception: str = "camera",
+    clips: SplitLoader | None = None,
+) -> dict:
     """``{name: method}`` for keys of :data:`METHODS`; the :data:`FITTED` ones are fitted on train / val.
 
     Raises:
@@ -268,8 +292,9 @@ def build_methods(names: Sequence[str], data: str | os.PathLike, *, perception: 
     return methods
 
 
-def run_methods(methods: dict, clips: Sequence[LoadedClip], metadata: str | os.PathLike,
-                out: Path | None = None) -> dict:
+def run_methods(
+    methods: dict, clips: Sequence[LoadedClip], metadata: str | os.PathLike, out: Path | None = None
+) -> dict:
     """``{label: metrics}`` of every method on ``clips``, with its ``parameters`` and ``perception``.
 
     Writes ``out/{name}/{type}.json`` (RiskBench's format) when ``out`` is given.
@@ -293,9 +318,16 @@ def reported_splits(clips: SplitLoader, splits: Sequence[str]) -> list[str]:
     return [split for split in dict.fromkeys(splits) if clips(split)]
 
 
-def evaluate_methods(names: Sequence[str], data: str | os.PathLike, splits: Sequence[str] = TEST_SPLITS, *,
-                     perception: str = "camera", out: Path | None = None, split_dirs: bool = True,
-                     first: Callable[[str, Path | None], dict] | None = None) -> dict:
+def evaluate_methods(
+    names: Sequence[str],
+    data: str | os.PathLike,
+    splits: Sequence[str] = TEST_SPLITS,
+    *,
+    perception: str = "camera",
+    out: Path | None = None,
+    split_dirs: bool = True,
+    first: Callable[[str, Path | None], dict] | None = None,
+) -> dict:
     """Table 2's methods fitted on train / val and scored on each split of ``splits`` that has clips.
 
     Args:
@@ -344,18 +376,34 @@ def main(argv: list[str] | None = None) -> int:
         description="Fit Table 2's baselines on train / val, score them like RiskBench on the test splits.",
     )
     parser.add_argument("--data", type=Path, required=True, help="dataset directory (clips/ and metadata)")
-    parser.add_argument("--split", nargs="+", default=list(TEST_SPLITS), choices=SPLIT_CHOICES,
-                        help="splits to report (default: test test_novel; a split without clips is skipped)")
-    parser.add_argument("--methods", nargs="+", default=None, choices=METHODS,
-                        help="default: all (the probe only with scikit-learn installed)")
-    parser.add_argument("--perception", default="camera", choices=PERCEPTIONS,
-                        help="camera: the clips' detections (ground truth where absent); oracle: ground truth")
-    parser.add_argument("--out", type=Path, default=None,
-                        help="write {split}/{method}/{type}.json and metrics.json here")
+    parser.add_argument(
+        "--split",
+        nargs="+",
+        default=list(TEST_SPLITS),
+        choices=SPLIT_CHOICES,
+        help="splits to report (default: test test_novel; a split without clips is skipped)",
+    )
+    parser.add_argument(
+        "--methods",
+        nargs="+",
+        default=None,
+        choices=METHODS,
+        help="default: all (the probe only with scikit-learn installed)",
+    )
+    parser.add_argument(
+        "--perception",
+        default="camera",
+        choices=PERCEPTIONS,
+        help="camera: the clips' detections (ground truth where absent); oracle: ground truth",
+    )
+    parser.add_argument(
+        "--out", type=Path, default=None, help="write {split}/{method}/{type}.json and metrics.json here"
+    )
     args = parser.parse_args(argv)
     try:
-        results = evaluate_methods(args.methods or default_methods(), args.data, args.split,
-                                   perception=args.perception, out=args.out)  # fmt: skip
+        results = evaluate_methods(
+            args.methods or default_methods(), args.data, args.split, perception=args.perception, out=args.out
+        )
     except (FileNotFoundError, ValueError, ImportError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2

@@ -119,8 +119,11 @@ def _clip_facts(clip, annotation, perception: str) -> dict:
         return facts
     risk = annotation.risk_actor_ids[0]
     slots = torch.nonzero((ids % ID_MODULUS) == risk % ID_MODULUS).flatten().tolist()
-    facts |= {"risk_id": risk, "smallest_id": bool(ids.numel()) and risk == int(ids.min()),
-              "slot0": slots[:1] == [0]}  # fmt: skip
+    facts |= {
+        "risk_id": risk,
+        "smallest_id": bool(ids.numel()) and risk == int(ids.min()),
+        "slot0": slots[:1] == [0],
+    }
     if not slots:
         return facts
     slot = slots[0]
@@ -128,10 +131,16 @@ def _clip_facts(clip, annotation, perception: str) -> dict:
     window = pair_targets(clip, annotation)[:, slot]  # [T]: frames in the risk actor's window
     present = window & clip.get(keys.CLIP_ACTOR_PRESENT)[:, slot]
     listed = window & mask[:, slot]  # the positive pairs RiskBench scores
-    gap = distance(xy.float(), clip.get(keys.CLIP_EGO_XY).float().unsqueeze(1)).masked_fill(~mask, float("inf"))
+    gap = distance(xy.float(), clip.get(keys.CLIP_EGO_XY).float().unsqueeze(1)).masked_fill(
+        ~mask, float("inf")
+    )
     nearest = listed & (gap.argmin(dim=1) == slot)
-    return facts | {"window_present": int(present.sum()), "window_perceived": int((present & mask[:, slot]).sum()),
-                    "positive_pairs": int(listed.sum()), "nearest": int(nearest.sum())}  # fmt: skip
+    return facts | {
+        "window_present": int(present.sum()),
+        "window_perceived": int((present & mask[:, slot]).sum()),
+        "positive_pairs": int(listed.sum()),
+        "nearest": int(nearest.sum()),
+    }
 
 
 def _share(part: int, whole: int) -> float | None:
@@ -172,8 +181,10 @@ def risk_actor_statistics(clips: list[LoadedClip], perception: str = "camera") -
 
 def _fit_audit_methods(clips, dataset_dir, perception: str) -> tuple[dict, str | None]:
     # The TTC rule, the future-aware reference and (with scikit-learn) the probe, fitted on train / val.
-    methods = {"ttc": TTCRule.fit(clips, dataset_dir, perception=perception),
-               "future": FutureReference.fit(clips, dataset_dir, perception=perception)}  # fmt: skip
+    methods = {
+        "ttc": TTCRule.fit(clips, dataset_dir, perception=perception),
+        "future": FutureReference.fit(clips, dataset_dir, perception=perception),
+    }
     try:
         methods["probe"] = PresentFrameProbe.fit(clips, dataset_dir, perception=perception)
     except ImportError as error:
@@ -188,12 +199,17 @@ def _ttc_rows(metrics: dict) -> dict:
         m = metrics.get(scenario_type)
         if m is not None:
             positives = m["TP"] + m["FN"]
-            rows[scenario_type] = {"positive_pairs": positives, "reproduced": _share(m["TP"], positives),
-                                   "precision": _share(m["TP"], m["TP"] + m["FP"])}  # fmt: skip
+            rows[scenario_type] = {
+                "positive_pairs": positives,
+                "reproduced": _share(m["TP"], positives),
+                "precision": _share(m["TP"], m["TP"] + m["FP"]),
+            }
     return rows
 
 
-def audit_card(dataset_dir: str | os.PathLike, *, perception: str = "camera", splits: Sequence[str] = SPLITS) -> dict:
+def audit_card(
+    dataset_dir: str | os.PathLike, *, perception: str = "camera", splits: Sequence[str] = SPLITS
+) -> dict:
     """The data audit of a dataset: do present-frame rules reproduce its labels, and how do risk actors sit?
 
     The TTC rule (τ chosen on val), the present-frame probe (trained on train, η on val; left out
@@ -210,8 +226,12 @@ def audit_card(dataset_dir: str | os.PathLike, *, perception: str = "camera", sp
     """
     clips = split_loader(dataset_dir)
     methods, probe_missing = _fit_audit_methods(clips, dataset_dir, perception)
-    card = {"perception": perception, "parameters": {k: m.parameters for k, m in methods.items()},
-            "probe_missing": probe_missing, "splits": {}}  # fmt: skip
+    card = {
+        "perception": perception,
+        "parameters": {k: m.parameters for k, m in methods.items()},
+        "probe_missing": probe_missing,
+        "splits": {},
+    }
     for split in reported_splits(clips, splits):
         results = run_methods(methods, clips(split), dataset_dir)
         by_key = {key: results[method.name] for key, method in methods.items()}
@@ -219,16 +239,60 @@ def audit_card(dataset_dir: str | os.PathLike, *, perception: str = "camera", sp
         for clip, annotation in clips(split):
             by_type[annotation.scenario_type].append((clip, annotation))
         card["splits"][split] = {
-            "all_f1": {key: by_key[key]["all"]["f1"] if key in by_key else None for key in ("ttc", "future", "probe")},
+            "all_f1": {
+                key: by_key[key]["all"]["f1"] if key in by_key else None for key in ("ttc", "future", "probe")
+            },
             "ttc": _ttc_rows(by_key["ttc"]),
-            "types": {t: risk_actor_statistics(by_type[t], perception) for t in keys.SCENARIO_TYPES if by_type[t]},
+            "types": {
+                t: risk_actor_statistics(by_type[t], perception) for t in keys.SCENARIO_TYPES if by_type[t]
+            },
         }
     return card
 
 
 def _table(header: list[str], rows: list[list[str]]) -> str:
-    return "\n".join(["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-                     + ["| " + " | ".join(row) + " |" for row in rows])  # fmt: skip
+    return "\n".join(
+        ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+        + ["| " + " | ".join(row) + " |" for row in rows]
+    )
+
+
+#: Column headers of the audit's risk-actor table.
+_ACTOR_COLUMNS = [
+    "type",
+    "split",
+    "clips",
+    "smallest id",
+    "slot 0",
+    "risk id min / median / max",
+    "nearest perceived",
+    "perceived in window",
+]
+
+
+def _actor_rows(splits: Mapping) -> tuple[list[list[str]], list[list[str]]]:
+    # The risk-actor rows (types with a risk actor) and the behaviour-family rows (every type).
+    actors, families = [], []
+    for split, entry in splits.items():
+        for t, row in entry["types"].items():
+            families.append([t, split, ", ".join(f"{name} {n}" for name, n in row["families"].items())])
+            if not row["risk_clips"]:
+                continue
+            ids = row["risk_id"]
+            span = "-" if ids is None else f"{ids['min']} / {ids['median']:g} / {ids['max']}"
+            shares = [_percent(row[name]) for name in ("smallest_id", "slot0")]
+            actors.append(
+                [
+                    t,
+                    split,
+                    str(row["risk_clips"]),
+                    *shares,
+                    span,
+                    _percent(row["nearest"]),
+                    _percent(row["perceived"]),
+                ]
+            )
+    return actors, families
 
 
 def format_audit_card(card: Mapping) -> str:
@@ -244,36 +308,37 @@ def format_audit_card(card: Mapping) -> str:
         >>> print(format_audit_card(card).splitlines()[4])
         | collision | test | 4 | 25.0 | 100.0 |
     """
-    tau = card["parameters"]["ttc"].get("tau")
     splits = card["splits"]
-    ttc = [[t, split, str(row["positive_pairs"]), _percent(row["reproduced"]), _percent(row["precision"])]
-           for split, entry in splits.items() for t, row in entry["ttc"].items()]  # fmt: skip
-    headroom = [[split, _percent(e["all_f1"]["future"]), _percent(e["all_f1"]["ttc"]), _percent(e["all_f1"]["probe"])]
-                for split, e in splits.items()]  # fmt: skip
-    actors, families = [], []
-    for split, entry in splits.items():
-        for t, row in entry["types"].items():
-            families.append([t, split, ", ".join(f"{name} {n}" for name, n in row["families"].items())])
-            if not row["risk_clips"]:
-                continue
-            ids = row["risk_id"]
-            span = "-" if ids is None else f"{ids['min']} / {ids['median']:g} / {ids['max']}"
-            actors.append([t, split, str(row["risk_clips"]), _percent(row["smallest_id"]), _percent(row["slot0"]), span,
-                           _percent(row["nearest"]), _percent(row["perceived"])])  # fmt: skip
+    ttc = [
+        [t, split, str(row["positive_pairs"]), _percent(row["reproduced"]), _percent(row["precision"])]
+        for split, entry in splits.items()
+        for t, row in entry["ttc"].items()
+    ]
+    headroom = [
+        [split, *(_percent(e["all_f1"][key]) for key in ("future", "ttc", "probe"))]
+        for split, e in splits.items()
+    ]
+    actors, families = _actor_rows(splits)
     parts = [
-        f"TTC rule at τ = {tau:g} s (chosen on val) against the labels: the share of positive (frame, risk actor) "
-        "pairs it flags [%]:", "",
-        _table(["type", "split", "positive pairs", "reproduced by the TTC rule", "TTC rule precision"], ttc), "",
-        "Headroom, All-F1 [%] (the reference reads the logged future, the others frame t only; parameters chosen on "
-        "val, the probe trained on train):", "",
-        _table(["split", "Future-aware reference", "TTC rule", "Present-frame probe"], headroom), "",
+        f"TTC rule at τ = {card['parameters']['ttc'].get('tau'):g} s (chosen on val) against the labels: the share "
+        "of positive (frame, risk actor) pairs it flags [%]:",
+        "",
+        _table(["type", "split", "positive pairs", "reproduced by the TTC rule", "TTC rule precision"], ttc),
+        "",
+        "Headroom, All-F1 [%] (the reference reads the logged future, the others frame t only; parameters chosen "
+        "on val, the probe trained on train):",
+        "",
+        _table(["split", "Future-aware reference", "TTC rule", "Present-frame probe"], headroom),
+        "",
         "Risk actors: ids and slots (shares of clips), nearest perceived actor (share of positive pairs), "
-        "perceived by the camera (share of window frames with the actor present) [%]:", "",
-        _table(["type", "split", "clips", "smallest id", "slot 0", "risk id min / median / max", "nearest perceived",
-                "perceived in window"], actors), "",
-        "Behaviour families (clips):", "",
+        "perceived by the camera (share of window frames with the actor present) [%]:",
+        "",
+        _table(_ACTOR_COLUMNS, actors),
+        "",
+        "Behaviour families (clips):",
+        "",
         _table(["type", "split", "families"], families),
-    ]  # fmt: skip
+    ]
     if card.get("probe_missing"):
         parts += ["", f"Probe left out: {card['probe_missing']}"]
     return "\n".join(parts)
