@@ -50,7 +50,7 @@ def make_dummy_batch(
         >>> cfg = RiskWorldConfig.tiny()
         >>> td = make_dummy_batch(cfg, [2, 3], num_objects=5, generator=torch.Generator().manual_seed(0))
         >>> td["objects", "state"].shape, td["target", "curve"].shape
-        (torch.Size([2, 3, 5, 12]), torch.Size([2, 3, 5, 8]))
+        (torch.Size([2, 3, 5, 14]), torch.Size([2, 3, 5, 8]))
     """
     B = (batch_size,) if isinstance(batch_size, int) else tuple(batch_size)
     N = cfg.max_objects if num_objects is None else num_objects

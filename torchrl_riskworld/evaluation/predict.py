@@ -8,9 +8,9 @@ and the ``"window"`` bookkeeping) before the forward, so a prediction at t never
 frame after t nor on an annotation.
 
 Scores are σ(risk_logit) per candidate, mapped back to actor ids through ``("objects", "id")``.
-Every actor present in frame t is listed: candidates with their score, the other present
-actors (beyond the candidate radius or the N nearest) with score 0, as the baselines list
-every present actor. :func:`threshold_predictions` turns scores into RiskBench's boolean format
+Every actor perceived in frame t (the dataset's ``perception``: the front camera's detections by
+default) is listed: candidates with their score, the other perceived actors (beyond the candidate
+radius or the N nearest) with score 0, as the baselines list every perceived actor. :func:`threshold_predictions` turns scores into RiskBench's boolean format
 and :func:`choose_threshold` picks η on a split (validation) to maximise the micro-F1 pooled over
 the four scenario types, with the same counting rules as
 :func:`~torchrl_riskworld.evaluation.metrics.evaluate_type`.
@@ -30,6 +30,7 @@ import torch
 
 from torchrl_riskworld import keys
 from torchrl_riskworld.data.clips import ClipDataset
+from torchrl_riskworld.data.perception import perceived
 from torchrl_riskworld.evaluation.pairs import DEFAULT_GRID, pairs, threshold_sweep
 
 Scores = dict[str, dict[str, dict[int, dict[str, float]]]]  # {type: {scenario: {frame: {actor_id: score}}}}
@@ -83,7 +84,7 @@ def model_outputs(model: torch.nn.Module, dataset: ClipDataset, batch_size: int 
 
 def predict_clips(model: torch.nn.Module, dataset: ClipDataset, batch_size: int = 256, *,
                   logged_actions: bool = False) -> Scores:  # fmt: skip
-    """Risk scores σ(r_t^i) of every present actor at every frame of every clip of ``dataset``.
+    """Risk scores σ(r_t^i) of every perceived actor at every frame of every clip of ``dataset``.
 
     The model is put in eval mode for the pass (its previous mode is restored afterwards).
 
@@ -107,8 +108,8 @@ def predict_clips(model: torch.nn.Module, dataset: ClipDataset, batch_size: int 
         _check_logits(result.get(keys.RISK_LOGIT), mask, clip, frame, dataset)
         score = torch.sigmoid(result.get(keys.RISK_LOGIT).float())  # [B, N]
         ids = result.get(keys.OBJECT_ID)  # [B, N]
-        at_t = storage.get(anchor)  # the frame t items: who is present at t
-        present = at_t.get(keys.CLIP_ACTOR_PRESENT)  # [B, M]
+        at_t = storage.get(anchor)  # the frame t items: who is perceived at t (as the windows perceive)
+        present = perceived(at_t, dataset.perception)[0]  # [B, M]
         slot_ids = at_t.get(keys.CLIP_ACTOR_ID)  # [B, M]
         for b in range(clip.shape[0]):
             annotation = dataset.annotations[int(clip[b])]

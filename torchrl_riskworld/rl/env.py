@@ -36,7 +36,7 @@ Examples:
     >>> check_env_specs(env)
     >>> rollout = env.rollout(3)
     >>> rollout["next", "objects", "state"].shape, rollout["next", "world", "objects"].shape
-    (torch.Size([3, 6, 12]), torch.Size([3, 6, 8]))
+    (torch.Size([3, 6, 14]), torch.Size([3, 6, 8]))
     >>> env.close()
 """
 
