@@ -68,7 +68,7 @@ def highway(script: Script) -> None:
     kind = risk_kind(script)
     if family == "reckless_cut_in":
         relative = script.draw((-10.0, -6.0), (-14.0, -10.0))
-        gap = script.uniform(4.0, 9.0) - relative * trigger / 20
+        gap = script.uniform(-1.0, 4.0) - relative * trigger / 20  # bumper to bumper [m]
         lane = neighbours[int(rng.integers(0, len(neighbours)))]
         actor, keep_clear = cut_in(script, lane, ego_s, ego_speed, relative=relative, gap=gap, trigger=trigger,
                                    kind=kind)  # fmt: skip
@@ -80,7 +80,8 @@ def highway(script: Script) -> None:
     _blind(script.ego, actor)
     script.ego.enable_lane_change = False  # a distracted driver does not swerve either
     script.risk.append(actor)
-    populate(script, ego_lane, ego_s, ego_speed, keep_clear=keep_clear, clear_ahead=40.0)
+    # Nothing else ahead in the ego's lane: a leader it follows would be a second cause.
+    populate(script, ego_lane, ego_s, ego_speed, keep_clear=keep_clear, clear_ahead=None)
     shoulder_objects(script, ego_s)
 
 

@@ -73,7 +73,7 @@ def highway(script: Script) -> None:
         # A slower vehicle alongside-ahead moves into the ego's lane at a small gap: bumpers 3-5 s apart at
         # the closing speed when it starts (the lane change itself takes about 2 s).
         relative = script.draw((-3.5, -1.0), (-5.5, -3.5))
-        gap = 5.0 - relative * script.draw((3.0, 5.0), (2.2, 3.0)) - relative * trigger / 20
+        gap = -relative * script.draw((3.0, 5.0), (2.2, 3.0)) - relative * trigger / 20  # bumper to bumper [m]
         lane = neighbours[int(rng.integers(0, len(neighbours)))]
         actor, keep_clear = cut_in(script, lane, ego_s, ego_speed, relative=relative, gap=gap, trigger=trigger,
                                    kind=kind)  # fmt: skip
@@ -86,9 +86,9 @@ def highway(script: Script) -> None:
         keep_clear, clear_ahead, others = [], 45.0, neighbours
     script.risk.append(actor)
     if others and rng.random() < 0.3:  # a hard negative beside the event: a cut-in that is aborted
-        keep_clear = [*keep_clear, (others[0], ego_s, ego_s + 35.0)]
+        keep_clear = [*keep_clear, (others[0], ego_s - 10.0, ego_s + 100.0)]
         aborted_cut_in(script, others[0], ego_s, ego_speed, trigger=int(rng.integers(20, 120)),
-                       abort_after=int(rng.integers(8, 16)))  # fmt: skip
+                       abort_after=int(rng.integers(3, 8)))  # fmt: skip
     populate(script, ego_lane, ego_s, ego_speed, keep_clear=keep_clear, clear_ahead=clear_ahead)
     shoulder_objects(script, ego_s)
 
@@ -98,8 +98,8 @@ def merge(script: Script) -> None:
     lanes = main_lanes(script)
     ego_lane = lanes[-1]  # the lane the ramp merges into
     ego_speed = script.draw((20.0, 26.0), (26.0, 30.0))
-    ramp_speed = ego_speed - script.uniform(0.0, 2.0)
-    ego_s, ramp_lane, ramp_s = ramp_placement(script, ego_speed, ramp_speed, lead=script.draw((8.0, 18.0), (3.0, 8.0)))
+    ramp_speed = ego_speed - script.draw((2.0, 5.0), (5.0, 7.0))  # slower: the ego has to brake for it
+    ego_s, ramp_lane, ramp_s = ramp_placement(script, ego_speed, ramp_speed, lead=script.draw((5.0, 13.0), (2.0, 5.0)))
     # The ego yields by braking in its lane: a lane change would make the traffic beside it part of the conflict.
     script.ego = script.vehicle(ego_lane, ego_s, ego_speed, target_speed=ego_speed + script.uniform(0.0, 2.0),
                                 lane_change=False)  # fmt: skip

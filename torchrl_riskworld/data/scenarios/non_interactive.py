@@ -51,15 +51,15 @@ def highway(script: Script) -> None:
                             "close_overtake": 0.2} if neighbours else {"cruise": 0.5, "mild_braking_leader": 0.5})  # fmt: skip
     # The ego's lane is empty ahead but for a leader of the family's that stays faster than the ego wants to drive.
     leader_s, keep_clear = ego_s + script.uniform(35.0, 70.0), []
-    if family == "mild_braking_leader":  # it slows a little, to about the ego's speed: the ego need not react
+    if family == "mild_braking_leader":  # it slows a little, staying faster than the ego: the ego need not react
         leader_speed = target + script.uniform(2.0, 4.0)
-        braking_leader(script, ego_lane, leader_s, leader_speed, target_speed=target + script.uniform(-0.5, 0.5),
+        braking_leader(script, ego_lane, leader_s, leader_speed, target_speed=target + script.uniform(0.5, 1.5),
                        deceleration=script.uniform(1.0, 2.0), trigger=int(rng.integers(40, 120)))  # fmt: skip
     elif family == "aborted_cut_in":
         lane = neighbours[int(rng.integers(0, len(neighbours)))]
-        keep_clear = [(lane, ego_s - 10.0, ego_s + 35.0)]
+        keep_clear = [(lane, ego_s - 10.0, ego_s + 100.0)]
         aborted_cut_in(script, lane, ego_s, ego_speed, trigger=int(rng.integers(30, 120)),
-                       abort_after=int(rng.integers(8, 16)))  # fmt: skip
+                       abort_after=int(rng.integers(3, 8)))  # fmt: skip
     elif family == "close_overtake":  # a faster vehicle from behind passes in the next lane
         lane = neighbours[int(rng.integers(0, len(neighbours)))]
         keep_clear = [(lane, ego_s - 40.0, ego_s + 30.0)]

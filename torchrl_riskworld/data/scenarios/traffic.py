@@ -90,19 +90,23 @@ def populate(
 
 def cut_in(script: Script, lane: tuple, ego_s: float, ego_speed: float, *, relative: float, gap: float,
            trigger: int, kind: str = "car"):  # fmt: skip
-    """A vehicle of class ``kind`` ``gap`` metres ahead of the ego's start in ``lane``, at ``relative``
-    m/s to the ego, that moves into the ego's lane at frame ``trigger``.
+    """A vehicle of class ``kind`` ahead of the ego's start in ``lane``, bumpers ``gap`` metres apart,
+    at ``relative`` m/s to the ego, that moves into the ego's lane at frame ``trigger``.
 
     Returns:
         (actor, keep_clear): the vehicle and the stretch of its lane to keep free of traffic.
     """
-    actor = script.vehicle(lane, ego_s + gap, ego_speed + relative, lane_change=False, kind=kind)
+    actor = script.vehicle(lane, ego_s, ego_speed + relative, lane_change=False, kind=kind)
+    centre_gap = gap + (actor.LENGTH + script.ego.LENGTH) / 2
+    actor.position = script.road.network.get_lane(lane).position(ego_s + centre_gap, 0.0)
 
     def change_lane():
         actor.target_lane_index = script.ego.lane_index
 
     script.at(trigger, change_lane)
-    return actor, [(lane, ego_s, ego_s + gap + 10.0)]
+    # Its lane is kept clear well ahead of it: slowing for a leader there, it would be alongside the ego
+    # when it moves over.
+    return actor, [(lane, ego_s - 10.0, ego_s + centre_gap + 70.0)]
 
 
 def braking_leader(script: Script, lane: tuple, s: float, speed: float, *, target_speed: float,
@@ -142,7 +146,9 @@ def shoulder_objects(script: Script, ego_s: float, count: tuple[int, int] = (0, 
 def aborted_cut_in(script: Script, lane: tuple, ego_s: float, ego_speed: float, *, trigger: int, abort_after: int):
     """A vehicle alongside-ahead in ``lane`` that starts moving into the ego's lane at ``trigger`` and,
     ``abort_after`` frames later, goes back: a near miss that diverges (a hard negative)."""
-    actor = script.vehicle(lane, ego_s + script.uniform(8.0, 25.0), ego_speed + script.uniform(-1.0, 1.0),
+    # Never slower than the ego and well ahead of it; it turns back before it is on the ego's lane (IDM
+    # would then brake hard for it: a cause, not a look-alike).
+    actor = script.vehicle(lane, ego_s + script.uniform(30.0, 50.0), ego_speed + script.uniform(0.5, 2.5),
                            lane_change=False)  # fmt: skip
 
     def start() -> None:
