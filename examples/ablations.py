@@ -10,7 +10,9 @@ batch size, steps per epoch, features and seed, into ``OUT/NAME/train``; its bes
 validation F1, with the η chosen on validation) is evaluated on the test split by
 :func:`torchrl_riskworld.evaluation.__main__.evaluate` (no baselines) into ``OUT/NAME/eval``.
 Writes ``OUT/ablations.json`` (``{"settings", "variants": {name: metrics}, "skipped": {name: reason}}``)
-and ``OUT/table3.md`` (the paper's Table 3 layout: I, C, O F1, N FA, All F1).
+and ``OUT/table3.md`` (the paper's Table 3 layout: I, C, O F1, N FA, All F1). ``--split test_novel``
+into the same OUT evaluates the same trained variants on the held-out behaviours, into
+``OUT/NAME/eval_test_novel``, ``OUT/ablations_test_novel.json`` and ``OUT/table3_test_novel.md``.
 
 Resumable: a variant whose evaluation exists for a finished training is skipped; an interrupted
 training continues from its ``last.pt``. Rerunning into the same OUT with other settings is refused.
@@ -31,6 +33,7 @@ from torchrl_riskworld import ABLATIONS, training
 from torchrl_riskworld.checkpoint import load_checkpoint
 from torchrl_riskworld.cli import dataclass_parser
 from torchrl_riskworld.data.atomic import write_json_atomic, write_text_atomic
+from torchrl_riskworld.data.clip import TEST_SPLITS
 from torchrl_riskworld.evaluation.__main__ import METHOD, evaluate
 from torchrl_riskworld.evaluation.report import ABLATION_LABELS, ablation_table
 
@@ -41,6 +44,7 @@ class Args:
     out: str = field(default="runs/ablations", metadata={"help": "output: OUT/NAME/{train,eval}, ablations.json, table3.md"})
     preset: str = field(default="tiny", metadata={"help": "config preset of every variant", "choices": ("paper", "tiny")})
     epochs: int | None = field(default=None, metadata={"help": "epochs of every variant (default: the preset's)"})
+    horizon: int | None = field(default=None, metadata={"help": "rollout length H of every variant (default: the preset's)"})
     batch_size: int | None = field(default=None, metadata={"help": "windows per step (default: the preset's)"})
     steps_per_epoch: int | None = field(default=None, metadata={"help": "steps per epoch (default: train frames / batch)"})
     features: str = field(default="none", metadata={"help": "feature-cache tag, or 'none' (no world features)"})
@@ -48,7 +52,8 @@ class Args:
                                 metadata={"help": "variants to run (keys of torchrl_riskworld.ABLATIONS)",
                                           "choices": tuple(ABLATIONS), "nargs": "+"})  # fmt: skip
     seed: int = field(default=0, metadata={"help": "seed of every variant"})
-    split: str = field(default="test", metadata={"help": "split evaluated", "choices": ("val", "test")})
+    split: str = field(default="test", metadata={"help": "split evaluated (another split into the same OUT reuses "
+                                                  "the trained variants)", "choices": ("val", *TEST_SPLITS)})
     eval_batch_size: int = field(default=256, metadata={"help": "windows per forward in evaluation"})
     progress: bool = field(default=True, metadata={"help": "tqdm progress bars"})
 
@@ -63,7 +68,7 @@ def train_argv(args: Args, name: str) -> list[str]:
     argv = ["--data", args.data, "--out", str(Path(args.out) / name / "train"), "--preset", args.preset,
             "--ablation", name, "--features", args.features, "--seed", str(args.seed),
             "--progress" if args.progress else "--no-progress"]  # fmt: skip
-    for option in ("epochs", "batch_size", "steps_per_epoch"):
+    for option in ("epochs", "horizon", "batch_size", "steps_per_epoch"):
         if getattr(args, option) is not None:
             argv += ["--" + option.replace("_", "-"), str(getattr(args, option))]
     return argv
@@ -72,9 +77,16 @@ def train_argv(args: Args, name: str) -> list[str]:
 def settings(args: Args) -> dict:
     """What every variant shares; a rerun into the same OUT must have the same."""
     shared = dataclasses.asdict(args)
-    for name in ("variants", "out", "progress", "eval_batch_size"):
+    for name in ("variants", "out", "progress", "eval_batch_size", "split"):
         shared.pop(name)
+    if shared["horizon"] is None:  # as before the option existed
+        shared.pop("horizon")
     return shared
+
+
+def split_suffix(split: str) -> str:
+    """Where a split's evaluations go: ``eval``, ``ablations.json``, ``table3.md`` for test, ``..._{split}`` else."""
+    return "" if split == "test" else f"_{split}"
 
 
 def effective_config(cfg):
@@ -88,14 +100,15 @@ def run_variant(args: Args, name: str) -> dict:
     argv = train_argv(args, name)
     epochs = training.make_config(training.parse_args(argv)).epochs
     run = Path(args.out) / name
-    last, best, metrics_path = run / "train" / "last.pt", run / "train" / "best.pt", run / "eval" / "metrics.json"
+    eval_dir = run / f"eval{split_suffix(args.split)}"
+    last, best, metrics_path = run / "train" / "last.pt", run / "train" / "best.pt", eval_dir / "metrics.json"
     trained = last.is_file() and best.is_file() and load_checkpoint(last)["epoch"] >= epochs
     if trained and metrics_path.is_file():
         print(f"{name}: finished before, skipped")
         return json.loads(metrics_path.read_text())[METHOD]
     if not trained:
         training.main(argv + (["--resume"] if last.is_file() else []))
-    results = evaluate(best, args.data, split=args.split, out=run / "eval", baselines=(),
+    results = evaluate(best, args.data, split=args.split, out=eval_dir, baselines=(),
                        batch_size=args.eval_batch_size, progress=args.progress)  # fmt: skip
     return results[METHOD]
 
@@ -104,7 +117,7 @@ def main(argv: list[str] | None = None) -> Path:
     """Run the variants; returns the path of ``ablations.json``."""
     args = parse_args(argv)
     out = Path(args.out)
-    summary_path = out / "ablations.json"
+    summary_path = out / f"ablations{split_suffix(args.split)}.json"
     summary = {"settings": settings(args), "variants": {}, "skipped": {}}
     if summary_path.is_file():
         previous = json.loads(summary_path.read_text())
@@ -126,7 +139,7 @@ def main(argv: list[str] | None = None) -> Path:
         write_json_atomic(summary_path, summary)  # after every variant: an interruption loses nothing
     write_json_atomic(summary_path, summary)
     table = ablation_table(summary["variants"], summary["skipped"])
-    write_text_atomic(out / "table3.md", table + "\n")
+    write_text_atomic(out / f"table3{split_suffix(args.split)}.md", table + "\n")
     print(table)
     return summary_path
 

@@ -108,6 +108,7 @@ def clips():
         actor(1, CAR, (35.0, 2.0), 0.3, (11.0, 3.0), (4.5, 1.9)),
         actor(2, PEDESTRIAN, (15.0, -6.0), 1.6, (0.0, 1.4), (0.6, 0.6), frames=range(1, 10)),
         actor(3, CAR, (45.0, 5.0), 0.35, (12.0, 3.0), (4.5, 1.9)),
+        actor(4, MOTORCYCLE, (30.0, -2.0), 0.1, (13.0, 0.0), (2.2, 0.9)),  # a two-wheeler: its base_type
     ], perception=True)  # fmt: skip
     return [
         (interactive, annotation("highway-lanes3_00000_s11_clear_", "interactive", [7], (4, 8), "test")),

@@ -22,7 +22,9 @@ from torchrl_riskworld.data.riskbench import (
 )
 
 SHARED = Path(__file__).resolve().parents[2].parent / "shared" / "fixtures" / "riskbench"
-CAR, TRUCK, PEDESTRIAN, OBSTACLE = (keys.OBJECT_CATEGORIES.index(n) for n in ("car", "truck", "pedestrian", "obstacle"))
+CAR, TRUCK, PEDESTRIAN, OBSTACLE, MOTORCYCLE, BICYCLE = (
+    keys.OBJECT_CATEGORIES.index(n) for n in ("car", "truck", "pedestrian", "obstacle", "motorcycle", "bicycle")
+)
 
 EGO = 100
 CAR_ID = 65536 + 1234  # ≥ 65536: GT_risk and bbox.json name it 1234 (RiskBench compares ids modulo 65536)
@@ -470,8 +472,10 @@ def test_real_sample_scenario(tmp_path):
     # README counts: 11 vehicles (the ego among them), 19 pedestrians, 157 obstacles; 15 traffic lights left out
     assert td.get(keys.CLIP_ACTOR_ID).shape == (1, 10 + 19 + 157)
     assert int((category == PEDESTRIAN).sum()) == 19 and int((category == OBSTACLE).sum()) == 157
-    assert int((category == CAR).sum()) + int((category == TRUCK).sum()) == 10
+    assert int((category == CAR).sum()) + int((category == TRUCK).sum()) == 8
     assert int((category == TRUCK).sum()) == 1  # the 10.3 m vehicle.mitsubishi.fusorosa
+    # the Vespa and the Diamondback bike, by their blueprints' base_type
+    assert int((category == MOTORCYCLE).sum()) == 1 and int((category == BICYCLE).sum()) == 1
     assert td.get(keys.CLIP_ACTOR_PRESENT).all()
     assert ann.risk_actor_ids == [int(first_cone)] and ann.split == "test" and ann.layout_id == "10"
 

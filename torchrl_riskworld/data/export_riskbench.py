@@ -305,10 +305,10 @@ def export_clip(td: TensorDictBase, annotation: ClipAnnotation, out: str | os.Pa
 
     * equal (float32, up to rounding): frame, every ego key, actor id, present, xy, velocity, length,
       width; heading modulo 2π; category where present for car, truck (the loader's length rule,
-      truck over 6.5 m, is the generator's), pedestrian and obstacle;
+      truck over 6.5 m, is the generator's), motorcycle and bicycle (the ``base_type`` written),
+      pedestrian and obstacle;
     * mapped: ``box_visible`` = the actors ``bbox.json`` lists, ``box`` = the clip's where both flags
-      are set, else 0; motorcycle and bicycle come back as car or truck (``base_type`` is written, the
-      loader does not read it); where absent, category is the actor's (a clip holds 0);
+      are set, else 0; where absent, category is the actor's (a clip holds 0);
     * lost: the perception keys (``detected`` comes back as ``box_visible``, observed xy and velocity
       are gone), RGB frames, actors never present, an obstacle's motion, and the annotation's
       ``road_family``, ``split`` (RiskBench's by-map rule applies), ``seed``, ``source``, ``extra``.

@@ -396,6 +396,20 @@ def _fill_missing(values: list[float | None]) -> list[float]:
     return out
 
 
+def vehicle_category(attribute: dict | None, longest: float) -> str:
+    """A vehicle's category: its blueprint's ``base_type`` when it is a two-wheeler, else "truck" when its
+    longest footprint exceeds :data:`TRUCK_MIN_LENGTH` [m], else "car".
+
+    Examples:
+        >>> vehicle_category({"attributes": {"base_type": "motorcycle"}}, 2.2), vehicle_category(None, 10.3)
+        ('motorcycle', 'truck')
+    """
+    base_type = ((attribute or {}).get("attributes") or {}).get("base_type", "")
+    if base_type in ("motorcycle", "bicycle"):
+        return base_type
+    return "truck" if longest > TRUCK_MIN_LENGTH else "car"
+
+
 def _collect_attributes(attributes: dict, path: Path) -> dict[str, dict]:
     groups = {}
     for kind in ("vehicle", "pedestrian", "obstacle", "traffic_light"):
@@ -423,7 +437,8 @@ def load_riskbench_scenario(
     * Vehicles: ``location``, ``rotation.yaw``, ``velocity`` of each record; length/width from the
       record's ``cord_bounding_box`` (CARLA reports a zero extent for two-wheelers), else
       ``actor_attribute.json``'s ``bounding_box.extent`` × 2. Category "truck" when the longest
-      footprint over the clip exceeds :data:`TRUCK_MIN_LENGTH` [m], else "car" (two-wheelers too).
+      footprint over the clip exceeds :data:`TRUCK_MIN_LENGTH` [m], else "car"; "motorcycle" or
+      "bicycle" when ``actor_attribute.json`` gives that ``base_type`` (:func:`vehicle_category`).
     * Pedestrians: as vehicles, but the heading is ``control.direction`` (walkers have no
       rotation), else the velocity direction, else the last known heading; size from the extent
       × 2 when the corners are implausible.
@@ -626,7 +641,7 @@ def load_riskbench_scenario(
             category[:, m] = _CATEGORY["pedestrian"]
         else:
             longest = max(size[0] for size in track.size if size is not None)
-            category[:, m] = _CATEGORY["truck" if longest > TRUCK_MIN_LENGTH else "car"]
+            category[:, m] = _CATEGORY[vehicle_category(groups["vehicle"].get(str(actor_id)), longest)]
 
     # --- boxes ---
     bbox_path = scenario_dir / "bbox.json"
