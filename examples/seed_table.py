@@ -1,0 +1,118 @@
+"""Table 2 / Table 3 rows over training seeds: mean and 95 % interval of each method's metrics.
+
+    python examples/seed_table.py \
+        --row RiskWorld RiskWorld runs/s0/eval/metrics.json runs/s1/eval/metrics.json runs/s2/eval/metrics.json \
+        --row "w/o future rollout" RiskWorld runs/s0/abl/no_future_rollout/eval/metrics.json ... \
+        --split test test_novel --out runs/seeds.md
+
+Each ``--row LABEL METHOD FILE [FILE ...]`` reads ``METHOD``'s metrics from one ``metrics.json`` per
+seed (either layout of the evaluation CLIs: ``{"splits": {split: {method: ...}}}`` or ``{method: ...}``
+for one split, read as ``test``). The interval is Student's t over the seeds (n - 1 degrees of freedom):
+mean ± t · sd / √n; a method that does not depend on the seed (a rule) has an interval of 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+from torchrl_riskworld.data.atomic import write_json_atomic, write_text_atomic
+from torchrl_riskworld.data.clip import TEST_SPLITS
+from torchrl_riskworld.evaluation.report import metrics_by_split
+
+#: Two-sided 97.5 % quantiles of Student's t, by degrees of freedom.
+T_975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228}
+#: The columns: (header, scenario type or "all", metric key).
+COLUMNS = (("I F1", "interactive", "f1"), ("C F1", "collision", "f1"), ("O F1", "obstacle", "f1"),
+           ("N FA", "non-interactive", "FA"), ("All F1", "all", "f1"))  # fmt: skip
+
+
+def interval(values: list[float]) -> tuple[float, float]:
+    """(mean, half-width of the 95 % t-interval); half-width 0 for one value.
+
+    Examples:
+        >>> mean, half = interval([0.80, 0.84, 0.82])
+        >>> round(mean, 3), round(half, 3)
+        (0.82, 0.05)
+    """
+    n = len(values)
+    mean = sum(values) / n
+    if n < 2:
+        return mean, 0.0
+    sd = math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1))
+    return mean, T_975.get(n - 1, 1.96) * sd / math.sqrt(n)
+
+
+def read_row(method: str, files: list[str], split: str) -> dict[str, list[float]] | None:
+    """Every column's value per seed, or None when a file has no such split (or method)."""
+    values: dict[str, list[float]] = {header: [] for header, _, _ in COLUMNS}
+    for file in files:
+        by_split = metrics_by_split(json.loads(Path(file).read_text()))
+        metrics = by_split.get(split, {}).get(method)
+        if metrics is None:
+            return None
+        for header, scenario_type, key in COLUMNS:
+            value = metrics.get(scenario_type, {}).get(key)
+            if value is None or not math.isfinite(value):
+                raise SystemExit(f"error: {file}: {method} has no finite {scenario_type} {key} on {split}")
+            values[header].append(float(value))
+    return values
+
+
+def table(rows: list[tuple[str, str, list[str]]], split: str) -> tuple[str, dict]:
+    """The markdown table of one split (percentages, mean ± 95 % half-width) and its numbers."""
+    lines = ["| Method | seeds | " + " | ".join(header for header, _, _ in COLUMNS) + " |",
+             "|---|---|" + "---|" * len(COLUMNS)]  # fmt: skip
+    numbers = {}
+    for label, method, files in rows:
+        values = read_row(method, files, split)
+        if values is None:
+            continue
+        cells = {header: interval(v) for header, v in values.items()}
+        numbers[label] = {
+            header: {"mean": m, "half_width": h, "values": values[header]} for header, (m, h) in cells.items()
+        }
+        lines.append(
+            f"| {label} | {len(files)} | "
+            + " | ".join(f"{100 * m:.1f} ± {100 * h:.1f}" for m, h in cells.values())
+            + " |"
+        )
+    return "\n".join(lines), numbers
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="seed_table.py", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    parser.add_argument("--row", nargs="+", action="append", required=True, metavar="LABEL METHOD FILE",
+                        help="a row: its label, the method's key in metrics.json, one metrics.json per seed")  # fmt: skip
+    parser.add_argument(
+        "--split", nargs="+", default=list(TEST_SPLITS), help="splits (default: test test_novel)"
+    )
+    parser.add_argument(
+        "--out", type=Path, default=None, help="write the tables (markdown) and OUT.json here"
+    )
+    args = parser.parse_args(argv)
+    rows = []
+    for row in args.row:
+        if len(row) < 3:
+            parser.error(f"--row needs LABEL METHOD FILE [FILE ...], got {row}")
+        missing = [file for file in row[2:] if not Path(file).is_file()]
+        if missing:
+            parser.error(f"no such file: {', '.join(missing)}")
+        rows.append((row[0], row[1], row[2:]))
+    text, numbers = [], {}
+    for split in args.split:
+        markdown, numbers[split] = table(rows, split)
+        text += [f"### {split} (mean ± 95 % interval over seeds, %)", "", markdown, ""]
+    print("\n".join(text))
+    if args.out is not None:
+        write_text_atomic(args.out, "\n".join(text))
+        write_json_atomic(args.out.with_suffix(".json"), numbers)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,41 @@
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+SCRIPT = Path(__file__).resolve().parents[2] / "examples" / "seed_table.py"
+
+
+def load_script():
+    spec = importlib.util.spec_from_file_location("seed_table_example", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules.setdefault("seed_table_example", module)
+    spec.loader.exec_module(module)
+    return module
+
+
+def metrics(f1, fa):
+    types = {t: {"f1": f1} for t in ("interactive", "collision", "obstacle")}
+    return {"RiskWorld": {**types, "non-interactive": {"FA": fa}, "all": {"f1": f1}}}
+
+
+def test_mean_and_interval_over_seeds(tmp_path, capsys):
+    script = load_script()
+    files = []
+    for seed, f1 in enumerate((0.80, 0.84, 0.82)):
+        path = tmp_path / f"s{seed}.json"
+        # one file in the split layout, the others in the flat one-split layout (read as test)
+        body = {"splits": {"test": metrics(f1, 0.02), "test_novel": metrics(f1 - 0.1, 0.03)}} if seed == 0 else metrics(f1, 0.02)
+        path.write_text(json.dumps(body))
+        files.append(str(path))
+    out = tmp_path / "table.md"
+    assert script.main(["--row", "RiskWorld", "RiskWorld", *files, "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    # mean 82.0, sd 2.0, t(2) = 4.303: half-width 4.303 * 2 / sqrt(3) = 5.0
+    assert "| RiskWorld | 3 | 82.0 ± 5.0 | 82.0 ± 5.0 | 82.0 ± 5.0 | 2.0 ± 0.0 | 82.0 ± 5.0 |" in text
+    numbers = json.loads(out.with_suffix(".json").read_text())
+    assert "RiskWorld" not in numbers["test_novel"]  # two seeds have no test_novel: the row is left out there
+    with pytest.raises(SystemExit):
+        script.main(["--row", "RiskWorld", "RiskWorld", str(tmp_path / "missing.json")])
