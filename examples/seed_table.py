@@ -6,8 +6,9 @@
         --split test test_novel --out runs/seeds.md
 
 Each ``--row LABEL METHOD FILE [FILE ...]`` reads ``METHOD``'s metrics from one ``metrics.json`` per
-seed (either layout of the evaluation CLIs: ``{"splits": {split: {method: ...}}}`` or ``{method: ...}``
-for one split, read as ``test``). The interval is Student's t over the seeds (n - 1 degrees of freedom):
+seed (either layout of the evaluation CLIs: ``{"splits": {split: {method: ...}}}``, or ``{method: ...}``
+for one split, read as the split ``--as-split`` names, ``test`` by default; ``examples/ablations.py
+--split test_novel`` writes that layout for test_novel). The interval is Student's t over the seeds (n - 1 degrees of freedom):
 mean ± t · sd / √n; a method that does not depend on the seed (a rule) has an interval of 0.
 """
 
@@ -26,8 +27,13 @@ from torchrl_riskworld.evaluation.report import metrics_by_split
 #: Two-sided 97.5 % quantiles of Student's t, by degrees of freedom.
 T_975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228}
 #: The columns: (header, scenario type or "all", metric key).
-COLUMNS = (("I F1", "interactive", "f1"), ("C F1", "collision", "f1"), ("O F1", "obstacle", "f1"),
-           ("N FA", "non-interactive", "FA"), ("All F1", "all", "f1"))  # fmt: skip
+COLUMNS = (
+    ("I F1", "interactive", "f1"),
+    ("C F1", "collision", "f1"),
+    ("O F1", "obstacle", "f1"),
+    ("N FA", "non-interactive", "FA"),
+    ("All F1", "all", "f1"),
+)
 
 
 def interval(values: list[float]) -> tuple[float, float]:
@@ -46,11 +52,14 @@ def interval(values: list[float]) -> tuple[float, float]:
     return mean, T_975.get(n - 1, 1.96) * sd / math.sqrt(n)
 
 
-def read_row(method: str, files: list[str], split: str) -> dict[str, list[float]] | None:
+def read_row(
+    method: str, files: list[str], split: str, as_split: str = "test"
+) -> dict[str, list[float]] | None:
     """Every column's value per seed, or None when a file has no such split (or method)."""
     values: dict[str, list[float]] = {header: [] for header, _, _ in COLUMNS}
     for file in files:
-        by_split = metrics_by_split(json.loads(Path(file).read_text()))
+        raw = json.loads(Path(file).read_text())
+        by_split = metrics_by_split(raw) if "splits" in raw else {as_split: raw}
         metrics = by_split.get(split, {}).get(method)
         if metrics is None:
             return None
@@ -62,13 +71,15 @@ def read_row(method: str, files: list[str], split: str) -> dict[str, list[float]
     return values
 
 
-def table(rows: list[tuple[str, str, list[str]]], split: str) -> tuple[str, dict]:
+def table(rows: list[tuple[str, str, list[str]]], split: str, as_split: str = "test") -> tuple[str, dict]:
     """The markdown table of one split (percentages, mean ± 95 % half-width) and its numbers."""
-    lines = ["| Method | seeds | " + " | ".join(header for header, _, _ in COLUMNS) + " |",
-             "|---|---|" + "---|" * len(COLUMNS)]  # fmt: skip
+    lines = [
+        "| Method | seeds | " + " | ".join(header for header, _, _ in COLUMNS) + " |",
+        "|---|---|" + "---|" * len(COLUMNS),
+    ]
     numbers = {}
     for label, method, files in rows:
-        values = read_row(method, files, split)
+        values = read_row(method, files, split, as_split)
         if values is None:
             continue
         cells = {header: interval(v) for header, v in values.items()}
@@ -84,13 +95,21 @@ def table(rows: list[tuple[str, str, list[str]]], split: str) -> tuple[str, dict
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="seed_table.py", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
-    parser.add_argument("--row", nargs="+", action="append", required=True, metavar="LABEL METHOD FILE",
-                        help="a row: its label, the method's key in metrics.json, one metrics.json per seed")  # fmt: skip
+    parser = argparse.ArgumentParser(
+        prog="seed_table.py", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument(
+        "--row",
+        nargs="+",
+        action="append",
+        required=True,
+        metavar="LABEL METHOD FILE",
+        help="a row: its label, the method's key in metrics.json, one metrics.json per seed",
+    )
     parser.add_argument(
         "--split", nargs="+", default=list(TEST_SPLITS), help="splits (default: test test_novel)"
     )
+    parser.add_argument("--as-split", default="test", help="the split of one-split (flat) metrics.json files")
     parser.add_argument(
         "--out", type=Path, default=None, help="write the tables (markdown) and OUT.json here"
     )
@@ -105,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
         rows.append((row[0], row[1], row[2:]))
     text, numbers = [], {}
     for split in args.split:
-        markdown, numbers[split] = table(rows, split)
+        markdown, numbers[split] = table(rows, split, args.as_split)
         text += [f"### {split} (mean ± 95 % interval over seeds, %)", "", markdown, ""]
     print("\n".join(text))
     if args.out is not None:

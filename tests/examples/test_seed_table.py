@@ -37,5 +37,8 @@ def test_mean_and_interval_over_seeds(tmp_path, capsys):
     assert "| RiskWorld | 3 | 82.0 ± 5.0 | 82.0 ± 5.0 | 82.0 ± 5.0 | 2.0 ± 0.0 | 82.0 ± 5.0 |" in text
     numbers = json.loads(out.with_suffix(".json").read_text())
     assert "RiskWorld" not in numbers["test_novel"]  # two seeds have no test_novel: the row is left out there
+    # One-split files of test_novel evaluations (examples/ablations.py --split test_novel) are read with --as-split.
+    assert script.main(["--row", "R", "RiskWorld", *files[1:], "--split", "test_novel", "--as-split", "test_novel"]) == 0
+    assert "| R | 2 | 83.0 ± 12.7 |" in capsys.readouterr().out
     with pytest.raises(SystemExit):
         script.main(["--row", "RiskWorld", "RiskWorld", str(tmp_path / "missing.json")])
