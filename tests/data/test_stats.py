@@ -17,11 +17,13 @@ def dataset(tmp_path_factory):
 
 def test_summary_counts_and_distances(dataset):
     numbers = summary(dataset)
-    assert numbers["collision"]["splits"] == {"train": 1, "val": 0, "test": 1}
+    assert numbers["collision"]["splits"] == {"train": 1, "val": 0, "test": 1, "test_novel": 0}
     assert numbers["interactive"]["objects_per_frame"] == {"mean": 2.0, "min": 2.0, "max": 2.0}
     assert numbers["collision"]["risk_distance_m"] == pytest.approx({"mean": 5.0, "min": 3.0, "max": 7.0})
     assert numbers["obstacle"]["frames_per_clip"] is None and numbers["non-interactive"]["risk_distance_m"] is None
-    assert "| collision | 1 | 0 | 1 | 4.0 (min 4.0, max 4.0) | 1.0 (min 1.0, max 1.0) | 5.0 (min 3.0, max 7.0) |" in (
+    # without camera detections, perceived = recorded; a collision clip has no behaviour window
+    assert ("| collision | 1 | 0 | 1 | 0 | 4.0 (min 4.0, max 4.0) | 1.0 (min 1.0, max 1.0) | 1.0 (min 1.0, max 1.0) | - "
+            "| 5.0 (min 3.0, max 7.0) |") in (
         stats(dataset)
     )
 

@@ -46,6 +46,7 @@ Examples:
     >>> from torchrl.envs.utils import check_env_specs
     >>> from torchrl_riskworld import RiskWorldConfig, make_dummy_batch, make_riskworld
     >>> cfg = RiskWorldConfig.tiny(action_dim=2, use_world_features=False)
+    >>> _ = torch.manual_seed(0)  # an untrained model: whether it imagines a collision depends on its weights
     >>> model = make_riskworld(cfg).eval()
     >>> scene = make_dummy_batch(cfg, [1], generator=torch.Generator().manual_seed(0))
     >>> env = ObjectImaginationEnv(model, scene=scene, batch_size=[3])
