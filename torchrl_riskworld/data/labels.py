@@ -233,8 +233,18 @@ def reaction_window(factual: EgoTrack, counterfactual: EgoTrack, thresholds: Cau
 
 
 def strongest_reaction(factual: EgoTrack, counterfactual: EgoTrack, window: tuple[int, int],
-                       thresholds: CausalThresholds = DEFAULT_CAUSAL) -> int:  # fmt: skip
-    """The frame of ``window`` at which the factual ego's acceleration departs most from the counterfactual's."""
+                       thresholds: CausalThresholds = DEFAULT_CAUSAL, *, allowed: Tensor | None = None) -> int | None:  # fmt: skip
+    """The frame of ``window`` at which the factual ego's acceleration departs most from the counterfactual's.
+
+    ``allowed`` ([T] bool): only these frames count (e.g. where the risk actor is recorded); None
+    when none of the window's frames is allowed.
+    """
     _, gap = reaction_frames(factual, counterfactual, thresholds)
     a, b = window
-    return a + int(gap[a : b + 1].abs().argmax())
+    strength = gap[a : b + 1].abs()
+    if allowed is not None:
+        mask = allowed[a : b + 1]
+        if not bool(mask.any()):
+            return None
+        strength = strength.masked_fill(~mask, -1.0)
+    return a + int(strength.argmax())

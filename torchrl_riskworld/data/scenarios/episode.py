@@ -15,7 +15,7 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_riskworld import keys
-from torchrl_riskworld.data.clip import ClipAnnotation
+from torchrl_riskworld.data.clip import ClipAnnotation, CorruptClipError, validate_clip
 from torchrl_riskworld.data.labels import DEFAULT_CAUSAL, CausalThresholds, EgoTrack
 from torchrl_riskworld.data.perception import DEFAULT_CAMERA, CameraConfig, camera_perception
 from torchrl_riskworld.data.scenarios import collision, interactive, non_interactive, obstacle
@@ -209,7 +209,13 @@ def generate_clip(
         if camera is not None:
             generator = torch.Generator().manual_seed(zlib.crc32(f"camera:{sub_seed}".encode()))
             clip.update(camera_perception(clip, camera, generator=generator))
-        return clip, _annotation(event, sim, scenario_type, layout, index, seed, attempt)
+        annotation = _annotation(event, sim, scenario_type, layout, index, seed, attempt)
+        try:  # e.g. a critical frame cut to the clip's end where the risk actor is not recorded
+            validate_clip(clip, annotation)
+        except CorruptClipError as err:
+            reasons.append(f"attempt {attempt}: the cut clip is inconsistent ({err})")
+            continue
+        return clip, annotation
     raise GenerationFailed(
         f"no {scenario_type} clip on {layout.layout_id} for seed {seed} after {max_attempts} attempts:\n  "
         + "\n  ".join(reasons)

@@ -9,6 +9,7 @@ the ego's *entry*. Labels come from the cause (:func:`annotate`).
 
 from __future__ import annotations
 
+from torchrl_riskworld import keys
 from torchrl_riskworld.data.labels import (
     CausalThresholds,
     EgoTrack,
@@ -177,7 +178,11 @@ def annotate(full, script: Script, actor_slots: list[int], factual: EgoTrack, re
     window = reaction_window(factual, counterfactual, thresholds, onset=script.onset)
     if window is None:
         raise Rejected("the ego never reacted to the scripted actor")
-    critical = strongest_reaction(factual, counterfactual, window, thresholds)
+    # The critical frame is one where the risk actor is recorded (RiskBench anchors PIC at its frames).
+    recorded = full.get(keys.CLIP_ACTOR_PRESENT)[:, actor_slots[0]]
+    critical = strongest_reaction(factual, counterfactual, window, thresholds, allowed=recorded)
+    if critical is None:
+        raise Rejected("the risk actor is not recorded during the ego's reaction")
     clip = clip_window(full.batch_size[0], *window, script.rng)
     confirm_no_other_cause(factual, replay, thresholds, perceive="risk", until=clip[1])
     return Event(script.risk, window, critical, clip)
