@@ -85,3 +85,16 @@ def test_probe_without_scikit_learn_is_a_clear_error(dataset, monkeypatch):
     monkeypatch.setitem(sys.modules, "sklearn.ensemble", None)
     with pytest.raises(ImportError, match=r"pip install 'torchrl_riskworld\[analysis\]'"):
         PresentFrameProbe.fit(spying(dataset)[0], dataset)
+
+
+def test_probe_without_ego_motion_ignores_the_ego(dataset):
+    clip = hand_clip([0.0], [closing(20.0, -10.0, 1)], ego_speed=0.0, acceleration=[-1.0])
+    assert present_features(clip, ego_motion=False).shape[-1] == len(PROBE_FEATURES) - 2
+    probe = PresentFrameProbe.fit_without_ego_motion(spying(dataset)[0], dataset, max_iter=20)
+    assert not probe.ego_motion and probe.parameters["ego_motion"] is False
+    assert probe.name == "Present-frame probe (no ego motion)"
+    clip, annotation = spying(dataset)[0]("test")[0]
+    before = probe.scores(clip, annotation)
+    braking = clip.clone()  # the ego brakes harder: its speed enters the relative velocities, its acceleration nothing
+    braking.set(keys.CLIP_EGO_ACCELERATION, braking.get(keys.CLIP_EGO_ACCELERATION) - 5.0)
+    torch.testing.assert_close(probe.scores(braking, annotation), before)

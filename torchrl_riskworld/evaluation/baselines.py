@@ -249,8 +249,13 @@ BASELINES = {
     "range10": RangeBaseline(10.0),
     "kalman": KalmanBaseline(),
 }
-#: Rows whose parameters are fitted on train / val first: ``cls.fit(clips, metadata, perception=...)``.
-FITTED = {"ttc": TTCRule, "probe": PresentFrameProbe, "future": FutureReference}
+#: Rows whose parameters are fitted on train / val first: ``fit(clips, metadata, perception=...)``.
+FITTED = {
+    "ttc": TTCRule.fit,
+    "probe": PresentFrameProbe.fit,
+    "probe_no_ego": PresentFrameProbe.fit_without_ego_motion,  # how much the ego's own reaction gives away
+    "future": FutureReference.fit,
+}
 #: Every method of Table 2, in its row order.
 METHODS = (*BASELINES, *FITTED)
 
@@ -264,7 +269,7 @@ def default_methods() -> list[str]:
         "(pip install 'torchrl_riskworld[analysis]')",
         file=sys.stderr,
     )
-    return [name for name in METHODS if name != "probe"]
+    return [name for name in METHODS if not name.startswith("probe")]
 
 
 def build_methods(
@@ -286,7 +291,7 @@ def build_methods(
         if name in BASELINES:
             methods[name] = replace(BASELINES[name], perception=perception)
         elif name in FITTED:
-            methods[name] = FITTED[name].fit(clips, data, perception=perception)
+            methods[name] = FITTED[name](clips, data, perception=perception)
         else:
             raise KeyError(f"unknown method {name!r}; expected one of {METHODS}")
     return methods

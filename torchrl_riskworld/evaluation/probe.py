@@ -53,12 +53,16 @@ PROBE_FEATURES = (
     "ego_speed",  # [m/s]
     "ego_acceleration",  # [m/s²]
 )
+#: The last features: the ego's own motion (its reaction is visible there), left out by ``ego_motion=False``.
+EGO_MOTION_FEATURES = ("ego_speed", "ego_acceleration")
 #: The TTC feature's value when the boxes do not meet within the TTC horizon [s].
 TTC_CAP = 10.0
 
 
-def present_features(clip: TensorDictBase, perception: str = "camera") -> Tensor:
+def present_features(clip: TensorDictBase, perception: str = "camera", *, ego_motion: bool = True) -> Tensor:
     """Every actor slot's :data:`PROBE_FEATURES` at each frame, from that frame alone.
+
+    ``ego_motion=False`` leaves out :data:`EGO_MOTION_FEATURES` (F = 16): what the actors alone show.
 
     Shapes:
         clip: batch size [T] with M actor slots. Returns [T, M, F] float32 (meaningless where the
@@ -84,7 +88,7 @@ def present_features(clip: TensorDictBase, perception: str = "camera") -> Tensor
         ttc.unsqueeze(-1),
         torch.stack((speed, clip.get(keys.CLIP_EGO_ACCELERATION).float()), -1).unsqueeze(1).expand(T, M, 2),
     )
-    return torch.cat(columns, dim=-1)  # [T, M, F]
+    return torch.cat(columns if ego_motion else columns[:-1], dim=-1)  # [T, M, F]
 
 
 def _classifier(random_state: int, max_iter: int):
@@ -105,7 +109,9 @@ def _one_thread():
     return threadpool_limits(limits=1)
 
 
-def training_pairs(clips: Sequence[LoadedClip], perception: str = "camera") -> tuple[np.ndarray, np.ndarray]:
+def training_pairs(
+    clips: Sequence[LoadedClip], perception: str = "camera", *, ego_motion: bool = True
+) -> tuple[np.ndarray, np.ndarray]:
     """Features and labels y_t^i of every perceived (frame, candidate) pair of ``clips``.
 
     Shapes:
@@ -114,10 +120,11 @@ def training_pairs(clips: Sequence[LoadedClip], perception: str = "camera") -> t
     features, labels = [], []
     for clip, annotation in clips:
         mask = perceived(clip, perception)[0]
-        features.append(present_features(clip, perception)[mask])
+        features.append(present_features(clip, perception, ego_motion=ego_motion)[mask])
         labels.append(pair_targets(clip, annotation)[mask])
     if not features:
-        return np.zeros((0, len(PROBE_FEATURES)), np.float32), np.zeros(0, bool)
+        width = len(PROBE_FEATURES) - (0 if ego_motion else len(EGO_MOTION_FEATURES))
+        return np.zeros((0, width), np.float32), np.zeros(0, bool)
     return torch.cat(features).numpy(), torch.cat(labels).numpy()
 
 
@@ -152,16 +159,20 @@ class PresentFrameProbe:
         threshold: η on the predicted probability (chosen on val by :meth:`fit`).
         perception: ``"camera"`` or ``"oracle"``.
         parameters: what :meth:`fit` chose and trained on, stored beside the scores.
+        ego_motion: whether the features include the ego's speed and acceleration (the ego's own
+            reaction); the row without them measures what the other actors' frame-t states alone give.
     """
 
     estimator: object
     threshold: float = 0.5
     perception: str = "camera"
     parameters: dict = field(default_factory=dict)
+    ego_motion: bool = True
 
     @property
     def name(self) -> str:
-        return method_label("Present-frame probe", self.perception)
+        base = "Present-frame probe" if self.ego_motion else "Present-frame probe (no ego motion)"
+        return method_label(base, self.perception)
 
     def scores(self, clip: TensorDictBase, annotation=None) -> Tensor:
         """P(y_t^i = 1) of every perceived candidate from its frame-t features; 0 for the others.
@@ -172,7 +183,7 @@ class PresentFrameProbe:
         mask = perceived(clip, self.perception)[0]
         out = torch.zeros(mask.shape, dtype=torch.float64)
         if mask.any():
-            x = present_features(clip, self.perception)[mask].numpy()
+            x = present_features(clip, self.perception, ego_motion=self.ego_motion)[mask].numpy()
             with _one_thread():
                 probability = self.estimator.predict_proba(x)[:, 1]
             out[mask] = torch.from_numpy(probability.astype(np.float64))
@@ -195,6 +206,7 @@ class PresentFrameProbe:
         random_state: int = 0,
         max_iter: int = 200,
         grid: Sequence[float] = DEFAULT_GRID,
+        ego_motion: bool = True,
     ) -> PresentFrameProbe:
         """Train on ``clips(train_split)``, choose η on ``clips(val_split)`` (All-F1; ties: the smallest η).
 
@@ -207,7 +219,9 @@ class PresentFrameProbe:
             ValueError: no clip in a split, or no positive pair in train.
         """
         estimator = _classifier(random_state, max_iter)
-        x, y = training_pairs(fitting_clips(clips(train_split), train_split), perception)
+        x, y = training_pairs(
+            fitting_clips(clips(train_split), train_split), perception, ego_motion=ego_motion
+        )
         if not y.any():
             raise ValueError(f"no positive (frame, actor) pair in {train_split!r} to train the probe on")
         keep = subsample(
@@ -215,7 +229,7 @@ class PresentFrameProbe:
         )
         with _one_thread():
             estimator.fit(x[keep], y[keep])
-        probe = cls(estimator, perception=perception)
+        probe = cls(estimator, perception=perception, ego_motion=ego_motion)
         scores = scores_of(probe, fitting_clips(clips(val_split), val_split))
         index, f1 = best_threshold(scores, metadata, grid)
         chosen = {
@@ -227,11 +241,20 @@ class PresentFrameProbe:
             "train_positives": int(y[keep].sum()),
             "negatives_per_positive": negatives_per_positive,
             "random_state": random_state,
+            "ego_motion": ego_motion,
         }
-        return cls(estimator, threshold=grid[index], perception=perception, parameters=chosen)
+        return cls(
+            estimator, threshold=grid[index], perception=perception, parameters=chosen, ego_motion=ego_motion
+        )
+
+    @classmethod
+    def fit_without_ego_motion(cls, clips: SplitLoader, metadata, **kwargs) -> PresentFrameProbe:
+        """:meth:`fit` on the actors' features only (``ego_motion=False``): Table 2's diagnostic row."""
+        return cls.fit(clips, metadata, ego_motion=False, **kwargs)
 
 
 __all__ = [
+    "EGO_MOTION_FEATURES",
     "PROBE_FEATURES",
     "PresentFrameProbe",
     "TTC_CAP",
