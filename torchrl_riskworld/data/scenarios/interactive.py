@@ -142,10 +142,11 @@ def intersection(script: Script) -> None:
     if family == "crossing":  # a vehicle with the right of way crosses the ego's path as it arrives
         script.risk.append(crossing_vehicle(script, arm, time_to_crossing, offset=script.uniform(-4.0, 4.0)))
     elif family == "left_turn_across":  # the oncoming vehicle turns left across the ego without yielding
-        script.risk.append(left_turner(script, time_to_crossing - script.uniform(0.3, 1.0), yields=False))
+        # It enters the box 1.5-2.5 s before the ego reaches it: the ego sees it turn across its lane and brakes.
+        script.risk.append(left_turner(script, time_to_crossing - script.uniform(1.5, 2.5), yields=False))
     else:  # someone on the crosswalk just before the box: the ego stops for them
         category = "pedestrian" if family == "pedestrian_crossing" else "bicycle"
-        script.risk.append(crossing_walker(script, script.draw((0.5, 2.0), (0.0, 0.5)), ego_speed=ego_speed,
+        script.risk.append(crossing_walker(script, script.draw((0.5, 2.0), (2.0, 3.0)), ego_speed=ego_speed,
                                            category=category))  # fmt: skip
     populate_intersection(script)
     kerb_walkers(script)
