@@ -5,6 +5,9 @@
         --row "w/o future rollout" RiskWorld runs/s0/abl/no_future_rollout/eval/metrics.json ... \
         --split test test_novel --out runs/seeds.md
 
+``--analysis FILE [FILE ...]`` (one ``analysis.json`` of ``evaluation.analysis`` per seed) adds the Brier
+score of the temporal risk curve against persistence at 1, 2 and 3 s, raw and recalibrated on val.
+
 Each ``--row LABEL METHOD FILE [FILE ...]`` reads ``METHOD``'s metrics from one ``metrics.json`` per
 seed (either layout of the evaluation CLIs: ``{"splits": {split: {method: ...}}}``, or ``{method: ...}``
 for one split, read as the split ``--as-split`` names, ``test`` by default; ``examples/ablations.py
@@ -94,6 +97,32 @@ def table(rows: list[tuple[str, str, list[str]]], split: str, as_split: str = "t
     return "\n".join(lines), numbers
 
 
+def brier_table(files: list[str], seconds: tuple[int, ...] = (1, 2, 3)) -> str:
+    """Rollout and persistence Brier scores at ``seconds`` over seeds (mean ± 95 % half-width; lower is better)."""
+    lines = [
+        "| curve | horizon [s] | rollout | persistence σ(R̂_{t+1}) | rollout − persistence |",
+        "|---|---|---|---|---|",
+    ]
+    analyses = [json.loads(Path(file).read_text()) for file in files]
+    for curve, key in (("raw", "brier"), ("recalibrated on val", "brier_recalibrated")):
+        for second in seconds:
+            values = []
+            for analysis in analyses:
+                step = round(second / analysis["frame_dt"]) - 1  # index of step k = second / Δt
+                scores = analysis[key]["all"]
+                values.append((scores["rollout"][step], scores["persistence"][step]))
+            cells = [
+                interval([v[0] for v in values]),
+                interval([v[1] for v in values]),
+                interval([v[0] - v[1] for v in values]),
+            ]
+            lines.append(
+                f"| {curve} | {second} | {cells[0][0]:.3f} ± {cells[0][1]:.3f} | {cells[1][0]:.3f} ± "
+                f"{cells[1][1]:.3f} | {cells[2][0]:+.3f} ± {cells[2][1]:.3f} |"
+            )
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="seed_table.py", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -102,12 +131,19 @@ def main(argv: list[str] | None = None) -> int:
         "--row",
         nargs="+",
         action="append",
-        required=True,
+        default=[],
         metavar="LABEL METHOD FILE",
         help="a row: its label, the method's key in metrics.json, one metrics.json per seed",
     )
     parser.add_argument(
         "--split", nargs="+", default=list(TEST_SPLITS), help="splits (default: test test_novel)"
+    )
+    parser.add_argument(
+        "--analysis",
+        nargs="+",
+        default=None,
+        metavar="FILE",
+        help="analysis.json per seed (evaluation.analysis): the Brier table against persistence",
     )
     parser.add_argument("--as-split", default="test", help="the split of one-split (flat) metrics.json files")
     parser.add_argument(
@@ -123,9 +159,18 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"no such file: {', '.join(missing)}")
         rows.append((row[0], row[1], row[2:]))
     text, numbers = [], {}
-    for split in args.split:
+    if not rows and not args.analysis:
+        parser.error("nothing to tabulate: give --row or --analysis")
+    for split in args.split if rows else ():
         markdown, numbers[split] = table(rows, split, args.as_split)
         text += [f"### {split} (mean ± 95 % interval over seeds, %)", "", markdown, ""]
+    if args.analysis:
+        text += [
+            "### Brier score of the temporal risk curve (mean ± 95 % interval over seeds)",
+            "",
+            brier_table(args.analysis),
+            "",
+        ]
     print("\n".join(text))
     if args.out is not None:
         write_text_atomic(args.out, "\n".join(text))

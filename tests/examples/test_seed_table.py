@@ -27,7 +27,11 @@ def test_mean_and_interval_over_seeds(tmp_path, capsys):
     for seed, f1 in enumerate((0.80, 0.84, 0.82)):
         path = tmp_path / f"s{seed}.json"
         # one file in the split layout, the others in the flat one-split layout (read as test)
-        body = {"splits": {"test": metrics(f1, 0.02), "test_novel": metrics(f1 - 0.1, 0.03)}} if seed == 0 else metrics(f1, 0.02)
+        body = (
+            {"splits": {"test": metrics(f1, 0.02), "test_novel": metrics(f1 - 0.1, 0.03)}}
+            if seed == 0
+            else metrics(f1, 0.02)
+        )
         path.write_text(json.dumps(body))
         files.append(str(path))
     out = tmp_path / "table.md"
@@ -38,7 +42,29 @@ def test_mean_and_interval_over_seeds(tmp_path, capsys):
     numbers = json.loads(out.with_suffix(".json").read_text())
     assert "RiskWorld" not in numbers["test_novel"]  # two seeds have no test_novel: the row is left out there
     # One-split files of test_novel evaluations (examples/ablations.py --split test_novel) are read with --as-split.
-    assert script.main(["--row", "R", "RiskWorld", *files[1:], "--split", "test_novel", "--as-split", "test_novel"]) == 0
+    assert (
+        script.main(
+            ["--row", "R", "RiskWorld", *files[1:], "--split", "test_novel", "--as-split", "test_novel"]
+        )
+        == 0
+    )
     assert "| R | 2 | 83.0 ± 12.7 |" in capsys.readouterr().out
     with pytest.raises(SystemExit):
         script.main(["--row", "RiskWorld", "RiskWorld", str(tmp_path / "missing.json")])
+
+
+def test_brier_against_persistence_over_seeds(tmp_path, capsys):
+    script = load_script()
+    files = []
+    for seed, rollout in enumerate((0.20, 0.22, 0.24)):
+        curve = {"rollout": [rollout] * 60, "persistence": [0.25] * 60}
+        path = tmp_path / f"analysis{seed}.json"
+        path.write_text(
+            json.dumps({"frame_dt": 0.05, "brier": {"all": curve}, "brier_recalibrated": {"all": curve}})
+        )
+        files.append(str(path))
+    assert script.main(["--analysis", *files]) == 0
+    # mean 0.22, sd 0.02: half-width 4.303 * 0.02 / sqrt(3) = 0.050; 0.03 below persistence
+    assert "| raw | 3 | 0.220 ± 0.050 | 0.250 ± 0.000 | -0.030 ± 0.050 |" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        script.main([])
