@@ -73,7 +73,7 @@ from torchrl_riskworld.data.clip import (
     load_clip,
 )
 from torchrl_riskworld.data.labels import object_risk_target, temporal_risk_curve
-from torchrl_riskworld.data.perception import PERCEPTIONS, perceived
+from torchrl_riskworld.data.perception import check_perception, perceived
 from torchrl_riskworld.data.safe_io import load_tensors
 from torchrl_riskworld.geometry import distance, to_ego_frame, vector_to_ego_frame
 
@@ -105,11 +105,6 @@ def _check_sizes(history_len: int, horizon: int, max_objects: int, radius: float
     for name, value in (("radius", radius), ("curve_decay", curve_decay)):
         if not value > 0:
             raise ValueError(f"{name} must be > 0, got {value!r}")
-
-
-def _check_perception(perception: str) -> None:
-    if perception not in PERCEPTIONS:
-        raise ValueError(f"perception must be one of {PERCEPTIONS}, got {perception!r}")
 
 
 # ============================================================================================
@@ -479,7 +474,7 @@ class WindowTransform(Transform):
         super().__init__(in_keys=[], out_keys=[])
         self.feature_storage = feature_storage
         _check_sizes(history_len, horizon, max_objects, radius, curve_decay)
-        _check_perception(perception)
+        check_perception(perception)
         self.perception = perception
         self.history_len = history_len
         self.horizon = horizon
@@ -743,7 +738,7 @@ class ClipDataset:
             CorruptClipError: a clip (or its feature cache) is unreadable (the message names its file).
         """
         _check_sizes(history_len, horizon, max_objects, radius, curve_decay)
-        _check_perception(perception)
+        check_perception(perception)
         found = find_clips(dataset_dir, split)
         clip_dirs = [path for path, _ in found]
         # Pass 1: validate every clip and size the storage (memory maps only, dropped at once).

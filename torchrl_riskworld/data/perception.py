@@ -26,7 +26,7 @@ from torch import Tensor
 from torchrl_riskworld import keys
 from torchrl_riskworld.geometry import box_corners, distance, segment_hits_box, to_ego_frame
 
-__all__ = ["DEFAULT_CAMERA", "CameraConfig", "camera_perception", "in_field_of_view", "occluded", "perceived", "PERCEPTIONS"]
+__all__ = ["DEFAULT_CAMERA", "CameraConfig", "camera_perception", "check_perception", "in_field_of_view", "occluded", "perceived", "PERCEPTIONS"]
 
 #: Values of a ``perception`` option: ``"camera"`` reads a clip's detections (ground truth when it has none).
 PERCEPTIONS = ("camera", "oracle")
@@ -131,6 +131,12 @@ def camera_perception(clip: TensorDictBase, config: CameraConfig = DEFAULT_CAMER
     }
 
 
+def check_perception(perception: str) -> None:
+    """Raise ``ValueError`` unless ``perception`` is one of :data:`PERCEPTIONS`."""
+    if perception not in PERCEPTIONS:
+        raise ValueError(f"perception must be one of {PERCEPTIONS}, got {perception!r}")
+
+
 def perceived(clip: TensorDictBase, perception: str = "camera") -> tuple[Tensor, Tensor, Tensor]:
     """What a consumer of the clip perceives: ``(mask, xy, velocity)`` per frame and actor slot.
 
@@ -141,8 +147,7 @@ def perceived(clip: TensorDictBase, perception: str = "camera") -> tuple[Tensor,
     Shapes:
         clip: batch size [*T] with M actor slots. Returns [*T, M] bool, [*T, M, 2] [m], [*T, M, 2] [m/s].
     """
-    if perception not in PERCEPTIONS:
-        raise ValueError(f"perception must be one of {PERCEPTIONS}, got {perception!r}")
+    check_perception(perception)
     if perception == "camera" and keys.CLIP_ACTOR_DETECTED in clip.keys(include_nested=True):
         return (clip.get(keys.CLIP_ACTOR_DETECTED), clip.get(keys.CLIP_ACTOR_OBSERVED_XY),
                 clip.get(keys.CLIP_ACTOR_OBSERVED_VELOCITY))

@@ -25,7 +25,7 @@ from torchrl_riskworld.data.perception import PERCEPTIONS
 from torchrl_riskworld.evaluation.baselines import (
     BASELINES,
     METHODS,
-    SPLIT_CHOICES,
+    add_data_arguments,
     default_methods,
     evaluate_methods,
 )
@@ -134,14 +134,7 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--checkpoint", type=Path, required=True, help="checkpoint (best.pt) of the training script"
     )
-    parser.add_argument("--data", type=Path, required=True, help="dataset directory (clips/ and metadata)")
-    parser.add_argument(
-        "--split",
-        nargs="+",
-        default=list(TEST_SPLITS),
-        choices=SPLIT_CHOICES,
-        help="splits to report (default: test test_novel; a split without clips is skipped)",
-    )
+    add_data_arguments(parser)
     parser.add_argument("--out", type=Path, default=None, help="write predictions and metrics.json here")
     parser.add_argument(
         "--baselines",

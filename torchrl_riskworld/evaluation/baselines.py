@@ -375,11 +375,8 @@ def evaluate_methods(
 SPLIT_CHOICES = (*SPLITS, "all")
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="python -m torchrl_riskworld.evaluation.baselines",
-        description="Fit Table 2's baselines on train / val, score them like RiskBench on the test splits.",
-    )
+def add_data_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--data`` and ``--split``, as every command that reports Table 2 reads them."""
     parser.add_argument("--data", type=Path, required=True, help="dataset directory (clips/ and metadata)")
     parser.add_argument(
         "--split",
@@ -388,6 +385,14 @@ def main(argv: list[str] | None = None) -> int:
         choices=SPLIT_CHOICES,
         help="splits to report (default: test test_novel; a split without clips is skipped)",
     )
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m torchrl_riskworld.evaluation.baselines",
+        description="Fit Table 2's baselines on train / val, score them like RiskBench on the test splits.",
+    )
+    add_data_arguments(parser)
     parser.add_argument(
         "--methods",
         nargs="+",
