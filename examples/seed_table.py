@@ -149,7 +149,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--out", type=Path, default=None, help="write the tables (markdown) and OUT.json here"
     )
+    parser.add_argument("--force", action="store_true", help="replace an existing --out (and its .json)")
     args = parser.parse_args(argv)
+    if (
+        args.out is not None
+        and not args.force
+        and (args.out.exists() or args.out.with_suffix(".json").exists())
+    ):
+        parser.error(f"{args.out} (or its .json) exists; use --force to replace it")
     rows = []
     for row in args.row:
         if len(row) < 3:

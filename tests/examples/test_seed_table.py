@@ -40,6 +40,10 @@ def test_mean_and_interval_over_seeds(tmp_path, capsys):
     # mean 82.0, sd 2.0, t(2) = 4.303: half-width 4.303 * 2 / sqrt(3) = 5.0
     assert "| RiskWorld | 3 | 82.0 ± 5.0 | 82.0 ± 5.0 | 82.0 ± 5.0 | 2.0 ± 0.0 | 82.0 ± 5.0 |" in text
     numbers = json.loads(out.with_suffix(".json").read_text())
+    with pytest.raises(SystemExit):  # an earlier table is never replaced without --force
+        script.main(["--row", "RiskWorld", "RiskWorld", *files, "--out", str(out)])
+    assert script.main(["--row", "RiskWorld", "RiskWorld", *files, "--out", str(out), "--force"]) == 0
+    capsys.readouterr()
     assert "RiskWorld" not in numbers["test_novel"]  # two seeds have no test_novel: the row is left out there
     # One-split files of test_novel evaluations (examples/ablations.py --split test_novel) are read with --as-split.
     assert (
