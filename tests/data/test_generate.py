@@ -186,3 +186,26 @@ def test_clips_carry_the_camera_and_their_family(dataset):
                       "non-interactive": "non_interactive"}[annotation.scenario_type]
             held_out = __import__(f"torchrl_riskworld.data.scenarios.{module}", fromlist=["HELD_OUT"]).HELD_OUT
             assert annotation.extra["family"] not in held_out
+
+
+def test_anticipation_labels_change_the_windows_only():
+    from torchrl_riskworld.data.scenarios.episode import generate_clip
+
+    layout = layouts_in("intersection", "train")[0]
+    clip, reaction = generate_clip("interactive", layout, seed=5, render=False)
+    early_clip, early = generate_clip("interactive", layout, seed=5, render=False, lead=40)
+    assert all(torch.equal(clip.get(k), early_clip.get(k)) for k in clip.keys(True, True))  # the same scene
+    assert early.extra["reaction"] == reaction.behavior_window == reaction.extra["reaction"]
+    a, b = early.behavior_window
+    assert b == reaction.behavior_window[1] and reaction.behavior_window[0] - 40 <= a <= reaction.behavior_window[0]
+    assert early.critical_frame == reaction.critical_frame
+
+
+def test_lead_is_validated_and_recorded(tmp_path, capsys):
+    for bad in ("nan", "-1", "11"):
+        with pytest.raises(SystemExit) as err:
+            main(["--out", str(tmp_path / "x"), "--lead", bad])
+        assert err.value.code == 2
+    assert "--lead" in capsys.readouterr().err
+    generate(tmp_path / "d", 1, seed=0, workers=1, render=False, progress=False, shard=(2, 4), lead=20)
+    assert json.loads((tmp_path / "d" / "manifest.json").read_text())["lead"] == 20

@@ -8,6 +8,7 @@ from torchrl_riskworld.data.labels import (
     CausalThresholds,
     EgoTrack,
     active_runs,
+    anticipation_window,
     divergence,
     first_contact,
     materially_different,
@@ -158,3 +159,13 @@ def test_strongest_reaction():
     window = reaction_window(track(speed), track([10.0] * 50))
     assert window == (20, 34)
     assert strongest_reaction(track(speed), track([10.0] * 50), window) == 30
+
+
+def test_anticipation_window_opens_before_the_reaction_but_not_before_the_onset():
+    assert anticipation_window((100, 130), lead=40) == (60, 130)
+    assert anticipation_window((100, 130), lead=40, onset=80) == (80, 130)  # nothing to foresee before it
+    assert anticipation_window((100, 130), lead=40, first_seen=90) == (90, 130)  # not before it is recorded
+    assert anticipation_window((100, 130), lead=40, onset=120) == (100, 130)  # never after the reaction
+    assert anticipation_window((100, 130), lead=0, onset=10) == (100, 130)  # RiskBench's window
+    with pytest.raises(ValueError, match="lead"):
+        anticipation_window((100, 130), lead=-1)

@@ -141,7 +141,7 @@ def _job_name(job: Job) -> str:
     return clip_name(layouts_in(job.family, job.split)[job.layout_index], job.index, job.seed)
 
 
-def _run_jobs(jobs: list[Job], out: str, render: bool, results) -> None:
+def _run_jobs(jobs: list[Job], out: str, render: bool, results, lead: int = 0) -> None:
     # Worker process: one road family per process (highway-env keeps process-wide state).
     from torchrl_riskworld.data.clip import save_clip
     from torchrl_riskworld.data.scenarios.episode import GenerationFailed, generate_clip
@@ -152,7 +152,7 @@ def _run_jobs(jobs: list[Job], out: str, render: bool, results) -> None:
         layout = layouts_in(job.family, job.split)[job.layout_index]
         try:
             clip, annotation = generate_clip(job.scenario_type, layout, job.seed, index=job.index, render=render,
-                                             novel=job.split == "test_novel")  # fmt: skip
+                                             novel=job.split == "test_novel", lead=lead)  # fmt: skip
             annotation.split = job.split
             save_clip(_clip_dir(Path(out), job, annotation.name), clip, annotation)
             results.put(("ok", job.scenario_type, annotation.name))
@@ -172,8 +172,13 @@ def _progress(total: int, initial: int):
 
 
 def generate(out: str | os.PathLike, clips_per_type: int, seed: int, *, workers: int = 1, render: bool = True,
-             progress: bool = True, shard: tuple[int, int] | None = None) -> dict[str, int]:  # fmt: skip
+             progress: bool = True, shard: tuple[int, int] | None = None, lead: int = 0) -> dict[str, int]:  # fmt: skip
     """Generate (or complete) a dataset in ``out``; returns counts of written, skipped and failed clips.
+
+    ``lead`` [frames]: anticipation labels, interactive and obstacle windows opened up to ``lead``
+    frames before the ego's reaction (:func:`~torchrl_riskworld.data.labels.anticipation_window`);
+    0 (default): RiskBench's reaction windows. The same seed gives the same scenes and frames
+    for every ``lead``; only the labels differ.
 
     ``shard=(i, n)`` generates only shard i of n (:func:`shard_jobs`) and writes no metadata:
     several machines run shards 1..n with the same arguments, their ``out`` folders are copied
@@ -186,7 +191,7 @@ def generate(out: str | os.PathLike, clips_per_type: int, seed: int, *, workers:
     (out / CLIPS_DIR).mkdir(parents=True, exist_ok=True)
     # The same manifest for every shard, so that copying shards into one folder agrees.
     write_json_atomic(out / "manifest.json", {"clips_per_type": clips_per_type, "seed": seed, "render": render,
-                                        "generator": "torchrl_riskworld.data.generate"})  # fmt: skip
+                                              "lead": lead, "generator": "torchrl_riskworld.data.generate"})  # fmt: skip
     for stale in (out / CLIPS_DIR).glob("*/.*.tmp-*"):  # left by an interrupted run
         # A shard may share `out` with shards running elsewhere: it removes only its own clips' leftovers.
         if shard is None or any(stale.name.startswith(f".{names[job]}.tmp-") for job in jobs
@@ -205,7 +210,7 @@ def generate(out: str | os.PathLike, clips_per_type: int, seed: int, *, workers:
         pending, running, errors, done = list(chunks), [], [], 0
         while done < len(todo):
             while pending and len(running) < workers:
-                process = context.Process(target=_run_jobs, args=(pending.pop(0), str(out), render, results))
+                process = context.Process(target=_run_jobs, args=(pending.pop(0), str(out), render, results, lead))
                 process.start()
                 running.append(process)
             try:
@@ -451,6 +456,10 @@ def main(argv: list[str] | None = None) -> int:
                         help="generate only shard I of N (1 <= I <= N) and no metadata; after copying the N "
                         "shards' folders into one, rerun the same command there without --shard to write "
                         "the metadata (nothing is regenerated)")  # fmt: skip
+    parser.add_argument("--lead", type=float, default=0.0, metavar="SECONDS",
+                        help="anticipation labels: open interactive and obstacle behaviour windows up to SECONDS "
+                        "before the ego's reaction, not before the manoeuvre's onset (default 0: RiskBench's "
+                        "reaction windows; the scenes are the same for every value)")  # fmt: skip
     parser.add_argument("--json", type=Path, metavar="FILE", default=None,
                         help="with --stats: also write the card as JSON to FILE")  # fmt: skip
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -469,15 +478,19 @@ def main(argv: list[str] | None = None) -> int:
         return _print_card(args.stats, args.json)
     if args.clips_per_type < 1:
         parser.error("--clips-per-type must be >= 1")
+    if not 0.0 <= args.lead <= 10.0:  # NaN fails too
+        parser.error(f"--lead must be in [0, 10] seconds, got {args.lead}")
+    lead = round(args.lead * 20)  # frames at 20 FPS
     counts = generate(args.out, args.clips_per_type, args.seed, workers=args.workers, render=args.render,
-                      progress=not args.no_progress, shard=args.shard)  # fmt: skip
+                      progress=not args.no_progress, shard=args.shard, lead=lead)  # fmt: skip
     print(f"{args.out}: {counts.get('written', 0)} written, {counts.get('skipped', 0)} already there, "
           f"{counts.get('failed', 0)} failed")  # fmt: skip
     if args.shard is not None:
         index, count = args.shard
         print(f"shard {index}/{count} done; no metadata written. Once all {count} shards are copied into one "
               f"folder, run there: python -m torchrl_riskworld.data.generate --out DIR "
-              f"--clips-per-type {args.clips_per_type} --seed {args.seed}{'' if args.render else ' --no-render'}")  # fmt: skip
+              f"--clips-per-type {args.clips_per_type} --seed {args.seed}{'' if args.render else ' --no-render'}"
+              f"{f' --lead {args.lead:g}' if lead else ''}")  # fmt: skip
     return 0
 
 

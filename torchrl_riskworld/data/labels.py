@@ -232,6 +232,29 @@ def reaction_window(factual: EgoTrack, counterfactual: EgoTrack, thresholds: Cau
     return None
 
 
+def anticipation_window(reaction: tuple[int, int], *, lead: int, onset: int = 0,
+                        first_seen: int = 0) -> tuple[int, int]:  # fmt: skip
+    """The behaviour window opened ``lead`` frames before the ego's reaction: the anticipation labels.
+
+    [a', b] with a' = max(a - lead, onset, first_seen), never after a: the risk actor counts as
+    positive from up to ``lead`` frames before the ego reacts to it, but not before the scripted
+    manoeuvre's ``onset`` (there is nothing to anticipate yet) nor before the actor is first
+    recorded (``first_seen``). ``lead = 0`` is RiskBench's window, the reaction itself.
+
+    Examples:
+        >>> anticipation_window((100, 130), lead=40, onset=75)
+        (75, 130)
+        >>> anticipation_window((100, 130), lead=40, onset=0, first_seen=20)
+        (60, 130)
+        >>> anticipation_window((100, 130), lead=0, onset=75)
+        (100, 130)
+    """
+    if lead < 0:
+        raise ValueError(f"lead must be >= 0 frames, got {lead}")
+    a, b = reaction
+    return min(a, max(a - lead, onset, first_seen)), b
+
+
 def strongest_reaction(factual: EgoTrack, counterfactual: EgoTrack, window: tuple[int, int],
                        thresholds: CausalThresholds = DEFAULT_CAUSAL, *, allowed: Tensor | None = None) -> int | None:  # fmt: skip
     """The frame of ``window`` at which the factual ego's acceleration departs most from the counterfactual's.

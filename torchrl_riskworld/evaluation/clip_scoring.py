@@ -22,6 +22,7 @@ from torchrl_riskworld import keys
 from torchrl_riskworld.data.clip import CLIPS_DIR, TEST_SPLITS, ClipAnnotation, load_annotation, load_clip
 from torchrl_riskworld.data.labels import object_risk_target
 from torchrl_riskworld.data.perception import perceived
+from torchrl_riskworld.evaluation.anticipation import anticipation
 from torchrl_riskworld.evaluation.metrics import ID_MODULUS, evaluate_type, precision_recall_f1
 from torchrl_riskworld.evaluation.pairs import pairs, threshold_sweep
 
@@ -113,7 +114,12 @@ def predict(baseline, data: str | os.PathLike, split: str | None = None) -> dict
 
 
 def score(predictions: dict[str, dict[str, Predictions]], metadata: str | os.PathLike) -> dict:
-    """RiskBench metrics per type and pooled "all" F1, from predictions and a metadata directory."""
+    """RiskBench metrics per type and pooled "all" F1, from predictions and a metadata directory.
+
+    Where ``metadata`` is a generated dataset whose annotations record the ego's reaction, each
+    windowed type also gets :func:`~torchrl_riskworld.evaluation.anticipation.anticipation`'s
+    figures (``pre_reaction_recall``, ``median_lead_s``, ...).
+    """
     results: dict = {}
     totals = dict(TP=0, FP=0, FN=0, TN=0)
     for scenario_type, scenarios in predictions.items():
@@ -122,6 +128,8 @@ def score(predictions: dict[str, dict[str, Predictions]], metadata: str | os.Pat
         results[scenario_type] = evaluate_type(scenarios, scenario_type, metadata)
         for name in totals:
             totals[name] += results[scenario_type][name]
+    for scenario_type, figures in anticipation(predictions, metadata).items():
+        results[scenario_type].update(figures)
     _, _, f1 = precision_recall_f1(totals["TP"], totals["FP"], totals["FN"])
     results["all"] = {"f1": f1, **totals}
     return results

@@ -75,6 +75,36 @@ def riskbench_table(results: Mapping[str, Mapping]) -> str:
     return "\n".join(lines)
 
 
+def anticipation_table(results: Mapping[str, Mapping]) -> str:
+    """Per method, how early it flags the risk actor of interactive and obstacle clips
+    (:mod:`~torchrl_riskworld.evaluation.anticipation`): recall before and during the ego's reaction
+    [%], share of clips flagged before it [%] and the first flag's median lead on it [s].
+    Empty when no method has these figures (labels without the reaction recorded).
+
+    Examples:
+        >>> row = {"interactive": {"pre_reaction_recall": 0.25, "reaction_recall": 0.5,
+        ...                        "flagged_before_reaction": 0.4, "median_lead_s": -0.15}}
+        >>> print(anticipation_table({"TTC rule": row}).splitlines()[2])
+        | TTC rule | 25.0 | 50.0 | 40.0 | -0.15 | - | - | - | - |
+    """
+    windowed = ("interactive", "obstacle")
+    if not any("reaction_recall" in m.get(t, {}) for m in results.values() for t in windowed):
+        return ""
+    header = ["Method"]
+    for scenario_type in windowed:
+        short = scenario_type.capitalize()
+        header += [f"{short} R before", f"{short} R during", f"{short} flagged before", f"{short} lead [s]"]
+    lines = [_row(header), _rule(len(header))]
+    for method, metrics in results.items():
+        cells = [method]
+        for scenario_type in windowed:
+            m = metrics.get(scenario_type, {})
+            cells += [_percent(m.get("pre_reaction_recall")), _percent(m.get("reaction_recall")),
+                      _percent(m.get("flagged_before_reaction")), _fixed(m.get("median_lead_s"), 2)]  # fmt: skip
+        lines.append(_row(cells))
+    return "\n".join(lines)
+
+
 def metrics_by_split(metrics: Mapping) -> dict:
     """``{split: {method: metrics}}`` of a ``metrics.json``: its ``"splits"``, or ``{"test": metrics}`` for
     a file of one split (``{method: metrics}``, as ``evaluation.evaluate`` and older runs write it)."""
@@ -112,6 +142,9 @@ def riskbench_tables(by_split: Mapping[str, Mapping[str, Mapping]]) -> str:
     parts = []
     for split, results in by_split.items():
         parts += [f"### {split}", "", riskbench_table(results), ""]
+        early = anticipation_table(results)
+        if early:
+            parts += ["Before and during the ego's reaction (anticipation):", "", early, ""]
     chosen = {method: m for results in by_split.values() for method, m in results.items() if m.get("parameters")}
     if chosen:
         parts += ["Parameters, chosen on the validation split (never on a test split):", "", parameters_lines(chosen)]

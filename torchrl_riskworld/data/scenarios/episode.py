@@ -16,7 +16,7 @@ from tensordict import TensorDict
 
 from torchrl_riskworld import keys
 from torchrl_riskworld.data.clip import ClipAnnotation, CorruptClipError, validate_clip
-from torchrl_riskworld.data.labels import DEFAULT_CAUSAL, CausalThresholds, EgoTrack
+from torchrl_riskworld.data.labels import DEFAULT_CAUSAL, CausalThresholds, EgoTrack, anticipation_window
 from torchrl_riskworld.data.perception import DEFAULT_CAMERA, CameraConfig, camera_perception
 from torchrl_riskworld.data.scenarios import collision, interactive, non_interactive, obstacle
 from torchrl_riskworld.data.scenarios.causal import ReplayResult
@@ -174,6 +174,7 @@ def generate_clip(
     check_labels: bool = True,
     camera: CameraConfig | None = DEFAULT_CAMERA,
     novel: bool = False,
+    lead: int = 0,
 ) -> tuple[TensorDict, ClipAnnotation]:
     """One annotated clip of ``scenario_type`` on ``layout``, a deterministic function of ``seed``.
 
@@ -183,7 +184,10 @@ def generate_clip(
     ego's behaviour (one more unrendered run); off only to study the rejected scenes.
     ``camera``: the front camera whose detections the clip stores (:mod:`~torchrl_riskworld.data.perception`);
     None stores none (oracle perception). ``novel``: draw the type's held-out manoeuvre families
-    and parameter ranges (the ``test_novel`` split) instead of the training ones.
+    and parameter ranges (the ``test_novel`` split) instead of the training ones. ``lead``: open
+    interactive and obstacle windows up to this many frames before the ego's reaction
+    (:func:`~torchrl_riskworld.data.labels.anticipation_window`; 0: RiskBench's reaction window).
+    The scene and the clip's frames do not depend on it, only the labels.
 
     Returns:
         ``(clip, annotation)``: frames renumbered from 1, actor slots limited to the actors seen
@@ -200,7 +204,7 @@ def generate_clip(
         sub_seed = scene_seed(seed, attempt)
         try:
             event, full, sim = _run_and_annotate(scenario_type, layout, sub_seed, render=render, novel=novel,
-                                                 thresholds=thresholds, check_labels=check_labels)  # fmt: skip
+                                                 thresholds=thresholds, check_labels=check_labels, lead=lead)  # fmt: skip
         except Rejected as reason:
             reasons.append(f"attempt {attempt}: {reason}")
             continue
@@ -223,7 +227,8 @@ def generate_clip(
 
 
 def _run_and_annotate(scenario_type: str, layout: Layout, seed: int, *, render: bool, novel: bool,
-                      thresholds: CausalThresholds, check_labels: bool) -> tuple[Event, TensorDict, Simulation]:  # fmt: skip
+                      thresholds: CausalThresholds, check_labels: bool,
+                      lead: int = 0) -> tuple[Event, TensorDict, Simulation]:  # fmt: skip
     # The recorded run, then the type's counterfactual annotation (raises Rejected).
     module = SCENARIO_MODULES[scenario_type]
     until = getattr(module, "stop_when", None)
@@ -242,8 +247,14 @@ def _run_and_annotate(scenario_type: str, layout: Layout, seed: int, *, render: 
         return replay(scenario_type, layout, seed, novel=novel, **kwargs)
 
     checks = counterfactual if check_labels else _no_check(counterfactual)
-    event = module.annotate(full, script, [slot_of[a] for a in risk_ids], ego_track(sim), checks, thresholds)
+    risk_slots = [slot_of[a] for a in risk_ids]
+    event = module.annotate(full, script, risk_slots, ego_track(sim), checks, thresholds)
     event.family, event.density = script.family, getattr(script, "density", "")
+    if scenario_type in ("interactive", "obstacle"):
+        event.reaction = event.interval
+        seen = full.get(keys.CLIP_ACTOR_PRESENT)[:, risk_slots].any(-1)  # [T] any risk actor recorded
+        event.interval = anticipation_window(event.reaction, lead=lead, onset=script.onset,
+                                             first_seen=int(torch.nonzero(seen)[0]))  # fmt: skip
     return event, full, sim
 
 
@@ -261,9 +272,14 @@ def _annotation(event: Event, sim: Simulation, scenario_type: str, layout: Layou
                 attempt: int) -> ClipAnnotation:  # fmt: skip
     first, last = event.window
     ids = [sim.actor_id(obj) for obj in event.risk_objects]
-    interval = None  # in the clip's frame numbers (from 1), clipped to the window
-    if event.interval is not None:
-        interval = [max(first, event.interval[0]) - first + 1, min(last, event.interval[1]) - first + 1]
+
+    def in_clip(frames: tuple[int, int] | None) -> list[int] | None:  # the clip's frame numbers (from 1), clipped
+        return None if frames is None else [max(first, frames[0]) - first + 1, min(last, frames[1]) - first + 1]
+
+    interval = in_clip(event.interval)
+    extra = {"attempts": attempt + 1, "family": event.family, "density": event.density}
+    if event.reaction is not None:
+        extra["reaction"] = in_clip(event.reaction)
     return ClipAnnotation(
         name=clip_name(layout, index, seed),
         scenario_type=scenario_type,
@@ -274,5 +290,5 @@ def _annotation(event: Event, sim: Simulation, scenario_type: str, layout: Layou
         road_family=layout.family,
         layout_id=layout.layout_id,
         seed=seed,
-        extra={"attempts": attempt + 1, "family": event.family, "density": event.density},
+        extra=extra,
     )

@@ -32,7 +32,9 @@ class Event:
 
     Attributes:
         risk_objects: the annotated risk actors (highway-env objects), the main one first.
-        interval: (a, b), inclusive, or None for non-interactive.
+        interval: (a, b), inclusive, or None for non-interactive: the labelled window.
+        reaction: (a, b) of the ego's reaction (interactive, obstacle); the labelled window opens
+            earlier than it with anticipation labels (:func:`~torchrl_riskworld.data.labels.anticipation_window`).
         critical: the critical frame, or None.
         window: (first, last) frames of the recording to keep as the clip.
         family: the scene's manoeuvre family (``Script.family``).
@@ -45,6 +47,7 @@ class Event:
     window: tuple[int, int]
     family: str = ""
     density: str = ""
+    reaction: tuple[int, int] | None = None
 
 
 @dataclass
