@@ -241,3 +241,14 @@ def test_cli_on_generated_test_scenarios(tmp_path, capsys):
     table = (out / "planning.md").read_text()
     assert "| Full observation | 0.00 | 0.0 | 0.00 | 0.0 |" in table
     assert "Full observation" in capsys.readouterr().out
+
+
+def test_test_novel_scenes_replay_as_the_generator_accepted_them():
+    from torchrl_riskworld.evaluation.planning import evaluate_planning, make_selectors, planning_scenarios
+
+    scenarios = {"interactive": planning_scenarios("interactive", 1, 0, split="test_novel")}
+    assert scenarios["interactive"][0].novel
+    runs = evaluate_planning(scenarios, make_selectors(["full"]))
+    assert not runs["full"]["interactive"][0].collided  # Full replays the accepted held-out scene
+    with pytest.raises(ValueError, match="split"):
+        planning_scenarios("interactive", 1, 0, split="train")

@@ -70,7 +70,7 @@ import torch
 from torchrl_riskworld import keys
 from torchrl_riskworld.checkpoint import CheckpointError, model_from_checkpoint
 from torchrl_riskworld.data.atomic import write_json_atomic, write_text_atomic
-from torchrl_riskworld.data.clip import ClipAnnotation
+from torchrl_riskworld.data.clip import TEST_SPLITS, ClipAnnotation
 from torchrl_riskworld.data.scenarios.roads import Layout
 from torchrl_riskworld.evaluation.baselines import KalmanBaseline, RandomBaseline, RangeBaseline
 from torchrl_riskworld.geometry import box_gap
@@ -109,6 +109,7 @@ class PlanningScenario:
         place: a recipe (``place(script)``, placing the ego, ``script.risk`` and every other
             object); None: the type's recipe for the layout's family.
         num_frames: frames to simulate; None: the type's ``NUM_FRAMES``.
+        novel: the recipe draws its held-out families and ranges (a ``test_novel`` scene).
     """
 
     name: str
@@ -117,6 +118,7 @@ class PlanningScenario:
     scene_seed: int
     place: Callable | None = None
     num_frames: int | None = None
+    novel: bool = False
 
 
 class Episode:
@@ -292,7 +294,7 @@ def run_episode(scenario: PlanningScenario, selector, *, ego_lane_changes: bool 
     from torchrl_riskworld.data.scenarios.episode import open_scene
 
     script, sim = open_scene(scenario.scenario_type, scenario.layout, scenario.scene_seed, render=False,
-                             place=scenario.place, num_frames=scenario.num_frames)  # fmt: skip
+                             place=scenario.place, num_frames=scenario.num_frames, novel=scenario.novel)  # fmt: skip
     # The selectors run tiny tensor ops every frame: with intra-op threads they wait on each
     # other (40x slower for the Kalman filter on a loaded 2-core machine); one thread is fastest.
     with intra_op_threads(1):
@@ -342,21 +344,22 @@ def _progress(total: int, desc: str, enabled: bool, unit: str = "run"):
     return tqdm(total=total, desc=desc, unit=unit)
 
 
-def _test_jobs(scenario_type: str, seed: int):
+def _test_jobs(scenario_type: str, seed: int, split: str = "test"):
     # The generator's plan is prefix-stable (clip i depends on (seed, type, i) only): grow it as needed.
     from torchrl_riskworld.data.generate import plan
 
     seen, per_type = 0, 16
     while True:
-        jobs = [j for j in plan(per_type, seed) if j.scenario_type == scenario_type and j.split == "test"]
+        jobs = [j for j in plan(per_type, seed) if j.scenario_type == scenario_type and j.split == split]
         yield from jobs[seen:]
         seen, per_type = len(jobs), 2 * per_type
 
 
 def planning_scenarios(scenario_type: str, count: int, seed: int, *, max_skipped: int = 20,
-                       on_skip: Callable[[str], None] | None = None, progress: bool = False
-                       ) -> list[PlanningScenario]:  # fmt: skip
-    """The first ``count`` test clips of ``scenario_type`` in the generator's plan for ``seed``, as scenarios.
+                       on_skip: Callable[[str], None] | None = None, progress: bool = False,
+                       split: str = "test") -> list[PlanningScenario]:  # fmt: skip
+    """The first ``count`` clips of ``split`` (a test split) and ``scenario_type`` in the generator's plan
+    for ``seed``, as scenarios.
 
     Each is the scene the generator accepts for that clip (found by generating it, unrendered),
     named like the clip. A clip the generator fails on is skipped (``on_skip`` gets the reason)
@@ -367,13 +370,16 @@ def planning_scenarios(scenario_type: str, count: int, seed: int, *, max_skipped
 
     if count < 1:
         raise ValueError(f"count must be >= 1, got {count}")
+    if split not in TEST_SPLITS:
+        raise ValueError(f"split must be one of {TEST_SPLITS}, got {split!r}")
+    novel = split == "test_novel"
     scenarios: list[PlanningScenario] = []
     skipped = 0
     bar = _progress(count, f"{scenario_type} scenes", progress, unit="scene")
-    for job in _test_jobs(scenario_type, seed):
+    for job in _test_jobs(scenario_type, seed, split):
         layout = layouts_in(job.family, job.split)[job.layout_index]
         try:
-            _, annotation = generate_clip(scenario_type, layout, job.seed, index=job.index, render=False)
+            _, annotation = generate_clip(scenario_type, layout, job.seed, index=job.index, render=False, novel=novel)
         except GenerationFailed as error:
             skipped += 1
             if on_skip is not None:
@@ -381,7 +387,8 @@ def planning_scenarios(scenario_type: str, count: int, seed: int, *, max_skipped
             if skipped > max_skipped:
                 raise
             continue
-        scenarios.append(PlanningScenario(annotation.name, scenario_type, layout, accepted_scene_seed(annotation)))
+        scenarios.append(PlanningScenario(annotation.name, scenario_type, layout, accepted_scene_seed(annotation),
+                                          novel=novel))  # fmt: skip
         if bar is not None:
             bar.update()
         if len(scenarios) == count:
@@ -498,6 +505,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="RiskWorld checkpoint (best.pt); without it the 'riskworld' method is skipped")
     parser.add_argument("--scenarios", type=int, default=20, help="test scenarios per type (default 20)")
     parser.add_argument("--seed", type=int, default=0, help="the generator's dataset seed (default 0)")
+    parser.add_argument("--split", default="test", choices=list(TEST_SPLITS),
+                        help="the generator's test split to draw the scenes from (default test; test_novel: "
+                        "the held-out families and ranges)")  # fmt: skip
     parser.add_argument("--out", type=Path, required=True, help="writes planning.json and planning.md here")
     parser.add_argument("--methods", nargs="+", default=None, choices=list(METHOD_LABELS),
                         help=f"default: {' '.join(DEFAULT_METHODS)} (riskworld only with --checkpoint)")
@@ -529,7 +539,7 @@ def main(argv: list[str] | None = None) -> int:
     scenarios: dict[str, list[PlanningScenario]] = {}
     skipped: list[str] = []
     for scenario_type in args.types:
-        scenarios[scenario_type] = planning_scenarios(scenario_type, args.scenarios, args.seed,
+        scenarios[scenario_type] = planning_scenarios(scenario_type, args.scenarios, args.seed, split=args.split,
                                                       on_skip=skipped.append, progress=progress)  # fmt: skip
     runs = evaluate_planning(scenarios, selectors, ego_lane_changes=args.ego_lane_changes == "recipe",
                              progress=progress)  # fmt: skip
@@ -538,7 +548,8 @@ def main(argv: list[str] | None = None) -> int:
     command = "python -m torchrl_riskworld.evaluation.planning " + " ".join(
         argv if argv is not None else sys.argv[1:])
     write_json_atomic(args.out / "planning.json", {
-        "settings": {"scenarios": args.scenarios, "seed": args.seed, "types": args.types, "methods": methods,
+        "settings": {"scenarios": args.scenarios, "seed": args.seed, "split": args.split, "types": args.types,
+                     "methods": methods,
                      "ego_lane_changes": args.ego_lane_changes,
                      "checkpoint": None if args.checkpoint is None else str(args.checkpoint)},
         "scenarios": {t: [{"name": s.name, "layout_id": s.layout.layout_id, "scene_seed": s.scene_seed} for s in ss]
