@@ -7,6 +7,9 @@
 
 ``--analysis FILE [FILE ...]`` (one ``analysis.json`` of ``evaluation.analysis`` per seed) adds the Brier
 score of the temporal risk curve against persistence at 1, 2 and 3 s, raw and recalibrated on val.
+``--anticipation`` adds the interactive risk actor's recall before the ego's reaction, the share of
+interactive clips flagged before it and the first flag's median lead [s] (``evaluation.anticipation``;
+datasets generated with ``--lead``).
 
 Each ``--row LABEL METHOD FILE [FILE ...]`` reads ``METHOD``'s metrics from one ``metrics.json`` per
 seed (either layout of the evaluation CLIs: ``{"splits": {split: {method: ...}}}``, or ``{method: ...}``
@@ -29,13 +32,19 @@ from torchrl_riskworld.evaluation.report import metrics_by_split
 
 #: Two-sided 97.5 % quantiles of Student's t, by degrees of freedom.
 T_975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228}
-#: The columns: (header, scenario type or "all", metric key).
+#: The columns: (header, scenario type or "all", metric key); shown as percentages.
 COLUMNS = (
     ("I F1", "interactive", "f1"),
     ("C F1", "collision", "f1"),
     ("O F1", "obstacle", "f1"),
     ("N FA", "non-interactive", "FA"),
     ("All F1", "all", "f1"),
+)
+#: ``--anticipation``'s columns (``evaluation.anticipation``); a header ending in "[s]" is in seconds.
+ANTICIPATION_COLUMNS = (
+    ("I R before", "interactive", "pre_reaction_recall"),
+    ("I flagged before", "interactive", "flagged_before_reaction"),
+    ("I lead [s]", "interactive", "median_lead_s"),
 )
 
 
@@ -56,17 +65,17 @@ def interval(values: list[float]) -> tuple[float, float]:
 
 
 def read_row(
-    method: str, files: list[str], split: str, as_split: str = "test"
+    method: str, files: list[str], split: str, as_split: str = "test", columns=COLUMNS
 ) -> dict[str, list[float]] | None:
     """Every column's value per seed, or None when a file has no such split (or method)."""
-    values: dict[str, list[float]] = {header: [] for header, _, _ in COLUMNS}
+    values: dict[str, list[float]] = {header: [] for header, _, _ in columns}
     for file in files:
         raw = json.loads(Path(file).read_text())
         by_split = metrics_by_split(raw) if "splits" in raw else {as_split: raw}
         metrics = by_split.get(split, {}).get(method)
         if metrics is None:
             return None
-        for header, scenario_type, key in COLUMNS:
+        for header, scenario_type, key in columns:
             value = metrics.get(scenario_type, {}).get(key)
             if value is None or not math.isfinite(value):
                 raise SystemExit(f"error: {file}: {method} has no finite {scenario_type} {key} on {split}")
@@ -74,15 +83,20 @@ def read_row(
     return values
 
 
-def table(rows: list[tuple[str, str, list[str]]], split: str, as_split: str = "test") -> tuple[str, dict]:
-    """The markdown table of one split (percentages, mean ± 95 % half-width) and its numbers."""
+def _cell(header: str, mean: float, half: float) -> str:
+    return f"{mean:.2f} ± {half:.2f}" if header.endswith("[s]") else f"{100 * mean:.1f} ± {100 * half:.1f}"
+
+
+def table(rows: list[tuple[str, str, list[str]]], split: str, as_split: str = "test",
+          columns=COLUMNS) -> tuple[str, dict]:  # fmt: skip
+    """The markdown table of one split (percentages or seconds, mean ± 95 % half-width) and its numbers."""
     lines = [
-        "| Method | seeds | " + " | ".join(header for header, _, _ in COLUMNS) + " |",
-        "|---|---|" + "---|" * len(COLUMNS),
+        "| Method | seeds | " + " | ".join(header for header, _, _ in columns) + " |",
+        "|---|---|" + "---|" * len(columns),
     ]
     numbers = {}
     for label, method, files in rows:
-        values = read_row(method, files, split, as_split)
+        values = read_row(method, files, split, as_split, columns)
         if values is None:
             continue
         cells = {header: interval(v) for header, v in values.items()}
@@ -91,7 +105,7 @@ def table(rows: list[tuple[str, str, list[str]]], split: str, as_split: str = "t
         }
         lines.append(
             f"| {label} | {len(files)} | "
-            + " | ".join(f"{100 * m:.1f} ± {100 * h:.1f}" for m, h in cells.values())
+            + " | ".join(_cell(header, m, h) for header, (m, h) in cells.items())
             + " |"
         )
     return "\n".join(lines), numbers
@@ -146,6 +160,8 @@ def main(argv: list[str] | None = None) -> int:
         help="analysis.json per seed (evaluation.analysis): the Brier table against persistence",
     )
     parser.add_argument("--as-split", default="test", help="the split of one-split (flat) metrics.json files")
+    parser.add_argument("--anticipation", action="store_true",
+                        help="add the anticipation columns (recall before the ego's reaction, lead)")  # fmt: skip
     parser.add_argument(
         "--out", type=Path, default=None, help="write the tables (markdown) and OUT.json here"
     )
@@ -169,7 +185,8 @@ def main(argv: list[str] | None = None) -> int:
     if not rows and not args.analysis:
         parser.error("nothing to tabulate: give --row or --analysis")
     for split in args.split if rows else ():
-        markdown, numbers[split] = table(rows, split, args.as_split)
+        columns = COLUMNS + ANTICIPATION_COLUMNS if args.anticipation else COLUMNS
+        markdown, numbers[split] = table(rows, split, args.as_split, columns)
         text += [f"### {split} (mean ± 95 % interval over seeds, %)", "", markdown, ""]
     if args.analysis:
         text += [

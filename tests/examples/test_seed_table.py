@@ -72,3 +72,21 @@ def test_brier_against_persistence_over_seeds(tmp_path, capsys):
     assert "| raw | 3 | 0.220 ± 0.050 | 0.250 ± 0.000 | -0.030 ± 0.050 |" in capsys.readouterr().out
     with pytest.raises(SystemExit):
         script.main([])
+
+
+def test_anticipation_columns(tmp_path, capsys):
+    script = load_script()
+    files = []
+    for seed, lead in enumerate((0.5, 0.7)):
+        body = metrics(0.8, 0.02)
+        body["RiskWorld"]["interactive"].update(
+            pre_reaction_recall=0.4, flagged_before_reaction=0.6, median_lead_s=lead
+        )
+        path = tmp_path / f"s{seed}.json"
+        path.write_text(json.dumps(body))
+        files.append(str(path))
+    assert script.main(["--row", "R", "RiskWorld", *files, "--split", "test", "--anticipation"]) == 0
+    text = capsys.readouterr().out
+    assert "I R before | I flagged before | I lead [s] |" in text
+    # leads 0.5, 0.7: mean 0.60, sd 0.1414, t(1) = 12.706: half-width 1.27 (seconds, not percent)
+    assert "| 40.0 ± 0.0 | 60.0 ± 0.0 | 0.60 ± 1.27 |" in text
