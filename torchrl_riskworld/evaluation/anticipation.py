@@ -19,7 +19,6 @@ from __future__ import annotations
 import os
 import statistics
 from collections.abc import Mapping
-
 from pathlib import Path
 
 from torchrl_riskworld.data.clip import CLIPS_DIR, ClipAnnotation, load_annotation
