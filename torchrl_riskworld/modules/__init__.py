@@ -12,6 +12,13 @@ from torchrl_riskworld.modules.rssm import (
     ObjectRSSMRollout,
     matched_hidden_dims,
 )
+from torchrl_riskworld.modules.rssm_interop import (
+    TorchRLPartsRollout,
+    TorchRLStylePosterior,
+    TorchRLStylePrior,
+    torchrl_posterior_module,
+    torchrl_prior_module,
+)
 from torchrl_riskworld.modules.tokenizer import Fusion, MaskedGRU, StateEncoder
 from torchrl_riskworld.modules.visual import (
     ConvBackbone,
@@ -38,6 +45,11 @@ __all__ = [
     "NonFiniteInputError",
     "ObjectRSSMPosterior",
     "ObjectRSSMPrior",
+    "TorchRLPartsRollout",
+    "TorchRLStylePosterior",
+    "TorchRLStylePrior",
+    "torchrl_posterior_module",
+    "torchrl_prior_module",
     "ObjectRSSMRollout",
     "ObjectTokenEncoder",
     "PoolHead",
