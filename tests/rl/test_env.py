@@ -54,7 +54,7 @@ def test_object_state_is_the_world_frame_seen_from_the_ego():
 
 
 def test_ids_are_stable_across_frames():
-    env = make_highway_env(scenario="interactive", family="highway", max_objects=8, seed=2)
+    env = make_highway_env(scenario="interactive", family="highway", max_objects=8, seed=2, perception="oracle")
     frames = env.rollout(20, lambda td: td.set("action", torch.tensor(FOLLOW))).get("next")
     env.close()
     where = {}
@@ -67,6 +67,35 @@ def test_ids_are_stable_across_frames():
                 assert (xy - where[actor][1]).norm() < 40.0 * 0.05  # at most 40 m/s for one 50 ms frame
             where[actor] = (t, xy)
     assert len(where) >= 3
+
+
+def test_camera_candidates_are_detections_of_the_recorded_actors():
+    def run(perception):
+        env = make_highway_env(scenario="interactive", family="highway", max_objects=16, seed=2, perception=perception)
+        frames = env.rollout(20, lambda td: td.set("action", torch.tensor(FOLLOW))).get("next")
+        env.close()
+        return frames
+
+    camera, oracle = run("camera"), run("oracle")
+    torch.testing.assert_close(camera[keys.WORLD_EGO], oracle[keys.WORLD_EGO])  # the same scene and ego
+    seen = fewer = 0
+    for t in range(20):
+        ids = {a: s for s, a in enumerate(oracle[t].get(keys.OBJECT_ID).tolist()) if a >= 0}
+        detected = [(s, a) for s, a in enumerate(camera[t].get(keys.OBJECT_ID).tolist()) if a >= 0]
+        assert {a for _, a in detected} <= set(ids)  # only recorded actors are detected
+        fewer += len(detected) < len(ids)
+        ego = camera[t].get(keys.WORLD_EGO)
+        heading = torch.stack((ego[2].cos(), ego[2].sin()))
+        for slot, actor in detected:
+            seen += 1
+            cam_xy = camera[t].get(keys.WORLD_OBJECTS)[slot, :2]
+            true_xy = oracle[t].get(keys.WORLD_OBJECTS)[ids[actor], :2]
+            gap = (true_xy - ego[:2]).norm()
+            assert (cam_xy - true_xy).norm() < 5 * (0.05 + 0.01 * gap) * 2  # the camera's noise, 5 sigma per axis
+            assert float((true_xy - ego[:2]) @ heading) > -5.0  # in front of the ego (a 120° field of view)
+    assert seen > 0 and fewer > 0  # the camera misses some recorded actors (those behind, at least)
+    with pytest.raises(ValueError, match="perception"):
+        make_highway_env(scenario="interactive", perception="lidar")
 
 
 def speeds(env, actions):

@@ -15,7 +15,9 @@ driver; the action only tells it what to do on top of that, so that a shield can
 Observation (a TensorDict in the schema of ``docs/schema.md``, no batch dims for one env):
 
 - ``("objects", "state")`` [N, F_obj], ``("objects", "mask")`` [N] bool, ``("objects", "id")`` [N]
-  int64: the candidates at t (within ``radius``, nearest first, at most N; -1 / zeros for padding),
+  int64: the candidates at t (within ``radius``, nearest first, at most N; -1 / zeros for padding):
+  what the front camera detects, with its noise (``perception="camera"``, the default, as in the
+  generated clips: :mod:`~torchrl_riskworld.data.perception`), or every recorded actor (``"oracle"``),
   ego-relative in the ego frame at t, built by :func:`~torchrl_riskworld.data.clips.observation_windows`
   exactly as the training windows are;
 - ``("ego", "state")`` [F_ego]: speed, acceleration, yaw rate;
@@ -50,6 +52,7 @@ import torch
 
 from torchrl_riskworld import keys
 from torchrl_riskworld.data.clips import observation_windows
+from torchrl_riskworld.data.perception import DEFAULT_CAMERA, CameraConfig, camera_perception, check_perception
 from torchrl_riskworld.data.scenarios.episode import (
     SCENARIO_MODULES,
     GenerationFailed,
@@ -95,6 +98,10 @@ class HighwayScenarioEnv:
             plain IDM ego yields without a collision and a collision episode one whose plain ego
             crashes into the scripted actor (the label checks of ``docs/data.md``). False: the
             recipe's raw draw, which the generator might have rejected (faster).
+        perception: ``"camera"`` (default): the candidates are the actors ``camera`` detects in the
+            frame (field of view, range, occlusion, dropped detections), at their noisy detected
+            positions and velocities, as in generated clips; ``"oracle"``: every recorded actor, exact.
+        camera: the camera of ``perception="camera"`` (its draws are seeded by the scene).
     """
 
     metadata = {"render_modes": []}
@@ -114,9 +121,14 @@ class HighwayScenarioEnv:
         seed: int | None = None,
         max_attempts: int = 30,
         accepted_only: bool = False,
+        perception: str = "camera",
+        camera: CameraConfig = DEFAULT_CAMERA,
     ):
         from gymnasium import spaces
 
+        check_perception(perception)
+        self.perception, self.camera = perception, camera
+        self._camera_generator: torch.Generator | None = None
         if scenario not in SCENARIO_MODULES:
             raise ValueError(f"unknown scenario {scenario!r}; choose from {sorted(SCENARIO_MODULES)}")
         if split not in SPLITS:
@@ -185,6 +197,7 @@ class HighwayScenarioEnv:
                 continue
             _take_commands(sim.ego)
             self.sim, self.layout, self.scene_seed, self.steps = sim, layout, seed_of_scene, 0
+            self._camera_generator = torch.Generator().manual_seed(seed_of_scene)
             return self._observation(), self._info()
         raise RuntimeError(
             f"no {self.scenario} scene could be built in {self.max_attempts} draws:\n  "
@@ -229,7 +242,10 @@ class HighwayScenarioEnv:
     def _observation(self) -> dict:
         sim = self.sim
         clip = sim.to_clip(sim.frame, sim.frame)
-        window = observation_windows(clip, history_len=1, max_objects=self.max_objects, radius=self.radius)[0]
+        if self.perception == "camera":
+            clip = _as_detected(clip, camera_perception(clip, self.camera, generator=self._camera_generator))
+        window = observation_windows(clip, history_len=1, max_objects=self.max_objects, radius=self.radius,
+                                     perception="oracle")[0]  # fmt: skip
         ids = window.get(keys.OBJECT_ID)  # [N], -1 padding
         world_ego, world_objects = world_rows(clip, 0, ids)
         return {
@@ -241,6 +257,19 @@ class HighwayScenarioEnv:
             keys.EGO: {"state": window.get(keys.EGO_STATE).numpy().astype(np.float32)},
             keys.WORLD: {"ego": world_ego.numpy(), "objects": world_objects.numpy()},
         }
+
+
+def _as_detected(clip, detections: dict):
+    # A one-frame clip of what the camera detects, at the detected positions and velocities: the
+    # world rows (and so RiskMonitor's history) then hold what the camera saw, nothing else.
+    detected = detections[keys.CLIP_ACTOR_DETECTED]  # [1, M]
+    clip = clip.clone()
+    clip.set(keys.CLIP_ACTOR_PRESENT, clip.get(keys.CLIP_ACTOR_PRESENT) & detected)
+    for key, observed in ((keys.CLIP_ACTOR_XY, keys.CLIP_ACTOR_OBSERVED_XY),
+                          (keys.CLIP_ACTOR_VELOCITY, keys.CLIP_ACTOR_OBSERVED_VELOCITY)):  # fmt: skip
+        value = clip.get(key)
+        clip.set(key, torch.where(detected.unsqueeze(-1), detections[observed].to(value.dtype), value))
+    return clip
 
 
 @cache
