@@ -52,7 +52,12 @@ import torch
 
 from torchrl_riskworld import keys
 from torchrl_riskworld.data.clips import observation_windows
-from torchrl_riskworld.data.perception import DEFAULT_CAMERA, CameraConfig, camera_perception, check_perception
+from torchrl_riskworld.data.perception import (
+    DEFAULT_CAMERA,
+    CameraConfig,
+    camera_perception,
+    check_perception,
+)
 from torchrl_riskworld.data.scenarios.episode import (
     SCENARIO_MODULES,
     GenerationFailed,
