@@ -14,7 +14,7 @@ venv: $(VENV)/.installed
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet "$(TORCH_PIN)"
-	$(PY) -m pip install --quiet -e ".[dev,vision,analysis]"
+	$(PY) -m pip install --quiet -e ".[dev,vision,analysis,examples]"
 	touch $@
 
 test: venv

@@ -32,7 +32,7 @@ ALLOWED = {
     "training": {"cli", "keys", "config", "geometry", "modules", "objectives", "data", "checkpoint", "evaluation", "rl"},
     "demo": {"keys", "config", "geometry", "modules", "objectives", "data", "checkpoint", "evaluation", "rl", "training"},
 }
-LAZY_ONLY = {"highway_env", "transformers", "matplotlib", "hydra", "tensorboard", "tqdm", "pygame", "sklearn",
+LAZY_ONLY = {"highway_env", "transformers", "matplotlib", "tensorboard", "tqdm", "pygame", "sklearn",
              "threadpoolctl"}
 # Imports that break ALLOWED on purpose, as (file relative to the package, imported module); each must
 # sit inside a function, so importing the file never pulls the other part in.

@@ -29,9 +29,18 @@ _BRIER_LABELS = {
 _STYLE = {"rollout": "-", "persistence": "--", "persistence_score": ":", "persistence_oracle": "-."}
 
 
-def _figure(ncols: int, width: float = 4.2, height: float = 3.4):
-    from matplotlib.figure import Figure
+def figure_class() -> type:
+    """matplotlib's ``Figure``, imported here; without matplotlib, an ``ImportError`` saying how to install it."""
+    try:
+        from matplotlib.figure import Figure
+    except ImportError as error:
+        raise ImportError("figures need matplotlib: pip install 'torchrl_riskworld[analysis]' (or pip install "
+                          "matplotlib); the analysis command lines draw none with --no-figures") from error  # fmt: skip
+    return Figure
 
+
+def _figure(ncols: int, width: float = 4.2, height: float = 3.4):
+    Figure = figure_class()
     figure = Figure(figsize=(width * ncols, height), layout="constrained")
     axes = figure.subplots(1, ncols, squeeze=False)[0]
     return figure, axes

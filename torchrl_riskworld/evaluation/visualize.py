@@ -45,6 +45,7 @@ from torchrl_riskworld.checkpoint import model_from_checkpoint, resolve_features
 from torchrl_riskworld.data.clip import SPLITS, ClipAnnotation, has_frames, load_clip, load_frames
 from torchrl_riskworld.data.clips import find_clips, observation_windows
 from torchrl_riskworld.data.features import load_features
+from torchrl_riskworld.evaluation.figures import figure_class
 from torchrl_riskworld.geometry import rotate
 
 #: Figure 5's order of scenario types.
@@ -346,8 +347,8 @@ def write_animation(scores: ClipScores, path: str | os.PathLike, *, stride: int 
         playback_fps: frames per second of the file (default: real time, clip fps / stride).
         progress: a tqdm bar.
     """
+    Figure = figure_class()  # first: a clear message without matplotlib
     from matplotlib.animation import FFMpegWriter, PillowWriter, writers
-    from matplotlib.figure import Figure
 
     path = Path(path)
     suffix = path.suffix.lower()
@@ -423,8 +424,7 @@ def write_panel(clips: Sequence[ClipScores], path: str | os.PathLike, *, display
         displayed: 0-based displayed frame of each clip (default: :func:`display_index`, 1 s before the critical frame).
         dpi: resolution.
     """
-    from matplotlib.figure import Figure
-
+    Figure = figure_class()
     if not clips:
         raise ValueError("a panel needs at least one clip")
     displayed = [display_index(s) for s in clips] if displayed is None else list(displayed)
@@ -447,8 +447,8 @@ def write_future(scores: ClipScores, path: str | os.PathLike, *, t: int, top_k: 
     Solid: ``("pred", "xy")`` from the current position, a dot every second; dashed: the logged
     future of the same actor (a reference read from the clip, never a model input).
     """
+    Figure = figure_class()
     from matplotlib import colormaps
-    from matplotlib.figure import Figure
 
     clip, _ = load_clip(scores.directory)
     image = load_frames(scores.directory)[t]
@@ -545,6 +545,7 @@ def main(argv: list[str] | None = None) -> int:
     if not (args.panel or args.future) and suffix not in (".gif", ".mp4"):
         parser.error("an animation is a .gif or an .mp4 (or pass --panel / --future for a .png)")
     if suffix == ".mp4" and not (args.panel or args.future):
+        figure_class()  # a clear message without matplotlib
         from matplotlib.animation import writers
 
         if not writers.is_available("ffmpeg"):
