@@ -19,6 +19,7 @@ import argparse
 import torch
 from timing import median_seconds  # benchmarks/timing.py (the script's folder is on sys.path)
 
+from torchrl_riskworld.cli import add_verbose_flag
 from torchrl_riskworld.data.features import cache_size_per_clip
 from torchrl_riskworld.modules.visual import ConvBackbone, VJEPA2Backbone, extract_features
 
@@ -34,6 +35,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--vitl", action="store_true", help="also time ViT-L (about 35 s per clip on 2 CPU cores)")
+    add_verbose_flag(parser)
     args = parser.parse_args()
     print(f"# torch {torch.__version__}, {torch.get_num_threads()} threads, device {args.device}")
     video = torch.randint(0, 256, (1, 16, 3, 256, 256), dtype=torch.uint8, device=args.device)

@@ -15,6 +15,7 @@ import time
 from collections import defaultdict
 
 from torchrl_riskworld import keys
+from torchrl_riskworld.cli import add_verbose_flag
 from torchrl_riskworld.data.scenarios.episode import generate_clip
 from torchrl_riskworld.data.scenarios.roads import FAMILIES, LAYOUTS
 
@@ -22,6 +23,7 @@ from torchrl_riskworld.data.scenarios.roads import FAMILIES, LAYOUTS
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--clips-per-type", type=int, default=3, help="clips per type and family")
+    add_verbose_flag(parser)
     args = parser.parse_args()
     for render in (False, True):
         seconds, frames, attempts = defaultdict(float), defaultdict(int), defaultdict(int)

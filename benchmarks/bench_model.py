@@ -30,6 +30,7 @@ import torch
 from timing import CLOCKS, interleaved_seconds, median_seconds, synchronizer  # benchmarks/timing.py
 
 from torchrl_riskworld import RiskWorldConfig, RiskWorldLoss, make_dummy_batch, make_riskworld
+from torchrl_riskworld.cli import add_verbose_flag
 
 
 def eval_latency(cfg: RiskWorldConfig, batch_size: int, repeats: int, warmup: int, clock, device) -> float:
@@ -100,6 +101,7 @@ def main() -> None:
     parser.add_argument("--clock", choices=sorted(CLOCKS), default="wall", help="wall time, or process CPU time (see timing.py)")
     parser.add_argument("--device", default="cpu", help="torch device, e.g. cuda")
     parser.add_argument("--no-memory", action="store_true", help="skip the peak-memory figure")
+    add_verbose_flag(parser)
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)

@@ -47,6 +47,7 @@ from torch import nn
 from tqdm import tqdm
 
 from torchrl_riskworld import RiskWorldConfig, keys, make_dummy_batch, make_riskworld
+from torchrl_riskworld.cli import add_verbose_flag
 from torchrl_riskworld.modules.rssm import ObjectRSSMPosterior, ObjectRSSMPrior, ObjectRSSMRollout
 from torchrl_riskworld.testing import make_dummy_clip
 
@@ -177,6 +178,7 @@ def main() -> None:
     parser.add_argument(
         "--compile-mode", default=None, help="torch.compile mode, e.g. reduce-overhead (CUDA graphs)"
     )
+    add_verbose_flag(parser)
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)

@@ -28,6 +28,7 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+from torchrl_riskworld.cli import add_verbose_flag
 from torchrl_riskworld.data.atomic import write_text_atomic
 from torchrl_riskworld.evaluation.planning import planning_table
 from torchrl_riskworld.evaluation.report import (
@@ -76,6 +77,7 @@ def parse_args(argv: list[str] | None = None) -> Args:
                         help="decision-space output directory (decision_space.json)")  # fmt: skip
     parser.add_argument("--planning", type=Path, default=None, help="planning output directory (planning.json)")
     parser.add_argument("--out", type=Path, default=Path("results/README.md"), help="page to write (default: results/README.md)")
+    add_verbose_flag(parser)
     return Args(**vars(parser.parse_args(argv)))
 
 

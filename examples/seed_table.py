@@ -23,6 +23,7 @@ import math
 import sys
 from pathlib import Path
 
+from torchrl_riskworld.cli import add_verbose_flag
 from torchrl_riskworld.data.atomic import write_json_atomic, write_text_atomic
 from torchrl_riskworld.data.clip import TEST_SPLITS
 from torchrl_riskworld.evaluation.report import metrics_by_split
@@ -150,6 +151,7 @@ def main(argv: list[str] | None = None) -> int:
         "--out", type=Path, default=None, help="write the tables (markdown) and OUT.json here"
     )
     parser.add_argument("--force", action="store_true", help="replace an existing --out (and its .json)")
+    add_verbose_flag(parser)
     args = parser.parse_args(argv)
     if (
         args.out is not None

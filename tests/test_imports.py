@@ -32,6 +32,9 @@ ALLOWED = {
     "training": {"cli", "keys", "config", "geometry", "modules", "objectives", "data", "checkpoint", "evaluation", "rl"},
     "demo": {"keys", "config", "geometry", "modules", "objectives", "data", "checkpoint", "evaluation", "rl", "training"},
 }
+# `cli` imports nothing, so every part with a command line may use it (cli.add_verbose_flag).
+for _with_a_command_line in ("data", "evaluation", "demo"):
+    ALLOWED[_with_a_command_line] = ALLOWED[_with_a_command_line] | {"cli"}
 LAZY_ONLY = {"highway_env", "transformers", "matplotlib", "tensorboard", "tqdm", "pygame", "sklearn",
              "threadpoolctl"}
 # Imports that break ALLOWED on purpose, as (file relative to the package, imported module); each must

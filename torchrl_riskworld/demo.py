@@ -18,6 +18,7 @@ import sys
 from pathlib import Path
 
 from torchrl_riskworld import training
+from torchrl_riskworld.cli import add_verbose_flag
 from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.generate import generate, stats
 from torchrl_riskworld.evaluation.__main__ import evaluate
@@ -46,6 +47,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps-per-epoch", type=int, default=None,
                         help="optimiser steps per epoch (default: train frames / batch size)")  # fmt: skip
     parser.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True, help="progress bars")
+    add_verbose_flag(parser)
     args = parser.parse_args(argv)
     data = args.out / "data"
     print(f"1/3 generating {args.clips_per_type} clips per type in {data} ...")

@@ -29,6 +29,7 @@ from pathlib import Path
 from tensordict import TensorDictBase
 
 from torchrl_riskworld import keys
+from torchrl_riskworld.cli import add_verbose_flag
 from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.clip import CLIPS_DIR, ClipAnnotation, CorruptClipError, load_clip
 from torchrl_riskworld.data.clips import SPLITS, find_clips
@@ -519,6 +520,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="replace a previous export in a non-empty OUT (its type and metadata folders and "
                         f"{MANIFEST_FILE}; nothing else there is touched)")  # fmt: skip
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_verbose_flag(parser)
     args = parser.parse_args(argv)
     try:
         summary = export_riskbench(args.data, args.out, splits=args.split, force=args.force,

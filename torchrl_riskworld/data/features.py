@@ -54,6 +54,7 @@ import torch
 from torch import Tensor
 
 from torchrl_riskworld import keys
+from torchrl_riskworld.cli import add_verbose_flag
 from torchrl_riskworld.data.clip import SPLITS, CorruptClipError, has_frames, load_clip, load_frames
 from torchrl_riskworld.data.clips import find_clips
 from torchrl_riskworld.data.safe_io import load_array
@@ -462,6 +463,7 @@ def main(argv: Sequence[str] | None = None) -> CacheReport:
     parser.add_argument("--tag", default=None, help="cache directory name (default: derived from backbone and model)")
     parser.add_argument("--overwrite", action="store_true", help="recompute clips already cached")
     parser.add_argument("--no-progress", action="store_true")
+    add_verbose_flag(parser)
     args = parser.parse_args(argv)
     backbones = importlib.import_module(BACKBONES_MODULE)  # the sanctioned indirection (module docstring)
     default_tag, extract = backbones._backbone_extractor(args.backbone, args.model, args.device, fp16=args.fp16)

@@ -46,6 +46,7 @@ from pathlib import Path
 import torch
 
 from torchrl_riskworld import keys
+from torchrl_riskworld.cli import add_verbose_flag
 from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.clip import (
     ANNOTATION_FILE,
@@ -454,6 +455,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", type=Path, metavar="FILE", default=None,
                         help="with --stats: also write the card as JSON to FILE")  # fmt: skip
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_verbose_flag(parser)
     args = parser.parse_args(argv)
     if args.shard is not None and args.out is None:
         parser.error("--shard goes with --out")

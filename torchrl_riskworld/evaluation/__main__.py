@@ -19,6 +19,7 @@ from pathlib import Path
 
 from torchrl_riskworld import keys
 from torchrl_riskworld.checkpoint import model_from_checkpoint, resolve_features
+from torchrl_riskworld.cli import add_verbose_flag
 from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.clips import ClipDataset
 from torchrl_riskworld.data.perception import PERCEPTIONS
@@ -154,7 +155,7 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--features", default="auto", help="feature-cache tag ('auto': the checkpoint's; 'none': no features)"
     )
-    return parser
+    return add_verbose_flag(parser)
 
 
 def main(argv: list[str] | None = None) -> int:

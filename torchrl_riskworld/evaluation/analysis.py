@@ -68,6 +68,7 @@ from torch import Tensor
 
 from torchrl_riskworld import keys
 from torchrl_riskworld.checkpoint import model_from_checkpoint, resolve_features
+from torchrl_riskworld.cli import add_verbose_flag
 from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.clip import TEST_SPLITS, load_clip
 from torchrl_riskworld.data.clips import ClipDataset
@@ -507,6 +508,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--features", default="auto", help="feature-cache tag ('auto': the checkpoint's; 'none')")
     parser.add_argument("--no-figures", action="store_true", help="numbers only (no matplotlib)")
     parser.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True, help="tqdm bars")
+    add_verbose_flag(parser)
     args = parser.parse_args(argv)
     if args.batch_size < 1:
         parser.error(f"--batch-size must be >= 1, got {args.batch_size}")

@@ -24,6 +24,7 @@ import torch
 from torch import Tensor
 
 from torchrl_riskworld import keys
+from torchrl_riskworld.cli import add_verbose_flag
 from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.clip import SPLITS, ClipAnnotation
 from torchrl_riskworld.data.perception import PERCEPTIONS, perceived
@@ -409,6 +410,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--out", type=Path, default=None, help="write {split}/{method}/{type}.json and metrics.json here"
     )
+    add_verbose_flag(parser)
     args = parser.parse_args(argv)
     try:
         results = evaluate_methods(

@@ -45,6 +45,7 @@ from torchrl_riskworld.checkpoint import (
     resolve_features,
     update_extra,
 )
+from torchrl_riskworld.cli import add_verbose_flag
 from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.clip import SPLITS
 from torchrl_riskworld.data.clips import ClipDataset
@@ -374,6 +375,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--features", default="auto", help="feature-cache tag ('auto': the checkpoint's; 'none')")
     parser.add_argument("--no-figures", action="store_true", help="numbers only (no matplotlib)")
     parser.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True, help="tqdm bars")
+    add_verbose_flag(parser)
     args = parser.parse_args(argv)
     if not args.checkpoint.is_file():
         parser.error(f"{args.checkpoint}: no such checkpoint")

@@ -50,6 +50,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from torchrl_riskworld.cli import add_verbose_flag
 from torchrl_riskworld.data.atomic import write_text_atomic
 from torchrl_riskworld.keys import SCENARIO_TYPES
 
@@ -569,6 +570,7 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """Command-line entry point; returns the exit status (errors exit with status 2 and a message)."""
     parser = _parser()
+    add_verbose_flag(parser)
     args = parser.parse_args(argv)
     try:
         results = evaluate_directory(args.predictions, args.metadata)

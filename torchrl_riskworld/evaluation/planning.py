@@ -69,6 +69,7 @@ import torch
 
 from torchrl_riskworld import keys
 from torchrl_riskworld.checkpoint import CheckpointError, model_from_checkpoint
+from torchrl_riskworld.cli import add_verbose_flag
 from torchrl_riskworld.data.atomic import write_json_atomic, write_text_atomic
 from torchrl_riskworld.data.clip import ClipAnnotation
 from torchrl_riskworld.data.scenarios.roads import Layout
@@ -507,6 +508,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="recipe (default): the generator's IDM/MOBIL ego, lane changes where its recipe "
                         "allows them; off: IDM only, the ego keeps its lane")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")  # fmt: skip
+    add_verbose_flag(parser)
     args = parser.parse_args(argv)
     if args.scenarios < 1:
         parser.error(f"--scenarios must be >= 1, got {args.scenarios}")

@@ -42,6 +42,7 @@ from torch import Tensor
 
 from torchrl_riskworld import keys
 from torchrl_riskworld.checkpoint import model_from_checkpoint, resolve_features
+from torchrl_riskworld.cli import add_verbose_flag
 from torchrl_riskworld.data.clip import SPLITS, ClipAnnotation, has_frames, load_clip, load_frames
 from torchrl_riskworld.data.clips import find_clips, observation_windows
 from torchrl_riskworld.data.features import load_features
@@ -536,6 +537,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--features", default="auto", help="feature-cache tag ('auto': the checkpoint's; 'none')")
     parser.add_argument("--batch-size", type=int, default=256, help="windows per forward (default 256)")
     parser.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True, help="tqdm bar")
+    add_verbose_flag(parser)
     args = parser.parse_args(argv)
     if not args.checkpoint.is_file():
         parser.error(f"{args.checkpoint}: no such checkpoint")
