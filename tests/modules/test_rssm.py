@@ -1,5 +1,6 @@
 import pytest
 import torch
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_riskworld.modules.rssm import ObjectRSSMPosterior, ObjectRSSMPrior, ObjectRSSMRollout
 
@@ -155,6 +156,81 @@ def test_sample_attribute_overrides_the_mode():
     rollout.train()
     rollout.sample = False
     torch.testing.assert_close(rollout(token, mask)[0], rollout(token, mask)[0])
+
+
+# Exploration types: set_exploration_type decides; outside it, `sample`, then the module's mode.
+
+MEANS = [ExplorationType.DETERMINISTIC, ExplorationType.MEAN, ExplorationType.MODE, ExplorationType.MEDIAN]
+
+
+def _two_forwards(rollout, token, mask):
+    return rollout(token, mask), rollout(token, mask)
+
+
+@pytest.mark.parametrize("training", [True, False])
+@pytest.mark.parametrize("sample", [None, True, False])
+@pytest.mark.parametrize("mode", MEANS)
+def test_deterministic_exploration_types_use_the_means(mode, sample, training):
+    torch.manual_seed(0)
+    rollout = make_rollout(horizon=3).train(training)
+    rollout.sample = sample  # the block wins over the attribute and the mode
+    token, mask = torch.randn(2, 4, 5), torch.ones(2, 4, dtype=torch.bool)
+    with torch.no_grad(), set_exploration_type(mode):
+        first, second = _two_forwards(rollout, token, mask)
+    for a, b in zip(first, second, strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)  # identical, not merely close
+    rollout.sample = None
+    with torch.no_grad():
+        reference = rollout.eval()(token, mask)  # the means: eval mode outside any block
+    for a, b in zip(first, reference, strict=True):
+        torch.testing.assert_close(a, b)
+
+
+@pytest.mark.parametrize("training", [True, False])
+@pytest.mark.parametrize("sample", [None, True, False])
+def test_random_exploration_samples(sample, training):
+    torch.manual_seed(0)
+    rollout = make_rollout(horizon=3).train(training)
+    rollout.sample = sample
+    token, mask = torch.randn(2, 4, 5), torch.ones(2, 4, dtype=torch.bool)
+    with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+        (belief_a, state_a, *dists_a), (belief_b, state_b, *dists_b) = _two_forwards(rollout, token, mask)
+    assert not torch.allclose(belief_a, belief_b) and not torch.allclose(state_a, state_b)
+    for a, b in zip(dists_a, dists_b, strict=True):  # the k = 0 distributions are not sampled
+        torch.testing.assert_close(a, b)
+
+
+def test_outside_a_block_the_mode_decides_and_sample_overrides_it():
+    torch.manual_seed(0)
+    rollout = make_rollout(horizon=3)
+    token, mask = torch.randn(2, 4, 5), torch.ones(2, 4, dtype=torch.bool)
+    for training, sample, sampled in [(True, None, True), (False, None, False), (False, True, True),
+                                      (True, False, False)]:  # fmt: skip
+        rollout.train(training)
+        rollout.sample = sample
+        first, second = _two_forwards(rollout, token, mask)
+        assert torch.equal(first[0], second[0]) != sampled, (training, sample)
+
+
+def test_a_deterministic_rollout_never_samples():
+    rollout = make_rollout(horizon=3, stochastic=False)
+    token, mask = torch.randn(2, 4, 5), torch.ones(2, 4, dtype=torch.bool)
+    with set_exploration_type(ExplorationType.RANDOM):
+        first, second = _two_forwards(rollout, token, mask)
+    assert all(torch.equal(a, b) for a, b in zip(first, second, strict=True))
+
+
+def test_step_by_step_follows_the_exploration_type():
+    torch.manual_seed(0)
+    rollout = make_rollout(horizon=3).eval()
+    h = torch.randn(4, 6)
+    with set_exploration_type(ExplorationType.RANDOM):
+        assert not torch.equal(rollout.step(h)[1], rollout.step(h)[1])
+    rollout.train()
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        token = torch.randn(4, 5)
+        assert torch.equal(rollout.step(h)[1], rollout.step(h)[1])
+        assert torch.equal(rollout.initial(token)[1], rollout.initial(token)[1])
 
 
 # The fast path (roll) against the reference path (initial + step, module calls one step at a time).

@@ -2,6 +2,7 @@ import math
 
 import pytest
 import torch
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_riskworld import RiskWorldConfig, keys, make_dummy_batch, make_riskworld
 from torchrl_riskworld.modules.uncertainty import STATISTIC_KEYS, SampledRollouts, rollout_statistics
@@ -104,6 +105,19 @@ def test_mean_is_the_mean_of_the_samples(cfg):
     model.rollout.module.sample = None
     mask = td.get(keys.OBJECT_MASK)
     torch.testing.assert_close(out.get(keys.RISK_MEAN)[mask], ((first + second) / 2)[mask])
+
+
+def test_samples_are_drawn_under_any_surrounding_exploration_type(cfg):
+    # The S futures are sampled even inside DETERMINISTIC (e.g. a LossModule's forward); the model's own
+    # outputs follow the block: the means.
+    model = _model(cfg)
+    td = _batch(cfg)
+    mask = td.get(keys.OBJECT_MASK)
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        out = SampledRollouts(model.train(), num_samples=4)(td.clone())
+    assert (out.get(keys.RISK_STD)[mask] > 0).all()
+    reference = model.eval()(td.clone())
+    torch.testing.assert_close(out.get(keys.RISK_LOGIT), reference.get(keys.RISK_LOGIT))
 
 
 def test_rollout_statistics_time_to_risk_over_crossing_samples():

@@ -3,6 +3,7 @@ import math
 import pytest
 import torch
 from tensordict import TensorDict
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_riskworld import ABLATIONS, RiskWorldConfig, keys, make_dummy_batch, make_riskworld
 
@@ -125,6 +126,27 @@ def test_eval_is_deterministic_train_samples(cfg, batch):
     a, b = outputs(model(batch.clone())), outputs(model(batch.clone()))
     assert not torch.allclose(a[keys.BELIEF], b[keys.BELIEF])
     torch.testing.assert_close(a[keys.POSTERIOR_MEAN], b[keys.POSTERIOR_MEAN])  # k = 0 distribution: no sample
+
+
+@pytest.mark.parametrize("mode", [ExplorationType.DETERMINISTIC, ExplorationType.MEAN])
+def test_under_a_deterministic_exploration_type_two_forwards_are_identical(cfg, batch, mode):
+    model = make_riskworld(cfg).train()  # training mode alone would sample
+    with torch.no_grad(), set_exploration_type(mode):
+        a, b = outputs(model(batch.clone())), outputs(model(batch.clone()))
+    with torch.no_grad():
+        reference = outputs(model.eval()(batch.clone()))
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], rtol=0, atol=0, equal_nan=True)
+        torch.testing.assert_close(a[key], reference[key], equal_nan=True)
+
+
+def test_under_random_exploration_the_future_is_sampled_even_in_eval_mode(cfg, batch):
+    model = make_riskworld(cfg).eval()
+    with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+        a, b = outputs(model(batch.clone())), outputs(model(batch.clone()))
+    assert not torch.allclose(a[keys.BELIEF], b[keys.BELIEF])
+    assert not torch.allclose(a[keys.RISK_LOGIT], b[keys.RISK_LOGIT])
+    torch.testing.assert_close(a[keys.POSTERIOR_MEAN], b[keys.POSTERIOR_MEAN])
 
 
 @pytest.mark.parametrize("name", sorted(ABLATIONS))

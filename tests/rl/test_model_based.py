@@ -3,7 +3,7 @@
 import pytest
 import torch
 from tensordict import TensorDict
-from torchrl.envs.utils import check_env_specs
+from torchrl.envs.utils import ExplorationType, check_env_specs, set_exploration_type
 
 from torchrl_riskworld import RiskWorldConfig, keys, make_dummy_batch, make_riskworld
 from torchrl_riskworld.rl.model_based import (
@@ -158,6 +158,24 @@ def test_sampled_imagination_differs_between_rows():
         td = env.rollout(2)
     mask = td[keys.OBJECT_MASK][0, 0]
     assert not torch.allclose(td["next", IMAGINED_BELIEF][0][:, mask], td["next", IMAGINED_BELIEF][1][:, mask])
+
+
+def test_imagination_follows_the_exploration_type():
+    model = make_model()  # eval mode
+    env = ObjectImaginationEnv(model, scene=make_scene(), batch_size=[2])
+    mask = make_scene()[keys.OBJECT_MASK][0]
+
+    def coast(td):  # the same action in both rows: only sampling can tell them apart
+        return td.set("action", torch.zeros(2, 2))
+
+    with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+        td = env.rollout(2, coast)
+    assert not torch.allclose(td["next", IMAGINED_BELIEF][0][:, mask], td["next", IMAGINED_BELIEF][1][:, mask])
+    model.train()  # training mode alone would sample
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        first, second = env.rollout(2, coast), env.rollout(2, coast)
+    assert torch.equal(first["next", IMAGINED_BELIEF], second["next", IMAGINED_BELIEF])
+    assert torch.equal(first["next", IMAGINED_BELIEF][0], first["next", IMAGINED_BELIEF][1])
 
 
 def test_one_window_is_encoded_once_for_any_batch():

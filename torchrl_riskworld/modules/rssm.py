@@ -21,6 +21,7 @@ import math
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from torchrl.envs.utils import ExplorationType, exploration_type
 
 from torchrl_riskworld.modules.mlp import MLP
 
@@ -208,10 +209,21 @@ class ObjectRSSMRollout(nn.Module):
 
     h_init = tanh(f_init(x̃)); z_0 ~ q(z_0 | h_init, x̃); h_0 = GRU(z_0, h_init); then for
     k = 1..H: z_k ~ p(z_k | h_{k-1}), h_k = GRU(z_k, h_{k-1}). No observation enters after k = 0.
-    In training mode z is sampled (reparameterised); in eval mode the posterior mean is used at
-    k = 0 and prior means afterwards, so eval outputs are deterministic. Setting the attribute
-    :attr:`sample` to True samples in eval mode too (sampled futures for rollout uncertainty),
-    False never samples; None (the default) follows the training mode.
+
+    Whether z is sampled (reparameterised) or the means are used (the posterior mean at k = 0,
+    prior means afterwards: deterministic outputs) follows TorchRL's
+    :func:`~torchrl.envs.utils.set_exploration_type`, as a probabilistic TorchRL module does:
+
+    1. inside ``set_exploration_type(ExplorationType.RANDOM)``: sampled;
+       ``DETERMINISTIC``, ``MEAN``, ``MODE`` or ``MEDIAN``: the means (all equal for a Gaussian);
+    2. outside any such block, the rollout's own default (TorchRL's ``default_interaction_type``):
+       the attribute :attr:`sample` when set (True samples, False never does), else the module's
+       mode (training samples, eval uses the means: the paper's training and inference).
+
+    So the block wins over ``sample``, as ``set_exploration_type`` wins over a TorchRL module's
+    default. ``sample`` is kept as that default (it was the only switch before); TorchRL's
+    ``LossModule`` forwards run under ``DETERMINISTIC`` unless the loss sets the type itself, which
+    :class:`~torchrl_riskworld.RiskWorldLoss` does (RANDOM when the model is in training mode).
 
     With an action-conditioned prior (``prior.action_dim = A > 0``) the forward takes the ego
     actions of the H future steps, ``action[..., k-1, :]`` driving the transition into step k,
@@ -273,11 +285,16 @@ class ObjectRSSMRollout(nn.Module):
         self.action_dim = prior.action_dim
         self.init = MLP(in_dim=token_dim, hidden_dim=hidden_dim, out_dim=self.belief_dim)
         self.cell = nn.GRUCell(self.state_dim, self.belief_dim)
-        self.sample: bool | None = None
+        self.sample: bool | None = None  # the default outside set_exploration_type (class docstring)
         self._compiled_loop = None  # set by compile_loop
 
     def _sampling(self) -> bool:
-        return self.stochastic and (self.training if self.sample is None else self.sample)
+        if not self.stochastic:
+            return False
+        mode = exploration_type()
+        if mode is not None:
+            return mode == ExplorationType.RANDOM
+        return self.training if self.sample is None else self.sample
 
     def _draw(self, mean: Tensor, std: Tensor) -> Tensor:
         if self._sampling():

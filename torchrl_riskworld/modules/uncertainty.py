@@ -2,7 +2,7 @@
 
 RiskWorld's default inference is deterministic (posterior mean at k = 0, prior means after).
 :class:`SampledRollouts` keeps that path and adds S *sampled* rollouts of the same tokens,
-z_0 ~ q(z_0 | h_init, x̃) and z_k ~ p(z_k | h_{k-1}) (the rollout's ``sample`` switch), decoded by
+z_0 ~ q(z_0 | h_init, x̃) and z_k ~ p(z_k | h_{k-1}) (under ``set_exploration_type(RANDOM)``), decoded by
 the same heads. Per candidate it writes the mean and the standard deviation over the samples of
 the risk score σ(r_t^i), the minimum distance and the time-to-risk (``keys.RISK_MEAN`` …
 ``keys.TTR_CROSSED``): the spread says how much the imagined futures disagree.
@@ -24,6 +24,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import Tensor
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_riskworld import keys
 
@@ -85,10 +86,11 @@ def rollout_statistics(risk_logit: Tensor, min_dist: Tensor, ttr: Tensor, mask: 
 class SampledRollouts(TensorDictModuleBase):
     """A RiskWorld model plus S sampled rollouts: the deterministic outputs and their spread.
 
-    Calling it runs ``model`` as usual (all of its ``("pred", ...)`` keys, deterministic in eval
-    mode), then the model's rollout and heads on S copies of the tokens with sampling switched on,
-    and writes :data:`STATISTIC_KEYS` (module docstring). The rollout's ``sample`` switch is
-    restored afterwards. Draws use torch's global generator: seed it for reproducible samples.
+    Calling it runs ``model`` as usual (all of its ``("pred", ...)`` keys; they follow the
+    surrounding ``set_exploration_type`` as any model call does: deterministic in eval mode outside
+    one), then the model's rollout and heads on S copies of the tokens under
+    ``set_exploration_type(RANDOM)``, and writes :data:`STATISTIC_KEYS` (module docstring). Draws use
+    torch's global generator: seed it for reproducible samples.
 
     Args:
         model: a :class:`~torchrl_riskworld.modules.world_model.RiskWorldModel` (``make_riskworld(cfg)``).
@@ -134,21 +136,13 @@ class SampledRollouts(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         tensordict = self.model(tensordict)
         inputs = tensordict.select(*self.model.rollout.in_keys)
-        rollout = self.model.rollout.module
-        has_switch = hasattr(rollout, "sample")  # the multi-horizon decoder has nothing to sample
-        previous = rollout.sample if has_switch else None
-        if has_switch:
-            rollout.sample = True
         parts: list[tuple[Tensor, Tensor, Tensor]] = []
-        try:
+        with set_exploration_type(ExplorationType.RANDOM):  # (the multi-horizon decoder has nothing to sample)
             done = 0
             while done < self.num_samples:
                 count = min(self.samples_per_pass, self.num_samples - done)
                 parts.append(self._sampled(inputs, count))
                 done += count
-        finally:
-            if has_switch:
-                rollout.sample = previous
         risk_logit, min_dist, ttr = (torch.cat(values, dim=0) for values in zip(*parts, strict=True))  # [S, *B, N]
         stats = rollout_statistics(risk_logit, min_dist, ttr, tensordict.get(keys.OBJECT_MASK))
         for key, value in stats.items():

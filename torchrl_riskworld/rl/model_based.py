@@ -37,9 +37,11 @@ after ``max_steps`` steps (default H, the horizon the model was trained for). Th
 batch-locked: a scene of batch [] or [1] is expanded to any batch, e.g. one row per candidate
 action sequence (:func:`score_action_sequences`, the MPC scorer of ``examples/imagination_agent.py``).
 
-The model's train/eval mode decides the imagination as it does for the rollout: eval mode uses
-the posterior mean at k = 0 and prior means afterwards (deterministic), ``model.rollout.module.sample
-= True`` samples futures. Nothing here disables gradients; wrap planning in ``torch.no_grad()``.
+Sampling follows TorchRL's ``set_exploration_type``, as the rollout does: under ``RANDOM`` the
+imagination samples z (a ``Collector`` steps under RANDOM by default), under ``DETERMINISTIC`` /
+``MEAN`` it uses the posterior mean at k = 0 and prior means afterwards; outside any block the
+model's mode decides (eval: the means; ``model.rollout.module.sample = True``: sampled). Nothing
+here disables gradients; wrap planning in ``torch.no_grad()``.
 
 Examples:
     >>> import torch

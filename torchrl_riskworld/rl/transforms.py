@@ -63,6 +63,7 @@ from tensordict.utils import NestedKey
 from torch import Tensor
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs.transforms import Transform
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_riskworld import keys
 from torchrl_riskworld.evaluation.predict import NonFiniteScoreError
@@ -107,6 +108,11 @@ class RiskMonitor(Transform):
         num_threads: torch intra-op threads while the monitor runs (restored afterwards); 1 by
             default, since a step's inputs are tiny and threads only wait on each other (20 ms
             instead of 0.01 ms per layer norm on a loaded 2-core machine); None leaves torch's setting.
+        exploration_type: the :func:`~torchrl.envs.utils.set_exploration_type` the model runs under.
+            DETERMINISTIC (the default): the monitor reports the means' future whatever the
+            surrounding code sets (a ``Collector`` steps its env under RANDOM); RANDOM: one sampled
+            future per step; None: whatever the surrounding code sets (outside any block, the means:
+            the model is in eval mode).
 
     Shapes:
         Reads the in_keys with the env's batch dims *B; writes the out_keys [*B, N] (top actor [*B]),
@@ -126,6 +132,7 @@ class RiskMonitor(Transform):
         reset_key: NestedKey | None = None,
         num_threads: int | None = 1,
         max_objects: int | None = None,
+        exploration_type: ExplorationType | None = ExplorationType.DETERMINISTIC,
     ):
         if max_objects is not None and max_objects < 1:
             raise ValueError(f"max_objects must be >= 1 or None, got {max_objects}")
@@ -155,6 +162,7 @@ class RiskMonitor(Transform):
         self._reset_key = reset_key
         self.num_threads = num_threads
         self.max_objects = max_objects
+        self.exploration_type = exploration_type
         self._histories: list[FrameHistory] | None = None  # K frames per env (flattened batch)
         self._last: TensorDictBase | None = None  # the last outputs [*B], for envs a partial reset keeps
 
@@ -172,7 +180,7 @@ class RiskMonitor(Transform):
         return cls(model, history_len=cfg.history_len, **kwargs)
 
     def train(self, mode: bool = True) -> RiskMonitor:
-        """The transform's mode; the model stays in eval mode (posterior and prior means, no sampling)."""
+        """The transform's mode; the model stays in eval mode (sampling is the ``exploration_type``'s choice)."""
         super().train(mode)
         self.model.eval()
         return self
@@ -279,7 +287,11 @@ class RiskMonitor(Transform):
         """Model outputs for B windows, moved into the observation's slots (``ids`` [B, N])."""
         parameter = next(self.model.parameters(), None)  # (a parameter-free model runs on the CPU)
         device = parameter.device if parameter is not None else torch.device("cpu")
-        out = self.model(windows.to(device)).to("cpu")
+        if self.exploration_type is None:
+            out = self.model(windows.to(device)).to("cpu")
+        else:
+            with set_exploration_type(self.exploration_type):
+                out = self.model(windows.to(device)).to("cpu")
         mask = out.get(keys.OBJECT_MASK)  # [B, N] window slots
         logit = out.get(keys.RISK_LOGIT)
         bad = ~torch.isfinite(logit) & mask
