@@ -3,6 +3,8 @@ import math
 import pytest
 import torch
 import torch.nn.functional as F
+from tensordict import TensorDict
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_riskworld import RiskWorldConfig, RiskWorldLoss, keys, make_dummy_batch, make_riskworld
 from torchrl_riskworld.objectives.riskworld import balanced_bce_with_logits, gaussian_kl
@@ -210,3 +212,61 @@ def test_min_distance_uses_valid_steps_only(cfg, batch):
         torch.testing.assert_close(out[key], reference[key])
     total(out).backward()
     assert all(torch.isfinite(p.grad).all() for p in loss.model.parameters() if p.grad is not None)
+
+
+# TorchRL's conventions: (losses, model tensordict) on request, declared in_keys / out_keys, exploration types.
+
+
+def test_return_model_output_gives_the_losses_and_the_models_tensordict(cfg, batch):
+    loss = make_loss(cfg).eval()
+    plain = loss(batch)
+    loss.return_model_output = True
+    losses, model_td = loss(batch)
+    assert isinstance(plain, TensorDict) and set(losses.keys()) == set(plain.keys())
+    for key in plain.keys():
+        torch.testing.assert_close(losses[key], plain[key])
+    predicted = loss.model(batch.clone())
+    for key in (keys.RISK_LOGIT, keys.PRED_XY, keys.CURVE_LOGIT, keys.BELIEF):
+        torch.testing.assert_close(model_td[key], predicted[key])
+    assert not model_td[keys.RISK_LOGIT].requires_grad  # detached, as DreamerModelLoss's `.data`
+    assert (model_td[keys.TARGET_RISK] == batch[keys.TARGET_RISK]).all()  # the input rides along
+    assert losses["loss_obj"].requires_grad
+
+
+def test_in_keys_are_what_forward_reads(cfg, batch):
+    loss = make_loss(cfg)
+    assert set(loss.model.in_keys) <= set(loss.in_keys)
+    targets = {keys.TARGET_RISK, keys.TARGET_CURVE, keys.TARGET_XY, keys.TARGET_DIST, keys.FUTURE_MASK}
+    assert targets <= set(loss.in_keys)
+    loss(batch.select(*loss.in_keys))  # nothing else is needed
+    only_obj = make_loss(cfg, lambda_curve=0.0, lambda_xy=0.0, lambda_dist=0.0, lambda_min=0.0)
+    assert not (targets - {keys.TARGET_RISK}) & set(only_obj.in_keys)
+    only_obj(batch.select(*only_obj.in_keys))
+
+
+def test_set_keys_renames_the_in_keys(cfg, batch):
+    loss = make_loss(cfg)
+    loss.set_keys(target_risk=("labels", "risk"))
+    assert ("labels", "risk") in loss.in_keys and keys.TARGET_RISK not in loss.in_keys
+    td = batch.clone()
+    td["labels", "risk"] = td.pop(keys.TARGET_RISK)
+    loss(td)
+
+
+@pytest.mark.parametrize("weights", [{}, {"beta_kl": 0.0, "lambda_xy": 0.0, "lambda_obj": 0.0}])
+def test_out_keys_are_the_keys_of_the_loss_tensordict(cfg, batch, weights):
+    loss = make_loss(cfg, **weights)
+    assert sorted(loss(batch).keys()) == sorted(loss.out_keys)
+
+
+def test_training_mode_samples_and_eval_mode_does_not_whatever_the_surrounding_exploration_type(cfg, batch):
+    loss = make_loss(cfg, lambda_obj=0.0, lambda_curve=0.0, lambda_dist=0.0, lambda_min=0.0, beta_kl=0.0)
+    loss.return_model_output = True
+    for outer in (None, ExplorationType.RANDOM, ExplorationType.DETERMINISTIC):
+        with set_exploration_type(outer):
+            loss.model.train()
+            (_, a), (_, b) = loss(batch), loss(batch)
+            assert not torch.allclose(a[keys.BELIEF], b[keys.BELIEF]), outer  # z sampled, as the paper trains
+            loss.model.eval()
+            (_, a), (_, b) = loss(batch), loss(batch)
+            assert torch.equal(a[keys.BELIEF], b[keys.BELIEF]), outer

@@ -15,6 +15,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import Tensor
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives.common import LossModule
 
 from torchrl_riskworld import keys
@@ -87,7 +88,9 @@ def gaussian_kl(mean_q: Tensor, std_q: Tensor, mean_p: Tensor, std_p: Tensor) ->
 class RiskWorldLoss(LossModule):
     """The RiskWorld objective (paper Eq. "Joint objective").
 
-    The loss runs ``model`` on a shallow copy of the input and reads its outputs:
+    The loss runs ``model`` on a shallow copy of the input, under
+    ``set_exploration_type(RANDOM)`` when the model is in training mode (z sampled, as the paper
+    trains) and ``DETERMINISTIC`` in eval mode (:meth:`model_exploration_type`), and reads its outputs:
 
     - ``loss_obj``: class-balanced BCE (:func:`balanced_bce_with_logits`) of the risk logit r_t
       against y_t over valid candidates;
@@ -114,6 +117,14 @@ class RiskWorldLoss(LossModule):
         lambda_obj, lambda_curve, lambda_xy, lambda_dist, lambda_min, beta_kl: term weights
             (defaults: the paper's).
         smooth_l1_beta: the transition point of the smooth-L1 loss [m].
+        return_model_output: return ``(losses, model_td)`` as TorchRL's ``DreamerModelLoss`` does,
+            ``model_td`` being the model's output tensordict (the input's keys and every prediction,
+            detached: ``.data``), so that metrics need no second forward. False (the default): the
+            losses alone, as before. The attribute of the same name switches it later.
+
+    ``in_keys`` lists what the loss reads from its input (the model's ``in_keys``, the mask and the
+    targets of the terms whose weight is > 0; ``set_keys`` updates it); ``out_keys`` the keys of the
+    returned loss tensordict, as TorchRL's losses declare them.
 
     Examples:
         >>> import torch
@@ -125,6 +136,10 @@ class RiskWorldLoss(LossModule):
         ['loss_curve', 'loss_dist', 'loss_kl', 'loss_min', 'loss_obj', 'loss_xy']
         >>> total = sum(v for k, v in out.items() if k.startswith("loss_"))
         >>> total.backward()
+        >>> loss.return_model_output = True  # TorchRL's DreamerModelLoss convention
+        >>> losses, model_td = loss(make_dummy_batch(cfg, 4))
+        >>> model_td["pred", "risk_logit"].shape, sorted(losses.keys()) == sorted(loss.out_keys)
+        (torch.Size([4, 8]), True)
     """
 
     @dataclass
@@ -168,9 +183,11 @@ class RiskWorldLoss(LossModule):
         lambda_min: float = 0.02,
         beta_kl: float = 1e-3,
         smooth_l1_beta: float = 1.0,
+        return_model_output: bool = False,
     ):
         super().__init__()
         self.model = model
+        self.return_model_output = return_model_output
         weights = dict(
             lambda_obj=lambda_obj, lambda_curve=lambda_curve, lambda_xy=lambda_xy,
             lambda_dist=lambda_dist, lambda_min=lambda_min, beta_kl=beta_kl,
@@ -181,6 +198,7 @@ class RiskWorldLoss(LossModule):
             self.register_coeff_buffer(name, float(value))
         self.register_coeff_buffer("aux_scale", 1.0)
         self.smooth_l1_beta = smooth_l1_beta
+        self._set_in_keys()
 
     @classmethod
     def from_config(cls, model: TensorDictModuleBase, cfg) -> RiskWorldLoss:
@@ -201,7 +219,31 @@ class RiskWorldLoss(LossModule):
         )
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
-        pass  # no value estimator
+        self._set_in_keys()  # no value estimator; set_keys may have renamed a target
+
+    def _set_in_keys(self) -> None:
+        k = self.tensor_keys
+        targets = [(self.lambda_obj, k.target_risk), (self.lambda_curve, k.target_curve),
+                   (self.lambda_xy, k.target_xy), (self.lambda_dist + self.lambda_min, k.target_dist)]  # fmt: skip
+        read = [key for weight, key in targets if weight > 0]
+        if any(w > 0 for w in (self.lambda_curve, self.lambda_xy, self.lambda_dist, self.lambda_min)):
+            read.append(k.future_mask)
+        model_in = list(getattr(self.model, "in_keys", []))
+        self._in_keys = list(dict.fromkeys([*model_in, k.object_mask, *read]))
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        """The keys :meth:`forward` reads from its input: the model's inputs and the targets of the terms in use."""
+        return self._in_keys
+
+    @property
+    def out_keys(self) -> list[NestedKey]:
+        """The keys of the loss tensordict: every ``loss_*`` term and the diagnostics the weights switch on."""
+        names = ["loss_obj", "loss_curve", "loss_xy", "loss_dist", "loss_min", "loss_kl", "aux_scale", "num_objects"]
+        names += ["kl"] if self.beta_kl > 0 else []
+        names += ["positive_fraction"] if self.lambda_obj > 0 else []
+        names += ["xy_error"] if self.lambda_xy > 0 else []
+        return names
 
     def set_aux_scale(self, scale: float) -> None:
         """Set the factor in [0, 1] applied to the auxiliary future terms (the warm-up)."""
@@ -214,8 +256,18 @@ class RiskWorldLoss(LossModule):
         """Linear warm-up: step / warmup_steps, capped at 1 (1 at once when warmup_steps is 0)."""
         return 1.0 if warmup_steps <= 0 else min(1.0, max(0.0, step / warmup_steps))
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDict:
-        td = self.model(tensordict.copy())
+    def model_exploration_type(self) -> ExplorationType:
+        """The exploration type the model runs under in :meth:`forward`: RANDOM in training mode, else DETERMINISTIC.
+
+        The paper trains on sampled z (reparameterised) and validates on the means; the model's own
+        train/eval mode says which. (A TorchRL ``LossModule`` forward otherwise runs under
+        ``deterministic_sampling_mode``, DETERMINISTIC, and the object RSSM follows the exploration type.)
+        """
+        return ExplorationType.RANDOM if self.model.training else ExplorationType.DETERMINISTIC
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict | tuple[TensorDict, TensorDictBase]:
+        with set_exploration_type(self.model_exploration_type()):
+            td = self.model(tensordict.copy())
         k = self.tensor_keys
         mask = td[k.object_mask]
         risk_logit = td[k.risk_logit]
@@ -279,4 +331,5 @@ class RiskWorldLoss(LossModule):
             if pred_xy is not None:
                 error = torch.linalg.vector_norm(pred_xy - target_xy, dim=-1)
                 out["xy_error"] = _masked_mean(error, step_mask)
-        return TensorDict(out, batch_size=[])
+        losses = TensorDict(out, batch_size=[])
+        return (losses, td.data) if self.return_model_output else losses
