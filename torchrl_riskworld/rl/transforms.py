@@ -117,6 +117,13 @@ class RiskMonitor(Transform):
     Shapes:
         Reads the in_keys with the env's batch dims *B; writes the out_keys [*B, N] (top actor [*B]),
         aligned with the observation's object slots.
+
+    TorchRL's transform checks (``tests/rl/test_monitor_contract.py``): single, serial and parallel
+    envs in both orders, ``Compose`` and env rollouts pass, and the inverse is the identity (actions
+    pass untouched). Called without an env — on a stand-alone tensordict, inside a model, on a replay
+    buffer — it raises: its output at t depends on the episode's previous K frames and on the env's
+    resets, which a lone tensordict does not carry (docs/rl.md, "RiskMonitor and TorchRL's transform
+    contract").
     """
 
     def __init__(
