@@ -1,6 +1,8 @@
 """torchrl's INFO logging is off in every command line; ``--verbose`` brings it back (cli.add_verbose_flag)."""
 
 import ast
+import logging
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -22,7 +24,10 @@ print(sorted(vars(args)))
 """
 
 
-def _run(*argv: str, env: dict | None = None) -> str:
+def _run(*argv: str, level: str | None = None) -> str:
+    env = {k: v for k, v in os.environ.items() if k != "RL_LOGGING_LEVEL"}  # an earlier CLI here may have set it
+    if level is not None:
+        env["RL_LOGGING_LEVEL"] = level
     result = subprocess.run([sys.executable, "-c", SCRIPT, *argv], capture_output=True, text=True, check=True,
                             env=env, cwd=ROOT)  # fmt: skip
     return result.stdout + result.stderr
@@ -36,20 +41,21 @@ def test_info_lines_are_off_by_default_and_verbose_brings_them_back():
     assert "a WARNING line" in verbose and "an INFO line" in verbose
 
 
-def test_a_level_the_user_set_is_kept(monkeypatch):
-    import os
-
-    env = dict(os.environ, RL_LOGGING_LEVEL="ERROR")
-    out = _run(env=env)
+def test_a_level_the_user_set_is_kept():
+    out = _run(level="ERROR")
     assert "a WARNING line" not in out and "an INFO line" not in out
-    assert "an INFO line" in _run("--verbose", env=env)
+    assert "an INFO line" in _run("--verbose", level="ERROR")
 
 
-def test_a_dataclass_parser_has_the_flag_and_no_extra_field():
+def test_a_dataclass_parser_has_the_flag_and_no_extra_field(monkeypatch):
     from torchrl_riskworld import training
 
+    logger = logging.getLogger("torchrl")
+    monkeypatch.setenv("RL_LOGGING_LEVEL", os.environ.get("RL_LOGGING_LEVEL", "INFO"))  # restored afterwards
+    monkeypatch.setattr(logger, "level", logger.level)
     args = training.parse_args(["--data", "d", "--out", "o", "--verbose"])
     assert not hasattr(args, "verbose")
+    assert logger.level == logging.INFO
 
 
 def _command_lines():

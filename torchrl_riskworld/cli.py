@@ -91,7 +91,7 @@ def add_verbose_flag(parser: argparse.ArgumentParser) -> argparse.ArgumentParser
 
     Examples:
         >>> parser = add_verbose_flag(argparse.ArgumentParser(prog="demo"))
-        >>> vars(parser.parse_args(["--verbose"]))  # torchrl logs at INFO from here on
+        >>> vars(parser.parse_args([]))  # torchrl logs warnings and errors only; ["--verbose"]: INFO too
         {}
     """
     if not _verbosity_chosen:
