@@ -123,3 +123,19 @@ def test_torchrl_parts_stand_in_for_the_object_rollout_in_the_model():
     total = sum(v for k, v in loss.items() if k.startswith("loss_"))
     total.backward()
     assert model.rollout.module.prior.rnn.weight_hh.grad is not None
+
+
+def test_the_adapters_follow_exploration_types():
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    rollout = object_rollout()
+    prior, h = TorchRLStylePrior(rollout), torch.randn(4, D_h)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        first, second = prior(torch.zeros(4, Z), h), prior(torch.zeros(4, Z), h)
+        torch.testing.assert_close(first[2], first[0])  # z' is the mean
+        parts = torchrl_parts(RiskWorldConfig.tiny()).train()
+        token = torch.randn(3, parts.token_dim)
+        torch.testing.assert_close(parts.roll(token), parts.roll(token))
+    torch.testing.assert_close(first, second)
+    with set_exploration_type(ExplorationType.RANDOM):
+        assert not torch.equal(TorchRLStylePrior(rollout, sample=False)(torch.zeros(4, Z), h)[2], first[2])

@@ -31,6 +31,22 @@ def _gaussian(raw: Tensor, min_std: float) -> tuple[Tensor, Tensor]:
     return mean, F.softplus(std_raw) + min_std
 
 
+def follows_exploration(default: bool) -> bool:
+    """Whether to sample: True inside ``set_exploration_type(RANDOM)``, False inside any other
+    exploration type (DETERMINISTIC, MEAN, ...), ``default`` outside any block.
+
+    Examples:
+        >>> from torchrl.envs.utils import ExplorationType, set_exploration_type
+        >>> with set_exploration_type(ExplorationType.RANDOM):
+        ...     follows_exploration(False)
+        True
+        >>> follows_exploration(False)
+        False
+    """
+    mode = exploration_type()
+    return default if mode is None else mode == ExplorationType.RANDOM
+
+
 def matched_hidden_dims(*, in_dims: tuple[int, ...], hidden_dim: int, state_dim: int) -> tuple[int, ...]:
     """Hidden widths of deterministic prior/posterior MLPs, together parameter-matched to the stochastic ones.
 
@@ -289,12 +305,7 @@ class ObjectRSSMRollout(nn.Module):
         self._compiled_loop = None  # set by compile_loop
 
     def _sampling(self) -> bool:
-        if not self.stochastic:
-            return False
-        mode = exploration_type()
-        if mode is not None:
-            return mode == ExplorationType.RANDOM
-        return self.training if self.sample is None else self.sample
+        return self.stochastic and follows_exploration(self.training if self.sample is None else self.sample)
 
     def _draw(self, mean: Tensor, std: Tensor) -> Tensor:
         if self._sampling():

@@ -16,13 +16,14 @@ from tensordict.nn import TensorDictModule
 from torch import Tensor, nn
 
 from torchrl_riskworld.modules.mlp import MLP
-from torchrl_riskworld.modules.rssm import ObjectRSSMPosterior, ObjectRSSMRollout
+from torchrl_riskworld.modules.rssm import ObjectRSSMPosterior, ObjectRSSMRollout, follows_exploration
 
 
 def _noise_like(std: Tensor, noise: Tensor | None, sample: bool) -> Tensor:
+    # Given noise, else a draw when sampling (set_exploration_type first, then ``sample``), else zero.
     if noise is not None:
         return noise
-    return torch.randn_like(std) if sample else torch.zeros_like(std)
+    return torch.randn_like(std) if follows_exploration(sample) else torch.zeros_like(std)
 
 
 class TorchRLStylePrior(nn.Module):
@@ -32,7 +33,8 @@ class TorchRLStylePrior(nn.Module):
     z' = mean + noise · std, (mean, std) = p(z | h[, a]) and h' = GRU(z', h): one step of
     :meth:`ObjectRSSMRollout.step`. The object transition is Markov in h, so ``state`` (the
     previous z) is read for its shape only. As TorchRL's prior, it samples unless ``noise`` is
-    given (``noise = 0``: the mean); ``sample=False`` at construction uses the mean by default.
+    given (``noise = 0``: the mean); inside ``set_exploration_type`` RANDOM samples and the other
+    types use the mean, and ``sample=False`` at construction uses the mean outside any block.
 
     Args:
         rollout: the object rollout whose prior and GRU cell are used (shared, not copied).
@@ -115,7 +117,7 @@ class TorchRLPartsRollout(nn.Module):
     interface, not the same numbers. The k = 0 prior p(z_0 | h_0) is the prior's
     ``rnn_to_prior_projector`` (TorchRL's attribute) applied to h_0. Without an action-conditioned
     model (``action_dim = 0``) the prior is given a zero-width action. Sampling follows
-    ``.training`` (or :attr:`sample`, as ObjectRSSMRollout's); otherwise the means are used.
+    ``set_exploration_type``, then :attr:`sample`, then ``.training``, as ObjectRSSMRollout's.
 
     Same forward and outputs as ObjectRSSMRollout (belief, state and the k = 0 prior and
     posterior mean/std, padded candidates zero), so it can stand in for it in the model:
@@ -147,21 +149,21 @@ class TorchRLPartsRollout(nn.Module):
         self.sample: bool | None = None
 
     def _sampling(self) -> bool:
-        return self.training if self.sample is None else self.sample
+        return follows_exploration(self.training if self.sample is None else self.sample)
 
     def roll(self, token: Tensor, action: Tensor | None = None) -> tuple[Tensor, ...]:
         """Packed rows: token [R, D] (action [R, H, A]) -> belief [R, H, D_h], state [R, H, Z], 4 × [R, Z]."""
         R, sample = token.shape[0], self._sampling()
         h = torch.tanh(self.init(token))
         prior_mean, prior_std = self.prior.rnn_to_prior_projector(h)
-        post_mean, post_std, _ = self.posterior(h, token, noise=_noise_like(prior_std, None, False))
-        z = post_mean + _noise_like(post_std, None, sample) * post_std
+        post_mean, post_std, _ = self.posterior(h, token, noise=torch.zeros_like(prior_std))
+        z = post_mean + (torch.randn_like(post_std) if sample else 0.0) * post_std
         if action is None:
             action = token.new_zeros(R, self.horizon, 0)
         beliefs, states = [], []
         for a in action.unbind(1):
             mean, std, _, h = self.prior(z, h, a, noise=torch.zeros_like(z))
-            z = mean + _noise_like(std, None, sample) * std
+            z = mean + (torch.randn_like(std) if sample else 0.0) * std
             beliefs.append(h)
             states.append(z)
         return torch.stack(beliefs, 1), torch.stack(states, 1), prior_mean, prior_std, post_mean, post_std
