@@ -25,13 +25,12 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from torchrl_riskworld import ABLATIONS, training
 from torchrl_riskworld.checkpoint import load_checkpoint
-from torchrl_riskworld.cli import dataclass_parser
+from torchrl_riskworld.cli import dataclass_parser, run_main
 from torchrl_riskworld.data.atomic import write_json_atomic, write_text_atomic
 from torchrl_riskworld.data.clip import TEST_SPLITS
 from torchrl_riskworld.evaluation.__main__ import METHOD, evaluate
@@ -145,4 +144,4 @@ def main(argv: list[str] | None = None) -> Path:
 
 
 if __name__ == "__main__":
-    print(main(sys.argv[1:]))
+    print(run_main(main))

@@ -28,7 +28,6 @@ pipeline works, not that the agent drives well.
 from __future__ import annotations
 
 import dataclasses
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -37,7 +36,7 @@ from torch import Tensor
 
 from torchrl_riskworld import keys, training
 from torchrl_riskworld.checkpoint import model_from_checkpoint
-from torchrl_riskworld.cli import dataclass_parser
+from torchrl_riskworld.cli import dataclass_parser, run_main
 from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.rl import ACTIONS, BRAKE, FOLLOW, KEEP_LANE, make_highway_env
 from torchrl_riskworld.rl.env import BRAKE_DECELERATION
@@ -203,4 +202,4 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    run_main(main)

@@ -24,10 +24,10 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+from torchrl_riskworld.cli import run_main
 from torchrl_riskworld.data.atomic import write_text_atomic
 from torchrl_riskworld.evaluation.planning import planning_table
 from torchrl_riskworld.evaluation.report import (
@@ -221,4 +221,4 @@ def main(argv: list[str] | None = None) -> Path:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    run_main(main)

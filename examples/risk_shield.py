@@ -24,7 +24,6 @@ flags mean nothing, and the output says so.
 from __future__ import annotations
 
 import dataclasses
-import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,7 +36,7 @@ from torchrl.envs.utils import step_mdp
 from tqdm import tqdm
 
 from torchrl_riskworld import RiskWorldConfig, keys, make_riskworld
-from torchrl_riskworld.cli import dataclass_parser
+from torchrl_riskworld.cli import dataclass_parser, run_main
 from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.scenarios.episode import SCENARIO_MODULES
 from torchrl_riskworld.data.scenarios.roads import FAMILIES
@@ -225,4 +224,4 @@ def main(argv: list[str] | None = None, base_policy: Callable | None = None) -> 
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    run_main(main)

@@ -23,6 +23,7 @@ import math
 import sys
 from pathlib import Path
 
+from torchrl_riskworld.cli import run_main
 from torchrl_riskworld.data.atomic import write_json_atomic, write_text_atomic
 from torchrl_riskworld.data.clip import TEST_SPLITS
 from torchrl_riskworld.evaluation.report import metrics_by_split
@@ -186,4 +187,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_main(main))

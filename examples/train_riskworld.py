@@ -3,6 +3,7 @@
     python examples/train_riskworld.py --data runs/demo/data --out runs/train             # paper recipe
     python examples/train_riskworld.py --data runs/demo/data --out runs/tiny --preset tiny  # ~1 min on CPU
     python examples/train_riskworld.py ... --resume                                      # continue last.pt
+    python examples/train_riskworld.py ... --overwrite                                   # replace OUT's run
     python examples/train_riskworld.py ... --device cuda --amp bf16                      # GPU, bf16 autocast
     torchrun --nproc_per_node=2 examples/train_riskworld.py ...                          # DDP (docs/training.md)
 
@@ -13,8 +14,7 @@ checkpoints, TorchRL logger, distributed training under torchrun) is
 ``python -m torchrl_riskworld.evaluation --checkpoint OUT/best.pt --data DIR --split test --out DIR``.
 """
 
-import sys
-
+from torchrl_riskworld.cli import run_main
 from torchrl_riskworld.training import (  # noqa: F401 (re-exported)
     NonFiniteTrainingError,
     TrainArgs,
@@ -24,7 +24,6 @@ from torchrl_riskworld.training import (  # noqa: F401 (re-exported)
 )
 
 if __name__ == "__main__":
-    try:
-        print(main(sys.argv[1:]))
-    except NonFiniteTrainingError as error:  # NaN/inf: stop with the step and clips named, exit status 1
-        sys.exit(f"error: {error}")
+    # A user error (no such --data, a bad option, a checkpoint in --out): one line, exit status 2;
+    # NaN/inf stopping training: one line naming the step and clips, exit status 1; --debug: tracebacks.
+    print(run_main(main, failures=(NonFiniteTrainingError,)))

@@ -23,14 +23,14 @@ ALLOWED = {
     "cli": set(),
     "modules": {"keys", "geometry", "modules"},
     "objectives": {"keys", "objectives"},
-    "data": {"keys", "geometry", "data"},
+    "data": {"cli", "keys", "geometry", "data"},  # cli: only the __main__ blocks
     "cache_backbones": {"keys", "geometry", "modules", "data"},  # loaded by name by data.features.main
     "testing": {"keys", "geometry", "data"},
     "checkpoint": {"keys", "config", "geometry", "modules", "objectives", "data"},
-    "evaluation": {"keys", "config", "geometry", "runtime", "modules", "objectives", "data", "checkpoint", "evaluation"},
+    "evaluation": {"cli", "keys", "config", "geometry", "runtime", "modules", "objectives", "data", "checkpoint", "evaluation"},
     "rl": {"keys", "config", "geometry", "runtime", "modules", "objectives", "data", "checkpoint", "evaluation", "rl"},
     "training": {"cli", "keys", "config", "geometry", "modules", "objectives", "data", "checkpoint", "evaluation", "rl"},
-    "demo": {"keys", "config", "geometry", "modules", "objectives", "data", "checkpoint", "evaluation", "rl", "training"},
+    "demo": {"cli", "keys", "config", "geometry", "modules", "objectives", "data", "checkpoint", "evaluation", "rl", "training"},
 }
 LAZY_ONLY = {"highway_env", "transformers", "matplotlib", "hydra", "tensorboard", "tqdm", "pygame", "sklearn",
              "threadpoolctl"}

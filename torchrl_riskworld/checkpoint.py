@@ -46,8 +46,11 @@ FORMAT_VERSION = 1
 _REQUIRED = ("format", "model", "config", "epoch", "step", "threshold")
 
 
-class CheckpointError(RuntimeError):
-    """A checkpoint file is unreadable or not a RiskWorld checkpoint (the message names the file)."""
+class CheckpointError(RuntimeError, ValueError):
+    """A checkpoint file is unreadable or not a RiskWorld checkpoint (the message names the file).
+
+    Also a ``ValueError`` (a bad input, as a corrupt clip is), so a command reports it as a user error.
+    """
 
 
 def save_checkpoint(

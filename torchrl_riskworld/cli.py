@@ -1,15 +1,33 @@
-"""Command lines from dataclasses: one ``--flag`` per field, the help from the field's metadata.
+"""Command-line helpers: parsers from dataclasses, one way to report a user's error, refusing to overwrite.
 
 The training recipe and the examples describe their options as a dataclass (a docstring per
 field, cleanrl style); :func:`dataclass_parser` turns one into an :class:`argparse.ArgumentParser`.
+Every command's ``__main__`` runs its ``main`` through :func:`run_main`: an error the user's input
+causes is one line ``prog: error: message`` and exit status 2, not a traceback (``--debug`` shows
+it). :func:`refuse_existing` is the one check of an output that must not be replaced silently.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import TypeVar
 
 _TYPES = {"str": str, "int": int, "float": float}
+T = TypeVar("T")
+
+#: What a command reports as a user error (one line, exit status 2): a missing or unreadable path
+#: (``OSError``: FileNotFoundError, FileExistsError, NotADirectoryError, ...), a value the library
+#: refuses (``ValueError``: a bad option, a bad JSON file; the library's own ``CorruptClipError``,
+#: ``ExportError``, ``CheckpointError``, ``NonFiniteInputError`` derive from it) and a missing optional
+#: dependency (``ImportError``). Anything else is a bug and keeps its traceback.
+USER_ERRORS: tuple[type[BaseException], ...] = (OSError, ValueError, ImportError)
+#: The flag that turns the one-line report back into the traceback; :func:`run_main` takes it out of argv.
+DEBUG_FLAG = "--debug"
 
 
 def dataclass_parser(cls: type, *, prog: str, description: str | None = None) -> argparse.ArgumentParser:
@@ -45,3 +63,71 @@ def dataclass_parser(cls: type, *, prog: str, description: str | None = None) ->
             raise TypeError(f"{cls.__name__}.{f.name}: no command-line type for {f.type!r}")
         parser.add_argument(flag, type=_TYPES[kind], default=default, **meta)
     return parser
+
+
+def prog_name() -> str:
+    """How the running command is called: ``python -m package.module`` or the script's file name."""
+    spec = getattr(sys.modules.get("__main__"), "__spec__", None)
+    if spec is not None and spec.name:
+        return f"python -m {spec.name.removesuffix('.__main__')}"
+    return os.path.basename(sys.argv[0]) if sys.argv and sys.argv[0] else "python"
+
+
+def error_message(error: BaseException) -> str:
+    """One line for a user error: an ``OSError`` from the system as ``path: reason``, else its message."""
+    if isinstance(error, OSError) and error.strerror and error.filename is not None:
+        return f"{error.filename}: {error.strerror}"
+    return str(error) or type(error).__name__
+
+
+def run_main(main: Callable[[list[str]], T], argv: Sequence[str] | None = None, *, prog: str | None = None,
+             failures: tuple[type[BaseException], ...] = ()) -> T:  # fmt: skip
+    """``main(argv)`` as a command line: a user error becomes one line on stderr and exit status 2.
+
+    ``--debug`` anywhere in ``argv`` (default ``sys.argv[1:]``) is removed before ``main`` sees it
+    and lets every error through with its traceback. Errors of :data:`USER_ERRORS` print
+    ``prog: error: message`` and exit with status 2; ``failures`` (errors of a run, not of its
+    input, e.g. training that met NaN) print the same line and exit with status 1. ``main``'s own
+    ``SystemExit`` (argparse's errors, ``--help``) passes unchanged.
+
+    Returns:
+        what ``main`` returns (a command passes it to ``sys.exit`` or prints it).
+
+    Examples:
+        >>> def main(argv):
+        ...     raise FileNotFoundError(f"{argv[0]}: no such dataset directory")
+        >>> run_main(main, ["data/none"], prog="demo")
+        Traceback (most recent call last):
+        SystemExit: 2
+    """
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = DEBUG_FLAG in argv
+    argv = [arg for arg in argv if arg != DEBUG_FLAG]
+    try:
+        return main(argv)
+    except (*USER_ERRORS, *failures) as error:
+        if debug:
+            raise
+        print(f"{prog or prog_name()}: error: {error_message(error)}", file=sys.stderr)
+        if isinstance(error, failures) and not isinstance(error, USER_ERRORS):
+            raise SystemExit(1) from None
+        raise SystemExit(2) from None
+
+
+def refuse_existing(path: str | os.PathLike | None, *, force: bool, flag: str = "--out") -> None:
+    """Refuse to write into ``path`` when it already holds something, unless ``force``.
+
+    A missing path, an empty directory or ``force=True`` pass; an existing file or a directory
+    with anything in it raises, naming ``flag``.
+
+    Raises:
+        FileExistsError: ``path`` holds earlier results and ``force`` is False.
+    """
+    if path is None or force:
+        return
+    path = Path(path)
+    if path.is_dir() and not any(path.iterdir()):
+        return
+    if path.exists():
+        what = "is not empty" if path.is_dir() else "exists"
+        raise FileExistsError(f"{flag} {path} {what}: pass --force to replace what is there")

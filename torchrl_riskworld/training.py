@@ -10,7 +10,10 @@ auxiliary future losses warmed up linearly over ``aux_warmup_epochs`` epochs wit
 split ``train``; after every epoch the model is validated on split ``val``: the threshold η that
 maximises the micro-F1 pooled over the four scenario types is chosen on val, and the val loss
 is logged. ``OUT/last.pt`` is written every epoch, ``OUT/best.pt`` whenever the val F1 improves;
-both store the config, η, the dataset hash and the RNG states (``docs/training.md``). Logs go to
+both store the config, η, the dataset hash and the RNG states (``docs/training.md``). An ``OUT``
+that already holds ``last.pt`` or ``best.pt`` is refused unless ``--resume`` (continue it) or
+``--overwrite`` (delete them, start afresh), and every option is checked (:func:`check_args`)
+before any data is read. Logs go to
 a TorchRL logger (CSV by default) under ``OUT/logs``. Evaluate a checkpoint with
 ``python -m torchrl_riskworld.evaluation --checkpoint OUT/best.pt --data DIR --split test --out DIR``.
 
@@ -49,6 +52,10 @@ from torchrl_riskworld.modules.checks import NonFiniteInputError
 
 # Per-step scalars logged next to the total loss (those the loss writes).
 _LOGGED = ("loss_obj", "loss_curve", "loss_xy", "loss_dist", "loss_min", "loss_kl", "aux_scale")
+# The checkpoints a run writes into OUT; an OUT holding one is another run's (refused without --resume/--overwrite).
+CHECKPOINT_FILES = ("last.pt", "best.pt")
+# Values of --logger: torchrl.record.loggers.get_logger's types, '' for none.
+LOGGERS = ("csv", "tensorboard", "wandb", "mlflow", "trackio", "")
 # What torchrun (torch.distributed.run) sets in every worker's environment.
 _TORCHRUN_ENV = ("WORLD_SIZE", "RANK", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT")
 
@@ -83,16 +90,20 @@ class TrainArgs:
     steps_per_epoch: int | None = _arg(None, "optimiser steps per epoch of one process (default: train frames / "
                                              "batch size); P torchrun processes take ceil(S / P) each")  # fmt: skip
     eval_batch_size: int = _arg(256, "windows per forward during validation")
-    grad_clip: float = _arg(10.0, "max gradient norm (0: no clipping)")
+    grad_clip: float = _arg(10.0, "max gradient norm (finite, > 0; a large value such as 1e9 leaves the "
+                                  "gradients as they are)")  # fmt: skip
     seed: int = _arg(0, "seed of torch, Python and the window sampler (rank r of a torchrun job: seed + r)")
     resume: bool = _arg(False, "continue from OUT/last.pt (same epoch, step, optimiser and RNG state)")
+    overwrite: bool = _arg(False, "start afresh in an OUT that holds a run's checkpoints, deleting its last.pt and "
+                                  "best.pt (without it, or --resume, such an OUT is refused)")  # fmt: skip
     device: str = _arg("cpu", "torch device: cpu, cuda or cuda:I (under torchrun, cuda is cuda:LOCAL_RANK)")
     amp: str = _arg("none", "mixed precision of the training forward and loss: none or bf16 (bfloat16 autocast)",
                     choices=("none", "bf16"))  # fmt: skip
     dist_timeout: int = _arg(60, "torchrun jobs: minutes a collective waits, e.g. for rank 0's validation")
     dump_rank_params: bool = _arg(False, "write OUT/rank{r}.pt: every process's weights at the start and the end "
                                          "(to check that the ranks of a torchrun job agree)")  # fmt: skip
-    logger: str = _arg("csv", "TorchRL logger type: csv, tensorboard, wandb, mlflow or '' (none)")
+    logger: str = _arg("csv", "TorchRL logger type: csv, tensorboard, wandb, mlflow, trackio or '' (none)",
+                       choices=LOGGERS)  # fmt: skip
     exp_name: str = _arg("riskworld", "experiment name of the logger")
     progress: bool = _arg(True, "show tqdm progress bars")
 
@@ -101,6 +112,51 @@ def parse_args(argv: list[str] | None = None) -> TrainArgs:
     """A :class:`TrainArgs` from command-line flags built from its fields."""
     parser = dataclass_parser(TrainArgs, prog="train_riskworld.py", description=__doc__)
     return TrainArgs(**vars(parser.parse_args(argv)))
+
+
+def check_args(args: TrainArgs) -> None:
+    """Refuse options that cannot train, before anything is read or written.
+
+    Raises:
+        ValueError: a count below 1 (``--epochs``, ``--batch-size``, ``--steps-per-epoch``,
+            ``--horizon``, ``--eval-batch-size``, ``--dist-timeout``), ``--lr`` or ``--grad-clip`` not a
+            finite number > 0, ``--weight-decay`` not a finite number >= 0, an unknown ``--logger``, or
+            ``--resume`` with ``--overwrite``.
+
+    Examples:
+        >>> check_args(parse_args(["--steps-per-epoch", "-3"]))
+        Traceback (most recent call last):
+        ValueError: --steps-per-epoch must be >= 1, got -3
+    """
+    for name in ("epochs", "batch_size", "steps_per_epoch", "horizon", "eval_batch_size", "dist_timeout"):
+        value = getattr(args, name)
+        if value is not None and value < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
+    for name, positive in (("lr", True), ("grad_clip", True), ("weight_decay", False)):
+        value = getattr(args, name)
+        if value is not None and not (math.isfinite(value) and (value > 0 if positive else value >= 0)):
+            bound = "> 0" if positive else ">= 0"
+            raise ValueError(f"--{name.replace('_', '-')} must be a finite number {bound}, got {value}")
+    if args.logger not in LOGGERS:
+        raise ValueError(f"--logger must be one of {', '.join(map(repr, LOGGERS))}, got {args.logger!r}")
+    if args.resume and args.overwrite:
+        raise ValueError("--resume continues OUT's run, --overwrite replaces it: pass one of them")
+
+
+def check_out(out: Path, *, resume: bool, overwrite: bool) -> list[Path]:
+    """The checkpoints of an earlier run in ``out``, refused unless ``resume`` or ``overwrite``.
+
+    Raises:
+        FileExistsError: ``out`` holds ``last.pt`` or ``best.pt`` and neither flag is set.
+        NotADirectoryError: ``out`` is a file.
+    """
+    if out.exists() and not out.is_dir():
+        raise NotADirectoryError(f"--out {out} is a file, not a directory")
+    found = [out / name for name in CHECKPOINT_FILES if (out / name).exists()]
+    if found and not (resume or overwrite):
+        raise FileExistsError(f"--out {out} holds an earlier run ({', '.join(p.name for p in found)}): pass --resume "
+                              "to continue it, --overwrite to replace it, or another --out")  # fmt: skip
+    return found
 
 
 def make_config(args: TrainArgs) -> RiskWorldConfig:
@@ -313,14 +369,14 @@ def main(argv: list[str] | None = None) -> Path:
     Under torchrun (``WORLD_SIZE`` > 1) every process runs this function; see the module docstring.
     """
     args = parse_args(argv)
+    check_args(args)
+    check_out(Path(args.out), resume=args.resume, overwrite=args.overwrite)
     world = distributed_env()
     device = resolve_device(args.device, world)
     if world is None:
         return _train(args, device, None)
     import torch.distributed as dist
 
-    if args.dist_timeout < 1:
-        raise ValueError(f"--dist-timeout must be >= 1 minute, got {args.dist_timeout}")
     if device.type == "cuda":
         torch.cuda.set_device(device)
     dist.init_process_group("nccl" if device.type == "cuda" else "gloo", rank=world.rank,
@@ -339,7 +395,6 @@ def _train(args: TrainArgs, device: torch.device, world: DistributedEnv | None) 
     rank, world_size = (0, 1) if world is None else (world.rank, world.world_size)
     is_main = rank == 0
     data_dir, out = Path(args.data), Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     cfg = make_config(args)
     # Rank r draws from seed + r (its own windows and noise); DDP gives every rank rank 0's initial
     # weights, so rank 0 starts exactly where a single-process run with --seed starts.
@@ -352,6 +407,12 @@ def _train(args: TrainArgs, device: torch.device, world: DistributedEnv | None) 
     if is_main:
         val = ClipDataset.from_config(data_dir, cfg, split="val", features=features, progress=progress)
     data_hash = dataset_hash(data_dir)
+    # Only now, with the data read: a run that fails on its input leaves OUT as it was.
+    if is_main:
+        out.mkdir(parents=True, exist_ok=True)
+        if args.overwrite:  # no best.pt of the earlier run next to this run's last.pt
+            for path in check_out(out, resume=False, overwrite=True):
+                path.unlink()
 
     model = make_riskworld(cfg)
     loss_module = RiskWorldLoss.from_config(model, cfg)

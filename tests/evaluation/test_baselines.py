@@ -7,6 +7,7 @@ import torch
 from tests.data.hand_clips import hand_clip, static
 from tests.evaluation.rule_clips import closing, rule_dataset, with_camera
 from torchrl_riskworld import keys
+from torchrl_riskworld.cli import run_main
 from torchrl_riskworld.data.clip import save_clip
 from torchrl_riskworld.data.generate import write_metadata
 from torchrl_riskworld.evaluation.baselines import (
@@ -156,6 +157,7 @@ def test_cli_errors_are_one_line_and_exit_2(tiny_dataset, tmp_path, capsys):
     # No dataset; no clip in the split; no val split to fit the TTC rule on.
     for argv in (["--data", str(tmp_path / "nowhere")], ["--data", str(tiny_dataset), "--split", "val"],
                  ["--data", str(tiny_dataset), "--methods", "ttc"]):  # fmt: skip
-        assert main(argv) == 2
+        with pytest.raises(SystemExit) as exited:  # as `python -m torchrl_riskworld.evaluation.baselines` runs it
+            run_main(main, argv, prog="baselines")
         err = capsys.readouterr().err
-        assert err.startswith("error: ") and err.count("\n") == 1, err
+        assert exited.value.code == 2 and err.startswith("baselines: error: ") and err.count("\n") == 1, err

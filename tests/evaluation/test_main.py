@@ -5,6 +5,7 @@ import torch
 
 from torchrl_riskworld import RiskWorldConfig, keys, make_riskworld
 from torchrl_riskworld.checkpoint import CheckpointError, dataset_hash, load_checkpoint, save_checkpoint
+from torchrl_riskworld.cli import run_main
 from torchrl_riskworld.evaluation.__main__ import main
 from torchrl_riskworld.testing import make_dummy_dataset
 
@@ -56,9 +57,11 @@ def test_cli_reports_each_split_and_fitted_baselines_with_their_parameters(check
 
 def test_cli_errors_are_one_line(checkpoint, capsys):
     path, data = checkpoint
-    assert main(["--checkpoint", str(path), "--data", str(data), "--split", "test_novel"]) == 2
+    with pytest.raises(SystemExit) as exited:  # as `python -m torchrl_riskworld.evaluation` runs it
+        run_main(main, ["--checkpoint", str(path), "--data", str(data), "--split", "test_novel"], prog="evaluation")
     err = capsys.readouterr().err
-    assert err.startswith("error: ") and "no clip in the splits ['test_novel']" in err and err.count("\n") == 1
+    assert exited.value.code == 2 and err.count("\n") == 1
+    assert err.startswith("evaluation: error: ") and "no clip in the splits ['test_novel']" in err
 
 
 def test_checkpoint_errors_name_the_file(tmp_path):

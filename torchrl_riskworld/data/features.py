@@ -479,4 +479,6 @@ def main(argv: Sequence[str] | None = None) -> CacheReport:
 
 
 if __name__ == "__main__":
-    main()
+    from torchrl_riskworld.cli import run_main  # a user error: one line, exit status 2
+
+    run_main(main)

@@ -482,4 +482,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from torchrl_riskworld.cli import run_main  # a user error: one line, exit status 2
+
+    sys.exit(run_main(main))

@@ -7,6 +7,7 @@ the checkpoint's η (chosen on val); the fitted baselines choose their parameter
 reported split (default ``test test_novel``, a split without clips skipped) it writes
 ``OUT/{split}/{method}/{type}.json`` in RiskBench's format, ``OUT/{split}/RiskWorld/scores/{type}.json``
 and ``OUT/{split}/metrics.json``; ``OUT/metrics.json`` is ``{"splits": {split: {method: metrics}}}``.
+An ``OUT`` that is not empty (an earlier evaluation) is refused before anything is read, unless ``--force``.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from pathlib import Path
 
 from torchrl_riskworld import keys
 from torchrl_riskworld.checkpoint import model_from_checkpoint, resolve_features
+from torchrl_riskworld.cli import refuse_existing, run_main
 from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.clips import ClipDataset
 from torchrl_riskworld.data.perception import PERCEPTIONS
@@ -136,6 +138,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     add_data_arguments(parser)
     parser.add_argument("--out", type=Path, default=None, help="write predictions and metrics.json here")
+    parser.add_argument("--force", action="store_true", help="write into a non-empty --out (replacing its results)")
     parser.add_argument(
         "--baselines",
         nargs="*",
@@ -158,22 +161,22 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Command-line entry point; returns 0, raises on a user error (:func:`~torchrl_riskworld.cli.run_main`)."""
     args = _parser().parse_args(argv)
+    if args.batch_size < 1:
+        raise ValueError(f"--batch-size must be >= 1, got {args.batch_size}")
+    refuse_existing(args.out, force=args.force)
     baselines = default_methods() if args.baselines is None else args.baselines
-    try:
-        results = evaluate_splits(
-            args.checkpoint,
-            args.data,
-            splits=args.split,
-            out=args.out,
-            baselines=baselines,
-            perception=args.perception,
-            batch_size=args.batch_size,
-            features=None if args.features == "none" else args.features,
-        )
-    except (FileNotFoundError, ValueError, ImportError) as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
+    results = evaluate_splits(
+        args.checkpoint,
+        args.data,
+        splits=args.split,
+        out=args.out,
+        baselines=baselines,
+        perception=args.perception,
+        batch_size=args.batch_size,
+        features=None if args.features == "none" else args.features,
+    )
     print(riskbench_tables(results))
     if args.out is not None:
         print(f"\nmetrics: {args.out / 'metrics.json'}")
@@ -181,4 +184,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_main(main))

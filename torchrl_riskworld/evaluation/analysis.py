@@ -68,6 +68,7 @@ from torch import Tensor
 
 from torchrl_riskworld import keys
 from torchrl_riskworld.checkpoint import model_from_checkpoint, resolve_features
+from torchrl_riskworld.cli import refuse_existing, run_main
 from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.clip import TEST_SPLITS, load_clip
 from torchrl_riskworld.data.clips import ClipDataset
@@ -503,6 +504,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--val-split", default="val", choices=["train", "val"],
                         help="split of the threshold sweep, where η is chosen (default: val)")  # fmt: skip
     parser.add_argument("--out", type=Path, required=True, help="writes OUT/analysis.json and OUT/figures/*.png")
+    parser.add_argument("--force", action="store_true", help="write into a non-empty --out (replacing its results)")
     parser.add_argument("--batch-size", type=int, default=256, help="windows per forward (default 256)")
     parser.add_argument("--features", default="auto", help="feature-cache tag ('auto': the checkpoint's; 'none')")
     parser.add_argument("--no-figures", action="store_true", help="numbers only (no matplotlib)")
@@ -512,6 +514,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--batch-size must be >= 1, got {args.batch_size}")
     if not args.checkpoint.is_file():
         parser.error(f"{args.checkpoint}: no such checkpoint")
+    refuse_existing(args.out, force=args.force)
     features = None if args.features == "none" else args.features
     results = analyse(args.checkpoint, args.data, split=args.split,
                       val_split=args.val_split, out=args.out, batch_size=args.batch_size, features=features,
@@ -524,4 +527,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_main(main))

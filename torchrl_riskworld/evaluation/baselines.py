@@ -24,6 +24,7 @@ import torch
 from torch import Tensor
 
 from torchrl_riskworld import keys
+from torchrl_riskworld.cli import refuse_existing, run_main
 from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.clip import SPLITS, ClipAnnotation
 from torchrl_riskworld.data.perception import PERCEPTIONS, perceived
@@ -409,14 +410,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--out", type=Path, default=None, help="write {split}/{method}/{type}.json and metrics.json here"
     )
+    parser.add_argument("--force", action="store_true", help="write into a non-empty --out (replacing its results)")
     args = parser.parse_args(argv)
-    try:
-        results = evaluate_methods(
-            args.methods or default_methods(), args.data, args.split, perception=args.perception, out=args.out
-        )
-    except (FileNotFoundError, ValueError, ImportError) as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
+    refuse_existing(args.out, force=args.force)
+    results = evaluate_methods(
+        args.methods or default_methods(), args.data, args.split, perception=args.perception, out=args.out
+    )
     print(riskbench_tables(results))
     return 0
 
@@ -445,4 +444,4 @@ __all__ = [
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_main(main))

@@ -45,6 +45,7 @@ from torchrl_riskworld.checkpoint import (
     resolve_features,
     update_extra,
 )
+from torchrl_riskworld.cli import refuse_existing, run_main
 from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.clip import SPLITS
 from torchrl_riskworld.data.clips import ClipDataset
@@ -370,6 +371,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0, help="seed of the sampled rollouts (default 0)")
     parser.add_argument("--bins", type=int, default=NUM_BINS, help=f"reliability bins (default {NUM_BINS})")
     parser.add_argument("--out", type=Path, default=None, help="writes OUT/calibration.json and OUT/reliability.png")
+    parser.add_argument("--force", action="store_true", help="write into a non-empty --out (replacing its results)")
     parser.add_argument("--batch-size", type=int, default=256, help="windows per forward (default 256)")
     parser.add_argument("--features", default="auto", help="feature-cache tag ('auto': the checkpoint's; 'none')")
     parser.add_argument("--no-figures", action="store_true", help="numbers only (no matplotlib)")
@@ -383,6 +385,7 @@ def main(argv: list[str] | None = None) -> int:
     val_split = None if args.val_split == "none" else args.val_split
     if args.write_temperature and val_split is None:
         parser.error("--write-temperature needs a --val-split to fit it on")
+    refuse_existing(args.out, force=args.force)
     results = calibrate(args.checkpoint, args.data, split=args.split, val_split=val_split,
                         write_temperature=args.write_temperature, num_samples=args.num_samples, seed=args.seed,
                         out=args.out,
@@ -399,4 +402,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_main(main))

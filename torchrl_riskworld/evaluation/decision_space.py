@@ -31,6 +31,7 @@ from torch import Tensor
 
 from torchrl_riskworld import keys
 from torchrl_riskworld.checkpoint import model_from_checkpoint, resolve_features
+from torchrl_riskworld.cli import refuse_existing, run_main
 from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.clip import SPLITS
 from torchrl_riskworld.data.clips import ClipDataset
@@ -231,6 +232,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0, help="seed of the sampling and of t-SNE (default 0)")
     parser.add_argument("--perplexity", type=float, default=30.0, help="t-SNE perplexity (default 30)")
     parser.add_argument("--out", type=Path, default=None, help="writes OUT/decision_space.json and .png")
+    parser.add_argument("--force", action="store_true", help="write into a non-empty --out (replacing its results)")
     parser.add_argument("--batch-size", type=int, default=256, help="windows per forward (default 256)")
     parser.add_argument("--features", default="auto", help="feature-cache tag ('auto': the checkpoint's; 'none')")
     parser.add_argument("--no-figures", action="store_true", help="numbers only (no matplotlib)")
@@ -240,6 +242,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"{args.checkpoint}: no such checkpoint")
     if args.points < 4 or args.batch_size < 1 or args.perplexity <= 0:
         parser.error("--points must be >= 4, --batch-size >= 1 and --perplexity > 0")
+    refuse_existing(args.out, force=args.force)
     results = decision_space(args.checkpoint, args.data, split=args.split, num_points=args.points, seed=args.seed,
                              perplexity=args.perplexity, out=args.out, batch_size=args.batch_size,
                              features=None if args.features == "none" else args.features,
@@ -254,4 +257,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_main(main))

@@ -69,6 +69,7 @@ import torch
 
 from torchrl_riskworld import keys
 from torchrl_riskworld.checkpoint import CheckpointError, model_from_checkpoint
+from torchrl_riskworld.cli import refuse_existing, run_main
 from torchrl_riskworld.data.atomic import write_json_atomic, write_text_atomic
 from torchrl_riskworld.data.clip import ClipAnnotation
 from torchrl_riskworld.data.scenarios.roads import Layout
@@ -499,6 +500,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--scenarios", type=int, default=20, help="test scenarios per type (default 20)")
     parser.add_argument("--seed", type=int, default=0, help="the generator's dataset seed (default 0)")
     parser.add_argument("--out", type=Path, required=True, help="writes planning.json and planning.md here")
+    parser.add_argument("--force", action="store_true", help="write into a non-empty --out (replacing its results)")
     parser.add_argument("--methods", nargs="+", default=None, choices=list(METHOD_LABELS),
                         help=f"default: {' '.join(DEFAULT_METHODS)} (riskworld only with --checkpoint)")
     parser.add_argument("--types", nargs="+", default=list(PLANNING_TYPES), choices=list(PLANNING_TYPES),
@@ -512,6 +514,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--scenarios must be >= 1, got {args.scenarios}")
     if args.checkpoint is not None and not args.checkpoint.is_file():
         parser.error(f"--checkpoint {args.checkpoint}: no such file")
+    refuse_existing(args.out, force=args.force)
     requested = args.methods
     if requested is None:
         requested = [m for m in DEFAULT_METHODS if m != "riskworld" or args.checkpoint is not None]
@@ -554,4 +557,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_main(main))

@@ -42,6 +42,7 @@ from torch import Tensor
 
 from torchrl_riskworld import keys
 from torchrl_riskworld.checkpoint import model_from_checkpoint, resolve_features
+from torchrl_riskworld.cli import run_main
 from torchrl_riskworld.data.clip import SPLITS, ClipAnnotation, has_frames, load_clip, load_frames
 from torchrl_riskworld.data.clips import find_clips, observation_windows
 from torchrl_riskworld.data.features import load_features
@@ -579,4 +580,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_main(main))
