@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from torchrl_riskworld.cli import run_main
 from torchrl_riskworld.evaluation.metrics import (
     ScenarioTruth,
     brier_score,
@@ -509,8 +510,8 @@ def test_cli_help(capsys):
 
 
 def test_cli_errors_exit_with_a_message(tmp_path, capsys):
-    with pytest.raises(SystemExit) as exc:
-        main(["--predictions", str(tmp_path / "nope"), "--metadata", str(tmp_path)])
+    with pytest.raises(SystemExit) as exc:  # as `python -m torchrl_riskworld.evaluation.metrics` runs it
+        run_main(main, ["--predictions", str(tmp_path / "nope"), "--metadata", str(tmp_path)])
     assert exc.value.code == 2
     assert str(tmp_path / "nope") in capsys.readouterr().err
 
@@ -591,3 +592,107 @@ def test_scenario_without_behaviour_window_is_named(tiny_benchmark):
     write_json(meta / "GT_critical_point" / "interactive.json", {"b_1_W_low_": 2, "b_2_W_low_": 2})
     with pytest.raises(ValueError, match="b_2_W_low_"):
         evaluate_type({"b_2_W_low_": {"1": {"5": True}}}, "interactive", meta)
+
+
+# --- strict input ------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("flag", ["NaN", '"false"', "0.01", "1", "0", "null", "[true]"])
+def test_only_json_booleans_are_flags(tiny_benchmark, flag):
+    preds, meta = tiny_benchmark
+    (preds / "interactive.json").write_text('{"b_1_W_low_": {"1": {"5": true, "6": ' + flag + "}}}")
+    with pytest.raises(ValueError, match=r"scenario 'b_1_W_low_', frame '1', actor '6': the flag .* is not a JSON "
+                                         r"boolean"):  # fmt: skip
+        evaluate_directory(preds, meta)
+    with pytest.raises(ValueError, match="not a JSON boolean"):  # in memory as well
+        evaluate_type({"b_1_W_low_": {"1": {"5": 0.01}}}, "interactive", meta)
+
+
+@pytest.mark.parametrize("frames, match", [
+    ('"1": {"5": true}, "0001": {"5": false}', r"lists frame 1 twice \(as '1' and '0001'\)"),
+    ('"1": {"5": true}, "1": {"5": false}', r"lists frame 1 twice \(as '1' and '1'\)"),
+    ('"1": {"5": true, "05": false}', r"frame '1' lists actor 5 twice \(as '5' and '05'\)"),
+    ('"1.0": {"5": true}', r"frame key '1.0' that is not a non-negative decimal integer"),
+    ('"-1": {"5": true}', r"frame key '-1'"),
+])  # fmt: skip
+def test_a_key_given_twice_is_an_error_not_the_later_one_winning(tiny_benchmark, frames, match):
+    preds, meta = tiny_benchmark
+    (preds / "interactive.json").write_text('{"b_1_W_low_": {' + frames + "}}")
+    with pytest.raises(ValueError, match=match):
+        load_predictions(preds / "interactive.json")
+
+
+def test_a_scenario_given_twice_is_an_error(tiny_benchmark):
+    preds, _ = tiny_benchmark
+    (preds / "interactive.json").write_text('{"b_1_W_low_": {"1": {}}, "b_1_W_low_": {"2": {}}}')
+    with pytest.raises(ValueError, match="scenario 'b_1_W_low_' is listed twice"):
+        load_predictions(preds / "interactive.json")
+
+
+def test_riskbench_predictions_still_load_exactly(riskbench):
+    predictions = load_predictions(riskbench / "predictions" / "DSA" / "interactive.json")
+    raw = json.loads((riskbench / "predictions" / "DSA" / "interactive.json").read_text())
+    assert predictions == {s: {int(t): a for t, a in frames.items()} for s, frames in raw.items()}
+
+
+# --- --data: the predictions against the dataset they were made for ---------------------------------
+
+
+@pytest.fixture
+def dataset_predictions(tmp_path):
+    """A dummy dataset (clips of frames 1..6) and predictions listing every frame of every test clip."""
+    from torchrl_riskworld.evaluation.coverage import clip_spans
+    from torchrl_riskworld.testing import make_dummy_dataset
+
+    data = make_dummy_dataset(tmp_path / "data", num_frames=6)
+    preds = tmp_path / "preds"
+    for scenario_type, clips in clip_spans(data).items():
+        tests = {name: {str(t): {} for t in range(span.first, span.last + 1)}
+                 for name, span in clips.items() if span.split == "test"}  # fmt: skip
+        write_json(preds / f"{scenario_type}.json", tests)
+    return data, preds
+
+
+def _metrics(argv, capsys) -> tuple[dict, str]:
+    assert main(argv) == 0
+    captured = capsys.readouterr()
+    return json.loads(captured.out), captured.err
+
+
+def test_data_checks_a_complete_prediction_set_quietly(dataset_predictions, capsys):
+    data, preds = dataset_predictions
+    results, err = _metrics(["--predictions", str(preds), "--data", str(data)], capsys)  # --metadata: --data
+    assert err == "" and results["coverage"] == {"splits": ["test"], "missing_scenarios": {}, "missing_frames": {}}
+    without, _ = _metrics(["--predictions", str(preds), "--metadata", str(data)], capsys)
+    assert "coverage" not in without and without["all"] == results["all"]
+
+
+def test_data_refuses_frames_past_a_clips_end(dataset_predictions):
+    data, preds = dataset_predictions
+    path = preds / "interactive.json"
+    predictions = json.loads(path.read_text())
+    name = next(iter(predictions))
+    predictions[name]["7"] = {}  # the clip ends at frame 6
+    write_json(path, predictions)
+    main(["--predictions", str(preds), "--metadata", str(data)])  # RiskBench's rules alone count it
+    with pytest.raises(ValueError, match=rf"interactive scenario '{name}': frame 7 is outside its clip's frames "
+                                         r"\[1, 6\]"):  # fmt: skip
+        main(["--predictions", str(preds), "--data", str(data)])
+
+
+def test_data_reports_missing_frames_and_scenarios(dataset_predictions, capsys):
+    data, preds = dataset_predictions
+    (preds / "collision.json").unlink()
+    path = preds / "interactive.json"
+    predictions = json.loads(path.read_text())
+    name = next(iter(predictions))
+    del predictions[name]["3"], predictions[name]["4"]
+    write_json(path, predictions)
+    results, err = _metrics(["--predictions", str(preds), "--data", str(data)], capsys)
+    assert results["coverage"]["missing_scenarios"] == {"collision": ["dummy-9_00000_s9_clear_"]}
+    assert results["coverage"]["missing_frames"] == {"interactive": {name: 2}}
+    assert "collision: 1 scenario(s) of test not predicted" in err and "interactive: 2 frame(s)" in err
+    # predictions of the test split checked against val: the test scenarios are no val clips
+    with pytest.raises(ValueError, match=r"is a clip of type interactive in split test: not among the interactive "
+                                         r"clips of the splits \['val'\]"):  # fmt: skip
+        main(["--predictions", str(preds), "--data", str(data), "--split", "val"])

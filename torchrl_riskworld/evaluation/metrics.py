@@ -21,9 +21,20 @@ only) and the consistency over the last 1, 2 and 3 s before the critical frame.
 Rates are fractions in [0, 1] (RiskBench prints them as percentages with two decimals); PIC is
 the raw value (RiskBench prints one decimal).
 
+Predictions are read strictly: a flag is a JSON boolean (``true``/``false``; ``0.01``, ``"false"``, ``NaN``
+or ``1`` are refused, naming scenario, frame and actor), frame keys are decimal integers, and a key
+listed twice, or two frame keys that are one number (``"1"`` and ``"0001"``), or two actor ids that are
+one number, are an error rather than letting the later entry win.
+
 Command line::
 
     python -m torchrl_riskworld.evaluation.metrics --predictions DIR --metadata DIR [--out FILE]
+    python -m torchrl_riskworld.evaluation.metrics --predictions DIR --data DIR [--split S ...]
+
+``--data`` (a generated dataset, also the default ``--metadata``) checks the predictions against its
+clips (:mod:`~torchrl_riskworld.evaluation.coverage`): a frame outside its clip is an error, and the
+scenarios and frames of the split(s) that the predictions skip are reported on stderr and under
+``"coverage"`` in the output.
 
 The module also has the horizon-wise Brier score of a temporal risk curve and its persistence
 baseline (pure torch).
@@ -41,6 +52,7 @@ import argparse
 import json
 import math
 import os
+import re
 import sys
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -50,7 +62,10 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from torchrl_riskworld.cli import run_main
 from torchrl_riskworld.data.atomic import write_text_atomic
+from torchrl_riskworld.data.clip import SPLITS
+from torchrl_riskworld.evaluation.coverage import check_coverage, clip_spans
 from torchrl_riskworld.keys import SCENARIO_TYPES
 
 __all__ = [
@@ -268,46 +283,100 @@ def load_metadata(metadata_dir: str | os.PathLike, scenario_type: str) -> dict[s
     return truths
 
 
+class _Pairs(list):
+    """A JSON object as read from a predictions file: its (key, value) pairs in file order, repeats kept."""
+
+
+def _items(value: Any) -> list[tuple[Any, Any]] | None:
+    # The entries of a JSON object (a _Pairs) or of a mapping given in memory; None for anything else.
+    if isinstance(value, _Pairs):
+        return list(value)
+    return list(value.items()) if isinstance(value, Mapping) else None
+
+
 def load_predictions(path: str | os.PathLike) -> dict[str, dict[int, dict[str, bool]]]:
-    """Read a predictions file ``{scenario: {frame_str: {actor_id_str: bool}}}``.
+    """Read a predictions file ``{scenario: {frame_str: {actor_id_str: bool}}}``, strictly.
 
     Frame keys become ints (padded or not); actor keys stay strings.
 
     Raises:
         FileNotFoundError: the file is missing.
-        ValueError: not valid JSON, or not of the expected nesting (the message names the file).
+        ValueError: not valid JSON, not of the expected nesting, a flag that is not a JSON boolean, or a
+            key given twice (also after normalisation: frames ``"1"`` and ``"0001"``); the message names
+            the file, and the scenario, frame and actor where it applies.
     """
     path = Path(path)
-    return _normalise_predictions(_load_mapping(path), str(path))
+    if not path.is_file():
+        raise FileNotFoundError(f"no such file: {path}")
+    try:
+        with path.open(encoding="utf-8") as f:
+            raw = json.load(f, object_pairs_hook=_Pairs)
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{path} is not valid JSON: {exc}") from exc
+    if not isinstance(raw, _Pairs):
+        raise ValueError(f"{path}: expected a JSON object at the top level, got {type(raw).__name__}")
+    return _normalise_predictions(raw, str(path))
 
 
-def _normalise_predictions(raw: Mapping, source: str) -> dict[str, dict[int, dict[str, bool]]]:
-    out = {}
-    for scenario, frames in raw.items():
-        if not isinstance(frames, Mapping):
+_DECIMAL = re.compile(r"[0-9]+")
+
+
+def _frame_number(frame: object) -> int | None:
+    # "12", "0012" or 12; None for anything else ("1.0", " 1", "-1", True, 1.5)
+    if isinstance(frame, str):
+        return int(frame) if _DECIMAL.fullmatch(frame) else None
+    return frame if isinstance(frame, int) and not isinstance(frame, bool) and frame >= 0 else None
+
+
+def _actor_number(actor: object) -> int | None:
+    if isinstance(actor, bool):
+        return None
+    try:
+        return int(actor)
+    except (TypeError, ValueError):
+        return None
+
+
+def _normalise_predictions(raw: Mapping | _Pairs, source: str) -> dict[str, dict[int, dict[str, bool]]]:
+    out: dict[str, dict[int, dict[str, bool]]] = {}
+    for scenario, frames in _items(raw):
+        entries = _items(frames)
+        if entries is None:
             raise ValueError(f"{source}: scenario {scenario!r} should map frames to {{actor: bool}}")
-        parsed = {}
-        for frame, actors in frames.items():
-            try:
-                t = int(frame)
-            except (TypeError, ValueError) as exc:
-                raise ValueError(
-                    f"{source}: scenario {scenario!r} has a non-integer frame {frame!r}"
-                ) from exc
-            if not isinstance(actors, Mapping):
-                raise ValueError(
-                    f"{source}: scenario {scenario!r}, frame {frame!r} should map actors to bools"
-                )
-            for actor in actors:
-                try:
-                    int(actor)
-                except (TypeError, ValueError) as exc:
-                    raise ValueError(
-                        f"{source}: scenario {scenario!r} has a non-integer actor id {actor!r}"
-                    ) from exc
-            parsed[t] = {str(a): bool(v) for a, v in actors.items()}
-        out[scenario] = parsed
+        if scenario in out:
+            raise ValueError(f"{source}: scenario {scenario!r} is listed twice")
+        out[scenario] = _normalise_frames(entries, f"{source}: scenario {scenario!r}")
     return out
+
+
+def _normalise_frames(entries: list[tuple[Any, Any]], where: str) -> dict[int, dict[str, bool]]:
+    parsed: dict[int, dict[str, bool]] = {}
+    spelled: dict[int, object] = {}
+    for frame, actors in entries:
+        t = _frame_number(frame)
+        if t is None:
+            raise ValueError(f"{where} has a frame key {frame!r} that is not a non-negative decimal integer")
+        if t in parsed:
+            raise ValueError(f"{where} lists frame {t} twice (as {spelled[t]!r} and {frame!r})")
+        pairs = _items(actors)
+        if pairs is None:
+            raise ValueError(f"{where}, frame {frame!r} should map actors to bools")
+        flags: dict[str, bool] = {}
+        numbers: dict[int, object] = {}
+        for actor, flag in pairs:
+            number = _actor_number(actor)
+            if number is None:
+                raise ValueError(f"{where} has a non-integer actor id {actor!r}")
+            if number in numbers:
+                raise ValueError(f"{where}, frame {frame!r} lists actor {number} twice (as {numbers[number]!r} "
+                                 f"and {actor!r})")  # fmt: skip
+            if not isinstance(flag, bool):
+                raise ValueError(f"{where}, frame {frame!r}, actor {actor!r}: the flag {flag!r} is not a JSON "
+                                 "boolean (true or false)")  # fmt: skip
+            numbers[number] = actor
+            flags[str(actor)] = flag
+        parsed[t], spelled[t] = flags, frame
+    return parsed
 
 
 # --- metrics ----------------------------------------------------------------------------------
@@ -557,23 +626,43 @@ def _parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--metadata",
-        required=True,
         type=Path,
         metavar="DIR",
-        help="RiskBench metadata directory holding GT_risk/, GT_critical_point/ and behavior/",
+        help="RiskBench metadata directory holding GT_risk/, GT_critical_point/ and behavior/ (default: --data)",
+    )
+    parser.add_argument(
+        "--data",
+        type=Path,
+        metavar="DIR",
+        help="the generated dataset the predictions are for: frames outside a clip are an error, the "
+        "scenarios and frames of the split(s) not predicted are reported",
+    )
+    parser.add_argument(
+        "--split",
+        nargs="+",
+        choices=SPLITS,
+        default=None,
+        help="with --data: the split(s) the predictions are for (default: those of the predicted scenarios)",
     )
     parser.add_argument("--out", type=Path, metavar="FILE", help="also write the JSON here (atomically)")
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Command-line entry point; returns the exit status (errors exit with status 2 and a message)."""
+    """Command-line entry point; returns 0 and raises on a user error (:func:`~torchrl_riskworld.cli.run_main`)."""
     parser = _parser()
     args = parser.parse_args(argv)
-    try:
-        results = evaluate_directory(args.predictions, args.metadata)
-    except (FileNotFoundError, ValueError) as exc:
-        parser.error(str(exc))
+    if args.metadata is None and args.data is None:
+        parser.error("give --metadata DIR (RiskBench metadata) or --data DIR (a generated dataset)")
+    if args.split is not None and args.data is None:
+        parser.error("--split needs --data")
+    results = evaluate_directory(args.predictions, args.metadata or args.data)
+    if args.data is not None:
+        predictions = {t: load_predictions(args.predictions / f"{t}.json") for t in results if t != "all"}
+        report = check_coverage(predictions, clip_spans(args.data), args.split)
+        for line in report.lines():
+            print(f"{parser.prog}: warning: {line}", file=sys.stderr)
+        results["coverage"] = report.summary()
     text = json.dumps(results, indent=2) + "\n"
     if args.out is not None:
         write_text_atomic(args.out, text)
@@ -582,4 +671,4 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_main(main))
