@@ -12,6 +12,7 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_riskworld import keys, training
+from torchrl_riskworld.checkpoint import load_checkpoint
 from torchrl_riskworld.testing import make_dummy_dataset
 
 SCRIPT = Path(__file__).resolve().parents[1] / "examples" / "train_riskworld.py"
@@ -50,7 +51,7 @@ def _nan_speed(name, clip):
 
 
 @pytest.mark.slow
-def test_nan_in_the_data_stops_training_with_the_step_and_no_new_checkpoint(tmp_path, monkeypatch):
+def test_nan_in_the_data_stops_training_with_the_step_and_no_new_checkpoint(tmp_path, monkeypatch, capsys):
     # Same annotations (same dataset hash), so the poisoned copy resumes the clean run's last.pt.
     clean = make_dummy_dataset(tmp_path / "clean", num_frames=24)
     poisoned = make_dummy_dataset(tmp_path / "poisoned", num_frames=24, corrupt=_nan_speed)
@@ -65,6 +66,69 @@ def test_nan_in_the_data_stops_training_with_the_step_and_no_new_checkpoint(tmp_
         training.main(argv)
     assert {name: (out / name).read_bytes() for name in before} == before  # no new best.pt (nor last.pt)
     monkeypatch.setattr(sys, "argv", [str(SCRIPT), *argv])
-    with pytest.raises(SystemExit) as exited:  # the script exits non-zero, with the message
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exited:  # the script exits with status 1 and the message (one line)
         runpy.run_path(str(SCRIPT), run_name="__main__")
-    assert str(exited.value.code).startswith("error: step 4: non-finite input")
+    assert exited.value.code == 1
+    assert capsys.readouterr().err.startswith("train_riskworld.py: error: step 4: non-finite input")
+
+
+# --- never overwrite, options checked first -----------------------------------------------------------
+
+
+def test_an_out_holding_a_run_is_refused_before_the_data_is_read(tmp_path):
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "best.pt").write_bytes(b"an earlier run's 300-step checkpoint")
+    argv = ["--data", str(tmp_path / "missing"), "--out", str(out), "--preset", "tiny", "--logger", ""]
+    with pytest.raises(FileExistsError, match=r"holds an earlier run \(best.pt\): pass --resume .* --overwrite"):
+        training.main(argv)
+    with pytest.raises(ValueError, match="pass one of them"):
+        training.main([*argv, "--resume", "--overwrite"])
+    with pytest.raises(ValueError, match="no such dataset directory"):  # --overwrite goes on, to the data ...
+        training.main([*argv, "--overwrite"])
+    assert (out / "best.pt").read_bytes() == b"an earlier run's 300-step checkpoint"  # ... having deleted nothing
+    (tmp_path / "file").write_text("")
+    with pytest.raises(NotADirectoryError, match="is a file"):
+        training.main(["--data", str(tmp_path), "--out", str(tmp_path / "file")])
+
+
+@pytest.mark.parametrize("option, match", [
+    (["--steps-per-epoch", "-3"], "--steps-per-epoch must be >= 1, got -3"),
+    (["--steps-per-epoch", "0"], "--steps-per-epoch must be >= 1"),
+    (["--grad-clip", "nan"], "--grad-clip must be a finite number > 0, got nan"),
+    (["--grad-clip", "0"], "--grad-clip must be a finite number > 0"),
+    (["--grad-clip", "inf"], "--grad-clip must be a finite number > 0"),
+    (["--epochs", "0"], "--epochs must be >= 1"),
+    (["--batch-size", "-1"], "--batch-size must be >= 1"),
+    (["--lr", "nan"], "--lr must be a finite number > 0"),
+    (["--lr", "0"], "--lr must be a finite number > 0"),
+    (["--weight-decay", "-0.1"], "--weight-decay must be a finite number >= 0"),
+    (["--eval-batch-size", "0"], "--eval-batch-size must be >= 1"),
+    (["--dist-timeout", "0"], "--dist-timeout must be >= 1"),
+])  # fmt: skip
+def test_every_numeric_option_is_checked_before_the_data_is_read(tmp_path, option, match):
+    with pytest.raises(ValueError, match=match):
+        training.main(["--data", str(tmp_path / "missing"), "--out", str(tmp_path / "run"), *option])
+    assert not (tmp_path / "run").exists()
+
+
+def test_an_unknown_logger_is_refused(capsys):
+    with pytest.raises(SystemExit):
+        training.parse_args(["--logger", "tensorbord"])
+    assert "invalid choice: 'tensorbord'" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_a_second_run_never_replaces_the_first_without_overwrite(tmp_path):
+    data = make_dummy_dataset(tmp_path / "data", num_frames=24)
+    out = tmp_path / "run"
+    common = ["--data", str(data), "--out", str(out), "--preset", "tiny", "--batch-size", "4", "--epochs", "1",
+              "--no-progress", "--logger", ""]  # fmt: skip
+    training.main([*common, "--steps-per-epoch", "3"])
+    first = (out / "best.pt").read_bytes()
+    with pytest.raises(FileExistsError, match="holds an earlier run"):
+        training.main([*common, "--steps-per-epoch", "1"])
+    assert (out / "best.pt").read_bytes() == first
+    training.main([*common, "--steps-per-epoch", "1", "--overwrite"])
+    assert load_checkpoint(out / "best.pt")["step"] == 1 and load_checkpoint(out / "last.pt")["step"] == 1
