@@ -33,3 +33,10 @@ def test_leading_batch_dims_and_permutation_equivariance():
     assert out.shape == (2, 3, 6, 8)
     perm = torch.randperm(6)
     torch.testing.assert_close(attn(tokens[..., perm, :], mask[..., perm]), out[..., perm, :])
+
+
+def test_no_token_and_no_row_give_empty_outputs():
+    attn = RelationAttention(dim=8, num_heads=2)
+    for shape in ((3, 0), (0, 4), (2, 0, 4), (0, 0)):
+        out = attn(torch.randn(*shape, 8), torch.zeros(*shape, dtype=torch.bool))
+        assert out.shape == (*shape, 8)

@@ -286,3 +286,40 @@ def test_deterministic_gru_trains_without_kl(cfg, batch):
     assert grads and all(torch.isfinite(g).all() for g in grads)
     prior = model.rollout.module.prior
     assert not prior.stochastic and prior.net.out_dim == ablated.state_dim
+
+
+def without_candidates(td):
+    """``td`` with N = 0: every ("objects", ...), ("target", ...) and ("features", "objects") entry cut to no candidate."""
+    td = td.clone()
+    B = list(td.batch_size)
+    for group in (keys.OBJECTS, keys.TARGET):
+        td.set(group, td.get(group).apply(lambda x: x[..., :0, *([slice(None)] * (x.ndim - len(B) - 1))],
+                                          batch_size=[*B, 0]))  # fmt: skip
+    if keys.OBJECT_FEATURE in td.keys(include_nested=True):
+        td.set(keys.OBJECT_FEATURE, td.get(keys.OBJECT_FEATURE)[..., :0, :])
+    return td
+
+
+@pytest.mark.parametrize("name", list(ABLATIONS))
+def test_no_candidate_and_an_empty_batch_give_empty_outputs(cfg, generator, name):
+    variant = cfg.ablate(name)
+    model = make_riskworld(variant).eval()
+    batch = make_dummy_batch(variant, [3], num_objects=2, generator=generator)
+    for td, (B, N) in ((without_candidates(batch), (3, 0)), (batch[:0], (0, 2)), (without_candidates(batch)[:0], (0, 0))):
+        out = model(td.clone())
+        for key, value in outputs(out).items():
+            assert value.shape == (B, N, *PRED_SHAPES[key](variant)), (key, value.shape)
+            assert value.numel() == 0
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float16])
+def test_inputs_of_another_float_dtype_are_refused_naming_the_key(cfg, batch, dtype):
+    cast = batch.apply(lambda x: x.to(dtype) if x.is_floating_point() else x)
+    with pytest.raises(TypeError, match=rf"\('objects', 'state'\) is {dtype} but the model computes in torch.float32"):
+        make_riskworld(cfg)(cast)
+    half = batch.clone()
+    half.set(keys.EGO_HISTORY, half.get(keys.EGO_HISTORY).to(dtype))  # one key is enough
+    with pytest.raises(TypeError, match=r"\('ego', 'history'\)"):
+        make_riskworld(cfg)(half)
+    if dtype == torch.float64:  # a model converted to float64 takes float64 inputs
+        assert make_riskworld(cfg).double().eval()(cast).get(keys.RISK_LOGIT).dtype == torch.float64

@@ -155,6 +155,15 @@ def test_all_masked_batch(cfg, batch):
     total(out).backward()  # still differentiable
 
 
+def test_no_candidate_and_an_empty_batch_give_zero_losses(cfg, generator):
+    from tests.modules.test_world_model import without_candidates
+
+    batch = make_dummy_batch(cfg, [3], num_objects=2, generator=generator)
+    for td in (without_candidates(batch), batch[:0]):
+        out = make_loss(cfg)(td)
+        assert all(out[k] == 0 for k in LOSS_KEYS), {k: out[k] for k in LOSS_KEYS}
+
+
 def test_negative_weight_rejected(cfg):
     with pytest.raises(ValueError, match="lambda_xy"):
         make_loss(cfg, lambda_xy=-1.0)

@@ -1,4 +1,11 @@
-"""Input validation for a RiskWorld model: shapes bound across keys, dtypes, N ≤ max, finiteness."""
+"""Input validation for a RiskWorld model: shapes bound across keys, dtypes, N ≤ max, finiteness.
+
+Floating inputs must have the dtype the model computes in (its parameters' dtype, float32 unless
+converted with ``model.double()`` / ``.half()``): a float64 or float16 input is refused with the key
+named, rather than cast silently (a float64 batch would be halved in precision without a word) or
+failing deep inside a matmul. Cast the batch (``td.float()``) or the model (``model.double()``).
+Under ``torch.autocast`` inputs stay float32, as the parameters do.
+"""
 
 from __future__ import annotations
 
@@ -31,6 +38,8 @@ class InputCheck(TensorDictModuleBase):
         finite_where: key -> list of mask keys; the key's entries must be finite where all the
             masks (each broadcast over the trailing dims) are True. An empty list: everywhere.
         check_finite: run the finiteness checks (one pass over the inputs).
+        float_keys: keys that must be floating point of the module's dtype (that of the non-persistent
+            buffer ``dtype_probe``, which ``.to()``, ``.double()`` and ``.half()`` convert with the model).
 
     Examples:
         >>> import torch
@@ -50,6 +59,7 @@ class InputCheck(TensorDictModuleBase):
         limits: Mapping[str, int] | None = None,
         finite_where: Mapping[NestedKey, Sequence[NestedKey]] | None = None,
         check_finite: bool = True,
+        float_keys: Sequence[NestedKey] = (),
     ):
         super().__init__()
         self.shapes = dict(shapes)
@@ -57,6 +67,8 @@ class InputCheck(TensorDictModuleBase):
         self.limits = dict(limits or {})
         self.finite_where = {key: list(masks) for key, masks in (finite_where or {}).items()}
         self.check_finite = check_finite
+        self.float_keys = tuple(float_keys)
+        self.register_buffer("dtype_probe", torch.zeros(0), persistent=False)  # not in the state dict
         self.in_keys = list(self.shapes)
         self.out_keys = []
 
@@ -74,6 +86,12 @@ class InputCheck(TensorDictModuleBase):
         for key in self.bool_keys:
             if tensordict.get(key).dtype != torch.bool:
                 raise TypeError(f"{key!r} must be a bool mask, got {tensordict.get(key).dtype}")
+        dtype = self.dtype_probe.dtype
+        for key in self.float_keys:
+            if tensordict.get(key).dtype != dtype:
+                got = tensordict.get(key).dtype
+                raise TypeError(f"{key!r} is {got} but the model computes in {dtype}: cast the floating inputs to "
+                                f"{dtype} (the masks stay bool), or the model (model.to({got}))")  # fmt: skip
         if self.check_finite:
             for key, mask_keys in self.finite_where.items():
                 self._check_finite(tensordict, key, mask_keys)

@@ -83,7 +83,7 @@ class ObjectTokenEncoder(nn.Module):
         x_obj, x_ego = self.fusion(e_obj, e_ego, scene, object_visual)
         if self.relation is not None:
             tokens = torch.cat((x_ego.unsqueeze(-2), x_obj), dim=-2)  # [*B, 1 + N, D]
-            mask = torch.cat((torch.ones_like(object_mask[..., :1]), object_mask), dim=-1)  # [*B, 1 + N]
+            mask = torch.cat((object_mask.new_ones(*object_mask.shape[:-1], 1), object_mask), dim=-1)  # [*B, 1 + N]
             x_obj = self.relation(tokens, mask)[..., 1:, :]
         return x_obj.masked_fill(~valid, 0.0)
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import torch.nn.functional as F
 from torch import Tensor, nn
 
@@ -13,7 +15,8 @@ class RelationAttention(nn.Module):
 
     A token attends only to valid tokens (``mask`` True). A row with no valid token at all
     (possible only when the caller masks the ego too) passes through unchanged instead of
-    producing NaN. Outputs at masked positions are finite but meaningless.
+    producing NaN. Outputs at masked positions are finite but meaningless. No token (S = 0) or no
+    row (a batch of 0) gives an empty output of the same shape.
 
     Args:
         dim: D, token width.
@@ -44,16 +47,17 @@ class RelationAttention(nn.Module):
         *B, S, D = tokens.shape
         assert D == self.dim, (tokens.shape, self.dim)
         assert mask.shape == (*B, S), (mask.shape, (*B, S))
-        x = tokens.reshape(-1, S, D)  # [R, S, D]
-        m = mask.reshape(-1, S)  # [R, S]
+        R = math.prod(B)  # rows; not -1 in the reshapes: with S = 0 or R = 0 it would be ambiguous
+        x = tokens.reshape(R, S, D)  # [R, S, D]
+        m = mask.reshape(R, S)  # [R, S]
         any_valid = m.any(-1)  # [R]
         # An all-masked row would softmax over nothing: let it attend everywhere, then drop the update.
         key_mask = m | ~any_valid.unsqueeze(-1)
         q, k, v = self.qkv(self.norm_attn(x)).chunk(3, dim=-1)  # 3 × [R, S, D]
-        heads = (-1, S, self.num_heads, D // self.num_heads)
+        heads = (R, S, self.num_heads, D // self.num_heads)
         q, k, v = (t.reshape(heads).transpose(1, 2) for t in (q, k, v))  # [R, h, S, D/h]
         attended = F.scaled_dot_product_attention(q, k, v, attn_mask=key_mask[:, None, None, :])
-        attended = attended.transpose(1, 2).reshape(-1, S, D)  # [R, S, D]
+        attended = attended.transpose(1, 2).reshape(R, S, D)  # [R, S, D]
         x = x + self.proj(attended) * any_valid[:, None, None]
         x = x + self.ff(self.norm_ff(x)) * any_valid[:, None, None]
         return x.reshape(*B, S, D)

@@ -7,7 +7,10 @@ The model is a :class:`~tensordict.nn.TensorDictSequential` of four stages::
     rollout               -> ("rssm", ...)           ObjectRSSMRollout | its GRU variant | MultiHorizonDecoder
     RiskHeads             -> ("pred", ...)
 
-It reads only observations up to t; no ``("target", ...)`` key is among its inputs.
+It reads only observations up to t; no ``("target", ...)`` key is among its inputs. Edges: N = 0
+candidates or a batch of 0 give empty outputs of the documented shapes (``[*B, 0]``, ``[0, N, H]``, ...);
+floating inputs of another dtype than the model's (float64, float16 into a float32 model) are refused
+by ``InputCheck`` naming the key, not cast (:mod:`~torchrl_riskworld.modules.checks`).
 
 The model stores the config sizes it was built for (:data:`SIZE_FIELDS`) in its state dict
 (buffer ``sizes``): K, H and N shape no weight, so without them weights trained for one horizon
@@ -144,6 +147,7 @@ def _input_check(cfg, use_scene: bool, use_object_visual: bool) -> InputCheck:
     return InputCheck(
         shapes=shapes,
         bool_keys=(keys.OBJECT_HISTORY_MASK, keys.OBJECT_MASK, keys.EGO_HISTORY_MASK),
+        float_keys=tuple(finite_where),  # every non-mask input
         limits={"N": cfg.max_objects},
         finite_where=finite_where,
         check_finite=cfg.check_finite,
