@@ -20,3 +20,14 @@ def test_demo_end_to_end(tmp_path, capsys):
     assert (tmp_path / "eval" / "RiskWorld" / "collision.json").is_file()
     out = capsys.readouterr().out
     assert "| Range (10m) |" in out and "| RiskWorld |" in out
+
+
+def test_a_rerun_over_a_trained_demo_is_refused_before_generating(tmp_path):
+    (tmp_path / "train").mkdir()
+    (tmp_path / "train" / "best.pt").write_bytes(b"the first demo's model")
+    with pytest.raises(FileExistsError, match="holds an earlier run"):
+        main(["--out", str(tmp_path), "--no-progress"])
+    assert not (tmp_path / "data").exists()
+    with pytest.raises(SystemExit):  # bad counts, before anything runs
+        main(["--out", str(tmp_path / "new"), "--epochs", "0"])
+    assert not (tmp_path / "new").exists()

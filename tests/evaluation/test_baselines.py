@@ -161,3 +161,13 @@ def test_cli_errors_are_one_line_and_exit_2(tiny_dataset, tmp_path, capsys):
             run_main(main, argv, prog="baselines")
         err = capsys.readouterr().err
         assert exited.value.code == 2 and err.startswith("baselines: error: ") and err.count("\n") == 1, err
+
+
+def test_earlier_baseline_results_are_not_replaced_without_force(tiny_dataset, tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "metrics.json").write_text("{}")
+    with pytest.raises(FileExistsError, match="pass --force"):
+        main(["--data", str(tmp_path / "nowhere"), "--methods", "range10", "--out", str(out)])
+    assert main(["--data", str(tiny_dataset), "--methods", "range10", "--out", str(out), "--force"]) == 0
+    assert json.loads((out / "metrics.json").read_text())["splits"]

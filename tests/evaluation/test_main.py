@@ -79,3 +79,17 @@ def test_dataset_hash_tracks_annotations(tmp_path):
     assert dataset_hash(data) == before
     (data / "split.json").write_text("{}")
     assert dataset_hash(data) != before
+
+
+def test_an_earlier_evaluation_is_not_replaced_without_force(checkpoint, tmp_path):
+    path, data = checkpoint
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "metrics.json").write_text('{"earlier": true}')
+    argv = ["--checkpoint", str(tmp_path / "missing.pt"), "--data", str(data), "--out", str(out), "--baselines"]
+    with pytest.raises(FileExistsError, match=r"--out .*out is not empty: pass --force"):  # before the checkpoint
+        main(argv)
+    assert (out / "metrics.json").read_text() == '{"earlier": true}'
+    argv[1] = str(path)
+    assert main([*argv, "--force"]) == 0
+    assert "RiskWorld" in json.loads((out / "metrics.json").read_text())["splits"]["test"]
