@@ -61,7 +61,8 @@ def test_two_cpu_processes_end_with_the_same_weights(tmp_path):
         assert torch.equal(second["final"][name], value), name  # averaged gradients, identical steps
         assert torch.equal(second["initial"][name], first["initial"][name]), name
     cfg = training.make_config(training.parse_args(["--preset", "tiny", "--batch-size", "4"]))
-    buffers = {name for name, _ in make_riskworld(cfg).named_buffers()}
+    model = make_riskworld(cfg)  # the state dict's entries that are no parameters (persistent buffers)
+    buffers = set(model.state_dict()) - {name for name, _ in model.named_parameters()}
     unchanged = {name for name, value in first["final"].items() if torch.equal(value, first["initial"][name])}
     assert unchanged == buffers  # every parameter moved
     # Rank 1 was seeded with seed + 1 but starts from rank 0's weights: those of a --seed 0 single process.
