@@ -3,10 +3,11 @@
 A clip directory holds the TensorDict written by ``TensorDict.memmap`` (keys ``keys.CLIP_*``,
 batch size [T]), ``annotation.json`` (:class:`ClipAnnotation`) and, for rendered clips, the RGB
 frames in ``frames.npz`` (``keys.CLIP_RGB`` [T, Hpx, Wpx, 3] uint8, compressed: top-down
-renderings shrink ~400×, where a memory map would hold 17 MB per clip). :func:`save_clip`
+renderings shrink ~400×, where a memory map would hold 17 MB per clip) and ``digests.json``, the
+size and SHA-256 of every other file (:mod:`~torchrl_riskworld.data.integrity`). :func:`save_clip`
 writes everything into a temporary sibling directory and renames it into place, so a reader
 never sees a partial clip; :func:`load_clip` and :func:`load_frames` validate what they read
-and name the offending file on any error.
+(digests, types, values) and name the offending file on any error.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import dataclasses
 import json
 import os
 import shutil
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -23,6 +25,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from torchrl_riskworld import keys
+from torchrl_riskworld.data.integrity import DIGEST_FILE, MissingDigestsWarning, verify_digests, write_digests
 from torchrl_riskworld.data.safe_io import as_key, load_array, load_memmap
 
 CLIPS_DIR = "clips"  # a dataset holds its clips in DIR/clips/{type}/{name}/
@@ -66,6 +69,11 @@ OPTIONAL_CLIP_KEYS: dict[tuple[str, ...] | str, tuple[str | int, ...]] = {
 CLIP_SCHEMA = (*REQUIRED_CLIP_KEYS, *OPTIONAL_CLIP_KEYS)
 _BOOL_KEYS = (keys.CLIP_ACTOR_PRESENT, keys.CLIP_ACTOR_BOX_VISIBLE)
 _INT_KEYS = (keys.CLIP_FRAME, keys.CLIP_ACTOR_ID, keys.CLIP_ACTOR_CATEGORY)
+_SIZE_KEYS = (keys.CLIP_EGO_LENGTH, keys.CLIP_EGO_WIDTH, keys.CLIP_ACTOR_LENGTH, keys.CLIP_ACTOR_WIDTH)
+#: No position [m], speed [m/s], size [m] or pixel of a driving clip comes near it; a flipped exponent bit does.
+FLOAT_LIMIT = 1e6
+#: Sub-directories of a clip not covered by its digests (each feature cache carries its own).
+DIGEST_SKIP = ("features",)
 
 
 class CorruptClipError(ValueError):
@@ -133,11 +141,59 @@ class ClipAnnotation:
 
     @classmethod
     def from_dict(cls, values: dict) -> ClipAnnotation:
+        """An annotation from its JSON object; a field of the wrong JSON type is a ``ValueError`` naming it."""
+        if not isinstance(values, dict):
+            raise ValueError(f"an annotation is a JSON object, got {_describe(values)}")
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = set(values) - known
         if unknown:
             raise ValueError(f"unknown annotation fields {sorted(unknown)}")
+        missing = [name for name in ("name", "scenario_type") if name not in values]
+        if missing:
+            raise ValueError(f"missing annotation fields {missing}")
+        for name, value in values.items():
+            accepts, expected = _FIELD_TYPES[name]
+            if not accepts(value):
+                raise ValueError(f"field {name!r} must be {expected}, got {_describe(value)}")
         return cls(**values)
+
+
+def _is_int(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _is_frame_pair(value) -> bool:
+    return isinstance(value, list) and len(value) == 2 and all(map(_is_int, value))
+
+
+#: What each annotation field may hold in JSON: (test, description for the error).
+_FIELD_TYPES = {
+    "name": (lambda v: isinstance(v, str) and v != "", "a non-empty string"),
+    "scenario_type": (lambda v: isinstance(v, str), "a string"),
+    "risk_actor_ids": (lambda v: isinstance(v, list) and all(map(_is_int, v)), "a list of integer actor ids"),
+    "event_interval": (lambda v: v is None or _is_frame_pair(v), "null or [start, end], two integer frames"),
+    "behavior_window": (lambda v: v is None or _is_frame_pair(v), "null or [start, end], two integer frames"),
+    "critical_frame": (lambda v: v is None or _is_int(v), "null or an integer frame"),
+    "road_family": (lambda v: isinstance(v, str), "a string"),
+    "layout_id": (lambda v: isinstance(v, str), "a string"),
+    "split": (lambda v: v is None or isinstance(v, str), "null or a split name"),
+    "seed": (lambda v: v is None or _is_int(v), "null or an integer"),
+    "fps": (lambda v: _is_int(v) and v > 0, "a positive integer"),
+    "source": (lambda v: isinstance(v, str), "a string"),
+    "extra": (lambda v: isinstance(v, dict), "a JSON object"),
+}
+_JSON_TYPES = {str: "a string", bool: "a boolean", int: "an integer", float: "a number", list: "a list",
+               dict: "an object", type(None): "null"}  # fmt: skip
+
+
+def _describe(value) -> str:
+    # `'104' (a string)`, `['1'] (a list of a string)`: what a JSON value is, for an error message.
+    kind = _JSON_TYPES.get(type(value), type(value).__name__)
+    if isinstance(value, list) and value:
+        kinds = sorted({_JSON_TYPES.get(type(item), type(item).__name__) for item in value})
+        kind += " of " + " and ".join(kinds)
+    text = repr(value)
+    return f"{text if len(text) <= 60 else text[:57] + '...'} ({kind})"
 
 
 def clip_from_rows(
@@ -231,6 +287,7 @@ def validate_clip(td: TensorDictBase, annotation: ClipAnnotation, where: str = "
     for key in _INT_KEYS:
         if td.get(key).dtype != torch.int64:
             raise CorruptClipError(f"{where}: {key!r} must be int64, got {td.get(key).dtype}")
+    _check_values(td, sorted(present, key=as_key), where)
     frames = td.get(keys.CLIP_FRAME)
     if T > 1 and not bool((frames[1:] - frames[:-1] == 1).all()):
         raise CorruptClipError(f"{where}: frames are not consecutive")
@@ -240,8 +297,7 @@ def validate_clip(td: TensorDictBase, annotation: ClipAnnotation, where: str = "
     if M and len(set(ids[0].tolist())) != M:
         raise CorruptClipError(f"{where}: actor ids are not unique")
     first, last = int(frames[0]), int(frames[-1])
-    if annotation.critical_frame is not None and not first <= annotation.critical_frame <= last:
-        raise CorruptClipError(f"{where}: critical frame {annotation.critical_frame} outside [{first}, {last}]")
+    _check_annotation_frames(annotation, first, last, where)
     if annotation.risk_actor_ids:
         slot_of = {int(i): m for m, i in enumerate(ids[0].tolist())}
         risk = annotation.risk_actor_ids[0]
@@ -251,6 +307,56 @@ def validate_clip(td: TensorDictBase, annotation: ClipAnnotation, where: str = "
             at = annotation.critical_frame - first
             if not bool(td.get(keys.CLIP_ACTOR_PRESENT)[at, slot_of[risk]]):
                 raise CorruptClipError(f"{where}: risk actor {risk} is not present at the critical frame")
+
+
+def _key_name(key) -> str:
+    return "/".join(as_key(key))
+
+
+def _check_values(td: TensorDictBase, present: list, where: str) -> None:
+    # Values a clip's dtypes allow but a clip cannot hold: non-finite or absurd floats, bools stored
+    # as bytes other than 0 and 1, categories outside keys.OBJECT_CATEGORIES, negative sizes.
+    for key in present:
+        value = td.get(key)
+        if value.dtype == torch.bool:
+            raw = value.view(torch.uint8)  # a memory map holds bytes: 2..255 would read as True
+            if bool((raw > 1).any()):
+                at = tuple((raw > 1).nonzero()[0].tolist())
+                raise CorruptClipError(f"{where}: {_key_name(key)!r} holds byte {int(raw[at])} at index {list(at)}, "
+                                       f"not a bool (0 or 1)")  # fmt: skip
+        elif value.is_floating_point():
+            bad = ~torch.isfinite(value) | (value.abs() > FLOAT_LIMIT)
+            if bool(bad.any()):
+                at = tuple(bad.nonzero()[0].tolist())
+                raise CorruptClipError(f"{where}: {_key_name(key)!r} holds {float(value[at])} at index {list(at)} "
+                                       f"(values must be finite and within ±{FLOAT_LIMIT:g})")  # fmt: skip
+    category = td.get(keys.CLIP_ACTOR_CATEGORY)
+    if category.numel() and not bool(((category >= 0) & (category < len(keys.OBJECT_CATEGORIES))).all()):
+        raise CorruptClipError(f"{where}: {_key_name(keys.CLIP_ACTOR_CATEGORY)!r} outside "
+                               f"[0, {len(keys.OBJECT_CATEGORIES)}) (keys.OBJECT_CATEGORIES)")  # fmt: skip
+    for key in _SIZE_KEYS:
+        if bool((td.get(key) < 0).any()):
+            raise CorruptClipError(f"{where}: {_key_name(key)!r} holds a negative size")
+
+
+def _check_annotation_frames(annotation: ClipAnnotation, first: int, last: int, where: str) -> None:
+    # Every frame the annotation names lies in the clip [first, last]; a critical frame lies in its
+    # window (the behaviour window of interactive/obstacle clips, the impact interval of collisions).
+    # RiskBench's published windows are kept as they are (its recordings may stop before a window's
+    # end); its critical points all lie inside their windows (2,170 of 2,170 in its metadata).
+    for name in ("event_interval", "behavior_window"):
+        window = getattr(annotation, name)
+        if window is not None and annotation.source != "riskbench" and not first <= window[0] <= window[1] <= last:
+            raise CorruptClipError(f"{where}: {name} {window} is not inside the clip's frames [{first}, {last}]")
+    critical = annotation.critical_frame
+    if critical is None:
+        return
+    if not first <= critical <= last:
+        raise CorruptClipError(f"{where}: critical frame {critical} outside [{first}, {last}]")
+    name = "event_interval" if annotation.scenario_type == "collision" else "behavior_window"
+    window = getattr(annotation, name)
+    if window is not None and not window[0] <= critical <= window[1]:
+        raise CorruptClipError(f"{where}: critical_frame {critical} is not inside its {name} {window}")
 
 
 def save_clip(directory: str | os.PathLike, td: TensorDictBase, annotation: ClipAnnotation) -> Path:
@@ -279,6 +385,7 @@ def save_clip(directory: str | os.PathLike, td: TensorDictBase, annotation: Clip
             f.write(annotation.to_json())
             f.flush()
             os.fsync(f.fileno())
+        write_digests(tmp, skip=DIGEST_SKIP)
         os.replace(tmp, directory)
     finally:
         if tmp.exists():
@@ -292,12 +399,16 @@ def load_annotation(directory: str | os.PathLike) -> ClipAnnotation:
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no clip annotation (is {directory} a clip directory?)")
     try:
-        return ClipAnnotation.from_dict(json.loads(path.read_text()))
-    except (json.JSONDecodeError, TypeError, ValueError) as err:
+        values = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise CorruptClipError(f"{path}: unreadable annotation ({err})") from err
+    try:
+        return ClipAnnotation.from_dict(values)
+    except (TypeError, ValueError) as err:
+        raise CorruptClipError(f"{path}: invalid annotation: {err}") from err
 
 
-def load_clip(directory: str | os.PathLike) -> tuple[TensorDict, ClipAnnotation]:
+def load_clip(directory: str | os.PathLike, *, verify: bool = True) -> tuple[TensorDict, ClipAnnotation]:
     """Read and validate a clip written by :func:`save_clip`.
 
     Returns the frames as a memory-mapped TensorDict (nothing is copied into memory) and the
@@ -305,14 +416,50 @@ def load_clip(directory: str | os.PathLike) -> tuple[TensorDict, ClipAnnotation]
     unpickled: the stored metadata must describe plain tensors of :data:`CLIP_SCHEMA` only
     (``data.safe_io.check_memmap_tree``); a non-tensor leaf or a key outside the schema raises
     :class:`CorruptClipError` naming the file and the key, before tensordict reads anything.
+
+    Args:
+        directory: the clip directory.
+        verify: check every file against ``digests.json`` (reads the whole clip once, ~1 ms per
+            100 kB; docs/data.md). A clip without digests (written before them) loads with a
+            :class:`~torchrl_riskworld.data.integrity.MissingDigestsWarning`. False skips the
+            digests, not the type and value checks.
     """
     directory = Path(directory)
     if not directory.is_dir():
         raise FileNotFoundError(f"{directory}: no such clip directory")
     annotation = load_annotation(directory)
     td = load_memmap(directory, CLIP_SCHEMA, CorruptClipError)
+    if verify and not verify_digests(directory, CorruptClipError, skip=DIGEST_SKIP):
+        warnings.warn(f"{directory}: no {DIGEST_FILE} (written before clips carried digests): a changed byte cannot "
+                      f"be detected; add them with python -m torchrl_riskworld.data.generate --add-digests DATASET_DIR",
+                      MissingDigestsWarning, stacklevel=2)  # fmt: skip
     validate_clip(td, annotation, where=str(directory))
     return td, annotation
+
+
+def read_split_file(path: str | os.PathLike) -> dict[str, dict[str, str]]:
+    """A dataset's ``split.json``, checked: ``{"clips": {name: split}, "layouts": {layout_id: split}}``.
+
+    Raises:
+        CorruptClipError: not JSON, not that shape, or a split outside :data:`SPLITS` (names the file and field).
+    """
+    path = Path(path)
+    try:
+        values = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise CorruptClipError(f"{path}: unreadable ({type(err).__name__}: {err})") from err
+    if not isinstance(values, dict):
+        raise CorruptClipError(f"{path}: must be a JSON object {{'clips': {{name: split}}, ...}}, got {_describe(values)}")
+    for field_name in ("clips", "layouts"):
+        entries = values.get(field_name, {})
+        if not isinstance(entries, dict):
+            raise CorruptClipError(f"{path}: field {field_name!r} must be an object {{name: split}}, "
+                                   f"got {_describe(entries)}")  # fmt: skip
+        bad = [(name, split) for name, split in entries.items() if split not in SPLITS]
+        if bad:
+            raise CorruptClipError(f"{path}: field {field_name!r}: {bad[0][0]!r} has split {bad[0][1]!r}, "
+                                   f"not one of {SPLITS}")  # fmt: skip
+    return {"clips": values.get("clips", {}), "layouts": values.get("layouts", {})}
 
 
 def has_frames(directory: str | os.PathLike) -> bool:

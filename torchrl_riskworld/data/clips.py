@@ -45,7 +45,6 @@ Examples:
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import tempfile
@@ -71,6 +70,7 @@ from torchrl_riskworld.data.clip import (
     ClipAnnotation,
     load_annotation,
     load_clip,
+    read_split_file,
 )
 from torchrl_riskworld.data.labels import object_risk_target, temporal_risk_curve
 from torchrl_riskworld.data.perception import check_perception, perceived
@@ -523,10 +523,7 @@ def find_clips(dataset_dir: str | os.PathLike, split: str | None = None) -> list
     listed: dict[str, str] = {}
     split_file = root / SPLIT_FILE
     if split is not None and split_file.is_file():
-        try:
-            listed = json.loads(split_file.read_text()).get("clips", {})
-        except (json.JSONDecodeError, AttributeError) as err:
-            raise ValueError(f"{split_file}: unreadable ({err})") from err
+        listed = read_split_file(split_file)["clips"]  # CorruptClipError (a ValueError) naming the file and field
     found = []
     for path in clip_dirs:
         annotation = load_annotation(path)
@@ -710,7 +707,7 @@ class ClipDataset:
         """Load the clips of ``split`` (every clip if None) of a dataset directory into a frame storage.
 
         Clips are read twice with :func:`~torchrl_riskworld.data.clip.load_clip` (once to size
-        and validate, once to write), never all at once: frames go into the storage with
+        and validate, digests included, once to write), never all at once: frames go into the storage with
         ``extend`` in chunks of about ``chunk_frames``.
 
         Args:
@@ -774,7 +771,7 @@ class ClipDataset:
         pending_frames = start = 0
         try:
             for clip, path in enumerate(clip_dirs):
-                td, annotation = load_clip(path)
+                td, annotation = load_clip(path, verify=False)  # its digests were verified in pass 1
                 pending.append(_frame_items(td, annotation, clip=clip, start=start, slots=slots))
                 if feature_storage is not None:
                     _write_features(feature_storage, path, features, td, start=start, slots=slots, dtype=feature_dtype)

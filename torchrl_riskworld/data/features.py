@@ -9,6 +9,7 @@ the features are computed once per clip and stored beside it::
         objects.npy    [T, M, D]  v_t^m: the tokens of the final temporal slot pooled in slot m's box at t
         visible.npy    [T, M]     bool: slot m present at t, its box visible and on the backbone's image
         meta.json      tag, D, K, dtype, T, M, frame size, version
+        digests.json   size and SHA-256 of the four files above (:mod:`~torchrl_riskworld.data.integrity`)
 
 - **History before the clip start**: frames t-K+1 … t with an index below 0 repeat the clip's
   first frame (the backbone always sees K frames).
@@ -45,6 +46,7 @@ import json
 import os
 import re
 import shutil
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -56,6 +58,7 @@ from torch import Tensor
 from torchrl_riskworld import keys
 from torchrl_riskworld.data.clip import SPLITS, CorruptClipError, has_frames, load_clip, load_frames
 from torchrl_riskworld.data.clips import find_clips
+from torchrl_riskworld.data.integrity import DIGEST_FILE, MissingDigestsWarning, verify_digests, write_digests
 from torchrl_riskworld.data.safe_io import load_array
 
 __all__ = [
@@ -308,6 +311,7 @@ def cache_clip_features(
             f.write(json.dumps(meta, indent=1, sort_keys=True))
             f.flush()
             os.fsync(f.fileno())
+        write_digests(tmp)
         if final.exists():  # overwrite=True
             shutil.rmtree(final)
         os.replace(tmp, final)
@@ -318,7 +322,12 @@ def cache_clip_features(
 
 
 def load_features(
-    clip_dir: str | os.PathLike, tag: str, *, num_frames: int | None = None, num_slots: int | None = None
+    clip_dir: str | os.PathLike,
+    tag: str,
+    *,
+    num_frames: int | None = None,
+    num_slots: int | None = None,
+    verify: bool = True,
 ) -> tuple[Tensor, Tensor, Tensor, dict]:
     """Read and validate a clip's cache (into memory: one clip at a time).
 
@@ -326,6 +335,8 @@ def load_features(
         clip_dir: the clip directory.
         tag: the cache's backbone tag.
         num_frames, num_slots: T and M the cache must have (the clip's), if given.
+        verify: check every file against the cache's ``digests.json`` (one more read of the
+            arrays); a cache written before digests loads with a ``MissingDigestsWarning``.
 
     Shapes:
         Returns (scene [T, D], objects [T, M, D], visible [T, M] bool, meta), scene and objects
@@ -353,6 +364,11 @@ def load_features(
         if array.shape != shape or array.dtype != array_dtype:
             raise CorruptFeatureCacheError(f"{path}: {array.dtype} {list(array.shape)}, expected {array_dtype} {list(shape)}")
         arrays.append(torch.from_numpy(array))
+    # After the shapes, so that a mis-shaped file is named as such; before anything uses the values.
+    if verify and not verify_digests(directory, CorruptFeatureCacheError):
+        warnings.warn(f"{directory}: no {DIGEST_FILE} (cached before caches carried digests): a changed byte cannot "
+                      f"be detected; add them with python -m torchrl_riskworld.data.generate --add-digests DATASET_DIR",
+                      MissingDigestsWarning, stacklevel=2)  # fmt: skip
     scene, objects, visible = arrays
     return scene, objects, visible, meta
 
