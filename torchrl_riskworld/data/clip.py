@@ -430,8 +430,10 @@ def load_clip(directory: str | os.PathLike, *, verify: bool = True) -> tuple[Ten
     annotation = load_annotation(directory)
     td = load_memmap(directory, CLIP_SCHEMA, CorruptClipError)
     if verify and not verify_digests(directory, CorruptClipError, skip=DIGEST_SKIP):
-        warnings.warn(f"{directory}: no {DIGEST_FILE} (written before clips carried digests): a changed byte cannot "
-                      f"be detected; add them with python -m torchrl_riskworld.data.generate --add-digests DATASET_DIR",
+        # One message per dataset (clips/{type}/{name}), so that Python shows it once, not once per clip.
+        warnings.warn(f"{directory.parent.parent.parent}: clips without {DIGEST_FILE} (written before clips carried "
+                      f"digests): a changed byte cannot be detected; add them with "
+                      f"python -m torchrl_riskworld.data.generate --add-digests DATASET_DIR",
                       MissingDigestsWarning, stacklevel=2)  # fmt: skip
     validate_clip(td, annotation, where=str(directory))
     return td, annotation

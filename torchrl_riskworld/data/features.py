@@ -366,8 +366,9 @@ def load_features(
         arrays.append(torch.from_numpy(array))
     # After the shapes, so that a mis-shaped file is named as such; before anything uses the values.
     if verify and not verify_digests(directory, CorruptFeatureCacheError):
-        warnings.warn(f"{directory}: no {DIGEST_FILE} (cached before caches carried digests): a changed byte cannot "
-                      f"be detected; add them with python -m torchrl_riskworld.data.generate --add-digests DATASET_DIR",
+        warnings.warn(f"{Path(clip_dir).parent.parent.parent}: feature caches {tag!r} without {DIGEST_FILE} (cached "
+                      f"before caches carried digests): a changed byte cannot be detected; add them with "
+                      f"python -m torchrl_riskworld.data.generate --add-digests DATASET_DIR",
                       MissingDigestsWarning, stacklevel=2)  # fmt: skip
     scene, objects, visible = arrays
     return scene, objects, visible, meta
