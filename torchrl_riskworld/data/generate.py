@@ -556,14 +556,16 @@ def _check_plan(out: Path, on_disk: set[tuple[str, str]]) -> list[str]:
     try:
         manifest = json.loads(path.read_text())
         clips_per_type, seed = manifest["clips_per_type"], manifest["seed"]
-        if not all(isinstance(v, int) and not isinstance(v, bool) for v in (clips_per_type, seed)):
-            raise TypeError(f"clips_per_type and seed must be integers, got {clips_per_type!r}, {seed!r}")
+        if not all(isinstance(v, int) and not isinstance(v, bool) for v in (clips_per_type, seed)) \
+                or not 1 <= clips_per_type <= 10**6:  # fmt: skip
+            raise TypeError(f"clips_per_type must be an integer in [1, 1e6] and seed an integer, got "
+                            f"{clips_per_type!r}, {seed!r}")  # fmt: skip
         failed = json.loads((out / FAILED_FILE).read_text()) if (out / FAILED_FILE).is_file() else {}
         if not isinstance(failed, dict):
             raise TypeError(f"{out / FAILED_FILE} must be a JSON object {{name: reason}}")
     except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError) as err:
         return [f"{path}: unreadable manifest ({type(err).__name__}: {err}); the clips cannot be compared with a plan"]
-    planned = {(job.scenario_type, _job_name(job)) for job in plan(clips_per_type, seed) if clips_per_type >= 1}
+    planned = {(job.scenario_type, _job_name(job)) for job in plan(clips_per_type, seed)}
     missing = sorted(key for key in planned - on_disk if key[1] not in failed)
     extra = sorted(on_disk - planned)
     problems = []
