@@ -81,7 +81,7 @@ GENERATED = (CLIPS_DIR, *METADATA_DIRS, SPLIT_FILE, MANIFEST_FILE, FAILED_FILE)
 _LOCK, _SHARD_LOCKS = ".generate.lock", ".generate-shard-*.lock"
 
 
-class OutDirRefused(RuntimeError):
+class OutDirRefused(RuntimeError, ValueError):
     """``--out`` holds another dataset or files that are not the generator's; nothing was written."""
 
 

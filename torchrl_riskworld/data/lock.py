@@ -21,7 +21,7 @@ __all__ = ["DirectoryLock", "LockHeld", "pid_alive"]
 _UNREADABLE_GRACE = 10.0  # [s] an unreadable lock younger than this may be one being written
 
 
-class LockHeld(RuntimeError):
+class LockHeld(RuntimeError, OSError):
     """Another live process holds the lock; the message names it and the lock file."""
 
 
