@@ -75,6 +75,7 @@ from torchrl_riskworld.data.clips import ClipDataset
 from torchrl_riskworld.data.labels import temporal_risk_curve
 from torchrl_riskworld.evaluation.baselines import BASELINES, clip_directories, predict
 from torchrl_riskworld.evaluation.calibration import reliability_bins
+from torchrl_riskworld.evaluation.figures import make_figures
 from torchrl_riskworld.evaluation.metrics import (
     FPS,
     ScenarioTruth,
@@ -85,6 +86,7 @@ from torchrl_riskworld.evaluation.metrics import (
 )
 from torchrl_riskworld.evaluation.pairs import DEFAULT_GRID, Pairs, pairs, threshold_sweep
 from torchrl_riskworld.evaluation.predict import model_outputs, predict_clips
+from torchrl_riskworld.evaluation.report import analysis_summary
 from torchrl_riskworld.geometry import distance
 
 #: Scenario types with a risk actor (the ones the Brier score and the separation concern).
@@ -487,8 +489,6 @@ def analyse(
     if out is not None:
         out = Path(out)
         if figures:
-            from torchrl_riskworld.evaluation.figures import make_figures
-
             paths = make_figures(results, out / "figures")
             results["figures"] = {name: path.relative_to(out).as_posix() for name, path in paths.items()}
         write_json_atomic(out / "analysis.json", results)
@@ -520,8 +520,6 @@ def main(argv: list[str] | None = None) -> int:
     results = analyse(args.checkpoint, args.data, split=args.split,
                       val_split=args.val_split, out=args.out, batch_size=args.batch_size, features=features,
                       figures=not args.no_figures, progress=args.progress)  # fmt: skip
-    from torchrl_riskworld.evaluation.report import analysis_summary
-
     print(analysis_summary(results))
     print(f"\nanalysis: {args.out / 'analysis.json'}")
     return 0

@@ -49,8 +49,11 @@ from torchrl_riskworld.cli import add_verbose_flag, refuse_existing, run_main
 from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.clip import SPLITS
 from torchrl_riskworld.data.clips import ClipDataset
+from torchrl_riskworld.evaluation.figures import new_figure, save_figure
 from torchrl_riskworld.evaluation.metrics import brier_score
-from torchrl_riskworld.evaluation.predict import model_outputs
+from torchrl_riskworld.evaluation.predict import candidate_scores  # moved; importable here too (deprecated)
+from torchrl_riskworld.evaluation.report import calibration_table, uncertainty_table
+from torchrl_riskworld.evaluation.uncertainty import sampled_candidate_scores, uncertainty_analysis
 
 #: Bins of the reliability diagram (equal width on [0, 1]).
 NUM_BINS = 15
@@ -185,36 +188,6 @@ def calibration_analysis(
     return out
 
 
-# --- candidates of a split -----------------------------------------------------------------------
-
-
-def candidate_scores(model: torch.nn.Module, dataset: ClipDataset, batch_size: int = 256,
-                     extra_keys: tuple = ()) -> dict[str, Tensor]:  # fmt: skip
-    """The logit, label and scenario type of every valid candidate of every window (one row each).
-
-    Args:
-        model: a RiskWorld model (or a module writing its keys) whose K, H, N match the windows.
-        dataset: the split.
-        batch_size: windows per forward.
-        extra_keys: further per-candidate output keys ([B, N]) to collect, e.g. ``keys.RISK_STD``.
-
-    Returns:
-        ``{"logit": [P], "label": [P] bool, "type_index": [P] int64, key: [P] for each extra key}``.
-    """
-    rows: dict = {"logit": [], "label": [], "type_index": [], **{key: [] for key in extra_keys}}
-    for window, result in model_outputs(model, dataset, batch_size):
-        mask = window.get(keys.OBJECT_MASK)  # [B, N]
-        kind = window.get(keys.SCENARIO_TYPE).unsqueeze(-1).expand_as(mask)  # [B, N]
-        rows["logit"].append(result.get(keys.RISK_LOGIT)[mask].float())
-        rows["label"].append(window.get(keys.TARGET_RISK)[mask] > 0.5)
-        rows["type_index"].append(kind[mask])
-        for key in extra_keys:
-            rows[key].append(result.get(key)[mask].float())
-    out = {name: torch.cat(parts) if parts else torch.zeros(0) for name, parts in rows.items()}
-    out["label"], out["type_index"] = out["label"].bool(), out["type_index"].long()
-    return out
-
-
 # --- the temperature in the checkpoint ------------------------------------------------------------
 
 
@@ -231,10 +204,9 @@ def store_temperature(checkpoint: str | os.PathLike, temperature: float, fit: Ma
 def reliability_figure(analysis: Mapping, path: str | os.PathLike) -> Path:
     """Reliability diagrams (frequency against confidence, the diagonal = calibrated), one panel per group,
     before (and after) temperature scaling; the bar widths are the bins, the ECE is in the legend."""
-    from torchrl_riskworld.evaluation.figures import _figure, _save
 
     groups = analysis["groups"]
-    figure, axes = _figure(len(groups), width=3.4, height=3.4)
+    figure, axes = new_figure(len(groups), width=3.4, height=3.4)
     edges = analysis["groups"]["all"]["before"]["bins"]["edges"]
     width = edges[1] - edges[0]
     for ax, (name, entry) in zip(axes, groups.items(), strict=True):
@@ -256,7 +228,7 @@ def reliability_figure(analysis: Mapping, path: str | os.PathLike) -> Path:
         ax.set_ylabel("fraction positive")
         ax.legend(fontsize=7, loc="upper left")
         ax.grid(alpha=0.3)
-    return _save(figure, path)
+    return save_figure(figure, path)
 
 
 # --- everything, for one checkpoint ----------------------------------------------------------------
@@ -328,7 +300,6 @@ def calibrate(
         "figures": {},
     }  # fmt: skip
     if num_samples:
-        from torchrl_riskworld.evaluation.uncertainty import sampled_candidate_scores, uncertainty_analysis
 
         torch.manual_seed(seed)
         sampled = sampled_candidate_scores(model, dataset, num_samples=num_samples, batch_size=batch_size)
@@ -346,7 +317,6 @@ def calibrate(
 def summary(results: Mapping) -> str:
     """Markdown tables of :func:`calibrate`'s numbers (those of the results page): ECE and Brier per
     group before / after T, and the rollout uncertainty when it was measured."""
-    from torchrl_riskworld.evaluation.report import calibration_table, uncertainty_table
 
     lines = [calibration_table(results["calibration"])]
     if "uncertainty" in results:

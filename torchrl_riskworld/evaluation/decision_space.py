@@ -35,6 +35,7 @@ from torchrl_riskworld.cli import add_verbose_flag, refuse_existing, run_main
 from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.clip import SPLITS
 from torchrl_riskworld.data.clips import ClipDataset
+from torchrl_riskworld.evaluation.figures import new_figure, save_figure
 from torchrl_riskworld.evaluation.predict import model_outputs
 
 #: Balanced points of the paper's Figure 4b.
@@ -177,9 +178,8 @@ def decision_space_analysis(collected: Mapping[str, Tensor], *, num_points: int 
 
 def decision_space_figure(analysis: Mapping, path: str | os.PathLike) -> Path:
     """The t-SNE scatter: risk sources (orange) and hard non-risk objects (cyan), the silhouette in the title."""
-    from torchrl_riskworld.evaluation.figures import _figure, _save
 
-    figure, axes = _figure(1, width=4.4, height=4.2)
+    figure, axes = new_figure(1, width=4.4, height=4.2)
     ax = axes[0]
     points = torch.tensor(analysis["embedding"])
     source = torch.tensor(analysis["source"], dtype=torch.bool)
@@ -189,7 +189,7 @@ def decision_space_figure(analysis: Mapping, path: str | os.PathLike) -> Path:
     ax.set_xticks([])
     ax.set_yticks([])
     ax.legend(fontsize=7, markerscale=2)
-    return _save(figure, path)
+    return save_figure(figure, path)
 
 
 def decision_space(

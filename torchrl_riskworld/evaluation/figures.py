@@ -39,14 +39,16 @@ def figure_class() -> type:
     return Figure
 
 
-def _figure(ncols: int, width: float = 4.2, height: float = 3.4):
+def new_figure(ncols: int, width: float = 4.2, height: float = 3.4):
+    """A headless figure of ``ncols`` axes side by side, each ``width`` x ``height`` [in]: ``(figure, axes)``."""
     Figure = figure_class()
     figure = Figure(figsize=(width * ncols, height), layout="constrained")
     axes = figure.subplots(1, ncols, squeeze=False)[0]
     return figure, axes
 
 
-def _save(figure, path: str | os.PathLike) -> Path:
+def save_figure(figure, path: str | os.PathLike) -> Path:
+    """Write ``figure`` to ``path`` (PNG, 120 dpi) atomically, creating its directory; returns the path."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
@@ -66,7 +68,7 @@ def brier_figure(brier: Mapping, path: str | os.PathLike) -> Path:
     """Brier score per horizon [s] on risk-source objects (all windows | near the event; lower is better)
     and the reliability diagram of the rollout's curve."""
     subsets = [name for name in ("all", "near_event") if brier.get(name, {}).get("windows")] or ["all"]
-    figure, axes = _figure(len(subsets) + 1)
+    figure, axes = new_figure(len(subsets) + 1)
     horizon = brier["horizon_s"]
     for ax, name in zip(axes, subsets, strict=False):
         subset = brier.get(name, {})
@@ -91,13 +93,13 @@ def brier_figure(brier: Mapping, path: str | os.PathLike) -> Path:
     ax.set_xlim(0, 1)
     ax.set_ylim(0, 1)
     ax.grid(alpha=0.3)
-    return _save(figure, path)
+    return save_figure(figure, path)
 
 
 def separation_figure(separation: Mapping, path: str | os.PathLike) -> Path:
     """Mean score of the risk source and of the strongest non-risk actor against time to the critical frame."""
     types = list(separation) or ["(none)"]
-    figure, axes = _figure(len(types))
+    figure, axes = new_figure(len(types))
     for ax, scenario_type in zip(axes, types, strict=True):
         entry = separation.get(scenario_type)
         if entry is not None:
@@ -113,12 +115,12 @@ def separation_figure(separation: Mapping, path: str | os.PathLike) -> Path:
         ax.set_ylim(0.0, 1.0)
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7)
-    return _save(figure, path)
+    return save_figure(figure, path)
 
 
 def distance_figure(distance: Mapping, path: str | os.PathLike) -> Path:
     """Grouped bars: (a) recall and (b) false-positive rate per distance bin, one bar per method."""
-    figure, axes = _figure(2)
+    figure, axes = new_figure(2)
     methods = list(distance)
     labels = next(iter(distance.values()))["labels"] if methods else []
     width = 0.8 / max(1, len(methods))
@@ -137,7 +139,7 @@ def distance_figure(distance: Mapping, path: str | os.PathLike) -> Path:
         ax.set_title(title)
         ax.grid(alpha=0.3, axis="y")
     axes[0].legend(fontsize=7)
-    return _save(figure, path)
+    return save_figure(figure, path)
 
 
 def threshold_figure(sweep: Mapping, path: str | os.PathLike, *, split: str = "val", reported: str | None = None) -> Path:
@@ -149,7 +151,7 @@ def threshold_figure(sweep: Mapping, path: str | os.PathLike, *, split: str = "v
         split: the split whose curves are drawn solid (validation: where η is chosen).
         reported: another split drawn dotted (All-F1 and FA only), or None.
     """
-    figure, axes = _figure(1, width=5.2, height=3.6)
+    figure, axes = new_figure(1, width=5.2, height=3.6)
     ax = axes[0]
     curves = sweep[split]
     eta = sweep.get("chosen", curves["best"]["threshold"])
@@ -170,7 +172,7 @@ def threshold_figure(sweep: Mapping, path: str | os.PathLike, *, split: str = "v
     ax.set_ylim(0, 100)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="best")
-    return _save(figure, path)
+    return save_figure(figure, path)
 
 
 def make_figures(analysis: Mapping, directory: str | os.PathLike) -> dict[str, Path]:

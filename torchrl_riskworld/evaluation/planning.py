@@ -72,7 +72,15 @@ from torchrl_riskworld.checkpoint import CheckpointError, model_from_checkpoint
 from torchrl_riskworld.cli import add_verbose_flag, refuse_existing, run_main
 from torchrl_riskworld.data.atomic import write_json_atomic, write_text_atomic
 from torchrl_riskworld.data.clip import TEST_SPLITS, ClipAnnotation
-from torchrl_riskworld.data.scenarios.roads import Layout
+from torchrl_riskworld.data.clips import observation_windows
+from torchrl_riskworld.data.generate import plan
+from torchrl_riskworld.data.scenarios.episode import (
+    GenerationFailed,
+    accepted_scene_seed,
+    generate_clip,
+    open_scene,
+)
+from torchrl_riskworld.data.scenarios.roads import Layout, layouts_in
 from torchrl_riskworld.evaluation.baselines import KalmanBaseline, RandomBaseline, RangeBaseline
 from torchrl_riskworld.geometry import box_gap
 from torchrl_riskworld.runtime import intra_op_threads
@@ -226,8 +234,6 @@ class RiskWorldSelector:
 
     @torch.no_grad()
     def perceived(self, episode: Episode) -> frozenset | None:
-        from torchrl_riskworld.data.clips import observation_windows
-
         clip = episode.window(self.history_len)
         inputs = observation_windows(clip, history_len=self.history_len, max_objects=self.max_objects)
         out = self.model(inputs)
@@ -292,8 +298,6 @@ def run_episode(scenario: PlanningScenario, selector, *, ego_lane_changes: bool 
             allows them); False: IDM only, the ego keeps its lane (then Full observation is no
             longer the generator's own run).
     """
-    from torchrl_riskworld.data.scenarios.episode import open_scene
-
     script, sim = open_scene(scenario.scenario_type, scenario.layout, scenario.scene_seed, render=False,
                              place=scenario.place, num_frames=scenario.num_frames, novel=scenario.novel)  # fmt: skip
     # The selectors run tiny tensor ops every frame: with intra-op threads they wait on each
@@ -347,8 +351,6 @@ def _progress(total: int, desc: str, enabled: bool, unit: str = "run"):
 
 def _test_jobs(scenario_type: str, seed: int, split: str = "test"):
     # The generator's plan is prefix-stable (clip i depends on (seed, type, i) only): grow it as needed.
-    from torchrl_riskworld.data.generate import plan
-
     seen, per_type = 0, 16
     while True:
         jobs = [j for j in plan(per_type, seed) if j.scenario_type == scenario_type and j.split == split]
@@ -366,9 +368,6 @@ def planning_scenarios(scenario_type: str, count: int, seed: int, *, max_skipped
     named like the clip. A clip the generator fails on is skipped (``on_skip`` gets the reason)
     and the next one taken, at most ``max_skipped`` times.
     """
-    from torchrl_riskworld.data.scenarios.episode import GenerationFailed, accepted_scene_seed, generate_clip
-    from torchrl_riskworld.data.scenarios.roads import layouts_in
-
     if count < 1:
         raise ValueError(f"count must be >= 1, got {count}")
     if split not in TEST_SPLITS:

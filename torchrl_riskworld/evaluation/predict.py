@@ -82,6 +82,33 @@ def model_outputs(model: torch.nn.Module, dataset: ClipDataset, batch_size: int 
         model.train(was_training)
 
 
+def candidate_scores(model: torch.nn.Module, dataset: ClipDataset, batch_size: int = 256,
+                     extra_keys: tuple = ()) -> dict[str, torch.Tensor]:  # fmt: skip
+    """The logit, label and scenario type of every valid candidate of every window (one row each).
+
+    Args:
+        model: a RiskWorld model (or a module writing its keys) whose K, H, N match the windows.
+        dataset: the split.
+        batch_size: windows per forward.
+        extra_keys: further per-candidate output keys ([B, N]) to collect, e.g. ``keys.RISK_STD``.
+
+    Returns:
+        ``{"logit": [P], "label": [P] bool, "type_index": [P] int64, key: [P] for each extra key}``.
+    """
+    rows: dict = {"logit": [], "label": [], "type_index": [], **{key: [] for key in extra_keys}}
+    for window, result in model_outputs(model, dataset, batch_size):
+        mask = window.get(keys.OBJECT_MASK)  # [B, N]
+        kind = window.get(keys.SCENARIO_TYPE).unsqueeze(-1).expand_as(mask)  # [B, N]
+        rows["logit"].append(result.get(keys.RISK_LOGIT)[mask].float())
+        rows["label"].append(window.get(keys.TARGET_RISK)[mask] > 0.5)
+        rows["type_index"].append(kind[mask])
+        for key in extra_keys:
+            rows[key].append(result.get(key)[mask].float())
+    out = {name: torch.cat(parts) if parts else torch.zeros(0) for name, parts in rows.items()}
+    out["label"], out["type_index"] = out["label"].bool(), out["type_index"].long()
+    return out
+
+
 def predict_clips(model: torch.nn.Module, dataset: ClipDataset, batch_size: int = 256, *,
                   logged_actions: bool = False) -> Scores:  # fmt: skip
     """Risk scores σ(r_t^i) of every perceived actor at every frame of every clip of ``dataset``.

@@ -19,7 +19,7 @@ from torch import Tensor
 
 from torchrl_riskworld import keys
 from torchrl_riskworld.data.clips import ClipDataset
-from torchrl_riskworld.evaluation.calibration import candidate_scores
+from torchrl_riskworld.evaluation.predict import candidate_scores
 from torchrl_riskworld.modules.uncertainty import SampledRollouts
 
 #: The sampled statistics collected per candidate.
@@ -57,7 +57,7 @@ def sampled_candidate_scores(
     model: torch.nn.Module, dataset: ClipDataset, *, num_samples: int, batch_size: int = 256,
     samples_per_pass: int | None = None,
 ) -> dict[str, Tensor]:  # fmt: skip
-    """:func:`~torchrl_riskworld.evaluation.calibration.candidate_scores` plus the sampled statistics.
+    """:func:`~torchrl_riskworld.evaluation.predict.candidate_scores` plus the sampled statistics.
 
     Returns:
         ``{"logit", "label", "type_index"}`` (the deterministic path) and each key of :data:`SAMPLED_KEYS`,
