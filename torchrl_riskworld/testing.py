@@ -9,6 +9,7 @@ rules of :mod:`torchrl_riskworld.data.labels`.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from pathlib import Path
 
 import torch
 from tensordict import TensorDict
@@ -17,6 +18,7 @@ from torch import Tensor
 from torchrl_riskworld import keys
 from torchrl_riskworld.data.clip import ClipAnnotation, save_clip
 from torchrl_riskworld.data.labels import object_risk_target, temporal_risk_curve
+from torchrl_riskworld.data.metadata import write_metadata
 from torchrl_riskworld.geometry import distance
 
 # Typical sizes [m] per category, in the order of keys.OBJECT_CATEGORIES.
@@ -248,10 +250,6 @@ def make_dummy_dataset(root, *, per_split: int = 1, num_frames: int = 30, num_ac
     Returns:
         ``root`` (a ``pathlib.Path``).
     """
-    from pathlib import Path
-
-    from torchrl_riskworld.data.generate import write_metadata
-
     root = Path(root)
     index = 0
     for split in ("train", "val", "test"):

@@ -464,6 +464,40 @@ def read_split_file(path: str | os.PathLike) -> dict[str, dict[str, str]]:
     return {"clips": values.get("clips", {}), "layouts": values.get("layouts", {})}
 
 
+def find_clips(dataset_dir: str | os.PathLike, split: str | None = None) -> list[tuple[Path, ClipAnnotation]]:
+    """The clip directories ``dataset_dir/clips/{type}/{name}/`` of a split, in path order, with annotations.
+
+    A clip's split is its annotation's ``split``, else the one ``split.json`` lists for its name.
+    ``split=None`` keeps every clip.
+
+    Raises:
+        ValueError: ``dataset_dir`` holds no clip, or none of ``split``; the message names it.
+    """
+    root = Path(dataset_dir)
+    if split is not None and split not in SPLITS:
+        raise ValueError(f"split must be one of {SPLITS} or None, got {split!r}")
+    if not root.is_dir():
+        raise ValueError(f"{root}: no such dataset directory")
+    clip_dirs = sorted(
+        path for path in (root / CLIPS_DIR).glob("*/*") if path.is_dir() and not path.name.startswith(".")
+    )
+    if not clip_dirs:
+        raise ValueError(f"{root}: no clips (expected {root / CLIPS_DIR}/{{type}}/{{name}}/ directories)")
+    listed: dict[str, str] = {}
+    split_file = root / SPLIT_FILE
+    if split is not None and split_file.is_file():
+        listed = read_split_file(split_file)["clips"]  # CorruptClipError (a ValueError) naming the file and field
+    found = []
+    for path in clip_dirs:
+        annotation = load_annotation(path)
+        clip_split = annotation.split if annotation.split is not None else listed.get(annotation.name)
+        if split is None or clip_split == split:
+            found.append((path, annotation))
+    if not found:
+        raise ValueError(f"{root}: no clips of split {split!r} among its {len(clip_dirs)} clips")
+    return found
+
+
 def has_frames(directory: str | os.PathLike) -> bool:
     """Whether a clip directory stores RGB frames."""
     return (Path(directory) / FRAMES_FILE).is_file()

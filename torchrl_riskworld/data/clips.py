@@ -62,16 +62,13 @@ from torchrl.envs.transforms import Transform
 
 from torchrl_riskworld import keys
 from torchrl_riskworld.data.clip import (
-    CLIPS_DIR,
     OPTIONAL_CLIP_KEYS,
     REQUIRED_CLIP_KEYS,
-    SPLIT_FILE,
-    SPLITS,
     ClipAnnotation,
-    load_annotation,
+    find_clips,  # also importable from here: a deprecated alias
     load_clip,
-    read_split_file,
 )
+from torchrl_riskworld.data.feature_cache import load_feature_meta, load_features
 from torchrl_riskworld.data.labels import object_risk_target, temporal_risk_curve
 from torchrl_riskworld.data.perception import check_perception, perceived
 from torchrl_riskworld.data.safe_io import load_tensors
@@ -500,41 +497,6 @@ class WindowTransform(Transform):
 # ============================================================================================
 
 
-
-def find_clips(dataset_dir: str | os.PathLike, split: str | None = None) -> list[tuple[Path, ClipAnnotation]]:
-    """The clip directories ``dataset_dir/clips/{type}/{name}/`` of a split, in path order, with annotations.
-
-    A clip's split is its annotation's ``split``, else the one ``split.json`` lists for its name.
-    ``split=None`` keeps every clip.
-
-    Raises:
-        ValueError: ``dataset_dir`` holds no clip, or none of ``split``; the message names it.
-    """
-    root = Path(dataset_dir)
-    if split is not None and split not in SPLITS:
-        raise ValueError(f"split must be one of {SPLITS} or None, got {split!r}")
-    if not root.is_dir():
-        raise ValueError(f"{root}: no such dataset directory")
-    clip_dirs = sorted(
-        path for path in (root / CLIPS_DIR).glob("*/*") if path.is_dir() and not path.name.startswith(".")
-    )
-    if not clip_dirs:
-        raise ValueError(f"{root}: no clips (expected {root / CLIPS_DIR}/{{type}}/{{name}}/ directories)")
-    listed: dict[str, str] = {}
-    split_file = root / SPLIT_FILE
-    if split is not None and split_file.is_file():
-        listed = read_split_file(split_file)["clips"]  # CorruptClipError (a ValueError) naming the file and field
-    found = []
-    for path in clip_dirs:
-        annotation = load_annotation(path)
-        clip_split = annotation.split if annotation.split is not None else listed.get(annotation.name)
-        if split is None or clip_split == split:
-            found.append((path, annotation))
-    if not found:
-        raise ValueError(f"{root}: no clips of split {split!r} among its {len(clip_dirs)} clips")
-    return found
-
-
 def _perception_items(td: TensorDictBase) -> dict:
     # The clip's camera detections, or its ground truth as detections when it has none (oracle).
     if keys.CLIP_ACTOR_DETECTED in td.keys(include_nested=True):
@@ -589,17 +551,13 @@ def _frame_items(td: TensorDictBase, annotation: ClipAnnotation, *, clip: int, s
     return items
 
 
-# --- optional: cached backbone features (data.features), read with from_directory(features=tag) ---
+# --- optional: cached backbone features (data.feature_cache), read with from_directory(features=tag) ---
 
 
 def _check_feature_caches(clip_dirs: list[Path], tag: str | None, history_len: int) -> tuple[int | None, torch.dtype]:
     # Pass 1 for the features: every clip has a cache of the same K, D_v and dtype (metadata only).
     if tag is None:
         return None, torch.float32
-    # Imported here, not at the top: `python -m torchrl_riskworld.data.features` must not find the
-    # module already imported by the package (runpy would run a second copy).
-    from torchrl_riskworld.data.features import load_feature_meta
-
     metas = [load_feature_meta(path, tag) for path in clip_dirs]
     for path, meta in zip(clip_dirs, metas, strict=True):
         if meta["history_len"] != history_len:
@@ -615,8 +573,6 @@ def _check_feature_caches(clip_dirs: list[Path], tag: str | None, history_len: i
 def _write_features(storage: LazyMemmapStorage, path: Path, tag: str, td: TensorDictBase, *, start: int, slots: int,
                     dtype: torch.dtype) -> None:  # fmt: skip
     # One clip's cache -> its T items of the feature storage (actor slots padded with zeros to `slots`).
-    from torchrl_riskworld.data.features import load_features  # lazily: see _check_feature_caches
-
     T, M = td.get(keys.CLIP_ACTOR_ID).shape
     scene, objects, _, _ = load_features(path, tag, num_frames=T, num_slots=M)  # [T, D_v], [T, M, D_v]
     if M < slots:

@@ -29,10 +29,16 @@ from pathlib import Path
 from tensordict import TensorDictBase
 
 from torchrl_riskworld import keys
-from torchrl_riskworld.cli import add_verbose_flag
+from torchrl_riskworld.cli import add_verbose_flag, run_main
 from torchrl_riskworld.data.atomic import write_json_atomic
-from torchrl_riskworld.data.clip import CLIPS_DIR, ClipAnnotation, CorruptClipError, load_clip
-from torchrl_riskworld.data.clips import SPLITS, find_clips
+from torchrl_riskworld.data.clip import (
+    CLIPS_DIR,
+    SPLITS,
+    ClipAnnotation,
+    CorruptClipError,
+    find_clips,
+    load_clip,
+)
 from torchrl_riskworld.data.riskbench import ID_MODULO, WINDOWED_TYPES, split_scenario_key
 
 #: The metadata folders at a generated dataset's root (``data.generate``), copied for the exported clips.
@@ -537,6 +543,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    from torchrl_riskworld.cli import run_main  # a user error: one line, exit status 2
-
     sys.exit(run_main(main))

@@ -44,9 +44,7 @@ import argparse
 import importlib
 import json
 import os
-import re
 import shutil
-import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -56,11 +54,24 @@ import torch
 from torch import Tensor
 
 from torchrl_riskworld import keys
-from torchrl_riskworld.cli import add_verbose_flag
-from torchrl_riskworld.data.clip import SPLITS, CorruptClipError, has_frames, load_clip, load_frames
-from torchrl_riskworld.data.clips import find_clips
-from torchrl_riskworld.data.integrity import DIGEST_FILE, MissingDigestsWarning, verify_digests, write_digests
-from torchrl_riskworld.data.safe_io import load_array
+from torchrl_riskworld.cli import add_verbose_flag, run_main
+from torchrl_riskworld.data.clip import SPLITS, find_clips, has_frames, load_clip, load_frames
+from torchrl_riskworld.data.feature_cache import (  # reader; the public names also from here (deprecated aliases)
+    CACHE_VERSION,
+    FEATURES_DIR,
+    META_FILE,
+    OBJECTS_FILE,
+    SCENE_FILE,
+    VISIBLE_FILE,
+    CorruptFeatureCacheError,
+    check_tag,
+    feature_dir,
+    has_features,
+    load_feature_meta,
+    load_features,
+    read_feature_meta,
+)
+from torchrl_riskworld.data.integrity import write_digests
 
 __all__ = [
     "CACHE_VERSION",
@@ -80,36 +91,10 @@ __all__ = [
     "make_extractor",
 ]
 
-FEATURES_DIR = "features"  # a clip's caches live in {clip}/features/{tag}/
-CACHE_VERSION = 1
-SCENE_FILE, OBJECTS_FILE, VISIBLE_FILE, META_FILE = "scene.npy", "objects.npy", "visible.npy", "meta.json"
-_DTYPES = {"float32": torch.float32, "float16": torch.float16}
-_TAG = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
 #: ``cache_backbones`` module the CLI loads by name (see the module docstring).
 BACKBONES_MODULE = "torchrl_riskworld.cache_backbones"
 
 Extractor = Callable[[Tensor, Tensor], tuple[Tensor, Tensor, Tensor]]
-
-
-class CorruptFeatureCacheError(CorruptClipError):
-    """A feature cache on disk is unreadable, partial or does not match its clip; the message names the file."""
-
-
-def _check_tag(tag: str) -> str:
-    if not isinstance(tag, str) or not _TAG.fullmatch(tag):
-        raise ValueError(f"a feature tag must be a plain directory name ([A-Za-z0-9._-], not starting with "
-                         f"'.' or '-'), got {tag!r}")  # fmt: skip
-    return tag
-
-
-def feature_dir(clip_dir: str | os.PathLike, tag: str) -> Path:
-    """``{clip_dir}/features/{tag}``: where the cache of backbone ``tag`` of a clip lives."""
-    return Path(clip_dir) / FEATURES_DIR / _check_tag(tag)
-
-
-def has_features(clip_dir: str | os.PathLike, tag: str) -> bool:
-    """Whether a clip has a (complete: ``meta.json`` is written last, by the rename) cache under ``tag``."""
-    return (feature_dir(clip_dir, tag) / META_FILE).is_file()
 
 
 def cache_size_per_clip(num_frames: int, num_slots: int, feature_dim: int, fp16: bool = False) -> int:
@@ -223,35 +208,6 @@ def _write_npy(path: Path, array: np.ndarray) -> None:
         os.fsync(f.fileno())
 
 
-def load_feature_meta(clip_dir: str | os.PathLike, tag: str) -> dict:
-    """The validated ``meta.json`` of a clip's cache (the arrays are not read).
-
-    Raises:
-        FileNotFoundError: no cache under ``tag``. CorruptFeatureCacheError: unreadable metadata (names the file).
-    """
-    directory = feature_dir(clip_dir, tag)
-    if not directory.is_dir():
-        raise FileNotFoundError(f"{directory}: no feature cache {tag!r} for this clip; build it with "
-                                f"python -m torchrl_riskworld.data.features --data DATASET_DIR --backbone ...")  # fmt: skip
-    return _read_meta(directory)
-
-
-def _read_meta(directory: Path) -> dict:
-    path = directory / META_FILE
-    if not path.is_file():
-        raise CorruptFeatureCacheError(f"{path}: missing (a partial feature cache? delete {directory} and re-run)")
-    try:
-        meta = json.loads(path.read_text())
-        for name in ("version", "tag", "feature_dim", "history_len", "dtype", "num_frames", "num_slots"):
-            meta[name]  # noqa: B018
-    except (json.JSONDecodeError, KeyError, TypeError) as err:
-        raise CorruptFeatureCacheError(f"{path}: unreadable feature cache metadata ({type(err).__name__}: {err})") from err
-    if meta["version"] != CACHE_VERSION or meta["dtype"] not in _DTYPES:
-        raise CorruptFeatureCacheError(f"{path}: version {meta['version']} / dtype {meta['dtype']!r} not supported "
-                                       f"(expected version {CACHE_VERSION}, dtype in {sorted(_DTYPES)})")  # fmt: skip
-    return meta
-
-
 def cache_clip_features(
     clip_dir: str | os.PathLike,
     extract: Extractor,
@@ -273,7 +229,7 @@ def cache_clip_features(
     final = feature_dir(clip_dir, tag)
     dtype = "float16" if fp16 else "float32"
     if final.exists() and not overwrite:
-        meta = _read_meta(final)
+        meta = read_feature_meta(final)
         if meta["history_len"] != history_len or meta["dtype"] != dtype:
             raise ValueError(f"{final / META_FILE}: cached with K={meta['history_len']} {meta['dtype']}, asked for "
                              f"K={history_len} {dtype}; use another tag or overwrite=True")  # fmt: skip
@@ -320,59 +276,6 @@ def cache_clip_features(
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
     return True
-
-
-def load_features(
-    clip_dir: str | os.PathLike,
-    tag: str,
-    *,
-    num_frames: int | None = None,
-    num_slots: int | None = None,
-    verify: bool = True,
-) -> tuple[Tensor, Tensor, Tensor, dict]:
-    """Read and validate a clip's cache (into memory: one clip at a time).
-
-    Args:
-        clip_dir: the clip directory.
-        tag: the cache's backbone tag.
-        num_frames, num_slots: T and M the cache must have (the clip's), if given.
-        verify: check every file against the cache's ``digests.json`` (one more read of the
-            arrays); a cache written before digests loads with a ``MissingDigestsWarning``.
-
-    Shapes:
-        Returns (scene [T, D], objects [T, M, D], visible [T, M] bool, meta), scene and objects
-        in the cache's dtype.
-
-    Raises:
-        FileNotFoundError: no cache under ``tag`` (names the directory and the command to build it).
-        CorruptFeatureCacheError: a missing, truncated or inconsistent file (names it).
-    """
-    directory = feature_dir(clip_dir, tag)
-    meta = load_feature_meta(clip_dir, tag)
-    T, M, D = meta["num_frames"], meta["num_slots"], meta["feature_dim"]
-    for name, value, expected in (("num_frames", T, num_frames), ("num_slots", M, num_slots)):
-        if expected is not None and value != expected:
-            raise CorruptFeatureCacheError(f"{directory / META_FILE}: {name} {value} does not match the clip's {expected}")
-    dtype = np.dtype(meta["dtype"])
-    arrays = []
-    for name, shape, array_dtype in (
-        (SCENE_FILE, (T, D), dtype), (OBJECTS_FILE, (T, M, D), dtype), (VISIBLE_FILE, (T, M), np.dtype(bool))
-    ):  # fmt: skip
-        path = directory / name
-        if not path.is_file():
-            raise CorruptFeatureCacheError(f"{path}: missing (a partial feature cache? delete {directory} and re-run)")
-        array = load_array(path, CorruptFeatureCacheError)  # a pickled (object) array is refused
-        if array.shape != shape or array.dtype != array_dtype:
-            raise CorruptFeatureCacheError(f"{path}: {array.dtype} {list(array.shape)}, expected {array_dtype} {list(shape)}")
-        arrays.append(torch.from_numpy(array))
-    # After the shapes, so that a mis-shaped file is named as such; before anything uses the values.
-    if verify and not verify_digests(directory, CorruptFeatureCacheError):
-        warnings.warn(f"{Path(clip_dir).parent.parent.parent}: feature caches {tag!r} without {DIGEST_FILE} (cached "
-                      f"before caches carried digests): a changed byte cannot be detected; add them with "
-                      f"python -m torchrl_riskworld.data.generate --add-digests DATASET_DIR",
-                      MissingDigestsWarning, stacklevel=2)  # fmt: skip
-    scene, objects, visible = arrays
-    return scene, objects, visible, meta
 
 
 # --- a dataset -----------------------------------------------------------------------------------
@@ -433,7 +336,7 @@ def cache_features(
         FileNotFoundError: a clip without frames (named; regenerate with ``--render``).
         ValueError: no clips; a cache of another K or dtype under ``tag``.
     """
-    _check_tag(tag)
+    check_tag(tag)
     clip_dirs = _clip_dirs(dataset_dir, split)
     missing = [path for path in clip_dirs if not has_features(path, tag) and not has_frames(path)]
     if missing:
@@ -498,6 +401,4 @@ def main(argv: Sequence[str] | None = None) -> CacheReport:
 
 
 if __name__ == "__main__":
-    from torchrl_riskworld.cli import run_main  # a user error: one line, exit status 2
-
     run_main(main)

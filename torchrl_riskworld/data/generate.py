@@ -55,7 +55,7 @@ from pathlib import Path
 import torch
 
 from torchrl_riskworld import keys
-from torchrl_riskworld.cli import add_verbose_flag
+from torchrl_riskworld.cli import add_verbose_flag, run_main
 from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.clip import (
     ANNOTATION_FILE,
@@ -68,12 +68,23 @@ from torchrl_riskworld.data.clip import (
     load_annotation,
     load_clip,
     read_split_file,
+    save_clip,
 )
+from torchrl_riskworld.data.feature_cache import FEATURES_DIR, load_features
 from torchrl_riskworld.data.integrity import MissingDigestsWarning, has_digests, write_digests
 from torchrl_riskworld.data.lock import DirectoryLock, LockHeld
+from torchrl_riskworld.data.metadata import (  # moved; importable here too (deprecated)
+    METADATA_DIRS,
+    metadata_files,
+    write_metadata,
+)
+from torchrl_riskworld.data.metadata import WINDOWED as WINDOWED  # deprecated alias
+from torchrl_riskworld.data.metadata import annotations as annotations  # deprecated alias
+from torchrl_riskworld.data.perception import perceived
+from torchrl_riskworld.data.scenarios.episode import GenerationFailed, clip_name, generate_clip
+from torchrl_riskworld.data.scenarios.roads import FAMILIES, layouts_in, map_split
+from torchrl_riskworld.geometry import distance
 
-METADATA_DIRS = ("GT_risk", "GT_critical_point", "behavior")
-WINDOWED = ("interactive", "obstacle")
 MANIFEST_FILE = "manifest.json"
 FAILED_FILE = "failed.json"
 #: What the generator writes in ``--out``: all that ``--force`` removes, nothing else.
@@ -113,8 +124,6 @@ def split_of_index(index: int) -> str:
 
 def plan(clips_per_type: int, seed: int) -> list[Job]:
     """Every clip of a dataset, in a fixed order."""
-    from torchrl_riskworld.data.scenarios.roads import FAMILIES, layouts_in
-
     jobs = []
     for scenario_type in keys.SCENARIO_TYPES:
         per_split: Counter = Counter()
@@ -166,18 +175,11 @@ def _clip_dir(out: Path, job: Job, name: str) -> Path:
 
 
 def _job_name(job: Job) -> str:
-    from torchrl_riskworld.data.scenarios.episode import clip_name
-    from torchrl_riskworld.data.scenarios.roads import layouts_in
-
     return clip_name(layouts_in(job.family, job.split)[job.layout_index], job.index, job.seed)
 
 
 def _run_jobs(jobs: list[Job], out: str, render: bool, results, lead: int = 0) -> None:
     # Worker process: one road family per process (highway-env keeps process-wide state).
-    from torchrl_riskworld.data.clip import save_clip
-    from torchrl_riskworld.data.scenarios.episode import GenerationFailed, generate_clip
-    from torchrl_riskworld.data.scenarios.roads import layouts_in
-
     torch.set_num_threads(1)
     parent = os.getppid()
     _die_with_parent()
@@ -408,50 +410,6 @@ def _chunks(by_family: dict[str, list[Job]], workers: int) -> list[list[Job]]:
 
 
 
-def annotations(out: str | os.PathLike) -> list[ClipAnnotation]:
-    """Every clip annotation of a dataset, sorted by type and name."""
-    found = []
-    for directory in sorted((Path(out) / CLIPS_DIR).glob("*/*")):
-        if directory.is_dir() and not directory.name.startswith("."):
-            found.append(load_annotation(directory))
-    return found
-
-
-def metadata_files(found: list[ClipAnnotation]) -> dict[str, object]:
-    """The RiskBench-format metadata and split.json of these clips: ``{path relative to the dataset: JSON value}``."""
-    from torchrl_riskworld.data.scenarios.roads import map_split
-
-    risk: dict[str, dict] = {t: {} for t in keys.SCENARIO_TYPES}
-    critical: dict[str, dict] = {t: {} for t in keys.SCENARIO_TYPES}
-    behavior: dict[str, dict] = {t: {} for t in WINDOWED}
-    split = {"layouts": {}, "clips": {}}
-    for annotation in found:
-        t, name = annotation.scenario_type, annotation.name
-        risk[t][name] = [str(i) for i in annotation.risk_actor_ids] or [None]
-        critical[t][name] = annotation.critical_frame
-        if t in WINDOWED:
-            parts = name.split("_")
-            basic, variant = "_".join(parts[:-3]), "_".join(parts[-3:])
-            behavior[t].setdefault(basic, {})[variant] = annotation.behavior_window
-        split["clips"][name] = annotation.split
-        split["layouts"][annotation.layout_id] = map_split(annotation.split)  # test_novel draws on the test maps
-    files: dict[str, object] = {}
-    for t in keys.SCENARIO_TYPES:
-        files[f"GT_risk/{t}.json"] = risk[t]
-        files[f"GT_critical_point/{t}.json"] = critical[t]
-    for t in WINDOWED:
-        files[f"behavior/{t}.json"] = behavior[t]
-    files[SPLIT_FILE] = split
-    return files
-
-
-def write_metadata(out: str | os.PathLike) -> None:
-    """Write the RiskBench-format metadata and split.json from the clips on disk."""
-    out = Path(out)
-    for relative, value in metadata_files(annotations(out)).items():
-        write_json_atomic(out / relative, value)
-
-
 def check(out: str | os.PathLike) -> list[str]:
     """Validate a dataset; returns one message per problem, each naming its file, and never raises on bad data.
 
@@ -485,8 +443,6 @@ def check(out: str | os.PathLike) -> list[str]:
 
 
 def _check_clip(directory: Path, valid: dict, readable: list) -> list[str]:
-    from torchrl_riskworld.data.features import FEATURES_DIR, load_features
-
     if not directory.is_dir():
         return [f"{directory}: not a clip directory"]
     try:
@@ -523,8 +479,6 @@ def _check_clip(directory: Path, valid: dict, readable: list) -> list[str]:
 
 
 def _check_layouts(valid: dict[str, ClipAnnotation]) -> list[str]:
-    from torchrl_riskworld.data.scenarios.roads import map_split
-
     layout_splits: dict[str, set] = defaultdict(set)
     for annotation in valid.values():
         layout_splits[annotation.layout_id].add(map_split(annotation.split or ""))
@@ -597,8 +551,6 @@ def add_digests(out: str | os.PathLike) -> tuple[int, list[str]]:
     Each one is loaded and value-checked first; an existing digest file is never replaced (a
     mismatch stays a problem for :func:`check`). Returns (digest files written, problems).
     """
-    from torchrl_riskworld.data.features import FEATURES_DIR, load_features
-
     written, problems = 0, []
     for directory in sorted((Path(out) / CLIPS_DIR).glob("*/[!.]*")):
         try:
@@ -627,9 +579,6 @@ def summary(out: str | os.PathLike) -> dict:
         window: the behaviour window's length; risk distance: the main risk actor's centre distance
         to the ego's at the critical frame [m]).
     """
-    from torchrl_riskworld.data.perception import perceived
-    from torchrl_riskworld.geometry import distance
-
     out = Path(out)
     rows = defaultdict(Counter)
     values: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
@@ -817,6 +766,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    from torchrl_riskworld.cli import run_main  # a user error: one line, exit status 2
-
     sys.exit(run_main(main))

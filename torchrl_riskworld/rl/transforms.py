@@ -66,6 +66,7 @@ from torchrl.envs.transforms import Transform
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_riskworld import keys
+from torchrl_riskworld.checkpoint import checkpoint_temperature, model_from_checkpoint
 from torchrl_riskworld.evaluation.predict import NonFiniteScoreError
 from torchrl_riskworld.rl.world import FrameHistory
 from torchrl_riskworld.runtime import intra_op_threads
@@ -177,8 +178,6 @@ class RiskMonitor(Transform):
     def from_checkpoint(cls, path: str | os.PathLike, *, device: torch.device | str = "cpu", **kwargs) -> RiskMonitor:
         """A monitor running a trained checkpoint (on ``device``), with its K, N, validation threshold η
         and stored temperature T (1.0 when none is)."""
-        from torchrl_riskworld.checkpoint import checkpoint_temperature, model_from_checkpoint
-
         model, cfg, eta = model_from_checkpoint(path)
         model = model.to(device)
         kwargs.setdefault("threshold", eta)

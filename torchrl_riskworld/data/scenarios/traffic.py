@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from torchrl_riskworld.data.scenarios.script import Script
+from torchrl_riskworld.data.scenarios.roads import ACCESS_LENGTH
+from torchrl_riskworld.data.scenarios.script import Rejected, Script
 
 LANE_WIDTH = 4.0  # [m], highway-env's default
 
@@ -180,8 +181,6 @@ def incoming(arm: int) -> tuple:
 def distance_to_crossing(script: Script, arm: int) -> float:
     """From the start of arm ``arm``'s incoming lane to where a straight path from it crosses the
     ego's straight path (arm 0 to arm 2) [m]."""
-    from torchrl_riskworld.data.scenarios.roads import ACCESS_LENGTH
-
     width, half = intersection_geometry(script)
     # Arm 1 crosses at the ego's far side of the box centre line, arm 3 at its near side.
     return {0: ACCESS_LENGTH + half - width / 2, 1: ACCESS_LENGTH + half + width / 2,
@@ -190,8 +189,6 @@ def distance_to_crossing(script: Script, arm: int) -> float:
 
 def ego_at_intersection(script: Script, time_to_crossing: float, crossing_arm: int, exit_arm: int = 2):
     """Place the ego on arm 0 so that it reaches the crossing with ``crossing_arm``'s path in the given time."""
-    from torchrl_riskworld.data.scenarios.script import Rejected
-
     limit = script.layout.param("speed")
     speed = script.uniform(0.8, 1.0) * limit
     width, _ = intersection_geometry(script)
@@ -207,8 +204,6 @@ def ego_at_intersection(script: Script, time_to_crossing: float, crossing_arm: i
 def crossing_vehicle(script: Script, arm: int, time_to_crossing: float, offset: float = 0.0):
     """A vehicle on arm 1 or 3 going straight across, at the ego's path after ``time_to_crossing`` [s]
     (``offset`` metres further along)."""
-    from torchrl_riskworld.data.scenarios.script import Rejected
-
     limit = script.layout.param("speed")
     speed = script.uniform(0.8, 1.0) * limit
     s = distance_to_crossing(script, arm) - speed * time_to_crossing + offset
@@ -270,8 +265,6 @@ def left_turner(script: Script, time_to_turn: float, *, yields: bool):
     lane = script.road.network.get_lane(incoming(2))
     s = lane.length - speed * time_to_turn
     if s < 0.0:
-        from torchrl_riskworld.data.scenarios.script import Rejected
-
         raise Rejected("the arm is too short for this timing")
     vehicle = script.vehicle(incoming(2), s, speed, target_speed=limit, lane_change=False)
     vehicle.plan_route_to("o3")
@@ -335,8 +328,6 @@ EXITS = {"east": "exr", "north": "nxr", "west": "wxr"}
 
 def ego_at_roundabout(script: Script, time_to_merge: float, exit_node: str | None = None):
     """Place the ego on the south entry so that it reaches the ring after ``time_to_merge`` [s]."""
-    from torchrl_riskworld.data.scenarios.script import Rejected
-
     network = script.road.network
     speed = script.uniform(8.0, 11.0)
     approach = network.get_lane(ENTRY).length
