@@ -127,6 +127,115 @@ def test_an_exception_covers_only_its_own_import():
     assert not _excepted(PACKAGE / "data" / "clips.py", excepted, _inside_functions(inside_a_function))
 
 
+def _module_name(path: Path) -> str:
+    parts = path.relative_to(PACKAGE.parent).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _import_graph() -> dict[str, dict[str, int]]:
+    # module -> {imported module of the package: line of the first such import}, imports inside
+    # functions included (a circle hidden by a function-local import is still a circle).
+    modules = {_module_name(path): path for path in PACKAGE.rglob("*.py")}
+    graph = {}
+    for name, path in modules.items():
+        edges: dict[str, int] = {}
+        for node in ast.walk(ast.parse(path.read_text())):
+            targets = []
+            if isinstance(node, ast.Import):
+                targets = [alias.name for alias in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.module:
+                # `from pkg import sub` imports the module pkg.sub when there is one
+                targets = [f"{node.module}.{a.name}" if f"{node.module}.{a.name}" in modules else node.module
+                           for a in node.names]  # fmt: skip
+            for target in targets:
+                while target not in modules and "." in target:
+                    target = target.rsplit(".", 1)[0]
+                if target in modules and target != name:
+                    edges.setdefault(target, node.lineno)
+        graph[name] = edges
+    return graph
+
+
+def _find_cycle(graph: dict[str, dict]) -> list[str] | None:
+    # A cycle [a, b, ..., a] of the directed graph, or None (iterative depth-first search).
+    state: dict[str, int] = {}  # 1: on the current path, 2: done
+    for root in sorted(graph):
+        if root in state:
+            continue
+        path, stack = [root], [iter(sorted(graph[root]))]
+        state[root] = 1
+        while stack:
+            child = next(stack[-1], None)
+            if child is None:
+                state[path.pop()] = 2
+                stack.pop()
+            elif state.get(child) == 1:
+                return path[path.index(child):] + [child]
+            elif child not in state:
+                state[child] = 1
+                path.append(child)
+                stack.append(iter(sorted(graph.get(child, ()))))
+    return None
+
+
+def test_no_import_circle():
+    graph = _import_graph()
+    cycle = _find_cycle(graph)
+    where = [f"{a} (line {graph[a][b]}) -> {b}" for a, b in zip(cycle, cycle[1:], strict=False)] if cycle else []
+    assert cycle is None, "import circle: " + " -> ".join(cycle) + "\n  " + "\n  ".join(where)
+
+
+def test_the_circle_finder_finds_circles():
+    assert _find_cycle({"a": {"b": 1}, "b": {"c": 1}, "c": {}}) is None
+    assert _find_cycle({"a": {"b": 1}, "b": {"c": 1}, "c": {"b": 1}}) == ["b", "c", "b"]
+    assert "torchrl_riskworld.evaluation.predict" in _import_graph()["torchrl_riskworld.evaluation.calibration"]
+
+
+def test_the_package_is_imported_at_the_top():
+    # A function-local import of the package hides an order (or a circle) that belongs in the
+    # import graph; only the excepted imports of EXCEPTIONS, which the rules require to be lazy, stay inside.
+    for path in _module_files():
+        tree = ast.parse(path.read_text())
+        inside = _inside_functions(tree)
+        for node in ast.walk(tree):
+            modules = [m for m in _imported_modules(node) if m.split(".")[0] == NAME]
+            if modules and id(node) in inside:
+                relative = path.relative_to(PACKAGE).as_posix()
+                assert all((relative, m) in EXCEPTIONS for m in modules), f"{relative}:{node.lineno}: import {modules} at the top"
+
+
+def test_moved_names_keep_their_old_place():
+    # deprecated aliases (CHANGELOG, Unreleased), kept for one release
+    from torchrl_riskworld.data import clip, clips, feature_cache, features, generate, metadata
+    from torchrl_riskworld.evaluation import calibration, predict
+
+    assert clips.find_clips is clip.find_clips
+    assert calibration.candidate_scores is predict.candidate_scores
+    for name in ("FEATURES_DIR", "CACHE_VERSION", "CorruptFeatureCacheError", "feature_dir", "has_features",
+                 "load_feature_meta", "load_features"):  # fmt: skip
+        assert getattr(features, name) is getattr(feature_cache, name), name
+    for name in ("METADATA_DIRS", "WINDOWED", "annotations", "metadata_files", "write_metadata"):
+        assert getattr(generate, name) is getattr(metadata, name), name
+
+
+def _commands() -> list[str]:
+    # modules run with `python -m` (an `if __name__ == "__main__":` block)
+    return sorted(_module_name(path) for path in PACKAGE.rglob("*.py")
+                  if path.name != "__main__.py" and 'if __name__ == "__main__":' in path.read_text())  # fmt: skip
+
+
+def test_no_command_is_imported_with_its_package():
+    # `python -m pkg.command` imports pkg first; a command already imported then runs as a second
+    # copy (runpy's RuntimeWarning). So no package __init__ may pull a command in, not even through
+    # the modules it imports: helpers that both a command and the package need live below the command.
+    commands = _commands()
+    assert "torchrl_riskworld.data.features" in commands
+    packages = sorted({command.rsplit(".", 1)[0] for command in commands})
+    code = f"import sys\nfor p in {packages}: __import__(p)\nprint([m for m in {commands} if m in sys.modules])"
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert result.stdout.strip() == "[]"
+
+
 def test_importing_the_package_pulls_no_optional_dependency():
     optional = sorted(LAZY_ONLY - {"tqdm"})  # torchrl itself imports tqdm
     code = f"import sys, torchrl_riskworld; print(sorted(m for m in {optional} if m in sys.modules))"
