@@ -2,4 +2,45 @@
 
 highway-env and transformers are imported lazily inside the functions that need them, so that
 ``import torchrl_riskworld`` works without either.
+
+The names below are imported on first use (``from torchrl_riskworld.data import ClipDataset``):
+``generate``, ``features`` and ``export_riskbench`` are also commands, and ``python -m`` must not
+find a command imported by its package before it runs it.
 """
+
+from importlib import import_module
+
+# The public names, by the module that defines them.
+_EXPORTS = {
+    "clip": ("SPLITS", "TEST_SPLITS", "ClipAnnotation", "CorruptClipError", "clip_from_rows", "find_clips",
+             "load_annotation", "load_clip", "load_frames", "save_clip", "validate_clip"),
+    "clips": ("ClipDataset", "WindowSampler", "WindowTransform", "build_windows", "iterate_windows",
+              "observation_windows"),
+    "labels": ("anticipation_window", "object_risk_target", "reaction_window", "temporal_risk_curve"),
+    "perception": ("DEFAULT_CAMERA", "CameraConfig", "camera_perception", "perceived"),
+    "feature_cache": ("CorruptFeatureCacheError", "feature_dir", "has_features", "load_features"),
+    "features": ("cache_features", "cache_size_per_clip", "make_extractor"),
+    "metadata": ("write_metadata",),
+    "generate": ("OutDirRefused", "check", "plan", "stats", "summary"),  # and generate.generate
+    "riskbench": ("MissingMetadataError", "RiskBenchScenario", "convert_riskbench", "iter_riskbench",
+                  "list_riskbench_scenarios", "load_riskbench_metadata", "load_riskbench_scenario"),
+    "export_riskbench": ("ExportError",),  # and export_riskbench.export_riskbench
+    "atomic": ("write_json_atomic", "write_text_atomic"),
+    "scenarios.episode": ("SCENARIO_MODULES", "GenerationFailed", "generate_clip"),
+    "scenarios.roads": ("FAMILIES", "layouts_in"),
+}
+_MODULE_OF = {name: module for module, names in _EXPORTS.items() for name in names}
+
+__all__ = sorted(_MODULE_OF)
+
+
+def __getattr__(name: str):
+    if name not in _MODULE_OF:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(import_module(f".{_MODULE_OF[name]}", __package__), name)
+    globals()[name] = value  # looked up once
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *__all__})

@@ -8,15 +8,25 @@
 - :mod:`.world`: the world-frame rows of an observation, to and from the clip format.
 """
 
-from torchrl_riskworld.rl.env import ACTIONS, BRAKE, FOLLOW, KEEP_LANE, HighwayScenarioEnv, make_highway_env
+from torchrl_riskworld.rl.env import (
+    ACTIONS,
+    BRAKE,
+    BRAKE_DECELERATION,
+    FOLLOW,
+    KEEP_LANE,
+    HighwayScenarioEnv,
+    make_highway_env,
+)
 from torchrl_riskworld.rl.model_based import ObjectImaginationEnv, score_action_sequences
 from torchrl_riskworld.rl.transforms import RiskMonitor
-from torchrl_riskworld.rl.world import clip_from_world, world_rows
+from torchrl_riskworld.rl.world import FrameHistory, clip_from_world, world_rows
 
 __all__ = [
     "ACTIONS",
     "BRAKE",
+    "BRAKE_DECELERATION",
     "FOLLOW",
+    "FrameHistory",
     "KEEP_LANE",
     "HighwayScenarioEnv",
     "ObjectImaginationEnv",
