@@ -31,10 +31,9 @@ from pathlib import Path
 from torchrl_riskworld import ABLATIONS, training
 from torchrl_riskworld.checkpoint import load_checkpoint
 from torchrl_riskworld.cli import dataclass_parser, run_main
-from torchrl_riskworld.data.atomic import write_json_atomic, write_text_atomic
-from torchrl_riskworld.data.clip import TEST_SPLITS
+from torchrl_riskworld.data import TEST_SPLITS, write_json_atomic, write_text_atomic
+from torchrl_riskworld.evaluation import ABLATION_LABELS, ablation_table
 from torchrl_riskworld.evaluation.__main__ import METHOD, evaluate
-from torchrl_riskworld.evaluation.report import ABLATION_LABELS, ablation_table
 
 
 @dataclass

@@ -37,11 +37,18 @@ from torch import Tensor
 from torchrl_riskworld import keys, training
 from torchrl_riskworld.checkpoint import model_from_checkpoint
 from torchrl_riskworld.cli import dataclass_parser, run_main
-from torchrl_riskworld.data.atomic import write_json_atomic
-from torchrl_riskworld.rl import ACTIONS, BRAKE, FOLLOW, KEEP_LANE, make_highway_env
-from torchrl_riskworld.rl.env import BRAKE_DECELERATION
-from torchrl_riskworld.rl.model_based import ObjectImaginationEnv, score_action_sequences
-from torchrl_riskworld.rl.world import FrameHistory
+from torchrl_riskworld.data import write_json_atomic
+from torchrl_riskworld.rl import (
+    ACTIONS,
+    BRAKE,
+    BRAKE_DECELERATION,
+    FOLLOW,
+    KEEP_LANE,
+    FrameHistory,
+    ObjectImaginationEnv,
+    make_highway_env,
+    score_action_sequences,
+)
 
 POLICIES = ("idm", "mpc")
 

@@ -28,15 +28,15 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from torchrl_riskworld.cli import add_verbose_flag, run_main
-from torchrl_riskworld.data.atomic import write_text_atomic
-from torchrl_riskworld.evaluation.planning import planning_table
-from torchrl_riskworld.evaluation.report import (
+from torchrl_riskworld.data import write_text_atomic
+from torchrl_riskworld.evaluation import (
     ablation_table,
     brier_phase_table,
     brier_table,
     calibration_table,
     distance_table,
     metrics_by_split,
+    planning_table,
     reliability_table,
     riskbench_tables,
     separation_table,

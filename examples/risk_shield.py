@@ -37,9 +37,7 @@ from tqdm import tqdm
 
 from torchrl_riskworld import RiskWorldConfig, keys, make_riskworld
 from torchrl_riskworld.cli import dataclass_parser, run_main
-from torchrl_riskworld.data.atomic import write_json_atomic
-from torchrl_riskworld.data.scenarios.episode import SCENARIO_MODULES
-from torchrl_riskworld.data.scenarios.roads import FAMILIES
+from torchrl_riskworld.data import FAMILIES, SCENARIO_MODULES, write_json_atomic
 from torchrl_riskworld.rl import BRAKE, FOLLOW, KEEP_LANE, RiskMonitor, make_highway_env
 
 

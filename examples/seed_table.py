@@ -27,9 +27,8 @@ import sys
 from pathlib import Path
 
 from torchrl_riskworld.cli import add_verbose_flag, run_main
-from torchrl_riskworld.data.atomic import write_json_atomic, write_text_atomic
-from torchrl_riskworld.data.clip import TEST_SPLITS
-from torchrl_riskworld.evaluation.report import metrics_by_split
+from torchrl_riskworld.data import TEST_SPLITS, write_json_atomic, write_text_atomic
+from torchrl_riskworld.evaluation import metrics_by_split
 
 #: Two-sided 97.5 % quantiles of Student's t, by degrees of freedom.
 T_975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228}

@@ -35,6 +35,8 @@ ALLOWED = {
 # `cli` imports nothing, so every part with a command line may use it (cli.add_verbose_flag).
 for _with_a_command_line in ("data", "evaluation", "demo"):
     ALLOWED[_with_a_command_line] = ALLOWED[_with_a_command_line] | {"cli"}
+# The subpackages, each with a face: an `__all__` of what users import.
+FACES = ("data", "evaluation", "modules", "objectives", "rl")
 LAZY_ONLY = {"highway_env", "transformers", "matplotlib", "tensorboard", "tqdm", "pygame", "sklearn",
              "threadpoolctl"}
 # Imports that break ALLOWED on purpose, as (file relative to the package, imported module); each must
@@ -238,7 +240,8 @@ def test_no_command_is_imported_with_its_package():
 
 def test_importing_the_package_pulls_no_optional_dependency():
     optional = sorted(LAZY_ONLY - {"tqdm"})  # torchrl itself imports tqdm
-    code = f"import sys, torchrl_riskworld; print(sorted(m for m in {optional} if m in sys.modules))"
+    faces = "; ".join(f"from {NAME}.{face} import *" for face in FACES)  # every public name, resolved
+    code = f"import sys, torchrl_riskworld; {faces}; print(sorted(m for m in {optional} if m in sys.modules))"
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert result.stdout.strip() == "[]"
 
@@ -257,3 +260,55 @@ def test_public_api():
     for name in torchrl_riskworld.__all__:
         assert hasattr(torchrl_riskworld, name), name
     from torchrl_riskworld import RiskWorldConfig, RiskWorldLoss, make_dummy_batch, make_riskworld  # noqa: F401
+
+
+@pytest.mark.parametrize("face", FACES)
+def test_each_subpackage_has_a_face(face):
+    package = __import__(f"{NAME}.{face}", fromlist=["__all__"])
+    names = package.__all__
+    assert names and len(set(names)) == len(names), f"{face}.__all__ is empty or repeats a name"
+    submodules = {p.stem for p in (PACKAGE / face).iterdir() if p.suffix == ".py" or (p / "__init__.py").exists()}
+    for name in names:
+        assert not name.startswith("_"), f"{face}.__all__ lists the private {name}"
+        assert name not in submodules, f"{face}.{name} is also a module: `from {face} import {name}` is ambiguous"
+        assert getattr(package, name) is not None, name
+
+
+# Imports of examples that are not public names, each with why (a command's entry point is not a
+# face name: a package __init__ cannot import its own __main__).
+EXAMPLE_EXCEPTIONS = {("ablations.py", f"{NAME}.evaluation.__main__")}
+
+
+def _example_imports():
+    for path in sorted((PACKAGE.parent / "examples").glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.module and node.module.split(".")[0] == NAME:
+                yield path.name, node
+            elif isinstance(node, ast.Import):
+                assert all(a.name.split(".")[0] != NAME for a in node.names), f"{path.name}: use `from {NAME}... import`"
+
+
+def test_examples_import_only_public_names():
+    # From the top-level package, a subpackage's face, or a flat module of the top level (checkpoint,
+    # cli, training, ...), never from a file inside a subpackage and never a private name.
+    for example, node in _example_imports():
+        module, names = node.module, [alias.name for alias in node.names]
+        where = f"{example}:{node.lineno}: from {module} import {', '.join(names)}"
+        if (example, module) in EXAMPLE_EXCEPTIONS:
+            continue
+        parts = module.split(".")[1:]
+        assert all(not name.startswith("_") for name in names), where
+        if not parts:
+            public = set(torchrl_riskworld.__all__) | {p.stem for p in PACKAGE.glob("*.py")}
+            assert set(names) <= public, where
+        elif parts[0] in FACES:
+            assert len(parts) == 1, f"{where}: import from {NAME}.{parts[0]} (its __all__)"
+            face = __import__(module, fromlist=["__all__"])
+            assert set(names) <= set(face.__all__), f"{where}: not in {module}.__all__"
+        else:
+            assert len(parts) == 1 and (PACKAGE / f"{parts[0]}.py").exists(), where
+
+
+def test_every_example_exception_is_used():
+    used = {(example, node.module) for example, node in _example_imports()}
+    assert EXAMPLE_EXCEPTIONS <= used, EXAMPLE_EXCEPTIONS - used
