@@ -35,6 +35,8 @@ ALLOWED = {
 # `cli` imports nothing, so every part with a command line may use it (cli.add_verbose_flag).
 for _with_a_command_line in ("data", "evaluation", "demo"):
     ALLOWED[_with_a_command_line] = ALLOWED[_with_a_command_line] | {"cli"}
+# The subpackages, each with a face: an `__all__` of what users import.
+FACES = ("data", "evaluation", "modules", "objectives", "rl")
 LAZY_ONLY = {"highway_env", "transformers", "matplotlib", "tensorboard", "tqdm", "pygame", "sklearn",
              "threadpoolctl"}
 # Imports that break ALLOWED on purpose, as (file relative to the package, imported module); each must
@@ -127,9 +129,119 @@ def test_an_exception_covers_only_its_own_import():
     assert not _excepted(PACKAGE / "data" / "clips.py", excepted, _inside_functions(inside_a_function))
 
 
+def _module_name(path: Path) -> str:
+    parts = path.relative_to(PACKAGE.parent).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _import_graph() -> dict[str, dict[str, int]]:
+    # module -> {imported module of the package: line of the first such import}, imports inside
+    # functions included (a circle hidden by a function-local import is still a circle).
+    modules = {_module_name(path): path for path in PACKAGE.rglob("*.py")}
+    graph = {}
+    for name, path in modules.items():
+        edges: dict[str, int] = {}
+        for node in ast.walk(ast.parse(path.read_text())):
+            targets = []
+            if isinstance(node, ast.Import):
+                targets = [alias.name for alias in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.module:
+                # `from pkg import sub` imports the module pkg.sub when there is one
+                targets = [f"{node.module}.{a.name}" if f"{node.module}.{a.name}" in modules else node.module
+                           for a in node.names]  # fmt: skip
+            for target in targets:
+                while target not in modules and "." in target:
+                    target = target.rsplit(".", 1)[0]
+                if target in modules and target != name:
+                    edges.setdefault(target, node.lineno)
+        graph[name] = edges
+    return graph
+
+
+def _find_cycle(graph: dict[str, dict]) -> list[str] | None:
+    # A cycle [a, b, ..., a] of the directed graph, or None (iterative depth-first search).
+    state: dict[str, int] = {}  # 1: on the current path, 2: done
+    for root in sorted(graph):
+        if root in state:
+            continue
+        path, stack = [root], [iter(sorted(graph[root]))]
+        state[root] = 1
+        while stack:
+            child = next(stack[-1], None)
+            if child is None:
+                state[path.pop()] = 2
+                stack.pop()
+            elif state.get(child) == 1:
+                return path[path.index(child):] + [child]
+            elif child not in state:
+                state[child] = 1
+                path.append(child)
+                stack.append(iter(sorted(graph.get(child, ()))))
+    return None
+
+
+def test_no_import_circle():
+    graph = _import_graph()
+    cycle = _find_cycle(graph)
+    where = [f"{a} (line {graph[a][b]}) -> {b}" for a, b in zip(cycle, cycle[1:], strict=False)] if cycle else []
+    assert cycle is None, "import circle: " + " -> ".join(cycle) + "\n  " + "\n  ".join(where)
+
+
+def test_the_circle_finder_finds_circles():
+    assert _find_cycle({"a": {"b": 1}, "b": {"c": 1}, "c": {}}) is None
+    assert _find_cycle({"a": {"b": 1}, "b": {"c": 1}, "c": {"b": 1}}) == ["b", "c", "b"]
+    assert "torchrl_riskworld.evaluation.predict" in _import_graph()["torchrl_riskworld.evaluation.calibration"]
+
+
+def test_the_package_is_imported_at_the_top():
+    # A function-local import of the package hides an order (or a circle) that belongs in the
+    # import graph; only the excepted imports of EXCEPTIONS, which the rules require to be lazy, stay inside.
+    for path in _module_files():
+        tree = ast.parse(path.read_text())
+        inside = _inside_functions(tree)
+        for node in ast.walk(tree):
+            modules = [m for m in _imported_modules(node) if m.split(".")[0] == NAME]
+            if modules and id(node) in inside:
+                relative = path.relative_to(PACKAGE).as_posix()
+                assert all((relative, m) in EXCEPTIONS for m in modules), f"{relative}:{node.lineno}: import {modules} at the top"
+
+
+def test_moved_names_keep_their_old_place():
+    # deprecated aliases (CHANGELOG, Unreleased), kept for one release
+    from torchrl_riskworld.data import clip, clips, feature_cache, features, generate, metadata
+    from torchrl_riskworld.evaluation import calibration, predict
+
+    assert clips.find_clips is clip.find_clips
+    assert calibration.candidate_scores is predict.candidate_scores
+    for name in ("FEATURES_DIR", "CACHE_VERSION", "CorruptFeatureCacheError", "feature_dir", "has_features",
+                 "load_feature_meta", "load_features"):  # fmt: skip
+        assert getattr(features, name) is getattr(feature_cache, name), name
+    for name in ("METADATA_DIRS", "WINDOWED", "annotations", "metadata_files", "write_metadata"):
+        assert getattr(generate, name) is getattr(metadata, name), name
+
+
+def _commands() -> list[str]:
+    # modules run with `python -m` (an `if __name__ == "__main__":` block)
+    return sorted(_module_name(path) for path in PACKAGE.rglob("*.py")
+                  if path.name != "__main__.py" and 'if __name__ == "__main__":' in path.read_text())  # fmt: skip
+
+
+def test_no_command_is_imported_with_its_package():
+    # `python -m pkg.command` imports pkg first; a command already imported then runs as a second
+    # copy (runpy's RuntimeWarning). So no package __init__ may pull a command in, not even through
+    # the modules it imports: helpers that both a command and the package need live below the command.
+    commands = _commands()
+    assert "torchrl_riskworld.data.features" in commands
+    packages = sorted({command.rsplit(".", 1)[0] for command in commands})
+    code = f"import sys\nfor p in {packages}: __import__(p)\nprint([m for m in {commands} if m in sys.modules])"
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert result.stdout.strip() == "[]"
+
+
 def test_importing_the_package_pulls_no_optional_dependency():
     optional = sorted(LAZY_ONLY - {"tqdm"})  # torchrl itself imports tqdm
-    code = f"import sys, torchrl_riskworld; print(sorted(m for m in {optional} if m in sys.modules))"
+    faces = "; ".join(f"from {NAME}.{face} import *" for face in FACES)  # every public name, resolved
+    code = f"import sys, torchrl_riskworld; {faces}; print(sorted(m for m in {optional} if m in sys.modules))"
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert result.stdout.strip() == "[]"
 
@@ -148,3 +260,55 @@ def test_public_api():
     for name in torchrl_riskworld.__all__:
         assert hasattr(torchrl_riskworld, name), name
     from torchrl_riskworld import RiskWorldConfig, RiskWorldLoss, make_dummy_batch, make_riskworld  # noqa: F401
+
+
+@pytest.mark.parametrize("face", FACES)
+def test_each_subpackage_has_a_face(face):
+    package = __import__(f"{NAME}.{face}", fromlist=["__all__"])
+    names = package.__all__
+    assert names and len(set(names)) == len(names), f"{face}.__all__ is empty or repeats a name"
+    submodules = {p.stem for p in (PACKAGE / face).iterdir() if p.suffix == ".py" or (p / "__init__.py").exists()}
+    for name in names:
+        assert not name.startswith("_"), f"{face}.__all__ lists the private {name}"
+        assert name not in submodules, f"{face}.{name} is also a module: `from {face} import {name}` is ambiguous"
+        assert getattr(package, name) is not None, name
+
+
+# Imports of examples that are not public names, each with why (a command's entry point is not a
+# face name: a package __init__ cannot import its own __main__).
+EXAMPLE_EXCEPTIONS = {("ablations.py", f"{NAME}.evaluation.__main__")}
+
+
+def _example_imports():
+    for path in sorted((PACKAGE.parent / "examples").glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.module and node.module.split(".")[0] == NAME:
+                yield path.name, node
+            elif isinstance(node, ast.Import):
+                assert all(a.name.split(".")[0] != NAME for a in node.names), f"{path.name}: use `from {NAME}... import`"
+
+
+def test_examples_import_only_public_names():
+    # From the top-level package, a subpackage's face, or a flat module of the top level (checkpoint,
+    # cli, training, ...), never from a file inside a subpackage and never a private name.
+    for example, node in _example_imports():
+        module, names = node.module, [alias.name for alias in node.names]
+        where = f"{example}:{node.lineno}: from {module} import {', '.join(names)}"
+        if (example, module) in EXAMPLE_EXCEPTIONS:
+            continue
+        parts = module.split(".")[1:]
+        assert all(not name.startswith("_") for name in names), where
+        if not parts:
+            public = set(torchrl_riskworld.__all__) | {p.stem for p in PACKAGE.glob("*.py")}
+            assert set(names) <= public, where
+        elif parts[0] in FACES:
+            assert len(parts) == 1, f"{where}: import from {NAME}.{parts[0]} (its __all__)"
+            face = __import__(module, fromlist=["__all__"])
+            assert set(names) <= set(face.__all__), f"{where}: not in {module}.__all__"
+        else:
+            assert len(parts) == 1 and (PACKAGE / f"{parts[0]}.py").exists(), where
+
+
+def test_every_example_exception_is_used():
+    used = {(example, node.module) for example, node in _example_imports()}
+    assert EXAMPLE_EXCEPTIONS <= used, EXAMPLE_EXCEPTIONS - used
