@@ -11,6 +11,8 @@ def frames(T=5, N=3, generator=None):
     g = torch.Generator().manual_seed(0) if generator is None else generator
     ego = torch.randn(T, 8, generator=g)
     objects = torch.randn(T, N, 8, generator=g)
+    ego[:, 6:8] = ego[:, 6:8].abs() + 1.0  # lengths and widths are sizes (validate_clip refuses negative ones)
+    objects[..., 5:7] = objects[..., 5:7].abs() + 0.5
     objects[..., 7] = torch.randint(0, len(keys.OBJECT_CATEGORIES), (T, N), generator=g).float()
     # actors enter and leave; slots are per frame (actor 4 moves from slot 2 to slot 0)
     ids = torch.tensor([[4, -1, 2], [2, -1, 4], [-1, -1, -1], [9, 2, -1], [4, 9, 2]])[:T, :N]
