@@ -40,6 +40,13 @@ class InputCheck(TensorDictModuleBase):
         check_finite: run the finiteness checks (one pass over the inputs).
         float_keys: keys that must be floating point of the module's dtype (that of the non-persistent
             buffer ``dtype_probe``, which ``.to()``, ``.double()`` and ``.half()`` convert with the model).
+        enabled: run the checks at all (the attribute :attr:`enabled` may be switched later).
+
+    Traced by ``torch.compile``, the key, shape, limit and dtype checks cost nothing in the graph (they
+    read static metadata: evaluated once while tracing, then guarded) and the finiteness checks are
+    skipped: they read the data, a host sync and a data-dependent branch that ``fullgraph=True``
+    refuses. :meth:`RiskWorldModel.compile <torchrl_riskworld.modules.world_model.RiskWorldModel.compile>`
+    therefore runs the whole check eagerly before its compiled graph.
 
     Examples:
         >>> import torch
@@ -60,6 +67,7 @@ class InputCheck(TensorDictModuleBase):
         finite_where: Mapping[NestedKey, Sequence[NestedKey]] | None = None,
         check_finite: bool = True,
         float_keys: Sequence[NestedKey] = (),
+        enabled: bool = True,
     ):
         super().__init__()
         self.shapes = dict(shapes)
@@ -68,11 +76,14 @@ class InputCheck(TensorDictModuleBase):
         self.finite_where = {key: list(masks) for key, masks in (finite_where or {}).items()}
         self.check_finite = check_finite
         self.float_keys = tuple(float_keys)
+        self.enabled = enabled
         self.register_buffer("dtype_probe", torch.zeros(0), persistent=False)  # not in the state dict
         self.in_keys = list(self.shapes)
         self.out_keys = []
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if not self.enabled:
+            return tensordict
         missing = [key for key in self.in_keys if key not in tensordict.keys(include_nested=True)]
         if missing:
             raise KeyError(f"RiskWorld input is missing keys {missing}")
@@ -92,7 +103,7 @@ class InputCheck(TensorDictModuleBase):
                 got = tensordict.get(key).dtype
                 raise TypeError(f"{key!r} is {got} but the model computes in {dtype}: cast the floating inputs to "
                                 f"{dtype} (the masks stay bool), or the model (model.to({got}))")  # fmt: skip
-        if self.check_finite:
+        if self.check_finite and not torch.compiler.is_compiling():
             for key, mask_keys in self.finite_where.items():
                 self._check_finite(tensordict, key, mask_keys)
         return tensordict

@@ -18,6 +18,10 @@ class ObjectTokenEncoder(nn.Module):
     the valid rows alone. No value of a padded candidate, NaN included, can reach a valid output,
     and the padded tokens are zero.
 
+    With :attr:`dense` set (``RiskWorldModel.set_dense``, for ``torch.compile``) every candidate slot
+    is encoded instead, padding zeroed on entry and on exit: fixed shapes, no host sync, the same
+    valid tokens to float tolerance (attention masks the padded keys out either way).
+
     Args:
         object_encoder: :class:`StateEncoder` over ``OBJECT_STATE_FIELDS``.
         ego_encoder: :class:`StateEncoder` over ``EGO_STATE_FIELDS`` (same output width).
@@ -40,6 +44,7 @@ class ObjectTokenEncoder(nn.Module):
         self.object_encoder, self.ego_encoder = object_encoder, ego_encoder
         self.fusion, self.relation = fusion, relation
         self.hidden_dim = fusion.hidden_dim
+        self.dense = False  # encode every slot (masked) instead of the valid ones: see the class docstring
 
     def forward(
         self,
@@ -55,6 +60,14 @@ class ObjectTokenEncoder(nn.Module):
     ) -> Tensor:
         *B, N, _ = object_state.shape
         assert object_mask.shape == (*B, N), (object_mask.shape, (*B, N))
+        if self.dense:
+            # Padding may hold NaN: zeroed before any arithmetic, so that neither the valid outputs
+            # nor the weights' gradients can see it (a 0 weight times NaN is NaN).
+            padded = ~object_mask.unsqueeze(-1)  # [*B, N, 1]
+            object_state = object_state.masked_fill(padded, 0.0)
+            object_history = object_history.masked_fill(padded.unsqueeze(-1), 0.0)  # [*B, N, K, F_obj]
+            return self._tokens(object_state, object_history, object_history_mask, object_mask, ego_state,
+                                ego_history, ego_history_mask, scene, object_visual)  # fmt: skip
         count = int(object_mask.sum(-1).max()) if object_mask.numel() else 0
         if 0 < count < N:
             # Valid candidates to the front of each row and the rest cut off: every stage below is
@@ -89,6 +102,8 @@ class ObjectTokenEncoder(nn.Module):
 
     def _encode_valid(self, state: Tensor, history: Tensor, history_mask: Tensor, mask: Tensor) -> Tensor:
         """The object encoder on the valid candidates only: [*B, N, ...] -> [*B, N, D], zero for padding."""
+        if self.dense:  # every slot, padding (zeroed by forward) set to zero after
+            return self.object_encoder(state, history, history_mask).masked_fill(~mask.unsqueeze(-1), 0.0)
         if bool(mask.all()):
             return self.object_encoder(state, history, history_mask)
         packed = self.object_encoder(state[mask], history[mask], history_mask[mask])  # [R, D]

@@ -104,6 +104,8 @@ class RiskHeads(nn.Module):
 
     Padded candidates are not decoded (only valid candidates' rows go through the heads): they
     get a zero logit, zero trajectories and a NaN time-to-risk; read them with ``("objects", "mask")``.
+    With :attr:`dense` set (``RiskWorldModel.set_dense``, for ``torch.compile``) every slot is decoded
+    and the padded ones are zeroed after: no boolean-mask indexing, no host sync, the same outputs.
 
     Args:
         step: a :class:`StepHead`.
@@ -120,18 +122,21 @@ class RiskHeads(nn.Module):
         super().__init__()
         self.step, self.pool = step, pool
         self.ttr_threshold, self.dt = ttr_threshold, dt
+        self.dense = False  # decode every slot (masked) instead of the valid ones: see the class docstring
 
     def forward(self, belief: Tensor, mask: Tensor) -> tuple[Tensor, ...]:
         *B, N, H, D = belief.shape
         assert mask.shape == (*B, N), (mask.shape, (*B, N))
         valid = mask.reshape(-1)  # [B·N]
         rows = belief.reshape(-1, H, D)  # [B·N, H, D_h]
-        packed = not bool(valid.all())
+        packed = not self.dense and not bool(valid.all())
         if packed:  # decode valid candidates only, as the rollout rolls out only them
             rows = rows[valid]  # [R, H, D_h]
 
         def unpack(x: Tensor) -> Tensor:  # [R, ...] -> [*B, N, ...], zeros for padding
-            if packed:
+            if self.dense:  # [B·N, ...]: every slot decoded
+                x = x.masked_fill(~valid.view(-1, *(1,) * (x.dim() - 1)), 0.0)
+            elif packed:
                 full = x.new_zeros(valid.shape[0], *x.shape[1:])
                 full[valid] = x
                 x = full

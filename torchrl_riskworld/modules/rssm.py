@@ -254,7 +254,11 @@ class ObjectRSSMRollout(nn.Module):
     bf16 matmuls. :meth:`compile_loop` compiles the rollout loop with ``torch.compile`` (e.g.
     ``mode="reduce-overhead"`` for CUDA-graph capture on a GPU); it is off by default.
 
-    Padded candidates are not rolled out: their outputs are zero.
+    Padded candidates are not rolled out: their outputs are zero. With :attr:`dense` set
+    (``RiskWorldModel.set_dense``, for ``torch.compile(fullgraph=True)``) every slot is rolled out
+    instead and the padded rows are zeroed after: no boolean-mask indexing (whose shape depends on
+    the data), the same valid outputs to float tolerance under the means; sampled, it draws noise
+    for every slot, so its draws are not the packed path's.
 
     With a deterministic prior/posterior (``stochastic=False``, the "deterministic GRU" ablation)
     the forward returns ``(belief, state)`` only: there is no distribution to regularise. Built by
@@ -303,6 +307,7 @@ class ObjectRSSMRollout(nn.Module):
         self.cell = nn.GRUCell(self.state_dim, self.belief_dim)
         self.sample: bool | None = None  # the default outside set_exploration_type (class docstring)
         self._compiled_loop = None  # set by compile_loop
+        self.dense = False  # roll every slot (masked) instead of the valid ones: see the class docstring
 
     def _sampling(self) -> bool:
         return self.stochastic and follows_exploration(self.training if self.sample is None else self.sample)
@@ -371,7 +376,9 @@ class ObjectRSSMRollout(nn.Module):
         # As step() does: [h, a] through the first layer. Precomputing the action's share for all H
         # steps at once measured no faster and holds an [R, H, hidden] tensor.
         actions = (None,) * H if action is None else action.unbind(1)  # unbind: indexing slows backward
-        direct = not torch.is_grad_enabled()  # then every h_k goes straight into the output: no stack
+        # Without autograd every h_k goes straight into the output (no stack); not while torch.compile
+        # traces: it refuses an out= view, and it fuses the stack itself.
+        direct = not torch.is_grad_enabled() and not torch.compiler.is_compiling()
         belief, state = (h.new_empty(R, H, D_h), h.new_empty(R, H, Z)) if direct else (None, None)
         beliefs, states = [], []
         for k, a in enumerate(actions):
@@ -404,6 +411,8 @@ class ObjectRSSMRollout(nn.Module):
             packed_action = action.unsqueeze(-3).expand(*B, N, H, A)[mask]  # [R, H, A]
         elif action is not None:
             raise ValueError("the prior takes no action (action_dim=0)")
+        if self.dense:
+            return self._dense(token, mask, action)
         rows = self.roll(token[mask], packed_action)  # each [R, ...], R = number of valid candidates
         if not self.stochastic:  # no distribution to regularise
             rows = rows[:2]
@@ -416,3 +425,20 @@ class ObjectRSSMRollout(nn.Module):
             full[~mask] = 0.0
             outputs.append(full)
         return tuple(outputs)
+
+    def _dense(self, token: Tensor, mask: Tensor, action: Tensor | None) -> tuple[Tensor, ...]:
+        """:meth:`forward` over every slot, padded rows zeroed after: every shape follows from the inputs' shapes."""
+        *B, N, D = token.shape
+        R = math.prod(B) * N  # not -1 in the reshapes: with R = 0 it would be ambiguous
+        valid = mask.reshape(R)  # [R]
+        rows = token.masked_fill(~mask.unsqueeze(-1), 0.0).reshape(R, D)  # padding may hold anything
+        if action is not None:
+            H, A = self.horizon, self.action_dim
+            action = action.unsqueeze(-3).expand(*B, N, H, A).reshape(R, H, A)
+        outputs = self.roll(rows, action)
+        if not self.stochastic:
+            outputs = outputs[:2]
+        return tuple(
+            out.masked_fill(~valid.view(R, *(1,) * (out.dim() - 1)), 0.0).reshape(*B, N, *out.shape[1:])
+            for out in outputs
+        )

@@ -12,6 +12,10 @@ candidates or a batch of 0 give empty outputs of the documented shapes (``[*B, 0
 floating inputs of another dtype than the model's (float64, float16 into a float32 model) are refused
 by ``InputCheck`` naming the key, not cast (:mod:`~torchrl_riskworld.modules.checks`).
 
+``model.compile()`` compiles it with ``torch.compile(fullgraph=True)`` on its dense path
+(:meth:`RiskWorldModel.set_dense`: every candidate slot computed, masked, no host sync); eager
+models keep the packed path (docs/training.md, "Compile").
+
 The model stores the config sizes it was built for (:data:`SIZE_FIELDS`) in its state dict
 (buffer ``sizes``): K, H and N shape no weight, so without them weights trained for one horizon
 would load silently into a model of another. Loading a state dict of other sizes raises.
@@ -53,6 +57,12 @@ class RiskWorldModel(TensorDictSequential):
     ``docs/schema.md`` writes ``("objects", "token")``, the ``("rssm", ...)`` keys and the
     ``("pred", ...)`` keys in place and returns it.
 
+    Two compute layouts give the same outputs to float tolerance: the default packs the valid
+    candidates (compute follows them, with data-dependent shapes and host syncs); the dense one
+    (:meth:`set_dense`) computes every slot and zeroes the padded ones, so that the forward has fixed
+    shapes and no host sync and ``torch.compile(model, fullgraph=True)`` traces it whole
+    (:meth:`compile` sets it up). Padding costs compute on the dense path.
+
     ``sizes`` (name -> int, :data:`SIZE_FIELDS` for ``make_riskworld``) is kept as the int64
     buffer ``sizes``; ``load_state_dict`` refuses a state dict whose stored sizes differ (one
     without them, written before they were stored, loads unchecked).
@@ -85,6 +95,45 @@ class RiskWorldModel(TensorDictSequential):
             if name in own and name != "sizes" and tuple(value.shape) != tuple(own[name].shape):
                 lines.append(f"{name}: {list(value.shape)} in the weights, {list(own[name].shape)} in this model")
         return lines
+
+    def set_dense(self, dense: bool = True) -> RiskWorldModel:
+        """Compute every candidate slot, masked (True), or only the valid ones, packed (False, the default); returns self.
+
+        Sets ``dense`` on the encoder, the rollout and the heads (the multi-horizon decoder of the
+        "w/o future rollout" ablation is dense already).
+        """
+        for stage in (self.encoder, self.rollout, self.heads):
+            if hasattr(stage.module, "dense"):
+                stage.module.dense = dense
+        return self
+
+    @property
+    def dense(self) -> bool:
+        """Whether every stage computes every slot (:meth:`set_dense`)."""
+        stages = (self.encoder, self.rollout, self.heads)
+        return all(getattr(stage.module, "dense", True) for stage in stages)
+
+    def compile(self, *args, **kwargs) -> None:
+        """``nn.Module.compile`` in place, on the dense path, with ``fullgraph=True`` unless given otherwise.
+
+        Sets :meth:`set_dense`; other arguments go to ``torch.compile``. The input check runs eagerly
+        before every call of the compiled graph, so that a wrong input is refused with its usual
+        message (traced, the check keeps only its shape tests: see :class:`InputCheck`); set
+        ``model.check.check_finite = False`` to skip its one pass over the data. Parameters and
+        state-dict keys are unchanged: optimisers and checkpoints see the same model. For the
+        means, call it in eval mode or under ``set_exploration_type(DETERMINISTIC)``; sampled, the
+        noise is drawn for every slot, so the draws are not the packed path's.
+        """
+        self.set_dense(True)
+        kwargs.setdefault("fullgraph", True)
+        graph = torch.compile(self._call_impl, *args, **kwargs)
+        check = self.check
+
+        def checked_graph(tensordict, *call_args, **call_kwargs):
+            check(tensordict)  # eager: clear errors, and the finiteness test the graph cannot hold
+            return graph(tensordict, *call_args, **call_kwargs)
+
+        self._compiled_call_impl = checked_graph  # what nn.Module.compile sets; __call__ runs it
 
     @property
     def check(self) -> InputCheck:
