@@ -132,3 +132,29 @@ def test_a_second_run_never_replaces_the_first_without_overwrite(tmp_path):
     assert (out / "best.pt").read_bytes() == first
     training.main([*common, "--steps-per-epoch", "1", "--overwrite"])
     assert load_checkpoint(out / "best.pt")["step"] == 1 and load_checkpoint(out / "last.pt")["step"] == 1
+
+
+@pytest.mark.slow
+def test_compile_trains_and_writes_checkpoints_an_eager_model_loads(tmp_path, monkeypatch):
+    from torchrl_riskworld import make_riskworld
+    from torchrl_riskworld.config import RiskWorldConfig
+
+    data = make_dummy_dataset(tmp_path / "data", num_frames=24)
+    compiled, real = [], torch.compile
+
+    def tracing_only(fn, *args, **kwargs):  # the tracing-only backend: seconds, not minutes of codegen
+        compiled.append(kwargs)
+        return real(fn, *args, **{**kwargs, "backend": "eager"})
+
+    monkeypatch.setattr(torch, "compile", tracing_only)
+    torch._dynamo.reset()
+    training.main(["--data", str(data), "--out", str(tmp_path / "run"), "--preset", "tiny", "--epochs", "1",
+                   "--steps-per-epoch", "2", "--batch-size", "4", "--no-progress", "--logger", "", "--compile"])  # fmt: skip
+    torch._dynamo.reset()
+    assert compiled == [{"fullgraph": True}]
+    state = load_checkpoint(tmp_path / "run" / "best.pt")
+    assert state["extra"]["args"]["compile"] is True
+    model = make_riskworld(RiskWorldConfig.from_dict(state["config"]))
+    model.load_state_dict(state["model"])  # the same keys as an eager model's
+    assert all(torch.isfinite(v).all() for v in state["model"].values() if v.is_floating_point())
+

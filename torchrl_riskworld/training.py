@@ -18,7 +18,8 @@ a TorchRL logger (CSV by default) under ``OUT/logs``. Evaluate a checkpoint with
 ``python -m torchrl_riskworld.evaluation --checkpoint OUT/best.pt --data DIR --split test --out DIR``.
 
 ``--device cuda`` trains on a GPU, ``--amp bf16`` runs the forward and the loss under bfloat16
-autocast. Launched by ``torchrun`` with more than one process, training is data-parallel
+autocast, ``--compile`` compiles the model (``RiskWorldModel.compile``: ``torch.compile``, fullgraph).
+Launched by ``torchrun`` with more than one process, training is data-parallel
 (PyTorch DDP: gloo on CPU, NCCL on CUDA): every rank samples its own windows (seed + rank),
 gradients are averaged, logged losses are the mean over ranks, and rank 0 validates, logs and
 writes the checkpoints (``docs/training.md``, "Distributed training").
@@ -99,6 +100,8 @@ class TrainArgs:
     device: str = _arg("cpu", "torch device: cpu, cuda or cuda:I (under torchrun, cuda is cuda:LOCAL_RANK)")
     amp: str = _arg("none", "mixed precision of the training forward and loss: none or bf16 (bfloat16 autocast)",
                     choices=("none", "bf16"))  # fmt: skip
+    compile: bool = _arg(False, "torch.compile the model (fullgraph, on its dense path: every candidate slot "
+                                "computed; docs/training.md, 'Compile'); the first steps wait for the compiler")  # fmt: skip
     dist_timeout: int = _arg(60, "torchrun jobs: minutes a collective waits, e.g. for rank 0's validation")
     dump_rank_params: bool = _arg(False, "write OUT/rank{r}.pt: every process's weights at the start and the end "
                                          "(to check that the ranks of a torchrun job agree)")  # fmt: skip
@@ -445,6 +448,8 @@ def _train(args: TrainArgs, device: torch.device, world: DistributedEnv | None) 
         if is_main:
             print(f"resuming from {last_path}: epoch {epoch}, step {step}")
 
+    if args.compile:  # in place: the optimiser, DDP and the checkpoints see the same parameters
+        model.compile()
     train_step = loss_module
     if world is not None:
         from torch.nn.parallel import DistributedDataParallel

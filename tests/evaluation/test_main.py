@@ -93,3 +93,37 @@ def test_an_earlier_evaluation_is_not_replaced_without_force(checkpoint, tmp_pat
     argv[1] = str(path)
     assert main([*argv, "--force"]) == 0
     assert "RiskWorld" in json.loads((out / "metrics.json").read_text())["splits"]["test"]
+
+
+def _compile_without_codegen(monkeypatch):
+    # torch.compile as RiskWorldModel.compile calls it, with the tracing-only backend (seconds, not minutes);
+    # the inductor backend's numbers are tested in tests/modules/test_compile.py.
+    compiled, real = [], torch.compile
+
+    def tracing_only(fn, *args, **kwargs):
+        compiled.append(kwargs)
+        return real(fn, *args, **{**kwargs, "backend": "eager"})
+
+    monkeypatch.setattr(torch, "compile", tracing_only)
+    torch._dynamo.reset()
+    return compiled
+
+
+@pytest.mark.slow
+def test_compile_gives_the_eager_scores(checkpoint, tmp_path, monkeypatch):
+    path, data = checkpoint
+    common = ["--checkpoint", str(path), "--data", str(data), "--baselines"]
+    main([*common, "--out", str(tmp_path / "eager")])
+    compiled = _compile_without_codegen(monkeypatch)
+    main([*common, "--out", str(tmp_path / "compiled"), "--compile"])
+    assert compiled == [{"fullgraph": True}]
+    for scenario_type in keys.SCENARIO_TYPES:
+        eager, other = (json.loads((tmp_path / run / "test" / "RiskWorld" / "scores" / f"{scenario_type}.json")
+                                   .read_text()) for run in ("eager", "compiled"))  # fmt: skip
+        assert eager.keys() == other.keys()
+        for scenario, frames in eager.items():
+            for frame, actors in frames.items():
+                assert other[scenario][frame].keys() == actors.keys()
+                for actor, score in actors.items():
+                    assert other[scenario][frame][actor] == pytest.approx(score, abs=1e-5)
+    torch._dynamo.reset()

@@ -68,6 +68,7 @@ def evaluate_splits(
     features: str | None = "auto",
     progress: bool = False,
     split_dirs: bool = True,
+    compile: bool = False,
 ) -> dict:
     """RiskWorld (when ``checkpoint`` is given) and the named baselines on each split of ``splits`` with clips.
 
@@ -84,6 +85,8 @@ def evaluate_splits(
         progress: tqdm bar while loading clips.
         split_dirs: write under ``out/{split}/`` and ``out/metrics.json`` as ``{"splits": ...}``; False
             (one split only): directly under ``out``, ``metrics.json`` as ``{method: metrics}``.
+        compile: compile the model (:meth:`~torchrl_riskworld.modules.world_model.RiskWorldModel.compile`:
+            ``torch.compile``, fullgraph, its dense path); the scores equal the eager ones to float tolerance.
 
     Returns:
         ``{split: {method: {type: metrics, "all": {"f1": ...}}}}``.
@@ -96,6 +99,8 @@ def evaluate_splits(
     if checkpoint is not None:
         model, cfg, eta = model_from_checkpoint(checkpoint)
         features = resolve_features(checkpoint, cfg, features)
+        if compile:
+            model.compile()
 
         def first(split: str, where: Path | None) -> dict:
             return {
@@ -157,6 +162,12 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--features", default="auto", help="feature-cache tag ('auto': the checkpoint's; 'none': no features)"
     )
+    parser.add_argument(
+        "--compile",
+        action="store_true",
+        help="torch.compile the model (fullgraph, every candidate slot computed; the first batches wait for "
+        "the compiler)",
+    )
     return add_verbose_flag(parser)
 
 
@@ -176,6 +187,7 @@ def main(argv: list[str] | None = None) -> int:
         perception=args.perception,
         batch_size=args.batch_size,
         features=None if args.features == "none" else args.features,
+        compile=args.compile,
     )
     print(riskbench_tables(results))
     if args.out is not None:
