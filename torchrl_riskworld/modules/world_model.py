@@ -101,6 +101,17 @@ class RiskWorldModel(TensorDictSequential):
 
         Sets ``dense`` on the encoder, the rollout and the heads (the multi-horizon decoder of the
         "w/o future rollout" ablation is dense already).
+
+        Examples:
+            >>> import torch
+            >>> from torchrl_riskworld import RiskWorldConfig, make_dummy_batch, make_riskworld
+            >>> cfg = RiskWorldConfig.tiny()
+            >>> model = make_riskworld(cfg).eval()
+            >>> td = make_dummy_batch(cfg, batch_size=[3], generator=torch.Generator().manual_seed(0))
+            >>> packed = model(td.clone())["pred", "risk_logit"]
+            >>> dense = model.set_dense(True)(td.clone())["pred", "risk_logit"]
+            >>> model.dense, torch.allclose(dense, packed, atol=1e-6)
+            (True, True)
         """
         for stage in (self.encoder, self.rollout, self.heads):
             if hasattr(stage.module, "dense"):
