@@ -15,6 +15,9 @@ and :func:`choose_threshold` picks η on a split (validation) to maximise the mi
 the four scenario types, with the same counting rules as
 :func:`~torchrl_riskworld.evaluation.metrics.evaluate_type`.
 
+A model compiled with ``RiskWorldModel.compile`` (``--compile`` of the evaluation CLI) gives the
+same scores to float tolerance; the last, smaller batch of windows recompiles it once.
+
 A non-finite risk logit of a valid candidate, or a non-finite score given to
 :func:`threshold_predictions`, raises :class:`NonFiniteScoreError`: NaN would otherwise compare
 below every η and count as "not risky".
