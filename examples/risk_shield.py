@@ -10,8 +10,8 @@
 2. Base policy: highway-env's IDM/MOBIL ego as the recipe placed it (action ``follow``), or any
    TensorDict policy passed to :func:`evaluate` (it writes ``"action"``, one of
    :data:`torchrl_riskworld.rl.ACTIONS`). In collision scenes the IDM ego is scripted to miss the actor.
-3. Shield (:class:`RiskShield`): when the monitor flags an object (σ(r) ≥ η) whose time-to-risk is
-   below ``--ttr-threshold``, it overrides the base action: ``brake`` for such an object ahead of
+3. Shield (:class:`~torchrl_riskworld.rl.shield.RiskShield`): when the monitor flags an object
+   (σ(r) ≥ η) whose time-to-risk is below ``--ttr-threshold``, it overrides the base action: ``brake`` for such an object ahead of
    the ego, ``keep_lane`` for one beside or behind it (braking would not help there).
 4. Every scene runs twice, without and with the shield (same seed: the same scene), and the script
    prints per scenario type the collision rate, the mean ego speed over all frames driven and the
@@ -30,7 +30,6 @@ from pathlib import Path
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import step_mdp
 from tqdm import tqdm
@@ -40,7 +39,8 @@ from torchrl_riskworld.cli import dataclass_parser, run_main
 from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.scenarios.episode import SCENARIO_MODULES
 from torchrl_riskworld.data.scenarios.roads import FAMILIES
-from torchrl_riskworld.rl import BRAKE, FOLLOW, KEEP_LANE, RiskMonitor, make_highway_env
+from torchrl_riskworld.rl import FOLLOW, RiskMonitor, make_highway_env
+from torchrl_riskworld.rl.shield import RiskShield
 
 
 @dataclass
@@ -90,34 +90,6 @@ def parse_args(argv: list[str] | None = None) -> Args:
     if args.checkpoint is not None and not Path(args.checkpoint).is_file():
         parser.error(f"--checkpoint {args.checkpoint}: no such file")
     return args
-
-
-class RiskShield(TensorDictModuleBase):
-    """Override the base ``"action"`` when the monitor flags an object with a short time-to-risk.
-
-    Urgent objects: flagged (``("monitor", "flag")``) with ``("monitor", "ttr")`` below
-    ``ttr_threshold`` [s]. Any urgent object ahead of the ego (ego-frame x > 0) → ``brake``;
-    otherwise any urgent object (beside or behind) → ``keep_lane``; otherwise the base action.
-
-    Shapes:
-        action [*B]; flag, ttr [*B, N]; ("objects", "state") [*B, N, F_obj]. Writes action [*B].
-    """
-
-    def __init__(self, ttr_threshold: float):
-        super().__init__()
-        self.ttr_threshold = float(ttr_threshold)
-        self.in_keys = ["action", keys.MONITOR_FLAG, keys.MONITOR_TTR, keys.OBJECT_STATE]
-        self.out_keys = ["action"]
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        urgent = tensordict.get(keys.MONITOR_FLAG) & (
-            tensordict.get(keys.MONITOR_TTR) < self.ttr_threshold
-        )  # [*B, N]
-        ahead = tensordict.get(keys.OBJECT_STATE)[..., keys.OBJECT_STATE_FIELDS.index("x")] > 0.0  # [*B, N]
-        brake, keep = (urgent & ahead).any(-1), urgent.any(-1)
-        action = tensordict.get("action")
-        action = torch.where(brake, BRAKE, torch.where(keep, KEEP_LANE, action))
-        return tensordict.set("action", action)
 
 
 def follow_idm(tensordict: TensorDictBase) -> TensorDictBase:

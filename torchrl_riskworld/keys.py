@@ -89,6 +89,7 @@ IMAGINED_CURVE = (IMAGINATION, "curve")  # [*B, N] σ(R̂_{t+k}) in [0, 1]
 IMAGINED_RISK = (IMAGINATION, "risk")  # [*B, N] σ(f_pool(mean_{j≤k} h_j)) in [0, 1]
 IMAGINED_CONTACT = (IMAGINATION, "contact")  # [*B, N] bool, decoded box overlaps the ego's
 IMAGINED_FOOTPRINT = (IMAGINATION, "footprint")  # [*B, N, 3] length, width [m], heading at t [rad]
+IMAGINED_COMMANDS = (IMAGINATION, "commands")  # [*B, C, A] ego action imagined for each env command (rl.policy)
 
 # --- window bookkeeping (written by the data pipeline, read by evaluation) --------------------
 WINDOW = "window"

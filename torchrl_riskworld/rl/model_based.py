@@ -64,7 +64,7 @@ from collections.abc import Sequence
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModule
+from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from torch import Tensor, nn
 from torchrl.data import Binary, Bounded, Categorical, Composite, Unbounded
 from torchrl.envs.model_based import ModelBasedEnvBase
@@ -306,6 +306,10 @@ class ObjectImaginationEnv(ModelBasedEnvBase):
         action_low, action_high: bounds of the ego action, one per ``keys.EGO_ACTION_FIELDS``.
         progress_weight, risk_weight, collision_penalty: the reward (:class:`ImaginationReward`).
         ego_length, ego_width: the ego's footprint [m] for the contact check.
+        reward_module: a TensorDict module reading the imagined step and writing ``reward``,
+            ``terminated``, ``truncated`` and ``done`` [*B, 1], used instead of :class:`ImaginationReward`
+            (the weights above are then ignored; it decides truncation, e.g.
+            :class:`~torchrl_riskworld.rl.policy.PolicyReward`).
         device: torch device of the env (default: the model's).
 
     Shapes:
@@ -327,6 +331,7 @@ class ObjectImaginationEnv(ModelBasedEnvBase):
         collision_penalty: float = 100.0,
         ego_length: float = EGO_LENGTH,
         ego_width: float = EGO_WIDTH,
+        reward_module: TensorDictModuleBase | None = None,
         device: torch.device | str | None = None,
     ):
         if device is None:
@@ -357,7 +362,9 @@ class ObjectImaginationEnv(ModelBasedEnvBase):
                 in_keys=_STEP_IN,
                 out_keys=_STEP_OUT,
             ),
-            TensorDictModule(
+            reward_module
+            if reward_module is not None
+            else TensorDictModule(
                 ImaginationReward(progress_weight=progress_weight, risk_weight=risk_weight,
                                   collision_penalty=collision_penalty, max_steps=max_steps),  # fmt: skip
                 in_keys=_REWARD_IN,

@@ -1,0 +1,52 @@
+"""A risk shield: override a driving policy's command when RiskWorld's monitor flags an urgent object.
+
+:class:`RiskShield` reads :class:`~torchrl_riskworld.rl.transforms.RiskMonitor`'s outputs and the
+base policy's ``"action"`` (one of ``rl.env.ACTIONS``) and brakes for an urgent object ahead, keeps
+the lane for one beside or behind. ``examples/risk_shield.py`` evaluates it; ``docs/rl.md`` has its numbers.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from torchrl_riskworld import keys
+from torchrl_riskworld.rl.env import BRAKE, KEEP_LANE
+
+
+class RiskShield(TensorDictModuleBase):
+    """Override the base ``"action"`` when the monitor flags an object with a short time-to-risk.
+
+    Urgent objects: flagged (``("monitor", "flag")``) with ``("monitor", "ttr")`` below
+    ``ttr_threshold`` [s]. Any urgent object ahead of the ego (ego-frame x > 0) → ``brake``;
+    otherwise any urgent object (beside or behind) → ``keep_lane``; otherwise the base action.
+
+    Shapes:
+        action [*B]; flag, ttr [*B, N]; ("objects", "state") [*B, N, F_obj]. Writes action [*B].
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_riskworld import keys
+        >>> state = torch.zeros(2, 1, len(keys.OBJECT_STATE_FIELDS))
+        >>> state[0, 0, 0], state[1, 0, 0] = 10.0, -10.0  # ahead, behind
+        >>> td = TensorDict({"action": torch.zeros(2, dtype=torch.int64), keys.MONITOR_FLAG: torch.ones(2, 1, dtype=torch.bool),
+        ...                  keys.MONITOR_TTR: torch.full((2, 1), 0.5), keys.OBJECT_STATE: state}, [2])
+        >>> RiskShield(ttr_threshold=1.5)(td)["action"]  # brake, keep_lane
+        tensor([1, 2])
+    """
+
+    def __init__(self, ttr_threshold: float):
+        super().__init__()
+        self.ttr_threshold = float(ttr_threshold)
+        self.in_keys = ["action", keys.MONITOR_FLAG, keys.MONITOR_TTR, keys.OBJECT_STATE]
+        self.out_keys = ["action"]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        urgent = tensordict.get(keys.MONITOR_FLAG) & (tensordict.get(keys.MONITOR_TTR) < self.ttr_threshold)  # [*B, N]
+        ahead = tensordict.get(keys.OBJECT_STATE)[..., keys.OBJECT_STATE_FIELDS.index("x")] > 0.0  # [*B, N]
+        brake, keep = (urgent & ahead).any(-1), urgent.any(-1)
+        action = tensordict.get("action")
+        action = torch.where(brake, BRAKE, torch.where(keep, KEEP_LANE, action))
+        return tensordict.set("action", action)
