@@ -443,8 +443,8 @@ def train_imagination_policy(
             value_losses["loss_value"].backward()
             nn.utils.clip_grad_norm_(value.parameters(), grad_clip)
             value_optim.step()
-            share = imagined.get("action").reshape(-1, len(ACTIONS)).mean(0)  # [C]
-            log = {"loss_actor": float(losses["loss_actor"]), "loss_value": float(value_losses["loss_value"]),
+            share = imagined.get("action").detach().reshape(-1, len(ACTIONS)).mean(0)  # [C]
+            log = {"loss_actor": float(losses["loss_actor"].detach()), "loss_value": float(value_losses["loss_value"].detach()),
                    "reward": float(imagined.get(("next", "reward")).mean()),
                    **{f"share_{name}": float(share[i]) for i, name in enumerate(ACTIONS)}}  # fmt: skip
             history.append(log)
