@@ -5,6 +5,10 @@
 - :class:`RiskMonitor` (:mod:`.transforms`): a transform writing per-object risk at every step;
 - :class:`ObjectImaginationEnv` (:mod:`.model_based`): the object RSSM as a TorchRL model-based env,
   every candidate imagined forward under the agent's actions, and :func:`score_action_sequences` for MPC;
+- :mod:`.policy`: a policy over the env's commands learned in the imagination with TorchRL's Dreamer
+  actor / value losses, and command adapters for TorchRL's CEM / MPPI planners;
+- :mod:`.shield`: :class:`~.shield.RiskShield`, overriding a policy when the monitor flags an urgent object;
+- :mod:`.closed_loop`: closed-loop episodes of command policies, summarised with 95 % intervals;
 - :mod:`.world`: the world-frame rows of an observation, to and from the clip format.
 """
 
