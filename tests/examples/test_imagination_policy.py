@@ -48,7 +48,7 @@ def test_trains_in_imagination_and_drives_every_policy(tmp_path):
     assert list(rows) == list(script.POLICIES)
     seeds = {name: results["episodes"]["collision"][name][0]["seed"] for name in rows}
     assert set(seeds.values()) == {0}  # every policy drives the same scene
-    for name, row in rows.items():
+    for row in rows.values():
         assert row["episodes"] == 1 and 0.0 <= row["collision_rate"] <= 1.0
         lo, hi = row["collision_rate_ci"]
         assert 0.0 <= lo <= row["collision_rate"] <= hi <= 1.0
