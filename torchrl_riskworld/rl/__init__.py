@@ -5,6 +5,10 @@
 - :class:`RiskMonitor` (:mod:`.transforms`): a transform writing per-object risk at every step;
 - :class:`ObjectImaginationEnv` (:mod:`.model_based`): the object RSSM as a TorchRL model-based env,
   every candidate imagined forward under the agent's actions, and :func:`score_action_sequences` for MPC;
+- :mod:`.policy`: a policy over the env's commands learned in the imagination with TorchRL's Dreamer
+  actor / value losses, and command adapters for TorchRL's CEM / MPPI planners;
+- :mod:`.shield`: :class:`~.shield.RiskShield`, overriding a policy when the monitor flags an urgent object;
+- :mod:`.closed_loop`: closed-loop episodes of command policies, summarised with 95 % intervals;
 - :mod:`.world`: the world-frame rows of an observation, to and from the clip format.
 """
 
@@ -18,6 +22,7 @@ from torchrl_riskworld.rl.env import (
     make_highway_env,
 )
 from torchrl_riskworld.rl.model_based import ObjectImaginationEnv, score_action_sequences
+from torchrl_riskworld.rl.shield import RiskShield
 from torchrl_riskworld.rl.transforms import RiskMonitor
 from torchrl_riskworld.rl.world import FrameHistory, clip_from_world, world_rows
 
@@ -31,6 +36,7 @@ __all__ = [
     "HighwayScenarioEnv",
     "ObjectImaginationEnv",
     "RiskMonitor",
+    "RiskShield",
     "clip_from_world",
     "make_highway_env",
     "score_action_sequences",
