@@ -38,20 +38,22 @@ from torchrl.objectives.value import TDLambdaEstimator
 from torchrl_riskworld import keys, training
 from torchrl_riskworld.checkpoint import model_from_checkpoint
 from torchrl_riskworld.cli import dataclass_parser, run_main
-from torchrl_riskworld.data.atomic import write_json_atomic
-from torchrl_riskworld.data.clips import ClipDataset
-from torchrl_riskworld.rl import FOLLOW, RiskMonitor, make_highway_env
-from torchrl_riskworld.rl.closed_loop import drive_episode, summarise_episodes
-from torchrl_riskworld.rl.model_based import ObjectImaginationEnv
-from torchrl_riskworld.rl.policy import (
+from torchrl_riskworld.data import ClipDataset, write_json_atomic
+from torchrl_riskworld.rl import (
+    FOLLOW,
     CommandImaginationEnv,
     CommandPolicy,
+    FrameHistory,
+    ObjectImaginationEnv,
     PlannerCommandPolicy,
+    RiskMonitor,
+    RiskShield,
+    drive_episode,
+    make_highway_env,
     make_policy_reward,
+    summarise_episodes,
     train_imagination_policy,
 )
-from torchrl_riskworld.rl.shield import RiskShield
-from torchrl_riskworld.rl.world import FrameHistory
 
 POLICIES = ("idm", "shield", "learned", "cem", "mppi")
 

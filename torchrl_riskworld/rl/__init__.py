@@ -12,6 +12,7 @@
 - :mod:`.world`: the world-frame rows of an observation, to and from the clip format.
 """
 
+from torchrl_riskworld.rl.closed_loop import drive_episode, summarise_episodes
 from torchrl_riskworld.rl.env import (
     ACTIONS,
     BRAKE,
@@ -22,12 +23,26 @@ from torchrl_riskworld.rl.env import (
     make_highway_env,
 )
 from torchrl_riskworld.rl.model_based import ObjectImaginationEnv, score_action_sequences
+from torchrl_riskworld.rl.policy import (
+    CommandImaginationEnv,
+    CommandPolicy,
+    PlannerCommandPolicy,
+    make_policy_reward,
+    train_imagination_policy,
+)
 from torchrl_riskworld.rl.shield import RiskShield
 from torchrl_riskworld.rl.transforms import RiskMonitor
 from torchrl_riskworld.rl.world import FrameHistory, clip_from_world, world_rows
 
 __all__ = [
     "ACTIONS",
+    "CommandImaginationEnv",
+    "CommandPolicy",
+    "PlannerCommandPolicy",
+    "drive_episode",
+    "make_policy_reward",
+    "summarise_episodes",
+    "train_imagination_policy",
     "BRAKE",
     "BRAKE_DECELERATION",
     "FOLLOW",
