@@ -13,6 +13,8 @@ from tensordict import TensorDict
 
 from torchrl_riskworld import keys, training
 from torchrl_riskworld.checkpoint import load_checkpoint
+from torchrl_riskworld.data import ClipDataset
+from torchrl_riskworld.data.clip import CorruptClipError
 from torchrl_riskworld.testing import make_dummy_dataset
 
 SCRIPT = Path(__file__).resolve().parents[1] / "examples" / "train_riskworld.py"
@@ -50,17 +52,30 @@ def _nan_speed(name, clip):
     clip.get(keys.CLIP_EGO_SPEED).fill_(math.nan)
 
 
+def test_nan_in_the_data_is_refused_before_it_is_written(tmp_path):
+    # The clip validator refuses non-finite values (tests/data/test_faults.py covers the loading side).
+    with pytest.raises(CorruptClipError, match=r"'ego_track/speed' holds nan"):
+        make_dummy_dataset(tmp_path / "poisoned", num_frames=24, corrupt=_nan_speed)
+
+
 @pytest.mark.slow
-def test_nan_in_the_data_stops_training_with_the_step_and_no_new_checkpoint(tmp_path, monkeypatch, capsys):
-    # Same annotations (same dataset hash), so the poisoned copy resumes the clean run's last.pt.
-    clean = make_dummy_dataset(tmp_path / "clean", num_frames=24)
-    poisoned = make_dummy_dataset(tmp_path / "poisoned", num_frames=24, corrupt=_nan_speed)
+def test_nan_in_a_batch_stops_training_with_the_step_and_no_new_checkpoint(tmp_path, monkeypatch, capsys):
+    # A NaN that reaches a batch all the same (a transform, a bad feature cache read without digests ...).
+    data = make_dummy_dataset(tmp_path / "data", num_frames=24)
     out = tmp_path / "run"
-    common = ["--out", str(out), "--preset", "tiny", "--steps-per-epoch", "3", "--batch-size", "4", "--no-progress",
-              "--logger", ""]  # fmt: skip
-    training.main(["--data", str(clean), *common, "--epochs", "1"])
+    common = ["--data", str(data), "--out", str(out), "--preset", "tiny", "--steps-per-epoch", "3", "--batch-size",
+              "4", "--no-progress", "--logger", ""]  # fmt: skip
+    training.main([*common, "--epochs", "1"])
     before = {name: (out / name).read_bytes() for name in ("best.pt", "last.pt")}
-    argv = ["--data", str(poisoned), *common, "--epochs", "2", "--resume"]
+    clean_sample = ClipDataset.sample
+
+    def poisoned_sample(self, batch_size=None):
+        batch = clean_sample(self, batch_size)
+        batch.get(keys.EGO_STATE)[..., 0] = math.nan
+        return batch
+
+    monkeypatch.setattr(ClipDataset, "sample", poisoned_sample)
+    argv = [*common, "--epochs", "2", "--resume"]
     with pytest.raises(training.NonFiniteTrainingError, match=r"^step 4: non-finite input .*NaN.* in a batch of "
                                                               r"clips \['dummy-"):  # fmt: skip
         training.main(argv)
