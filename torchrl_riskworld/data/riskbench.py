@@ -497,24 +497,87 @@ def load_riskbench_scenario(
     if "ego_id" not in attributes:
         raise CorruptClipError(f"{attr_path}: no 'ego_id'")
     ego_id = _integer(attributes["ego_id"], str(attr_path), "ego_id")
-    interactor_id = attributes.get("interactor_id")
+    frames, ego_files, actor_files, unpaired = _paired_frames(scenario_dir, where_scenario)
 
+    ego = _read_ego(frames, ego_files, groups["vehicle"].get(str(ego_id)), attr_path)
+    tracks, obstacle_frames = _read_tracks(frames, actor_files, ego_id, groups, attr_path)
+    obstacles = _read_obstacles(scenario_dir, scenario_type, groups, attr_path, tracks, obstacle_frames, where_scenario)
+    slot_ids = (
+        sorted(i for i, tr in tracks.items() if tr.kind == "vehicle")
+        + sorted(i for i, tr in tracks.items() if tr.kind == "pedestrian")
+        + sorted(obstacles)
+    )
+    actors = _actor_arrays(slot_ids, len(frames), tracks, obstacles, obstacle_frames, groups)
+    box, box_visible, unmatched = _read_boxes(scenario_dir / "bbox.json", frames, slot_ids)
+    risk_actor_ids = _match_risk_ids(gt_risk, slot_ids, meta.path("GT_risk", scenario_type), where_scenario)
+
+    extra: dict = {
+        "basic": basic,
+        "variant": variant,
+        "source_dir": str(scenario_dir),
+        "ego_id": ego_id,
+        "interactor_id": attributes.get("interactor_id") if isinstance(attributes.get("interactor_id"), int | str) else None,
+        "gt_risk_ids": gt_risk,
+        "unmatched_box_ids": sorted(unmatched),
+        "unpaired_frames": unpaired,
+        "has_rgb": (scenario_dir / "rgb" / "front").is_dir(),
+    }
+    event_interval = window
+    if scenario_type == "collision":
+        impact, extra["collision_actor_id"], extra["collision_actor_type"] = _read_collision(scenario_dir)
+        event_interval = [impact, impact]
+    map_name = map_of(basic)
+    try:
+        annotation = ClipAnnotation(
+            name=key,
+            scenario_type=scenario_type,
+            risk_actor_ids=risk_actor_ids,
+            event_interval=event_interval,
+            behavior_window=window,
+            critical_frame=critical,
+            road_family="carla",
+            layout_id=map_name,
+            split=riskbench_split(map_name),
+            fps=FPS,
+            source="riskbench",
+            extra=extra,
+        )
+    except ValueError as err:
+        raise CorruptClipError(f"{where_scenario}: inconsistent annotation ({err})") from err
+
+    T, M = len(frames), len(slot_ids)
+    td = TensorDict(batch_size=[T])
+    td.set(keys.CLIP_FRAME, torch.tensor(frames, dtype=torch.int64))
+    for key_name, values in ego.items():
+        td.set(key_name, torch.tensor(values, dtype=torch.float32))
+    td.set(keys.CLIP_ACTOR_ID, torch.tensor(slot_ids, dtype=torch.int64).reshape(1, M).expand(T, M).clone())
+    for key_name, values in actors.items():
+        td.set(key_name, torch.from_numpy(values))
+    td.set(keys.CLIP_ACTOR_BOX, torch.from_numpy(box))
+    td.set(keys.CLIP_ACTOR_BOX_VISIBLE, torch.from_numpy(box_visible))
+    validate_clip(td, annotation, where=where_scenario)
+    return td, annotation
+
+
+def _paired_frames(scenario_dir: Path, where: str) -> tuple[list[int], dict, dict, list[int]]:
+    # The frames with both an ego_data/ and an actors_data/ file (consecutive), their files, and the unpaired ones.
     ego_files = _frame_files(scenario_dir / "ego_data")
     actor_files = _frame_files(scenario_dir / "actors_data")
     frames = sorted(ego_files.keys() & actor_files.keys())
     unpaired = sorted(ego_files.keys() ^ actor_files.keys())
     if not frames:
-        raise CorruptClipError(f"{where_scenario}: no frame has both an ego_data/ and an actors_data/ file")
+        raise CorruptClipError(f"{where}: no frame has both an ego_data/ and an actors_data/ file")
     gaps = sorted(set(range(frames[0], frames[-1] + 1)) - set(frames))
     if gaps:
-        raise CorruptClipError(
-            f"{where_scenario}: frames {frames[0]}..{frames[-1]} are not consecutive (missing {gaps[:10]})"
-        )
-    T = len(frames)
+        raise CorruptClipError(f"{where}: frames {frames[0]}..{frames[-1]} are not consecutive (missing {gaps[:10]})")
+    return frames, ego_files, actor_files, unpaired
 
-    # --- ego ---
-    ego_attr = groups["vehicle"].get(str(ego_id))
-    ego_xy, ego_heading, ego_speed, ego_acc, ego_yaw_rate, ego_length, ego_width = ([] for _ in range(7))
+
+def _read_ego(frames: list[int], ego_files: dict[int, Path], ego_attr: dict | None, attr_path: Path) -> dict:
+    """The ego track, ``{keys.CLIP_EGO_*: [T] or [T, 2] list}``, from ``ego_data/`` (world frame)."""
+    out: dict = {key: [] for key in (keys.CLIP_EGO_XY, keys.CLIP_EGO_HEADING, keys.CLIP_EGO_SPEED,
+                                     keys.CLIP_EGO_ACCELERATION, keys.CLIP_EGO_YAW_RATE, keys.CLIP_EGO_LENGTH,
+                                     keys.CLIP_EGO_WIDTH)}  # fmt: skip
     for frame in frames:
         path = ego_files[frame]
         record = _expect_dict(_read_json(path), str(path), "the ego record")
@@ -527,16 +590,22 @@ def load_riskbench_scenario(
         size = _cord_size(record, (x, y, 0.0), str(path)) or _extent_size(ego_attr, str(attr_path))
         if size is None:
             raise CorruptClipError(f"{path}: no usable ego size (cord_bounding_box nor actor_attribute extent)")
-        ego_xy.append(carla_to_world_xy(x, y))
-        ego_heading.append(heading)
-        ego_speed.append(speed)
         ax, ay = carla_to_world_xy(ax, ay)
-        ego_acc.append(ax * math.cos(heading) + ay * math.sin(heading))
-        ego_yaw_rate.append(carla_yaw_rate(wz))
-        ego_length.append(size[0])
-        ego_width.append(size[1])
+        out[keys.CLIP_EGO_XY].append(carla_to_world_xy(x, y))
+        out[keys.CLIP_EGO_HEADING].append(heading)
+        out[keys.CLIP_EGO_SPEED].append(speed)
+        out[keys.CLIP_EGO_ACCELERATION].append(ax * math.cos(heading) + ay * math.sin(heading))
+        out[keys.CLIP_EGO_YAW_RATE].append(carla_yaw_rate(wz))
+        out[keys.CLIP_EGO_LENGTH].append(size[0])
+        out[keys.CLIP_EGO_WIDTH].append(size[1])
+    return out
 
-    # --- dynamic actors, one pass over actors_data ---
+
+def _read_tracks(frames: list[int], actor_files: dict[int, Path], ego_id: int, groups: dict,
+                 attr_path: Path) -> tuple[dict[int, _Track], dict[int, list[int]]]:  # fmt: skip
+    """Vehicles' and pedestrians' tracks (the ego and traffic lights left out), in one pass over ``actors_data/``,
+    and the frame indices at which each obstacle is listed."""
+    T = len(frames)
     tracks: dict[int, _Track] = {}
     obstacle_frames: dict[int, list[int]] = {}  # obstacle id -> frame indices whose actors_data lists it
     for t, frame in enumerate(frames):
@@ -576,8 +645,12 @@ def load_riskbench_scenario(
             track.heading[t] = heading
             track.velocity[t] = velocity
             track.size[t] = size
+    return tracks, obstacle_frames
 
-    # --- static obstacles ---
+
+def _read_obstacles(scenario_dir: Path, scenario_type: str, groups: dict, attr_path: Path, tracks: dict,
+                    obstacle_frames: dict, where_scenario: str) -> dict:  # fmt: skip
+    """``{obstacle id: ((x, y), heading, (length, width))}`` from ``obstacle_info.json``, else ``actor_attribute.json``."""
     info_path = scenario_dir / "obstacle_info.json"
     if scenario_type == "obstacle" or info_path.exists():
         obstacle_info = _expect_dict(_read_json(info_path), str(info_path), "the file")
@@ -602,13 +675,12 @@ def load_riskbench_scenario(
         if size is None:
             raise CorruptClipError(f"{attr_path}: obstacle {actor_id} has no bounding_box.extent")
         obstacles[actor_id] = (carla_to_world_xy(x, y), heading, size)
+    return obstacles
 
-    # --- slots and tensors ---
-    slot_ids = (
-        sorted(i for i, tr in tracks.items() if tr.kind == "vehicle")
-        + sorted(i for i, tr in tracks.items() if tr.kind == "pedestrian")
-        + sorted(obstacles)
-    )
+
+def _actor_arrays(slot_ids: list[int], T: int, tracks: dict, obstacles: dict, obstacle_frames: dict,
+                  groups: dict) -> dict:  # fmt: skip
+    """The actor keys of the clip, ``{keys.CLIP_ACTOR_*: numpy [T, M, ...]}``, zeros where an actor is absent."""
     M = len(slot_ids)
     present = np.zeros((T, M), dtype=bool)
     xy = np.zeros((T, M, 2), dtype=np.float32)
@@ -642,15 +714,29 @@ def load_riskbench_scenario(
         else:
             longest = max(size[0] for size in track.size if size is not None)
             category[:, m] = _CATEGORY[vehicle_category(groups["vehicle"].get(str(actor_id)), longest)]
+    return {
+        keys.CLIP_ACTOR_PRESENT: present, keys.CLIP_ACTOR_XY: xy, keys.CLIP_ACTOR_HEADING: heading,
+        keys.CLIP_ACTOR_VELOCITY: velocity, keys.CLIP_ACTOR_LENGTH: length, keys.CLIP_ACTOR_WIDTH: width,
+        keys.CLIP_ACTOR_CATEGORY: category,
+    }  # fmt: skip
 
-    # --- boxes ---
-    bbox_path = scenario_dir / "bbox.json"
-    bbox_raw = _expect_dict(_read_json(bbox_path), str(bbox_path), "the file")
-    bbox_by_frame = {_integer(k, str(bbox_path), "frame key"): v for k, v in bbox_raw.items()}
-    exact = {actor_id: m for m, actor_id in enumerate(slot_ids)}
+
+def _slots_by_modulo(slot_ids: list[int]) -> dict[int, list[int]]:
+    # id % 65536 -> the slots of the actors with that 16-bit id (RiskBench compares ids modulo 65536)
     by_modulo: dict[int, list[int]] = {}
     for m, actor_id in enumerate(slot_ids):
         by_modulo.setdefault(actor_id % ID_MODULO, []).append(m)
+    return by_modulo
+
+
+def _read_boxes(bbox_path: Path, frames: list[int], slot_ids: list[int]) -> tuple[np.ndarray, np.ndarray, set[int]]:
+    """``bbox.json``'s boxes per frame and slot (matched by id, else by id modulo 65536), their
+    visibility, and the box ids matching no slot. Shapes: [T, M, 4], [T, M]."""
+    bbox_raw = _expect_dict(_read_json(bbox_path), str(bbox_path), "the file")
+    bbox_by_frame = {_integer(k, str(bbox_path), "frame key"): v for k, v in bbox_raw.items()}
+    exact = {actor_id: m for m, actor_id in enumerate(slot_ids)}
+    by_modulo = _slots_by_modulo(slot_ids)
+    T, M = len(frames), len(slot_ids)
     box = np.zeros((T, M, 4), dtype=np.float32)
     box_visible = np.zeros((T, M), dtype=bool)
     unmatched: set[int] = set()
@@ -675,9 +761,12 @@ def load_riskbench_scenario(
                 continue
             box[t, m] = (x1, y1, x2, y2)
             box_visible[t, m] = True
+    return box, box_visible, unmatched
 
-    # --- annotation ---
-    gt_path = meta.path("GT_risk", scenario_type)
+
+def _match_risk_ids(gt_risk: list[int], slot_ids: list[int], gt_path: Path, where_scenario: str) -> list[int]:
+    """``GT_risk``'s ids as the clip's actor ids: exact, else the one actor equal modulo 65536 (RiskBench's rule)."""
+    exact, by_modulo = set(slot_ids), _slots_by_modulo(slot_ids)
     risk_actor_ids: list[int] = []
     for gt_id in gt_risk:
         if gt_id in exact:
@@ -697,69 +786,16 @@ def load_riskbench_scenario(
             match = candidates[0]
         if match not in risk_actor_ids:
             risk_actor_ids.append(match)
+    return risk_actor_ids
 
-    extra: dict = {
-        "basic": basic,
-        "variant": variant,
-        "source_dir": str(scenario_dir),
-        "ego_id": ego_id,
-        "interactor_id": interactor_id if isinstance(interactor_id, int | str) else None,
-        "gt_risk_ids": gt_risk,
-        "unmatched_box_ids": sorted(unmatched),
-        "unpaired_frames": unpaired,
-        "has_rgb": (scenario_dir / "rgb" / "front").is_dir(),
-    }
-    event_interval = window
-    if scenario_type == "collision":
-        col_path = scenario_dir / "collision_frame.json"
-        collision = _expect_dict(_read_json(col_path), str(col_path), "the file")
-        if "frame" not in collision:
-            raise CorruptClipError(f"{col_path}: no 'frame'")
-        impact = _integer(collision["frame"], str(col_path), "frame")
-        event_interval = [impact, impact]
-        extra["collision_actor_id"] = collision.get("id")
-        extra["collision_actor_type"] = collision.get("type")
 
-    map_name = map_of(basic)
-    try:
-        annotation = ClipAnnotation(
-            name=key,
-            scenario_type=scenario_type,
-            risk_actor_ids=risk_actor_ids,
-            event_interval=event_interval,
-            behavior_window=window,
-            critical_frame=critical,
-            road_family="carla",
-            layout_id=map_name,
-            split=riskbench_split(map_name),
-            fps=FPS,
-            source="riskbench",
-            extra=extra,
-        )
-    except ValueError as err:
-        raise CorruptClipError(f"{where_scenario}: inconsistent annotation ({err})") from err
-
-    td = TensorDict(batch_size=[T])
-    td.set(keys.CLIP_FRAME, torch.tensor(frames, dtype=torch.int64))
-    td.set(keys.CLIP_EGO_XY, torch.tensor(ego_xy, dtype=torch.float32))
-    td.set(keys.CLIP_EGO_HEADING, torch.tensor(ego_heading, dtype=torch.float32))
-    td.set(keys.CLIP_EGO_SPEED, torch.tensor(ego_speed, dtype=torch.float32))
-    td.set(keys.CLIP_EGO_ACCELERATION, torch.tensor(ego_acc, dtype=torch.float32))
-    td.set(keys.CLIP_EGO_YAW_RATE, torch.tensor(ego_yaw_rate, dtype=torch.float32))
-    td.set(keys.CLIP_EGO_LENGTH, torch.tensor(ego_length, dtype=torch.float32))
-    td.set(keys.CLIP_EGO_WIDTH, torch.tensor(ego_width, dtype=torch.float32))
-    td.set(keys.CLIP_ACTOR_ID, torch.tensor(slot_ids, dtype=torch.int64).reshape(1, M).expand(T, M).clone())
-    td.set(keys.CLIP_ACTOR_PRESENT, torch.from_numpy(present))
-    td.set(keys.CLIP_ACTOR_XY, torch.from_numpy(xy))
-    td.set(keys.CLIP_ACTOR_HEADING, torch.from_numpy(heading))
-    td.set(keys.CLIP_ACTOR_VELOCITY, torch.from_numpy(velocity))
-    td.set(keys.CLIP_ACTOR_LENGTH, torch.from_numpy(length))
-    td.set(keys.CLIP_ACTOR_WIDTH, torch.from_numpy(width))
-    td.set(keys.CLIP_ACTOR_CATEGORY, torch.from_numpy(category))
-    td.set(keys.CLIP_ACTOR_BOX, torch.from_numpy(box))
-    td.set(keys.CLIP_ACTOR_BOX_VISIBLE, torch.from_numpy(box_visible))
-    validate_clip(td, annotation, where=where_scenario)
-    return td, annotation
+def _read_collision(scenario_dir: Path) -> tuple[int, object, object]:
+    # collision_frame.json: (impact frame, the actor's id, its type)
+    col_path = scenario_dir / "collision_frame.json"
+    collision = _expect_dict(_read_json(col_path), str(col_path), "the file")
+    if "frame" not in collision:
+        raise CorruptClipError(f"{col_path}: no 'frame'")
+    return _integer(collision["frame"], str(col_path), "frame"), collision.get("id"), collision.get("type")
 
 
 # --- a whole copy ------------------------------------------------------------------------------
