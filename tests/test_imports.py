@@ -21,13 +21,14 @@ ALLOWED = {
     "geometry": set(),
     "runtime": set(),
     "cli": set(),
+    "lazy": set(),
     "modules": {"keys", "geometry", "modules"},
     "objectives": {"keys", "objectives"},
-    "data": {"cli", "keys", "geometry", "data"},  # cli: only the __main__ blocks
+    "data": {"cli", "keys", "geometry", "lazy", "data"},  # cli: only the __main__ blocks
     "cache_backbones": {"keys", "geometry", "modules", "data"},  # loaded by name by data.features.main
     "testing": {"keys", "geometry", "data"},
     "checkpoint": {"keys", "config", "geometry", "modules", "objectives", "data"},
-    "evaluation": {"cli", "keys", "config", "geometry", "runtime", "modules", "objectives", "data", "checkpoint", "evaluation"},
+    "evaluation": {"cli", "lazy", "keys", "config", "geometry", "runtime", "modules", "objectives", "data", "checkpoint", "evaluation"},
     "rl": {"keys", "config", "geometry", "runtime", "modules", "objectives", "data", "checkpoint", "evaluation", "rl"},
     "training": {"cli", "keys", "config", "geometry", "modules", "objectives", "data", "checkpoint", "evaluation", "rl"},
     "demo": {"cli", "keys", "config", "geometry", "modules", "objectives", "data", "checkpoint", "evaluation", "rl", "training"},

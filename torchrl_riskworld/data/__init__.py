@@ -8,7 +8,7 @@ The names below are imported on first use (``from torchrl_riskworld.data import 
 find a command imported by its package before it runs it.
 """
 
-from importlib import import_module
+from torchrl_riskworld.lazy import lazy_exports
 
 # The public names, by the module that defines them.
 _EXPORTS = {
@@ -29,18 +29,4 @@ _EXPORTS = {
     "scenarios.episode": ("SCENARIO_MODULES", "GenerationFailed", "generate_clip"),
     "scenarios.roads": ("FAMILIES", "layouts_in"),
 }
-_MODULE_OF = {name: module for module, names in _EXPORTS.items() for name in names}
-
-__all__ = sorted(_MODULE_OF)
-
-
-def __getattr__(name: str):
-    if name not in _MODULE_OF:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(import_module(f".{_MODULE_OF[name]}", __package__), name)
-    globals()[name] = value  # looked up once
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted({*globals(), *__all__})
+__all__, __getattr__, __dir__ = lazy_exports(__package__, _EXPORTS)

@@ -5,7 +5,7 @@ predict_clips``): most modules here are also commands (``python -m torchrl_riskw
 and ``python -m`` must not find a command imported by its package before it runs it.
 """
 
-from importlib import import_module
+from torchrl_riskworld.lazy import lazy_exports
 
 # The public names, by the module that defines them: the evaluation core first (metrics, pairs,
 # baselines, causal prediction), then the paper's experiment layer built on it.
@@ -24,18 +24,4 @@ _EXPORTS = {
                "calibration_table", "distance_table", "metrics_by_split", "reliability_table", "riskbench_tables",
                "separation_table", "targets_table", "threshold_table", "uncertainty_table"),
 }
-_MODULE_OF = {name: module for module, names in _EXPORTS.items() for name in names}
-
-__all__ = sorted(_MODULE_OF)
-
-
-def __getattr__(name: str):
-    if name not in _MODULE_OF:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(import_module(f".{_MODULE_OF[name]}", __package__), name)
-    globals()[name] = value  # looked up once
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted({*globals(), *__all__})
+__all__, __getattr__, __dir__ = lazy_exports(__package__, _EXPORTS)
