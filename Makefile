@@ -24,7 +24,7 @@ lint: venv
 	$(VENV)/bin/ruff check .
 
 demo: venv
-	$(PY) -m torchrl_riskworld.demo --out runs/demo
+	$(PY) -m torchrl_riskworld.experiments demo --out runs/demo
 
 bench: venv
 	$(PY) benchmarks/bench_model.py

@@ -5,7 +5,7 @@
     python examples/ablations.py ...                                  # rerun: finished variants are skipped
 
 Each variant (a key of ``torchrl_riskworld.ABLATIONS``) is trained by
-:func:`torchrl_riskworld.training.main` with ``--ablation NAME`` and the same data, preset, epochs,
+:func:`torchrl_riskworld.experiments.train_riskworld` with ``ablation=NAME`` and the same data, preset, epochs,
 batch size, steps per epoch, features and seed, into ``OUT/NAME/train``; its best checkpoint (by
 validation F1, with the η chosen on validation) is evaluated on the test split by
 :func:`torchrl_riskworld.evaluation.__main__.evaluate` (no baselines) into ``OUT/NAME/eval``.
@@ -28,12 +28,18 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from torchrl_riskworld import ABLATIONS, training
+from torchrl_riskworld import ABLATIONS
 from torchrl_riskworld.checkpoint import load_checkpoint
 from torchrl_riskworld.cli import dataclass_parser, run_main
 from torchrl_riskworld.data import TEST_SPLITS, write_json_atomic, write_text_atomic
-from torchrl_riskworld.evaluation import ABLATION_LABELS, ablation_table
 from torchrl_riskworld.evaluation.__main__ import METHOD, evaluate
+from torchrl_riskworld.experiments import (
+    ABLATION_LABELS,
+    TrainArgs,
+    ablation_table,
+    make_config,
+    train_riskworld,
+)
 
 
 @dataclass
@@ -61,15 +67,11 @@ def parse_args(argv: list[str] | None = None) -> Args:
     return Args(**vars(parser.parse_args(argv)))
 
 
-def train_argv(args: Args, name: str) -> list[str]:
-    """The ``training.main`` arguments of one variant: the shared settings plus ``--ablation NAME``."""
-    argv = ["--data", args.data, "--out", str(Path(args.out) / name / "train"), "--preset", args.preset,
-            "--ablation", name, "--features", args.features, "--seed", str(args.seed),
-            "--progress" if args.progress else "--no-progress"]  # fmt: skip
-    for option in ("epochs", "horizon", "batch_size", "steps_per_epoch"):
-        if getattr(args, option) is not None:
-            argv += ["--" + option.replace("_", "-"), str(getattr(args, option))]
-    return argv
+def train_args(args: Args, name: str) -> TrainArgs:
+    """The training options of one variant: the shared settings plus ``ablation=NAME``."""
+    return TrainArgs(data=args.data, out=str(Path(args.out) / name / "train"), preset=args.preset, ablation=name,
+                     features=args.features, seed=args.seed, progress=args.progress, epochs=args.epochs,
+                     horizon=args.horizon, batch_size=args.batch_size, steps_per_epoch=args.steps_per_epoch)  # fmt: skip
 
 
 def settings(args: Args) -> dict:
@@ -95,8 +97,8 @@ def effective_config(cfg):
 
 def run_variant(args: Args, name: str) -> dict:
     """Train (or resume, or skip when finished) and evaluate one variant; returns its test metrics."""
-    argv = train_argv(args, name)
-    epochs = training.make_config(training.parse_args(argv)).epochs
+    options = train_args(args, name)
+    epochs = make_config(options).epochs
     run = Path(args.out) / name
     eval_dir = run / f"eval{split_suffix(args.split)}"
     last, best, metrics_path = run / "train" / "last.pt", run / "train" / "best.pt", eval_dir / "metrics.json"
@@ -105,15 +107,19 @@ def run_variant(args: Args, name: str) -> dict:
         print(f"{name}: finished before, skipped")
         return json.loads(metrics_path.read_text())[METHOD]
     if not trained:
-        training.main(argv + (["--resume"] if last.is_file() else []))
+        train_riskworld(dataclasses.replace(options, resume=last.is_file()))
     results = evaluate(best, args.data, split=args.split, out=eval_dir, baselines=(),
                        batch_size=args.eval_batch_size, progress=args.progress)  # fmt: skip
     return results[METHOD]
 
 
 def main(argv: list[str] | None = None) -> Path:
+    """:func:`run_ablations` on the command line's options."""
+    return run_ablations(parse_args(argv))
+
+
+def run_ablations(args: Args) -> Path:
     """Run the variants; returns the path of ``ablations.json``."""
-    args = parse_args(argv)
     out = Path(args.out)
     summary_path = out / f"ablations{split_suffix(args.split)}.json"
     summary = {"settings": settings(args), "variants": {}, "skipped": {}}
@@ -126,7 +132,7 @@ def main(argv: list[str] | None = None) -> Path:
     configs: dict[str, object] = {}
     # The full model first, so that a variant equal to it is the one skipped, whatever the order given.
     for name in sorted(args.variants, key=lambda variant: variant != "full"):
-        cfg = effective_config(training.make_config(training.parse_args(train_argv(args, name))))
+        cfg = effective_config(make_config(train_args(args, name)))
         same = next((other for other, c in configs.items() if c == cfg), None)
         if same is not None:
             summary["skipped"][name] = f"same config as {ABLATION_LABELS[same]} with --features {args.features}"

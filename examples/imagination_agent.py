@@ -5,7 +5,7 @@
     python examples/imagination_agent.py --data DIR --out runs/smoke --train-steps 3 --episodes 1 --max-steps 20
 
 1. Model: an *action-conditioned* RiskWorld (``--action-dim 2``: the object prior reads the ego's
-   acceleration and yaw rate) trained by :func:`torchrl_riskworld.training.main` on ``--data`` into
+   acceleration and yaw rate) trained by :func:`torchrl_riskworld.experiments.train.main` on ``--data`` into
    ``OUT/model`` (the library's recipe; windows carry the logged ego actions), or ``--checkpoint``.
 2. Real env: :func:`torchrl_riskworld.rl.make_highway_env`, the library's scenario recipes on the
    ``--split`` maps (the scenes the dataset generator accepts; ``--no-accepted-only``: raw draws)
@@ -34,10 +34,11 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from torchrl_riskworld import keys, training
+from torchrl_riskworld import keys
 from torchrl_riskworld.checkpoint import model_from_checkpoint
 from torchrl_riskworld.cli import dataclass_parser, run_main
 from torchrl_riskworld.data import write_json_atomic
+from torchrl_riskworld.experiments import TrainArgs, train_riskworld
 from torchrl_riskworld.rl import (
     ACTIONS,
     BRAKE,
@@ -95,13 +96,11 @@ def load_or_train(args: Args):
     if path is None:
         if not Path(args.data).is_dir():
             raise SystemExit(f"--data {args.data}: no such dataset directory (or pass --checkpoint)")
-        argv = ["--data", args.data, "--out", str(Path(args.out) / "model"), "--preset", args.preset,
-                "--action-dim", str(len(keys.EGO_ACTION_FIELDS)), "--epochs", str(args.epochs),
-                "--steps-per-epoch", str(args.train_steps), "--seed", str(args.seed),
-                "--progress" if args.progress else "--no-progress"]  # fmt: skip
-        if args.batch_size is not None:
-            argv += ["--batch-size", str(args.batch_size)]
-        path = training.main(argv)
+        path = train_riskworld(TrainArgs(
+            data=args.data, out=str(Path(args.out) / "model"), preset=args.preset,
+            action_dim=len(keys.EGO_ACTION_FIELDS), epochs=args.epochs, steps_per_epoch=args.train_steps,
+            batch_size=args.batch_size, seed=args.seed, progress=args.progress,
+        ))
     model, cfg, _ = model_from_checkpoint(path)
     if cfg.action_dim != len(keys.EGO_ACTION_FIELDS):
         raise SystemExit(f"{path}: the model reads no ego action (action_dim={cfg.action_dim}); train one with "

@@ -35,10 +35,11 @@ from torchrl.envs import TransformedEnv
 from torchrl.modules.planners import CEMPlanner, MPPIPlanner
 from torchrl.objectives.value import TDLambdaEstimator
 
-from torchrl_riskworld import keys, training
+from torchrl_riskworld import keys
 from torchrl_riskworld.checkpoint import model_from_checkpoint
 from torchrl_riskworld.cli import dataclass_parser, run_main
 from torchrl_riskworld.data import ClipDataset, write_json_atomic
+from torchrl_riskworld.experiments import TrainArgs, train_riskworld
 from torchrl_riskworld.rl import (
     FOLLOW,
     CommandImaginationEnv,
@@ -111,12 +112,11 @@ def parse_args(argv: list[str] | None = None) -> Args:
 
 def trained_checkpoint(args: Args, name: str, action_dim: int) -> Path:
     """A RiskWorld checkpoint trained on ``--data`` by the library's recipe into ``OUT/name``."""
-    argv = ["--data", args.data, "--out", str(Path(args.out) / name), "--preset", args.preset,
-            "--action-dim", str(action_dim), "--epochs", str(args.epochs), "--steps-per-epoch", str(args.train_steps),
-            "--seed", str(args.seed), "--progress" if args.progress else "--no-progress"]  # fmt: skip
-    if args.batch_size is not None:
-        argv += ["--batch-size", str(args.batch_size)]
-    return training.main(argv)
+    return train_riskworld(TrainArgs(
+        data=args.data, out=str(Path(args.out) / name), preset=args.preset, action_dim=action_dim,
+        epochs=args.epochs, steps_per_epoch=args.train_steps, batch_size=args.batch_size, seed=args.seed,
+        progress=args.progress,
+    ))
 
 
 def load_models(args: Args):

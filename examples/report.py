@@ -1,11 +1,11 @@
 """Assemble the results page from the JSON outputs: Table 2, Table 3, the analysis numbers and figures.
 
     python -m torchrl_riskworld.evaluation --checkpoint runs/tiny/best.pt --data DIR --out runs/eval
-    python -m torchrl_riskworld.evaluation.analysis --checkpoint runs/tiny/best.pt --data DIR --out runs/analysis
+    python -m torchrl_riskworld.experiments.analysis --checkpoint runs/tiny/best.pt --data DIR --out runs/analysis
     python examples/ablations.py --data DIR --out runs/ablations
-    python -m torchrl_riskworld.evaluation.calibration --checkpoint runs/tiny/best.pt --data DIR --num-samples 8 --out runs/calibration
-    python -m torchrl_riskworld.evaluation.decision_space --checkpoint runs/tiny/best.pt --data DIR --out runs/decision
-    python -m torchrl_riskworld.evaluation.planning --checkpoint runs/tiny/best.pt --out runs/planning
+    python -m torchrl_riskworld.experiments.calibration --checkpoint runs/tiny/best.pt --data DIR --num-samples 8 --out runs/calibration
+    python -m torchrl_riskworld.experiments.decision_space --checkpoint runs/tiny/best.pt --data DIR --out runs/decision
+    python -m torchrl_riskworld.experiments.planning --checkpoint runs/tiny/best.pt --out runs/planning
     python examples/report.py --eval runs/eval --analysis runs/analysis --ablations runs/ablations \
         --calibration runs/calibration --decision-space runs/decision --planning runs/planning --out results/README.md
 
@@ -15,7 +15,7 @@ Reads ``EVAL/metrics.json`` (required; ``{"splits": {split: {method: metrics}}}`
 ``DECISION/decision_space.json`` (with its figure) and ``PLANNING/planning.json`` (each optional:
 a missing one is named in the page). The figures are
 copied next to the page (``OUT_DIR/figures/``) so that its links work wherever it lies. Every
-number and table is rendered by :mod:`torchrl_riskworld.evaluation.report` from those files; none is
+number and table is rendered by :mod:`torchrl_riskworld.experiments.report` from those files; none is
 typed here.
 """
 
@@ -29,16 +29,15 @@ from pathlib import Path
 
 from torchrl_riskworld.cli import add_verbose_flag, run_main
 from torchrl_riskworld.data import write_text_atomic
-from torchrl_riskworld.evaluation import (
+from torchrl_riskworld.evaluation import metrics_by_split, riskbench_tables
+from torchrl_riskworld.experiments import (
     ablation_table,
     brier_phase_table,
     brier_table,
     calibration_table,
     distance_table,
-    metrics_by_split,
     planning_table,
     reliability_table,
-    riskbench_tables,
     separation_table,
     targets_table,
     threshold_table,

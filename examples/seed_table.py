@@ -5,7 +5,7 @@
         --row "w/o future rollout" RiskWorld runs/s0/abl/no_future_rollout/eval/metrics.json ... \
         --split test test_novel --out runs/seeds.md
 
-``--analysis FILE [FILE ...]`` (one ``analysis.json`` of ``evaluation.analysis`` per seed) adds the Brier
+``--analysis FILE [FILE ...]`` (one ``analysis.json`` of ``experiments.analysis`` per seed) adds the Brier
 score of the temporal risk curve against persistence at 1, 2 and 3 s, raw and recalibrated on val.
 ``--anticipation`` adds the interactive risk actor's recall before the ego's reaction, the share of
 interactive clips flagged before it and the first flag's median lead [s] (``evaluation.anticipation``;
@@ -157,7 +157,7 @@ def main(argv: list[str] | None = None) -> int:
         nargs="+",
         default=None,
         metavar="FILE",
-        help="analysis.json per seed (evaluation.analysis): the Brier table against persistence",
+        help="analysis.json per seed (experiments.analysis): the Brier table against persistence",
     )
     parser.add_argument("--as-split", default="test", help="the split of one-split (flat) metrics.json files")
     parser.add_argument("--anticipation", action="store_true",

@@ -90,11 +90,11 @@ def test_refuse_existing(tmp_path):
 
 
 def test_train_without_data_is_one_line_and_creates_nothing(tmp_path):
-    script = str(ROOT / "examples" / "train_riskworld.py")
-    result = _run([script, "--data", "does/not/exist"], tmp_path)
-    _one_line(result, "train_riskworld.py", "does/not/exist", "no such dataset directory")
+    script = ["-m", "torchrl_riskworld.experiments", "train"]
+    result = _run([*script, "--data", "does/not/exist"], tmp_path)
+    _one_line(result, "python -m torchrl_riskworld.experiments train", "does/not/exist", "no such dataset directory")
     assert list(tmp_path.iterdir()) == []  # no runs/train left behind
-    debug = _run([script, "--data", "does/not/exist", "--debug"], tmp_path)
+    debug = _run([*script, "--data", "does/not/exist", "--debug"], tmp_path)
     assert debug.returncode != 0 and "Traceback" in debug.stderr and "does/not/exist" in debug.stderr
 
 
@@ -102,7 +102,7 @@ def test_train_without_data_is_one_line_and_creates_nothing(tmp_path):
                                     ["--epochs", "0"], ["--batch-size", "0"], ["--logger", "nope"]])  # fmt: skip
 def test_train_refuses_bad_options_before_reading_data(tmp_path, option):
     # --data does not exist: a message about the option shows it was checked first
-    result = _run([str(ROOT / "examples" / "train_riskworld.py"), "--data", "does/not/exist", *option], tmp_path)
+    result = _run(["-m", "torchrl_riskworld.experiments.train", "--data", "does/not/exist", *option], tmp_path)
     assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
     assert option[0] in result.stderr.strip().splitlines()[-1] and "does/not/exist" not in result.stderr
 
@@ -113,7 +113,7 @@ def test_a_corrupt_checkpoint_is_one_line_for_every_command_that_reads_one(tmp_p
     commands = {
         "python -m torchrl_riskworld.evaluation": ["-m", "torchrl_riskworld.evaluation", "--checkpoint", str(bad),
                                                    "--data", str(tmp_path)],
-        "python -m torchrl_riskworld.evaluation.calibration": ["-m", "torchrl_riskworld.evaluation.calibration",
+        "python -m torchrl_riskworld.experiments.calibration": ["-m", "torchrl_riskworld.experiments.calibration",
                                                                "--checkpoint", str(bad), "--data", str(tmp_path)],
         "imagination_agent.py": [str(ROOT / "examples" / "imagination_agent.py"), "--checkpoint", str(bad),
                                  "--out", str(tmp_path / "out"), "--no-progress"],

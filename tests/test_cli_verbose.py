@@ -48,7 +48,7 @@ def test_a_level_the_user_set_is_kept():
 
 
 def test_a_dataclass_parser_has_the_flag_and_no_extra_field(monkeypatch):
-    from torchrl_riskworld import training
+    from torchrl_riskworld.experiments import train as training
 
     logger = logging.getLogger("torchrl")
     monkeypatch.setenv("RL_LOGGING_LEVEL", os.environ.get("RL_LOGGING_LEVEL", "INFO"))  # restored afterwards

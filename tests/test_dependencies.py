@@ -101,7 +101,7 @@ def test_the_makefile_installs_every_extra_the_readme_uses():
 
 
 def test_figures_without_matplotlib_say_how_to_install_it(monkeypatch):
-    from torchrl_riskworld.evaluation.figures import figure_class
+    from torchrl_riskworld.experiments.figures import figure_class
 
     monkeypatch.setitem(sys.modules, "matplotlib.figure", None)  # `import` of it now raises ImportError
     with pytest.raises(ImportError, match=r"pip install 'torchrl_riskworld\[analysis\]'"):

@@ -1,6 +1,7 @@
 """DESIGN §3's import rules, enforced by parsing every module of the package."""
 
 import ast
+import importlib
 import inspect
 import subprocess
 import sys
@@ -20,6 +21,7 @@ ALLOWED = {
     "config": set(),
     "geometry": set(),
     "runtime": set(),
+    "distributed": set(),
     "cli": set(),
     "lazy": set(),
     "modules": {"keys", "geometry", "modules"},
@@ -30,14 +32,28 @@ ALLOWED = {
     "checkpoint": {"keys", "config", "geometry", "modules", "objectives", "data"},
     "evaluation": {"cli", "lazy", "keys", "config", "geometry", "runtime", "modules", "objectives", "data", "checkpoint", "evaluation"},
     "rl": {"keys", "config", "geometry", "runtime", "modules", "objectives", "data", "checkpoint", "evaluation", "rl"},
-    "training": {"cli", "keys", "config", "geometry", "modules", "objectives", "data", "checkpoint", "evaluation", "rl"},
-    "demo": {"cli", "keys", "config", "geometry", "modules", "objectives", "data", "checkpoint", "evaluation", "rl", "training"},
+    # The experiment layer, on top: it may import the whole library, and nothing in the library imports it.
+    "experiments": {"cli", "lazy", "keys", "config", "geometry", "runtime", "distributed", "modules", "objectives", "data",
+                    "checkpoint", "evaluation", "rl", "testing", "experiments"},
+    # Deprecated aliases of moved modules (DEPRECATED_ALIASES): they name their new place in a string.
+    "training": {"lazy"},
+    "demo": {"lazy", "cli"},
+}
+#: The library's parts: everything but the experiment layer (and the aliases that point into it).
+LIBRARY = set(ALLOWED) - {"experiments", "training", "demo"}
+#: Modules left at an old path as aliases of their new place (lazy.alias_module), for one release.
+DEPRECATED_ALIASES = {
+    "training.py": "torchrl_riskworld.experiments.train",
+    "demo.py": "torchrl_riskworld.experiments.demo",
+    **{f"evaluation/{m}.py": f"torchrl_riskworld.experiments.{m}"
+       for m in ("analysis", "calibration", "uncertainty", "decision_space", "planning", "figures", "report",
+                 "visualize")},
 }
 # `cli` imports nothing, so every part with a command line may use it (cli.add_verbose_flag).
-for _with_a_command_line in ("data", "evaluation", "demo"):
+for _with_a_command_line in ("data", "evaluation"):
     ALLOWED[_with_a_command_line] = ALLOWED[_with_a_command_line] | {"cli"}
 # The subpackages, each with a face: an `__all__` of what users import.
-FACES = ("data", "evaluation", "modules", "objectives", "rl")
+FACES = ("data", "evaluation", "modules", "objectives", "rl", "experiments")
 LAZY_ONLY = {"highway_env", "transformers", "matplotlib", "tensorboard", "tqdm", "pygame", "sklearn",
              "threadpoolctl"}
 # Imports that break ALLOWED on purpose, as (file relative to the package, imported module); each must
@@ -47,6 +63,26 @@ EXCEPTIONS = {
     # docs/data.md, "Dataset card".
     ("data/generate.py", "torchrl_riskworld.evaluation.card"),
 }
+
+
+def test_the_library_never_imports_the_experiment_layer():
+    # the rules above say it part by part; this says it in one line, for every library part
+    for part in LIBRARY:
+        assert "experiments" not in ALLOWED[part], part
+        assert not {"training", "demo"} & ALLOWED[part], part
+
+
+def test_deprecated_aliases_are_aliases_only():
+    found = {p.relative_to(PACKAGE).as_posix() for p in PACKAGE.rglob("*.py") if "alias_module(" in p.read_text()}
+    assert found - {"lazy.py"} == set(DEPRECATED_ALIASES)
+    for relative, new in DEPRECATED_ALIASES.items():
+        source = (PACKAGE / relative).read_text()
+        assert f'"{new}"' in source and len(source.splitlines()) <= 12, relative
+        old = f"{NAME}." + relative.removesuffix(".py").replace("/", ".")
+        sys.modules.pop(old, None)  # import the alias afresh, so that it warns again
+        with pytest.warns(DeprecationWarning, match="moved to"):
+            module = importlib.import_module(old)
+        assert module.__name__ == new and sys.modules[old] is module, relative
 
 
 def _part(path: Path) -> str:
@@ -191,7 +227,7 @@ def test_no_import_circle():
 def test_the_circle_finder_finds_circles():
     assert _find_cycle({"a": {"b": 1}, "b": {"c": 1}, "c": {}}) is None
     assert _find_cycle({"a": {"b": 1}, "b": {"c": 1}, "c": {"b": 1}}) == ["b", "c", "b"]
-    assert "torchrl_riskworld.evaluation.predict" in _import_graph()["torchrl_riskworld.evaluation.calibration"]
+    assert "torchrl_riskworld.evaluation.predict" in _import_graph()["torchrl_riskworld.experiments.calibration"]
 
 
 def test_the_package_is_imported_at_the_top():

@@ -127,7 +127,7 @@ def update_extra(path: str | os.PathLike, values: dict[str, Any]) -> Path:
     """Merge ``values`` into a checkpoint's ``extra`` and rewrite the file atomically (all else unchanged).
 
     Used to store what is fitted after training, e.g. the temperature of
-    :mod:`torchrl_riskworld.evaluation.calibration` (``extra["temperature"]``).
+    :mod:`torchrl_riskworld.experiments.calibration` (``extra["temperature"]``).
     """
     path = Path(path)
     payload = load_checkpoint(path)
@@ -138,8 +138,8 @@ def update_extra(path: str | os.PathLike, values: dict[str, Any]) -> Path:
 def checkpoint_temperature(path: str | os.PathLike) -> float:
     """The object-score temperature T stored in a checkpoint's ``extra["temperature"]``, 1.0 when none is.
 
-    ``python -m torchrl_riskworld.evaluation.calibration --write-temperature`` fits T on validation
-    and stores it (``evaluation.calibration.store_temperature``); the risk monitor reports σ(r / T).
+    ``python -m torchrl_riskworld.experiments.calibration --write-temperature`` fits T on validation
+    and stores it (``experiments.calibration.store_temperature``); the risk monitor reports σ(r / T).
     """
     return float(load_checkpoint(path)["extra"].get("temperature", 1.0))
 

@@ -5,8 +5,9 @@ from pathlib import Path
 
 import pytest
 
-from torchrl_riskworld import ABLATIONS, training
+from torchrl_riskworld import ABLATIONS
 from torchrl_riskworld.checkpoint import load_checkpoint
+from torchrl_riskworld.experiments import make_config
 from torchrl_riskworld.testing import make_dummy_dataset
 
 SCRIPT = Path(__file__).resolve().parents[2] / "examples" / "ablations.py"
@@ -26,9 +27,9 @@ def test_every_variant_gets_the_same_settings_and_its_own_ablation():
     assert args.variants == list(ABLATIONS) and args.preset == "tiny"
     configs = {}
     for name in args.variants:
-        argv = script.train_argv(args, name)
-        assert argv[argv.index("--ablation") + 1] == name and argv[argv.index("--out") + 1] == str(Path("O") / name / "train")
-        configs[name] = script.effective_config(training.make_config(training.parse_args(argv)))
+        options = script.train_args(args, name)
+        assert options.ablation == name and options.out == str(Path("O") / name / "train") and options.seed == 7
+        configs[name] = script.effective_config(make_config(options))
         assert configs[name].epochs == 3
     assert configs["deterministic_gru"] == configs["full"].replace(rollout="gru")
     # Without world features the two visual switches change nothing.
@@ -57,10 +58,10 @@ def test_trains_evaluates_skips_duplicates_and_resumes(tmp_path, monkeypatch):
     assert any(line.startswith("| Deterministic GRU | ") for line in table)
 
     # A rerun trains nothing: every variant is finished.
-    def refuse(argv):
-        raise AssertionError(f"trained again: {argv}")
+    def refuse(options):
+        raise AssertionError(f"trained again: {options}")
 
-    monkeypatch.setattr(training, "main", refuse)
+    monkeypatch.setattr(script, "train_riskworld", refuse)
     assert json.loads(script.main(argv).read_text())["variants"] == summary["variants"]
     # Other settings into the same OUT are refused.
     with pytest.raises(SystemExit, match="other settings"):

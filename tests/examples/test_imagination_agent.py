@@ -69,7 +69,7 @@ def test_agent_trains_plans_and_drives_against_idm(tmp_path):
     assert idm["episodes"]["collision"][0]["seed"] == mpc["episodes"]["collision"][0]["seed"]
     assert results["planning"]["plan_steps"] == 8 and results["planning"]["model"]["action_dim"] == 2
     # a checkpoint without an ego action is refused
-    plain = script.training.main(["--data", str(data), "--out", str(tmp_path / "plain"), "--preset", "tiny",
-                                  "--epochs", "1", "--steps-per-epoch", "1", "--batch-size", "4", "--no-progress"])  # fmt: skip
+    plain = script.train_riskworld(script.TrainArgs(data=str(data), out=str(tmp_path / "plain"), preset="tiny", epochs=1,
+                                                    steps_per_epoch=1, batch_size=4, progress=False))  # fmt: skip
     with pytest.raises(SystemExit, match="reads no ego action"):
         script.main(["--checkpoint", str(plain), "--out", str(tmp_path / "refused"), "--no-progress"])

@@ -33,7 +33,7 @@ from torchrl_riskworld.evaluation.baselines import (
 )
 from torchrl_riskworld.evaluation.clip_scoring import TEST_SPLITS, score
 from torchrl_riskworld.evaluation.predict import predict_clips, threshold_predictions
-from torchrl_riskworld.evaluation.report import riskbench_tables
+from torchrl_riskworld.evaluation.tables import riskbench_tables
 
 METHOD = "RiskWorld"
 
@@ -73,7 +73,7 @@ def evaluate_splits(
     """RiskWorld (when ``checkpoint`` is given) and the named baselines on each split of ``splits`` with clips.
 
     Args:
-        checkpoint: a checkpoint of ``examples/train_riskworld.py`` (or None: baselines only).
+        checkpoint: a checkpoint of the training recipe (:mod:`torchrl_riskworld.experiments.train`) (or None: baselines only).
         data: the dataset directory (clips and RiskBench metadata).
         splits: splits to report (``"all"``: every clip); those without clips are skipped.
         out: where the predictions and ``metrics.json`` go (None: nothing is written).

@@ -42,8 +42,8 @@ from torchrl_riskworld.evaluation.clip_scoring import (
     split_loader,
 )
 from torchrl_riskworld.evaluation.probe import PresentFrameProbe
-from torchrl_riskworld.evaluation.report import riskbench_tables
 from torchrl_riskworld.evaluation.rules import FutureReference, TTCRule
+from torchrl_riskworld.evaluation.tables import riskbench_tables
 from torchrl_riskworld.geometry import box_corners, boxes_overlap, distance
 
 

@@ -59,7 +59,7 @@ def pairs(
         predictions_by_type: scores (:func:`~torchrl_riskworld.evaluation.predict.predict_clips`) or
             boolean predictions; frame keys int or str.
         metadata_dir: RiskBench metadata of the scenarios (a dataset directory), read per type.
-        distances: :func:`~torchrl_riskworld.evaluation.analysis.actor_distances` of the same clips (optional).
+        distances: :func:`~torchrl_riskworld.experiments.analysis.actor_distances` of the same clips (optional).
         truth: ``{type: load_metadata(...)}`` instead of ``metadata_dir`` (tests).
 
     Raises:

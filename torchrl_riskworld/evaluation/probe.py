@@ -103,7 +103,7 @@ def _classifier(random_state: int, max_iter: int):
 
 def _one_thread():
     # torch and scikit-learn each load an OpenMP runtime; their threads spinning against each other
-    # cost over 10x the time on 2 busy cores (evaluation.decision_space.embed does the same).
+    # cost over 10x the time on 2 busy cores (experiments.decision_space.embed does the same).
     from threadpoolctl import threadpool_limits  # a scikit-learn dependency
 
     return threadpool_limits(limits=1)

@@ -90,7 +90,7 @@ class RiskMonitor(Transform):
         history_len: K, frames of history the model reads (its ``cfg.history_len``).
         threshold: η, the decision threshold on σ(r) behind ``("monitor", "flag")``.
         temperature: T > 0: ``("monitor", "risk")`` is σ(r / T), the score recalibrated by a
-            temperature fitted on validation (``evaluation.calibration --write-temperature``;
+            temperature fitted on validation (``experiments.calibration --write-temperature``;
             ``from_checkpoint`` reads the checkpoint's, 1.0 when none is stored). The flag keeps
             the operating point η was chosen at: it is σ(r) ≥ η whatever T, so T changes the
             reported probability, not which objects are flagged.

@@ -139,7 +139,7 @@ def labelled_only_collision(scenario_type: str, layout: Layout, seed: int, *, pl
     Every other actor stays in the physics but is hidden from the ego's IDM/MOBIL, for the recipe's
     whole length. If the ego collides, the actor it hits is one it had to react to, so a label
     that omits it is incomplete. This is the planning-aware evaluation's *Ground-truth risk* run
-    (:mod:`torchrl_riskworld.evaluation.planning`): on accepted scenes it is collision-free by construction.
+    (:mod:`torchrl_riskworld.experiments.planning`): on accepted scenes it is collision-free by construction.
 
     Args: as :func:`open_scene` (the scene is not rendered).
 

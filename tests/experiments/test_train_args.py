@@ -1,30 +1,17 @@
 import dataclasses
-import importlib.util
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 import torch
 
-from torchrl_riskworld import RiskWorldConfig, training
+from torchrl_riskworld import RiskWorldConfig
 from torchrl_riskworld.checkpoint import dataset_hash, load_checkpoint, model_from_checkpoint
+from torchrl_riskworld.experiments import train as training
 from torchrl_riskworld.testing import make_dummy_dataset
-
-SCRIPT = Path(__file__).resolve().parents[2] / "examples" / "train_riskworld.py"
-
-
-def load_script():
-    spec = importlib.util.spec_from_file_location("train_riskworld", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules.setdefault("train_riskworld", module)
-    spec.loader.exec_module(module)
-    return module
 
 
 def test_args_have_help_and_defaults():
-    script = load_script()
-    assert script.main is training.main  # the example runs the library's recipe
     args = training.parse_args(["--preset", "tiny", "--epochs", "3", "--no-progress", "--lr", "3e-4"])
     assert (args.preset, args.epochs, args.progress, args.lr, args.batch_size) == ("tiny", 3, False, 3e-4, None)
     paper = training.make_config(training.parse_args([]))
@@ -50,19 +37,19 @@ def test_unknown_ablation_is_refused(capsys):
     assert "invalid choice" in capsys.readouterr().err
 
 
-def test_script_help_runs():
-    result = subprocess.run([sys.executable, str(SCRIPT), "--help"], capture_output=True, text=True, check=True)
+def test_command_help_runs():
+    command = [sys.executable, "-m", "torchrl_riskworld.experiments", "train", "--help"]
+    result = subprocess.run(command, capture_output=True, text=True, check=True)
     assert "--steps-per-epoch" in result.stdout and "--resume" in result.stdout
 
 
 @pytest.mark.slow
 def test_train_resume_and_checkpoints(tmp_path):
-    script = load_script()
     data = make_dummy_dataset(tmp_path / "data", num_frames=24)
     out = tmp_path / "run"
     common = ["--data", str(data), "--out", str(out), "--preset", "tiny", "--steps-per-epoch", "3",
               "--batch-size", "4", "--no-progress"]  # fmt: skip
-    best = script.main([*common, "--epochs", "2"])
+    best = training.main([*common, "--epochs", "2"])
     assert best == out / "best.pt" and best.is_file() and (out / "last.pt").is_file()
     last = load_checkpoint(out / "last.pt")
     assert (last["epoch"], last["step"]) == (2, 6)
@@ -73,11 +60,11 @@ def test_train_resume_and_checkpoints(tmp_path):
     csvs = list((out / "logs").rglob("*.csv"))
     assert any("loss" in p.name for p in csvs)
     # Resume: asking for 3 epochs runs one more (epoch 3), from step 6.
-    script.main([*common, "--epochs", "3", "--resume"])
+    training.main([*common, "--epochs", "3", "--resume"])
     resumed = load_checkpoint(out / "last.pt")
     assert (resumed["epoch"], resumed["step"]) == (3, 9)
     # ... and lands exactly where an uninterrupted 3-epoch run does (same optimiser and RNG state).
-    straight = script.main(["--data", str(data), "--out", str(tmp_path / "straight"), *common[4:], "--epochs", "3"])
+    straight = training.main(["--data", str(data), "--out", str(tmp_path / "straight"), *common[4:], "--epochs", "3"])
     reference = load_checkpoint(straight.parent / "last.pt")
     assert reference["step"] == 9
     for name, value in reference["model"].items():

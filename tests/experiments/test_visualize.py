@@ -12,7 +12,7 @@ from torchrl_riskworld.data.clips import ClipDataset, find_clips
 from torchrl_riskworld.data.features import cache_clip_features
 from torchrl_riskworld.evaluation import visualize
 from torchrl_riskworld.evaluation.predict import predict_clips
-from torchrl_riskworld.evaluation.visualize import (
+from torchrl_riskworld.experiments.visualize import (
     FUTURE_SIZE,
     VIEW_SIZE,
     ClipScores,

@@ -9,19 +9,20 @@ import pytest
 import torch
 import torch.distributed as dist
 
-from torchrl_riskworld import make_riskworld, training
+from torchrl_riskworld import make_riskworld
 from torchrl_riskworld.checkpoint import load_checkpoint
+from torchrl_riskworld.distributed import DistributedEnv, distributed_env
+from torchrl_riskworld.experiments import train as training
 from torchrl_riskworld.testing import make_dummy_dataset
 
 ROOT = Path(__file__).resolve().parents[2]
-SCRIPT = ROOT / "examples" / "train_riskworld.py"
 TORCHRUN = {"WORLD_SIZE": "2", "RANK": "1", "LOCAL_RANK": "1", "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": "29500"}
 
 
 def test_no_torchrun_environment_is_a_single_process():
-    assert training.distributed_env({}) is None
-    assert training.distributed_env({**TORCHRUN, "WORLD_SIZE": "1", "RANK": "0", "LOCAL_RANK": "0"}) is None
-    assert training.distributed_env(TORCHRUN) == training.DistributedEnv(rank=1, local_rank=1, world_size=2)
+    assert distributed_env({}) is None
+    assert distributed_env({**TORCHRUN, "WORLD_SIZE": "1", "RANK": "0", "LOCAL_RANK": "0"}) is None
+    assert distributed_env(TORCHRUN) == DistributedEnv(rank=1, local_rank=1, world_size=2)
 
 
 @pytest.mark.parametrize(
@@ -37,7 +38,7 @@ def test_no_torchrun_environment_is_a_single_process():
 def test_inconsistent_torchrun_environment_is_refused(changes, message):
     environ = {k: v for k, v in {**TORCHRUN, **changes}.items() if v is not None}
     with pytest.raises(ValueError, match=message.replace("(", r"\(")):
-        training.distributed_env(environ)
+        distributed_env(environ)
 
 
 @pytest.mark.slow
@@ -45,7 +46,8 @@ def test_inconsistent_torchrun_environment_is_refused(changes, message):
 def test_two_cpu_processes_end_with_the_same_weights(tmp_path):
     data = make_dummy_dataset(tmp_path / "data", num_frames=24)
     out = tmp_path / "run"
-    command = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--standalone", str(SCRIPT),
+    command = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--standalone", "-m",
+               "torchrl_riskworld.experiments.train",
                "--data", str(data), "--out", str(out), "--preset", "tiny", "--steps-per-epoch", "3",
                "--batch-size", "4", "--epochs", "1", "--no-progress", "--dump-rank-params"]  # fmt: skip
     environ = {k: v for k, v in os.environ.items() if k not in TORCHRUN}  # even if pytest runs under torchrun

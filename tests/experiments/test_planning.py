@@ -8,7 +8,7 @@ import pytest
 from torchrl_riskworld import RiskWorldConfig, keys, make_riskworld
 from torchrl_riskworld.checkpoint import save_checkpoint
 from torchrl_riskworld.evaluation.baselines import KalmanBaseline, RangeBaseline
-from torchrl_riskworld.evaluation.planning import (
+from torchrl_riskworld.experiments.planning import (
     PlanningScenario,
     RiskWorldSelector,
     Run,
@@ -244,7 +244,7 @@ def test_cli_on_generated_test_scenarios(tmp_path, capsys):
 
 
 def test_test_novel_scenes_replay_as_the_generator_accepted_them():
-    from torchrl_riskworld.evaluation.planning import evaluate_planning, make_selectors, planning_scenarios
+    from torchrl_riskworld.experiments.planning import evaluate_planning, make_selectors, planning_scenarios
 
     scenarios = {"interactive": planning_scenarios("interactive", 1, 0, split="test_novel")}
     assert scenarios["interactive"][0].novel

@@ -1,12 +1,10 @@
 import pytest
 
 from torchrl_riskworld import ABLATIONS
-from torchrl_riskworld.evaluation.report import (
+from torchrl_riskworld.evaluation.tables import metrics_by_split, riskbench_table, riskbench_tables
+from torchrl_riskworld.experiments.report import (
     ABLATION_LABELS,
     ablation_table,
-    metrics_by_split,
-    riskbench_table,
-    riskbench_tables,
     targets_table,
     threshold_table,
 )

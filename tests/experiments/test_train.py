@@ -2,22 +2,20 @@
 
 import contextlib
 import math
-import runpy
-import sys
-from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
 import torch
 from tensordict import TensorDict
 
-from torchrl_riskworld import keys, training
+from torchrl_riskworld import keys
 from torchrl_riskworld.checkpoint import load_checkpoint
 from torchrl_riskworld.data import ClipDataset
 from torchrl_riskworld.data.clip import CorruptClipError
+from torchrl_riskworld.experiments import train as training
+from torchrl_riskworld.experiments.__main__ import main as experiments_main
 from torchrl_riskworld.testing import make_dummy_dataset
 
-SCRIPT = Path(__file__).resolve().parents[1] / "examples" / "train_riskworld.py"
 DATASET = SimpleNamespace(clip_names=["clip-a", "clip-b", "clip-c"])
 
 
@@ -80,12 +78,11 @@ def test_nan_in_a_batch_stops_training_with_the_step_and_no_new_checkpoint(tmp_p
                                                               r"clips \['dummy-"):  # fmt: skip
         training.main(argv)
     assert {name: (out / name).read_bytes() for name in before} == before  # no new best.pt (nor last.pt)
-    monkeypatch.setattr(sys, "argv", [str(SCRIPT), *argv])
     capsys.readouterr()
-    with pytest.raises(SystemExit) as exited:  # the script exits with status 1 and the message (one line)
-        runpy.run_path(str(SCRIPT), run_name="__main__")
+    with pytest.raises(SystemExit) as exited:  # the command exits with status 1 and the message (one line)
+        experiments_main(["train", *argv])
     assert exited.value.code == 1
-    assert capsys.readouterr().err.startswith("train_riskworld.py: error: step 4: non-finite input")
+    assert capsys.readouterr().err.startswith("python -m torchrl_riskworld.experiments train: error: step 4: non-finite")
 
 
 # --- never overwrite, options checked first -----------------------------------------------------------

@@ -5,8 +5,8 @@ import torch
 
 from torchrl_riskworld import RiskWorldConfig, keys, make_riskworld
 from torchrl_riskworld.checkpoint import load_checkpoint, model_from_checkpoint, save_checkpoint
-from torchrl_riskworld.evaluation import calibration
-from torchrl_riskworld.evaluation.calibration import (
+from torchrl_riskworld.experiments import calibration
+from torchrl_riskworld.experiments.calibration import (
     calibration_analysis,
     checkpoint_temperature,
     expected_calibration_error,

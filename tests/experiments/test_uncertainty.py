@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from torchrl_riskworld import keys
-from torchrl_riskworld.evaluation.uncertainty import auroc, error_detection, uncertainty_analysis
+from torchrl_riskworld.experiments.uncertainty import auroc, error_detection, uncertainty_analysis
 
 
 def _pairwise_auroc(score, positive):

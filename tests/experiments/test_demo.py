@@ -3,7 +3,7 @@ import json
 import pytest
 
 from torchrl_riskworld import keys
-from torchrl_riskworld.demo import main
+from torchrl_riskworld.experiments.demo import main
 
 
 @pytest.mark.slow
@@ -28,6 +28,6 @@ def test_a_rerun_over_a_trained_demo_is_refused_before_generating(tmp_path):
     with pytest.raises(FileExistsError, match="holds an earlier run"):
         main(["--out", str(tmp_path), "--no-progress"])
     assert not (tmp_path / "data").exists()
-    with pytest.raises(SystemExit):  # bad counts, before anything runs
+    with pytest.raises(ValueError, match="--epochs must be >= 1"):  # bad counts, before anything runs
         main(["--out", str(tmp_path / "new"), "--epochs", "0"])
     assert not (tmp_path / "new").exists()

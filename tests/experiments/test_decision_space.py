@@ -7,7 +7,7 @@ from torchrl_riskworld import keys
 from torchrl_riskworld.checkpoint import model_from_checkpoint
 from torchrl_riskworld.data.clips import ClipDataset
 from torchrl_riskworld.evaluation import decision_space
-from torchrl_riskworld.evaluation.decision_space import (
+from torchrl_riskworld.experiments.decision_space import (
     balanced_sample,
     collect_decision_states,
     decision_space_analysis,

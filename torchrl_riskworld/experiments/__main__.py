@@ -1,0 +1,52 @@
+"""One entry point for the experiment layer: ``python -m torchrl_riskworld.experiments COMMAND [options]``.
+
+    python -m torchrl_riskworld.experiments demo --out runs/demo
+    python -m torchrl_riskworld.experiments train --data runs/demo/data --out runs/tiny --preset tiny
+    python -m torchrl_riskworld.experiments analysis --help
+"""
+
+from __future__ import annotations
+
+import sys
+from importlib import import_module
+
+from torchrl_riskworld.cli import run_main
+
+#: Command name -> (module of this package, what it does).
+COMMANDS = {
+    "demo": ("demo", "the main job end to end on a small default: generate, train, evaluate, print Table 2"),
+    "train": ("train", "the training recipe (single process or torchrun DDP)"),
+    "analysis": ("analysis", "horizon Brier, temporal separation, distance bins, threshold sweep of a checkpoint"),
+    "calibration": ("calibration", "temperature scaling on val, reliability and rollout-spread analysis"),
+    "decision-space": ("decision_space", "t-SNE of the decision states (Figure 5)"),
+    "planning": ("planning", "closed-loop planning study: selectors in front of an IDM/MOBIL ego"),
+    "visualize": ("visualize", "per-clip risk views, panels and animations"),
+}
+_PROG = "python -m torchrl_riskworld.experiments"
+
+
+def usage() -> str:
+    """The command list ``--help`` prints."""
+    width = max(map(len, COMMANDS))
+    lines = [f"usage: {_PROG} COMMAND [options]   ({_PROG} COMMAND --help for its options)", "", "commands:"]
+    lines += [f"  {name:<{width}}  {what}" for name, (_, what) in COMMANDS.items()]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run ``COMMAND``'s ``main`` on the remaining arguments; exit status 2 for an unknown command."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(usage())
+        return 0 if argv else 2
+    name, rest = argv[0], argv[1:]
+    if name not in COMMANDS:
+        print(f"{_PROG}: error: unknown command {name!r}\n\n{usage()}", file=sys.stderr)
+        return 2
+    module = import_module(f"{__package__}.{COMMANDS[name][0]}")
+    result = run_main(module.main, rest, prog=f"{_PROG} {name}", failures=getattr(module, "FAILURES", ()))
+    return result if isinstance(result, int) else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,84 @@
+"""The main job end to end on a small default: generate a RiskBench-like set, train, evaluate, print the table.
+
+    python -m torchrl_riskworld.experiments demo --out runs/demo [--seed 0] [--clips-per-type 12] [--epochs 5]
+
+Generates the set (resumable: rerun to complete an interrupted run), trains RiskWorld's tiny preset
+without world features with :func:`~torchrl_riskworld.experiments.train.train_riskworld` into ``OUT/train``, then
+evaluates RiskWorld (the checkpoint best on validation, at its validation threshold η) and the rule-based
+baselines on the map-held-out test split. Writes the predictions under ``OUT/eval`` and ``OUT/metrics.json``
+as ``{method: {type: {...}, "all": {"f1": ...}}}`` ("RiskWorld" is one of the methods). A rerun into an
+OUT whose ``train`` holds a checkpoint is refused before anything runs, unless ``--overwrite`` (train
+afresh and replace the evaluation).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from torchrl_riskworld.cli import dataclass_parser, run_main
+from torchrl_riskworld.data.atomic import write_json_atomic
+from torchrl_riskworld.data.generate import generate, stats
+from torchrl_riskworld.evaluation.__main__ import evaluate
+from torchrl_riskworld.evaluation.tables import riskbench_table
+from torchrl_riskworld.experiments.train import TrainArgs, check_out, train_riskworld
+
+
+def _arg(default, help: str, **kwargs):
+    return field(default=default, metadata={"help": help, **kwargs})
+
+
+@dataclass
+class DemoArgs:
+    """The demo's options; every field is a command-line flag (``--field-name``)."""
+
+    out: str = _arg("runs/demo", "output directory: data/, train/, eval/, metrics.json")
+    seed: int = _arg(0, "dataset seed")
+    clips_per_type: int = _arg(12, "clips per scenario type")
+    workers: int = _arg(max(1, os.cpu_count() or 1), "generation workers")
+    render: bool = _arg(False, "also store RGB frames (the baselines do not read them)")
+    epochs: int = _arg(5, "training epochs of the tiny preset")
+    steps_per_epoch: int | None = _arg(None, "optimiser steps per epoch (default: train frames / batch size)")
+    progress: bool = _arg(True, "progress bars")
+    overwrite: bool = _arg(False, "train afresh over an earlier demo's OUT/train (refused without it)")
+
+
+def run_demo(args: DemoArgs) -> dict:
+    """Generate, train, evaluate as ``args`` say; returns the metrics written to ``OUT/metrics.json``.
+
+    Raises:
+        ValueError: a count below 1. FileExistsError: ``OUT/train`` holds a run and not ``overwrite``.
+    """
+    for name in ("clips_per_type", "workers", "epochs", "steps_per_epoch"):  # before generating anything
+        value = getattr(args, name)
+        if value is not None and value < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
+    out = Path(args.out)
+    data = out / "data"
+    check_out(out / "train", resume=False, overwrite=args.overwrite)
+    print(f"1/3 generating {args.clips_per_type} clips per type in {data} ...")
+    generate(data, args.clips_per_type, args.seed, workers=args.workers, render=args.render)
+    print(stats(data))
+    print(f"\n2/3 training RiskWorld (tiny preset, {args.epochs} epochs) in {out / 'train'} ...")
+    checkpoint = train_riskworld(TrainArgs(data=str(data), out=str(out / "train"), preset="tiny", epochs=args.epochs,
+                                 steps_per_epoch=args.steps_per_epoch, seed=args.seed, progress=args.progress,
+                                 overwrite=args.overwrite))  # fmt: skip
+    print("\n3/3 evaluating RiskWorld and the baselines on the map-held-out test split ...")
+    results = evaluate(checkpoint, data, split="test", out=out / "eval")
+    write_json_atomic(out / "metrics.json", results)
+    print(riskbench_table(results))
+    print(f"\nmetrics: {out / 'metrics.json'}")
+    return results
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``run_demo`` on the command line's options."""
+    parser = dataclass_parser(DemoArgs, prog="python -m torchrl_riskworld.experiments demo", description=__doc__)
+    run_demo(DemoArgs(**vars(parser.parse_args(argv))))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(run_main(main))

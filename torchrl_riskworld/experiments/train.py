@@ -1,0 +1,532 @@
+"""The RiskWorld training recipe, read top to bottom: config, data, model, loss, optimiser, loop, checkpoint.
+
+    python -m torchrl_riskworld.experiments train --data runs/demo/data --out runs/tiny --preset tiny  # ~1 min
+    torchrun --nproc_per_node=2 -m torchrl_riskworld.experiments.train --data runs/demo/data --out runs/ddp
+
+From Python: ``train_riskworld(TrainArgs(data=..., out=..., preset="tiny"))``. Every field of :class:`TrainArgs`
+is a flag; the recipe, its checkpoints, resuming and distributed training: ``docs/training.md``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import math
+import random
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+from torchrl_riskworld import ABLATIONS, RiskWorldConfig, RiskWorldLoss, keys, make_riskworld
+from torchrl_riskworld.checkpoint import dataset_hash, load_checkpoint, save_atomic, save_checkpoint
+from torchrl_riskworld.cli import dataclass_parser, run_main
+from torchrl_riskworld.data import ClipDataset
+from torchrl_riskworld.distributed import DistributedEnv, distributed_env, process_group, resolve_device
+from torchrl_riskworld.evaluation.predict import NonFiniteScoreError, choose_threshold, predict_clips
+from torchrl_riskworld.modules.checks import NonFiniteInputError
+
+__all__ = ["CHECKPOINT_FILES", "LOGGERS", "NonFiniteTrainingError", "TrainArgs", "check_args", "check_out",
+           "distributed_env", "main", "make_config", "parse_args", "resolve_device", "train_riskworld", "validate"]  # fmt: skip
+
+# Per-step scalars logged next to the total loss (those the loss writes).
+_LOGGED = ("loss_obj", "loss_curve", "loss_xy", "loss_dist", "loss_min", "loss_kl", "aux_scale")
+# The checkpoints a run writes into OUT; an OUT holding one is another run's (refused without --resume/--overwrite).
+CHECKPOINT_FILES = ("last.pt", "best.pt")
+# Values of --logger: torchrl.record.loggers.get_logger's types, '' for none.
+LOGGERS = ("csv", "tensorboard", "wandb", "mlflow", "trackio", "")
+
+
+class NonFiniteTrainingError(RuntimeError):
+    """Training met NaN/inf (input, loss, gradient or validation score) and stopped; the message says where."""
+
+
+#: What stops a run (not its input): one line and exit status 1 on the command line.
+FAILURES = (NonFiniteTrainingError,)
+
+
+# ---------------------------------------------------------------------------------------------- config
+
+
+def _arg(default, help: str, **kwargs):
+    return field(default=default, metadata={"help": help, **kwargs})
+
+
+@dataclass
+class TrainArgs:
+    """Training options; every field is a command-line flag (``--field-name``)."""
+
+    data: str = _arg("runs/demo/data", "dataset directory (clips/, split.json, metadata)")
+    out: str = _arg("runs/train", "output directory: last.pt, best.pt, logs/")
+    preset: str = _arg("paper", "config preset: 'paper' (the paper's sizes) or 'tiny' (seconds on a CPU)",
+                       choices=("paper", "tiny"))  # fmt: skip
+    ablation: str = _arg("full", "the paper's Table 3 variant to train (a key of torchrl_riskworld.ABLATIONS)",
+                         choices=tuple(ABLATIONS))  # fmt: skip
+    features: str = _arg("none", "feature-cache tag to read, or 'none' (no world features: use_world_features=False)")
+    action_dim: int = _arg(0, "A: width of the ego action ('ego', 'future_action') an action-conditioned "
+                              "rollout reads (RiskWorldConfig.action_dim; 0: the paper's model; the windows "
+                              "carry keys.EGO_ACTION_FIELDS)", choices=(0, len(keys.EGO_ACTION_FIELDS)))  # fmt: skip
+    epochs: int | None = _arg(None, "epochs (default: the preset's, 10 for paper)")
+    horizon: int | None = _arg(None, "rollout steps H (default: the preset's, 60 = 3 s for paper, 8 for tiny)")
+    batch_size: int | None = _arg(None, "windows per step and per process (default: the preset's, 64 for paper)")
+    lr: float | None = _arg(None, "AdamW learning rate (default: the preset's, 1e-4)")
+    weight_decay: float | None = _arg(None, "AdamW weight decay (default: the preset's)")
+    steps_per_epoch: int | None = _arg(None, "optimiser steps per epoch of one process (default: train frames / "
+                                             "batch size); P torchrun processes take ceil(S / P) each")  # fmt: skip
+    eval_batch_size: int = _arg(256, "windows per forward during validation")
+    grad_clip: float = _arg(10.0, "max gradient norm (finite, > 0; a large value such as 1e9 leaves the "
+                                  "gradients as they are)")  # fmt: skip
+    seed: int = _arg(0, "seed of torch, Python and the window sampler (rank r of a torchrun job: seed + r)")
+    resume: bool = _arg(False, "continue from OUT/last.pt (same epoch, step, optimiser and RNG state)")
+    overwrite: bool = _arg(False, "start afresh in an OUT that holds a run's checkpoints, deleting its last.pt and "
+                                  "best.pt (without it, or --resume, such an OUT is refused)")  # fmt: skip
+    device: str = _arg("cpu", "torch device: cpu, cuda or cuda:I (under torchrun, cuda is cuda:LOCAL_RANK)")
+    amp: str = _arg("none", "mixed precision of the training forward and loss: none or bf16 (bfloat16 autocast)",
+                    choices=("none", "bf16"))  # fmt: skip
+    compile: bool = _arg(False, "torch.compile the model (fullgraph, on its dense path: every candidate slot "
+                                "computed; docs/training.md, 'Compile'); the first steps wait for the compiler")  # fmt: skip
+    dist_timeout: int = _arg(60, "torchrun jobs: minutes a collective waits, e.g. for rank 0's validation")
+    dump_rank_params: bool = _arg(False, "write OUT/rank{r}.pt: every process's weights at the start and the end "
+                                         "(to check that the ranks of a torchrun job agree)")  # fmt: skip
+    logger: str = _arg("csv", "TorchRL logger type: csv, tensorboard, wandb, mlflow, trackio or '' (none)",
+                       choices=LOGGERS)  # fmt: skip
+    exp_name: str = _arg("riskworld", "experiment name of the logger")
+    progress: bool = _arg(True, "show tqdm progress bars")
+
+
+def parse_args(argv: list[str] | None = None) -> TrainArgs:
+    """A :class:`TrainArgs` from command-line flags built from its fields."""
+    parser = dataclass_parser(TrainArgs, prog="python -m torchrl_riskworld.experiments train", description=__doc__)
+    return TrainArgs(**vars(parser.parse_args(argv)))
+
+
+def check_args(args: TrainArgs) -> None:
+    """Refuse options that cannot train, before anything is read or written.
+
+    Raises:
+        ValueError: a count below 1 (``--epochs``, ``--batch-size``, ``--steps-per-epoch``,
+            ``--horizon``, ``--eval-batch-size``, ``--dist-timeout``), ``--lr`` or ``--grad-clip`` not a
+            finite number > 0, ``--weight-decay`` not a finite number >= 0, an unknown ``--logger``, or
+            ``--resume`` with ``--overwrite``.
+
+    Examples:
+        >>> check_args(parse_args(["--steps-per-epoch", "-3"]))
+        Traceback (most recent call last):
+        ValueError: --steps-per-epoch must be >= 1, got -3
+    """
+    for name in ("epochs", "batch_size", "steps_per_epoch", "horizon", "eval_batch_size", "dist_timeout"):
+        value = getattr(args, name)
+        if value is not None and value < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
+    for name, positive in (("lr", True), ("grad_clip", True), ("weight_decay", False)):
+        value = getattr(args, name)
+        if value is not None and not (math.isfinite(value) and (value > 0 if positive else value >= 0)):
+            bound = "> 0" if positive else ">= 0"
+            raise ValueError(f"--{name.replace('_', '-')} must be a finite number {bound}, got {value}")
+    if args.logger not in LOGGERS:
+        raise ValueError(f"--logger must be one of {', '.join(map(repr, LOGGERS))}, got {args.logger!r}")
+    if args.resume and args.overwrite:
+        raise ValueError("--resume continues OUT's run, --overwrite replaces it: pass one of them")
+
+
+def check_out(out: Path, *, resume: bool, overwrite: bool) -> list[Path]:
+    """The checkpoints of an earlier run in ``out``, refused unless ``resume`` or ``overwrite``.
+
+    Raises:
+        FileExistsError: ``out`` holds ``last.pt`` or ``best.pt`` and neither flag is set.
+        NotADirectoryError: ``out`` is a file.
+    """
+    if out.exists() and not out.is_dir():
+        raise NotADirectoryError(f"--out {out} is a file, not a directory")
+    found = [out / name for name in CHECKPOINT_FILES if (out / name).exists()]
+    if found and not (resume or overwrite):
+        raise FileExistsError(f"--out {out} holds an earlier run ({', '.join(p.name for p in found)}): pass --resume "
+                              "to continue it, --overwrite to replace it, or another --out")  # fmt: skip
+    return found
+
+
+def make_config(args: TrainArgs) -> RiskWorldConfig:
+    """The model and training config the options ask for: a preset, an ablation, the overrides given."""
+    cfg = RiskWorldConfig.tiny() if args.preset == "tiny" else RiskWorldConfig.paper()
+    cfg = cfg.ablate(args.ablation)
+    overrides = {name: getattr(args, name) for name in ("epochs", "horizon", "batch_size", "lr", "weight_decay")
+                 if getattr(args, name) is not None}  # fmt: skip
+    if args.action_dim:
+        overrides["action_dim"] = args.action_dim
+    if args.features == "none":
+        overrides["use_world_features"] = False
+    return cfg.replace(**overrides)
+
+
+# ------------------------------------------------------------------------------------------------ data
+
+
+def make_datasets(args: TrainArgs, cfg: RiskWorldConfig, rank: int, progress: bool):
+    """The ``train`` windows of this rank (seed + rank) and, on rank 0 only, the ``val`` windows (else None)."""
+    features = None if args.features == "none" else args.features
+    train_set = ClipDataset.from_config(args.data, cfg, split="train", seed=args.seed + rank, features=features,
+                                        progress=progress)  # fmt: skip
+    val_set = None
+    if rank == 0:
+        val_set = ClipDataset.from_config(args.data, cfg, split="val", features=features, progress=progress)
+    return train_set, val_set
+
+
+# ------------------------------------------------------------------------------------- model and loss
+
+
+class _OnDevice(torch.nn.Module):
+    # predict_clips feeds CPU windows and reads the outputs on the CPU: move them around a model on a GPU.
+    def __init__(self, module: torch.nn.Module, device: torch.device):
+        super().__init__()
+        self.module, self.device = module, device
+
+    def forward(self, tensordict):
+        # only what predict_clips reads comes back (not the [B, N, H, D_h] beliefs)
+        return self.module(tensordict.to(self.device)).select(keys.RISK_LOGIT, keys.OBJECT_MASK, keys.OBJECT_ID).to("cpu")
+
+
+class _LossTerms(torch.nn.Module):
+    # The loss's outputs as a plain dict: DDP looks for the output tensors its reducer hooks on in
+    # lists, tuples and dicts only; with find_unused_parameters=True it would find none in a
+    # TensorDict, take every parameter for unused and silently skip the gradient all-reduce.
+    def __init__(self, loss_module: RiskWorldLoss):
+        super().__init__()
+        self.loss_module = loss_module
+
+    def forward(self, batch) -> dict[str, torch.Tensor]:
+        return dict(self.loss_module(batch).items())
+
+
+def _train_step(loss_module: RiskWorldLoss, world: DistributedEnv | None, device: torch.device):
+    # What one step calls on a batch: the loss, or under torchrun the loss wrapped in DDP.
+    if world is None:
+        return loss_module
+    from torch.nn.parallel import DistributedDataParallel
+
+    # static_graph: the parameters the loss reaches depend on the config only; some ablations leave
+    # some out (no relation attention: the ego encoder; no future supervision: the step head),
+    # which DDP then finds once, in the first step, instead of searching the graph every step.
+    device_ids = [device.index] if device.type == "cuda" else None
+    return DistributedDataParallel(_LossTerms(loss_module), device_ids=device_ids, static_graph=True)
+
+
+# ------------------------------------------------------------------------------------ step, validation
+
+
+def _step_scalars(loss: torch.Tensor, losses, world: DistributedEnv | None, grad_norm: torch.Tensor) -> dict[str, float]:
+    # One tensor, so that a torchrun job pays one all-reduce (and a GPU one sync) per step. The mean
+    # over ranks is NaN when any rank's is, so every rank sees the same non-finite values and stops.
+    names = [name for name in _LOGGED if name in losses]
+    values = torch.stack([loss.detach().float(), *(losses[name].detach().float() for name in names),
+                          grad_norm.detach().float().to(loss.device)])  # fmt: skip
+    if world is not None:
+        torch.distributed.all_reduce(values)
+        values /= world.world_size
+    return dict(zip(["loss", *names, "grad_norm"], values.tolist(), strict=True))
+
+
+def _batch_clips(batch, dataset: ClipDataset) -> list[str]:
+    """The names of the clips a batch of windows was drawn from (``keys.WINDOW_CLIP``)."""
+    return sorted({dataset.clip_names[int(i)] for i in batch.get(keys.WINDOW_CLIP).tolist()})
+
+
+def _take_step(train_step, model, optimizer, batch, *, step: int, dataset: ClipDataset, autocast,
+               grad_clip: float, world: DistributedEnv | None) -> dict[str, float]:  # fmt: skip
+    """Forward, backward, gradient clipping and, when the loss and gradients are finite, the optimiser step.
+
+    Returns the step's scalars (mean over ranks). Raises :class:`NonFiniteTrainingError` naming
+    ``step`` and the batch's clips on a non-finite input, loss or gradient norm (no weight changes).
+    """
+    try:
+        with autocast:
+            losses = train_step(batch)
+            loss = sum(v for k, v in losses.items() if k.startswith("loss_"))
+    except NonFiniteInputError as error:
+        raise NonFiniteTrainingError(f"step {step}: non-finite input ({error}) in a batch of clips "
+                                     f"{_batch_clips(batch, dataset)}; training stopped") from error  # fmt: skip
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    # max_norm=inf: no clipping, but the total norm (for the finiteness check) all the same
+    grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip if grad_clip > 0 else math.inf)
+    scalars = _step_scalars(loss, losses, world, grad_norm)
+    for what in ("loss", "grad_norm"):
+        if not math.isfinite(scalars[what]):
+            raise NonFiniteTrainingError(
+                f"step {step}: non-finite {what.replace('_', ' ')} ({scalars[what]}) on a batch of clips "
+                f"{_batch_clips(batch, dataset)}; training stopped before the optimiser step, no checkpoint written"
+            )
+    optimizer.step()
+    return scalars
+
+
+@torch.no_grad()
+def validate(model, loss_module, dataset: ClipDataset, data_dir: Path, batch_size: int,
+             device: torch.device | str = "cpu") -> dict[str, float]:  # fmt: skip
+    """Val loss (mean over windows) and the pooled micro-F1 at the η chosen on the same split.
+
+    Runs in float32 (no autocast): η is chosen for the scores the evaluation CLI computes.
+    """
+    device = torch.device(device)
+    on_cpu = device.type == "cpu"
+    was_training = model.training
+    model.eval()
+    total, count = 0.0, 0
+    for window in dataset.iterate_windows(batch_size):
+        losses = loss_module(window if on_cpu else window.to(device))
+        value = sum(v for k, v in losses.items() if k.startswith("loss_"))
+        total += float(value) * window.batch_size[0]
+        count += window.batch_size[0]
+    if not math.isfinite(total):
+        raise NonFiniteTrainingError(f"validation: the loss is not finite ({total}); training stopped")
+    # An action-conditioned model is scored given the logged actions (as its loss is): that picks its
+    # checkpoint and η for that conditional use, not as a causal detector.
+    try:
+        scores = predict_clips(model if on_cpu else _OnDevice(model, device), dataset, batch_size,
+                               logged_actions=keys.EGO_FUTURE_ACTION in set(model.in_keys))  # fmt: skip
+    except NonFiniteScoreError as error:
+        raise NonFiniteTrainingError(f"validation: {error}; training stopped") from error
+    eta, f1 = choose_threshold(scores, data_dir)
+    model.train(was_training)
+    return {"val_loss": total / max(count, 1), "val_f1": f1, "val_threshold": eta}
+
+
+# ------------------------------------------------------------------------------------------ checkpoint
+
+
+@dataclass
+class _Progress:
+    # Where a run is: what the checkpoints store and resuming restores.
+    epoch: int = 0
+    step: int = 0
+    best_f1: float | None = None
+    best_threshold: float = 0.5
+
+
+def _rng_state(train_set: ClipDataset, device: torch.device) -> dict:
+    state = {"torch_rng": torch.get_rng_state(), "python_rng": list(_flat_py_state(random.getstate())),
+             "sampler_rng": train_set.sampler.generator.get_state()}  # fmt: skip
+    if device.type == "cuda":
+        state["cuda_rng"] = torch.cuda.get_rng_state(device)
+    return state
+
+
+def _set_rng_state(state: dict, train_set: ClipDataset, device: torch.device) -> None:
+    torch.set_rng_state(state["torch_rng"])
+    random.setstate(_py_state(state["python_rng"]))
+    train_set.sampler.generator.set_state(state["sampler_rng"])
+    if device.type == "cuda" and "cuda_rng" in state:  # a CPU run's checkpoint has none
+        torch.cuda.set_rng_state(state["cuda_rng"], device)
+
+
+def _flat_py_state(state):
+    # random.getstate() -> (version, tuple of 625 ints, gauss_next): plain ints for weights_only loading.
+    version, internal, gauss = state
+    return [version, *internal, gauss if gauss is not None else "none"]
+
+
+def _py_state(flat):
+    version, *internal, gauss = flat
+    return version, tuple(internal), None if gauss == "none" else gauss
+
+
+def _resume(path: Path, model, optimizer, train_set: ClipDataset, *, cfg: RiskWorldConfig, data_hash: str,
+            world: DistributedEnv | None, device: torch.device) -> _Progress:  # fmt: skip
+    """Load ``path`` (``OUT/last.pt``) into the model, the optimiser and the RNGs; refuse another run's."""
+    state = load_checkpoint(path)
+    if state["data_hash"] != data_hash:
+        raise ValueError(f"{path} was trained on another dataset (hash {state['data_hash']} != {data_hash})")
+    if RiskWorldConfig.from_dict(state["config"]) != cfg.replace(epochs=state["config"]["epochs"]):
+        raise ValueError(f"{path} has another config than the one asked for")
+    extra = state["extra"]
+    world_size = 1 if world is None else world.world_size
+    if extra.get("world_size", 1) != world_size:
+        raise ValueError(f"{path} was written by {extra.get('world_size', 1)} process(es), this run has "
+                         f"{world_size}: resume with the same number (steps per epoch depend on it)")  # fmt: skip
+    model.load_state_dict(state["model"])
+    optimizer.load_state_dict(state["optimizer"])
+    _set_rng_state(extra if world is None else extra["rank_rng"][world.rank], train_set, device)
+    return _Progress(epoch=state["epoch"], step=state["step"], best_f1=state["best_metric"],
+                     best_threshold=extra.get("best_threshold", state["threshold"]))  # fmt: skip
+
+
+def _save(out: Path, progress: _Progress, metrics: dict, *, model, optimizer, cfg, args: TrainArgs, data_hash: str,
+          rng: dict, ranks_rng: list | None, world_size: int) -> bool:  # fmt: skip
+    """Write ``OUT/last.pt`` and, when the val F1 improved, ``OUT/best.pt``; returns whether it improved."""
+    improved = progress.best_f1 is None or metrics["val_f1"] > progress.best_f1
+    if improved:
+        progress.best_f1, progress.best_threshold = metrics["val_f1"], metrics["val_threshold"]
+    extra = {**rng, "best_threshold": progress.best_threshold, "val": metrics, "args": dataclasses.asdict(args),
+             "world_size": world_size}  # fmt: skip
+    if ranks_rng is not None:
+        extra["rank_rng"] = ranks_rng
+    common = dict(model=model, optimizer=optimizer, config=cfg, epoch=progress.epoch, step=progress.step,
+                  best_metric=progress.best_f1, data_hash=data_hash, extra=extra, threshold=metrics["val_threshold"])  # fmt: skip
+    if improved:
+        save_checkpoint(out / "best.pt", **common)
+    save_checkpoint(out / "last.pt", **common)
+    return improved
+
+
+def _cpu_state(model: torch.nn.Module) -> dict[str, torch.Tensor]:
+    return {name: value.detach().cpu().clone() for name, value in model.state_dict().items()}
+
+
+# ------------------------------------------------------------------------------------------ the recipe
+
+
+def train_riskworld(args: TrainArgs) -> Path:
+    """Train as ``args`` say; returns the path of the best checkpoint (``OUT/best.pt``).
+
+    Under torchrun (``WORLD_SIZE`` > 1) every process calls it: rank r samples with seed + r, DDP
+    averages the gradients, rank 0 validates, logs and writes the checkpoints (``docs/training.md``).
+
+    Raises:
+        ValueError, OSError: a bad option, an ``OUT`` holding another run, unreadable data (before
+            anything is written).
+        NonFiniteTrainingError: NaN/inf in an input, the loss, a gradient or a validation score.
+    """
+    check_args(args)
+    check_out(Path(args.out), resume=args.resume, overwrite=args.overwrite)
+    world = distributed_env()
+    device = resolve_device(args.device, world)
+    with process_group(world, device, timeout_minutes=args.dist_timeout):
+        return _run(args, device, world)
+
+
+def _run(args: TrainArgs, device: torch.device, world: DistributedEnv | None) -> Path:
+    rank, world_size = (0, 1) if world is None else (world.rank, world.world_size)
+    is_main, out = rank == 0, Path(args.out)
+    # config; rank r draws from seed + r (its own windows and noise); DDP gives every rank rank 0's
+    # initial weights, so rank 0 starts exactly where a single-process run with --seed starts.
+    cfg = make_config(args)
+    random.seed(args.seed + rank)
+    torch.manual_seed(args.seed + rank)
+    # data
+    train_set, val_set = make_datasets(args, cfg, rank, progress=args.progress and is_main)
+    data_hash = dataset_hash(Path(args.data))
+    if is_main:  # only now, with the data read: a run that fails on its input leaves OUT as it was
+        _prepare_out(out, overwrite=args.overwrite)
+    # model and loss
+    model = make_riskworld(cfg)
+    loss_module = RiskWorldLoss.from_config(model, cfg)
+    if device.type != "cpu":
+        loss_module.to(device)  # the model is its submodule
+    # optimiser; P processes share an epoch: the same windows per epoch as one process, P × batch per step
+    optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    steps_per_epoch = args.steps_per_epoch or max(1, math.ceil(train_set.num_frames / cfg.batch_size))
+    steps_per_epoch = math.ceil(steps_per_epoch / world_size)
+    warmup_steps = round(cfg.aux_warmup_epochs * steps_per_epoch)
+    progress = _Progress(best_threshold=cfg.threshold)
+    if args.resume:
+        progress = _resume(out / "last.pt", model, optimizer, train_set, cfg=cfg, data_hash=data_hash, world=world,
+                           device=device)  # fmt: skip
+        if is_main:
+            print(f"resuming from {out / 'last.pt'}: epoch {progress.epoch}, step {progress.step}")
+    if args.compile:  # in place: the optimiser, DDP and the checkpoints see the same parameters
+        model.compile()
+    train_step = _train_step(loss_module, world, device)
+    initial = _cpu_state(model) if args.dump_rank_params else None
+    logger = _make_logger(args, cfg, out, world_size) if is_main else None
+    # loop: an epoch of steps, validation on rank 0, the checkpoints
+    model.train()
+    while progress.epoch < cfg.epochs:
+        started = time.perf_counter()
+        running = _train_epoch(train_step, model, loss_module, optimizer, train_set, progress, args=args, cfg=cfg,
+                               steps=steps_per_epoch, warmup_steps=warmup_steps, device=device, world=world,
+                               logger=logger)  # fmt: skip
+        progress.epoch += 1
+        metrics = validate(model, loss_module, val_set, Path(args.data), args.eval_batch_size, device) if is_main else None
+        rng = _rng_state(train_set, device)  # after validation, as a run that goes on continues from there
+        ranks_rng = _gather(rng, world)
+        if is_main:
+            improved = _save(out, progress, metrics, model=model, optimizer=optimizer, cfg=cfg, args=args,
+                             data_hash=data_hash, rng=rng, ranks_rng=ranks_rng, world_size=world_size)  # fmt: skip
+            _report_epoch(progress, cfg, metrics, running / steps_per_epoch, time.perf_counter() - started, improved,
+                          logger)  # fmt: skip
+        if world is not None:
+            torch.distributed.barrier()  # every rank returns / resumes only once rank 0's checkpoints exist
+    if args.dump_rank_params:
+        save_atomic(out / f"rank{rank}.pt", {"rank": rank, "world_size": world_size, "step": progress.step,
+                                              "initial": initial, "final": _cpu_state(model)})  # fmt: skip
+    return out / "best.pt"
+
+
+def _train_epoch(train_step, model, loss_module, optimizer, train_set: ClipDataset, progress: _Progress, *,
+                 args: TrainArgs, cfg: RiskWorldConfig, steps: int, warmup_steps: int, device: torch.device,
+                 world: DistributedEnv | None, logger) -> float:  # fmt: skip
+    """One epoch of ``steps`` optimiser steps; returns the sum of their losses."""
+    from tqdm import tqdm
+
+    autocast = torch.autocast(device.type, dtype=torch.bfloat16) if args.amp == "bf16" else contextlib.nullcontext()
+    show = args.progress and (world is None or world.rank == 0)
+    bar = tqdm(range(steps), desc=f"epoch {progress.epoch + 1}/{cfg.epochs}", disable=not show)
+    running = 0.0
+    for _ in bar:
+        loss_module.set_aux_scale(RiskWorldLoss.warmup_scale(progress.step, warmup_steps))
+        batch = train_set.sample(cfg.batch_size)
+        if device.type != "cpu":
+            batch = batch.to(device, non_blocking=True)
+        scalars = _take_step(train_step, model, optimizer, batch, step=progress.step + 1, dataset=train_set,
+                             autocast=autocast, grad_clip=args.grad_clip, world=world)  # fmt: skip
+        progress.step += 1
+        running += scalars["loss"]
+        bar.set_postfix(loss=f"{scalars['loss']:.4f}")
+        if logger is not None:
+            logger.log_scalar("train/loss", scalars["loss"], step=progress.step)
+            for name in _LOGGED:
+                if name in scalars:
+                    logger.log_scalar(f"train/{name}", scalars[name], step=progress.step)
+    return running
+
+
+def _prepare_out(out: Path, *, overwrite: bool) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    if overwrite:  # no best.pt of the earlier run next to this run's last.pt
+        for path in check_out(out, resume=False, overwrite=True):
+            path.unlink()
+
+
+def _make_logger(args: TrainArgs, cfg: RiskWorldConfig, out: Path, world_size: int):
+    # A TorchRL logger under OUT/logs (None for --logger ''), with the config and the options as hparams.
+    from torchrl.record.loggers import get_logger
+
+    logger = get_logger(args.logger or None, logger_name=str(out / "logs"), experiment_name=args.exp_name)
+    if logger is not None:
+        hparams = {**cfg.to_dict(), **{f"train_{k}": v for k, v in dataclasses.asdict(args).items()}}
+        if world_size > 1:
+            hparams["train_world_size"] = world_size
+        logger.log_hparams(hparams)
+    return logger
+
+
+def _gather(rng: dict, world: DistributedEnv | None) -> list | None:
+    # Every rank's RNG state, on every rank (rank 0 stores them all in the checkpoint); None in one process.
+    if world is None:
+        return None
+    ranks_rng = [None] * world.world_size
+    torch.distributed.all_gather_object(ranks_rng, rng)
+    return ranks_rng
+
+
+def _report_epoch(progress: _Progress, cfg, metrics: dict, train_loss: float, seconds: float, improved: bool,
+                  logger) -> None:  # fmt: skip
+    if logger is not None:
+        for name, value in metrics.items():
+            logger.log_scalar(f"val/{name[4:]}", value, step=progress.step)
+        logger.log_scalar("epoch_seconds", seconds, step=progress.step)
+    print(f"epoch {progress.epoch}/{cfg.epochs}: train loss {train_loss:.4f}, val loss "
+          f"{metrics['val_loss']:.4f}, val F1 {metrics['val_f1']:.3f} at η={metrics['val_threshold']:.2f}"
+          f"{' (best)' if improved else ''}, {seconds:.1f} s")  # fmt: skip
+
+
+def main(argv: list[str] | None = None) -> Path:
+    """``train_riskworld(parse_args(argv))``: the command line of the recipe."""
+    return train_riskworld(parse_args(argv))
+
+
+if __name__ == "__main__":
+    # A user error (no such --data, a bad option, a checkpoint in --out): one line, exit status 2;
+    # NaN/inf stopping training: one line naming the step and clips, exit status 1; --debug: tracebacks.
+    print(run_main(main, failures=FAILURES))
