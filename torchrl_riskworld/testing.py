@@ -8,8 +8,10 @@ rules of :mod:`torchrl_riskworld.data.labels`.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from pathlib import Path
+from typing import NamedTuple
 
 import torch
 from tensordict import TensorDict
@@ -59,94 +61,32 @@ def make_dummy_batch(
     K, H, dt = cfg.history_len, cfg.horizon, cfg.frame_dt
     if N < 1:
         raise ValueError(f"num_objects must be >= 1, got {N}")
-    R = 1
-    for size in B:
-        R *= size
+    R = math.prod(B)
     g = generator
-
-    def uniform(low: float, high: float, *shape: int) -> Tensor:
-        return low + (high - low) * torch.rand(*shape, generator=g)
-
-    # Validity: rows keep between ceil(N/2) and N-1 candidates (all of them when N = 1).
-    low = max(1, (N + 1) // 2)
-    high = max(low, N - 1)
-    num_valid = torch.randint(low, high + 1, (R,), generator=g)
-    mask = torch.arange(N) < num_valid.unsqueeze(-1)  # [R, N]
-
-    # Current ego-relative state.
-    xy = torch.stack((uniform(-30.0, 50.0, R, N), uniform(-10.0, 10.0, R, N)), dim=-1)  # [R, N, 2]
-    rel_velocity = torch.stack(
-        (torch.randn(R, N, generator=g) * 5.0, torch.randn(R, N, generator=g) * 0.8), dim=-1
-    )  # [R, N, 2]
-    heading = torch.randn(R, N, generator=g) * 0.1
-    category = torch.multinomial(torch.tensor([0.7, 0.15, 0.05, 0.1]), R * N, replacement=True, generator=g)
-    category = category.reshape(R, N)
-    length = torch.tensor(_LENGTH)[category] * uniform(0.9, 1.1, R, N)
-    width = torch.tensor(_WIDTH)[category] * uniform(0.9, 1.1, R, N)
-    one_hot = torch.nn.functional.one_hot(category, len(keys.OBJECT_CATEGORIES)).float()
-
-    def object_features(offset_steps: Tensor) -> Tensor:
-        # Features at t + offset (offset in frames, negative = past), at constant relative velocity.
-        position = xy.unsqueeze(-2) + rel_velocity.unsqueeze(-2) * (offset_steps * dt).unsqueeze(-1)  # [R, N, T, 2]
-        T = offset_steps.shape[-1]
-        shape_and_heading = torch.stack((torch.cos(heading), torch.sin(heading), length, width), dim=-1)
-        static = torch.cat((shape_and_heading, one_hot), dim=-1)  # [R, N, 4 + C]
-        return torch.cat(
-            (position, rel_velocity.unsqueeze(-2).expand(R, N, T, 2), static.unsqueeze(-2).expand(R, N, T, -1)),
-            dim=-1,
-        )  # [R, N, T, F]
-
+    # The stages draw from ``g`` in this order; reordering them changes every seeded batch.
+    num_valid, mask = _validity(R, N, g)
+    objects = _current_objects(R, N, g)
     past = torch.arange(-(K - 1), 1).float()  # [K], the current frame last
-    history = object_features(past)  # [R, N, K, F]
-    state = history[..., -1, :]
+    history = objects.features(past, dt)  # [R, N, K, F]
     # Some tracks start late: frames before a random first observation are unobserved.
     first_seen = torch.randint(0, K, (R, N), generator=g)
     history_mask = (torch.arange(K) >= first_seen.unsqueeze(-1)) & mask.unsqueeze(-1)  # [R, N, K]
-
-    # Ego motion: speed, acceleration, yaw rate, consistent over the history.
-    ego_speed = uniform(5.0, 30.0, R)
-    ego_acc = torch.randn(R, generator=g)
-    ego_yaw_rate = torch.randn(R, generator=g) * 0.05
-    ego_history = torch.stack(
-        (ego_speed.unsqueeze(-1) + ego_acc.unsqueeze(-1) * past * dt, ego_acc.unsqueeze(-1).expand(R, K),
-         ego_yaw_rate.unsqueeze(-1).expand(R, K)), dim=-1,
-    )  # fmt: skip  # [R, K, F_ego]
-    frame = torch.randint(K - 1, K - 1 + 4 * H, (R,), generator=g)  # current frame index in its clip
-    ego_history_mask = torch.arange(K) >= (K - 1 - frame).clamp_min(0).unsqueeze(-1)  # [R, K]
-
+    ego_history, frame, ego_history_mask = _ego_motion(R, K, H, past, dt, g)
     # Future targets over k = 1..H; the clip may end inside the horizon.
-    future = object_features(torch.arange(1, H + 1).float())[..., :2]  # [R, N, H, 2]
+    future = objects.features(torch.arange(1, H + 1).float(), dt)[..., :2]  # [R, N, H, 2]
     remaining = torch.randint(H // 2, 2 * H, (R,), generator=g)  # frames logged after t
     future_mask = (torch.arange(1, H + 1) <= remaining.unsqueeze(-1)).unsqueeze(-2) & mask.unsqueeze(-1)
-
-    # Scenario, risk actor and event interval.
-    scenario_type = torch.randint(0, len(keys.SCENARIO_TYPES), (R,), generator=g)
-    risk_index = (torch.rand(R, generator=g) * num_valid).long()  # a valid candidate
-    has_risk = scenario_type != keys.SCENARIO_TYPES.index("non-interactive")
-    is_risk_actor = (torch.arange(N) == risk_index.unsqueeze(-1)) & has_risk.unsqueeze(-1) & mask
-    start = frame + torch.randint(-H // 2, H + 1, (R,), generator=g)
-    point_event = scenario_type == keys.SCENARIO_TYPES.index("collision")
-    end = torch.where(point_event, start, start + torch.randint(0, H, (R,), generator=g))
-    curve = temporal_risk_curve(frame, start, end, horizon=H, decay=cfg.curve_decay)  # [R, H]
-    curve = curve.unsqueeze(-2) * is_risk_actor.unsqueeze(-1)  # [R, N, H]
-    risk = object_risk_target(frame, is_risk_actor, scenario_type, start, end)
-
-    # Pixel boxes in a top-down, ego-centred view (x forward = up, y left = left).
-    centre_u = _IMAGE_SIZE / 2 - xy[..., 1] * _PIXELS_PER_METRE
-    centre_v = _IMAGE_SIZE / 2 - xy[..., 0] * _PIXELS_PER_METRE
-    half_u, half_v = width * _PIXELS_PER_METRE / 2, length * _PIXELS_PER_METRE / 2
-    box = torch.stack((centre_u - half_u, centre_v - half_v, centre_u + half_u, centre_v + half_v), dim=-1)
-    box = box.clamp(0, _IMAGE_SIZE)
+    scenario_type, risk, curve = _risk_labels(frame, num_valid, mask, H, cfg.curve_decay, g)
     ids = torch.argsort(torch.rand(R, N, generator=g), dim=-1) + 1
 
     valid = mask.unsqueeze(-1)
     td = TensorDict(
         {
-            keys.OBJECT_STATE: state * valid,
+            keys.OBJECT_STATE: history[..., -1, :] * valid,
             keys.OBJECT_HISTORY: history * history_mask.unsqueeze(-1),
             keys.OBJECT_HISTORY_MASK: history_mask,
             keys.OBJECT_MASK: mask,
-            keys.OBJECT_BOX: box * valid,
+            keys.OBJECT_BOX: _top_down_boxes(objects) * valid,
             keys.OBJECT_ID: torch.where(mask, ids, torch.full_like(ids, -1)),
             keys.EGO_STATE: ego_history[:, -1],
             keys.EGO_HISTORY: ego_history * ego_history_mask.unsqueeze(-1),
@@ -163,6 +103,105 @@ def make_dummy_batch(
         batch_size=[R],
     )
     return td.reshape(*B)
+
+
+def _uniform(low: float, high: float, *shape: int, generator: torch.Generator | None) -> Tensor:
+    return low + (high - low) * torch.rand(*shape, generator=generator)
+
+
+def _validity(R: int, N: int, g: torch.Generator | None) -> tuple[Tensor, Tensor]:
+    # Rows keep between ceil(N/2) and N-1 candidates (all of them when N = 1): (num_valid [R], mask [R, N]).
+    low = max(1, (N + 1) // 2)
+    high = max(low, N - 1)
+    num_valid = torch.randint(low, high + 1, (R,), generator=g)
+    return num_valid, torch.arange(N) < num_valid.unsqueeze(-1)
+
+
+class _Objects(NamedTuple):
+    """Candidates at t, moving at constant ego-relative velocity."""
+
+    xy: Tensor  # [R, N, 2] [m]
+    velocity: Tensor  # [R, N, 2] [m/s]
+    heading: Tensor  # [R, N] [rad]
+    length: Tensor  # [R, N] [m]
+    width: Tensor  # [R, N] [m]
+    one_hot: Tensor  # [R, N, C] category
+
+    def features(self, offset_steps: Tensor, dt: float) -> Tensor:
+        """Object features at t + offset (offset in frames, negative = past): [T] -> [R, N, T, F]."""
+        R, N = self.heading.shape
+        T = offset_steps.shape[-1]
+        position = self.xy.unsqueeze(-2) + self.velocity.unsqueeze(-2) * (offset_steps * dt).unsqueeze(-1)
+        cos, sin = torch.cos(self.heading), torch.sin(self.heading)
+        shape_and_heading = torch.stack((cos, sin, self.length, self.width), dim=-1)  # [R, N, 4]
+        static = torch.cat((shape_and_heading, self.one_hot), dim=-1)  # [R, N, 4 + C]
+        velocity = self.velocity.unsqueeze(-2).expand(R, N, T, 2)
+        static = static.unsqueeze(-2).expand(R, N, T, -1)
+        return torch.cat((position, velocity, static), dim=-1)  # [R, N, T, F]
+
+
+def _current_objects(R: int, N: int, g: torch.Generator | None) -> _Objects:
+    xy = torch.stack(
+        (_uniform(-30.0, 50.0, R, N, generator=g), _uniform(-10.0, 10.0, R, N, generator=g)), dim=-1
+    )  # [R, N, 2]
+    velocity = torch.stack(
+        (torch.randn(R, N, generator=g) * 5.0, torch.randn(R, N, generator=g) * 0.8), dim=-1
+    )  # [R, N, 2]
+    heading = torch.randn(R, N, generator=g) * 0.1
+    category = torch.multinomial(torch.tensor([0.7, 0.15, 0.05, 0.1]), R * N, replacement=True, generator=g)
+    category = category.reshape(R, N)
+    length = torch.tensor(_LENGTH)[category] * _uniform(0.9, 1.1, R, N, generator=g)
+    width = torch.tensor(_WIDTH)[category] * _uniform(0.9, 1.1, R, N, generator=g)
+    one_hot = torch.nn.functional.one_hot(category, len(keys.OBJECT_CATEGORIES)).float()
+    return _Objects(xy, velocity, heading, length, width, one_hot)
+
+
+def _ego_motion(
+    R: int, K: int, H: int, past: Tensor, dt: float, g: torch.Generator | None
+) -> tuple[Tensor, Tensor, Tensor]:
+    # Speed, acceleration and yaw rate, consistent over the history (past [K] in frames, 0 last), the
+    # current frame's index in its clip, and which history frames the clip holds.
+    ego_speed = _uniform(5.0, 30.0, R, generator=g)
+    ego_acc = torch.randn(R, generator=g)
+    ego_yaw_rate = torch.randn(R, generator=g) * 0.05
+    ego_history = torch.stack(
+        (
+            ego_speed.unsqueeze(-1) + ego_acc.unsqueeze(-1) * past * dt,
+            ego_acc.unsqueeze(-1).expand(R, K),
+            ego_yaw_rate.unsqueeze(-1).expand(R, K),
+        ),
+        dim=-1,
+    )  # [R, K, F_ego]
+    frame = torch.randint(K - 1, K - 1 + 4 * H, (R,), generator=g)  # current frame index in its clip
+    ego_history_mask = torch.arange(K) >= (K - 1 - frame).clamp_min(0).unsqueeze(-1)  # [R, K]
+    return ego_history, frame, ego_history_mask
+
+
+def _risk_labels(
+    frame: Tensor, num_valid: Tensor, mask: Tensor, H: int, decay: float, g: torch.Generator | None
+) -> tuple[Tensor, Tensor, Tensor]:
+    # Scenario type [R], risk target [R, N] and temporal risk curve [R, N, H], by the label rules.
+    R, N = mask.shape
+    scenario_type = torch.randint(0, len(keys.SCENARIO_TYPES), (R,), generator=g)
+    risk_index = (torch.rand(R, generator=g) * num_valid).long()  # a valid candidate
+    has_risk = scenario_type != keys.SCENARIO_TYPES.index("non-interactive")
+    is_risk_actor = (torch.arange(N) == risk_index.unsqueeze(-1)) & has_risk.unsqueeze(-1) & mask
+    start = frame + torch.randint(-H // 2, H + 1, (R,), generator=g)
+    point_event = scenario_type == keys.SCENARIO_TYPES.index("collision")
+    end = torch.where(point_event, start, start + torch.randint(0, H, (R,), generator=g))
+    curve = temporal_risk_curve(frame, start, end, horizon=H, decay=decay)  # [R, H]
+    curve = curve.unsqueeze(-2) * is_risk_actor.unsqueeze(-1)  # [R, N, H]
+    risk = object_risk_target(frame, is_risk_actor, scenario_type, start, end)
+    return scenario_type, risk, curve
+
+
+def _top_down_boxes(objects: _Objects) -> Tensor:
+    # Pixel boxes [R, N, 4] in a top-down, ego-centred view (x forward = up, y left = left).
+    centre_u = _IMAGE_SIZE / 2 - objects.xy[..., 1] * _PIXELS_PER_METRE
+    centre_v = _IMAGE_SIZE / 2 - objects.xy[..., 0] * _PIXELS_PER_METRE
+    half_u, half_v = objects.width * _PIXELS_PER_METRE / 2, objects.length * _PIXELS_PER_METRE / 2
+    box = torch.stack((centre_u - half_u, centre_v - half_v, centre_u + half_u, centre_v + half_v), dim=-1)
+    return box.clamp(0, _IMAGE_SIZE)
 
 
 def make_dummy_clip(
