@@ -1,15 +1,14 @@
-"""A driving policy learned in RiskWorld's imagination, over the highway env's commands.
+"""A driving policy learned in RiskWorld's imagination, over the highway env's commands (docs/model_based.md).
 
-The real env (:func:`~torchrl_riskworld.rl.make_highway_env`) takes one of three commands per frame
-(``follow``, ``brake``, ``keep_lane``); the imagination (:class:`~.model_based.ObjectImaginationEnv`)
-takes an ego acceleration and yaw rate. :class:`CommandImaginationEnv` bridges the two: its action
-is a one-hot command, imagined as the constant ego action :func:`command_actions` gives that
-command from the ego's state at t. An actor-critic over its observations (:func:`make_actor`,
-:func:`make_value`) is trained with TorchRL's ``DreamerActorLoss`` / ``DreamerValueLoss``
-(:func:`train_imagination_policy`), on a reward of progress minus imagined risk
-(:class:`PolicyReward`). :class:`CommandPolicy` and :class:`PlannerCommandPolicy` turn a window at
-t into a command for the real env (the learned actor; TorchRL's CEM / MPPI planners).
-The method, its choices and its numbers are in ``docs/model_based.md``.
+:class:`CommandImaginationEnv` imagines each command of ``rl.env.ACTIONS`` as a constant ego action;
+:func:`train_imagination_policy` trains an actor-critic (:mod:`.policy_nets`) in it with TorchRL's
+``DreamerActorLoss`` / ``DreamerValueLoss`` on a reward of progress minus imagined risk (:class:`PolicyReward`);
+:class:`CommandPolicy` and :class:`PlannerCommandPolicy` drive the real env (learned actor; CEM / MPPI).
+
+Examples:
+    >>> import torch
+    >>> command_actions(torch.tensor([20.0, -1.5, 0.05])).shape  # one (acceleration, yaw rate) per command
+    torch.Size([3, 2])
 """
 
 from __future__ import annotations
@@ -24,7 +23,6 @@ from torch import Tensor, nn
 from torchrl.data import OneHot, Unbounded
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import ProbabilisticActor
-from torchrl.modules.distributions import OneHotCategorical, ReparamGradientStrategy
 from torchrl.modules.planners import MPCPlannerBase
 from torchrl.objectives import DreamerActorLoss, DreamerValueLoss, ValueEstimators
 
@@ -34,20 +32,44 @@ from torchrl_riskworld.keys import (
     IMAGINED_CONTACT,
     IMAGINED_CURVE,
     IMAGINED_DIST,
-    IMAGINED_EGO_SPEED,
-    IMAGINED_FOOTPRINT,
     IMAGINED_PROGRESS,
-    IMAGINED_RISK,
     IMAGINED_STEP,
-    IMAGINED_XY,
 )
 from torchrl_riskworld.rl.env import ACTIONS, BRAKE, BRAKE_DECELERATION, FOLLOW, KEEP_LANE
 from torchrl_riskworld.rl.model_based import ACTION_HIGH, ACTION_LOW, ObjectImaginationEnv
+from torchrl_riskworld.rl.policy_nets import (  # re-exported: they were defined here
+    ACTION_SCALE,
+    LENGTH_SCALE,
+    POSITION_SCALE,
+    SPEED_SCALE,
+    WIDTH_SCALE,
+    ScenePolicyNet,
+    StraightThroughOneHot,
+    make_actor,
+    make_value,
+)
 
-#: Scales of the policy's inputs: positions and distances [m], speeds [m/s], sizes [m].
-POSITION_SCALE, SPEED_SCALE, LENGTH_SCALE, WIDTH_SCALE = 50.0, 30.0, 5.0, 2.0
-#: Scale of each ego action field (acceleration [m/s²], yaw rate [rad/s]): the action bounds.
-ACTION_SCALE = (6.0, 1.0)
+__all__ = [
+    "ACTION_SCALE",
+    "LENGTH_SCALE",
+    "POSITION_SCALE",
+    "SPEED_SCALE",
+    "WIDTH_SCALE",
+    "CommandImaginationEnv",
+    "CommandPolicy",
+    "ImaginationPolicy",
+    "PlannerCommandPolicy",
+    "PolicyReward",
+    "ScenePolicyNet",
+    "StraightThroughOneHot",
+    "command_actions",
+    "make_actor",
+    "make_policy_reward",
+    "make_value",
+    "nearest_command",
+    "train_imagination_policy",
+]
+
 
 _SPEED = keys.EGO_STATE_FIELDS.index("speed")
 _ACCELERATION = keys.EGO_STATE_FIELDS.index("acceleration")
@@ -269,88 +291,6 @@ class CommandImaginationEnv(ObjectImaginationEnv):
         return super()._step(tensordict.clone(recurse=False).set("action", action))
 
 
-class ScenePolicyNet(nn.Module):
-    """Scene features → outputs: a per-candidate MLP, a masked max over candidates, then an MLP with the ego's.
-
-    A candidate's features: position and distance / ``POSITION_SCALE``, step risk, pooled risk,
-    length, width (scaled) and cos/sin of its heading; the ego's: speed / ``SPEED_SCALE`` and, for
-    the actor, each command's ego action / ``ACTION_SCALE``. A scene without candidates pools to 0.
-
-    Args:
-        hidden_dim: D, width of every layer.
-        out_features: outputs (C logits for the actor, 1 for the value).
-        num_commands: C, number of commands read (0: none, for a value).
-
-    Shapes:
-        xy: [*B, N, 2]; dist, curve, risk: [*B, N]; footprint: [*B, N, 3]; mask: [*B, N] bool;
-        ego_speed: [*B, 1]; commands: [*B, C, 2] (only when ``num_commands``). Returns [*B, out_features].
-    """
-
-    def __init__(self, hidden_dim: int, out_features: int, num_commands: int = 0):
-        super().__init__()
-        self.num_commands = num_commands
-        self.objects = nn.Sequential(nn.Linear(9, hidden_dim), nn.ELU(), nn.Linear(hidden_dim, hidden_dim), nn.ELU())
-        self.head = nn.Sequential(
-            nn.Linear(hidden_dim + 1 + 2 * num_commands, hidden_dim), nn.ELU(), nn.Linear(hidden_dim, hidden_dim),
-            nn.ELU(), nn.Linear(hidden_dim, out_features),
-        )  # fmt: skip
-
-    def forward(
-        self, xy: Tensor, dist: Tensor, curve: Tensor, risk: Tensor, footprint: Tensor, mask: Tensor,
-        ego_speed: Tensor, commands: Tensor | None = None,
-    ) -> Tensor:  # fmt: skip
-        *B, N, _ = xy.shape
-        assert dist.shape == curve.shape == risk.shape == mask.shape == (*B, N), (dist.shape, mask.shape, (*B, N))
-        assert footprint.shape == (*B, N, 3) and ego_speed.shape == (*B, 1), (footprint.shape, ego_speed.shape)
-        features = torch.cat(
-            (xy / POSITION_SCALE, (dist / POSITION_SCALE).unsqueeze(-1), curve.unsqueeze(-1), risk.unsqueeze(-1),
-             footprint[..., :1] / LENGTH_SCALE, footprint[..., 1:2] / WIDTH_SCALE, footprint[..., 2:].cos(),
-             footprint[..., 2:].sin()),
-            dim=-1,
-        )  # fmt: skip  # [*B, N, 9]
-        embedded = self.objects(features).masked_fill(~mask.unsqueeze(-1), float("-inf"))  # [*B, N, D]
-        pooled = embedded.amax(dim=-2) if N else embedded.new_zeros(*B, embedded.shape[-1])  # [*B, D]
-        pooled = torch.where(torch.isfinite(pooled), pooled, torch.zeros_like(pooled))  # no candidate: 0
-        ego = [ego_speed / SPEED_SCALE]
-        if self.num_commands:
-            assert commands is not None and commands.shape == (*B, self.num_commands, 2), (commands, B)
-            ego.append((commands / commands.new_tensor(ACTION_SCALE)).flatten(-2))  # [*B, 2C]
-        return self.head(torch.cat((pooled, *ego), dim=-1))
-
-
-class StraightThroughOneHot(OneHotCategorical):
-    """TorchRL's ``OneHotCategorical`` whose ``rsample`` (a one-hot plus p − sg(p), the ``PassThrough``
-    straight-through estimator) is what a RANDOM draw returns: ``torch.distributions.Categorical``
-    declares ``has_rsample = False``, so a probabilistic module would call the gradient-free ``sample``."""
-
-    has_rsample = True
-
-
-_SCENE_IN = [IMAGINED_XY, IMAGINED_DIST, IMAGINED_CURVE, IMAGINED_RISK, IMAGINED_FOOTPRINT, keys.OBJECT_MASK,
-             IMAGINED_EGO_SPEED]  # fmt: skip
-
-
-def make_actor(hidden_dim: int = 64) -> ProbabilisticActor:
-    """The command actor: logits [*B, C] from the scene and the commands, a ``OneHotCategorical`` over them.
-
-    Under ``ExplorationType.RANDOM`` it draws a one-hot with a straight-through gradient; under
-    ``DETERMINISTIC`` it takes the most probable command. Writes ``"logits"`` and ``"action"`` [*B, C].
-    """
-    net = ScenePolicyNet(hidden_dim, len(ACTIONS), num_commands=len(ACTIONS))
-    return ProbabilisticActor(
-        TensorDictModule(net, in_keys=[*_SCENE_IN, IMAGINED_COMMANDS], out_keys=["logits"]),
-        in_keys=["logits"],
-        distribution_class=StraightThroughOneHot,
-        distribution_kwargs={"grad_method": ReparamGradientStrategy.PassThrough},
-    )
-
-
-def make_value(hidden_dim: int = 64) -> TensorDictModule:
-    """The critic: ``"state_value"`` [*B, 1] from the scene (no commands, so that it also scores the
-    continuous imagination, e.g. as MPPI's value)."""
-    return TensorDictModule(ScenePolicyNet(hidden_dim, 1), in_keys=list(_SCENE_IN), out_keys=["state_value"])
-
-
 @dataclass
 class ImaginationPolicy:
     """What :func:`train_imagination_policy` returns: the actor, the critic, the env and a log per step."""
@@ -417,43 +357,77 @@ def train_imagination_policy(
     frozen = {name: p.requires_grad for name, p in model.named_parameters()}
     model.requires_grad_(False)
     scene = scenes(batch_size)
-    env = CommandImaginationEnv(model, scene=scene, batch_size=[batch_size], max_steps=horizon,
-                                reward_kwargs=reward_kwargs, brake_deceleration=brake_deceleration)  # fmt: skip
-    actor, value = make_actor(hidden_dim), make_value(hidden_dim)
-    actor_loss = DreamerActorLoss(actor, value, env, imagination_horizon=horizon)
-    actor_loss.make_value_estimator(ValueEstimators.TDLambda, gamma=gamma, lmbda=lmbda)
-    value_loss = DreamerValueLoss(value, gamma=gamma)
-    actor_optim = torch.optim.Adam(actor.parameters(), lr=actor_lr)
-    value_optim = torch.optim.Adam(value.parameters(), lr=value_lr)
-    # DreamerActorLoss resets its env from the "state" and belief of its input; this env resets from
-    # its scenes (set_scene below), so both are empty placeholders that carry the batch size.
-    start = TensorDict({"state": torch.zeros(batch_size, 0), "belief": torch.zeros(batch_size, 0)}, [batch_size])
+    env = CommandImaginationEnv(
+        model,
+        scene=scene,
+        batch_size=[batch_size],
+        max_steps=horizon,
+        reward_kwargs=reward_kwargs,
+        brake_deceleration=brake_deceleration,
+    )
+    learner = _DreamerLearner(env, batch_size, hidden_dim, horizon, actor_lr, value_lr, gamma, lmbda, grad_clip)
     history: list[dict] = []
     try:
         for step in range(steps):
             if step:
                 env.set_scene(scenes(batch_size))
-            losses, imagined = actor_loss(start)
-            actor_optim.zero_grad()
-            losses["loss_actor"].backward()
-            nn.utils.clip_grad_norm_(actor.parameters(), grad_clip)
-            actor_optim.step()
-            value_losses, _ = value_loss(imagined)
-            value_optim.zero_grad()
-            value_losses["loss_value"].backward()
-            nn.utils.clip_grad_norm_(value.parameters(), grad_clip)
-            value_optim.step()
-            share = imagined.get("action").detach().reshape(-1, len(ACTIONS)).mean(0)  # [C]
-            log = {"loss_actor": float(losses["loss_actor"].detach()), "loss_value": float(value_losses["loss_value"].detach()),
-                   "reward": float(imagined.get(("next", "reward")).mean()),
-                   **{f"share_{name}": float(share[i]) for i, name in enumerate(ACTIONS)}}  # fmt: skip
+            log = learner.step()
             history.append(log)
             if callback is not None:
                 callback(step, log)
     finally:
         for name, p in model.named_parameters():
             p.requires_grad_(frozen[name])
-    return ImaginationPolicy(actor=actor, value=value, env=env, history=history)
+    return ImaginationPolicy(actor=learner.actor, value=learner.value, env=env, history=history)
+
+
+class _DreamerLearner:
+    """The actor, the critic, TorchRL's Dreamer actor and value losses and their optimisers, over one env."""
+
+    def __init__(
+        self,
+        env: CommandImaginationEnv,
+        batch_size: int,
+        hidden_dim: int,
+        horizon: int,
+        actor_lr: float,
+        value_lr: float,
+        gamma: float,
+        lmbda: float,
+        grad_clip: float,
+    ):
+        self.actor, self.value = make_actor(hidden_dim), make_value(hidden_dim)
+        self.actor_loss = DreamerActorLoss(self.actor, self.value, env, imagination_horizon=horizon)
+        self.actor_loss.make_value_estimator(ValueEstimators.TDLambda, gamma=gamma, lmbda=lmbda)
+        self.value_loss = DreamerValueLoss(self.value, gamma=gamma)
+        self.actor_optim = torch.optim.Adam(self.actor.parameters(), lr=actor_lr)
+        self.value_optim = torch.optim.Adam(self.value.parameters(), lr=value_lr)
+        self.grad_clip = grad_clip
+        # DreamerActorLoss resets its env from the "state" and belief of its input; this env resets from
+        # its scenes (set_scene), so both are empty placeholders that carry the batch size.
+        self.start = TensorDict(
+            {"state": torch.zeros(batch_size, 0), "belief": torch.zeros(batch_size, 0)}, [batch_size]
+        )
+
+    def step(self) -> dict:
+        """One actor step, then one critic step on the same imagined data; returns the step's log."""
+        losses, imagined = self.actor_loss(self.start)
+        self.actor_optim.zero_grad()
+        losses["loss_actor"].backward()
+        nn.utils.clip_grad_norm_(self.actor.parameters(), self.grad_clip)
+        self.actor_optim.step()
+        value_losses, _ = self.value_loss(imagined)
+        self.value_optim.zero_grad()
+        value_losses["loss_value"].backward()
+        nn.utils.clip_grad_norm_(self.value.parameters(), self.grad_clip)
+        self.value_optim.step()
+        share = imagined.get("action").detach().reshape(-1, len(ACTIONS)).mean(0)  # [C]
+        return {
+            "loss_actor": float(losses["loss_actor"].detach()),
+            "loss_value": float(value_losses["loss_value"].detach()),
+            "reward": float(imagined.get(("next", "reward")).mean()),
+            **{f"share_{name}": float(share[i]) for i, name in enumerate(ACTIONS)},
+        }
 
 
 class CommandPolicy(nn.Module):
