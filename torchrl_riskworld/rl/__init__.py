@@ -1,15 +1,8 @@
-"""RiskWorld inside TorchRL pipelines: the online risk monitor and model-based use of the object RSSM.
+"""RiskWorld inside TorchRL pipelines: the highway env, the online risk monitor and the imagination.
 
-- :func:`make_highway_env` (:mod:`.env`): the library's highway-env scenarios as a TorchRL env whose
-  observations follow the RiskWorld schema (gymnasium and highway-env are imported on first use);
-- :class:`RiskMonitor` (:mod:`.transforms`): a transform writing per-object risk at every step;
-- :class:`ObjectImaginationEnv` (:mod:`.model_based`): the object RSSM as a TorchRL model-based env,
-  every candidate imagined forward under the agent's actions, and :func:`score_action_sequences` for MPC;
-- :mod:`.policy`: a policy over the env's commands learned in the imagination with TorchRL's Dreamer
-  actor / value losses, and command adapters for TorchRL's CEM / MPPI planners;
-- :mod:`.shield`: :class:`~.shield.RiskShield`, overriding a policy when the monitor flags an urgent object;
-- :mod:`.closed_loop`: closed-loop episodes of command policies, summarised with 95 % intervals;
-- :mod:`.world`: the world-frame rows of an observation, to and from the clip format.
+:func:`make_highway_env`, :class:`RiskMonitor`, :class:`RiskShield`, :class:`ObjectImaginationEnv` with
+:func:`score_action_sequences`, and a command policy learned in the imagination
+(:func:`train_imagination_policy`); ``docs/rl.md`` lists what each module holds.
 """
 
 from torchrl_riskworld.rl.closed_loop import drive_episode, summarise_episodes

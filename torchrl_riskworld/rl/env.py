@@ -1,36 +1,9 @@
 """The library's highway-env scenarios as a TorchRL environment with RiskWorld-schema observations.
 
-Each episode is one scripted scene of a RiskBench scenario type (``"interactive"``,
-``"collision"``, ``"obstacle"``, ``"non-interactive"``) on a layout of a road family and split,
-built by the generator's own recipes and run by its :class:`~torchrl_riskworld.data.scenarios.simulation.Simulation`
-(20 Hz: one step is one 50 ms frame, actors get stable ids). The ego is the recipe's IDM/MOBIL
-driver; the action only tells it what to do on top of that, so that a shield can override it:
-
-====  ==============  ==============================================================================
- 0    ``follow``      the IDM/MOBIL ego as the recipe placed it (blind spots included)
- 1    ``brake``       brake at ``brake_deceleration`` (down to a stop, never backwards), no lane change
- 2    ``keep_lane``   the IDM's speed, but stay in (or return to) the current lane: no lane change
-====  ==============  ==============================================================================
-
-Observation (a TensorDict in the schema of ``docs/schema.md``, no batch dims for one env):
-
-- ``("objects", "state")`` [N, F_obj], ``("objects", "mask")`` [N] bool, ``("objects", "id")`` [N]
-  int64: the candidates at t (within ``radius``, nearest first, at most N; -1 / zeros for padding):
-  what the front camera detects, with its noise (``perception="camera"``, the default, as in the
-  generated clips: :mod:`~torchrl_riskworld.data.perception`), or every recorded actor (``"oracle"``),
-  ego-relative in the ego frame at t, built by :func:`~torchrl_riskworld.data.clips.observation_windows`
-  exactly as the training windows are;
-- ``("ego", "state")`` [F_ego]: speed, acceleration, yaw rate;
-- ``("world", "ego")`` [8], ``("world", "objects")`` [N, 8]: the same frame in the world frame
-  (``keys.WORLD_*_FIELDS``), which :class:`~torchrl_riskworld.rl.transforms.RiskMonitor` keeps as history;
-- ``"crashed"`` [] bool (read from the step's info).
-
-Reward: ``speed / reward_speed`` per step, minus ``collision_penalty`` on the step the ego crashes.
-``terminated`` when the ego crashes, ``truncated`` after ``max_steps`` steps (the scenario type's
-simulated length by default). By default a scene is the recipe's draw, not checked against the
-label rules: a collision scene is one where the base driver is scripted to collide, and an
-interactive one may end in a crash the generator would have rejected. ``accepted_only=True``
-builds only scenes the dataset generator accepts (one unrendered generation per reset).
+Each episode is one scripted scene of a RiskBench scenario type, built by the generator's own recipes and
+stepped at 20 Hz; the action (``follow``, ``brake``, ``keep_lane``) is a command on top of the recipe's
+IDM/MOBIL ego. Observations follow ``docs/schema.md`` plus the world-frame rows the monitor keeps;
+episodes, perception, actions, reward and observation are described in ``docs/rl.md``.
 
 Examples:
     >>> from torchrl.envs import check_env_specs

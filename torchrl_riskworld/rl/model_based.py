@@ -1,59 +1,18 @@
 """The object RSSM as an imagination model for model-based agents, in TorchRL's model-based env API.
 
-:class:`ObjectImaginationEnv` is a :class:`~torchrl.envs.model_based.ModelBasedEnvBase` over an
-*action-conditioned* RiskWorld model (``RiskWorldConfig.action_dim = 2``, the ego action being
-``keys.EGO_ACTION_FIELDS``: acceleration [m/s²], yaw rate [rad/s]). It is reset from a real
-window (the model's inputs at frame t): the encoder and ``rollout.initial`` give every valid
-candidate's h_0. Each ``step(action)`` advances every candidate's belief by one frame with
-``rollout.step(h, a)`` (the same action for all candidates of a scene: it is the ego's), decodes
-the imagined relations and risk, and scores the step. Its world model is a TorchRL
-:class:`~torchrl.modules.WorldModelWrapper` of two TensorDict modules, :class:`ImaginationStep`
-(transition + decoding) and :class:`ImaginationReward` (reward and termination).
-
-What the env observes after step k (every key has the env's batch dims ``*B`` first):
-
-- ``IMAGINED_XY`` [*B, N, 2] [m], ``IMAGINED_DIST`` [*B, N] [m]: the step head's decoded position
-  and distance at t+k (actor minus ego at t+k, in the ego frame at t, as the training targets);
-- ``IMAGINED_CURVE`` [*B, N]: σ(R̂_{t+k}), the step head's temporal risk at the imagined step;
-- ``IMAGINED_RISK`` [*B, N]: σ(f_pool(mean_{j≤k} h_j)), the pool head on the steps imagined so far
-  (at k = H under the logged actions this is the model's own r_t; before, a partial-horizon score);
-- ``IMAGINED_CONTACT`` [*B, N] bool: the decoded box overlaps the ego's (see :func:`imagined_contact`);
-- the ego's own kinematics, integrated from the actions (they are known, not learned):
-  ``IMAGINED_EGO_SPEED`` [*B, 1] [m/s], ``IMAGINED_EGO_HEADING`` [*B, 1] [rad] (relative to t),
-  ``IMAGINED_PROGRESS`` [*B, 1] [m] (distance the ego drove during step k, :func:`imagined_progress`);
-- the recurrent state: ``IMAGINED_BELIEF`` [*B, N, D_h] (h_k), ``IMAGINED_BELIEF_SUM`` (Σ_{j≤k} h_j),
-  ``IMAGINED_STEP`` [*B, 1] int64 (k), and the constants of the scene ``keys.OBJECT_MASK`` [*B, N]
-  and ``IMAGINED_FOOTPRINT`` [*B, N, 3] (length, width [m], heading [rad] at t in the ego frame at t).
-
-At reset (k = 0) nothing is imagined yet: ``IMAGINED_XY`` / ``IMAGINED_DIST`` are the *observed*
-positions at t, ``IMAGINED_CURVE`` and ``IMAGINED_RISK`` the heads applied to h_0.
-
-Reward of step k (:class:`ImaginationReward`)::
-
-    r_k = progress_weight · progress_k − risk_weight · max_i σ(R̂^i_{t+k}) − collision_penalty · contact_k
-
-(max over valid candidates, 0 with none), ``terminated`` on an imagined contact, ``truncated``
-after ``max_steps`` steps (default H, the horizon the model was trained for). The env is not
-batch-locked: a scene of batch [] or [1] is expanded to any batch, e.g. one row per candidate
-action sequence (:func:`score_action_sequences`, the MPC scorer of ``examples/imagination_agent.py``).
-
-Sampling follows TorchRL's ``set_exploration_type``, as the rollout does: under ``RANDOM`` the
-imagination samples z (a ``Collector`` steps under RANDOM by default), under ``DETERMINISTIC`` /
-``MEAN`` it uses the posterior mean at k = 0 and prior means afterwards; outside any block the
-model's mode decides (eval: the means; ``model.rollout.module.sample = True``: sampled). Nothing
-here disables gradients; wrap planning in ``torch.no_grad()``.
+:class:`ObjectImaginationEnv` (a ``ModelBasedEnvBase``) is reset from a real window and advances every valid
+candidate's belief under the ego's action (acceleration [m/s²], yaw rate [rad/s]), decoding the imagined
+relations, risk and contact (world model: :class:`ImaginationStep` + :class:`ImaginationReward`). Observations,
+reward, exploration types and the MPC scorer :func:`score_action_sequences` are in docs/model_based.md.
 
 Examples:
     >>> import torch
-    >>> from torchrl.envs.utils import check_env_specs
     >>> from torchrl_riskworld import RiskWorldConfig, make_dummy_batch, make_riskworld
     >>> cfg = RiskWorldConfig.tiny(action_dim=2, use_world_features=False)
     >>> _ = torch.manual_seed(0)  # an untrained model: whether it imagines a collision depends on its weights
     >>> model = make_riskworld(cfg).eval()
     >>> scene = make_dummy_batch(cfg, [1], generator=torch.Generator().manual_seed(0))
-    >>> env = ObjectImaginationEnv(model, scene=scene, batch_size=[3])
-    >>> check_env_specs(env)
-    >>> td = env.rollout(4)
+    >>> td = ObjectImaginationEnv(model, scene=scene, batch_size=[3]).rollout(4)
     >>> td.batch_size, td["next", "imagination", "xy"].shape
     (torch.Size([3, 4]), torch.Size([3, 4, 8, 2]))
 """

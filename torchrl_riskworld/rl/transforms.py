@@ -1,34 +1,9 @@
 """``RiskMonitor``: a TorchRL transform that runs RiskWorld causally on a live env's observations.
 
-At every reset and step the monitor appends the env's frame (``keys.WORLD_EGO``,
-``keys.WORLD_OBJECTS``, ``keys.OBJECT_ID``: the world-frame rows of
-:func:`~torchrl_riskworld.rl.env.make_highway_env`) to a rolling history of the last K frames,
-kept per environment of a batched env, turns it into a clip (:func:`~torchrl_riskworld.rl.world.clip_from_world`)
-and builds the model's inputs at the newest frame with
-:func:`~torchrl_riskworld.data.clips.observation_windows` — the same features the model was
-trained on, from frames up to t only. One batched model call per step then gives every
-candidate's risk, and the monitor writes, in the observation's object slots:
-
-- ``("monitor", "risk")`` [*B, N]: σ(r_t^i), 0 for padding;
-- ``("monitor", "ttr")`` [*B, N]: time-to-risk [s]; ``fill`` (default +inf) where the temporal
-  risk curve never crosses γ_ttr within the horizon and in padding (the model writes NaN there:
-  the monitor never outputs NaN);
-- ``("monitor", "min_dist")`` [*B, N]: predicted minimum distance [m]; ``fill`` in padding;
-- ``("monitor", "flag")`` [*B, N] bool: σ(r_t^i) ≥ η on a valid candidate;
-- ``("monitor", "top_actor")`` [*B] int64: id of the riskiest flagged candidate, -1 if none.
-
-History is reset-aware: a reset clears the history of exactly the environments TorchRL resets
-(the ``"_reset"`` mask it builds from ``done`` for a partial reset, e.g. inside a collector; all
-of them otherwise), and the new episode's first frame starts a new history. The others keep
-their history and their last outputs.
-
-A non-finite risk logit of a valid candidate raises
-:class:`~torchrl_riskworld.evaluation.predict.NonFiniteScoreError` (naming the actor ids) rather
-than reporting "no risk": a monitor that cannot score must not look like one that found nothing.
-The step fails loudly; a caller that must keep driving catches it and falls back (e.g. brakes).
-
-The monitor reads object states only: a model built with ``use_world_features=True`` (video
-features) is refused, since a live env without a renderer and backbone has none.
+At every reset and step it appends the env's world-frame frame to a per-env history of the last K frames,
+builds the model's inputs at the newest frame as training did (frames up to t only) and writes every
+candidate's risk, time-to-risk, minimum distance, flag and the top actor under ``("monitor", ...)``.
+Reset handling, outputs, NaN policy and the transform contract are in ``docs/rl.md``.
 
 Examples:
     >>> import torch

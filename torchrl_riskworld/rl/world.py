@@ -1,12 +1,9 @@
 """The world-frame rows a live env observation carries, to and from the clip format.
 
-An env observation (:mod:`torchrl_riskworld.rl.env`) holds the candidates at t in per-frame slots
-(``keys.OBJECT_ID``, nearest first) and, besides their ego-relative state, the same frame in the
-world frame: ``keys.WORLD_EGO`` [8] and ``keys.WORLD_OBJECTS`` [N, 8] (fields
-``keys.WORLD_EGO_FIELDS`` / ``keys.WORLD_OBJECT_FIELDS``, right-handed as clips are stored).
-:func:`world_rows` reads them out of a clip; :func:`clip_from_world` turns a history of such frames
-back into a clip with stable actor slots, which :func:`~torchrl_riskworld.data.clips.observation_windows`
-reads. The two are inverse to each other on the candidates.
+:func:`world_rows` reads ``keys.WORLD_EGO`` [8] / ``keys.WORLD_OBJECTS`` [N, 8] of a frame out of a clip;
+:func:`clip_from_world` turns a history of such frames back into a clip with stable actor slots, which
+:func:`~torchrl_riskworld.data.clips.observation_windows` reads. The two are inverse on the candidates
+(``docs/rl.md``).
 
 Examples:
     >>> import torch
