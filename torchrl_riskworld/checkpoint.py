@@ -1,19 +1,9 @@
 """Training checkpoints: save atomically, load with clear errors, rebuild the model.
 
-A checkpoint is one ``torch.save`` file (a dict; loaded with ``weights_only=True``):
-
-- ``format``: :data:`FORMAT_VERSION`;
-- ``model``: the model's ``state_dict``; ``optimizer``: the optimiser's (or None);
-- ``config``: ``RiskWorldConfig.to_dict()`` (the model is rebuilt from it);
-- ``epoch``: epochs completed; ``step``: optimiser steps taken;
-- ``best_metric``: the best validation metric so far (pooled micro-F1 for the example trainer);
-- ``threshold``: η chosen on validation (the decision threshold the evaluation uses), finite, in [0, 1];
-- ``data_hash``: :func:`dataset_hash` of the training set;
-- ``extra``: anything else (RNG states, training arguments, validation metrics ...).
-
-Writing refuses non-finite weights (model or optimiser state) or η; loading refuses a file with
-pickled objects, an η outside [0, 1] and a config that does not build the stored tensors' shapes
-(sizes included: the model stores the config sizes it was built for), each naming the file.
+A checkpoint is one ``torch.save`` dict (format :data:`FORMAT_VERSION`: weights, optimiser state, config,
+epoch, step, best metric, η, :func:`dataset_hash`, extras), loaded with ``weights_only=True``; writing refuses
+non-finite weights or η, loading refuses pickled objects, an η outside [0, 1] and a config that does not
+build the stored shapes. The fields: ``docs/training.md``, "What a checkpoint stores".
 
 Examples:
     >>> import tempfile

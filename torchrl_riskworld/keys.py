@@ -1,25 +1,25 @@
-"""Every TensorDict key of the library, and the glossary of dimension letters.
+"""Every TensorDict key of the library, and the glossary of dimension letters (:data:`DIMENSION_LETTERS`).
 
-Key names live here and nowhere else: modules are wired to them in
-:func:`torchrl_riskworld.make_riskworld`, and the loss takes them through its
-``_AcceptedKeys`` so that users can rename them with ``set_keys``.
+Key names live here and nowhere else: modules are wired to them in :func:`torchrl_riskworld.make_riskworld`,
+and the loss takes them through its ``_AcceptedKeys`` so that users can rename them with ``set_keys``.
+Units: [m], [m/s], [m/s²], radians and seconds unless a name says frames; the reference is docs/schema.md.
 
-Dimension letters (used in every ``Shapes:`` docstring section and reshape comment):
-
-====  =====================================================================
-``B`` batch (any number of leading dimensions, written ``*B``)
-``K`` history frames (the current frame is the last one)
-``N`` candidate objects
-``H`` rollout steps (k = 1..H, one frame each)
-``D`` hidden width (token, belief)
-``Z`` stochastic state size
-``F`` per-object (``F_obj``) or ego (``F_ego``) input features
-``C`` image channels
-====  =====================================================================
-
-Units: positions and sizes in metres [m], speeds in [m/s], accelerations in
-[m/s²], angles in radians, time in seconds [s] unless a name says frames.
+Examples:
+    >>> OBJECT_STATE, DIMENSION_LETTERS["N"]
+    (('objects', 'state'), 'candidate objects')
 """
+
+#: The dimension letters used in every ``Shapes:`` docstring section and reshape comment.
+DIMENSION_LETTERS = {
+    "B": "batch (any number of leading dimensions, written *B)",
+    "K": "history frames (the current frame is the last one)",
+    "N": "candidate objects",
+    "H": "rollout steps (k = 1..H, one frame each)",
+    "D": "hidden width (token, belief)",
+    "Z": "stochastic state size",
+    "F": "per-object (F_obj) or ego (F_ego) input features",
+    "C": "image channels",
+}
 
 # --- inputs: candidates at the current frame t ---------------------------------------------
 OBJECTS = "objects"

@@ -1,26 +1,9 @@
 """Causal per-frame inference of a RiskWorld model over a dataset, and the decision threshold η.
 
-:func:`predict_clips` runs a model (eval mode, no gradients) over every frame of every clip of a
-:class:`~torchrl_riskworld.data.clips.ClipDataset`, in the windows of
-:meth:`~torchrl_riskworld.data.clips.ClipDataset.iterate_windows`. The window of frame t holds
-frames t-K+1 … t as model inputs; its future targets are dropped (every ``("target", ...)`` key
-and the ``"window"`` bookkeeping) before the forward, so a prediction at t never depends on a
-frame after t nor on an annotation.
-
-Scores are σ(risk_logit) per candidate, mapped back to actor ids through ``("objects", "id")``.
-Every actor perceived in frame t (the dataset's ``perception``: the front camera's detections by
-default) is listed: candidates with their score, the other perceived actors (beyond the candidate
-radius or the N nearest) with score 0, as the baselines list every perceived actor. :func:`threshold_predictions` turns scores into RiskBench's boolean format
-and :func:`choose_threshold` picks η on a split (validation) to maximise the micro-F1 pooled over
-the four scenario types, with the same counting rules as
-:func:`~torchrl_riskworld.evaluation.metrics.evaluate_type`.
-
-A model compiled with ``RiskWorldModel.compile`` (``--compile`` of the evaluation CLI) gives the
-same scores to float tolerance; the last, smaller batch of windows recompiles it once.
-
-A non-finite risk logit of a valid candidate, or a non-finite score given to
-:func:`threshold_predictions`, raises :class:`NonFiniteScoreError`: NaN would otherwise compare
-below every η and count as "not risky".
+:func:`predict_clips` scores every perceived actor of every frame from frames up to t only (targets and
+bookkeeping dropped before the forward); :func:`threshold_predictions` turns scores into RiskBench's
+booleans and :func:`choose_threshold` picks η on validation by pooled micro-F1. Non-finite scores raise
+:class:`NonFiniteScoreError`. Details: ``docs/metrics.md``, "Causal prediction and the threshold η".
 """
 
 from __future__ import annotations
