@@ -696,3 +696,16 @@ def test_data_reports_missing_frames_and_scenarios(dataset_predictions, capsys):
     with pytest.raises(ValueError, match=r"is a clip of type interactive in split test: not among the interactive "
                                          r"clips of the splits \['val'\]"):  # fmt: skip
         main(["--predictions", str(preds), "--data", str(data), "--split", "val"])
+
+
+def test_the_split_modules_names_are_importable_from_metrics_and_the_face():
+    import torchrl_riskworld.evaluation as face
+    from torchrl_riskworld.evaluation import ground_truth, metrics, prediction_files, risk_curve
+
+    for name in metrics.__all__:
+        assert hasattr(metrics, name), name
+    for module in (ground_truth, prediction_files, risk_curve):
+        for name in set(module.__all__) & set(metrics.__all__):
+            assert getattr(metrics, name) is getattr(module, name), name
+    for name in ("brier_score", "evaluate_type", "load_metadata", "load_predictions", "persistence_forecast"):
+        assert getattr(face, name) is getattr(metrics, name), name

@@ -438,3 +438,12 @@ def test_vjepa2_native_checkpoint_conversion(transformers, tiny_model, tiny_conf
         )
     with pytest.raises(KeyError, match="no encoder"):
         VJEPA2Backbone.from_native_checkpoint({"predictor": {}}, tiny_config)
+
+
+def test_visual_re_exports_the_backbone_modules_names():
+    from torchrl_riskworld.modules import conv_backbone, video_input, visual, vjepa2
+
+    for module in (conv_backbone, video_input, vjepa2):
+        for name in set(module.__all__) & set(visual.__all__):
+            assert getattr(visual, name) is getattr(module, name), name
+    assert set(visual.__all__) <= set(dir(visual))
