@@ -5,10 +5,10 @@ import torch
 
 from torchrl_riskworld import keys
 from torchrl_riskworld.evaluation import predict
-from torchrl_riskworld.experiments import analysis
 from torchrl_riskworld.evaluation.metrics import ScenarioTruth, evaluate_type, precision_recall_f1
 from torchrl_riskworld.evaluation.pairs import DEFAULT_GRID, Pairs, pairs, threshold_sweep
 from torchrl_riskworld.evaluation.predict import choose_threshold, threshold_predictions
+from torchrl_riskworld.experiments import analysis
 
 NON_INTERACTIVE = ScenarioTruth(None, None, None, None)
 

@@ -8,8 +8,8 @@ import torch
 
 from torchrl_riskworld import RiskWorldConfig, make_riskworld
 from torchrl_riskworld.checkpoint import dataset_hash, save_checkpoint
-from torchrl_riskworld.experiments import analysis
 from torchrl_riskworld.evaluation.__main__ import evaluate
+from torchrl_riskworld.experiments import analysis
 from torchrl_riskworld.testing import make_dummy_dataset
 
 SCRIPT = Path(__file__).resolve().parents[2] / "examples" / "report.py"

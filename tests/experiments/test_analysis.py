@@ -8,10 +8,10 @@ from torchrl_riskworld import RiskWorldConfig, keys, make_riskworld
 from torchrl_riskworld.checkpoint import dataset_hash, save_checkpoint
 from torchrl_riskworld.data.clip import load_clip
 from torchrl_riskworld.data.clips import ClipDataset
-from torchrl_riskworld.experiments import analysis
 from torchrl_riskworld.evaluation.metrics import ScenarioTruth
 from torchrl_riskworld.evaluation.pairs import Pairs, pairs
 from torchrl_riskworld.evaluation.predict import choose_threshold, predict_clips
+from torchrl_riskworld.experiments import analysis
 from torchrl_riskworld.experiments.analysis import (
     actor_distances,
     collect_risk_curves,
