@@ -12,7 +12,7 @@ The public API::
 
 from torchrl_riskworld import keys
 from torchrl_riskworld.config import ABLATIONS, RiskWorldConfig
-from torchrl_riskworld.data.clips import ClipDataset, iterate_windows
+from torchrl_riskworld.data.clip_dataset import ClipDataset, iterate_windows
 from torchrl_riskworld.data.labels import object_risk_target, temporal_risk_curve
 from torchrl_riskworld.modules import (
     ObjectRSSMPosterior,

@@ -16,7 +16,7 @@ from tensordict import TensorDict
 from torch import Tensor
 
 from torchrl_riskworld import keys
-from torchrl_riskworld.data.clip import ClipAnnotation, save_clip
+from torchrl_riskworld.data.clip_format import ClipAnnotation, save_clip
 from torchrl_riskworld.data.labels import object_risk_target, temporal_risk_curve
 from torchrl_riskworld.data.metadata import write_metadata
 from torchrl_riskworld.geometry import distance
@@ -172,7 +172,7 @@ def make_dummy_clip(
     generator: torch.Generator | None = None,
     name: str = "dummy",
 ):
-    """A small, valid clip in the on-disk clip format (:mod:`torchrl_riskworld.data.clip`).
+    """A small, valid clip in the on-disk clip format (:mod:`torchrl_riskworld.data.clip_format`).
 
     The ego drives along +x at 15 m/s; actors move at constant velocity around it and some
     enter late or leave early. Actor slot 0 is the risk actor (unless non-interactive), present

@@ -17,7 +17,7 @@ TP 6, FP 6, FN 0, so P 1/2, R 1, F1 2/3. No clip is in val.
 from pathlib import Path
 
 from tests.data.hand_clips import hand_clip, static
-from torchrl_riskworld.data.clip import ClipAnnotation, save_clip
+from torchrl_riskworld.data.clip_format import ClipAnnotation, save_clip
 from torchrl_riskworld.data.generate import write_metadata
 
 T = 4

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from torchrl_riskworld import keys
-from torchrl_riskworld.data.clip import (
+from torchrl_riskworld.data.clip_format import (
     ClipAnnotation,
     CorruptClipError,
     load_annotation,
@@ -119,7 +119,7 @@ def test_annotation_rules():
 
 
 def test_frames_are_stored_compressed_beside_the_clip(tmp_path, clip):
-    from torchrl_riskworld.data.clip import has_frames, load_frames
+    from torchrl_riskworld.data.clip_format import has_frames, load_frames
 
     td, annotation = clip
     frames = torch.zeros(12, 32, 32, 3, dtype=torch.uint8)

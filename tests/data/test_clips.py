@@ -8,20 +8,18 @@ import pytest
 import torch
 
 from torchrl_riskworld import RiskWorldConfig, keys, make_riskworld
-from torchrl_riskworld.data.clip import CorruptClipError, load_clip, save_clip
-from torchrl_riskworld.data.clips import (
+from torchrl_riskworld.data.clip_dataset import ClipDataset, iterate_windows
+from torchrl_riskworld.data.clip_format import CorruptClipError, load_clip, save_clip
+from torchrl_riskworld.data.frame_storage import (
     CLIP_INFO,
     INFO_CLIP,
     INFO_CLIP_LENGTH,
     INFO_CLIP_START,
     INFO_FRAME_INDEX,
-    ClipDataset,
     WindowSampler,
-    build_windows,
-    iterate_windows,
-    observation_windows,
     window_index,
 )
+from torchrl_riskworld.data.windows import build_windows, observation_windows
 from torchrl_riskworld.testing import make_dummy_clip
 
 K, H, N = 4, 8, 5

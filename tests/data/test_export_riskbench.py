@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from torchrl_riskworld import keys
-from torchrl_riskworld.data.clip import REQUIRED_CLIP_KEYS, ClipAnnotation, clip_from_rows, save_clip
+from torchrl_riskworld.data.clip_format import REQUIRED_CLIP_KEYS, ClipAnnotation, clip_from_rows, save_clip
 from torchrl_riskworld.data.export_riskbench import (
     MANIFEST_FILE,
     carla_box_corners,

@@ -18,8 +18,7 @@ import torch
 
 from torchrl_riskworld import keys
 from torchrl_riskworld.data import generate as generate_module
-from torchrl_riskworld.data.clip import CorruptClipError, load_clip, save_clip
-from torchrl_riskworld.data.clips import find_clips
+from torchrl_riskworld.data.clip_format import CorruptClipError, find_clips, load_clip, save_clip
 from torchrl_riskworld.data.features import (
     CorruptFeatureCacheError,
     cache_clip_features,

@@ -8,8 +8,8 @@ import pytest
 import torch
 
 from torchrl_riskworld import RiskWorldConfig, keys, make_riskworld
-from torchrl_riskworld.data.clip import CorruptClipError, load_clip, load_frames, save_clip
-from torchrl_riskworld.data.clips import ClipDataset
+from torchrl_riskworld.data.clip_dataset import ClipDataset
+from torchrl_riskworld.data.clip_format import CorruptClipError, load_clip, load_frames, save_clip
 from torchrl_riskworld.data.features import (
     CorruptFeatureCacheError,
     cache_clip_features,

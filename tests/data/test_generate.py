@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from torchrl_riskworld import keys
-from torchrl_riskworld.data.clip import SPLITS, load_clip, load_frames
+from torchrl_riskworld.data.clip_format import SPLITS, load_clip, load_frames
 from torchrl_riskworld.data.generate import annotations, check, generate, main, plan, split_of_index
 from torchrl_riskworld.data.scenarios.roads import LAYOUT_SPLIT, LAYOUTS, layouts_in, map_split
 
@@ -154,7 +154,7 @@ def test_rendered_frames_carry_no_label(tmp_path):
     # Boxes of visible actors lie inside the image.
     box = clip.get(keys.CLIP_ACTOR_BOX)[clip.get(keys.CLIP_ACTOR_BOX_VISIBLE)]
     assert (box >= 0).all() and (box <= 256).all() and (box[:, 2] > box[:, 0]).all()
-    from torchrl_riskworld.data.clip import save_clip
+    from torchrl_riskworld.data.clip_format import save_clip
 
     path = save_clip(tmp_path / "c", clip, annotation)
     assert torch.equal(load_frames(path), frames)

@@ -7,7 +7,6 @@ import torch
 
 from tests.data.hand_clips import hand_clip, static
 from torchrl_riskworld import keys
-from torchrl_riskworld.data.clips import build_windows
 from torchrl_riskworld.data.perception import (
     CameraConfig,
     camera_perception,
@@ -15,6 +14,7 @@ from torchrl_riskworld.data.perception import (
     occluded,
     perceived,
 )
+from torchrl_riskworld.data.windows import build_windows
 from torchrl_riskworld.geometry import box_corners, segment_hits_box
 
 EXACT = CameraConfig(position_noise=(0.0, 0.0), velocity_noise=0.0, drop_probability=0.0)
@@ -105,9 +105,9 @@ def test_windows_take_candidates_and_history_from_the_camera_but_targets_from_th
 
 
 def _frames(clip, K, H):
-    # The [1, K+H] frames of a ClipDataset row anchored at frame K-1 (bookkeeping of data.clips).
-    from torchrl_riskworld.data.clip import ClipAnnotation
-    from torchrl_riskworld.data.clips import _frame_items
+    # The [1, K+H] frames of a ClipDataset row anchored at frame K-1 (bookkeeping of data.frame_storage).
+    from torchrl_riskworld.data.clip_format import ClipAnnotation
+    from torchrl_riskworld.data.frame_storage import _frame_items
 
     items = _frame_items(clip, ClipAnnotation(name="c", scenario_type="non-interactive"), clip=0, start=0, slots=2)
     return items[: K + H].unsqueeze(0)

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from torchrl_riskworld import keys
-from torchrl_riskworld.data.clip import REQUIRED_CLIP_KEYS, CorruptClipError, load_clip, validate_clip
+from torchrl_riskworld.data.clip_format import REQUIRED_CLIP_KEYS, CorruptClipError, load_clip, validate_clip
 from torchrl_riskworld.data.riskbench import (
     MissingMetadataError,
     RiskBenchMetadata,

@@ -12,10 +12,11 @@ from torchrl_riskworld.lazy import lazy_exports
 
 # The public names, by the module that defines them.
 _EXPORTS = {
-    "clip": ("SPLITS", "TEST_SPLITS", "ClipAnnotation", "CorruptClipError", "clip_from_rows", "find_clips",
+    "clip_format": ("SPLITS", "TEST_SPLITS", "ClipAnnotation", "CorruptClipError", "clip_from_rows", "find_clips",
              "load_annotation", "load_clip", "load_frames", "save_clip", "validate_clip"),
-    "clips": ("ClipDataset", "WindowSampler", "WindowTransform", "build_windows", "iterate_windows",
-              "observation_windows"),
+    "clip_dataset": ("ClipDataset", "iterate_windows"),
+    "frame_storage": ("WindowSampler",),
+    "windows": ("WindowTransform", "build_windows", "observation_windows"),
     "labels": ("anticipation_window", "object_risk_target", "reaction_window", "temporal_risk_curve"),
     "perception": ("DEFAULT_CAMERA", "CameraConfig", "camera_perception", "perceived"),
     "feature_cache": ("CorruptFeatureCacheError", "feature_dir", "has_features", "load_features"),

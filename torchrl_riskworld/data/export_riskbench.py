@@ -31,7 +31,7 @@ from tensordict import TensorDictBase
 from torchrl_riskworld import keys
 from torchrl_riskworld.cli import add_verbose_flag, run_main
 from torchrl_riskworld.data.atomic import write_json_atomic
-from torchrl_riskworld.data.clip import (
+from torchrl_riskworld.data.clip_format import (
     CLIPS_DIR,
     SPLITS,
     ClipAnnotation,

@@ -1,7 +1,7 @@
 """A clip's feature cache on disk, read back: where it lives, its metadata, its arrays, validated.
 
 The layout and how a cache is written: :mod:`torchrl_riskworld.data.features` (its command line builds
-caches). This reader sits below it, so that :mod:`~torchrl_riskworld.data.clips` and the data checks
+caches). This reader sits below it, so that :mod:`~torchrl_riskworld.data.clip_dataset` and the data checks
 use it without importing the command.
 """
 
@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from torchrl_riskworld.data.clip import CorruptClipError
+from torchrl_riskworld.data.clip_format import CorruptClipError
 from torchrl_riskworld.data.integrity import DIGEST_FILE, MissingDigestsWarning, verify_digests
 from torchrl_riskworld.data.safe_io import load_array
 

@@ -34,7 +34,7 @@ needs ``modules.visual.make_backbone``. Its backbones are built by
 :func:`main` loads with ``importlib.import_module`` at run time: **the single sanctioned
 indirection** around the import rules; nothing else in ``data`` may use it.
 
-:meth:`torchrl_riskworld.data.clips.ClipDataset.from_directory` reads the cache with
+:meth:`torchrl_riskworld.data.clip_dataset.ClipDataset.from_directory` reads the cache with
 ``features=tag`` into ``("features", "scene")`` and ``("features", "objects")`` of its windows.
 """
 
@@ -55,7 +55,7 @@ from torch import Tensor
 
 from torchrl_riskworld import keys
 from torchrl_riskworld.cli import add_verbose_flag, run_main
-from torchrl_riskworld.data.clip import SPLITS, find_clips, has_frames, load_clip, load_frames
+from torchrl_riskworld.data.clip_format import SPLITS, find_clips, has_frames, load_clip, load_frames
 from torchrl_riskworld.data.feature_cache import (  # reader; the public names also from here (deprecated aliases)
     CACHE_VERSION,
     FEATURES_DIR,

@@ -57,7 +57,7 @@ import torch
 from torchrl_riskworld import keys
 from torchrl_riskworld.cli import add_verbose_flag, run_main
 from torchrl_riskworld.data.atomic import write_json_atomic
-from torchrl_riskworld.data.clip import (
+from torchrl_riskworld.data.clip_format import (
     ANNOTATION_FILE,
     CLIPS_DIR,
     DIGEST_SKIP,

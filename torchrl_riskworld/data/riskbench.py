@@ -52,7 +52,7 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_riskworld import keys
-from torchrl_riskworld.data.clip import ClipAnnotation, CorruptClipError, save_clip, validate_clip
+from torchrl_riskworld.data.clip_format import ClipAnnotation, CorruptClipError, save_clip, validate_clip
 
 #: Maps whose scenarios form RiskBench's test split (Town10HD, A6, B3), matched as name prefixes.
 TEST_MAPS = ("10", "A6", "B3")

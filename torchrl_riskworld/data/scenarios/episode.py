@@ -15,7 +15,7 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_riskworld import keys
-from torchrl_riskworld.data.clip import ClipAnnotation, CorruptClipError, validate_clip
+from torchrl_riskworld.data.clip_format import ClipAnnotation, CorruptClipError, validate_clip
 from torchrl_riskworld.data.labels import DEFAULT_CAUSAL, CausalThresholds, EgoTrack, anticipation_window
 from torchrl_riskworld.data.perception import DEFAULT_CAMERA, CameraConfig, camera_perception
 from torchrl_riskworld.data.scenarios import collision, interactive, non_interactive, obstacle

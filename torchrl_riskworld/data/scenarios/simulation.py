@@ -32,7 +32,7 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_riskworld import keys
-from torchrl_riskworld.data.clip import clip_from_rows
+from torchrl_riskworld.data.clip_format import clip_from_rows
 
 _CATEGORY = {name: index for index, name in enumerate(keys.OBJECT_CATEGORIES)}
 TRUCK_LENGTH = 6.5  # [m], longer vehicles are "truck"
