@@ -23,8 +23,9 @@ _EXPORTS = {
     "features": ("cache_features", "cache_size_per_clip", "make_extractor"),
     "metadata": ("write_metadata",),
     "generate": ("OutDirRefused", "check", "plan", "stats", "summary"),  # and generate.generate
-    "riskbench": ("MissingMetadataError", "RiskBenchScenario", "convert_riskbench", "iter_riskbench",
-                  "list_riskbench_scenarios", "load_riskbench_metadata", "load_riskbench_scenario"),
+    "riskbench_layout": ("MissingMetadataError", "load_riskbench_metadata"),
+    "riskbench_scenario": ("load_riskbench_scenario",),
+    "riskbench": ("RiskBenchScenario", "convert_riskbench", "iter_riskbench", "list_riskbench_scenarios"),
     "export_riskbench": ("ExportError",),  # and export_riskbench.export_riskbench
     "atomic": ("write_json_atomic", "write_text_atomic"),
     "scenarios.episode": ("SCENARIO_MODULES", "GenerationFailed", "generate_clip"),

@@ -39,7 +39,7 @@ from torchrl_riskworld.data.clip_format import (
     find_clips,
     load_clip,
 )
-from torchrl_riskworld.data.riskbench import ID_MODULO, WINDOWED_TYPES, split_scenario_key
+from torchrl_riskworld.data.riskbench_layout import ID_MODULO, WINDOWED_TYPES, split_scenario_key
 
 #: The metadata folders at a generated dataset's root (``data.generate``), copied for the exported clips.
 METADATA_DIRS = ("GT_risk", "GT_critical_point", "behavior")
