@@ -47,7 +47,7 @@ import torch
 from torchrl_riskworld import ABLATIONS, RiskWorldConfig, RiskWorldLoss, keys, make_riskworld
 from torchrl_riskworld.checkpoint import dataset_hash, load_checkpoint, save_atomic, save_checkpoint
 from torchrl_riskworld.cli import dataclass_parser
-from torchrl_riskworld.data.clips import ClipDataset
+from torchrl_riskworld.data.clip_dataset import ClipDataset
 from torchrl_riskworld.evaluation.predict import NonFiniteScoreError, choose_threshold, predict_clips
 from torchrl_riskworld.modules.checks import NonFiniteInputError
 

@@ -70,8 +70,8 @@ from torchrl_riskworld import keys
 from torchrl_riskworld.checkpoint import model_from_checkpoint, resolve_features
 from torchrl_riskworld.cli import add_verbose_flag, refuse_existing, run_main
 from torchrl_riskworld.data.atomic import write_json_atomic
-from torchrl_riskworld.data.clip import TEST_SPLITS, load_clip
-from torchrl_riskworld.data.clips import ClipDataset
+from torchrl_riskworld.data.clip_dataset import ClipDataset
+from torchrl_riskworld.data.clip_format import TEST_SPLITS, load_clip
 from torchrl_riskworld.data.labels import temporal_risk_curve
 from torchrl_riskworld.evaluation.baselines import BASELINES, clip_directories, predict
 from torchrl_riskworld.evaluation.calibration import reliability_bins

@@ -21,7 +21,7 @@ import statistics
 from collections.abc import Mapping
 from pathlib import Path
 
-from torchrl_riskworld.data.clip import CLIPS_DIR, ClipAnnotation, load_annotation
+from torchrl_riskworld.data.clip_format import CLIPS_DIR, ClipAnnotation, load_annotation
 from torchrl_riskworld.evaluation.metrics import same_actor
 
 #: ``{scenario: (a, r, b, risk id)}``: labelled window [a, b], reaction from r.

@@ -26,7 +26,7 @@ from torch import Tensor
 from torchrl_riskworld import keys
 from torchrl_riskworld.cli import add_verbose_flag, refuse_existing, run_main
 from torchrl_riskworld.data.atomic import write_json_atomic
-from torchrl_riskworld.data.clip import SPLITS, ClipAnnotation
+from torchrl_riskworld.data.clip_format import SPLITS, ClipAnnotation
 from torchrl_riskworld.data.perception import PERCEPTIONS, perceived
 from torchrl_riskworld.evaluation.clip_scoring import (
     TEST_SPLITS,

@@ -47,8 +47,8 @@ from torchrl_riskworld.checkpoint import (
 )
 from torchrl_riskworld.cli import add_verbose_flag, refuse_existing, run_main
 from torchrl_riskworld.data.atomic import write_json_atomic
-from torchrl_riskworld.data.clip import SPLITS
-from torchrl_riskworld.data.clips import ClipDataset
+from torchrl_riskworld.data.clip_dataset import ClipDataset
+from torchrl_riskworld.data.clip_format import SPLITS
 from torchrl_riskworld.evaluation.figures import new_figure, save_figure
 from torchrl_riskworld.evaluation.metrics import brier_score
 from torchrl_riskworld.evaluation.predict import candidate_scores  # moved; importable here too (deprecated)

@@ -19,7 +19,13 @@ from tensordict import TensorDictBase
 from torch import Tensor
 
 from torchrl_riskworld import keys
-from torchrl_riskworld.data.clip import CLIPS_DIR, TEST_SPLITS, ClipAnnotation, load_annotation, load_clip
+from torchrl_riskworld.data.clip_format import (
+    CLIPS_DIR,
+    TEST_SPLITS,
+    ClipAnnotation,
+    load_annotation,
+    load_clip,
+)
 from torchrl_riskworld.data.labels import object_risk_target
 from torchrl_riskworld.data.perception import perceived
 from torchrl_riskworld.evaluation.anticipation import anticipation

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from torchrl_riskworld import keys
-from torchrl_riskworld.data.clip import CLIPS_DIR, load_annotation, load_clip
+from torchrl_riskworld.data.clip_format import CLIPS_DIR, load_annotation, load_clip
 
 #: ``{type: {scenario: {frame: {actor_id: flag}}}}``, frames as ints (``metrics.load_predictions``).
 PredictionsByType = Mapping[str, Mapping[str, Mapping[int, Mapping]]]

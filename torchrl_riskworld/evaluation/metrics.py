@@ -64,7 +64,7 @@ from torch import Tensor
 
 from torchrl_riskworld.cli import add_verbose_flag, run_main
 from torchrl_riskworld.data.atomic import write_text_atomic
-from torchrl_riskworld.data.clip import SPLITS
+from torchrl_riskworld.data.clip_format import SPLITS
 from torchrl_riskworld.evaluation.coverage import check_coverage, clip_spans
 from torchrl_riskworld.keys import SCENARIO_TYPES
 

@@ -71,8 +71,7 @@ from torchrl_riskworld import keys
 from torchrl_riskworld.checkpoint import CheckpointError, model_from_checkpoint
 from torchrl_riskworld.cli import add_verbose_flag, refuse_existing, run_main
 from torchrl_riskworld.data.atomic import write_json_atomic, write_text_atomic
-from torchrl_riskworld.data.clip import TEST_SPLITS, ClipAnnotation
-from torchrl_riskworld.data.clips import observation_windows
+from torchrl_riskworld.data.clip_format import TEST_SPLITS, ClipAnnotation
 from torchrl_riskworld.data.generate import plan
 from torchrl_riskworld.data.scenarios.episode import (
     GenerationFailed,
@@ -81,6 +80,7 @@ from torchrl_riskworld.data.scenarios.episode import (
     open_scene,
 )
 from torchrl_riskworld.data.scenarios.roads import Layout, layouts_in
+from torchrl_riskworld.data.windows import observation_windows
 from torchrl_riskworld.evaluation.baselines import KalmanBaseline, RandomBaseline, RangeBaseline
 from torchrl_riskworld.geometry import box_gap
 from torchrl_riskworld.runtime import intra_op_threads

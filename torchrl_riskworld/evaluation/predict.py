@@ -32,7 +32,7 @@ from collections.abc import Iterator, Mapping, Sequence
 import torch
 
 from torchrl_riskworld import keys
-from torchrl_riskworld.data.clips import ClipDataset
+from torchrl_riskworld.data.clip_dataset import ClipDataset
 from torchrl_riskworld.data.perception import perceived
 from torchrl_riskworld.evaluation.pairs import DEFAULT_GRID, pairs, threshold_sweep
 

@@ -18,7 +18,7 @@ import torch
 from torch import Tensor
 
 from torchrl_riskworld import keys
-from torchrl_riskworld.data.clips import ClipDataset
+from torchrl_riskworld.data.clip_dataset import ClipDataset
 from torchrl_riskworld.evaluation.predict import candidate_scores
 from torchrl_riskworld.modules.uncertainty import SampledRollouts
 

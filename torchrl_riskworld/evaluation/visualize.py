@@ -43,9 +43,16 @@ from torch import Tensor
 from torchrl_riskworld import keys
 from torchrl_riskworld.checkpoint import model_from_checkpoint, resolve_features
 from torchrl_riskworld.cli import add_verbose_flag, run_main
-from torchrl_riskworld.data.clip import SPLITS, ClipAnnotation, find_clips, has_frames, load_clip, load_frames
-from torchrl_riskworld.data.clips import observation_windows
+from torchrl_riskworld.data.clip_format import (
+    SPLITS,
+    ClipAnnotation,
+    find_clips,
+    has_frames,
+    load_clip,
+    load_frames,
+)
 from torchrl_riskworld.data.feature_cache import load_features
+from torchrl_riskworld.data.windows import observation_windows
 from torchrl_riskworld.evaluation.figures import figure_class
 from torchrl_riskworld.geometry import rotate
 

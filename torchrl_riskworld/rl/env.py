@@ -51,7 +51,6 @@ import numpy as np
 import torch
 
 from torchrl_riskworld import keys
-from torchrl_riskworld.data.clips import observation_windows
 from torchrl_riskworld.data.perception import (
     DEFAULT_CAMERA,
     CameraConfig,
@@ -68,6 +67,7 @@ from torchrl_riskworld.data.scenarios.episode import (
 from torchrl_riskworld.data.scenarios.roads import SPLITS, layouts_in
 from torchrl_riskworld.data.scenarios.script import Rejected
 from torchrl_riskworld.data.scenarios.simulation import Simulation, import_highway_env
+from torchrl_riskworld.data.windows import observation_windows
 from torchrl_riskworld.rl.world import EGO_DIM, OBJECT_DIM, world_rows
 
 #: Action names, by index.

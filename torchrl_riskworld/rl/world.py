@@ -32,8 +32,8 @@ from tensordict import TensorDict, TensorDictBase
 from torch import Tensor
 
 from torchrl_riskworld import keys
-from torchrl_riskworld.data.clip import clip_from_rows
-from torchrl_riskworld.data.clips import observation_windows
+from torchrl_riskworld.data.clip_format import clip_from_rows
+from torchrl_riskworld.data.windows import observation_windows
 
 EGO_DIM = len(keys.WORLD_EGO_FIELDS)
 OBJECT_DIM = len(keys.WORLD_OBJECT_FIELDS)
