@@ -18,7 +18,7 @@ from pathlib import Path
 
 from tests.data.hand_clips import hand_clip, static
 from torchrl_riskworld.data.clip_format import ClipAnnotation, save_clip
-from torchrl_riskworld.data.generate import write_metadata
+from torchrl_riskworld.data.metadata import write_metadata
 
 T = 4
 EXPECTED = {

@@ -17,7 +17,7 @@ from torchrl_riskworld.data.export_riskbench import (
     main,
     world_to_carla_xy,
 )
-from torchrl_riskworld.data.generate import write_metadata
+from torchrl_riskworld.data.metadata import write_metadata
 from torchrl_riskworld.data.riskbench import (
     carla_to_world_xy,
     carla_yaw_to_heading,

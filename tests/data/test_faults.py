@@ -17,15 +17,17 @@ import pytest
 import torch
 
 from torchrl_riskworld import keys
-from torchrl_riskworld.data import generate as generate_module
+from torchrl_riskworld.data import generation
 from torchrl_riskworld.data.clip_format import CorruptClipError, find_clips, load_clip, save_clip
+from torchrl_riskworld.data.dataset_check import check
 from torchrl_riskworld.data.features import (
     CorruptFeatureCacheError,
     cache_clip_features,
     feature_dir,
     load_features,
 )
-from torchrl_riskworld.data.generate import OutDirRefused, check, generate, main
+from torchrl_riskworld.data.generate import main
+from torchrl_riskworld.data.generation import OutDirRefused, generate
 from torchrl_riskworld.data.integrity import DIGEST_FILE, MissingDigestsWarning
 from torchrl_riskworld.data.lock import DirectoryLock, LockHeld, pid_alive
 from torchrl_riskworld.testing import make_dummy_clip, make_dummy_dataset
@@ -220,7 +222,7 @@ def test_check_never_crashes(dataset):
 
 def _no_plan(monkeypatch):
     # generate without a single clip to make: the refusal, lock and metadata paths, fast.
-    monkeypatch.setattr(generate_module, "plan", lambda clips_per_type, seed: [])
+    monkeypatch.setattr(generation, "plan", lambda clips_per_type, seed: [])
 
 
 def test_generate_refuses_a_directory_of_the_users_files(tmp_path, capsys):
@@ -308,11 +310,10 @@ def test_shards_run_beside_each_other_but_not_beside_an_unsharded_run(tmp_path, 
 # --- against the plan, and processes (generate runs) ----------------------------------------------
 
 
-@pytest.fixture(scope="module")
-def generated(tmp_path_factory):
-    out = tmp_path_factory.mktemp("faults") / "seed0"
-    generate(out, 1, seed=0, workers=1, render=False, progress=False)
-    return out
+@pytest.fixture
+def generated(one_per_type):
+    # The dataset of `main(["--out", DIR, *ARGS])`, generated once per session (tests/data/conftest.py).
+    return one_per_type
 
 
 @pytest.mark.slow
@@ -372,6 +373,14 @@ def _start(out, *extra):
     raise AssertionError(f"generate started no worker: {process.communicate()}")
 
 
+def _copy_clips_but_one(source, out):
+    # Every finished clip of `source` that `out` lacks, but the last one: that one the resumed run generates.
+    clips = sorted(path.relative_to(source) for path in source.glob("clips/*/[!.]*"))
+    missing = [clip for clip in clips if not (out / clip / "annotation.json").is_file()]
+    for clip in missing[:-1]:
+        shutil.copytree(source / clip, out / clip)
+
+
 def _wait_gone(pids, timeout=20.0):
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline and any(pid_alive(pid) for pid in pids):
@@ -395,7 +404,7 @@ def test_sigterm_stops_every_worker(tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads /proc")
-def test_a_concurrent_run_is_refused_and_a_killed_run_resumes(tmp_path, capsys):
+def test_a_concurrent_run_is_refused_and_a_killed_run_resumes(one_per_type, tmp_path, capsys):
     out = tmp_path / "out"
     process, children = _start(out)
     try:
@@ -406,5 +415,8 @@ def test_a_concurrent_run_is_refused_and_a_killed_run_resumes(tmp_path, capsys):
         process.communicate(timeout=60)
     assert _wait_gone(children) == []
     assert (out / ".generate.lock").is_file()  # stale, taken over below
+    # Resuming regenerates whatever the killed run did not finish; to keep that to one clip, the others
+    # come from the same command's dataset (tests/data/conftest.py), as a finished run would have left them.
+    _copy_clips_but_one(one_per_type, out)
     assert main(["--out", str(out), *ARGS]) == 0
     assert check(out) == [] and not list(out.glob(".generate*")) and not list(out.glob("clips/*/.*"))

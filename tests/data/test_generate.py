@@ -9,7 +9,10 @@ import torch
 
 from torchrl_riskworld import keys
 from torchrl_riskworld.data.clip_format import SPLITS, load_clip, load_frames
-from torchrl_riskworld.data.generate import annotations, check, generate, main, plan, split_of_index
+from torchrl_riskworld.data.dataset_check import check
+from torchrl_riskworld.data.generate import main
+from torchrl_riskworld.data.generation import generate, plan, split_of_index
+from torchrl_riskworld.data.metadata import annotations
 from torchrl_riskworld.data.scenarios.roads import LAYOUT_SPLIT, LAYOUTS, layouts_in, map_split
 
 pytestmark = pytest.mark.slow
@@ -83,7 +86,7 @@ def test_same_seed_same_clips_whatever_the_workers_and_interruptions(dataset, tm
     # An interrupted run: some clips missing, a half-written one left behind, metadata stale.
     again = tmp_path / "again"
     shutil.copytree(dataset, again)
-    victims = sorted((again / "clips").glob("*/*"))[::3]
+    victims = [sorted(folder.iterdir())[0] for folder in sorted((again / "clips").iterdir())]  # one of each type
     for victim in victims:
         shutil.rmtree(victim)
     stale = again / "clips" / "collision" / ".half-written.tmp-1"
@@ -101,7 +104,8 @@ def test_same_seed_same_clips_whatever_the_workers_and_interruptions(dataset, tm
 
 def test_another_seed_gives_other_clips(dataset, tmp_path):
     other = tmp_path / "seed1"
-    generate(other, 1, seed=1, workers=1, render=False, progress=False)
+    generate(other, 1, seed=1, workers=1, render=False, progress=False, shard=(1, 4))  # one clip is enough
+    assert len(annotations(other)) == 1
     ours = {a.name for a in annotations(dataset)}
     assert not ours & {a.name for a in annotations(other)}
 

@@ -19,9 +19,9 @@ from torchrl_riskworld import RiskWorldConfig, keys, make_riskworld
 from torchrl_riskworld.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from torchrl_riskworld.data.clip_dataset import ClipDataset
 from torchrl_riskworld.data.clip_format import CorruptClipError, load_clip, load_frames, save_clip
+from torchrl_riskworld.data.dataset_check import check
 from torchrl_riskworld.data.features import CorruptFeatureCacheError, feature_dir, load_features
 from torchrl_riskworld.data.frame_storage import WindowSampler
-from torchrl_riskworld.data.generate import check
 from torchrl_riskworld.data.riskbench import load_riskbench_scenario
 from torchrl_riskworld.testing import make_dummy_clip, make_dummy_dataset
 

@@ -4,7 +4,8 @@ import shutil
 
 import pytest
 
-from torchrl_riskworld.data.generate import generate, main, parse_shard, plan, shard_jobs
+from torchrl_riskworld.data.generate import main
+from torchrl_riskworld.data.generation import generate, parse_shard, plan, shard_jobs
 
 
 def _files(root):
@@ -42,9 +43,8 @@ def test_bad_shard_arguments_are_clear_errors(argv, capsys):
 
 
 @pytest.mark.slow
-def test_union_of_shards_is_the_unsharded_dataset(tmp_path, capsys):
-    whole = tmp_path / "whole"
-    generate(whole, 1, seed=0, workers=1, render=False, progress=False)
+def test_union_of_shards_is_the_unsharded_dataset(one_per_type, tmp_path, capsys):
+    whole = one_per_type  # generate(whole, 1, seed=0, workers=1, render=False): read only here
     machines = [tmp_path / f"machine{i}" for i in (1, 2)]
     for index, machine in enumerate(machines, start=1):
         counts = generate(machine, 1, seed=0, workers=1, render=False, progress=False, shard=(index, 2))

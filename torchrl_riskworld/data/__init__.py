@@ -22,7 +22,9 @@ _EXPORTS = {
     "feature_cache": ("CorruptFeatureCacheError", "feature_dir", "has_features", "load_features"),
     "features": ("cache_features", "cache_size_per_clip", "make_extractor"),
     "metadata": ("write_metadata",),
-    "generate": ("OutDirRefused", "check", "plan", "stats", "summary"),  # and generate.generate
+    "generation": ("OutDirRefused", "plan"),  # and generation.generate
+    "dataset_check": ("check",),
+    "generate": ("stats", "summary"),
     "riskbench_layout": ("MissingMetadataError", "load_riskbench_metadata"),
     "riskbench_scenario": ("load_riskbench_scenario",),
     "riskbench": ("RiskBenchScenario", "convert_riskbench", "iter_riskbench", "list_riskbench_scenarios"),

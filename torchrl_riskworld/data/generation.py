@@ -1,0 +1,368 @@
+"""The generation engine: the plan of a dataset's clips, its shards, and the worker processes that write them.
+
+:func:`generate` fills (or completes) an output folder deterministically per seed, resumable and safe to
+run in shards on several machines; ``python -m torchrl_riskworld.data.generate`` is its command line. The
+output layout, the split rule and sharding: ``docs/data.md``, "Generating a dataset".
+
+Examples:
+    >>> [split_of_index(i) for i in range(5)]
+    ['test', 'test', 'val', 'test_novel', 'train']
+    >>> len(plan(2, seed=0)), len(shard_jobs(plan(2, seed=0), (1, 3)))
+    (8, 3)
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import multiprocessing
+import os
+import queue
+import shutil
+import signal
+import sys
+import zlib
+from collections import Counter, defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from torchrl_riskworld import keys
+from torchrl_riskworld.data.atomic import write_json_atomic
+from torchrl_riskworld.data.clip_format import (
+    ANNOTATION_FILE,
+    CLIPS_DIR,
+    SPLIT_FILE,
+    save_clip,
+)
+from torchrl_riskworld.data.lock import DirectoryLock
+from torchrl_riskworld.data.metadata import (
+    METADATA_DIRS,
+    write_metadata,
+)
+from torchrl_riskworld.data.scenarios.episode import GenerationFailed, clip_name, generate_clip
+from torchrl_riskworld.data.scenarios.roads import FAMILIES, layouts_in
+
+MANIFEST_FILE = "manifest.json"
+FAILED_FILE = "failed.json"
+#: What the generator writes in ``--out``: all that ``--force`` removes, nothing else.
+GENERATED = (CLIPS_DIR, *METADATA_DIRS, SPLIT_FILE, MANIFEST_FILE, FAILED_FILE)
+_LOCK, _SHARD_LOCKS = ".generate.lock", ".generate-shard-*.lock"
+
+
+class OutDirRefused(RuntimeError, ValueError):
+    """``--out`` holds another dataset or files that are not the generator's; nothing was written."""
+
+
+class Interrupted(KeyboardInterrupt):
+    """The run got SIGTERM (``signum``); its workers were stopped and the run can be resumed."""
+
+    def __init__(self, signum: int):
+        super().__init__(f"interrupted by {signal.Signals(signum).name}")
+        self.signum = signum
+
+
+@dataclass(frozen=True)
+class Job:
+    """One clip to generate."""
+
+    scenario_type: str
+    index: int
+    family: str
+    layout_index: int
+    seed: int
+    split: str
+
+
+def split_of_index(index: int) -> str:
+    """The split of a type's i-th clip: 20 % test, 10 % val, 10 % test_novel, 60 % train, interleaved."""
+    rest = index % 10
+    return "test" if rest < 2 else "val" if rest == 2 else "test_novel" if rest == 3 else "train"
+
+
+def plan(clips_per_type: int, seed: int) -> list[Job]:
+    """Every clip of a dataset, in a fixed order."""
+    jobs = []
+    for scenario_type in keys.SCENARIO_TYPES:
+        per_split: Counter = Counter()
+        for index in range(clips_per_type):
+            split = split_of_index(index)
+            family = FAMILIES[per_split[split] % len(FAMILIES)]
+            per_split[split] += 1
+            clip_seed = zlib.crc32(f"{seed}:{scenario_type}:{index}".encode())
+            layouts = layouts_in(family, split)
+            jobs.append(Job(scenario_type, index, family, clip_seed % len(layouts), clip_seed, split))
+    return jobs
+
+
+def parse_shard(text: str) -> tuple[int, int]:
+    """``"i/n"`` -> ``(i, n)``, shard i of n counted from 1 (``1/3``, ``2/3``, ``3/3``).
+
+    Raises:
+        ValueError: not two integers ``i/n`` with ``1 <= i <= n``.
+
+    Examples:
+        >>> parse_shard("2/3")
+        (2, 3)
+    """
+    parts = text.split("/")
+    try:
+        index, count = (int(part) for part in parts) if len(parts) == 2 else (None, None)
+    except ValueError:
+        index = count = None
+    if index is None or count is None:
+        raise ValueError(f"shard must be i/n with integers i and n (e.g. 1/4), got {text!r}")
+    if count < 1 or not 1 <= index <= count:
+        raise ValueError(f"shard i/n needs 1 <= i <= n (shards are counted from 1), got {text!r}")
+    return index, count
+
+
+def shard_jobs(jobs: list[Job], shard: tuple[int, int] | None) -> list[Job]:
+    """The jobs of shard (i, n): every n-th job of the plan from the (i-1)-th, so shards are
+    disjoint, their union is the plan, and each one mixes every type and family; None: all."""
+    if shard is None:
+        return list(jobs)
+    index, count = shard
+    if count < 1 or not 1 <= index <= count:
+        raise ValueError(f"shard (i, n) needs 1 <= i <= n, got {shard}")
+    return jobs[index - 1 :: count]
+
+
+def _clip_dir(out: Path, job: Job, name: str) -> Path:
+    return out / CLIPS_DIR / job.scenario_type / name
+
+
+def _job_name(job: Job) -> str:
+    return clip_name(layouts_in(job.family, job.split)[job.layout_index], job.index, job.seed)
+
+
+def _run_jobs(jobs: list[Job], out: str, render: bool, results, lead: int = 0) -> None:
+    # Worker process: one road family per process (highway-env keeps process-wide state).
+    torch.set_num_threads(1)
+    parent = os.getppid()
+    _die_with_parent()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the parent, which stops the workers
+    for job in jobs:
+        if os.getppid() != parent:  # the parent is gone: stop writing into its --out
+            return
+        layout = layouts_in(job.family, job.split)[job.layout_index]
+        try:
+            clip, annotation = generate_clip(job.scenario_type, layout, job.seed, index=job.index, render=render,
+                                             novel=job.split == "test_novel", lead=lead)  # fmt: skip
+            annotation.split = job.split
+            save_clip(_clip_dir(Path(out), job, annotation.name), clip, annotation)
+            results.put(("ok", job.scenario_type, annotation.name, annotation.name))
+        except GenerationFailed as err:
+            results.put(("failed", job.scenario_type, str(err), _job_name(job)))
+        except Exception as err:  # report and stop this worker; the run can be resumed
+            results.put(("error", job.scenario_type, f"{type(err).__name__}: {err}", _job_name(job)))
+            return
+
+
+def _die_with_parent() -> None:
+    # Linux: the kernel sends this worker SIGTERM when the parent exits, even by SIGKILL (PR_SET_PDEATHSIG).
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM))
+    except (OSError, AttributeError):  # pragma: no cover - no prctl: the ppid check between clips remains
+        pass
+
+
+def _stop_workers(processes: list, timeout: float = 10.0) -> None:
+    # Terminate the workers still running and wait for them: none outlives the run.
+    for process in processes:
+        if process.is_alive():
+            process.terminate()
+    for process in processes:
+        process.join(timeout)
+        if process.is_alive():
+            process.kill()
+            process.join()
+
+
+@contextlib.contextmanager
+def _sigterm_interrupts():
+    # SIGTERM raises Interrupted in the main thread, so `finally` blocks stop the workers and free the lock.
+    def handler(signum, frame):
+        raise Interrupted(signum)
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _progress(total: int, initial: int):
+    try:
+        from tqdm import tqdm
+    except ImportError:  # pragma: no cover
+        return None
+    return tqdm(total=total, initial=initial, unit="clip", desc="generating")
+
+
+def generate(out: str | os.PathLike, clips_per_type: int, seed: int, *, workers: int = 1, render: bool = True,
+             progress: bool = True, shard: tuple[int, int] | None = None, force: bool = False,
+             lead: int = 0) -> dict[str, int]:  # fmt: skip
+    """Generate (or complete) a dataset in ``out``; returns counts of written, skipped and failed clips.
+
+    ``lead`` [frames]: anticipation labels, interactive and obstacle windows opened up to ``lead``
+    frames before the ego's reaction (:func:`~torchrl_riskworld.data.labels.anticipation_window`);
+    0 (default): RiskBench's reaction windows. The same seed gives the same scenes and frames
+    for every ``lead``; only the labels differ.
+
+    ``shard=(i, n)`` generates only shard i of n (:func:`shard_jobs`) and writes no metadata:
+    several machines run shards 1..n with the same arguments, their ``out`` folders are copied
+    into one, and an unsharded run there (every clip found, none generated) writes the metadata
+    and split.json, byte-identical to a single unsharded run (docs/data.md).
+
+    ``out`` must be new, empty, or hold the dataset of these same arguments (its ``manifest.json``);
+    ``force=True`` first removes the generator's files (:data:`GENERATED`) there, and nothing else.
+    While it runs, a lock file in ``out`` keeps a second run (of the same shard, or any run beside
+    an unsharded one) out. Workers are stopped and joined on any exit, an interrupt included.
+
+    Raises:
+        ValueError: ``clips_per_type`` or ``workers`` below 1.
+        OutDirRefused: ``out`` holds another dataset (another manifest) or files without a manifest.
+        LockHeld: another live run writes into ``out`` (the message names its pid).
+        RuntimeError: a worker failed; rerun the same command to resume.
+    """
+    if clips_per_type < 1 or workers < 1:
+        raise ValueError(f"clips_per_type and workers must be >= 1, got {clips_per_type}, {workers}")
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise OutDirRefused(f"{out}: not a directory")
+    # The same manifest for every shard, so that copying shards into one folder agrees.
+    if lead < 0:
+        raise ValueError(f"lead must be >= 0 frames, got {lead}")
+    manifest = {"clips_per_type": clips_per_type, "seed": seed, "render": render, "lead": lead,
+                "generator": "torchrl_riskworld.data.generate"}  # fmt: skip
+    name = _LOCK if shard is None else f".generate-shard-{shard[0]}-of-{shard[1]}.lock"
+    with DirectoryLock(out, name, excludes=(_SHARD_LOCKS,) if shard is None else (_LOCK,)):
+        _refuse_to_mix(out, manifest, force)
+        return _generate_locked(out, manifest, workers=workers, render=render, progress=progress, shard=shard)
+
+
+def _refuse_to_mix(out: Path, manifest: dict, force: bool) -> None:
+    # `out` is new or empty, or holds the dataset of this manifest; else refused, or cleared of the
+    # generator's files with `force`.
+    entries = sorted(path.name for path in out.iterdir() if not path.name.startswith(".generate"))
+    if not entries:
+        return
+    manifest_path = out / MANIFEST_FILE
+    try:
+        previous = json.loads(manifest_path.read_text()) if manifest_path.is_file() else None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        previous = "unreadable"
+    if isinstance(previous, dict) and "lead" not in previous:
+        previous = {**previous, "lead": 0}  # written before anticipation labels existed: reaction windows
+    if previous == manifest:
+        return
+    if not force:
+        if previous is None:
+            shown = ", ".join(entries[:5]) + (f" and {len(entries) - 5} more" if len(entries) > 5 else "")
+            why = f"is not empty ({shown}) and holds no {MANIFEST_FILE}: not a dataset of this generator"
+        elif not isinstance(previous, dict):
+            why = f"holds an unreadable {manifest_path}"
+        else:
+            differ = [f"{key} {previous.get(key)!r} there, {manifest.get(key)!r} asked"
+                      for key in sorted(set(previous) | set(manifest)) if previous.get(key) != manifest.get(key)]  # fmt: skip
+            why = f"holds a dataset generated with other arguments ({'; '.join(differ)})"
+        raise OutDirRefused(f"{out} {why}; refusing to mix or overwrite. Use a new or empty --out, rerun the "
+                            f"command that made it to resume it, or pass --force to remove the generator's "
+                            f"files there ({', '.join(GENERATED)}) and generate anew")  # fmt: skip
+    for entry in GENERATED:
+        path = out / entry
+        if path.is_dir() and not path.is_symlink():
+            shutil.rmtree(path)
+        elif path.exists() or path.is_symlink():
+            path.unlink()
+
+
+def _generate_locked(out: Path, manifest: dict, *, workers: int, render: bool, progress: bool,
+                     shard: tuple[int, int] | None) -> dict[str, int]:  # fmt: skip
+    clips_per_type, seed = manifest["clips_per_type"], manifest["seed"]
+    jobs = shard_jobs(plan(clips_per_type, seed), shard)
+    names = {job: _job_name(job) for job in jobs}
+    (out / CLIPS_DIR).mkdir(parents=True, exist_ok=True)
+    write_json_atomic(out / MANIFEST_FILE, manifest)
+    for stale in (out / CLIPS_DIR).glob("*/.*.tmp-*"):  # left by an interrupted run
+        # A shard may share `out` with shards running elsewhere: it removes only its own clips' leftovers.
+        if shard is None or any(stale.name.startswith(f".{names[job]}.tmp-") for job in jobs
+                                if job.scenario_type == stale.parent.name):  # fmt: skip
+            shutil.rmtree(stale, ignore_errors=True)
+    todo = [job for job in jobs if not (_clip_dir(out, job, names[job]) / ANNOTATION_FILE).is_file()]
+    counts = Counter(skipped=len(jobs) - len(todo))
+    failed: dict[str, str] = {}
+    if todo:
+        by_family: dict[str, list[Job]] = defaultdict(list)
+        for job in todo:
+            by_family[job.family].append(job)
+        chunks = _chunks(by_family, max(1, workers))
+        context = multiprocessing.get_context("spawn")
+        results = context.Queue()
+        bar = _progress(len(jobs), counts["skipped"]) if progress else None
+        pending, running, errors, done = list(chunks), [], [], 0
+        started = []  # every worker, stopped and joined however the loop ends
+        try:
+            while done < len(todo):
+                while pending and len(running) < workers:
+                    process = context.Process(target=_run_jobs, args=(pending.pop(0), str(out), render, results,
+                                                                          manifest["lead"]),
+                                              daemon=True)  # fmt: skip
+                    process.start()
+                    running.append(process)
+                    started.append(process)
+                try:
+                    status, scenario_type, message, name = results.get(timeout=1.0)
+                except queue.Empty:
+                    running = [p for p in running if p.is_alive()]
+                    if not running and not pending and results.empty():
+                        errors.append(f"{len(todo) - done} clip(s) not reported: a worker died")
+                        counts["error"] += 1
+                        break
+                    continue
+                done += 1
+                counts["written" if status == "ok" else status] += 1
+                if status == "failed":
+                    failed[name] = message
+                if status != "ok":
+                    errors.append(f"{scenario_type}: {message}")
+                    print(f"warning: {scenario_type}: {message}", file=sys.stderr)
+                if bar is not None:
+                    bar.update(1)
+            for process in running:
+                process.join()
+        finally:
+            _stop_workers(started)
+            if bar is not None:
+                bar.close()
+        if counts["error"]:
+            raise RuntimeError(
+                f"{counts['error']} worker error(s); fix and rerun the same command to resume:\n"
+                + "\n".join(errors)
+            )
+    if shard is None:
+        write_metadata(out)
+        # Every missing clip of the plan was retried above, so this run's failures are all of them.
+        if failed:
+            write_json_atomic(out / FAILED_FILE, failed)
+        else:
+            (out / FAILED_FILE).unlink(missing_ok=True)
+    return dict(counts)
+
+
+def _chunks(by_family: dict[str, list[Job]], workers: int) -> list[list[Job]]:
+    # Split each family's jobs into pieces so that `workers` processes stay busy; a piece never
+    # mixes families.
+    total = sum(len(jobs) for jobs in by_family.values())
+    pieces = []
+    for jobs in by_family.values():
+        count = max(1, round(workers * len(jobs) / total))
+        size = -(-len(jobs) // count)
+        pieces += [jobs[i : i + size] for i in range(0, len(jobs), size)]
+    return sorted(pieces, key=len, reverse=True)
