@@ -1,13 +1,8 @@
-"""One clip on disk: a memory-mapped TensorDict of its frames plus a JSON annotation.
+"""One clip on disk: a memory-mapped TensorDict of its frames plus a JSON annotation (and RGB frames, digests).
 
-A clip directory holds the TensorDict written by ``TensorDict.memmap`` (keys ``keys.CLIP_*``,
-batch size [T]), ``annotation.json`` (:class:`ClipAnnotation`) and, for rendered clips, the RGB
-frames in ``frames.npz`` (``keys.CLIP_RGB`` [T, Hpx, Wpx, 3] uint8, compressed: top-down
-renderings shrink ~400×, where a memory map would hold 17 MB per clip) and ``digests.json``, the
-size and SHA-256 of every other file (:mod:`~torchrl_riskworld.data.integrity`). :func:`save_clip`
-writes everything into a temporary sibling directory and renames it into place, so a reader
-never sees a partial clip; :func:`load_clip` and :func:`load_frames` validate what they read
-(digests, types, values) and name the offending file on any error.
+:func:`save_clip` writes a clip atomically; :func:`load_clip` and :func:`load_frames` validate what they read
+(digests, types, values) and name the offending file; :func:`find_clips` lists a dataset's clips by split.
+The files of a clip directory: ``docs/data.md``, "One clip on disk".
 """
 
 from __future__ import annotations

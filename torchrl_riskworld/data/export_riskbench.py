@@ -1,12 +1,9 @@
 """Export a generated dataset in RiskBench's own on-disk layout, so that RiskBench's tools run on it.
 
-``python -m torchrl_riskworld.data.export_riskbench --data DIR --out OUT [--split S ...] [--force]``
-writes one ``OUT/{type}/{basic}/variant_scenario/{variant}/`` folder per clip, in CARLA's left-handed
-frame (the inverse of :mod:`~torchrl_riskworld.data.riskbench`'s conversion), and the generator's metadata
-``OUT/{GT_risk,GT_critical_point,behavior}/{type}.json`` limited to the exported clips:
-``riskbench.iter_riskbench(OUT, OUT)`` reads the clips back. Not recovered: the perception keys
-(``bbox.json`` lists the detected actors, which load as ``box_visible``), RGB frames, slot order and
-the annotation's generator fields; :func:`export_clip` lists exactly what round-trips.
+``python -m torchrl_riskworld.data.export_riskbench --data DIR --out OUT`` writes one scenario folder per
+clip in CARLA's left-handed frame (the inverse of the loader's conversion) and the metadata of the exported
+clips; ``riskbench.iter_riskbench(OUT, OUT)`` reads them back. What round-trips and what does not
+(:func:`export_clip`): ``docs/data.md``, "Export to RiskBench's layout".
 
 Examples:
     >>> world_to_carla_xy(3.0, -4.0), heading_to_carla_yaw(-math.pi / 2), yaw_rate_to_carla(math.pi)

@@ -1,8 +1,8 @@
 """A clip's feature cache on disk, read back: where it lives, its metadata, its arrays, validated.
 
-The layout and how a cache is written: :mod:`torchrl_riskworld.data.features` (its command line builds
-caches). This reader sits below it, so that :mod:`~torchrl_riskworld.data.clip_dataset` and the data checks
-use it without importing the command.
+The caches are written by :mod:`torchrl_riskworld.data.features` (layout: ``docs/data.md``, "Cached
+backbone features"). This reader sits below that command, so that :mod:`~torchrl_riskworld.data.clip_dataset`
+and the data checks use it without importing the command.
 """
 
 from __future__ import annotations

@@ -1,41 +1,9 @@
 """Offline feature cache: a frozen backbone's scene and object features of every frame of every clip.
 
-The paper's visual inputs (DESIGN §2.1) come from a frozen video encoder run on the K history
-frames I_{t-K+1:t}; running V-JEPA2 ViT-L at training time costs ~35 s per window on a CPU, so
-the features are computed once per clip and stored beside it::
-
-    DIR/clips/{type}/{name}/features/{tag}/
-        scene.npy      [T, D]     s_t: mean of the tokens of frames t-K+1 … t
-        objects.npy    [T, M, D]  v_t^m: the tokens of the final temporal slot pooled in slot m's box at t
-        visible.npy    [T, M]     bool: slot m present at t, its box visible and on the backbone's image
-        meta.json      tag, D, K, dtype, T, M, frame size, version
-        digests.json   size and SHA-256 of the four files above (:mod:`~torchrl_riskworld.data.integrity`)
-
-- **History before the clip start**: frames t-K+1 … t with an index below 0 repeat the clip's
-  first frame (the backbone always sees K frames).
-- **Actor slots**: one feature per slot of the clip (``keys.CLIP_ACTOR_*`` order), zero and
-  ``visible=False`` where the actor is absent at t, its box is not visible
-  (``keys.CLIP_ACTOR_BOX_VISIBLE``) or lies off the backbone's input image.
-- **dtype**: float32, or float16 with ``fp16=True`` (half the disk; see :func:`cache_size_per_clip`).
-- **Atomic, resumable**: a clip's cache is written into ``features/.{tag}.tmp-{pid}`` and renamed
-  into place, so ``meta.json`` under the final name means a complete cache; clips already cached
-  are skipped (a cache of another K or dtype under the same tag is an error, not overwritten).
-
-The cache does not import :mod:`torchrl_riskworld.modules` (DESIGN §3: ``data`` imports only
-``keys``, ``geometry`` and ``data``). It works with any *extractor*, a callable
-``extract(video [B, K, C, Hpx, Wpx] uint8, boxes [B, M, 4] frame px) -> (scene [B, D],
-objects [B, M, D], visible [B, M] bool)``; :func:`make_extractor` builds one from any backbone
-following ``modules.visual.VisualBackbone`` (``patch_size``, ``map_boxes``, call -> token grid)
-and a pooling function such as ``modules.visual.scene_and_object_features``, both passed in.
-
-The command line ``python -m torchrl_riskworld.data.features --data DIR --backbone conv|vjepa2``
-needs ``modules.visual.make_backbone``. Its backbones are built by
-``torchrl_riskworld.cache_backbones`` (top level, allowed to import ``modules``), which
-:func:`main` loads with ``importlib.import_module`` at run time: **the single sanctioned
-indirection** around the import rules; nothing else in ``data`` may use it.
-
-:meth:`torchrl_riskworld.data.clip_dataset.ClipDataset.from_directory` reads the cache with
-``features=tag`` into ``("features", "scene")`` and ``("features", "objects")`` of its windows.
+Computed once per clip and stored beside it (``features/{tag}/``), atomic and resumable; the cache works
+with any extractor callable (:func:`make_extractor`), so ``data`` never imports ``modules``. The command
+line ``python -m torchrl_riskworld.data.features`` gets its backbones from ``torchrl_riskworld.cache_backbones``.
+Layout, dtypes, sizes and the one sanctioned import indirection: ``docs/data.md``, "Cached backbone features".
 """
 
 from __future__ import annotations

@@ -1,19 +1,9 @@
 """Reading data files without running code: no byte of a file the library reads reaches an unpickler.
 
-A clip directory, a feature cache, a sampler's state or a checkpoint may come from anyone (a
-shared dataset, a downloaded run). Pickle executes whatever a file asks it to, so every reader of
-the library goes through one of these three, each of which refuses pickled content with an error
-naming the file (and the key, for a memory map):
-
-- :func:`check_memmap_tree`: before ``TensorDict.load_memmap``, the stored metadata of a memory-mapped
-  TensorDict must describe plain tensors under the keys of a schema, nothing else (a non-tensor
-  leaf is what tensordict would unpickle); :func:`load_memmap` checks, then loads with
-  tensordict's ``allow_pickle=False`` where the installed version has it.
-- :func:`load_tensors`: ``torch.load(weights_only=True)``, tensors and plain containers only.
-- :func:`load_array`: ``np.load(allow_pickle=False)`` (object arrays are pickles).
-
-Each takes the error class to raise, so that callers keep their own (``CorruptClipError``,
-``CheckpointError`` ...).
+Every reader goes through :func:`load_memmap` (after :func:`check_memmap_tree`: plain tensors under a
+schema's keys), :func:`load_tensors` (``torch.load(weights_only=True)``) or :func:`load_array`
+(``np.load(allow_pickle=False)``); each takes the caller's error class and names the file. Why and what is
+refused: ``docs/data.md``, "Safe loading".
 """
 
 from __future__ import annotations

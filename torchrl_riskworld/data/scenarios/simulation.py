@@ -1,20 +1,8 @@
 """A scripted highway-env simulation that records a clip in the library's format.
 
-highway-env is used for its roads, its IDM/MOBIL driver models, its physics and its top-down
-renderer; every vehicle is placed by the scenario recipes (the envs' own random traffic is not
-created). One env step is one 50 ms frame (simulation and policy frequency 20 Hz).
-
-Facts this module relies on (checked on highway-env 1.12):
-
-- ``SDL_VIDEODRIVER=dummy`` renders black frames: the module sets ``offscreen`` unless the
-  variable is already set to something else, and refuses ``dummy``.
-- The renderer colours crashed vehicles and obstacles red and the ego differently: colours are
-  fixed per category here (:func:`_neutral_colours`), so frames carry no label.
-- highway-env has no stable object ids and ``id()`` is recycled: actors get a random 16-bit id
-  (unique in the simulation, drawn from the simulation's seed) the first time they come within
-  the radius, so that neither ids nor the id-sorted actor slots say which actor is the risk actor.
-- highway-env's world frame has +y to the right of +x (its screen is y-down). Clips are stored
-  right-handed (+y to the left): y, headings, lateral velocities and yaw rates are negated.
+highway-env is used for its roads, its IDM/MOBIL driver models, its physics and its top-down renderer;
+every vehicle is placed by the scenario recipes. One env step is one 50 ms frame (20 Hz). The highway-env
+facts this module relies on (renderer, colours, ids, handedness): ``docs/data.md``, "Generating a dataset".
 """
 
 from __future__ import annotations
