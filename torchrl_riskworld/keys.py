@@ -177,7 +177,7 @@ SCENARIO_TYPES = ("interactive", "collision", "obstacle", "non-interactive")
 #: Keys a model must never read: they carry the logged future.
 TARGET_KEYS = (TARGET_RISK, TARGET_XY, TARGET_DIST, TARGET_CURVE, FUTURE_MASK)
 
-# --- clips on disk (data.clip): one clip = a TensorDict of batch size [T] frames ---------------
+# --- clips on disk (data.clip_format): one clip = a TensorDict of batch size [T] frames ---------------
 # Actors occupy stable slots [M] for the whole clip (slot m is the same actor in every frame);
 # world frame, x/y [m], headings [rad] counter-clockwise from +x.
 CLIP_FRAME = "frame"  # [T] int64, frame number as in the source (consecutive, 20 FPS)

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from torchrl_riskworld import keys
-from torchrl_riskworld.data.clip import REQUIRED_CLIP_KEYS, ClipAnnotation, clip_from_rows, save_clip
+from torchrl_riskworld.data.clip_format import REQUIRED_CLIP_KEYS, ClipAnnotation, clip_from_rows, save_clip
 from torchrl_riskworld.data.export_riskbench import (
     MANIFEST_FILE,
     carla_box_corners,
@@ -17,7 +17,7 @@ from torchrl_riskworld.data.export_riskbench import (
     main,
     world_to_carla_xy,
 )
-from torchrl_riskworld.data.generate import write_metadata
+from torchrl_riskworld.data.metadata import write_metadata
 from torchrl_riskworld.data.riskbench import (
     carla_to_world_xy,
     carla_yaw_to_heading,

@@ -21,7 +21,7 @@ import torch
 
 from tests.data.hand_clips import hand_clip, static
 from torchrl_riskworld import keys
-from torchrl_riskworld.data.clip import ClipAnnotation, save_clip
+from torchrl_riskworld.data.clip_format import ClipAnnotation, save_clip
 from torchrl_riskworld.data.generate import write_metadata
 from torchrl_riskworld.evaluation.clip_scoring import split_loader
 

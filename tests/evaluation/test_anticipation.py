@@ -2,7 +2,7 @@
 
 import pytest
 
-from torchrl_riskworld.data.clip import ClipAnnotation
+from torchrl_riskworld.data.clip_format import ClipAnnotation
 from torchrl_riskworld.evaluation.anticipation import anticipation, clip_anticipation, reaction_phases
 
 

@@ -8,7 +8,7 @@ from tests.data.hand_clips import hand_clip, static
 from tests.evaluation.rule_clips import closing, rule_dataset, with_camera
 from torchrl_riskworld import keys
 from torchrl_riskworld.cli import run_main
-from torchrl_riskworld.data.clip import save_clip
+from torchrl_riskworld.data.clip_format import save_clip
 from torchrl_riskworld.data.generate import write_metadata
 from torchrl_riskworld.evaluation.baselines import (
     KalmanBaseline,

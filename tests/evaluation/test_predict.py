@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from torchrl_riskworld import RiskWorldConfig, keys, make_riskworld
-from torchrl_riskworld.data.clips import ClipDataset
+from torchrl_riskworld.data.clip_dataset import ClipDataset
 from torchrl_riskworld.evaluation.metrics import evaluate_type, precision_recall_f1
 from torchrl_riskworld.evaluation.predict import (
     NOT_INPUTS,

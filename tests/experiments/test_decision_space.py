@@ -5,7 +5,7 @@ import torch
 
 from torchrl_riskworld import keys
 from torchrl_riskworld.checkpoint import model_from_checkpoint
-from torchrl_riskworld.data.clips import ClipDataset
+from torchrl_riskworld.data.clip_dataset import ClipDataset
 from torchrl_riskworld.evaluation import decision_space
 from torchrl_riskworld.experiments.decision_space import (
     balanced_sample,

@@ -11,7 +11,7 @@ from tensordict import TensorDict
 from torchrl_riskworld import keys
 from torchrl_riskworld.checkpoint import load_checkpoint
 from torchrl_riskworld.data import ClipDataset
-from torchrl_riskworld.data.clip import CorruptClipError
+from torchrl_riskworld.data.clip_format import CorruptClipError
 from torchrl_riskworld.experiments import train as training
 from torchrl_riskworld.experiments.__main__ import main as experiments_main
 from torchrl_riskworld.testing import make_dummy_dataset

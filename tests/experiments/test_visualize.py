@@ -7,8 +7,8 @@ from PIL import Image
 from tests.evaluation.rendered_clips import rendered_dummy_dataset
 from torchrl_riskworld import RiskWorldConfig, keys, make_riskworld
 from torchrl_riskworld.checkpoint import model_from_checkpoint
-from torchrl_riskworld.data.clip import ClipAnnotation
-from torchrl_riskworld.data.clips import ClipDataset, find_clips
+from torchrl_riskworld.data.clip_dataset import ClipDataset
+from torchrl_riskworld.data.clip_format import ClipAnnotation, find_clips
 from torchrl_riskworld.data.features import cache_clip_features
 from torchrl_riskworld.evaluation import visualize
 from torchrl_riskworld.evaluation.predict import predict_clips

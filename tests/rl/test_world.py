@@ -2,8 +2,8 @@ import pytest
 import torch
 
 from torchrl_riskworld import keys
-from torchrl_riskworld.data.clip import ClipAnnotation, validate_clip
-from torchrl_riskworld.data.clips import observation_windows
+from torchrl_riskworld.data.clip_format import ClipAnnotation, validate_clip
+from torchrl_riskworld.data.windows import observation_windows
 from torchrl_riskworld.rl.world import FrameHistory, clip_from_world, world_rows
 
 

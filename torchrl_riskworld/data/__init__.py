@@ -12,18 +12,22 @@ from torchrl_riskworld.lazy import lazy_exports
 
 # The public names, by the module that defines them.
 _EXPORTS = {
-    "clip": ("SPLITS", "TEST_SPLITS", "ClipAnnotation", "CorruptClipError", "clip_from_rows", "find_clips",
+    "clip_format": ("SPLITS", "TEST_SPLITS", "ClipAnnotation", "CorruptClipError", "clip_from_rows", "find_clips",
              "load_annotation", "load_clip", "load_frames", "save_clip", "validate_clip"),
-    "clips": ("ClipDataset", "WindowSampler", "WindowTransform", "build_windows", "iterate_windows",
-              "observation_windows"),
+    "clip_dataset": ("ClipDataset", "iterate_windows"),
+    "frame_storage": ("WindowSampler",),
+    "windows": ("WindowTransform", "build_windows", "observation_windows"),
     "labels": ("anticipation_window", "object_risk_target", "reaction_window", "temporal_risk_curve"),
     "perception": ("DEFAULT_CAMERA", "CameraConfig", "camera_perception", "perceived"),
     "feature_cache": ("CorruptFeatureCacheError", "feature_dir", "has_features", "load_features"),
     "features": ("cache_features", "cache_size_per_clip", "make_extractor"),
     "metadata": ("write_metadata",),
-    "generate": ("OutDirRefused", "check", "plan", "stats", "summary"),  # and generate.generate
-    "riskbench": ("MissingMetadataError", "RiskBenchScenario", "convert_riskbench", "iter_riskbench",
-                  "list_riskbench_scenarios", "load_riskbench_metadata", "load_riskbench_scenario"),
+    "generation": ("OutDirRefused", "plan"),  # and generation.generate
+    "dataset_check": ("check",),
+    "generate": ("stats", "summary"),
+    "riskbench_layout": ("MissingMetadataError", "load_riskbench_metadata"),
+    "riskbench_scenario": ("load_riskbench_scenario",),
+    "riskbench": ("RiskBenchScenario", "convert_riskbench", "iter_riskbench", "list_riskbench_scenarios"),
     "export_riskbench": ("ExportError",),  # and export_riskbench.export_riskbench
     "atomic": ("write_json_atomic", "write_text_atomic"),
     "scenarios.episode": ("SCENARIO_MODULES", "GenerationFailed", "generate_clip"),

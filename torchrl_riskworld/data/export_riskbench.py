@@ -1,12 +1,9 @@
 """Export a generated dataset in RiskBench's own on-disk layout, so that RiskBench's tools run on it.
 
-``python -m torchrl_riskworld.data.export_riskbench --data DIR --out OUT [--split S ...] [--force]``
-writes one ``OUT/{type}/{basic}/variant_scenario/{variant}/`` folder per clip, in CARLA's left-handed
-frame (the inverse of :mod:`~torchrl_riskworld.data.riskbench`'s conversion), and the generator's metadata
-``OUT/{GT_risk,GT_critical_point,behavior}/{type}.json`` limited to the exported clips:
-``riskbench.iter_riskbench(OUT, OUT)`` reads the clips back. Not recovered: the perception keys
-(``bbox.json`` lists the detected actors, which load as ``box_visible``), RGB frames, slot order and
-the annotation's generator fields; :func:`export_clip` lists exactly what round-trips.
+``python -m torchrl_riskworld.data.export_riskbench --data DIR --out OUT`` writes one scenario folder per
+clip in CARLA's left-handed frame (the inverse of the loader's conversion) and the metadata of the exported
+clips; ``riskbench.iter_riskbench(OUT, OUT)`` reads them back. What round-trips and what does not
+(:func:`export_clip`): ``docs/data.md``, "Export to RiskBench's layout".
 
 Examples:
     >>> world_to_carla_xy(3.0, -4.0), heading_to_carla_yaw(-math.pi / 2), yaw_rate_to_carla(math.pi)
@@ -31,7 +28,7 @@ from tensordict import TensorDictBase
 from torchrl_riskworld import keys
 from torchrl_riskworld.cli import add_verbose_flag, run_main
 from torchrl_riskworld.data.atomic import write_json_atomic
-from torchrl_riskworld.data.clip import (
+from torchrl_riskworld.data.clip_format import (
     CLIPS_DIR,
     SPLITS,
     ClipAnnotation,
@@ -39,7 +36,7 @@ from torchrl_riskworld.data.clip import (
     find_clips,
     load_clip,
 )
-from torchrl_riskworld.data.riskbench import ID_MODULO, WINDOWED_TYPES, split_scenario_key
+from torchrl_riskworld.data.riskbench_layout import ID_MODULO, WINDOWED_TYPES, split_scenario_key
 
 #: The metadata folders at a generated dataset's root (``data.generate``), copied for the exported clips.
 METADATA_DIRS = ("GT_risk", "GT_critical_point", "behavior")

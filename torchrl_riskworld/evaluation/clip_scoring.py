@@ -19,7 +19,13 @@ from tensordict import TensorDictBase
 from torch import Tensor
 
 from torchrl_riskworld import keys
-from torchrl_riskworld.data.clip import CLIPS_DIR, TEST_SPLITS, ClipAnnotation, load_annotation, load_clip
+from torchrl_riskworld.data.clip_format import (
+    CLIPS_DIR,
+    TEST_SPLITS,
+    ClipAnnotation,
+    load_annotation,
+    load_clip,
+)
 from torchrl_riskworld.data.labels import object_risk_target
 from torchrl_riskworld.data.perception import perceived
 from torchrl_riskworld.evaluation.anticipation import anticipation
@@ -30,7 +36,7 @@ Predictions = dict[int, dict[str, bool]]
 LoadedClip = tuple[TensorDictBase, ClipAnnotation]
 #: ``split -> [(clip, annotation)]``: how a fit reads the clips of the splits it may use.
 SplitLoader = Callable[[str], Sequence[LoadedClip]]
-# Splits a method is reported on (Table 2: data.clip.TEST_SPLITS); a split without clips is skipped.
+# Splits a method is reported on (Table 2: data.clip_format.TEST_SPLITS); a split without clips is skipped.
 
 
 def method_label(name: str, perception: str) -> str:

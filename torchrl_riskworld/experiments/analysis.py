@@ -32,8 +32,8 @@ from torchrl_riskworld import keys
 from torchrl_riskworld.checkpoint import model_from_checkpoint, resolve_features
 from torchrl_riskworld.cli import add_verbose_flag, refuse_existing, run_main
 from torchrl_riskworld.data.atomic import write_json_atomic
-from torchrl_riskworld.data.clip import TEST_SPLITS, load_clip
-from torchrl_riskworld.data.clips import ClipDataset
+from torchrl_riskworld.data.clip_dataset import ClipDataset
+from torchrl_riskworld.data.clip_format import TEST_SPLITS, load_clip
 from torchrl_riskworld.data.labels import temporal_risk_curve
 from torchrl_riskworld.evaluation.baselines import BASELINES, clip_directories, predict
 from torchrl_riskworld.evaluation.metrics import (
@@ -80,7 +80,7 @@ def _ratio(num: int, den: int) -> float | None:
 def collect_risk_curves(model: torch.nn.Module, dataset: ClipDataset, batch_size: int = 256) -> dict[str, Tensor]:
     """The model's temporal risk curve and its target on the risk-source object of every window.
 
-    Each window of :meth:`~torchrl_riskworld.data.clips.ClipDataset.iterate_windows` whose clip's
+    Each window of :meth:`~torchrl_riskworld.data.clip_dataset.ClipDataset.iterate_windows` whose clip's
     main risk actor (its first annotated id) is a candidate at t gives one row. The forward sees
     the window without its ``("target", ...)`` keys and bookkeeping (as
     :func:`~torchrl_riskworld.evaluation.predict.predict_clips`); the targets are read afterwards.

@@ -5,7 +5,7 @@
     python -m torchrl_riskworld.experiments.visualize --checkpoint CKPT --data DIR --clip NAME --future --out future.png
 
 Scores are the model's causal per-frame outputs: the window of frame t is built from frames ≤ t of
-the clip (:func:`~torchrl_riskworld.data.clips.observation_windows`), never from its future or its
+the clip (:func:`~torchrl_riskworld.data.windows.observation_windows`), never from its future or its
 annotation. Clips need rendered frames (``frames.npz``: generate with ``--render``).
 
 - **Animation** (:func:`write_animation`, GIF or MP4): the rendered frame with every candidate's box
@@ -43,9 +43,16 @@ from torch import Tensor
 from torchrl_riskworld import keys
 from torchrl_riskworld.checkpoint import model_from_checkpoint, resolve_features
 from torchrl_riskworld.cli import add_verbose_flag, run_main
-from torchrl_riskworld.data.clip import SPLITS, ClipAnnotation, find_clips, has_frames, load_clip, load_frames
-from torchrl_riskworld.data.clips import observation_windows
+from torchrl_riskworld.data.clip_format import (
+    SPLITS,
+    ClipAnnotation,
+    find_clips,
+    has_frames,
+    load_clip,
+    load_frames,
+)
 from torchrl_riskworld.data.feature_cache import load_features
+from torchrl_riskworld.data.windows import observation_windows
 from torchrl_riskworld.experiments.figures import figure_class
 from torchrl_riskworld.geometry import rotate
 
@@ -197,7 +204,7 @@ def fit_pixel_map(clip, *, image_size: tuple[int, int], max_residual: float = 3.
     shifted centres) of every present actor in every frame.
 
     Args:
-        clip: a clip TensorDict (:mod:`torchrl_riskworld.data.clip`).
+        clip: a clip TensorDict (:mod:`torchrl_riskworld.data.clip_format`).
         image_size: (Hpx, Wpx) of the frames.
         max_residual: largest RMS residual [px] accepted; more means the view is not a top-down,
             ego-centred one (a perspective camera), and trajectories cannot be placed.

@@ -2,7 +2,7 @@
 
 :func:`world_rows` reads ``keys.WORLD_EGO`` [8] / ``keys.WORLD_OBJECTS`` [N, 8] of a frame out of a clip;
 :func:`clip_from_world` turns a history of such frames back into a clip with stable actor slots, which
-:func:`~torchrl_riskworld.data.clips.observation_windows` reads. The two are inverse on the candidates
+:func:`~torchrl_riskworld.data.windows.observation_windows` reads. The two are inverse on the candidates
 (``docs/rl.md``).
 
 Examples:
@@ -29,8 +29,8 @@ from tensordict import TensorDict, TensorDictBase
 from torch import Tensor
 
 from torchrl_riskworld import keys
-from torchrl_riskworld.data.clip import clip_from_rows
-from torchrl_riskworld.data.clips import observation_windows
+from torchrl_riskworld.data.clip_format import clip_from_rows
+from torchrl_riskworld.data.windows import observation_windows
 
 EGO_DIM = len(keys.WORLD_EGO_FIELDS)
 OBJECT_DIM = len(keys.WORLD_OBJECT_FIELDS)
@@ -44,7 +44,7 @@ def world_rows(clip: TensorDictBase, frame_index: int, ids: Tensor) -> tuple[Ten
     """The ego and the actors ``ids`` at one frame of a clip, as ``keys.WORLD_*`` rows.
 
     Args:
-        clip: a clip in the on-disk format (:mod:`torchrl_riskworld.data.clip`).
+        clip: a clip in the on-disk format (:mod:`torchrl_riskworld.data.clip_format`).
         frame_index: 0-based frame.
         ids: actor ids, -1 for an empty slot; every other id must be present at that frame.
 
