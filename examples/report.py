@@ -138,78 +138,108 @@ def render(args: Args) -> str:
               "it shows how far the labels are learnable.", "",
               riskbench_tables(by_split), ""]  # fmt: skip
     if analysis is not None:
-        brier, at = analysis["brier"], analysis["brier"]["at"]
-        lines += ["## Future risk: horizon-wise Brier score", "",
-                  f"Temporal risk curve σ(R̂_(t+k)) of the risk-source object against its target, over "
-                  f"{brier['all']['windows']} windows of the `{analysis['split']}` split (lower is better). "
-                  "Persistence holds the model's own nearest-step estimate σ(R̂_(t+1)) (causal, the headline "
-                  "baseline; equal to the rollout at the first step by construction); σ(r_t) holds the object "
-                  "score; the oracle holds the target's value at t, R*_t, which reads the annotation.", "",
-                  brier_table(brier, "all"), "",
-                  f"Windows near the event ({brier['near_event']['windows']}: some step t + k in [a − H, b], where the target can be positive):",
-                  "", brier_table(brier, "near_event"), "",
-                  f"By where the event interval [a, b] lies relative to the horizon, at {at['seconds']:g} s:", "",
-                  brier_phase_table(brier), "",
-                  "Calibration of the rollout's curve over every logged step (mean target per probability bin):", "",
-                  reliability_table(brier["reliability"]), "",
-                  "The curve is trained with a class-balanced BCE (DESIGN §2.8), so σ(R̂) is not a calibrated "
-                  f"probability. The same comparison after a histogram-binning recalibration fitted on "
-                  f"`{analysis['calibration']['fitted_on']}` and applied to the rollout, with persistence then "
-                  "holding the recalibrated first step:", "",
-                  brier_phase_table(analysis["brier_recalibrated"]), "",
-                  _figure(args.analysis, analysis, "brier", page_dir, "Brier score per horizon"), ""]  # fmt: skip
-        if at["seconds"] < at["requested_seconds"]:
-            lines += [f"The model's horizon is {at['seconds']:g} s, so the {at['requested_seconds']:g} s comparison "
-                      f"is read at {at['seconds']:g} s.", ""]  # fmt: skip
-        lines += ["## Temporal separation", "",
-                  "Mean score of the annotated risk source and of the strongest non-risk actor before the critical "
-                  "frame, 95 % confidence interval over scenarios (normal approximation).", "",
-                  separation_table(analysis["separation"]), "",
-                  _figure(args.analysis, analysis, "separation", page_dir, "Temporal separation"), ""]  # fmt: skip
-        lines += ["## Recall and false-positive rate by distance", "",
-                  f"(frame, actor) pairs of the `{analysis['split']}` split by ego–actor centre distance; RiskWorld "
-                  f"at η = {analysis['threshold']:.2f}, the Range rules as in Table 2.", "",
-                  distance_table(analysis["distance"]), "",
-                  _figure(args.analysis, analysis, "distance", page_dir, "Recall and FPR by distance"), ""]  # fmt: skip
-        lines += ["## Operating threshold", "",
-                  f"F1 and FA against η; η comes from `{analysis['val_split']}`, the other split is reported only.", "",
-                  threshold_table(analysis["threshold_sweep"]), "",
-                  _figure(args.analysis, analysis, "threshold", page_dir, "F1 and FA against the threshold"), ""]  # fmt: skip
+        lines += _analysis_sections(args, analysis, page_dir)
     if ablations is not None:
-        shared = ", ".join(f"{k}={v}" for k, v in sorted(ablations["settings"].items()))
-        lines += ["## Table 3: ablations", "",
-                  f"Every variant trained and evaluated with the same settings ({shared}); F1 and FA in %.", "",
-                  ablation_table(ablations["variants"], ablations.get("skipped")), ""]  # fmt: skip
+        lines += _ablation_section(ablations)
     if planning is not None:
-        settings = planning.get("settings", {})
-        lines += ["## Table 4: planning-aware closed loop", "",
-                  "The ego's planner perceives only the objects a method selects (`docs/planning.md`); IR = "
-                  "−(D̄ − D_full)/D_full of the mean minimum ego–risk-actor gap (collided runs count 0), CR = "
-                  f"collision rate. Settings: {', '.join(f'{k}={v}' for k, v in sorted(settings.items()))}.", "",
-                  planning_table(planning["summary"]), ""]  # fmt: skip
+        lines += _planning_section(planning)
     if calibration is not None:
-        fit = calibration.get("temperature_fit") or {}
-        lines += ["## Calibration of the object risk score", "",
-                  f"Expected calibration error ({calibration['calibration']['num_bins']} bins) and Brier score on "
-                  f"`{calibration['split']}`, before and after a temperature fitted on `{fit.get('split', '-')}`.", "",
-                  calibration_table(calibration["calibration"]), "",
-                  _copied_figure(args.calibration, calibration.get("figures", {}).get("reliability"), page_dir,
-                                 "Reliability diagram", "reliability"), ""]  # fmt: skip
-        if calibration.get("uncertainty") is not None:
-            uncertainty = calibration["uncertainty"]
-            lines += ["## Rollout uncertainty", "",
-                      f"Spread (std over {uncertainty['num_samples']} sampled rollouts) of the risk score as a "
-                      f"detector of wrong decisions at η = {uncertainty['threshold']:.2f} (AUROC 0.5 = chance).", "",
-                      uncertainty_table(uncertainty), ""]  # fmt: skip
+        lines += _calibration_sections(args, calibration, page_dir)
     if decision is not None:
-        lines += ["## Decision space", "",
-                  f"t-SNE of {decision['points']} pooled future states ({decision['sources']} risk sources, "
-                  f"{decision['non_risk']} hard non-risk objects) on `{decision['split']}`: silhouette "
-                  f"{decision['silhouette_tsne']:.3f} on the embedding, {decision['silhouette_state']:.3f} on the "
-                  "states themselves.", "",
-                  _copied_figure(args.decision_space, decision.get("figure"), page_dir, "Decision space",
-                                 "decision_space"), ""]  # fmt: skip
+        lines += _decision_section(args, decision, page_dir)
     return "\n".join(lines)
+
+
+def _analysis_sections(args: Args, analysis: dict, page_dir: Path) -> list[str]:
+    # The horizon-wise Brier score, temporal separation, distance bins and the threshold sweep.
+    brier, at = analysis["brier"], analysis["brier"]["at"]
+    lines = ["## Future risk: horizon-wise Brier score", "",
+              f"Temporal risk curve σ(R̂_(t+k)) of the risk-source object against its target, over "
+              f"{brier['all']['windows']} windows of the `{analysis['split']}` split (lower is better). "
+              "Persistence holds the model's own nearest-step estimate σ(R̂_(t+1)) (causal, the headline "
+              "baseline; equal to the rollout at the first step by construction); σ(r_t) holds the object "
+              "score; the oracle holds the target's value at t, R*_t, which reads the annotation.", "",
+              brier_table(brier, "all"), "",
+              f"Windows near the event ({brier['near_event']['windows']}: some step t + k in [a − H, b], where the target can be positive):",
+              "", brier_table(brier, "near_event"), "",
+              f"By where the event interval [a, b] lies relative to the horizon, at {at['seconds']:g} s:", "",
+              brier_phase_table(brier), "",
+              "Calibration of the rollout's curve over every logged step (mean target per probability bin):", "",
+              reliability_table(brier["reliability"]), "",
+              "The curve is trained with a class-balanced BCE (DESIGN §2.8), so σ(R̂) is not a calibrated "
+              f"probability. The same comparison after a histogram-binning recalibration fitted on "
+              f"`{analysis['calibration']['fitted_on']}` and applied to the rollout, with persistence then "
+              "holding the recalibrated first step:", "",
+              brier_phase_table(analysis["brier_recalibrated"]), "",
+              _figure(args.analysis, analysis, "brier", page_dir, "Brier score per horizon"), ""]  # fmt: skip
+    if at["seconds"] < at["requested_seconds"]:
+        lines += [f"The model's horizon is {at['seconds']:g} s, so the {at['requested_seconds']:g} s comparison "
+                  f"is read at {at['seconds']:g} s.", ""]  # fmt: skip
+    lines += ["## Temporal separation", "",
+              "Mean score of the annotated risk source and of the strongest non-risk actor before the critical "
+              "frame, 95 % confidence interval over scenarios (normal approximation).", "",
+              separation_table(analysis["separation"]), "",
+              _figure(args.analysis, analysis, "separation", page_dir, "Temporal separation"), ""]  # fmt: skip
+    lines += ["## Recall and false-positive rate by distance", "",
+              f"(frame, actor) pairs of the `{analysis['split']}` split by ego–actor centre distance; RiskWorld "
+              f"at η = {analysis['threshold']:.2f}, the Range rules as in Table 2.", "",
+              distance_table(analysis["distance"]), "",
+              _figure(args.analysis, analysis, "distance", page_dir, "Recall and FPR by distance"), ""]  # fmt: skip
+    lines += ["## Operating threshold", "",
+              f"F1 and FA against η; η comes from `{analysis['val_split']}`, the other split is reported only.", "",
+              threshold_table(analysis["threshold_sweep"]), "",
+              _figure(args.analysis, analysis, "threshold", page_dir, "F1 and FA against the threshold"), ""]  # fmt: skip
+    return lines
+
+
+def _ablation_section(ablations: dict) -> list[str]:
+    # Table 3.
+    shared = ", ".join(f"{k}={v}" for k, v in sorted(ablations["settings"].items()))
+    lines = ["## Table 3: ablations", "",
+              f"Every variant trained and evaluated with the same settings ({shared}); F1 and FA in %.", "",
+              ablation_table(ablations["variants"], ablations.get("skipped")), ""]  # fmt: skip
+    return lines
+
+
+def _planning_section(planning: dict) -> list[str]:
+    # Table 4.
+    settings = planning.get("settings", {})
+    lines = ["## Table 4: planning-aware closed loop", "",
+              "The ego's planner perceives only the objects a method selects (`docs/planning.md`); IR = "
+              "−(D̄ − D_full)/D_full of the mean minimum ego–risk-actor gap (collided runs count 0), CR = "
+              f"collision rate. Settings: {', '.join(f'{k}={v}' for k, v in sorted(settings.items()))}.", "",
+              planning_table(planning["summary"]), ""]  # fmt: skip
+    return lines
+
+
+def _calibration_sections(args: Args, calibration: dict, page_dir: Path) -> list[str]:
+    # ECE / Brier before and after temperature scaling, and the rollout-spread analysis when there is one.
+    fit = calibration.get("temperature_fit") or {}
+    lines = ["## Calibration of the object risk score", "",
+              f"Expected calibration error ({calibration['calibration']['num_bins']} bins) and Brier score on "
+              f"`{calibration['split']}`, before and after a temperature fitted on `{fit.get('split', '-')}`.", "",
+              calibration_table(calibration["calibration"]), "",
+              _copied_figure(args.calibration, calibration.get("figures", {}).get("reliability"), page_dir,
+                             "Reliability diagram", "reliability"), ""]  # fmt: skip
+    if calibration.get("uncertainty") is not None:
+        uncertainty = calibration["uncertainty"]
+        lines += ["## Rollout uncertainty", "",
+                  f"Spread (std over {uncertainty['num_samples']} sampled rollouts) of the risk score as a "
+                  f"detector of wrong decisions at η = {uncertainty['threshold']:.2f} (AUROC 0.5 = chance).", "",
+                  uncertainty_table(uncertainty), ""]  # fmt: skip
+    return lines
+
+
+def _decision_section(args: Args, decision: dict, page_dir: Path) -> list[str]:
+    # The t-SNE figure and its silhouettes.
+    lines = ["## Decision space", "",
+              f"t-SNE of {decision['points']} pooled future states ({decision['sources']} risk sources, "
+              f"{decision['non_risk']} hard non-risk objects) on `{decision['split']}`: silhouette "
+              f"{decision['silhouette_tsne']:.3f} on the embedding, {decision['silhouette_state']:.3f} on the "
+              "states themselves.", "",
+              _copied_figure(args.decision_space, decision.get("figure"), page_dir, "Decision space",
+                             "decision_space"), ""]  # fmt: skip
+    return lines
 
 
 def main(argv: list[str] | None = None) -> Path:
