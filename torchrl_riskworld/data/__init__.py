@@ -26,6 +26,7 @@ _EXPORTS = {
                   "list_riskbench_scenarios", "load_riskbench_metadata", "load_riskbench_scenario"),
     "export_riskbench": ("ExportError",),  # and export_riskbench.export_riskbench
     "atomic": ("write_json_atomic", "write_text_atomic"),
+    "prefetch": ("Prefetcher", "prefetch_calls"),
     "scenarios.episode": ("SCENARIO_MODULES", "GenerationFailed", "generate_clip"),
     "scenarios.roads": ("FAMILIES", "layouts_in"),
 }

@@ -1,0 +1,101 @@
+import _thread
+import gc
+import threading
+import time
+
+import pytest
+
+from torchrl_riskworld.data import Prefetcher, prefetch_calls
+
+
+def _wait_until(condition, seconds: float = 5.0) -> bool:
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        if condition():
+            return True
+        time.sleep(0.01)
+    return condition()
+
+
+def test_items_in_order_and_exhaustion():
+    batches = Prefetcher(iter(range(10)), depth=3)
+    assert list(batches) == list(range(10))
+    assert next(batches, "done") == "done"
+    assert not batches.alive
+
+
+def test_queue_is_bounded():
+    built = []
+
+    def items():
+        for i in range(100):
+            built.append(i)
+            yield i
+
+    with Prefetcher(items(), depth=2) as batches:
+        assert next(batches) == 0
+        time.sleep(0.3)
+        # one taken, two waiting in the queue, at most one more built and blocked on the full queue
+        assert len(built) <= 4
+
+
+def test_worker_exception_is_raised_in_the_caller_at_its_item():
+    def items():
+        yield 1
+        yield 2
+        raise ValueError("bad window")
+
+    batches = Prefetcher(items())
+    assert next(batches) == 1
+    assert next(batches) == 2
+    with pytest.raises(ValueError, match="bad window"):
+        next(batches)
+    assert next(batches, "done") == "done"
+
+
+def test_close_stops_an_endless_iterable():
+    batches = prefetch_calls(lambda: time.sleep(0.01) or 1, depth=2)
+    assert next(batches) == 1
+    batches.close()
+    assert not batches.alive
+    assert next(batches, "done") == "done"
+
+
+def test_with_block_stops_the_worker_on_an_error_in_the_body():
+    with pytest.raises(RuntimeError, match="in the body"):
+        with prefetch_calls(lambda: 1) as batches:
+            next(batches)
+            raise RuntimeError("in the body")
+    assert not batches.alive
+
+
+def test_garbage_collection_stops_the_worker():
+    batches = prefetch_calls(lambda: 1, depth=2)
+    next(batches)
+    thread = batches._thread
+    del batches
+    gc.collect()
+    assert _wait_until(lambda: not thread.is_alive())
+
+
+def test_keyboard_interrupt_while_waiting_stops_the_worker():
+    started = threading.Event()
+
+    def slow():
+        started.set()
+        time.sleep(0.5)
+        return 1
+
+    batches = prefetch_calls(slow, depth=1)
+    started.wait(5)
+    timer = threading.Timer(0.1, _thread.interrupt_main)  # Ctrl-C in the main thread, waiting in next()
+    timer.start()
+    with pytest.raises(KeyboardInterrupt):
+        next(batches)
+    timer.join()
+    assert _wait_until(lambda: not batches.alive)
+
+
+def test_depth_must_be_positive():
+    with pytest.raises(ValueError, match="depth"):
+        Prefetcher(range(3), depth=0)
