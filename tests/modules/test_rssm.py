@@ -386,3 +386,54 @@ def test_roll_names_a_missing_or_unexpected_action():
         make_action_rollout().roll(token)
     with pytest.raises(ValueError, match="action_dim=0 but action is given"):
         make_rollout().roll(token, torch.zeros(3, 4, 2))
+
+
+def test_gru_step_with_folded_biases_is_the_gru_cell_with_gradients():
+    from torchrl_riskworld.modules.rssm import _gru_step, _gru_weights
+
+    torch.manual_seed(0)
+    cell = torch.nn.GRUCell(3, 4)
+    x, h = torch.randn(5, 3, requires_grad=True), torch.randn(5, 4, requires_grad=True)
+    w_hh, b_hh, *input_side = _gru_weights(cell)
+    fast = _gru_step(torch.nn.functional.linear(h, w_hh, b_hh), x, *input_side, h)
+    reference = cell(x, h)
+    torch.testing.assert_close(fast, reference)
+    inputs = (x, h, *cell.parameters())
+    weights = torch.randn(5, 4)
+    for a, b in zip(torch.autograd.grad((fast * weights).sum(), inputs),
+                    torch.autograd.grad((reference * weights).sum(), inputs), strict=True):  # fmt: skip
+        torch.testing.assert_close(a, b)
+
+
+def test_valid_index_is_reused_for_the_same_mask_and_rebuilt_after_a_change():
+    from torchrl_riskworld.modules.rssm import scatter_rows, valid_index
+
+    mask = torch.tensor([[True, False, True], [False, True, False]])
+    index = valid_index(mask)
+    assert index.tolist() == [0, 2, 4]
+    assert valid_index(mask) is index  # the same mask: the same index, no second host sync
+    mask[1, 2] = True  # in place: its version changes
+    assert valid_index(mask).tolist() == [0, 2, 4, 5]
+    assert valid_index(mask.clone()).tolist() == [0, 2, 4, 5]
+    packed = torch.arange(4.0).unsqueeze(-1)
+    assert scatter_rows(packed, valid_index(mask), 6).squeeze(-1).tolist() == [0, 0, 1, 0, 2, 3]
+    with torch.inference_mode():  # inference tensors keep no version: built every time
+        assert valid_index(torch.tensor([False, True])).tolist() == [1]
+
+
+@pytest.mark.parametrize("action_dim", [0, 2])
+def test_packed_forward_equals_rolling_each_valid_candidate(action_dim):
+    torch.manual_seed(0)
+    kw = dict(belief_dim=6, state_dim=2, hidden_dim=8, min_std=0.1)
+    rollout = ObjectRSSMRollout(
+        prior=ObjectRSSMPrior(action_dim=action_dim, **kw), posterior=ObjectRSSMPosterior(token_dim=5, **kw),
+        token_dim=5, hidden_dim=8, horizon=3,
+    ).eval()  # fmt: skip
+    token, mask = torch.randn(3, 4, 5), torch.rand(3, 4) > 0.5
+    action = torch.randn(3, 3, action_dim) if action_dim else None
+    belief, state, *_ = rollout(token, mask, action)
+    for b, n in mask.nonzero().tolist():
+        one = rollout.roll(token[b, n][None], None if action is None else action[b][None])
+        torch.testing.assert_close(belief[b, n], one[0][0])
+        torch.testing.assert_close(state[b, n], one[1][0])
+    assert not belief[~mask].any() and not state[~mask].any()

@@ -114,3 +114,27 @@ def test_token_encoder_compacts_candidates_without_changing_tokens(with_relation
     dense = encoder._tokens(*inputs)  # the reference: every candidate slot
     torch.testing.assert_close(compact, dense)
     assert (compact[~mask] == 0).all()
+
+
+def _reference_masked_gru(gru, x, mask):
+    # The plain definition: nn.GRUCell frame by frame, the hidden state carried over unobserved frames.
+    x = x.masked_fill(~mask.unsqueeze(-1), 0.0)
+    h = x.new_zeros(x.shape[0], gru.hidden_dim)
+    for k in range(x.shape[1]):
+        h = torch.where(mask[:, k, None], gru.cell(x[:, k], h), h)
+    return h
+
+
+def test_masked_gru_equals_the_gru_cell_loop_with_gradients():
+    torch.manual_seed(0)
+    gru = MaskedGRU(input_dim=6, hidden_dim=16)
+    x, mask = torch.randn(9, 7, 6), torch.rand(9, 7) > 0.3
+    grads = []
+    for fn in (gru, lambda x_, m_: _reference_masked_gru(gru, x_, m_)):
+        gru.zero_grad()
+        x_ = x.clone().requires_grad_()
+        out = fn(x_, mask)
+        (out * torch.linspace(-1, 1, out.numel()).reshape(out.shape)).sum().backward()
+        grads.append((out.detach(), x_.grad, *(p.grad.clone() for p in gru.parameters())))
+    for fast, reference in zip(*grads, strict=True):
+        torch.testing.assert_close(fast, reference)

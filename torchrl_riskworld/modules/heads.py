@@ -13,6 +13,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from torchrl_riskworld.modules.mlp import MLP
+from torchrl_riskworld.modules.rssm import scatter_rows, valid_index
 
 
 def time_to_risk(curve_logit: Tensor, *, threshold: float, dt: float) -> Tensor:
@@ -129,17 +130,16 @@ class RiskHeads(nn.Module):
         assert mask.shape == (*B, N), (mask.shape, (*B, N))
         valid = mask.reshape(-1)  # [B·N]
         rows = belief.reshape(-1, H, D)  # [B·N, H, D_h]
-        packed = not self.dense and not bool(valid.all())
+        index = None if self.dense else valid_index(mask)  # the rollout's packed-row index, reused
+        packed = index is not None and index.shape[0] < valid.shape[0]
         if packed:  # decode valid candidates only, as the rollout rolls out only them
-            rows = rows[valid]  # [R, H, D_h]
+            rows = rows.index_select(0, index)  # [R, H, D_h]
 
         def unpack(x: Tensor) -> Tensor:  # [R, ...] -> [*B, N, ...], zeros for padding
             if self.dense:  # [B·N, ...]: every slot decoded
                 x = x.masked_fill(~valid.view(-1, *(1,) * (x.dim() - 1)), 0.0)
             elif packed:
-                full = x.new_zeros(valid.shape[0], *x.shape[1:])
-                full[valid] = x
-                x = full
+                x = scatter_rows(x, index, valid.shape[0])
             return x.reshape(*B, N, *x.shape[1:])
 
         xy, dist, curve_logit = (unpack(x) for x in self.step(rows))

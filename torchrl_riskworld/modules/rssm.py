@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import weakref
 
 import torch
 import torch.nn.functional as F
@@ -29,6 +30,40 @@ from torchrl_riskworld.modules.mlp import MLP
 def _gaussian(raw: Tensor, min_std: float) -> tuple[Tensor, Tensor]:
     mean, std_raw = raw.chunk(2, dim=-1)
     return mean, F.softplus(std_raw) + min_std
+
+
+_last_index: tuple = (None, None, None)  # (weakref to the mask, its version, its index): valid_index's cache
+
+
+def valid_index(mask: Tensor) -> Tensor:
+    """The packed-row index of a candidate mask: flat positions [R] of its True entries, row-major.
+
+    ``x.reshape(-1, ...).index_select(0, index)`` packs the valid rows of any ``[*mask.shape, ...]``
+    tensor, ``zeros.index_copy_(0, index, packed)`` scatters them back. The encoder, the rollout and
+    the heads of one forward read the same mask tensor: the index is built at the first call (one
+    host sync) and reused while the mask is the same tensor, unchanged in place (its version).
+
+    Examples:
+        >>> import torch
+        >>> valid_index(torch.tensor([[True, False], [False, True]]))
+        tensor([0, 3])
+    """
+    global _last_index
+    ref, version, index = _last_index
+    try:
+        current = mask._version
+    except RuntimeError:  # an inference tensor keeps no version: no reuse
+        return mask.reshape(-1).nonzero().squeeze(1)
+    if ref is not None and ref() is mask and version == current:
+        return index
+    index = mask.reshape(-1).nonzero().squeeze(1)
+    _last_index = (weakref.ref(mask), current, index)
+    return index
+
+
+def scatter_rows(packed: Tensor, index: Tensor, rows: int) -> Tensor:
+    """Packed rows [R, ...] at ``index`` of a zero tensor [rows, ...] (what :func:`valid_index` packed)."""
+    return packed.new_zeros(rows, *packed.shape[1:]).index_copy_(0, index, packed)
 
 
 def follows_exploration(default: bool) -> bool:
@@ -94,6 +129,35 @@ def _gru_update(gates_x: Tensor, gates_h: Tensor, h: Tensor, out: Tensor | None 
     reset = h_r.add_(x_r).sigmoid_()
     update = h_u.add_(x_u).sigmoid_()
     new = x_n.add(h_n.mul_(reset)).tanh_()
+    return torch.add(new, (h - new).mul_(update), out=out)
+
+
+def _gru_weights(cell: nn.GRUCell) -> tuple[Tensor, ...]:
+    """A GRU cell's weights for :func:`_gru_step`: (W_hh, b_hh + [b_ir, b_iu, 0], W_i(r,u), W_in, b_in).
+
+    The input-side r and u biases are folded into the hidden side's, whose matmul then accumulates
+    the input side's r and u share in place: one bias broadcast and two additions fewer per step.
+    """
+    D = cell.hidden_size
+    b_hh = torch.cat((cell.bias_hh[: 2 * D] + cell.bias_ih[: 2 * D], cell.bias_hh[2 * D :]))
+    return cell.weight_hh, b_hh, cell.weight_ih[: 2 * D], cell.weight_ih[2 * D :], cell.bias_ih[2 * D :]
+
+
+def _gru_step(gates_h: Tensor, x: Tensor, w_ih_ru: Tensor, w_ih_n: Tensor, b_ih_n: Tensor, h: Tensor,
+              out: Tensor | None = None) -> Tensor:  # fmt: skip
+    """nn.GRUCell's update from ``gates_h`` = W_hh h + b_hh (with :func:`_gru_weights`'s folded bias), x and h.
+
+    The input side's r and u gates are accumulated into ``gates_h`` by the matmul itself (overwriting
+    it); its n gate is the one separate affine map. Same numbers as :func:`_gru_update` to float
+    tolerance (the sums are grouped otherwise). ``out`` (no autograd) receives h'.
+    """
+    D = h.shape[-1]
+    # unsafe_split: autograd tracks no views, so the in-place ops on one part leave the other's saved value valid.
+    h_ru, h_n = torch.unsafe_split_with_sizes(gates_h, [2 * D, D], dim=-1)
+    dtype = h_ru.dtype  # an in-place addmm_ is not autocast: under autocast it gets the matmul's dtype by hand
+    ru = h_ru.addmm_(x.to(dtype), w_ih_ru.to(dtype).t())  # W_h(r,u) h + W_i(r,u) x + both biases
+    reset, update = ru.sigmoid_().unsafe_chunk(2, dim=-1)
+    new = F.linear(x, w_ih_n, b_ih_n).add_(h_n.mul_(reset)).tanh_()
     return torch.add(new, (h - new).mul_(update), out=out)
 
 
@@ -369,8 +433,7 @@ class ObjectRSSMRollout(nn.Module):
     def _imagine(self, h: Tensor, action: Tensor | None, sample: bool) -> tuple[Tensor, Tensor]:
         """H steps of z_k ~ p(z_k | h_{k-1}[, a_{k-1}]), h_k = GRU(z_k, h_{k-1}) from h_0 [R, D_h]."""
         R, H, D_h, Z = h.shape[0], self.horizon, self.belief_dim, self.state_dim
-        cell = self.cell
-        w_hh, b_hh, w_ih, b_ih = cell.weight_hh, cell.bias_hh, cell.weight_ih, cell.bias_ih
+        w_hh, b_hh, w_ih_ru, w_ih_n, b_ih_n = _gru_weights(self.cell)
         w_prior, b_prior = self.prior.input_layer()
         prior_tail = self.prior.preactivation_tail(with_std=sample)
         # As step() does: [h, a] through the first layer. Precomputing the action's share for all H
@@ -388,7 +451,7 @@ class ObjectRSSMRollout(nn.Module):
             pre = F.linear(h if a is None else torch.cat((h, a), dim=-1), w_prior, b_prior)  # [R, hidden]
             mean, std = prior_tail(pre)
             z = mean + std * torch.randn_like(std) if sample else mean  # the draws of step(), in its order
-            h = _gru_update(F.linear(z, w_ih, b_ih), gates_h, h, out=belief[:, k] if direct else None)
+            h = _gru_step(gates_h, z, w_ih_ru, w_ih_n, b_ih_n, h, out=belief[:, k] if direct else None)
             if direct:
                 state[:, k] = z
             else:
@@ -402,29 +465,25 @@ class ObjectRSSMRollout(nn.Module):
         *B, N, D = token.shape
         assert D == self.token_dim, (token.shape, self.token_dim)
         assert mask.shape == (*B, N), (mask.shape, (*B, N))
+        index = None if self.dense else valid_index(mask)  # [R]
         packed_action = None
         if self.action_dim:
             if action is None:
                 raise ValueError(f"the prior is action-conditioned (action_dim={self.action_dim}): pass the ego actions")
             H, A = self.horizon, self.action_dim
             assert action.shape == (*B, H, A), (action.shape, (*B, H, A))
-            packed_action = action.unsqueeze(-3).expand(*B, N, H, A)[mask]  # [R, H, A]
+            if index is not None:  # each candidate's frame: flat position // N
+                packed_action = action.reshape(-1, H, A).index_select(0, torch.div(index, N, rounding_mode="floor"))
         elif action is not None:
             raise ValueError("the prior takes no action (action_dim=0)")
         if self.dense:
             return self._dense(token, mask, action)
-        rows = self.roll(token[mask], packed_action)  # each [R, ...], R = number of valid candidates
+        rows = self.roll(token.reshape(-1, D).index_select(0, index), packed_action)  # each [R, ...]
         if not self.stochastic:  # no distribution to regularise
             rows = rows[:2]
         if rows[0].shape[0] == mask.numel():  # every candidate valid: the packed rows are the output
             return tuple(packed.reshape(*B, N, *packed.shape[1:]) for packed in rows)
-        outputs = []
-        for packed in rows:
-            full = packed.new_empty(*B, N, *packed.shape[1:])  # [*B, N, ...]: every entry written once
-            full[mask] = packed
-            full[~mask] = 0.0
-            outputs.append(full)
-        return tuple(outputs)
+        return tuple(scatter_rows(packed, index, mask.numel()).reshape(*B, N, *packed.shape[1:]) for packed in rows)
 
     def _dense(self, token: Tensor, mask: Tensor, action: Tensor | None) -> tuple[Tensor, ...]:
         """:meth:`forward` over every slot, padded rows zeroed after: every shape follows from the inputs' shapes."""
