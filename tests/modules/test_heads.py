@@ -55,3 +55,23 @@ def test_multi_horizon_decoder_masks():
     assert out.shape == (2, 4, 3, 6) and (out[~mask] == 0).all()
     # Horizons differ: the embedding makes h_k depend on k.
     assert not torch.allclose(out[0, 0, 0], out[0, 0, 1])
+
+
+def test_in_the_model_the_heads_decode_the_rollouts_packed_rows(monkeypatch):
+    import torchrl_riskworld.modules.heads as heads_module
+    from torchrl_riskworld import RiskWorldConfig, keys, make_dummy_batch, make_riskworld
+    from torchrl_riskworld.modules.rssm import packed_rows
+
+    cfg = RiskWorldConfig.tiny()
+    model = make_riskworld(cfg)
+    td = make_dummy_batch(cfg, 4, generator=torch.Generator().manual_seed(0))
+    assert not td.get(keys.OBJECT_MASK).all()
+    handed = []
+
+    def spy(full, index, lead):
+        handed.append(hasattr(full, "_riskworld_packed"))  # the rollout's output, with its packed rows
+        return packed_rows(full, index, lead)
+
+    monkeypatch.setattr(heads_module, "packed_rows", spy)
+    model(td)
+    assert handed == [True]

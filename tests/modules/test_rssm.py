@@ -417,7 +417,7 @@ def test_valid_index_is_reused_for_the_same_mask_and_rebuilt_after_a_change():
     assert valid_index(mask.clone()).tolist() == [0, 2, 4, 5]
     packed = torch.arange(4.0).unsqueeze(-1)
     assert scatter_rows(packed, valid_index(mask), 6).squeeze(-1).tolist() == [0, 0, 1, 0, 2, 3]
-    with torch.inference_mode():  # inference tensors keep no version: built every time
+    with torch.inference_mode():  # inference tensors keep no version: built every time, no error
         assert valid_index(torch.tensor([False, True])).tolist() == [1]
 
 
@@ -437,3 +437,18 @@ def test_packed_forward_equals_rolling_each_valid_candidate(action_dim):
         torch.testing.assert_close(belief[b, n], one[0][0])
         torch.testing.assert_close(state[b, n], one[1][0])
     assert not belief[~mask].any() and not state[~mask].any()
+
+
+def test_heads_decode_the_rollouts_packed_rows_and_take_them_off_the_output():
+    from torchrl_riskworld.modules.rssm import packed_rows, scatter_rows, valid_index
+
+    mask = torch.tensor([[True, False, True], [False, True, False]])
+    index = valid_index(mask)
+    packed = torch.randn(3, 4)
+    full = scatter_rows(packed, index, 6, (2, 3, 4))
+    assert packed_rows(full, index, 2) is packed  # no gather
+    assert not hasattr(full, "_riskworld_packed")  # taken: the output holds no second copy
+    torch.testing.assert_close(packed_rows(full, index, 2), packed)  # a gather now, the same rows
+    changed = scatter_rows(packed, index, 6, (2, 3, 4))
+    changed[0, 0] += 1.0  # changed in place after the rollout: gathered, not the stale packed rows
+    assert packed_rows(changed, index, 2)[0, 0] == packed[0, 0] + 1.0

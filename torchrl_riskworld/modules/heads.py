@@ -13,7 +13,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from torchrl_riskworld.modules.mlp import MLP
-from torchrl_riskworld.modules.rssm import scatter_rows, valid_index
+from torchrl_riskworld.modules.rssm import packed_rows, scatter_rows, valid_index
 
 
 def time_to_risk(curve_logit: Tensor, *, threshold: float, dt: float) -> Tensor:
@@ -97,7 +97,8 @@ class PoolHead(nn.Module):
 
     def forward(self, belief: Tensor) -> Tensor:
         assert belief.shape[-1] == self.belief_dim, (belief.shape, self.belief_dim)
-        return self.net(belief.mean(dim=-2)).squeeze(-1)
+        # sum / H is mean's arithmetic; its backward expands the gradient (a view) where mean's divides a full copy.
+        return self.net(belief.sum(dim=-2) / belief.shape[-2]).squeeze(-1)
 
 
 class RiskHeads(nn.Module):
@@ -133,7 +134,7 @@ class RiskHeads(nn.Module):
         index = None if self.dense else valid_index(mask)  # the rollout's packed-row index, reused
         packed = index is not None and index.shape[0] < valid.shape[0]
         if packed:  # decode valid candidates only, as the rollout rolls out only them
-            rows = rows.index_select(0, index)  # [R, H, D_h]
+            rows = packed_rows(belief, index, len(B) + 1)  # [R, H, D_h]: the rollout's own packed rows
 
         def unpack(x: Tensor) -> Tensor:  # [R, ...] -> [*B, N, ...], zeros for padding
             if self.dense:  # [B·N, ...]: every slot decoded

@@ -32,16 +32,24 @@ def _gaussian(raw: Tensor, min_std: float) -> tuple[Tensor, Tensor]:
     return mean, F.softplus(std_raw) + min_std
 
 
-_last_index: tuple = (None, None, None)  # (weakref to the mask, its version, its index): valid_index's cache
+def _version(tensor: Tensor) -> int | None:
+    try:
+        return tensor._version
+    except RuntimeError:  # an inference tensor keeps no version
+        return None
+
+
+_last_index: tuple = (None, None, None)  # valid_index's cache: (weakref to the mask, its version, its index)
 
 
 def valid_index(mask: Tensor) -> Tensor:
     """The packed-row index of a candidate mask: flat positions [R] of its True entries, row-major.
 
     ``x.reshape(-1, ...).index_select(0, index)`` packs the valid rows of any ``[*mask.shape, ...]``
-    tensor, ``zeros.index_copy_(0, index, packed)`` scatters them back. The encoder, the rollout and
-    the heads of one forward read the same mask tensor: the index is built at the first call (one
-    host sync) and reused while the mask is the same tensor, unchanged in place (its version).
+    tensor, :func:`scatter_rows` scatters them back. The rollout and the heads of one forward read
+    the same mask tensor: the index is built at the first call (one host sync) and reused while the
+    mask is the same tensor, unchanged in place (its version; an inference tensor, which keeps
+    none, gets a new index every call).
 
     Examples:
         >>> import torch
@@ -49,21 +57,60 @@ def valid_index(mask: Tensor) -> Tensor:
         tensor([0, 3])
     """
     global _last_index
-    ref, version, index = _last_index
-    try:
-        current = mask._version
-    except RuntimeError:  # an inference tensor keeps no version: no reuse
-        return mask.reshape(-1).nonzero().squeeze(1)
-    if ref is not None and ref() is mask and version == current:
+    ref, kept_version, index = _last_index
+    version = _version(mask)
+    if version is not None and ref is not None and ref() is mask and kept_version == version:
         return index
     index = mask.reshape(-1).nonzero().squeeze(1)
-    _last_index = (weakref.ref(mask), current, index)
+    if version is not None:
+        _last_index = (weakref.ref(mask), version, index)
     return index
 
 
-def scatter_rows(packed: Tensor, index: Tensor, rows: int) -> Tensor:
-    """Packed rows [R, ...] at ``index`` of a zero tensor [rows, ...] (what :func:`valid_index` packed)."""
-    return packed.new_zeros(rows, *packed.shape[1:]).index_copy_(0, index, packed)
+_last_padding: tuple = (None, None, None)  # _padding_index's cache: (weakref to the index, rows, padding)
+
+
+def _padding_index(index: Tensor, rows: int) -> Tensor:
+    """The positions in [0, rows) that ``index`` leaves out, built once per index (one host sync)."""
+    global _last_padding
+    ref, kept_rows, padding = _last_padding
+    if ref is not None and ref() is index and kept_rows == rows:
+        return padding
+    left = torch.ones(rows, dtype=torch.bool, device=index.device).index_fill_(0, index, False)
+    padding = left.nonzero().squeeze(1)
+    _last_padding = (weakref.ref(index), rows, padding)
+    return padding
+
+
+def scatter_rows(packed: Tensor, index: Tensor, rows: int, shape: tuple[int, ...] | None = None) -> Tensor:
+    """Packed rows [R, ...] at ``index`` of a zero tensor [rows, ...], reshaped to ``shape`` [*B, N, ...] if given.
+
+    With ``shape`` the result keeps ``packed`` and ``index`` until :func:`packed_rows` takes them:
+    the heads then decode the rollout's packed rows themselves, with no gather (and, under
+    autograd, no scatter in the backward).
+    """
+    full = packed.new_empty(rows, *packed.shape[1:]).index_fill_(0, _padding_index(index, rows), 0.0)
+    full.index_copy_(0, index, packed)  # every entry written once: zeros only where no packed row goes
+    if shape is None:
+        return full
+    full = full.reshape(shape)
+    version = _version(full)
+    if version is not None:
+        full._riskworld_packed = (version, index, packed)
+    return full
+
+
+def packed_rows(full: Tensor, index: Tensor, lead: int) -> Tensor:
+    """The rows at ``index`` of ``full`` [*B, N, ...] flattened over its ``lead`` leading dims [*B, N]: [R, ...].
+
+    The packed tensor :func:`scatter_rows` built ``full`` from, when ``full`` is its (unchanged)
+    result for the same index, taken from it (so that an output kept after the forward holds no
+    second copy); a gather otherwise.
+    """
+    kept = full.__dict__.pop("_riskworld_packed", None)
+    if kept is not None and kept[1] is index and kept[0] == _version(full):
+        return kept[2]
+    return full.reshape(-1, *full.shape[lead:]).index_select(0, index)
 
 
 def follows_exploration(default: bool) -> bool:
@@ -483,7 +530,8 @@ class ObjectRSSMRollout(nn.Module):
             rows = rows[:2]
         if rows[0].shape[0] == mask.numel():  # every candidate valid: the packed rows are the output
             return tuple(packed.reshape(*B, N, *packed.shape[1:]) for packed in rows)
-        return tuple(scatter_rows(packed, index, mask.numel()).reshape(*B, N, *packed.shape[1:]) for packed in rows)
+        # The outputs remember their packed rows: the heads decode those, without a gather (scatter_rows).
+        return tuple(scatter_rows(packed, index, mask.numel(), (*B, N, *packed.shape[1:])) for packed in rows)
 
     def _dense(self, token: Tensor, mask: Tensor, action: Tensor | None) -> tuple[Tensor, ...]:
         """:meth:`forward` over every slot, padded rows zeroed after: every shape follows from the inputs' shapes."""
