@@ -1,0 +1,230 @@
+"""Issue 17's figures, each a ratio measured in this one run: FLOP efficiency of the forward and the train step.
+
+Run by hand (not a test) and record the figures in benchmarks/RESULTS.md:
+
+    python benchmarks/bench_efficiency.py              # every figure at 1 and 2 threads (a few minutes)
+    python benchmarks/bench_efficiency.py --quick      # fewer rounds, train batch 16 (about a minute)
+    python benchmarks/bench_efficiency.py --threads 1 --clock cpu   # one thread, robust on a shared machine
+
+FLOPs come from ``torch.utils.flop_counter`` (matmuls; elementwise work counts as none); rates are
+FLOPs over seconds. For each thread count the script times, interleaved round by round
+(timing.py), a dense 2048³ GEMM (the peak), the bound (H = 60 steps of ``GRUCell(64 -> 256)``
+over 512 rows), the eval forward at paper widths on 8 frames × 64 candidates, all valid and a
+quarter valid, and, in rounds of their own next to the GEMM, a paper-width train step (forward +
+backward + AdamW). Every ratio is the median of its per-round ratios, so that a change of load on
+a shared machine hits numerator and denominator alike. Last, at tiny widths and the largest
+thread count: window building per batch of 64, and an epoch of train steps with the windows
+built in series, with them prefetched (``data.Prefetcher``), and from ready batches (compute alone).
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import statistics
+import tempfile
+import time
+
+import torch
+from timing import CLOCKS, interleaved_seconds, median_ratio  # benchmarks/timing.py
+from torch.utils.flop_counter import FlopCounterMode
+
+from torchrl_riskworld import RiskWorldConfig, RiskWorldLoss, keys, make_dummy_batch, make_riskworld
+
+GEMM_N = 2048
+ROWS, OBJECTS = 8, 64  # frames × candidates of the eval forward: 512 rows
+
+
+def _addmm_inplace_flops(self_shape, a_shape, b_shape, *args, out_shape=None, **kwargs) -> int:
+    return 2 * a_shape[0] * a_shape[1] * b_shape[1]  # as flop_counter's addmm: the matmul, not the add
+
+
+def flops(fn) -> int:
+    """The FLOPs ``torch.utils.flop_counter`` counts in one call of ``fn`` (and in-place ``addmm_``, which it skips)."""
+    with FlopCounterMode(
+        display=False, custom_mapping={torch.ops.aten.addmm_: _addmm_inplace_flops}
+    ) as counter:
+        fn()
+    return counter.get_total_flops()
+
+
+def gemm():
+    a, b = torch.randn(GEMM_N, GEMM_N), torch.randn(GEMM_N, GEMM_N)
+    out = torch.empty(GEMM_N, GEMM_N)
+    return lambda: torch.mm(a, b, out=out)
+
+
+def bound(cfg: RiskWorldConfig):
+    """H steps of the bare GRUCell(Z -> D_h) over the eval forward's rows, no gradients."""
+    cell = torch.nn.GRUCell(cfg.state_dim, cfg.belief_dim)
+    z = torch.randn(cfg.horizon, ROWS * OBJECTS, cfg.state_dim)
+
+    def run():
+        with torch.no_grad():
+            h = z.new_zeros(z.shape[1], cfg.belief_dim)
+            for z_k in z:
+                h = cell(z_k, h)
+
+    return run
+
+
+def eval_forward(cfg: RiskWorldConfig, valid: int):
+    """The paper-width eval forward on 8 frames × 64 candidates, the first ``valid`` of each frame valid."""
+    torch.manual_seed(0)
+    model = make_riskworld(cfg).eval()
+    td = make_dummy_batch(cfg, ROWS, num_objects=OBJECTS, generator=torch.Generator().manual_seed(0))
+    mask = torch.zeros(ROWS, OBJECTS, dtype=torch.bool)
+    mask[:, :valid] = True
+    td.set(keys.OBJECT_MASK, mask)
+
+    def run():
+        with torch.no_grad():
+            model(td.clone(False))
+
+    return run
+
+
+def train_step(cfg: RiskWorldConfig, batch_size: int, batch=None):
+    """One forward + backward + AdamW step on a fixed dummy batch (or on the batch given at each call)."""
+    torch.manual_seed(0)
+    model = make_riskworld(cfg)
+    loss = RiskWorldLoss.from_config(model, cfg)
+    optim = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    fixed = make_dummy_batch(cfg, batch_size, generator=torch.Generator().manual_seed(0))
+
+    def run(td=None):
+        out = loss(fixed if td is None else td)
+        total = sum(value for key, value in out.items() if key.startswith("loss_"))
+        optim.zero_grad(set_to_none=True)
+        total.backward()
+        optim.step()
+
+    return run
+
+
+def _rate_ratio(times, work: dict[str, int], a: str, b: str) -> float:
+    """Median over rounds of (FLOP rate of a) / (FLOP rate of b)."""
+    return (work[a] / work[b]) * median_ratio(times, b, a)
+
+
+def model_figures(args, threads: int, clock) -> None:
+    torch.set_num_threads(threads)
+    cfg = RiskWorldConfig.paper()
+    fns = {"gemm": gemm(), "bound": bound(cfg), "eval all": eval_forward(cfg, OBJECTS),
+           "eval quarter": eval_forward(cfg, OBJECTS // 4)}  # fmt: skip
+    work = {name: flops(fn) for name, fn in fns.items()}
+    times = interleaved_seconds(fns, args.rounds, 1, clock)
+    ms = {name: statistics.median(t) * 1e3 for name, t in times.items()}
+    peak = work["gemm"] / (ms["gemm"] / 1e3) / 1e9
+    print(f"\n## {threads} thread(s)")
+    print(f"GEMM {GEMM_N}^3 peak: {peak:.1f} GFLOP/s ({ms['gemm']:.1f} ms)")
+    print(
+        f"bound (60 x GRUCell(64->256) over 512 rows): {work['bound'] / 1e9:.2f} GFLOP, {ms['bound']:.1f} ms, "
+        f"{_rate_ratio(times, work, 'bound', 'gemm'):.1%} of GEMM peak"
+    )
+    print(
+        f"eval forward, all valid: {work['eval all'] / 1e9:.2f} GFLOP = {work['eval all'] / work['bound']:.2f} x "
+        f"bound's, {ms['eval all']:.1f} ms = {median_ratio(times, 'eval all', 'bound'):.2f} x bound's time: "
+        f"FLOP rate {_rate_ratio(times, work, 'eval all', 'bound'):.3f} of the bound's (target >= 0.95), "
+        f"{_rate_ratio(times, work, 'eval all', 'gemm'):.1%} of GEMM peak"
+    )
+    print(
+        f"eval forward, quarter valid: {ms['eval quarter']:.1f} ms; quarter / all "
+        f"{median_ratio(times, 'eval quarter', 'eval all'):.3f} (target <= 0.35); FLOPs quarter / all "
+        f"{work['eval quarter'] / work['eval all']:.3f}"
+    )
+    if args.no_train:
+        return
+    step = train_step(cfg, args.train_batch)
+    work["train"] = flops(step)  # forward + backward (AdamW's elementwise work counts as none)
+    times = interleaved_seconds({"gemm": fns["gemm"], "train": step}, args.train_rounds, 1, clock)
+    seconds = statistics.median(times["train"])
+    print(
+        f"train step, paper widths, batch {args.train_batch}: {work['train'] / 1e9:.1f} GFLOP "
+        f"({work['train'] / work['eval all']:.2f} x the eval forward's), {seconds * 1e3:.0f} ms = "
+        f"{args.train_batch / seconds:.1f} windows/s, {_rate_ratio(times, work, 'train', 'gemm'):.1%} of GEMM peak "
+        "(target >= 65 %)"
+    )
+
+
+def data_figures(args, threads: int, clock) -> None:
+    from torchrl_riskworld.data import ClipDataset, Prefetcher
+    from torchrl_riskworld.testing import make_dummy_dataset
+
+    torch.set_num_threads(threads)
+    # As the training recipe without a feature cache (its default): no world features.
+    cfg, batch_size, steps = (
+        RiskWorldConfig.tiny().replace(use_world_features=False, batch_size=64),
+        64,
+        args.epoch_steps,
+    )
+    with tempfile.TemporaryDirectory() as root:
+        make_dummy_dataset(root, per_split=2, num_frames=60, num_actors=cfg.max_objects)
+        data = ClipDataset.from_config(root, cfg, split="train", seed=0, progress=False)
+        step = train_step(cfg, batch_size)
+        ready = [data.sample(batch_size) for _ in range(steps)]
+
+        def compute():
+            for batch in ready:
+                step(batch)
+
+        def serial():
+            for _ in range(steps):
+                step(data.sample(batch_size))
+
+        def prefetched():
+            with Prefetcher((data.sample(batch_size) for _ in range(steps)), depth=2) as batches:
+                for batch in batches:
+                    step(batch)
+
+        build = statistics.median(_seconds(lambda: data.sample(batch_size), clock) for _ in range(2 * steps))
+        times = interleaved_seconds({"compute": compute, "serial": serial, "prefetch": prefetched},
+                                    args.rounds, 1, clock)  # fmt: skip
+    compute_ms = statistics.median(times["compute"]) / steps * 1e3
+    print(f"\n## data, tiny widths, batch {batch_size}, {threads} thread(s), epochs of {steps} steps")
+    print(f"window building: {build * 1e3:.1f} ms per batch; train step alone {compute_ms:.1f} ms")
+    print(
+        f"epoch, windows built in series / compute alone: {median_ratio(times, 'serial', 'compute'):.2f}; "
+        f"prefetched / compute alone: {median_ratio(times, 'prefetch', 'compute'):.2f} (target <= 1.1)"
+    )
+
+
+def _seconds(fn, clock) -> float:
+    start = clock()
+    fn()
+    return clock() - start
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--quick", action="store_true", help="3 rounds, train batch 16, 2 train rounds")
+    parser.add_argument(
+        "--threads", type=int, nargs="+", default=[1, 2], help="torch thread counts (default 1 2)"
+    )
+    parser.add_argument("--rounds", type=int, default=9, help="interleaved rounds of the forward figures")
+    parser.add_argument("--train-batch", type=int, default=64, help="windows per paper-width train step")
+    parser.add_argument("--train-rounds", type=int, default=3, help="interleaved rounds of the train step")
+    parser.add_argument("--epoch-steps", type=int, default=20, help="train steps per tiny-width epoch")
+    parser.add_argument(
+        "--clock", choices=sorted(CLOCKS), default="wall", help="wall, or process CPU (1 thread)"
+    )
+    parser.add_argument("--no-train", action="store_true", help="skip the paper-width train step")
+    parser.add_argument("--no-data", action="store_true", help="skip the tiny-width data figures")
+    args = parser.parse_args()
+    if args.quick:
+        args.rounds, args.train_batch, args.train_rounds, args.epoch_steps = 3, 16, 2, 10
+    clock = CLOCKS[args.clock]
+    print(
+        f"# {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, torch {torch.__version__}, "
+        f"{platform.processor() or platform.machine()}, clock {args.clock}, rounds {args.rounds}"
+    )
+    for threads in args.threads:
+        model_figures(args, threads, clock)
+    if not args.no_data:
+        data_figures(args, max(args.threads), clock)
+
+
+if __name__ == "__main__":
+    main()
