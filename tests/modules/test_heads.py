@@ -60,7 +60,7 @@ def test_multi_horizon_decoder_masks():
 def test_in_the_model_the_heads_decode_the_rollouts_packed_rows(monkeypatch):
     import torchrl_riskworld.modules.heads as heads_module
     from torchrl_riskworld import RiskWorldConfig, keys, make_dummy_batch, make_riskworld
-    from torchrl_riskworld.modules.rssm import packed_rows
+    from torchrl_riskworld.modules.packing import packed_rows
 
     cfg = RiskWorldConfig.tiny()
     model = make_riskworld(cfg)

@@ -406,7 +406,7 @@ def test_gru_step_with_folded_biases_is_the_gru_cell_with_gradients():
 
 
 def test_valid_index_is_reused_for_the_same_mask_and_rebuilt_after_a_change():
-    from torchrl_riskworld.modules.rssm import scatter_rows, valid_index
+    from torchrl_riskworld.modules.packing import scatter_rows, valid_index
 
     mask = torch.tensor([[True, False, True], [False, True, False]])
     index = valid_index(mask)
@@ -440,7 +440,7 @@ def test_packed_forward_equals_rolling_each_valid_candidate(action_dim):
 
 
 def test_heads_decode_the_rollouts_packed_rows_and_take_them_off_the_output():
-    from torchrl_riskworld.modules.rssm import packed_rows, scatter_rows, valid_index
+    from torchrl_riskworld.modules.packing import packed_rows, scatter_rows, valid_index
 
     mask = torch.tensor([[True, False, True], [False, True, False]])
     index = valid_index(mask)

@@ -13,7 +13,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from torchrl_riskworld.modules.mlp import MLP
-from torchrl_riskworld.modules.rssm import packed_rows, scatter_rows, valid_index
+from torchrl_riskworld.modules.packing import packed_rows, scatter_rows, valid_index
 
 
 def time_to_risk(curve_logit: Tensor, *, threshold: float, dt: float) -> Tensor:
