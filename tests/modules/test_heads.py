@@ -73,5 +73,7 @@ def test_in_the_model_the_heads_decode_the_rollouts_packed_rows(monkeypatch):
         return packed_rows(full, index, lead)
 
     monkeypatch.setattr(heads_module, "packed_rows", spy)
-    model(td)
+    out = model(td)
     assert handed == [True]
+    # Taken by the heads; no other output keeps a second copy of its rows.
+    assert not any(hasattr(out.get(key), "_riskworld_packed") for key in (keys.BELIEF, keys.STATE, keys.PRIOR_MEAN))

@@ -449,8 +449,10 @@ class ObjectRSSMRollout(nn.Module):
             rows = rows[:2]
         if rows[0].shape[0] == mask.numel():  # every candidate valid: the packed rows are the output
             return tuple(packed.reshape(*B, N, *packed.shape[1:]) for packed in rows)
-        # The outputs remember their packed rows: the heads decode those, without a gather (scatter_rows).
-        return tuple(scatter_rows(packed, index, mask.numel(), (*B, N, *packed.shape[1:])) for packed in rows)
+        # The belief keeps its packed rows: the heads decode those, without a gather (scatter_rows).
+        belief = scatter_rows(rows[0], index, mask.numel(), (*B, N, *rows[0].shape[1:]))
+        others = (scatter_rows(packed, index, mask.numel()).reshape(*B, N, *packed.shape[1:]) for packed in rows[1:])
+        return belief, *others
 
     def _dense(self, token: Tensor, mask: Tensor, action: Tensor | None) -> tuple[Tensor, ...]:
         """:meth:`forward` over every slot, padded rows zeroed after: every shape follows from the inputs' shapes."""
