@@ -30,6 +30,7 @@ _EXPORTS = {
     "riskbench": ("RiskBenchScenario", "convert_riskbench", "iter_riskbench", "list_riskbench_scenarios"),
     "export_riskbench": ("ExportError",),  # and export_riskbench.export_riskbench
     "atomic": ("write_json_atomic", "write_text_atomic"),
+    "prefetch": ("Prefetcher", "prefetch_calls"),
     "scenarios.episode": ("SCENARIO_MODULES", "GenerationFailed", "generate_clip"),
     "scenarios.roads": ("FAMILIES", "layouts_in"),
 }

@@ -13,6 +13,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from torchrl_riskworld.modules.mlp import MLP
+from torchrl_riskworld.modules.packing import packed_rows, scatter_rows, valid_index
 
 
 def time_to_risk(curve_logit: Tensor, *, threshold: float, dt: float) -> Tensor:
@@ -96,7 +97,8 @@ class PoolHead(nn.Module):
 
     def forward(self, belief: Tensor) -> Tensor:
         assert belief.shape[-1] == self.belief_dim, (belief.shape, self.belief_dim)
-        return self.net(belief.mean(dim=-2)).squeeze(-1)
+        # sum / H is mean's arithmetic; its backward expands the gradient (a view) where mean's divides a full copy.
+        return self.net(belief.sum(dim=-2) / belief.shape[-2]).squeeze(-1)
 
 
 class RiskHeads(nn.Module):
@@ -129,17 +131,16 @@ class RiskHeads(nn.Module):
         assert mask.shape == (*B, N), (mask.shape, (*B, N))
         valid = mask.reshape(-1)  # [B·N]
         rows = belief.reshape(-1, H, D)  # [B·N, H, D_h]
-        packed = not self.dense and not bool(valid.all())
+        index = None if self.dense else valid_index(mask)  # the rollout's packed-row index, reused
+        packed = index is not None and index.shape[0] < valid.shape[0]
         if packed:  # decode valid candidates only, as the rollout rolls out only them
-            rows = rows[valid]  # [R, H, D_h]
+            rows = packed_rows(belief, index, len(B) + 1)  # [R, H, D_h]: the rollout's own packed rows
 
         def unpack(x: Tensor) -> Tensor:  # [R, ...] -> [*B, N, ...], zeros for padding
             if self.dense:  # [B·N, ...]: every slot decoded
                 x = x.masked_fill(~valid.view(-1, *(1,) * (x.dim() - 1)), 0.0)
             elif packed:
-                full = x.new_zeros(valid.shape[0], *x.shape[1:])
-                full[valid] = x
-                x = full
+                x = scatter_rows(x, index, valid.shape[0])
             return x.reshape(*B, N, *x.shape[1:])
 
         xy, dist, curve_logit = (unpack(x) for x in self.step(rows))
