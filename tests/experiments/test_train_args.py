@@ -109,3 +109,18 @@ def test_bf16_autocast_trains_on_cpu(tmp_path):
     # Same seed, same windows: only the forward's precision differs, and it shows in the weights.
     assert any(not (value == fp32[name]).all() for name, value in bf16.items())
     assert runs["bf16"]["extra"]["args"]["amp"] == "bf16"
+
+
+def test_prefetching_batches_changes_no_weight_and_no_rng_state(tmp_path):
+    data = make_dummy_dataset(tmp_path / "data", num_frames=24)
+    runs = {}
+    for depth in (0, 2):
+        options = training.TrainArgs(data=str(data), out=str(tmp_path / f"prefetch{depth}"), preset="tiny", epochs=2,
+                                     steps_per_epoch=3, batch_size=4, progress=False, logger="", prefetch=depth)  # fmt: skip
+        training.train_riskworld(options)
+        runs[depth] = load_checkpoint(tmp_path / f"prefetch{depth}" / "last.pt")
+    series, ahead = runs[0], runs[2]
+    assert all(torch.equal(value, ahead["model"][name]) for name, value in series["model"].items())
+    assert torch.equal(series["extra"]["sampler_rng"], ahead["extra"]["sampler_rng"])  # one epoch's draws, exactly
+    with pytest.raises(ValueError, match="--prefetch must be >= 0"):
+        training.check_args(training.TrainArgs(prefetch=-1))

@@ -22,7 +22,7 @@ import torch
 from torchrl_riskworld import ABLATIONS, RiskWorldConfig, RiskWorldLoss, keys, make_riskworld
 from torchrl_riskworld.checkpoint import dataset_hash, load_checkpoint, save_atomic, save_checkpoint
 from torchrl_riskworld.cli import dataclass_parser, run_main
-from torchrl_riskworld.data import ClipDataset
+from torchrl_riskworld.data import ClipDataset, prefetch_calls
 from torchrl_riskworld.distributed import DistributedEnv, distributed_env, process_group, resolve_device
 from torchrl_riskworld.evaluation.predict import NonFiniteScoreError, choose_threshold, predict_clips
 from torchrl_riskworld.modules.checks import NonFiniteInputError
@@ -75,6 +75,8 @@ class TrainArgs:
     steps_per_epoch: int | None = _arg(None, "optimiser steps per epoch of one process (default: train frames / "
                                              "batch size); P torchrun processes take ceil(S / P) each")  # fmt: skip
     eval_batch_size: int = _arg(256, "windows per forward during validation")
+    prefetch: int = _arg(0, "batches of windows built ahead in a background thread while the model computes "
+                            "(data.prefetch_calls; 0: built in series, between steps)")  # fmt: skip
     grad_clip: float = _arg(10.0, "max gradient norm (finite, > 0; a large value such as 1e9 leaves the "
                                   "gradients as they are)")  # fmt: skip
     seed: int = _arg(0, "seed of torch, Python and the window sampler (rank r of a torchrun job: seed + r)")
@@ -119,6 +121,8 @@ def check_args(args: TrainArgs) -> None:
         value = getattr(args, name)
         if value is not None and value < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
+    if args.prefetch < 0:
+        raise ValueError(f"--prefetch must be >= 0, got {args.prefetch}")
     for name, positive in (("lr", True), ("grad_clip", True), ("weight_decay", False)):
         value = getattr(args, name)
         if value is not None and not (math.isfinite(value) and (value > 0 if positive else value >= 0)):
@@ -461,24 +465,35 @@ def _train_epoch(train_step, model, loss_module, optimizer, train_set: ClipDatas
 
     autocast = torch.autocast(device.type, dtype=torch.bfloat16) if args.amp == "bf16" else contextlib.nullcontext()
     show = args.progress and (world is None or world.rank == 0)
-    bar = tqdm(range(steps), desc=f"epoch {progress.epoch + 1}/{cfg.epochs}", disable=not show)
+    # Exactly one epoch's batches, drawn in order: the sampler's state at the epoch's end (the
+    # checkpoint's) is the same with or without prefetching.
+    def draw():
+        return train_set.sample(cfg.batch_size)
+
+    batches = prefetch_calls(draw, depth=args.prefetch, count=steps) if args.prefetch else _calls(draw, steps)
     running = 0.0
-    for _ in bar:
-        loss_module.set_aux_scale(RiskWorldLoss.warmup_scale(progress.step, warmup_steps))
-        batch = train_set.sample(cfg.batch_size)
-        if device.type != "cpu":
-            batch = batch.to(device, non_blocking=True)
-        scalars = _take_step(train_step, model, optimizer, batch, step=progress.step + 1, dataset=train_set,
-                             autocast=autocast, grad_clip=args.grad_clip, world=world)  # fmt: skip
-        progress.step += 1
-        running += scalars["loss"]
-        bar.set_postfix(loss=f"{scalars['loss']:.4f}")
-        if logger is not None:
-            logger.log_scalar("train/loss", scalars["loss"], step=progress.step)
-            for name in _LOGGED:
-                if name in scalars:
-                    logger.log_scalar(f"train/{name}", scalars[name], step=progress.step)
+    with contextlib.closing(batches):
+        bar = tqdm(batches, total=steps, desc=f"epoch {progress.epoch + 1}/{cfg.epochs}", disable=not show)
+        for batch in bar:
+            loss_module.set_aux_scale(RiskWorldLoss.warmup_scale(progress.step, warmup_steps))
+            if device.type != "cpu":
+                batch = batch.to(device, non_blocking=True)
+            scalars = _take_step(train_step, model, optimizer, batch, step=progress.step + 1, dataset=train_set,
+                                 autocast=autocast, grad_clip=args.grad_clip, world=world)  # fmt: skip
+            progress.step += 1
+            running += scalars["loss"]
+            bar.set_postfix(loss=f"{scalars['loss']:.4f}")
+            if logger is not None:
+                for name in ("loss", *_LOGGED):
+                    if name in scalars:
+                        logger.log_scalar(f"train/{name}", scalars[name], step=progress.step)
     return running
+
+
+def _calls(draw, count: int):
+    # ``count`` calls of ``draw``, one per step, in series.
+    for _ in range(count):
+        yield draw()
 
 
 def _prepare_out(out: Path, *, overwrite: bool) -> None:
