@@ -2,26 +2,9 @@
 
     python -m torchrl_riskworld.experiments.calibration --checkpoint runs/tiny/best.pt --data DIR --out DIR
 
-Every valid candidate of every window of a split is one prediction: its score σ(r_t^i / T) and
-its label y_t^i (``("target", "risk")``, the definition training and evaluation share). The
-scores are grouped in ``num_bins`` equal-width bins on [0, 1]; a bin's *confidence* is its mean
-score and its *frequency* the fraction of positives in it. The expected calibration error is
-
-    ECE = Σ_b (n_b / n) · |frequency_b − confidence_b|,
-
-0 for a score that is exactly the probability of a positive. It is reported pooled ("all") and per
-scenario type, with the Brier score.
-
-**Temperature scaling**: one scalar T > 0 dividing the logit, fitted on the validation split by
-minimising the binary cross-entropy (:func:`fit_temperature`); the test split is reported before
-(T = 1) and after. :func:`store_temperature` writes T into the checkpoint (``extra["temperature"]``,
-the file rewritten atomically) and :func:`checkpoint_temperature` reads it back (1.0 if absent).
-T is monotone in the score, so it changes no ranking; a threshold η chosen on untempered scores
-corresponds to σ(logit(η) / T) on tempered ones.
-
-With ``--num-samples S`` the report adds the rollout-uncertainty analysis of
-:mod:`torchrl_riskworld.experiments.uncertainty` (is the spread of S sampled futures larger on
-wrong decisions?). Writes ``OUT/calibration.json`` and ``OUT/reliability.png``.
+ECE and Brier of σ(r_t^i / T) over every valid candidate, before and after a temperature T fitted on
+validation; with ``--num-samples S`` also the rollout-spread analysis. Writes ``OUT/calibration.json``
+and ``OUT/reliability.png``; definitions: ``docs/analysis_views.md``.
 """
 
 from __future__ import annotations

@@ -2,20 +2,9 @@
 
     python -m torchrl_riskworld.experiments.decision_space --checkpoint runs/tiny/best.pt --data DIR --out DIR
 
-The *decision representation* of a candidate is the pooled future state mean_k h_k, the input of
-the pool head f_pool that gives r_t (``("rssm", "belief")`` averaged over the H steps). As in the
-paper's Figure 4b, two groups of a split's windows are compared:
-
-- **risk sources**: candidates with y_t^i = 1 (the annotated risk actor inside its evaluation window);
-- **hard non-risk objects**: in each window, the candidate with the highest score σ(r_t^i) among those
-  that are none of the clip's annotated risk actors (the distractor the model finds most risky).
-
-``num_points`` (1,500 in the paper) balanced points, half of each group, are drawn at random
-(seeded) from the candidates; t-SNE embeds them in two dimensions and the silhouette score of the
-two groups is measured on that embedding (the paper's number, 0.369) and, for reference, in the
-original D_h-dimensional space. scikit-learn is an optional dependency
-(``pip install torchrl_riskworld[analysis]``), imported only when an embedding is computed.
-Writes ``OUT/decision_space.json`` and ``OUT/decision_space.png``.
+t-SNE of the pooled future states mean_k h_k of risk sources and of each window's hard non-risk object,
+with silhouette scores (Figure 4b); scikit-learn is an optional dependency. Writes
+``OUT/decision_space.json`` and ``OUT/decision_space.png``; details: ``docs/analysis_views.md``.
 """
 
 from __future__ import annotations

@@ -1,16 +1,7 @@
 """The analysis figures (PNG), one function per figure, drawn from ``analysis.json``'s content.
 
-matplotlib is imported inside the functions (an optional dependency) and only through its
-object-oriented API (``matplotlib.figure.Figure``): no pyplot state and no backend switch, so
-drawing works headless and leaves a user's interactive session alone.
-
-- :func:`brier_figure`: horizon-wise Brier score, rollout against the persistence baselines, and
-  the reliability diagram of the rollout's curve.
-- :func:`separation_figure`: source vs strongest non-risk score before the critical frame, 95 % CI.
-- :func:`distance_figure`: recall and false-positive rate by distance bin, RiskWorld and the Range rules.
-- :func:`threshold_figure`: F1 and FA against the threshold, the chosen η marked.
-
-:func:`make_figures` draws every one of them into a directory.
+matplotlib (an optional dependency) is imported inside the functions, through its object-oriented
+API only (no pyplot state, no backend switch). :func:`make_figures` draws them all into a directory.
 """
 
 from __future__ import annotations

@@ -4,27 +4,8 @@
     python -m torchrl_riskworld.experiments.visualize --checkpoint CKPT --data DIR --panel --out panel.png
     python -m torchrl_riskworld.experiments.visualize --checkpoint CKPT --data DIR --clip NAME --future --out future.png
 
-Scores are the model's causal per-frame outputs: the window of frame t is built from frames ≤ t of
-the clip (:func:`~torchrl_riskworld.data.windows.observation_windows`), never from its future or its
-annotation. Clips need rendered frames (``frames.npz``: generate with ``--render``).
-
-- **Animation** (:func:`write_animation`, GIF or MP4): the rendered frame with every candidate's box
-  coloured by its score σ(r_t^i), the predicted source (the top candidate when its score is ≥ η)
-  in red and the annotated source labelled; beneath it the score of the annotated source (orange)
-  and of the maximum candidate (cyan) from −3 s to +1 s around the critical frame, the displayed
-  frame (black) and the critical frame (red) marked, η dotted. One animation frame per displayed
-  frame of that interval (the whole clip without a critical frame), every ``stride``-th.
-- **Panel** (:func:`write_panel`, PNG): the same view of three clips side by side, interactive,
-  obstacle and collision, in the layout of the paper's Figure 5.
-- **Decoded future** (:func:`write_future`, PNG): the predicted ego-relative trajectories
-  ``("pred", "xy")`` of the top-k candidates drawn on the frame (solid, a dot each second), with the
-  logged future as a dashed reference. The view is ego-centred and follows the ego, so an
-  ego-relative position is where the object appears in a later frame. Positions are placed with an
-  affine map from ego offsets [m] to box centres [px] fitted on the clip's own boxes
-  (:func:`fit_pixel_map`), so no renderer constant is assumed; it fails loudly on a view that is not
-  a top-down one.
-
-matplotlib (``Figure`` API, no pyplot) is imported inside the functions; an MP4 needs ffmpeg.
+Scores are the model's causal per-frame outputs on rendered clips (``frames.npz``); views, panel,
+decoded future and how positions are placed: ``docs/analysis_views.md``.
 """
 
 from __future__ import annotations
