@@ -1,21 +1,9 @@
 """Rollout uncertainty: S sampled futures per candidate, summarised as a mean and a spread.
 
-RiskWorld's default inference is deterministic (posterior mean at k = 0, prior means after).
-:class:`SampledRollouts` keeps that path and adds S *sampled* rollouts of the same tokens,
-z_0 ~ q(z_0 | h_init, x̃) and z_k ~ p(z_k | h_{k-1}) (under ``set_exploration_type(RANDOM)``), decoded by
-the same heads. Per candidate it writes the mean and the standard deviation over the samples of
-the risk score σ(r_t^i), the minimum distance and the time-to-risk (``keys.RISK_MEAN`` …
-``keys.TTR_CROSSED``): the spread says how much the imagined futures disagree.
-
-The samples are folded into the batch (the rollout sees ``[S, *B]`` leading dimensions), so S
-rollouts cost one wider forward instead of a Python loop; ``samples_per_pass`` bounds the width
-when memory is short. Only the rollout and the heads run per sample: the token encoder is
-deterministic and runs once.
-
-Reading of the spread: it is zero exactly when every sampled z equals its mean, i.e. when the
-posterior's and the prior's std are zero. With ``min_std > 0`` the std never reaches zero, so
-the spread of a stochastic model is positive (and goes to 0 with the std); a deterministic
-rollout (the ``"gru"`` ablation, or ``"none"``) has a spread of exactly 0.
+:class:`SampledRollouts` keeps the deterministic path and adds S sampled rollouts of the same tokens
+(z_0 from the posterior, z_k from the prior), folded into the batch, decoded by the same heads; per
+candidate it writes the mean and std of the risk score, minimum distance and time-to-risk
+(``keys.RISK_MEAN`` … ``keys.TTR_CROSSED``). Costs and when the spread is zero: ``docs/analysis_views.md``.
 """
 
 from __future__ import annotations
