@@ -206,7 +206,8 @@ def segment_hits_box(start: Tensor, end: Tensor, corners: Tensor) -> Tensor:
         >>> z = torch.zeros(())
         >>> car = box_corners(torch.tensor([10.0, 0.0]), z, 4 + z, 2 + z)  # x in [8, 12], y in [-1, 1]
         >>> o = torch.zeros(2)
-        >>> segment_hits_box(o, torch.tensor([20.0, 0.0]), car).item(), segment_hits_box(o, torch.tensor([20.0, 5.0]), car).item()
+        >>> segment_hits_box(o, torch.tensor([20.0, 0.0]), car).item(), segment_hits_box(o,
+        ...     torch.tensor([20.0, 5.0]), car).item()
         (True, False)
         >>> segment_hits_box(o, torch.tensor([7.0, 0.0]), car).item()  # stops short of it
         False

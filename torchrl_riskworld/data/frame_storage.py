@@ -195,9 +195,11 @@ class WindowSampler(Sampler):
         >>> from torchrl.data import LazyTensorStorage
         >>> storage = LazyTensorStorage(6)  # two clips of 3 frames
         >>> storage.set(range(6), TensorDict({INFO_FRAME_INDEX: torch.tensor([0, 1, 2, 0, 1, 2]),
-        ...     INFO_CLIP_LENGTH: torch.full((6,), 3), INFO_CLIP_START: torch.tensor([0, 0, 0, 3, 3, 3])}, [6]))
+        ...     INFO_CLIP_LENGTH: torch.full((6,), 3),
+        ...     INFO_CLIP_START: torch.tensor([0, 0, 0, 3, 3, 3])}, [6]))
         >>> index, info = WindowSampler(2, 2, seed=0).sample(storage, 4)
-        >>> bool(((index >= 3) == (info[keys.WINDOW_ANCHOR] >= 3).unsqueeze(-1)).all())  # never leaves the clip
+        >>> # a window never leaves its clip
+        >>> bool(((index >= 3) == (info[keys.WINDOW_ANCHOR] >= 3).unsqueeze(-1)).all())
         True
     """
 

@@ -299,7 +299,8 @@ def format_audit_card(card: Mapping) -> str:
     """Markdown tables of :func:`audit_card`: the TTC rule against the labels, the headroom, risk actors, families.
 
     Examples:
-        >>> types = {"collision": {"clips": 1, "families": {"unknown": 1}, "risk_clips": 1, "smallest_id": 1.0,
+        >>> types = {"collision": {"clips": 1, "families": {"unknown": 1}, "risk_clips": 1,
+        ...     "smallest_id": 1.0,
         ...          "slot0": 0.0, "risk_id": {"min": 7, "median": 7, "max": 7}, "positive_pairs": 4,
         ...          "nearest": 0.5, "window_present": 4, "perceived": 1.0}}
         >>> split = {"all_f1": {"ttc": 0.2, "future": 0.9, "probe": None}, "types": types,

@@ -162,7 +162,8 @@ def horizon_brier(curves: Mapping[str, Tensor], *, frame_dt: float, reference: f
         >>> curves = {"prob": torch.tensor([[0.5, 1.0]]), "target": torch.tensor([[0.5, 1.0]]),
         ...           "mask": torch.tensor([[True, True]]), "score": torch.tensor([0.0]),
         ...           "current_target": torch.tensor([0.5]), "type_index": torch.tensor([1]),
-        ...           "frame": torch.tensor([10]), "event_start": torch.tensor([12]), "event_end": torch.tensor([12])}
+        ...           "frame": torch.tensor([10]), "event_start": torch.tensor([12]),
+        ...           "event_end": torch.tensor([12])}
         >>> out = horizon_brier(curves, frame_dt=0.05)
         >>> out["all"]["rollout"], out["all"]["persistence"], out["at"]["step"], out["near_event"]["windows"]
         ([0.0, 0.0], [0.0, 0.25], 2, 1)
@@ -270,8 +271,10 @@ def distance_bins(table: Pairs, flagged: Tensor, edges: Sequence[float] = DISTAN
         FPR null in a bin without positives or negatives).
 
     Examples:
-        >>> table = Pairs(score=torch.zeros(4, dtype=torch.float64), positive=torch.tensor([True, True, False, False]),
-        ...               type_index=torch.zeros(4, dtype=torch.int64), frame=torch.zeros(4, dtype=torch.int64),
+        >>> table = Pairs(score=torch.zeros(4, dtype=torch.float64), positive=torch.tensor([True, True, False,
+        ...     False]),
+        ...               type_index=torch.zeros(4, dtype=torch.int64), frame=torch.zeros(4,
+        ...     dtype=torch.int64),
         ...               frame_type=torch.zeros(1, dtype=torch.int64),
         ...               distance=torch.tensor([3.0, 12.0, 4.0, 30.0], dtype=torch.float64))
         >>> out = distance_bins(table, torch.tensor([True, False, True, False]))
@@ -336,10 +339,12 @@ def temporal_separation(
         "scenarios": int, "outranks_at_critical": fraction or null}}`` for the risk types present.
 
     Examples:
-        >>> truth = {"collision": {"a": ScenarioTruth("7", 7, None, 10), "b": ScenarioTruth("7", 7, None, 10)}}
+        >>> truth = {"collision": {"a": ScenarioTruth("7", 7, None, 10), "b": ScenarioTruth("7", 7, None,
+        ...     10)}}
         >>> scores = {"collision": {"a": {10: {"7": 0.8, "8": 0.1}}, "b": {"10": {"7": 0.6, "9": 0.7}}}}
         >>> out = temporal_separation(scores, truth=truth, seconds=0.05, fps=20)["collision"]
-        >>> out["offsets_s"], out["source"]["mean"][0], round(out["source"]["mean"][1], 3)  # no score at -0.05 s
+        >>> out["offsets_s"], out["source"]["mean"][0], round(out["source"]["mean"][1],
+        ...     3)  # no score at -0.05 s
         ([-0.05, 0.0], None, 0.7)
         >>> round(out["distractor"]["mean"][1], 3), out["outranks_at_critical"]
         (0.4, 0.5)

@@ -388,7 +388,8 @@ def summarize(runs: dict[str, dict[str, list[Run]]], reference: str = REFERENCE)
         >>> full = [Run("a", False, 4.0, 4.0, 100), Run("b", False, 2.0, 2.0, 100)]
         >>> late = [Run("a", True, 0.0, 0.0, 60), Run("b", False, 1.5, 1.5, 100)]
         >>> table = summarize({"full": {"obstacle": full}, "range10": {"obstacle": late}})
-        >>> table["full"]["obstacle"]["IR"], table["range10"]["obstacle"]["IR"], table["range10"]["obstacle"]["CR"]
+        >>> full, range10 = table["full"]["obstacle"], table["range10"]["obstacle"]
+        >>> full["IR"], range10["IR"], range10["CR"]
         (0.0, 0.75, 0.5)
     """
     if reference not in runs:

@@ -85,7 +85,8 @@ def brier_table(brier: Mapping, subset: str = "all") -> str:
     """Brier score per horizon of the rollout and of the persistence baselines (``analysis["brier"]``).
 
     Examples:
-        >>> brier = {"horizon_s": [0.05, 0.1], "all": {"windows": 3, "rollout": [0.1, 0.2], "persistence": [0.1, 0.4],
+        >>> brier = {"horizon_s": [0.05, 0.1], "all": {"windows": 3, "rollout": [0.1, 0.2],
+        ...     "persistence": [0.1, 0.4],
         ...          "persistence_score": [0.3, 0.3], "persistence_oracle": [0.0, 0.1]}}
         >>> print(brier_table(brier).splitlines()[-1])
         | 0.10 | 0.200 | 0.400 | 0.300 | 0.100 | 50.0 |
@@ -116,7 +117,8 @@ def brier_phase_table(brier: Mapping) -> str:
     """The Brier score at the first and at the reference step, per subset of windows (where the event lies).
 
     Examples:
-        >>> sub = {"windows": 4, "rollout": [0.1, 0.2], "persistence": [0.1, 0.4], "persistence_oracle": [0.0, 0.3]}
+        >>> sub = {"windows": 4, "rollout": [0.1, 0.2], "persistence": [0.1, 0.4], "persistence_oracle": [0.0,
+        ...     0.3]}
         >>> brier = {"horizon_s": [0.05, 0.1], "all": sub, "at": {"step": 2}}
         >>> print(brier_phase_table(brier).splitlines()[-1])
         | all windows | 4 | 0.100 | 0.200 | 0.400 | 0.300 | 50.0 |
@@ -141,7 +143,8 @@ def reliability_table(reliability: Mapping) -> str:
     """Calibration of the rollout's risk curve: mean target per probability bin (``brier["reliability"]``).
 
     Examples:
-        >>> rel = {"edges": [0.0, 0.5, 1.0], "confidence": [0.1, None], "frequency": [0.05, None], "count": [3, 0]}
+        >>> rel = {"edges": [0.0, 0.5, 1.0], "confidence": [0.1, None], "frequency": [0.05, None],
+        ...     "count": [3, 0]}
         >>> print(reliability_table(rel).splitlines()[2])
         | [0.0, 0.5) | 3 | 0.100 | 0.050 |
     """

@@ -42,8 +42,10 @@ def rollout_statistics(risk_logit: Tensor, min_dist: Tensor, ttr: Tensor, mask: 
         >>> import math, torch
         >>> logit = torch.tensor([[0.0, 0.0], [math.log(3.0), 0.0]])  # S = 2 samples, N = 2
         >>> ttr = torch.tensor([[1.0, float("nan")], [2.0, float("nan")]])
-        >>> out = rollout_statistics(logit, torch.tensor([[4.0, 1.0], [6.0, 1.0]]), ttr, torch.tensor([True, True]))
-        >>> out[keys.RISK_MEAN].tolist(), [round(v, 6) for v in out[keys.RISK_STD].tolist()]  # σ = 0.5 and 0.75
+        >>> out = rollout_statistics(logit, torch.tensor([[4.0, 1.0], [6.0, 1.0]]), ttr, torch.tensor([True,
+        ...     True]))
+        >>> out[keys.RISK_MEAN].tolist(), [round(v,
+        ...     6) for v in out[keys.RISK_STD].tolist()]  # σ = 0.5 and 0.75
         ([0.625, 0.5], [0.125, 0.0])
         >>> out[keys.MIN_DIST_MEAN].tolist(), out[keys.TTR_MEAN].tolist()[0], out[keys.TTR_CROSSED].tolist()
         ([5.0, 1.0], 1.5, [1.0, 0.0])

@@ -8,7 +8,8 @@ The method, shapes and backbone details are in ``docs/visual.md``.
 Examples:
     >>> import torch
     >>> backbone = make_backbone("conv", feature_dim=8, width=4, image_size=32)
-    >>> scene, objects, visible = extract_features(backbone, torch.zeros(1, 2, 3, 32, 32), torch.zeros(1, 3, 4))
+    >>> scene, objects, visible = extract_features(backbone, torch.zeros(1, 2, 3, 32, 32), torch.zeros(1, 3,
+    ...     4))
     >>> scene.shape, objects.shape
     (torch.Size([1, 8]), torch.Size([1, 3, 8]))
 """

@@ -206,10 +206,12 @@ class ImaginationReward(nn.Module):
 
     Examples:
         >>> import torch
-        >>> reward = ImaginationReward(progress_weight=1.0, risk_weight=2.0, collision_penalty=10.0, max_steps=3)
+        >>> reward = ImaginationReward(progress_weight=1.0, risk_weight=2.0, collision_penalty=10.0,
+        ...     max_steps=3)
         >>> mask = torch.tensor([[True, True, False]])
         >>> r, terminated, truncated, done = reward(torch.tensor([[1.0]]), torch.tensor([[0.1, 0.3, 0.9]]),
-        ...                                         torch.zeros(1, 3, dtype=torch.bool), mask, torch.tensor([[3]]))
+        ...                                         torch.zeros(1, 3,
+        ...     dtype=torch.bool), mask, torch.tensor([[3]]))
         >>> r, terminated, truncated, done  # 1 - 2 * 0.3 (the padded 0.9 does not count); k = 3 truncates
         (tensor([[0.4000]]), tensor([[False]]), tensor([[True]]), tensor([[True]]))
     """

@@ -160,10 +160,12 @@ class PolicyReward(nn.Module):
 
     Examples:
         >>> import torch
-        >>> reward = PolicyReward(risk_weight=2.0, proximity_weight=1.0, safe_distance=10.0, collision_penalty=5.0,
+        >>> reward = PolicyReward(risk_weight=2.0, proximity_weight=1.0, safe_distance=10.0,
+        ...     collision_penalty=5.0,
         ...                       max_steps=3)
         >>> mask = torch.tensor([[True, True, False]])
-        >>> r, *done = reward(torch.tensor([[1.0]]), torch.tensor([[0.1, 0.3, 0.9]]), torch.tensor([[8.0, 20.0, 1.0]]),
+        >>> r, *done = reward(torch.tensor([[1.0]]), torch.tensor([[0.1, 0.3, 0.9]]), torch.tensor([[8.0,
+        ...     20.0, 1.0]]),
         ...                   torch.tensor([[False, True, True]]), mask, torch.tensor([[1]]))
         >>> r  # 1 - 2 * 0.3 - (1 - 8 / 10) - 5 (the padded slot counts for nothing)
         tensor([[-4.8000]])

@@ -31,7 +31,8 @@ class RiskShield(TensorDictModuleBase):
         >>> from torchrl_riskworld import keys
         >>> state = torch.zeros(2, 1, len(keys.OBJECT_STATE_FIELDS))
         >>> state[0, 0, 0], state[1, 0, 0] = 10.0, -10.0  # ahead, behind
-        >>> td = TensorDict({"action": torch.zeros(2, dtype=torch.int64), keys.MONITOR_FLAG: torch.ones(2, 1, dtype=torch.bool),
+        >>> td = TensorDict({"action": torch.zeros(2, dtype=torch.int64), keys.MONITOR_FLAG: torch.ones(2, 1,
+        ...     dtype=torch.bool),
         ...                  keys.MONITOR_TTR: torch.full((2, 1), 0.5), keys.OBJECT_STATE: state}, [2])
         >>> RiskShield(ttr_threshold=1.5)(td)["action"]  # brake, keep_lane
         tensor([1, 2])

@@ -14,7 +14,8 @@ Examples:
     >>> torch.manual_seed(0)  # doctest: +ELLIPSIS
     <torch._C.Generator object at ...>
     >>> env = TransformedEnv(
-    ...     SerialEnv(2, lambda: make_highway_env(scenario="interactive", family="intersection", max_objects=4)),
+    ...     SerialEnv(2, lambda: make_highway_env(scenario="interactive", family="intersection",
+    ...     max_objects=4)),
     ...     RiskMonitor(make_riskworld(cfg), history_len=cfg.history_len, threshold=cfg.threshold),
     ... )
     >>> check_env_specs(env, seed=0)
