@@ -399,19 +399,51 @@ def train_riskworld(args: TrainArgs) -> Path:
         return _run(args, device, world)
 
 
-def _run(args: TrainArgs, device: torch.device, world: DistributedEnv | None) -> Path:
+@dataclass
+class _Run:
+    # What one training run holds, built by _start in the recipe's order.
+    args: TrainArgs
+    cfg: RiskWorldConfig
+    device: torch.device
+    world: DistributedEnv | None
+    train_set: ClipDataset
+    val_set: ClipDataset | None  # rank 0 only
+    data_hash: str
+    model: torch.nn.Module
+    loss_module: RiskWorldLoss
+    optimizer: torch.optim.Optimizer
+    steps_per_epoch: int
+    warmup_steps: int
+    progress: _Progress
+    train_step: torch.nn.Module | None = None
+    logger: object | None = None
+
+    @property
+    def rank(self) -> int:
+        return 0 if self.world is None else self.world.rank
+
+    @property
+    def world_size(self) -> int:
+        return 1 if self.world is None else self.world.world_size
+
+    @property
+    def out(self) -> Path:
+        return Path(self.args.out)
+
+
+def _start(args: TrainArgs, device: torch.device, world: DistributedEnv | None) -> _Run:
+    """Config, data, model, loss and optimiser (and, with ``--resume``, their state): a run ready to loop."""
     rank, world_size = (0, 1) if world is None else (world.rank, world.world_size)
-    is_main, out = rank == 0, Path(args.out)
     # config; rank r draws from seed + r (its own windows and noise); DDP gives every rank rank 0's
     # initial weights, so rank 0 starts exactly where a single-process run with --seed starts.
     cfg = make_config(args)
     random.seed(args.seed + rank)
     torch.manual_seed(args.seed + rank)
     # data
-    train_set, val_set = make_datasets(args, cfg, rank, progress=args.progress and is_main)
+    train_set, val_set = make_datasets(args, cfg, rank, progress=args.progress and rank == 0)
     data_hash = dataset_hash(Path(args.data))
-    if is_main:  # only now, with the data read: a run that fails on its input leaves OUT as it was
-        _prepare_out(out, overwrite=args.overwrite)
+    if rank == 0:  # only now, with the data read: a run that fails on its input leaves OUT as it was
+        _prepare_out(Path(args.out), overwrite=args.overwrite)
     # model and loss
     model = make_riskworld(cfg)
     loss_module = RiskWorldLoss.from_config(model, cfg)
@@ -419,74 +451,86 @@ def _run(args: TrainArgs, device: torch.device, world: DistributedEnv | None) ->
         loss_module.to(device)  # the model is its submodule
     # optimiser; P processes share an epoch: the same windows per epoch as one process, P × batch per step
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    steps_per_epoch = args.steps_per_epoch or max(1, math.ceil(train_set.num_frames / cfg.batch_size))
-    steps_per_epoch = math.ceil(steps_per_epoch / world_size)
-    warmup_steps = round(cfg.aux_warmup_epochs * steps_per_epoch)
-    progress = _Progress(best_threshold=cfg.threshold)
+    steps = args.steps_per_epoch or max(1, math.ceil(train_set.num_frames / cfg.batch_size))
+    steps = math.ceil(steps / world_size)
+    run = _Run(args, cfg, device, world, train_set, val_set, data_hash, model, loss_module, optimizer, steps,
+               warmup_steps=round(cfg.aux_warmup_epochs * steps), progress=_Progress(best_threshold=cfg.threshold))  # fmt: skip
     if args.resume:
-        progress = _resume(out / "last.pt", model, optimizer, train_set, cfg=cfg, data_hash=data_hash, world=world,
-                           device=device)  # fmt: skip
-        if is_main:
-            print(f"resuming from {out / 'last.pt'}: epoch {progress.epoch}, step {progress.step}")
+        run.progress = _resume(run.out / "last.pt", model, optimizer, train_set, cfg=cfg, data_hash=data_hash,
+                               world=world, device=device)  # fmt: skip
+        if rank == 0:
+            print(f"resuming from {run.out / 'last.pt'}: epoch {run.progress.epoch}, step {run.progress.step}")
     if args.compile:  # in place: the optimiser, DDP and the checkpoints see the same parameters
         model.compile()
-    train_step = _train_step(loss_module, world, device)
-    initial = _cpu_state(model) if args.dump_rank_params else None
-    logger = _make_logger(args, cfg, out, world_size) if is_main else None
-    # loop: an epoch of steps, validation on rank 0, the checkpoints
-    model.train()
-    while progress.epoch < cfg.epochs:
+    run.train_step = _train_step(loss_module, world, device)
+    run.logger = _make_logger(args, cfg, run.out, world_size) if rank == 0 else None
+    return run
+
+
+def _run(args: TrainArgs, device: torch.device, world: DistributedEnv | None) -> Path:
+    run = _start(args, device, world)
+    initial = _cpu_state(run.model) if args.dump_rank_params else None
+    # the loop: an epoch of steps, validation on rank 0, the checkpoints
+    run.model.train()
+    while run.progress.epoch < run.cfg.epochs:
         started = time.perf_counter()
-        running = _train_epoch(train_step, model, loss_module, optimizer, train_set, progress, args=args, cfg=cfg,
-                               steps=steps_per_epoch, warmup_steps=warmup_steps, device=device, world=world,
-                               logger=logger)  # fmt: skip
-        progress.epoch += 1
-        metrics = validate(model, loss_module, val_set, Path(args.data), args.eval_batch_size, device) if is_main else None
-        rng = _rng_state(train_set, device)  # after validation, as a run that goes on continues from there
-        ranks_rng = _gather(rng, world)
-        if is_main:
-            improved = _save(out, progress, metrics, model=model, optimizer=optimizer, cfg=cfg, args=args,
-                             data_hash=data_hash, rng=rng, ranks_rng=ranks_rng, world_size=world_size)  # fmt: skip
-            _report_epoch(progress, cfg, metrics, running / steps_per_epoch, time.perf_counter() - started, improved,
-                          logger)  # fmt: skip
-        if world is not None:
-            torch.distributed.barrier()  # every rank returns / resumes only once rank 0's checkpoints exist
+        running = _train_epoch(run)
+        run.progress.epoch += 1
+        _end_epoch(run, train_loss=running / run.steps_per_epoch, seconds=time.perf_counter() - started)
     if args.dump_rank_params:
-        save_atomic(out / f"rank{rank}.pt", {"rank": rank, "world_size": world_size, "step": progress.step,
-                                              "initial": initial, "final": _cpu_state(model)})  # fmt: skip
-    return out / "best.pt"
+        save_atomic(run.out / f"rank{run.rank}.pt", {"rank": run.rank, "world_size": run.world_size,
+                                                      "step": run.progress.step, "initial": initial,
+                                                      "final": _cpu_state(run.model)})  # fmt: skip
+    return run.out / "best.pt"
 
 
-def _train_epoch(train_step, model, loss_module, optimizer, train_set: ClipDataset, progress: _Progress, *,
-                 args: TrainArgs, cfg: RiskWorldConfig, steps: int, warmup_steps: int, device: torch.device,
-                 world: DistributedEnv | None, logger) -> float:  # fmt: skip
-    """One epoch of ``steps`` optimiser steps; returns the sum of their losses."""
+def _end_epoch(run: _Run, *, train_loss: float, seconds: float) -> None:
+    """Validate on rank 0, write the checkpoints and report; every rank waits for rank 0's checkpoints."""
+    metrics = None
+    if run.rank == 0:
+        metrics = validate(run.model, run.loss_module, run.val_set, Path(run.args.data), run.args.eval_batch_size,
+                           run.device)  # fmt: skip
+    rng = _rng_state(run.train_set, run.device)  # after validation, as a run that goes on continues from there
+    ranks_rng = _gather(rng, run.world)
+    if run.rank == 0:
+        improved = _save(run.out, run.progress, metrics, model=run.model, optimizer=run.optimizer, cfg=run.cfg,
+                         args=run.args, data_hash=run.data_hash, rng=rng, ranks_rng=ranks_rng,
+                         world_size=run.world_size)  # fmt: skip
+        _report_epoch(run.progress, run.cfg, metrics, train_loss, seconds, improved, run.logger)
+    if run.world is not None:
+        torch.distributed.barrier()  # every rank returns / resumes only once rank 0's checkpoints exist
+
+
+def _train_epoch(run: _Run) -> float:
+    """One epoch of ``run.steps_per_epoch`` optimiser steps; returns the sum of their losses."""
     from tqdm import tqdm
 
+    args, cfg, device, progress = run.args, run.cfg, run.device, run.progress
     autocast = torch.autocast(device.type, dtype=torch.bfloat16) if args.amp == "bf16" else contextlib.nullcontext()
-    show = args.progress and (world is None or world.rank == 0)
     # Exactly one epoch's batches, drawn in order: the sampler's state at the epoch's end (the
     # checkpoint's) is the same with or without prefetching.
     def draw():
-        return train_set.sample(cfg.batch_size)
+        return run.train_set.sample(cfg.batch_size)
 
+    steps = run.steps_per_epoch
     batches = prefetch_calls(draw, depth=args.prefetch, count=steps) if args.prefetch else _calls(draw, steps)
     running = 0.0
     with contextlib.closing(batches):
-        bar = tqdm(batches, total=steps, desc=f"epoch {progress.epoch + 1}/{cfg.epochs}", disable=not show)
+        desc, show = f"epoch {progress.epoch + 1}/{cfg.epochs}", args.progress and run.rank == 0
+        bar = tqdm(batches, total=steps, desc=desc, disable=not show)
         for batch in bar:
-            loss_module.set_aux_scale(RiskWorldLoss.warmup_scale(progress.step, warmup_steps))
+            run.loss_module.set_aux_scale(RiskWorldLoss.warmup_scale(progress.step, run.warmup_steps))
             if device.type != "cpu":
                 batch = batch.to(device, non_blocking=True)
-            scalars = _take_step(train_step, model, optimizer, batch, step=progress.step + 1, dataset=train_set,
-                                 autocast=autocast, grad_clip=args.grad_clip, world=world)  # fmt: skip
+            scalars = _take_step(run.train_step, run.model, run.optimizer, batch, step=progress.step + 1,
+                                 dataset=run.train_set, autocast=autocast, grad_clip=args.grad_clip, world=run.world)  # fmt: skip
             progress.step += 1
             running += scalars["loss"]
             bar.set_postfix(loss=f"{scalars['loss']:.4f}")
-            if logger is not None:
+            if run.logger is not None:
                 for name in ("loss", *_LOGGED):
                     if name in scalars:
-                        logger.log_scalar(f"train/{name}", scalars[name], step=progress.step)
+                        run.logger.log_scalar(f"train/{name}", scalars[name], step=progress.step)
     return running
 
 
