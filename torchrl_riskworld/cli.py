@@ -1,7 +1,8 @@
 """Command-line helpers: parsers from dataclasses, ``--verbose``, one way to report a user's error, refusing to overwrite.
 
-The training recipe and the examples describe their options as a dataclass (a docstring per
-field, cleanrl style); :func:`dataclass_parser` turns one into an :class:`argparse.ArgumentParser`.
+Every command describes its options as a dataclass, one :func:`option` per flag;
+:func:`dataclass_parser` turns one into an :class:`argparse.ArgumentParser`, :func:`parse_dataclass`
+a command line into an instance (:func:`dataclass_argv` back).
 Every command's ``__main__`` runs its ``main`` through :func:`run_main`: an error the user's input
 causes is one line ``prog: error: message`` and exit status 2, not a traceback (``--debug`` shows
 it). :func:`refuse_existing` is the one check of an output that must not be replaced silently.
@@ -20,7 +21,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TypeVar
 
-_TYPES = {"str": str, "int": int, "float": float}
+_TYPES = {"str": str, "int": int, "float": float, "Path": Path}
 T = TypeVar("T")
 
 #: What a command reports as a user error (one line, exit status 2): a missing or unreadable path
@@ -33,13 +34,50 @@ USER_ERRORS: tuple[type[BaseException], ...] = (OSError, ValueError, ImportError
 DEBUG_FLAG = "--debug"
 
 
-def dataclass_parser(cls: type, *, prog: str, description: str | None = None) -> argparse.ArgumentParser:
-    """A parser with one ``--field-name`` option per field of the dataclass ``cls``.
+def option(default=dataclasses.MISSING, help: str = "", **kwargs):
+    """A dataclass field that :func:`dataclass_parser` turns into a flag; no ``default``: a required flag.
 
-    Each field's ``metadata`` holds its ``help`` and any further :meth:`~argparse.ArgumentParser.add_argument`
-    keywords (``choices``, ``nargs``, ...). ``bool`` fields become ``--name/--no-name``; ``X | None``
-    fields parse as ``X``; ``list[X]`` fields parse their items as ``X`` (give ``nargs``). The help
-    shows each default. The parser also has ``--verbose`` (:func:`add_verbose_flag`), which adds no field.
+    ``kwargs`` are further :meth:`~argparse.ArgumentParser.add_argument` keywords (``choices``,
+    ``nargs``, ``metavar``, ``action``) or ``exclusive=NAME`` (the flags of one mutually exclusive
+    group). A list default is copied for each instance.
+    """
+    metadata = {"help": help, **kwargs}
+    if isinstance(default, list):
+        return dataclasses.field(default_factory=default.copy, metadata=metadata)
+    return dataclasses.field(default=default, metadata=metadata)
+
+
+def _kind(annotation) -> str:
+    # The command-line type of a field's annotation: "X | None" parses as X, "list[X]" (nested too) as X.
+    kind = annotation if isinstance(annotation, str) else getattr(annotation, "__name__", str(annotation))
+    kind = kind.removesuffix(" | None")
+    while kind.startswith("list[") and kind.endswith("]"):
+        kind = kind[len("list[") : -1]
+    return kind
+
+
+def _shown(default) -> str:
+    return repr(str(default)) if isinstance(default, Path) else repr(default)
+
+
+def dataclass_parser(
+    cls: type,
+    *,
+    prog: str,
+    description: str | None = None,
+    epilog: str | None = None,
+    formatter_class: type[argparse.HelpFormatter] = argparse.RawDescriptionHelpFormatter,
+) -> argparse.ArgumentParser:
+    """A parser with one ``--field-name`` option per field of the dataclass ``cls`` (its bases' fields first).
+
+    Each field's ``metadata`` (:func:`option`) holds its ``help`` and any further
+    :meth:`~argparse.ArgumentParser.add_argument` keywords (``choices``, ``nargs``, ``metavar``,
+    ``action``); ``exclusive`` names a mutually exclusive group. A field without a default is a
+    required flag. ``bool`` fields become ``--name/--no-name`` (unless ``action`` says otherwise);
+    ``X | None`` fields parse as ``X``; ``list[X]`` fields parse their items as ``X`` (give ``nargs``);
+    ``str``, ``int``, ``float`` and ``Path`` are the types. The help shows each default but None,
+    unless it speaks of the default itself. The parser also has ``--verbose`` (:func:`add_verbose_flag`), which
+    adds no field.
 
     Examples:
         >>> from dataclasses import dataclass, field
@@ -50,23 +88,67 @@ def dataclass_parser(cls: type, *, prog: str, description: str | None = None) ->
         >>> vars(dataclass_parser(Args, prog="demo").parse_args(["--steps", "5", "--quiet"]))
         {'steps': 5, 'quiet': True}
     """
-    parser = argparse.ArgumentParser(prog=prog, description=description,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    parser = argparse.ArgumentParser(prog=prog, description=description, epilog=epilog, formatter_class=formatter_class)
     add_verbose_flag(parser)
+    groups: dict[str, argparse._MutuallyExclusiveGroup] = {}
     for f in dataclasses.fields(cls):
         flag, meta = "--" + f.name.replace("_", "-"), dict(f.metadata)
-        default = f.default_factory() if f.default is dataclasses.MISSING else f.default
-        meta["help"] = f"{meta.get('help', '')} (default: {default!r})"
-        kind = str(f.type).removesuffix(" | None")
+        group = meta.pop("exclusive", None)
+        target = parser if group is None else groups.setdefault(group, parser.add_mutually_exclusive_group())
+        kind = _kind(f.type)
+        if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+            meta["required"] = True
+        else:
+            meta["default"] = f.default_factory() if f.default is dataclasses.MISSING else f.default
+            if meta["default"] is not None and "default" not in meta.get("help", ""):
+                meta["help"] = f"{meta.get('help', '')} (default: {_shown(meta['default'])})"
         if kind == "bool":
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=default, **meta)
-            continue
-        if kind.startswith("list[") and kind.endswith("]"):
-            kind = kind[len("list[") : -1]
-        if kind not in _TYPES:
+            meta.setdefault("action", argparse.BooleanOptionalAction)
+        elif kind in _TYPES:
+            meta["type"] = _TYPES[kind]
+        else:
             raise TypeError(f"{cls.__name__}.{f.name}: no command-line type for {f.type!r}")
-        parser.add_argument(flag, type=_TYPES[kind], default=default, **meta)
+        target.add_argument(flag, **meta)
     return parser
+
+
+def parse_dataclass(cls: type[T], argv: Sequence[str] | None = None, **parser_kwargs) -> T:
+    """``cls(**options)`` from the command line ``argv`` (default ``sys.argv[1:]``), by :func:`dataclass_parser`.
+
+    ``parser_kwargs`` go to :func:`dataclass_parser` (``prog``, ``description``, ``epilog``).
+    """
+    return cls(**vars(dataclass_parser(cls, **parser_kwargs).parse_args(argv)))
+
+
+def dataclass_argv(args) -> list[str]:
+    """The flags that give the dataclass instance ``args`` back: its required fields and those off their default.
+
+    Examples:
+        >>> from dataclasses import dataclass
+        >>> @dataclass
+        ... class Args:
+        ...     data: str = option(help="dataset")
+        ...     split: list[str] = option(["test"], "splits", nargs="+")
+        ...     force: bool = option(False, "replace")
+        >>> dataclass_argv(Args(data="D", split=["val", "test"], force=True))
+        ['--data', 'D', '--split', 'val', 'test', '--force']
+    """
+    argv = []
+    for f in dataclasses.fields(args):
+        value, flag = getattr(args, f.name), "--" + f.name.replace("_", "-")
+        if f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING:
+            if value == (f.default_factory() if f.default is dataclasses.MISSING else f.default):
+                continue
+        if isinstance(value, bool):
+            argv.append(flag if value else "--no-" + flag[2:])
+        elif f.metadata.get("action") == "append":
+            for item in value:
+                argv += [flag, *map(str, item if isinstance(item, list) else [item])]
+        elif isinstance(value, list):
+            argv += [flag, *map(str, value)]
+        elif value is not None:
+            argv += [flag, str(value)]
+    return argv
 
 
 #: torchrl's own switch for its log level (read when torchrl is imported, so worker processes inherit it).
@@ -116,6 +198,8 @@ def add_verbose_flag(parser: argparse.ArgumentParser) -> argparse.ArgumentParser
     parser.add_argument("--verbose", action=_Verbose, nargs=0, default=argparse.SUPPRESS,
                         help="show torchrl's INFO log lines (default: warnings and errors only)")  # fmt: skip
     return parser
+
+
 def prog_name() -> str:
     """How the running command is called: ``python -m package.module`` or the script's file name."""
     spec = getattr(sys.modules.get("__main__"), "__spec__", None)

@@ -12,25 +12,19 @@ An ``OUT`` that is not empty (an earlier evaluation) is refused before anything 
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 from torchrl_riskworld import keys
 from torchrl_riskworld.checkpoint import model_from_checkpoint, resolve_features
-from torchrl_riskworld.cli import add_verbose_flag, refuse_existing, run_main
+from torchrl_riskworld.cli import option, parse_dataclass, refuse_existing, run_main
 from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.clips import ClipDataset
-from torchrl_riskworld.data.perception import PERCEPTIONS
-from torchrl_riskworld.evaluation.baselines import (
-    BASELINES,
-    METHODS,
-    add_data_arguments,
-    default_methods,
-    evaluate_methods,
-)
+from torchrl_riskworld.evaluation.arguments import BenchmarkArgs, ModelArgs
+from torchrl_riskworld.evaluation.baselines import BASELINES, METHODS, default_methods, evaluate_methods
 from torchrl_riskworld.evaluation.clip_scoring import TEST_SPLITS, score
 from torchrl_riskworld.evaluation.predict import predict_clips, threshold_predictions
 from torchrl_riskworld.evaluation.tables import riskbench_tables
@@ -132,66 +126,52 @@ def evaluate(checkpoint, data, *, split: str | None = "test", out=None, **kwargs
     return evaluate_splits(checkpoint, data, splits=[split], out=out, split_dirs=False, **kwargs)[split]
 
 
-def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="python -m torchrl_riskworld.evaluation",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    parser.add_argument(
-        "--checkpoint", type=Path, required=True, help="checkpoint (best.pt) of the training script"
-    )
-    add_data_arguments(parser)
-    parser.add_argument("--out", type=Path, default=None, help="write predictions and metrics.json here")
-    parser.add_argument("--force", action="store_true", help="write into a non-empty --out (replacing its results)")
-    parser.add_argument(
-        "--baselines",
+@dataclass(kw_only=True)
+class EvaluateArgs(ModelArgs, BenchmarkArgs):
+    """The evaluation's options; every field is a command-line flag (``--field-name``)."""
+
+    out: Path | None = option(None, "write predictions and metrics.json here")
+    baselines: list[str] | None = option(
+        None,
+        "baselines evaluated next to RiskWorld (default: all, the probe only with scikit-learn; none: --baselines)",
         nargs="*",
-        default=None,
         choices=METHODS,
-        help="baselines evaluated next to RiskWorld (default: all, the probe only with "
-        "scikit-learn; none: --baselines)",
     )
-    parser.add_argument(
-        "--perception",
-        default="camera",
-        choices=PERCEPTIONS,
-        help="how the baselines perceive actors: camera (default) or oracle",
+    compile: bool = option(
+        False,
+        "torch.compile the model (fullgraph, every candidate slot computed; the first batches wait for the compiler)",
     )
-    parser.add_argument("--batch-size", type=int, default=256, help="windows per forward (default 256)")
-    parser.add_argument(
-        "--features", default="auto", help="feature-cache tag ('auto': the checkpoint's; 'none': no features)"
-    )
-    parser.add_argument(
-        "--compile",
-        action="store_true",
-        help="torch.compile the model (fullgraph, every candidate slot computed; the first batches wait for "
-        "the compiler)",
-    )
-    return add_verbose_flag(parser)
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Command-line entry point; returns 0, raises on a user error (:func:`~torchrl_riskworld.cli.run_main`)."""
-    args = _parser().parse_args(argv)
+def run_evaluation(args: EvaluateArgs) -> dict:
+    """:func:`evaluate_splits` as ``args`` say, its tables printed; returns its results.
+
+    Raises:
+        ValueError: ``batch_size`` below 1. FileExistsError: ``out`` holds results and not ``force``.
+    """
     if args.batch_size < 1:
         raise ValueError(f"--batch-size must be >= 1, got {args.batch_size}")
     refuse_existing(args.out, force=args.force)
-    baselines = default_methods() if args.baselines is None else args.baselines
     results = evaluate_splits(
         args.checkpoint,
         args.data,
         splits=args.split,
         out=args.out,
-        baselines=baselines,
+        baselines=default_methods() if args.baselines is None else args.baselines,
         perception=args.perception,
         batch_size=args.batch_size,
-        features=None if args.features == "none" else args.features,
+        features=args.feature_tag(),
         compile=args.compile,
     )
     print(riskbench_tables(results))
     if args.out is not None:
-        print(f"\nmetrics: {args.out / 'metrics.json'}")
+        print(f"\nmetrics: {Path(args.out) / 'metrics.json'}")
+    return results
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Command-line entry point; returns 0, raises on a user error (:func:`~torchrl_riskworld.cli.run_main`)."""
+    run_evaluation(parse_dataclass(EvaluateArgs, argv, prog="python -m torchrl_riskworld.evaluation", description=__doc__))
     return 0
 
 

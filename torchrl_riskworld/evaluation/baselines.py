@@ -24,10 +24,11 @@ import torch
 from torch import Tensor
 
 from torchrl_riskworld import keys
-from torchrl_riskworld.cli import add_verbose_flag, refuse_existing, run_main
+from torchrl_riskworld.cli import option, parse_dataclass, refuse_existing, run_main
 from torchrl_riskworld.data.atomic import write_json_atomic
-from torchrl_riskworld.data.clip import SPLITS, ClipAnnotation
-from torchrl_riskworld.data.perception import PERCEPTIONS, perceived
+from torchrl_riskworld.data.clip import ClipAnnotation
+from torchrl_riskworld.data.perception import perceived
+from torchrl_riskworld.evaluation.arguments import BenchmarkArgs
 from torchrl_riskworld.evaluation.clip_scoring import (
     TEST_SPLITS,
     LoadedClip,
@@ -373,56 +374,48 @@ def evaluate_methods(
 
 
 #: Values of ``--split``.
-SPLIT_CHOICES = (*SPLITS, "all")
+@dataclass(kw_only=True)
+class BaselinesArgs(BenchmarkArgs):
+    """The baselines command's options; every field is a command-line flag (``--field-name``)."""
+
+    methods: list[str] | None = option(
+        None, "default: all (the probe only with scikit-learn installed)", nargs="+", choices=METHODS
+    )
+    out: Path | None = option(None, "write {split}/{method}/{type}.json and metrics.json here")
 
 
-def add_data_arguments(parser: argparse.ArgumentParser) -> None:
-    """``--data`` and ``--split``, as every command that reports Table 2 reads them."""
-    parser.add_argument("--data", type=Path, required=True, help="dataset directory (clips/ and metadata)")
-    parser.add_argument(
-        "--split",
-        nargs="+",
-        default=list(TEST_SPLITS),
-        choices=SPLIT_CHOICES,
-        help="splits to report (default: test test_novel; a split without clips is skipped)",
-    )
+def run_baselines(args: BaselinesArgs) -> dict:
+    """Fit and score the baselines as ``args`` say (:func:`evaluate_methods`), print the tables; returns the results.
 
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="python -m torchrl_riskworld.evaluation.baselines",
-        description="Fit Table 2's baselines on train / val, score them like RiskBench on the test splits.",
-    )
-    add_data_arguments(parser)
-    parser.add_argument(
-        "--methods",
-        nargs="+",
-        default=None,
-        choices=METHODS,
-        help="default: all (the probe only with scikit-learn installed)",
-    )
-    parser.add_argument(
-        "--perception",
-        default="camera",
-        choices=PERCEPTIONS,
-        help="camera: the clips' detections (ground truth where absent); oracle: ground truth",
-    )
-    parser.add_argument(
-        "--out", type=Path, default=None, help="write {split}/{method}/{type}.json and metrics.json here"
-    )
-    add_verbose_flag(parser)
-    parser.add_argument("--force", action="store_true", help="write into a non-empty --out (replacing its results)")
-    args = parser.parse_args(argv)
+    Raises:
+        FileExistsError: ``out`` holds results and not ``force``.
+    """
     refuse_existing(args.out, force=args.force)
     results = evaluate_methods(
         args.methods or default_methods(), args.data, args.split, perception=args.perception, out=args.out
     )
     print(riskbench_tables(results))
+    return results
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Command-line entry point; returns 0, raises on a user error (:func:`~torchrl_riskworld.cli.run_main`)."""
+    description = "Fit Table 2's baselines on train / val, score them like RiskBench on the test splits."
+    run_baselines(
+        parse_dataclass(
+            BaselinesArgs,
+            argv,
+            prog="python -m torchrl_riskworld.evaluation.baselines",
+            description=description,
+            formatter_class=argparse.HelpFormatter,
+        )
+    )
     return 0
 
 
 __all__ = [
     "BASELINES",
+    "BaselinesArgs",
     "FITTED",
     "METHODS",
     "KalmanBaseline",
@@ -438,6 +431,7 @@ __all__ = [
     "main",
     "predict",
     "reported_splits",
+    "run_baselines",
     "run_methods",
     "score",
     "split_loader",

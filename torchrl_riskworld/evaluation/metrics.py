@@ -62,7 +62,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from torchrl_riskworld.cli import add_verbose_flag, run_main
+from torchrl_riskworld.cli import option, parse_dataclass, run_main
 from torchrl_riskworld.data.atomic import write_text_atomic
 from torchrl_riskworld.data.clip import SPLITS
 from torchrl_riskworld.evaluation.coverage import check_coverage, clip_spans
@@ -73,6 +73,7 @@ __all__ = [
     "EPS",
     "FPS",
     "ID_MODULUS",
+    "MetricsArgs",
     "PIC_LOG_EPS",
     "ScenarioTruth",
     "brier_score",
@@ -84,6 +85,7 @@ __all__ = [
     "main",
     "persistence_forecast",
     "precision_recall_f1",
+    "run_metrics",
     "same_actor",
     "split_scenario_key",
 ]
@@ -606,68 +608,73 @@ def persistence_forecast(current_prob: Tensor, horizon: int) -> Tensor:
 # --- command line ---------------------------------------------------------------------------------
 
 
-def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="python -m torchrl_riskworld.evaluation.metrics",
-        description=(
-            "RiskBench risk-identification metrics (TP/FP/FN/TN, precision, recall, F1, accuracy, PIC, "
-            "FA, consistency over the last 1/2/3 s), computed as the benchmark computes them. Reads "
-            "whichever of interactive.json, collision.json, obstacle.json and non-interactive.json "
-            "the predictions directory holds, each {scenario: {frame: {actor_id: bool}}}."
-        ),
-        epilog=(
-            "Output: JSON {type: {...}, 'all': {f1, TP, FP, FN, TN}}; rates are fractions in [0, 1]. "
-            "PIC and consistency are null for non-interactive; FA is given for non-interactive only. "
-            "See docs/metrics.md."
-        ),
-    )
-    parser.add_argument(
-        "--predictions", required=True, type=Path, metavar="DIR", help="directory of {type}.json predictions"
-    )
-    parser.add_argument(
-        "--metadata",
-        type=Path,
+@dataclass(kw_only=True)
+class MetricsArgs:
+    """The metrics command's options; every field is a command-line flag (``--field-name``)."""
+
+    predictions: Path = option(help="directory of {type}.json predictions", metavar="DIR")
+    metadata: Path | None = option(
+        None,
+        "RiskBench metadata directory holding GT_risk/, GT_critical_point/ and behavior/ (default: --data)",
         metavar="DIR",
-        help="RiskBench metadata directory holding GT_risk/, GT_critical_point/ and behavior/ (default: --data)",
     )
-    parser.add_argument(
-        "--data",
-        type=Path,
-        metavar="DIR",
-        help="the generated dataset the predictions are for: frames outside a clip are an error, the "
+    data: Path | None = option(
+        None,
+        "the generated dataset the predictions are for: frames outside a clip are an error, the "
         "scenarios and frames of the split(s) not predicted are reported",
+        metavar="DIR",
     )
-    parser.add_argument(
-        "--split",
+    split: list[str] | None = option(
+        None,
+        "with --data: the split(s) the predictions are for (default: those of the predicted scenarios)",
         nargs="+",
         choices=SPLITS,
-        default=None,
-        help="with --data: the split(s) the predictions are for (default: those of the predicted scenarios)",
     )
-    parser.add_argument("--out", type=Path, metavar="FILE", help="also write the JSON here (atomically)")
-    return parser
+    out: Path | None = option(None, "also write the JSON here (atomically)", metavar="FILE")
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Command-line entry point; returns 0 and raises on a user error (:func:`~torchrl_riskworld.cli.run_main`)."""
-    parser = _parser()
-    add_verbose_flag(parser)
-    args = parser.parse_args(argv)
+_PROG = "python -m torchrl_riskworld.evaluation.metrics"
+_DESCRIPTION = (
+    "RiskBench risk-identification metrics (TP/FP/FN/TN, precision, recall, F1, accuracy, PIC, "
+    "FA, consistency over the last 1/2/3 s), computed as the benchmark computes them. Reads "
+    "whichever of interactive.json, collision.json, obstacle.json and non-interactive.json "
+    "the predictions directory holds, each {scenario: {frame: {actor_id: bool}}}."
+)
+_EPILOG = (
+    "Output: JSON {type: {...}, 'all': {f1, TP, FP, FN, TN}}; rates are fractions in [0, 1]. "
+    "PIC and consistency are null for non-interactive; FA is given for non-interactive only. "
+    "See docs/metrics.md."
+)
+
+
+def run_metrics(args: MetricsArgs) -> dict:
+    """:func:`evaluate_directory` as ``args`` say, with the coverage report under ``--data``; prints the JSON.
+
+    Raises:
+        ValueError: neither ``metadata`` nor ``data``, or ``split`` without ``data``.
+    """
     if args.metadata is None and args.data is None:
-        parser.error("give --metadata DIR (RiskBench metadata) or --data DIR (a generated dataset)")
+        raise ValueError("give --metadata DIR (RiskBench metadata) or --data DIR (a generated dataset)")
     if args.split is not None and args.data is None:
-        parser.error("--split needs --data")
+        raise ValueError("--split needs --data")
     results = evaluate_directory(args.predictions, args.metadata or args.data)
     if args.data is not None:
-        predictions = {t: load_predictions(args.predictions / f"{t}.json") for t in results if t != "all"}
+        predictions = {t: load_predictions(Path(args.predictions) / f"{t}.json") for t in results if t != "all"}
         report = check_coverage(predictions, clip_spans(args.data), args.split)
         for line in report.lines():
-            print(f"{parser.prog}: warning: {line}", file=sys.stderr)
+            print(f"{_PROG}: warning: {line}", file=sys.stderr)
         results["coverage"] = report.summary()
     text = json.dumps(results, indent=2) + "\n"
     if args.out is not None:
         write_text_atomic(args.out, text)
     sys.stdout.write(text)
+    return results
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Command-line entry point; returns 0 and raises on a user error (:func:`~torchrl_riskworld.cli.run_main`)."""
+    parser_kwargs = dict(prog=_PROG, description=_DESCRIPTION, epilog=_EPILOG, formatter_class=argparse.HelpFormatter)
+    run_metrics(parse_dataclass(MetricsArgs, argv, **parser_kwargs))
     return 0
 
 
