@@ -21,13 +21,12 @@ typed here.
 
 from __future__ import annotations
 
-import argparse
 import json
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
-from torchrl_riskworld.cli import add_verbose_flag, run_main
+from torchrl_riskworld.cli import option, parse_dataclass, run_main
 from torchrl_riskworld.data import write_text_atomic
 from torchrl_riskworld.evaluation import metrics_by_split, riskbench_tables
 from torchrl_riskworld.experiments import (
@@ -45,38 +44,24 @@ from torchrl_riskworld.experiments import (
 )
 
 
-@dataclass
+@dataclass(kw_only=True)
 class Args:
-    eval: Path
-    """directory of the evaluation CLI's output (metrics.json)"""
-    analysis: Path | None
-    """directory of the analysis CLI's output (analysis.json, figures/), or None"""
-    ablations: Path | None
-    """directory of examples/ablations.py's output (ablations.json), or None"""
-    calibration: Path | None
-    """directory of the calibration CLI's output (calibration.json, reliability.png), or None"""
-    decision_space: Path | None
-    """directory of the decision-space CLI's output (decision_space.json and its figure), or None"""
-    planning: Path | None
-    """directory of the planning CLI's output (planning.json), or None"""
-    out: Path
-    """the markdown page to write"""
+    """The page's sources and where it goes; every field is a command-line flag (``--field-name``)."""
+
+    eval: Path = option(help="evaluation output directory (metrics.json)")
+    analysis: Path | None = option(None, "analysis output directory (analysis.json, figures/)")
+    ablations: Path | None = option(None, "ablations output directory (ablations.json)")
+    calibration: Path | None = option(
+        None, "calibration output directory (calibration.json, reliability.png)"
+    )
+    decision_space: Path | None = option(None, "decision-space output directory (decision_space.json)")
+    planning: Path | None = option(None, "planning output directory (planning.json)")
+    out: Path = option(Path("results/README.md"), "page to write (default: results/README.md)")
 
 
 def parse_args(argv: list[str] | None = None) -> Args:
-    parser = argparse.ArgumentParser(prog="report.py", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
-    parser.add_argument("--eval", type=Path, required=True, help="evaluation output directory (metrics.json)")
-    parser.add_argument("--analysis", type=Path, default=None, help="analysis output directory (analysis.json, figures/)")
-    parser.add_argument("--ablations", type=Path, default=None, help="ablations output directory (ablations.json)")
-    parser.add_argument("--calibration", type=Path, default=None,
-                        help="calibration output directory (calibration.json, reliability.png)")  # fmt: skip
-    parser.add_argument("--decision-space", type=Path, default=None,
-                        help="decision-space output directory (decision_space.json)")  # fmt: skip
-    parser.add_argument("--planning", type=Path, default=None, help="planning output directory (planning.json)")
-    parser.add_argument("--out", type=Path, default=Path("results/README.md"), help="page to write (default: results/README.md)")
-    add_verbose_flag(parser)
-    return Args(**vars(parser.parse_args(argv)))
+    """:class:`Args` from the command line."""
+    return parse_dataclass(Args, argv, prog="report.py", description=__doc__)
 
 
 def _read(path: Path) -> dict:
@@ -212,12 +197,17 @@ def render(args: Args) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> Path:
-    args = parse_args(argv)
+def write_report(args: Args) -> Path:
+    """Render the page (:func:`render`) and write it to ``args.out``; returns ``args.out``."""
     text = render(args)
     write_text_atomic(args.out, text)
     print(f"wrote {args.out}")
     return args.out
+
+
+def main(argv: list[str] | None = None) -> Path:
+    """Command-line entry point: ``write_report(parse_args(argv))``."""
+    return write_report(parse_args(argv))
 
 
 if __name__ == "__main__":

@@ -20,13 +20,13 @@ mean ± t · sd / √n; a method that does not depend on the seed (a rule) has a
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
-from torchrl_riskworld.cli import add_verbose_flag, run_main
+from torchrl_riskworld.cli import option, parse_dataclass, run_main
 from torchrl_riskworld.data import TEST_SPLITS, write_json_atomic, write_text_atomic
 from torchrl_riskworld.evaluation import metrics_by_split
 
@@ -137,54 +137,59 @@ def brier_table(files: list[str], seconds: tuple[int, ...] = (1, 2, 3)) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="seed_table.py", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument(
-        "--row",
+@dataclass(kw_only=True)
+class Args:
+    """The tables' rows and splits; every field is a command-line flag (``--field-name``)."""
+
+    row: list[list[str]] = option(
+        [],
+        "a row: its label, the method's key in metrics.json, one metrics.json per seed",
         nargs="+",
         action="append",
-        default=[],
         metavar="LABEL METHOD FILE",
-        help="a row: its label, the method's key in metrics.json, one metrics.json per seed",
     )
-    parser.add_argument(
-        "--split", nargs="+", default=list(TEST_SPLITS), help="splits (default: test test_novel)"
-    )
-    parser.add_argument(
-        "--analysis",
+    split: list[str] = option(list(TEST_SPLITS), "splits (default: test test_novel)", nargs="+")
+    analysis: list[str] | None = option(
+        None,
+        "analysis.json per seed (experiments.analysis): the Brier table against persistence",
         nargs="+",
-        default=None,
         metavar="FILE",
-        help="analysis.json per seed (experiments.analysis): the Brier table against persistence",
     )
-    parser.add_argument("--as-split", default="test", help="the split of one-split (flat) metrics.json files")
-    parser.add_argument("--anticipation", action="store_true",
-                        help="add the anticipation columns (recall before the ego's reaction, lead)")  # fmt: skip
-    parser.add_argument(
-        "--out", type=Path, default=None, help="write the tables (markdown) and OUT.json here"
+    as_split: str = option("test", "the split of one-split (flat) metrics.json files")
+    anticipation: bool = option(
+        False, "add the anticipation columns (recall before the ego's reaction, lead)"
     )
-    parser.add_argument("--force", action="store_true", help="replace an existing --out (and its .json)")
-    add_verbose_flag(parser)
-    args = parser.parse_args(argv)
-    if (
-        args.out is not None
-        and not args.force
-        and (args.out.exists() or args.out.with_suffix(".json").exists())
-    ):
-        parser.error(f"{args.out} (or its .json) exists; use --force to replace it")
+    out: Path | None = option(None, "write the tables (markdown) and OUT.json here")
+    force: bool = option(False, "replace an existing --out (and its .json)")
+
+
+def _rows(args: Args) -> list[tuple[str, str, list[str]]]:
+    # (label, method, files) per --row, refusing an earlier --out, a short row and a missing file.
+    out = None if args.out is None else Path(args.out)
+    if out is not None and not args.force and (out.exists() or out.with_suffix(".json").exists()):
+        raise ValueError(f"{out} (or its .json) exists; use --force to replace it")
     rows = []
     for row in args.row:
         if len(row) < 3:
-            parser.error(f"--row needs LABEL METHOD FILE [FILE ...], got {row}")
+            raise ValueError(f"--row needs LABEL METHOD FILE [FILE ...], got {row}")
         missing = [file for file in row[2:] if not Path(file).is_file()]
         if missing:
-            parser.error(f"no such file: {', '.join(missing)}")
+            raise ValueError(f"no such file: {', '.join(missing)}")
         rows.append((row[0], row[1], row[2:]))
-    text, numbers = [], {}
     if not rows and not args.analysis:
-        parser.error("nothing to tabulate: give --row or --analysis")
+        raise ValueError("nothing to tabulate: give --row or --analysis")
+    return rows
+
+
+def seed_tables(args: Args) -> str:
+    """The tables ``args`` ask for, printed and (with ``out``) written with their numbers; returns them.
+
+    Raises:
+        ValueError: ``out`` exists and not ``force``, a row shorter than LABEL METHOD FILE, a missing
+            file, or nothing to tabulate.
+    """
+    rows = _rows(args)
+    text, numbers = [], {}
     for split in args.split if rows else ():
         columns = COLUMNS + ANTICIPATION_COLUMNS if args.anticipation else COLUMNS
         markdown, numbers[split] = table(rows, split, args.as_split, columns)
@@ -199,7 +204,13 @@ def main(argv: list[str] | None = None) -> int:
     print("\n".join(text))
     if args.out is not None:
         write_text_atomic(args.out, "\n".join(text))
-        write_json_atomic(args.out.with_suffix(".json"), numbers)
+        write_json_atomic(Path(args.out).with_suffix(".json"), numbers)
+    return "\n".join(text)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Command-line entry point: :func:`seed_tables` of the command line's :class:`Args`."""
+    seed_tables(parse_dataclass(Args, argv, prog="seed_table.py", description=__doc__))
     return 0
 
 

@@ -88,13 +88,17 @@ def dataclass_parser(
         >>> vars(dataclass_parser(Args, prog="demo").parse_args(["--steps", "5", "--quiet"]))
         {'steps': 5, 'quiet': True}
     """
-    parser = argparse.ArgumentParser(prog=prog, description=description, epilog=epilog, formatter_class=formatter_class)
+    parser = argparse.ArgumentParser(
+        prog=prog, description=description, epilog=epilog, formatter_class=formatter_class
+    )
     add_verbose_flag(parser)
     groups: dict[str, argparse._MutuallyExclusiveGroup] = {}
     for f in dataclasses.fields(cls):
         flag, meta = "--" + f.name.replace("_", "-"), dict(f.metadata)
         group = meta.pop("exclusive", None)
-        target = parser if group is None else groups.setdefault(group, parser.add_mutually_exclusive_group())
+        if group is not None and group not in groups:
+            groups[group] = parser.add_mutually_exclusive_group()
+        target = parser if group is None else groups[group]
         kind = _kind(f.type)
         if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
             meta["required"] = True

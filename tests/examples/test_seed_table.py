@@ -40,7 +40,7 @@ def test_mean_and_interval_over_seeds(tmp_path, capsys):
     # mean 82.0, sd 2.0, t(2) = 4.303: half-width 4.303 * 2 / sqrt(3) = 5.0
     assert "| RiskWorld | 3 | 82.0 ± 5.0 | 82.0 ± 5.0 | 82.0 ± 5.0 | 2.0 ± 0.0 | 82.0 ± 5.0 |" in text
     numbers = json.loads(out.with_suffix(".json").read_text())
-    with pytest.raises(SystemExit):  # an earlier table is never replaced without --force
+    with pytest.raises(ValueError, match="use --force"):  # an earlier table is never replaced without --force
         script.main(["--row", "RiskWorld", "RiskWorld", *files, "--out", str(out)])
     assert script.main(["--row", "RiskWorld", "RiskWorld", *files, "--out", str(out), "--force"]) == 0
     capsys.readouterr()
@@ -53,7 +53,7 @@ def test_mean_and_interval_over_seeds(tmp_path, capsys):
         == 0
     )
     assert "| R | 2 | 83.0 ± 12.7 |" in capsys.readouterr().out
-    with pytest.raises(SystemExit):
+    with pytest.raises(ValueError, match="no such file"):
         script.main(["--row", "RiskWorld", "RiskWorld", str(tmp_path / "missing.json")])
 
 
@@ -70,7 +70,7 @@ def test_brier_against_persistence_over_seeds(tmp_path, capsys):
     assert script.main(["--analysis", *files]) == 0
     # mean 0.22, sd 0.02: half-width 4.303 * 0.02 / sqrt(3) = 0.050; 0.03 below persistence
     assert "| raw | 3 | 0.220 ± 0.050 | 0.250 ± 0.000 | -0.030 ± 0.050 |" in capsys.readouterr().out
-    with pytest.raises(SystemExit):
+    with pytest.raises(ValueError, match="nothing to tabulate"):
         script.main([])
 
 

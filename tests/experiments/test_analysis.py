@@ -190,6 +190,5 @@ def test_cli_writes_analysis_and_figures(trained_setup, tmp_path, capsys):
 
 def test_cli_errors(trained_setup, tmp_path, capsys):
     _, data, _, _, _ = trained_setup
-    with pytest.raises(SystemExit):
+    with pytest.raises(FileNotFoundError, match="missing.pt: no such checkpoint"):
         analysis.main(["--checkpoint", str(tmp_path / "missing.pt"), "--data", str(data), "--out", str(tmp_path)])
-    assert "missing.pt: no such checkpoint" in capsys.readouterr().err

@@ -115,6 +115,5 @@ def test_cli_on_a_trained_checkpoint(rendered_dataset, trained_checkpoint, tmp_p
 
 
 def test_cli_refuses_bad_input(tmp_path, capsys):
-    with pytest.raises(SystemExit):
+    with pytest.raises(FileNotFoundError, match="no such checkpoint"):
         calibration.main(["--checkpoint", str(tmp_path / "missing.pt"), "--data", str(tmp_path)])
-    assert "no such checkpoint" in capsys.readouterr().err

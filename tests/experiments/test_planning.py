@@ -7,6 +7,7 @@ import pytest
 
 from torchrl_riskworld import RiskWorldConfig, keys, make_riskworld
 from torchrl_riskworld.checkpoint import save_checkpoint
+from torchrl_riskworld.cli import run_main
 from torchrl_riskworld.evaluation.baselines import KalmanBaseline, RangeBaseline
 from torchrl_riskworld.experiments.planning import (
     PlanningScenario,
@@ -215,8 +216,8 @@ def test_cli_refuses_bad_input(tmp_path, capsys):
         (["--out", str(tmp_path), "--checkpoint", str(tmp_path / "missing.pt")], "no such file"),
         (["--out", str(tmp_path), "--scenarios", "0"], ">= 1"),
     ):
-        with pytest.raises(SystemExit) as exit_info:
-            main(argv)
+        with pytest.raises(SystemExit) as exit_info:  # as `python -m torchrl_riskworld.experiments.planning` runs it
+            run_main(main, argv)
         assert exit_info.value.code == 2
         assert message in capsys.readouterr().err
 

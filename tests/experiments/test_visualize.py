@@ -7,6 +7,7 @@ from PIL import Image
 from tests.evaluation.rendered_clips import rendered_dummy_dataset
 from torchrl_riskworld import RiskWorldConfig, keys, make_riskworld
 from torchrl_riskworld.checkpoint import model_from_checkpoint
+from torchrl_riskworld.cli import run_main
 from torchrl_riskworld.data.clip import ClipAnnotation
 from torchrl_riskworld.data.clips import ClipDataset, find_clips
 from torchrl_riskworld.data.features import cache_clip_features
@@ -127,8 +128,8 @@ def test_cli_refuses_bad_input(rendered_dataset, tmp_path, capsys):
           "--out", str(tmp_path / "x.gif")], "no such checkpoint"),
     ]  # fmt: skip
     for argv, message in cases:
-        with pytest.raises(SystemExit):
-            visualize.main(argv)
+        with pytest.raises(SystemExit):  # as `python -m torchrl_riskworld.experiments.visualize` runs it
+            run_main(visualize.main, argv)
         assert message in capsys.readouterr().err, message
 
 

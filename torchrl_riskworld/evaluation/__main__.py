@@ -127,7 +127,7 @@ def evaluate(checkpoint, data, *, split: str | None = "test", out=None, **kwargs
 
 
 @dataclass(kw_only=True)
-class EvaluateArgs(ModelArgs, BenchmarkArgs):
+class EvaluateArgs(BenchmarkArgs, ModelArgs):
     """The evaluation's options; every field is a command-line flag (``--field-name``)."""
 
     out: Path | None = option(None, "write predictions and metrics.json here")
@@ -170,8 +170,12 @@ def run_evaluation(args: EvaluateArgs) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Command-line entry point; returns 0, raises on a user error (:func:`~torchrl_riskworld.cli.run_main`)."""
-    run_evaluation(parse_dataclass(EvaluateArgs, argv, prog="python -m torchrl_riskworld.evaluation", description=__doc__))
+    """The command line: its ``Args`` parsed and run; returns 0 (a user error raises: ``cli.run_main``)."""
+    run_evaluation(
+        parse_dataclass(
+            EvaluateArgs, argv, prog="python -m torchrl_riskworld.evaluation", description=__doc__
+        )
+    )
     return 0
 
 

@@ -38,7 +38,7 @@ class ForceArgs:
 
 
 @dataclass(kw_only=True)
-class BenchmarkArgs(DataArgs, ForceArgs):
+class BenchmarkArgs(ForceArgs, DataArgs):
     """What every command reporting Table 2 reads: ``--data``, ``--split``, ``--perception``, ``--force``."""
 
     split: list[str] = option(

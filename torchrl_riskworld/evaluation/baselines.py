@@ -399,7 +399,7 @@ def run_baselines(args: BaselinesArgs) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Command-line entry point; returns 0, raises on a user error (:func:`~torchrl_riskworld.cli.run_main`)."""
+    """The command line: its ``Args`` parsed and run; returns 0 (a user error raises: ``cli.run_main``)."""
     description = "Fit Table 2's baselines on train / val, score them like RiskBench on the test splits."
     run_baselines(
         parse_dataclass(

@@ -659,7 +659,9 @@ def run_metrics(args: MetricsArgs) -> dict:
         raise ValueError("--split needs --data")
     results = evaluate_directory(args.predictions, args.metadata or args.data)
     if args.data is not None:
-        predictions = {t: load_predictions(Path(args.predictions) / f"{t}.json") for t in results if t != "all"}
+        predictions = {
+            t: load_predictions(Path(args.predictions) / f"{t}.json") for t in results if t != "all"
+        }
         report = check_coverage(predictions, clip_spans(args.data), args.split)
         for line in report.lines():
             print(f"{_PROG}: warning: {line}", file=sys.stderr)
@@ -672,8 +674,10 @@ def run_metrics(args: MetricsArgs) -> dict:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Command-line entry point; returns 0 and raises on a user error (:func:`~torchrl_riskworld.cli.run_main`)."""
-    parser_kwargs = dict(prog=_PROG, description=_DESCRIPTION, epilog=_EPILOG, formatter_class=argparse.HelpFormatter)
+    """The command line: its ``Args`` parsed and run; returns 0 (a user error raises: ``cli.run_main``)."""
+    parser_kwargs = dict(
+        prog=_PROG, description=_DESCRIPTION, epilog=_EPILOG, formatter_class=argparse.HelpFormatter
+    )
     run_metrics(parse_dataclass(MetricsArgs, argv, **parser_kwargs))
     return 0
 

@@ -18,11 +18,11 @@ Examples:
 
 from __future__ import annotations
 
-import argparse
 import math
 import os
 import sys
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -30,11 +30,12 @@ from torch import Tensor
 
 from torchrl_riskworld import keys
 from torchrl_riskworld.checkpoint import model_from_checkpoint, resolve_features
-from torchrl_riskworld.cli import add_verbose_flag, refuse_existing, run_main
+from torchrl_riskworld.cli import option, parse_dataclass, refuse_existing, run_main
 from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.clip import TEST_SPLITS, load_clip
 from torchrl_riskworld.data.clips import ClipDataset
 from torchrl_riskworld.data.labels import temporal_risk_curve
+from torchrl_riskworld.evaluation.arguments import DataArgs, FigureArgs, ForceArgs, ModelArgs
 from torchrl_riskworld.evaluation.baselines import BASELINES, clip_directories, predict
 from torchrl_riskworld.evaluation.metrics import (
     FPS,
@@ -457,33 +458,48 @@ def analyse(
     return results
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m torchrl_riskworld.experiments.analysis", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
-    parser.add_argument("--checkpoint", type=Path, required=True, help="checkpoint (best.pt) of the training script")
-    parser.add_argument("--data", type=Path, required=True, help="dataset directory (clips/ and metadata)")
-    parser.add_argument("--split", default="test", choices=["train", *TEST_SPLITS], help="split reported (default: test)")
-    parser.add_argument("--val-split", default="val", choices=["train", "val"],
-                        help="split of the threshold sweep, where η is chosen (default: val)")  # fmt: skip
-    parser.add_argument("--out", type=Path, required=True, help="writes OUT/analysis.json and OUT/figures/*.png")
-    parser.add_argument("--force", action="store_true", help="write into a non-empty --out (replacing its results)")
-    parser.add_argument("--batch-size", type=int, default=256, help="windows per forward (default 256)")
-    parser.add_argument("--features", default="auto", help="feature-cache tag ('auto': the checkpoint's; 'none')")
-    parser.add_argument("--no-figures", action="store_true", help="numbers only (no matplotlib)")
-    parser.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True, help="tqdm bars")
-    add_verbose_flag(parser)
-    args = parser.parse_args(argv)
+@dataclass(kw_only=True)
+class AnalysisArgs(FigureArgs, ForceArgs, DataArgs, ModelArgs):
+    """The analysis command's options; every field is a command-line flag (``--field-name``)."""
+
+    split: str = option("test", "split reported (default: test)", choices=["train", *TEST_SPLITS])
+    val_split: str = option(
+        "val", "split of the threshold sweep, where η is chosen (default: val)", choices=["train", "val"]
+    )
+    out: Path = option(help="writes OUT/analysis.json and OUT/figures/*.png")
+
+
+def run_analysis(args: AnalysisArgs) -> dict:
+    """:func:`analyse` as ``args`` say, its summary printed; returns its results.
+
+    Raises:
+        ValueError: ``batch_size`` below 1. FileNotFoundError: no such checkpoint. FileExistsError:
+            ``out`` holds results and not ``force``.
+    """
     if args.batch_size < 1:
-        parser.error(f"--batch-size must be >= 1, got {args.batch_size}")
-    if not args.checkpoint.is_file():
-        parser.error(f"{args.checkpoint}: no such checkpoint")
+        raise ValueError(f"--batch-size must be >= 1, got {args.batch_size}")
+    args.check_checkpoint()
     refuse_existing(args.out, force=args.force)
-    features = None if args.features == "none" else args.features
-    results = analyse(args.checkpoint, args.data, split=args.split,
-                      val_split=args.val_split, out=args.out, batch_size=args.batch_size, features=features,
-                      figures=not args.no_figures, progress=args.progress)  # fmt: skip
+    results = analyse(
+        args.checkpoint,
+        args.data,
+        split=args.split,
+        val_split=args.val_split,
+        out=args.out,
+        batch_size=args.batch_size,
+        features=args.feature_tag(),
+        figures=args.figures,
+        progress=args.progress,
+    )
     print(analysis_summary(results))
-    print(f"\nanalysis: {args.out / 'analysis.json'}")
+    print(f"\nanalysis: {Path(args.out) / 'analysis.json'}")
+    return results
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The command line: its ``Args`` parsed and run; returns 0 (a user error raises: ``cli.run_main``)."""
+    prog = "python -m torchrl_riskworld.experiments.analysis"
+    run_analysis(parse_dataclass(AnalysisArgs, argv, prog=prog, description=__doc__))
     return 0
 
 

@@ -26,11 +26,11 @@ wrong decisions?). Writes ``OUT/calibration.json`` and ``OUT/reliability.png``.
 
 from __future__ import annotations
 
-import argparse
 import math
 import os
 import sys
 from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -45,10 +45,11 @@ from torchrl_riskworld.checkpoint import (
     resolve_features,
     update_extra,
 )
-from torchrl_riskworld.cli import add_verbose_flag, refuse_existing, run_main
+from torchrl_riskworld.cli import option, parse_dataclass, refuse_existing, run_main
 from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.clip import SPLITS
 from torchrl_riskworld.data.clips import ClipDataset
+from torchrl_riskworld.evaluation.arguments import DataArgs, FigureArgs, ForceArgs, ModelArgs
 from torchrl_riskworld.evaluation.metrics import brier_score
 from torchrl_riskworld.evaluation.predict import candidate_scores  # moved; importable here too (deprecated)
 from torchrl_riskworld.experiments.figures import new_figure, save_figure
@@ -326,49 +327,70 @@ def summary(results: Mapping) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m torchrl_riskworld.experiments.calibration", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
-    parser.add_argument("--checkpoint", type=Path, required=True, help="checkpoint (best.pt) of the training script")
-    parser.add_argument("--data", type=Path, required=True, help="dataset directory (clips/ and metadata)")
-    parser.add_argument("--split", default="test", choices=SPLITS, help="split reported (default test)")
-    parser.add_argument("--val-split", default="val", choices=["train", "val", "none"],
-                        help="split the temperature is fitted on ('none': no temperature; default val)")  # fmt: skip
-    parser.add_argument("--write-temperature", action="store_true",
-                        help="store the fitted temperature in the checkpoint (extra['temperature'])")  # fmt: skip
-    parser.add_argument("--num-samples", type=int, default=0,
-                        help="sampled rollouts per window for the uncertainty analysis (default 0: none)")  # fmt: skip
-    parser.add_argument("--seed", type=int, default=0, help="seed of the sampled rollouts (default 0)")
-    parser.add_argument("--bins", type=int, default=NUM_BINS, help=f"reliability bins (default {NUM_BINS})")
-    parser.add_argument("--out", type=Path, default=None, help="writes OUT/calibration.json and OUT/reliability.png")
-    parser.add_argument("--force", action="store_true", help="write into a non-empty --out (replacing its results)")
-    parser.add_argument("--batch-size", type=int, default=256, help="windows per forward (default 256)")
-    parser.add_argument("--features", default="auto", help="feature-cache tag ('auto': the checkpoint's; 'none')")
-    parser.add_argument("--no-figures", action="store_true", help="numbers only (no matplotlib)")
-    parser.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True, help="tqdm bars")
-    add_verbose_flag(parser)
-    args = parser.parse_args(argv)
-    if not args.checkpoint.is_file():
-        parser.error(f"{args.checkpoint}: no such checkpoint")
+@dataclass(kw_only=True)
+class CalibrationArgs(FigureArgs, ForceArgs, DataArgs, ModelArgs):
+    """The calibration command's options; every field is a command-line flag (``--field-name``)."""
+
+    split: str = option("test", "split reported (default test)", choices=SPLITS)
+    val_split: str = option(
+        "val",
+        "split the temperature is fitted on ('none': no temperature; default val)",
+        choices=["train", "val", "none"],
+    )
+    write_temperature: bool = option(
+        False, "store the fitted temperature in the checkpoint (extra['temperature'])"
+    )
+    num_samples: int = option(0, "sampled rollouts per window for the uncertainty analysis (default 0: none)")
+    seed: int = option(0, "seed of the sampled rollouts (default 0)")
+    bins: int = option(NUM_BINS, f"reliability bins (default {NUM_BINS})")
+    out: Path | None = option(None, "writes OUT/calibration.json and OUT/reliability.png")
+
+
+def run_calibration(args: CalibrationArgs) -> dict:
+    """:func:`calibrate` as ``args`` say, its summary printed; returns its results.
+
+    Raises:
+        FileNotFoundError: no such checkpoint. ValueError: a count too small, or ``write_temperature``
+            without a ``val_split``. FileExistsError: ``out`` holds results and not ``force``.
+    """
+    args.check_checkpoint()
     for name in ("num_samples", "bins", "batch_size"):
         if getattr(args, name) < (0 if name == "num_samples" else 1):
-            parser.error(f"--{name.replace('_', '-')} is too small: {getattr(args, name)}")
+            raise ValueError(f"--{name.replace('_', '-')} is too small: {getattr(args, name)}")
     val_split = None if args.val_split == "none" else args.val_split
     if args.write_temperature and val_split is None:
-        parser.error("--write-temperature needs a --val-split to fit it on")
+        raise ValueError("--write-temperature needs a --val-split to fit it on")
     refuse_existing(args.out, force=args.force)
-    results = calibrate(args.checkpoint, args.data, split=args.split, val_split=val_split,
-                        write_temperature=args.write_temperature, num_samples=args.num_samples, seed=args.seed,
-                        out=args.out,
-                        batch_size=args.batch_size, features=None if args.features == "none" else args.features,
-                        num_bins=args.bins, figures=not args.no_figures, progress=args.progress)  # fmt: skip
+    results = calibrate(
+        args.checkpoint,
+        args.data,
+        split=args.split,
+        val_split=val_split,
+        write_temperature=args.write_temperature,
+        num_samples=args.num_samples,
+        seed=args.seed,
+        out=args.out,
+        batch_size=args.batch_size,
+        features=args.feature_tag(),
+        num_bins=args.bins,
+        figures=args.figures,
+        progress=args.progress,
+    )
     print(summary(results))
     if results["temperature_fit"] is not None:
         fit = results["temperature_fit"]
-        print(f"\ntemperature T = {fit['temperature']:.3f} (fitted on {fit['split']}: NLL {fit['val_nll_before']:.4f} "
-              f"-> {fit['val_nll_after']:.4f}){'; stored in the checkpoint' if args.write_temperature else ''}")  # fmt: skip
+        stored = "; stored in the checkpoint" if args.write_temperature else ""
+        nll = f"NLL {fit['val_nll_before']:.4f} -> {fit['val_nll_after']:.4f}"
+        print(f"\ntemperature T = {fit['temperature']:.3f} (fitted on {fit['split']}: {nll}){stored}")
     if args.out is not None:
-        print(f"calibration: {args.out / 'calibration.json'}")
+        print(f"calibration: {Path(args.out) / 'calibration.json'}")
+    return results
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The command line: its ``Args`` parsed and run; returns 0 (a user error raises: ``cli.run_main``)."""
+    prog = "python -m torchrl_riskworld.experiments.calibration"
+    run_calibration(parse_dataclass(CalibrationArgs, argv, prog=prog, description=__doc__))
     return 0
 
 

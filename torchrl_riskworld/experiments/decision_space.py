@@ -20,10 +20,10 @@ Writes ``OUT/decision_space.json`` and ``OUT/decision_space.png``.
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -31,10 +31,11 @@ from torch import Tensor
 
 from torchrl_riskworld import keys
 from torchrl_riskworld.checkpoint import model_from_checkpoint, resolve_features
-from torchrl_riskworld.cli import add_verbose_flag, refuse_existing, run_main
+from torchrl_riskworld.cli import option, parse_dataclass, refuse_existing, run_main
 from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.clip import SPLITS
 from torchrl_riskworld.data.clips import ClipDataset
+from torchrl_riskworld.evaluation.arguments import DataArgs, FigureArgs, ForceArgs, ModelArgs
 from torchrl_riskworld.evaluation.predict import model_outputs
 from torchrl_riskworld.experiments.figures import new_figure, save_figure
 
@@ -222,38 +223,57 @@ def decision_space(
     return results
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m torchrl_riskworld.experiments.decision_space", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
-    parser.add_argument("--checkpoint", type=Path, required=True, help="checkpoint (best.pt) of the training script")
-    parser.add_argument("--data", type=Path, required=True, help="dataset directory (clips/ and metadata)")
-    parser.add_argument("--split", default="test", choices=SPLITS, help="default: test")
-    parser.add_argument("--points", type=int, default=NUM_POINTS, help=f"balanced points (default {NUM_POINTS})")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the sampling and of t-SNE (default 0)")
-    parser.add_argument("--perplexity", type=float, default=30.0, help="t-SNE perplexity (default 30)")
-    parser.add_argument("--out", type=Path, default=None, help="writes OUT/decision_space.json and .png")
-    parser.add_argument("--force", action="store_true", help="write into a non-empty --out (replacing its results)")
-    parser.add_argument("--batch-size", type=int, default=256, help="windows per forward (default 256)")
-    parser.add_argument("--features", default="auto", help="feature-cache tag ('auto': the checkpoint's; 'none')")
-    parser.add_argument("--no-figures", action="store_true", help="numbers only (no matplotlib)")
-    parser.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True, help="tqdm bars")
-    add_verbose_flag(parser)
-    args = parser.parse_args(argv)
-    if not args.checkpoint.is_file():
-        parser.error(f"{args.checkpoint}: no such checkpoint")
+@dataclass(kw_only=True)
+class DecisionSpaceArgs(FigureArgs, ForceArgs, DataArgs, ModelArgs):
+    """The decision-space command's options; every field is a command-line flag (``--field-name``)."""
+
+    split: str = option("test", "default: test", choices=SPLITS)
+    points: int = option(NUM_POINTS, f"balanced points (default {NUM_POINTS})")
+    seed: int = option(0, "seed of the sampling and of t-SNE (default 0)")
+    perplexity: float = option(30.0, "t-SNE perplexity (default 30)")
+    out: Path | None = option(None, "writes OUT/decision_space.json and .png")
+
+
+def run_decision_space(args: DecisionSpaceArgs) -> dict:
+    """:func:`decision_space` as ``args`` say, its silhouettes printed; returns its results.
+
+    Raises:
+        FileNotFoundError: no such checkpoint. ValueError: ``points`` below 4, ``batch_size`` below 1 or
+            ``perplexity`` not > 0. FileExistsError: ``out`` holds results and not ``force``.
+    """
+    args.check_checkpoint()
     if args.points < 4 or args.batch_size < 1 or args.perplexity <= 0:
-        parser.error("--points must be >= 4, --batch-size >= 1 and --perplexity > 0")
+        raise ValueError("--points must be >= 4, --batch-size >= 1 and --perplexity > 0")
     refuse_existing(args.out, force=args.force)
-    results = decision_space(args.checkpoint, args.data, split=args.split, num_points=args.points, seed=args.seed,
-                             perplexity=args.perplexity, out=args.out, batch_size=args.batch_size,
-                             features=None if args.features == "none" else args.features,
-                             figures=not args.no_figures, progress=args.progress)  # fmt: skip
-    print(f"{results['points']} points ({results['sources']} risk sources of {results['available']['sources']}, "
-          f"{results['non_risk']} hard non-risk of {results['available']['non_risk']}) on {args.split}: "
-          f"silhouette {results['silhouette_tsne']:.3f} on the t-SNE embedding, "
-          f"{results['silhouette_state']:.3f} on the pooled states")  # fmt: skip
+    results = decision_space(
+        args.checkpoint,
+        args.data,
+        split=args.split,
+        num_points=args.points,
+        seed=args.seed,
+        perplexity=args.perplexity,
+        out=args.out,
+        batch_size=args.batch_size,
+        features=args.feature_tag(),
+        figures=args.figures,
+        progress=args.progress,
+    )
+    print(
+        f"{results['points']} points ({results['sources']} risk sources of "
+        f"{results['available']['sources']}, {results['non_risk']} hard non-risk of "
+        f"{results['available']['non_risk']}) on {args.split}: "
+        f"silhouette {results['silhouette_tsne']:.3f} on the t-SNE embedding, "
+        f"{results['silhouette_state']:.3f} on the pooled states"
+    )
     if args.out is not None:
-        print(f"decision space: {args.out / 'decision_space.json'}")
+        print(f"decision space: {Path(args.out) / 'decision_space.json'}")
+    return results
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The command line: its ``Args`` parsed and run; returns 0 (a user error raises: ``cli.run_main``)."""
+    prog = "python -m torchrl_riskworld.experiments.decision_space"
+    run_decision_space(parse_dataclass(DecisionSpaceArgs, argv, prog=prog, description=__doc__))
     return 0
 
 

@@ -19,8 +19,8 @@ import numpy as np
 import torch
 
 from torchrl_riskworld import keys
-from torchrl_riskworld.checkpoint import CheckpointError, model_from_checkpoint
-from torchrl_riskworld.cli import add_verbose_flag, refuse_existing, run_main
+from torchrl_riskworld.checkpoint import model_from_checkpoint
+from torchrl_riskworld.cli import dataclass_argv, option, parse_dataclass, refuse_existing, run_main
 from torchrl_riskworld.data.atomic import write_json_atomic, write_text_atomic
 from torchrl_riskworld.data.clip import TEST_SPLITS, ClipAnnotation
 from torchrl_riskworld.data.clips import observation_windows
@@ -32,6 +32,7 @@ from torchrl_riskworld.data.scenarios.episode import (
     open_scene,
 )
 from torchrl_riskworld.data.scenarios.roads import Layout, layouts_in
+from torchrl_riskworld.evaluation.arguments import ForceArgs, ProgressArgs
 from torchrl_riskworld.evaluation.baselines import KalmanBaseline, RandomBaseline, RangeBaseline
 from torchrl_riskworld.geometry import box_gap
 from torchrl_riskworld.runtime import intra_op_threads
@@ -444,77 +445,131 @@ def planning_table(summary: dict[str, dict], types: Sequence[str] = PLANNING_TYP
 # --------------------------------------------------------------------------------------------
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="python -m torchrl_riskworld.experiments.planning",
-        description="Planning-aware evaluation (the paper's Table 4): the ego's IDM/MOBIL planner perceives only "
-        "the objects a method selects; Influenced Ratio and Collision Rate on the generator's test scenarios.",
-        epilog="Methods: " + ", ".join(f"{k} = {v}" for k, v in METHOD_LABELS.items())
-        + ". 'full' is always run (IR's reference). See docs/planning.md.",
-    )  # fmt: skip
-    parser.add_argument("--checkpoint", type=Path, default=None,
-                        help="RiskWorld checkpoint (best.pt); without it the 'riskworld' method is skipped")
-    parser.add_argument("--scenarios", type=int, default=20, help="test scenarios per type (default 20)")
-    parser.add_argument("--seed", type=int, default=0, help="the generator's dataset seed (default 0)")
-    parser.add_argument("--split", default="test", choices=list(TEST_SPLITS),
-                        help="the generator's test split to draw the scenes from (default test; test_novel: "
-                        "the held-out families and ranges)")  # fmt: skip
-    parser.add_argument("--out", type=Path, required=True, help="writes planning.json and planning.md here")
-    parser.add_argument("--force", action="store_true", help="write into a non-empty --out (replacing its results)")
-    parser.add_argument("--methods", nargs="+", default=None, choices=list(METHOD_LABELS),
-                        help=f"default: {' '.join(DEFAULT_METHODS)} (riskworld only with --checkpoint)")
-    parser.add_argument("--types", nargs="+", default=list(PLANNING_TYPES), choices=list(PLANNING_TYPES),
-                        help="scenario types (default: interactive obstacle)")
-    parser.add_argument("--ego-lane-changes", default="recipe", choices=["recipe", "off"],
-                        help="recipe (default): the generator's IDM/MOBIL ego, lane changes where its recipe "
-                        "allows them; off: IDM only, the ego keeps its lane")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bars")  # fmt: skip
-    add_verbose_flag(parser)
-    args = parser.parse_args(argv)
+_PROG = "python -m torchrl_riskworld.experiments.planning"
+
+
+@dataclass(kw_only=True)
+class PlanningArgs(ForceArgs, ProgressArgs):
+    """The planning study's options; every field is a command-line flag (``--field-name``)."""
+
+    checkpoint: Path | None = option(
+        None, "RiskWorld checkpoint (best.pt); without it the 'riskworld' method is skipped"
+    )
+    scenarios: int = option(20, "test scenarios per type (default 20)")
+    seed: int = option(0, "the generator's dataset seed (default 0)")
+    split: str = option(
+        "test",
+        "the generator's test split to draw the scenes from (default test; test_novel: the held-out families "
+        "and ranges)",
+        choices=list(TEST_SPLITS),
+    )
+    out: Path = option(help="writes planning.json and planning.md here")
+    methods: list[str] | None = option(
+        None,
+        f"default: {' '.join(DEFAULT_METHODS)} (riskworld only with --checkpoint)",
+        nargs="+",
+        choices=list(METHOD_LABELS),
+    )
+    types: list[str] = option(
+        list(PLANNING_TYPES),
+        "scenario types (default: interactive obstacle)",
+        nargs="+",
+        choices=list(PLANNING_TYPES),
+    )
+    ego_lane_changes: str = option(
+        "recipe",
+        "recipe (default): the generator's IDM/MOBIL ego, lane changes where its recipe allows them; "
+        "off: IDM only, the ego keeps its lane",
+        choices=["recipe", "off"],
+    )
+
+
+def _planning_methods(args: PlanningArgs) -> list[str]:
+    # The methods run, in METHOD_LABELS' order, 'full' always (IR's reference); riskworld needs a checkpoint.
     if args.scenarios < 1:
-        parser.error(f"--scenarios must be >= 1, got {args.scenarios}")
-    if args.checkpoint is not None and not args.checkpoint.is_file():
-        parser.error(f"--checkpoint {args.checkpoint}: no such file")
-    refuse_existing(args.out, force=args.force)
+        raise ValueError(f"--scenarios must be >= 1, got {args.scenarios}")
+    if args.checkpoint is not None and not Path(args.checkpoint).is_file():
+        raise FileNotFoundError(f"--checkpoint {args.checkpoint}: no such file")
     requested = args.methods
     if requested is None:
         requested = [m for m in DEFAULT_METHODS if m != "riskworld" or args.checkpoint is not None]
         if args.checkpoint is None:
             print("no --checkpoint: RiskWorld is skipped", file=sys.stderr)
     elif "riskworld" in requested and args.checkpoint is None:
-        parser.error("method 'riskworld' needs --checkpoint")
-    methods = [m for m in METHOD_LABELS if m == REFERENCE or m in requested]
-    try:
-        selectors = make_selectors(methods, args.checkpoint)
-    except (ValueError, CheckpointError) as error:
-        parser.error(str(error))
+        raise ValueError("method 'riskworld' needs --checkpoint")
+    return [m for m in METHOD_LABELS if m == REFERENCE or m in requested]
 
-    progress = not args.no_progress
+
+def run_planning(args: PlanningArgs, *, command: str | None = None) -> dict:
+    """The planning study as ``args`` say: writes ``OUT/planning.json`` and ``planning.md``, prints the table.
+
+    ``command`` heads ``planning.md`` (default: the command line that gives ``args``). Returns what
+    ``planning.json`` holds.
+
+    Raises:
+        ValueError: ``scenarios`` below 1, or ``riskworld`` without a checkpoint. FileNotFoundError: no
+            such checkpoint. FileExistsError: ``out`` holds results and not ``force``.
+    """
+    methods = _planning_methods(args)
+    refuse_existing(args.out, force=args.force)
+    selectors = make_selectors(methods, args.checkpoint)  # CheckpointError: a ValueError, one line
     scenarios: dict[str, list[PlanningScenario]] = {}
     skipped: list[str] = []
     for scenario_type in args.types:
-        scenarios[scenario_type] = planning_scenarios(scenario_type, args.scenarios, args.seed, split=args.split,
-                                                      on_skip=skipped.append, progress=progress)  # fmt: skip
-    runs = evaluate_planning(scenarios, selectors, ego_lane_changes=args.ego_lane_changes == "recipe",
-                             progress=progress)  # fmt: skip
+        scenarios[scenario_type] = planning_scenarios(
+            scenario_type,
+            args.scenarios,
+            args.seed,
+            split=args.split,
+            on_skip=skipped.append,
+            progress=args.progress,
+        )
+    runs = evaluate_planning(
+        scenarios, selectors, ego_lane_changes=args.ego_lane_changes == "recipe", progress=args.progress
+    )
     summary = summarize(runs)
     table = planning_table(summary, args.types)
-    command = "python -m torchrl_riskworld.experiments.planning " + " ".join(
-        argv if argv is not None else sys.argv[1:])
-    write_json_atomic(args.out / "planning.json", {
-        "settings": {"scenarios": args.scenarios, "seed": args.seed, "split": args.split, "types": args.types,
-                     "methods": methods,
-                     "ego_lane_changes": args.ego_lane_changes,
-                     "checkpoint": None if args.checkpoint is None else str(args.checkpoint)},
-        "scenarios": {t: [{"name": s.name, "layout_id": s.layout.layout_id, "scene_seed": s.scene_seed} for s in ss]
-                      for t, ss in scenarios.items()},
+    settings = {
+        "scenarios": args.scenarios,
+        "seed": args.seed,
+        "split": args.split,
+        "types": args.types,
+        "methods": methods,
+        "ego_lane_changes": args.ego_lane_changes,
+        "checkpoint": None if args.checkpoint is None else str(args.checkpoint),
+    }
+    result = {
+        "settings": settings,
+        "scenarios": {
+            t: [{"name": s.name, "layout_id": s.layout.layout_id, "scene_seed": s.scene_seed} for s in ss]
+            for t, ss in scenarios.items()
+        },
         "skipped": skipped,
         "runs": {m: {t: [asdict(r) for r in rs] for t, rs in by_type.items()} for m, by_type in runs.items()},
         "summary": summary,
-    })  # fmt: skip
-    write_text_atomic(args.out / "planning.md", f"`{command}`\n\n{table}\n")
+    }
+    out = Path(args.out)
+    write_json_atomic(out / "planning.json", result)
+    command = f"{_PROG} {' '.join(dataclass_argv(args))}" if command is None else command
+    write_text_atomic(out / "planning.md", f"`{command}`\n\n{table}\n")
     print(table)
-    print(f"\nwritten: {args.out / 'planning.json'}, {args.out / 'planning.md'}")
+    print(f"\nwritten: {out / 'planning.json'}, {out / 'planning.md'}")
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The command line: its ``Args`` parsed and run; returns 0 (a user error raises: ``cli.run_main``)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    description = (
+        "Planning-aware evaluation (the paper's Table 4): the ego's IDM/MOBIL planner perceives only the "
+        "objects a method selects; Influenced Ratio and Collision Rate on the generator's test scenarios."
+    )
+    labels = ", ".join(f"{k} = {v}" for k, v in METHOD_LABELS.items())
+    epilog = f"Methods: {labels}. 'full' is always run (IR's reference). See docs/planning.md."
+    parser_kwargs = dict(
+        prog=_PROG, description=description, epilog=epilog, formatter_class=argparse.HelpFormatter
+    )
+    run_planning(parse_dataclass(PlanningArgs, argv, **parser_kwargs), command=f"{_PROG} {' '.join(argv)}")
     return 0
 
 

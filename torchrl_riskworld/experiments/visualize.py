@@ -29,7 +29,6 @@ matplotlib (``Figure`` API, no pyplot) is imported inside the functions; an MP4 
 
 from __future__ import annotations
 
-import argparse
 import math
 import os
 import sys
@@ -42,10 +41,11 @@ from torch import Tensor
 
 from torchrl_riskworld import keys
 from torchrl_riskworld.checkpoint import model_from_checkpoint, resolve_features
-from torchrl_riskworld.cli import add_verbose_flag, run_main
+from torchrl_riskworld.cli import option, parse_dataclass, run_main
 from torchrl_riskworld.data.clip import SPLITS, ClipAnnotation, find_clips, has_frames, load_clip, load_frames
 from torchrl_riskworld.data.clips import observation_windows
 from torchrl_riskworld.data.feature_cache import load_features
+from torchrl_riskworld.evaluation.arguments import DataArgs, ModelArgs, ProgressArgs
 from torchrl_riskworld.experiments.figures import figure_class
 from torchrl_riskworld.geometry import rotate
 
@@ -513,61 +513,91 @@ def panel_clips(data: str | os.PathLike, split: str | None = "test") -> list[Pat
     return [chosen[t] for t in PANEL_TYPES]
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m torchrl_riskworld.experiments.visualize", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
-    parser.add_argument("--checkpoint", type=Path, required=True, help="checkpoint (best.pt) of the training script")
-    parser.add_argument("--data", type=Path, required=True, help="dataset directory with rendered clips")
-    parser.add_argument("--clip", action="append", default=[], metavar="NAME",
-                        help="clip name (annotation name or directory); with --panel repeat it (default: the first "
-                        "rendered interactive, obstacle and collision clips of --split)")  # fmt: skip
-    parser.add_argument("--out", type=Path, required=True, help=".gif / .mp4 (animation) or .png (--panel, --future)")
-    mode = parser.add_mutually_exclusive_group()
-    mode.add_argument("--panel", action="store_true", help="a PNG panel of several clips (the paper's Figure 5)")
-    mode.add_argument("--future", action="store_true", help="a PNG of the decoded trajectories of the top candidates")
-    parser.add_argument("--split", default="test", choices=SPLITS,
-                        help="split the --panel clips are picked from when no --clip is given (default test)")  # fmt: skip
-    parser.add_argument("--frame", type=int, default=None, help="displayed clip frame number (--panel, --future)")
-    parser.add_argument("--offset", type=float, default=-1.0,
-                        help="displayed frame as seconds from the critical frame (default -1.0)")  # fmt: skip
-    parser.add_argument("--top-k", type=int, default=3, help="trajectories drawn by --future (default 3)")
-    parser.add_argument("--stride", type=int, default=1, help="animation: every STRIDE-th frame (default 1)")
-    parser.add_argument("--fps", type=float, default=None, help="animation playback fps (default: real time)")
-    parser.add_argument("--dpi", type=int, default=100, help="pixels per inch (default 100)")
-    parser.add_argument("--features", default="auto", help="feature-cache tag ('auto': the checkpoint's; 'none')")
-    parser.add_argument("--batch-size", type=int, default=256, help="windows per forward (default 256)")
-    parser.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True, help="tqdm bar")
-    add_verbose_flag(parser)
-    args = parser.parse_args(argv)
-    if not args.checkpoint.is_file():
-        parser.error(f"{args.checkpoint}: no such checkpoint")
-    suffix = args.out.suffix.lower()
+@dataclass(kw_only=True)
+class VisualizeArgs(ProgressArgs, DataArgs, ModelArgs):
+    """The visualisation's options; every field is a command-line flag (``--field-name``)."""
+
+    clip: list[str] = option(
+        [],
+        "clip name (annotation name or directory); with --panel repeat it (default: the first rendered "
+        "interactive, obstacle and collision clips of --split)",
+        action="append",
+        metavar="NAME",
+    )
+    out: Path = option(help=".gif / .mp4 (animation) or .png (--panel, --future)")
+    panel: bool = option(
+        False, "a PNG panel of several clips (the paper's Figure 5)", action="store_true", exclusive="mode"
+    )
+    future: bool = option(
+        False,
+        "a PNG of the decoded trajectories of the top candidates",
+        action="store_true",
+        exclusive="mode",
+    )
+    split: str = option(
+        "test",
+        "split the --panel clips are picked from when no --clip is given (default test)",
+        choices=SPLITS,
+    )
+    frame: int | None = option(None, "displayed clip frame number (--panel, --future)")
+    offset: float = option(-1.0, "displayed frame as seconds from the critical frame (default -1.0)")
+    top_k: int = option(3, "trajectories drawn by --future (default 3)")
+    stride: int = option(1, "animation: every STRIDE-th frame (default 1)")
+    fps: float | None = option(None, "animation playback fps (default: real time)")
+    dpi: int = option(100, "pixels per inch (default 100)")
+
+
+def _check_output(args: VisualizeArgs) -> None:
+    # Refuse an output the mode cannot write, before the model is read.
+    suffix = Path(args.out).suffix.lower()
+    if args.panel and args.future:
+        raise ValueError("argument --future: not allowed with argument --panel")
     if (args.panel or args.future) and suffix != ".png":
-        parser.error("--panel and --future write a .png")
+        raise ValueError("--panel and --future write a .png")
     if not (args.panel or args.future) and suffix not in (".gif", ".mp4"):
-        parser.error("an animation is a .gif or an .mp4 (or pass --panel / --future for a .png)")
+        raise ValueError("an animation is a .gif or an .mp4 (or pass --panel / --future for a .png)")
     if suffix == ".mp4" and not (args.panel or args.future):
         figure_class()  # a clear message without matplotlib
         from matplotlib.animation import writers
 
         if not writers.is_available("ffmpeg"):
-            parser.error("writing an MP4 needs ffmpeg on the PATH; write a .gif instead")
+            raise ValueError("writing an MP4 needs ffmpeg on the PATH; write a .gif instead")
     if not args.panel and len(args.clip) != 1:
-        parser.error("give exactly one --clip (several only with --panel)")
+        raise ValueError("give exactly one --clip (several only with --panel)")
     if args.stride < 1 or args.top_k < 1 or args.dpi < 1:
-        parser.error("--stride, --top-k and --dpi must be >= 1")
-    try:
-        directories = [find_clip(args.data, name) for name in args.clip] if args.clip else panel_clips(args.data,
-                                                                                                       args.split)
-    except ValueError as error:
-        parser.error(str(error))
+        raise ValueError("--stride, --top-k and --dpi must be >= 1")
+
+
+def _clip_directories(args: VisualizeArgs) -> list[Path]:
+    # The clips drawn: those named, else the panel's; each must hold rendered frames.
+    directories = (
+        [find_clip(args.data, name) for name in args.clip]
+        if args.clip
+        else panel_clips(args.data, args.split)
+    )
     for directory in directories:
         if not has_frames(directory):
-            parser.error(f"{directory}: the clip has no rendered frames (generate with --render)")
+            raise ValueError(f"{directory}: the clip has no rendered frames (generate with --render)")
+    return directories
+
+
+def run_visualize(args: VisualizeArgs) -> Path:
+    """Draw the clips ``args`` name (an animation, a ``panel`` or a ``future``); returns the file written.
+
+    Raises:
+        FileNotFoundError: no such checkpoint. ValueError: an output the mode cannot write, a count
+            below 1, no such clip, a clip without rendered frames.
+    """
+    args.check_checkpoint()
+    _check_output(args)
+    directories = _clip_directories(args)
     model, cfg, eta = model_from_checkpoint(args.checkpoint)
-    features = resolve_features(args.checkpoint, cfg, None if args.features == "none" else args.features)
-    clips = [score_clip(model, d, history_len=cfg.history_len, max_objects=cfg.max_objects, threshold=eta,
-                        features=features, batch_size=args.batch_size) for d in directories]  # fmt: skip
+    features = resolve_features(args.checkpoint, cfg, args.feature_tag())
+    shape = dict(history_len=cfg.history_len, max_objects=cfg.max_objects)
+    clips = [
+        score_clip(model, d, **shape, threshold=eta, features=features, batch_size=args.batch_size)
+        for d in directories
+    ]
     if args.panel:
         displayed = [display_index(s, frame=args.frame, offset=args.offset) for s in clips]
         path = write_panel(clips, args.out, displayed=displayed, dpi=args.dpi)
@@ -575,9 +605,22 @@ def main(argv: list[str] | None = None) -> int:
         t = display_index(clips[0], frame=args.frame, offset=args.offset)
         path = write_future(clips[0], args.out, t=t, top_k=args.top_k, dpi=args.dpi)
     else:
-        path = write_animation(clips[0], args.out, stride=args.stride, dpi=args.dpi, playback_fps=args.fps,
-                               progress=args.progress)  # fmt: skip
+        path = write_animation(
+            clips[0],
+            args.out,
+            stride=args.stride,
+            dpi=args.dpi,
+            playback_fps=args.fps,
+            progress=args.progress,
+        )
     print(f"wrote {path}")
+    return path
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The command line: its ``Args`` parsed and run; returns 0 (a user error raises: ``cli.run_main``)."""
+    prog = "python -m torchrl_riskworld.experiments.visualize"
+    run_visualize(parse_dataclass(VisualizeArgs, argv, prog=prog, description=__doc__))
     return 0
 
 
