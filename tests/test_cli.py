@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import subprocess
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -148,3 +150,27 @@ def test_dataclass_argv_round_trips():
     ]
     assert _parse(argv) == args
     assert dataclass_argv(_parse(["--data", "D", "--out", "O"])) == ["--data", "D", "--out", "O"]
+
+
+ROOT = Path(__file__).resolve().parents[1]
+COMMANDS = [
+    ["-m", "torchrl_riskworld.evaluation"],
+    ["-m", "torchrl_riskworld.evaluation.baselines"],
+    ["-m", "torchrl_riskworld.evaluation.metrics"],
+    ["-m", "torchrl_riskworld.experiments.analysis"],
+    ["-m", "torchrl_riskworld.experiments.calibration"],
+    ["-m", "torchrl_riskworld.experiments.decision_space"],
+    ["-m", "torchrl_riskworld.experiments.planning"],
+    ["-m", "torchrl_riskworld.experiments.visualize"],
+    [str(ROOT / "examples" / "report.py")],
+    [str(ROOT / "examples" / "seed_table.py")],
+]
+
+
+@pytest.mark.parametrize("command", COMMANDS, ids=lambda c: c[-1].rsplit("/", 1)[-1])
+def test_every_command_has_help(command):
+    result = subprocess.run(
+        [sys.executable, *command, "--help"], capture_output=True, text=True, cwd=ROOT, timeout=300
+    )
+    assert result.returncode == 0, result.stderr
+    assert "--verbose" in result.stdout and "Traceback" not in result.stderr
