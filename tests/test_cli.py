@@ -174,3 +174,30 @@ def test_every_command_has_help(command):
     )
     assert result.returncode == 0, result.stderr
     assert "--verbose" in result.stdout and "Traceback" not in result.stderr
+
+
+def _positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+@dataclass(kw_only=True)
+class Action:
+    out: Path | None = option(None, "create", exclusive="action", exclusive_required=True)
+    check: Path | None = option(None, "check", exclusive="action", metavar="DIR")
+    count: int = option(4, "count", type=_positive)
+
+
+def test_a_required_group_and_a_parser_of_the_text(capsys):
+    assert parse_dataclass(Action, ["--check", "D", "--count", "2"], prog="cmd") == Action(
+        check=Path("D"), count=2
+    )
+    for argv, message in (
+        ([], "one of the arguments --out --check is required"),
+        (["--out", "O", "--count", "0"], "must be >= 1, got 0"),
+    ):
+        with pytest.raises(SystemExit):
+            parse_dataclass(Action, argv, prog="cmd")
+        assert message in capsys.readouterr().err

@@ -38,8 +38,9 @@ def option(default=dataclasses.MISSING, help: str = "", **kwargs):
     """A dataclass field that :func:`dataclass_parser` turns into a flag; no ``default``: a required flag.
 
     ``kwargs`` are further :meth:`~argparse.ArgumentParser.add_argument` keywords (``choices``,
-    ``nargs``, ``metavar``, ``action``) or ``exclusive=NAME`` (the flags of one mutually exclusive
-    group). A list default is copied for each instance.
+    ``nargs``, ``metavar``, ``action``, ``type``) or ``exclusive=NAME`` (the flags of one mutually
+    exclusive group; ``exclusive_required=True``: one of them must be given). A list default is copied
+    for each instance.
     """
     metadata = {"help": help, **kwargs}
     if isinstance(default, list):
@@ -72,7 +73,8 @@ def dataclass_parser(
 
     Each field's ``metadata`` (:func:`option`) holds its ``help`` and any further
     :meth:`~argparse.ArgumentParser.add_argument` keywords (``choices``, ``nargs``, ``metavar``,
-    ``action``); ``exclusive`` names a mutually exclusive group. A field without a default is a
+    ``action``, ``type``: a parser of the text); ``exclusive`` names a mutually exclusive group, which
+    ``exclusive_required=True`` on one of its fields makes required. A field without a default is a
     required flag. ``bool`` fields become ``--name/--no-name`` (unless ``action`` says otherwise);
     ``X | None`` fields parse as ``X``; ``list[X]`` fields parse their items as ``X`` (give ``nargs``);
     ``str``, ``int``, ``float`` and ``Path`` are the types. The help shows each default but None,
@@ -95,10 +97,12 @@ def dataclass_parser(
     groups: dict[str, argparse._MutuallyExclusiveGroup] = {}
     for f in dataclasses.fields(cls):
         flag, meta = "--" + f.name.replace("_", "-"), dict(f.metadata)
-        group = meta.pop("exclusive", None)
+        group, one_required = meta.pop("exclusive", None), meta.pop("exclusive_required", False)
         if group is not None and group not in groups:
             groups[group] = parser.add_mutually_exclusive_group()
         target = parser if group is None else groups[group]
+        if one_required:
+            target.required = True
         kind = _kind(f.type)
         if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
             meta["required"] = True
@@ -108,8 +112,8 @@ def dataclass_parser(
                 meta["help"] = f"{meta.get('help', '')} (default: {_shown(meta['default'])})"
         if kind == "bool":
             meta.setdefault("action", argparse.BooleanOptionalAction)
-        elif kind in _TYPES:
-            meta["type"] = _TYPES[kind]
+        elif kind in _TYPES or "type" in meta:
+            meta.setdefault("type", _TYPES.get(kind))
         else:
             raise TypeError(f"{cls.__name__}.{f.name}: no command-line type for {f.type!r}")
         target.add_argument(flag, **meta)
