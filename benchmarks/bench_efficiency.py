@@ -30,6 +30,7 @@ from timing import CLOCKS, interleaved_seconds, median_ratio  # benchmarks/timin
 from torch.utils.flop_counter import FlopCounterMode
 
 from torchrl_riskworld import RiskWorldConfig, RiskWorldLoss, keys, make_dummy_batch, make_riskworld
+from torchrl_riskworld.cli import add_verbose_flag
 
 GEMM_N = 2048
 ROWS, OBJECTS = 8, 64  # frames × candidates of the eval forward: 512 rows
@@ -212,6 +213,7 @@ def main() -> None:
     )
     parser.add_argument("--no-train", action="store_true", help="skip the paper-width train step")
     parser.add_argument("--no-data", action="store_true", help="skip the tiny-width data figures")
+    add_verbose_flag(parser)
     args = parser.parse_args()
     if args.quick:
         args.rounds, args.train_batch, args.train_rounds, args.epoch_steps = 3, 16, 2, 10

@@ -9,13 +9,16 @@ analyses, calibration, planning study, figures and reports are in :mod:`torchrl_
 from torchrl_riskworld.lazy import lazy_exports
 
 _EXPORTS = {
-    "metrics": ("brier_score", "evaluate_directory", "evaluate_type", "load_metadata", "load_predictions",
+    "metrics": ("MetricsArgs", "run_metrics", "brier_score", "evaluate_directory", "evaluate_type", "load_metadata", "load_predictions",
                 "persistence_forecast", "precision_recall_f1"),
     "pairs": ("DEFAULT_GRID", "Pairs", "threshold_sweep"),  # and pairs.pairs
-    "baselines": ("BASELINES", "KalmanBaseline", "RandomBaseline", "RangeBaseline", "evaluate_methods"),
+    "baselines": ("BaselinesArgs", "run_baselines", "BASELINES", "KalmanBaseline", "RandomBaseline", "RangeBaseline", "evaluate_methods"),
     "predict": ("NonFiniteScoreError", "candidate_scores", "choose_threshold", "model_inputs", "model_outputs",
                 "predict_clips", "threshold_predictions"),
     "tables": ("anticipation_table", "metrics_by_split", "parameters_lines", "riskbench_table", "riskbench_tables"),
+    # the commands, each an Args dataclass and the function that takes it (options shared: arguments)
+    "arguments": ("BenchmarkArgs", "DataArgs", "FigureArgs", "ForceArgs", "ModelArgs", "ProgressArgs"),
+    "__main__": ("EvaluateArgs", "evaluate", "evaluate_splits", "run_evaluation"),
 }
 # Exported here until 0.2, now in the experiment layer (a DeprecationWarning says where).
 _MOVED = {

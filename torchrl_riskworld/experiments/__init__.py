@@ -10,9 +10,12 @@ from torchrl_riskworld.lazy import lazy_exports
 _EXPORTS = {
     "train": ("NonFiniteTrainingError", "TrainArgs", "check_out", "make_config", "train_riskworld", "validate"),
     "demo": ("DemoArgs", "run_demo"),
-    "analysis": ("analyse",),
-    "calibration": ("calibrate", "expected_calibration_error", "fit_temperature", "reliability_bins"),
-    "planning": ("evaluate_planning", "planning_table"),
+    "analysis": ("AnalysisArgs", "analyse", "run_analysis"),
+    "calibration": ("CalibrationArgs", "calibrate", "expected_calibration_error", "fit_temperature", "reliability_bins",
+                    "run_calibration"),
+    "planning": ("PlanningArgs", "evaluate_planning", "planning_table", "run_planning"),
+    "decision_space": ("DecisionSpaceArgs", "run_decision_space"),  # the function: decision_space.decision_space
+    "visualize": ("VisualizeArgs", "run_visualize"),
     "figures": ("make_figures", "new_figure", "save_figure"),
     "report": ("ABLATION_LABELS", "ablation_table", "analysis_summary", "brier_phase_table", "brier_table",
                "calibration_table", "distance_table", "reliability_table", "separation_table", "targets_table",
