@@ -185,31 +185,42 @@ def horizon_brier(curves: Mapping[str, Tensor], *, frame_dt: float, reference: f
                "after_event": after}  # fmt: skip
     out: dict = {"horizon_s": [round((k + 1) * frame_dt, 6) for k in range(H)]}
     for name, rows in subsets.items():
-        entry_mask = mask & rows.unsqueeze(-1)  # [R, H]
-        subset: dict = {"windows": int(rows.sum())}
-        for method, forecast in forecasts.items():
-            subset[method] = _floats(brier_score(forecast, target, entry_mask))
-        subset["by_type"] = {}
-        for index, scenario_type in enumerate(keys.SCENARIO_TYPES):
-            of_type = rows & (curves["type_index"] == index)
-            if of_type.any():
-                type_mask = mask & of_type.unsqueeze(-1)
-                subset["by_type"][scenario_type] = {
-                    "windows": int(of_type.sum()),
-                    **{m: _floats(brier_score(forecasts[m], target, type_mask)) for m in ("rollout", "persistence")},
-                }
-        out[name] = subset
+        out[name] = _subset_brier(forecasts, target, mask, rows, curves["type_index"])
     out["reliability"] = reliability_bins(prob[mask], target[mask], num_bins=10)
-    step = max(1, min(H, round(reference / frame_dt)))
-    rollout, persistence = out["all"]["rollout"][step - 1], out["all"]["persistence"][step - 1]
+    out["at"] = _at_reference(out["all"], frame_dt=frame_dt, reference=reference, horizon=H)
+    return out
+
+
+def _subset_brier(forecasts: Mapping[str, Tensor], target: Tensor, mask: Tensor, rows: Tensor,
+                  type_index: Tensor) -> dict:  # fmt: skip
+    # One subset's Brier curve per forecast, and per scenario type for rollout and persistence.
+    entry_mask = mask & rows.unsqueeze(-1)  # [R, H]
+    subset: dict = {"windows": int(rows.sum())}
+    for method, forecast in forecasts.items():
+        subset[method] = _floats(brier_score(forecast, target, entry_mask))
+    subset["by_type"] = {}
+    for index, scenario_type in enumerate(keys.SCENARIO_TYPES):
+        of_type = rows & (type_index == index)
+        if of_type.any():
+            type_mask = mask & of_type.unsqueeze(-1)
+            subset["by_type"][scenario_type] = {
+                "windows": int(of_type.sum()),
+                **{m: _floats(brier_score(forecasts[m], target, type_mask)) for m in ("rollout", "persistence")},
+            }
+    return subset
+
+
+def _at_reference(scores: dict, *, frame_dt: float, reference: float, horizon: int) -> dict:
+    # Rollout against persistence at the reference horizon (the last step when the model's is shorter).
+    step = max(1, min(horizon, round(reference / frame_dt)))
+    rollout, persistence = scores["rollout"][step - 1], scores["persistence"][step - 1]
     comparable = rollout is not None and persistence is not None
-    out["at"] = {
+    return {
         "seconds": round(step * frame_dt, 6), "step": step, "requested_seconds": reference,
         "rollout": rollout, "persistence": persistence,
         "reduction": 1.0 - rollout / persistence if comparable and persistence > 0 else None,
         "beats_persistence": bool(rollout < persistence) if comparable else None,
     }  # fmt: skip
-    return out
 
 
 def fit_calibration(prob: Tensor, target: Tensor, bins: int = 20) -> Tensor:
@@ -435,13 +446,7 @@ def analyse(
     calibration = fit_calibration(val_curves["prob"][val_curves["mask"]], val_curves["target"][val_curves["mask"]])
     recalibrated = {**curves, "prob": apply_calibration(calibration, curves["prob"])}
 
-    distances = actor_distances(data, split)
-    test_pairs = pairs(scores, data, distances)
-    by_distance = {"RiskWorld": distance_bins(test_pairs, test_pairs.score >= eta)}
-    for name in DISTANCE_BASELINES:
-        baseline = BASELINES[name]
-        baseline_pairs = pairs(predict(baseline, data, split), data, distances)
-        by_distance[baseline.name] = distance_bins(baseline_pairs, baseline_pairs.score >= 0.5)
+    test_pairs, by_distance = _distance_analysis(scores, data, split, eta)
     val_sweep = threshold_sweep(pairs(val_scores, data), grid)
     results = {
         "checkpoint": str(checkpoint), "data": str(data), "split": split, "val_split": val_split,
@@ -455,12 +460,28 @@ def analyse(
         "figures": {},
     }  # fmt: skip
     if out is not None:
-        out = Path(out)
-        if figures:
-            paths = make_figures(results, out / "figures")
-            results["figures"] = {name: path.relative_to(out).as_posix() for name, path in paths.items()}
-        write_json_atomic(out / "analysis.json", results)
+        _write(results, Path(out), figures=figures)
     return results
+
+
+def _distance_analysis(scores: dict, data, split: str, eta: float) -> tuple[Pairs, dict]:
+    # The split's (frame, actor) pairs of RiskWorld, and recall / FPR by distance for it and the Range rules.
+    distances = actor_distances(data, split)
+    test_pairs = pairs(scores, data, distances)
+    by_distance = {"RiskWorld": distance_bins(test_pairs, test_pairs.score >= eta)}
+    for name in DISTANCE_BASELINES:
+        baseline = BASELINES[name]
+        baseline_pairs = pairs(predict(baseline, data, split), data, distances)
+        by_distance[baseline.name] = distance_bins(baseline_pairs, baseline_pairs.score >= 0.5)
+    return test_pairs, by_distance
+
+
+def _write(results: dict, out: Path, *, figures: bool) -> None:
+    # analysis.json, and the figures (their names recorded in it) when asked for.
+    if figures:
+        paths = make_figures(results, out / "figures")
+        results["figures"] = {name: path.relative_to(out).as_posix() for name, path in paths.items()}
+    write_json_atomic(out / "analysis.json", results)
 
 
 @dataclass(kw_only=True)

@@ -264,15 +264,10 @@ def calibrate(
     fit = None
     if val_split is not None:
         validation = ClipDataset.from_config(data, cfg, split=val_split, features=features, progress=progress)
-        val = candidate_scores(model, validation, batch_size)
+        fit = _fit_on(candidate_scores(model, validation, batch_size), val_split)
         del validation
-        temperature = fit_temperature(val["logit"], val["label"])
-        bce = torch.nn.functional.binary_cross_entropy_with_logits
-        fit = {"temperature": temperature, "split": val_split, "candidates": int(val["logit"].numel()),
-               "val_nll_before": float(bce(val["logit"], val["label"].float())),
-               "val_nll_after": float(bce(val["logit"] / temperature, val["label"].float()))}  # fmt: skip
         if write_temperature:
-            store_temperature(checkpoint, temperature, fit)
+            store_temperature(checkpoint, fit["temperature"], fit)
     dataset = ClipDataset.from_config(data, cfg, split=split, features=features, progress=progress)
     test = candidate_scores(model, dataset, batch_size)
     results = {
@@ -296,6 +291,15 @@ def calibrate(
                                                                    out / "reliability.png").name  # fmt: skip
         write_json_atomic(out / "calibration.json", results)
     return results
+
+
+def _fit_on(val: Mapping[str, Tensor], split: str) -> dict:
+    # The temperature fitted on a split's candidate scores, with the NLL before and after.
+    temperature = fit_temperature(val["logit"], val["label"])
+    bce = torch.nn.functional.binary_cross_entropy_with_logits
+    return {"temperature": temperature, "split": split, "candidates": int(val["logit"].numel()),
+            "val_nll_before": float(bce(val["logit"], val["label"].float())),
+            "val_nll_after": float(bce(val["logit"] / temperature, val["label"].float()))}  # fmt: skip
 
 
 def summary(results: Mapping) -> str:
