@@ -23,6 +23,11 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from torchrl.envs.utils import ExplorationType, exploration_type
 
+from torchrl_riskworld.modules.fused_gru import (
+    _gru_step,
+    _gru_update,  # noqa: F401 (re-exported: it was defined here)
+    _gru_weights,
+)
 from torchrl_riskworld.modules.mlp import MLP
 from torchrl_riskworld.modules.packing import scatter_rows, valid_index
 
@@ -79,52 +84,6 @@ def matched_hidden_dims(*, in_dims: tuple[int, ...], hidden_dim: int, state_dim:
         return abs(sum(errors)), sum(map(abs, errors))
 
     return min(choices, key=deviation)
-
-
-def _gru_update(gates_x: Tensor, gates_h: Tensor, h: Tensor, out: Tensor | None = None) -> Tensor:
-    """nn.GRUCell's update from its two affine maps: returns h' [R, D_h]; overwrites ``gates_h``.
-
-    gates_x = W_ih x + b_ih, gates_h = W_hh h + b_hh, each [R, 3 D_h] (r, u, n order, as torch's),
-    fresh tensors of the caller. The ops are ATen's ``gru_cell`` one for one (hence the same
-    numbers as ``nn.GRUCell``, and as light a backward: in place where it is, ``unsafe_chunk`` so
-    that autograd tracks no views; merging the r and u sigmoids measured a slower backward).
-    ``out`` (no autograd) receives h'.
-    """
-    x_r, x_u, x_n = gates_x.unsafe_chunk(3, dim=-1)
-    h_r, h_u, h_n = gates_h.unsafe_chunk(3, dim=-1)
-    reset = h_r.add_(x_r).sigmoid_()
-    update = h_u.add_(x_u).sigmoid_()
-    new = x_n.add(h_n.mul_(reset)).tanh_()
-    return torch.add(new, (h - new).mul_(update), out=out)
-
-
-def _gru_weights(cell: nn.GRUCell) -> tuple[Tensor, ...]:
-    """A GRU cell's weights for :func:`_gru_step`: (W_hh, b_hh + [b_ir, b_iu, 0], W_i(r,u), W_in, b_in).
-
-    The input-side r and u biases are folded into the hidden side's, whose matmul then accumulates
-    the input side's r and u share in place: one bias broadcast and two additions fewer per step.
-    """
-    D = cell.hidden_size
-    b_hh = torch.cat((cell.bias_hh[: 2 * D] + cell.bias_ih[: 2 * D], cell.bias_hh[2 * D :]))
-    return cell.weight_hh, b_hh, cell.weight_ih[: 2 * D], cell.weight_ih[2 * D :], cell.bias_ih[2 * D :]
-
-
-def _gru_step(gates_h: Tensor, x: Tensor, w_ih_ru: Tensor, w_ih_n: Tensor, b_ih_n: Tensor, h: Tensor,
-              out: Tensor | None = None) -> Tensor:  # fmt: skip
-    """nn.GRUCell's update from ``gates_h`` = W_hh h + b_hh (with :func:`_gru_weights`'s folded bias), x and h.
-
-    The input side's r and u gates are accumulated into ``gates_h`` by the matmul itself (overwriting
-    it); its n gate is the one separate affine map. Same numbers as :func:`_gru_update` to float
-    tolerance (the sums are grouped otherwise). ``out`` (no autograd) receives h'.
-    """
-    D = h.shape[-1]
-    # unsafe_split: autograd tracks no views, so the in-place ops on one part leave the other's saved value valid.
-    h_ru, h_n = torch.unsafe_split_with_sizes(gates_h, [2 * D, D], dim=-1)
-    dtype = h_ru.dtype  # an in-place addmm_ is not autocast: under autocast it gets the matmul's dtype by hand
-    ru = h_ru.addmm_(x.to(dtype), w_ih_ru.to(dtype).t())  # W_h(r,u) h + W_i(r,u) x + both biases
-    reset, update = ru.sigmoid_().unsafe_chunk(2, dim=-1)
-    new = F.linear(x, w_ih_n, b_ih_n).add_(h_n.mul_(reset)).tanh_()
-    return torch.add(new, (h - new).mul_(update), out=out)
 
 
 class ObjectRSSMPrior(nn.Module):
