@@ -237,21 +237,8 @@ def _rollout(cfg) -> tuple[nn.Module, list]:
     return rollout, out_keys
 
 
-def make_riskworld(cfg) -> RiskWorldModel:
-    """Build the RiskWorld model of a :class:`~torchrl_riskworld.RiskWorldConfig`.
-
-    Ablation switches of the config select the variant (see ``RiskWorldConfig.ablate``); with
-    ``use_world_features=False`` no ``("features", ...)`` key is read.
-
-    Examples:
-        >>> import torch
-        >>> from torchrl_riskworld import RiskWorldConfig, make_dummy_batch, make_riskworld
-        >>> cfg = RiskWorldConfig.tiny()
-        >>> model = make_riskworld(cfg).eval()
-        >>> td = model(make_dummy_batch(cfg, batch_size=[3], generator=torch.Generator().manual_seed(0)))
-        >>> td["pred", "risk_logit"].shape, td["rssm", "belief"].shape
-        (torch.Size([3, 8]), torch.Size([3, 8, 8, 32]))
-    """
+def _check_schema(cfg) -> None:
+    """The config's feature widths must be the schema's."""
     if cfg.object_feature_dim != len(keys.OBJECT_STATE_FIELDS):
         raise ValueError(
             f"object_feature_dim={cfg.object_feature_dim} but the schema has {len(keys.OBJECT_STATE_FIELDS)} "
@@ -262,9 +249,11 @@ def make_riskworld(cfg) -> RiskWorldModel:
             f"ego_feature_dim={cfg.ego_feature_dim} but the schema has {len(keys.EGO_STATE_FIELDS)} "
             f"ego fields {keys.EGO_STATE_FIELDS}"
         )
+
+
+def _encoder(cfg, use_scene: bool, use_object_visual: bool) -> tuple[ObjectTokenEncoder, list]:
+    """The object-token encoder and the keys it reads."""
     D = cfg.hidden_dim
-    use_scene = cfg.use_world_features
-    use_object_visual = cfg.use_world_features and cfg.use_object_visual_token
     object_scale = _feature_scale(
         keys.OBJECT_STATE_FIELDS,
         dict(x=cfg.position_scale, y=cfg.position_scale, vx=cfg.speed_scale, vy=cfg.speed_scale,
@@ -290,6 +279,29 @@ def make_riskworld(cfg) -> RiskWorldModel:
         encoder_in.append(keys.SCENE_FEATURE)
     if use_object_visual:
         encoder_in.append(keys.OBJECT_FEATURE)
+    return encoder, encoder_in
+
+
+def make_riskworld(cfg) -> RiskWorldModel:
+    """Build the RiskWorld model of a :class:`~torchrl_riskworld.RiskWorldConfig`.
+
+    Ablation switches of the config select the variant (see ``RiskWorldConfig.ablate``); with
+    ``use_world_features=False`` no ``("features", ...)`` key is read.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_riskworld import RiskWorldConfig, make_dummy_batch, make_riskworld
+        >>> cfg = RiskWorldConfig.tiny()
+        >>> model = make_riskworld(cfg).eval()
+        >>> td = model(make_dummy_batch(cfg, batch_size=[3], generator=torch.Generator().manual_seed(0)))
+        >>> td["pred", "risk_logit"].shape, td["rssm", "belief"].shape
+        (torch.Size([3, 8]), torch.Size([3, 8, 8, 32]))
+    """
+    _check_schema(cfg)
+    use_scene = cfg.use_world_features
+    use_object_visual = cfg.use_world_features and cfg.use_object_visual_token
+    encoder, encoder_in = _encoder(cfg, use_scene, use_object_visual)
+    D = cfg.hidden_dim
     rollout, rollout_out = _rollout(cfg)
     rollout_in = [keys.OBJECT_TOKEN, keys.OBJECT_MASK] + ([keys.EGO_FUTURE_ACTION] if cfg.action_dim else [])
     heads = RiskHeads(
