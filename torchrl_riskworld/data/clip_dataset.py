@@ -100,6 +100,13 @@ def _size_clips(clip_dirs: list[Path]) -> tuple[list[int], int, list[ClipAnnotat
     return lengths, slots, annotations
 
 
+def _scratch_path(scratch_dir: str | os.PathLike | None) -> Path:
+    """The directory of the memory maps, created: ``scratch_dir``, else a fresh temporary one."""
+    scratch = Path(tempfile.mkdtemp(prefix="riskworld-clips-")) if scratch_dir is None else Path(scratch_dir)
+    scratch.mkdir(parents=True, exist_ok=True)
+    return scratch
+
+
 def _make_buffer(
     total: int,
     scratch: Path,
@@ -264,27 +271,17 @@ class ClipDataset:
         lengths, slots, annotations = _size_clips(clip_dirs)  # pass 1: validate every clip, size the storage
         feature_dim, feature_dtype = _check_feature_caches(clip_dirs, features, history_len)
         clip_lengths = torch.tensor(lengths, dtype=torch.int64)
-        scratch = (
-            Path(tempfile.mkdtemp(prefix="riskworld-clips-")) if scratch_dir is None else Path(scratch_dir)
-        )
-        scratch.mkdir(parents=True, exist_ok=True)
+        scratch = _scratch_path(scratch_dir)
         transform = WindowTransform(history_len=history_len, horizon=horizon, max_objects=max_objects,
                                     radius=radius, curve_decay=curve_decay, perception=perception)  # fmt: skip
         sampler = WindowSampler(history_len, horizon, seed=seed)
         buffer = _make_buffer(
             int(clip_lengths.sum()), scratch, transform, sampler, batch_size, features, scratch_dir
         )
-        _write_frames(
-            buffer,
-            transform.feature_storage,
-            clip_dirs,
-            lengths,
-            slots,
-            chunk_frames,
-            progress,
-            features,
-            feature_dtype,
-        )  # pass 2
+        storage = transform.feature_storage
+        _write_frames(  # pass 2: every clip's frames (and cached features) into the storage
+            buffer, storage, clip_dirs, lengths, slots, chunk_frames, progress, features, feature_dtype
+        )
         dataset = cls(buffer, annotations, clip_dirs, clip_lengths, num_slots=slots, scratch_dir=scratch,
                       window_transform=transform)  # fmt: skip
         dataset.features, dataset.feature_dim = features, feature_dim
