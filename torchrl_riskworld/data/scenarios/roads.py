@@ -181,34 +181,42 @@ def intersection_network(*, lane_width: float, turn_radius: float, speed_limit: 
     highway-env's RegulatedRoad enforces.
     """
     import_highway_env()
-    from highway_env.road.lane import CircularLane, LineType, StraightLane
     from highway_env.road.road import RoadNetwork
+
+    network = RoadNetwork()
+    for arm in range(4):
+        _add_arm(
+            network, arm, lane_width=lane_width, turn_radius=turn_radius, speed_limit=speed_limit, access=access
+        )
+    return network
+
+
+def _add_arm(network, arm: int, *, lane_width: float, turn_radius: float, speed_limit: float, access: float):
+    """Arm ``arm``'s five lanes (:func:`intersection_network`): entry, straight, short and long turns, exit."""
+    from highway_env.road.lane import CircularLane, LineType, StraightLane
 
     w, c = lane_width, turn_radius + lane_width / 2
     none, solid, striped = LineType.NONE, LineType.CONTINUOUS, LineType.STRIPED
-    network = RoadNetwork()
-    for arm in range(4):
-        angle = math.radians(90 * arm)
-        rotation = np.array([[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]])
+    angle = math.radians(90 * arm)
+    rotation = np.array([[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]])
 
-        def at(x: float, y: float, rotation=rotation) -> np.ndarray:
-            return rotation @ np.array([x, y])
+    def at(x: float, y: float) -> np.ndarray:
+        return rotation @ np.array([x, y])
 
-        priority = 3 if arm % 2 else 1
-        lane = dict(width=w, speed_limit=speed_limit)
-        network.add_lane(f"o{arm}", f"ir{arm}", StraightLane(at(w / 2, access + c), at(w / 2, c),
-                                                               line_types=[striped, solid], priority=priority, **lane))
-        network.add_lane(f"ir{arm}", f"il{(arm + 2) % 4}", StraightLane(at(w / 2, c), at(w / 2, -c),
-                                                                        line_types=[none, none], priority=priority, **lane))
-        network.add_lane(f"ir{arm}", f"il{(arm - 1) % 4}", CircularLane(
-            at(c, c), turn_radius, angle + math.pi, angle + 1.5 * math.pi, clockwise=True,
-            line_types=[none, solid], priority=priority, **lane))
-        network.add_lane(f"ir{arm}", f"il{(arm + 1) % 4}", CircularLane(
-            at(-c, c), c + w / 2, angle, angle - math.pi / 2, clockwise=False,
-            line_types=[none, none], priority=priority - 1, **lane))
-        network.add_lane(f"il{arm}", f"o{arm}", StraightLane(at(-w / 2, c), at(-w / 2, access + c),
-                                                             line_types=[none, solid], priority=priority, **lane))
-    return network  # fmt: skip
+    priority = 3 if arm % 2 else 1
+    lane = dict(width=w, speed_limit=speed_limit)
+    network.add_lane(f"o{arm}", f"ir{arm}", StraightLane(at(w / 2, access + c), at(w / 2, c),
+                                                           line_types=[striped, solid], priority=priority, **lane))
+    network.add_lane(f"ir{arm}", f"il{(arm + 2) % 4}", StraightLane(at(w / 2, c), at(w / 2, -c),
+                                                                    line_types=[none, none], priority=priority, **lane))
+    network.add_lane(f"ir{arm}", f"il{(arm - 1) % 4}", CircularLane(
+        at(c, c), turn_radius, angle + math.pi, angle + 1.5 * math.pi, clockwise=True,
+        line_types=[none, solid], priority=priority, **lane))
+    network.add_lane(f"ir{arm}", f"il{(arm + 1) % 4}", CircularLane(
+        at(-c, c), c + w / 2, angle, angle - math.pi / 2, clockwise=False,
+        line_types=[none, none], priority=priority - 1, **lane))
+    network.add_lane(f"il{arm}", f"o{arm}", StraightLane(at(-w / 2, c), at(-w / 2, access + c),
+                                                         line_types=[none, solid], priority=priority, **lane))
 
 
 _REGULATED: list[type] = []
