@@ -1,4 +1,4 @@
-"""What a clip is about: :class:`ClipAnnotation` (RiskBench's terms), the dataset splits and :class:`CorruptClipError`.
+"""What a clip is about: :class:`ClipAnnotation` (RiskBench's terms), the splits, :class:`CorruptClipError`.
 
 An annotation is checked when built and when read from its JSON object (:meth:`ClipAnnotation.from_dict`
 names a field of the wrong JSON type); ``data.clip_format`` writes and reads it with its clip.

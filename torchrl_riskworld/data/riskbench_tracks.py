@@ -1,4 +1,4 @@
-"""A RiskBench scenario's tracks: paired frames, the ego's track, the actors' tracks, obstacles, per-slot arrays.
+"""A RiskBench scenario's tracks: paired frames, the ego's and the actors' tracks, obstacles, per-slot arrays.
 
 Readers of ``ego_data/``, ``actors_data/``, ``obstacle_info.json`` and ``actor_attribute.json`` that
 :func:`~.riskbench_scenario.load_riskbench_scenario` assembles into a clip, converting CARLA's frame to the

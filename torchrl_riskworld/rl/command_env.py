@@ -1,4 +1,4 @@
-"""The highway env's commands in RiskWorld's imagination: their ego actions, the policy reward, the command env.
+"""The highway env's commands in RiskWorld's imagination: their ego actions, the policy reward, their env.
 
 :func:`command_actions` turns each command of ``rl.env.ACTIONS`` into a constant ego action,
 :func:`nearest_command` maps a continuous action back, :class:`PolicyReward` scores an imagined step

@@ -1,4 +1,4 @@
-"""One imagined step of the object RSSM and its reward: the world model of :class:`~.model_based.ObjectImaginationEnv`.
+"""One imagined step of the object RSSM and its reward: the world model of ``rl.model_based``'s imagination env.
 
 :class:`ImaginationStep` advances and decodes every valid candidate's belief under the ego's action,
 :class:`ImaginationReward` scores it (progress, risk, contact); :func:`imagined_progress` and

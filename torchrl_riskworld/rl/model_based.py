@@ -84,7 +84,9 @@ _REWARD_IN = [IMAGINED_PROGRESS, IMAGINED_CURVE, IMAGINED_CONTACT, keys.OBJECT_M
 _REWARD_OUT = ["reward", "terminated", "truncated", "done"]
 
 
-def _action_rollout(model: nn.Module, action_low: Sequence[float], action_high: Sequence[float]) -> ObjectRSSMRollout:
+def _action_rollout(
+    model: nn.Module, action_low: Sequence[float], action_high: Sequence[float]
+) -> ObjectRSSMRollout:
     """The model's action-conditioned recurrent rollout, checked against the action bounds."""
     rollout = getattr(getattr(model, "rollout", None), "module", None)
     if not isinstance(rollout, ObjectRSSMRollout):
@@ -183,7 +185,8 @@ class ObjectImaginationEnv(ModelBasedEnvBase):
             rollout=rollout, step_head=heads.step, pool_head=heads.pool, dt=heads.dt, ego_length=ego_length,
             ego_width=ego_width,
         )  # fmt: skip
-        world_model = WorldModelWrapper(TensorDictModule(step, in_keys=_STEP_IN, out_keys=_STEP_OUT), reward_module)
+        step_module = TensorDictModule(step, in_keys=_STEP_IN, out_keys=_STEP_OUT)
+        world_model = WorldModelWrapper(step_module, reward_module)
         super().__init__(world_model, device=device, batch_size=torch.Size(batch_size))
         # not `self.rollout`: that is EnvBase.rollout
         self.encoder, self.object_rollout, self.heads = model.encoder, rollout, heads

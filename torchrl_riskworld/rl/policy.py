@@ -157,7 +157,7 @@ def _checked_reward_kwargs(steps: int, batch_size: int, reward_kwargs: dict | No
 
 
 def _freeze(model: nn.Module) -> dict[str, bool]:
-    """Put the world model in eval mode without gradients; returns each parameter's former ``requires_grad``."""
+    """The world model in eval mode without gradients; returns each parameter's former ``requires_grad``."""
     model.eval()
     frozen = {name: p.requires_grad for name, p in model.named_parameters()}
     model.requires_grad_(False)

@@ -186,16 +186,16 @@ def intersection_network(*, lane_width: float, turn_radius: float, speed_limit: 
     network = RoadNetwork()
     for arm in range(4):
         _add_arm(
-            network, arm, lane_width=lane_width, turn_radius=turn_radius, speed_limit=speed_limit, access=access
+            network, arm, width=lane_width, turn_radius=turn_radius, speed_limit=speed_limit, access=access
         )
     return network
 
 
-def _add_arm(network, arm: int, *, lane_width: float, turn_radius: float, speed_limit: float, access: float):
-    """Arm ``arm``'s five lanes (:func:`intersection_network`): entry, straight, short and long turns, exit."""
+def _add_arm(network, arm: int, *, width: float, turn_radius: float, speed_limit: float, access: float):
+    """Arm ``arm``'s five lanes (:func:`intersection_network`): entry, straight, the two turns, exit."""
     from highway_env.road.lane import CircularLane, LineType, StraightLane
 
-    w, c = lane_width, turn_radius + lane_width / 2
+    w, c = width, turn_radius + width / 2
     none, solid, striped = LineType.NONE, LineType.CONTINUOUS, LineType.STRIPED
     angle = math.radians(90 * arm)
     rotation = np.array([[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]])
@@ -205,18 +205,38 @@ def _add_arm(network, arm: int, *, lane_width: float, turn_radius: float, speed_
 
     priority = 3 if arm % 2 else 1
     lane = dict(width=w, speed_limit=speed_limit)
-    network.add_lane(f"o{arm}", f"ir{arm}", StraightLane(at(w / 2, access + c), at(w / 2, c),
-                                                           line_types=[striped, solid], priority=priority, **lane))
-    network.add_lane(f"ir{arm}", f"il{(arm + 2) % 4}", StraightLane(at(w / 2, c), at(w / 2, -c),
-                                                                    line_types=[none, none], priority=priority, **lane))
-    network.add_lane(f"ir{arm}", f"il{(arm - 1) % 4}", CircularLane(
-        at(c, c), turn_radius, angle + math.pi, angle + 1.5 * math.pi, clockwise=True,
-        line_types=[none, solid], priority=priority, **lane))
-    network.add_lane(f"ir{arm}", f"il{(arm + 1) % 4}", CircularLane(
-        at(-c, c), c + w / 2, angle, angle - math.pi / 2, clockwise=False,
-        line_types=[none, none], priority=priority - 1, **lane))
-    network.add_lane(f"il{arm}", f"o{arm}", StraightLane(at(-w / 2, c), at(-w / 2, access + c),
-                                                         line_types=[none, solid], priority=priority, **lane))
+    entry = StraightLane(
+        at(w / 2, access + c), at(w / 2, c), line_types=[striped, solid], priority=priority, **lane
+    )
+    network.add_lane(f"o{arm}", f"ir{arm}", entry)
+    straight = StraightLane(at(w / 2, c), at(w / 2, -c), line_types=[none, none], priority=priority, **lane)
+    network.add_lane(f"ir{arm}", f"il{(arm + 2) % 4}", straight)
+    short_turn = CircularLane(
+        at(c, c),
+        turn_radius,
+        angle + math.pi,
+        angle + 1.5 * math.pi,
+        clockwise=True,
+        line_types=[none, solid],
+        priority=priority,
+        **lane,
+    )
+    network.add_lane(f"ir{arm}", f"il{(arm - 1) % 4}", short_turn)
+    long_turn = CircularLane(
+        at(-c, c),
+        c + w / 2,
+        angle,
+        angle - math.pi / 2,
+        clockwise=False,
+        line_types=[none, none],
+        priority=priority - 1,
+        **lane,
+    )
+    network.add_lane(f"ir{arm}", f"il{(arm + 1) % 4}", long_turn)
+    exit_ = StraightLane(
+        at(-w / 2, c), at(-w / 2, access + c), line_types=[none, solid], priority=priority, **lane
+    )
+    network.add_lane(f"il{arm}", f"o{arm}", exit_)
 
 
 _REGULATED: list[type] = []
