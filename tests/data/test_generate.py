@@ -205,11 +205,9 @@ def test_anticipation_labels_change_the_windows_only():
     assert early.critical_frame == reaction.critical_frame
 
 
-def test_lead_is_validated_and_recorded(tmp_path, capsys):
+def test_lead_is_validated_and_recorded(tmp_path):
     for bad in ("nan", "-1", "11"):
-        with pytest.raises(SystemExit) as err:
+        with pytest.raises(ValueError, match=r"--lead must be in \[0, 10\] seconds"):
             main(["--out", str(tmp_path / "x"), "--lead", bad])
-        assert err.value.code == 2
-    assert "--lead" in capsys.readouterr().err
     generate(tmp_path / "d", 1, seed=0, workers=1, render=False, progress=False, shard=(2, 4), lead=20)
     assert json.loads((tmp_path / "d" / "manifest.json").read_text())["lead"] == 20

@@ -33,13 +33,17 @@ def test_shards_partition_the_plan():
         shard_jobs(jobs, (0, 3))
 
 
-@pytest.mark.parametrize("argv", [["--out", "x", "--shard", "3/2"], ["--out", "x", "--shard", "one/two"],
-                                  ["--stats", "x", "--shard", "1/2"]])  # fmt: skip
+@pytest.mark.parametrize("argv", [["--out", "x", "--shard", "3/2"], ["--out", "x", "--shard", "one/two"]])
 def test_bad_shard_arguments_are_clear_errors(argv, capsys):
     with pytest.raises(SystemExit) as exit_info:
         main(argv)
     assert exit_info.value.code == 2
     assert "shard" in capsys.readouterr().err
+
+
+def test_shard_goes_with_out():
+    with pytest.raises(ValueError, match="--shard goes with --out"):
+        main(["--stats", "x", "--shard", "1/2"])
 
 
 @pytest.mark.slow

@@ -5,8 +5,9 @@ their public names are importable from here too. This module adds the dataset ca
 :func:`stats`). Usage, the output layout and what is refused: ``docs/data.md``, "Generating a dataset".
 
 Examples:
-    >>> _parser().parse_args(["--out", "data/small", "--clips-per-type", "2", "--shard", "1/2"]).shard
-    (1, 2)
+    >>> args = parse_dataclass(GenerateArgs, ["--out", "data/small", "--shard", "1/2"], prog="generate")
+    >>> args.shard, args.clips_per_type  # run_generate(args) generates shard 1 of 2
+    ((1, 2), 40)
 """
 
 from __future__ import annotations
@@ -16,12 +17,13 @@ import os
 import signal
 import sys
 from collections import Counter, defaultdict
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 
 from torchrl_riskworld import keys
-from torchrl_riskworld.cli import add_verbose_flag, run_main
+from torchrl_riskworld.cli import option, parse_dataclass, run_main
 from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.clip_format import CLIPS_DIR, SPLITS, load_clip
 from torchrl_riskworld.data.dataset_check import add_digests, check
@@ -53,6 +55,7 @@ from torchrl_riskworld.geometry import distance
 __all__ = [
     "FAILED_FILE",
     "GENERATED",
+    "GenerateArgs",
     "MANIFEST_FILE",
     "METADATA_DIRS",
     "WINDOWED",
@@ -67,6 +70,7 @@ __all__ = [
     "metadata_files",
     "parse_shard",
     "plan",
+    "run_generate",
     "shard_jobs",
     "split_of_index",
     "stats",
@@ -185,57 +189,98 @@ def _positive_int(text: str) -> int:
     return value
 
 
-def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="python -m torchrl_riskworld.data.generate",
-        description="Generate a RiskBench-like dataset on highway-env (resumable: rerun the same command "
-        "to complete an interrupted run), validate one (--check) or describe one (--stats).",
+@dataclass(kw_only=True)
+class GenerateArgs:
+    """The generator command's options; every field is a command-line flag (``--field-name``).
+
+    One of ``out`` (generate), ``check``, ``add_digests`` and ``stats`` is given.
+    """
+
+    out: Path | None = option(
+        None,
+        "dataset directory to create or complete",
+        exclusive="action",
+        exclusive_required=True,
+        metavar="DIR",
     )
-    action = parser.add_mutually_exclusive_group(required=True)
-    action.add_argument("--out", type=Path, help="dataset directory to create or complete")
-    action.add_argument("--check", type=Path, metavar="DIR",
-                        help="validate every clip (digests, types, values), feature cache and metadata file of DIR, "
-                        "and compare its clips with the plan in its manifest.json")  # fmt: skip
-    action.add_argument("--add-digests", type=Path, metavar="DIR",
-                        help="write digests.json for the clips and feature caches of DIR that have none (data "
-                        "written before digests); each is value-checked first, existing digests are kept")  # fmt: skip
-    action.add_argument("--stats", type=Path, metavar="DIR",
-                        help="print the dataset card of DIR, with the Range (5m)/(10m) F1 and FA per split")  # fmt: skip
-    parser.add_argument("--clips-per-type", type=_positive_int, default=40,
-                        help="clips of each scenario type, >= 1 (default 40)")  # fmt: skip
-    parser.add_argument("--seed", type=int, default=0, help="dataset seed (default 0)")
-    parser.add_argument("--workers", type=_positive_int, default=max(1, (os.cpu_count() or 1)),
-                        help="worker processes, >= 1 (default: one per core)")  # fmt: skip
-    parser.add_argument("--render", action=argparse.BooleanOptionalAction, default=True,
-                        help="store top-down RGB frames (default: on)")  # fmt: skip
-    parser.add_argument("--shard", type=_shard_arg, metavar="I/N", default=None,
-                        help="generate only shard I of N (1 <= I <= N) and no metadata; after copying the N "
-                        "shards' folders into one, rerun the same command there without --shard to write "
-                        "the metadata (nothing is regenerated)")  # fmt: skip
-    parser.add_argument("--lead", type=float, default=0.0, metavar="SECONDS",
-                        help="anticipation labels: open interactive and obstacle behaviour windows up to SECONDS "
-                        "before the ego's reaction, not before the manoeuvre's onset (default 0: RiskBench's "
-                        "reaction windows; the scenes are the same for every value)")  # fmt: skip
-    parser.add_argument("--json", type=Path, metavar="FILE", default=None,
-                        help="with --stats: also write the card as JSON to FILE")  # fmt: skip
-    parser.add_argument("--force", action="store_true",
-                        help="with --out: generate even where DIR holds another dataset or files without a "
-                        f"manifest.json, after removing the generator's files there ({', '.join(GENERATED)}); "
-                        "nothing else is touched")  # fmt: skip
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    add_verbose_flag(parser)
-    return parser
+    check: Path | None = option(
+        None,
+        "validate every clip (digests, types, values), feature cache and metadata file of DIR, "
+        "and compare its clips with the plan in its manifest.json",
+        exclusive="action",
+        metavar="DIR",
+    )
+    add_digests: Path | None = option(
+        None,
+        "write digests.json for the clips and feature caches of DIR that have none (data "
+        "written before digests); each is value-checked first, existing digests are kept",
+        exclusive="action",
+        metavar="DIR",
+    )
+    stats: Path | None = option(
+        None,
+        "print the dataset card of DIR, with the Range (5m)/(10m) F1 and FA per split",
+        exclusive="action",
+        metavar="DIR",
+    )
+    clips_per_type: int = option(40, "clips of each scenario type, >= 1 (default 40)", type=_positive_int)
+    seed: int = option(0, "dataset seed (default 0)")
+    workers: int = option(
+        max(1, (os.cpu_count() or 1)), "worker processes, >= 1 (default: one per core)", type=_positive_int
+    )
+    render: bool = option(True, "store top-down RGB frames (default: on)")
+    shard: tuple[int, int] | None = option(
+        None,
+        "generate only shard I of N (1 <= I <= N) and no metadata; after copying the N "
+        "shards' folders into one, rerun the same command there without --shard to write "
+        "the metadata (nothing is regenerated)",
+        type=_shard_arg,
+        metavar="I/N",
+    )
+    lead: float = option(
+        0.0,
+        "anticipation labels: open interactive and obstacle behaviour windows up to SECONDS "
+        "before the ego's reaction, not before the manoeuvre's onset (default 0: RiskBench's "
+        "reaction windows; the scenes are the same for every value)",
+        metavar="SECONDS",
+    )
+    json: Path | None = option(None, "with --stats: also write the card as JSON to FILE", metavar="FILE")
+    force: bool = option(
+        False,
+        "with --out: generate even where DIR holds another dataset or files without a "
+        f"manifest.json, after removing the generator's files there ({', '.join(GENERATED)}); "
+        "nothing else is touched",
+    )
+    progress: bool = option(True, "progress bar (--no-progress: none)")
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = _parser()
-    args = parser.parse_args(argv)
+_PROG = "python -m torchrl_riskworld.data.generate"
+_DESCRIPTION = (
+    "Generate a RiskBench-like dataset on highway-env (resumable: rerun the same command "
+    "to complete an interrupted run), validate one (--check) or describe one (--stats)."
+)
+
+
+def _refuse_misplaced(args: GenerateArgs) -> None:
+    # The options that go with one action only.
     if args.shard is not None and args.out is None:
-        parser.error("--shard goes with --out")
+        raise ValueError("--shard goes with --out")
     if args.force and args.out is None:
-        parser.error("--force goes with --out")
+        raise ValueError("--force goes with --out")
     if args.json is not None and args.stats is None:
-        parser.error("--json goes with --stats")
+        raise ValueError("--json goes with --stats")
+
+
+def run_generate(args: GenerateArgs) -> int:
+    """What ``args`` ask: generate into ``out``, or ``check``, ``add_digests``, ``stats``; returns the exit status.
+
+    0: done; 1: problems found (``check``, ``add_digests``, ``stats``); 2: ``out`` refused (another
+    dataset, a live run's lock); 128 + signal: interrupted.
+
+    Raises:
+        ValueError: an option given with an action it does not go with, or ``lead`` outside [0, 10] seconds.
+    """
+    _refuse_misplaced(args)
     if args.check is not None:
         problems = check(args.check)
         for problem in problems:
@@ -245,7 +290,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.stats is not None:
         return _print_card(args.stats, args.json)
     if not 0.0 <= args.lead <= 10.0:  # NaN fails too
-        parser.error(f"--lead must be in [0, 10] seconds, got {args.lead}")
+        raise ValueError(f"--lead must be in [0, 10] seconds, got {args.lead}")
     if args.add_digests is not None:
         written, problems = add_digests(args.add_digests)
         for problem in problems:
@@ -255,12 +300,18 @@ def main(argv: list[str] | None = None) -> int:
     return _generate_command(args, lead=round(args.lead * 20))  # frames at 20 FPS
 
 
-def _generate_command(args: argparse.Namespace, lead: int) -> int:
+def main(argv: list[str] | None = None) -> int:
+    """The command line: its ``GenerateArgs`` parsed and run; returns the exit status (:func:`run_generate`)."""
+    parser_kwargs = dict(prog=_PROG, description=_DESCRIPTION, formatter_class=argparse.HelpFormatter)
+    return run_generate(parse_dataclass(GenerateArgs, argv, **parser_kwargs))
+
+
+def _generate_command(args: GenerateArgs, lead: int) -> int:
     # `--out DIR`: generate, with exit status 2 for a refused DIR, 128 + signal for an interrupt.
     try:
         with _sigterm_interrupts():
             counts = generate(args.out, args.clips_per_type, args.seed, workers=args.workers, render=args.render,
-                              progress=not args.no_progress, shard=args.shard, force=args.force,
+                              progress=args.progress, shard=args.shard, force=args.force,
                               lead=lead)  # fmt: skip
     except (OutDirRefused, LockHeld) as err:
         print(f"error: {err}", file=sys.stderr)
