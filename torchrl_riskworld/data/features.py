@@ -8,11 +8,11 @@ Layout, dtypes, sizes and the one sanctioned import indirection: ``docs/data.md`
 
 from __future__ import annotations
 
-import argparse
 import importlib
 import json
 import os
 import shutil
+import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,7 +22,7 @@ import torch
 from torch import Tensor
 
 from torchrl_riskworld import keys
-from torchrl_riskworld.cli import add_verbose_flag, run_main
+from torchrl_riskworld.cli import option, parse_dataclass, run_main
 from torchrl_riskworld.data.clip_format import SPLITS, find_clips, has_frames, load_clip, load_frames
 from torchrl_riskworld.data.feature_cache import (  # reader; the public names also from here (deprecated aliases)
     CACHE_VERSION,
@@ -46,6 +46,7 @@ __all__ = [
     "FEATURES_DIR",
     "CacheReport",
     "CorruptFeatureCacheError",
+    "FeaturesArgs",
     "cache_clip_features",
     "cache_features",
     "cache_size_per_clip",
@@ -57,6 +58,7 @@ __all__ = [
     "load_features",
     "main",
     "make_extractor",
+    "run_features",
 ]
 
 #: ``cache_backbones`` module the CLI loads by name (see the module docstring).
@@ -336,36 +338,64 @@ def cache_features(
 # --- command line --------------------------------------------------------------------------------
 
 
-def main(argv: Sequence[str] | None = None) -> CacheReport:
-    """``python -m torchrl_riskworld.data.features --data DIR --backbone conv|vjepa2 [...]``."""
-    parser = argparse.ArgumentParser(prog="python -m torchrl_riskworld.data.features", description=__doc__.split("\n")[0])
-    parser.add_argument("--data", required=True, help="dataset directory (DIR/clips/{type}/{name}/)")
-    parser.add_argument("--backbone", required=True, choices=("conv", "vjepa2"))
-    parser.add_argument("--model", default=None, help="vjepa2: hub id, directory or native .pt (default: the paper's "
-                        "ViT-L); conv: a state dict .pt of the default ConvBackbone (default: seeded random init)")
-    parser.add_argument("--device", default="cpu")
-    parser.add_argument("--fp16", action="store_true", help="store float16 (and run under float16 autocast on CUDA)")
-    parser.add_argument("--history-len", type=int, default=16, help="K frames per window (default 16)")
-    parser.add_argument("--batch-size", type=int, default=8, help="windows per backbone call")
-    parser.add_argument("--split", default=None, choices=SPLITS, help="default: every clip")
-    parser.add_argument("--tag", default=None, help="cache directory name (default: derived from backbone and model)")
-    parser.add_argument("--overwrite", action="store_true", help="recompute clips already cached")
-    parser.add_argument("--no-progress", action="store_true")
-    add_verbose_flag(parser)
-    args = parser.parse_args(argv)
+@dataclass(kw_only=True)
+class FeaturesArgs:
+    """The feature-cache command's options; every field is a command-line flag (``--field-name``)."""
+
+    data: Path = option(help="dataset directory (DIR/clips/{type}/{name}/)")
+    backbone: str = option(help="conv (CPU, no download) or vjepa2", choices=("conv", "vjepa2"))
+    model: str | None = option(
+        None,
+        "vjepa2: hub id, directory or native .pt (default: the paper's ViT-L); conv: a state dict .pt of "
+        "the default ConvBackbone (default: seeded random init)",
+    )
+    device: str = option("cpu", "torch device of the backbone")
+    fp16: bool = option(False, "store float16 (and run under float16 autocast on CUDA)")
+    history_len: int = option(16, "K frames per window (default 16)")
+    batch_size: int = option(8, "windows per backbone call")
+    split: str | None = option(None, "default: every clip", choices=SPLITS)
+    tag: str | None = option(None, "cache directory name (default: derived from backbone and model)")
+    overwrite: bool = option(False, "recompute clips already cached")
+    progress: bool = option(True, "progress bar")
+
+
+def run_features(args: FeaturesArgs) -> CacheReport:
+    """:func:`cache_features` with the backbone ``args`` name (from ``cache_backbones``); prints a summary line.
+
+    Raises:
+        FileNotFoundError: a clip without frames. ValueError: a corrupt clip or cache, another K cached.
+    """
     backbones = importlib.import_module(BACKBONES_MODULE)  # the sanctioned indirection (module docstring)
     default_tag, extract = backbones._backbone_extractor(args.backbone, args.model, args.device, fp16=args.fp16)
-    try:
-        report = cache_features(
-            args.data, extract, tag=args.tag or default_tag, history_len=args.history_len, split=args.split,
-            fp16=args.fp16, batch_size=args.batch_size, overwrite=args.overwrite, progress=not args.no_progress,
-        )  # fmt: skip
-    except (FileNotFoundError, ValueError) as err:  # no frames, corrupt cache (CorruptClipError), K mismatch
-        parser.exit(1, f"error: {err}\n")
+    report = cache_features(
+        args.data,
+        extract,
+        tag=args.tag or default_tag,
+        history_len=args.history_len,
+        split=args.split,
+        fp16=args.fp16,
+        batch_size=args.batch_size,
+        overwrite=args.overwrite,
+        progress=args.progress,
+    )
     print(f"features {report.tag!r}: {len(report.cached)} clips cached, {len(report.skipped)} already cached; "
           f"cache_size_per_clip {report.cache_size_per_clip / 2**20:.2f} MiB "
           f"({report.cache_size_per_clip:.0f} bytes)")  # fmt: skip
     return report
+
+
+def main(argv: Sequence[str] | None = None) -> CacheReport:
+    """``python -m torchrl_riskworld.data.features --data DIR --backbone conv|vjepa2 [...]``: :func:`run_features`.
+
+    A clip the cache cannot be computed for (no frames, corrupt, another K) is ``error: ...`` and exit status 1.
+    """
+    prog, description = "python -m torchrl_riskworld.data.features", __doc__.split("\n")[0]
+    args = parse_dataclass(FeaturesArgs, argv, prog=prog, description=description)
+    try:
+        return run_features(args)
+    except (FileNotFoundError, ValueError) as err:  # no frames, corrupt cache (CorruptClipError), K mismatch
+        print(f"error: {err}", file=sys.stderr)
+        raise SystemExit(1) from None
 
 
 if __name__ == "__main__":
