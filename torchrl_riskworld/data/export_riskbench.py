@@ -12,7 +12,6 @@ Examples:
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
@@ -26,7 +25,7 @@ from pathlib import Path
 from tensordict import TensorDictBase
 
 from torchrl_riskworld import keys
-from torchrl_riskworld.cli import add_verbose_flag, run_main
+from torchrl_riskworld.cli import option, parse_dataclass, run_main
 from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.clip_format import (
     CLIPS_DIR,
@@ -508,35 +507,57 @@ without any box (--no-render) lists every present actor with a [0, 0, 0, 0] box.
 Read it back: torchrl_riskworld.data.riskbench.iter_riskbench(OUT, OUT)."""
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="python -m torchrl_riskworld.data.export_riskbench", description=_DESCRIPTION,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog="example:\n  python -m torchrl_riskworld.data.export_riskbench --data data/small "
-        "--out data/small-riskbench --split test",
-    )  # fmt: skip
-    parser.add_argument("--data", type=Path, required=True, metavar="DIR", help="the dataset (data.generate --out DIR)")
-    parser.add_argument("--out", type=Path, required=True, metavar="OUT", help="where to write (new or empty)")
-    parser.add_argument("--split", nargs="+", choices=SPLITS, metavar="S",
-                        help=f"export only the clips of these splits ({', '.join(SPLITS)}; default: every clip)")  # fmt: skip
-    parser.add_argument("--force", action="store_true",
-                        help="replace a previous export in a non-empty OUT (its type and metadata folders and "
-                        f"{MANIFEST_FILE}; nothing else there is touched)")  # fmt: skip
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    add_verbose_flag(parser)
-    args = parser.parse_args(argv)
+_PROG = "python -m torchrl_riskworld.data.export_riskbench"
+_EPILOG = (
+    "example:\n  python -m torchrl_riskworld.data.export_riskbench --data data/small "
+    "--out data/small-riskbench --split test"
+)
+
+
+@dataclass(kw_only=True)
+class ExportArgs:
+    """The export command's options; every field is a command-line flag (``--field-name``)."""
+
+    data: Path = option(help="the dataset (data.generate --out DIR)", metavar="DIR")
+    out: Path = option(help="where to write (new or empty)", metavar="OUT")
+    split: list[str] | None = option(
+        None,
+        f"export only the clips of these splits ({', '.join(SPLITS)}; default: every clip)",
+        nargs="+",
+        choices=SPLITS,
+        metavar="S",
+    )
+    force: bool = option(
+        False,
+        "replace a previous export in a non-empty OUT (its type and metadata folders and "
+        f"{MANIFEST_FILE}; nothing else there is touched)",
+    )
+    progress: bool = option(True, "progress bar (--no-progress: none)")
+
+
+def run_export(args: ExportArgs) -> int:
+    """:func:`export_riskbench` as ``args`` say, with a summary line; returns the exit status.
+
+    0: written; 2: the export is refused (:class:`ExportError`: not a dataset, OUT not empty, ...);
+    1: it failed on the way (a corrupt clip, an OS error); each error is one line on stderr.
+    """
     try:
         summary = export_riskbench(args.data, args.out, splits=args.split, force=args.force,
-                                   progress=not args.no_progress)  # fmt: skip
+                                   progress=args.progress)  # fmt: skip
     except ExportError as err:
-        print(f"{parser.prog}: error: {err}", file=sys.stderr)
+        print(f"{_PROG}: error: {err}", file=sys.stderr)
         return 2
     except (CorruptClipError, OSError) as err:
-        print(f"{parser.prog}: export failed: {err}", file=sys.stderr)
+        print(f"{_PROG}: export failed: {err}", file=sys.stderr)
         return 1
     counts = ", ".join(f"{summary.per_type[t]} {t}" for t in keys.SCENARIO_TYPES if summary.per_type[t])
     print(f"{args.out}: {len(summary.written)} scenario(s) written ({counts})")
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The command line: its ``ExportArgs`` parsed and run; returns the exit status (:func:`run_export`)."""
+    return run_export(parse_dataclass(ExportArgs, argv, prog=_PROG, description=_DESCRIPTION, epilog=_EPILOG))
 
 
 if __name__ == "__main__":
