@@ -360,7 +360,7 @@ class FeaturesArgs:
 
 
 def run_features(args: FeaturesArgs) -> CacheReport:
-    """:func:`cache_features` with the backbone ``args`` name (from ``cache_backbones``); prints a summary line.
+    """:func:`cache_features` with the backbone ``args`` name (``cache_backbones``); prints a summary line.
 
     Raises:
         FileNotFoundError: a clip without frames. ValueError: a corrupt clip or cache, another K cached.
@@ -385,9 +385,9 @@ def run_features(args: FeaturesArgs) -> CacheReport:
 
 
 def main(argv: Sequence[str] | None = None) -> CacheReport:
-    """``python -m torchrl_riskworld.data.features --data DIR --backbone conv|vjepa2 [...]``: :func:`run_features`.
+    """``python -m torchrl_riskworld.data.features --data DIR --backbone conv|vjepa2``: :func:`run_features`.
 
-    A clip the cache cannot be computed for (no frames, corrupt, another K) is ``error: ...`` and exit status 1.
+    A clip the cache cannot be computed for (no frames, corrupt, another K) is ``error: ...``, exit status 1.
     """
     prog, description = "python -m torchrl_riskworld.data.features", __doc__.split("\n")[0]
     args = parse_dataclass(FeaturesArgs, argv, prog=prog, description=description)

@@ -272,7 +272,7 @@ def _refuse_misplaced(args: GenerateArgs) -> None:
 
 
 def run_generate(args: GenerateArgs) -> int:
-    """What ``args`` ask: generate into ``out``, or ``check``, ``add_digests``, ``stats``; returns the exit status.
+    """What ``args`` ask: generate into ``out``, or ``check``, ``add_digests``, ``stats``; the exit status.
 
     0: done; 1: problems found (``check``, ``add_digests``, ``stats``); 2: ``out`` refused (another
     dataset, a live run's lock); 128 + signal: interrupted.
@@ -301,7 +301,7 @@ def run_generate(args: GenerateArgs) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """The command line: its ``GenerateArgs`` parsed and run; returns the exit status (:func:`run_generate`)."""
+    """The command line: its ``GenerateArgs`` parsed and run; the exit status (:func:`run_generate`)."""
     parser_kwargs = dict(prog=_PROG, description=_DESCRIPTION, formatter_class=argparse.HelpFormatter)
     return run_generate(parse_dataclass(GenerateArgs, argv, **parser_kwargs))
 
