@@ -50,10 +50,10 @@ def test_every_command_prints_its_help(capsys):
     assert len(runs) >= 25
     for name, argv in runs:
         module = f"{name}.__main__" if (ROOT / name.replace(".", "/") / "__main__.py").exists() else name
-        if _deprecated(name):  # an alias imported earlier stands in sys.modules as its new module: run the alias
-            sys.modules.pop(module, None)
-        _help(lambda module=module: runpy.run_module(module, run_name="__main__", alter_sys=True), [module, *argv],
-              capsys)  # fmt: skip
+        # From its file (runpy.run_path): a module already imported may stand in sys.modules as another one (an
+        # alias as its new module) or with pytest's loader (a file given to pytest for its doctests).
+        path = ROOT / (module.replace(".", "/") + ".py")
+        _help(lambda path=path: runpy.run_path(str(path), run_name="__main__"), [module, *argv], capsys)
 
 
 def test_every_example_prints_its_help(capsys):
@@ -62,8 +62,3 @@ def test_every_example_prints_its_help(capsys):
     for script in scripts:
         _help(lambda script=script: runpy.run_path(str(script), run_name="__main__"), [str(script), "--help"], capsys)
 
-
-def _deprecated(name: str) -> bool:
-    # a module left at an old path as an alias of its new place (lazy.alias_module)
-    path = ROOT / (name.replace(".", "/") + ".py")
-    return path.exists() and "alias_module(" in path.read_text()

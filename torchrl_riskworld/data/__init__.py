@@ -20,15 +20,15 @@ _EXPORTS = {
     "labels": ("anticipation_window", "object_risk_target", "reaction_window", "temporal_risk_curve"),
     "perception": ("DEFAULT_CAMERA", "CameraConfig", "camera_perception", "perceived"),
     "feature_cache": ("CorruptFeatureCacheError", "feature_dir", "has_features", "load_features"),
-    "features": ("cache_features", "cache_size_per_clip", "make_extractor"),
+    "features": ("FeaturesArgs", "cache_features", "cache_size_per_clip", "make_extractor", "run_features"),
     "metadata": ("write_metadata",),
     "generation": ("OutDirRefused", "plan"),  # and generation.generate
     "dataset_check": ("check",),
-    "generate": ("stats", "summary"),
+    "generate": ("GenerateArgs", "run_generate", "stats", "summary"),
     "riskbench_layout": ("MissingMetadataError", "load_riskbench_metadata"),
     "riskbench_scenario": ("load_riskbench_scenario",),
     "riskbench": ("RiskBenchScenario", "convert_riskbench", "iter_riskbench", "list_riskbench_scenarios"),
-    "export_riskbench": ("ExportError",),  # and export_riskbench.export_riskbench
+    "export_riskbench": ("ExportArgs", "ExportError", "run_export"),  # and export_riskbench.export_riskbench
     "atomic": ("write_json_atomic", "write_text_atomic"),
     "prefetch": ("Prefetcher", "prefetch_calls"),
     "scenarios.episode": ("SCENARIO_MODULES", "GenerationFailed", "generate_clip"),

@@ -43,7 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     if name not in COMMANDS:
         print(f"{_PROG}: error: unknown command {name!r}\n\n{usage()}", file=sys.stderr)
         return 2
-    module = import_module(f"{__package__}.{COMMANDS[name][0]}")
+    module = import_module(f"torchrl_riskworld.experiments.{COMMANDS[name][0]}")
     result = run_main(module.main, rest, prog=f"{_PROG} {name}", failures=getattr(module, "FAILURES", ()))
     return result if isinstance(result, int) else 0
 
