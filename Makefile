@@ -6,6 +6,8 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 # CPU build of torch, pinned here (not in pyproject.toml) so that pip does not pull a CUDA build.
 TORCH_PIN ?= torch==2.13.0
+# The formatter's version, pinned: `make lint` checks its layout, which changes between ruff releases.
+RUFF_PIN ?= ruff==0.17.7
 
 .PHONY: venv test lint demo bench clean
 
@@ -14,14 +16,16 @@ venv: $(VENV)/.installed
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet "$(TORCH_PIN)"
-	$(PY) -m pip install --quiet -e ".[dev,vision,analysis,examples]"
+	$(PY) -m pip install --quiet -e ".[dev,vision,analysis,examples]" "$(RUFF_PIN)"
 	touch $@
 
-test: venv
+# The formatter owns the layout and the linter's rules hold (CI runs this target), then the suite.
+test: venv lint
 	$(PY) -m pytest
 
 lint: venv
 	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
 
 demo: venv
 	$(PY) -m torchrl_riskworld.experiments demo --out runs/demo

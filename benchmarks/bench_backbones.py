@@ -31,10 +31,14 @@ def _vjepa2(device: str, **config):
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--device", default="cpu")
-    parser.add_argument("--vitl", action="store_true", help="also time ViT-L (about 35 s per clip on 2 CPU cores)")
+    parser.add_argument(
+        "--vitl", action="store_true", help="also time ViT-L (about 35 s per clip on 2 CPU cores)"
+    )
     add_verbose_flag(parser)
     args = parser.parse_args()
     print(f"# torch {torch.__version__}, {torch.get_num_threads()} threads, device {args.device}")
@@ -43,20 +47,30 @@ def main() -> None:
     backbones = {"conv (default, D 256)": ConvBackbone().eval().to(args.device)}
     try:
         backbones["tiny V-JEPA2 (D 32, 2 layers)"] = _vjepa2(
-            args.device, hidden_size=32, num_hidden_layers=2, num_attention_heads=2, crop_size=256,
-            pred_hidden_size=32, pred_num_hidden_layers=1, pred_num_attention_heads=2,
-        )  # fmt: skip
+            args.device,
+            hidden_size=32,
+            num_hidden_layers=2,
+            num_attention_heads=2,
+            crop_size=256,
+            pred_hidden_size=32,
+            pred_num_hidden_layers=1,
+            pred_num_attention_heads=2,
+        )
         if args.vitl:
             backbones["V-JEPA2 ViT-L (D 1024, 24 layers)"] = _vjepa2(args.device)
     except ImportError:
         print("transformers is not installed: V-JEPA2 skipped (pip install 'torchrl_riskworld[vision]')")
     for name, backbone in backbones.items():
         with torch.no_grad():
-            seconds = median_seconds(lambda b=backbone: extract_features(b, video, boxes), 1 if "ViT-L" in name else args.repeats)
+            seconds = median_seconds(
+                lambda b=backbone: extract_features(b, video, boxes), 1 if "ViT-L" in name else args.repeats
+            )
         dim = backbone.feature_dim
         size = cache_size_per_clip(160, 20, dim, fp16=True)
-        print(f"{name}: {seconds:.3f} s per clip window; cache per 8 s clip (T 160, 20 actors, fp16): "
-              f"{size / 2**20:.2f} MiB")
+        print(
+            f"{name}: {seconds:.3f} s per clip window; cache per 8 s clip (T 160, 20 actors, fp16): "
+            f"{size / 2**20:.2f} MiB"
+        )
 
 
 if __name__ == "__main__":

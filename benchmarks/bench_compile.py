@@ -68,7 +68,9 @@ def bench_width(name: str, args, clock) -> None:
             return run
 
         started = time.perf_counter()
-        first = forward(compiled)()  # compiles at the first batch; the second has the same shape (no recompile)
+        first = forward(
+            compiled
+        )()  # compiles at the first batch; the second has the same shape (no recompile)
         first_call = time.perf_counter() - started
         reference = forward(packed)()
         diff = max(
@@ -81,27 +83,45 @@ def bench_width(name: str, args, clock) -> None:
         print(f"{what}: first compiled call {first_call:.1f} s (wall); max |compiled - packed| {diff:.1e}")
         for label in runs:
             print(f"  {label:>8}: {statistics.median(times[label]) * 1e3:9.2f} ms")
-        print(f"  compiled / packed {median_ratio(times, 'compiled', 'packed'):.2f}x, "
-              f"compiled / dense {median_ratio(times, 'compiled', 'dense'):.2f}x, "
-              f"dense / packed {median_ratio(times, 'dense', 'packed'):.2f}x (medians of per-round ratios)")  # fmt: skip
+        print(
+            f"  compiled / packed {median_ratio(times, 'compiled', 'packed'):.2f}x, "
+            f"compiled / dense {median_ratio(times, 'compiled', 'dense'):.2f}x, "
+            f"dense / packed {median_ratio(times, 'dense', 'packed'):.2f}x (medians of per-round ratios)"
+        )
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--widths", nargs="+", choices=list(WIDTHS), default=list(WIDTHS), help="model widths")
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument(
+        "--widths", nargs="+", choices=list(WIDTHS), default=list(WIDTHS), help="model widths"
+    )
     parser.add_argument("--rounds", type=int, default=7, help="interleaved timed rounds (medians reported)")
     parser.add_argument("--warmup", type=int, default=2, help="untimed runs of each forward before timing")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
-    parser.add_argument("--clock", choices=sorted(CLOCKS), default="wall", help="wall time, or process CPU time (see timing.py)")
+    parser.add_argument(
+        "--clock",
+        choices=sorted(CLOCKS),
+        default="wall",
+        help="wall time, or process CPU time (see timing.py)",
+    )
     parser.add_argument("--device", default="cpu", help="torch device, e.g. cuda")
-    parser.add_argument("--mode", default="default", choices=("default", "reduce-overhead", "max-autotune"),
-                        help="torch.compile mode (reduce-overhead: CUDA graphs on a GPU)")  # fmt: skip
+    parser.add_argument(
+        "--mode",
+        default="default",
+        choices=("default", "reduce-overhead", "max-autotune"),
+        help="torch.compile mode (reduce-overhead: CUDA graphs on a GPU)",
+    )
     add_verbose_flag(parser)
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
-    print(f"# torch {torch.__version__}, {torch.get_num_threads()} threads, {platform.processor() or platform.machine()}, "
-          f"device {args.device}, clock {args.clock}, compile mode {args.mode}")  # fmt: skip
+    print(
+        f"# torch {torch.__version__}, {torch.get_num_threads()} threads, "
+        f"{platform.processor() or platform.machine()}, "
+        f"device {args.device}, clock {args.clock}, compile mode {args.mode}"
+    )
     for name in args.widths:
         bench_width(name, args, CLOCKS[args.clock])
 

@@ -1,4 +1,5 @@
-"""Issue 17's figures, each a ratio measured in this one run: FLOP efficiency of the forward and the train step.
+"""Issue 17's figures, each a ratio measured in this one run: FLOP efficiency of the forward and the train
+step.
 
 Run by hand (not a test) and record the figures in benchmarks/RESULTS.md:
 
@@ -41,7 +42,8 @@ def _addmm_inplace_flops(self_shape, a_shape, b_shape, *args, out_shape=None, **
 
 
 def flops(fn) -> int:
-    """The FLOPs ``torch.utils.flop_counter`` counts in one call of ``fn`` (and in-place ``addmm_``, which it skips)."""
+    """The FLOPs ``torch.utils.flop_counter`` counts in one call of ``fn`` (and in-place ``addmm_``, which it
+    skips)."""
     with FlopCounterMode(
         display=False, custom_mapping={torch.ops.aten.addmm_: _addmm_inplace_flops}
     ) as counter:
@@ -111,8 +113,12 @@ def _rate_ratio(times, work: dict[str, int], a: str, b: str) -> float:
 def model_figures(args, threads: int, clock) -> None:
     torch.set_num_threads(threads)
     cfg = RiskWorldConfig.paper()
-    fns = {"gemm": gemm(), "bound": bound(cfg), "eval all": eval_forward(cfg, OBJECTS),
-           "eval quarter": eval_forward(cfg, OBJECTS // 4)}  # fmt: skip
+    fns = {
+        "gemm": gemm(),
+        "bound": bound(cfg),
+        "eval all": eval_forward(cfg, OBJECTS),
+        "eval quarter": eval_forward(cfg, OBJECTS // 4),
+    }
     work = {name: flops(fn) for name, fn in fns.items()}
     times = interleaved_seconds(fns, args.rounds, 1, clock)
     ms = {name: statistics.median(t) * 1e3 for name, t in times.items()}
@@ -120,11 +126,13 @@ def model_figures(args, threads: int, clock) -> None:
     print(f"\n## {threads} thread(s)")
     print(f"GEMM {GEMM_N}^3 peak: {peak:.1f} GFLOP/s ({ms['gemm']:.1f} ms)")
     print(
-        f"bound (60 x GRUCell(64->256) over 512 rows): {work['bound'] / 1e9:.2f} GFLOP, {ms['bound']:.1f} ms, "
+        f"bound (60 x GRUCell(64->256) over 512 rows): {work['bound'] / 1e9:.2f} GFLOP, {ms['bound']:.1f} "
+        "ms, "
         f"{_rate_ratio(times, work, 'bound', 'gemm'):.1%} of GEMM peak"
     )
     print(
-        f"eval forward, all valid: {work['eval all'] / 1e9:.2f} GFLOP = {work['eval all'] / work['bound']:.2f} x "
+        f"eval forward, all valid: {work['eval all'] / 1e9:.2f} GFLOP = "
+        f"{work['eval all'] / work['bound']:.2f} x "
         f"bound's, {ms['eval all']:.1f} ms = {median_ratio(times, 'eval all', 'bound'):.2f} x bound's time: "
         f"FLOP rate {_rate_ratio(times, work, 'eval all', 'bound'):.3f} of the bound's (target >= 0.95), "
         f"{_rate_ratio(times, work, 'eval all', 'gemm'):.1%} of GEMM peak"
@@ -143,7 +151,8 @@ def model_figures(args, threads: int, clock) -> None:
     print(
         f"train step, paper widths, batch {args.train_batch}: {work['train'] / 1e9:.1f} GFLOP "
         f"({work['train'] / work['eval all']:.2f} x the eval forward's), {seconds * 1e3:.0f} ms = "
-        f"{args.train_batch / seconds:.1f} windows/s, {_rate_ratio(times, work, 'train', 'gemm'):.1%} of GEMM peak "
+        f"{args.train_batch / seconds:.1f} windows/s, {_rate_ratio(times, work, 'train', 'gemm'):.1%} of "
+        "GEMM peak "
         "(target >= 65 %)"
     )
 
@@ -179,8 +188,9 @@ def data_figures(args, threads: int, clock) -> None:
                     step(batch)
 
         build = statistics.median(_seconds(lambda: data.sample(batch_size), clock) for _ in range(2 * steps))
-        times = interleaved_seconds({"compute": compute, "serial": serial, "prefetch": prefetched},
-                                    args.rounds, 1, clock)  # fmt: skip
+        times = interleaved_seconds(
+            {"compute": compute, "serial": serial, "prefetch": prefetched}, args.rounds, 1, clock
+        )
     compute_ms = statistics.median(times["compute"]) / steps * 1e3
     print(f"\n## data, tiny widths, batch {batch_size}, {threads} thread(s), epochs of {steps} steps")
     print(f"window building: {build * 1e3:.1f} ms per batch; train step alone {compute_ms:.1f} ms")

@@ -21,7 +21,9 @@ from torchrl_riskworld.data.scenarios.roads import FAMILIES, LAYOUTS
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--clips-per-type", type=int, default=3, help="clips per type and family")
     add_verbose_flag(parser)
     args = parser.parse_args()
@@ -40,8 +42,11 @@ def main() -> None:
         total = sum(seconds.values())
         print(f"render={render}: {60 * n * len(keys.SCENARIO_TYPES) / total:.1f} clips/min/worker overall")
         for scenario_type in keys.SCENARIO_TYPES:
-            print(f"  {scenario_type:16s} {60 * n / seconds[scenario_type]:6.1f} clips/min, "
-                  f"{frames[scenario_type] / n:5.0f} frames/clip, {attempts[scenario_type] / n:.1f} scenes drawn per clip")
+            print(
+                f"  {scenario_type:16s} {60 * n / seconds[scenario_type]:6.1f} clips/min, "
+                f"{frames[scenario_type] / n:5.0f} frames/clip, {attempts[scenario_type] / n:.1f} scenes "
+                "drawn per clip"
+            )
 
 
 if __name__ == "__main__":

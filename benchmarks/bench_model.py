@@ -74,7 +74,8 @@ def _resident_kib(field: str) -> int:
 
 
 def peak_memory(batch_size: int, device: str, threads: int | None) -> tuple[float, float]:
-    """(peak, growth over the memory before the step) [MiB] of one paper-width train step; run in a fresh process."""
+    """(peak, growth over the memory before the step) [MiB] of one paper-width train step; run in a fresh
+    process."""
     if threads:
         torch.set_num_threads(threads)
     step = train_step(RiskWorldConfig.paper(), batch_size, device)
@@ -93,12 +94,21 @@ def peak_memory(batch_size: int, device: str, threads: int | None) -> tuple[floa
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--repeats", type=int, default=7, help="timed runs per figure (median reported)")
     parser.add_argument("--warmup", type=int, default=2, help="untimed runs before timing")
-    parser.add_argument("--train-steps", type=int, default=5, help="timed train steps per width (interleaved)")
+    parser.add_argument(
+        "--train-steps", type=int, default=5, help="timed train steps per width (interleaved)"
+    )
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
-    parser.add_argument("--clock", choices=sorted(CLOCKS), default="wall", help="wall time, or process CPU time (see timing.py)")
+    parser.add_argument(
+        "--clock",
+        choices=sorted(CLOCKS),
+        default="wall",
+        help="wall time, or process CPU time (see timing.py)",
+    )
     parser.add_argument("--device", default="cpu", help="torch device, e.g. cuda")
     parser.add_argument("--no-memory", action="store_true", help="skip the peak-memory figure")
     add_verbose_flag(parser)
@@ -106,26 +116,39 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     clock = CLOCKS[args.clock]
-    print(f"# torch {torch.__version__}, {torch.get_num_threads()} threads, {platform.processor() or platform.machine()}, "
-          f"device {args.device}, clock {args.clock}")  # fmt: skip
+    print(
+        f"# torch {torch.__version__}, {torch.get_num_threads()} threads, "
+        f"{platform.processor() or platform.machine()}, "
+        f"device {args.device}, clock {args.clock}"
+    )
 
     paper = RiskWorldConfig.paper()
     latency = eval_latency(paper, 1, args.repeats, args.warmup, clock, args.device)
-    print(f"eval forward, paper widths, batch 1 x N={paper.max_objects} (all valid), H={paper.horizon}: "
-          f"{latency * 1e3:.1f} ms (median of {args.repeats})")
+    print(
+        f"eval forward, paper widths, batch 1 x N={paper.max_objects} (all valid), H={paper.horizon}: "
+        f"{latency * 1e3:.1f} ms (median of {args.repeats})"
+    )
     widths = {"tiny": RiskWorldConfig.tiny(), "paper": paper}
     steps = {name: train_step(cfg, 64, args.device) for name, cfg in widths.items()}
     times = interleaved_seconds(steps, args.train_steps, 1, clock)
     for name, cfg in widths.items():
         seconds = statistics.median(times[name])
-        print(f"train step (fwd+bwd+AdamW), {name} widths, batch 64 x N<={cfg.max_objects}, H={cfg.horizon}: "
-              f"{seconds * 1e3:.0f} ms/step = {64 / seconds:.1f} windows/s (median of {args.train_steps})")
+        print(
+            f"train step (fwd+bwd+AdamW), {name} widths, batch 64 x N<={cfg.max_objects}, H={cfg.horizon}: "
+            f"{seconds * 1e3:.0f} ms/step = {64 / seconds:.1f} windows/s (median of {args.train_steps})"
+        )
     if not args.no_memory:
         with multiprocessing.get_context("spawn").Pool(1) as pool:  # a fresh process: nothing held from above
             peak, growth = pool.apply(peak_memory, (64, args.device, args.threads))
-        what = "max_memory_allocated" if torch.device(args.device).type == "cuda" else "peak resident memory (VmHWM)"
-        print(f"peak memory, paper-width train step, batch 64: {what} {peak:,.0f} MiB, "
-              f"{growth:,.0f} MiB above the memory before the step")
+        what = (
+            "max_memory_allocated"
+            if torch.device(args.device).type == "cuda"
+            else "peak resident memory (VmHWM)"
+        )
+        print(
+            f"peak memory, paper-width train step, batch 64: {what} {peak:,.0f} MiB, "
+            f"{growth:,.0f} MiB above the memory before the step"
+        )
 
 
 if __name__ == "__main__":

@@ -67,7 +67,9 @@ def full_model(cfg: RiskWorldConfig, batch: int, objects: int, valid: int, devic
     td = make_dummy_batch(cfg, batch, num_objects=objects, generator=generator).to(device)
     if scattered:
         counts = torch.randint(valid // 2, valid + valid // 2 + 1, (batch, 1), generator=generator)
-        rank = torch.rand(batch, objects, generator=generator).argsort(-1).argsort(-1)  # a random order per frame
+        rank = (
+            torch.rand(batch, objects, generator=generator).argsort(-1).argsort(-1)
+        )  # a random order per frame
         mask = (rank < counts).to(device)
     else:
         mask = torch.zeros(batch, objects, dtype=torch.bool, device=device)
@@ -101,14 +103,16 @@ def torchrl_rollout(cfg: RiskWorldConfig, device):
     prior, posterior = prior.to(device), posterior.to(device)
     rollout = RSSMRollout(
         TensorDictModule(
-            prior, in_keys=["state", "belief", "action"],
+            prior,
+            in_keys=["state", "belief", "action"],
             out_keys=[("next", "prior_mean"), ("next", "prior_std"), "_", ("next", "belief")],
         ),
         TensorDictModule(
-            posterior, in_keys=[("next", "belief"), ("next", "encoded_latents")],
+            posterior,
+            in_keys=[("next", "belief"), ("next", "encoded_latents")],
             out_keys=[("next", "posterior_mean"), ("next", "posterior_std"), ("next", "state")],
         ),
-    )  # fmt: skip
+    )
     return rollout, prior, posterior
 
 
@@ -136,8 +140,10 @@ def monitor_step(cfg: RiskWorldConfig, objects: int, frames: int, device):
 
     def observation(t: int) -> TensorDict:
         ego, rows = world_rows(clip, t, ids)
-        return TensorDict({keys.WORLD_EGO: ego[None], keys.WORLD_OBJECTS: rows[None], keys.OBJECT_ID: ids[None]},
-                          batch_size=[1])  # fmt: skip
+        return TensorDict(
+            {keys.WORLD_EGO: ego[None], keys.WORLD_OBJECTS: rows[None], keys.OBJECT_ID: ids[None]},
+            batch_size=[1],
+        )
 
     monitor._reset(None, observation(0))  # the hooks a TransformedEnv calls on reset and step
     for t in range(1, K):
@@ -189,8 +195,11 @@ def main() -> None:
     cfg = RiskWorldConfig.paper()
     B, N, H = args.batch, args.objects, cfg.horizon
     R = B * N
-    print(f"# torch {torch.__version__}, {torch.get_num_threads()} threads, {platform.processor() or platform.machine()}, "
-          f"device {device}, clock {args.clock}, bf16 {args.bf16}, {args.rounds} rounds")  # fmt: skip
+    print(
+        f"# torch {torch.__version__}, {torch.get_num_threads()} threads, "
+        f"{platform.processor() or platform.machine()}, "
+        f"device {device}, clock {args.clock}, bf16 {args.bf16}, {args.rounds} rounds"
+    )
     torch.manual_seed(0)
 
     def no_grad(fn):
@@ -238,10 +247,15 @@ def main() -> None:
     action = torch.randn(R, H, TORCHRL_ACTION_DIM, device=device)
     latents = torch.randn(R, H, cfg.hidden_dim, device=device)
     their_td = TensorDict(
-        {"state": torch.zeros(R, H, cfg.state_dim), "belief": torch.zeros(R, H, cfg.belief_dim), "action": action,
-         ("next", "encoded_latents"): latents},
-        batch_size=[R, H], device=device,
-    )  # fmt: skip
+        {
+            "state": torch.zeros(R, H, cfg.state_dim),
+            "belief": torch.zeros(R, H, cfg.belief_dim),
+            "action": action,
+            ("next", "encoded_latents"): latents,
+        },
+        batch_size=[R, H],
+        device=device,
+    )
 
     def ours_fast():
         return ours.roll(token, action)[0]
@@ -258,7 +272,8 @@ def main() -> None:
     def torchrl_module():
         return theirs(their_td.clone(False)).get(("next", "belief"))
 
-    def torchrl_plain():  # TorchRL's modules, called in a plain loop: its math without the TensorDict bookkeeping
+    # TorchRL's modules, called in a plain loop: its math without the TensorDict bookkeeping
+    def torchrl_plain():
         state, belief = their_td.get("state")[:, 0], their_td.get("belief")[:, 0]
         beliefs = []
         for a, e in zip(action.unbind(1), latents.unbind(1), strict=True):
@@ -312,7 +327,8 @@ def main() -> None:
             step_head.net(beliefs)
         sync()
 
-    # The paper's rollout (no action, eval: posterior/prior means) on the B·N tokens: fast and reference paths.
+    # The paper's rollout (no action, eval: posterior/prior means) on the B·N tokens: fast and reference
+    # paths.
     paper_token = td_out.get(keys.OBJECT_TOKEN).reshape(R, -1)
 
     def paper_reference():
@@ -324,16 +340,27 @@ def main() -> None:
             states.append(z)
         return torch.stack(beliefs, dim=1), torch.stack(states, dim=1)
 
-    figures = {"bound": bound, "eval all": forward(td_all), "eval quarter": forward(td_quarter),
-               "eval quarter, scattered": forward(td_scattered),
-               "paper rollout fast": no_grad(lambda: rollout_module.roll(paper_token)),
-               "paper rollout reference": no_grad(paper_reference),
-               "stage encoder": stage(model.encoder, td_all), "stage rollout": stage(model.rollout, td_out),
-               "stage heads": stage(model.heads, td_out), "step head chunked": no_grad(lambda: step_head(beliefs)),
-               "step head one pass": step_head_one_pass,
-               "matmuls separate": matmuls_separate, "matmuls fused": matmuls_fused}  # fmt: skip
-    rollouts = {"ours fast": ours_fast, "ours reference": ours_reference, "TorchRL RSSMRollout": torchrl_module,
-                "TorchRL plain loop": torchrl_plain}  # fmt: skip
+    figures = {
+        "bound": bound,
+        "eval all": forward(td_all),
+        "eval quarter": forward(td_quarter),
+        "eval quarter, scattered": forward(td_scattered),
+        "paper rollout fast": no_grad(lambda: rollout_module.roll(paper_token)),
+        "paper rollout reference": no_grad(paper_reference),
+        "stage encoder": stage(model.encoder, td_all),
+        "stage rollout": stage(model.rollout, td_out),
+        "stage heads": stage(model.heads, td_out),
+        "step head chunked": no_grad(lambda: step_head(beliefs)),
+        "step head one pass": step_head_one_pass,
+        "matmuls separate": matmuls_separate,
+        "matmuls fused": matmuls_fused,
+    }
+    rollouts = {
+        "ours fast": ours_fast,
+        "ours reference": ours_reference,
+        "TorchRL RSSMRollout": torchrl_module,
+        "TorchRL plain loop": torchrl_plain,
+    }
     if args.compile:
         compiled = object_rollout(cfg, TORCHRL_ACTION_DIM, device)
         compiled.load_state_dict(ours.state_dict())
@@ -375,7 +402,8 @@ def main() -> None:
     )
     ratio = median_ratio(times, "eval quarter", "eval all")
     print(
-        f"eval forward, {N // 4} of {N} valid: {ms('eval quarter')} = {ratio:.2f} x all valid (target <= 0.35)"
+        f"eval forward, {N // 4} of {N} valid: {ms('eval quarter')} = {ratio:.2f} x all valid (target <= "
+        "0.35)"
     )
     ratio = median_ratio(times, "eval quarter, scattered", "eval all")
     print(
@@ -390,16 +418,19 @@ def main() -> None:
     print(
         f"the paper's rollout (eval, means) over {R} rows: fast {ms('paper rollout fast')} = "
         f"{median_ratio(times, 'paper rollout fast', 'bound'):.2f} x bound; reference (initial + step) "
-        f"{ms('paper rollout reference')} = {median_ratio(times, 'paper rollout reference', 'paper rollout fast'):.2f} x fast"
+        f"{ms('paper rollout reference')} = "
+        f"{median_ratio(times, 'paper rollout reference', 'paper rollout fast'):.2f} x fast"
     )
     ratio = median_ratio(times, "step head chunked", "step head one pass")
     print(
-        f"step head over {R * H} rows: chunked {ms('step head chunked')}, one pass {ms('step head one pass')} "
+        f"step head over {R * H} rows: chunked {ms('step head chunked')}, one pass "
+        f"{ms('step head one pass')} "
         f"= {ratio:.2f} x one pass"
     )
     ratio = median_ratio(times, "matmuls fused", "matmuls separate")
     print(
-        f"{H} x the two h_(k-1) matmuls over {R} rows ([{w_hh.shape[0]} + {w_prior.shape[0]}] x {w_hh.shape[1]}): "
+        f"{H} x the two h_(k-1) matmuls over {R} rows ([{w_hh.shape[0]} + {w_prior.shape[0]}] x "
+        f"{w_hh.shape[1]}): "
         f"separate {ms('matmuls separate')}, one concatenated {ms('matmuls fused')} = {ratio:.2f} x separate"
     )
     print(
@@ -411,13 +442,19 @@ def main() -> None:
         for name in rollouts:
             figure = f"{name} ({part})"
             print(
-                f"rollout {part}, {R} rows, H={H}, {name}: {ms(figure)} = {median_ratio(times, figure, base):.2f} x ours fast"
+                f"rollout {part}, {R} rows, H={H}, {name}: {ms(figure)} = "
+                f"{median_ratio(times, figure, base):.2f} x ours fast"
             )
-    print(f"TorchRL RSSMRollout / ours fast, fwd: {median_ratio(times, 'TorchRL RSSMRollout (fwd)', 'ours fast (fwd)'):.2f} "
-          "(target >= 1.3)")  # fmt: skip
     print(
-        f"online monitor (RiskMonitor, use_world_features=False), batch 1 x {N} candidates, K={cfg.history_len}: "
-        f"{ms('monitor')} per frame (target <= 20 ms); the bare bound over its {N} rows: {ms('bound, monitor rows')}"
+        "TorchRL RSSMRollout / ours fast, fwd: "
+        f"{median_ratio(times, 'TorchRL RSSMRollout (fwd)', 'ours fast (fwd)'):.2f} "
+        "(target >= 1.3)"
+    )
+    print(
+        f"online monitor (RiskMonitor, use_world_features=False), batch 1 x {N} candidates, "
+        f"K={cfg.history_len}: "
+        f"{ms('monitor')} per frame (target <= 20 ms); the bare bound over its {N} rows: "
+        f"{ms('bound, monitor rows')}"
     )
     if args.bf16:
         with torch.no_grad():

@@ -39,7 +39,8 @@ def interleaved_seconds(
     warmup: int = 1,
     clock: Callable[[], float] = time.perf_counter,
 ) -> dict[str, list[float]]:
-    """Seconds of each ``fn()`` per round: ``warmup`` untimed calls of each, then ``rounds`` rounds timing each once, in turn.
+    """Seconds of each ``fn()`` per round: ``warmup`` untimed calls of each, then ``rounds`` rounds timing
+    each once, in turn.
 
     Round r starts at the r-th function (the order rotates), so that no function always runs
     right after the same other one (whose memory and cache state it would inherit).
@@ -62,7 +63,8 @@ def median_ratio(times: dict[str, list[float]], numerator: str, denominator: str
 
 
 def synchronizer(device) -> Callable[[], None]:
-    """A function that waits for the device's queued work (CUDA), or does nothing (CPU): call it inside timed code."""
+    """A function that waits for the device's queued work (CUDA), or does nothing (CPU): call it inside timed
+    code."""
     import torch
 
     device = torch.device(device)

@@ -1,11 +1,13 @@
 """Train and evaluate the paper's Table 3 ablations, every variant with the same settings.
 
     python examples/ablations.py --data runs/demo/data --out runs/ablations --preset tiny --epochs 3
-    python examples/ablations.py --data DIR --out runs/ablations --variants full deterministic_gru   # a subset
+    # a subset
+    python examples/ablations.py --data DIR --out runs/ablations --variants full deterministic_gru
     python examples/ablations.py ...                                  # rerun: finished variants are skipped
 
 Each variant (a key of ``torchrl_riskworld.ABLATIONS``) is trained by
-:func:`torchrl_riskworld.experiments.train_riskworld` with ``ablation=NAME`` and the same data, preset, epochs,
+:func:`torchrl_riskworld.experiments.train_riskworld` with ``ablation=NAME`` and the same data, preset,
+epochs,
 batch size, steps per epoch, features and seed, into ``OUT/NAME/train``; its best checkpoint (by
 validation F1, with the η chosen on validation) is evaluated on the test split by
 :func:`torchrl_riskworld.evaluation.__main__.evaluate` (no baselines) into ``OUT/NAME/eval``.
@@ -44,20 +46,47 @@ from torchrl_riskworld.experiments import (
 
 @dataclass
 class Args:
-    data: str = field(default="runs/demo/data", metadata={"help": "dataset directory (clips/, split.json, metadata)"})
-    out: str = field(default="runs/ablations", metadata={"help": "output: OUT/NAME/{train,eval}, ablations.json, table3.md"})
-    preset: str = field(default="tiny", metadata={"help": "config preset of every variant", "choices": ("paper", "tiny")})
-    epochs: int | None = field(default=None, metadata={"help": "epochs of every variant (default: the preset's)"})
-    horizon: int | None = field(default=None, metadata={"help": "rollout length H of every variant (default: the preset's)"})
-    batch_size: int | None = field(default=None, metadata={"help": "windows per step (default: the preset's)"})
-    steps_per_epoch: int | None = field(default=None, metadata={"help": "steps per epoch (default: train frames / batch)"})
-    features: str = field(default="none", metadata={"help": "feature-cache tag, or 'none' (no world features)"})
-    variants: list[str] = field(default_factory=lambda: list(ABLATIONS),
-                                metadata={"help": "variants to run (keys of torchrl_riskworld.ABLATIONS)",
-                                          "choices": tuple(ABLATIONS), "nargs": "+"})  # fmt: skip
+    data: str = field(
+        default="runs/demo/data", metadata={"help": "dataset directory (clips/, split.json, metadata)"}
+    )
+    out: str = field(
+        default="runs/ablations",
+        metadata={"help": "output: OUT/NAME/{train,eval}, ablations.json, table3.md"},
+    )
+    preset: str = field(
+        default="tiny", metadata={"help": "config preset of every variant", "choices": ("paper", "tiny")}
+    )
+    epochs: int | None = field(
+        default=None, metadata={"help": "epochs of every variant (default: the preset's)"}
+    )
+    horizon: int | None = field(
+        default=None, metadata={"help": "rollout length H of every variant (default: the preset's)"}
+    )
+    batch_size: int | None = field(
+        default=None, metadata={"help": "windows per step (default: the preset's)"}
+    )
+    steps_per_epoch: int | None = field(
+        default=None, metadata={"help": "steps per epoch (default: train frames / batch)"}
+    )
+    features: str = field(
+        default="none", metadata={"help": "feature-cache tag, or 'none' (no world features)"}
+    )
+    variants: list[str] = field(
+        default_factory=lambda: list(ABLATIONS),
+        metadata={
+            "help": "variants to run (keys of torchrl_riskworld.ABLATIONS)",
+            "choices": tuple(ABLATIONS),
+            "nargs": "+",
+        },
+    )
     seed: int = field(default=0, metadata={"help": "seed of every variant"})
-    split: str = field(default="test", metadata={"help": "split evaluated (another split into the same OUT reuses "
-                                                  "the trained variants)", "choices": ("val", *TEST_SPLITS)})
+    split: str = field(
+        default="test",
+        metadata={
+            "help": "split evaluated (another split into the same OUT reuses the trained variants)",
+            "choices": ("val", *TEST_SPLITS),
+        },
+    )
     eval_batch_size: int = field(default=256, metadata={"help": "windows per forward in evaluation"})
     progress: bool = field(default=True, metadata={"help": "tqdm progress bars"})
 
@@ -69,9 +98,19 @@ def parse_args(argv: list[str] | None = None) -> Args:
 
 def train_args(args: Args, name: str) -> TrainArgs:
     """The training options of one variant: the shared settings plus ``ablation=NAME``."""
-    return TrainArgs(data=args.data, out=str(Path(args.out) / name / "train"), preset=args.preset, ablation=name,
-                     features=args.features, seed=args.seed, progress=args.progress, epochs=args.epochs,
-                     horizon=args.horizon, batch_size=args.batch_size, steps_per_epoch=args.steps_per_epoch)  # fmt: skip
+    return TrainArgs(
+        data=args.data,
+        out=str(Path(args.out) / name / "train"),
+        preset=args.preset,
+        ablation=name,
+        features=args.features,
+        seed=args.seed,
+        progress=args.progress,
+        epochs=args.epochs,
+        horizon=args.horizon,
+        batch_size=args.batch_size,
+        steps_per_epoch=args.steps_per_epoch,
+    )
 
 
 def settings(args: Args) -> dict:
@@ -85,7 +124,8 @@ def settings(args: Args) -> dict:
 
 
 def split_suffix(split: str) -> str:
-    """Where a split's evaluations go: ``eval``, ``ablations.json``, ``table3.md`` for test, ``..._{split}`` else."""
+    """Where a split's evaluations go: ``eval``, ``ablations.json``, ``table3.md`` for test, ``..._{split}``
+    else."""
     return "" if split == "test" else f"_{split}"
 
 
@@ -108,8 +148,15 @@ def run_variant(args: Args, name: str) -> dict:
         return json.loads(metrics_path.read_text())[METHOD]
     if not trained:
         train_riskworld(dataclasses.replace(options, resume=last.is_file()))
-    results = evaluate(best, args.data, split=args.split, out=eval_dir, baselines=(),
-                       batch_size=args.eval_batch_size, progress=args.progress)  # fmt: skip
+    results = evaluate(
+        best,
+        args.data,
+        split=args.split,
+        out=eval_dir,
+        baselines=(),
+        batch_size=args.eval_batch_size,
+        progress=args.progress,
+    )
     return results[METHOD]
 
 
@@ -126,7 +173,9 @@ def run_ablations(args: Args) -> Path:
     if summary_path.is_file():
         previous = json.loads(summary_path.read_text())
         if previous["settings"] != summary["settings"]:
-            raise SystemExit(f"{summary_path} was written with other settings {previous['settings']}; use another --out")
+            raise SystemExit(
+                f"{summary_path} was written with other settings {previous['settings']}; use another --out"
+            )
         summary["variants"] = previous["variants"]
     # Variants whose model equals an earlier one's (visual switches without world features) run once.
     configs: dict[str, object] = {}
@@ -135,7 +184,9 @@ def run_ablations(args: Args) -> Path:
         cfg = effective_config(make_config(train_args(args, name)))
         same = next((other for other, c in configs.items() if c == cfg), None)
         if same is not None:
-            summary["skipped"][name] = f"same config as {ABLATION_LABELS[same]} with --features {args.features}"
+            summary["skipped"][name] = (
+                f"same config as {ABLATION_LABELS[same]} with --features {args.features}"
+            )
             summary["variants"].pop(name, None)
             continue
         configs[name] = cfg

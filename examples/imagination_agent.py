@@ -1,8 +1,10 @@
 """An MPC agent that plans in RiskWorld's imagination and drives highway-env's scenarios; vs plain IDM.
 
-    python examples/imagination_agent.py --data runs/demo/data --out runs/imagination             # train, then drive
+    # train, then drive
+    python examples/imagination_agent.py --data runs/demo/data --out runs/imagination
     python examples/imagination_agent.py --checkpoint runs/act/best.pt --out runs/imagination --episodes 20
-    python examples/imagination_agent.py --data DIR --out runs/smoke --train-steps 3 --episodes 1 --max-steps 20
+    python examples/imagination_agent.py --data DIR --out runs/smoke --train-steps 3 --episodes 1 --max-steps
+    20
 
 1. Model: an *action-conditioned* RiskWorld (``--action-dim 2``: the object prior reads the ego's
    acceleration and yaw rate) trained by :func:`torchrl_riskworld.experiments.train.main` on ``--data`` into
@@ -57,27 +59,57 @@ POLICIES = ("idm", "mpc")
 @dataclass
 class Args:
     data: str = field(default="runs/demo/data", metadata={"help": "dataset directory to train the model on"})
-    out: str = field(default="runs/imagination", metadata={"help": "output: OUT/model (training), OUT/results.json"})
-    checkpoint: str = field(default="", metadata={"help": "an action-conditioned checkpoint to use instead of training"})
-    preset: str = field(default="tiny", metadata={"help": "config preset of the trained model", "choices": ("paper", "tiny")})
+    out: str = field(
+        default="runs/imagination", metadata={"help": "output: OUT/model (training), OUT/results.json"}
+    )
+    checkpoint: str = field(
+        default="", metadata={"help": "an action-conditioned checkpoint to use instead of training"}
+    )
+    preset: str = field(
+        default="tiny", metadata={"help": "config preset of the trained model", "choices": ("paper", "tiny")}
+    )
     epochs: int = field(default=2, metadata={"help": "training epochs"})
     train_steps: int = field(default=50, metadata={"help": "training steps per epoch"})
-    batch_size: int | None = field(default=None, metadata={"help": "training windows per step (default: the preset's)"})
-    scenarios: list[str] = field(default_factory=lambda: ["collision", "interactive"],
-                                 metadata={"help": "scenario types to drive", "nargs": "+",
-                                           "choices": ("interactive", "collision", "obstacle", "non-interactive")})  # fmt: skip
-    family: str = field(default="highway", metadata={"help": "road family of the scenes"})
-    split: str = field(default="test", metadata={"help": "maps the scenes are drawn on", "choices": ("train", "val", "test")})
-    accepted_only: bool = field(
-        default=True, metadata={"help": "only scenes the dataset generator accepts (each reset runs it once); "
-                                        "--no-accepted-only: the recipe's raw draws"}
+    batch_size: int | None = field(
+        default=None, metadata={"help": "training windows per step (default: the preset's)"}
     )
-    episodes: int = field(default=5, metadata={"help": "scenes per scenario type (each driven by every policy)"})
-    max_steps: int | None = field(default=None, metadata={"help": "frames per episode (default: the scenario's length)"})
-    plan_steps: int | None = field(default=None, metadata={"help": "imagined frames per plan (default: the model's H)"})
-    risk_weight: float = field(default=1.0, metadata={"help": "λ: imagined reward lost per unit of step risk"})
-    collision_penalty: float = field(default=100.0, metadata={"help": "imagined reward lost on an imagined contact"})
-    seed: int = field(default=0, metadata={"help": "seed of training and of the scene draws (episode e: seed + e)"})
+    scenarios: list[str] = field(
+        default_factory=lambda: ["collision", "interactive"],
+        metadata={
+            "help": "scenario types to drive",
+            "nargs": "+",
+            "choices": ("interactive", "collision", "obstacle", "non-interactive"),
+        },
+    )
+    family: str = field(default="highway", metadata={"help": "road family of the scenes"})
+    split: str = field(
+        default="test", metadata={"help": "maps the scenes are drawn on", "choices": ("train", "val", "test")}
+    )
+    accepted_only: bool = field(
+        default=True,
+        metadata={
+            "help": "only scenes the dataset generator accepts (each reset runs it once); "
+            "--no-accepted-only: the recipe's raw draws"
+        },
+    )
+    episodes: int = field(
+        default=5, metadata={"help": "scenes per scenario type (each driven by every policy)"}
+    )
+    max_steps: int | None = field(
+        default=None, metadata={"help": "frames per episode (default: the scenario's length)"}
+    )
+    plan_steps: int | None = field(
+        default=None, metadata={"help": "imagined frames per plan (default: the model's H)"}
+    )
+    risk_weight: float = field(
+        default=1.0, metadata={"help": "λ: imagined reward lost per unit of step risk"}
+    )
+    collision_penalty: float = field(
+        default=100.0, metadata={"help": "imagined reward lost on an imagined contact"}
+    )
+    seed: int = field(
+        default=0, metadata={"help": "seed of training and of the scene draws (episode e: seed + e)"}
+    )
     progress: bool = field(default=True, metadata={"help": "tqdm progress bars"})
 
 
@@ -96,15 +128,25 @@ def load_or_train(args: Args):
     if path is None:
         if not Path(args.data).is_dir():
             raise SystemExit(f"--data {args.data}: no such dataset directory (or pass --checkpoint)")
-        path = train_riskworld(TrainArgs(
-            data=args.data, out=str(Path(args.out) / "model"), preset=args.preset,
-            action_dim=len(keys.EGO_ACTION_FIELDS), epochs=args.epochs, steps_per_epoch=args.train_steps,
-            batch_size=args.batch_size, seed=args.seed, progress=args.progress,
-        ))
+        path = train_riskworld(
+            TrainArgs(
+                data=args.data,
+                out=str(Path(args.out) / "model"),
+                preset=args.preset,
+                action_dim=len(keys.EGO_ACTION_FIELDS),
+                epochs=args.epochs,
+                steps_per_epoch=args.train_steps,
+                batch_size=args.batch_size,
+                seed=args.seed,
+                progress=args.progress,
+            )
+        )
     model, cfg, _ = model_from_checkpoint(path)
     if cfg.action_dim != len(keys.EGO_ACTION_FIELDS):
-        raise SystemExit(f"{path}: the model reads no ego action (action_dim={cfg.action_dim}); train one with "
-                         f"--action-dim {len(keys.EGO_ACTION_FIELDS)}")  # fmt: skip
+        raise SystemExit(
+            f"{path}: the model reads no ego action (action_dim={cfg.action_dim}); train one with "
+            f"--action-dim {len(keys.EGO_ACTION_FIELDS)}"
+        )
     if cfg.use_world_features:
         raise SystemExit(f"{path}: the model reads video features, which the live env does not render")
     return model, cfg
@@ -125,9 +167,10 @@ def imagined_actions(ego_state: Tensor, brake_deceleration: float) -> Tensor:
     return actions
 
 
-
 @torch.no_grad()
-def drive(env, policy: str, seed: int, history: FrameHistory, imagination: ObjectImaginationEnv | None) -> dict:
+def drive(
+    env, policy: str, seed: int, history: FrameHistory, imagination: ObjectImaginationEnv | None
+) -> dict:
     """One episode of ``policy`` on the scene of ``seed``: crashed, distance driven [m], frames, overrides."""
     td = env.reset(seed=seed)  # one scene build (set_seed would build one, reset another)
     history.clear()
@@ -137,7 +180,11 @@ def drive(env, policy: str, seed: int, history: FrameHistory, imagination: Objec
         command = FOLLOW
         if policy == "mpc":
             candidates = imagined_actions(td.get(keys.EGO_STATE), BRAKE_DECELERATION)
-            command = int(score_action_sequences(imagination, history.window(max_objects=imagination.num_objects), candidates).argmax())  # first max
+            command = int(
+                score_action_sequences(
+                    imagination, history.window(max_objects=imagination.num_objects), candidates
+                ).argmax()
+            )  # first max
         overrides += int(command != FOLLOW)
         before = td.get(keys.WORLD_EGO)[:2]
         td = env.step(td.set("action", torch.tensor(command)))
@@ -145,8 +192,13 @@ def drive(env, policy: str, seed: int, history: FrameHistory, imagination: Objec
         travelled += float(torch.linalg.vector_norm(nxt.get(keys.WORLD_EGO)[:2] - before))
         frames += 1
         if bool(nxt.get("done")):
-            return {"seed": seed, "crashed": bool(nxt.get(keys.CRASHED)), "distance": travelled, "frames": frames,
-                    "overrides": overrides}  # fmt: skip
+            return {
+                "seed": seed,
+                "crashed": bool(nxt.get(keys.CRASHED)),
+                "distance": travelled,
+                "frames": frames,
+                "overrides": overrides,
+            }
         td = nxt
 
 
@@ -169,15 +221,29 @@ def main(argv: list[str] | None = None) -> dict:
     out = Path(args.out)
     model, cfg = load_or_train(args)
     N = cfg.max_objects
-    imagination = ObjectImaginationEnv(model.eval(), num_objects=N, batch_size=[len(ACTIONS)], max_steps=args.plan_steps,
-                                       risk_weight=args.risk_weight, collision_penalty=args.collision_penalty)  # fmt: skip
+    imagination = ObjectImaginationEnv(
+        model.eval(),
+        num_objects=N,
+        batch_size=[len(ACTIONS)],
+        max_steps=args.plan_steps,
+        risk_weight=args.risk_weight,
+        collision_penalty=args.collision_penalty,
+    )
     history = FrameHistory(cfg.history_len)
     results: dict = {"settings": dataclasses.asdict(args), "policies": {}}
     episodes: dict[str, dict[str, list]] = {policy: {} for policy in POLICIES}
-    bar = tqdm(total=len(args.scenarios) * args.episodes * len(POLICIES), desc="episodes", disable=not args.progress)
+    bar = tqdm(
+        total=len(args.scenarios) * args.episodes * len(POLICIES), desc="episodes", disable=not args.progress
+    )
     for scenario in args.scenarios:
-        env = make_highway_env(scenario=scenario, family=args.family, split=args.split, max_objects=N,
-                               max_steps=args.max_steps, accepted_only=args.accepted_only)  # fmt: skip
+        env = make_highway_env(
+            scenario=scenario,
+            family=args.family,
+            split=args.split,
+            max_objects=N,
+            max_steps=args.max_steps,
+            accepted_only=args.accepted_only,
+        )
         try:
             for e in range(args.episodes):
                 for policy in POLICIES:
@@ -194,16 +260,22 @@ def main(argv: list[str] | None = None) -> dict:
             "by_scenario": {scenario: summarise(runs) for scenario, runs in episodes[policy].items()},
             "episodes": episodes[policy],
         }
-    results["planning"] = {"plan_steps": imagination.max_steps, "frame_dt": cfg.frame_dt,
-                           "commands": list(ACTIONS), "model": cfg.to_dict()}  # fmt: skip
+    results["planning"] = {
+        "plan_steps": imagination.max_steps,
+        "frame_dt": cfg.frame_dt,
+        "commands": list(ACTIONS),
+        "model": cfg.to_dict(),
+    }
     write_json_atomic(out / "results.json", results)
     print("| policy | scenario | episodes | collision rate | mean distance [m] | override rate |")
     print("|---|---|---|---|---|---|")
     for policy in POLICIES:
         rows = {**results["policies"][policy]["by_scenario"], "all": results["policies"][policy]["all"]}
         for scenario, row in rows.items():
-            print(f"| {policy} | {scenario} | {row['episodes']} | {row['collision_rate']:.2f} | "
-                  f"{row['mean_distance_m']:.1f} | {row['override_rate']:.2f} |")  # fmt: skip
+            print(
+                f"| {policy} | {scenario} | {row['episodes']} | {row['collision_rate']:.2f} | "
+                f"{row['mean_distance_m']:.1f} | {row['override_rate']:.2f} |"
+            )
     return results
 
 

@@ -1,8 +1,12 @@
-"""A driving policy learned in RiskWorld's imagination, closed-loop on highway-env against IDM, a shield and MPC.
+"""A driving policy learned in RiskWorld's imagination, closed-loop on highway-env against IDM, a shield and
+MPC.
 
-    python examples/imagination_policy.py --data runs/demo/data --out runs/policy                   # everything
-    python examples/imagination_policy.py --data DIR --checkpoint runs/act/best.pt --shield-checkpoint runs/train/best.pt
-    python examples/imagination_policy.py --data DIR --out runs/smoke --train-steps 2 --policy-steps 2 --episodes 1 --max-steps 12
+    # everything
+    python examples/imagination_policy.py --data runs/demo/data --out runs/policy
+    python examples/imagination_policy.py --data DIR --checkpoint runs/act/best.pt --shield-checkpoint
+    runs/train/best.pt
+    python examples/imagination_policy.py --data DIR --out runs/smoke --train-steps 2 --policy-steps 2
+    --episodes 1 --max-steps 12
 
 1. World model: an *action-conditioned* RiskWorld (``--action-dim 2``) trained on ``--data`` by the
    library's recipe into ``OUT/model``, or ``--checkpoint``.
@@ -14,7 +18,8 @@
    (:class:`~torchrl_riskworld.rl.policy.PolicyReward`). Saved to ``OUT/policy.pt``.
 3. Closed loop: the held-out scenes of ``--split`` (test maps; the scenes the generator accepts),
    scene e of a type with seed ``--seed + e`` for every policy:
-   ``idm`` (``follow`` every frame); ``shield`` (the IDM under :class:`~torchrl_riskworld.rl.shield.RiskShield`,
+   ``idm`` (``follow`` every frame); ``shield`` (the IDM under
+   :class:`~torchrl_riskworld.rl.shield.RiskShield`,
    with an action-free model: ``--shield-checkpoint`` or one trained into ``OUT/shield_model``);
    ``learned`` (the actor's most probable command on the current window); ``cem`` and ``mppi``
    (TorchRL's ``CEMPlanner`` / ``MPPIPlanner`` over continuous ego actions in the imagination with the
@@ -61,39 +66,80 @@ POLICIES = ("idm", "shield", "learned", "cem", "mppi")
 
 @dataclass
 class Args:
-    data: str = field(default="runs/demo/data", metadata={"help": "dataset: trains the models and gives the policy's start windows"})
+    data: str = field(
+        default="runs/demo/data",
+        metadata={"help": "dataset: trains the models and gives the policy's start windows"},
+    )
     out: str = field(default="runs/policy", metadata={"help": "output directory"})
-    checkpoint: str = field(default="", metadata={"help": "an action-conditioned checkpoint to use instead of training one"})
-    shield_checkpoint: str = field(default="", metadata={"help": "an action-free checkpoint for the shield's monitor "
-                                                                 "(default: train one into OUT/shield_model)"})
-    preset: str = field(default="tiny", metadata={"help": "config preset of trained models", "choices": ("paper", "tiny")})
+    checkpoint: str = field(
+        default="", metadata={"help": "an action-conditioned checkpoint to use instead of training one"}
+    )
+    shield_checkpoint: str = field(
+        default="",
+        metadata={
+            "help": "an action-free checkpoint for the shield's monitor "
+            "(default: train one into OUT/shield_model)"
+        },
+    )
+    preset: str = field(
+        default="tiny", metadata={"help": "config preset of trained models", "choices": ("paper", "tiny")}
+    )
     epochs: int = field(default=2, metadata={"help": "world-model training epochs"})
     train_steps: int = field(default=300, metadata={"help": "world-model training steps per epoch"})
-    batch_size: int | None = field(default=None, metadata={"help": "world-model windows per step (default: the preset's)"})
+    batch_size: int | None = field(
+        default=None, metadata={"help": "world-model windows per step (default: the preset's)"}
+    )
     policy_steps: int = field(default=300, metadata={"help": "actor-critic optimisation steps"})
     policy_batch: int = field(default=64, metadata={"help": "imagined scenes per actor-critic step"})
     hidden_dim: int = field(default=64, metadata={"help": "width of the actor and the critic"})
     gamma: float = field(default=0.99, metadata={"help": "discount per 50 ms step of the λ-return"})
     progress_weight: float = field(default=1.0, metadata={"help": "reward per metre driven"})
     risk_weight: float = field(default=0.5, metadata={"help": "penalty per unit of the highest step risk"})
-    proximity_weight: float = field(default=1.0, metadata={"help": "penalty of the closest intrusion into --safe-distance"})
-    safe_distance: float = field(default=5.0, metadata={"help": "distance [m] below which a decoded candidate costs"})
-    collision_penalty: float = field(default=10.0, metadata={"help": "penalty of a step with an imagined contact"})
-    policies: list[str] = field(default_factory=lambda: list(POLICIES),
-                                metadata={"help": "policies to drive", "nargs": "+", "choices": POLICIES})  # fmt: skip
-    scenarios: list[str] = field(default_factory=lambda: ["collision", "interactive"],
-                                 metadata={"help": "scenario types to drive", "nargs": "+",
-                                           "choices": ("interactive", "collision", "obstacle", "non-interactive")})  # fmt: skip
+    proximity_weight: float = field(
+        default=1.0, metadata={"help": "penalty of the closest intrusion into --safe-distance"}
+    )
+    safe_distance: float = field(
+        default=5.0, metadata={"help": "distance [m] below which a decoded candidate costs"}
+    )
+    collision_penalty: float = field(
+        default=10.0, metadata={"help": "penalty of a step with an imagined contact"}
+    )
+    policies: list[str] = field(
+        default_factory=lambda: list(POLICIES),
+        metadata={"help": "policies to drive", "nargs": "+", "choices": POLICIES},
+    )
+    scenarios: list[str] = field(
+        default_factory=lambda: ["collision", "interactive"],
+        metadata={
+            "help": "scenario types to drive",
+            "nargs": "+",
+            "choices": ("interactive", "collision", "obstacle", "non-interactive"),
+        },
+    )
     family: str = field(default="highway", metadata={"help": "road family of the scenes"})
-    split: str = field(default="test", metadata={"help": "maps the scenes are drawn on", "choices": ("train", "val", "test")})
-    accepted_only: bool = field(default=True, metadata={"help": "only scenes the dataset generator accepts "
-                                                                "(--no-accepted-only: the recipe's raw draws)"})
-    episodes: int = field(default=10, metadata={"help": "scenes per scenario type (each driven by every policy)"})
-    max_steps: int | None = field(default=None, metadata={"help": "frames per episode (default: the scenario's length)"})
-    candidates: int = field(default=32, metadata={"help": "CEM / MPPI candidate sequences per optimisation step"})
+    split: str = field(
+        default="test", metadata={"help": "maps the scenes are drawn on", "choices": ("train", "val", "test")}
+    )
+    accepted_only: bool = field(
+        default=True,
+        metadata={
+            "help": "only scenes the dataset generator accepts (--no-accepted-only: the recipe's raw draws)"
+        },
+    )
+    episodes: int = field(
+        default=10, metadata={"help": "scenes per scenario type (each driven by every policy)"}
+    )
+    max_steps: int | None = field(
+        default=None, metadata={"help": "frames per episode (default: the scenario's length)"}
+    )
+    candidates: int = field(
+        default=32, metadata={"help": "CEM / MPPI candidate sequences per optimisation step"}
+    )
     top_k: int = field(default=4, metadata={"help": "CEM / MPPI elite sequences"})
     optim_steps: int = field(default=3, metadata={"help": "CEM / MPPI optimisation steps per frame"})
-    ttr_threshold: float = field(default=1.5, metadata={"help": "the shield acts below this time-to-risk [s]"})
+    ttr_threshold: float = field(
+        default=1.5, metadata={"help": "the shield acts below this time-to-risk [s]"}
+    )
     seed: int = field(default=0, metadata={"help": "seed of training and of the scenes (scene e: seed + e)"})
     progress: bool = field(default=True, metadata={"help": "tqdm progress bars"})
 
@@ -101,8 +147,17 @@ class Args:
 def parse_args(argv: list[str] | None = None) -> Args:
     parser = dataclass_parser(Args, prog="imagination_policy.py", description=__doc__)
     args = Args(**vars(parser.parse_args(argv)))
-    for name in ("epochs", "train_steps", "policy_steps", "policy_batch", "hidden_dim", "episodes", "candidates",
-                 "top_k", "optim_steps"):  # fmt: skip
+    for name in (
+        "epochs",
+        "train_steps",
+        "policy_steps",
+        "policy_batch",
+        "hidden_dim",
+        "episodes",
+        "candidates",
+        "top_k",
+        "optim_steps",
+    ):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1")
     if args.top_k > args.candidates:
@@ -112,35 +167,57 @@ def parse_args(argv: list[str] | None = None) -> Args:
 
 def trained_checkpoint(args: Args, name: str, action_dim: int) -> Path:
     """A RiskWorld checkpoint trained on ``--data`` by the library's recipe into ``OUT/name``."""
-    return train_riskworld(TrainArgs(
-        data=args.data, out=str(Path(args.out) / name), preset=args.preset, action_dim=action_dim,
-        epochs=args.epochs, steps_per_epoch=args.train_steps, batch_size=args.batch_size, seed=args.seed,
-        progress=args.progress,
-    ))
+    return train_riskworld(
+        TrainArgs(
+            data=args.data,
+            out=str(Path(args.out) / name),
+            preset=args.preset,
+            action_dim=action_dim,
+            epochs=args.epochs,
+            steps_per_epoch=args.train_steps,
+            batch_size=args.batch_size,
+            seed=args.seed,
+            progress=args.progress,
+        )
+    )
 
 
 def load_models(args: Args):
     """The action-conditioned model and its config, and the shield's monitor (None without ``shield``)."""
     if not Path(args.data).is_dir():
         raise SystemExit(f"--data {args.data}: no such dataset directory")
-    path = Path(args.checkpoint) if args.checkpoint else trained_checkpoint(args, "model", len(keys.EGO_ACTION_FIELDS))
+    path = (
+        Path(args.checkpoint)
+        if args.checkpoint
+        else trained_checkpoint(args, "model", len(keys.EGO_ACTION_FIELDS))
+    )
     model, cfg, _ = model_from_checkpoint(path)
     if cfg.action_dim != len(keys.EGO_ACTION_FIELDS):
-        raise SystemExit(f"{path}: the model reads no ego action (action_dim={cfg.action_dim}); train one with "
-                         f"--action-dim {len(keys.EGO_ACTION_FIELDS)}")  # fmt: skip
+        raise SystemExit(
+            f"{path}: the model reads no ego action (action_dim={cfg.action_dim}); train one with "
+            f"--action-dim {len(keys.EGO_ACTION_FIELDS)}"
+        )
     if cfg.use_world_features:
         raise SystemExit(f"{path}: the model reads video features, which the live env does not render")
     monitor = None
     if "shield" in args.policies:
-        shield_path = Path(args.shield_checkpoint) if args.shield_checkpoint else trained_checkpoint(args, "shield_model", 0)
+        shield_path = (
+            Path(args.shield_checkpoint)
+            if args.shield_checkpoint
+            else trained_checkpoint(args, "shield_model", 0)
+        )
         monitor = RiskMonitor.from_checkpoint(shield_path)
     return model.eval(), cfg, monitor
 
 
 def reward_kwargs(args: Args) -> dict:
-    return dict(progress_weight=args.progress_weight, risk_weight=args.risk_weight,
-                proximity_weight=args.proximity_weight, safe_distance=args.safe_distance,
-                collision_penalty=args.collision_penalty)  # fmt: skip
+    return dict(
+        progress_weight=args.progress_weight,
+        risk_weight=args.risk_weight,
+        proximity_weight=args.proximity_weight,
+        safe_distance=args.safe_distance,
+        collision_penalty=args.collision_penalty,
+    )
 
 
 def train_policy(args: Args, model, cfg):
@@ -152,9 +229,17 @@ def train_policy(args: Args, model, cfg):
         if args.progress and (step % log_every == 0 or step == args.policy_steps - 1):
             print(f"policy step {step}: " + ", ".join(f"{k} {v:.3f}" for k, v in log.items()))
 
-    return train_imagination_policy(model, dataset.sample, steps=args.policy_steps, batch_size=args.policy_batch,
-                                    hidden_dim=args.hidden_dim, gamma=args.gamma, reward_kwargs=reward_kwargs(args),
-                                    seed=args.seed, callback=report)  # fmt: skip
+    return train_imagination_policy(
+        model,
+        dataset.sample,
+        steps=args.policy_steps,
+        batch_size=args.policy_batch,
+        hidden_dim=args.hidden_dim,
+        gamma=args.gamma,
+        reward_kwargs=reward_kwargs(args),
+        seed=args.seed,
+        callback=report,
+    )
 
 
 def command_policies(args: Args, model, cfg, trained, monitor) -> dict:
@@ -163,17 +248,28 @@ def command_policies(args: Args, model, cfg, trained, monitor) -> dict:
     learned = CommandPolicy(trained.actor, CommandImaginationEnv(model, num_objects=N, batch_size=[]))
 
     def planner_env() -> ObjectImaginationEnv:
-        return ObjectImaginationEnv(model, num_objects=N, batch_size=[],
-                                    reward_module=make_policy_reward(max_steps=H, **reward_kwargs(args)))  # fmt: skip
+        return ObjectImaginationEnv(
+            model,
+            num_objects=N,
+            batch_size=[],
+            reward_module=make_policy_reward(max_steps=H, **reward_kwargs(args)),
+        )
 
-    sizes = dict(planning_horizon=H, optim_steps=args.optim_steps, num_candidates=args.candidates, top_k=args.top_k)
+    sizes = dict(
+        planning_horizon=H, optim_steps=args.optim_steps, num_candidates=args.candidates, top_k=args.top_k
+    )
     cem = PlannerCommandPolicy(CEMPlanner(planner_env(), **sizes))
     advantage = TDLambdaEstimator(gamma=args.gamma, lmbda=0.95, value_network=trained.value)
-    mppi = PlannerCommandPolicy(MPPIPlanner(planner_env(), advantage_module=advantage, temperature=1.0, **sizes))
+    mppi = PlannerCommandPolicy(
+        MPPIPlanner(planner_env(), advantage_module=advantage, temperature=1.0, **sizes)
+    )
     shield = RiskShield(args.ttr_threshold)
     every = {
         "idm": (lambda td, history: FOLLOW, False),
-        "shield": (lambda td, history: int(shield(td.set("action", torch.tensor(FOLLOW))).get("action")), True),
+        "shield": (
+            lambda td, history: int(shield(td.set("action", torch.tensor(FOLLOW))).get("action")),
+            True,
+        ),
         "learned": (lambda td, history: int(learned(history.window(max_objects=N))[0]), False),
         "cem": (lambda td, history: int(cem(history.window(max_objects=N))[0]), False),
         "mppi": (lambda td, history: int(mppi(history.window(max_objects=N))[0]), False),
@@ -182,19 +278,27 @@ def command_policies(args: Args, model, cfg, trained, monitor) -> dict:
 
 
 def table(results: dict) -> str:
-    lines = ["| scenario | policy | scenes | collision rate [95 % CI] | mean speed [m/s] [95 % CI] | "
-             "distance [m] [95 % CI] | not follow |", "|---|---|---:|---|---|---|---:|"]  # fmt: skip
+    lines = [
+        "| scenario | policy | scenes | collision rate [95 % CI] | mean speed [m/s] [95 % CI] | "
+        "distance [m] [95 % CI] | not follow |",
+        "|---|---|---:|---|---|---|---:|",
+    ]
     for scenario, by_policy in results.items():
         for name, row in by_policy.items():
             (c0, c1), (s0, s1), (d0, d1) = row["collision_rate_ci"], row["mean_speed_ci"], row["distance_ci"]
-            lines.append(f"| {scenario} | {name} | {row['episodes']} | {row['collision_rate']:.2f} [{c0:.2f}, {c1:.2f}] | "
-                         f"{row['mean_speed']:.1f} [{s0:.1f}, {s1:.1f}] | {row['distance']:.0f} [{d0:.0f}, {d1:.0f}] | "
-                         f"{row['override_rate']:.0%} |")  # fmt: skip
+            lines.append(
+                f"| {scenario} | {name} | {row['episodes']} | {row['collision_rate']:.2f} [{c0:.2f}, "
+                f"{c1:.2f}] | "
+                f"{row['mean_speed']:.1f} [{s0:.1f}, {s1:.1f}] | {row['distance']:.0f} [{d0:.0f}, {d1:.0f}] "
+                "| "
+                f"{row['override_rate']:.0%} |"
+            )
     return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> dict:
-    """Train (or load) the models and the policy, drive every scene with every policy; returns OUT/results.json."""
+    """Train (or load) the models and the policy, drive every scene with every policy; returns
+    OUT/results.json."""
     from tqdm import tqdm
 
     args = parse_args(argv)
@@ -203,14 +307,30 @@ def main(argv: list[str] | None = None) -> dict:
     model, cfg, monitor = load_models(args)
     trained = train_policy(args, model, cfg)
     out.mkdir(parents=True, exist_ok=True)
-    torch.save({"actor": trained.actor.state_dict(), "value": trained.value.state_dict(), "history": trained.history,
-                "settings": dataclasses.asdict(args)}, out / "policy.pt")  # fmt: skip
+    torch.save(
+        {
+            "actor": trained.actor.state_dict(),
+            "value": trained.value.state_dict(),
+            "history": trained.history,
+            "settings": dataclasses.asdict(args),
+        },
+        out / "policy.pt",
+    )
     policies = command_policies(args, model, cfg, trained, monitor)
     history = FrameHistory(cfg.history_len)
-    episodes: dict[str, dict[str, list]] = {scenario: {name: [] for name in policies} for scenario in args.scenarios}
-    bar = tqdm(total=len(args.scenarios) * args.episodes * len(policies), desc="episodes", disable=not args.progress)
-    scene_kwargs = dict(family=args.family, split=args.split, max_objects=cfg.max_objects, max_steps=args.max_steps,
-                        accepted_only=args.accepted_only)  # fmt: skip
+    episodes: dict[str, dict[str, list]] = {
+        scenario: {name: [] for name in policies} for scenario in args.scenarios
+    }
+    bar = tqdm(
+        total=len(args.scenarios) * args.episodes * len(policies), desc="episodes", disable=not args.progress
+    )
+    scene_kwargs = dict(
+        family=args.family,
+        split=args.split,
+        max_objects=cfg.max_objects,
+        max_steps=args.max_steps,
+        accepted_only=args.accepted_only,
+    )
     for scenario in args.scenarios:
         plain = make_highway_env(scenario=scenario, **scene_kwargs)
         monitored = None  # the same scenes under the shield's monitor
@@ -220,17 +340,26 @@ def main(argv: list[str] | None = None) -> dict:
             for e in range(args.episodes):
                 for name, (policy, uses_monitor) in policies.items():
                     env = monitored if uses_monitor else plain
-                    episodes[scenario][name].append(drive_episode(env, policy, seed=args.seed + e, history=history))
+                    episodes[scenario][name].append(
+                        drive_episode(env, policy, seed=args.seed + e, history=history)
+                    )
                     bar.update(1)
         finally:
             plain.close()
             if monitored is not None:
                 monitored.close()
     bar.close()
-    summary = {scenario: {name: summarise_episodes(runs) for name, runs in by_policy.items()}
-               for scenario, by_policy in episodes.items()}  # fmt: skip
-    results = {"settings": dataclasses.asdict(args), "model": cfg.to_dict(), "summary": summary, "episodes": episodes,
-               "policy_training": trained.history[-1]}  # fmt: skip
+    summary = {
+        scenario: {name: summarise_episodes(runs) for name, runs in by_policy.items()}
+        for scenario, by_policy in episodes.items()
+    }
+    results = {
+        "settings": dataclasses.asdict(args),
+        "model": cfg.to_dict(),
+        "summary": summary,
+        "episodes": episodes,
+        "policy_training": trained.history[-1],
+    }
     write_json_atomic(out / "results.json", results)
     text = table(summary)
     (out / "closed_loop.md").write_text(text + "\n")

@@ -11,7 +11,8 @@
    TensorDict policy passed to :func:`evaluate` (it writes ``"action"``, one of
    :data:`torchrl_riskworld.rl.ACTIONS`). In collision scenes the IDM ego is scripted to miss the actor.
 3. Shield (:class:`~torchrl_riskworld.rl.shield.RiskShield`): when the monitor flags an object
-   (σ(r) ≥ η) whose time-to-risk is below ``--ttr-threshold``, it overrides the base action: ``brake`` for such an object ahead of
+   (σ(r) ≥ η) whose time-to-risk is below ``--ttr-threshold``, it overrides the base action: ``brake`` for
+   such an object ahead of
    the ego, ``keep_lane`` for one beside or behind it (braking would not help there).
 4. Every scene runs twice, without and with the shield (same seed: the same scene), and the script
    prints per scenario type the collision rate, the mean ego speed over all frames driven and the
@@ -48,8 +49,10 @@ class Args:
     tiny: bool = field(
         default=False, metadata={"help": "no checkpoint: an untrained tiny model (smoke test only)"}
     )
-    types: list[str] = field(default_factory=lambda: ["collision", "interactive"],
-                             metadata={"help": "scenario types", "nargs": "+", "choices": tuple(SCENARIO_MODULES)})  # fmt: skip
+    types: list[str] = field(
+        default_factory=lambda: ["collision", "interactive"],
+        metadata={"help": "scenario types", "nargs": "+", "choices": tuple(SCENARIO_MODULES)},
+    )
     scenarios: int = field(default=10, metadata={"help": "scenes per scenario type"})
     family: list[str] | None = field(
         default=None, metadata={"help": "road families (default: all)", "nargs": "+", "choices": FAMILIES}
@@ -58,15 +61,21 @@ class Args:
         default="test", metadata={"help": "maps the scenes are drawn on", "choices": ("train", "val", "test")}
     )
     accepted_only: bool = field(
-        default=True, metadata={"help": "only scenes the dataset generator accepts (each reset runs it once); "
-                                        "--no-accepted-only: the recipe's raw draws"}
+        default=True,
+        metadata={
+            "help": "only scenes the dataset generator accepts (each reset runs it once); "
+            "--no-accepted-only: the recipe's raw draws"
+        },
     )
     ttr_threshold: float = field(
         default=1.5, metadata={"help": "shield when a flagged object's time-to-risk is below this [s]"}
     )
     max_objects: int | None = field(
-        default=None, metadata={"help": "candidate slots of the env (default: the model's N; more are "
-                                          "observed, and the monitor scores the model's N nearest)"}
+        default=None,
+        metadata={
+            "help": "candidate slots of the env (default: the model's N; more are "
+            "observed, and the monitor scores the model's N nearest)"
+        },
     )
     max_steps: int | None = field(
         default=None, metadata={"help": "frames per scene (default: the scenario type's length)"}
@@ -99,8 +108,12 @@ def load_monitor(args: Args) -> tuple[RiskMonitor, int, str]:
     if args.tiny:
         cfg = RiskWorldConfig.tiny(use_world_features=False)
         torch.manual_seed(args.seed)
-        monitor = RiskMonitor(make_riskworld(cfg).to(args.device), history_len=cfg.history_len,
-                              threshold=cfg.threshold, max_objects=cfg.max_objects)  # fmt: skip
+        monitor = RiskMonitor(
+            make_riskworld(cfg).to(args.device),
+            history_len=cfg.history_len,
+            threshold=cfg.threshold,
+            max_objects=cfg.max_objects,
+        )
         what = "UNTRAINED tiny RiskWorld (--tiny): a smoke test, its flags mean nothing"
     else:
         monitor = RiskMonitor.from_checkpoint(args.checkpoint, device=args.device)
@@ -109,8 +122,11 @@ def load_monitor(args: Args) -> tuple[RiskMonitor, int, str]:
     if max_objects < 1:
         raise SystemExit(f"--max-objects must be >= 1, got {max_objects}")
     eta = monitor.threshold
-    return monitor, max_objects, (f"{what} (K={monitor.history_len}, N={max_objects}, model N={monitor.max_objects}, "
-                                  f"η={eta:.2f})")  # fmt: skip
+    return (
+        monitor,
+        max_objects,
+        (f"{what} (K={monitor.history_len}, N={max_objects}, model N={monitor.max_objects}, η={eta:.2f})"),
+    )
 
 
 def run_episode(env, seed: int, base_policy: Callable, shield: RiskShield | None) -> dict:
@@ -129,8 +145,13 @@ def run_episode(env, seed: int, base_policy: Callable, shield: RiskShield | None
         if bool(after.get("done").any()):
             break
         td = step_mdp(td)
-    return {"seed": seed, "crashed": bool(after.get(keys.CRASHED)), "frames": len(speeds),
-            "mean_speed": sum(speeds) / len(speeds), "overrides": overrides}  # fmt: skip
+    return {
+        "seed": seed,
+        "crashed": bool(after.get(keys.CRASHED)),
+        "frames": len(speeds),
+        "mean_speed": sum(speeds) / len(speeds),
+        "overrides": overrides,
+    }
 
 
 def summarise(episodes: list[dict]) -> dict:
@@ -151,9 +172,17 @@ def evaluate(args: Args, base_policy: Callable | None = None) -> dict:
     results = {}
     bar = tqdm(total=2 * len(args.types) * args.scenarios, desc="scenes", disable=not args.progress)
     for scenario in args.types:
-        env = TransformedEnv(make_highway_env(scenario=scenario, family=args.family, split=args.split,
-                                              max_objects=max_objects, max_steps=args.max_steps,
-                                              accepted_only=args.accepted_only), monitor)  # fmt: skip
+        env = TransformedEnv(
+            make_highway_env(
+                scenario=scenario,
+                family=args.family,
+                split=args.split,
+                max_objects=max_objects,
+                max_steps=args.max_steps,
+                accepted_only=args.accepted_only,
+            ),
+            monitor,
+        )
         results[scenario] = {}
         for name, guard in (("base", None), ("shielded", shield)):
             episodes = []
@@ -168,13 +197,17 @@ def evaluate(args: Args, base_policy: Callable | None = None) -> dict:
 
 
 def table(results: dict) -> str:
-    lines = ["| scenario | policy | episodes | collision rate | mean speed [m/s] | shield overrides |",
-             "|---|---|---:|---:|---:|---:|"]  # fmt: skip
+    lines = [
+        "| scenario | policy | episodes | collision rate | mean speed [m/s] | shield overrides |",
+        "|---|---|---:|---:|---:|---:|",
+    ]
     for scenario, by_policy in results.items():
         for name, row in by_policy.items():
             overrides = "-" if name == "base" else f"{row['override_rate']:.1%} of frames"
-            lines.append(f"| {scenario} | {name} | {row['episodes']} | {row['collision_rate']:.2f} | "
-                         f"{row['mean_speed']:.2f} | {overrides} |")  # fmt: skip
+            lines.append(
+                f"| {scenario} | {name} | {row['episodes']} | {row['collision_rate']:.2f} | "
+                f"{row['mean_speed']:.2f} | {overrides} |"
+            )
     return "\n".join(lines)
 
 

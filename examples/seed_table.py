@@ -1,7 +1,8 @@
 """Table 2 / Table 3 rows over training seeds: mean and 95 % interval of each method's metrics.
 
     python examples/seed_table.py \
-        --row RiskWorld RiskWorld runs/s0/eval/metrics.json runs/s1/eval/metrics.json runs/s2/eval/metrics.json \
+        --row RiskWorld RiskWorld runs/s0/eval/metrics.json runs/s1/eval/metrics.json
+        runs/s2/eval/metrics.json \
         --row "w/o future rollout" RiskWorld runs/s0/abl/no_future_rollout/eval/metrics.json ... \
         --split test test_novel --out runs/seeds.md
 
@@ -14,7 +15,8 @@ datasets generated with ``--lead``).
 Each ``--row LABEL METHOD FILE [FILE ...]`` reads ``METHOD``'s metrics from one ``metrics.json`` per
 seed (either layout of the evaluation CLIs: ``{"splits": {split: {method: ...}}}``, or ``{method: ...}``
 for one split, read as the split ``--as-split`` names, ``test`` by default; ``examples/ablations.py
---split test_novel`` writes that layout for test_novel). The interval is Student's t over the seeds (n - 1 degrees of freedom):
+--split test_novel`` writes that layout for test_novel). The interval is Student's t over the seeds (n - 1
+degrees of freedom):
 mean ± t · sd / √n; a method that does not depend on the seed (a rule) has an interval of 0.
 """
 
@@ -87,8 +89,9 @@ def _cell(header: str, mean: float, half: float) -> str:
     return f"{mean:.2f} ± {half:.2f}" if header.endswith("[s]") else f"{100 * mean:.1f} ± {100 * half:.1f}"
 
 
-def table(rows: list[tuple[str, str, list[str]]], split: str, as_split: str = "test",
-          columns=COLUMNS) -> tuple[str, dict]:  # fmt: skip
+def table(
+    rows: list[tuple[str, str, list[str]]], split: str, as_split: str = "test", columns=COLUMNS
+) -> tuple[str, dict]:
     """The markdown table of one split (percentages or seconds, mean ± 95 % half-width) and its numbers."""
     lines = [
         "| Method | seeds | " + " | ".join(header for header, _, _ in columns) + " |",
@@ -112,7 +115,8 @@ def table(rows: list[tuple[str, str, list[str]]], split: str, as_split: str = "t
 
 
 def brier_table(files: list[str], seconds: tuple[int, ...] = (1, 2, 3)) -> str:
-    """Rollout and persistence Brier scores at ``seconds`` over seeds (mean ± 95 % half-width; lower is better)."""
+    """Rollout and persistence Brier scores at ``seconds`` over seeds (mean ± 95 % half-width; lower is
+    better)."""
     lines = [
         "| curve | horizon [s] | rollout | persistence σ(R̂_{t+1}) | rollout − persistence |",
         "|---|---|---|---|---|",

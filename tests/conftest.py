@@ -35,5 +35,22 @@ def trained_checkpoint(rendered_dataset, tmp_path_factory):
     """best.pt of the tiny preset trained for one epoch of 3 steps on ``rendered_dataset``."""
     torch.manual_seed(0)
     out = tmp_path_factory.mktemp("run")
-    return training.main(["--data", str(rendered_dataset), "--out", str(out), "--preset", "tiny", "--steps-per-epoch",
-                          "3", "--batch-size", "4", "--epochs", "1", "--no-progress", "--logger", ""])  # fmt: skip
+    return training.main(
+        [
+            "--data",
+            str(rendered_dataset),
+            "--out",
+            str(out),
+            "--preset",
+            "tiny",
+            "--steps-per-epoch",
+            "3",
+            "--batch-size",
+            "4",
+            "--epochs",
+            "1",
+            "--no-progress",
+            "--logger",
+            "",
+        ]
+    )

@@ -1,4 +1,5 @@
-"""A user's error on the command line is one line ``prog: error: ...`` and exit status 2; ``--debug`` shows the traceback."""
+"""A user's error on the command line is one line ``prog: error: ...`` and exit status 2; ``--debug`` shows
+the traceback."""
 
 import subprocess
 import sys
@@ -35,8 +36,15 @@ def _raises(error: BaseException):
     return main
 
 
-@pytest.mark.parametrize("error", [FileNotFoundError("data/x: no such dataset directory"), ValueError("--lr nan"),
-                                   CheckpointError("a.pt: not a RiskWorld checkpoint"), ImportError("no sklearn")])  # fmt: skip
+@pytest.mark.parametrize(
+    "error",
+    [
+        FileNotFoundError("data/x: no such dataset directory"),
+        ValueError("--lr nan"),
+        CheckpointError("a.pt: not a RiskWorld checkpoint"),
+        ImportError("no sklearn"),
+    ],
+)
 def test_a_user_error_is_one_line_and_exit_2(error, capsys):
     with pytest.raises(SystemExit) as exited:
         run_main(_raises(error), [], prog="cmd")
@@ -92,17 +100,30 @@ def test_refuse_existing(tmp_path):
 def test_train_without_data_is_one_line_and_creates_nothing(tmp_path):
     script = ["-m", "torchrl_riskworld.experiments", "train"]
     result = _run([*script, "--data", "does/not/exist"], tmp_path)
-    _one_line(result, "python -m torchrl_riskworld.experiments train", "does/not/exist", "no such dataset directory")
+    _one_line(
+        result, "python -m torchrl_riskworld.experiments train", "does/not/exist", "no such dataset directory"
+    )
     assert list(tmp_path.iterdir()) == []  # no runs/train left behind
     debug = _run([*script, "--data", "does/not/exist", "--debug"], tmp_path)
     assert debug.returncode != 0 and "Traceback" in debug.stderr and "does/not/exist" in debug.stderr
 
 
-@pytest.mark.parametrize("option", [["--steps-per-epoch", "-3"], ["--grad-clip", "nan"], ["--lr", "inf"],
-                                    ["--epochs", "0"], ["--batch-size", "0"], ["--logger", "nope"]])  # fmt: skip
+@pytest.mark.parametrize(
+    "option",
+    [
+        ["--steps-per-epoch", "-3"],
+        ["--grad-clip", "nan"],
+        ["--lr", "inf"],
+        ["--epochs", "0"],
+        ["--batch-size", "0"],
+        ["--logger", "nope"],
+    ],
+)
 def test_train_refuses_bad_options_before_reading_data(tmp_path, option):
     # --data does not exist: a message about the option shows it was checked first
-    result = _run(["-m", "torchrl_riskworld.experiments.train", "--data", "does/not/exist", *option], tmp_path)
+    result = _run(
+        ["-m", "torchrl_riskworld.experiments.train", "--data", "does/not/exist", *option], tmp_path
+    )
     assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
     assert option[0] in result.stderr.strip().splitlines()[-1] and "does/not/exist" not in result.stderr
 
@@ -111,19 +132,46 @@ def test_a_corrupt_checkpoint_is_one_line_for_every_command_that_reads_one(tmp_p
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"not a checkpoint")
     commands = {
-        "python -m torchrl_riskworld.evaluation": ["-m", "torchrl_riskworld.evaluation", "--checkpoint", str(bad),
-                                                   "--data", str(tmp_path)],
-        "python -m torchrl_riskworld.experiments.calibration": ["-m", "torchrl_riskworld.experiments.calibration",
-                                                               "--checkpoint", str(bad), "--data", str(tmp_path)],
-        "imagination_agent.py": [str(ROOT / "examples" / "imagination_agent.py"), "--checkpoint", str(bad),
-                                 "--out", str(tmp_path / "out"), "--no-progress"],
-    }  # fmt: skip
+        "python -m torchrl_riskworld.evaluation": [
+            "-m",
+            "torchrl_riskworld.evaluation",
+            "--checkpoint",
+            str(bad),
+            "--data",
+            str(tmp_path),
+        ],
+        "python -m torchrl_riskworld.experiments.calibration": [
+            "-m",
+            "torchrl_riskworld.experiments.calibration",
+            "--checkpoint",
+            str(bad),
+            "--data",
+            str(tmp_path),
+        ],
+        "imagination_agent.py": [
+            str(ROOT / "examples" / "imagination_agent.py"),
+            "--checkpoint",
+            str(bad),
+            "--out",
+            str(tmp_path / "out"),
+            "--no-progress",
+        ],
+    }
     for prog, argv in commands.items():
         _one_line(_run(argv, tmp_path), prog, "bad.pt")
 
 
 def test_metrics_and_baselines_without_their_inputs(tmp_path):
-    _one_line(_run(["-m", "torchrl_riskworld.evaluation.metrics", "--predictions", "nope", "--metadata", "."],
-                   tmp_path), "python -m torchrl_riskworld.evaluation.metrics", "nope")  # fmt: skip
-    _one_line(_run(["-m", "torchrl_riskworld.evaluation.baselines", "--data", "nope"], tmp_path),
-              "python -m torchrl_riskworld.evaluation.baselines", "nope")  # fmt: skip
+    _one_line(
+        _run(
+            ["-m", "torchrl_riskworld.evaluation.metrics", "--predictions", "nope", "--metadata", "."],
+            tmp_path,
+        ),
+        "python -m torchrl_riskworld.evaluation.metrics",
+        "nope",
+    )
+    _one_line(
+        _run(["-m", "torchrl_riskworld.evaluation.baselines", "--data", "nope"], tmp_path),
+        "python -m torchrl_riskworld.evaluation.baselines",
+        "nope",
+    )

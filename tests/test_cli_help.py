@@ -50,7 +50,8 @@ def test_every_command_prints_its_help(capsys):
     assert len(runs) >= 25
     for name, argv in runs:
         module = f"{name}.__main__" if (ROOT / name.replace(".", "/") / "__main__.py").exists() else name
-        # From its file (runpy.run_path): a module already imported may stand in sys.modules as another one (an
+        # From its file (runpy.run_path): a module already imported may stand in sys.modules as another one
+        # (an
         # alias as its new module) or with pytest's loader (a file given to pytest for its doctests).
         path = ROOT / (module.replace(".", "/") + ".py")
         _help(lambda path=path: runpy.run_path(str(path), run_name="__main__"), [module, *argv], capsys)
@@ -60,5 +61,8 @@ def test_every_example_prints_its_help(capsys):
     scripts = sorted((ROOT / "examples").glob("*.py"))
     assert len(scripts) >= 6
     for script in scripts:
-        _help(lambda script=script: runpy.run_path(str(script), run_name="__main__"), [str(script), "--help"], capsys)
-
+        _help(
+            lambda script=script: runpy.run_path(str(script), run_name="__main__"),
+            [str(script), "--help"],
+            capsys,
+        )

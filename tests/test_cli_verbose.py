@@ -1,4 +1,5 @@
-"""torchrl's INFO logging is off in every command line; ``--verbose`` brings it back (cli.add_verbose_flag)."""
+"""torchrl's INFO logging is off in every command line; ``--verbose`` brings it back
+(cli.add_verbose_flag)."""
 
 import ast
 import logging
@@ -25,11 +26,14 @@ print(sorted(vars(args)))
 
 
 def _run(*argv: str, level: str | None = None) -> str:
-    env = {k: v for k, v in os.environ.items() if k != "RL_LOGGING_LEVEL"}  # an earlier CLI here may have set it
+    env = {
+        k: v for k, v in os.environ.items() if k != "RL_LOGGING_LEVEL"
+    }  # an earlier CLI here may have set it
     if level is not None:
         env["RL_LOGGING_LEVEL"] = level
-    result = subprocess.run([sys.executable, "-c", SCRIPT, *argv], capture_output=True, text=True, check=True,
-                            env=env, cwd=ROOT)  # fmt: skip
+    result = subprocess.run(
+        [sys.executable, "-c", SCRIPT, *argv], capture_output=True, text=True, check=True, env=env, cwd=ROOT
+    )
     return result.stdout + result.stderr
 
 
@@ -70,7 +74,10 @@ def _command_lines():
 def test_every_command_line_has_the_flag(path):
     # Each parser is built by dataclass_parser (which adds the flag) or passed to add_verbose_flag, or
     # the file parses another module's arguments (training.parse_args).
-    names = {node.func.attr if isinstance(node.func, ast.Attribute) else getattr(node.func, "id", None)
-             for node in ast.walk(ast.parse(path.read_text())) if isinstance(node, ast.Call)}  # fmt: skip
+    names = {
+        node.func.attr if isinstance(node.func, ast.Attribute) else getattr(node.func, "id", None)
+        for node in ast.walk(ast.parse(path.read_text()))
+        if isinstance(node, ast.Call)
+    }
     builds_a_parser = "ArgumentParser" in names or "dataclass_parser" in names
     assert not builds_a_parser or {"add_verbose_flag", "dataclass_parser"} & names, path

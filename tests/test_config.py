@@ -34,8 +34,15 @@ def test_frozen():
 
 @pytest.mark.parametrize(
     "field, value",
-    [("horizon", 0), ("hidden_dim", 30), ("rollout", "lstm"), ("ttr_threshold", 1.0), ("beta_kl", -1.0),
-     ("frame_dt", 0.0), ("max_objects", 2.5)],
+    [
+        ("horizon", 0),
+        ("hidden_dim", 30),
+        ("rollout", "lstm"),
+        ("ttr_threshold", 1.0),
+        ("beta_kl", -1.0),
+        ("frame_dt", 0.0),
+        ("max_objects", 2.5),
+    ],
 )
 def test_invalid_values_raise(field, value):
     with pytest.raises(ValueError, match=field if field != "hidden_dim" else "divisible"):

@@ -51,8 +51,11 @@ def _imported_roots() -> dict[str, set[str]]:
                     continue
                 for name in names:
                     roots.setdefault(name.split(".")[0], set()).add(str(path.relative_to(ROOT)))
-    return {root: files for root, files in roots.items()
-            if root not in sys.stdlib_module_names and root not in LOCAL and root != "__future__"}  # fmt: skip
+    return {
+        root: files
+        for root, files in roots.items()
+        if root not in sys.stdlib_module_names and root not in LOCAL and root != "__future__"
+    }
 
 
 @functools.cache

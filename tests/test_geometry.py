@@ -18,7 +18,9 @@ from torchrl_riskworld.geometry import (
 
 def test_ttc_closing_car():
     # 50 m ahead, closing at 10 m/s: 5 s.
-    assert time_to_collision(torch.tensor([50.0, 0.0]), torch.tensor([-10.0, 0.0])).item() == pytest.approx(5.0)
+    assert time_to_collision(torch.tensor([50.0, 0.0]), torch.tensor([-10.0, 0.0])).item() == pytest.approx(
+        5.0
+    )
 
 
 def test_ttc_with_radius_and_opening():
@@ -44,7 +46,9 @@ def test_to_ego_frame():
 
 
 def test_rotate_and_distance():
-    torch.testing.assert_close(rotate(torch.tensor([1.0, 0.0]), torch.tensor(math.pi)), torch.tensor([-1.0, 0.0]))
+    torch.testing.assert_close(
+        rotate(torch.tensor([1.0, 0.0]), torch.tensor(math.pi)), torch.tensor([-1.0, 0.0])
+    )
     assert distance(torch.tensor([3.0, 4.0])).item() == 5.0
     assert distance(torch.tensor([4.0, 6.0]), torch.tensor([1.0, 2.0])).item() == 5.0
 
@@ -70,7 +74,8 @@ def test_boxes_overlap():
     assert boxes_overlap(a, _box(4.0, 0.0, 0.0))  # touching
     assert not boxes_overlap(a, _box(4.5, 0.0, 0.0))
     assert not boxes_overlap(a, _box(0.0, 2.5, 0.0))
-    # Two 2 m squares rotated 45° and offset along the diagonal: axis-aligned extents overlap, the boxes do not.
+    # Two 2 m squares rotated 45° and offset along the diagonal: axis-aligned extents overlap, the boxes do
+    # not.
     square = _box(0.0, 0.0, math.pi / 4, 2.0, 2.0)
     other = _box(1.6, 1.6, math.pi / 4, 2.0, 2.0)
     assert not boxes_overlap(square, other)

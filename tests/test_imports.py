@@ -30,11 +30,49 @@ ALLOWED = {
     "cache_backbones": {"keys", "geometry", "modules", "data"},  # loaded by name by data.features.main
     "testing": {"keys", "geometry", "data"},
     "checkpoint": {"keys", "config", "geometry", "modules", "objectives", "data"},
-    "evaluation": {"cli", "lazy", "keys", "config", "geometry", "runtime", "modules", "objectives", "data", "checkpoint", "evaluation"},
-    "rl": {"keys", "config", "geometry", "runtime", "modules", "objectives", "data", "checkpoint", "evaluation", "rl"},
+    "evaluation": {
+        "cli",
+        "lazy",
+        "keys",
+        "config",
+        "geometry",
+        "runtime",
+        "modules",
+        "objectives",
+        "data",
+        "checkpoint",
+        "evaluation",
+    },
+    "rl": {
+        "keys",
+        "config",
+        "geometry",
+        "runtime",
+        "modules",
+        "objectives",
+        "data",
+        "checkpoint",
+        "evaluation",
+        "rl",
+    },
     # The experiment layer, on top: it may import the whole library, and nothing in the library imports it.
-    "experiments": {"cli", "lazy", "keys", "config", "geometry", "runtime", "distributed", "modules", "objectives", "data",
-                    "checkpoint", "evaluation", "rl", "testing", "experiments"},
+    "experiments": {
+        "cli",
+        "lazy",
+        "keys",
+        "config",
+        "geometry",
+        "runtime",
+        "distributed",
+        "modules",
+        "objectives",
+        "data",
+        "checkpoint",
+        "evaluation",
+        "rl",
+        "testing",
+        "experiments",
+    },
     # Deprecated aliases of moved modules (DEPRECATED_ALIASES): they name their new place in a string.
     "training": {"lazy"},
     "demo": {"lazy", "cli"},
@@ -45,17 +83,35 @@ LIBRARY = set(ALLOWED) - {"experiments", "training", "demo"}
 DEPRECATED_ALIASES = {
     "training.py": "torchrl_riskworld.experiments.train",
     "demo.py": "torchrl_riskworld.experiments.demo",
-    **{f"evaluation/{m}.py": f"torchrl_riskworld.experiments.{m}"
-       for m in ("analysis", "calibration", "uncertainty", "decision_space", "planning", "figures", "report",
-                 "visualize")},
+    **{
+        f"evaluation/{m}.py": f"torchrl_riskworld.experiments.{m}"
+        for m in (
+            "analysis",
+            "calibration",
+            "uncertainty",
+            "decision_space",
+            "planning",
+            "figures",
+            "report",
+            "visualize",
+        )
+    },
 }
 # `cli` imports nothing, so every part with a command line may use it (cli.add_verbose_flag).
 for _with_a_command_line in ("data", "evaluation"):
     ALLOWED[_with_a_command_line] = ALLOWED[_with_a_command_line] | {"cli"}
 # The subpackages, each with a face: an `__all__` of what users import.
 FACES = ("data", "evaluation", "modules", "objectives", "rl", "experiments")
-LAZY_ONLY = {"highway_env", "transformers", "matplotlib", "tensorboard", "tqdm", "pygame", "sklearn",
-             "threadpoolctl"}
+LAZY_ONLY = {
+    "highway_env",
+    "transformers",
+    "matplotlib",
+    "tensorboard",
+    "tqdm",
+    "pygame",
+    "sklearn",
+    "threadpoolctl",
+}
 # Imports that break ALLOWED on purpose, as (file relative to the package, imported module); each must
 # sit inside a function, so importing the file never pulls the other part in.
 EXCEPTIONS = {
@@ -73,11 +129,13 @@ def test_the_library_never_imports_the_experiment_layer():
 
 
 def test_deprecated_aliases_are_aliases_only():
-    found = {p.relative_to(PACKAGE).as_posix() for p in PACKAGE.rglob("*.py") if "alias_module(" in p.read_text()}
+    found = {
+        p.relative_to(PACKAGE).as_posix() for p in PACKAGE.rglob("*.py") if "alias_module(" in p.read_text()
+    }
     assert found - {"lazy.py"} == set(DEPRECATED_ALIASES)
     for relative, new in DEPRECATED_ALIASES.items():
         source = (PACKAGE / relative).read_text()
-        assert f'"{new}"' in source and len(source.splitlines()) <= 12, relative
+        assert f'"{new}"' in source and len(source.splitlines()) <= 16, relative
         old = f"{NAME}." + relative.removesuffix(".py").replace("/", ".")
         sys.modules.pop(old, None)  # import the alias afresh, so that it warns again
         with pytest.warns(DeprecationWarning, match="moved to"):
@@ -155,7 +213,9 @@ def test_every_exception_is_used_and_lazy():
 def test_an_exception_covers_only_its_own_import():
     relative, module = next(iter(EXCEPTIONS))
     path = PACKAGE / relative
-    inside_a_function = ast.parse(f"def f():\n    from {module} import x\n    from {NAME}.evaluation import metrics\n")
+    inside_a_function = ast.parse(
+        f"def f():\n    from {module} import x\n    from {NAME}.evaluation import metrics\n"
+    )
     function = inside_a_function.body[0]
     excepted, other = function.body
     assert _excepted(path, excepted, _inside_functions(inside_a_function))
@@ -184,8 +244,10 @@ def _import_graph() -> dict[str, dict[str, int]]:
                 targets = [alias.name for alias in node.names]
             elif isinstance(node, ast.ImportFrom) and node.module:
                 # `from pkg import sub` imports the module pkg.sub when there is one
-                targets = [f"{node.module}.{a.name}" if f"{node.module}.{a.name}" in modules else node.module
-                           for a in node.names]  # fmt: skip
+                targets = [
+                    f"{node.module}.{a.name}" if f"{node.module}.{a.name}" in modules else node.module
+                    for a in node.names
+                ]
             for target in targets:
                 while target not in modules and "." in target:
                     target = target.rsplit(".", 1)[0]
@@ -209,7 +271,7 @@ def _find_cycle(graph: dict[str, dict]) -> list[str] | None:
                 state[path.pop()] = 2
                 stack.pop()
             elif state.get(child) == 1:
-                return path[path.index(child):] + [child]
+                return path[path.index(child) :] + [child]
             elif child not in state:
                 state[child] = 1
                 path.append(child)
@@ -220,14 +282,18 @@ def _find_cycle(graph: dict[str, dict]) -> list[str] | None:
 def test_no_import_circle():
     graph = _import_graph()
     cycle = _find_cycle(graph)
-    where = [f"{a} (line {graph[a][b]}) -> {b}" for a, b in zip(cycle, cycle[1:], strict=False)] if cycle else []
+    where = (
+        [f"{a} (line {graph[a][b]}) -> {b}" for a, b in zip(cycle, cycle[1:], strict=False)] if cycle else []
+    )
     assert cycle is None, "import circle: " + " -> ".join(cycle) + "\n  " + "\n  ".join(where)
 
 
 def test_the_circle_finder_finds_circles():
     assert _find_cycle({"a": {"b": 1}, "b": {"c": 1}, "c": {}}) is None
     assert _find_cycle({"a": {"b": 1}, "b": {"c": 1}, "c": {"b": 1}}) == ["b", "c", "b"]
-    assert "torchrl_riskworld.evaluation.predict" in _import_graph()["torchrl_riskworld.experiments.calibration"]
+    assert (
+        "torchrl_riskworld.evaluation.predict" in _import_graph()["torchrl_riskworld.experiments.calibration"]
+    )
 
 
 def test_the_package_is_imported_at_the_top():
@@ -240,7 +306,9 @@ def test_the_package_is_imported_at_the_top():
             modules = [m for m in _imported_modules(node) if m.split(".")[0] == NAME]
             if modules and id(node) in inside:
                 relative = path.relative_to(PACKAGE).as_posix()
-                assert all((relative, m) in EXCEPTIONS for m in modules), f"{relative}:{node.lineno}: import {modules} at the top"
+                assert all((relative, m) in EXCEPTIONS for m in modules), (
+                    f"{relative}:{node.lineno}: import {modules} at the top"
+                )
 
 
 def test_moved_names_keep_their_old_place():
@@ -250,8 +318,15 @@ def test_moved_names_keep_their_old_place():
 
     assert clips.find_clips is clip.find_clips
     assert calibration.candidate_scores is predict.candidate_scores
-    for name in ("FEATURES_DIR", "CACHE_VERSION", "CorruptFeatureCacheError", "feature_dir", "has_features",
-                 "load_feature_meta", "load_features"):  # fmt: skip
+    for name in (
+        "FEATURES_DIR",
+        "CACHE_VERSION",
+        "CorruptFeatureCacheError",
+        "feature_dir",
+        "has_features",
+        "load_feature_meta",
+        "load_features",
+    ):
         assert getattr(features, name) is getattr(feature_cache, name), name
     for name in ("METADATA_DIRS", "WINDOWED", "annotations", "metadata_files", "write_metadata"):
         assert getattr(generate, name) is getattr(metadata, name), name
@@ -259,8 +334,11 @@ def test_moved_names_keep_their_old_place():
 
 def _commands() -> list[str]:
     # modules run with `python -m` (an `if __name__ == "__main__":` block)
-    return sorted(_module_name(path) for path in PACKAGE.rglob("*.py")
-                  if path.name != "__main__.py" and 'if __name__ == "__main__":' in path.read_text())  # fmt: skip
+    return sorted(
+        _module_name(path)
+        for path in PACKAGE.rglob("*.py")
+        if path.name != "__main__.py" and 'if __name__ == "__main__":' in path.read_text()
+    )
 
 
 def test_no_command_is_imported_with_its_package():
@@ -270,7 +348,9 @@ def test_no_command_is_imported_with_its_package():
     commands = _commands()
     assert "torchrl_riskworld.data.features" in commands
     packages = sorted({command.rsplit(".", 1)[0] for command in commands})
-    code = f"import sys\nfor p in {packages}: __import__(p)\nprint([m for m in {commands} if m in sys.modules])"
+    code = (
+        f"import sys\nfor p in {packages}: __import__(p)\nprint([m for m in {commands} if m in sys.modules])"
+    )
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert result.stdout.strip() == "[]"
 
@@ -304,10 +384,14 @@ def test_each_subpackage_has_a_face(face):
     package = __import__(f"{NAME}.{face}", fromlist=["__all__"])
     names = package.__all__
     assert names and len(set(names)) == len(names), f"{face}.__all__ is empty or repeats a name"
-    submodules = {p.stem for p in (PACKAGE / face).iterdir() if p.suffix == ".py" or (p / "__init__.py").exists()}
+    submodules = {
+        p.stem for p in (PACKAGE / face).iterdir() if p.suffix == ".py" or (p / "__init__.py").exists()
+    }
     for name in names:
         assert not name.startswith("_"), f"{face}.__all__ lists the private {name}"
-        assert name not in submodules, f"{face}.{name} is also a module: `from {face} import {name}` is ambiguous"
+        assert name not in submodules, (
+            f"{face}.{name} is also a module: `from {face} import {name}` is ambiguous"
+        )
         assert getattr(package, name) is not None, name
 
 
@@ -322,7 +406,9 @@ def _example_imports():
             if isinstance(node, ast.ImportFrom) and node.module and node.module.split(".")[0] == NAME:
                 yield path.name, node
             elif isinstance(node, ast.Import):
-                assert all(a.name.split(".")[0] != NAME for a in node.names), f"{path.name}: use `from {NAME}... import`"
+                assert all(a.name.split(".")[0] != NAME for a in node.names), (
+                    f"{path.name}: use `from {NAME}... import`"
+                )
 
 
 def test_examples_import_only_public_names():

@@ -58,4 +58,6 @@ def _backbone_extractor(
         raise ValueError(f"unknown backbone {name!r}; choose from ('conv', 'vjepa2')")
     backbone = backbone.to(device).eval()
     autocast = torch.float16 if fp16 and torch.device(device).type == "cuda" else None
-    return _tag(name, model), make_extractor(backbone, scene_and_object_features, device=device, autocast_dtype=autocast)
+    return _tag(name, model), make_extractor(
+        backbone, scene_and_object_features, device=device, autocast_dtype=autocast
+    )

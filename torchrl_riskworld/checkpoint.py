@@ -66,7 +66,9 @@ def save_checkpoint(
     _check_threshold(threshold, path)
     bad = _non_finite(model.state_dict()) + _non_finite(None if optimizer is None else optimizer.state_dict())
     if bad:
-        raise CheckpointError(f"{path}: not written, non-finite values in {bad[:5]}{' ...' if len(bad) > 5 else ''}")
+        raise CheckpointError(
+            f"{path}: not written, non-finite values in {bad[:5]}{' ...' if len(bad) > 5 else ''}"
+        )
     path.parent.mkdir(parents=True, exist_ok=True)
     payload = {
         "format": FORMAT_VERSION,
@@ -88,7 +90,9 @@ def _non_finite(state: Any, name: str = "") -> list[str]:
     if isinstance(state, torch.Tensor):
         return [name] if state.is_floating_point() and not bool(torch.isfinite(state).all()) else []
     if isinstance(state, dict):
-        return [bad for key, value in state.items() for bad in _non_finite(value, f"{name}.{key}".lstrip("."))]
+        return [
+            bad for key, value in state.items() for bad in _non_finite(value, f"{name}.{key}".lstrip("."))
+        ]
     if isinstance(state, list | tuple):
         return [bad for i, value in enumerate(state) for bad in _non_finite(value, f"{name}[{i}]")]
     return []
@@ -101,7 +105,8 @@ def _check_threshold(threshold: object, path: Path) -> None:
 
 
 def save_atomic(path: str | os.PathLike, payload: Any) -> Path:
-    """``torch.save`` to a temporary file in the same directory, then ``os.replace``: a reader never sees half a file."""
+    """``torch.save`` to a temporary file in the same directory, then ``os.replace``: a reader never sees half
+    a file."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     try:
@@ -134,7 +139,9 @@ def checkpoint_temperature(path: str | os.PathLike) -> float:
     return float(load_checkpoint(path)["extra"].get("temperature", 1.0))
 
 
-def resolve_features(path: str | os.PathLike, cfg: RiskWorldConfig, features: str | None = "auto") -> str | None:
+def resolve_features(
+    path: str | os.PathLike, cfg: RiskWorldConfig, features: str | None = "auto"
+) -> str | None:
     """The feature-cache tag to read for a checkpoint's model.
 
     ``features`` as given, except ``"auto"``: the tag the checkpoint was trained with
@@ -160,7 +167,9 @@ def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     if not isinstance(payload, dict) or any(k not in payload for k in _REQUIRED):
         raise CheckpointError(f"{path}: not a RiskWorld checkpoint (missing fields)")
     if payload["format"] != FORMAT_VERSION:
-        raise CheckpointError(f"{path}: checkpoint format {payload['format']}, this version reads {FORMAT_VERSION}")
+        raise CheckpointError(
+            f"{path}: checkpoint format {payload['format']}, this version reads {FORMAT_VERSION}"
+        )
     _check_threshold(payload["threshold"], path)
     return payload
 
@@ -176,8 +185,9 @@ def model_from_checkpoint(path: str | os.PathLike) -> tuple[torch.nn.Module, Ris
     mismatches = model.shape_mismatches(payload["model"])
     if mismatches:
         more = f" (and {len(mismatches) - 3} more)" if len(mismatches) > 3 else ""
-        raise CheckpointError(f"{path}: the stored config does not fit the stored weights: "
-                              f"{'; '.join(mismatches[:3])}{more}")  # fmt: skip
+        raise CheckpointError(
+            f"{path}: the stored config does not fit the stored weights: {'; '.join(mismatches[:3])}{more}"
+        )
     try:
         model.load_state_dict(payload["model"])
     except RuntimeError as error:

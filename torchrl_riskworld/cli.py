@@ -1,4 +1,5 @@
-"""Command-line helpers: parsers from dataclasses, ``--verbose``, one way to report a user's error, refusing to overwrite.
+"""Command-line helpers: parsers from dataclasses, ``--verbose``, one way to report a user's error, refusing
+to overwrite.
 
 Every command describes its options as a dataclass, one :func:`option` per flag;
 :func:`dataclass_parser` turns one into an :class:`argparse.ArgumentParser`, :func:`parse_dataclass`
@@ -78,7 +79,8 @@ def dataclass_parser(
     required flag. ``bool`` fields become ``--name/--no-name`` (unless ``action`` says otherwise);
     ``X | None`` fields parse as ``X``; ``list[X]`` fields parse their items as ``X`` (give ``nargs``);
     ``str``, ``int``, ``float`` and ``Path`` are the types. The help shows each default but None,
-    unless it speaks of the default itself. The parser also has ``--verbose`` (:func:`add_verbose_flag`), which
+    unless it speaks of the default itself. The parser also has ``--verbose`` (:func:`add_verbose_flag`),
+    which
     adds no field.
 
     Examples:
@@ -121,7 +123,8 @@ def dataclass_parser(
 
 
 def parse_dataclass(cls: type[T], argv: Sequence[str] | None = None, **parser_kwargs) -> T:
-    """``cls(**options)`` from the command line ``argv`` (default ``sys.argv[1:]``), by :func:`dataclass_parser`.
+    """``cls(**options)`` from the command line ``argv`` (default ``sys.argv[1:]``), by
+    :func:`dataclass_parser`.
 
     ``parser_kwargs`` go to :func:`dataclass_parser` (``prog``, ``description``, ``epilog``).
     """
@@ -129,7 +132,8 @@ def parse_dataclass(cls: type[T], argv: Sequence[str] | None = None, **parser_kw
 
 
 def dataclass_argv(args) -> list[str]:
-    """The flags that give the dataclass instance ``args`` back: its required fields and those off their default.
+    """The flags that give the dataclass instance ``args`` back: its required fields and those off their
+    default.
 
     Examples:
         >>> from dataclasses import dataclass
@@ -189,7 +193,8 @@ class _Verbose(argparse.Action):
 
 
 def add_verbose_flag(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """Give ``parser`` a ``--verbose`` flag and quiet torchrl's INFO logging until it is given; returns ``parser``.
+    """Give ``parser`` a ``--verbose`` flag and quiet torchrl's INFO logging until it is given; returns
+    ``parser``.
 
     Call it where a command line builds its parser. The first call quiets torchrl
     (:func:`set_torchrl_verbosity`); ``--verbose`` on the command line brings the INFO lines back. A
@@ -203,8 +208,13 @@ def add_verbose_flag(parser: argparse.ArgumentParser) -> argparse.ArgumentParser
     """
     if not _verbosity_chosen:
         set_torchrl_verbosity(False)
-    parser.add_argument("--verbose", action=_Verbose, nargs=0, default=argparse.SUPPRESS,
-                        help="show torchrl's INFO log lines (default: warnings and errors only)")  # fmt: skip
+    parser.add_argument(
+        "--verbose",
+        action=_Verbose,
+        nargs=0,
+        default=argparse.SUPPRESS,
+        help="show torchrl's INFO log lines (default: warnings and errors only)",
+    )
     return parser
 
 
@@ -223,8 +233,13 @@ def error_message(error: BaseException) -> str:
     return str(error) or type(error).__name__
 
 
-def run_main(main: Callable[[list[str]], T], argv: Sequence[str] | None = None, *, prog: str | None = None,
-             failures: tuple[type[BaseException], ...] = ()) -> T:  # fmt: skip
+def run_main(
+    main: Callable[[list[str]], T],
+    argv: Sequence[str] | None = None,
+    *,
+    prog: str | None = None,
+    failures: tuple[type[BaseException], ...] = (),
+) -> T:
     """``main(argv)`` as a command line: a user error becomes one line on stderr and exit status 2.
 
     ``--debug`` anywhere in ``argv`` (default ``sys.argv[1:]``) is removed before ``main`` sees it

@@ -131,9 +131,19 @@ class RiskWorldConfig:
 
     def __post_init__(self) -> None:
         positive = (
-            "history_len", "horizon", "max_objects", "object_feature_dim", "ego_feature_dim",
-            "visual_dim", "hidden_dim", "belief_dim", "state_dim", "num_heads", "batch_size", "epochs",
-        )  # fmt: skip
+            "history_len",
+            "horizon",
+            "max_objects",
+            "object_feature_dim",
+            "ego_feature_dim",
+            "visual_dim",
+            "hidden_dim",
+            "belief_dim",
+            "state_dim",
+            "num_heads",
+            "batch_size",
+            "epochs",
+        )
         for name in positive:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
@@ -152,12 +162,29 @@ class RiskWorldConfig:
             raise ValueError(f"ttr_threshold must lie in (0, 1), got {self.ttr_threshold}")
         if not 0.0 < self.threshold < 1.0:
             raise ValueError(f"threshold must lie in (0, 1), got {self.threshold}")
-        for name in ("frame_dt", "curve_decay", "position_scale", "speed_scale", "size_scale",
-                     "acceleration_scale", "yaw_rate_scale", "lr"):  # fmt: skip
+        for name in (
+            "frame_dt",
+            "curve_decay",
+            "position_scale",
+            "speed_scale",
+            "size_scale",
+            "acceleration_scale",
+            "yaw_rate_scale",
+            "lr",
+        ):
             if not getattr(self, name) > 0:
                 raise ValueError(f"RiskWorldConfig.{name} must be > 0, got {getattr(self, name)}")
-        for name in ("lambda_obj", "lambda_curve", "lambda_xy", "lambda_dist", "lambda_min", "beta_kl",
-                     "min_std", "weight_decay", "aux_warmup_epochs"):  # fmt: skip
+        for name in (
+            "lambda_obj",
+            "lambda_curve",
+            "lambda_xy",
+            "lambda_dist",
+            "lambda_min",
+            "beta_kl",
+            "min_std",
+            "weight_decay",
+            "aux_warmup_epochs",
+        ):
             if getattr(self, name) < 0:
                 raise ValueError(f"RiskWorldConfig.{name} must be >= 0, got {getattr(self, name)}")
 
@@ -170,9 +197,18 @@ class RiskWorldConfig:
     def tiny(cls, **overrides: object) -> RiskWorldConfig:
         """Every width small, so that tests, doctests and examples run in seconds on a CPU."""
         values: dict[str, object] = dict(
-            history_len=4, horizon=8, max_objects=8, visual_dim=16, hidden_dim=32,
-            belief_dim=32, state_dim=8, num_heads=2, batch_size=8, epochs=2, aux_warmup_epochs=1.0,
-        )  # fmt: skip
+            history_len=4,
+            horizon=8,
+            max_objects=8,
+            visual_dim=16,
+            hidden_dim=32,
+            belief_dim=32,
+            state_dim=8,
+            num_heads=2,
+            batch_size=8,
+            epochs=2,
+            aux_warmup_epochs=1.0,
+        )
         values.update(overrides)
         return cls(**values)
 

@@ -60,12 +60,15 @@ def distributed_env(environ: Mapping[str, str] | None = None) -> DistributedEnv 
     except ValueError as error:
         raise ValueError(f"WORLD_SIZE, RANK and LOCAL_RANK must be integers ({error})") from None
     if world < 1 or not 0 <= rank < world or not 0 <= local < world:
-        raise ValueError(f"inconsistent torchrun environment: RANK={rank}, LOCAL_RANK={local}, WORLD_SIZE={world}")
+        raise ValueError(
+            f"inconsistent torchrun environment: RANK={rank}, LOCAL_RANK={local}, WORLD_SIZE={world}"
+        )
     return None if world == 1 else DistributedEnv(rank=rank, local_rank=local, world_size=world)
 
 
 def resolve_device(name: str, world: DistributedEnv | None = None) -> torch.device:
-    """The torch device of ``--device``; under torchrun ``cuda`` means ``cuda:LOCAL_RANK`` (one GPU per process).
+    """The torch device of ``--device``; under torchrun ``cuda`` means ``cuda:LOCAL_RANK`` (one GPU per
+    process).
 
     Raises:
         ValueError: an unknown device, CUDA asked for but unavailable, an explicit GPU index in a
@@ -84,12 +87,16 @@ def resolve_device(name: str, world: DistributedEnv | None = None) -> torch.devi
     if device.index is not None:
         raise ValueError(f"--device {name}: under torchrun pass --device cuda (rank r uses cuda:LOCAL_RANK)")
     if world.local_rank >= torch.cuda.device_count():
-        raise ValueError(f"LOCAL_RANK {world.local_rank} but only {torch.cuda.device_count()} GPU(s) on this node")
+        raise ValueError(
+            f"LOCAL_RANK {world.local_rank} but only {torch.cuda.device_count()} GPU(s) on this node"
+        )
     return torch.device("cuda", world.local_rank)
 
 
 @contextmanager
-def process_group(world: DistributedEnv | None, device: torch.device, *, timeout_minutes: int = 60) -> Iterator[None]:
+def process_group(
+    world: DistributedEnv | None, device: torch.device, *, timeout_minutes: int = 60
+) -> Iterator[None]:
     """The job's process group for a block (NCCL on CUDA, gloo on CPU); nothing when ``world`` is None."""
     if world is None:
         yield

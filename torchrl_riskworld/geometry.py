@@ -116,10 +116,20 @@ def time_to_collision(rel_xy: Tensor, rel_velocity: Tensor, radius: float | Tens
 
 
 def constant_velocity_ttc(
-    xy_a: Tensor, heading_a: Tensor, velocity_a: Tensor, length_a: Tensor, width_a: Tensor,
-    xy_b: Tensor, heading_b: Tensor, velocity_b: Tensor, length_b: Tensor, width_b: Tensor,
-    *, horizon: float = 5.0, step: float = 0.1,
-) -> Tensor:  # fmt: skip
+    xy_a: Tensor,
+    heading_a: Tensor,
+    velocity_a: Tensor,
+    length_a: Tensor,
+    width_a: Tensor,
+    xy_b: Tensor,
+    heading_b: Tensor,
+    velocity_b: Tensor,
+    length_b: Tensor,
+    width_b: Tensor,
+    *,
+    horizon: float = 5.0,
+    step: float = 0.1,
+) -> Tensor:
     """Earliest time at which two oriented boxes moving at constant velocity overlap.
 
     Both boxes keep their heading and velocity; times 0, step, 2·step, ... up to ``horizon`` are
@@ -143,8 +153,12 @@ def constant_velocity_ttc(
 
     def corners_at(xy, heading, velocity, length, width):
         moved = xy.unsqueeze(0) + velocity.unsqueeze(0) * times.reshape(*shift, 1)  # [S, *, 2]
-        return box_corners(moved, heading.expand(moved.shape[:-1]), length.expand(moved.shape[:-1]),
-                           width.expand(moved.shape[:-1]))  # fmt: skip
+        return box_corners(
+            moved,
+            heading.expand(moved.shape[:-1]),
+            length.expand(moved.shape[:-1]),
+            width.expand(moved.shape[:-1]),
+        )
 
     overlap = boxes_overlap(
         corners_at(xy_a, heading_a, velocity_a, length_a, width_a),
@@ -182,7 +196,9 @@ def box_gap(corners_a: Tensor, corners_b: Tensor) -> Tensor:
         (6.0, 5.0, 0.0)
     """
     if corners_a.shape[-2:] != (4, 2) or corners_b.shape[-2:] != (4, 2):
-        raise ValueError(f"corners must be [*, 4, 2], got {list(corners_a.shape)} and {list(corners_b.shape)}")
+        raise ValueError(
+            f"corners must be [*, 4, 2], got {list(corners_a.shape)} and {list(corners_b.shape)}"
+        )
     corners_a, corners_b = torch.broadcast_tensors(corners_a, corners_b)
     next_a, next_b = corners_a.roll(-1, dims=-2), corners_b.roll(-1, dims=-2)
     gap = torch.minimum(
@@ -217,16 +233,25 @@ def segment_hits_box(start: Tensor, end: Tensor, corners: Tensor) -> Tensor:
     across = corners[..., 0, :] - corners[..., 3, :]  # front-left minus front-right: the width axis
     half_length = torch.linalg.vector_norm(along, dim=-1) / 2
     half_width = torch.linalg.vector_norm(across, dim=-1) / 2
-    axes = torch.stack((along / (2 * half_length.clamp_min(1e-9)).unsqueeze(-1),
-                        across / (2 * half_width.clamp_min(1e-9)).unsqueeze(-1)), dim=-2)  # [*, 2, 2]
+    axes = torch.stack(
+        (
+            along / (2 * half_length.clamp_min(1e-9)).unsqueeze(-1),
+            across / (2 * half_width.clamp_min(1e-9)).unsqueeze(-1),
+        ),
+        dim=-2,
+    )  # [*, 2, 2]
     p0 = torch.einsum("...ad,...d->...a", axes, start - center)  # [*, 2] in the box frame
     delta = torch.einsum("...ad,...d->...a", axes, end - start)  # [*, 2]
     half = torch.stack((half_length, half_width), dim=-1)  # [*, 2]
     flat = delta.abs() < 1e-9
     safe = torch.where(flat, torch.ones_like(delta), delta)
     t_a, t_b = (-half - p0) / safe, (half - p0) / safe
-    enter = torch.where(flat, torch.full_like(delta, -math.inf), torch.minimum(t_a, t_b)).amax(-1).clamp_min(0.0)
-    leave = torch.where(flat, torch.full_like(delta, math.inf), torch.maximum(t_a, t_b)).amin(-1).clamp_max(1.0)
+    enter = (
+        torch.where(flat, torch.full_like(delta, -math.inf), torch.minimum(t_a, t_b)).amax(-1).clamp_min(0.0)
+    )
+    leave = (
+        torch.where(flat, torch.full_like(delta, math.inf), torch.maximum(t_a, t_b)).amin(-1).clamp_max(1.0)
+    )
     inside_flat = (~flat | (p0.abs() <= half)).all(-1)  # a segment parallel to a slab must lie within it
     return inside_flat & (enter <= leave)
 

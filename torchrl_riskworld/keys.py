@@ -89,7 +89,10 @@ IMAGINED_CURVE = (IMAGINATION, "curve")  # [*B, N] σ(R̂_{t+k}) in [0, 1]
 IMAGINED_RISK = (IMAGINATION, "risk")  # [*B, N] σ(f_pool(mean_{j≤k} h_j)) in [0, 1]
 IMAGINED_CONTACT = (IMAGINATION, "contact")  # [*B, N] bool, decoded box overlaps the ego's
 IMAGINED_FOOTPRINT = (IMAGINATION, "footprint")  # [*B, N, 3] length, width [m], heading at t [rad]
-IMAGINED_COMMANDS = (IMAGINATION, "commands")  # [*B, C, A] ego action imagined for each env command (rl.policy)
+IMAGINED_COMMANDS = (
+    IMAGINATION,
+    "commands",
+)  # [*B, C, A] ego action imagined for each env command (rl.policy)
 
 # --- window bookkeeping (written by the data pipeline, read by evaluation) --------------------
 WINDOW = "window"
@@ -113,7 +116,10 @@ MONITOR_TTR = (MONITOR, "ttr")  # [*B, N] time-to-risk [s]; the fill (+inf) if n
 MONITOR_MIN_DIST = (MONITOR, "min_dist")  # [*B, N] predicted minimum distance [m]; the fill for padding
 MONITOR_FLAG = (MONITOR, "flag")  # [*B, N] bool, σ(r_t^i) >= η on a valid candidate
 MONITOR_TOP_ACTOR = (MONITOR, "top_actor")  # [*B] int64, id of the riskiest flagged candidate, -1 if none
-MONITOR_RISK_STD = (MONITOR, "risk_std")  # [*B, N] spread of σ(r_t^i) over sampled rollouts (SampledRollouts models only); 0 for padding
+MONITOR_RISK_STD = (
+    MONITOR,
+    "risk_std",
+)  # [*B, N] spread of σ(r_t^i) over sampled rollouts (SampledRollouts models only); 0 for padding
 
 # --- training targets (never read by the model) ----------------------------------------------
 TARGET = "target"
@@ -191,7 +197,10 @@ CLIP_EGO_LENGTH = (EGO_TRACK, "length")  # [T] [m]
 CLIP_EGO_WIDTH = (EGO_TRACK, "width")  # [T] [m]
 ACTORS = "actors"
 CLIP_ACTOR_ID = (ACTORS, "id")  # [T, M] int64, the slot's actor id (constant over T)
-CLIP_ACTOR_PRESENT = (ACTORS, "present")  # [T, M] bool, actor recorded in this frame (ground truth, every actor)
+CLIP_ACTOR_PRESENT = (
+    ACTORS,
+    "present",
+)  # [T, M] bool, actor recorded in this frame (ground truth, every actor)
 CLIP_ACTOR_XY = (ACTORS, "xy")  # [T, M, 2] [m]
 CLIP_ACTOR_HEADING = (ACTORS, "heading")  # [T, M] [rad]
 CLIP_ACTOR_VELOCITY = (ACTORS, "velocity")  # [T, M, 2] [m/s], world frame
@@ -201,7 +210,16 @@ CLIP_ACTOR_CATEGORY = (ACTORS, "category")  # [T, M] int64, index into OBJECT_CA
 CLIP_ACTOR_BOX = (ACTORS, "box")  # [T, M, 4] [px], x1 y1 x2 y2 in the frame's image
 CLIP_ACTOR_BOX_VISIBLE = (ACTORS, "box_visible")  # [T, M] bool, box inside the image
 # Perception (optional; data.perception): what a front camera detects. Absent = oracle perception.
-CLIP_ACTOR_DETECTED = (ACTORS, "detected")  # [T, M] bool, actor detected in this frame (a perception candidate)
-CLIP_ACTOR_OBSERVED_XY = (ACTORS, "observed_xy")  # [T, M, 2] [m], detected position (with noise), 0 where undetected
-CLIP_ACTOR_OBSERVED_VELOCITY = (ACTORS, "observed_velocity")  # [T, M, 2] [m/s], detected velocity (with noise)
+CLIP_ACTOR_DETECTED = (
+    ACTORS,
+    "detected",
+)  # [T, M] bool, actor detected in this frame (a perception candidate)
+CLIP_ACTOR_OBSERVED_XY = (
+    ACTORS,
+    "observed_xy",
+)  # [T, M, 2] [m], detected position (with noise), 0 where undetected
+CLIP_ACTOR_OBSERVED_VELOCITY = (
+    ACTORS,
+    "observed_velocity",
+)  # [T, M, 2] [m/s], detected velocity (with noise)
 CLIP_RGB = "rgb"  # [T, Hpx, Wpx, 3] uint8, optional rendered frames (stored in frames.npz)

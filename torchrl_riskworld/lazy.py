@@ -21,7 +21,8 @@ from types import ModuleType
 def lazy_exports(
     package: str, exports: Mapping[str, Sequence[str]], moved: Mapping[str, Sequence[str]] | None = None
 ) -> tuple[list[str], Callable, Callable]:
-    """``(__all__, __getattr__, __dir__)`` for ``package``, given ``{module: (name, ...)}`` (modules relative to it).
+    """``(__all__, __getattr__, __dir__)`` for ``package``, given ``{module: (name, ...)}`` (modules relative
+    to it).
 
     A name is looked up in its module on first access and then kept in the package's namespace.
     ``moved`` maps absolute module names to names that used to be exported here: they still resolve,
@@ -33,8 +34,11 @@ def lazy_exports(
 
     def __getattr__(name: str):
         if name in moved_to and name not in module_of:
-            warnings.warn(f"{package}.{name} moved to {moved_to[name]}.{name}; import it from there",
-                          DeprecationWarning, stacklevel=2)  # fmt: skip
+            warnings.warn(
+                f"{package}.{name} moved to {moved_to[name]}.{name}; import it from there",
+                DeprecationWarning,
+                stacklevel=2,
+            )
             return getattr(import_module(moved_to[name]), name)
         if name not in module_of:
             raise AttributeError(f"module {package!r} has no attribute {name!r}")
@@ -52,12 +56,15 @@ def lazy_exports(
 
 
 def alias_module(old: str, new: str) -> ModuleType:
-    """Make the module ``old`` an alias of ``new`` (a module that moved): warn, import ``new``, stand in for ``old``.
+    """Make the module ``old`` an alias of ``new`` (a module that moved): warn, import ``new``, stand in for
+    ``old``.
 
     The alias *is* the new module (``sys.modules[old]`` is replaced), so attributes, private names and
     monkeypatching behave as before. Run as ``python -m old``, the caller runs the new module's ``main``.
     """
-    warnings.warn(f"{old} moved to {new}; this alias will be removed in 0.2", DeprecationWarning, stacklevel=3)
+    warnings.warn(
+        f"{old} moved to {new}; this alias will be removed in 0.2", DeprecationWarning, stacklevel=3
+    )
     module = import_module(new)
     if sys.modules.get(old) is not None:  # None when run as `python -m old`
         sys.modules[old] = module

@@ -229,7 +229,9 @@ def make_dummy_clip(
     dt = 0.05
     time = torch.arange(T, dtype=torch.float32) * dt  # [T] [s]
     ego_x = 15.0 * time
-    start = torch.stack((torch.rand(M, generator=g) * 80 - 30, (torch.randint(-1, 2, (M,), generator=g) * 4.0)), -1)
+    start = torch.stack(
+        (torch.rand(M, generator=g) * 80 - 30, (torch.randint(-1, 2, (M,), generator=g) * 4.0)), -1
+    )
     velocity = torch.stack((10.0 + 10 * torch.rand(M, generator=g), torch.zeros(M)), -1)  # [M, 2] [m/s]
     xy = start + velocity * time[:, None, None]  # [T, M, 2]
     enter = torch.randint(0, max(1, T // 3), (M,), generator=g)
@@ -264,15 +266,22 @@ def make_dummy_clip(
     )
     first, middle = 1, 1 + T // 2
     if scenario_type == "non-interactive":
-        annotation = ClipAnnotation(name=name, scenario_type=scenario_type, road_family="highway", layout_id="dummy")
+        annotation = ClipAnnotation(
+            name=name, scenario_type=scenario_type, road_family="highway", layout_id="dummy"
+        )
     else:
         window = [middle, middle] if scenario_type == "collision" else [max(first, middle - 5), middle + 5]
         window[1] = min(window[1], T)
         annotation = ClipAnnotation(
-            name=name, scenario_type=scenario_type, risk_actor_ids=[100], event_interval=list(window),
-            behavior_window=None if scenario_type == "collision" else list(window), critical_frame=window[0],
-            road_family="highway", layout_id="dummy",
-        )  # fmt: skip
+            name=name,
+            scenario_type=scenario_type,
+            risk_actor_ids=[100],
+            event_interval=list(window),
+            behavior_window=None if scenario_type == "collision" else list(window),
+            critical_frame=window[0],
+            road_family="highway",
+            layout_id="dummy",
+        )
     return td, annotation
 
 
@@ -295,9 +304,13 @@ def make_dummy_dataset(root, *, per_split: int = 1, num_frames: int = 30, num_ac
         for _ in range(per_split):
             for scenario_type in keys.SCENARIO_TYPES:
                 name = f"dummy-{index}_00000_s{index}_clear_"
-                clip, annotation = make_dummy_clip(num_frames=num_frames, num_actors=num_actors,
-                                                   scenario_type=scenario_type, name=name,
-                                                   generator=torch.Generator().manual_seed(index))  # fmt: skip
+                clip, annotation = make_dummy_clip(
+                    num_frames=num_frames,
+                    num_actors=num_actors,
+                    scenario_type=scenario_type,
+                    name=name,
+                    generator=torch.Generator().manual_seed(index),
+                )
                 annotation.split = split
                 if corrupt is not None:
                     corrupt(name, clip)

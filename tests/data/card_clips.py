@@ -40,10 +40,16 @@ def range_card_dataset(root) -> Path:
     for index, (split, scenario_type, actors, interval, critical) in enumerate(clips):
         name = f"card-{index}_00000_s{index}_clear_"
         annotation = ClipAnnotation(
-            name=name, scenario_type=scenario_type, risk_actor_ids=[] if interval is None else [0],
-            event_interval=interval, critical_frame=critical, road_family="highway", layout_id=f"hand-{split}",
-            behavior_window=interval if scenario_type == "interactive" else None, split=split,
-        )  # fmt: skip
+            name=name,
+            scenario_type=scenario_type,
+            risk_actor_ids=[] if interval is None else [0],
+            event_interval=interval,
+            critical_frame=critical,
+            road_family="highway",
+            layout_id=f"hand-{split}",
+            behavior_window=interval if scenario_type == "interactive" else None,
+            split=split,
+        )
         save_clip(root / "clips" / scenario_type / name, hand_clip(ego, actors), annotation)
     write_metadata(root)
     return root

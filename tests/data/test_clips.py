@@ -41,8 +41,9 @@ CLIPS = [
 def varied_clip(index, scenario_type, T, M, first_frame, split):
     """A dummy clip with a turning ego, varying speeds and headings, gaps, and shifted frame numbers."""
     g = torch.Generator().manual_seed(100 + index)
-    td, annotation = make_dummy_clip(num_frames=T, num_actors=M, scenario_type=scenario_type, generator=g,
-                                     name=f"clip{index}")  # fmt: skip
+    td, annotation = make_dummy_clip(
+        num_frames=T, num_actors=M, scenario_type=scenario_type, generator=g, name=f"clip{index}"
+    )
     dt = 0.05
     heading = 0.5 * torch.sin(torch.arange(T) * 0.2 + index)  # [T] the ego turns
     speed = 8.0 + 6.0 * torch.rand(T, generator=g)
@@ -114,12 +115,20 @@ def reference_window(td, annotation, i):
     candidates = sorted(candidates)[:N]
     F = len(keys.OBJECT_STATE_FIELDS)
     out = {
-        "state": torch.zeros(N, F), "history": torch.zeros(N, K, F), "history_mask": torch.zeros(N, K, dtype=torch.bool),
-        "mask": torch.zeros(N, dtype=torch.bool), "id": torch.full((N,), -1), "box": torch.zeros(N, 4),
-        "xy": torch.zeros(N, H, 2), "dist": torch.zeros(N, H), "future_mask": torch.zeros(N, H, dtype=torch.bool),
-        "risk": torch.zeros(N), "curve": torch.zeros(N, H),
-        "ego_history": torch.zeros(K, 3), "ego_history_mask": torch.zeros(K, dtype=torch.bool),
-    }  # fmt: skip
+        "state": torch.zeros(N, F),
+        "history": torch.zeros(N, K, F),
+        "history_mask": torch.zeros(N, K, dtype=torch.bool),
+        "mask": torch.zeros(N, dtype=torch.bool),
+        "id": torch.full((N,), -1),
+        "box": torch.zeros(N, 4),
+        "xy": torch.zeros(N, H, 2),
+        "dist": torch.zeros(N, H),
+        "future_mask": torch.zeros(N, H, dtype=torch.bool),
+        "risk": torch.zeros(N),
+        "curve": torch.zeros(N, H),
+        "ego_history": torch.zeros(K, 3),
+        "ego_history_mask": torch.zeros(K, dtype=torch.bool),
+    }
     risk_slot = ids.index(annotation.risk_actor_ids[0]) if annotation.risk_actor_ids else -1
     t = frames[i]
     for n, (_, m) in enumerate(candidates):
@@ -133,8 +142,17 @@ def reference_window(td, annotation, i):
                 ego_v = (speed[f] * math.cos(eh[f]), speed[f] * math.sin(eh[f]))
                 vx, vy = rotate(avel[f][m][0] - ego_v[0], avel[f][m][1] - ego_v[1])
                 one_hot = [float(category[f][m] == q) for q in range(len(keys.OBJECT_CATEGORIES))]
-                row = [x, y, vx, vy, math.cos(ah[f][m] - eh[i]), math.sin(ah[f][m] - eh[i]), length[f][m],
-                       width[f][m], *one_hot]  # fmt: skip
+                row = [
+                    x,
+                    y,
+                    vx,
+                    vy,
+                    math.cos(ah[f][m] - eh[i]),
+                    math.sin(ah[f][m] - eh[i]),
+                    length[f][m],
+                    width[f][m],
+                    *one_hot,
+                ]
                 out["history"][n, j] = torch.tensor(row)
                 out["history_mask"][n, j] = True
         out["state"][n] = out["history"][n, K - 1]
@@ -142,7 +160,9 @@ def reference_window(td, annotation, i):
         if is_risk:
             kind = annotation.scenario_type
             window = annotation.behavior_window
-            active = kind == "collision" or (kind in ("interactive", "obstacle") and window[0] <= t <= window[1])
+            active = kind == "collision" or (
+                kind in ("interactive", "obstacle") and window[0] <= t <= window[1]
+            )
             out["risk"][n] = float(active)
         for k in range(1, H + 1):
             f = i + k
@@ -267,7 +287,9 @@ def test_sampled_windows_match_the_reference(dataset, clips):
     td = dataset.sample(16)
     for b in range(16):
         assert_matches_reference(td[b], clips)
-    assert torch.equal(td[keys.WINDOW_ANCHOR], dataset.clip_starts[td[keys.WINDOW_CLIP]] + td[keys.WINDOW_FRAME_INDEX])
+    assert torch.equal(
+        td[keys.WINDOW_ANCHOR], dataset.clip_starts[td[keys.WINDOW_CLIP]] + td[keys.WINDOW_FRAME_INDEX]
+    )
 
 
 def test_clip_edges_mask_and_never_leak(dataset, clips):
@@ -332,12 +354,20 @@ def test_window_sampler_stays_inside_the_clip(dataset):
         assert ((index >= start.unsqueeze(-1)) & (index < (start + length).unsqueeze(-1))).all()
         wanted = frames[INFO_FRAME_INDEX][anchor].unsqueeze(-1) + torch.arange(-(K - 1), H + 1)
         assert torch.equal(info[keys.WINDOW_VALID], (wanted >= 0) & (wanted < length.unsqueeze(-1)))
-        assert torch.equal(index[info[keys.WINDOW_VALID]], (start.unsqueeze(-1) + wanted)[info[keys.WINDOW_VALID]])
+        assert torch.equal(
+            index[info[keys.WINDOW_VALID]], (start.unsqueeze(-1) + wanted)[info[keys.WINDOW_VALID]]
+        )
 
 
 def test_window_index_clamps():
-    index, valid = window_index(torch.tensor([0, 5]), torch.tensor([0, 2]), torch.tensor([3, 3]),
-                                torch.tensor([0, 3]), history_len=2, horizon=2)  # fmt: skip
+    index, valid = window_index(
+        torch.tensor([0, 5]),
+        torch.tensor([0, 2]),
+        torch.tensor([3, 3]),
+        torch.tensor([0, 3]),
+        history_len=2,
+        horizon=2,
+    )
     assert index.tolist() == [[0, 0, 1, 2], [4, 5, 5, 5]]
     assert valid.tolist() == [[False, True, True, True], [True, True, False, False]]
 
@@ -384,7 +414,9 @@ def test_iterator_visits_every_frame_once_in_order(dataset):
     sizes = []
     for batch in iterate_windows(dataset, batch_size=10):
         sizes.append(batch.batch_size[0])
-        seen += list(zip(batch[keys.WINDOW_CLIP].tolist(), batch[keys.WINDOW_FRAME_INDEX].tolist(), strict=True))
+        seen += list(
+            zip(batch[keys.WINDOW_CLIP].tolist(), batch[keys.WINDOW_FRAME_INDEX].tolist(), strict=True)
+        )
     expected = [(c, i) for c, T in enumerate(dataset.clip_lengths.tolist()) for i in range(T)]
     assert seen == expected
     assert sizes[:-1] == [10] * (len(sizes) - 1) and sizes[-1] == dataset.num_frames - 10 * (len(sizes) - 1)
@@ -403,8 +435,17 @@ def test_flat_index_and_windows_at_given_frames(dataset):
 
 
 def test_observation_windows_are_the_dataset_windows_without_targets(dataset, clips):
-    inputs = [keys.OBJECT_STATE, keys.OBJECT_HISTORY, keys.OBJECT_HISTORY_MASK, keys.OBJECT_MASK, keys.OBJECT_ID,
-              keys.OBJECT_BOX, keys.EGO_STATE, keys.EGO_HISTORY, keys.EGO_HISTORY_MASK]  # fmt: skip
+    inputs = [
+        keys.OBJECT_STATE,
+        keys.OBJECT_HISTORY,
+        keys.OBJECT_HISTORY_MASK,
+        keys.OBJECT_MASK,
+        keys.OBJECT_ID,
+        keys.OBJECT_BOX,
+        keys.EGO_STATE,
+        keys.EGO_HISTORY,
+        keys.EGO_HISTORY_MASK,
+    ]
     for c in (0, 1, 3):
         td, _ = clips[c]
         T = td.batch_size[0]
@@ -459,8 +500,9 @@ def test_split_filtering(dataset_dir, tmp_path):
     for index, (kind, T, M, _split, first) in enumerate(CLIPS[:3]):
         td, annotation = varied_clip(index, kind, T, M, first, None)
         save_clip(root / "clips" / kind / annotation.name, td, annotation)
-    (root / "split.json").write_text(json.dumps({"layouts": {}, "clips": {"clip0": "val", "clip1": "train",
-                                                                          "clip2": "val"}}))  # fmt: skip
+    (root / "split.json").write_text(
+        json.dumps({"layouts": {}, "clips": {"clip0": "val", "clip1": "train", "clip2": "val"}})
+    )
     assert ClipDataset.from_directory(root, "val", **SIZES, progress=False).clip_names == ["clip2", "clip0"]
 
 
@@ -500,8 +542,15 @@ def test_sizes_below_one_are_refused(dataset_dir, name):
 
 def test_scratch_dir_chunks_and_config(dataset_dir, tmp_path):
     cfg = SimpleNamespace(history_len=K, horizon=H, max_objects=N, curve_decay=DECAY, batch_size=7)
-    data = ClipDataset.from_config(dataset_dir, cfg, "train", radius=RADIUS, scratch_dir=tmp_path / "scratch",
-                                   chunk_frames=10, progress=True)  # fmt: skip
+    data = ClipDataset.from_config(
+        dataset_dir,
+        cfg,
+        "train",
+        radius=RADIUS,
+        scratch_dir=tmp_path / "scratch",
+        chunk_frames=10,
+        progress=True,
+    )
     assert any((tmp_path / "scratch").rglob("*.memmap"))
     assert data.sample().batch_size == torch.Size([7])
     reference = ClipDataset.from_directory(dataset_dir, "train", **SIZES, progress=False)
@@ -541,7 +590,10 @@ def test_ego_future_action_is_the_logged_action_after_t(dataset, clips):
         for b in range(batch.batch_size[0]):
             td, _ = clips[int(batch[keys.WINDOW_CLIP][b])]
             i, T = int(batch[keys.WINDOW_FRAME_INDEX][b]), td.batch_size[0]
-            acceleration, yaw_rate = td[keys.CLIP_EGO_ACCELERATION].tolist(), td[keys.CLIP_EGO_YAW_RATE].tolist()
+            acceleration, yaw_rate = (
+                td[keys.CLIP_EGO_ACCELERATION].tolist(),
+                td[keys.CLIP_EGO_YAW_RATE].tolist(),
+            )
             expected = torch.zeros(H, 2)
             for k in range(1, H + 1):  # the action of step k is what the ego did from t+k-1 to t+k
                 if i + k < T:
@@ -556,14 +608,17 @@ def test_ego_future_action_is_the_logged_action_after_t(dataset, clips):
 
 def test_only_an_action_conditioned_model_reads_the_future_action(dataset):
     window = dataset.sample(4)
-    inputs = window.exclude(keys.TARGET, keys.WINDOW)  # with the logged actions (evaluation.predict drops them)
+    inputs = window.exclude(
+        keys.TARGET, keys.WINDOW
+    )  # with the logged actions (evaluation.predict drops them)
     assert keys.EGO_FUTURE_ACTION in inputs.keys(True)
     cfg = RiskWorldConfig.tiny(use_world_features=False, history_len=K, horizon=H, max_objects=N)
     paper = make_riskworld(cfg).eval()  # action_dim=0: the key is not among its inputs
     assert keys.EGO_FUTURE_ACTION not in paper.in_keys
     changed = inputs.clone().set(keys.EGO_FUTURE_ACTION, torch.randn(4, H, 2))
     torch.testing.assert_close(paper(inputs.clone())[keys.RISK_LOGIT], paper(changed)[keys.RISK_LOGIT])
-    torch.testing.assert_close(paper(inputs.exclude(keys.EGO_FUTURE_ACTION))[keys.RISK_LOGIT],
-                               paper(inputs.clone())[keys.RISK_LOGIT])  # fmt: skip
+    torch.testing.assert_close(
+        paper(inputs.exclude(keys.EGO_FUTURE_ACTION))[keys.RISK_LOGIT], paper(inputs.clone())[keys.RISK_LOGIT]
+    )
     conditioned = make_riskworld(cfg.replace(action_dim=2)).eval()
     assert not torch.allclose(conditioned(inputs.clone())[keys.PRED_XY], conditioned(changed)[keys.PRED_XY])

@@ -16,7 +16,11 @@ def test_ttc_of_a_stopped_car_ahead_and_one_alongside():
 
 
 def test_ttc_ignores_vehicles_behind_unless_asked():
-    fast_follower = (torch.tensor([[-10.0, 0.0]]), torch.tensor([[20.0, 0.0]]), torch.ones(1, dtype=torch.bool))
+    fast_follower = (
+        torch.tensor([[-10.0, 0.0]]),
+        torch.tensor([[20.0, 0.0]]),
+        torch.ones(1, dtype=torch.bool),
+    )
     clip = hand_clip([0.0], [fast_follower])
     assert torch.isinf(ego_actor_ttc(clip)[0, 0])
     # 6 m between bumpers closing at 10 m/s: 0.6 s.
@@ -30,7 +34,9 @@ def test_absent_actor_has_no_ttc():
 
 def test_leader_is_the_nearest_actor_in_the_corridor():
     T = 1
-    clip = hand_clip([0.0], [static(30.0, 0.0, T), static(15.0, 3.5, T), static(20.0, 1.0, T), static(-5.0, 0.0, T)])
+    clip = hand_clip(
+        [0.0], [static(30.0, 0.0, T), static(15.0, 3.5, T), static(20.0, 1.0, T), static(-5.0, 0.0, T)]
+    )
     assert leader_slot(clip).tolist() == [2]  # 20 m ahead, 1 m off-centre; 15 m one lane over is not
     assert leader_slot(hand_clip([0.0], [static(60.0, 0.0, T)])).tolist() == [-1]  # beyond 40 m
 
@@ -39,7 +45,11 @@ def test_interaction_frames_by_ttc_and_by_braking():
     T = 6
     braking = [0.0, -3.0, -3.0, 0.0, 0.0, 0.0]
     # A car 35 m ahead at the ego's speed: no TTC, but the ego brakes for it in frames 1-2.
-    leader = (torch.tensor([[35.0, 0.0]] * T), torch.tensor([[10.0, 0.0]] * T), torch.ones(T, dtype=torch.bool))
+    leader = (
+        torch.tensor([[35.0, 0.0]] * T),
+        torch.tensor([[10.0, 0.0]] * T),
+        torch.ones(T, dtype=torch.bool),
+    )
     clip = hand_clip([0.0] * T, [leader, static(20.0, 4.0, T)], acceleration=braking)
     active = interaction_frames(clip, ego_actor_ttc(clip))
     assert active[:, 0].tolist() == [False, True, True, False, False, False]

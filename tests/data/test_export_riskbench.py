@@ -38,15 +38,29 @@ EGO_KEYS = [key for key in REQUIRED_CLIP_KEYS if key[0] == keys.EGO_TRACK or key
 
 def actor(actor_id, category, xy, heading, velocity, size, frames=range(T)):
     """One actor: constant velocity from ``xy`` at frame index 0, present in ``frames``."""
-    return dict(id=actor_id, category=category, xy=xy, heading=heading, velocity=velocity, size=size, frames=frames)
+    return dict(
+        id=actor_id, category=category, xy=xy, heading=heading, velocity=velocity, size=size, frames=frames
+    )
 
 
 def build_clip(actors, *, boxes="visible", perception=False, heading0=0.3):
-    """A clip of T frames; ``boxes``: "visible" (a box wherever present), "float" (fractional ones) or None."""
+    """A clip of T frames; ``boxes``: "visible" (a box wherever present), "float" (fractional ones) or
+    None."""
     t = torch.arange(T, dtype=torch.float32)
     heading = heading0 + 0.04 * t
-    ego = torch.stack([10.0 + 0.6 * t, 2.0 + 0.3 * torch.sin(t / 5), heading, 12.0 + 0.1 * t,
-                       0.5 - 0.1 * t, 0.05 + 0.01 * t, torch.full((T,), 4.6), torch.full((T,), 1.9)], -1)  # fmt: skip
+    ego = torch.stack(
+        [
+            10.0 + 0.6 * t,
+            2.0 + 0.3 * torch.sin(t / 5),
+            heading,
+            12.0 + 0.1 * t,
+            0.5 - 0.1 * t,
+            0.05 + 0.01 * t,
+            torch.full((T,), 4.6),
+            torch.full((T,), 1.9),
+        ],
+        -1,
+    )
     M = len(actors)
     present = torch.zeros(T, M, dtype=torch.bool)
     rows = torch.zeros(T, M, 8)
@@ -69,7 +83,10 @@ def build_clip(actors, *, boxes="visible", perception=False, heading0=0.3):
         detected[::2, -1] = False
         noise = torch.Generator().manual_seed(0)
         td.set(keys.CLIP_ACTOR_DETECTED, detected)
-        td.set(keys.CLIP_ACTOR_OBSERVED_XY, (rows[..., 0:2] + torch.randn(T, M, 2, generator=noise)) * detected[..., None])
+        td.set(
+            keys.CLIP_ACTOR_OBSERVED_XY,
+            (rows[..., 0:2] + torch.randn(T, M, 2, generator=noise)) * detected[..., None],
+        )
         td.set(keys.CLIP_ACTOR_OBSERVED_VELOCITY, rows[..., 3:5] * detected[..., None])
     return td
 
@@ -78,43 +95,73 @@ def annotation(name, scenario_type, risk, window, split, family="highway"):
     """As the generator annotates: the event is the behaviour window (interactive, obstacle) or the impact."""
     layout = name.split("_")[0]
     if scenario_type == "non-interactive":
-        return ClipAnnotation(name=name, scenario_type=scenario_type, road_family=family, layout_id=layout,
-                              split=split, seed=1)  # fmt: skip
+        return ClipAnnotation(
+            name=name, scenario_type=scenario_type, road_family=family, layout_id=layout, split=split, seed=1
+        )
     windowed = scenario_type in ("interactive", "obstacle")
-    return ClipAnnotation(name=name, scenario_type=scenario_type, risk_actor_ids=risk, event_interval=list(window),
-                          behavior_window=list(window) if windowed else None,
-                          critical_frame=window[1] if scenario_type == "obstacle" else window[0], road_family=family,
-                          layout_id=layout, split=split, seed=2, extra={"attempts": 1})  # fmt: skip
+    return ClipAnnotation(
+        name=name,
+        scenario_type=scenario_type,
+        risk_actor_ids=risk,
+        event_interval=list(window),
+        behavior_window=list(window) if windowed else None,
+        critical_frame=window[1] if scenario_type == "obstacle" else window[0],
+        road_family=family,
+        layout_id=layout,
+        split=split,
+        seed=2,
+        extra={"attempts": 1},
+    )
 
 
 def clips():
     """The four scenario types: an actor entering and leaving mid-clip, obstacles, pedestrians, perception."""
-    interactive = build_clip([
-        actor(7, CAR, (30.0, 5.5), 3.1, (-6.0, -0.5), (4.5, 1.9)),  # the risk car, heading near π
-        actor(3, TRUCK, (50.0, -3.0), -0.1, (9.0, 0.0), (11.0, 2.5), frames=range(3, 9)),  # appears, disappears
-        actor(65535, PEDESTRIAN, (25.0, 8.0), 2.0, (-0.6, 1.2), (0.6, 0.6)),
-        actor(12, CAR, (5.0, -4.0), -3.0, (0.0, 0.0), (4.8, 2.0), frames=range(0, 5)),  # parked, leaves the radius
-    ])  # fmt: skip
-    collision = build_clip([
-        actor(5, CAR, (20.0, 2.0), 0.3, (3.0, 1.0), (4.2, 1.8)),
-        actor(9, CAR, (-10.0, 2.0), 0.25, (14.0, 0.5), (4.4, 1.8), frames=range(2, T)),
-    ], boxes="float", heading0=-2.8)  # fmt: skip
-    obstacle = build_clip([
-        actor(40, OBSTACLE, (60.0, 2.0), 0.5, (0.0, 0.0), (1.5, 1.2), frames=range(4, T)),  # enters the radius
-        actor(41, OBSTACLE, (62.0, 3.0), -1.2, (0.0, 0.0), (0.5, 0.5)),
-        actor(2, CAR, (40.0, -1.0), 0.2, (10.0, 0.0), (4.5, 1.9)),
-    ], boxes=None)  # fmt: skip  # --no-render: no box at all
-    non_interactive = build_clip([
-        actor(1, CAR, (35.0, 2.0), 0.3, (11.0, 3.0), (4.5, 1.9)),
-        actor(2, PEDESTRIAN, (15.0, -6.0), 1.6, (0.0, 1.4), (0.6, 0.6), frames=range(1, 10)),
-        actor(3, CAR, (45.0, 5.0), 0.35, (12.0, 3.0), (4.5, 1.9)),
-        actor(4, MOTORCYCLE, (30.0, -2.0), 0.1, (13.0, 0.0), (2.2, 0.9)),  # a two-wheeler: its base_type
-    ], perception=True)  # fmt: skip
+    interactive = build_clip(
+        [
+            actor(7, CAR, (30.0, 5.5), 3.1, (-6.0, -0.5), (4.5, 1.9)),  # the risk car, heading near π
+            actor(
+                3, TRUCK, (50.0, -3.0), -0.1, (9.0, 0.0), (11.0, 2.5), frames=range(3, 9)
+            ),  # appears, disappears
+            actor(65535, PEDESTRIAN, (25.0, 8.0), 2.0, (-0.6, 1.2), (0.6, 0.6)),
+            actor(
+                12, CAR, (5.0, -4.0), -3.0, (0.0, 0.0), (4.8, 2.0), frames=range(0, 5)
+            ),  # parked, leaves the radius
+        ]
+    )
+    collision = build_clip(
+        [
+            actor(5, CAR, (20.0, 2.0), 0.3, (3.0, 1.0), (4.2, 1.8)),
+            actor(9, CAR, (-10.0, 2.0), 0.25, (14.0, 0.5), (4.4, 1.8), frames=range(2, T)),
+        ],
+        boxes="float",
+        heading0=-2.8,
+    )
+    obstacle = build_clip(
+        [
+            # enters the radius
+            actor(40, OBSTACLE, (60.0, 2.0), 0.5, (0.0, 0.0), (1.5, 1.2), frames=range(4, T)),
+            actor(41, OBSTACLE, (62.0, 3.0), -1.2, (0.0, 0.0), (0.5, 0.5)),
+            actor(2, CAR, (40.0, -1.0), 0.2, (10.0, 0.0), (4.5, 1.9)),
+        ],
+        boxes=None,
+    )  # --no-render: no box at all
+    non_interactive = build_clip(
+        [
+            actor(1, CAR, (35.0, 2.0), 0.3, (11.0, 3.0), (4.5, 1.9)),
+            actor(2, PEDESTRIAN, (15.0, -6.0), 1.6, (0.0, 1.4), (0.6, 0.6), frames=range(1, 10)),
+            actor(3, CAR, (45.0, 5.0), 0.35, (12.0, 3.0), (4.5, 1.9)),
+            actor(4, MOTORCYCLE, (30.0, -2.0), 0.1, (13.0, 0.0), (2.2, 0.9)),  # a two-wheeler: its base_type
+        ],
+        perception=True,
+    )
     return [
         (interactive, annotation("highway-lanes3_00000_s11_clear_", "interactive", [7], (4, 8), "test")),
         (collision, annotation("merge-a1_00001_s12_clear_", "collision", [5], (7, 7), "train", "merge")),
         (obstacle, annotation("highway-lanes2_00002_s13_clear_", "obstacle", [40, 41], (5, 11), "val")),
-        (non_interactive, annotation("merge-a2_00003_s14_clear_", "non-interactive", [], None, "test", "merge")),
+        (
+            non_interactive,
+            annotation("merge-a2_00003_s14_clear_", "non-interactive", [], None, "test", "merge"),
+        ),
     ]
 
 
@@ -155,14 +202,26 @@ def assert_round_trip(td, ann, loaded, loaded_ann):
             original = listed
         if key == keys.CLIP_ACTOR_BOX:
             original = original * (listed & td.get(keys.CLIP_ACTOR_BOX_VISIBLE)).unsqueeze(-1)
-        if key == keys.CLIP_ACTOR_CATEGORY:  # where absent, the loader repeats the actor's category (clips hold 0)
+        if (
+            key == keys.CLIP_ACTOR_CATEGORY
+        ):  # where absent, the loader repeats the actor's category (clips hold 0)
             back = torch.where(td.get(keys.CLIP_ACTOR_PRESENT), back, original)
         if original.is_floating_point():
-            torch.testing.assert_close(back, original, atol=1e-5, rtol=0, msg=lambda m, key=key: f"{key}: {m}")
+            torch.testing.assert_close(
+                back, original, atol=1e-5, rtol=0, msg=lambda m, key=key: f"{key}: {m}"
+            )
         else:
             assert torch.equal(back, original), key
-    for name in ("name", "scenario_type", "risk_actor_ids", "event_interval", "behavior_window", "critical_frame",
-                 "fps", "layout_id"):  # fmt: skip
+    for name in (
+        "name",
+        "scenario_type",
+        "risk_actor_ids",
+        "event_interval",
+        "behavior_window",
+        "critical_frame",
+        "fps",
+        "layout_id",
+    ):
         assert getattr(loaded_ann, name) == getattr(ann, name), name
     assert (loaded_ann.source, loaded_ann.road_family) == ("riskbench", "carla")
 
@@ -184,14 +243,24 @@ def test_layout_and_files(dataset, tmp_path):
     export_riskbench(dataset, out, progress=False)
     scenario = out / "collision" / "merge-a1_00001" / "variant_scenario" / "s12_clear_"
     assert sorted(p.name for p in scenario.iterdir()) == [
-        "actor_attribute.json", "actors_data", "bbox.json", "collision_frame.json", "ego_data"
-    ]  # fmt: skip
+        "actor_attribute.json",
+        "actors_data",
+        "bbox.json",
+        "collision_frame.json",
+        "ego_data",
+    ]
     assert sorted(p.name for p in (scenario / "ego_data").iterdir())[0] == "00000001.json"
     assert json.loads((scenario / "collision_frame.json").read_text()) == {
-        "frame": 7, "id": 5, "type": "vehicle.riskworld.car"
-    }  # fmt: skip
+        "frame": 7,
+        "id": 5,
+        "type": "vehicle.riskworld.car",
+    }
     attributes = json.loads((scenario / "actor_attribute.json").read_text())
-    assert attributes["ego_id"] == 0 and attributes["interactor_id"] == 5 and set(attributes["vehicle"]) == {"0", "5", "9"}
+    assert (
+        attributes["ego_id"] == 0
+        and attributes["interactor_id"] == 5
+        and set(attributes["vehicle"]) == {"0", "5", "9"}
+    )
     frame = json.loads((scenario / "actors_data" / "00000001.json").read_text())
     assert frame["vehicles_ids"] == [0, 5] and "9" not in frame  # actor 9 joins at frame 3
     # the metadata is the generator's, byte for byte in content
@@ -210,9 +279,12 @@ def test_perception_maps_to_bbox(dataset, tmp_path):
     out = tmp_path / "riskbench"
     export_riskbench(dataset, out, progress=False)
     td, ann = clips()[3]
-    back, _ = load_riskbench_scenario(out / "non-interactive" / "merge-a2_00003" / "variant_scenario" / "s14_clear_",
-                                      "non-interactive", out)  # fmt: skip
-    order = [back.get(keys.CLIP_ACTOR_ID)[0].tolist().index(i) for i in td.get(keys.CLIP_ACTOR_ID)[0].tolist()]
+    back, _ = load_riskbench_scenario(
+        out / "non-interactive" / "merge-a2_00003" / "variant_scenario" / "s14_clear_", "non-interactive", out
+    )
+    order = [
+        back.get(keys.CLIP_ACTOR_ID)[0].tolist().index(i) for i in td.get(keys.CLIP_ACTOR_ID)[0].tolist()
+    ]
     assert torch.equal(back.get(keys.CLIP_ACTOR_BOX_VISIBLE)[:, order], td.get(keys.CLIP_ACTOR_DETECTED))
     assert keys.CLIP_ACTOR_DETECTED not in back.keys(include_nested=True)
 
@@ -222,8 +294,9 @@ def test_split_filter(dataset, tmp_path):
     summary = export_riskbench(dataset, out, splits=["test"], progress=False)
     assert summary.per_type == {"interactive": 1, "non-interactive": 1}
     assert sorted(ann.name for _, ann in iter_riskbench(out, out)) == [
-        "highway-lanes3_00000_s11_clear_", "merge-a2_00003_s14_clear_"
-    ]  # fmt: skip
+        "highway-lanes3_00000_s11_clear_",
+        "merge-a2_00003_s14_clear_",
+    ]
     assert json.loads((out / "GT_risk" / "collision.json").read_text()) == {}
 
 
@@ -241,8 +314,12 @@ def test_conversions_invert_the_loader():
 
 
 def test_moving_obstacle_and_absent_actor_warn(tmp_path):
-    td = build_clip([actor(1, OBSTACLE, (20.0, 0.0), 0.0, (1.0, 0.0), (1.0, 1.0)),
-                     actor(2, CAR, (30.0, 0.0), 0.0, (5.0, 0.0), (4.5, 1.9), frames=[])])  # fmt: skip
+    td = build_clip(
+        [
+            actor(1, OBSTACLE, (20.0, 0.0), 0.0, (1.0, 0.0), (1.0, 1.0)),
+            actor(2, CAR, (30.0, 0.0), 0.0, (5.0, 0.0), (4.5, 1.9), frames=[]),
+        ]
+    )
     ann = annotation("highway-x_00000_s1_clear_", "obstacle", [1], (2, 5), "train")
     save_clip(tmp_path / "data" / "clips" / "obstacle" / ann.name, td, ann)
     write_metadata(tmp_path / "data")
@@ -252,7 +329,9 @@ def test_moving_obstacle_and_absent_actor_warn(tmp_path):
     assert "obstacle 1 moves" in messages and "actor 2 is never present" in messages
     back, _ = next(iter_riskbench(tmp_path / "out", tmp_path / "out"))
     assert back.get(keys.CLIP_ACTOR_ID)[0].tolist() == [1]
-    assert (back.get(keys.CLIP_ACTOR_XY)[:, 0] == torch.tensor([20.0, 0.0])).all()  # static, at its first pose
+    assert (
+        back.get(keys.CLIP_ACTOR_XY)[:, 0] == torch.tensor([20.0, 0.0])
+    ).all()  # static, at its first pose
 
 
 # --- the command line ------------------------------------------------------------------------------
@@ -278,7 +357,7 @@ def test_cli_input_errors_are_one_line(dataset, tmp_path, capsys, problem):
         "same_dir": (dataset, dataset),
         "inside_clips": (dataset, dataset / "clips"),  # OUT/{type} would be the dataset's own clip folders
         "no_metadata": (dataset, tmp_path / "out"),
-    }[problem]  # fmt: skip
+    }[problem]
     if problem == "no_metadata":
         (dataset / "GT_risk" / "obstacle.json").unlink()
     assert main(["--data", str(data), "--out", str(out), "--force", "--no-progress"]) == 2
@@ -309,5 +388,5 @@ def test_generated_clip_round_trip(tmp_path):
     save_clip(tmp_path / "data" / "clips" / "obstacle" / ann.name, td, ann)
     write_metadata(tmp_path / "data")
     export_riskbench(tmp_path / "data", tmp_path / "out", progress=False)
-    (back, back_ann), = iter_riskbench(tmp_path / "out", tmp_path / "out")
+    ((back, back_ann),) = iter_riskbench(tmp_path / "out", tmp_path / "out")
     assert_round_trip(td, ann, back, back_ann)

@@ -1,4 +1,5 @@
-"""Fault injection on the data side: bit flips, truncation, type swaps, mixing, concurrent runs, kills mid-run.
+"""Fault injection on the data side: bit flips, truncation, type swaps, mixing, concurrent runs, kills
+mid-run.
 
 Each test reproduces a finding of issue 16 that the code before it let through silently, with a
 traceback or a hang; the slow ones run ``generate`` itself (one clip per type, ``--no-render``).
@@ -64,8 +65,10 @@ def _edit_annotation(clip_dir, **fields):
 # --- integrity: digests ------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("file, offset, mask", [("actors/xy.memmap", 4, 0x01), ("actors/present.memmap", 0, 0x01),
-                                                ("ego_track/speed.memmap", 0, 0x01)])  # fmt: skip
+@pytest.mark.parametrize(
+    "file, offset, mask",
+    [("actors/xy.memmap", 4, 0x01), ("actors/present.memmap", 0, 0x01), ("ego_track/speed.memmap", 0, 0x01)],
+)
 def test_a_flipped_bit_is_detected_and_named(dataset, file, offset, mask):
     victim = _victim(dataset)
     _flip(victim / file, offset, mask)
@@ -111,7 +114,9 @@ def test_data_without_digests_loads_with_a_warning_and_check_says_how_to_add_the
     with pytest.warns(MissingDigestsWarning, match="--add-digests"):
         load_clip(_victim(dataset))
     problems = _problems(dataset)
-    assert problems and all("no digests.json" in problem and "--add-digests" in problem for problem in problems)
+    assert problems and all(
+        "no digests.json" in problem and "--add-digests" in problem for problem in problems
+    )
     assert main(["--add-digests", str(dataset)]) == 0
     assert _problems(dataset) == []
     _flip(_victim(dataset) / "ego_track" / "speed.memmap")
@@ -128,12 +133,23 @@ def _set_value(clip_dir, relative, offset, payload: bytes):
     path.write_bytes(bytes(data))
 
 
-@pytest.mark.parametrize("relative, payload, message", [
-    ("ego_track/speed.memmap", b"\x00\x00\xc0\x7f", r"'ego_track/speed' holds nan at index \[0\]"),  # float32 NaN
-    ("actors/xy.memmap", b"\x00\x00\x80\x7f", r"'actors/xy' holds inf"),
-    ("actors/xy.memmap", b"\xff\xff\x7f\x7e", r"'actors/xy' holds .* \(values must be finite and within"),  # 8.5e37
-    ("actors/present.memmap", b"\x02", r"'actors/present' holds byte 2 at index \[0, 0\], not a bool"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "relative, payload, message",
+    [
+        (
+            "ego_track/speed.memmap",
+            b"\x00\x00\xc0\x7f",
+            r"'ego_track/speed' holds nan at index \[0\]",
+        ),  # float32 NaN
+        ("actors/xy.memmap", b"\x00\x00\x80\x7f", r"'actors/xy' holds inf"),
+        (
+            "actors/xy.memmap",
+            b"\xff\xff\x7f\x7e",
+            r"'actors/xy' holds .* \(values must be finite and within",
+        ),  # 8.5e37
+        ("actors/present.memmap", b"\x02", r"'actors/present' holds byte 2 at index \[0, 0\], not a bool"),
+    ],
+)
 def test_old_clips_are_value_checked(dataset, relative, payload, message):
     # Without digests (an old dataset) the values themselves are checked.
     victim = _victim(dataset)
@@ -144,10 +160,16 @@ def test_old_clips_are_value_checked(dataset, relative, payload, message):
     assert any(str(victim) in problem and relative.split(".")[0] in problem for problem in check(dataset))
 
 
-@pytest.mark.parametrize("fields, message", [
-    ({"behavior_window": [5000, 6000], "event_interval": [5000, 6000]}, r"not inside the clip's frames \[1, 20\]"),
-    ({"critical_frame": 2}, r"critical_frame 2 is not inside its behavior_window"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "fields, message",
+    [
+        (
+            {"behavior_window": [5000, 6000], "event_interval": [5000, 6000]},
+            r"not inside the clip's frames \[1, 20\]",
+        ),
+        ({"critical_frame": 2}, r"critical_frame 2 is not inside its behavior_window"),
+    ],
+)
 def test_windows_and_critical_frames_are_checked(dataset, fields, message):
     victim = _victim(dataset)
     (victim / DIGEST_FILE).unlink()
@@ -157,15 +179,33 @@ def test_windows_and_critical_frames_are_checked(dataset, fields, message):
     assert any(str(victim) in problem for problem in check(dataset))
 
 
-@pytest.mark.parametrize("fields, message", [
-    ({"critical_frame": "104"}, r"field 'critical_frame' must be null or an integer frame, got '104' \(a string\)"),
-    ({"critical_frame": 10.0}, r"field 'critical_frame' must be null or an integer frame, got 10.0 \(a number\)"),
-    ({"risk_actor_ids": 1}, r"field 'risk_actor_ids' must be a list of integer actor ids, got 1 \(an integer\)"),
-    ({"risk_actor_ids": ["100"]}, r"'risk_actor_ids' must be a list of integer actor ids, got \['100'\] \(a list of a string\)"),
-    ({"risk_actor_ids": [True]}, r"'risk_actor_ids' must be a list of integer actor ids"),
-    ({"behavior_window": [3, "9"]}, r"'behavior_window' must be null or \[start, end\], two integer frames"),
-    ({"extra": []}, r"field 'extra' must be a JSON object"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "fields, message",
+    [
+        (
+            {"critical_frame": "104"},
+            r"field 'critical_frame' must be null or an integer frame, got '104' \(a string\)",
+        ),
+        (
+            {"critical_frame": 10.0},
+            r"field 'critical_frame' must be null or an integer frame, got 10.0 \(a number\)",
+        ),
+        (
+            {"risk_actor_ids": 1},
+            r"field 'risk_actor_ids' must be a list of integer actor ids, got 1 \(an integer\)",
+        ),
+        (
+            {"risk_actor_ids": ["100"]},
+            r"'risk_actor_ids' must be a list of integer actor ids, got \['100'\] \(a list of a string\)",
+        ),
+        ({"risk_actor_ids": [True]}, r"'risk_actor_ids' must be a list of integer actor ids"),
+        (
+            {"behavior_window": [3, "9"]},
+            r"'behavior_window' must be null or \[start, end\], two integer frames",
+        ),
+        ({"extra": []}, r"field 'extra' must be a JSON object"),
+    ],
+)
 def test_annotation_fields_of_the_wrong_type_are_named(dataset, fields, message):
     victim = _victim(dataset)
     _edit_annotation(victim, **fields)
@@ -179,16 +219,21 @@ def test_annotation_fields_of_the_wrong_type_are_named(dataset, fields, message)
 def test_an_annotation_that_is_not_an_object_is_named(dataset):
     victim = _victim(dataset)
     (victim / "annotation.json").write_text("[1, 2]")
-    with pytest.raises(CorruptClipError, match=r"an annotation is a JSON object, got \[1, 2\] \(a list of an integer\)"):
+    with pytest.raises(
+        CorruptClipError, match=r"an annotation is a JSON object, got \[1, 2\] \(a list of an integer\)"
+    ):
         load_clip(victim)
     assert check(dataset)
 
 
-@pytest.mark.parametrize("content, message", [
-    ({"clips": ["a", "b"]}, r"field 'clips' must be an object \{name: split\}, got \['a', 'b'\]"),
-    (["clips"], r"must be a JSON object"),
-    ({"clips": {"x": "training"}}, r"field 'clips': 'x' has split 'training'"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "content, message",
+    [
+        ({"clips": ["a", "b"]}, r"field 'clips' must be an object \{name: split\}, got \['a', 'b'\]"),
+        (["clips"], r"must be a JSON object"),
+        ({"clips": {"x": "training"}}, r"field 'clips': 'x' has split 'training'"),
+    ],
+)
 def test_a_split_file_of_the_wrong_shape_is_named(dataset, content, message):
     (dataset / "split.json").write_text(json.dumps(content))
     with pytest.raises(CorruptClipError, match=rf"split.json: {message}"):
@@ -202,7 +247,9 @@ def test_edited_metadata_is_reported(dataset):
     name = sorted(risk)[0]
     path.write_text(json.dumps({**risk, name: ["7"]}))
     problems = check(dataset)
-    assert any(str(path) in problem and "another value" in problem and name in problem for problem in problems)
+    assert any(
+        str(path) in problem and "another value" in problem and name in problem for problem in problems
+    )
 
 
 def test_check_never_crashes(dataset):
@@ -262,8 +309,18 @@ def test_bad_sizes_are_refused(tmp_path):
 
 @pytest.mark.parametrize("option", [["--workers", "0"], ["--workers", "-1"], ["--clips-per-type", "0"]])
 def test_bad_options_exit_2_without_hanging(tmp_path, option):
-    command = [sys.executable, "-m", "torchrl_riskworld.data.generate", "--out", str(tmp_path / "x"), "--no-render",
-               "--no-progress", "--clips-per-type", "1", *option]  # fmt: skip
+    command = [
+        sys.executable,
+        "-m",
+        "torchrl_riskworld.data.generate",
+        "--out",
+        str(tmp_path / "x"),
+        "--no-render",
+        "--no-progress",
+        "--clips-per-type",
+        "1",
+        *option,
+    ]
     done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert done.returncode == 2 and "must be an integer >= 1" in done.stderr
 
@@ -337,7 +394,9 @@ def test_check_compares_the_clips_with_the_plan(generated, tmp_path):
     assert check(out) == []
     gone = sorted((out / "clips" / "obstacle").iterdir())[0]
     shutil.rmtree(gone)
-    td, annotation = make_dummy_clip(num_frames=10, num_actors=2, scenario_type="interactive", name="intruder_0_s1_x_")
+    td, annotation = make_dummy_clip(
+        num_frames=10, num_actors=2, scenario_type="interactive", name="intruder_0_s1_x_"
+    )
     save_clip(out / "clips" / "interactive" / annotation.name, td, annotation)
     problems = check(out)
     assert any("1 clip(s) of the plan in manifest.json are missing" in p and gone.name in p for p in problems)
@@ -363,8 +422,11 @@ def _start(out, *extra):
     deadline = time.monotonic() + 120
     workers: set[int] = set()
     while time.monotonic() < deadline and process.poll() is None:
-        workers = {pid for pid in _descendants(process.pid)
-                   if b"multiprocessing" in Path(f"/proc/{pid}/cmdline").read_bytes()}  # fmt: skip
+        workers = {
+            pid
+            for pid in _descendants(process.pid)
+            if b"multiprocessing" in Path(f"/proc/{pid}/cmdline").read_bytes()
+        }
         if workers and (out / ".generate.lock").is_file():
             time.sleep(2.0)  # let the workers import and start on their clips
             return process, _descendants(process.pid) | workers

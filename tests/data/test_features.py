@@ -1,4 +1,5 @@
-"""The offline feature cache: layout, resumability, fp16, errors, the CLI, and cached == on-the-fly windows."""
+"""The offline feature cache: layout, resumability, fp16, errors, the CLI, and cached == on-the-fly
+windows."""
 
 import json
 import os
@@ -35,7 +36,9 @@ CLIPS = [("interactive", 10, 5, 1), ("collision", 7, 3, 20), ("obstacle", 9, 6, 
 def _make_dataset(root, clips=CLIPS, *, render=True, seed=0):
     g = torch.Generator().manual_seed(seed)
     for i, (kind, T, M, first) in enumerate(clips):
-        td, annotation = make_dummy_clip(num_frames=T, num_actors=M, scenario_type=kind, generator=g, name=f"clip{i}")
+        td, annotation = make_dummy_clip(
+            num_frames=T, num_actors=M, scenario_type=kind, generator=g, name=f"clip{i}"
+        )
         td.set(keys.CLIP_FRAME, td.get(keys.CLIP_FRAME) - 1 + first)
         for name in ("event_interval", "behavior_window"):
             if getattr(annotation, name) is not None:
@@ -91,9 +94,16 @@ def test_cache_layout_shapes_and_meta(cached):
         scene, objects, visible, meta = load_features(path, "conv", num_frames=T, num_slots=M)
         assert scene.shape == (T, D) and objects.shape == (T, M, D) and visible.shape == (T, M)
         assert scene.dtype == objects.dtype == torch.float32 and visible.dtype == torch.bool
-        assert {k: meta[k] for k in ("tag", "feature_dim", "history_len", "dtype", "num_frames", "num_slots")} == {
-            "tag": "conv", "feature_dim": D, "history_len": K, "dtype": "float32", "num_frames": T, "num_slots": M,
-        }  # fmt: skip
+        assert {
+            k: meta[k] for k in ("tag", "feature_dim", "history_len", "dtype", "num_frames", "num_slots")
+        } == {
+            "tag": "conv",
+            "feature_dim": D,
+            "history_len": K,
+            "dtype": "float32",
+            "num_frames": T,
+            "num_slots": M,
+        }
         usable = td.get(keys.CLIP_ACTOR_PRESENT) & td.get(keys.CLIP_ACTOR_BOX_VISIBLE)
         assert not (visible & ~usable).any()
         assert not visible[: T // 3, 1].any()  # off the image
@@ -110,7 +120,9 @@ def test_cache_matches_the_backbone_on_each_frame(cached, backbone):
     scene, objects, visible, _ = load_features(path, "conv")
     for t in (0, 2, td.batch_size[0] - 1):
         index = [max(0, i) for i in range(t - K + 1, t + 1)]  # before the start: the first frame
-        s, o, v = extract_features(backbone, frames[index].unsqueeze(0), td.get(keys.CLIP_ACTOR_BOX)[t].unsqueeze(0))
+        s, o, v = extract_features(
+            backbone, frames[index].unsqueeze(0), td.get(keys.CLIP_ACTOR_BOX)[t].unsqueeze(0)
+        )
         v = v[0] & td.get(keys.CLIP_ACTOR_PRESENT)[t] & td.get(keys.CLIP_ACTOR_BOX_VISIBLE)[t]
         assert torch.allclose(scene[t], s[0], atol=1e-5)
         assert (visible[t] == v).all()
@@ -139,7 +151,9 @@ def test_resumable(tmp_path, extract):
     resumed = cache_features(root, counting, tag="conv", history_len=K, progress=False)
     assert resumed.cached == [paths[0].name] and sum(calls) == load_clip(paths[0])[0].batch_size[0]
     assert all((feature_dir(p, "conv") / "objects.npy").stat().st_mtime_ns == stamps[p] for p in paths[1:])
-    ClipDataset.from_directory(root, "train", **SIZES, progress=False, features="conv")  # temporaries are ignored
+    ClipDataset.from_directory(
+        root, "train", **SIZES, progress=False, features="conv"
+    )  # temporaries are ignored
     with pytest.raises(ValueError, match="K=4 float32, asked for K=2 float32"):
         cache_features(root, extract, tag="conv", history_len=2, progress=False)
 
@@ -152,9 +166,14 @@ def test_fp16(cached, tmp_path, extract):
         scene, objects, visible, meta = load_features(path, "conv-fp16")
         scene32, objects32, visible32, _ = load_features(path32, "conv")
         assert meta["dtype"] == "float16" and scene.dtype == objects.dtype == torch.float16
-        assert torch.allclose(objects.float(), objects32, rtol=1e-2, atol=1e-3) and (visible == visible32).all()
+        assert (
+            torch.allclose(objects.float(), objects32, rtol=1e-2, atol=1e-3) and (visible == visible32).all()
+        )
         T, M = visible.shape
-        arrays = sum((feature_dir(path, "conv-fp16") / f).stat().st_size for f in ("scene.npy", "objects.npy", "visible.npy"))
+        arrays = sum(
+            (feature_dir(path, "conv-fp16") / f).stat().st_size
+            for f in ("scene.npy", "objects.npy", "visible.npy")
+        )
         assert arrays == cache_size_per_clip(T, M, D, fp16=True) + 3 * 128  # .npy headers
     assert report.cache_size_per_clip < report32.cache_size_per_clip
     data = ClipDataset.from_directory(root, "train", **SIZES, progress=False, features="conv-fp16")
@@ -174,7 +193,9 @@ def test_errors(tmp_path, extract):
     root = _make_dataset(tmp_path / "rendered", CLIPS[:2])
     cache_features(root, extract, tag="conv", history_len=K, progress=False)
     with pytest.raises(ValueError, match="re-cache with --history-len 6"):
-        ClipDataset.from_directory(root, "train", **{**SIZES, "history_len": 6}, progress=False, features="conv")
+        ClipDataset.from_directory(
+            root, "train", **{**SIZES, "history_len": 6}, progress=False, features="conv"
+        )
     path = _clip_dirs(root)[0]
     objects = feature_dir(path, "conv") / "objects.npy"
     objects.write_bytes(objects.read_bytes()[:-40])  # truncated
@@ -197,15 +218,24 @@ def test_errors(tmp_path, extract):
         return extract(video, boxes[:, :1])
 
     with pytest.raises(ValueError, match="the extractor returned"):
-        compute_clip_features(load_frames(path), load_clip(path)[0].get(keys.CLIP_ACTOR_BOX),
-                              load_clip(path)[0].get(keys.CLIP_ACTOR_PRESENT), broken, history_len=K)  # fmt: skip
+        compute_clip_features(
+            load_frames(path),
+            load_clip(path)[0].get(keys.CLIP_ACTOR_BOX),
+            load_clip(path)[0].get(keys.CLIP_ACTOR_PRESENT),
+            broken,
+            history_len=K,
+        )
 
 
 def test_cached_and_on_the_fly_features_give_the_same_batches(cached, backbone):
     root, _ = cached
-    with_features = ClipDataset.from_directory(root, "train", **SIZES, progress=False, features="conv", seed=0)
+    with_features = ClipDataset.from_directory(
+        root, "train", **SIZES, progress=False, features="conv", seed=0
+    )
     plain = ClipDataset.from_directory(root, "train", **SIZES, progress=False, seed=0)
-    assert with_features.features == "conv" and with_features.feature_dim == D and plain.feature_storage is None
+    assert (
+        with_features.features == "conv" and with_features.feature_dim == D and plain.feature_storage is None
+    )
     clips = {i: load_clip(path)[0] for i, path in enumerate(with_features.clip_dirs)}
     frames = {i: load_frames(path).permute(0, 3, 1, 2) for i, path in enumerate(with_features.clip_dirs)}
     checked = 0
@@ -223,8 +253,12 @@ def test_cached_and_on_the_fly_features_give_the_same_batches(cached, backbone):
             video = frames[clip][index].unsqueeze(0)  # [1, K, 3, Hpx, Wpx]
             boxes = td.get(keys.CLIP_ACTOR_BOX)[t, slots].unsqueeze(0)  # [1, N, 4] the same candidates
             scene, objects, visible = extract_features(backbone, video, boxes)
-            usable = (visible[0] & td.get(keys.CLIP_ACTOR_PRESENT)[t, slots]
-                      & td.get(keys.CLIP_ACTOR_BOX_VISIBLE)[t, slots] & mask)  # fmt: skip
+            usable = (
+                visible[0]
+                & td.get(keys.CLIP_ACTOR_PRESENT)[t, slots]
+                & td.get(keys.CLIP_ACTOR_BOX_VISIBLE)[t, slots]
+                & mask
+            )
             objects = objects[0].masked_fill(~usable.unsqueeze(-1), 0.0)
             torch.testing.assert_close(batch[keys.SCENE_FEATURE][b], scene[0], atol=1e-5, rtol=1e-4)
             torch.testing.assert_close(batch[keys.OBJECT_FEATURE][b], objects, atol=1e-5, rtol=1e-4)
@@ -247,7 +281,9 @@ def test_cli_conv(tmp_path, capsys):
     meta = json.loads((feature_dir(_clip_dirs(root)[0], "conv") / "meta.json").read_text())
     assert meta["feature_dim"] == 256 and meta["history_len"] == 2
     assert len(main(argv).skipped) == 2  # resumed: seeded weights, nothing to do
-    data = ClipDataset.from_directory(root, "train", **{**SIZES, "history_len": 2}, progress=False, features="conv")
+    data = ClipDataset.from_directory(
+        root, "train", **{**SIZES, "history_len": 2}, progress=False, features="conv"
+    )
     assert data.sample(2)[keys.OBJECT_FEATURE].shape == (2, N, 256)
 
 

@@ -28,8 +28,11 @@ def dataset(tmp_path_factory):
 
 
 def _metadata(out):
-    return {path.relative_to(out).as_posix(): path.read_bytes()
-            for folder in ("GT_risk", "GT_critical_point", "behavior") for path in sorted((out / folder).glob("*.json"))}
+    return {
+        path.relative_to(out).as_posix(): path.read_bytes()
+        for folder in ("GT_risk", "GT_critical_point", "behavior")
+        for path in sorted((out / folder).glob("*.json"))
+    }
 
 
 def test_every_type_in_every_split(dataset):
@@ -86,7 +89,9 @@ def test_same_seed_same_clips_whatever_the_workers_and_interruptions(dataset, tm
     # An interrupted run: some clips missing, a half-written one left behind, metadata stale.
     again = tmp_path / "again"
     shutil.copytree(dataset, again)
-    victims = [sorted(folder.iterdir())[0] for folder in sorted((again / "clips").iterdir())]  # one of each type
+    victims = [
+        sorted(folder.iterdir())[0] for folder in sorted((again / "clips").iterdir())
+    ]  # one of each type
     for victim in victims:
         shutil.rmtree(victim)
     stale = again / "clips" / "collision" / ".half-written.tmp-1"
@@ -137,7 +142,9 @@ def test_plan_is_deterministic_and_split_by_index():
     assert jobs == plan(10, seed=3) and jobs != plan(10, seed=4)
     assert [split_of_index(i) for i in range(10)] == ["test", "test", "val", "test_novel"] + ["train"] * 6
     for job in jobs:
-        assert LAYOUT_SPLIT[layouts_in(job.family, job.split)[job.layout_index].layout_id] == map_split(job.split)
+        assert LAYOUT_SPLIT[layouts_in(job.family, job.split)[job.layout_index].layout_id] == map_split(
+            job.split
+        )
 
 
 def test_rendered_frames_carry_no_label(tmp_path):
@@ -186,9 +193,15 @@ def test_clips_carry_the_camera_and_their_family(dataset):
         assert not (detected & ~clip.get(keys.CLIP_ACTOR_PRESENT)).any()  # only recorded actors are detected
         assert annotation.extra["family"]
         if annotation.split != "test_novel":
-            module = {"interactive": "interactive", "collision": "collision", "obstacle": "obstacle",
-                      "non-interactive": "non_interactive"}[annotation.scenario_type]
-            held_out = __import__(f"torchrl_riskworld.data.scenarios.{module}", fromlist=["HELD_OUT"]).HELD_OUT
+            module = {
+                "interactive": "interactive",
+                "collision": "collision",
+                "obstacle": "obstacle",
+                "non-interactive": "non_interactive",
+            }[annotation.scenario_type]
+            held_out = __import__(
+                f"torchrl_riskworld.data.scenarios.{module}", fromlist=["HELD_OUT"]
+            ).HELD_OUT
             assert annotation.extra["family"] not in held_out
 
 
@@ -201,7 +214,10 @@ def test_anticipation_labels_change_the_windows_only():
     assert all(torch.equal(clip.get(k), early_clip.get(k)) for k in clip.keys(True, True))  # the same scene
     assert early.extra["reaction"] == reaction.behavior_window == reaction.extra["reaction"]
     a, b = early.behavior_window
-    assert b == reaction.behavior_window[1] and reaction.behavior_window[0] - 40 <= a <= reaction.behavior_window[0]
+    assert (
+        b == reaction.behavior_window[1]
+        and reaction.behavior_window[0] - 40 <= a <= reaction.behavior_window[0]
+    )
     assert early.critical_frame == reaction.critical_frame
 
 

@@ -20,7 +20,9 @@ from torchrl_riskworld.data.labels import (
 
 
 def curve(t, a, b, horizon=6, decay=2.0):
-    return temporal_risk_curve(torch.tensor(t), torch.tensor(a), torch.tensor(b), horizon=horizon, decay=decay)
+    return temporal_risk_curve(
+        torch.tensor(t), torch.tensor(a), torch.tensor(b), horizon=horizon, decay=decay
+    )
 
 
 def test_point_event_rises_then_drops():
@@ -45,15 +47,18 @@ def test_past_event_is_zero():
 
 
 def test_broadcast():
-    out = temporal_risk_curve(torch.tensor([[10, 11], [12, 13]]), torch.tensor(13), torch.tensor(15),
-                              horizon=4, decay=1.0)
+    out = temporal_risk_curve(
+        torch.tensor([[10, 11], [12, 13]]), torch.tensor(13), torch.tensor(15), horizon=4, decay=1.0
+    )
     assert out.shape == (2, 2, 4)
     torch.testing.assert_close(out[0, 1], curve(11, 13, 15, horizon=4, decay=1.0))
 
 
 def test_object_risk_target_windows():
     frames = torch.tensor([3, 5, 9, 5, 0, 5])
-    types = torch.tensor([0, 0, 2, 1, 1, 3])  # interactive, interactive, obstacle, collision, collision, non-inter.
+    types = torch.tensor(
+        [0, 0, 2, 1, 1, 3]
+    )  # interactive, interactive, obstacle, collision, collision, non-inter.
     start, end = torch.full((6,), 4), torch.full((6,), 8)
     actor = torch.tensor([[True, False]] * 6)
     y = object_risk_target(frames, actor, types, start, end)
@@ -94,7 +99,6 @@ def test_first_contact_is_the_frame_before_overlap_is_registered():
     contact = first_contact(clip, dt=DT)
     # Overlap (touching counts) once ego_x >= 6, i.e. t = 12; predicted within the step one frame earlier.
     assert contact.tolist() == [11, -1]
-
 
 
 def test_active_runs_merge_short_gaps():
@@ -155,7 +159,12 @@ def test_swerving_is_a_reaction():
 
 
 def test_strongest_reaction():
-    speed = [10.0] * 20 + [10.0 - 0.05 * k for k in range(1, 11)] + [9.5 - 0.3 * k for k in range(1, 6)] + [8.0] * 15
+    speed = (
+        [10.0] * 20
+        + [10.0 - 0.05 * k for k in range(1, 11)]
+        + [9.5 - 0.3 * k for k in range(1, 6)]
+        + [8.0] * 15
+    )
     window = reaction_window(track(speed), track([10.0] * 50))
     assert window == (20, 34)
     assert strongest_reaction(track(speed), track([10.0] * 50), window) == 30

@@ -33,7 +33,13 @@ def test_segment_crossing_a_box():
     ends = torch.tensor([[20.0, 0.0], [20.0, 3.0], [20.0, 1.9], [9.0, 0.5], [10.0, 5.0]])
     # straight through; passing above (y = 1.5 at x = 10); through the corner region (y = 0.95 at x = 10);
     # ending inside the box; a steep line that stays left of it (x = 2 at y = 1).
-    assert segment_hits_box(o.expand(5, 2), ends, truck.expand(5, 4, 2)).tolist() == [True, False, True, True, False]
+    assert segment_hits_box(o.expand(5, 2), ends, truck.expand(5, 4, 2)).tolist() == [
+        True,
+        False,
+        True,
+        True,
+        False,
+    ]
 
 
 def _scene(actors, lengths, widths):
@@ -46,8 +52,11 @@ def _scene(actors, lengths, widths):
 
 def test_a_truck_hides_the_car_behind_it():
     # camera at (2, 0); truck x in [10, 14], y in [-1.25, 1.25]: its shadow at x = 30 is |y| < 2.7 wide.
-    clip = _scene([(12.0, 0.0), (30.0, 0.0), (30.0, 5.0), (-10.0, 0.0), (70.0, 0.0)],
-                  [4.0, 4.5, 4.5, 4.5, 4.5], [2.5, 1.9, 1.9, 1.9, 1.9])
+    clip = _scene(
+        [(12.0, 0.0), (30.0, 0.0), (30.0, 5.0), (-10.0, 0.0), (70.0, 0.0)],
+        [4.0, 4.5, 4.5, 4.5, 4.5],
+        [2.5, 1.9, 1.9, 1.9, 1.9],
+    )
     detected = camera_perception(clip, EXACT)[keys.CLIP_ACTOR_DETECTED][0]
     # truck seen; car behind it hidden; car beside the shadow seen; behind the ego out of view; beyond 50 m.
     assert detected.tolist() == [True, False, True, False, False]
@@ -79,7 +88,9 @@ def test_noise_and_drops_follow_the_config():
 def test_perceived_reads_the_detections_or_the_ground_truth():
     clip = _scene([(12.0, 0.0), (30.0, 0.0)], [4.0, 4.5], [2.5, 1.9])
     mask, xy, _ = perceived(clip)
-    assert mask.tolist() == [[True, True]] and torch.equal(xy, clip.get(keys.CLIP_ACTOR_XY))  # no detections stored
+    assert mask.tolist() == [[True, True]] and torch.equal(
+        xy, clip.get(keys.CLIP_ACTOR_XY)
+    )  # no detections stored
     clip.update(camera_perception(clip, EXACT))
     assert perceived(clip)[0].tolist() == [[True, False]]
     assert perceived(clip, "oracle")[0].tolist() == [[True, True]]
@@ -96,12 +107,16 @@ def test_windows_take_candidates_and_history_from_the_camera_but_targets_from_th
     clip.get(keys.CLIP_ACTOR_OBSERVED_XY)[:, 0, 1] = 0.5  # the camera sees the truck 0.5 m to the left
     frames = _frames(clip, K, H)
     camera = build_windows(frames, history_len=K, horizon=H, max_objects=2, curve_decay=1.0)
-    oracle = build_windows(frames, history_len=K, horizon=H, max_objects=2, curve_decay=1.0, perception="oracle")
+    oracle = build_windows(
+        frames, history_len=K, horizon=H, max_objects=2, curve_decay=1.0, perception="oracle"
+    )
     assert camera.get(keys.OBJECT_MASK).tolist() == [[True, False]]
     assert oracle.get(keys.OBJECT_MASK).tolist() == [[True, True]]
     assert camera.get(keys.OBJECT_STATE)[0, 0, 1].item() == pytest.approx(0.5)  # observed y
     assert oracle.get(keys.OBJECT_STATE)[0, 0, 1].item() == pytest.approx(0.0)
-    torch.testing.assert_close(camera.get(keys.TARGET_XY)[0, 0], torch.tensor([[12.0, 0.0]] * H))  # ground truth
+    torch.testing.assert_close(
+        camera.get(keys.TARGET_XY)[0, 0], torch.tensor([[12.0, 0.0]] * H)
+    )  # ground truth
 
 
 def _frames(clip, K, H):
@@ -109,5 +124,7 @@ def _frames(clip, K, H):
     from torchrl_riskworld.data.clip_format import ClipAnnotation
     from torchrl_riskworld.data.frame_storage import _frame_items
 
-    items = _frame_items(clip, ClipAnnotation(name="c", scenario_type="non-interactive"), clip=0, start=0, slots=2)
+    items = _frame_items(
+        clip, ClipAnnotation(name="c", scenario_type="non-interactive"), clip=0, start=0, slots=2
+    )
     return items[: K + H].unsqueeze(0)

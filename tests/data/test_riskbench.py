@@ -23,7 +23,8 @@ from torchrl_riskworld.data.riskbench import (
 
 SHARED = Path(__file__).resolve().parents[2].parent / "shared" / "fixtures" / "riskbench"
 CAR, TRUCK, PEDESTRIAN, OBSTACLE, MOTORCYCLE, BICYCLE = (
-    keys.OBJECT_CATEGORIES.index(n) for n in ("car", "truck", "pedestrian", "obstacle", "motorcycle", "bicycle")
+    keys.OBJECT_CATEGORIES.index(n)
+    for n in ("car", "truck", "pedestrian", "obstacle", "motorcycle", "bicycle")
 )
 
 EGO = 100
@@ -60,25 +61,40 @@ def vec(x=0.0, y=0.0, z=0.0):
 
 def vehicle(x, y, yaw, vx=0.0, vy=0.0, ax=0.0, ay=0.0, wz=0.0, length=4.0, width=2.0):
     return {
-        "location": vec(x, y), "rotation": {"pitch": 0.0, "yaw": yaw, "roll": 0.0}, "distance": 1.0,
-        "acceleration": vec(ax, ay), "velocity": vec(vx, vy), "speed": math.hypot(vx, vy),
-        "angular_velocity": vec(z=wz), "control": {"throttle": 0.5, "steer": 0.0, "brake": 0.0},
-        "cord_bounding_box": corners(x, y, yaw, length, width), "type": "vehicle",
+        "location": vec(x, y),
+        "rotation": {"pitch": 0.0, "yaw": yaw, "roll": 0.0},
+        "distance": 1.0,
+        "acceleration": vec(ax, ay),
+        "velocity": vec(vx, vy),
+        "speed": math.hypot(vx, vy),
+        "angular_velocity": vec(z=wz),
+        "control": {"throttle": 0.5, "steer": 0.0, "brake": 0.0},
+        "cord_bounding_box": corners(x, y, yaw, length, width),
+        "type": "vehicle",
     }
 
 
 def walker(x, y, dx, dy, speed):
     n = math.hypot(dx, dy)
     return {
-        "location": vec(x, y, 1.0), "distance": 1.0, "acceleration": vec(), "velocity": vec(speed * dx / n, speed * dy / n),
-        "angular_velocity": vec(), "control": {"direction": vec(dx / n, dy / n), "speed": speed, "jump": False},
-        "cord_bounding_box": corners(x, y, math.degrees(math.atan2(dy, dx)), 0.4, 0.4), "type": "pedestrian",
+        "location": vec(x, y, 1.0),
+        "distance": 1.0,
+        "acceleration": vec(),
+        "velocity": vec(speed * dx / n, speed * dy / n),
+        "angular_velocity": vec(),
+        "control": {"direction": vec(dx / n, dy / n), "speed": speed, "jump": False},
+        "cord_bounding_box": corners(x, y, math.degrees(math.atan2(dy, dx)), 0.4, 0.4),
+        "type": "pedestrian",
     }
 
 
 def attribute(length, width):
-    return {"type_id": "x", "semantic_tags": [], "attributes": {},
-            "bounding_box": {"extent": vec(length / 2, width / 2, 1.0), "location": vec()}}
+    return {
+        "type_id": "x",
+        "semantic_tags": [],
+        "attributes": {},
+        "bounding_box": {"extent": vec(length / 2, width / 2, 1.0), "location": vec()},
+    }
 
 
 def write(path: Path, value) -> None:
@@ -93,8 +109,14 @@ def write_scenario(root, kind, basic, variant, frames, attributes, bbox, *, extr
         write(d / "ego_data" / f"{frame:08d}.json", {**ego, "compass": 0.0})
         ids = {"vehicles_ids": [], "pedestrian_ids": [], "traffic_light_ids": [], "obstacle_ids": []}
         for actor_id, record in actors.items():
-            ids[{"vehicle": "vehicles_ids", "pedestrian": "pedestrian_ids", "traffic_light": "traffic_light_ids",
-                 "obstacle": "obstacle_ids"}[record["type"]]].append(actor_id)
+            ids[
+                {
+                    "vehicle": "vehicles_ids",
+                    "pedestrian": "pedestrian_ids",
+                    "traffic_light": "traffic_light_ids",
+                    "obstacle": "obstacle_ids",
+                }[record["type"]]
+            ].append(actor_id)
         write(d / "actors_data" / f"{frame:08d}.json", {**{str(k): v for k, v in actors.items()}, **ids})
     write(d / "actor_attribute.json", attributes)
     write(d / "bbox.json", bbox)
@@ -127,23 +149,45 @@ def make_riskbench(base: Path) -> tuple[Path, Path]:
             actors[TRUCK_ID] = vehicle(30.0, 3.5, 180.0, vx=-5.0, length=8.0, width=2.5)
         frames[f] = (ego_at(f), actors)
     d = write_scenario(
-        root, *INTERACTIVE, frames,
-        {"vehicle": {str(EGO): attribute(4.8, 2.1), str(CAR_ID): attribute(4.0, 2.0), str(TRUCK_ID): attribute(8.0, 2.5)},
-         "pedestrian": {str(WALKER_ID): attribute(0.4, 0.4)}, "traffic_light": {str(LIGHT_ID): {}},
-         "obstacle": {str(PROP_ID): {**attribute(1.0, 0.5), "location": vec(40.0, 2.0), "rotation": {"yaw": 90.0}}},
-         "ego_id": EGO, "interactor_id": CAR_ID},
-        {"00000001": {"1234": [10, 20, 30, 40], "4465": [50, 60, 55, 80], "9999": [0, 0, 5, 5]},
-         "00000002": {"1234": [11, 21, 31, 41]},
-         "00000004": {str(TRUCK_ID): [100, 100, 140, 120], str(EGO): [0, 200, 639, 255]},
-         "00000079": {"1234": [1, 1, 2, 2]}},
+        root,
+        *INTERACTIVE,
+        frames,
+        {
+            "vehicle": {
+                str(EGO): attribute(4.8, 2.1),
+                str(CAR_ID): attribute(4.0, 2.0),
+                str(TRUCK_ID): attribute(8.0, 2.5),
+            },
+            "pedestrian": {str(WALKER_ID): attribute(0.4, 0.4)},
+            "traffic_light": {str(LIGHT_ID): {}},
+            "obstacle": {
+                str(PROP_ID): {**attribute(1.0, 0.5), "location": vec(40.0, 2.0), "rotation": {"yaw": 90.0}}
+            },
+            "ego_id": EGO,
+            "interactor_id": CAR_ID,
+        },
+        {
+            "00000001": {"1234": [10, 20, 30, 40], "4465": [50, 60, 55, 80], "9999": [0, 0, 5, 5]},
+            "00000002": {"1234": [11, 21, 31, 41]},
+            "00000004": {str(TRUCK_ID): [100, 100, 140, 120], str(EGO): [0, 200, 639, 255]},
+            "00000079": {"1234": [1, 1, 2, 2]},
+        },
     )
     write(d / "ego_data" / "00000005.json", ego_at(5))  # no actors_data for it: not a clip frame
 
     # Collision: frames 10..12, impact at 12 with car 77.
-    frames = {f: (ego_at(f), {EGO: ego_at(f), 77: vehicle(8.0 - (f - 10), 0.0, 0.0, vx=2.0)}) for f in (10, 11, 12)}
+    frames = {
+        f: (ego_at(f), {EGO: ego_at(f), 77: vehicle(8.0 - (f - 10), 0.0, 0.0, vx=2.0)}) for f in (10, 11, 12)
+    }
     write_scenario(
-        root, *COLLISION, frames,
-        {"vehicle": {str(EGO): attribute(4.8, 2.1), "77": attribute(4.0, 2.0)}, "ego_id": EGO, "interactor_id": 77},
+        root,
+        *COLLISION,
+        frames,
+        {
+            "vehicle": {str(EGO): attribute(4.8, 2.1), "77": attribute(4.0, 2.0)},
+            "ego_id": EGO,
+            "interactor_id": 77,
+        },
         {"00000012": {"77": [300, 100, 400, 200]}},
         extra_files={"collision_frame.json": {"frame": 12, "id": 77, "type": "vehicle"}},
     )
@@ -151,27 +195,64 @@ def make_riskbench(base: Path) -> tuple[Path, Path]:
     # Obstacle: two cones (ids ≥ 65536) in obstacle_info.json, seen in actors_data as {distance, type}.
     cone = {"distance": 10.0, "type": "obstacle"}
     frames = {f: (ego_at(f), {EGO: ego_at(f), CONE_A: cone, CONE_B: cone}) for f in (1, 2, 3)}
-    info = {str(CONE_A): {"obstacle_type": "static.prop.trafficwarning", "basic_id": -1, "location": vec(15.0, 2.0),
-                          "rotation": {"pitch": 0.0, "yaw": -90.0, "roll": 0.0}},
-            str(CONE_B): {"obstacle_type": "static.prop.trafficcone01", "basic_id": -1, "location": vec(16.0, 2.5),
-                          "rotation": {"pitch": 0.0, "yaw": 0.0, "roll": 0.0}}}
+    info = {
+        str(CONE_A): {
+            "obstacle_type": "static.prop.trafficwarning",
+            "basic_id": -1,
+            "location": vec(15.0, 2.0),
+            "rotation": {"pitch": 0.0, "yaw": -90.0, "roll": 0.0},
+        },
+        str(CONE_B): {
+            "obstacle_type": "static.prop.trafficcone01",
+            "basic_id": -1,
+            "location": vec(16.0, 2.5),
+            "rotation": {"pitch": 0.0, "yaw": 0.0, "roll": 0.0},
+        },
+    }
     write_scenario(
-        root, *OBSTACLE_S, frames,
-        {"vehicle": {str(EGO): attribute(4.8, 2.1)},
-         "obstacle": {str(CONE_A): attribute(2.9, 2.4), str(CONE_B): attribute(0.9, 0.9)}, "ego_id": EGO,
-         "interactor_id": -1},
+        root,
+        *OBSTACLE_S,
+        frames,
+        {
+            "vehicle": {str(EGO): attribute(4.8, 2.1)},
+            "obstacle": {str(CONE_A): attribute(2.9, 2.4), str(CONE_B): attribute(0.9, 0.9)},
+            "ego_id": EGO,
+            "interactor_id": -1,
+        },
         {"00000002": {"64": [200, 100, 260, 150]}},
         extra_files={"obstacle_info.json": info},
     )
 
-    # Non-interactive: one car ahead; walker 43 stands still at frame 1 (no direction), then walks along -y_carla.
-    standing = {**walker(5.0, 5.0, 0.0, -1.0, 1.0), "velocity": vec(), "control": {"direction": vec(), "speed": 0.0}}
-    frames = {f: (ego_at(f), {EGO: ego_at(f), 42: vehicle(20.0, 0.0, 0.0, vx=10.0),
-                              43: standing if f == 1 else walker(5.0, 5.0, 0.0, -1.0, 1.0)}) for f in (1, 2)}
-    write_scenario(root, *NON_INTERACTIVE, frames,
-                   {"vehicle": {str(EGO): attribute(4.8, 2.1), "42": attribute(4.0, 2.0)},
-                    "pedestrian": {"43": attribute(0.4, 0.4)}, "ego_id": EGO,
-                    "interactor_id": -1}, {})
+    # Non-interactive: one car ahead; walker 43 stands still at frame 1 (no direction), then walks along
+    # -y_carla.
+    standing = {
+        **walker(5.0, 5.0, 0.0, -1.0, 1.0),
+        "velocity": vec(),
+        "control": {"direction": vec(), "speed": 0.0},
+    }
+    frames = {
+        f: (
+            ego_at(f),
+            {
+                EGO: ego_at(f),
+                42: vehicle(20.0, 0.0, 0.0, vx=10.0),
+                43: standing if f == 1 else walker(5.0, 5.0, 0.0, -1.0, 1.0),
+            },
+        )
+        for f in (1, 2)
+    }
+    write_scenario(
+        root,
+        *NON_INTERACTIVE,
+        frames,
+        {
+            "vehicle": {str(EGO): attribute(4.8, 2.1), "42": attribute(4.0, 2.0)},
+            "pedestrian": {"43": attribute(0.4, 0.4)},
+            "ego_id": EGO,
+            "interactor_id": -1,
+        },
+        {},
+    )
 
     key = lambda s: f"{s[1]}_{s[2]}"  # noqa: E731
     write(meta / "GT_risk" / "interactive.json", {key(INTERACTIVE): ["1234"]})
@@ -231,7 +312,9 @@ def test_interactive_clip_schema_and_values(riskbench):
 
     # the walker goes along (1, 1) in CARLA, i.e. (1, -1) here: heading -π/4 from control.direction
     walker_slot = slot(td, WALKER_ID)
-    torch.testing.assert_close(td.get(keys.CLIP_ACTOR_HEADING)[:, walker_slot], torch.full((4,), -math.pi / 4))
+    torch.testing.assert_close(
+        td.get(keys.CLIP_ACTOR_HEADING)[:, walker_slot], torch.full((4,), -math.pi / 4)
+    )
     v = 1.5 / math.sqrt(2)
     torch.testing.assert_close(td.get(keys.CLIP_ACTOR_VELOCITY)[0, walker_slot], torch.tensor([v, -v]))
 
@@ -267,7 +350,13 @@ def test_annotations(riskbench):
     assert ann.name == "10_t1-1_1_f_sl_ClearNoon_low_" and ann.scenario_type == "interactive"
     assert ann.risk_actor_ids == [CAR_ID] and ann.extra["gt_risk_ids"] == [1234]  # source id kept
     assert ann.behavior_window == [2, 4] and ann.event_interval == [2, 4] and ann.critical_frame == 3
-    assert (ann.road_family, ann.layout_id, ann.split, ann.source, ann.fps) == ("carla", "10", "test", "riskbench", 20)
+    assert (ann.road_family, ann.layout_id, ann.split, ann.source, ann.fps) == (
+        "carla",
+        "10",
+        "test",
+        "riskbench",
+        20,
+    )
 
     td, ann = load(riskbench, COLLISION)
     assert td.get(keys.CLIP_FRAME).tolist() == [10, 11, 12]
@@ -290,7 +379,9 @@ def test_annotations(riskbench):
     assert ann.risk_actor_ids == [] and ann.critical_frame is None and ann.event_interval is None
     assert ann.split == "train" and not td.get(keys.CLIP_ACTOR_BOX_VISIBLE).any()
     # a walker without a direction or speed takes its nearest known heading (here the next frame's, +π/2)
-    torch.testing.assert_close(td.get(keys.CLIP_ACTOR_HEADING)[:, slot(td, 43)], torch.full((2,), math.pi / 2))
+    torch.testing.assert_close(
+        td.get(keys.CLIP_ACTOR_HEADING)[:, slot(td, 43)], torch.full((2,), math.pi / 2)
+    )
 
 
 def test_obstacle_present_where_actors_data_lists_it(riskbench):
@@ -306,19 +397,37 @@ def test_obstacle_present_where_actors_data_lists_it(riskbench):
     cone_a, cone_b = slot(td, CONE_A), slot(td, CONE_B)
     present = td.get(keys.CLIP_ACTOR_PRESENT)
     assert present[:, cone_b].tolist() == [False, True, True] and present[:, cone_a].all()
-    assert (td.get(keys.CLIP_ACTOR_XY)[0, cone_b] == 0).all() and float(td.get(keys.CLIP_ACTOR_LENGTH)[0, cone_b]) == 0
+    assert (td.get(keys.CLIP_ACTOR_XY)[0, cone_b] == 0).all() and float(
+        td.get(keys.CLIP_ACTOR_LENGTH)[0, cone_b]
+    ) == 0
     torch.testing.assert_close(td.get(keys.CLIP_ACTOR_XY)[1, cone_b], torch.tensor([16.0, -2.5]))
     assert (td.get(keys.CLIP_ACTOR_CATEGORY)[:, cone_b] == OBSTACLE).all()
 
 
 def test_split_and_names():
-    assert [riskbench_split(m) for m in ("10", "A6", "B3", "5", "1", "2", "3", "6", "7", "A1", "B7", "B8")] == [
-        "test", "test", "test", "val", "train", "train", "train", "train", "train", "train", "train", "train"
+    assert [
+        riskbench_split(m) for m in ("10", "A6", "B3", "5", "1", "2", "3", "6", "7", "A1", "B7", "B8")
+    ] == [
+        "test",
+        "test",
+        "test",
+        "val",
+        "train",
+        "train",
+        "train",
+        "train",
+        "train",
+        "train",
+        "train",
+        "train",
     ]
     assert riskbench_split("10_i-1_1_c_f_f_1_rl") == "test"
     with pytest.raises(ValueError):
         riskbench_split("")
-    assert split_scenario_key("10_i-1_1_c_f_f_1_rl_ClearSunset_low_") == ("10_i-1_1_c_f_f_1_rl", "ClearSunset_low_")
+    assert split_scenario_key("10_i-1_1_c_f_f_1_rl_ClearSunset_low_") == (
+        "10_i-1_1_c_f_f_1_rl",
+        "ClearSunset_low_",
+    )
     assert carla_yaw_to_heading(-90.0) == pytest.approx(math.pi / 2)
     assert carla_yaw_to_heading(180.0) == pytest.approx(-math.pi)
 
@@ -328,7 +437,8 @@ def test_iter_with_split_and_type_filters(riskbench):
     everything = list(iter_riskbench(root, meta))
     assert [a.scenario_type for _, a in everything] == list(keys.SCENARIO_TYPES)
     assert [a.name for _, a in iter_riskbench(root, meta, split="train")] == [
-        "3_c-1_0_r_HardRainNoon_mid_", "A1_n-1_0_f_WetNoon_high_"
+        "3_c-1_0_r_HardRainNoon_mid_",
+        "A1_n-1_0_f_WetNoon_high_",
     ]
     assert [a.split for _, a in iter_riskbench(root, meta, split="test")] == ["test"]
     assert [a.name for _, a in iter_riskbench(root, meta, scenario_types=["obstacle"], split="val")] == [
@@ -352,11 +462,17 @@ def test_convert_round_trip_and_resume(riskbench, tmp_path, capsys):
         loaded, loaded_ann = load_clip(path)
         assert loaded_ann == ann
         for key in REQUIRED_CLIP_KEYS:
-            assert loaded.get(key).dtype == td.get(key).dtype and torch.equal(loaded.get(key), td.get(key)), key
-    stamp = (out / "clips" / "collision" / "3_c-1_0_r_HardRainNoon_mid_" / "annotation.json").stat().st_mtime_ns
+            assert loaded.get(key).dtype == td.get(key).dtype and torch.equal(loaded.get(key), td.get(key)), (
+                key
+            )
+    stamp = (
+        (out / "clips" / "collision" / "3_c-1_0_r_HardRainNoon_mid_" / "annotation.json").stat().st_mtime_ns
+    )
     again = convert_riskbench(root, meta, out, progress=True)  # tqdm bar (or plain lines) on stderr/stdout
     assert not again.written and sorted(again.skipped_existing) == sorted(summary.written)
-    assert (out / "clips" / "collision" / "3_c-1_0_r_HardRainNoon_mid_" / "annotation.json").stat().st_mtime_ns == stamp
+    assert (
+        out / "clips" / "collision" / "3_c-1_0_r_HardRainNoon_mid_" / "annotation.json"
+    ).stat().st_mtime_ns == stamp
     capsys.readouterr()
 
 
@@ -447,8 +563,9 @@ def test_scenario_key_required_outside_the_layout(riskbench, tmp_path):
     scenario_dir(root, COLLISION).rename(moved)
     with pytest.raises(ValueError, match="scenario_key"):
         load_riskbench_scenario(moved, "collision", meta)
-    _, ann = load_riskbench_scenario(moved, "collision", RiskBenchMetadata(meta),
-                                     scenario_key="3_c-1_0_r_HardRainNoon_mid_")
+    _, ann = load_riskbench_scenario(
+        moved, "collision", RiskBenchMetadata(meta), scenario_key="3_c-1_0_r_HardRainNoon_mid_"
+    )
     assert ann.risk_actor_ids == [77]
 
 
@@ -469,7 +586,8 @@ def test_real_sample_scenario(tmp_path):
     validate_clip(td, ann)
     assert td.batch_size == torch.Size([1]) and td.get(keys.CLIP_FRAME).tolist() == [1]
     category = td.get(keys.CLIP_ACTOR_CATEGORY)[0]
-    # README counts: 11 vehicles (the ego among them), 19 pedestrians, 157 obstacles; 15 traffic lights left out
+    # README counts: 11 vehicles (the ego among them), 19 pedestrians, 157 obstacles; 15 traffic lights left
+    # out
     assert td.get(keys.CLIP_ACTOR_ID).shape == (1, 10 + 19 + 157)
     assert int((category == PEDESTRIAN).sum()) == 19 and int((category == OBSTACLE).sum()) == 157
     assert int((category == CAR).sum()) + int((category == TRUCK).sum()) == 8

@@ -53,7 +53,8 @@ def test_the_payload_is_live(marker):
 
 
 def _rewrite_memmap(clip_dir: Path, edit) -> Path:
-    """The clip's memory map, edited by ``edit(td)`` and written back with ``TensorDict.memmap`` (annotation kept)."""
+    """The clip's memory map, edited by ``edit(td)`` and written back with ``TensorDict.memmap`` (annotation
+    kept)."""
     td = TensorDict.load_memmap(clip_dir).to_tensordict()
     edit(td)
     annotation = (clip_dir / "annotation.json").read_text()
@@ -66,7 +67,10 @@ def _rewrite_memmap(clip_dir: Path, edit) -> Path:
 @pytest.mark.parametrize(
     "key, match",
     [
-        (keys.CLIP_EGO_SPEED, r"ego_track.*meta.json: key \('ego_track', 'speed'\) is not stored as a plain tensor"),
+        (
+            keys.CLIP_EGO_SPEED,
+            r"ego_track.*meta.json: key \('ego_track', 'speed'\) is not stored as a plain tensor",
+        ),
         (("actors", "payload"), r"actors.*meta.json: key \('actors', 'payload'\) is not in the schema"),
         ("payload", r"meta.json: key \('payload',\) is not in the schema"),
     ],
@@ -87,14 +91,18 @@ def test_clip_with_a_pickle_file_or_a_tensorclass_is_refused(clip_dir, marker):
     meta = json.loads(meta_path.read_text())
     meta.update(_type="<class 'tensordict.tensorclass.NonTensorData'>", _class="tensordict:NonTensorData")
     meta_path.write_text(json.dumps(meta))
-    with pytest.raises(CorruptClipError, match=r"ego_track/meta.json: stores .*NonTensorData.*not a plain TensorDict"):
+    with pytest.raises(
+        CorruptClipError, match=r"ego_track/meta.json: stores .*NonTensorData.*not a plain TensorDict"
+    ):
         load_clip(clip_dir)
     assert not marker.exists()
 
 
 def test_clip_with_a_key_outside_the_schema_is_refused(clip_dir):
     _rewrite_memmap(clip_dir, lambda td: td.set(("ego_track", "extra"), torch.zeros(10)))
-    with pytest.raises(CorruptClipError, match=r"ego_track/meta.json: key \('ego_track', 'extra'\) is not in the schema"):
+    with pytest.raises(
+        CorruptClipError, match=r"ego_track/meta.json: key \('ego_track', 'extra'\) is not in the schema"
+    ):
         load_clip(clip_dir)
     td, annotation = make_dummy_clip(num_frames=10, num_actors=3)
     td.set(("ego_track", "extra"), torch.zeros(10))
@@ -105,12 +113,15 @@ def test_clip_with_a_key_outside_the_schema_is_refused(clip_dir):
 def test_a_poisoned_clip_stops_dataset_loading_and_check(tmp_path, marker):
     root = make_dummy_dataset(tmp_path / "data", per_split=1, num_frames=20, num_actors=3)
     victim = sorted((root / "clips" / "interactive").iterdir())[0]
-    _rewrite_memmap(victim, lambda td: td.set(("actors", "payload"), NonTensorData(Payload(marker), batch_size=[20])))
+    _rewrite_memmap(
+        victim, lambda td: td.set(("actors", "payload"), NonTensorData(Payload(marker), batch_size=[20]))
+    )
     problems = check(root)
     assert any(str(victim) in p and "not in the schema" in p for p in problems), problems
     with pytest.raises(CorruptClipError, match="not in the schema"):
-        ClipDataset.from_directory(root, None, history_len=4, horizon=4, max_objects=4, curve_decay=20.0,
-                                   progress=False)  # fmt: skip
+        ClipDataset.from_directory(
+            root, None, history_len=4, horizon=4, max_objects=4, curve_decay=20.0, progress=False
+        )
     assert not marker.exists()
 
 
@@ -132,7 +143,9 @@ def _write_feature_cache(clip_dir: Path, objects: np.ndarray) -> None:
     np.save(directory / "scene.npy", np.zeros((T, D), dtype=np.float32))
     np.save(directory / "objects.npy", objects, allow_pickle=True)
     np.save(directory / "visible.npy", np.zeros((T, M), dtype=bool))
-    meta = dict(version=1, tag="conv", feature_dim=D, history_len=4, dtype="float32", num_frames=T, num_slots=M)
+    meta = dict(
+        version=1, tag="conv", feature_dim=D, history_len=4, dtype="float32", num_frames=T, num_slots=M
+    )
     (directory / "meta.json").write_text(json.dumps(meta))
 
 
@@ -143,7 +156,9 @@ def test_feature_cache_holding_an_object_array_is_refused(clip_dir, marker):
     payload = np.empty((10, 3, 4), dtype=object)
     payload[...] = Payload(marker)
     _write_feature_cache(clip_dir, payload)
-    with pytest.raises(CorruptFeatureCacheError, match=r"objects.npy: holds a pickled \(object\) array; refused"):
+    with pytest.raises(
+        CorruptFeatureCacheError, match=r"objects.npy: holds a pickled \(object\) array; refused"
+    ):
         load_features(clip_dir, "conv")
     assert not marker.exists()
 
@@ -155,23 +170,40 @@ def test_sampler_state_refuses_pickles_and_unknown_keys(tmp_path, marker):
     restored.loads(tmp_path / "ok")
     assert (restored.history_len, restored.horizon) == (4, 8)
     (tmp_path / "bad").mkdir()
-    torch.save({"history_len": 4, "horizon": 8, "payload": Payload(marker)}, tmp_path / "bad" / "window_sampler.pt")
-    with pytest.raises(ValueError, match=r"window_sampler.pt: sampler state holds pickled objects .*; refused"):
+    torch.save(
+        {"history_len": 4, "horizon": 8, "payload": Payload(marker)}, tmp_path / "bad" / "window_sampler.pt"
+    )
+    with pytest.raises(
+        ValueError, match=r"window_sampler.pt: sampler state holds pickled objects .*; refused"
+    ):
         restored.loads(tmp_path / "bad")
     torch.save({"history_len": 4, "horizon": 8, "payload": 1}, tmp_path / "bad" / "window_sampler.pt")
-    with pytest.raises(ValueError, match=r"window_sampler.pt: invalid sampler state .*unknown keys \['payload'\]"):
+    with pytest.raises(
+        ValueError, match=r"window_sampler.pt: invalid sampler state .*unknown keys \['payload'\]"
+    ):
         restored.loads(tmp_path / "bad")
     assert not marker.exists()
 
 
 def test_checkpoint_holding_a_pickle_is_refused(tmp_path, marker):
     cfg = RiskWorldConfig.tiny()
-    good = save_checkpoint(tmp_path / "good.pt", model=make_riskworld(cfg), optimizer=None, config=cfg, epoch=0,
-                           step=0, best_metric=None, threshold=0.5, data_hash=None)  # fmt: skip
+    good = save_checkpoint(
+        tmp_path / "good.pt",
+        model=make_riskworld(cfg),
+        optimizer=None,
+        config=cfg,
+        epoch=0,
+        step=0,
+        best_metric=None,
+        threshold=0.5,
+        data_hash=None,
+    )
     payload = load_checkpoint(good)
     payload["extra"] = {"payload": Payload(marker)}
     torch.save(payload, tmp_path / "bad.pt")
-    with pytest.raises(CheckpointError, match=r"bad.pt: checkpoint holds pickled objects that are not tensors; refused"):
+    with pytest.raises(
+        CheckpointError, match=r"bad.pt: checkpoint holds pickled objects that are not tensors; refused"
+    ):
         load_checkpoint(tmp_path / "bad.pt")
     assert not marker.exists()
 

@@ -37,17 +37,27 @@ def slow_leader_scene(label_leader: bool):
 
 
 def test_an_unlabelled_leader_makes_the_labels_incomplete():
-    hazard = labelled_only_collision("interactive", TWO_LANES, 0, place=slow_leader_scene(False), num_frames=160)
+    hazard = labelled_only_collision(
+        "interactive", TWO_LANES, 0, place=slow_leader_scene(False), num_frames=160
+    )
     assert hazard is not None and "hits" in hazard and "lane ('0', '1', 0)" in hazard
 
 
 def test_labels_that_name_the_leader_are_complete():
-    assert labelled_only_collision("interactive", TWO_LANES, 0, place=slow_leader_scene(True), num_frames=160) is None
+    assert (
+        labelled_only_collision("interactive", TWO_LANES, 0, place=slow_leader_scene(True), num_frames=160)
+        is None
+    )
 
 
 def _vehicles_ahead_in_lane(script, lane_index, since):
-    return [v for v in script.road.vehicles if v is not script.ego and v.lane_index == lane_index
-            and v.lane.local_coordinates(v.position)[0] > since]  # fmt: skip
+    return [
+        v
+        for v in script.road.vehicles
+        if v is not script.ego
+        and v.lane_index == lane_index
+        and v.lane.local_coordinates(v.position)[0] > since
+    ]
 
 
 def _open(scenario_type, layout, seed):
@@ -76,7 +86,8 @@ def test_merge_ego_yields_in_its_lane():
 
 
 def test_highway_obstacle_ego_stops_or_passes_through_an_empty_lane():
-    """The ego keeps its lane until it is close; then either it stops, or a wholly empty lane beside it lets it pass."""
+    """The ego keeps its lane until it is close; then either it stops, or a wholly empty lane beside it lets
+    it pass."""
     variants = set()
     for seed in range(12):
         script, sim = open_scene("obstacle", FOUR_LANES, seed, render=False)

@@ -1,4 +1,5 @@
-"""`--shard i/n`: machines split one dataset; the union of the shards is the unsharded dataset, byte for byte."""
+"""`--shard i/n`: machines split one dataset; the union of the shards is the unsharded dataset, byte for
+byte."""
 
 import shutil
 
@@ -9,7 +10,11 @@ from torchrl_riskworld.data.generation import generate, parse_shard, plan, shard
 
 
 def _files(root):
-    return {path.relative_to(root).as_posix(): path.read_bytes() for path in sorted(root.rglob("*")) if path.is_file()}
+    return {
+        path.relative_to(root).as_posix(): path.read_bytes()
+        for path in sorted(root.rglob("*"))
+        if path.is_file()
+    }
 
 
 def test_parse_shard():
@@ -58,7 +63,10 @@ def test_union_of_shards_is_the_unsharded_dataset(one_per_type, tmp_path, capsys
     merged = tmp_path / "merged"
     for machine in machines:
         shutil.copytree(machine, merged, dirs_exist_ok=True)
-    assert main(["--out", str(merged), "--clips-per-type", "1", "--seed", "0", "--no-render", "--no-progress"]) == 0
+    assert (
+        main(["--out", str(merged), "--clips-per-type", "1", "--seed", "0", "--no-render", "--no-progress"])
+        == 0
+    )
     clips = len(list(whole.glob("clips/*/*")))
     assert f"0 written, {clips} already there" in capsys.readouterr().out
     assert list(whole.glob("clips/*/*/annotation.json")) and (whole / "split.json").is_file()

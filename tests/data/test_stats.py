@@ -20,12 +20,16 @@ def test_summary_counts_and_distances(dataset):
     assert numbers["collision"]["splits"] == {"train": 1, "val": 0, "test": 1, "test_novel": 0}
     assert numbers["interactive"]["objects_per_frame"] == {"mean": 2.0, "min": 2.0, "max": 2.0}
     assert numbers["collision"]["risk_distance_m"] == pytest.approx({"mean": 5.0, "min": 3.0, "max": 7.0})
-    assert numbers["obstacle"]["frames_per_clip"] is None and numbers["non-interactive"]["risk_distance_m"] is None
-    # without camera detections, perceived = recorded; a collision clip has no behaviour window
-    assert ("| collision | 1 | 0 | 1 | 0 | 4.0 (min 4.0, max 4.0) | 1.0 (min 1.0, max 1.0) | 1.0 (min 1.0, max 1.0) | - "
-            "| 5.0 (min 3.0, max 7.0) |") in (
-        stats(dataset)
+    assert (
+        numbers["obstacle"]["frames_per_clip"] is None
+        and numbers["non-interactive"]["risk_distance_m"] is None
     )
+    # without camera detections, perceived = recorded; a collision clip has no behaviour window
+    assert (
+        "| collision | 1 | 0 | 1 | 0 | 4.0 (min 4.0, max 4.0) | 1.0 (min 1.0, max 1.0) | 1.0 (min 1.0, max "
+        "1.0) | - "
+        "| 5.0 (min 3.0, max 7.0) |"
+    ) in (stats(dataset))
 
 
 def test_stats_prints_the_range_rules_per_split(dataset, tmp_path, capsys):
@@ -53,7 +57,6 @@ def test_stats_without_metadata_says_how_to_fix_it(dataset, tmp_path, capsys):
     assert "not a generated dataset" in capsys.readouterr().err
 
 
-def test_json_goes_with_stats_only(tmp_path, capsys):
-    with pytest.raises(SystemExit):
+def test_json_goes_with_stats_only(tmp_path):
+    with pytest.raises(ValueError, match="--json goes with --stats"):  # one line, exit 2, on the command line
         main(["--check", str(tmp_path), "--json", str(tmp_path / "x.json")])
-    assert "--json goes with --stats" in capsys.readouterr().err

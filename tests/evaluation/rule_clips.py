@@ -49,7 +49,8 @@ def spying(data):
 
 
 def with_camera(clip, detected, observed_xy=None):
-    """``clip`` with perception keys: ``detected`` [T, M] bool, detected positions (default: the true ones)."""
+    """``clip`` with perception keys: ``detected`` [T, M] bool, detected positions (default: the true
+    ones)."""
     xy = clip.get(keys.CLIP_ACTOR_XY) if observed_xy is None else observed_xy
     off = ~detected.unsqueeze(-1)
     clip.set(keys.CLIP_ACTOR_DETECTED, detected.clone())

@@ -8,13 +8,24 @@ from torchrl_riskworld.evaluation.anticipation import anticipation, clip_anticip
 
 def _annotation(name, window, reaction, risk=7, scenario_type="interactive"):
     extra = {} if reaction is None else {"reaction": reaction}
-    return ClipAnnotation(name=name, scenario_type=scenario_type, risk_actor_ids=[risk], behavior_window=window,
-                          critical_frame=window[1], extra=extra)  # fmt: skip
+    return ClipAnnotation(
+        name=name,
+        scenario_type=scenario_type,
+        risk_actor_ids=[risk],
+        behavior_window=window,
+        critical_frame=window[1],
+        extra=extra,
+    )
 
 
 def test_phases_come_from_the_annotations_that_record_a_reaction():
-    phases = reaction_phases([_annotation("a", [10, 30], [20, 30]), _annotation("b", [5, 9], None),
-                              _annotation("c", [1, 4], [1, 4], risk=3, scenario_type="obstacle")])  # fmt: skip
+    phases = reaction_phases(
+        [
+            _annotation("a", [10, 30], [20, 30]),
+            _annotation("b", [5, 9], None),
+            _annotation("c", [1, 4], [1, 4], risk=3, scenario_type="obstacle"),
+        ]
+    )
     assert phases == {"interactive": {"a": (10, 20, 30, 7)}, "obstacle": {"c": (1, 1, 4, 3)}}
 
 

@@ -57,11 +57,14 @@ def test_baselines_list_only_perceived_actors_and_all_present_ones_with_oracle()
     for method in methods:
         oracle = replace(method, perception="oracle")
         listed = flags_to_predictions(clip, oracle.flags(clip, None), oracle.perception)
-        assert all(sorted(actors) == ["0", "1"] for actors in listed.values()) and oracle.name.endswith("[oracle]")
+        assert all(sorted(actors) == ["0", "1"] for actors in listed.values()) and oracle.name.endswith(
+            "[oracle]"
+        )
 
 
 def test_range_reads_the_detected_positions():
-    # The camera sees actor 0 at 3 m (noise) where it truly is 30 m away: Range (5m) flags it under "camera" only.
+    # The camera sees actor 0 at 3 m (noise) where it truly is 30 m away: Range (5m) flags it under "camera"
+    # only.
     clip = hand_clip([0.0], [static(30.0, 0.0, 1)])
     with_camera(clip, torch.tensor([[True]]), observed_xy=torch.tensor([[[3.0, 0.0]]]))
     assert RangeBaseline(5.0).flags(clip).tolist() == [[True]]
@@ -101,22 +104,30 @@ def test_kalman_flags_a_collision_course_not_a_passing_car():
 
 
 def test_baselines_are_causal():
-    clip, annotation = make_dummy_clip(num_frames=60, num_actors=6, generator=torch.Generator().manual_seed(1))
+    clip, annotation = make_dummy_clip(
+        num_frames=60, num_actors=6, generator=torch.Generator().manual_seed(1)
+    )
     t = 30
     changed = clip.clone()
     for key in (keys.CLIP_ACTOR_XY, keys.CLIP_EGO_XY, keys.CLIP_ACTOR_VELOCITY):
         value = changed.get(key)
         value[t + 1 :] = torch.randn_like(value[t + 1 :]) * 30
     for baseline in (RangeBaseline(10.0), RandomBaseline(), KalmanBaseline(), TTCRule()):
-        assert torch.equal(baseline.flags(clip, annotation)[: t + 1], baseline.flags(changed, annotation)[: t + 1])
+        assert torch.equal(
+            baseline.flags(clip, annotation)[: t + 1], baseline.flags(changed, annotation)[: t + 1]
+        )
 
 
 @pytest.fixture
 def tiny_dataset(tmp_path):
     for index, scenario_type in enumerate(keys.SCENARIO_TYPES * 2):
-        clip, annotation = make_dummy_clip(num_frames=40, num_actors=5, scenario_type=scenario_type,
-                                           generator=torch.Generator().manual_seed(index),
-                                           name=f"dummy-{index}_00000_s{index}_clear_")
+        clip, annotation = make_dummy_clip(
+            num_frames=40,
+            num_actors=5,
+            scenario_type=scenario_type,
+            generator=torch.Generator().manual_seed(index),
+            name=f"dummy-{index}_00000_s{index}_clear_",
+        )
         annotation.split = "test" if index < 4 else "train"
         save_clip(tmp_path / "clips" / scenario_type / annotation.name, clip, annotation)
     write_metadata(tmp_path)
@@ -136,7 +147,12 @@ def test_cli(tiny_dataset, tmp_path, capsys):
     out = tmp_path / "out"
     assert main(["--data", str(tiny_dataset), "--methods", "range10", "kalman", "--out", str(out)]) == 0
     table = capsys.readouterr().out
-    assert "### test" in table and "test_novel" not in table and "| Range (10m) |" in table and "| Kalman |" in table
+    assert (
+        "### test" in table
+        and "test_novel" not in table
+        and "| Range (10m) |" in table
+        and "| Kalman |" in table
+    )
     metrics = json.loads((out / "metrics.json").read_text())["splits"]
     assert set(metrics) == {"test"} and set(metrics["test"]) == {"Range (10m)", "Kalman"}
     assert json.loads((out / "test" / "kalman" / "collision.json").read_text())
@@ -155,9 +171,14 @@ def test_cli_fitted_rows_print_and_store_their_parameters(tmp_path, capsys):
 
 def test_cli_errors_are_one_line_and_exit_2(tiny_dataset, tmp_path, capsys):
     # No dataset; no clip in the split; no val split to fit the TTC rule on.
-    for argv in (["--data", str(tmp_path / "nowhere")], ["--data", str(tiny_dataset), "--split", "val"],
-                 ["--data", str(tiny_dataset), "--methods", "ttc"]):  # fmt: skip
-        with pytest.raises(SystemExit) as exited:  # as `python -m torchrl_riskworld.evaluation.baselines` runs it
+    for argv in (
+        ["--data", str(tmp_path / "nowhere")],
+        ["--data", str(tiny_dataset), "--split", "val"],
+        ["--data", str(tiny_dataset), "--methods", "ttc"],
+    ):
+        with pytest.raises(
+            SystemExit
+        ) as exited:  # as `python -m torchrl_riskworld.evaluation.baselines` runs it
             run_main(main, argv, prog="baselines")
         err = capsys.readouterr().err
         assert exited.value.code == 2 and err.startswith("baselines: error: ") and err.count("\n") == 1, err

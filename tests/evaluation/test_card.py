@@ -60,12 +60,19 @@ def test_audit_matches_the_hand_count(audit):
     # The risk actor is slot 1 (id 1, not the smallest), never the nearest perceived actor (the parked car at
     # 9.4 m is), and the camera sees it in 1 of the 2 frames of its window.
     assert (collision["smallest_id"], collision["slot0"], collision["nearest"], collision["perceived"]) == (
-        0.0, 0.0, 0.0, 0.5)  # fmt: skip
-    assert collision["risk_id"] == {"min": 1, "median": 1, "max": 1} and collision["families"] == {"braking_leader": 1}
+        0.0,
+        0.0,
+        0.0,
+        0.5,
+    )
+    assert collision["risk_id"] == {"min": 1, "median": 1, "max": 1} and collision["families"] == {
+        "braking_leader": 1
+    }
     val = audit["splits"]["val"]["types"]["collision"]
     assert (val["smallest_id"], val["slot0"], val["nearest"], val["perceived"]) == (1.0, 1.0, 1.0, 1.0)
-    assert val["families"] == {"cut_in": 1} and audit["splits"]["val"]["types"]["non-interactive"]["families"] == {
-        "unknown": 1}  # fmt: skip
+    assert val["families"] == {"cut_in": 1} and audit["splits"]["val"]["types"]["non-interactive"][
+        "families"
+    ] == {"unknown": 1}
 
 
 def test_format_audit_card(audit):
@@ -73,4 +80,6 @@ def test_format_audit_card(audit):
     assert "TTC rule at τ = 3.25 s (chosen on val)" in text
     assert "| collision | test | 1 | 100.0 | 100.0 |" in text
     assert "| collision | test | 1 | 0.0 | 0.0 | 1 / 1 / 1 | 0.0 | 50.0 |" in text
-    assert "| collision | test | braking_leader 1 |" in text and "| non-interactive | test | unknown 1 |" in text
+    assert (
+        "| collision | test | braking_leader 1 |" in text and "| non-interactive | test | unknown 1 |" in text
+    )

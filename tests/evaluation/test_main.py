@@ -15,9 +15,18 @@ def checkpoint(tmp_path):
     data = make_dummy_dataset(tmp_path / "data", num_frames=24)
     cfg = RiskWorldConfig.tiny(use_world_features=False)
     torch.manual_seed(0)
-    path = save_checkpoint(tmp_path / "ckpt.pt", model=make_riskworld(cfg), optimizer=None, config=cfg, epoch=0,
-                           step=0, best_metric=None, threshold=0.5, data_hash=dataset_hash(data),
-                           extra={"args": {"features": "none"}})  # fmt: skip
+    path = save_checkpoint(
+        tmp_path / "ckpt.pt",
+        model=make_riskworld(cfg),
+        optimizer=None,
+        config=cfg,
+        epoch=0,
+        step=0,
+        best_metric=None,
+        threshold=0.5,
+        data_hash=dataset_hash(data),
+        extra={"args": {"features": "none"}},
+    )
     return path, data
 
 
@@ -25,14 +34,20 @@ def test_cli_writes_predictions_metrics_and_table(checkpoint, tmp_path, capsys):
     path, data = checkpoint
     out = tmp_path / "out"
     # test_novel has no clip in this dataset: it is skipped.
-    assert main(["--checkpoint", str(path), "--data", str(data), "--out", str(out), "--baselines", "range10"]) == 0
+    assert (
+        main(["--checkpoint", str(path), "--data", str(data), "--out", str(out), "--baselines", "range10"])
+        == 0
+    )
     table = capsys.readouterr().out
     assert "### test\n" in table and "test_novel" not in table
     assert "| RiskWorld |" in table and "| Range (10m) |" in table
     metrics = json.loads((out / "metrics.json").read_text())["splits"]
     assert list(metrics) == ["test"] and set(metrics["test"]) == {"RiskWorld", "Range (10m)"}
     assert json.loads((out / "test" / "metrics.json").read_text()) == metrics["test"]
-    assert set(keys.SCENARIO_TYPES) <= set(metrics["test"]["RiskWorld"]) and "f1" in metrics["test"]["RiskWorld"]["all"]
+    assert (
+        set(keys.SCENARIO_TYPES) <= set(metrics["test"]["RiskWorld"])
+        and "f1" in metrics["test"]["RiskWorld"]["all"]
+    )
     for scenario_type in keys.SCENARIO_TYPES:
         predictions = json.loads((out / "test" / "RiskWorld" / f"{scenario_type}.json").read_text())
         assert len(predictions) == 1
@@ -45,8 +60,24 @@ def test_cli_writes_predictions_metrics_and_table(checkpoint, tmp_path, capsys):
 def test_cli_reports_each_split_and_fitted_baselines_with_their_parameters(checkpoint, tmp_path, capsys):
     path, data = checkpoint
     out = tmp_path / "out"
-    assert main(["--checkpoint", str(path), "--data", str(data), "--split", "val", "test", "--out", str(out),
-                 "--baselines", "ttc"]) == 0  # fmt: skip
+    assert (
+        main(
+            [
+                "--checkpoint",
+                str(path),
+                "--data",
+                str(data),
+                "--split",
+                "val",
+                "test",
+                "--out",
+                str(out),
+                "--baselines",
+                "ttc",
+            ]
+        )
+        == 0
+    )
     table = capsys.readouterr().out
     assert "### val\n" in table and "### test\n" in table and "- TTC rule: tau = " in table
     metrics = json.loads((out / "metrics.json").read_text())["splits"]
@@ -58,7 +89,9 @@ def test_cli_reports_each_split_and_fitted_baselines_with_their_parameters(check
 def test_cli_errors_are_one_line(checkpoint, capsys):
     path, data = checkpoint
     with pytest.raises(SystemExit) as exited:  # as `python -m torchrl_riskworld.evaluation` runs it
-        run_main(main, ["--checkpoint", str(path), "--data", str(data), "--split", "test_novel"], prog="evaluation")
+        run_main(
+            main, ["--checkpoint", str(path), "--data", str(data), "--split", "test_novel"], prog="evaluation"
+        )
     err = capsys.readouterr().err
     assert exited.value.code == 2 and err.count("\n") == 1
     assert err.startswith("evaluation: error: ") and "no clip in the splits ['test_novel']" in err
@@ -86,8 +119,18 @@ def test_an_earlier_evaluation_is_not_replaced_without_force(checkpoint, tmp_pat
     out = tmp_path / "out"
     out.mkdir()
     (out / "metrics.json").write_text('{"earlier": true}')
-    argv = ["--checkpoint", str(tmp_path / "missing.pt"), "--data", str(data), "--out", str(out), "--baselines"]
-    with pytest.raises(FileExistsError, match=r"--out .*out is not empty: pass --force"):  # before the checkpoint
+    argv = [
+        "--checkpoint",
+        str(tmp_path / "missing.pt"),
+        "--data",
+        str(data),
+        "--out",
+        str(out),
+        "--baselines",
+    ]
+    with pytest.raises(
+        FileExistsError, match=r"--out .*out is not empty: pass --force"
+    ):  # before the checkpoint
         main(argv)
     assert (out / "metrics.json").read_text() == '{"earlier": true}'
     argv[1] = str(path)
@@ -118,8 +161,12 @@ def test_compile_gives_the_eager_scores(checkpoint, tmp_path, monkeypatch):
     main([*common, "--out", str(tmp_path / "compiled"), "--compile"])
     assert compiled == [{"fullgraph": True}]
     for scenario_type in keys.SCENARIO_TYPES:
-        eager, other = (json.loads((tmp_path / run / "test" / "RiskWorld" / "scores" / f"{scenario_type}.json")
-                                   .read_text()) for run in ("eager", "compiled"))  # fmt: skip
+        eager, other = (
+            json.loads(
+                (tmp_path / run / "test" / "RiskWorld" / "scores" / f"{scenario_type}.json").read_text()
+            )
+            for run in ("eager", "compiled")
+        )
         assert eager.keys() == other.keys()
         for scenario, frames in eager.items():
             for frame, actors in frames.items():

@@ -1,4 +1,5 @@
-"""RiskBench metrics: the published DSA / RRL numbers, a naive re-implementation, closed forms, CLI, errors."""
+"""RiskBench metrics: the published DSA / RRL numbers, a naive re-implementation, closed forms, CLI,
+errors."""
 
 import json
 import math
@@ -601,20 +602,26 @@ def test_scenario_without_behaviour_window_is_named(tiny_benchmark):
 def test_only_json_booleans_are_flags(tiny_benchmark, flag):
     preds, meta = tiny_benchmark
     (preds / "interactive.json").write_text('{"b_1_W_low_": {"1": {"5": true, "6": ' + flag + "}}}")
-    with pytest.raises(ValueError, match=r"scenario 'b_1_W_low_', frame '1', actor '6': the flag .* is not a JSON "
-                                         r"boolean"):  # fmt: skip
+    with pytest.raises(
+        ValueError,
+        match=r"scenario 'b_1_W_low_', frame '1', actor '6': the flag .* is not a JSON "
+        r"boolean",
+    ):
         evaluate_directory(preds, meta)
     with pytest.raises(ValueError, match="not a JSON boolean"):  # in memory as well
         evaluate_type({"b_1_W_low_": {"1": {"5": 0.01}}}, "interactive", meta)
 
 
-@pytest.mark.parametrize("frames, match", [
-    ('"1": {"5": true}, "0001": {"5": false}', r"lists frame 1 twice \(as '1' and '0001'\)"),
-    ('"1": {"5": true}, "1": {"5": false}', r"lists frame 1 twice \(as '1' and '1'\)"),
-    ('"1": {"5": true, "05": false}', r"frame '1' lists actor 5 twice \(as '5' and '05'\)"),
-    ('"1.0": {"5": true}', r"frame key '1.0' that is not a non-negative decimal integer"),
-    ('"-1": {"5": true}', r"frame key '-1'"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "frames, match",
+    [
+        ('"1": {"5": true}, "0001": {"5": false}', r"lists frame 1 twice \(as '1' and '0001'\)"),
+        ('"1": {"5": true}, "1": {"5": false}', r"lists frame 1 twice \(as '1' and '1'\)"),
+        ('"1": {"5": true, "05": false}', r"frame '1' lists actor 5 twice \(as '5' and '05'\)"),
+        ('"1.0": {"5": true}', r"frame key '1.0' that is not a non-negative decimal integer"),
+        ('"-1": {"5": true}', r"frame key '-1'"),
+    ],
+)
 def test_a_key_given_twice_is_an_error_not_the_later_one_winning(tiny_benchmark, frames, match):
     preds, meta = tiny_benchmark
     (preds / "interactive.json").write_text('{"b_1_W_low_": {' + frames + "}}")
@@ -647,8 +654,11 @@ def dataset_predictions(tmp_path):
     data = make_dummy_dataset(tmp_path / "data", num_frames=6)
     preds = tmp_path / "preds"
     for scenario_type, clips in clip_spans(data).items():
-        tests = {name: {str(t): {} for t in range(span.first, span.last + 1)}
-                 for name, span in clips.items() if span.split == "test"}  # fmt: skip
+        tests = {
+            name: {str(t): {} for t in range(span.first, span.last + 1)}
+            for name, span in clips.items()
+            if span.split == "test"
+        }
         write_json(preds / f"{scenario_type}.json", tests)
     return data, preds
 
@@ -662,7 +672,11 @@ def _metrics(argv, capsys) -> tuple[dict, str]:
 def test_data_checks_a_complete_prediction_set_quietly(dataset_predictions, capsys):
     data, preds = dataset_predictions
     results, err = _metrics(["--predictions", str(preds), "--data", str(data)], capsys)  # --metadata: --data
-    assert err == "" and results["coverage"] == {"splits": ["test"], "missing_scenarios": {}, "missing_frames": {}}
+    assert err == "" and results["coverage"] == {
+        "splits": ["test"],
+        "missing_scenarios": {},
+        "missing_frames": {},
+    }
     without, _ = _metrics(["--predictions", str(preds), "--metadata", str(data)], capsys)
     assert "coverage" not in without and without["all"] == results["all"]
 
@@ -675,8 +689,11 @@ def test_data_refuses_frames_past_a_clips_end(dataset_predictions):
     predictions[name]["7"] = {}  # the clip ends at frame 6
     write_json(path, predictions)
     main(["--predictions", str(preds), "--metadata", str(data)])  # RiskBench's rules alone count it
-    with pytest.raises(ValueError, match=rf"interactive scenario '{name}': frame 7 is outside its clip's frames "
-                                         r"\[1, 6\]"):  # fmt: skip
+    with pytest.raises(
+        ValueError,
+        match=rf"interactive scenario '{name}': frame 7 is outside its clip's frames "
+        r"\[1, 6\]",
+    ):
         main(["--predictions", str(preds), "--data", str(data)])
 
 
@@ -693,8 +710,11 @@ def test_data_reports_missing_frames_and_scenarios(dataset_predictions, capsys):
     assert results["coverage"]["missing_frames"] == {"interactive": {name: 2}}
     assert "collision: 1 scenario(s) of test not predicted" in err and "interactive: 2 frame(s)" in err
     # predictions of the test split checked against val: the test scenarios are no val clips
-    with pytest.raises(ValueError, match=r"is a clip of type interactive in split test: not among the interactive "
-                                         r"clips of the splits \['val'\]"):  # fmt: skip
+    with pytest.raises(
+        ValueError,
+        match=r"is a clip of type interactive in split test: not among the interactive "
+        r"clips of the splits \['val'\]",
+    ):
         main(["--predictions", str(preds), "--data", str(data), "--split", "val"])
 
 

@@ -26,9 +26,12 @@ def random_scores(generator):
                 window = None if scenario_type == "collision" else (2, 4)
                 truth[scenario_type][name] = ScenarioTruth("7", 7, window, 4)
             scores[scenario_type][name] = {
-                frame: {actor: float(torch.rand((), generator=generator)) for actor in ("7", "8", "9")[: 1 + frame % 3]}
+                frame: {
+                    actor: float(torch.rand((), generator=generator))
+                    for actor in ("7", "8", "9")[: 1 + frame % 3]
+                }
                 for frame in range(1, 7)
-            }  # fmt: skip
+            }
     return scores, truth
 
 
@@ -39,7 +42,9 @@ def test_threshold_sweep_equals_the_metrics_of_thresholded_predictions():
     for i, eta in enumerate(grid):
         totals = [0, 0, 0]
         for scenario_type in keys.SCENARIO_TYPES:
-            m = evaluate_type(threshold_predictions(scores[scenario_type], eta), scenario_type, truth[scenario_type])
+            m = evaluate_type(
+                threshold_predictions(scores[scenario_type], eta), scenario_type, truth[scenario_type]
+            )
             assert sweep["f1"][scenario_type][i] == pytest.approx(m["f1"])
             totals = [totals[0] + m["TP"], totals[1] + m["FP"], totals[2] + m["FN"]]
             if scenario_type == "non-interactive":

@@ -35,9 +35,17 @@ def test_every_frame_once(tmp_path, model):
     dataset = _load(make_dummy_dataset(tmp_path))
     scores = predict_clips(model, dataset, batch_size=7)
     assert set(scores) == set(keys.SCENARIO_TYPES)
-    seen = {(name, frame) for scenarios in scores.values() for name, frames in scenarios.items() for frame in frames}
-    expected = {(a.name, f) for a, T in zip(dataset.annotations, dataset.clip_lengths.tolist(), strict=True)
-                for f in range(1, T + 1)}  # fmt: skip
+    seen = {
+        (name, frame)
+        for scenarios in scores.values()
+        for name, frames in scenarios.items()
+        for frame in frames
+    }
+    expected = {
+        (a.name, f)
+        for a, T in zip(dataset.annotations, dataset.clip_lengths.tolist(), strict=True)
+        for f in range(1, T + 1)
+    }
     assert seen == expected
     values = [s for sc in scores.values() for fr in sc.values() for a in fr.values() for s in a.values()]
     assert values and all(0.0 <= v <= 1.0 for v in values)
@@ -52,18 +60,28 @@ def test_causality_future_corruption_changes_nothing_up_to_t(tmp_path, model):
         if name != target:
             return
         g = torch.Generator().manual_seed(123)
-        for key in (keys.CLIP_ACTOR_XY, keys.CLIP_ACTOR_VELOCITY, keys.CLIP_EGO_XY, keys.CLIP_EGO_SPEED,
-                    keys.CLIP_EGO_HEADING):  # fmt: skip
+        for key in (
+            keys.CLIP_ACTOR_XY,
+            keys.CLIP_ACTOR_VELOCITY,
+            keys.CLIP_EGO_XY,
+            keys.CLIP_EGO_SPEED,
+            keys.CLIP_EGO_HEADING,
+        ):
             value = clip.get(key)
             value[t + 1 :] = torch.randn(value[t + 1 :].shape, generator=g) * 30
 
     clean = predict_clips(model, _load(make_dummy_dataset(tmp_path / "clean")), batch_size=16)
-    changed = predict_clips(model, _load(make_dummy_dataset(tmp_path / "changed", corrupt=corrupt)), batch_size=16)
+    changed = predict_clips(
+        model, _load(make_dummy_dataset(tmp_path / "changed", corrupt=corrupt)), batch_size=16
+    )
     for scenario_type, scenarios in clean.items():
         for name, frames in scenarios.items():
             for frame, actors in frames.items():
                 if name != target or frame <= t + 1:
-                    assert changed[scenario_type][name][frame] == pytest.approx(actors, abs=1e-6), (name, frame)
+                    assert changed[scenario_type][name][frame] == pytest.approx(actors, abs=1e-6), (
+                        name,
+                        frame,
+                    )
     # The corruption is real: some later frame of the clip changes.
     later = [f for f in clean["interactive"][target] if f > t + 1]
     assert any(clean["interactive"][target][f] != changed["interactive"][target][f] for f in later)
@@ -124,7 +142,10 @@ def test_non_finite_model_output_raises(tmp_path):
     dataset = _load(make_dummy_dataset(tmp_path))
     with pytest.raises(NonFiniteScoreError, match=r"non-finite risk logits at \['dummy-\d+_\w+ frame \d+'"):
         predict_clips(broken, dataset, batch_size=16)
-    with pytest.raises(NonFiniteScoreError, match=r"score nan at \['interactive', 'clip', 3, '7'\] is not finite"):
+    with pytest.raises(
+        NonFiniteScoreError, match=r"score nan at \['interactive', 'clip', 3, '7'\] is not finite"
+    ):
         threshold_predictions({"interactive": {"clip": {3: {"7": math.nan}}}}, 0.5)
     assert threshold_predictions({"interactive": {"clip": {3: {"7": 0.6}}}}, 0.5) == {
-        "interactive": {"clip": {3: {"7": True}}}}
+        "interactive": {"clip": {3: {"7": True}}}
+    }

@@ -95,6 +95,8 @@ def test_probe_without_ego_motion_ignores_the_ego(dataset):
     assert probe.name == "Present-frame probe (no ego motion)"
     clip, annotation = spying(dataset)[0]("test")[0]
     before = probe.scores(clip, annotation)
-    braking = clip.clone()  # the ego brakes harder: its speed enters the relative velocities, its acceleration nothing
+    braking = (
+        clip.clone()
+    )  # the ego brakes harder: its speed enters the relative velocities, its acceleration nothing
     braking.set(keys.CLIP_EGO_ACCELERATION, braking.get(keys.CLIP_EGO_ACCELERATION) - 5.0)
     torch.testing.assert_close(probe.scores(braking, annotation), before)

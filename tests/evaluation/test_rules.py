@@ -1,4 +1,5 @@
-"""The TTC rule and the future-aware reference: closed-form flags, exact shortcuts, parameters chosen on val."""
+"""The TTC rule and the future-aware reference: closed-form flags, exact shortcuts, parameters chosen on
+val."""
 
 import math
 
@@ -43,7 +44,8 @@ def test_ttc_rule_latches_the_nearest_in_lane_obstacle_until_the_ego_has_passed_
     clip = hand_clip(ego_x, [static(55.0, 0.0, T), static(55.0, 8.0, T)], ego_y=ego_y)
     clip.set(keys.CLIP_ACTOR_CATEGORY, torch.full((T, 2), keys.OBJECT_CATEGORIES.index("obstacle")))
     flags = TTCRule(tau=1.0).flags(clip)  # τ small: only the latch flags
-    # TTC (51 - x) / 10 falls below 4 s once the ego is 12 m along (frame 24); passed beyond x = 59 (frame 118).
+    # TTC (51 - x) / 10 falls below 4 s once the ego is 12 m along (frame 24); passed beyond x = 59 (frame
+    # 118).
     assert not flags[:20].any() and flags[30:110, 0].all() and not flags[125:].any()
     assert not flags[:, 1].any()  # parked off the lane
 
@@ -96,7 +98,8 @@ def test_box_gaps_within_is_exact_up_to_its_bound():
 
 def test_future_reference_flags_an_actor_whose_logged_future_comes_close():
     T = 60
-    # Standing 15 m ahead until frame 20, then towards the standing ego at 10 m/s: gap 11 - 0.5 (f - 20) <= 1 m
+    # Standing 15 m ahead until frame 20, then towards the standing ego at 10 m/s: gap 11 - 0.5 (f - 20) <= 1
+    # m
     # from frame 40 on. A car in the next lane stays 2 m away.
     x = [15.0] * 20 + [15.0 - 0.5 * (f - 20) for f in range(20, T)]
     approaching = (torch.tensor([[v, 0.0] for v in x]), torch.zeros(T, 2), torch.ones(T, dtype=torch.bool))

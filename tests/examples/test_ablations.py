@@ -28,7 +28,9 @@ def test_every_variant_gets_the_same_settings_and_its_own_ablation():
     configs = {}
     for name in args.variants:
         options = script.train_args(args, name)
-        assert options.ablation == name and options.out == str(Path("O") / name / "train") and options.seed == 7
+        assert (
+            options.ablation == name and options.out == str(Path("O") / name / "train") and options.seed == 7
+        )
         configs[name] = script.effective_config(make_config(options))
         assert configs[name].epochs == 3
     assert configs["deterministic_gru"] == configs["full"].replace(rollout="gru")
@@ -43,15 +45,33 @@ def test_trains_evaluates_skips_duplicates_and_resumes(tmp_path, monkeypatch):
     script = load_script()
     data = make_dummy_dataset(tmp_path / "data", num_frames=24)
     out = tmp_path / "abl"
-    argv = ["--data", str(data), "--out", str(out), "--epochs", "1", "--steps-per-epoch", "2", "--batch-size", "4",
-            "--variants", "no_world_features", "full", "deterministic_gru", "--no-progress"]  # fmt: skip  # full not first
+    argv = [
+        "--data",
+        str(data),
+        "--out",
+        str(out),
+        "--epochs",
+        "1",
+        "--steps-per-epoch",
+        "2",
+        "--batch-size",
+        "4",
+        # full not first
+        "--variants",
+        "no_world_features",
+        "full",
+        "deterministic_gru",
+        "--no-progress",
+    ]
     summary_path = script.main(argv)
     summary = json.loads(summary_path.read_text())
     assert set(summary["variants"]) == {"full", "deterministic_gru"}
     assert "RiskWorld" in summary["skipped"]["no_world_features"]
     for name, metrics in summary["variants"].items():
         assert 0.0 <= metrics["all"]["f1"] <= 1.0 and "FA" in metrics["non-interactive"]
-        assert load_checkpoint(out / name / "train" / "best.pt")["config"]["rollout"] == ABLATIONS[name].get("rollout", "rssm")
+        assert load_checkpoint(out / name / "train" / "best.pt")["config"]["rollout"] == ABLATIONS[name].get(
+            "rollout", "rssm"
+        )
         assert (out / name / "eval" / "metrics.json").is_file()
     table = (out / "table3.md").read_text().splitlines()
     assert table[0] == "| Variant | I | C | O | N (FA) | All |" and table[-1].startswith("| RiskWorld | ")

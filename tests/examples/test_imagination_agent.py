@@ -37,7 +37,9 @@ def test_help_lists_every_option(capsys):
         script.parse_args(["--help"])
     assert exit_info.value.code == 0
     text = capsys.readouterr().out
-    assert all(f"--{name}" in text for name in ("checkpoint", "risk-weight", "plan-steps", "scenarios", "episodes"))
+    assert all(
+        f"--{name}" in text for name in ("checkpoint", "risk-weight", "plan-steps", "scenarios", "episodes")
+    )
 
 
 def test_bad_arguments_are_refused(tmp_path, capsys):
@@ -54,9 +56,27 @@ def test_agent_trains_plans_and_drives_against_idm(tmp_path):
     script = load_script()
     data = make_dummy_dataset(tmp_path / "data", num_frames=24)
     out = tmp_path / "run"
-    results = script.main(["--data", str(data), "--out", str(out), "--epochs", "1", "--train-steps", "2",
-                           "--batch-size", "4", "--scenarios", "collision", "--episodes", "1", "--max-steps", "12",
-                           "--no-progress"])  # fmt: skip
+    results = script.main(
+        [
+            "--data",
+            str(data),
+            "--out",
+            str(out),
+            "--epochs",
+            "1",
+            "--train-steps",
+            "2",
+            "--batch-size",
+            "4",
+            "--scenarios",
+            "collision",
+            "--episodes",
+            "1",
+            "--max-steps",
+            "12",
+            "--no-progress",
+        ]
+    )
     assert (out / "model" / "best.pt").is_file()
     assert json.loads((out / "results.json").read_text()) == json.loads(json.dumps(results))
     idm, mpc = (results["policies"][p] for p in ("idm", "mpc"))
@@ -69,7 +89,16 @@ def test_agent_trains_plans_and_drives_against_idm(tmp_path):
     assert idm["episodes"]["collision"][0]["seed"] == mpc["episodes"]["collision"][0]["seed"]
     assert results["planning"]["plan_steps"] == 8 and results["planning"]["model"]["action_dim"] == 2
     # a checkpoint without an ego action is refused
-    plain = script.train_riskworld(script.TrainArgs(data=str(data), out=str(tmp_path / "plain"), preset="tiny", epochs=1,
-                                                    steps_per_epoch=1, batch_size=4, progress=False))  # fmt: skip
+    plain = script.train_riskworld(
+        script.TrainArgs(
+            data=str(data),
+            out=str(tmp_path / "plain"),
+            preset="tiny",
+            epochs=1,
+            steps_per_epoch=1,
+            batch_size=4,
+            progress=False,
+        )
+    )
     with pytest.raises(SystemExit, match="reads no ego action"):
         script.main(["--checkpoint", str(plain), "--out", str(tmp_path / "refused"), "--no-progress"])

@@ -25,7 +25,9 @@ def test_help_and_bad_arguments(tmp_path, capsys):
         script.parse_args(["--help"])
     assert exit_info.value.code == 0
     text = capsys.readouterr().out
-    assert all(f"--{name}" in text for name in ("shield-checkpoint", "policy-steps", "candidates", "policies"))
+    assert all(
+        f"--{name}" in text for name in ("shield-checkpoint", "policy-steps", "candidates", "policies")
+    )
     with pytest.raises(SystemExit):
         script.parse_args(["--top-k", "9", "--candidates", "4"])
     with pytest.raises(SystemExit, match="no such dataset"):
@@ -37,10 +39,39 @@ def test_trains_in_imagination_and_drives_every_policy(tmp_path):
     script = load_script()
     data = make_dummy_dataset(tmp_path / "data", num_frames=24)
     out = tmp_path / "run"
-    results = script.main(["--data", str(data), "--out", str(out), "--epochs", "1", "--train-steps", "2",
-                           "--batch-size", "4", "--policy-steps", "2", "--policy-batch", "4", "--hidden-dim", "16",
-                           "--candidates", "4", "--top-k", "2", "--optim-steps", "1", "--scenarios", "collision",
-                           "--episodes", "1", "--max-steps", "8", "--no-progress"])  # fmt: skip
+    results = script.main(
+        [
+            "--data",
+            str(data),
+            "--out",
+            str(out),
+            "--epochs",
+            "1",
+            "--train-steps",
+            "2",
+            "--batch-size",
+            "4",
+            "--policy-steps",
+            "2",
+            "--policy-batch",
+            "4",
+            "--hidden-dim",
+            "16",
+            "--candidates",
+            "4",
+            "--top-k",
+            "2",
+            "--optim-steps",
+            "1",
+            "--scenarios",
+            "collision",
+            "--episodes",
+            "1",
+            "--max-steps",
+            "8",
+            "--no-progress",
+        ]
+    )
     assert (out / "model" / "best.pt").is_file() and (out / "shield_model" / "best.pt").is_file()
     assert (out / "policy.pt").is_file()
     assert json.loads((out / "results.json").read_text()) == json.loads(json.dumps(results))

@@ -24,25 +24,44 @@ def load_script():
 
 
 def metrics(f1, fa):
-    out = {t: {"f1": f1, "precision": f1, "recall": f1, "PIC": 2.0} for t in ("interactive", "collision", "obstacle")}
+    out = {
+        t: {"f1": f1, "precision": f1, "recall": f1, "PIC": 2.0}
+        for t in ("interactive", "collision", "obstacle")
+    }
     return out | {"non-interactive": {"FA": fa}, "all": {"f1": f1}}
 
 
 def test_tables_from_json_and_missing_inputs_named(tmp_path):
     script = load_script()
     (tmp_path / "eval").mkdir()
-    (tmp_path / "eval" / "metrics.json").write_text(json.dumps({"RiskWorld": metrics(0.917, 0.013),
-                                                                "Kalman": metrics(0.311, 0.2)}))  # fmt: skip
+    (tmp_path / "eval" / "metrics.json").write_text(
+        json.dumps({"RiskWorld": metrics(0.917, 0.013), "Kalman": metrics(0.311, 0.2)})
+    )
     (tmp_path / "abl").mkdir()
-    ablations = {"settings": {"epochs": 3, "preset": "tiny"}, "variants": {"full": metrics(0.9, 0.01),
-                 "no_relation_attention": metrics(0.8, 0.05)}, "skipped": {"no_world_features": "same config"}}  # fmt: skip
+    ablations = {
+        "settings": {"epochs": 3, "preset": "tiny"},
+        "variants": {"full": metrics(0.9, 0.01), "no_relation_attention": metrics(0.8, 0.05)},
+        "skipped": {"no_world_features": "same config"},
+    }
     (tmp_path / "abl" / "ablations.json").write_text(json.dumps(ablations))
     out = tmp_path / "results" / "README.md"
-    script.main(["--eval", str(tmp_path / "eval"), "--ablations", str(tmp_path / "abl"), "--analysis",
-                 str(tmp_path / "nowhere"), "--out", str(out)])  # fmt: skip
+    script.main(
+        [
+            "--eval",
+            str(tmp_path / "eval"),
+            "--ablations",
+            str(tmp_path / "abl"),
+            "--analysis",
+            str(tmp_path / "nowhere"),
+            "--out",
+            str(out),
+        ]
+    )
     page = out.read_text()
     assert "| RiskWorld | 91.7 | 91.7 | 2.0 |" in page  # Table 2, from metrics.json
-    assert "91.7 vs Kalman 31.1 (+60.6) | met |" in page and "| Non-interactive FA ≤ 2 % | 1.3 | met |" in page
+    assert (
+        "91.7 vs Kalman 31.1 (+60.6) | met |" in page and "| Non-interactive FA ≤ 2 % | 1.3 | met |" in page
+    )
     assert "| w/o relation attention | 80.0 | 80.0 | 80.0 | 5.0 | 80.0 |" in page  # Table 3
     assert "| w/o world features (same config) |" in page and "epochs=3, preset=tiny" in page
     assert "nowhere/analysis.json` does not exist" in page
@@ -54,8 +73,10 @@ def test_table_2_per_test_split_with_the_chosen_parameters(tmp_path):
     script = load_script()
     (tmp_path / "eval").mkdir()
     ttc = metrics(0.4, 0.1) | {"parameters": {"tau": 2.75, "chosen_on": "val", "val_all_f1": 0.5}}
-    splits = {"test": {"RiskWorld": metrics(0.8, 0.01), "TTC rule": ttc},
-              "test_novel": {"RiskWorld": metrics(0.6, 0.02), "TTC rule": ttc}}  # fmt: skip
+    splits = {
+        "test": {"RiskWorld": metrics(0.8, 0.01), "TTC rule": ttc},
+        "test_novel": {"RiskWorld": metrics(0.6, 0.02), "TTC rule": ttc},
+    }
     (tmp_path / "eval" / "metrics.json").write_text(json.dumps({"splits": splits}))
     out = tmp_path / "README.md"
     script.main(["--eval", str(tmp_path / "eval"), "--out", str(out)])
@@ -69,26 +90,65 @@ def test_calibration_decision_space_and_planning_sections(tmp_path):
     script = load_script()
     (tmp_path / "eval").mkdir()
     (tmp_path / "eval" / "metrics.json").write_text(json.dumps({"RiskWorld": metrics(0.9, 0.01)}))
-    group = {"candidates": 100, "positives": 7, "before": {"ece": 0.25, "brier": 0.125},
-             "after": {"ece": 0.0625, "brier": 0.1}}  # fmt: skip
-    spread = {"candidates": 100, "wrong": 9, "auroc_spread": 0.75, "auroc_margin": 0.875, "spread_wrong": 0.05,
-              "spread_right": 0.0125}  # fmt: skip
-    calibration = {"split": "test", "temperature_fit": {"split": "val"}, "figures": {"reliability": "reliability.png"},
-                   "calibration": {"num_bins": 15, "temperature": 1.25, "groups": {"all": group}},
-                   "uncertainty": {"num_samples": 8, "threshold": 0.9, "groups": {"all": spread}}}  # fmt: skip
+    group = {
+        "candidates": 100,
+        "positives": 7,
+        "before": {"ece": 0.25, "brier": 0.125},
+        "after": {"ece": 0.0625, "brier": 0.1},
+    }
+    spread = {
+        "candidates": 100,
+        "wrong": 9,
+        "auroc_spread": 0.75,
+        "auroc_margin": 0.875,
+        "spread_wrong": 0.05,
+        "spread_right": 0.0125,
+    }
+    calibration = {
+        "split": "test",
+        "temperature_fit": {"split": "val"},
+        "figures": {"reliability": "reliability.png"},
+        "calibration": {"num_bins": 15, "temperature": 1.25, "groups": {"all": group}},
+        "uncertainty": {"num_samples": 8, "threshold": 0.9, "groups": {"all": spread}},
+    }
     (tmp_path / "calib").mkdir()
     (tmp_path / "calib" / "calibration.json").write_text(json.dumps(calibration))
     (tmp_path / "calib" / "reliability.png").write_bytes(b"png")
-    decision = {"points": 1500, "sources": 750, "non_risk": 750, "split": "test", "silhouette_tsne": 0.5,
-                "silhouette_state": 0.375, "figure": "decision_space.png"}  # fmt: skip
+    decision = {
+        "points": 1500,
+        "sources": 750,
+        "non_risk": 750,
+        "split": "test",
+        "silhouette_tsne": 0.5,
+        "silhouette_state": 0.375,
+        "figure": "decision_space.png",
+    }
     (tmp_path / "dec").mkdir()
     (tmp_path / "dec" / "decision_space.json").write_text(json.dumps(decision))
-    row = {"label": "Full observation", "interactive": {"IR": 0.0, "CR": 0.0}, "obstacle": {"IR": 0.0, "CR": 0.0}}
+    row = {
+        "label": "Full observation",
+        "interactive": {"IR": 0.0, "CR": 0.0},
+        "obstacle": {"IR": 0.0, "CR": 0.0},
+    }
     (tmp_path / "plan").mkdir()
-    (tmp_path / "plan" / "planning.json").write_text(json.dumps({"settings": {"scenarios": 20}, "summary": {"full": row}}))
+    (tmp_path / "plan" / "planning.json").write_text(
+        json.dumps({"settings": {"scenarios": 20}, "summary": {"full": row}})
+    )
     out = tmp_path / "results" / "README.md"
-    script.main(["--eval", str(tmp_path / "eval"), "--calibration", str(tmp_path / "calib"), "--decision-space",
-                 str(tmp_path / "dec"), "--planning", str(tmp_path / "plan"), "--out", str(out)])  # fmt: skip
+    script.main(
+        [
+            "--eval",
+            str(tmp_path / "eval"),
+            "--calibration",
+            str(tmp_path / "calib"),
+            "--decision-space",
+            str(tmp_path / "dec"),
+            "--planning",
+            str(tmp_path / "plan"),
+            "--out",
+            str(out),
+        ]
+    )
     page = out.read_text()
     assert "| all | 100 | 7 | 0.250 | 0.062 | 0.125 | 0.100 |" in page and "ECE (T = 1.25)" in page
     assert "| all | 100 | 9 | 0.750 | 0.875 | 0.050 | 0.013 |" in page
@@ -104,13 +164,24 @@ def test_page_with_the_analysis_and_its_figures(tmp_path):
     data = make_dummy_dataset(tmp_path / "data", num_frames=20)
     cfg = RiskWorldConfig.tiny(use_world_features=False)
     torch.manual_seed(0)
-    checkpoint = save_checkpoint(tmp_path / "ckpt.pt", model=make_riskworld(cfg), optimizer=None, config=cfg, epoch=0,
-                                 step=0, best_metric=None, threshold=0.5, data_hash=dataset_hash(data),
-                                 extra={"args": {"features": "none"}})  # fmt: skip
+    checkpoint = save_checkpoint(
+        tmp_path / "ckpt.pt",
+        model=make_riskworld(cfg),
+        optimizer=None,
+        config=cfg,
+        epoch=0,
+        step=0,
+        best_metric=None,
+        threshold=0.5,
+        data_hash=dataset_hash(data),
+        extra={"args": {"features": "none"}},
+    )
     evaluate(checkpoint, data, split="test", out=tmp_path / "eval", baselines=("range5", "range10", "kalman"))
     result = analysis.analyse(checkpoint, data, out=tmp_path / "analysis", batch_size=64)
     out = tmp_path / "results" / "README.md"
-    script.main(["--eval", str(tmp_path / "eval"), "--analysis", str(tmp_path / "analysis"), "--out", str(out)])
+    script.main(
+        ["--eval", str(tmp_path / "eval"), "--analysis", str(tmp_path / "analysis"), "--out", str(out)]
+    )
     page = out.read_text()
     for name in ("brier", "separation", "distance", "threshold"):
         assert f"](figures/{name}.png)" in page and (out.parent / "figures" / f"{name}.png").is_file()

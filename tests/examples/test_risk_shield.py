@@ -31,8 +31,15 @@ def test_the_shield_brakes_for_urgent_objects_ahead_and_keeps_the_lane_for_other
     state[:, 0, 0], state[:, 1, 0] = 10.0, -6.0  # object 0 ahead, object 1 behind [m]
     flag = torch.tensor([[True, False], [False, True], [True, True], [True, False], [False, False]])
     ttr = torch.tensor([[1.0, 1.0], [1.0, 1.0], [math.inf, 0.5], [2.0, 0.1], [0.1, 0.1]])
-    td = TensorDict({"action": torch.full((5,), FOLLOW), keys.MONITOR_FLAG: flag, keys.MONITOR_TTR: ttr,
-                     keys.OBJECT_STATE: state}, batch_size=[5])  # fmt: skip
+    td = TensorDict(
+        {
+            "action": torch.full((5,), FOLLOW),
+            keys.MONITOR_FLAG: flag,
+            keys.MONITOR_TTR: ttr,
+            keys.OBJECT_STATE: state,
+        },
+        batch_size=[5],
+    )
     assert shield(td).get("action").tolist() == [BRAKE, KEEP_LANE, KEEP_LANE, FOLLOW, FOLLOW]
 
 

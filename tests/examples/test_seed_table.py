@@ -45,7 +45,8 @@ def test_mean_and_interval_over_seeds(tmp_path, capsys):
     assert script.main(["--row", "RiskWorld", "RiskWorld", *files, "--out", str(out), "--force"]) == 0
     capsys.readouterr()
     assert "RiskWorld" not in numbers["test_novel"]  # two seeds have no test_novel: the row is left out there
-    # One-split files of test_novel evaluations (examples/ablations.py --split test_novel) are read with --as-split.
+    # One-split files of test_novel evaluations (examples/ablations.py --split test_novel) are read with
+    # --as-split.
     assert (
         script.main(
             ["--row", "R", "RiskWorld", *files[1:], "--split", "test_novel", "--as-split", "test_novel"]

@@ -62,7 +62,9 @@ def test_analysis_per_type_and_after_temperature():
     prob, label = _synthetic(20_000)
     logit = 4 * torch.logit(prob.clamp(1e-6, 1 - 1e-6))  # over-confident
     type_index = torch.arange(len(prob)) % 2  # interactive, collision
-    out = calibration_analysis(logit, label, type_index, temperature=fit_temperature(logit, label), num_bins=10)
+    out = calibration_analysis(
+        logit, label, type_index, temperature=fit_temperature(logit, label), num_bins=10
+    )
     assert set(out["groups"]) == {"all", "interactive", "collision"}
     everything = out["groups"]["all"]
     assert everything["candidates"] == 20_000 and everything["positives"] == int(label.sum())
@@ -74,8 +76,18 @@ def test_analysis_per_type_and_after_temperature():
 
 def test_temperature_is_stored_in_the_checkpoint(tmp_path):
     cfg = RiskWorldConfig.tiny()
-    path = save_checkpoint(tmp_path / "best.pt", model=make_riskworld(cfg), optimizer=None, config=cfg, epoch=1,
-                           step=3, best_metric=0.5, threshold=0.4, data_hash="abc", extra={"val": {"f1": 0.5}})  # fmt: skip
+    path = save_checkpoint(
+        tmp_path / "best.pt",
+        model=make_riskworld(cfg),
+        optimizer=None,
+        config=cfg,
+        epoch=1,
+        step=3,
+        best_metric=0.5,
+        threshold=0.4,
+        data_hash="abc",
+        extra={"val": {"f1": 0.5}},
+    )
     assert checkpoint_temperature(path) == 1.0
     before = load_checkpoint(path)
     store_temperature(path, 1.7, {"split": "val"})
@@ -96,8 +108,25 @@ def test_cli_on_a_trained_checkpoint(rendered_dataset, trained_checkpoint, tmp_p
 
     checkpoint = shutil.copy(trained_checkpoint, tmp_path / "best.pt")  # the shared checkpoint stays as it is
     out = tmp_path / "calibration"
-    assert calibration.main(["--checkpoint", str(checkpoint), "--data", str(rendered_dataset), "--out", str(out),
-                             "--write-temperature", "--num-samples", "2", "--bins", "5", "--no-progress"]) == 0  # fmt: skip
+    assert (
+        calibration.main(
+            [
+                "--checkpoint",
+                str(checkpoint),
+                "--data",
+                str(rendered_dataset),
+                "--out",
+                str(out),
+                "--write-temperature",
+                "--num-samples",
+                "2",
+                "--bins",
+                "5",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     printed = capsys.readouterr().out
     assert "ECE (T = 1)" in printed and "AUROC (spread)" in printed and "stored in the checkpoint" in printed
     results = json.loads((out / "calibration.json").read_text())

@@ -29,8 +29,12 @@ def test_separated_groups_have_a_high_silhouette_and_mixed_ones_do_not():
     g = torch.Generator().manual_seed(0)
     source = torch.arange(200) % 2 == 0
     separated = torch.randn(200, 16, generator=g) + 6.0 * source.unsqueeze(-1)
-    collected = {"state": separated, "source": source, "score": torch.rand(200, generator=g),
-                 "type_index": torch.zeros(200, dtype=torch.int64)}  # fmt: skip
+    collected = {
+        "state": separated,
+        "source": source,
+        "score": torch.rand(200, generator=g),
+        "type_index": torch.zeros(200, dtype=torch.int64),
+    }
     out = decision_space_analysis(collected, num_points=120, perplexity=20)
     assert (out["points"], out["sources"], out["non_risk"]) == (120, 60, 60)
     assert out["available"] == {"sources": 100, "non_risk": 100}
@@ -52,8 +56,22 @@ def test_states_of_a_trained_model_and_the_cli(rendered_dataset, trained_checkpo
     assert collected["state"].shape == (len(collected["source"]), cfg.belief_dim)
     assert int((~collected["source"]).sum()) <= dataset.num_frames  # at most one hard non-risk per window
     out = tmp_path / "space"
-    assert decision_space.main(["--checkpoint", str(trained_checkpoint), "--data", str(rendered_dataset),
-                                "--points", "60", "--out", str(out), "--no-progress"]) == 0  # fmt: skip
+    assert (
+        decision_space.main(
+            [
+                "--checkpoint",
+                str(trained_checkpoint),
+                "--data",
+                str(rendered_dataset),
+                "--points",
+                "60",
+                "--out",
+                str(out),
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     results = json.loads((out / "decision_space.json").read_text())
     assert (out / "decision_space.png").is_file() and results["points"] == 60
     assert -1.0 <= results["silhouette_tsne"] <= 1.0

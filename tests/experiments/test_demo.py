@@ -8,8 +8,19 @@ from torchrl_riskworld.experiments.demo import main
 
 @pytest.mark.slow
 def test_demo_end_to_end(tmp_path, capsys):
-    argv = ["--out", str(tmp_path), "--clips-per-type", "5", "--workers", "2", "--epochs", "1",
-            "--steps-per-epoch", "3", "--no-progress"]  # fmt: skip
+    argv = [
+        "--out",
+        str(tmp_path),
+        "--clips-per-type",
+        "5",
+        "--workers",
+        "2",
+        "--epochs",
+        "1",
+        "--steps-per-epoch",
+        "3",
+        "--no-progress",
+    ]
     assert main(argv) == 0
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     assert {"RiskWorld", "Random", "Range (5m)", "Range (10m)", "Kalman"} <= set(metrics)

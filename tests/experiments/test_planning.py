@@ -38,18 +38,23 @@ def braking_scene(script):
 
     lane = ("0", "1", 0)
     script.ego = script.vehicle(lane, 100.0, 25.0, target_speed=25.0, lane_change=False)
-    script.risk.append(braking_leader(script, lane, 100.0 + LEADER_GAP, 25.0, target_speed=0.0, deceleration=6.0,
-                                      trigger=10))  # fmt: skip
+    script.risk.append(
+        braking_leader(script, lane, 100.0 + LEADER_GAP, 25.0, target_speed=0.0, deceleration=6.0, trigger=10)
+    )
     script.vehicle(("0", "1", 1), 104.0, 25.0, lane_change=False)
 
 
-BRAKING = PlanningScenario("braking", "interactive", TWO_LANES, scene_seed=0, place=braking_scene, num_frames=120)
+BRAKING = PlanningScenario(
+    "braking", "interactive", TWO_LANES, scene_seed=0, place=braking_scene, num_frames=120
+)
 
 
 @pytest.fixture(scope="module")
 def braking_runs():
     selectors = make_selectors(["full", "ground_truth", "blind", "range10"])
-    return {method: {"interactive": [run_episode(BRAKING, selector)]} for method, selector in selectors.items()}
+    return {
+        method: {"interactive": [run_episode(BRAKING, selector)]} for method, selector in selectors.items()
+    }
 
 
 def test_full_row_has_ir_zero_exactly(braking_runs):
@@ -78,7 +83,8 @@ def test_blind_ego_hits_the_braking_leader(braking_runs):
 
 
 def test_windowed_baselines_match_the_whole_recording():
-    """The loop calls a baseline on its last few frames: the last frame's flags equal the whole clip's at t."""
+    """The loop calls a baseline on its last few frames: the last frame's flags equal the whole clip's at
+    t."""
     from torchrl_riskworld.data.scenarios.episode import open_scene
 
     script, sim = open_scene("interactive", TWO_LANES, 0, render=False, place=braking_scene, num_frames=60)
@@ -134,8 +140,17 @@ def test_ego_lane_changes_switch():
 def tiny_checkpoint(tmp_path):
     cfg = RiskWorldConfig.tiny(use_world_features=False)
     path = tmp_path / "tiny.pt"
-    save_checkpoint(path, model=make_riskworld(cfg), optimizer=None, config=cfg, epoch=0, step=0, best_metric=None,
-                    threshold=0.5, data_hash=None)  # fmt: skip
+    save_checkpoint(
+        path,
+        model=make_riskworld(cfg),
+        optimizer=None,
+        config=cfg,
+        epoch=0,
+        step=0,
+        best_metric=None,
+        threshold=0.5,
+        data_hash=None,
+    )
     return path
 
 
@@ -153,8 +168,17 @@ def test_riskworld_selector_thresholds(tiny_checkpoint, braking_runs):
 def test_world_feature_checkpoints_are_refused(tmp_path):
     cfg = RiskWorldConfig.tiny()
     path = tmp_path / "visual.pt"
-    save_checkpoint(path, model=make_riskworld(cfg), optimizer=None, config=cfg, epoch=0, step=0, best_metric=None,
-                    threshold=0.5, data_hash=None)  # fmt: skip
+    save_checkpoint(
+        path,
+        model=make_riskworld(cfg),
+        optimizer=None,
+        config=cfg,
+        epoch=0,
+        step=0,
+        best_metric=None,
+        threshold=0.5,
+        data_hash=None,
+    )
     with pytest.raises(ValueError, match="world"):
         RiskWorldSelector.from_checkpoint(path)
 
@@ -187,7 +211,10 @@ def test_perception_hooks():
 
 
 def test_summarize_refuses_different_scenarios():
-    runs = {"full": {"obstacle": [Run("a", False, 1.0, 1.0, 10)]}, "blind": {"obstacle": [Run("b", True, 0, 0, 5)]}}
+    runs = {
+        "full": {"obstacle": [Run("a", False, 1.0, 1.0, 10)]},
+        "blind": {"obstacle": [Run("b", True, 0, 0, 5)]},
+    }
     with pytest.raises(ValueError, match="same"):
         summarize(runs)
     with pytest.raises(ValueError, match="reference"):
@@ -197,7 +224,9 @@ def test_summarize_refuses_different_scenarios():
 def test_table_layout(braking_runs):
     table = planning_table(summarize(braking_runs))
     lines = table.splitlines()
-    assert lines[0] == "| Method | Interactive IR ↓ | Interactive CR (%) ↓ | Obstacle IR ↓ | Obstacle CR (%) ↓ |"
+    assert (
+        lines[0] == "| Method | Interactive IR ↓ | Interactive CR (%) ↓ | Obstacle IR ↓ | Obstacle CR (%) ↓ |"
+    )
     assert lines[2] == "| Full observation | 0.00 | 0.0 | - | - |"
     assert lines[4] == "| No observation | 1.00 | 100.0 | - | - |"
 
@@ -216,7 +245,9 @@ def test_cli_refuses_bad_input(tmp_path, capsys):
         (["--out", str(tmp_path), "--checkpoint", str(tmp_path / "missing.pt")], "no such file"),
         (["--out", str(tmp_path), "--scenarios", "0"], ">= 1"),
     ):
-        with pytest.raises(SystemExit) as exit_info:  # as `python -m torchrl_riskworld.experiments.planning` runs it
+        with pytest.raises(
+            SystemExit
+        ) as exit_info:  # as `python -m torchrl_riskworld.experiments.planning` runs it
             run_main(main, argv)
         assert exit_info.value.code == 2
         assert message in capsys.readouterr().err
@@ -225,8 +256,23 @@ def test_cli_refuses_bad_input(tmp_path, capsys):
 @pytest.mark.slow
 def test_cli_on_generated_test_scenarios(tmp_path, capsys):
     out = tmp_path / "planning"
-    assert main(["--scenarios", "2", "--seed", "0", "--methods", "ground_truth", "blind", "--out", str(out),
-                 "--no-progress"]) == 0  # fmt: skip
+    assert (
+        main(
+            [
+                "--scenarios",
+                "2",
+                "--seed",
+                "0",
+                "--methods",
+                "ground_truth",
+                "blind",
+                "--out",
+                str(out),
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     result = json.loads((out / "planning.json").read_text())
     assert set(result["runs"]) == {"full", "ground_truth", "blind"}  # Full is always run
     summary = result["summary"]

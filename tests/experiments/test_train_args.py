@@ -13,7 +13,13 @@ from torchrl_riskworld.testing import make_dummy_dataset
 
 def test_args_have_help_and_defaults():
     args = training.parse_args(["--preset", "tiny", "--epochs", "3", "--no-progress", "--lr", "3e-4"])
-    assert (args.preset, args.epochs, args.progress, args.lr, args.batch_size) == ("tiny", 3, False, 3e-4, None)
+    assert (args.preset, args.epochs, args.progress, args.lr, args.batch_size) == (
+        "tiny",
+        3,
+        False,
+        3e-4,
+        None,
+    )
     paper = training.make_config(training.parse_args([]))
     assert (paper.lr, paper.batch_size, paper.epochs, paper.aux_warmup_epochs) == (1e-4, 64, 10, 2.0)
     assert not paper.use_world_features  # --features none
@@ -47,8 +53,19 @@ def test_command_help_runs():
 def test_train_resume_and_checkpoints(tmp_path):
     data = make_dummy_dataset(tmp_path / "data", num_frames=24)
     out = tmp_path / "run"
-    common = ["--data", str(data), "--out", str(out), "--preset", "tiny", "--steps-per-epoch", "3",
-              "--batch-size", "4", "--no-progress"]  # fmt: skip
+    common = [
+        "--data",
+        str(data),
+        "--out",
+        str(out),
+        "--preset",
+        "tiny",
+        "--steps-per-epoch",
+        "3",
+        "--batch-size",
+        "4",
+        "--no-progress",
+    ]
     best = training.main([*common, "--epochs", "2"])
     assert best == out / "best.pt" and best.is_file() and (out / "last.pt").is_file()
     last = load_checkpoint(out / "last.pt")
@@ -64,7 +81,9 @@ def test_train_resume_and_checkpoints(tmp_path):
     resumed = load_checkpoint(out / "last.pt")
     assert (resumed["epoch"], resumed["step"]) == (3, 9)
     # ... and lands exactly where an uninterrupted 3-epoch run does (same optimiser and RNG state).
-    straight = training.main(["--data", str(data), "--out", str(tmp_path / "straight"), *common[4:], "--epochs", "3"])
+    straight = training.main(
+        ["--data", str(data), "--out", str(tmp_path / "straight"), *common[4:], "--epochs", "3"]
+    )
     reference = load_checkpoint(straight.parent / "last.pt")
     assert reference["step"] == 9
     for name, value in reference["model"].items():
@@ -84,8 +103,9 @@ def test_device_amp_and_action_dim_flags(capsys):
         training.parse_args(["--action-dim", "3"])
     assert training.make_config(training.parse_args(["--preset", "tiny"])).action_dim == 0
     with pytest.raises(ValueError, match="recurrent rollout"):  # an action needs a rollout to condition
-        training.make_config(training.parse_args(["--preset", "tiny", "--action-dim", "2",
-                                                  "--ablation", "no_future_rollout"]))  # fmt: skip
+        training.make_config(
+            training.parse_args(["--preset", "tiny", "--action-dim", "2", "--ablation", "no_future_rollout"])
+        )
 
 
 def test_resolve_device():
@@ -100,10 +120,25 @@ def test_resolve_device():
 @pytest.mark.slow
 def test_bf16_autocast_trains_on_cpu(tmp_path):
     data = make_dummy_dataset(tmp_path / "data", num_frames=24)
-    common = ["--data", str(data), "--preset", "tiny", "--steps-per-epoch", "2", "--batch-size", "4", "--no-progress",
-              "--epochs", "1", "--logger", ""]  # fmt: skip
-    runs = {amp: load_checkpoint(training.main([*common, "--out", str(tmp_path / amp), "--amp", amp]))
-            for amp in ("none", "bf16")}  # fmt: skip
+    common = [
+        "--data",
+        str(data),
+        "--preset",
+        "tiny",
+        "--steps-per-epoch",
+        "2",
+        "--batch-size",
+        "4",
+        "--no-progress",
+        "--epochs",
+        "1",
+        "--logger",
+        "",
+    ]
+    runs = {
+        amp: load_checkpoint(training.main([*common, "--out", str(tmp_path / amp), "--amp", amp]))
+        for amp in ("none", "bf16")
+    }
     fp32, bf16 = runs["none"]["model"], runs["bf16"]["model"]
     assert all(value.dtype == fp32[name].dtype and value.isfinite().all() for name, value in bf16.items())
     # Same seed, same windows: only the forward's precision differs, and it shows in the weights.
@@ -115,12 +150,23 @@ def test_prefetching_batches_changes_no_weight_and_no_rng_state(tmp_path):
     data = make_dummy_dataset(tmp_path / "data", num_frames=24)
     runs = {}
     for depth in (0, 2):
-        options = training.TrainArgs(data=str(data), out=str(tmp_path / f"prefetch{depth}"), preset="tiny", epochs=2,
-                                     steps_per_epoch=3, batch_size=4, progress=False, logger="", prefetch=depth)  # fmt: skip
+        options = training.TrainArgs(
+            data=str(data),
+            out=str(tmp_path / f"prefetch{depth}"),
+            preset="tiny",
+            epochs=2,
+            steps_per_epoch=3,
+            batch_size=4,
+            progress=False,
+            logger="",
+            prefetch=depth,
+        )
         training.train_riskworld(options)
         runs[depth] = load_checkpoint(tmp_path / f"prefetch{depth}" / "last.pt")
     series, ahead = runs[0], runs[2]
     assert all(torch.equal(value, ahead["model"][name]) for name, value in series["model"].items())
-    assert torch.equal(series["extra"]["sampler_rng"], ahead["extra"]["sampler_rng"])  # one epoch's draws, exactly
+    assert torch.equal(
+        series["extra"]["sampler_rng"], ahead["extra"]["sampler_rng"]
+    )  # one epoch's draws, exactly
     with pytest.raises(ValueError, match="--prefetch must be >= 0"):
         training.check_args(training.TrainArgs(prefetch=-1))

@@ -1,4 +1,5 @@
-"""Distributed (DDP) training: the torchrun environment, and two CPU processes that end with the same weights."""
+"""Distributed (DDP) training: the torchrun environment, and two CPU processes that end with the same
+weights."""
 
 import os
 import subprocess
@@ -16,7 +17,13 @@ from torchrl_riskworld.experiments import train as training
 from torchrl_riskworld.testing import make_dummy_dataset
 
 ROOT = Path(__file__).resolve().parents[2]
-TORCHRUN = {"WORLD_SIZE": "2", "RANK": "1", "LOCAL_RANK": "1", "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": "29500"}
+TORCHRUN = {
+    "WORLD_SIZE": "2",
+    "RANK": "1",
+    "LOCAL_RANK": "1",
+    "MASTER_ADDR": "127.0.0.1",
+    "MASTER_PORT": "29500",
+}
 
 
 def test_no_torchrun_environment_is_a_single_process():
@@ -42,22 +49,52 @@ def test_inconsistent_torchrun_environment_is_refused(changes, message):
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(not (dist.is_available() and dist.is_gloo_available()), reason="torch.distributed with gloo")
+@pytest.mark.skipif(
+    not (dist.is_available() and dist.is_gloo_available()), reason="torch.distributed with gloo"
+)
 def test_two_cpu_processes_end_with_the_same_weights(tmp_path):
     data = make_dummy_dataset(tmp_path / "data", num_frames=24)
     out = tmp_path / "run"
-    command = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--standalone", "-m",
-               "torchrl_riskworld.experiments.train",
-               "--data", str(data), "--out", str(out), "--preset", "tiny", "--steps-per-epoch", "3",
-               "--batch-size", "4", "--epochs", "1", "--no-progress", "--dump-rank-params"]  # fmt: skip
+    command = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--nproc_per_node=2",
+        "--standalone",
+        "-m",
+        "torchrl_riskworld.experiments.train",
+        "--data",
+        str(data),
+        "--out",
+        str(out),
+        "--preset",
+        "tiny",
+        "--steps-per-epoch",
+        "3",
+        "--batch-size",
+        "4",
+        "--epochs",
+        "1",
+        "--no-progress",
+        "--dump-rank-params",
+    ]
     environ = {k: v for k, v in os.environ.items() if k not in TORCHRUN}  # even if pytest runs under torchrun
-    result = subprocess.run(command, cwd=ROOT, env={**environ, "OMP_NUM_THREADS": "1"}, capture_output=True,
-                            text=True, timeout=300)  # fmt: skip
+    result = subprocess.run(
+        command,
+        cwd=ROOT,
+        env={**environ, "OMP_NUM_THREADS": "1"},
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-4000:]
     assert result.stdout.count("epoch 1/1:") == 1  # only rank 0 reports (and logs, and saves)
 
     dumps = [torch.load(out / f"rank{r}.pt", weights_only=True) for r in range(2)]
-    assert [(d["rank"], d["world_size"], d["step"]) for d in dumps] == [(0, 2, 2), (1, 2, 2)]  # ceil(3 / 2) steps
+    assert [(d["rank"], d["world_size"], d["step"]) for d in dumps] == [
+        (0, 2, 2),
+        (1, 2, 2),
+    ]  # ceil(3 / 2) steps
     first, second = dumps
     for name, value in first["final"].items():
         assert torch.equal(second["final"][name], value), name  # averaged gradients, identical steps

@@ -39,8 +39,12 @@ def test_a_spread_that_is_larger_on_errors_detects_them():
 
 
 def test_analysis_groups_by_type():
-    scores = {"logit": torch.tensor([2.0, -2.0, 0.1, -0.1]), "label": torch.tensor([True, False, False, True]),
-              "type_index": torch.tensor([0, 0, 3, 3]), keys.RISK_STD: torch.tensor([0.0, 0.0, 0.3, 0.2])}  # fmt: skip
+    scores = {
+        "logit": torch.tensor([2.0, -2.0, 0.1, -0.1]),
+        "label": torch.tensor([True, False, False, True]),
+        "type_index": torch.tensor([0, 0, 3, 3]),
+        keys.RISK_STD: torch.tensor([0.0, 0.0, 0.3, 0.2]),
+    }
     out = uncertainty_analysis(scores, 0.5, num_samples=4)
     assert set(out["groups"]) == {"all", "interactive", "non-interactive"}
     assert out["groups"]["interactive"]["wrong"] == 0 and out["groups"]["interactive"]["auroc_spread"] is None

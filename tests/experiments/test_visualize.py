@@ -33,17 +33,37 @@ INTERACTIVE = "dummy-8_00000_s8_clear_"  # the first test clip of make_dummy_dat
 def scored(rendered_dataset, trained_checkpoint):
     model, cfg, eta = model_from_checkpoint(trained_checkpoint)
     directory = find_clip(rendered_dataset, INTERACTIVE)
-    return score_clip(model, directory, history_len=cfg.history_len, max_objects=cfg.max_objects, threshold=eta,
-                      batch_size=16)  # fmt: skip
+    return score_clip(
+        model,
+        directory,
+        history_len=cfg.history_len,
+        max_objects=cfg.max_objects,
+        threshold=eta,
+        batch_size=16,
+    )
 
 
 def _hand_scores(score, mask, ids, critical=5, first=1):
     T, N = score.shape
-    annotation = ClipAnnotation(name="hand", scenario_type="collision", risk_actor_ids=[7], event_interval=[critical] * 2,
-                                critical_frame=critical)  # fmt: skip
-    return ClipScores(directory=None, annotation=annotation, frame=torch.arange(T) + first, mask=mask, ids=ids,
-                      box=torch.zeros(T, N, 4), state_xy=torch.zeros(T, N, 2), score=score,
-                      pred_xy=torch.zeros(T, N, 1, 2), threshold=0.5)  # fmt: skip
+    annotation = ClipAnnotation(
+        name="hand",
+        scenario_type="collision",
+        risk_actor_ids=[7],
+        event_interval=[critical] * 2,
+        critical_frame=critical,
+    )
+    return ClipScores(
+        directory=None,
+        annotation=annotation,
+        frame=torch.arange(T) + first,
+        mask=mask,
+        ids=ids,
+        box=torch.zeros(T, N, 4),
+        state_xy=torch.zeros(T, N, 2),
+        score=score,
+        pred_xy=torch.zeros(T, N, 1, 2),
+        threshold=0.5,
+    )
 
 
 def test_score_curves_closed_form():
@@ -68,9 +88,13 @@ def test_pixel_map_recovers_the_dummy_view():
     clip, _ = make_dummy_clip(num_frames=20, num_actors=6, generator=torch.Generator().manual_seed(0))
     pixel_map = fit_pixel_map(clip, image_size=(256, 256))
     # make_dummy_clip draws u = 128 + 2.5 dx, v = 128 + 2.5 dy.
-    torch.testing.assert_close(pixel_map, torch.tensor([[2.5, 0.0], [0.0, 2.5], [128.0, 128.0]]), atol=1e-3, rtol=0)
+    torch.testing.assert_close(
+        pixel_map, torch.tensor([[2.5, 0.0], [0.0, 2.5], [128.0, 128.0]]), atol=1e-3, rtol=0
+    )
     box = clip.get(keys.CLIP_ACTOR_BOX)
-    clip.set(keys.CLIP_ACTOR_BOX, box + torch.rand(box.shape, generator=torch.Generator().manual_seed(1)) * 60)
+    clip.set(
+        keys.CLIP_ACTOR_BOX, box + torch.rand(box.shape, generator=torch.Generator().manual_seed(1)) * 60
+    )
     with pytest.raises(ValueError, match="not a top-down"):
         fit_pixel_map(clip, image_size=(256, 256))
 
@@ -83,7 +107,9 @@ def test_scores_are_the_causal_predictions(scored, rendered_dataset, trained_che
     expected = predict_clips(model, dataset)["interactive"][INTERACTIVE]
     for t, frame in enumerate(scored.frame.tolist()):
         for n in scored.mask[t].nonzero().squeeze(-1).tolist():
-            assert float(scored.score[t, n]) == pytest.approx(expected[frame][str(int(scored.ids[t, n]))], abs=1e-6)
+            assert float(scored.score[t, n]) == pytest.approx(
+                expected[frame][str(int(scored.ids[t, n]))], abs=1e-6
+            )
 
 
 @pytest.mark.slow
@@ -101,16 +127,44 @@ def test_animation_panel_and_future(scored, rendered_dataset, tmp_path):
     future = visualize.write_future(scored, tmp_path / "future.png", t=10, top_k=2, dpi=dpi)
     with Image.open(future) as image:
         assert image.size == (round(FUTURE_SIZE[0] * dpi), round(FUTURE_SIZE[1] * dpi))
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["clip.gif", "future.png", "panel.png"]  # no temporaries
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "clip.gif",
+        "future.png",
+        "panel.png",
+    ]  # no temporaries
 
 
 @pytest.mark.slow
 def test_cli(rendered_dataset, trained_checkpoint, tmp_path, capsys):
-    common = ["--checkpoint", str(trained_checkpoint), "--data", str(rendered_dataset), "--dpi", "30", "--no-progress"]
+    common = [
+        "--checkpoint",
+        str(trained_checkpoint),
+        "--data",
+        str(rendered_dataset),
+        "--dpi",
+        "30",
+        "--no-progress",
+    ]
     assert visualize.main([*common, "--panel", "--out", str(tmp_path / "panel.png")]) == 0
-    assert visualize.main([*common, "--clip", INTERACTIVE, "--future", "--frame", "12", "--out",
-                           str(tmp_path / "future.png")]) == 0  # fmt: skip
-    assert visualize.main([*common, "--clip", INTERACTIVE, "--stride", "8", "--out", str(tmp_path / "c.gif")]) == 0
+    assert (
+        visualize.main(
+            [
+                *common,
+                "--clip",
+                INTERACTIVE,
+                "--future",
+                "--frame",
+                "12",
+                "--out",
+                str(tmp_path / "future.png"),
+            ]
+        )
+        == 0
+    )
+    assert (
+        visualize.main([*common, "--clip", INTERACTIVE, "--stride", "8", "--out", str(tmp_path / "c.gif")])
+        == 0
+    )
     assert {p.name for p in tmp_path.iterdir()} == {"panel.png", "future.png", "c.gif"}
     assert "wrote" in capsys.readouterr().out
 
@@ -124,9 +178,20 @@ def test_cli_refuses_bad_input(rendered_dataset, tmp_path, capsys):
         ([*common, "--panel", "--out", str(tmp_path / "x.gif")], ".png"),
         ([*common, "--out", str(tmp_path / "x.gif")], "exactly one --clip"),
         ([*common, "--clip", "no-such-clip", "--out", str(tmp_path / "x.gif")], "no clip named"),
-        (["--checkpoint", str(tmp_path / "missing.pt"), "--data", str(rendered_dataset), "--clip", INTERACTIVE,
-          "--out", str(tmp_path / "x.gif")], "no such checkpoint"),
-    ]  # fmt: skip
+        (
+            [
+                "--checkpoint",
+                str(tmp_path / "missing.pt"),
+                "--data",
+                str(rendered_dataset),
+                "--clip",
+                INTERACTIVE,
+                "--out",
+                str(tmp_path / "x.gif"),
+            ],
+            "no such checkpoint",
+        ),
+    ]
     for argv, message in cases:
         with pytest.raises(SystemExit):  # as `python -m torchrl_riskworld.experiments.visualize` runs it
             run_main(visualize.main, argv)
@@ -146,10 +211,18 @@ def test_world_features_come_from_the_clip_cache(tmp_path):
         cache_clip_features(directory, extract, tag="fake", history_len=cfg.history_len)
     torch.manual_seed(0)
     model = make_riskworld(cfg)
-    scores = score_clip(model, find_clip(data, INTERACTIVE), history_len=cfg.history_len,
-                        max_objects=cfg.max_objects, threshold=0.5, features="fake")  # fmt: skip
+    scores = score_clip(
+        model,
+        find_clip(data, INTERACTIVE),
+        history_len=cfg.history_len,
+        max_objects=cfg.max_objects,
+        threshold=0.5,
+        features="fake",
+    )
     dataset = ClipDataset.from_config(data, cfg, split="test", features="fake", progress=False)
     expected = predict_clips(model, dataset)["interactive"][INTERACTIVE]
     for t, frame in enumerate(scores.frame.tolist()):
         for n in scores.mask[t].nonzero().squeeze(-1).tolist():
-            assert float(scores.score[t, n]) == pytest.approx(expected[frame][str(int(scores.ids[t, n]))], abs=1e-6)
+            assert float(scores.score[t, n]) == pytest.approx(
+                expected[frame][str(int(scores.ids[t, n]))], abs=1e-6
+            )

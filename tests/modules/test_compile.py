@@ -63,7 +63,9 @@ def _outputs(td):
 def _assert_outputs_close(actual, expected, **tolerance):
     assert actual.keys() == expected.keys()
     for key, value in expected.items():
-        torch.testing.assert_close(actual[key], value, equal_nan=True, msg=lambda m, key=key: f"{key}: {m}", **tolerance)
+        torch.testing.assert_close(
+            actual[key], value, equal_nan=True, msg=lambda m, key=key: f"{key}: {m}", **tolerance
+        )
 
 
 def _dense_copy(model):
@@ -112,7 +114,9 @@ def test_dense_path_has_the_packed_paths_gradients(name):
             assert dense_grads[name_] is None or not dense_grads[name_].any(), name_
             continue
         assert dense_grads[name_].isfinite().all(), name_
-        torch.testing.assert_close(dense_grads[name_], grad, atol=1e-4, rtol=1e-3, msg=lambda m, n=name_: f"{n}: {m}")
+        torch.testing.assert_close(
+            dense_grads[name_], grad, atol=1e-4, rtol=1e-3, msg=lambda m, n=name_: f"{n}: {m}"
+        )
 
 
 def test_dense_path_on_empty_batches():

@@ -8,12 +8,14 @@ from torchrl_riskworld.modules.horizon_decoder import MultiHorizonDecoder
 
 def test_time_to_risk_closed_form():
     big = 10.0
-    logit = torch.tensor([
-        [-big, -big, big, -big],  # first crossing at k = 3 -> 0.15 s
-        [big, big, big, big],  # k = 1 -> 0.05 s
-        [-big, -big, -big, -big],  # never
-        [-big, 0.0, -big, -big],  # σ(0) = 0.5 = γ counts as crossing: k = 2
-    ])
+    logit = torch.tensor(
+        [
+            [-big, -big, big, -big],  # first crossing at k = 3 -> 0.15 s
+            [big, big, big, big],  # k = 1 -> 0.05 s
+            [-big, -big, -big, -big],  # never
+            [-big, 0.0, -big, -big],  # σ(0) = 0.5 = γ counts as crossing: k = 2
+        ]
+    )
     ttr = time_to_risk(logit, threshold=0.5, dt=0.05)
     torch.testing.assert_close(ttr[[0, 1, 3]], torch.tensor([0.15, 0.05, 0.10]))
     assert math.isnan(ttr[2].item())
@@ -27,8 +29,10 @@ def test_time_to_risk_threshold():
 
 def test_risk_heads_masking_and_derived():
     heads = RiskHeads(
-        step=StepHead(belief_dim=6, hidden_dim=8, position_scale=50.0), pool=PoolHead(belief_dim=6, hidden_dim=8),
-        ttr_threshold=0.5, dt=0.05,
+        step=StepHead(belief_dim=6, hidden_dim=8, position_scale=50.0),
+        pool=PoolHead(belief_dim=6, hidden_dim=8),
+        ttr_threshold=0.5,
+        dt=0.05,
     )
     belief = torch.randn(2, 3, 5, 6)
     mask = torch.tensor([[True, False, True], [True, True, False]])
@@ -76,4 +80,6 @@ def test_in_the_model_the_heads_decode_the_rollouts_packed_rows(monkeypatch):
     out = model(td)
     assert handed == [True]
     # Taken by the heads; no other output keeps a second copy of its rows.
-    assert not any(hasattr(out.get(key), "_riskworld_packed") for key in (keys.BELIEF, keys.STATE, keys.PRIOR_MEAN))
+    assert not any(
+        hasattr(out.get(key), "_riskworld_packed") for key in (keys.BELIEF, keys.STATE, keys.PRIOR_MEAN)
+    )

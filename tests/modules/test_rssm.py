@@ -89,13 +89,19 @@ def test_deterministic_variant():
 def test_mismatched_parts_rejected():
     with pytest.raises(ValueError, match="stochastic"):
         ObjectRSSMRollout(
-            prior=ObjectRSSMPrior(**DIMS), posterior=ObjectRSSMPosterior(token_dim=5, stochastic=False, **DIMS),
-            token_dim=5, hidden_dim=8, horizon=2,
+            prior=ObjectRSSMPrior(**DIMS),
+            posterior=ObjectRSSMPosterior(token_dim=5, stochastic=False, **DIMS),
+            token_dim=5,
+            hidden_dim=8,
+            horizon=2,
         )
     with pytest.raises(ValueError, match="token_dim"):
         ObjectRSSMRollout(
-            prior=ObjectRSSMPrior(**DIMS), posterior=ObjectRSSMPosterior(token_dim=5, **DIMS),
-            token_dim=7, hidden_dim=8, horizon=2,
+            prior=ObjectRSSMPrior(**DIMS),
+            posterior=ObjectRSSMPosterior(token_dim=5, **DIMS),
+            token_dim=7,
+            hidden_dim=8,
+            horizon=2,
         )
 
 
@@ -204,8 +210,12 @@ def test_outside_a_block_the_mode_decides_and_sample_overrides_it():
     torch.manual_seed(0)
     rollout = make_rollout(horizon=3)
     token, mask = torch.randn(2, 4, 5), torch.ones(2, 4, dtype=torch.bool)
-    for training, sample, sampled in [(True, None, True), (False, None, False), (False, True, True),
-                                      (True, False, False)]:  # fmt: skip
+    for training, sample, sampled in [
+        (True, None, True),
+        (False, None, False),
+        (False, True, True),
+        (True, False, False),
+    ]:
         rollout.train(training)
         rollout.sample = sample
         first, second = _two_forwards(rollout, token, mask)
@@ -300,9 +310,12 @@ def test_roll_matches_reference_at_paper_widths():
     torch.manual_seed(0)
     kw = dict(belief_dim=256, state_dim=64, hidden_dim=256, min_std=0.1)
     rollout = ObjectRSSMRollout(
-        prior=ObjectRSSMPrior(**kw), posterior=ObjectRSSMPosterior(token_dim=256, **kw),
-        token_dim=256, hidden_dim=256, horizon=10,
-    ).eval()  # fmt: skip
+        prior=ObjectRSSMPrior(**kw),
+        posterior=ObjectRSSMPosterior(token_dim=256, **kw),
+        token_dim=256,
+        hidden_dim=256,
+        horizon=10,
+    ).eval()
     token = torch.randn(16, 256)
     with torch.no_grad():
         for fast, ref in zip(rollout.roll(token), reference_roll(rollout, token), strict=True):
@@ -348,7 +361,11 @@ def test_state_dict_keys_are_those_of_the_separate_layers():
     keys = set(make_action_rollout().state_dict())
     assert keys == {
         f"{part}.{layer}.{kind}"
-        for part, layers in (("prior.net.net", (0, 1, 3)), ("posterior.net.net", (0, 1, 3)), ("init.net", (0, 1, 3)))
+        for part, layers in (
+            ("prior.net.net", (0, 1, 3)),
+            ("posterior.net.net", (0, 1, 3)),
+            ("init.net", (0, 1, 3)),
+        )
         for layer in layers
         for kind in ("weight", "bias")
     } | {f"cell.{kind}_{side}" for kind in ("weight", "bias") for side in ("ih", "hh")}
@@ -400,8 +417,11 @@ def test_gru_step_with_folded_biases_is_the_gru_cell_with_gradients():
     torch.testing.assert_close(fast, reference)
     inputs = (x, h, *cell.parameters())
     weights = torch.randn(5, 4)
-    for a, b in zip(torch.autograd.grad((fast * weights).sum(), inputs),
-                    torch.autograd.grad((reference * weights).sum(), inputs), strict=True):  # fmt: skip
+    for a, b in zip(
+        torch.autograd.grad((fast * weights).sum(), inputs),
+        torch.autograd.grad((reference * weights).sum(), inputs),
+        strict=True,
+    ):
         torch.testing.assert_close(a, b)
 
 
@@ -426,9 +446,12 @@ def test_packed_forward_equals_rolling_each_valid_candidate(action_dim):
     torch.manual_seed(0)
     kw = dict(belief_dim=6, state_dim=2, hidden_dim=8, min_std=0.1)
     rollout = ObjectRSSMRollout(
-        prior=ObjectRSSMPrior(action_dim=action_dim, **kw), posterior=ObjectRSSMPosterior(token_dim=5, **kw),
-        token_dim=5, hidden_dim=8, horizon=3,
-    ).eval()  # fmt: skip
+        prior=ObjectRSSMPrior(action_dim=action_dim, **kw),
+        posterior=ObjectRSSMPosterior(token_dim=5, **kw),
+        token_dim=5,
+        hidden_dim=8,
+        horizon=3,
+    ).eval()
     token, mask = torch.randn(3, 4, 5), torch.rand(3, 4) > 0.5
     action = torch.randn(3, 3, action_dim) if action_dim else None
     belief, state, *_ = rollout(token, mask, action)

@@ -23,9 +23,13 @@ D, D_h, Z, H = 5, 6, 3, 4
 def object_rollout(action_dim=0):
     kw = dict(belief_dim=D_h, state_dim=Z, hidden_dim=8, min_std=0.1)
     torch.manual_seed(0)
-    return ObjectRSSMRollout(prior=ObjectRSSMPrior(action_dim=action_dim, **kw),
-                             posterior=ObjectRSSMPosterior(token_dim=D, **kw), token_dim=D, hidden_dim=8,
-                             horizon=H)  # fmt: skip
+    return ObjectRSSMRollout(
+        prior=ObjectRSSMPrior(action_dim=action_dim, **kw),
+        posterior=ObjectRSSMPosterior(token_dim=D, **kw),
+        token_dim=D,
+        hidden_dim=8,
+        horizon=H,
+    )
 
 
 @pytest.mark.parametrize("action_dim", [0, 2])
@@ -56,12 +60,19 @@ def test_the_torchrl_style_prior_draws_as_the_native_step():
 def test_object_parts_run_inside_torchrl_rssm_rollout():
     rollout = object_rollout().eval()
     T = 5
-    td = TensorDict({
-        "state": torch.zeros(3, T, Z), "belief": torch.randn(3, T, D_h), "action": torch.zeros(3, T, 0),
-        ("next", "encoded_latents"): torch.randn(3, T, D),
-    }, batch_size=[3, T])  # fmt: skip
-    module = RSSMRollout(torchrl_prior_module(TorchRLStylePrior(rollout, sample=False)),
-                         torchrl_posterior_module(TorchRLStylePosterior(rollout.posterior, sample=False)))  # fmt: skip
+    td = TensorDict(
+        {
+            "state": torch.zeros(3, T, Z),
+            "belief": torch.randn(3, T, D_h),
+            "action": torch.zeros(3, T, 0),
+            ("next", "encoded_latents"): torch.randn(3, T, D),
+        },
+        batch_size=[3, T],
+    )
+    module = RSSMRollout(
+        torchrl_prior_module(TorchRLStylePrior(rollout, sample=False)),
+        torchrl_posterior_module(TorchRLStylePosterior(rollout.posterior, sample=False)),
+    )
     out = module(td.clone())
     # The filtering recursion by hand: transition, then the posterior's correction from the observation.
     h = td["belief"][:, 0]
@@ -76,8 +87,13 @@ def test_object_parts_run_inside_torchrl_rssm_rollout():
 
 def test_deterministic_parts_are_refused():
     kw = dict(belief_dim=D_h, state_dim=Z, hidden_dim=8, min_std=0.1, stochastic=False)
-    rollout = ObjectRSSMRollout(prior=ObjectRSSMPrior(**kw), posterior=ObjectRSSMPosterior(token_dim=D, **kw),
-                                token_dim=D, hidden_dim=8, horizon=H)  # fmt: skip
+    rollout = ObjectRSSMRollout(
+        prior=ObjectRSSMPrior(**kw),
+        posterior=ObjectRSSMPosterior(token_dim=D, **kw),
+        token_dim=D,
+        hidden_dim=8,
+        horizon=H,
+    )
     with pytest.raises(ValueError, match="deterministic"):
         TorchRLStylePrior(rollout)
     with pytest.raises(ValueError, match="deterministic"):
@@ -85,12 +101,27 @@ def test_deterministic_parts_are_refused():
 
 
 def torchrl_parts(cfg):
-    prior = RSSMPrior(action_spec=Unbounded(shape=(cfg.action_dim,)), hidden_dim=cfg.hidden_dim, rnn_hidden_dim=cfg.belief_dim,
-                      state_dim=cfg.state_dim, action_dim=cfg.action_dim)  # fmt: skip
-    posterior = RSSMPosterior(hidden_dim=cfg.hidden_dim, state_dim=cfg.state_dim, rnn_hidden_dim=cfg.belief_dim,
-                              obs_embed_dim=cfg.hidden_dim)  # fmt: skip
-    return TorchRLPartsRollout(prior=prior, posterior=posterior, token_dim=cfg.hidden_dim, hidden_dim=cfg.hidden_dim,
-                               horizon=cfg.horizon, action_dim=cfg.action_dim)  # fmt: skip
+    prior = RSSMPrior(
+        action_spec=Unbounded(shape=(cfg.action_dim,)),
+        hidden_dim=cfg.hidden_dim,
+        rnn_hidden_dim=cfg.belief_dim,
+        state_dim=cfg.state_dim,
+        action_dim=cfg.action_dim,
+    )
+    posterior = RSSMPosterior(
+        hidden_dim=cfg.hidden_dim,
+        state_dim=cfg.state_dim,
+        rnn_hidden_dim=cfg.belief_dim,
+        obs_embed_dim=cfg.hidden_dim,
+    )
+    return TorchRLPartsRollout(
+        prior=prior,
+        posterior=posterior,
+        token_dim=cfg.hidden_dim,
+        hidden_dim=cfg.hidden_dim,
+        horizon=cfg.horizon,
+        action_dim=cfg.action_dim,
+    )
 
 
 def test_torchrl_parts_roll_as_torchrl_prior_steps():

@@ -46,8 +46,10 @@ def test_state_encoder_scale_is_applied():
     same.load_state_dict({k: v for k, v in enc.state_dict().items() if k != "inv_scale"}, strict=False)
     state, history = torch.tensor([[10.0, 1.0]]), torch.tensor([[[10.0, 1.0]]])
     mask = torch.ones(1, 1, dtype=torch.bool)
-    torch.testing.assert_close(enc(state, history, mask), same(state / torch.tensor([10.0, 1.0]),
-                                                              history / torch.tensor([10.0, 1.0]), mask))
+    torch.testing.assert_close(
+        enc(state, history, mask),
+        same(state / torch.tensor([10.0, 1.0]), history / torch.tensor([10.0, 1.0]), mask),
+    )
 
 
 def test_state_encoder_rejects_bad_scale_and_shapes():
@@ -106,10 +108,24 @@ def test_token_encoder_compacts_candidates_without_changing_tokens(with_relation
         relation=RelationAttention(dim=D, num_heads=2) if with_relation else None,
     )
     B, N = 3, 6
-    mask = torch.tensor([[False, True, False, True, False, False], [True, False, False, False, False, True],
-                         [False, False, False, False, False, False]])  # fmt: skip
-    inputs = (torch.randn(B, N, F), torch.randn(B, N, K, F), torch.rand(B, N, K) > 0.3, mask, torch.randn(B, 2),
-              torch.randn(B, K, 2), torch.ones(B, K, dtype=torch.bool), torch.randn(B, 4), torch.randn(B, N, 4))  # fmt: skip
+    mask = torch.tensor(
+        [
+            [False, True, False, True, False, False],
+            [True, False, False, False, False, True],
+            [False, False, False, False, False, False],
+        ]
+    )
+    inputs = (
+        torch.randn(B, N, F),
+        torch.randn(B, N, K, F),
+        torch.rand(B, N, K) > 0.3,
+        mask,
+        torch.randn(B, 2),
+        torch.randn(B, K, 2),
+        torch.ones(B, K, dtype=torch.bool),
+        torch.randn(B, 4),
+        torch.randn(B, N, 4),
+    )
     compact = encoder(*inputs)  # 2 of 6 candidates per row at most: the axis is cut to 2
     dense = encoder._tokens(*inputs)  # the reference: every candidate slot
     torch.testing.assert_close(compact, dense)

@@ -18,7 +18,8 @@ def _batch(cfg, batch=(3,)):
 
 
 def _force_std(module, value: float) -> None:
-    """Make a prior/posterior output std = softplus(bias) + min_std with softplus(bias) = ``value`` exactly."""
+    """Make a prior/posterior output std = softplus(bias) + min_std with softplus(bias) = ``value``
+    exactly."""
     last = module.net.net[-1]
     Z = module.state_dim
     with torch.no_grad():
@@ -33,7 +34,12 @@ def test_one_sample_in_eval_has_the_deterministic_shapes_and_no_spread(cfg, batc
     td = _batch(cfg, batch)
     reference = model(td.clone())
     out = SampledRollouts(model, num_samples=1)(td.clone())
-    for key in (keys.RISK_LOGIT, keys.PRED_XY, keys.MIN_DIST, keys.TTR):  # the deterministic path is untouched
+    for key in (
+        keys.RISK_LOGIT,
+        keys.PRED_XY,
+        keys.MIN_DIST,
+        keys.TTR,
+    ):  # the deterministic path is untouched
         torch.testing.assert_close(out.get(key), reference.get(key), equal_nan=True)
     for key in STATISTIC_KEYS:
         assert out.get(key).shape == reference.get(keys.RISK_LOGIT).shape, key
@@ -78,7 +84,9 @@ def test_deterministic_rollouts_have_no_spread(cfg, rollout):
     td = _batch(cfg)
     out = SampledRollouts(_model(cfg), num_samples=3)(td)
     assert (out.get(keys.RISK_STD) == 0).all()
-    torch.testing.assert_close(out.get(keys.RISK_MEAN), torch.sigmoid(out.get(keys.RISK_LOGIT)) * td.get(keys.OBJECT_MASK))
+    torch.testing.assert_close(
+        out.get(keys.RISK_MEAN), torch.sigmoid(out.get(keys.RISK_LOGIT)) * td.get(keys.OBJECT_MASK)
+    )
 
 
 def test_padding_gets_zeros_and_nan_times(cfg):

@@ -55,8 +55,9 @@ def test_causality_targets_change_nothing(cfg, batch):
     corrupted = batch.clone()
     for key in keys.TARGET_KEYS:
         value = corrupted.get(key)
-        corrupted.set(key, torch.rand_like(value.float()).to(value.dtype) if value.dtype != torch.bool
-                      else ~value)
+        corrupted.set(
+            key, torch.rand_like(value.float()).to(value.dtype) if value.dtype != torch.bool else ~value
+        )
     changed = outputs(model(corrupted))
     stripped = outputs(model(batch.clone().exclude(keys.TARGET)))
     for key, value in reference.items():
@@ -125,7 +126,9 @@ def test_eval_is_deterministic_train_samples(cfg, batch):
     model.train()
     a, b = outputs(model(batch.clone())), outputs(model(batch.clone()))
     assert not torch.allclose(a[keys.BELIEF], b[keys.BELIEF])
-    torch.testing.assert_close(a[keys.POSTERIOR_MEAN], b[keys.POSTERIOR_MEAN])  # k = 0 distribution: no sample
+    torch.testing.assert_close(
+        a[keys.POSTERIOR_MEAN], b[keys.POSTERIOR_MEAN]
+    )  # k = 0 distribution: no sample
 
 
 @pytest.mark.parametrize("mode", [ExplorationType.DETERMINISTIC, ExplorationType.MEAN])
@@ -311,12 +314,17 @@ def test_deterministic_gru_trains_without_kl(cfg, batch):
 
 
 def without_candidates(td):
-    """``td`` with N = 0: every ("objects", ...), ("target", ...) and ("features", "objects") entry cut to no candidate."""
+    """``td`` with N = 0: every ("objects", ...), ("target", ...) and ("features", "objects") entry cut to no
+    candidate."""
     td = td.clone()
     B = list(td.batch_size)
     for group in (keys.OBJECTS, keys.TARGET):
-        td.set(group, td.get(group).apply(lambda x: x[..., :0, *([slice(None)] * (x.ndim - len(B) - 1))],
-                                          batch_size=[*B, 0]))  # fmt: skip
+        td.set(
+            group,
+            td.get(group).apply(
+                lambda x: x[..., :0, *([slice(None)] * (x.ndim - len(B) - 1))], batch_size=[*B, 0]
+            ),
+        )
     if keys.OBJECT_FEATURE in td.keys(include_nested=True):
         td.set(keys.OBJECT_FEATURE, td.get(keys.OBJECT_FEATURE)[..., :0, :])
     return td
@@ -327,7 +335,11 @@ def test_no_candidate_and_an_empty_batch_give_empty_outputs(cfg, generator, name
     variant = cfg.ablate(name)
     model = make_riskworld(variant).eval()
     batch = make_dummy_batch(variant, [3], num_objects=2, generator=generator)
-    for td, (B, N) in ((without_candidates(batch), (3, 0)), (batch[:0], (0, 2)), (without_candidates(batch)[:0], (0, 0))):
+    for td, (B, N) in (
+        (without_candidates(batch), (3, 0)),
+        (batch[:0], (0, 2)),
+        (without_candidates(batch)[:0], (0, 0)),
+    ):
         out = model(td.clone())
         for key, value in outputs(out).items():
             assert value.shape == (B, N, *PRED_SHAPES[key](variant)), (key, value.shape)
@@ -337,7 +349,9 @@ def test_no_candidate_and_an_empty_batch_give_empty_outputs(cfg, generator, name
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float16])
 def test_inputs_of_another_float_dtype_are_refused_naming_the_key(cfg, batch, dtype):
     cast = batch.apply(lambda x: x.to(dtype) if x.is_floating_point() else x)
-    with pytest.raises(TypeError, match=rf"\('objects', 'state'\) is {dtype} but the model computes in torch.float32"):
+    with pytest.raises(
+        TypeError, match=rf"\('objects', 'state'\) is {dtype} but the model computes in torch.float32"
+    ):
         make_riskworld(cfg)(cast)
     half = batch.clone()
     half.set(keys.EGO_HISTORY, half.get(keys.EGO_HISTORY).to(dtype))  # one key is enough

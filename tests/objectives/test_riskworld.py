@@ -10,8 +10,14 @@ from torchrl_riskworld import RiskWorldConfig, RiskWorldLoss, keys, make_dummy_b
 from torchrl_riskworld.objectives.riskworld import balanced_bce_with_logits, gaussian_kl
 
 LOSS_KEYS = {"loss_obj", "loss_curve", "loss_xy", "loss_dist", "loss_min", "loss_kl"}
-WEIGHTS = {"loss_obj": "lambda_obj", "loss_curve": "lambda_curve", "loss_xy": "lambda_xy",
-           "loss_dist": "lambda_dist", "loss_min": "lambda_min", "loss_kl": "beta_kl"}
+WEIGHTS = {
+    "loss_obj": "lambda_obj",
+    "loss_curve": "lambda_curve",
+    "loss_xy": "lambda_xy",
+    "loss_dist": "lambda_dist",
+    "loss_min": "lambda_min",
+    "loss_kl": "beta_kl",
+}
 
 
 def total(out):
@@ -52,8 +58,12 @@ def test_terms_are_weighted(cfg, batch):
 def test_weight_zero_gives_zero_and_reads_nothing(cfg, batch, term):
     loss = make_loss(cfg, **{WEIGHTS[term]: 0.0})
     td = batch.clone()
-    unread = {"loss_obj": [keys.TARGET_RISK], "loss_curve": [keys.TARGET_CURVE], "loss_xy": [keys.TARGET_XY],
-              "loss_kl": []}.get(term, [])
+    unread = {
+        "loss_obj": [keys.TARGET_RISK],
+        "loss_curve": [keys.TARGET_CURVE],
+        "loss_xy": [keys.TARGET_XY],
+        "loss_kl": [],
+    }.get(term, [])
     for key in unread:
         del td[key]
     out = loss(td)
@@ -202,7 +212,9 @@ def test_balanced_bce_soft_targets():
 
 def test_gaussian_kl_matches_torch():
     mq, sq, mp, sp = torch.randn(4, 3), torch.rand(4, 3) + 0.1, torch.randn(4, 3), torch.rand(4, 3) + 0.1
-    expected = torch.distributions.kl_divergence(torch.distributions.Normal(mq, sq), torch.distributions.Normal(mp, sp))
+    expected = torch.distributions.kl_divergence(
+        torch.distributions.Normal(mq, sq), torch.distributions.Normal(mp, sp)
+    )
     torch.testing.assert_close(gaussian_kl(mq, sq, mp, sp), expected.sum(-1))
     assert gaussian_kl(mq, sq, mq, sq).abs().max() < 1e-6
 
@@ -223,7 +235,8 @@ def test_min_distance_uses_valid_steps_only(cfg, batch):
     assert all(torch.isfinite(p.grad).all() for p in loss.model.parameters() if p.grad is not None)
 
 
-# TorchRL's conventions: (losses, model tensordict) on request, declared in_keys / out_keys, exploration types.
+# TorchRL's conventions: (losses, model tensordict) on request, declared in_keys / out_keys, exploration
+# types.
 
 
 def test_return_model_output_gives_the_losses_and_the_models_tensordict(cfg, batch):

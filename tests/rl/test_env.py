@@ -54,7 +54,9 @@ def test_object_state_is_the_world_frame_seen_from_the_ego():
 
 
 def test_ids_are_stable_across_frames():
-    env = make_highway_env(scenario="interactive", family="highway", max_objects=8, seed=2, perception="oracle")
+    env = make_highway_env(
+        scenario="interactive", family="highway", max_objects=8, seed=2, perception="oracle"
+    )
     frames = env.rollout(20, lambda td: td.set("action", torch.tensor(FOLLOW))).get("next")
     env.close()
     where = {}
@@ -71,7 +73,9 @@ def test_ids_are_stable_across_frames():
 
 def test_camera_candidates_are_detections_of_the_recorded_actors():
     def run(perception):
-        env = make_highway_env(scenario="interactive", family="highway", max_objects=16, seed=2, perception=perception)
+        env = make_highway_env(
+            scenario="interactive", family="highway", max_objects=16, seed=2, perception=perception
+        )
         frames = env.rollout(20, lambda td: td.set("action", torch.tensor(FOLLOW))).get("next")
         env.close()
         return frames
@@ -91,7 +95,9 @@ def test_camera_candidates_are_detections_of_the_recorded_actors():
             cam_xy = camera[t].get(keys.WORLD_OBJECTS)[slot, :2]
             true_xy = oracle[t].get(keys.WORLD_OBJECTS)[ids[actor], :2]
             gap = (true_xy - ego[:2]).norm()
-            assert (cam_xy - true_xy).norm() < 5 * (0.05 + 0.01 * gap) * 2  # the camera's noise, 5 sigma per axis
+            assert (cam_xy - true_xy).norm() < 5 * (
+                0.05 + 0.01 * gap
+            ) * 2  # the camera's noise, 5 sigma per axis
             assert float((true_xy - ego[:2]) @ heading) > -5.0  # in front of the ego (a 120° field of view)
     assert seen > 0 and fewer > 0  # the camera misses some recorded actors (those behind, at least)
     with pytest.raises(ValueError, match="perception"):

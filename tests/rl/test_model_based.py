@@ -1,4 +1,5 @@
-"""The imagination env: TorchRL specs, agreement with the model's own rollout, reward, termination, MPC scoring."""
+"""The imagination env: TorchRL specs, agreement with the model's own rollout, reward, termination, MPC
+scoring."""
 
 import pytest
 import torch
@@ -108,7 +109,9 @@ def test_refuses_models_that_cannot_imagine_under_actions():
 def test_imagined_steps_are_the_models_rollout_under_the_same_actions():
     model = make_model()
     scene = make_scene([2], seed=3)
-    actions = torch.stack((torch.linspace(-4.0, 2.0, H), 0.1 * torch.sin(torch.arange(H).float())), -1)  # [H, 2]
+    actions = torch.stack(
+        (torch.linspace(-4.0, 2.0, H), 0.1 * torch.sin(torch.arange(H).float())), -1
+    )  # [H, 2]
     actions = torch.stack((actions, actions.flip(0)))  # [2, H, 2]
     with torch.no_grad():
         reference = model(scene.clone().set(keys.EGO_FUTURE_ACTION, actions))
@@ -125,7 +128,9 @@ def test_imagined_steps_are_the_models_rollout_under_the_same_actions():
             curve = torch.sigmoid(reference[keys.CURVE_LOGIT][:, :, k - 1]) * mask
             torch.testing.assert_close(td[IMAGINED_CURVE], curve, **close)
     # after H steps the pooled risk is the model's own risk score r_t
-    torch.testing.assert_close(td[IMAGINED_RISK], torch.sigmoid(reference[keys.RISK_LOGIT]) * mask, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(
+        td[IMAGINED_RISK], torch.sigmoid(reference[keys.RISK_LOGIT]) * mask, atol=1e-5, rtol=1e-5
+    )
 
 
 def test_padding_and_other_scenes_change_nothing():
@@ -140,13 +145,18 @@ def test_padding_and_other_scenes_change_nothing():
     noisy.set(keys.OBJECT_STATE, state).set(keys.OBJECT_HISTORY, history)
     action = torch.tensor([[-2.0, 0.05]])
     with torch.no_grad():
-        outs = [ObjectImaginationEnv(model, scene=s).rollout(3, lambda td: td.set("action", action)) for s in (scene, noisy)]
+        outs = [
+            ObjectImaginationEnv(model, scene=s).rollout(3, lambda td: td.set("action", action))
+            for s in (scene, noisy)
+        ]
     for key in (IMAGINED_BELIEF, IMAGINED_XY, IMAGINED_CURVE, IMAGINED_RISK):
         torch.testing.assert_close(outs[0]["next", key], outs[1]["next", key])
         assert (outs[0]["next", key][:, :, ~mask] == 0).all(), key
     # rows of one batch are imagined independently: a scene expanded to 4 rows gives 4 equal rows
     with torch.no_grad():
-        wide = ObjectImaginationEnv(model, scene=scene, batch_size=[4]).rollout(3, lambda td: td.set("action", action.expand(4, 2)))
+        wide = ObjectImaginationEnv(model, scene=scene, batch_size=[4]).rollout(
+            3, lambda td: td.set("action", action.expand(4, 2))
+        )
     torch.testing.assert_close(wide["next", IMAGINED_XY], outs[0]["next", IMAGINED_XY].expand(4, -1, -1, -1))
 
 
@@ -157,7 +167,9 @@ def test_sampled_imagination_differs_between_rows():
     with torch.no_grad():
         td = env.rollout(2)
     mask = td[keys.OBJECT_MASK][0, 0]
-    assert not torch.allclose(td["next", IMAGINED_BELIEF][0][:, mask], td["next", IMAGINED_BELIEF][1][:, mask])
+    assert not torch.allclose(
+        td["next", IMAGINED_BELIEF][0][:, mask], td["next", IMAGINED_BELIEF][1][:, mask]
+    )
 
 
 def test_imagination_follows_the_exploration_type():
@@ -170,7 +182,9 @@ def test_imagination_follows_the_exploration_type():
 
     with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
         td = env.rollout(2, coast)
-    assert not torch.allclose(td["next", IMAGINED_BELIEF][0][:, mask], td["next", IMAGINED_BELIEF][1][:, mask])
+    assert not torch.allclose(
+        td["next", IMAGINED_BELIEF][0][:, mask], td["next", IMAGINED_BELIEF][1][:, mask]
+    )
     model.train()  # training mode alone would sample
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         first, second = env.rollout(2, coast), env.rollout(2, coast)
@@ -182,7 +196,9 @@ def test_one_window_is_encoded_once_for_any_batch():
     model = make_model()
     env = ObjectImaginationEnv(model, scene=make_scene(), batch_size=[5])
     rows = []
-    model.encoder.module.register_forward_hook(lambda module, args, out: rows.append(out.shape[0] if out.dim() > 2 else 1))
+    model.encoder.module.register_forward_hook(
+        lambda module, args, out: rows.append(out.shape[0] if out.dim() > 2 else 1)
+    )
     with torch.no_grad():
         td = env.reset()
     assert rows == [1] and td.batch_size == (5,)
@@ -201,22 +217,31 @@ def test_imagined_progress_closed_form():
     torch.testing.assert_close(travelled, torch.tensor([40.0, 10.0]))
     torch.testing.assert_close(speed, torch.tensor([20.0, 0.0]))
     # a stop inside a step: 0.1 m/s at -5 m/s² stops after 0.02 s, 1 mm further
-    torch.testing.assert_close(imagined_progress(torch.tensor(0.1), torch.tensor(-5.0), 0.05)[0], torch.tensor(0.001))
+    torch.testing.assert_close(
+        imagined_progress(torch.tensor(0.1), torch.tensor(-5.0), 0.05)[0], torch.tensor(0.001)
+    )
 
 
 def test_imagined_contact():
     footprint = torch.tensor([4.0, 2.0, 0.0]).expand(1, 4, 3)
     xy = torch.tensor([[[4.4, 0.0], [4.6, 0.0], [0.0, 1.9], [0.0, 2.1]]])  # half sizes sum to 4.5 m and 2 m
-    contact = imagined_contact(xy, footprint, torch.ones(1, 4, dtype=torch.bool), torch.zeros(1, 1),
-                               ego_length=5.0, ego_width=2.0)  # fmt: skip
+    contact = imagined_contact(
+        xy, footprint, torch.ones(1, 4, dtype=torch.bool), torch.zeros(1, 1), ego_length=5.0, ego_width=2.0
+    )
     assert contact.tolist() == [[True, False, True, False]]
     # the ego turned by 90° (half sizes 1 m along x, 2.5 m along y): 4.6 m ahead is clear, 3 m aside touches
-    turned = imagined_contact(torch.tensor([[[4.6, 0.0], [0.0, 3.0]]]), footprint[:, :2],
-                              torch.ones(1, 2, dtype=torch.bool), torch.full((1, 1), torch.pi / 2),
-                              ego_length=5.0, ego_width=2.0)  # fmt: skip
+    turned = imagined_contact(
+        torch.tensor([[[4.6, 0.0], [0.0, 3.0]]]),
+        footprint[:, :2],
+        torch.ones(1, 2, dtype=torch.bool),
+        torch.full((1, 1), torch.pi / 2),
+        ego_length=5.0,
+        ego_width=2.0,
+    )
     assert turned.tolist() == [[False, True]]
-    padded = imagined_contact(xy, footprint, torch.zeros(1, 4, dtype=torch.bool), torch.zeros(1, 1),
-                              ego_length=5.0, ego_width=2.0)  # fmt: skip
+    padded = imagined_contact(
+        xy, footprint, torch.zeros(1, 4, dtype=torch.bool), torch.zeros(1, 1), ego_length=5.0, ego_width=2.0
+    )
     assert not padded.any()
 
 
@@ -234,7 +259,9 @@ def test_reward_is_progress_without_risk_or_contact():
     progress = (speeds + 0.25 / 2) * 0.05  # mean speed of each step × Δt
     torch.testing.assert_close(td["next", IMAGINED_PROGRESS].squeeze(-1), progress)
     torch.testing.assert_close(td["next", "reward"].squeeze(-1), 2.0 * progress, atol=1e-6, rtol=0)
-    torch.testing.assert_close(td["next", IMAGINED_EGO_HEADING].squeeze(-1), 0.2 * 0.05 * torch.arange(1, H + 1))
+    torch.testing.assert_close(
+        td["next", IMAGINED_EGO_HEADING].squeeze(-1), 0.2 * 0.05 * torch.arange(1, H + 1)
+    )
 
 
 def test_contact_terminates_with_the_penalty():
@@ -256,8 +283,9 @@ def test_reward_module_counts_only_valid_candidates():
     reward = ImaginationReward(progress_weight=1.0, risk_weight=2.0, collision_penalty=10.0, max_steps=4)
     mask = torch.tensor([[True, False], [True, True]])
     contact = torch.tensor([[False, True], [True, False]])  # a padded contact does not count
-    r, terminated, truncated, done = reward(torch.ones(2, 1), torch.tensor([[0.25, 1.0], [0.5, 0.0]]), contact,
-                                            mask, torch.tensor([[4], [1]]))  # fmt: skip
+    r, terminated, truncated, done = reward(
+        torch.ones(2, 1), torch.tensor([[0.25, 1.0], [0.5, 0.0]]), contact, mask, torch.tensor([[4], [1]])
+    )
     torch.testing.assert_close(r, torch.tensor([[0.5], [-10.0]]))
     assert terminated.tolist() == [[False], [True]] and truncated.tolist() == [[True], [False]]
     assert done.tolist() == [[True], [True]]
@@ -291,7 +319,10 @@ def test_score_action_sequences_ranks_by_progress_when_nothing_is_risky():
     with torch.no_grad():
         mixed = score_action_sequences(env, far_scene(20.0), sequence)
     speeds = [20.0 - 0.25] + [20.0 - 0.25 + 0.1 * k for k in range(1, H)]
-    assert abs(float(mixed) - sum((v + w) / 2 * 0.05 for v, w in zip([20.0, *speeds[:-1]], speeds, strict=True))) < 1e-4
+    assert (
+        abs(float(mixed) - sum((v + w) / 2 * 0.05 for v, w in zip([20.0, *speeds[:-1]], speeds, strict=True)))
+        < 1e-4
+    )
     with pytest.raises(ValueError, match="one window"):
         score_action_sequences(env, make_scene([2]), actions)
 

@@ -125,7 +125,9 @@ def test_env_rollout_with_a_riskworld_model_and_its_exploration_type():
     with set_exploration_type(ExplorationType.RANDOM):
         first, second = env.rollout(2), env.rollout(2)
     assert torch.equal(first["next", keys.MONITOR_RISK], second["next", keys.MONITOR_RISK])
-    sampled = TransformedEnv(base_env(), RiskMonitor(model, history_len=cfg.history_len, exploration_type=None))
+    sampled = TransformedEnv(
+        base_env(), RiskMonitor(model, history_len=cfg.history_len, exploration_type=None)
+    )
     with set_exploration_type(ExplorationType.RANDOM):
         first, second = sampled.rollout(2), sampled.rollout(2)
     assert not torch.equal(first["next", keys.MONITOR_RISK], second["next", keys.MONITOR_RISK])

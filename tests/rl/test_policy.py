@@ -53,19 +53,39 @@ def test_nearest_command_snaps_and_prefers_follow_on_ties():
 
 
 def test_policy_reward_terms_by_hand():
-    reward = PolicyReward(progress_weight=2.0, risk_weight=1.0, proximity_weight=3.0, safe_distance=4.0,
-                          collision_penalty=7.0, max_steps=2, terminate_on_contact=True)  # fmt: skip
+    reward = PolicyReward(
+        progress_weight=2.0,
+        risk_weight=1.0,
+        proximity_weight=3.0,
+        safe_distance=4.0,
+        collision_penalty=7.0,
+        max_steps=2,
+        terminate_on_contact=True,
+    )
     mask = torch.tensor([[True, True], [False, False]])
     r, terminated, truncated, done = reward(
-        torch.tensor([[0.5], [1.0]]), torch.tensor([[0.2, 0.6], [0.9, 0.9]]), torch.tensor([[3.0, 10.0], [0.0, 0.0]]),
-        torch.tensor([[True, False], [True, True]]), mask, torch.tensor([[2], [1]]),
-    )  # fmt: skip
+        torch.tensor([[0.5], [1.0]]),
+        torch.tensor([[0.2, 0.6], [0.9, 0.9]]),
+        torch.tensor([[3.0, 10.0], [0.0, 0.0]]),
+        torch.tensor([[True, False], [True, True]]),
+        mask,
+        torch.tensor([[2], [1]]),
+    )
     # row 0: 2 * 0.5 - 0.6 - 3 * (1 - 3 / 4) - 7; row 1: no valid candidate, only progress
     assert r.squeeze(-1).tolist() == pytest.approx([1.0 - 0.6 - 0.75 - 7.0, 2.0])
-    assert terminated.squeeze(-1).tolist() == [True, False] and truncated.squeeze(-1).tolist() == [True, False]
+    assert terminated.squeeze(-1).tolist() == [True, False] and truncated.squeeze(-1).tolist() == [
+        True,
+        False,
+    ]
     assert done.squeeze(-1).tolist() == [True, False]
-    empty = reward(torch.ones(1, 1), torch.zeros(1, 0), torch.zeros(1, 0), torch.zeros(1, 0, dtype=torch.bool),
-                   torch.zeros(1, 0, dtype=torch.bool), torch.ones(1, 1, dtype=torch.int64))  # fmt: skip
+    empty = reward(
+        torch.ones(1, 1),
+        torch.zeros(1, 0),
+        torch.zeros(1, 0),
+        torch.zeros(1, 0, dtype=torch.bool),
+        torch.zeros(1, 0, dtype=torch.bool),
+        torch.ones(1, 1, dtype=torch.int64),
+    )
     assert empty[0].item() == 2.0
     with pytest.raises(ValueError):
         PolicyReward(safe_distance=0.0, max_steps=1)
@@ -75,8 +95,9 @@ def test_command_env_specs_and_brake_equals_the_continuous_env(model):
     scene = scenes(3)
     env = CommandImaginationEnv(model, scene=scene, batch_size=[3])
     check_env_specs(env)
-    plain = ObjectImaginationEnv(model, scene=scene, batch_size=[3],
-                                 reward_module=make_policy_reward(max_steps=CFG.horizon))  # fmt: skip
+    plain = ObjectImaginationEnv(
+        model, scene=scene, batch_size=[3], reward_module=make_policy_reward(max_steps=CFG.horizon)
+    )
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         start = env.reset()
         commands = start.get(keys.IMAGINED_COMMANDS)
@@ -104,31 +125,45 @@ def test_actor_draws_straight_through_one_hots(model):
 
 def test_training_updates_the_actor_and_leaves_the_world_model_alone(model):
     before = {name: p.clone() for name, p in model.named_parameters()}
-    trained = train_imagination_policy(model, lambda b: scenes(b, seed=int(torch.randint(100, ()))), steps=3,
-                                       batch_size=4, hidden_dim=16)  # fmt: skip
+    trained = train_imagination_policy(
+        model, lambda b: scenes(b, seed=int(torch.randint(100, ()))), steps=3, batch_size=4, hidden_dim=16
+    )
     assert len(trained.history) == 3
     row = trained.history[-1]
-    assert {"loss_actor", "loss_value", "reward", "share_follow", "share_brake", "share_keep_lane"} <= set(row)
+    assert {"loss_actor", "loss_value", "reward", "share_follow", "share_brake", "share_keep_lane"} <= set(
+        row
+    )
     assert math.isfinite(row["loss_actor"]) and math.isfinite(row["loss_value"])
     assert sum(row[f"share_{name}"] for name in ACTIONS) == pytest.approx(1.0)
     for name, p in model.named_parameters():
         assert torch.equal(p, before[name]) and p.requires_grad  # frozen while training, restored after
     fresh = make_actor(16)
-    assert any(not torch.equal(a, b) for a, b in zip(trained.actor.parameters(), fresh.parameters(), strict=True))
+    assert any(
+        not torch.equal(a, b) for a, b in zip(trained.actor.parameters(), fresh.parameters(), strict=True)
+    )
     with pytest.raises(ValueError, match="terminate_on_contact"):
-        train_imagination_policy(model, scenes, steps=1, batch_size=2, reward_kwargs={"terminate_on_contact": True})
+        train_imagination_policy(
+            model, scenes, steps=1, batch_size=2, reward_kwargs={"terminate_on_contact": True}
+        )
 
 
 def test_command_policies_on_one_window(model):
     window = scenes(1)
-    learned = CommandPolicy(make_actor(16), CommandImaginationEnv(model, num_objects=CFG.max_objects, batch_size=[]))
+    learned = CommandPolicy(
+        make_actor(16), CommandImaginationEnv(model, num_objects=CFG.max_objects, batch_size=[])
+    )
     command = learned(window)
     assert command.shape == (1,) and command.dtype == torch.int64 and 0 <= int(command) < len(ACTIONS)
-    planner_env = ObjectImaginationEnv(model, num_objects=CFG.max_objects, batch_size=[],
-                                       reward_module=make_policy_reward(max_steps=CFG.horizon))  # fmt: skip
+    planner_env = ObjectImaginationEnv(
+        model,
+        num_objects=CFG.max_objects,
+        batch_size=[],
+        reward_module=make_policy_reward(max_steps=CFG.horizon),
+    )
     torch.manual_seed(0)
-    cem = PlannerCommandPolicy(CEMPlanner(planner_env, planning_horizon=CFG.horizon, optim_steps=2,
-                                          num_candidates=8, top_k=2))  # fmt: skip
+    cem = PlannerCommandPolicy(
+        CEMPlanner(planner_env, planning_horizon=CFG.horizon, optim_steps=2, num_candidates=8, top_k=2)
+    )
     command = cem(window)
     assert command.shape == (1,) and 0 <= int(command) < len(ACTIONS)
     with pytest.raises(ValueError, match="one window"):
@@ -141,8 +176,10 @@ def test_intervals_and_summary_by_hand():
     assert wilson_interval(0, 0) == (0.0, 1.0)
     assert bootstrap_interval([2.0, 2.0]) == (2.0, 2.0)
     assert bootstrap_interval([1.0, 5.0, 9.0]) == bootstrap_interval([1.0, 5.0, 9.0])  # seeded
-    episodes = [{"crashed": True, "frames": 10, "distance": 100.0, "mean_speed": 10.0, "overrides": 5},
-                {"crashed": False, "frames": 30, "distance": 300.0, "mean_speed": 20.0, "overrides": 0}]  # fmt: skip
+    episodes = [
+        {"crashed": True, "frames": 10, "distance": 100.0, "mean_speed": 10.0, "overrides": 5},
+        {"crashed": False, "frames": 30, "distance": 300.0, "mean_speed": 20.0, "overrides": 0},
+    ]
     row = summarise_episodes(episodes)
     assert row["collision_rate"] == 0.5 and row["collisions"] == 1 and row["episodes"] == 2
     assert row["mean_speed"] == 15.0 and row["distance"] == 200.0 and row["override_rate"] == 5 / 40

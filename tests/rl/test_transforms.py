@@ -29,8 +29,12 @@ def test_outputs_are_closed_form_and_follow_the_observation_slots():
     env, _ = monitored([[8.0, 16.0, 24.0], [9.0, 30.0]])
     td = env.reset()
     risk = td.get(keys.MONITOR_RISK)
-    expected = torch.tensor([[0.0, sigmoid(12 - 24), sigmoid(12 - 16), sigmoid(12 - 8)],
-                             [0.0, 0.0, sigmoid(12 - 30), sigmoid(12 - 9)]])  # fmt: skip
+    expected = torch.tensor(
+        [
+            [0.0, sigmoid(12 - 24), sigmoid(12 - 16), sigmoid(12 - 8)],
+            [0.0, 0.0, sigmoid(12 - 30), sigmoid(12 - 9)],
+        ]
+    )
     torch.testing.assert_close(risk, expected)
     # ttr = distance / 10 within 20 m; beyond (the model's NaN) and in padding: +inf
     torch.testing.assert_close(
@@ -91,8 +95,9 @@ def test_specs_and_custom_keys():
 def test_max_objects_scores_the_nearest_and_leaves_the_others_at_zero():
     env, _ = monitored([[8.0, 16.0, 24.0], [9.0, 30.0]], max_objects=2)
     td = env.reset()
-    expected = torch.tensor([[0.0, 0.0, sigmoid(12 - 16), sigmoid(12 - 8)],
-                             [0.0, 0.0, sigmoid(12 - 30), sigmoid(12 - 9)]])  # fmt: skip
+    expected = torch.tensor(
+        [[0.0, 0.0, sigmoid(12 - 16), sigmoid(12 - 8)], [0.0, 0.0, sigmoid(12 - 30), sigmoid(12 - 9)]]
+    )
     torch.testing.assert_close(td.get(keys.MONITOR_RISK), expected)
     assert td.get(keys.MONITOR_TTR)[0, 1] == INF  # the farthest is not scored: the fill
     with pytest.raises(ValueError, match="max_objects"):
@@ -104,8 +109,9 @@ def test_a_sampled_rollouts_model_adds_the_risk_spread():
 
     torch.manual_seed(0)
     model = make_riskworld(RiskWorldConfig.tiny(use_world_features=False))
-    env, monitor = monitored([[8.0, 16.0, 24.0], [9.0, 30.0]], model=SampledRollouts(model, num_samples=4),
-                            history_len=4)
+    env, monitor = monitored(
+        [[8.0, 16.0, 24.0], [9.0, 30.0]], model=SampledRollouts(model, num_samples=4), history_len=4
+    )
     assert monitor.with_spread
     check_env_specs(env)
     td = env.rollout(3)
@@ -142,10 +148,23 @@ def test_refuses_models_with_video_features_and_bad_arguments():
 
 def test_from_checkpoint_takes_k_eta_and_the_stored_temperature(tmp_path):
     cfg = RiskWorldConfig.tiny(use_world_features=False)
-    path = save_checkpoint(tmp_path / "ckpt.pt", model=make_riskworld(cfg), optimizer=None, config=cfg, epoch=1,
-                           step=1, best_metric=None, threshold=0.35, data_hash=None)  # fmt: skip
+    path = save_checkpoint(
+        tmp_path / "ckpt.pt",
+        model=make_riskworld(cfg),
+        optimizer=None,
+        config=cfg,
+        epoch=1,
+        step=1,
+        best_metric=None,
+        threshold=0.35,
+        data_hash=None,
+    )
     monitor = RiskMonitor.from_checkpoint(path)
-    assert (monitor.history_len, monitor.threshold, monitor.max_objects) == (cfg.history_len, 0.35, cfg.max_objects)
+    assert (monitor.history_len, monitor.threshold, monitor.max_objects) == (
+        cfg.history_len,
+        0.35,
+        cfg.max_objects,
+    )
     assert monitor.temperature == 1.0 and not monitor.model.training
     update_extra(path, {"temperature": 1.7})  # what calibration --write-temperature stores
     assert RiskMonitor.from_checkpoint(path).temperature == 1.7
@@ -158,8 +177,14 @@ def test_temperature_rescales_the_risk_but_keeps_the_flags():
     tempered, _ = monitored([[8.0, 16.0]], threshold=0.9, temperature=2.0)
     a, b = plain.reset(), tempered.reset()
     # slots: [padding, padding, farthest, nearest]
-    torch.testing.assert_close(b.get(keys.MONITOR_RISK), torch.tensor([[0.0, 0.0, sigmoid(-2.0), sigmoid(2.0)]]))
-    assert a.get(keys.MONITOR_FLAG).tolist() == b.get(keys.MONITOR_FLAG).tolist() == [[False, False, False, True]]
+    torch.testing.assert_close(
+        b.get(keys.MONITOR_RISK), torch.tensor([[0.0, 0.0, sigmoid(-2.0), sigmoid(2.0)]])
+    )
+    assert (
+        a.get(keys.MONITOR_FLAG).tolist()
+        == b.get(keys.MONITOR_FLAG).tolist()
+        == [[False, False, False, True]]
+    )
     assert a.get(keys.MONITOR_TOP_ACTOR).tolist() == b.get(keys.MONITOR_TOP_ACTOR).tolist()
     for bad in (0.0, -1.0, math.inf, math.nan):
         with pytest.raises(ValueError, match="temperature"):
@@ -185,8 +210,13 @@ def test_collector_over_two_highway_envs_with_partial_resets():
     N = cfg.max_objects
     assert data.batch_size == (2, 100)
     assert data.get(("next", "truncated")).sum() >= 3  # both envs ended episodes, at different frames
-    shapes = {keys.MONITOR_RISK: (2, 100, N), keys.MONITOR_TTR: (2, 100, N), keys.MONITOR_MIN_DIST: (2, 100, N),
-              keys.MONITOR_FLAG: (2, 100, N), keys.MONITOR_TOP_ACTOR: (2, 100)}  # fmt: skip
+    shapes = {
+        keys.MONITOR_RISK: (2, 100, N),
+        keys.MONITOR_TTR: (2, 100, N),
+        keys.MONITOR_MIN_DIST: (2, 100, N),
+        keys.MONITOR_FLAG: (2, 100, N),
+        keys.MONITOR_TOP_ACTOR: (2, 100),
+    }
     for key, shape in shapes.items():
         for value in (data.get(key), data.get(("next", *key))):
             assert value.shape == shape, key
@@ -211,8 +241,11 @@ def test_non_finite_scores_raise_instead_of_reporting_no_risk():
 
     from torchrl_riskworld.evaluation.predict import NonFiniteScoreError
 
-    nan_model = TensorDictModule(_NaNRisk(), in_keys=[keys.OBJECT_STATE, keys.OBJECT_HISTORY_MASK, keys.OBJECT_MASK],
-                                 out_keys=[keys.RISK_LOGIT, keys.TTR, keys.MIN_DIST])  # fmt: skip
+    nan_model = TensorDictModule(
+        _NaNRisk(),
+        in_keys=[keys.OBJECT_STATE, keys.OBJECT_HISTORY_MASK, keys.OBJECT_MASK],
+        out_keys=[keys.RISK_LOGIT, keys.TTR, keys.MIN_DIST],
+    )
     env, _ = monitored([[8.0, 16.0], [10.0]], model=nan_model)
     with pytest.raises(NonFiniteScoreError, match=r"RiskMonitor: .*non-finite risk logits for actor ids \["):
         env.reset()

@@ -11,7 +11,9 @@ def frames(T=5, N=3, generator=None):
     g = torch.Generator().manual_seed(0) if generator is None else generator
     ego = torch.randn(T, 8, generator=g)
     objects = torch.randn(T, N, 8, generator=g)
-    ego[:, 6:8] = ego[:, 6:8].abs() + 1.0  # lengths and widths are sizes (validate_clip refuses negative ones)
+    ego[:, 6:8] = (
+        ego[:, 6:8].abs() + 1.0
+    )  # lengths and widths are sizes (validate_clip refuses negative ones)
     objects[..., 5:7] = objects[..., 5:7].abs() + 0.5
     objects[..., 7] = torch.randint(0, len(keys.OBJECT_CATEGORIES), (T, N), generator=g).float()
     # actors enter and leave; slots are per frame (actor 4 moves from slot 2 to slot 0)
@@ -24,9 +26,13 @@ def test_clip_slots_are_the_sorted_ids_and_rows_round_trip():
     ego, objects, ids = frames()
     clip = clip_from_world(ego, objects, ids)
     assert clip.get(keys.CLIP_ACTOR_ID)[0].tolist() == [2, 4, 9]
-    assert clip.get(keys.CLIP_ACTOR_PRESENT).tolist() == [[True, True, False], [True, True, False],
-                                                          [False, False, False], [True, False, True],
-                                                          [True, True, True]]  # fmt: skip
+    assert clip.get(keys.CLIP_ACTOR_PRESENT).tolist() == [
+        [True, True, False],
+        [True, True, False],
+        [False, False, False],
+        [True, False, True],
+        [True, True, True],
+    ]
     assert clip.get(keys.CLIP_FRAME).tolist() == [1, 2, 3, 4, 5]
     for t in range(5):
         ego_t, objects_t = world_rows(clip, t, ids[t])
@@ -67,6 +73,7 @@ def test_a_frame_without_any_actor_slot():
     window = observation_windows(clip, history_len=2, max_objects=3)
     assert not window.get(keys.OBJECT_MASK).any()
 
+
 def test_errors_name_the_problem():
     ego, objects, ids = frames()
     clip = clip_from_world(ego, objects, ids)
@@ -85,7 +92,9 @@ def test_frame_history_is_the_window_of_the_last_k_frames():
         history.append(ego, objects, torch.tensor([7, -1]))
         window = history.window(max_objects=2)
         assert window.batch_size == (1,)
-        assert window[keys.OBJECT_HISTORY_MASK][0, 0].tolist() == [False] * (2 - min(t, 2)) + [True] * (min(t, 2) + 1)
+        assert window[keys.OBJECT_HISTORY_MASK][0, 0].tolist() == [False] * (2 - min(t, 2)) + [True] * (
+            min(t, 2) + 1
+        )
     assert window[keys.OBJECT_ID].tolist() == [[7, -1]]
     torch.testing.assert_close(window[keys.OBJECT_STATE][0, 0, :4], torch.tensor([9.0, 0.0, -5.0, 0.0]))
     # the three frames are t = 2, 3, 4: the gap closes by 0.25 m per frame

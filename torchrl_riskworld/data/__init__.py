@@ -12,8 +12,19 @@ from torchrl_riskworld.lazy import lazy_exports
 
 # The public names, by the module that defines them.
 _EXPORTS = {
-    "clip_format": ("SPLITS", "TEST_SPLITS", "ClipAnnotation", "CorruptClipError", "clip_from_rows", "find_clips",
-             "load_annotation", "load_clip", "load_frames", "save_clip", "validate_clip"),
+    "clip_format": (
+        "SPLITS",
+        "TEST_SPLITS",
+        "ClipAnnotation",
+        "CorruptClipError",
+        "clip_from_rows",
+        "find_clips",
+        "load_annotation",
+        "load_clip",
+        "load_frames",
+        "save_clip",
+        "validate_clip",
+    ),
     "clip_dataset": ("ClipDataset", "iterate_windows"),
     "frame_storage": ("WindowSampler",),
     "windows": ("WindowTransform", "build_windows", "observation_windows"),

@@ -65,7 +65,9 @@ class ClipAnnotation:
 
     def __post_init__(self) -> None:
         if self.scenario_type not in keys.SCENARIO_TYPES:
-            raise ValueError(f"scenario_type must be one of {keys.SCENARIO_TYPES}, got {self.scenario_type!r}")
+            raise ValueError(
+                f"scenario_type must be one of {keys.SCENARIO_TYPES}, got {self.scenario_type!r}"
+            )
         has_risk = self.scenario_type != "non-interactive"
         if has_risk and not self.risk_actor_ids:
             raise ValueError(f"{self.name}: a {self.scenario_type} clip needs at least one risk actor")
@@ -74,7 +76,9 @@ class ClipAnnotation:
         for name in ("event_interval", "behavior_window"):
             interval = getattr(self, name)
             if interval is not None and (len(interval) != 2 or interval[0] > interval[1]):
-                raise ValueError(f"{self.name}: {name} must be [start, end] with start <= end, got {interval}")
+                raise ValueError(
+                    f"{self.name}: {name} must be [start, end] with start <= end, got {interval}"
+                )
         if self.split is not None and self.split not in SPLITS:
             raise ValueError(f"{self.name}: split must be one of {SPLITS}, got {self.split!r}")
 
@@ -88,7 +92,8 @@ class ClipAnnotation:
 
     @classmethod
     def from_dict(cls, values: dict) -> ClipAnnotation:
-        """An annotation from its JSON object; a field of the wrong JSON type is a ``ValueError`` naming it."""
+        """An annotation from its JSON object; a field of the wrong JSON type is a ``ValueError`` naming
+        it."""
         if not isinstance(values, dict):
             raise ValueError(f"an annotation is a JSON object, got {_describe(values)}")
         known = {f.name for f in dataclasses.fields(cls)}
@@ -131,8 +136,15 @@ _FIELD_TYPES = {
 }
 
 
-_JSON_TYPES = {str: "a string", bool: "a boolean", int: "an integer", float: "a number", list: "a list",
-               dict: "an object", type(None): "null"}  # fmt: skip
+_JSON_TYPES = {
+    str: "a string",
+    bool: "a boolean",
+    int: "an integer",
+    float: "a number",
+    list: "a list",
+    dict: "an object",
+    type(None): "null",
+}
 
 
 def _describe(value) -> str:

@@ -55,17 +55,29 @@ def _check_feature_caches(
     metas = [load_feature_meta(path, tag) for path in clip_dirs]
     for path, meta in zip(clip_dirs, metas, strict=True):
         if meta["history_len"] != history_len:
-            raise ValueError(f"{path}: feature cache {tag!r} was computed over K={meta['history_len']} frames, the "
-                             f"windows use history_len={history_len}; re-cache with --history-len {history_len}")  # fmt: skip
+            raise ValueError(
+                f"{path}: feature cache {tag!r} was computed over K={meta['history_len']} frames, the "
+                f"windows use history_len={history_len}; re-cache with --history-len {history_len}"
+            )
         for name in ("feature_dim", "dtype"):
             if meta[name] != metas[0][name]:
-                raise ValueError(f"{path}: feature cache {tag!r} has {name} {meta[name]}, "
-                                 f"{clip_dirs[0]} has {metas[0][name]}")  # fmt: skip
+                raise ValueError(
+                    f"{path}: feature cache {tag!r} has {name} {meta[name]}, "
+                    f"{clip_dirs[0]} has {metas[0][name]}"
+                )
     return metas[0]["feature_dim"], getattr(torch, metas[0]["dtype"])
 
 
-def _write_features(storage: LazyMemmapStorage, path: Path, tag: str, td: TensorDictBase, *, start: int, slots: int,
-                    dtype: torch.dtype) -> None:  # fmt: skip
+def _write_features(
+    storage: LazyMemmapStorage,
+    path: Path,
+    tag: str,
+    td: TensorDictBase,
+    *,
+    start: int,
+    slots: int,
+    dtype: torch.dtype,
+) -> None:
     # One clip's cache -> its T items of the feature storage (actor slots padded with zeros to `slots`).
     T, M = td.get(keys.CLIP_ACTOR_ID).shape
     scene, objects, _, _ = load_features(path, tag, num_frames=T, num_slots=M)  # [T, D_v], [T, M, D_v]
@@ -116,8 +128,10 @@ def _make_buffer(
     features: str | None,
     scratch_dir: str | os.PathLike | None,
 ) -> TensorDictReplayBuffer:
-    # The frame storage (memory maps in `scratch`, removed with the storage when they are a temporary directory) in a replay buffer with the
-    # window sampler and transform; with `features`, a second storage fetched at the anchors only (build_windows).
+    # The frame storage (memory maps in `scratch`, removed with the storage when they are a temporary
+    # directory) in a replay buffer with the
+    # window sampler and transform; with `features`, a second storage fetched at the anchors only
+    # (build_windows).
     cleanup = scratch_dir is None  # a temporary directory of ours
     storage = LazyMemmapStorage(total, scratch_dir=scratch, existsok=True, auto_cleanup=cleanup)
     if features is not None:
@@ -140,7 +154,8 @@ def _write_frames(
     features: str | None,
     feature_dtype: torch.dtype,
 ) -> None:
-    # Pass 2: write the frames with `extend`, about `chunk_frames` at a time (and each clip's cached features).
+    # Pass 2: write the frames with `extend`, about `chunk_frames` at a time (and each clip's cached
+    # features).
     bar = _progress(len(clip_dirs), progress)
     pending: list[TensorDict] = []
     pending_frames = start = 0
@@ -177,7 +192,8 @@ class ClipDataset:
 
     Attributes:
         buffer: the replay buffer; ``storage``, ``sampler``, ``transform``: its parts.
-        annotations: the clips' :class:`ClipAnnotation`, in storage order (``INFO_CLIP``/``keys.WINDOW_CLIP`` index it).
+        annotations: the clips' :class:`ClipAnnotation`, in storage order (``INFO_CLIP``/``keys.WINDOW_CLIP``
+        index it).
         clip_dirs: the clips' directories, same order.
         clip_lengths, clip_starts: [C] int64, frames of each clip and flat index of its first frame.
         num_frames: frames in the storage (``len(dataset)``).
@@ -272,8 +288,14 @@ class ClipDataset:
         feature_dim, feature_dtype = _check_feature_caches(clip_dirs, features, history_len)
         clip_lengths = torch.tensor(lengths, dtype=torch.int64)
         scratch = _scratch_path(scratch_dir)
-        transform = WindowTransform(history_len=history_len, horizon=horizon, max_objects=max_objects,
-                                    radius=radius, curve_decay=curve_decay, perception=perception)  # fmt: skip
+        transform = WindowTransform(
+            history_len=history_len,
+            horizon=horizon,
+            max_objects=max_objects,
+            radius=radius,
+            curve_decay=curve_decay,
+            perception=perception,
+        )
         sampler = WindowSampler(history_len, horizon, seed=seed)
         buffer = _make_buffer(
             int(clip_lengths.sum()), scratch, transform, sampler, batch_size, features, scratch_dir
@@ -282,14 +304,22 @@ class ClipDataset:
         _write_frames(  # pass 2: every clip's frames (and cached features) into the storage
             buffer, storage, clip_dirs, lengths, slots, chunk_frames, progress, features, feature_dtype
         )
-        dataset = cls(buffer, annotations, clip_dirs, clip_lengths, num_slots=slots, scratch_dir=scratch,
-                      window_transform=transform)  # fmt: skip
+        dataset = cls(
+            buffer,
+            annotations,
+            clip_dirs,
+            clip_lengths,
+            num_slots=slots,
+            scratch_dir=scratch,
+            window_transform=transform,
+        )
         dataset.features, dataset.feature_dim = features, feature_dim
         return dataset
 
     @property
     def feature_storage(self) -> LazyMemmapStorage | None:
-        """Per-frame cached features (``from_directory(features=...)``), indexed like :attr:`storage`; else None."""
+        """Per-frame cached features (``from_directory(features=...)``), indexed like :attr:`storage`; else
+        None."""
         return self.transform.feature_storage
 
     @classmethod
@@ -304,9 +334,14 @@ class ClipDataset:
         """
         kwargs.setdefault("batch_size", getattr(cfg, "batch_size", None))
         return cls.from_directory(
-            dataset_dir, split, history_len=cfg.history_len, horizon=cfg.horizon, max_objects=cfg.max_objects,
-            curve_decay=cfg.curve_decay, **kwargs,
-        )  # fmt: skip
+            dataset_dir,
+            split,
+            history_len=cfg.history_len,
+            horizon=cfg.horizon,
+            max_objects=cfg.max_objects,
+            curve_decay=cfg.curve_decay,
+            **kwargs,
+        )
 
     # --- parts ------------------------------------------------------------------------------
     @property
@@ -319,7 +354,8 @@ class ClipDataset:
 
     @property
     def transform(self) -> WindowTransform:
-        """The buffer's :class:`WindowTransform` (transforms appended after it are not applied by :meth:`windows`)."""
+        """The buffer's :class:`WindowTransform` (transforms appended after it are not applied by
+        :meth:`windows`)."""
         return self._window_transform
 
     @property
@@ -338,8 +374,10 @@ class ClipDataset:
         return self.num_frames
 
     def __repr__(self) -> str:
-        return (f"{type(self).__name__}(clips={len(self.annotations)}, frames={self.num_frames}, "
-                f"slots={self.num_slots}, K={self.history_len}, H={self.horizon}, N={self.max_objects})")  # fmt: skip
+        return (
+            f"{type(self).__name__}(clips={len(self.annotations)}, frames={self.num_frames}, "
+            f"slots={self.num_slots}, K={self.history_len}, H={self.horizon}, N={self.max_objects})"
+        )
 
     # --- windows ----------------------------------------------------------------------------
     def sample(self, batch_size: int | None = None) -> TensorDictBase:

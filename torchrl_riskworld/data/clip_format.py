@@ -1,4 +1,5 @@
-"""One clip on disk: a memory-mapped TensorDict of its frames plus a JSON annotation (and RGB frames, digests).
+"""One clip on disk: a memory-mapped TensorDict of its frames plus a JSON annotation (and RGB frames,
+digests).
 
 :func:`save_clip` writes a clip atomically; :func:`load_clip` and :func:`load_frames` validate what they read
 (digests, types, values) and name the offending file; :func:`find_clips` lists a dataset's clips by split.
@@ -65,12 +66,11 @@ CLIP_SCHEMA = (*REQUIRED_CLIP_KEYS, *OPTIONAL_CLIP_KEYS)
 _BOOL_KEYS = (keys.CLIP_ACTOR_PRESENT, keys.CLIP_ACTOR_BOX_VISIBLE)
 _INT_KEYS = (keys.CLIP_FRAME, keys.CLIP_ACTOR_ID, keys.CLIP_ACTOR_CATEGORY)
 _SIZE_KEYS = (keys.CLIP_EGO_LENGTH, keys.CLIP_EGO_WIDTH, keys.CLIP_ACTOR_LENGTH, keys.CLIP_ACTOR_WIDTH)
-#: No position [m], speed [m/s], size [m] or pixel of a driving clip comes near it; a flipped exponent bit does.
+#: No position [m], speed [m/s], size [m] or pixel of a driving clip comes near it; a flipped exponent bit
+# does.
 FLOAT_LIMIT = 1e6
 #: Sub-directories of a clip not covered by its digests (each feature cache carries its own).
 DIGEST_SKIP = ("features",)
-
-
 
 
 def clip_from_rows(
@@ -145,7 +145,9 @@ def validate_clip(td: TensorDictBase, annotation: ClipAnnotation, where: str = "
     known = {as_key(key) for key in (*CLIP_SCHEMA, keys.CLIP_RGB)}
     unknown = sorted(key for key in map(as_key, present) if key not in known)
     if unknown:
-        raise CorruptClipError(f"{where}: keys {unknown} are not clip keys (REQUIRED_CLIP_KEYS, OPTIONAL_CLIP_KEYS)")
+        raise CorruptClipError(
+            f"{where}: keys {unknown} are not clip keys (REQUIRED_CLIP_KEYS, OPTIONAL_CLIP_KEYS)"
+        )
     M = td.get(keys.CLIP_ACTOR_ID).shape[1] if td.get(keys.CLIP_ACTOR_ID).ndim == 2 else -1
     optional = [key for key in OPTIONAL_CLIP_KEYS if key in present]
     if optional and len(optional) != len(OPTIONAL_CLIP_KEYS):
@@ -199,18 +201,24 @@ def _check_values(td: TensorDictBase, present: list, where: str) -> None:
             raw = value.view(torch.uint8)  # a memory map holds bytes: 2..255 would read as True
             if bool((raw > 1).any()):
                 at = tuple((raw > 1).nonzero()[0].tolist())
-                raise CorruptClipError(f"{where}: {_key_name(key)!r} holds byte {int(raw[at])} at index {list(at)}, "
-                                       f"not a bool (0 or 1)")  # fmt: skip
+                raise CorruptClipError(
+                    f"{where}: {_key_name(key)!r} holds byte {int(raw[at])} at index {list(at)}, "
+                    f"not a bool (0 or 1)"
+                )
         elif value.is_floating_point():
             bad = ~torch.isfinite(value) | (value.abs() > FLOAT_LIMIT)
             if bool(bad.any()):
                 at = tuple(bad.nonzero()[0].tolist())
-                raise CorruptClipError(f"{where}: {_key_name(key)!r} holds {float(value[at])} at index {list(at)} "
-                                       f"(values must be finite and within ±{FLOAT_LIMIT:g})")  # fmt: skip
+                raise CorruptClipError(
+                    f"{where}: {_key_name(key)!r} holds {float(value[at])} at index {list(at)} "
+                    f"(values must be finite and within ±{FLOAT_LIMIT:g})"
+                )
     category = td.get(keys.CLIP_ACTOR_CATEGORY)
     if category.numel() and not bool(((category >= 0) & (category < len(keys.OBJECT_CATEGORIES))).all()):
-        raise CorruptClipError(f"{where}: {_key_name(keys.CLIP_ACTOR_CATEGORY)!r} outside "
-                               f"[0, {len(keys.OBJECT_CATEGORIES)}) (keys.OBJECT_CATEGORIES)")  # fmt: skip
+        raise CorruptClipError(
+            f"{where}: {_key_name(keys.CLIP_ACTOR_CATEGORY)!r} outside "
+            f"[0, {len(keys.OBJECT_CATEGORIES)}) (keys.OBJECT_CATEGORIES)"
+        )
     for key in _SIZE_KEYS:
         if bool((td.get(key) < 0).any()):
             raise CorruptClipError(f"{where}: {_key_name(key)!r} holds a negative size")
@@ -223,8 +231,14 @@ def _check_annotation_frames(annotation: ClipAnnotation, first: int, last: int, 
     # end); its critical points all lie inside their windows (2,170 of 2,170 in its metadata).
     for name in ("event_interval", "behavior_window"):
         window = getattr(annotation, name)
-        if window is not None and annotation.source != "riskbench" and not first <= window[0] <= window[1] <= last:
-            raise CorruptClipError(f"{where}: {name} {window} is not inside the clip's frames [{first}, {last}]")
+        if (
+            window is not None
+            and annotation.source != "riskbench"
+            and not first <= window[0] <= window[1] <= last
+        ):
+            raise CorruptClipError(
+                f"{where}: {name} {window} is not inside the clip's frames [{first}, {last}]"
+            )
     critical = annotation.critical_frame
     if critical is None:
         return
@@ -255,7 +269,9 @@ def save_clip(directory: str | os.PathLike, td: TensorDictBase, annotation: Clip
         td.exclude(keys.CLIP_RGB).memmap(prefix=tmp, copy_existing=True)
         if frames is not None:
             if frames.dtype != torch.uint8 or frames.ndim != 4 or frames.shape[-1] != 3:
-                raise ValueError(f"{keys.CLIP_RGB!r} must be uint8 [T, H, W, 3], got {frames.dtype} {list(frames.shape)}")
+                raise ValueError(
+                    f"{keys.CLIP_RGB!r} must be uint8 [T, H, W, 3], got {frames.dtype} {list(frames.shape)}"
+                )
             with open(tmp / FRAMES_FILE, "wb") as f:
                 np.savez_compressed(f, rgb=frames.numpy())
         with open(tmp / ANNOTATION_FILE, "w") as f:
@@ -308,10 +324,13 @@ def load_clip(directory: str | os.PathLike, *, verify: bool = True) -> tuple[Ten
     td = load_memmap(directory, CLIP_SCHEMA, CorruptClipError)
     if verify and not verify_digests(directory, CorruptClipError, skip=DIGEST_SKIP):
         # One message per dataset (clips/{type}/{name}), so that Python shows it once, not once per clip.
-        warnings.warn(f"{directory.parent.parent.parent}: clips without {DIGEST_FILE} (written before clips carried "
-                      f"digests): a changed byte cannot be detected; add them with "
-                      f"python -m torchrl_riskworld.data.generate --add-digests DATASET_DIR",
-                      MissingDigestsWarning, stacklevel=2)  # fmt: skip
+        warnings.warn(
+            f"{directory.parent.parent.parent}: clips without {DIGEST_FILE} (written before clips carried "
+            f"digests): a changed byte cannot be detected; add them with "
+            f"python -m torchrl_riskworld.data.generate --add-digests DATASET_DIR",
+            MissingDigestsWarning,
+            stacklevel=2,
+        )
     validate_clip(td, annotation, where=str(directory))
     return td, annotation
 
@@ -320,7 +339,8 @@ def read_split_file(path: str | os.PathLike) -> dict[str, dict[str, str]]:
     """A dataset's ``split.json``, checked: ``{"clips": {name: split}, "layouts": {layout_id: split}}``.
 
     Raises:
-        CorruptClipError: not JSON, not that shape, or a split outside :data:`SPLITS` (names the file and field).
+        CorruptClipError: not JSON, not that shape, or a split outside :data:`SPLITS` (names the file and
+        field).
     """
     path = Path(path)
     try:
@@ -328,16 +348,20 @@ def read_split_file(path: str | os.PathLike) -> dict[str, dict[str, str]]:
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
         raise CorruptClipError(f"{path}: unreadable ({type(err).__name__}: {err})") from err
     if not isinstance(values, dict):
-        raise CorruptClipError(f"{path}: must be a JSON object {{'clips': {{name: split}}, ...}}, got {_describe(values)}")
+        raise CorruptClipError(
+            f"{path}: must be a JSON object {{'clips': {{name: split}}, ...}}, got {_describe(values)}"
+        )
     for field_name in ("clips", "layouts"):
         entries = values.get(field_name, {})
         if not isinstance(entries, dict):
-            raise CorruptClipError(f"{path}: field {field_name!r} must be an object {{name: split}}, "
-                                   f"got {_describe(entries)}")  # fmt: skip
+            raise CorruptClipError(
+                f"{path}: field {field_name!r} must be an object {{name: split}}, got {_describe(entries)}"
+            )
         bad = [(name, split) for name, split in entries.items() if split not in SPLITS]
         if bad:
-            raise CorruptClipError(f"{path}: field {field_name!r}: {bad[0][0]!r} has split {bad[0][1]!r}, "
-                                   f"not one of {SPLITS}")  # fmt: skip
+            raise CorruptClipError(
+                f"{path}: field {field_name!r}: {bad[0][0]!r} has split {bad[0][1]!r}, not one of {SPLITS}"
+            )
     return {"clips": values.get("clips", {}), "layouts": values.get("layouts", {})}
 
 
@@ -363,7 +387,9 @@ def find_clips(dataset_dir: str | os.PathLike, split: str | None = None) -> list
     listed: dict[str, str] = {}
     split_file = root / SPLIT_FILE
     if split is not None and split_file.is_file():
-        listed = read_split_file(split_file)["clips"]  # CorruptClipError (a ValueError) naming the file and field
+        listed = read_split_file(split_file)[
+            "clips"
+        ]  # CorruptClipError (a ValueError) naming the file and field
     found = []
     for path in clip_dirs:
         annotation = load_annotation(path)
@@ -388,6 +414,8 @@ def load_frames(directory: str | os.PathLike) -> torch.Tensor:
     frames = torch.from_numpy(load_array(path, CorruptClipError, member="rgb"))  # never unpickles
     meta = json.loads((Path(directory) / "meta.json").read_text())
     if frames.ndim != 4 or frames.shape[0] != meta["shape"][0] or frames.dtype != torch.uint8:
-        raise CorruptClipError(f"{path}: frames {list(frames.shape)} {frames.dtype} do not match the clip's "
-                               f"{meta['shape'][0]} frames")  # fmt: skip
+        raise CorruptClipError(
+            f"{path}: frames {list(frames.shape)} {frames.dtype} do not match the clip's "
+            f"{meta['shape'][0]} frames"
+        )
     return frames

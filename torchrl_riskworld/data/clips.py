@@ -1,7 +1,8 @@
 """Deprecated alias: clip storage and training windows moved to three modules.
 
 :mod:`~torchrl_riskworld.data.clip_dataset` (``ClipDataset``), :mod:`~torchrl_riskworld.data.windows`
-(``build_windows``, ``WindowTransform``, ``observation_windows``) and :mod:`~torchrl_riskworld.data.frame_storage`
+(``build_windows``, ``WindowTransform``, ``observation_windows``) and
+:mod:`~torchrl_riskworld.data.frame_storage`
 (``WindowSampler``, ``window_index``, the ``INFO_*`` bookkeeping). Kept for one release.
 """
 
@@ -55,7 +56,8 @@ __all__ = [
 ]
 
 warnings.warn(
-    "torchrl_riskworld.data.clips is deprecated: import ClipDataset from torchrl_riskworld.data.clip_dataset, "
+    "torchrl_riskworld.data.clips is deprecated: import ClipDataset from "
+    "torchrl_riskworld.data.clip_dataset, "
     "build_windows / WindowTransform / observation_windows from torchrl_riskworld.data.windows, and "
     "WindowSampler / window_index / INFO_* from torchrl_riskworld.data.frame_storage",
     DeprecationWarning,

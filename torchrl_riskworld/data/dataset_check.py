@@ -1,4 +1,5 @@
-"""``--check`` and ``--add-digests`` of the generator: validate a generated dataset, add digests to older data.
+"""``--check`` and ``--add-digests`` of the generator: validate a generated dataset, add digests to older
+data.
 
 :func:`check` never raises on bad data: it returns one message per problem, each naming its file (clips,
 feature caches, metadata, split.json, and the clips against the plan of ``manifest.json``). What is
@@ -35,7 +36,8 @@ from torchrl_riskworld.data.scenarios.roads import map_split
 
 
 def check(out: str | os.PathLike) -> list[str]:
-    """Validate a dataset; returns one message per problem, each naming its file, and never raises on bad data.
+    """Validate a dataset; returns one message per problem, each naming its file, and never raises on bad
+    data.
 
     Every clip is loaded with its digests verified and its values checked (``load_clip``), every
     feature cache too (``load_features``); a clip without digests is a problem (``--add-digests``).
@@ -78,16 +80,20 @@ def _check_clip(directory: Path, valid: dict, readable: list) -> list[str]:
         return [str(err)]
     problems = []
     if not has_digests(directory):
-        problems.append(f"{directory}: no digests.json (written before clips carried digests), so a changed byte "
-                        f"cannot be detected; add them with python -m torchrl_riskworld.data.generate "
-                        f"--add-digests {directory.parent.parent.parent}")  # fmt: skip
+        problems.append(
+            f"{directory}: no digests.json (written before clips carried digests), so a changed byte "
+            f"cannot be detected; add them with python -m torchrl_riskworld.data.generate "
+            f"--add-digests {directory.parent.parent.parent}"
+        )
     if annotation.scenario_type != directory.parent.name:
         problems.append(
             f"{directory}: a {annotation.scenario_type} clip in the {directory.parent.name} folder"
         )
     if annotation.name != directory.name:
-        problems.append(f"{directory / ANNOTATION_FILE}: names the clip {annotation.name!r}, its folder is "
-                        f"{directory.name!r}")  # fmt: skip
+        problems.append(
+            f"{directory / ANNOTATION_FILE}: names the clip {annotation.name!r}, its folder is "
+            f"{directory.name!r}"
+        )
     T, M = td.batch_size[0], td.get(keys.CLIP_ACTOR_ID).shape[1]
     for cache in sorted((directory / FEATURES_DIR).glob("[!.]*")):
         try:
@@ -98,8 +104,10 @@ def _check_clip(directory: Path, valid: dict, readable: list) -> list[str]:
             problems.append(str(err))
             continue
         if not has_digests(cache):
-            problems.append(f"{cache}: no digests.json (cached before caches carried digests); add them with "
-                            f"python -m torchrl_riskworld.data.generate --add-digests {directory.parent.parent.parent}")  # fmt: skip
+            problems.append(
+                f"{cache}: no digests.json (cached before caches carried digests); add them with "
+                f"python -m torchrl_riskworld.data.generate --add-digests {directory.parent.parent.parent}"
+            )
     valid[annotation.name] = annotation
     return problems
 
@@ -108,8 +116,11 @@ def _check_layouts(valid: dict[str, ClipAnnotation]) -> list[str]:
     layout_splits: dict[str, set] = defaultdict(set)
     for annotation in valid.values():
         layout_splits[annotation.layout_id].add(map_split(annotation.split or ""))
-    return [f"layout {layout_id} is in several splits: {sorted(map(str, splits))}"
-            for layout_id, splits in layout_splits.items() if len(splits) > 1]  # fmt: skip
+    return [
+        f"layout {layout_id} is in several splits: {sorted(map(str, splits))}"
+        for layout_id, splits in layout_splits.items()
+        if len(splits) > 1
+    ]
 
 
 def _check_metadata(out: Path, readable: list[ClipAnnotation]) -> list[str]:
@@ -137,11 +148,15 @@ def _check_metadata(out: Path, readable: list[ClipAnnotation]) -> list[str]:
         listed = expected["clips"] if relative == SPLIT_FILE else expected
         unlisted, unknown = sorted(set(listed) - set(inner)), sorted(set(inner) - set(listed))
         wrong = sorted(name for name in set(inner) & set(listed) if inner[name] != listed[name])
-        detail = "; ".join(f"{what}: {names[0]!r}" + (f" and {len(names) - 1} more" if len(names) > 1 else "")
-                           for what, names in (("not listed", unlisted), ("no such clip", unknown),
-                                               ("another value", wrong)) if names)  # fmt: skip
-        problems.append(f"{path}: lists {len(inner)} entries, the clips' annotations give {len(listed)} "
-                        f"({detail or 'the layouts differ'}); rerun generate to rewrite it")  # fmt: skip
+        detail = "; ".join(
+            f"{what}: {names[0]!r}" + (f" and {len(names) - 1} more" if len(names) > 1 else "")
+            for what, names in (("not listed", unlisted), ("no such clip", unknown), ("another value", wrong))
+            if names
+        )
+        problems.append(
+            f"{path}: lists {len(inner)} entries, the clips' annotations give {len(listed)} "
+            f"({detail or 'the layouts differ'}); rerun generate to rewrite it"
+        )
     return problems
 
 
@@ -152,28 +167,37 @@ def _check_plan(out: Path, on_disk: set[tuple[str, str]]) -> list[str]:
     try:
         manifest = json.loads(path.read_text())
         clips_per_type, seed = manifest["clips_per_type"], manifest["seed"]
-        if not all(isinstance(v, int) and not isinstance(v, bool) for v in (clips_per_type, seed)) \
-                or not 1 <= clips_per_type <= 10**6:  # fmt: skip
-            raise TypeError(f"clips_per_type must be an integer in [1, 1e6] and seed an integer, got "
-                            f"{clips_per_type!r}, {seed!r}")  # fmt: skip
+        if (
+            not all(isinstance(v, int) and not isinstance(v, bool) for v in (clips_per_type, seed))
+            or not 1 <= clips_per_type <= 10**6
+        ):
+            raise TypeError(
+                f"clips_per_type must be an integer in [1, 1e6] and seed an integer, got "
+                f"{clips_per_type!r}, {seed!r}"
+            )
         failed = json.loads((out / FAILED_FILE).read_text()) if (out / FAILED_FILE).is_file() else {}
         if not isinstance(failed, dict):
             raise TypeError(f"{out / FAILED_FILE} must be a JSON object {{name: reason}}")
     except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError) as err:
         return [
-            f"{path}: unreadable manifest ({type(err).__name__}: {err}); the clips cannot be compared with a plan"
+            f"{path}: unreadable manifest ({type(err).__name__}: {err}); the clips cannot be compared with a "
+            "plan"
         ]
     planned = {(job.scenario_type, _job_name(job)) for job in plan(clips_per_type, seed)}
     missing = sorted(key for key in planned - on_disk if key[1] not in failed)
     extra = sorted(on_disk - planned)
     problems = []
     if missing:
-        problems.append(f"{out / CLIPS_DIR}: {len(missing)} clip(s) of the plan in {path.name} are missing "
-                        f"(first: {'/'.join(missing[0])}); rerun the generate command to complete the dataset")  # fmt: skip
+        problems.append(
+            f"{out / CLIPS_DIR}: {len(missing)} clip(s) of the plan in {path.name} are missing "
+            f"(first: {'/'.join(missing[0])}); rerun the generate command to complete the dataset"
+        )
     if extra:
-        problems.append(f"{out / CLIPS_DIR}: {len(extra)} clip(s) are not in the plan of {path.name} "
-                        f"(clips_per_type={clips_per_type}, seed={seed}; first: {'/'.join(extra[0])}): "
-                        f"mixed in from another run?")  # fmt: skip
+        problems.append(
+            f"{out / CLIPS_DIR}: {len(extra)} clip(s) are not in the plan of {path.name} "
+            f"(clips_per_type={clips_per_type}, seed={seed}; first: {'/'.join(extra[0])}): "
+            f"mixed in from another run?"
+        )
     return problems
 
 

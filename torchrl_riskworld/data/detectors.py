@@ -54,7 +54,9 @@ DEFAULT_THRESHOLDS = DetectorThresholds()
 def ego_velocity(td: TensorDictBase) -> Tensor:
     """The ego's world-frame velocity from its speed and heading. Shapes: returns [T, 2] [m/s]."""
     heading = td.get(keys.CLIP_EGO_HEADING)
-    return td.get(keys.CLIP_EGO_SPEED).unsqueeze(-1) * torch.stack((torch.cos(heading), torch.sin(heading)), -1)
+    return td.get(keys.CLIP_EGO_SPEED).unsqueeze(-1) * torch.stack(
+        (torch.cos(heading), torch.sin(heading)), -1
+    )
 
 
 def ego_actor_ttc(
@@ -87,7 +89,9 @@ def ego_actor_ttc(
     ignore = ~td.get(keys.CLIP_ACTOR_PRESENT)
     if ahead_only:
         local = to_ego_frame(
-            td.get(keys.CLIP_ACTOR_XY), td.get(keys.CLIP_EGO_XY).unsqueeze(1), td.get(keys.CLIP_EGO_HEADING).unsqueeze(1)
+            td.get(keys.CLIP_ACTOR_XY),
+            td.get(keys.CLIP_EGO_XY).unsqueeze(1),
+            td.get(keys.CLIP_EGO_HEADING).unsqueeze(1),
         )  # [T, M, 2]
         ignore = ignore | (local[..., 0] < 0)
     return ttc.masked_fill(ignore, torch.inf)
@@ -100,14 +104,20 @@ def leader_slot(td: TensorDictBase, thresholds: DetectorThresholds = DEFAULT_THR
         td: a clip of batch size [T]. Returns [T] int64 actor slots, -1 where there is none.
     """
     local = to_ego_frame(
-        td.get(keys.CLIP_ACTOR_XY), td.get(keys.CLIP_EGO_XY).unsqueeze(1), td.get(keys.CLIP_EGO_HEADING).unsqueeze(1)
+        td.get(keys.CLIP_ACTOR_XY),
+        td.get(keys.CLIP_EGO_XY).unsqueeze(1),
+        td.get(keys.CLIP_EGO_HEADING).unsqueeze(1),
     )  # [T, M, 2]
     half_width = (td.get(keys.CLIP_EGO_WIDTH).unsqueeze(1) + td.get(keys.CLIP_ACTOR_WIDTH)) / 2
     ahead = (local[..., 0] > 0) & (local[..., 0] < thresholds.leader_range)
     inside = local[..., 1].abs() < half_width + thresholds.corridor_margin
     candidate = ahead & inside & td.get(keys.CLIP_ACTOR_PRESENT)
     longitudinal = local[..., 0].masked_fill(~candidate, torch.inf)
-    nearest = longitudinal.argmin(dim=1) if candidate.shape[1] else torch.zeros(candidate.shape[0], dtype=torch.long)
+    nearest = (
+        longitudinal.argmin(dim=1)
+        if candidate.shape[1]
+        else torch.zeros(candidate.shape[0], dtype=torch.long)
+    )
     return torch.where(candidate.any(dim=1), nearest, torch.full_like(nearest, -1))
 
 
@@ -126,5 +136,3 @@ def interaction_frames(
     slots = torch.arange(M)
     braking_for = braking.unsqueeze(1) & (leader.unsqueeze(1) == slots)  # [T, M]
     return (ttc < thresholds.interaction_ttc) | braking_for
-
-

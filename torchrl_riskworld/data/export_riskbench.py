@@ -58,7 +58,8 @@ _STATIC_TOLERANCE = 1e-4  # [m], [rad]: an obstacle whose pose or size varies mo
 
 
 class ExportError(ValueError):
-    """The input cannot be exported (no dataset, no metadata entry, a non-empty ``--out``); one readable line."""
+    """The input cannot be exported (no dataset, no metadata entry, a non-empty ``--out``); one readable
+    line."""
 
 
 # --- one clip --------------------------------------------------------------------------------------
@@ -66,18 +67,30 @@ class ExportError(ValueError):
 
 def _values(td: TensorDictBase) -> dict:
     """The clip's tensors as nested Python lists (one conversion per key)."""
-    names = {"frame": keys.CLIP_FRAME, "ego_xy": keys.CLIP_EGO_XY, "ego_heading": keys.CLIP_EGO_HEADING,
-             "ego_speed": keys.CLIP_EGO_SPEED, "ego_acc": keys.CLIP_EGO_ACCELERATION,
-             "ego_yaw_rate": keys.CLIP_EGO_YAW_RATE, "ego_length": keys.CLIP_EGO_LENGTH,
-             "ego_width": keys.CLIP_EGO_WIDTH, "present": keys.CLIP_ACTOR_PRESENT, "xy": keys.CLIP_ACTOR_XY,
-             "heading": keys.CLIP_ACTOR_HEADING, "velocity": keys.CLIP_ACTOR_VELOCITY,
-             "length": keys.CLIP_ACTOR_LENGTH, "width": keys.CLIP_ACTOR_WIDTH,
-             "category": keys.CLIP_ACTOR_CATEGORY, "box_visible": keys.CLIP_ACTOR_BOX_VISIBLE}  # fmt: skip
+    names = {
+        "frame": keys.CLIP_FRAME,
+        "ego_xy": keys.CLIP_EGO_XY,
+        "ego_heading": keys.CLIP_EGO_HEADING,
+        "ego_speed": keys.CLIP_EGO_SPEED,
+        "ego_acc": keys.CLIP_EGO_ACCELERATION,
+        "ego_yaw_rate": keys.CLIP_EGO_YAW_RATE,
+        "ego_length": keys.CLIP_EGO_LENGTH,
+        "ego_width": keys.CLIP_EGO_WIDTH,
+        "present": keys.CLIP_ACTOR_PRESENT,
+        "xy": keys.CLIP_ACTOR_XY,
+        "heading": keys.CLIP_ACTOR_HEADING,
+        "velocity": keys.CLIP_ACTOR_VELOCITY,
+        "length": keys.CLIP_ACTOR_LENGTH,
+        "width": keys.CLIP_ACTOR_WIDTH,
+        "category": keys.CLIP_ACTOR_CATEGORY,
+        "box_visible": keys.CLIP_ACTOR_BOX_VISIBLE,
+    }
     return {name: td.get(key).tolist() for name, key in names.items()}
 
 
 def ego_id_for(actor_ids: list[int]) -> int:
-    """The ego's id in the export: the smallest id ≥ 0 that no actor has, modulo 65536 (RiskBench compares so).
+    """The ego's id in the export: the smallest id ≥ 0 that no actor has, modulo 65536 (RiskBench compares
+    so).
 
     Examples:
         >>> ego_id_for([1, 2, 65536])
@@ -93,8 +106,10 @@ def _slots(v: dict, ids: list[int], name: str) -> tuple[list[tuple[int, int, str
     for m, actor_id in enumerate(ids):
         rows = [t for t, row in enumerate(v["present"]) if row[m]]
         if not rows:
-            warnings.warn(f"{name}: actor {actor_id} is never present: RiskBench has no record of it, not exported",
-                          stacklevel=2)  # fmt: skip
+            warnings.warn(
+                f"{name}: actor {actor_id} is never present: RiskBench has no record of it, not exported",
+                stacklevel=2,
+            )
             continue
         category = _CATEGORY_NAMES[v["category"][rows[0]][m]]
         kind = category if category in ("pedestrian", "obstacle") else "vehicle"
@@ -113,12 +128,16 @@ def _check_static(v: dict, m: int, rows: list[int], where: str) -> None:
     varies = max(varies, *(spread([v["xy"][t][m][i] for t in rows]) for i in (0, 1)))
     moving = max(abs(c) for t in rows for c in v["velocity"][t][m])
     if varies > _STATIC_TOLERANCE or moving > _STATIC_TOLERANCE:
-        warnings.warn(f"{where} moves, but RiskBench obstacles are static: exported at its first pose, "
-                      "with zero velocity", stacklevel=2)  # fmt: skip
+        warnings.warn(
+            f"{where} moves, but RiskBench obstacles are static: exported at its first pose, "
+            "with zero velocity",
+            stacklevel=2,
+        )
 
 
 def export_clip(td: TensorDictBase, annotation: ClipAnnotation, out: str | os.PathLike) -> Path:
-    """Write one clip as ``out/{type}/{basic}/variant_scenario/{variant}/`` (atomically) and return that folder.
+    """Write one clip as ``out/{type}/{basic}/variant_scenario/{variant}/`` (atomically) and return that
+    folder.
 
     Files: ``ego_data/%08d.json`` and ``actors_data/%08d.json`` per clip frame (the clip's frame numbers),
     ``actor_attribute.json`` (the clip's ids; the ego gets :func:`ego_id_for`), ``bbox.json``,
@@ -183,7 +202,9 @@ def _write_scenario(directory: Path, td: TensorDictBase, annotation: ClipAnnotat
         ego, actors = _frame_files(v, t, slots, ego_id)
         write_json_atomic(directory / "ego_data" / f"{frame:08d}.json", ego)
         write_json_atomic(directory / "actors_data" / f"{frame:08d}.json", actors)
-    write_json_atomic(directory / "actor_attribute.json", _actor_attribute(v, slots, first, ego_id, annotation))
+    write_json_atomic(
+        directory / "actor_attribute.json", _actor_attribute(v, slots, first, ego_id, annotation)
+    )
     write_json_atomic(directory / "bbox.json", _bbox(td, v, slots))
     if annotation.scenario_type == "collision":
         write_json_atomic(directory / "collision_frame.json", _collision_frame(v, slots, first, annotation))
@@ -216,15 +237,19 @@ def _read_metadata(data: Path) -> dict[tuple[str, str], dict]:
     return tables
 
 
-def _metadata_subset(data: Path, tables: dict, annotations: list[ClipAnnotation]) -> dict[tuple[str, str], dict]:
+def _metadata_subset(
+    data: Path, tables: dict, annotations: list[ClipAnnotation]
+) -> dict[tuple[str, str], dict]:
     """The generator's metadata entries of the exported clips, per (folder, type); every file is written."""
     subset: dict[tuple[str, str], dict] = {name: {} for name in tables}
     for annotation in annotations:
         t, name = annotation.scenario_type, annotation.name
         for kind in ("GT_risk", "GT_critical_point"):
             if name not in tables[kind, t]:
-                raise ExportError(f"{data / kind / f'{t}.json'}: no entry for clip {name!r} "
-                                  f"(rerun data.generate --out {data} to rewrite the metadata)")  # fmt: skip
+                raise ExportError(
+                    f"{data / kind / f'{t}.json'}: no entry for clip {name!r} "
+                    f"(rerun data.generate --out {data} to rewrite the metadata)"
+                )
             subset[kind, t][name] = tables[kind, t][name]
         if t in WINDOWED_TYPES:
             basic, variant = split_scenario_key(name)
@@ -287,8 +312,14 @@ def _progress(items: list, enabled: bool):
     return items
 
 
-def export_riskbench(data: str | os.PathLike, out: str | os.PathLike, *, splits: list[str] | None = None,
-                     force: bool = False, progress: bool = True) -> RiskBenchExport:  # fmt: skip
+def export_riskbench(
+    data: str | os.PathLike,
+    out: str | os.PathLike,
+    *,
+    splits: list[str] | None = None,
+    force: bool = False,
+    progress: bool = True,
+) -> RiskBenchExport:
     """Export the clips of ``data`` (all, or those of ``splits``) to ``out`` in RiskBench's layout.
 
     Every input is checked before anything is written; the metadata comes last, so an interrupted
@@ -311,10 +342,15 @@ def export_riskbench(data: str | os.PathLike, out: str | os.PathLike, *, splits:
         summary.per_type[annotation.scenario_type] += 1
     for (kind, scenario_type), table in subset.items():
         write_json_atomic(out / kind / f"{scenario_type}.json", table)
-    write_json_atomic(out / MANIFEST_FILE, {
-        "source": str(data.resolve()), "splits": splits, "scenarios": len(found),
-        "split_of": {annotation.name: annotation.split for _, annotation in found},
-    })  # fmt: skip
+    write_json_atomic(
+        out / MANIFEST_FILE,
+        {
+            "source": str(data.resolve()),
+            "splits": splits,
+            "scenarios": len(found),
+            "split_of": {annotation.name: annotation.split for _, annotation in found},
+        },
+    )
     return summary
 
 
@@ -369,8 +405,9 @@ def run_export(args: ExportArgs) -> int:
     1: it failed on the way (a corrupt clip, an OS error); each error is one line on stderr.
     """
     try:
-        summary = export_riskbench(args.data, args.out, splits=args.split, force=args.force,
-                                   progress=args.progress)  # fmt: skip
+        summary = export_riskbench(
+            args.data, args.out, splits=args.split, force=args.force, progress=args.progress
+        )
     except ExportError as err:
         print(f"{_PROG}: error: {err}", file=sys.stderr)
         return 2

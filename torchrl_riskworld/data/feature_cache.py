@@ -29,14 +29,17 @@ TAG_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
 
 
 class CorruptFeatureCacheError(CorruptClipError):
-    """A feature cache on disk is unreadable, partial or does not match its clip; the message names the file."""
+    """A feature cache on disk is unreadable, partial or does not match its clip; the message names the
+    file."""
 
 
 def check_tag(tag: str) -> str:
     """``tag`` if it is a plain directory name, else a ``ValueError`` saying what a tag may be."""
     if not isinstance(tag, str) or not TAG_PATTERN.fullmatch(tag):
-        raise ValueError(f"a feature tag must be a plain directory name ([A-Za-z0-9._-], not starting with "
-                         f"'.' or '-'), got {tag!r}")  # fmt: skip
+        raise ValueError(
+            f"a feature tag must be a plain directory name ([A-Za-z0-9._-], not starting with "
+            f"'.' or '-'), got {tag!r}"
+        )
     return tag
 
 
@@ -54,29 +57,39 @@ def load_feature_meta(clip_dir: str | os.PathLike, tag: str) -> dict:
     """The validated ``meta.json`` of a clip's cache (the arrays are not read).
 
     Raises:
-        FileNotFoundError: no cache under ``tag``. CorruptFeatureCacheError: unreadable metadata (names the file).
+        FileNotFoundError: no cache under ``tag``. CorruptFeatureCacheError: unreadable metadata (names the
+        file).
     """
     directory = feature_dir(clip_dir, tag)
     if not directory.is_dir():
-        raise FileNotFoundError(f"{directory}: no feature cache {tag!r} for this clip; build it with "
-                                f"python -m torchrl_riskworld.data.features --data DATASET_DIR --backbone ...")  # fmt: skip
+        raise FileNotFoundError(
+            f"{directory}: no feature cache {tag!r} for this clip; build it with "
+            f"python -m torchrl_riskworld.data.features --data DATASET_DIR --backbone ..."
+        )
     return read_feature_meta(directory)
 
 
 def read_feature_meta(directory: Path) -> dict:
-    """The validated ``meta.json`` of the cache directory ``directory`` (a ``CorruptFeatureCacheError`` naming it)."""
+    """The validated ``meta.json`` of the cache directory ``directory`` (a ``CorruptFeatureCacheError`` naming
+    it)."""
     path = directory / META_FILE
     if not path.is_file():
-        raise CorruptFeatureCacheError(f"{path}: missing (a partial feature cache? delete {directory} and re-run)")
+        raise CorruptFeatureCacheError(
+            f"{path}: missing (a partial feature cache? delete {directory} and re-run)"
+        )
     try:
         meta = json.loads(path.read_text())
         for name in ("version", "tag", "feature_dim", "history_len", "dtype", "num_frames", "num_slots"):
             meta[name]  # noqa: B018
     except (json.JSONDecodeError, KeyError, TypeError) as err:
-        raise CorruptFeatureCacheError(f"{path}: unreadable feature cache metadata ({type(err).__name__}: {err})") from err
+        raise CorruptFeatureCacheError(
+            f"{path}: unreadable feature cache metadata ({type(err).__name__}: {err})"
+        ) from err
     if meta["version"] != CACHE_VERSION or meta["dtype"] not in DTYPES:
-        raise CorruptFeatureCacheError(f"{path}: version {meta['version']} / dtype {meta['dtype']!r} not supported "
-                                       f"(expected version {CACHE_VERSION}, dtype in {sorted(DTYPES)})")  # fmt: skip
+        raise CorruptFeatureCacheError(
+            f"{path}: version {meta['version']} / dtype {meta['dtype']!r} not supported "
+            f"(expected version {CACHE_VERSION}, dtype in {sorted(DTYPES)})"
+        )
     return meta
 
 
@@ -110,24 +123,35 @@ def load_features(
     T, M, D = meta["num_frames"], meta["num_slots"], meta["feature_dim"]
     for name, value, expected in (("num_frames", T, num_frames), ("num_slots", M, num_slots)):
         if expected is not None and value != expected:
-            raise CorruptFeatureCacheError(f"{directory / META_FILE}: {name} {value} does not match the clip's {expected}")
+            raise CorruptFeatureCacheError(
+                f"{directory / META_FILE}: {name} {value} does not match the clip's {expected}"
+            )
     dtype = np.dtype(meta["dtype"])
     arrays = []
     for name, shape, array_dtype in (
-        (SCENE_FILE, (T, D), dtype), (OBJECTS_FILE, (T, M, D), dtype), (VISIBLE_FILE, (T, M), np.dtype(bool))
-    ):  # fmt: skip
+        (SCENE_FILE, (T, D), dtype),
+        (OBJECTS_FILE, (T, M, D), dtype),
+        (VISIBLE_FILE, (T, M), np.dtype(bool)),
+    ):
         path = directory / name
         if not path.is_file():
-            raise CorruptFeatureCacheError(f"{path}: missing (a partial feature cache? delete {directory} and re-run)")
+            raise CorruptFeatureCacheError(
+                f"{path}: missing (a partial feature cache? delete {directory} and re-run)"
+            )
         array = load_array(path, CorruptFeatureCacheError)  # a pickled (object) array is refused
         if array.shape != shape or array.dtype != array_dtype:
-            raise CorruptFeatureCacheError(f"{path}: {array.dtype} {list(array.shape)}, expected {array_dtype} {list(shape)}")
+            raise CorruptFeatureCacheError(
+                f"{path}: {array.dtype} {list(array.shape)}, expected {array_dtype} {list(shape)}"
+            )
         arrays.append(torch.from_numpy(array))
     # After the shapes, so that a mis-shaped file is named as such; before anything uses the values.
     if verify and not verify_digests(directory, CorruptFeatureCacheError):
-        warnings.warn(f"{Path(clip_dir).parent.parent.parent}: feature caches {tag!r} without {DIGEST_FILE} (cached "
-                      f"before caches carried digests): a changed byte cannot be detected; add them with "
-                      f"python -m torchrl_riskworld.data.generate --add-digests DATASET_DIR",
-                      MissingDigestsWarning, stacklevel=2)  # fmt: skip
+        warnings.warn(
+            f"{Path(clip_dir).parent.parent.parent}: feature caches {tag!r} without {DIGEST_FILE} (cached "
+            f"before caches carried digests): a changed byte cannot be detected; add them with "
+            f"python -m torchrl_riskworld.data.generate --add-digests DATASET_DIR",
+            MissingDigestsWarning,
+            stacklevel=2,
+        )
     scene, objects, visible = arrays
     return scene, objects, visible, meta

@@ -2,7 +2,8 @@
 
 Computed once per clip and stored beside it (``features/{tag}/``), atomic and resumable; the cache works
 with any extractor callable (:func:`make_extractor`), so ``data`` never imports ``modules``. The command
-line ``python -m torchrl_riskworld.data.features`` gets its backbones from ``torchrl_riskworld.cache_backbones``.
+line ``python -m torchrl_riskworld.data.features`` gets its backbones from
+``torchrl_riskworld.cache_backbones``.
 Layout, dtypes, sizes and the one sanctioned import indirection: ``docs/data.md``, "Cached backbone features".
 """
 
@@ -24,7 +25,9 @@ from torch import Tensor
 from torchrl_riskworld import keys
 from torchrl_riskworld.cli import option, parse_dataclass, run_main
 from torchrl_riskworld.data.clip_format import SPLITS, find_clips, has_frames, load_clip, load_frames
-from torchrl_riskworld.data.feature_cache import (  # reader; the public names also from here (deprecated aliases)
+
+# reader; the public names also from here (deprecated aliases)
+from torchrl_riskworld.data.feature_cache import (
     CACHE_VERSION,
     FEATURES_DIR,
     META_FILE,
@@ -80,7 +83,11 @@ def cache_size_per_clip(num_frames: int, num_slots: int, feature_dim: int, fp16:
 
 
 def make_extractor(
-    backbone, pool: Callable, *, device: str | torch.device | None = None, autocast_dtype: torch.dtype | None = None
+    backbone,
+    pool: Callable,
+    *,
+    device: str | torch.device | None = None,
+    autocast_dtype: torch.dtype | None = None,
 ) -> Extractor:
     """An extractor from a backbone object and a pooling function (neither imported here).
 
@@ -162,8 +169,10 @@ def compute_clip_features(
         scene, obj, visible = extract(video, boxes[rows])
         B = video.shape[0]
         if scene.ndim != 2 or scene.shape[0] != B or obj.shape[:2] != (B, M) or visible.shape != (B, M):
-            raise ValueError(f"the extractor returned scene {list(scene.shape)}, objects {list(obj.shape)}, "
-                             f"visible {list(visible.shape)} for {B} windows of {M} slots")  # fmt: skip
+            raise ValueError(
+                f"the extractor returned scene {list(scene.shape)}, objects {list(obj.shape)}, "
+                f"visible {list(visible.shape)} for {B} windows of {M} slots"
+            )
         visible = visible.bool() & usable[rows].bool()
         scenes.append(scene.float())
         objects.append(obj.float().masked_fill(~visible.unsqueeze(-1), 0.0))
@@ -201,8 +210,10 @@ def cache_clip_features(
     if final.exists() and not overwrite:
         meta = read_feature_meta(final)
         if meta["history_len"] != history_len or meta["dtype"] != dtype:
-            raise ValueError(f"{final / META_FILE}: cached with K={meta['history_len']} {meta['dtype']}, asked for "
-                             f"K={history_len} {dtype}; use another tag or overwrite=True")  # fmt: skip
+            raise ValueError(
+                f"{final / META_FILE}: cached with K={meta['history_len']} {meta['dtype']}, asked for "
+                f"K={history_len} {dtype}; use another tag or overwrite=True"
+            )
         return False
     if not has_frames(clip_dir):
         raise FileNotFoundError(_no_frames_message(clip_dir))
@@ -273,8 +284,10 @@ class CacheReport:
 
 
 def _no_frames_message(clip_dir: Path) -> str:
-    return (f"{clip_dir}: the clip has no RGB frames (frames.npz), so its features cannot be cached; "
-            f"regenerate the dataset with --render (python -m torchrl_riskworld.data.generate ... --render)")  # fmt: skip
+    return (
+        f"{clip_dir}: the clip has no RGB frames (frames.npz), so its features cannot be cached; "
+        f"regenerate the dataset with --render (python -m torchrl_riskworld.data.generate ... --render)"
+    )
 
 
 def _clip_dirs(dataset_dir: str | os.PathLike, split: str | None) -> list[Path]:
@@ -323,8 +336,15 @@ def cache_features(
     report = CacheReport(tag=tag)
     try:
         for path in clip_dirs:
-            done = cache_clip_features(path, extract, tag=tag, history_len=history_len, fp16=fp16,
-                                       batch_size=batch_size, overwrite=overwrite)  # fmt: skip
+            done = cache_clip_features(
+                path,
+                extract,
+                tag=tag,
+                history_len=history_len,
+                fp16=fp16,
+                batch_size=batch_size,
+                overwrite=overwrite,
+            )
             (report.cached if done else report.skipped).append(path.name)
             report.clip_bytes[path.name] = _bytes(feature_dir(path, tag))
             if bar is not None:
@@ -366,7 +386,9 @@ def run_features(args: FeaturesArgs) -> CacheReport:
         FileNotFoundError: a clip without frames. ValueError: a corrupt clip or cache, another K cached.
     """
     backbones = importlib.import_module(BACKBONES_MODULE)  # the sanctioned indirection (module docstring)
-    default_tag, extract = backbones._backbone_extractor(args.backbone, args.model, args.device, fp16=args.fp16)
+    default_tag, extract = backbones._backbone_extractor(
+        args.backbone, args.model, args.device, fp16=args.fp16
+    )
     report = cache_features(
         args.data,
         extract,
@@ -378,9 +400,11 @@ def run_features(args: FeaturesArgs) -> CacheReport:
         overwrite=args.overwrite,
         progress=args.progress,
     )
-    print(f"features {report.tag!r}: {len(report.cached)} clips cached, {len(report.skipped)} already cached; "
-          f"cache_size_per_clip {report.cache_size_per_clip / 2**20:.2f} MiB "
-          f"({report.cache_size_per_clip:.0f} bytes)")  # fmt: skip
+    print(
+        f"features {report.tag!r}: {len(report.cached)} clips cached, {len(report.skipped)} already cached; "
+        f"cache_size_per_clip {report.cache_size_per_clip / 2**20:.2f} MiB "
+        f"({report.cache_size_per_clip:.0f} bytes)"
+    )
     return report
 
 

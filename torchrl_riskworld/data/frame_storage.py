@@ -46,8 +46,9 @@ INFO_CRITICAL_FRAME = (CLIP_INFO, "critical_frame")  # [*] int64, critical frame
 _FILL = {keys.CLIP_ACTOR_ID: -1}  # padding value of actor slots beyond a clip's M (default 0 / False)
 
 
-def _check_sizes(history_len: int, horizon: int, max_objects: int, radius: float = 1.0,
-                 curve_decay: float = 1.0) -> None:  # fmt: skip
+def _check_sizes(
+    history_len: int, horizon: int, max_objects: int, radius: float = 1.0, curve_decay: float = 1.0
+) -> None:
     for name, value in (("history_len", history_len), ("horizon", horizon), ("max_objects", max_objects)):
         if not isinstance(value, int) or isinstance(value, bool) or value < 1:
             raise ValueError(f"{name} must be an int >= 1, got {value!r}")
@@ -205,8 +206,14 @@ class WindowSampler(Sampler):
 
     requires_shared_state = False
 
-    def __init__(self, history_len: int, horizon: int, *, generator: torch.Generator | None = None,
-                 seed: int | None = None):  # fmt: skip
+    def __init__(
+        self,
+        history_len: int,
+        horizon: int,
+        *,
+        generator: torch.Generator | None = None,
+        seed: int | None = None,
+    ):
         _check_sizes(history_len, horizon, 1)
         if generator is not None and seed is not None:
             raise ValueError("pass either generator or seed, not both")
@@ -218,7 +225,8 @@ class WindowSampler(Sampler):
         return self.generator if self.generator is not None else self._rng
 
     def sample(self, storage: Storage, batch_size: int) -> tuple[Tensor, dict]:
-        """Shapes: returns ``index`` [B, K+H] int64 and ``info`` {keys.WINDOW_ANCHOR: [B], keys.WINDOW_VALID: [B, K+H]}."""
+        """Shapes: returns ``index`` [B, K+H] int64 and ``info`` {keys.WINDOW_ANCHOR: [B], keys.WINDOW_VALID:
+        [B, K+H]}."""
         num_frames = len(storage)
         if num_frames == 0:
             raise RuntimeError("Cannot sample from an empty storage.")
@@ -229,7 +237,8 @@ class WindowSampler(Sampler):
         return index, {keys.WINDOW_ANCHOR: anchor, keys.WINDOW_VALID: valid}
 
     def window_index(self, storage: Storage, anchor: Tensor) -> tuple[Tensor, Tensor]:
-        """The window of given anchors: flat indices and validity, both [B, K+H] (see :func:`window_index`)."""
+        """The window of given anchors: flat indices and validity, both [B, K+H] (see
+        :func:`window_index`)."""
         frames = storage[:]  # a view: only the rows read below leave the memory map
         if not isinstance(frames, TensorDictBase) or INFO_CLIP_START not in frames.keys(include_nested=True):
             raise KeyError(

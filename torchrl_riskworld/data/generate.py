@@ -1,6 +1,7 @@
 """Command line of the RiskBench-like generator: generate, ``--check``, ``--add-digests``, ``--stats``.
 
-The engine is :mod:`~torchrl_riskworld.data.generation`, the checks :mod:`~torchrl_riskworld.data.dataset_check`;
+The engine is :mod:`~torchrl_riskworld.data.generation`, the checks
+:mod:`~torchrl_riskworld.data.dataset_check`;
 their public names are importable from here too. This module adds the dataset card (:func:`summary`,
 :func:`stats`). Usage, the output layout and what is refused: ``docs/data.md``, "Generating a dataset".
 
@@ -101,7 +102,9 @@ def summary(out: str | os.PathLike) -> dict:
         values[t]["objects_per_frame"].append(clip.get(keys.CLIP_ACTOR_PRESENT).sum(-1).float().mean().item())
         values[t]["perceived_per_frame"].append(perceived(clip)[0].sum(-1).float().mean().item())
         if annotation.behavior_window is not None:
-            values[t]["window_frames"].append(annotation.behavior_window[1] - annotation.behavior_window[0] + 1)
+            values[t]["window_frames"].append(
+                annotation.behavior_window[1] - annotation.behavior_window[0] + 1
+            )
         if annotation.risk_actor_ids and annotation.critical_frame is not None:
             slot = clip.get(keys.CLIP_ACTOR_ID)[0].tolist().index(annotation.risk_actor_ids[0])
             at = annotation.critical_frame - 1
@@ -114,9 +117,18 @@ def summary(out: str | os.PathLike) -> dict:
         v = torch.tensor(found, dtype=torch.float32)
         return {"mean": v.mean().item(), "min": v.min().item(), "max": v.max().item()}
 
-    columns = ("frames_per_clip", "objects_per_frame", "perceived_per_frame", "window_frames", "risk_distance_m")
+    columns = (
+        "frames_per_clip",
+        "objects_per_frame",
+        "perceived_per_frame",
+        "window_frames",
+        "risk_distance_m",
+    )
     return {
-        t: {"splits": {split: rows[t][split] for split in SPLITS}, **{c: spread(values[t][c]) for c in columns}}
+        t: {
+            "splits": {split: rows[t][split] for split in SPLITS},
+            **{c: spread(values[t][c]) for c in columns},
+        }
         for t in keys.SCENARIO_TYPES
     }
 
@@ -129,11 +141,28 @@ def stats(out: str | os.PathLike, numbers: dict | None = None) -> str:
     """
 
     def cell(values: dict | None) -> str:
-        return "-" if values is None else f"{values['mean']:.1f} (min {values['min']:.1f}, max {values['max']:.1f})"
+        return (
+            "-"
+            if values is None
+            else f"{values['mean']:.1f} (min {values['min']:.1f}, max {values['max']:.1f})"
+        )
 
-    columns = ("frames_per_clip", "objects_per_frame", "perceived_per_frame", "window_frames", "risk_distance_m")
-    header = ["type", *SPLITS, "frames per clip", "objects per frame (recorded)", "perceived per frame (camera)",
-              "behaviour window [frames]", "risk object distance at the critical frame [m]"]  # fmt: skip
+    columns = (
+        "frames_per_clip",
+        "objects_per_frame",
+        "perceived_per_frame",
+        "window_frames",
+        "risk_distance_m",
+    )
+    header = [
+        "type",
+        *SPLITS,
+        "frames per clip",
+        "objects per frame (recorded)",
+        "perceived per frame (camera)",
+        "behaviour window [frames]",
+        "risk object distance at the critical frame [m]",
+    ]
     lines = [f"# Dataset card: {out}", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for t, row in (summary(out) if numbers is None else numbers).items():
         counts = [str(row["splits"][split]) for split in SPLITS]
@@ -154,8 +183,10 @@ def _print_card(out: Path, json_path: Path | None) -> int:
     try:
         card = range_card(out)
     except (FileNotFoundError, ValueError) as err:
-        print(f"error: Range rules not scored: {err} (rerun generate without --shard to write the metadata)",
-              file=sys.stderr)  # fmt: skip
+        print(
+            f"error: Range rules not scored: {err} (rerun generate without --shard to write the metadata)",
+            file=sys.stderr,
+        )
         return 1
     print("\nRange rules per split (All-F1 over the four types, FA on non-interactive) [%]:\n")
     print(format_range_card(card))
@@ -310,25 +341,42 @@ def _generate_command(args: GenerateArgs, lead: int) -> int:
     # `--out DIR`: generate, with exit status 2 for a refused DIR, 128 + signal for an interrupt.
     try:
         with _sigterm_interrupts():
-            counts = generate(args.out, args.clips_per_type, args.seed, workers=args.workers, render=args.render,
-                              progress=args.progress, shard=args.shard, force=args.force,
-                              lead=lead)  # fmt: skip
+            counts = generate(
+                args.out,
+                args.clips_per_type,
+                args.seed,
+                workers=args.workers,
+                render=args.render,
+                progress=args.progress,
+                shard=args.shard,
+                force=args.force,
+                lead=lead,
+            )
     except (OutDirRefused, LockHeld) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as err:  # Ctrl-C, or SIGTERM (Interrupted): the workers are stopped and joined
         signum = getattr(err, "signum", signal.SIGINT)
-        print(f"{args.out}: interrupted by {signal.Signals(signum).name}; workers stopped. Rerun the same command "
-              f"to resume", file=sys.stderr)  # fmt: skip
+        print(
+            f"{args.out}: interrupted by {signal.Signals(signum).name}; workers stopped. Rerun the same "
+            "command "
+            f"to resume",
+            file=sys.stderr,
+        )
         return 128 + signum
-    print(f"{args.out}: {counts.get('written', 0)} written, {counts.get('skipped', 0)} already there, "
-          f"{counts.get('failed', 0)} failed")  # fmt: skip
+    print(
+        f"{args.out}: {counts.get('written', 0)} written, {counts.get('skipped', 0)} already there, "
+        f"{counts.get('failed', 0)} failed"
+    )
     if args.shard is not None:
         index, count = args.shard
-        print(f"shard {index}/{count} done; no metadata written. Once all {count} shards are copied into one "
-              f"folder, run there: python -m torchrl_riskworld.data.generate --out DIR "
-              f"--clips-per-type {args.clips_per_type} --seed {args.seed}{'' if args.render else ' --no-render'}"
-              f"{f' --lead {args.lead:g}' if lead else ''}")  # fmt: skip
+        print(
+            f"shard {index}/{count} done; no metadata written. Once all {count} shards are copied into one "
+            f"folder, run there: python -m torchrl_riskworld.data.generate --out DIR "
+            f"--clips-per-type {args.clips_per_type} --seed "
+            f"{args.seed}{'' if args.render else ' --no-render'}"
+            f"{f' --lead {args.lead:g}' if lead else ''}"
+        )
     return 0
 
 

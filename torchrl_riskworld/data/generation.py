@@ -148,8 +148,15 @@ def _run_jobs(jobs: list[Job], out: str, render: bool, results, lead: int = 0) -
             return
         layout = layouts_in(job.family, job.split)[job.layout_index]
         try:
-            clip, annotation = generate_clip(job.scenario_type, layout, job.seed, index=job.index, render=render,
-                                             novel=job.split == "test_novel", lead=lead)  # fmt: skip
+            clip, annotation = generate_clip(
+                job.scenario_type,
+                layout,
+                job.seed,
+                index=job.index,
+                render=render,
+                novel=job.split == "test_novel",
+                lead=lead,
+            )
             annotation.split = job.split
             save_clip(_clip_dir(Path(out), job, annotation.name), clip, annotation)
             results.put(("ok", job.scenario_type, annotation.name, annotation.name))
@@ -205,9 +212,18 @@ def _progress(total: int, initial: int):
     return tqdm(total=total, initial=initial, unit="clip", desc="generating")
 
 
-def generate(out: str | os.PathLike, clips_per_type: int, seed: int, *, workers: int = 1, render: bool = True,
-             progress: bool = True, shard: tuple[int, int] | None = None, force: bool = False,
-             lead: int = 0) -> dict[str, int]:  # fmt: skip
+def generate(
+    out: str | os.PathLike,
+    clips_per_type: int,
+    seed: int,
+    *,
+    workers: int = 1,
+    render: bool = True,
+    progress: bool = True,
+    shard: tuple[int, int] | None = None,
+    force: bool = False,
+    lead: int = 0,
+) -> dict[str, int]:
     """Generate (or complete) a dataset in ``out``; returns counts of written, skipped and failed clips.
 
     ``lead`` [frames]: anticipation labels, interactive and obstacle windows opened up to ``lead``
@@ -239,8 +255,13 @@ def generate(out: str | os.PathLike, clips_per_type: int, seed: int, *, workers:
     # The same manifest for every shard, so that copying shards into one folder agrees.
     if lead < 0:
         raise ValueError(f"lead must be >= 0 frames, got {lead}")
-    manifest = {"clips_per_type": clips_per_type, "seed": seed, "render": render, "lead": lead,
-                "generator": "torchrl_riskworld.data.generate"}  # fmt: skip
+    manifest = {
+        "clips_per_type": clips_per_type,
+        "seed": seed,
+        "render": render,
+        "lead": lead,
+        "generator": "torchrl_riskworld.data.generate",
+    }
     name = _LOCK if shard is None else f".generate-shard-{shard[0]}-of-{shard[1]}.lock"
     with DirectoryLock(out, name, excludes=(_SHARD_LOCKS,) if shard is None else (_LOCK,)):
         _refuse_to_mix(out, manifest, force)
@@ -269,12 +290,17 @@ def _refuse_to_mix(out: Path, manifest: dict, force: bool) -> None:
         elif not isinstance(previous, dict):
             why = f"holds an unreadable {manifest_path}"
         else:
-            differ = [f"{key} {previous.get(key)!r} there, {manifest.get(key)!r} asked"
-                      for key in sorted(set(previous) | set(manifest)) if previous.get(key) != manifest.get(key)]  # fmt: skip
+            differ = [
+                f"{key} {previous.get(key)!r} there, {manifest.get(key)!r} asked"
+                for key in sorted(set(previous) | set(manifest))
+                if previous.get(key) != manifest.get(key)
+            ]
             why = f"holds a dataset generated with other arguments ({'; '.join(differ)})"
-        raise OutDirRefused(f"{out} {why}; refusing to mix or overwrite. Use a new or empty --out, rerun the "
-                            f"command that made it to resume it, or pass --force to remove the generator's "
-                            f"files there ({', '.join(GENERATED)}) and generate anew")  # fmt: skip
+        raise OutDirRefused(
+            f"{out} {why}; refusing to mix or overwrite. Use a new or empty --out, rerun the "
+            f"command that made it to resume it, or pass --force to remove the generator's "
+            f"files there ({', '.join(GENERATED)}) and generate anew"
+        )
     for entry in GENERATED:
         path = out / entry
         if path.is_dir() and not path.is_symlink():
@@ -283,8 +309,9 @@ def _refuse_to_mix(out: Path, manifest: dict, force: bool) -> None:
             path.unlink()
 
 
-def _generate_locked(out: Path, manifest: dict, *, workers: int, render: bool, progress: bool,
-                     shard: tuple[int, int] | None) -> dict[str, int]:  # fmt: skip
+def _generate_locked(
+    out: Path, manifest: dict, *, workers: int, render: bool, progress: bool, shard: tuple[int, int] | None
+) -> dict[str, int]:
     clips_per_type, seed = manifest["clips_per_type"], manifest["seed"]
     jobs = shard_jobs(plan(clips_per_type, seed), shard)
     names = {job: _job_name(job) for job in jobs}
@@ -292,8 +319,11 @@ def _generate_locked(out: Path, manifest: dict, *, workers: int, render: bool, p
     write_json_atomic(out / MANIFEST_FILE, manifest)
     for stale in (out / CLIPS_DIR).glob("*/.*.tmp-*"):  # left by an interrupted run
         # A shard may share `out` with shards running elsewhere: it removes only its own clips' leftovers.
-        if shard is None or any(stale.name.startswith(f".{names[job]}.tmp-") for job in jobs
-                                if job.scenario_type == stale.parent.name):  # fmt: skip
+        if shard is None or any(
+            stale.name.startswith(f".{names[job]}.tmp-")
+            for job in jobs
+            if job.scenario_type == stale.parent.name
+        ):
             shutil.rmtree(stale, ignore_errors=True)
     todo = [job for job in jobs if not (_clip_dir(out, job, names[job]) / ANNOTATION_FILE).is_file()]
     counts = Counter(skipped=len(jobs) - len(todo))
@@ -311,9 +341,11 @@ def _generate_locked(out: Path, manifest: dict, *, workers: int, render: bool, p
         try:
             while done < len(todo):
                 while pending and len(running) < workers:
-                    process = context.Process(target=_run_jobs, args=(pending.pop(0), str(out), render, results,
-                                                                          manifest["lead"]),
-                                              daemon=True)  # fmt: skip
+                    process = context.Process(
+                        target=_run_jobs,
+                        args=(pending.pop(0), str(out), render, results, manifest["lead"]),
+                        daemon=True,
+                    )
                     process.start()
                     running.append(process)
                     started.append(process)

@@ -16,8 +16,15 @@ import re
 from collections.abc import Collection
 from pathlib import Path
 
-__all__ = ["DIGEST_FILE", "DIGEST_VERSION", "MissingDigestsWarning", "file_sha256", "has_digests",
-           "verify_digests", "write_digests"]  # fmt: skip
+__all__ = [
+    "DIGEST_FILE",
+    "DIGEST_VERSION",
+    "MissingDigestsWarning",
+    "file_sha256",
+    "has_digests",
+    "verify_digests",
+    "write_digests",
+]
 
 DIGEST_FILE = "digests.json"
 DIGEST_VERSION = 1
@@ -51,15 +58,20 @@ def _files(directory: Path, skip: Collection[str]) -> list[str]:
 
 
 def write_digests(directory: str | os.PathLike, skip: Collection[str] = ()) -> dict[str, dict]:
-    """Write ``directory/digests.json``: ``{"version", "algorithm": "sha256", "files": {path: {"bytes", "sha256"}}}``.
+    """Write ``directory/digests.json``: ``{"version", "algorithm": "sha256", "files": {path: {"bytes",
+    "sha256"}}}``.
 
     Paths are relative to ``directory`` (posix), sorted; the JSON is key-sorted, so equal files give
     a byte-identical digest file. Returns the ``files`` entry.
     """
     directory = Path(directory)
-    files = {name: {"bytes": (directory / name).stat().st_size, "sha256": file_sha256(directory / name)}
-             for name in _files(directory, skip)}  # fmt: skip
-    text = json.dumps({"algorithm": "sha256", "files": files, "version": DIGEST_VERSION}, indent=1, sort_keys=True)
+    files = {
+        name: {"bytes": (directory / name).stat().st_size, "sha256": file_sha256(directory / name)}
+        for name in _files(directory, skip)
+    }
+    text = json.dumps(
+        {"algorithm": "sha256", "files": files, "version": DIGEST_VERSION}, indent=1, sort_keys=True
+    )
     tmp = directory / f".{DIGEST_FILE}.tmp-{os.getpid()}"  # never a partial digest file under the final name
     try:
         with open(tmp, "w", encoding="utf-8") as f:
@@ -83,19 +95,33 @@ def _read_digests(path: Path, error: type[Exception]) -> dict[str, dict]:
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
         raise error(f"{path}: unreadable digest file ({type(err).__name__}: {err})") from err
     files = stored.get("files") if isinstance(stored, dict) else None
-    if not isinstance(stored, dict) or stored.get("version") != DIGEST_VERSION or stored.get("algorithm") != "sha256" \
-            or not isinstance(files, dict):  # fmt: skip
-        raise error(f"{path}: not a digest file of version {DIGEST_VERSION} "
-                    f"({{'version': {DIGEST_VERSION}, 'algorithm': 'sha256', 'files': {{...}}}})")  # fmt: skip
+    if (
+        not isinstance(stored, dict)
+        or stored.get("version") != DIGEST_VERSION
+        or stored.get("algorithm") != "sha256"
+        or not isinstance(files, dict)
+    ):
+        raise error(
+            f"{path}: not a digest file of version {DIGEST_VERSION} "
+            f"({{'version': {DIGEST_VERSION}, 'algorithm': 'sha256', 'files': {{...}}}})"
+        )
     for name, entry in files.items():
         parts = Path(name).parts
         if Path(name).is_absolute() or ".." in parts or not parts:
             raise error(f"{path}: entry {name!r} is not a path inside {path.parent}")
         size = entry.get("bytes") if isinstance(entry, dict) else None
         sha = entry.get("sha256") if isinstance(entry, dict) else None
-        if not isinstance(size, int) or isinstance(size, bool) or size < 0 or not isinstance(sha, str) \
-                or not _HEX.fullmatch(sha):  # fmt: skip
-            raise error(f"{path}: entry {name!r} must be {{'bytes': int >= 0, 'sha256': 64 hex digits}}, got {entry!r}")
+        if (
+            not isinstance(size, int)
+            or isinstance(size, bool)
+            or size < 0
+            or not isinstance(sha, str)
+            or not _HEX.fullmatch(sha)
+        ):
+            raise error(
+                f"{path}: entry {name!r} must be {{'bytes': int >= 0, 'sha256': 64 hex digits}}, got "
+                f"{entry!r}"
+            )
     return files
 
 
@@ -122,10 +148,14 @@ def verify_digests(directory: str | os.PathLike, error: type[Exception], skip: C
             raise error(f"{target}: {what} ({size} bytes, {path.name} records {entry['bytes']})")
         actual = file_sha256(target)
         if actual != entry["sha256"]:
-            raise error(f"{target}: content changed since it was written (sha256 {actual[:12]}…, "
-                        f"{path.name} records {entry['sha256'][:12]}…): a corrupt or edited file")  # fmt: skip
+            raise error(
+                f"{target}: content changed since it was written (sha256 {actual[:12]}…, "
+                f"{path.name} records {entry['sha256'][:12]}…): a corrupt or edited file"
+            )
     unlisted = [name for name in _files(directory, skip) if name not in listed]
     if unlisted:
-        raise error(f"{directory / unlisted[0]}: not listed in {path} (added after the data was written)"
-                    + (f", and {len(unlisted) - 1} more file(s)" if len(unlisted) > 1 else ""))  # fmt: skip
+        raise error(
+            f"{directory / unlisted[0]}: not listed in {path} (added after the data was written)"
+            + (f", and {len(unlisted) - 1} more file(s)" if len(unlisted) > 1 else "")
+        )
     return True

@@ -45,7 +45,9 @@ def temporal_risk_curve(frame: Tensor, start: Tensor, end: Tensor, *, horizon: i
     Shapes:
         frame, start, end: [*] (broadcast). Returns [*, H] float.
     """
-    frame, start, end = torch.broadcast_tensors(torch.as_tensor(frame), torch.as_tensor(start), torch.as_tensor(end))
+    frame, start, end = torch.broadcast_tensors(
+        torch.as_tensor(frame), torch.as_tensor(start), torch.as_tensor(end)
+    )
     steps = torch.arange(1, horizon + 1, device=frame.device)
     future = frame.unsqueeze(-1) + steps  # [*, H] t + k
     a, b = start.unsqueeze(-1), end.unsqueeze(-1)
@@ -90,7 +92,9 @@ def first_contact(td: TensorDictBase, dt: float = 0.05) -> Tensor:
     Shapes:
         td: a clip of batch size [T]. Returns [M] int64 frame indices (0-based, -1 for no contact).
     """
-    ttc = ego_actor_ttc(td, horizon=dt, step=dt, ahead_only=False)  # [T, M], 0 or dt where touching within the step
+    ttc = ego_actor_ttc(
+        td, horizon=dt, step=dt, ahead_only=False
+    )  # [T, M], 0 or dt where touching within the step
     contact = torch.isfinite(ttc)
     first = contact.to(torch.uint8).argmax(dim=0)
     return torch.where(contact.any(dim=0), first, torch.full_like(first, -1))
@@ -175,8 +179,13 @@ def divergence(factual: EgoTrack, counterfactual: EgoTrack) -> tuple[Tensor, Ten
     return deficit, deviation
 
 
-def materially_different(factual: EgoTrack, counterfactual: EgoTrack, thresholds: CausalThresholds = DEFAULT_CAUSAL,
-                         *, until: int | None = None) -> bool:  # fmt: skip
+def materially_different(
+    factual: EgoTrack,
+    counterfactual: EgoTrack,
+    thresholds: CausalThresholds = DEFAULT_CAUSAL,
+    *,
+    until: int | None = None,
+) -> bool:
     """Whether the two egos differ materially (speed or path) at some frame (up to frame ``until``)."""
     deficit, deviation = divergence(factual, counterfactual)
     if until is not None:
@@ -186,8 +195,9 @@ def materially_different(factual: EgoTrack, counterfactual: EgoTrack, thresholds
     return bool(deficit.abs().max() > thresholds.material_speed or deviation.max() > thresholds.material_path)
 
 
-def reaction_frames(factual: EgoTrack, counterfactual: EgoTrack,
-                    thresholds: CausalThresholds = DEFAULT_CAUSAL) -> tuple[Tensor, Tensor]:  # fmt: skip
+def reaction_frames(
+    factual: EgoTrack, counterfactual: EgoTrack, thresholds: CausalThresholds = DEFAULT_CAUSAL
+) -> tuple[Tensor, Tensor]:
     """Frames at which the factual ego holds back or evades compared with the counterfactual one.
 
     Holding back: it accelerates less than the counterfactual ego by more than
@@ -206,8 +216,13 @@ def reaction_frames(factual: EgoTrack, counterfactual: EgoTrack,
     return reacting, gap
 
 
-def reaction_window(factual: EgoTrack, counterfactual: EgoTrack, thresholds: CausalThresholds = DEFAULT_CAUSAL,
-                    *, onset: int = 0) -> tuple[int, int] | None:  # fmt: skip
+def reaction_window(
+    factual: EgoTrack,
+    counterfactual: EgoTrack,
+    thresholds: CausalThresholds = DEFAULT_CAUSAL,
+    *,
+    onset: int = 0,
+) -> tuple[int, int] | None:
     """The ego's reaction [a, b] to what the counterfactual hides: RiskBench's behaviour window.
 
     The first run of reaction frames (:func:`reaction_frames`, gaps up to ``max_gap`` merged) at
@@ -232,8 +247,9 @@ def reaction_window(factual: EgoTrack, counterfactual: EgoTrack, thresholds: Cau
     return None
 
 
-def anticipation_window(reaction: tuple[int, int], *, lead: int, onset: int = 0,
-                        first_seen: int = 0) -> tuple[int, int]:  # fmt: skip
+def anticipation_window(
+    reaction: tuple[int, int], *, lead: int, onset: int = 0, first_seen: int = 0
+) -> tuple[int, int]:
     """The behaviour window opened ``lead`` frames before the ego's reaction: the anticipation labels.
 
     [a', b] with a' = max(a - lead, onset, first_seen), never after a: the risk actor counts as
@@ -255,8 +271,14 @@ def anticipation_window(reaction: tuple[int, int], *, lead: int, onset: int = 0,
     return min(a, max(a - lead, onset, first_seen)), b
 
 
-def strongest_reaction(factual: EgoTrack, counterfactual: EgoTrack, window: tuple[int, int],
-                       thresholds: CausalThresholds = DEFAULT_CAUSAL, *, allowed: Tensor | None = None) -> int | None:  # fmt: skip
+def strongest_reaction(
+    factual: EgoTrack,
+    counterfactual: EgoTrack,
+    window: tuple[int, int],
+    thresholds: CausalThresholds = DEFAULT_CAUSAL,
+    *,
+    allowed: Tensor | None = None,
+) -> int | None:
     """The frame of ``window`` at which the factual ego's acceleration departs most from the counterfactual's.
 
     ``allowed`` ([T] bool): only these frames count (e.g. where the risk actor is recorded); None

@@ -1,4 +1,5 @@
-"""One writer per directory: a lock file naming the process that holds it, taken over once that process is gone.
+"""One writer per directory: a lock file naming the process that holds it, taken over once that process is
+gone.
 
 ``generate`` holds ``DIR/.generate.lock`` (or one lock per shard) while it writes into ``DIR``; a
 second run into the same ``DIR`` stops with :class:`LockHeld`, naming the pid, instead of
@@ -44,7 +45,8 @@ def pid_alive(pid: int) -> bool:
 
 @dataclass
 class DirectoryLock:
-    """A lock file ``directory / name`` created exclusively, holding ``{"pid", "host", "started", "command"}``.
+    """A lock file ``directory / name`` created exclusively, holding ``{"pid", "host", "started",
+    "command"}``.
 
     Attributes:
         directory: the directory written to (created if missing).
@@ -68,8 +70,12 @@ class DirectoryLock:
             LockHeld: a live process (or one on another host) holds this lock or an excluded one.
         """
         Path(self.directory).mkdir(parents=True, exist_ok=True)
-        record = {"pid": os.getpid(), "host": socket.gethostname(), "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
-                  "command": " ".join(sys.argv)}  # fmt: skip
+        record = {
+            "pid": os.getpid(),
+            "host": socket.gethostname(),
+            "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
+            "command": " ".join(sys.argv),
+        }
         for _ in range(5):
             try:
                 fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
@@ -93,7 +99,11 @@ class DirectoryLock:
     def release(self) -> None:
         """Remove the lock file if this process holds it."""
         holder = _read(self.path)
-        if holder is not None and holder.get("pid") == os.getpid() and holder.get("host") == socket.gethostname():
+        if (
+            holder is not None
+            and holder.get("pid") == os.getpid()
+            and holder.get("host") == socket.gethostname()
+        ):
             self.path.unlink(missing_ok=True)
 
     def __enter__(self) -> DirectoryLock:
@@ -139,9 +149,11 @@ class DirectoryLock:
     @staticmethod
     def _message(path: Path, holder: dict) -> str:
         where = "" if holder.get("host") in (socket.gethostname(), "?") else f" on host {holder.get('host')}"
-        return (f"{path.parent}: another run is writing here (pid {holder.get('pid')}{where}, started "
-                f"{holder.get('started')}, lock file {path}); wait for it to end or stop it. If no such run "
-                f"exists any more, delete {path}")  # fmt: skip
+        return (
+            f"{path.parent}: another run is writing here (pid {holder.get('pid')}{where}, started "
+            f"{holder.get('started')}, lock file {path}); wait for it to end or stop it. If no such run "
+            f"exists any more, delete {path}"
+        )
 
 
 def _read(path: Path) -> dict | None:

@@ -29,7 +29,8 @@ def annotations(out: str | os.PathLike) -> list[ClipAnnotation]:
 
 
 def metadata_files(found: list[ClipAnnotation]) -> dict[str, object]:
-    """The RiskBench-format metadata and split.json of these clips: ``{path relative to the dataset: JSON value}``."""
+    """The RiskBench-format metadata and split.json of these clips: ``{path relative to the dataset: JSON
+    value}``."""
     risk: dict[str, dict] = {t: {} for t in keys.SCENARIO_TYPES}
     critical: dict[str, dict] = {t: {} for t in keys.SCENARIO_TYPES}
     behavior: dict[str, dict] = {t: {} for t in WINDOWED}
@@ -43,7 +44,9 @@ def metadata_files(found: list[ClipAnnotation]) -> dict[str, object]:
             basic, variant = "_".join(parts[:-3]), "_".join(parts[-3:])
             behavior[t].setdefault(basic, {})[variant] = annotation.behavior_window
         split["clips"][name] = annotation.split
-        split["layouts"][annotation.layout_id] = map_split(annotation.split)  # test_novel draws on the test maps
+        split["layouts"][annotation.layout_id] = map_split(
+            annotation.split
+        )  # test_novel draws on the test maps
     files: dict[str, object] = {}
     for t in keys.SCENARIO_TYPES:
         files[f"GT_risk/{t}.json"] = risk[t]

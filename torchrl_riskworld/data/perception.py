@@ -26,7 +26,16 @@ from torch import Tensor
 from torchrl_riskworld import keys
 from torchrl_riskworld.geometry import box_corners, distance, segment_hits_box, to_ego_frame
 
-__all__ = ["DEFAULT_CAMERA", "CameraConfig", "camera_perception", "check_perception", "in_field_of_view", "occluded", "perceived", "PERCEPTIONS"]
+__all__ = [
+    "DEFAULT_CAMERA",
+    "CameraConfig",
+    "camera_perception",
+    "check_perception",
+    "in_field_of_view",
+    "occluded",
+    "perceived",
+    "PERCEPTIONS",
+]
 
 #: Values of a ``perception`` option: ``"camera"`` reads a clip's detections (ground truth when it has none).
 PERCEPTIONS = ("camera", "oracle")
@@ -89,8 +98,9 @@ def occluded(camera: Tensor, points: Tensor, corners: Tensor, present: Tensor) -
     return hits.any(-1).all(-1)
 
 
-def camera_perception(clip: TensorDictBase, config: CameraConfig = DEFAULT_CAMERA, *,
-                      generator: torch.Generator | None = None) -> dict:
+def camera_perception(
+    clip: TensorDictBase, config: CameraConfig = DEFAULT_CAMERA, *, generator: torch.Generator | None = None
+) -> dict:
     """The front camera's detections of a clip's recorded actors.
 
     Returns:
@@ -104,13 +114,19 @@ def camera_perception(clip: TensorDictBase, config: CameraConfig = DEFAULT_CAMER
     xy = clip.get(keys.CLIP_ACTOR_XY).float()
     ego_xy = clip.get(keys.CLIP_EGO_XY).float()
     ego_heading = clip.get(keys.CLIP_EGO_HEADING).float()
-    corners = box_corners(xy, clip.get(keys.CLIP_ACTOR_HEADING).float(), clip.get(keys.CLIP_ACTOR_LENGTH).float(),
-                          clip.get(keys.CLIP_ACTOR_WIDTH).float())  # [T, M, 4, 2]
+    corners = box_corners(
+        xy,
+        clip.get(keys.CLIP_ACTOR_HEADING).float(),
+        clip.get(keys.CLIP_ACTOR_LENGTH).float(),
+        clip.get(keys.CLIP_ACTOR_WIDTH).float(),
+    )  # [T, M, 4, 2]
     points = torch.cat((xy.unsqueeze(2), corners), dim=2)  # [T, M, 5, 2]
     local = to_ego_frame(points, ego_xy.view(T, 1, 1, 2), ego_heading.view(T, 1, 1))  # [T, M, 5, 2]
     # The camera sits at the ego's front bumper.
     half_length = clip.get(keys.CLIP_EGO_LENGTH).float() / 2
-    camera = ego_xy + half_length.unsqueeze(-1) * torch.stack((torch.cos(ego_heading), torch.sin(ego_heading)), -1)
+    camera = ego_xy + half_length.unsqueeze(-1) * torch.stack(
+        (torch.cos(ego_heading), torch.sin(ego_heading)), -1
+    )
     local = local - torch.stack((half_length, torch.zeros_like(half_length)), -1).view(T, 1, 1, 2)
     visible = in_field_of_view(local, config.field_of_view).any(-1)  # [T, M]
     near = distance(xy, ego_xy.unsqueeze(1)) <= config.range
@@ -149,6 +165,9 @@ def perceived(clip: TensorDictBase, perception: str = "camera") -> tuple[Tensor,
     """
     check_perception(perception)
     if perception == "camera" and keys.CLIP_ACTOR_DETECTED in clip.keys(include_nested=True):
-        return (clip.get(keys.CLIP_ACTOR_DETECTED), clip.get(keys.CLIP_ACTOR_OBSERVED_XY),
-                clip.get(keys.CLIP_ACTOR_OBSERVED_VELOCITY))
+        return (
+            clip.get(keys.CLIP_ACTOR_DETECTED),
+            clip.get(keys.CLIP_ACTOR_OBSERVED_XY),
+            clip.get(keys.CLIP_ACTOR_OBSERVED_VELOCITY),
+        )
     return clip.get(keys.CLIP_ACTOR_PRESENT), clip.get(keys.CLIP_ACTOR_XY), clip.get(keys.CLIP_ACTOR_VELOCITY)

@@ -74,8 +74,9 @@ class Prefetcher(Iterator[T], Generic[T]):
         self._items: queue.Queue = queue.Queue(maxsize=depth)
         self._stop = threading.Event()
         self._done = False
-        self._thread = threading.Thread(target=_work, args=(iter(iterable), self._items, self._stop), name=name,
-                                        daemon=True)  # fmt: skip
+        self._thread = threading.Thread(
+            target=_work, args=(iter(iterable), self._items, self._stop), name=name, daemon=True
+        )
         self._thread.start()
 
     def __iter__(self) -> Prefetcher[T]:

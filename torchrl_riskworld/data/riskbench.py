@@ -1,4 +1,5 @@
-"""Loader for the real RiskBench on-disk layout into the library's clip format: listing, iterating, converting.
+"""Loader for the real RiskBench on-disk layout into the library's clip format: listing, iterating,
+converting.
 
 One scenario is read by :mod:`~torchrl_riskworld.data.riskbench_scenario`, names, split, coordinates and
 metadata live in :mod:`~torchrl_riskworld.data.riskbench_layout`; their public names are importable from
@@ -130,7 +131,9 @@ def list_riskbench_scenarios(
     if types is None:
         types = [t for t in keys.SCENARIO_TYPES if (root / t).is_dir()]
         if not types:
-            raise FileNotFoundError(f"{root}: no scenario type folder (expected some of {keys.SCENARIO_TYPES})")
+            raise FileNotFoundError(
+                f"{root}: no scenario type folder (expected some of {keys.SCENARIO_TYPES})"
+            )
     scenarios = []
     for scenario_type in types:
         type_dir = root / scenario_type
@@ -141,9 +144,15 @@ def list_riskbench_scenarios(
                 continue
             variants_dir = basic_dir / "variant_scenario"
             if not variants_dir.is_dir():
-                raise FileNotFoundError(f"{variants_dir}: no such directory (required by the RiskBench layout)")
-            for variant_dir in sorted(p for p in variants_dir.iterdir() if p.is_dir() and not p.name.startswith(".")):
-                scenarios.append(RiskBenchScenario(scenario_type, basic_dir.name, variant_dir.name, variant_dir))
+                raise FileNotFoundError(
+                    f"{variants_dir}: no such directory (required by the RiskBench layout)"
+                )
+            for variant_dir in sorted(
+                p for p in variants_dir.iterdir() if p.is_dir() and not p.name.startswith(".")
+            ):
+                scenarios.append(
+                    RiskBenchScenario(scenario_type, basic_dir.name, variant_dir.name, variant_dir)
+                )
     return scenarios
 
 
@@ -182,10 +191,14 @@ def iter_riskbench(
     """
     _check_on_missing(on_missing_metadata)
     scenarios = list_riskbench_scenarios(root, scenario_types=scenario_types, split=split)
-    metadata = metadata_dir if isinstance(metadata_dir, RiskBenchMetadata) else RiskBenchMetadata(metadata_dir)
+    metadata = (
+        metadata_dir if isinstance(metadata_dir, RiskBenchMetadata) else RiskBenchMetadata(metadata_dir)
+    )
     for scenario in scenarios:
         try:
-            clip = load_riskbench_scenario(scenario.path, scenario.scenario_type, metadata, scenario_key=scenario.key)
+            clip = load_riskbench_scenario(
+                scenario.path, scenario.scenario_type, metadata, scenario_key=scenario.key
+            )
         except MissingMetadataError as err:
             if on_missing_metadata == "raise":
                 raise
@@ -196,7 +209,8 @@ def iter_riskbench(
 
 @dataclass
 class RiskBenchConversion:
-    """What :func:`convert_riskbench` did: the clip directories written and skipped, and the scenarios skipped."""
+    """What :func:`convert_riskbench` did: the clip directories written and skipped, and the scenarios
+    skipped."""
 
     written: list[Path] = field(default_factory=list)
     skipped_existing: list[Path] = field(default_factory=list)
@@ -250,7 +264,9 @@ def convert_riskbench(
     """
     _check_on_missing(on_missing_metadata)
     scenarios = list_riskbench_scenarios(root, scenario_types=scenario_types, split=split)
-    metadata = metadata_dir if isinstance(metadata_dir, RiskBenchMetadata) else RiskBenchMetadata(metadata_dir)
+    metadata = (
+        metadata_dir if isinstance(metadata_dir, RiskBenchMetadata) else RiskBenchMetadata(metadata_dir)
+    )
     clips_dir = Path(out_dir) / "clips"
     summary = RiskBenchConversion()
     for scenario in _progress(scenarios, progress, "riskbench"):

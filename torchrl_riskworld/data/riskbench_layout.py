@@ -111,7 +111,8 @@ def carla_yaw_to_heading(yaw: float) -> float:
 
 
 def carla_yaw_rate(angular_velocity_z: float) -> float:
-    """CARLA's ``angular_velocity.z`` [deg/s, clockwise seen from above] as a yaw rate [rad/s, counter-clockwise]."""
+    """CARLA's ``angular_velocity.z`` [deg/s, clockwise seen from above] as a yaw rate [rad/s,
+    counter-clockwise]."""
     return -math.radians(float(angular_velocity_z))
 
 
@@ -219,7 +220,8 @@ def _cord_size(record: dict, location: tuple[float, float, float], where: str) -
 
 
 class RiskBenchMetadata:
-    """RiskBench's metadata folder (``GT_risk``, ``GT_critical_point``, ``behavior``), read per type on first use.
+    """RiskBench's metadata folder (``GT_risk``, ``GT_critical_point``, ``behavior``), read per type on first
+    use.
 
     Args:
         directory: the folder holding ``GT_risk/``, ``GT_critical_point/`` and ``behavior/``.
@@ -255,7 +257,8 @@ class RiskBenchMetadata:
         return table[key]
 
     def risk_ids(self, scenario_type: str, key: str) -> list[int]:
-        """The ``GT_risk`` ids of a scenario as written (first = the one the metrics use); [] for ``[null]``."""
+        """The ``GT_risk`` ids of a scenario as written (first = the one the metrics use); [] for
+        ``[null]``."""
         where = f"{self.path('GT_risk', scenario_type)} [{key!r}]"
         raw = self._entry("GT_risk", scenario_type, key)
         if not isinstance(raw, list):
@@ -283,7 +286,8 @@ class RiskBenchMetadata:
         return _integer(raw, where, "critical frame")
 
     def behavior_window(self, scenario_type: str, basic: str, variant: str) -> list[int]:
-        """The inclusive ``behavior[basic][variant]`` window ``[start, end]`` [frames] (interactive, obstacle)."""
+        """The inclusive ``behavior[basic][variant]`` window ``[start, end]`` [frames] (interactive,
+        obstacle)."""
         path = self.path("behavior", scenario_type)
         where = f"{path} [{basic!r}][{variant!r}]"
         table = self.table("behavior", scenario_type)

@@ -21,17 +21,31 @@ from torchrl_riskworld.data.clip_format import ClipAnnotation
 #: Box height [m] of every exported actor (clips are 2-D; RiskBench records carry a z extent).
 HEIGHT = 1.5
 _CATEGORY_NAMES = keys.OBJECT_CATEGORIES
-_SEMANTIC_TAG = {"car": 14, "truck": 15, "pedestrian": 12, "motorcycle": 18, "bicycle": 19}  # CARLA 0.9.14 tags
+_SEMANTIC_TAG = {
+    "car": 14,
+    "truck": 15,
+    "pedestrian": 12,
+    "motorcycle": 18,
+    "bicycle": 19,
+}  # CARLA 0.9.14 tags
 _LIST_KEY = {"vehicle": "vehicles_ids", "pedestrian": "pedestrian_ids", "obstacle": "obstacle_ids"}
-_CONTROL = {"throttle": 0.0, "steer": 0.0, "brake": 0.0, "hand_brake": False, "reverse": False,
-            "manual_gear_shift": False, "gear": 0}  # fmt: skip
+_CONTROL = {
+    "throttle": 0.0,
+    "steer": 0.0,
+    "brake": 0.0,
+    "hand_brake": False,
+    "reverse": False,
+    "manual_gear_shift": False,
+    "gear": 0,
+}
 
 
 # --- the inverse of riskbench.py's conversion ------------------------------------------------------
 
 
 def world_to_carla_xy(x: float, y: float) -> tuple[float, float]:
-    """A position [m] or velocity [m/s] of the library's right-handed frame in CARLA's left-handed one (y negated)."""
+    """A position [m] or velocity [m/s] of the library's right-handed frame in CARLA's left-handed one (y
+    negated)."""
     return float(x), -float(y)
 
 
@@ -45,7 +59,9 @@ def yaw_rate_to_carla(yaw_rate: float) -> float:
     return -math.degrees(float(yaw_rate))
 
 
-def carla_box_corners(x: float, y: float, heading: float, length: float, width: float) -> dict[str, list[float]]:
+def carla_box_corners(
+    x: float, y: float, heading: float, length: float, width: float
+) -> dict[str, list[float]]:
     """CARLA's ``cord_bounding_box`` of a box given in the library's frame: cord_0 → cord_4 along its
     length, cord_0 → cord_2 along its width, odd corners at :data:`HEIGHT` (the loader's vertex order)."""
     cx, cy = world_to_carla_xy(x, y)
@@ -72,11 +88,17 @@ def _rotation(heading: float) -> dict[str, float]:
 def _vehicle_record(xy, heading, velocity, size, ego_xy, *, acceleration=(0.0, 0.0), yaw_rate=0.0) -> dict:
     vx, vy = world_to_carla_xy(*velocity)
     return {
-        "location": _vec(*world_to_carla_xy(*xy)), "rotation": _rotation(heading),
-        "distance": math.dist(xy, ego_xy), "acceleration": _vec(*world_to_carla_xy(*acceleration)),
-        "velocity": _vec(vx, vy), "speed": math.hypot(vx, vy), "angular_velocity": _vec(z=yaw_rate_to_carla(yaw_rate)),
-        "control": dict(_CONTROL), "cord_bounding_box": carla_box_corners(*xy, heading, *size), "type": "vehicle",
-    }  # fmt: skip
+        "location": _vec(*world_to_carla_xy(*xy)),
+        "rotation": _rotation(heading),
+        "distance": math.dist(xy, ego_xy),
+        "acceleration": _vec(*world_to_carla_xy(*acceleration)),
+        "velocity": _vec(vx, vy),
+        "speed": math.hypot(vx, vy),
+        "angular_velocity": _vec(z=yaw_rate_to_carla(yaw_rate)),
+        "control": dict(_CONTROL),
+        "cord_bounding_box": carla_box_corners(*xy, heading, *size),
+        "type": "vehicle",
+    }
 
 
 def _walker_record(xy, heading, velocity, size, ego_xy) -> dict:
@@ -84,20 +106,30 @@ def _walker_record(xy, heading, velocity, size, ego_xy) -> dict:
     vx, vy = world_to_carla_xy(*velocity)
     direction = _vec(*world_to_carla_xy(math.cos(heading), math.sin(heading)))
     return {
-        "location": _vec(*world_to_carla_xy(*xy)), "distance": math.dist(xy, ego_xy), "acceleration": _vec(),
-        "velocity": _vec(vx, vy), "angular_velocity": _vec(),
+        "location": _vec(*world_to_carla_xy(*xy)),
+        "distance": math.dist(xy, ego_xy),
+        "acceleration": _vec(),
+        "velocity": _vec(vx, vy),
+        "angular_velocity": _vec(),
         "control": {"direction": direction, "speed": math.hypot(vx, vy), "jump": False},
-        "cord_bounding_box": carla_box_corners(*xy, heading, *size), "type": "pedestrian",
-    }  # fmt: skip
+        "cord_bounding_box": carla_box_corners(*xy, heading, *size),
+        "type": "pedestrian",
+    }
 
 
 def _ego_record(v: dict, t: int) -> dict:
     xy, heading, speed = v["ego_xy"][t], v["ego_heading"][t], v["ego_speed"][t]
     forward = (math.cos(heading), math.sin(heading))
     acc = v["ego_acc"][t]
-    record = _vehicle_record(xy, heading, (speed * forward[0], speed * forward[1]),
-                             (v["ego_length"][t], v["ego_width"][t]), xy,
-                             acceleration=(acc * forward[0], acc * forward[1]), yaw_rate=v["ego_yaw_rate"][t])  # fmt: skip
+    record = _vehicle_record(
+        xy,
+        heading,
+        (speed * forward[0], speed * forward[1]),
+        (v["ego_length"][t], v["ego_width"][t]),
+        xy,
+        acceleration=(acc * forward[0], acc * forward[1]),
+        yaw_rate=v["ego_yaw_rate"][t],
+    )
     record["speed"] = speed  # the clip's, exactly (the velocity is rebuilt from it along the heading)
     return record
 
@@ -106,12 +138,19 @@ def _actor_record(v: dict, t: int, m: int, kind: str) -> dict:
     ego_xy = v["ego_xy"][t]
     if kind == "obstacle":
         return {"distance": math.dist(v["xy"][t][m], ego_xy), "type": "obstacle"}
-    args = (v["xy"][t][m], v["heading"][t][m], v["velocity"][t][m], (v["length"][t][m], v["width"][t][m]), ego_xy)
+    args = (
+        v["xy"][t][m],
+        v["heading"][t][m],
+        v["velocity"][t][m],
+        (v["length"][t][m], v["width"][t][m]),
+        ego_xy,
+    )
     return _walker_record(*args) if kind == "pedestrian" else _vehicle_record(*args)
 
 
 def _frame_files(v: dict, t: int, slots: list[tuple[int, int, str]], ego_id: int) -> tuple[dict, dict]:
-    """``(ego_data, actors_data)`` of frame index t; the ego is also a vehicle of actors_data, as in RiskBench."""
+    """``(ego_data, actors_data)`` of frame index t; the ego is also a vehicle of actors_data, as in
+    RiskBench."""
     ego = _ego_record(v, t)
     actors = {str(ego_id): dict(ego)}
     lists = {"vehicles_ids": [ego_id], "pedestrian_ids": [], "traffic_light_ids": [], "obstacle_ids": []}
@@ -133,9 +172,13 @@ def _type_id(category: str) -> str:
 
 
 def _attribute(category: str, length: float, width: float, pose: tuple | None = None) -> dict:
-    """One ``actor_attribute.json`` entry; ``pose`` = ``(xy, heading)`` of an obstacle, which RiskBench stores there."""
-    entry = {"type_id": _type_id(category), "semantic_tags": [_SEMANTIC_TAG[category]] if category in _SEMANTIC_TAG else [],
-             "bounding_box": {"extent": _vec(length / 2, width / 2, HEIGHT / 2), "location": _vec(z=HEIGHT / 2)}}  # fmt: skip
+    """One ``actor_attribute.json`` entry; ``pose`` = ``(xy, heading)`` of an obstacle, which RiskBench stores
+    there."""
+    entry = {
+        "type_id": _type_id(category),
+        "semantic_tags": [_SEMANTIC_TAG[category]] if category in _SEMANTIC_TAG else [],
+        "bounding_box": {"extent": _vec(length / 2, width / 2, HEIGHT / 2), "location": _vec(z=HEIGHT / 2)},
+    }
     if category == "pedestrian":
         entry["attributes"] = {"role_name": "pedestrian"}
     elif category == "obstacle":
@@ -151,7 +194,8 @@ def _attribute(category: str, length: float, width: float, pose: tuple | None = 
 
 
 def _actor_attribute(v: dict, slots, first: dict[int, int], ego_id: int, annotation: ClipAnnotation) -> dict:
-    """``actor_attribute.json``: every actor's entry (its size at its first frame), ``ego_id``, ``interactor_id``."""
+    """``actor_attribute.json``: every actor's entry (its size at its first frame), ``ego_id``,
+    ``interactor_id``."""
     groups: dict = {"vehicle": {}, "pedestrian": {}, "traffic_light": {}, "obstacle": {}}
     ego = groups["vehicle"][str(ego_id)] = _attribute("car", v["ego_length"][0], v["ego_width"][0])
     ego["attributes"]["role_name"] = "hero"
@@ -160,7 +204,9 @@ def _actor_attribute(v: dict, slots, first: dict[int, int], ego_id: int, annotat
         pose = (v["xy"][t][m], v["heading"][t][m])
         category = _CATEGORY_NAMES[v["category"][t][m]]
         groups[kind][str(actor_id)] = _attribute(category, v["length"][t][m], v["width"][t][m], pose)
-    interactor = annotation.risk_actor_ids[0] if annotation.scenario_type in ("interactive", "collision") else -1
+    interactor = (
+        annotation.risk_actor_ids[0] if annotation.scenario_type in ("interactive", "collision") else -1
+    )
     return {**groups, "ego_id": ego_id, "interactor_id": interactor}
 
 
@@ -185,18 +231,23 @@ def _bbox(td: TensorDictBase, v: dict, slots) -> dict:
     for t, frame in enumerate(v["frame"]):
         out[f"{frame:08d}"] = {
             str(actor_id): [_pixel(x) for x in box[t][m]] if visible[t][m] else [0, 0, 0, 0]
-            for m, actor_id, _ in slots if listed[t][m]
-        }  # fmt: skip
+            for m, actor_id, _ in slots
+            if listed[t][m]
+        }
     return out
 
 
 def _obstacle_info(v: dict, slots, first: dict[int, int]) -> dict:
     return {
-        str(actor_id): {"obstacle_type": _type_id("obstacle"), "basic_id": -1,
-                        "location": _vec(*world_to_carla_xy(*v["xy"][first[m]][m])),
-                        "rotation": _rotation(v["heading"][first[m]][m])}
-        for m, actor_id, kind in slots if kind == "obstacle"
-    }  # fmt: skip
+        str(actor_id): {
+            "obstacle_type": _type_id("obstacle"),
+            "basic_id": -1,
+            "location": _vec(*world_to_carla_xy(*v["xy"][first[m]][m])),
+            "rotation": _rotation(v["heading"][first[m]][m]),
+        }
+        for m, actor_id, kind in slots
+        if kind == "obstacle"
+    }
 
 
 def _collision_frame(v: dict, slots, first: dict[int, int], annotation: ClipAnnotation) -> dict:

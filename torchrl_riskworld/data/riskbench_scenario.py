@@ -84,7 +84,8 @@ def load_riskbench_scenario(
     Args:
         scenario_dir: ``{root}/{type}/{basic}/variant_scenario/{variant}``.
         scenario_type: one of ``keys.SCENARIO_TYPES``.
-        metadata: a :class:`~torchrl_riskworld.data.riskbench_layout.RiskBenchMetadata` or the metadata folder.
+        metadata: a :class:`~torchrl_riskworld.data.riskbench_layout.RiskBenchMetadata` or the metadata
+        folder.
         scenario_key: ``<basic>_<variant>``; inferred from ``scenario_dir`` when it is in the layout.
 
     Returns:
@@ -117,7 +118,9 @@ def load_riskbench_scenario(
 
     ego = _read_ego(frames, ego_files, groups["vehicle"].get(str(ego_id)), attr_path)
     tracks, obstacle_frames = _read_tracks(frames, actor_files, ego_id, groups, attr_path)
-    obstacles = _read_obstacles(scenario_dir, scenario_type, groups, attr_path, tracks, obstacle_frames, where_scenario)
+    obstacles = _read_obstacles(
+        scenario_dir, scenario_type, groups, attr_path, tracks, obstacle_frames, where_scenario
+    )
     slot_ids = _slot_ids(tracks, obstacles)
     actors = _actor_arrays(slot_ids, len(frames), tracks, obstacles, obstacle_frames, groups)
     box, box_visible, unmatched = _read_boxes(scenario_dir / "bbox.json", frames, slot_ids)
@@ -228,7 +231,9 @@ def _slots_by_modulo(slot_ids: list[int]) -> dict[int, list[int]]:
     return by_modulo
 
 
-def _read_boxes(bbox_path: Path, frames: list[int], slot_ids: list[int]) -> tuple[np.ndarray, np.ndarray, set[int]]:
+def _read_boxes(
+    bbox_path: Path, frames: list[int], slot_ids: list[int]
+) -> tuple[np.ndarray, np.ndarray, set[int]]:
     """``bbox.json``'s boxes per frame and slot (matched by id, else by id modulo 65536), their
     visibility, and the box ids matching no slot. Shapes: [T, M, 4], [T, M]."""
     bbox_raw = _expect_dict(_read_json(bbox_path), str(bbox_path), "the file")
@@ -264,7 +269,8 @@ def _read_boxes(bbox_path: Path, frames: list[int], slot_ids: list[int]) -> tupl
 
 
 def _match_risk_ids(gt_risk: list[int], slot_ids: list[int], gt_path: Path, where_scenario: str) -> list[int]:
-    """``GT_risk``'s ids as the clip's actor ids: exact, else the one actor equal modulo 65536 (RiskBench's rule)."""
+    """``GT_risk``'s ids as the clip's actor ids: exact, else the one actor equal modulo 65536 (RiskBench's
+    rule)."""
     exact, by_modulo = set(slot_ids), _slots_by_modulo(slot_ids)
     risk_actor_ids: list[int] = []
     for gt_id in gt_risk:

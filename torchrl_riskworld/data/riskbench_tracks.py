@@ -60,7 +60,9 @@ def _frame_files(directory: Path) -> dict[int, Path]:
         if match:  # anything else (.DS_Store, editor backups) is not a frame
             frame = int(match.group(1))
             if frame in frames:
-                raise CorruptClipError(f"{directory}: frame {frame} appears twice ({frames[frame].name}, {path.name})")
+                raise CorruptClipError(
+                    f"{directory}: frame {frame} appears twice ({frames[frame].name}, {path.name})"
+                )
             frames[frame] = path
     return frames
 
@@ -114,7 +116,8 @@ def _slot_ids(tracks: dict, obstacles: dict) -> list[int]:
 
 
 def _paired_frames(scenario_dir: Path, where: str) -> tuple[list[int], dict, dict, list[int]]:
-    # The frames with both an ego_data/ and an actors_data/ file (consecutive), their files, and the unpaired ones.
+    # The frames with both an ego_data/ and an actors_data/ file (consecutive), their files, and the unpaired
+    # ones.
     ego_files = _frame_files(scenario_dir / "ego_data")
     actor_files = _frame_files(scenario_dir / "actors_data")
     frames = sorted(ego_files.keys() & actor_files.keys())
@@ -123,15 +126,26 @@ def _paired_frames(scenario_dir: Path, where: str) -> tuple[list[int], dict, dic
         raise CorruptClipError(f"{where}: no frame has both an ego_data/ and an actors_data/ file")
     gaps = sorted(set(range(frames[0], frames[-1] + 1)) - set(frames))
     if gaps:
-        raise CorruptClipError(f"{where}: frames {frames[0]}..{frames[-1]} are not consecutive (missing {gaps[:10]})")
+        raise CorruptClipError(
+            f"{where}: frames {frames[0]}..{frames[-1]} are not consecutive (missing {gaps[:10]})"
+        )
     return frames, ego_files, actor_files, unpaired
 
 
 def _read_ego(frames: list[int], ego_files: dict[int, Path], ego_attr: dict | None, attr_path: Path) -> dict:
     """The ego track, ``{keys.CLIP_EGO_*: [T] or [T, 2] list}``, from ``ego_data/`` (world frame)."""
-    out: dict = {key: [] for key in (keys.CLIP_EGO_XY, keys.CLIP_EGO_HEADING, keys.CLIP_EGO_SPEED,
-                                     keys.CLIP_EGO_ACCELERATION, keys.CLIP_EGO_YAW_RATE, keys.CLIP_EGO_LENGTH,
-                                     keys.CLIP_EGO_WIDTH)}  # fmt: skip
+    out: dict = {
+        key: []
+        for key in (
+            keys.CLIP_EGO_XY,
+            keys.CLIP_EGO_HEADING,
+            keys.CLIP_EGO_SPEED,
+            keys.CLIP_EGO_ACCELERATION,
+            keys.CLIP_EGO_YAW_RATE,
+            keys.CLIP_EGO_LENGTH,
+            keys.CLIP_EGO_WIDTH,
+        )
+    }
     for frame in frames:
         path = ego_files[frame]
         record = _expect_dict(_read_json(path), str(path), "the ego record")
@@ -143,7 +157,9 @@ def _read_ego(frames: list[int], ego_files: dict[int, Path], ego_attr: dict | No
         speed = _number(record["speed"], str(path), "speed") if "speed" in record else math.hypot(vx, vy)
         size = _cord_size(record, (x, y, 0.0), str(path)) or _extent_size(ego_attr, str(attr_path))
         if size is None:
-            raise CorruptClipError(f"{path}: no usable ego size (cord_bounding_box nor actor_attribute extent)")
+            raise CorruptClipError(
+                f"{path}: no usable ego size (cord_bounding_box nor actor_attribute extent)"
+            )
         ax, ay = carla_to_world_xy(ax, ay)
         out[keys.CLIP_EGO_XY].append(carla_to_world_xy(x, y))
         out[keys.CLIP_EGO_HEADING].append(heading)
@@ -155,9 +171,11 @@ def _read_ego(frames: list[int], ego_files: dict[int, Path], ego_attr: dict | No
     return out
 
 
-def _read_tracks(frames: list[int], actor_files: dict[int, Path], ego_id: int, groups: dict,
-                 attr_path: Path) -> tuple[dict[int, _Track], dict[int, list[int]]]:  # fmt: skip
-    """Vehicles' and pedestrians' tracks (the ego and traffic lights left out), in one pass over ``actors_data/``,
+def _read_tracks(
+    frames: list[int], actor_files: dict[int, Path], ego_id: int, groups: dict, attr_path: Path
+) -> tuple[dict[int, _Track], dict[int, list[int]]]:
+    """Vehicles' and pedestrians' tracks (the ego and traffic lights left out), in one pass over
+    ``actors_data/``,
     and the frame indices at which each obstacle is listed."""
     T = len(frames)
     tracks: dict[int, _Track] = {}
@@ -173,7 +191,9 @@ def _read_tracks(frames: list[int], actor_files: dict[int, Path], ego_id: int, g
             record = _expect_dict(record, where, "the record")
             kind = record.get("type")
             if kind not in _KNOWN_TYPES:
-                raise CorruptClipError(f"{where}: unknown actor type {kind!r} (expected one of {_KNOWN_TYPES})")
+                raise CorruptClipError(
+                    f"{where}: unknown actor type {kind!r} (expected one of {_KNOWN_TYPES})"
+                )
             if kind == "obstacle":
                 obstacle_frames.setdefault(actor_id, []).append(t)
                 continue
@@ -190,7 +210,9 @@ def _read_tracks(frames: list[int], actor_files: dict[int, Path], ego_id: int, g
                 heading = carla_yaw_to_heading(_yaw(record, where))
             else:
                 heading = _pedestrian_heading(record, velocity, where)
-            size = _cord_size(record, (x, y, 0.0), where) or _extent_size(groups[kind].get(id_str), str(attr_path))
+            size = _cord_size(record, (x, y, 0.0), where) or _extent_size(
+                groups[kind].get(id_str), str(attr_path)
+            )
             if size is None:
                 raise CorruptClipError(
                     f"{where}: no usable size (cord_bounding_box nor bounding_box.extent in {attr_path.name})"
@@ -202,9 +224,17 @@ def _read_tracks(frames: list[int], actor_files: dict[int, Path], ego_id: int, g
     return tracks, obstacle_frames
 
 
-def _read_obstacles(scenario_dir: Path, scenario_type: str, groups: dict, attr_path: Path, tracks: dict,
-                    obstacle_frames: dict, where_scenario: str) -> dict:  # fmt: skip
-    """``{obstacle id: ((x, y), heading, (length, width))}`` from ``obstacle_info.json``, else ``actor_attribute.json``."""
+def _read_obstacles(
+    scenario_dir: Path,
+    scenario_type: str,
+    groups: dict,
+    attr_path: Path,
+    tracks: dict,
+    obstacle_frames: dict,
+    where_scenario: str,
+) -> dict:
+    """``{obstacle id: ((x, y), heading, (length, width))}`` from ``obstacle_info.json``, else
+    ``actor_attribute.json``."""
     info_path = scenario_dir / "obstacle_info.json"
     if scenario_type == "obstacle" or info_path.exists():
         obstacle_info = _expect_dict(_read_json(info_path), str(info_path), "the file")
@@ -215,12 +245,15 @@ def _read_obstacles(scenario_dir: Path, scenario_type: str, groups: dict, attr_p
     obstacle_keys |= {_integer(k, str(attr_path), "obstacle id") for k in groups["obstacle"]}
     for actor_id in sorted(obstacle_keys | obstacle_frames.keys()):
         if actor_id in tracks:
-            raise CorruptClipError(f"{where_scenario}: actor {actor_id} is both an obstacle and a {tracks[actor_id].kind}")
+            raise CorruptClipError(
+                f"{where_scenario}: actor {actor_id} is both an obstacle and a {tracks[actor_id].kind}"
+            )
         info, attr = obstacle_info.get(str(actor_id)), groups["obstacle"].get(str(actor_id))
         source, source_path = (info, info_path) if isinstance(info, dict) else (attr, attr_path)
         if not isinstance(source, dict):
             raise CorruptClipError(
-                f"{where_scenario}: obstacle {actor_id} has no location in obstacle_info.json nor actor_attribute.json"
+                f"{where_scenario}: obstacle {actor_id} has no location in obstacle_info.json nor "
+                "actor_attribute.json"
             )
         where = f"{source_path} [obstacle {actor_id}]"
         x, y, _ = _xyz(source, "location", where)
@@ -232,9 +265,11 @@ def _read_obstacles(scenario_dir: Path, scenario_type: str, groups: dict, attr_p
     return obstacles
 
 
-def _actor_arrays(slot_ids: list[int], T: int, tracks: dict, obstacles: dict, obstacle_frames: dict,
-                  groups: dict) -> dict:  # fmt: skip
-    """The actor keys of the clip, ``{keys.CLIP_ACTOR_*: numpy [T, M, ...]}``, zeros where an actor is absent."""
+def _actor_arrays(
+    slot_ids: list[int], T: int, tracks: dict, obstacles: dict, obstacle_frames: dict, groups: dict
+) -> dict:
+    """The actor keys of the clip, ``{keys.CLIP_ACTOR_*: numpy [T, M, ...]}``, zeros where an actor is
+    absent."""
     M = len(slot_ids)
     present = np.zeros((T, M), dtype=bool)
     xy = np.zeros((T, M, 2), dtype=np.float32)
@@ -269,7 +304,11 @@ def _actor_arrays(slot_ids: list[int], T: int, tracks: dict, obstacles: dict, ob
             longest = max(size[0] for size in track.size if size is not None)
             category[:, m] = _CATEGORY[vehicle_category(groups["vehicle"].get(str(actor_id)), longest)]
     return {
-        keys.CLIP_ACTOR_PRESENT: present, keys.CLIP_ACTOR_XY: xy, keys.CLIP_ACTOR_HEADING: heading,
-        keys.CLIP_ACTOR_VELOCITY: velocity, keys.CLIP_ACTOR_LENGTH: length, keys.CLIP_ACTOR_WIDTH: width,
+        keys.CLIP_ACTOR_PRESENT: present,
+        keys.CLIP_ACTOR_XY: xy,
+        keys.CLIP_ACTOR_HEADING: heading,
+        keys.CLIP_ACTOR_VELOCITY: velocity,
+        keys.CLIP_ACTOR_LENGTH: length,
+        keys.CLIP_ACTOR_WIDTH: width,
         keys.CLIP_ACTOR_CATEGORY: category,
-    }  # fmt: skip
+    }

@@ -19,14 +19,32 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-__all__ = ["MEMMAP_DTYPES", "NestedKey", "as_key", "check_memmap_tree", "load_array", "load_memmap", "load_tensors"]
+__all__ = [
+    "MEMMAP_DTYPES",
+    "NestedKey",
+    "as_key",
+    "check_memmap_tree",
+    "load_array",
+    "load_memmap",
+    "load_tensors",
+]
 
 NestedKey = tuple[str, ...]
 #: The dtypes a clip's memory-mapped tensors may have, by the name tensordict stores.
 MEMMAP_DTYPES: dict[str, torch.dtype] = {
     str(dtype): dtype
-    for dtype in (torch.bool, torch.uint8, torch.int8, torch.int16, torch.int32, torch.int64,
-                  torch.float16, torch.bfloat16, torch.float32, torch.float64)  # fmt: skip
+    for dtype in (
+        torch.bool,
+        torch.uint8,
+        torch.int8,
+        torch.int16,
+        torch.int32,
+        torch.int64,
+        torch.float16,
+        torch.bfloat16,
+        torch.float32,
+        torch.float64,
+    )
 }
 _RESERVED = {"shape", "device", "_type", "_format_version", "_class"}  # tensordict's own metadata fields
 _TENSORDICT_CLASS = {"_class": "tensordict:TensorDict", "_type": str(TensorDict)}  # how meta.json names it
@@ -39,7 +57,9 @@ def as_key(key: str | NestedKey) -> NestedKey:
     return (key,) if isinstance(key, str) else tuple(key)
 
 
-def check_memmap_tree(directory: str | Path, schema: Collection[str | NestedKey], error: type[Exception]) -> None:
+def check_memmap_tree(
+    directory: str | Path, schema: Collection[str | NestedKey], error: type[Exception]
+) -> None:
     """Raise ``error`` unless the memmap under ``directory`` holds plain tensors of ``schema`` only.
 
     Every ``meta.json`` the load would read is checked: a plain ``TensorDict`` (no tensorclass,
@@ -65,7 +85,10 @@ def check_memmap_tree(directory: str | Path, schema: Collection[str | NestedKey]
             elif key in allowed or key in branches:
                 raise error(f"{meta_path}: key {key!r} is not stored as a plain tensor ({info!r}); refused")
             else:
-                raise error(f"{meta_path}: key {key!r} is not in the schema (expected only {sorted(allowed)}); refused")
+                raise error(
+                    f"{meta_path}: key {key!r} is not in the schema (expected only {sorted(allowed)}); "
+                    "refused"
+                )
 
 
 def _read_meta(path: Path, error: type[Exception]) -> dict[str, Any]:
@@ -79,10 +102,14 @@ def _read_meta(path: Path, error: type[Exception]) -> dict[str, Any]:
         raise error(f"{path}: not a TensorDict's metadata (a JSON {type(meta).__name__})")
     stored = {name: meta[name] for name in _TENSORDICT_CLASS if name in meta}
     if not stored or any(value != _TENSORDICT_CLASS[name] for name, value in stored.items()):
-        raise error(f"{path}: stores {stored}, not a plain TensorDict (non-tensor data may be pickled); refused")
+        raise error(
+            f"{path}: stores {stored}, not a plain TensorDict (non-tensor data may be pickled); refused"
+        )
     for name in _PICKLE_FILES:
         if (path.parent / name).exists():
-            raise error(f"{path.parent / name}: a pickled non-tensor leaf; refused (data files hold tensors only)")
+            raise error(
+                f"{path.parent / name}: a pickled non-tensor leaf; refused (data files hold tensors only)"
+            )
     return meta
 
 
@@ -96,7 +123,9 @@ def _is_tensor_entry(info: object) -> bool:
     )
 
 
-def _check_tensor_file(path: Path, info: dict, meta_path: Path, key: NestedKey, error: type[Exception]) -> None:
+def _check_tensor_file(
+    path: Path, info: dict, meta_path: Path, key: NestedKey, error: type[Exception]
+) -> None:
     if not path.is_file():
         raise error(f"{path}: missing (key {key!r} of {meta_path})")
     needed = math.prod(info["shape"]) * MEMMAP_DTYPES[info["dtype"]].itemsize
@@ -104,10 +133,16 @@ def _check_tensor_file(path: Path, info: dict, meta_path: Path, key: NestedKey, 
         raise error(f"{path}: truncated ({path.stat().st_size} bytes, expected {needed})")
 
 
-def load_memmap(directory: str | Path, schema: Collection[str | NestedKey], error: type[Exception]) -> TensorDict:
+def load_memmap(
+    directory: str | Path, schema: Collection[str | NestedKey], error: type[Exception]
+) -> TensorDict:
     """``TensorDict.load_memmap(directory)`` after :func:`check_memmap_tree`, never unpickling."""
     check_memmap_tree(directory, schema, error)
-    safe = {"allow_pickle": False} if "allow_pickle" in inspect.signature(TensorDict.load_memmap).parameters else {}
+    safe = (
+        {"allow_pickle": False}
+        if "allow_pickle" in inspect.signature(TensorDict.load_memmap).parameters
+        else {}
+    )
     try:
         return TensorDict.load_memmap(directory, **safe)
     except Exception as err:  # tensordict raises several types for damaged files
@@ -115,7 +150,8 @@ def load_memmap(directory: str | Path, schema: Collection[str | NestedKey], erro
 
 
 def load_tensors(path: str | Path, error: type[Exception], what: str = "file") -> Any:
-    """``torch.load(path, weights_only=True)`` on the CPU; anything else than tensors and plain containers is refused.
+    """``torch.load(path, weights_only=True)`` on the CPU; anything else than tensors and plain containers is
+    refused.
 
     Raises:
         FileNotFoundError: no such file. ``error``: a refused or unreadable file (both named).

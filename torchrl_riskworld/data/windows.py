@@ -1,6 +1,8 @@
-"""Training windows: the [B, K+H] frames fetched around each anchor → the window TensorDict of ``docs/schema.md``.
+"""Training windows: the [B, K+H] frames fetched around each anchor → the window TensorDict of
+``docs/schema.md``.
 
-:func:`build_windows` is vectorised over the batch; :class:`WindowTransform` runs it inside a replay buffer and
+:func:`build_windows` is vectorised over the batch; :class:`WindowTransform` runs it inside a replay buffer
+and
 :func:`observation_windows` builds the inputs at frames of one clip held in memory (live use). The frames of
 a window and their coordinate frames are described in ``docs/data.md``, "Windows".
 """
@@ -60,7 +62,8 @@ def build_windows(
 
     Args:
         frames: frames as stored by :class:`~torchrl_riskworld.data.clip_dataset.ClipDataset`, e.g.
-            ``storage[index]`` with ``index`` from :class:`~torchrl_riskworld.data.frame_storage.WindowSampler`.
+            ``storage[index]`` with ``index`` from
+            :class:`~torchrl_riskworld.data.frame_storage.WindowSampler`.
         history_len, horizon, max_objects: K, H, N.
         radius: candidate radius around the ego [m]. curve_decay: T of the temporal risk target [frames].
 
@@ -181,7 +184,8 @@ def _object_windows(
 
 
 def _ego_motion(frames: TensorDictBase) -> dict[str, Tensor]:
-    # The ego's pose and velocity at every fetched frame: xy [B, L, 2], heading [B, L], speed [B, L], velocity.
+    # The ego's pose and velocity at every fetched frame: xy [B, L, 2], heading [B, L], speed [B, L],
+    # velocity.
     heading = frames.get(keys.CLIP_EGO_HEADING).float()
     speed = frames.get(keys.CLIP_EGO_SPEED).float()
     velocity = speed.unsqueeze(-1) * torch.stack((torch.cos(heading), torch.sin(heading)), -1)  # [B, L, 2]
@@ -321,9 +325,17 @@ class WindowTransform(Transform):
     per-frame cached features, None without).
     """
 
-    def __init__(self, *, history_len: int, horizon: int, max_objects: int, radius: float = 50.0,
-                 curve_decay: float, feature_storage: Storage | TensorDictBase | None = None,
-                 perception: str = "camera"):  # fmt: skip
+    def __init__(
+        self,
+        *,
+        history_len: int,
+        horizon: int,
+        max_objects: int,
+        radius: float = 50.0,
+        curve_decay: float,
+        feature_storage: Storage | TensorDictBase | None = None,
+        perception: str = "camera",
+    ):
         super().__init__(in_keys=[], out_keys=[])
         self.feature_storage = feature_storage
         _check_sizes(history_len, horizon, max_objects, radius, curve_decay)
@@ -338,14 +350,21 @@ class WindowTransform(Transform):
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         """Shapes: tensordict [B, K+H] frames. Returns a window TensorDict of batch size [B]."""
         return build_windows(
-            tensordict, history_len=self.history_len, horizon=self.horizon, max_objects=self.max_objects,
-            radius=self.radius, curve_decay=self.curve_decay, feature_storage=self.feature_storage,
+            tensordict,
+            history_len=self.history_len,
+            horizon=self.horizon,
+            max_objects=self.max_objects,
+            radius=self.radius,
+            curve_decay=self.curve_decay,
+            feature_storage=self.feature_storage,
             perception=self.perception,
-        )  # fmt: skip
+        )
 
     def extra_repr(self) -> str:
-        return (f"history_len={self.history_len}, horizon={self.horizon}, max_objects={self.max_objects}, "
-                f"radius={self.radius}, curve_decay={self.curve_decay}, perception={self.perception!r}")  # fmt: skip
+        return (
+            f"history_len={self.history_len}, horizon={self.horizon}, max_objects={self.max_objects}, "
+            f"radius={self.radius}, curve_decay={self.curve_decay}, perception={self.perception!r}"
+        )
 
 
 def observation_windows(
@@ -388,9 +407,17 @@ def observation_windows(
         name="observed", scenario_type=keys.SCENARIO_TYPES[-1]
     )  # labels are dropped anyway
     items = _frame_items(clip, unlabelled, clip=0, start=0, slots=max(M, 1))  # a frame may hold no actor
-    index, _ = window_index(frame_index, frame_index, torch.tensor(T), torch.tensor(0), history_len=history_len,
-                            horizon=1)  # fmt: skip
-    windows = build_windows(items[index], history_len=history_len, horizon=1, max_objects=max_objects,
-                            radius=radius, curve_decay=1.0, perception=perception)  # fmt: skip
+    index, _ = window_index(
+        frame_index, frame_index, torch.tensor(T), torch.tensor(0), history_len=history_len, horizon=1
+    )
+    windows = build_windows(
+        items[index],
+        history_len=history_len,
+        horizon=1,
+        max_objects=max_objects,
+        radius=radius,
+        curve_decay=1.0,
+        perception=perception,
+    )
     # The logged future actions are the future of this clip, not a decision of whoever reads it live.
     return windows.exclude(keys.TARGET, keys.WINDOW, keys.SCENARIO_TYPE, keys.EGO_FUTURE_ACTION)

@@ -69,10 +69,12 @@ def evaluate_splits(
     split_dirs: bool = True,
     compile: bool = False,
 ) -> dict:
-    """RiskWorld (when ``checkpoint`` is given) and the named baselines on each split of ``splits`` with clips.
+    """RiskWorld (when ``checkpoint`` is given) and the named baselines on each split of ``splits`` with
+    clips.
 
     Args:
-        checkpoint: a checkpoint of the training recipe (:mod:`torchrl_riskworld.experiments.train`) (or None: baselines only).
+        checkpoint: a checkpoint of the training recipe (:mod:`torchrl_riskworld.experiments.train`) (or None:
+        baselines only).
         data: the dataset directory (clips and RiskBench metadata).
         splits: splits to report (``"all"``: every clip); those without clips are skipped.
         out: where the predictions and ``metrics.json`` go (None: nothing is written).
@@ -91,7 +93,8 @@ def evaluate_splits(
         ``{split: {method: {type: metrics, "all": {"f1": ...}}}}``.
 
     Raises:
-        ValueError: none of ``splits`` has clips (:func:`~torchrl_riskworld.evaluation.baselines.evaluate_methods`).
+        ValueError: none of ``splits`` has clips
+        (:func:`~torchrl_riskworld.evaluation.baselines.evaluate_methods`).
     """
     out = None if out is None else Path(out)
     first = None
@@ -138,13 +141,15 @@ class EvaluateArgs(BenchmarkArgs, ModelArgs):
     out: Path | None = option(None, "write predictions and metrics.json here")
     baselines: list[str] | None = option(
         None,
-        "baselines evaluated next to RiskWorld (default: all, the probe only with scikit-learn; none: --baselines)",
+        "baselines evaluated next to RiskWorld (default: all, the probe only with scikit-learn; none: "
+        "--baselines)",
         nargs="*",
         choices=METHODS,
     )
     compile: bool = option(
         False,
-        "torch.compile the model (fullgraph, every candidate slot computed; the first batches wait for the compiler)",
+        "torch.compile the model (fullgraph, every candidate slot computed; the first batches wait for the "
+        "compiler)",
     )
 
 

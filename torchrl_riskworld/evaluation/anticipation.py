@@ -37,8 +37,11 @@ def reaction_phases(annotations: list[ClipAnnotation]) -> dict[str, Phases]:
             continue
         a, b = annotation.behavior_window
         out.setdefault(annotation.scenario_type, {})[annotation.name] = (
-            a, int(reaction[0]), b, int(annotation.risk_actor_ids[0])
-        )  # fmt: skip
+            a,
+            int(reaction[0]),
+            b,
+            int(annotation.risk_actor_ids[0]),
+        )
     return out
 
 
@@ -46,8 +49,9 @@ def _flagged(frame_flags: Mapping[str, bool] | None, risk_id: int) -> bool:
     return any(bool(v) and same_actor(k, risk_id) for k, v in (frame_flags or {}).items())
 
 
-def clip_anticipation(predictions: Mapping[str, Mapping[int, Mapping[str, bool]]], phases: Phases,
-                      fps: int = 20) -> dict:  # fmt: skip
+def clip_anticipation(
+    predictions: Mapping[str, Mapping[int, Mapping[str, bool]]], phases: Phases, fps: int = 20
+) -> dict:
     """Recall of the risk actor over [a, r) and over [r, b], and the first flag's lead on r.
 
     Args:
@@ -87,8 +91,11 @@ def clip_anticipation(predictions: Mapping[str, Mapping[int, Mapping[str, bool]]
     }
 
 
-def anticipation(predictions: Mapping[str, Mapping], data: str | os.PathLike,
-                 annotations: list[ClipAnnotation] | None = None) -> dict[str, dict]:  # fmt: skip
+def anticipation(
+    predictions: Mapping[str, Mapping],
+    data: str | os.PathLike,
+    annotations: list[ClipAnnotation] | None = None,
+) -> dict[str, dict]:
     """:func:`clip_anticipation` per windowed type of ``predictions`` (``{type: {scenario: frames}}``).
 
     ``annotations``: the dataset's (default: read from ``data``'s clips; a RiskBench metadata
@@ -99,8 +106,10 @@ def anticipation(predictions: Mapping[str, Mapping], data: str | os.PathLike,
         annotations = [load_annotation(d) for d in sorted(root.glob("*/[!.]*"))] if root.is_dir() else []
     phases = reaction_phases(annotations)
     return {
-        scenario_type: clip_anticipation(predictions[scenario_type], {n: p for n, p in
-                                         phases[scenario_type].items() if n in predictions[scenario_type]})  # fmt: skip
+        scenario_type: clip_anticipation(
+            predictions[scenario_type],
+            {n: p for n, p in phases[scenario_type].items() if n in predictions[scenario_type]},
+        )
         for scenario_type in phases
         if predictions.get(scenario_type)
     }

@@ -49,7 +49,8 @@ class BenchmarkArgs(ForceArgs, DataArgs):
     )
     perception: str = option(
         "camera",
-        "how the baselines perceive actors: camera (default: the clips' detections, ground truth where absent) "
+        "how the baselines perceive actors: camera (default: the clips' detections, ground truth where "
+        "absent) "
         "or oracle (ground truth)",
         choices=PERCEPTIONS,
     )

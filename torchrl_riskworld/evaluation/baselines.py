@@ -1,4 +1,5 @@
-"""Table 2's baselines on the library's clips: Random, Range(r), Kalman, the TTC rule, the probe and a reference.
+"""Table 2's baselines on the library's clips: Random, Range(r), Kalman, the TTC rule, the probe and a
+reference.
 
 Random, Range and Kalman are RiskBench's rules; :mod:`~torchrl_riskworld.evaluation.rules` and
 :mod:`~torchrl_riskworld.evaluation.probe` add the rows fitted on train / val (:data:`FITTED`). Every
@@ -385,7 +386,8 @@ class BaselinesArgs(BenchmarkArgs):
 
 
 def run_baselines(args: BaselinesArgs) -> dict:
-    """Fit and score the baselines as ``args`` say (:func:`evaluate_methods`), print the tables; returns the results.
+    """Fit and score the baselines as ``args`` say (:func:`evaluate_methods`), print the tables; returns the
+    results.
 
     Raises:
         FileExistsError: ``out`` holds results and not ``force``.

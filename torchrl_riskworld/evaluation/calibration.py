@@ -1,4 +1,5 @@
-"""Deprecated alias of :mod:`torchrl_riskworld.experiments.calibration` (moved there in 0.1; removed in 0.2)."""
+"""Deprecated alias of :mod:`torchrl_riskworld.experiments.calibration` (moved there in 0.1; removed in
+0.2)."""
 
 from torchrl_riskworld.lazy import alias_module
 

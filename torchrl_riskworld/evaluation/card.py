@@ -296,7 +296,8 @@ def _actor_rows(splits: Mapping) -> tuple[list[list[str]], list[list[str]]]:
 
 
 def format_audit_card(card: Mapping) -> str:
-    """Markdown tables of :func:`audit_card`: the TTC rule against the labels, the headroom, risk actors, families.
+    """Markdown tables of :func:`audit_card`: the TTC rule against the labels, the headroom, risk actors,
+    families.
 
     Examples:
         >>> types = {"collision": {"clips": 1, "families": {"unknown": 1}, "risk_clips": 1,
@@ -321,12 +322,14 @@ def format_audit_card(card: Mapping) -> str:
     ]
     actors, families = _actor_rows(splits)
     parts = [
-        f"TTC rule at τ = {card['parameters']['ttc'].get('tau'):g} s (chosen on val) against the labels: the share "
+        f"TTC rule at τ = {card['parameters']['ttc'].get('tau'):g} s (chosen on val) against the labels: the "
+        "share "
         "of positive (frame, risk actor) pairs it flags [%]:",
         "",
         _table(["type", "split", "positive pairs", "reproduced by the TTC rule", "TTC rule precision"], ttc),
         "",
-        "Headroom, All-F1 [%] (the reference reads the logged future, the others frame t only; parameters chosen "
+        "Headroom, All-F1 [%] (the reference reads the logged future, the others frame t only; parameters "
+        "chosen "
         "on val, the probe trained on train):",
         "",
         _table(["split", "Future-aware reference", "TTC rule", "Present-frame probe"], headroom),

@@ -62,7 +62,9 @@ class Coverage:
         return {
             "splits": self.splits,
             "missing_scenarios": {t: names for t, names in self.missing_scenarios.items()},
-            "missing_frames": {t: {s: len(f) for s, f in frames.items()} for t, frames in self.missing_frames.items()},
+            "missing_frames": {
+                t: {s: len(f) for s, f in frames.items()} for t, frames in self.missing_frames.items()
+            },
         }
 
     def lines(self) -> list[str]:
@@ -73,11 +75,15 @@ class Coverage:
             frames = self.missing_frames.get(scenario_type, {})
             if names:
                 shown = ", ".join(names[:3]) + (f" and {len(names) - 3} more" if len(names) > 3 else "")
-                out.append(f"{scenario_type}: {len(names)} scenario(s) of {'/'.join(self.splits)} not predicted "
-                           f"({shown})")  # fmt: skip
+                out.append(
+                    f"{scenario_type}: {len(names)} scenario(s) of {'/'.join(self.splits)} not predicted "
+                    f"({shown})"
+                )
             if frames:
                 total = sum(len(f) for f in frames.values())
-                out.append(f"{scenario_type}: {total} frame(s) of {len(frames)} predicted scenario(s) not listed")
+                out.append(
+                    f"{scenario_type}: {total} frame(s) of {len(frames)} predicted scenario(s) not listed"
+                )
         return out
 
 
@@ -90,17 +96,25 @@ def clip_spans(data: str | os.PathLike) -> dict[str, dict[str, ClipSpan]]:
     """
     root = Path(data) / CLIPS_DIR
     if not root.is_dir():
-        raise FileNotFoundError(f"{data}: no {CLIPS_DIR}/ directory (is it a dataset directory of data.generate?)")
+        raise FileNotFoundError(
+            f"{data}: no {CLIPS_DIR}/ directory (is it a dataset directory of data.generate?)"
+        )
     spans: dict[str, dict[str, ClipSpan]] = {t: {} for t in keys.SCENARIO_TYPES}
     for directory in sorted(root.glob("*/[!.]*")):
         annotation = load_annotation(directory)
         frames = load_clip(directory)[0].get(keys.CLIP_FRAME)
-        spans[annotation.scenario_type][annotation.name] = ClipSpan(annotation.split, int(frames[0]), int(frames[-1]))
+        spans[annotation.scenario_type][annotation.name] = ClipSpan(
+            annotation.split, int(frames[0]), int(frames[-1])
+        )
     return spans
 
 
-def _predicted_splits(predictions: PredictionsByType, spans: Mapping[str, Mapping[str, ClipSpan]]) -> list[str]:
-    found = {spans[t][s].split for t, scenarios in predictions.items() for s in scenarios if s in spans.get(t, {})}
+def _predicted_splits(
+    predictions: PredictionsByType, spans: Mapping[str, Mapping[str, ClipSpan]]
+) -> list[str]:
+    found = {
+        spans[t][s].split for t, scenarios in predictions.items() for s in scenarios if s in spans.get(t, {})
+    }
     return sorted(split for split in found if split is not None)
 
 
@@ -111,8 +125,11 @@ def _what_clip(name: str, spans: Mapping[str, Mapping[str, ClipSpan]]) -> str:
     return "no clip of the dataset"
 
 
-def coverage(predictions: PredictionsByType, spans: Mapping[str, Mapping[str, ClipSpan]],
-             splits: Iterable[str] | None = None) -> Coverage:  # fmt: skip
+def coverage(
+    predictions: PredictionsByType,
+    spans: Mapping[str, Mapping[str, ClipSpan]],
+    splits: Iterable[str] | None = None,
+) -> Coverage:
     """Compare predictions with a dataset's clips (:func:`clip_spans`) of ``splits``.
 
     Args:
@@ -138,8 +155,11 @@ def coverage(predictions: PredictionsByType, spans: Mapping[str, Mapping[str, Cl
     return report
 
 
-def check_coverage(predictions: PredictionsByType, spans: Mapping[str, Mapping[str, ClipSpan]],
-                   splits: Iterable[str] | None = None) -> Coverage:  # fmt: skip
+def check_coverage(
+    predictions: PredictionsByType,
+    spans: Mapping[str, Mapping[str, ClipSpan]],
+    splits: Iterable[str] | None = None,
+) -> Coverage:
     """:func:`coverage`, raising on what would count pairs that do not exist.
 
     Raises:
@@ -151,12 +171,16 @@ def check_coverage(predictions: PredictionsByType, spans: Mapping[str, Mapping[s
         name, frames = next(iter(scenarios.items()))
         span = spans[scenario_type][name]
         more = sum(map(len, scenarios.values())) - 1
-        raise ValueError(f"{scenario_type} scenario {name!r}: frame {frames[0]} is outside its clip's frames "
-                         f"[{span.first}, {span.last}]{f' (and {more} more such frames)' if more else ''}")  # fmt: skip
+        raise ValueError(
+            f"{scenario_type} scenario {name!r}: frame {frames[0]} is outside its clip's frames "
+            f"[{span.first}, {span.last}]{f' (and {more} more such frames)' if more else ''}"
+        )
     for scenario_type, names in report.extra_scenarios.items():
         more = f" (and {len(names) - 1} more)" if len(names) > 1 else ""
-        raise ValueError(f"{scenario_type} scenario {names[0]!r}{more} is {_what_clip(names[0], spans)}: not among "
-                         f"the {scenario_type} clips of the splits {report.splits}")  # fmt: skip
+        raise ValueError(
+            f"{scenario_type} scenario {names[0]!r}{more} is {_what_clip(names[0], spans)}: not among "
+            f"the {scenario_type} clips of the splits {report.splits}"
+        )
     return report
 
 

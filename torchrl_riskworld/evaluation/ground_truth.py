@@ -131,7 +131,8 @@ def _load_mapping(path: Path) -> dict:
 
 
 def check_scenario_type(scenario_type: str) -> None:
-    """Raise ``ValueError`` unless ``scenario_type`` is one of :data:`~torchrl_riskworld.keys.SCENARIO_TYPES`."""
+    """Raise ``ValueError`` unless ``scenario_type`` is one of
+    :data:`~torchrl_riskworld.keys.SCENARIO_TYPES`."""
     if scenario_type not in SCENARIO_TYPES:
         raise ValueError(f"unknown scenario type {scenario_type!r}; expected one of {SCENARIO_TYPES}")
 

@@ -59,7 +59,8 @@ def pairs(
         predictions_by_type: scores (:func:`~torchrl_riskworld.evaluation.predict.predict_clips`) or
             boolean predictions; frame keys int or str.
         metadata_dir: RiskBench metadata of the scenarios (a dataset directory), read per type.
-        distances: :func:`~torchrl_riskworld.experiments.analysis.actor_distances` of the same clips (optional).
+        distances: :func:`~torchrl_riskworld.experiments.analysis.actor_distances` of the same clips
+        (optional).
         truth: ``{type: load_metadata(...)}`` instead of ``metadata_dir`` (tests).
 
     Raises:
@@ -92,7 +93,9 @@ def pairs(
                         try:
                             dist.append(scenario_dist[t][str(actor)])
                         except KeyError as error:
-                            raise ValueError(f"{scenario}: no distance for actor {actor} at frame {t}") from error
+                            raise ValueError(
+                                f"{scenario}: no distance for actor {actor} at frame {t}"
+                            ) from error
     n = len(score)
     return Pairs(
         score=torch.tensor(score, dtype=torch.float64),
@@ -100,9 +103,10 @@ def pairs(
         type_index=torch.tensor(type_index, dtype=torch.int64).reshape(n),
         frame=torch.tensor(frame_of, dtype=torch.int64).reshape(n),
         frame_type=torch.tensor(frame_type, dtype=torch.int64),
-        distance=torch.tensor(dist, dtype=torch.float64) if distances is not None else torch.full((n,), math.nan,
-                                                                                              dtype=torch.float64),
-    )  # fmt: skip
+        distance=torch.tensor(dist, dtype=torch.float64)
+        if distances is not None
+        else torch.full((n,), math.nan, dtype=torch.float64),
+    )
 
 
 def threshold_sweep(table: Pairs, grid: Sequence[float] = DEFAULT_GRID) -> dict:
@@ -124,8 +128,12 @@ def threshold_sweep(table: Pairs, grid: Sequence[float] = DEFAULT_GRID) -> dict:
         0, table.frame, table.score, reduce="amax"
     )  # [G_frames]
     non_interactive = table.frame_type == keys.SCENARIO_TYPES.index("non-interactive")
-    out: dict = {"thresholds": [float(e) for e in grid], "all_f1": [], "f1": {t: [] for t in keys.SCENARIO_TYPES},
-                 "FA": []}  # fmt: skip
+    out: dict = {
+        "thresholds": [float(e) for e in grid],
+        "all_f1": [],
+        "f1": {t: [] for t in keys.SCENARIO_TYPES},
+        "FA": [],
+    }
     types = len(keys.SCENARIO_TYPES)
     for eta in grid:
         flagged = table.score >= eta
@@ -133,7 +141,9 @@ def threshold_sweep(table: Pairs, grid: Sequence[float] = DEFAULT_GRID) -> dict:
         fp = torch.bincount(table.type_index[flagged & ~table.positive], minlength=types)
         fn = torch.bincount(table.type_index[~flagged & table.positive], minlength=types)
         for index, scenario_type in enumerate(keys.SCENARIO_TYPES):
-            out["f1"][scenario_type].append(precision_recall_f1(int(tp[index]), int(fp[index]), int(fn[index]))[2])
+            out["f1"][scenario_type].append(
+                precision_recall_f1(int(tp[index]), int(fp[index]), int(fn[index]))[2]
+            )
         out["all_f1"].append(precision_recall_f1(int(tp.sum()), int(fp.sum()), int(fn.sum()))[2])
         listed = int(non_interactive.sum())
         out["FA"].append(int((frame_max[non_interactive] >= eta).sum()) / listed if listed else 0.0)

@@ -30,7 +30,6 @@ class NonFiniteScoreError(ValueError):
     """A model gave a NaN/inf risk logit (or a score is not finite); the message says where."""
 
 
-
 def model_inputs(window, *, logged_actions: bool = False):
     """The window without :data:`NOT_INPUTS`: frames up to t and nothing else.
 
@@ -42,8 +41,9 @@ def model_inputs(window, *, logged_actions: bool = False):
 
 
 @torch.no_grad()
-def model_outputs(model: torch.nn.Module, dataset: ClipDataset, batch_size: int = 256, *,
-                  logged_actions: bool = False) -> Iterator[tuple]:  # fmt: skip
+def model_outputs(
+    model: torch.nn.Module, dataset: ClipDataset, batch_size: int = 256, *, logged_actions: bool = False
+) -> Iterator[tuple]:
     """``(window, result)`` for every window batch of ``dataset``, the model in eval mode (restored after).
 
     The forward sees :func:`model_inputs` of each window (frames ≤ t only); ``window`` keeps its
@@ -57,8 +57,10 @@ def model_outputs(model: torch.nn.Module, dataset: ClipDataset, batch_size: int 
             logged actions knowingly (training's validation does, to pick its checkpoint).
     """
     if not logged_actions and keys.EGO_FUTURE_ACTION in set(getattr(model, "in_keys", ())):
-        raise ValueError("the model is action-conditioned (it reads ('ego', 'future_action')): offline evaluation "
-                         "has only the logged future actions, which leak the future; evaluate it with an agent")
+        raise ValueError(
+            "the model is action-conditioned (it reads ('ego', 'future_action')): offline evaluation "
+            "has only the logged future actions, which leak the future; evaluate it with an agent"
+        )
     was_training = model.training
     model.eval()
     try:
@@ -68,8 +70,9 @@ def model_outputs(model: torch.nn.Module, dataset: ClipDataset, batch_size: int 
         model.train(was_training)
 
 
-def candidate_scores(model: torch.nn.Module, dataset: ClipDataset, batch_size: int = 256,
-                     extra_keys: tuple = ()) -> dict[str, torch.Tensor]:  # fmt: skip
+def candidate_scores(
+    model: torch.nn.Module, dataset: ClipDataset, batch_size: int = 256, extra_keys: tuple = ()
+) -> dict[str, torch.Tensor]:
     """The logit, label and scenario type of every valid candidate of every window (one row each).
 
     Args:
@@ -95,8 +98,9 @@ def candidate_scores(model: torch.nn.Module, dataset: ClipDataset, batch_size: i
     return out
 
 
-def predict_clips(model: torch.nn.Module, dataset: ClipDataset, batch_size: int = 256, *,
-                  logged_actions: bool = False) -> Scores:  # fmt: skip
+def predict_clips(
+    model: torch.nn.Module, dataset: ClipDataset, batch_size: int = 256, *, logged_actions: bool = False
+) -> Scores:
     """Risk scores σ(r_t^i) of every perceived actor at every frame of every clip of ``dataset``.
 
     The model is put in eval mode for the pass (its previous mode is restored afterwards).
@@ -134,14 +138,21 @@ def predict_clips(model: torch.nn.Module, dataset: ClipDataset, batch_size: int 
     return out
 
 
-def _check_logits(logit: torch.Tensor, mask: torch.Tensor, clip: torch.Tensor, frame: torch.Tensor,
-                  dataset: ClipDataset) -> None:  # fmt: skip
-    """Raise :class:`NonFiniteScoreError` naming the clips and frames where a valid candidate's logit is NaN/inf."""
+def _check_logits(
+    logit: torch.Tensor, mask: torch.Tensor, clip: torch.Tensor, frame: torch.Tensor, dataset: ClipDataset
+) -> None:
+    """Raise :class:`NonFiniteScoreError` naming the clips and frames where a valid candidate's logit is
+    NaN/inf."""
     bad = (~torch.isfinite(logit) & mask).any(-1)  # [B]
     if bool(bad.any()):
-        where = [f"{dataset.annotations[int(c)].name} frame {int(f)}" for c, f in zip(clip[bad], frame[bad], strict=True)]
-        raise NonFiniteScoreError(f"the model gave non-finite risk logits at {where[:5]}"
-                                  f"{f' and {len(where) - 5} more windows' if len(where) > 5 else ''}")  # fmt: skip
+        where = [
+            f"{dataset.annotations[int(c)].name} frame {int(f)}"
+            for c, f in zip(clip[bad], frame[bad], strict=True)
+        ]
+        raise NonFiniteScoreError(
+            f"the model gave non-finite risk logits at {where[:5]}"
+            f"{f' and {len(where) - 5} more windows' if len(where) > 5 else ''}"
+        )
 
 
 def threshold_predictions(scores: Mapping, eta: float) -> dict:
@@ -162,7 +173,9 @@ def _threshold(scores: Mapping, eta: float, path: tuple) -> dict:
         if isinstance(value, Mapping):
             out[key] = _threshold(value, eta, (*path, key))
         elif not math.isfinite(value):
-            raise NonFiniteScoreError(f"score {value} at {[*path, key]} is not finite: it cannot be thresholded")
+            raise NonFiniteScoreError(
+                f"score {value} at {[*path, key]} is not finite: it cannot be thresholded"
+            )
         else:
             out[key] = bool(value >= eta)
     return out

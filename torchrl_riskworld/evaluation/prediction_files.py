@@ -111,11 +111,15 @@ def _normalise_frames(entries: list[tuple[Any, Any]], where: str) -> dict[int, d
             if number is None:
                 raise ValueError(f"{where} has a non-integer actor id {actor!r}")
             if number in numbers:
-                raise ValueError(f"{where}, frame {frame!r} lists actor {number} twice (as {numbers[number]!r} "
-                                 f"and {actor!r})")  # fmt: skip
+                raise ValueError(
+                    f"{where}, frame {frame!r} lists actor {number} twice (as {numbers[number]!r} "
+                    f"and {actor!r})"
+                )
             if not isinstance(flag, bool):
-                raise ValueError(f"{where}, frame {frame!r}, actor {actor!r}: the flag {flag!r} is not a JSON "
-                                 "boolean (true or false)")  # fmt: skip
+                raise ValueError(
+                    f"{where}, frame {frame!r}, actor {actor!r}: the flag {flag!r} is not a JSON "
+                    "boolean (true or false)"
+                )
             numbers[number] = actor
             flags[str(actor)] = flag
         parsed[t], spelled[t] = flags, frame

@@ -1,4 +1,5 @@
-"""The TTC rule and the future-aware reference of Table 2: a score per (frame, actor), a threshold chosen on val.
+"""The TTC rule and the future-aware reference of Table 2: a score per (frame, actor), a threshold chosen on
+val.
 
 :class:`TTCRule` is the old present-frame labeller run on perceived states (it reads frame t only);
 :class:`FutureReference` reads the *logged future* and exists only to show that the labels are
@@ -109,7 +110,8 @@ def perceived_ttc(
 
 
 def box_gaps_within(corners_a: Tensor, corners_b: Tensor, within: float) -> Tensor:
-    """:func:`~torchrl_riskworld.geometry.box_gap` where it can be ≤ ``within`` [m], a lower bound of it elsewhere.
+    """:func:`~torchrl_riskworld.geometry.box_gap` where it can be ≤ ``within`` [m], a lower bound of it
+    elsewhere.
 
     The lower bound (centre distance minus both half diagonals) exceeds ``within`` wherever it is used,
     so a comparison ``gap <= g`` with ``g <= within`` is exact; only the near pairs are measured.
@@ -131,7 +133,8 @@ def box_gaps_within(corners_a: Tensor, corners_b: Tensor, within: float) -> Tens
 def corridor_nearest(
     clip: TensorDictBase, xy: Tensor, candidate: Tensor, *, margin: float, reach: float
 ) -> Tensor:
-    """Per frame, the nearest candidate ahead inside the ego's corridor (the ego's leader, when all are candidates).
+    """Per frame, the nearest candidate ahead inside the ego's corridor (the ego's leader, when all are
+    candidates).
 
     Inside the corridor: 0 < x < ``reach`` [m] and |y| < (ego width + actor width) / 2 + ``margin`` [m]
     in the ego frame.
@@ -253,7 +256,8 @@ class TTCRule:
         grid: Sequence[float] = TAU_GRID,
         **kwargs,
     ) -> TTCRule:
-        """The rule with the τ of ``grid`` that maximises All-F1 on ``clips(val_split)`` (ties: the smallest τ).
+        """The rule with the τ of ``grid`` that maximises All-F1 on ``clips(val_split)`` (ties: the smallest
+        τ).
 
         Args:
             clips: ``split -> [(clip, annotation)]``; only ``val_split`` is read.
@@ -316,7 +320,8 @@ class FutureReference:
     def future_gaps(
         self, clip: TensorDictBase, horizons: Sequence[float], within: float = math.inf
     ) -> dict[float, Tensor]:
-        """Per look-ahead F, the smallest box gap between each actor's logged box and the ego's over t … t + F [m].
+        """Per look-ahead F, the smallest box gap between each actor's logged box and the ego's over t … t + F
+        [m].
 
         Gaps are exact up to ``within`` [m] and lower bounds beyond (:func:`box_gaps_within`).
 

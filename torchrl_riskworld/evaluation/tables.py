@@ -1,4 +1,5 @@
-"""Markdown tables of RiskBench results: the paper's Table 2 per split, the anticipation figures, the chosen parameters.
+"""Markdown tables of RiskBench results: the paper's Table 2 per split, the anticipation figures, the chosen
+parameters.
 
 Every number printed comes from the dictionaries given (``metrics.json`` of the evaluation commands).
 
@@ -14,6 +15,7 @@ from collections.abc import Mapping
 
 #: The scenario types with a risk object, in Table 2's column order.
 TYPES_WITH_RISK = ("interactive", "collision", "obstacle")
+
 
 def format_percent(value) -> str:
     """A fraction as a percentage with one decimal, ``-`` for None."""
@@ -42,7 +44,11 @@ def riskbench_table(results: Mapping[str, Mapping]) -> str:
         cells = [method]
         for scenario_type in TYPES_WITH_RISK:
             m = metrics.get(scenario_type, {})
-            cells += [format_percent(m.get("precision")), format_percent(m.get("recall")), format_plain(m.get("PIC"))]
+            cells += [
+                format_percent(m.get("precision")),
+                format_percent(m.get("recall")),
+                format_plain(m.get("PIC")),
+            ]
         cells.append(format_percent(metrics.get("non-interactive", {}).get("FA")))
         cells.append(format_percent(metrics.get("all", {}).get("f1")))
         lines.append("| " + " | ".join(cells) + " |")
@@ -73,8 +79,12 @@ def anticipation_table(results: Mapping[str, Mapping]) -> str:
         cells = [method]
         for scenario_type in windowed:
             m = metrics.get(scenario_type, {})
-            cells += [format_percent(m.get("pre_reaction_recall")), format_percent(m.get("reaction_recall")),
-                      format_percent(m.get("flagged_before_reaction")), format_fixed(m.get("median_lead_s"), 2)]  # fmt: skip
+            cells += [
+                format_percent(m.get("pre_reaction_recall")),
+                format_percent(m.get("reaction_recall")),
+                format_percent(m.get("flagged_before_reaction")),
+                format_fixed(m.get("median_lead_s"), 2),
+            ]
         lines.append(table_row(cells))
     return "\n".join(lines)
 
@@ -86,7 +96,8 @@ def metrics_by_split(metrics: Mapping) -> dict:
 
 
 def parameters_lines(results: Mapping[str, Mapping]) -> str:
-    """One markdown bullet per method with ``parameters``: the values chosen and the split they were chosen on.
+    """One markdown bullet per method with ``parameters``: the values chosen and the split they were chosen
+    on.
 
     Examples:
         >>> row = {"parameters": {"tau": 2.5, "chosen_on": "val", "val_all_f1": 0.4, "grid": [1.0, 2.5]}}
@@ -98,17 +109,24 @@ def parameters_lines(results: Mapping[str, Mapping]) -> str:
         chosen = metrics.get("parameters")
         if not chosen:
             continue
-        values = ", ".join(f"{name} = {value:g}" if isinstance(value, float) else f"{name} = {value}"
-                           for name, value in chosen.items()
-                           if name not in ("val_all_f1", "chosen_on") and isinstance(value, (int, float, str))
-                           and not isinstance(value, bool))
+        values = ", ".join(
+            f"{name} = {value:g}" if isinstance(value, float) else f"{name} = {value}"
+            for name, value in chosen.items()
+            if name not in ("val_all_f1", "chosen_on")
+            and isinstance(value, (int, float, str))
+            and not isinstance(value, bool)
+        )
         where = chosen.get("chosen_on", "?")
-        lines.append(f"- {method}: {values} (chosen on {where}, where All F1 = {format_percent(chosen.get('val_all_f1'))} %)")
+        lines.append(
+            f"- {method}: {values} (chosen on {where}, where All F1 = "
+            f"{format_percent(chosen.get('val_all_f1'))} %)"
+        )
     return "\n".join(lines)
 
 
 def riskbench_tables(by_split: Mapping[str, Mapping[str, Mapping]]) -> str:
-    """:func:`riskbench_table` for each split (a ``### split`` heading each), then the parameters chosen on val.
+    """:func:`riskbench_table` for each split (a ``### split`` heading each), then the parameters chosen on
+    val.
 
     Args:
         by_split: ``{split: {method: metrics}}`` (:func:`metrics_by_split`).
@@ -119,9 +137,15 @@ def riskbench_tables(by_split: Mapping[str, Mapping[str, Mapping]]) -> str:
         early = anticipation_table(results)
         if early:
             parts += ["Before and during the ego's reaction (anticipation):", "", early, ""]
-    chosen = {method: m for results in by_split.values() for method, m in results.items() if m.get("parameters")}
+    chosen = {
+        method: m for results in by_split.values() for method, m in results.items() if m.get("parameters")
+    }
     if chosen:
-        parts += ["Parameters, chosen on the validation split (never on a test split):", "", parameters_lines(chosen)]
+        parts += [
+            "Parameters, chosen on the validation split (never on a test split):",
+            "",
+            parameters_lines(chosen),
+        ]
     return "\n".join(parts).rstrip("\n")
 
 

@@ -1,8 +1,8 @@
 """One entry point for the experiment layer: ``python -m torchrl_riskworld.experiments COMMAND [options]``.
 
-    python -m torchrl_riskworld.experiments demo --out runs/demo
-    python -m torchrl_riskworld.experiments train --data runs/demo/data --out runs/tiny --preset tiny
-    python -m torchrl_riskworld.experiments analysis --help
+python -m torchrl_riskworld.experiments demo --out runs/demo
+python -m torchrl_riskworld.experiments train --data runs/demo/data --out runs/tiny --preset tiny
+python -m torchrl_riskworld.experiments analysis --help
 """
 
 from __future__ import annotations
@@ -16,7 +16,10 @@ from torchrl_riskworld.cli import run_main
 COMMANDS = {
     "demo": ("demo", "the main job end to end on a small default: generate, train, evaluate, print Table 2"),
     "train": ("train", "the training recipe (single process or torchrun DDP)"),
-    "analysis": ("analysis", "horizon Brier, temporal separation, distance bins, threshold sweep of a checkpoint"),
+    "analysis": (
+        "analysis",
+        "horizon Brier, temporal separation, distance bins, threshold sweep of a checkpoint",
+    ),
     "calibration": ("calibration", "temperature scaling on val, reliability and rollout-spread analysis"),
     "decision-space": ("decision_space", "t-SNE of the decision states (Figure 5)"),
     "planning": ("planning", "closed-loop planning study: selectors in front of an IDM/MOBIL ego"),

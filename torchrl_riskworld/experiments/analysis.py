@@ -78,7 +78,9 @@ def _ratio(num: int, den: int) -> float | None:
 
 
 @torch.no_grad()
-def collect_risk_curves(model: torch.nn.Module, dataset: ClipDataset, batch_size: int = 256) -> dict[str, Tensor]:
+def collect_risk_curves(
+    model: torch.nn.Module, dataset: ClipDataset, batch_size: int = 256
+) -> dict[str, Tensor]:
     """The model's temporal risk curve and its target on the risk-source object of every window.
 
     Each window of :meth:`~torchrl_riskworld.data.clip_dataset.ClipDataset.iterate_windows` whose clip's
@@ -99,12 +101,24 @@ def collect_risk_curves(model: torch.nn.Module, dataset: ClipDataset, batch_size
         number of such windows.
     """
     annotations = dataset.annotations
-    risk_id = torch.tensor([a.risk_actor_ids[0] if a.risk_actor_ids else -1 for a in annotations], dtype=torch.int64)
+    risk_id = torch.tensor(
+        [a.risk_actor_ids[0] if a.risk_actor_ids else -1 for a in annotations], dtype=torch.int64
+    )
     event = torch.tensor([a.event_interval or [0, 0] for a in annotations], dtype=torch.int64)  # [C, 2] a, b
     has_event = torch.tensor([a.event_interval is not None for a in annotations])
     type_index = torch.tensor([a.type_index for a in annotations], dtype=torch.int64)
-    names = ("prob", "target", "mask", "score", "current_target", "type_index", "clip", "frame", "event_start",
-             "event_end")  # fmt: skip
+    names = (
+        "prob",
+        "target",
+        "mask",
+        "score",
+        "current_target",
+        "type_index",
+        "clip",
+        "frame",
+        "event_start",
+        "event_end",
+    )
     rows: dict[str, list[Tensor]] = {name: [] for name in names}
     for window, result in model_outputs(model, dataset, batch_size):  # the model sees frames <= t only
         clip = window.get(keys.WINDOW_CLIP)  # [B]
@@ -115,28 +129,37 @@ def collect_risk_curves(model: torch.nn.Module, dataset: ClipDataset, batch_size
         start, end = event[clip[b], 0], event[clip[b], 1]
         # R*_t: the curve of frame t itself, i.e. step k = 1 of a window anchored at t - 1 (same H:
         # H also bounds how early the curve starts, a - H).
-        now = temporal_risk_curve(frame[b] - 1, start, end, horizon=dataset.horizon,
-                                  decay=dataset.curve_decay)[:, 0]  # fmt: skip
+        now = temporal_risk_curve(
+            frame[b] - 1, start, end, horizon=dataset.horizon, decay=dataset.curve_decay
+        )[:, 0]
         rows["prob"].append(torch.sigmoid(result.get(keys.CURVE_LOGIT)[b, n].float()))
         rows["target"].append(window.get(keys.TARGET_CURVE)[b, n].float())
         rows["mask"].append(window.get(keys.FUTURE_MASK)[b, n])
         rows["score"].append(torch.sigmoid(result.get(keys.RISK_LOGIT)[b, n].float()))
-        rows["current_target"].append(torch.where(has_event[clip[b]], now.float(), torch.zeros_like(now.float())))
+        rows["current_target"].append(
+            torch.where(has_event[clip[b]], now.float(), torch.zeros_like(now.float()))
+        )
         rows["type_index"].append(type_index[clip[b]])
         rows["clip"].append(clip[b])
         rows["frame"].append(frame[b])
         rows["event_start"].append(start)
         rows["event_end"].append(end)
     H = dataset.horizon
-    out = {name: torch.cat(parts) if parts else torch.zeros((0, H) if name in ("prob", "target", "mask") else (0,))
-           for name, parts in rows.items()}  # fmt: skip
+    out = {
+        name: torch.cat(parts)
+        if parts
+        else torch.zeros((0, H) if name in ("prob", "target", "mask") else (0,))
+        for name, parts in rows.items()
+    }
     out["mask"] = out["mask"].bool()
     for name in ("type_index", "clip", "frame", "event_start", "event_end"):
         out[name] = out[name].long()
     return out
 
 
-def horizon_brier(curves: Mapping[str, Tensor], *, frame_dt: float, reference: float = REFERENCE_HORIZON) -> dict:
+def horizon_brier(
+    curves: Mapping[str, Tensor], *, frame_dt: float, reference: float = REFERENCE_HORIZON
+) -> dict:
     """Horizon-wise Brier scores of the rollout and of the persistence baselines (module docstring).
 
     Args:
@@ -155,7 +178,8 @@ def horizon_brier(curves: Mapping[str, Tensor], *, frame_dt: float, reference: f
         "rollout": [H], "persistence": [H], "persistence_score": [H], "persistence_oracle": [H],
         "by_type": {type: {"windows", "rollout", "persistence"}}}`` (null where no entry counts).
         ``reliability`` is :func:`~torchrl_riskworld.experiments.calibration.reliability_bins` of the
-        rollout's logged entries (10 bins; ``frequency`` is the mean soft target R* of a bin). ``at`` compares rollout and persistence on
+        rollout's logged entries (10 bins; ``frequency`` is the mean soft target R* of a bin). ``at`` compares
+        rollout and persistence on
         ``all`` at the reference step: ``seconds``, ``step``, both scores, ``reduction`` =
         1 − rollout / persistence and ``beats_persistence``.
 
@@ -171,7 +195,9 @@ def horizon_brier(curves: Mapping[str, Tensor], *, frame_dt: float, reference: f
     """
     prob, target, mask = curves["prob"], curves["target"], curves["mask"]
     if prob.dim() != 2 or target.shape != prob.shape or mask.shape != prob.shape:
-        raise ValueError(f"prob, target, mask must be [R, H] alike, got {[tuple(t.shape) for t in (prob, target, mask)]}")
+        raise ValueError(
+            f"prob, target, mask must be [R, H] alike, got {[tuple(t.shape) for t in (prob, target, mask)]}"
+        )
     R, H = prob.shape
     forecasts = {
         "rollout": prob,
@@ -181,8 +207,12 @@ def horizon_brier(curves: Mapping[str, Tensor], *, frame_dt: float, reference: f
     }
     t, a, b = curves["frame"], curves["event_start"], curves["event_end"]
     before, after = t + H < a - H, t >= b  # no step t+k (k = 1..H) reaches [a - H, b]
-    subsets = {"all": torch.ones(R, dtype=torch.bool), "before_event": before, "near_event": ~before & ~after,
-               "after_event": after}  # fmt: skip
+    subsets = {
+        "all": torch.ones(R, dtype=torch.bool),
+        "before_event": before,
+        "near_event": ~before & ~after,
+        "after_event": after,
+    }
     out: dict = {"horizon_s": [round((k + 1) * frame_dt, 6) for k in range(H)]}
     for name, rows in subsets.items():
         out[name] = _subset_brier(forecasts, target, mask, rows, curves["type_index"])
@@ -191,8 +221,9 @@ def horizon_brier(curves: Mapping[str, Tensor], *, frame_dt: float, reference: f
     return out
 
 
-def _subset_brier(forecasts: Mapping[str, Tensor], target: Tensor, mask: Tensor, rows: Tensor,
-                  type_index: Tensor) -> dict:  # fmt: skip
+def _subset_brier(
+    forecasts: Mapping[str, Tensor], target: Tensor, mask: Tensor, rows: Tensor, type_index: Tensor
+) -> dict:
     # One subset's Brier curve per forecast, and per scenario type for rollout and persistence.
     entry_mask = mask & rows.unsqueeze(-1)  # [R, H]
     subset: dict = {"windows": int(rows.sum())}
@@ -205,7 +236,10 @@ def _subset_brier(forecasts: Mapping[str, Tensor], target: Tensor, mask: Tensor,
             type_mask = mask & of_type.unsqueeze(-1)
             subset["by_type"][scenario_type] = {
                 "windows": int(of_type.sum()),
-                **{m: _floats(brier_score(forecasts[m], target, type_mask)) for m in ("rollout", "persistence")},
+                **{
+                    m: _floats(brier_score(forecasts[m], target, type_mask))
+                    for m in ("rollout", "persistence")
+                },
             }
     return subset
 
@@ -216,11 +250,14 @@ def _at_reference(scores: dict, *, frame_dt: float, reference: float, horizon: i
     rollout, persistence = scores["rollout"][step - 1], scores["persistence"][step - 1]
     comparable = rollout is not None and persistence is not None
     return {
-        "seconds": round(step * frame_dt, 6), "step": step, "requested_seconds": reference,
-        "rollout": rollout, "persistence": persistence,
+        "seconds": round(step * frame_dt, 6),
+        "step": step,
+        "requested_seconds": reference,
+        "rollout": rollout,
+        "persistence": persistence,
         "reduction": 1.0 - rollout / persistence if comparable and persistence > 0 else None,
         "beats_persistence": bool(rollout < persistence) if comparable else None,
-    }  # fmt: skip
+    }
 
 
 def fit_calibration(prob: Tensor, target: Tensor, bins: int = 20) -> Tensor:
@@ -246,7 +283,8 @@ def fit_calibration(prob: Tensor, target: Tensor, bins: int = 20) -> Tensor:
 
 
 def apply_calibration(table: Tensor, prob: Tensor) -> Tensor:
-    """Recalibrated probabilities: ``table`` (:func:`fit_calibration`) read at each probability's bin. Shapes: any."""
+    """Recalibrated probabilities: ``table`` (:func:`fit_calibration`) read at each probability's bin. Shapes:
+    any."""
     bins = table.shape[0]
     return table[(prob.double() * bins).long().clamp(0, bins - 1)].to(prob.dtype)
 
@@ -254,18 +292,23 @@ def apply_calibration(table: Tensor, prob: Tensor) -> Tensor:
 # --- scores of (frame, actor) pairs ----------------------------------------------------------------
 
 
-def actor_distances(data: str | os.PathLike, split: str | None = None) -> dict[str, dict[int, dict[str, float]]]:
+def actor_distances(
+    data: str | os.PathLike, split: str | None = None
+) -> dict[str, dict[int, dict[str, float]]]:
     """Ego–actor centre distance of every present actor in every frame: ``{scenario: {frame: {id: m}}}``."""
     out: dict[str, dict[int, dict[str, float]]] = {}
     for directory in clip_directories(data, split):
         clip, annotation = load_clip(directory)
-        gap = distance(clip.get(keys.CLIP_ACTOR_XY).float(), clip.get(keys.CLIP_EGO_XY).float().unsqueeze(1))  # [T, M]
+        gap = distance(
+            clip.get(keys.CLIP_ACTOR_XY).float(), clip.get(keys.CLIP_EGO_XY).float().unsqueeze(1)
+        )  # [T, M]
         present = clip.get(keys.CLIP_ACTOR_PRESENT)
         ids = [str(i) for i in clip.get(keys.CLIP_ACTOR_ID)[0].tolist()]
         frames = clip.get(keys.CLIP_FRAME).tolist()
         gap, present = gap.tolist(), present.tolist()
         out[annotation.name] = {
-            frame: {ids[m]: gap[t][m] for m in range(len(ids)) if present[t][m]} for t, frame in enumerate(frames)
+            frame: {ids[m]: gap[t][m] for m in range(len(ids)) if present[t][m]}
+            for t, frame in enumerate(frames)
         }
     return out
 
@@ -294,15 +337,27 @@ def distance_bins(table: Pairs, flagged: Tensor, edges: Sequence[float] = DISTAN
         (['<5 m', '5–10 m', '10–20 m', '>20 m'], [1.0, None, 0.0, None], [1.0, None, None, 0.0])
     """
     if flagged.shape != table.score.shape:
-        raise ValueError(f"flagged {tuple(flagged.shape)} must be one decision per pair {tuple(table.score.shape)}")
+        raise ValueError(
+            f"flagged {tuple(flagged.shape)} must be one decision per pair {tuple(table.score.shape)}"
+        )
     if torch.isnan(table.distance).any():
-        raise ValueError("the pairs carry no distances (build them with pairs(..., distances=actor_distances(...)))")
-    out: dict = {"edges": [float(e) for e in edges], "labels": [], "recall": [], "fpr": [], "positives": [],
-                 "negatives": []}  # fmt: skip
+        raise ValueError(
+            "the pairs carry no distances (build them with pairs(..., distances=actor_distances(...)))"
+        )
+    out: dict = {
+        "edges": [float(e) for e in edges],
+        "labels": [],
+        "recall": [],
+        "fpr": [],
+        "positives": [],
+        "negatives": [],
+    }
     for low, high in zip(edges[:-1], edges[1:], strict=True):
         inside = (table.distance >= low) & (table.distance < high)
         pos, neg = inside & table.positive, inside & ~table.positive
-        out["labels"].append(f"<{high:g} m" if low == 0 else f">{low:g} m" if math.isinf(high) else f"{low:g}–{high:g} m")
+        out["labels"].append(
+            f"<{high:g} m" if low == 0 else f">{low:g} m" if math.isinf(high) else f"{low:g}–{high:g} m"
+        )
         out["recall"].append(_ratio(int((pos & flagged).sum()), int(pos.sum())))
         out["fpr"].append(_ratio(int((neg & flagged).sum()), int(neg.sum())))
         out["positives"].append(int(pos.sum()))
@@ -319,7 +374,9 @@ def _mean_ci(values: Tensor) -> tuple[list, list, list, list]:
     n = finite.sum(0)
     zeroed = torch.where(finite, values, torch.zeros_like(values))
     mean = zeroed.sum(0) / n
-    var = torch.where(finite, (values - mean).square(), torch.zeros_like(values)).sum(0) / (n - 1).clamp_min(1)
+    var = torch.where(finite, (values - mean).square(), torch.zeros_like(values)).sum(0) / (n - 1).clamp_min(
+        1
+    )
     half = Z95 * var.sqrt() / n.clamp_min(1).sqrt()
     half = torch.where(n > 1, half, torch.full_like(half, math.nan))
     return _floats(mean), _floats(mean - half), _floats(mean + half), n.tolist()
@@ -333,7 +390,8 @@ def temporal_separation(
     fps: int = FPS,
     truth: Mapping[str, Mapping[str, ScenarioTruth]] | None = None,
 ) -> dict:
-    """Mean score of the risk source and of the strongest non-risk actor from −``seconds`` to the critical frame.
+    """Mean score of the risk source and of the strongest non-risk actor from −``seconds`` to the critical
+    frame.
 
     For each scenario with a risk actor and each frame T + o, o = −seconds·fps … 0 (T the critical
     frame), the source's score and the largest score of the other listed actors (0 when there is
@@ -342,7 +400,8 @@ def temporal_separation(
 
     Args:
         scores_by_type: ``{type: {scenario: {frame: {actor_id: score}}}}``; frame keys int or str.
-        metadata_dir: RiskBench metadata (a dataset directory); or ``truth``: ``{type: {scenario: ScenarioTruth}}``.
+        metadata_dir: RiskBench metadata (a dataset directory); or ``truth``: ``{type: {scenario:
+        ScenarioTruth}}``.
         seconds: how far before the critical frame [s].
         fps: frames per second.
 
@@ -382,8 +441,10 @@ def temporal_separation(
                 if not mine:
                     continue
                 source[row, column] = max(mine)
-                distractor[row, column] = max((float(v) for a, v in actors.items()
-                                               if not same_actor(a, scenario_truth.risk_id)), default=0.0)  # fmt: skip
+                distractor[row, column] = max(
+                    (float(v) for a, v in actors.items() if not same_actor(a, scenario_truth.risk_id)),
+                    default=0.0,
+                )
         at_critical = torch.isfinite(source[:, -1])
         entry: dict = {"offsets_s": [round(o / fps, 6) for o in offsets], "scenarios": len(scenarios)}
         for name, values in (("source", source), ("distractor", distractor)):
@@ -414,7 +475,8 @@ def analyse(
     """Every analysis of the module for one checkpoint (module docstring); writes them under ``out``.
 
     Args:
-        checkpoint: a checkpoint of the training recipe (:mod:`torchrl_riskworld.experiments.train`); its η (chosen on validation) is used.
+        checkpoint: a checkpoint of the training recipe (:mod:`torchrl_riskworld.experiments.train`); its η
+        (chosen on validation) is used.
         data: the dataset directory.
         split: the split reported (``"test"``).
         val_split: the split the threshold sweep is made on.
@@ -429,7 +491,8 @@ def analyse(
         The content of ``analysis.json``: ``checkpoint``, ``data``, ``split``, ``val_split``, ``threshold``
         (η), ``horizon``, ``frame_dt``, ``brier``, ``brier_recalibrated`` and ``calibration`` (the
         histogram-binning table fitted on ``val_split``), ``separation``, ``distance`` (``{method: bins}``),
-        ``threshold_sweep`` (``{val_split: ..., split: ..., "chosen": η}``) and ``figures`` (file names under ``out``).
+        ``threshold_sweep`` (``{val_split: ..., split: ..., "chosen": η}``) and ``figures`` (file names under
+        ``out``).
     """
     model, cfg, eta = model_from_checkpoint(checkpoint)
     features = resolve_features(checkpoint, cfg, features)
@@ -443,14 +506,21 @@ def analyse(
     val_scores = predict_clips(model, validation, batch_size)
     val_curves = collect_risk_curves(model, validation, batch_size)
     del validation
-    calibration = fit_calibration(val_curves["prob"][val_curves["mask"]], val_curves["target"][val_curves["mask"]])
+    calibration = fit_calibration(
+        val_curves["prob"][val_curves["mask"]], val_curves["target"][val_curves["mask"]]
+    )
     recalibrated = {**curves, "prob": apply_calibration(calibration, curves["prob"])}
 
     test_pairs, by_distance = _distance_analysis(scores, data, split, eta)
     val_sweep = threshold_sweep(pairs(val_scores, data), grid)
     results = {
-        "checkpoint": str(checkpoint), "data": str(data), "split": split, "val_split": val_split,
-        "threshold": eta, "horizon": cfg.horizon, "frame_dt": cfg.frame_dt,
+        "checkpoint": str(checkpoint),
+        "data": str(data),
+        "split": split,
+        "val_split": val_split,
+        "threshold": eta,
+        "horizon": cfg.horizon,
+        "frame_dt": cfg.frame_dt,
         "brier": horizon_brier(curves, frame_dt=cfg.frame_dt),
         "brier_recalibrated": horizon_brier(recalibrated, frame_dt=cfg.frame_dt),
         "calibration": {"fitted_on": val_split, "table": calibration.tolist()},
@@ -458,7 +528,7 @@ def analyse(
         "distance": by_distance,
         "threshold_sweep": {val_split: val_sweep, split: threshold_sweep(test_pairs, grid), "chosen": eta},
         "figures": {},
-    }  # fmt: skip
+    }
     if out is not None:
         _write(results, Path(out), figures=figures)
     return results

@@ -91,7 +91,11 @@ def expected_calibration_error(prob: Tensor, label: Tensor, num_bins: int = NUM_
     n = sum(bins["count"])
     if n == 0:
         return math.nan
-    gaps = [c * abs(f - p) for c, f, p in zip(bins["count"], bins["frequency"], bins["confidence"], strict=True) if c]
+    gaps = [
+        c * abs(f - p)
+        for c, f, p in zip(bins["count"], bins["frequency"], bins["confidence"], strict=True)
+        if c
+    ]
     return round(sum(gaps) / n, 12)
 
 
@@ -127,7 +131,9 @@ def fit_temperature(logit: Tensor, label: Tensor, *, max_iter: int = 100) -> flo
 
 def _check(prob: Tensor, label: Tensor) -> None:
     if prob.dim() != 1 or label.shape != prob.shape:
-        raise ValueError(f"scores and labels must be [P] alike, got {tuple(prob.shape)} and {tuple(label.shape)}")
+        raise ValueError(
+            f"scores and labels must be [P] alike, got {tuple(prob.shape)} and {tuple(label.shape)}"
+        )
     if not bool(torch.isfinite(prob).all()):
         raise ValueError("scores must be finite")
 
@@ -140,13 +146,25 @@ def calibration_summary(prob: Tensor, label: Tensor, num_bins: int = NUM_BINS) -
     """
     ece = expected_calibration_error(prob, label, num_bins)
     # one "horizon step" holding every prediction: the plain mean squared error
-    brier = float(brier_score(prob.double().unsqueeze(-1), label.double().unsqueeze(-1))[0]) if prob.numel() else math.nan
-    return {"ece": None if math.isnan(ece) else ece, "brier": None if math.isnan(brier) else brier,
-            "bins": reliability_bins(prob, label, num_bins)}  # fmt: skip
+    brier = (
+        float(brier_score(prob.double().unsqueeze(-1), label.double().unsqueeze(-1))[0])
+        if prob.numel()
+        else math.nan
+    )
+    return {
+        "ece": None if math.isnan(ece) else ece,
+        "brier": None if math.isnan(brier) else brier,
+        "bins": reliability_bins(prob, label, num_bins),
+    }
 
 
 def calibration_analysis(
-    logit: Tensor, label: Tensor, type_index: Tensor, *, temperature: float | None = None, num_bins: int = NUM_BINS
+    logit: Tensor,
+    label: Tensor,
+    type_index: Tensor,
+    *,
+    temperature: float | None = None,
+    num_bins: int = NUM_BINS,
 ) -> dict:
     """:func:`calibration_summary` of σ(logit) pooled and per scenario type, before and after a temperature.
 
@@ -164,10 +182,15 @@ def calibration_analysis(
             groups[scenario_type] = type_index == index
     out: dict = {"num_bins": num_bins, "temperature": temperature, "groups": {}}
     for name, rows in groups.items():
-        entry = {"candidates": int(rows.sum()), "positives": int(label[rows].sum()),
-                 "before": calibration_summary(torch.sigmoid(logit[rows]), label[rows], num_bins)}  # fmt: skip
+        entry = {
+            "candidates": int(rows.sum()),
+            "positives": int(label[rows].sum()),
+            "before": calibration_summary(torch.sigmoid(logit[rows]), label[rows], num_bins),
+        }
         if temperature is not None:
-            entry["after"] = calibration_summary(torch.sigmoid(logit[rows] / temperature), label[rows], num_bins)
+            entry["after"] = calibration_summary(
+                torch.sigmoid(logit[rows] / temperature), label[rows], num_bins
+            )
         out["groups"][name] = entry
     return out
 
@@ -203,8 +226,15 @@ def reliability_figure(analysis: Mapping, path: str | os.PathLike) -> Path:
             heights = [f for f in bins["frequency"] if f is not None]
             label = "T = 1" if stage == "before" else f"T = {analysis['temperature']:.2f}"
             ece = entry[stage]["ece"]
-            ax.bar(lefts, heights, width=width / 2, align="edge", color=colour, alpha=0.8,
-                   label=f"{label}, ECE {ece:.3f}" if ece is not None else label)  # fmt: skip
+            ax.bar(
+                lefts,
+                heights,
+                width=width / 2,
+                align="edge",
+                color=colour,
+                alpha=0.8,
+                label=f"{label}, ECE {ece:.3f}" if ece is not None else label,
+            )
         ax.set_title(f"{name} ({entry['candidates']} cand., {entry['positives']} pos.)", fontsize=9)
         ax.set_xlim(0, 1)
         ax.set_ylim(0, 1)
@@ -271,15 +301,22 @@ def calibrate(
     dataset = ClipDataset.from_config(data, cfg, split=split, features=features, progress=progress)
     test = candidate_scores(model, dataset, batch_size)
     results = {
-        "checkpoint": str(checkpoint), "data": str(data), "split": split, "val_split": val_split, "threshold": eta,
+        "checkpoint": str(checkpoint),
+        "data": str(data),
+        "split": split,
+        "val_split": val_split,
+        "threshold": eta,
         "temperature_fit": fit,
-        "calibration": calibration_analysis(test["logit"], test["label"], test["type_index"],
-                                            temperature=None if fit is None else fit["temperature"],
-                                            num_bins=num_bins),
+        "calibration": calibration_analysis(
+            test["logit"],
+            test["label"],
+            test["type_index"],
+            temperature=None if fit is None else fit["temperature"],
+            num_bins=num_bins,
+        ),
         "figures": {},
-    }  # fmt: skip
+    }
     if num_samples:
-
         torch.manual_seed(seed)
         sampled = sampled_candidate_scores(model, dataset, num_samples=num_samples, batch_size=batch_size)
         results["uncertainty"] = uncertainty_analysis(sampled, eta, num_samples=num_samples)
@@ -287,8 +324,9 @@ def calibrate(
     if out is not None:
         out = Path(out)
         if figures:
-            results["figures"]["reliability"] = reliability_figure(results["calibration"],
-                                                                   out / "reliability.png").name  # fmt: skip
+            results["figures"]["reliability"] = reliability_figure(
+                results["calibration"], out / "reliability.png"
+            ).name
         write_json_atomic(out / "calibration.json", results)
     return results
 
@@ -297,9 +335,13 @@ def _fit_on(val: Mapping[str, Tensor], split: str) -> dict:
     # The temperature fitted on a split's candidate scores, with the NLL before and after.
     temperature = fit_temperature(val["logit"], val["label"])
     bce = torch.nn.functional.binary_cross_entropy_with_logits
-    return {"temperature": temperature, "split": split, "candidates": int(val["logit"].numel()),
-            "val_nll_before": float(bce(val["logit"], val["label"].float())),
-            "val_nll_after": float(bce(val["logit"] / temperature, val["label"].float()))}  # fmt: skip
+    return {
+        "temperature": temperature,
+        "split": split,
+        "candidates": int(val["logit"].numel()),
+        "val_nll_before": float(bce(val["logit"], val["label"].float())),
+        "val_nll_after": float(bce(val["logit"] / temperature, val["label"].float())),
+    }
 
 
 def summary(results: Mapping) -> str:
@@ -309,8 +351,13 @@ def summary(results: Mapping) -> str:
     lines = [calibration_table(results["calibration"])]
     if "uncertainty" in results:
         uncertainty = results["uncertainty"]
-        lines += ["", f"Rollout uncertainty ({uncertainty['num_samples']} samples, decisions at "
-                  f"η = {uncertainty['threshold']:.2f})", "", uncertainty_table(uncertainty)]  # fmt: skip
+        lines += [
+            "",
+            f"Rollout uncertainty ({uncertainty['num_samples']} samples, decisions at "
+            f"η = {uncertainty['threshold']:.2f})",
+            "",
+            uncertainty_table(uncertainty),
+        ]
     return "\n".join(lines)
 
 

@@ -36,11 +36,15 @@ def _sklearn():
     try:
         import sklearn  # noqa: F401
     except ImportError as error:
-        raise ImportError("the decision-space analysis needs scikit-learn: pip install 'torchrl_riskworld[analysis]' "
-                          "(or pip install scikit-learn)") from error  # fmt: skip
+        raise ImportError(
+            "the decision-space analysis needs scikit-learn: pip install 'torchrl_riskworld[analysis]' "
+            "(or pip install scikit-learn)"
+        ) from error
 
 
-def collect_decision_states(model: torch.nn.Module, dataset: ClipDataset, batch_size: int = 256) -> dict[str, Tensor]:
+def collect_decision_states(
+    model: torch.nn.Module, dataset: ClipDataset, batch_size: int = 256
+) -> dict[str, Tensor]:
     """Pooled future states of every risk source and of the hardest non-risk candidate of every window.
 
     Args:
@@ -55,7 +59,9 @@ def collect_decision_states(model: torch.nn.Module, dataset: ClipDataset, batch_
     most = max([len(a.risk_actor_ids) for a in dataset.annotations] + [1])
     risk_ids = torch.full((len(dataset.annotations), most), -1, dtype=torch.int64)  # [C, A], -1 = none
     for c, annotation in enumerate(dataset.annotations):
-        risk_ids[c, : len(annotation.risk_actor_ids)] = torch.tensor(annotation.risk_actor_ids, dtype=torch.int64)
+        risk_ids[c, : len(annotation.risk_actor_ids)] = torch.tensor(
+            annotation.risk_actor_ids, dtype=torch.int64
+        )
     rows: dict[str, list[Tensor]] = {"state": [], "source": [], "score": [], "type_index": []}
     for window, result in model_outputs(model, dataset, batch_size):
         pooled = result.get(keys.BELIEF).float().mean(-2)  # [B, N, D_h]
@@ -63,7 +69,9 @@ def collect_decision_states(model: torch.nn.Module, dataset: ClipDataset, batch_
         mask, ids = window.get(keys.OBJECT_MASK), window.get(keys.OBJECT_ID)  # [B, N]
         clip = window.get(keys.WINDOW_CLIP)  # [B]
         clip_risk = risk_ids[clip].unsqueeze(1)  # [B, 1, A]
-        annotated = ((ids.unsqueeze(-1) == clip_risk) & (clip_risk >= 0)).any(-1)  # [B, N], any annotated risk actor
+        annotated = ((ids.unsqueeze(-1) == clip_risk) & (clip_risk >= 0)).any(
+            -1
+        )  # [B, N], any annotated risk actor
         source = mask & (window.get(keys.TARGET_RISK) > 0.5)  # [B, N]
         negative = mask & ~annotated  # [B, N]
         hardest = score.masked_fill(~negative, -1.0).argmax(-1)  # [B]
@@ -77,13 +85,18 @@ def collect_decision_states(model: torch.nn.Module, dataset: ClipDataset, batch_
         rows["score"] += [score[b, n], score[hb, hn]]
         rows["type_index"] += [kind[b], kind[hb]]
     if not rows["state"]:
-        return {"state": torch.zeros(0, 0), "source": torch.zeros(0, dtype=torch.bool), "score": torch.zeros(0),
-                "type_index": torch.zeros(0, dtype=torch.int64)}  # fmt: skip
+        return {
+            "state": torch.zeros(0, 0),
+            "source": torch.zeros(0, dtype=torch.bool),
+            "score": torch.zeros(0),
+            "type_index": torch.zeros(0, dtype=torch.int64),
+        }
     return {name: torch.cat(parts) for name, parts in rows.items()}
 
 
 def balanced_sample(source: Tensor, num_points: int = NUM_POINTS, seed: int = 0) -> Tensor:
-    """Indices of ``num_points // 2`` random sources and as many random non-sources (fewer if either is short).
+    """Indices of ``num_points // 2`` random sources and as many random non-sources (fewer if either is
+    short).
 
     Shapes:
         source: [R] bool. Returns [2 m] int64, m = min(num_points // 2, #sources, #non-sources).
@@ -140,8 +153,9 @@ def silhouette(points: Tensor, labels: Tensor) -> float:
     return float(silhouette_score(points.double().numpy(), labels.long().numpy()))
 
 
-def decision_space_analysis(collected: Mapping[str, Tensor], *, num_points: int = NUM_POINTS, seed: int = 0,
-                            perplexity: float = 30.0) -> dict:  # fmt: skip
+def decision_space_analysis(
+    collected: Mapping[str, Tensor], *, num_points: int = NUM_POINTS, seed: int = 0, perplexity: float = 30.0
+) -> dict:
     """Sample, embed and score :func:`collect_decision_states`' output.
 
     Returns:
@@ -152,29 +166,48 @@ def decision_space_analysis(collected: Mapping[str, Tensor], *, num_points: int 
     source = collected["source"]
     index = balanced_sample(source, num_points, seed)
     if len(index) < 4:
-        raise ValueError(f"too few points for a decision-space analysis: {int(source.sum())} sources and "
-                         f"{int((~source).sum())} non-risk candidates (need >= 2 of each)")  # fmt: skip
+        raise ValueError(
+            f"too few points for a decision-space analysis: {int(source.sum())} sources and "
+            f"{int((~source).sum())} non-risk candidates (need >= 2 of each)"
+        )
     states, labels = collected["state"][index], source[index]
     embedding = embed(states, seed=seed, perplexity=perplexity)
     return {
-        "points": len(index), "sources": int(labels.sum()), "non_risk": int((~labels).sum()),
+        "points": len(index),
+        "sources": int(labels.sum()),
+        "non_risk": int((~labels).sum()),
         "available": {"sources": int(source.sum()), "non_risk": int((~source).sum())},
-        "silhouette_tsne": silhouette(embedding, labels), "silhouette_state": silhouette(states, labels),
-        "perplexity": min(perplexity, (len(index) - 1) / 3), "seed": seed,
-        "embedding": embedding.tolist(), "source": labels.tolist(), "score": collected["score"][index].tolist(),
+        "silhouette_tsne": silhouette(embedding, labels),
+        "silhouette_state": silhouette(states, labels),
+        "perplexity": min(perplexity, (len(index) - 1) / 3),
+        "seed": seed,
+        "embedding": embedding.tolist(),
+        "source": labels.tolist(),
+        "score": collected["score"][index].tolist(),
         "type_index": collected["type_index"][index].tolist(),
-    }  # fmt: skip
+    }
 
 
 def decision_space_figure(analysis: Mapping, path: str | os.PathLike) -> Path:
-    """The t-SNE scatter: risk sources (orange) and hard non-risk objects (cyan), the silhouette in the title."""
+    """The t-SNE scatter: risk sources (orange) and hard non-risk objects (cyan), the silhouette in the
+    title."""
 
     figure, axes = new_figure(1, width=4.4, height=4.2)
     ax = axes[0]
     points = torch.tensor(analysis["embedding"])
     source = torch.tensor(analysis["source"], dtype=torch.bool)
-    for rows, colour, label in ((~source, "tab:cyan", "hard non-risk"), (source, "tab:orange", "risk source")):
-        ax.scatter(points[rows, 0], points[rows, 1], s=6, color=colour, alpha=0.7, label=f"{label} ({int(rows.sum())})")
+    for rows, colour, label in (
+        (~source, "tab:cyan", "hard non-risk"),
+        (source, "tab:orange", "risk source"),
+    ):
+        ax.scatter(
+            points[rows, 0],
+            points[rows, 1],
+            s=6,
+            color=colour,
+            alpha=0.7,
+            label=f"{label} ({int(rows.sum())})",
+        )
     ax.set_title(f"decision space (t-SNE), silhouette {analysis['silhouette_tsne']:.3f}", fontsize=9)
     ax.set_xticks([])
     ax.set_yticks([])
@@ -196,14 +229,20 @@ def decision_space(
     figures: bool = True,
     progress: bool = False,
 ) -> dict:
-    """:func:`decision_space_analysis` of a checkpoint on ``split``; writes the JSON and the figure under ``out``."""
+    """:func:`decision_space_analysis` of a checkpoint on ``split``; writes the JSON and the figure under
+    ``out``."""
     model, cfg, _ = model_from_checkpoint(checkpoint)
-    dataset = ClipDataset.from_config(data, cfg, split=split, features=resolve_features(checkpoint, cfg, features),
-                                      progress=progress)  # fmt: skip
+    dataset = ClipDataset.from_config(
+        data, cfg, split=split, features=resolve_features(checkpoint, cfg, features), progress=progress
+    )
     collected = collect_decision_states(model, dataset, batch_size)
     del dataset
-    results = {"checkpoint": str(checkpoint), "data": str(data), "split": split,
-               **decision_space_analysis(collected, num_points=num_points, seed=seed, perplexity=perplexity)}  # fmt: skip
+    results = {
+        "checkpoint": str(checkpoint),
+        "data": str(data),
+        "split": split,
+        **decision_space_analysis(collected, num_points=num_points, seed=seed, perplexity=perplexity),
+    }
     if out is not None:
         out = Path(out)
         if figures:

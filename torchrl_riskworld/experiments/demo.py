@@ -1,9 +1,11 @@
-"""The main job end to end on a small default: generate a RiskBench-like set, train, evaluate, print the table.
+"""The main job end to end on a small default: generate a RiskBench-like set, train, evaluate, print the
+table.
 
     python -m torchrl_riskworld.experiments demo --out runs/demo [--seed 0] [--clips-per-type 12] [--epochs 5]
 
 Generates the set (resumable: rerun to complete an interrupted run), trains RiskWorld's tiny preset
-without world features with :func:`~torchrl_riskworld.experiments.train.train_riskworld` into ``OUT/train``, then
+without world features with :func:`~torchrl_riskworld.experiments.train.train_riskworld` into ``OUT/train``,
+then
 evaluates RiskWorld (the checkpoint best on validation, at its validation threshold η) and the rule-based
 baselines on the map-held-out test split. Writes the predictions under ``OUT/eval`` and ``OUT/metrics.json``
 as ``{method: {type: {...}, "all": {"f1": ...}}}`` ("RiskWorld" is one of the methods). A rerun into an
@@ -62,9 +64,18 @@ def run_demo(args: DemoArgs) -> dict:
     generate(data, args.clips_per_type, args.seed, workers=args.workers, render=args.render)
     print(stats(data))
     print(f"\n2/3 training RiskWorld (tiny preset, {args.epochs} epochs) in {out / 'train'} ...")
-    checkpoint = train_riskworld(TrainArgs(data=str(data), out=str(out / "train"), preset="tiny", epochs=args.epochs,
-                                 steps_per_epoch=args.steps_per_epoch, seed=args.seed, progress=args.progress,
-                                 overwrite=args.overwrite))  # fmt: skip
+    checkpoint = train_riskworld(
+        TrainArgs(
+            data=str(data),
+            out=str(out / "train"),
+            preset="tiny",
+            epochs=args.epochs,
+            steps_per_epoch=args.steps_per_epoch,
+            seed=args.seed,
+            progress=args.progress,
+            overwrite=args.overwrite,
+        )
+    )
     print("\n3/3 evaluating RiskWorld and the baselines on the map-held-out test split ...")
     results = evaluate(checkpoint, data, split="test", out=out / "eval")
     write_json_atomic(out / "metrics.json", results)
@@ -75,7 +86,9 @@ def run_demo(args: DemoArgs) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     """``run_demo`` on the command line's options."""
-    parser = dataclass_parser(DemoArgs, prog="python -m torchrl_riskworld.experiments demo", description=__doc__)
+    parser = dataclass_parser(
+        DemoArgs, prog="python -m torchrl_riskworld.experiments demo", description=__doc__
+    )
     run_demo(DemoArgs(**vars(parser.parse_args(argv))))
     return 0
 

@@ -21,17 +21,21 @@ _STYLE = {"rollout": "-", "persistence": "--", "persistence_score": ":", "persis
 
 
 def figure_class() -> type:
-    """matplotlib's ``Figure``, imported here; without matplotlib, an ``ImportError`` saying how to install it."""
+    """matplotlib's ``Figure``, imported here; without matplotlib, an ``ImportError`` saying how to install
+    it."""
     try:
         from matplotlib.figure import Figure
     except ImportError as error:
-        raise ImportError("figures need matplotlib: pip install 'torchrl_riskworld[analysis]' (or pip install "
-                          "matplotlib); the analysis command lines draw none with --no-figures") from error  # fmt: skip
+        raise ImportError(
+            "figures need matplotlib: pip install 'torchrl_riskworld[analysis]' (or pip install "
+            "matplotlib); the analysis command lines draw none with --no-figures"
+        ) from error
     return Figure
 
 
 def new_figure(ncols: int, width: float = 4.2, height: float = 3.4):
-    """A headless figure of ``ncols`` axes side by side, each ``width`` x ``height`` [in]: ``(figure, axes)``."""
+    """A headless figure of ``ncols`` axes side by side, each ``width`` x ``height`` [in]: ``(figure,
+    axes)``."""
     Figure = figure_class()
     figure = Figure(figsize=(width * ncols, height), layout="constrained")
     axes = figure.subplots(1, ncols, squeeze=False)[0]
@@ -88,15 +92,18 @@ def brier_figure(brier: Mapping, path: str | os.PathLike) -> Path:
 
 
 def separation_figure(separation: Mapping, path: str | os.PathLike) -> Path:
-    """Mean score of the risk source and of the strongest non-risk actor against time to the critical frame."""
+    """Mean score of the risk source and of the strongest non-risk actor against time to the critical
+    frame."""
     types = list(separation) or ["(none)"]
     figure, axes = new_figure(len(types))
     for ax, scenario_type in zip(axes, types, strict=True):
         entry = separation.get(scenario_type)
         if entry is not None:
             offsets = entry["offsets_s"]
-            for name, colour, label in (("source", "tab:orange", "risk source"),
-                                        ("distractor", "tab:cyan", "strongest non-risk")):  # fmt: skip
+            for name, colour, label in (
+                ("source", "tab:orange", "risk source"),
+                ("distractor", "tab:cyan", "strongest non-risk"),
+            ):
                 curve = entry[name]
                 ax.plot(offsets, _nan(curve["mean"]), color=colour, label=label)
                 ax.fill_between(offsets, _nan(curve["low"]), _nan(curve["high"]), color=colour, alpha=0.25)
@@ -133,7 +140,9 @@ def distance_figure(distance: Mapping, path: str | os.PathLike) -> Path:
     return save_figure(figure, path)
 
 
-def threshold_figure(sweep: Mapping, path: str | os.PathLike, *, split: str = "val", reported: str | None = None) -> Path:
+def threshold_figure(
+    sweep: Mapping, path: str | os.PathLike, *, split: str = "val", reported: str | None = None
+) -> Path:
     """F1 (All, interactive, collision, obstacle) and non-interactive FA against η on ``split``; η marked.
 
     Args:
@@ -178,6 +187,7 @@ def make_figures(analysis: Mapping, directory: str | os.PathLike) -> dict[str, P
         "brier": brier_figure(analysis["brier"], directory / "brier.png"),
         "separation": separation_figure(analysis["separation"], directory / "separation.png"),
         "distance": distance_figure(analysis["distance"], directory / "distance.png"),
-        "threshold": threshold_figure(sweep, directory / "threshold.png", split=val_split,
-                                      reported=analysis.get("split")),  # fmt: skip
+        "threshold": threshold_figure(
+            sweep, directory / "threshold.png", split=val_split, reported=analysis.get("split")
+        ),
     }

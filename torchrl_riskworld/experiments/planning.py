@@ -100,7 +100,9 @@ class Episode:
     def objects_with_ids(self, ids: Sequence[int]) -> frozenset:
         wanted = set(ids)
         road = self.sim.road
-        return frozenset(o for o in [*road.vehicles, *road.objects] if getattr(o, "_riskworld_id", None) in wanted)
+        return frozenset(
+            o for o in [*road.vehicles, *road.objects] if getattr(o, "_riskworld_id", None) in wanted
+        )
 
 
 class FullObservation:
@@ -169,7 +171,9 @@ class RiskWorldSelector:
         threshold: η.
     """
 
-    def __init__(self, model: torch.nn.Module, *, history_len: int, max_objects: int, threshold: float) -> None:
+    def __init__(
+        self, model: torch.nn.Module, *, history_len: int, max_objects: int, threshold: float
+    ) -> None:
         self.model, self.threshold = model.eval(), threshold
         self.history_len, self.max_objects = history_len, max_objects
 
@@ -189,7 +193,9 @@ class RiskWorldSelector:
         clip = episode.window(self.history_len)
         inputs = observation_windows(clip, history_len=self.history_len, max_objects=self.max_objects)
         out = self.model(inputs)
-        flagged = (torch.sigmoid(out.get(keys.RISK_LOGIT).float()) >= self.threshold) & out.get(keys.OBJECT_MASK)
+        flagged = (torch.sigmoid(out.get(keys.RISK_LOGIT).float()) >= self.threshold) & out.get(
+            keys.OBJECT_MASK
+        )
         return episode.objects_with_ids(out.get(keys.OBJECT_ID)[flagged].tolist())
 
 
@@ -250,15 +256,24 @@ def run_episode(scenario: PlanningScenario, selector, *, ego_lane_changes: bool 
             allows them); False: IDM only, the ego keeps its lane (then Full observation is no
             longer the generator's own run).
     """
-    script, sim = open_scene(scenario.scenario_type, scenario.layout, scenario.scene_seed, render=False,
-                             place=scenario.place, num_frames=scenario.num_frames, novel=scenario.novel)  # fmt: skip
+    script, sim = open_scene(
+        scenario.scenario_type,
+        scenario.layout,
+        scenario.scene_seed,
+        render=False,
+        place=scenario.place,
+        num_frames=scenario.num_frames,
+        novel=scenario.novel,
+    )
     # The selectors run tiny tensor ops every frame: with intra-op threads they wait on each
     # other (40x slower for the Kalman filter on a loaded 2-core machine); one thread is fastest.
     with intra_op_threads(1):
         try:
             ego = script.ego
             if not hasattr(ego, "perceives"):
-                raise TypeError(f"{scenario.name}: the ego ({type(ego).__name__}) cannot have its perception restricted")
+                raise TypeError(
+                    f"{scenario.name}: the ego ({type(ego).__name__}) cannot have its perception restricted"
+                )
             if not script.risk:
                 raise ValueError(f"{scenario.name}: the recipe scripted no risk actor")
             episode = Episode(scenario, script, sim)
@@ -281,7 +296,9 @@ def run_episode(scenario: PlanningScenario, selector, *, ego_lane_changes: bool 
             frames = sim.frame
         finally:
             sim.close()
-    gap = box_gap(torch.from_numpy(np.stack(ego_corners)).unsqueeze(1), torch.from_numpy(np.stack(risk_corners)))
+    gap = box_gap(
+        torch.from_numpy(np.stack(ego_corners)).unsqueeze(1), torch.from_numpy(np.stack(risk_corners))
+    )
     min_gap = float(gap.min())  # [F, R] -> the closest risk actor at the closest frame
     return Run(scenario.name, collided, min_gap, 0.0 if collided else min_gap, frames)
 
@@ -310,9 +327,16 @@ def _test_jobs(scenario_type: str, seed: int, split: str = "test"):
         seen, per_type = len(jobs), 2 * per_type
 
 
-def planning_scenarios(scenario_type: str, count: int, seed: int, *, max_skipped: int = 20,
-                       on_skip: Callable[[str], None] | None = None, progress: bool = False,
-                       split: str = "test") -> list[PlanningScenario]:  # fmt: skip
+def planning_scenarios(
+    scenario_type: str,
+    count: int,
+    seed: int,
+    *,
+    max_skipped: int = 20,
+    on_skip: Callable[[str], None] | None = None,
+    progress: bool = False,
+    split: str = "test",
+) -> list[PlanningScenario]:
     """The first ``count`` clips of ``split`` (a test split) and ``scenario_type`` in the generator's plan
     for ``seed``, as scenarios.
 
@@ -331,7 +355,9 @@ def planning_scenarios(scenario_type: str, count: int, seed: int, *, max_skipped
     for job in _test_jobs(scenario_type, seed, split):
         layout = layouts_in(job.family, job.split)[job.layout_index]
         try:
-            _, annotation = generate_clip(scenario_type, layout, job.seed, index=job.index, render=False, novel=novel)
+            _, annotation = generate_clip(
+                scenario_type, layout, job.seed, index=job.index, render=False, novel=novel
+            )
         except GenerationFailed as error:
             skipped += 1
             if on_skip is not None:
@@ -339,8 +365,11 @@ def planning_scenarios(scenario_type: str, count: int, seed: int, *, max_skipped
             if skipped > max_skipped:
                 raise
             continue
-        scenarios.append(PlanningScenario(annotation.name, scenario_type, layout, accepted_scene_seed(annotation),
-                                          novel=novel))  # fmt: skip
+        scenarios.append(
+            PlanningScenario(
+                annotation.name, scenario_type, layout, accepted_scene_seed(annotation), novel=novel
+            )
+        )
         if bar is not None:
             bar.update()
         if len(scenarios) == count:
@@ -351,9 +380,12 @@ def planning_scenarios(scenario_type: str, count: int, seed: int, *, max_skipped
 
 
 def evaluate_planning(
-    scenarios: dict[str, list[PlanningScenario]], selectors: dict[str, object], *, ego_lane_changes: bool = True,
+    scenarios: dict[str, list[PlanningScenario]],
+    selectors: dict[str, object],
+    *,
+    ego_lane_changes: bool = True,
     progress: bool = False,
-) -> dict[str, dict[str, list[Run]]]:  # fmt: skip
+) -> dict[str, dict[str, list[Run]]]:
     """Every selector on every scenario: ``{method: {type: [Run, ...]}}`` (scenario order kept).
 
     ``ego_lane_changes``: see :func:`run_episode`.
@@ -365,7 +397,9 @@ def evaluate_planning(
         for scenario_type, type_scenarios in scenarios.items():
             for scenario in type_scenarios:
                 for method, selector in selectors.items():
-                    runs[method][scenario_type].append(run_episode(scenario, selector, ego_lane_changes=ego_lane_changes))
+                    runs[method][scenario_type].append(
+                        run_episode(scenario, selector, ego_lane_changes=ego_lane_changes)
+                    )
                     if bar is not None:
                         bar.update()
     finally:
@@ -401,15 +435,22 @@ def summarize(runs: dict[str, dict[str, list[Run]]], reference: str = REFERENCE)
         for scenario_type, type_runs in by_type.items():
             reference_runs = runs[reference].get(scenario_type, [])
             if [r.scenario for r in type_runs] != [r.scenario for r in reference_runs]:
-                raise ValueError(f"{method} and {reference} were not run on the same {scenario_type} scenarios")
+                raise ValueError(
+                    f"{method} and {reference} were not run on the same {scenario_type} scenarios"
+                )
             if not type_runs:
                 continue
             mean = sum(r.distance for r in type_runs) / len(type_runs)
             mean_full = sum(r.distance for r in reference_runs) / len(reference_runs)
             # "+ 0.0" turns the reference's -0.0 into 0.0
             ir = -(mean - mean_full) / mean_full + 0.0 if mean_full > 0 else None
-            row[scenario_type] = {"IR": ir, "CR": sum(r.collided for r in type_runs) / len(type_runs), "D": mean,
-                                  "D_full": mean_full, "runs": len(type_runs)}  # fmt: skip
+            row[scenario_type] = {
+                "IR": ir,
+                "CR": sum(r.collided for r in type_runs) / len(type_runs),
+                "D": mean,
+                "D_full": mean_full,
+                "runs": len(type_runs),
+            }
         out[method] = row
     return out
 
@@ -436,7 +477,10 @@ def planning_table(summary: dict[str, dict], types: Sequence[str] = PLANNING_TYP
         for scenario_type in types:
             values = row.get(scenario_type)
             ir = None if values is None else values["IR"]
-            cells += ["-" if ir is None else f"{ir:.2f}", "-" if values is None else f"{100 * values['CR']:.1f}"]
+            cells += [
+                "-" if ir is None else f"{ir:.2f}",
+                "-" if values is None else f"{100 * values['CR']:.1f}",
+            ]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

@@ -1,7 +1,8 @@
 """Markdown tables of the paper's experiments: Table 3 (ablations), the analysis, calibration and targets.
 
 Every number printed comes from the JSON outputs given; Table 2 itself is
-:func:`torchrl_riskworld.evaluation.tables.riskbench_table`. Which table reads which file: ``docs/analysis.md``.
+:func:`torchrl_riskworld.evaluation.tables.riskbench_table`. Which table reads which file:
+``docs/analysis.md``.
 
 Examples:
     >>> print(format_percent(0.125), table_row(["Variant", "I"]))
@@ -65,7 +66,10 @@ def ablation_table(results: Mapping[str, Mapping], skipped: Mapping[str, str] | 
         if name in results:
             m = results[name]
             cells = [format_percent(m.get(t, {}).get("f1")) for t in TYPES_WITH_RISK]
-            cells += [format_percent(m.get("non-interactive", {}).get("FA")), format_percent(m.get("all", {}).get("f1"))]
+            cells += [
+                format_percent(m.get("non-interactive", {}).get("FA")),
+                format_percent(m.get("all", {}).get("f1")),
+            ]
             lines.append(table_row([label, *cells]))
         elif name in skipped:
             lines.append(table_row([f"{label} ({skipped[name]})", "-", "-", "-", "-", "-"]))
@@ -92,15 +96,30 @@ def brier_table(brier: Mapping, subset: str = "all") -> str:
         | 0.10 | 0.200 | 0.400 | 0.300 | 0.100 | 50.0 |
     """
     data = brier[subset]
-    header = ["Horizon [s]", "RiskWorld rollout", "Persistence σ(R̂_{t+1})", "Persistence σ(r_t)",
-              "Oracle persistence R*_t", "Reduction vs persistence [%]"]  # fmt: skip
+    header = [
+        "Horizon [s]",
+        "RiskWorld rollout",
+        "Persistence σ(R̂_{t+1})",
+        "Persistence σ(r_t)",
+        "Oracle persistence R*_t",
+        "Reduction vs persistence [%]",
+    ]
     lines = [table_row(header), table_rule(len(header))]
     for k in _report_steps(brier["horizon_s"]):
         rollout, persistence = data["rollout"][k], data["persistence"][k]
         reduction = None if rollout is None or not persistence else 100 * (1 - rollout / persistence)
-        lines.append(table_row([f"{brier['horizon_s'][k]:.2f}", format_fixed(rollout), format_fixed(persistence),
-                           format_fixed(data["persistence_score"][k]), format_fixed(data["persistence_oracle"][k]),
-                           format_plain(reduction)]))  # fmt: skip
+        lines.append(
+            table_row(
+                [
+                    f"{brier['horizon_s'][k]:.2f}",
+                    format_fixed(rollout),
+                    format_fixed(persistence),
+                    format_fixed(data["persistence_score"][k]),
+                    format_fixed(data["persistence_oracle"][k]),
+                    format_plain(reduction),
+                ]
+            )
+        )
     return "\n".join(lines)
 
 
@@ -125,8 +144,15 @@ def brier_phase_table(brier: Mapping) -> str:
     """
     k = brier["at"]["step"] - 1
     at = f"{brier['horizon_s'][k]:g} s"
-    header = ["Windows", "Count", f"Rollout at {brier['horizon_s'][0]:g} s", f"Rollout at {at}",
-              f"Persistence at {at}", f"Oracle at {at}", "Reduction [%]"]  # fmt: skip
+    header = [
+        "Windows",
+        "Count",
+        f"Rollout at {brier['horizon_s'][0]:g} s",
+        f"Rollout at {at}",
+        f"Persistence at {at}",
+        f"Oracle at {at}",
+        "Reduction [%]",
+    ]
     lines = [table_row(header), table_rule(len(header))]
     for name, label in BRIER_SUBSETS.items():
         if name not in brier:
@@ -134,8 +160,19 @@ def brier_phase_table(brier: Mapping) -> str:
         sub = brier[name]
         rollout, persistence = sub["rollout"][k], sub["persistence"][k]
         reduction = None if rollout is None or not persistence else 100 * (1 - rollout / persistence)
-        lines.append(table_row([label, str(sub["windows"]), format_fixed(sub["rollout"][0]), format_fixed(rollout),
-                           format_fixed(persistence), format_fixed(sub["persistence_oracle"][k]), format_plain(reduction)]))  # fmt: skip
+        lines.append(
+            table_row(
+                [
+                    label,
+                    str(sub["windows"]),
+                    format_fixed(sub["rollout"][0]),
+                    format_fixed(rollout),
+                    format_fixed(persistence),
+                    format_fixed(sub["persistence_oracle"][k]),
+                    format_plain(reduction),
+                ]
+            )
+        )
     return "\n".join(lines)
 
 
@@ -152,8 +189,16 @@ def reliability_table(reliability: Mapping) -> str:
     edges = reliability["edges"]
     for i, count in enumerate(reliability["count"]):
         close = "]" if i == len(edges) - 2 else ")"
-        lines.append(table_row([f"[{edges[i]:.1f}, {edges[i + 1]:.1f}{close}", str(count),
-                           format_fixed(reliability["confidence"][i]), format_fixed(reliability["frequency"][i])]))  # fmt: skip
+        lines.append(
+            table_row(
+                [
+                    f"[{edges[i]:.1f}, {edges[i + 1]:.1f}{close}",
+                    str(count),
+                    format_fixed(reliability["confidence"][i]),
+                    format_fixed(reliability["frequency"][i]),
+                ]
+            )
+        )
     return "\n".join(lines)
 
 
@@ -175,13 +220,28 @@ def separation_table(separation: Mapping) -> str:
         | collision | 2 | 0.200 [0.100, 0.300] | 0.700 [0.600, 0.800] | 0.700 [0.600, 0.800] | 50.0 |
     """
     first = next(iter(separation.values()), {"offsets_s": [-3.0]})["offsets_s"][0]
-    header = ["Type", "Scenarios", f"Source at {first:g} s", "Source at 0 s", "Strongest non-risk at 0 s",
-              "Source ranked first at 0 s [%]"]  # fmt: skip
+    header = [
+        "Type",
+        "Scenarios",
+        f"Source at {first:g} s",
+        "Source at 0 s",
+        "Strongest non-risk at 0 s",
+        "Source ranked first at 0 s [%]",
+    ]
     lines = [table_row(header), table_rule(len(header))]
     for scenario_type, entry in separation.items():
-        lines.append(table_row([scenario_type, str(entry["scenarios"]), _with_ci(entry["source"], 0),
-                           _with_ci(entry["source"], -1), _with_ci(entry["distractor"], -1),
-                           format_percent(entry["outranks_at_critical"])]))  # fmt: skip
+        lines.append(
+            table_row(
+                [
+                    scenario_type,
+                    str(entry["scenarios"]),
+                    _with_ci(entry["source"], 0),
+                    _with_ci(entry["source"], -1),
+                    _with_ci(entry["distractor"], -1),
+                    format_percent(entry["outranks_at_critical"]),
+                ]
+            )
+        )
     return "\n".join(lines)
 
 
@@ -201,8 +261,15 @@ def distance_table(distance: Mapping) -> str:
         lines.append(table_row([method, "FPR", *(format_percent(v) for v in bins["fpr"])]))
     if distance:
         bins = next(iter(distance.values()))
-        lines.append(table_row(["pairs", "positive / negative", *(f"{p} / {n}" for p, n in
-                                                             zip(bins["positives"], bins["negatives"], strict=True))]))  # fmt: skip
+        lines.append(
+            table_row(
+                [
+                    "pairs",
+                    "positive / negative",
+                    *(f"{p} / {n}" for p, n in zip(bins["positives"], bins["negatives"], strict=True)),
+                ]
+            )
+        )
     return "\n".join(lines)
 
 
@@ -228,8 +295,15 @@ def threshold_table(sweep: Mapping, tolerance: float = 0.01) -> str:
         | val | 0.50 | 80.0 | 10.0 | 0.50 | 80.0 | 0.50–0.70 |
     """
     eta = sweep["chosen"]
-    header = ["Split", "η (chosen on val)", "All F1 at η", "FA at η", "Best η on split", "Best All F1",
-              f"η within {100 * tolerance:g} F1 point of best"]  # fmt: skip
+    header = [
+        "Split",
+        "η (chosen on val)",
+        "All F1 at η",
+        "FA at η",
+        "Best η on split",
+        "Best All F1",
+        f"η within {100 * tolerance:g} F1 point of best",
+    ]
     lines = [table_row(header), table_rule(len(header))]
     for split, curves in sweep.items():
         if split == "chosen":
@@ -237,9 +311,19 @@ def threshold_table(sweep: Mapping, tolerance: float = 0.01) -> str:
         x = curves["thresholds"]
         at = min(range(len(x)), key=lambda i: abs(x[i] - eta))
         low, high = _plateau(x, curves["all_f1"], tolerance)
-        lines.append(table_row([split, f"{eta:.2f}", format_percent(curves["all_f1"][at]), format_percent(curves["FA"][at]),
-                           f"{curves['best']['threshold']:.2f}", format_percent(curves["best"]["all_f1"]),
-                           f"{low:.2f}–{high:.2f}"]))  # fmt: skip
+        lines.append(
+            table_row(
+                [
+                    split,
+                    f"{eta:.2f}",
+                    format_percent(curves["all_f1"][at]),
+                    format_percent(curves["FA"][at]),
+                    f"{curves['best']['threshold']:.2f}",
+                    format_percent(curves["best"]["all_f1"]),
+                    f"{low:.2f}–{high:.2f}",
+                ]
+            )
+        )
     return "\n".join(lines)
 
 
@@ -248,11 +332,13 @@ def analysis_summary(analysis: Mapping) -> str:
     brier = analysis["brier"]
     at = brier["at"]
     parts = [
-        f"Horizon-wise Brier score on risk-source objects ({analysis['split']}, {brier['all']['windows']} windows):",
+        f"Horizon-wise Brier score on risk-source objects ({analysis['split']}, {brier['all']['windows']} "
+        "windows):",
         brier_table(brier, "all"),
         f"\nNear the event ({brier['near_event']['windows']} windows: some step t + k in [a − H, b]):",
         brier_table(brier, "near_event"),
-        f"\nAt {at['seconds']:g} s: rollout {format_fixed(at['rollout'])}, persistence {format_fixed(at['persistence'])}"
+        f"\nAt {at['seconds']:g} s: rollout {format_fixed(at['rollout'])}, persistence "
+        f"{format_fixed(at['persistence'])}"
         f" (reduction {format_percent(at['reduction'])} %). By where the event lies:",
         brier_phase_table(brier),
         "\nCalibration of the rollout's curve (all logged steps):",
@@ -286,29 +372,55 @@ def targets_table(metrics: Mapping, analysis: Mapping | None = None, *, method: 
     if rules:
         best = max(rules, key=rules.get)
         margin = 100 * (ours["all"]["f1"] - rules[best])
-        lines.append(table_row(["All F1 ≥ best rule baseline + 10",
-                           f"{format_percent(ours['all']['f1'])} vs {best} {format_percent(rules[best])} ({margin:+.1f})",
-                           "met" if margin >= 10 else "not met"]))  # fmt: skip
+        lines.append(
+            table_row(
+                [
+                    "All F1 ≥ best rule baseline + 10",
+                    f"{format_percent(ours['all']['f1'])} vs {best} {format_percent(rules[best])} "
+                    f"({margin:+.1f})",
+                    "met" if margin >= 10 else "not met",
+                ]
+            )
+        )
     fa = ours.get("non-interactive", {}).get("FA")
     if fa is not None:
-        lines.append(table_row(["Non-interactive FA ≤ 2 %", format_percent(fa), "met" if fa <= 0.02 else "not met"]))
+        lines.append(
+            table_row(["Non-interactive FA ≤ 2 %", format_percent(fa), "met" if fa <= 0.02 else "not met"])
+        )
     if analysis is not None:
         at = analysis["brier"]["at"]
-        where = f"{at['seconds']:g} s" + ("" if at["seconds"] >= at["requested_seconds"] else
-                                          f" (the model's horizon; {at['requested_seconds']:g} s asked)")  # fmt: skip
+        where = f"{at['seconds']:g} s" + (
+            ""
+            if at["seconds"] >= at["requested_seconds"]
+            else f" (the model's horizon; {at['requested_seconds']:g} s asked)"
+        )
         status = {True: "met", False: "not met", None: "not measured"}[at["beats_persistence"]]
         if status == "met" and at["seconds"] < at["requested_seconds"]:
             status = f"met at {at['seconds']:g} s only"
-        lines.append(table_row([f"Rollout Brier < persistence at {at['requested_seconds']:g} s",
-                           f"{format_fixed(at['rollout'])} vs {format_fixed(at['persistence'])} at {where}", status]))  # fmt: skip
+        lines.append(
+            table_row(
+                [
+                    f"Rollout Brier < persistence at {at['requested_seconds']:g} s",
+                    f"{format_fixed(at['rollout'])} vs {format_fixed(at['persistence'])} at {where}",
+                    status,
+                ]
+            )
+        )
         if "brier_recalibrated" in analysis:
             at = analysis["brier_recalibrated"]["at"]
             status = {True: "met", False: "not met", None: "not measured"}[at["beats_persistence"]]
             if status == "met" and at["seconds"] < at["requested_seconds"]:
                 status = f"met at {at['seconds']:g} s only"
-            lines.append(table_row([f"(same, curve recalibrated on {analysis['calibration']['fitted_on']})",
-                               f"{format_fixed(at['rollout'])} vs {format_fixed(at['persistence'])} at {at['seconds']:g} s",
-                               status]))  # fmt: skip
+            lines.append(
+                table_row(
+                    [
+                        f"(same, curve recalibrated on {analysis['calibration']['fitted_on']})",
+                        f"{format_fixed(at['rollout'])} vs {format_fixed(at['persistence'])} at "
+                        f"{at['seconds']:g} s",
+                        status,
+                    ]
+                )
+            )
     return "\n".join(lines)
 
 
@@ -324,12 +436,35 @@ def calibration_table(calibration: Mapping) -> str:
     """
     temperature = calibration.get("temperature")
     scaled = "no T fitted" if temperature is None else f"T = {temperature:.2f}"
-    lines = [table_row(["Types", "Candidates", "Positives", "ECE (T = 1)", f"ECE ({scaled})", "Brier (T = 1)",
-                   f"Brier ({scaled})"]), table_rule(7)]  # fmt: skip
+    lines = [
+        table_row(
+            [
+                "Types",
+                "Candidates",
+                "Positives",
+                "ECE (T = 1)",
+                f"ECE ({scaled})",
+                "Brier (T = 1)",
+                f"Brier ({scaled})",
+            ]
+        ),
+        table_rule(7),
+    ]
     for name, group in calibration["groups"].items():
         before, after = group["before"], group.get("after", {})
-        lines.append(table_row([name, str(group["candidates"]), str(group["positives"]), format_fixed(before.get("ece")),
-                           format_fixed(after.get("ece")), format_fixed(before.get("brier")), format_fixed(after.get("brier"))]))  # fmt: skip
+        lines.append(
+            table_row(
+                [
+                    name,
+                    str(group["candidates"]),
+                    str(group["positives"]),
+                    format_fixed(before.get("ece")),
+                    format_fixed(after.get("ece")),
+                    format_fixed(before.get("brier")),
+                    format_fixed(after.get("brier")),
+                ]
+            )
+        )
     return "\n".join(lines)
 
 
@@ -344,10 +479,32 @@ def uncertainty_table(uncertainty: Mapping) -> str:
         >>> print(uncertainty_table({"num_samples": 8, "groups": {"all": group}}).splitlines()[2])
         | all | 8 | 2 | 0.700 | 0.900 | 0.050 | 0.020 |
     """
-    lines = [table_row(["Types", "Candidates", "Wrong", "AUROC (spread)", "AUROC (margin)", "Spread, wrong",
-                   "Spread, right"]), table_rule(7)]  # fmt: skip
+    lines = [
+        table_row(
+            [
+                "Types",
+                "Candidates",
+                "Wrong",
+                "AUROC (spread)",
+                "AUROC (margin)",
+                "Spread, wrong",
+                "Spread, right",
+            ]
+        ),
+        table_rule(7),
+    ]
     for name, group in uncertainty["groups"].items():
-        lines.append(table_row([name, str(group["candidates"]), str(group["wrong"]), format_fixed(group.get("auroc_spread")),
-                           format_fixed(group.get("auroc_margin")), format_fixed(group.get("spread_wrong")),
-                           format_fixed(group.get("spread_right"))]))  # fmt: skip
+        lines.append(
+            table_row(
+                [
+                    name,
+                    str(group["candidates"]),
+                    str(group["wrong"]),
+                    format_fixed(group.get("auroc_spread")),
+                    format_fixed(group.get("auroc_margin")),
+                    format_fixed(group.get("spread_wrong")),
+                    format_fixed(group.get("spread_right")),
+                ]
+            )
+        )
     return "\n".join(lines)

@@ -1,9 +1,11 @@
 """The RiskWorld training recipe, read top to bottom: config, data, model, loss, optimiser, loop, checkpoint.
 
-    python -m torchrl_riskworld.experiments train --data runs/demo/data --out runs/tiny --preset tiny  # ~1 min
+    # ~1 min
+    python -m torchrl_riskworld.experiments train --data runs/demo/data --out runs/tiny --preset tiny
     torchrun --nproc_per_node=2 -m torchrl_riskworld.experiments.train --data runs/demo/data --out runs/ddp
 
-From Python: ``train_riskworld(TrainArgs(data=..., out=..., preset="tiny"))``. Every field of :class:`TrainArgs`
+From Python: ``train_riskworld(TrainArgs(data=..., out=..., preset="tiny"))``. Every field of
+:class:`TrainArgs`
 is a flag; the recipe, its checkpoints, resuming and distributed training: ``docs/training.md``.
 """
 
@@ -27,19 +29,34 @@ from torchrl_riskworld.distributed import DistributedEnv, distributed_env, proce
 from torchrl_riskworld.evaluation.predict import NonFiniteScoreError, choose_threshold, predict_clips
 from torchrl_riskworld.modules.checks import NonFiniteInputError
 
-__all__ = ["CHECKPOINT_FILES", "LOGGERS", "NonFiniteTrainingError", "TrainArgs", "check_args", "check_out",
-           "distributed_env", "main", "make_config", "parse_args", "resolve_device", "train_riskworld", "validate"]  # fmt: skip
+__all__ = [
+    "CHECKPOINT_FILES",
+    "LOGGERS",
+    "NonFiniteTrainingError",
+    "TrainArgs",
+    "check_args",
+    "check_out",
+    "distributed_env",
+    "main",
+    "make_config",
+    "parse_args",
+    "resolve_device",
+    "train_riskworld",
+    "validate",
+]
 
 # Per-step scalars logged next to the total loss (those the loss writes).
 _LOGGED = ("loss_obj", "loss_curve", "loss_xy", "loss_dist", "loss_min", "loss_kl", "aux_scale")
-# The checkpoints a run writes into OUT; an OUT holding one is another run's (refused without --resume/--overwrite).
+# The checkpoints a run writes into OUT; an OUT holding one is another run's (refused without
+# --resume/--overwrite).
 CHECKPOINT_FILES = ("last.pt", "best.pt")
 # Values of --logger: torchrl.record.loggers.get_logger's types, '' for none.
 LOGGERS = ("csv", "tensorboard", "wandb", "mlflow", "trackio", "")
 
 
 class NonFiniteTrainingError(RuntimeError):
-    """Training met NaN/inf (input, loss, gradient or validation score) and stopped; the message says where."""
+    """Training met NaN/inf (input, loss, gradient or validation score) and stopped; the message says
+    where."""
 
 
 #: What stops a run (not its input): one line and exit status 1 on the command line.
@@ -59,47 +76,85 @@ class TrainArgs:
 
     data: str = _arg("runs/demo/data", "dataset directory (clips/, split.json, metadata)")
     out: str = _arg("runs/train", "output directory: last.pt, best.pt, logs/")
-    preset: str = _arg("paper", "config preset: 'paper' (the paper's sizes) or 'tiny' (seconds on a CPU)",
-                       choices=("paper", "tiny"))  # fmt: skip
-    ablation: str = _arg("full", "the paper's Table 3 variant to train (a key of torchrl_riskworld.ABLATIONS)",
-                         choices=tuple(ABLATIONS))  # fmt: skip
-    features: str = _arg("none", "feature-cache tag to read, or 'none' (no world features: use_world_features=False)")
-    action_dim: int = _arg(0, "A: width of the ego action ('ego', 'future_action') an action-conditioned "
-                              "rollout reads (RiskWorldConfig.action_dim; 0: the paper's model; the windows "
-                              "carry keys.EGO_ACTION_FIELDS)", choices=(0, len(keys.EGO_ACTION_FIELDS)))  # fmt: skip
+    preset: str = _arg(
+        "paper",
+        "config preset: 'paper' (the paper's sizes) or 'tiny' (seconds on a CPU)",
+        choices=("paper", "tiny"),
+    )
+    ablation: str = _arg(
+        "full",
+        "the paper's Table 3 variant to train (a key of torchrl_riskworld.ABLATIONS)",
+        choices=tuple(ABLATIONS),
+    )
+    features: str = _arg(
+        "none", "feature-cache tag to read, or 'none' (no world features: use_world_features=False)"
+    )
+    action_dim: int = _arg(
+        0,
+        "A: width of the ego action ('ego', 'future_action') an action-conditioned "
+        "rollout reads (RiskWorldConfig.action_dim; 0: the paper's model; the windows "
+        "carry keys.EGO_ACTION_FIELDS)",
+        choices=(0, len(keys.EGO_ACTION_FIELDS)),
+    )
     epochs: int | None = _arg(None, "epochs (default: the preset's, 10 for paper)")
-    horizon: int | None = _arg(None, "rollout steps H (default: the preset's, 60 = 3 s for paper, 8 for tiny)")
-    batch_size: int | None = _arg(None, "windows per step and per process (default: the preset's, 64 for paper)")
+    horizon: int | None = _arg(
+        None, "rollout steps H (default: the preset's, 60 = 3 s for paper, 8 for tiny)"
+    )
+    batch_size: int | None = _arg(
+        None, "windows per step and per process (default: the preset's, 64 for paper)"
+    )
     lr: float | None = _arg(None, "AdamW learning rate (default: the preset's, 1e-4)")
     weight_decay: float | None = _arg(None, "AdamW weight decay (default: the preset's)")
-    steps_per_epoch: int | None = _arg(None, "optimiser steps per epoch of one process (default: train frames / "
-                                             "batch size); P torchrun processes take ceil(S / P) each")  # fmt: skip
+    steps_per_epoch: int | None = _arg(
+        None,
+        "optimiser steps per epoch of one process (default: train frames / "
+        "batch size); P torchrun processes take ceil(S / P) each",
+    )
     eval_batch_size: int = _arg(256, "windows per forward during validation")
-    prefetch: int = _arg(0, "batches of windows built ahead in a background thread while the model computes "
-                            "(data.prefetch_calls; 0: built in series, between steps)")  # fmt: skip
-    grad_clip: float = _arg(10.0, "max gradient norm (finite, > 0; a large value such as 1e9 leaves the "
-                                  "gradients as they are)")  # fmt: skip
+    prefetch: int = _arg(
+        0,
+        "batches of windows built ahead in a background thread while the model computes "
+        "(data.prefetch_calls; 0: built in series, between steps)",
+    )
+    grad_clip: float = _arg(
+        10.0, "max gradient norm (finite, > 0; a large value such as 1e9 leaves the gradients as they are)"
+    )
     seed: int = _arg(0, "seed of torch, Python and the window sampler (rank r of a torchrun job: seed + r)")
     resume: bool = _arg(False, "continue from OUT/last.pt (same epoch, step, optimiser and RNG state)")
-    overwrite: bool = _arg(False, "start afresh in an OUT that holds a run's checkpoints, deleting its last.pt and "
-                                  "best.pt (without it, or --resume, such an OUT is refused)")  # fmt: skip
+    overwrite: bool = _arg(
+        False,
+        "start afresh in an OUT that holds a run's checkpoints, deleting its last.pt and "
+        "best.pt (without it, or --resume, such an OUT is refused)",
+    )
     device: str = _arg("cpu", "torch device: cpu, cuda or cuda:I (under torchrun, cuda is cuda:LOCAL_RANK)")
-    amp: str = _arg("none", "mixed precision of the training forward and loss: none or bf16 (bfloat16 autocast)",
-                    choices=("none", "bf16"))  # fmt: skip
-    compile: bool = _arg(False, "torch.compile the model (fullgraph, on its dense path: every candidate slot "
-                                "computed; docs/training.md, 'Compile'); the first steps wait for the compiler")  # fmt: skip
+    amp: str = _arg(
+        "none",
+        "mixed precision of the training forward and loss: none or bf16 (bfloat16 autocast)",
+        choices=("none", "bf16"),
+    )
+    compile: bool = _arg(
+        False,
+        "torch.compile the model (fullgraph, on its dense path: every candidate slot "
+        "computed; docs/training.md, 'Compile'); the first steps wait for the compiler",
+    )
     dist_timeout: int = _arg(60, "torchrun jobs: minutes a collective waits, e.g. for rank 0's validation")
-    dump_rank_params: bool = _arg(False, "write OUT/rank{r}.pt: every process's weights at the start and the end "
-                                         "(to check that the ranks of a torchrun job agree)")  # fmt: skip
-    logger: str = _arg("csv", "TorchRL logger type: csv, tensorboard, wandb, mlflow, trackio or '' (none)",
-                       choices=LOGGERS)  # fmt: skip
+    dump_rank_params: bool = _arg(
+        False,
+        "write OUT/rank{r}.pt: every process's weights at the start and the end "
+        "(to check that the ranks of a torchrun job agree)",
+    )
+    logger: str = _arg(
+        "csv", "TorchRL logger type: csv, tensorboard, wandb, mlflow, trackio or '' (none)", choices=LOGGERS
+    )
     exp_name: str = _arg("riskworld", "experiment name of the logger")
     progress: bool = _arg(True, "show tqdm progress bars")
 
 
 def parse_args(argv: list[str] | None = None) -> TrainArgs:
     """A :class:`TrainArgs` from command-line flags built from its fields."""
-    parser = dataclass_parser(TrainArgs, prog="python -m torchrl_riskworld.experiments train", description=__doc__)
+    parser = dataclass_parser(
+        TrainArgs, prog="python -m torchrl_riskworld.experiments train", description=__doc__
+    )
     return TrainArgs(**vars(parser.parse_args(argv)))
 
 
@@ -145,8 +200,10 @@ def check_out(out: Path, *, resume: bool, overwrite: bool) -> list[Path]:
         raise NotADirectoryError(f"--out {out} is a file, not a directory")
     found = [out / name for name in CHECKPOINT_FILES if (out / name).exists()]
     if found and not (resume or overwrite):
-        raise FileExistsError(f"--out {out} holds an earlier run ({', '.join(p.name for p in found)}): pass --resume "
-                              "to continue it, --overwrite to replace it, or another --out")  # fmt: skip
+        raise FileExistsError(
+            f"--out {out} holds an earlier run ({', '.join(p.name for p in found)}): pass --resume "
+            "to continue it, --overwrite to replace it, or another --out"
+        )
     return found
 
 
@@ -154,8 +211,11 @@ def make_config(args: TrainArgs) -> RiskWorldConfig:
     """The model and training config the options ask for: a preset, an ablation, the overrides given."""
     cfg = RiskWorldConfig.tiny() if args.preset == "tiny" else RiskWorldConfig.paper()
     cfg = cfg.ablate(args.ablation)
-    overrides = {name: getattr(args, name) for name in ("epochs", "horizon", "batch_size", "lr", "weight_decay")
-                 if getattr(args, name) is not None}  # fmt: skip
+    overrides = {
+        name: getattr(args, name)
+        for name in ("epochs", "horizon", "batch_size", "lr", "weight_decay")
+        if getattr(args, name) is not None
+    }
     if args.action_dim:
         overrides["action_dim"] = args.action_dim
     if args.features == "none":
@@ -167,10 +227,12 @@ def make_config(args: TrainArgs) -> RiskWorldConfig:
 
 
 def make_datasets(args: TrainArgs, cfg: RiskWorldConfig, rank: int, progress: bool):
-    """The ``train`` windows of this rank (seed + rank) and, on rank 0 only, the ``val`` windows (else None)."""
+    """The ``train`` windows of this rank (seed + rank) and, on rank 0 only, the ``val`` windows (else
+    None)."""
     features = None if args.features == "none" else args.features
-    train_set = ClipDataset.from_config(args.data, cfg, split="train", seed=args.seed + rank, features=features,
-                                        progress=progress)  # fmt: skip
+    train_set = ClipDataset.from_config(
+        args.data, cfg, split="train", seed=args.seed + rank, features=features, progress=progress
+    )
     val_set = None
     if rank == 0:
         val_set = ClipDataset.from_config(args.data, cfg, split="val", features=features, progress=progress)
@@ -188,7 +250,11 @@ class _OnDevice(torch.nn.Module):
 
     def forward(self, tensordict):
         # only what predict_clips reads comes back (not the [B, N, H, D_h] beliefs)
-        return self.module(tensordict.to(self.device)).select(keys.RISK_LOGIT, keys.OBJECT_MASK, keys.OBJECT_ID).to("cpu")
+        return (
+            self.module(tensordict.to(self.device))
+            .select(keys.RISK_LOGIT, keys.OBJECT_MASK, keys.OBJECT_ID)
+            .to("cpu")
+        )
 
 
 class _LossTerms(torch.nn.Module):
@@ -219,12 +285,19 @@ def _train_step(loss_module: RiskWorldLoss, world: DistributedEnv | None, device
 # ------------------------------------------------------------------------------------ step, validation
 
 
-def _step_scalars(loss: torch.Tensor, losses, world: DistributedEnv | None, grad_norm: torch.Tensor) -> dict[str, float]:
+def _step_scalars(
+    loss: torch.Tensor, losses, world: DistributedEnv | None, grad_norm: torch.Tensor
+) -> dict[str, float]:
     # One tensor, so that a torchrun job pays one all-reduce (and a GPU one sync) per step. The mean
     # over ranks is NaN when any rank's is, so every rank sees the same non-finite values and stops.
     names = [name for name in _LOGGED if name in losses]
-    values = torch.stack([loss.detach().float(), *(losses[name].detach().float() for name in names),
-                          grad_norm.detach().float().to(loss.device)])  # fmt: skip
+    values = torch.stack(
+        [
+            loss.detach().float(),
+            *(losses[name].detach().float() for name in names),
+            grad_norm.detach().float().to(loss.device),
+        ]
+    )
     if world is not None:
         torch.distributed.all_reduce(values)
         values /= world.world_size
@@ -236,8 +309,18 @@ def _batch_clips(batch, dataset: ClipDataset) -> list[str]:
     return sorted({dataset.clip_names[int(i)] for i in batch.get(keys.WINDOW_CLIP).tolist()})
 
 
-def _take_step(train_step, model, optimizer, batch, *, step: int, dataset: ClipDataset, autocast,
-               grad_clip: float, world: DistributedEnv | None) -> dict[str, float]:  # fmt: skip
+def _take_step(
+    train_step,
+    model,
+    optimizer,
+    batch,
+    *,
+    step: int,
+    dataset: ClipDataset,
+    autocast,
+    grad_clip: float,
+    world: DistributedEnv | None,
+) -> dict[str, float]:
     """Forward, backward, gradient clipping and, when the loss and gradients are finite, the optimiser step.
 
     Returns the step's scalars (mean over ranks). Raises :class:`NonFiniteTrainingError` naming
@@ -248,8 +331,10 @@ def _take_step(train_step, model, optimizer, batch, *, step: int, dataset: ClipD
             losses = train_step(batch)
             loss = sum(v for k, v in losses.items() if k.startswith("loss_"))
     except NonFiniteInputError as error:
-        raise NonFiniteTrainingError(f"step {step}: non-finite input ({error}) in a batch of clips "
-                                     f"{_batch_clips(batch, dataset)}; training stopped") from error  # fmt: skip
+        raise NonFiniteTrainingError(
+            f"step {step}: non-finite input ({error}) in a batch of clips "
+            f"{_batch_clips(batch, dataset)}; training stopped"
+        ) from error
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     # max_norm=inf: no clipping, but the total norm (for the finiteness check) all the same
@@ -259,15 +344,22 @@ def _take_step(train_step, model, optimizer, batch, *, step: int, dataset: ClipD
         if not math.isfinite(scalars[what]):
             raise NonFiniteTrainingError(
                 f"step {step}: non-finite {what.replace('_', ' ')} ({scalars[what]}) on a batch of clips "
-                f"{_batch_clips(batch, dataset)}; training stopped before the optimiser step, no checkpoint written"
+                f"{_batch_clips(batch, dataset)}; training stopped before the optimiser step, no checkpoint "
+                "written"
             )
     optimizer.step()
     return scalars
 
 
 @torch.no_grad()
-def validate(model, loss_module, dataset: ClipDataset, data_dir: Path, batch_size: int,
-             device: torch.device | str = "cpu") -> dict[str, float]:  # fmt: skip
+def validate(
+    model,
+    loss_module,
+    dataset: ClipDataset,
+    data_dir: Path,
+    batch_size: int,
+    device: torch.device | str = "cpu",
+) -> dict[str, float]:
     """Val loss (mean over windows) and the pooled micro-F1 at the η chosen on the same split.
 
     Runs in float32 (no autocast): η is chosen for the scores the evaluation CLI computes.
@@ -287,8 +379,12 @@ def validate(model, loss_module, dataset: ClipDataset, data_dir: Path, batch_siz
     # An action-conditioned model is scored given the logged actions (as its loss is): that picks its
     # checkpoint and η for that conditional use, not as a causal detector.
     try:
-        scores = predict_clips(model if on_cpu else _OnDevice(model, device), dataset, batch_size,
-                               logged_actions=keys.EGO_FUTURE_ACTION in set(model.in_keys))  # fmt: skip
+        scores = predict_clips(
+            model if on_cpu else _OnDevice(model, device),
+            dataset,
+            batch_size,
+            logged_actions=keys.EGO_FUTURE_ACTION in set(model.in_keys),
+        )
     except NonFiniteScoreError as error:
         raise NonFiniteTrainingError(f"validation: {error}; training stopped") from error
     eta, f1 = choose_threshold(scores, data_dir)
@@ -309,8 +405,11 @@ class _Progress:
 
 
 def _rng_state(train_set: ClipDataset, device: torch.device) -> dict:
-    state = {"torch_rng": torch.get_rng_state(), "python_rng": list(_flat_py_state(random.getstate())),
-             "sampler_rng": train_set.sampler.generator.get_state()}  # fmt: skip
+    state = {
+        "torch_rng": torch.get_rng_state(),
+        "python_rng": list(_flat_py_state(random.getstate())),
+        "sampler_rng": train_set.sampler.generator.get_state(),
+    }
     if device.type == "cuda":
         state["cuda_rng"] = torch.cuda.get_rng_state(device)
     return state
@@ -335,8 +434,17 @@ def _py_state(flat):
     return version, tuple(internal), None if gauss == "none" else gauss
 
 
-def _resume(path: Path, model, optimizer, train_set: ClipDataset, *, cfg: RiskWorldConfig, data_hash: str,
-            world: DistributedEnv | None, device: torch.device) -> _Progress:  # fmt: skip
+def _resume(
+    path: Path,
+    model,
+    optimizer,
+    train_set: ClipDataset,
+    *,
+    cfg: RiskWorldConfig,
+    data_hash: str,
+    world: DistributedEnv | None,
+    device: torch.device,
+) -> _Progress:
     """Load ``path`` (``OUT/last.pt``) into the model, the optimiser and the RNGs; refuse another run's."""
     state = load_checkpoint(path)
     if state["data_hash"] != data_hash:
@@ -346,27 +454,59 @@ def _resume(path: Path, model, optimizer, train_set: ClipDataset, *, cfg: RiskWo
     extra = state["extra"]
     world_size = 1 if world is None else world.world_size
     if extra.get("world_size", 1) != world_size:
-        raise ValueError(f"{path} was written by {extra.get('world_size', 1)} process(es), this run has "
-                         f"{world_size}: resume with the same number (steps per epoch depend on it)")  # fmt: skip
+        raise ValueError(
+            f"{path} was written by {extra.get('world_size', 1)} process(es), this run has "
+            f"{world_size}: resume with the same number (steps per epoch depend on it)"
+        )
     model.load_state_dict(state["model"])
     optimizer.load_state_dict(state["optimizer"])
     _set_rng_state(extra if world is None else extra["rank_rng"][world.rank], train_set, device)
-    return _Progress(epoch=state["epoch"], step=state["step"], best_f1=state["best_metric"],
-                     best_threshold=extra.get("best_threshold", state["threshold"]))  # fmt: skip
+    return _Progress(
+        epoch=state["epoch"],
+        step=state["step"],
+        best_f1=state["best_metric"],
+        best_threshold=extra.get("best_threshold", state["threshold"]),
+    )
 
 
-def _save(out: Path, progress: _Progress, metrics: dict, *, model, optimizer, cfg, args: TrainArgs, data_hash: str,
-          rng: dict, ranks_rng: list | None, world_size: int) -> bool:  # fmt: skip
+def _save(
+    out: Path,
+    progress: _Progress,
+    metrics: dict,
+    *,
+    model,
+    optimizer,
+    cfg,
+    args: TrainArgs,
+    data_hash: str,
+    rng: dict,
+    ranks_rng: list | None,
+    world_size: int,
+) -> bool:
     """Write ``OUT/last.pt`` and, when the val F1 improved, ``OUT/best.pt``; returns whether it improved."""
     improved = progress.best_f1 is None or metrics["val_f1"] > progress.best_f1
     if improved:
         progress.best_f1, progress.best_threshold = metrics["val_f1"], metrics["val_threshold"]
-    extra = {**rng, "best_threshold": progress.best_threshold, "val": metrics, "args": dataclasses.asdict(args),
-             "world_size": world_size}  # fmt: skip
+    extra = {
+        **rng,
+        "best_threshold": progress.best_threshold,
+        "val": metrics,
+        "args": dataclasses.asdict(args),
+        "world_size": world_size,
+    }
     if ranks_rng is not None:
         extra["rank_rng"] = ranks_rng
-    common = dict(model=model, optimizer=optimizer, config=cfg, epoch=progress.epoch, step=progress.step,
-                  best_metric=progress.best_f1, data_hash=data_hash, extra=extra, threshold=metrics["val_threshold"])  # fmt: skip
+    common = dict(
+        model=model,
+        optimizer=optimizer,
+        config=cfg,
+        epoch=progress.epoch,
+        step=progress.step,
+        best_metric=progress.best_f1,
+        data_hash=data_hash,
+        extra=extra,
+        threshold=metrics["val_threshold"],
+    )
     if improved:
         save_checkpoint(out / "best.pt", **common)
     save_checkpoint(out / "last.pt", **common)
@@ -453,13 +593,36 @@ def _start(args: TrainArgs, device: torch.device, world: DistributedEnv | None) 
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     steps = args.steps_per_epoch or max(1, math.ceil(train_set.num_frames / cfg.batch_size))
     steps = math.ceil(steps / world_size)
-    run = _Run(args, cfg, device, world, train_set, val_set, data_hash, model, loss_module, optimizer, steps,
-               warmup_steps=round(cfg.aux_warmup_epochs * steps), progress=_Progress(best_threshold=cfg.threshold))  # fmt: skip
+    run = _Run(
+        args,
+        cfg,
+        device,
+        world,
+        train_set,
+        val_set,
+        data_hash,
+        model,
+        loss_module,
+        optimizer,
+        steps,
+        warmup_steps=round(cfg.aux_warmup_epochs * steps),
+        progress=_Progress(best_threshold=cfg.threshold),
+    )
     if args.resume:
-        run.progress = _resume(run.out / "last.pt", model, optimizer, train_set, cfg=cfg, data_hash=data_hash,
-                               world=world, device=device)  # fmt: skip
+        run.progress = _resume(
+            run.out / "last.pt",
+            model,
+            optimizer,
+            train_set,
+            cfg=cfg,
+            data_hash=data_hash,
+            world=world,
+            device=device,
+        )
         if rank == 0:
-            print(f"resuming from {run.out / 'last.pt'}: epoch {run.progress.epoch}, step {run.progress.step}")
+            print(
+                f"resuming from {run.out / 'last.pt'}: epoch {run.progress.epoch}, step {run.progress.step}"
+            )
     if args.compile:  # in place: the optimiser, DDP and the checkpoints see the same parameters
         model.compile()
     run.train_step = _train_step(loss_module, world, device)
@@ -478,9 +641,16 @@ def _run(args: TrainArgs, device: torch.device, world: DistributedEnv | None) ->
         run.progress.epoch += 1
         _end_epoch(run, train_loss=running / run.steps_per_epoch, seconds=time.perf_counter() - started)
     if args.dump_rank_params:
-        save_atomic(run.out / f"rank{run.rank}.pt", {"rank": run.rank, "world_size": run.world_size,
-                                                      "step": run.progress.step, "initial": initial,
-                                                      "final": _cpu_state(run.model)})  # fmt: skip
+        save_atomic(
+            run.out / f"rank{run.rank}.pt",
+            {
+                "rank": run.rank,
+                "world_size": run.world_size,
+                "step": run.progress.step,
+                "initial": initial,
+                "final": _cpu_state(run.model),
+            },
+        )
     return run.out / "best.pt"
 
 
@@ -488,14 +658,27 @@ def _end_epoch(run: _Run, *, train_loss: float, seconds: float) -> None:
     """Validate on rank 0, write the checkpoints and report; every rank waits for rank 0's checkpoints."""
     metrics = None
     if run.rank == 0:
-        metrics = validate(run.model, run.loss_module, run.val_set, Path(run.args.data), run.args.eval_batch_size,
-                           run.device)  # fmt: skip
-    rng = _rng_state(run.train_set, run.device)  # after validation, as a run that goes on continues from there
+        metrics = validate(
+            run.model, run.loss_module, run.val_set, Path(run.args.data), run.args.eval_batch_size, run.device
+        )
+    rng = _rng_state(
+        run.train_set, run.device
+    )  # after validation, as a run that goes on continues from there
     ranks_rng = _gather(rng, run.world)
     if run.rank == 0:
-        improved = _save(run.out, run.progress, metrics, model=run.model, optimizer=run.optimizer, cfg=run.cfg,
-                         args=run.args, data_hash=run.data_hash, rng=rng, ranks_rng=ranks_rng,
-                         world_size=run.world_size)  # fmt: skip
+        improved = _save(
+            run.out,
+            run.progress,
+            metrics,
+            model=run.model,
+            optimizer=run.optimizer,
+            cfg=run.cfg,
+            args=run.args,
+            data_hash=run.data_hash,
+            rng=rng,
+            ranks_rng=ranks_rng,
+            world_size=run.world_size,
+        )
         _report_epoch(run.progress, run.cfg, metrics, train_loss, seconds, improved, run.logger)
     if run.world is not None:
         torch.distributed.barrier()  # every rank returns / resumes only once rank 0's checkpoints exist
@@ -506,7 +689,10 @@ def _train_epoch(run: _Run) -> float:
     from tqdm import tqdm
 
     args, cfg, device, progress = run.args, run.cfg, run.device, run.progress
-    autocast = torch.autocast(device.type, dtype=torch.bfloat16) if args.amp == "bf16" else contextlib.nullcontext()
+    autocast = (
+        torch.autocast(device.type, dtype=torch.bfloat16) if args.amp == "bf16" else contextlib.nullcontext()
+    )
+
     # Exactly one epoch's batches, drawn in order: the sampler's state at the epoch's end (the
     # checkpoint's) is the same with or without prefetching.
     def draw():
@@ -522,8 +708,17 @@ def _train_epoch(run: _Run) -> float:
             run.loss_module.set_aux_scale(RiskWorldLoss.warmup_scale(progress.step, run.warmup_steps))
             if device.type != "cpu":
                 batch = batch.to(device, non_blocking=True)
-            scalars = _take_step(run.train_step, run.model, run.optimizer, batch, step=progress.step + 1,
-                                 dataset=run.train_set, autocast=autocast, grad_clip=args.grad_clip, world=run.world)  # fmt: skip
+            scalars = _take_step(
+                run.train_step,
+                run.model,
+                run.optimizer,
+                batch,
+                step=progress.step + 1,
+                dataset=run.train_set,
+                autocast=autocast,
+                grad_clip=args.grad_clip,
+                world=run.world,
+            )
             progress.step += 1
             running += scalars["loss"]
             bar.set_postfix(loss=f"{scalars['loss']:.4f}")
@@ -569,15 +764,18 @@ def _gather(rng: dict, world: DistributedEnv | None) -> list | None:
     return ranks_rng
 
 
-def _report_epoch(progress: _Progress, cfg, metrics: dict, train_loss: float, seconds: float, improved: bool,
-                  logger) -> None:  # fmt: skip
+def _report_epoch(
+    progress: _Progress, cfg, metrics: dict, train_loss: float, seconds: float, improved: bool, logger
+) -> None:
     if logger is not None:
         for name, value in metrics.items():
             logger.log_scalar(f"val/{name[4:]}", value, step=progress.step)
         logger.log_scalar("epoch_seconds", seconds, step=progress.step)
-    print(f"epoch {progress.epoch}/{cfg.epochs}: train loss {train_loss:.4f}, val loss "
-          f"{metrics['val_loss']:.4f}, val F1 {metrics['val_f1']:.3f} at η={metrics['val_threshold']:.2f}"
-          f"{' (best)' if improved else ''}, {seconds:.1f} s")  # fmt: skip
+    print(
+        f"epoch {progress.epoch}/{cfg.epochs}: train loss {train_loss:.4f}, val loss "
+        f"{metrics['val_loss']:.4f}, val F1 {metrics['val_f1']:.3f} at η={metrics['val_threshold']:.2f}"
+        f"{' (best)' if improved else ''}, {seconds:.1f} s"
+    )
 
 
 def main(argv: list[str] | None = None) -> Path:

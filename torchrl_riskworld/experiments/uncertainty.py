@@ -39,7 +39,9 @@ def auroc(score: Tensor, positive: Tensor) -> float | None:
         0.5
     """
     if score.dim() != 1 or positive.shape != score.shape:
-        raise ValueError(f"score and positive must be [P] alike, got {tuple(score.shape)}, {tuple(positive.shape)}")
+        raise ValueError(
+            f"score and positive must be [P] alike, got {tuple(score.shape)}, {tuple(positive.shape)}"
+        )
     positive = positive.bool()
     n_pos, n_neg = int(positive.sum()), int((~positive).sum())
     if n_pos == 0 or n_neg == 0:
@@ -54,9 +56,13 @@ def auroc(score: Tensor, positive: Tensor) -> float | None:
 
 
 def sampled_candidate_scores(
-    model: torch.nn.Module, dataset: ClipDataset, *, num_samples: int, batch_size: int = 256,
+    model: torch.nn.Module,
+    dataset: ClipDataset,
+    *,
+    num_samples: int,
+    batch_size: int = 256,
     samples_per_pass: int | None = None,
-) -> dict[str, Tensor]:  # fmt: skip
+) -> dict[str, Tensor]:
     """:func:`~torchrl_riskworld.evaluation.predict.candidate_scores` plus the sampled statistics.
 
     Returns:
@@ -106,6 +112,9 @@ def uncertainty_analysis(scores: Mapping[str, Tensor], eta: float, *, num_sample
         if bool((type_index == index).any()):
             groups[scenario_type] = type_index == index
     return {
-        "num_samples": num_samples, "threshold": eta,
-        "groups": {name: error_detection(prob[rows], spread[rows], label[rows], eta) for name, rows in groups.items()},
-    }  # fmt: skip
+        "num_samples": num_samples,
+        "threshold": eta,
+        "groups": {
+            name: error_detection(prob[rows], spread[rows], label[rows], eta) for name, rows in groups.items()
+        },
+    }

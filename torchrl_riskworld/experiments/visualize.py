@@ -2,7 +2,8 @@
 
     python -m torchrl_riskworld.experiments.visualize --checkpoint CKPT --data DIR --clip NAME --out clip.gif
     python -m torchrl_riskworld.experiments.visualize --checkpoint CKPT --data DIR --panel --out panel.png
-    python -m torchrl_riskworld.experiments.visualize --checkpoint CKPT --data DIR --clip NAME --future --out future.png
+    python -m torchrl_riskworld.experiments.visualize --checkpoint CKPT --data DIR --clip NAME --future --out
+    future.png
 
 Scores are the model's causal per-frame outputs on rendered clips (``frames.npz``); views, panel,
 decoded future and how positions are placed: ``docs/analysis_views.md``.
@@ -57,7 +58,8 @@ class ClipScores:
         directory: the clip directory; annotation: its :class:`ClipAnnotation`.
         frame: [T] clip frame numbers.
         mask: [T, N] bool, valid candidates; ids: [T, N] actor ids (-1 for padding).
-        box: [T, N, 4] candidate boxes [px] x1 y1 x2 y2; state_xy: [T, N, 2] current ego-relative position [m].
+        box: [T, N, 4] candidate boxes [px] x1 y1 x2 y2; state_xy: [T, N, 2] current ego-relative position
+        [m].
         score: [T, N] σ(r_t^i); pred_xy: [T, N, H, 2] decoded ego-relative trajectory [m].
         threshold: η of the checkpoint.
     """
@@ -81,8 +83,10 @@ class ClipScores:
         """0-based index of clip frame number ``frame``."""
         index = int(frame) - int(self.frame[0])
         if not 0 <= index < len(self.frame):
-            raise ValueError(f"frame {frame} is outside clip {self.annotation.name} "
-                             f"[{int(self.frame[0])}, {int(self.frame[-1])}]")  # fmt: skip
+            raise ValueError(
+                f"frame {frame} is outside clip {self.annotation.name} "
+                f"[{int(self.frame[0])}, {int(self.frame[-1])}]"
+            )
         return index
 
 
@@ -103,8 +107,16 @@ def _add_features(windows, clip, directory: Path, tag: str) -> None:
 
 
 @torch.no_grad()
-def score_clip(model: torch.nn.Module, directory: str | os.PathLike, *, history_len: int, max_objects: int,
-               threshold: float, features: str | None = None, batch_size: int = 256) -> ClipScores:  # fmt: skip
+def score_clip(
+    model: torch.nn.Module,
+    directory: str | os.PathLike,
+    *,
+    history_len: int,
+    max_objects: int,
+    threshold: float,
+    features: str | None = None,
+    batch_size: int = 256,
+) -> ClipScores:
     """Run ``model`` causally at every frame of one clip (eval mode, restored after).
 
     Args:
@@ -129,12 +141,19 @@ def score_clip(model: torch.nn.Module, directory: str | os.PathLike, *, history_
         model.train(was_training)
     result = torch.cat(parts)
     return ClipScores(
-        directory=directory, annotation=annotation, frame=clip.get(keys.CLIP_FRAME).clone(),
-        mask=result.get(keys.OBJECT_MASK), ids=result.get(keys.OBJECT_ID), box=result.get(keys.OBJECT_BOX).float(),
+        directory=directory,
+        annotation=annotation,
+        frame=clip.get(keys.CLIP_FRAME).clone(),
+        mask=result.get(keys.OBJECT_MASK),
+        ids=result.get(keys.OBJECT_ID),
+        box=result.get(keys.OBJECT_BOX).float(),
         state_xy=result.get(keys.OBJECT_STATE)[..., :2].float(),
-        score=torch.sigmoid(result.get(keys.RISK_LOGIT).float()).masked_fill(~result.get(keys.OBJECT_MASK), 0.0),
-        pred_xy=result.get(keys.PRED_XY).float(), threshold=threshold,
-    )  # fmt: skip
+        score=torch.sigmoid(result.get(keys.RISK_LOGIT).float()).masked_fill(
+            ~result.get(keys.OBJECT_MASK), 0.0
+        ),
+        pred_xy=result.get(keys.PRED_XY).float(),
+        threshold=threshold,
+    )
 
 
 def score_curves(scores: ClipScores, *, before: float = CURVE_BEFORE, after: float = CURVE_AFTER) -> dict:
@@ -166,9 +185,15 @@ def score_curves(scores: ClipScores, *, before: float = CURVE_BEFORE, after: flo
         is_source = mask & (ids == annotation.risk_actor_ids[0])  # [L, N]
         source = torch.where(is_source.any(-1), (score * is_source).sum(-1), source)
     frames = scores.frame[index]
-    return {"frame": frames.tolist(), "offset_s": ((frames - origin).float() / scores.fps).tolist(),
-            "source": source.tolist(), "maximum": maximum.tolist(), "origin": origin, "fps": scores.fps,
-            "critical": critical is not None}  # fmt: skip
+    return {
+        "frame": frames.tolist(),
+        "offset_s": ((frames - origin).float() / scores.fps).tolist(),
+        "source": source.tolist(),
+        "maximum": maximum.tolist(),
+        "origin": origin,
+        "fps": scores.fps,
+        "critical": critical is not None,
+    }
 
 
 def _offset(curves: dict, frame: int) -> float:
@@ -198,9 +223,17 @@ def fit_pixel_map(clip, *, image_size: tuple[int, int], max_residual: float = 3.
     """
     height, width = image_size
     box = clip.get(keys.CLIP_ACTOR_BOX).float()  # [T, M, 4]
-    inside = (clip.get(keys.CLIP_ACTOR_PRESENT) & clip.get(keys.CLIP_ACTOR_BOX_VISIBLE) & (box[..., 0] > 0)
-              & (box[..., 1] > 0) & (box[..., 2] < width) & (box[..., 3] < height))  # fmt: skip  # [T, M]
-    offset = clip.get(keys.CLIP_ACTOR_XY).float() - clip.get(keys.CLIP_EGO_XY).float().unsqueeze(1)  # [T, M, 2]
+    inside = (
+        clip.get(keys.CLIP_ACTOR_PRESENT)
+        & clip.get(keys.CLIP_ACTOR_BOX_VISIBLE)
+        & (box[..., 0] > 0)
+        & (box[..., 1] > 0)
+        & (box[..., 2] < width)
+        & (box[..., 3] < height)
+    )  # [T, M]
+    offset = clip.get(keys.CLIP_ACTOR_XY).float() - clip.get(keys.CLIP_EGO_XY).float().unsqueeze(
+        1
+    )  # [T, M, 2]
     x = torch.cat((offset[inside], torch.ones(int(inside.sum()), 1)), -1).double()  # [P, 3]
     y = ((box[..., :2] + box[..., 2:]) / 2)[inside].double()  # [P, 2]
     if x.shape[0] < 3 or int(torch.linalg.matrix_rank(x)) < 3:
@@ -208,8 +241,10 @@ def fit_pixel_map(clip, *, image_size: tuple[int, int], max_residual: float = 3.
     solution = torch.linalg.lstsq(x, y).solution  # [3, 2]
     residual = float((x @ solution - y).square().sum(-1).mean().sqrt())
     if residual > max_residual:
-        raise ValueError(f"cannot place trajectories: boxes fit an affine top-down map only to {residual:.1f} px "
-                         f"(> {max_residual} px); the frames are not a top-down, ego-centred view")  # fmt: skip
+        raise ValueError(
+            f"cannot place trajectories: boxes fit an affine top-down map only to {residual:.1f} px "
+            f"(> {max_residual} px); the frames are not a top-down, ego-centred view"
+        )
     return solution.float()
 
 
@@ -256,8 +291,16 @@ def draw_view(ax, image: Tensor, scores: ClipScores, t: int, *, title: bool = Tr
         ax.add_patch(Rectangle((x1, y1), x2 - x1, y2 - y1, fill=False, lw=1.3, edgecolor=cmap(norm(value))))
         if n == predicted:
             pad = 2.0
-            ax.add_patch(Rectangle((x1 - pad, y1 - pad), x2 - x1 + 2 * pad, y2 - y1 + 2 * pad, fill=False, lw=2.2,
-                                   edgecolor=PREDICTED_COLOUR))  # fmt: skip
+            ax.add_patch(
+                Rectangle(
+                    (x1 - pad, y1 - pad),
+                    x2 - x1 + 2 * pad,
+                    y2 - y1 + 2 * pad,
+                    fill=False,
+                    lw=2.2,
+                    edgecolor=PREDICTED_COLOUR,
+                )
+            )
             ax.text(x1, y1 - 4, f"{value:.2f}", color=PREDICTED_COLOUR, fontsize=7, va="bottom")
         if source is not None and int(scores.ids[t, n]) == source:
             ax.text(x2 + 2, y2, "GT", color=SOURCE_COLOUR, fontsize=7, va="top", fontweight="bold")
@@ -267,7 +310,11 @@ def draw_view(ax, image: Tensor, scores: ClipScores, t: int, *, title: bool = Tr
     ax.set_yticks([])
     if title:
         a = scores.annotation
-        when = "" if a.critical_frame is None else f" ({(int(scores.frame[t]) - a.critical_frame) / scores.fps:+.2f} s)"
+        when = (
+            ""
+            if a.critical_frame is None
+            else f" ({(int(scores.frame[t]) - a.critical_frame) / scores.fps:+.2f} s)"
+        )
         ax.set_title(f"{a.scenario_type}: frame {int(scores.frame[t])}{when}", fontsize=8)
 
 
@@ -321,11 +368,20 @@ def animation_frames(scores: ClipScores, *, stride: int = 1) -> list[int]:
 
 def _atomic_target(path: Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
-    return path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")  # keeps the suffix: it picks the format
+    return path.with_name(
+        f".{path.stem}.tmp-{os.getpid()}{path.suffix}"
+    )  # keeps the suffix: it picks the format
 
 
-def write_animation(scores: ClipScores, path: str | os.PathLike, *, stride: int = 1, dpi: int = 100,
-                    playback_fps: float | None = None, progress: bool = False) -> Path:  # fmt: skip
+def write_animation(
+    scores: ClipScores,
+    path: str | os.PathLike,
+    *,
+    stride: int = 1,
+    dpi: int = 100,
+    playback_fps: float | None = None,
+    progress: bool = False,
+) -> Path:
     """An animated GIF (Pillow) or MP4 (ffmpeg) of the view over :func:`animation_frames`.
 
     Args:
@@ -403,14 +459,20 @@ def display_index(scores: ClipScores, *, frame: int | None = None, offset: float
     return min(max(wanted - int(scores.frame[0]), 0), len(scores.frame) - 1)
 
 
-def write_panel(clips: Sequence[ClipScores], path: str | os.PathLike, *, displayed: Sequence[int] | None = None,
-                dpi: int = 120) -> Path:  # fmt: skip
+def write_panel(
+    clips: Sequence[ClipScores],
+    path: str | os.PathLike,
+    *,
+    displayed: Sequence[int] | None = None,
+    dpi: int = 120,
+) -> Path:
     """A PNG of the views of several clips side by side (Figure 5: interactive, obstacle, collision).
 
     Args:
         clips: the clips' :func:`score_clip` outputs, left to right.
         path: the PNG.
-        displayed: 0-based displayed frame of each clip (default: :func:`display_index`, 1 s before the critical frame).
+        displayed: 0-based displayed frame of each clip (default: :func:`display_index`, 1 s before the
+        critical frame).
         dpi: resolution.
     """
     Figure = figure_class()
@@ -420,17 +482,26 @@ def write_panel(clips: Sequence[ClipScores], path: str | os.PathLike, *, display
     figure = Figure(figsize=(VIEW_SIZE[0] * len(clips), VIEW_SIZE[1]))
     width = 1.0 / len(clips)
     for column, (scores, t) in enumerate(zip(clips, displayed, strict=True)):
-        frame_ax, bar_ax, curve_ax = _view_axes(figure, column * width, width, colorbar=column == len(clips) - 1)
+        frame_ax, bar_ax, curve_ax = _view_axes(
+            figure, column * width, width, colorbar=column == len(clips) - 1
+        )
         draw_view(frame_ax, load_frames(scores.directory)[t], scores, t)
         frame_ax.set_title(f"({chr(ord('a') + column)}) {frame_ax.get_title()}", fontsize=8)
-        draw_curves(curve_ax, score_curves(scores), displayed=int(scores.frame[t]), threshold=scores.threshold,
-                    legend=column == 0)  # fmt: skip
+        draw_curves(
+            curve_ax,
+            score_curves(scores),
+            displayed=int(scores.frame[t]),
+            threshold=scores.threshold,
+            legend=column == 0,
+        )
         if bar_ax is not None:
             _colorbar(figure, bar_ax)
     return _save_png(figure, Path(path), dpi)
 
 
-def write_future(scores: ClipScores, path: str | os.PathLike, *, t: int, top_k: int = 3, dpi: int = 120) -> Path:
+def write_future(
+    scores: ClipScores, path: str | os.PathLike, *, t: int, top_k: int = 3, dpi: int = 120
+) -> Path:
     """A PNG of frame ``t`` with the decoded trajectories of its ``top_k`` highest-scoring candidates.
 
     Solid: ``("pred", "xy")`` from the current position, a dot every second; dashed: the logged
@@ -445,7 +516,9 @@ def write_future(scores: ClipScores, path: str | os.PathLike, *, t: int, top_k: 
     heading = clip.get(keys.CLIP_EGO_HEADING)[t].float()
     slot_ids = clip.get(keys.CLIP_ACTOR_ID)[0].tolist()
     present = clip.get(keys.CLIP_ACTOR_PRESENT)
-    logged = clip.get(keys.CLIP_ACTOR_XY).float() - clip.get(keys.CLIP_EGO_XY).float().unsqueeze(1)  # [T, M, 2]
+    logged = clip.get(keys.CLIP_ACTOR_XY).float() - clip.get(keys.CLIP_EGO_XY).float().unsqueeze(
+        1
+    )  # [T, M, 2]
     figure = Figure(figsize=FUTURE_SIZE, layout="constrained")
     ax = figure.subplots()
     draw_view(ax, image, scores, t)
@@ -493,11 +566,17 @@ def panel_clips(data: str | os.PathLike, split: str | None = "test") -> list[Pat
     """The first rendered clip (in path order) of each of :data:`PANEL_TYPES` in ``split``."""
     chosen = {}
     for path, annotation in find_clips(data, split):
-        if annotation.scenario_type in PANEL_TYPES and annotation.scenario_type not in chosen and has_frames(path):
+        if (
+            annotation.scenario_type in PANEL_TYPES
+            and annotation.scenario_type not in chosen
+            and has_frames(path)
+        ):
             chosen[annotation.scenario_type] = path
     missing = [t for t in PANEL_TYPES if t not in chosen]
     if missing:
-        raise ValueError(f"{data}: no rendered {', '.join(missing)} clip in split {split} (generate with --render)")
+        raise ValueError(
+            f"{data}: no rendered {', '.join(missing)} clip in split {split} (generate with --render)"
+        )
     return [chosen[t] for t in PANEL_TYPES]
 
 

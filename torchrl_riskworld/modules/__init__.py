@@ -1,4 +1,5 @@
-"""RiskWorld's networks: plain tensor-in/tensor-out ``nn.Module``s, wired to keys in :func:`make_riskworld`."""
+"""RiskWorld's networks: plain tensor-in/tensor-out ``nn.Module``s, wired to keys in
+:func:`make_riskworld`."""
 
 from torchrl_riskworld.modules.checks import InputCheck, NonFiniteInputError
 from torchrl_riskworld.modules.encoder import ObjectTokenEncoder

@@ -101,8 +101,10 @@ class InputCheck(TensorDictModuleBase):
         for key in self.float_keys:
             if tensordict.get(key).dtype != dtype:
                 got = tensordict.get(key).dtype
-                raise TypeError(f"{key!r} is {got} but the model computes in {dtype}: cast the floating inputs to "
-                                f"{dtype} (the masks stay bool), or the model (model.to({got}))")  # fmt: skip
+                raise TypeError(
+                    f"{key!r} is {got} but the model computes in {dtype}: cast the floating inputs to "
+                    f"{dtype} (the masks stay bool), or the model (model.to({got}))"
+                )
         if self.check_finite and not torch.compiler.is_compiling():
             for key, mask_keys in self.finite_where.items():
                 self._check_finite(tensordict, key, mask_keys)
@@ -125,7 +127,8 @@ class InputCheck(TensorDictModuleBase):
             elif symbol in bound and bound[symbol][0] != size:
                 first_value, first_key = bound[symbol]
                 raise ValueError(
-                    f"{key!r} has shape {shape} but {symbol}={first_value} from {first_key!r} (expected {spec})"
+                    f"{key!r} has shape {shape} but {symbol}={first_value} from {first_key!r} (expected "
+                    f"{spec})"
                 )
             else:
                 bound.setdefault(symbol, (size, key))

@@ -10,7 +10,8 @@ from torchrl_riskworld.modules.tokenizer import Fusion, StateEncoder
 
 
 class ObjectTokenEncoder(nn.Module):
-    """Encode candidates and ego, fuse with scene/object features, relate them: x̃ = RelAttn([x^ego, x^i], [1, ν^i]).
+    """Encode candidates and ego, fuse with scene/object features, relate them: x̃ = RelAttn([x^ego, x^i], [1,
+    ν^i]).
 
     Only valid candidates are encoded: each row's valid candidates are moved to the front and the
     candidate axis is cut to the largest valid count of the batch before fusion and relation
@@ -35,11 +36,18 @@ class ObjectTokenEncoder(nn.Module):
     """
 
     def __init__(
-        self, *, object_encoder: StateEncoder, ego_encoder: StateEncoder, fusion: Fusion,
+        self,
+        *,
+        object_encoder: StateEncoder,
+        ego_encoder: StateEncoder,
+        fusion: Fusion,
         relation: RelationAttention | None,
-    ):  # fmt: skip
+    ):
         super().__init__()
-        if object_encoder.hidden_dim != ego_encoder.hidden_dim or object_encoder.hidden_dim != fusion.hidden_dim:
+        if (
+            object_encoder.hidden_dim != ego_encoder.hidden_dim
+            or object_encoder.hidden_dim != fusion.hidden_dim
+        ):
             raise ValueError("object encoder, ego encoder and fusion must share hidden_dim")
         self.object_encoder, self.ego_encoder = object_encoder, ego_encoder
         self.fusion, self.relation = fusion, relation
@@ -66,37 +74,79 @@ class ObjectTokenEncoder(nn.Module):
             padded = ~object_mask.unsqueeze(-1)  # [*B, N, 1]
             object_state = object_state.masked_fill(padded, 0.0)
             object_history = object_history.masked_fill(padded.unsqueeze(-1), 0.0)  # [*B, N, K, F_obj]
-            return self._tokens(object_state, object_history, object_history_mask, object_mask, ego_state,
-                                ego_history, ego_history_mask, scene, object_visual)  # fmt: skip
+            return self._tokens(
+                object_state,
+                object_history,
+                object_history_mask,
+                object_mask,
+                ego_state,
+                ego_history,
+                ego_history_mask,
+                scene,
+                object_visual,
+            )
         count = int(object_mask.sum(-1).max()) if object_mask.numel() else 0
         if 0 < count < N:
             # Valid candidates to the front of each row and the rest cut off: every stage below is
             # permutation-equivariant over candidates, so only the cost changes, not the tokens.
-            order = torch.sort((~object_mask).to(torch.uint8), dim=-1, stable=True).indices[..., :count]  # [*B, N']
+            order = torch.sort((~object_mask).to(torch.uint8), dim=-1, stable=True).indices[
+                ..., :count
+            ]  # [*B, N']
 
             def take(x: Tensor) -> Tensor:  # [*B, N, ...] -> [*B, N', ...] at the valid candidates
                 index = order.view(*order.shape, *(1,) * (x.dim() - len(B) - 1))
                 return x.gather(len(B), index.expand(*order.shape, *x.shape[len(B) + 1 :]))
 
-            compact = self._tokens(take(object_state), take(object_history), take(object_history_mask),
-                                   take(object_mask), ego_state, ego_history, ego_history_mask, scene,
-                                   None if object_visual is None else take(object_visual))  # fmt: skip
+            compact = self._tokens(
+                take(object_state),
+                take(object_history),
+                take(object_history_mask),
+                take(object_mask),
+                ego_state,
+                ego_history,
+                ego_history_mask,
+                scene,
+                None if object_visual is None else take(object_visual),
+            )
             tokens = compact.new_zeros(*B, N, compact.shape[-1])
             return tokens.scatter_(len(B), order.unsqueeze(-1).expand_as(compact), compact)
-        return self._tokens(object_state, object_history, object_history_mask, object_mask, ego_state, ego_history,
-                            ego_history_mask, scene, object_visual)  # fmt: skip
+        return self._tokens(
+            object_state,
+            object_history,
+            object_history_mask,
+            object_mask,
+            ego_state,
+            ego_history,
+            ego_history_mask,
+            scene,
+            object_visual,
+        )
 
-    def _tokens(self, object_state, object_history, object_history_mask, object_mask, ego_state, ego_history,
-                ego_history_mask, scene, object_visual) -> Tensor:  # fmt: skip
+    def _tokens(
+        self,
+        object_state,
+        object_history,
+        object_history_mask,
+        object_mask,
+        ego_state,
+        ego_history,
+        ego_history_mask,
+        scene,
+        object_visual,
+    ) -> Tensor:
         valid = object_mask.unsqueeze(-1)  # [*B, N, 1]
         if object_visual is not None:
             object_visual = object_visual.masked_fill(~valid, 0.0)
-        e_obj = self._encode_valid(object_state, object_history, object_history_mask, object_mask)  # [*B, N, D]
+        e_obj = self._encode_valid(
+            object_state, object_history, object_history_mask, object_mask
+        )  # [*B, N, D]
         e_ego = self.ego_encoder(ego_state, ego_history, ego_history_mask)  # [*B, D]
         x_obj, x_ego = self.fusion(e_obj, e_ego, scene, object_visual)
         if self.relation is not None:
             tokens = torch.cat((x_ego.unsqueeze(-2), x_obj), dim=-2)  # [*B, 1 + N, D]
-            mask = torch.cat((object_mask.new_ones(*object_mask.shape[:-1], 1), object_mask), dim=-1)  # [*B, 1 + N]
+            mask = torch.cat(
+                (object_mask.new_ones(*object_mask.shape[:-1], 1), object_mask), dim=-1
+            )  # [*B, 1 + N]
             x_obj = self.relation(tokens, mask)[..., 1:, :]
         return x_obj.masked_fill(~valid, 0.0)
 

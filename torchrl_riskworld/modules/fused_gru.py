@@ -48,18 +48,29 @@ def _gru_weights(cell: nn.GRUCell) -> tuple[Tensor, ...]:
     return cell.weight_hh, b_hh, cell.weight_ih[: 2 * D], cell.weight_ih[2 * D :], cell.bias_ih[2 * D :]
 
 
-def _gru_step(gates_h: Tensor, x: Tensor, w_ih_ru: Tensor, w_ih_n: Tensor, b_ih_n: Tensor, h: Tensor,
-              out: Tensor | None = None) -> Tensor:  # fmt: skip
-    """nn.GRUCell's update from ``gates_h`` = W_hh h + b_hh (with :func:`_gru_weights`'s folded bias), x and h.
+def _gru_step(
+    gates_h: Tensor,
+    x: Tensor,
+    w_ih_ru: Tensor,
+    w_ih_n: Tensor,
+    b_ih_n: Tensor,
+    h: Tensor,
+    out: Tensor | None = None,
+) -> Tensor:
+    """nn.GRUCell's update from ``gates_h`` = W_hh h + b_hh (with :func:`_gru_weights`'s folded bias), x and
+    h.
 
     The input side's r and u gates are accumulated into ``gates_h`` by the matmul itself (overwriting
     it); its n gate is the one separate affine map. Same numbers as :func:`_gru_update` to float
     tolerance (the sums are grouped otherwise). ``out`` (no autograd) receives h'.
     """
     D = h.shape[-1]
-    # unsafe_split: autograd tracks no views, so the in-place ops on one part leave the other's saved value valid.
+    # unsafe_split: autograd tracks no views, so the in-place ops on one part leave the other's saved value
+    # valid.
     h_ru, h_n = torch.unsafe_split_with_sizes(gates_h, [2 * D, D], dim=-1)
-    dtype = h_ru.dtype  # an in-place addmm_ is not autocast: under autocast it gets the matmul's dtype by hand
+    dtype = (
+        h_ru.dtype
+    )  # an in-place addmm_ is not autocast: under autocast it gets the matmul's dtype by hand
     ru = h_ru.addmm_(x.to(dtype), w_ih_ru.to(dtype).t())  # W_h(r,u) h + W_i(r,u) x + both biases
     reset, update = ru.sigmoid_().unsafe_chunk(2, dim=-1)
     new = F.linear(x, w_ih_n, b_ih_n).add_(h_n.mul_(reset)).tanh_()

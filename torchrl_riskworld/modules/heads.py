@@ -97,7 +97,8 @@ class PoolHead(nn.Module):
 
     def forward(self, belief: Tensor) -> Tensor:
         assert belief.shape[-1] == self.belief_dim, (belief.shape, self.belief_dim)
-        # sum / H is mean's arithmetic; its backward expands the gradient (a view) where mean's divides a full copy.
+        # sum / H is mean's arithmetic; its backward expands the gradient (a view) where mean's divides a full
+        # copy.
         return self.net(belief.sum(dim=-2) / belief.shape[-2]).squeeze(-1)
 
 

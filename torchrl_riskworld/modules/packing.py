@@ -74,7 +74,8 @@ def _padding_index(index: Tensor, rows: int) -> Tensor:
 
 
 def scatter_rows(packed: Tensor, index: Tensor, rows: int, shape: tuple[int, ...] | None = None) -> Tensor:
-    """Packed rows [R, ...] at ``index`` of a zero tensor [rows, ...], reshaped to ``shape`` [*B, N, ...] if given.
+    """Packed rows [R, ...] at ``index`` of a zero tensor [rows, ...], reshaped to ``shape`` [*B, N, ...] if
+    given.
 
     With ``shape`` the result keeps ``packed`` and ``index`` until :func:`packed_rows` takes them:
     the heads then decode the rollout's packed rows themselves, with no gather (and, under
@@ -92,7 +93,8 @@ def scatter_rows(packed: Tensor, index: Tensor, rows: int, shape: tuple[int, ...
 
 
 def packed_rows(full: Tensor, index: Tensor, lead: int) -> Tensor:
-    """The rows at ``index`` of ``full`` [*B, N, ...] flattened over its ``lead`` leading dims [*B, N]: [R, ...].
+    """The rows at ``index`` of ``full`` [*B, N, ...] flattened over its ``lead`` leading dims [*B, N]: [R,
+    ...].
 
     The packed tensor :func:`scatter_rows` built ``full`` from, when ``full`` is its (unchanged)
     result for the same index, taken from it (so that an output kept after the forward holds no

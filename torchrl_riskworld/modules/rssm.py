@@ -117,9 +117,15 @@ class ObjectRSSMPrior(nn.Module):
     """
 
     def __init__(
-        self, *, belief_dim: int, state_dim: int, hidden_dim: int, min_std: float, stochastic: bool = True,
+        self,
+        *,
+        belief_dim: int,
+        state_dim: int,
+        hidden_dim: int,
+        min_std: float,
+        stochastic: bool = True,
         action_dim: int = 0,
-    ):  # fmt: skip
+    ):
         super().__init__()
         if action_dim < 0:
             raise ValueError(f"action_dim must be >= 0, got {action_dim}")
@@ -132,8 +138,14 @@ class ObjectRSSMPrior(nn.Module):
         assert belief.shape[-1] == self.belief_dim, (belief.shape, self.belief_dim)
         if self.action_dim:
             if action is None:
-                raise ValueError(f"this prior is action-conditioned (action_dim={self.action_dim}): pass the action")
-            assert action.shape == (*belief.shape[:-1], self.action_dim), (action.shape, belief.shape, self.action_dim)
+                raise ValueError(
+                    f"this prior is action-conditioned (action_dim={self.action_dim}): pass the action"
+                )
+            assert action.shape == (*belief.shape[:-1], self.action_dim), (
+                action.shape,
+                belief.shape,
+                self.action_dim,
+            )
             belief = torch.cat((belief, action), dim=-1)
         elif action is not None:
             raise ValueError("this prior takes no action (action_dim=0)")
@@ -190,9 +202,15 @@ class ObjectRSSMPosterior(nn.Module):
     """
 
     def __init__(
-        self, *, belief_dim: int, token_dim: int, state_dim: int, hidden_dim: int, min_std: float,
+        self,
+        *,
+        belief_dim: int,
+        token_dim: int,
+        state_dim: int,
+        hidden_dim: int,
+        min_std: float,
         stochastic: bool = True,
-    ):  # fmt: skip
+    ):
         super().__init__()
         self.belief_dim, self.token_dim, self.state_dim = belief_dim, token_dim, state_dim
         self.min_std, self.stochastic = min_std, stochastic
@@ -202,7 +220,10 @@ class ObjectRSSMPosterior(nn.Module):
     def forward(self, belief: Tensor, token: Tensor) -> tuple[Tensor, Tensor]:
         assert belief.shape[-1] == self.belief_dim, (belief.shape, self.belief_dim)
         assert token.shape[:-1] == belief.shape[:-1] and token.shape[-1] == self.token_dim, (
-            token.shape, belief.shape, self.token_dim)  # fmt: skip
+            token.shape,
+            belief.shape,
+            self.token_dim,
+        )
         raw = self.net(torch.cat((belief, token), dim=-1))
         if not self.stochastic:
             return raw, torch.zeros_like(raw)
@@ -277,9 +298,14 @@ class ObjectRSSMRollout(nn.Module):
     """
 
     def __init__(
-        self, *, prior: ObjectRSSMPrior, posterior: ObjectRSSMPosterior, token_dim: int, hidden_dim: int,
+        self,
+        *,
+        prior: ObjectRSSMPrior,
+        posterior: ObjectRSSMPosterior,
+        token_dim: int,
+        hidden_dim: int,
         horizon: int,
-    ):  # fmt: skip
+    ):
         super().__init__()
         if prior.stochastic != posterior.stochastic:
             raise ValueError("prior and posterior must both be stochastic or both deterministic")
@@ -332,13 +358,15 @@ class ObjectRSSMRollout(nn.Module):
         return self.cell(z, h_init), z, prior_mean, prior_std, posterior_mean, posterior_std
 
     def step(self, belief: Tensor, action: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        """One imagined step: z_k ~ p(z_k | h_{k-1}[, a_{k-1}]), h_k = GRU(z_k, h_{k-1}); returns (h_k, z_k)."""
+        """One imagined step: z_k ~ p(z_k | h_{k-1}[, a_{k-1}]), h_k = GRU(z_k, h_{k-1}); returns (h_k,
+        z_k)."""
         mean, std = self.prior(belief, action)
         z = self._draw(mean, std)
         return self.cell(z, belief), z
 
     def roll(self, token: Tensor, action: Tensor | None = None) -> tuple[Tensor, ...]:
-        """The rollout of packed rows: token [R, D] (action [R, H, A]) -> belief [R, H, D_h], state [R, H, Z], 4 × [R, Z]
+        """The rollout of packed rows: token [R, D] (action [R, H, A]) -> belief [R, H, D_h], state [R, H, Z],
+        4 × [R, Z]
 
         Equal, to float tolerance, to :meth:`initial` followed by H calls of :meth:`step` (the
         reference), with the same random draws in the same order; computed by one loop without
@@ -346,7 +374,9 @@ class ObjectRSSMRollout(nn.Module):
         """
         R = token.shape[0]
         if (action is None) != (self.action_dim == 0):
-            raise ValueError(f"roll: action_dim={self.action_dim} but action is {'None' if action is None else 'given'}")
+            raise ValueError(
+                f"roll: action_dim={self.action_dim} but action is {'None' if action is None else 'given'}"
+            )
         if action is not None:
             expected = (R, self.horizon, self.action_dim)
             assert action.shape == expected, (action.shape, expected)
@@ -394,11 +424,15 @@ class ObjectRSSMRollout(nn.Module):
         packed_action = None
         if self.action_dim:
             if action is None:
-                raise ValueError(f"the prior is action-conditioned (action_dim={self.action_dim}): pass the ego actions")
+                raise ValueError(
+                    f"the prior is action-conditioned (action_dim={self.action_dim}): pass the ego actions"
+                )
             H, A = self.horizon, self.action_dim
             assert action.shape == (*B, H, A), (action.shape, (*B, H, A))
             if index is not None:  # each candidate's frame: flat position // N
-                packed_action = action.reshape(-1, H, A).index_select(0, torch.div(index, N, rounding_mode="floor"))
+                packed_action = action.reshape(-1, H, A).index_select(
+                    0, torch.div(index, N, rounding_mode="floor")
+                )
         elif action is not None:
             raise ValueError("the prior takes no action (action_dim=0)")
         if self.dense:
@@ -410,11 +444,14 @@ class ObjectRSSMRollout(nn.Module):
             return tuple(packed.reshape(*B, N, *packed.shape[1:]) for packed in rows)
         # The belief keeps its packed rows: the heads decode those, without a gather (scatter_rows).
         belief = scatter_rows(rows[0], index, mask.numel(), (*B, N, *rows[0].shape[1:]))
-        others = (scatter_rows(packed, index, mask.numel()).reshape(*B, N, *packed.shape[1:]) for packed in rows[1:])
+        others = (
+            scatter_rows(packed, index, mask.numel()).reshape(*B, N, *packed.shape[1:]) for packed in rows[1:]
+        )
         return belief, *others
 
     def _dense(self, token: Tensor, mask: Tensor, action: Tensor | None) -> tuple[Tensor, ...]:
-        """:meth:`forward` over every slot, padded rows zeroed after: every shape follows from the inputs' shapes."""
+        """:meth:`forward` over every slot, padded rows zeroed after: every shape follows from the inputs'
+        shapes."""
         *B, N, D = token.shape
         R = math.prod(B) * N  # not -1 in the reshapes: with R = 0 it would be ambiguous
         valid = mask.reshape(R)  # [R]

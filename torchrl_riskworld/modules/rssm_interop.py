@@ -51,8 +51,9 @@ class TorchRLStylePrior(nn.Module):
             raise ValueError("the deterministic-GRU rollout has no prior distribution to expose")
         self.rollout, self.sample = rollout, sample
 
-    def forward(self, state: Tensor, belief: Tensor, action: Tensor | None = None,
-                noise: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor, Tensor]:  # fmt: skip
+    def forward(
+        self, state: Tensor, belief: Tensor, action: Tensor | None = None, noise: Tensor | None = None
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         if action is not None and action.shape[-1] == 0:
             action = None  # an action-free prior inside a loop that always passes an action
         mean, std = self.rollout.prior(belief, action)
@@ -61,7 +62,8 @@ class TorchRLStylePrior(nn.Module):
 
 
 class TorchRLStylePosterior(nn.Module):
-    """:class:`~torchrl_riskworld.modules.rssm.ObjectRSSMPosterior` with TorchRL's ``RSSMPosterior`` signature.
+    """:class:`~torchrl_riskworld.modules.rssm.ObjectRSSMPosterior` with TorchRL's ``RSSMPosterior``
+    signature.
 
     ``forward(belief, obs_embedding)`` returns ``(posterior_mean, posterior_std, state)``, the
     state drawn as for :class:`TorchRLStylePrior`.
@@ -76,7 +78,9 @@ class TorchRLStylePosterior(nn.Module):
             raise ValueError("the deterministic-GRU posterior has no distribution to expose")
         self.posterior, self.sample = posterior, sample
 
-    def forward(self, belief: Tensor, obs_embedding: Tensor, noise: Tensor | None = None) -> tuple[Tensor, ...]:
+    def forward(
+        self, belief: Tensor, obs_embedding: Tensor, noise: Tensor | None = None
+    ) -> tuple[Tensor, ...]:
         mean, std = self.posterior(belief, obs_embedding)
         return mean, std, mean + _noise_like(std, noise, self.sample) * std
 
@@ -108,7 +112,8 @@ def torchrl_posterior_module(posterior: nn.Module) -> TensorDictModule:
 
 
 class TorchRLPartsRollout(nn.Module):
-    """The object rollout of :class:`~torchrl_riskworld.modules.rssm.ObjectRSSMRollout`, on TorchRL's RSSM parts.
+    """The object rollout of :class:`~torchrl_riskworld.modules.rssm.ObjectRSSMRollout`, on TorchRL's RSSM
+    parts.
 
     h_0 = tanh(f_init(x̃)); z_0 ~ q(z_0 | h_0, x̃) (TorchRL's ``RSSMPosterior``); then for k = 1..H
     TorchRL's ``RSSMPrior`` steps (z_{k-1}, h_{k-1}, a_{k-1}) to (z_k, h_k): h_k = GRU(proj[z_{k-1},
@@ -139,8 +144,16 @@ class TorchRLPartsRollout(nn.Module):
 
     stochastic = True
 
-    def __init__(self, *, prior: nn.Module, posterior: nn.Module, token_dim: int, hidden_dim: int, horizon: int,
-                 action_dim: int = 0):  # fmt: skip
+    def __init__(
+        self,
+        *,
+        prior: nn.Module,
+        posterior: nn.Module,
+        token_dim: int,
+        hidden_dim: int,
+        horizon: int,
+        action_dim: int = 0,
+    ):
         super().__init__()
         self.prior, self.posterior = prior, posterior
         self.belief_dim, self.state_dim = prior.rnn_hidden_dim, prior.state_dim
@@ -171,10 +184,14 @@ class TorchRLPartsRollout(nn.Module):
     def forward(self, token: Tensor, mask: Tensor, action: Tensor | None = None) -> tuple[Tensor, ...]:
         *B, N, D = token.shape
         if D != self.token_dim or mask.shape != (*B, N):
-            raise ValueError(f"token {tuple(token.shape)} / mask {tuple(mask.shape)}: expected [*B, N, {self.token_dim}]"
-                             " and [*B, N]")  # fmt: skip
+            raise ValueError(
+                f"token {tuple(token.shape)} / mask {tuple(mask.shape)}: expected [*B, N, {self.token_dim}]"
+                " and [*B, N]"
+            )
         if (action is None) != (self.action_dim == 0):
-            raise ValueError(f"action_dim={self.action_dim} but action is {'None' if action is None else 'given'}")
+            raise ValueError(
+                f"action_dim={self.action_dim} but action is {'None' if action is None else 'given'}"
+            )
         packed_action = None
         if action is not None:
             packed_action = action.unsqueeze(-3).expand(*B, N, *action.shape[-2:])[mask]  # [R, H, A]

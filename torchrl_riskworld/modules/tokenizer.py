@@ -49,7 +49,9 @@ class MaskedGRU(nn.Module):
         # arithmetic, as _gru_update does it, on these two affine maps).
         gates_x = nn.functional.linear(x, cell.weight_ih, cell.bias_ih)  # [R, K, 3 D]
         h = x.new_zeros(R, self.hidden_dim)
-        for g_k, m_k in zip(gates_x.unbind(1), mask.unbind(1), strict=True):  # unbind: indexing slows backward
+        for g_k, m_k in zip(
+            gates_x.unbind(1), mask.unbind(1), strict=True
+        ):  # unbind: indexing slows backward
             new = _gru_update(g_k, nn.functional.linear(h, cell.weight_hh, cell.bias_hh), h)
             h = torch.where(m_k.unsqueeze(-1), new, h)
         return h
@@ -101,7 +103,8 @@ class StateEncoder(nn.Module):
 
 
 class Fusion(nn.Module):
-    """The shared fusion MLP: x^i = MLP(W_e e^i + W_v v^i + W_s s + r_obj), x^ego = MLP(W_e e^ego + W_s s + r_ego).
+    """The shared fusion MLP: x^i = MLP(W_e e^i + W_v v^i + W_s s + r_obj), x^ego = MLP(W_e e^ego + W_s s +
+    r_ego).
 
     ``r_obj`` / ``r_ego`` are learned role embeddings telling the shared MLP which token it reads.
     Visual features are layer-normalised first (backbones differ in scale).
@@ -145,12 +148,16 @@ class Fusion(nn.Module):
         x_ego = self.encoding_proj(ego_encoding) + self.role[0]  # [*B, D]
         if self.use_scene:
             assert scene is not None and scene.shape == (*B, self.visual_dim), (
-                None if scene is None else scene.shape, (*B, self.visual_dim))  # fmt: skip
+                None if scene is None else scene.shape,
+                (*B, self.visual_dim),
+            )
             s = self.scene_proj(scene)  # [*B, D]
             x_obj = x_obj + s.unsqueeze(-2)
             x_ego = x_ego + s
         if self.use_object_visual:
             assert object_visual is not None and object_visual.shape == (*B, N, self.visual_dim), (
-                None if object_visual is None else object_visual.shape, (*B, N, self.visual_dim))  # fmt: skip
+                None if object_visual is None else object_visual.shape,
+                (*B, N, self.visual_dim),
+            )
             x_obj = x_obj + self.object_proj(object_visual)
         return self.mlp(x_obj), self.mlp(x_ego)

@@ -17,8 +17,15 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl_riskworld import keys
 
 #: The keys :class:`SampledRollouts` writes besides the model's own outputs.
-STATISTIC_KEYS = (keys.RISK_MEAN, keys.RISK_STD, keys.MIN_DIST_MEAN, keys.MIN_DIST_STD, keys.TTR_MEAN,
-                  keys.TTR_STD, keys.TTR_CROSSED)  # fmt: skip
+STATISTIC_KEYS = (
+    keys.RISK_MEAN,
+    keys.RISK_STD,
+    keys.MIN_DIST_MEAN,
+    keys.MIN_DIST_STD,
+    keys.TTR_MEAN,
+    keys.TTR_STD,
+    keys.TTR_CROSSED,
+)
 
 
 def rollout_statistics(risk_logit: Tensor, min_dist: Tensor, ttr: Tensor, mask: Tensor) -> dict:
@@ -53,7 +60,10 @@ def rollout_statistics(risk_logit: Tensor, min_dist: Tensor, ttr: Tensor, mask: 
     S, *rest = risk_logit.shape
     assert S >= 1 and tuple(rest) == tuple(mask.shape), (risk_logit.shape, mask.shape)
     assert min_dist.shape == risk_logit.shape and ttr.shape == risk_logit.shape, (
-        risk_logit.shape, min_dist.shape, ttr.shape)  # fmt: skip
+        risk_logit.shape,
+        min_dist.shape,
+        ttr.shape,
+    )
     prob = torch.sigmoid(risk_logit)
     crossed = ~torch.isnan(ttr)  # [S, *B, N]
     count = crossed.sum(0)  # [*B, N]
@@ -110,7 +120,9 @@ class SampledRollouts(TensorDictModuleBase):
             raise ValueError(f"samples_per_pass must be >= 1 (or None), got {samples_per_pass}")
         for part in ("rollout", "heads"):
             if not hasattr(model, part):
-                raise TypeError(f"model must expose .rollout and .heads (a RiskWorldModel), got {type(model).__name__}")
+                raise TypeError(
+                    f"model must expose .rollout and .heads (a RiskWorldModel), got {type(model).__name__}"
+                )
         self.model = model
         self.num_samples = num_samples
         self.samples_per_pass = samples_per_pass or num_samples
@@ -127,13 +139,17 @@ class SampledRollouts(TensorDictModuleBase):
         tensordict = self.model(tensordict)
         inputs = tensordict.select(*self.model.rollout.in_keys)
         parts: list[tuple[Tensor, Tensor, Tensor]] = []
-        with set_exploration_type(ExplorationType.RANDOM):  # (the multi-horizon decoder has nothing to sample)
+        with set_exploration_type(
+            ExplorationType.RANDOM
+        ):  # (the multi-horizon decoder has nothing to sample)
             done = 0
             while done < self.num_samples:
                 count = min(self.samples_per_pass, self.num_samples - done)
                 parts.append(self._sampled(inputs, count))
                 done += count
-        risk_logit, min_dist, ttr = (torch.cat(values, dim=0) for values in zip(*parts, strict=True))  # [S, *B, N]
+        risk_logit, min_dist, ttr = (
+            torch.cat(values, dim=0) for values in zip(*parts, strict=True)
+        )  # [S, *B, N]
         stats = rollout_statistics(risk_logit, min_dist, ttr, tensordict.get(keys.OBJECT_MASK))
         for key, value in stats.items():
             tensordict.set(key, value)

@@ -1,4 +1,5 @@
-"""Clip preprocessing shared by the video backbones: scaling, shortest-edge resize and centre crop, normalisation.
+"""Clip preprocessing shared by the video backbones: scaling, shortest-edge resize and centre crop,
+normalisation.
 
 :func:`map_boxes_to_input` applies the same resize and crop to boxes, so that box pooling reads the cells the
 backbone saw.

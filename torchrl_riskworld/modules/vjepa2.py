@@ -158,7 +158,8 @@ class VJEPA2Backbone(nn.Module):
         resize_scale: float = 256 / 224,
         **model_kwargs: Any,
     ) -> VJEPA2Backbone:
-        """Load a transformers V-JEPA2 checkpoint (a hub id like ``facebook/vjepa2-vitl-fpc64-256`` or a directory).
+        """Load a transformers V-JEPA2 checkpoint (a hub id like ``facebook/vjepa2-vitl-fpc64-256`` or a
+        directory).
 
         Args:
             path_or_id: hub id or local directory written by ``save_pretrained``.
@@ -243,7 +244,8 @@ class VJEPA2Backbone(nn.Module):
         return self.normalize(resize_center_crop(to_unit_float(video), self.resize_to, self.image_size))
 
     def map_boxes(self, boxes: Tensor, frame_size: tuple[int, int]) -> Tensor:
-        """Boxes in the original frame's pixels -> the crop's pixels (the same resize and crop as :meth:`preprocess`).
+        """Boxes in the original frame's pixels -> the crop's pixels (the same resize and crop as
+        :meth:`preprocess`).
 
         Shapes:
             boxes: [*, 4] x1 y1 x2 y2 [px]. Returns [*, 4] float [px] (not clipped).

@@ -45,9 +45,18 @@ from torchrl_riskworld.modules.tokenizer import Fusion, StateEncoder
 
 #: The config sizes a model is built for, stored in its state dict (buffer ``"sizes"``, in this order).
 SIZE_FIELDS = (
-    "history_len", "horizon", "max_objects", "object_feature_dim", "ego_feature_dim", "visual_dim",
-    "hidden_dim", "belief_dim", "state_dim", "num_heads", "action_dim",
-)  # fmt: skip
+    "history_len",
+    "horizon",
+    "max_objects",
+    "object_feature_dim",
+    "ego_feature_dim",
+    "visual_dim",
+    "hidden_dim",
+    "belief_dim",
+    "state_dim",
+    "num_heads",
+    "action_dim",
+)
 
 
 class RiskWorldModel(TensorDictSequential):
@@ -69,12 +78,19 @@ class RiskWorldModel(TensorDictSequential):
     """
 
     def __init__(
-        self, check: InputCheck, encoder: TensorDictModule, rollout: TensorDictModule, heads: TensorDictModule,
-        *, sizes: Mapping[str, int] | None = None,
-    ):  # fmt: skip
+        self,
+        check: InputCheck,
+        encoder: TensorDictModule,
+        rollout: TensorDictModule,
+        heads: TensorDictModule,
+        *,
+        sizes: Mapping[str, int] | None = None,
+    ):
         super().__init__(check, encoder, rollout, heads)
         self.size_names = tuple(sizes or {})
-        self.register_buffer("sizes", torch.tensor([int(v) for v in (sizes or {}).values()], dtype=torch.int64))
+        self.register_buffer(
+            "sizes", torch.tensor([int(v) for v in (sizes or {}).values()], dtype=torch.int64)
+        )
         self.register_load_state_dict_pre_hook(_check_stored_sizes)
 
     def size_mismatches(self, state_dict: Mapping[str, torch.Tensor], prefix: str = "") -> list[str]:
@@ -85,19 +101,27 @@ class RiskWorldModel(TensorDictSequential):
         if tuple(stored.shape) != tuple(self.sizes.shape):
             return [f"sizes: {list(stored.shape)} values stored, this model has {len(self.size_names)}"]
         pairs = zip(self.size_names, stored.tolist(), self.sizes.tolist(), strict=True)
-        return [f"{name}={theirs} in the weights, {ours} in this model" for name, theirs, ours in pairs if theirs != ours]
+        return [
+            f"{name}={theirs} in the weights, {ours} in this model"
+            for name, theirs, ours in pairs
+            if theirs != ours
+        ]
 
     def shape_mismatches(self, state_dict: Mapping[str, torch.Tensor]) -> list[str]:
-        """Size mismatches, then tensors of ``state_dict`` whose shapes differ from this model's, one line each."""
+        """Size mismatches, then tensors of ``state_dict`` whose shapes differ from this model's, one line
+        each."""
         own = self.state_dict()
         lines = self.size_mismatches(state_dict)
         for name, value in state_dict.items():
             if name in own and name != "sizes" and tuple(value.shape) != tuple(own[name].shape):
-                lines.append(f"{name}: {list(value.shape)} in the weights, {list(own[name].shape)} in this model")
+                lines.append(
+                    f"{name}: {list(value.shape)} in the weights, {list(own[name].shape)} in this model"
+                )
         return lines
 
     def set_dense(self, dense: bool = True) -> RiskWorldModel:
-        """Compute every candidate slot, masked (True), or only the valid ones, packed (False, the default); returns self.
+        """Compute every candidate slot, masked (True), or only the valid ones, packed (False, the default);
+        returns self.
 
         Sets ``dense`` on the encoder, the rollout and the heads (the multi-horizon decoder of the
         "w/o future rollout" ablation is dense already).
@@ -163,9 +187,11 @@ class RiskWorldModel(TensorDictSequential):
         return self.module[3]
 
 
-def _check_stored_sizes(module: RiskWorldModel, state_dict, prefix, local_metadata, strict, missing, unexpected,
-                        error_msgs) -> None:  # fmt: skip
-    # load_state_dict's pre-hook: other sizes are an error; a state dict from before the sizes loads unchecked.
+def _check_stored_sizes(
+    module: RiskWorldModel, state_dict, prefix, local_metadata, strict, missing, unexpected, error_msgs
+) -> None:
+    # load_state_dict's pre-hook: other sizes are an error; a state dict from before the sizes loads
+    # unchecked.
     if prefix + "sizes" not in state_dict:
         state_dict[prefix + "sizes"] = module.sizes.clone()
         return
@@ -221,8 +247,13 @@ def _rollout(cfg) -> tuple[nn.Module, list]:
         return decoder, [keys.BELIEF]
     stochastic = cfg.rollout == "rssm"
     # The deterministic GRU is parameter-matched: its Z-output prior/posterior get wider hidden layers.
-    prior_width, posterior_width = (D, D) if stochastic else matched_hidden_dims(
-        in_dims=(D_h + cfg.action_dim, D_h + D), hidden_dim=D, state_dim=cfg.state_dim)  # fmt: skip
+    prior_width, posterior_width = (
+        (D, D)
+        if stochastic
+        else matched_hidden_dims(
+            in_dims=(D_h + cfg.action_dim, D_h + D), hidden_dim=D, state_dim=cfg.state_dim
+        )
+    )
     dims = dict(belief_dim=D_h, state_dim=cfg.state_dim, min_std=cfg.min_std, stochastic=stochastic)
     rollout = ObjectRSSMRollout(
         prior=ObjectRSSMPrior(action_dim=cfg.action_dim, hidden_dim=prior_width, **dims),
@@ -256,15 +287,23 @@ def _encoder(cfg, use_scene: bool, use_object_visual: bool) -> tuple[ObjectToken
     D = cfg.hidden_dim
     object_scale = _feature_scale(
         keys.OBJECT_STATE_FIELDS,
-        dict(x=cfg.position_scale, y=cfg.position_scale, vx=cfg.speed_scale, vy=cfg.speed_scale,
-             length=cfg.size_scale, width=cfg.size_scale),
-    )  # fmt: skip
+        dict(
+            x=cfg.position_scale,
+            y=cfg.position_scale,
+            vx=cfg.speed_scale,
+            vy=cfg.speed_scale,
+            length=cfg.size_scale,
+            width=cfg.size_scale,
+        ),
+    )
     ego_scale = _feature_scale(
         keys.EGO_STATE_FIELDS,
         dict(speed=cfg.speed_scale, acceleration=cfg.acceleration_scale, yaw_rate=cfg.yaw_rate_scale),
     )
     encoder = ObjectTokenEncoder(
-        object_encoder=StateEncoder(feature_dim=cfg.object_feature_dim, hidden_dim=D, feature_scale=object_scale),
+        object_encoder=StateEncoder(
+            feature_dim=cfg.object_feature_dim, hidden_dim=D, feature_scale=object_scale
+        ),
         ego_encoder=StateEncoder(feature_dim=cfg.ego_feature_dim, hidden_dim=D, feature_scale=ego_scale),
         fusion=Fusion(
             hidden_dim=D, visual_dim=cfg.visual_dim, use_scene=use_scene, use_object_visual=use_object_visual
@@ -272,9 +311,14 @@ def _encoder(cfg, use_scene: bool, use_object_visual: bool) -> tuple[ObjectToken
         relation=RelationAttention(dim=D, num_heads=cfg.num_heads) if cfg.use_relation_attention else None,
     )
     encoder_in = [
-        keys.OBJECT_STATE, keys.OBJECT_HISTORY, keys.OBJECT_HISTORY_MASK, keys.OBJECT_MASK,
-        keys.EGO_STATE, keys.EGO_HISTORY, keys.EGO_HISTORY_MASK,
-    ]  # fmt: skip
+        keys.OBJECT_STATE,
+        keys.OBJECT_HISTORY,
+        keys.OBJECT_HISTORY_MASK,
+        keys.OBJECT_MASK,
+        keys.EGO_STATE,
+        keys.EGO_HISTORY,
+        keys.EGO_HISTORY_MASK,
+    ]
     if use_scene:
         encoder_in.append(keys.SCENE_FEATURE)
     if use_object_visual:
@@ -317,7 +361,14 @@ def make_riskworld(cfg) -> RiskWorldModel:
         TensorDictModule(
             heads,
             in_keys=[keys.BELIEF, keys.OBJECT_MASK],
-            out_keys=[keys.RISK_LOGIT, keys.PRED_XY, keys.PRED_DIST, keys.CURVE_LOGIT, keys.MIN_DIST, keys.TTR],
+            out_keys=[
+                keys.RISK_LOGIT,
+                keys.PRED_XY,
+                keys.PRED_DIST,
+                keys.CURVE_LOGIT,
+                keys.MIN_DIST,
+                keys.TTR,
+            ],
         ),
         sizes={name: getattr(cfg, name) for name in SIZE_FIELDS},
     )

@@ -189,9 +189,13 @@ class RiskWorldLoss(LossModule):
         self.model = model
         self.return_model_output = return_model_output
         weights = dict(
-            lambda_obj=lambda_obj, lambda_curve=lambda_curve, lambda_xy=lambda_xy,
-            lambda_dist=lambda_dist, lambda_min=lambda_min, beta_kl=beta_kl,
-        )  # fmt: skip
+            lambda_obj=lambda_obj,
+            lambda_curve=lambda_curve,
+            lambda_xy=lambda_xy,
+            lambda_dist=lambda_dist,
+            lambda_min=lambda_min,
+            beta_kl=beta_kl,
+        )
         for name, value in weights.items():
             if value < 0:
                 raise ValueError(f"{name} must be >= 0, got {value}")
@@ -223,8 +227,12 @@ class RiskWorldLoss(LossModule):
 
     def _set_in_keys(self) -> None:
         k = self.tensor_keys
-        targets = [(self.lambda_obj, k.target_risk), (self.lambda_curve, k.target_curve),
-                   (self.lambda_xy, k.target_xy), (self.lambda_dist + self.lambda_min, k.target_dist)]  # fmt: skip
+        targets = [
+            (self.lambda_obj, k.target_risk),
+            (self.lambda_curve, k.target_curve),
+            (self.lambda_xy, k.target_xy),
+            (self.lambda_dist + self.lambda_min, k.target_dist),
+        ]
         read = [key for weight, key in targets if weight > 0]
         if any(w > 0 for w in (self.lambda_curve, self.lambda_xy, self.lambda_dist, self.lambda_min)):
             read.append(k.future_mask)
@@ -233,13 +241,24 @@ class RiskWorldLoss(LossModule):
 
     @property
     def in_keys(self) -> list[NestedKey]:
-        """The keys :meth:`forward` reads from its input: the model's inputs and the targets of the terms in use."""
+        """The keys :meth:`forward` reads from its input: the model's inputs and the targets of the terms in
+        use."""
         return self._in_keys
 
     @property
     def out_keys(self) -> list[NestedKey]:
-        """The keys of the loss tensordict: every ``loss_*`` term and the diagnostics the weights switch on."""
-        names = ["loss_obj", "loss_curve", "loss_xy", "loss_dist", "loss_min", "loss_kl", "aux_scale", "num_objects"]
+        """The keys of the loss tensordict: every ``loss_*`` term and the diagnostics the weights switch
+        on."""
+        names = [
+            "loss_obj",
+            "loss_curve",
+            "loss_xy",
+            "loss_dist",
+            "loss_min",
+            "loss_kl",
+            "aux_scale",
+            "num_objects",
+        ]
         names += ["kl"] if self.beta_kl > 0 else []
         names += ["positive_fraction"] if self.lambda_obj > 0 else []
         names += ["xy_error"] if self.lambda_xy > 0 else []
@@ -257,7 +276,8 @@ class RiskWorldLoss(LossModule):
         return 1.0 if warmup_steps <= 0 else min(1.0, max(0.0, step / warmup_steps))
 
     def model_exploration_type(self) -> ExplorationType:
-        """The exploration type the model runs under in :meth:`forward`: RANDOM in training mode, else DETERMINISTIC.
+        """The exploration type the model runs under in :meth:`forward`: RANDOM in training mode, else
+        DETERMINISTIC.
 
         The paper trains on sampled z (reparameterised) and validates on the means; the model's own
         train/eval mode says which. (A TorchRL ``LossModule`` forward otherwise runs under
@@ -278,12 +298,16 @@ class RiskWorldLoss(LossModule):
             balanced_bce_with_logits(risk_logit, td[k.target_risk], mask) if self.lambda_obj > 0 else zero
         )
 
-        needs_future = any(w > 0 for w in (self.lambda_curve, self.lambda_xy, self.lambda_dist, self.lambda_min))
+        needs_future = any(
+            w > 0 for w in (self.lambda_curve, self.lambda_xy, self.lambda_dist, self.lambda_min)
+        )
         if needs_future:
             step_mask = td[k.future_mask] & mask.unsqueeze(-1)  # [*B, N, H]
         aux = self.aux_scale
         if self.lambda_curve > 0:
-            curve = balanced_bce_with_logits(td[k.curve_logit], _keep(td[k.target_curve], step_mask), step_mask)
+            curve = balanced_bce_with_logits(
+                td[k.curve_logit], _keep(td[k.target_curve], step_mask), step_mask
+            )
             out["loss_curve"] = self.lambda_curve * aux * curve
         else:
             out["loss_curve"] = zero

@@ -42,9 +42,11 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
-def bootstrap_interval(values: list[float], *, level: float = 0.95, resamples: int = 2000,
-                       seed: int = 0) -> tuple[float, float]:  # fmt: skip
-    """Percentile-bootstrap interval of the mean of ``values`` (seeded: the same values give the same interval).
+def bootstrap_interval(
+    values: list[float], *, level: float = 0.95, resamples: int = 2000, seed: int = 0
+) -> tuple[float, float]:
+    """Percentile-bootstrap interval of the mean of ``values`` (seeded: the same values give the same
+    interval).
 
     Examples:
         >>> bootstrap_interval([3.0, 3.0, 3.0])
@@ -88,8 +90,14 @@ def drive_episode(env, policy: Policy, *, seed: int, history: FrameHistory) -> d
         distance += float(torch.linalg.vector_norm(after.get(keys.WORLD_EGO)[:2] - before))
         speeds.append(float(after.get(keys.EGO_STATE)[_SPEED]))
         if bool(after.get("done")):
-            return {"seed": seed, "crashed": bool(after.get(keys.CRASHED)), "frames": len(speeds),
-                    "distance": distance, "mean_speed": sum(speeds) / len(speeds), "overrides": overrides}  # fmt: skip
+            return {
+                "seed": seed,
+                "crashed": bool(after.get(keys.CRASHED)),
+                "frames": len(speeds),
+                "distance": distance,
+                "mean_speed": sum(speeds) / len(speeds),
+                "overrides": overrides,
+            }
         td = after
 
 

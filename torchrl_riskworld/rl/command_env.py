@@ -95,7 +95,8 @@ class PolicyReward(nn.Module):
     """Progress minus imagined risk, for learning a policy in the imagination.
 
     r_k = ``progress_weight`` · progress_k − ``risk_weight`` · max_i σ(R̂^i_{t+k})
-    − ``proximity_weight`` · max_i (1 − d̂^i_{t+k} / ``safe_distance``)₊ − ``collision_penalty`` · [any contact_k]
+    − ``proximity_weight`` · max_i (1 − d̂^i_{t+k} / ``safe_distance``)₊ − ``collision_penalty`` · [any
+    contact_k]
 
     (max over valid candidates, 0 with none). The step risk is the curve whose first crossing of
     γ_ttr is the model's time to risk, so an earlier crossing costs more steps; the proximity term
@@ -145,15 +146,29 @@ class PolicyReward(nn.Module):
         terminate_on_contact: bool = False,
     ):
         super().__init__()
-        weights = dict(progress_weight=progress_weight, risk_weight=risk_weight, proximity_weight=proximity_weight,
-                       collision_penalty=collision_penalty)  # fmt: skip
+        weights = dict(
+            progress_weight=progress_weight,
+            risk_weight=risk_weight,
+            proximity_weight=proximity_weight,
+            collision_penalty=collision_penalty,
+        )
         for name, value in weights.items():
             if value < 0:
                 raise ValueError(f"{name} must be >= 0, got {value}")
         if safe_distance <= 0 or max_steps < 1:
-            raise ValueError(f"safe_distance must be > 0 and max_steps >= 1, got {safe_distance}, {max_steps}")
-        self.progress_weight, self.risk_weight, self.proximity_weight = progress_weight, risk_weight, proximity_weight
-        self.safe_distance, self.collision_penalty, self.max_steps = safe_distance, collision_penalty, max_steps
+            raise ValueError(
+                f"safe_distance must be > 0 and max_steps >= 1, got {safe_distance}, {max_steps}"
+            )
+        self.progress_weight, self.risk_weight, self.proximity_weight = (
+            progress_weight,
+            risk_weight,
+            proximity_weight,
+        )
+        self.safe_distance, self.collision_penalty, self.max_steps = (
+            safe_distance,
+            collision_penalty,
+            max_steps,
+        )
         self.terminate_on_contact = terminate_on_contact
 
     def forward(
@@ -161,20 +176,36 @@ class PolicyReward(nn.Module):
     ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         *B, N = curve.shape
         assert progress.shape == (*B, 1) and step.shape == (*B, 1), (progress.shape, step.shape, B)
-        assert dist.shape == contact.shape == mask.shape == (*B, N), (dist.shape, contact.shape, mask.shape, (*B, N))
+        assert dist.shape == contact.shape == mask.shape == (*B, N), (
+            dist.shape,
+            contact.shape,
+            mask.shape,
+            (*B, N),
+        )
         zero = curve.new_zeros(*B, 1)
         risk = curve.masked_fill(~mask, 0.0).amax(dim=-1, keepdim=True) if N else zero  # [*B, 1]
         intrusion = (1.0 - dist / self.safe_distance).clamp_min(0.0).masked_fill(~mask, 0.0)  # [*B, N]
         proximity = intrusion.amax(dim=-1, keepdim=True) if N else zero  # [*B, 1]
         touched = (contact & mask).any(dim=-1, keepdim=True)  # [*B, 1]
-        reward = (self.progress_weight * progress - self.risk_weight * risk - self.proximity_weight * proximity
-                  - self.collision_penalty * touched.to(progress.dtype))  # fmt: skip
+        reward = (
+            self.progress_weight * progress
+            - self.risk_weight * risk
+            - self.proximity_weight * proximity
+            - self.collision_penalty * touched.to(progress.dtype)
+        )
         terminated = touched if self.terminate_on_contact else torch.zeros_like(touched)
         truncated = step >= self.max_steps
         return reward, terminated, truncated, terminated | truncated
 
 
-_REWARD_IN = [IMAGINED_PROGRESS, IMAGINED_CURVE, IMAGINED_DIST, IMAGINED_CONTACT, keys.OBJECT_MASK, IMAGINED_STEP]
+_REWARD_IN = [
+    IMAGINED_PROGRESS,
+    IMAGINED_CURVE,
+    IMAGINED_DIST,
+    IMAGINED_CONTACT,
+    keys.OBJECT_MASK,
+    IMAGINED_STEP,
+]
 _REWARD_OUT = ["reward", "terminated", "truncated", "done"]
 
 
@@ -210,10 +241,12 @@ class CommandImaginationEnv(ObjectImaginationEnv):
         reward_module: the reward (default: :func:`make_policy_reward` with ``reward_kwargs``).
         reward_kwargs: :class:`PolicyReward` arguments other than ``max_steps``.
         max_steps: imagined steps before truncation (default: the model's horizon H).
-        **kwargs: other :class:`~.model_based.ObjectImaginationEnv` arguments (scene, num_objects, batch_size, ...).
+        **kwargs: other :class:`~.model_based.ObjectImaginationEnv` arguments (scene, num_objects, batch_size,
+        ...).
 
     Shapes:
-        action: [*B, C] float one-hot; observations: ``ObjectImaginationEnv``'s and IMAGINED_COMMANDS [*B, C, A].
+        action: [*B, C] float one-hot; observations: ``ObjectImaginationEnv``'s and IMAGINED_COMMANDS [*B, C,
+        A].
     """
 
     def __init__(
@@ -243,7 +276,9 @@ class CommandImaginationEnv(ObjectImaginationEnv):
     def initial_state(self, window: TensorDictBase) -> TensorDict:
         """``ObjectImaginationEnv.initial_state`` plus the commands' ego actions. Shapes: [*B] → [*B]."""
         state = super().initial_state(window)
-        return state.set(IMAGINED_COMMANDS, command_actions(window.get(keys.EGO_STATE), self.brake_deceleration))
+        return state.set(
+            IMAGINED_COMMANDS, command_actions(window.get(keys.EGO_STATE), self.brake_deceleration)
+        )
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         commands = tensordict.get(IMAGINED_COMMANDS)  # [*B, C, A]

@@ -119,7 +119,8 @@ class HighwayScenarioEnv:
         for name in families:
             if name not in self.module.RECIPES:
                 raise ValueError(
-                    f"no {scenario} recipe for road family {name!r}; choose from {sorted(self.module.RECIPES)}"
+                    f"no {scenario} recipe for road family {name!r}; choose from "
+                    f"{sorted(self.module.RECIPES)}"
                 )
             if not layouts_in(name, split):
                 raise ValueError(f"road family {name!r} has no {split} layout")
@@ -139,15 +140,21 @@ class HighwayScenarioEnv:
         self.accepted_only = bool(accepted_only)
         N, F_obj, F_ego = max_objects, len(keys.OBJECT_STATE_FIELDS), len(keys.EGO_STATE_FIELDS)
         real = partial(spaces.Box, low=-np.inf, high=np.inf, dtype=np.float32)
-        self.observation_space = spaces.Dict({
-            keys.OBJECTS: spaces.Dict({
-                "state": real(shape=(N, F_obj)),
-                "mask": spaces.Box(low=0, high=1, shape=(N,), dtype=np.bool_),
-                "id": spaces.Box(low=-1, high=np.iinfo(np.int64).max, shape=(N,), dtype=np.int64),
-            }),
-            keys.EGO: spaces.Dict({"state": real(shape=(F_ego,))}),
-            keys.WORLD: spaces.Dict({"ego": real(shape=(EGO_DIM,)), "objects": real(shape=(N, OBJECT_DIM))}),
-        })  # fmt: skip
+        self.observation_space = spaces.Dict(
+            {
+                keys.OBJECTS: spaces.Dict(
+                    {
+                        "state": real(shape=(N, F_obj)),
+                        "mask": spaces.Box(low=0, high=1, shape=(N,), dtype=np.bool_),
+                        "id": spaces.Box(low=-1, high=np.iinfo(np.int64).max, shape=(N,), dtype=np.int64),
+                    }
+                ),
+                keys.EGO: spaces.Dict({"state": real(shape=(F_ego,))}),
+                keys.WORLD: spaces.Dict(
+                    {"ego": real(shape=(EGO_DIM,)), "objects": real(shape=(N, OBJECT_DIM))}
+                ),
+            }
+        )
         self.action_space = spaces.Discrete(len(ACTIONS))
         self.sim: Simulation | None = None
         self.layout = None
@@ -214,16 +221,21 @@ class HighwayScenarioEnv:
     def _info(self) -> dict:
         ego = self.sim.ego
         # numpy values: TorchRL's info reader reads arrays
-        return {"crashed": np.array(bool(ego.crashed)), "speed": np.array(float(ego.speed), dtype=np.float32),
-                "layout": self.layout.layout_id, "scene_seed": self.scene_seed}  # fmt: skip
+        return {
+            "crashed": np.array(bool(ego.crashed)),
+            "speed": np.array(float(ego.speed), dtype=np.float32),
+            "layout": self.layout.layout_id,
+            "scene_seed": self.scene_seed,
+        }
 
     def _observation(self) -> dict:
         sim = self.sim
         clip = sim.to_clip(sim.frame, sim.frame)
         if self.perception == "camera":
             clip = _as_detected(clip, camera_perception(clip, self.camera, generator=self._camera_generator))
-        window = observation_windows(clip, history_len=1, max_objects=self.max_objects, radius=self.radius,
-                                     perception="oracle")[0]  # fmt: skip
+        window = observation_windows(
+            clip, history_len=1, max_objects=self.max_objects, radius=self.radius, perception="oracle"
+        )[0]
         ids = window.get(keys.OBJECT_ID)  # [N], -1 padding
         world_ego, world_objects = world_rows(clip, 0, ids)
         return {
@@ -243,8 +255,10 @@ def _as_detected(clip, detections: dict):
     detected = detections[keys.CLIP_ACTOR_DETECTED]  # [1, M]
     clip = clip.clone()
     clip.set(keys.CLIP_ACTOR_PRESENT, clip.get(keys.CLIP_ACTOR_PRESENT) & detected)
-    for key, observed in ((keys.CLIP_ACTOR_XY, keys.CLIP_ACTOR_OBSERVED_XY),
-                          (keys.CLIP_ACTOR_VELOCITY, keys.CLIP_ACTOR_OBSERVED_VELOCITY)):  # fmt: skip
+    for key, observed in (
+        (keys.CLIP_ACTOR_XY, keys.CLIP_ACTOR_OBSERVED_XY),
+        (keys.CLIP_ACTOR_VELOCITY, keys.CLIP_ACTOR_OBSERVED_VELOCITY),
+    ):
         value = clip.get(key)
         clip.set(key, torch.where(detected.unsqueeze(-1), detections[observed].to(value.dtype), value))
     return clip
@@ -337,8 +351,16 @@ def make_highway_env(
     from torchrl.envs import GymWrapper
     from torchrl.envs.gym_like import default_info_dict_reader
 
-    gym_env = highway_gym_env(scenario, family=family, split=split, seed=seed, max_objects=max_objects,
-                              radius=radius, max_steps=max_steps, **kwargs)  # fmt: skip
+    gym_env = highway_gym_env(
+        scenario,
+        family=family,
+        split=split,
+        seed=seed,
+        max_objects=max_objects,
+        radius=radius,
+        max_steps=max_steps,
+        **kwargs,
+    )
     env = GymWrapper(gym_env, categorical_action_encoding=True, device=device)
     # TorchRL's spec conversion renames every nested "state" to "observation" (its name for a lone
     # state vector) while its observation reader renames only a top-level one: restore the schema's names.

@@ -1,4 +1,5 @@
-"""One imagined step of the object RSSM and its reward: the world model of ``rl.model_based``'s imagination env.
+"""One imagined step of the object RSSM and its reward: the world model of ``rl.model_based``'s imagination
+env.
 
 :class:`ImaginationStep` advances and decodes every valid candidate's belief under the ego's action,
 :class:`ImaginationReward` scores it (progress, risk, contact); :func:`imagined_progress` and
@@ -87,9 +88,11 @@ def imagined_contact(
     assert mask.shape == (*B, N) and ego_heading.shape == (*B, 1), (mask.shape, ego_heading.shape, (*B, N))
     actor = box_corners(xy, footprint[..., 2], footprint[..., 0], footprint[..., 1])  # [*B, N, 4, 2]
     ego = box_corners(
-        torch.zeros_like(xy), ego_heading.expand(*B, N), xy.new_full((*B, N), ego_length),
+        torch.zeros_like(xy),
+        ego_heading.expand(*B, N),
+        xy.new_full((*B, N), ego_length),
         xy.new_full((*B, N), ego_width),
-    )  # fmt: skip  # [*B, N, 4, 2]
+    )  # [*B, N, 4, 2]
     return boxes_overlap(actor, ego) & mask
 
 
@@ -116,27 +119,51 @@ class ImaginationStep(nn.Module):
     """
 
     def __init__(
-        self, *, rollout: ObjectRSSMRollout, step_head: StepHead, pool_head: PoolHead, dt: float,
-        ego_length: float = EGO_LENGTH, ego_width: float = EGO_WIDTH,
-    ):  # fmt: skip
+        self,
+        *,
+        rollout: ObjectRSSMRollout,
+        step_head: StepHead,
+        pool_head: PoolHead,
+        dt: float,
+        ego_length: float = EGO_LENGTH,
+        ego_width: float = EGO_WIDTH,
+    ):
         super().__init__()
         if not rollout.action_dim:
-            raise ValueError("imagination needs an action-conditioned rollout (RiskWorldConfig.action_dim > 0)")
+            raise ValueError(
+                "imagination needs an action-conditioned rollout (RiskWorldConfig.action_dim > 0)"
+            )
         self.rollout, self.step_head, self.pool_head = rollout, step_head, pool_head
         self.dt, self.ego_length, self.ego_width = dt, ego_length, ego_width
 
     def forward(
-        self, belief: Tensor, belief_sum: Tensor, step: Tensor, mask: Tensor, ego_speed: Tensor, ego_heading: Tensor,
-        footprint: Tensor, action: Tensor,
-    ) -> tuple[Tensor, ...]:  # fmt: skip
+        self,
+        belief: Tensor,
+        belief_sum: Tensor,
+        step: Tensor,
+        mask: Tensor,
+        ego_speed: Tensor,
+        ego_heading: Tensor,
+        footprint: Tensor,
+        action: Tensor,
+    ) -> tuple[Tensor, ...]:
         *B, N, D = belief.shape
         A = self.rollout.action_dim
-        assert D == self.rollout.belief_dim and belief_sum.shape == belief.shape, (belief.shape, belief_sum.shape, D)
+        assert D == self.rollout.belief_dim and belief_sum.shape == belief.shape, (
+            belief.shape,
+            belief_sum.shape,
+            D,
+        )
         assert mask.shape == (*B, N) and step.shape == (*B, 1), (mask.shape, step.shape, (*B, N))
         assert footprint.shape == (*B, N, 3), (footprint.shape, (*B, N, 3))
-        assert ego_speed.shape == (*B, 1) and ego_heading.shape == (*B, 1), (ego_speed.shape, ego_heading.shape)
+        assert ego_speed.shape == (*B, 1) and ego_heading.shape == (*B, 1), (
+            ego_speed.shape,
+            ego_heading.shape,
+        )
         assert action.shape == (*B, A), (action.shape, (*B, A))
-        rows_action = action.unsqueeze(-2).expand(*B, N, A)[mask]  # [R, A]: the ego's action, for every candidate
+        rows_action = action.unsqueeze(-2).expand(*B, N, A)[
+            mask
+        ]  # [R, A]: the ego's action, for every candidate
         rows, _ = self.rollout.step(belief[mask], rows_action)  # [R, D_h]
         belief = belief.new_zeros(belief.shape)
         belief[mask] = rows  # [*B, N, D_h]
@@ -150,10 +177,13 @@ class ImaginationStep(nn.Module):
         dist = dist.masked_fill(~mask, 0.0)
         curve = torch.sigmoid(curve_logit).masked_fill(~mask, 0.0)
         risk = torch.sigmoid(risk_logit).masked_fill(~mask, 0.0)
-        progress, ego_speed = imagined_progress(ego_speed, action[..., _ACCELERATION : _ACCELERATION + 1], self.dt)
+        progress, ego_speed = imagined_progress(
+            ego_speed, action[..., _ACCELERATION : _ACCELERATION + 1], self.dt
+        )
         ego_heading = ego_heading + action[..., _YAW_RATE : _YAW_RATE + 1] * self.dt
-        contact = imagined_contact(xy, footprint, mask, ego_heading, ego_length=self.ego_length,
-                                   ego_width=self.ego_width)  # fmt: skip
+        contact = imagined_contact(
+            xy, footprint, mask, ego_heading, ego_length=self.ego_length, ego_width=self.ego_width
+        )
         return belief, belief_sum, step, ego_speed, ego_heading, progress, xy, dist, curve, risk, contact
 
 
@@ -185,10 +215,15 @@ class ImaginationReward(nn.Module):
         (tensor([[0.4000]]), tensor([[False]]), tensor([[True]]), tensor([[True]]))
     """
 
-    def __init__(self, *, progress_weight: float, risk_weight: float, collision_penalty: float, max_steps: int):
+    def __init__(
+        self, *, progress_weight: float, risk_weight: float, collision_penalty: float, max_steps: int
+    ):
         super().__init__()
-        for name, value in (("progress_weight", progress_weight), ("risk_weight", risk_weight),
-                            ("collision_penalty", collision_penalty)):  # fmt: skip
+        for name, value in (
+            ("progress_weight", progress_weight),
+            ("risk_weight", risk_weight),
+            ("collision_penalty", collision_penalty),
+        ):
             if value < 0:
                 raise ValueError(f"{name} must be >= 0, got {value}")
         if max_steps < 1:
@@ -202,9 +237,14 @@ class ImaginationReward(nn.Module):
         *B, N = curve.shape
         assert progress.shape == (*B, 1) and step.shape == (*B, 1), (progress.shape, step.shape, B)
         assert contact.shape == (*B, N) and mask.shape == (*B, N), (contact.shape, mask.shape, (*B, N))
-        risk = curve.masked_fill(~mask, 0.0).amax(dim=-1, keepdim=True) if N else curve.new_zeros(*B, 1)  # [*B, 1]
+        risk = (
+            curve.masked_fill(~mask, 0.0).amax(dim=-1, keepdim=True) if N else curve.new_zeros(*B, 1)
+        )  # [*B, 1]
         terminated = (contact & mask).any(dim=-1, keepdim=True)  # [*B, 1]
         truncated = step >= self.max_steps
-        reward = (self.progress_weight * progress - self.risk_weight * risk
-                  - self.collision_penalty * terminated.to(progress.dtype))  # fmt: skip
+        reward = (
+            self.progress_weight * progress
+            - self.risk_weight * risk
+            - self.collision_penalty * terminated.to(progress.dtype)
+        )
         return reward, terminated, truncated, terminated | truncated

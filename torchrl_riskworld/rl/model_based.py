@@ -2,8 +2,8 @@
 
 :class:`ObjectImaginationEnv` (a ``ModelBasedEnvBase``) is reset from a real window and advances every valid
 candidate's belief under the ego's action (acceleration [m/s²], yaw rate [rad/s]), decoding the imagined
-relations, risk and contact (world model: :class:`ImaginationStep` + :class:`ImaginationReward`). Observations,
-reward, exploration types and the MPC scorer :func:`score_action_sequences` are in docs/model_based.md.
+relations, risk and contact (world model: :class:`ImaginationStep` + :class:`ImaginationReward`).
+Observations, reward, exploration types and the MPC scorer :func:`score_action_sequences` are in docs/model_based.md.
 
 Examples:
     >>> import torch
@@ -76,10 +76,29 @@ _SPEED = keys.EGO_STATE_FIELDS.index("speed")
 _FIELD = {name: i for i, name in enumerate(keys.OBJECT_STATE_FIELDS)}
 
 
-_STEP_IN = [IMAGINED_BELIEF, IMAGINED_BELIEF_SUM, IMAGINED_STEP, keys.OBJECT_MASK, IMAGINED_EGO_SPEED,
-            IMAGINED_EGO_HEADING, IMAGINED_FOOTPRINT, "action"]  # fmt: skip
-_STEP_OUT = [IMAGINED_BELIEF, IMAGINED_BELIEF_SUM, IMAGINED_STEP, IMAGINED_EGO_SPEED, IMAGINED_EGO_HEADING,
-             IMAGINED_PROGRESS, IMAGINED_XY, IMAGINED_DIST, IMAGINED_CURVE, IMAGINED_RISK, IMAGINED_CONTACT]  # fmt: skip
+_STEP_IN = [
+    IMAGINED_BELIEF,
+    IMAGINED_BELIEF_SUM,
+    IMAGINED_STEP,
+    keys.OBJECT_MASK,
+    IMAGINED_EGO_SPEED,
+    IMAGINED_EGO_HEADING,
+    IMAGINED_FOOTPRINT,
+    "action",
+]
+_STEP_OUT = [
+    IMAGINED_BELIEF,
+    IMAGINED_BELIEF_SUM,
+    IMAGINED_STEP,
+    IMAGINED_EGO_SPEED,
+    IMAGINED_EGO_HEADING,
+    IMAGINED_PROGRESS,
+    IMAGINED_XY,
+    IMAGINED_DIST,
+    IMAGINED_CURVE,
+    IMAGINED_RISK,
+    IMAGINED_CONTACT,
+]
 _REWARD_IN = [IMAGINED_PROGRESS, IMAGINED_CURVE, IMAGINED_CONTACT, keys.OBJECT_MASK, IMAGINED_STEP]
 _REWARD_OUT = ["reward", "terminated", "truncated", "done"]
 
@@ -90,7 +109,9 @@ def _action_rollout(
     """The model's action-conditioned recurrent rollout, checked against the action bounds."""
     rollout = getattr(getattr(model, "rollout", None), "module", None)
     if not isinstance(rollout, ObjectRSSMRollout):
-        raise ValueError("ObjectImaginationEnv needs a RiskWorld model with a recurrent rollout ('rssm' or 'gru')")
+        raise ValueError(
+            "ObjectImaginationEnv needs a RiskWorld model with a recurrent rollout ('rssm' or 'gru')"
+        )
     if not rollout.action_dim:
         raise ValueError(
             "ObjectImaginationEnv needs an action-conditioned model: build it with "
@@ -176,15 +197,23 @@ class ObjectImaginationEnv(ModelBasedEnvBase):
         max_steps = rollout.horizon if max_steps is None else max_steps
         if reward_module is None:
             reward_module = TensorDictModule(
-                ImaginationReward(progress_weight=progress_weight, risk_weight=risk_weight,
-                                  collision_penalty=collision_penalty, max_steps=max_steps),  # fmt: skip
+                ImaginationReward(
+                    progress_weight=progress_weight,
+                    risk_weight=risk_weight,
+                    collision_penalty=collision_penalty,
+                    max_steps=max_steps,
+                ),
                 in_keys=_REWARD_IN,
                 out_keys=_REWARD_OUT,
             )
         step = ImaginationStep(
-            rollout=rollout, step_head=heads.step, pool_head=heads.pool, dt=heads.dt, ego_length=ego_length,
+            rollout=rollout,
+            step_head=heads.step,
+            pool_head=heads.pool,
+            dt=heads.dt,
+            ego_length=ego_length,
             ego_width=ego_width,
-        )  # fmt: skip
+        )
         step_module = TensorDictModule(step, in_keys=_STEP_IN, out_keys=_STEP_OUT)
         world_model = WorldModelWrapper(step_module, reward_module)
         super().__init__(world_model, device=device, batch_size=torch.Size(batch_size))
@@ -238,15 +267,19 @@ class ObjectImaginationEnv(ModelBasedEnvBase):
         """Make ``scene`` (a window of model inputs) the start of later resets; it is validated and copied."""
         self.input_check(scene)
         if scene.get(keys.OBJECT_MASK).shape[-1] != self.num_objects:
-            raise ValueError(f"the scene has {scene.get(keys.OBJECT_MASK).shape[-1]} candidates, the env "
-                             f"{self.num_objects}")  # fmt: skip
+            raise ValueError(
+                f"the scene has {scene.get(keys.OBJECT_MASK).shape[-1]} candidates, the env "
+                f"{self.num_objects}"
+            )
         self._scene = scene.select(*self.encoder.in_keys).detach().to(self.device).clone()
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         if tensordict is not None and keys.OBJECT_STATE in tensordict.keys(include_nested=True):
             self.set_scene(tensordict)
         if self._scene is None:
-            raise ValueError("ObjectImaginationEnv has no scene: pass scene=... or reset(window) with model inputs")
+            raise ValueError(
+                "ObjectImaginationEnv has no scene: pass scene=... or reset(window) with model inputs"
+            )
         batch = tensordict.batch_size if tensordict is not None else self.batch_size
         scene = self._scene
         if scene.batch_size.numel() == 1:  # one window: encoded once, its k = 0 state copied to the batch
@@ -254,11 +287,14 @@ class ObjectImaginationEnv(ModelBasedEnvBase):
         try:
             scene = scene.expand(batch)
         except RuntimeError as error:
-            raise ValueError(f"a scene of batch {list(self._scene.batch_size)} does not broadcast to {list(batch)}") from error
+            raise ValueError(
+                f"a scene of batch {list(self._scene.batch_size)} does not broadcast to {list(batch)}"
+            ) from error
         return self.initial_state(scene.clone())
 
     def initial_state(self, window: TensorDictBase) -> TensorDict:
-        """The k = 0 observation of a window (h_0 of every candidate, observed positions); see the module docstring.
+        """The k = 0 observation of a window (h_0 of every candidate, observed positions); see the module
+        docstring.
 
         Shapes:
             window: model inputs of batch size [*B]. Returns a TensorDict of batch size [*B] with
@@ -292,8 +328,9 @@ class ObjectImaginationEnv(ModelBasedEnvBase):
                 IMAGINED_DIST: distance(xy).masked_fill(~mask, 0.0),
                 IMAGINED_CURVE: torch.sigmoid(curve_logit).masked_fill(~mask, 0.0),
                 IMAGINED_RISK: torch.sigmoid(risk_logit).masked_fill(~mask, 0.0),
-                IMAGINED_CONTACT: imagined_contact(xy, footprint, mask, ego_heading, ego_length=self.ego_length,
-                                                   ego_width=self.ego_width),  # fmt: skip
+                IMAGINED_CONTACT: imagined_contact(
+                    xy, footprint, mask, ego_heading, ego_length=self.ego_length, ego_width=self.ego_width
+                ),
                 IMAGINED_FOOTPRINT: footprint,
                 keys.OBJECT_MASK: mask.clone(),
                 "done": false.clone(),
@@ -339,7 +376,9 @@ def score_action_sequences(env: ObjectImaginationEnv, window: TensorDictBase, ac
         actions = actions.unsqueeze(1)  # [S, 1, A]
     S, L, A = actions.shape
     if window.batch_size not in (torch.Size([]), torch.Size([1])):
-        raise ValueError(f"score_action_sequences takes one window (batch [] or [1]), got {list(window.batch_size)}")
+        raise ValueError(
+            f"score_action_sequences takes one window (batch [] or [1]), got {list(window.batch_size)}"
+        )
     start = env.reset(window.reshape(1).expand(S).clone())
     rows = torch.arange(S, device=actions.device)
 
@@ -347,5 +386,7 @@ def score_action_sequences(env: ObjectImaginationEnv, window: TensorDictBase, ac
         k = td.get(IMAGINED_STEP).squeeze(-1).clamp(max=L - 1)  # [S]
         return td.set("action", actions[rows, k])
 
-    rollout = env.rollout(env.max_steps, policy, tensordict=start, auto_reset=False, break_when_any_done=False)
+    rollout = env.rollout(
+        env.max_steps, policy, tensordict=start, auto_reset=False, break_when_any_done=False
+    )
     return imagined_return(rollout)

@@ -2,7 +2,8 @@
 
 :class:`CommandImaginationEnv` imagines each command of ``rl.env.ACTIONS`` as a constant ego action;
 :func:`train_imagination_policy` trains an actor-critic (:mod:`.policy_nets`) in it with TorchRL's
-``DreamerActorLoss`` / ``DreamerValueLoss`` on a reward of progress minus imagined risk (:class:`PolicyReward`);
+``DreamerActorLoss`` / ``DreamerValueLoss`` on a reward of progress minus imagined risk
+(:class:`PolicyReward`);
 :class:`CommandPolicy` and :class:`PlannerCommandPolicy` drive the real env (learned actor; CEM / MPPI).
 
 Examples:
@@ -137,7 +138,9 @@ def train_imagination_policy(
         reward_kwargs=reward_kwargs,
         brake_deceleration=brake_deceleration,
     )
-    learner = _DreamerLearner(env, batch_size, hidden_dim, horizon, actor_lr, value_lr, gamma, lmbda, grad_clip)
+    learner = _DreamerLearner(
+        env, batch_size, hidden_dim, horizon, actor_lr, value_lr, gamma, lmbda, grad_clip
+    )
     try:
         history = _learn(learner, env, scenes, steps, batch_size, callback)
     finally:
@@ -152,7 +155,9 @@ def _checked_reward_kwargs(steps: int, batch_size: int, reward_kwargs: dict | No
         raise ValueError(f"steps and batch_size must be >= 1, got {steps}, {batch_size}")
     reward_kwargs = dict(reward_kwargs or {})
     if reward_kwargs.get("terminate_on_contact"):
-        raise ValueError("terminate_on_contact must be False for Dreamer's imagination (the rollout stops at a done)")
+        raise ValueError(
+            "terminate_on_contact must be False for Dreamer's imagination (the rollout stops at a done)"
+        )
     return reward_kwargs
 
 
@@ -260,7 +265,8 @@ class CommandPolicy(nn.Module):
 
 
 class PlannerCommandPolicy(nn.Module):
-    """A TorchRL MPC planner (``CEMPlanner``, ``MPPIPlanner``) on the imagination → a command for the real env.
+    """A TorchRL MPC planner (``CEMPlanner``, ``MPPIPlanner``) on the imagination → a command for the real
+    env.
 
     The planner optimises continuous ego actions on a continuous ``ObjectImaginationEnv`` from the
     window at t (under ``DETERMINISTIC``: prior means); its first action goes to the real env as
@@ -283,7 +289,9 @@ class PlannerCommandPolicy(nn.Module):
     @torch.no_grad()
     def forward(self, window: TensorDictBase) -> Tensor:
         if window.batch_size != torch.Size([1]):
-            raise ValueError(f"PlannerCommandPolicy takes one window (batch [1]), got {list(window.batch_size)}")
+            raise ValueError(
+                f"PlannerCommandPolicy takes one window (batch [1]), got {list(window.batch_size)}"
+            )
         with set_exploration_type(ExplorationType.DETERMINISTIC):
             state = self.planner.env.reset(window[0])
             action = self.planner(state).get("action")  # [A]

@@ -49,7 +49,8 @@ ACTION_SCALE = (6.0, 1.0)
 
 
 class ScenePolicyNet(nn.Module):
-    """Scene features → outputs: a per-candidate MLP, a masked max over candidates, then an MLP with the ego's.
+    """Scene features → outputs: a per-candidate MLP, a masked max over candidates, then an MLP with the
+    ego's.
 
     A candidate's features: position and distance / ``POSITION_SCALE``, step risk, pooled risk,
     length, width (scaled) and cos/sin of its heading; the ego's: speed / ``SPEED_SCALE`` and, for
@@ -68,25 +69,51 @@ class ScenePolicyNet(nn.Module):
     def __init__(self, hidden_dim: int, out_features: int, num_commands: int = 0):
         super().__init__()
         self.num_commands = num_commands
-        self.objects = nn.Sequential(nn.Linear(9, hidden_dim), nn.ELU(), nn.Linear(hidden_dim, hidden_dim), nn.ELU())
+        self.objects = nn.Sequential(
+            nn.Linear(9, hidden_dim), nn.ELU(), nn.Linear(hidden_dim, hidden_dim), nn.ELU()
+        )
         self.head = nn.Sequential(
-            nn.Linear(hidden_dim + 1 + 2 * num_commands, hidden_dim), nn.ELU(), nn.Linear(hidden_dim, hidden_dim),
-            nn.ELU(), nn.Linear(hidden_dim, out_features),
-        )  # fmt: skip
+            nn.Linear(hidden_dim + 1 + 2 * num_commands, hidden_dim),
+            nn.ELU(),
+            nn.Linear(hidden_dim, hidden_dim),
+            nn.ELU(),
+            nn.Linear(hidden_dim, out_features),
+        )
 
     def forward(
-        self, xy: Tensor, dist: Tensor, curve: Tensor, risk: Tensor, footprint: Tensor, mask: Tensor,
-        ego_speed: Tensor, commands: Tensor | None = None,
-    ) -> Tensor:  # fmt: skip
+        self,
+        xy: Tensor,
+        dist: Tensor,
+        curve: Tensor,
+        risk: Tensor,
+        footprint: Tensor,
+        mask: Tensor,
+        ego_speed: Tensor,
+        commands: Tensor | None = None,
+    ) -> Tensor:
         *B, N, _ = xy.shape
-        assert dist.shape == curve.shape == risk.shape == mask.shape == (*B, N), (dist.shape, mask.shape, (*B, N))
-        assert footprint.shape == (*B, N, 3) and ego_speed.shape == (*B, 1), (footprint.shape, ego_speed.shape)
+        assert dist.shape == curve.shape == risk.shape == mask.shape == (*B, N), (
+            dist.shape,
+            mask.shape,
+            (*B, N),
+        )
+        assert footprint.shape == (*B, N, 3) and ego_speed.shape == (*B, 1), (
+            footprint.shape,
+            ego_speed.shape,
+        )
         features = torch.cat(
-            (xy / POSITION_SCALE, (dist / POSITION_SCALE).unsqueeze(-1), curve.unsqueeze(-1), risk.unsqueeze(-1),
-             footprint[..., :1] / LENGTH_SCALE, footprint[..., 1:2] / WIDTH_SCALE, footprint[..., 2:].cos(),
-             footprint[..., 2:].sin()),
+            (
+                xy / POSITION_SCALE,
+                (dist / POSITION_SCALE).unsqueeze(-1),
+                curve.unsqueeze(-1),
+                risk.unsqueeze(-1),
+                footprint[..., :1] / LENGTH_SCALE,
+                footprint[..., 1:2] / WIDTH_SCALE,
+                footprint[..., 2:].cos(),
+                footprint[..., 2:].sin(),
+            ),
             dim=-1,
-        )  # fmt: skip  # [*B, N, 9]
+        )  # [*B, N, 9]
         embedded = self.objects(features).masked_fill(~mask.unsqueeze(-1), float("-inf"))  # [*B, N, D]
         pooled = embedded.amax(dim=-2) if N else embedded.new_zeros(*B, embedded.shape[-1])  # [*B, D]
         pooled = torch.where(torch.isfinite(pooled), pooled, torch.zeros_like(pooled))  # no candidate: 0
@@ -105,8 +132,15 @@ class StraightThroughOneHot(OneHotCategorical):
     has_rsample = True
 
 
-_SCENE_IN = [IMAGINED_XY, IMAGINED_DIST, IMAGINED_CURVE, IMAGINED_RISK, IMAGINED_FOOTPRINT, keys.OBJECT_MASK,
-             IMAGINED_EGO_SPEED]  # fmt: skip
+_SCENE_IN = [
+    IMAGINED_XY,
+    IMAGINED_DIST,
+    IMAGINED_CURVE,
+    IMAGINED_RISK,
+    IMAGINED_FOOTPRINT,
+    keys.OBJECT_MASK,
+    IMAGINED_EGO_SPEED,
+]
 
 
 def make_actor(hidden_dim: int = 64) -> ProbabilisticActor:

@@ -45,7 +45,9 @@ class RiskShield(TensorDictModuleBase):
         self.out_keys = ["action"]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        urgent = tensordict.get(keys.MONITOR_FLAG) & (tensordict.get(keys.MONITOR_TTR) < self.ttr_threshold)  # [*B, N]
+        urgent = tensordict.get(keys.MONITOR_FLAG) & (
+            tensordict.get(keys.MONITOR_TTR) < self.ttr_threshold
+        )  # [*B, N]
         ahead = tensordict.get(keys.OBJECT_STATE)[..., keys.OBJECT_STATE_FIELDS.index("x")] > 0.0  # [*B, N]
         brake, keep = (urgent & ahead).any(-1), urgent.any(-1)
         action = tensordict.get("action")

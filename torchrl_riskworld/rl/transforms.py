@@ -123,13 +123,17 @@ class RiskMonitor(Transform):
         in_keys = list(IN_KEYS if in_keys is None else in_keys)
         out_keys = list(OUT_KEYS if out_keys is None else out_keys)
         if len(in_keys) != len(IN_KEYS) or len(out_keys) != len(OUT_KEYS):
-            raise ValueError(f"RiskMonitor takes {len(IN_KEYS)} in_keys {IN_KEYS} and {len(OUT_KEYS)} out_keys "
-                             f"{OUT_KEYS}, got {in_keys} and {out_keys}")  # fmt: skip
+            raise ValueError(
+                f"RiskMonitor takes {len(IN_KEYS)} in_keys {IN_KEYS} and {len(OUT_KEYS)} out_keys "
+                f"{OUT_KEYS}, got {in_keys} and {out_keys}"
+            )
         super().__init__(in_keys=in_keys, out_keys=out_keys)
         reads = set(getattr(model, "in_keys", ()))
         if {keys.SCENE_FEATURE, keys.OBJECT_FEATURE} & reads:
-            raise ValueError("RiskMonitor feeds object states only, but the model reads video features "
-                             "(use_world_features=True): use a model trained with use_world_features=False")  # fmt: skip
+            raise ValueError(
+                "RiskMonitor feeds object states only, but the model reads video features "
+                "(use_world_features=True): use a model trained with use_world_features=False"
+            )
         if not isinstance(history_len, int) or history_len < 1:
             raise ValueError(f"history_len must be an int >= 1, got {history_len!r}")
         if not 0.0 < threshold < 1.0:
@@ -151,7 +155,9 @@ class RiskMonitor(Transform):
         self._last: TensorDictBase | None = None  # the last outputs [*B], for envs a partial reset keeps
 
     @classmethod
-    def from_checkpoint(cls, path: str | os.PathLike, *, device: torch.device | str = "cpu", **kwargs) -> RiskMonitor:
+    def from_checkpoint(
+        cls, path: str | os.PathLike, *, device: torch.device | str = "cpu", **kwargs
+    ) -> RiskMonitor:
         """A monitor running a trained checkpoint (on ``device``), with its K, N, validation threshold η
         and stored temperature T (1.0 when none is)."""
         model, cfg, eta = model_from_checkpoint(path)
@@ -162,7 +168,8 @@ class RiskMonitor(Transform):
         return cls(model, history_len=cfg.history_len, **kwargs)
 
     def train(self, mode: bool = True) -> RiskMonitor:
-        """The transform's mode; the model stays in eval mode (sampling is the ``exploration_type``'s choice)."""
+        """The transform's mode; the model stays in eval mode (sampling is the ``exploration_type``'s
+        choice)."""
         super().train(mode)
         self.model.eval()
         return self
@@ -208,8 +215,10 @@ class RiskMonitor(Transform):
         return self._update(next_tensordict, torch.ones(count, dtype=torch.bool))
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        raise RuntimeError("RiskMonitor keeps per-env history across steps: use it inside a TransformedEnv, "
-                           "not on a stand-alone tensordict")  # fmt: skip
+        raise RuntimeError(
+            "RiskMonitor keeps per-env history across steps: use it inside a TransformedEnv, "
+            "not on a stand-alone tensordict"
+        )
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         id_spec = observation_spec[self.in_keys[2]]
@@ -236,11 +245,14 @@ class RiskMonitor(Transform):
         batch = tensordict.batch_size
         N = ids.shape[-1]
         if ids.shape != (*batch, N) or world_ego.shape[:-1] != batch or world_objects.shape[:-1] != ids.shape:
-            raise ValueError(f"RiskMonitor: {self.in_keys} have shapes {tuple(world_ego.shape)}, "
-                             f"{tuple(world_objects.shape)}, {tuple(ids.shape)}; expected [*B, 8], [*B, N, 8], "
-                             f"[*B, N] with *B = {tuple(batch)}")  # fmt: skip
-        flat_ego, flat_objects, flat_ids = (x.reshape(-1, *x.shape[len(batch):]).cpu()
-                                            for x in (world_ego, world_objects, ids))  # fmt: skip
+            raise ValueError(
+                f"RiskMonitor: {self.in_keys} have shapes {tuple(world_ego.shape)}, "
+                f"{tuple(world_objects.shape)}, {tuple(ids.shape)}; expected [*B, 8], [*B, N, 8], "
+                f"[*B, N] with *B = {tuple(batch)}"
+            )
+        flat_ego, flat_objects, flat_ids = (
+            x.reshape(-1, *x.shape[len(batch) :]).cpu() for x in (world_ego, world_objects, ids)
+        )
         rows = active.nonzero().flatten().tolist()
         scored = N if self.max_objects is None else min(N, self.max_objects)  # the nearest the model can take
         windows = []
@@ -278,8 +290,10 @@ class RiskMonitor(Transform):
         logit = out.get(keys.RISK_LOGIT)
         bad = ~torch.isfinite(logit) & mask
         if bool(bad.any()):
-            raise NonFiniteScoreError(f"RiskMonitor: the model gave non-finite risk logits for actor ids "
-                                      f"{out.get(keys.OBJECT_ID)[bad].tolist()}: refusing to report them as no risk")  # fmt: skip
+            raise NonFiniteScoreError(
+                f"RiskMonitor: the model gave non-finite risk logits for actor ids "
+                f"{out.get(keys.OBJECT_ID)[bad].tolist()}: refusing to report them as no risk"
+            )
         risk = torch.sigmoid(logit / self.temperature).masked_fill(~mask, 0.0)  # same order as σ(r)
         ttr = out.get(keys.TTR).nan_to_num(nan=self.fill).masked_fill(~mask, self.fill)
         min_dist = out.get(keys.MIN_DIST).masked_fill(~mask, self.fill)
@@ -300,15 +314,19 @@ class RiskMonitor(Transform):
         spread = {}
         if self.with_spread:
             spread[keys.MONITOR_RISK_STD] = align(out.get(keys.RISK_STD).masked_fill(~mask, 0.0), 0.0).float()
-        return out.empty().update({
-            **spread,
-            keys.MONITOR_RISK: align(risk, 0.0).float(),
-            keys.MONITOR_TTR: align(ttr, self.fill).float(),
-            keys.MONITOR_MIN_DIST: align(min_dist, self.fill).float(),
-            keys.MONITOR_FLAG: align(flag, False),
-            keys.MONITOR_TOP_ACTOR: top,
-        })  # fmt: skip
+        return out.empty().update(
+            {
+                **spread,
+                keys.MONITOR_RISK: align(risk, 0.0).float(),
+                keys.MONITOR_TTR: align(ttr, self.fill).float(),
+                keys.MONITOR_MIN_DIST: align(min_dist, self.fill).float(),
+                keys.MONITOR_FLAG: align(flag, False),
+                keys.MONITOR_TOP_ACTOR: top,
+            }
+        )
 
     def extra_repr(self) -> str:
-        return (f"history_len={self.history_len}, threshold={self.threshold}, temperature={self.temperature}, "
-                f"fill={self.fill}")  # fmt: skip
+        return (
+            f"history_len={self.history_len}, threshold={self.threshold}, temperature={self.temperature}, "
+            f"fill={self.fill}"
+        )

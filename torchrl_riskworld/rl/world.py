@@ -34,10 +34,23 @@ from torchrl_riskworld.data.windows import observation_windows
 
 EGO_DIM = len(keys.WORLD_EGO_FIELDS)
 OBJECT_DIM = len(keys.WORLD_OBJECT_FIELDS)
-_EGO_KEYS = (keys.CLIP_EGO_XY, keys.CLIP_EGO_HEADING, keys.CLIP_EGO_SPEED, keys.CLIP_EGO_ACCELERATION,
-             keys.CLIP_EGO_YAW_RATE, keys.CLIP_EGO_LENGTH, keys.CLIP_EGO_WIDTH)  # fmt: skip
-_ACTOR_KEYS = (keys.CLIP_ACTOR_XY, keys.CLIP_ACTOR_HEADING, keys.CLIP_ACTOR_VELOCITY, keys.CLIP_ACTOR_LENGTH,
-               keys.CLIP_ACTOR_WIDTH, keys.CLIP_ACTOR_CATEGORY)  # fmt: skip
+_EGO_KEYS = (
+    keys.CLIP_EGO_XY,
+    keys.CLIP_EGO_HEADING,
+    keys.CLIP_EGO_SPEED,
+    keys.CLIP_EGO_ACCELERATION,
+    keys.CLIP_EGO_YAW_RATE,
+    keys.CLIP_EGO_LENGTH,
+    keys.CLIP_EGO_WIDTH,
+)
+_ACTOR_KEYS = (
+    keys.CLIP_ACTOR_XY,
+    keys.CLIP_ACTOR_HEADING,
+    keys.CLIP_ACTOR_VELOCITY,
+    keys.CLIP_ACTOR_LENGTH,
+    keys.CLIP_ACTOR_WIDTH,
+    keys.CLIP_ACTOR_CATEGORY,
+)
 
 
 def world_rows(clip: TensorDictBase, frame_index: int, ids: Tensor) -> tuple[Tensor, Tensor]:
@@ -86,8 +99,10 @@ def clip_from_world(ego: Tensor, objects: Tensor, ids: Tensor) -> TensorDict:
     """
     T, N = ids.shape
     if ego.shape != (T, EGO_DIM) or objects.shape != (T, N, OBJECT_DIM):
-        raise ValueError(f"ego {tuple(ego.shape)} / objects {tuple(objects.shape)} do not fit ids {tuple(ids.shape)}: "
-                         f"expected ({T}, {EGO_DIM}) / ({T}, {N}, {OBJECT_DIM})")  # fmt: skip
+        raise ValueError(
+            f"ego {tuple(ego.shape)} / objects {tuple(objects.shape)} do not fit ids {tuple(ids.shape)}: "
+            f"expected ({T}, {EGO_DIM}) / ({T}, {N}, {OBJECT_DIM})"
+        )
     valid = ids >= 0  # [T, N]
     seen = torch.unique(ids[valid])  # [M'] sorted
     M = max(1, seen.numel())
@@ -143,4 +158,6 @@ class FrameHistory:
         if not self._frames:
             raise ValueError("FrameHistory is empty: append a frame first")
         clip = clip_from_world(*(torch.stack(parts) for parts in zip(*self._frames, strict=True)))
-        return observation_windows(clip, history_len=self.history_len, max_objects=max_objects, radius=math.inf)
+        return observation_windows(
+            clip, history_len=self.history_len, max_objects=max_objects, radius=math.inf
+        )

@@ -33,16 +33,25 @@ Replay = Callable[..., ReplayResult]
 
 
 def confirm_cause(factual: EgoTrack, replay: Replay, thresholds: CausalThresholds) -> EgoTrack:
-    """The counterfactual ego with the scripted risk actors hidden; rejects the scene unless it differs materially."""
+    """The counterfactual ego with the scripted risk actors hidden; rejects the scene unless it differs
+    materially."""
     counterfactual = replay(hide_risk=True).ego
     if not materially_different(factual, counterfactual, thresholds):
         raise Rejected("hiding the scripted risk actor does not change the ego's behaviour materially")
     return counterfactual
 
 
-def confirm_no_other_cause(factual: EgoTrack, replay: Replay, thresholds: CausalThresholds, *, perceive: str,
-                           until: int, risk_may_be_hit: bool = False) -> None:  # fmt: skip
-    """Rejects the scene if an actor other than the risk actors changed the ego's behaviour up to frame ``until``.
+def confirm_no_other_cause(
+    factual: EgoTrack,
+    replay: Replay,
+    thresholds: CausalThresholds,
+    *,
+    perceive: str,
+    until: int,
+    risk_may_be_hit: bool = False,
+) -> None:
+    """Rejects the scene if an actor other than the risk actors changed the ego's behaviour up to frame
+    ``until``.
 
     The ego replays perceiving only the risk actors (``perceive="risk"``) or nothing: if it then hits
     another actor, or drives materially differently, one of the hidden actors was a cause the labels

@@ -63,19 +63,30 @@ def highway(script: Script) -> None:
     script.ego = script.vehicle(ego_lane, ego_s, ego_speed, target_speed=ego_speed + script.uniform(0.0, 2.0))
     trigger = int(rng.integers(30, 70))
     neighbours = [lane for lane in lanes if abs(lane[2] - ego_index) == 1]
-    family = script.choose({"reckless_cut_in": 0.5, "unseen_braking_leader": 0.5} if neighbours
-                           else {"unseen_braking_leader": 1.0})  # fmt: skip
+    family = script.choose(
+        {"reckless_cut_in": 0.5, "unseen_braking_leader": 0.5}
+        if neighbours
+        else {"unseen_braking_leader": 1.0}
+    )
     kind = risk_kind(script)
     if family == "reckless_cut_in":
         relative = script.draw((-10.0, -6.0), (-14.0, -10.0))
         gap = script.uniform(-1.0, 4.0) - relative * trigger / 20  # bumper to bumper [m]
         lane = neighbours[int(rng.integers(0, len(neighbours)))]
-        actor, keep_clear = cut_in(script, lane, ego_s, ego_speed, relative=relative, gap=gap, trigger=trigger,
-                                   kind=kind)  # fmt: skip
+        actor, keep_clear = cut_in(
+            script, lane, ego_s, ego_speed, relative=relative, gap=gap, trigger=trigger, kind=kind
+        )
     else:
-        actor = braking_leader(script, ego_lane, ego_s + script.uniform(18.0, 30.0), ego_speed,
-                               target_speed=script.uniform(0.0, 8.0), deceleration=script.draw((5.0, 7.0), (7.0, 9.0)),
-                               trigger=trigger, kind=kind)  # fmt: skip
+        actor = braking_leader(
+            script,
+            ego_lane,
+            ego_s + script.uniform(18.0, 30.0),
+            ego_speed,
+            target_speed=script.uniform(0.0, 8.0),
+            deceleration=script.draw((5.0, 7.0), (7.0, 9.0)),
+            trigger=trigger,
+            kind=kind,
+        )
         keep_clear = []
     _blind(script.ego, actor)
     script.ego.enable_lane_change = False  # a distracted driver does not swerve either
@@ -137,9 +148,16 @@ def roundabout(script: Script) -> None:
 RECIPES = {"highway": highway, "merge": merge, "intersection": intersection, "roundabout": roundabout}
 
 
-def annotate(full, script: Script, actor_slots: list[int], factual: EgoTrack, replay: Replay,
-             thresholds: CausalThresholds) -> Event:  # fmt: skip
-    """Check that the ego hit the scripted actor first and nothing else shaped its drive; window around the impact.
+def annotate(
+    full,
+    script: Script,
+    actor_slots: list[int],
+    factual: EgoTrack,
+    replay: Replay,
+    thresholds: CausalThresholds,
+) -> Event:
+    """Check that the ego hit the scripted actor first and nothing else shaped its drive; window around the
+    impact.
 
     The ego already misses the risk actor; replayed perceiving nothing at all, it must drive the same
     up to the impact, else another actor changed its behaviour (the labels would be incomplete).
@@ -153,6 +171,8 @@ def annotate(full, script: Script, actor_slots: list[int], factual: EgoTrack, re
     if others and (contact[others] >= 0).any():
         raise Rejected("the ego touched another actor")
     first = max(0, impact - int(script.rng.integers(*PRE_IMPACT)))
-    confirm_no_other_cause(factual, replay, thresholds, perceive="nothing", until=impact, risk_may_be_hit=True)
+    confirm_no_other_cause(
+        factual, replay, thresholds, perceive="nothing", until=impact, risk_may_be_hit=True
+    )
     last = min(full.batch_size[0] - 1, impact + int(script.rng.integers(*POST_IMPACT)))
     return Event(script.risk, (impact, impact), impact, (first, last))

@@ -32,10 +32,17 @@ SCENARIO_MODULES = {
     "non-interactive": non_interactive,
 }
 _ACTOR_KEYS = (
-    keys.CLIP_ACTOR_ID, keys.CLIP_ACTOR_PRESENT, keys.CLIP_ACTOR_XY, keys.CLIP_ACTOR_HEADING,
-    keys.CLIP_ACTOR_VELOCITY, keys.CLIP_ACTOR_LENGTH, keys.CLIP_ACTOR_WIDTH, keys.CLIP_ACTOR_CATEGORY,
-    keys.CLIP_ACTOR_BOX, keys.CLIP_ACTOR_BOX_VISIBLE,
-)  # fmt: skip
+    keys.CLIP_ACTOR_ID,
+    keys.CLIP_ACTOR_PRESENT,
+    keys.CLIP_ACTOR_XY,
+    keys.CLIP_ACTOR_HEADING,
+    keys.CLIP_ACTOR_VELOCITY,
+    keys.CLIP_ACTOR_LENGTH,
+    keys.CLIP_ACTOR_WIDTH,
+    keys.CLIP_ACTOR_CATEGORY,
+    keys.CLIP_ACTOR_BOX,
+    keys.CLIP_ACTOR_BOX_VISIBLE,
+)
 
 
 class GenerationFailed(RuntimeError):
@@ -51,18 +58,28 @@ def scene_seed(seed: int, attempt: int) -> int:
     """The seed of the scene drawn at 0-based ``attempt`` for clip seed ``seed``.
 
     A generated clip's scene is ``scene_seed(annotation.seed, annotation.extra["attempts"] - 1)``
-    (:func:`accepted_scene_seed`): :func:`open_scene` with it rebuilds that scene (the planning-aware evaluation replays it).
+    (:func:`accepted_scene_seed`): :func:`open_scene` with it rebuilds that scene (the planning-aware
+    evaluation replays it).
     """
     return zlib.crc32(f"{seed}:{attempt}".encode())
 
 
 def accepted_scene_seed(annotation: ClipAnnotation) -> int:
-    """The seed of the scene :func:`generate_clip` accepted for ``annotation``'s clip (for :func:`open_scene`)."""
+    """The seed of the scene :func:`generate_clip` accepted for ``annotation``'s clip (for
+    :func:`open_scene`)."""
     return scene_seed(annotation.seed, annotation.extra["attempts"] - 1)
 
 
-def open_scene(scenario_type: str, layout: Layout, seed: int, *, render: bool, place=None,
-               num_frames: int | None = None, novel: bool = False) -> tuple[Script, Simulation]:  # fmt: skip
+def open_scene(
+    scenario_type: str,
+    layout: Layout,
+    seed: int,
+    *,
+    render: bool,
+    place=None,
+    num_frames: int | None = None,
+    novel: bool = False,
+) -> tuple[Script, Simulation]:
     """Build a recipe's scene, ready to step: ``(script, sim)`` with the script's triggers attached.
 
     Args:
@@ -80,8 +97,13 @@ def open_scene(scenario_type: str, layout: Layout, seed: int, *, render: bool, p
     module = SCENARIO_MODULES[scenario_type]
     if place is None and layout.family not in module.RECIPES:
         raise ValueError(f"no {scenario_type} recipe for road family {layout.family!r}")
-    script = Script(layout, np.random.default_rng(seed), module.NUM_FRAMES if num_frames is None else num_frames,
-                    module.RECIPES[layout.family] if place is None else place, novel=novel)  # fmt: skip
+    script = Script(
+        layout,
+        np.random.default_rng(seed),
+        module.NUM_FRAMES if num_frames is None else num_frames,
+        module.RECIPES[layout.family] if place is None else place,
+        novel=novel,
+    )
     sim = Simulation(env_class(layout.family), env_config(layout), script.build, seed=seed, render=render)
     sim.callbacks.append(script.on_frame)
     return script, sim
@@ -93,8 +115,17 @@ def ego_track(sim: Simulation) -> EgoTrack:
     return EgoTrack(ego[:, 0:2], ego[:, 3])
 
 
-def replay(scenario_type: str, layout: Layout, seed: int, *, hide_risk: bool = False, perceive: str | None = None,
-           place=None, num_frames: int | None = None, novel: bool = False) -> ReplayResult:  # fmt: skip
+def replay(
+    scenario_type: str,
+    layout: Layout,
+    seed: int,
+    *,
+    hide_risk: bool = False,
+    perceive: str | None = None,
+    place=None,
+    num_frames: int | None = None,
+    novel: bool = False,
+) -> ReplayResult:
     """Rerun a scene unrendered with the ego's perception changed (the counterfactuals of the labels).
 
     Args:
@@ -109,8 +140,9 @@ def replay(scenario_type: str, layout: Layout, seed: int, *, hide_risk: bool = F
     """
     if perceive not in (None, "risk", "nothing"):
         raise ValueError(f"perceive must be None, 'risk' or 'nothing', got {perceive!r}")
-    script, sim = open_scene(scenario_type, layout, seed, render=False, place=place, num_frames=num_frames,
-                             novel=novel)  # fmt: skip
+    script, sim = open_scene(
+        scenario_type, layout, seed, render=False, place=place, num_frames=num_frames, novel=novel
+    )
     try:
         ego = script.ego
         if hide_risk:
@@ -124,16 +156,22 @@ def replay(scenario_type: str, layout: Layout, seed: int, *, hide_risk: bool = F
             return ReplayResult(ego_track(sim), [], [])
         road = sim.road
         hit = [o for o in [*road.vehicles, *road.objects] if o is not ego and (o.crashed or o.hit)]
-        describe = [(any(o is r for r in script.risk), f"{type(o).__name__} in lane {o.lane_index}") for o in hit]
-        return ReplayResult(ego_track(sim), [d for risk, d in describe if risk],
-                            [d for risk, d in describe if not risk] or ([] if hit else ["an unknown object"]),
-                            hit_frame=sim.frame)  # fmt: skip
+        describe = [
+            (any(o is r for r in script.risk), f"{type(o).__name__} in lane {o.lane_index}") for o in hit
+        ]
+        return ReplayResult(
+            ego_track(sim),
+            [d for risk, d in describe if risk],
+            [d for risk, d in describe if not risk] or ([] if hit else ["an unknown object"]),
+            hit_frame=sim.frame,
+        )
     finally:
         sim.close()
 
 
-def labelled_only_collision(scenario_type: str, layout: Layout, seed: int, *, place=None,
-                            num_frames: int | None = None) -> str | None:  # fmt: skip
+def labelled_only_collision(
+    scenario_type: str, layout: Layout, seed: int, *, place=None, num_frames: int | None = None
+) -> str | None:
     """Replay a scene with the ego perceiving **only** the scripted risk actors; what it hits, or None.
 
     Every other actor stays in the physics but is hidden from the ego's IDM/MOBIL, for the recipe's
@@ -203,8 +241,16 @@ def generate_clip(
     for attempt in range(max_attempts):
         sub_seed = scene_seed(seed, attempt)
         try:
-            event, full, sim = _run_and_annotate(scenario_type, layout, sub_seed, render=render, novel=novel,
-                                                 thresholds=thresholds, check_labels=check_labels, lead=lead)  # fmt: skip
+            event, full, sim = _run_and_annotate(
+                scenario_type,
+                layout,
+                sub_seed,
+                render=render,
+                novel=novel,
+                thresholds=thresholds,
+                check_labels=check_labels,
+                lead=lead,
+            )
         except Rejected as reason:
             reasons.append(f"attempt {attempt}: {reason}")
             continue
@@ -226,9 +272,17 @@ def generate_clip(
     )
 
 
-def _run_and_annotate(scenario_type: str, layout: Layout, seed: int, *, render: bool, novel: bool,
-                      thresholds: CausalThresholds, check_labels: bool,
-                      lead: int = 0) -> tuple[Event, TensorDict, Simulation]:  # fmt: skip
+def _run_and_annotate(
+    scenario_type: str,
+    layout: Layout,
+    seed: int,
+    *,
+    render: bool,
+    novel: bool,
+    thresholds: CausalThresholds,
+    check_labels: bool,
+    lead: int = 0,
+) -> tuple[Event, TensorDict, Simulation]:
     # The recorded run, then the type's counterfactual annotation (raises Rejected).
     module = SCENARIO_MODULES[scenario_type]
     until = getattr(module, "stop_when", None)
@@ -253,13 +307,15 @@ def _run_and_annotate(scenario_type: str, layout: Layout, seed: int, *, render: 
     if scenario_type in ("interactive", "obstacle"):
         event.reaction = event.interval
         seen = full.get(keys.CLIP_ACTOR_PRESENT)[:, risk_slots].any(-1)  # [T] any risk actor recorded
-        event.interval = anticipation_window(event.reaction, lead=lead, onset=script.onset,
-                                             first_seen=int(torch.nonzero(seen)[0]))  # fmt: skip
+        event.interval = anticipation_window(
+            event.reaction, lead=lead, onset=script.onset, first_seen=int(torch.nonzero(seen)[0])
+        )
     return event, full, sim
 
 
 def _no_check(counterfactual):
-    # check_labels=False: the cause is still confirmed (it gives the window); the completeness replay is skipped.
+    # check_labels=False: the cause is still confirmed (it gives the window); the completeness replay is
+    # skipped.
     def replay_or_skip(*, hide_risk: bool = False, perceive: str | None = None) -> ReplayResult:
         if perceive is not None:
             return ReplayResult(EgoTrack(torch.zeros(0, 2), torch.zeros(0)), [], [])
@@ -268,13 +324,18 @@ def _no_check(counterfactual):
     return replay_or_skip
 
 
-def _annotation(event: Event, sim: Simulation, scenario_type: str, layout: Layout, index: int, seed: int,
-                attempt: int) -> ClipAnnotation:  # fmt: skip
+def _annotation(
+    event: Event, sim: Simulation, scenario_type: str, layout: Layout, index: int, seed: int, attempt: int
+) -> ClipAnnotation:
     first, last = event.window
     ids = [sim.actor_id(obj) for obj in event.risk_objects]
 
-    def in_clip(frames: tuple[int, int] | None) -> list[int] | None:  # the clip's frame numbers (from 1), clipped
-        return None if frames is None else [max(first, frames[0]) - first + 1, min(last, frames[1]) - first + 1]
+    def in_clip(
+        frames: tuple[int, int] | None,
+    ) -> list[int] | None:  # the clip's frame numbers (from 1), clipped
+        return (
+            None if frames is None else [max(first, frames[0]) - first + 1, min(last, frames[1]) - first + 1]
+        )
 
     interval = in_clip(event.interval)
     extra = {"attempts": attempt + 1, "family": event.family, "density": event.density}

@@ -68,28 +68,46 @@ def highway(script: Script) -> None:
     trigger = int(rng.integers(40, 90))
     script.onset = trigger
     neighbours = [lane for lane in lanes if abs(lane[2] - ego_index) == 1]
-    family = script.choose({"cut_in": 0.55, "braking_leader": 0.45} if neighbours else {"braking_leader": 1.0})
+    family = script.choose(
+        {"cut_in": 0.55, "braking_leader": 0.45} if neighbours else {"braking_leader": 1.0}
+    )
     kind = risk_kind(script)
     if family == "cut_in":
         # A slower vehicle alongside-ahead moves into the ego's lane at a small gap: bumpers 3-5 s apart at
         # the closing speed when it starts (the lane change itself takes about 2 s).
         relative = script.draw((-3.5, -1.0), (-5.5, -3.5))
-        gap = -relative * script.draw((3.0, 5.0), (2.2, 3.0)) - relative * trigger / 20  # bumper to bumper [m]
+        gap = (
+            -relative * script.draw((3.0, 5.0), (2.2, 3.0)) - relative * trigger / 20
+        )  # bumper to bumper [m]
         lane = neighbours[int(rng.integers(0, len(neighbours)))]
-        actor, keep_clear = cut_in(script, lane, ego_s, ego_speed, relative=relative, gap=gap, trigger=trigger,
-                                   kind=kind)  # fmt: skip
+        actor, keep_clear = cut_in(
+            script, lane, ego_s, ego_speed, relative=relative, gap=gap, trigger=trigger, kind=kind
+        )
         clear_ahead = None  # nothing else ahead in the ego's lane
         others = [n for n in neighbours if n != lane]
     else:
-        actor = braking_leader(script, ego_lane, ego_s + script.draw((18.0, 28.0), (12.0, 18.0)), ego_speed,
-                               target_speed=script.draw((3.0, 10.0), (0.0, 3.0)),
-                               deceleration=script.draw((4.0, 6.0), (6.0, 8.0)), trigger=trigger, kind=kind)  # fmt: skip
+        actor = braking_leader(
+            script,
+            ego_lane,
+            ego_s + script.draw((18.0, 28.0), (12.0, 18.0)),
+            ego_speed,
+            target_speed=script.draw((3.0, 10.0), (0.0, 3.0)),
+            deceleration=script.draw((4.0, 6.0), (6.0, 8.0)),
+            trigger=trigger,
+            kind=kind,
+        )
         keep_clear, clear_ahead, others = [], 45.0, neighbours
     script.risk.append(actor)
     if others and rng.random() < 0.3:  # a hard negative beside the event: a cut-in that is aborted
         keep_clear = [*keep_clear, (others[0], ego_s - 10.0, ego_s + 100.0)]
-        aborted_cut_in(script, others[0], ego_s, ego_speed, trigger=int(rng.integers(20, 120)),
-                       abort_after=int(rng.integers(3, 8)))  # fmt: skip
+        aborted_cut_in(
+            script,
+            others[0],
+            ego_s,
+            ego_speed,
+            trigger=int(rng.integers(20, 120)),
+            abort_after=int(rng.integers(3, 8)),
+        )
     populate(script, ego_lane, ego_s, ego_speed, keep_clear=keep_clear, clear_ahead=clear_ahead)
     shoulder_objects(script, ego_s)
 
@@ -100,18 +118,26 @@ def merge(script: Script) -> None:
     ego_lane = lanes[-1]  # the lane the ramp merges into
     ego_speed = script.draw((20.0, 26.0), (26.0, 30.0))
     ramp_speed = ego_speed - script.draw((2.0, 5.0), (5.0, 7.0))  # slower: the ego has to brake for it
-    ego_s, ramp_lane, ramp_s = ramp_placement(script, ego_speed, ramp_speed, lead=script.draw((5.0, 13.0), (2.0, 5.0)))
-    # The ego yields by braking in its lane: a lane change would make the traffic beside it part of the conflict.
-    script.ego = script.vehicle(ego_lane, ego_s, ego_speed, target_speed=ego_speed + script.uniform(0.0, 2.0),
-                                lane_change=False)  # fmt: skip
-    actor = script.vehicle(ramp_lane, ramp_s, ramp_speed, target_speed=ramp_speed + 2.0, kind=risk_kind(script))
+    ego_s, ramp_lane, ramp_s = ramp_placement(
+        script, ego_speed, ramp_speed, lead=script.draw((5.0, 13.0), (2.0, 5.0))
+    )
+    # The ego yields by braking in its lane: a lane change would make the traffic beside it part of the
+    # conflict.
+    script.ego = script.vehicle(
+        ego_lane, ego_s, ego_speed, target_speed=ego_speed + script.uniform(0.0, 2.0), lane_change=False
+    )
+    actor = script.vehicle(
+        ramp_lane, ramp_s, ramp_speed, target_speed=ramp_speed + 2.0, kind=risk_kind(script)
+    )
     script.risk.append(actor)
     merge_start = script.layout.param("before") + script.layout.param("converge")
     populate(script, ego_lane, ego_s, ego_speed, clear_ahead=merge_start - ego_s + 40.0)
     shoulder_objects(script, ego_s)
 
 
-def ramp_placement(script: Script, ego_speed: float, ramp_speed: float, lead: float) -> tuple[float, tuple, float]:
+def ramp_placement(
+    script: Script, ego_speed: float, ramp_speed: float, lead: float
+) -> tuple[float, tuple, float]:
     """Starts for the ego and a ramp vehicle such that, 3-6 s later, the ego reaches the merge
     zone while the ramp vehicle is ``lead`` metres past its start.
 
@@ -142,12 +168,16 @@ def intersection(script: Script) -> None:
     if family == "crossing":  # a vehicle with the right of way crosses the ego's path as it arrives
         script.risk.append(crossing_vehicle(script, arm, time_to_crossing, offset=script.uniform(-4.0, 4.0)))
     elif family == "left_turn_across":  # the oncoming vehicle turns left across the ego without yielding
-        # It enters the box 1.5-2.5 s before the ego reaches it: the ego sees it turn across its lane and brakes.
+        # It enters the box 1.5-2.5 s before the ego reaches it: the ego sees it turn across its lane and
+        # brakes.
         script.risk.append(left_turner(script, time_to_crossing - script.uniform(1.5, 2.5), yields=False))
     else:  # someone on the crosswalk just before the box: the ego stops for them
         category = "pedestrian" if family == "pedestrian_crossing" else "bicycle"
-        script.risk.append(crossing_walker(script, script.draw((0.5, 2.0), (2.0, 3.0)), ego_speed=ego_speed,
-                                           category=category))  # fmt: skip
+        script.risk.append(
+            crossing_walker(
+                script, script.draw((0.5, 2.0), (2.0, 3.0)), ego_speed=ego_speed, category=category
+            )
+        )
     populate_intersection(script)
     kerb_walkers(script)
 
@@ -164,8 +194,14 @@ def roundabout(script: Script) -> None:
 RECIPES = {"highway": highway, "merge": merge, "intersection": intersection, "roundabout": roundabout}
 
 
-def annotate(full, script: Script, actor_slots: list[int], factual: EgoTrack, replay: Replay,
-             thresholds: CausalThresholds) -> Event:  # fmt: skip
+def annotate(
+    full,
+    script: Script,
+    actor_slots: list[int],
+    factual: EgoTrack,
+    replay: Replay,
+    thresholds: CausalThresholds,
+) -> Event:
     """Confirm the scripted actor as the cause; [a, b] is the ego's reaction to it (its counterfactual).
 
     The critical frame is the frame of the strongest reaction (largest acceleration gap to the

@@ -47,23 +47,44 @@ def highway(script: Script) -> None:
     # The ego keeps its lane: a lane change for slower traffic would make that traffic a cause.
     script.ego = script.vehicle(ego_lane, ego_s, ego_speed, target_speed=target, lane_change=False)
     neighbours = [lane for lane in lanes if abs(lane[2] - ego_index) == 1]
-    family = script.choose({"cruise": 0.3, "mild_braking_leader": 0.25, "aborted_cut_in": 0.25,
-                            "close_overtake": 0.2} if neighbours else {"cruise": 0.5, "mild_braking_leader": 0.5})  # fmt: skip
-    # The ego's lane is empty ahead but for a leader of the family's that stays faster than the ego wants to drive.
+    family = script.choose(
+        {"cruise": 0.3, "mild_braking_leader": 0.25, "aborted_cut_in": 0.25, "close_overtake": 0.2}
+        if neighbours
+        else {"cruise": 0.5, "mild_braking_leader": 0.5}
+    )
+    # The ego's lane is empty ahead but for a leader of the family's that stays faster than the ego wants to
+    # drive.
     leader_s, keep_clear = ego_s + script.uniform(35.0, 70.0), []
-    if family == "mild_braking_leader":  # it slows a little, staying faster than the ego: the ego need not react
+    if (
+        family == "mild_braking_leader"
+    ):  # it slows a little, staying faster than the ego: the ego need not react
         leader_speed = target + script.uniform(2.0, 4.0)
-        braking_leader(script, ego_lane, leader_s, leader_speed, target_speed=target + script.uniform(0.5, 1.5),
-                       deceleration=script.uniform(1.0, 2.0), trigger=int(rng.integers(40, 120)))  # fmt: skip
+        braking_leader(
+            script,
+            ego_lane,
+            leader_s,
+            leader_speed,
+            target_speed=target + script.uniform(0.5, 1.5),
+            deceleration=script.uniform(1.0, 2.0),
+            trigger=int(rng.integers(40, 120)),
+        )
     elif family == "aborted_cut_in":
         lane = neighbours[int(rng.integers(0, len(neighbours)))]
         keep_clear = [(lane, ego_s - 10.0, ego_s + 100.0)]
-        aborted_cut_in(script, lane, ego_s, ego_speed, trigger=int(rng.integers(30, 120)),
-                       abort_after=int(rng.integers(3, 8)))  # fmt: skip
+        aborted_cut_in(
+            script,
+            lane,
+            ego_s,
+            ego_speed,
+            trigger=int(rng.integers(30, 120)),
+            abort_after=int(rng.integers(3, 8)),
+        )
     elif family == "close_overtake":  # a faster vehicle from behind passes in the next lane
         lane = neighbours[int(rng.integers(0, len(neighbours)))]
         keep_clear = [(lane, ego_s - 40.0, ego_s + 30.0)]
-        script.vehicle(lane, ego_s - script.uniform(20.0, 35.0), ego_speed + script.uniform(5.0, 9.0), lane_change=False)
+        script.vehicle(
+            lane, ego_s - script.uniform(20.0, 35.0), ego_speed + script.uniform(5.0, 9.0), lane_change=False
+        )
     elif rng.random() < 0.6:  # cruising behind a leader at a comfortable distance, a little faster
         script.vehicle(ego_lane, leader_s, target + script.uniform(0.5, 3.0), lane_change=False)
     populate(script, ego_lane, ego_s, ego_speed, clear_ahead=None, keep_clear=keep_clear)
@@ -89,9 +110,13 @@ def merge(script: Script) -> None:
 
 
 def intersection(script: Script) -> None:
-    family = script.choose({"through": 0.3, "yielding_left_turn": 0.3, "stopped_at_line": 0.2, "late_cross_traffic": 0.2})
+    family = script.choose(
+        {"through": 0.3, "yielding_left_turn": 0.3, "stopped_at_line": 0.2, "late_cross_traffic": 0.2}
+    )
     time_to_crossing = script.uniform(3.0, 5.0)
-    exit_arm = int(script.rng.choice([1, 2, 3])) if family in ("through", "stopped_at_line") else 2  # it may turn
+    exit_arm = (
+        int(script.rng.choice([1, 2, 3])) if family in ("through", "stopped_at_line") else 2
+    )  # it may turn
     script.ego, _ = ego_at_intersection(script, time_to_crossing, crossing_arm=1, exit_arm=exit_arm)
     if family == "yielding_left_turn":  # it arrives with the ego and gives way, as the rules require
         left_turner(script, time_to_crossing + script.uniform(-0.5, 0.5), yields=True)
@@ -120,8 +145,14 @@ def roundabout(script: Script) -> None:
 RECIPES = {"highway": highway, "merge": merge, "intersection": intersection, "roundabout": roundabout}
 
 
-def annotate(full, script: Script, actor_slots: list[int], factual: EgoTrack, replay: Replay,
-             thresholds: CausalThresholds) -> Event:  # fmt: skip
+def annotate(
+    full,
+    script: Script,
+    actor_slots: list[int],
+    factual: EgoTrack,
+    replay: Replay,
+    thresholds: CausalThresholds,
+) -> Event:
     """Accept the scene only if no actor changed what the ego did: replayed perceiving nothing,
     the ego drives the same (not materially differently) and hits nothing, over the clip."""
     first, last = START, min(full.batch_size[0] - 1, START + LENGTH - 1)

@@ -49,12 +49,14 @@ def _cluster(script: Script, lane, s: float, *, side: float = 0.0) -> None:
         lateral = rng.uniform(-1.0, 1.0) if count > 1 else rng.uniform(-0.5, 0.5)
         if side:
             lateral = side * rng.uniform(0.8, 1.5)
-        script.risk.append(script.obstacle(lane, s + index * rng.uniform(1.5, 4.0), lateral,
-                                           size=rng.uniform(1.0, 2.2)))  # fmt: skip
+        script.risk.append(
+            script.obstacle(lane, s + index * rng.uniform(1.5, 4.0), lateral, size=rng.uniform(1.0, 2.2))
+        )
 
 
 def _in_lane(script: Script, lane, s: float) -> None:
-    """The scene's family of obstacle at ``s`` on ``lane``: cones, partly blocking cones or a stopped vehicle."""
+    """The scene's family of obstacle at ``s`` on ``lane``: cones, partly blocking cones or a stopped
+    vehicle."""
     family = script.choose(IN_LANE_FAMILIES, IN_LANE_NOVEL)
     if family == "stopped_vehicle":
         kind = "truck" if script.rng.random() < 0.3 else "car"
@@ -90,8 +92,10 @@ def _escape_lanes(script: Script, lanes, ego_lane, ego_s: float, distance: float
 
     script.when(close, pass_it)
     # The escape lane is empty behind the ego too: a faster follower there would make MOBIL wait for it.
-    return [(lane, -math.inf, None) if lane == escape else (lane, ego_s - 40.0, ego_s + distance + 40.0)
-            for lane in neighbours]  # fmt: skip
+    return [
+        (lane, -math.inf, None) if lane == escape else (lane, ego_s - 40.0, ego_s + distance + 40.0)
+        for lane in neighbours
+    ]
 
 
 def highway(script: Script) -> None:
@@ -102,8 +106,14 @@ def highway(script: Script) -> None:
     script.ego = script.vehicle(ego_lane, ego_s, ego_speed, target_speed=ego_speed + script.uniform(0.0, 2.0))
     distance = script.draw((130.0, 180.0), (100.0, 130.0))  # enters the 50 m radius after 3-5 s
     _in_lane(script, ego_lane, ego_s + distance)
-    populate(script, ego_lane, ego_s, ego_speed, clear_ahead=distance + 60.0,
-             keep_clear=_escape_lanes(script, lanes, ego_lane, ego_s, distance))  # fmt: skip
+    populate(
+        script,
+        ego_lane,
+        ego_s,
+        ego_speed,
+        clear_ahead=distance + 60.0,
+        keep_clear=_escape_lanes(script, lanes, ego_lane, ego_s, distance),
+    )
     shoulder_objects(script, ego_s)
 
 
@@ -115,8 +125,14 @@ def merge(script: Script) -> None:
     script.ego = script.vehicle(ego_lane, ego_s, ego_speed, target_speed=ego_speed)
     distance = script.draw((110.0, 160.0), (90.0, 110.0))
     _in_lane(script, ego_lane, ego_s + distance)
-    populate(script, ego_lane, ego_s, ego_speed, clear_ahead=distance + 60.0,
-             keep_clear=_escape_lanes(script, lanes, ego_lane, ego_s, distance))  # fmt: skip
+    populate(
+        script,
+        ego_lane,
+        ego_s,
+        ego_speed,
+        clear_ahead=distance + 60.0,
+        keep_clear=_escape_lanes(script, lanes, ego_lane, ego_s, distance),
+    )
     shoulder_objects(script, ego_s)
 
 
@@ -141,16 +157,25 @@ def roundabout(script: Script) -> None:
         _cluster(script, ("ses", "se", 0), script.uniform(0.3, 0.6) * curve.length)
     else:
         script.family = "debris_approach"
-        _cluster(script, script.ego.lane_index, min(s + script.uniform(50.0, 70.0),
-                                                    network.get_lane(script.ego.lane_index).length - 2.0))  # fmt: skip
+        _cluster(
+            script,
+            script.ego.lane_index,
+            min(s + script.uniform(50.0, 70.0), network.get_lane(script.ego.lane_index).length - 2.0),
+        )
     populate_roundabout(script)
 
 
 RECIPES = {"highway": highway, "merge": merge, "intersection": intersection, "roundabout": roundabout}
 
 
-def annotate(full, script: Script, actor_slots: list[int], factual: EgoTrack, replay: Replay,
-             thresholds: CausalThresholds) -> Event:  # fmt: skip
+def annotate(
+    full,
+    script: Script,
+    actor_slots: list[int],
+    factual: EgoTrack,
+    replay: Replay,
+    thresholds: CausalThresholds,
+) -> Event:
     """Confirm the obstacle as the cause; [a, b] is the ego's reaction to it, the critical point b.
 
     Rejects the scene on a collision, when hiding the obstacle changes nothing material, when the

@@ -21,7 +21,8 @@ SPLITS = ("train", "val", "test")
 
 
 def map_split(split: str) -> str:
-    """The split whose maps a dataset split draws on: ``test_novel`` uses the test maps, every other its own."""
+    """The split whose maps a dataset split draws on: ``test_novel`` uses the test maps, every other its
+    own."""
     return "test" if split == "test_novel" else split
 
 
@@ -84,7 +85,9 @@ def split_of_layouts(layouts: tuple[Layout, ...]) -> dict[str, str]:
         raise ValueError(f"family {layouts[0].family} needs at least 3 layouts to fill three splits")
     split = {}
     for index, layout in enumerate(ordered):
-        split[layout.layout_id] = "test" if index < num_test else "val" if index < num_test + num_val else "train"
+        split[layout.layout_id] = (
+            "test" if index < num_test else "val" if index < num_test + num_val else "train"
+        )
     return split
 
 
@@ -107,8 +110,12 @@ def env_class(family: str) -> type:
     from highway_env.envs.roundabout_env import RoundaboutGenericEnv
 
     # The intersection's road is built here (build_road); HighwayEnv only hosts it.
-    classes = {"highway": HighwayEnv, "merge": MergeGenericEnv, "intersection": HighwayEnv,
-               "roundabout": RoundaboutGenericEnv}  # fmt: skip
+    classes = {
+        "highway": HighwayEnv,
+        "merge": MergeGenericEnv,
+        "intersection": HighwayEnv,
+        "roundabout": RoundaboutGenericEnv,
+    }
     return classes[family]
 
 
@@ -143,9 +150,13 @@ def build_road(env, layout: Layout) -> None:
         env.road = Road(network=network, np_random=env.np_random, record_history=False)
     elif layout.family == "intersection":
         network = intersection_network(
-            lane_width=layout.param("width"), turn_radius=layout.param("radius"), speed_limit=layout.param("speed")
+            lane_width=layout.param("width"),
+            turn_radius=layout.param("radius"),
+            speed_limit=layout.param("speed"),
         )
-        env.road = _scripted_regulated_road_class()(network=network, np_random=env.np_random, record_history=False)
+        env.road = _scripted_regulated_road_class()(
+            network=network, np_random=env.np_random, record_history=False
+        )
     elif layout.family == "roundabout":
         # highway-env's roundabout road, under right-of-way rules: a vehicle about to enter yields
         # to one already circulating that would reach the merge point first.
@@ -155,8 +166,9 @@ def build_road(env, layout: Layout) -> None:
             for end, lanes in ends.items():
                 for lane in lanes:  # circulating traffic has the right of way
                     lane.priority = 3 if start in ring and end in ring else 1
-        env.road = _scripted_regulated_road_class()(network=env.road.network, np_random=env.np_random,
-                                                    record_history=False)  # fmt: skip
+        env.road = _scripted_regulated_road_class()(
+            network=env.road.network, np_random=env.np_random, record_history=False
+        )
     else:
         env._make_road()
     env.road.vehicles = []
@@ -165,7 +177,9 @@ def build_road(env, layout: Layout) -> None:
 ACCESS_LENGTH = 100.0  # [m], length of each intersection arm
 
 
-def intersection_network(*, lane_width: float, turn_radius: float, speed_limit: float, access: float = ACCESS_LENGTH):
+def intersection_network(
+    *, lane_width: float, turn_radius: float, speed_limit: float, access: float = ACCESS_LENGTH
+):
     """A four-way intersection, one lane each way, built from the geometry's parameters.
 
     Arm d (0..3) is the arm at angle 90°·d; node names follow highway-env's intersection:
@@ -317,7 +331,10 @@ def _blind_idm_class(base: type) -> type:
             """Whether this driver perceives ``obj`` (it always perceives itself)."""
             if obj is self:
                 return True
-            if self.perception_range is not None and np.linalg.norm(obj.position - self.position) > self.perception_range:
+            if (
+                self.perception_range is not None
+                and np.linalg.norm(obj.position - self.position) > self.perception_range
+            ):
                 return False
             return obj not in self.blind_to and (self.perceives is None or obj in self.perceives)
 
@@ -353,10 +370,15 @@ def place_vehicle(
     cls = driver_class()
     lane = road.network.get_lane(lane_index)
     vehicle = cls(
-        road, lane.position(s, 0.0), heading=lane.heading_at(s), speed=speed,
-        target_lane_index=lane_index, target_speed=speed if target_speed is None else target_speed,
-        route=route, enable_lane_change=lane_change,
-    )  # fmt: skip
+        road,
+        lane.position(s, 0.0),
+        heading=lane.heading_at(s),
+        speed=speed,
+        target_lane_index=lane_index,
+        target_speed=speed if target_speed is None else target_speed,
+        route=route,
+        enable_lane_change=lane_change,
+    )
     if length is not None or width is not None:
         vehicle.LENGTH = length if length is not None else vehicle.LENGTH
         vehicle.WIDTH = width if width is not None else vehicle.WIDTH
@@ -418,8 +440,16 @@ def walker_class() -> type:
 _WALKER: list[type] = []
 
 
-def place_walker(road, position, heading: float, *, speed: float, distance: float, category: str = "pedestrian",
-                 size: tuple[float, float] = (0.6, 0.6)):  # fmt: skip
+def place_walker(
+    road,
+    position,
+    heading: float,
+    *,
+    speed: float,
+    distance: float,
+    category: str = "pedestrian",
+    size: tuple[float, float] = (0.6, 0.6),
+):
     """A :func:`walker_class` object at ``position`` (highway-env frame) facing ``heading``; it
     walks ``distance`` [m] at ``speed`` [m/s] once the script starts it (``walker.speed`` = 0 until then)."""
     walker = walker_class()(road, np.asarray(position, dtype=float), heading=heading)

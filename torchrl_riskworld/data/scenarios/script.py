@@ -34,7 +34,8 @@ class Event:
         risk_objects: the annotated risk actors (highway-env objects), the main one first.
         interval: (a, b), inclusive, or None for non-interactive: the labelled window.
         reaction: (a, b) of the ego's reaction (interactive, obstacle); the labelled window opens
-            earlier than it with anticipation labels (:func:`~torchrl_riskworld.data.labels.anticipation_window`).
+            earlier than it with anticipation labels
+            (:func:`~torchrl_riskworld.data.labels.anticipation_window`).
         critical: the critical frame, or None.
         window: (first, last) frames of the recording to keep as the clip.
         family: the scene's manoeuvre family (``Script.family``).
@@ -87,7 +88,14 @@ class Script:
         """The Simulation's scene builder: road, then vehicles, then the ego as controlled vehicle."""
         build_road(env, self.layout)
         self.road = env.road
-        self.risk, self.triggers, self.conditions, self.family, self.density, self.onset = [], {}, [], "", "", 0
+        self.risk, self.triggers, self.conditions, self.family, self.density, self.onset = (
+            [],
+            {},
+            [],
+            "",
+            "",
+            0,
+        )
         self.walkers = []
         self.place(self)
         if self.ego is None:
@@ -138,7 +146,8 @@ class Script:
         return place_obstacle(self.road, lane_index, s, lateral, **kwargs)
 
     def walker(self, position, heading: float, *, speed: float, distance: float, start: int | None, **kwargs):
-        """A pedestrian or cyclist (:func:`~roads.place_walker`) that starts walking at frame ``start`` (None: never)."""
+        """A pedestrian or cyclist (:func:`~roads.place_walker`) that starts walking at frame ``start`` (None:
+        never)."""
         walker = place_walker(self.road, position, heading, speed=speed, distance=distance, **kwargs)
         self.walkers.append(walker)
         if start is not None:

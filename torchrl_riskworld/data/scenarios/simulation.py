@@ -117,10 +117,16 @@ class Simulation:
         self._used_ids: set[int] = set()
         config = dict(self.env_config)
         config.update(
-            simulation_frequency=20, policy_frequency=20, screen_width=self.image_size,
-            screen_height=self.image_size, scaling=self.scaling, centering_position=[0.5, 0.5],
-            offscreen_rendering=True, show_trajectories=False, duration=10_000,
-        )  # fmt: skip
+            simulation_frequency=20,
+            policy_frequency=20,
+            screen_width=self.image_size,
+            screen_height=self.image_size,
+            scaling=self.scaling,
+            centering_position=[0.5, 0.5],
+            offscreen_rendering=True,
+            show_trajectories=False,
+            duration=10_000,
+        )
         config["scene_builder"] = self.build_scene
         env_cls = _road_only(self.env_class)
         self.env = env_cls(config=config, render_mode="rgb_array" if self.render else None)
@@ -174,8 +180,16 @@ class Simulation:
             acceleration = (speed - self._previous[0]) / self.dt
             yaw_rate = math.remainder(heading - self._previous[1], 2 * math.pi) / self.dt
         self._previous = (speed, heading)
-        ego_state = (float(ego.position[0]), -float(ego.position[1]), -heading, speed, acceleration, -yaw_rate,
-                     float(ego.LENGTH), float(ego.WIDTH))  # fmt: skip
+        ego_state = (
+            float(ego.position[0]),
+            -float(ego.position[1]),
+            -heading,
+            speed,
+            acceleration,
+            -yaw_rate,
+            float(ego.LENGTH),
+            float(ego.WIDTH),
+        )
         rgb = self.env.render() if self.render else None
         surface = self.env.viewer.sim_surface if self.render else None
         actors, boxes = {}, {}
@@ -187,16 +201,27 @@ class Simulation:
             actor = self.actor_id(obj)
             velocity = np.asarray(obj.velocity)
             length = float(obj.LENGTH)
-            category = _CATEGORY[getattr(obj, "riskworld_category", None) or self._default_category(obj, length)]
-            actors[actor] = (float(obj.position[0]), -float(obj.position[1]), -float(obj.heading),
-                             float(velocity[0]), -float(velocity[1]), length, float(obj.WIDTH), category)  # fmt: skip
+            category = _CATEGORY[
+                getattr(obj, "riskworld_category", None) or self._default_category(obj, length)
+            ]
+            actors[actor] = (
+                float(obj.position[0]),
+                -float(obj.position[1]),
+                -float(obj.heading),
+                float(velocity[0]),
+                -float(velocity[1]),
+                length,
+                float(obj.WIDTH),
+                category,
+            )
             if surface is not None:
                 boxes[actor] = self._pixel_box(surface, obj)
         self.frames.append(_Frame(ego_state, actors, boxes, rgb))
 
     @staticmethod
     def _default_category(obj, length: float) -> str:
-        # Recipes tag walkers, motorcycles and parked cars (``riskworld_category``); the rest by type and size.
+        # Recipes tag walkers, motorcycles and parked cars (``riskworld_category``); the rest by type and
+        # size.
         if obj.__class__.__name__ == "Obstacle":
             return "obstacle"
         return "truck" if length > TRUCK_LENGTH else "car"
@@ -233,8 +258,15 @@ class Simulation:
                     box[t, slot[actor]] = torch.tensor(xyxy)
                     visible[t, slot[actor]] = shown
         ego = torch.tensor([frame.ego for frame in frames], dtype=torch.float32)  # [T, 8]
-        td = clip_from_rows(torch.arange(first, last + 1) + 1, ego, torch.tensor(ids, dtype=torch.int64), present,
-                            actor_values, box, visible)  # fmt: skip
+        td = clip_from_rows(
+            torch.arange(first, last + 1) + 1,
+            ego,
+            torch.tensor(ids, dtype=torch.int64),
+            present,
+            actor_values,
+            box,
+            visible,
+        )
         if self.render:
             td.set(keys.CLIP_RGB, torch.from_numpy(np.stack([frame.rgb for frame in frames])))
         return td

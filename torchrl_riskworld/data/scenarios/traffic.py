@@ -73,24 +73,44 @@ def populate(
         s = ego_s - 80.0 + rng.uniform(0.0, 15.0)
         while s < ego_s + POPULATED_AHEAD:
             blocked = any(
-                lane == c_lane and lo - 12.0 <= s and (hi is None or s <= hi + 12.0) for c_lane, lo, hi in clear
+                lane == c_lane and lo - 12.0 <= s and (hi is None or s <= hi + 12.0)
+                for c_lane, lo, hi in clear
             )
             if not blocked:
                 kind = _distractor_kind(rng)
                 same_lane = lane == ego_lane
                 # Vehicles behind the ego in its own lane stay slower, so that no one drives into it.
-                base = ego_speed - rng.uniform(2.0, 5.0) if same_lane and s < ego_s else ego_speed + rng.uniform(-6.0, 2.0)
+                base = (
+                    ego_speed - rng.uniform(2.0, 5.0)
+                    if same_lane and s < ego_s
+                    else ego_speed + rng.uniform(-6.0, 2.0)
+                )
                 speed = max(12.0, base - (3.0 if kind == "truck" else 0.0))
                 # Lane changers drive two lanes away or beyond the ego's sight: one that cuts in ahead of
                 # the ego (or overtakes it and does) is a second cause, and the scene would be rejected.
                 may_change = abs(lane[2] - ego_lane[2]) > 1 or s > ego_s + 100.0
-                script.vehicle(lane, s, speed, kind=kind, target_speed=speed,
-                               lane_change=may_change and bool(rng.random() < lane_change_probability))  # fmt: skip
+                script.vehicle(
+                    lane,
+                    s,
+                    speed,
+                    kind=kind,
+                    target_speed=speed,
+                    lane_change=may_change and bool(rng.random() < lane_change_probability),
+                )
             s += rng.uniform(*spacing)
 
 
-def cut_in(script: Script, lane: tuple, ego_s: float, ego_speed: float, *, relative: float, gap: float,
-           trigger: int, kind: str = "car"):  # fmt: skip
+def cut_in(
+    script: Script,
+    lane: tuple,
+    ego_s: float,
+    ego_speed: float,
+    *,
+    relative: float,
+    gap: float,
+    trigger: int,
+    kind: str = "car",
+):
     """A vehicle of class ``kind`` ahead of the ego's start in ``lane``, bumpers ``gap`` metres apart,
     at ``relative`` m/s to the ego, that moves into the ego's lane at frame ``trigger``.
 
@@ -110,8 +130,17 @@ def cut_in(script: Script, lane: tuple, ego_s: float, ego_speed: float, *, relat
     return actor, [(lane, ego_s - 10.0, ego_s + centre_gap + 70.0)]
 
 
-def braking_leader(script: Script, lane: tuple, s: float, speed: float, *, target_speed: float,
-                   deceleration: float, trigger: int, kind: str = "car"):  # fmt: skip
+def braking_leader(
+    script: Script,
+    lane: tuple,
+    s: float,
+    speed: float,
+    *,
+    target_speed: float,
+    deceleration: float,
+    trigger: int,
+    kind: str = "car",
+):
     """A vehicle of class ``kind`` at ``s`` in ``lane`` that brakes at ``deceleration`` [m/s²] to
     ``target_speed`` at frame ``trigger``."""
     actor = script.vehicle(lane, s, speed, lane_change=False, kind=kind)
@@ -144,13 +173,16 @@ def shoulder_objects(script: Script, ego_s: float, count: tuple[int, int] = (0, 
             script.obstacle(lane, s, lateral, size=rng.uniform(1.0, 2.5))
 
 
-def aborted_cut_in(script: Script, lane: tuple, ego_s: float, ego_speed: float, *, trigger: int, abort_after: int):
+def aborted_cut_in(
+    script: Script, lane: tuple, ego_s: float, ego_speed: float, *, trigger: int, abort_after: int
+):
     """A vehicle alongside-ahead in ``lane`` that starts moving into the ego's lane at ``trigger`` and,
     ``abort_after`` frames later, goes back: a near miss that diverges (a hard negative)."""
     # Never slower than the ego and well ahead of it; it turns back before it is on the ego's lane (IDM
     # would then brake hard for it: a cause, not a look-alike).
-    actor = script.vehicle(lane, ego_s + script.uniform(30.0, 50.0), ego_speed + script.uniform(0.5, 2.5),
-                           lane_change=False)  # fmt: skip
+    actor = script.vehicle(
+        lane, ego_s + script.uniform(30.0, 50.0), ego_speed + script.uniform(0.5, 2.5), lane_change=False
+    )
 
     def start() -> None:
         actor.target_lane_index = script.ego.lane_index
@@ -183,12 +215,16 @@ def distance_to_crossing(script: Script, arm: int) -> float:
     ego's straight path (arm 0 to arm 2) [m]."""
     width, half = intersection_geometry(script)
     # Arm 1 crosses at the ego's far side of the box centre line, arm 3 at its near side.
-    return {0: ACCESS_LENGTH + half - width / 2, 1: ACCESS_LENGTH + half + width / 2,
-            3: ACCESS_LENGTH + half - width / 2}[arm]  # fmt: skip
+    return {
+        0: ACCESS_LENGTH + half - width / 2,
+        1: ACCESS_LENGTH + half + width / 2,
+        3: ACCESS_LENGTH + half - width / 2,
+    }[arm]
 
 
 def ego_at_intersection(script: Script, time_to_crossing: float, crossing_arm: int, exit_arm: int = 2):
-    """Place the ego on arm 0 so that it reaches the crossing with ``crossing_arm``'s path in the given time."""
+    """Place the ego on arm 0 so that it reaches the crossing with ``crossing_arm``'s path in the given
+    time."""
     limit = script.layout.param("speed")
     speed = script.uniform(0.8, 1.0) * limit
     width, _ = intersection_geometry(script)
@@ -231,8 +267,15 @@ def crossing_walker(script: Script, lead: float, *, ego_speed: float, category: 
     ego_arrives = (at - lane.local_coordinates(script.ego.position)[0]) / ego_speed  # [s]
     frame = max(1, int(round((ego_arrives - lead - start_lateral / speed) * 20)))
     size = (0.6, 0.6) if category == "pedestrian" else (1.8, 0.7)
-    walker = script.walker(start, heading, speed=speed, distance=start_lateral - end_lateral, start=frame,
-                           category=category, size=size)  # fmt: skip
+    walker = script.walker(
+        start,
+        heading,
+        speed=speed,
+        distance=start_lateral - end_lateral,
+        start=frame,
+        category=category,
+        size=size,
+    )
     script.onset = frame
     return walker
 
@@ -249,8 +292,13 @@ def kerb_walkers(script: Script, count: tuple[int, int] = (0, 3)) -> None:
         lateral = width / 2 + rng.uniform(1.8, 3.0)
         position = lane.position(s, lateral)
         heading = lane.heading_at(s) + (0.0 if forward else np.pi)
-        script.walker(position, float(heading), speed=rng.uniform(1.0, 1.6), distance=rng.uniform(5.0, 15.0),
-                      start=int(rng.integers(1, 40)))  # fmt: skip
+        script.walker(
+            position,
+            float(heading),
+            speed=rng.uniform(1.0, 1.6),
+            distance=rng.uniform(5.0, 15.0),
+            start=int(rng.integers(1, 40)),
+        )
 
 
 def left_turner(script: Script, time_to_turn: float, *, yields: bool):
@@ -278,8 +326,9 @@ def stopped_at_line(script: Script) -> None:
     """A vehicle waiting at the line of arm 1 or 3 (it has the right of way but stays stopped)."""
     arm = 1 if script.rng.random() < 0.5 else 3
     lane = script.road.network.get_lane(incoming(arm))
-    vehicle = script.vehicle(incoming(arm), lane.length - script.uniform(1.0, 3.0), 0.0, target_speed=0.0,
-                             lane_change=False)  # fmt: skip
+    vehicle = script.vehicle(
+        incoming(arm), lane.length - script.uniform(1.0, 3.0), 0.0, target_speed=0.0, lane_change=False
+    )
     vehicle.plan_route_to(f"o{(arm + 2) % 4}")
 
 
@@ -296,12 +345,18 @@ def populate_intersection(script: Script) -> None:
     for arm in (1, 2, 3):
         for _ in range(int(rng.integers(0, 3))):
             speed = rng.uniform(0.7, 1.0) * limit
-            script.vehicle((f"il{arm}", f"o{arm}", 0), rng.uniform(5.0, 80.0), speed, target_speed=limit,
-                           lane_change=False).plan_route_to(f"o{arm}")  # fmt: skip
+            script.vehicle(
+                (f"il{arm}", f"o{arm}", 0),
+                rng.uniform(5.0, 80.0),
+                speed,
+                target_speed=limit,
+                lane_change=False,
+            ).plan_route_to(f"o{arm}")
     if rng.random() < 0.5:
         speed = rng.uniform(0.6, 0.9) * limit
-        script.vehicle(incoming(2), rng.uniform(40.0, 90.0), speed, target_speed=limit,
-                       lane_change=False).plan_route_to("o1")  # fmt: skip
+        script.vehicle(
+            incoming(2), rng.uniform(40.0, 90.0), speed, target_speed=limit, lane_change=False
+        ).plan_route_to("o1")
     for _ in range(int(rng.integers(1, 4))):
         corner = int(rng.integers(0, 4))
         angle = np.radians(90 * corner)
