@@ -379,16 +379,21 @@ class FeaturesArgs:
     progress: bool = option(True, "progress bar")
 
 
-def run_features(args: FeaturesArgs) -> CacheReport:
+def _extractor(args: FeaturesArgs):
+    # (default tag, extract) of the backbone ``args`` name (``cache_backbones``).
+    backbones = importlib.import_module(BACKBONES_MODULE)  # the sanctioned indirection (module docstring)
+    return backbones._backbone_extractor(args.backbone, args.model, args.device, fp16=args.fp16)
+
+
+def run_features(args: FeaturesArgs, *, extractor=None) -> CacheReport:
     """:func:`cache_features` with the backbone ``args`` name (``cache_backbones``); prints a summary line.
+
+    ``extractor``: ``(default tag, extract)`` already built (None: built from ``args``).
 
     Raises:
         FileNotFoundError: a clip without frames. ValueError: a corrupt clip or cache, another K cached.
     """
-    backbones = importlib.import_module(BACKBONES_MODULE)  # the sanctioned indirection (module docstring)
-    default_tag, extract = backbones._backbone_extractor(
-        args.backbone, args.model, args.device, fp16=args.fp16
-    )
+    default_tag, extract = extractor if extractor is not None else _extractor(args)
     report = cache_features(
         args.data,
         extract,
@@ -415,8 +420,10 @@ def main(argv: Sequence[str] | None = None) -> CacheReport:
     """
     prog, description = "python -m torchrl_riskworld.data.features", __doc__.split("\n")[0]
     args = parse_dataclass(FeaturesArgs, argv, prog=prog, description=description)
+    # a backbone that cannot be built is the user's error: run_main reports it, exit status 2
+    extractor = _extractor(args)
     try:
-        return run_features(args)
+        return run_features(args, extractor=extractor)
     except (FileNotFoundError, ValueError) as err:  # no frames, corrupt cache (CorruptClipError), K mismatch
         print(f"error: {err}", file=sys.stderr)
         raise SystemExit(1) from None

@@ -3,7 +3,7 @@
 :class:`ObjectImaginationEnv` (a ``ModelBasedEnvBase``) is reset from a real window and advances every valid
 candidate's belief under the ego's action (acceleration [m/s²], yaw rate [rad/s]), decoding the imagined
 relations, risk and contact (world model: :class:`ImaginationStep` + :class:`ImaginationReward`).
-Observations, reward, exploration types and the MPC scorer :func:`score_action_sequences` are in docs/model_based.md.
+Observations, reward, exploration types, the MPC scorer :func:`score_action_sequences`: docs/model_based.md.
 
 Examples:
     >>> import torch
