@@ -60,12 +60,15 @@ def alias_module(old: str, new: str) -> ModuleType:
     ``old``.
 
     The alias *is* the new module (``sys.modules[old]`` is replaced), so attributes, private names and
-    monkeypatching behave as before. Run as ``python -m old``, the caller runs the new module's ``main``.
+    monkeypatching behave as before. Run as ``python -m old``, the caller runs the new module's ``main``,
+    and a note on stderr says where it moved.
     """
     warnings.warn(
         f"{old} moved to {new}; this alias will be removed in 0.2", DeprecationWarning, stacklevel=3
     )
     module = import_module(new)
-    if sys.modules.get(old) is not None:  # None when run as `python -m old`
+    if sys.modules.get(old) is not None:
         sys.modules[old] = module
+    else:  # run as `python -m old`, where Python shows no DeprecationWarning: say it on stderr
+        print(f"note: {old} moved to {new}; this alias will be removed in 0.2", file=sys.stderr)
     return module
