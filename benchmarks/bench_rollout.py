@@ -116,8 +116,10 @@ def torchrl_rollout(cfg: RiskWorldConfig, device):
     return rollout, prior, posterior
 
 
-def monitor_step(cfg: RiskWorldConfig, objects: int, frames: int, device):
+def monitor_step(cfg: RiskWorldConfig, objects: int, frames: int, device, prepare=None):
     """One frame of ``rl.transforms.RiskMonitor`` at batch 1 × ``objects`` candidates: a function doing it.
+
+    ``prepare``: applied to the eval-mode model before the monitor takes it (a quantiser, say).
 
     The monitor reads object states only (it refuses a model that reads video features), so the
     model is ``cfg`` with ``use_world_features=False``. Frames come from an in-memory clip whose
@@ -130,6 +132,8 @@ def monitor_step(cfg: RiskWorldConfig, objects: int, frames: int, device):
 
     cfg = cfg.replace(use_world_features=False)
     model = make_riskworld(cfg).eval().to(device)
+    if prepare is not None:
+        model = prepare(model)
     monitor = RiskMonitor(model, history_len=cfg.history_len, threshold=cfg.threshold)
     K = cfg.history_len
     clip, _ = make_dummy_clip(

@@ -22,8 +22,9 @@ from tests.test_imports import LAZY_ONLY
 ROOT = Path(__file__).resolve().parents[1]
 PYPROJECT = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
 SOURCES = ("torchrl_riskworld", "examples", "benchmarks")
-# Modules of the project itself: the package and the benchmarks' shared timing helpers (benchmarks/timing.py).
-LOCAL = {"torchrl_riskworld", "timing", "tests"}
+# Modules of the project itself: the package, the tests and the benchmark scripts, which import each other
+# by file name (benchmarks/timing.py, bench_rollout.monitor_step).
+LOCAL = {"torchrl_riskworld", "tests"} | {path.stem for path in (ROOT / "benchmarks").glob("*.py")}
 # Distributions of an extra that no import names, with the code that needs them.
 USED_WITHOUT_IMPORT = {
     "tensorboard": "training's --logger tensorboard (torchrl.record.loggers imports it)",

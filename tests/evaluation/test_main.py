@@ -152,6 +152,23 @@ def _compile_without_codegen(monkeypatch):
     return compiled
 
 
+def _score_pairs(first, second):
+    # (score in first, score in second) of every candidate of two evaluations' test split; both list the
+    # same scenarios, frames and actors.
+    pairs = []
+    for scenario_type in keys.SCENARIO_TYPES:
+        a, b = (
+            json.loads((out / "test" / "RiskWorld" / "scores" / f"{scenario_type}.json").read_text())
+            for out in (first, second)
+        )
+        assert a.keys() == b.keys()
+        for scenario, frames in a.items():
+            for frame, actors in frames.items():
+                assert b[scenario][frame].keys() == actors.keys()
+                pairs += [(score, b[scenario][frame][actor]) for actor, score in actors.items()]
+    return pairs
+
+
 @pytest.mark.slow
 def test_compile_gives_the_eager_scores(checkpoint, tmp_path, monkeypatch):
     path, data = checkpoint
@@ -160,17 +177,17 @@ def test_compile_gives_the_eager_scores(checkpoint, tmp_path, monkeypatch):
     compiled = _compile_without_codegen(monkeypatch)
     main([*common, "--out", str(tmp_path / "compiled"), "--compile"])
     assert compiled == [{"fullgraph": True}]
-    for scenario_type in keys.SCENARIO_TYPES:
-        eager, other = (
-            json.loads(
-                (tmp_path / run / "test" / "RiskWorld" / "scores" / f"{scenario_type}.json").read_text()
-            )
-            for run in ("eager", "compiled")
-        )
-        assert eager.keys() == other.keys()
-        for scenario, frames in eager.items():
-            for frame, actors in frames.items():
-                assert other[scenario][frame].keys() == actors.keys()
-                for actor, score in actors.items():
-                    assert other[scenario][frame][actor] == pytest.approx(score, abs=1e-5)
+    for eager, other in _score_pairs(tmp_path / "eager", tmp_path / "compiled"):
+        assert other == pytest.approx(eager, abs=1e-5)
     torch._dynamo.reset()
+
+
+def test_int8_scores_are_close_to_the_float_ones(checkpoint, tmp_path):
+    path, data = checkpoint
+    common = ["--checkpoint", str(path), "--data", str(data), "--baselines"]
+    main([*common, "--out", str(tmp_path / "float")])
+    main([*common, "--out", str(tmp_path / "int8"), "--int8"])
+    differences = [abs(int8 - plain) for plain, int8 in _score_pairs(tmp_path / "float", tmp_path / "int8")]
+    assert differences and max(differences) < 0.05 and max(differences) > 0.0  # close, and int8 did run
+    with pytest.raises(ValueError, match="--compile and --int8"):
+        main([*common, "--out", str(tmp_path / "both"), "--int8", "--compile"])

@@ -10,6 +10,7 @@ from torchrl.envs import SerialEnv, TransformedEnv, check_env_specs
 from tests.rl.scripted_frames import ScriptedFrames, closed_form_model
 from torchrl_riskworld import RiskWorldConfig, keys, make_riskworld
 from torchrl_riskworld.checkpoint import save_checkpoint, update_extra
+from torchrl_riskworld.modules.quantization import is_quantized
 from torchrl_riskworld.rl import RiskMonitor, make_highway_env
 
 INF = math.inf
@@ -146,10 +147,9 @@ def test_refuses_models_with_video_features_and_bad_arguments():
         RiskMonitor(closed_form_model(), history_len=4)(TensorDict({}, batch_size=[]))
 
 
-def test_from_checkpoint_takes_k_eta_and_the_stored_temperature(tmp_path):
-    cfg = RiskWorldConfig.tiny(use_world_features=False)
-    path = save_checkpoint(
-        tmp_path / "ckpt.pt",
+def _checkpoint(path, cfg):
+    return save_checkpoint(
+        path,
         model=make_riskworld(cfg),
         optimizer=None,
         config=cfg,
@@ -159,6 +159,11 @@ def test_from_checkpoint_takes_k_eta_and_the_stored_temperature(tmp_path):
         threshold=0.35,
         data_hash=None,
     )
+
+
+def test_from_checkpoint_takes_k_eta_and_the_stored_temperature(tmp_path):
+    cfg = RiskWorldConfig.tiny(use_world_features=False)
+    path = _checkpoint(tmp_path / "ckpt.pt", cfg)
     monitor = RiskMonitor.from_checkpoint(path)
     assert (monitor.history_len, monitor.threshold, monitor.max_objects) == (
         cfg.history_len,
@@ -169,6 +174,22 @@ def test_from_checkpoint_takes_k_eta_and_the_stored_temperature(tmp_path):
     update_extra(path, {"temperature": 1.7})  # what calibration --write-temperature stores
     assert RiskMonitor.from_checkpoint(path).temperature == 1.7
     assert RiskMonitor.from_checkpoint(path, temperature=1.0).temperature == 1.0
+
+
+def test_from_checkpoint_int8_runs_a_quantized_copy_close_to_the_float_model(tmp_path):
+    torch.manual_seed(0)
+    path = _checkpoint(tmp_path / "ckpt.pt", RiskWorldConfig.tiny(use_world_features=False))
+    int8 = RiskMonitor.from_checkpoint(path, int8=True)
+    assert is_quantized(int8.model) and not is_quantized(RiskMonitor.from_checkpoint(path).model)
+    gaps = [[8.0, 16.0, 24.0], [9.0, 30.0]]
+    plain_env = TransformedEnv(ScriptedFrames(gaps), RiskMonitor.from_checkpoint(path))
+    int8_env = TransformedEnv(ScriptedFrames(gaps), int8)
+    a, b = plain_env.reset(), int8_env.reset()
+    for _ in range(3):
+        a, b = plain_env.rand_step(a).get("next"), int8_env.rand_step(b).get("next")
+    torch.testing.assert_close(b.get(keys.MONITOR_RISK), a.get(keys.MONITOR_RISK), rtol=0.0, atol=0.02)
+    with pytest.raises(ValueError, match="CPU"):
+        RiskMonitor.from_checkpoint(path, int8=True, device="meta")
 
 
 def test_temperature_rescales_the_risk_but_keeps_the_flags():

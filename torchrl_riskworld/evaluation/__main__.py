@@ -33,6 +33,7 @@ from torchrl_riskworld.evaluation.baselines import (
 from torchrl_riskworld.evaluation.clip_scoring import TEST_SPLITS, score
 from torchrl_riskworld.evaluation.predict import predict_clips, threshold_predictions
 from torchrl_riskworld.evaluation.tables import riskbench_tables
+from torchrl_riskworld.modules.quantization import quantize_int8
 
 METHOD = "RiskWorld"
 
@@ -68,6 +69,7 @@ def evaluate_splits(
     progress: bool = False,
     split_dirs: bool = True,
     compile: bool = False,
+    int8: bool = False,
 ) -> dict:
     """RiskWorld (when ``checkpoint`` is given) and the named baselines on each split of ``splits`` with
     clips.
@@ -88,19 +90,26 @@ def evaluate_splits(
             (one split only): directly under ``out``, ``metrics.json`` as ``{method: metrics}``.
         compile: compile the model (:meth:`~torchrl_riskworld.modules.world_model.RiskWorldModel.compile`:
             ``torch.compile``, fullgraph, its dense path); the scores equal the eager ones to float tolerance.
+        int8: run an int8 dynamically quantised copy of the model
+            (:func:`~torchrl_riskworld.modules.quantization.quantize_int8`; CPU); its scores differ from the
+            float model's by the quantisation error (benchmarks/RESULTS.md).
 
     Returns:
         ``{split: {method: {type: metrics, "all": {"f1": ...}}}}``.
 
     Raises:
         ValueError: none of ``splits`` has clips
-        (:func:`~torchrl_riskworld.evaluation.baselines.evaluate_methods`).
+        (:func:`~torchrl_riskworld.evaluation.baselines.evaluate_methods`); both ``compile`` and ``int8``.
     """
+    if compile and int8:
+        raise ValueError("--compile and --int8 do not go together (a quantised model is not compiled)")
     out = None if out is None else Path(out)
     first = None
     if checkpoint is not None:
         model, cfg, eta = model_from_checkpoint(checkpoint)
         features = resolve_features(checkpoint, cfg, features)
+        if int8:
+            model = quantize_int8(model)
         if compile:
             model.compile()
 
@@ -151,6 +160,10 @@ class EvaluateArgs(BenchmarkArgs, ModelArgs):
         "torch.compile the model (fullgraph, every candidate slot computed; the first batches wait for the "
         "compiler)",
     )
+    int8: bool = option(
+        False,
+        "run the model int8 dynamically quantised (linear layers and GRU cells; CPU): its accuracy change",
+    )
 
 
 def run_evaluation(args: EvaluateArgs) -> dict:
@@ -172,6 +185,7 @@ def run_evaluation(args: EvaluateArgs) -> dict:
         batch_size=args.batch_size,
         features=args.feature_tag(),
         compile=args.compile,
+        int8=args.int8,
     )
     print(riskbench_tables(results))
     if args.out is not None:

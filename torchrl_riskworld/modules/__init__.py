@@ -6,6 +6,7 @@ from torchrl_riskworld.modules.encoder import ObjectTokenEncoder
 from torchrl_riskworld.modules.heads import PoolHead, RiskHeads, StepHead, time_to_risk
 from torchrl_riskworld.modules.horizon_decoder import MultiHorizonDecoder
 from torchrl_riskworld.modules.mlp import MLP
+from torchrl_riskworld.modules.quantization import quantize_int8
 from torchrl_riskworld.modules.relation import RelationAttention
 from torchrl_riskworld.modules.rssm import (
     ObjectRSSMPosterior,
@@ -61,5 +62,6 @@ __all__ = [
     "StepHead",
     "make_riskworld",
     "matched_hidden_dims",
+    "quantize_int8",
     "time_to_risk",
 ]

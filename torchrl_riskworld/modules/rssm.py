@@ -30,6 +30,7 @@ from torchrl_riskworld.modules.fused_gru import (
 )
 from torchrl_riskworld.modules.mlp import MLP
 from torchrl_riskworld.modules.packing import scatter_rows, valid_index
+from torchrl_riskworld.modules.quantization import plain_float
 
 
 def _gaussian(raw: Tensor, min_std: float) -> tuple[Tensor, Tensor]:
@@ -382,6 +383,8 @@ class ObjectRSSMRollout(nn.Module):
             assert action.shape == expected, (action.shape, expected)
         h, _, *dists = self.initial(token)  # h_0
         loop = self._imagine if self._compiled_loop is None else self._compiled_loop
+        if not plain_float(self.cell, self.prior.net.net[0], self.prior.net.net[-1]):
+            loop = self._imagine_by_steps  # quantised layers (modules.quantization): no weights to read
         belief, state = loop(h, action, self._sampling())
         return belief, state, *dists
 
@@ -414,6 +417,16 @@ class ObjectRSSMRollout(nn.Module):
                 states.append(z)
         if direct:
             return belief, state  # [R, H, D_h], [R, H, Z]
+        return torch.stack(beliefs, dim=1), torch.stack(states, dim=1)
+
+    def _imagine_by_steps(self, h: Tensor, action: Tensor | None, sample: bool) -> tuple[Tensor, Tensor]:
+        """:meth:`_imagine` as H calls of :meth:`step` (module calls: what a quantised copy's layers need)."""
+        actions = (None,) * self.horizon if action is None else action.unbind(1)
+        beliefs, states = [], []
+        for a in actions:
+            h, z = self.step(h, a)  # draws as step() does: `sample` is self._sampling(), which it reads
+            beliefs.append(h)
+            states.append(z)
         return torch.stack(beliefs, dim=1), torch.stack(states, dim=1)
 
     def forward(self, token: Tensor, mask: Tensor, action: Tensor | None = None) -> tuple[Tensor, ...]:

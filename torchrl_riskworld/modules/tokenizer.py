@@ -12,6 +12,7 @@ import torch
 from torch import Tensor, nn
 
 from torchrl_riskworld.modules.mlp import MLP
+from torchrl_riskworld.modules.quantization import plain_float
 from torchrl_riskworld.modules.rssm import _gru_update
 
 
@@ -45,6 +46,11 @@ class MaskedGRU(nn.Module):
         assert mask.shape == (R, K), (mask.shape, (R, K))
         x = x.masked_fill(~mask.unsqueeze(-1), 0.0)
         cell = self.cell
+        if not plain_float(cell):  # a quantised cell (modules.quantization): no weights to read, call it
+            h = x.new_zeros(R, self.hidden_dim)
+            for x_k, m_k in zip(x.unbind(1), mask.unbind(1), strict=True):
+                h = torch.where(m_k.unsqueeze(-1), cell(x_k, h), h)
+            return h
         # The input side of every frame in one matmul; then per frame only the hidden side (nn.GRUCell's
         # arithmetic, as _gru_update does it, on these two affine maps).
         gates_x = nn.functional.linear(x, cell.weight_ih, cell.bias_ih)  # [R, K, 3 D]

@@ -44,6 +44,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl_riskworld import keys
 from torchrl_riskworld.checkpoint import checkpoint_temperature, model_from_checkpoint
 from torchrl_riskworld.evaluation.predict import NonFiniteScoreError
+from torchrl_riskworld.modules.quantization import quantize_int8
 from torchrl_riskworld.rl.world import FrameHistory
 from torchrl_riskworld.runtime import intra_op_threads
 
@@ -156,12 +157,19 @@ class RiskMonitor(Transform):
 
     @classmethod
     def from_checkpoint(
-        cls, path: str | os.PathLike, *, device: torch.device | str = "cpu", **kwargs
+        cls, path: str | os.PathLike, *, device: torch.device | str = "cpu", int8: bool = False, **kwargs
     ) -> RiskMonitor:
         """A monitor running a trained checkpoint (on ``device``), with its K, N, validation threshold η
-        and stored temperature T (1.0 when none is)."""
+        and stored temperature T (1.0 when none is).
+
+        ``int8``: run an int8 dynamically quantised copy
+        (:func:`~torchrl_riskworld.modules.quantization.quantize_int8`; CPU only; its latency and accuracy
+        are in benchmarks/RESULTS.md).
+        """
         model, cfg, eta = model_from_checkpoint(path)
-        model = model.to(device)
+        if int8 and torch.device(device).type != "cpu":
+            raise ValueError(f"int8 quantisation runs on a CPU, not on {device}")
+        model = quantize_int8(model) if int8 else model.to(device)
         kwargs.setdefault("threshold", eta)
         kwargs.setdefault("temperature", checkpoint_temperature(path))
         kwargs.setdefault("max_objects", cfg.max_objects)
