@@ -475,3 +475,20 @@ def test_heads_decode_the_rollouts_packed_rows_and_take_them_off_the_output():
     changed = scatter_rows(packed, index, 6, (2, 3, 4))
     changed[0, 0] += 1.0  # changed in place after the rollout: gathered, not the stale packed rows
     assert packed_rows(changed, index, 2)[0, 0] == packed[0, 0] + 1.0
+
+
+@pytest.mark.parametrize("rows", [4, 64, 512])
+def test_tanh_by_sigmoid_is_tanh_in_place(rows):
+    # Large tensors without autograd take 2 σ(2x) − 1 (faster on a CPU), small ones and autograd tanh_.
+    from torchrl_riskworld.modules.fused_gru import _tanh_
+
+    x = torch.randn(rows, 256) * 4
+    expected = torch.tanh(x)
+    with torch.no_grad():
+        y = x.clone()
+        assert _tanh_(y) is y
+    torch.testing.assert_close(y, expected, rtol=0.0, atol=3e-7)
+    leaf = torch.randn(rows, 256, requires_grad=True)
+    out = _tanh_(leaf * 1.0)
+    out.sum().backward()
+    torch.testing.assert_close(leaf.grad, 1 - torch.tanh(leaf.detach()) ** 2)

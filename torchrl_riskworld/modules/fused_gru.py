@@ -26,15 +26,31 @@ def _gru_update(gates_x: Tensor, gates_h: Tensor, h: Tensor, out: Tensor | None 
     gates_x = W_ih x + b_ih, gates_h = W_hh h + b_hh, each [R, 3 D_h] (r, u, n order, as torch's),
     fresh tensors of the caller. The ops are ATen's ``gru_cell`` one for one (hence the same
     numbers as ``nn.GRUCell``, and as light a backward: in place where it is, ``unsafe_chunk`` so
-    that autograd tracks no views; merging the r and u sigmoids measured a slower backward).
-    ``out`` (no autograd) receives h'.
+    that autograd tracks no views; merging the r and u sigmoids measured a slower backward), but for
+    the tanh without autograd on a CPU (:func:`_tanh_`: within 2e-7). ``out`` (no autograd) receives h'.
     """
     x_r, x_u, x_n = gates_x.unsafe_chunk(3, dim=-1)
     h_r, h_u, h_n = gates_h.unsafe_chunk(3, dim=-1)
     reset = h_r.add_(x_r).sigmoid_()
     update = h_u.add_(x_u).sigmoid_()
-    new = x_n.add(h_n.mul_(reset)).tanh_()
+    new = _tanh_(x_n.add(h_n.mul_(reset)))
     return torch.add(new, (h - new).mul_(update), out=out)
+
+
+# From this many elements on, 2 σ(2x) − 1 beats ATen's CPU tanh (4 ops' dispatch against tanh's cost):
+# at [16, 256] tanh is faster (16.5 against 18.5 µs), at [64, 256] slower (59 against 45 µs), one thread.
+_TANH_BY_SIGMOID_MIN = 8192
+
+
+def _tanh_(x: Tensor) -> Tensor:
+    """tanh of ``x``, in place. Without autograd on a CPU, for tensors of at least 8192 elements, as
+    2 σ(2x) − 1: ATen's CPU tanh takes about twice σ's time there (plus two scalings), e.g. 240 → 120 µs
+    at [512, 256] on two threads of a 2-core AMD EPYC (benchmarks/RESULTS.md); the values differ by at most
+    2e-7. With autograd it is ``tanh_`` (one light backward op instead of four).
+    """
+    if torch.is_grad_enabled() or x.device.type != "cpu" or x.numel() < _TANH_BY_SIGMOID_MIN:
+        return x.tanh_()
+    return x.mul_(2.0).sigmoid_().mul_(2.0).sub_(1.0)
 
 
 def _gru_weights(cell: nn.GRUCell) -> tuple[Tensor, ...]:
@@ -73,5 +89,5 @@ def _gru_step(
     )  # an in-place addmm_ is not autocast: under autocast it gets the matmul's dtype by hand
     ru = h_ru.addmm_(x.to(dtype), w_ih_ru.to(dtype).t())  # W_h(r,u) h + W_i(r,u) x + both biases
     reset, update = ru.sigmoid_().unsafe_chunk(2, dim=-1)
-    new = F.linear(x, w_ih_n, b_ih_n).add_(h_n.mul_(reset)).tanh_()
+    new = _tanh_(F.linear(x, w_ih_n, b_ih_n).add_(h_n.mul_(reset)))
     return torch.add(new, (h - new).mul_(update), out=out)
