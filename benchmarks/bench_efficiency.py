@@ -7,15 +7,18 @@ Run by hand (not a test) and record the figures in benchmarks/RESULTS.md:
     python benchmarks/bench_efficiency.py --quick      # fewer rounds, train batch 16 (about a minute)
     python benchmarks/bench_efficiency.py --threads 1 --clock cpu   # one thread, robust on a shared machine
 
-FLOPs come from ``torch.utils.flop_counter`` (matmuls; elementwise work counts as none); rates are
-FLOPs over seconds. For each thread count the script times, interleaved round by round
-(timing.py), a dense 2048³ GEMM (the peak), the bound (H = 60 steps of ``GRUCell(64 -> 256)``
-over 512 rows), the eval forward at paper widths on 8 frames × 64 candidates, all valid and a
-quarter valid, and, in rounds of their own next to the GEMM, a paper-width train step (forward +
-backward + AdamW). Every ratio is the median of its per-round ratios, so that a change of load on
-a shared machine hits numerator and denominator alike. Last, at tiny widths and the largest
-thread count: window building per batch of 64, and an epoch of train steps with the windows
-built in series, with them prefetched (``data.Prefetcher``), and from ready batches (compute alone).
+FLOPs come from ``torch.utils.flop_counter`` (matmuls; elementwise work counts as none); rates are FLOPs
+over seconds. For each thread count the script times, interleaved round by round (timing.py), a dense
+2048³ GEMM (the peak), the bound (H = 60 steps of ``GRUCell(64 -> 256)`` over 512 rows), the eval
+forward at paper widths on 8 frames × 64 candidates, all valid and a quarter valid (with
+``--compile-loop`` also with the rollout's loop compiled), and, in rounds of their own next to the GEMM,
+a paper-width train step (forward + backward + AdamW). Every ratio is the median of its per-round
+ratios, so that a change of load on a shared machine hits numerator and denominator alike. Last, at tiny
+widths and the largest thread count: window building per batch of 64; and at every thread count,
+interleaved, an epoch of train steps with the windows built in series, with them prefetched
+(``data.Prefetcher``), built in a worker process (a forked ``DataLoader`` worker; anchors drawn in the
+caller), and from ready batches (compute alone), each also against compute alone at the largest count
+(torch's default).
 """
 
 from __future__ import annotations
@@ -71,10 +74,11 @@ def bound(cfg: RiskWorldConfig):
     return run
 
 
-def eval_forward(cfg: RiskWorldConfig, valid: int):
-    """The paper-width eval forward on 8 frames × 64 candidates, the first ``valid`` of each frame valid."""
+def eval_forward(cfg: RiskWorldConfig, valid: int, model=None):
+    """The paper-width eval forward on 8 frames × 64 candidates, the first ``valid`` of each frame valid (of
+    ``model``, default a fresh paper-width model)."""
     torch.manual_seed(0)
-    model = make_riskworld(cfg).eval()
+    model = make_riskworld(cfg).eval() if model is None else model
     td = make_dummy_batch(cfg, ROWS, num_objects=OBJECTS, generator=torch.Generator().manual_seed(0))
     mask = torch.zeros(ROWS, OBJECTS, dtype=torch.bool)
     mask[:, :valid] = True
@@ -120,6 +124,13 @@ def model_figures(args, threads: int, clock) -> None:
         "eval quarter": eval_forward(cfg, OBJECTS // 4),
     }
     work = {name: flops(fn) for name, fn in fns.items()}
+    if args.compile_loop:  # the rollout's H-step loop through inductor (fused elementwise kernels)
+        torch.manual_seed(0)
+        compiled = make_riskworld(cfg).eval()
+        compiled.rollout.compile_loop(dynamic=True)
+        for valid in (OBJECTS, OBJECTS // 4):
+            fns[f"compiled loop {valid}"] = eval_forward(cfg, valid, compiled)
+            fns[f"compiled loop {valid}"]()  # compiles (about a minute on this CPU), untimed
     times = interleaved_seconds(fns, args.rounds, 1, clock)
     ms = {name: statistics.median(t) * 1e3 for name, t in times.items()}
     peak = work["gemm"] / (ms["gemm"] / 1e3) / 1e9
@@ -142,6 +153,13 @@ def model_figures(args, threads: int, clock) -> None:
         f"{median_ratio(times, 'eval quarter', 'eval all'):.3f} (target <= 0.35); FLOPs quarter / all "
         f"{work['eval quarter'] / work['eval all']:.3f}"
     )
+    if args.compile_loop:
+        print(
+            "eval forward, rollout loop compiled (compile_loop): all valid "
+            f"{ms[f'compiled loop {OBJECTS}']:.1f} ms = "
+            f"{median_ratio(times, f'compiled loop {OBJECTS}', 'eval all'):.2f} x eager; quarter / all "
+            f"{median_ratio(times, f'compiled loop {OBJECTS // 4}', f'compiled loop {OBJECTS}'):.3f}"
+        )
     if args.no_train:
         return
     step = train_step(cfg, args.train_batch)
@@ -157,11 +175,11 @@ def model_figures(args, threads: int, clock) -> None:
     )
 
 
-def data_figures(args, threads: int, clock) -> None:
+def data_figures(args, thread_counts: list[int], clock) -> None:
     from torchrl_riskworld.data import ClipDataset, Prefetcher
+    from torchrl_riskworld.runtime import intra_op_threads
     from torchrl_riskworld.testing import make_dummy_dataset
 
-    torch.set_num_threads(threads)
     # As the training recipe without a feature cache (its default): no world features.
     cfg, batch_size, steps = (
         RiskWorldConfig.tiny().replace(use_world_features=False, batch_size=64),
@@ -187,17 +205,72 @@ def data_figures(args, threads: int, clock) -> None:
                 for batch in batches:
                     step(batch)
 
-        build = statistics.median(_seconds(lambda: data.sample(batch_size), clock) for _ in range(2 * steps))
+        def in_a_process():
+            # Anchors drawn here, windows built in a forked DataLoader worker and sent back as one
+            # consolidated shared-memory TensorDict.
+            draws = torch.Generator().manual_seed(0)
+            anchors = (torch.randint(len(data), (batch_size,), generator=draws) for _ in range(steps))
+            loader = torch.utils.data.DataLoader(
+                _AnchorWindows(data),
+                sampler=anchors,
+                batch_size=None,
+                num_workers=1,
+                collate_fn=_same,
+                multiprocessing_context="fork",
+                prefetch_factor=2,
+            )
+            for batch in loader:
+                step(batch)
+
+        def at(threads, fn):
+            def run():
+                with intra_op_threads(threads):
+                    fn()
+
+            return run
+
+        with intra_op_threads(max(thread_counts)):
+            build = statistics.median(
+                _seconds(lambda: data.sample(batch_size), clock) for _ in range(2 * steps)
+            )
+        epochs = {"compute": compute, "serial": serial, "prefetch": prefetched, "process": in_a_process}
         times = interleaved_seconds(
-            {"compute": compute, "serial": serial, "prefetch": prefetched}, args.rounds, 1, clock
+            {f"{name} @ {t}": at(t, fn) for t in thread_counts for name, fn in epochs.items()},
+            args.rounds,
+            1,
+            clock,
         )
-    compute_ms = statistics.median(times["compute"]) / steps * 1e3
-    print(f"\n## data, tiny widths, batch {batch_size}, {threads} thread(s), epochs of {steps} steps")
-    print(f"window building: {build * 1e3:.1f} ms per batch; train step alone {compute_ms:.1f} ms")
-    print(
-        f"epoch, windows built in series / compute alone: {median_ratio(times, 'serial', 'compute'):.2f}; "
-        f"prefetched / compute alone: {median_ratio(times, 'prefetch', 'compute'):.2f} (target <= 1.1)"
-    )
+    print(f"\n## data, tiny widths, batch {batch_size}, epochs of {steps} steps")
+    print(f"window building: {build * 1e3:.1f} ms per batch at {max(thread_counts)} thread(s)")
+    default = f"compute @ {max(thread_counts)}"  # torch's default: a thread per core
+    for t in thread_counts:
+        compute_ms = statistics.median(times[f"compute @ {t}"]) / steps * 1e3
+        print(
+            f"{t} thread(s): train step alone {compute_ms:.1f} ms; epoch, windows built in series / compute "
+            f"alone: {median_ratio(times, f'serial @ {t}', f'compute @ {t}'):.2f}; prefetched / compute "
+            f"alone: {median_ratio(times, f'prefetch @ {t}', f'compute @ {t}'):.2f} (target <= 1.1); built "
+            f"in a worker process / compute alone: "
+            f"{median_ratio(times, f'process @ {t}', f'compute @ {t}'):.2f}; "
+            f"prefetched / compute alone at {max(thread_counts)} thread(s): "
+            f"{median_ratio(times, f'prefetch @ {t}', default):.2f}"
+        )
+
+
+class _AnchorWindows(torch.utils.data.Dataset):
+    """A DataLoader dataset whose items are the windows at a batch of anchors (drawn by the caller)."""
+
+    def __init__(self, data):
+        self.data = data
+
+    def __getitem__(self, anchor):
+        return self.data.windows(anchor).consolidate(share_memory=True)
+
+    def __len__(self) -> int:
+        return len(self.data)
+
+
+def _same(batch):
+    return batch
 
 
 def _seconds(fn, clock) -> float:
@@ -222,6 +295,11 @@ def main() -> None:
         "--clock", choices=sorted(CLOCKS), default="wall", help="wall, or process CPU (1 thread)"
     )
     parser.add_argument("--no-train", action="store_true", help="skip the paper-width train step")
+    parser.add_argument(
+        "--compile-loop",
+        action="store_true",
+        help="also time the eval forward with the rollout loop compiled (compile_loop; compiles first)",
+    )
     parser.add_argument("--no-data", action="store_true", help="skip the tiny-width data figures")
     add_verbose_flag(parser)
     args = parser.parse_args()
@@ -235,7 +313,7 @@ def main() -> None:
     for threads in args.threads:
         model_figures(args, threads, clock)
     if not args.no_data:
-        data_figures(args, max(args.threads), clock)
+        data_figures(args, sorted(set(args.threads)), clock)
 
 
 if __name__ == "__main__":

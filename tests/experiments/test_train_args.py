@@ -160,8 +160,11 @@ def test_prefetching_batches_changes_no_weight_and_no_rng_state(tmp_path):
             progress=False,
             logger="",
             prefetch=depth,
+            threads=1,
         )
+        threads = torch.get_num_threads()
         training.train_riskworld(options)
+        assert torch.get_num_threads() == threads  # restored after the run
         runs[depth] = load_checkpoint(tmp_path / f"prefetch{depth}" / "last.pt")
     series, ahead = runs[0], runs[2]
     assert all(torch.equal(value, ahead["model"][name]) for name, value in series["model"].items())
@@ -170,3 +173,5 @@ def test_prefetching_batches_changes_no_weight_and_no_rng_state(tmp_path):
     )  # one epoch's draws, exactly
     with pytest.raises(ValueError, match="--prefetch must be >= 0"):
         training.check_args(training.TrainArgs(prefetch=-1))
+    with pytest.raises(ValueError, match="--threads must be >= 1"):
+        training.check_args(training.TrainArgs(threads=0))

@@ -61,7 +61,9 @@ def run_demo(args: DemoArgs) -> dict:
     data = out / "data"
     check_out(out / "train", resume=False, overwrite=args.overwrite)
     print(f"1/3 generating {args.clips_per_type} clips per type in {data} ...")
-    generate(data, args.clips_per_type, args.seed, workers=args.workers, render=args.render)
+    generate(
+        data, args.clips_per_type, args.seed, workers=args.workers, render=args.render, progress=args.progress
+    )
     print(stats(data))
     print(f"\n2/3 training RiskWorld (tiny preset, {args.epochs} epochs) in {out / 'train'} ...")
     checkpoint = train_riskworld(

@@ -28,6 +28,7 @@ from torchrl_riskworld.data import ClipDataset, prefetch_calls
 from torchrl_riskworld.distributed import DistributedEnv, distributed_env, process_group, resolve_device
 from torchrl_riskworld.evaluation.predict import NonFiniteScoreError, choose_threshold, predict_clips
 from torchrl_riskworld.modules.checks import NonFiniteInputError
+from torchrl_riskworld.runtime import intra_op_threads
 
 __all__ = [
     "CHECKPOINT_FILES",
@@ -116,6 +117,11 @@ class TrainArgs:
         "batches of windows built ahead in a background thread while the model computes "
         "(data.prefetch_calls; 0: built in series, between steps)",
     )
+    threads: int | None = _arg(
+        None,
+        "torch intra-op threads while training (default: torch's, one per core; fewer leave cores to "
+        "other work on a shared machine)",
+    )
     grad_clip: float = _arg(
         10.0, "max gradient norm (finite, > 0; a large value such as 1e9 leaves the gradients as they are)"
     )
@@ -163,16 +169,25 @@ def check_args(args: TrainArgs) -> None:
 
     Raises:
         ValueError: a count below 1 (``--epochs``, ``--batch-size``, ``--steps-per-epoch``,
-            ``--horizon``, ``--eval-batch-size``, ``--dist-timeout``), ``--lr`` or ``--grad-clip`` not a
-            finite number > 0, ``--weight-decay`` not a finite number >= 0, an unknown ``--logger``, or
-            ``--resume`` with ``--overwrite``.
+            ``--horizon``, ``--eval-batch-size``, ``--dist-timeout``, ``--threads``), ``--lr`` or
+            ``--grad-clip`` not a finite number > 0, ``--weight-decay`` not a finite number >= 0, an
+            unknown ``--logger``, or ``--resume`` with ``--overwrite``.
 
     Examples:
         >>> check_args(parse_args(["--steps-per-epoch", "-3"]))
         Traceback (most recent call last):
         ValueError: --steps-per-epoch must be >= 1, got -3
     """
-    for name in ("epochs", "batch_size", "steps_per_epoch", "horizon", "eval_batch_size", "dist_timeout"):
+    counts = (
+        "epochs",
+        "batch_size",
+        "steps_per_epoch",
+        "horizon",
+        "eval_batch_size",
+        "dist_timeout",
+        "threads",
+    )
+    for name in counts:
         value = getattr(args, name)
         if value is not None and value < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
@@ -535,7 +550,7 @@ def train_riskworld(args: TrainArgs) -> Path:
     check_out(Path(args.out), resume=args.resume, overwrite=args.overwrite)
     world = distributed_env()
     device = resolve_device(args.device, world)
-    with process_group(world, device, timeout_minutes=args.dist_timeout):
+    with process_group(world, device, timeout_minutes=args.dist_timeout), intra_op_threads(args.threads):
         return _run(args, device, world)
 
 
