@@ -18,7 +18,8 @@ widths and the largest thread count: window building per batch of 64; and at eve
 interleaved, an epoch of train steps with the windows built in series, with them prefetched
 (``data.Prefetcher``), built in a worker process (a forked ``DataLoader`` worker; anchors drawn in the
 caller), and from ready batches (compute alone), each also against compute alone at the largest count
-(torch's default).
+(torch's default). Then the online monitor's per-frame latency, float and int8, at 2, 5 and 64 candidates
+(and, with ``--data``, at a generated set's camera-detected counts): ``bench_monitor.py``'s figures.
 """
 
 from __future__ import annotations
@@ -301,6 +302,12 @@ def main() -> None:
         help="also time the eval forward with the rollout loop compiled (compile_loop; compiles first)",
     )
     parser.add_argument("--no-data", action="store_true", help="skip the tiny-width data figures")
+    parser.add_argument(
+        "--no-monitor", action="store_true", help="skip the monitor figures (bench_monitor.py)"
+    )
+    parser.add_argument(
+        "--data", help="a generated set: also time the monitor at its camera-detected candidate counts"
+    )
     add_verbose_flag(parser)
     args = parser.parse_args()
     if args.quick:
@@ -314,6 +321,11 @@ def main() -> None:
         model_figures(args, threads, clock)
     if not args.no_data:
         data_figures(args, sorted(set(args.threads)), clock)
+    if not args.no_monitor:
+        from bench_monitor import monitor_figures  # benchmarks/bench_monitor.py
+
+        print("\n## online monitor (item 5), paper widths, batch 1, its one thread")
+        monitor_figures([2, 5, 64], data=args.data, rounds=3 * args.rounds, warmup=3, clock=clock)
 
 
 if __name__ == "__main__":

@@ -56,6 +56,39 @@ def camera_counts(data: str, limit: int) -> list[int]:
     return counts
 
 
+def monitor_figures(objects: list[int], *, data: str | None, rounds: int, warmup: int, clock) -> None:
+    """Print the monitor's per-frame latency for each model of MODELS at each candidate count (and, with
+    ``data``, at that set's median and 95th-percentile camera counts)."""
+    cfg = RiskWorldConfig.paper()
+    objects = sorted(set(objects))
+    if data:
+        counts = sorted(camera_counts(data, cfg.max_objects))
+        median, p95 = statistics.median(counts), counts[min(len(counts) - 1, int(0.95 * len(counts)))]
+        print(
+            f"camera-detected candidates per frame in {data}: {len(counts)} frames, mean "
+            f"{statistics.fmean(counts):.1f}, median {median:g}, 95th percentile {p95}, max {counts[-1]}"
+        )
+        objects = sorted(set(objects) | {max(1, int(median)), max(1, p95)})
+    torch.manual_seed(0)
+    figures = {
+        (name, n): monitor_step(cfg, n, warmup + rounds, "cpu", prepare)
+        for name, prepare in MODELS.items()
+        for n in objects
+    }
+    times = interleaved_seconds(
+        {f"{name} @ {n}": fn for (name, n), fn in figures.items()}, rounds, warmup, clock
+    )
+    for n in objects:
+        for name in MODELS:
+            figure = f"{name} @ {n}"
+            line = (
+                f"monitor, {n} candidates, {name}: {statistics.median(times[figure]) * 1e3:.1f} ms per frame"
+            )
+            if name != "float":
+                line += f" = {median_ratio(times, figure, f'float @ {n}'):.2f} x float"
+            print(line)
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -67,39 +100,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--clock", choices=sorted(CLOCKS), default="wall", help="wall or process CPU time")
     add_verbose_flag(parser)
     args = parser.parse_args(argv)
-    cfg = RiskWorldConfig.paper()
-    objects = sorted(set(args.objects))
-    if args.data:
-        counts = sorted(camera_counts(args.data, cfg.max_objects))
-        median, p95 = statistics.median(counts), counts[min(len(counts) - 1, int(0.95 * len(counts)))]
-        print(
-            f"camera-detected candidates per frame in {args.data}: {len(counts)} frames, mean "
-            f"{statistics.fmean(counts):.1f}, median {median:g}, 95th percentile {p95}, max {counts[-1]}"
-        )
-        objects = sorted(set(objects) | {max(1, int(median)), max(1, p95)})
     print(f"torch {torch.__version__}, {platform.processor() or platform.machine()}, monitor on 1 thread")
-    frames = args.warmup + args.rounds
-    torch.manual_seed(0)
-    figures = {
-        (name, n): monitor_step(cfg, n, frames, "cpu", prepare)
-        for name, prepare in MODELS.items()
-        for n in objects
-    }
-    times = interleaved_seconds(
-        {f"{name} @ {n}": fn for (name, n), fn in figures.items()},
-        args.rounds,
-        args.warmup,
-        CLOCKS[args.clock],
+    monitor_figures(
+        args.objects, data=args.data, rounds=args.rounds, warmup=args.warmup, clock=CLOCKS[args.clock]
     )
-    for n in objects:
-        for name in MODELS:
-            figure = f"{name} @ {n}"
-            line = (
-                f"monitor, {n} candidates, {name}: {statistics.median(times[figure]) * 1e3:.1f} ms per frame"
-            )
-            if name != "float":
-                line += f" = {median_ratio(times, figure, f'float @ {n}'):.2f} x float"
-            print(line)
 
 
 if __name__ == "__main__":
