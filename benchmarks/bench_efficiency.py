@@ -6,6 +6,7 @@ Run by hand (not a test) and record the figures in benchmarks/RESULTS.md:
     python benchmarks/bench_efficiency.py              # every figure at 1 and 2 threads (a few minutes)
     python benchmarks/bench_efficiency.py --quick      # fewer rounds, train batch 16 (about a minute)
     python benchmarks/bench_efficiency.py --threads 1 --clock cpu   # one thread, robust on a shared machine
+    python benchmarks/bench_efficiency.py --device cuda --threads 1 --no-data --no-monitor   # a GPU
 
 FLOPs come from ``torch.utils.flop_counter`` (matmuls; elementwise work counts as none); rates are FLOPs
 over seconds. For each thread count the script times, interleaved round by round (timing.py), a dense
@@ -31,7 +32,7 @@ import tempfile
 import time
 
 import torch
-from timing import CLOCKS, interleaved_seconds, median_ratio  # benchmarks/timing.py
+from timing import CLOCKS, interleaved_seconds, median_ratio, synchronizer  # benchmarks/timing.py
 from torch.utils.flop_counter import FlopCounterMode
 
 from torchrl_riskworld import RiskWorldConfig, RiskWorldLoss, keys, make_dummy_batch, make_riskworld
@@ -55,57 +56,68 @@ def flops(fn) -> int:
     return counter.get_total_flops()
 
 
-def gemm():
-    a, b = torch.randn(GEMM_N, GEMM_N), torch.randn(GEMM_N, GEMM_N)
-    out = torch.empty(GEMM_N, GEMM_N)
-    return lambda: torch.mm(a, b, out=out)
+def gemm(device="cpu"):
+    a, b = (torch.randn(GEMM_N, GEMM_N, device=device) for _ in range(2))
+    out, sync = torch.empty(GEMM_N, GEMM_N, device=device), synchronizer(device)
+
+    def run():
+        torch.mm(a, b, out=out)
+        sync()
+
+    return run
 
 
-def bound(cfg: RiskWorldConfig):
+def bound(cfg: RiskWorldConfig, device="cpu"):
     """H steps of the bare GRUCell(Z -> D_h) over the eval forward's rows, no gradients."""
-    cell = torch.nn.GRUCell(cfg.state_dim, cfg.belief_dim)
-    z = torch.randn(cfg.horizon, ROWS * OBJECTS, cfg.state_dim)
+    cell = torch.nn.GRUCell(cfg.state_dim, cfg.belief_dim, device=device)
+    z, sync = torch.randn(cfg.horizon, ROWS * OBJECTS, cfg.state_dim, device=device), synchronizer(device)
 
     def run():
         with torch.no_grad():
             h = z.new_zeros(z.shape[1], cfg.belief_dim)
             for z_k in z:
                 h = cell(z_k, h)
+        sync()
 
     return run
 
 
-def eval_forward(cfg: RiskWorldConfig, valid: int, model=None):
+def eval_forward(cfg: RiskWorldConfig, valid: int, model=None, device="cpu"):
     """The paper-width eval forward on 8 frames × 64 candidates, the first ``valid`` of each frame valid (of
-    ``model``, default a fresh paper-width model)."""
+    ``model``, default a fresh paper-width model, on ``device``)."""
     torch.manual_seed(0)
-    model = make_riskworld(cfg).eval() if model is None else model
+    model = (make_riskworld(cfg).eval() if model is None else model).to(device)
     td = make_dummy_batch(cfg, ROWS, num_objects=OBJECTS, generator=torch.Generator().manual_seed(0))
     mask = torch.zeros(ROWS, OBJECTS, dtype=torch.bool)
     mask[:, :valid] = True
     td.set(keys.OBJECT_MASK, mask)
+    td, sync = td.to(device), synchronizer(device)
 
     def run():
         with torch.no_grad():
             model(td.clone(False))
+        sync()
 
     return run
 
 
-def train_step(cfg: RiskWorldConfig, batch_size: int, batch=None):
-    """One forward + backward + AdamW step on a fixed dummy batch (or on the batch given at each call)."""
+def train_step(cfg: RiskWorldConfig, batch_size: int, batch=None, device="cpu"):
+    """One forward + backward + AdamW step on a fixed dummy batch (or on the batch given at each call), on
+    ``device``."""
     torch.manual_seed(0)
-    model = make_riskworld(cfg)
+    model = make_riskworld(cfg).to(device)
     loss = RiskWorldLoss.from_config(model, cfg)
     optim = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    fixed = make_dummy_batch(cfg, batch_size, generator=torch.Generator().manual_seed(0))
+    fixed = make_dummy_batch(cfg, batch_size, generator=torch.Generator().manual_seed(0)).to(device)
+    sync = synchronizer(device)
 
     def run(td=None):
-        out = loss(fixed if td is None else td)
+        out = loss(fixed if td is None else td.to(device))
         total = sum(value for key, value in out.items() if key.startswith("loss_"))
         optim.zero_grad(set_to_none=True)
         total.backward()
         optim.step()
+        sync()
 
     return run
 
@@ -117,12 +129,12 @@ def _rate_ratio(times, work: dict[str, int], a: str, b: str) -> float:
 
 def model_figures(args, threads: int, clock) -> None:
     torch.set_num_threads(threads)
-    cfg = RiskWorldConfig.paper()
+    cfg, device = RiskWorldConfig.paper(), torch.device(args.device)
     fns = {
-        "gemm": gemm(),
-        "bound": bound(cfg),
-        "eval all": eval_forward(cfg, OBJECTS),
-        "eval quarter": eval_forward(cfg, OBJECTS // 4),
+        "gemm": gemm(device),
+        "bound": bound(cfg, device),
+        "eval all": eval_forward(cfg, OBJECTS, device=device),
+        "eval quarter": eval_forward(cfg, OBJECTS // 4, device=device),
     }
     work = {name: flops(fn) for name, fn in fns.items()}
     if args.compile_loop:  # the rollout's H-step loop through inductor (fused elementwise kernels)
@@ -130,12 +142,12 @@ def model_figures(args, threads: int, clock) -> None:
         compiled = make_riskworld(cfg).eval()
         compiled.rollout.compile_loop(dynamic=True)
         for valid in (OBJECTS, OBJECTS // 4):
-            fns[f"compiled loop {valid}"] = eval_forward(cfg, valid, compiled)
+            fns[f"compiled loop {valid}"] = eval_forward(cfg, valid, compiled, device)
             fns[f"compiled loop {valid}"]()  # compiles (about a minute on this CPU), untimed
     times = interleaved_seconds(fns, args.rounds, 1, clock)
     ms = {name: statistics.median(t) * 1e3 for name, t in times.items()}
     peak = work["gemm"] / (ms["gemm"] / 1e3) / 1e9
-    print(f"\n## {threads} thread(s)")
+    print(f"\n## {threads} thread(s)" + ("" if device.type == "cpu" else f", {device}"))
     print(f"GEMM {GEMM_N}^3 peak: {peak:.1f} GFLOP/s ({ms['gemm']:.1f} ms)")
     print(
         f"bound (60 x GRUCell(64->256) over 512 rows): {work['bound'] / 1e9:.2f} GFLOP, {ms['bound']:.1f} "
@@ -163,7 +175,7 @@ def model_figures(args, threads: int, clock) -> None:
         )
     if args.no_train:
         return
-    step = train_step(cfg, args.train_batch)
+    step = train_step(cfg, args.train_batch, device=device)
     work["train"] = flops(step)  # forward + backward (AdamW's elementwise work counts as none)
     times = interleaved_seconds({"gemm": fns["gemm"], "train": step}, args.train_rounds, 1, clock)
     seconds = statistics.median(times["train"])
@@ -295,6 +307,12 @@ def main() -> None:
     parser.add_argument(
         "--clock", choices=sorted(CLOCKS), default="wall", help="wall, or process CPU (1 thread)"
     )
+    parser.add_argument(
+        "--device",
+        default="cpu",
+        help="device of the GEMM, bound, forward and train-step figures (e.g. cuda; the data and monitor "
+        "figures stay on the CPU)",
+    )
     parser.add_argument("--no-train", action="store_true", help="skip the paper-width train step")
     parser.add_argument(
         "--compile-loop",
@@ -310,6 +328,8 @@ def main() -> None:
     )
     add_verbose_flag(parser)
     args = parser.parse_args()
+    if torch.device(args.device).type == "cuda" and not torch.cuda.is_available():
+        parser.error(f"--device {args.device}: no CUDA device here")
     if args.quick:
         args.rounds, args.train_batch, args.train_rounds, args.epoch_steps = 3, 16, 2, 10
     clock = CLOCKS[args.clock]
