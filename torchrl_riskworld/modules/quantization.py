@@ -4,10 +4,10 @@
 are torch's dynamically quantised ones: int8 weights, activations quantised per call, float outputs.
 The fast paths that read a layer's weights themselves (the RSSM rollout's loop, the history GRU's
 single input projection) see a quantised layer and call the modules instead, so the copy runs through
-``nn.GRUCell``'s and the prior's reference arithmetic, int8 inside. Attention's output projection and
-LayerNorm stay float. The accuracy change and the latency are measured, not assumed
-(``benchmarks/bench_rollout.py --int8``, ``python -m torchrl_riskworld.evaluation --int8``;
-figures in benchmarks/RESULTS.md).
+``nn.GRUCell``'s and the prior's reference arithmetic, int8 inside. LayerNorm and attention's softmax
+stay float. The accuracy change and the latency are measured, not assumed
+(``benchmarks/bench_monitor.py``, ``python -m torchrl_riskworld.evaluation --int8``; figures in
+benchmarks/RESULTS.md).
 
 Examples:
     >>> import torch
@@ -30,9 +30,9 @@ from torch import nn
 __all__ = ["is_quantized", "plain_float", "quantize_int8"]
 
 
-def plain_float(*layers: nn.Module) -> bool:
-    """Whether every layer is a float ``nn.Linear`` / ``nn.GRUCell`` whose weights a fast path may read."""
-    return all(type(layer) in (nn.Linear, nn.GRUCell) for layer in layers)
+def plain_float(*modules: nn.Module) -> bool:
+    """Whether no sub-module of ``modules`` is quantised (float weights, which a fast path may read)."""
+    return not any(is_quantized(module) for module in modules)
 
 
 def is_quantized(model: nn.Module) -> bool:

@@ -383,7 +383,7 @@ class ObjectRSSMRollout(nn.Module):
             assert action.shape == expected, (action.shape, expected)
         h, _, *dists = self.initial(token)  # h_0
         loop = self._imagine if self._compiled_loop is None else self._compiled_loop
-        if not plain_float(self.cell, self.prior.net.net[0], self.prior.net.net[-1]):
+        if not plain_float(self.cell, self.prior):
             loop = self._imagine_by_steps  # quantised layers (modules.quantization): no weights to read
         belief, state = loop(h, action, self._sampling())
         return belief, state, *dists
