@@ -100,3 +100,71 @@ def test_box_gap_closed_form():
     # broadcasting: one ego box against three
     many = torch.stack((square, overlapping, car))
     assert box_gap(car, many).shape == (3,)
+
+
+def test_constant_velocity_track_closed_form():
+    # 20 m ahead, closing at 10 m/s, 1 m/s to the left: after k steps of 0.1 s, (20 - k, 0.1 k).
+    from torchrl_riskworld.geometry import constant_velocity_track
+
+    track = constant_velocity_track(torch.tensor([20.0, 0.0]), torch.tensor([-10.0, 1.0]), 5, 0.1)
+    k = torch.arange(1, 6).float()
+    torch.testing.assert_close(track, torch.stack((20.0 - k, 0.1 * k), -1))
+
+
+def _ego_reference(speed: float, action: torch.Tensor, dt: float) -> torch.Tensor:
+    # highway-env's order: move at the step's starting speed and heading, then turn and accelerate.
+    x = y = heading = 0.0
+    out = []
+    for acceleration, yaw_rate in action.tolist():
+        x, y = x + dt * speed * math.cos(heading), y + dt * speed * math.sin(heading)
+        heading += yaw_rate * dt
+        speed = max(speed + acceleration * dt, 0.0)
+        out.append((x, y))
+    return torch.tensor(out)
+
+
+def test_ego_displacement_equals_step_by_step_integration():
+    from torchrl_riskworld.geometry import ego_displacement
+
+    g = torch.Generator().manual_seed(0)
+    for _ in range(20):
+        action = torch.randn(40, 2, generator=g) * torch.tensor([6.0, 0.5])  # stops and restarts included
+        speed = float(torch.rand(1, generator=g)) * 6.0
+        torch.testing.assert_close(
+            ego_displacement(torch.tensor(speed), action, 0.1),
+            _ego_reference(speed, action, 0.1),
+            atol=1e-4,
+            rtol=1e-4,
+        )
+
+
+def test_ego_displacement_zero_actions_and_a_full_stop():
+    from torchrl_riskworld.geometry import ego_displacement
+
+    zero = ego_displacement(torch.tensor([20.0]), torch.zeros(1, 4, 2), 0.5)
+    torch.testing.assert_close(zero[0, :, 0], torch.tensor([10.0, 20.0, 30.0, 40.0]))
+    # 10 m/s braking at 10 m/s² with steps of 0.5 s: 5 m, then 2.5 m, then stopped (never reversing)
+    stop = ego_displacement(torch.tensor(10.0), torch.tensor([[-10.0, 0.0]] * 4), 0.5)
+    torch.testing.assert_close(stop[:, 0], torch.tensor([5.0, 7.5, 7.5, 7.5]))
+
+
+def test_relative_kinematic_track_with_and_without_the_ego_plan():
+    from torchrl_riskworld.geometry import constant_velocity_track, relative_kinematic_track
+
+    g = torch.Generator().manual_seed(1)
+    xy, velocity = torch.randn(3, 5, 2, generator=g) * 20, torch.randn(3, 5, 2, generator=g) * 5
+    speed = torch.rand(3, generator=g) * 20
+    cv = constant_velocity_track(xy, velocity, 8, 0.05)
+    torch.testing.assert_close(relative_kinematic_track(xy, velocity, speed, 0.05, horizon=8), cv)
+    # the ego keeping its speed and heading is constant relative velocity again
+    keep = relative_kinematic_track(xy, velocity, speed, 0.05, horizon=8, ego_action=torch.zeros(3, 8, 2))
+    torch.testing.assert_close(keep, cv, atol=1e-5, rtol=0)
+    # a stopped ego: the actor moves at its own velocity, v + (speed, 0)
+    stop_now = torch.zeros(3, 8, 2)
+    stop_now[..., 0] = -speed.unsqueeze(-1) / 0.05  # one step of braking takes the whole speed
+    stopped = relative_kinematic_track(xy, velocity, speed, 0.05, horizon=8, ego_action=stop_now)
+    ego_first_step = torch.stack((speed * 0.05, torch.zeros(3)), -1)  # the first step still moves
+    actor = constant_velocity_track(
+        xy, velocity + torch.stack((speed, torch.zeros(3)), -1).unsqueeze(1), 8, 0.05
+    )
+    torch.testing.assert_close(stopped, actor - ego_first_step[:, None, None, :], atol=1e-4, rtol=0)

@@ -271,3 +271,101 @@ def distance_to_path(points: Tensor, path: Tensor) -> Tensor:
     if path.shape[0] == 1:
         return distance(points, path)
     return _point_segment_distance(points, path[:-1], path[1:]).amin(-1)
+
+
+def constant_velocity_track(xy: Tensor, velocity: Tensor, horizon: int, dt: float) -> Tensor:
+    """Positions at t + k·Δt, k = 1..H, of points keeping their velocity: xy + k·Δt·v.
+
+    Args:
+        xy: positions at t [m].
+        velocity: velocities at t [m/s], in the same frame.
+        horizon: H, number of future steps.
+        dt: Δt, duration of one step [s].
+
+    Shapes:
+        xy, velocity: [*, 2] (broadcast). Returns [*, H, 2] [m].
+
+    Examples:
+        >>> import torch
+        >>> # 20 m ahead, closing at 10 m/s: 19.5 m after one step of 0.05 s, 15 m after 0.5 s
+        >>> track = constant_velocity_track(torch.tensor([20.0, 0.0]), torch.tensor([-10.0, 0.0]), 10, 0.05)
+        >>> track[0].tolist(), track[-1].tolist()
+        ([19.5, 0.0], [15.0, 0.0])
+    """
+    xy, velocity = torch.broadcast_tensors(xy, velocity)
+    steps = torch.arange(1, horizon + 1, dtype=xy.dtype, device=xy.device) * dt  # [H] [s]
+    return xy.unsqueeze(-2) + steps.unsqueeze(-1) * velocity.unsqueeze(-2)  # [*, H, 2]
+
+
+def ego_displacement(speed: Tensor, action: Tensor, dt: float) -> Tensor:
+    """Where the ego is at t + k·Δt, k = 1..H, in its own frame at t, driving the given actions.
+
+    ``action[..., k-1, :]`` = (acceleration [m/s²], yaw rate [rad/s]) during the step into t + k,
+    as ``("ego", "future_action")`` holds them. Integrated as highway-env moves a vehicle: each step
+    first advances the position at the speed and heading the step starts with, then updates heading
+    and speed; the speed never goes below 0 (no reversing). Zero actions give ``k·Δt·(speed, 0)``:
+    the ego's constant-velocity track.
+
+    Args:
+        speed: ego speed at t [m/s].
+        action: the ego's actions over the H steps.
+        dt: Δt [s].
+
+    Shapes:
+        speed: [*]; action: [*, H, 2]. Returns [*, H, 2] [m].
+
+    Examples:
+        >>> import torch
+        >>> # 10 m/s, braking at 5 m/s² for 4 steps of 0.5 s: 5 m, then 3.75, 2.5, 1.25 more
+        >>> ego_displacement(torch.tensor(10.0), torch.tensor([[-5.0, 0.0]] * 4), 0.5)[:, 0].tolist()
+        [5.0, 8.75, 11.25, 12.5]
+    """
+    assert action.shape[-1] == 2 and speed.shape == action.shape[:-2], (speed.shape, action.shape)
+    # speed and heading at the start of every step: cumulative sums of the previous steps' actions
+    start = torch.cat((torch.zeros_like(action[..., :1, :]), action[..., :-1, :]), dim=-2)  # [*, H, 2]
+    rates = start.cumsum(dim=-2) * dt  # [*, H, 2]: speed change [m/s], heading change [rad]
+    free = speed.unsqueeze(-1) + rates[..., 0]  # [*, H]: the speeds without the floor at 0
+    # Flooring the speed at 0 after every step is the running minimum's reflection of the free speeds
+    # (s_k = S_k - min(0, min_{j<=k} S_j)): exact, without a loop over the steps.
+    step_speed = free - free.cummin(dim=-1).values.clamp_max(0.0)  # [*, H]
+    heading = rates[..., 1]  # [*, H]
+    step = torch.stack((torch.cos(heading), torch.sin(heading)), dim=-1) * (step_speed * dt).unsqueeze(-1)
+    return step.cumsum(dim=-2)  # [*, H, 2]
+
+
+def relative_kinematic_track(
+    xy: Tensor,
+    velocity: Tensor,
+    ego_speed: Tensor,
+    dt: float,
+    *,
+    horizon: int,
+    ego_action: Tensor | None = None,
+) -> Tensor:
+    """The kinematic prior of an ego-relative track: the actor keeps its velocity, the ego its plan.
+
+    ``xy`` and ``velocity`` are the actor minus the ego at t in the ego frame at t (the schema's
+    ``("objects", "state")`` fields). Without ``ego_action`` both keep their velocity:
+    xy + k·Δt·v (constant relative velocity). With the ego's actions, the actor keeps its own
+    velocity v + (speed, 0) and the ego drives :func:`ego_displacement`; zero actions give the same
+    track as no actions.
+
+    Shapes:
+        xy, velocity: [*B, N, 2]; ego_speed: [*B]; ego_action: [*B, H, 2]. Returns [*B, N, H, 2] [m].
+
+    Examples:
+        >>> import torch
+        >>> # a stopped car 30 m ahead, the ego at 20 m/s
+        >>> xy, v, speed = torch.tensor([[[30.0, 0.0]]]), torch.tensor([[[-20.0, 0.0]]]), torch.tensor([20.0])
+        >>> relative_kinematic_track(xy, v, speed, 0.5, horizon=3)[0, 0, :, 0].tolist()
+        [20.0, 10.0, 0.0]
+        >>> brake = torch.tensor([[[-10.0, 0.0]] * 3])  # the ego brakes at 10 m/s²
+        >>> relative_kinematic_track(xy, v, speed, 0.5, horizon=3, ego_action=brake)[0, 0, :, 0].tolist()
+        [20.0, 12.5, 7.5]
+    """
+    if ego_action is None:
+        return constant_velocity_track(xy, velocity, horizon, dt)  # [*B, N, H, 2]
+    assert ego_action.shape[-2] == horizon, (ego_action.shape, horizon)
+    ego_velocity = torch.stack((ego_speed, torch.zeros_like(ego_speed)), dim=-1)  # [*B, 2]
+    actor = constant_velocity_track(xy, velocity + ego_velocity.unsqueeze(-2), horizon, dt)  # [*B, N, H, 2]
+    return actor - ego_displacement(ego_speed, ego_action, dt).unsqueeze(-3)  # [*B, N, H, 2]
