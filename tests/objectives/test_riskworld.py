@@ -219,6 +219,50 @@ def test_gaussian_kl_matches_torch():
     assert gaussian_kl(mq, sq, mq, sq).abs().max() < 1e-6
 
 
+class _FixedDistributions(torch.nn.Module):
+    # A stand-in model: the risk logit and a hand-built k = 0 prior and posterior, whatever the input.
+    def __init__(self, posterior, prior):
+        super().__init__()
+        self.posterior, self.prior = posterior, prior
+
+    def forward(self, td):
+        B, N = td.get(keys.OBJECT_MASK).shape
+        td.set(keys.RISK_LOGIT, torch.zeros(B, N))
+        for key, value in zip(
+            (keys.POSTERIOR_MEAN, keys.POSTERIOR_STD, keys.PRIOR_MEAN, keys.PRIOR_STD),
+            (*self.posterior, *self.prior),
+            strict=True,
+        ):
+            td.set(key, value.expand(B, N, -1))
+        return td
+
+
+def test_loss_kl_is_posterior_to_prior_on_a_hand_built_pair():
+    # KL[q || p] is not symmetric: q = N(1, 0.5²), p = N(0, 2²) on one dimension, N(0, 1) against itself
+    # on the other. Swapping prior and posterior gives another value, so the direction is pinned.
+    q = (torch.tensor([1.0, 0.0]), torch.tensor([0.5, 1.0]))
+    p = (torch.tensor([0.0, 0.0]), torch.tensor([2.0, 1.0]))
+    loss = RiskWorldLoss(
+        _FixedDistributions(q, p),
+        lambda_obj=0.0,
+        lambda_curve=0.0,
+        lambda_xy=0.0,
+        lambda_dist=0.0,
+        lambda_min=0.0,
+        beta_kl=1.0,
+    )
+    td = TensorDict({keys.OBJECT_MASK: torch.tensor([[True, True, False]])}, batch_size=[1])
+    out = loss(td)
+    Normal = torch.distributions.Normal
+    expected = torch.distributions.kl_divergence(Normal(*q), Normal(*p)).sum()
+    reverse = torch.distributions.kl_divergence(Normal(*p), Normal(*q)).sum()
+    # closed form of the first dimension: log(2 / 0.5) + (0.25 + 1) / (2 · 4) - 1/2
+    assert expected.item() == pytest.approx(math.log(4.0) + 1.25 / 8 - 0.5)
+    assert abs(expected - reverse) > 1.0
+    torch.testing.assert_close(out["kl"], expected)
+    torch.testing.assert_close(out["loss_kl"], expected)
+
+
 def test_min_distance_uses_valid_steps_only(cfg, batch):
     # Corrupting the target distance at invalid steps must not change any loss.
     loss = make_loss(cfg).eval()
