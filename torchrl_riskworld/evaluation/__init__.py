@@ -39,8 +39,29 @@ _EXPORTS = {
         "predict_clips",
         "threshold_predictions",
     ),
+    "forecasting": (
+        "ForecastRows",
+        "TrainStatistics",
+        "collect_rows",
+        "fit_train_statistics",
+        "forecast_split",
+        "report_steps",
+        "score_forecasts",
+    ),
+    "forecast_metrics": (
+        "bootstrap_weights",
+        "clip_bootstrap",
+        "displacement_errors",
+        "min_distance_error",
+        "sampled_errors",
+        "time_to_risk_errors",
+        "true_time_to_risk",
+    ),
+    "forecast_baselines": ("KalmanSettings", "kalman_track"),
     "tables": (
         "anticipation_table",
+        "forecast_table",
+        "forecast_tables",
         "metrics_by_split",
         "parameters_lines",
         "riskbench_table",
@@ -49,6 +70,7 @@ _EXPORTS = {
     # the commands, each an Args dataclass and the function that takes it (options shared: arguments)
     "arguments": ("BenchmarkArgs", "DataArgs", "FigureArgs", "ForceArgs", "ModelArgs", "ProgressArgs"),
     "__main__": ("EvaluateArgs", "evaluate", "evaluate_splits", "run_evaluation"),
+    "forecast": ("ForecastArgs", "forecast_checkpoint", "run_forecast"),
 }
 # Exported here until 0.2, now in the experiment layer (a DeprecationWarning says where).
 _MOVED = {
