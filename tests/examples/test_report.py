@@ -188,3 +188,43 @@ def test_page_with_the_analysis_and_its_figures(tmp_path):
     last = result["brier"]["all"]
     assert f"| 0.40 | {last['rollout'][-1]:.3f} | {last['persistence'][-1]:.3f} |" in page
     assert "Rollout Brier < persistence at 3 s" in page and "ablations not given" in page
+
+
+def test_the_forecasting_section_comes_first(tmp_path):
+    script = load_script()
+    (tmp_path / "eval").mkdir()
+    (tmp_path / "eval" / "metrics.json").write_text(json.dumps({"RiskWorld": metrics(0.9, 0.01)}))
+    cell = {"value": 9.5, "low": 9.0, "high": 10.0, "rows": 5}
+    scores = {name: cell for name in ("ade@1", "fde@1", "ade@20", "fde@20", "min_dist")}
+    subset = {
+        "rows": 5,
+        "methods": {"riskworld": scores, "cv": scores},
+        "differences": {"riskworld-cv": scores},
+    }
+    forecast = {
+        "frame_dt": 0.05,
+        "horizon": 20,
+        "steps": [1, 20],
+        "config": {"history_len": 4},
+        "recipe": {"preset": "tiny", "epochs": 4},
+        "methods": [["riskworld", "RiskWorld"], ["cv", "Constant velocity"]],
+        "num_samples": 0,
+        "bootstrap": {"resamples": 10, "level": 0.95},
+        "baselines": {
+            "split": "train",
+            "cv_kalman": {"process_noise": 0.1},
+            "ca_kalman": {"process_noise": 1.0, "initial_std": [20.0, 0.5]},
+        },
+        "splits": {"test": {"rows": 5, "clips": 2, "subsets": {"all": subset, "risk_actors": subset}}},
+    }
+    (tmp_path / "fc").mkdir()
+    (tmp_path / "fc" / "forecast.json").write_text(json.dumps(forecast))
+    out = tmp_path / "README.md"
+    script.main(["--eval", str(tmp_path / "eval"), "--forecast", str(tmp_path / "fc"), "--out", str(out)])
+    page = out.read_text()
+    assert page.index("## Forecasting") < page.index("## Targets") < page.index("## Table 2")
+    assert "| RiskWorld | 9.50 [9.00, 10.00] | 9.50 [9.00, 10.00] |" in page
+    assert "| RiskWorld − Constant velocity |" in page and "Recipe: preset=tiny, epochs=4" in page
+    script.main(["--eval", str(tmp_path / "eval"), "--out", str(out)])
+    page = out.read_text()
+    assert "## Forecasting" not in page and "forecasting not given" in page

@@ -42,6 +42,7 @@ _EXPORTS = {
         "brier_table",
         "calibration_table",
         "distance_table",
+        "forecast_section",
         "reliability_table",
         "separation_table",
         "targets_table",

@@ -1,4 +1,5 @@
-"""Markdown tables of the paper's experiments: Table 3 (ablations), the analysis, calibration and targets.
+"""Markdown tables of the paper's experiments: Table 3 (ablations), the analysis, calibration, targets and the
+forecasting section.
 
 Every number printed comes from the JSON outputs given; Table 2 itself is
 :func:`torchrl_riskworld.evaluation.tables.riskbench_table`. Which table reads which file:
@@ -16,6 +17,7 @@ from collections.abc import Mapping
 from torchrl_riskworld.config import ABLATIONS
 from torchrl_riskworld.evaluation.tables import (
     TYPES_WITH_RISK,
+    forecast_tables,
     format_fixed,
     format_percent,
     format_plain,
@@ -508,3 +510,46 @@ def uncertainty_table(uncertainty: Mapping) -> str:
             )
         )
     return "\n".join(lines)
+
+
+#: The training options a forecasting section names (the recipe the figures belong to), when recorded.
+RECIPE_FIELDS = (
+    "preset",
+    "epochs",
+    "batch_size",
+    "lr",
+    "lr_schedule",
+    "steps_per_epoch",
+    "position_decoding",
+)
+
+
+def forecast_section(forecast: Mapping) -> str:
+    """The results page's forecasting section from ``forecast.json``
+    (:mod:`torchrl_riskworld.evaluation.forecast`): what was scored, the recipe and the baselines' fitted
+    parameters, then :func:`~torchrl_riskworld.evaluation.tables.forecast_tables`.
+
+    Examples:
+        >>> baselines = {"split": "train", "cv_kalman": {"process_noise": 0.1},
+        ...              "ca_kalman": {"process_noise": 1.0, "initial_std": [20.0, 0.5]}}
+        >>> recipe = {"preset": "tiny", "epochs": 4, "lr": None}  # None: not given, not named
+        >>> forecast = {"frame_dt": 0.05, "horizon": 60, "config": {"history_len": 4}, "bootstrap": {},
+        ...             "recipe": recipe, "baselines": baselines, "splits": {}}
+        >>> print(forecast_section(forecast).splitlines()[2])
+        Recipe: preset=tiny, epochs=4; K = 4 history frames, H = 60 steps of 0.05 s.
+    """
+    recipe = forecast.get("recipe") or {}
+    named = ", ".join(f"{name}={recipe[name]}" for name in RECIPE_FIELDS if recipe.get(name) is not None)
+    baselines = forecast["baselines"]
+    cv, ca = baselines["cv_kalman"], baselines["ca_kalman"]
+    lines = [
+        "Decoded future relative position `(pred, xy)` of every valid candidate against the logged future, "
+        'beside kinematic baselines on the same rows (docs/metrics.md, "Forecasting").',
+        "",
+        f"Recipe: {named or 'not recorded'}; K = {forecast['config']['history_len']} history frames, "
+        f"H = {forecast['horizon']} steps of {forecast['frame_dt']:g} s.",
+        f"Kalman noises chosen on `{baselines['split']}`: CV q = {cv['process_noise']:g} m²/s³; CA q = "
+        f"{ca['process_noise']:g} m²/s⁵, initial acceleration std {ca['initial_std'][-1]:g} m/s².",
+    ]
+    tables = forecast_tables(forecast)
+    return "\n".join(lines + ["", tables] if tables else lines)
