@@ -345,7 +345,7 @@ def test_rows_are_the_valid_candidates_with_the_models_decodes(data):
     model = make_riskworld(cfg)
     dataset = _split(data, cfg)
     state = torch.random.get_rng_state()
-    rows = collect_rows(model, dataset, steps=(1, 8), batch_size=16, num_samples=3, seed=5)
+    rows = collect_rows(model, dataset, steps=(1, 8), batch_size=32, num_samples=2, seed=5)
     assert torch.equal(
         state, torch.random.get_rng_state()
     )  # the samples' seed leaves torch's generator alone
@@ -370,7 +370,7 @@ def test_rows_are_the_valid_candidates_with_the_models_decodes(data):
     assert not rows.risk_actor[rows.scenario_type == keys.SCENARIO_TYPES.index("non-interactive")].any()
     assert set(rows.sampled) == {"min_ade", "min_fde", "miss", "coverage", "nll"}
     assert rows.sampled["min_fde"].shape == (len(rows), 2)
-    again = collect_rows(model, dataset, steps=(1, 8), batch_size=7, num_samples=3, seed=5)
+    again = collect_rows(model, dataset, steps=(1, 8), batch_size=7)  # other batches, the same rows
     assert torch.allclose(again.pred_xy, rows.pred_xy, atol=1e-5)
 
 

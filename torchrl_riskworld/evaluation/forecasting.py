@@ -397,12 +397,12 @@ def fit_train_statistics(
         ):
             rows = window_rows(window)
             logged = rows["future_mask"]  # [P, H]
-            total += torch.where(logged.unsqueeze(-1), rows["target_xy"], 0.0).sum(0).double()
+            total += torch.where(logged.unsqueeze(-1), rows["target_xy"].double(), 0.0).sum(0)
             counts += logged.sum(0)
             for name, grid in grids.items():
                 tracks = kalman_tracks(rows["history_xy"], rows["history_mask"], horizon=H, dt=dt, grid=grid)
                 error = (tracks - rows["target_xy"]).norm(dim=-1)  # [G, P, H]
-                errors[name] += torch.where(logged, error, 0.0).sum((1, 2)).double()
+                errors[name] += torch.where(logged, error.double(), 0.0).sum((1, 2))
     if int(counts.sum()) == 0:
         raise ValueError(f"the {split} split has no candidate with a logged future: nothing to fit on")
     mean_xy = (total / counts.clamp_min(1).unsqueeze(-1)).float()  # 0 at steps no row reaches
