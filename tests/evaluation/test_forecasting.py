@@ -370,6 +370,8 @@ def test_rows_are_the_valid_candidates_with_the_models_decodes(data):
     assert not rows.risk_actor[rows.scenario_type == keys.SCENARIO_TYPES.index("non-interactive")].any()
     assert set(rows.sampled) == {"min_ade", "min_fde", "miss", "coverage", "nll"}
     assert rows.sampled["min_fde"].shape == (len(rows), 2)
+    deterministic = displacement_errors(rows.pred_xy, rows.target_xy, rows.future_mask, (1, 8))[1]
+    assert not torch.allclose(rows.sampled["min_fde"].nan_to_num(), deterministic.nan_to_num())  # z sampled
     again = collect_rows(model, dataset, steps=(1, 8), batch_size=7)  # other batches, the same rows
     assert torch.allclose(again.pred_xy, rows.pred_xy, atol=1e-5)
 
@@ -397,8 +399,10 @@ class _Broken(TensorDictModuleBase):
 
 def test_a_nan_in_the_decoded_positions_stops_with_the_clip_named(data):
     cfg = RiskWorldConfig.tiny(use_world_features=False)
+    broken = _Broken(make_riskworld(cfg)).train()
     with pytest.raises(NonFiniteScoreError, match=r"non-finite positions or distances at \['dummy-\d+"):
-        collect_rows(_Broken(make_riskworld(cfg)), _split(data, cfg), steps=(1,), batch_size=32)
+        collect_rows(broken, _split(data, cfg), steps=(1,), batch_size=32)
+    assert broken.training  # its mode is given back
 
 
 def test_an_action_conditioned_model_is_given_the_logged_actions(data):

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterator, Sequence
+from contextlib import closing
 from dataclasses import dataclass, field, fields
 
 import torch
@@ -298,7 +299,13 @@ def collect_rows(
     risk_ids = _risk_ids(dataset.annotations)
     parts = []
     batches = model_outputs(model, dataset, batch_size, logged_actions=logged)
-    with torch.no_grad(), torch.random.fork_rng(), set_exploration_type(ExplorationType.DETERMINISTIC):
+    # closing: an error mid-split still gives the model its mode back at once (model_outputs' finally)
+    with (
+        closing(batches),
+        torch.no_grad(),
+        torch.random.fork_rng(),
+        set_exploration_type(ExplorationType.DETERMINISTIC),
+    ):
         torch.manual_seed(seed)
         for window, result in _windows(batches, dataset.num_frames, progress, "forecasting"):
             _check_finite(result, window, dataset, "rollout")
