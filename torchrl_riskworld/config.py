@@ -30,6 +30,7 @@ ABLATIONS: dict[str, dict[str, object]] = {
 }
 
 RolloutKind = Literal["rssm", "gru", "none"]
+PositionDecoding = Literal["absolute", "kinematic"]
 
 
 @dataclass(frozen=True)
@@ -52,6 +53,15 @@ class RiskWorldConfig:
             action; > 0: an action-conditioned rollout for model-based agents, reading
             ``keys.EGO_FUTURE_ACTION``).
 
+    Decoding:
+        position_decoding: how the step head decodes the future relative position:
+            ``"absolute"`` (from h_k alone, the paper's equation) or ``"kinematic"`` (a residual on
+            the constant-velocity track of the object's current state, zero at initialisation;
+            with ``action_dim > 0`` the prior lets the ego drive its future actions). The paper
+            leaves the parameterisation open; docs/model_based.md, "Position decoding", gives the
+            measurements behind the presets' choice.
+        residual_scale: typical correction of the kinematic prior [m] (the residual's unit).
+
     Physical constants:
         frame_dt: Δt, duration of one frame and of one rollout step [s].
         ttr_threshold: γ_ttr, the risk-curve probability that defines time-to-risk.
@@ -68,6 +78,8 @@ class RiskWorldConfig:
     Training recipe:
         lr, weight_decay, batch_size, epochs, aux_warmup_epochs: AdamW, batch 64, 10 epochs,
             auxiliary future losses warmed up linearly over the first 2 epochs.
+        lr_schedule: ``"constant"`` (the paper's) or ``"cosine"`` (from lr down to lr / 10 at the
+            last step of the run).
         threshold: η, the default decision threshold on σ(r); a trained model stores the one
             chosen on validation.
 
@@ -98,6 +110,9 @@ class RiskWorldConfig:
     min_std: float = 0.1
     action_dim: int = 0
 
+    position_decoding: PositionDecoding = "absolute"
+    residual_scale: float = 5.0
+
     frame_dt: float = 0.05
     ttr_threshold: float = 0.5
     curve_decay: float = 20.0
@@ -119,6 +134,7 @@ class RiskWorldConfig:
     batch_size: int = 64
     epochs: int = 10
     aux_warmup_epochs: float = 2.0
+    lr_schedule: Literal["constant", "cosine"] = "constant"
     threshold: float = 0.7
 
     use_world_features: bool = True
@@ -156,6 +172,12 @@ class RiskWorldConfig:
             raise ValueError(f"RiskWorldConfig.action_dim must be an int >= 0, got {self.action_dim!r}")
         if self.action_dim and self.rollout == "none":
             raise ValueError("action_dim > 0 needs a recurrent rollout ('rssm' or 'gru'), not rollout='none'")
+        if self.position_decoding not in ("absolute", "kinematic"):
+            raise ValueError(
+                f"position_decoding must be 'absolute' or 'kinematic', got {self.position_decoding!r}"
+            )
+        if self.lr_schedule not in ("constant", "cosine"):
+            raise ValueError(f"lr_schedule must be 'constant' or 'cosine', got {self.lr_schedule!r}")
         if self.rollout not in ("rssm", "gru", "none"):
             raise ValueError(f"rollout must be 'rssm', 'gru' or 'none', got {self.rollout!r}")
         if not 0.0 < self.ttr_threshold < 1.0:
@@ -170,6 +192,7 @@ class RiskWorldConfig:
             "size_scale",
             "acceleration_scale",
             "yaw_rate_scale",
+            "residual_scale",
             "lr",
         ):
             if not getattr(self, name) > 0:

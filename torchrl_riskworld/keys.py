@@ -89,6 +89,10 @@ IMAGINED_CURVE = (IMAGINATION, "curve")  # [*B, N] σ(R̂_{t+k}) in [0, 1]
 IMAGINED_RISK = (IMAGINATION, "risk")  # [*B, N] σ(f_pool(mean_{j≤k} h_j)) in [0, 1]
 IMAGINED_CONTACT = (IMAGINATION, "contact")  # [*B, N] bool, decoded box overlaps the ego's
 IMAGINED_FOOTPRINT = (IMAGINATION, "footprint")  # [*B, N, 3] length, width [m], heading at t [rad]
+IMAGINED_EGO_XY = (IMAGINATION, "ego_xy")  # [*B, 2] [m], ego position at t+k in the ego frame at t
+# [*B, N, 4] x, y [m] of actor minus ego at t and the actor's own velocity vx, vy [m/s], ego frame at t: the
+# start of the kinematic decoding's prior
+IMAGINED_ACTOR_MOTION = (IMAGINATION, "actor_motion")
 IMAGINED_COMMANDS = (
     IMAGINATION,
     "commands",

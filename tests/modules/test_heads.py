@@ -1,5 +1,6 @@
 import math
 
+import pytest
 import torch
 
 from torchrl_riskworld.modules.heads import PoolHead, RiskHeads, StepHead, time_to_risk
@@ -83,3 +84,89 @@ def test_in_the_model_the_heads_decode_the_rollouts_packed_rows(monkeypatch):
     assert not any(
         hasattr(out.get(key), "_riskworld_packed") for key in (keys.BELIEF, keys.STATE, keys.PRIOR_MEAN)
     )
+
+
+# --- kinematic decoding: a residual on the constant-velocity track of the current state --------------
+
+
+def _kinematic_model(**overrides):
+    from torchrl_riskworld import RiskWorldConfig, make_riskworld
+
+    cfg = RiskWorldConfig.tiny(position_decoding="kinematic", **overrides)
+    torch.manual_seed(0)
+    return cfg, make_riskworld(cfg).eval()
+
+
+@pytest.mark.parametrize("rollout", ["rssm", "gru", "none"])
+def test_a_zero_residual_is_exactly_constant_velocity(rollout):
+    from torchrl_riskworld import keys, make_dummy_batch
+    from torchrl_riskworld.geometry import constant_velocity_track
+
+    cfg, model = _kinematic_model(rollout=rollout)
+    td = make_dummy_batch(cfg, [4], generator=torch.Generator().manual_seed(1))
+    out = model(td.clone())
+    mask, state = td.get(keys.OBJECT_MASK), td.get(keys.OBJECT_STATE)
+    cv = constant_velocity_track(state[..., :2], state[..., 2:4], cfg.horizon, cfg.frame_dt)  # [B, N, H, 2]
+    xy = out.get(keys.PRED_XY)
+    assert torch.equal(xy[mask], cv[mask])  # exactly: the residual outputs start at zero
+    assert (xy[~mask] == 0).all()
+    torch.testing.assert_close(out.get(keys.PRED_DIST)[mask], cv[mask].norm(dim=-1))
+    torch.testing.assert_close(out.get(keys.MIN_DIST)[mask], cv[mask].norm(dim=-1).amin(-1))
+    # the dense layout (torch.compile's) decodes the same
+    dense = model.set_dense(True)(td.clone()).get(keys.PRED_XY)
+    torch.testing.assert_close(dense, xy)
+
+
+def test_kinematic_decoding_with_actions_lets_the_ego_drive_them():
+    from torchrl_riskworld import keys, make_dummy_batch
+    from torchrl_riskworld.geometry import constant_velocity_track, relative_kinematic_track
+
+    cfg, model = _kinematic_model(action_dim=2, use_world_features=False)
+    td = make_dummy_batch(cfg, [3], generator=torch.Generator().manual_seed(2))
+    mask, state = td.get(keys.OBJECT_MASK), td.get(keys.OBJECT_STATE)
+    speed = td.get(keys.EGO_STATE)[..., 0]
+    cv = constant_velocity_track(state[..., :2], state[..., 2:4], cfg.horizon, cfg.frame_dt)
+    keep = model(td.clone().set(keys.EGO_FUTURE_ACTION, torch.zeros(3, cfg.horizon, 2))).get(keys.PRED_XY)
+    torch.testing.assert_close(keep[mask], cv[mask], atol=1e-4, rtol=0)  # keeping speed is constant velocity
+    brake = torch.zeros(3, cfg.horizon, 2)
+    brake[..., 0] = -5.0
+    braked = model(td.clone().set(keys.EGO_FUTURE_ACTION, brake)).get(keys.PRED_XY)
+    expected = relative_kinematic_track(
+        state[..., :2], state[..., 2:4], speed, cfg.frame_dt, horizon=cfg.horizon, ego_action=brake
+    )
+    torch.testing.assert_close(braked[mask], expected[mask])
+
+
+def test_the_residual_moves_the_decode_and_learns():
+    from torchrl_riskworld import RiskWorldLoss, keys, make_dummy_batch
+
+    cfg, model = _kinematic_model()
+    td = make_dummy_batch(cfg, [4], generator=torch.Generator().manual_seed(3))
+    before = model(td.clone()).get(keys.PRED_XY)
+    # the dummy batch's futures are constant velocity: move them so that the residual has something to learn
+    target = td.clone().set(keys.TARGET_XY, td.get(keys.TARGET_XY) + 1.0)
+    loss = RiskWorldLoss.from_config(model.train(), cfg)(target)
+    loss["loss_xy"].backward()
+    last = model.heads.module.step.net.net[-1]
+    assert last.weight.grad[:2].abs().sum() > 0  # the zero-initialised residual rows get a gradient
+    with torch.no_grad():
+        last.bias[:2] += 1.0  # one unit of residual: residual_scale metres along x and y
+    after = model.eval()(td.clone()).get(keys.PRED_XY)
+    mask = td.get(keys.OBJECT_MASK)
+    torch.testing.assert_close(
+        (after - before)[mask], torch.full_like(after[mask], cfg.residual_scale), atol=1e-4, rtol=0
+    )
+
+
+def test_step_head_refusals():
+    with pytest.raises(ValueError, match="decoding"):
+        StepHead(belief_dim=6, hidden_dim=8, position_scale=50.0, decoding="polar")
+    kinematic = StepHead(belief_dim=6, hidden_dim=8, position_scale=50.0, decoding="kinematic")
+    with pytest.raises(ValueError, match="takes a prior"):
+        kinematic(torch.zeros(2, 3, 6))
+    absolute = StepHead(belief_dim=6, hidden_dim=8, position_scale=50.0)
+    with pytest.raises(ValueError, match="takes no prior"):
+        absolute(torch.zeros(2, 3, 6), torch.zeros(2, 3, 2))
+    heads = RiskHeads(step=kinematic, pool=PoolHead(belief_dim=6, hidden_dim=8), ttr_threshold=0.5, dt=0.05)
+    with pytest.raises(ValueError, match="reads the object and ego states"):
+        heads(torch.zeros(1, 2, 3, 6), torch.ones(1, 2, dtype=torch.bool))

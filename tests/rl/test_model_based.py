@@ -106,8 +106,12 @@ def test_refuses_models_that_cannot_imagine_under_actions():
 # --- imagination = the model's own rollout under the same actions ----------------------------
 
 
-def test_imagined_steps_are_the_models_rollout_under_the_same_actions():
-    model = make_model()
+@pytest.mark.parametrize("decoding", ["absolute", "kinematic"])
+def test_imagined_steps_are_the_models_rollout_under_the_same_actions(decoding):
+    model = make_model(CFG.replace(position_decoding=decoding))
+    if decoding == "kinematic":  # a residual that is not zero, so that the comparison reads it
+        with torch.no_grad():
+            model.heads.module.step.net.net[-1].weight.normal_(0.0, 0.1)
     scene = make_scene([2], seed=3)
     actions = torch.stack(
         (torch.linspace(-4.0, 2.0, H), 0.1 * torch.sin(torch.arange(H).float())), -1

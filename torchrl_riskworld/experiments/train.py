@@ -42,6 +42,7 @@ __all__ = [
     "make_config",
     "parse_args",
     "resolve_device",
+    "learning_rate",
     "train_riskworld",
     "validate",
 ]
@@ -97,6 +98,12 @@ class TrainArgs:
         "carry keys.EGO_ACTION_FIELDS)",
         choices=(0, len(keys.EGO_ACTION_FIELDS)),
     )
+    position_decoding: str | None = _arg(
+        None,
+        "how the step head decodes positions: 'absolute' (from h_k alone, the paper's equation) or "
+        "'kinematic' (a residual on the object's constant-velocity track) (default: the preset's)",
+        choices=("absolute", "kinematic"),
+    )
     epochs: int | None = _arg(None, "epochs (default: the preset's, 10 for paper)")
     horizon: int | None = _arg(
         None, "rollout steps H (default: the preset's, 60 = 3 s for paper, 8 for tiny)"
@@ -106,6 +113,12 @@ class TrainArgs:
     )
     lr: float | None = _arg(None, "AdamW learning rate (default: the preset's, 1e-4)")
     weight_decay: float | None = _arg(None, "AdamW weight decay (default: the preset's)")
+    lr_schedule: str | None = _arg(
+        None,
+        "learning-rate schedule over the whole run: 'constant' or 'cosine' (decays to lr / 10 at the last "
+        "step) (default: the preset's)",
+        choices=("constant", "cosine"),
+    )
     steps_per_epoch: int | None = _arg(
         None,
         "optimiser steps per epoch of one process (default: train frames / "
@@ -228,7 +241,15 @@ def make_config(args: TrainArgs) -> RiskWorldConfig:
     cfg = cfg.ablate(args.ablation)
     overrides = {
         name: getattr(args, name)
-        for name in ("epochs", "horizon", "batch_size", "lr", "weight_decay")
+        for name in (
+            "epochs",
+            "horizon",
+            "batch_size",
+            "lr",
+            "weight_decay",
+            "lr_schedule",
+            "position_decoding",
+        )
         if getattr(args, name) is not None
     }
     if args.action_dim:
@@ -298,6 +319,24 @@ def _train_step(loss_module: RiskWorldLoss, world: DistributedEnv | None, device
 
 
 # ------------------------------------------------------------------------------------ step, validation
+
+
+def learning_rate(cfg: RiskWorldConfig, step: int, total_steps: int) -> float:
+    """The learning rate of optimiser step ``step`` (0-based) of a run of ``total_steps``: ``cfg.lr``, or
+    under ``cfg.lr_schedule == "cosine"`` a half cosine from ``cfg.lr`` to ``cfg.lr / 10`` at the last step.
+
+    A function of the step alone, so that a resumed run takes the same rates as a straight one.
+
+    Examples:
+        >>> cfg = RiskWorldConfig.tiny(lr=1e-3, lr_schedule="cosine")
+        >>> [round(learning_rate(cfg, step, 5), 6) for step in range(5)]
+        [0.001, 0.000868, 0.00055, 0.000232, 0.0001]
+    """
+    if cfg.lr_schedule == "constant" or total_steps <= 1:
+        return cfg.lr
+    progress = min(max(step / (total_steps - 1), 0.0), 1.0)
+    floor = cfg.lr / 10
+    return floor + (cfg.lr - floor) * 0.5 * (1.0 + math.cos(math.pi * progress))
 
 
 def _step_scalars(
@@ -719,8 +758,11 @@ def _train_epoch(run: _Run) -> float:
     with contextlib.closing(batches):
         desc, show = f"epoch {progress.epoch + 1}/{cfg.epochs}", args.progress and run.rank == 0
         bar = tqdm(batches, total=steps, desc=desc, disable=not show)
+        total_steps = cfg.epochs * steps
         for batch in bar:
             run.loss_module.set_aux_scale(RiskWorldLoss.warmup_scale(progress.step, run.warmup_steps))
+            for group in run.optimizer.param_groups:
+                group["lr"] = learning_rate(cfg, progress.step, total_steps)
             if device.type != "cpu":
                 batch = batch.to(device, non_blocking=True)
             scalars = _take_step(

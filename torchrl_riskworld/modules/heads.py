@@ -1,7 +1,10 @@
 """Risk-aware decoding: the step head f_step, the pool head f_pool, and the derived quantities.
 
 Minimum distance and time-to-risk are derived from the decoded trajectories, never predicted
-separately (paper §"Risk-aware decoding").
+separately (paper §"Risk-aware decoding"). Positions are decoded either from h_k alone
+(``"absolute"``, the paper's equation) or as a residual on the kinematic prior of the object's
+current state (``"kinematic"``: a zero residual is exactly constant velocity; docs/model_based.md,
+"Position decoding").
 """
 
 from __future__ import annotations
@@ -12,6 +15,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from torchrl_riskworld import keys
+from torchrl_riskworld.geometry import relative_kinematic_track
 from torchrl_riskworld.modules.mlp import MLP
 from torchrl_riskworld.modules.packing import packed_rows, scatter_rows, valid_index
 
@@ -45,35 +50,109 @@ def time_to_risk(curve_logit: Tensor, *, threshold: float, dt: float) -> Tensor:
 #: A GPU takes all rows in one pass.
 CPU_CHUNK_ROWS = 4096
 
+#: Ways the step head decodes positions (``RiskWorldConfig.position_decoding``).
+POSITION_DECODINGS = ("absolute", "kinematic")
+
+_X, _Y, _VX, _VY = (keys.OBJECT_STATE_FIELDS.index(name) for name in ("x", "y", "vx", "vy"))
+_SPEED = keys.EGO_STATE_FIELDS.index("speed")
+
+
+def kinematic_prior(
+    state: Tensor, ego_state: Tensor, *, horizon: int, dt: float, ego_action: Tensor | None = None
+) -> Tensor:
+    """The constant-velocity track of every candidate from its current state: the kinematic decoding's prior.
+
+    Reads x, y, vx, vy of ``("objects", "state")`` (actor minus ego in the ego frame at t) and the
+    ego's speed; with the ego's future actions the ego drives them while the actor keeps its own
+    velocity (:func:`~torchrl_riskworld.geometry.relative_kinematic_track`).
+
+    Shapes:
+        state: [*B, N, F_obj]; ego_state: [*B, F_ego]; ego_action: [*B, H, A]. Returns [*B, N, H, 2] [m].
+
+    Examples:
+        >>> import torch
+        >>> state = torch.zeros(1, 1, len(keys.OBJECT_STATE_FIELDS))
+        >>> state[..., :4] = torch.tensor([20.0, 3.5, -10.0, 0.0])  # 20 m ahead, closing at 10 m/s
+        >>> prior = kinematic_prior(state, torch.tensor([[15.0, 0.0, 0.0]]), horizon=20, dt=0.05)
+        >>> prior.shape, prior[0, 0, -1].tolist()  # after 1 s
+        (torch.Size([1, 1, 20, 2]), [10.0, 3.5])
+    """
+    xy, velocity = state[..., [_X, _Y]], state[..., [_VX, _VY]]  # [*B, N, 2]
+    return relative_kinematic_track(
+        xy, velocity, ego_state[..., _SPEED], dt, horizon=horizon, ego_action=ego_action
+    )
+
 
 class StepHead(nn.Module):
     """f_step(h_k) -> (p̂_{t+k} [m], d̂_{t+k} [m], R̂_{t+k} logit), shared over k and objects.
 
-    Positions and distances are predicted in units of ``position_scale`` and scaled back, so that
-    the network works at unit magnitude; distances go through a softplus (non-negative).
+    ``decoding="absolute"`` (the paper's equation): positions and distances are predicted in units of
+    ``position_scale`` and scaled back, distances through a softplus (non-negative).
+    ``decoding="kinematic"``: the head predicts a residual on the kinematic prior (the object's
+    constant-velocity track from its current state, :func:`kinematic_prior`), in units of
+    ``residual_scale``: p̂ = prior + s·Δp, d̂ = max(‖p̂‖ + s·Δd, 0). Its residual outputs start at
+    zero, so that an untrained head decodes exactly constant velocity; the network learns the
+    corrections only dynamics can give.
 
     Args:
         belief_dim: width of h.
         hidden_dim: width of the MLP.
-        position_scale: typical ego-relative distance [m].
+        position_scale: typical ego-relative distance [m] (absolute decoding).
+        decoding: ``"absolute"`` or ``"kinematic"``.
+        residual_scale: typical correction of the kinematic prior [m] (kinematic decoding).
 
     Shapes:
-        belief: [*, H, D_h]. Returns xy [*, H, 2], dist [*, H], curve_logit [*, H].
+        belief: [*, H, D_h]; prior: [*, H, 2] (kinematic decoding only). Returns xy [*, H, 2], dist [*, H],
+        curve_logit [*, H].
+
+    Examples:
+        >>> import torch
+        >>> head = StepHead(belief_dim=6, hidden_dim=8, position_scale=50.0, decoding="kinematic",
+        ...                 residual_scale=5.0)
+        >>> prior = torch.tensor([[[3.0, 4.0], [6.0, 8.0]]])  # [1, H=2, 2]
+        >>> xy, dist, _ = head(torch.randn(1, 2, 6), prior)
+        >>> xy.tolist(), dist.tolist()  # untrained: the prior itself
+        ([[[3.0, 4.0], [6.0, 8.0]]], [[5.0, 10.0]])
     """
 
-    def __init__(self, *, belief_dim: int, hidden_dim: int, position_scale: float):
+    def __init__(
+        self,
+        *,
+        belief_dim: int,
+        hidden_dim: int,
+        position_scale: float,
+        decoding: str = "absolute",
+        residual_scale: float = 5.0,
+    ):
         super().__init__()
+        if decoding not in POSITION_DECODINGS:
+            raise ValueError(f"decoding must be one of {POSITION_DECODINGS}, got {decoding!r}")
         self.belief_dim, self.position_scale = belief_dim, position_scale
+        self.decoding, self.residual_scale = decoding, residual_scale
         self.net = MLP(in_dim=belief_dim, hidden_dim=hidden_dim, out_dim=4)
+        if decoding == "kinematic":  # a zero residual at first: the head starts as constant velocity
+            last = self.net.net[-1]
+            with torch.no_grad():
+                last.weight[:3].zero_()
+                last.bias[:3].zero_()
 
-    def forward(self, belief: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def forward(self, belief: Tensor, prior: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
         assert belief.shape[-1] == self.belief_dim, (belief.shape, self.belief_dim)
+        kinematic = self.decoding == "kinematic"
+        if kinematic != (prior is not None):
+            raise ValueError(f"the {self.decoding} step head takes {'a' if kinematic else 'no'} prior")
+        if kinematic:
+            assert prior.shape == (*belief.shape[:-1], 2), (prior.shape, belief.shape)
         rows = belief.reshape(-1, self.belief_dim)  # [*·H, D_h]: the head is row-wise
         if belief.device.type == "cpu" and rows.shape[0] > CPU_CHUNK_ROWS:
             out = torch.cat([self.net(chunk) for chunk in rows.split(CPU_CHUNK_ROWS)])
         else:
             out = self.net(rows)
         out = out.reshape(*belief.shape[:-1], 4)  # [*, H, 4]
+        if kinematic:
+            xy = prior + out[..., :2] * self.residual_scale
+            dist = (torch.linalg.vector_norm(xy, dim=-1) + out[..., 2] * self.residual_scale).clamp_min(0.0)
+            return xy, dist, out[..., 3]
         xy = out[..., :2] * self.position_scale
         dist = F.softplus(out[..., 2]) * self.position_scale
         return xy, dist, out[..., 3]
@@ -110,6 +189,10 @@ class RiskHeads(nn.Module):
     With :attr:`dense` set (``RiskWorldModel.set_dense``, for ``torch.compile``) every slot is decoded
     and the padded ones are zeroed after: no boolean-mask indexing, no host sync, the same outputs.
 
+    A kinematic step head (``step.decoding == "kinematic"``) also reads the current object and ego
+    states (and, for an action-conditioned model, the ego's future actions) to build its prior
+    (:func:`kinematic_prior`).
+
     Args:
         step: a :class:`StepHead`.
         pool: a :class:`PoolHead`.
@@ -117,7 +200,8 @@ class RiskHeads(nn.Module):
         dt: Δt [s].
 
     Shapes:
-        belief: [*B, N, H, D_h]; mask: [*B, N] bool. Returns risk_logit [*B, N], xy [*B, N, H, 2],
+        belief: [*B, N, H, D_h]; mask: [*B, N] bool; state: [*B, N, F_obj], ego_state: [*B, F_ego] and
+        ego_action: [*B, H, A] (kinematic decoding only). Returns risk_logit [*B, N], xy [*B, N, H, 2],
         dist [*B, N, H], curve_logit [*B, N, H], min_dist [*B, N], ttr [*B, N].
     """
 
@@ -127,15 +211,40 @@ class RiskHeads(nn.Module):
         self.ttr_threshold, self.dt = ttr_threshold, dt
         self.dense = False  # decode every slot (masked) instead of the valid ones: see the class docstring
 
-    def forward(self, belief: Tensor, mask: Tensor) -> tuple[Tensor, ...]:
+    @property
+    def kinematic(self) -> bool:
+        """Whether positions are residuals on the kinematic prior (the heads then read the states)."""
+        return self.step.decoding == "kinematic"
+
+    def forward(
+        self,
+        belief: Tensor,
+        mask: Tensor,
+        state: Tensor | None = None,
+        ego_state: Tensor | None = None,
+        ego_action: Tensor | None = None,
+    ) -> tuple[Tensor, ...]:
         *B, N, H, D = belief.shape
         assert mask.shape == (*B, N), (mask.shape, (*B, N))
+        prior = None
+        if self.kinematic:
+            if state is None or ego_state is None:
+                raise ValueError("kinematic decoding reads the object and ego states: pass them")
+            assert state.shape[:-1] == (*B, N) and ego_state.shape[:-1] == tuple(B), (
+                state.shape,
+                ego_state.shape,
+                (*B, N),
+            )
+            state = state.masked_fill(~mask.unsqueeze(-1), 0.0)  # padding may hold anything
+            prior = kinematic_prior(state, ego_state, horizon=H, dt=self.dt, ego_action=ego_action)
+            prior = prior.reshape(-1, H, 2)  # [B·N, H, 2]
         valid = mask.reshape(-1)  # [B·N]
         rows = belief.reshape(-1, H, D)  # [B·N, H, D_h]
         index = None if self.dense else valid_index(mask)  # the rollout's packed-row index, reused
         packed = index is not None and index.shape[0] < valid.shape[0]
         if packed:  # decode valid candidates only, as the rollout rolls out only them
             rows = packed_rows(belief, index, len(B) + 1)  # [R, H, D_h]: the rollout's own packed rows
+            prior = None if prior is None else prior.index_select(0, index)  # [R, H, 2]
 
         def unpack(x: Tensor) -> Tensor:  # [R, ...] -> [*B, N, ...], zeros for padding
             if self.dense:  # [B·N, ...]: every slot decoded
@@ -144,7 +253,7 @@ class RiskHeads(nn.Module):
                 x = scatter_rows(x, index, valid.shape[0])
             return x.reshape(*B, N, *x.shape[1:])
 
-        xy, dist, curve_logit = (unpack(x) for x in self.step(rows))
+        xy, dist, curve_logit = (unpack(x) for x in self.step(rows, prior))
         risk_logit = unpack(self.pool(rows))  # [*B, N]
         min_dist = dist.amin(dim=-1)
         ttr = time_to_risk(curve_logit, threshold=self.ttr_threshold, dt=self.dt)

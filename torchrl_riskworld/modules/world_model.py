@@ -268,6 +268,15 @@ def _rollout(cfg) -> tuple[nn.Module, list]:
     return rollout, out_keys
 
 
+def _heads_in(cfg) -> list:
+    """The keys the heads read: the beliefs and the mask, and for kinematic decoding the states it starts
+    from."""
+    if cfg.position_decoding == "absolute":
+        return [keys.BELIEF, keys.OBJECT_MASK]
+    action = [keys.EGO_FUTURE_ACTION] if cfg.action_dim else []
+    return [keys.BELIEF, keys.OBJECT_MASK, keys.OBJECT_STATE, keys.EGO_STATE, *action]
+
+
 def _check_schema(cfg) -> None:
     """The config's feature widths must be the schema's."""
     if cfg.object_feature_dim != len(keys.OBJECT_STATE_FIELDS):
@@ -348,8 +357,15 @@ def make_riskworld(cfg) -> RiskWorldModel:
     D = cfg.hidden_dim
     rollout, rollout_out = _rollout(cfg)
     rollout_in = [keys.OBJECT_TOKEN, keys.OBJECT_MASK] + ([keys.EGO_FUTURE_ACTION] if cfg.action_dim else [])
+    step = StepHead(
+        belief_dim=cfg.belief_dim,
+        hidden_dim=D,
+        position_scale=cfg.position_scale,
+        decoding=cfg.position_decoding,
+        residual_scale=cfg.residual_scale,
+    )
     heads = RiskHeads(
-        step=StepHead(belief_dim=cfg.belief_dim, hidden_dim=D, position_scale=cfg.position_scale),
+        step=step,
         pool=PoolHead(belief_dim=cfg.belief_dim, hidden_dim=D),
         ttr_threshold=cfg.ttr_threshold,
         dt=cfg.frame_dt,
@@ -360,7 +376,7 @@ def make_riskworld(cfg) -> RiskWorldModel:
         TensorDictModule(rollout, in_keys=rollout_in, out_keys=rollout_out),
         TensorDictModule(
             heads,
-            in_keys=[keys.BELIEF, keys.OBJECT_MASK],
+            in_keys=_heads_in(cfg),
             out_keys=[
                 keys.RISK_LOGIT,
                 keys.PRED_XY,

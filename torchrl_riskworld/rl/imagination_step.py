@@ -102,6 +102,10 @@ class ImaginationStep(nn.Module):
     h_k = ``rollout.step``(h_{k-1}, a) on the valid candidates (packed, as the rollout does), the
     step head decodes (p̂, d̂, R̂) at t+k, the pool head scores the mean of h_1..h_k; the ego's
     speed and heading are integrated from the action (:func:`imagined_progress`, yaw rate · Δt).
+    The ego's position moves at the speed and heading the step starts with (highway-env's order,
+    as :func:`~torchrl_riskworld.geometry.ego_displacement`); a kinematic step head decodes its
+    residual on the actor's constant-velocity position minus that ego position (the model's
+    :func:`~torchrl_riskworld.modules.heads.kinematic_prior` under the same actions).
     The modules are shared with the model, not copied.
 
     Args:
@@ -113,9 +117,10 @@ class ImaginationStep(nn.Module):
 
     Shapes:
         belief, belief_sum: [*B, N, D_h]; step: [*B, 1] int64; mask: [*B, N] bool; ego_speed,
-        ego_heading: [*B, 1]; footprint: [*B, N, 3]; action: [*B, A]. Returns belief, belief_sum
-        [*B, N, D_h], step, ego_speed, ego_heading, progress [*B, 1], xy [*B, N, 2], dist, curve,
-        risk [*B, N] and contact [*B, N] bool; padding holds zeros (False).
+        ego_heading: [*B, 1]; ego_xy: [*B, 2]; footprint: [*B, N, 3]; actor_motion: [*B, N, 4];
+        action: [*B, A]. Returns belief, belief_sum [*B, N, D_h], step, ego_speed, ego_heading,
+        progress [*B, 1], ego_xy [*B, 2], xy [*B, N, 2], dist, curve, risk [*B, N] and contact
+        [*B, N] bool; padding holds zeros (False).
     """
 
     def __init__(
@@ -144,7 +149,9 @@ class ImaginationStep(nn.Module):
         mask: Tensor,
         ego_speed: Tensor,
         ego_heading: Tensor,
+        ego_xy: Tensor,
         footprint: Tensor,
+        actor_motion: Tensor,
         action: Tensor,
     ) -> tuple[Tensor, ...]:
         *B, N, D = belief.shape
@@ -156,6 +163,10 @@ class ImaginationStep(nn.Module):
         )
         assert mask.shape == (*B, N) and step.shape == (*B, 1), (mask.shape, step.shape, (*B, N))
         assert footprint.shape == (*B, N, 3), (footprint.shape, (*B, N, 3))
+        assert actor_motion.shape == (*B, N, 4) and ego_xy.shape == (*B, 2), (
+            actor_motion.shape,
+            ego_xy.shape,
+        )
         assert ego_speed.shape == (*B, 1) and ego_heading.shape == (*B, 1), (
             ego_speed.shape,
             ego_heading.shape,
@@ -169,7 +180,16 @@ class ImaginationStep(nn.Module):
         belief[mask] = rows  # [*B, N, D_h]
         belief_sum = belief_sum + belief
         step = step + 1
-        xy, dist, curve_logit = self.step_head(belief)  # [*B, N, 2], [*B, N], [*B, N]
+        # the ego moves at the speed and heading the step starts with, then turns and accelerates
+        heading_now = torch.cat((torch.cos(ego_heading), torch.sin(ego_heading)), dim=-1)  # [*B, 2]
+        ego_xy = ego_xy + self.dt * ego_speed * heading_now
+        prior = None
+        if self.step_head.decoding == "kinematic":  # the actor at its own velocity, minus the ego
+            elapsed = step.to(belief.dtype).unsqueeze(-1) * self.dt  # [*B, 1, 1] [s]
+            prior = (
+                actor_motion[..., :2] + elapsed * actor_motion[..., 2:] - ego_xy.unsqueeze(-2)
+            )  # [*B, N, 2]
+        xy, dist, curve_logit = self.step_head(belief, prior)  # [*B, N, 2], [*B, N], [*B, N]
         mean = belief_sum / step.unsqueeze(-1).to(belief.dtype)  # [*B, N, D_h], mean of h_1..h_k
         risk_logit = self.pool_head(mean.unsqueeze(-2))  # [*B, N] (a one-step "sequence": its mean is itself)
         keep = mask.unsqueeze(-1)
@@ -184,7 +204,20 @@ class ImaginationStep(nn.Module):
         contact = imagined_contact(
             xy, footprint, mask, ego_heading, ego_length=self.ego_length, ego_width=self.ego_width
         )
-        return belief, belief_sum, step, ego_speed, ego_heading, progress, xy, dist, curve, risk, contact
+        return (
+            belief,
+            belief_sum,
+            step,
+            ego_speed,
+            ego_heading,
+            progress,
+            ego_xy,
+            xy,
+            dist,
+            curve,
+            risk,
+            contact,
+        )
 
 
 class ImaginationReward(nn.Module):

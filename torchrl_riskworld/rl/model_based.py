@@ -32,6 +32,7 @@ from torchrl.modules import WorldModelWrapper
 from torchrl_riskworld import keys
 from torchrl_riskworld.geometry import distance
 from torchrl_riskworld.keys import (  # the imagination env's observation keys
+    IMAGINED_ACTOR_MOTION,
     IMAGINED_BELIEF,
     IMAGINED_BELIEF_SUM,
     IMAGINED_CONTACT,
@@ -39,6 +40,7 @@ from torchrl_riskworld.keys import (  # the imagination env's observation keys
     IMAGINED_DIST,
     IMAGINED_EGO_HEADING,
     IMAGINED_EGO_SPEED,
+    IMAGINED_EGO_XY,
     IMAGINED_FOOTPRINT,
     IMAGINED_PROGRESS,
     IMAGINED_RISK,
@@ -83,7 +85,9 @@ _STEP_IN = [
     keys.OBJECT_MASK,
     IMAGINED_EGO_SPEED,
     IMAGINED_EGO_HEADING,
+    IMAGINED_EGO_XY,
     IMAGINED_FOOTPRINT,
+    IMAGINED_ACTOR_MOTION,
     "action",
 ]
 _STEP_OUT = [
@@ -93,6 +97,7 @@ _STEP_OUT = [
     IMAGINED_EGO_SPEED,
     IMAGINED_EGO_HEADING,
     IMAGINED_PROGRESS,
+    IMAGINED_EGO_XY,
     IMAGINED_XY,
     IMAGINED_DIST,
     IMAGINED_CURVE,
@@ -243,6 +248,8 @@ class ObjectImaginationEnv(ModelBasedEnvBase):
                 IMAGINED_RISK: Bounded(0.0, 1.0, (*B, N)),
                 IMAGINED_CONTACT: Binary(n=N, shape=(*B, N), dtype=torch.bool),
                 IMAGINED_FOOTPRINT: Unbounded((*B, N, 3)),
+                IMAGINED_EGO_XY: Unbounded((*B, 2)),
+                IMAGINED_ACTOR_MOTION: Unbounded((*B, N, 4)),
                 keys.OBJECT_MASK: Binary(n=N, shape=(*B, N), dtype=torch.bool),
             },
             shape=B,
@@ -306,11 +313,17 @@ class ObjectImaginationEnv(ModelBasedEnvBase):
         rows, *_ = self.object_rollout.initial(token[mask])  # h_0 [R, D_h]
         belief = rows.new_zeros(*B, N, self.object_rollout.belief_dim)
         belief[mask] = rows  # [*B, N, D_h]
-        _, _, curve_logit = self.heads.step(belief)  # [*B, N]
-        risk_logit = self.heads.pool(belief.unsqueeze(-2))  # [*B, N]
         state = window.get(keys.OBJECT_STATE)  # [*B, N, F_obj]
         keep = mask.unsqueeze(-1)
         xy = state[..., [_FIELD["x"], _FIELD["y"]]].masked_fill(~keep, 0.0)  # [*B, N, 2], observed at t
+        ego_speed = window.get(keys.EGO_STATE)[..., _SPEED : _SPEED + 1]  # [*B, 1]
+        own_velocity = state[..., [_FIELD["vx"], _FIELD["vy"]]] + torch.cat(
+            (ego_speed, torch.zeros_like(ego_speed)), dim=-1
+        ).unsqueeze(-2)  # [*B, N, 2]: the actor's velocity, not relative to the ego
+        actor_motion = torch.cat((xy, own_velocity), dim=-1).masked_fill(~keep, 0.0)  # [*B, N, 4]
+        prior = xy if self.heads.kinematic else None  # k = 0: where the actor is
+        _, _, curve_logit = self.heads.step(belief, prior)  # [*B, N]
+        risk_logit = self.heads.pool(belief.unsqueeze(-2))  # [*B, N]
         heading = torch.atan2(state[..., _FIELD["sin_heading"]], state[..., _FIELD["cos_heading"]])
         footprint = torch.stack((state[..., _FIELD["length"]], state[..., _FIELD["width"]], heading), dim=-1)
         footprint = footprint.masked_fill(~keep, 0.0)  # [*B, N, 3]
@@ -321,8 +334,10 @@ class ObjectImaginationEnv(ModelBasedEnvBase):
                 IMAGINED_BELIEF: belief,
                 IMAGINED_BELIEF_SUM: torch.zeros_like(belief),
                 IMAGINED_STEP: torch.zeros(*B, 1, dtype=torch.int64, device=mask.device),
-                IMAGINED_EGO_SPEED: window.get(keys.EGO_STATE)[..., _SPEED : _SPEED + 1].clamp_min(0.0),
+                IMAGINED_EGO_SPEED: ego_speed.clamp_min(0.0),
                 IMAGINED_EGO_HEADING: ego_heading,
+                IMAGINED_EGO_XY: xy.new_zeros(*B, 2),
+                IMAGINED_ACTOR_MOTION: actor_motion,
                 IMAGINED_PROGRESS: xy.new_zeros(*B, 1),
                 IMAGINED_XY: xy,
                 IMAGINED_DIST: distance(xy).masked_fill(~mask, 0.0),
