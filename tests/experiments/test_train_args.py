@@ -175,3 +175,41 @@ def test_prefetching_batches_changes_no_weight_and_no_rng_state(tmp_path):
         training.check_args(training.TrainArgs(prefetch=-1))
     with pytest.raises(ValueError, match="--threads must be >= 1"):
         training.check_args(training.TrainArgs(threads=0))
+
+
+def test_recipe_flags_reach_the_config():
+    args = training.parse_args(
+        ["--preset", "tiny", "--position-decoding", "kinematic", "--lr-schedule", "cosine", "--lr", "2e-3"]
+    )
+    cfg = training.make_config(args)
+    assert (cfg.position_decoding, cfg.lr_schedule, cfg.lr) == ("kinematic", "cosine", 2e-3)
+    assert training.make_config(training.parse_args(["--preset", "paper"])).position_decoding == "absolute"
+
+
+def test_learning_rate_schedules():
+    constant = RiskWorldConfig.tiny(lr=1e-3, lr_schedule="constant")
+    assert {training.learning_rate(constant, step, 10) for step in range(10)} == {1e-3}
+    cosine = RiskWorldConfig.tiny(lr=1e-3, lr_schedule="cosine")
+    rates = [training.learning_rate(cosine, step, 11) for step in range(11)]
+    assert (
+        rates[0] == pytest.approx(1e-3)
+        and rates[5] == pytest.approx(5.5e-4)
+        and rates[-1] == pytest.approx(1e-4)
+    )
+    assert all(a > b for a, b in zip(rates, rates[1:], strict=False))  # decreasing, ending at lr / 10
+
+
+def test_keep_epochs_writes_every_epoch_and_counts_as_an_earlier_run(tmp_path):
+    data = make_dummy_dataset(tmp_path / "data", num_frames=20)
+    out = tmp_path / "run"
+    argv = ["--data", str(data), "--out", str(out), "--preset", "tiny", "--steps-per-epoch", "2"]
+    argv += ["--batch-size", "4", "--epochs", "2", "--no-progress", "--logger", "", "--keep-epochs"]
+    training.main(argv)
+    assert sorted(p.name for p in out.glob("*.pt")) == ["best.pt", "epoch1.pt", "epoch2.pt", "last.pt"]
+    assert load_checkpoint(out / "epoch1.pt")["step"] == 2 and load_checkpoint(out / "epoch2.pt")["step"] == 4
+    (out / "best.pt").unlink()
+    (out / "last.pt").unlink()
+    with pytest.raises(FileExistsError, match="epoch1.pt"):  # the kept epochs alone are an earlier run
+        training.check_out(out, resume=False, overwrite=False)
+    training.main([*argv[:-1], "--overwrite"])  # without --keep-epochs: the old epochs are removed
+    assert sorted(p.name for p in out.glob("*.pt")) == ["best.pt", "last.pt"]

@@ -166,6 +166,11 @@ class TrainArgs:
         "csv", "TorchRL logger type: csv, tensorboard, wandb, mlflow, trackio or '' (none)", choices=LOGGERS
     )
     exp_name: str = _arg("riskworld", "experiment name of the logger")
+    keep_epochs: bool = _arg(
+        False,
+        "also keep every epoch's checkpoint as OUT/epoch{E}.pt (for learning curves: "
+        "examples/learning_curve.py)",
+    )
     progress: bool = _arg(True, "show tqdm progress bars")
 
 
@@ -221,12 +226,14 @@ def check_out(out: Path, *, resume: bool, overwrite: bool) -> list[Path]:
     """The checkpoints of an earlier run in ``out``, refused unless ``resume`` or ``overwrite``.
 
     Raises:
-        FileExistsError: ``out`` holds ``last.pt`` or ``best.pt`` and neither flag is set.
+        FileExistsError: ``out`` holds ``last.pt``, ``best.pt`` or ``epoch{E}.pt`` and neither flag is set.
         NotADirectoryError: ``out`` is a file.
     """
     if out.exists() and not out.is_dir():
         raise NotADirectoryError(f"--out {out} is a file, not a directory")
     found = [out / name for name in CHECKPOINT_FILES if (out / name).exists()]
+    if out.is_dir():  # --keep-epochs' checkpoints, OUT/epoch{E}.pt
+        found += sorted(p for p in out.glob("epoch*.pt") if p.stem[len("epoch") :].isdigit())
     if found and not (resume or overwrite):
         raise FileExistsError(
             f"--out {out} holds an earlier run ({', '.join(p.name for p in found)}): pass --resume "
@@ -563,6 +570,8 @@ def _save(
     )
     if improved:
         save_checkpoint(out / "best.pt", **common)
+    if args.keep_epochs:
+        save_checkpoint(out / f"epoch{progress.epoch}.pt", **common)
     save_checkpoint(out / "last.pt", **common)
     return improved
 
