@@ -213,3 +213,14 @@ def test_keep_epochs_writes_every_epoch_and_counts_as_an_earlier_run(tmp_path):
         training.check_out(out, resume=False, overwrite=False)
     training.main([*argv[:-1], "--overwrite"])  # without --keep-epochs: the old epochs are removed
     assert sorted(p.name for p in out.glob("*.pt")) == ["best.pt", "last.pt"]
+
+
+def test_override_sets_config_fields_last():
+    args = training.parse_args(["--preset", "tiny", "--lr", "1e-3", "--override", "lr=2e-3", "lambda_xy=0.5"])
+    cfg = training.make_config(args)
+    assert (cfg.lr, cfg.lambda_xy) == (2e-3, 0.5)
+    for bad, match in (("lambda_xy", "NAME=VALUE"), ("no_such=1", "NAME=VALUE"), ("history_len=1.5", "int")):
+        with pytest.raises(ValueError, match=match):
+            training.make_config(training.parse_args(["--override", bad]))
+    with pytest.raises(ValueError, match="must be >= 0"):  # the config's own checks
+        training.make_config(training.parse_args(["--override", "lambda_xy=-1"]))

@@ -37,6 +37,7 @@ __all__ = [
     "TrainArgs",
     "check_args",
     "check_out",
+    "config_overrides",
     "distributed_env",
     "main",
     "make_config",
@@ -103,6 +104,15 @@ class TrainArgs:
         "how the step head decodes positions: 'absolute' (from h_k alone, the paper's equation) or "
         "'kinematic' (a residual on the object's constant-velocity track) (default: the preset's)",
         choices=("absolute", "kinematic"),
+    )
+    override: list[str] = field(
+        default_factory=list,
+        metadata={
+            "help": "RiskWorldConfig fields to set after the preset and the flags above, as NAME=VALUE "
+            "(e.g. --override lambda_xy=0.5 history_len=16)",
+            "nargs": "*",
+            "metavar": "NAME=VALUE",
+        },
     )
     epochs: int | None = _arg(None, "epochs (default: the preset's, 10 for paper)")
     horizon: int | None = _arg(
@@ -242,8 +252,38 @@ def check_out(out: Path, *, resume: bool, overwrite: bool) -> list[Path]:
     return found
 
 
+def config_overrides(items: list[str]) -> dict[str, object]:
+    """``NAME=VALUE`` strings as RiskWorldConfig fields of the right type (``--override``).
+
+    Raises:
+        ValueError: an item without ``=``, an unknown field, or a value that is not of the field's type.
+
+    Examples:
+        >>> config_overrides(["lambda_xy=0.5", "history_len=16", "use_relation_attention=false"])
+        {'lambda_xy': 0.5, 'history_len': 16, 'use_relation_attention': False}
+    """
+    defaults = RiskWorldConfig().to_dict()
+    values: dict[str, object] = {}
+    for item in items:
+        name, sep, text = item.partition("=")
+        if not sep or name not in defaults:
+            raise ValueError(f"--override {item!r}: expected NAME=VALUE with NAME a RiskWorldConfig field")
+        kind = type(defaults[name])
+        try:
+            if kind is bool:
+                if text.lower() not in ("true", "false", "1", "0"):
+                    raise ValueError(text)
+                values[name] = text.lower() in ("true", "1")
+            else:
+                values[name] = kind(text)
+        except ValueError as error:
+            raise ValueError(f"--override {item!r}: {name} takes a {kind.__name__}") from error
+    return values
+
+
 def make_config(args: TrainArgs) -> RiskWorldConfig:
-    """The model and training config the options ask for: a preset, an ablation, the overrides given."""
+    """The model and training config the options ask for: a preset, an ablation, the flags, then
+    ``--override``."""
     cfg = RiskWorldConfig.tiny() if args.preset == "tiny" else RiskWorldConfig.paper()
     cfg = cfg.ablate(args.ablation)
     overrides = {
@@ -263,7 +303,7 @@ def make_config(args: TrainArgs) -> RiskWorldConfig:
         overrides["action_dim"] = args.action_dim
     if args.features == "none":
         overrides["use_world_features"] = False
-    return cfg.replace(**overrides)
+    return cfg.replace(**{**overrides, **config_overrides(args.override)})
 
 
 # ------------------------------------------------------------------------------------------------ data
