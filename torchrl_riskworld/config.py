@@ -218,8 +218,15 @@ class RiskWorldConfig:
 
     @classmethod
     def tiny(cls, **overrides: object) -> RiskWorldConfig:
-        """Every width small, so that tests, doctests and examples run in seconds on a CPU."""
+        """Every width small, so that tests, doctests and examples run in seconds on a CPU, with the
+        library's grounded recipe: kinematic position decoding and AdamW at lr 1e-3 (docs/world_model.md).
+
+        ``RiskWorldConfig.tiny(position_decoding="absolute", lr=1e-4)`` is the paper's decoding and rate at
+        these widths.
+        """
         values: dict[str, object] = dict(
+            position_decoding="kinematic",
+            lr=1e-3,
             history_len=4,
             horizon=8,
             max_objects=8,

@@ -1,7 +1,7 @@
 """Synthetic, well-formed batches in the RiskWorld schema, for tests, doctests and benchmarks.
 
 The batch is random but physically consistent: candidates move at constant ego-relative
-velocity, so their history, their logged future (targets) and their distances agree; some
+acceleration, so their history, their logged future (targets) and their distances agree; some
 candidates are padding; the risk actor, its event interval and both targets follow the label
 rules of :mod:`torchrl_riskworld.data.labels`.
 """
@@ -67,17 +67,19 @@ def make_dummy_batch(
     num_valid, mask = _validity(R, N, g)
     objects = _current_objects(R, N, g)
     past = torch.arange(-(K - 1), 1).float()  # [K], the current frame last
-    history = objects.features(past, dt)  # [R, N, K, F]
     # Some tracks start late: frames before a random first observation are unobserved.
     first_seen = torch.randint(0, K, (R, N), generator=g)
     history_mask = (torch.arange(K) >= first_seen.unsqueeze(-1)) & mask.unsqueeze(-1)  # [R, N, K]
     ego_history, frame, ego_history_mask = _ego_motion(R, K, H, past, dt, g)
-    # Future targets over k = 1..H; the clip may end inside the horizon.
-    future = objects.features(torch.arange(1, H + 1).float(), dt)[..., :2]  # [R, N, H, 2]
     remaining = torch.randint(H // 2, 2 * H, (R,), generator=g)  # frames logged after t
     future_mask = (torch.arange(1, H + 1) <= remaining.unsqueeze(-1)).unsqueeze(-2) & mask.unsqueeze(-1)
     scenario_type, risk, curve = _risk_labels(frame, num_valid, mask, H, cfg.curve_decay, g)
     ids = torch.argsort(torch.rand(R, N, generator=g), dim=-1) + 1
+    # Drawn last, so that every other stage keeps its draws: the tracks are not constant velocity, so that
+    # a kinematically decoded model (a residual on constant velocity) has something to learn.
+    objects = objects._replace(acceleration=torch.randn(R, N, 2, generator=g))  # [m/s²]
+    history = objects.features(past, dt)  # [R, N, K, F]
+    future = objects.features(torch.arange(1, H + 1).float(), dt)[..., :2]  # [R, N, H, 2], k = 1..H
 
     valid = mask.unsqueeze(-1)
     td = TensorDict(
@@ -105,6 +107,29 @@ def make_dummy_batch(
     return td.reshape(*B)
 
 
+def randomize_residual(model, std: float = 0.1, generator: torch.Generator | None = None):
+    """Give a kinematically decoded model's residual rows random weights, in place; returns the model.
+
+    An untrained kinematic step head decodes exactly constant velocity, whatever the rollout: its
+    residual rows start at zero. Tests whose point is that a decode reads the rollout (sampling,
+    quantisation, gradients reaching the encoder) start from non-zero rows instead. An absolute
+    decoding is left as it is.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_riskworld import RiskWorldConfig, make_riskworld
+        >>> model = randomize_residual(make_riskworld(RiskWorldConfig.tiny()), generator=torch.Generator())
+        >>> bool(model.heads.module.step.net.net[-1].weight[:3].abs().sum() > 0)
+        True
+    """
+    step = model.heads.module.step
+    if step.decoding == "kinematic":
+        last = step.net.net[-1]  # MLP: Linear, LayerNorm, SiLU, Linear; rows x, y, dist, curve
+        with torch.no_grad():
+            last.weight[:3] = torch.randn(last.weight[:3].shape, generator=generator) * std
+    return model
+
+
 def _uniform(low: float, high: float, *shape: int, generator: torch.Generator | None) -> Tensor:
     return low + (high - low) * torch.rand(*shape, generator=generator)
 
@@ -118,7 +143,7 @@ def _validity(R: int, N: int, g: torch.Generator | None) -> tuple[Tensor, Tensor
 
 
 class _Objects(NamedTuple):
-    """Candidates at t, moving at constant ego-relative velocity."""
+    """Candidates at t, moving at constant ego-relative acceleration."""
 
     xy: Tensor  # [R, N, 2] [m]
     velocity: Tensor  # [R, N, 2] [m/s]
@@ -126,16 +151,21 @@ class _Objects(NamedTuple):
     length: Tensor  # [R, N] [m]
     width: Tensor  # [R, N] [m]
     one_hot: Tensor  # [R, N, C] category
+    acceleration: Tensor | None = None  # [R, N, 2] [m/s²]; None: constant velocity
 
     def features(self, offset_steps: Tensor, dt: float) -> Tensor:
         """Object features at t + offset (offset in frames, negative = past): [T] -> [R, N, T, F]."""
         R, N = self.heading.shape
         T = offset_steps.shape[-1]
-        position = self.xy.unsqueeze(-2) + self.velocity.unsqueeze(-2) * (offset_steps * dt).unsqueeze(-1)
+        tau = (offset_steps * dt).unsqueeze(-1)  # [T, 1] [s]
+        position = self.xy.unsqueeze(-2) + self.velocity.unsqueeze(-2) * tau
+        velocity = self.velocity.unsqueeze(-2).expand(R, N, T, 2)
+        if self.acceleration is not None:
+            position = position + 0.5 * self.acceleration.unsqueeze(-2) * tau**2
+            velocity = velocity + self.acceleration.unsqueeze(-2) * tau
         cos, sin = torch.cos(self.heading), torch.sin(self.heading)
         shape_and_heading = torch.stack((cos, sin, self.length, self.width), dim=-1)  # [R, N, 4]
         static = torch.cat((shape_and_heading, self.one_hot), dim=-1)  # [R, N, 4 + C]
-        velocity = self.velocity.unsqueeze(-2).expand(R, N, T, 2)
         static = static.unsqueeze(-2).expand(R, N, T, -1)
         return torch.cat((position, velocity, static), dim=-1)  # [R, N, T, F]
 

@@ -35,7 +35,7 @@ from torchrl_riskworld.evaluation.forecasting import (
 )
 from torchrl_riskworld.evaluation.predict import NonFiniteScoreError
 from torchrl_riskworld.evaluation.tables import forecast_tables
-from torchrl_riskworld.testing import make_dummy_dataset
+from torchrl_riskworld.testing import make_dummy_dataset, randomize_residual
 
 DT = 0.05
 ALL = torch.ones(1, 6, dtype=torch.bool)
@@ -342,7 +342,7 @@ def _split(data, cfg, split="test"):
 def test_rows_are_the_valid_candidates_with_the_models_decodes(data):
     cfg = RiskWorldConfig.tiny(use_world_features=False)
     torch.manual_seed(0)
-    model = make_riskworld(cfg)
+    model = randomize_residual(make_riskworld(cfg))  # decodes that read the (sampled) rollout
     dataset = _split(data, cfg)
     state = torch.random.get_rng_state()
     rows = collect_rows(model, dataset, steps=(1, 8), batch_size=32, num_samples=2, seed=5)

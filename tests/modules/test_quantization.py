@@ -9,6 +9,7 @@ from torchrl_riskworld import keys, make_riskworld
 from torchrl_riskworld.modules.quantization import is_quantized, plain_float, quantize_int8
 from torchrl_riskworld.modules.rssm import ObjectRSSMPosterior, ObjectRSSMPrior, ObjectRSSMRollout
 from torchrl_riskworld.modules.tokenizer import MaskedGRU
+from torchrl_riskworld.testing import randomize_residual
 
 
 def _rollout(action_dim=0):
@@ -31,7 +32,7 @@ def test_every_linear_layer_is_quantized_and_the_original_left_alone(cfg, gru):
 @pytest.mark.parametrize("gru", [True, False])
 def test_quantized_model_is_close_to_the_float_model(cfg, batch, gru):
     torch.manual_seed(0)
-    model = make_riskworld(cfg).eval()
+    model = randomize_residual(make_riskworld(cfg).eval())  # so that the decoded positions read the rollout
     quantized = quantize_int8(model, gru=gru)
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         reference = model(batch.clone())

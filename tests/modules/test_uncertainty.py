@@ -6,11 +6,13 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_riskworld import RiskWorldConfig, keys, make_dummy_batch, make_riskworld
 from torchrl_riskworld.modules.uncertainty import STATISTIC_KEYS, SampledRollouts, rollout_statistics
+from torchrl_riskworld.testing import randomize_residual
 
 
 def _model(cfg):
     torch.manual_seed(0)
-    return make_riskworld(cfg).eval()
+    # untrained, a kinematic residual is 0: the decode would not read z at all
+    return randomize_residual(make_riskworld(cfg).eval(), std=0.3)
 
 
 def _batch(cfg, batch=(3,)):

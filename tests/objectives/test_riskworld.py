@@ -8,6 +8,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_riskworld import RiskWorldConfig, RiskWorldLoss, keys, make_dummy_batch, make_riskworld
 from torchrl_riskworld.objectives.riskworld import balanced_bce_with_logits, gaussian_kl
+from torchrl_riskworld.testing import randomize_residual
 
 LOSS_KEYS = {"loss_obj", "loss_curve", "loss_xy", "loss_dist", "loss_min", "loss_kl"}
 WEIGHTS = {
@@ -79,6 +80,15 @@ def _grads(model, out, term):
 
 def test_gradients_reach_what_each_term_should(cfg, batch):
     model = make_riskworld(cfg)
+    if cfg.position_decoding == "kinematic":
+        # The residual rows start at zero: then the position terms train those rows only (their gradient
+        # reaches no layer below); one step later they reach the whole network. Start from non-zero rows.
+        last = model.heads.module.step.net.net[-1]
+        out = RiskWorldLoss(model)(batch)
+        out["loss_xy"].backward()
+        assert last.weight.grad[:2].abs().sum() > 0
+        model.zero_grad()
+        randomize_residual(model)
     out = RiskWorldLoss(model)(batch)
     total(out).backward(retain_graph=True)
     for name, p in model.named_parameters():

@@ -26,7 +26,7 @@ from torchrl_riskworld.rl.model_based import (
     score_action_sequences,
 )
 
-CFG = RiskWorldConfig.tiny(action_dim=2, use_world_features=False)
+CFG = RiskWorldConfig.tiny(action_dim=2, use_world_features=False, position_decoding="absolute")
 H, N = CFG.horizon, CFG.max_objects
 
 

@@ -137,7 +137,9 @@ class SampledRollouts(TensorDictModuleBase):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         tensordict = self.model(tensordict)
-        inputs = tensordict.select(*self.model.rollout.in_keys)
+        # what the rollout and the heads read, less the rollout's outputs (kinematic decoding: the states)
+        heads_in = [key for key in self.model.heads.in_keys if key not in self.model.rollout.out_keys]
+        inputs = tensordict.select(*dict.fromkeys([*self.model.rollout.in_keys, *heads_in]))
         parts: list[tuple[Tensor, Tensor, Tensor]] = []
         with set_exploration_type(
             ExplorationType.RANDOM
