@@ -55,12 +55,13 @@ class RiskWorldConfig:
 
     Decoding:
         position_decoding: how the step head decodes the future relative position:
-            ``"absolute"`` (from h_k alone, the paper's equation) or ``"kinematic"`` (a residual on
+            ``"absolute"`` (from h_k alone, the paper's equation) or ``"kinematic"`` (a correction of
             the constant-velocity track of the object's current state, zero at initialisation;
             with ``action_dim > 0`` the prior lets the ego drive its future actions). The paper
-            leaves the parameterisation open; docs/model_based.md, "Position decoding", gives the
-            measurements behind the presets' choice.
-        residual_scale: typical correction of the kinematic prior [m] (the residual's unit).
+            leaves the parameterisation open; docs/world_model.md gives the measurements behind
+            the presets' choice.
+        residual_scale: the unit of the kinematic decoding's corrections [m/s] (a mean-velocity
+            correction: at step k it moves the decoded position by k·Δt times the correction).
 
     Physical constants:
         frame_dt: Δt, duration of one frame and of one rollout step [s].
@@ -80,6 +81,8 @@ class RiskWorldConfig:
             auxiliary future losses warmed up linearly over the first 2 epochs.
         lr_schedule: ``"constant"`` (the paper's) or ``"cosine"`` (from lr down to lr / 10 at the
             last step of the run).
+        lr_warmup_steps: optimiser steps over which the learning rate rises linearly from lr / steps
+            to lr before the schedule (0: none, the paper's).
         threshold: η, the default decision threshold on σ(r); a trained model stores the one
             chosen on validation.
 
@@ -135,6 +138,7 @@ class RiskWorldConfig:
     epochs: int = 10
     aux_warmup_epochs: float = 2.0
     lr_schedule: Literal["constant", "cosine"] = "constant"
+    lr_warmup_steps: int = 0
     threshold: float = 0.7
 
     use_world_features: bool = True
@@ -176,6 +180,8 @@ class RiskWorldConfig:
             raise ValueError(
                 f"position_decoding must be 'absolute' or 'kinematic', got {self.position_decoding!r}"
             )
+        if not isinstance(self.lr_warmup_steps, int) or self.lr_warmup_steps < 0:
+            raise ValueError(f"lr_warmup_steps must be an int >= 0, got {self.lr_warmup_steps!r}")
         if self.lr_schedule not in ("constant", "cosine"):
             raise ValueError(f"lr_schedule must be 'constant' or 'cosine', got {self.lr_schedule!r}")
         if self.rollout not in ("rssm", "gru", "none"):
@@ -219,14 +225,14 @@ class RiskWorldConfig:
     @classmethod
     def tiny(cls, **overrides: object) -> RiskWorldConfig:
         """Every width small, so that tests, doctests and examples run in seconds on a CPU, with the
-        library's grounded recipe: kinematic position decoding and AdamW at lr 1e-3 (docs/world_model.md).
+        library's grounded recipe: kinematic position decoding and AdamW at lr 3e-4 (docs/world_model.md).
 
         ``RiskWorldConfig.tiny(position_decoding="absolute", lr=1e-4)`` is the paper's decoding and rate at
         these widths.
         """
         values: dict[str, object] = dict(
             position_decoding="kinematic",
-            lr=1e-3,
+            lr=3e-4,
             history_len=4,
             horizon=8,
             max_objects=8,

@@ -150,12 +150,12 @@ def test_the_residual_moves_the_decode_and_learns():
     last = model.heads.module.step.net.net[-1]
     assert last.weight.grad[:2].abs().sum() > 0  # the zero-initialised residual rows get a gradient
     with torch.no_grad():
-        last.bias[:2] += 1.0  # one unit of residual: residual_scale metres along x and y
+        last.bias[:2] += 1.0  # one unit of correction: residual_scale [m/s] along x and y
     after = model.eval()(td.clone()).get(keys.PRED_XY)
     mask = td.get(keys.OBJECT_MASK)
-    torch.testing.assert_close(
-        (after - before)[mask], torch.full_like(after[mask], cfg.residual_scale), atol=1e-4, rtol=0
-    )
+    elapsed = torch.arange(1, cfg.horizon + 1) * cfg.frame_dt  # τ_k [s]: the correction acts that long
+    moved = (cfg.residual_scale * elapsed).unsqueeze(-1).expand(-1, 2)  # [H, 2] [m]
+    torch.testing.assert_close((after - before)[mask], moved.expand_as(after[mask]), atol=1e-4, rtol=0)
 
 
 def test_step_head_refusals():
@@ -164,9 +164,11 @@ def test_step_head_refusals():
     kinematic = StepHead(belief_dim=6, hidden_dim=8, position_scale=50.0, decoding="kinematic")
     with pytest.raises(ValueError, match="takes a prior"):
         kinematic(torch.zeros(2, 3, 6))
+    with pytest.raises(ValueError, match="takes a prior"):
+        kinematic(torch.zeros(2, 3, 6), torch.zeros(2, 3, 2))  # and the elapsed time
     absolute = StepHead(belief_dim=6, hidden_dim=8, position_scale=50.0)
     with pytest.raises(ValueError, match="takes no prior"):
-        absolute(torch.zeros(2, 3, 6), torch.zeros(2, 3, 2))
+        absolute(torch.zeros(2, 3, 6), torch.zeros(2, 3, 2), torch.ones(3))
     heads = RiskHeads(step=kinematic, pool=PoolHead(belief_dim=6, hidden_dim=8), ttr_threshold=0.5, dt=0.05)
     with pytest.raises(ValueError, match="reads the object and ego states"):
         heads(torch.zeros(1, 2, 3, 6), torch.ones(1, 2, dtype=torch.bool))

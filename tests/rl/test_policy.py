@@ -118,7 +118,9 @@ def test_actor_draws_straight_through_one_hots(model):
     with set_exploration_type(ExplorationType.RANDOM):
         action = actor(env.reset()).get("action")
     assert action.shape == (4, len(ACTIONS)) and action.requires_grad
-    assert torch.equal(action.detach().sum(-1), torch.ones(4))
+    torch.testing.assert_close(
+        action.detach().sum(-1), torch.ones(4)
+    )  # one-hot, to rounding (straight-through)
     action[:, BRAKE].sum().backward()
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in actor.parameters())
 

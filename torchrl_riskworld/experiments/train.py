@@ -370,7 +370,8 @@ def _train_step(loss_module: RiskWorldLoss, world: DistributedEnv | None, device
 
 def learning_rate(cfg: RiskWorldConfig, step: int, total_steps: int) -> float:
     """The learning rate of optimiser step ``step`` (0-based) of a run of ``total_steps``: ``cfg.lr``, or
-    under ``cfg.lr_schedule == "cosine"`` a half cosine from ``cfg.lr`` to ``cfg.lr / 10`` at the last step.
+    under ``cfg.lr_schedule == "cosine"`` a half cosine from ``cfg.lr`` to ``cfg.lr / 10`` at the last step;
+    times (step + 1) / ``cfg.lr_warmup_steps`` during the warm-up.
 
     A function of the step alone, so that a resumed run takes the same rates as a straight one.
 
@@ -379,11 +380,12 @@ def learning_rate(cfg: RiskWorldConfig, step: int, total_steps: int) -> float:
         >>> [round(learning_rate(cfg, step, 5), 6) for step in range(5)]
         [0.001, 0.000868, 0.00055, 0.000232, 0.0001]
     """
+    warmup = min(1.0, (step + 1) / cfg.lr_warmup_steps) if cfg.lr_warmup_steps else 1.0
     if cfg.lr_schedule == "constant" or total_steps <= 1:
-        return cfg.lr
+        return cfg.lr * warmup
     progress = min(max(step / (total_steps - 1), 0.0), 1.0)
     floor = cfg.lr / 10
-    return floor + (cfg.lr - floor) * 0.5 * (1.0 + math.cos(math.pi * progress))
+    return warmup * (floor + (cfg.lr - floor) * 0.5 * (1.0 + math.cos(math.pi * progress)))
 
 
 def _step_scalars(

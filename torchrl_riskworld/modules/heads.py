@@ -2,9 +2,8 @@
 
 Minimum distance and time-to-risk are derived from the decoded trajectories, never predicted
 separately (paper §"Risk-aware decoding"). Positions are decoded either from h_k alone
-(``"absolute"``, the paper's equation) or as a residual on the kinematic prior of the object's
-current state (``"kinematic"``: a zero residual is exactly constant velocity; docs/model_based.md,
-"Position decoding").
+(``"absolute"``, the paper's equation) or as a correction of the kinematic prior of the object's
+current state (``"kinematic"``: a zero correction is exactly constant velocity; docs/world_model.md).
 """
 
 from __future__ import annotations
@@ -88,29 +87,31 @@ class StepHead(nn.Module):
 
     ``decoding="absolute"`` (the paper's equation): positions and distances are predicted in units of
     ``position_scale`` and scaled back, distances through a softplus (non-negative).
-    ``decoding="kinematic"``: the head predicts a residual on the kinematic prior (the object's
-    constant-velocity track from its current state, :func:`kinematic_prior`), in units of
-    ``residual_scale``: p̂ = prior + s·Δp, d̂ = max(‖p̂‖ + s·Δd, 0). Its residual outputs start at
-    zero, so that an untrained head decodes exactly constant velocity; the network learns the
-    corrections only dynamics can give.
+    ``decoding="kinematic"``: the head predicts a correction of the kinematic prior (the object's
+    constant-velocity track from its current state, :func:`kinematic_prior`): a mean-velocity
+    correction u_k = s·Δu(h_k) [m/s] over the τ_k = k·Δt seconds since t and a distance correction
+    w_k = s·Δw(h_k) [m/s], so that p̂_k = prior_k + τ_k·u_k and d̂_k = max(‖p̂_k‖ + τ_k·w_k, 0). A correction
+    grows with the time it has had to act, so the first steps stay on the observed motion. The
+    correction outputs start at zero: an untrained head decodes exactly constant velocity, and the
+    network learns the corrections only dynamics can give.
 
     Args:
         belief_dim: width of h.
         hidden_dim: width of the MLP.
         position_scale: typical ego-relative distance [m] (absolute decoding).
         decoding: ``"absolute"`` or ``"kinematic"``.
-        residual_scale: typical correction of the kinematic prior [m] (kinematic decoding).
+        residual_scale: s, the unit of the corrections [m/s] (kinematic decoding).
 
     Shapes:
-        belief: [*, H, D_h]; prior: [*, H, 2] (kinematic decoding only). Returns xy [*, H, 2], dist [*, H],
-        curve_logit [*, H].
+        belief: [*, H, D_h]; prior: [*, H, 2] and elapsed: τ [*, H] (broadcast) [s], kinematic decoding only.
+        Returns xy [*, H, 2], dist [*, H], curve_logit [*, H].
 
     Examples:
         >>> import torch
         >>> head = StepHead(belief_dim=6, hidden_dim=8, position_scale=50.0, decoding="kinematic",
         ...                 residual_scale=5.0)
         >>> prior = torch.tensor([[[3.0, 4.0], [6.0, 8.0]]])  # [1, H=2, 2]
-        >>> xy, dist, _ = head(torch.randn(1, 2, 6), prior)
+        >>> xy, dist, _ = head(torch.randn(1, 2, 6), prior, torch.tensor([0.05, 0.1]))
         >>> xy.tolist(), dist.tolist()  # untrained: the prior itself
         ([[[3.0, 4.0], [6.0, 8.0]]], [[5.0, 10.0]])
     """
@@ -130,17 +131,21 @@ class StepHead(nn.Module):
         self.belief_dim, self.position_scale = belief_dim, position_scale
         self.decoding, self.residual_scale = decoding, residual_scale
         self.net = MLP(in_dim=belief_dim, hidden_dim=hidden_dim, out_dim=4)
-        if decoding == "kinematic":  # a zero residual at first: the head starts as constant velocity
+        if decoding == "kinematic":  # a zero correction at first: the head starts as constant velocity
             last = self.net.net[-1]
             with torch.no_grad():
                 last.weight[:3].zero_()
                 last.bias[:3].zero_()
 
-    def forward(self, belief: Tensor, prior: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+    def forward(
+        self, belief: Tensor, prior: Tensor | None = None, elapsed: Tensor | None = None
+    ) -> tuple[Tensor, Tensor, Tensor]:
         assert belief.shape[-1] == self.belief_dim, (belief.shape, self.belief_dim)
         kinematic = self.decoding == "kinematic"
-        if kinematic != (prior is not None):
-            raise ValueError(f"the {self.decoding} step head takes {'a' if kinematic else 'no'} prior")
+        if kinematic != (prior is not None) or kinematic != (elapsed is not None):
+            raise ValueError(
+                f"the {self.decoding} step head takes {'a' if kinematic else 'no'} prior and elapsed time"
+            )
         if kinematic:
             assert prior.shape == (*belief.shape[:-1], 2), (prior.shape, belief.shape)
         rows = belief.reshape(-1, self.belief_dim)  # [*·H, D_h]: the head is row-wise
@@ -150,8 +155,9 @@ class StepHead(nn.Module):
             out = self.net(rows)
         out = out.reshape(*belief.shape[:-1], 4)  # [*, H, 4]
         if kinematic:
-            xy = prior + out[..., :2] * self.residual_scale
-            dist = (torch.linalg.vector_norm(xy, dim=-1) + out[..., 2] * self.residual_scale).clamp_min(0.0)
+            corrections = out[..., :3] * (self.residual_scale * elapsed.unsqueeze(-1))  # [*, H, 3] [m]
+            xy = prior + corrections[..., :2]
+            dist = (torch.linalg.vector_norm(xy, dim=-1) + corrections[..., 2]).clamp_min(0.0)
             return xy, dist, out[..., 3]
         xy = out[..., :2] * self.position_scale
         dist = F.softplus(out[..., 2]) * self.position_scale
@@ -253,7 +259,10 @@ class RiskHeads(nn.Module):
                 x = scatter_rows(x, index, valid.shape[0])
             return x.reshape(*B, N, *x.shape[1:])
 
-        xy, dist, curve_logit = (unpack(x) for x in self.step(rows, prior))
+        elapsed = None
+        if prior is not None:  # τ_k = k·Δt of every step [s]
+            elapsed = torch.arange(1, H + 1, dtype=belief.dtype, device=belief.device) * self.dt  # [H]
+        xy, dist, curve_logit = (unpack(x) for x in self.step(rows, prior, elapsed))
         risk_logit = unpack(self.pool(rows))  # [*B, N]
         min_dist = dist.amin(dim=-1)
         ttr = time_to_risk(curve_logit, threshold=self.ttr_threshold, dt=self.dt)

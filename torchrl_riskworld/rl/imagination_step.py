@@ -183,13 +183,12 @@ class ImaginationStep(nn.Module):
         # the ego moves at the speed and heading the step starts with, then turns and accelerates
         heading_now = torch.cat((torch.cos(ego_heading), torch.sin(ego_heading)), dim=-1)  # [*B, 2]
         ego_xy = ego_xy + self.dt * ego_speed * heading_now
-        prior = None
+        prior = elapsed = None
         if self.step_head.decoding == "kinematic":  # the actor at its own velocity, minus the ego
-            elapsed = step.to(belief.dtype).unsqueeze(-1) * self.dt  # [*B, 1, 1] [s]
-            prior = (
-                actor_motion[..., :2] + elapsed * actor_motion[..., 2:] - ego_xy.unsqueeze(-2)
-            )  # [*B, N, 2]
-        xy, dist, curve_logit = self.step_head(belief, prior)  # [*B, N, 2], [*B, N], [*B, N]
+            elapsed = (step.to(belief.dtype) * self.dt).expand(*B, N)  # [*B, N]: τ_k [s]
+            moved = elapsed.unsqueeze(-1) * actor_motion[..., 2:]  # [*B, N, 2]
+            prior = actor_motion[..., :2] + moved - ego_xy.unsqueeze(-2)  # [*B, N, 2]
+        xy, dist, curve_logit = self.step_head(belief, prior, elapsed)  # [*B, N, 2], [*B, N], [*B, N]
         mean = belief_sum / step.unsqueeze(-1).to(belief.dtype)  # [*B, N, D_h], mean of h_1..h_k
         risk_logit = self.pool_head(mean.unsqueeze(-2))  # [*B, N] (a one-step "sequence": its mean is itself)
         keep = mask.unsqueeze(-1)

@@ -321,8 +321,9 @@ class ObjectImaginationEnv(ModelBasedEnvBase):
             (ego_speed, torch.zeros_like(ego_speed)), dim=-1
         ).unsqueeze(-2)  # [*B, N, 2]: the actor's velocity, not relative to the ego
         actor_motion = torch.cat((xy, own_velocity), dim=-1).masked_fill(~keep, 0.0)  # [*B, N, 4]
-        prior = xy if self.heads.kinematic else None  # k = 0: where the actor is
-        _, _, curve_logit = self.heads.step(belief, prior)  # [*B, N]
+        kinematic = self.heads.kinematic  # k = 0: where the actor is, no time elapsed
+        prior, elapsed = (xy, torch.zeros_like(xy[..., 0])) if kinematic else (None, None)
+        _, _, curve_logit = self.heads.step(belief, prior, elapsed)  # [*B, N]
         risk_logit = self.heads.pool(belief.unsqueeze(-2))  # [*B, N]
         heading = torch.atan2(state[..., _FIELD["sin_heading"]], state[..., _FIELD["cos_heading"]])
         footprint = torch.stack((state[..., _FIELD["length"]], state[..., _FIELD["width"]], heading), dim=-1)
