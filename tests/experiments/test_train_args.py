@@ -197,6 +197,12 @@ def test_learning_rate_schedules():
         and rates[-1] == pytest.approx(1e-4)
     )
     assert all(a > b for a, b in zip(rates, rates[1:], strict=False))  # decreasing, ending at lr / 10
+    warm = RiskWorldConfig.tiny(lr=1e-3, lr_warmup_steps=4)
+    assert [training.learning_rate(warm, step, 10) for step in range(6)] == pytest.approx(
+        [2.5e-4, 5e-4, 7.5e-4, 1e-3, 1e-3, 1e-3]
+    )
+    with pytest.raises(ValueError, match="lr_warmup_steps"):
+        RiskWorldConfig.tiny(lr_warmup_steps=-1)
 
 
 def test_keep_epochs_writes_every_epoch_and_counts_as_an_earlier_run(tmp_path):
