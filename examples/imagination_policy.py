@@ -21,6 +21,9 @@ MPC.
    ``idm`` (``follow`` every frame); ``shield`` (the IDM under
    :class:`~torchrl_riskworld.rl.shield.RiskShield`,
    with an action-free model: ``--shield-checkpoint`` or one trained into ``OUT/shield_model``);
+   ``plan_shield`` (:class:`~torchrl_riskworld.rl.plans.PlanShield`: the IDM unless the action-conditioned
+   model foresees an urgent object under ``follow``, then the command whose imagined minimum distance is
+   largest);
    ``learned`` (the actor's most probable command on the current window); ``cem`` and ``mppi``
    (TorchRL's ``CEMPlanner`` / ``MPPIPlanner`` over continuous ego actions in the imagination with the
    same reward, MPPI bootstrapped by the learned critic; the first planned action is snapped to
@@ -52,6 +55,7 @@ from torchrl_riskworld.rl import (
     FrameHistory,
     ObjectImaginationEnv,
     PlannerCommandPolicy,
+    PlanShield,
     RiskMonitor,
     RiskShield,
     drive_episode,
@@ -61,7 +65,7 @@ from torchrl_riskworld.rl import (
     train_imagination_policy,
 )
 
-POLICIES = ("idm", "shield", "learned", "cem", "mppi")
+POLICIES = ("idm", "shield", "plan_shield", "learned", "cem", "mppi")
 
 
 @dataclass
@@ -191,7 +195,7 @@ def load_models(args: Args):
         if args.checkpoint
         else trained_checkpoint(args, "model", len(keys.EGO_ACTION_FIELDS))
     )
-    model, cfg, _ = model_from_checkpoint(path)
+    model, cfg, threshold = model_from_checkpoint(path)
     if cfg.action_dim != len(keys.EGO_ACTION_FIELDS):
         raise SystemExit(
             f"{path}: the model reads no ego action (action_dim={cfg.action_dim}); train one with "
@@ -207,7 +211,7 @@ def load_models(args: Args):
             else trained_checkpoint(args, "shield_model", 0)
         )
         monitor = RiskMonitor.from_checkpoint(shield_path)
-    return model.eval(), cfg, monitor
+    return model.eval(), cfg, threshold, monitor
 
 
 def reward_kwargs(args: Args) -> dict:
@@ -242,7 +246,7 @@ def train_policy(args: Args, model, cfg):
     )
 
 
-def command_policies(args: Args, model, cfg, trained, monitor) -> dict:
+def command_policies(args: Args, model, cfg, threshold: float, trained, monitor) -> dict:
     """``{name: (policy(td, history) -> command, uses the monitor)}`` for every ``--policies`` entry."""
     N, H = cfg.max_objects, cfg.horizon
     learned = CommandPolicy(trained.actor, CommandImaginationEnv(model, num_objects=N, batch_size=[]))
@@ -264,12 +268,14 @@ def command_policies(args: Args, model, cfg, trained, monitor) -> dict:
         MPPIPlanner(planner_env(), advantage_module=advantage, temperature=1.0, **sizes)
     )
     shield = RiskShield(args.ttr_threshold)
+    plan_shield = PlanShield(model, threshold=threshold, ttr_threshold=args.ttr_threshold)
     every = {
         "idm": (lambda td, history: FOLLOW, False),
         "shield": (
             lambda td, history: int(shield(td.set("action", torch.tensor(FOLLOW))).get("action")),
             True,
         ),
+        "plan_shield": (lambda td, history: int(plan_shield(history.window(max_objects=N))[0]), False),
         "learned": (lambda td, history: int(learned(history.window(max_objects=N))[0]), False),
         "cem": (lambda td, history: int(cem(history.window(max_objects=N))[0]), False),
         "mppi": (lambda td, history: int(mppi(history.window(max_objects=N))[0]), False),
@@ -304,7 +310,7 @@ def main(argv: list[str] | None = None) -> dict:
     args = parse_args(argv)
     out = Path(args.out)
     torch.manual_seed(args.seed)
-    model, cfg, monitor = load_models(args)
+    model, cfg, threshold, monitor = load_models(args)
     trained = train_policy(args, model, cfg)
     out.mkdir(parents=True, exist_ok=True)
     torch.save(
@@ -316,7 +322,7 @@ def main(argv: list[str] | None = None) -> dict:
         },
         out / "policy.pt",
     )
-    policies = command_policies(args, model, cfg, trained, monitor)
+    policies = command_policies(args, model, cfg, threshold, trained, monitor)
     history = FrameHistory(cfg.history_len)
     episodes: dict[str, dict[str, list]] = {
         scenario: {name: [] for name in policies} for scenario in args.scenarios

@@ -88,3 +88,26 @@ def test_risk_under_plans_needs_an_action_conditioned_model_and_plan_shaped_acti
         risk_under_plans(make_riskworld(CFG.replace(action_dim=0)), window, torch.zeros(1, 2, 60, 2))
     with pytest.raises(ValueError, match=r"\[\*B, P, H, A\]"):
         risk_under_plans(make_riskworld(CFG), window, torch.zeros(2, 60, 2))
+
+
+def test_plan_shield_follows_until_the_model_foresees_an_urgent_object():
+    from torchrl_riskworld.rl import BRAKE, FOLLOW
+    from torchrl_riskworld.rl.plans import PlanShield
+
+    torch.manual_seed(0)
+    model = make_riskworld(CFG)
+    # an untrained model's risk and time-to-risk mean nothing: fix them with the pool and step heads' biases
+    heads = model.heads.module
+    with torch.no_grad():
+        heads.pool.net.net[-1].bias.fill_(30.0)  # σ(r) = 1 for every object under every plan
+        heads.step.net.net[-1].bias[3] = 30.0  # the risk curve crosses at once: TTR = 0.05 s
+    window = stopped_car_ahead()  # keeping speed (follow, the IDM's current acceleration 0) reaches it
+    ego = window.get(keys.EGO_STATE).clone()
+    ego[0, 1:] = 0.0  # no acceleration, no yaw rate: follow and keep_lane are both constant speed
+    window.set(keys.EGO_STATE, ego)
+    assert PlanShield(model, threshold=0.5)(window).tolist() == [BRAKE]  # braking keeps 6.55 m, the others 0
+    with torch.no_grad():
+        heads.pool.net.net[-1].bias.fill_(-30.0)  # nothing risky: follow
+    assert PlanShield(model, threshold=0.5)(window).tolist() == [FOLLOW]
+    with pytest.raises(ValueError, match="action-conditioned"):
+        PlanShield(make_riskworld(CFG.replace(action_dim=0)), threshold=0.5)

@@ -1,7 +1,8 @@
 """RiskWorld inside TorchRL pipelines: the highway env, the online risk monitor and the imagination.
 
 :func:`make_highway_env`, :class:`RiskMonitor`, :class:`RiskShield`, :class:`ObjectImaginationEnv` with
-:func:`score_action_sequences`, and a command policy learned in the imagination
+:func:`score_action_sequences`, planner-conditioned risk (:func:`risk_under_plans`, :class:`PlanShield`),
+and a command policy learned in the imagination
 (:func:`train_imagination_policy`); ``docs/rl.md`` lists what each module holds.
 """
 
@@ -16,6 +17,7 @@ from torchrl_riskworld.rl.env import (
     make_highway_env,
 )
 from torchrl_riskworld.rl.model_based import ObjectImaginationEnv, score_action_sequences
+from torchrl_riskworld.rl.plans import PLANS, PlanShield, plan_actions, risk_under_plans
 from torchrl_riskworld.rl.policy import (
     CommandImaginationEnv,
     CommandPolicy,
@@ -43,10 +45,14 @@ __all__ = [
     "KEEP_LANE",
     "HighwayScenarioEnv",
     "ObjectImaginationEnv",
+    "PLANS",
+    "PlanShield",
     "RiskMonitor",
     "RiskShield",
     "clip_from_world",
     "make_highway_env",
+    "plan_actions",
+    "risk_under_plans",
     "score_action_sequences",
     "world_rows",
 ]

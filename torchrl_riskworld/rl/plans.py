@@ -3,8 +3,8 @@
 :func:`plan_actions` builds the ego actions of a handful of candidate plans (keep speed, brake, change lane
 left or right) over the model's horizon; :func:`risk_under_plans` runs an action-conditioned RiskWorld
 model (``RiskWorldConfig(action_dim=2)``) once per plan on the same window and returns each object's risk
-score, decoded trajectory, minimum distance and time-to-risk under each plan (docs/model_based.md,
-"Planner-conditioned rollouts").
+score, decoded trajectory, minimum distance and time-to-risk under each plan; :class:`PlanShield` drives
+the real env's commands with it (docs/model_based.md, "Planner-conditioned rollouts").
 
 Examples:
     >>> import torch
@@ -23,7 +23,8 @@ from torch import Tensor, nn
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_riskworld import keys
-from torchrl_riskworld.rl.env import BRAKE_DECELERATION
+from torchrl_riskworld.rl.command_env import command_actions
+from torchrl_riskworld.rl.env import BRAKE_DECELERATION, FOLLOW
 from torchrl_riskworld.rl.imagination_step import ACTION_HIGH, ACTION_LOW
 
 #: The candidate plans :func:`plan_actions` knows, in their default order.
@@ -163,3 +164,56 @@ def risk_under_plans(model: nn.Module, window: TensorDictBase, actions: Tensor) 
         },
         batch_size=[*B, P],
     )
+
+
+class PlanShield(nn.Module):
+    """Follow the base driver unless the model foresees an urgent object under it, then the safest command.
+
+    At each frame the real env's commands (``rl.env.ACTIONS``: ``follow`` the IDM, ``brake``,
+    ``keep_lane``) are imagined as plans, each held over the horizon (``command_actions``), and scored
+    by :func:`risk_under_plans`. Under ``follow`` an object is urgent when its risk is ≥ ``threshold``
+    and its time-to-risk below ``ttr_threshold`` [s]; with none the command is ``follow``, else the
+    command whose smallest predicted minimum distance over the objects is largest (ties: the lower
+    command index, ``follow`` first).
+
+    Args:
+        model: an action-conditioned RiskWorld model (``action_dim = 2``).
+        threshold: η on σ(r), e.g. the checkpoint's (chosen on val).
+        ttr_threshold: urgency [s].
+        brake_deceleration: the real env's braking deceleration [m/s²].
+
+    Shapes:
+        window: model inputs of batch [1]. Returns [1] int64.
+    """
+
+    def __init__(
+        self,
+        model: nn.Module,
+        *,
+        threshold: float,
+        ttr_threshold: float = 1.5,
+        brake_deceleration: float = BRAKE_DECELERATION,
+    ):
+        super().__init__()
+        self.model, self.threshold, self.ttr_threshold = model, threshold, ttr_threshold
+        self.brake_deceleration = brake_deceleration
+        if keys.EGO_FUTURE_ACTION not in set(getattr(model, "in_keys", ())):
+            raise ValueError("PlanShield needs an action-conditioned model (RiskWorldConfig(action_dim=2))")
+        self.horizon = model.rollout.module.horizon
+
+    @torch.no_grad()
+    def forward(self, window: TensorDictBase) -> Tensor:
+        if window.batch_size != torch.Size([1]):
+            raise ValueError(f"PlanShield takes one window (batch [1]), got {list(window.batch_size)}")
+        commands = command_actions(window.get(keys.EGO_STATE), self.brake_deceleration)  # [1, C, A]
+        plans = commands.unsqueeze(-2).expand(*commands.shape[:-1], self.horizon, commands.shape[-1])
+        answer = risk_under_plans(self.model, window, plans)  # [1, C]
+        mask = answer.get(keys.OBJECT_MASK)[:, FOLLOW]  # [1, N]
+        ttr = answer.get(PLAN_TTR)[:, FOLLOW].nan_to_num(nan=torch.inf)
+        urgent = (answer.get(PLAN_RISK)[:, FOLLOW] >= self.threshold) & (ttr < self.ttr_threshold) & mask
+        if not bool(urgent.any()):
+            return torch.full((1,), FOLLOW, dtype=torch.int64)
+        clearance = answer.get(PLAN_MIN_DIST).masked_fill(
+            ~answer.get(keys.OBJECT_MASK), torch.inf
+        )  # [1, C, N]
+        return clearance.amin(dim=-1).argmax(dim=-1)  # [1]: the first of the largest
