@@ -8,6 +8,9 @@
 
 ``--analysis FILE [FILE ...]`` (one ``analysis.json`` of ``experiments.analysis`` per seed) adds the Brier
 score of the temporal risk curve against persistence at 1, 2 and 3 s, raw and recalibrated on val.
+``--forecast FILE [FILE ...]`` (one ``forecast.json`` of ``evaluation.forecast`` per seed) adds the
+forecasting errors of every method at the first step and at 1, 2 and 3 s, for all candidates and the risk
+actors.
 ``--anticipation`` adds the interactive risk actor's recall before the ego's reaction, the share of
 interactive clips flagged before it and the first flag's median lead [s] (``evaluation.anticipation``;
 datasets generated with ``--lead``).
@@ -141,6 +144,59 @@ def brier_table(files: list[str], seconds: tuple[int, ...] = (1, 2, 3)) -> str:
     return "\n".join(lines)
 
 
+#: The forecasting columns: (header, metric key of forecast.json), metres.
+FORECAST_COLUMNS = (
+    ("first step", "fde@1"),
+    ("FDE 1 s", "fde@20"),
+    ("FDE 2 s", "fde@40"),
+    ("FDE 3 s", "fde@60"),
+    ("ADE 3 s", "ade@60"),
+    ("min-dist", "min_dist"),
+)
+
+
+def forecast_table(files: list[str], split: str, subset: str = "all") -> tuple[str, dict]:
+    """Forecasting errors [m] over seeds: one forecast.json (``evaluation.forecast``) per seed, every method.
+
+    Cells are mean ± 95 % t half-width over the seeds (a baseline reads no weights: ± 0); the last
+    rows are the paired differences model − baseline, and how many seeds' clip-bootstrap intervals of the
+    model and constant velocity lie apart (the model's upper bound below constant velocity's lower one).
+    """
+    results = [json.loads(Path(file).read_text()) for file in files]
+    cells = [r["splits"][split]["subsets"][subset] for r in results if split in r["splits"]]
+    if not cells:
+        return "", {}
+    labels = dict(results[0]["methods"])
+    lines = [
+        "| Method | " + " | ".join(h for h, _ in FORECAST_COLUMNS) + " |",
+        "|---|" + "---|" * len(FORECAST_COLUMNS),
+    ]
+    numbers: dict = {}
+    rows = [(labels[m], "methods", m) for m in labels] + [
+        (f"{labels['riskworld']} − {labels[b]}", "differences", f"riskworld-{b}")
+        for b in ("cv", "cv_ego_future")
+    ]
+    for label, group, name in rows:
+        values = {h: [c[group][name][key]["value"] for c in cells] for h, key in FORECAST_COLUMNS}
+        if any(v is None or not math.isfinite(v) for vs in values.values() for v in vs):
+            continue
+        numbers[label] = {
+            h: dict(zip(("mean", "half_width"), interval(v), strict=True)) for h, v in values.items()
+        }
+        row = " | ".join(f"{m:.2f} ± {w:.2f}" for m, w in (interval(v) for v in values.values()))
+        lines.append(f"| {label} | {row} |")
+    apart, below = [], []
+    for _, key in FORECAST_COLUMNS:
+        model, cv = (c["methods"]["riskworld"][key] for c in cells), (c["methods"]["cv"][key] for c in cells)
+        apart.append(f"{sum(m['high'] < b['low'] for m, b in zip(model, cv, strict=True))} of {len(cells)}")
+        paired = (c["differences"]["riskworld-cv"][key]["high"] for c in cells)
+        below.append(f"{sum(high < 0 for high in paired)} of {len(cells)}")
+    lines.append("| seeds whose intervals lie apart (model below CV) | " + " | ".join(apart) + " |")
+    lines.append("| seeds whose paired difference from CV is below 0 | " + " | ".join(below) + " |")
+    numbers["seeds"] = len(cells)
+    return "\n".join(lines), numbers
+
+
 @dataclass(kw_only=True)
 class Args:
     """The tables' rows and splits; every field is a command-line flag (``--field-name``)."""
@@ -156,6 +212,12 @@ class Args:
     analysis: list[str] | None = option(
         None,
         "analysis.json per seed (experiments.analysis): the Brier table against persistence",
+        nargs="+",
+        metavar="FILE",
+    )
+    forecast: list[str] | None = option(
+        None,
+        "forecast.json per seed (python -m torchrl_riskworld.evaluation.forecast): the forecasting tables",
         nargs="+",
         metavar="FILE",
     )
@@ -180,8 +242,11 @@ def _rows(args: Args) -> list[tuple[str, str, list[str]]]:
         if missing:
             raise ValueError(f"no such file: {', '.join(missing)}")
         rows.append((row[0], row[1], row[2:]))
-    if not rows and not args.analysis:
-        raise ValueError("nothing to tabulate: give --row or --analysis")
+    missing = [file for file in (args.forecast or []) if not Path(file).is_file()]
+    if missing:
+        raise ValueError(f"no such file: {', '.join(missing)}")
+    if not rows and not args.analysis and not args.forecast:
+        raise ValueError("nothing to tabulate: give --row, --analysis or --forecast")
     return rows
 
 
@@ -198,6 +263,18 @@ def seed_tables(args: Args) -> str:
         columns = COLUMNS + ANTICIPATION_COLUMNS if args.anticipation else COLUMNS
         markdown, numbers[split] = table(rows, split, args.as_split, columns)
         text += [f"### {split} (mean ± 95 % interval over seeds, %)", "", markdown, ""]
+    for split in args.split if args.forecast else ():
+        for subset, title in (("all", "all candidates"), ("risk_actors", "annotated risk actors")):
+            markdown, numbers.setdefault("forecast", {}).setdefault(split, {})[subset] = forecast_table(
+                args.forecast, split, subset
+            )
+            if markdown:
+                text += [
+                    f"### Forecasting [m], {split}, {title} (mean ± 95 % interval over seeds)",
+                    "",
+                    markdown,
+                    "",
+                ]
     if args.analysis:
         text += [
             "### Brier score of the temporal risk curve (mean ± 95 % interval over seeds)",

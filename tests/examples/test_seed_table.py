@@ -91,3 +91,37 @@ def test_anticipation_columns(tmp_path, capsys):
     assert "I R before | I flagged before | I lead [s] |" in text
     # leads 0.5, 0.7: mean 0.60, sd 0.1414, t(1) = 12.706: half-width 1.27 (seconds, not percent)
     assert "| 40.0 ± 0.0 | 60.0 ± 0.0 | 0.60 ± 1.27 |" in text
+
+
+def _forecast(model_fde, cv_fde, low, high):
+    # A forecast.json of one split with the model, constant velocity and the paired difference at one step.
+    cell = lambda value, lo, hi: {"value": value, "low": lo, "high": hi, "rows": 10}  # noqa: E731
+    metrics = ("fde@1", "fde@20", "fde@40", "fde@60", "ade@60", "min_dist")
+    methods = {
+        "riskworld": {m: cell(model_fde, model_fde - 0.5, model_fde + 0.5) for m in metrics},
+        "cv": {m: cell(cv_fde, low, high) for m in metrics},
+        "cv_ego_future": {m: cell(cv_fde, low, high) for m in metrics},
+    }
+    diff = {m: cell(model_fde - cv_fde, model_fde - cv_fde - 0.1, model_fde - cv_fde + 0.1) for m in metrics}
+    subset = {"methods": methods, "differences": {"riskworld-cv": diff, "riskworld-cv_ego_future": diff}}
+    return {
+        "methods": [["riskworld", "RiskWorld"], ["cv", "Constant velocity"], ["cv_ego_future", "CV | ego"]],
+        "splits": {"test": {"subsets": {"all": subset, "risk_actors": subset}}},
+    }
+
+
+def test_forecast_rows_over_seeds(tmp_path, capsys):
+    script = load_script()
+    files = []
+    for seed, (fde, low) in enumerate(((2.0, 3.0), (3.0, 3.2), (4.0, 3.0))):  # the last is above CV's
+        path = tmp_path / f"f{seed}.json"
+        path.write_text(json.dumps(_forecast(fde, 3.5, low, 4.0)))
+        files.append(str(path))
+    assert script.main(["--forecast", *files, "--split", "test"]) == 0
+    text = capsys.readouterr().out
+    # model 2, 3, 4 m: mean 3.00, half-width 4.303 · 1 / √3 = 2.48; CV 3.5 on every seed: ± 0
+    assert "| RiskWorld | 3.00 ± 2.48 |" in text and "| Constant velocity | 3.50 ± 0.00 |" in text
+    assert "| RiskWorld − Constant velocity | -0.50 ± 2.48 |" in text
+    # intervals apart: seed 0 (2.5 < 3.0) and seed 1 (3.5 < 3.2? no) -> 1 of 3; paired below 0: seeds 0, 1
+    assert "| seeds whose intervals lie apart (model below CV) | 1 of 3 |" in text
+    assert "| seeds whose paired difference from CV is below 0 | 2 of 3 |" in text
