@@ -144,15 +144,17 @@ def brier_table(files: list[str], seconds: tuple[int, ...] = (1, 2, 3)) -> str:
     return "\n".join(lines)
 
 
-#: The forecasting columns: (header, metric key of forecast.json), metres.
-FORECAST_COLUMNS = (
-    ("first step", "fde@1"),
-    ("FDE 1 s", "fde@20"),
-    ("FDE 2 s", "fde@40"),
-    ("FDE 3 s", "fde@60"),
-    ("ADE 3 s", "ade@60"),
-    ("min-dist", "min_dist"),
-)
+def forecast_columns(result: dict) -> list[tuple[str, str]]:
+    """The forecasting columns of one forecast.json: (header, metric key), metres. The first reported step,
+    FDE at each later one, ADE at the last, the minimum-distance error (at H = 60: the first step, FDE at
+    1, 2 and 3 s, ADE at 3 s)."""
+    steps, dt = result["steps"], result["frame_dt"]
+    later = steps[1:] or steps
+    return (
+        [("first step", f"fde@{steps[0]}")]
+        + [(f"FDE {k * dt:g} s", f"fde@{k}") for k in later]
+        + [(f"ADE {later[-1] * dt:g} s", f"ade@{later[-1]}"), ("min-dist", "min_dist")]
+    )
 
 
 def forecast_table(files: list[str], split: str, subset: str = "all") -> tuple[str, dict]:
@@ -166,10 +168,10 @@ def forecast_table(files: list[str], split: str, subset: str = "all") -> tuple[s
     cells = [r["splits"][split]["subsets"][subset] for r in results if split in r["splits"]]
     if not cells:
         return "", {}
-    labels = dict(results[0]["methods"])
+    labels, columns = dict(results[0]["methods"]), forecast_columns(results[0])
     lines = [
-        "| Method | " + " | ".join(h for h, _ in FORECAST_COLUMNS) + " |",
-        "|---|" + "---|" * len(FORECAST_COLUMNS),
+        "| Method | " + " | ".join(h for h, _ in columns) + " |",
+        "|---|" + "---|" * len(columns),
     ]
     numbers: dict = {}
     rows = [(labels[m], "methods", m) for m in labels] + [
@@ -177,7 +179,7 @@ def forecast_table(files: list[str], split: str, subset: str = "all") -> tuple[s
         for b in ("cv", "cv_ego_future")
     ]
     for label, group, name in rows:
-        values = {h: [c[group][name][key]["value"] for c in cells] for h, key in FORECAST_COLUMNS}
+        values = {h: [c[group][name][key]["value"] for c in cells] for h, key in columns}
         if any(v is None or not math.isfinite(v) for vs in values.values() for v in vs):
             continue
         numbers[label] = {
@@ -186,7 +188,7 @@ def forecast_table(files: list[str], split: str, subset: str = "all") -> tuple[s
         row = " | ".join(f"{m:.2f} ± {w:.2f}" for m, w in (interval(v) for v in values.values()))
         lines.append(f"| {label} | {row} |")
     apart, below = [], []
-    for _, key in FORECAST_COLUMNS:
+    for _, key in columns:
         model, cv = (c["methods"]["riskworld"][key] for c in cells), (c["methods"]["cv"][key] for c in cells)
         apart.append(f"{sum(m['high'] < b['low'] for m, b in zip(model, cv, strict=True))} of {len(cells)}")
         paired = (c["differences"]["riskworld-cv"][key]["high"] for c in cells)

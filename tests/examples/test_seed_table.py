@@ -105,6 +105,8 @@ def _forecast(model_fde, cv_fde, low, high):
     diff = {m: cell(model_fde - cv_fde, model_fde - cv_fde - 0.1, model_fde - cv_fde + 0.1) for m in metrics}
     subset = {"methods": methods, "differences": {"riskworld-cv": diff, "riskworld-cv_ego_future": diff}}
     return {
+        "frame_dt": 0.05,
+        "steps": [1, 20, 40, 60],  # as the forecast command writes them at H = 60
         "methods": [["riskworld", "RiskWorld"], ["cv", "Constant velocity"], ["cv_ego_future", "CV | ego"]],
         "splits": {"test": {"subsets": {"all": subset, "risk_actors": subset}}},
     }
