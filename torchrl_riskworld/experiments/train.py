@@ -77,7 +77,7 @@ def _arg(default, help: str, **kwargs):
 class TrainArgs:
     """Training options; every field is a command-line flag (``--field-name``)."""
 
-    data: str = _arg("runs/demo/data", "dataset directory (clips/, split.json, metadata)")
+    data: str = _arg(dataclasses.MISSING, "dataset directory (clips/, split.json, metadata)")
     out: str = _arg("runs/train", "output directory: last.pt, best.pt, logs/")
     preset: str = _arg(
         "paper",
@@ -133,6 +133,11 @@ class TrainArgs:
         None,
         "optimiser steps per epoch of one process (default: train frames / "
         "batch size); P torchrun processes take ceil(S / P) each",
+    )
+    max_steps: int | None = _arg(
+        None,
+        "the run's budget of optimiser steps in all, whatever epoch they fall in: the epoch that reaches "
+        "it is cut short and validated and checkpointed like a full one (default: epochs x steps per epoch)",
     )
     eval_batch_size: int = _arg(256, "windows per forward during validation")
     prefetch: int = _arg(
@@ -197,12 +202,12 @@ def check_args(args: TrainArgs) -> None:
 
     Raises:
         ValueError: a count below 1 (``--epochs``, ``--batch-size``, ``--steps-per-epoch``,
-            ``--horizon``, ``--eval-batch-size``, ``--dist-timeout``, ``--threads``), ``--lr`` or
-            ``--grad-clip`` not a finite number > 0, ``--weight-decay`` not a finite number >= 0, an
-            unknown ``--logger``, or ``--resume`` with ``--overwrite``.
+            ``--max-steps``, ``--horizon``, ``--eval-batch-size``, ``--dist-timeout``, ``--threads``),
+            ``--lr`` or ``--grad-clip`` not a finite number > 0, ``--weight-decay`` not a finite number
+            >= 0, an unknown ``--logger``, or ``--resume`` with ``--overwrite``.
 
     Examples:
-        >>> check_args(parse_args(["--steps-per-epoch", "-3"]))
+        >>> check_args(parse_args(["--data", "D", "--steps-per-epoch", "-3"]))
         Traceback (most recent call last):
         ValueError: --steps-per-epoch must be >= 1, got -3
     """
@@ -210,6 +215,7 @@ def check_args(args: TrainArgs) -> None:
         "epochs",
         "batch_size",
         "steps_per_epoch",
+        "max_steps",
         "horizon",
         "eval_batch_size",
         "dist_timeout",
@@ -675,6 +681,16 @@ class _Run:
     def out(self) -> Path:
         return Path(self.args.out)
 
+    @property
+    def total_steps(self) -> int:
+        """The run's optimiser steps in all: epochs x steps per epoch, capped by ``--max-steps``.
+
+        A function of the options alone (not of where a resumed run starts), so that the learning-rate
+        schedule, which spans it, gives a resumed run the rates of a straight one.
+        """
+        planned = self.cfg.epochs * self.steps_per_epoch
+        return planned if self.args.max_steps is None else min(planned, self.args.max_steps)
+
 
 def _start(args: TrainArgs, device: torch.device, world: DistributedEnv | None) -> _Run:
     """Config, data, model, loss and optimiser (and, with ``--resume``, their state): a run ready to loop."""
@@ -740,11 +756,18 @@ def _run(args: TrainArgs, device: torch.device, world: DistributedEnv | None) ->
     initial = _cpu_state(run.model) if args.dump_rank_params else None
     # the loop: an epoch of steps, validation on rank 0, the checkpoints
     run.model.train()
-    while run.progress.epoch < run.cfg.epochs:
+    if run.rank == 0:
+        print(_budget_line(run))
+    eta = _StepTimer(run.total_steps - run.progress.step, show=run.rank == 0)
+    # The budget counts steps, not epochs: an epoch that would pass it is cut to the steps left. The cut
+    # epoch counts as done (epoch and step in the checkpoints say where it ended): a resumed run never
+    # repeats or completes it, and goes on with the next epoch if the options leave steps to take.
+    while run.progress.epoch < run.cfg.epochs and run.progress.step < run.total_steps:
+        steps = min(run.steps_per_epoch, run.total_steps - run.progress.step)
         started = time.perf_counter()
-        running = _train_epoch(run)
+        running = _train_epoch(run, steps, eta)
         run.progress.epoch += 1
-        _end_epoch(run, train_loss=running / run.steps_per_epoch, seconds=time.perf_counter() - started)
+        _end_epoch(run, train_loss=running / steps, seconds=time.perf_counter() - started, steps=steps)
     if args.dump_rank_params:
         save_atomic(
             run.out / f"rank{run.rank}.pt",
@@ -759,7 +782,7 @@ def _run(args: TrainArgs, device: torch.device, world: DistributedEnv | None) ->
     return run.out / "best.pt"
 
 
-def _end_epoch(run: _Run, *, train_loss: float, seconds: float) -> None:
+def _end_epoch(run: _Run, *, train_loss: float, seconds: float, steps: int) -> None:
     """Validate on rank 0, write the checkpoints and report; every rank waits for rank 0's checkpoints."""
     metrics = None
     if run.rank == 0:
@@ -784,13 +807,19 @@ def _end_epoch(run: _Run, *, train_loss: float, seconds: float) -> None:
             ranks_rng=ranks_rng,
             world_size=run.world_size,
         )
-        _report_epoch(run.progress, run.cfg, metrics, train_loss, seconds, improved, run.logger)
+        cut = (
+            f" (cut at the step budget: {steps} of {run.steps_per_epoch} steps)"
+            if steps < run.steps_per_epoch
+            else ""
+        )
+        _report_epoch(run.progress, run.cfg, metrics, train_loss, seconds, improved, run.logger, cut)
     if run.world is not None:
         torch.distributed.barrier()  # every rank returns / resumes only once rank 0's checkpoints exist
 
 
-def _train_epoch(run: _Run) -> float:
-    """One epoch of ``run.steps_per_epoch`` optimiser steps; returns the sum of their losses."""
+def _train_epoch(run: _Run, steps: int, eta: _StepTimer) -> float:
+    """One epoch of ``steps`` optimiser steps (``run.steps_per_epoch``, fewer where the step budget ends
+    it); returns the sum of their losses."""
     from tqdm import tqdm
 
     args, cfg, device, progress = run.args, run.cfg, run.device, run.progress
@@ -803,17 +832,16 @@ def _train_epoch(run: _Run) -> float:
     def draw():
         return run.train_set.sample(cfg.batch_size)
 
-    steps = run.steps_per_epoch
     batches = prefetch_calls(draw, depth=args.prefetch, count=steps) if args.prefetch else _calls(draw, steps)
     running = 0.0
+    eta.start_epoch()
     with contextlib.closing(batches):
         desc, show = f"epoch {progress.epoch + 1}/{cfg.epochs}", args.progress and run.rank == 0
         bar = tqdm(batches, total=steps, desc=desc, disable=not show)
-        total_steps = cfg.epochs * steps
         for batch in bar:
             run.loss_module.set_aux_scale(RiskWorldLoss.warmup_scale(progress.step, run.warmup_steps))
             for group in run.optimizer.param_groups:
-                group["lr"] = learning_rate(cfg, progress.step, total_steps)
+                group["lr"] = learning_rate(cfg, progress.step, run.total_steps)
             if device.type != "cpu":
                 batch = batch.to(device, non_blocking=True)
             scalars = _take_step(
@@ -828,6 +856,7 @@ def _train_epoch(run: _Run) -> float:
                 world=run.world,
             )
             progress.step += 1
+            eta.tick()
             running += scalars["loss"]
             bar.set_postfix(loss=f"{scalars['loss']:.4f}")
             if run.logger is not None:
@@ -835,6 +864,65 @@ def _train_epoch(run: _Run) -> float:
                     if name in scalars:
                         run.logger.log_scalar(f"train/{name}", scalars[name], step=progress.step)
     return running
+
+
+def _budget_line(run: _Run) -> str:
+    """What the run will train, printed before its first step: epochs, steps and the budget's cap."""
+    planned = run.cfg.epochs * run.steps_per_epoch
+    epochs = f"{run.cfg.epochs} epoch{'s' if run.cfg.epochs != 1 else ''}"
+    line = f"training budget: {epochs} x {run.steps_per_epoch} steps = {planned} optimiser steps"
+    if run.total_steps < planned:
+        line += f", capped at {run.total_steps} by --max-steps"
+    if run.progress.step:
+        left = max(run.total_steps - run.progress.step, 0)
+        line += f"; {run.progress.step} taken, {left} to go"
+    return line
+
+
+class _StepTimer:
+    """Prints, once, the time per optimiser step measured over a run's first steps and what the steps
+    left will take at that pace (validation not included).
+
+    A step's time runs from the previous step's end (or its epoch's start) to its own end, so the
+    batch's sampling counts and validation does not. The run's first step is left out: it pays for lazy
+    initialisation (and a ``torch.compile``), which the later steps do not.
+    """
+
+    MEASURED = 10  # steps timed after the first one
+
+    def __init__(self, steps_left: int, *, show: bool):
+        self.steps_left, self.show = steps_left, show
+        self.taken, self.timed, self.last = 0, 0.0, None
+
+    def start_epoch(self) -> None:
+        """Call before an epoch draws its first batch."""
+        self.last = time.perf_counter()
+
+    def tick(self) -> None:
+        """Call after each optimiser step."""
+        now, self.taken = time.perf_counter(), self.taken + 1
+        if self.taken > 1:
+            self.timed += now - self.last
+        self.last = now
+        if self.show and self.taken == self.MEASURED + 1:
+            per_step = self.timed / self.MEASURED
+            left = self.steps_left - self.taken
+            from tqdm import tqdm
+
+            eta = _duration(per_step * left)
+            tqdm.write(
+                f"{per_step:.2f} s per step over steps 2-{self.taken}: about {eta} for the {left} steps "
+                "left (validation not included)"
+            )
+
+
+def _duration(seconds: float) -> str:
+    """``seconds`` as ``'42 s'``, ``'3.5 min'`` or ``'1.2 h'``."""
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    if seconds < 5400:
+        return f"{seconds / 60:.1f} min"
+    return f"{seconds / 3600:.1f} h"
 
 
 def _calls(draw, count: int):
@@ -873,25 +961,37 @@ def _gather(rng: dict, world: DistributedEnv | None) -> list | None:
 
 
 def _report_epoch(
-    progress: _Progress, cfg, metrics: dict, train_loss: float, seconds: float, improved: bool, logger
+    progress: _Progress,
+    cfg,
+    metrics: dict,
+    train_loss: float,
+    seconds: float,
+    improved: bool,
+    logger,
+    cut: str = "",
 ) -> None:
     if logger is not None:
         for name, value in metrics.items():
             logger.log_scalar(f"val/{name[4:]}", value, step=progress.step)
         logger.log_scalar("epoch_seconds", seconds, step=progress.step)
     print(
-        f"epoch {progress.epoch}/{cfg.epochs}: train loss {train_loss:.4f}, val loss "
+        f"epoch {progress.epoch}/{cfg.epochs}{cut}: train loss {train_loss:.4f}, val loss "
         f"{metrics['val_loss']:.4f}, val F1 {metrics['val_f1']:.3f} at η={metrics['val_threshold']:.2f}"
         f"{' (best)' if improved else ''}, {seconds:.1f} s"
     )
 
 
 def main(argv: list[str] | None = None) -> Path:
-    """``train_riskworld(parse_args(argv))``: the command line of the recipe."""
-    return train_riskworld(parse_args(argv))
+    """``train_riskworld(parse_args(argv))``: the command line of the recipe; ends by printing where the
+    checkpoints are (one process of a torchrun job prints it)."""
+    best = train_riskworld(parse_args(argv))
+    world = distributed_env()
+    if world is None or world.rank == 0:
+        print(f"best checkpoint: {best} (last: {best.with_name('last.pt')})")
+    return best
 
 
 if __name__ == "__main__":
     # A user error (no such --data, a bad option, a checkpoint in --out): one line, exit status 2;
     # NaN/inf stopping training: one line naming the step and clips, exit status 1; --debug: tracebacks.
-    print(run_main(main, failures=FAILURES))
+    run_main(main, failures=FAILURES)
