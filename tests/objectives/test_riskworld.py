@@ -346,3 +346,32 @@ def test_training_mode_samples_and_eval_mode_does_not_whatever_the_surrounding_e
             loss.model.eval()
             (_, a), (_, b) = loss(batch), loss(batch)
             assert torch.equal(a[keys.BELIEF], b[keys.BELIEF]), outer
+
+
+def test_the_loss_compiles_as_one_graph_on_the_dense_path(cfg, batch):
+    # Which terms run is a Python decision made at construction: no branch on a weight buffer in forward.
+    torch._dynamo.reset()
+    try:
+        loss = RiskWorldLoss.from_config(make_riskworld(cfg).set_dense(True), cfg)
+        explanation = torch._dynamo.explain(loss)(batch.clone())
+        assert explanation.graph_break_count == 0, [str(b.reason) for b in explanation.break_reasons]
+        assert explanation.graph_count == 1
+    finally:
+        torch._dynamo.reset()
+
+
+def test_terms_are_switched_at_construction(cfg, batch):
+    loss = RiskWorldLoss(make_riskworld(cfg), lambda_xy=0.0)
+    assert not loss.term_on("lambda_xy") and loss.term_on("lambda_obj")
+    loss.lambda_obj.fill_(0.5)  # a later weight rescales its term, it does not switch terms
+    out = loss(batch.clone())
+    assert float(out["loss_xy"].detach()) == 0.0 and "xy_error" not in out.keys()
+    assert loss.term_on("lambda_obj")
+
+
+def test_make_value_estimator_says_this_loss_has_none(cfg):
+    loss = RiskWorldLoss.from_config(make_riskworld(cfg), cfg)
+    with pytest.raises(NotImplementedError, match="no value estimator"):
+        loss.make_value_estimator()
+    with pytest.raises(NotImplementedError, match="no value estimator"):
+        _ = loss.value_estimator

@@ -105,7 +105,9 @@ class RiskWorldLoss(LossModule):
     (curve, xy, dist, min) are also multiplied by an auxiliary scale in [0, 1] that the trainer
     advances: ``loss.set_aux_scale(RiskWorldLoss.warmup_scale(step, warmup_steps))`` gives the
     paper's linear warm-up. A term whose weight is 0 is exactly 0 and its keys are not read, so
-    ablations that write no ``rssm`` distribution train with ``beta_kl=0``.
+    ablations that write no ``rssm`` distribution train with ``beta_kl=0``. Which terms run is fixed at
+    construction (:meth:`term_on`), so the forward has no data-dependent branch and compiles as one
+    graph (``torch.compile(loss, fullgraph=True)`` on a model in its dense path, ``model.set_dense()``).
 
     Diagnostics (detached, no ``loss_`` prefix): ``aux_scale``, ``num_objects`` (valid
     candidates in the batch) and, when their term is on, ``kl`` (unweighted), ``xy_error``
@@ -200,6 +202,9 @@ class RiskWorldLoss(LossModule):
             if value < 0:
                 raise ValueError(f"{name} must be >= 0, got {value}")
             self.register_coeff_buffer(name, float(value))
+        # Which terms run is decided here, in Python, once: a test on a weight buffer inside forward
+        # would be a data-dependent branch, a graph break for torch.compile at every term.
+        self._terms_on = frozenset(name for name, value in weights.items() if value > 0)
         self.register_coeff_buffer("aux_scale", 1.0)
         self.smooth_l1_beta = smooth_l1_beta
         self._set_in_keys()
@@ -222,19 +227,38 @@ class RiskWorldLoss(LossModule):
             beta_kl=cfg.beta_kl if cfg.rollout == "rssm" else 0.0,
         )
 
+    def make_value_estimator(self, value_type=None, **hyperparams):
+        """Refused: RiskWorldLoss trains a world model on logged windows and has no value function, so no
+        value estimator (TD(λ), GAE) applies. A model-based agent built on it pairs its own actor/value
+        losses (e.g. TorchRL's ``DreamerActorLoss`` / ``DreamerValueLoss``) with their estimators."""
+        raise NotImplementedError(
+            "RiskWorldLoss has no value estimator: it is a world-model loss (risk, future positions and "
+            "distances, KL), with no value function to bootstrap; build the value estimator on your "
+            "agent's actor/value loss instead"
+        )
+
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         self._set_in_keys()  # no value estimator; set_keys may have renamed a target
+
+    def term_on(self, weight: str) -> bool:
+        """Whether the term of ``weight`` (e.g. ``"lambda_xy"``, ``"beta_kl"``) runs: its weight was > 0 at
+        construction. A weight changed later rescales its term but does not switch it on or off."""
+        return weight in self._terms_on
+
+    @property
+    def _needs_future(self) -> bool:
+        return any(self.term_on(name) for name in ("lambda_curve", "lambda_xy", "lambda_dist", "lambda_min"))
 
     def _set_in_keys(self) -> None:
         k = self.tensor_keys
         targets = [
-            (self.lambda_obj, k.target_risk),
-            (self.lambda_curve, k.target_curve),
-            (self.lambda_xy, k.target_xy),
-            (self.lambda_dist + self.lambda_min, k.target_dist),
+            (("lambda_obj",), k.target_risk),
+            (("lambda_curve",), k.target_curve),
+            (("lambda_xy",), k.target_xy),
+            (("lambda_dist", "lambda_min"), k.target_dist),
         ]
-        read = [key for weight, key in targets if weight > 0]
-        if any(w > 0 for w in (self.lambda_curve, self.lambda_xy, self.lambda_dist, self.lambda_min)):
+        read = [key for weights, key in targets if any(self.term_on(name) for name in weights)]
+        if self._needs_future:
             read.append(k.future_mask)
         model_in = list(getattr(self.model, "in_keys", []))
         self._in_keys = list(dict.fromkeys([*model_in, k.object_mask, *read]))
@@ -259,9 +283,9 @@ class RiskWorldLoss(LossModule):
             "aux_scale",
             "num_objects",
         ]
-        names += ["kl"] if self.beta_kl > 0 else []
-        names += ["positive_fraction"] if self.lambda_obj > 0 else []
-        names += ["xy_error"] if self.lambda_xy > 0 else []
+        names += ["kl"] if self.term_on("beta_kl") else []
+        names += ["positive_fraction"] if self.term_on("lambda_obj") else []
+        names += ["xy_error"] if self.term_on("lambda_xy") else []
         return names
 
     def set_aux_scale(self, scale: float) -> None:
@@ -280,8 +304,11 @@ class RiskWorldLoss(LossModule):
         DETERMINISTIC.
 
         The paper trains on sampled z (reparameterised) and validates on the means; the model's own
-        train/eval mode says which. (A TorchRL ``LossModule`` forward otherwise runs under
-        ``deterministic_sampling_mode``, DETERMINISTIC, and the object RSSM follows the exploration type.)
+        train/eval mode says which. This is the one place the loss departs from TorchRL's rule: a
+        ``LossModule`` forward otherwise runs under its ``deterministic_sampling_mode`` (DETERMINISTIC),
+        which suits an actor whose samples the loss must not see, while this loss must train through
+        sampled latents. ``deterministic_sampling_mode`` is therefore not read; to validate on samples,
+        call the loss with the model in training mode under ``torch.no_grad()``.
         """
         return ExplorationType.RANDOM if self.model.training else ExplorationType.DETERMINISTIC
 
@@ -295,37 +322,36 @@ class RiskWorldLoss(LossModule):
         zero = risk_logit.sum() * 0.0  # a zero in the graph, for weights that are 0
 
         out["loss_obj"] = self.lambda_obj * (
-            balanced_bce_with_logits(risk_logit, td[k.target_risk], mask) if self.lambda_obj > 0 else zero
+            balanced_bce_with_logits(risk_logit, td[k.target_risk], mask)
+            if self.term_on("lambda_obj")
+            else zero
         )
 
-        needs_future = any(
-            w > 0 for w in (self.lambda_curve, self.lambda_xy, self.lambda_dist, self.lambda_min)
-        )
-        if needs_future:
+        if self._needs_future:
             step_mask = td[k.future_mask] & mask.unsqueeze(-1)  # [*B, N, H]
         aux = self.aux_scale
-        if self.lambda_curve > 0:
+        if self.term_on("lambda_curve"):
             curve = balanced_bce_with_logits(
                 td[k.curve_logit], _keep(td[k.target_curve], step_mask), step_mask
             )
             out["loss_curve"] = self.lambda_curve * aux * curve
         else:
             out["loss_curve"] = zero
-        pred_xy = td[k.pred_xy] if self.lambda_xy > 0 else None
+        pred_xy = td[k.pred_xy] if self.term_on("lambda_xy") else None
         if pred_xy is not None:
             target_xy = _keep(td[k.target_xy], step_mask)
             xy = F.smooth_l1_loss(pred_xy, target_xy, reduction="none", beta=self.smooth_l1_beta).mean(-1)
             out["loss_xy"] = self.lambda_xy * aux * _masked_mean(xy, step_mask)
         else:
             out["loss_xy"] = zero
-        if self.lambda_dist > 0 or self.lambda_min > 0:
+        if self.term_on("lambda_dist") or self.term_on("lambda_min"):
             pred_dist, target_dist = td[k.pred_dist], _keep(td[k.target_dist], step_mask)
-        if self.lambda_dist > 0:
+        if self.term_on("lambda_dist"):
             dist = F.smooth_l1_loss(pred_dist, target_dist, reduction="none", beta=self.smooth_l1_beta)
             out["loss_dist"] = self.lambda_dist * aux * _masked_mean(dist, step_mask)
         else:
             out["loss_dist"] = zero
-        if self.lambda_min > 0:
+        if self.term_on("lambda_min"):
             has_future = step_mask.any(-1)  # [*B, N]
             pred_min = pred_dist.masked_fill(~step_mask, torch.inf).amin(-1)
             target_min = target_dist.masked_fill(~step_mask, torch.inf).amin(-1)
@@ -337,7 +363,7 @@ class RiskWorldLoss(LossModule):
         else:
             out["loss_min"] = zero
 
-        if self.beta_kl > 0:
+        if self.term_on("beta_kl"):
             kl = gaussian_kl(
                 td[k.posterior_mean], td[k.posterior_std], td[k.prior_mean], td[k.prior_std]
             )  # [*B, N]
@@ -350,7 +376,7 @@ class RiskWorldLoss(LossModule):
         with torch.no_grad():
             out["aux_scale"] = aux.clone()
             out["num_objects"] = mask.sum().to(risk_logit.dtype)
-            if self.lambda_obj > 0:
+            if self.term_on("lambda_obj"):
                 out["positive_fraction"] = _masked_mean(td[k.target_risk].to(risk_logit.dtype), mask)
             if pred_xy is not None:
                 error = torch.linalg.vector_norm(pred_xy - target_xy, dim=-1)
