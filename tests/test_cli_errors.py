@@ -87,11 +87,31 @@ def test_refuse_existing(tmp_path):
     refuse_existing(tmp_path / "new", force=False)
     refuse_existing(tmp_path, force=False)  # empty
     (tmp_path / "metrics.json").write_text("{}")
-    with pytest.raises(FileExistsError, match=r"--out .* is not empty: pass --force"):
+    with pytest.raises(FileExistsError, match=r"^out='.*' is not empty: pass force=True to replace"):
         refuse_existing(tmp_path, force=False)
-    with pytest.raises(FileExistsError, match="exists"):
-        refuse_existing(tmp_path / "metrics.json", force=False, flag="--out")
+    with pytest.raises(FileExistsError, match=r"^predictions='.*metrics.json' exists"):
+        refuse_existing(tmp_path / "metrics.json", force=False, option="predictions")
     refuse_existing(tmp_path, force=True)
+
+
+def test_a_refused_output_names_the_python_argument_from_python_and_the_flag_on_the_command_line(
+    tmp_path, capsys
+):
+    # The README's run_evaluation after the command line's run: Python names force=True, the command --force.
+    from torchrl_riskworld.evaluation.__main__ import EvaluateArgs, main, run_evaluation
+
+    (tmp_path / "metrics.json").write_text("{}")
+    args = EvaluateArgs(checkpoint=str(tmp_path / "best.pt"), data=str(tmp_path), out=str(tmp_path))
+    with pytest.raises(FileExistsError) as refused:
+        run_evaluation(args)
+    assert (
+        str(refused.value) == f"out={str(tmp_path)!r} is not empty: pass force=True to replace what is there"
+    )
+    with pytest.raises(SystemExit):
+        run_main(main, ["--checkpoint", args.checkpoint, "--data", args.data, "--out", args.out], prog="eval")
+    assert capsys.readouterr().err == (
+        f"eval: error: --out {tmp_path} is not empty: pass --force to replace what is there\n"
+    )
 
 
 # --- the commands, as a new user runs them ---------------------------------------------------------

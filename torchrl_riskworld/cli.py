@@ -227,7 +227,10 @@ def prog_name() -> str:
 
 
 def error_message(error: BaseException) -> str:
-    """One line for a user error: an ``OSError`` from the system as ``path: reason``, else its message."""
+    """One line for a user error: an :class:`OptionError` worded with flags, an ``OSError`` from the system
+    as ``path: reason``, else its message."""
+    if isinstance(error, OptionError):
+        return error.worded(flags=True)
     if isinstance(error, OSError) and error.strerror and error.filename is not None:
         return f"{error.filename}: {error.strerror}"
     return str(error) or type(error).__name__
@@ -272,20 +275,73 @@ def run_main(
         raise SystemExit(2) from None
 
 
-def refuse_existing(path: str | os.PathLike | None, *, force: bool, flag: str = "--out") -> None:
+#: The files a writer's lock keeps in its ``--out`` (``data.lock``: ``.writer.lock``, a shard's
+#: ``.generate-shard-I-of-N.lock``, each with its ``.holder`` record): not results of a run.
+LOCK_FILE_PATTERNS = (".*.lock", ".*.lock.holder")
+
+
+class OptionError(Exception):
+    """Base of an error about a command's options, worded for whoever set them.
+
+    The message is a template whose fields are the options' dataclass fields: ``str(error)`` names them as
+    the Python API takes them (``out='runs/eval'``, ``force=True``), and :func:`error_message`, which
+    :func:`run_main` prints, as the command line does (``--out runs/eval``, ``--force``). A subclass adds
+    the builtin error it is (``FileExistsError``, ``ValueError``), so callers catch it as before.
+
+    Examples:
+        >>> class TooFew(OptionError, ValueError):
+        ...     pass
+        >>> error = TooFew("{epochs} is too few: pass {resume} to go on", epochs=0, resume=True)
+        >>> str(error), error.worded(flags=True)
+        ('epochs=0 is too few: pass resume=True to go on', '--epochs 0 is too few: pass --resume to go on')
+    """
+
+    def __init__(self, template: str, **options: object):
+        self.template, self.options = template, options
+        super().__init__(self.worded(flags=False))
+
+    def worded(self, *, flags: bool) -> str:
+        """The message naming each option as a flag (``flags``) or as a Python argument."""
+        spelled = {name: _spell(name, value, flags=flags) for name, value in self.options.items()}
+        return self.template.format(**spelled)
+
+
+def _spell(name: str, value: object, *, flags: bool) -> str:
+    # One option set to value: "--name value" / "--name" / "--no-name" on the command line, "name=value" in
+    # Python (the dataclass field, as the Args dataclasses take it).
+    if not flags:
+        return f"{name}={str(value) if isinstance(value, os.PathLike) else value!r}"
+    flag = "--" + name.replace("_", "-")
+    if isinstance(value, bool):
+        return flag if value else "--no-" + flag[2:]
+    return f"{flag} {value}"
+
+
+class ExistingOutputError(OptionError, FileExistsError):
+    """An output that holds earlier results, refused without ``force`` (:func:`refuse_existing`)."""
+
+
+def refuse_existing(path: str | os.PathLike | None, *, force: bool, option: str = "out") -> None:
     """Refuse to write into ``path`` when it already holds something, unless ``force``.
 
-    A missing path, an empty directory or ``force=True`` pass; an existing file or a directory
-    with anything in it raises, naming ``flag``.
+    A missing path, an empty directory (lock files aside: :data:`LOCK_FILE_PATTERNS`, the command's own
+    lock taken just before) or ``force=True`` pass; an existing file or a directory with anything else in
+    it raises, naming ``option`` (the field that holds ``path``) and ``force`` as the caller spells them:
+    ``out='runs/eval' ... pass force=True`` from Python, ``--out runs/eval ... pass --force`` printed by
+    :func:`run_main`.
 
     Raises:
-        FileExistsError: ``path`` holds earlier results and ``force`` is False.
+        ExistingOutputError: a ``FileExistsError``; ``path`` holds earlier results and ``force`` is False.
     """
     if path is None or force:
         return
     path = Path(path)
-    if path.is_dir() and not any(path.iterdir()):
+    if path.is_dir() and all(
+        any(entry.match(pattern) for pattern in LOCK_FILE_PATTERNS) for entry in path.iterdir()
+    ):
         return
     if path.exists():
         what = "is not empty" if path.is_dir() else "exists"
-        raise FileExistsError(f"{flag} {path} {what}: pass --force to replace what is there")
+        raise ExistingOutputError(
+            f"{{{option}}} {what}: pass {{force}} to replace what is there", **{option: str(path)}, force=True
+        )

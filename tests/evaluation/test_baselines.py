@@ -188,7 +188,7 @@ def test_earlier_baseline_results_are_not_replaced_without_force(tiny_dataset, t
     out = tmp_path / "out"
     out.mkdir()
     (out / "metrics.json").write_text("{}")
-    with pytest.raises(FileExistsError, match="pass --force"):
+    with pytest.raises(FileExistsError, match="pass force=True"):
         main(["--data", str(tmp_path / "nowhere"), "--methods", "range10", "--out", str(out)])
     assert main(["--data", str(tiny_dataset), "--methods", "range10", "--out", str(out), "--force"]) == 0
     assert json.loads((out / "metrics.json").read_text())["splits"]

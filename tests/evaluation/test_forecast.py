@@ -60,7 +60,7 @@ def test_the_command_writes_every_number_and_the_tables(checkpoint, tmp_path, ca
         and "2 sampled rollouts" in page
     )
     # an earlier run is not replaced without --force, and is with it
-    with pytest.raises(FileExistsError, match=r"--out .*out is not empty: pass --force"):
+    with pytest.raises(FileExistsError, match=r"out='.*out' is not empty: pass force=True"):
         main(argv)
     assert main([*argv, "--force", "--split", "val", "--bootstrap", "10"]) == 0
     assert list(json.loads((out / "forecast.json").read_text())["splits"]) == ["val"]

@@ -129,7 +129,7 @@ def test_an_earlier_evaluation_is_not_replaced_without_force(checkpoint, tmp_pat
         "--baselines",
     ]
     with pytest.raises(
-        FileExistsError, match=r"--out .*out is not empty: pass --force"
+        FileExistsError, match=r"out='.*out' is not empty: pass force=True"
     ):  # before the checkpoint
         main(argv)
     assert (out / "metrics.json").read_text() == '{"earlier": true}'
