@@ -15,6 +15,8 @@ from pathlib import Path
 import torch
 
 from torchrl_riskworld.data.features import Extractor, make_extractor
+from torchrl_riskworld.data.finite import non_finite_tensors
+from torchrl_riskworld.data.safe_io import load_tensors
 from torchrl_riskworld.modules.visual import DEFAULT_VJEPA2, make_backbone, scene_and_object_features
 
 __all__ = ["CONV_SEED"]
@@ -29,6 +31,22 @@ def _tag(name: str, model: str | None) -> str:
         return name
     stem = re.sub(r"[^A-Za-z0-9._-]+", "-", Path(str(model).rstrip("/")).stem).strip("-.") or "model"
     return stem if stem.startswith(name) else f"{name}-{stem}"
+
+
+def _load_conv_weights(backbone: torch.nn.Module, path: Path) -> None:
+    """Load a conv backbone's state dict file, refusing (``ValueError`` naming ``path``) one that is not a
+    torch.save archive of finite tensors that fit the backbone."""
+    state = load_tensors(path, ValueError, what="backbone state dict")
+    if not isinstance(state, dict) or not all(isinstance(value, torch.Tensor) for value in state.values()):
+        raise ValueError(f"{path}: not a backbone state dict (names -> tensors)")
+    bad = non_finite_tensors(state)
+    if bad:
+        raise ValueError(f"{path}: non-finite weights (NaN or inf) in {', '.join(bad[:5])}; refused")
+    try:
+        backbone.load_state_dict(state)
+    except RuntimeError as error:
+        reason = " ".join(str(error).split())  # torch's message spans lines
+        raise ValueError(f"{path}: does not fit the conv backbone ({reason})") from error
 
 
 def _backbone_extractor(
@@ -50,7 +68,7 @@ def _backbone_extractor(
             torch.manual_seed(CONV_SEED)
             backbone = make_backbone("conv", trainable=False)
         if model is not None:
-            backbone.load_state_dict(torch.load(model, map_location="cpu", weights_only=True))
+            _load_conv_weights(backbone, Path(model))
     elif name == "vjepa2":
         model = model or DEFAULT_VJEPA2
         backbone = make_backbone("vjepa2", path=model)

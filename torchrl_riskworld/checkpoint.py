@@ -1,9 +1,11 @@
 """Training checkpoints: save atomically, load with clear errors, rebuild the model.
 
 A checkpoint is one ``torch.save`` dict (format :data:`FORMAT_VERSION`: weights, optimiser state, config,
-epoch, step, best metric, η, :func:`dataset_hash`, extras), loaded with ``weights_only=True``; writing refuses
-non-finite weights or η, loading refuses pickled objects, an η outside [0, 1] and a config that does not
-build the stored shapes. The fields: ``docs/training.md``, "What a checkpoint stores".
+epoch, step, best metric, η, :func:`dataset_hash`, extras), loaded with ``weights_only=True``. Writing and
+reading hold it to the same rules: finite weights and optimiser state, η in [0, 1]; reading also refuses
+a file that is not such a dict (empty, foreign, truncated, pickled objects, a field of the wrong type) and
+a config that does not build the stored shapes, checked before the model is allocated. The fields and
+the refusals: ``docs/training.md``, "What a checkpoint stores".
 
 Examples:
     >>> import tempfile
@@ -21,6 +23,7 @@ Examples:
 from __future__ import annotations
 
 import hashlib
+import math
 import numbers
 import os
 from pathlib import Path
@@ -29,11 +32,24 @@ from typing import Any
 import torch
 
 from torchrl_riskworld.config import RiskWorldConfig
+from torchrl_riskworld.data.finite import non_finite_tensors
 from torchrl_riskworld.data.safe_io import load_tensors
 from torchrl_riskworld.modules.world_model import make_riskworld
 
 FORMAT_VERSION = 1
-_REQUIRED = ("format", "model", "config", "epoch", "step", "threshold")
+#: Every field :func:`save_checkpoint` writes.
+_FIELDS = (
+    "format",
+    "model",
+    "optimizer",
+    "config",
+    "epoch",
+    "step",
+    "best_metric",
+    "threshold",
+    "data_hash",
+    "extra",
+)
 
 
 class CheckpointError(RuntimeError, ValueError):
@@ -64,7 +80,9 @@ def save_checkpoint(
     """
     path = Path(path)
     _check_threshold(threshold, path)
-    bad = _non_finite(model.state_dict()) + _non_finite(None if optimizer is None else optimizer.state_dict())
+    bad = non_finite_tensors(model.state_dict()) + non_finite_tensors(
+        None if optimizer is None else optimizer.state_dict()
+    )
     if bad:
         raise CheckpointError(
             f"{path}: not written, non-finite values in {bad[:5]}{' ...' if len(bad) > 5 else ''}"
@@ -85,23 +103,94 @@ def save_checkpoint(
     return save_atomic(path, payload)
 
 
-def _non_finite(state: Any, name: str = "") -> list[str]:
-    """Names of the floating tensors of a (nested) state that hold NaN or inf."""
-    if isinstance(state, torch.Tensor):
-        return [name] if state.is_floating_point() and not bool(torch.isfinite(state).all()) else []
-    if isinstance(state, dict):
-        return [
-            bad for key, value in state.items() for bad in _non_finite(value, f"{name}.{key}".lstrip("."))
-        ]
-    if isinstance(state, list | tuple):
-        return [bad for i, value in enumerate(state) for bad in _non_finite(value, f"{name}[{i}]")]
-    return []
+def _check_threshold(threshold: object, path: Path, name: str = "threshold") -> None:
+    if not (_is_real(threshold) and 0.0 <= float(threshold) <= 1.0):  # NaN fails the range test
+        raise CheckpointError(f"{path}: {name} η={threshold!r} is not a finite number in [0, 1]")
 
 
-def _check_threshold(threshold: object, path: Path) -> None:
-    real = isinstance(threshold, numbers.Real) and not isinstance(threshold, bool)
-    if not (real and 0.0 <= float(threshold) <= 1.0):  # NaN fails the range test
-        raise CheckpointError(f"{path}: threshold η={threshold!r} is not a finite number in [0, 1]")
+def _is_real(value: object) -> bool:
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)
+
+
+def _is_count(value: object) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+
+
+def _described(value: object) -> str:
+    """``a str ('abc')``: a stored value's type and a short form of it, for a refusal."""
+    name, text = type(value).__name__, repr(value)
+    return f"{'an' if name[0] in 'aeiou' else 'a'} {name} ({text[:40]}{'...' if len(text) > 40 else ''})"
+
+
+def _is_plain_dict(value: object) -> bool:
+    return isinstance(value, dict) and all(isinstance(key, str) for key in value)
+
+
+def _check_fields(payload: object, path: Path) -> None:
+    """Refuse a loaded ``payload`` that is not the dict :func:`save_checkpoint` writes, naming the field."""
+    if not isinstance(payload, dict):
+        raise CheckpointError(f"{path}: not a RiskWorld checkpoint (it stores {_described(payload)})")
+    missing = [name for name in _FIELDS if name not in payload]
+    if missing:
+        raise CheckpointError(f"{path}: not a RiskWorld checkpoint (missing fields: {', '.join(missing)})")
+    if not (isinstance(payload["format"], int) and not isinstance(payload["format"], bool)):
+        raise CheckpointError(f"{path}: checkpoint format is {_described(payload['format'])}, not a number")
+    if payload["format"] != FORMAT_VERSION:
+        raise CheckpointError(
+            f"{path}: checkpoint format {payload['format']}, this version reads {FORMAT_VERSION}"
+        )
+    expected = {
+        "model": (_is_state_dict, "a state dict (names -> tensors)"),
+        "optimizer": (lambda v: v is None or _is_plain_dict(v), "an optimiser state dict or None"),
+        "config": (_is_plain_dict, "a config dict"),
+        "epoch": (_is_count, "an int >= 0"),
+        "step": (_is_count, "an int >= 0"),
+        "best_metric": (lambda v: v is None or _is_real(v), "a number or None"),
+        "data_hash": (lambda v: v is None or isinstance(v, str), "a str or None"),
+        "extra": (_is_plain_dict, "a dict"),
+    }
+    for name, (valid, what) in expected.items():
+        if not valid(payload[name]):
+            raise CheckpointError(f"{path}: field {name!r} is {_described(payload[name])}, not {what}")
+    _check_extra(payload["extra"], path)
+
+
+def _is_state_dict(value: object) -> bool:
+    return _is_plain_dict(value) and all(isinstance(tensor, torch.Tensor) for tensor in value.values())
+
+
+def _check_extra(extra: dict, path: Path) -> None:
+    """Refuse the entries of ``extra`` the library reads back when they do not hold what it wrote."""
+    temperature = extra.get("temperature", 1.0)
+    if not (_is_real(temperature) and math.isfinite(temperature) and temperature > 0):
+        raise CheckpointError(
+            f"{path}: extra['temperature'] is {_described(temperature)}, not a finite number > 0"
+        )
+    if "best_threshold" in extra:
+        _check_threshold(extra["best_threshold"], path, name="extra['best_threshold']")
+    args = extra.get("args", {})
+    if not _is_plain_dict(args):
+        raise CheckpointError(
+            f"{path}: extra['args'] is {_described(args)}, not a dict of the run's arguments"
+        )
+    features = args.get("features")
+    if not (features is None or isinstance(features, str)):
+        raise CheckpointError(f"{path}: extra['args']['features'] is {_described(features)}, not a tag")
+    world_size = extra.get("world_size", 1)
+    if not (_is_count(world_size) and world_size >= 1):
+        raise CheckpointError(f"{path}: extra['world_size'] is {_described(world_size)}, not an int >= 1")
+
+
+def _check_finite(payload: dict, path: Path) -> None:
+    """Refuse non-finite weights or optimiser state, naming the first tensors that hold them."""
+    for field, what in (("model", "weights"), ("optimizer", "optimiser state")):
+        bad = non_finite_tensors(payload[field])
+        if bad:
+            more = f" (and {len(bad) - 5} more)" if len(bad) > 5 else ""
+            raise CheckpointError(
+                f"{path}: non-finite {what} (NaN or inf) in {', '.join(bad[:5])}{more}; refused (the run "
+                "that wrote it diverged or the file was edited: use an earlier checkpoint)"
+            )
 
 
 def save_atomic(path: str | os.PathLike, payload: Any) -> Path:
@@ -136,7 +225,7 @@ def checkpoint_temperature(path: str | os.PathLike) -> float:
     ``python -m torchrl_riskworld.experiments.calibration --write-temperature`` fits T on validation
     and stores it (``experiments.calibration.store_temperature``); the risk monitor reports σ(r / T).
     """
-    return float(load_checkpoint(path)["extra"].get("temperature", 1.0))
+    return float(load_checkpoint(path)["extra"].get("temperature", 1.0))  # checked by load_checkpoint
 
 
 def resolve_features(
@@ -154,44 +243,88 @@ def resolve_features(
 
 
 def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
-    """Read a checkpoint written by :func:`save_checkpoint`.
+    """Read a checkpoint written by :func:`save_checkpoint`, checked before anything uses it.
 
     Raises:
         FileNotFoundError: no such file (names it).
-        CheckpointError: the file is unreadable, truncated, or lacks a checkpoint's fields (names it).
+        CheckpointError: the file is empty, not a torch.save archive, truncated or holds pickled objects;
+            it lacks a checkpoint's fields or one holds the wrong type; a weight or optimiser state is
+            non-finite (named); η is outside [0, 1]. Each names the file.
     """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such checkpoint")
     payload = load_tensors(path, CheckpointError, what="checkpoint")  # weights_only: a pickle is refused
-    if not isinstance(payload, dict) or any(k not in payload for k in _REQUIRED):
-        raise CheckpointError(f"{path}: not a RiskWorld checkpoint (missing fields)")
-    if payload["format"] != FORMAT_VERSION:
-        raise CheckpointError(
-            f"{path}: checkpoint format {payload['format']}, this version reads {FORMAT_VERSION}"
-        )
+    _check_fields(payload, path)
     _check_threshold(payload["threshold"], path)
+    _check_finite(payload, path)
     return payload
 
 
-def model_from_checkpoint(path: str | os.PathLike) -> tuple[torch.nn.Module, RiskWorldConfig, float]:
-    """Rebuild the model of a checkpoint: ``(model in eval mode, config, threshold η)``."""
-    payload = load_checkpoint(path)
+def stored_config(payload: dict[str, Any], path: str | os.PathLike) -> RiskWorldConfig:
+    """The config a loaded checkpoint stores (a ``CheckpointError`` naming ``path`` when it is invalid)."""
     try:
-        cfg = RiskWorldConfig.from_dict(payload["config"])
+        return RiskWorldConfig.from_dict(payload["config"])
     except (TypeError, ValueError) as error:
         raise CheckpointError(f"{path}: invalid stored config ({error})") from error
-    model = make_riskworld(cfg)
-    mismatches = model.shape_mismatches(payload["model"])
+
+
+def load_weights(model: torch.nn.Module, payload: dict[str, Any], path: str | os.PathLike) -> torch.nn.Module:
+    """Load a checkpoint's weights into ``model``; returns it.
+
+    Raises:
+        CheckpointError: the weights do not fit ``model`` (each disagreement on a line, the file named).
+    """
+    weights = payload["model"]
+    mismatches = model.shape_mismatches(weights)
     if mismatches:
         more = f" (and {len(mismatches) - 3} more)" if len(mismatches) > 3 else ""
         raise CheckpointError(
             f"{path}: the stored config does not fit the stored weights: {'; '.join(mismatches[:3])}{more}"
         )
     try:
-        model.load_state_dict(payload["model"])
+        model.load_state_dict(weights)
     except RuntimeError as error:
-        raise CheckpointError(f"{path}: weights do not match the stored config ({error})") from error
+        reason = " ".join(str(error).split())  # torch's message spans lines
+        raise CheckpointError(f"{path}: weights do not match the stored config ({reason})") from error
+    return model
+
+
+def _check_model_size(cfg: RiskWorldConfig, weights: dict[str, torch.Tensor], path: Path) -> None:
+    """Refuse a config whose model holds more values than the stored weights, before it is allocated.
+
+    The model is built on the meta device (shapes, no memory): a config edited to huge widths is refused
+    here, and the model built next is never larger than the weights the file already held.
+    """
+    with torch.device("meta"):
+        skeleton = make_riskworld(cfg)
+    shapes = {name: tuple(tensor.shape) for name, tensor in skeleton.state_dict().items()}
+    needed = sum(math.prod(shape) for shape in shapes.values())
+    held = sum(tensor.numel() for tensor in weights.values())
+    if needed > held:
+        lines = [
+            f"{name}: {list(weights[name].shape)} in the weights, {list(shape)} in this model"
+            for name, shape in shapes.items()
+            if name in weights and tuple(weights[name].shape) != shape
+        ][:3]
+        raise CheckpointError(
+            f"{path}: the stored config does not fit the stored weights: it builds a model of {needed} "
+            f"values, the weights hold {held}{''.join('; ' + line for line in lines)}"
+        )
+
+
+def model_from_checkpoint(path: str | os.PathLike) -> tuple[torch.nn.Module, RiskWorldConfig, float]:
+    """Rebuild the model of a checkpoint: ``(model in eval mode, config, threshold η)``.
+
+    Raises:
+        FileNotFoundError, CheckpointError: see :func:`load_checkpoint`; also an invalid stored config, or
+            one that does not build the stored weights (refused before a larger model is allocated).
+    """
+    path = Path(path)
+    payload = load_checkpoint(path)
+    cfg = stored_config(payload, path)
+    _check_model_size(cfg, payload["model"], path)
+    model = load_weights(make_riskworld(cfg), payload, path)
     return model.eval(), cfg, float(payload["threshold"])
 
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 import inspect
 import json
 import math
+import zipfile
 from collections.abc import Collection
 from pathlib import Path
 from typing import Any
@@ -24,6 +25,7 @@ __all__ = [
     "NestedKey",
     "as_key",
     "check_memmap_tree",
+    "check_torch_archive",
     "load_array",
     "load_memmap",
     "load_tensors",
@@ -50,6 +52,9 @@ _RESERVED = {"shape", "device", "_type", "_format_version", "_class"}  # tensord
 _TENSORDICT_CLASS = {"_class": "tensordict:TensorDict", "_type": str(TensorDict)}  # how meta.json names it
 _PICKLE_FILES = ("other.pickle",)  # where tensordict keeps pickled non-tensor leaves
 _META = "meta.json"
+_ZIP_MAGIC = b"PK\x03\x04"  # a zip archive's first local file header: torch.save's format since 1.6
+#: The first bytes of the legacy torch.save format: the pickle (protocol 2) of its magic number.
+_LEGACY_TORCH_MAGIC = b"\x80\x02\x8a\nl\xfc\x9cF\xf9 j\xa8P\x19"
 
 
 def as_key(key: str | NestedKey) -> NestedKey:
@@ -150,20 +155,76 @@ def load_memmap(
 
 
 def load_tensors(path: str | Path, error: type[Exception], what: str = "file") -> Any:
-    """``torch.load(path, weights_only=True)`` on the CPU; anything else than tensors and plain containers is
-    refused.
+    """``torch.load(path, weights_only=True)`` on the CPU, of the zip archive ``torch.save`` writes;
+    anything else than tensors and plain containers is refused.
+
+    Before ``torch.load`` allocates anything, the file must be that archive with every record stored
+    uncompressed inside the file's own bytes (:func:`check_torch_archive`), so that no size a file
+    declares makes the load allocate more than the file holds.
 
     Raises:
-        FileNotFoundError: no such file. ``error``: a refused or unreadable file (both named).
+        FileNotFoundError: no such file. ``error``: an empty, foreign, truncated or refused file (named,
+        with what is wrong).
     """
-    if not Path(path).is_file():
+    path = Path(path)
+    if not path.is_file():
         raise FileNotFoundError(f"{path}: no such {what}")
+    check_torch_archive(path, error, what)
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # noqa: BLE001 -- an unpickling refusal, a truncated or a damaged file
-        refused = "Weights only load failed" in str(err)
-        reason = "holds pickled objects that are not tensors; refused" if refused else "unreadable"
-        raise error(f"{path}: {what} {reason} ({type(err).__name__}: {str(err).splitlines()[0]})") from err
+    except Exception as err:  # noqa: BLE001 -- an unpickling refusal or a damaged record
+        if "Weights only load failed" in str(err):
+            reason = "holds pickled objects that are not tensors; refused"
+        else:
+            reason = "is damaged (a record of its zip archive cannot be read)"
+        raise error(f"{path}: {what} {reason} ({_first_line(err)})") from err
+
+
+def check_torch_archive(path: str | Path, error: type[Exception], what: str = "file") -> None:
+    """Raise ``error`` unless ``path`` is a complete zip archive of uncompressed records, as ``torch.save``
+    writes.
+
+    Refused, each with its own message: an empty file, a file that is no zip archive (random bytes, a
+    text file), the legacy (pre-1.6) ``torch.save`` format (its stored sizes are allocated before they
+    can be checked; the library never wrote it), a truncated archive (no central directory) and a record
+    that is compressed or larger than the file.
+    """
+    path = Path(path)
+    size = path.stat().st_size
+    with open(path, "rb") as file:
+        head = file.read(len(_LEGACY_TORCH_MAGIC))
+    if size == 0:
+        raise error(f"{path}: {what} is empty (0 bytes)")
+    if head == _LEGACY_TORCH_MAGIC:
+        raise error(
+            f"{path}: {what} is in the legacy torch.save format (before PyTorch 1.6), whose stored sizes "
+            "cannot be checked before they are allocated; refused (re-save it with torch.save)"
+        )
+    if not head.startswith(_ZIP_MAGIC):
+        raise error(f"{path}: not a {what} (not the zip archive torch.save writes; first bytes {head[:8]!r})")
+    try:
+        with zipfile.ZipFile(path) as archive:
+            records = archive.infolist()
+    except (zipfile.BadZipFile, ValueError, OSError) as err:
+        raise error(f"{path}: {what} is truncated or damaged (unreadable zip archive: {err})") from err
+    for record in records:
+        if record.compress_type != zipfile.ZIP_STORED or record.file_size != record.compress_size:
+            raise error(
+                f"{path}: {what} record {record.filename!r} is compressed; refused (torch.save stores "
+                "its records uncompressed)"
+            )
+    stored = sum(record.file_size for record in records)
+    if stored > size:
+        raise error(f"{path}: {what} records declare {stored} bytes in a file of {size}; refused")
+
+
+def _first_line(error: BaseException) -> str:
+    """``Type: message`` of an exception on one line: the first non-empty line of its message, the
+    specific one for torch's weights-only refusal (whose first lines are generic advice)."""
+    lines = [line.strip() for line in str(error).splitlines() if line.strip()]
+    specific = [line for line in lines if line.startswith("WeightsUnpickler error:")]
+    text = (specific or lines or ["(no message)"])[0].split(". Please use")[0]  # not torch's allowlist advice
+    return f"{type(error).__name__}: {text}"
 
 
 def load_array(path: str | Path, error: type[Exception], member: str | None = None) -> np.ndarray:
