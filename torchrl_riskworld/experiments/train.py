@@ -22,7 +22,15 @@ from pathlib import Path
 import torch
 
 from torchrl_riskworld import ABLATIONS, RiskWorldConfig, RiskWorldLoss, keys, make_riskworld
-from torchrl_riskworld.checkpoint import dataset_hash, load_checkpoint, save_atomic, save_checkpoint
+from torchrl_riskworld.checkpoint import (
+    CheckpointError,
+    dataset_hash,
+    load_checkpoint,
+    load_weights,
+    save_atomic,
+    save_checkpoint,
+    stored_config,
+)
 from torchrl_riskworld.cli import dataclass_parser, run_main
 from torchrl_riskworld.data import ClipDataset, prefetch_calls
 from torchrl_riskworld.distributed import DistributedEnv, distributed_env, process_group, resolve_device
@@ -554,11 +562,16 @@ def _resume(
     world: DistributedEnv | None,
     device: torch.device,
 ) -> _Progress:
-    """Load ``path`` (``OUT/last.pt``) into the model, the optimiser and the RNGs; refuse another run's."""
+    """Load ``path`` (``OUT/last.pt``) into the model, the optimiser and the RNGs; refuse another run's.
+
+    ``load_checkpoint`` refuses a damaged file and non-finite weights or optimiser state (naming the tensor);
+    a missing or unreadable optimiser or RNG state is a ``CheckpointError`` naming the file too.
+    """
     state = load_checkpoint(path)
     if state["data_hash"] != data_hash:
         raise ValueError(f"{path} was trained on another dataset (hash {state['data_hash']} != {data_hash})")
-    if RiskWorldConfig.from_dict(state["config"]) != cfg.replace(epochs=state["config"]["epochs"]):
+    stored = stored_config(state, path)
+    if stored != cfg.replace(epochs=stored.epochs):
         raise ValueError(f"{path} has another config than the one asked for")
     extra = state["extra"]
     world_size = 1 if world is None else world.world_size
@@ -567,9 +580,16 @@ def _resume(
             f"{path} was written by {extra.get('world_size', 1)} process(es), this run has "
             f"{world_size}: resume with the same number (steps per epoch depend on it)"
         )
-    model.load_state_dict(state["model"])
-    optimizer.load_state_dict(state["optimizer"])
-    _set_rng_state(extra if world is None else extra["rank_rng"][world.rank], train_set, device)
+    load_weights(model, state, path)
+    if state["optimizer"] is None:
+        raise CheckpointError(f"{path}: holds no optimiser state, so the run cannot be resumed from it")
+    try:
+        optimizer.load_state_dict(state["optimizer"])
+        _set_rng_state(extra if world is None else extra["rank_rng"][world.rank], train_set, device)
+    except (KeyError, IndexError, TypeError, ValueError, RuntimeError) as error:
+        raise CheckpointError(
+            f"{path}: its optimiser or RNG state cannot be restored ({type(error).__name__}: {error})"
+        ) from error
     return _Progress(
         epoch=state["epoch"],
         step=state["step"],
