@@ -9,9 +9,11 @@ import pytest
 import torch
 
 from torchrl_riskworld import RiskWorldConfig, keys, make_riskworld
+from torchrl_riskworld.cli import run_main
 from torchrl_riskworld.data.clip_dataset import ClipDataset
 from torchrl_riskworld.data.clip_format import CorruptClipError, load_clip, load_frames, save_clip
 from torchrl_riskworld.data.features import (
+    PROG,
     CorruptFeatureCacheError,
     cache_clip_features,
     cache_features,
@@ -288,8 +290,10 @@ def test_cli_conv(tmp_path, capsys):
 
 
 def test_cli_reports_a_clip_without_frames(tmp_path, capsys):
+    # As `python -m torchrl_riskworld.data.features` runs it: the user's error is one line, exit status 2.
     root = _make_dataset(tmp_path, [("interactive", 4, 2, 1)], render=False)
     with pytest.raises(SystemExit) as exit_info:
-        main(["--data", str(root), "--backbone", "conv", "--no-progress"])
-    assert exit_info.value.code == 1
-    assert "clip0: the clip has no RGB frames" in capsys.readouterr().err
+        run_main(main, ["--data", str(root), "--backbone", "conv", "--no-progress"], prog=PROG)
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"{PROG}: error: ") and "clip0: the clip has no RGB frames" in err

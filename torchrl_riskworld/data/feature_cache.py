@@ -18,6 +18,7 @@ import torch
 from torch import Tensor
 
 from torchrl_riskworld.data.clip_format import CorruptClipError
+from torchrl_riskworld.data.finite import non_finite_count
 from torchrl_riskworld.data.integrity import DIGEST_FILE, MissingDigestsWarning, verify_digests
 from torchrl_riskworld.data.safe_io import load_array
 
@@ -116,7 +117,8 @@ def load_features(
 
     Raises:
         FileNotFoundError: no cache under ``tag`` (names the directory and the command to build it).
-        CorruptFeatureCacheError: a missing, truncated or inconsistent file (names it).
+        CorruptFeatureCacheError: a missing, truncated or inconsistent file, or one holding NaN or inf
+            (checked whether or not the cache has digests; names it).
     """
     directory = feature_dir(clip_dir, tag)
     meta = load_feature_meta(clip_dir, tag)
@@ -153,5 +155,13 @@ def load_features(
             MissingDigestsWarning,
             stacklevel=2,
         )
+    # Always, digests or not: a digest proves the bytes unchanged since caching, not the values finite.
+    for name, array in zip((SCENE_FILE, OBJECTS_FILE), arrays[:2], strict=True):
+        bad = non_finite_count(array.numpy())
+        if bad:
+            raise CorruptFeatureCacheError(
+                f"{directory / name}: {bad} of {array.numel()} values are not finite (NaN or inf); refused "
+                f"(delete {directory} and re-cache the clip)"
+            )
     scene, objects, visible = arrays
     return scene, objects, visible, meta

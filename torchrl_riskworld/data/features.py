@@ -13,7 +13,6 @@ import importlib
 import json
 import os
 import shutil
-import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -42,6 +41,7 @@ from torchrl_riskworld.data.feature_cache import (
     load_features,
     read_feature_meta,
 )
+from torchrl_riskworld.data.finite import non_finite_count
 from torchrl_riskworld.data.integrity import write_digests
 
 __all__ = [
@@ -64,6 +64,8 @@ __all__ = [
     "run_features",
 ]
 
+#: How the command line is called (its errors begin with it).
+PROG = "python -m torchrl_riskworld.data.features"
 #: ``cache_backbones`` module the CLI loads by name (see the module docstring).
 BACKBONES_MODULE = "torchrl_riskworld.cache_backbones"
 
@@ -201,7 +203,8 @@ def cache_clip_features(
 
     Raises:
         FileNotFoundError: the clip has no RGB frames (``frames.npz``): regenerate with ``--render``.
-        ValueError: a cache of another K or dtype exists under ``tag`` (use another tag or ``overwrite``).
+        ValueError: a cache of another K or dtype exists under ``tag`` (use another tag or ``overwrite``);
+            the extractor's features hold NaN or inf (in the stored dtype; nothing is written).
         CorruptFeatureCacheError: the existing cache's metadata is unreadable (names the file).
     """
     clip_dir = Path(clip_dir)
@@ -237,13 +240,21 @@ def cache_clip_features(
         "before_clip_start": "repeat the first frame",
     }
     np_dtype = np.float16 if fp16 else np.float32
+    with np.errstate(over="ignore"):  # an overflowing cast is refused just below, by name
+        scene_array, objects_array = scene.numpy().astype(np_dtype), objects.numpy().astype(np_dtype)
+    bad = non_finite_count(scene_array) + non_finite_count(objects_array)
+    if bad:  # the reader would refuse them: say so now, with the clip and the likely cause
+        cast = " after the cast to float16 (values beyond ±65504?)" if fp16 else ""
+        raise ValueError(
+            f"{clip_dir}: {bad} feature values of backbone {tag!r} are NaN or inf{cast}; not cached"
+        )
     tmp = final.with_name(f".{tag}.tmp-{os.getpid()}")
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
     try:
-        _write_npy(tmp / SCENE_FILE, scene.numpy().astype(np_dtype))
-        _write_npy(tmp / OBJECTS_FILE, objects.numpy().astype(np_dtype))
+        _write_npy(tmp / SCENE_FILE, scene_array)
+        _write_npy(tmp / OBJECTS_FILE, objects_array)
         _write_npy(tmp / VISIBLE_FILE, visible.numpy())
         with open(tmp / META_FILE, "w") as f:
             f.write(json.dumps(meta, indent=1, sort_keys=True))
@@ -416,18 +427,12 @@ def run_features(args: FeaturesArgs, *, extractor=None) -> CacheReport:
 def main(argv: Sequence[str] | None = None) -> CacheReport:
     """``python -m torchrl_riskworld.data.features --data DIR --backbone conv|vjepa2``: :func:`run_features`.
 
-    A clip the cache cannot be computed for (no frames, corrupt, another K) is ``error: ...``, exit status 1.
+    Run through :func:`~torchrl_riskworld.cli.run_main`, a backbone that cannot be built or a clip the cache
+    cannot be computed for (no frames, corrupt, another K) is ``PROG: error: ...``, exit status 2.
     """
-    prog, description = "python -m torchrl_riskworld.data.features", __doc__.split("\n")[0]
-    args = parse_dataclass(FeaturesArgs, argv, prog=prog, description=description)
-    # a backbone that cannot be built is the user's error: run_main reports it, exit status 2
-    extractor = _extractor(args)
-    try:
-        return run_features(args, extractor=extractor)
-    except (FileNotFoundError, ValueError) as err:  # no frames, corrupt cache (CorruptClipError), K mismatch
-        print(f"error: {err}", file=sys.stderr)
-        raise SystemExit(1) from None
+    args = parse_dataclass(FeaturesArgs, argv, prog=PROG, description=__doc__.split("\n")[0])
+    return run_features(args)
 
 
 if __name__ == "__main__":
-    run_main(main)
+    run_main(main, prog=PROG)
