@@ -29,7 +29,6 @@ Examples:
 from __future__ import annotations
 
 import os
-import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -43,6 +42,7 @@ from torchrl_riskworld.data.clip_format import ClipAnnotation, find_clips, load_
 from torchrl_riskworld.data.feature_cache import load_feature_meta, load_features
 from torchrl_riskworld.data.frame_storage import WindowSampler, _check_sizes, _frame_items
 from torchrl_riskworld.data.perception import check_perception
+from torchrl_riskworld.data.scratch import make_scratch_dir
 from torchrl_riskworld.data.windows import WindowTransform
 
 
@@ -113,8 +113,11 @@ def _size_clips(clip_dirs: list[Path]) -> tuple[list[int], int, list[ClipAnnotat
 
 
 def _scratch_path(scratch_dir: str | os.PathLike | None) -> Path:
-    """The directory of the memory maps, created: ``scratch_dir``, else a fresh temporary one."""
-    scratch = Path(tempfile.mkdtemp(prefix="riskworld-clips-")) if scratch_dir is None else Path(scratch_dir)
+    """The directory of the memory maps, created: ``scratch_dir``, else a fresh temporary one of this
+    process (``data.scratch``: removed at exit, swept by a later run if this one is killed)."""
+    if scratch_dir is None:
+        return make_scratch_dir()
+    scratch = Path(scratch_dir)
     scratch.mkdir(parents=True, exist_ok=True)
     return scratch
 
@@ -266,7 +269,8 @@ class ClipDataset:
             history_len, horizon, max_objects: K, H, N of the windows (each >= 1).
             radius: candidate radius [m]; curve_decay: T of the temporal risk target [frames].
             scratch_dir: directory of the memory maps (created; its files are overwritten). Default:
-                a fresh temporary directory, removed when the storage is garbage-collected or at exit.
+                a fresh temporary directory ``riskworld-clips-{pid}-*``, removed when the storage is
+                garbage-collected or at exit, and by a later run when this process was killed.
             batch_size: default batch size of ``buffer.sample()``.
             seed: seed of the window sampler's generator (reproducible sampling); None: torch's global one.
             chunk_frames: frames per ``extend`` call; progress: a tqdm progress bar (when tqdm is installed).
