@@ -226,3 +226,32 @@ def test_world_features_come_from_the_clip_cache(tmp_path):
             assert float(scores.score[t, n]) == pytest.approx(
                 expected[frame][str(int(scores.ids[t, n]))], abs=1e-6
             )
+
+
+def test_an_existing_output_is_refused_without_force(tmp_path, capsys):
+    # Refused before the checkpoint or the data is read; with --force the command goes on (to the checkpoint).
+    out = tmp_path / "clip.gif"
+    out.write_bytes(b"an earlier animation")
+    checkpoint = tmp_path / "best.pt"
+    checkpoint.write_bytes(b"")
+    argv = [
+        "--checkpoint",
+        str(checkpoint),
+        "--data",
+        str(tmp_path),
+        "--clip",
+        INTERACTIVE,
+        "--out",
+        str(out),
+    ]
+    with pytest.raises(SystemExit) as exited:
+        run_main(visualize.main, argv, prog="visualize")
+    assert exited.value.code == 2
+    assert (
+        capsys.readouterr().err
+        == f"visualize: error: --out {out} exists: pass --force to replace what is there\n"
+    )
+    assert out.read_bytes() == b"an earlier animation"
+    with pytest.raises(SystemExit):
+        run_main(visualize.main, [*argv, "--force"], prog="visualize")
+    assert ": no clips (expected" in capsys.readouterr().err  # past the guard: the data check speaks

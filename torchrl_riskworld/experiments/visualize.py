@@ -23,7 +23,7 @@ from torch import Tensor
 
 from torchrl_riskworld import keys
 from torchrl_riskworld.checkpoint import model_from_checkpoint, resolve_features
-from torchrl_riskworld.cli import option, parse_dataclass, run_main
+from torchrl_riskworld.cli import option, parse_dataclass, refuse_existing, run_main
 from torchrl_riskworld.data.clip_format import (
     SPLITS,
     ClipAnnotation,
@@ -592,6 +592,7 @@ class VisualizeArgs(ProgressArgs, DataArgs, ModelArgs):
         metavar="NAME",
     )
     out: Path = option(help=".gif / .mp4 (animation) or .png (--panel, --future)")
+    force: bool = option(False, "replace an existing --out file")
     panel: bool = option(
         False, "a PNG panel of several clips (the paper's Figure 5)", action="store_true", exclusive="mode"
     )
@@ -615,7 +616,8 @@ class VisualizeArgs(ProgressArgs, DataArgs, ModelArgs):
 
 
 def _check_output(args: VisualizeArgs) -> None:
-    # Refuse an output the mode cannot write, before the model is read.
+    # Refuse an output the mode cannot write, or one that exists without --force, before the model is read.
+    refuse_existing(args.out, force=args.force)
     suffix = Path(args.out).suffix.lower()
     if args.panel and args.future:
         raise ValueError("argument --future: not allowed with argument --panel")
@@ -652,8 +654,9 @@ def run_visualize(args: VisualizeArgs) -> Path:
     """Draw the clips ``args`` name (an animation, a ``panel`` or a ``future``); returns the file written.
 
     Raises:
-        FileNotFoundError: no such checkpoint. ValueError: an output the mode cannot write, a count
-            below 1, no such clip, a clip without rendered frames.
+        FileNotFoundError: no such checkpoint. FileExistsError: ``out`` exists and ``force`` is not set.
+            ValueError: an output the mode cannot write, a count below 1, no such clip, a clip without
+            rendered frames.
     """
     args.check_checkpoint()
     _check_output(args)
