@@ -51,10 +51,10 @@ def test_stats_without_metadata_says_how_to_fix_it(dataset, tmp_path, capsys):
     copy = tmp_path / "no-metadata"
     shutil.copytree(dataset, copy)
     shutil.rmtree(copy / "GT_risk")
-    assert main(["--stats", str(copy)]) == 1
-    assert "without --shard" in capsys.readouterr().err
-    assert main(["--stats", str(tmp_path / "nothing")]) == 1
-    assert "not a generated dataset" in capsys.readouterr().err
+    assert main(["--stats", str(copy)]) == 2  # the user's input: exit status 2, the line names the command
+    assert "generate: error: Range rules not scored" in capsys.readouterr().err
+    assert main(["--stats", str(tmp_path / "nothing")]) == 2
+    assert "generate: error: " in capsys.readouterr().err
 
 
 def test_json_goes_with_stats_only(tmp_path):
