@@ -100,6 +100,8 @@ DEPRECATED_ALIASES = {
 # `cli` imports nothing, so every part with a command line may use it (cli.add_verbose_flag).
 for _with_a_command_line in ("data", "evaluation"):
     ALLOWED[_with_a_command_line] = ALLOWED[_with_a_command_line] | {"cli"}
+# rl has no command line, but prints torchrl's log lines as the commands do (cli.plain_torchrl_logs).
+ALLOWED["rl"] = ALLOWED["rl"] | {"cli"}
 # The subpackages, each with a face: an `__all__` of what users import.
 FACES = ("data", "evaluation", "modules", "objectives", "rl", "experiments")
 LAZY_ONLY = {

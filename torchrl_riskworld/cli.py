@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import difflib
 import logging
 import os
 import sys
@@ -49,6 +50,46 @@ def option(default=dataclasses.MISSING, help: str = "", **kwargs):
     return dataclasses.field(default=default, metadata=metadata)
 
 
+class CommandParser(argparse.ArgumentParser):
+    """argparse's parser with the rules of this package's command lines.
+
+    Flags are taken by their whole name only (``allow_abbrev=False``: ``--epoch 3`` is not ``--epochs 3``),
+    and a wrong command line is one line ``prog: error: message (see prog --help)`` with exit status 2,
+    not the whole usage block; an unknown flag names the closest known one (``did you mean --epochs?``).
+    """
+
+    def __init__(self, *args, **kwargs) -> None:
+        kwargs.setdefault("allow_abbrev", False)
+        super().__init__(*args, **kwargs)
+
+    def parse_args(self, args=None, namespace=None):
+        """As argparse's, but an argument it does not know is reported by :meth:`unrecognized`."""
+        parsed, extra = self.parse_known_args(args, namespace)
+        if extra:
+            self.error(self.unrecognized(extra))
+        return parsed
+
+    def unrecognized(self, extra: Sequence[str]) -> str:
+        """The message for arguments nobody takes: the unknown flags (their values left out), each with the
+        known flag closest to it, or else the stray values."""
+        known = [flag for flag in self._option_string_actions if flag.startswith("--")]
+        flags = [arg for arg in extra if arg.startswith("-") and arg != "-"]
+        shown = []
+        for arg in flags or extra:
+            close = difflib.get_close_matches(arg.split("=", 1)[0], known, n=1) if arg in flags else []
+            shown.append((arg, close[0] if close else None))
+        if len(shown) == 1:
+            ((arg, close),) = shown
+            return f"unrecognized argument {arg}" + (f"; did you mean {close}?" if close else "")
+        return "unrecognized arguments " + ", ".join(
+            arg + (f" (did you mean {close}?)" if close else "") for arg, close in shown
+        )
+
+    def error(self, message: str):
+        """Print ``prog: error: message (see prog --help)`` on stderr and exit with status 2."""
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def _kind(annotation) -> str:
     # The command-line type of a field's annotation: "X | None" parses as X, "list[X]" (nested too) as X.
     kind = annotation if isinstance(annotation, str) else getattr(annotation, "__name__", str(annotation))
@@ -70,7 +111,8 @@ def dataclass_parser(
     epilog: str | None = None,
     formatter_class: type[argparse.HelpFormatter] = argparse.RawDescriptionHelpFormatter,
 ) -> argparse.ArgumentParser:
-    """A parser with one ``--field-name`` option per field of the dataclass ``cls`` (its bases' fields first).
+    """A :class:`CommandParser` with one ``--field-name`` option per field of the dataclass ``cls`` (its
+    bases' fields first).
 
     Each field's ``metadata`` (:func:`option`) holds its ``help`` and any further
     :meth:`~argparse.ArgumentParser.add_argument` keywords (``choices``, ``nargs``, ``metavar``,
@@ -92,9 +134,7 @@ def dataclass_parser(
         >>> vars(dataclass_parser(Args, prog="demo").parse_args(["--steps", "5", "--quiet"]))
         {'steps': 5, 'quiet': True}
     """
-    parser = argparse.ArgumentParser(
-        prog=prog, description=description, epilog=epilog, formatter_class=formatter_class
-    )
+    parser = CommandParser(prog=prog, description=description, epilog=epilog, formatter_class=formatter_class)
     add_verbose_flag(parser)
     groups: dict[str, argparse._MutuallyExclusiveGroup] = {}
     for f in dataclasses.fields(cls):
@@ -186,6 +226,28 @@ def set_torchrl_verbosity(verbose: bool) -> None:
         handler.setLevel(level)
 
 
+#: torchrl's log line without its colour codes (torchrl writes ``\033[92m...\033[0m`` around these fields).
+_PLAIN_LOG_FORMAT = "%(asctime)s [%(name)s][%(levelname)s] %(message)s"
+
+
+def plain_torchrl_logs() -> None:
+    """Write torchrl's console log lines without terminal colour codes where they go to a file or a pipe.
+
+    torchrl's console handler wraps every line in ANSI colour escapes, terminal or not, so a log
+    file or ``| less`` shows ``^[[92m``; a handler whose stream is not a terminal gets the same fields
+    plainly. A terminal keeps torchrl's colours. Acts on the handlers torchrl has set up: call it once
+    torchrl is imported (the commands do, in :func:`run_main`; ``torchrl_riskworld.rl`` on import).
+    """
+    for handler in logging.getLogger("torchrl").handlers:
+        stream = getattr(handler, "stream", None)
+        try:
+            terminal = stream is not None and stream.isatty()
+        except (AttributeError, ValueError):  # no isatty, or a closed stream
+            terminal = False
+        if stream is not None and not terminal:
+            handler.setFormatter(logging.Formatter(_PLAIN_LOG_FORMAT))
+
+
 class _Verbose(argparse.Action):
     # A flag that acts when parsed and stores nothing (default SUPPRESS): dataclass parsers keep their fields.
     def __call__(self, parser, namespace, values, option_string=None) -> None:
@@ -264,6 +326,7 @@ def run_main(
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = DEBUG_FLAG in argv
     argv = [arg for arg in argv if arg != DEBUG_FLAG]
+    plain_torchrl_logs()
     try:
         return main(argv)
     except (*USER_ERRORS, *failures) as error:

@@ -160,7 +160,7 @@ def test_every_numeric_option_is_checked_before_the_data_is_read(tmp_path, optio
 
 def test_an_unknown_logger_is_refused(capsys):
     with pytest.raises(SystemExit):
-        training.parse_args(["--logger", "tensorbord"])
+        training.parse_args(["--data", "D", "--logger", "tensorbord"])
     assert "invalid choice: 'tensorbord'" in capsys.readouterr().err
 
 

@@ -12,7 +12,9 @@ from torchrl_riskworld.testing import make_dummy_dataset
 
 
 def test_args_have_help_and_defaults():
-    args = training.parse_args(["--preset", "tiny", "--epochs", "3", "--no-progress", "--lr", "3e-4"])
+    args = training.parse_args(
+        ["--data", "D", "--preset", "tiny", "--epochs", "3", "--no-progress", "--lr", "3e-4"]
+    )
     assert (args.preset, args.epochs, args.progress, args.lr, args.batch_size) == (
         "tiny",
         3,
@@ -20,7 +22,7 @@ def test_args_have_help_and_defaults():
         3e-4,
         None,
     )
-    paper = training.make_config(training.parse_args([]))
+    paper = training.make_config(training.parse_args(["--data", "D"]))
     assert (paper.lr, paper.batch_size, paper.epochs, paper.aux_warmup_epochs) == (1e-4, 64, 10, 2.0)
     assert not paper.use_world_features  # --features none
     assert all(f.metadata.get("help") for f in dataclasses.fields(training.TrainArgs))
@@ -28,18 +30,18 @@ def test_args_have_help_and_defaults():
 
 @pytest.mark.parametrize("name", ["deterministic_gru", "no_future_rollout", "no_relation_attention"])
 def test_ablation_flag_selects_the_variant(name):
-    cfg = training.make_config(training.parse_args(["--preset", "tiny", "--ablation", name]))
+    cfg = training.make_config(training.parse_args(["--data", "D", "--preset", "tiny", "--ablation", name]))
     assert cfg == RiskWorldConfig.tiny().ablate(name).replace(use_world_features=False)
 
 
 def test_horizon_flag_overrides_the_preset():
-    cfg = training.make_config(training.parse_args(["--preset", "tiny", "--horizon", "60"]))
+    cfg = training.make_config(training.parse_args(["--data", "D", "--preset", "tiny", "--horizon", "60"]))
     assert cfg == RiskWorldConfig.tiny(horizon=60, use_world_features=False)
 
 
 def test_unknown_ablation_is_refused(capsys):
     with pytest.raises(SystemExit):
-        training.parse_args(["--ablation", "no_such_variant"])
+        training.parse_args(["--data", "D", "--ablation", "no_such_variant"])
     assert "invalid choice" in capsys.readouterr().err
 
 
@@ -91,20 +93,22 @@ def test_train_resume_and_checkpoints(tmp_path):
 
 
 def test_device_amp_and_action_dim_flags(capsys):
-    args = training.parse_args([])
+    args = training.parse_args(["--data", "D"])
     assert (args.device, args.amp, args.action_dim) == ("cpu", "none", 0)
-    assert training.parse_args(["--amp", "bf16", "--device", "cuda"]).amp == "bf16"
+    assert training.parse_args(["--data", "D", "--amp", "bf16", "--device", "cuda"]).amp == "bf16"
     with pytest.raises(SystemExit):
-        training.parse_args(["--amp", "fp16"])
+        training.parse_args(["--data", "D", "--amp", "fp16"])
     assert "invalid choice" in capsys.readouterr().err
-    cfg = training.make_config(training.parse_args(["--preset", "tiny", "--action-dim", "2"]))
+    cfg = training.make_config(training.parse_args(["--data", "D", "--preset", "tiny", "--action-dim", "2"]))
     assert cfg == RiskWorldConfig.tiny(action_dim=2, use_world_features=False)
     with pytest.raises(SystemExit):  # the windows carry 2 action fields (keys.EGO_ACTION_FIELDS)
-        training.parse_args(["--action-dim", "3"])
-    assert training.make_config(training.parse_args(["--preset", "tiny"])).action_dim == 0
+        training.parse_args(["--data", "D", "--action-dim", "3"])
+    assert training.make_config(training.parse_args(["--data", "D", "--preset", "tiny"])).action_dim == 0
     with pytest.raises(ValueError, match="recurrent rollout"):  # an action needs a rollout to condition
         training.make_config(
-            training.parse_args(["--preset", "tiny", "--action-dim", "2", "--ablation", "no_future_rollout"])
+            training.parse_args(
+                ["--data", "D", "--preset", "tiny", "--action-dim", "2", "--ablation", "no_future_rollout"]
+            )
         )
 
 
@@ -172,18 +176,32 @@ def test_prefetching_batches_changes_no_weight_and_no_rng_state(tmp_path):
         series["extra"]["sampler_rng"], ahead["extra"]["sampler_rng"]
     )  # one epoch's draws, exactly
     with pytest.raises(ValueError, match="--prefetch must be >= 0"):
-        training.check_args(training.TrainArgs(prefetch=-1))
+        training.check_args(training.TrainArgs(data="D", prefetch=-1))
     with pytest.raises(ValueError, match="--threads must be >= 1"):
-        training.check_args(training.TrainArgs(threads=0))
+        training.check_args(training.TrainArgs(data="D", threads=0))
 
 
 def test_recipe_flags_reach_the_config():
     args = training.parse_args(
-        ["--preset", "tiny", "--position-decoding", "kinematic", "--lr-schedule", "cosine", "--lr", "2e-3"]
+        [
+            "--data",
+            "D",
+            "--preset",
+            "tiny",
+            "--position-decoding",
+            "kinematic",
+            "--lr-schedule",
+            "cosine",
+            "--lr",
+            "2e-3",
+        ]
     )
     cfg = training.make_config(args)
     assert (cfg.position_decoding, cfg.lr_schedule, cfg.lr) == ("kinematic", "cosine", 2e-3)
-    assert training.make_config(training.parse_args(["--preset", "paper"])).position_decoding == "absolute"
+    assert (
+        training.make_config(training.parse_args(["--data", "D", "--preset", "paper"])).position_decoding
+        == "absolute"
+    )
 
 
 def test_learning_rate_schedules():
@@ -222,11 +240,13 @@ def test_keep_epochs_writes_every_epoch_and_counts_as_an_earlier_run(tmp_path):
 
 
 def test_override_sets_config_fields_last():
-    args = training.parse_args(["--preset", "tiny", "--lr", "1e-3", "--override", "lr=2e-3", "lambda_xy=0.5"])
+    args = training.parse_args(
+        ["--data", "D", "--preset", "tiny", "--lr", "1e-3", "--override", "lr=2e-3", "lambda_xy=0.5"]
+    )
     cfg = training.make_config(args)
     assert (cfg.lr, cfg.lambda_xy) == (2e-3, 0.5)
     for bad, match in (("lambda_xy", "NAME=VALUE"), ("no_such=1", "NAME=VALUE"), ("history_len=1.5", "int")):
         with pytest.raises(ValueError, match=match):
-            training.make_config(training.parse_args(["--override", bad]))
+            training.make_config(training.parse_args(["--data", "D", "--override", bad]))
     with pytest.raises(ValueError, match="must be >= 0"):  # the config's own checks
-        training.make_config(training.parse_args(["--override", "lambda_xy=-1"]))
+        training.make_config(training.parse_args(["--data", "D", "--override", "lambda_xy=-1"]))

@@ -99,7 +99,7 @@ def test_two_cpu_processes_end_with_the_same_weights(tmp_path):
     for name, value in first["final"].items():
         assert torch.equal(second["final"][name], value), name  # averaged gradients, identical steps
         assert torch.equal(second["initial"][name], first["initial"][name]), name
-    cfg = training.make_config(training.parse_args(["--preset", "tiny", "--batch-size", "4"]))
+    cfg = training.make_config(training.parse_args(["--data", "D", "--preset", "tiny", "--batch-size", "4"]))
     model = make_riskworld(cfg)  # the state dict's entries that are no parameters (persistent buffers)
     buffers = set(model.state_dict()) - {name for name, _ in model.named_parameters()}
     unchanged = {name for name, value in first["final"].items() if torch.equal(value, first["initial"][name])}

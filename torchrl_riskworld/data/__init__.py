@@ -35,6 +35,7 @@ _EXPORTS = {
     "metadata": ("write_metadata",),
     "generation": ("OutDirRefused", "plan"),  # and generation.generate
     "dataset_check": ("check",),
+    "dataset_dir": ("IncompleteDatasetError", "check_complete"),
     "generate": ("GenerateArgs", "run_generate", "stats", "summary"),
     "riskbench_layout": ("MissingMetadataError", "load_riskbench_metadata"),
     "riskbench_scenario": ("load_riskbench_scenario",),

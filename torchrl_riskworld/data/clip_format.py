@@ -26,11 +26,10 @@ from torchrl_riskworld.data.clip_annotation import (  # re-exported: they were d
     CorruptClipError,
     _describe,
 )
+from torchrl_riskworld.data.dataset_dir import CLIPS_DIR, SPLIT_FILE, check_complete, clip_dirs
 from torchrl_riskworld.data.integrity import DIGEST_FILE, MissingDigestsWarning, verify_digests, write_digests
 from torchrl_riskworld.data.safe_io import as_key, load_array, load_memmap
 
-CLIPS_DIR = "clips"  # a dataset holds its clips in DIR/clips/{type}/{name}/
-SPLIT_FILE = "split.json"  # and its split in DIR/split.json
 ANNOTATION_FILE = "annotation.json"
 FRAMES_FILE = "frames.npz"
 
@@ -372,6 +371,7 @@ def find_clips(dataset_dir: str | os.PathLike, split: str | None = None) -> list
     ``split=None`` keeps every clip.
 
     Raises:
+        IncompleteDatasetError: a dataset the generator has not finished (``dataset_dir.check_complete``).
         ValueError: ``dataset_dir`` holds no clip, or none of ``split``; the message names it.
     """
     root = Path(dataset_dir)
@@ -379,10 +379,9 @@ def find_clips(dataset_dir: str | os.PathLike, split: str | None = None) -> list
         raise ValueError(f"split must be one of {SPLITS} or None, got {split!r}")
     if not root.is_dir():
         raise ValueError(f"{root}: no such dataset directory")
-    clip_dirs = sorted(
-        path for path in (root / CLIPS_DIR).glob("*/*") if path.is_dir() and not path.name.startswith(".")
-    )
-    if not clip_dirs:
+    check_complete(root)
+    directories = clip_dirs(root)
+    if not directories:
         raise ValueError(f"{root}: no clips (expected {root / CLIPS_DIR}/{{type}}/{{name}}/ directories)")
     listed: dict[str, str] = {}
     split_file = root / SPLIT_FILE
@@ -391,13 +390,13 @@ def find_clips(dataset_dir: str | os.PathLike, split: str | None = None) -> list
             "clips"
         ]  # CorruptClipError (a ValueError) naming the file and field
     found = []
-    for path in clip_dirs:
+    for path in directories:
         annotation = load_annotation(path)
         clip_split = annotation.split if annotation.split is not None else listed.get(annotation.name)
         if split is None or clip_split == split:
             found.append((path, annotation))
     if not found:
-        raise ValueError(f"{root}: no clips of split {split!r} among its {len(clip_dirs)} clips")
+        raise ValueError(f"{root}: no clips of split {split!r} among its {len(directories)} clips")
     return found
 
 

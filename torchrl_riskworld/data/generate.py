@@ -28,6 +28,7 @@ from torchrl_riskworld.cli import option, parse_dataclass, run_main
 from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.clip_format import CLIPS_DIR, SPLITS, load_clip
 from torchrl_riskworld.data.dataset_check import add_digests, check
+from torchrl_riskworld.data.dataset_dir import GENERATOR_FPS
 from torchrl_riskworld.data.generation import (
     FAILED_FILE,
     GENERATED,
@@ -176,19 +177,18 @@ def _print_card(out: Path, json_path: Path | None) -> int:
     from torchrl_riskworld.evaluation.card import audit_card, format_audit_card, format_range_card, range_card
 
     if not (out / CLIPS_DIR).is_dir():
-        print(f"{_PROG}: error: {out / CLIPS_DIR}: missing (not a generated dataset?)", file=sys.stderr)
-        return 2
+        print(f"error: {out / CLIPS_DIR}: missing (not a generated dataset?)", file=sys.stderr)
+        return 1
     numbers = summary(out)
     print(stats(out, numbers))
     try:
         card = range_card(out)
     except (FileNotFoundError, ValueError) as err:
         print(
-            f"{_PROG}: error: Range rules not scored: {err} (rerun generate without --shard to write the "
-            "metadata)",
+            f"error: Range rules not scored: {err} (rerun generate without --shard to write the metadata)",
             file=sys.stderr,
         )
-        return 2
+        return 1
     print("\nRange rules per split (All-F1 over the four types, FA on non-interactive) [%]:\n")
     print(format_range_card(card))
     try:
@@ -329,7 +329,7 @@ def run_generate(args: GenerateArgs) -> int:
             print(problem)
         print(f"{args.add_digests}: {written} digest file(s) written, {len(problems)} problem(s)")
         return 1 if problems else 0
-    return _generate_command(args, lead=round(args.lead * 20))  # frames at 20 FPS
+    return _generate_command(args, lead=round(args.lead * GENERATOR_FPS))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -354,7 +354,7 @@ def _generate_command(args: GenerateArgs, lead: int) -> int:
                 lead=lead,
             )
     except (OutDirRefused, LockHeld) as err:
-        print(f"{_PROG}: error: {err}", file=sys.stderr)
+        print(f"error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as err:  # Ctrl-C, or SIGTERM (Interrupted): the workers are stopped and joined
         signum = getattr(err, "signum", signal.SIGINT)

@@ -36,6 +36,7 @@ from torchrl_riskworld.data.clip_format import (
     SPLIT_FILE,
     save_clip,
 )
+from torchrl_riskworld.data.dataset_dir import FAILED_FILE, MANIFEST_FILE
 from torchrl_riskworld.data.lock import DirectoryLock
 from torchrl_riskworld.data.metadata import (
     METADATA_DIRS,
@@ -44,8 +45,6 @@ from torchrl_riskworld.data.metadata import (
 from torchrl_riskworld.data.scenarios.episode import GenerationFailed, clip_name, generate_clip
 from torchrl_riskworld.data.scenarios.roads import FAMILIES, layouts_in
 
-MANIFEST_FILE = "manifest.json"
-FAILED_FILE = "failed.json"
 #: What the generator writes in ``--out``: all that ``--force`` removes, nothing else.
 GENERATED = (CLIPS_DIR, *METADATA_DIRS, SPLIT_FILE, MANIFEST_FILE, FAILED_FILE)
 _LOCK, _SHARD_LOCKS = ".generate.lock", ".generate-shard-*.lock"

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from torchrl_riskworld.data.dataset_dir import check_complete
 from torchrl_riskworld.keys import SCENARIO_TYPES
 
 __all__ = [
@@ -155,12 +156,14 @@ def load_metadata(metadata_dir: str | os.PathLike, scenario_type: str) -> dict[s
 
     Raises:
         FileNotFoundError: a needed metadata file (or the directory) is missing.
+        IncompleteDatasetError: ``metadata_dir`` is a dataset the generator has not finished.
         ValueError: a file is not valid JSON or does not have the expected structure.
     """
     check_scenario_type(scenario_type)
     root = Path(metadata_dir)
     if not root.is_dir():
         raise FileNotFoundError(f"no such metadata directory: {root}")
+    check_complete(root)  # an interrupted generator's dataset has no metadata yet: say so, and how to resume
     risk_path = root / "GT_risk" / f"{scenario_type}.json"
     risks = _load_mapping(risk_path)
     critical: dict = {}

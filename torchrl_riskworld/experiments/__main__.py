@@ -7,6 +7,7 @@ python -m torchrl_riskworld.experiments analysis --help
 
 from __future__ import annotations
 
+import difflib
 import sys
 from importlib import import_module
 
@@ -44,7 +45,9 @@ def main(argv: list[str] | None = None) -> int:
         return 0 if argv else 2
     name, rest = argv[0], argv[1:]
     if name not in COMMANDS:
-        print(f"{_PROG}: error: unknown command {name!r}\n\n{usage()}", file=sys.stderr)
+        close = difflib.get_close_matches(name, COMMANDS, n=1)
+        guess = f"; did you mean {close[0]!r}?" if close else ""
+        print(f"{_PROG}: error: unknown command {name!r}{guess} (see {_PROG} --help)", file=sys.stderr)
         return 2
     module = import_module(f"torchrl_riskworld.experiments.{COMMANDS[name][0]}")
     result = run_main(module.main, rest, prog=f"{_PROG} {name}", failures=getattr(module, "FAILURES", ()))

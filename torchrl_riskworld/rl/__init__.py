@@ -6,6 +6,7 @@ and a command policy learned in the imagination
 (:func:`train_imagination_policy`); ``docs/rl.md`` lists what each module holds.
 """
 
+from torchrl_riskworld.cli import plain_torchrl_logs
 from torchrl_riskworld.rl.closed_loop import drive_episode, summarise_episodes
 from torchrl_riskworld.rl.env import (
     ACTIONS,
@@ -25,8 +26,9 @@ from torchrl_riskworld.rl.policy import (
     make_policy_reward,
     train_imagination_policy,
 )
+from torchrl_riskworld.rl.screening import screen_frame
 from torchrl_riskworld.rl.shield import RiskShield
-from torchrl_riskworld.rl.transforms import RiskMonitor
+from torchrl_riskworld.rl.transforms import MonitorFaultError, RiskMonitor, RiskMonitorFaultWarning
 from torchrl_riskworld.rl.world import FrameHistory, clip_from_world, world_rows
 
 __all__ = [
@@ -47,12 +49,18 @@ __all__ = [
     "ObjectImaginationEnv",
     "PLANS",
     "PlanShield",
+    "MonitorFaultError",
     "RiskMonitor",
+    "RiskMonitorFaultWarning",
     "RiskShield",
     "clip_from_world",
     "make_highway_env",
     "plan_actions",
     "risk_under_plans",
     "score_action_sequences",
+    "screen_frame",
     "world_rows",
 ]
+
+# torchrl's log lines (check_env_specs's "succeeded!", a collector's notes) without colour codes when piped
+plain_torchrl_logs()

@@ -1,0 +1,250 @@
+"""The command line's traps, each closed: no long run on a guessed path, whole flag names only, a typo
+answered in one line with the flag meant, the checkpoint's path at the end of training, an interrupted
+dataset named as such, ``--help`` without torch, piped output without terminal codes, outputs ignored by
+git."""
+
+import ast
+import json
+import logging
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+import torchrl_riskworld
+from torchrl_riskworld.cli import CommandParser, dataclass_parser, option, plain_torchrl_logs, run_main
+from torchrl_riskworld.data import ClipDataset, IncompleteDatasetError, check_complete
+from torchrl_riskworld.data.dataset_dir import MANIFEST_FILE, SPLIT_FILE
+from torchrl_riskworld.evaluation.ground_truth import load_metadata
+from torchrl_riskworld.experiments import train as training
+from torchrl_riskworld.experiments.__main__ import main as experiments_main
+from torchrl_riskworld.testing import make_dummy_dataset
+
+PACKAGE = Path(torchrl_riskworld.__file__).parent
+ROOT = PACKAGE.parent
+TRAIN = "python -m torchrl_riskworld.experiments train"
+
+
+def _exit_2(call, capsys) -> str:
+    # call() must exit with status 2 and print one line on stderr; returns that line
+    with pytest.raises(SystemExit) as exited:
+        call()
+    assert exited.value.code == 2
+    err = capsys.readouterr().err
+    assert len(err.splitlines()) == 1, err
+    return err.strip()
+
+
+# --- no long run on a guessed path ---------------------------------------------------------------------
+
+
+def test_train_without_data_is_refused_not_started_on_a_default(capsys):
+    line = _exit_2(lambda: training.parse_args(["--out", "runs/z"]), capsys)
+    assert line == f"{TRAIN}: error: the following arguments are required: --data (see {TRAIN} --help)"
+    with pytest.raises(TypeError, match="data"):
+        training.TrainArgs(out="runs/z")  # from Python too
+
+
+def _default_of(call: ast.Call):
+    # the default a field's option(...) / _arg(...) / field(default=...) gives, as an AST node (None: none)
+    for keyword in call.keywords:
+        if keyword.arg == "default":
+            return keyword.value
+    return call.args[0] if call.args else None
+
+
+def test_no_command_reads_data_or_a_checkpoint_from_a_default_path():
+    # Every Args dataclass of the package: a --data or --checkpoint is required, or off by default (None).
+    found = []
+    for path in PACKAGE.rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if not isinstance(node, ast.ClassDef):
+                continue
+            for item in node.body:
+                if (
+                    isinstance(item, ast.AnnAssign)
+                    and isinstance(item.target, ast.Name)
+                    and item.target.id in ("data", "checkpoint")
+                    and isinstance(item.value, ast.Call)
+                ):
+                    default = _default_of(item.value)
+                    found.append(f"{path.relative_to(ROOT)}:{node.name}.{item.target.id}")
+                    assert not (
+                        isinstance(default, ast.Constant) and isinstance(default.value, str) and default.value
+                    ), f"{found[-1]} defaults to the path {default.value!r}"
+    assert any("TrainArgs.data" in name for name in found) and any("ModelArgs.checkpoint" in n for n in found)
+
+
+# --- whole flag names, a typo in one line ---------------------------------------------------------------
+
+
+def test_a_prefix_of_a_flag_is_not_that_flag(capsys):
+    line = _exit_2(lambda: training.parse_args(["--data", "D", "--epoch", "3"]), capsys)
+    assert (
+        line == f"{TRAIN}: error: unrecognized argument --epoch; did you mean --epochs? (see {TRAIN} --help)"
+    )
+    assert training.parse_args(["--data", "D", "--epochs", "3"]).epochs == 3
+
+
+def test_every_error_is_one_line_with_the_flags_meant(capsys):
+    from dataclasses import dataclass
+
+    @dataclass
+    class Args:
+        data: str = option(help="dataset")
+        batch_size: int = option(4, "windows")
+
+    parser = dataclass_parser(Args, prog="cmd")
+    assert not parser.allow_abbrev
+    line = _exit_2(lambda: parser.parse_args(["--data", "D", "--batch-sise=8", "--colour", "x"]), capsys)
+    assert line == (
+        "cmd: error: unrecognized arguments --batch-sise=8 (did you mean --batch-size?), --colour "
+        "(see cmd --help)"
+    )
+    line = _exit_2(lambda: parser.parse_args(["--data", "D", "stray"]), capsys)
+    assert line == "cmd: error: unrecognized argument stray (see cmd --help)"
+    line = _exit_2(lambda: parser.parse_args(["--data", "D", "--batch-size", "many"]), capsys)
+    assert line == "cmd: error: argument --batch-size: invalid int value: 'many' (see cmd --help)"
+
+
+def test_an_unknown_command_names_the_one_meant(capsys):
+    assert experiments_main(["trian", "--data", "D"]) == 2
+    err = capsys.readouterr().err
+    prog = "python -m torchrl_riskworld.experiments"
+    assert err == f"{prog}: error: unknown command 'trian'; did you mean 'train'? (see {prog} --help)\n"
+
+
+def test_every_parser_of_the_package_and_examples_is_a_command_parser():
+    # argparse.ArgumentParser takes prefixes of flags and prints its whole usage on an error: only
+    # cli.CommandParser is built (through cli.dataclass_parser).
+    for path in [*PACKAGE.rglob("*.py"), *(ROOT / "examples").glob("*.py")]:
+        if path == PACKAGE / "cli.py":
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Call):
+                name = getattr(node.func, "attr", getattr(node.func, "id", None))
+                assert name != "ArgumentParser", (
+                    f"{path.relative_to(ROOT)}:{node.lineno} builds an ArgumentParser"
+                )
+    assert issubclass(CommandParser, __import__("argparse").ArgumentParser)
+
+
+# --- train says where its checkpoints are -----------------------------------------------------------------
+
+
+def test_train_ends_with_the_path_of_its_best_checkpoint(tmp_path, monkeypatch, capsys):
+    out = tmp_path / "run"
+    monkeypatch.setattr(training, "train_riskworld", lambda args: Path(args.out) / "best.pt")
+    monkeypatch.delenv("WORLD_SIZE", raising=False)
+    assert experiments_main(["train", "--data", "D", "--out", str(out)]) == 0
+    last_line = capsys.readouterr().out.strip().splitlines()[-1]
+    assert last_line == f"best checkpoint: {out / 'best.pt'} (last: {out / 'last.pt'})"
+
+
+# --- an interrupted dataset ---------------------------------------------------------------------------
+
+
+@pytest.fixture
+def interrupted(tmp_path):
+    """A generator's dataset (manifest: 3 clips of each of the 4 types) cut short: 10 of its 12 clips on
+    disk and no metadata or split.json yet, as an interrupted `data.generate --out` leaves it."""
+    root = make_dummy_dataset(tmp_path / "data", per_split=1, num_frames=24)
+    manifest = {"clips_per_type": 3, "seed": 7, "render": False, "lead": 20, "generator": "x"}
+    (root / MANIFEST_FILE).write_text(json.dumps(manifest))
+    check_complete(root)  # complete as written
+    for clip in sorted((root / "clips" / "collision").iterdir())[:2]:
+        shutil.rmtree(clip)
+    for written_last in (SPLIT_FILE, "GT_risk", "GT_critical_point", "behavior"):
+        target = root / written_last
+        shutil.rmtree(target) if target.is_dir() else target.unlink()
+    return root
+
+
+RESUME = "python -m torchrl_riskworld.data.generate --out {} --clips-per-type 3 --seed 7 --no-render --lead 1"
+
+
+def test_an_interrupted_dataset_says_so_and_how_to_resume(interrupted):
+    expected = (
+        f"{interrupted}: incomplete dataset: 10 of 12 clips; rerun `{RESUME.format(interrupted)}` to resume"
+    )
+    for open_it in (
+        lambda: ClipDataset.from_directory(
+            interrupted, "train", history_len=4, horizon=2, max_objects=4, curve_decay=10.0
+        ),
+        lambda: load_metadata(interrupted, "interactive"),
+    ):
+        with pytest.raises(IncompleteDatasetError) as error:
+            open_it()
+        assert str(error.value) == expected
+
+
+def test_all_clips_without_metadata_is_incomplete_too(tmp_path):
+    root = make_dummy_dataset(tmp_path / "data", per_split=1, num_frames=24)
+    (root / MANIFEST_FILE).write_text(json.dumps({"clips_per_type": 3, "seed": 0, "render": True}))
+    (root / SPLIT_FILE).unlink()
+    with pytest.raises(IncompleteDatasetError, match="12 of 12 clips, its metadata not written"):
+        check_complete(root)
+
+
+def test_a_command_on_an_interrupted_dataset_is_one_line(interrupted, tmp_path, capsys):
+    with pytest.raises(SystemExit) as exited:
+        run_main(training.main, ["--data", str(interrupted), "--out", str(tmp_path / "run")], prog="train")
+    assert exited.value.code == 2
+    assert capsys.readouterr().err.strip().splitlines() == [
+        f"train: error: {interrupted}: incomplete dataset: 10 of 12 clips; rerun "
+        f"`{RESUME.format(interrupted)}` to resume"
+    ]
+
+
+# --- piped output -------------------------------------------------------------------------------------
+
+
+def test_torchrl_log_lines_are_plain_when_piped():
+    import io
+
+    stream = io.StringIO()  # not a terminal
+    handler = logging.StreamHandler(stream)
+    coloured = logging.Formatter("\033[92m%(levelname)s\033[0m %(message)s")
+    handler.setFormatter(coloured)
+    logger = logging.getLogger("torchrl")
+    logger.addHandler(handler)
+    try:
+        plain_torchrl_logs()
+        logger.warning("check_env_specs succeeded!")
+    finally:
+        logger.removeHandler(handler)
+    assert "\033" not in stream.getvalue() and "check_env_specs succeeded!" in stream.getvalue()
+
+
+def test_importing_the_rl_package_makes_torchrl_logs_plain_in_a_pipe():
+    code = (
+        "import torchrl_riskworld.rl\n"
+        "from torchrl._utils import logger\n"
+        "logger.warning('check_env_specs succeeded!')\n"
+    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert "check_env_specs succeeded!" in result.stdout + result.stderr
+    assert "\033" not in result.stdout + result.stderr
+
+
+# --- outputs out of git ---------------------------------------------------------------------------------
+
+
+def test_the_readmes_output_paths_are_ignored_by_git():
+    readme = (ROOT / "README.md").read_text()
+    outputs = {
+        path.rstrip("/").split("/")[0]
+        for flag in ("--out", "--data")
+        for path in __import__("re").findall(rf"{flag}[ =]([\w./-]+)", readme)
+        if not path.startswith(("/", "$", "<"))
+    }
+    assert {"runs", "data"} <= outputs
+    ignored = subprocess.run(
+        ["git", "check-ignore", "--no-index", *(f"{name}/x" for name in sorted(outputs))],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+    ).stdout.split()
+    assert sorted(ignored) == sorted(f"{name}/x" for name in outputs)
