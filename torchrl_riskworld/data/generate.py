@@ -177,18 +177,19 @@ def _print_card(out: Path, json_path: Path | None) -> int:
     from torchrl_riskworld.evaluation.card import audit_card, format_audit_card, format_range_card, range_card
 
     if not (out / CLIPS_DIR).is_dir():
-        print(f"error: {out / CLIPS_DIR}: missing (not a generated dataset?)", file=sys.stderr)
-        return 1
+        print(f"{_PROG}: error: {out / CLIPS_DIR}: missing (not a generated dataset?)", file=sys.stderr)
+        return 2
     numbers = summary(out)
     print(stats(out, numbers))
     try:
         card = range_card(out)
     except (FileNotFoundError, ValueError) as err:
         print(
-            f"error: Range rules not scored: {err} (rerun generate without --shard to write the metadata)",
+            f"{_PROG}: error: Range rules not scored: {err} (rerun generate without --shard to write the "
+            "metadata)",
             file=sys.stderr,
         )
-        return 1
+        return 2
     print("\nRange rules per split (All-F1 over the four types, FA on non-interactive) [%]:\n")
     print(format_range_card(card))
     try:
@@ -354,7 +355,7 @@ def _generate_command(args: GenerateArgs, lead: int) -> int:
                 lead=lead,
             )
     except (OutDirRefused, LockHeld) as err:
-        print(f"error: {err}", file=sys.stderr)
+        print(f"{_PROG}: error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as err:  # Ctrl-C, or SIGTERM (Interrupted): the workers are stopped and joined
         signum = getattr(err, "signum", signal.SIGINT)
