@@ -110,16 +110,23 @@ WINDOW_VALID = (WINDOW, "valid")  # [B, K+H] bool, frame t-K+1+j lies inside the
 # --- online use (rl.env, rl.transforms): a live env's observation and the risk monitor ----------
 # The env observes the candidates at t in OBJECT_STATE / OBJECT_MASK / OBJECT_ID and EGO_STATE, and the
 # same frame in the world frame (right-handed, as clips are stored), which RiskMonitor keeps as history.
+# Their leaves are named "ego_state" / "object_state", never "ego" / "objects": tensordict's in-place
+# apply_(fn, other, default=None), which TorchRL's batched envs run on a partial reset, fills a sub-tensordict
+# missing from `other` with an empty copy of the *parent*, so a nested leaf named like one of the parent's
+# sub-tensordicts receives a TensorDict instead of None (docs/rl.md, "Batched envs and partial resets").
 WORLD = "world"
-WORLD_EGO = (WORLD, "ego")  # [*B, 8] the ego at t, fields WORLD_EGO_FIELDS
-WORLD_OBJECTS = (WORLD, "objects")  # [*B, N, 8] candidates at t (OBJECT_ID's slots), WORLD_OBJECT_FIELDS
+WORLD_EGO = (WORLD, "ego_state")  # [*B, 8] the ego at t, fields WORLD_EGO_FIELDS
+WORLD_OBJECTS = (WORLD, "object_state")  # [*B, N, 8] candidates at t (OBJECT_ID's slots), WORLD_OBJECT_FIELDS
 CRASHED = "crashed"  # [*B] bool, the ego has collided (highway-env's flag, one step after the first contact)
 MONITOR = "monitor"
-MONITOR_RISK = (MONITOR, "risk")  # [*B, N] σ(r_t^i) in [0, 1]; 0 for padding
+MONITOR_RISK = (MONITOR, "risk")  # [*B, N] σ(r_t^i) in [0, 1]; 0 for padding, 1 where unknown
 MONITOR_TTR = (MONITOR, "ttr")  # [*B, N] time-to-risk [s]; the fill (+inf) if never crossed or padding
 MONITOR_MIN_DIST = (MONITOR, "min_dist")  # [*B, N] predicted minimum distance [m]; the fill for padding
-MONITOR_FLAG = (MONITOR, "flag")  # [*B, N] bool, σ(r_t^i) >= η on a valid candidate
-MONITOR_TOP_ACTOR = (MONITOR, "top_actor")  # [*B] int64, id of the riskiest flagged candidate, -1 if none
+MONITOR_FLAG = (MONITOR, "flag")  # [*B, N] bool, σ(r_t^i) >= η on a scored candidate, or unknown
+MONITOR_TOP_ACTOR = (MONITOR, "top_actor")  # [*B] int64, id of the riskiest flagged scored candidate, or -1
+MONITOR_UNKNOWN = (MONITOR, "unknown")  # [*B, N] bool, an observed object the monitor could not score
+MONITOR_VALID = (MONITOR, "valid")  # [*B] bool, every observed object was scored from trusted input
+MONITOR_FAULTS = (MONITOR, "faults")  # [*B] int64, untrusted inputs and unscored objects at this step
 MONITOR_RISK_STD = (
     MONITOR,
     "risk_std",

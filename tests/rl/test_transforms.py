@@ -12,6 +12,7 @@ from torchrl_riskworld import RiskWorldConfig, keys, make_riskworld
 from torchrl_riskworld.checkpoint import save_checkpoint, update_extra
 from torchrl_riskworld.modules.quantization import is_quantized
 from torchrl_riskworld.rl import RiskMonitor, make_highway_env
+from torchrl_riskworld.rl.transforms import MonitorFaultError, RiskMonitorFaultWarning
 
 INF = math.inf
 
@@ -85,7 +86,8 @@ def test_frames_without_candidates_give_no_nan(fill):
 
 
 def test_specs_and_custom_keys():
-    out_keys = [("shield_in", name) for name in ("risk", "ttr", "min_dist", "flag", "top")]
+    names = ("risk", "ttr", "min_dist", "flag", "top", "unknown", "valid", "faults")
+    out_keys = [("shield_in", name) for name in names]
     env, _ = monitored([[8.0], [9.0]], out_keys=out_keys)
     check_env_specs(env)
     td = env.reset()
@@ -93,14 +95,19 @@ def test_specs_and_custom_keys():
     assert keys.MONITOR not in td.keys()
 
 
-def test_max_objects_scores_the_nearest_and_leaves_the_others_at_zero():
+def test_max_objects_scores_the_nearest_and_reports_the_others_unknown():
     env, _ = monitored([[8.0, 16.0, 24.0], [9.0, 30.0]], max_objects=2)
-    td = env.reset()
+    with pytest.warns(RiskMonitorFaultWarning, match=r"env 0: actor ids \[3\] beyond the 2 the model scores"):
+        td = env.reset()
     expected = torch.tensor(
-        [[0.0, 0.0, sigmoid(12 - 16), sigmoid(12 - 8)], [0.0, 0.0, sigmoid(12 - 30), sigmoid(12 - 9)]]
+        [[0.0, 1.0, sigmoid(12 - 16), sigmoid(12 - 8)], [0.0, 0.0, sigmoid(12 - 30), sigmoid(12 - 9)]]
     )
     torch.testing.assert_close(td.get(keys.MONITOR_RISK), expected)
-    assert td.get(keys.MONITOR_TTR)[0, 1] == INF  # the farthest is not scored: the fill
+    # the farthest is not scored: unknown, the worst case in every output, never a silent 0
+    assert td.get(keys.MONITOR_UNKNOWN).tolist() == [[False, True, False, False], [False] * 4]
+    assert td.get(keys.MONITOR_FLAG)[0, 1] and td.get(keys.MONITOR_TTR)[0, 1] == 0.0
+    assert td.get(keys.MONITOR_VALID).tolist() == [False, True]
+    assert td.get(keys.MONITOR_FAULTS).tolist() == [1, 0]
     with pytest.raises(ValueError, match="max_objects"):
         RiskMonitor(closed_form_model(), history_len=3, max_objects=0)
 
@@ -257,10 +264,8 @@ class _NaNRisk(torch.nn.Module):
         return logit, torch.zeros(mask.shape), torch.zeros(mask.shape)
 
 
-def test_non_finite_scores_raise_instead_of_reporting_no_risk():
+def test_non_finite_scores_are_unknown_never_no_risk():
     from tensordict.nn import TensorDictModule
-
-    from torchrl_riskworld.evaluation.predict import NonFiniteScoreError
 
     nan_model = TensorDictModule(
         _NaNRisk(),
@@ -268,7 +273,13 @@ def test_non_finite_scores_raise_instead_of_reporting_no_risk():
         out_keys=[keys.RISK_LOGIT, keys.TTR, keys.MIN_DIST],
     )
     env, _ = monitored([[8.0, 16.0], [10.0]], model=nan_model)
-    with pytest.raises(NonFiniteScoreError, match=r"RiskMonitor: .*non-finite risk logits for actor ids \["):
-        env.reset()
+    with pytest.warns(RiskMonitorFaultWarning, match=r"non-finite risk logits or distances for actor ids \["):
+        td = env.reset()
+    assert td.get(keys.MONITOR_UNKNOWN).tolist() == [[False, False, True, True], [False, False, False, True]]
+    assert td.get(keys.MONITOR_FLAG).tolist() == td.get(keys.MONITOR_UNKNOWN).tolist()
+    assert td.get(keys.MONITOR_FAULTS).tolist() == [2, 1]
+    strict, _ = monitored([[8.0, 16.0], [10.0]], model=nan_model, on_fault="raise")
+    with pytest.raises(MonitorFaultError, match=r"RiskMonitor: .*non-finite risk logits or distances"):
+        strict.reset()
     empty, _ = monitored([[], []], model=nan_model)  # padding may hold anything: nothing to report
     assert not empty.reset().get(keys.MONITOR_FLAG).any()

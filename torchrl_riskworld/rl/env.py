@@ -10,7 +10,7 @@ Examples:
     >>> env = make_highway_env(scenario="interactive", family="highway", max_objects=6, seed=0)
     >>> check_env_specs(env)
     >>> rollout = env.rollout(3)
-    >>> rollout["next", "objects", "state"].shape, rollout["next", "world", "objects"].shape
+    >>> rollout["next", "objects", "state"].shape, rollout["next", "world", "object_state"].shape
     (torch.Size([3, 6, 14]), torch.Size([3, 6, 8]))
     >>> env.close()
 """
@@ -151,7 +151,10 @@ class HighwayScenarioEnv:
                 ),
                 keys.EGO: spaces.Dict({"state": real(shape=(F_ego,))}),
                 keys.WORLD: spaces.Dict(
-                    {"ego": real(shape=(EGO_DIM,)), "objects": real(shape=(N, OBJECT_DIM))}
+                    {
+                        keys.WORLD_EGO[-1]: real(shape=(EGO_DIM,)),
+                        keys.WORLD_OBJECTS[-1]: real(shape=(N, OBJECT_DIM)),
+                    }
                 ),
             }
         )
@@ -245,7 +248,10 @@ class HighwayScenarioEnv:
                 "id": ids.numpy(),
             },
             keys.EGO: {"state": window.get(keys.EGO_STATE).numpy().astype(np.float32)},
-            keys.WORLD: {"ego": world_ego.numpy(), "objects": world_objects.numpy()},
+            keys.WORLD: {
+                keys.WORLD_EGO[-1]: world_ego.numpy(),
+                keys.WORLD_OBJECTS[-1]: world_objects.numpy(),
+            },
         }
 
 

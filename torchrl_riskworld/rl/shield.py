@@ -48,7 +48,10 @@ class RiskShield(TensorDictModuleBase):
         urgent = tensordict.get(keys.MONITOR_FLAG) & (
             tensordict.get(keys.MONITOR_TTR) < self.ttr_threshold
         )  # [*B, N]
-        ahead = tensordict.get(keys.OBJECT_STATE)[..., keys.OBJECT_STATE_FIELDS.index("x")] > 0.0  # [*B, N]
+        # NaN counts as ahead: an unknown object whose position is not known gets the brake
+        ahead = ~(
+            tensordict.get(keys.OBJECT_STATE)[..., keys.OBJECT_STATE_FIELDS.index("x")] <= 0.0
+        )  # [*B, N]
         brake, keep = (urgent & ahead).any(-1), urgent.any(-1)
         action = tensordict.get("action")
         action = torch.where(brake, BRAKE, torch.where(keep, KEEP_LANE, action))
