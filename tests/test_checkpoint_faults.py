@@ -166,6 +166,18 @@ CASES = {
         _payload(lambda p: p["extra"].update(temperature=math.nan)),
         r"extra\['temperature'\] is a float \(nan\), not a finite number > 0",
     ),
+    "temperature=10**400": (
+        _payload(lambda p: p["extra"].update(temperature=10**400)),
+        r"extra\['temperature'\] is an int \(1000000000000000000000000000000000000000\.\.\.\), not a finite",
+    ),
+    "threshold=10**400": (
+        _payload(lambda p: p.update(threshold=10**400)),
+        r"threshold η=1000000000000000000000000000000000000000\.\.\. is not a finite number in \[0, 1\]",
+    ),
+    "an int of 5000 digits": (
+        _payload(lambda p: p["extra"].update(seed=10**5000)),
+        r"holds pickled objects that are not tensors; refused \(UnpicklingError: Unsupported operand",
+    ),
     "args=[]": (_payload(lambda p: p["extra"].update(args=[])), r"extra\['args'\] is a list"),
     "huge config": (
         _payload(lambda p: p["config"].update(HUGE)),

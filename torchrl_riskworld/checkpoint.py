@@ -104,12 +104,25 @@ def save_checkpoint(
 
 
 def _check_threshold(threshold: object, path: Path, name: str = "threshold") -> None:
-    if not (_is_real(threshold) and 0.0 <= float(threshold) <= 1.0):  # NaN fails the range test
-        raise CheckpointError(f"{path}: {name} η={threshold!r} is not a finite number in [0, 1]")
+    if not (_is_finite_real(threshold) and 0.0 <= float(threshold) <= 1.0):
+        raise CheckpointError(f"{path}: {name} η={_short(threshold)} is not a finite number in [0, 1]")
 
 
 def _is_real(value: object) -> bool:
     return isinstance(value, numbers.Real) and not isinstance(value, bool)
+
+
+def _is_finite_real(value: object) -> bool:
+    """A number (not a bool) that is a finite float: NaN, ±inf and ints beyond a float's range are not."""
+    try:
+        return _is_real(value) and math.isfinite(float(value))
+    except OverflowError:
+        return False
+
+
+def _short(value: object) -> str:
+    text = repr(value)  # torch's weights-only loader refuses the ints too long for repr (over 600 digits)
+    return f"{text[:40]}{'...' if len(text) > 40 else ''}"
 
 
 def _is_count(value: object) -> bool:
@@ -118,8 +131,8 @@ def _is_count(value: object) -> bool:
 
 def _described(value: object) -> str:
     """``a str ('abc')``: a stored value's type and a short form of it, for a refusal."""
-    name, text = type(value).__name__, repr(value)
-    return f"{'an' if name[0] in 'aeiou' else 'a'} {name} ({text[:40]}{'...' if len(text) > 40 else ''})"
+    name = type(value).__name__
+    return f"{'an' if name[0] in 'aeiou' else 'a'} {name} ({_short(value)})"
 
 
 def _is_plain_dict(value: object) -> bool:
@@ -162,7 +175,7 @@ def _is_state_dict(value: object) -> bool:
 def _check_extra(extra: dict, path: Path) -> None:
     """Refuse the entries of ``extra`` the library reads back when they do not hold what it wrote."""
     temperature = extra.get("temperature", 1.0)
-    if not (_is_real(temperature) and math.isfinite(temperature) and temperature > 0):
+    if not (_is_finite_real(temperature) and temperature > 0):
         raise CheckpointError(
             f"{path}: extra['temperature'] is {_described(temperature)}, not a finite number > 0"
         )

@@ -52,6 +52,7 @@ _RESERVED = {"shape", "device", "_type", "_format_version", "_class"}  # tensord
 _TENSORDICT_CLASS = {"_class": "tensordict:TensorDict", "_type": str(TensorDict)}  # how meta.json names it
 _PICKLE_FILES = ("other.pickle",)  # where tensordict keeps pickled non-tensor leaves
 _META = "meta.json"
+_WEIGHTS_ONLY_DETAIL = "WeightsUnpickler error:"  # where torch.load's weights-only refusal says what it met
 _ZIP_MAGIC = b"PK\x03\x04"  # a zip archive's first local file header: torch.save's format since 1.6
 #: The first bytes of the legacy torch.save format: the pickle (protocol 2) of its magic number.
 _LEGACY_TORCH_MAGIC = b"\x80\x02\x8a\nl\xfc\x9cF\xf9 j\xa8P\x19"
@@ -221,10 +222,10 @@ def check_torch_archive(path: str | Path, error: type[Exception], what: str = "f
 def _first_line(error: BaseException) -> str:
     """``Type: message`` of an exception on one line: the first non-empty line of its message, the
     specific one for torch's weights-only refusal (whose first lines are generic advice)."""
-    lines = [line.strip() for line in str(error).splitlines() if line.strip()]
-    specific = [line for line in lines if line.startswith("WeightsUnpickler error:")]
-    text = (specific or lines or ["(no message)"])[0].split(". Please use")[0]  # not torch's allowlist advice
-    return f"{type(error).__name__}: {text}"
+    text = str(error)
+    text = text.split(_WEIGHTS_ONLY_DETAIL, 1)[-1]  # what torch's refusal found, after its generic advice
+    lines = [line.strip() for line in text.splitlines() if line.strip()] or ["(no message)"]
+    return f"{type(error).__name__}: {lines[0].split('. Please use')[0]}"  # not torch's allowlist advice
 
 
 def load_array(path: str | Path, error: type[Exception], member: str | None = None) -> np.ndarray:
