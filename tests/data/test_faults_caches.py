@@ -2,6 +2,7 @@
 
 A digest proves that a cache's bytes are those written, not that they are numbers; so finiteness is its
 own check, on every read and before every write (a backbone that diverges, a float16 cast that overflows).
+The conv backbone's weights file (``--model``) is read with the checkpoint's checks.
 """
 
 import math
@@ -12,6 +13,7 @@ import pytest
 import torch
 
 from torchrl_riskworld import keys
+from torchrl_riskworld.cache_backbones import _backbone_extractor
 from torchrl_riskworld.data.clip_format import save_clip
 from torchrl_riskworld.data.features import (
     OBJECTS_FILE,
@@ -22,6 +24,7 @@ from torchrl_riskworld.data.features import (
     load_features,
 )
 from torchrl_riskworld.data.integrity import DIGEST_FILE, MissingDigestsWarning, write_digests
+from torchrl_riskworld.modules.visual import make_backbone
 from torchrl_riskworld.testing import make_dummy_clip
 
 
@@ -79,3 +82,19 @@ def test_features_that_are_not_finite_are_not_written(clip_dir, value, fp16, mat
         cache_clip_features(clip_dir, _extractor(value), tag="t", history_len=2, fp16=fp16)
     assert not feature_dir(clip_dir, "t").exists()
     assert not list(feature_dir(clip_dir, "t").parent.glob(".t.tmp-*"))  # no temporary left either
+
+
+def test_conv_backbone_weights_are_read_as_checked_as_a_checkpoint(tmp_path):
+    empty = tmp_path / "empty.pt"
+    empty.write_bytes(b"")
+    with pytest.raises(ValueError, match=rf"^{empty}: backbone state dict is empty \(0 bytes\)"):
+        _backbone_extractor("conv", str(empty))
+    state = make_backbone("conv", trainable=False).state_dict()
+    name = next(name for name, value in state.items() if value.is_floating_point())
+    state[name] = torch.full_like(state[name], math.nan)
+    poisoned = tmp_path / "nan.pt"
+    torch.save(state, poisoned)
+    with pytest.raises(
+        ValueError, match=rf"^{poisoned}: non-finite weights \(NaN or inf\) in {name}; refused"
+    ):
+        _backbone_extractor("conv", str(poisoned))
