@@ -30,7 +30,7 @@ from torchrl_riskworld.data.features import (
 from torchrl_riskworld.data.generate import main
 from torchrl_riskworld.data.generation import OutDirRefused, generate
 from torchrl_riskworld.data.integrity import DIGEST_FILE, MissingDigestsWarning
-from torchrl_riskworld.data.lock import DirectoryLock, LockHeld, pid_alive
+from torchrl_riskworld.data.lock import HOLDER_SUFFIX, WRITER_LOCK, DirectoryLock, LockHeld, shard_lock
 from torchrl_riskworld.testing import make_dummy_clip, make_dummy_dataset
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -328,39 +328,26 @@ def test_bad_options_exit_2_without_hanging(tmp_path, option):
 # --- the lock ------------------------------------------------------------------------------------
 
 
-def _lock_file(out, pid, name=".generate.lock"):
-    import socket
-
-    out.mkdir(parents=True, exist_ok=True)
-    (out / name).write_text(json.dumps({"pid": pid, "host": socket.gethostname(), "started": "earlier"}))
-
-
-def test_a_run_in_progress_is_named_and_a_stale_lock_taken_over(tmp_path, monkeypatch, capsys):
+def test_a_run_in_progress_is_named_and_nothing_is_written(tmp_path, monkeypatch, capsys):
     _no_plan(monkeypatch)
     out = tmp_path / "busy"
-    holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
-    try:
-        _lock_file(out, holder.pid)
+    with DirectoryLock(out):  # another writer (a second lock object: the same as another process)
         assert main(["--out", str(out), *ARGS]) == 2
-        assert f"pid {holder.pid}" in capsys.readouterr().err
+        assert f"pid {os.getpid()}" in capsys.readouterr().err
         assert not (out / "manifest.json").exists()
-    finally:
-        holder.kill()
-        holder.wait()
-    # The holder is gone: its lock is stale and taken over.
     assert main(["--out", str(out), *ARGS]) == 0
-    assert not (out / ".generate.lock").exists()
+    assert not (out / (WRITER_LOCK + HOLDER_SUFFIX)).exists()  # the holder's record goes with the run
 
 
 def test_shards_run_beside_each_other_but_not_beside_an_unsharded_run(tmp_path, monkeypatch):
     _no_plan(monkeypatch)
     out = tmp_path / "shared"
-    other = DirectoryLock(out, ".generate-shard-1-of-2.lock")
+    other = DirectoryLock(out, shard_lock(1, 2), excludes=(WRITER_LOCK,))
     with other:
         generate(out, 1, seed=0, render=False, progress=False, shard=(2, 2))
         with pytest.raises(LockHeld, match=rf"pid {os.getpid()}"):
             generate(out, 1, seed=0, render=False, progress=False)
-    with DirectoryLock(out, ".generate.lock"), pytest.raises(LockHeld):
+    with DirectoryLock(out), pytest.raises(LockHeld):
         generate(out, 1, seed=0, render=False, progress=False, shard=(1, 2))
 
 
@@ -427,7 +414,7 @@ def _start(out, *extra):
             for pid in _descendants(process.pid)
             if b"multiprocessing" in Path(f"/proc/{pid}/cmdline").read_bytes()
         }
-        if workers and (out / ".generate.lock").is_file():
+        if workers and (out / (WRITER_LOCK + HOLDER_SUFFIX)).is_file():
             time.sleep(2.0)  # let the workers import and start on their clips
             return process, _descendants(process.pid) | workers
         time.sleep(0.2)
@@ -443,11 +430,19 @@ def _copy_clips_but_one(source, out):
         shutil.copytree(source / clip, out / clip)
 
 
+def _running(pid):
+    # Whether process `pid` still runs (a zombie, exited but not yet reaped, does not).
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[-1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
 def _wait_gone(pids, timeout=20.0):
     deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline and any(pid_alive(pid) for pid in pids):
+    while time.monotonic() < deadline and any(_running(pid) for pid in pids):
         time.sleep(0.2)
-    alive = [pid for pid in pids if pid_alive(pid)]
+    alive = [pid for pid in pids if _running(pid)]
     for pid in alive:  # do not leave them running after a failure
         os.kill(pid, signal.SIGKILL)
     return alive
@@ -461,7 +456,9 @@ def test_sigterm_stops_every_worker(tmp_path):
     _, err = process.communicate(timeout=60)
     assert process.returncode == 128 + signal.SIGTERM and "interrupted by SIGTERM" in err
     assert _wait_gone(children) == []
-    assert not (tmp_path / "out" / ".generate.lock").exists()
+    assert not (tmp_path / "out" / (WRITER_LOCK + HOLDER_SUFFIX)).exists()  # let go, record removed
+    with DirectoryLock(tmp_path / "out"):  # free
+        pass
 
 
 @pytest.mark.slow
@@ -476,9 +473,10 @@ def test_a_concurrent_run_is_refused_and_a_killed_run_resumes(one_per_type, tmp_
         process.kill()  # SIGKILL: no handler runs, the workers must still end
         process.communicate(timeout=60)
     assert _wait_gone(children) == []
-    assert (out / ".generate.lock").is_file()  # stale, taken over below
+    holder = json.loads((out / (WRITER_LOCK + HOLDER_SUFFIX)).read_text())
+    assert holder["pid"] == process.pid  # its record stays; its lock died with it, blocking nothing
     # Resuming regenerates whatever the killed run did not finish; to keep that to one clip, the others
     # come from the same command's dataset (tests/data/conftest.py), as a finished run would have left them.
     _copy_clips_but_one(one_per_type, out)
     assert main(["--out", str(out), *ARGS]) == 0
-    assert check(out) == [] and not list(out.glob(".generate*")) and not list(out.glob("clips/*/.*"))
+    assert check(out) == [] and not list(out.glob("*.holder")) and not list(out.glob("clips/*/.*"))

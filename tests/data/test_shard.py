@@ -7,13 +7,15 @@ import pytest
 
 from torchrl_riskworld.data.generate import main
 from torchrl_riskworld.data.generation import generate, parse_shard, plan, shard_jobs
+from torchrl_riskworld.data.lock import is_lock_file
 
 
 def _files(root):
+    # The dataset's files; the writers' lock files (empty, left in place: data.lock) are not part of it.
     return {
         path.relative_to(root).as_posix(): path.read_bytes()
         for path in sorted(root.rglob("*"))
-        if path.is_file()
+        if path.is_file() and not is_lock_file(path)
     }
 
 

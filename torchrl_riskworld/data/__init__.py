@@ -43,6 +43,7 @@ _EXPORTS = {
     "export_riskbench": ("ExportArgs", "ExportError", "run_export"),  # and export_riskbench.export_riskbench
     "atomic": ("write_json_atomic", "write_text_atomic"),
     "prefetch": ("Prefetcher", "prefetch_calls"),
+    "lock": ("DirectoryLock", "LockHeld", "one_writer", "writing_into"),
     "scenarios.episode": ("SCENARIO_MODULES", "GenerationFailed", "generate_clip"),
     "scenarios.roads": ("FAMILIES", "layouts_in"),
 }

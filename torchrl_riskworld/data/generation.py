@@ -37,7 +37,7 @@ from torchrl_riskworld.data.clip_format import (
     save_clip,
 )
 from torchrl_riskworld.data.dataset_dir import FAILED_FILE, MANIFEST_FILE
-from torchrl_riskworld.data.lock import DirectoryLock
+from torchrl_riskworld.data.lock import WRITER_LOCK, DirectoryLock, is_lock_file, shard_lock
 from torchrl_riskworld.data.metadata import (
     METADATA_DIRS,
     write_metadata,
@@ -47,7 +47,6 @@ from torchrl_riskworld.data.scenarios.roads import FAMILIES, layouts_in
 
 #: What the generator writes in ``--out``: all that ``--force`` removes, nothing else.
 GENERATED = (CLIPS_DIR, *METADATA_DIRS, SPLIT_FILE, MANIFEST_FILE, FAILED_FILE)
-_LOCK, _SHARD_LOCKS = ".generate.lock", ".generate-shard-*.lock"
 
 
 class OutDirRefused(RuntimeError, ValueError):
@@ -261,8 +260,9 @@ def generate(
         "lead": lead,
         "generator": "torchrl_riskworld.data.generate",
     }
-    name = _LOCK if shard is None else f".generate-shard-{shard[0]}-of-{shard[1]}.lock"
-    with DirectoryLock(out, name, excludes=(_SHARD_LOCKS,) if shard is None else (_LOCK,)):
+    # The writer lock of every command (data.lock); a shard takes its own, which shards share a folder with
+    lock = DirectoryLock(out) if shard is None else DirectoryLock(out, shard_lock(*shard), (WRITER_LOCK,))
+    with lock:
         _refuse_to_mix(out, manifest, force)
         return _generate_locked(out, manifest, workers=workers, render=render, progress=progress, shard=shard)
 
@@ -270,7 +270,7 @@ def generate(
 def _refuse_to_mix(out: Path, manifest: dict, force: bool) -> None:
     # `out` is new or empty, or holds the dataset of this manifest; else refused, or cleared of the
     # generator's files with `force`.
-    entries = sorted(path.name for path in out.iterdir() if not path.name.startswith(".generate"))
+    entries = sorted(path.name for path in out.iterdir() if not is_lock_file(path))
     if not entries:
         return
     manifest_path = out / MANIFEST_FILE
