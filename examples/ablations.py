@@ -33,7 +33,7 @@ from pathlib import Path
 from torchrl_riskworld import ABLATIONS
 from torchrl_riskworld.checkpoint import load_checkpoint
 from torchrl_riskworld.cli import dataclass_parser, run_main
-from torchrl_riskworld.data import TEST_SPLITS, write_json_atomic, write_text_atomic
+from torchrl_riskworld.data import TEST_SPLITS, one_writer, write_json_atomic, write_text_atomic
 from torchrl_riskworld.evaluation.__main__ import METHOD, evaluate
 from torchrl_riskworld.experiments import (
     ABLATION_LABELS,
@@ -165,6 +165,7 @@ def main(argv: list[str] | None = None) -> Path:
     return run_ablations(parse_args(argv))
 
 
+@one_writer()
 def run_ablations(args: Args) -> Path:
     """Run the variants; returns the path of ``ablations.json``."""
     out = Path(args.out)

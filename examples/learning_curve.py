@@ -25,7 +25,7 @@ from pathlib import Path
 
 from torchrl_riskworld.checkpoint import load_checkpoint, model_from_checkpoint
 from torchrl_riskworld.cli import option, parse_dataclass, refuse_existing, run_main
-from torchrl_riskworld.data import ClipDataset, write_json_atomic, write_text_atomic
+from torchrl_riskworld.data import ClipDataset, one_writer, write_json_atomic, write_text_atomic
 from torchrl_riskworld.evaluation import fit_train_statistics, forecast_split, report_steps
 from torchrl_riskworld.experiments import TrainArgs, train_riskworld
 
@@ -143,6 +143,7 @@ def plot(points: list[dict], path: Path) -> bool:
     return True
 
 
+@one_writer()
 def run_learning_curve(args: Args) -> list[dict]:
     """Train, score every epoch, write the curve; returns its points."""
     if args.split not in ("val", "train"):

@@ -35,7 +35,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from torchrl_riskworld.cli import option, parse_dataclass, run_main
-from torchrl_riskworld.data import write_text_atomic
+from torchrl_riskworld.data import one_writer, write_text_atomic
 from torchrl_riskworld.evaluation import metrics_by_split, riskbench_tables
 from torchrl_riskworld.experiments import (
     ablation_table,
@@ -321,6 +321,7 @@ def _decision_section(args: Args, decision: dict, page_dir: Path) -> list[str]:
     return lines
 
 
+@one_writer(lambda args: Path(args.out).parent)  # the page and its figures
 def write_report(args: Args) -> Path:
     """Render the page (:func:`render`) and write it to ``args.out``; returns ``args.out``."""
     text = render(args)

@@ -35,6 +35,7 @@ from torchrl_riskworld.data.clip_format import (
     find_clips,
     load_clip,
 )
+from torchrl_riskworld.data.lock import LockHeld, one_writer
 from torchrl_riskworld.data.riskbench_layout import ID_MODULO, WINDOWED_TYPES, split_scenario_key
 from torchrl_riskworld.data.riskbench_records import (  # the public names re-exported: they were defined here
     _CATEGORY_NAMES,
@@ -312,6 +313,7 @@ def _progress(items: list, enabled: bool):
     return items
 
 
+@one_writer("out")
 def export_riskbench(
     data: str | os.PathLike,
     out: str | os.PathLike,
@@ -408,7 +410,7 @@ def run_export(args: ExportArgs) -> int:
         summary = export_riskbench(
             args.data, args.out, splits=args.split, force=args.force, progress=args.progress
         )
-    except ExportError as err:
+    except (ExportError, LockHeld) as err:  # LockHeld: another run writes into OUT
         print(f"{_PROG}: error: {err}", file=sys.stderr)
         return 2
     except (CorruptClipError, OSError) as err:

@@ -23,6 +23,7 @@ from torchrl_riskworld.checkpoint import model_from_checkpoint, resolve_features
 from torchrl_riskworld.cli import option, parse_dataclass, refuse_existing, run_main
 from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.clip_dataset import ClipDataset
+from torchrl_riskworld.data.lock import one_writer
 from torchrl_riskworld.evaluation.arguments import BenchmarkArgs, ModelArgs
 from torchrl_riskworld.evaluation.baselines import (
     BASELINES,
@@ -56,6 +57,7 @@ def _riskworld(
     return metrics
 
 
+@one_writer("out")
 def evaluate_splits(
     checkpoint: str | os.PathLike | None,
     data: str | os.PathLike,
@@ -166,6 +168,7 @@ class EvaluateArgs(BenchmarkArgs, ModelArgs):
     )
 
 
+@one_writer()
 def run_evaluation(args: EvaluateArgs) -> dict:
     """:func:`evaluate_splits` as ``args`` say, its tables printed; returns its results.
 

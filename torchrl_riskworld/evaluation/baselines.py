@@ -28,6 +28,7 @@ from torchrl_riskworld import keys
 from torchrl_riskworld.cli import option, parse_dataclass, refuse_existing, run_main
 from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.clip_format import ClipAnnotation
+from torchrl_riskworld.data.lock import one_writer
 from torchrl_riskworld.data.perception import perceived
 from torchrl_riskworld.evaluation.arguments import BenchmarkArgs
 from torchrl_riskworld.evaluation.clip_scoring import (
@@ -385,6 +386,7 @@ class BaselinesArgs(BenchmarkArgs):
     out: Path | None = option(None, "write {split}/{method}/{type}.json and metrics.json here")
 
 
+@one_writer()
 def run_baselines(args: BaselinesArgs) -> dict:
     """Fit and score the baselines as ``args`` say (:func:`evaluate_methods`), print the tables; returns the
     results.

@@ -26,6 +26,7 @@ from torchrl_riskworld.cli import option, parse_dataclass, refuse_existing, run_
 from torchrl_riskworld.data.atomic import write_json_atomic, write_text_atomic
 from torchrl_riskworld.data.clip_dataset import ClipDataset
 from torchrl_riskworld.data.clip_format import TEST_SPLITS
+from torchrl_riskworld.data.lock import one_writer
 from torchrl_riskworld.data.perception import PERCEPTIONS
 from torchrl_riskworld.evaluation.arguments import SPLIT_CHOICES, DataArgs, ForceArgs, ModelArgs, ProgressArgs
 from torchrl_riskworld.evaluation.clip_scoring import clip_directories
@@ -187,6 +188,7 @@ class ForecastArgs(ForceArgs, DataArgs, ModelArgs, ProgressArgs):
     seed: int = option(0, "seed of the bootstrap and of the sampled rollouts")
 
 
+@one_writer()
 def run_forecast(args: ForecastArgs) -> dict:
     """:func:`forecast_checkpoint` as ``args`` say: writes ``forecast.json`` and ``forecast.md``, prints the
     tables.

@@ -35,6 +35,7 @@ from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.clip_dataset import ClipDataset
 from torchrl_riskworld.data.clip_format import TEST_SPLITS, load_clip
 from torchrl_riskworld.data.labels import temporal_risk_curve
+from torchrl_riskworld.data.lock import one_writer
 from torchrl_riskworld.evaluation.arguments import DataArgs, FigureArgs, ForceArgs, ModelArgs
 from torchrl_riskworld.evaluation.baselines import BASELINES, clip_directories, predict
 from torchrl_riskworld.evaluation.metrics import (
@@ -565,6 +566,7 @@ class AnalysisArgs(FigureArgs, ForceArgs, DataArgs, ModelArgs):
     out: Path = option(help="writes OUT/analysis.json and OUT/figures/*.png")
 
 
+@one_writer()
 def run_analysis(args: AnalysisArgs) -> dict:
     """:func:`analyse` as ``args`` say, its summary printed; returns its results.
 

@@ -32,6 +32,7 @@ from torchrl_riskworld.cli import option, parse_dataclass, refuse_existing, run_
 from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.clip_dataset import ClipDataset
 from torchrl_riskworld.data.clip_format import SPLITS
+from torchrl_riskworld.data.lock import one_writer
 from torchrl_riskworld.evaluation.arguments import DataArgs, FigureArgs, ForceArgs, ModelArgs
 from torchrl_riskworld.evaluation.metrics import brier_score
 from torchrl_riskworld.evaluation.predict import candidate_scores  # moved; importable here too (deprecated)
@@ -380,6 +381,7 @@ class CalibrationArgs(FigureArgs, ForceArgs, DataArgs, ModelArgs):
     out: Path | None = option(None, "writes OUT/calibration.json and OUT/reliability.png")
 
 
+@one_writer()
 def run_calibration(args: CalibrationArgs) -> dict:
     """:func:`calibrate` as ``args`` say, its summary printed; returns its results.
 

@@ -24,6 +24,7 @@ from torchrl_riskworld.cli import option, parse_dataclass, refuse_existing, run_
 from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.clip_dataset import ClipDataset
 from torchrl_riskworld.data.clip_format import SPLITS
+from torchrl_riskworld.data.lock import one_writer
 from torchrl_riskworld.evaluation.arguments import DataArgs, FigureArgs, ForceArgs, ModelArgs
 from torchrl_riskworld.evaluation.predict import model_outputs
 from torchrl_riskworld.experiments.figures import new_figure, save_figure
@@ -262,6 +263,7 @@ class DecisionSpaceArgs(FigureArgs, ForceArgs, DataArgs, ModelArgs):
     out: Path | None = option(None, "writes OUT/decision_space.json and .png")
 
 
+@one_writer()
 def run_decision_space(args: DecisionSpaceArgs) -> dict:
     """:func:`decision_space` as ``args`` say, its silhouettes printed; returns its results.
 

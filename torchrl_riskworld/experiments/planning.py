@@ -24,6 +24,7 @@ from torchrl_riskworld.cli import dataclass_argv, option, parse_dataclass, refus
 from torchrl_riskworld.data.atomic import write_json_atomic, write_text_atomic
 from torchrl_riskworld.data.clip_format import TEST_SPLITS, ClipAnnotation
 from torchrl_riskworld.data.generate import plan
+from torchrl_riskworld.data.lock import one_writer
 from torchrl_riskworld.data.scenarios.episode import (
     GenerationFailed,
     accepted_scene_seed,
@@ -545,6 +546,7 @@ def _planning_methods(args: PlanningArgs) -> list[str]:
     return [m for m in METHOD_LABELS if m == REFERENCE or m in requested]
 
 
+@one_writer()
 def run_planning(args: PlanningArgs, *, command: str | None = None) -> dict:
     """The planning study as ``args`` say: writes ``OUT/planning.json`` and ``planning.md``, prints the table.
 

@@ -33,6 +33,7 @@ from torchrl_riskworld.checkpoint import (
 )
 from torchrl_riskworld.cli import dataclass_parser, run_main
 from torchrl_riskworld.data import ClipDataset, prefetch_calls
+from torchrl_riskworld.data.lock import one_writer
 from torchrl_riskworld.distributed import DistributedEnv, distributed_env, process_group, resolve_device
 from torchrl_riskworld.evaluation.predict import NonFiniteScoreError, choose_threshold, predict_clips
 from torchrl_riskworld.modules.checks import NonFiniteInputError
@@ -651,6 +652,13 @@ def _cpu_state(model: torch.nn.Module) -> dict[str, torch.Tensor]:
 # ------------------------------------------------------------------------------------------ the recipe
 
 
+def _written_by_this_process(args: TrainArgs) -> str | None:
+    # Rank 0 writes OUT and holds its writer lock (data.lock); torchrun's other ranks take none.
+    world = distributed_env()
+    return args.out if world is None or world.rank == 0 else None
+
+
+@one_writer(_written_by_this_process)
 def train_riskworld(args: TrainArgs) -> Path:
     """Train as ``args`` say; returns the path of the best checkpoint (``OUT/best.pt``).
 
