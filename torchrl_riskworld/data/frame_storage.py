@@ -181,6 +181,19 @@ class WindowSampler(Sampler):
     with replacement; the sampler keeps no state besides its generator (``requires_shared_state``
     is False).
 
+    A subclass of TorchRL's :class:`~torchrl.data.replay_buffers.Sampler`: any
+    :class:`~torchrl.data.TensorDictReplayBuffer` built on ``ClipDataset.storage`` samples windows with it.
+    TorchRL's :class:`~torchrl.data.replay_buffers.SliceSampler` works on that storage too
+    (``slice_len = K + H``, ``traj_key = INFO_CLIP``; its flat sample reshaped to [B, K+H] for
+    :class:`~torchrl_riskworld.data.windows.WindowTransform`), but it is not used for training because of
+    the edge rule: a slice must lie whole inside its clip, so SliceSampler never anchors at a clip's first
+    K-1 frames (too little history) nor its last H (too little future), while this sampler anchors at every
+    frame, clamps the window inside the clip and marks the missing frames invalid (``keys.WINDOW_VALID``;
+    their inputs and targets are masked). Those anchors matter: at the paper's H = 60 (3 s at 20 FPS) the
+    last 3 s of a collision clip, which ends at most about 1 s after the impact, would never be trained on,
+    and a monitor must answer from a clip's first frames with a short history.
+    ``tests/data/test_window_sampler.py`` samples both.
+
     Args:
         history_len: K, observed frames including t.
         horizon: H, future frames.
