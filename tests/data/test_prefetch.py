@@ -4,6 +4,7 @@ import threading
 import time
 
 import pytest
+import torch
 
 from torchrl_riskworld.data import Prefetcher, prefetch_calls
 
@@ -99,3 +100,57 @@ def test_keyboard_interrupt_while_waiting_stops_the_worker():
 def test_depth_must_be_positive():
     with pytest.raises(ValueError, match="depth"):
         Prefetcher(range(3), depth=0)
+
+
+def _anchor_storage(frames: int = 60):
+    # A frame storage with the bookkeeping WindowSampler reads: clips of 6 frames.
+    from tensordict import TensorDict
+    from torchrl.data import LazyTensorStorage
+
+    from torchrl_riskworld.data.frame_storage import INFO_CLIP_LENGTH, INFO_CLIP_START, INFO_FRAME_INDEX
+
+    storage = LazyTensorStorage(frames)
+    index = torch.arange(frames)
+    storage.set(
+        range(frames),
+        TensorDict(
+            {
+                INFO_FRAME_INDEX: index % 6,
+                INFO_CLIP_LENGTH: torch.full((frames,), 6),
+                INFO_CLIP_START: index // 6 * 6,
+            },
+            [frames],
+        ),
+    )
+    return storage
+
+
+def test_prefetch_calls_draws_exactly_count_batches_where_torchrls_prefetch_draws_ahead():
+    # Why training prefetches with prefetch_calls (the module's docstring): after S batches the sampler's
+    # generator is where S draws in series leave it; a TorchRL buffer with prefetch=N has drawn N more.
+    from torchrl.data import TensorDictReplayBuffer
+
+    from torchrl_riskworld.data import WindowSampler
+
+    steps, depth = 5, 2
+
+    def buffer(prefetch):
+        return TensorDictReplayBuffer(
+            storage=_anchor_storage(), sampler=WindowSampler(2, 2, seed=0), batch_size=4, prefetch=prefetch
+        )
+
+    series = buffer(None)
+    expected = [series.sample()["index"] for _ in range(steps)]
+    ours = buffer(None)
+    with prefetch_calls(ours.sample, depth=depth, count=steps) as batches:
+        assert all(torch.equal(batch["index"], want) for batch, want in zip(batches, expected, strict=True))
+    assert torch.equal(ours.sampler.generator.get_state(), series.sampler.generator.get_state())
+
+    torchrls = buffer(depth)
+    assert all(torch.equal(torchrls.sample()["index"], want) for want in expected)
+    torchrls.synchronize()  # let the batches it drew ahead finish
+    assert not torch.equal(torchrls.sampler.generator.get_state(), series.sampler.generator.get_state())
+    for _ in range(depth):  # the generator is `depth` batches ahead: the next batches were drawn already
+        series.sample()
+    assert torch.equal(torchrls.sampler.generator.get_state(), series.sampler.generator.get_state())
+    torchrls.shutdown()

@@ -5,6 +5,26 @@ worker thread that keeps up to ``depth`` items in a bounded queue. The worker's 
 raised in the caller at the item where it occurred; ``close()``, leaving a ``with`` block, garbage
 collection and a KeyboardInterrupt in the caller all stop the worker.
 
+Why training's ``--prefetch`` uses this and not TorchRL's ``ReplayBuffer(prefetch=N)``, which works on
+``ClipDataset``'s buffer as well: training promises that prefetching changes no weight and no checkpointed
+sampler state (``tests/experiments/test_train_args.py``), and ``ReplayBuffer(prefetch=N)`` keeps neither
+promise (torchrl 0.15, ``replay_buffers/base.py`` ``sample``):
+
+- **It draws past the end.** After each ``sample()`` it refills its queue to N batches, bounded only by the
+  sampler's ``_remaining_batches`` (endless for a with-replacement sampler such as ``WindowSampler``), so
+  after an epoch's S steps the sampler's generator has made S + N draws. The checkpoint's sampler state is
+  then N batches ahead of the weights, and a run resumed from it sees other windows than the run that went
+  on. TorchRL keeps the drawn batches by pickling its queue (``prefetch.pkl``), which this project never
+  loads. :func:`prefetch_calls` makes exactly ``count`` draws.
+- **Its draws have no fixed order.** It runs N worker threads (``ThreadPoolExecutor(max_workers=N)``), and
+  which one reaches the sampler first is up to the scheduler: 300 batches of the same seed came in another
+  order than in series in each of three runs with N = 4 (in none of twenty with N = 2: a race, not a
+  rule), and the optimiser then sees other batches at each step. :class:`Prefetcher` has one worker, whatever ``depth``: the items come in the
+  order of the iterable.
+
+``tests/data/test_prefetch.py`` checks the first point on the installed torchrl (the second is a race,
+which no fast test can show every time).
+
 Examples:
     >>> with Prefetcher(range(4), depth=2) as batches:
     ...     list(batches)
