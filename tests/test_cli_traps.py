@@ -3,17 +3,22 @@ answered in one line with the flag meant, the checkpoint's path at the end of tr
 dataset named as such, ``--help`` without torch, piped output without terminal codes, outputs ignored by
 git."""
 
+import argparse
 import ast
 import json
 import logging
+import re
 import shutil
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
+import torch
 
 import torchrl_riskworld
+from torchrl_riskworld import keys
 from torchrl_riskworld.cli import CommandParser, dataclass_parser, option, plain_torchrl_logs, run_main
 from torchrl_riskworld.data import ClipDataset, IncompleteDatasetError, check_complete
 from torchrl_riskworld.data.dataset_dir import MANIFEST_FILE, SPLIT_FILE
@@ -128,7 +133,7 @@ def test_every_parser_of_the_package_and_examples_is_a_command_parser():
                 assert name != "ArgumentParser", (
                     f"{path.relative_to(ROOT)}:{node.lineno} builds an ArgumentParser"
                 )
-    assert issubclass(CommandParser, __import__("argparse").ArgumentParser)
+    assert issubclass(CommandParser, argparse.ArgumentParser)
 
 
 # --- train says where its checkpoints are -----------------------------------------------------------------
@@ -237,7 +242,7 @@ def test_the_readmes_output_paths_are_ignored_by_git():
     outputs = {
         path.rstrip("/").split("/")[0]
         for flag in ("--out", "--data")
-        for path in __import__("re").findall(rf"{flag}[ =]([\w./-]+)", readme)
+        for path in re.findall(rf"{flag}[ =]([\w./-]+)", readme)
         if not path.startswith(("/", "$", "<"))
     }
     assert {"runs", "data"} <= outputs
@@ -248,3 +253,86 @@ def test_the_readmes_output_paths_are_ignored_by_git():
         cwd=ROOT,
     ).stdout.split()
     assert sorted(ignored) == sorted(f"{name}/x" for name in outputs)
+
+
+# --- visualize: the demo's clips drawable, the road framed, the ego marked, the clip names listed ----------
+
+
+def test_the_demo_stores_the_frames_visualize_draws():
+    from torchrl_riskworld.experiments.demo import DemoArgs
+
+    assert DemoArgs().render
+
+
+def test_a_straight_road_is_framed():
+    from torchrl_riskworld.experiments.visualize import FRAME_MARGIN, picture_size, road_window
+
+    frames = torch.full((3, 256, 256, 3), 100, dtype=torch.uint8)  # the renderer's grey ground
+    frames[:, [94, 153]] = 255  # the road's edges
+    frames[1, 120:126, 30:45] = 200  # a car
+    assert road_window(frames) == (0, 256, 94 - FRAME_MARGIN, 154 + FRAME_MARGIN)
+    width, height = picture_size(road_window(frames))
+    assert width > 1.9 * height  # a strip, as wide as two square pictures
+
+
+def _unscored(directory):
+    # ClipScores with no candidate (the view's frame, the ego and the curves, no model needed)
+    from torchrl_riskworld.data.clip_format import load_clip
+    from torchrl_riskworld.experiments.visualize import ClipScores
+
+    clip, annotation = load_clip(directory)
+    T = clip.batch_size[0]
+    return ClipScores(
+        directory=directory,
+        annotation=annotation,
+        frame=clip.get(keys.CLIP_FRAME).clone(),
+        mask=torch.zeros(T, 1, dtype=torch.bool),
+        ids=torch.full((T, 1), -1),
+        box=torch.zeros(T, 1, 4),
+        state_xy=torch.zeros(T, 1, 2),
+        score=torch.zeros(T, 1),
+        pred_xy=torch.zeros(T, 1, 2, 2),
+        threshold=0.5,
+    )
+
+
+def test_the_animation_marks_the_ego_and_fits_the_road(rendered_dataset, tmp_path):
+    from PIL import Image
+
+    from torchrl_riskworld.experiments.visualize import VIEW_SIZE, find_clip, write_animation
+
+    scores = _unscored(find_clip(rendered_dataset, "dummy-8_00000_s8_clear_"))
+    gif = write_animation(scores, tmp_path / "clip.gif", stride=20, dpi=40)
+    with Image.open(gif) as image:
+        size = image.size
+        frame = torch.tensor(np.array(image.convert("RGB")))
+    # the dummy's vehicles take a band of the frame: the picture is cut to it, wider than the square one
+    assert size[0] > VIEW_SIZE[0] * 40 and size[1] < VIEW_SIZE[1] * 40
+    lime = (frame[..., 1] > 200) & (frame[..., 0] < 80) & (frame[..., 2] < 80)
+    assert int(lime.sum()) > 10  # the ego's outline
+
+
+def test_a_command_lists_the_clip_names(rendered_dataset, tmp_path, capsys):
+    assert experiments_main(["clips", "--data", str(rendered_dataset), "--split", "test"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert lines[0].split() == ["clip", "type", "split", "critical", "frames"]
+    assert lines[-1] == "4 clip(s), 4 with rendered frames"
+    assert any(line.startswith("dummy-8_00000_s8_clear_") and "rendered" in line for line in lines)
+    plain = make_dummy_dataset(tmp_path / "plain", per_split=1, num_frames=24)  # no frames
+    assert experiments_main(["clips", "--data", str(plain), "--rendered"]) == 0
+    assert capsys.readouterr().out.strip().splitlines()[-1] == "0 clip(s), 0 with rendered frames"
+
+
+def test_visualize_says_how_to_find_a_drawable_clip(tmp_path, capsys):
+    from torchrl_riskworld.experiments.visualize import VisualizeArgs, _clip_directories, find_clip
+
+    plain = make_dummy_dataset(tmp_path / "plain", per_split=1, num_frames=24)
+    with pytest.raises(
+        ValueError, match=r"`python -m torchrl_riskworld.experiments clips --data .*` lists them"
+    ):
+        find_clip(plain, "no-such-clip")
+    args = VisualizeArgs(
+        data=plain, checkpoint=tmp_path / "x.pt", out=tmp_path / "a.gif", clip=["dummy-8_00000_s8_clear_"]
+    )
+    with pytest.raises(ValueError, match=r"no rendered frames .*clips --data .* --rendered` lists"):
+        _clip_directories(args)

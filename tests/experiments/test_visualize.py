@@ -9,20 +9,21 @@ from torchrl_riskworld import RiskWorldConfig, keys, make_riskworld
 from torchrl_riskworld.checkpoint import model_from_checkpoint
 from torchrl_riskworld.cli import run_main
 from torchrl_riskworld.data.clip_dataset import ClipDataset
-from torchrl_riskworld.data.clip_format import ClipAnnotation, find_clips
+from torchrl_riskworld.data.clip_format import ClipAnnotation, find_clips, load_frames
 from torchrl_riskworld.data.features import cache_clip_features
 from torchrl_riskworld.evaluation import visualize
 from torchrl_riskworld.evaluation.predict import predict_clips
 from torchrl_riskworld.experiments.visualize import (
     FUTURE_SIZE,
-    VIEW_SIZE,
     ClipScores,
     animation_frames,
     find_clip,
     fit_pixel_map,
     panel_clips,
+    road_window,
     score_clip,
     score_curves,
+    view_size,
 )
 from torchrl_riskworld.testing import make_dummy_clip
 
@@ -118,12 +119,15 @@ def test_animation_panel_and_future(scored, rendered_dataset, tmp_path):
     gif = visualize.write_animation(scored, tmp_path / "clip.gif", stride=3, dpi=dpi)
     with Image.open(gif) as image:
         assert image.n_frames == len(animation_frames(scored, stride=3)) > 1
-        assert image.size == (round(VIEW_SIZE[0] * dpi), round(VIEW_SIZE[1] * dpi))
+        frames = load_frames(scored.directory)
+        width, height = view_size(road_window(frames[animation_frames(scored, stride=3)]))
+        assert image.size == pytest.approx((width * dpi, height * dpi), abs=1)  # whole pixels
     panel_dirs = panel_clips(rendered_dataset, "test")
     assert [d.parent.name for d in panel_dirs] == ["interactive", "obstacle", "collision"]
     panel = visualize.write_panel([scored, scored, scored], tmp_path / "panel.png", dpi=dpi)
     with Image.open(panel) as image:
-        assert image.size == (round(3 * VIEW_SIZE[0] * dpi), round(VIEW_SIZE[1] * dpi))
+        width, height = view_size(road_window(frames[visualize.display_index(scored)].unsqueeze(0)))
+        assert image.size == pytest.approx((3 * width * dpi, height * dpi), abs=1)
     future = visualize.write_future(scored, tmp_path / "future.png", t=10, top_k=2, dpi=dpi)
     with Image.open(future) as image:
         assert image.size == (round(FUTURE_SIZE[0] * dpi), round(FUTURE_SIZE[1] * dpi))

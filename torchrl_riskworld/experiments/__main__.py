@@ -2,6 +2,7 @@
 
 python -m torchrl_riskworld.experiments demo --out runs/demo
 python -m torchrl_riskworld.experiments train --data runs/demo/data --out runs/tiny --preset tiny
+python -m torchrl_riskworld.experiments clips --data runs/demo/data
 python -m torchrl_riskworld.experiments analysis --help
 """
 
@@ -25,6 +26,7 @@ COMMANDS = {
     "decision-space": ("decision_space", "t-SNE of the decision states (Figure 5)"),
     "planning": ("planning", "closed-loop planning study: selectors in front of an IDM/MOBIL ego"),
     "visualize": ("visualize", "per-clip risk views, panels and animations"),
+    "clips": ("clips", "the clip names of a dataset (visualize --clip NAME), with type, split and frames"),
 }
 _PROG = "python -m torchrl_riskworld.experiments"
 

@@ -40,7 +40,11 @@ class DemoArgs:
     seed: int = _arg(0, "dataset seed")
     clips_per_type: int = _arg(12, "clips per scenario type")
     workers: int = _arg(max(1, os.cpu_count() or 1), "generation workers")
-    render: bool = _arg(False, "also store RGB frames (the baselines do not read them)")
+    render: bool = _arg(
+        True,
+        "store the top-down RGB frames visualize draws (about 50 kB a clip; --no-render: none, and the "
+        "baselines and training do not need them)",
+    )
     epochs: int = _arg(5, "training epochs of the tiny preset")
     steps_per_epoch: int | None = _arg(None, "optimiser steps per epoch (default: train frames / batch size)")
     progress: bool = _arg(True, "progress bars")

@@ -42,12 +42,21 @@ from torchrl_riskworld.geometry import rotate
 PANEL_TYPES = ("interactive", "obstacle", "collision")
 #: Interval of the score curves around the critical frame [s].
 CURVE_BEFORE, CURVE_AFTER = 3.0, 1.0
-#: Size of one view (frame + curves) [in]; at ``dpi`` d an animation frame is (4.2 d) × (5.6 d) px.
+#: Size of one view (picture + curves) [in] when its picture is square; at ``dpi`` d an animation frame is
+#: then (4.2 d) × (5.6 d) px. A framed road strip gets a wider, shorter picture (:func:`view_size`).
 VIEW_SIZE = (4.2, 5.6)
+#: Width [in] of a square picture; a wider one (a straight road, framed) gets up to twice it, as a taller one.
+PICTURE_SIZE = 3.36
+#: Margin kept around the road and the vehicles when a view is framed [px].
+FRAME_MARGIN = 12
+#: The ego's outline in every view.
+EGO_COLOUR = "lime"
 #: Size of the decoded-future view [in].
 FUTURE_SIZE = (4.6, 4.6)
 SOURCE_COLOUR, MAX_COLOUR, PREDICTED_COLOUR = "tab:orange", "tab:cyan", "red"
 _CMAP = "viridis"
+#: The command that lists a dataset's clip names (experiments.clips).
+LIST_CLIPS = "python -m torchrl_riskworld.experiments clips"
 
 
 @dataclass
@@ -253,6 +262,52 @@ def _to_pixels(pixel_map: Tensor, offset: Tensor) -> Tensor:
     return offset @ pixel_map[:2] + pixel_map[2]
 
 
+def road_window(images: Tensor, *, margin: int = FRAME_MARGIN) -> tuple[int, int, int, int]:
+    """The part of the frames the road takes, ``(left, right, top, bottom)`` [px]: the box of every pixel that
+    differs from the background in any of ``images`` [F, Hpx, Wpx, 3], widened by ``margin``.
+
+    The renderer draws lane lines, road edges, vehicles and objects over one background colour (the
+    frames' most common one); a straight road is a band across the square frame, and a view cut to
+    this window shows the road instead of the empty ground around it. A frame with nothing drawn keeps
+    the whole image.
+
+    Examples:
+        >>> images = torch.full((2, 100, 100, 3), 100, dtype=torch.uint8)
+        >>> images[0, 40:50, 10:20] = 255  # a car in the first frame
+        >>> images[1, 45:60, 80:90] = 255  # another in the second
+        >>> road_window(images, margin=5)
+        (5, 95, 35, 65)
+    """
+    height, width = images.shape[1:3]
+    colours, counts = torch.unique(images[0].reshape(-1, 3), dim=0, return_counts=True)
+    drawn = (images != colours[counts.argmax()]).any(-1).any(0)  # [Hpx, Wpx]
+    rows, cols = drawn.any(1).nonzero().squeeze(-1), drawn.any(0).nonzero().squeeze(-1)
+    if not len(rows):
+        return 0, width, 0, height
+    return (
+        max(0, int(cols[0]) - margin),
+        min(width, int(cols[-1]) + 1 + margin),
+        max(0, int(rows[0]) - margin),
+        min(height, int(rows[-1]) + 1 + margin),
+    )
+
+
+def ego_outlines(directory: str | os.PathLike, image_size: tuple[int, int]) -> Tensor | None:
+    """The ego's outline in every frame of a clip, [T, 4, 2] pixel corners; None where the frames are not a
+    top-down view the clip's boxes can place positions in (:func:`fit_pixel_map` fails)."""
+    clip, _ = load_clip(directory)
+    try:
+        pixel_map = fit_pixel_map(clip, image_size=image_size)
+    except ValueError:
+        return None
+    half_length = clip.get(keys.CLIP_EGO_LENGTH).float() / 2  # [T]
+    half_width = clip.get(keys.CLIP_EGO_WIDTH).float() / 2
+    signs = torch.tensor([[1.0, 1.0], [1.0, -1.0], [-1.0, -1.0], [-1.0, 1.0]])  # around the box
+    corners = signs * torch.stack((half_length, half_width), -1).unsqueeze(1)  # [T, 4, 2] ego frame
+    heading = clip.get(keys.CLIP_EGO_HEADING).float()  # [T]
+    return _to_pixels(pixel_map, rotate(corners, heading.unsqueeze(-1)))
+
+
 # --- drawing -----------------------------------------------------------------------------------------
 
 
@@ -277,11 +332,28 @@ def _predicted(scores: ClipScores, t: int) -> int | None:
     return best if float(scores.score[t, best]) >= scores.threshold else None
 
 
-def draw_view(ax, image: Tensor, scores: ClipScores, t: int, *, title: bool = True) -> None:
-    """Frame ``t`` (0-based) with every candidate's box coloured by its score, the predicted source in red."""
-    from matplotlib.patches import Rectangle
+def draw_view(
+    ax,
+    image: Tensor,
+    scores: ClipScores,
+    t: int,
+    *,
+    title: bool = True,
+    window: tuple[int, int, int, int] | None = None,
+    ego: Tensor | None = None,
+) -> None:
+    """Frame ``t`` (0-based) with every candidate's box coloured by its score, the predicted source in red.
+
+    ``window``: the part of the frame shown, ``(left, right, top, bottom)`` [px] (:func:`road_window`;
+    default: all of it). ``ego``: the ego's outline [4, 2] px, drawn in :data:`EGO_COLOUR` and labelled.
+    """
+    from matplotlib.patches import Polygon, Rectangle
 
     ax.imshow(image.numpy())
+    if ego is not None:
+        ax.add_patch(Polygon(ego.numpy(), closed=True, fill=False, lw=1.8, edgecolor=EGO_COLOUR))
+        x, y = ego.mean(0).tolist()
+        ax.text(x, y - 6, "ego", color=EGO_COLOUR, fontsize=7, ha="center", va="bottom", fontweight="bold")
     cmap, norm = _cmap(), _norm()
     source = scores.annotation.risk_actor_ids[0] if scores.annotation.risk_actor_ids else None
     predicted = _predicted(scores, t)
@@ -304,8 +376,9 @@ def draw_view(ax, image: Tensor, scores: ClipScores, t: int, *, title: bool = Tr
             ax.text(x1, y1 - 4, f"{value:.2f}", color=PREDICTED_COLOUR, fontsize=7, va="bottom")
         if source is not None and int(scores.ids[t, n]) == source:
             ax.text(x2 + 2, y2, "GT", color=SOURCE_COLOUR, fontsize=7, va="top", fontweight="bold")
-    ax.set_xlim(0, image.shape[1])
-    ax.set_ylim(image.shape[0], 0)
+    left, right, top, bottom = (0, image.shape[1], 0, image.shape[0]) if window is None else window
+    ax.set_xlim(left, right)
+    ax.set_ylim(bottom, top)
     ax.set_xticks([])
     ax.set_yticks([])
     if title:
@@ -342,11 +415,46 @@ def draw_curves(ax, curves: dict, *, displayed: int, threshold: float, legend: b
     return line
 
 
-def _view_axes(figure, left: float, width: float, *, colorbar: bool):
-    # One view's axes in figure fractions (fixed, so an animation does not jitter): frame, colour bar, curves.
-    frame = figure.add_axes((left + 0.03 * width, 0.31, 0.80 * width, 0.63))
-    bar = figure.add_axes((left + 0.86 * width, 0.33, 0.035 * width, 0.58)) if colorbar else None
-    curves = figure.add_axes((left + 0.15 * width, 0.07, 0.80 * width, 0.17))
+def picture_size(window: tuple[int, int, int, int]) -> tuple[float, float]:
+    """(width, height) [in] of the picture of a view cut to ``window`` (``(left, right, top, bottom)`` px).
+
+    A square window is :data:`PICTURE_SIZE` wide; a wider one (a straight road) is up to twice as wide, a
+    taller one up to twice as tall, and the picture keeps the window's aspect, so that the road fills it.
+    """
+    left, right, top, bottom = window
+    aspect = (right - left) / max(bottom - top, 1)
+    if aspect >= 1.0:
+        width = PICTURE_SIZE * min(aspect, 2.0)
+        return width, width / aspect
+    height = PICTURE_SIZE * min(1.0 / aspect, 2.0)
+    return height * aspect, height
+
+
+#: A view's frame around its picture [in]: left margin, right (colour bar and its label), below (the
+#: curves, their labels and the gap), above (the title).
+_LEFT, _RIGHT, _BELOW, _ABOVE = 0.13, 0.71, 1.73, 0.34
+
+
+def view_size(window: tuple[int, int, int, int]) -> tuple[float, float]:
+    """(width, height) [in] of one view (picture, colour bar, curves) whose picture shows ``window``;
+    :data:`VIEW_SIZE` for a square one."""
+    width, height = picture_size(window)
+    return _LEFT + width + _RIGHT, _BELOW + height + _ABOVE
+
+
+def _view_axes(figure, left: float, window: tuple[int, int, int, int], *, colorbar: bool):
+    # One view's axes, `left` [in] from the figure's left edge (fixed, so an animation does not jitter):
+    # the picture (sized by picture_size), the colour bar beside it, the curves below.
+    fig_w, fig_h = figure.get_size_inches()
+    width, height = picture_size(window)
+    view_w = _LEFT + width + _RIGHT
+
+    def axes(x, y, w, h):
+        return figure.add_axes((x / fig_w, y / fig_h, w / fig_w, h / fig_h))
+
+    frame = axes(left + _LEFT, _BELOW, width, height)
+    bar = axes(left + _LEFT + width + 0.13, _BELOW + 0.05 * height, 0.15, 0.9 * height) if colorbar else None
+    curves = axes(left + 0.63, 0.39, view_w - 0.63 - 0.21, 0.95)
     return frame, bar, curves
 
 
@@ -388,7 +496,8 @@ def write_animation(
         scores: :func:`score_clip`'s output for a clip with rendered frames.
         path: ``*.gif`` or ``*.mp4``.
         stride: show every ``stride``-th frame.
-        dpi: pixels per inch: frames are ``VIEW_SIZE × dpi`` pixels.
+        dpi: pixels per inch: frames are ``view_size(window) × dpi`` pixels, the picture cut to the
+            road the shown frames take (:func:`road_window`).
         playback_fps: frames per second of the file (default: real time, clip fps / stride).
         progress: a tqdm bar.
     """
@@ -406,8 +515,10 @@ def write_animation(
     curves = score_curves(scores)
     fps = playback_fps or scores.fps / stride
     writer = PillowWriter(fps=fps) if suffix == ".gif" else FFMpegWriter(fps=fps)
-    figure = Figure(figsize=VIEW_SIZE)
-    frame_ax, bar_ax, curve_ax = _view_axes(figure, 0.0, 1.0, colorbar=True)
+    window = road_window(images[indices])  # one window for every frame: the picture does not jump
+    ego = ego_outlines(scores.directory, tuple(images.shape[1:3]))
+    figure = Figure(figsize=view_size(window))
+    frame_ax, bar_ax, curve_ax = _view_axes(figure, 0.0, window, colorbar=True)
     _colorbar(figure, bar_ax)
     line = draw_curves(curve_ax, curves, displayed=int(scores.frame[indices[0]]), threshold=scores.threshold)
     tmp = _atomic_target(path)
@@ -416,7 +527,7 @@ def write_animation(
         with writer.saving(figure, str(tmp), dpi):
             for t in indices:
                 frame_ax.clear()
-                draw_view(frame_ax, images[t], scores, t)
+                draw_view(frame_ax, images[t], scores, t, window=window, ego=None if ego is None else ego[t])
                 at = _offset(curves, int(scores.frame[t]))
                 line.set_xdata([at, at])
                 writer.grab_frame()
@@ -479,13 +590,20 @@ def write_panel(
     if not clips:
         raise ValueError("a panel needs at least one clip")
     displayed = [display_index(s) for s in clips] if displayed is None else list(displayed)
-    figure = Figure(figsize=(VIEW_SIZE[0] * len(clips), VIEW_SIZE[1]))
-    width = 1.0 / len(clips)
+    images = [load_frames(scores.directory)[t] for scores, t in zip(clips, displayed, strict=True)]
+    windows = [road_window(image.unsqueeze(0)) for image in images]
+    sizes = [view_size(window) for window in windows]
+    figure = Figure(figsize=(sum(w for w, _ in sizes), max(h for _, h in sizes)))
+    left = 0.0
     for column, (scores, t) in enumerate(zip(clips, displayed, strict=True)):
         frame_ax, bar_ax, curve_ax = _view_axes(
-            figure, column * width, width, colorbar=column == len(clips) - 1
+            figure, left, windows[column], colorbar=column == len(clips) - 1
         )
-        draw_view(frame_ax, load_frames(scores.directory)[t], scores, t)
+        left += sizes[column][0]
+        ego = ego_outlines(scores.directory, tuple(images[column].shape[:2]))
+        draw_view(
+            frame_ax, images[column], scores, t, window=windows[column], ego=None if ego is None else ego[t]
+        )
         frame_ax.set_title(f"({chr(ord('a') + column)}) {frame_ax.get_title()}", fontsize=8)
         draw_curves(
             curve_ax,
@@ -521,7 +639,9 @@ def write_future(
     )  # [T, M, 2]
     figure = Figure(figsize=FUTURE_SIZE, layout="constrained")
     ax = figure.subplots()
-    draw_view(ax, image, scores, t)
+    ego = ego_outlines(scores.directory, (image.shape[0], image.shape[1]))
+    draw_view(ax, image, scores, t, ego=None if ego is None else ego[t])
+    drawn = []  # the trajectories' pixels: the framed picture keeps them in view
     valid = scores.mask[t].nonzero().squeeze(-1)
     order = valid[scores.score[t, valid].argsort(descending=True)][:top_k].tolist()
     colours = colormaps["tab10"]
@@ -535,14 +655,23 @@ def write_future(
         label = f"#{rank + 1} id {int(scores.ids[t, n])}: σ(r) = {float(scores.score[t, n]):.2f}"
         ax.plot(pixels[:, 0], pixels[:, 1], color=colour, lw=1.6, label=label)
         ax.plot(pixels[step::step, 0], pixels[step::step, 1], "o", color=colour, ms=3)
+        drawn.append(pixels)
         slot = slot_ids.index(int(scores.ids[t, n]))
         future = torch.arange(t, min(t + H, len(scores.frame) - 1) + 1)
         seen = future[present[future, slot]]
         if len(seen) > 1:
             logged_px = _to_pixels(pixel_map, logged[seen, slot])
             ax.plot(logged_px[:, 0], logged_px[:, 1], color=colour, lw=1.0, ls="--")
-    ax.set_xlim(0, image.shape[1])
-    ax.set_ylim(image.shape[0], 0)
+            drawn.append(logged_px)
+    left, right, top, bottom = road_window(image.unsqueeze(0))
+    if drawn:
+        points = torch.cat(drawn)
+        low = (points.amin(0) - FRAME_MARGIN).clamp(min=0)
+        high = torch.minimum(points.amax(0) + FRAME_MARGIN, torch.tensor([image.shape[1], image.shape[0]]))
+        left, top = min(left, int(low[0])), min(top, int(low[1]))
+        right, bottom = max(right, int(high[0])), max(bottom, int(high[1]))
+    ax.set_xlim(left, right)
+    ax.set_ylim(bottom, top)
     ax.set_title(f"{ax.get_title()} — decoded {H / scores.fps:.1f} s future (dashed: logged)", fontsize=8)
     if order:
         ax.legend(fontsize=6, loc="lower left")
@@ -559,7 +688,10 @@ def find_clip(data: str | os.PathLike, name: str) -> Path:
         if name in (annotation.name, path.name):
             return path
     names = ", ".join(a.name for _, a in found[:5])
-    raise ValueError(f"{data}: no clip named {name!r} (e.g. {names}{', ...' if len(found) > 5 else ''})")
+    raise ValueError(
+        f"{data}: no clip named {name!r} (e.g. {names}{', ...' if len(found) > 5 else ''}; "
+        f"`{LIST_CLIPS} --data {data}` lists them)"
+    )
 
 
 def panel_clips(data: str | os.PathLike, split: str | None = "test") -> list[Path]:
@@ -646,7 +778,10 @@ def _clip_directories(args: VisualizeArgs) -> list[Path]:
     )
     for directory in directories:
         if not has_frames(directory):
-            raise ValueError(f"{directory}: the clip has no rendered frames (generate with --render)")
+            raise ValueError(
+                f"{directory}: the clip has no rendered frames (its dataset was generated with --no-render; "
+                f"`{LIST_CLIPS} --data {args.data} --rendered` lists the clips that have them)"
+            )
     return directories
 
 
