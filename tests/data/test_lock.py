@@ -67,6 +67,9 @@ def test_nested_writers_of_one_process_share_the_lock(tmp_path):
         pass
     with writing_into(None) as nothing:  # a command told to write nothing takes no lock
         assert nothing is None
+    (tmp_path / "file").write_text("")
+    with writing_into(tmp_path / "file") as nothing:  # nor one whose --out is a file: it refuses that itself
+        assert nothing is None
 
 
 def test_a_run_that_writes_nothing_leaves_no_folder_behind(tmp_path):

@@ -182,12 +182,13 @@ def writing_into(out: str | os.PathLike | None) -> Iterator[DirectoryLock | None
 
     Reentrant within a process: a writer that calls another writer on the same directory (a command and
     the library function it runs) holds the lock once. ``out=None`` (a command told to write nothing)
-    takes no lock.
+    takes no lock, nor does an ``out`` that is a file: nothing can be written into it, and the command
+    refuses it in its own words.
 
     Raises:
         LockHeld: another process writes into ``out`` (or a shard of ``generate`` runs there).
     """
-    if out is None:
+    if out is None or (Path(out).exists() and not Path(out).is_dir()):
         yield None
         return
     key = Path(out).resolve()
