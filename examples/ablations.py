@@ -174,7 +174,7 @@ def run_ablations(args: Args) -> Path:
     if summary_path.is_file():
         previous = json.loads(summary_path.read_text())
         if previous["settings"] != summary["settings"]:
-            raise SystemExit(
+            raise ValueError(
                 f"{summary_path} was written with other settings {previous['settings']}; use another --out"
             )
         summary["variants"] = previous["variants"]

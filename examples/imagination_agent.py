@@ -127,7 +127,7 @@ def load_or_train(args: Args):
     path = Path(args.checkpoint) if args.checkpoint else None
     if path is None:
         if not Path(args.data).is_dir():
-            raise SystemExit(f"--data {args.data}: no such dataset directory (or pass --checkpoint)")
+            raise FileNotFoundError(f"--data {args.data}: no such dataset directory (or pass --checkpoint)")
         path = train_riskworld(
             TrainArgs(
                 data=args.data,
@@ -143,12 +143,12 @@ def load_or_train(args: Args):
         )
     model, cfg, _ = model_from_checkpoint(path)
     if cfg.action_dim != len(keys.EGO_ACTION_FIELDS):
-        raise SystemExit(
+        raise ValueError(
             f"{path}: the model reads no ego action (action_dim={cfg.action_dim}); train one with "
             f"--action-dim {len(keys.EGO_ACTION_FIELDS)}"
         )
     if cfg.use_world_features:
-        raise SystemExit(f"{path}: the model reads video features, which the live env does not render")
+        raise ValueError(f"{path}: the model reads video features, which the live env does not render")
     return model, cfg
 
 

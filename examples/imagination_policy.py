@@ -189,7 +189,7 @@ def trained_checkpoint(args: Args, name: str, action_dim: int) -> Path:
 def load_models(args: Args):
     """The action-conditioned model and its config, and the shield's monitor (None without ``shield``)."""
     if not Path(args.data).is_dir():
-        raise SystemExit(f"--data {args.data}: no such dataset directory")
+        raise FileNotFoundError(f"--data {args.data}: no such dataset directory")
     path = (
         Path(args.checkpoint)
         if args.checkpoint
@@ -197,12 +197,12 @@ def load_models(args: Args):
     )
     model, cfg, threshold = model_from_checkpoint(path)
     if cfg.action_dim != len(keys.EGO_ACTION_FIELDS):
-        raise SystemExit(
+        raise ValueError(
             f"{path}: the model reads no ego action (action_dim={cfg.action_dim}); train one with "
             f"--action-dim {len(keys.EGO_ACTION_FIELDS)}"
         )
     if cfg.use_world_features:
-        raise SystemExit(f"{path}: the model reads video features, which the live env does not render")
+        raise ValueError(f"{path}: the model reads video features, which the live env does not render")
     monitor = None
     if "shield" in args.policies:
         shield_path = (

@@ -76,11 +76,11 @@ def parse_args(argv: list[str] | None = None) -> Args:
 
 def _read(path: Path) -> dict:
     if not path.is_file():
-        raise SystemExit(f"{path}: no such file")
+        raise FileNotFoundError(f"{path}: no such file")
     try:
         return json.loads(path.read_text())
     except json.JSONDecodeError as error:
-        raise SystemExit(f"{path}: not valid JSON ({error})") from error
+        raise ValueError(f"{path}: not valid JSON ({error})") from error
 
 
 def _optional(directory: Path | None, name: str) -> tuple[dict | None, str]:

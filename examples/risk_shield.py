@@ -120,7 +120,7 @@ def load_monitor(args: Args) -> tuple[RiskMonitor, int, str]:
         what = f"checkpoint {args.checkpoint}"
     max_objects = monitor.max_objects if args.max_objects is None else args.max_objects
     if max_objects < 1:
-        raise SystemExit(f"--max-objects must be >= 1, got {max_objects}")
+        raise ValueError(f"--max-objects must be >= 1, got {max_objects}")
     eta = monitor.threshold
     return (
         monitor,

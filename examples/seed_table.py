@@ -83,7 +83,7 @@ def read_row(
         for header, scenario_type, key in columns:
             value = metrics.get(scenario_type, {}).get(key)
             if value is None or not math.isfinite(value):
-                raise SystemExit(f"error: {file}: {method} has no finite {scenario_type} {key} on {split}")
+                raise ValueError(f"{file}: {method} has no finite {scenario_type} {key} on {split}")
             values[header].append(float(value))
     return values
 

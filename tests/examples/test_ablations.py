@@ -84,5 +84,5 @@ def test_trains_evaluates_skips_duplicates_and_resumes(tmp_path, monkeypatch):
     monkeypatch.setattr(script, "train_riskworld", refuse)
     assert json.loads(script.main(argv).read_text())["variants"] == summary["variants"]
     # Other settings into the same OUT are refused.
-    with pytest.raises(SystemExit, match="other settings"):
+    with pytest.raises(ValueError, match="other settings"):
         script.main([*argv, "--seed", "1"])

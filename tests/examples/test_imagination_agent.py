@@ -47,7 +47,7 @@ def test_bad_arguments_are_refused(tmp_path, capsys):
     with pytest.raises(SystemExit):
         script.parse_args(["--episodes", "0"])
     assert "--episodes" in capsys.readouterr().err
-    with pytest.raises(SystemExit, match="no such dataset"):
+    with pytest.raises(FileNotFoundError, match="no such dataset"):
         script.main(["--data", str(tmp_path / "missing"), "--out", str(tmp_path / "out"), "--no-progress"])
 
 
@@ -100,5 +100,5 @@ def test_agent_trains_plans_and_drives_against_idm(tmp_path):
             progress=False,
         )
     )
-    with pytest.raises(SystemExit, match="reads no ego action"):
+    with pytest.raises(ValueError, match="reads no ego action"):
         script.main(["--checkpoint", str(plain), "--out", str(tmp_path / "refused"), "--no-progress"])

@@ -30,7 +30,7 @@ def test_help_and_bad_arguments(tmp_path, capsys):
     )
     with pytest.raises(SystemExit):
         script.parse_args(["--top-k", "9", "--candidates", "4"])
-    with pytest.raises(SystemExit, match="no such dataset"):
+    with pytest.raises(FileNotFoundError, match="no such dataset"):
         script.main(["--data", str(tmp_path / "missing"), "--out", str(tmp_path / "out"), "--no-progress"])
 
 

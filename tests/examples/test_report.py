@@ -8,6 +8,7 @@ import torch
 
 from torchrl_riskworld import RiskWorldConfig, make_riskworld
 from torchrl_riskworld.checkpoint import dataset_hash, save_checkpoint
+from torchrl_riskworld.cli import run_main
 from torchrl_riskworld.evaluation.__main__ import evaluate
 from torchrl_riskworld.experiments import analysis
 from torchrl_riskworld.testing import make_dummy_dataset
@@ -31,7 +32,7 @@ def metrics(f1, fa):
     return out | {"non-interactive": {"FA": fa}, "all": {"f1": f1}}
 
 
-def test_tables_from_json_and_missing_inputs_named(tmp_path):
+def test_tables_from_json_and_missing_inputs_named(tmp_path, capsys):
     script = load_script()
     (tmp_path / "eval").mkdir()
     (tmp_path / "eval" / "metrics.json").write_text(
@@ -65,8 +66,13 @@ def test_tables_from_json_and_missing_inputs_named(tmp_path):
     assert "| w/o relation attention | 80.0 | 80.0 | 80.0 | 5.0 | 80.0 |" in page  # Table 3
     assert "| w/o world features (same config) |" in page and "epochs=3, preset=tiny" in page
     assert "nowhere/analysis.json` does not exist" in page
-    with pytest.raises(SystemExit, match="no such file"):
+    with pytest.raises(FileNotFoundError, match="no such file"):
         script.main(["--eval", str(tmp_path / "missing"), "--out", str(out)])
+    # as a command: one line naming the program, exit status 2
+    with pytest.raises(SystemExit) as exit_info:
+        run_main(script.main, ["--eval", str(tmp_path / "missing"), "--out", str(out)], prog="report.py")
+    assert exit_info.value.code == 2
+    assert capsys.readouterr().err.strip().startswith("report.py: error: ")
 
 
 def test_table_2_per_test_split_with_the_chosen_parameters(tmp_path):
