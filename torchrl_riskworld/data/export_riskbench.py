@@ -35,7 +35,7 @@ from torchrl_riskworld.data.clip_format import (
     find_clips,
     load_clip,
 )
-from torchrl_riskworld.data.lock import LockHeld, one_writer
+from torchrl_riskworld.data.lock import LockHeld, is_lock_file, one_writer
 from torchrl_riskworld.data.riskbench_layout import ID_MODULO, WINDOWED_TYPES, split_scenario_key
 from torchrl_riskworld.data.riskbench_records import (  # the public names re-exported: they were defined here
     _CATEGORY_NAMES,
@@ -294,7 +294,7 @@ def _prepare_out(out: Path, data: Path, force: bool) -> None:
         raise ExportError(f"--out {out} overlaps the dataset {data}: choose a directory outside it")
     if out.exists() and not out.is_dir():
         raise ExportError(f"--out {out} exists and is not a directory")
-    if out.is_dir() and any(out.iterdir()):
+    if out.is_dir() and any(not is_lock_file(entry) for entry in out.iterdir()):  # its own lock aside
         if not force:
             raise ExportError(f"--out {out} is not empty (pass --force to replace a previous export there)")
         for name in (*keys.SCENARIO_TYPES, *METADATA_DIRS):
