@@ -336,3 +336,26 @@ def test_visualize_says_how_to_find_a_drawable_clip(tmp_path, capsys):
     )
     with pytest.raises(ValueError, match=r"no rendered frames .*clips --data .* --rendered` lists"):
         _clip_directories(args)
+
+
+# --- --help at once -----------------------------------------------------------------------------------
+
+
+def test_help_and_a_wrong_flag_are_answered_without_importing_torch():
+    # `import torch` alone takes seconds: the command list, `train --help` and a typo in train's flags are
+    # answered from modules that import neither it nor tensordict nor torchrl (experiments.train_args)
+    code = (
+        "import sys\n"
+        "from torchrl_riskworld.experiments.__main__ import main\n"
+        "for argv in (['--help'], ['train', '--help'], ['train', '--data', 'D', '--epoch', '3']):\n"
+        "    try:\n"
+        "        main(argv)\n"
+        "    except SystemExit as exited:\n"
+        "        print('exit', exited.code)\n"
+        "print(sorted(m for m in ('torch', 'tensordict', 'torchrl') if m in sys.modules))\n"
+    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    lines = result.stdout.strip().splitlines()
+    assert lines[-3:] == ["exit 0", "exit 2", "[]"], result.stdout + result.stderr
+    assert "did you mean --epochs?" in result.stderr
+    assert "--data DATA" in result.stdout and "best.pt" in result.stdout  # train's own help was printed

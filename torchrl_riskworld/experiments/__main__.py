@@ -28,6 +28,9 @@ COMMANDS = {
     "visualize": ("visualize", "per-clip risk views, panels and animations"),
     "clips": ("clips", "the clip names of a dataset (visualize --clip NAME), with type, split and frames"),
 }
+#: Command name -> module of this package whose ``parse_args(argv)`` reads its command line without importing
+#: torch: ``--help`` and a wrong flag are answered before the command's own imports.
+ARGUMENTS = {"train": "train_args"}
 _PROG = "python -m torchrl_riskworld.experiments"
 
 
@@ -51,6 +54,8 @@ def main(argv: list[str] | None = None) -> int:
         guess = f"; did you mean {close[0]!r}?" if close else ""
         print(f"{_PROG}: error: unknown command {name!r}{guess} (see {_PROG} --help)", file=sys.stderr)
         return 2
+    if name in ARGUMENTS:  # parsed twice (here, then by the command): cheap, and nothing runs in between
+        run_main(import_module(f"torchrl_riskworld.experiments.{ARGUMENTS[name]}").parse_args, rest)
     module = import_module(f"torchrl_riskworld.experiments.{COMMANDS[name][0]}")
     result = run_main(module.main, rest, prog=f"{_PROG} {name}", failures=getattr(module, "FAILURES", ()))
     return result if isinstance(result, int) else 0
