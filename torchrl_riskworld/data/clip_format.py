@@ -8,7 +8,6 @@ The files of a clip directory: ``docs/data.md``, "One clip on disk".
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import warnings
@@ -28,6 +27,7 @@ from torchrl_riskworld.data.clip_annotation import (  # re-exported: they were d
 )
 from torchrl_riskworld.data.dataset_dir import CLIPS_DIR, SPLIT_FILE, check_complete, clip_dirs
 from torchrl_riskworld.data.integrity import DIGEST_FILE, MissingDigestsWarning, verify_digests, write_digests
+from torchrl_riskworld.data.json_io import read_json
 from torchrl_riskworld.data.safe_io import as_key, load_array, load_memmap
 
 ANNOTATION_FILE = "annotation.json"
@@ -290,10 +290,7 @@ def load_annotation(directory: str | os.PathLike) -> ClipAnnotation:
     path = Path(directory) / ANNOTATION_FILE
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no clip annotation (is {directory} a clip directory?)")
-    try:
-        values = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise CorruptClipError(f"{path}: unreadable annotation ({err})") from err
+    values = read_json(path, error=CorruptClipError)
     try:
         return ClipAnnotation.from_dict(values)
     except (TypeError, ValueError) as err:
@@ -343,8 +340,8 @@ def read_split_file(path: str | os.PathLike) -> dict[str, dict[str, str]]:
     """
     path = Path(path)
     try:
-        values = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        values = read_json(path, error=CorruptClipError)
+    except OSError as err:
         raise CorruptClipError(f"{path}: unreadable ({type(err).__name__}: {err})") from err
     if not isinstance(values, dict):
         raise CorruptClipError(
@@ -411,7 +408,7 @@ def load_frames(directory: str | os.PathLike) -> torch.Tensor:
     if not path.is_file():
         raise FileNotFoundError(f"{path}: the clip has no frames (generated with --no-render?)")
     frames = torch.from_numpy(load_array(path, CorruptClipError, member="rgb"))  # never unpickles
-    meta = json.loads((Path(directory) / "meta.json").read_text())
+    meta = read_json(Path(directory) / "meta.json", error=CorruptClipError)
     if frames.ndim != 4 or frames.shape[0] != meta["shape"][0] or frames.dtype != torch.uint8:
         raise CorruptClipError(
             f"{path}: frames {list(frames.shape)} {frames.dtype} do not match the clip's "

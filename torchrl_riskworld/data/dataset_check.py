@@ -8,7 +8,6 @@ refused and why: ``docs/data.md``, "Integrity".
 
 from __future__ import annotations
 
-import json
 import os
 import warnings
 from collections import defaultdict
@@ -29,6 +28,7 @@ from torchrl_riskworld.data.clip_format import (
 from torchrl_riskworld.data.feature_cache import FEATURES_DIR, load_features
 from torchrl_riskworld.data.generation import FAILED_FILE, MANIFEST_FILE, _job_name, plan
 from torchrl_riskworld.data.integrity import MissingDigestsWarning, has_digests, write_digests
+from torchrl_riskworld.data.json_io import JSONFileError, read_json
 from torchrl_riskworld.data.metadata import (
     metadata_files,
 )
@@ -128,11 +128,11 @@ def _check_metadata(out: Path, readable: list[ClipAnnotation]) -> list[str]:
     for relative, expected in metadata_files(readable).items():
         path = out / relative
         try:
-            stored = read_split_file(path) if relative == SPLIT_FILE else json.loads(path.read_text())
+            stored = read_split_file(path) if relative == SPLIT_FILE else read_json(path)
         except CorruptClipError as err:
             problems.append(str(err))
             continue
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        except (OSError, JSONFileError) as err:
             problems.append(
                 f"{path}: {type(err).__name__}: {err} (rerun generate without --shard to write it)"
             )
@@ -165,7 +165,7 @@ def _check_plan(out: Path, on_disk: set[tuple[str, str]]) -> list[str]:
     if not path.is_file():
         return []  # a dataset assembled by other means: nothing to compare with
     try:
-        manifest = json.loads(path.read_text())
+        manifest = read_json(path)
         clips_per_type, seed = manifest["clips_per_type"], manifest["seed"]
         if (
             not all(isinstance(v, int) and not isinstance(v, bool) for v in (clips_per_type, seed))
@@ -175,10 +175,10 @@ def _check_plan(out: Path, on_disk: set[tuple[str, str]]) -> list[str]:
                 f"clips_per_type must be an integer in [1, 1e6] and seed an integer, got "
                 f"{clips_per_type!r}, {seed!r}"
             )
-        failed = json.loads((out / FAILED_FILE).read_text()) if (out / FAILED_FILE).is_file() else {}
+        failed = read_json(out / FAILED_FILE) if (out / FAILED_FILE).is_file() else {}
         if not isinstance(failed, dict):
             raise TypeError(f"{out / FAILED_FILE} must be a JSON object {{name: reason}}")
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError) as err:
+    except (OSError, JSONFileError, KeyError, TypeError) as err:
         return [
             f"{path}: unreadable manifest ({type(err).__name__}: {err}); the clips cannot be compared with a "
             "plan"

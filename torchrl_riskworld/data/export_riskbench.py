@@ -13,7 +13,6 @@ Examples:
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import sys
@@ -28,6 +27,7 @@ from torchrl_riskworld import keys
 from torchrl_riskworld.cli import option, parse_dataclass, run_main
 from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.clip_format import (
+    ANNOTATION_FILE,
     CLIPS_DIR,
     SPLITS,
     ClipAnnotation,
@@ -35,7 +35,15 @@ from torchrl_riskworld.data.clip_format import (
     find_clips,
     load_clip,
 )
+from torchrl_riskworld.data.json_io import read_json
 from torchrl_riskworld.data.lock import LockHeld, is_lock_file, one_writer
+from torchrl_riskworld.data.output_paths import (
+    UnsafePathError,
+    check_name,
+    output_path,
+    refuse_overlap,
+    remove_owned,
+)
 from torchrl_riskworld.data.riskbench_layout import ID_MODULO, WINDOWED_TYPES, split_scenario_key
 from torchrl_riskworld.data.riskbench_records import (  # the public names re-exported: they were defined here
     _CATEGORY_NAMES,
@@ -55,12 +63,28 @@ from torchrl_riskworld.data.riskbench_records import (  # the public names re-ex
 METADATA_DIRS = ("GT_risk", "GT_critical_point", "behavior")
 #: The export's own record in ``--out`` (not a RiskBench file): the source dataset and each scenario's split.
 MANIFEST_FILE = "riskworld_export.json"
+#: What the export owns in ``--out``: the entries it writes, and the only ones ``--force`` removes.
+OWNED = (*keys.SCENARIO_TYPES, *METADATA_DIRS, MANIFEST_FILE)
 _STATIC_TOLERANCE = 1e-4  # [m], [rad]: an obstacle whose pose or size varies more is not static
 
 
 class ExportError(ValueError):
     """The input cannot be exported (no dataset, no metadata entry, a non-empty ``--out``); one readable
     line."""
+
+
+def scenario_folder_names(annotation: ClipAnnotation, source: str | os.PathLike) -> tuple[str, str]:
+    """``(basic, variant)`` of a clip's name, each checked to be a plain folder name
+    (:func:`~torchrl_riskworld.data.output_paths.check_name`): a name read from a clip never leads the export
+    outside ``--out``.
+
+    Raises:
+        UnsafePathError: the name, its basic or its variant is no safe name (the message names ``source``).
+        ValueError: the name is not a scenario key ``<basic>_<Weather>_<density>_``.
+    """
+    check_name(annotation.name, source)
+    basic, variant = split_scenario_key(annotation.name)
+    return check_name(basic, source), check_name(variant, source)
 
 
 # --- one clip --------------------------------------------------------------------------------------
@@ -172,18 +196,22 @@ def export_clip(td: TensorDictBase, annotation: ClipAnnotation, out: str | os.Pa
 
     Raises:
         FileExistsError: the scenario folder exists.
+        UnsafePathError: the name is no safe folder name (:func:`scenario_folder_names`), or a folder on
+            the way is a symbolic link.
         ValueError: the name is not a scenario key, or a frame number is negative.
 
     Shapes:
         td: batch size [T], actor keys [T, M, ...].
     """
-    basic, variant = split_scenario_key(annotation.name)
-    target = Path(out) / annotation.scenario_type / basic / "variant_scenario" / variant
+    basic, variant = scenario_folder_names(annotation, f"clip {annotation.name!r:.200}")
+    folder = (annotation.scenario_type, basic, "variant_scenario")
+    target = output_path(out, *folder, variant)
     if target.exists():
         raise FileExistsError(f"{target} already exists")
     target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = target.with_name(f".{variant}.tmp-{os.getpid()}")  # hidden: the loader skips it
-    shutil.rmtree(tmp, ignore_errors=True)
+    tmp = output_path(out, *folder, f".{variant}.tmp-{os.getpid()}")  # hidden: the loader skips it
+    if tmp.exists():
+        shutil.rmtree(tmp)
     try:
         _write_scenario(tmp, td, annotation)
         os.replace(tmp, target)
@@ -231,10 +259,7 @@ def _read_metadata(data: Path) -> dict[tuple[str, str], dict]:
             path = data / kind / f"{scenario_type}.json"
             if not path.is_file():
                 raise ExportError(f"{path}: missing (write the metadata: rerun data.generate --out {data})")
-            try:
-                tables[kind, scenario_type] = json.loads(path.read_text(encoding="utf-8"))
-            except (json.JSONDecodeError, UnicodeDecodeError) as err:
-                raise ExportError(f"{path}: unreadable JSON ({err})") from err
+            tables[kind, scenario_type] = read_json(path, error=ExportError)
     return tables
 
 
@@ -271,35 +296,26 @@ def _find(data: Path, splits: list[str] | None) -> list[tuple[Path, ClipAnnotati
     except (ValueError, FileNotFoundError) as err:
         raise ExportError(str(err)) from err
     unique = {path: annotation for path, annotation in found}  # a clip once, even if listed by two splits
-    for annotation in unique.values():
+    for path, annotation in unique.items():
         try:
-            split_scenario_key(annotation.name)
+            scenario_folder_names(annotation, path / ANNOTATION_FILE)
+        except UnsafePathError:
+            raise
         except ValueError as err:
-            raise ExportError(f"clip {annotation.name!r}: {err}") from err
+            raise ExportError(f"{path / ANNOTATION_FILE}: clip {annotation.name!r}: {err}") from err
     return sorted(unique.items())
 
 
-def _overlaps(out: Path, data: Path) -> bool:
-    """Whether writing (or ``--force`` clearing) ``out`` could touch the dataset ``data``."""
-    out, data = out.resolve(), data.resolve()
-    clips = data / CLIPS_DIR
-    if out in (data, clips) or clips in out.parents:
-        return True
-    replaced = [out / name for name in (*keys.SCENARIO_TYPES, *METADATA_DIRS)]
-    return any(folder == data or folder in data.parents for folder in replaced)
-
-
 def _prepare_out(out: Path, data: Path, force: bool) -> None:
-    if _overlaps(out, data):
-        raise ExportError(f"--out {out} overlaps the dataset {data}: choose a directory outside it")
+    # `out` must not overlap the dataset (resolved, each owned entry too); with `force`, only the export's own
+    # entries go, and a symbolic link among them is refused rather than followed.
+    refuse_overlap(out, data, OWNED)
     if out.exists() and not out.is_dir():
         raise ExportError(f"--out {out} exists and is not a directory")
     if out.is_dir() and any(not is_lock_file(entry) for entry in out.iterdir()):  # its own lock aside
         if not force:
             raise ExportError(f"--out {out} is not empty (pass --force to replace a previous export there)")
-        for name in (*keys.SCENARIO_TYPES, *METADATA_DIRS):
-            shutil.rmtree(out / name, ignore_errors=True)
-        (out / MANIFEST_FILE).unlink(missing_ok=True)
+        remove_owned(out, OWNED)
     out.mkdir(parents=True, exist_ok=True)
 
 
@@ -330,7 +346,10 @@ def export_riskbench(
 
     Raises:
         ExportError: ``data`` is no dataset, has no clip of a split, lacks a metadata file or
-            entry; ``out`` is not empty without ``force``, or is ``data``.
+            entry, or a metadata file is unreadable; ``out`` is not empty without ``force``.
+        UnsafePathError: a clip's name is no safe folder name (the message names its annotation file);
+            ``out`` overlaps ``data`` once resolved; an entry of ``out`` the export writes or replaces is a
+            symbolic link (``docs/data.md``, "Where commands write").
         CorruptClipError: a clip is unreadable (the message names its file).
     """
     data, out = Path(data), Path(out)
@@ -343,9 +362,9 @@ def export_riskbench(
         summary.written.append(export_clip(td, annotation, out))
         summary.per_type[annotation.scenario_type] += 1
     for (kind, scenario_type), table in subset.items():
-        write_json_atomic(out / kind / f"{scenario_type}.json", table)
+        write_json_atomic(output_path(out, kind, f"{scenario_type}.json"), table)
     write_json_atomic(
-        out / MANIFEST_FILE,
+        output_path(out, MANIFEST_FILE),
         {
             "source": str(data.resolve()),
             "splits": splits,
@@ -403,14 +422,15 @@ class ExportArgs:
 def run_export(args: ExportArgs) -> int:
     """:func:`export_riskbench` as ``args`` say, with a summary line; returns the exit status.
 
-    0: written; 2: the export is refused (:class:`ExportError`: not a dataset, OUT not empty, ...);
+    0: written; 2: the export is refused (:class:`ExportError`: not a dataset, OUT not empty, ...;
+    :class:`~torchrl_riskworld.data.output_paths.UnsafePathError`: an unsafe name, a link, an overlap);
     1: it failed on the way (a corrupt clip, an OS error); each error is one line on stderr.
     """
     try:
         summary = export_riskbench(
             args.data, args.out, splits=args.split, force=args.force, progress=args.progress
         )
-    except (ExportError, LockHeld) as err:  # LockHeld: another run writes into OUT
+    except (ExportError, UnsafePathError, LockHeld) as err:  # LockHeld: another run writes into OUT
         print(f"{_PROG}: error: {err}", file=sys.stderr)
         return 2
     except (CorruptClipError, OSError) as err:

@@ -14,7 +14,6 @@ Examples:
 from __future__ import annotations
 
 import contextlib
-import json
 import multiprocessing
 import os
 import queue
@@ -37,11 +36,13 @@ from torchrl_riskworld.data.clip_format import (
     save_clip,
 )
 from torchrl_riskworld.data.dataset_dir import FAILED_FILE, MANIFEST_FILE
+from torchrl_riskworld.data.json_io import JSONFileError, read_json
 from torchrl_riskworld.data.lock import WRITER_LOCK, DirectoryLock, is_lock_file, shard_lock
 from torchrl_riskworld.data.metadata import (
     METADATA_DIRS,
     write_metadata,
 )
+from torchrl_riskworld.data.output_paths import remove_owned
 from torchrl_riskworld.data.scenarios.episode import GenerationFailed, clip_name, generate_clip
 from torchrl_riskworld.data.scenarios.roads import FAMILIES, layouts_in
 
@@ -235,7 +236,8 @@ def generate(
     and split.json, byte-identical to a single unsharded run (docs/data.md).
 
     ``out`` must be new, empty, or hold the dataset of these same arguments (its ``manifest.json``);
-    ``force=True`` first removes the generator's files (:data:`GENERATED`) there, and nothing else.
+    ``force=True`` first removes the generator's files (:data:`GENERATED`) there, and nothing else; a
+    symbolic link among them is refused (``data.output_paths.remove_owned``).
     While it runs, a lock file in ``out`` keeps a second run (of the same shard, or any run beside
     an unsharded one) out. Workers are stopped and joined on any exit, an interrupt included.
 
@@ -275,8 +277,8 @@ def _refuse_to_mix(out: Path, manifest: dict, force: bool) -> None:
         return
     manifest_path = out / MANIFEST_FILE
     try:
-        previous = json.loads(manifest_path.read_text()) if manifest_path.is_file() else None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        previous = read_json(manifest_path) if manifest_path.is_file() else None
+    except (OSError, JSONFileError):
         previous = "unreadable"
     if isinstance(previous, dict) and "lead" not in previous:
         previous = {**previous, "lead": 0}  # written before anticipation labels existed: reaction windows
@@ -300,12 +302,7 @@ def _refuse_to_mix(out: Path, manifest: dict, force: bool) -> None:
             f"command that made it to resume it, or pass --force to remove the generator's "
             f"files there ({', '.join(GENERATED)}) and generate anew"
         )
-    for entry in GENERATED:
-        path = out / entry
-        if path.is_dir() and not path.is_symlink():
-            shutil.rmtree(path)
-        elif path.exists() or path.is_symlink():
-            path.unlink()
+    remove_owned(out, GENERATED)  # a symbolic link among them is refused, never followed
 
 
 def _generate_locked(

@@ -16,6 +16,8 @@ import re
 from collections.abc import Collection
 from pathlib import Path
 
+from torchrl_riskworld.data.json_io import JSONFileError, read_json
+
 __all__ = [
     "DIGEST_FILE",
     "DIGEST_VERSION",
@@ -91,8 +93,8 @@ def has_digests(directory: str | os.PathLike) -> bool:
 
 def _read_digests(path: Path, error: type[Exception]) -> dict[str, dict]:
     try:
-        stored = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        stored = read_json(path)
+    except (OSError, JSONFileError) as err:
         raise error(f"{path}: unreadable digest file ({type(err).__name__}: {err})") from err
     files = stored.get("files") if isinstance(stored, dict) else None
     if (

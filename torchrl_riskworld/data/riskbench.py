@@ -18,7 +18,8 @@ from typing import NamedTuple
 from tensordict import TensorDict
 
 from torchrl_riskworld import keys
-from torchrl_riskworld.data.clip_format import ClipAnnotation, save_clip
+from torchrl_riskworld.data.clip_format import CLIPS_DIR, ClipAnnotation, save_clip
+from torchrl_riskworld.data.output_paths import check_name, output_path, refuse_overlap
 from torchrl_riskworld.data.riskbench_layout import (  # the public names of both parts, also from here
     _SPLITS,
     CORD_CENTRE_TOLERANCE,
@@ -30,6 +31,7 @@ from torchrl_riskworld.data.riskbench_layout import (  # the public names of bot
     WINDOWED_TYPES,
     MissingMetadataError,
     RiskBenchMetadata,
+    _inside_root,
     carla_to_world_xy,
     carla_yaw_rate,
     carla_yaw_to_heading,
@@ -122,7 +124,9 @@ def list_riskbench_scenarios(
             type without its folder raises :class:`FileNotFoundError`.
         split: keep only the scenarios of this split (``"train"``, ``"val"``, ``"test"``), by map.
 
-    Hidden entries and plain files inside the type and ``variant_scenario`` folders are ignored.
+    Hidden entries and plain files inside the type and ``variant_scenario`` folders are ignored. A folder
+    that is a symbolic link out of ``root`` raises
+    :class:`~torchrl_riskworld.data.clip_format.CorruptClipError` naming it: the loader reads the copy only.
     """
     root = Path(root)
     types = _check_types_and_split(scenario_types, split)
@@ -139,16 +143,19 @@ def list_riskbench_scenarios(
         type_dir = root / scenario_type
         if not type_dir.is_dir():
             raise FileNotFoundError(f"{type_dir}: no such scenario type directory")
+        _inside_root(type_dir, root)
         for basic_dir in sorted(p for p in type_dir.iterdir() if p.is_dir() and not p.name.startswith(".")):
             if split is not None and riskbench_split(map_of(basic_dir.name)) != split:
                 continue
-            variants_dir = basic_dir / "variant_scenario"
+            variants_dir = _inside_root(basic_dir / "variant_scenario", root)
             if not variants_dir.is_dir():
                 raise FileNotFoundError(
                     f"{variants_dir}: no such directory (required by the RiskBench layout)"
                 )
             for variant_dir in sorted(
-                p for p in variants_dir.iterdir() if p.is_dir() and not p.name.startswith(".")
+                _inside_root(p, root)
+                for p in variants_dir.iterdir()
+                if p.is_dir() and not p.name.startswith(".")
             ):
                 scenarios.append(
                     RiskBenchScenario(scenario_type, basic_dir.name, variant_dir.name, variant_dir)
@@ -248,7 +255,10 @@ def convert_riskbench(
 
     Resumable: a clip directory that already exists is skipped without being read (``save_clip``
     renames a finished clip into place, so an existing directory is complete). Shows a tqdm
-    progress bar when tqdm is installed, plain progress lines otherwise.
+    progress bar when tqdm is installed, plain progress lines otherwise. Nothing is written outside
+    ``out_dir/clips``: a scenario key that is no safe folder name, an ``out_dir`` inside ``root`` and a
+    symbolic link on the way raise :class:`~torchrl_riskworld.data.output_paths.UnsafePathError`
+    (``docs/data.md``, "Where commands write").
 
     Args:
         root: the RiskBench root.
@@ -267,10 +277,11 @@ def convert_riskbench(
     metadata = (
         metadata_dir if isinstance(metadata_dir, RiskBenchMetadata) else RiskBenchMetadata(metadata_dir)
     )
-    clips_dir = Path(out_dir) / "clips"
+    refuse_overlap(out_dir, root, [CLIPS_DIR], flag="out_dir", source_flag="the RiskBench root")
     summary = RiskBenchConversion()
     for scenario in _progress(scenarios, progress, "riskbench"):
-        target = clips_dir / scenario.scenario_type / scenario.key
+        name = check_name(scenario.key, scenario.path)
+        target = output_path(out_dir, CLIPS_DIR, scenario.scenario_type, name)
         if target.exists():
             summary.skipped_existing.append(target)
             continue

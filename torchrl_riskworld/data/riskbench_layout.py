@@ -17,7 +17,6 @@ Examples:
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import re
@@ -27,6 +26,7 @@ import numpy as np
 
 from torchrl_riskworld import keys
 from torchrl_riskworld.data.clip_format import CorruptClipError
+from torchrl_riskworld.data.json_io import INT64_MAX, INT64_MIN, read_json
 
 #: Maps whose scenarios form RiskBench's test split (Town10HD, A6, B3), matched as name prefixes.
 TEST_MAPS = ("10", "A6", "B3")
@@ -43,7 +43,8 @@ FPS = 20
 #: Types whose risk actor counts over a behaviour window (``behavior/{type}.json`` exists for them).
 WINDOWED_TYPES = ("interactive", "obstacle")
 
-_FRAME_FILE = re.compile(r"^(\d+)\.json$")
+_FRAME_FILE = re.compile(r"([0-9]{1,18})\.json")  # fullmatch: ASCII digits only, a frame fits int64
+_DECIMAL = re.compile(r"-?[0-9]+")  # an integer written as a string: ASCII digits only
 _LIST_KEYS = ("vehicles_ids", "pedestrian_ids", "traffic_light_ids", "obstacle_ids")
 _DYNAMIC_TYPES = ("vehicle", "pedestrian")
 _KNOWN_TYPES = ("vehicle", "pedestrian", "obstacle", "traffic_light")
@@ -124,14 +125,29 @@ def _wrap(angle: float) -> float:
 # --- file reading ------------------------------------------------------------------------------
 
 
-def _read_json(path: Path, what: str = "required by the RiskBench layout"):
+def _inside_root(path: Path, root: Path) -> Path:
+    """``path``, checked to lie inside the folder ``root`` once both are resolved (symbolic links followed).
+
+    The loader reads a RiskBench copy only: a type, scenario or variant folder, a frame or a metadata file
+    that is a link out of its root is refused, not followed.
+
+    Raises:
+        CorruptClipError: ``path`` resolves outside ``root`` (the message names both and the link's target).
+    """
+    resolved, top = path.resolve(), root.resolve()
+    if resolved != top and top not in resolved.parents:
+        raise CorruptClipError(
+            f"{path}: a link out of {root} (to {resolved}); the loader reads only what lies inside the copy"
+        )
+    return path
+
+
+def _read_json(path: Path, root: Path, what: str = "required by the RiskBench layout"):
+    # One RiskBench file, which must lie inside `root` (a scenario or metadata folder), read within the bounds
+    # of data.json_io (size, depth, 64-bit integers).
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such file ({what})")
-    try:
-        with open(path, encoding="utf-8") as f:
-            return json.load(f)
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise CorruptClipError(f"{path}: unparsable JSON ({err})") from err
+    return read_json(_inside_root(path, root), error=CorruptClipError)
 
 
 def _expect_dict(value, where: str, what: str) -> dict:
@@ -150,16 +166,19 @@ def _number(value, where: str, what: str) -> float:
 
 
 def _integer(value, where: str, what: str) -> int:
-    # Ids and frames appear both as JSON ints and as decimal strings in RiskBench files.
+    # Ids and frames appear both as JSON ints and as decimal strings (ASCII digits) in RiskBench files; either
+    # must fit the clip's int64.
     if isinstance(value, bool):
         raise CorruptClipError(f"{where}: {what} must be an integer, got {value!r}")
-    if isinstance(value, int):
-        return value
     if isinstance(value, float) and value.is_integer():
-        return int(value)
-    if isinstance(value, str) and re.fullmatch(r"-?\d+", value.strip()):
-        return int(value)
-    raise CorruptClipError(f"{where}: {what} must be an integer, got {value!r}")
+        value = int(value)
+    elif isinstance(value, str) and _DECIMAL.fullmatch(value.strip()) and len(value.strip()) <= 20:
+        value = int(value)
+    if not isinstance(value, int):
+        raise CorruptClipError(f"{where}: {what} must be an integer, got {value!r:.60}")
+    if not INT64_MIN <= value <= INT64_MAX:
+        raise CorruptClipError(f"{where}: {what} {value} is outside the 64-bit range")
+    return value
 
 
 def _xyz(record: dict, name: str, where: str) -> tuple[float, float, float]:
@@ -246,7 +265,7 @@ class RiskBenchMetadata:
         if (kind, scenario_type) not in self._tables:
             path = self.path(kind, scenario_type)
             self._tables[kind, scenario_type] = _expect_dict(
-                _read_json(path, "RiskBench metadata"), str(path), "the file"
+                _read_json(path, self.directory, "RiskBench metadata"), str(path), "the file"
             )
         return self._tables[kind, scenario_type]
 

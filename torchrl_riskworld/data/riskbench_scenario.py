@@ -94,9 +94,12 @@ def load_riskbench_scenario(
 
     Raises:
         FileNotFoundError: a required file or folder is missing (the message names it).
-        CorruptClipError: unparsable JSON or inconsistent records (named), a GT risk actor that is
-            not among the scenario's actors, a scenario missing from the metadata
-            (:class:`~torchrl_riskworld.data.riskbench_layout.MissingMetadataError`).
+        CorruptClipError: unparsable JSON or JSON beyond ``data.json_io``'s bounds, inconsistent records
+            (named), a GT risk actor that is not among the scenario's actors, a scenario missing from the
+            metadata (:class:`~torchrl_riskworld.data.riskbench_layout.MissingMetadataError`); input
+            outside the layout: a file that is a link out of ``scenario_dir``, a frame name of other digits
+            than ASCII, an ``ego_id`` that is no listed vehicle, a behaviour window or impact frame outside
+            the recorded frames (``docs/riskbench.md``, "Errors").
     """
     scenario_dir = Path(scenario_dir)
     if scenario_type not in keys.SCENARIO_TYPES:
@@ -113,35 +116,63 @@ def load_riskbench_scenario(
     window = meta.behavior_window(scenario_type, basic, variant) if scenario_type in WINDOWED_TYPES else None
 
     attr_path = scenario_dir / "actor_attribute.json"
-    attributes, groups, ego_id = _read_attributes(attr_path)
+    attributes, groups, ego_id = _read_attributes(attr_path, scenario_dir)
     frames, ego_files, actor_files, unpaired = _paired_frames(scenario_dir, where_scenario)
+    if window is not None:
+        _check_window(window, frames, meta.path("behavior", scenario_type), key)
 
-    ego = _read_ego(frames, ego_files, groups["vehicle"].get(str(ego_id)), attr_path)
-    tracks, obstacle_frames = _read_tracks(frames, actor_files, ego_id, groups, attr_path)
+    ego = _read_ego(frames, ego_files, groups["vehicle"].get(str(ego_id)), attr_path, scenario_dir)
+    tracks, obstacle_frames = _read_tracks(frames, actor_files, ego_id, groups, attr_path, scenario_dir)
     obstacles = _read_obstacles(
         scenario_dir, scenario_type, groups, attr_path, tracks, obstacle_frames, where_scenario
     )
     slot_ids = _slot_ids(tracks, obstacles)
     actors = _actor_arrays(slot_ids, len(frames), tracks, obstacles, obstacle_frames, groups)
-    box, box_visible, unmatched = _read_boxes(scenario_dir / "bbox.json", frames, slot_ids)
+    box, box_visible, unmatched = _read_boxes(scenario_dir / "bbox.json", scenario_dir, frames, slot_ids)
     risk_actor_ids = _match_risk_ids(gt_risk, slot_ids, meta.path("GT_risk", scenario_type), where_scenario)
 
     extra = _extra(scenario_dir, basic, variant, ego_id, attributes, gt_risk, unmatched, unpaired)
     annotation = _annotation(
-        scenario_dir, scenario_type, key, basic, risk_actor_ids, window, critical, extra, where_scenario
+        scenario_dir,
+        scenario_type,
+        key,
+        basic,
+        risk_actor_ids,
+        window,
+        critical,
+        extra,
+        frames,
+        where_scenario,
     )
     td = _clip_tensordict(frames, ego, slot_ids, actors, box, box_visible)
     validate_clip(td, annotation, where=where_scenario)
     return td, annotation
 
 
-def _read_attributes(attr_path: Path) -> tuple[dict, dict[str, dict], int]:
-    """``actor_attribute.json``: the whole file, its groups by kind and the ego's id."""
-    attributes = _expect_dict(_read_json(attr_path), str(attr_path), "the file")
+def _read_attributes(attr_path: Path, root: Path) -> tuple[dict, dict[str, dict], int]:
+    """``actor_attribute.json``: the whole file, its groups by kind and the ego's id, which must be one of
+    its vehicles (else the ego's own record in ``actors_data`` would become one of its actors)."""
+    attributes = _expect_dict(_read_json(attr_path, root), str(attr_path), "the file")
     groups = _collect_attributes(attributes, attr_path)
     if "ego_id" not in attributes:
         raise CorruptClipError(f"{attr_path}: no 'ego_id'")
-    return attributes, groups, _integer(attributes["ego_id"], str(attr_path), "ego_id")
+    ego_id = _integer(attributes["ego_id"], str(attr_path), "ego_id")
+    if str(ego_id) not in groups["vehicle"]:
+        raise CorruptClipError(
+            f"{attr_path}: ego_id {ego_id} is not one of the vehicles the file lists "
+            f"({len(groups['vehicle'])} under 'vehicle')"
+        )
+    return attributes, groups, ego_id
+
+
+def _check_window(window: list[int], frames: list[int], path: Path, key: str) -> None:
+    # A behaviour window lies inside the recorded frames: one reaching before or past them belongs to another
+    # recording (or is forged: [0, 10**30]), and the frames it labels do not exist.
+    if not frames[0] <= window[0] <= window[1] <= frames[-1]:
+        raise CorruptClipError(
+            f"{path} [{key!r}]: behaviour window {window} is not inside the recorded frames "
+            f"[{frames[0]}, {frames[-1]}]"
+        )
 
 
 def _extra(
@@ -178,6 +209,7 @@ def _annotation(
     window: list[int] | None,
     critical: int | None,
     extra: dict,
+    frames: list[int],
     where: str,
 ) -> ClipAnnotation:
     # The clip's annotation: the behaviour window is the event interval, except for a collision: [c, c]
@@ -185,6 +217,11 @@ def _annotation(
     event_interval = window
     if scenario_type == "collision":
         impact, extra["collision_actor_id"], extra["collision_actor_type"] = _read_collision(scenario_dir)
+        if not frames[0] <= impact <= frames[-1]:
+            raise CorruptClipError(
+                f"{scenario_dir / 'collision_frame.json'}: impact frame {impact} is not inside the recorded "
+                f"frames [{frames[0]}, {frames[-1]}]"
+            )
         event_interval = [impact, impact]
     map_name = map_of(basic)
     try:
@@ -232,11 +269,11 @@ def _slots_by_modulo(slot_ids: list[int]) -> dict[int, list[int]]:
 
 
 def _read_boxes(
-    bbox_path: Path, frames: list[int], slot_ids: list[int]
+    bbox_path: Path, root: Path, frames: list[int], slot_ids: list[int]
 ) -> tuple[np.ndarray, np.ndarray, set[int]]:
     """``bbox.json``'s boxes per frame and slot (matched by id, else by id modulo 65536), their
     visibility, and the box ids matching no slot. Shapes: [T, M, 4], [T, M]."""
-    bbox_raw = _expect_dict(_read_json(bbox_path), str(bbox_path), "the file")
+    bbox_raw = _expect_dict(_read_json(bbox_path, root), str(bbox_path), "the file")
     bbox_by_frame = {_integer(k, str(bbox_path), "frame key"): v for k, v in bbox_raw.items()}
     exact = {actor_id: m for m, actor_id in enumerate(slot_ids)}
     by_modulo = _slots_by_modulo(slot_ids)
@@ -297,7 +334,7 @@ def _match_risk_ids(gt_risk: list[int], slot_ids: list[int], gt_path: Path, wher
 def _read_collision(scenario_dir: Path) -> tuple[int, object, object]:
     # collision_frame.json: (impact frame, the actor's id, its type)
     col_path = scenario_dir / "collision_frame.json"
-    collision = _expect_dict(_read_json(col_path), str(col_path), "the file")
+    collision = _expect_dict(_read_json(col_path, scenario_dir), str(col_path), "the file")
     if "frame" not in collision:
         raise CorruptClipError(f"{col_path}: no 'frame'")
     return _integer(collision["frame"], str(col_path), "frame"), collision.get("id"), collision.get("type")

@@ -11,6 +11,7 @@ Examples:
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,6 +29,7 @@ from torchrl_riskworld.data.riskbench_layout import (
     _cord_size,
     _expect_dict,
     _extent_size,
+    _inside_root,
     _integer,
     _number,
     _read_json,
@@ -51,19 +53,28 @@ class _Track:
     size: list = field(default_factory=list)
 
 
-def _frame_files(directory: Path) -> dict[int, Path]:
+def _frame_files(directory: Path, root: Path) -> dict[int, Path]:
+    # {frame: file} of the %08d.json files in `directory`, each inside `root` (no link out of the scenario
+    # folder). A name of other digits ("١٦١.json": Unicode ones; 19 or more) is refused; any other name is no
+    # frame (.DS_Store, editor backups).
     if not directory.is_dir():
         raise FileNotFoundError(f"{directory}: no such directory (required by the RiskBench layout)")
+    _inside_root(directory, root)
     frames: dict[int, Path] = {}
     for path in directory.iterdir():
-        match = _FRAME_FILE.match(path.name)
-        if match:  # anything else (.DS_Store, editor backups) is not a frame
-            frame = int(match.group(1))
-            if frame in frames:
-                raise CorruptClipError(
-                    f"{directory}: frame {frame} appears twice ({frames[frame].name}, {path.name})"
-                )
-            frames[frame] = path
+        if path.suffix != ".json" or not path.stem.isdigit():  # isdigit: any script's digits
+            continue
+        match = _FRAME_FILE.fullmatch(path.name)
+        if match is None:
+            raise CorruptClipError(
+                f"{path}: not a frame file name (ASCII digits 0-9, at most 18, then .json: 00000001.json)"
+            )
+        frame = int(match.group(1))
+        if frame in frames:
+            raise CorruptClipError(
+                f"{directory}: frame {frame} appears twice ({frames[frame].name}, {path.name})"
+            )
+        frames[frame] = _inside_root(path, root)
     return frames
 
 
@@ -117,23 +128,29 @@ def _slot_ids(tracks: dict, obstacles: dict) -> list[int]:
 
 def _paired_frames(scenario_dir: Path, where: str) -> tuple[list[int], dict, dict, list[int]]:
     # The frames with both an ego_data/ and an actors_data/ file (consecutive), their files, and the unpaired
-    # ones.
-    ego_files = _frame_files(scenario_dir / "ego_data")
-    actor_files = _frame_files(scenario_dir / "actors_data")
+    # ones. Built from the files present: memory grows with their number, not with the largest frame number.
+    root = scenario_dir.resolve()
+    ego_files = _frame_files(scenario_dir / "ego_data", root)
+    actor_files = _frame_files(scenario_dir / "actors_data", root)
     frames = sorted(ego_files.keys() & actor_files.keys())
     unpaired = sorted(ego_files.keys() ^ actor_files.keys())
     if not frames:
         raise CorruptClipError(f"{where}: no frame has both an ego_data/ and an actors_data/ file")
-    gaps = sorted(set(range(frames[0], frames[-1] + 1)) - set(frames))
-    if gaps:
+    if frames[-1] - frames[0] + 1 != len(frames):
+        gaps = [(a + 1, b - 1) for a, b in itertools.pairwise(frames) if b > a + 1]
+        shown = ", ".join(str(a) if a == b else f"{a}..{b}" for a, b in gaps[:10])
         raise CorruptClipError(
-            f"{where}: frames {frames[0]}..{frames[-1]} are not consecutive (missing {gaps[:10]})"
+            f"{where}: frames {frames[0]}..{frames[-1]} are not consecutive (missing {shown}"
+            + (f" and {len(gaps) - 10} more gaps)" if len(gaps) > 10 else ")")
         )
     return frames, ego_files, actor_files, unpaired
 
 
-def _read_ego(frames: list[int], ego_files: dict[int, Path], ego_attr: dict | None, attr_path: Path) -> dict:
-    """The ego track, ``{keys.CLIP_EGO_*: [T] or [T, 2] list}``, from ``ego_data/`` (world frame)."""
+def _read_ego(
+    frames: list[int], ego_files: dict[int, Path], ego_attr: dict | None, attr_path: Path, root: Path
+) -> dict:
+    """The ego track, ``{keys.CLIP_EGO_*: [T] or [T, 2] list}``, from ``ego_data/`` (world frame); every file
+    inside ``root``."""
     out: dict = {
         key: []
         for key in (
@@ -148,7 +165,7 @@ def _read_ego(frames: list[int], ego_files: dict[int, Path], ego_attr: dict | No
     }
     for frame in frames:
         path = ego_files[frame]
-        record = _expect_dict(_read_json(path), str(path), "the ego record")
+        record = _expect_dict(_read_json(path, root), str(path), "the ego record")
         x, y, _ = _xyz(record, "location", str(path))
         heading = carla_yaw_to_heading(_yaw(record, str(path)))
         vx, vy, _ = _xyz(record, "velocity", str(path))
@@ -172,7 +189,7 @@ def _read_ego(frames: list[int], ego_files: dict[int, Path], ego_attr: dict | No
 
 
 def _read_tracks(
-    frames: list[int], actor_files: dict[int, Path], ego_id: int, groups: dict, attr_path: Path
+    frames: list[int], actor_files: dict[int, Path], ego_id: int, groups: dict, attr_path: Path, root: Path
 ) -> tuple[dict[int, _Track], dict[int, list[int]]]:
     """Vehicles' and pedestrians' tracks (the ego and traffic lights left out), in one pass over
     ``actors_data/``,
@@ -182,7 +199,7 @@ def _read_tracks(
     obstacle_frames: dict[int, list[int]] = {}  # obstacle id -> frame indices whose actors_data lists it
     for t, frame in enumerate(frames):
         path = actor_files[frame]
-        records = _expect_dict(_read_json(path), str(path), "the file")
+        records = _expect_dict(_read_json(path, root), str(path), "the file")
         for id_str, record in records.items():
             if id_str in _LIST_KEYS:
                 continue
@@ -237,7 +254,7 @@ def _read_obstacles(
     ``actor_attribute.json``."""
     info_path = scenario_dir / "obstacle_info.json"
     if scenario_type == "obstacle" or info_path.exists():
-        obstacle_info = _expect_dict(_read_json(info_path), str(info_path), "the file")
+        obstacle_info = _expect_dict(_read_json(info_path, scenario_dir), str(info_path), "the file")
     else:
         obstacle_info = {}
     obstacles: dict[int, tuple[tuple[float, float], float, tuple[float, float]]] = {}

@@ -11,13 +11,13 @@ Examples:
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from torchrl_riskworld.data.dataset_dir import check_complete
+from torchrl_riskworld.data.json_io import read_json
 from torchrl_riskworld.keys import SCENARIO_TYPES
 
 __all__ = [
@@ -108,20 +108,17 @@ def same_actor(actor_id: str | int, risk_id: int) -> bool:
 
 
 def load_json(path: str | os.PathLike) -> Any:
-    """Read a JSON file.
+    """Read a JSON file, within the bounds of :func:`~torchrl_riskworld.data.json_io.read_json`.
 
     Raises:
         FileNotFoundError: the file does not exist (the message names it).
-        ValueError: the file is not valid JSON (the message names it).
+        ValueError: the file is not valid JSON, or larger, deeper or with larger numbers than the bounds
+            (the message names it).
     """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no such file: {path}")
-    try:
-        with path.open(encoding="utf-8") as f:
-            return json.load(f)
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise ValueError(f"{path} is not valid JSON: {exc}") from exc
+    return read_json(path, error=ValueError)
 
 
 def _load_mapping(path: Path) -> dict:

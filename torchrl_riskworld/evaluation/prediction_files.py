@@ -12,12 +12,13 @@ Examples:
 
 from __future__ import annotations
 
-import json
 import os
 import re
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
+
+from torchrl_riskworld.data.json_io import read_json
 
 __all__ = ["load_predictions", "normalise_predictions"]
 
@@ -40,18 +41,15 @@ def load_predictions(path: str | os.PathLike) -> dict[str, dict[int, dict[str, b
 
     Raises:
         FileNotFoundError: the file is missing.
-        ValueError: not valid JSON, not of the expected nesting, a flag that is not a JSON boolean, or a
-            key given twice (also after normalisation: frames ``"1"`` and ``"0001"``); the message names
-            the file, and the scenario, frame and actor where it applies.
+        ValueError: not valid JSON or beyond the bounds of ``data.json_io.read_json`` (size, depth,
+            64-bit integers), not of the expected nesting, a flag that is not a JSON boolean, or a key
+            given twice (also after normalisation: frames ``"1"`` and ``"0001"``); the message names the
+            file, and the scenario, frame and actor where it applies.
     """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no such file: {path}")
-    try:
-        with path.open(encoding="utf-8") as f:
-            raw = json.load(f, object_pairs_hook=_Pairs)
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise ValueError(f"{path} is not valid JSON: {exc}") from exc
+    raw = read_json(path, error=ValueError, object_pairs_hook=_Pairs)
     if not isinstance(raw, _Pairs):
         raise ValueError(f"{path}: expected a JSON object at the top level, got {type(raw).__name__}")
     return normalise_predictions(raw, str(path))
