@@ -1,20 +1,23 @@
-"""The main job end to end on a small default: generate a RiskBench-like set, train, evaluate, print the
-table.
+"""The main job end to end on a small default: generate a RiskBench-like set, train briefly, evaluate,
+print the table.
 
-    python -m torchrl_riskworld.experiments demo --out runs/demo [--seed 0] [--clips-per-type 12] [--epochs 5]
+    python -m torchrl_riskworld.experiments demo --out runs/demo [--seed 0] [--clips-per-type 12] \
+        [--max-steps 600]
 
 Generates the set (resumable: rerun to complete an interrupted run), trains RiskWorld's tiny preset
-without world features with :func:`~torchrl_riskworld.experiments.train.train_riskworld` into ``OUT/train``,
-then
-evaluates RiskWorld (the checkpoint best on validation, at its validation threshold η) and the rule-based
-baselines on the map-held-out test split. Writes the predictions under ``OUT/eval`` and ``OUT/metrics.json``
-as ``{method: {type: {...}, "all": {"f1": ...}}}`` ("RiskWorld" is one of the methods). A rerun into an
-OUT whose ``train`` holds a checkpoint is refused before anything runs, unless ``--overwrite`` (train
-afresh and replace the evaluation).
+without world features with :func:`~torchrl_riskworld.experiments.train.train_riskworld` into
+``OUT/train`` for a fixed budget of optimiser steps (``--max-steps``, split over ``--epochs``: the time it
+takes does not grow with the dataset, and training prints its pace after its first steps), then evaluates
+RiskWorld (the checkpoint best on validation, at its validation threshold η) and the rule-based baselines
+on the map-held-out test split. Writes the predictions under ``OUT/eval`` and ``OUT/metrics.json`` as
+``{method: {type: {...}, "all": {"f1": ...}}}`` ("RiskWorld" is one of the methods). A rerun into an OUT
+whose ``train`` holds a checkpoint is refused before anything runs, unless ``--overwrite`` (train afresh
+and replace the evaluation).
 """
 
 from __future__ import annotations
 
+import math
 import os
 import sys
 from dataclasses import dataclass, field
@@ -45,8 +48,17 @@ class DemoArgs:
         "store the top-down RGB frames visualize draws (about 50 kB a clip; --no-render: none, and the "
         "baselines and training do not need them)",
     )
-    epochs: int = _arg(5, "training epochs of the tiny preset")
-    steps_per_epoch: int | None = _arg(None, "optimiser steps per epoch (default: train frames / batch size)")
+    max_steps: int = _arg(600, "training budget: optimiser steps in all (batch 8, the tiny preset's)")
+    epochs: int = _arg(2, "training epochs the budget is split into (one validation and checkpoint each)")
+    steps_per_epoch: int | None = _arg(
+        None, "optimiser steps per epoch (default: the budget over the epochs; the budget still caps the run)"
+    )
+    threads: int = _arg(
+        1,
+        "torch intra-op threads while training: the tiny model's steps are too small to share out, and on "
+        "a busy machine every step waits for the slowest thread (on 2 shared cores: 0.03 s a step on one "
+        "thread, 0.24-0.9 s on two)",
+    )
     progress: bool = _arg(True, "progress bars")
     overwrite: bool = _arg(False, "train afresh over an earlier demo's OUT/train (refused without it)")
 
@@ -57,7 +69,8 @@ def run_demo(args: DemoArgs) -> dict:
     Raises:
         ValueError: a count below 1. FileExistsError: ``OUT/train`` holds a run and not ``overwrite``.
     """
-    for name in ("clips_per_type", "workers", "epochs", "steps_per_epoch"):  # before generating anything
+    counts = ("clips_per_type", "workers", "max_steps", "epochs", "steps_per_epoch", "threads")
+    for name in counts:  # before generating anything
         value = getattr(args, name)
         if value is not None and value < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
@@ -69,14 +82,18 @@ def run_demo(args: DemoArgs) -> dict:
         data, args.clips_per_type, args.seed, workers=args.workers, render=args.render, progress=args.progress
     )
     print(stats(data))
-    print(f"\n2/3 training RiskWorld (tiny preset, {args.epochs} epochs) in {out / 'train'} ...")
+    steps_per_epoch = args.steps_per_epoch or math.ceil(args.max_steps / args.epochs)
+    steps = min(args.max_steps, args.epochs * steps_per_epoch)
+    print(f"\n2/3 training RiskWorld (tiny preset, {steps} optimiser steps) in {out / 'train'} ...")
     checkpoint = train_riskworld(
         TrainArgs(
             data=str(data),
             out=str(out / "train"),
             preset="tiny",
             epochs=args.epochs,
-            steps_per_epoch=args.steps_per_epoch,
+            steps_per_epoch=steps_per_epoch,
+            max_steps=args.max_steps,
+            threads=args.threads,
             seed=args.seed,
             progress=args.progress,
             overwrite=args.overwrite,
@@ -85,6 +102,11 @@ def run_demo(args: DemoArgs) -> dict:
     print("\n3/3 evaluating RiskWorld and the baselines on the map-held-out test split ...")
     results = evaluate(checkpoint, data, split="test", out=out / "eval")
     write_json_atomic(out / "metrics.json", results)
+    print(
+        f"\nRiskWorld here is the tiny preset briefly trained ({steps} optimiser steps of batch 8 on "
+        f"{args.clips_per_type} clips per type): its row shows the pipeline end to end, not what the recipe "
+        "reaches (docs/results/world_model.md)."
+    )
     print(riskbench_table(results))
     print(f"\nmetrics: {out / 'metrics.json'}")
     return results
