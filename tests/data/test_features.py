@@ -210,7 +210,7 @@ def test_errors(tmp_path, extract):
         load_features(path, "conv")
     meta = feature_dir(path, "conv") / "meta.json"
     meta.write_text("{not json")
-    with pytest.raises(CorruptFeatureCacheError, match="meta.json: unreadable"):
+    with pytest.raises(CorruptFeatureCacheError, match="meta.json: not valid JSON"):
         cache_clip_features(path, extract, tag="conv", history_len=K)  # not silently skipped
     meta.unlink()
     with pytest.raises(CorruptFeatureCacheError, match="meta.json: missing"):

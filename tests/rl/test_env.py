@@ -181,7 +181,9 @@ def test_max_steps_truncates_and_seeds_reproduce_scenes():
         a, _, _, truncated_a, _ = one.step(FOLLOW)
         b, _, _, _, _ = two.step(FOLLOW)
     assert truncated_a
-    np.testing.assert_array_equal(a[keys.WORLD][keys.WORLD_OBJECTS[-1]], b[keys.WORLD][keys.WORLD_OBJECTS[-1]])
+    np.testing.assert_array_equal(
+        a[keys.WORLD][keys.WORLD_OBJECTS[-1]], b[keys.WORLD][keys.WORLD_OBJECTS[-1]]
+    )
     assert one.reset()[1]["scene_seed"] != info_a["scene_seed"]  # the next episode is another scene
     one.close(), two.close()
 

@@ -7,7 +7,6 @@ and the data checks use it without importing the command.
 
 from __future__ import annotations
 
-import json
 import os
 import re
 import warnings
@@ -20,6 +19,7 @@ from torch import Tensor
 from torchrl_riskworld.data.clip_format import CorruptClipError
 from torchrl_riskworld.data.finite import non_finite_count
 from torchrl_riskworld.data.integrity import DIGEST_FILE, MissingDigestsWarning, verify_digests
+from torchrl_riskworld.data.json_io import read_json
 from torchrl_riskworld.data.safe_io import load_array
 
 FEATURES_DIR = "features"  # a clip's caches live in {clip}/features/{tag}/
@@ -78,11 +78,11 @@ def read_feature_meta(directory: Path) -> dict:
         raise CorruptFeatureCacheError(
             f"{path}: missing (a partial feature cache? delete {directory} and re-run)"
         )
+    meta = read_json(path, error=CorruptFeatureCacheError)
     try:
-        meta = json.loads(path.read_text())
         for name in ("version", "tag", "feature_dim", "history_len", "dtype", "num_frames", "num_slots"):
             meta[name]  # noqa: B018
-    except (json.JSONDecodeError, KeyError, TypeError) as err:
+    except (KeyError, TypeError) as err:
         raise CorruptFeatureCacheError(
             f"{path}: unreadable feature cache metadata ({type(err).__name__}: {err})"
         ) from err

@@ -32,7 +32,6 @@ from __future__ import annotations
 import contextlib
 import functools
 import inspect
-import json
 import os
 import socket
 import sys
@@ -47,6 +46,7 @@ from filelock import FileLock, Timeout
 
 from torchrl_riskworld.cli import LOCK_FILE_PATTERNS, prog_name
 from torchrl_riskworld.data.atomic import write_json_atomic
+from torchrl_riskworld.data.json_io import JSONFileError, read_json
 
 __all__ = [
     "HOLDER_SUFFIX",
@@ -278,8 +278,8 @@ def _held(path: Path) -> bool:
 
 def _read_holder(lock_path: Path) -> dict | None:
     try:
-        value = json.loads(_holder_path(lock_path).read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        value = read_json(_holder_path(lock_path), max_bytes=64 * 1024)
+    except (OSError, JSONFileError):
         return None
     return value if isinstance(value, dict) else None
 

@@ -19,8 +19,8 @@ promise (torchrl 0.15, ``replay_buffers/base.py`` ``sample``):
 - **Its draws have no fixed order.** It runs N worker threads (``ThreadPoolExecutor(max_workers=N)``), and
   which one reaches the sampler first is up to the scheduler: 300 batches of the same seed came in another
   order than in series in each of three runs with N = 4 (in none of twenty with N = 2: a race, not a
-  rule), and the optimiser then sees other batches at each step. :class:`Prefetcher` has one worker, whatever ``depth``: the items come in the
-  order of the iterable.
+  rule), and the optimiser then sees other batches at each step. :class:`Prefetcher` has one worker,
+  whatever ``depth``: the items come in the order of the iterable.
 
 ``tests/data/test_prefetch.py`` checks the first point on the installed torchrl (the second is a race,
 which no fast test can show every time).

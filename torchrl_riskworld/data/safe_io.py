@@ -9,7 +9,6 @@ refused: ``docs/data.md``, "Safe loading".
 from __future__ import annotations
 
 import inspect
-import json
 import math
 import zipfile
 from collections.abc import Collection
@@ -19,6 +18,8 @@ from typing import Any
 import numpy as np
 import torch
 from tensordict import TensorDict
+
+from torchrl_riskworld.data.json_io import read_json
 
 __all__ = [
     "MEMMAP_DTYPES",
@@ -100,10 +101,7 @@ def check_memmap_tree(
 def _read_meta(path: Path, error: type[Exception]) -> dict[str, Any]:
     if not path.is_file():
         raise error(f"{path}: missing (not a memory-mapped TensorDict written by this library?)")
-    try:
-        meta = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise error(f"{path}: unreadable ({err})") from err
+    meta = read_json(path, error=error)
     if not isinstance(meta, dict):
         raise error(f"{path}: not a TensorDict's metadata (a JSON {type(meta).__name__})")
     stored = {name: meta[name] for name in _TENSORDICT_CLASS if name in meta}
