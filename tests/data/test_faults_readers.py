@@ -21,6 +21,7 @@ from torchrl_riskworld.cli import run_main
 from torchrl_riskworld.data.clip_format import CorruptClipError, load_annotation, read_split_file
 from torchrl_riskworld.data.dataset_check import check
 from torchrl_riskworld.data.export_riskbench import ExportError, export_riskbench
+from torchrl_riskworld.data.feature_cache import CorruptFeatureCacheError, read_feature_meta
 from torchrl_riskworld.data.integrity import verify_digests
 from torchrl_riskworld.data.json_io import MAX_JSON_DEPTH, JSONFileError, nesting_depth, read_json
 from torchrl_riskworld.data.riskbench import (
@@ -28,6 +29,7 @@ from torchrl_riskworld.data.riskbench import (
     list_riskbench_scenarios,
     load_riskbench_scenario,
 )
+from torchrl_riskworld.data.safe_io import check_memmap_tree
 from torchrl_riskworld.evaluation.ground_truth import load_json
 from torchrl_riskworld.evaluation.metrics import load_predictions
 from torchrl_riskworld.evaluation.metrics import main as metrics_main
@@ -60,6 +62,9 @@ def _reader_cases(tmp_path):
     clip = sorted((dataset / "clips" / "interactive").iterdir())[0]
     root, meta = make_riskbench(tmp_path / "rb")
     bbox = scenario_dir(root, INTERACTIVE) / "bbox.json"
+    cache, memmap = tmp_path / "cache", tmp_path / "memmap"
+    cache.mkdir()
+    memmap.mkdir()
     return [
         ("predictions", tmp_path / "p.json", lambda p: load_predictions(p), ValueError),
         ("metadata (metrics)", tmp_path / "m.json", lambda p: load_json(p), ValueError),
@@ -78,6 +83,18 @@ def _reader_cases(tmp_path):
             CorruptClipError,
         ),
         ("RiskBench bbox.json", bbox, lambda p: _load_interactive(root, meta), CorruptClipError),
+        (
+            "feature cache meta.json",
+            cache / "meta.json",
+            lambda p: read_feature_meta(p.parent),
+            CorruptFeatureCacheError,
+        ),
+        (
+            "memory-mapped meta.json",
+            memmap / "meta.json",
+            lambda p: check_memmap_tree(memmap, ["a"], CorruptClipError),
+            CorruptClipError,
+        ),
         (
             "export metadata",
             dataset / "GT_risk" / "collision.json",
