@@ -184,3 +184,24 @@ def test_refuse_overlap_resolves_out_and_its_entries(tmp_path):
     with pytest.raises(UnsafePathError, match="overlaps --data"):
         refuse_overlap(out, data, ["interactive"])
     refuse_overlap(tmp_path, data, ["GT_risk"])  # --out . beside --data ./data
+
+
+def test_every_writer_refuses_an_out_with_a_link_inside(tmp_path):
+    # The rule sits in writing_into, which every command that writes into an --out runs (train, evaluation,
+    # analysis, export, generate, ...): a file written under a linked folder would land where it points.
+    from torchrl_riskworld.data.lock import writing_into
+
+    out, elsewhere = tmp_path / "run", tmp_path / "elsewhere"
+    (out / "eval").mkdir(parents=True)
+    elsewhere.mkdir()
+    os.symlink(elsewhere, out / "eval" / "test")
+    with pytest.raises(UnsafePathError, match=r"eval/test is a symbolic link inside the output directory"):
+        with writing_into(out):
+            pass
+    (out / "eval" / "test").unlink()
+    with writing_into(out):  # the refusal released the lock
+        pass
+    linked_out = tmp_path / "linked-run"
+    os.symlink(out, linked_out)
+    with writing_into(linked_out):  # --out itself may be a link: it is where the user chose to write
+        pass

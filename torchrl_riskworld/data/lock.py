@@ -47,6 +47,7 @@ from filelock import FileLock, Timeout
 from torchrl_riskworld.cli import LOCK_FILE_PATTERNS, prog_name
 from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.json_io import JSONFileError, read_json
+from torchrl_riskworld.data.output_paths import UnsafePathError, refuse_links_inside
 
 __all__ = [
     "HOLDER_SUFFIX",
@@ -187,6 +188,8 @@ def writing_into(out: str | os.PathLike | None) -> Iterator[DirectoryLock | None
 
     Raises:
         LockHeld: another process writes into ``out`` (or a shard of ``generate`` runs there).
+        UnsafePathError: a symbolic link lies inside ``out`` (:func:`~torchrl_riskworld.data.output_paths.
+            refuse_links_inside`); the lock is released.
     """
     if out is None or (Path(out).exists() and not Path(out).is_dir()):
         yield None
@@ -197,6 +200,11 @@ def writing_into(out: str | os.PathLike | None) -> Iterator[DirectoryLock | None
         if held is None:
             lock = DirectoryLock(Path(out))
             lock.acquire()
+            try:
+                refuse_links_inside(out)  # one rule for every writer: nothing lands where a link points
+            except UnsafePathError:
+                lock.release()
+                raise
             held = _HELD[key] = [lock, 0]
         held[1] += 1
     try:

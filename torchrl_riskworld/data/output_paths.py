@@ -6,6 +6,9 @@ One rule for every writer under an output directory (``--out``):
   :data:`SAFE_NAME` (:func:`check_name`): no ``/``, no ``..``, no absolute path, no hidden name;
 * every path written is built by :func:`output_path`: it lies inside the resolved output directory, and no
   folder or file between the two is a symbolic link (a link is refused, never followed or written through);
+* no symbolic link lies inside an output directory when a command claims it (:func:`refuse_links_inside`,
+  which :func:`~torchrl_riskworld.data.lock.writing_into` runs for every writer): a file written under a
+  linked folder would land wherever the link points;
 * ``--force`` removes only the command's own entries (:func:`remove_owned`), refusing a link where one of
   them should be, and an output directory that overlaps the command's source once both are resolved is
   refused (:func:`refuse_overlap`).
@@ -30,7 +33,15 @@ import shutil
 from collections.abc import Iterable
 from pathlib import Path
 
-__all__ = ["SAFE_NAME", "UnsafePathError", "check_name", "output_path", "refuse_overlap", "remove_owned"]
+__all__ = [
+    "SAFE_NAME",
+    "UnsafePathError",
+    "check_name",
+    "output_path",
+    "refuse_links_inside",
+    "refuse_overlap",
+    "remove_owned",
+]
 
 #: What a name read from data must match to become a file or folder name: ASCII letters and digits, ``_``,
 #: ``-`` and ``.``, not starting with ``.`` or ``-`` (no ``..``, no hidden file, no option-like name), at
@@ -149,3 +160,16 @@ def refuse_overlap(
             f"{flag} {out} overlaps {source_flag} {source} (resolved: {out_path}, {source_path}): choose a "
             "directory outside it"
         )
+
+
+def refuse_links_inside(out: str | os.PathLike) -> None:
+    """Raise :class:`UnsafePathError` naming the first symbolic link found anywhere inside ``out`` (``out``
+    itself may be one: it is where the user chose to write). Links are not followed."""
+    for folder, dirs, files in os.walk(out, followlinks=False):
+        for name in sorted(dirs) + sorted(files):
+            path = Path(folder) / name
+            if path.is_symlink():
+                raise UnsafePathError(
+                    f"{path} is a symbolic link inside the output directory {out}; a command never writes "
+                    "through one (remove the link, or write into another --out)"
+                )
