@@ -342,12 +342,15 @@ def test_visualize_says_how_to_find_a_drawable_clip(tmp_path, capsys):
 
 
 def test_help_and_a_wrong_flag_are_answered_without_importing_torch():
-    # `import torch` alone takes seconds: the command list, `train --help` and a typo in train's flags are
-    # answered from modules that import neither it nor tensordict nor torchrl (experiments.train_args)
+    # `import torch` alone takes seconds: the command list, every command's --help but demo's and
+    # clips', and a typo in train's flags are answered from modules that import neither it nor tensordict nor
+    # torchrl (experiments.*_args)
     code = (
         "import sys\n"
-        "from torchrl_riskworld.experiments.__main__ import main\n"
-        "for argv in (['--help'], ['train', '--help'], ['train', '--data', 'D', '--epoch', '3']):\n"
+        "from torchrl_riskworld.experiments.__main__ import ARGUMENTS, main\n"
+        "runs = [['--help'], ['train', '--data', 'D', '--epoch', '3']]\n"
+        "runs += [[name, '--help'] for name in ARGUMENTS]\n"
+        "for argv in runs:\n"
         "    try:\n"
         "        main(argv)\n"
         "    except SystemExit as exited:\n"
@@ -356,6 +359,10 @@ def test_help_and_a_wrong_flag_are_answered_without_importing_torch():
     )
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     lines = result.stdout.strip().splitlines()
-    assert lines[-3:] == ["exit 0", "exit 2", "[]"], result.stdout + result.stderr
+    from torchrl_riskworld.experiments.__main__ import ARGUMENTS
+
+    assert {"train", "analysis", "calibration", "decision-space", "visualize", "planning"} <= set(ARGUMENTS)
+    assert lines[-1] == "[]", result.stdout + result.stderr
+    assert lines.count("exit 0") == len(ARGUMENTS) and lines.count("exit 2") == 1
     assert "did you mean --epochs?" in result.stderr
     assert "--data DATA" in result.stdout and "best.pt" in result.stdout  # train's own help was printed

@@ -14,8 +14,10 @@ LazyMemmapStorage...``) are off unless it is given.
 from __future__ import annotations
 
 import argparse
+import ast
 import dataclasses
 import difflib
+import importlib.util
 import logging
 import os
 import sys
@@ -278,6 +280,18 @@ def add_verbose_flag(parser: argparse.ArgumentParser) -> argparse.ArgumentParser
         help="show torchrl's INFO log lines (default: warnings and errors only)",
     )
     return parser
+
+
+def module_docstring(module: str) -> str:
+    """The docstring of the module named ``module``, read from its source without importing it.
+
+    A command's ``--help`` description is its module's docstring; a command line parsed before the
+    command's module is imported (its torch and all) reads it this way.
+    """
+    spec = importlib.util.find_spec(module)
+    if spec is None or spec.origin is None:
+        raise ImportError(f"no module named {module!r}")
+    return ast.get_docstring(ast.parse(Path(spec.origin).read_text()), clean=False) or ""
 
 
 def prog_name() -> str:

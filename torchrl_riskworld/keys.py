@@ -190,6 +190,9 @@ WORLD_OBJECT_FIELDS = (
 )
 #: Values of ``SCENARIO_TYPE``, in order (RiskBench's four types).
 SCENARIO_TYPES = ("interactive", "collision", "obstacle", "non-interactive")
+#: Values of a ``perception`` option: ``"camera"`` reads a clip's detections (ground truth when it has none),
+#: ``"oracle"`` ground truth (data.perception).
+PERCEPTIONS = ("camera", "oracle")
 
 #: Keys a model must never read: they carry the logged future.
 TARGET_KEYS = (TARGET_RISK, TARGET_XY, TARGET_DIST, TARGET_CURVE, FUTURE_MASK)

@@ -25,6 +25,7 @@ from torch import Tensor
 
 from torchrl_riskworld import keys
 from torchrl_riskworld.geometry import box_corners, distance, segment_hits_box, to_ego_frame
+from torchrl_riskworld.keys import PERCEPTIONS
 
 __all__ = [
     "DEFAULT_CAMERA",
@@ -36,9 +37,6 @@ __all__ = [
     "perceived",
     "PERCEPTIONS",
 ]
-
-#: Values of a ``perception`` option: ``"camera"`` reads a clip's detections (ground truth when it has none).
-PERCEPTIONS = ("camera", "oracle")
 
 
 @dataclass(frozen=True)

@@ -16,8 +16,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from torchrl_riskworld.cli import option
-from torchrl_riskworld.data.clip_format import SPLITS, TEST_SPLITS
-from torchrl_riskworld.data.perception import PERCEPTIONS
+from torchrl_riskworld.data.clip_annotation import SPLITS, TEST_SPLITS
+from torchrl_riskworld.keys import PERCEPTIONS
 
 #: What ``--split`` of a command reporting Table 2 accepts: a split, or ``all`` (every clip).
 SPLIT_CHOICES = (*SPLITS, "all")

@@ -30,7 +30,14 @@ COMMANDS = {
 }
 #: Command name -> module of this package whose ``parse_args(argv)`` reads its command line without importing
 #: torch: ``--help`` and a wrong flag are answered before the command's own imports.
-ARGUMENTS = {"train": "train_args"}
+ARGUMENTS = {
+    "train": "train_args",
+    "analysis": "analysis_args",
+    "calibration": "calibration_args",
+    "decision-space": "decision_space_args",
+    "visualize": "visualize_args",
+    "planning": "planning_args",
+}
 _PROG = "python -m torchrl_riskworld.experiments"
 
 

@@ -22,7 +22,6 @@ import math
 import os
 import sys
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -30,13 +29,12 @@ from torch import Tensor
 
 from torchrl_riskworld import keys
 from torchrl_riskworld.checkpoint import model_from_checkpoint, resolve_features
-from torchrl_riskworld.cli import option, parse_dataclass, refuse_existing, run_main
+from torchrl_riskworld.cli import refuse_existing, run_main
 from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.clip_dataset import ClipDataset
-from torchrl_riskworld.data.clip_format import TEST_SPLITS, load_clip
+from torchrl_riskworld.data.clip_format import load_clip
 from torchrl_riskworld.data.labels import temporal_risk_curve
 from torchrl_riskworld.data.lock import one_writer
-from torchrl_riskworld.evaluation.arguments import DataArgs, FigureArgs, ForceArgs, ModelArgs
 from torchrl_riskworld.evaluation.baselines import BASELINES, clip_directories, predict
 from torchrl_riskworld.evaluation.metrics import (
     FPS,
@@ -48,6 +46,7 @@ from torchrl_riskworld.evaluation.metrics import (
 )
 from torchrl_riskworld.evaluation.pairs import DEFAULT_GRID, Pairs, pairs, threshold_sweep
 from torchrl_riskworld.evaluation.predict import model_outputs, predict_clips
+from torchrl_riskworld.experiments.analysis_args import AnalysisArgs, parse_args
 from torchrl_riskworld.experiments.calibration import reliability_bins
 from torchrl_riskworld.experiments.figures import make_figures
 from torchrl_riskworld.experiments.report import analysis_summary
@@ -555,17 +554,6 @@ def _write(results: dict, out: Path, *, figures: bool) -> None:
     write_json_atomic(out / "analysis.json", results)
 
 
-@dataclass(kw_only=True)
-class AnalysisArgs(FigureArgs, ForceArgs, DataArgs, ModelArgs):
-    """The analysis command's options; every field is a command-line flag (``--field-name``)."""
-
-    split: str = option("test", "split reported (default: test)", choices=["train", *TEST_SPLITS])
-    val_split: str = option(
-        "val", "split of the threshold sweep, where η is chosen (default: val)", choices=["train", "val"]
-    )
-    out: Path = option(help="writes OUT/analysis.json and OUT/figures/*.png")
-
-
 @one_writer()
 def run_analysis(args: AnalysisArgs) -> dict:
     """:func:`analyse` as ``args`` say, its summary printed; returns its results.
@@ -596,8 +584,7 @@ def run_analysis(args: AnalysisArgs) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     """The command line: its ``Args`` parsed and run; returns 0 (a user error raises: ``cli.run_main``)."""
-    prog = "python -m torchrl_riskworld.experiments.analysis"
-    run_analysis(parse_dataclass(AnalysisArgs, argv, prog=prog, description=__doc__))
+    run_analysis(parse_args(argv))
     return 0
 
 

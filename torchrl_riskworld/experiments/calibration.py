@@ -13,7 +13,6 @@ import math
 import os
 import sys
 from collections.abc import Mapping
-from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -28,21 +27,16 @@ from torchrl_riskworld.checkpoint import (
     resolve_features,
     update_extra,
 )
-from torchrl_riskworld.cli import option, parse_dataclass, refuse_existing, run_main
+from torchrl_riskworld.cli import refuse_existing, run_main
 from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.clip_dataset import ClipDataset
-from torchrl_riskworld.data.clip_format import SPLITS
 from torchrl_riskworld.data.lock import one_writer
-from torchrl_riskworld.evaluation.arguments import DataArgs, FigureArgs, ForceArgs, ModelArgs
 from torchrl_riskworld.evaluation.metrics import brier_score
 from torchrl_riskworld.evaluation.predict import candidate_scores  # moved; importable here too (deprecated)
+from torchrl_riskworld.experiments.calibration_args import NUM_BINS, CalibrationArgs, parse_args
 from torchrl_riskworld.experiments.figures import new_figure, save_figure
 from torchrl_riskworld.experiments.report import calibration_table, uncertainty_table
 from torchrl_riskworld.experiments.uncertainty import sampled_candidate_scores, uncertainty_analysis
-
-#: Bins of the reliability diagram (equal width on [0, 1]).
-NUM_BINS = 15
-
 
 # --- the numbers ---------------------------------------------------------------------------------
 
@@ -362,25 +356,6 @@ def summary(results: Mapping) -> str:
     return "\n".join(lines)
 
 
-@dataclass(kw_only=True)
-class CalibrationArgs(FigureArgs, ForceArgs, DataArgs, ModelArgs):
-    """The calibration command's options; every field is a command-line flag (``--field-name``)."""
-
-    split: str = option("test", "split reported (default test)", choices=SPLITS)
-    val_split: str = option(
-        "val",
-        "split the temperature is fitted on ('none': no temperature; default val)",
-        choices=["train", "val", "none"],
-    )
-    write_temperature: bool = option(
-        False, "store the fitted temperature in the checkpoint (extra['temperature'])"
-    )
-    num_samples: int = option(0, "sampled rollouts per window for the uncertainty analysis (default 0: none)")
-    seed: int = option(0, "seed of the sampled rollouts (default 0)")
-    bins: int = option(NUM_BINS, f"reliability bins (default {NUM_BINS})")
-    out: Path | None = option(None, "writes OUT/calibration.json and OUT/reliability.png")
-
-
 @one_writer()
 def run_calibration(args: CalibrationArgs) -> dict:
     """:func:`calibrate` as ``args`` say, its summary printed; returns its results.
@@ -425,8 +400,7 @@ def run_calibration(args: CalibrationArgs) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     """The command line: its ``Args`` parsed and run; returns 0 (a user error raises: ``cli.run_main``)."""
-    prog = "python -m torchrl_riskworld.experiments.calibration"
-    run_calibration(parse_dataclass(CalibrationArgs, argv, prog=prog, description=__doc__))
+    run_calibration(parse_args(argv))
     return 0
 
 

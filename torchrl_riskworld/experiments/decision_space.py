@@ -12,7 +12,6 @@ from __future__ import annotations
 import os
 import sys
 from collections.abc import Mapping
-from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -20,17 +19,13 @@ from torch import Tensor
 
 from torchrl_riskworld import keys
 from torchrl_riskworld.checkpoint import model_from_checkpoint, resolve_features
-from torchrl_riskworld.cli import option, parse_dataclass, refuse_existing, run_main
+from torchrl_riskworld.cli import refuse_existing, run_main
 from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.clip_dataset import ClipDataset
-from torchrl_riskworld.data.clip_format import SPLITS
 from torchrl_riskworld.data.lock import one_writer
-from torchrl_riskworld.evaluation.arguments import DataArgs, FigureArgs, ForceArgs, ModelArgs
 from torchrl_riskworld.evaluation.predict import model_outputs
+from torchrl_riskworld.experiments.decision_space_args import NUM_POINTS, DecisionSpaceArgs, parse_args
 from torchrl_riskworld.experiments.figures import new_figure, save_figure
-
-#: Balanced points of the paper's Figure 4b.
-NUM_POINTS = 1500
 
 
 def _sklearn():
@@ -252,17 +247,6 @@ def decision_space(
     return results
 
 
-@dataclass(kw_only=True)
-class DecisionSpaceArgs(FigureArgs, ForceArgs, DataArgs, ModelArgs):
-    """The decision-space command's options; every field is a command-line flag (``--field-name``)."""
-
-    split: str = option("test", "default: test", choices=SPLITS)
-    points: int = option(NUM_POINTS, f"balanced points (default {NUM_POINTS})")
-    seed: int = option(0, "seed of the sampling and of t-SNE (default 0)")
-    perplexity: float = option(30.0, "t-SNE perplexity (default 30)")
-    out: Path | None = option(None, "writes OUT/decision_space.json and .png")
-
-
 @one_writer()
 def run_decision_space(args: DecisionSpaceArgs) -> dict:
     """:func:`decision_space` as ``args`` say, its silhouettes printed; returns its results.
@@ -302,8 +286,7 @@ def run_decision_space(args: DecisionSpaceArgs) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     """The command line: its ``Args`` parsed and run; returns 0 (a user error raises: ``cli.run_main``)."""
-    prog = "python -m torchrl_riskworld.experiments.decision_space"
-    run_decision_space(parse_dataclass(DecisionSpaceArgs, argv, prog=prog, description=__doc__))
+    run_decision_space(parse_args(argv))
     return 0
 
 

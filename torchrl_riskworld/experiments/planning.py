@@ -9,7 +9,6 @@ script for every method; per type: D̄, IR against full observation, CR. Protoco
 
 from __future__ import annotations
 
-import argparse
 import sys
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
@@ -20,7 +19,7 @@ import torch
 
 from torchrl_riskworld import keys
 from torchrl_riskworld.checkpoint import model_from_checkpoint
-from torchrl_riskworld.cli import dataclass_argv, option, parse_dataclass, refuse_existing, run_main
+from torchrl_riskworld.cli import dataclass_argv, refuse_existing, run_main
 from torchrl_riskworld.data.atomic import write_json_atomic, write_text_atomic
 from torchrl_riskworld.data.clip_format import TEST_SPLITS, ClipAnnotation
 from torchrl_riskworld.data.generate import plan
@@ -33,24 +32,18 @@ from torchrl_riskworld.data.scenarios.episode import (
 )
 from torchrl_riskworld.data.scenarios.roads import Layout, layouts_in
 from torchrl_riskworld.data.windows import observation_windows
-from torchrl_riskworld.evaluation.arguments import ForceArgs, ProgressArgs
 from torchrl_riskworld.evaluation.baselines import KalmanBaseline, RandomBaseline, RangeBaseline
+from torchrl_riskworld.experiments.planning_args import (
+    DEFAULT_METHODS,
+    METHOD_LABELS,
+    PLANNING_TYPES,
+    PlanningArgs,
+    parse_args,
+)
+from torchrl_riskworld.experiments.planning_args import PROG as _PROG
 from torchrl_riskworld.geometry import box_gap
 from torchrl_riskworld.runtime import intra_op_threads
 
-#: Scenario types of the paper's Table 4.
-PLANNING_TYPES = ("interactive", "obstacle")
-#: Row labels of the methods; the CLI runs (and tabulates) methods in this order, the paper's.
-METHOD_LABELS = {
-    "full": "Full observation",
-    "ground_truth": "Ground-truth risk",
-    "blind": "No observation",
-    "random": "Random",
-    "range10": "Range (10m)",
-    "kalman": "Kalman filter",
-    "riskworld": "RiskWorld",
-}
-DEFAULT_METHODS = ("full", "ground_truth", "random", "range10", "kalman", "riskworld")
 REFERENCE = "full"
 
 
@@ -491,45 +484,6 @@ def planning_table(summary: dict[str, dict], types: Sequence[str] = PLANNING_TYP
 # --------------------------------------------------------------------------------------------
 
 
-_PROG = "python -m torchrl_riskworld.experiments.planning"
-
-
-@dataclass(kw_only=True)
-class PlanningArgs(ForceArgs, ProgressArgs):
-    """The planning study's options; every field is a command-line flag (``--field-name``)."""
-
-    checkpoint: Path | None = option(
-        None, "RiskWorld checkpoint (best.pt); without it the 'riskworld' method is skipped"
-    )
-    scenarios: int = option(20, "test scenarios per type (default 20)")
-    seed: int = option(0, "the generator's dataset seed (default 0)")
-    split: str = option(
-        "test",
-        "the generator's test split to draw the scenes from (default test; test_novel: the held-out families "
-        "and ranges)",
-        choices=list(TEST_SPLITS),
-    )
-    out: Path = option(help="writes planning.json and planning.md here")
-    methods: list[str] | None = option(
-        None,
-        f"default: {' '.join(DEFAULT_METHODS)} (riskworld only with --checkpoint)",
-        nargs="+",
-        choices=list(METHOD_LABELS),
-    )
-    types: list[str] = option(
-        list(PLANNING_TYPES),
-        "scenario types (default: interactive obstacle)",
-        nargs="+",
-        choices=list(PLANNING_TYPES),
-    )
-    ego_lane_changes: str = option(
-        "recipe",
-        "recipe (default): the generator's IDM/MOBIL ego, lane changes where its recipe allows them; "
-        "off: IDM only, the ego keeps its lane",
-        choices=["recipe", "off"],
-    )
-
-
 def _planning_methods(args: PlanningArgs) -> list[str]:
     # The methods run, in METHOD_LABELS' order, 'full' always (IR's reference); riskworld needs a checkpoint.
     if args.scenarios < 1:
@@ -607,16 +561,7 @@ def run_planning(args: PlanningArgs, *, command: str | None = None) -> dict:
 def main(argv: list[str] | None = None) -> int:
     """The command line: its ``Args`` parsed and run; returns 0 (a user error raises: ``cli.run_main``)."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    description = (
-        "Planning-aware evaluation (the paper's Table 4): the ego's IDM/MOBIL planner perceives only the "
-        "objects a method selects; Influenced Ratio and Collision Rate on the generator's test scenarios."
-    )
-    labels = ", ".join(f"{k} = {v}" for k, v in METHOD_LABELS.items())
-    epilog = f"Methods: {labels}. 'full' is always run (IR's reference). See docs/planning.md."
-    parser_kwargs = dict(
-        prog=_PROG, description=description, epilog=epilog, formatter_class=argparse.HelpFormatter
-    )
-    run_planning(parse_dataclass(PlanningArgs, argv, **parser_kwargs), command=f"{_PROG} {' '.join(argv)}")
+    run_planning(parse_args(argv), command=f"{_PROG} {' '.join(argv)}")
     return 0
 
 

@@ -23,9 +23,8 @@ from torch import Tensor
 
 from torchrl_riskworld import keys
 from torchrl_riskworld.checkpoint import model_from_checkpoint, resolve_features
-from torchrl_riskworld.cli import option, parse_dataclass, refuse_existing, run_main
+from torchrl_riskworld.cli import refuse_existing, run_main
 from torchrl_riskworld.data.clip_format import (
-    SPLITS,
     ClipAnnotation,
     find_clips,
     has_frames,
@@ -34,8 +33,8 @@ from torchrl_riskworld.data.clip_format import (
 )
 from torchrl_riskworld.data.feature_cache import load_features
 from torchrl_riskworld.data.windows import observation_windows
-from torchrl_riskworld.evaluation.arguments import DataArgs, ModelArgs, ProgressArgs
 from torchrl_riskworld.experiments.figures import figure_class
+from torchrl_riskworld.experiments.visualize_args import VisualizeArgs, parse_args
 from torchrl_riskworld.geometry import rotate
 
 #: Figure 5's order of scenario types.
@@ -712,41 +711,6 @@ def panel_clips(data: str | os.PathLike, split: str | None = "test") -> list[Pat
     return [chosen[t] for t in PANEL_TYPES]
 
 
-@dataclass(kw_only=True)
-class VisualizeArgs(ProgressArgs, DataArgs, ModelArgs):
-    """The visualisation's options; every field is a command-line flag (``--field-name``)."""
-
-    clip: list[str] = option(
-        [],
-        "clip name (annotation name or directory); with --panel repeat it (default: the first rendered "
-        "interactive, obstacle and collision clips of --split)",
-        action="append",
-        metavar="NAME",
-    )
-    out: Path = option(help=".gif / .mp4 (animation) or .png (--panel, --future)")
-    force: bool = option(False, "replace an existing --out file")
-    panel: bool = option(
-        False, "a PNG panel of several clips (the paper's Figure 5)", action="store_true", exclusive="mode"
-    )
-    future: bool = option(
-        False,
-        "a PNG of the decoded trajectories of the top candidates",
-        action="store_true",
-        exclusive="mode",
-    )
-    split: str = option(
-        "test",
-        "split the --panel clips are picked from when no --clip is given (default test)",
-        choices=SPLITS,
-    )
-    frame: int | None = option(None, "displayed clip frame number (--panel, --future)")
-    offset: float = option(-1.0, "displayed frame as seconds from the critical frame (default -1.0)")
-    top_k: int = option(3, "trajectories drawn by --future (default 3)")
-    stride: int = option(1, "animation: every STRIDE-th frame (default 1)")
-    fps: float | None = option(None, "animation playback fps (default: real time)")
-    dpi: int = option(100, "pixels per inch (default 100)")
-
-
 def _check_output(args: VisualizeArgs) -> None:
     # Refuse an output the mode cannot write, or one that exists without --force, before the model is read.
     refuse_existing(args.out, force=args.force)
@@ -824,8 +788,7 @@ def run_visualize(args: VisualizeArgs) -> Path:
 
 def main(argv: list[str] | None = None) -> int:
     """The command line: its ``Args`` parsed and run; returns 0 (a user error raises: ``cli.run_main``)."""
-    prog = "python -m torchrl_riskworld.experiments.visualize"
-    run_visualize(parse_dataclass(VisualizeArgs, argv, prog=prog, description=__doc__))
+    run_visualize(parse_args(argv))
     return 0
 
 
