@@ -342,8 +342,8 @@ def test_visualize_says_how_to_find_a_drawable_clip(tmp_path, capsys):
 
 
 def test_help_and_a_wrong_flag_are_answered_without_importing_torch():
-    # `import torch` alone takes seconds: the command list, every command's --help but demo's and
-    # clips', and a typo in train's flags are answered from modules that import neither it nor tensordict nor
+    # `import torch` alone takes seconds: the command list, every command's --help but demo's, and
+    # a typo in train's flags are answered from modules that import neither it nor tensordict nor
     # torchrl (experiments.*_args)
     code = (
         "import sys\n"
@@ -361,7 +361,9 @@ def test_help_and_a_wrong_flag_are_answered_without_importing_torch():
     lines = result.stdout.strip().splitlines()
     from torchrl_riskworld.experiments.__main__ import ARGUMENTS
 
-    assert {"train", "analysis", "calibration", "decision-space", "visualize", "planning"} <= set(ARGUMENTS)
+    assert {"train", "analysis", "calibration", "decision-space", "visualize", "planning", "clips"} <= set(
+        ARGUMENTS
+    )
     assert lines[-1] == "[]", result.stdout + result.stderr
     assert lines.count("exit 0") == len(ARGUMENTS) and lines.count("exit 2") == 1
     assert "did you mean --epochs?" in result.stderr

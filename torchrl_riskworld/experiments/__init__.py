@@ -33,7 +33,8 @@ _EXPORTS = {
         "run_decision_space",
     ),  # the function: decision_space.decision_space
     "visualize": ("VisualizeArgs", "run_visualize"),
-    "clips": ("ClipsArgs", "clip_table"),
+    "clips": ("clip_table",),
+    "clips_args": ("ClipsArgs",),
     "figures": ("make_figures", "new_figure", "save_figure"),
     "report": (
         "ABLATION_LABELS",

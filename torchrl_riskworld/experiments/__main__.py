@@ -37,6 +37,7 @@ ARGUMENTS = {
     "decision-space": "decision_space_args",
     "visualize": "visualize_args",
     "planning": "planning_args",
+    "clips": "clips_args",
 }
 _PROG = "python -m torchrl_riskworld.experiments"
 

@@ -8,22 +8,11 @@ frame and whether the clip has rendered frames (which ``visualize`` draws).
 from __future__ import annotations
 
 import sys
-from dataclasses import dataclass
 from pathlib import Path
 
-from torchrl_riskworld.cli import option, parse_dataclass, run_main
-from torchrl_riskworld.data.clip_format import SPLITS, find_clips, has_frames
-from torchrl_riskworld.evaluation.arguments import DataArgs
-
-_PROG = "python -m torchrl_riskworld.experiments clips"
-
-
-@dataclass(kw_only=True)
-class ClipsArgs(DataArgs):
-    """The listing's options; every field is a command-line flag (``--field-name``)."""
-
-    split: str | None = option(None, "only the clips of this split (default: every clip)", choices=SPLITS)
-    rendered: bool = option(False, "only the clips with rendered frames (those visualize can draw)")
+from torchrl_riskworld.cli import run_main
+from torchrl_riskworld.data.clip_format import find_clips, has_frames
+from torchrl_riskworld.experiments.clips_args import parse_args
 
 
 def clip_table(data: str | Path, *, split: str | None = None, rendered: bool = False) -> list[dict]:
@@ -71,7 +60,7 @@ def format_table(rows: list[dict]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     """The command line: prints the table; returns 0 (a user error raises: ``cli.run_main``)."""
-    args = parse_dataclass(ClipsArgs, argv, prog=_PROG, description=__doc__)
+    args = parse_args(argv)
     print(format_table(clip_table(args.data, split=args.split, rendered=args.rendered)))
     return 0
 
