@@ -70,7 +70,10 @@ def test_a_budget_above_the_epochs_changes_nothing_and_a_run_of_more_steps_print
     assert _where(out) == (1, 12)
     printed = capsys.readouterr().out
     assert "training budget: 1 epoch x 12 steps = 12 optimiser steps\n" in printed
-    assert " s per step over steps 2-11: about " in printed and "for the 1 steps left" in printed
+    assert (
+        " s per step over steps 2-11: about " in printed
+        and "for the 1 step left (validation not included)" in printed
+    )
 
 
 def test_a_budget_below_one_step_is_refused_before_the_data_is_read(tmp_path):

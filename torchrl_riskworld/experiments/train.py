@@ -807,8 +807,8 @@ class _StepTimer:
 
             eta = _duration(per_step * left)
             tqdm.write(
-                f"{per_step:.2f} s per step over steps 2-{self.taken}: about {eta} for the {left} steps "
-                "left (validation not included)"
+                f"{per_step:.2f} s per step over steps 2-{self.taken}: about {eta} for the {left} "
+                f"step{'s' if left != 1 else ''} left (validation not included)"
             )
 
 
