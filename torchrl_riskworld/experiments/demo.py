@@ -1,8 +1,7 @@
 """The main job end to end on a small default: generate a RiskBench-like set, train briefly, evaluate,
 print the table.
 
-    python -m torchrl_riskworld.experiments demo --out runs/demo [--seed 0] [--clips-per-type 12] \
-        [--max-steps 600]
+    python -m torchrl_riskworld.experiments demo --out runs/demo [--clips-per-type 12] [--max-steps 600]
 
 Generates the set (resumable: rerun to complete an interrupted run), trains RiskWorld's tiny preset
 without world features with :func:`~torchrl_riskworld.experiments.train.train_riskworld` into
