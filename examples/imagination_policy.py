@@ -4,7 +4,7 @@ MPC.
     # everything
     python examples/imagination_policy.py --data runs/demo/data --out runs/policy
     python examples/imagination_policy.py --data DIR --checkpoint runs/act/best.pt --shield-checkpoint
-    runs/train/best.pt
+    runs/tiny/best.pt
     python examples/imagination_policy.py --data DIR --out runs/smoke --train-steps 2 --policy-steps 2
     --episodes 1 --max-steps 12
 

@@ -1,6 +1,6 @@
 """Shield a driving policy with RiskWorld: brake (or keep the lane) when an object's time-to-risk is short.
 
-    python examples/risk_shield.py --checkpoint runs/train/best.pt --scenarios 20      # held-out test maps
+    python examples/risk_shield.py --checkpoint runs/tiny/best.pt --scenarios 20       # held-out test maps
     python examples/risk_shield.py --tiny --scenarios 1 --max-steps 20 --family intersection   # smoke test
 
 1. Env: :func:`torchrl_riskworld.rl.make_highway_env`, the library's scripted scenes of each
