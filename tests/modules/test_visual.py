@@ -252,6 +252,23 @@ def test_vjepa2_without_transformers_says_how_to_install(monkeypatch):
         VJEPA2Backbone.from_native_checkpoint({"encoder": {}})
 
 
+@pytest.mark.parametrize(
+    "content, reason",
+    [(b"", "EOFError"), (b"not a checkpoint at all", "torch.load"), (None, "holds a list, not a dict")],
+)
+def test_a_bad_native_vjepa2_file_is_one_error_naming_it(tmp_path, content, reason):
+    # read before transformers is needed: the file's problem is reported whether or not it is installed
+    path = tmp_path / "vitl.pt"
+    if content is None:
+        torch.save([1, 2], path)
+    else:
+        path.write_bytes(content)
+    with pytest.raises(ValueError, match=rf"vitl.pt: not a (readable )?V-JEPA 2 checkpoint .*{reason}"):
+        VJEPA2Backbone.from_native_checkpoint(path)
+    with pytest.raises(FileNotFoundError):
+        VJEPA2Backbone.from_native_checkpoint(tmp_path / "missing.pt")
+
+
 # --- V-JEPA2 (needs transformers; tiny random configs, no download) ---------------------------------
 
 

@@ -50,6 +50,28 @@ _NATIVE_BLOCK = re.compile(r"blocks\.(\d+)\.(.+)")
 _NATIVE_BLOCK_PARTS = ("norm1.", "norm2.", "mlp.fc1.", "mlp.fc2.", "attn.proj.")
 
 
+def _load_native(path) -> Mapping:
+    # torch.load with weights_only (no code runs); an empty, truncated, foreign or pickled-object file is one
+    # ValueError naming it (a user's error at the command line), not torch's traceback.
+    try:
+        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise
+    except (
+        Exception
+    ) as err:  # EOFError (empty), RuntimeError (bad zip), UnpicklingError (a refused global), ...
+        reason = (str(err).strip().splitlines() or [""])[0][:200]
+        raise ValueError(
+            f"{path}: not a readable V-JEPA 2 checkpoint (torch.load with weights_only=True: "
+            f"{type(err).__name__}{': ' + reason if reason else ''})"
+        ) from err
+    if not isinstance(checkpoint, Mapping):
+        raise ValueError(
+            f"{path}: not a V-JEPA 2 checkpoint (holds a {type(checkpoint).__name__}, not a dict)"
+        )
+    return checkpoint
+
+
 def convert_native_vjepa2_state_dict(state_dict: Mapping[str, Tensor]) -> dict[str, Tensor]:
     """Rename a native V-JEPA2 encoder state dict (facebookresearch/vjepa2) to ``VJEPA2Model``'s names.
 
@@ -206,14 +228,12 @@ class VJEPA2Backbone(nn.Module):
         Raises:
             KeyError: no encoder entry, or parameters that do not match the config.
         """
+        checkpoint = path if isinstance(path, Mapping) else _load_native(path)
         transformers = _import_transformers()
         if config is None:
             config = transformers.VJEPA2Config()
         elif isinstance(config, Mapping):
             config = transformers.VJEPA2Config(**config)
-        checkpoint = (
-            path if isinstance(path, Mapping) else torch.load(path, map_location="cpu", weights_only=True)
-        )
         if key is None:
             key = next((k for k in ("encoder", "target_encoder") if k in checkpoint), None)
         if key is None or key not in checkpoint:
