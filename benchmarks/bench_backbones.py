@@ -19,7 +19,7 @@ import argparse
 import torch
 from timing import median_seconds  # benchmarks/timing.py (the script's folder is on sys.path)
 
-from torchrl_riskworld.cli import add_verbose_flag
+from torchrl_riskworld.cli import CommandParser, add_verbose_flag
 from torchrl_riskworld.data.features import cache_size_per_clip
 from torchrl_riskworld.modules.visual import ConvBackbone, VJEPA2Backbone, extract_features
 
@@ -31,9 +31,7 @@ def _vjepa2(device: str, **config):
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+    parser = CommandParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--device", default="cpu")
     parser.add_argument(

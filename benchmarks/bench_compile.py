@@ -29,7 +29,7 @@ from timing import CLOCKS, interleaved_seconds, median_ratio, synchronizer  # be
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_riskworld import RiskWorldConfig, keys, make_dummy_batch, make_riskworld
-from torchrl_riskworld.cli import add_verbose_flag
+from torchrl_riskworld.cli import CommandParser, add_verbose_flag
 
 #: width -> (config, batch size): the paper batch is bench_rollout.py's (8 frames × 64 candidates).
 WIDTHS = {"tiny": (RiskWorldConfig.tiny, 64), "paper": (RiskWorldConfig.paper, 8)}
@@ -91,9 +91,7 @@ def bench_width(name: str, args, clock) -> None:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+    parser = CommandParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument(
         "--widths", nargs="+", choices=list(WIDTHS), default=list(WIDTHS), help="model widths"
     )

@@ -36,7 +36,7 @@ from timing import CLOCKS, interleaved_seconds, median_ratio, synchronizer  # be
 from torch.utils.flop_counter import FlopCounterMode
 
 from torchrl_riskworld import RiskWorldConfig, RiskWorldLoss, keys, make_dummy_batch, make_riskworld
-from torchrl_riskworld.cli import add_verbose_flag
+from torchrl_riskworld.cli import CommandParser, add_verbose_flag
 
 GEMM_N = 2048
 ROWS, OBJECTS = 8, 64  # frames × candidates of the eval forward: 512 rows
@@ -293,9 +293,7 @@ def _seconds(fn, clock) -> float:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+    parser = CommandParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="3 rounds, train batch 16, 2 train rounds")
     parser.add_argument(
         "--threads", type=int, nargs="+", default=[1, 2], help="torch thread counts (default 1 2)"

@@ -15,15 +15,13 @@ import time
 from collections import defaultdict
 
 from torchrl_riskworld import keys
-from torchrl_riskworld.cli import add_verbose_flag
+from torchrl_riskworld.cli import CommandParser, add_verbose_flag
 from torchrl_riskworld.data.scenarios.episode import generate_clip
 from torchrl_riskworld.data.scenarios.roads import FAMILIES, LAYOUTS
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+    parser = CommandParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--clips-per-type", type=int, default=3, help="clips per type and family")
     add_verbose_flag(parser)
     args = parser.parse_args()

@@ -30,7 +30,7 @@ import torch
 from timing import CLOCKS, interleaved_seconds, median_seconds, synchronizer  # benchmarks/timing.py
 
 from torchrl_riskworld import RiskWorldConfig, RiskWorldLoss, make_dummy_batch, make_riskworld
-from torchrl_riskworld.cli import add_verbose_flag
+from torchrl_riskworld.cli import CommandParser, add_verbose_flag
 
 
 def eval_latency(cfg: RiskWorldConfig, batch_size: int, repeats: int, warmup: int, clock, device) -> float:
@@ -94,9 +94,7 @@ def peak_memory(batch_size: int, device: str, threads: int | None) -> tuple[floa
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+    parser = CommandParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--repeats", type=int, default=7, help="timed runs per figure (median reported)")
     parser.add_argument("--warmup", type=int, default=2, help="untimed runs before timing")
     parser.add_argument(

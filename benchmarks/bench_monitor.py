@@ -29,7 +29,7 @@ from bench_rollout import monitor_step  # benchmarks/bench_rollout.py
 from timing import CLOCKS, interleaved_seconds, median_ratio  # benchmarks/timing.py
 
 from torchrl_riskworld import RiskWorldConfig, keys
-from torchrl_riskworld.cli import add_verbose_flag
+from torchrl_riskworld.cli import CommandParser, add_verbose_flag
 from torchrl_riskworld.data.clip_format import find_clips, load_clip
 from torchrl_riskworld.modules.quantization import quantize_int8
 
@@ -90,9 +90,7 @@ def monitor_figures(objects: list[int], *, data: str | None, rounds: int, warmup
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+    parser = CommandParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--objects", type=int, nargs="+", default=[64], help="candidate counts (default 64)")
     parser.add_argument("--data", help="a generated set: add its median and 95th-percentile camera counts")
     parser.add_argument("--rounds", type=int, default=30, help="timed rounds (default 30)")

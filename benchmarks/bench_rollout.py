@@ -47,7 +47,7 @@ from torch import nn
 from tqdm import tqdm
 
 from torchrl_riskworld import RiskWorldConfig, keys, make_dummy_batch, make_riskworld
-from torchrl_riskworld.cli import add_verbose_flag
+from torchrl_riskworld.cli import CommandParser, add_verbose_flag
 from torchrl_riskworld.modules.rssm import ObjectRSSMPosterior, ObjectRSSMPrior, ObjectRSSMRollout
 from torchrl_riskworld.testing import make_dummy_clip
 
@@ -164,9 +164,7 @@ def monitor_step(cfg: RiskWorldConfig, objects: int, frames: int, device, prepar
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+    parser = CommandParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--batch", type=int, default=8, help="B, frames per eval batch")
     parser.add_argument("--objects", type=int, default=64, help="N, candidates per frame")
     parser.add_argument(

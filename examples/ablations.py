@@ -46,9 +46,7 @@ from torchrl_riskworld.experiments import (
 
 @dataclass
 class Args:
-    data: str = field(
-        default="runs/demo/data", metadata={"help": "dataset directory (clips/, split.json, metadata)"}
-    )
+    data: str = field(metadata={"help": "dataset directory (clips/, split.json, metadata); required"})
     out: str = field(
         default="runs/ablations",
         metadata={"help": "output: OUT/NAME/{train,eval}, ablations.json, table3.md"},

@@ -58,7 +58,9 @@ POLICIES = ("idm", "mpc")
 
 @dataclass
 class Args:
-    data: str = field(default="runs/demo/data", metadata={"help": "dataset directory to train the model on"})
+    data: str = field(
+        default="", metadata={"help": "dataset directory to train the model on (or pass --checkpoint)"}
+    )
     out: str = field(
         default="runs/imagination", metadata={"help": "output: OUT/model (training), OUT/results.json"}
     )
@@ -126,6 +128,8 @@ def load_or_train(args: Args):
     """The action-conditioned model: ``--checkpoint``, else trained by the library's recipe into OUT/model."""
     path = Path(args.checkpoint) if args.checkpoint else None
     if path is None:
+        if not args.data:
+            raise ValueError("pass --data DIR (a dataset to train the model on) or --checkpoint")
         if not Path(args.data).is_dir():
             raise FileNotFoundError(f"--data {args.data}: no such dataset directory (or pass --checkpoint)")
         path = train_riskworld(

@@ -71,8 +71,7 @@ POLICIES = ("idm", "shield", "plan_shield", "learned", "cem", "mppi")
 @dataclass
 class Args:
     data: str = field(
-        default="runs/demo/data",
-        metadata={"help": "dataset: trains the models and gives the policy's start windows"},
+        metadata={"help": "dataset: trains the models and gives the policy's start windows; required"},
     )
     out: str = field(default="runs/policy", metadata={"help": "output directory"})
     checkpoint: str = field(

@@ -86,3 +86,9 @@ def test_trains_evaluates_skips_duplicates_and_resumes(tmp_path, monkeypatch):
     # Other settings into the same OUT are refused.
     with pytest.raises(ValueError, match="other settings"):
         script.main([*argv, "--seed", "1"])
+
+
+def test_data_is_required_no_run_on_a_guessed_path(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        load_script().parse_args(["--out", "runs/x"])
+    assert exit_info.value.code == 2 and "required: --data" in capsys.readouterr().err

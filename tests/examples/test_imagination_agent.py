@@ -102,3 +102,8 @@ def test_agent_trains_plans_and_drives_against_idm(tmp_path):
     )
     with pytest.raises(ValueError, match="reads no ego action"):
         script.main(["--checkpoint", str(plain), "--out", str(tmp_path / "refused"), "--no-progress"])
+
+
+def test_without_data_or_checkpoint_nothing_is_trained(tmp_path):
+    with pytest.raises(ValueError, match="pass --data DIR .* or --checkpoint"):
+        load_script().main(["--out", str(tmp_path / "out"), "--no-progress"])

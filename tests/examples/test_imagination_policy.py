@@ -87,3 +87,9 @@ def test_trains_in_imagination_and_drives_every_policy(tmp_path):
     assert rows["idm"]["override_rate"] == 0.0
     table = (out / "closed_loop.md").read_text().splitlines()
     assert table[0].startswith("| scenario | policy |") and len(table) == 2 + len(rows)
+
+
+def test_data_is_required_no_run_on_a_guessed_path(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        load_script().parse_args(["--out", "runs/x"])
+    assert exit_info.value.code == 2 and "required: --data" in capsys.readouterr().err
