@@ -30,6 +30,10 @@ CLIPS_DIR = "clips"  # a dataset holds its clips in DIR/clips/{type}/{name}/
 SPLIT_FILE = "split.json"  # and its split in DIR/split.json
 MANIFEST_FILE = "manifest.json"  # the generator's arguments, written before its first clip
 FAILED_FILE = "failed.json"  # the planned clips the generator could not make, {name: reason}
+#: The RiskBench-format metadata folders at a dataset's root (:mod:`~torchrl_riskworld.data.metadata`).
+METADATA_DIRS = ("GT_risk", "GT_critical_point", "behavior")
+#: What the generator writes in ``--out``: all that its ``--force`` removes, nothing else.
+GENERATED = (CLIPS_DIR, *METADATA_DIRS, SPLIT_FILE, MANIFEST_FILE, FAILED_FILE)
 #: Frames per second of the generator's clips (its ``--lead`` is in seconds, the manifest's in frames).
 GENERATOR_FPS = 20
 

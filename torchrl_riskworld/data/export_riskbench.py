@@ -21,20 +21,26 @@ from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from torchrl_riskworld.cli import run_main
+from torchrl_riskworld.data.export_riskbench_args import MANIFEST_FILE, ExportArgs, parse_args
+from torchrl_riskworld.data.export_riskbench_args import PROG as _PROG
+
+if __name__ == "__main__":  # python -m: --help and a wrong flag answered before torch is imported
+    run_main(parse_args)
+
 from tensordict import TensorDictBase
 
 from torchrl_riskworld import keys
-from torchrl_riskworld.cli import option, parse_dataclass, run_main
 from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.clip_format import (
     ANNOTATION_FILE,
     CLIPS_DIR,
-    SPLITS,
     ClipAnnotation,
     CorruptClipError,
     find_clips,
     load_clip,
 )
+from torchrl_riskworld.data.dataset_dir import METADATA_DIRS
 from torchrl_riskworld.data.json_io import read_json
 from torchrl_riskworld.data.lock import LockHeld, is_lock_file, one_writer
 from torchrl_riskworld.data.output_paths import (
@@ -59,10 +65,6 @@ from torchrl_riskworld.data.riskbench_records import (  # the public names re-ex
     yaw_rate_to_carla,  # noqa: F401
 )
 
-#: The metadata folders at a generated dataset's root (``data.generate``), copied for the exported clips.
-METADATA_DIRS = ("GT_risk", "GT_critical_point", "behavior")
-#: The export's own record in ``--out`` (not a RiskBench file): the source dataset and each scenario's split.
-MANIFEST_FILE = "riskworld_export.json"
 #: What the export owns in ``--out``: the entries it writes, and the only ones ``--force`` removes.
 OWNED = (*keys.SCENARIO_TYPES, *METADATA_DIRS, MANIFEST_FILE)
 _STATIC_TOLERANCE = 1e-4  # [m], [rad]: an obstacle whose pose or size varies more is not static
@@ -375,50 +377,6 @@ def export_riskbench(
     return summary
 
 
-_DESCRIPTION = """\
-Write a generated dataset (DIR/clips/{type}/{name}/ plus its GT_risk/, GT_critical_point/ and behavior/
-metadata) in RiskBench's own layout, in CARLA's left-handed frame (y negated, yaw = -degrees(heading)):
-
-  OUT/{type}/{basic}/variant_scenario/{variant}/   one clip (scenario key = basic_variant = the clip name)
-      actors_data/%08d.json  ego_data/%08d.json    per clip frame (the clip's frame numbers)
-      actor_attribute.json  bbox.json              ego_id, interactor_id; the actors a camera lists
-      collision_frame.json | obstacle_info.json    collision | obstacle clips
-  OUT/GT_risk/ OUT/GT_critical_point/ OUT/behavior/   the generator's entries of the exported clips
-  OUT/riskworld_export.json                        the source and each scenario's split
-
-bbox.json lists the detected actors (clips with perception keys), else those with a visible box; a clip
-without any box (--no-render) lists every present actor with a [0, 0, 0, 0] box. No rgb/ folder is written.
-Read it back: torchrl_riskworld.data.riskbench.iter_riskbench(OUT, OUT)."""
-
-
-_PROG = "python -m torchrl_riskworld.data.export_riskbench"
-_EPILOG = (
-    "example:\n  python -m torchrl_riskworld.data.export_riskbench --data data/small "
-    "--out data/small-riskbench --split test"
-)
-
-
-@dataclass(kw_only=True)
-class ExportArgs:
-    """The export command's options; every field is a command-line flag (``--field-name``)."""
-
-    data: Path = option(help="the dataset (data.generate --out DIR)", metavar="DIR")
-    out: Path = option(help="where to write (new or empty)", metavar="OUT")
-    split: list[str] | None = option(
-        None,
-        f"export only the clips of these splits ({', '.join(SPLITS)}; default: every clip)",
-        nargs="+",
-        choices=SPLITS,
-        metavar="S",
-    )
-    force: bool = option(
-        False,
-        "replace a previous export in a non-empty OUT (its type and metadata folders and "
-        f"{MANIFEST_FILE}; nothing else there is touched)",
-    )
-    progress: bool = option(True, "progress bar (--no-progress: none)")
-
-
 def run_export(args: ExportArgs) -> int:
     """:func:`export_riskbench` as ``args`` say, with a summary line; returns the exit status.
 
@@ -443,7 +401,7 @@ def run_export(args: ExportArgs) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """The command line: its ``ExportArgs`` parsed and run; returns the exit status (:func:`run_export`)."""
-    return run_export(parse_dataclass(ExportArgs, argv, prog=_PROG, description=_DESCRIPTION, epilog=_EPILOG))
+    return run_export(parse_args(argv))
 
 
 if __name__ == "__main__":

@@ -17,13 +17,18 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from torchrl_riskworld.cli import run_main
+from torchrl_riskworld.data.features_args import PROG, FeaturesArgs, parse_args
+
+if __name__ == "__main__":  # python -m: --help and a wrong flag answered before torch is imported
+    run_main(parse_args)
+
 import numpy as np
 import torch
 from torch import Tensor
 
 from torchrl_riskworld import keys
-from torchrl_riskworld.cli import option, parse_dataclass, run_main
-from torchrl_riskworld.data.clip_format import SPLITS, find_clips, has_frames, load_clip, load_frames
+from torchrl_riskworld.data.clip_format import find_clips, has_frames, load_clip, load_frames
 
 # reader; the public names also from here (deprecated aliases)
 from torchrl_riskworld.data.feature_cache import (
@@ -64,8 +69,6 @@ __all__ = [
     "run_features",
 ]
 
-#: How the command line is called (its errors begin with it).
-PROG = "python -m torchrl_riskworld.data.features"
 #: ``cache_backbones`` module the CLI loads by name (see the module docstring).
 BACKBONES_MODULE = "torchrl_riskworld.cache_backbones"
 
@@ -369,27 +372,6 @@ def cache_features(
 # --- command line --------------------------------------------------------------------------------
 
 
-@dataclass(kw_only=True)
-class FeaturesArgs:
-    """The feature-cache command's options; every field is a command-line flag (``--field-name``)."""
-
-    data: Path = option(help="dataset directory (DIR/clips/{type}/{name}/)")
-    backbone: str = option(help="conv (CPU, no download) or vjepa2", choices=("conv", "vjepa2"))
-    model: str | None = option(
-        None,
-        "vjepa2: hub id, directory or native .pt (default: the paper's ViT-L); conv: a state dict .pt of "
-        "the default ConvBackbone (default: seeded random init)",
-    )
-    device: str = option("cpu", "torch device of the backbone")
-    fp16: bool = option(False, "store float16 (and run under float16 autocast on CUDA)")
-    history_len: int = option(16, "K frames per window (default 16)")
-    batch_size: int = option(8, "windows per backbone call")
-    split: str | None = option(None, "default: every clip", choices=SPLITS)
-    tag: str | None = option(None, "cache directory name (default: derived from backbone and model)")
-    overwrite: bool = option(False, "recompute clips already cached")
-    progress: bool = option(True, "progress bar")
-
-
 def _extractor(args: FeaturesArgs):
     # (default tag, extract) of the backbone ``args`` name (``cache_backbones``).
     backbones = importlib.import_module(BACKBONES_MODULE)  # the sanctioned indirection (module docstring)
@@ -430,8 +412,7 @@ def main(argv: Sequence[str] | None = None) -> CacheReport:
     Run through :func:`~torchrl_riskworld.cli.run_main`, a backbone that cannot be built or a clip the cache
     cannot be computed for (no frames, corrupt, another K) is ``PROG: error: ...``, exit status 2.
     """
-    args = parse_dataclass(FeaturesArgs, argv, prog=PROG, description=__doc__.split("\n")[0])
-    return run_features(args)
+    return run_features(parse_args(argv))
 
 
 if __name__ == "__main__":

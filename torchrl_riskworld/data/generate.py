@@ -6,25 +6,29 @@ their public names are importable from here too. This module adds the dataset ca
 :func:`stats`). Usage, the output layout and what is refused: ``docs/data.md``, "Generating a dataset".
 
 Examples:
-    >>> args = parse_dataclass(GenerateArgs, ["--out", "data/small", "--shard", "1/2"], prog="generate")
+    >>> args = parse_args(["--out", "data/small", "--shard", "1/2"])
     >>> args.shard, args.clips_per_type  # run_generate(args) generates shard 1 of 2
     ((1, 2), 40)
 """
 
 from __future__ import annotations
 
-import argparse
 import os
 import signal
 import sys
 from collections import Counter, defaultdict
-from dataclasses import dataclass
 from pathlib import Path
+
+from torchrl_riskworld.cli import run_main
+from torchrl_riskworld.data.generate_args import PROG as _PROG
+from torchrl_riskworld.data.generate_args import GenerateArgs, parse_args
+
+if __name__ == "__main__":  # python -m: --help and a wrong flag answered before torch is imported
+    run_main(parse_args)
 
 import torch
 
 from torchrl_riskworld import keys
-from torchrl_riskworld.cli import option, parse_dataclass, run_main
 from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.clip_format import CLIPS_DIR, SPLITS, load_clip
 from torchrl_riskworld.data.dataset_check import add_digests, check
@@ -205,95 +209,6 @@ def _print_card(out: Path, json_path: Path | None) -> int:
     return 0
 
 
-def _shard_arg(text: str) -> tuple[int, int]:
-    try:
-        return parse_shard(text)
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(str(err)) from err
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        value = 0
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text!r}")
-    return value
-
-
-@dataclass(kw_only=True)
-class GenerateArgs:
-    """The generator command's options; every field is a command-line flag (``--field-name``).
-
-    One of ``out`` (generate), ``check``, ``add_digests`` and ``stats`` is given.
-    """
-
-    out: Path | None = option(
-        None,
-        "dataset directory to create or complete",
-        exclusive="action",
-        exclusive_required=True,
-        metavar="DIR",
-    )
-    check: Path | None = option(
-        None,
-        "validate every clip (digests, types, values), feature cache and metadata file of DIR, "
-        "and compare its clips with the plan in its manifest.json",
-        exclusive="action",
-        metavar="DIR",
-    )
-    add_digests: Path | None = option(
-        None,
-        "write digests.json for the clips and feature caches of DIR that have none (data "
-        "written before digests); each is value-checked first, existing digests are kept",
-        exclusive="action",
-        metavar="DIR",
-    )
-    stats: Path | None = option(
-        None,
-        "print the dataset card of DIR, with the Range (5m)/(10m) F1 and FA per split",
-        exclusive="action",
-        metavar="DIR",
-    )
-    clips_per_type: int = option(40, "clips of each scenario type, >= 1 (default 40)", type=_positive_int)
-    seed: int = option(0, "dataset seed (default 0)")
-    workers: int = option(
-        max(1, (os.cpu_count() or 1)), "worker processes, >= 1 (default: one per core)", type=_positive_int
-    )
-    render: bool = option(True, "store top-down RGB frames (default: on)")
-    shard: tuple[int, int] | None = option(
-        None,
-        "generate only shard I of N (1 <= I <= N) and no metadata; after copying the N "
-        "shards' folders into one, rerun the same command there without --shard to write "
-        "the metadata (nothing is regenerated)",
-        type=_shard_arg,
-        metavar="I/N",
-    )
-    lead: float = option(
-        0.0,
-        "anticipation labels: open interactive and obstacle behaviour windows up to SECONDS "
-        "before the ego's reaction, not before the manoeuvre's onset (default 0: RiskBench's "
-        "reaction windows; the scenes are the same for every value)",
-        metavar="SECONDS",
-    )
-    json: Path | None = option(None, "with --stats: also write the card as JSON to FILE", metavar="FILE")
-    force: bool = option(
-        False,
-        "with --out: generate even where DIR holds another dataset or files without a "
-        f"manifest.json, after removing the generator's files there ({', '.join(GENERATED)}); "
-        "nothing else is touched",
-    )
-    progress: bool = option(True, "progress bar (--no-progress: none)")
-
-
-_PROG = "python -m torchrl_riskworld.data.generate"
-_DESCRIPTION = (
-    "Generate a RiskBench-like dataset on highway-env (resumable: rerun the same command "
-    "to complete an interrupted run), validate one (--check) or describe one (--stats)."
-)
-
-
 def _refuse_misplaced(args: GenerateArgs) -> None:
     # The options that go with one action only.
     if args.shard is not None and args.out is None:
@@ -335,8 +250,7 @@ def run_generate(args: GenerateArgs) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """The command line: its ``GenerateArgs`` parsed and run; the exit status (:func:`run_generate`)."""
-    parser_kwargs = dict(prog=_PROG, description=_DESCRIPTION, formatter_class=argparse.HelpFormatter)
-    return run_generate(parse_dataclass(GenerateArgs, argv, **parser_kwargs))
+    return run_generate(parse_args(argv))
 
 
 def _generate_command(args: GenerateArgs, lead: int) -> int:

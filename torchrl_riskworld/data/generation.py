@@ -32,22 +32,16 @@ from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.clip_format import (
     ANNOTATION_FILE,
     CLIPS_DIR,
-    SPLIT_FILE,
     save_clip,
 )
-from torchrl_riskworld.data.dataset_dir import FAILED_FILE, MANIFEST_FILE
+from torchrl_riskworld.data.dataset_dir import FAILED_FILE, GENERATED, MANIFEST_FILE
+from torchrl_riskworld.data.generate_args import parse_shard as parse_shard  # importable here too
 from torchrl_riskworld.data.json_io import JSONFileError, read_json
 from torchrl_riskworld.data.lock import WRITER_LOCK, DirectoryLock, is_lock_file, shard_lock
-from torchrl_riskworld.data.metadata import (
-    METADATA_DIRS,
-    write_metadata,
-)
+from torchrl_riskworld.data.metadata import write_metadata
 from torchrl_riskworld.data.output_paths import remove_owned
 from torchrl_riskworld.data.scenarios.episode import GenerationFailed, clip_name, generate_clip
 from torchrl_riskworld.data.scenarios.roads import FAMILIES, layouts_in
-
-#: What the generator writes in ``--out``: all that ``--force`` removes, nothing else.
-GENERATED = (CLIPS_DIR, *METADATA_DIRS, SPLIT_FILE, MANIFEST_FILE, FAILED_FILE)
 
 
 class OutDirRefused(RuntimeError, ValueError):
@@ -93,28 +87,6 @@ def plan(clips_per_type: int, seed: int) -> list[Job]:
             layouts = layouts_in(family, split)
             jobs.append(Job(scenario_type, index, family, clip_seed % len(layouts), clip_seed, split))
     return jobs
-
-
-def parse_shard(text: str) -> tuple[int, int]:
-    """``"i/n"`` -> ``(i, n)``, shard i of n counted from 1 (``1/3``, ``2/3``, ``3/3``).
-
-    Raises:
-        ValueError: not two integers ``i/n`` with ``1 <= i <= n``.
-
-    Examples:
-        >>> parse_shard("2/3")
-        (2, 3)
-    """
-    parts = text.split("/")
-    try:
-        index, count = (int(part) for part in parts) if len(parts) == 2 else (None, None)
-    except ValueError:
-        index = count = None
-    if index is None or count is None:
-        raise ValueError(f"shard must be i/n with integers i and n (e.g. 1/4), got {text!r}")
-    if count < 1 or not 1 <= index <= count:
-        raise ValueError(f"shard i/n needs 1 <= i <= n (shards are counted from 1), got {text!r}")
-    return index, count
 
 
 def shard_jobs(jobs: list[Job], shard: tuple[int, int] | None) -> list[Job]:

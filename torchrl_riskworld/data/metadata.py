@@ -13,9 +13,9 @@ from pathlib import Path
 from torchrl_riskworld import keys
 from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.clip_format import CLIPS_DIR, SPLIT_FILE, ClipAnnotation, load_annotation
+from torchrl_riskworld.data.dataset_dir import METADATA_DIRS as METADATA_DIRS  # importable here too
 from torchrl_riskworld.data.scenarios.roads import map_split
 
-METADATA_DIRS = ("GT_risk", "GT_critical_point", "behavior")
 WINDOWED = ("interactive", "obstacle")
 
 
