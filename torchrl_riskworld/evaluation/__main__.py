@@ -15,19 +15,21 @@ from __future__ import annotations
 import os
 import sys
 from collections.abc import Sequence
-from dataclasses import dataclass
 from pathlib import Path
+
+from torchrl_riskworld.cli import refuse_existing, run_main
+from torchrl_riskworld.evaluation.evaluate_args import EvaluateArgs, parse_args
+
+if __name__ == "__main__":  # python -m: --help and a wrong flag answered before torch is imported
+    run_main(parse_args)
 
 from torchrl_riskworld import keys
 from torchrl_riskworld.checkpoint import model_from_checkpoint, resolve_features
-from torchrl_riskworld.cli import option, parse_dataclass, refuse_existing, run_main
 from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.clip_dataset import ClipDataset
 from torchrl_riskworld.data.lock import one_writer
-from torchrl_riskworld.evaluation.arguments import BenchmarkArgs, ModelArgs
 from torchrl_riskworld.evaluation.baselines import (
     BASELINES,
-    METHODS,
     default_methods,
     evaluate_methods,
 )
@@ -145,29 +147,6 @@ def evaluate(checkpoint, data, *, split: str | None = "test", out=None, **kwargs
     return evaluate_splits(checkpoint, data, splits=[split], out=out, split_dirs=False, **kwargs)[split]
 
 
-@dataclass(kw_only=True)
-class EvaluateArgs(BenchmarkArgs, ModelArgs):
-    """The evaluation's options; every field is a command-line flag (``--field-name``)."""
-
-    out: Path | None = option(None, "write predictions and metrics.json here")
-    baselines: list[str] | None = option(
-        None,
-        "baselines evaluated next to RiskWorld (default: all, the probe only with scikit-learn; none: "
-        "--baselines)",
-        nargs="*",
-        choices=METHODS,
-    )
-    compile: bool = option(
-        False,
-        "torch.compile the model (fullgraph, every candidate slot computed; the first batches wait for the "
-        "compiler)",
-    )
-    int8: bool = option(
-        False,
-        "run the model int8 dynamically quantised (linear layers and GRU cells; CPU): its accuracy change",
-    )
-
-
 @one_writer()
 def run_evaluation(args: EvaluateArgs) -> dict:
     """:func:`evaluate_splits` as ``args`` say, its tables printed; returns its results.
@@ -198,11 +177,7 @@ def run_evaluation(args: EvaluateArgs) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     """The command line: its ``Args`` parsed and run; returns 0 (a user error raises: ``cli.run_main``)."""
-    run_evaluation(
-        parse_dataclass(
-            EvaluateArgs, argv, prog="python -m torchrl_riskworld.evaluation", description=__doc__
-        )
-    )
+    run_evaluation(parse_args(argv))
     return 0
 
 

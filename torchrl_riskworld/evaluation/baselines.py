@@ -11,7 +11,6 @@ method reads the actors through ``data.perception.perceived`` and lists exactly 
 
 from __future__ import annotations
 
-import argparse
 import importlib.util
 import math
 import os
@@ -21,16 +20,20 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+from torchrl_riskworld.cli import refuse_existing, run_main
+from torchrl_riskworld.evaluation.baselines_args import METHODS, BaselinesArgs, parse_args
+
+if __name__ == "__main__":  # python -m: --help and a wrong flag answered before torch is imported
+    run_main(parse_args)
+
 import torch
 from torch import Tensor
 
 from torchrl_riskworld import keys
-from torchrl_riskworld.cli import option, parse_dataclass, refuse_existing, run_main
 from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.clip_format import ClipAnnotation
 from torchrl_riskworld.data.lock import one_writer
 from torchrl_riskworld.data.perception import perceived
-from torchrl_riskworld.evaluation.arguments import BenchmarkArgs
 from torchrl_riskworld.evaluation.clip_scoring import (
     TEST_SPLITS,
     LoadedClip,
@@ -246,7 +249,8 @@ def _heading(velocity: Tensor, recorded: Tensor) -> Tensor:
     return torch.where(moving, torch.atan2(velocity[..., 1], velocity[..., 0]), recorded)
 
 
-#: RiskBench's rules, used as they are (keys of ``--methods``).
+#: RiskBench's rules, used as they are; with :data:`FITTED`, the methods :data:`METHODS` names in row order
+#: (the command line's choices, from ``baselines_args``).
 BASELINES = {
     "random": RandomBaseline(),
     "range5": RangeBaseline(5.0),
@@ -260,8 +264,6 @@ FITTED = {
     "probe_no_ego": PresentFrameProbe.fit_without_ego_motion,  # how much the ego's own reaction gives away
     "future": FutureReference.fit,
 }
-#: Every method of Table 2, in its row order.
-METHODS = (*BASELINES, *FITTED)
 
 
 def default_methods() -> list[str]:
@@ -375,17 +377,6 @@ def evaluate_methods(
     return results
 
 
-#: Values of ``--split``.
-@dataclass(kw_only=True)
-class BaselinesArgs(BenchmarkArgs):
-    """The baselines command's options; every field is a command-line flag (``--field-name``)."""
-
-    methods: list[str] | None = option(
-        None, "default: all (the probe only with scikit-learn installed)", nargs="+", choices=METHODS
-    )
-    out: Path | None = option(None, "write {split}/{method}/{type}.json and metrics.json here")
-
-
 @one_writer()
 def run_baselines(args: BaselinesArgs) -> dict:
     """Fit and score the baselines as ``args`` say (:func:`evaluate_methods`), print the tables; returns the
@@ -404,16 +395,7 @@ def run_baselines(args: BaselinesArgs) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     """The command line: its ``Args`` parsed and run; returns 0 (a user error raises: ``cli.run_main``)."""
-    description = "Fit Table 2's baselines on train / val, score them like RiskBench on the test splits."
-    run_baselines(
-        parse_dataclass(
-            BaselinesArgs,
-            argv,
-            prog="python -m torchrl_riskworld.evaluation.baselines",
-            description=description,
-            formatter_class=argparse.HelpFormatter,
-        )
-    )
+    run_baselines(parse_args(argv))
     return 0
 
 

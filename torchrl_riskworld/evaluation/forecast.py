@@ -17,18 +17,20 @@ from __future__ import annotations
 import os
 import sys
 from collections.abc import Sequence
-from dataclasses import dataclass
 from pathlib import Path
+
+from torchrl_riskworld.cli import refuse_existing, run_main
+from torchrl_riskworld.evaluation.forecast_args import ForecastArgs, parse_args
+
+if __name__ == "__main__":  # python -m: --help and a wrong flag answered before torch is imported
+    run_main(parse_args)
 
 from torchrl_riskworld import keys
 from torchrl_riskworld.checkpoint import load_checkpoint, model_from_checkpoint, resolve_features
-from torchrl_riskworld.cli import option, parse_dataclass, refuse_existing, run_main
 from torchrl_riskworld.data.atomic import write_json_atomic, write_text_atomic
 from torchrl_riskworld.data.clip_dataset import ClipDataset
 from torchrl_riskworld.data.clip_format import TEST_SPLITS
 from torchrl_riskworld.data.lock import one_writer
-from torchrl_riskworld.data.perception import PERCEPTIONS
-from torchrl_riskworld.evaluation.arguments import SPLIT_CHOICES, DataArgs, ForceArgs, ModelArgs, ProgressArgs
 from torchrl_riskworld.evaluation.clip_scoring import clip_directories
 from torchrl_riskworld.evaluation.forecast_metrics import (
     BOOTSTRAP_LEVEL,
@@ -164,30 +166,6 @@ def forecast_checkpoint(
     }
 
 
-@dataclass(kw_only=True)
-class ForecastArgs(ForceArgs, DataArgs, ModelArgs, ProgressArgs):
-    """The forecasting command's options; every field is a command-line flag (``--field-name``)."""
-
-    out: Path = option(help="write forecast.json and forecast.md here")
-    split: list[str] = option(
-        list(TEST_SPLITS),
-        "splits to report (default: test test_novel; a split without clips is skipped)",
-        nargs="+",
-        choices=SPLIT_CHOICES,
-    )
-    train_split: str = option(
-        "train", "where the train mean and the Kalman noises are fitted (never a test split)"
-    )
-    perception: str = option(
-        "camera",
-        "how the windows perceive actors (the model and the baselines read the same)",
-        choices=PERCEPTIONS,
-    )
-    num_samples: int = option(0, "sampled rollouts per window under ExplorationType.RANDOM (0: none)")
-    bootstrap: int = option(1000, "bootstrap resamples of whole clips for the 95 %% intervals")
-    seed: int = option(0, "seed of the bootstrap and of the sampled rollouts")
-
-
 @one_writer()
 def run_forecast(args: ForecastArgs) -> dict:
     """:func:`forecast_checkpoint` as ``args`` say: writes ``forecast.json`` and ``forecast.md``, prints the
@@ -223,11 +201,7 @@ def run_forecast(args: ForecastArgs) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     """The command line: its ``Args`` parsed and run; returns 0 (a user error raises: ``cli.run_main``)."""
-    run_forecast(
-        parse_dataclass(
-            ForecastArgs, argv, prog="python -m torchrl_riskworld.evaluation.forecast", description=__doc__
-        )
-    )
+    run_forecast(parse_args(argv))
     return 0
 
 

@@ -14,7 +14,6 @@ Examples:
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
@@ -24,9 +23,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from torchrl_riskworld.cli import option, parse_dataclass, run_main
+from torchrl_riskworld.cli import run_main
+from torchrl_riskworld.evaluation.metrics_args import PROG as _PROG
+from torchrl_riskworld.evaluation.metrics_args import MetricsArgs, parse_args
+
+if __name__ == "__main__":  # python -m: --help and a wrong flag answered before torch is imported
+    run_main(parse_args)
+
 from torchrl_riskworld.data.atomic import write_text_atomic
-from torchrl_riskworld.data.clip_format import SPLITS
 from torchrl_riskworld.evaluation.coverage import check_coverage, clip_spans
 from torchrl_riskworld.evaluation.ground_truth import (
     ID_MODULUS,
@@ -281,45 +285,6 @@ def evaluate_directory(predictions_dir: str | os.PathLike, metadata_dir: str | o
 # --- command line ---------------------------------------------------------------------------------
 
 
-@dataclass(kw_only=True)
-class MetricsArgs:
-    """The metrics command's options; every field is a command-line flag (``--field-name``)."""
-
-    predictions: Path = option(help="directory of {type}.json predictions", metavar="DIR")
-    metadata: Path | None = option(
-        None,
-        "RiskBench metadata directory holding GT_risk/, GT_critical_point/ and behavior/ (default: --data)",
-        metavar="DIR",
-    )
-    data: Path | None = option(
-        None,
-        "the generated dataset the predictions are for: frames outside a clip are an error, the "
-        "scenarios and frames of the split(s) not predicted are reported",
-        metavar="DIR",
-    )
-    split: list[str] | None = option(
-        None,
-        "with --data: the split(s) the predictions are for (default: those of the predicted scenarios)",
-        nargs="+",
-        choices=SPLITS,
-    )
-    out: Path | None = option(None, "also write the JSON here (atomically)", metavar="FILE")
-
-
-_PROG = "python -m torchrl_riskworld.evaluation.metrics"
-_DESCRIPTION = (
-    "RiskBench risk-identification metrics (TP/FP/FN/TN, precision, recall, F1, accuracy, PIC, "
-    "FA, consistency over the last 1/2/3 s), computed as the benchmark computes them. Reads "
-    "whichever of interactive.json, collision.json, obstacle.json and non-interactive.json "
-    "the predictions directory holds, each {scenario: {frame: {actor_id: bool}}}."
-)
-_EPILOG = (
-    "Output: JSON {type: {...}, 'all': {f1, TP, FP, FN, TN}}; rates are fractions in [0, 1]. "
-    "PIC and consistency are null for non-interactive; FA is given for non-interactive only. "
-    "See docs/metrics.md."
-)
-
-
 def run_metrics(args: MetricsArgs) -> dict:
     """:func:`evaluate_directory` as ``args`` say, with the coverage report under ``--data``; prints the JSON.
 
@@ -348,10 +313,7 @@ def run_metrics(args: MetricsArgs) -> dict:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """The command line: its ``Args`` parsed and run; returns 0 (a user error raises: ``cli.run_main``)."""
-    parser_kwargs = dict(
-        prog=_PROG, description=_DESCRIPTION, epilog=_EPILOG, formatter_class=argparse.HelpFormatter
-    )
-    run_metrics(parse_dataclass(MetricsArgs, argv, **parser_kwargs))
+    run_metrics(parse_args(argv))
     return 0
 
 
