@@ -342,7 +342,7 @@ def test_visualize_says_how_to_find_a_drawable_clip(tmp_path, capsys):
 
 
 def test_help_and_a_wrong_flag_are_answered_without_importing_torch():
-    # `import torch` alone takes seconds: the command list, every command's --help but demo's, and
+    # `import torch` alone takes seconds: the command list, every command's --help, and
     # a typo in train's flags are answered from modules that import neither it nor tensordict nor
     # torchrl (experiments.*_args)
     code = (
@@ -359,12 +359,103 @@ def test_help_and_a_wrong_flag_are_answered_without_importing_torch():
     )
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     lines = result.stdout.strip().splitlines()
-    from torchrl_riskworld.experiments.__main__ import ARGUMENTS
+    from torchrl_riskworld.experiments.__main__ import ARGUMENTS, COMMANDS
 
-    assert {"train", "analysis", "calibration", "decision-space", "visualize", "planning", "clips"} <= set(
-        ARGUMENTS
-    )
+    assert set(ARGUMENTS) == set(COMMANDS)
     assert lines[-1] == "[]", result.stdout + result.stderr
     assert lines.count("exit 0") == len(ARGUMENTS) and lines.count("exit 2") == 1
     assert "did you mean --epochs?" in result.stderr
     assert "--data DATA" in result.stdout and "best.pt" in result.stdout  # train's own help was printed
+
+
+def _command_modules() -> list[str]:
+    # every module run with `python -m` (an `if __name__ == "__main__":` block, or a package's __main__),
+    # the deprecated aliases of moved modules left out (they run the module they name)
+    found = []
+    for path in sorted(PACKAGE.rglob("*.py")):
+        source = path.read_text()
+        if 'if __name__ == "__main__":' in source and "alias_module(" not in source:
+            parts = path.relative_to(ROOT).with_suffix("").parts
+            found.append(".".join(parts[:-1] if parts[-1] == "__main__" else parts))
+    return found
+
+
+def test_every_command_module_answers_help_without_importing_torch():
+    # `python -m torchrl_riskworld.data.generate --help` and the like: a command module run as the
+    # program parses its command line (from its torch-free *_args module) before its own imports; a
+    # wrong flag is refused there too. All in one process, so each module's imports add up: none of
+    # them may bring torch, tensordict or torchrl.
+    commands = _command_modules()
+    generate = "torchrl_riskworld.data.generate"
+    library = [generate, "torchrl_riskworld.data.features", "torchrl_riskworld.data.export_riskbench"]
+    library += [f"torchrl_riskworld.evaluation{m}" for m in ("", ".baselines", ".metrics", ".forecast")]
+    experiments = [
+        "demo",
+        "train",
+        "analysis",
+        "calibration",
+        "decision_space",
+        "planning",
+        "visualize",
+        "clips",
+    ]
+    expected = {*library, "torchrl_riskworld.experiments"} | {
+        f"torchrl_riskworld.experiments.{m}" for m in experiments
+    }
+    assert set(commands) == expected
+    runs = [(name, ["--help"]) for name in commands] + [(generate, ["--out", "D", "--clips-per-typ", "3"])]
+    code = (
+        "import runpy, sys\n"
+        f"for name, argv in {runs!r}:\n"
+        "    sys.argv = [name, *argv]\n"
+        "    try:\n"
+        "        runpy.run_module(name, run_name='__main__', alter_sys=True)\n"
+        "    except SystemExit as exited:\n"
+        "        print('exit', name, exited.code)\n"
+        "print(sorted(m for m in ('torch', 'tensordict', 'torchrl') if m in sys.modules))\n"
+    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    lines = result.stdout.strip().splitlines()
+    assert lines[-1] == "[]", result.stdout + result.stderr
+    exits = [line for line in lines if line.startswith("exit ")]
+    assert exits == [f"exit {name} 0" for name in commands] + [f"exit {generate} 2"], result.stderr
+    for name in library:  # each printed its own usage
+        assert f"usage: python -m {name} " in result.stdout, name
+    assert "unrecognized argument --clips-per-typ; did you mean --clips-per-type?" in result.stderr
+
+
+def test_the_command_line_modules_define_what_their_commands_export():
+    # One definition of each option set: the command module's Args is its *_args module's, and the
+    # method names the baselines command offers are the methods it runs.
+    from torchrl_riskworld.data import (
+        export_riskbench,
+        export_riskbench_args,
+        features,
+        features_args,
+        generate,
+        generate_args,
+        generation,
+    )
+    from torchrl_riskworld.evaluation import __main__ as evaluation_main
+    from torchrl_riskworld.evaluation import (
+        baselines,
+        baselines_args,
+        evaluate_args,
+        forecast,
+        forecast_args,
+        metrics,
+        metrics_args,
+    )
+    from torchrl_riskworld.experiments import demo, demo_args
+
+    assert demo.DemoArgs is demo_args.DemoArgs and generate.GenerateArgs is generate_args.GenerateArgs
+    assert features.FeaturesArgs is features_args.FeaturesArgs
+    assert export_riskbench.ExportArgs is export_riskbench_args.ExportArgs
+    assert evaluation_main.EvaluateArgs is evaluate_args.EvaluateArgs
+    assert (
+        baselines.BaselinesArgs is baselines_args.BaselinesArgs
+        and metrics.MetricsArgs is metrics_args.MetricsArgs
+    )
+    assert forecast.ForecastArgs is forecast_args.ForecastArgs
+    assert generation.parse_shard is generate_args.parse_shard
+    assert baselines.METHODS == (*baselines.BASELINES, *baselines.FITTED)

@@ -31,6 +31,7 @@ COMMANDS = {
 #: Command name -> module of this package whose ``parse_args(argv)`` reads its command line without importing
 #: torch: ``--help`` and a wrong flag are answered before the command's own imports.
 ARGUMENTS = {
+    "demo": "demo_args",
     "train": "train_args",
     "analysis": "analysis_args",
     "calibration": "calibration_args",

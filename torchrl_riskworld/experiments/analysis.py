@@ -24,12 +24,17 @@ import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
+from torchrl_riskworld.cli import refuse_existing, run_main
+from torchrl_riskworld.experiments.analysis_args import AnalysisArgs, parse_args
+
+if __name__ == "__main__":  # python -m: --help and a wrong flag answered before torch is imported
+    run_main(parse_args)
+
 import torch
 from torch import Tensor
 
 from torchrl_riskworld import keys
 from torchrl_riskworld.checkpoint import model_from_checkpoint, resolve_features
-from torchrl_riskworld.cli import refuse_existing, run_main
 from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.clip_dataset import ClipDataset
 from torchrl_riskworld.data.clip_format import load_clip
@@ -46,7 +51,6 @@ from torchrl_riskworld.evaluation.metrics import (
 )
 from torchrl_riskworld.evaluation.pairs import DEFAULT_GRID, Pairs, pairs, threshold_sweep
 from torchrl_riskworld.evaluation.predict import model_outputs, predict_clips
-from torchrl_riskworld.experiments.analysis_args import AnalysisArgs, parse_args
 from torchrl_riskworld.experiments.calibration import reliability_bins
 from torchrl_riskworld.experiments.figures import make_figures
 from torchrl_riskworld.experiments.report import analysis_summary

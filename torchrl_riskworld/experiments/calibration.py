@@ -15,6 +15,12 @@ import sys
 from collections.abc import Mapping
 from pathlib import Path
 
+from torchrl_riskworld.cli import refuse_existing, run_main
+from torchrl_riskworld.experiments.calibration_args import NUM_BINS, CalibrationArgs, parse_args
+
+if __name__ == "__main__":  # python -m: --help and a wrong flag answered before torch is imported
+    run_main(parse_args)
+
 import torch
 from torch import Tensor
 
@@ -27,13 +33,11 @@ from torchrl_riskworld.checkpoint import (
     resolve_features,
     update_extra,
 )
-from torchrl_riskworld.cli import refuse_existing, run_main
 from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.clip_dataset import ClipDataset
 from torchrl_riskworld.data.lock import one_writer
 from torchrl_riskworld.evaluation.metrics import brier_score
 from torchrl_riskworld.evaluation.predict import candidate_scores  # moved; importable here too (deprecated)
-from torchrl_riskworld.experiments.calibration_args import NUM_BINS, CalibrationArgs, parse_args
 from torchrl_riskworld.experiments.figures import new_figure, save_figure
 from torchrl_riskworld.experiments.report import calibration_table, uncertainty_table
 from torchrl_riskworld.experiments.uncertainty import sampled_candidate_scores, uncertainty_analysis

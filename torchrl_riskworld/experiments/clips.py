@@ -11,8 +11,12 @@ import sys
 from pathlib import Path
 
 from torchrl_riskworld.cli import run_main
-from torchrl_riskworld.data.clip_format import find_clips, has_frames
 from torchrl_riskworld.experiments.clips_args import parse_args
+
+if __name__ == "__main__":  # python -m: --help and a wrong flag answered before torch is imported
+    run_main(parse_args)
+
+from torchrl_riskworld.data.clip_format import find_clips, has_frames
 
 
 def clip_table(data: str | Path, *, split: str | None = None, rendered: bool = False) -> list[dict]:

@@ -14,17 +14,21 @@ import sys
 from collections.abc import Mapping
 from pathlib import Path
 
+from torchrl_riskworld.cli import refuse_existing, run_main
+from torchrl_riskworld.experiments.decision_space_args import NUM_POINTS, DecisionSpaceArgs, parse_args
+
+if __name__ == "__main__":  # python -m: --help and a wrong flag answered before torch is imported
+    run_main(parse_args)
+
 import torch
 from torch import Tensor
 
 from torchrl_riskworld import keys
 from torchrl_riskworld.checkpoint import model_from_checkpoint, resolve_features
-from torchrl_riskworld.cli import refuse_existing, run_main
 from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.clip_dataset import ClipDataset
 from torchrl_riskworld.data.lock import one_writer
 from torchrl_riskworld.evaluation.predict import model_outputs
-from torchrl_riskworld.experiments.decision_space_args import NUM_POINTS, DecisionSpaceArgs, parse_args
 from torchrl_riskworld.experiments.figures import new_figure, save_figure
 
 

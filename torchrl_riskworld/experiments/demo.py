@@ -17,49 +17,20 @@ and replace the evaluation).
 from __future__ import annotations
 
 import math
-import os
 import sys
-from dataclasses import dataclass, field
 from pathlib import Path
 
-from torchrl_riskworld.cli import dataclass_parser, run_main
+from torchrl_riskworld.cli import run_main
+from torchrl_riskworld.experiments.demo_args import DemoArgs, parse_args
+
+if __name__ == "__main__":  # python -m: --help and a wrong flag answered before torch is imported
+    run_main(parse_args)
+
 from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.generate import generate, stats
 from torchrl_riskworld.evaluation.__main__ import evaluate
 from torchrl_riskworld.evaluation.tables import riskbench_table
 from torchrl_riskworld.experiments.train import TrainArgs, check_out, train_riskworld
-
-
-def _arg(default, help: str, **kwargs):
-    return field(default=default, metadata={"help": help, **kwargs})
-
-
-@dataclass
-class DemoArgs:
-    """The demo's options; every field is a command-line flag (``--field-name``)."""
-
-    out: str = _arg("runs/demo", "output directory: data/, train/, eval/, metrics.json")
-    seed: int = _arg(0, "dataset seed")
-    clips_per_type: int = _arg(12, "clips per scenario type")
-    workers: int = _arg(max(1, os.cpu_count() or 1), "generation workers")
-    render: bool = _arg(
-        True,
-        "store the top-down RGB frames visualize draws (about 50 kB a clip; --no-render: none, and the "
-        "baselines and training do not need them)",
-    )
-    max_steps: int = _arg(600, "training budget: optimiser steps in all (batch 8, the tiny preset's)")
-    epochs: int = _arg(2, "training epochs the budget is split into (one validation and checkpoint each)")
-    steps_per_epoch: int | None = _arg(
-        None, "optimiser steps per epoch (default: the budget over the epochs; the budget still caps the run)"
-    )
-    threads: int = _arg(
-        1,
-        "torch intra-op threads while training: the tiny model's steps are too small to share out, and on "
-        "a busy machine every step waits for the slowest thread (on 2 shared cores: 0.03 s a step on one "
-        "thread, 0.24-0.9 s on two)",
-    )
-    progress: bool = _arg(True, "progress bars")
-    overwrite: bool = _arg(False, "train afresh over an earlier demo's OUT/train (refused without it)")
 
 
 def run_demo(args: DemoArgs) -> dict:
@@ -113,10 +84,7 @@ def run_demo(args: DemoArgs) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     """``run_demo`` on the command line's options."""
-    parser = dataclass_parser(
-        DemoArgs, prog="python -m torchrl_riskworld.experiments demo", description=__doc__
-    )
-    run_demo(DemoArgs(**vars(parser.parse_args(argv))))
+    run_demo(parse_args(argv))
     return 0
 
 

@@ -14,12 +14,24 @@ from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from torchrl_riskworld.cli import dataclass_argv, refuse_existing, run_main
+from torchrl_riskworld.experiments.planning_args import (
+    DEFAULT_METHODS,
+    METHOD_LABELS,
+    PLANNING_TYPES,
+    PlanningArgs,
+    parse_args,
+)
+from torchrl_riskworld.experiments.planning_args import PROG as _PROG
+
+if __name__ == "__main__":  # python -m: --help and a wrong flag answered before torch is imported
+    run_main(parse_args)
+
 import numpy as np
 import torch
 
 from torchrl_riskworld import keys
 from torchrl_riskworld.checkpoint import model_from_checkpoint
-from torchrl_riskworld.cli import dataclass_argv, refuse_existing, run_main
 from torchrl_riskworld.data.atomic import write_json_atomic, write_text_atomic
 from torchrl_riskworld.data.clip_format import TEST_SPLITS, ClipAnnotation
 from torchrl_riskworld.data.generate import plan
@@ -33,14 +45,6 @@ from torchrl_riskworld.data.scenarios.episode import (
 from torchrl_riskworld.data.scenarios.roads import Layout, layouts_in
 from torchrl_riskworld.data.windows import observation_windows
 from torchrl_riskworld.evaluation.baselines import KalmanBaseline, RandomBaseline, RangeBaseline
-from torchrl_riskworld.experiments.planning_args import (
-    DEFAULT_METHODS,
-    METHOD_LABELS,
-    PLANNING_TYPES,
-    PlanningArgs,
-    parse_args,
-)
-from torchrl_riskworld.experiments.planning_args import PROG as _PROG
 from torchrl_riskworld.geometry import box_gap
 from torchrl_riskworld.runtime import intra_op_threads
 

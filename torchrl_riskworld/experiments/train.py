@@ -16,6 +16,12 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from torchrl_riskworld.cli import run_main
+from torchrl_riskworld.experiments.train_args import LOGGERS, TrainArgs, parse_args
+
+if __name__ == "__main__":  # python -m: --help and a wrong flag answered before torch is imported
+    run_main(parse_args)
+
 import torch
 
 from torchrl_riskworld import RiskWorldConfig, RiskWorldLoss, keys, make_riskworld
@@ -28,12 +34,10 @@ from torchrl_riskworld.checkpoint import (
     save_checkpoint,
     stored_config,
 )
-from torchrl_riskworld.cli import run_main
 from torchrl_riskworld.data import ClipDataset, prefetch_calls
 from torchrl_riskworld.data.lock import one_writer
 from torchrl_riskworld.distributed import DistributedEnv, distributed_env, process_group, resolve_device
 from torchrl_riskworld.evaluation.predict import NonFiniteScoreError, choose_threshold, predict_clips
-from torchrl_riskworld.experiments.train_args import LOGGERS, TrainArgs, parse_args
 from torchrl_riskworld.modules.checks import NonFiniteInputError
 from torchrl_riskworld.runtime import intra_op_threads
 

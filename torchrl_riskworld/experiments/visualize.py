@@ -18,12 +18,17 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from torchrl_riskworld.cli import refuse_existing, run_main
+from torchrl_riskworld.experiments.visualize_args import VisualizeArgs, parse_args
+
+if __name__ == "__main__":  # python -m: --help and a wrong flag answered before torch is imported
+    run_main(parse_args)
+
 import torch
 from torch import Tensor
 
 from torchrl_riskworld import keys
 from torchrl_riskworld.checkpoint import model_from_checkpoint, resolve_features
-from torchrl_riskworld.cli import refuse_existing, run_main
 from torchrl_riskworld.data.clip_format import (
     ClipAnnotation,
     find_clips,
@@ -34,7 +39,6 @@ from torchrl_riskworld.data.clip_format import (
 from torchrl_riskworld.data.feature_cache import load_features
 from torchrl_riskworld.data.windows import observation_windows
 from torchrl_riskworld.experiments.figures import figure_class
-from torchrl_riskworld.experiments.visualize_args import VisualizeArgs, parse_args
 from torchrl_riskworld.geometry import rotate
 
 #: Figure 5's order of scenario types.
