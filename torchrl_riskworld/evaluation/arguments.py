@@ -23,6 +23,16 @@ from torchrl_riskworld.keys import PERCEPTIONS
 SPLIT_CHOICES = (*SPLITS, "all")
 
 
+def split_option():
+    """The ``--split`` flag of the commands that report the test splits (a fresh field for each class)."""
+    return option(
+        list(TEST_SPLITS),
+        "splits to report (default: test test_novel; a split without clips is skipped)",
+        nargs="+",
+        choices=SPLIT_CHOICES,
+    )
+
+
 @dataclass(kw_only=True)
 class DataArgs:
     """``--data``: the dataset a command reads."""
@@ -41,12 +51,7 @@ class ForceArgs:
 class BenchmarkArgs(ForceArgs, DataArgs):
     """What every command reporting Table 2 reads: ``--data``, ``--split``, ``--perception``, ``--force``."""
 
-    split: list[str] = option(
-        list(TEST_SPLITS),
-        "splits to report (default: test test_novel; a split without clips is skipped)",
-        nargs="+",
-        choices=SPLIT_CHOICES,
-    )
+    split: list[str] = split_option()
     perception: str = option(
         "camera",
         "how the baselines perceive actors: camera (default: the clips' detections, ground truth where "

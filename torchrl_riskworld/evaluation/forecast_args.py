@@ -11,8 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from torchrl_riskworld.cli import module_docstring, option, parse_dataclass
-from torchrl_riskworld.data.clip_annotation import TEST_SPLITS
-from torchrl_riskworld.evaluation.arguments import SPLIT_CHOICES, DataArgs, ForceArgs, ModelArgs, ProgressArgs
+from torchrl_riskworld.evaluation.arguments import DataArgs, ForceArgs, ModelArgs, ProgressArgs, split_option
 from torchrl_riskworld.keys import PERCEPTIONS
 
 __all__ = ["PROG", "ForecastArgs", "parse_args"]
@@ -25,12 +24,7 @@ class ForecastArgs(ForceArgs, DataArgs, ModelArgs, ProgressArgs):
     """The forecasting command's options; every field is a command-line flag (``--field-name``)."""
 
     out: Path = option(help="write forecast.json and forecast.md here")
-    split: list[str] = option(
-        list(TEST_SPLITS),
-        "splits to report (default: test test_novel; a split without clips is skipped)",
-        nargs="+",
-        choices=SPLIT_CHOICES,
-    )
+    split: list[str] = split_option()
     train_split: str = option(
         "train", "where the train mean and the Kalman noises are fitted (never a test split)"
     )

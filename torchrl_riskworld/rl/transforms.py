@@ -362,13 +362,8 @@ class RiskMonitor(Transform):
             if scored == 0:  # an env with no object slots: nothing to score, an empty valid answer
                 continue
             window = history.window(max_objects=scored)
-            beyond = set(screen.ids[index][screen.trusted[index]].tolist()) - set(
-                window.get(keys.OBJECT_ID)[window.get(keys.OBJECT_MASK)].tolist()
-            )
-            if beyond:
-                reasons.append(
-                    f"env {index}: actor ids {sorted(beyond)} beyond the {scored} the model scores"
-                )
+            if N > scored:  # only then can an object be left out (no host sync on the usual step)
+                self._name_unscored(window, screen.ids[index][screen.trusted[index]], index, scored, reasons)
             windows.append(window)
             placed.append(position)
         outputs = self._blank(len(rows), N, flat_ids.device)
@@ -390,6 +385,17 @@ class RiskMonitor(Transform):
             value = last.get(key)
             tensordict.set(out_key, value.reshape(batch + value.shape[1:]).to(device))
         return tensordict
+
+    @staticmethod
+    def _name_unscored(
+        window: TensorDictBase, trusted_ids: Tensor, index: int, scored: int, reasons: list[str]
+    ):
+        """Add a line to ``reasons`` for the trusted objects the window left out (beyond the ``scored``
+        nearest)."""
+        kept = set(window.get(keys.OBJECT_ID)[window.get(keys.OBJECT_MASK)].tolist())
+        beyond = sorted(set(trusted_ids.tolist()) - kept)
+        if beyond:
+            reasons.append(f"env {index}: actor ids {beyond} beyond the {scored} the model scores")
 
     def _blank(self, count: int, N: int, device) -> TensorDictBase:
         """Outputs of ``count`` envs with nothing scored: padding values, ``scored`` all False."""
