@@ -24,10 +24,14 @@ MPC.
    ``plan_shield`` (:class:`~torchrl_riskworld.rl.plans.PlanShield`: the IDM unless the action-conditioned
    model foresees an urgent object under ``follow``, then the command whose imagined minimum distance is
    largest);
+   ``shield_curve`` / ``plan_shield_curve`` (the same shields triggered by the risk curve's crossing
+   within ``--curve-ttr-threshold`` alone, before σ(r) reaches η);
    ``learned`` (the actor's most probable command on the current window); ``cem`` and ``mppi``
    (TorchRL's ``CEMPlanner`` / ``MPPIPlanner`` over continuous ego actions in the imagination with the
    same reward, MPPI bootstrapped by the learned critic; the first planned action is snapped to
-   the nearest command).
+   the nearest command); ``cem_idm`` and ``mppi_idm``
+   (:class:`~torchrl_riskworld.rl.plan_search.WarmStartPlanner`: the same search started at the IDM's
+   action, with the commands' own plans among the candidates, each round scored in one forward).
 4. Writes ``OUT/results.json`` (every episode, and per policy and type the collision rate, mean
    speed and distance driven with 95 % intervals) and ``OUT/closed_loop.md`` (the table).
 """
@@ -56,8 +60,10 @@ from torchrl_riskworld.rl import (
     ObjectImaginationEnv,
     PlannerCommandPolicy,
     PlanShield,
+    PolicyReward,
     RiskMonitor,
     RiskShield,
+    WarmStartPlanner,
     drive_episode,
     make_highway_env,
     make_policy_reward,
@@ -65,7 +71,18 @@ from torchrl_riskworld.rl import (
     train_imagination_policy,
 )
 
-POLICIES = ("idm", "shield", "plan_shield", "learned", "cem", "mppi")
+POLICIES = (
+    "idm",
+    "shield",
+    "plan_shield",
+    "shield_curve",
+    "plan_shield_curve",
+    "learned",
+    "cem",
+    "mppi",
+    "cem_idm",
+    "mppi_idm",
+)
 
 
 @dataclass
@@ -142,6 +159,10 @@ class Args:
     optim_steps: int = field(default=3, metadata={"help": "CEM / MPPI optimisation steps per frame"})
     ttr_threshold: float = field(
         default=1.5, metadata={"help": "the shield acts below this time-to-risk [s]"}
+    )
+    curve_ttr_threshold: float = field(
+        default=1.5,
+        metadata={"help": "the curve-triggered shields act below this time-to-risk [s], flagged or not"},
     )
     seed: int = field(default=0, metadata={"help": "seed of training and of the scenes (scene e: seed + e)"})
     progress: bool = field(default=True, metadata={"help": "tqdm progress bars"})
@@ -246,7 +267,9 @@ def train_policy(args: Args, model, cfg):
 
 
 def command_policies(args: Args, model, cfg, threshold: float, trained, monitor) -> dict:
-    """``{name: (policy(td, history) -> command, uses the monitor)}`` for every ``--policies`` entry."""
+    """``{name: (policy(td, history) -> command, uses the monitor)}`` for every ``--policies`` entry, and
+    ``{name: manual_seed}`` of the policies that draw (seeded per scene, so that every scene plans alike
+    whatever was driven before it)."""
     N, H = cfg.max_objects, cfg.horizon
     learned = CommandPolicy(trained.actor, CommandImaginationEnv(model, num_objects=N, batch_size=[]))
 
@@ -267,7 +290,15 @@ def command_policies(args: Args, model, cfg, threshold: float, trained, monitor)
         MPPIPlanner(planner_env(), advantage_module=advantage, temperature=1.0, **sizes)
     )
     shield = RiskShield(args.ttr_threshold)
+    shield_curve = RiskShield(args.curve_ttr_threshold, trigger="curve")
     plan_shield = PlanShield(model, threshold=threshold, ttr_threshold=args.ttr_threshold)
+    plan_shield_curve = PlanShield(
+        model, threshold=threshold, ttr_threshold=args.curve_ttr_threshold, trigger="curve"
+    )
+    reward = PolicyReward(max_steps=H, **reward_kwargs(args))
+    searched = dict(candidates=args.candidates, top_k=args.top_k, iterations=args.optim_steps, seed=args.seed)
+    cem_idm = WarmStartPlanner(model, reward, update="cem", **searched)
+    mppi_idm = WarmStartPlanner(model, reward, update="mppi", **searched)
     every = {
         "idm": (lambda td, history: FOLLOW, False),
         "shield": (
@@ -275,11 +306,22 @@ def command_policies(args: Args, model, cfg, threshold: float, trained, monitor)
             True,
         ),
         "plan_shield": (lambda td, history: int(plan_shield(history.window(max_objects=N))[0]), False),
+        "shield_curve": (
+            lambda td, history: int(shield_curve(td.set("action", torch.tensor(FOLLOW))).get("action")),
+            True,
+        ),
+        "plan_shield_curve": (
+            lambda td, history: int(plan_shield_curve(history.window(max_objects=N))[0]),
+            False,
+        ),
         "learned": (lambda td, history: int(learned(history.window(max_objects=N))[0]), False),
         "cem": (lambda td, history: int(cem(history.window(max_objects=N))[0]), False),
         "mppi": (lambda td, history: int(mppi(history.window(max_objects=N))[0]), False),
+        "cem_idm": (lambda td, history: int(cem_idm(history.window(max_objects=N))[0]), False),
+        "mppi_idm": (lambda td, history: int(mppi_idm(history.window(max_objects=N))[0]), False),
     }
-    return {name: every[name] for name in args.policies}
+    reseed = {"cem_idm": cem_idm.manual_seed, "mppi_idm": mppi_idm.manual_seed}
+    return {name: every[name] for name in args.policies}, reseed
 
 
 def table(results: dict) -> str:
@@ -321,7 +363,7 @@ def main(argv: list[str] | None = None) -> dict:
         },
         out / "policy.pt",
     )
-    policies = command_policies(args, model, cfg, threshold, trained, monitor)
+    policies, reseed = command_policies(args, model, cfg, threshold, trained, monitor)
     history = FrameHistory(cfg.history_len)
     episodes: dict[str, dict[str, list]] = {
         scenario: {name: [] for name in policies} for scenario in args.scenarios
@@ -345,6 +387,8 @@ def main(argv: list[str] | None = None) -> dict:
             for e in range(args.episodes):
                 for name, (policy, uses_monitor) in policies.items():
                     env = monitored if uses_monitor else plain
+                    if name in reseed:
+                        reseed[name](args.seed + e)
                     episodes[scenario][name].append(
                         drive_episode(env, policy, seed=args.seed + e, history=history)
                     )

@@ -58,7 +58,7 @@ def test_trains_in_imagination_and_drives_every_policy(tmp_path):
             "--hidden-dim",
             "16",
             "--candidates",
-            "4",
+            "6",
             "--top-k",
             "2",
             "--optim-steps",

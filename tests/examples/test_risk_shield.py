@@ -40,7 +40,12 @@ def test_the_shield_brakes_for_urgent_objects_ahead_and_keeps_the_lane_for_other
         },
         batch_size=[5],
     )
-    assert shield(td).get("action").tolist() == [BRAKE, KEEP_LANE, KEEP_LANE, FOLLOW, FOLLOW]
+    assert shield(td.clone()).get("action").tolist() == [BRAKE, KEEP_LANE, KEEP_LANE, FOLLOW, FOLLOW]
+    # triggered by the curve alone, an unflagged object with a short time-to-risk is urgent too
+    curve = load_script().RiskShield(ttr_threshold=1.5, trigger="curve")
+    assert curve(td).get("action").tolist() == [BRAKE, BRAKE, KEEP_LANE, KEEP_LANE, BRAKE]
+    with pytest.raises(ValueError, match="trigger"):
+        load_script().RiskShield(ttr_threshold=1.5, trigger="sound")
 
 
 def test_arguments_are_checked(tmp_path):

@@ -3,7 +3,8 @@
 import pytest
 import torch
 
-from torchrl_riskworld import RiskWorldConfig, keys, make_dummy_batch, make_riskworld
+from tests.rl.plan_scenes import CFG, stopped_car_ahead
+from torchrl_riskworld import keys, make_riskworld
 from torchrl_riskworld.geometry import ego_displacement
 from torchrl_riskworld.rl.plans import (
     PLAN_MIN_DIST,
@@ -13,24 +14,6 @@ from torchrl_riskworld.rl.plans import (
     plan_actions,
     risk_under_plans,
 )
-
-CFG = RiskWorldConfig.tiny(
-    action_dim=2, use_world_features=False, position_decoding="kinematic", horizon=60, max_objects=2
-)
-_X, _Y, _VX = (keys.OBJECT_STATE_FIELDS.index(name) for name in ("x", "y", "vx"))
-
-
-def stopped_car_ahead(distance=40.0, ego_speed=20.0):
-    """One window: a stopped car ``distance`` [m] straight ahead, the ego at ``ego_speed``, a padded slot."""
-    window = make_dummy_batch(CFG, [1], num_objects=2, generator=torch.Generator().manual_seed(0))
-    window = window.exclude(keys.TARGET, keys.FEATURES)
-    state = window.get(keys.OBJECT_STATE).clone()
-    state[0, 0, :4] = torch.tensor([distance, 0.0, -ego_speed, 0.0])  # relative velocity: the ego's
-    window.set(keys.OBJECT_STATE, state)
-    window.set(keys.OBJECT_MASK, torch.tensor([[True, False]]))
-    ego = window.get(keys.EGO_STATE).clone()
-    ego[0, 0] = ego_speed
-    return window.set(keys.EGO_STATE, ego)
 
 
 def test_plan_actions_drive_what_they_say():
@@ -109,5 +92,12 @@ def test_plan_shield_follows_until_the_model_foresees_an_urgent_object():
     with torch.no_grad():
         heads.pool.net.net[-1].bias.fill_(-30.0)  # nothing risky: follow
     assert PlanShield(model, threshold=0.5)(window).tolist() == [FOLLOW]
+    # σ(r) is below η but the curve still crosses at once: triggered by the curve, the shield brakes
+    assert PlanShield(model, threshold=0.5, trigger="curve")(window).tolist() == [BRAKE]
+    with torch.no_grad():
+        heads.step.net.net[-1].bias[3] = -30.0  # the curve never crosses: follow under either trigger
+    assert PlanShield(model, threshold=0.5, trigger="curve")(window).tolist() == [FOLLOW]
+    with pytest.raises(ValueError, match="trigger"):
+        PlanShield(model, threshold=0.5, trigger="sound")
     with pytest.raises(ValueError, match="action-conditioned"):
         PlanShield(make_riskworld(CFG.replace(action_dim=0)), threshold=0.5)

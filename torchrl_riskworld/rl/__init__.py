@@ -2,12 +2,14 @@
 
 :func:`make_highway_env`, :class:`RiskMonitor`, :class:`RiskShield`, :class:`ObjectImaginationEnv` with
 :func:`score_action_sequences`, planner-conditioned risk (:func:`risk_under_plans`, :class:`PlanShield`),
-and a command policy learned in the imagination
-(:func:`train_imagination_policy`); ``docs/rl.md`` lists what each module holds.
+plans scored in one forward, searched from the IDM's action (:func:`plan_returns`, :class:`WarmStartPlanner`)
+and a command policy learned in the imagination (:func:`train_imagination_policy`).
+``docs/rl.md`` lists what each module holds.
 """
 
 from torchrl_riskworld.cli import plain_torchrl_logs
 from torchrl_riskworld.rl.closed_loop import drive_episode, summarise_episodes
+from torchrl_riskworld.rl.command_env import PolicyReward
 from torchrl_riskworld.rl.env import (
     ACTIONS,
     BRAKE,
@@ -18,6 +20,7 @@ from torchrl_riskworld.rl.env import (
     make_highway_env,
 )
 from torchrl_riskworld.rl.model_based import ObjectImaginationEnv, score_action_sequences
+from torchrl_riskworld.rl.plan_search import WarmStartPlanner, plan_returns
 from torchrl_riskworld.rl.plans import PLANS, PlanShield, plan_actions, risk_under_plans
 from torchrl_riskworld.rl.policy import (
     CommandImaginationEnv,
@@ -49,6 +52,9 @@ __all__ = [
     "ObjectImaginationEnv",
     "PLANS",
     "PlanShield",
+    "PolicyReward",
+    "WarmStartPlanner",
+    "plan_returns",
     "MonitorFaultError",
     "RiskMonitor",
     "RiskMonitorFaultWarning",

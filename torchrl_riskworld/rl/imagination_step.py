@@ -31,6 +31,19 @@ EGO_LENGTH, EGO_WIDTH = 5.0, 2.0
 
 _ACCELERATION = keys.EGO_ACTION_FIELDS.index("acceleration")
 _YAW_RATE = keys.EGO_ACTION_FIELDS.index("yaw_rate")
+_FIELD = {name: i for i, name in enumerate(keys.OBJECT_STATE_FIELDS)}
+
+
+def object_footprint(state: Tensor, mask: Tensor) -> Tensor:
+    """Each candidate's length, width [m] and heading at t [rad], as :func:`imagined_contact` reads them.
+
+    Shapes:
+        state: [*B, N, F_obj] (``keys.OBJECT_STATE_FIELDS``); mask: [*B, N]. Returns [*B, N, 3], zeros for
+        padding.
+    """
+    heading = torch.atan2(state[..., _FIELD["sin_heading"]], state[..., _FIELD["cos_heading"]])
+    footprint = torch.stack((state[..., _FIELD["length"]], state[..., _FIELD["width"]], heading), dim=-1)
+    return footprint.masked_fill(~mask.unsqueeze(-1), 0.0)
 
 
 def imagined_progress(speed: Tensor, acceleration: Tensor, dt: float) -> tuple[Tensor, Tensor]:

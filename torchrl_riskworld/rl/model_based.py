@@ -58,6 +58,7 @@ from torchrl_riskworld.rl.imagination_step import (
     ImaginationStep,
     imagined_contact,
     imagined_progress,
+    object_footprint,
 )
 
 __all__ = [
@@ -325,9 +326,7 @@ class ObjectImaginationEnv(ModelBasedEnvBase):
         prior, elapsed = (xy, torch.zeros_like(xy[..., 0])) if kinematic else (None, None)
         _, _, curve_logit = self.heads.step(belief, prior, elapsed)  # [*B, N]
         risk_logit = self.heads.pool(belief.unsqueeze(-2))  # [*B, N]
-        heading = torch.atan2(state[..., _FIELD["sin_heading"]], state[..., _FIELD["cos_heading"]])
-        footprint = torch.stack((state[..., _FIELD["length"]], state[..., _FIELD["width"]], heading), dim=-1)
-        footprint = footprint.masked_fill(~keep, 0.0)  # [*B, N, 3]
+        footprint = object_footprint(state, mask)  # [*B, N, 3]
         ego_heading = xy.new_zeros(*B, 1)
         false = torch.zeros(*B, 1, dtype=torch.bool, device=mask.device)
         return TensorDict(

@@ -26,6 +26,7 @@ from torchrl_riskworld import keys
 from torchrl_riskworld.rl.command_env import command_actions
 from torchrl_riskworld.rl.env import BRAKE_DECELERATION, FOLLOW
 from torchrl_riskworld.rl.imagination_step import ACTION_HIGH, ACTION_LOW
+from torchrl_riskworld.rl.shield import TRIGGERS
 
 #: The candidate plans :func:`plan_actions` knows, in their default order.
 PLANS = ("keep_speed", "brake", "change_left", "change_right")
@@ -39,6 +40,8 @@ _ACCELERATION = keys.EGO_ACTION_FIELDS.index("acceleration")
 #: Keys of :func:`risk_under_plans`' output (batch [*B, P]).
 PLAN_RISK = ("plan", "risk")  # [*B, P, N] σ(r_t^i) under the plan; 0 for padding
 PLAN_XY = ("plan", "xy")  # [*B, P, N, H, 2] [m] decoded actor minus ego, ego frame at t
+PLAN_DIST = ("plan", "dist")  # [*B, P, N, H] [m] decoded distance to the ego
+PLAN_CURVE = ("plan", "curve")  # [*B, P, N, H] σ(R̂_{t+k}), the temporal risk; 0 for padding
 PLAN_MIN_DIST = ("plan", "min_dist")  # [*B, P, N] [m]
 PLAN_TTR = ("plan", "ttr")  # [*B, P, N] [s], NaN where the curve never crosses
 PLAN_ACTION = ("plan", "action")  # [*B, P, H, A] the plan's ego actions
@@ -131,6 +134,7 @@ def risk_under_plans(model: nn.Module, window: TensorDictBase, actions: Tensor) 
     Shapes:
         actions: [*B, P, H, A]. Returns a TensorDict of batch size [*B, P] with :data:`PLAN_RISK`,
         :data:`PLAN_MIN_DIST`, :data:`PLAN_TTR` [*B, P, N], :data:`PLAN_XY` [*B, P, N, H, 2],
+        :data:`PLAN_DIST`, :data:`PLAN_CURVE` [*B, P, N, H],
         :data:`PLAN_ACTION` [*B, P, H, A] and ``("objects", "mask")`` [*B, P, N].
     """
     if keys.EGO_FUTURE_ACTION not in set(getattr(model, "in_keys", ())):
@@ -157,6 +161,8 @@ def risk_under_plans(model: nn.Module, window: TensorDictBase, actions: Tensor) 
         {
             PLAN_RISK: torch.sigmoid(out.get(keys.RISK_LOGIT)).masked_fill(~mask, 0.0),
             PLAN_XY: out.get(keys.PRED_XY),
+            PLAN_DIST: out.get(keys.PRED_DIST),
+            PLAN_CURVE: torch.sigmoid(out.get(keys.CURVE_LOGIT)).masked_fill(~mask.unsqueeze(-1), 0.0),
             PLAN_MIN_DIST: out.get(keys.MIN_DIST),
             PLAN_TTR: out.get(keys.TTR),
             PLAN_ACTION: actions,
@@ -171,16 +177,18 @@ class PlanShield(nn.Module):
 
     At each frame the real env's commands (``rl.env.ACTIONS``: ``follow`` the IDM, ``brake``,
     ``keep_lane``) are imagined as plans, each held over the horizon (``command_actions``), and scored
-    by :func:`risk_under_plans`. Under ``follow`` an object is urgent when its risk is ≥ ``threshold``
-    and its time-to-risk below ``ttr_threshold`` [s]; with none the command is ``follow``, else the
-    command whose smallest predicted minimum distance over the objects is largest (ties: the lower
-    command index, ``follow`` first).
+    by :func:`risk_under_plans`. Under ``follow`` an object is urgent when its time-to-risk is below
+    ``ttr_threshold`` [s] and, with ``trigger="flag"``, its risk is ≥ ``threshold`` (``"curve"``: the
+    curve's crossing alone, as :class:`~torchrl_riskworld.rl.shield.RiskShield`); with none the command
+    is ``follow``, else the command whose smallest predicted minimum distance over the objects is
+    largest (ties: the lower command index, ``follow`` first).
 
     Args:
         model: an action-conditioned RiskWorld model (``action_dim = 2``).
         threshold: η on σ(r), e.g. the checkpoint's (chosen on val).
         ttr_threshold: urgency [s].
         brake_deceleration: the real env's braking deceleration [m/s²].
+        trigger: ``"flag"`` or ``"curve"`` (above).
 
     Shapes:
         window: model inputs of batch [1]. Returns [1] int64.
@@ -193,10 +201,13 @@ class PlanShield(nn.Module):
         threshold: float,
         ttr_threshold: float = 1.5,
         brake_deceleration: float = BRAKE_DECELERATION,
+        trigger: str = "flag",
     ):
         super().__init__()
+        if trigger not in TRIGGERS:
+            raise ValueError(f"trigger must be one of {TRIGGERS}, got {trigger!r}")
         self.model, self.threshold, self.ttr_threshold = model, threshold, ttr_threshold
-        self.brake_deceleration = brake_deceleration
+        self.brake_deceleration, self.trigger = brake_deceleration, trigger
         if keys.EGO_FUTURE_ACTION not in set(getattr(model, "in_keys", ())):
             raise ValueError("PlanShield needs an action-conditioned model (RiskWorldConfig(action_dim=2))")
         self.horizon = model.rollout.module.horizon
@@ -210,7 +221,9 @@ class PlanShield(nn.Module):
         answer = risk_under_plans(self.model, window, plans)  # [1, C]
         mask = answer.get(keys.OBJECT_MASK)[:, FOLLOW]  # [1, N]
         ttr = answer.get(PLAN_TTR)[:, FOLLOW].nan_to_num(nan=torch.inf)
-        urgent = (answer.get(PLAN_RISK)[:, FOLLOW] >= self.threshold) & (ttr < self.ttr_threshold) & mask
+        urgent = (ttr < self.ttr_threshold) & mask
+        if self.trigger == "flag":
+            urgent = urgent & (answer.get(PLAN_RISK)[:, FOLLOW] >= self.threshold)
         if not bool(urgent.any()):
             return torch.full((1,), FOLLOW, dtype=torch.int64)
         clearance = answer.get(PLAN_MIN_DIST).masked_fill(
