@@ -31,6 +31,7 @@ ABLATIONS: dict[str, dict[str, object]] = {
 
 RolloutKind = Literal["rssm", "gru", "none"]
 PositionDecoding = Literal["absolute", "kinematic"]
+PriorTraining = Literal["z0", "filtered"]
 
 
 @dataclass(frozen=True)
@@ -85,6 +86,17 @@ class RiskWorldConfig:
             to lr before the schedule (0: none, the paper's).
         threshold: η, the default decision threshold on σ(r); a trained model stores the one
             chosen on validation.
+        prior_training: how the rollout's prior is trained. ``"z0"`` (the paper's): a posterior at
+            k = 0 only and the KL on z_0; the rollout runs the prior from k = 1 in training as at
+            inference. ``"filtered"`` (Dreamer / PlaNet style): in training mode the rollout runs a
+            filtering posterior q(z_k | h_{k-1}, o_{t+k}) at every step that reads the logged future
+            relative position (``keys.TARGET_XY`` where ``keys.FUTURE_MASK``), the decoders read
+            that path, and the loss adds β · KL[q_k ‖ p_k] (mean over observed steps and valid
+            candidates); evaluation and imagination run the prior only and read no target
+            (``modules.filtered_rollout``, docs/world_model.md).
+        overshooting: D, PlaNet's latent overshooting (``"filtered"`` only): the prior also rolls
+            open-loop d = 2..D steps from every filtered belief and the loss adds
+            β · KL[sg(q_k) ‖ p(z_k | h_{k-d})] (mean over observed steps and distances); 0: off.
 
     Ablation switches (the paper's Table 3; see :data:`ABLATIONS`):
         use_world_features: read the scene and object visual features.
@@ -140,6 +152,8 @@ class RiskWorldConfig:
     lr_schedule: Literal["constant", "cosine"] = "constant"
     lr_warmup_steps: int = 0
     threshold: float = 0.7
+    prior_training: PriorTraining = "z0"
+    overshooting: int = 0
 
     use_world_features: bool = True
     use_object_visual_token: bool = True
@@ -186,6 +200,7 @@ class RiskWorldConfig:
             raise ValueError(f"lr_schedule must be 'constant' or 'cosine', got {self.lr_schedule!r}")
         if self.rollout not in ("rssm", "gru", "none"):
             raise ValueError(f"rollout must be 'rssm', 'gru' or 'none', got {self.rollout!r}")
+        self._check_prior_training()
         if not 0.0 < self.ttr_threshold < 1.0:
             raise ValueError(f"ttr_threshold must lie in (0, 1), got {self.ttr_threshold}")
         if not 0.0 < self.threshold < 1.0:
@@ -216,6 +231,27 @@ class RiskWorldConfig:
         ):
             if getattr(self, name) < 0:
                 raise ValueError(f"RiskWorldConfig.{name} must be >= 0, got {getattr(self, name)}")
+
+    def _check_prior_training(self) -> None:
+        if self.prior_training not in ("z0", "filtered"):
+            raise ValueError(f"prior_training must be 'z0' or 'filtered', got {self.prior_training!r}")
+        if self.prior_training == "filtered" and self.rollout != "rssm":
+            raise ValueError(
+                f"prior_training='filtered' trains a stochastic prior: it needs rollout='rssm', not "
+                f"{self.rollout!r}"
+            )
+        D = self.overshooting
+        if not isinstance(D, int) or isinstance(D, bool) or D < 0:
+            raise ValueError(f"RiskWorldConfig.overshooting must be an int >= 0, got {D!r}")
+        if D and self.prior_training != "filtered":
+            raise ValueError(
+                "overshooting > 0 rolls the prior from filtered beliefs: set prior_training='filtered'"
+            )
+        if D == 1 or D > self.horizon:
+            raise ValueError(
+                f"overshooting must be 0 (off) or a distance in 2..horizon ({self.horizon}), got {D} "
+                "(distance 1 is the filtered KL itself)"
+            )
 
     @classmethod
     def paper(cls, **overrides: object) -> RiskWorldConfig:

@@ -57,6 +57,16 @@ PRIOR_MEAN = (RSSM, "prior_mean")  # [*B, N, Z] p(z_0 | h_init)
 PRIOR_STD = (RSSM, "prior_std")  # [*B, N, Z]
 POSTERIOR_MEAN = (RSSM, "posterior_mean")  # [*B, N, Z] q(z_0 | h_init, x̃)
 POSTERIOR_STD = (RSSM, "posterior_std")  # [*B, N, Z]
+# Written in training mode only, by a model trained with prior_training="filtered"
+# (modules.filtered_rollout): the step-wise distributions of the path that filters the logged future.
+STEP_PRIOR_MEAN = (RSSM, "step_prior_mean")  # [*B, N, H, Z] p(z_k | h_{k-1}), k = 1..H
+STEP_PRIOR_STD = (RSSM, "step_prior_std")  # [*B, N, H, Z]
+STEP_POSTERIOR_MEAN = (RSSM, "step_posterior_mean")  # [*B, N, H, Z] q(z_k | h_{k-1}, o_{t+k})
+STEP_POSTERIOR_STD = (RSSM, "step_posterior_std")  # [*B, N, H, Z]
+# Latent overshooting (overshooting = D > 0): [..., k-1, d-2, :] is p(z_k | h_{k-d}), the prior rolled
+# open-loop d steps from the filtered h_{k-d}, d = 2..D (mean 0, std 1 where k < d: no such start).
+OVERSHOOT_PRIOR_MEAN = (RSSM, "overshoot_prior_mean")  # [*B, N, H, D - 1, Z]
+OVERSHOOT_PRIOR_STD = (RSSM, "overshoot_prior_std")  # [*B, N, H, D - 1, Z]
 
 PRED = "pred"
 RISK_LOGIT = (PRED, "risk_logit")  # [*B, N] logit of r_t^i
@@ -132,7 +142,8 @@ MONITOR_RISK_STD = (
     "risk_std",
 )  # [*B, N] spread of σ(r_t^i) over sampled rollouts (SampledRollouts models only); 0 for padding
 
-# --- training targets (never read by the model) ----------------------------------------------
+# --- training targets (never read at inference; a prior_training="filtered" model in training mode
+# reads TARGET_XY and FUTURE_MASK as its filter's observations) ------------------------------------
 TARGET = "target"
 TARGET_RISK = (TARGET, "risk")  # [*B, N] y_t^i in {0, 1}
 TARGET_XY = (TARGET, "xy")  # [*B, N, H, 2] [m]
@@ -194,7 +205,7 @@ SCENARIO_TYPES = ("interactive", "collision", "obstacle", "non-interactive")
 #: ``"oracle"`` ground truth (data.perception).
 PERCEPTIONS = ("camera", "oracle")
 
-#: Keys a model must never read: they carry the logged future.
+#: Keys a model must never read at inference (eval mode, imagination): they carry the logged future.
 TARGET_KEYS = (TARGET_RISK, TARGET_XY, TARGET_DIST, TARGET_CURVE, FUTURE_MASK)
 
 # --- clips on disk (data.clip_format): one clip = a TensorDict of batch size [T] frames ---------------

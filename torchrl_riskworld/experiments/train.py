@@ -183,6 +183,8 @@ def make_config(args: TrainArgs) -> RiskWorldConfig:
             "weight_decay",
             "lr_schedule",
             "position_decoding",
+            "prior_training",
+            "overshooting",
         )
         if getattr(args, name) is not None
     }

@@ -68,6 +68,18 @@ class TrainArgs:
         "'kinematic' (a residual on the object's constant-velocity track) (default: the preset's)",
         choices=("absolute", "kinematic"),
     )
+    prior_training: str | None = _arg(
+        None,
+        "how the rollout's prior is trained: 'z0' (the paper's: posterior and KL at k = 0 only) or "
+        "'filtered' (Dreamer / PlaNet style: in training, a posterior filters the logged future at every "
+        "step, with a KL at each; inference runs the prior alone) (default: the preset's, z0)",
+        choices=("z0", "filtered"),
+    )
+    overshooting: int | None = _arg(
+        None,
+        "D: PlaNet's latent overshooting over distances 2..D, with --prior-training filtered (0: off) "
+        "(default: the preset's, 0)",
+    )
     override: list[str] = field(
         default_factory=list,
         metadata={

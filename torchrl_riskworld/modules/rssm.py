@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -231,6 +232,69 @@ class ObjectRSSMPosterior(nn.Module):
         return _gaussian(raw, self.min_std)
 
 
+class ObjectRSSMStepPosterior(nn.Module):
+    """Diagonal-Gaussian filtering posterior q(z_k | h_{k-1}, o_{t+k}) of the rollout's steps k = 1..H.
+
+    Dreamer / PlaNet train their prior against a posterior that reads each step's observation; here the
+    observation o_{t+k} is built from the logged future of the candidate
+    (:func:`~torchrl_riskworld.modules.filtered_rollout.future_observation`), so this network exists
+    only in training: inference and imagination run the prior. It reads the same h_{k-1} as the prior
+    p(z_k | h_{k-1}), so that the KL between the two says how much the observation adds to what the
+    prior already predicts.
+
+    Args:
+        belief_dim: width of h.
+        observation_dim: O, width of o.
+        state_dim: Z.
+        hidden_dim: width of the MLP.
+        min_std: std floor.
+
+    Shapes:
+        belief: [*, D_h]; observation: [*, O]. Returns (mean [*, Z], std [*, Z]).
+
+    Examples:
+        >>> import torch
+        >>> posterior = ObjectRSSMStepPosterior(belief_dim=6, observation_dim=4, state_dim=2, hidden_dim=8,
+        ...                                     min_std=0.1)
+        >>> mean, std = posterior(torch.zeros(3, 6), torch.zeros(3, 4))
+        >>> mean.shape, bool((std >= 0.1).all())
+        (torch.Size([3, 2]), True)
+    """
+
+    def __init__(
+        self, *, belief_dim: int, observation_dim: int, state_dim: int, hidden_dim: int, min_std: float
+    ):
+        super().__init__()
+        self.belief_dim, self.observation_dim, self.state_dim = belief_dim, observation_dim, state_dim
+        self.min_std = min_std
+        self.net = MLP(in_dim=belief_dim + observation_dim, hidden_dim=hidden_dim, out_dim=2 * state_dim)
+
+    def forward(self, belief: Tensor, observation: Tensor) -> tuple[Tensor, Tensor]:
+        assert belief.shape[-1] == self.belief_dim, (belief.shape, self.belief_dim)
+        assert observation.shape == (*belief.shape[:-1], self.observation_dim), (
+            observation.shape,
+            belief.shape,
+            self.observation_dim,
+        )
+        return _gaussian(self.net(torch.cat((belief, observation), dim=-1)), self.min_std)
+
+
+class FilteredRollout(NamedTuple):
+    """What :meth:`ObjectRSSMRollout.filter` returns for R packed rows (k = 1..H at index k - 1)."""
+
+    belief: Tensor  #: [R, H, D_h] h_1..h_H of the filtered path
+    state: Tensor  #: [R, H, Z] z_1..z_H (from q_k where step k is observed, from p_k elsewhere)
+    prior_mean: Tensor  #: [R, Z] p(z_0 | h_init)
+    prior_std: Tensor  #: [R, Z]
+    posterior_mean: Tensor  #: [R, Z] q(z_0 | h_init, x̃)
+    posterior_std: Tensor  #: [R, Z]
+    step_prior_mean: Tensor  #: [R, H, Z] p(z_k | h_{k-1}[, a_{k-1}])
+    step_prior_std: Tensor  #: [R, H, Z]
+    step_posterior_mean: Tensor  #: [R, H, Z] q(z_k | h_{k-1}, o_{t+k})
+    step_posterior_std: Tensor  #: [R, H, Z]
+    belief_before: Tensor  #: [R, H, D_h] h_0..h_{H-1}: the belief each step starts from
+
+
 class ObjectRSSMRollout(nn.Module):
     """Roll every valid candidate's token H steps forward in latent space.
 
@@ -281,6 +345,8 @@ class ObjectRSSMRollout(nn.Module):
         token_dim: D, width of x̃.
         hidden_dim: width of f_init.
         horizon: H.
+        step_posterior: an :class:`ObjectRSSMStepPosterior`, for training the prior on the filtered path
+            (:meth:`filter`, :meth:`overshoot`); None (the paper's model): no filtering.
 
     Shapes:
         token: [*B, N, D]; mask: [*B, N] bool; action: [*B, H, A] (action-conditioned prior only). Returns
@@ -306,6 +372,7 @@ class ObjectRSSMRollout(nn.Module):
         token_dim: int,
         hidden_dim: int,
         horizon: int,
+        step_posterior: ObjectRSSMStepPosterior | None = None,
     ):
         super().__init__()
         if prior.stochastic != posterior.stochastic:
@@ -321,6 +388,16 @@ class ObjectRSSMRollout(nn.Module):
         self.action_dim = prior.action_dim
         self.init = MLP(in_dim=token_dim, hidden_dim=hidden_dim, out_dim=self.belief_dim)
         self.cell = nn.GRUCell(self.state_dim, self.belief_dim)
+        if step_posterior is not None:
+            if not self.stochastic:
+                raise ValueError("a filtering step posterior needs a stochastic prior")
+            if (step_posterior.belief_dim, step_posterior.state_dim) != (self.belief_dim, self.state_dim):
+                raise ValueError("the step posterior disagrees with the prior on belief_dim/state_dim")
+            self.step_posterior = (
+                step_posterior  # registered only when given: the paper's state dict is unchanged
+            )
+        else:
+            self.step_posterior = None
         self.sample: bool | None = None  # the default outside set_exploration_type (class docstring)
         self._compiled_loop = None  # set by compile_loop
         self.dense = False  # roll every slot (masked) instead of the valid ones: see the class docstring
@@ -365,6 +442,12 @@ class ObjectRSSMRollout(nn.Module):
         z = self._draw(mean, std)
         return self.cell(z, belief), z
 
+    def _check_action(self, method: str, action: Tensor | None) -> None:
+        """An action is passed exactly when the prior is action-conditioned."""
+        if (action is None) != (self.action_dim == 0):
+            given = "None" if action is None else "given"
+            raise ValueError(f"{method}: action_dim={self.action_dim} but action is {given}")
+
     def roll(self, token: Tensor, action: Tensor | None = None) -> tuple[Tensor, ...]:
         """The rollout of packed rows: token [R, D] (action [R, H, A]) -> belief [R, H, D_h], state [R, H, Z],
         4 × [R, Z]
@@ -374,10 +457,7 @@ class ObjectRSSMRollout(nn.Module):
         module calls.
         """
         R = token.shape[0]
-        if (action is None) != (self.action_dim == 0):
-            raise ValueError(
-                f"roll: action_dim={self.action_dim} but action is {'None' if action is None else 'given'}"
-            )
+        self._check_action("roll", action)
         if action is not None:
             expected = (R, self.horizon, self.action_dim)
             assert action.shape == expected, (action.shape, expected)
@@ -429,38 +509,159 @@ class ObjectRSSMRollout(nn.Module):
             states.append(z)
         return torch.stack(beliefs, dim=1), torch.stack(states, dim=1)
 
+    def filter(
+        self, token: Tensor, observation: Tensor, observed: Tensor, action: Tensor | None = None
+    ) -> FilteredRollout:
+        """The training rollout of packed rows that filters the logged future (Dreamer / PlaNet style).
+
+        h_0, z_0 as :meth:`initial`; then for k = 1..H the prior p_k = p(z_k | h_{k-1}[, a_{k-1}]) and the
+        posterior q_k = q(z_k | h_{k-1}, o_{t+k}) are computed from the same h_{k-1}, z_k is drawn from q_k
+        where step k is observed and from p_k where it is not (past the clip's end), and
+        h_k = GRU(z_k, h_{k-1}). Draws follow :meth:`_sampling` as everywhere (one draw per step). Module
+        calls, one step at a time: the reference path's arithmetic; this training-only path has no fast
+        variant.
+
+        Args:
+            token: [R, D] packed tokens.
+            observation: [R, H, O] o_{t+1}..o_{t+H} (any finite value where not observed).
+            observed: [R, H] bool, step k observed.
+            action: [R, H, A] the ego actions (action-conditioned prior only).
+        """
+        if self.step_posterior is None:
+            raise ValueError("this rollout has no step posterior: build it with step_posterior=... to filter")
+        R, H = token.shape[0], self.horizon
+        assert observation.shape == (R, H, self.step_posterior.observation_dim), (observation.shape, R, H)
+        assert observed.shape == (R, H) and observed.dtype == torch.bool, (observed.shape, observed.dtype)
+        self._check_action("filter", action)
+        h, _, *dists = self.initial(token)
+        actions = (None,) * H if action is None else action.unbind(1)
+        steps: list[tuple[Tensor, ...]] = []
+        for k, a in enumerate(actions):
+            prior_mean, prior_std = self.prior(h, a)
+            posterior_mean, posterior_std = self.step_posterior(h, observation[:, k])
+            seen = observed[:, k, None]
+            z = self._draw(
+                torch.where(seen, posterior_mean, prior_mean), torch.where(seen, posterior_std, prior_std)
+            )
+            h_next = self.cell(z, h)
+            steps.append((h_next, z, prior_mean, prior_std, posterior_mean, posterior_std, h))
+            h = h_next
+        belief, state, *step_dists, before = (
+            torch.stack(column, dim=1) for column in zip(*steps, strict=True)
+        )
+        return FilteredRollout(belief, state, *dists, *step_dists, before)
+
+    def overshoot(
+        self, belief_before: Tensor, distance: int, action: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:
+        """PlaNet's latent overshooting: the prior rolled open-loop d = 2..D steps from every filtered belief.
+
+        From each h_j (j = 0..H-1, ``belief_before`` of :meth:`filter`) the prior runs d steps without
+        observations (z ~ p, h = GRU(z, h), the draws following :meth:`_sampling`); its d-th distribution
+        predicts z_{j+d} from h_j. All H starts run at once (rows [R·H]), so D steps cost D batched
+        transitions, not H·D sequential ones.
+
+        Args:
+            belief_before: [R, H, D_h] h_0..h_{H-1}.
+            distance: D >= 2.
+            action: [R, H, A] the ego actions (action-conditioned prior only); a_{j+d-1} drives the d-th
+                transition from h_j (zero past the horizon, where nothing is predicted).
+
+        Returns:
+            (mean, std), each [R, H, D - 1, Z]: [:, k - 1, d - 2] is p(z_k | h_{k-d}); where k < d there is
+            no start and the entry is the standard normal (mean 0, std 1), which the loss masks out.
+        """
+        R, H, D_h = belief_before.shape
+        if not 2 <= distance <= H:
+            raise ValueError(f"overshoot: distance must lie in 2..{H}, got {distance}")
+        self._check_action("overshoot", action)
+        h = belief_before.reshape(R * H, D_h)
+        if action is not None:  # padded so that start j's m-th transition reads a_{j+m-1}
+            action = torch.cat((action, action.new_zeros(R, distance, self.action_dim)), dim=1)
+        means, stds = [], []
+        for m in range(1, distance + 1):
+            a = None if action is None else action[:, m - 1 : m - 1 + H].reshape(R * H, self.action_dim)
+            mean, std = self.prior(h, a)
+            if m >= 2:  # m = 1 is the filtered step's own prior p(z_{j+1} | h_j)
+                mean, std = mean.view(R, H, -1), std.view(R, H, -1)
+                # start j predicts step j + m, at index j + m - 1; the first m - 1 entries have no start
+                means.append(torch.cat((torch.zeros_like(mean[:, : m - 1]), mean[:, : H - m + 1]), dim=1))
+                stds.append(torch.cat((torch.ones_like(std[:, : m - 1]), std[:, : H - m + 1]), dim=1))
+                mean, std = mean.reshape(R * H, -1), std.reshape(R * H, -1)
+            if m < distance:
+                h = self.cell(self._draw(mean, std), h)
+        return torch.stack(means, dim=2), torch.stack(stds, dim=2)
+
     def forward(self, token: Tensor, mask: Tensor, action: Tensor | None = None) -> tuple[Tensor, ...]:
         *B, N, D = token.shape
         assert D == self.token_dim, (token.shape, self.token_dim)
         assert mask.shape == (*B, N), (mask.shape, (*B, N))
         index = None if self.dense else valid_index(mask)  # [R]
-        packed_action = None
-        if self.action_dim:
-            if action is None:
-                raise ValueError(
-                    f"the prior is action-conditioned (action_dim={self.action_dim}): pass the ego actions"
-                )
-            H, A = self.horizon, self.action_dim
-            assert action.shape == (*B, H, A), (action.shape, (*B, H, A))
-            if index is not None:  # each candidate's frame: flat position // N
-                packed_action = action.reshape(-1, H, A).index_select(
-                    0, torch.div(index, N, rounding_mode="floor")
-                )
-        elif action is not None:
-            raise ValueError("the prior takes no action (action_dim=0)")
+        packed_action = self._pack_action(action, index, B, N)
         if self.dense:
             return self._dense(token, mask, action)
         rows = self.roll(token.reshape(-1, D).index_select(0, index), packed_action)  # each [R, ...]
         if not self.stochastic:  # no distribution to regularise
             rows = rows[:2]
-        if rows[0].shape[0] == mask.numel():  # every candidate valid: the packed rows are the output
-            return tuple(packed.reshape(*B, N, *packed.shape[1:]) for packed in rows)
-        # The belief keeps its packed rows: the heads decode those, without a gather (scatter_rows).
-        belief = scatter_rows(rows[0], index, mask.numel(), (*B, N, *rows[0].shape[1:]))
-        others = (
-            scatter_rows(packed, index, mask.numel()).reshape(*B, N, *packed.shape[1:]) for packed in rows[1:]
-        )
-        return belief, *others
+        return _unpack(rows, index, mask)
+
+    def forward_filtered(
+        self,
+        token: Tensor,
+        mask: Tensor,
+        observation: Tensor,
+        observed: Tensor,
+        action: Tensor | None = None,
+        overshooting: int = 0,
+    ) -> tuple[Tensor, ...]:
+        """:meth:`filter` (and, with ``overshooting`` = D >= 2, :meth:`overshoot`) of the valid candidates.
+
+        The training forward of a model whose prior is trained on the filtered path; packed rows only
+        (not on the dense path: ``torch.compile`` of this forward is not supported).
+
+        Shapes:
+            token: [*B, N, D]; mask: [*B, N] bool; observation: [*B, N, H, O]; observed: [*B, N, H] bool;
+            action: [*B, H, A] (action-conditioned prior only). Returns belief [*B, N, H, D_h], state
+            [*B, N, H, Z], the four k = 0 distributions [*B, N, Z], the four step distributions (prior
+            mean, std, posterior mean, std) [*B, N, H, Z] and, with overshooting, the overshooting prior's
+            mean and std [*B, N, H, D - 1, Z].
+        """
+        *B, N, D = token.shape
+        assert D == self.token_dim, (token.shape, self.token_dim)
+        assert mask.shape == (*B, N) and observed.shape == (*B, N, self.horizon), (mask.shape, observed.shape)
+        if self.dense:
+            raise ValueError("the filtered training forward runs on the packed path: call set_dense(False)")
+        index = valid_index(mask)
+        packed_action = self._pack_action(action, index, B, N)
+
+        def pack(x: Tensor) -> Tensor:
+            return x.reshape(-1, *x.shape[len(B) + 1 :]).index_select(0, index)
+
+        filtered = self.filter(pack(token), pack(observation), pack(observed), packed_action)
+        rows = tuple(filtered[:-1])  # belief_before is for overshoot only
+        if overshooting:
+            rows += self.overshoot(filtered.belief_before, overshooting, packed_action)
+        return _unpack(rows, index, mask)
+
+    def _pack_action(
+        self, action: Tensor | None, index: Tensor | None, B: list[int], N: int
+    ) -> Tensor | None:
+        """The ego actions [*B, H, A] of each packed candidate's frame, [R, H, A] (None without an action, or
+        on the dense path, where ``index`` is None); refuses an action the prior does not take."""
+        if not self.action_dim:
+            if action is not None:
+                raise ValueError("the prior takes no action (action_dim=0)")
+            return None
+        if action is None:
+            raise ValueError(
+                f"the prior is action-conditioned (action_dim={self.action_dim}): pass the ego actions"
+            )
+        H, A = self.horizon, self.action_dim
+        assert action.shape == (*B, H, A), (action.shape, (*B, H, A))
+        if index is None:
+            return None
+        # each candidate's frame: flat position // N
+        return action.reshape(-1, H, A).index_select(0, torch.div(index, N, rounding_mode="floor"))
 
     def _dense(self, token: Tensor, mask: Tensor, action: Tensor | None) -> tuple[Tensor, ...]:
         """:meth:`forward` over every slot, padded rows zeroed after: every shape follows from the inputs'
@@ -479,3 +680,16 @@ class ObjectRSSMRollout(nn.Module):
             out.masked_fill(~valid.view(R, *(1,) * (out.dim() - 1)), 0.0).reshape(*B, N, *out.shape[1:])
             for out in outputs
         )
+
+
+def _unpack(rows: tuple[Tensor, ...], index: Tensor, mask: Tensor) -> tuple[Tensor, ...]:
+    """Packed rows [R, ...] of the valid candidates as [*B, N, ...] outputs, zero for padding."""
+    shape = tuple(mask.shape)
+    if rows[0].shape[0] == mask.numel():  # every candidate valid: the packed rows are the output
+        return tuple(packed.reshape(*shape, *packed.shape[1:]) for packed in rows)
+    # The belief keeps its packed rows: the heads decode those, without a gather (scatter_rows).
+    belief = scatter_rows(rows[0], index, mask.numel(), (*shape, *rows[0].shape[1:]))
+    others = (
+        scatter_rows(packed, index, mask.numel()).reshape(*shape, *packed.shape[1:]) for packed in rows[1:]
+    )
+    return belief, *others

@@ -7,10 +7,13 @@ The model is a :class:`~tensordict.nn.TensorDictSequential` of four stages::
     rollout               -> ("rssm", ...)           ObjectRSSMRollout | its GRU variant | MultiHorizonDecoder
     RiskHeads             -> ("pred", ...)
 
-It reads only observations up to t; no ``("target", ...)`` key is among its inputs. Edges: N = 0
-candidates or a batch of 0 give empty outputs of the documented shapes (``[*B, 0]``, ``[0, N, H]``, ...);
-floating inputs of another dtype than the model's (float64, float16 into a float32 model) are refused
-by ``InputCheck`` naming the key, not cast (:mod:`~torchrl_riskworld.modules.checks`).
+It reads only observations up to t; no ``("target", ...)`` key is among its inputs. The one exception is
+training: a model of ``prior_training="filtered"`` in training mode filters the logged future
+(:class:`~torchrl_riskworld.modules.filtered_rollout.FilteredRolloutStage`); in eval mode it reads none.
+
+Edges: N = 0 candidates or a batch of 0 give empty outputs of the documented shapes (``[*B, 0]``,
+``[0, N, H]``, ...); floating inputs of another dtype than the model's (float64, float16 into a float32
+model) are refused by ``InputCheck`` naming the key, not cast (:mod:`~torchrl_riskworld.modules.checks`).
 
 ``model.compile()`` compiles it with ``torch.compile(fullgraph=True)`` on its dense path
 (:meth:`RiskWorldModel.set_dense`: every candidate slot computed, masked, no host sync); eager
@@ -32,6 +35,7 @@ from torch import nn
 from torchrl_riskworld import keys
 from torchrl_riskworld.modules.checks import InputCheck
 from torchrl_riskworld.modules.encoder import ObjectTokenEncoder
+from torchrl_riskworld.modules.filtered_rollout import OBSERVATION_DIM, FilteredRolloutStage
 from torchrl_riskworld.modules.heads import PoolHead, RiskHeads, StepHead
 from torchrl_riskworld.modules.horizon_decoder import MultiHorizonDecoder
 from torchrl_riskworld.modules.relation import RelationAttention
@@ -39,6 +43,7 @@ from torchrl_riskworld.modules.rssm import (
     ObjectRSSMPosterior,
     ObjectRSSMPrior,
     ObjectRSSMRollout,
+    ObjectRSSMStepPosterior,
     matched_hidden_dims,
 )
 from torchrl_riskworld.modules.tokenizer import Fusion, StateEncoder
@@ -255,12 +260,22 @@ def _rollout(cfg) -> tuple[nn.Module, list]:
         )
     )
     dims = dict(belief_dim=D_h, state_dim=cfg.state_dim, min_std=cfg.min_std, stochastic=stochastic)
+    filtered = cfg.prior_training == "filtered"
     rollout = ObjectRSSMRollout(
         prior=ObjectRSSMPrior(action_dim=cfg.action_dim, hidden_dim=prior_width, **dims),
         posterior=ObjectRSSMPosterior(token_dim=D, hidden_dim=posterior_width, **dims),
         token_dim=D,
         hidden_dim=D,
         horizon=cfg.horizon,
+        step_posterior=ObjectRSSMStepPosterior(
+            belief_dim=D_h,
+            observation_dim=OBSERVATION_DIM,
+            state_dim=cfg.state_dim,
+            hidden_dim=D,
+            min_std=cfg.min_std,
+        )
+        if filtered
+        else None,
     )
     out_keys = [keys.BELIEF, keys.STATE]
     if stochastic:
@@ -357,6 +372,16 @@ def make_riskworld(cfg) -> RiskWorldModel:
     D = cfg.hidden_dim
     rollout, rollout_out = _rollout(cfg)
     rollout_in = [keys.OBJECT_TOKEN, keys.OBJECT_MASK] + ([keys.EGO_FUTURE_ACTION] if cfg.action_dim else [])
+    if cfg.prior_training == "filtered":  # the filtered path in training, the same keys as below at inference
+        rollout_stage = FilteredRolloutStage(
+            rollout,
+            position_scale=cfg.position_scale,
+            residual_scale=cfg.residual_scale,
+            dt=cfg.frame_dt,
+            overshooting=cfg.overshooting,
+        )
+    else:
+        rollout_stage = TensorDictModule(rollout, in_keys=rollout_in, out_keys=rollout_out)
     step = StepHead(
         belief_dim=cfg.belief_dim,
         hidden_dim=D,
@@ -373,7 +398,7 @@ def make_riskworld(cfg) -> RiskWorldModel:
     return RiskWorldModel(
         _input_check(cfg, use_scene, use_object_visual),
         TensorDictModule(encoder, in_keys=encoder_in, out_keys=[keys.OBJECT_TOKEN]),
-        TensorDictModule(rollout, in_keys=rollout_in, out_keys=rollout_out),
+        rollout_stage,
         TensorDictModule(
             heads,
             in_keys=_heads_in(cfg),

@@ -1,5 +1,8 @@
 """RiskWorldLoss: L = λ_obj L_obj + λ_xy L_xy + λ_dist L_dist + λ_min L_min + λ_curve L_curve + β L_kl.
 
+With a prior trained on the filtered path (``prior_training="filtered"``) the KL has two more terms, each
+weighted by the same β: a KL at every observed step and, with latent overshooting, the open-loop KLs.
+
 Written like TorchRL's Dreamer losses: tensordict keys are declared in ``_AcceptedKeys`` and
 renamed with ``set_keys``; the output holds ``loss_*`` entries, each already weighted, plus
 unprefixed, detached diagnostics.
@@ -100,6 +103,17 @@ class RiskWorldLoss(LossModule):
       same entries; ``loss_min``: smooth-L1 of min_k d̂ against min_k d*, both over valid steps only,
       for candidates with at least one valid step;
     - ``loss_kl``: KL[q(z_0) ‖ p(z_0)], summed over z, mean over valid candidates.
+    - ``loss_kl_filter`` (``filtered=True``): KL[q(z_k | h_{k-1}, o_{t+k}) ‖ p(z_k | h_{k-1})] of the
+      filtered path (``keys.STEP_*``), summed over z, mean over valid candidates and observed steps k =
+      1..H; times β.
+    - ``loss_kl_overshoot`` (``overshooting`` = D >= 2): PlaNet's latent overshooting,
+      KL[sg(q_k) ‖ p(z_k | h_{k-d})] (``keys.OVERSHOOT_*``), the posterior held fixed so that only the
+      open-loop prior moves, mean over valid candidates, observed steps and distances d = 2..D with
+      k >= d; times β.
+
+    The filtered terms exist only where the filtered path ran: in training mode. In eval mode the model
+    runs its prior alone (what inference does) and both are 0, so a validation loss holds the paper's
+    terms only.
 
     Each ``loss_*`` is already multiplied by its weight. The four auxiliary future terms
     (curve, xy, dist, min) are also multiplied by an auxiliary scale in [0, 1] that the trainer
@@ -110,15 +124,17 @@ class RiskWorldLoss(LossModule):
     graph (``torch.compile(loss, fullgraph=True)`` on a model in its dense path, ``model.set_dense()``).
 
     Diagnostics (detached, no ``loss_`` prefix): ``aux_scale``, ``num_objects`` (valid
-    candidates in the batch) and, when their term is on, ``kl`` (unweighted), ``xy_error``
-    (mean Euclidean error [m]) and ``positive_fraction`` (share of valid candidates with y = 1).
-    A missing key raises ``KeyError`` naming it.
+    candidates in the batch) and, when their term is on, ``kl``, ``kl_filter``, ``kl_overshoot``
+    (unweighted), ``xy_error`` (mean Euclidean error [m]) and ``positive_fraction`` (share of valid
+    candidates with y = 1). A missing key raises ``KeyError`` naming it.
 
     Args:
         model: a TensorDict module writing the prediction keys (e.g. :func:`make_riskworld`).
         lambda_obj, lambda_curve, lambda_xy, lambda_dist, lambda_min, beta_kl: term weights
             (defaults: the paper's).
         smooth_l1_beta: the transition point of the smooth-L1 loss [m].
+        filtered: add the KL of every filtered step (a model of ``prior_training="filtered"``).
+        overshooting: D, add latent overshooting over distances 2..D (needs ``filtered``; 0: off).
         return_model_output: return ``(losses, model_td)`` as TorchRL's ``DreamerModelLoss`` does,
             ``model_td`` being the model's output tensordict (the input's keys and every prediction,
             detached: ``.data``), so that metrics need no second forward. False (the default): the
@@ -153,6 +169,10 @@ class RiskWorldLoss(LossModule):
             risk_logit: r_t logit [*B, N].
             pred_xy, pred_dist, curve_logit: step-wise decodes [*B, N, H, 2], [*B, N, H], [*B, N, H].
             prior_mean, prior_std, posterior_mean, posterior_std: k = 0 distributions [*B, N, Z].
+            step_prior_mean, step_prior_std, step_posterior_mean, step_posterior_std: the filtered path's
+                step distributions [*B, N, H, Z] (``filtered`` only).
+            overshoot_prior_mean, overshoot_prior_std: the open-loop priors [*B, N, H, D - 1, Z]
+                (``overshooting`` only).
             target_risk, target_xy, target_dist, target_curve, future_mask: targets.
         """
 
@@ -165,6 +185,12 @@ class RiskWorldLoss(LossModule):
         prior_std: NestedKey = keys.PRIOR_STD
         posterior_mean: NestedKey = keys.POSTERIOR_MEAN
         posterior_std: NestedKey = keys.POSTERIOR_STD
+        step_prior_mean: NestedKey = keys.STEP_PRIOR_MEAN
+        step_prior_std: NestedKey = keys.STEP_PRIOR_STD
+        step_posterior_mean: NestedKey = keys.STEP_POSTERIOR_MEAN
+        step_posterior_std: NestedKey = keys.STEP_POSTERIOR_STD
+        overshoot_prior_mean: NestedKey = keys.OVERSHOOT_PRIOR_MEAN
+        overshoot_prior_std: NestedKey = keys.OVERSHOOT_PRIOR_STD
         target_risk: NestedKey = keys.TARGET_RISK
         target_xy: NestedKey = keys.TARGET_XY
         target_dist: NestedKey = keys.TARGET_DIST
@@ -186,8 +212,13 @@ class RiskWorldLoss(LossModule):
         beta_kl: float = 1e-3,
         smooth_l1_beta: float = 1.0,
         return_model_output: bool = False,
+        filtered: bool = False,
+        overshooting: int = 0,
     ):
         super().__init__()
+        if overshooting and (overshooting < 2 or not filtered):
+            raise ValueError(f"overshooting must be 0 or >= 2 with filtered=True, got {overshooting}")
+        self.filtered, self.overshooting = filtered, overshooting
         self.model = model
         self.return_model_output = return_model_output
         weights = dict(
@@ -225,6 +256,8 @@ class RiskWorldLoss(LossModule):
             lambda_dist=cfg.lambda_dist * future,
             lambda_min=cfg.lambda_min * future,
             beta_kl=cfg.beta_kl if cfg.rollout == "rssm" else 0.0,
+            filtered=cfg.prior_training == "filtered",
+            overshooting=cfg.overshooting,
         )
 
     def make_value_estimator(self, value_type=None, **hyperparams):
@@ -246,8 +279,13 @@ class RiskWorldLoss(LossModule):
         return weight in self._terms_on
 
     @property
+    def _filter_kl_on(self) -> bool:
+        return self.filtered and self.term_on("beta_kl")
+
+    @property
     def _needs_future(self) -> bool:
-        return any(self.term_on(name) for name in ("lambda_curve", "lambda_xy", "lambda_dist", "lambda_min"))
+        aux = ("lambda_curve", "lambda_xy", "lambda_dist", "lambda_min")
+        return self._filter_kl_on or any(self.term_on(name) for name in aux)
 
     def _set_in_keys(self) -> None:
         k = self.tensor_keys
@@ -284,6 +322,8 @@ class RiskWorldLoss(LossModule):
             "num_objects",
         ]
         names += ["kl"] if self.term_on("beta_kl") else []
+        names += ["loss_kl_filter", "kl_filter"] if self._filter_kl_on else []
+        names += ["loss_kl_overshoot", "kl_overshoot"] if self._filter_kl_on and self.overshooting else []
         names += ["positive_fraction"] if self.term_on("lambda_obj") else []
         names += ["xy_error"] if self.term_on("lambda_xy") else []
         return names
@@ -311,6 +351,37 @@ class RiskWorldLoss(LossModule):
         call the loss with the model in training mode under ``torch.no_grad()``.
         """
         return ExplorationType.RANDOM if self.model.training else ExplorationType.DETERMINISTIC
+
+    def _filtered_kl(self, td: TensorDictBase, step_mask: Tensor, zero: Tensor) -> dict[str, Tensor]:
+        """The filtered path's KL terms (weighted) and their diagnostics; 0 in eval mode (no such path)."""
+        if not self.model.training:
+            terms = ["filter", "overshoot"] if self.overshooting else ["filter"]
+            return {
+                name: value
+                for t in terms
+                for name, value in ((f"loss_kl_{t}", zero), (f"kl_{t}", zero.detach()))
+            }
+        k = self.tensor_keys
+        step = gaussian_kl(
+            td[k.step_posterior_mean], td[k.step_posterior_std], td[k.step_prior_mean], td[k.step_prior_std]
+        )  # [*B, N, H]
+        kls = {"filter": _masked_mean(step, step_mask)}
+        if self.overshooting:
+            mean_p, std_p = td[k.overshoot_prior_mean], td[k.overshoot_prior_std]  # [*B, N, H, D - 1, Z]
+            H, D = mean_p.shape[-3], self.overshooting
+            assert mean_p.shape[-2] == D - 1, (mean_p.shape, D)
+            target_mean = td[k.step_posterior_mean].detach().unsqueeze(-2)  # sg(q_k), [*B, N, H, 1, Z]
+            target_std = td[k.step_posterior_std].detach().unsqueeze(-2)
+            open_loop = gaussian_kl(target_mean, target_std, mean_p, std_p)  # [*B, N, H, D - 1]
+            steps = torch.arange(1, H + 1, device=step_mask.device).unsqueeze(-1)  # k
+            distances = torch.arange(2, D + 1, device=step_mask.device)  # d
+            has_start = steps >= distances  # [H, D - 1]
+            kls["overshoot"] = _masked_mean(open_loop, step_mask.unsqueeze(-1) & has_start)
+        out = {}
+        for term, kl in kls.items():
+            out[f"loss_kl_{term}"] = self.beta_kl * kl
+            out[f"kl_{term}"] = kl.detach()
+        return out
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict | tuple[TensorDict, TensorDictBase]:
         with set_exploration_type(self.model_exploration_type()):
@@ -372,6 +443,8 @@ class RiskWorldLoss(LossModule):
             out["kl"] = kl.detach()
         else:
             out["loss_kl"] = zero
+        if self._filter_kl_on:
+            out.update(self._filtered_kl(td, step_mask, zero))
 
         with torch.no_grad():
             out["aux_scale"] = aux.clone()
