@@ -9,7 +9,14 @@ import torch
 from tests.data.hand_clips import hand_clip
 from tests.evaluation.rule_clips import closing, spying
 from torchrl_riskworld import keys
-from torchrl_riskworld.evaluation.probe import PROBE_FEATURES, PresentFrameProbe, present_features, subsample
+from torchrl_riskworld.evaluation.probe import (
+    MOTION_FEATURES,
+    PROBE_FEATURES,
+    PresentFrameProbe,
+    history_features,
+    present_features,
+    subsample,
+)
 from torchrl_riskworld.testing import make_dummy_dataset
 
 
@@ -100,3 +107,40 @@ def test_probe_without_ego_motion_ignores_the_ego(dataset):
     )  # the ego brakes harder: its speed enters the relative velocities, its acceleration nothing
     braking.set(keys.CLIP_EGO_ACCELERATION, braking.get(keys.CLIP_EGO_ACCELERATION) - 5.0)
     torch.testing.assert_close(probe.scores(braking, annotation), before)
+
+
+def test_history_features_add_the_change_over_k_frames():
+    # a car 20 m ahead braking at 2 m/s² relative to a standing ego: over K = 5 frames (0.2 s at 20 Hz)
+    # its relative speed changed by -0.4 m/s; frames before the clip's start count as its first
+    dt, K = 0.05, 5
+    times = torch.arange(10) * dt
+    x = 20.0 - 0.5 * 2.0 * times**2
+    braking = (torch.stack((x, torch.zeros(10)), -1), torch.stack((-2.0 * times, torch.zeros(10)), -1))
+    clip = hand_clip([0.0] * 10, [(*braking, torch.ones(10, dtype=torch.bool))], ego_speed=0.0)
+    features = history_features(clip, frames=K)  # [T, M, F + F_motion + 1]
+    F = len(PROBE_FEATURES)
+    assert features.shape[-1] == F + len(MOTION_FEATURES) + 1
+    torch.testing.assert_close(features[..., :F], present_features(clip))
+    change = features[..., F : F + len(MOTION_FEATURES)]
+    vx = MOTION_FEATURES.index("vx")
+    assert change[9, 0, vx].item() == pytest.approx(-2.0 * (K - 1) * dt, abs=1e-5)
+    assert change[2, 0, vx].item() == pytest.approx(-2.0 * 2 * dt, abs=1e-5)  # since frame 0
+    assert (features[..., -1] == 1.0).all()  # perceived K - 1 frames ago
+    with pytest.raises(ValueError, match="frames >= 2"):
+        history_features(clip, frames=1)
+
+
+def test_history_probe_reads_its_k_frames_only(dataset):
+    probe = PresentFrameProbe.fit_history(spying(dataset)[0], dataset, max_iter=20, history_frames=4)
+    assert probe.name == "History probe (K = 4)" and probe.parameters["history_frames"] == 4
+    clip, annotation = spying(dataset)[0]("test")[0]
+    t = 12
+    before = probe.scores(clip, annotation)
+    changed = clip.clone()
+    for key in (keys.CLIP_ACTOR_XY, keys.CLIP_ACTOR_VELOCITY, keys.CLIP_EGO_SPEED):
+        value = changed.get(key)
+        noise = torch.randn_like(value) * 20
+        noise[t - 3 : t + 1] = 0  # frames t - 3 .. t kept; earlier history and the future changed
+        changed.set(key, value + noise)
+    after = probe.scores(changed, annotation)
+    assert torch.equal(after[t], before[t]) and not torch.equal(after, before)

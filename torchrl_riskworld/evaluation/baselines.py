@@ -262,20 +262,25 @@ FITTED = {
     "ttc": TTCRule.fit,
     "probe": PresentFrameProbe.fit,
     "probe_no_ego": PresentFrameProbe.fit_without_ego_motion,  # how much the ego's own reaction gives away
+    "history_probe": PresentFrameProbe.fit_history,  # how much the history explains, with no future
     "future": FutureReference.fit,
 }
 
 
+#: The fitted rows that need scikit-learn (the probes).
+_NEEDS_SCIKIT_LEARN = ("probe", "probe_no_ego", "history_probe")
+
+
 def default_methods() -> list[str]:
-    """:data:`METHODS`, without the probe when scikit-learn is not installed (a note says so on stderr)."""
+    """:data:`METHODS`, without the probes when scikit-learn is not installed (a note says so on stderr)."""
     if importlib.util.find_spec("sklearn") is not None:
         return list(METHODS)
     print(
-        "note: scikit-learn is not installed, the present-frame probe is left out "
+        "note: scikit-learn is not installed, the probes are left out "
         "(pip install 'torchrl_riskworld[analysis]')",
         file=sys.stderr,
     )
-    return [name for name in METHODS if not name.startswith("probe")]
+    return [name for name in METHODS if name not in _NEEDS_SCIKIT_LEARN]
 
 
 def build_methods(

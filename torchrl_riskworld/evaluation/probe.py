@@ -1,10 +1,13 @@
-"""A present-frame learned probe: gradient boosting on each perceived candidate's features at frame t only.
+"""Learned probes without a future: gradient boosting on each perceived candidate's frame t, or its history.
 
 :func:`present_features` describes a candidate by what frame t shows (ego-frame position, velocity,
 relative heading, size, category, distance, box TTC, the ego's speed and acceleration; no history,
-no future). :class:`PresentFrameProbe` fits scikit-learn's ``HistGradientBoostingClassifier`` on the
-train split's (frame, candidate) pairs against y_t^i and chooses its threshold on val. scikit-learn
-comes with the ``analysis`` extra (``pip install 'torchrl_riskworld[analysis]'``).
+no future). :func:`history_features` adds how its motion features changed over the last K frames
+(what a manoeuvre's onset shows: deceleration, lateral drift, turning) — still no future and no
+rollout. :class:`PresentFrameProbe` fits scikit-learn's ``HistGradientBoostingClassifier`` on the
+train split's (frame, candidate) pairs against y_t^i and chooses its threshold on val; with
+``history_frames = K > 1`` it is the history-only probe. scikit-learn comes with the ``analysis``
+extra (``pip install 'torchrl_riskworld[analysis]'``).
 
 Examples:
     >>> len(PROBE_FEATURES), PROBE_FEATURES[:4]
@@ -57,6 +60,20 @@ PROBE_FEATURES = (
 EGO_MOTION_FEATURES = ("ego_speed", "ego_acceleration")
 #: The TTC feature's value when the boxes do not meet within the TTC horizon [s].
 TTC_CAP = 10.0
+#: The features :func:`history_features` differences over the history (what moves; not size or category).
+MOTION_FEATURES = (
+    "x",
+    "y",
+    "vx",
+    "vy",
+    "cos_heading",
+    "sin_heading",
+    "distance",
+    "ttc",
+    *EGO_MOTION_FEATURES,
+)
+#: The history probe's default K: the paper's history length (16 frames, 0.75 s at 20 Hz).
+HISTORY_FRAMES = 16
 
 
 def present_features(clip: TensorDictBase, perception: str = "camera", *, ego_motion: bool = True) -> Tensor:
@@ -91,6 +108,41 @@ def present_features(clip: TensorDictBase, perception: str = "camera", *, ego_mo
     return torch.cat(columns if ego_motion else columns[:-1], dim=-1)  # [T, M, F]
 
 
+def history_features(
+    clip: TensorDictBase, perception: str = "camera", *, frames: int, ego_motion: bool = True
+) -> Tensor:
+    """:func:`present_features` at t, their :data:`MOTION_FEATURES`' change since frame t − K + 1, and
+    whether the actor was perceived then.
+
+    Frames before the clip's first count as its first (a history shorter than K at the clip's start,
+    as the model's windows pad it); where the actor was not perceived K − 1 frames ago, the changes are 0
+    and the last feature says so. Reads frames t − K + 1 .. t only.
+
+    Shapes:
+        clip: batch size [T] with M actor slots. Returns [T, M, F + F_motion + 1] float32 (F, F_motion
+        without the ego's two features when ``ego_motion=False``).
+    """
+    if frames < 2:
+        raise ValueError(f"a history needs frames >= 2, got {frames}")
+    present = present_features(clip, perception, ego_motion=ego_motion)  # [T, M, F]
+    mask = perceived(clip, perception)[0]  # [T, M]
+    names = PROBE_FEATURES if ego_motion else PROBE_FEATURES[: -len(EGO_MOTION_FEATURES)]
+    moving = [names.index(name) for name in MOTION_FEATURES if name in names]
+    earlier = (torch.arange(present.shape[0]) - (frames - 1)).clamp_min(0)  # [T]
+    seen = mask[earlier]  # [T, M]
+    change = (present[..., moving] - present[earlier][..., moving]).masked_fill(~seen.unsqueeze(-1), 0.0)
+    return torch.cat((present, change, seen.unsqueeze(-1).float()), dim=-1)
+
+
+def probe_features(
+    clip: TensorDictBase, perception: str = "camera", *, ego_motion: bool = True, history_frames: int = 1
+) -> Tensor:
+    """:func:`present_features` (``history_frames = 1``) or :func:`history_features` (K > 1 frames)."""
+    if history_frames == 1:
+        return present_features(clip, perception, ego_motion=ego_motion)
+    return history_features(clip, perception, frames=history_frames, ego_motion=ego_motion)
+
+
 def _classifier(random_state: int, max_iter: int):
     try:
         from sklearn.ensemble import HistGradientBoostingClassifier
@@ -110,9 +162,13 @@ def _one_thread():
 
 
 def training_pairs(
-    clips: Sequence[LoadedClip], perception: str = "camera", *, ego_motion: bool = True
+    clips: Sequence[LoadedClip],
+    perception: str = "camera",
+    *,
+    ego_motion: bool = True,
+    history_frames: int = 1,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Features and labels y_t^i of every perceived (frame, candidate) pair of ``clips``.
+    """Features (:func:`probe_features`) and labels y_t^i of every perceived (frame, candidate) pair.
 
     Shapes:
         Returns ``X`` [P, F] float32 and ``y`` [P] bool.
@@ -120,10 +176,14 @@ def training_pairs(
     features, labels = [], []
     for clip, annotation in clips:
         mask = perceived(clip, perception)[0]
-        features.append(present_features(clip, perception, ego_motion=ego_motion)[mask])
+        features.append(
+            probe_features(clip, perception, ego_motion=ego_motion, history_frames=history_frames)[mask]
+        )
         labels.append(pair_targets(clip, annotation)[mask])
     if not features:
         width = len(PROBE_FEATURES) - (0 if ego_motion else len(EGO_MOTION_FEATURES))
+        if history_frames > 1:
+            width += len(MOTION_FEATURES) - (0 if ego_motion else len(EGO_MOTION_FEATURES)) + 1
         return np.zeros((0, width), np.float32), np.zeros(0, bool)
     return torch.cat(features).numpy(), torch.cat(labels).numpy()
 
@@ -161,6 +221,8 @@ class PresentFrameProbe:
         parameters: what :meth:`fit` chose and trained on, stored beside the scores.
         ego_motion: whether the features include the ego's speed and acceleration (the ego's own
             reaction); the row without them measures what the other actors' frame-t states alone give.
+        history_frames: K; 1 reads frame t alone (:func:`present_features`), K > 1 also the changes
+            over frames t − K + 1 .. t (:func:`history_features`): the history-only probe.
     """
 
     estimator: object
@@ -168,14 +230,19 @@ class PresentFrameProbe:
     perception: str = "camera"
     parameters: dict = field(default_factory=dict)
     ego_motion: bool = True
+    history_frames: int = 1
 
     @property
     def name(self) -> str:
-        base = "Present-frame probe" if self.ego_motion else "Present-frame probe (no ego motion)"
-        return method_label(base, self.perception)
+        base = (
+            "Present-frame probe"
+            if self.history_frames == 1
+            else f"History probe (K = {self.history_frames})"
+        )
+        return method_label(base if self.ego_motion else f"{base} (no ego motion)", self.perception)
 
     def scores(self, clip: TensorDictBase, annotation=None) -> Tensor:
-        """P(y_t^i = 1) of every perceived candidate from its frame-t features; 0 for the others.
+        """P(y_t^i = 1) of every perceived candidate from its features up to t; 0 for the others.
 
         Shapes:
             Returns [T, M].
@@ -183,7 +250,9 @@ class PresentFrameProbe:
         mask = perceived(clip, self.perception)[0]
         out = torch.zeros(mask.shape, dtype=torch.float64)
         if mask.any():
-            x = present_features(clip, self.perception, ego_motion=self.ego_motion)[mask].numpy()
+            x = probe_features(
+                clip, self.perception, ego_motion=self.ego_motion, history_frames=self.history_frames
+            )[mask].numpy()
             with _one_thread():
                 probability = self.estimator.predict_proba(x)[:, 1]
             out[mask] = torch.from_numpy(probability.astype(np.float64))
@@ -207,6 +276,7 @@ class PresentFrameProbe:
         max_iter: int = 200,
         grid: Sequence[float] = DEFAULT_GRID,
         ego_motion: bool = True,
+        history_frames: int = 1,
     ) -> PresentFrameProbe:
         """Train on ``clips(train_split)``, choose η on ``clips(val_split)`` (All-F1; ties: the smallest η).
 
@@ -219,8 +289,13 @@ class PresentFrameProbe:
             ValueError: no clip in a split, or no positive pair in train.
         """
         estimator = _classifier(random_state, max_iter)
+        if history_frames < 1:
+            raise ValueError(f"history_frames must be >= 1, got {history_frames}")
         x, y = training_pairs(
-            fitting_clips(clips(train_split), train_split), perception, ego_motion=ego_motion
+            fitting_clips(clips(train_split), train_split),
+            perception,
+            ego_motion=ego_motion,
+            history_frames=history_frames,
         )
         if not y.any():
             raise ValueError(f"no positive (frame, actor) pair in {train_split!r} to train the probe on")
@@ -229,7 +304,7 @@ class PresentFrameProbe:
         )
         with _one_thread():
             estimator.fit(x[keep], y[keep])
-        probe = cls(estimator, perception=perception, ego_motion=ego_motion)
+        probe = cls(estimator, perception=perception, ego_motion=ego_motion, history_frames=history_frames)
         scores = scores_of(probe, fitting_clips(clips(val_split), val_split))
         index, f1 = best_threshold(scores, metadata, grid)
         chosen = {
@@ -242,9 +317,15 @@ class PresentFrameProbe:
             "negatives_per_positive": negatives_per_positive,
             "random_state": random_state,
             "ego_motion": ego_motion,
+            "history_frames": history_frames,
         }
         return cls(
-            estimator, threshold=grid[index], perception=perception, parameters=chosen, ego_motion=ego_motion
+            estimator,
+            threshold=grid[index],
+            perception=perception,
+            parameters=chosen,
+            ego_motion=ego_motion,
+            history_frames=history_frames,
         )
 
     @classmethod
@@ -252,13 +333,24 @@ class PresentFrameProbe:
         """:meth:`fit` on the actors' features only (``ego_motion=False``): Table 2's diagnostic row."""
         return cls.fit(clips, metadata, ego_motion=False, **kwargs)
 
+    @classmethod
+    def fit_history(cls, clips: SplitLoader, metadata, **kwargs) -> PresentFrameProbe:
+        """:meth:`fit` on :func:`history_features` over :data:`HISTORY_FRAMES` frames: the history-only row,
+        between the present-frame probe and methods that read or imagine the future."""
+        kwargs.setdefault("history_frames", HISTORY_FRAMES)
+        return cls.fit(clips, metadata, **kwargs)
+
 
 __all__ = [
     "EGO_MOTION_FEATURES",
+    "HISTORY_FRAMES",
+    "MOTION_FEATURES",
     "PROBE_FEATURES",
     "PresentFrameProbe",
     "TTC_CAP",
+    "history_features",
     "present_features",
+    "probe_features",
     "subsample",
     "training_pairs",
 ]
