@@ -365,9 +365,11 @@ def place_vehicle(
     length: float | None = None,
     width: float | None = None,
     route: list | None = None,
+    vehicle_class: type | None = None,
 ) -> Placed:
-    """Put a :func:`driver_class` vehicle on ``lane_index`` at longitudinal position ``s`` [m]."""
-    cls = driver_class()
+    """Put a :func:`driver_class` vehicle (or one of ``vehicle_class``, a subclass of it) on ``lane_index``
+    at longitudinal position ``s`` [m]."""
+    cls = driver_class() if vehicle_class is None else vehicle_class
     lane = road.network.get_lane(lane_index)
     vehicle = cls(
         road,

@@ -40,6 +40,7 @@ class Event:
         window: (first, last) frames of the recording to keep as the clip.
         family: the scene's manoeuvre family (``Script.family``).
         density: the scene's traffic density (``traffic.DENSITIES``), "" where it has no traffic model.
+        decision: a look-alike scene's ``(decision frame t_d, branch)`` (``Script.decision``), else None.
     """
 
     risk_objects: list
@@ -49,6 +50,7 @@ class Event:
     family: str = ""
     density: str = ""
     reaction: tuple[int, int] | None = None
+    decision: tuple[int, str] | None = None
 
 
 @dataclass
@@ -58,8 +60,9 @@ class Script:
     Recipes fill it while building: ``ego`` (the IDM-driven ego), ``risk`` (the actors the
     recipe intends as risk sources, main first), ``family`` (the manoeuvre family drawn),
     ``onset`` (the first frame of the risk actor's scripted manoeuvre, if it has one: the ego's
-    reaction is looked for from there on), ``triggers`` (frame -> callbacks) and ``conditions``
-    (callbacks waiting for a condition on the scene, :meth:`when`).
+    reaction is looked for from there on), ``decision`` (a look-alike scene's decision frame t_d and
+    branch, :mod:`~torchrl_riskworld.data.scenarios.lookalike`), ``triggers`` (frame -> callbacks) and
+    ``conditions`` (callbacks waiting for a condition on the scene, :meth:`when`).
 
     Args:
         layout: the road layout.
@@ -78,6 +81,7 @@ class Script:
     family: str = ""
     density: str = ""
     onset: int = 0
+    decision: tuple[int, str] | None = None
     risk: list = field(default_factory=list)
     walkers: list = field(default_factory=list)
     triggers: dict[int, list[Callable[[], None]]] = field(default_factory=dict)
@@ -96,7 +100,7 @@ class Script:
             "",
             0,
         )
-        self.walkers = []
+        self.walkers, self.decision = [], None
         self.place(self)
         if self.ego is None:
             raise RuntimeError("the recipe placed no ego")
