@@ -18,7 +18,8 @@ from torchrl_riskworld import keys
 from torchrl_riskworld.data.clip_format import ClipAnnotation, CorruptClipError, validate_clip
 from torchrl_riskworld.data.labels import DEFAULT_CAUSAL, CausalThresholds, EgoTrack, anticipation_window
 from torchrl_riskworld.data.perception import DEFAULT_CAMERA, CameraConfig, camera_perception
-from torchrl_riskworld.data.scenarios import collision, interactive, non_interactive, obstacle
+from torchrl_riskworld.data.scenarios import collision, interactive, lookalike, non_interactive, obstacle
+from torchrl_riskworld.data.scenarios.benchmarks import DEFAULT_BENCHMARK, benchmark_types
 from torchrl_riskworld.data.scenarios.causal import ReplayResult
 from torchrl_riskworld.data.scenarios.roads import Layout, env_class, env_config
 from torchrl_riskworld.data.scenarios.script import Event, Rejected, Script
@@ -45,6 +46,22 @@ _ACTOR_KEYS = (
 )
 
 
+def recipes(scenario_type: str, benchmark: str = DEFAULT_BENCHMARK) -> dict:
+    """Road family -> scene builder of ``scenario_type`` in ``benchmark`` (``scenarios.benchmarks``).
+
+    The default benchmark's are the type module's ``RECIPES``; the look-alike benchmark's are
+    :data:`lookalike.RECIPES` (interactive: the risky branch, non-interactive: the negative one).
+
+    Raises:
+        ValueError: an unknown benchmark, or a type the benchmark has no clips of.
+    """
+    if scenario_type not in benchmark_types(benchmark):
+        raise ValueError(f"the {benchmark} benchmark has no {scenario_type} clips")
+    if benchmark == DEFAULT_BENCHMARK:
+        return SCENARIO_MODULES[scenario_type].RECIPES
+    return lookalike.RECIPES[scenario_type]
+
+
 class GenerationFailed(RuntimeError):
     """No scene drawn for a (type, layout, seed) passed its checks within the allowed attempts."""
 
@@ -59,7 +76,7 @@ def scene_seed(seed: int, attempt: int) -> int:
 
     A generated clip's scene is ``scene_seed(annotation.seed, annotation.extra["attempts"] - 1)``
     (:func:`accepted_scene_seed`): :func:`open_scene` with it rebuilds that scene (the planning-aware
-    evaluation replays it).
+    evaluation replays it; a look-alike clip's with ``benchmark=annotation.extra["benchmark"]``).
     """
     return zlib.crc32(f"{seed}:{attempt}".encode())
 
@@ -79,6 +96,7 @@ def open_scene(
     place=None,
     num_frames: int | None = None,
     novel: bool = False,
+    benchmark: str = DEFAULT_BENCHMARK,
 ) -> tuple[Script, Simulation]:
     """Build a recipe's scene, ready to step: ``(script, sim)`` with the script's triggers attached.
 
@@ -90,18 +108,23 @@ def open_scene(
         place: a recipe to use instead of the type's recipe for the layout's family.
         num_frames: frames the script runs for (default: the type's ``NUM_FRAMES``).
         novel: the recipe draws its held-out manoeuvre families and parameter ranges (``test_novel``).
+        benchmark: whose recipes (:func:`recipes`); the type's label rule and length are the same in
+            every benchmark.
 
     Raises:
         Rejected: the recipe refused the scene while placing it.
     """
     module = SCENARIO_MODULES[scenario_type]
-    if place is None and layout.family not in module.RECIPES:
-        raise ValueError(f"no {scenario_type} recipe for road family {layout.family!r}")
+    if place is None:
+        by_road = recipes(scenario_type, benchmark)
+        if layout.family not in by_road:
+            raise ValueError(f"no {scenario_type} recipe for road family {layout.family!r}")
+        place = by_road[layout.family]
     script = Script(
         layout,
         np.random.default_rng(seed),
         module.NUM_FRAMES if num_frames is None else num_frames,
-        module.RECIPES[layout.family] if place is None else place,
+        place,
         novel=novel,
     )
     sim = Simulation(env_class(layout.family), env_config(layout), script.build, seed=seed, render=render)
@@ -125,11 +148,12 @@ def replay(
     place=None,
     num_frames: int | None = None,
     novel: bool = False,
+    benchmark: str = DEFAULT_BENCHMARK,
 ) -> ReplayResult:
     """Rerun a scene unrendered with the ego's perception changed (the counterfactuals of the labels).
 
     Args:
-        scenario_type, layout, seed, place, num_frames, novel: as :func:`open_scene`.
+        scenario_type, layout, seed, place, num_frames, novel, benchmark: as :func:`open_scene`.
         hide_risk: the scripted risk actors become ghosts for the ego: it neither perceives them
             nor collides with them (nor does anyone else), as if they were not there for it.
         perceive: ``"risk"``: the ego perceives only the scripted risk actors (every other actor
@@ -141,7 +165,14 @@ def replay(
     if perceive not in (None, "risk", "nothing"):
         raise ValueError(f"perceive must be None, 'risk' or 'nothing', got {perceive!r}")
     script, sim = open_scene(
-        scenario_type, layout, seed, render=False, place=place, num_frames=num_frames, novel=novel
+        scenario_type,
+        layout,
+        seed,
+        render=False,
+        place=place,
+        num_frames=num_frames,
+        novel=novel,
+        benchmark=benchmark,
     )
     try:
         ego = script.ego
@@ -213,6 +244,7 @@ def generate_clip(
     camera: CameraConfig | None = DEFAULT_CAMERA,
     novel: bool = False,
     lead: int = 0,
+    benchmark: str = DEFAULT_BENCHMARK,
 ) -> tuple[TensorDict, ClipAnnotation]:
     """One annotated clip of ``scenario_type`` on ``layout``, a deterministic function of ``seed``.
 
@@ -225,7 +257,8 @@ def generate_clip(
     and parameter ranges (the ``test_novel`` split) instead of the training ones. ``lead``: open
     interactive and obstacle windows up to this many frames before the ego's reaction
     (:func:`~torchrl_riskworld.data.labels.anticipation_window`; 0: RiskBench's reaction window).
-    The scene and the clip's frames do not depend on it, only the labels.
+    The scene and the clip's frames do not depend on it, only the labels. ``benchmark``: whose scene
+    recipes (:func:`recipes`); a look-alike clip's annotation also holds its decision frame and branch.
 
     Returns:
         ``(clip, annotation)``: frames renumbered from 1, actor slots limited to the actors seen
@@ -234,8 +267,7 @@ def generate_clip(
     Raises:
         GenerationFailed: when ``max_attempts`` scenes in a row are rejected (the reasons are listed).
     """
-    module = SCENARIO_MODULES[scenario_type]
-    if layout.family not in module.RECIPES:
+    if layout.family not in recipes(scenario_type, benchmark):
         raise ValueError(f"no {scenario_type} recipe for road family {layout.family!r}")
     reasons: list[str] = []
     for attempt in range(max_attempts):
@@ -250,6 +282,7 @@ def generate_clip(
                 thresholds=thresholds,
                 check_labels=check_labels,
                 lead=lead,
+                benchmark=benchmark,
             )
         except Rejected as reason:
             reasons.append(f"attempt {attempt}: {reason}")
@@ -259,7 +292,7 @@ def generate_clip(
         if camera is not None:
             generator = torch.Generator().manual_seed(zlib.crc32(f"camera:{sub_seed}".encode()))
             clip.update(camera_perception(clip, camera, generator=generator))
-        annotation = _annotation(event, sim, scenario_type, layout, index, seed, attempt)
+        annotation = _annotation(event, sim, scenario_type, layout, index, seed, attempt, benchmark)
         try:  # e.g. a critical frame cut to the clip's end where the risk actor is not recorded
             validate_clip(clip, annotation)
         except CorruptClipError as err:
@@ -282,11 +315,12 @@ def _run_and_annotate(
     thresholds: CausalThresholds,
     check_labels: bool,
     lead: int = 0,
+    benchmark: str = DEFAULT_BENCHMARK,
 ) -> tuple[Event, TensorDict, Simulation]:
     # The recorded run, then the type's counterfactual annotation (raises Rejected).
     module = SCENARIO_MODULES[scenario_type]
     until = getattr(module, "stop_when", None)
-    script, sim = open_scene(scenario_type, layout, seed, render=render, novel=novel)
+    script, sim = open_scene(scenario_type, layout, seed, render=render, novel=novel, benchmark=benchmark)
     try:
         sim.run(script.num_frames, until=until)
     finally:
@@ -298,12 +332,18 @@ def _run_and_annotate(
         raise Rejected("a scripted risk actor never came within the radius")
 
     def counterfactual(**kwargs) -> ReplayResult:
-        return replay(scenario_type, layout, seed, novel=novel, **kwargs)
+        return replay(scenario_type, layout, seed, novel=novel, benchmark=benchmark, **kwargs)
 
     checks = counterfactual if check_labels else _no_check(counterfactual)
     risk_slots = [slot_of[a] for a in risk_ids]
     event = module.annotate(full, script, risk_slots, ego_track(sim), checks, thresholds)
-    event.family, event.density = script.family, getattr(script, "density", "")
+    event.family, event.density, event.decision = (
+        script.family,
+        getattr(script, "density", ""),
+        script.decision,
+    )
+    if event.decision is not None and not event.window[0] <= event.decision[0] <= event.window[1]:
+        raise Rejected("the decision frame falls outside the clip")
     if scenario_type in ("interactive", "obstacle"):
         event.reaction = event.interval
         seen = full.get(keys.CLIP_ACTOR_PRESENT)[:, risk_slots].any(-1)  # [T] any risk actor recorded
@@ -325,7 +365,14 @@ def _no_check(counterfactual):
 
 
 def _annotation(
-    event: Event, sim: Simulation, scenario_type: str, layout: Layout, index: int, seed: int, attempt: int
+    event: Event,
+    sim: Simulation,
+    scenario_type: str,
+    layout: Layout,
+    index: int,
+    seed: int,
+    attempt: int,
+    benchmark: str = DEFAULT_BENCHMARK,
 ) -> ClipAnnotation:
     first, last = event.window
     ids = [sim.actor_id(obj) for obj in event.risk_objects]
@@ -341,6 +388,11 @@ def _annotation(
     extra = {"attempts": attempt + 1, "family": event.family, "density": event.density}
     if event.reaction is not None:
         extra["reaction"] = in_clip(event.reaction)
+    if benchmark != DEFAULT_BENCHMARK:
+        extra["benchmark"] = benchmark
+    if event.decision is not None:  # a look-alike scene: t_d in the clip's frame numbers, and its branch
+        extra["decision_frame"] = event.decision[0] - first + 1
+        extra["branch"] = event.decision[1]
     return ClipAnnotation(
         name=clip_name(layout, index, seed),
         scenario_type=scenario_type,

@@ -1,0 +1,336 @@
+"""Look-alike scenes: a risky manoeuvre and its hard negative that start the same way and part at t_d.
+
+Each family is one scene recipe with two *branches*. Up to the decision frame t_d (drawn per scene)
+both branches run the same commands from the same draws; from t_d on the risky branch goes on with the
+manoeuvre and the negative branch gives it up, each through a cue that grows over 0.5-1.5 s (lateral
+speed, deceleration), never in a step (:mod:`~torchrl_riskworld.data.scenarios.scripted_motion`):
+
+- ``cut_in_or_correct`` (highway): a slower neighbour ahead drifts towards the ego's lane; it completes
+  the cut-in, or steers back to its lane centre (its drift stays inside its own lane, so the ego's
+  driver never takes it for a leader before it decides).
+- ``left_turn_or_stop`` (intersection): the oncoming car slows on its approach; it speeds up into a
+  left turn across the ego's path without yielding, or brakes harder and stops at its line.
+- ``pedestrian_steps_out_or_stops`` (intersection, held out for ``test_novel``): a pedestrian walks
+  towards the kerb at the crosswalk before the ego's box; it steps out across the ego's lane, or
+  slows down and stops on the kerb.
+
+Every draw of a scene (its timing, speeds, positions, and both branches' cue parameters) is made
+whatever the branch, in the same order, and the branch is one more draw (or given), so the two
+branches' scenes are identical up to t_d and their pre-t_d distributions equal by construction.
+The label still comes from the cause: a risky scene is a generated ``interactive`` clip only if the
+replays confirm that its actor made the ego react, a negative one a ``non-interactive`` clip only if
+no actor changed the ego (the type modules' ``annotate``). The ego's reaction is looked for from t_d
+on (``Script.onset``): before it, nothing tells the branches apart.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from torchrl_riskworld.data.scenarios.interactive import risk_kind
+from torchrl_riskworld.data.scenarios.script import FRAME_PERIOD, Rejected, Script
+from torchrl_riskworld.data.scenarios.scripted_motion import LateralManoeuvre, Ramp, scripted_driver_class
+from torchrl_riskworld.data.scenarios.traffic import (
+    EGO_ARM,
+    LANE_WIDTH,
+    ego_at_intersection,
+    incoming,
+    intersection_geometry,
+    kerb_walkers,
+    main_lanes,
+    populate,
+    populate_intersection,
+    shoulder_objects,
+)
+
+RISKY, NEGATIVE = "risky", "negative"
+#: The branch a generated clip of each scenario type takes (the types of the look-alike benchmark).
+BRANCH_OF_TYPE = {"interactive": RISKY, "non-interactive": NEGATIVE}
+#: Highway families (name -> weight), every split (``test_novel`` draws their held-out ranges).
+HIGHWAY_FAMILIES = {"cut_in_or_correct": 1.0}
+#: Intersection families (name -> weight): for train / val / test scenes, and for ``test_novel`` ones.
+INTERSECTION_FAMILIES = {"left_turn_or_stop": 1.0}
+INTERSECTION_NOVEL = {"pedestrian_steps_out_or_stops": 0.6, "left_turn_or_stop": 0.4}
+#: Families held out of train / val / test: only ``test_novel`` scenes draw them.
+HELD_OUT = frozenset({"pedestrian_steps_out_or_stops"})
+#: Frames over which a manoeuvre's first command builds up (its onset is gentle too).
+BUILD_UP = 10
+
+
+@dataclass(frozen=True)
+class LookalikeParams:
+    """The decision's timing and the branch's probability; ranges are (train, test_novel) pairs.
+
+    Attributes:
+        risky_probability: the risky branch's probability for a scene built without a given branch
+            (a generated clip's branch is its type's, :data:`BRANCH_OF_TYPE`).
+        onset: first and last frame at which the shared manoeuvre may start.
+        decision_delay: seconds from the onset to t_d (train / val / test range, ``test_novel`` range).
+        cue_ramp: seconds over which the branch's cue grows after t_d (the same two ranges).
+    """
+
+    risky_probability: float = 0.5
+    onset: tuple[int, int] = (20, 60)
+    decision_delay: tuple[tuple[float, float], tuple[float, float]] = ((0.8, 1.6), (0.5, 0.8))
+    cue_ramp: tuple[tuple[float, float], tuple[float, float]] = ((0.5, 1.5), (1.5, 2.0))
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.risky_probability <= 1.0:
+            raise ValueError(f"risky_probability must lie in [0, 1], got {self.risky_probability}")
+
+
+DEFAULT_PARAMS = LookalikeParams()
+
+
+@dataclass(frozen=True)
+class Decision:
+    """A scene's shared manoeuvre onset and decision frame t_d [frames], its cue ramp [frames] and branch."""
+
+    onset: int
+    frame: int
+    ramp: int
+    branch: str
+
+
+def decide(script: Script, params: LookalikeParams, branch: str | None) -> Decision:
+    """Draw the onset, t_d, the cue ramp and the branch (drawn even when ``branch`` is given, so that
+    every later draw is the same for both branches); records t_d as the scene's onset and decision."""
+    if branch not in (None, RISKY, NEGATIVE):
+        raise ValueError(f"branch must be None, {RISKY!r} or {NEGATIVE!r}, got {branch!r}")
+    onset = int(script.rng.integers(params.onset[0], params.onset[1] + 1))
+    frame = onset + max(BUILD_UP, round(script.draw(*params.decision_delay) / FRAME_PERIOD))
+    ramp = max(1, round(script.draw(*params.cue_ramp) / FRAME_PERIOD))
+    drawn = RISKY if script.rng.random() < params.risky_probability else NEGATIVE
+    decision = Decision(onset, frame, ramp, branch or drawn)
+    script.onset, script.decision = frame, (frame, decision.branch)
+    return decision
+
+
+def _shared(decision: Decision, value: float) -> Ramp:
+    # The command both branches run: 0 until the onset, built up to `value`, held until t_d.
+    return Ramp(((decision.onset, 0.0), (decision.onset + BUILD_UP, value), (decision.frame, value)))
+
+
+def _branch(decision: Decision, shared: Ramp, risky: float, negative: float) -> Ramp:
+    # The shared command, then ramped over the cue's frames to the branch's value.
+    target = risky if decision.branch == RISKY else negative
+    return shared.then((decision.frame + decision.ramp, target))
+
+
+# --- highway --------------------------------------------------------------------------------
+
+
+def highway(script: Script, branch: str | None, params: LookalikeParams = DEFAULT_PARAMS) -> None:
+    """The ego cruising in its lane; a neighbour ahead drifts towards it and completes the cut-in or
+    corrects back."""
+    rng = script.rng
+    lanes = main_lanes(script)
+    ego_index = int(rng.integers(0, len(lanes)))
+    ego_lane, ego_s = lanes[ego_index], 300.0
+    ego_speed = script.draw((22.0, 28.0), (28.0, 32.0))
+    script.ego = script.vehicle(ego_lane, ego_s, ego_speed, target_speed=ego_speed, lane_change=False)
+    neighbours = [lane for lane in lanes if abs(lane[2] - ego_index) == 1]
+    script.choose(HIGHWAY_FAMILIES)
+    decision = decide(script, params, branch)
+    lane = neighbours[int(rng.integers(0, len(neighbours)))]
+    keep_clear = _cut_in_or_correct(script, decision, lane, ego_lane, ego_s, ego_speed)
+    # Nothing else ahead in the ego's lane: a leader it follows would be a second cause.
+    populate(script, ego_lane, ego_s, ego_speed, keep_clear=keep_clear, clear_ahead=None)
+    shoulder_objects(script, ego_s)
+
+
+def _cut_in_or_correct(
+    script: Script, decision: Decision, lane: tuple, ego_lane: tuple, ego_s: float, ego_speed: float
+) -> list:
+    toward = float(np.sign(ego_lane[2] - lane[2]))  # highway-env's lateral sign of the ego's lane
+    relative = script.draw((-3.5, -1.0), (-5.0, -3.0))  # its speed minus the ego's [m/s]
+    headway = script.draw((3.0, 5.0), (2.2, 3.0))  # bumper gap over closing speed at t_d [s]
+    drift = script.draw((0.25, 0.45), (0.3, 0.5))  # lateral speed before t_d [m/s]
+    complete = script.uniform(1.2, 2.0)  # lateral speed of the completed cut-in [m/s]
+    back = script.uniform(0.4, 0.8)  # lateral speed of the correction [m/s]
+    actor = script.vehicle(
+        lane,
+        ego_s,
+        ego_speed + relative,
+        lane_change=False,
+        kind=risk_kind(script),
+        vehicle_class=scripted_driver_class(),
+    )
+    gap = -relative * (headway + decision.frame * FRAME_PERIOD)  # bumper to bumper at frame 0 [m]
+    centre_gap = gap + (actor.LENGTH + script.ego.LENGTH) / 2
+    actor.position = script.road.network.get_lane(lane).position(ego_s + centre_gap, 0.0)
+    speed = _branch(decision, _shared(decision, toward * drift), toward * complete, -toward * back)
+    # The completed cut-in hands over to lane keeping in the ego's lane once past the lane line; the
+    # correction once back on its lane centre.
+    release = (0.6 * LANE_WIDTH * toward, ego_lane) if decision.branch == RISKY else (0.0, lane)
+    actor.scripted_lateral = LateralManoeuvre(lane, speed, *release)
+    script.risk.append(actor)
+    # Its lane is kept clear well ahead of it, so that no leader there slows it.
+    return [(lane, ego_s - 10.0, ego_s + centre_gap + 70.0)]
+
+
+# --- intersection ---------------------------------------------------------------------------
+
+
+def intersection(script: Script, branch: str | None, params: LookalikeParams = DEFAULT_PARAMS) -> None:
+    """The ego going straight across; the oncoming car turns left across it or stops at its line, or
+    (``test_novel``) a pedestrian steps out in front of it or stops on the kerb."""
+    family = script.choose(INTERSECTION_FAMILIES, INTERSECTION_NOVEL)
+    decision = decide(script, params, branch)
+    if family == "left_turn_or_stop":
+        _left_turn_or_stop(script, decision)
+    else:
+        _pedestrian_steps_out_or_stops(script, decision)
+    kerb_walkers(script)
+
+
+def _left_turn_or_stop(script: Script, decision: Decision) -> None:
+    limit = script.layout.param("speed")
+    speed = script.uniform(0.8, 1.0) * limit
+    brake = script.draw((1.0, 2.0), (1.5, 2.5))  # deceleration before t_d [m/s²]
+    go = script.uniform(1.0, 2.0)  # the turner's acceleration into the turn [m/s²]
+    stop = script.uniform(2.5, 4.0)  # the stopping car's deceleration at least [m/s²]
+    to_box = script.draw((10.0, 20.0), (7.0, 12.0))  # from the box at t_d [m]
+    lag = script.draw((1.6, 2.6), (1.3, 1.6))  # the ego reaches the crossing this long after it enters [s]
+    shared = _shared(decision, -brake)
+    turning = shared.then((decision.frame + decision.ramp, go))
+    # Both branches place the actor and the ego from the turning branch's timing (shared draws), and
+    # the stop's deceleration from where it must stop, before the box.
+    travelled, at_decision = _drive(shared, speed, 0, decision.frame)
+    if at_decision < 2.0:
+        raise Rejected("the oncoming car would stop before its decision")
+    enters = decision.frame + _frames_to_cover(turning, at_decision, decision.frame, to_box)
+    stop = _stopping_deceleration(decision, shared, at_decision, to_box - 1.5, stop)
+    lane = script.road.network.get_lane(incoming(2))
+    s = lane.length - to_box - travelled
+    if s < 0.0:
+        raise Rejected("the arm is too short for this timing")
+    script.ego, _ = ego_at_intersection(script, enters * FRAME_PERIOD + lag, crossing_arm=1, exit_arm=2)
+    actor = script.vehicle(
+        incoming(2), s, speed, target_speed=speed, lane_change=False, vehicle_class=scripted_driver_class()
+    )
+    actor.scripted_acceleration = _branch(decision, shared, go, -stop)
+    # It neither sees nor yields to the ego (in both branches: that is never observable), so the turn
+    # is an unprotected one; its route is chosen at t_d, on its approach.
+    actor.blind_to = frozenset(actor.blind_to | {script.ego})
+    script.road.reckless_pairs.add(frozenset((id(script.ego), id(actor))))
+    script.at(decision.frame, lambda: actor.plan_route_to("o3"))
+    script.risk.append(actor)
+    populate_intersection(script)
+    # The traffic may put a right-turner on the actor's approach: a leader there would set the actor's
+    # speed instead of its commands. It is taken off the road (its draws are kept, so every later draw
+    # is unchanged).
+    script.road.vehicles = [v for v in script.road.vehicles if v is actor or v.lane_index != incoming(2)]
+
+
+def _pedestrian_steps_out_or_stops(script: Script, decision: Decision) -> None:
+    width, _ = intersection_geometry(script)
+    lane = script.road.network.get_lane(incoming(EGO_ARM))
+    at = lane.length - 3.0  # the crosswalk, 3 m before the box
+    speed = script.uniform(1.2, 1.8)  # walking speed before t_d [m/s]
+    brisk = speed * script.uniform(1.05, 1.25)  # stepping out [m/s]
+    kerb = width / 2 + script.uniform(1.6, 2.2)  # where the stopping pedestrian stands (lateral) [m]
+    lead = script.draw((0.5, 2.0), (2.0, 3.0))  # it is mid-lane this long before the ego reaches it [s]
+    command = _branch(decision, _shared(decision, speed), brisk, 0.0)
+    # From the shared draws: where it is at t_d (the stop ramps its speed down to 0 on the kerb), where
+    # it starts, and when the one stepping out is mid-lane.
+    at_decision = kerb + speed * decision.ramp * FRAME_PERIOD / 2
+    start_lateral = at_decision + _walked(command, 0, decision.frame)
+    stepping = _shared(decision, speed).then((decision.frame + decision.ramp, brisk))
+    mid_lane = decision.frame + 1
+    while _walked(stepping, decision.frame, mid_lane) < at_decision:
+        mid_lane += 1
+    end_lateral = -(1.5 * width + 2.0)
+    limit = script.layout.param("speed")
+    ego_speed = script.uniform(0.8, 1.0) * limit
+    ego_s = at - ego_speed * (mid_lane * FRAME_PERIOD + lead)
+    if ego_s < 0.0:
+        raise Rejected("the arm is too short for this timing")
+    script.ego = script.vehicle(incoming(EGO_ARM), ego_s, ego_speed, target_speed=limit, lane_change=False)
+    script.ego.plan_route_to("o2")
+    start = lane.position(at, start_lateral)
+    heading = float(np.arctan2(*(lane.position(at, end_lateral) - start)[::-1]))
+    walker = script.walker(
+        start, heading, speed=speed, distance=start_lateral - end_lateral, start=None, size=(0.6, 0.6)
+    )
+
+    def pace(frame: int) -> None:
+        walker.speed = command(frame)
+
+    for frame in range(decision.onset, decision.frame + decision.ramp + 1):
+        script.at(frame, lambda frame=frame: pace(frame))
+    script.risk.append(walker)
+    populate_intersection(script)
+
+
+def _stopping_deceleration(
+    decision: Decision, shared: Ramp, speed: float, room: float, least: float, most: float = 8.0
+) -> float:
+    # The deceleration [m/s²], at least `least`, with which the stopping branch, ramping to it after t_d,
+    # comes to rest within `room` metres of where it decides.
+    deceleration = least
+    while deceleration <= most:
+        stopping = shared.then((decision.frame + decision.ramp, -deceleration))
+        travelled, _ = _drive(stopping, speed, decision.frame, decision.frame + 400)
+        if travelled <= room:
+            return deceleration
+        deceleration += 0.5
+    raise Rejected("the oncoming car could not stop before the intersection")
+
+
+def _drive(command: Ramp, speed: float, first: int, last: int) -> tuple[float, float]:
+    # Distance [m] and speed [m/s] after simulating frames first+1..last under `command` (Euler, as
+    # highway-env steps: position first, then speed; never reversing).
+    travelled = 0.0
+    for frame in range(first + 1, last + 1):
+        travelled += speed * FRAME_PERIOD
+        speed = max(0.0, speed + command(frame) * FRAME_PERIOD)
+    return travelled, speed
+
+
+def _walked(speed: Ramp, first: int, last: int) -> float:
+    # Distance [m] a walker paced by `speed` covers from frame first to last (it walks at the speed
+    # set on the frame before: the script moves walkers before it runs the frame's triggers).
+    return sum(speed(frame) for frame in range(first, last)) * FRAME_PERIOD
+
+
+def _frames_to_cover(command: Ramp, speed: float, first: int, distance: float, limit: int = 400) -> int:
+    travelled, frames = 0.0, 0
+    while travelled < distance:
+        frames += 1
+        if frames > limit or speed <= 0.0:
+            raise Rejected("the oncoming car would not reach the intersection")
+        travelled += speed * FRAME_PERIOD
+        speed = max(0.0, speed + command(first + frames) * FRAME_PERIOD)
+    return frames
+
+
+# --- the recipes per scenario type ----------------------------------------------------------
+
+#: Road family -> look-alike recipe ``(script, branch, params)``.
+ROAD_RECIPES = {"highway": highway, "intersection": intersection}
+
+
+def recipe(
+    road_family: str, branch: str | None = None, params: LookalikeParams = DEFAULT_PARAMS
+) -> Callable[[Script], None]:
+    """The look-alike scene builder of a road family with its branch given (None: drawn with
+    ``params.risky_probability``), for :func:`~torchrl_riskworld.data.scenarios.episode.open_scene`'s
+    ``place``."""
+    build = ROAD_RECIPES[road_family]
+
+    def place(script: Script) -> None:
+        build(script, branch, params)
+
+    return place
+
+
+#: Scenario type -> road family -> scene builder, the look-alike benchmark's recipes (the branch is the
+#: type's).
+RECIPES = {
+    scenario_type: {road: recipe(road, branch) for road in ROAD_RECIPES}
+    for scenario_type, branch in BRANCH_OF_TYPE.items()
+}
