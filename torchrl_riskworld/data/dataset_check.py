@@ -32,6 +32,7 @@ from torchrl_riskworld.data.json_io import JSONFileError, read_json
 from torchrl_riskworld.data.metadata import (
     metadata_files,
 )
+from torchrl_riskworld.data.scenarios.benchmarks import DEFAULT_BENCHMARK
 from torchrl_riskworld.data.scenarios.roads import map_split
 
 
@@ -183,7 +184,12 @@ def _check_plan(out: Path, on_disk: set[tuple[str, str]]) -> list[str]:
             f"{path}: unreadable manifest ({type(err).__name__}: {err}); the clips cannot be compared with a "
             "plan"
         ]
-    planned = {(job.scenario_type, _job_name(job)) for job in plan(clips_per_type, seed)}
+    benchmark = manifest.get("benchmark", DEFAULT_BENCHMARK)
+    try:
+        jobs = plan(clips_per_type, seed, benchmark)
+    except ValueError as err:
+        return [f"{path}: {err}; the clips cannot be compared with a plan"]
+    planned = {(job.scenario_type, _job_name(job)) for job in jobs}
     missing = sorted(key for key in planned - on_disk if key[1] not in failed)
     extra = sorted(on_disk - planned)
     problems = []

@@ -24,7 +24,7 @@ import json
 import os
 from pathlib import Path
 
-from torchrl_riskworld import keys
+from torchrl_riskworld.data.scenarios.benchmarks import DEFAULT_BENCHMARK, benchmark_types
 
 CLIPS_DIR = "clips"  # a dataset holds its clips in DIR/clips/{type}/{name}/
 SPLIT_FILE = "split.json"  # and its split in DIR/split.json
@@ -60,6 +60,8 @@ def resume_command(dataset_dir: str | os.PathLike, manifest: dict) -> str:
         command += " --no-render"
     if manifest.get("lead"):
         command += f" --lead {manifest['lead'] / GENERATOR_FPS:g}"
+    if manifest.get("benchmark", DEFAULT_BENCHMARK) != DEFAULT_BENCHMARK:
+        command += f" --benchmark {manifest['benchmark']}"
     return command
 
 
@@ -67,9 +69,9 @@ def check_complete(dataset_dir: str | os.PathLike) -> None:
     """Refuse a dataset the generator began and did not finish; any other directory passes.
 
     A directory with ``manifest.json`` is the generator's: it is complete when every clip of its plan
-    (``clips_per_type`` of each scenario type) is on disk or listed in ``failed.json``, and ``split.json``
-    is written (the end of an unsharded run). A directory without a manifest (a RiskBench export, a
-    dataset assembled by other means) is not checked.
+    (``clips_per_type`` of each scenario type of its benchmark) is on disk or listed in ``failed.json``,
+    and ``split.json`` is written (the end of an unsharded run). A directory without a manifest (a
+    RiskBench export, a dataset assembled by other means) is not checked.
 
     Raises:
         IncompleteDatasetError: the run did not finish: ``DIR: incomplete dataset: 14 of 32 clips; rerun
@@ -82,11 +84,12 @@ def check_complete(dataset_dir: str | os.PathLike) -> None:
         return
     try:
         manifest = json.loads(path.read_text())
-        planned = manifest["clips_per_type"] * len(keys.SCENARIO_TYPES)
+        types = benchmark_types(manifest.get("benchmark", DEFAULT_BENCHMARK))
+        planned = manifest["clips_per_type"] * len(types)
         failed = json.loads((root / FAILED_FILE).read_text()) if (root / FAILED_FILE).is_file() else {}
         if not isinstance(planned, int) or not isinstance(failed, dict):
             raise TypeError("clips_per_type must be an integer and failed.json an object {name: reason}")
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError) as err:
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
         raise ValueError(f"{path}: not the generator's manifest ({type(err).__name__}: {err})") from err
     on_disk = len(clip_dirs(root))
     if on_disk + len(failed) >= planned and (root / SPLIT_FILE).is_file():

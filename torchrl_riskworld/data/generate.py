@@ -56,6 +56,7 @@ from torchrl_riskworld.data.metadata import (  # moved; importable here too (dep
 from torchrl_riskworld.data.metadata import WINDOWED as WINDOWED  # deprecated alias
 from torchrl_riskworld.data.metadata import annotations as annotations  # deprecated alias
 from torchrl_riskworld.data.perception import perceived
+from torchrl_riskworld.data.scenarios.benchmarks import DEFAULT_BENCHMARK
 from torchrl_riskworld.geometry import distance
 
 __all__ = [
@@ -217,6 +218,8 @@ def _refuse_misplaced(args: GenerateArgs) -> None:
         raise ValueError("--force goes with --out")
     if args.json is not None and args.stats is None:
         raise ValueError("--json goes with --stats")
+    if args.benchmark != DEFAULT_BENCHMARK and args.out is None:
+        raise ValueError("--benchmark goes with --out")
 
 
 def run_generate(args: GenerateArgs) -> int:
@@ -267,6 +270,7 @@ def _generate_command(args: GenerateArgs, lead: int) -> int:
                 shard=args.shard,
                 force=args.force,
                 lead=lead,
+                benchmark=args.benchmark,
             )
     except (OutDirRefused, LockHeld) as err:
         print(f"{_PROG}: error: {err}", file=sys.stderr)

@@ -14,6 +14,7 @@ from pathlib import Path
 
 from torchrl_riskworld.cli import option, parse_dataclass
 from torchrl_riskworld.data.dataset_dir import GENERATED
+from torchrl_riskworld.data.scenarios.benchmarks import BENCHMARKS, DEFAULT_BENCHMARK
 
 __all__ = ["GenerateArgs", "PROG", "parse_args", "parse_shard"]
 
@@ -117,6 +118,14 @@ class GenerateArgs:
         "before the ego's reaction, not before the manoeuvre's onset (default 0: RiskBench's "
         "reaction windows; the scenes are the same for every value)",
         metavar="SECONDS",
+    )
+    benchmark: str = option(
+        DEFAULT_BENCHMARK,
+        "which scenes: 'default' (RiskBench's four types, every manoeuvre family) or 'lookalike' (only "
+        "look-alike families, whose risky manoeuvre and hard negative start the same way and part at a "
+        "decision time: interactive clips take the risky branch, non-interactive ones the negative; "
+        "docs/data.md, 'Look-alike families')",
+        choices=tuple(BENCHMARKS),
     )
     json: Path | None = option(None, "with --stats: also write the card as JSON to FILE", metavar="FILE")
     force: bool = option(

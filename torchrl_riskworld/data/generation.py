@@ -40,6 +40,11 @@ from torchrl_riskworld.data.json_io import JSONFileError, read_json
 from torchrl_riskworld.data.lock import WRITER_LOCK, DirectoryLock, is_lock_file, shard_lock
 from torchrl_riskworld.data.metadata import write_metadata
 from torchrl_riskworld.data.output_paths import remove_owned
+from torchrl_riskworld.data.scenarios.benchmarks import (
+    DEFAULT_BENCHMARK,
+    benchmark_road_families,
+    benchmark_types,
+)
 from torchrl_riskworld.data.scenarios.episode import GenerationFailed, clip_name, generate_clip
 from torchrl_riskworld.data.scenarios.roads import FAMILIES, layouts_in
 
@@ -66,6 +71,7 @@ class Job:
     layout_index: int
     seed: int
     split: str
+    benchmark: str = DEFAULT_BENCHMARK
 
 
 def split_of_index(index: int) -> str:
@@ -74,18 +80,24 @@ def split_of_index(index: int) -> str:
     return "test" if rest < 2 else "val" if rest == 2 else "test_novel" if rest == 3 else "train"
 
 
-def plan(clips_per_type: int, seed: int) -> list[Job]:
-    """Every clip of a dataset, in a fixed order."""
+def plan(clips_per_type: int, seed: int, benchmark: str = DEFAULT_BENCHMARK) -> list[Job]:
+    """Every clip of a dataset, in a fixed order: ``clips_per_type`` of each of the benchmark's scenario
+    types, alternating its road families (``scenarios.benchmarks``; the default: all four types and
+    families)."""
+    types = keys.SCENARIO_TYPES if benchmark == DEFAULT_BENCHMARK else benchmark_types(benchmark)
+    families = FAMILIES if benchmark == DEFAULT_BENCHMARK else benchmark_road_families(benchmark)
     jobs = []
-    for scenario_type in keys.SCENARIO_TYPES:
+    for scenario_type in types:
         per_split: Counter = Counter()
         for index in range(clips_per_type):
             split = split_of_index(index)
-            family = FAMILIES[per_split[split] % len(FAMILIES)]
+            family = families[per_split[split] % len(families)]
             per_split[split] += 1
             clip_seed = zlib.crc32(f"{seed}:{scenario_type}:{index}".encode())
             layouts = layouts_in(family, split)
-            jobs.append(Job(scenario_type, index, family, clip_seed % len(layouts), clip_seed, split))
+            jobs.append(
+                Job(scenario_type, index, family, clip_seed % len(layouts), clip_seed, split, benchmark)
+            )
     return jobs
 
 
@@ -127,6 +139,7 @@ def _run_jobs(jobs: list[Job], out: str, render: bool, results, lead: int = 0) -
                 render=render,
                 novel=job.split == "test_novel",
                 lead=lead,
+                benchmark=job.benchmark,
             )
             annotation.split = job.split
             save_clip(_clip_dir(Path(out), job, annotation.name), clip, annotation)
@@ -194,8 +207,13 @@ def generate(
     shard: tuple[int, int] | None = None,
     force: bool = False,
     lead: int = 0,
+    benchmark: str = DEFAULT_BENCHMARK,
 ) -> dict[str, int]:
     """Generate (or complete) a dataset in ``out``; returns counts of written, skipped and failed clips.
+
+    ``benchmark``: which scenes (``scenarios.benchmarks``): ``"default"``, every manoeuvre family of the
+    four types, or ``"lookalike"``, only look-alike families (interactive: their risky branch,
+    non-interactive: their negative branch; docs/data.md, "Look-alike families").
 
     ``lead`` [frames]: anticipation labels, interactive and obstacle windows opened up to ``lead``
     frames before the ego's reaction (:func:`~torchrl_riskworld.data.labels.anticipation_window`);
@@ -227,6 +245,7 @@ def generate(
     # The same manifest for every shard, so that copying shards into one folder agrees.
     if lead < 0:
         raise ValueError(f"lead must be >= 0 frames, got {lead}")
+    benchmark_types(benchmark)  # an unknown benchmark is a ValueError before anything is written
     manifest = {
         "clips_per_type": clips_per_type,
         "seed": seed,
@@ -234,6 +253,8 @@ def generate(
         "lead": lead,
         "generator": "torchrl_riskworld.data.generate",
     }
+    if benchmark != DEFAULT_BENCHMARK:  # a default dataset's manifest stays as it was
+        manifest["benchmark"] = benchmark
     # The writer lock of every command (data.lock); a shard takes its own, which shards share a folder with
     lock = DirectoryLock(out) if shard is None else DirectoryLock(out, shard_lock(*shard), (WRITER_LOCK,))
     with lock:
@@ -281,7 +302,7 @@ def _generate_locked(
     out: Path, manifest: dict, *, workers: int, render: bool, progress: bool, shard: tuple[int, int] | None
 ) -> dict[str, int]:
     clips_per_type, seed = manifest["clips_per_type"], manifest["seed"]
-    jobs = shard_jobs(plan(clips_per_type, seed), shard)
+    jobs = shard_jobs(plan(clips_per_type, seed, manifest.get("benchmark", DEFAULT_BENCHMARK)), shard)
     names = {job: _job_name(job) for job in jobs}
     (out / CLIPS_DIR).mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / MANIFEST_FILE, manifest)
