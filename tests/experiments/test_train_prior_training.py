@@ -25,6 +25,8 @@ def test_flags_set_the_config():
     assert (filtered.prior_training, filtered.overshooting) == ("filtered", 4)
     with pytest.raises(ValueError, match="prior_training='filtered'"):
         config("--overshooting", "4")
+    with pytest.raises(ValueError, match="--compile"):  # the filtered path is the packed one
+        config("--override", "prior_training=filtered", "--compile")
 
 
 def test_a_wrong_value_is_one_line_and_status_2():

@@ -192,7 +192,12 @@ def make_config(args: TrainArgs) -> RiskWorldConfig:
         overrides["action_dim"] = args.action_dim
     if args.features == "none":
         overrides["use_world_features"] = False
-    return cfg.replace(**{**overrides, **config_overrides(args.override)})
+    cfg = cfg.replace(**{**overrides, **config_overrides(args.override)})
+    if args.compile and cfg.prior_training == "filtered":
+        raise ValueError(
+            "--compile runs the dense path, and prior_training='filtered' trains on the packed one"
+        )
+    return cfg
 
 
 # ------------------------------------------------------------------------------------------------ data
