@@ -145,8 +145,10 @@ class FilteredRolloutStage(TensorDictModuleBase):
 
     def filters(self, tensordict: TensorDictBase) -> bool:
         """Whether :meth:`forward` runs the filtered path: training mode and the logged future present."""
+        if not self.training:  # decided before any key is looked at: eval mode never reads a target
+            return False
         present = tensordict.keys(include_nested=True)
-        return self.training and all(key in present for key in self.observation_keys)
+        return all(key in present for key in self.observation_keys)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         token, mask = tensordict.get(keys.OBJECT_TOKEN), tensordict.get(keys.OBJECT_MASK)
