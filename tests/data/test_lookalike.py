@@ -166,19 +166,25 @@ def _annotate(module, branch, seed, frames):
     return script, module.annotate(full, script, risk_slots, ego_track(sim), counterfactual, DEFAULT_CAUSAL)
 
 
-def test_labels_follow_the_cause_not_the_branch_name():
+@pytest.mark.parametrize(
+    ("branch", "labelled", "refused", "why"),
+    [
+        (RISKY, interactive, non_interactive, "drives materially differently"),
+        (NEGATIVE, non_interactive, interactive, "does not change the ego's behaviour"),
+    ],
+)
+def test_labels_follow_the_cause_not_the_branch_name(branch, labelled, refused, why):
     """The risky branch is an interactive scene (the ego reacts after t_d), its negative twin a
     non-interactive one; each fails the other type's rule, as the replays decide."""
     seed = _novel_seed("pedestrian_steps_out_or_stops")
-    script, event = _annotate(interactive, RISKY, seed, 140)
-    a, b = event.interval
-    assert script.decision[0] <= a < b  # the reaction comes after the decision
-    with pytest.raises(Rejected, match="drives materially differently"):
-        _annotate(non_interactive, RISKY, seed, 140)
-    _, negative = _annotate(non_interactive, NEGATIVE, seed, 140)
-    assert negative.interval is None and negative.risk_objects == []
-    with pytest.raises(Rejected, match="does not change the ego's behaviour"):
-        _annotate(interactive, NEGATIVE, seed, 140)
+    script, event = _annotate(labelled, branch, seed, 140)
+    if branch == RISKY:
+        a, b = event.interval
+        assert event.risk_objects == script.risk and script.decision[0] <= a < b  # it reacts after t_d
+    else:
+        assert event.interval is None and event.risk_objects == []
+    with pytest.raises(Rejected, match=why):
+        _annotate(refused, branch, seed, 140)
 
 
 def test_the_held_out_family_is_drawn_only_for_test_novel():

@@ -36,7 +36,7 @@ from torchrl_riskworld.data.scenarios.scripted_motion import LateralManoeuvre, R
 from torchrl_riskworld.data.scenarios.traffic import (
     EGO_ARM,
     LANE_WIDTH,
-    ego_at_intersection,
+    distance_to_crossing,
     incoming,
     intersection_geometry,
     kerb_walkers,
@@ -193,31 +193,44 @@ def _left_turn_or_stop(script: Script, decision: Decision) -> None:
     brake = script.draw((1.0, 2.0), (1.5, 2.5))  # deceleration before t_d [m/s²]
     go = script.uniform(1.0, 2.0)  # the turner's acceleration into the turn [m/s²]
     stop = script.uniform(2.5, 4.0)  # the stopping car's deceleration at least [m/s²]
-    to_box = script.draw((10.0, 20.0), (7.0, 12.0))  # from the box at t_d [m]
-    lag = script.draw((1.6, 2.6), (1.3, 1.6))  # the ego reaches the crossing this long after it enters [s]
+    to_box = script.draw((5.0, 10.0), (3.5, 6.0))  # from the box at t_d [m]
+    lag = script.draw((1.3, 2.3), (1.1, 1.5))  # the ego reaches the crossing this long after it enters [s]
     shared = _shared(decision, -brake)
     turning = shared.then((decision.frame + decision.ramp, go))
     # Both branches place the actor and the ego from the turning branch's timing (shared draws), and
-    # the stop's deceleration from where it must stop, before the box.
+    # the stop's deceleration from where it must stop.
     travelled, at_decision = _drive(shared, speed, 0, decision.frame)
     if at_decision < 2.0:
         raise Rejected("the oncoming car would stop before its decision")
     enters = decision.frame + _frames_to_cover(turning, at_decision, decision.frame, to_box)
-    stop = _stopping_deceleration(decision, shared, at_decision, to_box - 1.5, stop)
+    # It may stop inside the box up to its middle, on its own straight lane (off the ego's path), as a
+    # driver waiting there to turn does.
+    _, half = intersection_geometry(script)
+    stop = _stopping_deceleration(decision, shared, at_decision, to_box + half, stop)
     lane = script.road.network.get_lane(incoming(2))
     s = lane.length - to_box - travelled
     if s < 0.0:
         raise Rejected("the arm is too short for this timing")
-    script.ego, _ = ego_at_intersection(script, enters * FRAME_PERIOD + lag, crossing_arm=1, exit_arm=2)
+    # The ego slows for the intersection too: both are within the recording radius before t_d.
+    ego_speed = script.uniform(0.55, 0.75) * limit
+    ego_s = distance_to_crossing(script, EGO_ARM) - ego_speed * (enters * FRAME_PERIOD + lag)
+    if ego_s < 0.0:
+        raise Rejected("the arm is too short for this timing")
+    script.ego = script.vehicle(
+        incoming(EGO_ARM), ego_s, ego_speed, target_speed=ego_speed, lane_change=False
+    )
+    script.ego.plan_route_to("o2")
     actor = script.vehicle(
         incoming(2), s, speed, target_speed=speed, lane_change=False, vehicle_class=scripted_driver_class()
     )
     actor.scripted_acceleration = _branch(decision, shared, go, -stop)
     # It neither sees nor yields to the ego (in both branches: that is never observable), so the turn
-    # is an unprotected one; its route is chosen at t_d, on its approach.
+    # is an unprotected one; its route is chosen at t_d, on its approach: left across the ego's path, or
+    # straight on (where the stopping car comes to rest).
     actor.blind_to = frozenset(actor.blind_to | {script.ego})
     script.road.reckless_pairs.add(frozenset((id(script.ego), id(actor))))
-    script.at(decision.frame, lambda: actor.plan_route_to("o3"))
+    destination = "o3" if decision.branch == RISKY else "o0"
+    script.at(decision.frame, lambda: actor.plan_route_to(destination))
     script.risk.append(actor)
     populate_intersection(script)
     # The traffic may put a right-turner on the actor's approach: a leader there would set the actor's
@@ -244,12 +257,14 @@ def _pedestrian_steps_out_or_stops(script: Script, decision: Decision) -> None:
     while _walked(stepping, decision.frame, mid_lane) < at_decision:
         mid_lane += 1
     end_lateral = -(1.5 * width + 2.0)
-    limit = script.layout.param("speed")
-    ego_speed = script.uniform(0.8, 1.0) * limit
+    # The ego slows for the intersection: the pedestrian is within the recording radius before t_d.
+    ego_speed = script.uniform(0.55, 0.75) * script.layout.param("speed")
     ego_s = at - ego_speed * (mid_lane * FRAME_PERIOD + lead)
     if ego_s < 0.0:
         raise Rejected("the arm is too short for this timing")
-    script.ego = script.vehicle(incoming(EGO_ARM), ego_s, ego_speed, target_speed=limit, lane_change=False)
+    script.ego = script.vehicle(
+        incoming(EGO_ARM), ego_s, ego_speed, target_speed=ego_speed, lane_change=False
+    )
     script.ego.plan_route_to("o2")
     start = lane.position(at, start_lateral)
     heading = float(np.arctan2(*(lane.position(at, end_lateral) - start)[::-1]))
@@ -278,7 +293,7 @@ def _stopping_deceleration(
         if travelled <= room:
             return deceleration
         deceleration += 0.5
-    raise Rejected("the oncoming car could not stop before the intersection")
+    raise Rejected("the oncoming car could not stop before the middle of the intersection")
 
 
 def _drive(command: Ramp, speed: float, first: int, last: int) -> tuple[float, float]:
