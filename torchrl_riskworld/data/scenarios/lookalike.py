@@ -247,12 +247,13 @@ def _pedestrian_steps_out_or_stops(script: Script, decision: Decision) -> None:
     brisk = speed * script.uniform(1.05, 1.25)  # stepping out [m/s]
     kerb = width / 2 + script.uniform(1.6, 2.2)  # where the stopping pedestrian stands (lateral) [m]
     lead = script.draw((0.5, 2.0), (2.0, 3.0))  # it is mid-lane this long before the ego reaches it [s]
-    command = _branch(decision, _shared(decision, speed), brisk, 0.0)
+    shared = _shared(decision, speed)
+    command = _branch(decision, shared, brisk, 0.0)
     # From the shared draws: where it is at t_d (the stop ramps its speed down to 0 on the kerb), where
     # it starts, and when the one stepping out is mid-lane.
     at_decision = kerb + speed * decision.ramp * FRAME_PERIOD / 2
-    start_lateral = at_decision + _walked(command, 0, decision.frame)
-    stepping = _shared(decision, speed).then((decision.frame + decision.ramp, brisk))
+    start_lateral = at_decision + _walked(shared, 0, decision.frame)
+    stepping = shared.then((decision.frame + decision.ramp, brisk))
     mid_lane = decision.frame + 1
     while _walked(stepping, decision.frame, mid_lane) < at_decision:
         mid_lane += 1
