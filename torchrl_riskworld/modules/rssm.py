@@ -11,6 +11,11 @@ gate tensors (nn.GRUCell's arithmetic), without autograd every h_k is written st
 the output, and there is no per-step TensorDict or module dispatch. Tests hold the two paths
 equal (outputs and gradients) to float tolerance; ``benchmarks/bench_rollout.py`` measures
 them (figures in benchmarks/RESULTS.md).
+
+A third path exists for training only: :meth:`ObjectRSSMRollout.filter`, a posterior at every step that
+reads the logged future (``prior_training="filtered"``, Dreamer / PlaNet style), and
+:meth:`ObjectRSSMRollout.overshoot`, the prior rolled open-loop from its beliefs. It uses the reference
+arithmetic (module calls, one step at a time) and has no fast variant; inference never takes it.
 """
 
 from __future__ import annotations
@@ -299,7 +304,9 @@ class ObjectRSSMRollout(nn.Module):
     """Roll every valid candidate's token H steps forward in latent space.
 
     h_init = tanh(f_init(x̃)); z_0 ~ q(z_0 | h_init, x̃); h_0 = GRU(z_0, h_init); then for
-    k = 1..H: z_k ~ p(z_k | h_{k-1}), h_k = GRU(z_k, h_{k-1}). No observation enters after k = 0.
+    k = 1..H: z_k ~ p(z_k | h_{k-1}), h_k = GRU(z_k, h_{k-1}). No observation enters after k = 0, except
+    on the training-only filtered path (:meth:`filter`, :meth:`forward_filtered`) of a rollout built with a
+    ``step_posterior``.
 
     Whether z is sampled (reparameterised) or the means are used (the posterior mean at k = 0,
     prior means afterwards: deterministic outputs) follows TorchRL's
@@ -393,11 +400,9 @@ class ObjectRSSMRollout(nn.Module):
                 raise ValueError("a filtering step posterior needs a stochastic prior")
             if (step_posterior.belief_dim, step_posterior.state_dim) != (self.belief_dim, self.state_dim):
                 raise ValueError("the step posterior disagrees with the prior on belief_dim/state_dim")
-            self.step_posterior = (
-                step_posterior  # registered only when given: the paper's state dict is unchanged
-            )
-        else:
-            self.step_posterior = None
+        self.step_posterior = (
+            step_posterior  # a submodule only when given: the paper's state dict is unchanged
+        )
         self.sample: bool | None = None  # the default outside set_exploration_type (class docstring)
         self._compiled_loop = None  # set by compile_loop
         self.dense = False  # roll every slot (masked) instead of the valid ones: see the class docstring
