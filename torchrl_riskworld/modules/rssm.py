@@ -400,9 +400,8 @@ class ObjectRSSMRollout(nn.Module):
                 raise ValueError("a filtering step posterior needs a stochastic prior")
             if (step_posterior.belief_dim, step_posterior.state_dim) != (self.belief_dim, self.state_dim):
                 raise ValueError("the step posterior disagrees with the prior on belief_dim/state_dim")
-        self.step_posterior = (
-            step_posterior  # a submodule only when given: the paper's state dict is unchanged
-        )
+        # A submodule only when given: the paper's model keeps its state dict.
+        self.step_posterior = step_posterior
         self.sample: bool | None = None  # the default outside set_exploration_type (class docstring)
         self._compiled_loop = None  # set by compile_loop
         self.dense = False  # roll every slot (masked) instead of the valid ones: see the class docstring
