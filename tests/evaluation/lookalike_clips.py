@@ -8,6 +8,7 @@ The other two actors are parked on the road side, at positions that depend on ``
 are the slots.
 """
 
+import itertools
 from pathlib import Path
 
 import torch
@@ -50,7 +51,9 @@ def lookalike_clip(branch: str, *, slot: int = 0, speed: float = 1.0, seed: int 
     return hand_clip([0.0] * T, actors)
 
 
-def lookalike_annotation(branch: str, *, slot: int = 0, split: str = "test", name: str = "clip"):
+def lookalike_annotation(
+    branch: str, *, slot: int = 0, split: str = "test", name: str = "clip", family: str = FAMILY
+):
     """The clip's annotation: a risky clip is ``interactive`` with its window from t_d, a negative one
     ``non-interactive`` naming no actor."""
     risky = branch == "risky"
@@ -66,7 +69,7 @@ def lookalike_annotation(branch: str, *, slot: int = 0, split: str = "test", nam
         layout_id=f"hand-{split}",
         split=split,
         extra={
-            "family": FAMILY,
+            "family": family,
             "branch": branch,
             "decision_frame": DECISION_FRAME,
             "benchmark": "lookalike",
@@ -74,7 +77,7 @@ def lookalike_annotation(branch: str, *, slot: int = 0, split: str = "test", nam
     )
 
 
-def lookalike_clips(split: str, count: int, *, first_seed: int = 0, slots=(0, 1, 2)):
+def lookalike_clips(split: str, count: int, *, first_seed: int = 0, slots=(0, 1, 2), family: str = FAMILY):
     """``count`` risky and ``count`` negative ``(clip, annotation)`` pairs of ``split``, with varied branch
     speeds, decision-actor slots and parked actors."""
     out = []
@@ -82,21 +85,22 @@ def lookalike_clips(split: str, count: int, *, first_seed: int = 0, slots=(0, 1,
         seed = first_seed + i
         slot, speed = slots[i % len(slots)], 0.5 + (i % 5) * 0.25
         for branch in ("risky", "negative"):
-            name = f"hand-{split}-{branch}-{i}_00000_s{seed}_clear_"
+            name = f"hand-{split}-{family}-{branch}-{i}_00000_s{seed}_clear_"
             out.append(
                 (
                     lookalike_clip(branch, slot=slot, speed=speed, seed=seed),
-                    lookalike_annotation(branch, slot=slot, split=split, name=name),
+                    lookalike_annotation(branch, slot=slot, split=split, name=name, family=family),
                 )
             )
     return out
 
 
-def lookalike_dataset(root, per_split: int = 3) -> Path:
-    """A dataset of :func:`lookalike_clips` in train, val and test, with RiskBench's metadata."""
+def lookalike_dataset(root, per_split: int = 3, families=(FAMILY,)) -> Path:
+    """A dataset of :func:`lookalike_clips` of each family in train, val and test, with RiskBench's
+    metadata."""
     root = Path(root)
-    for offset, split in enumerate(("train", "val", "test")):
-        for clip, annotation in lookalike_clips(split, per_split, first_seed=100 * offset):
+    for offset, (split, family) in enumerate(itertools.product(("train", "val", "test"), families)):
+        for clip, annotation in lookalike_clips(split, per_split, first_seed=100 * offset, family=family):
             save_clip(root / "clips" / annotation.scenario_type / annotation.name, clip, annotation)
     write_metadata(root)
     return root
