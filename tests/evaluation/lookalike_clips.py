@@ -20,6 +20,7 @@ from torchrl_riskworld.data.generate import write_metadata
 T = 60
 DECISION_ROW = 30
 DECISION_FRAME = DECISION_ROW + 1  # clip frame numbers start at 1
+REACTION_FRAME = DECISION_FRAME + 10  # the ego reacts half a second after t_d
 DRIFT = 0.4  # [m/s], towards the ego's lane
 DT = 0.05
 FAMILY = "drift_or_correct"
@@ -54,8 +55,8 @@ def lookalike_clip(branch: str, *, slot: int = 0, speed: float = 1.0, seed: int 
 def lookalike_annotation(
     branch: str, *, slot: int = 0, split: str = "test", name: str = "clip", family: str = FAMILY
 ):
-    """The clip's annotation: a risky clip is ``interactive`` with its window from t_d, a negative one
-    ``non-interactive`` naming no actor."""
+    """The clip's annotation: a risky clip is ``interactive`` with its window from t_d (the ego reacting at
+    :data:`REACTION_FRAME`), a negative one ``non-interactive`` naming no actor."""
     risky = branch == "risky"
     window = [DECISION_FRAME, T] if risky else None
     return ClipAnnotation(
@@ -73,6 +74,7 @@ def lookalike_annotation(
             "branch": branch,
             "decision_frame": DECISION_FRAME,
             "benchmark": "lookalike",
+            **({"reaction": [REACTION_FRAME, T]} if risky else {}),
         },
     )
 

@@ -31,6 +31,8 @@ def test_each_family_is_scored_on_its_own_clips(tmp_path, capsys):
     _write_predictions(data, results)
     scores = family_scores(results, data)["test"]["m"]
     assert scores["exact"]["all"]["f1"] == pytest.approx(1.0, abs=1e-4)
+    # Flagged from t_d, half a second before the ego reacts: read back from the files, frames are ints.
+    assert scores["exact"]["interactive"]["pre_reaction_recall"] == 1.0
     assert scores["blind"]["all"]["f1"] == 0.0 and scores["blind"]["all"]["FN"] > 0
     assert scores["exact"]["all"]["TP"] == scores[EVERY_FAMILY]["all"]["TP"]  # the whole split together
     assert 0.0 < scores[EVERY_FAMILY]["all"]["f1"] < 1.0

@@ -13,7 +13,6 @@ pooled over its two types, says how well a method tells that family's branches a
 
 from __future__ import annotations
 
-import json
 import os
 import sys
 from collections.abc import Mapping
@@ -28,6 +27,7 @@ if __name__ == "__main__":  # python -m: --help and a wrong flag answered before
 from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.data.clip_format import load_annotation
 from torchrl_riskworld.evaluation.clip_scoring import clip_directories, score
+from torchrl_riskworld.evaluation.prediction_files import load_predictions
 from torchrl_riskworld.evaluation.tables import format_percent, table_row, table_rule
 from torchrl_riskworld.keys import SCENARIO_TYPES
 
@@ -62,9 +62,11 @@ def split_by_family(predictions: Mapping[str, Mapping], families: Mapping[str, s
 
 
 def read_predictions(method_dir: Path) -> dict[str, dict]:
-    """``{type: {scenario: frames}}`` of one method's ``{type}.json`` files."""
+    """``{type: {scenario: {frame: {actor id: flagged}}}}`` of one method's ``{type}.json`` files, with int
+    frames (:func:`~torchrl_riskworld.evaluation.prediction_files.load_predictions`), as every scorer reads
+    them."""
     return {
-        scenario_type: json.loads((method_dir / f"{scenario_type}.json").read_text())
+        scenario_type: load_predictions(method_dir / f"{scenario_type}.json")
         for scenario_type in SCENARIO_TYPES
         if (method_dir / f"{scenario_type}.json").is_file()
     }
