@@ -48,10 +48,9 @@ from torchrl.modules.planners import CEMPlanner, MPPIPlanner
 from torchrl.objectives.value import TDLambdaEstimator
 
 from torchrl_riskworld import keys
-from torchrl_riskworld.checkpoint import CheckpointError, model_from_checkpoint
+from torchrl_riskworld.checkpoint import model_from_checkpoint
 from torchrl_riskworld.cli import dataclass_parser, run_main
 from torchrl_riskworld.data import ClipDataset, write_json_atomic
-from torchrl_riskworld.data.safe_io import load_tensors
 from torchrl_riskworld.experiments import TrainArgs, train_riskworld
 from torchrl_riskworld.rl import (
     FOLLOW,
@@ -66,12 +65,13 @@ from torchrl_riskworld.rl import (
     RiskShield,
     WarmStartPlanner,
     drive_episode,
+    load_imagination_policy,
     make_highway_env,
     make_policy_reward,
+    save_imagination_policy,
     summarise_episodes,
     train_imagination_policy,
 )
-from torchrl_riskworld.rl.policy import ImaginationPolicy, make_actor, make_value
 
 POLICIES = (
     "idm",
@@ -275,22 +275,6 @@ def train_policy(args: Args, model, cfg):
     )
 
 
-def load_policy(path: Path, model, cfg) -> ImaginationPolicy:
-    """The actor and critic an earlier run saved in ``OUT/policy.pt`` (read without running code)."""
-    saved = load_tensors(path, CheckpointError, what="policy checkpoint")
-    if not isinstance(saved, dict) or not {"actor", "value", "settings"} <= set(saved):
-        raise CheckpointError(f"{path}: not a policy.pt of this example (needs actor, value and settings)")
-    hidden = int(saved["settings"]["hidden_dim"])
-    actor, value = make_actor(hidden), make_value(hidden)
-    try:
-        actor.load_state_dict(saved["actor"])
-        value.load_state_dict(saved["value"])
-    except RuntimeError as error:
-        raise CheckpointError(f"{path}: its actor or critic does not fit ({error})") from error
-    env = CommandImaginationEnv(model, num_objects=cfg.max_objects, batch_size=[])
-    return ImaginationPolicy(actor=actor, value=value, env=env, history=list(saved.get("history", [])))
-
-
 def command_policies(args: Args, model, cfg, threshold: float, trained, monitor) -> dict:
     """``{name: (policy(td, history) -> command, uses the monitor)}`` for every ``--policies`` entry, and
     ``{name: manual_seed}`` of the policies that draw (seeded per scene, so that every scene plans alike
@@ -378,19 +362,11 @@ def main(argv: list[str] | None = None) -> dict:
     torch.manual_seed(args.seed)
     model, cfg, threshold, monitor = load_models(args)
     if args.policy_checkpoint:
-        trained = load_policy(Path(args.policy_checkpoint), model, cfg)
+        trained = load_imagination_policy(args.policy_checkpoint, model, num_objects=cfg.max_objects)
     else:
         trained = train_policy(args, model, cfg)
     out.mkdir(parents=True, exist_ok=True)
-    torch.save(
-        {
-            "actor": trained.actor.state_dict(),
-            "value": trained.value.state_dict(),
-            "history": trained.history,
-            "settings": dataclasses.asdict(args),
-        },
-        out / "policy.pt",
-    )
+    save_imagination_policy(trained, out / "policy.pt", settings=dataclasses.asdict(args))
     policies, reseed = command_policies(args, model, cfg, threshold, trained, monitor)
     history = FrameHistory(cfg.history_len)
     episodes: dict[str, dict[str, list]] = {

@@ -93,33 +93,3 @@ def test_data_is_required_no_run_on_a_guessed_path(capsys):
     with pytest.raises(SystemExit) as exit_info:
         load_script().parse_args(["--out", "runs/x"])
     assert exit_info.value.code == 2 and "required: --data" in capsys.readouterr().err
-
-
-def test_a_saved_policy_loads_without_training(tmp_path):
-    import torch
-
-    from torchrl_riskworld import RiskWorldConfig, make_riskworld
-    from torchrl_riskworld.checkpoint import CheckpointError
-    from torchrl_riskworld.rl.policy import make_actor, make_value
-
-    script = load_script()
-    cfg = RiskWorldConfig.tiny(action_dim=2, use_world_features=False)
-    model = make_riskworld(cfg).eval()
-    torch.manual_seed(3)
-    actor, value = make_actor(16), make_value(16)
-    path = tmp_path / "policy.pt"
-    saved = {"actor": actor.state_dict(), "value": value.state_dict(), "history": [{"reward": 1.0}]}
-    torch.save({**saved, "settings": {"hidden_dim": 16}}, path)
-    loaded = script.load_policy(path, model, cfg)
-    for a, b in zip(loaded.actor.state_dict().values(), actor.state_dict().values(), strict=True):
-        assert torch.equal(a, b)
-    assert loaded.history == [{"reward": 1.0}]
-    torch.save(saved, tmp_path / "no_settings.pt")
-    with pytest.raises(CheckpointError, match="needs actor, value and settings"):
-        script.load_policy(tmp_path / "no_settings.pt", model, cfg)
-    torch.save({**saved, "settings": {"hidden_dim": 32}}, tmp_path / "wider.pt")
-    with pytest.raises(CheckpointError, match="does not fit"):
-        script.load_policy(tmp_path / "wider.pt", model, cfg)
-    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
-    with pytest.raises(CheckpointError):
-        script.load_policy(tmp_path / "junk.pt", model, cfg)

@@ -25,8 +25,11 @@ from torchrl_riskworld.rl.plans import PLANS, PlanShield, plan_actions, risk_und
 from torchrl_riskworld.rl.policy import (
     CommandImaginationEnv,
     CommandPolicy,
+    ImaginationPolicy,
     PlannerCommandPolicy,
+    load_imagination_policy,
     make_policy_reward,
+    save_imagination_policy,
     train_imagination_policy,
 )
 from torchrl_riskworld.rl.screening import screen_frame
@@ -38,7 +41,10 @@ __all__ = [
     "ACTIONS",
     "CommandImaginationEnv",
     "CommandPolicy",
+    "ImaginationPolicy",
     "PlannerCommandPolicy",
+    "load_imagination_policy",
+    "save_imagination_policy",
     "drive_episode",
     "make_policy_reward",
     "summarise_episodes",

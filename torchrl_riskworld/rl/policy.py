@@ -14,6 +14,7 @@ Examples:
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -27,6 +28,8 @@ from torchrl.modules.planners import MPCPlannerBase
 from torchrl.objectives import DreamerActorLoss, DreamerValueLoss, ValueEstimators
 
 from torchrl_riskworld import keys
+from torchrl_riskworld.checkpoint import CheckpointError
+from torchrl_riskworld.data.safe_io import load_tensors
 from torchrl_riskworld.rl.command_env import (  # re-exported: they were defined here
     CommandImaginationEnv,
     PolicyReward,
@@ -66,6 +69,8 @@ __all__ = [
     "make_policy_reward",
     "make_value",
     "nearest_command",
+    "load_imagination_policy",
+    "save_imagination_policy",
     "train_imagination_policy",
 ]
 
@@ -78,6 +83,46 @@ class ImaginationPolicy:
     value: TensorDictModule
     env: CommandImaginationEnv
     history: list[dict] = field(default_factory=list)
+
+
+def save_imagination_policy(policy: ImaginationPolicy, path: str | os.PathLike, *, settings: dict) -> None:
+    """Write the actor, the critic, the training log and ``settings`` (with ``hidden_dim``) to ``path``.
+
+    :func:`load_imagination_policy` reads it back without running code.
+    """
+    if "hidden_dim" not in settings:
+        raise ValueError("settings must name the networks' hidden_dim")
+    payload = {
+        "actor": policy.actor.state_dict(),
+        "value": policy.value.state_dict(),
+        "history": policy.history,
+        "settings": settings,
+    }
+    torch.save(payload, path)
+
+
+def load_imagination_policy(
+    path: str | os.PathLike, model: nn.Module, *, num_objects: int
+) -> ImaginationPolicy:
+    """The actor and critic :func:`save_imagination_policy` wrote, over ``model``'s command imagination.
+
+    Read through ``load_tensors`` (``weights_only``: a pickle is refused).
+
+    Raises:
+        FileNotFoundError: no such file. CheckpointError: not such a file, or networks that do not fit.
+    """
+    saved = load_tensors(path, CheckpointError, what="policy checkpoint")
+    if not isinstance(saved, dict) or not {"actor", "value", "settings"} <= set(saved):
+        raise CheckpointError(f"{path}: not a saved imagination policy (needs actor, value and settings)")
+    try:
+        hidden = int(saved["settings"]["hidden_dim"])
+        actor, value = make_actor(hidden), make_value(hidden)
+        actor.load_state_dict(saved["actor"])
+        value.load_state_dict(saved["value"])
+    except (KeyError, TypeError, ValueError, RuntimeError) as error:
+        raise CheckpointError(f"{path}: its actor or critic does not fit ({error})") from error
+    env = CommandImaginationEnv(model, num_objects=num_objects, batch_size=[])
+    return ImaginationPolicy(actor=actor, value=value, env=env, history=list(saved.get("history", [])))
 
 
 def train_imagination_policy(
