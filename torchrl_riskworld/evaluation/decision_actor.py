@@ -29,7 +29,12 @@ from torchrl_riskworld import keys
 from torchrl_riskworld.data.clip_format import ClipAnnotation
 from torchrl_riskworld.evaluation.clip_scoring import LoadedClip, fitting_clips
 from torchrl_riskworld.evaluation.metrics import ID_MODULUS
-from torchrl_riskworld.evaluation.probe import HISTORY_FRAMES, _classifier, _one_thread, history_features
+from torchrl_riskworld.evaluation.probe import (
+    HISTORY_FRAMES,
+    gradient_boosting,
+    history_features,
+    one_sklearn_thread,
+)
 
 #: The branch of a look-alike clip whose annotation names the risk actor (``extra["branch"]``).
 RISKY = "risky"
@@ -89,7 +94,7 @@ class DecisionActorLocator:
         x, slots = _decision_features(clip, row, self.frames)
         if slots.size == 0:
             return None
-        with _one_thread():
+        with one_sklearn_thread():
             probability = self.estimator.predict_proba(x)[:, 1]
         return int(slots[int(np.argmax(probability))])
 
@@ -137,9 +142,9 @@ class DecisionActorLocator:
         if not labels:
             raise ValueError(f"no risky look-alike clip in {split!r} to locate the decision actor from")
         x, y = np.concatenate(features), np.concatenate(labels)
-        estimator = _classifier(random_state, max_iter)
+        estimator = gradient_boosting(random_state, max_iter)
         estimator.set_params(min_samples_leaf=max(1, min(20, int(y.sum()) // 2)))
-        with _one_thread():
+        with one_sklearn_thread():
             estimator.fit(x, y)
         parameters = {
             "trained_on": split,

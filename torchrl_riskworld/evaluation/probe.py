@@ -143,19 +143,27 @@ def probe_features(
     return history_features(clip, perception, frames=history_frames, ego_motion=ego_motion)
 
 
-def _classifier(random_state: int, max_iter: int):
+def gradient_boosting(random_state: int, max_iter: int):
+    """An unfitted ``HistGradientBoostingClassifier`` (the probes' and the decision-actor locator's model).
+
+    Raises:
+        ImportError: scikit-learn is not installed (with the install hint).
+    """
     try:
         from sklearn.ensemble import HistGradientBoostingClassifier
     except ImportError as error:
         raise ImportError(
-            "the present-frame probe needs scikit-learn: pip install 'torchrl_riskworld[analysis]'"
+            "the probes need scikit-learn: pip install 'torchrl_riskworld[analysis]'"
         ) from error
     return HistGradientBoostingClassifier(max_iter=max_iter, random_state=random_state)
 
 
-def _one_thread():
-    # torch and scikit-learn each load an OpenMP runtime; their threads spinning against each other
-    # cost over 10x the time on 2 busy cores (experiments.decision_space.embed does the same).
+def one_sklearn_thread():
+    """A context in which scikit-learn's OpenMP pool uses one thread.
+
+    torch and scikit-learn each load an OpenMP runtime; their threads spinning against each other cost
+    over 10x the time on 2 busy cores (experiments.decision_space.embed does the same).
+    """
     from threadpoolctl import threadpool_limits  # a scikit-learn dependency
 
     return threadpool_limits(limits=1)
@@ -253,7 +261,7 @@ class PresentFrameProbe:
             x = probe_features(
                 clip, self.perception, ego_motion=self.ego_motion, history_frames=self.history_frames
             )[mask].numpy()
-            with _one_thread():
+            with one_sklearn_thread():
                 probability = self.estimator.predict_proba(x)[:, 1]
             out[mask] = torch.from_numpy(probability.astype(np.float64))
         return out
@@ -288,7 +296,7 @@ class PresentFrameProbe:
             ImportError: scikit-learn is not installed.
             ValueError: no clip in a split, or no positive pair in train.
         """
-        estimator = _classifier(random_state, max_iter)
+        estimator = gradient_boosting(random_state, max_iter)
         if history_frames < 1:
             raise ValueError(f"history_frames must be >= 1, got {history_frames}")
         x, y = training_pairs(
@@ -302,7 +310,7 @@ class PresentFrameProbe:
         keep = subsample(
             y, max_pairs=max_pairs, negatives_per_positive=negatives_per_positive, random_state=random_state
         )
-        with _one_thread():
+        with one_sklearn_thread():
             estimator.fit(x[keep], y[keep])
         probe = cls(estimator, perception=perception, ego_motion=ego_motion, history_frames=history_frames)
         scores = scores_of(probe, fitting_clips(clips(val_split), val_split))
@@ -348,7 +356,9 @@ __all__ = [
     "PROBE_FEATURES",
     "PresentFrameProbe",
     "TTC_CAP",
+    "gradient_boosting",
     "history_features",
+    "one_sklearn_thread",
     "present_features",
     "probe_features",
     "subsample",
