@@ -388,7 +388,10 @@ def test_every_command_module_answers_help_without_importing_torch():
     commands = _command_modules()
     generate = "torchrl_riskworld.data.generate"
     library = [generate, "torchrl_riskworld.data.features", "torchrl_riskworld.data.export_riskbench"]
-    library += [f"torchrl_riskworld.evaluation{m}" for m in ("", ".baselines", ".metrics", ".forecast")]
+    library += [
+        f"torchrl_riskworld.evaluation{m}"
+        for m in ("", ".baselines", ".metrics", ".forecast", ".decision_time", ".family_scores")
+    ]
     experiments = [
         "demo",
         "train",
@@ -420,7 +423,7 @@ def test_every_command_module_answers_help_without_importing_torch():
     exits = [line for line in lines if line.startswith("exit ")]
     assert exits == [f"exit {name} 0" for name in commands] + [f"exit {generate} 2"], result.stderr
     for name in library:  # each printed its own usage
-        assert f"usage: python -m {name} " in result.stdout, name
+        assert re.search(rf"usage: python -m {re.escape(name)}\s", result.stdout), name  # long names wrap
     assert "unrecognized argument --clips-per-typ; did you mean --clips-per-type?" in result.stderr
 
 
