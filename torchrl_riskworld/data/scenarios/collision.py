@@ -24,6 +24,7 @@ from torchrl_riskworld.data.scenarios.traffic import (
     cut_in,
     ego_at_intersection,
     ego_at_roundabout,
+    highway_ego_start,
     kerb_walkers,
     left_turner,
     main_lanes,
@@ -56,10 +57,7 @@ def _blind(vehicle, *others) -> None:
 
 def highway(script: Script) -> None:
     rng = script.rng
-    lanes = main_lanes(script)
-    ego_index = int(rng.integers(0, len(lanes)))
-    ego_lane, ego_s = lanes[ego_index], 300.0
-    ego_speed = script.draw((22.0, 28.0), (28.0, 32.0))
+    lanes, ego_index, ego_lane, ego_s, ego_speed = highway_ego_start(script)
     script.ego = script.vehicle(ego_lane, ego_s, ego_speed, target_speed=ego_speed + script.uniform(0.0, 2.0))
     trigger = int(rng.integers(30, 70))
     neighbours = [lane for lane in lanes if abs(lane[2] - ego_index) == 1]

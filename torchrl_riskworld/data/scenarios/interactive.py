@@ -28,6 +28,7 @@ from torchrl_riskworld.data.scenarios.traffic import (
     cut_in,
     ego_at_intersection,
     ego_at_roundabout,
+    highway_ego_start,
     kerb_walkers,
     left_turner,
     main_lanes,
@@ -59,10 +60,7 @@ def risk_kind(script: Script) -> str:
 
 def highway(script: Script) -> None:
     rng = script.rng
-    lanes = main_lanes(script)
-    ego_index = int(rng.integers(0, len(lanes)))
-    ego_lane, ego_s = lanes[ego_index], 300.0
-    ego_speed = script.draw((22.0, 28.0), (28.0, 32.0))
+    lanes, ego_index, ego_lane, ego_s, ego_speed = highway_ego_start(script)
     # Cruising: the ego keeps its speed and lane until the actor makes it react.
     script.ego = script.vehicle(ego_lane, ego_s, ego_speed, target_speed=ego_speed, lane_change=False)
     trigger = int(rng.integers(40, 90))

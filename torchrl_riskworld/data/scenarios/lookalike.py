@@ -37,10 +37,10 @@ from torchrl_riskworld.data.scenarios.traffic import (
     EGO_ARM,
     LANE_WIDTH,
     distance_to_crossing,
+    highway_ego_start,
     incoming,
     intersection_geometry,
     kerb_walkers,
-    main_lanes,
     populate,
     populate_intersection,
     shoulder_objects,
@@ -127,10 +127,7 @@ def highway(script: Script, branch: str | None, params: LookalikeParams = DEFAUL
     """The ego cruising in its lane; a neighbour ahead drifts towards it and completes the cut-in or
     corrects back."""
     rng = script.rng
-    lanes = main_lanes(script)
-    ego_index = int(rng.integers(0, len(lanes)))
-    ego_lane, ego_s = lanes[ego_index], 300.0
-    ego_speed = script.draw((22.0, 28.0), (28.0, 32.0))
+    lanes, ego_index, ego_lane, ego_s, ego_speed = highway_ego_start(script)
     script.ego = script.vehicle(ego_lane, ego_s, ego_speed, target_speed=ego_speed, lane_change=False)
     neighbours = [lane for lane in lanes if abs(lane[2] - ego_index) == 1]
     script.choose(HIGHWAY_FAMILIES)

@@ -32,6 +32,19 @@ DENSITIES = {"low": (45.0, 80.0), "mid": (25.0, 60.0), "high": (16.0, 35.0)}
 LANE_CHANGE_PROBABILITY = 0.25
 
 
+def highway_ego_start(script: Script) -> tuple[list[tuple], int, tuple, float, float]:
+    """Where a highway scene's ego starts: ``(lanes, ego_index, ego_lane, ego_s, ego_speed)``.
+
+    The lane is drawn among :func:`main_lanes`, s = 300 m, the speed from 22-28 m/s (28-32 m/s for the
+    held-out ranges, ``Script.draw``); the draws are made in this order, so every caller's scene stays the
+    one it was.
+    """
+    lanes = main_lanes(script)
+    ego_index = int(script.rng.integers(0, len(lanes)))
+    ego_speed = script.draw((22.0, 28.0), (28.0, 32.0))
+    return lanes, ego_index, lanes[ego_index], 300.0, ego_speed
+
+
 def draw_density(script: Script) -> str:
     """This scene's traffic density (a key of :data:`DENSITIES`), drawn once and kept on the script."""
     if not getattr(script, "density", None):
