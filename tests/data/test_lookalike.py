@@ -8,6 +8,7 @@ import pytest
 
 pytest.importorskip("highway_env")
 
+from torchrl_riskworld import keys  # noqa: E402
 from torchrl_riskworld.data.clip_format import load_clip  # noqa: E402
 from torchrl_riskworld.data.dataset_check import check  # noqa: E402
 from torchrl_riskworld.data.dataset_dir import IncompleteDatasetError, check_complete  # noqa: E402
@@ -26,7 +27,7 @@ from torchrl_riskworld.data.scenarios import interactive, lookalike, non_interac
 from torchrl_riskworld.data.scenarios.episode import ego_track, open_scene, recipes, replay  # noqa: E402
 from torchrl_riskworld.data.scenarios.lookalike import NEGATIVE, RISKY, LookalikeParams, recipe  # noqa: E402
 from torchrl_riskworld.data.scenarios.roads import LAYOUTS, Layout  # noqa: E402
-from torchrl_riskworld.data.scenarios.script import Rejected, Script  # noqa: E402
+from torchrl_riskworld.data.scenarios.script import Decision, Rejected, Script  # noqa: E402
 from torchrl_riskworld.data.scenarios.scripted_motion import Ramp  # noqa: E402
 
 HIGHWAY = Layout("highway", (("angle", 0), ("lanes", 3)))  # x along the road, y across it
@@ -79,8 +80,9 @@ def test_the_branches_are_identical_up_to_t_d_and_part_after_it(layout, family, 
     runs = {branch: _run(layout, seed, branch, 150, novel=novel) for branch in (RISKY, NEGATIVE)}
     (risky, risky_sim), (negative, negative_sim) = runs[RISKY], runs[NEGATIVE]
     assert risky.family == negative.family == family
-    t_d = risky.decision[0]
-    assert negative.decision == (t_d, NEGATIVE) and risky.decision == (t_d, RISKY)
+    t_d = risky.decision.frame
+    assert (negative.decision.frame, negative.decision.branch) == (t_d, NEGATIVE)
+    assert risky.decision.branch == RISKY and risky.decision.ramp == negative.decision.ramp
     assert risky.onset == t_d  # the ego's reaction is looked for from the decision on
     # Every recorded actor and the ego, exactly, on every frame before t_d (same draws, same commands).
     for before in range(t_d):
@@ -98,7 +100,7 @@ def test_a_completed_and_a_corrected_cut_in_drift_apart_gradually():
     cue's ramp, never in one step."""
     seed = 3
     (risky, risky_sim), (negative, negative_sim) = (_run(HIGHWAY, seed, b, 150) for b in (RISKY, NEGATIVE))
-    t_d = risky.decision[0]
+    t_d = risky.decision.frame
     lateral = {
         branch: np.array([row[4] if row else np.nan for row in _risk_track(script, sim)])
         for branch, (script, sim) in ((RISKY, (risky, risky_sim)), (NEGATIVE, (negative, negative_sim)))
@@ -115,6 +117,20 @@ def test_a_completed_and_a_corrected_cut_in_drift_apart_gradually():
     assert toward * lateral[NEGATIVE][t_d + 30] < 0  # it steers back
 
 
+def test_a_cue_eases_in_and_out_over_its_ramp():
+    """The branch's command leaves the shared value with zero slope (minimum jerk): a tenth of the change
+    after a quarter of the ramp, half at its middle, all at its end, and flat after it."""
+    decision = Decision(onset=10, frame=30, ramp=20, branch=RISKY)
+    shared = Ramp(((10, 0.0), (20, 0.4), (30, 0.4)))
+    command = lookalike.eased(decision, shared, 1.4)
+    assert command(29) == command(30) == pytest.approx(0.4)
+    change = [(command(30 + k) - 0.4) / 1.0 for k in (5, 10, 20, 30)]
+    assert change[0] < 0.12 and change[1] == pytest.approx(0.5, abs=0.02)
+    assert change[2] == change[3] == pytest.approx(1.0)
+    steps = np.diff([command(f) for f in range(30, 51)])
+    assert steps[0] < steps[9] > steps[-1]  # slow, fast, slow
+
+
 def test_the_branch_is_one_more_draw_and_follows_its_probability():
     always = LookalikeParams(risky_probability=1.0)
     never = LookalikeParams(risky_probability=0.0)
@@ -123,12 +139,12 @@ def test_the_branch_is_one_more_draw_and_follows_its_probability():
             "interactive", INTERSECTION, 4, render=False, place=recipe("intersection", None, params)
         )
         sim.close()
-        assert script.decision[1] == branch
+        assert script.decision.branch == branch
     # A drawn branch gives the very scene of the same branch given: the draw is made either way.
     drawn, sim = open_scene("interactive", INTERSECTION, 4, render=False, place=recipe("intersection"))
     sim.close()
     given, sim2 = open_scene(
-        "interactive", INTERSECTION, 4, render=False, place=recipe("intersection", drawn.decision[1])
+        "interactive", INTERSECTION, 4, render=False, place=recipe("intersection", drawn.decision.branch)
     )
     sim2.close()
     assert drawn.decision == given.decision
@@ -180,7 +196,7 @@ def test_labels_follow_the_cause_not_the_branch_name(branch, labelled, refused, 
     script, event = _annotate(labelled, branch, seed, 140)
     if branch == RISKY:
         a, b = event.interval
-        assert event.risk_objects == script.risk and script.decision[0] <= a < b  # it reacts after t_d
+        assert event.risk_objects == script.risk and script.decision.frame <= a < b  # it reacts after t_d
     else:
         assert event.interval is None and event.risk_objects == []
     with pytest.raises(Rejected, match=why):
@@ -287,7 +303,13 @@ def test_a_generated_lookalike_set(tmp_path):
         clip, _ = load_clip(out / "clips" / scenario_type / annotation.name)
         assert annotation.extra["branch"] == branch and annotation.extra["benchmark"] == "lookalike"
         assert annotation.extra["family"] in lookalike.HIGHWAY_FAMILIES  # clip 0: test split, a highway
-        assert 1 <= annotation.extra["decision_frame"] <= clip.batch_size[0]
+        assert 1 <= annotation.extra["decision_frame"] <= annotation.extra["cue_end_frame"]
+        assert annotation.extra["cue_end_frame"] <= clip.batch_size[0]
+        # The decision actor is recorded in both branches, and is the risk actor of the risky one.
+        row = annotation.extra["decision_frame"] - 1
+        present = clip.get(keys.CLIP_ACTOR_PRESENT)[row]
+        assert annotation.extra["decision_actor"] in clip.get(keys.CLIP_ACTOR_ID)[row][present].tolist()
+    assert found["interactive"].extra["decision_actor"] == found["interactive"].risk_actor_ids[0]
     a, _ = found["interactive"].event_interval
     assert found["interactive"].extra["decision_frame"] <= a
     with pytest.raises(OutDirRefused, match="benchmark"):  # the default benchmark does not mix in

@@ -342,8 +342,10 @@ def _run_and_annotate(
         getattr(script, "density", ""),
         script.decision,
     )
-    if event.decision is not None and not event.window[0] <= event.decision[0] <= event.window[1]:
-        raise Rejected("the decision frame falls outside the clip")
+    if event.decision is not None:
+        if not event.window[0] <= event.decision.frame <= event.window[1]:
+            raise Rejected("the decision frame falls outside the clip")
+        event.decision_actor = risk_ids[0]
     if scenario_type in ("interactive", "obstacle"):
         event.reaction = event.interval
         seen = full.get(keys.CLIP_ACTOR_PRESENT)[:, risk_slots].any(-1)  # [T] any risk actor recorded
@@ -390,9 +392,11 @@ def _annotation(
         extra["reaction"] = in_clip(event.reaction)
     if benchmark != DEFAULT_BENCHMARK:
         extra["benchmark"] = benchmark
-    if event.decision is not None:  # a look-alike scene: t_d in the clip's frame numbers, and its branch
-        extra["decision_frame"] = event.decision[0] - first + 1
-        extra["branch"] = event.decision[1]
+    if event.decision is not None:  # a look-alike scene: t_d and the cue's end in the clip's frame numbers
+        extra["decision_frame"] = event.decision.frame - first + 1
+        extra["cue_end_frame"] = min(event.decision.cue_end, last) - first + 1
+        extra["branch"] = event.decision.branch
+        extra["decision_actor"] = event.decision_actor
     return ClipAnnotation(
         name=clip_name(layout, index, seed),
         scenario_type=scenario_type,

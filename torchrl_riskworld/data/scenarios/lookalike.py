@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from torchrl_riskworld.data.scenarios.interactive import risk_kind
-from torchrl_riskworld.data.scenarios.script import FRAME_PERIOD, Rejected, Script
+from torchrl_riskworld.data.scenarios.script import FRAME_PERIOD, Decision, Rejected, Script
 from torchrl_riskworld.data.scenarios.scripted_motion import LateralManoeuvre, Ramp, scripted_driver_class
 from torchrl_riskworld.data.scenarios.traffic import (
     EGO_ARM,
@@ -85,16 +85,6 @@ class LookalikeParams:
 DEFAULT_PARAMS = LookalikeParams()
 
 
-@dataclass(frozen=True)
-class Decision:
-    """A scene's shared manoeuvre onset and decision frame t_d [frames], its cue ramp [frames] and branch."""
-
-    onset: int
-    frame: int
-    ramp: int
-    branch: str
-
-
 def decide(script: Script, params: LookalikeParams, branch: str | None) -> Decision:
     """Draw the onset, t_d, the cue ramp and the branch (drawn even when ``branch`` is given, so that
     every later draw is the same for both branches); records t_d as the scene's onset and decision."""
@@ -105,7 +95,7 @@ def decide(script: Script, params: LookalikeParams, branch: str | None) -> Decis
     ramp = max(1, round(script.draw(*params.cue_ramp) / FRAME_PERIOD))
     drawn = RISKY if script.rng.random() < params.risky_probability else NEGATIVE
     decision = Decision(onset, frame, ramp, branch or drawn)
-    script.onset, script.decision = frame, (frame, decision.branch)
+    script.onset, script.decision = frame, decision
     return decision
 
 
@@ -114,10 +104,36 @@ def _shared(decision: Decision, value: float) -> Ramp:
     return Ramp(((decision.onset, 0.0), (decision.onset + BUILD_UP, value), (decision.frame, value)))
 
 
+#: Where the knots of a cue sit along its ramp (fractions of it): the eased profile is piecewise linear
+#: between them.
+CUE_KNOTS = tuple(k / 8 for k in range(1, 9))
+
+
+def minimum_jerk(x: float) -> float:
+    """The minimum-jerk transition s(x) = 10x³ − 15x⁴ + 6x⁵ from 0 to 1 over x in [0, 1]: how a driver
+    or a walker changes speed (zero rate and zero acceleration of the change at both ends), so the cue
+    starts imperceptibly and shows in the state only part-way through its ramp.
+
+    Examples:
+        >>> minimum_jerk(0.0), minimum_jerk(0.5), minimum_jerk(1.0)
+        (0.0, 0.5, 1.0)
+        >>> round(minimum_jerk(0.25), 3)
+        0.104
+    """
+    return x**3 * (10.0 - 15.0 * x + 6.0 * x**2)
+
+
+def eased(decision: Decision, shared: Ramp, target: float) -> Ramp:
+    """The shared command up to t_d, then a minimum-jerk change to ``target`` over the cue's ramp."""
+    start = shared(decision.frame)
+    return shared.then(
+        *((decision.frame + x * decision.ramp, start + (target - start) * minimum_jerk(x)) for x in CUE_KNOTS)
+    )
+
+
 def _branch(decision: Decision, shared: Ramp, risky: float, negative: float) -> Ramp:
-    # The shared command, then ramped over the cue's frames to the branch's value.
-    target = risky if decision.branch == RISKY else negative
-    return shared.then((decision.frame + decision.ramp, target))
+    # The shared command, then eased over the cue's frames to the branch's value.
+    return eased(decision, shared, risky if decision.branch == RISKY else negative)
 
 
 # --- highway --------------------------------------------------------------------------------
@@ -193,7 +209,7 @@ def _left_turn_or_stop(script: Script, decision: Decision) -> None:
     to_box = script.draw((5.0, 10.0), (3.5, 6.0))  # from the box at t_d [m]
     lag = script.draw((1.3, 2.3), (1.1, 1.5))  # the ego reaches the crossing this long after it enters [s]
     shared = _shared(decision, -brake)
-    turning = shared.then((decision.frame + decision.ramp, go))
+    turning = eased(decision, shared, go)
     # Both branches place the actor and the ego from the turning branch's timing (shared draws), and
     # the stop's deceleration from where it must stop.
     travelled, at_decision = _drive(shared, speed, 0, decision.frame)
@@ -250,7 +266,7 @@ def _pedestrian_steps_out_or_stops(script: Script, decision: Decision) -> None:
     # it starts, and when the one stepping out is mid-lane.
     at_decision = kerb + speed * decision.ramp * FRAME_PERIOD / 2
     start_lateral = at_decision + _walked(shared, 0, decision.frame)
-    stepping = shared.then((decision.frame + decision.ramp, brisk))
+    stepping = eased(decision, shared, brisk)
     mid_lane = decision.frame + 1
     while _walked(stepping, decision.frame, mid_lane) < at_decision:
         mid_lane += 1
@@ -286,7 +302,7 @@ def _stopping_deceleration(
     # comes to rest within `room` metres of where it decides.
     deceleration = least
     while deceleration <= most:
-        stopping = shared.then((decision.frame + decision.ramp, -deceleration))
+        stopping = eased(decision, shared, -deceleration)
         travelled, _ = _drive(stopping, speed, decision.frame, decision.frame + 400)
         if travelled <= room:
             return deceleration

@@ -26,6 +26,22 @@ class Rejected(Exception):
     interaction, or a second actor interfering); the generator draws another one."""
 
 
+@dataclass(frozen=True)
+class Decision:
+    """A look-alike scene's decision: the shared manoeuvre's onset and the decision frame t_d [frames],
+    the cue's ramp [frames] (the branches part over t_d … t_d + ramp) and the branch taken."""
+
+    onset: int
+    frame: int
+    ramp: int
+    branch: str
+
+    @property
+    def cue_end(self) -> int:
+        """The frame at which the branch's cue is complete."""
+        return self.frame + self.ramp
+
+
 @dataclass
 class Event:
     """The annotation of a simulated clip, in frame indices of the full recording.
@@ -40,7 +56,9 @@ class Event:
         window: (first, last) frames of the recording to keep as the clip.
         family: the scene's manoeuvre family (``Script.family``).
         density: the scene's traffic density (``traffic.DENSITIES``), "" where it has no traffic model.
-        decision: a look-alike scene's ``(decision frame t_d, branch)`` (``Script.decision``), else None.
+        decision: a look-alike scene's :class:`Decision` (``Script.decision``), else None.
+        decision_actor: the look-alike actor's id (the risk actor of its risky branch, the actor that
+            gives the manoeuvre up in its negative one), else None.
     """
 
     risk_objects: list
@@ -50,7 +68,8 @@ class Event:
     family: str = ""
     density: str = ""
     reaction: tuple[int, int] | None = None
-    decision: tuple[int, str] | None = None
+    decision: Decision | None = None
+    decision_actor: int | None = None
 
 
 @dataclass
@@ -60,8 +79,8 @@ class Script:
     Recipes fill it while building: ``ego`` (the IDM-driven ego), ``risk`` (the actors the
     recipe intends as risk sources, main first), ``family`` (the manoeuvre family drawn),
     ``onset`` (the first frame of the risk actor's scripted manoeuvre, if it has one: the ego's
-    reaction is looked for from there on), ``decision`` (a look-alike scene's decision frame t_d and
-    branch, :mod:`~torchrl_riskworld.data.scenarios.lookalike`), ``triggers`` (frame -> callbacks) and
+    reaction is looked for from there on), ``decision`` (a look-alike scene's :class:`Decision`,
+    :mod:`~torchrl_riskworld.data.scenarios.lookalike`), ``triggers`` (frame -> callbacks) and
     ``conditions`` (callbacks waiting for a condition on the scene, :meth:`when`).
 
     Args:
@@ -81,7 +100,7 @@ class Script:
     family: str = ""
     density: str = ""
     onset: int = 0
-    decision: tuple[int, str] | None = None
+    decision: Decision | None = None
     risk: list = field(default_factory=list)
     walkers: list = field(default_factory=list)
     triggers: dict[int, list[Callable[[], None]]] = field(default_factory=dict)
