@@ -21,6 +21,7 @@ T = 60
 DECISION_ROW = 30
 DECISION_FRAME = DECISION_ROW + 1  # clip frame numbers start at 1
 REACTION_FRAME = DECISION_FRAME + 10  # the ego reacts half a second after t_d
+CUE_END_FRAME = DECISION_FRAME + 20  # the cue is complete a second after t_d (recorded sets only)
 DRIFT = 0.4  # [m/s], towards the ego's lane
 DT = 0.05
 FAMILY = "drift_or_correct"
@@ -53,10 +54,17 @@ def lookalike_clip(branch: str, *, slot: int = 0, speed: float = 1.0, seed: int 
 
 
 def lookalike_annotation(
-    branch: str, *, slot: int = 0, split: str = "test", name: str = "clip", family: str = FAMILY
+    branch: str,
+    *,
+    slot: int = 0,
+    split: str = "test",
+    name: str = "clip",
+    family: str = FAMILY,
+    recorded: bool = False,
 ):
     """The clip's annotation: a risky clip is ``interactive`` with its window from t_d (the ego reacting at
-    :data:`REACTION_FRAME`), a negative one ``non-interactive`` naming no actor."""
+    :data:`REACTION_FRAME`), a negative one ``non-interactive`` naming no actor. ``recorded``: it records
+    the decision actor and the cue's end, as generated sets do."""
     risky = branch == "risky"
     window = [DECISION_FRAME, T] if risky else None
     return ClipAnnotation(
@@ -75,11 +83,20 @@ def lookalike_annotation(
             "decision_frame": DECISION_FRAME,
             "benchmark": "lookalike",
             **({"reaction": [REACTION_FRAME, T]} if risky else {}),
+            **({"decision_actor": slot, "cue_end_frame": CUE_END_FRAME} if recorded else {}),
         },
     )
 
 
-def lookalike_clips(split: str, count: int, *, first_seed: int = 0, slots=(0, 1, 2), family: str = FAMILY):
+def lookalike_clips(
+    split: str,
+    count: int,
+    *,
+    first_seed: int = 0,
+    slots=(0, 1, 2),
+    family: str = FAMILY,
+    recorded: bool = False,
+):
     """``count`` risky and ``count`` negative ``(clip, annotation)`` pairs of ``split``, with varied branch
     speeds, decision-actor slots and parked actors."""
     out = []
@@ -91,18 +108,21 @@ def lookalike_clips(split: str, count: int, *, first_seed: int = 0, slots=(0, 1,
             out.append(
                 (
                     lookalike_clip(branch, slot=slot, speed=speed, seed=seed),
-                    lookalike_annotation(branch, slot=slot, split=split, name=name, family=family),
+                    lookalike_annotation(
+                        branch, slot=slot, split=split, name=name, family=family, recorded=recorded
+                    ),
                 )
             )
     return out
 
 
-def lookalike_dataset(root, per_split: int = 3, families=(FAMILY,)) -> Path:
+def lookalike_dataset(root, per_split: int = 3, families=(FAMILY,), recorded: bool = False) -> Path:
     """A dataset of :func:`lookalike_clips` of each family in train, val and test, with RiskBench's
     metadata."""
     root = Path(root)
     for offset, (split, family) in enumerate(itertools.product(("train", "val", "test"), families)):
-        for clip, annotation in lookalike_clips(split, per_split, first_seed=100 * offset, family=family):
+        pairs = lookalike_clips(split, per_split, first_seed=100 * offset, family=family, recorded=recorded)
+        for clip, annotation in pairs:
             save_clip(root / "clips" / annotation.scenario_type / annotation.name, clip, annotation)
     write_metadata(root)
     return root

@@ -10,7 +10,14 @@ from tests.evaluation.lookalike_clips import (
     lookalike_clips,
 )
 from torchrl_riskworld import keys
-from torchrl_riskworld.evaluation.decision_actor import DecisionActorLocator, decision_index, risk_slot
+from torchrl_riskworld.evaluation.decision_actor import (
+    DecisionActorLocator,
+    decision_actor,
+    decision_index,
+    recorded_decision_actor,
+    records_decision_actors,
+    risk_slot,
+)
 
 
 @pytest.fixture(scope="module")
@@ -54,3 +61,17 @@ def test_decision_row_and_risk_slot():
 def test_fit_reads_only_its_split():
     with pytest.raises(ValueError, match="chosen on 'train' only"):
         DecisionActorLocator.fit(lookalike_clips("test", 2))
+
+
+def test_a_recorded_decision_actor_is_read_from_the_annotation(locator):
+    for branch in ("risky", "negative"):
+        clip = lookalike_clip(branch, slot=2, seed=4)
+        recorded = lookalike_annotation(branch, slot=2, recorded=True)
+        assert recorded_decision_actor(clip, recorded) == 2
+        assert decision_actor(None)(clip, recorded) == 2
+        # The record wins over the locator; without a record the locator picks.
+        assert decision_actor(locator)(clip, recorded) == 2
+        assert recorded_decision_actor(clip, lookalike_annotation(branch, slot=2)) is None
+        assert decision_actor(locator)(clip, lookalike_annotation(branch, slot=2)) == 2
+    assert records_decision_actors(lookalike_clips("test", 2, recorded=True))
+    assert not records_decision_actors(lookalike_clips("test", 2))

@@ -1,4 +1,9 @@
-"""Which actor of a look-alike clip is its *decision actor*, found from what the clip shows up to t_d.
+"""Which actor of a look-alike clip is its *decision actor*: recorded by the generator, or found from what the
+clip shows up to t_d.
+
+Clips generated since the annotation records it name the decision actor in ``extra["decision_actor"]``
+(:func:`recorded_decision_actor`); :func:`decision_actor` uses that record and falls back on the locator
+below for older sets.
 
 A look-alike family's two branches run the same scene up to the decision frame t_d
 (docs/data.md, "Look-alike families"). A risky clip's annotation names its risk actor; a negative
@@ -70,6 +75,38 @@ def _decision_features(clip: TensorDictBase, row: int, frames: int) -> tuple[np.
     features = history_features(clip[: row + 1], LOCATOR_PERCEPTION, frames=frames)[row]  # [M, F]
     slots = present.nonzero().squeeze(1)
     return features[slots].numpy(), slots.numpy()
+
+
+def recorded_decision_actor(clip: TensorDictBase, annotation: ClipAnnotation) -> int | None:
+    """The slot of the decision actor the annotation records (``extra["decision_actor"]``) at t_d; None
+    where it records none, or the actor is not recorded at t_d."""
+    actor = annotation.extra.get("decision_actor")
+    row = decision_index(clip, annotation)
+    if actor is None or row is None:
+        return None
+    ids = clip.get(keys.CLIP_ACTOR_ID)[row] % ID_MODULUS
+    hit = ((ids == int(actor) % ID_MODULUS) & clip.get(keys.CLIP_ACTOR_PRESENT)[row]).nonzero()
+    return int(hit[0, 0]) if hit.numel() else None
+
+
+def records_decision_actors(clips: Sequence[LoadedClip]) -> bool:
+    """Whether every look-alike clip of ``clips`` records its decision actor."""
+    return all(
+        "decision_actor" in annotation.extra
+        for clip, annotation in clips
+        if decision_index(clip, annotation) is not None
+    )
+
+
+def decision_actor(locator: DecisionActorLocator | None):
+    """``(clip, annotation) -> slot``: the recorded decision actor, else ``locator``'s pick (if given)."""
+
+    def locate(clip: TensorDictBase, annotation: ClipAnnotation) -> int | None:
+        if "decision_actor" in annotation.extra or locator is None:
+            return recorded_decision_actor(clip, annotation)
+        return locator.locate(clip, annotation)
+
+    return locate
 
 
 @dataclass(frozen=True, eq=False)
@@ -156,4 +193,13 @@ class DecisionActorLocator:
         return cls(estimator, frames=frames, parameters=parameters)
 
 
-__all__ = ["LOCATOR_PERCEPTION", "RISKY", "DecisionActorLocator", "decision_index", "risk_slot"]
+__all__ = [
+    "LOCATOR_PERCEPTION",
+    "RISKY",
+    "DecisionActorLocator",
+    "decision_actor",
+    "decision_index",
+    "recorded_decision_actor",
+    "records_decision_actors",
+    "risk_slot",
+]

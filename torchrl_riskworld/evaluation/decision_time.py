@@ -2,10 +2,10 @@
 
 On a look-alike clip (docs/data.md, "Look-alike families") the risky and the negative branch are the same
 scene up to the decision frame t_d. For each clip this module follows one actor, its decision actor
-(:class:`~torchrl_riskworld.evaluation.decision_actor.DecisionActorLocator`: found from frames ≤ t_d in
-both branches alike), and reads a method's per-frame value for it: ``method.scores`` where the method has
-them, else its ``flags`` (the interface of Table 2's rows, ``baselines.build_methods``). Frames are binned
-by t − t_d; per bin it reports
+(recorded in the annotation; for older sets found from frames ≤ t_d in both branches alike by
+:class:`~torchrl_riskworld.evaluation.decision_actor.DecisionActorLocator`), and reads a method's
+per-frame value for it: ``method.scores`` where the method has them, else its ``flags`` (the interface
+of Table 2's rows, ``baselines.build_methods``). Frames are binned by t − t_d; per bin it reports
 
 - the AUROC of that value between the risky and the negative clips' frames (ties count ½): 0.5 is chance,
   1 a method that ranks every risky frame above every negative one;
@@ -42,7 +42,13 @@ from torchrl_riskworld.data.lock import one_writer
 from torchrl_riskworld.data.perception import perceived
 from torchrl_riskworld.evaluation.baselines import build_methods, reported_splits
 from torchrl_riskworld.evaluation.clip_scoring import LoadedClip, split_loader
-from torchrl_riskworld.evaluation.decision_actor import RISKY, DecisionActorLocator, decision_index
+from torchrl_riskworld.evaluation.decision_actor import (
+    RISKY,
+    DecisionActorLocator,
+    decision_actor,
+    decision_index,
+    records_decision_actors,
+)
 from torchrl_riskworld.evaluation.forecast_metrics import BOOTSTRAP_LEVEL, bootstrap_weights, clip_bootstrap
 
 #: Frames per second of the clips (``keys.CLIP_FRAME``: consecutive, 20 FPS).
@@ -272,15 +278,25 @@ def by_family(traces: Sequence[ClipTrace], bins: Bins, **kwargs) -> dict:
 def decision_time(
     methods: dict,
     clips: Sequence[LoadedClip],
-    locator: DecisionActorLocator,
+    locator: DecisionActorLocator | None,
     bins: Bins = Bins(),
     **kwargs,
 ) -> dict:
-    """``{method label: {family: analyse(...)}, "decision_actor": agreement}`` on one split's clips."""
+    """``{method label: {family: analyse(...)}, "decision_actor": agreement}`` on one split's clips.
+
+    ``locator``: None when every clip records its decision actor (the agreement is then the record's).
+    """
+    locate = decision_actor(locator)
     results = {
-        method.name: by_family(method_traces(method, clips, locator.locate), bins, **kwargs)
+        method.name: by_family(method_traces(method, clips, locate), bins, **kwargs)
         for method in methods.values()
     }
+    if locator is None:
+        risky = sum(a.extra.get("branch") == RISKY for c, a in clips if decision_index(c, a) is not None)
+        return {
+            "methods": results,
+            "decision_actor": {"risky_clips": risky, "agreement": None, "recorded": True},
+        }
     return {"methods": results, "decision_actor": locator.agreement(clips)}
 
 
@@ -297,11 +313,16 @@ def decision_time_table(split: str, results: dict) -> str:
     AUROC and flag rates per bin [%]."""
     agreement = results["decision_actor"]
     share = "-" if agreement["agreement"] is None else f"{100 * agreement['agreement']:.0f} %"
+    found = (
+        "Decision actor as the annotation records it."
+        if agreement.get("recorded")
+        else f"Decision actor located from frames ≤ t_d; it is the annotated risk actor in {share} of "
+        f"{agreement['risky_clips']} risky clips."
+    )
     lines = [
         f"## {split}: telling the branches apart against t − t_d",
         "",
-        f"Decision actor located from frames ≤ t_d; it is the annotated risk actor in {share} of "
-        f"{agreement['risky_clips']} risky clips.",
+        found,
         "",
         "| method | family | clips (risky / negative) | AUROC before t_d [%] | chance holds |",
         "|---|---|---|---|---|",
@@ -349,7 +370,8 @@ def run_decision_time(args: DecisionTimeArgs) -> dict:
     if not any(decision_index(c, a) is not None for split in splits for c, a in clips(split)):
         raise ValueError(f"{args.data}: no look-alike clip (extra['decision_frame']) in the splits {splits}")
     bins = Bins(args.start, args.stop, args.bin_width)
-    locator = DecisionActorLocator.fit(clips("train"))
+    every = [clip for split in dict.fromkeys(("train", *splits)) for clip in clips(split)]
+    locator = None if records_decision_actors(every) else DecisionActorLocator.fit(clips("train"))
     methods = build_methods(args.methods, args.data, perception=args.perception, clips=clips)
     results = {
         split: decision_time(methods, clips(split), locator, bins, resamples=args.resamples, seed=args.seed)
@@ -358,7 +380,7 @@ def run_decision_time(args: DecisionTimeArgs) -> dict:
     for split, out in results.items():
         print(decision_time_table(split, out))
         print()
-    report = {"splits": results, "decision_actor_locator": locator.parameters}
+    report = {"splits": results, "decision_actor_locator": None if locator is None else locator.parameters}
     if args.out is not None:
         write_json_atomic(args.out / "decision_time.json", report)
     return report

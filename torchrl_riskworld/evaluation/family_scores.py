@@ -6,9 +6,15 @@ branches (its risky clips ``interactive``, its negative ones ``non-interactive``
 pooled over its two types, says how well a method tells that family's branches apart.
 :func:`family_scores` splits the predictions by the family in each clip's annotation
 (``extra["family"]``, ``"unknown"`` where absent) and scores each part with
-:func:`~torchrl_riskworld.evaluation.clip_scoring.score`. CLI::
+:func:`~torchrl_riskworld.evaluation.clip_scoring.score`.
 
-    python -m torchrl_riskworld.evaluation.family_scores --data DIR --results RUN [--json FILE]
+``frames="decision"`` scores only each look-alike clip's *decision span* (:func:`decision_span`): from
+t_d to the end of the branch's cue, and in a risky clip not from the ego's reaction on. Those are the
+frames in which the branches part but the present frame has not yet given the branch away, nor has the
+ego reacted: the frames that test anticipation. CLI::
+
+    python -m torchrl_riskworld.evaluation.family_scores --data DIR --results RUN [--frames decision]
+        [--json FILE]
 """
 
 from __future__ import annotations
@@ -25,7 +31,7 @@ if __name__ == "__main__":  # python -m: --help and a wrong flag answered before
     run_main(parse_args)
 
 from torchrl_riskworld.data.atomic import write_json_atomic
-from torchrl_riskworld.data.clip_format import load_annotation
+from torchrl_riskworld.data.clip_format import ClipAnnotation, load_annotation
 from torchrl_riskworld.evaluation.clip_scoring import clip_directories, score
 from torchrl_riskworld.evaluation.prediction_files import load_predictions
 from torchrl_riskworld.evaluation.tables import format_percent, table_row, table_rule
@@ -35,14 +41,65 @@ from torchrl_riskworld.keys import SCENARIO_TYPES
 UNKNOWN = "unknown"
 #: The key of the scores over every family together (the split's own scores).
 EVERY_FAMILY = "(all families)"
+#: Which frames of each clip are scored: all of them, or a look-alike clip's :func:`decision_span`.
+FRAMES = ("all", "decision")
+
+
+def clip_annotations(data: str | os.PathLike) -> dict[str, ClipAnnotation]:
+    """``{scenario name: annotation}`` of every clip of a dataset."""
+    annotations = (load_annotation(directory) for directory in clip_directories(data))
+    return {annotation.name: annotation for annotation in annotations}
 
 
 def clip_families(data: str | os.PathLike) -> dict[str, str]:
     """``{scenario name: family}`` of every clip of a dataset."""
-    out = {}
-    for directory in clip_directories(data):
-        annotation = load_annotation(directory)
-        out[annotation.name] = str(annotation.extra.get("family") or UNKNOWN)
+    return {
+        name: str(annotation.extra.get("family") or UNKNOWN)
+        for name, annotation in clip_annotations(data).items()
+    }
+
+
+def decision_span(annotation: ClipAnnotation) -> tuple[int, int] | None:
+    """The clip frames [t_d, e] (from 1, inclusive) of a look-alike clip's decision span; None for a clip
+    that records no decision and cue (``extra["decision_frame"]``, ``extra["cue_end_frame"]``).
+
+    e is the cue's last frame, and in a clip whose ego reacts (``extra["reaction"]``) at most the frame
+    before the reaction: e < t_d (an empty span) where the ego reacts at t_d.
+
+    Examples:
+        >>> extra = {"decision_frame": 40, "cue_end_frame": 60, "reaction": [52, 90]}
+        >>> decision_span(ClipAnnotation("s", "interactive", [7], [40, 90], [40, 90], 60, extra=extra))
+        (40, 51)
+    """
+    first, last = annotation.extra.get("decision_frame"), annotation.extra.get("cue_end_frame")
+    if first is None or last is None:
+        return None
+    reaction = annotation.extra.get("reaction")
+    if reaction is not None:
+        last = min(int(last), int(reaction[0]) - 1)
+    return int(first), int(last)
+
+
+def within_spans(
+    predictions: Mapping[str, Mapping], spans: Mapping[str, tuple[int, int] | None]
+) -> dict[str, dict]:
+    """``predictions`` (``{type: {scenario: {frame: ...}}}``) keeping the frames inside each scenario's span.
+
+    Raises:
+        ValueError: a scenario without a span (not a look-alike clip, or generated before clips recorded
+            the cue's end).
+    """
+    out: dict[str, dict] = {}
+    for scenario_type, scenarios in predictions.items():
+        for name, frames in scenarios.items():
+            span = spans.get(name)
+            if span is None:
+                raise ValueError(
+                    f"{name!r} has no decision span: not a look-alike clip, or one generated before "
+                    "annotations recorded extra['cue_end_frame'] (regenerate the set)"
+                )
+            kept = {frame: flags for frame, flags in frames.items() if span[0] <= int(frame) <= span[1]}
+            out.setdefault(scenario_type, {})[name] = kept
     return out
 
 
@@ -72,20 +129,29 @@ def read_predictions(method_dir: Path) -> dict[str, dict]:
     }
 
 
-def family_scores(results: str | os.PathLike, data: str | os.PathLike) -> dict[str, dict[str, dict]]:
+def family_scores(
+    results: str | os.PathLike, data: str | os.PathLike, frames: str = "all"
+) -> dict[str, dict[str, dict]]:
     """``{split: {method: {family: metrics}}}`` (:func:`~torchrl_riskworld.evaluation.clip_scoring.score`'s
     metrics) for every ``results/{split}/{method}/`` that holds predictions, with every family together
-    under :data:`EVERY_FAMILY`.
+    under :data:`EVERY_FAMILY`; ``frames`` (one of :data:`FRAMES`) says which frames are scored.
 
     Raises:
         FileNotFoundError: no predictions under ``results``, or ``data`` holds no clips.
+        ValueError: an unknown ``frames``; with ``"decision"``, a clip without a decision span.
     """
-    families = clip_families(data)
+    if frames not in FRAMES:
+        raise ValueError(f"frames must be one of {FRAMES}, got {frames!r}")
+    annotations = clip_annotations(data)
+    families = {name: str(a.extra.get("family") or UNKNOWN) for name, a in annotations.items()}
+    spans = {name: decision_span(annotation) for name, annotation in annotations.items()}
     out: dict[str, dict[str, dict]] = {}
     for method_dir in sorted(Path(results).glob("*/*/")):
         predictions = read_predictions(method_dir)
         if not predictions:
             continue
+        if frames == "decision":
+            predictions = within_spans(predictions, spans)
         split, method = method_dir.parent.name, method_dir.name
         parts = split_by_family(predictions, families)
         scores = {family: score(part, data) for family, part in sorted(parts.items())}
@@ -113,7 +179,7 @@ def family_table(split: str, by_method: Mapping[str, Mapping[str, Mapping]]) -> 
 def main(argv: list[str] | None = None) -> int:
     """The command line: print the tables (and write ``--json``); returns 0."""
     args: FamilyScoresArgs = parse_args(argv)
-    scores = family_scores(args.results, args.data)
+    scores = family_scores(args.results, args.data, args.frames)
     print("\n\n".join(family_table(split, by_method) for split, by_method in scores.items()))
     if args.json is not None:
         write_json_atomic(args.json, scores)
@@ -122,13 +188,17 @@ def main(argv: list[str] | None = None) -> int:
 
 __all__ = [
     "EVERY_FAMILY",
+    "FRAMES",
     "UNKNOWN",
+    "clip_annotations",
     "clip_families",
+    "decision_span",
     "family_scores",
     "family_table",
     "main",
     "read_predictions",
     "split_by_family",
+    "within_spans",
 ]
 
 

@@ -25,6 +25,12 @@ class FamilyScoresArgs(DataArgs):
     """The per-family scoring command's options; every field is a command-line flag (``--field-name``)."""
 
     results: Path = option(help="an evaluation command's --out: {split}/{method}/{type}.json")
+    frames: str = option(
+        "all",
+        "which frames are scored: all, or each look-alike clip's decision span (from t_d to the end of the "
+        "branch's cue, before the ego reacts)",
+        choices=("all", "decision"),
+    )
     json: Path | None = option(None, "also write {split: {method: {family: metrics}}} to this file")
 
 
