@@ -18,6 +18,11 @@ frames of [start, 0) and says whether its interval holds 0.5. That is the check 
 branches are matched; after t_d the curve shows how soon each method tells them apart. CLI::
 
     python -m torchrl_riskworld.evaluation.decision_time --data DIR [--methods ttc probe history_probe future]
+    python -m torchrl_riskworld.evaluation.decision_time --data DIR --results RUN  # stored predictions
+
+``--results`` analyses the predictions an evaluation command wrote (``RUN/{split}/{method}/``, a trained
+RiskWorld checkpoint's among them, with its scores; :mod:`~torchrl_riskworld.evaluation.stored_predictions`)
+instead of fitting ``--methods``.
 """
 
 from __future__ import annotations
@@ -50,6 +55,7 @@ from torchrl_riskworld.evaluation.decision_actor import (
     records_decision_actors,
 )
 from torchrl_riskworld.evaluation.forecast_metrics import BOOTSTRAP_LEVEL, bootstrap_weights, clip_bootstrap
+from torchrl_riskworld.evaluation.stored_predictions import stored_methods
 
 #: Frames per second of the clips (``keys.CLIP_FRAME``: consecutive, 20 FPS).
 FPS = 20
@@ -121,7 +127,9 @@ def trace(method, clip, annotation: ClipAnnotation, slot: int, fps: int = FPS) -
     if row is None:
         raise ValueError(f"{annotation.name}: not a look-alike clip (no decision frame or branch)")
     values, flags = method_values(method, clip, annotation)
-    seen = perceived(clip, method.perception)[0][:, slot]
+    # The frames the method scores the actor in: its listed pairs (stored predictions), or its perception.
+    listed = getattr(method, "listed", None)
+    seen = (listed(clip, annotation) if listed else perceived(clip, method.perception)[0])[:, slot]
     seconds = (torch.arange(seen.shape[0], dtype=torch.float64) - row) / fps
     return ClipTrace(
         annotation.extra["branch"],
@@ -355,12 +363,13 @@ def decision_time_table(split: str, results: dict) -> str:
 
 @one_writer()
 def run_decision_time(args: DecisionTimeArgs) -> dict:
-    """Fit the methods (train / val) and the decision-actor locator (train), analyse each reported split,
-    print the tables and write ``out/decision_time.json``; returns ``{"splits": {split: results}}``.
+    """Fit the methods (train / val; or read ``results``' stored predictions) and, for clips that do not
+    record their decision actor, the locator (train); analyse each reported split, print the tables and
+    write ``out/decision_time.json``; returns ``{"splits": {split: results}}``.
 
     Raises:
         FileExistsError: ``out`` holds results and not ``force``. ValueError: no clip in the splits, or no
-        look-alike clip in them.
+        look-alike clip in them. FileNotFoundError: ``results`` holds no predictions for a split.
     """
     refuse_existing(args.out, force=args.force)
     clips = split_loader(args.data)
@@ -372,9 +381,17 @@ def run_decision_time(args: DecisionTimeArgs) -> dict:
     bins = Bins(args.start, args.stop, args.bin_width)
     every = [clip for split in dict.fromkeys(("train", *splits)) for clip in clips(split)]
     locator = None if records_decision_actors(every) else DecisionActorLocator.fit(clips("train"))
-    methods = build_methods(args.methods, args.data, perception=args.perception, clips=clips)
+    if args.results is None:
+        fitted = build_methods(args.methods, args.data, perception=args.perception, clips=clips)
     results = {
-        split: decision_time(methods, clips(split), locator, bins, resamples=args.resamples, seed=args.seed)
+        split: decision_time(
+            fitted if args.results is None else stored_methods(args.results, split),
+            clips(split),
+            locator,
+            bins,
+            resamples=args.resamples,
+            seed=args.seed,
+        )
         for split in splits
     }
     for split, out in results.items():

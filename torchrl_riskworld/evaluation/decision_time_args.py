@@ -35,6 +35,11 @@ class DecisionTimeArgs(BenchmarkArgs):
         nargs="+",
         choices=METHODS,
     )
+    results: Path | None = option(
+        None,
+        "analyse the predictions an evaluation command wrote ({split}/{method}/{type}.json of its --out, "
+        "scores from {method}/scores/ where written) instead of fitting --methods",
+    )
     start: float = option(-2.0, "first bin's start, t - t_d [s] (default -2)")
     stop: float = option(3.0, "last bin's end, t - t_d [s] (default 3)")
     bin_width: float = option(0.25, "bin width [s] (default 0.25)")
