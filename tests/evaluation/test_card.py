@@ -83,3 +83,29 @@ def test_format_audit_card(audit):
     assert (
         "| collision | test | braking_leader 1 |" in text and "| non-interactive | test | unknown 1 |" in text
     )
+
+
+def test_the_audit_of_a_lookalike_set_scores_each_family_over_its_decision_spans(tmp_path):
+    from tests.evaluation.lookalike_clips import DECISION_FRAME, REACTION_FRAME, T, lookalike_dataset
+    from torchrl_riskworld.evaluation.card import family_headroom
+    from torchrl_riskworld.evaluation.clip_scoring import by_type, load_clips
+
+    data = lookalike_dataset(tmp_path / "data", per_split=2, recorded=True)
+    clips = load_clips(data, "test")
+
+    def flagging_from(first):  # the decision actor of each risky clip, flagged from `first` on
+        def frames(annotation):
+            risk = annotation.extra["decision_actor"] if annotation.extra["branch"] == "risky" else None
+            return {f: {str(a): a == risk and f >= first for a in range(3)} for f in range(1, T + 1)}
+
+        return by_type((annotation, frames(annotation)) for _, annotation in clips)
+
+    predictions = {"early": flagging_from(DECISION_FRAME), "late": flagging_from(REACTION_FRAME)}
+    row = family_headroom(predictions, clips, data)["drift_or_correct"]
+    assert row["decision_span"]["early"] == pytest.approx(1.0, abs=1e-4)
+    assert row["decision_span"]["late"] == 0.0 < row["all_frames"]["late"]
+    assert family_headroom(predictions, load_clips(rule_dataset(tmp_path / "rules"), "test"), data) == {}
+    card = audit_card(data)
+    families = card["splits"]["test"]["families"]["drift_or_correct"]
+    assert set(families["decision_span"]) == {"future", "ttc", "probe", "history_probe"}
+    assert "| test | drift_or_correct | decision_span |" in format_audit_card(card)

@@ -28,11 +28,11 @@ from torchrl_riskworld.evaluation.baselines import (
     BASELINES,
     predict,
     reported_splits,
-    run_methods,
     score,
     split_loader,
 )
-from torchrl_riskworld.evaluation.clip_scoring import TEST_SPLITS, LoadedClip, pair_targets
+from torchrl_riskworld.evaluation.clip_scoring import TEST_SPLITS, LoadedClip, pair_targets, predictions_of
+from torchrl_riskworld.evaluation.family_scores import decision_span, split_by_family, within_spans
 from torchrl_riskworld.evaluation.metrics import ID_MODULUS
 from torchrl_riskworld.evaluation.probe import PresentFrameProbe
 from torchrl_riskworld.evaluation.rules import FutureReference, TTCRule
@@ -179,17 +179,46 @@ def risk_actor_statistics(clips: list[LoadedClip], perception: str = "camera") -
     }
 
 
+#: The audit's rows (keys of ``baselines.METHODS``), in the headroom table's order.
+AUDIT_METHODS = ("future", "ttc", "probe", "history_probe")
+
+
 def _fit_audit_methods(clips, dataset_dir, perception: str) -> tuple[dict, str | None]:
-    # The TTC rule, the future-aware reference and (with scikit-learn) the probe, fitted on train / val.
+    # The TTC rule, the future-aware reference and (with scikit-learn) the probes, fitted on train / val.
     methods = {
         "ttc": TTCRule.fit(clips, dataset_dir, perception=perception),
         "future": FutureReference.fit(clips, dataset_dir, perception=perception),
     }
     try:
         methods["probe"] = PresentFrameProbe.fit(clips, dataset_dir, perception=perception)
+        methods["history_probe"] = PresentFrameProbe.fit_history(clips, dataset_dir, perception=perception)
     except ImportError as error:
         return methods, str(error)
     return methods, None
+
+
+def family_headroom(predictions: dict[str, dict], clips: Sequence[LoadedClip], dataset_dir) -> dict:
+    """Per look-alike family, each method's All-F1 over all frames and over the decision spans.
+
+    Args:
+        predictions: ``{method key: {type: {scenario: frames}}}`` on ``clips``.
+
+    Returns:
+        ``{family: {"all_frames": {key: f1}, "decision_span": {key: f1}}}``; ``{}`` when ``clips`` are
+        not look-alike clips that record their decision span.
+    """
+    spans = {annotation.name: decision_span(annotation) for _, annotation in clips}
+    if not spans or any(span is None for span in spans.values()):
+        return {}
+    families = {annotation.name: str(annotation.extra.get("family")) for _, annotation in clips}
+    out: dict = {}
+    for key, method_predictions in predictions.items():
+        parts = split_by_family(method_predictions, families)
+        for family, part in sorted(parts.items()):
+            row = out.setdefault(family, {"all_frames": {}, "decision_span": {}})
+            row["all_frames"][key] = score(part, dataset_dir)["all"]["f1"]
+            row["decision_span"][key] = score(within_spans(part, spans), dataset_dir)["all"]["f1"]
+    return out
 
 
 def _ttc_rows(metrics: dict) -> dict:
@@ -212,14 +241,16 @@ def audit_card(
 ) -> dict:
     """The data audit of a dataset: do present-frame rules reproduce its labels, and how do risk actors sit?
 
-    The TTC rule (τ chosen on val), the present-frame probe (trained on train, η on val; left out
-    without scikit-learn) and the future-aware reference (chosen on val) are scored on every split
-    of ``splits`` that has clips.
+    The TTC rule (τ chosen on val), the present-frame and history probes (trained on train, η on val;
+    left out without scikit-learn) and the future-aware reference (chosen on val) are scored on every
+    split of ``splits`` that has clips; on a look-alike set also per family, over every frame and over
+    the decision spans (:func:`family_headroom`).
 
     Returns:
         ``{"perception", "parameters": {method: chosen}, "probe_missing": reason | None, "splits":
-        {split: {"all_f1": {"ttc", "future", "probe"}, "ttc": {type: {"positive_pairs", "reproduced",
-        "precision"}}, "types": {type: risk_actor_statistics}}}}``; rates are fractions.
+        {split: {"all_f1": {key: f1 or None for key in AUDIT_METHODS}, "ttc": {type: {"positive_pairs",
+        "reproduced", "precision"}}, "types": {type: risk_actor_statistics}, "families":
+        family_headroom}}}``; rates are fractions.
 
     Raises:
         FileNotFoundError: no clips or no metadata. ValueError: no clip in train or val.
@@ -233,19 +264,18 @@ def audit_card(
         "splits": {},
     }
     for split in reported_splits(clips, splits):
-        results = run_methods(methods, clips(split), dataset_dir)
-        by_key = {key: results[method.name] for key, method in methods.items()}
+        predictions = {key: predictions_of(method, clips(split)) for key, method in methods.items()}
+        by_key = {key: score(p, dataset_dir) for key, p in predictions.items()}
         by_type = defaultdict(list)
         for clip, annotation in clips(split):
             by_type[annotation.scenario_type].append((clip, annotation))
         card["splits"][split] = {
-            "all_f1": {
-                key: by_key[key]["all"]["f1"] if key in by_key else None for key in ("ttc", "future", "probe")
-            },
+            "all_f1": {key: by_key[key]["all"]["f1"] if key in by_key else None for key in AUDIT_METHODS},
             "ttc": _ttc_rows(by_key["ttc"]),
             "types": {
                 t: risk_actor_statistics(by_type[t], perception) for t in keys.SCENARIO_TYPES if by_type[t]
             },
+            "families": family_headroom(predictions, clips(split), dataset_dir),
         }
     return card
 
@@ -256,6 +286,9 @@ def _table(header: list[str], rows: list[list[str]]) -> str:
         + ["| " + " | ".join(row) + " |" for row in rows]
     )
 
+
+#: Column headers of the headroom tables, one per :data:`AUDIT_METHODS` key.
+_AUDIT_LABELS = ["Future-aware reference", "TTC rule", "Present-frame probe", "History probe"]
 
 #: Column headers of the audit's risk-actor table.
 _ACTOR_COLUMNS = [
@@ -317,8 +350,13 @@ def format_audit_card(card: Mapping) -> str:
         for t, row in entry["ttc"].items()
     ]
     headroom = [
-        [split, *(_percent(e["all_f1"][key]) for key in ("future", "ttc", "probe"))]
+        [split, *(_percent(e["all_f1"].get(key)) for key in AUDIT_METHODS)] for split, e in splits.items()
+    ]
+    family_rows = [
+        [split, family, frames, *(_percent(row[frames].get(key)) for key in AUDIT_METHODS)]
         for split, e in splits.items()
+        for family, row in e.get("families", {}).items()
+        for frames in ("all_frames", "decision_span")
     ]
     actors, families = _actor_rows(splits)
     parts = [
@@ -332,7 +370,7 @@ def format_audit_card(card: Mapping) -> str:
         "chosen "
         "on val, the probe trained on train):",
         "",
-        _table(["split", "Future-aware reference", "TTC rule", "Present-frame probe"], headroom),
+        _table(["split", *_AUDIT_LABELS], headroom),
         "",
         "Risk actors: ids and slots (shares of clips), nearest perceived actor (share of positive pairs), "
         "perceived by the camera (share of window frames with the actor present) [%]:",
@@ -343,6 +381,14 @@ def format_audit_card(card: Mapping) -> str:
         "",
         _table(["type", "split", "families"], families),
     ]
+    if family_rows:
+        parts += [
+            "",
+            "Look-alike families, All-F1 [%] over every frame and over the decision spans (from t_d to the "
+            "cue's end, before the ego reacts):",
+            "",
+            _table(["split", "family", "frames", *_AUDIT_LABELS], family_rows),
+        ]
     if card.get("probe_missing"):
         parts += ["", f"Probe left out: {card['probe_missing']}"]
     return "\n".join(parts)
