@@ -14,6 +14,7 @@ from tests.evaluation.lookalike_clips import (
 from torchrl_riskworld.data.atomic import write_json_atomic
 from torchrl_riskworld.evaluation.clip_scoring import load_clips
 from torchrl_riskworld.evaluation.family_scores import (
+    BRANCH_BLIND,
     EVERY_FAMILY,
     decision_span,
     family_scores,
@@ -84,7 +85,14 @@ def test_the_decision_span_scores_the_frames_from_t_d_until_the_cue_ends_or_the_
     risky_frames = REACTION_FRAME - DECISION_FRAME
     assert span["early"]["interactive"]["TP"] == 2 * risky_frames
     assert main(["--data", str(data), "--results", str(results), "--frames", "decision"]) == 0
-    assert "| m | 100.0 | 0.0 |" in capsys.readouterr().out
+    table = capsys.readouterr().out
+    assert "| m | 100.0 | 0.0 |" in table
+    # The chance row: the decision actor flagged on every span frame. Precision is the risky clips' share
+    # of span frames, 10 of 10 + 21 per pair of clips, recall 1.
+    blind = family_scores(results, data, "decision")["test"][BRANCH_BLIND]["early"]["all"]
+    precision = risky_frames / (risky_frames + CUE_END_FRAME - DECISION_FRAME + 1)
+    assert blind["f1"] == pytest.approx(2 * precision / (1 + precision), abs=1e-4)
+    assert f"| {BRANCH_BLIND} |" in table
 
 
 def test_decision_span_rules():

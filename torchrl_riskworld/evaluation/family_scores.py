@@ -10,8 +10,9 @@ pooled over its two types, says how well a method tells that family's branches a
 
 ``frames="decision"`` scores only each look-alike clip's *decision span* (:func:`decision_span`): from
 t_d to the end of the branch's cue, and in a risky clip not from the ego's reaction on. Those are the
-frames in which the branches part but the present frame has not yet given the branch away, nor has the
-ego reacted: the frames that test anticipation. CLI::
+frames in which the branches have parted while the cue is still growing and the ego has not reacted:
+the frames that test anticipation. The decision-span tables add the :func:`branch_blind` row, the
+chance level there. CLI::
 
     python -m torchrl_riskworld.evaluation.family_scores --data DIR --results RUN [--frames decision]
         [--json FILE]
@@ -21,7 +22,7 @@ from __future__ import annotations
 
 import os
 import sys
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 
 from torchrl_riskworld.cli import run_main
@@ -43,6 +44,8 @@ UNKNOWN = "unknown"
 EVERY_FAMILY = "(all families)"
 #: Which frames of each clip are scored: all of them, or a look-alike clip's :func:`decision_span`.
 FRAMES = ("all", "decision")
+#: The row of :func:`branch_blind`'s predictions in a decision-span table.
+BRANCH_BLIND = "(branch-blind: decision actor flagged throughout)"
 
 
 def clip_annotations(data: str | os.PathLike) -> dict[str, ClipAnnotation]:
@@ -118,6 +121,29 @@ def split_by_family(predictions: Mapping[str, Mapping], families: Mapping[str, s
     return out
 
 
+def branch_blind(
+    scenarios: Mapping[str, Iterable[str]], annotations: Mapping[str, ClipAnnotation]
+) -> dict[str, dict]:
+    """The predictions of a method that knows each clip's decision actor but not its branch: the actor
+    flagged on every frame of the clip's decision span (its :func:`decision_span`), nothing else.
+
+    Scored on the decision spans, it is the chance level there of a method that finds the manoeuvring
+    actor but cannot tell the branches apart (a precision of the risky clips' share of span frames).
+
+    Args:
+        scenarios: ``{type: scenario names}``.
+        annotations: every clip's (:func:`clip_annotations`).
+    """
+    out: dict[str, dict] = {}
+    for scenario_type, names in scenarios.items():
+        for name in names:
+            annotation = annotations[name]
+            first, last = decision_span(annotation) or (1, 0)
+            actor = str(annotation.extra.get("decision_actor"))
+            out.setdefault(scenario_type, {})[name] = {t: {actor: True} for t in range(first, last + 1)}
+    return out
+
+
 def read_predictions(method_dir: Path) -> dict[str, dict]:
     """``{type: {scenario: {frame: {actor id: flagged}}}}`` of one method's ``{type}.json`` files, with int
     frames (:func:`~torchrl_riskworld.evaluation.prediction_files.load_predictions`), as every scorer reads
@@ -153,12 +179,19 @@ def family_scores(
         if frames == "decision":
             predictions = within_spans(predictions, spans)
         split, method = method_dir.parent.name, method_dir.name
-        parts = split_by_family(predictions, families)
-        scores = {family: score(part, data) for family, part in sorted(parts.items())}
-        out.setdefault(split, {})[method] = {**scores, EVERY_FAMILY: score(predictions, data)}
+        if frames == "decision" and split not in out:  # the chance row, on the split's scenarios
+            out[split] = {BRANCH_BLIND: _by_family(branch_blind(predictions, annotations), families, data)}
+        out.setdefault(split, {})[method] = _by_family(predictions, families, data)
     if not out:
         raise FileNotFoundError(f"{results}: no predictions ({{split}}/{{method}}/{{type}}.json)")
     return out
+
+
+def _by_family(predictions: Mapping[str, Mapping], families: Mapping[str, str], data) -> dict:
+    # {family: metrics} of each family's part of the predictions, and of all of them.
+    parts = split_by_family(predictions, families)
+    scores = {family: score(part, data) for family, part in sorted(parts.items())}
+    return {**scores, EVERY_FAMILY: score(predictions, data)}
 
 
 def family_table(split: str, by_method: Mapping[str, Mapping[str, Mapping]]) -> str:
@@ -187,9 +220,11 @@ def main(argv: list[str] | None = None) -> int:
 
 
 __all__ = [
+    "BRANCH_BLIND",
     "EVERY_FAMILY",
     "FRAMES",
     "UNKNOWN",
+    "branch_blind",
     "clip_annotations",
     "clip_families",
     "decision_span",
