@@ -48,6 +48,7 @@ from torchrl_riskworld.evaluation.clip_scoring import (
     split_loader,
 )
 from torchrl_riskworld.evaluation.probe import PresentFrameProbe
+from torchrl_riskworld.evaluation.reaction_reference import ReactionReference
 from torchrl_riskworld.evaluation.rules import FutureReference, TTCRule
 from torchrl_riskworld.evaluation.tables import riskbench_tables
 from torchrl_riskworld.geometry import box_corners, boxes_overlap, distance
@@ -264,6 +265,7 @@ FITTED = {
     "probe_no_ego": PresentFrameProbe.fit_without_ego_motion,  # how much the ego's own reaction gives away
     "history_probe": PresentFrameProbe.fit_history,  # how much the history explains, with no future
     "future": FutureReference.fit,
+    "reaction_future": ReactionReference.fit,  # the labeller's rule on the logged ego
 }
 
 

@@ -22,7 +22,18 @@ PROG = "python -m torchrl_riskworld.evaluation.baselines"
 DESCRIPTION = "Fit Table 2's baselines on train / val, score them like RiskBench on the test splits."
 #: Every method of Table 2, in its row order: RiskBench's rules used as they are (``baselines.BASELINES``),
 #: then those whose parameters are fitted on train / val first (``baselines.FITTED``).
-METHODS = ("random", "range5", "range10", "kalman", "ttc", "probe", "probe_no_ego", "history_probe", "future")
+METHODS = (
+    "random",
+    "range5",
+    "range10",
+    "kalman",
+    "ttc",
+    "probe",
+    "probe_no_ego",
+    "history_probe",
+    "future",
+    "reaction_future",
+)
 
 
 @dataclass(kw_only=True)

@@ -1,0 +1,163 @@
+"""The reaction reference on hand-built clips: the ego (along +x at 10 m/s) brakes or does not, an actor
+crosses its path or stands beside it; the flags follow the labeller's rule on the logged ego."""
+
+import math
+
+import pytest
+import torch
+
+from tests.data.hand_clips import hand_clip, static
+from tests.evaluation.rule_clips import closing, spying
+from torchrl_riskworld import keys
+from torchrl_riskworld.data.clip_format import ClipAnnotation, save_clip
+from torchrl_riskworld.data.generate import write_metadata
+from torchrl_riskworld.evaluation.clip_scoring import split_loader
+from torchrl_riskworld.evaluation.reaction_reference import (
+    ReactionReference,
+    logged_reactions,
+    manoeuvre_onset,
+    reacted_to,
+)
+
+T = 60
+DT = 0.05
+REACTION = (30, 49)  # the ego brakes at 8 m/s² over these frames, from 10 to 2 m/s
+CROSSING_FRAME = 50  # the crossing actor is on the path then, where the un-reacted ego would be
+START_ROW = 22  # the crossing actor stands until this frame, then drives across at 10 m/s
+
+
+def braking_clip(actors, *, reaction=REACTION, brakes=True):
+    """``hand_clip`` with the ego at 10 m/s along +x that brakes at 8 m/s² over ``reaction`` (when
+    ``brakes``)."""
+    speed = torch.full((T,), 10.0)
+    if brakes:
+        first, last = reaction
+        drop = torch.zeros(T)
+        drop[first : last + 1] = 8.0 * DT
+        speed = speed - drop.cumsum(0)
+    x = torch.cat((torch.zeros(1), (speed[1:] * DT).cumsum(0)))
+    clip = hand_clip(x.tolist(), actors)
+    clip.set(keys.CLIP_EGO_SPEED, speed)
+    return clip
+
+
+def crossing(x=25.0, start=START_ROW, speed=10.0):
+    """An actor standing at (x, y0) until frame ``start``, then moving along +y at ``speed``, on y = 0 at
+    :data:`CROSSING_FRAME`.
+
+    At x = 25 m the un-reacted ego (at 10 m/s from frame 29, at x = 14.5 m) meets it; the braking ego stays
+    short of it."""
+    y0 = -speed * DT * (CROSSING_FRAME - start)
+    rows = torch.arange(T, dtype=torch.float32)
+    y = y0 + speed * DT * (rows - start).clamp_min(0)
+    velocity = torch.stack((torch.zeros(T), torch.where(rows >= start, speed, 0.0)), -1)
+    return torch.stack((torch.full((T,), x), y), -1), velocity, torch.ones(T, dtype=torch.bool)
+
+
+def test_logged_reactions_are_the_labellers_windows_against_the_unreacted_ego():
+    assert logged_reactions(braking_clip([crossing()])) == [REACTION]
+    assert logged_reactions(braking_clip([crossing()], brakes=False)) == []
+    # A blip (speed down by 0.4 m/s, under half of material_speed) is no reaction.
+    assert logged_reactions(braking_clip([crossing()], reaction=(30, 30))) == []
+
+
+def test_an_actor_crossing_ahead_is_flagged_from_the_look_ahead_before_the_reaction_to_its_end():
+    clip = braking_clip([crossing()])
+    for lead in (0.0, 0.5, 1.0):
+        flags = ReactionReference(lead=lead, opening="lead").flags(clip)
+        opens = REACTION[0] - round(lead / DT)
+        assert flags[:, 0].tolist() == [opens <= t <= REACTION[1] for t in range(T)], lead
+
+
+def test_an_ego_that_never_reacts_flags_nothing():
+    clip = braking_clip([crossing(x=60.0), static(20.0, 4.0, T)], brakes=False)
+    for opening in ("lead", "actor_change"):
+        assert not ReactionReference(lead=3.0, gap=10.0, opening=opening).flags(clip).any()
+
+
+def test_of_two_actors_the_one_on_the_egos_path_is_the_one_reacted_to():
+    clip = braking_clip([static(25.0, 4.0, T), crossing()])  # parked 2 m beside the path, and crossing it
+    assert reacted_to(clip, REACTION[0], frames=40) == (1, 0.0)
+    flags = ReactionReference(lead=1.0, gap=5.0, opening="lead").flags(clip)
+    assert not flags[:, 0].any() and flags[:, 1].any()
+    # Nothing within the gap: the reaction answers no actor.
+    far = braking_clip([static(25.0, 4.0, T)])
+    assert reacted_to(far, REACTION[0], frames=40)[1] == pytest.approx(2.0)
+    assert not ReactionReference(lead=1.0, gap=1.0).flags(far).any()
+
+
+def test_an_actor_behind_the_ego_is_not_what_it_reacts_to():
+    behind = closing(-8.0, 10.0, T, y=0.0)  # following at the ego's speed, 8 m back
+    clip = braking_clip([behind])
+    assert reacted_to(clip, REACTION[0], frames=40) == (-1, math.inf)
+
+
+def test_the_window_opens_no_earlier_than_the_actors_manoeuvre_with_actor_change():
+    clip = braking_clip([crossing()])
+    assert manoeuvre_onset(clip, 0, REACTION[0], change=0.2, lag=3) == START_ROW
+    early = ReactionReference(lead=2.0, opening="actor_change").flags(clip)[:, 0]
+    assert early.tolist() == [START_ROW <= t <= REACTION[1] for t in range(T)]
+    everything = ReactionReference(lead=2.0, opening="lead").flags(clip)[:, 0]  # 2 s before: the clip's start
+    assert everything.tolist() == [t <= REACTION[1] for t in range(T)]
+    # A parked car on the path never changes its acceleration: only L limits its window.
+    parked = braking_clip([static(30.0, 0.0, T)])
+    assert manoeuvre_onset(parked, 0, REACTION[0], change=0.2, lag=3) is None
+    flags = ReactionReference(lead=0.5, opening="actor_change").flags(parked)[:, 0]
+    assert flags.tolist() == [REACTION[0] - 10 <= t <= REACTION[1] for t in range(T)]
+
+
+def test_an_actor_the_ego_runs_into_is_flagged_on_every_frame():
+    clip = braking_clip([static(30.0, 0.0, T)], brakes=False)  # the ego's front reaches it at frame 52
+    assert not logged_reactions(clip)
+    assert ReactionReference(lead=0.0).flags(clip)[:, 0].all()
+
+
+def _annotation(name, split, scenario_type, window):
+    return ClipAnnotation(
+        name=name,
+        scenario_type=scenario_type,
+        risk_actor_ids=[0] if window else [],
+        event_interval=window,
+        behavior_window=window,
+        critical_frame=window[1] if window else None,
+        road_family="highway",
+        layout_id=f"hand-{split}",
+        split=split,
+    )
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    """Val: windows opening 0.5 s before the reaction; test: 1 s before. Frame numbers start at 1."""
+    root = tmp_path_factory.mktemp("reaction")
+    for split, lead in (("train", 0.5), ("val", 0.5), ("test", 1.0)):
+        opened = [REACTION[0] - round(lead / DT) + 1, REACTION[1] + 1]
+        for scenario_type, clip, window in (
+            ("interactive", braking_clip([crossing()]), opened),
+            ("non-interactive", braking_clip([crossing(x=60.0)], brakes=False), None),
+        ):
+            name = f"reaction-{split}-{scenario_type}_00000_s0_clear_"
+            save_clip(
+                root / "clips" / scenario_type / name, clip, _annotation(name, split, scenario_type, window)
+            )
+    write_metadata(root)
+    return root
+
+
+def test_the_reference_is_fitted_on_val_never_on_test(dataset):
+    load, read = spying(dataset)
+    grids = dict(leads=(0.0, 0.5, 1.0), gaps=(1.0, 5.0), attributions=(2.0,), openings=("lead",))
+    reference = ReactionReference.fit(load, dataset, **grids)
+    assert set(read) == {"val"}
+    assert reference.lead == 0.5 and reference.gap == 1.0 and reference.opening == "lead"
+    chosen = reference.parameters
+    assert chosen["chosen_on"] == "val" and chosen["lead_s"] == 0.5
+    assert chosen["val_all_f1"] == pytest.approx(1.0, abs=1e-4)
+    assert ReactionReference.fit(split_loader(dataset), dataset, val_split="test", **grids).lead == 1.0
+    assert "reads the logged future" in reference.name
+
+
+def test_fit_refuses_clips_of_another_split(dataset):
+    clips = split_loader(dataset)
+    with pytest.raises(ValueError, match="chosen on 'val' only"):
+        ReactionReference.fit(lambda split: clips("test"), dataset)

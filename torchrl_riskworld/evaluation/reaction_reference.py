@@ -1,0 +1,340 @@
+"""The reaction reference of Table 2: the causal labeller's rule run on the logged clip — it READS THE LOGGED
+FUTURE, so it is no baseline and no causal method.
+
+The labels come from the ego's reaction to the risk actor: the frames where the factual ego holds back
+compared with a counterfactual replay without that actor
+(:func:`~torchrl_riskworld.data.labels.reaction_window`), opened up to ``lead`` seconds earlier but never
+before the manoeuvre that the ego answers (:func:`~torchrl_riskworld.data.labels.anticipation_window`); a
+collision's actor is positive over the whole clip. A log holds the factual ego only, so
+:class:`ReactionReference` puts in the counterfactual's place the *un-reacted ego*: the logged ego on its own
+logged path at a constant speed. It then
+
+1. finds the logged ego's reactions with the labeller's own rule (:func:`logged_reactions`);
+2. names the actor each reaction answers: the one whose logged box comes nearest the ego's un-reacted,
+   constant-velocity box over the reaction's first seconds, when that is within a gap
+   (:func:`reacted_to`);
+3. opens the window up to a look-ahead L before the reaction, and (``opening="actor_change"``) not before the
+   actor's manoeuvre under way at the reaction began (:func:`manoeuvre_onset`: the last change of its
+   logged acceleration before the reaction), as the labeller's window never opens before the scripted
+   manoeuvre (an actor that never changes its acceleration, a parked car or a cone, limits nothing);
+4. flags, like the labeller's collision rule (:func:`~torchrl_riskworld.data.labels.first_contact`), an actor
+   whose logged box touches the ego's at some frame, over the whole clip.
+
+Its parameters are chosen on the validation split (:meth:`ReactionReference.fit`), never on a test split.
+docs/baselines.md describes the row.
+
+Examples:
+    >>> ReactionReference(lead=1.0).threshold  # the reaction starts at most L (+ half a frame) ahead
+    -1.025
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+
+import torch
+from tensordict import TensorDictBase
+from torch import Tensor
+
+from torchrl_riskworld import keys
+from torchrl_riskworld.data.labels import (
+    DEFAULT_CAUSAL,
+    CausalThresholds,
+    EgoTrack,
+    active_runs,
+    first_contact,
+    reaction_window,
+)
+from torchrl_riskworld.evaluation.clip_scoring import (
+    SplitLoader,
+    best_threshold,
+    by_type,
+    fitting_clips,
+    method_label,
+    slot_values,
+)
+from torchrl_riskworld.evaluation.rules import box_gaps_within
+from torchrl_riskworld.geometry import box_corners, to_ego_frame
+
+#: Look-ahead candidates L of :meth:`ReactionReference.fit` [s]: how long before a reaction its actor is
+#: flagged.
+LEAD_GRID = (0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 2.0, 2.5, 3.0)
+#: Candidates of how much of the reaction's start the actor is looked for over [s].
+ATTRIBUTION_GRID = (1.0, 2.0, 3.0, 5.0)
+#: Gap candidates g [m]: the reacted-to actor's logged box comes this near the ego's un-reacted box.
+REACH_GRID = (0.5, 1.0, 2.0, 3.0, 5.0)
+#: Where a window may open: up to L before the reaction (``"lead"``), and not before the reacted-to actor's
+#: manoeuvre began (``"actor_change"``).
+OPENINGS = ("lead", "actor_change")
+_ACTOR_BOX = (keys.CLIP_ACTOR_HEADING, keys.CLIP_ACTOR_LENGTH, keys.CLIP_ACTOR_WIDTH)  # beside the centre
+
+
+@dataclass(frozen=True)
+class Reaction:
+    """One reaction of the logged ego: frames ``start`` … ``end`` (clip indices, inclusive), answering the
+    actor in ``slot`` (-1: none) whose logged box came ``gap`` [m] near the un-reacted ego's."""
+
+    start: int
+    end: int
+    slot: int
+    gap: float
+
+
+def logged_reactions(
+    clip: TensorDictBase, thresholds: CausalThresholds = DEFAULT_CAUSAL
+) -> list[tuple[int, int]]:
+    """Every reaction of the logged ego, in order: the labeller's rule against the un-reacted ego.
+
+    :func:`~torchrl_riskworld.data.labels.reaction_window` compares the logged ego with an ego on the same
+    logged path at a constant speed (only the speed's changes are read, so its value does not matter): a run
+    of frames where the ego decelerates harder than ``reaction_acceleration`` over which its speed falls by
+    more than half of ``material_speed``. The un-reacted ego keeps the logged path, so steering away from a
+    path that the log does not hold is not seen.
+
+    Shapes:
+        Returns [(start, end), ...] clip frame indices, inclusive.
+    """
+    speed = clip.get(keys.CLIP_EGO_SPEED).float()
+    factual = EgoTrack(clip.get(keys.CLIP_EGO_XY).float(), speed)
+    unreacted = EgoTrack(factual.xy, torch.zeros_like(speed))
+    reactions, onset = [], 0
+    while onset < len(speed) and (window := reaction_window(factual, unreacted, thresholds, onset=onset)):
+        reactions.append(window)
+        onset = window[1] + 1
+    return reactions
+
+
+def reacted_to(
+    clip: TensorDictBase, start: int, frames: int, within: float = math.inf, *, dt: float = DEFAULT_CAUSAL.dt
+) -> tuple[int, float]:
+    """The actor a reaction starting at frame ``start`` answers, and how near it came [m].
+
+    The un-reacted ego leaves its box of frame ``start - 1`` (the last frame before it reacts) at that frame's
+    velocity; over frames ``start`` … ``start + frames`` the actor whose logged box comes nearest it, while
+    ahead of its centre, is the one (an actor alongside or behind is not what an ego brakes for); between
+    equally near actors, the one that comes that near first. Gaps are exact up to ``within``
+    (:func:`~torchrl_riskworld.evaluation.rules.box_gaps_within`).
+
+    Returns:
+        ``(slot, gap)``; ``(-1, inf)`` when no actor is logged ahead then.
+    """
+    present = clip.get(keys.CLIP_ACTOR_PRESENT)
+    T, M = present.shape
+    base = max(start - 1, 0)
+    steps = torch.arange(start, min(start + frames, T - 1) + 1)
+    heading = clip.get(keys.CLIP_EGO_HEADING).float()[base]
+    velocity = clip.get(keys.CLIP_EGO_SPEED).float()[base] * torch.stack((heading.cos(), heading.sin()))
+    moved = clip.get(keys.CLIP_EGO_XY).float()[base] + velocity * ((steps - base).float() * dt).unsqueeze(-1)
+    ego = box_corners(
+        moved,
+        heading.expand(len(steps)),
+        clip.get(keys.CLIP_EGO_LENGTH).float()[base].expand(len(steps)),
+        clip.get(keys.CLIP_EGO_WIDTH).float()[base].expand(len(steps)),
+    )  # [K, 4, 2]
+    xy = clip.get(keys.CLIP_ACTOR_XY).float()[steps]  # [K, M, 2]
+    actors = box_corners(xy, *(clip.get(key).float()[steps] for key in _ACTOR_BOX))  # [K, M, 4, 2]
+    ahead = to_ego_frame(xy, moved.unsqueeze(1), heading)[..., 0] > 0
+    gap = box_gaps_within(ego.unsqueeze(1), actors, within).masked_fill(~(present[steps] & ahead), math.inf)
+    nearest, when = gap.amin(0), gap.argmin(0)  # [M]: each actor's smallest gap, the first step reaching it
+    if M == 0 or not torch.isfinite(nearest).any():
+        return -1, math.inf
+    when = when.masked_fill(nearest > nearest.min(), len(steps))
+    slot = int(when.argmin())
+    return slot, float(nearest[slot])
+
+
+def manoeuvre_onset(
+    clip: TensorDictBase, slot: int, before: int, *, change: float, lag: int, dt: float = DEFAULT_CAUSAL.dt
+) -> int | None:
+    """The first frame of the actor's last manoeuvre that began at or before frame ``before``.
+
+    The actor manoeuvres at frame s when its logged acceleration (world frame, from its logged velocities)
+    differs from that of one of the ``lag`` frames before by more than ``change`` [m/s²]. Runs of such frames
+    one frame apart are one manoeuvre (a ramp's change can dip under ``change`` for a frame); runs further
+    apart are not (the shared start of a look-alike scene, 0.3 s or more before its decision, is a manoeuvre
+    of its own). Frames where the actor is not logged do not count.
+
+    Returns:
+        A clip frame index, or None when the actor held its acceleration throughout.
+    """
+    velocity = clip.get(keys.CLIP_ACTOR_VELOCITY).float()[:, slot]  # [T, 2]
+    present = clip.get(keys.CLIP_ACTOR_PRESENT)[:, slot]
+    acceleration = torch.diff(velocity, dim=0, prepend=velocity[:1]) / dt  # [T, 2]
+    logged = present & torch.cat((present[:1], present[:-1]))  # the frame and the one before it
+    changing = torch.zeros_like(present)
+    for k in range(1, min(lag, len(present) - 1) + 1):  # against each of the lag frames before
+        delta = torch.linalg.vector_norm(acceleration[k:] - acceleration[:-k], dim=-1)
+        changing[k:] |= (delta > change) & logged[k:] & logged[:-k]
+    runs = active_runs(changing[: before + 1], max_gap=1)
+    return runs[-1][0] if runs else None
+
+
+@dataclass(frozen=True)
+class ReactionReference:
+    """Reaction reference — it READS THE LOGGED FUTURE, so it is no baseline and no causal method.
+
+    Flags actor i at frame t when the logged ego reacts to i (:func:`logged_reactions`, :func:`reacted_to`:
+    i's logged box comes within ``gap`` of the un-reacted ego's over the reaction's first ``attribution``
+    seconds) at some frame in [t, t + L] or is reacting to it at t; with ``opening="actor_change"`` not before
+    i's manoeuvre under way at the reaction began (:func:`manoeuvre_onset`), and never before i is first
+    logged. An actor whose logged box touches the ego's (:func:`~torchrl_riskworld.data.labels.first_contact`)
+    is flagged on every frame. It mirrors how the labels are made, with the un-reacted ego in the
+    counterfactual replay's place, to show how far the labels are learnable from the logged future.
+
+    Args:
+        lead: look-ahead L [s] (chosen on val by :meth:`fit`, like ``gap``, ``attribution`` and ``opening``).
+        gap: g [m].
+        attribution: how much of the reaction's start the reacted-to actor is looked for over [s].
+        opening: one of :data:`OPENINGS`.
+        change: acceleration change that starts an actor's manoeuvre [m/s²].
+        change_lag: frames over which that change is measured.
+        thresholds: the labeller's reaction thresholds.
+        perception: which actors are listed (the perceived ones); their futures are ground truth.
+        parameters: what :meth:`fit` chose, stored beside the scores.
+    """
+
+    lead: float = 1.0
+    gap: float = 2.0
+    attribution: float = 2.0
+    opening: str = "actor_change"
+    change: float = 0.2
+    change_lag: int = 3
+    thresholds: CausalThresholds = DEFAULT_CAUSAL
+    perception: str = "camera"
+    parameters: dict = field(default_factory=dict, compare=False)
+
+    def __post_init__(self) -> None:
+        if self.opening not in OPENINGS:
+            raise ValueError(f"opening must be one of {OPENINGS}, got {self.opening!r}")
+
+    @property
+    def name(self) -> str:
+        return method_label("Reaction reference (reads the logged future)", self.perception)
+
+    @property
+    def threshold(self) -> float:
+        return self.threshold_for(self.lead)
+
+    def threshold_for(self, lead: float) -> float:
+        """Scores are −(seconds until the reaction); half a frame of slack keeps the grid's L exact."""
+        return -round(lead + self.thresholds.dt / 2, 6)
+
+    def reactions(self, clip: TensorDictBase, within: float = math.inf) -> list[Reaction]:
+        """The logged ego's reactions, each with the actor it answers (any gap; exact up to ``within``)."""
+        frames = round(self.attribution / self.thresholds.dt)
+        return [
+            Reaction(start, end, *reacted_to(clip, start, frames, within, dt=self.thresholds.dt))
+            for start, end in logged_reactions(clip, self.thresholds)
+        ]
+
+    def scores_from(self, clip: TensorDictBase, reactions: Sequence[Reaction]) -> Tensor:
+        """−(seconds until the reaction) of each reacted-to actor, 0 during the reaction, +inf for a contact.
+
+        A frame from the window's earliest opening (the actor's manoeuvre or first logged frame) to the
+        reaction's end gets −(start − t)·dt; every other frame −inf; flags are ``score >= threshold``.
+
+        Shapes:
+            Returns [T, M].
+        """
+        present = clip.get(keys.CLIP_ACTOR_PRESENT)
+        T, M = present.shape
+        scores = torch.full((T, M), -math.inf, dtype=torch.float64)
+        frame = torch.arange(T)
+        seen = present.to(torch.int8).cummax(dim=0).values.bool()  # logged at or before t
+        for reaction in reactions:
+            if reaction.slot < 0 or reaction.gap > self.gap:
+                continue
+            opens = 0  # an actor without a manoeuvre: only L limits the window
+            if self.opening == "actor_change":
+                onset = manoeuvre_onset(
+                    clip,
+                    reaction.slot,
+                    reaction.start,
+                    change=self.change,
+                    lag=self.change_lag,
+                    dt=self.thresholds.dt,
+                )
+                opens = 0 if onset is None else onset
+            inside = (frame >= opens) & (frame <= reaction.end) & seen[:, reaction.slot]
+            until = -(reaction.start - frame).clamp_min(0).double() * self.thresholds.dt
+            column = scores[:, reaction.slot]
+            scores[:, reaction.slot] = torch.where(inside, torch.maximum(column, until), column)
+        if M:
+            scores[:, first_contact(clip) >= 0] = math.inf
+        return scores
+
+    def scores(self, clip: TensorDictBase, annotation=None) -> Tensor:
+        """:meth:`scores_from` this reference's reactions. Shapes: returns [T, M]."""
+        return self.scores_from(clip, self.reactions(clip, self.gap))
+
+    def flags(self, clip: TensorDictBase, annotation=None) -> Tensor:
+        return self.scores(clip, annotation) >= self.threshold
+
+    @classmethod
+    def fit(
+        cls,
+        clips: SplitLoader,
+        metadata,
+        *,
+        perception: str = "camera",
+        val_split: str = "val",
+        leads: Sequence[float] = LEAD_GRID,
+        gaps: Sequence[float] = REACH_GRID,
+        attributions: Sequence[float] = ATTRIBUTION_GRID,
+        openings: Sequence[str] = OPENINGS,
+        **kwargs,
+    ) -> ReactionReference:
+        """The reference with the (opening, attribution, g, L) of the grids that maximises All-F1 on
+        ``clips(val_split)``.
+
+        Ties go to the first opening, then the first attribution, the first g and the first L, in the grids'
+        order.
+        """
+        val = fitting_clips(clips(val_split), val_split)
+        best = None
+        for attribution in attributions:
+            found = [
+                (clip, annotation, cls(attribution=attribution, **kwargs).reactions(clip, max(gaps)))
+                for clip, annotation in val
+            ]
+            for opening in openings:
+                for gap in gaps:
+                    rule = cls(
+                        opening=opening, attribution=attribution, gap=gap, perception=perception, **kwargs
+                    )
+                    scores = by_type(
+                        (annotation, slot_values(clip, rule.scores_from(clip, reactions), perception))
+                        for clip, annotation, reactions in found
+                    )
+                    index, f1 = best_threshold(scores, metadata, [rule.threshold_for(lead) for lead in leads])
+                    key = (f1, -openings.index(opening), -attributions.index(attribution), -gaps.index(gap))
+                    if best is None or key > best[0]:
+                        best = (key, replace(rule, lead=leads[index]))
+        (f1, *_), rule = best
+        chosen = {
+            "opening": rule.opening,
+            "lead_s": rule.lead,
+            "gap_m": rule.gap,
+            "attribution_s": rule.attribution,
+            "chosen_on": val_split,
+            "val_all_f1": f1,
+            "leads": list(leads),
+            "gaps": list(gaps),
+            "attributions": list(attributions),
+        }
+        return replace(rule, parameters=chosen)
+
+
+__all__ = [
+    "ATTRIBUTION_GRID",
+    "LEAD_GRID",
+    "OPENINGS",
+    "REACH_GRID",
+    "Reaction",
+    "ReactionReference",
+    "logged_reactions",
+    "manoeuvre_onset",
+    "reacted_to",
+]
