@@ -1,6 +1,7 @@
 """The reaction reference on hand-built clips: the ego (along +x at 10 m/s) brakes or does not, an actor
 crosses its path or stands beside it; the flags follow the labeller's rule on the logged ego."""
 
+import json
 import math
 
 import pytest
@@ -11,6 +12,7 @@ from tests.evaluation.rule_clips import closing, spying
 from torchrl_riskworld import keys
 from torchrl_riskworld.data.clip_format import ClipAnnotation, save_clip
 from torchrl_riskworld.data.generate import write_metadata
+from torchrl_riskworld.evaluation.baselines import main
 from torchrl_riskworld.evaluation.clip_scoring import split_loader
 from torchrl_riskworld.evaluation.reaction_reference import (
     ReactionReference,
@@ -161,3 +163,15 @@ def test_fit_refuses_clips_of_another_split(dataset):
     clips = split_loader(dataset)
     with pytest.raises(ValueError, match="chosen on 'val' only"):
         ReactionReference.fit(lambda split: clips("test"), dataset)
+
+
+def test_the_baselines_command_fits_and_scores_the_row(dataset, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["--data", str(dataset), "--methods", "reaction_future", "--out", str(out)]) == 0
+    assert "| Reaction reference (reads the logged future) |" in capsys.readouterr().out
+    row = json.loads((out / "metrics.json").read_text())["splits"]["test"][
+        "Reaction reference (reads the logged future)"
+    ]
+    assert row["parameters"]["chosen_on"] == "val" and row["perception"] == "camera"
+    # Val's L = 0.5 s on test, whose window opens 1 s before the reaction: 10 of its 40 frames missed.
+    assert (row["all"]["TP"], row["all"]["FP"], row["all"]["FN"]) == (30, 0, 10)
