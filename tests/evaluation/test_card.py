@@ -107,5 +107,5 @@ def test_the_audit_of_a_lookalike_set_scores_each_family_over_its_decision_spans
     assert family_headroom(predictions, load_clips(rule_dataset(tmp_path / "rules"), "test"), data) == {}
     card = audit_card(data)
     families = card["splits"]["test"]["families"]["drift_or_correct"]
-    assert set(families["decision_span"]) == {"future", "ttc", "probe", "history_probe"}
+    assert set(families["decision_span"]) == {"reaction_future", "future", "ttc", "probe", "history_probe"}
     assert "| test | drift_or_correct | decision_span |" in format_audit_card(card)

@@ -35,6 +35,7 @@ from torchrl_riskworld.evaluation.clip_scoring import TEST_SPLITS, LoadedClip, p
 from torchrl_riskworld.evaluation.family_scores import decision_span, split_by_family, within_spans
 from torchrl_riskworld.evaluation.metrics import ID_MODULUS
 from torchrl_riskworld.evaluation.probe import PresentFrameProbe
+from torchrl_riskworld.evaluation.reaction_reference import ReactionReference
 from torchrl_riskworld.evaluation.rules import FutureReference, TTCRule
 from torchrl_riskworld.geometry import distance
 
@@ -180,14 +181,15 @@ def risk_actor_statistics(clips: list[LoadedClip], perception: str = "camera") -
 
 
 #: The audit's rows (keys of ``baselines.METHODS``), in the headroom table's order.
-AUDIT_METHODS = ("future", "ttc", "probe", "history_probe")
+AUDIT_METHODS = ("reaction_future", "future", "ttc", "probe", "history_probe")
 
 
 def _fit_audit_methods(clips, dataset_dir, perception: str) -> tuple[dict, str | None]:
-    # The TTC rule, the future-aware reference and (with scikit-learn) the probes, fitted on train / val.
+    # The TTC rule, the two references and (with scikit-learn) the probes, fitted on train / val.
     methods = {
         "ttc": TTCRule.fit(clips, dataset_dir, perception=perception),
         "future": FutureReference.fit(clips, dataset_dir, perception=perception),
+        "reaction_future": ReactionReference.fit(clips, dataset_dir, perception=perception),
     }
     try:
         methods["probe"] = PresentFrameProbe.fit(clips, dataset_dir, perception=perception)
@@ -242,7 +244,8 @@ def audit_card(
     """The data audit of a dataset: do present-frame rules reproduce its labels, and how do risk actors sit?
 
     The TTC rule (τ chosen on val), the present-frame and history probes (trained on train, η on val;
-    left out without scikit-learn) and the future-aware reference (chosen on val) are scored on every
+    left out without scikit-learn) and the two references that read the logged future (the reaction
+    reference and the box-gap one, chosen on val) are scored on every
     split of ``splits`` that has clips; on a look-alike set also per family, over every frame and over
     the decision spans (:func:`family_headroom`).
 
@@ -288,7 +291,13 @@ def _table(header: list[str], rows: list[list[str]]) -> str:
 
 
 #: Column headers of the headroom tables, one per :data:`AUDIT_METHODS` key.
-_AUDIT_LABELS = ["Future-aware reference", "TTC rule", "Present-frame probe", "History probe"]
+_AUDIT_LABELS = [
+    "Reaction reference",
+    "Future-aware reference",
+    "TTC rule",
+    "Present-frame probe",
+    "History probe",
+]
 
 #: Column headers of the audit's risk-actor table.
 _ACTOR_COLUMNS = [
