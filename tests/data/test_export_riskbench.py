@@ -236,6 +236,23 @@ def test_round_trip_every_type(dataset, tmp_path):
         assert_round_trip(td, ann, *loaded[ann.name])
     manifest = json.loads((out / MANIFEST_FILE).read_text())
     assert manifest["split_of"] == {ann.name: ann.split for _, ann in clips()}
+    assert "lookalike" not in manifest  # only an export of look-alike clips records decisions
+
+
+def test_an_export_of_lookalike_clips_records_their_decisions(tmp_path):
+    from tests.evaluation.lookalike_clips import CUE_END_FRAME, DECISION_FRAME, lookalike_dataset
+
+    data = lookalike_dataset(tmp_path / "data", per_split=1, recorded=True)
+    out = tmp_path / "riskbench"
+    export_riskbench(data, out, splits=["test"], progress=False)
+    decisions = json.loads((out / MANIFEST_FILE).read_text())["lookalike"]
+    assert len(decisions) == 2
+    branches = {entry["branch"]: entry for entry in decisions.values()}
+    assert set(branches) == {"risky", "negative"}
+    for entry in branches.values():
+        assert (entry["decision_frame"], entry["cue_end_frame"]) == (DECISION_FRAME, CUE_END_FRAME)
+        assert entry["family"] == "drift_or_correct" and entry["decision_actor"] == 0
+    assert "reaction" in branches["risky"] and "reaction" not in branches["negative"]
 
 
 def test_layout_and_files(dataset, tmp_path):

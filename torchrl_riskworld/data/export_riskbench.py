@@ -331,6 +331,12 @@ def _progress(items: list, enabled: bool):
     return items
 
 
+#: What the export's manifest keeps of a look-alike clip's annotation (``manifest["lookalike"][name]``), in
+#: the clip's frame numbers and actor ids as exported: its decision span is
+#: [decision_frame, min(cue_end_frame, reaction[0] - 1)] (docs/metrics.md, "The decision span").
+LOOKALIKE_KEYS = ("family", "branch", "decision_frame", "cue_end_frame", "decision_actor", "reaction")
+
+
 @one_writer("out")
 def export_riskbench(
     data: str | os.PathLike,
@@ -344,7 +350,8 @@ def export_riskbench(
 
     Every input is checked before anything is written; the metadata comes last, so an interrupted
     export has none. ``out/riskworld_export.json`` records the source and each scenario's split
-    (RiskBench splits by map name, which a generated layout id is not).
+    (RiskBench splits by map name, which a generated layout id is not), and for look-alike clips their
+    decision (``"lookalike"``: :data:`LOOKALIKE_KEYS` of each, absent when the export holds none).
 
     Raises:
         ExportError: ``data`` is no dataset, has no clip of a split, lacks a metadata file or
@@ -365,15 +372,20 @@ def export_riskbench(
         summary.per_type[annotation.scenario_type] += 1
     for (kind, scenario_type), table in subset.items():
         write_json_atomic(output_path(out, kind, f"{scenario_type}.json"), table)
-    write_json_atomic(
-        output_path(out, MANIFEST_FILE),
-        {
-            "source": str(data.resolve()),
-            "splits": splits,
-            "scenarios": len(found),
-            "split_of": {annotation.name: annotation.split for _, annotation in found},
-        },
-    )
+    manifest = {
+        "source": str(data.resolve()),
+        "splits": splits,
+        "scenarios": len(found),
+        "split_of": {annotation.name: annotation.split for _, annotation in found},
+    }
+    decisions = {
+        annotation.name: {key: annotation.extra[key] for key in LOOKALIKE_KEYS if key in annotation.extra}
+        for _, annotation in found
+        if "decision_frame" in annotation.extra
+    }
+    if decisions:
+        manifest["lookalike"] = decisions
+    write_json_atomic(output_path(out, MANIFEST_FILE), manifest)
     return summary
 
 

@@ -27,7 +27,7 @@ metadata) in RiskBench's own layout, in CARLA's left-handed frame (y negated, ya
       actor_attribute.json  bbox.json              ego_id, interactor_id; the actors a camera lists
       collision_frame.json | obstacle_info.json    collision | obstacle clips
   OUT/GT_risk/ OUT/GT_critical_point/ OUT/behavior/   the generator's entries of the exported clips
-  OUT/riskworld_export.json                        the source and each scenario's split
+  OUT/riskworld_export.json                        the source, each scenario's split, look-alike decisions
 
 bbox.json lists the detected actors (clips with perception keys), else those with a visible box; a clip
 without any box (--no-render) lists every present actor with a [0, 0, 0, 0] box. No rgb/ folder is written.
