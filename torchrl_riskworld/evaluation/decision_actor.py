@@ -57,16 +57,19 @@ def decision_index(clip: TensorDictBase, annotation: ClipAnnotation) -> int | No
     return int(rows[0, 0]) if rows.numel() else None
 
 
+def _slot_at(clip: TensorDictBase, row: int, actor_id: int) -> int | None:
+    # The slot of actor `actor_id` (compared modulo 65536) at `row`, None where it is not recorded there.
+    ids = clip.get(keys.CLIP_ACTOR_ID)[row] % ID_MODULUS
+    hit = ((ids == int(actor_id) % ID_MODULUS) & clip.get(keys.CLIP_ACTOR_PRESENT)[row]).nonzero()
+    return int(hit[0, 0]) if hit.numel() else None
+
+
 def risk_slot(clip: TensorDictBase, annotation: ClipAnnotation, row: int) -> int | None:
     """The actor slot of the annotation's first risk actor at ``row``, None when it names none or the actor
     is not recorded there."""
     if not annotation.risk_actor_ids:
         return None
-    ids = clip.get(keys.CLIP_ACTOR_ID)[row] % ID_MODULUS
-    hit = (
-        (ids == annotation.risk_actor_ids[0] % ID_MODULUS) & clip.get(keys.CLIP_ACTOR_PRESENT)[row]
-    ).nonzero()
-    return int(hit[0, 0]) if hit.numel() else None
+    return _slot_at(clip, row, annotation.risk_actor_ids[0])
 
 
 def _decision_features(clip: TensorDictBase, row: int, frames: int) -> tuple[np.ndarray, np.ndarray]:
@@ -84,9 +87,7 @@ def recorded_decision_actor(clip: TensorDictBase, annotation: ClipAnnotation) ->
     row = decision_index(clip, annotation)
     if actor is None or row is None:
         return None
-    ids = clip.get(keys.CLIP_ACTOR_ID)[row] % ID_MODULUS
-    hit = ((ids == int(actor) % ID_MODULUS) & clip.get(keys.CLIP_ACTOR_PRESENT)[row]).nonzero()
-    return int(hit[0, 0]) if hit.numel() else None
+    return _slot_at(clip, row, actor)
 
 
 def records_decision_actors(clips: Sequence[LoadedClip]) -> bool:

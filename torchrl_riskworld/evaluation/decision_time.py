@@ -379,8 +379,9 @@ def run_decision_time(args: DecisionTimeArgs) -> dict:
     if not any(decision_index(c, a) is not None for split in splits for c, a in clips(split)):
         raise ValueError(f"{args.data}: no look-alike clip (extra['decision_frame']) in the splits {splits}")
     bins = Bins(args.start, args.stop, args.bin_width)
-    every = [clip for split in dict.fromkeys(("train", *splits)) for clip in clips(split)]
-    locator = None if records_decision_actors(every) else DecisionActorLocator.fit(clips("train"))
+    # The locator (trained on train) is needed only where a reported clip does not record its actor.
+    reported = [clip for split in splits for clip in clips(split)]
+    locator = None if records_decision_actors(reported) else DecisionActorLocator.fit(clips("train"))
     if args.results is None:
         fitted = build_methods(args.methods, args.data, perception=args.perception, clips=clips)
     results = {
