@@ -261,10 +261,10 @@ def test_the_default_plan_is_unchanged_and_the_lookalike_plan_holds_its_types():
     assert hashlib.sha256(repr(rows).encode()).hexdigest()[:16] == DEFAULT_PLAN_10_SEED_0
     jobs = plan(10, 0, "lookalike")
     assert {j.scenario_type for j in jobs} == {"interactive", "non-interactive"} and len(jobs) == 20
-    assert {j.family for j in jobs} == {"highway", "intersection"}
+    assert {j.family for j in jobs} == {"highway", "intersection", "roundabout"}
     assert all(j.benchmark == "lookalike" and j.split == split_of_index(j.index) for j in jobs)
     assert len({_job_name(j) for j in jobs}) == 20
-    assert set(recipes("interactive", "lookalike")) == {"highway", "intersection"}
+    assert set(recipes("interactive", "lookalike")) == {"highway", "intersection", "roundabout"}
     with pytest.raises(ValueError, match="no collision clips"):
         recipes("collision", "lookalike")
     with pytest.raises(ValueError, match="unknown benchmark"):

@@ -23,7 +23,7 @@ LOOKALIKE_BENCHMARK = "lookalike"
 #: benchmark -> (scenario types, road families), in the order the plan visits them.
 BENCHMARKS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     DEFAULT_BENCHMARK: (tuple(SCENARIO_TYPES), ("highway", "merge", "roundabout", "intersection")),
-    LOOKALIKE_BENCHMARK: (("interactive", "non-interactive"), ("highway", "intersection")),
+    LOOKALIKE_BENCHMARK: (("interactive", "non-interactive"), ("highway", "intersection", "roundabout")),
 }
 
 

@@ -13,6 +13,9 @@ speed, deceleration), never in a step (:mod:`~torchrl_riskworld.data.scenarios.s
 - ``pedestrian_steps_out_or_stops`` (intersection, held out for ``test_novel``): a pedestrian walks
   towards the kerb at the crosswalk before the ego's box; it steps out across the ego's lane, or
   slows down and stops on the kerb.
+- ``enters_or_yields`` (roundabout): a car slows on its approach to the entry the ego is about to
+  pass on the ring; it speeds up and enters the ring just ahead of the ego without yielding, or brakes
+  harder and stops at its yield line.
 
 Every draw of a scene (its timing, speeds, positions, and both branches' cue parameters) is made
 whatever the branch, in the same order, and the branch is one more draw (or given), so the two
@@ -43,6 +46,7 @@ from torchrl_riskworld.data.scenarios.traffic import (
     kerb_walkers,
     populate,
     populate_intersection,
+    populate_roundabout,
     shoulder_objects,
 )
 
@@ -54,6 +58,8 @@ HIGHWAY_FAMILIES = {"cut_in_or_correct": 1.0}
 #: Intersection families (name -> weight): for train / val / test scenes, and for ``test_novel`` ones.
 INTERSECTION_FAMILIES = {"left_turn_or_stop": 1.0}
 INTERSECTION_NOVEL = {"pedestrian_steps_out_or_stops": 0.6, "left_turn_or_stop": 0.4}
+#: Roundabout families (name -> weight), every split (``test_novel`` draws their held-out ranges).
+ROUNDABOUT_FAMILIES = {"enters_or_yields": 1.0}
 #: Families held out of train / val / test: only ``test_novel`` scenes draw them.
 HELD_OUT = frozenset({"pedestrian_steps_out_or_stops"})
 #: Frames over which a manoeuvre's first command builds up (its onset is gentle too).
@@ -307,7 +313,7 @@ def _stopping_deceleration(
         if travelled <= room:
             return deceleration
         deceleration += 0.5
-    raise Rejected("the oncoming car could not stop before the middle of the intersection")
+    raise Rejected("the actor could not stop short of the ego's path")
 
 
 def _drive(command: Ramp, speed: float, first: int, last: int) -> tuple[float, float]:
@@ -331,16 +337,94 @@ def _frames_to_cover(command: Ramp, speed: float, first: int, distance: float, l
     while travelled < distance:
         frames += 1
         if frames > limit or speed <= 0.0:
-            raise Rejected("the oncoming car would not reach the intersection")
+            raise Rejected("the actor would not reach the ego's path")
         travelled += speed * FRAME_PERIOD
         speed = max(0.0, speed + command(first + frames) * FRAME_PERIOD)
     return frames
 
 
+# --- roundabout -----------------------------------------------------------------------------
+
+#: The lanes (in driving order) from the south entry to the east entry's merge point on the ring, which
+#: the ego drives, and the east entry's, which the entering car drives; the ring's lanes take the
+#: layout's outer lane (:func:`_ring`).
+EGO_WAY = (("ser", "ses", 0), ("ses", "se", 0), ("se", "ex", None), ("ex", "ee", None))
+ENTRANT_WAY = (("eer", "ees", 0), ("ees", "ee", 0))
+#: Exits the ego may take (each passes the east entry's merge point first).
+EGO_EXITS = ("nxr", "wxr")
+
+
+def roundabout(script: Script, branch: str | None, params: LookalikeParams = DEFAULT_PARAMS) -> None:
+    """The ego about to pass the east entry on the ring; the car approaching that entry enters just
+    ahead of it without yielding, or stops at its yield line."""
+    script.choose(ROUNDABOUT_FAMILIES)
+    decision = decide(script, params, branch)
+    _enters_or_yields(script, decision)
+    # The traffic's car waiting on the actor's entry, if any, is far back (its first 20 m), behind the
+    # actor: it never sets the actor's speed.
+    populate_roundabout(script)
+
+
+def _enters_or_yields(script: Script, decision: Decision) -> None:
+    speed = script.uniform(6.0, 8.0)  # approach speed [m/s]
+    brake = script.draw((1.0, 2.0), (1.5, 2.5))  # deceleration before t_d [m/s²]
+    go = script.uniform(1.0, 2.0)  # the entering car's acceleration onto the ring [m/s²]
+    stop = script.uniform(2.5, 4.0)  # the yielding car's deceleration at least [m/s²]
+    to_ring = script.draw((13.0, 18.0), (18.0, 22.0))  # from the merge point at t_d [m]
+    # The yield line: the stopping car's centre stays this far back from the merge point, 4.5-6.5 m
+    # off the ring's centre line, so that the ego's driver never takes it for a leader on the ring.
+    hold = script.uniform(5.0, 7.0)
+    lag = script.draw((1.3, 2.3), (1.1, 1.5))  # the ego reaches the merge point this long after it [s]
+    ego_speed = script.uniform(8.0, 10.0)
+    ego_exit = EGO_EXITS[int(script.rng.integers(0, len(EGO_EXITS)))]
+    actor_exit = ("nxr", "wxr", "sxr")[int(script.rng.integers(0, 3))]
+    shared = _shared(decision, -brake)
+    entering = eased(decision, shared, go)
+    # Both branches are placed from the entering branch's timing (shared draws), and the stop's
+    # deceleration from where it must stop.
+    travelled, at_decision = _drive(shared, speed, 0, decision.frame)
+    if at_decision < 2.0:
+        raise Rejected("the entering car would stop before its decision")
+    enters = decision.frame + _frames_to_cover(entering, at_decision, decision.frame, to_ring)
+    stop = _stopping_deceleration(decision, shared, at_decision, to_ring - hold, stop)
+    ego_lane, ego_s = _back_along(script, EGO_WAY, ego_speed * (enters * FRAME_PERIOD + lag))
+    script.ego = script.vehicle(ego_lane, ego_s, ego_speed, target_speed=ego_speed, lane_change=False)
+    script.ego.plan_route_to(ego_exit)
+    lane, s = _back_along(script, ENTRANT_WAY, to_ring + travelled)
+    actor = script.vehicle(
+        lane, s, speed, target_speed=speed, lane_change=False, vehicle_class=scripted_driver_class()
+    )
+    actor.plan_route_to(actor_exit)
+    actor.scripted_acceleration = _branch(decision, shared, go, -stop)
+    # It neither sees nor yields to the ego, in both branches (never observable): entering, it cuts
+    # in ahead of the ego, which has the right of way.
+    actor.blind_to = frozenset(actor.blind_to | {script.ego})
+    script.road.reckless_pairs.add(frozenset((id(script.ego), id(actor))))
+    script.risk.append(actor)
+
+
+def _ring(script: Script, lane: tuple) -> tuple:
+    # A way's lane index, the ring's taking the layout's outer lane.
+    start, end, index = lane
+    return (start, end, script.layout.param("lanes") - 1 if index is None else index)
+
+
+def _back_along(script: Script, way: tuple, distance: float) -> tuple[tuple, float]:
+    # (lane index, s) of the point ``distance`` metres back from the end of ``way``.
+    network = script.road.network
+    for lane in reversed(way):
+        lane = _ring(script, lane)
+        length = network.get_lane(lane).length
+        if distance <= length:
+            return lane, length - distance
+        distance -= length
+    raise Rejected("the approach is too short for this timing")
+
+
 # --- the recipes per scenario type ----------------------------------------------------------
 
 #: Road family -> look-alike recipe ``(script, branch, params)``.
-ROAD_RECIPES = {"highway": highway, "intersection": intersection}
+ROAD_RECIPES = {"highway": highway, "intersection": intersection, "roundabout": roundabout}
 
 
 def recipe(
