@@ -24,6 +24,7 @@ from torchrl_riskworld.data.generation import (  # noqa: E402
 from torchrl_riskworld.data.labels import DEFAULT_CAUSAL  # noqa: E402
 from torchrl_riskworld.data.metadata import annotations  # noqa: E402
 from torchrl_riskworld.data.scenarios import interactive, lookalike, non_interactive  # noqa: E402
+from torchrl_riskworld.data.scenarios.benchmarks import manifest_road_families  # noqa: E402
 from torchrl_riskworld.data.scenarios.episode import ego_track, open_scene, recipes, replay  # noqa: E402
 from torchrl_riskworld.data.scenarios.lookalike import NEGATIVE, RISKY, LookalikeParams, recipe  # noqa: E402
 from torchrl_riskworld.data.scenarios.roads import LAYOUTS, Layout  # noqa: E402
@@ -32,6 +33,7 @@ from torchrl_riskworld.data.scenarios.scripted_motion import Ramp  # noqa: E402
 
 HIGHWAY = Layout("highway", (("angle", 0), ("lanes", 3)))  # x along the road, y across it
 INTERSECTION = LAYOUTS["intersection"][0]
+ROUNDABOUT = LAYOUTS["roundabout"][0]
 
 
 def _run(layout, seed, branch, frames, *, novel=False, params=lookalike.DEFAULT_PARAMS):
@@ -52,12 +54,12 @@ def _risk_track(script, sim):
     return [frame.actors[actor][:5] if actor in frame.actors else None for frame in sim.frames]
 
 
-def _novel_seed(family):
-    # A seed whose test_novel intersection scene draws `family` (building a scene is cheap; no run).
+def _novel_seed(family, layout=INTERSECTION):
+    # A seed whose test_novel scene on `layout` draws `family` (building a scene is cheap; no run).
     for seed in range(50):
         try:
             script, sim = open_scene(
-                "interactive", INTERSECTION, seed, render=False, novel=True, benchmark="lookalike"
+                "interactive", layout, seed, render=False, novel=True, benchmark="lookalike"
             )
         except Rejected:  # the recipe refused this seed's timing
             continue
@@ -73,10 +75,12 @@ def _novel_seed(family):
         (HIGHWAY, "cut_in_or_correct", False),
         (INTERSECTION, "left_turn_or_stop", False),
         (INTERSECTION, "pedestrian_steps_out_or_stops", True),
+        (ROUNDABOUT, "enters_or_yields", False),
+        (ROUNDABOUT, "enters_or_yields", True),
     ],
 )
 def test_the_branches_are_identical_up_to_t_d_and_part_after_it(layout, family, novel):
-    seed = _novel_seed(family) if novel else 3
+    seed = _novel_seed(family, layout) if novel else 3
     runs = {branch: _run(layout, seed, branch, 150, novel=novel) for branch in (RISKY, NEGATIVE)}
     (risky, risky_sim), (negative, negative_sim) = runs[RISKY], runs[NEGATIVE]
     assert risky.family == negative.family == family
@@ -162,11 +166,12 @@ def test_ramp_interpolates_and_holds():
         Ramp(((5, 0.0), (1, 1.0)))
 
 
-def _annotate(module, branch, seed, frames):
-    """Label a pedestrian scene of one branch with a type's rule, from its own counterfactual replays."""
-    place = recipe("intersection", branch)
+def _annotate(module, branch, seed, frames, layout=INTERSECTION, novel=True):
+    """Label a scene of one branch with a type's rule, from its own counterfactual replays (by default the
+    held-out pedestrian family's intersection)."""
+    place = recipe(layout.family, branch)
     script, sim = open_scene(
-        "interactive", INTERSECTION, seed, render=False, place=place, num_frames=frames, novel=True
+        "interactive", layout, seed, render=False, place=place, num_frames=frames, novel=novel
     )
     try:
         sim.run(frames)
@@ -177,7 +182,7 @@ def _annotate(module, branch, seed, frames):
     risk_slots = [ids.index(sim.actor_id(obj)) for obj in script.risk]
 
     def counterfactual(**kwargs):
-        return replay("interactive", INTERSECTION, seed, place=place, num_frames=frames, novel=True, **kwargs)
+        return replay("interactive", layout, seed, place=place, num_frames=frames, novel=novel, **kwargs)
 
     return script, module.annotate(full, script, risk_slots, ego_track(sim), counterfactual, DEFAULT_CAUSAL)
 
@@ -189,22 +194,56 @@ def _annotate(module, branch, seed, frames):
         (NEGATIVE, non_interactive, interactive, "does not change the ego's behaviour"),
     ],
 )
-def test_labels_follow_the_cause_not_the_branch_name(branch, labelled, refused, why):
+@pytest.mark.parametrize("road", ["intersection", "roundabout"])
+def test_labels_follow_the_cause_not_the_branch_name(branch, labelled, refused, why, road):
     """The risky branch is an interactive scene (the ego reacts after t_d), its negative twin a
-    non-interactive one; each fails the other type's rule, as the replays decide."""
-    seed = _novel_seed("pedestrian_steps_out_or_stops")
-    script, event = _annotate(labelled, branch, seed, 140)
+    non-interactive one; each fails the other type's rule, as the replays decide (a pedestrian that steps
+    out or stops; a car that enters the ring or yields)."""
+    if road == "intersection":
+        seed, scene = _novel_seed("pedestrian_steps_out_or_stops"), {}
+    else:
+        seed, scene = 2, {"layout": ROUNDABOUT, "novel": False}
+    script, event = _annotate(labelled, branch, seed, 160, **scene)
     if branch == RISKY:
         a, b = event.interval
         assert event.risk_objects == script.risk and script.decision.frame <= a < b  # it reacts after t_d
     else:
         assert event.interval is None and event.risk_objects == []
     with pytest.raises(Rejected, match=why):
-        _annotate(refused, branch, seed, 140)
+        _annotate(refused, branch, seed, 160, **scene)
+
+
+def test_a_car_entering_the_roundabout_cuts_in_ahead_of_the_ego_and_a_yielding_one_stops_off_the_ring():
+    """Both slow on the approach up to t_d; the entering car is on the ring before the ego reaches the
+    merge point, the yielding one stops at its yield line, more than 4 m off the ring's centre line, and
+    its speed eases to zero over the cue (no jump at t_d)."""
+    seed, frames = 3, 180
+    runs = {branch: _run(ROUNDABOUT, seed, branch, frames) for branch in (RISKY, NEGATIVE)}
+    radius = ROUNDABOUT.param("radius")
+    tracks = {branch: _risk_track(*run) for branch, run in runs.items()}
+    t_d = runs[RISKY][0].decision.frame
+    speed = {
+        branch: np.array([np.hypot(r[3], r[4]) if r else np.nan for r in t]) for branch, t in tracks.items()
+    }
+    first = int(np.flatnonzero(~np.isnan(speed[RISKY]))[0])  # recorded once within 50 m of the ego
+    assert first <= t_d - 5 and speed[RISKY][t_d - 1] < speed[RISKY][first]  # slowing before t_d
+    stopped = tracks[NEGATIVE][-1]
+    assert speed[NEGATIVE][-1] < 0.05
+    assert np.hypot(stopped[0], stopped[1]) - radius > 4.0  # at its yield line, off the ring
+    steps = np.abs(np.diff(speed[NEGATIVE][t_d - 1 : t_d + 40]))
+    assert np.nanmax(steps) < 0.5  # per frame [m/s]: a stop eased in, not a step
+    entered = [r is not None and abs(np.hypot(r[0], r[1]) - radius) < 1.0 for r in tracks[RISKY]]
+    assert any(entered[t_d:]) and not any(entered[:t_d])  # on the ring only after its decision
+    script, sim = runs[RISKY]
+    first_on_ring = entered.index(True)
+    ego = np.array(sim.frames[first_on_ring].ego[:2])
+    lane = script.road.network.get_lane(("ex", "ee", 0))
+    merge = np.array(lane.position(lane.length, 0.0)) * (1.0, -1.0)  # recorded with y up, highway-env's down
+    assert np.linalg.norm(ego - merge) > 5.0  # the ego has not reached the merge point yet
 
 
 def test_the_held_out_family_is_drawn_only_for_test_novel():
-    for table in (lookalike.HIGHWAY_FAMILIES, lookalike.INTERSECTION_FAMILIES):
+    for table in (lookalike.HIGHWAY_FAMILIES, lookalike.INTERSECTION_FAMILIES, lookalike.ROUNDABOUT_FAMILIES):
         assert not lookalike.HELD_OUT & set(table)
     assert lookalike.HELD_OUT <= set(lookalike.INTERSECTION_NOVEL)
     # and its ranges: t_d comes 0.8-1.6 s after the onset and the cue ramps over 0.5-1.5 s in training
@@ -271,6 +310,27 @@ def test_the_default_plan_is_unchanged_and_the_lookalike_plan_holds_its_types():
         plan(2, 0, "bogus")
 
 
+def test_a_set_is_planned_with_the_road_families_its_manifest_records():
+    """A look-alike set written before the roundabout family joined (its manifest records no road
+    families) is checked against its own two-family plan; a new one records its three."""
+    assert manifest_road_families({"benchmark": "lookalike"}) == ("highway", "intersection")
+    assert manifest_road_families({"benchmark": "lookalike", "road_families": ["roundabout"]}) == (
+        "roundabout",
+    )
+    assert manifest_road_families({"clips_per_type": 3}) is None  # a default set: the default plan
+    earlier = plan(6, 0, "lookalike", manifest_road_families({"benchmark": "lookalike"}))
+    assert {j.family for j in earlier} == {"highway", "intersection"}
+    # The same clips as the two-family plan always gave, clip for clip.
+    two = [(j.scenario_type, j.index, j.family, j.seed) for j in earlier]
+    assert two == [
+        (j.scenario_type, j.index, j.family, j.seed)
+        for j in plan(6, 0, "lookalike", ("highway", "intersection"))
+    ]
+    for bad in ("roundabout", [], [1]):
+        with pytest.raises(ValueError, match="road_families"):
+            manifest_road_families({"benchmark": "lookalike", "road_families": bad})
+
+
 def test_an_unfinished_lookalike_set_names_its_benchmark(tmp_path):
     manifest = {"clips_per_type": 4, "seed": 0, "render": False, "lead": 0, "benchmark": "lookalike"}
     (tmp_path / "manifest.json").write_text(json.dumps(manifest))
@@ -294,7 +354,9 @@ def test_a_generated_lookalike_set(tmp_path):
     out = tmp_path / "lookalike"
     counts = generate(out, 1, seed=0, workers=1, render=False, progress=False, benchmark="lookalike")
     assert counts == {"skipped": 0, "written": 2}
-    assert json.loads((out / "manifest.json").read_text())["benchmark"] == "lookalike"
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["benchmark"] == "lookalike"
+    assert manifest["road_families"] == ["highway", "intersection", "roundabout"]
     assert check(out) == []
     found = {a.scenario_type: a for a in annotations(out)}
     assert set(found) == {"interactive", "non-interactive"}

@@ -32,7 +32,7 @@ from torchrl_riskworld.data.json_io import JSONFileError, read_json
 from torchrl_riskworld.data.metadata import (
     metadata_files,
 )
-from torchrl_riskworld.data.scenarios.benchmarks import DEFAULT_BENCHMARK
+from torchrl_riskworld.data.scenarios.benchmarks import DEFAULT_BENCHMARK, manifest_road_families
 from torchrl_riskworld.data.scenarios.roads import map_split
 
 
@@ -186,7 +186,7 @@ def _check_plan(out: Path, on_disk: set[tuple[str, str]]) -> list[str]:
         ]
     benchmark = manifest.get("benchmark", DEFAULT_BENCHMARK)
     try:
-        jobs = plan(clips_per_type, seed, benchmark)
+        jobs = plan(clips_per_type, seed, benchmark, manifest_road_families(manifest))
     except ValueError as err:
         return [f"{path}: {err}; the clips cannot be compared with a plan"]
     planned = {(job.scenario_type, _job_name(job)) for job in jobs}

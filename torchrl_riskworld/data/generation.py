@@ -44,6 +44,7 @@ from torchrl_riskworld.data.scenarios.benchmarks import (
     DEFAULT_BENCHMARK,
     benchmark_road_families,
     benchmark_types,
+    manifest_road_families,
 )
 from torchrl_riskworld.data.scenarios.episode import GenerationFailed, clip_name, generate_clip
 from torchrl_riskworld.data.scenarios.roads import FAMILIES, layouts_in
@@ -80,12 +81,20 @@ def split_of_index(index: int) -> str:
     return "test" if rest < 2 else "val" if rest == 2 else "test_novel" if rest == 3 else "train"
 
 
-def plan(clips_per_type: int, seed: int, benchmark: str = DEFAULT_BENCHMARK) -> list[Job]:
+def plan(
+    clips_per_type: int,
+    seed: int,
+    benchmark: str = DEFAULT_BENCHMARK,
+    road_families: tuple[str, ...] | None = None,
+) -> list[Job]:
     """Every clip of a dataset, in a fixed order: ``clips_per_type`` of each of the benchmark's scenario
     types, alternating its road families (``scenarios.benchmarks``; the default: all four types and
-    families)."""
+    families). ``road_families``: the families a dataset's manifest records
+    (:func:`~torchrl_riskworld.data.scenarios.benchmarks.manifest_road_families`); None: the benchmark's."""
     types = keys.SCENARIO_TYPES if benchmark == DEFAULT_BENCHMARK else benchmark_types(benchmark)
-    families = FAMILIES if benchmark == DEFAULT_BENCHMARK else benchmark_road_families(benchmark)
+    if road_families is None:
+        road_families = FAMILIES if benchmark == DEFAULT_BENCHMARK else benchmark_road_families(benchmark)
+    families = road_families
     jobs = []
     for scenario_type in types:
         per_split: Counter = Counter()
@@ -255,6 +264,7 @@ def generate(
     }
     if benchmark != DEFAULT_BENCHMARK:  # a default dataset's manifest stays as it was
         manifest["benchmark"] = benchmark
+        manifest["road_families"] = list(benchmark_road_families(benchmark))
     # The writer lock of every command (data.lock); a shard takes its own, which shards share a folder with
     lock = DirectoryLock(out) if shard is None else DirectoryLock(out, shard_lock(*shard), (WRITER_LOCK,))
     with lock:
@@ -302,7 +312,8 @@ def _generate_locked(
     out: Path, manifest: dict, *, workers: int, render: bool, progress: bool, shard: tuple[int, int] | None
 ) -> dict[str, int]:
     clips_per_type, seed = manifest["clips_per_type"], manifest["seed"]
-    jobs = shard_jobs(plan(clips_per_type, seed, manifest.get("benchmark", DEFAULT_BENCHMARK)), shard)
+    benchmark = manifest.get("benchmark", DEFAULT_BENCHMARK)
+    jobs = shard_jobs(plan(clips_per_type, seed, benchmark, manifest_road_families(manifest)), shard)
     names = {job: _job_name(job) for job in jobs}
     (out / CLIPS_DIR).mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / MANIFEST_FILE, manifest)

@@ -9,9 +9,15 @@
 
 Importable without torch or highway-env (the command's ``--help`` and the dataset checks read it).
 
+A non-default dataset's ``manifest.json`` records the road families its plan alternated over
+(``road_families``), so a set written before a family joined its benchmark is still checked against
+its own plan (:func:`manifest_road_families`).
+
 Examples:
     >>> benchmark_types("lookalike")
     ('interactive', 'non-interactive')
+    >>> manifest_road_families({"benchmark": "lookalike"})
+    ('highway', 'intersection')
 """
 
 from __future__ import annotations
@@ -25,6 +31,11 @@ BENCHMARKS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     DEFAULT_BENCHMARK: (tuple(SCENARIO_TYPES), ("highway", "merge", "roundabout", "intersection")),
     LOOKALIKE_BENCHMARK: (("interactive", "non-interactive"), ("highway", "intersection", "roundabout")),
 }
+
+
+#: benchmark -> the road families of its datasets whose manifest records none (written before the
+#: manifest did: the look-alike benchmark before its roundabout family).
+EARLIER_ROAD_FAMILIES: dict[str, tuple[str, ...]] = {LOOKALIKE_BENCHMARK: ("highway", "intersection")}
 
 
 def _known(benchmark: str) -> tuple[tuple[str, ...], tuple[str, ...]]:
@@ -41,3 +52,18 @@ def benchmark_types(benchmark: str) -> tuple[str, ...]:
 def benchmark_road_families(benchmark: str) -> tuple[str, ...]:
     """The road families a benchmark's plan alternates over."""
     return _known(benchmark)[1]
+
+
+def manifest_road_families(manifest: dict) -> tuple[str, ...] | None:
+    """The road families a dataset's plan alternated over, from its manifest: the recorded
+    ``road_families``, or for a non-default benchmark's set that records none the families it had then
+    (:data:`EARLIER_ROAD_FAMILIES`); None for a default dataset (its plan's own)."""
+    benchmark = manifest.get("benchmark", DEFAULT_BENCHMARK)
+    if "road_families" in manifest:
+        families = manifest["road_families"]
+        if not isinstance(families, list) or not all(isinstance(f, str) for f in families) or not families:
+            raise ValueError(f"the manifest's road_families must be a list of family names, got {families!r}")
+        return tuple(families)
+    if benchmark == DEFAULT_BENCHMARK:
+        return None
+    return EARLIER_ROAD_FAMILIES.get(benchmark, benchmark_road_families(benchmark))
