@@ -19,6 +19,7 @@ from torchrl_riskworld.evaluation.reaction_reference import (
     logged_reactions,
     manoeuvre_onset,
     reacted_to,
+    unreacted_path,
 )
 
 T = 60
@@ -106,6 +107,36 @@ def test_the_window_opens_no_earlier_than_the_actors_manoeuvre_with_actor_change
     assert manoeuvre_onset(parked, 0, REACTION[0], change=0.2, lag=3) is None
     flags = ReactionReference(lead=0.5, opening="actor_change").flags(parked)[:, 0]
     assert flags.tolist() == [REACTION[0] - 10 <= t <= REACTION[1] for t in range(T)]
+
+
+def test_on_a_curve_the_unreacted_ego_follows_the_logged_path():
+    """An ego on a ring of radius 15 m brakes for a car stopped on the ring ahead: the un-reacted ego,
+    which keeps the logged path, reaches it, though the ring's tangent at the reaction passes it more than
+    5 m off."""
+    radius = 15.0
+    clip = braking_clip([])
+    arc = clip.get(keys.CLIP_EGO_XY)[:, 0]  # the straight clip's x: the distance driven
+    angle = arc / radius
+    ring = torch.stack((radius * angle.sin(), radius * (1 - angle.cos())), -1)
+    parked_angle = torch.tensor(30.0 / radius)  # on the ring 30 m along: the braking ego stops short of it
+    parked = torch.stack((radius * parked_angle.sin(), radius * (1 - parked_angle.cos())))
+    curved = hand_clip(
+        ring[:, 0].tolist(), [static(float(parked[0]), float(parked[1]), T)], ego_y=ring[:, 1].tolist()
+    )
+    curved.set(keys.CLIP_EGO_HEADING, angle)
+    curved.set(keys.CLIP_EGO_SPEED, clip.get(keys.CLIP_EGO_SPEED))
+    assert logged_reactions(curved) == [REACTION]
+    assert reacted_to(curved, REACTION[0], frames=40) == (0, 0.0)
+    base = REACTION[0] - 1  # the ring's tangent there passes the parked car far off
+    tangent = torch.stack((angle[base].cos(), angle[base].sin()))
+    offset = parked - ring[base]
+    assert abs(float(offset[0] * tangent[1] - offset[1] * tangent[0])) > 5.0
+    moved, heading = unreacted_path(curved, base, torch.tensor([base, base + 10]))
+    assert torch.allclose(moved[0], ring[base]) and heading[0] == angle[base]
+    assert float(torch.linalg.vector_norm(moved[1] - ring[base])) == pytest.approx(
+        5.0, abs=0.05
+    )  # 10 m/s, 0.5 s
+    assert ReactionReference(lead=1.0, gap=1.0, opening="lead").flags(curved)[:, 0].any()
 
 
 def test_an_actor_the_ego_runs_into_is_flagged_on_every_frame():

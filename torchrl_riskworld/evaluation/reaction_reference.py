@@ -10,9 +10,9 @@ collision's actor is positive over the whole clip. A log holds the factual ego o
 logged path at a constant speed. It then
 
 1. finds the logged ego's reactions with the labeller's own rule (:func:`logged_reactions`);
-2. names the actor each reaction answers: the one whose logged box comes nearest the ego's un-reacted,
-   constant-velocity box over the reaction's first seconds, when that is within a gap
-   (:func:`reacted_to`);
+2. names the actor each reaction answers: the one whose logged box comes nearest the un-reacted ego's box
+   (on the logged path at its speed before the reaction, :func:`unreacted_path`) over the reaction's first
+   seconds, when that is within a gap (:func:`reacted_to`);
 3. opens the window up to a look-ahead L before the reaction, and (``opening="actor_change"``) not before the
    actor's manoeuvre under way at the reaction began (:func:`manoeuvre_onset`: the last change of its
    logged acceleration before the reaction), as the labeller's window never opens before the scripted
@@ -106,16 +106,37 @@ def logged_reactions(
     return reactions
 
 
+def unreacted_path(clip: TensorDictBase, base: int, steps: Tensor, *, dt: float = DEFAULT_CAUSAL.dt):
+    """Where the un-reacted ego is at frames ``steps``: it leaves its frame-``base`` position at that frame's
+    speed along the logged ego's path (a roundabout's ring, an intersection's turn), and beyond the path's
+    logged end straight on along the last logged heading.
+
+    Shapes:
+        steps: [K] clip frame indices. Returns (xy [K, 2] [m], heading [K] [rad]).
+    """
+    heading = clip.get(keys.CLIP_EGO_HEADING).float()
+    # The logged path, continued 10 km straight on along the last heading.
+    onward = torch.stack((heading[-1].cos(), heading[-1].sin()))
+    xy = clip.get(keys.CLIP_EGO_XY).float()
+    xy, heading = torch.cat((xy, xy[-1:] + 1e4 * onward)), torch.cat((heading, heading[-1:]))
+    arc = torch.cat((xy.new_zeros(1), torch.linalg.vector_norm(xy.diff(dim=0), dim=-1).cumsum(0)))  # [T + 1]
+    target = arc[base] + clip.get(keys.CLIP_EGO_SPEED).float()[base] * (steps - base).float() * dt  # [K]
+    # The segment [i, i + 1] holding each target arc length.
+    i = (torch.searchsorted(arc, target, right=True) - 1).clamp(0, len(arc) - 2)
+    within = ((target - arc[i]) / (arc[i + 1] - arc[i]).clamp_min(1e-9)).clamp(0.0, 1.0)
+    return xy[i] + within.unsqueeze(-1) * (xy[i + 1] - xy[i]), heading[i]
+
+
 def reacted_to(
     clip: TensorDictBase, start: int, frames: int, within: float = math.inf, *, dt: float = DEFAULT_CAUSAL.dt
 ) -> tuple[int, float]:
     """The actor a reaction starting at frame ``start`` answers, and how near it came [m].
 
     The un-reacted ego leaves its box of frame ``start - 1`` (the last frame before it reacts) at that frame's
-    velocity; over frames ``start`` … ``start + frames`` the actor whose logged box comes nearest it, while
-    ahead of its centre, is the one (an actor alongside or behind is not what an ego brakes for); between
-    equally near actors, the one that comes that near first. Gaps are exact up to ``within``
-    (:func:`~torchrl_riskworld.evaluation.rules.box_gaps_within`).
+    speed along its logged path (:func:`unreacted_path`); over frames ``start`` … ``start + frames`` the actor
+    whose logged box comes nearest it, while ahead of its centre, is the one (an actor alongside or behind is
+    not what an ego brakes for); between equally near actors, the one that comes that near first. Gaps are
+    exact up to ``within`` (:func:`~torchrl_riskworld.evaluation.rules.box_gaps_within`).
 
     Returns:
         ``(slot, gap)``; ``(-1, inf)`` when no actor is logged ahead then.
@@ -124,18 +145,16 @@ def reacted_to(
     T, M = present.shape
     base = max(start - 1, 0)
     steps = torch.arange(start, min(start + frames, T - 1) + 1)
-    heading = clip.get(keys.CLIP_EGO_HEADING).float()[base]
-    velocity = clip.get(keys.CLIP_EGO_SPEED).float()[base] * torch.stack((heading.cos(), heading.sin()))
-    moved = clip.get(keys.CLIP_EGO_XY).float()[base] + velocity * ((steps - base).float() * dt).unsqueeze(-1)
+    moved, heading = unreacted_path(clip, base, steps, dt=dt)  # [K, 2], [K]
     ego = box_corners(
         moved,
-        heading.expand(len(steps)),
+        heading,
         clip.get(keys.CLIP_EGO_LENGTH).float()[base].expand(len(steps)),
         clip.get(keys.CLIP_EGO_WIDTH).float()[base].expand(len(steps)),
     )  # [K, 4, 2]
     xy = clip.get(keys.CLIP_ACTOR_XY).float()[steps]  # [K, M, 2]
     actors = box_corners(xy, *(clip.get(key).float()[steps] for key in _ACTOR_BOX))  # [K, M, 4, 2]
-    ahead = to_ego_frame(xy, moved.unsqueeze(1), heading)[..., 0] > 0
+    ahead = to_ego_frame(xy, moved.unsqueeze(1), heading.unsqueeze(1))[..., 0] > 0
     gap = box_gaps_within(ego.unsqueeze(1), actors, within).masked_fill(~(present[steps] & ahead), math.inf)
     nearest, when = gap.amin(0), gap.argmin(0)  # [M]: each actor's smallest gap, the first step reaching it
     if M == 0 or not torch.isfinite(nearest).any():
@@ -337,4 +356,5 @@ __all__ = [
     "logged_reactions",
     "manoeuvre_onset",
     "reacted_to",
+    "unreacted_path",
 ]
