@@ -109,10 +109,10 @@ def test_the_window_opens_no_earlier_than_the_actors_manoeuvre_with_actor_change
     assert flags.tolist() == [REACTION[0] - 10 <= t <= REACTION[1] for t in range(T)]
 
 
-def test_on_a_curve_the_unreacted_ego_follows_the_logged_path():
-    """An ego on a ring of radius 15 m brakes for a car stopped on the ring ahead: the un-reacted ego,
-    which keeps the logged path, reaches it, though the ring's tangent at the reaction passes it more than
-    5 m off."""
+def test_on_a_curve_the_unreacted_ego_keeps_turning():
+    """An ego on a ring of radius 15 m brakes for a car stopped on the ring ahead: the un-reacted ego, which
+    holds the speed and yaw rate it had before the reaction, reaches it, though the ring's tangent at the
+    reaction passes it more than 5 m off."""
     radius = 15.0
     clip = braking_clip([])
     arc = clip.get(keys.CLIP_EGO_XY)[:, 0]  # the straight clip's x: the distance driven
@@ -125,6 +125,7 @@ def test_on_a_curve_the_unreacted_ego_follows_the_logged_path():
     )
     curved.set(keys.CLIP_EGO_HEADING, angle)
     curved.set(keys.CLIP_EGO_SPEED, clip.get(keys.CLIP_EGO_SPEED))
+    curved.set(keys.CLIP_EGO_YAW_RATE, clip.get(keys.CLIP_EGO_SPEED) / radius)
     assert logged_reactions(curved) == [REACTION]
     assert reacted_to(curved, REACTION[0], frames=40) == (0, 0.0)
     base = REACTION[0] - 1  # the ring's tangent there passes the parked car far off

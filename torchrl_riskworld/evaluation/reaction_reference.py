@@ -11,7 +11,7 @@ logged path at a constant speed. It then
 
 1. finds the logged ego's reactions with the labeller's own rule (:func:`logged_reactions`);
 2. names the actor each reaction answers: the one whose logged box comes nearest the un-reacted ego's box
-   (on the logged path at its speed before the reaction, :func:`unreacted_path`) over the reaction's first
+   (holding its speed and yaw rate from before the reaction, :func:`unreacted_path`) over the reaction's first
    seconds, when that is within a gap (:func:`reacted_to`);
 3. opens the window up to a look-ahead L before the reaction, and (``opening="actor_change"``) not before the
    actor's manoeuvre under way at the reaction began (:func:`manoeuvre_onset`: the last change of its
@@ -107,24 +107,25 @@ def logged_reactions(
 
 
 def unreacted_path(clip: TensorDictBase, base: int, steps: Tensor, *, dt: float = DEFAULT_CAUSAL.dt):
-    """Where the un-reacted ego is at frames ``steps``: it leaves its frame-``base`` position at that frame's
-    speed along the logged ego's path (a roundabout's ring, an intersection's turn), and beyond the path's
-    logged end straight on along the last logged heading.
+    """Where the un-reacted ego is at frames ``steps``: it leaves its frame-``base`` position holding that
+    frame's speed and yaw rate (a constant turn: on a roundabout's ring or in a turn it follows the curve, on
+    a straight road it drives straight on, and a swerve that the reaction makes is not followed).
 
     Shapes:
         steps: [K] clip frame indices. Returns (xy [K, 2] [m], heading [K] [rad]).
     """
-    heading = clip.get(keys.CLIP_EGO_HEADING).float()
-    # The logged path, continued 10 km straight on along the last heading.
-    onward = torch.stack((heading[-1].cos(), heading[-1].sin()))
-    xy = clip.get(keys.CLIP_EGO_XY).float()
-    xy, heading = torch.cat((xy, xy[-1:] + 1e4 * onward)), torch.cat((heading, heading[-1:]))
-    arc = torch.cat((xy.new_zeros(1), torch.linalg.vector_norm(xy.diff(dim=0), dim=-1).cumsum(0)))  # [T + 1]
-    target = arc[base] + clip.get(keys.CLIP_EGO_SPEED).float()[base] * (steps - base).float() * dt  # [K]
-    # The segment [i, i + 1] holding each target arc length.
-    i = (torch.searchsorted(arc, target, right=True) - 1).clamp(0, len(arc) - 2)
-    within = ((target - arc[i]) / (arc[i + 1] - arc[i]).clamp_min(1e-9)).clamp(0.0, 1.0)
-    return xy[i] + within.unsqueeze(-1) * (xy[i + 1] - xy[i]), heading[i]
+    xy = clip.get(keys.CLIP_EGO_XY).float()[base]
+    heading = clip.get(keys.CLIP_EGO_HEADING).float()[base]
+    speed = clip.get(keys.CLIP_EGO_SPEED).float()[base]
+    turn = clip.get(keys.CLIP_EGO_YAW_RATE).float()[base]
+    elapsed = (steps - base).float() * dt  # [K]
+    headings = heading + turn * elapsed
+    if abs(float(turn)) < 1e-4:  # straight on
+        travelled = (speed * elapsed).unsqueeze(-1) * torch.stack((heading.cos(), heading.sin()))
+    else:  # along the circle of radius speed / turn
+        radius = speed / turn
+        travelled = radius * torch.stack((headings.sin() - heading.sin(), heading.cos() - headings.cos()), -1)
+    return xy + travelled, headings
 
 
 def reacted_to(
@@ -133,7 +134,7 @@ def reacted_to(
     """The actor a reaction starting at frame ``start`` answers, and how near it came [m].
 
     The un-reacted ego leaves its box of frame ``start - 1`` (the last frame before it reacts) at that frame's
-    speed along its logged path (:func:`unreacted_path`); over frames ``start`` … ``start + frames`` the actor
+    speed and yaw rate (:func:`unreacted_path`); over frames ``start`` … ``start + frames`` the actor
     whose logged box comes nearest it, while ahead of its centre, is the one (an actor alongside or behind is
     not what an ego brakes for); between equally near actors, the one that comes that near first. Gaps are
     exact up to ``within`` (:func:`~torchrl_riskworld.evaluation.rules.box_gaps_within`).
