@@ -16,10 +16,11 @@ from torchrl_riskworld.evaluation.baselines import main
 from torchrl_riskworld.evaluation.clip_scoring import split_loader
 from torchrl_riskworld.evaluation.reaction_reference import (
     ReactionReference,
+    held_motion,
+    logged_path,
     logged_reactions,
     manoeuvre_onset,
     reacted_to,
-    unreacted_path,
 )
 
 T = 60
@@ -109,35 +110,44 @@ def test_the_window_opens_no_earlier_than_the_actors_manoeuvre_with_actor_change
     assert flags.tolist() == [REACTION[0] - 10 <= t <= REACTION[1] for t in range(T)]
 
 
-def test_on_a_curve_the_unreacted_ego_keeps_turning():
-    """An ego on a ring of radius 15 m brakes for a car stopped on the ring ahead: the un-reacted ego, which
-    holds the speed and yaw rate it had before the reaction, reaches it, though the ring's tangent at the
-    reaction passes it more than 5 m off."""
+def _on_ring(radius, arc):
+    angle = arc / radius
+    return torch.stack((radius * angle.sin(), radius * (1 - angle.cos())), -1), angle
+
+
+def test_on_a_curve_the_unreacted_ego_follows_the_road_and_through_a_swerve_holds_its_motion():
+    """An ego on a ring of radius 15 m brakes for a car stopped on the ring ahead, which the ring's tangent
+    at the reaction passes more than 5 m off: the un-reacted ego reaches it along the logged path (even with
+    a yaw rate that had not turned onto the ring yet), or holding its turn. An ego that brakes and swerves
+    around a car parked in its lane still names it: the un-reacted ego holding its motion drives into it."""
     radius = 15.0
     clip = braking_clip([])
-    arc = clip.get(keys.CLIP_EGO_XY)[:, 0]  # the straight clip's x: the distance driven
-    angle = arc / radius
-    ring = torch.stack((radius * angle.sin(), radius * (1 - angle.cos())), -1)
-    parked_angle = torch.tensor(30.0 / radius)  # on the ring 30 m along: the braking ego stops short of it
-    parked = torch.stack((radius * parked_angle.sin(), radius * (1 - parked_angle.cos())))
-    curved = hand_clip(
-        ring[:, 0].tolist(), [static(float(parked[0]), float(parked[1]), T)], ego_y=ring[:, 1].tolist()
-    )
+    ring, angle = _on_ring(radius, clip.get(keys.CLIP_EGO_XY)[:, 0])  # the straight clip's x: distance driven
+    parked, _ = _on_ring(radius, torch.tensor(30.0))  # 30 m along the ring: the braking ego stops short of it
+    curved = hand_clip(ring[:, 0].tolist(), [static(*parked.tolist(), T)], ego_y=ring[:, 1].tolist())
     curved.set(keys.CLIP_EGO_HEADING, angle)
     curved.set(keys.CLIP_EGO_SPEED, clip.get(keys.CLIP_EGO_SPEED))
-    curved.set(keys.CLIP_EGO_YAW_RATE, clip.get(keys.CLIP_EGO_SPEED) / radius)
     assert logged_reactions(curved) == [REACTION]
-    assert reacted_to(curved, REACTION[0], frames=40) == (0, 0.0)
-    base = REACTION[0] - 1  # the ring's tangent there passes the parked car far off
+    base = REACTION[0] - 1
     tangent = torch.stack((angle[base].cos(), angle[base].sin()))
     offset = parked - ring[base]
     assert abs(float(offset[0] * tangent[1] - offset[1] * tangent[0])) > 5.0
-    moved, heading = unreacted_path(curved, base, torch.tensor([base, base + 10]))
-    assert torch.allclose(moved[0], ring[base]) and heading[0] == angle[base]
-    assert float(torch.linalg.vector_norm(moved[1] - ring[base])) == pytest.approx(
-        5.0, abs=0.05
-    )  # 10 m/s, 0.5 s
+    # Its yaw rate logged as 0 (still leaving a straight entry): the logged path reaches the car.
+    assert reacted_to(curved, REACTION[0], frames=40) == (0, 0.0)
     assert ReactionReference(lead=1.0, gap=1.0, opening="lead").flags(curved)[:, 0].any()
+    moved, heading = logged_path(curved, base, torch.tensor([base, base + 10]))
+    later, later_angle = _on_ring(radius, clip.get(keys.CLIP_EGO_XY)[base, 0] + 5.0)  # 0.5 s on at 10 m/s
+    assert torch.allclose(moved[0], ring[base]) and torch.allclose(moved[1], later, atol=0.05)
+    # Holding its turn (yaw rate speed / radius), the un-reacted ego stays on the ring too.
+    curved.set(keys.CLIP_EGO_YAW_RATE, clip.get(keys.CLIP_EGO_SPEED) / radius)
+    moved, heading = held_motion(curved, base, torch.tensor([base, base + 10]))
+    assert torch.allclose(moved[1], later, atol=1e-3) and heading[1] == pytest.approx(float(later_angle))
+    # A swerve: the braking ego steers 3 m left past a car parked on its straight path.
+    swerve = braking_clip([static(25.0, 0.0, T)])
+    rows = torch.arange(T, dtype=torch.float32)
+    y = 3.0 * ((rows - REACTION[0]) / 10).clamp(0.0, 1.0)
+    swerve.set(keys.CLIP_EGO_XY, torch.stack((swerve.get(keys.CLIP_EGO_XY)[:, 0], y), -1))
+    assert reacted_to(swerve, REACTION[0], frames=40) == (0, 0.0)
 
 
 def test_an_actor_the_ego_runs_into_is_flagged_on_every_frame():

@@ -11,7 +11,8 @@ logged path at a constant speed. It then
 
 1. finds the logged ego's reactions with the labeller's own rule (:func:`logged_reactions`);
 2. names the actor each reaction answers: the one whose logged box comes nearest the un-reacted ego's box
-   (holding its speed and yaw rate from before the reaction, :func:`unreacted_path`) over the reaction's first
+   (holding its speed and yaw rate from before the reaction, or keeping that speed along the logged path:
+   :data:`UNREACTED_PATHS`) over the reaction's first
    seconds, when that is within a gap (:func:`reacted_to`);
 3. opens the window up to a look-ahead L before the reaction, and (``opening="actor_change"``) not before the
    actor's manoeuvre under way at the reaction began (:func:`manoeuvre_onset`: the last change of its
@@ -106,10 +107,9 @@ def logged_reactions(
     return reactions
 
 
-def unreacted_path(clip: TensorDictBase, base: int, steps: Tensor, *, dt: float = DEFAULT_CAUSAL.dt):
-    """Where the un-reacted ego is at frames ``steps``: it leaves its frame-``base`` position holding that
-    frame's speed and yaw rate (a constant turn: on a roundabout's ring or in a turn it follows the curve, on
-    a straight road it drives straight on, and a swerve that the reaction makes is not followed).
+def held_motion(clip: TensorDictBase, base: int, steps: Tensor, *, dt: float = DEFAULT_CAUSAL.dt):
+    """The un-reacted ego that holds its frame-``base`` speed and yaw rate (a constant turn; straight on when
+    it drove straight): it does not follow a swerve that the reaction makes.
 
     Shapes:
         steps: [K] clip frame indices. Returns (xy [K, 2] [m], heading [K] [rad]).
@@ -128,13 +128,39 @@ def unreacted_path(clip: TensorDictBase, base: int, steps: Tensor, *, dt: float 
     return xy + travelled, headings
 
 
+def logged_path(clip: TensorDictBase, base: int, steps: Tensor, *, dt: float = DEFAULT_CAUSAL.dt):
+    """The un-reacted ego that keeps its frame-``base`` speed along the logged ego's path (the road's curve:
+    a roundabout's ring, a turn whose curvature changes), straight on beyond the path's logged end.
+
+    Shapes:
+        steps: [K] clip frame indices. Returns (xy [K, 2] [m], heading [K] [rad]).
+    """
+    heading = clip.get(keys.CLIP_EGO_HEADING).float()
+    # The logged path, continued 10 km straight on along the last heading.
+    onward = torch.stack((heading[-1].cos(), heading[-1].sin()))
+    xy = clip.get(keys.CLIP_EGO_XY).float()
+    xy, heading = torch.cat((xy, xy[-1:] + 1e4 * onward)), torch.cat((heading, heading[-1:]))
+    arc = torch.cat((xy.new_zeros(1), torch.linalg.vector_norm(xy.diff(dim=0), dim=-1).cumsum(0)))  # [T + 1]
+    target = arc[base] + clip.get(keys.CLIP_EGO_SPEED).float()[base] * (steps - base).float() * dt  # [K]
+    # The segment [i, i + 1] holding each target arc length.
+    i = (torch.searchsorted(arc, target, right=True) - 1).clamp(0, len(arc) - 2)
+    within = ((target - arc[i]) / (arc[i + 1] - arc[i]).clamp_min(1e-9)).clamp(0.0, 1.0)
+    return xy[i] + within.unsqueeze(-1) * (xy[i + 1] - xy[i]), heading[i]
+
+
+#: The un-reacted ego's two paths, which bracket the road a log does not hold: its motion held, and the
+#: logged path at its speed.
+UNREACTED_PATHS = (held_motion, logged_path)
+
+
 def reacted_to(
     clip: TensorDictBase, start: int, frames: int, within: float = math.inf, *, dt: float = DEFAULT_CAUSAL.dt
 ) -> tuple[int, float]:
     """The actor a reaction starting at frame ``start`` answers, and how near it came [m].
 
     The un-reacted ego leaves its box of frame ``start - 1`` (the last frame before it reacts) at that frame's
-    speed and yaw rate (:func:`unreacted_path`); over frames ``start`` … ``start + frames`` the actor
+    speed and yaw rate, or that speed along the logged path, whichever comes nearer
+    (:data:`UNREACTED_PATHS`); over frames ``start`` … ``start + frames`` the actor
     whose logged box comes nearest it, while ahead of its centre, is the one (an actor alongside or behind is
     not what an ego brakes for); between equally near actors, the one that comes that near first. Gaps are
     exact up to ``within`` (:func:`~torchrl_riskworld.evaluation.rules.box_gaps_within`).
@@ -146,17 +172,20 @@ def reacted_to(
     T, M = present.shape
     base = max(start - 1, 0)
     steps = torch.arange(start, min(start + frames, T - 1) + 1)
-    moved, heading = unreacted_path(clip, base, steps, dt=dt)  # [K, 2], [K]
-    ego = box_corners(
-        moved,
-        heading,
-        clip.get(keys.CLIP_EGO_LENGTH).float()[base].expand(len(steps)),
-        clip.get(keys.CLIP_EGO_WIDTH).float()[base].expand(len(steps)),
-    )  # [K, 4, 2]
     xy = clip.get(keys.CLIP_ACTOR_XY).float()[steps]  # [K, M, 2]
     actors = box_corners(xy, *(clip.get(key).float()[steps] for key in _ACTOR_BOX))  # [K, M, 4, 2]
-    ahead = to_ego_frame(xy, moved.unsqueeze(1), heading.unsqueeze(1))[..., 0] > 0
-    gap = box_gaps_within(ego.unsqueeze(1), actors, within).masked_fill(~(present[steps] & ahead), math.inf)
+    size = [
+        clip.get(key).float()[base].expand(len(steps)) for key in (keys.CLIP_EGO_LENGTH, keys.CLIP_EGO_WIDTH)
+    ]
+    gap = torch.full(present[steps].shape, math.inf)
+    for path in UNREACTED_PATHS:  # the nearer of the two
+        moved, heading = path(clip, base, steps, dt=dt)  # [K, 2], [K]
+        ego = box_corners(moved, heading, *size)  # [K, 4, 2]
+        ahead = to_ego_frame(xy, moved.unsqueeze(1), heading.unsqueeze(1))[..., 0] > 0
+        gaps = box_gaps_within(ego.unsqueeze(1), actors, within).masked_fill(
+            ~(present[steps] & ahead), math.inf
+        )
+        gap = torch.minimum(gap, gaps)
     nearest, when = gap.amin(0), gap.argmin(0)  # [M]: each actor's smallest gap, the first step reaching it
     if M == 0 or not torch.isfinite(nearest).any():
         return -1, math.inf
@@ -356,6 +385,8 @@ __all__ = [
     "ReactionReference",
     "logged_reactions",
     "manoeuvre_onset",
+    "UNREACTED_PATHS",
+    "held_motion",
+    "logged_path",
     "reacted_to",
-    "unreacted_path",
 ]
