@@ -331,6 +331,17 @@ def test_a_set_is_planned_with_the_road_families_its_manifest_records():
             manifest_road_families({"benchmark": "lookalike", "road_families": bad})
 
 
+def test_resuming_a_set_of_the_earlier_plan_is_refused_and_says_why(tmp_path):
+    earlier = {"clips_per_type": 4, "seed": 0, "render": False, "lead": 0, "benchmark": "lookalike"}
+    earlier["generator"] = "torchrl_riskworld.data.generate"
+    (tmp_path / "manifest.json").write_text(json.dumps(earlier))
+    (tmp_path / "clips").mkdir()
+    with pytest.raises(
+        OutDirRefused, match=r"earlier road families \(highway, intersection; this version plans"
+    ):
+        generate(tmp_path, 4, seed=0, workers=1, render=False, progress=False, benchmark="lookalike")
+
+
 def test_an_unfinished_lookalike_set_names_its_benchmark(tmp_path):
     manifest = {"clips_per_type": 4, "seed": 0, "render": False, "lead": 0, "benchmark": "lookalike"}
     (tmp_path / "manifest.json").write_text(json.dumps(manifest))

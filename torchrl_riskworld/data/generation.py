@@ -272,6 +272,13 @@ def generate(
         return _generate_locked(out, manifest, workers=workers, render=render, progress=progress, shard=shard)
 
 
+def _earlier_plan(previous: dict, manifest: dict) -> bool:
+    # `previous` differs from `manifest` only in recording no road families: a set of the benchmark's plan
+    # before a family joined it.
+    differ = {key for key in set(previous) | set(manifest) if previous.get(key) != manifest.get(key)}
+    return "road_families" not in previous and differ == {"road_families"}
+
+
 def _refuse_to_mix(out: Path, manifest: dict, force: bool) -> None:
     # `out` is new or empty, or holds the dataset of this manifest; else refused, or cleared of the
     # generator's files with `force`.
@@ -300,6 +307,13 @@ def _refuse_to_mix(out: Path, manifest: dict, force: bool) -> None:
                 if previous.get(key) != manifest.get(key)
             ]
             why = f"holds a dataset generated with other arguments ({'; '.join(differ)})"
+            if _earlier_plan(previous, manifest):
+                then, now = (", ".join(manifest_road_families(m)) for m in (previous, manifest))
+                why = (
+                    f"holds a {manifest['benchmark']} set planned over its earlier road families ({then}; "
+                    f"this version plans {now}): it can be read and checked, but is completed only by the "
+                    "version that made it"
+                )
         raise OutDirRefused(
             f"{out} {why}; refusing to mix or overwrite. Use a new or empty --out, rerun the "
             f"command that made it to resume it, or pass --force to remove the generator's "
