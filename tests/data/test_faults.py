@@ -269,9 +269,7 @@ def test_check_never_crashes(dataset):
 
 def _no_plan(monkeypatch):
     # generate without a single clip to make: the refusal, lock and metadata paths, fast.
-    monkeypatch.setattr(
-        generation, "plan", lambda clips_per_type, seed, benchmark=generation.DEFAULT_BENCHMARK: []
-    )
+    monkeypatch.setattr(generation, "plan", lambda clips_per_type, seed, *args: [])
 
 
 def test_generate_refuses_a_directory_of_the_users_files(tmp_path, capsys):
