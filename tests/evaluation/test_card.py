@@ -105,6 +105,12 @@ def test_the_audit_of_a_lookalike_set_scores_each_family_over_its_decision_spans
     assert row["decision_span"]["early"] == pytest.approx(1.0, abs=1e-4)
     assert row["decision_span"]["late"] == 0.0 < row["all_frames"]["late"]
     assert family_headroom(predictions, load_clips(rule_dataset(tmp_path / "rules"), "test"), data) == {}
+    # Spans without a positive frame (here every risky ego reacts at t_d) have no F1: None, shown as "-".
+    for _, annotation in clips:
+        if "reaction" in annotation.extra:
+            annotation.extra["reaction"] = [DECISION_FRAME, T]
+    empty = family_headroom(predictions, clips, data)["drift_or_correct"]
+    assert empty["decision_span"]["early"] is None and empty["all_frames"]["early"] > 0
     card = audit_card(data)
     families = card["splits"]["test"]["families"]["drift_or_correct"]
     assert set(families["decision_span"]) == {"reaction_future", "future", "ttc", "probe", "history_probe"}

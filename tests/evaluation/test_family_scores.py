@@ -111,3 +111,12 @@ def test_decision_span_rules():
         within_spans({"interactive": {"a": {}}}, {"a": None})
     with pytest.raises(ValueError, match="frames must be one of"):
         family_scores("x", "y", "some")
+
+
+def test_a_family_without_a_positive_frame_shows_no_f1():
+    from torchrl_riskworld.evaluation.family_scores import EVERY_FAMILY, family_table
+
+    none = {"all": {"f1": 0.0, "TP": 0, "FP": 3, "FN": 0, "TN": 10}}
+    some = {"all": {"f1": 0.5, "TP": 1, "FP": 1, "FN": 1, "TN": 10}}
+    table = family_table("test_novel", {"rule": {"left_turn": none, "cut_in": some, EVERY_FAMILY: some}})
+    assert "| rule | 50.0 | - | 50.0 |" in table  # families sorted: cut_in, left_turn, then all

@@ -206,8 +206,9 @@ def family_headroom(predictions: dict[str, dict], clips: Sequence[LoadedClip], d
         predictions: ``{method key: {type: {scenario: frames}}}`` on ``clips``.
 
     Returns:
-        ``{family: {"all_frames": {key: f1}, "decision_span": {key: f1}}}``; ``{}`` when ``clips`` are
-        not look-alike clips that record their decision span.
+        ``{family: {"all_frames": {key: f1}, "decision_span": {key: f1 or None}}}`` (None where the family's
+        spans hold no positive frame: a set whose labels open at the reaction, ``--lead 0``); ``{}`` when
+        ``clips`` are not look-alike clips that record their decision span.
     """
     spans = {annotation.name: decision_span(annotation) for _, annotation in clips}
     if not spans or any(span is None for span in spans.values()):
@@ -219,7 +220,9 @@ def family_headroom(predictions: dict[str, dict], clips: Sequence[LoadedClip], d
         for family, part in sorted(parts.items()):
             row = out.setdefault(family, {"all_frames": {}, "decision_span": {}})
             row["all_frames"][key] = score(part, dataset_dir)["all"]["f1"]
-            row["decision_span"][key] = score(within_spans(part, spans), dataset_dir)["all"]["f1"]
+            span = score(within_spans(part, spans), dataset_dir)["all"]
+            # None where the spans hold no positive frame (a set labelled at the reaction, --lead 0): no F1.
+            row["decision_span"][key] = span["f1"] if span["TP"] + span["FN"] else None
     return out
 
 
@@ -394,7 +397,8 @@ def format_audit_card(card: Mapping) -> str:
         parts += [
             "",
             "Look-alike families, All-F1 [%] over every frame and over the decision spans (from t_d to the "
-            "cue's end, before the ego reacts):",
+            "cue's end, before the ego reacts; '-' where the spans hold no positive frame, as in a set "
+            "labelled at the reaction, --lead 0):",
             "",
             _table(["split", "family", "frames", *_AUDIT_LABELS], family_rows),
         ]

@@ -195,18 +195,22 @@ def _by_family(predictions: Mapping[str, Mapping], families: Mapping[str, str], 
 
 
 def family_table(split: str, by_method: Mapping[str, Mapping[str, Mapping]]) -> str:
-    """A markdown table of one split: All-F1 per family and method, then over every family [%]."""
+    """A markdown table of one split: All-F1 per family and method, then over every family [%]; "-" where
+    the scored frames hold no positive."""
     families = sorted({family for scores in by_method.values() for family in scores} - {EVERY_FAMILY})
     families.append(EVERY_FAMILY)
     header = ["method", *(f"{family} All-F1" for family in families)]
     lines = [f"### {split}", "", table_row(header), table_rule(len(header))]
     for method, scores in by_method.items():
-        lines.append(
-            table_row(
-                [method, *(format_percent(scores.get(f, {}).get("all", {}).get("f1")) for f in families)]
-            )
-        )
+        lines.append(table_row([method, *(format_percent(_all_f1(scores.get(f, {}))) for f in families)]))
     return "\n".join(lines)
+
+
+def _all_f1(metrics: Mapping) -> float | None:
+    # All-F1, or None ("-") where the frames scored hold no positive (no risky clip of the family in the
+    # split, or spans of a set labelled at the reaction): F1 is not defined there.
+    every = metrics.get("all", {})
+    return every.get("f1") if every.get("TP", 0) + every.get("FN", 0) else None
 
 
 def main(argv: list[str] | None = None) -> int:
