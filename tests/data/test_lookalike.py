@@ -88,6 +88,11 @@ def test_the_branches_are_identical_up_to_t_d_and_part_after_it(layout, family, 
     assert (negative.decision.frame, negative.decision.branch) == (t_d, NEGATIVE)
     assert risky.decision.branch == RISKY and risky.decision.ramp == negative.decision.ramp
     assert risky.onset == t_d  # the ego's reaction is looked for from the decision on
+    # Both keep the same clip, drawn from t_d: where t_d sits in it tells nothing of the branch.
+    first, last = risky.clip_window
+    assert negative.clip_window == (first, last) and last - first + 1 == lookalike.CLIP_LENGTH
+    low, high = lookalike.CLIP_CONTEXT
+    assert low <= t_d - first <= high or first == 0
     # Every recorded actor and the ego, exactly, on every frame before t_d (same draws, same commands).
     for before in range(t_d):
         a, b = risky_sim.frames[before], negative_sim.frames[before]
@@ -174,7 +179,7 @@ def _annotate(module, branch, seed, frames, layout=INTERSECTION, novel=True):
         "interactive", layout, seed, render=False, place=place, num_frames=frames, novel=novel
     )
     try:
-        sim.run(frames)
+        sim.run(script.num_frames)  # long enough to hold the clip's window, as in generation
     finally:
         sim.close()
     full = sim.to_clip()
@@ -204,6 +209,7 @@ def test_labels_follow_the_cause_not_the_branch_name(branch, labelled, refused, 
     else:
         seed, scene = 2, {"layout": ROUNDABOUT, "novel": False}
     script, event = _annotate(labelled, branch, seed, 160, **scene)
+    assert event.window == script.clip_window  # the clip is the one drawn from t_d, in either branch
     if branch == RISKY:
         a, b = event.interval
         assert event.risk_objects == script.risk and script.decision.frame <= a < b  # it reacts after t_d
@@ -377,6 +383,9 @@ def test_a_generated_lookalike_set(tmp_path):
         assert annotation.extra["branch"] == branch and annotation.extra["benchmark"] == "lookalike"
         assert annotation.extra["family"] in lookalike.HIGHWAY_FAMILIES  # clip 0: test split, a highway
         assert 1 <= annotation.extra["decision_frame"] <= annotation.extra["cue_end_frame"]
+        # t_d lies CLIP_CONTEXT frames into the clip (fewer where the scene starts later than that).
+        assert annotation.extra["decision_frame"] - 1 <= lookalike.CLIP_CONTEXT[1]
+        assert clip.batch_size[0] == lookalike.CLIP_LENGTH
         assert annotation.extra["cue_end_frame"] <= clip.batch_size[0]
         # The decision actor is recorded in both branches, and is the risk actor of the risky one.
         row = annotation.extra["decision_frame"] - 1

@@ -1,5 +1,6 @@
 import _thread
 import gc
+import signal
 import threading
 import time
 
@@ -79,21 +80,35 @@ def test_garbage_collection_stops_the_worker():
     assert _wait_until(lambda: not thread.is_alive())
 
 
-def test_keyboard_interrupt_while_waiting_stops_the_worker():
-    started = threading.Event()
+@pytest.fixture
+def python_sigint():
+    """Python's own Ctrl-C handler for the test: TorchRL's memmap storages, built by earlier tests, install a
+    process-wide SIGINT handler that deletes them and re-sends the signal, and then the interrupt may land
+    after the call it was meant for."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)
 
-    def slow():
+
+@pytest.mark.usefixtures("python_sigint")
+def test_keyboard_interrupt_while_waiting_stops_the_worker():
+    started, release = threading.Event(), threading.Event()
+
+    def slow():  # holds its batch for 2 s (or until released): next() is still waiting when Ctrl-C comes
         started.set()
-        time.sleep(0.5)
+        release.wait(2)
         return 1
 
     batches = prefetch_calls(slow, depth=1)
     started.wait(5)
     timer = threading.Timer(0.1, _thread.interrupt_main)  # Ctrl-C in the main thread, waiting in next()
     timer.start()
-    with pytest.raises(KeyboardInterrupt):
-        next(batches)
-    timer.join()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            next(batches)
+    finally:
+        timer.join()
+        release.set()
     assert _wait_until(lambda: not batches.alive)
 
 

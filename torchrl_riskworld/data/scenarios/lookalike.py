@@ -64,6 +64,10 @@ ROUNDABOUT_FAMILIES = {"enters_or_yields": 1.0}
 HELD_OUT = frozenset({"pedestrian_steps_out_or_stops"})
 #: Frames over which a manoeuvre's first command builds up (its onset is gentle too).
 BUILD_UP = 10
+#: A look-alike clip keeps CLIP_CONTEXT frames (drawn) before t_d and CLIP_LENGTH frames in all, in both
+#: branches alike: where t_d sits in the clip tells nothing of the branch.
+CLIP_CONTEXT = (40, 60)
+CLIP_LENGTH = 160
 
 
 @dataclass(frozen=True)
@@ -93,7 +97,9 @@ DEFAULT_PARAMS = LookalikeParams()
 
 def decide(script: Script, params: LookalikeParams, branch: str | None) -> Decision:
     """Draw the onset, t_d, the cue ramp and the branch (drawn even when ``branch`` is given, so that
-    every later draw is the same for both branches); records t_d as the scene's onset and decision."""
+    every later draw is the same for both branches), then the clip's window (:data:`CLIP_CONTEXT` frames
+    before t_d, :data:`CLIP_LENGTH` in all); records t_d as the scene's onset and decision and the window as
+    ``script.clip_window``."""
     if branch not in (None, RISKY, NEGATIVE):
         raise ValueError(f"branch must be None, {RISKY!r} or {NEGATIVE!r}, got {branch!r}")
     onset = int(script.rng.integers(params.onset[0], params.onset[1] + 1))
@@ -102,6 +108,12 @@ def decide(script: Script, params: LookalikeParams, branch: str | None) -> Decis
     drawn = RISKY if script.rng.random() < params.risky_probability else NEGATIVE
     decision = Decision(onset, frame, ramp, branch or drawn)
     script.onset, script.decision = frame, decision
+    # The clip's window, from t_d and shared draws (the types' own windows sit around the ego's reaction
+    # or at a fixed start, so t_d would sit elsewhere in the two branches' clips); both branches simulate
+    # long enough to hold it.
+    first = max(0, frame - int(script.rng.integers(CLIP_CONTEXT[0], CLIP_CONTEXT[1] + 1)))
+    script.clip_window = (first, first + CLIP_LENGTH - 1)
+    script.num_frames = max(script.num_frames, first + CLIP_LENGTH)
     return decision
 
 

@@ -155,7 +155,7 @@ def annotate(
 ) -> Event:
     """Accept the scene only if no actor changed what the ego did: replayed perceiving nothing,
     the ego drives the same (not materially differently) and hits nothing, over the clip."""
-    first, last = START, min(full.batch_size[0] - 1, START + LENGTH - 1)
+    first, last = script.clip_window or (START, min(full.batch_size[0] - 1, START + LENGTH - 1))
     if (first_contact(full) >= 0).any():
         raise Rejected("a collision happened")
     confirm_no_other_cause(factual, replay, thresholds, perceive="nothing", until=last)

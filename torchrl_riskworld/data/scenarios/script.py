@@ -80,8 +80,10 @@ class Script:
     recipe intends as risk sources, main first), ``family`` (the manoeuvre family drawn),
     ``onset`` (the first frame of the risk actor's scripted manoeuvre, if it has one: the ego's
     reaction is looked for from there on), ``decision`` (a look-alike scene's :class:`Decision`,
-    :mod:`~torchrl_riskworld.data.scenarios.lookalike`), ``triggers`` (frame -> callbacks) and
-    ``conditions`` (callbacks waiting for a condition on the scene, :meth:`when`).
+    :mod:`~torchrl_riskworld.data.scenarios.lookalike`), ``clip_window`` (the frames a look-alike scene
+    keeps as its clip, drawn from t_d the same way in both branches; None: the type's annotation places
+    it), ``triggers`` (frame -> callbacks) and ``conditions`` (callbacks waiting for a condition on the
+    scene, :meth:`when`).
 
     Args:
         layout: the road layout.
@@ -101,6 +103,7 @@ class Script:
     density: str = ""
     onset: int = 0
     decision: Decision | None = None
+    clip_window: tuple[int, int] | None = None
     risk: list = field(default_factory=list)
     walkers: list = field(default_factory=list)
     triggers: dict[int, list[Callable[[], None]]] = field(default_factory=dict)
@@ -119,7 +122,7 @@ class Script:
             "",
             0,
         )
-        self.walkers, self.decision = [], None
+        self.walkers, self.decision, self.clip_window = [], None, None
         self.place(self)
         if self.ego is None:
             raise RuntimeError("the recipe placed no ego")
