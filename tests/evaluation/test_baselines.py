@@ -180,8 +180,9 @@ def test_cli_errors_are_one_line_and_exit_2(tiny_dataset, tmp_path, capsys):
             SystemExit
         ) as exited:  # as `python -m torchrl_riskworld.evaluation.baselines` runs it
             run_main(main, argv, prog="baselines")
-        err = capsys.readouterr().err
-        assert exited.value.code == 2 and err.startswith("baselines: error: ") and err.count("\n") == 1, err
+        # One error line (after the note that names the rows left out where scikit-learn is missing).
+        lines = [line for line in capsys.readouterr().err.splitlines() if not line.startswith("note: ")]
+        assert exited.value.code == 2 and len(lines) == 1 and lines[0].startswith("baselines: error: "), lines
 
 
 def test_earlier_baseline_results_are_not_replaced_without_force(tiny_dataset, tmp_path):

@@ -1,10 +1,15 @@
 """The Range rows of the dataset card against a dataset scored by hand (tests/data/card_clips.py)."""
 
+import importlib.util
+
 import pytest
 
 from tests.data.card_clips import EXPECTED, range_card_dataset
 from tests.evaluation.rule_clips import rule_dataset
 from torchrl_riskworld.evaluation.card import audit_card, format_audit_card, format_range_card, range_card
+
+#: The probes' rows are in the audit only with scikit-learn (the analysis extra); the card says why otherwise.
+PROBES = ("probe", "history_probe") if importlib.util.find_spec("sklearn") is not None else ()
 
 
 @pytest.fixture(scope="module")
@@ -51,11 +56,11 @@ def audit(tmp_path_factory):
 
 def test_audit_matches_the_hand_count(audit):
     # tests/evaluation/rule_clips.py: τ = 3.25 s on val; on test one perceived positive pair, flagged.
-    assert audit["parameters"]["ttc"]["tau"] == 3.25 and audit["probe_missing"] is None
+    assert audit["parameters"]["ttc"]["tau"] == 3.25 and (audit["probe_missing"] is None) == bool(PROBES)
     test = audit["splits"]["test"]
     assert test["ttc"] == {"collision": {"positive_pairs": 1, "reproduced": 1.0, "precision": 1.0}}
     assert test["all_f1"]["ttc"] == pytest.approx(0.5, abs=1e-4)
-    assert 0.0 <= test["all_f1"]["future"] <= 1.0 and 0.0 <= test["all_f1"]["probe"] <= 1.0
+    assert 0.0 <= test["all_f1"]["future"] <= 1.0 and all(0.0 <= test["all_f1"][m] <= 1.0 for m in PROBES)
     collision = test["types"]["collision"]
     # The risk actor is slot 1 (id 1, not the smallest), never the nearest perceived actor (the parked car at
     # 9.4 m is), and the camera sees it in 1 of the 2 frames of its window.
@@ -113,5 +118,5 @@ def test_the_audit_of_a_lookalike_set_scores_each_family_over_its_decision_spans
     assert empty["decision_span"]["early"] is None and empty["all_frames"]["early"] > 0
     card = audit_card(data)
     families = card["splits"]["test"]["families"]["drift_or_correct"]
-    assert set(families["decision_span"]) == {"reaction_future", "future", "ttc", "probe", "history_probe"}
+    assert set(families["decision_span"]) == {"reaction_future", "future", "ttc", *PROBES}
     assert "| test | drift_or_correct | decision_span |" in format_audit_card(card)

@@ -22,6 +22,7 @@ from torchrl_riskworld.evaluation.decision_actor import (
 
 @pytest.fixture(scope="module")
 def locator():
+    pytest.importorskip("sklearn.ensemble", reason="the locator needs scikit-learn (the analysis extra)")
     return DecisionActorLocator.fit(lookalike_clips("train", 12))
 
 

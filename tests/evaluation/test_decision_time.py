@@ -148,6 +148,7 @@ def test_bins_of_time_to_the_decision():
 
 
 def test_the_command_writes_the_analysis_of_each_split(tmp_path, capsys):
+    pytest.importorskip("sklearn.ensemble", reason="the decision actor's locator needs scikit-learn")
     data = lookalike_dataset(tmp_path / "data")
     out = tmp_path / "out"
     argv = ["--data", str(data), "--methods", "ttc", "--resamples", "50", "--out", str(out)]

@@ -45,6 +45,7 @@ def dataset(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def fitted(dataset):
+    pytest.importorskip("sklearn.ensemble", reason="the probes need scikit-learn (the analysis extra)")
     load, read = spying(dataset)
     return PresentFrameProbe.fit(load, dataset, max_iter=20), read
 
@@ -95,6 +96,7 @@ def test_probe_without_scikit_learn_is_a_clear_error(dataset, monkeypatch):
 
 
 def test_probe_without_ego_motion_ignores_the_ego(dataset):
+    pytest.importorskip("sklearn.ensemble", reason="the probes need scikit-learn (the analysis extra)")
     clip = hand_clip([0.0], [closing(20.0, -10.0, 1)], ego_speed=0.0, acceleration=[-1.0])
     assert present_features(clip, ego_motion=False).shape[-1] == len(PROBE_FEATURES) - 2
     probe = PresentFrameProbe.fit_without_ego_motion(spying(dataset)[0], dataset, max_iter=20)
@@ -131,6 +133,7 @@ def test_history_features_add_the_change_over_k_frames():
 
 
 def test_history_probe_reads_its_k_frames_only(dataset):
+    pytest.importorskip("sklearn.ensemble", reason="the probes need scikit-learn (the analysis extra)")
     probe = PresentFrameProbe.fit_history(spying(dataset)[0], dataset, max_iter=20, history_frames=4)
     assert probe.name == "History probe (K = 4)" and probe.parameters["history_frames"] == 4
     clip, annotation = spying(dataset)[0]("test")[0]

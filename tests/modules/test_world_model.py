@@ -189,11 +189,16 @@ def test_all_masked_batch_is_finite(cfg, batch):
     assert torch.isnan(out.get(keys.TTR)).all()
 
 
-def test_backward_on_tiny_is_fast_enough_to_use(cfg, generator):
-    # Not a timing test: the tiny preset must at least run a batch-4 forward/backward.
+def test_the_risk_logit_reaches_every_weight_of_the_tiny_preset(cfg, generator):
+    # A batch-4 forward/backward: the risk logit's gradient is finite and reaches every weight but the
+    # per-step decoder's (StepHead: positions, distance and risk curve per rollout step; r does not read it).
     model = make_riskworld(cfg)
     out = model(make_dummy_batch(cfg, 4, generator=generator))
     out.get(keys.RISK_LOGIT).sum().backward()
+    grads = {name: p.grad for name, p in model.named_parameters() if ".module.step." not in name}
+    assert grads and all(
+        g is not None and torch.isfinite(g).all() and g.abs().sum() > 0 for g in grads.values()
+    )
 
 
 # --- clear errors ----------------------------------------------------------------------------
