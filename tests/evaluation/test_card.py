@@ -120,3 +120,27 @@ def test_the_audit_of_a_lookalike_set_scores_each_family_over_its_decision_spans
     families = card["splits"]["test"]["families"]["drift_or_correct"]
     assert set(families["decision_span"]) == {"reaction_future", "future", "ttc", *PROBES}
     assert "| test | drift_or_correct | decision_span |" in format_audit_card(card)
+    placement = card["splits"]["test"]["decision_frames"]["drift_or_correct"]
+    assert placement["risky"]["median"] == placement["negative"]["median"] == DECISION_FRAME
+    assert (
+        f"| test | drift_or_correct | risky | 2 | {DECISION_FRAME} / {DECISION_FRAME} / {DECISION_FRAME} |"
+        in (format_audit_card(card))
+    )
+
+
+def test_the_audit_shows_where_t_d_sits_in_each_branch_clips():
+    """A set whose risky clips start just before t_d (their history cut short) and whose negative ones do not
+    shows it: the check that a clip's frame number does not tell the branch."""
+    from tests.evaluation.lookalike_clips import lookalike_clips
+    from torchrl_riskworld.evaluation.card import decision_placement
+
+    clips = lookalike_clips("test", 4)
+    for i, (_, annotation) in enumerate(clips):
+        annotation.extra["decision_frame"] = 5 + i if annotation.extra["branch"] == "risky" else 40 + i
+    placement = decision_placement(clips)["drift_or_correct"]
+    assert placement["risky"] == {"clips": 4, "min": 5, "median": 8.0, "max": 11, "truncated": 1.0}
+    assert placement["negative"] == {"clips": 4, "min": 41, "median": 44.0, "max": 47, "truncated": 0.0}
+    assert decision_placement(clips, history_frames=8)["drift_or_correct"]["risky"]["truncated"] == 0.5
+    for _, annotation in clips:
+        del annotation.extra["decision_frame"]
+    assert decision_placement(clips) == {}

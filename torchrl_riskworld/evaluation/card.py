@@ -34,7 +34,7 @@ from torchrl_riskworld.evaluation.baselines import (
 from torchrl_riskworld.evaluation.clip_scoring import TEST_SPLITS, LoadedClip, pair_targets, predictions_of
 from torchrl_riskworld.evaluation.family_scores import decision_span, split_by_family, within_spans
 from torchrl_riskworld.evaluation.metrics import ID_MODULUS
-from torchrl_riskworld.evaluation.probe import PresentFrameProbe
+from torchrl_riskworld.evaluation.probe import HISTORY_FRAMES, PresentFrameProbe
 from torchrl_riskworld.evaluation.reaction_reference import ReactionReference
 from torchrl_riskworld.evaluation.rules import FutureReference, TTCRule
 from torchrl_riskworld.geometry import distance
@@ -226,6 +226,35 @@ def family_headroom(predictions: dict[str, dict], clips: Sequence[LoadedClip], d
     return out
 
 
+def decision_placement(clips: Sequence[LoadedClip], history_frames: int = HISTORY_FRAMES) -> dict:
+    """Where t_d sits in each look-alike family's clips, per branch: the check that a clip's frame number
+    does not tell the branch (the two branches' clips must place t_d alike).
+
+    Returns:
+        ``{family: {branch: {"clips", "min", "median", "max", "truncated"}}}``: t_d's clip frame (from 1)
+        and the share of clips where it lies within ``history_frames`` of the clip's start (a history window
+        cut short there); ``{}`` on clips that record no decision frame.
+    """
+    frames: dict = defaultdict(lambda: defaultdict(list))
+    for _, annotation in clips:
+        if "decision_frame" in annotation.extra:
+            family, branch = str(annotation.extra.get("family")), str(annotation.extra.get("branch"))
+            frames[family][branch].append(int(annotation.extra["decision_frame"]))
+    return {
+        family: {
+            branch: {
+                "clips": len(f),
+                "min": min(f),
+                "median": statistics.median(f),
+                "max": max(f),
+                "truncated": _share(sum(frame <= history_frames for frame in f), len(f)),
+            }
+            for branch, f in sorted(by_branch.items())
+        }
+        for family, by_branch in sorted(frames.items())
+    }
+
+
 def _ttc_rows(metrics: dict) -> dict:
     # Per type: the positive pairs and the share of them the TTC rule flags, and its precision.
     rows = {}
@@ -256,7 +285,7 @@ def audit_card(
         ``{"perception", "parameters": {method: chosen}, "probe_missing": reason | None, "splits":
         {split: {"all_f1": {key: f1 or None for key in AUDIT_METHODS}, "ttc": {type: {"positive_pairs",
         "reproduced", "precision"}}, "types": {type: risk_actor_statistics}, "families":
-        family_headroom}}}``; rates are fractions.
+        family_headroom, "decision_frames": decision_placement}}}``; rates are fractions.
 
     Raises:
         FileNotFoundError: no clips or no metadata. ValueError: no clip in train or val.
@@ -282,6 +311,7 @@ def audit_card(
                 t: risk_actor_statistics(by_type[t], perception) for t in keys.SCENARIO_TYPES if by_type[t]
             },
             "families": family_headroom(predictions, clips(split), dataset_dir),
+            "decision_frames": decision_placement(clips(split)),
         }
     return card
 
@@ -370,6 +400,19 @@ def format_audit_card(card: Mapping) -> str:
         for family, row in e.get("families", {}).items()
         for frames in ("all_frames", "decision_span")
     ]
+    placement = [
+        [
+            split,
+            family,
+            branch,
+            str(f["clips"]),
+            f"{f['min']} / {f['median']:g} / {f['max']}",
+            _percent(f["truncated"]),
+        ]
+        for split, e in splits.items()
+        for family, by_branch in e.get("decision_frames", {}).items()
+        for branch, f in by_branch.items()
+    ]
     actors, families = _actor_rows(splits)
     parts = [
         f"TTC rule at τ = {card['parameters']['ttc'].get('tau'):g} s (chosen on val) against the labels: the "
@@ -401,6 +444,16 @@ def format_audit_card(card: Mapping) -> str:
             "labelled at the reaction, --lead 0):",
             "",
             _table(["split", "family", "frames", *_AUDIT_LABELS], family_rows),
+        ]
+    if placement:
+        parts += [
+            "",
+            "Where t_d sits in the clips (both branches should place it alike): its clip frame, and the "
+            f"share of clips where it lies within {HISTORY_FRAMES} frames of the clip's start [%]:",
+            "",
+            _table(
+                ["split", "family", "branch", "clips", "t_d frame min / median / max", "truncated"], placement
+            ),
         ]
     if card.get("probe_missing"):
         parts += ["", f"Probe left out: {card['probe_missing']}"]
