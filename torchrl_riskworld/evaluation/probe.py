@@ -153,7 +153,8 @@ def gradient_boosting(random_state: int, max_iter: int):
         from sklearn.ensemble import HistGradientBoostingClassifier
     except ImportError as error:
         raise ImportError(
-            "the probes need scikit-learn: pip install 'torchrl_riskworld[analysis]'"
+            "the probes and the decision-actor locator need scikit-learn: "
+            "pip install 'torchrl_riskworld[analysis]'"
         ) from error
     return HistGradientBoostingClassifier(max_iter=max_iter, random_state=random_state)
 
