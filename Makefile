@@ -19,9 +19,13 @@ $(VENV)/.installed: pyproject.toml
 	$(PY) -m pip install --quiet -e ".[dev,vision,analysis,examples]" "$(RUFF_PIN)"
 	touch $@
 
-# The formatter owns the layout and the linter's rules hold (CI runs this target), then the suite.
+# Test processes (pytest-xdist): two halve the suite's time on CI's 2 cores; 0 runs it in this process.
+TEST_WORKERS ?= 2
+
+# The formatter owns the layout and the linter's rules hold (CI runs this target), then the suite, with its
+# slowest tests listed.
 test: venv lint
-	$(PY) -m pytest
+	$(PY) -m pytest -n $(TEST_WORKERS) --durations=15
 
 lint: venv
 	$(VENV)/bin/ruff check .

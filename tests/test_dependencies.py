@@ -29,6 +29,7 @@ LOCAL = {"torchrl_riskworld", "tests"} | {path.stem for path in (ROOT / "benchma
 USED_WITHOUT_IMPORT = {
     "tensorboard": "training's --logger tensorboard (torchrl.record.loggers imports it)",
     "pytest": "the test suite",
+    "pytest-xdist": "make test runs the suite in TEST_WORKERS processes",
     "ruff": "make lint",
 }
 
