@@ -92,7 +92,12 @@ def test_the_branches_are_identical_up_to_t_d_and_part_after_it(layout, family, 
     first, last = risky.clip_window
     assert negative.clip_window == (first, last) and last - first + 1 == lookalike.CLIP_LENGTH
     low, high = lookalike.CLIP_CONTEXT
-    assert low <= t_d - first <= high or first == 0
+    assert low <= t_d - first <= high if first else t_d <= high  # clamped at the scene's first frame
+    again, sim = open_scene(
+        "interactive", layout, seed, render=False, place=recipe(layout.family, RISKY), novel=novel
+    )
+    sim.close()
+    assert again.clip_window == (first, last)  # a replay of the seed keeps the same window
     # Every recorded actor and the ego, exactly, on every frame before t_d (same draws, same commands).
     for before in range(t_d):
         a, b = risky_sim.frames[before], negative_sim.frames[before]
@@ -217,6 +222,13 @@ def test_labels_follow_the_cause_not_the_branch_name(branch, labelled, refused, 
         assert event.interval is None and event.risk_objects == []
     with pytest.raises(Rejected, match=why):
         _annotate(refused, branch, seed, 160, **scene)
+
+
+def test_a_risky_scene_whose_reaction_falls_after_the_clip_is_redrawn(monkeypatch):
+    # A window ending 10-30 frames after t_d, before the ego reacts to the car entering the ring.
+    monkeypatch.setattr(lookalike, "CLIP_LENGTH", 70)
+    with pytest.raises(Rejected, match="strongest reaction falls after the clip's end"):
+        _annotate(interactive, RISKY, 2, 160, layout=ROUNDABOUT, novel=False)
 
 
 def test_a_car_entering_the_roundabout_cuts_in_ahead_of_the_ego_and_a_yielding_one_stops_off_the_ring():
@@ -383,8 +395,8 @@ def test_a_generated_lookalike_set(tmp_path):
         assert annotation.extra["branch"] == branch and annotation.extra["benchmark"] == "lookalike"
         assert annotation.extra["family"] in lookalike.HIGHWAY_FAMILIES  # clip 0: test split, a highway
         assert 1 <= annotation.extra["decision_frame"] <= annotation.extra["cue_end_frame"]
-        # t_d lies CLIP_CONTEXT frames into the clip (fewer where the scene starts later than that).
-        assert annotation.extra["decision_frame"] - 1 <= lookalike.CLIP_CONTEXT[1]
+        # t_d lies CLIP_CONTEXT frames into the clip (fewer where t_d comes earlier than that into the scene).
+        assert 31 <= annotation.extra["decision_frame"] <= lookalike.CLIP_CONTEXT[1] + 1
         assert clip.batch_size[0] == lookalike.CLIP_LENGTH
         assert annotation.extra["cue_end_frame"] <= clip.batch_size[0]
         # The decision actor is recorded in both branches, and is the risk actor of the risky one.

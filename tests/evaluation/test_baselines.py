@@ -1,4 +1,5 @@
 import json
+import sys
 from dataclasses import replace
 
 import pytest
@@ -10,12 +11,15 @@ from torchrl_riskworld import keys
 from torchrl_riskworld.cli import run_main
 from torchrl_riskworld.data.clip_format import save_clip
 from torchrl_riskworld.data.generate import write_metadata
+from torchrl_riskworld.evaluation import baselines
 from torchrl_riskworld.evaluation.baselines import (
     KalmanBaseline,
     RandomBaseline,
     RangeBaseline,
+    default_methods,
     flags_to_predictions,
     kalman_filter_window,
+    left_out_note,
     main,
     predict,
     score,
@@ -180,9 +184,21 @@ def test_cli_errors_are_one_line_and_exit_2(tiny_dataset, tmp_path, capsys):
             SystemExit
         ) as exited:  # as `python -m torchrl_riskworld.evaluation.baselines` runs it
             run_main(main, argv, prog="baselines")
-        # One error line (after the note that names the rows left out where scikit-learn is missing).
-        lines = [line for line in capsys.readouterr().err.splitlines() if not line.startswith("note: ")]
-        assert exited.value.code == 2 and len(lines) == 1 and lines[0].startswith("baselines: error: "), lines
+        err = capsys.readouterr().err
+        assert exited.value.code == 2 and err.startswith("baselines: error: ") and err.count("\n") == 1, err
+
+
+def test_without_scikit_learn_the_default_rows_leave_the_probes_out_and_say_so_last(
+    monkeypatch, tmp_path, capsys
+):
+    monkeypatch.setitem(sys.modules, "sklearn", None)  # as if it were not installed
+    assert "probe" not in default_methods() and left_out_note().startswith(
+        "note: scikit-learn is not installed"
+    )
+    data = rule_dataset(tmp_path / "data")
+    monkeypatch.setattr(baselines, "default_methods", lambda: ["ttc"])  # a quick default, the same note
+    assert main(["--data", str(data), "--out", str(tmp_path / "out")]) == 0
+    assert capsys.readouterr().err.splitlines()[-1] == left_out_note()
 
 
 def test_earlier_baseline_results_are_not_replaced_without_force(tiny_dataset, tmp_path):

@@ -140,7 +140,9 @@ def test_the_audit_shows_where_t_d_sits_in_each_branch_clips():
     placement = decision_placement(clips)["drift_or_correct"]
     assert placement["risky"] == {"clips": 4, "min": 5, "median": 8.0, "max": 11, "truncated": 1.0}
     assert placement["negative"] == {"clips": 4, "min": 41, "median": 44.0, "max": 47, "truncated": 0.0}
+    # Frames 5 and 7 hold fewer than 8 frames up to t_d; frame 5 holds a full 5-frame history.
     assert decision_placement(clips, history_frames=8)["drift_or_correct"]["risky"]["truncated"] == 0.5
+    assert decision_placement(clips, history_frames=5)["drift_or_correct"]["risky"]["truncated"] == 0.0
     for _, annotation in clips:
         del annotation.extra["decision_frame"]
     assert decision_placement(clips) == {}

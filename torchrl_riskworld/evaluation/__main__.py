@@ -32,6 +32,7 @@ from torchrl_riskworld.evaluation.baselines import (
     BASELINES,
     default_methods,
     evaluate_methods,
+    left_out_note,
 )
 from torchrl_riskworld.evaluation.clip_scoring import TEST_SPLITS, score
 from torchrl_riskworld.evaluation.predict import predict_clips, threshold_predictions
@@ -172,6 +173,8 @@ def run_evaluation(args: EvaluateArgs) -> dict:
     print(riskbench_tables(results))
     if args.out is not None:
         print(f"\nmetrics: {Path(args.out) / 'metrics.json'}")
+    if args.baselines is None and left_out_note():
+        print(left_out_note(), file=sys.stderr)
     return results
 
 

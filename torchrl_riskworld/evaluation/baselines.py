@@ -274,15 +274,21 @@ _NEEDS_SCIKIT_LEARN = ("probe", "probe_no_ego", "history_probe")
 
 
 def default_methods() -> list[str]:
-    """:data:`METHODS`, without the probes when scikit-learn is not installed (a note says so on stderr)."""
+    """:data:`METHODS`, without the probes when scikit-learn is not installed (:func:`left_out_note`)."""
     if importlib.util.find_spec("sklearn") is not None:
         return list(METHODS)
-    print(
-        "note: scikit-learn is not installed, the probes are left out "
-        "(pip install 'torchrl_riskworld[analysis]')",
-        file=sys.stderr,
-    )
     return [name for name in METHODS if name not in _NEEDS_SCIKIT_LEARN]
+
+
+def left_out_note() -> str | None:
+    """The note a command prints after its tables when :func:`default_methods` left the probes out (None
+    with scikit-learn installed): after the run, so that an error stays the only line of a failed one."""
+    if importlib.util.find_spec("sklearn") is not None:
+        return None
+    return (
+        "note: scikit-learn is not installed, the probes are left out "
+        "(pip install 'torchrl_riskworld[analysis]')"
+    )
 
 
 def build_methods(
@@ -397,6 +403,8 @@ def run_baselines(args: BaselinesArgs) -> dict:
         args.methods or default_methods(), args.data, args.split, perception=args.perception, out=args.out
     )
     print(riskbench_tables(results))
+    if not args.methods and left_out_note():
+        print(left_out_note(), file=sys.stderr)
     return results
 
 
@@ -417,6 +425,7 @@ __all__ = [
     "RangeBaseline",
     "build_methods",
     "default_methods",
+    "left_out_note",
     "clip_directories",
     "evaluate_methods",
     "flags_to_predictions",

@@ -232,7 +232,7 @@ def decision_placement(clips: Sequence[LoadedClip], history_frames: int = HISTOR
 
     Returns:
         ``{family: {branch: {"clips", "min", "median", "max", "truncated"}}}``: t_d's clip frame (from 1)
-        and the share of clips where it lies within ``history_frames`` of the clip's start (a history window
+        and the share of clips that hold fewer than ``history_frames`` frames up to it (a history window
         cut short there); ``{}`` on clips that record no decision frame.
     """
     frames: dict = defaultdict(lambda: defaultdict(list))
@@ -247,7 +247,7 @@ def decision_placement(clips: Sequence[LoadedClip], history_frames: int = HISTOR
                 "min": min(f),
                 "median": statistics.median(f),
                 "max": max(f),
-                "truncated": _share(sum(frame <= history_frames for frame in f), len(f)),
+                "truncated": _share(sum(frame < history_frames for frame in f), len(f)),
             }
             for branch, f in sorted(by_branch.items())
         }
@@ -449,7 +449,7 @@ def format_audit_card(card: Mapping) -> str:
         parts += [
             "",
             "Where t_d sits in the clips (both branches should place it alike): its clip frame, and the "
-            f"share of clips where it lies within {HISTORY_FRAMES} frames of the clip's start [%]:",
+            f"share of clips holding fewer than {HISTORY_FRAMES} frames up to it (a history cut short) [%]:",
             "",
             _table(
                 ["split", "family", "branch", "clips", "t_d frame min / median / max", "truncated"], placement

@@ -345,8 +345,6 @@ def _run_and_annotate(
     if event.decision is not None:
         if not event.window[0] <= event.decision.frame <= event.window[1]:
             raise Rejected("the decision frame falls outside the clip")
-        if event.window[1] >= full.batch_size[0]:
-            raise Rejected("the clip's window runs past the simulated frames")
         event.decision_actor = risk_ids[0]
     if scenario_type in ("interactive", "obstacle"):
         event.reaction = event.interval

@@ -205,7 +205,8 @@ def annotate(
     The critical frame is the frame of the strongest reaction (largest acceleration gap to the
     counterfactual ego). Rejects the scene on a collision, when hiding the actor changes nothing
     material, when the ego never reacts after the manoeuvre's onset, when its strongest reaction falls
-    after the clip's end, or when another actor changed the ego's behaviour within the clip.
+    after a look-alike clip's end (its window is drawn from t_d), or when another actor changed the ego's
+    behaviour within the clip.
     """
     if (first_contact(full) >= 0).any():
         raise Rejected("a collision happened")
@@ -219,7 +220,7 @@ def annotate(
     if critical is None:
         raise Rejected("the risk actor is not recorded during the ego's reaction")
     clip = script.clip_window or clip_window(full.batch_size[0], *window, script.rng)
-    if critical > clip[1]:  # a look-alike clip's window is drawn from t_d, not around the reaction
+    if script.clip_window is not None and critical > clip[1]:  # a look-alike window is drawn from t_d
         raise Rejected("the ego's strongest reaction falls after the clip's end")
     confirm_no_other_cause(factual, replay, thresholds, perceive="risk", until=clip[1])
     return Event(script.risk, window, critical, clip)

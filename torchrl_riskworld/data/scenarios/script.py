@@ -110,10 +110,14 @@ class Script:
     conditions: list[tuple[Callable[[], bool], Callable[[], None]]] = field(default_factory=list)
     road: object = None
 
+    def __post_init__(self) -> None:
+        self._frames_asked = self.num_frames  # a look-alike recipe may lengthen a build's run (clip_window)
+
     def build(self, env) -> None:
         """The Simulation's scene builder: road, then vehicles, then the ego as controlled vehicle."""
         build_road(env, self.layout)
         self.road = env.road
+        self.num_frames = self._frames_asked
         self.risk, self.triggers, self.conditions, self.family, self.density, self.onset = (
             [],
             {},
