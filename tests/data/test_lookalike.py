@@ -184,7 +184,7 @@ def _annotate(module, branch, seed, frames, layout=INTERSECTION, novel=True):
         "interactive", layout, seed, render=False, place=place, num_frames=frames, novel=novel
     )
     try:
-        sim.run(script.num_frames)  # long enough to hold the clip's window, as in generation
+        sim.run(script.run_frames)  # long enough to hold the clip's window, as in generation
     finally:
         sim.close()
     full = sim.to_clip()

@@ -173,8 +173,8 @@ def run_evaluation(args: EvaluateArgs) -> dict:
     print(riskbench_tables(results))
     if args.out is not None:
         print(f"\nmetrics: {Path(args.out) / 'metrics.json'}")
-    if args.baselines is None and left_out_note():
-        print(left_out_note(), file=sys.stderr)
+    if args.baselines is None and (note := left_out_note()):
+        print(note, file=sys.stderr)
     return results
 
 

@@ -403,8 +403,8 @@ def run_baselines(args: BaselinesArgs) -> dict:
         args.methods or default_methods(), args.data, args.split, perception=args.perception, out=args.out
     )
     print(riskbench_tables(results))
-    if not args.methods and left_out_note():
-        print(left_out_note(), file=sys.stderr)
+    if not args.methods and (note := left_out_note()):
+        print(note, file=sys.stderr)
     return results
 
 

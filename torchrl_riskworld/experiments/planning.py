@@ -288,7 +288,7 @@ def run_episode(scenario: PlanningScenario, selector, *, ego_lane_changes: bool 
                     ego.enable_lane_change = False
 
             sim.callbacks.append(perceive)
-            sim.run(script.num_frames, until=lambda s: bool(s.ego.crashed))
+            sim.run(script.run_frames, until=lambda s: bool(s.ego.crashed))
             measure()
             collided = bool(ego.crashed)
             frames = sim.frame

@@ -182,7 +182,7 @@ def replay(
                 actor.collidable = False
         if perceive is not None:
             ego.perceives = frozenset(script.risk if perceive == "risk" else ())
-        sim.run(script.num_frames, until=lambda s: bool(s.ego.crashed))
+        sim.run(script.run_frames, until=lambda s: bool(s.ego.crashed))
         if not ego.crashed:
             return ReplayResult(ego_track(sim), [], [])
         road = sim.road
@@ -322,7 +322,7 @@ def _run_and_annotate(
     until = getattr(module, "stop_when", None)
     script, sim = open_scene(scenario_type, layout, seed, render=render, novel=novel, benchmark=benchmark)
     try:
-        sim.run(script.num_frames, until=until)
+        sim.run(script.run_frames, until=until)
     finally:
         sim.close()
     full = sim.to_clip()

@@ -110,10 +110,9 @@ def decide(script: Script, params: LookalikeParams, branch: str | None) -> Decis
     script.onset, script.decision = frame, decision
     # The clip's window, from t_d and shared draws (the types' own windows sit around the ego's reaction
     # or at a fixed start, so t_d would sit elsewhere in the two branches' clips); both branches simulate
-    # long enough to hold it.
+    # long enough to hold it (Script.run_frames).
     first = max(0, frame - int(script.rng.integers(CLIP_CONTEXT[0], CLIP_CONTEXT[1] + 1)))
     script.clip_window = (first, first + CLIP_LENGTH - 1)
-    script.num_frames = max(script.num_frames, first + CLIP_LENGTH)
     return decision
 
 
@@ -226,18 +225,12 @@ def _left_turn_or_stop(script: Script, decision: Decision) -> None:
     stop = script.uniform(2.5, 4.0)  # the stopping car's deceleration at least [m/s²]
     to_box = script.draw((5.0, 10.0), (3.5, 6.0))  # from the box at t_d [m]
     lag = script.draw((1.3, 2.3), (1.1, 1.5))  # the ego reaches the crossing this long after it enters [s]
-    shared = _shared(decision, -brake)
-    turning = eased(decision, shared, go)
-    # Both branches place the actor and the ego from the turning branch's timing (shared draws), and
-    # the stop's deceleration from where it must stop.
-    travelled, at_decision = _drive(shared, speed, 0, decision.frame)
-    if at_decision < 2.0:
-        raise Rejected("the oncoming car would stop before its decision")
-    enters = decision.frame + _frames_to_cover(turning, at_decision, decision.frame, to_box)
     # It may stop inside the box up to its middle, on its own straight lane (off the ego's path), as a
     # driver waiting there to turn does.
     _, half = intersection_geometry(script)
-    stop = _stopping_deceleration(decision, shared, at_decision, to_box + half, stop)
+    travelled, enters, command = _slows_then_goes_or_stops(
+        decision, speed, brake, go, stop, to_point=to_box, room=to_box + half, actor="oncoming car"
+    )
     lane = script.road.network.get_lane(incoming(2))
     s = lane.length - to_box - travelled
     if s < 0.0:
@@ -254,7 +247,7 @@ def _left_turn_or_stop(script: Script, decision: Decision) -> None:
     actor = script.vehicle(
         incoming(2), s, speed, target_speed=speed, lane_change=False, vehicle_class=scripted_driver_class()
     )
-    actor.scripted_acceleration = _branch(decision, shared, go, -stop)
+    actor.scripted_acceleration = command
     # It neither sees nor yields to the ego (in both branches: that is never observable), so the turn
     # is an unprotected one; its route is chosen at t_d, on its approach: left across the ego's path, or
     # straight on (where the stopping car comes to rest).
@@ -311,6 +304,34 @@ def _pedestrian_steps_out_or_stops(script: Script, decision: Decision) -> None:
         script.at(frame, lambda frame=frame: pace(frame))
     script.risk.append(walker)
     populate_intersection(script)
+
+
+def _slows_then_goes_or_stops(
+    decision: Decision,
+    speed: float,
+    brake: float,
+    go: float,
+    stop: float,
+    *,
+    to_point: float,
+    room: float,
+    actor: str,
+) -> tuple[float, int, Ramp]:
+    """A car approaching a point at ``speed``, braking at ``brake`` up to t_d, then accelerating at ``go``
+    through the point (risky) or stopping within ``room`` metres at ``stop`` or more (negative).
+
+    Both branches are placed from the going branch's timing (shared draws). Returns the distance it
+    travels before t_d [m], the frame at which the going branch reaches the point (``to_point`` metres on
+    from t_d) and the branch's acceleration command.
+    """
+    shared = _shared(decision, -brake)
+    travelled, at_decision = _drive(shared, speed, 0, decision.frame)
+    if at_decision < 2.0:
+        raise Rejected(f"the {actor} would stop before its decision")
+    going = eased(decision, shared, go)
+    reaches = decision.frame + _frames_to_cover(going, at_decision, decision.frame, to_point)
+    stop = _stopping_deceleration(decision, shared, at_decision, room, stop)
+    return travelled, reaches, _branch(decision, shared, go, -stop)
 
 
 def _stopping_deceleration(
@@ -390,15 +411,9 @@ def _enters_or_yields(script: Script, decision: Decision) -> None:
     ego_speed = script.uniform(8.0, 10.0)
     ego_exit = EGO_EXITS[int(script.rng.integers(0, len(EGO_EXITS)))]
     actor_exit = ("nxr", "wxr", "sxr")[int(script.rng.integers(0, 3))]
-    shared = _shared(decision, -brake)
-    entering = eased(decision, shared, go)
-    # Both branches are placed from the entering branch's timing (shared draws), and the stop's
-    # deceleration from where it must stop.
-    travelled, at_decision = _drive(shared, speed, 0, decision.frame)
-    if at_decision < 2.0:
-        raise Rejected("the entering car would stop before its decision")
-    enters = decision.frame + _frames_to_cover(entering, at_decision, decision.frame, to_ring)
-    stop = _stopping_deceleration(decision, shared, at_decision, to_ring - hold, stop)
+    travelled, enters, command = _slows_then_goes_or_stops(
+        decision, speed, brake, go, stop, to_point=to_ring, room=to_ring - hold, actor="entering car"
+    )
     ego_lane, ego_s = _back_along(script, EGO_WAY, ego_speed * (enters * FRAME_PERIOD + lag))
     script.ego = script.vehicle(ego_lane, ego_s, ego_speed, target_speed=ego_speed, lane_change=False)
     script.ego.plan_route_to(ego_exit)
@@ -407,7 +422,7 @@ def _enters_or_yields(script: Script, decision: Decision) -> None:
         lane, s, speed, target_speed=speed, lane_change=False, vehicle_class=scripted_driver_class()
     )
     actor.plan_route_to(actor_exit)
-    actor.scripted_acceleration = _branch(decision, shared, go, -stop)
+    actor.scripted_acceleration = command
     # It neither sees nor yields to the ego, in both branches (never observable): entering, it cuts
     # in ahead of the ego, which has the right of way.
     actor.blind_to = frozenset(actor.blind_to | {script.ego})

@@ -110,14 +110,15 @@ class Script:
     conditions: list[tuple[Callable[[], bool], Callable[[], None]]] = field(default_factory=list)
     road: object = None
 
-    def __post_init__(self) -> None:
-        self._frames_asked = self.num_frames  # a look-alike recipe may lengthen a build's run (clip_window)
+    @property
+    def run_frames(self) -> int:
+        """The frames to simulate: ``num_frames``, or more where a look-alike clip's window ends later."""
+        return self.num_frames if self.clip_window is None else max(self.num_frames, self.clip_window[1] + 1)
 
     def build(self, env) -> None:
         """The Simulation's scene builder: road, then vehicles, then the ego as controlled vehicle."""
         build_road(env, self.layout)
         self.road = env.road
-        self.num_frames = self._frames_asked
         self.risk, self.triggers, self.conditions, self.family, self.density, self.onset = (
             [],
             {},
