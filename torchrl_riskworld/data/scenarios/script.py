@@ -88,7 +88,8 @@ class Script:
     Args:
         layout: the road layout.
         rng: the recipe's random generator (seeded per clip).
-        num_frames: frames to simulate after the initial one.
+        num_frames: frames to simulate after the initial one (more where a look-alike window needs it:
+            :attr:`run_frames`).
         place: called with the script once the road exists; places every vehicle and object.
         novel: draw the held-out manoeuvre families and parameter ranges (``test_novel``).
     """
