@@ -2,9 +2,11 @@
 
 import hashlib
 import json
+import shutil
 
 import numpy as np
 import pytest
+import torch
 
 pytest.importorskip("highway_env")
 
@@ -18,7 +20,10 @@ from torchrl_riskworld.data.generation import (  # noqa: E402
     OutDirRefused,
     _job_name,
     generate,
+    generation_units,
     plan,
+    plan_of_manifest,
+    shard_jobs,
     split_of_index,
 )
 from torchrl_riskworld.data.labels import DEFAULT_CAUSAL  # noqa: E402
@@ -26,7 +31,13 @@ from torchrl_riskworld.data.metadata import annotations  # noqa: E402
 from torchrl_riskworld.data.scenarios import interactive, lookalike, non_interactive  # noqa: E402
 from torchrl_riskworld.data.scenarios.benchmarks import manifest_road_families  # noqa: E402
 from torchrl_riskworld.data.scenarios.episode import ego_track, open_scene, recipes, replay  # noqa: E402
-from torchrl_riskworld.data.scenarios.lookalike import NEGATIVE, RISKY, LookalikeParams, recipe  # noqa: E402
+from torchrl_riskworld.data.scenarios.lookalike import (  # noqa: E402
+    NEGATIVE,
+    RISKY,
+    ROAD_RECIPES,
+    LookalikeParams,
+    recipe,
+)
 from torchrl_riskworld.data.scenarios.roads import LAYOUTS, Layout  # noqa: E402
 from torchrl_riskworld.data.scenarios.script import Decision, Rejected, Script  # noqa: E402
 from torchrl_riskworld.data.scenarios.scripted_motion import Ramp  # noqa: E402
@@ -321,6 +332,24 @@ def test_the_default_plan_is_unchanged_and_the_lookalike_plan_holds_its_types():
     assert {j.family for j in jobs} == {"highway", "intersection", "roundabout"}
     assert all(j.benchmark == "lookalike" and j.split == split_of_index(j.index) for j in jobs)
     assert len({_job_name(j) for j in jobs}) == 20
+    # Paired: an index's two clips share their scene's seed, layout and split; no two indices share one.
+    for index in range(10):
+        risky, negative = (j for j in jobs if j.index == index)
+        assert risky.pair_seed == negative.pair_seed is not None and risky.seed != negative.seed
+        assert (risky.family, risky.layout_index, risky.split) == (
+            negative.family,
+            negative.layout_index,
+            negative.split,
+        )
+    assert len({j.pair_seed for j in jobs}) == 10
+    assert all(j.pair_seed is None for j in plan(10, 0))
+    assert all(j.pair_seed is None for j in plan(10, 0, "lookalike", paired=False))
+    # A shard never splits a pair, and the shards' union is the plan.
+    shards = [shard_jobs(jobs, (i, 3)) for i in (1, 2, 3)]
+    assert sorted(map(repr, (j for shard in shards for j in shard))) == sorted(map(repr, jobs))
+    for shard in shards:
+        assert all(sum(j.index == job.index for j in shard) == 2 for job in shard)
+    assert [len(unit) for unit in generation_units(jobs)] == [2] * 10
     assert set(recipes("interactive", "lookalike")) == {"highway", "intersection", "roundabout"}
     with pytest.raises(ValueError, match="no collision clips"):
         recipes("collision", "lookalike")
@@ -360,6 +389,20 @@ def test_resuming_a_set_of_the_earlier_plan_is_refused_and_says_why(tmp_path):
         generate(tmp_path, 4, seed=0, workers=1, render=False, progress=False, benchmark="lookalike")
 
 
+def test_resuming_an_unpaired_set_is_refused_and_says_why(tmp_path):
+    earlier = {"clips_per_type": 4, "seed": 0, "render": False, "lead": 0, "benchmark": "lookalike"}
+    earlier |= {"generator": "torchrl_riskworld.data.generate", "road_families": list(ROAD_RECIPES)}
+    (tmp_path / "manifest.json").write_text(json.dumps(earlier))
+    (tmp_path / "clips").mkdir()
+    with pytest.raises(OutDirRefused, match=r"planned with unpaired clips \(this version draws"):
+        generate(tmp_path, 4, seed=0, workers=1, render=False, progress=False, benchmark="lookalike")
+    # Its own plan, unpaired, is what --check compares it with.
+    assert all(job.pair_seed is None for job in plan_of_manifest(earlier))
+    assert all(job.pair_seed is not None for job in plan_of_manifest(earlier | {"pairs": True}))
+    with pytest.raises(ValueError, match="pairs"):
+        plan_of_manifest(earlier | {"pairs": "yes"})
+
+
 def test_an_unfinished_lookalike_set_names_its_benchmark(tmp_path):
     manifest = {"clips_per_type": 4, "seed": 0, "render": False, "lead": 0, "benchmark": "lookalike"}
     (tmp_path / "manifest.json").write_text(json.dumps(manifest))
@@ -378,6 +421,32 @@ def test_the_benchmark_option():
 
 
 @pytest.mark.slow
+def _same_before(a, b, rows):
+    """Clips ``a`` and ``b`` hold the same ego and the same actors (by id), every recorded and perceived
+    value, on their first ``rows`` frames; an actor only one of them holds is absent there."""
+    assert rows > 0 and a.batch_size == b.batch_size
+    for key in (keys.CLIP_EGO_XY, keys.CLIP_EGO_HEADING, keys.CLIP_EGO_SPEED):
+        assert torch.equal(a.get(key)[:rows], b.get(key)[:rows]), key
+    ids = [clip.get(keys.CLIP_ACTOR_ID)[0].tolist() for clip in (a, b)]
+    for actor in set(ids[0]) | set(ids[1]):
+        held = [(clip, i.index(actor)) for clip, i in zip((a, b), ids, strict=True) if actor in i]
+        if len(held) == 1:
+            clip, slot = held[0]
+            assert not clip.get(keys.CLIP_ACTOR_PRESENT)[:rows, slot].any(), actor
+            continue
+        for key in (
+            keys.CLIP_ACTOR_PRESENT,
+            keys.CLIP_ACTOR_XY,
+            keys.CLIP_ACTOR_HEADING,
+            keys.CLIP_ACTOR_VELOCITY,
+            keys.CLIP_ACTOR_DETECTED,
+            keys.CLIP_ACTOR_OBSERVED_XY,
+            keys.CLIP_ACTOR_OBSERVED_VELOCITY,
+        ):
+            (x, i), (y, j) = held
+            assert torch.equal(x.get(key)[:rows, i], y.get(key)[:rows, j]), (actor, key)
+
+
 def test_a_generated_lookalike_set(tmp_path):
     """One clip per type: each holds its family, branch and decision frame, and the set passes --check."""
     out = tmp_path / "lookalike"
@@ -406,5 +475,21 @@ def test_a_generated_lookalike_set(tmp_path):
     assert found["interactive"].extra["decision_actor"] == found["interactive"].risk_actor_ids[0]
     a, _ = found["interactive"].event_interval
     assert found["interactive"].extra["decision_frame"] <= a
+    # The two clips are one scene's two branches: the same up to t_d, camera detections included.
+    risky, negative = found["interactive"], found["non-interactive"]
+    assert manifest["pairs"] is True
+    assert (risky.extra["pair"], negative.extra["pair"]) == (negative.name, risky.name)
+    assert risky.extra["scene_seed"] == negative.extra["scene_seed"]
+    assert risky.layout_id == negative.layout_id
+    assert risky.extra["decision_frame"] == negative.extra["decision_frame"]
+    clips = {t: load_clip(out / "clips" / t / found[t].name)[0] for t in found}
+    _same_before(clips["interactive"], clips["non-interactive"], risky.extra["decision_frame"] - 1)
+    # A pair missing one clip is generated whole again, and the clip written is the one it had.
+    path = out / "clips" / "non-interactive" / negative.name
+    written = {f.relative_to(path): f.read_bytes() for f in path.rglob("*") if f.is_file()}
+    shutil.rmtree(path)
+    counts = generate(out, 1, seed=0, workers=1, render=False, progress=False, benchmark="lookalike")
+    assert counts == {"skipped": 1, "written": 1}
+    assert {f.relative_to(path): f.read_bytes() for f in path.rglob("*") if f.is_file()} == written
     with pytest.raises(OutDirRefused, match="benchmark"):  # the default benchmark does not mix in
         generate(out, 1, seed=0, workers=1, render=False, progress=False)

@@ -128,3 +128,27 @@ def _frames(clip, K, H):
         clip, ClipAnnotation(name="c", scenario_type="non-interactive"), clip=0, start=0, slots=2
     )
     return items[: K + H].unsqueeze(0)
+
+
+def test_with_a_seed_an_actors_detections_do_not_depend_on_the_other_actors():
+    """Drawn per actor (a look-alike pair's branches share an actor's noise though one sees more actors)."""
+    T = 50
+    config = CameraConfig(position_noise=(0.1, 0.01), velocity_noise=0.5, drop_probability=0.25)
+
+    def clip_of(ids_xy):
+        clip = hand_clip([0.0] * T, [static(x, y, T) for _, (x, y) in ids_xy])
+        clip.set(keys.CLIP_ACTOR_ID, torch.tensor([[i for i, _ in ids_xy]] * T))
+        return clip
+
+    alone = camera_perception(clip_of([(7, (30.0, 0.0))]), config, seed=3)
+    crowded = camera_perception(
+        clip_of([(4, (20.0, 6.0)), (7, (30.0, 0.0)), (9, (25.0, -6.0))]), config, seed=3
+    )
+    for key in alone:
+        assert torch.equal(alone[key][:, 0], crowded[key][:, 1]), key
+    assert not torch.equal(
+        crowded[keys.CLIP_ACTOR_OBSERVED_XY][:, 0], crowded[keys.CLIP_ACTOR_OBSERVED_XY][:, 2]
+    )
+    other = camera_perception(clip_of([(7, (30.0, 0.0))]), config, seed=4)
+    assert not torch.equal(alone[keys.CLIP_ACTOR_OBSERVED_XY], other[keys.CLIP_ACTOR_OBSERVED_XY])
+    assert camera_perception(clip_of([]), config, seed=3)[keys.CLIP_ACTOR_DETECTED].shape == (T, 0)

@@ -26,13 +26,12 @@ from torchrl_riskworld.data.clip_format import (
     read_split_file,
 )
 from torchrl_riskworld.data.feature_cache import FEATURES_DIR, load_features
-from torchrl_riskworld.data.generation import FAILED_FILE, MANIFEST_FILE, _job_name, plan
+from torchrl_riskworld.data.generation import FAILED_FILE, MANIFEST_FILE, _job_name, plan_of_manifest
 from torchrl_riskworld.data.integrity import MissingDigestsWarning, has_digests, write_digests
 from torchrl_riskworld.data.json_io import JSONFileError, read_json
 from torchrl_riskworld.data.metadata import (
     metadata_files,
 )
-from torchrl_riskworld.data.scenarios.benchmarks import DEFAULT_BENCHMARK, manifest_road_families
 from torchrl_riskworld.data.scenarios.roads import map_split
 
 
@@ -184,9 +183,8 @@ def _check_plan(out: Path, on_disk: set[tuple[str, str]]) -> list[str]:
             f"{path}: unreadable manifest ({type(err).__name__}: {err}); the clips cannot be compared with a "
             "plan"
         ]
-    benchmark = manifest.get("benchmark", DEFAULT_BENCHMARK)
     try:
-        jobs = plan(clips_per_type, seed, benchmark, manifest_road_families(manifest))
+        jobs = plan_of_manifest(manifest)
     except ValueError as err:
         return [f"{path}: {err}; the clips cannot be compared with a plan"]
     planned = {(job.scenario_type, _job_name(job)) for job in jobs}

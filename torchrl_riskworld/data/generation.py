@@ -42,11 +42,13 @@ from torchrl_riskworld.data.metadata import write_metadata
 from torchrl_riskworld.data.output_paths import remove_owned
 from torchrl_riskworld.data.scenarios.benchmarks import (
     DEFAULT_BENCHMARK,
+    PAIRED_BENCHMARKS,
     benchmark_road_families,
     benchmark_types,
+    manifest_paired,
     manifest_road_families,
 )
-from torchrl_riskworld.data.scenarios.episode import GenerationFailed, clip_name, generate_clip
+from torchrl_riskworld.data.scenarios.episode import GenerationFailed, clip_name, generate_clip, generate_pair
 from torchrl_riskworld.data.scenarios.roads import FAMILIES, layouts_in
 
 
@@ -64,7 +66,12 @@ class Interrupted(KeyboardInterrupt):
 
 @dataclass(frozen=True)
 class Job:
-    """One clip to generate."""
+    """One clip to generate.
+
+    ``pair_seed``: in a paired plan (a look-alike set), the seed of the scene this clip shares with the
+    other type's clip of its index, as that scene's other branch (``episode.generate_pair``); ``seed``
+    then names the clip only. None: the clip's own scene, drawn from ``seed``.
+    """
 
     scenario_type: str
     index: int
@@ -73,6 +80,7 @@ class Job:
     seed: int
     split: str
     benchmark: str = DEFAULT_BENCHMARK
+    pair_seed: int | None = None
 
 
 def split_of_index(index: int) -> str:
@@ -86,14 +94,19 @@ def plan(
     seed: int,
     benchmark: str = DEFAULT_BENCHMARK,
     road_families: tuple[str, ...] | None = None,
+    paired: bool | None = None,
 ) -> list[Job]:
     """Every clip of a dataset, in a fixed order: ``clips_per_type`` of each of the benchmark's scenario
     types, alternating its road families (``scenarios.benchmarks``; the default: all four types and
     families). ``road_families``: the families a dataset's manifest records
-    (:func:`~torchrl_riskworld.data.scenarios.benchmarks.manifest_road_families`); None: the benchmark's."""
+    (:func:`~torchrl_riskworld.data.scenarios.benchmarks.manifest_road_families`); None: the benchmark's.
+    ``paired``: each index's clips of the two types share one scene and layout (:attr:`Job.pair_seed`);
+    None: where the benchmark pairs them (``benchmarks.PAIRED_BENCHMARKS``)."""
     types = keys.SCENARIO_TYPES if benchmark == DEFAULT_BENCHMARK else benchmark_types(benchmark)
     if road_families is None:
         road_families = FAMILIES if benchmark == DEFAULT_BENCHMARK else benchmark_road_families(benchmark)
+    if paired is None:
+        paired = benchmark in PAIRED_BENCHMARKS
     families = road_families
     jobs = []
     for scenario_type in types:
@@ -103,22 +116,51 @@ def plan(
             family = families[per_split[split] % len(families)]
             per_split[split] += 1
             clip_seed = zlib.crc32(f"{seed}:{scenario_type}:{index}".encode())
+            pair_seed = zlib.crc32(f"{seed}:pair:{index}".encode()) if paired else None
             layouts = layouts_in(family, split)
-            jobs.append(
-                Job(scenario_type, index, family, clip_seed % len(layouts), clip_seed, split, benchmark)
-            )
+            layout_index = (clip_seed if pair_seed is None else pair_seed) % len(layouts)
+            job = Job(scenario_type, index, family, layout_index, clip_seed, split, benchmark, pair_seed)
+            jobs.append(job)
     return jobs
 
 
+def plan_of_manifest(manifest: dict) -> list[Job]:
+    """The plan of the dataset a ``manifest.json`` describes (its size, seed, benchmark, road families
+    and pairing).
+
+    Raises:
+        KeyError: the manifest lacks ``clips_per_type`` or ``seed``.
+        ValueError: an unknown benchmark or a malformed ``road_families`` / ``pairs``.
+    """
+    return plan(
+        manifest["clips_per_type"],
+        manifest["seed"],
+        manifest.get("benchmark", DEFAULT_BENCHMARK),
+        manifest_road_families(manifest),
+        manifest_paired(manifest),
+    )
+
+
+def generation_units(jobs: list[Job]) -> list[list[Job]]:
+    """The plan's jobs as the units a worker generates at once: a paired plan's two clips of an index
+    together (one scene, both branches), every other job alone; in the order of their first job."""
+    units: dict[tuple, list[Job]] = {}
+    for job in jobs:
+        key = ("pair", job.index, job.pair_seed) if job.pair_seed is not None else ("clip", job)
+        units.setdefault(key, []).append(job)
+    return list(units.values())
+
+
 def shard_jobs(jobs: list[Job], shard: tuple[int, int] | None) -> list[Job]:
-    """The jobs of shard (i, n): every n-th job of the plan from the (i-1)-th, so shards are
-    disjoint, their union is the plan, and each one mixes every type and family; None: all."""
+    """The jobs of shard (i, n): every n-th unit of the plan (:func:`generation_units`: a job, or a
+    look-alike pair's two) from the (i-1)-th, so shards are disjoint, their union is the plan, a pair is
+    never split, and each one mixes every type and family; None: all."""
     if shard is None:
         return list(jobs)
     index, count = shard
     if count < 1 or not 1 <= index <= count:
         raise ValueError(f"shard (i, n) needs 1 <= i <= n, got {shard}")
-    return jobs[index - 1 :: count]
+    return [job for unit in generation_units(jobs)[index - 1 :: count] for job in unit]
 
 
 def _clip_dir(out: Path, job: Job, name: str) -> Path:
@@ -129,35 +171,41 @@ def _job_name(job: Job) -> str:
     return clip_name(layouts_in(job.family, job.split)[job.layout_index], job.index, job.seed)
 
 
-def _run_jobs(jobs: list[Job], out: str, render: bool, results, lead: int = 0) -> None:
-    # Worker process: one road family per process (highway-env keeps process-wide state).
+def _run_jobs(units: list[tuple[list[Job], list[Job]]], out: str, render: bool, results, lead: int = 0):
+    # Worker process: one road family per process (highway-env keeps process-wide state). Each unit is
+    # (its jobs, those of them to write): a pair is generated whole even when one of its clips exists.
     torch.set_num_threads(1)
     parent = os.getppid()
     _die_with_parent()
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the parent, which stops the workers
-    for job in jobs:
+    for unit, write in units:
         if os.getppid() != parent:  # the parent is gone: stop writing into its --out
             return
-        layout = layouts_in(job.family, job.split)[job.layout_index]
         try:
-            clip, annotation = generate_clip(
-                job.scenario_type,
-                layout,
-                job.seed,
-                index=job.index,
-                render=render,
-                novel=job.split == "test_novel",
-                lead=lead,
-                benchmark=job.benchmark,
-            )
-            annotation.split = job.split
-            save_clip(_clip_dir(Path(out), job, annotation.name), clip, annotation)
-            results.put(("ok", job.scenario_type, annotation.name, annotation.name))
+            made = _generate_unit(unit, render, lead)
+            for job in write:
+                clip, annotation = made[job.scenario_type]
+                annotation.split = job.split
+                save_clip(_clip_dir(Path(out), job, annotation.name), clip, annotation)
+                results.put(("ok", job.scenario_type, annotation.name, annotation.name))
         except GenerationFailed as err:
-            results.put(("failed", job.scenario_type, str(err), _job_name(job)))
+            for job in write:
+                results.put(("failed", job.scenario_type, str(err), _job_name(job)))
         except Exception as err:  # report and stop this worker; the run can be resumed
-            results.put(("error", job.scenario_type, f"{type(err).__name__}: {err}", _job_name(job)))
+            for job in write:
+                results.put(("error", job.scenario_type, f"{type(err).__name__}: {err}", _job_name(job)))
             return
+
+
+def _generate_unit(unit: list[Job], render: bool, lead: int) -> dict:
+    # scenario type -> (clip, annotation) of a unit's jobs (generation_units).
+    first = unit[0]
+    layout = layouts_in(first.family, first.split)[first.layout_index]
+    novel = first.split == "test_novel"
+    common = dict(index=first.index, render=render, novel=novel, lead=lead, benchmark=first.benchmark)
+    if first.pair_seed is None:
+        return {first.scenario_type: generate_clip(first.scenario_type, layout, first.seed, **common)}
+    return generate_pair(layout, first.pair_seed, {job.scenario_type: job.seed for job in unit}, **common)
 
 
 def _die_with_parent() -> None:
@@ -265,6 +313,8 @@ def generate(
     if benchmark != DEFAULT_BENCHMARK:  # a default dataset's manifest stays as it was
         manifest["benchmark"] = benchmark
         manifest["road_families"] = list(benchmark_road_families(benchmark))
+    if benchmark in PAIRED_BENCHMARKS:
+        manifest["pairs"] = True
     # The writer lock of every command (data.lock); a shard takes its own, which shards share a folder with
     lock = DirectoryLock(out) if shard is None else DirectoryLock(out, shard_lock(*shard), (WRITER_LOCK,))
     with lock:
@@ -272,11 +322,26 @@ def generate(
         return _generate_locked(out, manifest, workers=workers, render=render, progress=progress, shard=shard)
 
 
-def _earlier_plan(previous: dict, manifest: dict) -> bool:
-    # `previous` differs from `manifest` only in recording no road families: a set of the benchmark's plan
-    # before a family joined it.
+def _earlier_plan(previous: dict, manifest: dict) -> list[str]:
+    # The plan keys (road_families, pairs) that `previous` predates, when it differs from `manifest` in
+    # them only: a set of the benchmark's plan before a family joined it or before its clips were paired.
     differ = {key for key in set(previous) | set(manifest) if previous.get(key) != manifest.get(key)}
-    return "road_families" not in previous and differ == {"road_families"}
+    plan_keys = {"road_families", "pairs"}
+    return sorted(differ) if differ and differ <= plan_keys and not differ & set(previous) else []
+
+
+def _earlier_plan_why(earlier: list[str], previous: dict, manifest: dict) -> str:
+    # How a set of an earlier plan (`_earlier_plan`) differs from this version's.
+    parts = []
+    if "road_families" in earlier:
+        then, now = (", ".join(manifest_road_families(m)) for m in (previous, manifest))
+        parts.append(f"over its earlier road families ({then}; this version plans {now})")
+    if "pairs" in earlier:
+        parts.append("with unpaired clips (this version draws each index's two clips from one scene)")
+    return (
+        f"holds a {manifest['benchmark']} set planned {' and '.join(parts)}: it can be read and checked, but "
+        "is completed only by the version that made it"
+    )
 
 
 def _refuse_to_mix(out: Path, manifest: dict, force: bool) -> None:
@@ -307,13 +372,9 @@ def _refuse_to_mix(out: Path, manifest: dict, force: bool) -> None:
                 if previous.get(key) != manifest.get(key)
             ]
             why = f"holds a dataset generated with other arguments ({'; '.join(differ)})"
-            if _earlier_plan(previous, manifest):
-                then, now = (", ".join(manifest_road_families(m)) for m in (previous, manifest))
-                why = (
-                    f"holds a {manifest['benchmark']} set planned over its earlier road families ({then}; "
-                    f"this version plans {now}): it can be read and checked, but is completed only by the "
-                    "version that made it"
-                )
+            earlier = _earlier_plan(previous, manifest)
+            if earlier:
+                why = _earlier_plan_why(earlier, previous, manifest)
         raise OutDirRefused(
             f"{out} {why}; refusing to mix or overwrite. Use a new or empty --out, rerun the "
             f"command that made it to resume it, or pass --force to remove the generator's "
@@ -325,9 +386,7 @@ def _refuse_to_mix(out: Path, manifest: dict, force: bool) -> None:
 def _generate_locked(
     out: Path, manifest: dict, *, workers: int, render: bool, progress: bool, shard: tuple[int, int] | None
 ) -> dict[str, int]:
-    clips_per_type, seed = manifest["clips_per_type"], manifest["seed"]
-    benchmark = manifest.get("benchmark", DEFAULT_BENCHMARK)
-    jobs = shard_jobs(plan(clips_per_type, seed, benchmark, manifest_road_families(manifest)), shard)
+    jobs = shard_jobs(plan_of_manifest(manifest), shard)
     names = {job: _job_name(job) for job in jobs}
     (out / CLIPS_DIR).mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / MANIFEST_FILE, manifest)
@@ -343,9 +402,12 @@ def _generate_locked(
     counts = Counter(skipped=len(jobs) - len(todo))
     failed: dict[str, str] = {}
     if todo:
-        by_family: dict[str, list[Job]] = defaultdict(list)
-        for job in todo:
-            by_family[job.family].append(job)
+        missing = set(todo)
+        by_family: dict[str, list] = defaultdict(list)
+        for unit in generation_units(jobs):
+            write = [job for job in unit if job in missing]
+            if write:
+                by_family[unit[0].family].append((unit, write))
         chunks = _chunks(by_family, max(1, workers))
         context = multiprocessing.get_context("spawn")
         results = context.Queue()
@@ -402,13 +464,13 @@ def _generate_locked(
     return dict(counts)
 
 
-def _chunks(by_family: dict[str, list[Job]], workers: int) -> list[list[Job]]:
-    # Split each family's jobs into pieces so that `workers` processes stay busy; a piece never
+def _chunks(by_family: dict[str, list], workers: int) -> list[list]:
+    # Split each family's units into pieces so that `workers` processes stay busy; a piece never
     # mixes families.
-    total = sum(len(jobs) for jobs in by_family.values())
+    total = sum(len(units) for units in by_family.values())
     pieces = []
-    for jobs in by_family.values():
-        count = max(1, round(workers * len(jobs) / total))
-        size = -(-len(jobs) // count)
-        pieces += [jobs[i : i + size] for i in range(0, len(jobs), size)]
+    for units in by_family.values():
+        count = max(1, round(workers * len(units) / total))
+        size = -(-len(units) // count)
+        pieces += [units[i : i + size] for i in range(0, len(units), size)]
     return sorted(pieces, key=len, reverse=True)

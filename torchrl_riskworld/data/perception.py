@@ -17,6 +17,7 @@ Examples:
 from __future__ import annotations
 
 import math
+import zlib
 from dataclasses import dataclass
 
 import torch
@@ -97,9 +98,18 @@ def occluded(camera: Tensor, points: Tensor, corners: Tensor, present: Tensor) -
 
 
 def camera_perception(
-    clip: TensorDictBase, config: CameraConfig = DEFAULT_CAMERA, *, generator: torch.Generator | None = None
+    clip: TensorDictBase,
+    config: CameraConfig = DEFAULT_CAMERA,
+    *,
+    generator: torch.Generator | None = None,
+    seed: int | None = None,
 ) -> dict:
     """The front camera's detections of a clip's recorded actors.
+
+    The drops and the noise come from ``generator``, drawn for all the clip's slots at once; or, with
+    ``seed``, per actor from a generator seeded by ``(seed, actor id)``, so an actor's detections do
+    not depend on which other actors the clip holds (a look-alike pair's two clips share them up to
+    t_d although one branch may see an actor the other never meets).
 
     Returns:
         ``{keys.CLIP_ACTOR_DETECTED: [T, M] bool, keys.CLIP_ACTOR_OBSERVED_XY: [T, M, 2],
@@ -130,19 +140,35 @@ def camera_perception(
     near = distance(xy, ego_xy.unsqueeze(1)) <= config.range
     candidate = present & near & visible
     hidden = occluded(camera, points, corners, present) if M > 1 else torch.zeros_like(candidate)
-    kept = torch.rand(T, M, generator=generator) >= config.drop_probability
-    detected = candidate & ~hidden & kept
+    if seed is None or M == 0:
+        drop, position, speed = _draws(T, M, generator)
+    else:
+        per_actor = [
+            _draws(T, 1, torch.Generator().manual_seed(zlib.crc32(f"{seed}:{actor}".encode())))
+            for actor in clip.get(keys.CLIP_ACTOR_ID)[0].tolist()
+        ]
+        drop, position, speed = (torch.cat(parts, 1) for parts in zip(*per_actor, strict=True))
+    detected = candidate & ~hidden & (drop >= config.drop_probability)
     gap = distance(xy, ego_xy.unsqueeze(1))  # [T, M]
     sigma = (config.position_noise[0] + config.position_noise[1] * gap).unsqueeze(-1)
-    observed_xy = xy + sigma * torch.randn(T, M, 2, generator=generator)
+    observed_xy = xy + sigma * position
     velocity = clip.get(keys.CLIP_ACTOR_VELOCITY).float()
-    observed_velocity = velocity + config.velocity_noise * torch.randn(T, M, 2, generator=generator)
+    observed_velocity = velocity + config.velocity_noise * speed
     off = ~detected.unsqueeze(-1)
     return {
         keys.CLIP_ACTOR_DETECTED: detected,
         keys.CLIP_ACTOR_OBSERVED_XY: observed_xy.masked_fill(off, 0.0),
         keys.CLIP_ACTOR_OBSERVED_VELOCITY: observed_velocity.masked_fill(off, 0.0),
     }
+
+
+def _draws(T: int, M: int, generator: torch.Generator | None) -> tuple[torch.Tensor, ...]:
+    # The uniform draw that drops a detection [T, M] and the position and velocity noise [T, M, 2].
+    return (
+        torch.rand(T, M, generator=generator),
+        torch.randn(T, M, 2, generator=generator),
+        torch.randn(T, M, 2, generator=generator),
+    )
 
 
 def check_perception(perception: str) -> None:

@@ -11,13 +11,17 @@ Importable without torch or highway-env (the command's ``--help`` and the datase
 
 A non-default dataset's ``manifest.json`` records the road families its plan alternated over
 (``road_families``), so a set written before a family joined its benchmark is still checked against
-its own plan (:func:`manifest_road_families`).
+its own plan (:func:`manifest_road_families`), and whether its plan pairs clips (``pairs``,
+:func:`manifest_paired`): a look-alike set's i-th risky and i-th negative clip are one scene's two
+branches.
 
 Examples:
     >>> benchmark_types("lookalike")
     ('interactive', 'non-interactive')
     >>> manifest_road_families({"benchmark": "lookalike"})
     ('highway', 'intersection')
+    >>> manifest_paired({"benchmark": "lookalike", "pairs": True}), manifest_paired({"seed": 0})
+    (True, False)
 """
 
 from __future__ import annotations
@@ -36,6 +40,11 @@ BENCHMARKS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
 #: benchmark -> the road families of its datasets whose manifest records none (written before the
 #: manifest did: the look-alike benchmark before its roundabout family).
 EARLIER_ROAD_FAMILIES: dict[str, tuple[str, ...]] = {LOOKALIKE_BENCHMARK: ("highway", "intersection")}
+
+
+#: The benchmarks whose plan draws each index's clips of its two types from one scene, as its two
+#: branches (``episode.generate_pair``).
+PAIRED_BENCHMARKS = frozenset({LOOKALIKE_BENCHMARK})
 
 
 def _known(benchmark: str) -> tuple[tuple[str, ...], tuple[str, ...]]:
@@ -67,3 +76,12 @@ def manifest_road_families(manifest: dict) -> tuple[str, ...] | None:
     if benchmark == DEFAULT_BENCHMARK:
         return None
     return EARLIER_ROAD_FAMILIES.get(benchmark, benchmark_road_families(benchmark))
+
+
+def manifest_paired(manifest: dict) -> bool:
+    """Whether a dataset's plan pairs its clips, from its manifest's ``pairs`` (False where it records none:
+    a default set, or a look-alike set written before its clips were paired)."""
+    paired = manifest.get("pairs", False)
+    if not isinstance(paired, bool):
+        raise ValueError(f"the manifest's pairs must be true or false, got {paired!r}")
+    return paired

@@ -19,7 +19,12 @@ from torchrl_riskworld.data.clip_format import ClipAnnotation, CorruptClipError,
 from torchrl_riskworld.data.labels import DEFAULT_CAUSAL, CausalThresholds, EgoTrack, anticipation_window
 from torchrl_riskworld.data.perception import DEFAULT_CAMERA, CameraConfig, camera_perception
 from torchrl_riskworld.data.scenarios import collision, interactive, lookalike, non_interactive, obstacle
-from torchrl_riskworld.data.scenarios.benchmarks import DEFAULT_BENCHMARK, benchmark_types
+from torchrl_riskworld.data.scenarios.benchmarks import (
+    DEFAULT_BENCHMARK,
+    LOOKALIKE_BENCHMARK,
+    PAIRED_BENCHMARKS,
+    benchmark_types,
+)
 from torchrl_riskworld.data.scenarios.causal import ReplayResult
 from torchrl_riskworld.data.scenarios.roads import Layout, env_class, env_config
 from torchrl_riskworld.data.scenarios.script import Event, Rejected, Script
@@ -82,8 +87,10 @@ def scene_seed(seed: int, attempt: int) -> int:
 
 
 def accepted_scene_seed(annotation: ClipAnnotation) -> int:
-    """The seed of the scene :func:`generate_clip` accepted for ``annotation``'s clip (for
-    :func:`open_scene`)."""
+    """The seed of the scene :func:`generate_clip` (or :func:`generate_pair`, which records it as
+    ``extra["scene_seed"]``) accepted for ``annotation``'s clip (for :func:`open_scene`)."""
+    if "scene_seed" in annotation.extra:
+        return int(annotation.extra["scene_seed"])
     return scene_seed(annotation.seed, annotation.extra["attempts"] - 1)
 
 
@@ -271,38 +278,135 @@ def generate_clip(
         raise ValueError(f"no {scenario_type} recipe for road family {layout.family!r}")
     reasons: list[str] = []
     for attempt in range(max_attempts):
-        sub_seed = scene_seed(seed, attempt)
         try:
-            event, full, sim = _run_and_annotate(
+            return _attempt(
                 scenario_type,
                 layout,
-                sub_seed,
+                (index, seed, attempt),
+                scene_seed(seed, attempt),
                 render=render,
                 novel=novel,
                 thresholds=thresholds,
                 check_labels=check_labels,
                 lead=lead,
                 benchmark=benchmark,
+                camera=camera,
             )
         except Rejected as reason:
             reasons.append(f"attempt {attempt}: {reason}")
-            continue
-        first, last = event.window
-        clip = _cut(full, first, last)
-        if camera is not None:
-            generator = torch.Generator().manual_seed(zlib.crc32(f"camera:{sub_seed}".encode()))
-            clip.update(camera_perception(clip, camera, generator=generator))
-        annotation = _annotation(event, sim, scenario_type, layout, index, seed, attempt, benchmark)
-        try:  # e.g. a critical frame cut to the clip's end where the risk actor is not recorded
-            validate_clip(clip, annotation)
-        except CorruptClipError as err:
-            reasons.append(f"attempt {attempt}: the cut clip is inconsistent ({err})")
-            continue
-        return clip, annotation
     raise GenerationFailed(
         f"no {scenario_type} clip on {layout.layout_id} for seed {seed} after {max_attempts} attempts:\n  "
         + "\n  ".join(reasons)
     )
+
+
+def generate_pair(
+    layout: Layout,
+    pair_seed: int,
+    seeds: dict[str, int],
+    *,
+    index: int = 0,
+    render: bool = True,
+    thresholds: CausalThresholds = DEFAULT_CAUSAL,
+    max_attempts: int = 30,
+    check_labels: bool = True,
+    camera: CameraConfig | None = DEFAULT_CAMERA,
+    novel: bool = False,
+    lead: int = 0,
+    benchmark: str = LOOKALIKE_BENCHMARK,
+) -> dict[str, tuple[TensorDict, ClipAnnotation]]:
+    """A look-alike scene's two branches as two clips of one scene: scenario type -> ``(clip, annotation)``.
+
+    Each attempt draws one scene (``scene_seed(pair_seed, attempt)``) and runs it once per branch (the
+    types of :data:`~torchrl_riskworld.data.scenarios.lookalike.BRANCH_OF_TYPE`, the risky one first); the
+    first scene that *both* branches' checks accept gives both clips. The two clips are then the same scene
+    up to t_d (same draws, same layout, same window, same camera noise), so nothing before t_d tells them
+    apart, and acceptance cannot keep one kind of scene in one branch only. ``seeds``: scenario type ->
+    the clip seed its name and ``annotation.seed`` hold; the scene's seed is
+    ``annotation.extra["scene_seed"]`` (:func:`accepted_scene_seed`) and ``extra["pair"]`` names the other
+    clip. The camera's drops and noise are drawn per actor (``camera_perception``'s ``seed``), so an actor
+    seen in one branch only after t_d changes nothing before it. Other arguments: as :func:`generate_clip`.
+
+    Raises:
+        GenerationFailed: when ``max_attempts`` scenes in a row are rejected by either branch.
+    """
+    types = tuple(lookalike.BRANCH_OF_TYPE)
+    if sorted(seeds) != sorted(types):
+        raise ValueError(f"seeds must name the types {', '.join(types)}, got {sorted(seeds)}")
+    reasons: list[str] = []
+    for attempt in range(max_attempts):
+        sub_seed = scene_seed(pair_seed, attempt)
+        clips = {}
+        try:
+            for scenario_type in types:
+                clips[scenario_type] = _attempt(
+                    scenario_type,
+                    layout,
+                    (index, seeds[scenario_type], attempt),
+                    sub_seed,
+                    render=render,
+                    novel=novel,
+                    thresholds=thresholds,
+                    check_labels=check_labels,
+                    lead=lead,
+                    benchmark=benchmark,
+                    camera=camera,
+                )
+        except Rejected as reason:
+            reasons.append(f"attempt {attempt}: {lookalike.BRANCH_OF_TYPE[scenario_type]} branch: {reason}")
+            continue
+        names = {scenario_type: annotation.name for scenario_type, (_, annotation) in clips.items()}
+        for scenario_type, (_, annotation) in clips.items():
+            (annotation.extra["pair"],) = (name for other, name in names.items() if other != scenario_type)
+            annotation.extra["scene_seed"] = sub_seed
+        return clips
+    raise GenerationFailed(
+        f"no look-alike pair on {layout.layout_id} for seed {pair_seed} after {max_attempts} attempts:\n  "
+        + "\n  ".join(reasons)
+    )
+
+
+def _attempt(
+    scenario_type: str,
+    layout: Layout,
+    named: tuple[int, int, int],
+    sub_seed: int,
+    *,
+    render: bool,
+    novel: bool,
+    thresholds: CausalThresholds,
+    check_labels: bool,
+    lead: int,
+    benchmark: str,
+    camera: CameraConfig | None,
+) -> tuple[TensorDict, ClipAnnotation]:
+    # One scene (seed `sub_seed`) run, labelled and cut into the clip named by (index, clip seed, attempt);
+    # raises Rejected.
+    event, full, sim = _run_and_annotate(
+        scenario_type,
+        layout,
+        sub_seed,
+        render=render,
+        novel=novel,
+        thresholds=thresholds,
+        check_labels=check_labels,
+        lead=lead,
+        benchmark=benchmark,
+    )
+    first, last = event.window
+    clip = _cut(full, first, last)
+    if camera is not None:
+        noise_seed = zlib.crc32(f"camera:{sub_seed}".encode())
+        if benchmark in PAIRED_BENCHMARKS:  # drawn per actor: the two branches share them before t_d
+            clip.update(camera_perception(clip, camera, seed=noise_seed))
+        else:
+            clip.update(camera_perception(clip, camera, generator=torch.Generator().manual_seed(noise_seed)))
+    annotation = _annotation(event, sim, scenario_type, layout, *named, benchmark)
+    try:  # e.g. a critical frame cut to the clip's end where the risk actor is not recorded
+        validate_clip(clip, annotation)
+    except CorruptClipError as err:
+        raise Rejected(f"the cut clip is inconsistent ({err})") from err
+    return clip, annotation
 
 
 def _run_and_annotate(
