@@ -88,6 +88,9 @@ def lookalike_annotation(
     )
 
 
+BRANCHES = ("risky", "negative")
+
+
 def lookalike_clips(
     split: str,
     count: int,
@@ -98,21 +101,20 @@ def lookalike_clips(
     recorded: bool = False,
 ):
     """``count`` risky and ``count`` negative ``(clip, annotation)`` pairs of ``split``, with varied branch
-    speeds, decision-actor slots and parked actors."""
+    speeds, decision-actor slots and parked actors; each index's two are twins, identical before t_d
+    (``recorded``: their annotations name each other in ``extra["pair"]``, as a generated set's do)."""
     out = []
     for i in range(count):
         seed = first_seed + i
         slot, speed = slots[i % len(slots)], 0.5 + (i % 5) * 0.25
-        for branch in ("risky", "negative"):
-            name = f"hand-{split}-{family}-{branch}-{i}_00000_s{seed}_clear_"
-            out.append(
-                (
-                    lookalike_clip(branch, slot=slot, speed=speed, seed=seed),
-                    lookalike_annotation(
-                        branch, slot=slot, split=split, name=name, family=family, recorded=recorded
-                    ),
-                )
+        names = {branch: f"hand-{split}-{family}-{branch}-{i}_00000_s{seed}_clear_" for branch in BRANCHES}
+        for branch, name in names.items():
+            annotation = lookalike_annotation(
+                branch, slot=slot, split=split, name=name, family=family, recorded=recorded
             )
+            if recorded:  # a generated set's twins: one scene's two branches
+                (annotation.extra["pair"],) = (other for b, other in names.items() if b != branch)
+            out.append((lookalike_clip(branch, slot=slot, speed=speed, seed=seed), annotation))
     return out
 
 

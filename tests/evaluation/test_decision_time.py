@@ -2,6 +2,7 @@
 
 import itertools
 import json
+import math
 from dataclasses import dataclass
 
 import pytest
@@ -17,6 +18,7 @@ from torchrl_riskworld.evaluation.decision_time import (
     analyse,
     branch_weights,
     method_traces,
+    paired_before,
     weighted_auroc,
 )
 from torchrl_riskworld.evaluation.decision_time import main as decision_time_main
@@ -55,7 +57,7 @@ class Constant:
 
 @pytest.fixture(scope="module")
 def clips():
-    return lookalike_clips("test", 6)
+    return lookalike_clips("test", 6, recorded=True)  # twins named in extra["pair"]
 
 
 def _decision_slot(clip, annotation):
@@ -114,6 +116,8 @@ def test_a_present_frame_scorer_separates_the_branches_only_after_the_decision(c
             assert auroc["value"] == 1.0 and auroc["low"] == 1.0
     assert out["before_decision"]["chance_holds"] is True
     assert out["clips"] == {"risky": 6, "negative": 6}
+    # Every twin pair scores the same before t_d: the paired check of a method that reads only the past.
+    assert out["before_decision"]["paired"] == {"pairs": 6, "identical": 6, "max_difference": 0.0}
 
 
 def test_a_scorer_that_reads_the_future_separates_them_as_early_as_it_looks_ahead(clips):
@@ -127,6 +131,8 @@ def test_a_scorer_that_reads_the_future_separates_them_as_early_as_it_looks_ahea
             assert auroc["value"] == 1.0
     before = out["before_decision"]
     assert before["auroc"]["low"] > 0.5 and before["chance_holds"] is False
+    assert before["paired"]["pairs"] == 6 and before["paired"]["identical"] == 0
+    assert before["paired"]["max_difference"] > 0
 
 
 def test_a_constant_scorer_is_at_chance_everywhere(clips):
@@ -176,3 +182,19 @@ def test_command_errors_are_one_line_and_exit_2(tmp_path, capsys):
         assert exited.value.code == 2 and err.startswith("decision_time: error: ") and err.count("\n") == 1, (
             err
         )
+
+
+def test_twins_perceived_on_different_frames_before_t_d_are_not_identical():
+    def one(branch, seconds, name, pair):
+        seconds = torch.tensor(seconds, dtype=torch.float64)
+        return ClipTrace(branch, "f", seconds, torch.zeros_like(seconds), seconds > 0, name, pair)
+
+    traces = [one("risky", [-0.2, -0.1, 0.1], "a", "b"), one("negative", [-0.1, 0.1], "b", "a")]
+    assert paired_before(traces, -2.0) == {"pairs": 1, "identical": 0, "max_difference": math.inf}
+    # Frames before the analysed range, and an unpaired clip, do not count.
+    assert paired_before(traces, -0.15)["identical"] == 1
+    assert paired_before([one("risky", [-0.1], "c", None)], -2.0) == {
+        "pairs": 0,
+        "identical": 0,
+        "max_difference": None,
+    }

@@ -15,7 +15,10 @@ each with a percentile interval from resampling whole clips, per branch (:func:`
 frames in which the method perceives the actor count (what RiskBench scores). Before t_d no method can do
 better than chance, since nothing observable differs: :func:`analyse`'s ``before_decision`` pools the
 frames of [start, 0) and says whether its interval holds 0.5. That is the check that the families'
-branches are matched; after t_d the curve shows how soon each method tells them apart. CLI::
+branches are matched; after t_d the curve shows how soon each method tells them apart. A paired set's
+twins (``extra["pair"]``: one scene's two branches, identical up to t_d) give a sharper one:
+:func:`paired_before` counts the pairs whose values before t_d are identical, which every method that
+reads only the past and the followed actor's own frames must give. CLI::
 
     python -m torchrl_riskworld.evaluation.decision_time --data DIR [--methods ttc probe history_probe future]
     python -m torchrl_riskworld.evaluation.decision_time --data DIR --results RUN  # stored predictions
@@ -102,6 +105,7 @@ class ClipTrace:
         branch: ``"risky"`` or ``"negative"``. family: ``extra["family"]``.
         seconds: t − t_d of each kept frame [s]. values: the method's score (or flag, 0/1) there.
         flags: its flag there.
+        name: the clip's name. pair: its twin's (``extra["pair"]``), None in an unpaired set.
     """
 
     branch: str
@@ -109,6 +113,8 @@ class ClipTrace:
     seconds: Tensor
     values: Tensor
     flags: Tensor
+    name: str = ""
+    pair: str | None = None
 
 
 def method_values(method, clip, annotation) -> tuple[Tensor, Tensor]:
@@ -137,6 +143,8 @@ def trace(method, clip, annotation: ClipAnnotation, slot: int, fps: int = FPS) -
         seconds[seen],
         values[:, slot][seen],
         flags[:, slot][seen],
+        annotation.name,
+        annotation.extra.get("pair"),
     )
 
 
@@ -186,6 +194,39 @@ def branch_weights(traces: Sequence[ClipTrace], resamples: int, seed: int) -> Te
         if columns.numel():
             weights[:, columns] = bootstrap_weights(columns.numel(), resamples, seed + offset)
     return weights
+
+
+def paired_before(traces: Sequence[ClipTrace], start: float) -> dict:
+    """How many twin pairs (both traces among ``traces``) hold the same values on the same frames of
+    ``[start, 0)`` s before t_d, and the largest difference found.
+
+    Returns:
+        ``{"pairs", "identical", "max_difference"}`` (``max_difference`` None without pairs; +inf where the
+        twins' frames differ).
+
+    Examples:
+        >>> a = ClipTrace("risky", "f", torch.tensor([-0.1, 0.1]), torch.tensor([0.2, 0.9]),
+        ...               torch.tensor([False, True]), "a", "b")
+        >>> b = ClipTrace("negative", "f", torch.tensor([-0.1, 0.1]), torch.tensor([0.2, 0.1]),
+        ...               torch.tensor([False, False]), "b", "a")
+        >>> paired_before([a, b], -2.0)
+        {'pairs': 1, 'identical': 1, 'max_difference': 0.0}
+    """
+    by_name = {t.name: t for t in traces}
+    pairs = identical = 0
+    largest = None
+    for t in traces:
+        twin = by_name.get(t.pair) if t.pair else None
+        if twin is None or t.branch != RISKY or twin.branch == RISKY:
+            continue
+        kept = [(x.seconds >= start - 1e-9) & (x.seconds < -1e-9) for x in (t, twin)]
+        (s, v), (s2, v2) = ((x.seconds[k], x.values[k]) for x, k in zip((t, twin), kept, strict=True))
+        same_frames = s.shape == s2.shape and torch.equal(s, s2)
+        gap = float((v - v2).abs().max()) if same_frames and v.numel() else 0.0 if same_frames else math.inf
+        pairs += 1
+        identical += gap == 0.0
+        largest = gap if largest is None else max(largest, gap)
+    return {"pairs": pairs, "identical": identical, "max_difference": largest}
 
 
 def _defined(x: float) -> float | None:
@@ -238,7 +279,8 @@ def analyse(
         ``{"bins": [{"start", "stop", "auroc", "flag_rate_risky", "flag_rate_negative", "frames_*",
         "clips_*"}],
         "before_decision": the same over [start, 0) with ``"chance_holds"`` (its interval holds 0.5; None
-        without one), "clips": {"risky", "negative"}}``; each statistic ``{"value", "low", "high"}``.
+        without one) and ``"paired"`` (:func:`paired_before`), "clips": {"risky", "negative"}}``; each
+        statistic ``{"value", "low", "high"}``.
     """
     weights = branch_weights(traces, resamples, seed)
     seconds = torch.cat([t.seconds for t in traces]) if traces else torch.zeros(0, dtype=torch.float64)
@@ -250,7 +292,7 @@ def analyse(
     before = _group(traces, (which >= 0) & (seconds < -1e-9), weights, level)
     auroc = before["auroc"]
     before["chance_holds"] = None if auroc["low"] is None else auroc["low"] <= 0.5 <= auroc["high"]
-    before.update(start=bins.start, stop=0.0)
+    before.update(start=bins.start, stop=0.0, paired=paired_before(traces, bins.start))
     return {
         "bins": rows,
         "before_decision": before,
@@ -316,6 +358,12 @@ def _percent(cell: dict) -> str:
     return f"{100 * cell['value']:.0f} [{100 * cell['low']:.0f}, {100 * cell['high']:.0f}]"
 
 
+def _paired(paired: dict | None) -> str:
+    if not paired or not paired["pairs"]:
+        return "-"
+    return f"{paired['identical']} / {paired['pairs']} (max |Δ| {paired['max_difference']:.3g})"
+
+
 def decision_time_table(split: str, results: dict) -> str:
     """Markdown tables of one split's :func:`decision_time`: per method and family, the pre-t_d check, then
     AUROC and flag rates per bin [%]."""
@@ -332,15 +380,16 @@ def decision_time_table(split: str, results: dict) -> str:
         "",
         found,
         "",
-        "| method | family | clips (risky / negative) | AUROC before t_d [%] | chance holds |",
-        "|---|---|---|---|---|",
+        "| method | family | clips (risky / negative) | AUROC before t_d [%] | chance holds "
+        "| pairs identical before t_d |",
+        "|---|---|---|---|---|---|",
     ]
     for label, families in results["methods"].items():
         for family, out in families.items():
             before = out["before_decision"]
             lines.append(
                 f"| {label} | {family} | {out['clips']['risky']} / {out['clips']['negative']} | "
-                f"{_percent(before['auroc'])} | {before['chance_holds']} |"
+                f"{_percent(before['auroc'])} | {before['chance_holds']} | {_paired(before.get('paired'))} |"
             )
     for label, families in results["methods"].items():
         for family, out in families.items():
@@ -423,6 +472,7 @@ __all__ = [
     "main",
     "method_traces",
     "method_values",
+    "paired_before",
     "run_decision_time",
     "trace",
     "weighted_auroc",
