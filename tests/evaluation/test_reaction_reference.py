@@ -16,10 +16,12 @@ from torchrl_riskworld.evaluation.baselines import main
 from torchrl_riskworld.evaluation.clip_scoring import split_loader
 from torchrl_riskworld.evaluation.reaction_reference import (
     ReactionReference,
+    closing_onset,
     held_motion,
     logged_path,
     logged_reactions,
     manoeuvre_onset,
+    manoeuvre_runs,
     reacted_to,
 )
 
@@ -108,6 +110,36 @@ def test_the_window_opens_no_earlier_than_the_actors_manoeuvre_with_actor_change
     assert manoeuvre_onset(parked, 0, REACTION[0], change=0.2, lag=3) is None
     flags = ReactionReference(lead=0.5, opening="actor_change").flags(parked)[:, 0]
     assert flags.tolist() == [REACTION[0] - 10 <= t <= REACTION[1] for t in range(T)]
+
+
+def slows_then_goes(x: float):
+    """An actor crossing the ego's path along +y at 5 m/s that brakes at 2 m/s² from frame 5 (away from the
+    ego: yielding), speeds up at 2 m/s² from frame 15 (towards it: the cue) and holds its speed from frame
+    24 (settling); on y = 0 at :data:`CROSSING_FRAME`, like :func:`crossing`."""
+    rows = torch.arange(T)
+    acceleration = torch.where(
+        rows >= 24, 0.0, torch.where(rows >= 15, 2.0, torch.where(rows >= 5, -2.0, 0.0))
+    )
+    speed = 5.0 + (acceleration * DT).cumsum(0)
+    y = torch.cat((torch.zeros(1), (speed[1:] * DT).cumsum(0)))
+    y = y - y[CROSSING_FRAME]
+    velocity = torch.stack((torch.zeros(T), speed), -1)
+    return torch.stack((torch.full((T,), x), y), -1), velocity, torch.ones(T, dtype=torch.bool)
+
+
+def test_the_window_opens_at_the_manoeuvre_that_turned_the_actor_towards_the_ego_with_closing_change():
+    clip = braking_clip([slows_then_goes(x=28.0)])
+    assert manoeuvre_runs(clip, 0, REACTION[0], change=0.2, lag=3)[1] == [(5, 7), (15, 17), (24, 26)]
+    # The last manoeuvre is its settling; the one that turned it towards the ego is the speed-up.
+    assert manoeuvre_onset(clip, 0, REACTION[0], change=0.2, lag=3) == 24
+    assert closing_onset(clip, 0, REACTION[0], change=0.2, lag=3) == 15
+    flags = ReactionReference(lead=2.0, gap=5.0, opening="closing_change").flags(clip)[:, 0]
+    assert flags.tolist() == [15 <= t <= REACTION[1] for t in range(T)]
+    # An actor that only ever slows (yields) was never turned towards the ego: only L limits its window.
+    yielding = braking_clip([crossing()])
+    yielding.get(keys.CLIP_ACTOR_VELOCITY)[:, 0, 1] *= -1  # it moves, and speeds up, away from the path
+    assert closing_onset(yielding, 0, REACTION[0], change=0.2, lag=3) is None
+    assert closing_onset(braking_clip([static(30.0, 0.0, T)]), 0, REACTION[0], change=0.2, lag=3) is None
 
 
 def _on_ring(radius, arc):

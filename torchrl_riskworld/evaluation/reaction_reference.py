@@ -16,8 +16,10 @@ logged path at a constant speed. It then
    seconds, when that is within a gap (:func:`reacted_to`);
 3. opens the window up to a look-ahead L before the reaction, and (``opening="actor_change"``) not before the
    actor's manoeuvre under way at the reaction began (:func:`manoeuvre_onset`: the last change of its
-   logged acceleration before the reaction), as the labeller's window never opens before the scripted
-   manoeuvre (an actor that never changes its acceleration, a parked car or a cone, limits nothing);
+   logged acceleration before the reaction), or (``"closing_change"``) not before the last manoeuvre that
+   turned it towards the ego (:func:`closing_onset`), as the labeller's window never opens before the
+   scripted manoeuvre (an actor that never changes its acceleration, a parked car or a cone, limits
+   nothing);
 4. flags, like the labeller's collision rule (:func:`~torchrl_riskworld.data.labels.first_contact`), an actor
    whose logged box touches the ego's at some frame, over the whole clip.
 
@@ -64,11 +66,15 @@ from torchrl_riskworld.geometry import box_corners, to_ego_frame
 LEAD_GRID = (0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 2.0, 2.5, 3.0)
 #: Candidates of how much of the reaction's start the actor is looked for over [s].
 ATTRIBUTION_GRID = (1.0, 2.0, 3.0, 5.0)
-#: Gap candidates g [m]: the reacted-to actor's logged box comes this near the ego's un-reacted box.
-REACH_GRID = (0.5, 1.0, 2.0, 3.0, 5.0)
+#: Gap candidates g [m]: the reacted-to actor's logged box comes this near the ego's un-reacted box (8 m: an
+#: ego that brakes behind a car that entered a roundabout's ring ahead of it keeps 4-6 m).
+REACH_GRID = (0.5, 1.0, 2.0, 3.0, 5.0, 8.0)
+#: Candidates of the acceleration change that starts an actor's manoeuvre [m/s²] (:func:`manoeuvre_runs`).
+CHANGE_GRID = (0.05, 0.1, 0.2)
 #: Where a window may open: up to L before the reaction (``"lead"``), and not before the reacted-to actor's
-#: manoeuvre began (``"actor_change"``).
-OPENINGS = ("lead", "actor_change")
+#: manoeuvre began (``"actor_change"``: its last manoeuvre; ``"closing_change"``: its last one that turned
+#: it towards the ego, :func:`closing_onset`).
+OPENINGS = ("lead", "actor_change", "closing_change")
 _ACTOR_BOX = (keys.CLIP_ACTOR_HEADING, keys.CLIP_ACTOR_LENGTH, keys.CLIP_ACTOR_WIDTH)  # beside the centre
 
 
@@ -194,10 +200,10 @@ def reacted_to(
     return slot, float(nearest[slot])
 
 
-def manoeuvre_onset(
+def manoeuvre_runs(
     clip: TensorDictBase, slot: int, before: int, *, change: float, lag: int, dt: float = DEFAULT_CAUSAL.dt
-) -> int | None:
-    """The first frame of the actor's last manoeuvre that began at or before frame ``before``.
+) -> tuple[Tensor, list[tuple[int, int]]]:
+    """The actor's logged acceleration and its manoeuvres up to frame ``before``.
 
     The actor manoeuvres at frame s when its logged acceleration (world frame, from its logged velocities)
     differs from that of one of the ``lag`` frames before by more than ``change`` [m/s²]. Runs of such frames
@@ -205,8 +211,8 @@ def manoeuvre_onset(
     apart are not (the shared start of a look-alike scene, 0.3 s or more before its decision, is a manoeuvre
     of its own). Frames where the actor is not logged do not count.
 
-    Returns:
-        A clip frame index, or None when the actor held its acceleration throughout.
+    Shapes:
+        Returns (acceleration [T, 2] [m/s²], [(first, last), ...] clip frame indices, inclusive, in order).
     """
     velocity = clip.get(keys.CLIP_ACTOR_VELOCITY).float()[:, slot]  # [T, 2]
     present = clip.get(keys.CLIP_ACTOR_PRESENT)[:, slot]
@@ -216,8 +222,56 @@ def manoeuvre_onset(
     for k in range(1, min(lag, len(present) - 1) + 1):  # against each of the lag frames before
         delta = torch.linalg.vector_norm(acceleration[k:] - acceleration[:-k], dim=-1)
         changing[k:] |= (delta > change) & logged[k:] & logged[:-k]
-    runs = active_runs(changing[: before + 1], max_gap=1)
+    return acceleration, active_runs(changing[: before + 1], max_gap=1)
+
+
+def manoeuvre_onset(
+    clip: TensorDictBase, slot: int, before: int, *, change: float, lag: int, dt: float = DEFAULT_CAUSAL.dt
+) -> int | None:
+    """The first frame of the actor's last manoeuvre (:func:`manoeuvre_runs`) that began at or before frame
+    ``before``.
+
+    Returns:
+        A clip frame index, or None when the actor held its acceleration throughout.
+    """
+    runs = manoeuvre_runs(clip, slot, before, change=change, lag=lag, dt=dt)[1]
     return runs[-1][0] if runs else None
+
+
+def closing_onset(
+    clip: TensorDictBase,
+    slot: int,
+    before: int,
+    *,
+    change: float,
+    lag: int,
+    toward: float = 0.1,
+    dt: float = DEFAULT_CAUSAL.dt,
+) -> int | None:
+    """The first frame of the actor's last manoeuvre begun at or before frame ``before`` that turned it
+    towards the ego.
+
+    A manoeuvre (:func:`manoeuvre_runs`) turns the actor towards the ego when its acceleration change
+    against the frame before the manoeuvre, at its largest over the manoeuvre, points at the ego's logged
+    position of frame ``before`` (from the actor's position where the manoeuvre begins) by more than
+    ``toward`` [m/s²]: speeding up towards a conflict point ahead, drifting towards the ego's lane. A
+    manoeuvre that slows it or turns it away (yielding, correcting, a car taking its speed on a ring) does
+    not open a window: on a look-alike scene that is the shared start, and the actor's settling after its
+    cue, which :func:`manoeuvre_onset` would take for the manoeuvre the ego answers.
+
+    Returns:
+        A clip frame index, or None when no manoeuvre turned the actor towards the ego.
+    """
+    acceleration, runs = manoeuvre_runs(clip, slot, before, change=change, lag=lag, dt=dt)
+    xy = clip.get(keys.CLIP_ACTOR_XY).float()[:, slot]
+    ego = clip.get(keys.CLIP_EGO_XY).float()[before]
+    for first, last in reversed(runs):
+        direction = ego - xy[first]
+        direction = direction / torch.linalg.vector_norm(direction).clamp_min(1e-6)
+        closing = (acceleration[first : last + 1] - acceleration[max(first - 1, 0)]) @ direction  # [run]
+        if float(closing.max()) > toward:
+            return first
+    return None
 
 
 @dataclass(frozen=True)
@@ -296,8 +350,8 @@ class ReactionReference:
             if reaction.slot < 0 or reaction.gap > self.gap:
                 continue
             opens = 0  # an actor without a manoeuvre: only L limits the window
-            if self.opening == "actor_change":
-                onset = manoeuvre_onset(
+            if self.opening != "lead":
+                onset = (manoeuvre_onset if self.opening == "actor_change" else closing_onset)(
                     clip,
                     reaction.slot,
                     reaction.start,
@@ -333,13 +387,14 @@ class ReactionReference:
         gaps: Sequence[float] = REACH_GRID,
         attributions: Sequence[float] = ATTRIBUTION_GRID,
         openings: Sequence[str] = OPENINGS,
+        changes: Sequence[float] = CHANGE_GRID,
         **kwargs,
     ) -> ReactionReference:
-        """The reference with the (opening, attribution, g, L) of the grids that maximises All-F1 on
-        ``clips(val_split)``.
+        """The reference with the (opening, change, attribution, g, L) of the grids that maximises All-F1 on
+        ``clips(val_split)`` (``change`` matters to the openings that read the actor's manoeuvres only).
 
-        Ties go to the first opening, then the first attribution, the first g and the first L, in the grids'
-        order.
+        Ties go to the first opening, then the first change, the first attribution, the first g and the first
+        L, in the grids' order.
         """
         val = fitting_clips(clips(val_split), val_split)
         best = None
@@ -349,42 +404,61 @@ class ReactionReference:
                 for clip, annotation in val
             ]
             for opening in openings:
-                for gap in gaps:
-                    rule = cls(
-                        opening=opening, attribution=attribution, gap=gap, perception=perception, **kwargs
-                    )
-                    scores = by_type(
-                        (annotation, slot_values(clip, rule.scores_from(clip, reactions), perception))
-                        for clip, annotation, reactions in found
-                    )
-                    index, f1 = best_threshold(scores, metadata, [rule.threshold_for(lead) for lead in leads])
-                    key = (f1, -openings.index(opening), -attributions.index(attribution), -gaps.index(gap))
-                    if best is None or key > best[0]:
-                        best = (key, replace(rule, lead=leads[index]))
+                for change in changes if opening != "lead" else changes[:1]:
+                    for gap in gaps:
+                        rule = cls(
+                            opening=opening,
+                            attribution=attribution,
+                            gap=gap,
+                            change=change,
+                            perception=perception,
+                            **kwargs,
+                        )
+                        scores = by_type(
+                            (annotation, slot_values(clip, rule.scores_from(clip, reactions), perception))
+                            for clip, annotation, reactions in found
+                        )
+                        index, f1 = best_threshold(
+                            scores, metadata, [rule.threshold_for(lead) for lead in leads]
+                        )
+                        key = (
+                            f1,
+                            -openings.index(opening),
+                            -changes.index(change),
+                            -attributions.index(attribution),
+                            -gaps.index(gap),
+                        )
+                        if best is None or key > best[0]:
+                            best = (key, replace(rule, lead=leads[index]))
         (f1, *_), rule = best
         chosen = {
             "opening": rule.opening,
             "lead_s": rule.lead,
             "gap_m": rule.gap,
             "attribution_s": rule.attribution,
+            "change_mps2": rule.change,
             "chosen_on": val_split,
             "val_all_f1": f1,
             "leads": list(leads),
             "gaps": list(gaps),
             "attributions": list(attributions),
+            "changes": list(changes),
         }
         return replace(rule, parameters=chosen)
 
 
 __all__ = [
     "ATTRIBUTION_GRID",
+    "CHANGE_GRID",
     "LEAD_GRID",
     "OPENINGS",
     "REACH_GRID",
     "Reaction",
     "ReactionReference",
     "logged_reactions",
+    "closing_onset",
     "manoeuvre_onset",
+    "manoeuvre_runs",
     "UNREACTED_PATHS",
     "held_motion",
     "logged_path",
