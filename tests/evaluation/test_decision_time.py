@@ -13,6 +13,7 @@ from tests.evaluation.rule_clips import rule_dataset
 from torchrl_riskworld import keys
 from torchrl_riskworld.cli import run_main
 from torchrl_riskworld.evaluation.decision_time import (
+    PAIRED_TOLERANCE,
     Bins,
     ClipTrace,
     analyse,
@@ -117,7 +118,12 @@ def test_a_present_frame_scorer_separates_the_branches_only_after_the_decision(c
     assert out["before_decision"]["chance_holds"] is True
     assert out["clips"] == {"risky": 6, "negative": 6}
     # Every twin pair scores the same before t_d: the paired check of a method that reads only the past.
-    assert out["before_decision"]["paired"] == {"pairs": 6, "identical": 6, "max_difference": 0.0}
+    assert out["before_decision"]["paired"] == {
+        "pairs": 6,
+        "identical": 6,
+        "max_difference": 0.0,
+        "tolerance": PAIRED_TOLERANCE,
+    }
 
 
 def test_a_scorer_that_reads_the_future_separates_them_as_early_as_it_looks_ahead(clips):
@@ -190,11 +196,19 @@ def test_twins_perceived_on_different_frames_before_t_d_are_not_identical():
         return ClipTrace(branch, "f", seconds, torch.zeros_like(seconds), seconds > 0, name, pair)
 
     traces = [one("risky", [-0.2, -0.1, 0.1], "a", "b"), one("negative", [-0.1, 0.1], "b", "a")]
-    assert paired_before(traces, -2.0) == {"pairs": 1, "identical": 0, "max_difference": math.inf}
+    assert paired_before(traces, -2.0) == {
+        "pairs": 1,
+        "identical": 0,
+        "max_difference": math.inf,
+        "tolerance": 1e-5,
+    }
+    # Values within the tolerance count as the same (float sums over different slot counts), others do not.
+    near = [one("risky", [-0.1], "a", "b"), one("negative", [-0.1], "b", "a")]
+    near[1].values[0] = 3e-7
+    assert (
+        paired_before(near, -2.0)["identical"] == 1
+        and paired_before(near, -2.0, tolerance=0.0)["identical"] == 0
+    )
     # Frames before the analysed range, and an unpaired clip, do not count.
     assert paired_before(traces, -0.15)["identical"] == 1
-    assert paired_before([one("risky", [-0.1], "c", None)], -2.0) == {
-        "pairs": 0,
-        "identical": 0,
-        "max_difference": None,
-    }
+    assert paired_before([one("risky", [-0.1], "c", None)], -2.0)["max_difference"] is None

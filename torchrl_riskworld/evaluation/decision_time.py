@@ -17,8 +17,8 @@ better than chance, since nothing observable differs: :func:`analyse`'s ``before
 frames of [start, 0) and says whether its interval holds 0.5. That is the check that the families'
 branches are matched; after t_d the curve shows how soon each method tells them apart. A paired set's
 twins (``extra["pair"]``: one scene's two branches, identical up to t_d) give a sharper one:
-:func:`paired_before` counts the pairs whose values before t_d are identical, which every method that
-reads only the past and the followed actor's own frames must give. CLI::
+:func:`paired_before` counts the pairs whose values before t_d are identical (to float rounding), which
+every method that reads only the past must give. CLI::
 
     python -m torchrl_riskworld.evaluation.decision_time --data DIR [--methods ttc probe history_probe future]
     python -m torchrl_riskworld.evaluation.decision_time --data DIR --results RUN  # stored predictions
@@ -196,13 +196,18 @@ def branch_weights(traces: Sequence[ClipTrace], resamples: int, seed: int) -> Te
     return weights
 
 
-def paired_before(traces: Sequence[ClipTrace], start: float) -> dict:
-    """How many twin pairs (both traces among ``traces``) hold the same values on the same frames of
-    ``[start, 0)`` s before t_d, and the largest difference found.
+#: Values of twins that differ by at most this count as the same (float32 sums over a different number of
+#: actor slots: the twins hold different actors after t_d).
+PAIRED_TOLERANCE = 1e-5
+
+
+def paired_before(traces: Sequence[ClipTrace], start: float, tolerance: float = PAIRED_TOLERANCE) -> dict:
+    """How many twin pairs (both traces among ``traces``) hold the same values, to ``tolerance``, on the
+    same frames of ``[start, 0)`` s before t_d, and the largest difference found.
 
     Returns:
-        ``{"pairs", "identical", "max_difference"}`` (``max_difference`` None without pairs; +inf where the
-        twins' frames differ).
+        ``{"pairs", "identical", "max_difference", "tolerance"}`` (``max_difference`` None without pairs;
+        +inf where the twins' frames differ).
 
     Examples:
         >>> a = ClipTrace("risky", "f", torch.tensor([-0.1, 0.1]), torch.tensor([0.2, 0.9]),
@@ -210,7 +215,7 @@ def paired_before(traces: Sequence[ClipTrace], start: float) -> dict:
         >>> b = ClipTrace("negative", "f", torch.tensor([-0.1, 0.1]), torch.tensor([0.2, 0.1]),
         ...               torch.tensor([False, False]), "b", "a")
         >>> paired_before([a, b], -2.0)
-        {'pairs': 1, 'identical': 1, 'max_difference': 0.0}
+        {'pairs': 1, 'identical': 1, 'max_difference': 0.0, 'tolerance': 1e-05}
     """
     by_name = {t.name: t for t in traces}
     pairs = identical = 0
@@ -224,9 +229,9 @@ def paired_before(traces: Sequence[ClipTrace], start: float) -> dict:
         same_frames = s.shape == s2.shape and torch.equal(s, s2)
         gap = float((v - v2).abs().max()) if same_frames and v.numel() else 0.0 if same_frames else math.inf
         pairs += 1
-        identical += gap == 0.0
+        identical += gap <= tolerance
         largest = gap if largest is None else max(largest, gap)
-    return {"pairs": pairs, "identical": identical, "max_difference": largest}
+    return {"pairs": pairs, "identical": identical, "max_difference": largest, "tolerance": tolerance}
 
 
 def _defined(x: float) -> float | None:
@@ -461,6 +466,7 @@ def main(argv: list[str] | None = None) -> int:
 
 __all__ = [
     "ALL_FAMILIES",
+    "PAIRED_TOLERANCE",
     "Bins",
     "ClipTrace",
     "DecisionTimeArgs",
