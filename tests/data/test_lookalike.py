@@ -493,3 +493,29 @@ def test_a_generated_lookalike_set(tmp_path):
     assert {f.relative_to(path): f.read_bytes() for f in path.rglob("*") if f.is_file()} == written
     with pytest.raises(OutDirRefused, match="benchmark"):  # the default benchmark does not mix in
         generate(out, 1, seed=0, workers=1, render=False, progress=False)
+
+
+def test_the_check_reports_twins_that_are_not_one_scenes_two_branches():
+    from torchrl_riskworld.data.clip_annotation import ClipAnnotation
+    from torchrl_riskworld.data.dataset_check import _check_pairs
+
+    def clip(name, pair, branch, **changes):
+        extra = {"pair": pair, "branch": branch, "scene_seed": 7, "decision_frame": 50, "family": "f"}
+        risky = branch == "risky"
+        return ClipAnnotation(
+            name=name,
+            scenario_type="interactive" if risky else "non-interactive",
+            risk_actor_ids=[3] if risky else [],
+            event_interval=[50, 90] if risky else None,
+            layout_id="L",
+            split="test",
+            extra={**extra, **changes},
+        )
+
+    good = {"a": clip("a", "b", "risky"), "b": clip("b", "a", "negative")}
+    assert _check_pairs(good) == []
+    assert _check_pairs({"a": good["a"]}) == []  # a missing twin: the plan check reports it
+    bad = {"a": good["a"], "b": clip("b", "a", "negative", decision_frame=51, scene_seed=8)}
+    (problem,) = _check_pairs(bad)
+    assert "a / b" in problem and "scene_seed, decision_frame" in problem
+    assert "branch" in _check_pairs({"a": good["a"], "b": clip("b", "a", "risky")})[0]

@@ -63,6 +63,7 @@ def check(out: str | os.PathLike) -> list[str]:
         except Exception as err:  # noqa: BLE001 -- --check reports, it never crashes on a bad file
             problems.append(f"{directory}: could not be checked ({type(err).__name__}: {err})")
     problems += _check_layouts(valid)
+    problems += _check_pairs(valid)
     problems += _check_metadata(out, readable)
     problems += _check_plan(out, on_disk)
     return problems
@@ -121,6 +122,36 @@ def _check_layouts(valid: dict[str, ClipAnnotation]) -> list[str]:
         for layout_id, splits in layout_splits.items()
         if len(splits) > 1
     ]
+
+
+#: What a look-alike pair's two clips share (the scene, where it is cut, the split): an annotation's field or
+#: ``extra`` key.
+PAIR_SHARES = ("split", "layout_id", "scene_seed", "decision_frame", "family")
+
+
+def _check_pairs(valid: dict[str, ClipAnnotation]) -> list[str]:
+    # A paired clip's twin names it back, takes the other branch and shares its scene; a twin that is not
+    # there is the plan check's (a missing clip) or the clip check's to report.
+    problems = []
+    for name, annotation in sorted(valid.items()):
+        twin = valid.get(annotation.extra.get("pair"))
+        if twin is None or name > twin.name:  # each pair once
+            continue
+        differ = [
+            key
+            for key in PAIR_SHARES
+            if getattr(annotation, key, annotation.extra.get(key)) != getattr(twin, key, twin.extra.get(key))
+        ]
+        if twin.extra.get("pair") != name:
+            differ.append("pair (it names another clip)")
+        if annotation.extra.get("branch") == twin.extra.get("branch"):
+            differ.append("branch (both the same)")
+        if differ:
+            problems.append(
+                f"look-alike pair {name} / {twin.name}: the two clips differ in {', '.join(differ)}; they "
+                "must be one scene's two branches (regenerate them)"
+            )
+    return problems
 
 
 def _check_metadata(out: Path, readable: list[ClipAnnotation]) -> list[str]:
