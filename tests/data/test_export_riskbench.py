@@ -253,6 +253,10 @@ def test_an_export_of_lookalike_clips_records_their_decisions(tmp_path):
         assert (entry["decision_frame"], entry["cue_end_frame"]) == (DECISION_FRAME, CUE_END_FRAME)
         assert entry["family"] == "drift_or_correct" and entry["decision_actor"] == 0
     assert "reaction" in branches["risky"] and "reaction" not in branches["negative"]
+    # The twins name each other, so a RiskBench user can compare them before t_d.
+    assert {name: entry["pair"] for name, entry in decisions.items()} == dict(
+        zip(decisions, reversed(decisions), strict=True)
+    )
 
 
 def test_layout_and_files(dataset, tmp_path):

@@ -333,8 +333,9 @@ def _progress(items: list, enabled: bool):
 
 #: What the export's manifest keeps of a look-alike clip's annotation (``manifest["lookalike"][name]``), in
 #: the clip's frame numbers and actor ids as exported: its decision span is
-#: [decision_frame, min(cue_end_frame, reaction[0] - 1)] (docs/metrics.md, "The decision span").
-LOOKALIKE_KEYS = ("family", "branch", "decision_frame", "cue_end_frame", "decision_actor", "reaction")
+#: [decision_frame, min(cue_end_frame, reaction[0] - 1)] (docs/metrics.md, "The decision span"); ``pair``
+#: names its twin in a paired set (the same scene's other branch, identical up to t_d).
+LOOKALIKE_KEYS = ("family", "branch", "decision_frame", "cue_end_frame", "decision_actor", "reaction", "pair")
 
 
 @one_writer("out")
