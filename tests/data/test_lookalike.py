@@ -344,6 +344,8 @@ def test_the_default_plan_is_unchanged_and_the_lookalike_plan_holds_its_types():
     assert len({j.pair_seed for j in jobs}) == 10
     assert all(j.pair_seed is None for j in plan(10, 0))
     assert all(j.pair_seed is None for j in plan(10, 0, "lookalike", paired=False))
+    with pytest.raises(ValueError, match="does not pair"):
+        plan(2, 0, paired=True)
     # A shard never splits a pair, and the shards' union is the plan.
     shards = [shard_jobs(jobs, (i, 3)) for i in (1, 2, 3)]
     assert sorted(map(repr, (j for shard in shards for j in shard))) == sorted(map(repr, jobs))
@@ -420,7 +422,6 @@ def test_the_benchmark_option():
         run_generate(parse_args(["--check", "x", "--benchmark", "lookalike"]))
 
 
-@pytest.mark.slow
 def _same_before(a, b, rows):
     """Clips ``a`` and ``b`` hold the same ego and the same actors (by id), every recorded and perceived
     value, on their first ``rows`` frames; an actor only one of them holds is absent there."""
@@ -447,6 +448,7 @@ def _same_before(a, b, rows):
             assert torch.equal(x.get(key)[:rows, i], y.get(key)[:rows, j]), (actor, key)
 
 
+@pytest.mark.slow
 def test_a_generated_lookalike_set(tmp_path):
     """One clip per type: each holds its family, branch and decision frame, and the set passes --check."""
     out = tmp_path / "lookalike"
@@ -515,7 +517,43 @@ def test_the_check_reports_twins_that_are_not_one_scenes_two_branches():
     good = {"a": clip("a", "b", "risky"), "b": clip("b", "a", "negative")}
     assert _check_pairs(good) == []
     assert _check_pairs({"a": good["a"]}) == []  # a missing twin: the plan check reports it
+    # One-way: b names a, but a names a clip that is not there.
+    (one_way,) = _check_pairs({"a": clip("a", "c", "risky"), "b": good["b"]})
+    assert "b / a" in one_way and "it names another clip" in one_way
     bad = {"a": good["a"], "b": clip("b", "a", "negative", decision_frame=51, scene_seed=8)}
     (problem,) = _check_pairs(bad)
     assert "a / b" in problem and "scene_seed, decision_frame" in problem
     assert "branch" in _check_pairs({"a": good["a"], "b": clip("b", "a", "risky")})[0]
+
+
+def test_a_pair_whose_second_clip_fails_to_save_reports_each_clip_once(tmp_path, monkeypatch):
+    """One result per clip to write: the saved one ``ok``, the other ``error`` (the parent counts them)."""
+    import queue
+
+    from torchrl_riskworld.data import generation
+
+    risky, negative = (j for j in plan(1, 0, "lookalike"))
+    made = {
+        job.scenario_type: (None, type("A", (), {"name": _job_name(job), "split": None})())
+        for job in (risky, negative)
+    }
+    saved = []
+
+    def save(directory, clip, annotation):
+        if saved:
+            raise OSError("disk full")
+        saved.append(directory)
+
+    monkeypatch.setattr(generation, "_generate_unit", lambda unit, render, lead: made)
+    monkeypatch.setattr(generation, "save_clip", save)
+    monkeypatch.setattr(generation, "_die_with_parent", lambda: None)
+    monkeypatch.setattr(generation.signal, "signal", lambda *args: None)
+    monkeypatch.setattr(generation.torch, "set_num_threads", lambda n: None)
+    results = queue.Queue()
+    generation._run_jobs([([risky, negative], [risky, negative])], str(tmp_path), False, results)
+    reported = [results.get_nowait() for _ in range(results.qsize())]
+    assert [(status, kind) for status, kind, *_ in reported] == [
+        ("ok", "interactive"),
+        ("error", "non-interactive"),
+    ]
+    assert "disk full" in reported[1][2]

@@ -152,3 +152,5 @@ def test_with_a_seed_an_actors_detections_do_not_depend_on_the_other_actors():
     other = camera_perception(clip_of([(7, (30.0, 0.0))]), config, seed=4)
     assert not torch.equal(alone[keys.CLIP_ACTOR_OBSERVED_XY], other[keys.CLIP_ACTOR_OBSERVED_XY])
     assert camera_perception(clip_of([]), config, seed=3)[keys.CLIP_ACTOR_DETECTED].shape == (T, 0)
+    with pytest.raises(ValueError, match="not both"):
+        camera_perception(clip_of([(7, (30.0, 0.0))]), config, seed=3, generator=torch.Generator())

@@ -120,7 +120,9 @@ def test_a_present_frame_scorer_separates_the_branches_only_after_the_decision(c
     # Every twin pair scores the same before t_d: the paired check of a method that reads only the past.
     assert out["before_decision"]["paired"] == {
         "pairs": 6,
+        "compared": 6,
         "identical": 6,
+        "frames_differ": 0,
         "max_difference": 0.0,
         "tolerance": PAIRED_TOLERANCE,
     }
@@ -190,7 +192,7 @@ def test_command_errors_are_one_line_and_exit_2(tmp_path, capsys):
         )
 
 
-def test_twins_perceived_on_different_frames_before_t_d_are_not_identical():
+def test_twins_perceived_on_different_frames_before_t_d_are_not_compared():
     def one(branch, seconds, name, pair):
         seconds = torch.tensor(seconds, dtype=torch.float64)
         return ClipTrace(branch, "f", seconds, torch.zeros_like(seconds), seconds > 0, name, pair)
@@ -198,9 +200,27 @@ def test_twins_perceived_on_different_frames_before_t_d_are_not_identical():
     traces = [one("risky", [-0.2, -0.1, 0.1], "a", "b"), one("negative", [-0.1, 0.1], "b", "a")]
     assert paired_before(traces, -2.0) == {
         "pairs": 1,
+        "compared": 0,
         "identical": 0,
-        "max_difference": math.inf,
+        "frames_differ": 1,
+        "max_difference": None,
         "tolerance": 1e-5,
+    }
+    # Equal infinite scores (a reference's -inf outside its windows) agree; twins with no frame before t_d
+    # are not compared.
+    endless = [one("risky", [-0.1], "a", "b"), one("negative", [-0.1], "b", "a")]
+    for trace in endless:
+        trace.values[0] = -math.inf
+    assert paired_before(endless, -2.0)["identical"] == 1
+    assert paired_before(endless, -2.0)["max_difference"] == 0.0
+    unseen = [one("risky", [0.1], "a", "b"), one("negative", [0.1], "b", "a")]
+    assert paired_before(unseen, -2.0) | {"tolerance": None} == {
+        "pairs": 1,
+        "compared": 0,
+        "identical": 0,
+        "frames_differ": 0,
+        "max_difference": None,
+        "tolerance": None,
     }
     # Values within the tolerance count as the same (float sums over different slot counts), others do not.
     near = [one("risky", [-0.1], "a", "b"), one("negative", [-0.1], "b", "a")]

@@ -233,6 +233,21 @@ def test_the_reference_is_fitted_on_val_never_on_test(dataset):
     assert "reads the logged future" in reference.name
 
 
+def test_the_fit_chooses_the_manoeuvre_threshold_for_the_openings_that_read_manoeuvres(dataset):
+    load, read = spying(dataset)
+    grids = dict(leads=(0.0, 0.5, 1.0), gaps=(1.0, 5.0), attributions=(2.0,))
+    reference = ReactionReference.fit(
+        load, dataset, openings=("closing_change",), changes=(0.1, 0.2), **grids
+    )
+    assert set(read) == {"val"} and reference.opening == "closing_change"
+    assert reference.change in (0.1, 0.2) and reference.parameters["change_mps2"] == reference.change
+    assert reference.parameters["changes"] == [0.1, 0.2]
+    lead = ReactionReference.fit(split_loader(dataset), dataset, openings=("lead",), **grids)
+    assert lead.parameters["change_mps2"] is None  # the lead opening reads no manoeuvre
+    with pytest.raises(ValueError, match="at least one value"):
+        ReactionReference.fit(split_loader(dataset), dataset, changes=(), **grids)
+
+
 def test_fit_refuses_clips_of_another_split(dataset):
     clips = split_loader(dataset)
     with pytest.raises(ValueError, match="chosen on 'val' only"):

@@ -132,11 +132,12 @@ PAIR_SHARES = ("split", "layout_id", "scene_seed", "decision_frame", "family")
 def _check_pairs(valid: dict[str, ClipAnnotation]) -> list[str]:
     # A paired clip's twin names it back, takes the other branch and shares its scene; a twin that is not
     # there is the plan check's (a missing clip) or the clip check's to report.
-    problems = []
+    problems, seen = [], set()
     for name, annotation in sorted(valid.items()):
         twin = valid.get(annotation.extra.get("pair"))
-        if twin is None or name > twin.name:  # each pair once
+        if twin is None or frozenset((name, twin.name)) in seen:  # each pair once
             continue
+        seen.add(frozenset((name, twin.name)))
         differ = [
             key
             for key in PAIR_SHARES

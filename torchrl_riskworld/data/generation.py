@@ -107,6 +107,10 @@ def plan(
         road_families = FAMILIES if benchmark == DEFAULT_BENCHMARK else benchmark_road_families(benchmark)
     if paired is None:
         paired = benchmark in PAIRED_BENCHMARKS
+    elif paired and benchmark not in PAIRED_BENCHMARKS:
+        raise ValueError(
+            f"the {benchmark} benchmark does not pair its clips (those that do: {sorted(PAIRED_BENCHMARKS)})"
+        )
     families = road_families
     jobs = []
     for scenario_type in types:
@@ -181,18 +185,21 @@ def _run_jobs(units: list[tuple[list[Job], list[Job]]], out: str, render: bool, 
     for unit, write in units:
         if os.getppid() != parent:  # the parent is gone: stop writing into its --out
             return
+        unreported = list(write)  # one result per job to write, whatever happens
         try:
             made = _generate_unit(unit, render, lead)
-            for job in write:
+            while unreported:
+                job = unreported[0]
                 clip, annotation = made[job.scenario_type]
                 annotation.split = job.split
                 save_clip(_clip_dir(Path(out), job, annotation.name), clip, annotation)
                 results.put(("ok", job.scenario_type, annotation.name, annotation.name))
+                unreported.pop(0)
         except GenerationFailed as err:
-            for job in write:
+            for job in unreported:
                 results.put(("failed", job.scenario_type, str(err), _job_name(job)))
         except Exception as err:  # report and stop this worker; the run can be resumed
-            for job in write:
+            for job in unreported:
                 results.put(("error", job.scenario_type, f"{type(err).__name__}: {err}", _job_name(job)))
             return
 

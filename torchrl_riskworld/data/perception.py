@@ -117,6 +117,8 @@ def camera_perception(
         present, its centre within ``range``, a corner or its centre inside the field of view, it is
         not wholly occluded (:func:`occluded`) and not dropped; observed values are zero where undetected.
     """
+    if seed is not None and generator is not None:
+        raise ValueError("camera_perception takes a generator or a seed, not both")
     present = clip.get(keys.CLIP_ACTOR_PRESENT)
     T, M = present.shape
     xy = clip.get(keys.CLIP_ACTOR_XY).float()

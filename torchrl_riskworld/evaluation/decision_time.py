@@ -197,7 +197,7 @@ def branch_weights(traces: Sequence[ClipTrace], resamples: int, seed: int) -> Te
 
 
 #: Values of twins that differ by at most this count as the same (float32 sums over a different number of
-#: actor slots: the twins hold different actors after t_d).
+#: actor slots, the twins holding different actors after t_d, differed by less than 1e-6 on three sets).
 PAIRED_TOLERANCE = 1e-5
 
 
@@ -206,32 +206,47 @@ def paired_before(traces: Sequence[ClipTrace], start: float, tolerance: float = 
     same frames of ``[start, 0)`` s before t_d, and the largest difference found.
 
     Returns:
-        ``{"pairs", "identical", "max_difference", "tolerance"}`` (``max_difference`` None without pairs;
-        +inf where the twins' frames differ).
+        ``{"pairs", "compared", "identical", "frames_differ", "max_difference", "tolerance"}``: the twin
+        pairs; those perceived on the same frames there, at least one (compared); of those, the ones whose
+        values agree; the pairs perceived on different frames; the largest difference over the compared pairs
+        (None without one; equal infinite scores agree).
 
     Examples:
         >>> a = ClipTrace("risky", "f", torch.tensor([-0.1, 0.1]), torch.tensor([0.2, 0.9]),
         ...               torch.tensor([False, True]), "a", "b")
         >>> b = ClipTrace("negative", "f", torch.tensor([-0.1, 0.1]), torch.tensor([0.2, 0.1]),
         ...               torch.tensor([False, False]), "b", "a")
-        >>> paired_before([a, b], -2.0)
-        {'pairs': 1, 'identical': 1, 'max_difference': 0.0, 'tolerance': 1e-05}
+        >>> found = paired_before([a, b], -2.0)
+        >>> found["pairs"], found["compared"], found["identical"], found["max_difference"]
+        (1, 1, 1, 0.0)
     """
     by_name = {t.name: t for t in traces}
-    pairs = identical = 0
+    pairs = compared = identical = frames_differ = 0
     largest = None
     for t in traces:
         twin = by_name.get(t.pair) if t.pair else None
         if twin is None or t.branch != RISKY or twin.branch == RISKY:
             continue
+        pairs += 1
         kept = [(x.seconds >= start - 1e-9) & (x.seconds < -1e-9) for x in (t, twin)]
         (s, v), (s2, v2) = ((x.seconds[k], x.values[k]) for x, k in zip((t, twin), kept, strict=True))
-        same_frames = s.shape == s2.shape and torch.equal(s, s2)
-        gap = float((v - v2).abs().max()) if same_frames and v.numel() else 0.0 if same_frames else math.inf
-        pairs += 1
+        if s.shape != s2.shape or not torch.equal(s, s2):
+            frames_differ += 1
+            continue
+        if not s.numel():  # neither perceived before t_d: nothing to compare
+            continue
+        gap = float(torch.where(v == v2, 0.0, (v - v2).abs()).max())  # equal infinities agree
+        compared += 1
         identical += gap <= tolerance
         largest = gap if largest is None else max(largest, gap)
-    return {"pairs": pairs, "identical": identical, "max_difference": largest, "tolerance": tolerance}
+    return {
+        "pairs": pairs,
+        "compared": compared,
+        "identical": identical,
+        "frames_differ": frames_differ,
+        "max_difference": largest,
+        "tolerance": tolerance,
+    }
 
 
 def _defined(x: float) -> float | None:
@@ -366,7 +381,12 @@ def _percent(cell: dict) -> str:
 def _paired(paired: dict | None) -> str:
     if not paired or not paired["pairs"]:
         return "-"
-    return f"{paired['identical']} / {paired['pairs']} (max |Δ| {paired['max_difference']:.3g})"
+    text = f"{paired['identical']} / {paired['compared']}"
+    if paired["max_difference"] is not None:
+        text += f" (max |Δ| {paired['max_difference']:.3g})"
+    if paired["frames_differ"]:
+        text += f"; {paired['frames_differ']} perceived on other frames"
+    return text
 
 
 def decision_time_table(split: str, results: dict) -> str:

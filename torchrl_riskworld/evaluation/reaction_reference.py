@@ -263,12 +263,15 @@ def closing_onset(
         A clip frame index, or None when no manoeuvre turned the actor towards the ego.
     """
     acceleration, runs = manoeuvre_runs(clip, slot, before, change=change, lag=lag, dt=dt)
+    present = clip.get(keys.CLIP_ACTOR_PRESENT)[:, slot]
     xy = clip.get(keys.CLIP_ACTOR_XY).float()[:, slot]
     ego = clip.get(keys.CLIP_EGO_XY).float()[before]
     for first, last in reversed(runs):
+        if first < 2 or not present[first - 2 : first].all():  # no logged acceleration before the manoeuvre
+            continue
         direction = ego - xy[first]
         direction = direction / torch.linalg.vector_norm(direction).clamp_min(1e-6)
-        closing = (acceleration[first : last + 1] - acceleration[max(first - 1, 0)]) @ direction  # [run]
+        closing = (acceleration[first : last + 1] - acceleration[first - 1]) @ direction  # [run]
         if float(closing.max()) > toward:
             return first
     return None
@@ -281,17 +284,21 @@ class ReactionReference:
     Flags actor i at frame t when the logged ego reacts to i (:func:`logged_reactions`, :func:`reacted_to`:
     i's logged box comes within ``gap`` of the un-reacted ego's over the reaction's first ``attribution``
     seconds) at some frame in [t, t + L] or is reacting to it at t; with ``opening="actor_change"`` not before
-    i's manoeuvre under way at the reaction began (:func:`manoeuvre_onset`), and never before i is first
-    logged. An actor whose logged box touches the ego's (:func:`~torchrl_riskworld.data.labels.first_contact`)
-    is flagged on every frame. It mirrors how the labels are made, with the un-reacted ego in the
-    counterfactual replay's place, to show how far the labels are learnable from the logged future.
+    i's manoeuvre under way at the reaction began (:func:`manoeuvre_onset`), with ``"closing_change"`` not
+    before i's last manoeuvre that turned it towards the ego (:func:`closing_onset`), and never before i is
+    first logged. An actor whose logged box touches the ego's
+    (:func:`~torchrl_riskworld.data.labels.first_contact`) is flagged on every frame. It mirrors how the
+    labels are made, with the un-reacted ego in the counterfactual replay's place, to show how far the labels
+    are learnable from the logged future.
 
     Args:
-        lead: look-ahead L [s] (chosen on val by :meth:`fit`, like ``gap``, ``attribution`` and ``opening``).
+        lead: look-ahead L [s] (chosen on val by :meth:`fit`, like ``gap``, ``attribution``, ``opening`` and
+            ``change``).
         gap: g [m].
         attribution: how much of the reaction's start the reacted-to actor is looked for over [s].
         opening: one of :data:`OPENINGS`.
-        change: acceleration change that starts an actor's manoeuvre [m/s²].
+        change: acceleration change that starts an actor's manoeuvre [m/s²] (read by the openings other than
+            ``"lead"``).
         change_lag: frames over which that change is measured.
         thresholds: the labeller's reaction thresholds.
         perception: which actors are listed (the perceived ones); their futures are ground truth.
@@ -396,6 +403,8 @@ class ReactionReference:
         Ties go to the first opening, then the first change, the first attribution, the first g and the first
         L, in the grids' order.
         """
+        if not (leads and gaps and attributions and openings and changes):
+            raise ValueError("every grid of ReactionReference.fit needs at least one value")
         val = fitting_clips(clips(val_split), val_split)
         best = None
         for attribution in attributions:
@@ -436,7 +445,7 @@ class ReactionReference:
             "lead_s": rule.lead,
             "gap_m": rule.gap,
             "attribution_s": rule.attribution,
-            "change_mps2": rule.change,
+            "change_mps2": None if rule.opening == "lead" else rule.change,
             "chosen_on": val_split,
             "val_all_f1": f1,
             "leads": list(leads),

@@ -22,7 +22,6 @@ from torchrl_riskworld.data.scenarios import collision, interactive, lookalike, 
 from torchrl_riskworld.data.scenarios.benchmarks import (
     DEFAULT_BENCHMARK,
     LOOKALIKE_BENCHMARK,
-    PAIRED_BENCHMARKS,
     benchmark_types,
 )
 from torchrl_riskworld.data.scenarios.causal import ReplayResult
@@ -79,9 +78,11 @@ def clip_name(layout: Layout, index: int, seed: int) -> str:
 def scene_seed(seed: int, attempt: int) -> int:
     """The seed of the scene drawn at 0-based ``attempt`` for clip seed ``seed``.
 
-    A generated clip's scene is ``scene_seed(annotation.seed, annotation.extra["attempts"] - 1)``
-    (:func:`accepted_scene_seed`): :func:`open_scene` with it rebuilds that scene (the planning-aware
-    evaluation replays it; a look-alike clip's with ``benchmark=annotation.extra["benchmark"]``).
+    A generated clip's scene is ``scene_seed(annotation.seed, annotation.extra["attempts"] - 1)``, a
+    look-alike pair's ``scene_seed(pair_seed, attempt)`` recorded as ``extra["scene_seed"]``
+    (:func:`accepted_scene_seed` reads either): :func:`open_scene` with it rebuilds that scene (the
+    planning-aware evaluation replays it; a look-alike clip's with
+    ``benchmark=annotation.extra["benchmark"]``).
     """
     return zlib.crc32(f"{seed}:{attempt}".encode())
 
@@ -291,6 +292,7 @@ def generate_clip(
                 lead=lead,
                 benchmark=benchmark,
                 camera=camera,
+                noise_per_actor=False,
             )
         except Rejected as reason:
             reasons.append(f"attempt {attempt}: {reason}")
@@ -351,6 +353,7 @@ def generate_pair(
                     lead=lead,
                     benchmark=benchmark,
                     camera=camera,
+                    noise_per_actor=True,
                 )
         except Rejected as reason:
             reasons.append(f"attempt {attempt}: {lookalike.BRANCH_OF_TYPE[scenario_type]} branch: {reason}")
@@ -360,9 +363,10 @@ def generate_pair(
             (annotation.extra["pair"],) = (name for other, name in names.items() if other != scenario_type)
             annotation.extra["scene_seed"] = sub_seed
         return clips
+    names = " and ".join(clip_name(layout, index, seed) for seed in seeds.values())
     raise GenerationFailed(
-        f"no look-alike pair on {layout.layout_id} for seed {pair_seed} after {max_attempts} attempts:\n  "
-        + "\n  ".join(reasons)
+        f"no look-alike pair ({names}) on {layout.layout_id} for pair seed {pair_seed} after {max_attempts} "
+        "attempts:\n  " + "\n  ".join(reasons)
     )
 
 
@@ -379,6 +383,7 @@ def _attempt(
     lead: int,
     benchmark: str,
     camera: CameraConfig | None,
+    noise_per_actor: bool,
 ) -> tuple[TensorDict, ClipAnnotation]:
     # One scene (seed `sub_seed`) run, labelled and cut into the clip named by (index, clip seed, attempt);
     # raises Rejected.
@@ -397,7 +402,7 @@ def _attempt(
     clip = _cut(full, first, last)
     if camera is not None:
         noise_seed = zlib.crc32(f"camera:{sub_seed}".encode())
-        if benchmark in PAIRED_BENCHMARKS:  # drawn per actor: the two branches share them before t_d
+        if noise_per_actor:  # a pair's: the two branches share them before t_d
             clip.update(camera_perception(clip, camera, seed=noise_seed))
         else:
             clip.update(camera_perception(clip, camera, generator=torch.Generator().manual_seed(noise_seed)))
