@@ -23,7 +23,9 @@ branches' scenes are identical up to t_d and their pre-t_d distributions equal b
 The label still comes from the cause: a risky scene is a generated ``interactive`` clip only if the
 replays confirm that its actor made the ego react, a negative one a ``non-interactive`` clip only if
 no actor changed the ego (the type modules' ``annotate``). The ego's reaction is looked for from t_d
-on (``Script.onset``): before it, nothing tells the branches apart.
+on (``Script.onset``): before it, nothing tells the branches apart. A generated set draws both branches
+from one scene and keeps them only if both pass (``episode.generate_pair``), so its two clips of an index
+are the same up to t_d.
 """
 
 from __future__ import annotations
