@@ -9,6 +9,7 @@ next sub-seed, so the result is still a deterministic function of (scenario type
 from __future__ import annotations
 
 import zlib
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -277,22 +278,14 @@ def generate_clip(
     """
     if layout.family not in recipes(scenario_type, benchmark):
         raise ValueError(f"no {scenario_type} recipe for road family {layout.family!r}")
+    recording = _Recording(
+        render, novel, thresholds, check_labels, lead, benchmark, camera, noise_per_actor=False
+    )
     reasons: list[str] = []
     for attempt in range(max_attempts):
         try:
             return _attempt(
-                scenario_type,
-                layout,
-                (index, seed, attempt),
-                scene_seed(seed, attempt),
-                render=render,
-                novel=novel,
-                thresholds=thresholds,
-                check_labels=check_labels,
-                lead=lead,
-                benchmark=benchmark,
-                camera=camera,
-                noise_per_actor=False,
+                scenario_type, layout, (index, seed, attempt), scene_seed(seed, attempt), recording
             )
         except Rejected as reason:
             reasons.append(f"attempt {attempt}: {reason}")
@@ -335,26 +328,17 @@ def generate_pair(
     types = tuple(lookalike.BRANCH_OF_TYPE)
     if sorted(seeds) != sorted(types):
         raise ValueError(f"seeds must name the types {', '.join(types)}, got {sorted(seeds)}")
+    recording = _Recording(
+        render, novel, thresholds, check_labels, lead, benchmark, camera, noise_per_actor=True
+    )
     reasons: list[str] = []
     for attempt in range(max_attempts):
         sub_seed = scene_seed(pair_seed, attempt)
         clips = {}
         try:
             for scenario_type in types:
-                clips[scenario_type] = _attempt(
-                    scenario_type,
-                    layout,
-                    (index, seeds[scenario_type], attempt),
-                    sub_seed,
-                    render=render,
-                    novel=novel,
-                    thresholds=thresholds,
-                    check_labels=check_labels,
-                    lead=lead,
-                    benchmark=benchmark,
-                    camera=camera,
-                    noise_per_actor=True,
-                )
+                named = (index, seeds[scenario_type], attempt)
+                clips[scenario_type] = _attempt(scenario_type, layout, named, sub_seed, recording)
         except Rejected as reason:
             reasons.append(f"attempt {attempt}: {lookalike.BRANCH_OF_TYPE[scenario_type]} branch: {reason}")
             continue
@@ -370,20 +354,22 @@ def generate_pair(
     )
 
 
+@dataclass(frozen=True)
+class _Recording:
+    # How a scene is recorded and labelled (generate_clip's and generate_pair's arguments); the camera's
+    # drops and noise per actor for a pair (the two branches share them before t_d).
+    render: bool
+    novel: bool
+    thresholds: CausalThresholds
+    check_labels: bool
+    lead: int
+    benchmark: str
+    camera: CameraConfig | None
+    noise_per_actor: bool
+
+
 def _attempt(
-    scenario_type: str,
-    layout: Layout,
-    named: tuple[int, int, int],
-    sub_seed: int,
-    *,
-    render: bool,
-    novel: bool,
-    thresholds: CausalThresholds,
-    check_labels: bool,
-    lead: int,
-    benchmark: str,
-    camera: CameraConfig | None,
-    noise_per_actor: bool,
+    scenario_type: str, layout: Layout, named: tuple[int, int, int], sub_seed: int, recording: _Recording
 ) -> tuple[TensorDict, ClipAnnotation]:
     # One scene (seed `sub_seed`) run, labelled and cut into the clip named by (index, clip seed, attempt);
     # raises Rejected.
@@ -391,22 +377,23 @@ def _attempt(
         scenario_type,
         layout,
         sub_seed,
-        render=render,
-        novel=novel,
-        thresholds=thresholds,
-        check_labels=check_labels,
-        lead=lead,
-        benchmark=benchmark,
+        render=recording.render,
+        novel=recording.novel,
+        thresholds=recording.thresholds,
+        check_labels=recording.check_labels,
+        lead=recording.lead,
+        benchmark=recording.benchmark,
     )
     first, last = event.window
     clip = _cut(full, first, last)
+    camera = recording.camera
     if camera is not None:
         noise_seed = zlib.crc32(f"camera:{sub_seed}".encode())
-        if noise_per_actor:  # a pair's: the two branches share them before t_d
+        if recording.noise_per_actor:
             clip.update(camera_perception(clip, camera, seed=noise_seed))
         else:
             clip.update(camera_perception(clip, camera, generator=torch.Generator().manual_seed(noise_seed)))
-    annotation = _annotation(event, sim, scenario_type, layout, *named, benchmark)
+    annotation = _annotation(event, sim, scenario_type, layout, *named, recording.benchmark)
     try:  # e.g. a critical frame cut to the clip's end where the risk actor is not recorded
         validate_clip(clip, annotation)
     except CorruptClipError as err:
