@@ -178,18 +178,22 @@ def annotate(
 ) -> Event:
     """Confirm the obstacle as the cause; [a, b] is the ego's reaction to it, the critical point b.
 
-    Rejects the scene on a collision, when hiding the obstacle changes nothing material, when the
-    ego never reacts, or when another actor changed the ego's behaviour within the clip.
+    The reaction is looked for from the scene's onset (0 for a static obstacle; t_d for a look-alike
+    scene, whose clip is the window drawn from t_d, ``script.clip_window``). Rejects the scene on a
+    collision, when hiding the obstacle changes nothing material, when the ego never reacts (or reacts only
+    after a look-alike clip's end), or when another actor changed the ego's behaviour within the clip.
     """
     if (first_contact(full) >= 0).any():
         raise Rejected("a collision happened")
     order = sorted(range(len(actor_slots)), key=lambda i: _reached_at(full, actor_slots[i]))
     risk_objects = [script.risk[i] for i in order]
     counterfactual = confirm_cause(factual, replay, thresholds)
-    window = reaction_window(factual, counterfactual, thresholds)
+    window = reaction_window(factual, counterfactual, thresholds, onset=script.onset)
     if window is None:
         raise Rejected("the ego never reacted to the obstacle")
-    clip = clip_window(full.batch_size[0], *window, script.rng)
+    clip = script.clip_window or clip_window(full.batch_size[0], *window, script.rng)
+    if script.clip_window is not None and window[0] > clip[1]:  # a look-alike window is drawn from t_d
+        raise Rejected("the ego's reaction falls after the clip's end")
     confirm_no_other_cause(factual, replay, thresholds, perceive="risk", until=clip[1])
     return Event(risk_objects, window, window[1], clip)
 

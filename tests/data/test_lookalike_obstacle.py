@@ -1,0 +1,91 @@
+"""The obstacle look-alike family: matched before t_d, a car stalled in the lane or stopped off it after,
+labels from the cause."""
+
+import numpy as np
+import pytest
+
+pytest.importorskip("highway_env")
+
+from torchrl_riskworld.data.labels import DEFAULT_CAUSAL  # noqa: E402
+from torchrl_riskworld.data.scenarios import lookalike_obstacle, non_interactive, obstacle  # noqa: E402
+from torchrl_riskworld.data.scenarios.episode import ego_track, open_scene, replay  # noqa: E402
+from torchrl_riskworld.data.scenarios.lookalike import NEGATIVE, RISKY  # noqa: E402
+from torchrl_riskworld.data.scenarios.roads import layouts_in  # noqa: E402
+from torchrl_riskworld.data.scenarios.script import Rejected  # noqa: E402
+from torchrl_riskworld.data.scenarios.traffic import LANE_WIDTH  # noqa: E402
+
+LAYOUT = layouts_in("highway", "train")[0]
+SEED = 1
+
+
+def _run(branch, *, novel=False, seed=SEED):
+    place = lookalike_obstacle.recipe("highway", branch)
+    script, sim = open_scene("obstacle", LAYOUT, seed, render=False, place=place, novel=novel)
+    try:
+        sim.run(script.run_frames)
+    finally:
+        sim.close()
+    return script, sim, place
+
+
+def _lateral(script, position):
+    """The offset of a point from the centre of the ego's lane, positive towards the shoulder [m]."""
+    lane = script.road.network.get_lane(script.ego.lane_index)
+    return float(lane.local_coordinates(np.asarray(position))[1])
+
+
+@pytest.mark.parametrize("novel", [False, True])
+def test_the_branches_are_identical_up_to_t_d_and_the_car_stalls_in_the_lane_or_stops_off_it(novel):
+    (risky, risky_sim, _), (negative, negative_sim, _) = (_run(b, novel=novel) for b in (RISKY, NEGATIVE))
+    assert risky.family == negative.family == lookalike_obstacle.FAMILY
+    t_d = risky.decision.frame
+    assert negative.decision.frame == t_d and risky.clip_window == negative.clip_window
+    for before in range(t_d):
+        a, b = risky_sim.frames[before], negative_sim.frames[before]
+        assert a.ego == b.ego and a.actors == b.actors, before
+    car_id = risky_sim.actor_id(risky.risk[0])
+    assert any(
+        risky_sim.frames[f].actors.get(car_id) != negative_sim.frames[f].actors.get(car_id)
+        for f in range(t_d, t_d + risky.decision.ramp + 1)
+    )
+    # Where each car ends, standing: the stalled one's centre inside the lane, the other's box off it.
+    half = LANE_WIDTH / 2
+    stalled, stopped = risky.risk[0], negative.risk[0]
+    assert stalled.speed == stopped.speed == 0.0
+    assert _lateral(risky, stalled.position) < half
+    angle = abs(stopped.heading - negative.road.network.get_lane(negative.ego.lane_index).heading_at(0.0))
+    reach = stopped.LENGTH / 2 * np.sin(angle) + stopped.WIDTH / 2 * np.cos(angle)
+    assert _lateral(negative, stopped.position) - reach > half
+
+
+@pytest.mark.parametrize(
+    ("branch", "labelled", "refused", "why"),
+    [
+        (RISKY, obstacle, non_interactive, "drives materially differently|an ego perceiving nothing hits"),
+        (NEGATIVE, non_interactive, obstacle, "does not change the ego's behaviour"),
+    ],
+)
+def test_labels_follow_the_cause(branch, labelled, refused, why):
+    """The stalled car is an obstacle the ego reacts to after t_d, in the window drawn from t_d; the car that
+    stops on the shoulder changes nothing; each fails the other type's rule, as the replays decide."""
+    script, sim, place = _run(branch)
+    full = sim.to_clip()
+    ids = [int(i) for i in full.get(("actors", "id"))[0].tolist()]
+    slots = [ids.index(sim.actor_id(obj)) for obj in script.risk]
+
+    def annotate(module):
+        kind = "obstacle" if module is obstacle else "non-interactive"
+
+        def counterfactual(**kwargs):
+            return replay(kind, LAYOUT, SEED, place=place, **kwargs)
+
+        return module.annotate(full, script, slots, ego_track(sim), counterfactual, DEFAULT_CAUSAL)
+
+    event = annotate(labelled)
+    assert event.window == script.clip_window  # the clip drawn from t_d, in either branch
+    if branch == RISKY:
+        assert event.risk_objects == script.risk and event.interval[0] > script.decision.frame
+    else:
+        assert event.interval is None and event.risk_objects == []
+    with pytest.raises(Rejected, match=why):
+        annotate(refused)

@@ -1,0 +1,113 @@
+"""The obstacle look-alike family: a car pulling out of the shoulder that stalls in the ego's lane or stops.
+
+``pulls_out_or_stays`` (highway): a car stands on the right shoulder ahead of the ego, which drives the
+rightmost lane. From the shared onset it rolls slowly forward and towards the lane at an angle, its centre
+kept more than half a lane plus 1 m off the lane's centre up to t_d, where a driver's IDM does not take it
+for an object on its lane (highway-env counts an object on a lane within 1 m outside its edge). After t_d
+the risky branch speeds up as if pulling out and stalls with its centre inside the lane, a static object
+half in the ego's way (an ``obstacle`` event: the ego brakes for it); the negative branch slows to a stop on
+the shoulder, where the ego passes it unchanged (``non-interactive``). The car is a road object the script
+moves (``Script.walker`` with a car's size and category), as the pedestrians of the intersection family are.
+
+The draws are made as every look-alike family's (:mod:`~torchrl_riskworld.data.scenarios.lookalike`):
+whatever the branch, in the same order, so the two branches' scenes are the same up to t_d. The family is
+not yet part of ``--benchmark lookalike``'s plan, whose pairs take an ``interactive`` risky branch
+(docs/data.md, "Look-alike families"): build its scenes with :func:`recipe` as ``open_scene``'s ``place``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import replace
+
+import numpy as np
+
+from torchrl_riskworld.data.scenarios.lookalike import (
+    DEFAULT_PARAMS,
+    NEGATIVE,
+    LookalikeParams,
+    _branch,
+    _shared,
+    _walked,
+    decide,
+)
+from torchrl_riskworld.data.scenarios.script import FRAME_PERIOD, Script
+from torchrl_riskworld.data.scenarios.traffic import LANE_WIDTH, main_lanes, populate
+
+FAMILY = "pulls_out_or_stays"
+#: The stalled car's size (length, width) [m].
+CAR = (4.5, 1.9)
+#: How far beyond a lane's edge highway-env still counts an object as on the lane [m].
+LANE_MARGIN = 1.0
+
+
+def highway(script: Script, branch: str | None, params: LookalikeParams = DEFAULT_PARAMS) -> None:
+    """The ego in the rightmost lane; a car on the shoulder ahead pulls out and stalls in its lane, or
+    stops on the shoulder."""
+    lane_index = main_lanes(script)[-1]  # the rightmost lane: highway-env's lateral offsets grow to the right
+    ego_speed = script.draw((12.0, 15.0), (11.0, 12.0))  # slower than traffic: it must stop for the car
+    ego_s = 300.0
+    script.ego = script.vehicle(lane_index, ego_s, ego_speed, target_speed=ego_speed, lane_change=False)
+    script.family = FAMILY
+    decision = decide(script, params, branch)
+    angle = np.radians(script.draw((25.0, 35.0), (35.0, 40.0)))  # its heading off the road's
+    speed = script.draw((1.0, 1.6), (1.6, 2.0))  # rolling speed before t_d [m/s]
+    pull = script.uniform(3.0, 4.0)  # pulling out [m/s]
+    half = LANE_WIDTH / 2
+    # How far the angled car's box reaches to either side of its centre, across the lane [m].
+    extent = CAR[0] / 2 * np.sin(angle) + CAR[1] / 2 * np.cos(angle)
+    stay = half + extent + script.uniform(0.2, 0.5)  # the stopping car's centre offset: its box off the lane
+    stall = half - script.uniform(0.6, 1.2)  # where the stalled car's centre stops (inside the lane) [m]
+    gap = script.uniform(40.0, 48.0)  # the ego to the car at t_d, along the road [m]
+    shared = _shared(decision, speed)
+    command = _branch(decision, shared, pull, 0.0)
+    lane = script.road.network.get_lane(lane_index)
+    # From the shared draws: where it is at t_d (the stopping branch rolls on while it slows down, to
+    # `stay`), where it starts, where the stalling one stops. At t_d its centre is more than half a lane
+    # plus LANE_MARGIN off the lane's centre (its box's reach exceeds the margin), off every driver's lane.
+    stopping = _branch(replace(decision, branch=NEGATIVE), shared, pull, 0.0)
+    end_of_cue = decision.frame + decision.ramp + 1
+    at_decision = stay + _walked(stopping, decision.frame, end_of_cue) * np.sin(angle)
+    s_decision = ego_s + ego_speed * decision.frame * FRAME_PERIOD + gap
+    lateral = at_decision + _walked(shared, 0, decision.frame) * np.sin(angle)
+    start = lane.position(s_decision - (lateral - at_decision) / np.tan(angle), lateral)
+    end = lane.position(s_decision + (at_decision - stall) / np.tan(angle), stall)
+    heading = float(np.arctan2(*(end - start)[::-1]))
+    car = script.walker(
+        start,
+        heading,
+        speed=speed,
+        distance=float(np.hypot(*(end - start))),
+        start=None,
+        size=CAR,
+        category="car",
+    )
+
+    def pace(frame: int) -> None:
+        car.speed = command(frame)
+
+    for frame in range(decision.onset, decision.frame + decision.ramp + 1):
+        script.at(frame, lambda frame=frame: pace(frame))
+    script.risk.append(car)
+    # Nothing else ahead in the ego's lane: a leader it follows would be a second cause.
+    populate(
+        script, lane_index, ego_s, ego_speed, keep_clear=[(lane_index, ego_s - 10.0, None)], clear_ahead=None
+    )
+
+
+#: Road family -> the family's recipe ``(script, branch, params)``.
+ROAD_RECIPES = {"highway": highway}
+
+
+def recipe(
+    road_family: str = "highway", branch: str | None = None, params: LookalikeParams = DEFAULT_PARAMS
+) -> Callable[[Script], None]:
+    """The family's scene builder on a road family with its branch given (None: drawn with
+    ``params.risky_probability``), for :func:`~torchrl_riskworld.data.scenarios.episode.open_scene`'s
+    ``place`` (an ``obstacle`` scene in the risky branch, a ``non-interactive`` one in the negative)."""
+    build = ROAD_RECIPES[road_family]
+
+    def place(script: Script) -> None:
+        build(script, branch, params)
+
+    return place
