@@ -3,6 +3,7 @@
 import hashlib
 import json
 import shutil
+from collections import Counter
 
 import numpy as np
 import pytest
@@ -28,7 +29,12 @@ from torchrl_riskworld.data.generation import (  # noqa: E402
 )
 from torchrl_riskworld.data.labels import DEFAULT_CAUSAL  # noqa: E402
 from torchrl_riskworld.data.metadata import annotations  # noqa: E402
-from torchrl_riskworld.data.scenarios import interactive, lookalike, non_interactive  # noqa: E402
+from torchrl_riskworld.data.scenarios import (  # noqa: E402
+    interactive,
+    lookalike,
+    lookalike_obstacle,
+    non_interactive,
+)
 from torchrl_riskworld.data.scenarios.benchmarks import manifest_road_families  # noqa: E402
 from torchrl_riskworld.data.scenarios.episode import ego_track, open_scene, recipes, replay  # noqa: E402
 from torchrl_riskworld.data.scenarios.lookalike import (  # noqa: E402
@@ -328,20 +334,24 @@ def test_the_default_plan_is_unchanged_and_the_lookalike_plan_holds_its_types():
     ]
     assert hashlib.sha256(repr(rows).encode()).hexdigest()[:16] == DEFAULT_PLAN_10_SEED_0
     jobs = plan(10, 0, "lookalike")
-    assert {j.scenario_type for j in jobs} == {"interactive", "non-interactive"} and len(jobs) == 20
+    counts = Counter(j.scenario_type for j in jobs)
+    assert counts == {"interactive": 10, "obstacle": 10, "non-interactive": 20}  # a negative twin each
     assert {j.family for j in jobs} == {"highway", "intersection", "roundabout"}
-    assert all(j.benchmark == "lookalike" and j.split == split_of_index(j.index) for j in jobs)
-    assert len({_job_name(j) for j in jobs}) == 20
-    # Paired: an index's two clips share their scene's seed, layout and split; no two indices share one.
-    for index in range(10):
-        risky, negative = (j for j in jobs if j.index == index)
+    assert {j.family for j in jobs if j.scenario_type == "obstacle"} == {"highway"}
+    assert all(j.benchmark == "lookalike" and j.split == split_of_index(j.pair[1]) for j in jobs)
+    assert len({_job_name(j) for j in jobs}) == 40
+    # Paired: a pair's two clips share their scene's seed, layout and split; no two pairs share one.
+    units = generation_units(jobs)
+    assert [len(unit) for unit in units] == [2] * 20
+    for risky, negative in units:
+        assert risky.scenario_type == risky.pair[0] and negative.scenario_type == "non-interactive"
         assert risky.pair_seed == negative.pair_seed is not None and risky.seed != negative.seed
         assert (risky.family, risky.layout_index, risky.split) == (
             negative.family,
             negative.layout_index,
             negative.split,
         )
-    assert len({j.pair_seed for j in jobs}) == 10
+    assert len({j.pair_seed for j in jobs}) == 20
     assert all(j.pair_seed is None for j in plan(10, 0))
     assert all(j.pair_seed is None for j in plan(10, 0, "lookalike", paired=False))
     with pytest.raises(ValueError, match="does not pair"):
@@ -350,8 +360,12 @@ def test_the_default_plan_is_unchanged_and_the_lookalike_plan_holds_its_types():
     shards = [shard_jobs(jobs, (i, 3)) for i in (1, 2, 3)]
     assert sorted(map(repr, (j for shard in shards for j in shard))) == sorted(map(repr, jobs))
     for shard in shards:
-        assert all(sum(j.index == job.index for j in shard) == 2 for job in shard)
-    assert [len(unit) for unit in generation_units(jobs)] == [2] * 10
+        assert all(sum(j.pair == job.pair for j in shard) == 2 for job in shard)
+    # A set of the plan before the obstacle family (its manifest records no types): the same interactive
+    # pairs, clip for clip.
+    earlier = plan(10, 0, "lookalike", types=("interactive", "non-interactive"))
+    assert {repr(j) for j in earlier} == {repr(j) for j in jobs if j.pair[0] == "interactive"}
+    assert set(recipes("obstacle", "lookalike")) == {"highway"}
     assert set(recipes("interactive", "lookalike")) == {"highway", "intersection", "roundabout"}
     with pytest.raises(ValueError, match="no collision clips"):
         recipes("collision", "lookalike")
@@ -450,48 +464,52 @@ def _same_before(a, b, rows):
 
 @pytest.mark.slow
 def test_a_generated_lookalike_set(tmp_path):
-    """One clip per type: each holds its family, branch and decision frame, and the set passes --check."""
+    """One clip per risky type and its negative twin: each holds its family, branch and decision frame, the
+    twins are the same up to t_d, and the set passes --check."""
     out = tmp_path / "lookalike"
     counts = generate(out, 1, seed=0, workers=1, render=False, progress=False, benchmark="lookalike")
-    assert counts == {"skipped": 0, "written": 2}
+    assert counts == {"skipped": 0, "written": 4}
     manifest = json.loads((out / "manifest.json").read_text())
-    assert manifest["benchmark"] == "lookalike"
+    assert manifest["benchmark"] == "lookalike" and manifest["pairs"] is True
     assert manifest["road_families"] == ["highway", "intersection", "roundabout"]
+    assert manifest["types"] == ["interactive", "obstacle", "non-interactive"]
     assert check(out) == []
-    found = {a.scenario_type: a for a in annotations(out)}
-    assert set(found) == {"interactive", "non-interactive"}
-    for scenario_type, branch in lookalike.BRANCH_OF_TYPE.items():
-        annotation = found[scenario_type]
-        clip, _ = load_clip(out / "clips" / scenario_type / annotation.name)
-        assert annotation.extra["branch"] == branch and annotation.extra["benchmark"] == "lookalike"
-        assert annotation.extra["family"] in lookalike.HIGHWAY_FAMILIES  # clip 0: test split, a highway
-        assert 1 <= annotation.extra["decision_frame"] <= annotation.extra["cue_end_frame"]
-        # t_d lies CLIP_CONTEXT frames into the clip (fewer where t_d comes earlier than that into the scene).
-        assert 31 <= annotation.extra["decision_frame"] <= lookalike.CLIP_CONTEXT[1] + 1
-        assert clip.batch_size[0] == lookalike.CLIP_LENGTH
-        assert annotation.extra["cue_end_frame"] <= clip.batch_size[0]
-        # The decision actor is recorded in both branches, and is the risk actor of the risky one.
-        row = annotation.extra["decision_frame"] - 1
-        present = clip.get(keys.CLIP_ACTOR_PRESENT)[row]
-        assert annotation.extra["decision_actor"] in clip.get(keys.CLIP_ACTOR_ID)[row][present].tolist()
-    assert found["interactive"].extra["decision_actor"] == found["interactive"].risk_actor_ids[0]
-    a, _ = found["interactive"].event_interval
-    assert found["interactive"].extra["decision_frame"] <= a
-    # The two clips are one scene's two branches: the same up to t_d, camera detections included.
-    risky, negative = found["interactive"], found["non-interactive"]
-    assert manifest["pairs"] is True
-    assert (risky.extra["pair"], negative.extra["pair"]) == (negative.name, risky.name)
-    assert risky.extra["scene_seed"] == negative.extra["scene_seed"]
-    assert risky.layout_id == negative.layout_id
-    assert risky.extra["decision_frame"] == negative.extra["decision_frame"]
-    clips = {t: load_clip(out / "clips" / t / found[t].name)[0] for t in found}
-    _same_before(clips["interactive"], clips["non-interactive"], risky.extra["decision_frame"] - 1)
+    by_name = {a.name: a for a in annotations(out)}
+    risky = {a.scenario_type: a for a in by_name.values() if a.scenario_type != "non-interactive"}
+    assert set(risky) == {"interactive", "obstacle"} and len(by_name) == 4
+    families = {"interactive": lookalike.HIGHWAY_FAMILIES, "obstacle": {lookalike_obstacle.FAMILY: 1.0}}
+    for scenario_type, annotation in risky.items():
+        negative = by_name[annotation.extra["pair"]]
+        assert negative.scenario_type == "non-interactive" and negative.extra["pair"] == annotation.name
+        for clip_annotation, branch in ((annotation, RISKY), (negative, NEGATIVE)):
+            clip, _ = load_clip(out / "clips" / clip_annotation.scenario_type / clip_annotation.name)
+            extra = clip_annotation.extra
+            assert extra["branch"] == branch and extra["benchmark"] == "lookalike"
+            assert extra["family"] in families[scenario_type]  # clip 0: test split, a highway
+            assert 1 <= extra["decision_frame"] <= extra["cue_end_frame"] <= clip.batch_size[0]
+            # t_d lies CLIP_CONTEXT frames into the clip (fewer where t_d comes earlier into the scene).
+            assert 31 <= extra["decision_frame"] <= lookalike.CLIP_CONTEXT[1] + 1
+            assert clip.batch_size[0] == lookalike.CLIP_LENGTH
+            # The decision actor is recorded in both branches.
+            row = extra["decision_frame"] - 1
+            present = clip.get(keys.CLIP_ACTOR_PRESENT)[row]
+            assert extra["decision_actor"] in clip.get(keys.CLIP_ACTOR_ID)[row][present].tolist()
+        # The risky clip's decision actor is its risk actor, labelled from t_d on; the twins are one scene's
+        # two branches: the same up to t_d, camera detections included.
+        assert annotation.extra["decision_actor"] == annotation.risk_actor_ids[0]
+        assert annotation.extra["decision_frame"] <= annotation.event_interval[0]
+        assert annotation.extra["scene_seed"] == negative.extra["scene_seed"]
+        assert annotation.layout_id == negative.layout_id
+        assert annotation.extra["decision_frame"] == negative.extra["decision_frame"]
+        clips = [load_clip(out / "clips" / a.scenario_type / a.name)[0] for a in (annotation, negative)]
+        _same_before(*clips, annotation.extra["decision_frame"] - 1)
     # A pair missing one clip is generated whole again, and the clip written is the one it had.
+    negative = by_name[risky["obstacle"].extra["pair"]]
     path = out / "clips" / "non-interactive" / negative.name
     written = {f.relative_to(path): f.read_bytes() for f in path.rglob("*") if f.is_file()}
     shutil.rmtree(path)
     counts = generate(out, 1, seed=0, workers=1, render=False, progress=False, benchmark="lookalike")
-    assert counts == {"skipped": 1, "written": 1}
+    assert counts == {"skipped": 3, "written": 1}
     assert {f.relative_to(path): f.read_bytes() for f in path.rglob("*") if f.is_file()} == written
     with pytest.raises(OutDirRefused, match="benchmark"):  # the default benchmark does not mix in
         generate(out, 1, seed=0, workers=1, render=False, progress=False)
@@ -532,7 +550,7 @@ def test_a_pair_whose_second_clip_fails_to_save_reports_each_clip_once(tmp_path,
 
     from torchrl_riskworld.data import generation
 
-    risky, negative = (j for j in plan(1, 0, "lookalike"))
+    risky, negative = generation_units(plan(1, 0, "lookalike"))[0]
     made = {
         job.scenario_type: (None, type("A", (), {"name": _job_name(job), "split": None})())
         for job in (risky, negative)

@@ -24,7 +24,7 @@ import json
 import os
 from pathlib import Path
 
-from torchrl_riskworld.data.scenarios.benchmarks import DEFAULT_BENCHMARK, benchmark_types
+from torchrl_riskworld.data.scenarios.benchmarks import DEFAULT_BENCHMARK, planned_clips
 
 CLIPS_DIR = "clips"  # a dataset holds its clips in DIR/clips/{type}/{name}/
 SPLIT_FILE = "split.json"  # and its split in DIR/split.json
@@ -84,8 +84,7 @@ def check_complete(dataset_dir: str | os.PathLike) -> None:
         return
     try:
         manifest = json.loads(path.read_text())
-        types = benchmark_types(manifest.get("benchmark", DEFAULT_BENCHMARK))
-        planned = manifest["clips_per_type"] * len(types)
+        planned = planned_clips(manifest)
         failed = json.loads((root / FAILED_FILE).read_text()) if (root / FAILED_FILE).is_file() else {}
         if not isinstance(planned, int) or not isinstance(failed, dict):
             raise TypeError("clips_per_type must be an integer and failed.json an object {name: reason}")

@@ -123,8 +123,8 @@ class GenerateArgs:
         DEFAULT_BENCHMARK,
         "which scenes: 'default' (RiskBench's four types, every manoeuvre family) or 'lookalike' (only "
         "look-alike families, whose risky manoeuvre and hard negative start the same way and part at a "
-        "decision time: interactive clips take the risky branch, non-interactive ones the negative; "
-        "docs/data.md, 'Look-alike families')",
+        "decision time: interactive and obstacle clips take the risky branch, each with its negative twin "
+        "among the non-interactive ones; docs/data.md, 'Look-alike families')",
         choices=tuple(BENCHMARKS),
     )
     json: Path | None = option(None, "with --stats: also write the card as JSON to FILE", metavar="FILE")

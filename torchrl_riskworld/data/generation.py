@@ -22,7 +22,7 @@ import signal
 import sys
 import zlib
 from collections import Counter, defaultdict
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import torch
@@ -47,6 +47,8 @@ from torchrl_riskworld.data.scenarios.benchmarks import (
     benchmark_types,
     manifest_paired,
     manifest_road_families,
+    manifest_types,
+    pair_road_families,
 )
 from torchrl_riskworld.data.scenarios.episode import GenerationFailed, clip_name, generate_clip, generate_pair
 from torchrl_riskworld.data.scenarios.roads import FAMILIES, layouts_in
@@ -68,9 +70,10 @@ class Interrupted(KeyboardInterrupt):
 class Job:
     """One clip to generate.
 
-    ``pair_seed``: in a paired plan (a look-alike set), the seed of the scene this clip shares with the
-    other type's clip of its index, as that scene's other branch (``episode.generate_pair``); ``seed``
-    then names the clip only. None: the clip's own scene, drawn from ``seed``.
+    ``pair_seed``: in a paired plan (a look-alike set), the seed of the scene this clip shares with its
+    twin, as that scene's other branch (``episode.generate_pair``); ``seed`` then names the clip only.
+    ``pair``: the pair's risky type and index (both twins hold it). None: the clip's own scene, drawn from
+    ``seed``.
     """
 
     scenario_type: str
@@ -81,6 +84,7 @@ class Job:
     split: str
     benchmark: str = DEFAULT_BENCHMARK
     pair_seed: int | None = None
+    pair: tuple[str, int] | None = None
 
 
 def split_of_index(index: int) -> str:
@@ -95,14 +99,19 @@ def plan(
     benchmark: str = DEFAULT_BENCHMARK,
     road_families: tuple[str, ...] | None = None,
     paired: bool | None = None,
+    types: tuple[str, ...] | None = None,
 ) -> list[Job]:
     """Every clip of a dataset, in a fixed order: ``clips_per_type`` of each of the benchmark's scenario
     types, alternating its road families (``scenarios.benchmarks``; the default: all four types and
-    families). ``road_families``: the families a dataset's manifest records
-    (:func:`~torchrl_riskworld.data.scenarios.benchmarks.manifest_road_families`); None: the benchmark's.
-    ``paired``: each index's clips of the two types share one scene and layout (:attr:`Job.pair_seed`);
-    None: where the benchmark pairs them (``benchmarks.PAIRED_BENCHMARKS``)."""
-    types = keys.SCENARIO_TYPES if benchmark == DEFAULT_BENCHMARK else benchmark_types(benchmark)
+    families). ``road_families`` and ``types``: those a dataset's manifest records
+    (:func:`~torchrl_riskworld.data.scenarios.benchmarks.manifest_road_families`, ``manifest_types``); None:
+    the benchmark's. ``paired``: each risky clip (every type but the last, ``non-interactive``) and its
+    negative twin share one scene and layout (:attr:`Job.pair_seed`), so the last type holds one twin per
+    risky clip, those of the first risky type at their indices, the next ones' after them; a risky type's
+    pairs alternate over the road families its family drives on (``benchmarks.pair_road_families``). None:
+    where the benchmark pairs them (``benchmarks.PAIRED_BENCHMARKS``)."""
+    if types is None:
+        types = keys.SCENARIO_TYPES if benchmark == DEFAULT_BENCHMARK else benchmark_types(benchmark)
     if road_families is None:
         road_families = FAMILIES if benchmark == DEFAULT_BENCHMARK else benchmark_road_families(benchmark)
     if paired is None:
@@ -111,30 +120,61 @@ def plan(
         raise ValueError(
             f"the {benchmark} benchmark does not pair its clips (those that do: {sorted(PAIRED_BENCHMARKS)})"
         )
-    families = road_families
-    jobs = []
-    for scenario_type in types:
-        per_split: Counter = Counter()
-        for index in range(clips_per_type):
-            split = split_of_index(index)
-            family = families[per_split[split] % len(families)]
-            per_split[split] += 1
-            clip_seed = zlib.crc32(f"{seed}:{scenario_type}:{index}".encode())
-            pair_seed = zlib.crc32(f"{seed}:pair:{index}".encode()) if paired else None
-            layouts = layouts_in(family, split)
-            layout_index = (clip_seed if pair_seed is None else pair_seed) % len(layouts)
-            job = Job(scenario_type, index, family, layout_index, clip_seed, split, benchmark, pair_seed)
-            jobs.append(job)
-    return jobs
+    if not paired:
+        return [
+            job
+            for scenario_type in types
+            for job in _type_jobs(scenario_type, clips_per_type, seed, benchmark, road_families)
+        ]
+    *risky_types, negative = types
+    jobs: dict[str, list[Job]] = {scenario_type: [] for scenario_type in types}
+    for k, risky in enumerate(risky_types):
+        families = pair_road_families(benchmark, risky, road_families)
+        for job in _type_jobs(risky, clips_per_type, seed, benchmark, families, paired_as=k):
+            twin = k * clips_per_type + job.index
+            twin_seed = zlib.crc32(f"{seed}:{negative}:{twin}".encode())
+            jobs[risky].append(job)
+            jobs[negative].append(replace(job, scenario_type=negative, index=twin, seed=twin_seed))
+    return [job for scenario_type in types for job in jobs[scenario_type]]
+
+
+def _type_jobs(
+    scenario_type: str,
+    clips_per_type: int,
+    seed: int,
+    benchmark: str,
+    families: tuple[str, ...],
+    paired_as: int | None = None,
+) -> list[Job]:
+    # A type's clips, alternating road families per split; `paired_as`: the k-th risky type of a paired
+    # plan (its pairs' scene seeds; the first type's are those the plan had before it held a second).
+    per_split: Counter = Counter()
+    out = []
+    for index in range(clips_per_type):
+        split = split_of_index(index)
+        family = families[per_split[split] % len(families)]
+        per_split[split] += 1
+        clip_seed = zlib.crc32(f"{seed}:{scenario_type}:{index}".encode())
+        pair_seed = None
+        if paired_as is not None:
+            key = f"{seed}:pair:{index}" if paired_as == 0 else f"{seed}:pair:{scenario_type}:{index}"
+            pair_seed = zlib.crc32(key.encode())
+        layouts = layouts_in(family, split)
+        layout_index = (clip_seed if pair_seed is None else pair_seed) % len(layouts)
+        pair = None if paired_as is None else (scenario_type, index)
+        out.append(
+            Job(scenario_type, index, family, layout_index, clip_seed, split, benchmark, pair_seed, pair)
+        )
+    return out
 
 
 def plan_of_manifest(manifest: dict) -> list[Job]:
-    """The plan of the dataset a ``manifest.json`` describes (its size, seed, benchmark, road families
-    and pairing).
+    """The plan of the dataset a ``manifest.json`` describes (its size, seed, benchmark, types, road
+    families and pairing).
 
     Raises:
         KeyError: the manifest lacks ``clips_per_type`` or ``seed``.
-        ValueError: an unknown benchmark or a malformed ``road_families`` / ``pairs``.
+        ValueError: an unknown benchmark or a malformed ``road_families`` / ``pairs`` / ``types``.
     """
     return plan(
         manifest["clips_per_type"],
@@ -142,15 +182,16 @@ def plan_of_manifest(manifest: dict) -> list[Job]:
         manifest.get("benchmark", DEFAULT_BENCHMARK),
         manifest_road_families(manifest),
         manifest_paired(manifest),
+        manifest_types(manifest),
     )
 
 
 def generation_units(jobs: list[Job]) -> list[list[Job]]:
-    """The plan's jobs as the units a worker generates at once: a paired plan's two clips of an index
-    together (one scene, both branches), every other job alone; in the order of their first job."""
+    """The plan's jobs as the units a worker generates at once: a pair's two clips together (one scene,
+    both branches: :attr:`Job.pair`), every other job alone; in the order of their first job."""
     units: dict[tuple, list[Job]] = {}
     for job in jobs:
-        key = ("pair", job.index, job.pair_seed) if job.pair_seed is not None else ("clip", job)
+        key = ("pair", job.pair) if job.pair is not None else ("clip", job)
         units.setdefault(key, []).append(job)
     return list(units.values())
 
@@ -212,7 +253,9 @@ def _generate_unit(unit: list[Job], render: bool, lead: int) -> dict:
     common = dict(index=first.index, render=render, novel=novel, lead=lead, benchmark=first.benchmark)
     if first.pair_seed is None:
         return {first.scenario_type: generate_clip(first.scenario_type, layout, first.seed, **common)}
-    return generate_pair(layout, first.pair_seed, {job.scenario_type: job.seed for job in unit}, **common)
+    common.pop("index")
+    names = {job.scenario_type: (job.index, job.seed) for job in unit}
+    return generate_pair(layout, first.pair_seed, names, **common)
 
 
 def _die_with_parent() -> None:
@@ -276,8 +319,9 @@ def generate(
     """Generate (or complete) a dataset in ``out``; returns counts of written, skipped and failed clips.
 
     ``benchmark``: which scenes (``scenarios.benchmarks``): ``"default"``, every manoeuvre family of the
-    four types, or ``"lookalike"``, only look-alike families (interactive: their risky branch,
-    non-interactive: their negative branch; docs/data.md, "Look-alike families").
+    four types, or ``"lookalike"``, only look-alike families (interactive and obstacle: their risky
+    branch, each with its negative twin among the non-interactive clips; docs/data.md, "Look-alike
+    families").
 
     ``lead`` [frames]: anticipation labels, interactive and obstacle windows opened up to ``lead``
     frames before the ego's reaction (:func:`~torchrl_riskworld.data.labels.anticipation_window`);
@@ -322,6 +366,7 @@ def generate(
         manifest["road_families"] = list(benchmark_road_families(benchmark))
     if benchmark in PAIRED_BENCHMARKS:
         manifest["pairs"] = True
+        manifest["types"] = list(benchmark_types(benchmark))
     # The writer lock of every command (data.lock); a shard takes its own, which shards share a folder with
     lock = DirectoryLock(out) if shard is None else DirectoryLock(out, shard_lock(*shard), (WRITER_LOCK,))
     with lock:
@@ -333,7 +378,7 @@ def _earlier_plan(previous: dict, manifest: dict) -> list[str]:
     # The plan keys (road_families, pairs) that `previous` predates, when it differs from `manifest` in
     # them only: a set of the benchmark's plan before a family joined it or before its clips were paired.
     differ = {key for key in set(previous) | set(manifest) if previous.get(key) != manifest.get(key)}
-    plan_keys = {"road_families", "pairs"}
+    plan_keys = {"road_families", "pairs", "types"}
     return sorted(differ) if differ and differ <= plan_keys and not differ & set(previous) else []
 
 
@@ -345,6 +390,9 @@ def _earlier_plan_why(earlier: list[str], previous: dict, manifest: dict) -> str
         parts.append(f"over its earlier road families ({then}; this version plans {now})")
     if "pairs" in earlier:
         parts.append("with unpaired clips (this version draws each index's two clips from one scene)")
+    if "types" in earlier:
+        then, now = (", ".join(manifest_types(m)) for m in (previous, manifest))
+        parts.append(f"over its earlier types ({then}; this version plans {now})")
     return (
         f"holds a {manifest['benchmark']} set planned {' and '.join(parts)}: it can be read and checked, but "
         "is completed only by the version that made it"

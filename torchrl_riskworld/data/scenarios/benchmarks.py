@@ -2,10 +2,11 @@
 
 - ``default``: RiskBench's four scenario types on all four road families, every manoeuvre family of the
   type modules (docs/data.md, "Manoeuvre families").
-- ``lookalike``: only look-alike families (:mod:`~torchrl_riskworld.data.scenarios.lookalike`): a risky
-  manoeuvre and its hard negative that start the same way and part at a decision frame t_d. Its
-  ``interactive`` clips take the risky branch, its ``non-interactive`` ones the negative branch, so the
-  two types hold the same families with the same pre-t_d draws; it has no collision or obstacle clips.
+- ``lookalike``: only look-alike families (:mod:`~torchrl_riskworld.data.scenarios.lookalike`,
+  :mod:`~torchrl_riskworld.data.scenarios.lookalike_obstacle`): a risky behaviour and its hard negative that
+  start the same way and part at a decision frame t_d. Its ``interactive`` and ``obstacle`` clips take the
+  risky branch, its ``non-interactive`` ones the negative branch (twice as many: one twin per risky clip),
+  so the types hold the same families with the same pre-t_d draws; it has no collision clips.
 
 Importable without torch or highway-env (the command's ``--help`` and the dataset checks read it).
 
@@ -17,6 +18,8 @@ branches.
 
 Examples:
     >>> benchmark_types("lookalike")
+    ('interactive', 'obstacle', 'non-interactive')
+    >>> manifest_types({"benchmark": "lookalike", "pairs": True})  # written before the obstacle family
     ('interactive', 'non-interactive')
     >>> manifest_road_families({"benchmark": "lookalike"})
     ('highway', 'intersection')
@@ -33,8 +36,17 @@ LOOKALIKE_BENCHMARK = "lookalike"
 #: benchmark -> (scenario types, road families), in the order the plan visits them.
 BENCHMARKS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     DEFAULT_BENCHMARK: (tuple(SCENARIO_TYPES), ("highway", "merge", "roundabout", "intersection")),
-    LOOKALIKE_BENCHMARK: (("interactive", "non-interactive"), ("highway", "intersection", "roundabout")),
+    LOOKALIKE_BENCHMARK: (
+        ("interactive", "obstacle", "non-interactive"),
+        ("highway", "intersection", "roundabout"),
+    ),
 }
+#: benchmark -> risky type -> the road families its pairs take in turn, where not all of the benchmark's
+#: (the obstacle look-alike family is a highway one).
+PAIR_ROAD_FAMILIES: dict[str, dict[str, tuple[str, ...]]] = {LOOKALIKE_BENCHMARK: {"obstacle": ("highway",)}}
+#: benchmark -> the scenario types of its datasets whose manifest records none (the look-alike benchmark
+#: before its obstacle family).
+EARLIER_TYPES: dict[str, tuple[str, ...]] = {LOOKALIKE_BENCHMARK: ("interactive", "non-interactive")}
 
 
 #: benchmark -> the road families of its datasets whose manifest records none (written before the
@@ -85,3 +97,36 @@ def manifest_paired(manifest: dict) -> bool:
     if not isinstance(paired, bool):
         raise ValueError(f"the manifest's pairs must be true or false, got {paired!r}")
     return paired
+
+
+def manifest_types(manifest: dict) -> tuple[str, ...]:
+    """The scenario types a dataset's plan holds, from its manifest: the recorded ``types``, or for a
+    non-default benchmark's set that records none the types it had then (:data:`EARLIER_TYPES`)."""
+    benchmark = manifest.get("benchmark", DEFAULT_BENCHMARK)
+    if "types" in manifest:
+        types = manifest["types"]
+        known = benchmark_types(benchmark)
+        if not isinstance(types, list) or not types or not all(t in known for t in types):
+            raise ValueError(f"the manifest's types must be a list of the benchmark's types, got {types!r}")
+        return tuple(types)
+    if benchmark == DEFAULT_BENCHMARK:
+        return benchmark_types(benchmark)
+    return EARLIER_TYPES.get(benchmark, benchmark_types(benchmark))
+
+
+def pair_road_families(benchmark: str, risky_type: str, road_families: tuple[str, ...]) -> tuple[str, ...]:
+    """The road families a paired plan's pairs of ``risky_type`` take in turn: those of ``road_families``
+    its family drives on (:data:`PAIR_ROAD_FAMILIES`)."""
+    only = PAIR_ROAD_FAMILIES.get(benchmark, {}).get(risky_type)
+    families = tuple(f for f in road_families if only is None or f in only)
+    if not families:
+        raise ValueError(f"no road family of {road_families} holds {benchmark} {risky_type} pairs")
+    return families
+
+
+def planned_clips(manifest: dict) -> int:
+    """How many clips a dataset's plan holds: ``clips_per_type`` of each type, and in a paired plan one
+    negative twin per risky clip (the last type, ``non-interactive``, holds as many as the others
+    together)."""
+    per_type, types = manifest["clips_per_type"], manifest_types(manifest)
+    return per_type * 2 * (len(types) - 1) if manifest_paired(manifest) else per_type * len(types)

@@ -19,7 +19,14 @@ from torchrl_riskworld import keys
 from torchrl_riskworld.data.clip_format import ClipAnnotation, CorruptClipError, validate_clip
 from torchrl_riskworld.data.labels import DEFAULT_CAUSAL, CausalThresholds, EgoTrack, anticipation_window
 from torchrl_riskworld.data.perception import DEFAULT_CAMERA, CameraConfig, camera_perception
-from torchrl_riskworld.data.scenarios import collision, interactive, lookalike, non_interactive, obstacle
+from torchrl_riskworld.data.scenarios import (
+    collision,
+    interactive,
+    lookalike,
+    lookalike_obstacle,
+    non_interactive,
+    obstacle,
+)
 from torchrl_riskworld.data.scenarios.benchmarks import (
     DEFAULT_BENCHMARK,
     LOOKALIKE_BENCHMARK,
@@ -55,7 +62,8 @@ def recipes(scenario_type: str, benchmark: str = DEFAULT_BENCHMARK) -> dict:
     """Road family -> scene builder of ``scenario_type`` in ``benchmark`` (``scenarios.benchmarks``).
 
     The default benchmark's are the type module's ``RECIPES``; the look-alike benchmark's are
-    :data:`lookalike.RECIPES` (interactive: the risky branch, non-interactive: the negative one).
+    :data:`lookalike.RECIPES` (interactive: the risky branch, non-interactive: the negative one) and, for
+    ``obstacle``, :data:`lookalike_obstacle.RECIPES` (a pair builds both branches: :func:`pair_places`).
 
     Raises:
         ValueError: an unknown benchmark, or a type the benchmark has no clips of.
@@ -64,7 +72,7 @@ def recipes(scenario_type: str, benchmark: str = DEFAULT_BENCHMARK) -> dict:
         raise ValueError(f"the {benchmark} benchmark has no {scenario_type} clips")
     if benchmark == DEFAULT_BENCHMARK:
         return SCENARIO_MODULES[scenario_type].RECIPES
-    return lookalike.RECIPES[scenario_type]
+    return lookalike_obstacle.RECIPES if scenario_type == "obstacle" else lookalike.RECIPES[scenario_type]
 
 
 class GenerationFailed(RuntimeError):
@@ -298,9 +306,8 @@ def generate_clip(
 def generate_pair(
     layout: Layout,
     pair_seed: int,
-    seeds: dict[str, int],
+    names: dict[str, tuple[int, int]],
     *,
-    index: int = 0,
     render: bool = True,
     thresholds: CausalThresholds = DEFAULT_CAUSAL,
     max_attempts: int = 30,
@@ -312,22 +319,21 @@ def generate_pair(
 ) -> dict[str, tuple[TensorDict, ClipAnnotation]]:
     """A look-alike scene's two branches as two clips of one scene: scenario type -> ``(clip, annotation)``.
 
-    Each attempt draws one scene (``scene_seed(pair_seed, attempt)``) and runs it once per branch (the
-    types of :data:`~torchrl_riskworld.data.scenarios.lookalike.BRANCH_OF_TYPE`, the risky one first); the
-    first scene that *both* branches' checks accept gives both clips. The two clips are then the same scene
-    up to t_d (same draws, same layout, same window, same camera noise), so nothing before t_d tells them
-    apart, and acceptance cannot keep one kind of scene in one branch only. ``seeds``: scenario type ->
-    the clip seed its name and ``annotation.seed`` hold; the scene's seed is
-    ``annotation.extra["scene_seed"]`` (:func:`accepted_scene_seed`) and ``extra["pair"]`` names the other
-    clip. The camera's drops and noise are drawn per actor (``camera_perception``'s ``seed``), so an actor
-    seen in one branch only after t_d changes nothing before it. Other arguments: as :func:`generate_clip`.
+    ``names``: the pair's risky type (``interactive`` or ``obstacle``) and ``non-interactive``, each ->
+    the ``(index, clip seed)`` its clip's name and ``annotation.seed`` hold. Each attempt draws one scene
+    (``scene_seed(pair_seed, attempt)``) of the risky type's family (:func:`pair_places`) and runs it once
+    per branch, the risky one first; the first scene that *both* branches' checks accept gives both clips.
+    The two clips are then the same scene up to t_d (same draws, same layout, same window, same camera
+    noise), so nothing before t_d tells them apart, and acceptance cannot keep one kind of scene in one
+    branch only. The scene's seed is ``annotation.extra["scene_seed"]`` (:func:`accepted_scene_seed`) and
+    ``extra["pair"]`` names the other clip. The camera's drops and noise are drawn per actor
+    (``camera_perception``'s ``seed``), so an actor seen in one branch only after t_d changes nothing
+    before it. Other arguments: as :func:`generate_clip`.
 
     Raises:
         GenerationFailed: when ``max_attempts`` scenes in a row are rejected by either branch.
     """
-    types = tuple(lookalike.BRANCH_OF_TYPE)
-    if sorted(seeds) != sorted(types):
-        raise ValueError(f"seeds must name the types {', '.join(types)}, got {sorted(seeds)}")
+    places = pair_places(names, layout.family)
     recording = _Recording(
         render, novel, thresholds, check_labels, lead, benchmark, camera, noise_per_actor=True
     )
@@ -336,22 +342,43 @@ def generate_pair(
         sub_seed = scene_seed(pair_seed, attempt)
         clips = {}
         try:
-            for scenario_type in types:
-                named = (index, seeds[scenario_type], attempt)
-                clips[scenario_type] = _attempt(scenario_type, layout, named, sub_seed, recording)
+            for scenario_type, place in places.items():
+                named = (*names[scenario_type], attempt)
+                clips[scenario_type] = _attempt(scenario_type, layout, named, sub_seed, recording, place)
         except Rejected as reason:
-            reasons.append(f"attempt {attempt}: {lookalike.BRANCH_OF_TYPE[scenario_type]} branch: {reason}")
+            branch = lookalike.NEGATIVE if scenario_type == NEGATIVE_TYPE else lookalike.RISKY
+            reasons.append(f"attempt {attempt}: {branch} branch: {reason}")
             continue
-        names = {scenario_type: annotation.name for scenario_type, (_, annotation) in clips.items()}
+        pair = {scenario_type: annotation.name for scenario_type, (_, annotation) in clips.items()}
         for scenario_type, (_, annotation) in clips.items():
-            (annotation.extra["pair"],) = (name for other, name in names.items() if other != scenario_type)
+            (annotation.extra["pair"],) = (name for other, name in pair.items() if other != scenario_type)
             annotation.extra["scene_seed"] = sub_seed
         return clips
-    names = " and ".join(clip_name(layout, index, seed) for seed in seeds.values())
+    shown = " and ".join(clip_name(layout, *named) for named in names.values())
     raise GenerationFailed(
-        f"no look-alike pair ({names}) on {layout.layout_id} for pair seed {pair_seed} after {max_attempts} "
+        f"no look-alike pair ({shown}) on {layout.layout_id} for pair seed {pair_seed} after {max_attempts} "
         "attempts:\n  " + "\n  ".join(reasons)
     )
+
+
+#: The type of a look-alike pair's negative branch.
+NEGATIVE_TYPE = "non-interactive"
+
+
+def pair_places(names, road_family: str) -> dict:
+    """A look-alike pair's scene builders, risky type first: ``{risky type: its family's risky branch,
+    "non-interactive": the same family's negative branch}`` (``names``: the pair's two types)."""
+    risky = [scenario_type for scenario_type in names if scenario_type != NEGATIVE_TYPE]
+    if len(risky) != 1 or NEGATIVE_TYPE not in names or len(names) != 2:
+        raise ValueError(f"a pair is a risky type and {NEGATIVE_TYPE}, got {sorted(names)}")
+    (risky_type,) = risky
+    family = {"interactive": lookalike, "obstacle": lookalike_obstacle}.get(risky_type)
+    if family is None or road_family not in family.ROAD_RECIPES:
+        raise ValueError(f"no look-alike {risky_type} pair on road family {road_family!r}")
+    return {
+        risky_type: family.recipe(road_family, lookalike.RISKY),
+        NEGATIVE_TYPE: family.recipe(road_family, lookalike.NEGATIVE),
+    }
 
 
 @dataclass(frozen=True)
@@ -369,14 +396,20 @@ class _Recording:
 
 
 def _attempt(
-    scenario_type: str, layout: Layout, named: tuple[int, int, int], sub_seed: int, recording: _Recording
+    scenario_type: str,
+    layout: Layout,
+    named: tuple[int, int, int],
+    sub_seed: int,
+    recording: _Recording,
+    place=None,
 ) -> tuple[TensorDict, ClipAnnotation]:
-    # One scene (seed `sub_seed`) run, labelled and cut into the clip named by (index, clip seed, attempt);
-    # raises Rejected.
+    # One scene (seed `sub_seed`; built by `place`, None: the type's recipe) run, labelled and cut into
+    # the clip named by (index, clip seed, attempt); raises Rejected.
     event, full, sim = _run_and_annotate(
         scenario_type,
         layout,
         sub_seed,
+        place=place,
         render=recording.render,
         novel=recording.novel,
         thresholds=recording.thresholds,
@@ -412,11 +445,15 @@ def _run_and_annotate(
     check_labels: bool,
     lead: int = 0,
     benchmark: str = DEFAULT_BENCHMARK,
+    place=None,
 ) -> tuple[Event, TensorDict, Simulation]:
-    # The recorded run, then the type's counterfactual annotation (raises Rejected).
+    # The recorded run, then the type's counterfactual annotation (raises Rejected); `place`: the scene's
+    # builder, the replays' too (None: the type's recipe).
     module = SCENARIO_MODULES[scenario_type]
     until = getattr(module, "stop_when", None)
-    script, sim = open_scene(scenario_type, layout, seed, render=render, novel=novel, benchmark=benchmark)
+    script, sim = open_scene(
+        scenario_type, layout, seed, render=render, novel=novel, benchmark=benchmark, place=place
+    )
     try:
         sim.run(script.run_frames, until=until)
     finally:
@@ -428,7 +465,7 @@ def _run_and_annotate(
         raise Rejected("a scripted risk actor never came within the radius")
 
     def counterfactual(**kwargs) -> ReplayResult:
-        return replay(scenario_type, layout, seed, novel=novel, benchmark=benchmark, **kwargs)
+        return replay(scenario_type, layout, seed, novel=novel, benchmark=benchmark, place=place, **kwargs)
 
     checks = counterfactual if check_labels else _no_check(counterfactual)
     risk_slots = [slot_of[a] for a in risk_ids]

@@ -53,8 +53,9 @@ from torchrl_riskworld.data.scenarios.traffic import (
 )
 
 RISKY, NEGATIVE = "risky", "negative"
-#: The branch a generated clip of each scenario type takes (the types of the look-alike benchmark).
-BRANCH_OF_TYPE = {"interactive": RISKY, "non-interactive": NEGATIVE}
+#: The branch a generated clip of each scenario type takes (the types of the look-alike benchmark; its
+#: obstacle clips come from :mod:`~torchrl_riskworld.data.scenarios.lookalike_obstacle`).
+BRANCH_OF_TYPE = {"interactive": RISKY, "obstacle": RISKY, "non-interactive": NEGATIVE}
 #: Highway families (name -> weight), every split (``test_novel`` draws their held-out ranges).
 HIGHWAY_FAMILIES = {"cut_in_or_correct": 1.0}
 #: Intersection families (name -> weight): for train / val / test scenes, and for ``test_novel`` ones.
@@ -473,6 +474,6 @@ def recipe(
 #: Scenario type -> road family -> scene builder, the look-alike benchmark's recipes (the branch is the
 #: type's).
 RECIPES = {
-    scenario_type: {road: recipe(road, branch) for road in ROAD_RECIPES}
-    for scenario_type, branch in BRANCH_OF_TYPE.items()
+    scenario_type: {road: recipe(road, BRANCH_OF_TYPE[scenario_type]) for road in ROAD_RECIPES}
+    for scenario_type in ("interactive", "non-interactive")
 }

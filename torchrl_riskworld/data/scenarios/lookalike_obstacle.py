@@ -10,9 +10,9 @@ the shoulder, where the ego passes it unchanged (``non-interactive``). The car i
 moves (``Script.walker`` with a car's size and category), as the pedestrians of the intersection family are.
 
 The draws are made as every look-alike family's (:mod:`~torchrl_riskworld.data.scenarios.lookalike`):
-whatever the branch, in the same order, so the two branches' scenes are the same up to t_d. The family is
-not yet part of ``--benchmark lookalike``'s plan, whose pairs take an ``interactive`` risky branch
-(docs/data.md, "Look-alike families"): build its scenes with :func:`recipe` as ``open_scene``'s ``place``.
+whatever the branch, in the same order, so the two branches' scenes are the same up to t_d. A look-alike
+set's ``obstacle`` clips are this family's risky branch, each with its negative twin among the set's
+``non-interactive`` clips (``episode.generate_pair``).
 """
 
 from __future__ import annotations
@@ -25,6 +25,7 @@ import numpy as np
 from torchrl_riskworld.data.scenarios.lookalike import (
     DEFAULT_PARAMS,
     NEGATIVE,
+    RISKY,
     LookalikeParams,
     _branch,
     _shared,
@@ -111,3 +112,8 @@ def recipe(
         build(script, branch, params)
 
     return place
+
+
+#: Road family -> the look-alike benchmark's ``obstacle`` recipe (the risky branch; the negative one is a
+#: pair's ``non-interactive`` twin, ``episode.pair_places``).
+RECIPES = {road: recipe(road, RISKY) for road in ROAD_RECIPES}
