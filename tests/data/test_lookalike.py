@@ -35,7 +35,11 @@ from torchrl_riskworld.data.scenarios import (  # noqa: E402
     lookalike_obstacle,
     non_interactive,
 )
-from torchrl_riskworld.data.scenarios.benchmarks import manifest_road_families  # noqa: E402
+from torchrl_riskworld.data.scenarios.benchmarks import (  # noqa: E402
+    benchmark_types,
+    manifest_road_families,
+    planned_clips,
+)
 from torchrl_riskworld.data.scenarios.episode import ego_track, open_scene, recipes, replay  # noqa: E402
 from torchrl_riskworld.data.scenarios.lookalike import (  # noqa: E402
     NEGATIVE,
@@ -417,6 +421,23 @@ def test_resuming_an_unpaired_set_is_refused_and_says_why(tmp_path):
     assert all(job.pair_seed is not None for job in plan_of_manifest(earlier | {"pairs": True}))
     with pytest.raises(ValueError, match="pairs"):
         plan_of_manifest(earlier | {"pairs": "yes"})
+
+
+def test_resuming_a_set_of_the_two_type_plan_is_refused_and_it_reads_as_that_plan(tmp_path):
+    earlier = {"clips_per_type": 4, "seed": 0, "render": False, "lead": 0, "benchmark": "lookalike"}
+    earlier |= {"generator": "torchrl_riskworld.data.generate", "road_families": list(ROAD_RECIPES)}
+    earlier |= {"pairs": True}  # written before the obstacle family: no types
+    (tmp_path / "manifest.json").write_text(json.dumps(earlier))
+    (tmp_path / "clips").mkdir()
+    with pytest.raises(OutDirRefused, match=r"over its earlier types \(interactive, non-interactive; this"):
+        generate(tmp_path, 4, seed=0, workers=1, render=False, progress=False, benchmark="lookalike")
+    assert {job.scenario_type for job in plan_of_manifest(earlier)} == {"interactive", "non-interactive"}
+    assert (
+        planned_clips(earlier) == 8
+        and planned_clips(earlier | {"types": list(benchmark_types("lookalike"))}) == 16
+    )
+    with pytest.raises(ValueError, match="types"):
+        plan_of_manifest(earlier | {"types": ["collision"]})
 
 
 def test_an_unfinished_lookalike_set_names_its_benchmark(tmp_path):
