@@ -74,3 +74,18 @@ def test_union_of_shards_is_the_unsharded_dataset(one_per_type, tmp_path, capsys
     assert list(whole.glob("clips/*/*/annotation.json")) and (whole / "split.json").is_file()
     assert _files(merged).keys() == _files(whole).keys()
     assert _files(merged) == _files(whole)
+
+
+def test_pieces_keep_every_worker_busy_when_one_road_family_holds_most_clips():
+    """A look-alike set's highways hold two thirds of its pairs: they are cut into pieces no larger than
+    half a worker's share, so two workers share the load; a piece never mixes road families."""
+    from torchrl_riskworld.data.generation import _chunks
+
+    units = {"highway": [("h", i) for i in range(267)], "intersection": [("i", i) for i in range(67)]}
+    units["roundabout"] = [("r", i) for i in range(66)]
+    pieces = _chunks(units, workers=2)
+    assert max(len(piece) for piece in pieces) <= 100 and sum(map(len, pieces)) == 400
+    assert all(len({family for family, _ in piece}) == 1 for piece in pieces)
+    assert sorted(unit for piece in pieces for unit in piece) == sorted(u for v in units.values() for u in v)
+    # Families of even size stay one piece each (a default set's four families with two workers).
+    assert [len(piece) for piece in _chunks({f: list(range(50)) for f in "abcd"}, workers=2)] == [50] * 4

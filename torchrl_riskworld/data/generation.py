@@ -520,12 +520,14 @@ def _generate_locked(
 
 
 def _chunks(by_family: dict[str, list], workers: int) -> list[list]:
-    # Split each family's units into pieces so that `workers` processes stay busy; a piece never
-    # mixes families.
+    # Split each family's units into pieces of at most half a worker's share, so that `workers` processes
+    # stay busy when one family holds most units (a look-alike set's highways); a piece never mixes
+    # families. Largest first.
     total = sum(len(units) for units in by_family.values())
+    size = max(1, -(-total // (2 * workers)))
     pieces = []
     for units in by_family.values():
-        count = max(1, round(workers * len(units) / total))
-        size = -(-len(units) // count)
-        pieces += [units[i : i + size] for i in range(0, len(units), size)]
+        count = -(-len(units) // size)
+        step = -(-len(units) // count)
+        pieces += [units[i : i + step] for i in range(0, len(units), step)]
     return sorted(pieces, key=len, reverse=True)
