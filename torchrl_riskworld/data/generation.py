@@ -250,10 +250,10 @@ def _generate_unit(unit: list[Job], render: bool, lead: int) -> dict:
     first = unit[0]
     layout = layouts_in(first.family, first.split)[first.layout_index]
     novel = first.split == "test_novel"
-    common = dict(index=first.index, render=render, novel=novel, lead=lead, benchmark=first.benchmark)
+    common = dict(render=render, novel=novel, lead=lead, benchmark=first.benchmark)
     if first.pair_seed is None:
-        return {first.scenario_type: generate_clip(first.scenario_type, layout, first.seed, **common)}
-    common.pop("index")
+        clip = generate_clip(first.scenario_type, layout, first.seed, index=first.index, **common)
+        return {first.scenario_type: clip}
     names = {job.scenario_type: (job.index, job.seed) for job in unit}
     return generate_pair(layout, first.pair_seed, names, **common)
 

@@ -346,8 +346,7 @@ def generate_pair(
                 named = (*names[scenario_type], attempt)
                 clips[scenario_type] = _attempt(scenario_type, layout, named, sub_seed, recording, place)
         except Rejected as reason:
-            branch = lookalike.NEGATIVE if scenario_type == NEGATIVE_TYPE else lookalike.RISKY
-            reasons.append(f"attempt {attempt}: {branch} branch: {reason}")
+            reasons.append(f"attempt {attempt}: {lookalike.BRANCH_OF_TYPE[scenario_type]} branch: {reason}")
             continue
         pair = {scenario_type: annotation.name for scenario_type, (_, annotation) in clips.items()}
         for scenario_type, (_, annotation) in clips.items():

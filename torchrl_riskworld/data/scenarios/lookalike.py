@@ -463,7 +463,14 @@ def recipe(
     """The look-alike scene builder of a road family with its branch given (None: drawn with
     ``params.risky_probability``), for :func:`~torchrl_riskworld.data.scenarios.episode.open_scene`'s
     ``place``."""
-    build = ROAD_RECIPES[road_family]
+    return place_with(ROAD_RECIPES[road_family], branch, params)
+
+
+def place_with(
+    build: Callable[[Script, str | None, LookalikeParams], None], branch: str | None, params: LookalikeParams
+) -> Callable[[Script], None]:
+    """``build`` (a family's recipe ``(script, branch, params)``) with its branch and parameters bound: a
+    scene builder for ``open_scene``'s ``place``."""
 
     def place(script: Script) -> None:
         build(script, branch, params)

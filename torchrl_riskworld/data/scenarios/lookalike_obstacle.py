@@ -31,6 +31,7 @@ from torchrl_riskworld.data.scenarios.lookalike import (
     _shared,
     _walked,
     decide,
+    place_with,
 )
 from torchrl_riskworld.data.scenarios.script import FRAME_PERIOD, Script
 from torchrl_riskworld.data.scenarios.traffic import LANE_WIDTH, main_lanes, populate
@@ -106,12 +107,7 @@ def recipe(
     """The family's scene builder on a road family with its branch given (None: drawn with
     ``params.risky_probability``), for :func:`~torchrl_riskworld.data.scenarios.episode.open_scene`'s
     ``place`` (an ``obstacle`` scene in the risky branch, a ``non-interactive`` one in the negative)."""
-    build = ROAD_RECIPES[road_family]
-
-    def place(script: Script) -> None:
-        build(script, branch, params)
-
-    return place
+    return place_with(ROAD_RECIPES[road_family], branch, params)
 
 
 #: Road family -> the look-alike benchmark's ``obstacle`` recipe (the risky branch; the negative one is a
