@@ -89,3 +89,38 @@ def test_labels_follow_the_cause(branch, labelled, refused, why):
         assert event.interval is None and event.risk_objects == []
     with pytest.raises(Rejected, match=why):
         annotate(refused)
+
+
+def _speeds(script, sim):
+    # The car's recorded speed per frame (NaN where it is outside the recording radius).
+    car_id = sim.actor_id(script.risk[0])
+    row = (np.nan,) * 5
+    return np.array([np.hypot(*frame.actors.get(car_id, row)[3:5]) for frame in sim.frames])
+
+
+def test_over_the_cue_the_car_changes_speed_by_the_cue_only_then_commits():
+    """Over the cue's ramp the car speeds up or slows down by 0.6–1.0 m/s, small against the spread of the
+    speeds both branches roll at before t_d (1.0–2.8 m/s), so the present frame leaves the branch open; then
+    it commits (speeds up further, or comes to rest) over SETTLE frames."""
+    (risky, risky_sim, _), (negative, negative_sim, _) = (_run(b) for b in (RISKY, NEGATIVE))
+    decision = risky.decision
+    pulling, stopping = _speeds(risky, risky_sim), _speeds(negative, negative_sim)
+    rolling = pulling[decision.frame]
+    assert 1.0 <= rolling <= 2.8 and stopping[decision.frame] == rolling
+    ramp = slice(decision.frame, decision.cue_end + 1)
+    assert np.all(np.abs(pulling[ramp] - rolling) <= 1.0 + 1e-6)
+    assert np.all(np.abs(stopping[ramp] - rolling) <= 1.0 + 1e-6)
+    end = decision.cue_end + 1
+    assert pulling[end] - rolling >= 0.6 - 1e-6 and rolling - stopping[end] >= 0.6 - 1e-6
+    settled = decision.cue_end + lookalike_obstacle.SETTLE + 1
+    assert pulling[settled] - rolling >= 1.6 and stopping[settled] == 0.0
+
+
+def test_the_camera_sees_the_car_before_t_d():
+    """The ego is slow enough, and near enough at t_d, that the car is within the camera's 50 m for a while
+    before the decision: there is a history to read."""
+    script, sim, _ = _run(RISKY)
+    car_id = sim.actor_id(script.risk[0])
+    ego = np.array(sim.frames[script.decision.frame - 10].ego[:2])
+    car = np.array(sim.frames[script.decision.frame - 10].actors[car_id][:2])
+    assert np.hypot(*(car - ego)) < 50.0

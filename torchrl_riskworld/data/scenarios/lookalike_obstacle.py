@@ -18,22 +18,21 @@ set's ``obstacle`` clips are this family's risky branch, each with its negative 
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import replace
 
 import numpy as np
 
 from torchrl_riskworld.data.scenarios.lookalike import (
     DEFAULT_PARAMS,
-    NEGATIVE,
     RISKY,
     LookalikeParams,
-    _branch,
     _shared,
     _walked,
     decide,
+    eased,
     place_with,
 )
 from torchrl_riskworld.data.scenarios.script import FRAME_PERIOD, Script
+from torchrl_riskworld.data.scenarios.scripted_motion import Ramp
 from torchrl_riskworld.data.scenarios.traffic import LANE_WIDTH, main_lanes, populate
 
 FAMILY = "pulls_out_or_stays"
@@ -41,35 +40,48 @@ FAMILY = "pulls_out_or_stays"
 CAR = (4.5, 1.9)
 #: How far beyond a lane's edge highway-env still counts an object as on the lane [m].
 LANE_MARGIN = 1.0
+#: Frames over which the car commits after the cue: speeds up further or comes to rest (1 s).
+SETTLE = 20
 
 
 def highway(script: Script, branch: str | None, params: LookalikeParams = DEFAULT_PARAMS) -> None:
     """The ego in the rightmost lane; a car on the shoulder ahead pulls out and stalls in its lane, or
     stops on the shoulder."""
     lane_index = main_lanes(script)[-1]  # the rightmost lane: highway-env's lateral offsets grow to the right
-    ego_speed = script.draw((12.0, 15.0), (11.0, 12.0))  # slower than traffic: it must stop for the car
+    # Slower than traffic: it must stop for the car, and it sees the car (the camera's range, 50 m) for a
+    # while before t_d.
+    ego_speed = script.draw((8.0, 11.0), (7.0, 8.0))
     ego_s = 300.0
     script.ego = script.vehicle(lane_index, ego_s, ego_speed, target_speed=ego_speed, lane_change=False)
     script.family = FAMILY
     decision = decide(script, params, branch)
     angle = np.radians(script.draw((25.0, 35.0), (35.0, 40.0)))  # its heading off the road's
-    speed = script.draw((1.0, 1.6), (1.6, 2.0))  # rolling speed before t_d [m/s]
-    pull = script.uniform(3.0, 4.0)  # pulling out [m/s]
+    speed = script.draw((1.0, 2.8), (2.8, 3.4))  # rolling speed before t_d [m/s]
+    cue = script.uniform(0.6, 1.0)  # the change of speed over the cue's ramp, up or down [m/s]
+    pull = script.uniform(1.0, 2.0)  # the pulling car's further speed-up after the cue [m/s]
     half = LANE_WIDTH / 2
     # How far the angled car's box reaches to either side of its centre, across the lane [m].
     extent = CAR[0] / 2 * np.sin(angle) + CAR[1] / 2 * np.cos(angle)
     stay = half + extent + script.uniform(0.2, 0.5)  # the stopping car's centre offset: its box off the lane
     stall = half - script.uniform(0.6, 1.2)  # where the stalled car's centre stops (inside the lane) [m]
-    gap = script.uniform(40.0, 48.0)  # the ego to the car at t_d, along the road [m]
+    lead = script.uniform(1.6, 2.2)  # the ego's time to reach the car once it is on the ego's lane [s]
     shared = _shared(decision, speed)
-    command = _branch(decision, shared, pull, 0.0)
+    # Over the cue's ramp the car speeds up or slows down by `cue` only, so its speed stays within the
+    # range both branches roll at before t_d; after it the branch commits: the pulling car speeds up by
+    # `pull`, the stopping one comes to rest, each over SETTLE frames.
+    settled = decision.cue_end + SETTLE
+    pulling = eased(decision, shared, speed + cue).then((settled, speed + cue + pull))
+    stopping = eased(decision, shared, speed - cue).then((settled, 0.0))
+    command = pulling if decision.branch == RISKY else stopping
     lane = script.road.network.get_lane(lane_index)
-    # From the shared draws: where it is at t_d (the stopping branch rolls on while it slows down, to
-    # `stay`), where it starts, where the stalling one stops. At t_d its centre is more than half a lane
+    # From the shared draws: where it is at t_d (the stopping car rolls on to `stay` while it slows
+    # down), where it starts, where the stalling one stops. At t_d its centre is more than half a lane
     # plus LANE_MARGIN off the lane's centre (its box's reach exceeds the margin), off every driver's lane.
-    stopping = _branch(replace(decision, branch=NEGATIVE), shared, pull, 0.0)
-    end_of_cue = decision.frame + decision.ramp + 1
-    at_decision = stay + _walked(stopping, decision.frame, end_of_cue) * np.sin(angle)
+    at_decision = stay + _walked(stopping, decision.frame, settled + 1) * np.sin(angle)
+    # The frame the pulling car's centre comes within LANE_MARGIN of the lane, where the ego's driver
+    # takes it for an object on its lane; the ego is `lead` seconds away from it then.
+    on_lane = _frames_to(pulling, decision.frame, (at_decision - half - LANE_MARGIN) / np.sin(angle))
+    gap = ego_speed * ((on_lane - decision.frame) * FRAME_PERIOD + lead)  # the ego to the car at t_d [m]
     s_decision = ego_s + ego_speed * decision.frame * FRAME_PERIOD + gap
     lateral = at_decision + _walked(shared, 0, decision.frame) * np.sin(angle)
     start = lane.position(s_decision - (lateral - at_decision) / np.tan(angle), lateral)
@@ -88,13 +100,22 @@ def highway(script: Script, branch: str | None, params: LookalikeParams = DEFAUL
     def pace(frame: int) -> None:
         car.speed = command(frame)
 
-    for frame in range(decision.onset, decision.frame + decision.ramp + 1):
+    for frame in range(decision.onset, settled + 1):
         script.at(frame, lambda frame=frame: pace(frame))
     script.risk.append(car)
     # Nothing else ahead in the ego's lane: a leader it follows would be a second cause.
     populate(
         script, lane_index, ego_s, ego_speed, keep_clear=[(lane_index, ego_s - 10.0, None)], clear_ahead=None
     )
+
+
+def _frames_to(speed: Ramp, first: int, distance: float) -> int:
+    # The first frame by which a walker paced by `speed` from frame `first` has covered `distance` [m].
+    frame, covered = first, 0.0
+    while covered < distance:
+        covered += speed(frame) * FRAME_PERIOD
+        frame += 1
+    return frame
 
 
 #: Road family -> the family's recipe ``(script, branch, params)``.
