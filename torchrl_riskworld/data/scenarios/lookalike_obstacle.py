@@ -3,10 +3,12 @@
 ``pulls_out_or_stays`` (highway): a car stands on the right shoulder ahead of the ego, which drives the
 rightmost lane. From the shared onset it rolls slowly forward and towards the lane at an angle, its centre
 kept more than half a lane plus 1 m off the lane's centre up to t_d, where a driver's IDM does not take it
-for an object on its lane (highway-env counts an object on a lane within 1 m outside its edge). After t_d
-the risky branch speeds up as if pulling out and stalls with its centre inside the lane, a static object
-half in the ego's way (an ``obstacle`` event: the ego brakes for it); the negative branch slows to a stop on
-the shoulder, where the ego passes it unchanged (``non-interactive``). The car is a road object the script
+for an object on its lane (highway-env counts an object on a lane within 1 m outside its edge). Over the
+cue's ramp after t_d the car only speeds up or slows down a little, against the spread of the speeds it
+rolls at, so its present speed leaves the branch open while its history shows the change; then the branch
+commits: the risky car speeds up as if pulling out and stalls with its centre inside the lane, a static
+object half in the ego's way (an ``obstacle`` event: the ego brakes for it); the negative one comes to rest
+on the shoulder, where the ego passes it unchanged (``non-interactive``). The car is a road object the script
 moves (``Script.walker`` with a car's size and category), as the pedestrians of the intersection family are.
 
 The draws are made as every look-alike family's (:mod:`~torchrl_riskworld.data.scenarios.lookalike`):
