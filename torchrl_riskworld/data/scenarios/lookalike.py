@@ -119,8 +119,9 @@ def decide(script: Script, params: LookalikeParams, branch: str | None) -> Decis
     return decision
 
 
-def _shared(decision: Decision, value: float) -> Ramp:
-    # The command both branches run: 0 until the onset, built up to `value`, held until t_d.
+def shared_command(decision: Decision, value: float) -> Ramp:
+    """The command both branches run: 0 until the onset, built up to ``value`` over :data:`BUILD_UP`
+    frames, held until t_d."""
     return Ramp(((decision.onset, 0.0), (decision.onset + BUILD_UP, value), (decision.frame, value)))
 
 
@@ -195,7 +196,7 @@ def _cut_in_or_correct(
     gap = -relative * (headway + decision.frame * FRAME_PERIOD)  # bumper to bumper at frame 0 [m]
     centre_gap = gap + (actor.LENGTH + script.ego.LENGTH) / 2
     actor.position = script.road.network.get_lane(lane).position(ego_s + centre_gap, 0.0)
-    speed = _branch(decision, _shared(decision, toward * drift), toward * complete, -toward * back)
+    speed = _branch(decision, shared_command(decision, toward * drift), toward * complete, -toward * back)
     # The completed cut-in hands over to lane keeping in the ego's lane once past the lane line; the
     # correction once back on its lane centre.
     release = (0.6 * LANE_WIDTH * toward, ego_lane) if decision.branch == RISKY else (0.0, lane)
@@ -274,15 +275,15 @@ def _pedestrian_steps_out_or_stops(script: Script, decision: Decision) -> None:
     brisk = speed * script.uniform(1.05, 1.25)  # stepping out [m/s]
     kerb = width / 2 + script.uniform(1.6, 2.2)  # where the stopping pedestrian stands (lateral) [m]
     lead = script.draw((0.5, 2.0), (2.0, 3.0))  # it is mid-lane this long before the ego reaches it [s]
-    shared = _shared(decision, speed)
+    shared = shared_command(decision, speed)
     command = _branch(decision, shared, brisk, 0.0)
     # From the shared draws: where it is at t_d (the stop ramps its speed down to 0 on the kerb), where
     # it starts, and when the one stepping out is mid-lane.
     at_decision = kerb + speed * decision.ramp * FRAME_PERIOD / 2
-    start_lateral = at_decision + _walked(shared, 0, decision.frame)
+    start_lateral = at_decision + walked(shared, 0, decision.frame)
     stepping = eased(decision, shared, brisk)
     mid_lane = decision.frame + 1
-    while _walked(stepping, decision.frame, mid_lane) < at_decision:
+    while walked(stepping, decision.frame, mid_lane) < at_decision:
         mid_lane += 1
     end_lateral = -(1.5 * width + 2.0)
     # The ego slows for the intersection: the pedestrian is within the recording radius before t_d.
@@ -327,7 +328,7 @@ def _slows_then_goes_or_stops(
     travels before t_d [m], the frame at which the going branch reaches the point (``to_point`` metres on
     from t_d) and the branch's acceleration command.
     """
-    shared = _shared(decision, -brake)
+    shared = shared_command(decision, -brake)
     travelled, at_decision = _drive(shared, speed, 0, decision.frame)
     if at_decision < 2.0:
         raise Rejected(f"the {actor} would stop before its decision")
@@ -362,9 +363,9 @@ def _drive(command: Ramp, speed: float, first: int, last: int) -> tuple[float, f
     return travelled, speed
 
 
-def _walked(speed: Ramp, first: int, last: int) -> float:
-    # Distance [m] a walker paced by `speed` covers from frame first to last (it walks at the speed
-    # set on the frame before: the script moves walkers before it runs the frame's triggers).
+def walked(speed: Ramp, first: int, last: int) -> float:
+    """The distance [m] a walker paced by ``speed`` covers from frame ``first`` to ``last`` (it walks at the
+    speed set on the frame before: the script moves walkers before it runs the frame's triggers)."""
     return sum(speed(frame) for frame in range(first, last)) * FRAME_PERIOD
 
 

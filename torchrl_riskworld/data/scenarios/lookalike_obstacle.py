@@ -27,11 +27,11 @@ from torchrl_riskworld.data.scenarios.lookalike import (
     DEFAULT_PARAMS,
     RISKY,
     LookalikeParams,
-    _shared,
-    _walked,
     decide,
     eased,
     place_with,
+    shared_command,
+    walked,
 )
 from torchrl_riskworld.data.scenarios.script import FRAME_PERIOD, Script
 from torchrl_riskworld.data.scenarios.scripted_motion import Ramp
@@ -67,7 +67,7 @@ def highway(script: Script, branch: str | None, params: LookalikeParams = DEFAUL
     stay = half + extent + script.uniform(0.2, 0.5)  # the stopping car's centre offset: its box off the lane
     stall = half - script.uniform(0.6, 1.2)  # where the stalled car's centre stops (inside the lane) [m]
     lead = script.uniform(1.6, 2.2)  # the ego's time to reach the car once it is on the ego's lane [s]
-    shared = _shared(decision, speed)
+    shared = shared_command(decision, speed)
     # Over the cue's ramp the car speeds up or slows down by `cue` only, so its speed stays within the
     # range both branches roll at before t_d; after it the branch commits: the pulling car speeds up by
     # `pull`, the stopping one comes to rest, each over SETTLE frames.
@@ -79,13 +79,13 @@ def highway(script: Script, branch: str | None, params: LookalikeParams = DEFAUL
     # From the shared draws: where it is at t_d (the stopping car rolls on to `stay` while it slows
     # down), where it starts, where the stalling one stops. At t_d its centre is more than half a lane
     # plus LANE_MARGIN off the lane's centre (its box's reach exceeds the margin), off every driver's lane.
-    at_decision = stay + _walked(stopping, decision.frame, settled + 1) * np.sin(angle)
+    at_decision = stay + walked(stopping, decision.frame, settled + 1) * np.sin(angle)
     # The frame the pulling car's centre comes within LANE_MARGIN of the lane, where the ego's driver
     # takes it for an object on its lane; the ego is `lead` seconds away from it then.
     on_lane = _frames_to(pulling, decision.frame, (at_decision - half - LANE_MARGIN) / np.sin(angle))
     gap = ego_speed * ((on_lane - decision.frame) * FRAME_PERIOD + lead)  # the ego to the car at t_d [m]
     s_decision = ego_s + ego_speed * decision.frame * FRAME_PERIOD + gap
-    lateral = at_decision + _walked(shared, 0, decision.frame) * np.sin(angle)
+    lateral = at_decision + walked(shared, 0, decision.frame) * np.sin(angle)
     start = lane.position(s_decision - (lateral - at_decision) / np.tan(angle), lateral)
     end = lane.position(s_decision + (at_decision - stall) / np.tan(angle), stall)
     heading = float(np.arctan2(*(end - start)[::-1]))
