@@ -40,7 +40,7 @@ def test_the_branches_are_identical_up_to_t_d_and_the_car_stalls_in_the_lane_or_
     assert risky.family == negative.family == lookalike_obstacle.FAMILY
     t_d = risky.decision.frame
     assert negative.decision.frame == t_d and risky.clip_window == negative.clip_window
-    for before in range(t_d):
+    for before in range(t_d + 1):  # the speed set at t_d is walked from t_d + 1
         a, b = risky_sim.frames[before], negative_sim.frames[before]
         assert a.ego == b.ego and a.actors == b.actors, before
     car_id = risky_sim.actor_id(risky.risk[0])
@@ -100,27 +100,45 @@ def _speeds(script, sim):
 
 def test_over_the_cue_the_car_changes_speed_by_the_cue_only_then_commits():
     """Over the cue's ramp the car speeds up or slows down by 0.6–1.0 m/s, small against the spread of the
-    speeds both branches roll at before t_d (1.0–2.8 m/s), so the present frame leaves the branch open; then
+    speeds both branches roll at before t_d (1.2–3.0 m/s), so the present frame leaves the branch open; then
     it commits (speeds up further, or comes to rest) over SETTLE frames."""
     (risky, risky_sim, _), (negative, negative_sim, _) = (_run(b) for b in (RISKY, NEGATIVE))
     decision = risky.decision
     pulling, stopping = _speeds(risky, risky_sim), _speeds(negative, negative_sim)
     rolling = pulling[decision.frame]
-    assert 1.0 <= rolling <= 2.8 and stopping[decision.frame] == rolling
+    assert 1.2 <= rolling <= 3.0 and stopping[decision.frame] == rolling
     ramp = slice(decision.frame, decision.cue_end + 1)
     assert np.all(np.abs(pulling[ramp] - rolling) <= 1.0 + 1e-6)
     assert np.all(np.abs(stopping[ramp] - rolling) <= 1.0 + 1e-6)
-    end = decision.cue_end + 1
+    end = decision.cue_end + 1  # the speed set at the cue's end, walked from the next frame
     assert pulling[end] - rolling >= 0.6 - 1e-6 and rolling - stopping[end] >= 0.6 - 1e-6
     settled = decision.cue_end + lookalike_obstacle.SETTLE + 1
     assert pulling[settled] - rolling >= 1.6 and stopping[settled] == 0.0
 
 
-def test_the_camera_sees_the_car_before_t_d():
-    """The ego is slow enough, and near enough at t_d, that the car is within the camera's 50 m for a while
-    before the decision: there is a history to read."""
-    script, sim, _ = _run(RISKY)
-    car_id = sim.actor_id(script.risk[0])
-    ego = np.array(sim.frames[script.decision.frame - 10].ego[:2])
-    car = np.array(sim.frames[script.decision.frame - 10].actors[car_id][:2])
-    assert np.hypot(*(car - ego)) < 50.0
+@pytest.mark.parametrize("novel", [False, True])
+def test_the_camera_records_the_car_a_second_before_t_d(novel):
+    """The ego is slow enough, and near enough, that the car is within the recording radius (the camera's
+    range) from SEEN_BEFORE frames before t_d on: there is a history to read."""
+    checked = 0
+    for seed in range(4):
+        try:
+            script, sim, _ = _run(RISKY, novel=novel, seed=seed)
+        except Rejected as rejected:  # a scene placed too far is redrawn by the generator
+            assert "beyond the camera's range" in str(rejected)
+            continue
+        car_id = sim.actor_id(script.risk[0])
+        first = script.decision.frame - lookalike_obstacle.SEEN_BEFORE
+        assert all(car_id in frame.actors for frame in sim.frames[first : script.decision.frame + 1]), seed
+        checked += 1
+    assert checked >= 3
+
+
+def test_a_car_that_reaches_its_stall_point_stands_still():
+    """Once the pulling car has reached its stall point it stands: no later command gives it a speed."""
+    script, sim, _ = _run(RISKY, novel=True)
+    speeds = _speeds(script, sim)
+    car = script.risk[0]
+    stalled = next(f for f in range(len(speeds)) if speeds[f] == 0.0 and f > script.decision.frame)
+    assert car.walked == pytest.approx(car.stop_at)
+    assert np.all(speeds[stalled:][~np.isnan(speeds[stalled:])] == 0.0)

@@ -364,8 +364,9 @@ def _drive(command: Ramp, speed: float, first: int, last: int) -> tuple[float, f
 
 
 def walked(speed: Ramp, first: int, last: int) -> float:
-    """The distance [m] a walker paced by ``speed`` covers from frame ``first`` to ``last`` (it walks at the
-    speed set on the frame before: the script moves walkers before it runs the frame's triggers)."""
+    """The distance [m] a walker paced by ``speed`` covers from frame ``first`` to ``last`` (exclusive; it
+    walks at the speed set on the frame before: the script moves walkers before it runs the frame's
+    triggers)."""
     return sum(speed(frame) for frame in range(first, last)) * FRAME_PERIOD
 
 

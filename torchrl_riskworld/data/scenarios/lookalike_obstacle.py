@@ -33,7 +33,7 @@ from torchrl_riskworld.data.scenarios.lookalike import (
     shared_command,
     walked,
 )
-from torchrl_riskworld.data.scenarios.script import FRAME_PERIOD, Script
+from torchrl_riskworld.data.scenarios.script import FRAME_PERIOD, Rejected, Script
 from torchrl_riskworld.data.scenarios.scripted_motion import Ramp
 from torchrl_riskworld.data.scenarios.traffic import LANE_WIDTH, main_lanes, populate
 
@@ -44,6 +44,10 @@ CAR = (4.5, 1.9)
 LANE_MARGIN = 1.0
 #: Frames over which the car commits after the cue: speeds up further or comes to rest (1 s).
 SETTLE = 20
+#: The camera sees the car at least SEEN_BEFORE frames (1 s) before t_d: it is within SEEN_RANGE [m] of
+#: the ego then (the camera's range is 50 m; the margin covers its position noise).
+SEEN_BEFORE = 20
+SEEN_RANGE = 48.0
 
 
 def highway(script: Script, branch: str | None, params: LookalikeParams = DEFAULT_PARAMS) -> None:
@@ -58,7 +62,7 @@ def highway(script: Script, branch: str | None, params: LookalikeParams = DEFAUL
     script.family = FAMILY
     decision = decide(script, params, branch)
     angle = np.radians(script.draw((25.0, 35.0), (35.0, 40.0)))  # its heading off the road's
-    speed = script.draw((1.0, 2.8), (2.8, 3.4))  # rolling speed before t_d [m/s]
+    speed = script.draw((1.2, 3.0), (3.0, 4.8))  # rolling speed before t_d [m/s]
     cue = script.uniform(0.6, 1.0)  # the change of speed over the cue's ramp, up or down [m/s]
     pull = script.uniform(1.0, 2.0)  # the pulling car's further speed-up after the cue [m/s]
     half = LANE_WIDTH / 2
@@ -68,9 +72,10 @@ def highway(script: Script, branch: str | None, params: LookalikeParams = DEFAUL
     stall = half - script.uniform(0.6, 1.2)  # where the stalled car's centre stops (inside the lane) [m]
     lead = script.uniform(1.6, 2.2)  # the ego's time to reach the car once it is on the ego's lane [s]
     shared = shared_command(decision, speed)
-    # Over the cue's ramp the car speeds up or slows down by `cue` only, so its speed stays within the
-    # range both branches roll at before t_d; after it the branch commits: the pulling car speeds up by
-    # `pull`, the stopping one comes to rest, each over SETTLE frames.
+    # Over the cue's ramp the car speeds up or slows down by `cue` only, less than the spread of the
+    # speeds both branches roll at before t_d (1.8 m/s in either range), so the speeds the two branches
+    # reach overlap; after it the branch commits: the pulling car speeds up by `pull`, the stopping one
+    # comes to rest, each over SETTLE frames.
     settled = decision.cue_end + SETTLE
     pulling = eased(decision, shared, speed + cue).then((settled, speed + cue + pull))
     stopping = eased(decision, shared, speed - cue).then((settled, 0.0))
@@ -81,11 +86,19 @@ def highway(script: Script, branch: str | None, params: LookalikeParams = DEFAUL
     # plus LANE_MARGIN off the lane's centre (its box's reach exceeds the margin), off every driver's lane.
     at_decision = stay + walked(stopping, decision.frame, settled + 1) * np.sin(angle)
     # The frame the pulling car's centre comes within LANE_MARGIN of the lane, where the ego's driver
-    # takes it for an object on its lane; the ego is `lead` seconds away from it then.
-    on_lane = _frames_to(pulling, decision.frame, (at_decision - half - LANE_MARGIN) / np.sin(angle))
-    gap = ego_speed * ((on_lane - decision.frame) * FRAME_PERIOD + lead)  # the ego to the car at t_d [m]
+    # takes it for an object on its lane; the ego is `lead` seconds (along the road) behind it then.
+    to_lane = (at_decision - half - LANE_MARGIN) / np.sin(angle)  # along its heading [m]
+    on_lane = _frames_to(pulling, decision.frame, to_lane)
+    ahead = ego_speed * ((on_lane - decision.frame) * FRAME_PERIOD + lead)  # the ego's travel meanwhile
+    gap = ahead - to_lane * np.cos(angle)  # the ego to the car at t_d, along the road [m]
     s_decision = ego_s + ego_speed * decision.frame * FRAME_PERIOD + gap
     lateral = at_decision + walked(shared, 0, decision.frame) * np.sin(angle)
+    # The camera sees it SEEN_BEFORE frames before t_d (where both branches are one scene): there is a
+    # history to read.
+    earlier = walked(shared, decision.frame - SEEN_BEFORE, decision.frame)
+    along = gap + ego_speed * SEEN_BEFORE * FRAME_PERIOD - earlier * np.cos(angle)
+    if np.hypot(along, at_decision + earlier * np.sin(angle)) > SEEN_RANGE:
+        raise Rejected("the car would be beyond the camera's range a second before t_d")
     start = lane.position(s_decision - (lateral - at_decision) / np.tan(angle), lateral)
     end = lane.position(s_decision + (at_decision - stall) / np.tan(angle), stall)
     heading = float(np.arctan2(*(end - start)[::-1]))
@@ -100,7 +113,8 @@ def highway(script: Script, branch: str | None, params: LookalikeParams = DEFAUL
     )
 
     def pace(frame: int) -> None:
-        car.speed = command(frame)
+        if car.walked < car.stop_at:  # a car at its stall point stands (the walker zeroed its speed)
+            car.speed = command(frame)
 
     for frame in range(decision.onset, settled + 1):
         script.at(frame, lambda frame=frame: pace(frame))
