@@ -127,6 +127,29 @@ def slows_then_goes(x: float):
     return torch.stack((torch.full((T,), x), y), -1), velocity, torch.ones(T, dtype=torch.bool)
 
 
+def test_a_change_that_pauses_for_at_most_lag_frames_is_one_manoeuvre():
+    """Speeding up in two steps (1 m/s² from frame 10, 2 m/s² from 16) is one manoeuvre: the change pauses
+    3 frames, no longer than the lag it is measured over; the speed-up's end 6 frames later is another."""
+    rows = torch.arange(T)
+    acceleration = torch.where(
+        rows >= 25, 0.0, torch.where(rows >= 16, 2.0, torch.where(rows >= 10, 1.0, 0.0))
+    )
+    speed = 5.0 + (acceleration * DT).cumsum(0)
+    y = torch.cat((torch.zeros(1), (speed[1:] * DT).cumsum(0)))
+    velocity = torch.stack((torch.zeros(T), speed), -1)
+    clip = braking_clip(
+        [
+            (
+                torch.stack((torch.full((T,), 28.0), y - y[CROSSING_FRAME]), -1),
+                velocity,
+                torch.ones(T, dtype=torch.bool),
+            )
+        ]
+    )
+    assert manoeuvre_runs(clip, 0, REACTION[0], change=0.2, lag=3)[1] == [(10, 18), (25, 27)]
+    assert manoeuvre_runs(clip, 0, REACTION[0], change=0.2, lag=2)[1] == [(10, 11), (16, 17), (25, 26)]
+
+
 def test_the_window_opens_at_the_manoeuvre_that_turned_the_actor_towards_the_ego_with_closing_change():
     clip = braking_clip([slows_then_goes(x=28.0)])
     assert manoeuvre_runs(clip, 0, REACTION[0], change=0.2, lag=3)[1] == [(5, 7), (15, 17), (24, 26)]

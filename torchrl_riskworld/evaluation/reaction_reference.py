@@ -207,9 +207,10 @@ def manoeuvre_runs(
 
     The actor manoeuvres at frame s when its logged acceleration (world frame, from its logged velocities)
     differs from that of one of the ``lag`` frames before by more than ``change`` [m/s²]. Runs of such frames
-    one frame apart are one manoeuvre (a ramp's change can dip under ``change`` for a frame); runs further
-    apart are not (the shared start of a look-alike scene, 0.3 s or more before its decision, is a manoeuvre
-    of its own). Frames where the actor is not logged do not count.
+    at most ``lag`` frames apart are one manoeuvre (a ramp's change can dip under ``change`` for as long as
+    the change is measured over: a minimum-jerk cue's, near its largest acceleration, for 2–3 frames); runs
+    further apart are not (the shared start of a look-alike scene, 0.3 s or more before its decision, is a
+    manoeuvre of its own). Frames where the actor is not logged do not count.
 
     Shapes:
         Returns (acceleration [T, 2] [m/s²], [(first, last), ...] clip frame indices, inclusive, in order).
@@ -222,7 +223,7 @@ def manoeuvre_runs(
     for k in range(1, min(lag, len(present) - 1) + 1):  # against each of the lag frames before
         delta = torch.linalg.vector_norm(acceleration[k:] - acceleration[:-k], dim=-1)
         changing[k:] |= (delta > change) & logged[k:] & logged[:-k]
-    return acceleration, active_runs(changing[: before + 1], max_gap=1)
+    return acceleration, active_runs(changing[: before + 1], max_gap=lag)
 
 
 def manoeuvre_onset(
