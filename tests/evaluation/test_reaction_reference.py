@@ -4,6 +4,7 @@ crosses its path or stands beside it; the flags follow the labeller's rule on th
 import json
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -163,6 +164,24 @@ def test_the_window_opens_at_the_manoeuvre_that_turned_the_actor_towards_the_ego
     yielding.get(keys.CLIP_ACTOR_VELOCITY)[:, 0, 1] *= -1  # it moves, and speeds up, away from the path
     assert closing_onset(yielding, 0, REACTION[0], change=0.2, lag=3) is None
     assert closing_onset(braking_clip([static(30.0, 0.0, T)]), 0, REACTION[0], change=0.2, lag=3) is None
+
+
+def test_a_car_ahead_pulling_out_towards_the_egos_path_is_closing_though_it_moves_away():
+    """A car 4 m off the ego's path ahead, rolling at 2 m/s angled 30° towards it, that speeds up at 2 m/s²
+    from frame 12: its acceleration points away from the ego behind it, but straight at the ego's path, so
+    the pull-out is the closing manoeuvre; an actor on the path gets no such allowance."""
+    rows = torch.arange(T, dtype=torch.float32)
+    speed = 2.0 + 2.0 * DT * (rows - 11).clamp_min(0)  # faster from frame 12
+    heading = torch.tensor(np.radians(30.0), dtype=torch.float32)
+    along = torch.stack((heading.cos(), heading.sin()))
+    travelled = torch.cat((torch.zeros(1), (speed[1:] * DT).cumsum(0)))
+    xy = torch.tensor([30.0, -4.0]) + travelled.unsqueeze(-1) * along
+    clip = braking_clip([(xy, speed.unsqueeze(-1) * along, torch.ones(T, dtype=torch.bool))])
+    assert closing_onset(clip, 0, REACTION[0], change=0.2, lag=3) == 12
+    on_path = braking_clip(
+        [(xy - torch.tensor([0.0, xy[12, 1]]), speed.unsqueeze(-1) * along, torch.ones(T, dtype=torch.bool))]
+    )
+    assert closing_onset(on_path, 0, REACTION[0], change=0.2, lag=3) is None
 
 
 def _on_ring(radius, arc):

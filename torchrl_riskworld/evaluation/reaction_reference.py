@@ -75,6 +75,9 @@ CHANGE_GRID = (0.05, 0.1, 0.2)
 #: manoeuvre began (``"actor_change"``: its last manoeuvre; ``"closing_change"``: its last one that turned
 #: it towards the ego, :func:`closing_onset`).
 OPENINGS = ("lead", "actor_change", "closing_change")
+#: How far off the ego's path [m] an actor must be for a manoeuvre straight at the path to count as closing
+#: (:func:`closing_onset`); nearer, only one at the ego does.
+PATH_MARGIN = 1.0
 _ACTOR_BOX = (keys.CLIP_ACTOR_HEADING, keys.CLIP_ACTOR_LENGTH, keys.CLIP_ACTOR_WIDTH)  # beside the centre
 
 
@@ -250,32 +253,40 @@ def closing_onset(
     dt: float = DEFAULT_CAUSAL.dt,
 ) -> int | None:
     """The first frame of the actor's last manoeuvre begun at or before frame ``before`` that turned it
-    towards the ego.
+    towards the ego or its path.
 
     A manoeuvre (:func:`manoeuvre_runs`) turns the actor towards the ego when its acceleration change
-    against the frame before the manoeuvre, at its largest over the manoeuvre, points at the ego's logged
-    position of frame ``before`` (from the actor's position where the manoeuvre begins) by more than
-    ``toward`` [m/s²]: speeding up towards a conflict point ahead, drifting towards the ego's lane. A
-    manoeuvre that slows it or turns it away (yielding, correcting, a car taking its speed on a ring) does
+    against the frame before the manoeuvre, at its largest over the manoeuvre, points by more than ``toward``
+    [m/s²] at the ego's logged position of frame ``before``, or, for an actor ahead of the ego and more than
+    :data:`PATH_MARGIN` off its path, straight at that path (the line through the ego's position along its
+    heading), both from the actor's position where the manoeuvre begins: speeding up towards a conflict
+    point ahead, drifting towards the ego's lane, pulling out into it ahead of the ego. A manoeuvre that
+    slows it or turns it away (yielding, correcting, a car taking its speed on a ring it has entered) does
     not open a window: on a look-alike scene that is the shared start, and the actor's settling after its
     cue, which :func:`manoeuvre_onset` would take for the manoeuvre the ego answers.
 
     Returns:
-        A clip frame index, or None when no manoeuvre turned the actor towards the ego.
+        A clip frame index, or None when no manoeuvre turned the actor towards the ego or its path.
     """
     acceleration, runs = manoeuvre_runs(clip, slot, before, change=change, lag=lag, dt=dt)
     present = clip.get(keys.CLIP_ACTOR_PRESENT)[:, slot]
     xy = clip.get(keys.CLIP_ACTOR_XY).float()[:, slot]
     ego = clip.get(keys.CLIP_EGO_XY).float()[before]
-    for first, last in reversed(runs):
+    heading = clip.get(keys.CLIP_EGO_HEADING).float()[before]
+    along = torch.stack((torch.cos(heading), torch.sin(heading)))
+
+    def closing(first: int, last: int) -> bool:
         if first < 2 or not present[first - 2 : first].all():  # no logged acceleration before the manoeuvre
-            continue
-        direction = ego - xy[first]
-        direction = direction / torch.linalg.vector_norm(direction).clamp_min(1e-6)
-        closing = (acceleration[first : last + 1] - acceleration[first - 1]) @ direction  # [run]
-        if float(closing.max()) > toward:
-            return first
-    return None
+            return False
+        offset = xy[first] - ego  # from the ego to the actor
+        directions = [-offset / torch.linalg.vector_norm(offset).clamp_min(1e-6)]
+        across = offset - (offset @ along) * along  # from the ego's path to the actor
+        if float(offset @ along) > 0.0 and float(torch.linalg.vector_norm(across)) > PATH_MARGIN:
+            directions.append(-across / torch.linalg.vector_norm(across))
+        changes = acceleration[first : last + 1] - acceleration[first - 1]  # [run, 2]
+        return max(float((changes @ direction).max()) for direction in directions) > toward
+
+    return next((first for first, last in reversed(runs) if closing(first, last)), None)
 
 
 @dataclass(frozen=True)
@@ -462,6 +473,7 @@ __all__ = [
     "CHANGE_GRID",
     "LEAD_GRID",
     "OPENINGS",
+    "PATH_MARGIN",
     "REACH_GRID",
     "Reaction",
     "ReactionReference",
