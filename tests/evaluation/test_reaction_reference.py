@@ -184,6 +184,23 @@ def test_a_car_ahead_pulling_out_towards_the_egos_path_is_closing_though_it_move
     assert closing_onset(on_path, 0, REACTION[0], change=0.2, lag=3) is None
 
 
+def test_a_turn_towards_the_egos_path_from_inside_its_lane_is_not_closing():
+    """A car 50 m ahead driving along the ego's heading that turns towards the line along it at 1 m/s²
+    from frame 12: from 4 m off (beside the ego's lane) the turn points at its path and closes; from 2 m
+    off (in the ego's lane, within PATH_MARGIN, as a car on a roundabout's ring follows its curve) it does
+    not."""
+    rows = torch.arange(T, dtype=torch.float32)
+    lateral_speed = 1.0 * DT * (rows - 11).clamp_min(0)  # towards the path (+y) from frame 12
+    travelled = torch.stack(
+        (5.0 * DT * rows, torch.cat((torch.zeros(1), (lateral_speed[1:] * DT).cumsum(0)))), -1
+    )
+    velocity = torch.stack((torch.full((T,), 5.0), lateral_speed), -1)
+    present = torch.ones(T, dtype=torch.bool)
+    for off, expected in ((4.0, 12), (2.0, None)):
+        clip = braking_clip([(torch.tensor([50.0, -off]) + travelled, velocity, present)])
+        assert closing_onset(clip, 0, REACTION[0], change=0.2, lag=3) == expected, off
+
+
 def _on_ring(radius, arc):
     angle = arc / radius
     return torch.stack((radius * angle.sin(), radius * (1 - angle.cos())), -1), angle

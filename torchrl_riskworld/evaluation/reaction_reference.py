@@ -76,8 +76,11 @@ CHANGE_GRID = (0.05, 0.1, 0.2)
 #: it towards the ego, :func:`closing_onset`).
 OPENINGS = ("lead", "actor_change", "closing_change")
 #: How far off the ego's path [m] an actor must be for a manoeuvre straight at the path to count as closing
-#: (:func:`closing_onset`); nearer, only one at the ego does.
-PATH_MARGIN = 1.0
+#: (:func:`closing_onset`); nearer, only one at the ego does. Half a lane and half a car's width: an actor
+#: nearer than that is in the ego's lane already, and turning there is following the road (a car that has
+#: entered a roundabout's ring ahead of the ego turns towards the line along the ego's heading as the ring
+#: curves; with 1 m that turn, 2–3 s after its entry, opened the window on seed 41's and 42's val).
+PATH_MARGIN = 2.5
 _ACTOR_BOX = (keys.CLIP_ACTOR_HEADING, keys.CLIP_ACTOR_LENGTH, keys.CLIP_ACTOR_WIDTH)  # beside the centre
 
 
