@@ -51,6 +51,7 @@ from torchrl_riskworld.data.scenarios.lookalike import (  # noqa: E402
 from torchrl_riskworld.data.scenarios.roads import LAYOUTS, Layout  # noqa: E402
 from torchrl_riskworld.data.scenarios.script import Decision, Rejected, Script  # noqa: E402
 from torchrl_riskworld.data.scenarios.scripted_motion import Ramp  # noqa: E402
+from torchrl_riskworld.data.scenarios.traffic import LANE_WIDTH  # noqa: E402
 
 HIGHWAY = Layout("highway", (("angle", 0), ("lanes", 3)))  # x along the road, y across it
 INTERSECTION = LAYOUTS["intersection"][0]
@@ -150,6 +151,34 @@ def test_a_completed_and_a_corrected_cut_in_drift_apart_gradually():
         assert np.nanmax(steps) < 0.2, branch  # per frame [m/s]: a ramp, not a step
     assert toward * lateral[RISKY][t_d + 30] > toward * lateral[RISKY][t_d - 1]  # it completes
     assert toward * lateral[NEGATIVE][t_d + 30] < 0  # it steers back
+
+
+def test_a_cut_in_cue_leaves_the_present_open_then_commits_and_the_correction_is_not_followed():
+    """Over the cue's ramp the neighbour's lateral speed changes by the cue only (at most 0.25 m/s each
+    way), so across scenes the speeds both branches reach at the cue's end overlap; after it the branch
+    commits (the cut-in crosses into the ego's lane, the correction returns to its lane centre); the
+    correcting twin never comes within a lane's half plus highway-env's 1 m margin of the ego's lane
+    centre, where the ego would follow it."""
+    reached = {RISKY: [], NEGATIVE: []}
+    for seed in (3, 4, 5, 7, 8):
+        runs = {branch: _run(HIGHWAY, seed, branch, 200) for branch in (RISKY, NEGATIVE)}
+        decision = runs[RISKY][0].decision
+        t_d, end = decision.frame, decision.cue_end
+        across = {}  # the neighbour's recorded offset from the ego across the road (HIGHWAY: along y)
+        for branch, (script, sim) in runs.items():
+            rows = zip(_risk_track(script, sim), sim.frames, strict=True)
+            across[branch] = np.array([row[1] - frame.ego[1] for row, frame in rows])
+        toward = -np.sign(across[RISKY][t_d])  # the sign of a move towards the ego's lane centre
+        speed = {branch: toward * np.diff(offset) / 0.05 for branch, offset in across.items()}
+        for branch in (RISKY, NEGATIVE):
+            reached[branch].append(float(speed[branch][end - 1]))
+        parted = speed[RISKY][t_d - 1 : end] - speed[NEGATIVE][t_d - 1 : end]
+        assert np.abs(parted).max() < 0.65, seed  # 2 x 0.25 m/s and the steering's lag
+        assert np.abs(across[RISKY][end + 3 * lookalike.SETTLE]) < LANE_WIDTH / 2, seed  # in the ego's lane
+        assert abs(abs(across[NEGATIVE][-1]) - LANE_WIDTH) < 0.3, seed  # back on its lane centre
+        near = LANE_WIDTH / 2 + lookalike.LANE_MARGIN
+        assert np.abs(across[NEGATIVE]).min() > near, seed
+    assert max(reached[NEGATIVE]) > min(reached[RISKY])  # the present speed does not tell the branch
 
 
 def test_a_cue_eases_in_and_out_over_its_ramp():

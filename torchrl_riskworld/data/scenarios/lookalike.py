@@ -5,9 +5,10 @@ both branches run the same commands from the same draws; from t_d on the risky b
 manoeuvre and the negative branch gives it up, each through a cue that grows over 0.5-1.5 s (lateral
 speed, deceleration), never in a step (:mod:`~torchrl_riskworld.data.scenarios.scripted_motion`):
 
-- ``cut_in_or_correct`` (highway): a slower neighbour ahead drifts towards the ego's lane; it completes
-  the cut-in, or steers back to its lane centre (its drift stays inside its own lane, so the ego's
-  driver never takes it for a leader before it decides).
+- ``cut_in_or_correct`` (highway): a slower neighbour ahead drifts towards the ego's lane; over the cue its
+  lateral speed changes a little only (less than the spread of the drifts), up or down, then the branch
+  commits: it completes the cut-in, or steers back to its lane centre (the correcting twin never comes near
+  enough to the ego's lane for the ego's driver to take it for a leader).
 - ``left_turn_or_stop`` (intersection): the oncoming car slows on its approach; it speeds up into a
   left turn across the ego's path without yielding, or brakes harder and stops at its line.
 - ``pedestrian_steps_out_or_stops`` (intersection, held out for ``test_novel``): a pedestrian walks
@@ -71,6 +72,15 @@ BUILD_UP = 10
 #: branches alike: where t_d sits in the clip tells nothing of the branch.
 CLIP_CONTEXT = (40, 60)
 CLIP_LENGTH = 160
+#: Frames over which a branch commits after its cue (1 s): the cut-in completes or the car steers back, the
+#: car on the shoulder pulls out or comes to rest.
+SETTLE = 20
+#: How far beyond a lane's edge highway-env still counts a vehicle or an object as on the lane [m].
+LANE_MARGIN = 1.0
+#: How far ahead of a cutting-in neighbour its lane is kept clear [m].
+CLEAR_AHEAD = 200.0
+#: How much nearer than that a correcting neighbour's reference offset keeps (its steering lags it) [m].
+CORRECTION_MARGIN = 0.3
 
 
 @dataclass(frozen=True)
@@ -181,8 +191,10 @@ def _cut_in_or_correct(
 ) -> list:
     toward = float(np.sign(ego_lane[2] - lane[2]))  # highway-env's lateral sign of the ego's lane
     relative = script.draw((-3.5, -1.0), (-5.0, -3.0))  # its speed minus the ego's [m/s]
-    headway = script.draw((3.0, 5.0), (2.2, 3.0))  # bumper gap over closing speed at t_d [s]
-    drift = script.draw((0.25, 0.45), (0.3, 0.5))  # lateral speed before t_d [m/s]
+    headway = script.draw((3.0, 5.0), (2.2, 3.0))  # bumper gap over closing speed when the cue ends [s]
+    start = script.uniform(0.2, 0.6)  # how far off its lane centre, away from the ego's lane, it starts [m]
+    drift = script.draw((0.05, 0.55), (0.3, 0.6))  # lateral speed before t_d [m/s]
+    cue = script.uniform(0.1, 0.25)  # the change of lateral speed over the cue's ramp, up or down [m/s]
     complete = script.uniform(1.2, 2.0)  # lateral speed of the completed cut-in [m/s]
     back = script.uniform(0.4, 0.8)  # lateral speed of the correction [m/s]
     actor = script.vehicle(
@@ -193,17 +205,45 @@ def _cut_in_or_correct(
         kind=risk_kind(script),
         vehicle_class=scripted_driver_class(),
     )
-    gap = -relative * (headway + decision.frame * FRAME_PERIOD)  # bumper to bumper at frame 0 [m]
+    gap = -relative * (headway + decision.cue_end * FRAME_PERIOD)  # bumper to bumper at frame 0 [m]
     centre_gap = gap + (actor.LENGTH + script.ego.LENGTH) / 2
-    actor.position = script.road.network.get_lane(lane).position(ego_s + centre_gap, 0.0)
-    speed = _branch(decision, shared_command(decision, toward * drift), toward * complete, -toward * back)
+    actor.position = script.road.network.get_lane(lane).position(ego_s + centre_gap, -toward * start)
+    # Over the cue's ramp the lateral speed changes by `cue` only, less than the spread of the drifts both
+    # branches share before t_d, so the present lateral speed and offset leave the branch open while the
+    # history shows the change; then the branch commits over SETTLE frames: the cut-in to `complete`, the
+    # correction back to its lane centre at `back`.
+    shared = shared_command(decision, toward * drift)
+    settled = decision.cue_end + SETTLE
+    cutting = eased(decision, shared, toward * (drift + cue)).then((settled, toward * complete))
+    correcting = eased(decision, shared, toward * (drift - cue)).then((settled, -toward * back))
+    # The correcting twin never comes within LANE_MARGIN of the ego's lane, where the ego's driver would
+    # take it for a leader (highway-env counts a vehicle on a lane up to 1 m beyond its edge): drawn again
+    # where it would (from shared draws, so both branches alike).
+    peak = -start + _furthest(correcting, toward, decision.onset, settled + 2 * SETTLE)
+    if peak > LANE_WIDTH / 2 - LANE_MARGIN - CORRECTION_MARGIN:
+        raise Rejected("the correcting twin would come near enough to the ego's lane to be followed")
+    speed = cutting if decision.branch == RISKY else correcting
     # The completed cut-in hands over to lane keeping in the ego's lane once past the lane line; the
-    # correction once back on its lane centre.
-    release = (0.6 * LANE_WIDTH * toward, ego_lane) if decision.branch == RISKY else (0.0, lane)
-    actor.scripted_lateral = LateralManoeuvre(lane, speed, *release)
+    # correction once back on its lane centre after it commits (its reference passes the centre towards the
+    # ego before t_d), or when it commits if it is beyond the centre then.
+    if decision.branch == RISKY:
+        manoeuvre = LateralManoeuvre(lane, speed, 0.6 * LANE_WIDTH * toward, ego_lane, offset=-toward * start)
+    else:
+        manoeuvre = LateralManoeuvre(lane, speed, 0.0, lane, offset=-toward * start, release_after=settled)
+    actor.scripted_lateral = manoeuvre
     script.risk.append(actor)
-    # Its lane is kept clear well ahead of it, so that no leader there slows it.
-    return [(lane, ego_s - 10.0, ego_s + centre_gap + 70.0)]
+    # Its lane is kept clear well ahead of it, so that no leader there slows it (IDM still brakes for a
+    # slower car 100 m ahead, and the gap to the ego would close before the cut-in commits).
+    return [(lane, ego_s - 10.0, ego_s + centre_gap + CLEAR_AHEAD)]
+
+
+def _furthest(speed: Ramp, sign: float, first: int, last: int) -> float:
+    # The furthest a reference offset paced by `speed` from frame `first` gets along `sign` by `last` [m].
+    offset, furthest = 0.0, 0.0
+    for frame in range(first, last + 1):
+        offset += sign * speed(frame) * FRAME_PERIOD
+        furthest = max(furthest, offset)
+    return furthest
 
 
 # --- intersection ---------------------------------------------------------------------------

@@ -25,7 +25,9 @@ import numpy as np
 
 from torchrl_riskworld.data.scenarios.lookalike import (
     DEFAULT_PARAMS,
+    LANE_MARGIN,
     RISKY,
+    SETTLE,
     LookalikeParams,
     decide,
     eased,
@@ -40,10 +42,6 @@ from torchrl_riskworld.data.scenarios.traffic import LANE_WIDTH, main_lanes, pop
 FAMILY = "pulls_out_or_stays"
 #: The stalled car's size (length, width) [m].
 CAR = (4.5, 1.9)
-#: How far beyond a lane's edge highway-env still counts an object as on the lane [m].
-LANE_MARGIN = 1.0
-#: Frames over which the car commits after the cue: speeds up further or comes to rest (1 s).
-SETTLE = 20
 #: The camera sees the car at least SEEN_BEFORE frames (1 s) before t_d: it is within SEEN_RANGE [m] of
 #: the ego then (the camera's range is 50 m; the margin covers its position noise).
 SEEN_BEFORE = 20

@@ -54,9 +54,12 @@ class Ramp:
 class LateralManoeuvre:
     """A lateral motion relative to a lane: the reference offset integrates ``speed`` [m/s] frame by frame.
 
-    Offsets are highway-env's lateral coordinate of ``lane`` (positive to the right of its direction).
-    Once the reference offset has passed ``release_offset`` (in the direction it moves when it gets
-    there), the manoeuvre ends and the actor keeps lane ``release_lane`` as its driver does.
+    Offsets are highway-env's lateral coordinate of ``lane`` (positive to the right of its direction);
+    ``offset`` is where the reference starts. Once the reference offset has passed ``release_offset`` (in the
+    direction it moves when it gets there), the manoeuvre ends and the actor keeps lane ``release_lane`` as
+    its driver does. With ``release_after`` (a frame) it ends no earlier than that frame, and from it also at
+    once when the reference moves away from ``release_offset`` (a correction that begins beyond its lane
+    centre hands over to lane keeping there).
     """
 
     lane: tuple
@@ -64,6 +67,7 @@ class LateralManoeuvre:
     release_offset: float
     release_lane: tuple
     offset: float = 0.0
+    release_after: int | None = None
     released: bool = False
 
 
@@ -105,8 +109,13 @@ def scripted_driver_class() -> type:
             manoeuvre.offset += speed * FRAME_PERIOD
             moving = np.sign(speed)
             # Released when the reference reaches the release offset moving towards it (not when it
-            # starts there, as a correction back to the lane centre does).
-            if moving * (release - before) > 0 and moving * (manoeuvre.offset - release) >= 0:
+            # starts there, as a correction back to the lane centre does), never before release_after; from
+            # it also when it moves away from the release offset.
+            if manoeuvre.release_after is None:
+                reached = moving * (release - before) > 0 and moving * (manoeuvre.offset - release) >= 0
+            else:
+                reached = self.frame >= manoeuvre.release_after and moving * (manoeuvre.offset - release) >= 0
+            if reached:
                 manoeuvre.released = True
                 self.target_lane_index = manoeuvre.release_lane
                 return float(self.steering_control(self.target_lane_index))
