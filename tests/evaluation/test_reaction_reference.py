@@ -151,6 +151,37 @@ def test_a_change_that_pauses_for_at_most_lag_frames_is_one_manoeuvre():
     assert manoeuvre_runs(clip, 0, REACTION[0], change=0.2, lag=2)[1] == [(10, 11), (16, 17), (25, 26)]
 
 
+def test_a_smooth_change_starts_where_the_acceleration_began_to_change_and_a_step_where_it_steps():
+    """A minimum-jerk speed-up of 0.4 m/s over 20 frames from frame 10 first changes its acceleration by more
+    than 0.2 m/s² over 3 frames at frame 14 (against frame 11); its acceleration was already changing on the
+    2 frames before, so its run starts at 12. A step of acceleration at frame 10 starts at 10."""
+    rows = torch.arange(T, dtype=torch.float32)
+    x = ((rows - 10) / 20).clamp(0, 1)
+    smooth = 5.0 + 0.4 * x**3 * (10 - 15 * x + 6 * x**2)
+    stepped = 5.0 + 1.0 * DT * (rows - 9).clamp_min(0)  # 1 m/s² from frame 10
+    for speed, start in ((smooth, 12), (stepped, 10)):
+        y = torch.cat((torch.zeros(1), (speed[1:] * DT).cumsum(0)))
+        actor = (
+            torch.stack((torch.full((T,), 28.0), y - y[CROSSING_FRAME]), -1),
+            torch.stack((torch.zeros(T), speed), -1),
+            torch.ones(T, dtype=torch.bool),
+        )
+        assert manoeuvre_runs(braking_clip([actor]), 0, REACTION[0], change=0.2, lag=3)[1][0][0] == start
+
+
+def test_the_path_is_the_egos_when_the_manoeuvre_began():
+    """A slower car 2 m ahead of the ego and 4 m beside its path drifts towards the path (0.25 m/s² from frame
+    3); when the ego reacts it has passed where the car was then, and the drift points little at the ego's
+    position there (by 0.08 m/s², under 0.1); it points straight at the ego's path as it was at frame 3."""
+    rows = torch.arange(T, dtype=torch.float32)
+    lateral_speed = 0.25 * DT * (rows - 2).clamp_min(0)
+    lateral = torch.cat((torch.zeros(1), (lateral_speed[1:] * DT).cumsum(0)))
+    xy = torch.stack((3.5 + 5.0 * DT * (rows - 3), -4.0 + lateral), -1)  # 2 m ahead of the ego at frame 3
+    velocity = torch.stack((torch.full((T,), 5.0), lateral_speed), -1)
+    clip = braking_clip([(xy, velocity, torch.ones(T, dtype=torch.bool))])
+    assert closing_onset(clip, 0, REACTION[0], change=0.2, lag=3) == 3
+
+
 def test_the_window_opens_at_the_manoeuvre_that_turned_the_actor_towards_the_ego_with_closing_change():
     clip = braking_clip([slows_then_goes(x=28.0)])
     assert manoeuvre_runs(clip, 0, REACTION[0], change=0.2, lag=3)[1] == [(5, 7), (15, 17), (24, 26)]

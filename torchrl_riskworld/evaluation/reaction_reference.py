@@ -75,6 +75,9 @@ CHANGE_GRID = (0.05, 0.1, 0.2)
 #: manoeuvre began (``"actor_change"``: its last manoeuvre; ``"closing_change"``: its last one that turned
 #: it towards the ego, :func:`closing_onset`).
 OPENINGS = ("lead", "actor_change", "closing_change")
+#: A frame-to-frame change of acceleration under this [m/s²] is none (where a manoeuvre's start is looked for,
+#: :func:`manoeuvre_runs`).
+STILL = 1e-3
 #: How far off the ego's path [m] an actor must be for a manoeuvre straight at the path to count as closing
 #: (:func:`closing_onset`); nearer, only one at the ego does. Half a lane and half a car's width: an actor
 #: nearer than that is in the ego's lane already, and turning there is following the road (a car that has
@@ -212,7 +215,10 @@ def manoeuvre_runs(
     """The actor's logged acceleration and its manoeuvres up to frame ``before``.
 
     The actor manoeuvres at frame s when its logged acceleration (world frame, from its logged velocities)
-    differs from that of one of the ``lag`` frames before by more than ``change`` [m/s²]. Runs of such frames
+    differs from that of one of the ``lag`` frames before by more than ``change`` [m/s²]; a run of such frames
+    starts up to ``lag - 1`` frames earlier, on the first of them whose acceleration already changed from
+    the frame before (by more than :data:`STILL`): a smooth cue changes by less than ``change`` over its first
+    frames, a step's run starts at the step. Runs of such frames
     at most ``lag`` frames apart are one manoeuvre (a ramp's change can dip under ``change`` for as long as
     the change is measured over: a minimum-jerk cue's, near its largest acceleration, for 2–3 frames); runs
     further apart are not (the shared start of a look-alike scene, 0.3 s or more before its decision, is a
@@ -229,7 +235,18 @@ def manoeuvre_runs(
     for k in range(1, min(lag, len(present) - 1) + 1):  # against each of the lag frames before
         delta = torch.linalg.vector_norm(acceleration[k:] - acceleration[:-k], dim=-1)
         changing[k:] |= (delta > change) & logged[k:] & logged[:-k]
-    return acceleration, active_runs(changing[: before + 1], max_gap=lag)
+    # A change measured against a frame up to `lag` before may have begun on any frame since: a run starts on
+    # the earliest of its lag - 1 frames before whose acceleration already changed from the frame before
+    # (a smooth cue's first frames, under `change`; a step's start stays where it is).
+    stepped = torch.zeros_like(present)
+    stepped[1:] = (torch.linalg.vector_norm(torch.diff(acceleration, dim=0), dim=-1) > STILL) & logged[1:]
+    runs = []
+    for first, last in active_runs(changing[: before + 1], max_gap=lag):
+        start = first
+        while start > max(1, first - lag + 1) and stepped[start - 1]:
+            start -= 1
+        runs.append((start, last))
+    return acceleration, runs
 
 
 def manoeuvre_onset(
@@ -261,8 +278,9 @@ def closing_onset(
     A manoeuvre (:func:`manoeuvre_runs`) turns the actor towards the ego when its acceleration change
     against the frame before the manoeuvre, at its largest over the manoeuvre, points by more than ``toward``
     [m/s²] at the ego's logged position of frame ``before``, or, for an actor ahead of the ego and more than
-    :data:`PATH_MARGIN` off its path, straight at that path (the line through the ego's position along its
-    heading), both from the actor's position where the manoeuvre begins: speeding up towards a conflict
+    :data:`PATH_MARGIN` off its path where the manoeuvre begins, straight at that path (the line through the
+    ego's position along its heading then: a slower car ahead may be behind where the ego is when it reacts),
+    both from the actor's position where the manoeuvre begins: speeding up towards a conflict
     point ahead, drifting towards the ego's lane, pulling out into it ahead of the ego. A manoeuvre that
     slows it or turns it away (yielding, correcting, a car taking its speed on a ring it has entered) does
     not open a window: on a look-alike scene that is the shared start, and the actor's settling after its
@@ -274,15 +292,18 @@ def closing_onset(
     acceleration, runs = manoeuvre_runs(clip, slot, before, change=change, lag=lag, dt=dt)
     present = clip.get(keys.CLIP_ACTOR_PRESENT)[:, slot]
     xy = clip.get(keys.CLIP_ACTOR_XY).float()[:, slot]
-    ego = clip.get(keys.CLIP_EGO_XY).float()[before]
-    heading = clip.get(keys.CLIP_EGO_HEADING).float()[before]
-    along = torch.stack((torch.cos(heading), torch.sin(heading)))
+    ego_xy = clip.get(keys.CLIP_EGO_XY).float()
+    ego_heading = clip.get(keys.CLIP_EGO_HEADING).float()
 
     def closing(first: int, last: int) -> bool:
         if first < 2 or not present[first - 2 : first].all():  # no logged acceleration before the manoeuvre
             return False
-        offset = xy[first] - ego  # from the ego to the actor
+        offset = xy[first] - ego_xy[before]  # from the ego at the reaction to the actor
         directions = [-offset / torch.linalg.vector_norm(offset).clamp_min(1e-6)]
+        # The ego's path as it was when the manoeuvre began (a slower actor ahead of the ego then can be
+        # behind where the ego is when it reacts).
+        along = torch.stack((torch.cos(ego_heading[first]), torch.sin(ego_heading[first])))
+        offset = xy[first] - ego_xy[first]
         across = offset - (offset @ along) * along  # from the ego's path to the actor
         if float(offset @ along) > 0.0 and float(torch.linalg.vector_norm(across)) > PATH_MARGIN:
             directions.append(-across / torch.linalg.vector_norm(across))
