@@ -179,6 +179,11 @@ def test_a_cut_in_cue_leaves_the_present_open_then_commits_and_the_correction_is
         near = LANE_WIDTH / 2 + lookalike.LANE_MARGIN
         assert np.abs(across[NEGATIVE]).min() > near, seed
     assert max(reached[NEGATIVE]) > min(reached[RISKY])  # the present speed does not tell the branch
+    # Seed 6's correcting twin would come within 3 m of the ego's lane centre: the scene is drawn again, in
+    # both branches (the check reads shared draws only).
+    for branch in (RISKY, NEGATIVE):
+        with pytest.raises(Rejected, match="correcting twin"):
+            _run(HIGHWAY, 6, branch, 200)
 
 
 def test_a_cue_eases_in_and_out_over_its_ramp():

@@ -169,6 +169,22 @@ def test_a_smooth_change_starts_where_the_acceleration_began_to_change_and_a_ste
         assert manoeuvre_runs(braking_clip([actor]), 0, REACTION[0], change=0.2, lag=3)[1][0][0] == start
 
 
+def test_a_run_never_starts_on_frames_whose_acceleration_was_not_measured():
+    """A car steering towards the ego's path with its lateral acceleration growing by 0.15 m/s² a frame from
+    frame 8, first logged at frame 10: frame 10's acceleration is against an unlogged frame, so its run starts
+    at 12, where the change is measured, and stays a closing manoeuvre. One whose acceleration grows from the
+    clip's first frame: its run starts at 2 (frame 0 has no measured acceleration)."""
+    rows = torch.arange(T, dtype=torch.float32)
+    for first_logged, growing_from, start in ((10, 8, 12), (0, 0, 2)):
+        lateral_speed = (0.15 * (rows - growing_from).clamp_min(0) * DT).cumsum(0)
+        present = rows >= first_logged
+        xy = torch.stack((20.0 + 5.0 * DT * rows, -6.0 + (lateral_speed * DT).cumsum(0)), -1)
+        velocity = torch.stack((torch.full((T,), 5.0), lateral_speed), -1)
+        clip = braking_clip([(xy * present[:, None], velocity * present[:, None], present)])
+        assert manoeuvre_runs(clip, 0, REACTION[0], change=0.2, lag=3)[1][0][0] == start, first_logged
+        assert closing_onset(clip, 0, REACTION[0], change=0.2, lag=3) == start, first_logged
+
+
 def test_the_path_is_the_egos_when_the_manoeuvre_began():
     """A slower car 2 m ahead of the ego and 4 m beside its path drifts towards the path (0.25 m/s² from frame
     3); when the ego reacts it has passed where the car was then, and the drift points little at the ego's

@@ -217,8 +217,12 @@ def manoeuvre_runs(
     The actor manoeuvres at frame s when its logged acceleration (world frame, from its logged velocities)
     differs from that of one of the ``lag`` frames before by more than ``change`` [m/s²]; a run of such frames
     starts up to ``lag - 1`` frames earlier, on the first of them whose acceleration already changed from
-    the frame before (by more than :data:`STILL`): a smooth cue changes by less than ``change`` over its first
-    frames, a step's run starts at the step. Runs of such frames
+    the frame before (by more than :data:`STILL`; both logged): a smooth cue changes by less than
+    ``change`` over its first frames, and a step on an otherwise steady acceleration starts its run at the
+    step (where the acceleration was changing anyway, on a curve or behind a leader, a run starts ``lag - 1``
+    frames early). Runs are merged before their starts move back, so two runs may end up less than ``lag``
+    frames apart.
+    Runs of such frames
     at most ``lag`` frames apart are one manoeuvre (a ramp's change can dip under ``change`` for as long as
     the change is measured over: a minimum-jerk cue's, near its largest acceleration, for 2–3 frames); runs
     further apart are not (the shared start of a look-alike scene, 0.3 s or more before its decision, is a
@@ -238,12 +242,18 @@ def manoeuvre_runs(
     # A change measured against a frame up to `lag` before may have begun on any frame since: a run starts on
     # the earliest of its lag - 1 frames before whose acceleration already changed from the frame before
     # (a smooth cue's first frames, under `change`; a step's start stays where it is).
+    # Frame s "stepped" when its acceleration and the frame before's are both logged (each from two logged
+    # velocities) and differ; frame 0's acceleration is no measurement.
     stepped = torch.zeros_like(present)
-    stepped[1:] = (torch.linalg.vector_norm(torch.diff(acceleration, dim=0), dim=-1) > STILL) & logged[1:]
+    stepped[2:] = (
+        (torch.linalg.vector_norm(torch.diff(acceleration[1:], dim=0), dim=-1) > STILL)
+        & logged[2:]
+        & logged[1:-1]
+    )
     runs = []
     for first, last in active_runs(changing[: before + 1], max_gap=lag):
         start = first
-        while start > max(1, first - lag + 1) and stepped[start - 1]:
+        while start > max(2, first - lag + 1) and stepped[start - 1]:
             start -= 1
         runs.append((start, last))
     return acceleration, runs
