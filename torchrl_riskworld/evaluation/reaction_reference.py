@@ -220,13 +220,11 @@ def manoeuvre_runs(
     the frame before (by more than :data:`STILL`; both logged): a smooth cue changes by less than
     ``change`` over its first frames, and a step on an otherwise steady acceleration starts its run at the
     step (where the acceleration was changing anyway, on a curve or behind a leader, a run starts ``lag - 1``
-    frames early). Runs are merged before their starts move back, so two runs may end up less than ``lag``
-    frames apart.
-    Runs of such frames
-    at most ``lag`` frames apart are one manoeuvre (a ramp's change can dip under ``change`` for as long as
-    the change is measured over: a minimum-jerk cue's, near its largest acceleration, for 2–3 frames); runs
-    further apart are not (the shared start of a look-alike scene, 0.3 s or more before its decision, is a
-    manoeuvre of its own). Frames where the actor is not logged do not count.
+    frames early). Runs of such frames at most ``lag`` frames apart are one manoeuvre (a ramp's change can
+    dip under ``change`` for as long as the change is measured over: a minimum-jerk cue's, near its largest
+    acceleration, for 2–3 frames); runs further apart are not (the shared start of a look-alike scene, 0.3 s
+    or more before its decision, is a manoeuvre of its own); runs are merged before their starts move back,
+    so two may end up less than ``lag`` frames apart. Frames where the actor is not logged do not count.
 
     Shapes:
         Returns (acceleration [T, 2] [m/s²], [(first, last), ...] clip frame indices, inclusive, in order).
@@ -239,11 +237,9 @@ def manoeuvre_runs(
     for k in range(1, min(lag, len(present) - 1) + 1):  # against each of the lag frames before
         delta = torch.linalg.vector_norm(acceleration[k:] - acceleration[:-k], dim=-1)
         changing[k:] |= (delta > change) & logged[k:] & logged[:-k]
-    # A change measured against a frame up to `lag` before may have begun on any frame since: a run starts on
-    # the earliest of its lag - 1 frames before whose acceleration already changed from the frame before
-    # (a smooth cue's first frames, under `change`; a step's start stays where it is).
-    # Frame s "stepped" when its acceleration and the frame before's are both logged (each from two logged
-    # velocities) and differ; frame 0's acceleration is no measurement.
+    # A change measured against a frame up to `lag` before may have begun on any frame since, so each run's
+    # start moves back over the frames that "stepped": whose acceleration, and the frame before's, are both
+    # measured (from two logged velocities each; frame 0's is none) and differ by more than STILL.
     stepped = torch.zeros_like(present)
     stepped[2:] = (
         (torch.linalg.vector_norm(torch.diff(acceleration[1:], dim=0), dim=-1) > STILL)
