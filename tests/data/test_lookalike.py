@@ -175,7 +175,11 @@ def test_a_cut_in_cue_leaves_the_present_open_then_commits_and_the_correction_is
         parted = speed[RISKY][t_d - 1 : end] - speed[NEGATIVE][t_d - 1 : end]
         assert np.abs(parted).max() < 0.65, seed  # 2 x 0.25 m/s and the steering's lag
         assert np.abs(across[RISKY][end + 3 * lookalike.SETTLE]) < LANE_WIDTH / 2, seed  # in the ego's lane
-        assert abs(abs(across[NEGATIVE][-1]) - LANE_WIDTH) < 0.3, seed  # back on its lane centre
+        assert abs(abs(across[NEGATIVE][-1]) - LANE_WIDTH) < 0.6, seed  # on (or held near) its lane centre
+        # Once committed, the correcting twin moves towards the ego's lane no more than lane keeping settles:
+        # a correction begun beyond its lane centre holds its offset instead of swinging back.
+        after = across[NEGATIVE][end + lookalike.SETTLE :]
+        assert (np.abs(after[0]) - np.abs(after)).max() < 0.3, seed
         near = LANE_WIDTH / 2 + lookalike.LANE_MARGIN
         assert np.abs(across[NEGATIVE]).min() > near, seed
     assert max(reached[NEGATIVE]) > min(reached[RISKY])  # the present speed does not tell the branch

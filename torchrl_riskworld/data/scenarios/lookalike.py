@@ -215,7 +215,16 @@ def _cut_in_or_correct(
     shared = shared_command(decision, toward * drift)
     settled = decision.cue_end + SETTLE
     cutting = eased(decision, shared, toward * (drift + cue)).then((settled, toward * complete))
-    correcting = eased(decision, shared, toward * (drift - cue)).then((settled, -toward * back))
+    # A correction that begins on its lane's side away from the ego (its reference beyond the centre there
+    # at the cue's end) stops drifting and keeps that offset: steering back to the centre would move it
+    # towards the ego after the cue.
+    reach = -start + toward * _travel(
+        eased(decision, shared, toward * (drift - cue)), decision.onset, decision.cue_end
+    )
+    beyond = reach <= 0.0
+    correcting = eased(decision, shared, toward * (drift - cue)).then(
+        (settled, 0.0 if beyond else -toward * back)
+    )
     # The correcting twin never comes within LANE_MARGIN of the ego's lane, where the ego's driver would
     # take it for a leader (highway-env counts a vehicle on a lane up to 1 m beyond its edge): drawn again
     # where it would (from shared draws, so both branches alike).
@@ -228,6 +237,8 @@ def _cut_in_or_correct(
     # ego before t_d), or when it commits if it is beyond the centre then.
     if decision.branch == RISKY:
         manoeuvre = LateralManoeuvre(lane, speed, 0.6 * LANE_WIDTH * toward, ego_lane, offset=-toward * start)
+    elif beyond:  # it holds its offset: never released
+        manoeuvre = LateralManoeuvre(lane, speed, None, lane, offset=-toward * start)
     else:
         manoeuvre = LateralManoeuvre(lane, speed, 0.0, lane, offset=-toward * start, release_after=settled)
     actor.scripted_lateral = manoeuvre
@@ -235,6 +246,11 @@ def _cut_in_or_correct(
     # Its lane is kept clear well ahead of it, so that no leader there slows it (IDM still brakes for a
     # slower car 100 m ahead, and the gap to the ego would close before the cut-in commits).
     return [(lane, ego_s - 10.0, ego_s + centre_gap + CLEAR_AHEAD)]
+
+
+def _travel(speed: Ramp, first: int, last: int) -> float:
+    # How far a reference offset paced by `speed` from frame `first` moves by frame `last` [m].
+    return sum(speed(frame) * FRAME_PERIOD for frame in range(first, last + 1))
 
 
 def _furthest(speed: Ramp, sign: float, first: int, last: int) -> float:

@@ -58,13 +58,13 @@ class LateralManoeuvre:
     ``offset`` is where the reference starts. Once the reference offset has passed ``release_offset`` (in the
     direction it moves when it gets there), the manoeuvre ends and the actor keeps lane ``release_lane`` as
     its driver does. With ``release_after`` (a frame) it ends no earlier than that frame, and from it also at
-    once when the reference moves away from ``release_offset`` (a correction that begins beyond its lane
-    centre hands over to lane keeping there).
+    once when the reference moves away from ``release_offset``. With ``release_offset`` None it never ends:
+    the actor keeps the reference offset where its speed leaves it.
     """
 
     lane: tuple
     speed: Ramp
-    release_offset: float
+    release_offset: float | None
     release_lane: tuple
     offset: float = 0.0
     release_after: int | None = None
@@ -111,7 +111,9 @@ def scripted_driver_class() -> type:
             # Released when the reference reaches the release offset moving towards it (not when it
             # starts there, as a correction back to the lane centre does), never before release_after; from
             # it also when it moves away from the release offset.
-            if manoeuvre.release_after is None:
+            if release is None:  # held for good
+                reached = False
+            elif manoeuvre.release_after is None:
                 reached = moving * (release - before) > 0 and moving * (manoeuvre.offset - release) >= 0
             else:
                 reached = self.frame >= manoeuvre.release_after and moving * (manoeuvre.offset - release) >= 0
