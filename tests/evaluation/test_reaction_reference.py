@@ -87,10 +87,28 @@ def test_of_two_actors_the_one_on_the_egos_path_is_the_one_reacted_to():
     assert reacted_to(clip, REACTION[0], frames=40) == (1, 0.0)
     flags = ReactionReference(lead=1.0, gap=5.0, opening="lead").flags(clip)
     assert not flags[:, 0].any() and flags[:, 1].any()
-    # Nothing within the gap: the reaction answers no actor.
-    far = braking_clip([static(25.0, 4.0, T)])
+    # Nothing within the gap: the reaction answers no actor (a slower car driving 2 m beside the path).
+    far = braking_clip([closing(18.0, 5.0, T, y=4.0)])
     assert reacted_to(far, REACTION[0], frames=40)[1] == pytest.approx(2.0)
     assert not ReactionReference(lead=1.0, gap=1.0).flags(far).any()
+
+
+def test_a_standing_car_beside_the_path_is_passed_not_answered_though_nearer_than_the_car_ahead():
+    """A car waiting 2 m beside the ego's path (at a roundabout's other entry) comes nearer the un-reacted ego
+    than the slower car ahead that the ego brakes for; only a standing car the un-reacted ego would touch is
+    what it answers."""
+    waiting, ahead = static(25.0, 4.0, T), closing(22.0, 7.0, T)
+    slot, gap = reacted_to(braking_clip([waiting, ahead]), REACTION[0], frames=40)
+    assert slot == 1 and 2.0 < gap < 10.0
+    assert reacted_to(braking_clip([waiting]), REACTION[0], frames=40) == (-1, math.inf)
+    # Standing over the attribution frames only: a car that stopped there is standing too.
+    rows = torch.arange(T, dtype=torch.float32)
+    x = 25.0 - 3.0 * DT * (20 - rows).clamp_min(0)  # at 3 m/s until it stops at frame 20
+    velocity = torch.stack((torch.where(rows < 20, 3.0, 0.0), torch.zeros(T)), -1)
+    stopped = (torch.stack((x, torch.full((T,), 4.0)), -1), velocity, waiting[2])
+    assert reacted_to(braking_clip([stopped, ahead]), REACTION[0], frames=40)[0] == 1
+    # In the path, where the un-reacted ego would run into it, a standing car is what the ego answers.
+    assert reacted_to(braking_clip([static(25.0, 0.0, T), ahead]), REACTION[0], frames=40) == (0, 0.0)
 
 
 def test_an_actor_behind_the_ego_is_not_what_it_reacts_to():

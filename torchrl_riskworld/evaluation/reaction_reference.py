@@ -66,9 +66,10 @@ from torchrl_riskworld.geometry import box_corners, to_ego_frame
 LEAD_GRID = (0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 2.0, 2.5, 3.0)
 #: Candidates of how much of the reaction's start the actor is looked for over [s].
 ATTRIBUTION_GRID = (1.0, 2.0, 3.0, 5.0)
-#: Gap candidates g [m]: the reacted-to actor's logged box comes this near the ego's un-reacted box (8 m: an
-#: ego that brakes behind a car that entered a roundabout's ring ahead of it keeps 4-6 m).
-REACH_GRID = (0.5, 1.0, 2.0, 3.0, 5.0, 8.0)
+#: Gap candidates g [m]: the reacted-to actor's logged box comes this near the ego's un-reacted box (8-12 m:
+#: an ego that brakes behind a car that entered a roundabout's ring ahead of it keeps 4-6 m, and on a ring
+#: of 20-24 m radius the un-reacted ego, holding its speed, comes no nearer than 8-9 m).
+REACH_GRID = (0.5, 1.0, 2.0, 3.0, 5.0, 8.0, 10.0, 12.0)
 #: Candidates of the acceleration change that starts an actor's manoeuvre [m/s²] (:func:`manoeuvre_runs`).
 CHANGE_GRID = (0.05, 0.1, 0.2)
 #: Where a window may open: up to L before the reaction (``"lead"``), and not before the reacted-to actor's
@@ -84,6 +85,10 @@ STILL = 1e-3
 #: entered a roundabout's ring ahead of the ego turns towards the line along the ego's heading as the ring
 #: curves; with 1 m that turn, 2–3 s after its entry, opened the window on seed 41's and 42's val).
 PATH_MARGIN = 2.5
+#: An actor whose logged speed stays under this [m/s] over a reaction's attribution frames stands there (a car
+#: waiting at a yield line, a parked car, a cone): :func:`reacted_to` takes it for what the ego answers only
+#: where the un-reacted ego's box would touch it, as a driver brakes for a standing car only in its path.
+STANDING = 0.1
 _ACTOR_BOX = (keys.CLIP_ACTOR_HEADING, keys.CLIP_ACTOR_LENGTH, keys.CLIP_ACTOR_WIDTH)  # beside the centre
 
 
@@ -177,8 +182,11 @@ def reacted_to(
     speed and yaw rate, or that speed along the logged path, whichever comes nearer
     (:data:`UNREACTED_PATHS`); over frames ``start`` … ``start + frames`` the actor
     whose logged box comes nearest it, while ahead of its centre, is the one (an actor alongside or behind is
-    not what an ego brakes for); between equally near actors, the one that comes that near first. Gaps are
-    exact up to ``within`` (:func:`~torchrl_riskworld.evaluation.rules.box_gaps_within`).
+    not what an ego brakes for); between equally near actors, the one that comes that near first. An actor
+    that stands over those frames (:data:`STANDING`) counts only where the un-reacted ego's box touches it:
+    the ego passes a car waiting beside its path (at a roundabout's other entry, 4–8 m from the ring) at the
+    same distance as it keeps behind a car it brakes for. Gaps are exact up to ``within``
+    (:func:`~torchrl_riskworld.evaluation.rules.box_gaps_within`).
 
     Returns:
         ``(slot, gap)``; ``(-1, inf)`` when no actor is logged ahead then.
@@ -192,6 +200,8 @@ def reacted_to(
     size = [
         clip.get(key).float()[base].expand(len(steps)) for key in (keys.CLIP_EGO_LENGTH, keys.CLIP_EGO_WIDTH)
     ]
+    speed = torch.linalg.vector_norm(clip.get(keys.CLIP_ACTOR_VELOCITY).float()[steps], dim=-1)  # [K, M]
+    standing = ((speed < STANDING) | ~present[steps]).all(0)  # [M]
     gap = torch.full(present[steps].shape, math.inf)
     for path in UNREACTED_PATHS:  # the nearer of the two
         moved, heading = path(clip, base, steps, dt=dt)  # [K, 2], [K]
@@ -201,6 +211,7 @@ def reacted_to(
             ~(present[steps] & ahead), math.inf
         )
         gap = torch.minimum(gap, gaps)
+    gap[:, standing] = gap[:, standing].masked_fill(gap[:, standing] > 0.0, math.inf)
     nearest, when = gap.amin(0), gap.argmin(0)  # [M]: each actor's smallest gap, the first step reaching it
     if M == 0 or not torch.isfinite(nearest).any():
         return -1, math.inf
