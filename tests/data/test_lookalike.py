@@ -156,9 +156,10 @@ def test_a_completed_and_a_corrected_cut_in_drift_apart_gradually():
 def test_a_cut_in_cue_leaves_the_present_open_then_commits_and_the_correction_is_not_followed():
     """Over the cue's ramp the neighbour's lateral speed changes by the cue only (at most 0.25 m/s each
     way), so across scenes the speeds both branches reach at the cue's end overlap; after it the branch
-    commits (the cut-in crosses into the ego's lane, the correction returns to its lane centre); the
-    correcting twin never comes within a lane's half plus highway-env's 1 m margin of the ego's lane
-    centre, where the ego would follow it."""
+    commits (the cut-in crosses into the ego's lane, the correction returns to its lane centre or, begun
+    beyond it away from the ego, holds its offset, so that once committed it moves towards the ego by no
+    more than lane keeping's settling); the correcting twin never comes within a lane's half plus
+    highway-env's 1 m margin of the ego's lane centre, where the ego would follow it."""
     reached = {RISKY: [], NEGATIVE: []}
     for seed in (3, 4, 5, 7, 8):
         runs = {branch: _run(HIGHWAY, seed, branch, 200) for branch in (RISKY, NEGATIVE)}
@@ -176,8 +177,8 @@ def test_a_cut_in_cue_leaves_the_present_open_then_commits_and_the_correction_is
         assert np.abs(parted).max() < 0.65, seed  # 2 x 0.25 m/s and the steering's lag
         assert np.abs(across[RISKY][end + 3 * lookalike.SETTLE]) < LANE_WIDTH / 2, seed  # in the ego's lane
         assert abs(abs(across[NEGATIVE][-1]) - LANE_WIDTH) < 0.6, seed  # on (or held near) its lane centre
-        # Once committed, the correcting twin moves towards the ego's lane no more than lane keeping settles:
-        # a correction begun beyond its lane centre holds its offset instead of swinging back.
+        # Once committed, the correcting twin moves towards the ego's lane no more than lane keeping settles
+        # (a correction begun beyond its lane centre holds its offset).
         after = across[NEGATIVE][end + lookalike.SETTLE :]
         assert (np.abs(after[0]) - np.abs(after)).max() < 0.3, seed
         near = LANE_WIDTH / 2 + lookalike.LANE_MARGIN

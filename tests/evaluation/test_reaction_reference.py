@@ -107,8 +107,12 @@ def test_a_standing_car_beside_the_path_is_passed_not_answered_though_nearer_tha
     velocity = torch.stack((torch.where(rows < 20, 3.0, 0.0), torch.zeros(T)), -1)
     stopped = (torch.stack((x, torch.full((T,), 4.0)), -1), velocity, waiting[2])
     assert reacted_to(braking_clip([stopped, ahead]), REACTION[0], frames=40)[0] == 1
-    # In the path, where the un-reacted ego would run into it, a standing car is what the ego answers.
-    assert reacted_to(braking_clip([static(25.0, 0.0, T), ahead]), REACTION[0], frames=40) == (0, 0.0)
+    # In the path, where the un-reacted ego would run into it, a standing car is what the ego answers (the
+    # car ahead of it on the other lane).
+    beside = closing(22.0, 7.0, T, y=4.0)
+    assert reacted_to(braking_clip([static(25.0, 0.0, T), beside]), REACTION[0], frames=40) == (0, 0.0)
+    # Not reached within the attribution's frames, it is not.
+    assert reacted_to(braking_clip([static(40.0, 0.0, T)]), REACTION[0], frames=20) == (-1, math.inf)
 
 
 def test_an_actor_behind_the_ego_is_not_what_it_reacts_to():

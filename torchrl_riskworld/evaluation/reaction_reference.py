@@ -68,7 +68,7 @@ LEAD_GRID = (0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 2.0, 2.5, 3.0)
 ATTRIBUTION_GRID = (1.0, 2.0, 3.0, 5.0)
 #: Gap candidates g [m]: the reacted-to actor's logged box comes this near the ego's un-reacted box (8-12 m:
 #: an ego that brakes behind a car that entered a roundabout's ring ahead of it keeps 4-6 m, and on a ring
-#: of 20-24 m radius the un-reacted ego, holding its speed, comes no nearer than 8-9 m).
+#: of 20-24 m radius the un-reacted ego, holding its speed, comes no nearer that car than 8-9 m).
 REACH_GRID = (0.5, 1.0, 2.0, 3.0, 5.0, 8.0, 10.0, 12.0)
 #: Candidates of the acceleration change that starts an actor's manoeuvre [m/s²] (:func:`manoeuvre_runs`).
 CHANGE_GRID = (0.05, 0.1, 0.2)
@@ -87,7 +87,8 @@ STILL = 1e-3
 PATH_MARGIN = 2.5
 #: An actor whose logged speed stays under this [m/s] over a reaction's attribution frames stands there (a car
 #: waiting at a yield line, a parked car, a cone): :func:`reacted_to` takes it for what the ego answers only
-#: where the un-reacted ego's box would touch it, as a driver brakes for a standing car only in its path.
+#: where the un-reacted ego's box would run into it over those frames (a driver brakes for a standing car in
+#: its path, not for one it passes).
 STANDING = 0.1
 _ACTOR_BOX = (keys.CLIP_ACTOR_HEADING, keys.CLIP_ACTOR_LENGTH, keys.CLIP_ACTOR_WIDTH)  # beside the centre
 
@@ -211,7 +212,7 @@ def reacted_to(
             ~(present[steps] & ahead), math.inf
         )
         gap = torch.minimum(gap, gaps)
-    gap[:, standing] = gap[:, standing].masked_fill(gap[:, standing] > 0.0, math.inf)
+    gap = gap.masked_fill(standing & (gap > 0.0), math.inf)
     nearest, when = gap.amin(0), gap.argmin(0)  # [M]: each actor's smallest gap, the first step reaching it
     if M == 0 or not torch.isfinite(nearest).any():
         return -1, math.inf

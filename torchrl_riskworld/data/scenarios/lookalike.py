@@ -7,8 +7,9 @@ speed, deceleration), never in a step (:mod:`~torchrl_riskworld.data.scenarios.s
 
 - ``cut_in_or_correct`` (highway): a slower neighbour ahead drifts towards the ego's lane; over the cue its
   lateral speed changes a little only (less than the spread of the drifts), up or down, then the branch
-  commits: it completes the cut-in, or steers back to its lane centre (the correcting twin never comes near
-  enough to the ego's lane for the ego's driver to take it for a leader).
+  commits: it completes the cut-in, or steers back to its lane centre, or, where it is still on the side of
+  its lane centre away from the ego when the cue ends, stops drifting and keeps that offset (the correcting
+  twin never comes near enough to the ego's lane for the ego's driver to take it for a leader).
 - ``left_turn_or_stop`` (intersection): the oncoming car slows on its approach; it speeds up into a
   left turn across the ego's path without yielding, or brakes harder and stops at its line.
 - ``pedestrian_steps_out_or_stops`` (intersection, held out for ``test_novel``): a pedestrian walks
@@ -211,20 +212,16 @@ def _cut_in_or_correct(
     # Over the cue's ramp the lateral speed changes by `cue` only, less than the spread of the drifts both
     # branches share before t_d, so the present lateral speed and offset leave the branch open while the
     # history shows the change; then the branch commits over SETTLE frames: the cut-in to `complete`, the
-    # correction back to its lane centre at `back`.
+    # correction back to its lane centre at `back`, or to a standstill across the road (below).
     shared = shared_command(decision, toward * drift)
     settled = decision.cue_end + SETTLE
     cutting = eased(decision, shared, toward * (drift + cue)).then((settled, toward * complete))
     # A correction that begins on its lane's side away from the ego (its reference beyond the centre there
     # at the cue's end) stops drifting and keeps that offset: steering back to the centre would move it
     # towards the ego after the cue.
-    reach = -start + toward * _travel(
-        eased(decision, shared, toward * (drift - cue)), decision.onset, decision.cue_end
-    )
-    beyond = reach <= 0.0
-    correcting = eased(decision, shared, toward * (drift - cue)).then(
-        (settled, 0.0 if beyond else -toward * back)
-    )
+    slowed = eased(decision, shared, toward * (drift - cue))
+    beyond = -start + toward * _travel(slowed, decision.onset, decision.cue_end) <= 0.0
+    correcting = slowed.then((settled, 0.0 if beyond else -toward * back))
     # The correcting twin never comes within LANE_MARGIN of the ego's lane, where the ego's driver would
     # take it for a leader (highway-env counts a vehicle on a lane up to 1 m beyond its edge): drawn again
     # where it would (from shared draws, so both branches alike).
@@ -234,7 +231,8 @@ def _cut_in_or_correct(
     speed = cutting if decision.branch == RISKY else correcting
     # The completed cut-in hands over to lane keeping in the ego's lane once past the lane line; the
     # correction once back on its lane centre after it commits (its reference passes the centre towards the
-    # ego before t_d), or when it commits if it is beyond the centre then.
+    # ego before t_d), or when it commits if its reversal has carried it past the centre by then (lane
+    # keeping then brings it back to the centre, up to 0.3 m towards the ego); the held one never.
     if decision.branch == RISKY:
         manoeuvre = LateralManoeuvre(lane, speed, 0.6 * LANE_WIDTH * toward, ego_lane, offset=-toward * start)
     elif beyond:  # it holds its offset: never released
@@ -248,18 +246,23 @@ def _cut_in_or_correct(
     return [(lane, ego_s - 10.0, ego_s + centre_gap + CLEAR_AHEAD)]
 
 
+def _offsets(speed: Ramp, first: int, last: int) -> list[float]:
+    # The reference offset paced by `speed` from frame `first`, after each frame up to `last` [m].
+    offset, offsets = 0.0, []
+    for frame in range(first, last + 1):
+        offset += speed(frame) * FRAME_PERIOD
+        offsets.append(offset)
+    return offsets
+
+
 def _travel(speed: Ramp, first: int, last: int) -> float:
     # How far a reference offset paced by `speed` from frame `first` moves by frame `last` [m].
-    return sum(speed(frame) * FRAME_PERIOD for frame in range(first, last + 1))
+    return ([0.0] + _offsets(speed, first, last))[-1]
 
 
 def _furthest(speed: Ramp, sign: float, first: int, last: int) -> float:
     # The furthest a reference offset paced by `speed` from frame `first` gets along `sign` by `last` [m].
-    offset, furthest = 0.0, 0.0
-    for frame in range(first, last + 1):
-        offset += sign * speed(frame) * FRAME_PERIOD
-        furthest = max(furthest, offset)
-    return furthest
+    return max([0.0] + [sign * offset for offset in _offsets(speed, first, last)])
 
 
 # --- intersection ---------------------------------------------------------------------------
