@@ -321,9 +321,9 @@ def closing_onset(
         # The ego's path as it was when the manoeuvre began (a slower actor ahead of the ego then can be
         # behind where the ego is when it reacts).
         along = torch.stack((torch.cos(ego_heading[first]), torch.sin(ego_heading[first])))
-        offset = xy[first] - ego_xy[first]
-        across = offset - (offset @ along) * along  # from the ego's path to the actor
-        if float(offset @ along) > 0.0 and float(torch.linalg.vector_norm(across)) > PATH_MARGIN:
+        relative = xy[first] - ego_xy[first]  # from the ego then to the actor
+        across = relative - (relative @ along) * along  # from the ego's path to the actor
+        if float(relative @ along) > 0.0 and float(torch.linalg.vector_norm(across)) > PATH_MARGIN:
             directions.append(-across / torch.linalg.vector_norm(across))
         changes = acceleration[first : last + 1] - acceleration[first - 1]  # [run, 2]
         return max(float((changes @ direction).max()) for direction in directions) > toward

@@ -257,7 +257,8 @@ def _offsets(speed: Ramp, first: int, last: int) -> list[float]:
 
 def _travel(speed: Ramp, first: int, last: int) -> float:
     # How far a reference offset paced by `speed` from frame `first` moves by frame `last` [m].
-    return ([0.0] + _offsets(speed, first, last))[-1]
+    offsets = _offsets(speed, first, last)
+    return offsets[-1] if offsets else 0.0
 
 
 def _furthest(speed: Ramp, sign: float, first: int, last: int) -> float:
